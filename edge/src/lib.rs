@@ -1,0 +1,2 @@
+//! The camera-box pipeline as a library, so the `edge` binary, the simulator and the tests
+//! all run the same code.

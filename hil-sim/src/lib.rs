@@ -1,0 +1,1 @@
+//! The simulator as a library: scenarios, ground truth, rendering, virtual boxes, scoring.

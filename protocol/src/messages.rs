@@ -1,0 +1,201 @@
+//! Message types: plain data, quantised for the wire (boxes as u16 normalised coordinates,
+//! scores as u8, temperatures as centi-°C).
+//!
+//! Every frame's payload is an envelope header followed by one message body; see the crate
+//! docs for the byte layout and the rule for adding fields.
+
+use serde::{Deserialize, Serialize};
+
+/// Numeric device id as provisioned in the site config (compact on the wire).
+pub type DeviceId = u16;
+
+/// Which camera of a box a report or calibration belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[repr(u8)]
+pub enum CameraKind {
+    /// The visible-light camera.
+    Rgb = 0,
+    /// The infrared (thermal) camera.
+    Ir = 1,
+}
+
+/// Camera calibration as carried in `Hello` (OpenCV conventions: pixel centres at integer
+/// coordinates, distortion k1 k2 p1 p2 k3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraCalibration {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    /// Brown–Conrady coefficients `[k1, k2, p1, p2, k3]`.
+    pub distortion: [f64; 5],
+    /// Pose of the camera in the site frame, if the box is fixed and surveyed.
+    pub site_from_camera: Option<Pose>,
+}
+
+/// A rigid transform `a_from_b`: translation in metres and a unit quaternion `[w, x, y, z]`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub translation_m: [f64; 3],
+    pub rotation_wxyz: [f64; 4],
+}
+
+/// One object detection. 10 bytes on the wire: fixed-width box so the size never depends
+/// on where the object is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Detection {
+    /// Index into the model class list sent in `Hello` (after the edge's class map).
+    pub class: u8,
+    /// Confidence, 0–255 for 0.0–1.0.
+    pub score: u8,
+    /// `[x0, y0, x1, y1]` in undistorted image coordinates, normalised: 0 = left/top edge,
+    /// 65535 = right/bottom edge.
+    pub bbox: QBox,
+}
+
+/// A heat spot found in the IR image (S1 §2.4.1). 16 bytes on the wire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct HeatSpot {
+    /// Bounding box, normalised like [`Detection::bbox`], in IR image coordinates.
+    pub bbox: QBox,
+    /// Sub-pixel centroid `[x, y]`, normalised to 0..=65535.
+    pub centroid: QPoint,
+    /// Peak temperature in centi-°C (or the relative value ×100 for non-radiometric input).
+    #[serde(with = "postcard::fixint::le")]
+    pub peak_centi_c: i16,
+    /// Mean temperature in centi-°C.
+    #[serde(with = "postcard::fixint::le")]
+    pub mean_centi_c: i16,
+}
+
+/// A box `[x0, y0, x1, y1]` quantised to u16 per coordinate, encoded fixed-width (8 bytes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct QBox(pub [u16; 4]);
+
+/// A point `[x, y]` quantised to u16 per coordinate, encoded fixed-width (4 bytes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct QPoint(pub [u16; 2]);
+
+/// Background statistics of S0 Eq. 9–11, each as a fraction ×10000.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct MaskStats {
+    /// Green view index (share of vegetation pixels).
+    pub gvi_e4: u16,
+    /// Sky openness index (share of sky pixels).
+    pub soi_e4: u16,
+}
+
+/// What one camera saw in one frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameReport {
+    /// Per-device report sequence number (dedup key with the device id); strictly increasing.
+    pub seq: u32,
+    pub camera: CameraKind,
+    /// Capture time, UTC microseconds on the box's clock.
+    pub capture_time_us: u64,
+    pub detections: Vec<Detection>,
+    pub heat_spots: Vec<HeatSpot>,
+    pub mask: MaskStats,
+    /// Pose of the rig in the site frame at capture, for a moving unit (S2 §3.6).
+    pub site_from_rig: Option<PoseF32>,
+}
+
+/// A compact pose for per-frame rig poses: f64 position, f32 quaternion `[w, x, y, z]`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PoseF32 {
+    pub translation_m: [f64; 3],
+    pub rotation_wxyz: [f32; 4],
+}
+
+/// State of one frame source on the box.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SourceState {
+    /// Delivering frames.
+    Running,
+    /// No frame for longer than the watchdog allows; being reopened.
+    Stalled,
+    /// Failed to open or read; retried with back-off.
+    Failed,
+    /// Not configured on this box.
+    Absent,
+}
+
+/// Health of one source.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SourceHealth {
+    pub camera: CameraKind,
+    pub state: SourceState,
+    /// Frames per second ×100 over the last health period.
+    pub fps_centi: u32,
+    pub frames_total: u64,
+    pub frames_dropped: u64,
+    pub failures: u64,
+}
+
+/// Sent by the box every second.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Health {
+    /// Send time, UTC microseconds on the box's clock.
+    pub time_us: u64,
+    pub uptime_s: u32,
+    pub sources: Vec<SourceHealth>,
+    /// Per-stage throughput (name, frames/s ×100).
+    pub stage_fps_centi: Vec<(String, u32)>,
+    /// Frames waiting between capture and processing.
+    pub queue_depth: u32,
+    /// Frames dropped because processing could not keep up (oldest dropped first).
+    pub queue_dropped: u64,
+    /// Reports held on disk waiting for an ack.
+    pub buffer_len: u32,
+    pub buffer_capacity: u32,
+    /// Reports that fell out of the full on-disk buffer and are lost.
+    pub buffer_overflowed: u64,
+    /// Board temperature in centi-°C, if the box has a sensor.
+    pub board_temp_centi_c: Option<i16>,
+    /// The last ack the box received: (host send time on the host clock, box receive time on
+    /// the box clock), so the host can estimate the clock offset NTP-style.
+    pub last_ack_times_us: Option<(u64, u64)>,
+}
+
+/// Introduces a box (edge → host), first message of a connection.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Hello {
+    pub device: DeviceId,
+    pub protocol_version: u8,
+    pub software_version: String,
+    pub rgb: CameraCalibration,
+    pub ir: CameraCalibration,
+    /// Site class names indexed by [`Detection::class`].
+    pub classes: Vec<String>,
+    /// Box clock at send, UTC microseconds.
+    pub time_us: u64,
+}
+
+/// Host → edge: cumulative acknowledgement of reports up to and including `seq`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Ack {
+    pub seq: u32,
+    /// Host clock at send, UTC microseconds.
+    pub host_time_us: u64,
+}
+
+/// Host → edge: run-time settings; `None` leaves a setting as it is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct Config {
+    /// Minimum detection score sent, ×255.
+    pub min_score: Option<u8>,
+    /// Heat-spot relative threshold k of S1 Eq. 10, ×1000.
+    pub heat_k_milli: Option<u16>,
+    /// Absolute heat threshold in centi-°C for radiometric input.
+    pub heat_abs_centi_c: Option<i16>,
+    /// Maximum reports per second per camera.
+    pub max_rate_hz: Option<u8>,
+}
+
+/// Either side ends the session on purpose.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Bye {
+    pub reason: String,
+}
