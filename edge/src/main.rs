@@ -1,4 +1,5 @@
-//! `edge`: the camera-box binary. The CLI parses and calls the library.
+//! `edge`: the camera-box binary. The CLI parses and dispatches to the library's `*_cmd`
+//! modules.
 
 use clap::{Parser, Subcommand};
 
@@ -14,12 +15,19 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the box: sources → stages → reports → uplink, until Ctrl-C.
-    Run,
+    Run(edge::run_cmd::Args),
+    /// Calibrate cameras from chessboard photographs (intrinsics, stereo, IR registration).
+    Calibrate(edge::calibrate_cmd::Args),
+    /// Detect objects, heat spots, or fuse IR onto RGB, on image files.
+    #[command(flatten)]
+    Detect(edge::detect_cmd::Command),
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Run => anyhow::bail!("`edge run` is not built yet"),
+        Command::Run(args) => edge::run_cmd::run(args),
+        Command::Calibrate(args) => edge::calibrate_cmd::run(args),
+        Command::Detect(cmd) => edge::detect_cmd::run(cmd),
     }
 }

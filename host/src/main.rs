@@ -1,4 +1,5 @@
-//! `host`: the site-office service. The CLI parses and calls the library.
+//! `host`: the site-office service. The CLI parses and dispatches to the library's `*_cmd`
+//! modules.
 
 use clap::{Parser, Subcommand};
 
@@ -14,12 +15,15 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the host service for a site until Ctrl-C.
-    Run,
+    Run(host::run_cmd::Args),
+    /// CO2 ledger: ingest activity records, print period reports against the baseline.
+    Co2(host::co2_cmd::Args),
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Run => anyhow::bail!("`host run` is not built yet"),
+        Command::Run(args) => host::run_cmd::run(args),
+        Command::Co2(args) => host::co2_cmd::run(args),
     }
 }
