@@ -1,6 +1,7 @@
 //! The camera-box pipeline as a library, so the `edge` binary, the simulator and the tests
 //! all run the same code.
 //!
+//! - [`frame`]: the frame types every stage takes.
 //! - [`sources`]: frame sources (V4L2, image files, MCAP replay, simulator, I2C thermal array).
 //! - [`thermal`]: infrared decoding (16-bit radiometric, FLIR JPEG, 8-bit palette) and heat spots.
 //! - [`masks`]: vegetation and sky masks, GVI and SOI (S0 Eq. 9–11).
@@ -12,6 +13,7 @@
 pub mod calibrate_cmd;
 pub mod detect;
 pub mod detect_cmd;
+pub mod frame;
 pub mod masks;
 pub mod run_cmd;
 pub mod runtime;

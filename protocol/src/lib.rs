@@ -2,9 +2,10 @@
 //!
 //! Plain-data messages ([`messages`]), their versioned envelope, COBS + CRC framing with a
 //! sans-IO streaming decoder, per-device authentication, and (feature `link`) the TCP and
-//! serial transports that carry the frames.
+//! serial transports that carry the frames. [`time`] holds the clock seam.
 
 pub mod messages;
+pub mod time;
 
 pub use messages::*;
 
