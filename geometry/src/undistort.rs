@@ -1,0 +1,492 @@
+//! Undistortion: OpenCV's `getOptimalNewCameraMatrix` (`alpha`, valid ROI), a precomputed
+//! fixed-point [`UndistortMap`] (`initUndistortRectifyMap` with R = I) and bilinear
+//! [`remap`] of RGB8, Gray8, Gray16 and f32 images into caller-supplied buffers.
+//!
+//! Sampling follows `cv2.remap(INTER_LINEAR, BORDER_CONSTANT, 0)`: source coordinates are
+//! quantised to 1/32 pixel (OpenCV's `INTER_BITS = 5`), taps that fall outside the source
+//! read as 0, integer results are rounded to nearest.
+
+use nalgebra::{Point2, Vector2};
+
+use crate::camera::{Camera, Intrinsics};
+
+/// Sub-pixel bits of the map (OpenCV's `INTER_BITS`).
+pub const MAP_FRAC_BITS: u32 = 5;
+const FRAC_ONE: u32 = 1 << MAP_FRAC_BITS;
+const WEIGHT_BITS: u32 = 2 * MAP_FRAC_BITS;
+const OUTSIDE: u32 = u32::MAX;
+
+/// Errors of the undistortion module.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum UndistortError {
+    /// A buffer's length does not match the map's image size.
+    #[error("{which} buffer has {actual} elements, the map needs {expected} ({width}×{height}×{channels})")]
+    BufferSize {
+        /// "source" or "destination".
+        which: &'static str,
+        /// Elements supplied.
+        actual: usize,
+        /// Elements required.
+        expected: usize,
+        /// Image width, pixels.
+        width: u32,
+        /// Image height, pixels.
+        height: u32,
+        /// Channels per pixel.
+        channels: usize,
+    },
+    /// An image side is zero or too large for the 32-bit map indices.
+    #[error("unsupported image size {width}×{height}")]
+    ImageSize {
+        /// Width, pixels.
+        width: u32,
+        /// Height, pixels.
+        height: u32,
+    },
+}
+
+/// An integer pixel rectangle (OpenCV's `cv::Rect`: x, y, width, height).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Roi {
+    /// Left column.
+    pub x: i32,
+    /// Top row.
+    pub y: i32,
+    /// Width, pixels.
+    pub width: i32,
+    /// Height, pixels.
+    pub height: i32,
+}
+
+/// A rectangle in floating point (normalised or pixel coordinates).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct RectF {
+    x: f64,
+    y: f64,
+    width: f64,
+    height: f64,
+}
+
+/// OpenCV's `undistortPoints` with its default 5 fixed-point iterations (what OpenCV uses
+/// inside `getOptimalNewCameraMatrix`), for bit-compatible new camera matrices.
+fn undistort_opencv_5_iterations(camera: &Camera, pixel: &Point2<f64>) -> Vector2<f64> {
+    let d = camera.dist;
+    let pd = camera.k.normalized_from_pixel(pixel);
+    let (mut x, mut y) = (pd.x, pd.y);
+    for _ in 0..5 {
+        let r2 = x * x + y * y;
+        let icdist = 1.0 / (1.0 + ((d.k3 * r2 + d.k2) * r2 + d.k1) * r2);
+        if icdist < 0.0 {
+            return pd;
+        }
+        let dx = 2.0 * d.p1 * x * y + d.p2 * (r2 + 2.0 * x * x);
+        let dy = d.p1 * (r2 + 2.0 * y * y) + 2.0 * d.p2 * x * y;
+        x = (pd.x - dx) * icdist;
+        y = (pd.y - dy) * icdist;
+    }
+    Vector2::new(x, y)
+}
+
+/// OpenCV's `getUndistortRectangles`: inscribed and circumscribed rectangles of the
+/// undistorted 9×9 grid over the image, in `k_out` pixels (identity = normalised).
+fn undistort_rectangles(camera: &Camera, k_out: Option<&Intrinsics>) -> (RectF, RectF) {
+    const N: u32 = 9;
+    let (mut ix0, mut ix1, mut iy0, mut iy1) = (f64::MIN, f64::MAX, f64::MIN, f64::MAX);
+    let (mut ox0, mut ox1, mut oy0, mut oy1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for gy in 0..N {
+        for gx in 0..N {
+            let pixel = Point2::new(
+                f64::from(gx) * f64::from(camera.width - 1) / f64::from(N - 1),
+                f64::from(gy) * f64::from(camera.height - 1) / f64::from(N - 1),
+            );
+            let n = undistort_opencv_5_iterations(camera, &pixel);
+            let p = match k_out {
+                Some(k) => k.pixel_from_normalized(&n).coords,
+                None => n,
+            };
+            // OpenCV keeps these bounds in float.
+            let (px, py) = (f64::from(p.x as f32), f64::from(p.y as f32));
+            ox0 = ox0.min(px);
+            ox1 = ox1.max(px);
+            oy0 = oy0.min(py);
+            oy1 = oy1.max(py);
+            if gx == 0 {
+                ix0 = ix0.max(px);
+            }
+            if gx == N - 1 {
+                ix1 = ix1.min(px);
+            }
+            if gy == 0 {
+                iy0 = iy0.max(py);
+            }
+            if gy == N - 1 {
+                iy1 = iy1.min(py);
+            }
+        }
+    }
+    (
+        RectF {
+            x: ix0,
+            y: iy0,
+            width: ix1 - ix0,
+            height: iy1 - iy0,
+        },
+        RectF {
+            x: ox0,
+            y: oy0,
+            width: ox1 - ox0,
+            height: oy1 - oy0,
+        },
+    )
+}
+
+/// OpenCV's `getOptimalNewCameraMatrix(K, D, size, alpha, new_size)` (principal point not
+/// forced to the centre): `alpha = 0` keeps only valid pixels (no black border), `alpha = 1`
+/// keeps every source pixel, values between interpolate. Returns the new intrinsics and the
+/// region of the undistorted image where every pixel is valid.
+pub fn new_camera_matrix(camera: &Camera, alpha: f64, new_size: (u32, u32)) -> (Intrinsics, Roi) {
+    let (inner, outer) = undistort_rectangles(camera, None);
+    let (w, h) = (f64::from(new_size.0), f64::from(new_size.1));
+    let fx0 = (w - 1.0) / inner.width;
+    let fy0 = (h - 1.0) / inner.height;
+    let cx0 = -fx0 * inner.x;
+    let cy0 = -fy0 * inner.y;
+    let fx1 = (w - 1.0) / outer.width;
+    let fy1 = (h - 1.0) / outer.height;
+    let cx1 = -fx1 * outer.x;
+    let cy1 = -fy1 * outer.y;
+    let k = Intrinsics {
+        fx: fx0 * (1.0 - alpha) + fx1 * alpha,
+        fy: fy0 * (1.0 - alpha) + fy1 * alpha,
+        cx: cx0 * (1.0 - alpha) + cx1 * alpha,
+        cy: cy0 * (1.0 - alpha) + cy1 * alpha,
+    };
+    let (inner_px, _) = undistort_rectangles(camera, Some(&k));
+    // cv::Rect_<double> -> cv::Rect rounds each field, then intersects with the image.
+    let (rx, ry) = (inner_px.x.round(), inner_px.y.round());
+    let (rw, rh) = (inner_px.width.round(), inner_px.height.round());
+    let x0 = rx.max(0.0);
+    let y0 = ry.max(0.0);
+    let x1 = (rx + rw).min(w);
+    let y1 = (ry + rh).min(h);
+    let roi = if x1 > x0 && y1 > y0 {
+        Roi {
+            x: x0 as i32,
+            y: y0 as i32,
+            width: (x1 - x0) as i32,
+            height: (y1 - y0) as i32,
+        }
+    } else {
+        Roi::default()
+    };
+    (k, roi)
+}
+
+/// Ideal pixels (through `new_k`, no distortion) of distorted pixels: OpenCV's
+/// `undistortPoints(src, K, D, R=None, P=new_k)` run to convergence.
+pub fn undistort_points(
+    camera: &Camera,
+    new_k: &Intrinsics,
+    pixels: &[Point2<f64>],
+    out: &mut Vec<Point2<f64>>,
+) {
+    out.clear();
+    out.extend(
+        pixels
+            .iter()
+            .map(|p| new_k.pixel_from_normalized(&camera.undistort_to_normalized(p))),
+    );
+}
+
+/// Distorted source pixel of an ideal pixel through `new_k` (inverse of
+/// [`undistort_points`]); `None` only for non-finite input.
+pub fn distort_point(
+    camera: &Camera,
+    new_k: &Intrinsics,
+    ideal_pixel: &Point2<f64>,
+) -> Option<Point2<f64>> {
+    let n = new_k.normalized_from_pixel(ideal_pixel);
+    let p = camera.pixel_from_normalized(camera.dist.distort(n));
+    (p.x.is_finite() && p.y.is_finite()).then_some(p)
+}
+
+/// A precomputed undistortion map: for each destination pixel, the top-left source tap and
+/// the 1/32-pixel fractions. Pixels whose four taps are all inside the source take the fast
+/// path; pixels straddling the border are kept in a short side list; the rest are 0.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UndistortMap {
+    src_width: u32,
+    src_height: u32,
+    dst_width: u32,
+    dst_height: u32,
+    /// Per destination pixel: `y0 * src_width + x0` of the top-left tap, or `OUTSIDE`.
+    tap_index: Vec<u32>,
+    /// Per destination pixel: x fraction in the low byte, y fraction in the high byte.
+    frac: Vec<u16>,
+    /// Destination pixels with some (not all) taps outside the source.
+    border: Vec<BorderPixel>,
+}
+
+/// A destination pixel whose bilinear taps straddle the source border.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct BorderPixel {
+    dst_index: u32,
+    x0: i32,
+    y0: i32,
+    fx: u16,
+    fy: u16,
+}
+
+impl UndistortMap {
+    /// The map that undistorts images of `camera` into a `new_size` image with intrinsics
+    /// `new_k` (OpenCV's `initUndistortRectifyMap(K, D, None, new_k, new_size)`).
+    pub fn new(
+        camera: &Camera,
+        new_k: &Intrinsics,
+        new_size: (u32, u32),
+    ) -> Result<Self, UndistortError> {
+        Self::from_fn(camera.width, camera.height, new_size, |u, v| {
+            let n = Vector2::new((u - new_k.cx) / new_k.fx, (v - new_k.cy) / new_k.fy);
+            camera.pixel_from_normalized(camera.dist.distort(n))
+        })
+    }
+
+    /// A map from any function giving the source pixel (fractional, pixel centres at
+    /// integers) of each destination pixel `(u, v)` — e.g. IR→RGB registration warps.
+    pub fn from_fn(
+        src_width: u32,
+        src_height: u32,
+        dst_size: (u32, u32),
+        mut source_of: impl FnMut(f64, f64) -> Point2<f64>,
+    ) -> Result<Self, UndistortError> {
+        let (dst_width, dst_height) = dst_size;
+        for (width, height) in [(src_width, src_height), dst_size] {
+            if width == 0
+                || height == 0
+                || u64::from(width) * u64::from(height) >= u64::from(OUTSIDE)
+            {
+                return Err(UndistortError::ImageSize { width, height });
+            }
+        }
+        let n = dst_width as usize * dst_height as usize;
+        let mut tap_index = Vec::with_capacity(n);
+        let mut frac = Vec::with_capacity(n);
+        let mut border = Vec::new();
+        let (sw, sh) = (i64::from(src_width), i64::from(src_height));
+        for v in 0..dst_height {
+            for u in 0..dst_width {
+                let s = source_of(f64::from(u), f64::from(v));
+                // OpenCV: cvRound(x * INTER_TAB_SIZE), integer part by shift, fraction by mask.
+                let (qx, qy) = (quantise(s.x), quantise(s.y));
+                let (x0, y0) = (qx >> MAP_FRAC_BITS, qy >> MAP_FRAC_BITS);
+                let fx = (qx & i64::from(FRAC_ONE - 1)) as u16;
+                let fy = (qy & i64::from(FRAC_ONE - 1)) as u16;
+                if x0 >= 0 && y0 >= 0 && x0 + 1 < sw && y0 + 1 < sh {
+                    tap_index.push((y0 * sw + x0) as u32);
+                    frac.push(fx | (fy << 8));
+                } else {
+                    tap_index.push(OUTSIDE);
+                    frac.push(0);
+                    if x0 >= -1 && y0 >= -1 && x0 < sw && y0 < sh {
+                        border.push(BorderPixel {
+                            dst_index: v * dst_width + u,
+                            x0: x0 as i32,
+                            y0: y0 as i32,
+                            fx,
+                            fy,
+                        });
+                    }
+                }
+            }
+        }
+        Ok(Self {
+            src_width,
+            src_height,
+            dst_width,
+            dst_height,
+            tap_index,
+            frac,
+            border,
+        })
+    }
+
+    /// Source image size `(width, height)` the map reads.
+    pub fn src_size(&self) -> (u32, u32) {
+        (self.src_width, self.src_height)
+    }
+
+    /// Destination image size `(width, height)` the map writes.
+    pub fn dst_size(&self) -> (u32, u32) {
+        (self.dst_width, self.dst_height)
+    }
+
+    /// Source pixel (1/32-px quantised) read for a destination pixel; `None` when the pixel
+    /// is not fully inside the source.
+    pub fn source_pixel(&self, u: u32, v: u32) -> Option<Point2<f64>> {
+        let i = (v as usize) * self.dst_width as usize + u as usize;
+        let idx = *self.tap_index.get(i)?;
+        if idx == OUTSIDE {
+            return None;
+        }
+        let (x0, y0) = (idx % self.src_width, idx / self.src_width);
+        let f = self.frac[i];
+        let scale = f64::from(FRAC_ONE);
+        Some(Point2::new(
+            f64::from(x0) + f64::from(f & 0xff) / scale,
+            f64::from(y0) + f64::from(f >> 8) / scale,
+        ))
+    }
+
+    fn check<T>(&self, src: &[T], dst: &[T], channels: usize) -> Result<(), UndistortError> {
+        let src_len = self.src_width as usize * self.src_height as usize * channels;
+        let dst_len = self.dst_width as usize * self.dst_height as usize * channels;
+        if src.len() != src_len {
+            return Err(UndistortError::BufferSize {
+                which: "source",
+                actual: src.len(),
+                expected: src_len,
+                width: self.src_width,
+                height: self.src_height,
+                channels,
+            });
+        }
+        if dst.len() != dst_len {
+            return Err(UndistortError::BufferSize {
+                which: "destination",
+                actual: dst.len(),
+                expected: dst_len,
+                width: self.dst_width,
+                height: self.dst_height,
+                channels,
+            });
+        }
+        Ok(())
+    }
+}
+
+fn quantise(x: f64) -> i64 {
+    if x.is_finite() {
+        (x * f64::from(FRAC_ONE)).round().clamp(-1e15, 1e15) as i64
+    } else {
+        i64::MIN / 4
+    }
+}
+
+/// Bilinear weights (sum `1 << WEIGHT_BITS`) of the four taps for fractions `fx`, `fy`.
+#[inline(always)]
+fn weights(fx: u32, fy: u32) -> [u32; 4] {
+    let (gx, gy) = (FRAC_ONE - fx, FRAC_ONE - fy);
+    [gx * gy, fx * gy, gx * fy, fx * fy]
+}
+
+/// Pixel types [`remap`] handles (integers rounded to nearest, floats exact).
+pub trait RemapPixel: Copy + Default {
+    /// `Σ wᵢ·tapᵢ / 2^WEIGHT_BITS` with weights summing to `2^WEIGHT_BITS`.
+    fn blend(taps: [Self; 4], w: [u32; 4]) -> Self;
+}
+
+impl RemapPixel for u8 {
+    #[inline(always)]
+    fn blend(t: [u8; 4], w: [u32; 4]) -> u8 {
+        let s = u32::from(t[0]) * w[0]
+            + u32::from(t[1]) * w[1]
+            + u32::from(t[2]) * w[2]
+            + u32::from(t[3]) * w[3];
+        ((s + (1 << (WEIGHT_BITS - 1))) >> WEIGHT_BITS) as u8
+    }
+}
+
+impl RemapPixel for u16 {
+    #[inline(always)]
+    fn blend(t: [u16; 4], w: [u32; 4]) -> u16 {
+        let s = u32::from(t[0]) * w[0]
+            + u32::from(t[1]) * w[1]
+            + u32::from(t[2]) * w[2]
+            + u32::from(t[3]) * w[3];
+        ((s + (1 << (WEIGHT_BITS - 1))) >> WEIGHT_BITS) as u16
+    }
+}
+
+impl RemapPixel for f32 {
+    #[inline(always)]
+    fn blend(t: [f32; 4], w: [u32; 4]) -> f32 {
+        let s = t[0] * w[0] as f32 + t[1] * w[1] as f32 + t[2] * w[2] as f32 + t[3] * w[3] as f32;
+        s / (1u32 << WEIGHT_BITS) as f32
+    }
+}
+
+/// Bilinear remap of an interleaved image with `C` channels (`C = 1` grey, `C = 3` RGB) into
+/// `dst` (row-major, `dst_size` of the map); pixels outside the source become 0.
+pub fn remap<T: RemapPixel, const C: usize>(
+    map: &UndistortMap,
+    src: &[T],
+    dst: &mut [T],
+) -> Result<(), UndistortError> {
+    map.check(src, dst, C)?;
+    let stride = map.src_width as usize * C;
+    for ((out, &idx), &f) in dst.chunks_exact_mut(C).zip(&map.tap_index).zip(&map.frac) {
+        if idx == OUTSIDE {
+            out.fill(T::default());
+            continue;
+        }
+        let w = weights(u32::from(f & 0xff), u32::from(f >> 8));
+        let base = idx as usize * C;
+        // One bounds check for the whole 2×2 neighbourhood.
+        let Some(top) = src.get(base..base + 2 * C) else {
+            continue;
+        };
+        let Some(bottom) = src.get(base + stride..base + stride + 2 * C) else {
+            continue;
+        };
+        for c in 0..C {
+            out[c] = T::blend([top[c], top[C + c], bottom[c], bottom[C + c]], w);
+        }
+    }
+    for b in &map.border {
+        let w = weights(u32::from(b.fx), u32::from(b.fy));
+        let tap = |x: i32, y: i32, c: usize| -> T {
+            if x < 0 || y < 0 || x >= map.src_width as i32 || y >= map.src_height as i32 {
+                T::default()
+            } else {
+                src[(y as usize * map.src_width as usize + x as usize) * C + c]
+            }
+        };
+        let o = b.dst_index as usize * C;
+        for c in 0..C {
+            dst[o + c] = T::blend(
+                [
+                    tap(b.x0, b.y0, c),
+                    tap(b.x0 + 1, b.y0, c),
+                    tap(b.x0, b.y0 + 1, c),
+                    tap(b.x0 + 1, b.y0 + 1, c),
+                ],
+                w,
+            );
+        }
+    }
+    Ok(())
+}
+
+/// [`remap`] of interleaved RGB8.
+pub fn remap_rgb8(map: &UndistortMap, src: &[u8], dst: &mut [u8]) -> Result<(), UndistortError> {
+    remap::<u8, 3>(map, src, dst)
+}
+
+/// [`remap`] of Gray8.
+pub fn remap_gray8(map: &UndistortMap, src: &[u8], dst: &mut [u8]) -> Result<(), UndistortError> {
+    remap::<u8, 1>(map, src, dst)
+}
+
+/// [`remap`] of Gray16 (raw radiometric counts).
+pub fn remap_gray16(
+    map: &UndistortMap,
+    src: &[u16],
+    dst: &mut [u16],
+) -> Result<(), UndistortError> {
+    remap::<u16, 1>(map, src, dst)
+}
+
+/// [`remap`] of a single-channel f32 image (temperatures in °C).
+pub fn remap_f32(map: &UndistortMap, src: &[f32], dst: &mut [f32]) -> Result<(), UndistortError> {
+    remap::<f32, 1>(map, src, dst)
+}
