@@ -3,15 +3,16 @@
 //! [`remap`] of RGB8, Gray8, Gray16 and f32 images into caller-supplied buffers.
 //!
 //! Sampling follows `cv2.remap(INTER_LINEAR, BORDER_CONSTANT, 0)`: source coordinates are
-//! quantised to 1/32 pixel (OpenCV's `INTER_BITS = 5`), taps that fall outside the source
-//! read as 0, integer results are rounded to nearest.
+//! quantised to 1/256 pixel, weights are 16-bit fixed point, taps that fall outside the
+//! source read as 0, integer results are rounded to nearest.
 
 use nalgebra::{Point2, Vector2};
 
 use crate::camera::{Camera, Intrinsics};
 
-/// Sub-pixel bits of the map (OpenCV's `INTER_BITS`).
-pub const MAP_FRAC_BITS: u32 = 5;
+/// Sub-pixel bits of the map: 1/256 px (OpenCV 4's `INTER_BITS` is 5; OpenCV 5's remap
+/// interpolates in floating point, which 8 bits matches to within rounding).
+pub const MAP_FRAC_BITS: u32 = 8;
 const FRAC_ONE: u32 = 1 << MAP_FRAC_BITS;
 const WEIGHT_BITS: u32 = 2 * MAP_FRAC_BITS;
 const OUTSIDE: u32 = u32::MAX;
@@ -211,7 +212,7 @@ pub fn distort_point(
 }
 
 /// A precomputed undistortion map: for each destination pixel, the top-left source tap and
-/// the 1/32-pixel fractions. Pixels whose four taps are all inside the source take the fast
+/// the 1/256-pixel fractions. Pixels whose four taps are all inside the source take the fast
 /// path; pixels straddling the border are kept in a short side list; the rest are 0.
 #[derive(Debug, Clone, PartialEq)]
 pub struct UndistortMap {
@@ -276,7 +277,7 @@ impl UndistortMap {
         for v in 0..dst_height {
             for u in 0..dst_width {
                 let s = source_of(f64::from(u), f64::from(v));
-                // OpenCV: cvRound(x * INTER_TAB_SIZE), integer part by shift, fraction by mask.
+                // Like OpenCV: round(x · 2^bits), integer part by shift, fraction by mask.
                 let (qx, qy) = (quantise(s.x), quantise(s.y));
                 let (x0, y0) = (qx >> MAP_FRAC_BITS, qy >> MAP_FRAC_BITS);
                 let fx = (qx & i64::from(FRAC_ONE - 1)) as u16;
@@ -320,7 +321,7 @@ impl UndistortMap {
         (self.dst_width, self.dst_height)
     }
 
-    /// Source pixel (1/32-px quantised) read for a destination pixel; `None` when the pixel
+    /// Source pixel (1/256-px quantised) read for a destination pixel; `None` when the pixel
     /// is not fully inside the source.
     pub fn source_pixel(&self, u: u32, v: u32) -> Option<Point2<f64>> {
         let i = (v as usize) * self.dst_width as usize + u as usize;
@@ -489,4 +490,118 @@ pub fn remap_gray16(
 /// [`remap`] of a single-channel f32 image (temperatures in °C).
 pub fn remap_f32(map: &UndistortMap, src: &[f32], dst: &mut [f32]) -> Result<(), UndistortError> {
     remap::<f32, 1>(map, src, dst)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Distortion;
+    use proptest::prelude::*;
+
+    fn camera() -> Camera {
+        Camera::new(
+            64,
+            48,
+            Intrinsics {
+                fx: 50.0,
+                fy: 51.0,
+                cx: 32.3,
+                cy: 23.8,
+            },
+            Distortion::from_array([-0.3, 0.1, 0.001, -0.0005, 0.0]),
+        )
+    }
+
+    #[test]
+    fn identity_map_copies_every_format() {
+        let (w, h) = (7u32, 5u32);
+        let map = UndistortMap::from_fn(w, h, (w, h), |u, v| Point2::new(u, v)).unwrap();
+        let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut out = vec![0u8; rgb.len()];
+        remap_rgb8(&map, &rgb, &mut out).unwrap();
+        assert_eq!(out, rgb);
+        let g16: Vec<u16> = (0..w * h).map(|i| (i * 4099 % 65521) as u16).collect();
+        let mut out16 = vec![0u16; g16.len()];
+        remap_gray16(&map, &g16, &mut out16).unwrap();
+        assert_eq!(out16, g16);
+        let g8: Vec<u8> = rgb.iter().step_by(3).copied().collect();
+        let mut out8 = vec![0u8; g8.len()];
+        remap_gray8(&map, &g8, &mut out8).unwrap();
+        assert_eq!(out8, g8);
+    }
+
+    #[test]
+    fn half_pixel_shift_averages_and_border_reads_zero() {
+        let map = UndistortMap::from_fn(4, 1, (4, 1), |u, v| Point2::new(u + 0.5, v)).unwrap();
+        let src = [10u16, 20, 30, 40];
+        let mut dst = [0u16; 4];
+        remap_gray16(&map, &src, &mut dst).unwrap();
+        // Height 1: the lower taps are outside (0) but have weight 0; the last pixel blends 40 with 0.
+        assert_eq!(dst, [15, 25, 35, 20]);
+        let far = UndistortMap::from_fn(4, 1, (4, 1), |u, _| Point2::new(u + 100.0, 0.0)).unwrap();
+        remap_gray16(&far, &src, &mut dst).unwrap();
+        assert_eq!(dst, [0; 4]);
+    }
+
+    #[test]
+    fn wrong_buffer_sizes_are_errors() {
+        let map = UndistortMap::new(&camera(), &camera().k, (64, 48)).unwrap();
+        let src = vec![0u8; 64 * 48 * 3];
+        let mut dst = vec![0u8; 10];
+        assert!(matches!(
+            remap_rgb8(&map, &src, &mut dst),
+            Err(UndistortError::BufferSize {
+                which: "destination",
+                ..
+            })
+        ));
+        let mut dst = vec![0u8; 64 * 48];
+        assert!(matches!(
+            remap_rgb8(&map, &src[..5], &mut dst),
+            Err(UndistortError::BufferSize {
+                which: "source",
+                ..
+            })
+        ));
+        assert!(UndistortMap::from_fn(0, 4, (4, 4), |u, v| Point2::new(u, v)).is_err());
+    }
+
+    #[test]
+    fn alpha_interpolates_between_no_border_and_all_pixels() {
+        let cam = camera();
+        let (k0, roi0) = new_camera_matrix(&cam, 0.0, (64, 48));
+        let (k5, _) = new_camera_matrix(&cam, 0.5, (64, 48));
+        let (k1, roi1) = new_camera_matrix(&cam, 1.0, (64, 48));
+        assert!(k0.fx > k5.fx && k5.fx > k1.fx, "{k0:?} {k5:?} {k1:?}");
+        assert!((k5.fx - 0.5 * (k0.fx + k1.fx)).abs() < 1e-12);
+        assert_eq!((roi0.x, roi0.y), (0, 0));
+        assert!(roi1.width < 64 && roi1.height < 48 && roi1.x > 0);
+        // alpha 0: every destination pixel of the valid ROI reads inside the source.
+        let map = UndistortMap::new(&cam, &k0, (64, 48)).unwrap();
+        for v in 1..47 {
+            for u in 1..63 {
+                assert!(
+                    map.source_pixel(u, v).is_some(),
+                    "({u},{v}) outside with alpha 0"
+                );
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn map_and_point_functions_agree(u in 0u32..64, v in 0u32..48) {
+            let cam = camera();
+            let (k, _) = new_camera_matrix(&cam, 1.0, (64, 48));
+            let map = UndistortMap::new(&cam, &k, (64, 48)).unwrap();
+            let ideal = Point2::new(f64::from(u), f64::from(v));
+            let distorted = distort_point(&cam, &k, &ideal).unwrap();
+            if let Some(s) = map.source_pixel(u, v) {
+                prop_assert!((s - distorted).norm() <= 1.0 / 256.0, "{s:?} vs {distorted:?}");
+            }
+            let mut back = Vec::new();
+            undistort_points(&cam, &k, &[distorted], &mut back);
+            prop_assert!((back[0] - ideal).norm() < 1e-6);
+        }
+    }
 }
