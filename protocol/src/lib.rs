@@ -1,12 +1,81 @@
 //! The wire contract between camera boxes (`edge`) and the site office (`host`).
 //!
-//! Plain-data messages ([`messages`]), their versioned envelope, COBS + CRC framing with a
-//! sans-IO streaming decoder, per-device authentication, and (feature `link`) the TCP and
-//! serial transports that carry the frames. [`time`] holds the clock seam.
+//! Plain-data messages ([`messages`]), their versioned envelope ([`envelope`]), COBS + CRC
+//! framing with a sans-IO streaming decoder ([`framing`]), per-device authentication
+//! ([`auth`]), and (feature `link`, on by default) the TCP and serial transports ([`link`])
+//! with the authenticated session on top ([`session`]). [`time`] holds the clock seam.
+//!
+//! # Using it (edge, host, simulator)
+//!
+//! ```text
+//! edge:  let link = Link::connect_tcp("10.0.0.2:7700").await?      // or Link::open_serial(path, baud)?
+//!        let s = edge_handshake(link, &key, &hello, &clock).await?  // EdgeSession
+//!        s.last_acked_seq                                           // resend buffered reports after it
+//!        s.tx.send(&Message::FrameReport(r)).await?                 // SessionTx, own task
+//!        s.rx.recv().await? -> Message::Ack / Config / Bye          // SessionRx, own task
+//! host:  let listener = LinkListener::bind("0.0.0.0:7700").await?; let link = listener.accept().await?;
+//!        let (hello, s) = host_handshake(link, &keys, |device| last_acked(device), &clock).await?;
+//!        s.rx.recv().await? -> FrameReport / Health / Bye; s.tx.send(&Message::Ack(..)).await?
+//! both:  rx.recv() Err(e) with e.is_frame_rejection() → one frame rejected, keep going;
+//!        any other Err → link gone, reconnect. rx.counters() / rx.stats() for health.
+//! sim:   Link::from_stream(reader, writer, name) over tokio::io::duplex or a faulty wrapper;
+//!        Link::from_blocking(read, write, name) over a pty master.
+//! ```
+//!
+//! `keys` is anything implementing [`KeyStore`] (a `HashMap<DeviceId, DeviceKey>`, or a
+//! closure `|device| Option<DeviceKey>`). The report `seq` inside [`FrameReport`] is the
+//! box's own, persistent counter (host dedup and acks); it is independent of the session's
+//! frame counter, which restarts with every handshake.
+//!
+//! # Wire format
+//!
+//! ```text
+//! frame   = 0x00 ‖ COBS(payload ‖ CRC-32 LE) ‖ 0x00          (framing)
+//! payload = header ‖ body [‖ tag16]                          (envelope, auth)
+//! header  = version u8 ‖ kind u8 ‖ device varint ‖ counter varint ‖ time_us varint
+//! body    = postcard encoding of the message struct (layouts in each message's docs)
+//! tag16   = HMAC-SHA256(session key of the direction, header ‖ body)[..16]
+//! ```
+//!
+//! Handshake frames (Hello, Challenge, Proof, Refused) carry no tag; every other kind,
+//! including kinds unknown to the reader, does. Sizes (`cargo run -p protocol --example
+//! wire_sizes`): a Detection is 10 bytes, a FrameReport with 20 detections and 5 heat spots
+//! is at most 360 bytes on the wire including everything.
+//!
+//! # Evolution rule (how a newer peer adds fields without breaking an older one)
+//!
+//! postcard has no schema, so compatibility is by construction:
+//!
+//! 1. The header layout is frozen. The version byte says which body fields the writer
+//!    knows; readers accept any version ≥ [`envelope::MIN_PROTOCOL_VERSION`].
+//! 2. Fields are only ever **appended at the end of a top-level message body**, and the
+//!    version is bumped. Readers decode with `postcard::take_from_bytes` and ignore the
+//!    trailing bytes, so an old reader reads a newer body as the fields it knows. A newer
+//!    reader seeing an older version byte knows the appended fields are absent.
+//! 3. Structs nested inside a body (elements of a `Vec`, `CameraCalibration` inside
+//!    `Hello`) are **frozen**: growing them would shift what follows. To extend them,
+//!    append a parallel `Vec` (one entry per element) at the end of the top-level body.
+//! 4. New message kinds get new kind bytes; an authentic frame of an unknown kind is
+//!    counted ([`session::SessionCounters::unknown_kinds`]) and skipped.
+//! 5. Enum variants are only appended; a reader rejects a body with an unknown variant
+//!    (counted as a rejected frame), so a writer only sends a new variant once the reader's
+//!    version is known to have it (from Hello.protocol_version).
+//!
+//! `tests/evolution.rs` checks this with a "newer peer" struct carrying extra fields.
 
+pub mod auth;
+pub mod envelope;
+pub mod framing;
+#[cfg(feature = "link")]
+pub mod link;
 pub mod messages;
+#[cfg(feature = "link")]
+pub mod session;
 pub mod time;
 
+pub use auth::{DeviceKey, KeyStore};
+pub use envelope::{Header, Message, MessageKind};
+pub use framing::{DecoderStats, FrameDecoder, MAX_FRAME_LEN};
 pub use messages::*;
 
 /// Version of the wire protocol spoken by this build; sent in `Hello` and in every envelope.

@@ -70,13 +70,51 @@ pub struct HeatSpot {
     pub mean_centi_c: i16,
 }
 
-/// A box `[x0, y0, x1, y1]` quantised to u16 per coordinate, encoded fixed-width (8 bytes).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+/// A box `[x0, y0, x1, y1]` quantised to u16 per coordinate, encoded fixed-width (8 bytes,
+/// little-endian u16s) on the wire and as a plain array of 4 numbers in JSON.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct QBox(pub [u16; 4]);
 
-/// A point `[x, y]` quantised to u16 per coordinate, encoded fixed-width (4 bytes).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+/// A point `[x, y]` quantised to u16 per coordinate, encoded fixed-width (4 bytes,
+/// little-endian u16s) on the wire and as a plain array of 2 numbers in JSON.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct QPoint(pub [u16; 2]);
+
+/// Fixed-width serde for `[u16; N]`: raw little-endian bytes for binary formats (postcard
+/// would otherwise varint-encode each u16 and the size would depend on the position).
+macro_rules! fixed_u16_array {
+    ($ty:ident, $n:literal, $bytes:literal) => {
+        impl Serialize for $ty {
+            fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+                if serializer.is_human_readable() {
+                    return self.0.serialize(serializer);
+                }
+                let mut bytes = [0u8; $bytes];
+                for (chunk, value) in bytes.chunks_exact_mut(2).zip(self.0.iter()) {
+                    chunk.copy_from_slice(&value.to_le_bytes());
+                }
+                bytes.serialize(serializer)
+            }
+        }
+
+        impl<'de> Deserialize<'de> for $ty {
+            fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+                if deserializer.is_human_readable() {
+                    return <[u16; $n]>::deserialize(deserializer).map($ty);
+                }
+                let bytes = <[u8; $bytes]>::deserialize(deserializer)?;
+                let mut values = [0u16; $n];
+                for (value, chunk) in values.iter_mut().zip(bytes.chunks_exact(2)) {
+                    *value = u16::from_le_bytes([chunk[0], chunk[1]]);
+                }
+                Ok($ty(values))
+            }
+        }
+    };
+}
+
+fixed_u16_array!(QBox, 4, 8);
+fixed_u16_array!(QPoint, 2, 4);
 
 /// Background statistics of S0 Eq. 9–11, each as a fraction ×10000.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -197,5 +235,50 @@ pub struct Config {
 /// Either side ends the session on purpose.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Bye {
+    pub reason: String,
+}
+
+/// Host → edge, second handshake message: the host's fresh nonce.
+///
+/// Body: `host_nonce` 32 raw bytes.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Challenge {
+    /// Fresh random nonce chosen by the host for this handshake.
+    pub host_nonce: [u8; 32],
+}
+
+/// Edge → host, third handshake message: the edge's fresh nonce and its proof of the key.
+///
+/// Body: `edge_nonce` 32 raw bytes ‖ `mac` 32 raw bytes, where
+/// `mac = HMAC-SHA256(device_key, "site-vision/v1 edge-proof" ‖ SHA256(hello payload) ‖
+/// host_nonce ‖ edge_nonce)`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Proof {
+    /// Fresh random nonce chosen by the edge for this handshake.
+    pub edge_nonce: [u8; 32],
+    /// HMAC-SHA256 over the transcript (see [`crate::auth`]).
+    pub mac: [u8; 32],
+}
+
+/// Host → edge, last handshake message on success; the first authenticated frame (its tag,
+/// made with the derived host → edge session key, proves the host holds the device key).
+///
+/// Body: `last_acked_seq` (0x00 = None | 0x01 varint u32) ‖ `host_time_us` varint u64.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Welcome {
+    /// The highest report seq the host has stored from this device (cumulative), so the box
+    /// resends only what came after; `None` if the host never stored one.
+    pub last_acked_seq: Option<u32>,
+    /// Host clock at send, UTC microseconds.
+    pub host_time_us: u64,
+}
+
+/// Host → edge, last handshake message on failure (unknown device, wrong key, unsupported
+/// version). Unauthenticated by necessity.
+///
+/// Body: `reason` varint length ‖ UTF-8 bytes.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Refused {
+    /// Human-readable cause, for the box's log.
     pub reason: String,
 }

@@ -40,12 +40,18 @@ pub struct ScaledClock {
 impl ScaledClock {
     /// A clock reading `start_us` now and advancing `speed` µs per real µs.
     pub fn new(start_us: u64, speed: f64) -> Self {
-        Self { start_us, origin: Instant::now(), speed, offset_us: 0.into() }
+        Self {
+            start_us,
+            origin: Instant::now(),
+            speed,
+            offset_us: 0.into(),
+        }
     }
 
     /// Sets the offset added to every reading (a clock error or jump), microseconds.
     pub fn set_offset_us(&self, offset_us: i64) {
-        self.offset_us.store(offset_us, std::sync::atomic::Ordering::Relaxed);
+        self.offset_us
+            .store(offset_us, std::sync::atomic::Ordering::Relaxed);
     }
 
     /// How many times faster than real time this clock runs.

@@ -1,0 +1,395 @@
+//! The envelope: every frame payload is a [`Header`] followed by one message body (and, after
+//! the handshake, a 16-byte authentication tag, see [`crate::auth`]).
+//!
+//! Header layout (postcard, frozen for every protocol version):
+//!
+//! ```text
+//! +---------+------+---------------+----------------+----------------+
+//! | version | kind | device        | counter        | time_us        |
+//! | u8      | u8   | varint u16    | varint u64     | varint u64     |
+//! | 1 B     | 1 B  | 1–3 B         | 1–10 B         | 1–10 B         |
+//! +---------+------+---------------+----------------+----------------+
+//! ```
+//!
+//! `counter` is the per-session, per-direction frame counter (0 for unauthenticated
+//! handshake frames, then 1, 2, … strictly increasing); `time_us` repeats the message's own
+//! timestamp (capture time, send time) or is 0 for messages without one, so a router can
+//! order frames without decoding bodies.
+
+use serde::{Deserialize, Serialize};
+
+use crate::messages::{
+    Ack, Bye, Challenge, Config, DeviceId, FrameReport, Health, Hello, Proof, Refused, Welcome,
+};
+use crate::PROTOCOL_VERSION;
+
+/// Oldest envelope version this build still reads.
+pub const MIN_PROTOCOL_VERSION: u8 = 1;
+
+/// Errors decoding an envelope.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum EnvelopeError {
+    /// The header itself could not be decoded (too short or malformed varints).
+    #[error("malformed envelope header: {detail}")]
+    BadHeader {
+        /// What postcard reported.
+        detail: String,
+    },
+    /// The peer speaks an envelope version older than this build reads.
+    #[error("unsupported protocol version {version} (this build reads {min}..)")]
+    UnsupportedVersion {
+        /// The version byte received.
+        version: u8,
+        /// [`MIN_PROTOCOL_VERSION`].
+        min: u8,
+    },
+    /// The kind tag is not one this build knows (a newer peer's message); skip it.
+    #[error("unknown message kind {kind}")]
+    UnknownKind {
+        /// The kind byte received.
+        kind: u8,
+    },
+    /// The body did not decode as the message its kind announces.
+    #[error("malformed {kind:?} body: {detail}")]
+    BadBody {
+        /// The announced kind.
+        kind: MessageKind,
+        /// What postcard reported.
+        detail: String,
+    },
+    /// Encoding failed (cannot happen for in-memory data short of allocation failure).
+    #[error("cannot encode message: {detail}")]
+    Encode {
+        /// What postcard reported.
+        detail: String,
+    },
+}
+
+/// The message kind tag, first byte after the version.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum MessageKind {
+    /// [`Hello`], edge → host, opens the handshake (unauthenticated).
+    Hello = 1,
+    /// [`Challenge`], host → edge (unauthenticated).
+    Challenge = 2,
+    /// [`Proof`], edge → host (unauthenticated, carries an HMAC).
+    Proof = 3,
+    /// [`Welcome`], host → edge, first authenticated frame.
+    Welcome = 4,
+    /// [`Refused`], host → edge (unauthenticated).
+    Refused = 5,
+    /// [`FrameReport`], edge → host.
+    FrameReport = 16,
+    /// [`Health`], edge → host.
+    Health = 17,
+    /// [`Ack`], host → edge.
+    Ack = 18,
+    /// [`Config`], host → edge.
+    Config = 19,
+    /// [`Bye`], either way.
+    Bye = 20,
+}
+
+impl MessageKind {
+    /// The kind for a tag byte, `None` if unknown to this build.
+    pub fn from_u8(tag: u8) -> Option<Self> {
+        Some(match tag {
+            1 => Self::Hello,
+            2 => Self::Challenge,
+            3 => Self::Proof,
+            4 => Self::Welcome,
+            5 => Self::Refused,
+            16 => Self::FrameReport,
+            17 => Self::Health,
+            18 => Self::Ack,
+            19 => Self::Config,
+            20 => Self::Bye,
+            _ => return None,
+        })
+    }
+
+    /// Whether frames of this kind carry an authentication tag. Only the handshake's
+    /// Hello/Challenge/Proof/Refused travel without one; every unknown (future) kind is
+    /// authenticated, so a reader can always strip the tag before skipping it.
+    pub fn is_authenticated(self) -> bool {
+        !matches!(
+            self,
+            Self::Hello | Self::Challenge | Self::Proof | Self::Refused
+        )
+    }
+}
+
+/// Whether a raw kind byte carries a tag (unknown kinds do; see
+/// [`MessageKind::is_authenticated`]).
+pub fn kind_is_authenticated(tag: u8) -> bool {
+    MessageKind::from_u8(tag).is_none_or(MessageKind::is_authenticated)
+}
+
+/// The envelope header in front of every message body.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Header {
+    /// Envelope/protocol version of the writer ([`PROTOCOL_VERSION`]).
+    pub version: u8,
+    /// Raw kind tag ([`MessageKind`] as u8; may be unknown to this reader).
+    pub kind: u8,
+    /// Sending device (for host → edge frames: the device addressed).
+    pub device: DeviceId,
+    /// Per-session, per-direction frame counter (replay protection).
+    pub counter: u64,
+    /// The message's own timestamp, UTC µs, or 0 if it has none.
+    pub time_us: u64,
+}
+
+/// One message of any kind. (Not boxed: a Hello exists once per session, and plain
+/// variants keep matching simple for every user.)
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, PartialEq)]
+pub enum Message {
+    /// Edge introduces itself.
+    Hello(Hello),
+    /// Host's nonce.
+    Challenge(Challenge),
+    /// Edge's nonce and key proof.
+    Proof(Proof),
+    /// Host accepts the session.
+    Welcome(Welcome),
+    /// Host refuses the session.
+    Refused(Refused),
+    /// What one camera saw in one frame.
+    FrameReport(FrameReport),
+    /// Box health, every second.
+    Health(Health),
+    /// Cumulative acknowledgement.
+    Ack(Ack),
+    /// Run-time settings.
+    Config(Config),
+    /// Orderly end of the session.
+    Bye(Bye),
+}
+
+impl Message {
+    /// The kind tag of this message.
+    pub fn kind(&self) -> MessageKind {
+        match self {
+            Self::Hello(_) => MessageKind::Hello,
+            Self::Challenge(_) => MessageKind::Challenge,
+            Self::Proof(_) => MessageKind::Proof,
+            Self::Welcome(_) => MessageKind::Welcome,
+            Self::Refused(_) => MessageKind::Refused,
+            Self::FrameReport(_) => MessageKind::FrameReport,
+            Self::Health(_) => MessageKind::Health,
+            Self::Ack(_) => MessageKind::Ack,
+            Self::Config(_) => MessageKind::Config,
+            Self::Bye(_) => MessageKind::Bye,
+        }
+    }
+
+    /// The message's own timestamp (UTC µs) if it has one; repeated in the header.
+    pub fn time_us(&self) -> Option<u64> {
+        match self {
+            Self::Hello(m) => Some(m.time_us),
+            Self::Welcome(m) => Some(m.host_time_us),
+            Self::FrameReport(m) => Some(m.capture_time_us),
+            Self::Health(m) => Some(m.time_us),
+            Self::Ack(m) => Some(m.host_time_us),
+            Self::Challenge(_)
+            | Self::Proof(_)
+            | Self::Refused(_)
+            | Self::Config(_)
+            | Self::Bye(_) => None,
+        }
+    }
+
+    /// Appends the postcard body (no header) to `out`.
+    pub fn encode_body(&self, out: &mut Vec<u8>) -> Result<(), EnvelopeError> {
+        fn put<T: Serialize>(value: &T, out: &mut Vec<u8>) -> Result<(), EnvelopeError> {
+            let bytes = postcard::to_allocvec(value).map_err(|e| EnvelopeError::Encode {
+                detail: e.to_string(),
+            })?;
+            out.extend_from_slice(&bytes);
+            Ok(())
+        }
+        match self {
+            Self::Hello(m) => put(m, out),
+            Self::Challenge(m) => put(m, out),
+            Self::Proof(m) => put(m, out),
+            Self::Welcome(m) => put(m, out),
+            Self::Refused(m) => put(m, out),
+            Self::FrameReport(m) => put(m, out),
+            Self::Health(m) => put(m, out),
+            Self::Ack(m) => put(m, out),
+            Self::Config(m) => put(m, out),
+            Self::Bye(m) => put(m, out),
+        }
+    }
+
+    /// Decodes a body of `kind`, ignoring trailing bytes (fields appended by a newer peer).
+    pub fn decode_body(kind: MessageKind, body: &[u8]) -> Result<Self, EnvelopeError> {
+        fn take<'a, T: Deserialize<'a>>(
+            kind: MessageKind,
+            body: &'a [u8],
+        ) -> Result<T, EnvelopeError> {
+            postcard::take_from_bytes::<T>(body)
+                .map(|(value, _newer_fields)| value)
+                .map_err(|e| EnvelopeError::BadBody {
+                    kind,
+                    detail: e.to_string(),
+                })
+        }
+        Ok(match kind {
+            MessageKind::Hello => Self::Hello(take(kind, body)?),
+            MessageKind::Challenge => Self::Challenge(take(kind, body)?),
+            MessageKind::Proof => Self::Proof(take(kind, body)?),
+            MessageKind::Welcome => Self::Welcome(take(kind, body)?),
+            MessageKind::Refused => Self::Refused(take(kind, body)?),
+            MessageKind::FrameReport => Self::FrameReport(take(kind, body)?),
+            MessageKind::Health => Self::Health(take(kind, body)?),
+            MessageKind::Ack => Self::Ack(take(kind, body)?),
+            MessageKind::Config => Self::Config(take(kind, body)?),
+            MessageKind::Bye => Self::Bye(take(kind, body)?),
+        })
+    }
+}
+
+impl Header {
+    /// The header this build writes for `message` from/to `device` with frame `counter`.
+    pub fn for_message(message: &Message, device: DeviceId, counter: u64) -> Self {
+        Self {
+            version: PROTOCOL_VERSION,
+            kind: message.kind() as u8,
+            device,
+            counter,
+            time_us: message.time_us().unwrap_or(0),
+        }
+    }
+
+    /// Appends the header bytes to `out`.
+    pub fn encode(&self, out: &mut Vec<u8>) -> Result<(), EnvelopeError> {
+        let bytes = postcard::to_allocvec(self).map_err(|e| EnvelopeError::Encode {
+            detail: e.to_string(),
+        })?;
+        out.extend_from_slice(&bytes);
+        Ok(())
+    }
+
+    /// Decodes the header at the start of `payload`; returns it and the rest (the body).
+    /// Checks the version; does not look at the kind.
+    pub fn decode(payload: &[u8]) -> Result<(Self, &[u8]), EnvelopeError> {
+        let (header, rest) =
+            postcard::take_from_bytes::<Header>(payload).map_err(|e| EnvelopeError::BadHeader {
+                detail: e.to_string(),
+            })?;
+        if header.version < MIN_PROTOCOL_VERSION {
+            return Err(EnvelopeError::UnsupportedVersion {
+                version: header.version,
+                min: MIN_PROTOCOL_VERSION,
+            });
+        }
+        Ok((header, rest))
+    }
+}
+
+/// Encodes header + body of an unauthenticated frame payload (no tag).
+pub fn encode_plain(
+    message: &Message,
+    device: DeviceId,
+    counter: u64,
+) -> Result<Vec<u8>, EnvelopeError> {
+    let mut out = Vec::with_capacity(64);
+    Header::for_message(message, device, counter).encode(&mut out)?;
+    message.encode_body(&mut out)?;
+    Ok(out)
+}
+
+/// Decodes header + body of a payload that carries no tag (or whose tag was already removed).
+pub fn decode_plain(payload: &[u8]) -> Result<(Header, Message), EnvelopeError> {
+    let (header, body) = Header::decode(payload)?;
+    let kind = MessageKind::from_u8(header.kind)
+        .ok_or(EnvelopeError::UnknownKind { kind: header.kind })?;
+    Ok((header, Message::decode_body(kind, body)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::messages::*;
+
+    fn report() -> FrameReport {
+        FrameReport {
+            seq: 7,
+            camera: CameraKind::Ir,
+            capture_time_us: 1_765_000_000_000_000,
+            detections: vec![Detection {
+                class: 2,
+                score: 200,
+                bbox: QBox([1, 2, 65535, 40000]),
+            }],
+            heat_spots: vec![],
+            mask: MaskStats {
+                gvi_e4: 1200,
+                soi_e4: 3000,
+            },
+            site_from_rig: None,
+        }
+    }
+
+    #[test]
+    fn plain_round_trip_keeps_header_and_body() {
+        let msg = Message::FrameReport(report());
+        let bytes = encode_plain(&msg, 300, 9).unwrap();
+        let (header, back) = decode_plain(&bytes).unwrap();
+        assert_eq!(back, msg);
+        assert_eq!(header.device, 300);
+        assert_eq!(header.counter, 9);
+        assert_eq!(header.time_us, 1_765_000_000_000_000);
+        assert_eq!(header.kind, MessageKind::FrameReport as u8);
+    }
+
+    #[test]
+    fn every_kind_byte_round_trips_and_unknown_is_reported() {
+        for tag in 0..=255u8 {
+            match MessageKind::from_u8(tag) {
+                Some(kind) => assert_eq!(kind as u8, tag),
+                None => assert!(kind_is_authenticated(tag)),
+            }
+        }
+        let mut bytes = encode_plain(&Message::Bye(Bye { reason: "x".into() }), 1, 1).unwrap();
+        bytes[1] = 99;
+        assert_eq!(
+            decode_plain(&bytes),
+            Err(EnvelopeError::UnknownKind { kind: 99 })
+        );
+    }
+
+    #[test]
+    fn version_zero_is_refused() {
+        let mut bytes = encode_plain(&Message::Bye(Bye { reason: "x".into() }), 1, 1).unwrap();
+        bytes[0] = 0;
+        assert!(matches!(
+            decode_plain(&bytes),
+            Err(EnvelopeError::UnsupportedVersion { version: 0, .. })
+        ));
+    }
+
+    #[test]
+    fn detection_and_heat_spot_are_fixed_width() {
+        let d = Detection {
+            class: 255,
+            score: 255,
+            bbox: QBox([65535; 4]),
+        };
+        assert_eq!(postcard::to_allocvec(&d).unwrap().len(), 10);
+        let h = HeatSpot {
+            bbox: QBox([65535; 4]),
+            centroid: QPoint([65535; 2]),
+            peak_centi_c: -30000,
+            mean_centi_c: 30000,
+        };
+        assert_eq!(postcard::to_allocvec(&h).unwrap().len(), 16);
+        let json = serde_json::to_string(&d).unwrap();
+        assert!(json.contains("[65535,65535,65535,65535]"), "{json}");
+        let back: Detection = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, d);
+    }
+}
