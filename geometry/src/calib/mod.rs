@@ -6,6 +6,9 @@ pub mod corners;
 pub mod homography;
 pub mod intrinsics;
 pub mod lm;
+pub mod pnp;
+pub mod registration;
+pub mod stereo;
 
 pub use corners::{
     corner_subpix, detect_chessboard, CornerError, Corners, DetectOptions, GrayView, Pattern,
@@ -13,6 +16,12 @@ pub use corners::{
 pub use intrinsics::{
     calibrate_intrinsics, iso_from_rvec_tvec, rvec_tvec_from_iso, IntrinsicsCalibration, PlanarView,
 };
+pub use pnp::{solve_pnp, PnpSolution};
+pub use registration::{
+    calibrate_registration, parallax_error_px, Registration, RegistrationCalibration,
+    RegistrationError, RegistrationSizes,
+};
+pub use stereo::{calibrate_stereo, StereoCalibration};
 
 /// Why a calibration solve failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
