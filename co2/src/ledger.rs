@@ -1,0 +1,593 @@
+//! The CO2 ledger: an append-only SQLite table of activity entries, idempotent by key.
+//!
+//! Each entry carries the site id, a source (`host`, `csv`, …), a key unique within
+//! (site, source), the activity (UTC µs time, kind, item, quantity, unit, distance, segment),
+//! the time it was recorded and, for a correction, the id of the entry it supersedes.
+//! Recording the same key twice is a no-op, so replaying a recording or re-ingesting a CSV
+//! gives the same totals. Entries are never updated or deleted: a correction is a new entry
+//! that supersedes an earlier one (which then no longer counts); to correct a correction,
+//! correct the newest entry of the chain. Emissions are computed at report time from the
+//! stored activity with the config in force, so every total can be traced back to entries
+//! ([`crate::report::trace`]).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use rusqlite::{params, Connection, OptionalExtension};
+use sha2::{Digest, Sha256};
+
+use crate::activity::{Activity, ActivityKind, CsvRow};
+
+/// Errors of the ledger.
+#[derive(Debug, thiserror::Error)]
+pub enum LedgerError {
+    /// SQLite failed.
+    #[error("ledger {context}: {source}")]
+    Sqlite {
+        /// What the ledger was doing.
+        context: &'static str,
+        /// The SQLite error.
+        source: rusqlite::Error,
+    },
+    /// A correction names an entry that does not exist in this site.
+    #[error("no entry {id} in site `{site_id}`")]
+    UnknownEntry {
+        /// Entry id.
+        id: i64,
+        /// Site id.
+        site_id: String,
+    },
+    /// A correction names an entry that an earlier correction already superseded.
+    #[error("entry {id} is already corrected by entry {by}; correct entry {by} instead")]
+    AlreadyCorrected {
+        /// Entry id.
+        id: i64,
+        /// The correcting entry.
+        by: i64,
+    },
+    /// A stored row has a kind this build does not know.
+    #[error("entry {id}: unknown stored kind `{kind}`")]
+    StoredKind {
+        /// Entry id.
+        id: i64,
+        /// The stored text.
+        kind: String,
+    },
+}
+
+fn sql(context: &'static str) -> impl FnOnce(rusqlite::Error) -> LedgerError {
+    move |source| LedgerError::Sqlite { context, source }
+}
+
+/// A live measurement from the host, recorded idempotently by `key`.
+///
+/// Record *increments* (worker-time or operating time accrued since the previous record),
+/// not running totals, each under its own key, e.g. `labour/2026-12-13T10:00:00Z` for the
+/// minute starting then, or `machinery/excavator/<track id>/<interval>`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LiveActivity<'a> {
+    /// Site id (the site file's `[site] id`).
+    pub site_id: &'a str,
+    /// Producer, e.g. `host`.
+    pub source: &'a str,
+    /// Idempotency key, unique within (site, source).
+    pub key: &'a str,
+    /// End of the measured interval, UTC µs.
+    pub time_us: i64,
+    /// What was measured.
+    pub kind: LiveKind<'a>,
+}
+
+/// What a live record measured.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LiveKind<'a> {
+    /// Worker presence: sum over workers of seconds on site (Eq. 29 through the labour unit,
+    /// e.g. 8 h × 3600 worker-seconds = 1 worker-day).
+    Labour {
+        /// Worker-seconds accrued.
+        worker_seconds: f64,
+    },
+    /// Machine operating time of one kind (Eq. 30 through the kind's fuel rate).
+    Machinery {
+        /// Machine kind, as in `[[co2.machinery]] kind`.
+        kind: &'a str,
+        /// Operating seconds accrued.
+        operating_seconds: f64,
+    },
+}
+
+impl LiveActivity<'_> {
+    /// The activity record this live measurement stands for.
+    pub fn activity(&self) -> Activity {
+        let (kind, item, quantity, unit) = match &self.kind {
+            LiveKind::Labour { worker_seconds } => {
+                (ActivityKind::Labour, "worker", *worker_seconds, "worker-s")
+            }
+            LiveKind::Machinery {
+                kind,
+                operating_seconds,
+            } => (ActivityKind::Machinery, *kind, *operating_seconds, "s"),
+        };
+        Activity {
+            time_us: self.time_us,
+            kind,
+            item: item.to_string(),
+            quantity: Some(quantity),
+            unit: unit.to_string(),
+            distance_km: None,
+            segment: None,
+        }
+    }
+}
+
+/// One stored entry.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Entry {
+    /// Row id, increasing in recording order.
+    pub id: i64,
+    /// Site id.
+    pub site_id: String,
+    /// Producer.
+    pub source: String,
+    /// Idempotency key.
+    pub key: String,
+    /// When it was recorded, UTC µs.
+    pub recorded_us: i64,
+    /// The entry this one corrects, if any.
+    pub corrects: Option<i64>,
+    /// The activity.
+    pub activity: Activity,
+}
+
+/// Outcome of a batch ingest.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct IngestSummary {
+    /// New entries written.
+    pub inserted: u64,
+    /// Records whose key was already in the ledger (not counted again).
+    pub duplicates: u64,
+}
+
+/// The SQLite-backed ledger.
+pub struct Ledger {
+    conn: Connection,
+}
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS entries (
+    id          INTEGER PRIMARY KEY,
+    site_id     TEXT    NOT NULL,
+    source      TEXT    NOT NULL,
+    key         TEXT    NOT NULL,
+    time_us     INTEGER NOT NULL,
+    kind        TEXT    NOT NULL,
+    item        TEXT    NOT NULL,
+    quantity    REAL,
+    unit        TEXT    NOT NULL,
+    distance_km REAL,
+    segment     TEXT,
+    corrects    INTEGER REFERENCES entries(id),
+    recorded_us INTEGER NOT NULL,
+    UNIQUE (site_id, source, key)
+);
+CREATE INDEX IF NOT EXISTS entries_corrects ON entries(corrects) WHERE corrects IS NOT NULL;
+";
+
+const INSERT: &str = "INSERT OR IGNORE INTO entries
+    (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us)
+    VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)";
+
+const SELECT_COLUMNS: &str =
+    "e.id, e.site_id, e.source, e.key, e.time_us, e.kind, e.item, e.quantity, e.unit, e.distance_km, e.segment, e.corrects, e.recorded_us";
+
+fn now_us() -> i64 {
+    chrono::Utc::now().timestamp_micros()
+}
+
+/// Content key of a CSV record: SHA-256 of its normalised fields, plus the occurrence
+/// number of identical records in the same batch (two identical deliveries in one file are
+/// two entries; the same file twice is still two entries).
+pub fn content_key(activity: &Activity, occurrence: u32) -> String {
+    let mut h = Sha256::new();
+    h.update(activity.time_us.to_le_bytes());
+    h.update(activity.kind.name().as_bytes());
+    h.update([0]);
+    h.update(activity.item.to_lowercase().as_bytes());
+    h.update([0]);
+    h.update(
+        activity
+            .quantity
+            .map(f64::to_bits)
+            .unwrap_or(u64::MAX)
+            .to_le_bytes(),
+    );
+    h.update(activity.unit.as_bytes());
+    h.update([0]);
+    h.update(
+        activity
+            .distance_km
+            .map(f64::to_bits)
+            .unwrap_or(u64::MAX)
+            .to_le_bytes(),
+    );
+    h.update(activity.segment.as_deref().unwrap_or("").as_bytes());
+    let digest = h.finalize();
+    let mut key = String::with_capacity(40);
+    for b in &digest[..16] {
+        key.push_str(&format!("{b:02x}"));
+    }
+    if occurrence > 0 {
+        key.push_str(&format!("#{occurrence}"));
+    }
+    key
+}
+
+impl Ledger {
+    /// Opens (creating if needed) a ledger file.
+    pub fn open(path: impl AsRef<Path>) -> Result<Ledger, LedgerError> {
+        let conn = Connection::open(path).map_err(sql("open"))?;
+        conn.pragma_update(None, "journal_mode", "WAL")
+            .map_err(sql("set WAL"))?;
+        conn.pragma_update(None, "synchronous", "NORMAL")
+            .map_err(sql("set synchronous"))?;
+        Self::init(conn)
+    }
+
+    /// A ledger that lives in memory only (tests, one-shot reports).
+    pub fn open_in_memory() -> Result<Ledger, LedgerError> {
+        Self::init(Connection::open_in_memory().map_err(sql("open in memory"))?)
+    }
+
+    fn init(conn: Connection) -> Result<Ledger, LedgerError> {
+        conn.busy_timeout(std::time::Duration::from_secs(5))
+            .map_err(sql("busy timeout"))?;
+        conn.execute_batch(SCHEMA).map_err(sql("create schema"))?;
+        Ok(Ledger { conn })
+    }
+
+    /// Records one live measurement; `Ok(false)` if its key was already recorded.
+    pub fn record_live(&self, live: &LiveActivity<'_>) -> Result<bool, LedgerError> {
+        self.record(live.site_id, live.source, live.key, &live.activity())
+    }
+
+    /// Records one activity under (site, source, key); `Ok(false)` if already recorded.
+    pub fn record(
+        &self,
+        site_id: &str,
+        source: &str,
+        key: &str,
+        activity: &Activity,
+    ) -> Result<bool, LedgerError> {
+        let mut stmt = self
+            .conn
+            .prepare_cached(INSERT)
+            .map_err(sql("prepare insert"))?;
+        let n = insert(&mut stmt, site_id, source, key, activity, None, now_us())?;
+        Ok(n == 1)
+    }
+
+    /// Records CSV rows under source `csv` with content keys ([`content_key`]), in one
+    /// transaction.
+    pub fn ingest_csv_rows(
+        &mut self,
+        site_id: &str,
+        rows: &[CsvRow],
+    ) -> Result<IngestSummary, LedgerError> {
+        self.ingest_activities(site_id, "csv", rows.iter().map(|r| &r.activity))
+    }
+
+    /// Records activities under `source` with content keys, in one transaction.
+    pub fn ingest_activities<'a>(
+        &mut self,
+        site_id: &str,
+        source: &str,
+        activities: impl IntoIterator<Item = &'a Activity>,
+    ) -> Result<IngestSummary, LedgerError> {
+        let tx = self.conn.transaction().map_err(sql("begin"))?;
+        let mut summary = IngestSummary::default();
+        {
+            let mut stmt = tx.prepare_cached(INSERT).map_err(sql("prepare insert"))?;
+            let mut seen: HashMap<String, u32> = HashMap::new();
+            let recorded_us = now_us();
+            for activity in activities {
+                let base = content_key(activity, 0);
+                let occurrence = seen.entry(base.clone()).or_insert(0);
+                let key = if *occurrence == 0 {
+                    base
+                } else {
+                    content_key(activity, *occurrence)
+                };
+                *occurrence += 1;
+                match insert(
+                    &mut stmt,
+                    site_id,
+                    source,
+                    &key,
+                    activity,
+                    None,
+                    recorded_us,
+                )? {
+                    1 => summary.inserted += 1,
+                    _ => summary.duplicates += 1,
+                }
+            }
+        }
+        tx.commit().map_err(sql("commit"))?;
+        Ok(summary)
+    }
+
+    /// Appends a correction: a new entry that supersedes entry `id` of `site_id`. Returns the
+    /// new entry's id, or `None` if the key was already recorded.
+    pub fn correct(
+        &self,
+        site_id: &str,
+        id: i64,
+        source: &str,
+        key: &str,
+        activity: &Activity,
+    ) -> Result<Option<i64>, LedgerError> {
+        let exists: Option<String> = self
+            .conn
+            .query_row("SELECT site_id FROM entries WHERE id = ?1", [id], |r| {
+                r.get(0)
+            })
+            .optional()
+            .map_err(sql("find corrected entry"))?;
+        if exists.as_deref() != Some(site_id) {
+            return Err(LedgerError::UnknownEntry {
+                id,
+                site_id: site_id.to_string(),
+            });
+        }
+        let by: Option<i64> = self
+            .conn
+            .query_row("SELECT id FROM entries WHERE corrects = ?1", [id], |r| {
+                r.get(0)
+            })
+            .optional()
+            .map_err(sql("find earlier correction"))?;
+        if let Some(by) = by {
+            let same_key: Option<i64> = self
+                .conn
+                .query_row(
+                    "SELECT id FROM entries WHERE site_id = ?1 AND source = ?2 AND key = ?3",
+                    params![site_id, source, key],
+                    |r| r.get(0),
+                )
+                .optional()
+                .map_err(sql("find correction key"))?;
+            if same_key == Some(by) {
+                return Ok(None);
+            }
+            return Err(LedgerError::AlreadyCorrected { id, by });
+        }
+        let mut stmt = self
+            .conn
+            .prepare_cached(INSERT)
+            .map_err(sql("prepare insert"))?;
+        let n = insert(
+            &mut stmt,
+            site_id,
+            source,
+            key,
+            activity,
+            Some(id),
+            now_us(),
+        )?;
+        Ok((n == 1).then(|| self.conn.last_insert_rowid()))
+    }
+
+    /// Calls `f` for every entry of `site_id` that counts (not superseded by a correction),
+    /// in id order.
+    pub fn for_each_effective(
+        &self,
+        site_id: &str,
+        mut f: impl FnMut(Entry) -> Result<(), LedgerError>,
+    ) -> Result<(), LedgerError> {
+        let query = format!(
+            "SELECT {SELECT_COLUMNS} FROM entries e WHERE e.site_id = ?1
+             AND NOT EXISTS (SELECT 1 FROM entries c WHERE c.corrects = e.id) ORDER BY e.id"
+        );
+        let mut stmt = self
+            .conn
+            .prepare_cached(&query)
+            .map_err(sql("prepare select"))?;
+        let mut rows = stmt.query([site_id]).map_err(sql("select"))?;
+        while let Some(row) = rows.next().map_err(sql("read row"))? {
+            f(entry_from_row(row)?)?;
+        }
+        Ok(())
+    }
+
+    /// Every entry of `site_id`, superseded ones included, in id order (the audit trail).
+    pub fn entries(&self, site_id: &str) -> Result<Vec<Entry>, LedgerError> {
+        let query =
+            format!("SELECT {SELECT_COLUMNS} FROM entries e WHERE e.site_id = ?1 ORDER BY e.id");
+        let mut stmt = self
+            .conn
+            .prepare_cached(&query)
+            .map_err(sql("prepare select"))?;
+        let mut rows = stmt.query([site_id]).map_err(sql("select"))?;
+        let mut out = Vec::new();
+        while let Some(row) = rows.next().map_err(sql("read row"))? {
+            out.push(entry_from_row(row)?);
+        }
+        Ok(out)
+    }
+
+    /// Number of entries of `site_id` (superseded ones included).
+    pub fn count(&self, site_id: &str) -> Result<u64, LedgerError> {
+        self.conn
+            .query_row(
+                "SELECT COUNT(*) FROM entries WHERE site_id = ?1",
+                [site_id],
+                |r| r.get::<_, i64>(0),
+            )
+            .map(|n| n.max(0) as u64)
+            .map_err(sql("count"))
+    }
+}
+
+fn insert(
+    stmt: &mut rusqlite::CachedStatement<'_>,
+    site_id: &str,
+    source: &str,
+    key: &str,
+    a: &Activity,
+    corrects: Option<i64>,
+    recorded_us: i64,
+) -> Result<usize, LedgerError> {
+    stmt.execute(params![
+        site_id,
+        source,
+        key,
+        a.time_us,
+        a.kind.name(),
+        a.item,
+        a.quantity,
+        a.unit,
+        a.distance_km,
+        a.segment,
+        corrects,
+        recorded_us
+    ])
+    .map_err(sql("insert"))
+}
+
+fn entry_from_row(row: &rusqlite::Row<'_>) -> Result<Entry, LedgerError> {
+    let get = |e| LedgerError::Sqlite {
+        context: "read column",
+        source: e,
+    };
+    let id: i64 = row.get(0).map_err(get)?;
+    let kind_text: String = row.get(5).map_err(get)?;
+    let kind = ActivityKind::parse(&kind_text).ok_or(LedgerError::StoredKind {
+        id,
+        kind: kind_text,
+    })?;
+    Ok(Entry {
+        id,
+        site_id: row.get(1).map_err(get)?,
+        source: row.get(2).map_err(get)?,
+        key: row.get(3).map_err(get)?,
+        corrects: row.get(11).map_err(get)?,
+        recorded_us: row.get(12).map_err(get)?,
+        activity: Activity {
+            time_us: row.get(4).map_err(get)?,
+            kind,
+            item: row.get(6).map_err(get)?,
+            quantity: row.get(7).map_err(get)?,
+            unit: row.get(8).map_err(get)?,
+            distance_km: row.get(9).map_err(get)?,
+            segment: row.get(10).map_err(get)?,
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn live(key: &str, worker_seconds: f64) -> LiveActivity<'_> {
+        LiveActivity {
+            site_id: "s1",
+            source: "host",
+            key,
+            time_us: 1_000,
+            kind: LiveKind::Labour { worker_seconds },
+        }
+    }
+
+    #[test]
+    fn live_records_are_idempotent_by_key() {
+        let ledger = Ledger::open_in_memory().unwrap();
+        assert!(ledger.record_live(&live("labour/0", 60.0)).unwrap());
+        assert!(!ledger.record_live(&live("labour/0", 60.0)).unwrap());
+        assert!(ledger.record_live(&live("labour/1", 60.0)).unwrap());
+        assert_eq!(ledger.count("s1").unwrap(), 2);
+        assert_eq!(ledger.count("other").unwrap(), 0);
+        let entries = ledger.entries("s1").unwrap();
+        assert_eq!(entries[0].activity.unit, "worker-s");
+    }
+
+    #[test]
+    fn same_rows_twice_count_once_but_identical_rows_in_one_batch_both_count() {
+        let mut ledger = Ledger::open_in_memory().unwrap();
+        let a = live("k", 1.0).activity();
+        let batch = vec![a.clone(), a.clone()];
+        let first = ledger.ingest_activities("s1", "csv", &batch).unwrap();
+        assert_eq!(
+            first,
+            IngestSummary {
+                inserted: 2,
+                duplicates: 0
+            }
+        );
+        let again = ledger.ingest_activities("s1", "csv", &batch).unwrap();
+        assert_eq!(
+            again,
+            IngestSummary {
+                inserted: 0,
+                duplicates: 2
+            }
+        );
+        assert_eq!(ledger.count("s1").unwrap(), 2);
+    }
+
+    #[test]
+    fn corrections_supersede_and_are_append_only() {
+        let ledger = Ledger::open_in_memory().unwrap();
+        ledger.record_live(&live("a", 100.0)).unwrap();
+        let original = ledger.entries("s1").unwrap()[0].id;
+        let fixed = live("a-fix", 50.0).activity();
+        let id = ledger
+            .correct("s1", original, "host", "a-fix", &fixed)
+            .unwrap()
+            .unwrap();
+        // Replaying the same correction is a no-op.
+        assert_eq!(
+            ledger
+                .correct("s1", original, "host", "a-fix", &fixed)
+                .unwrap(),
+            None
+        );
+        // A second, different correction of the same entry must correct the correction.
+        let err = ledger
+            .correct("s1", original, "host", "a-fix2", &fixed)
+            .unwrap_err();
+        assert!(matches!(err, LedgerError::AlreadyCorrected { by, .. } if by == id));
+        assert!(ledger.correct("s2", original, "host", "x", &fixed).is_err());
+        let mut effective = Vec::new();
+        ledger
+            .for_each_effective("s1", |e| {
+                effective.push(e);
+                Ok(())
+            })
+            .unwrap();
+        assert_eq!(effective.len(), 1);
+        assert_eq!(effective[0].activity.quantity, Some(50.0));
+        assert_eq!(effective[0].corrects, Some(original));
+        assert_eq!(
+            ledger.entries("s1").unwrap().len(),
+            2,
+            "the original stays in the trail"
+        );
+    }
+
+    #[test]
+    fn file_ledger_survives_reopen() {
+        let dir = std::env::temp_dir().join(format!("co2-ledger-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("ledger.db");
+        let _ = std::fs::remove_file(&path);
+        {
+            let ledger = Ledger::open(&path).unwrap();
+            ledger.record_live(&live("a", 1.0)).unwrap();
+        }
+        let ledger = Ledger::open(&path).unwrap();
+        assert!(!ledger.record_live(&live("a", 1.0)).unwrap());
+        assert_eq!(ledger.count("s1").unwrap(), 1);
+        drop(ledger);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
