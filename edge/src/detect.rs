@@ -1,1 +1,1174 @@
-//! See the crate docs.
+//! Object detection: the [`ObjectDetector`] seam, YOLO pre-processing (letterbox), output
+//! decoding (YOLOv8/YOLO11 `[1, 4+nc, N]` and YOLOX `[1, N, 5+nc]`), class-aware NMS, the
+//! model-class → site-class map, and the ONNX Runtime implementation [`OrtDetector`].
+//!
+//! Everything except the ONNX Runtime session is plain Rust on plain slices, so the
+//! simulator and the tests use the same decoding and NMS as the box.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+/// The 80 COCO class names in the standard order used by YOLO models trained on COCO.
+pub const COCO_CLASSES: [&str; 80] = [
+    "person",
+    "bicycle",
+    "car",
+    "motorcycle",
+    "airplane",
+    "bus",
+    "train",
+    "truck",
+    "boat",
+    "traffic light",
+    "fire hydrant",
+    "stop sign",
+    "parking meter",
+    "bench",
+    "bird",
+    "cat",
+    "dog",
+    "horse",
+    "sheep",
+    "cow",
+    "elephant",
+    "bear",
+    "zebra",
+    "giraffe",
+    "backpack",
+    "umbrella",
+    "handbag",
+    "tie",
+    "suitcase",
+    "frisbee",
+    "skis",
+    "snowboard",
+    "sports ball",
+    "kite",
+    "baseball bat",
+    "baseball glove",
+    "skateboard",
+    "surfboard",
+    "tennis racket",
+    "bottle",
+    "wine glass",
+    "cup",
+    "fork",
+    "knife",
+    "spoon",
+    "bowl",
+    "banana",
+    "apple",
+    "sandwich",
+    "orange",
+    "broccoli",
+    "carrot",
+    "hot dog",
+    "pizza",
+    "donut",
+    "cake",
+    "chair",
+    "couch",
+    "potted plant",
+    "bed",
+    "dining table",
+    "toilet",
+    "tv",
+    "laptop",
+    "mouse",
+    "remote",
+    "keyboard",
+    "cell phone",
+    "microwave",
+    "oven",
+    "toaster",
+    "sink",
+    "refrigerator",
+    "book",
+    "clock",
+    "vase",
+    "scissors",
+    "teddy bear",
+    "hair drier",
+    "toothbrush",
+];
+
+/// One detection in pixel coordinates of the image given to the detector, with the site
+/// class already applied (what the pipeline quantises into `protocol::Detection`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PixelDetection {
+    /// Site class index (into [`ClassMap::site_classes`]).
+    pub class: u8,
+    /// Confidence 0.0–1.0.
+    pub score: f32,
+    /// `[x0, y0, x1, y1]` in pixels of the input image.
+    pub bbox_px: [f32; 4],
+}
+
+/// A detection before the class map: the model's own class index.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ModelDetection {
+    /// Class index in the model's output.
+    pub model_class: u16,
+    /// Confidence 0.0–1.0 (YOLOX: objectness × class score).
+    pub score: f32,
+    /// `[x0, y0, x1, y1]` in pixels of the input image.
+    pub bbox_px: [f32; 4],
+}
+
+/// Finds objects in an RGB image. The box uses [`OrtDetector`]; the simulator plugs in a
+/// ground-truth detector.
+pub trait ObjectDetector: Send {
+    /// Detects objects; boxes are in pixels of `image`, classes are site class indices.
+    fn detect(&mut self, image: &image::RgbImage) -> Result<Vec<PixelDetection>, DetectError>;
+
+    /// Site class names indexed by [`PixelDetection::class`] (sent in `Hello`).
+    fn site_classes(&self) -> Vec<String>;
+}
+
+/// Errors of the detector.
+#[derive(Debug, thiserror::Error)]
+pub enum DetectError {
+    /// `ORT_DYLIB_PATH` is not set or names a missing file.
+    #[error("ONNX Runtime library not found ({reason}); run `eval \"$(scripts/setup)\"` to install it and set ORT_DYLIB_PATH")]
+    RuntimeMissing { reason: String },
+    /// ONNX Runtime could not be loaded or initialised.
+    #[error("cannot initialise ONNX Runtime from {path}: {message}")]
+    RuntimeInit { path: PathBuf, message: String },
+    /// The model file could not be loaded into a session.
+    #[error("cannot load model {path}: {message}")]
+    ModelLoad { path: PathBuf, message: String },
+    /// The model's input or output shape is not one this decoder understands.
+    #[error("unsupported model shape: {message}")]
+    UnsupportedModel { message: String },
+    /// Inference failed.
+    #[error("inference failed: {message}")]
+    Inference { message: String },
+    /// The class map names a site class that is not in the site class list.
+    #[error("class map sends model class {model_class:?} to unknown site class {site_class:?}")]
+    UnknownSiteClass {
+        model_class: String,
+        site_class: String,
+    },
+    /// More than 255 site classes (the wire carries a u8).
+    #[error("{count} site classes, at most 255 fit the wire format")]
+    TooManySiteClasses { count: usize },
+    /// The image is empty.
+    #[error("empty image {width}x{height}")]
+    EmptyImage { width: u32, height: u32 },
+}
+
+// ---------------------------------------------------------------------------------------------
+// Class map
+// ---------------------------------------------------------------------------------------------
+
+/// Class map configuration: model class names → site class names.
+///
+/// Model classes not in `map` are dropped, unless `unmapped_as` names a site class (e.g.
+/// "other") to keep them under. Defaults: COCO → `worker`/`vehicle`/`truck`, others dropped.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClassMapConfig {
+    /// Site class names; their order is the wire class index.
+    pub site_classes: Vec<String>,
+    /// Model class name → site class name.
+    pub map: BTreeMap<String, String>,
+    /// Site class for model classes missing from `map`; `None` drops them.
+    #[serde(default)]
+    pub unmapped_as: Option<String>,
+}
+
+impl Default for ClassMapConfig {
+    fn default() -> Self {
+        let site_classes = ["worker", "vehicle", "truck", "excavator", "crane", "other"]
+            .map(String::from)
+            .to_vec();
+        let map = [
+            ("person", "worker"),
+            ("car", "vehicle"),
+            ("motorcycle", "vehicle"),
+            ("bus", "vehicle"),
+            ("truck", "truck"),
+            // Site models trained on site data name these directly.
+            ("worker", "worker"),
+            ("excavator", "excavator"),
+            ("crane", "crane"),
+        ]
+        .into_iter()
+        .map(|(a, b)| (a.to_string(), b.to_string()))
+        .collect();
+        Self {
+            site_classes,
+            map,
+            unmapped_as: None,
+        }
+    }
+}
+
+impl ClassMapConfig {
+    /// Identity map: every model class is its own site class (tests, evaluation).
+    pub fn identity(model_classes: &[String]) -> Self {
+        Self {
+            site_classes: model_classes.to_vec(),
+            map: model_classes
+                .iter()
+                .map(|c| (c.clone(), c.clone()))
+                .collect(),
+            unmapped_as: None,
+        }
+    }
+}
+
+/// Resolved class map: a lookup table model class index → site class index.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClassMap {
+    site_classes: Vec<String>,
+    model_classes: Vec<String>,
+    site_from_model: Vec<Option<u8>>,
+}
+
+impl ClassMap {
+    /// Resolves `config` against the model's class names.
+    pub fn new(config: &ClassMapConfig, model_classes: &[String]) -> Result<Self, DetectError> {
+        if config.site_classes.len() > 255 {
+            return Err(DetectError::TooManySiteClasses {
+                count: config.site_classes.len(),
+            });
+        }
+        let index_of = |model_class: &str, site: &str| {
+            config
+                .site_classes
+                .iter()
+                .position(|s| s == site)
+                .map(|i| i as u8)
+                .ok_or_else(|| DetectError::UnknownSiteClass {
+                    model_class: model_class.to_string(),
+                    site_class: site.to_string(),
+                })
+        };
+        for (model_class, site) in &config.map {
+            index_of(model_class, site)?;
+        }
+        let unmapped = match &config.unmapped_as {
+            Some(site) => Some(index_of("(unmapped)", site)?),
+            None => None,
+        };
+        let site_from_model = model_classes
+            .iter()
+            .map(|m| match config.map.get(m) {
+                Some(site) => index_of(m, site).ok(),
+                None => unmapped,
+            })
+            .collect();
+        Ok(Self {
+            site_classes: config.site_classes.clone(),
+            model_classes: model_classes.to_vec(),
+            site_from_model,
+        })
+    }
+
+    /// Site class names indexed by site class index.
+    pub fn site_classes(&self) -> &[String] {
+        &self.site_classes
+    }
+
+    /// Model class names indexed by model class index.
+    pub fn model_classes(&self) -> &[String] {
+        &self.model_classes
+    }
+
+    /// Site class of a model class, `None` when it is dropped.
+    pub fn site_class(&self, model_class: u16) -> Option<u8> {
+        self.site_from_model
+            .get(model_class as usize)
+            .copied()
+            .flatten()
+    }
+
+    /// Applies the map, dropping unmapped detections.
+    pub fn apply(&self, detections: &[ModelDetection]) -> Vec<PixelDetection> {
+        detections
+            .iter()
+            .filter_map(|d| {
+                self.site_class(d.model_class).map(|class| PixelDetection {
+                    class,
+                    score: d.score,
+                    bbox_px: d.bbox_px,
+                })
+            })
+            .collect()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Pre-processing
+// ---------------------------------------------------------------------------------------------
+
+/// How a model wants its input image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Letterbox {
+    /// YOLOX: BGR, raw 0–255, resized image pasted at the top-left, pad 114.
+    YoloxTopLeftBgr,
+    /// YOLOv8/YOLO11 (ultralytics): RGB /255, resized image centred, pad 114/255.
+    CentredRgbUnit,
+}
+
+/// The output tensor layout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputLayout {
+    /// `[1, N, 5+nc]`: grid offsets, log sizes, objectness, class scores (needs grid decode).
+    Yolox,
+    /// `[1, 4+nc, N]`: cx, cy, w, h in input pixels, then class scores.
+    Yolov8,
+}
+
+impl OutputLayout {
+    /// Guesses the layout from an output shape `[1, a, b]`: YOLOv8 has far fewer rows
+    /// (4+nc) than candidates, YOLOX the other way round.
+    pub fn from_shape(shape: &[i64]) -> Result<Self, DetectError> {
+        match shape {
+            [1, a, b] if *a > 4 && *b > 4 => Ok(if a < b {
+                OutputLayout::Yolov8
+            } else {
+                OutputLayout::Yolox
+            }),
+            _ => Err(DetectError::UnsupportedModel {
+                message: format!("output shape {shape:?}, expected [1, N, 5+nc] or [1, 4+nc, N]"),
+            }),
+        }
+    }
+}
+
+/// Where the resized image sits in the model input: `input = image * scale + pad`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LetterboxTransform {
+    /// Resize factor from image pixels to input pixels.
+    pub scale: f32,
+    /// Offset of the pasted image in input pixels `[x, y]`.
+    pub pad_px: [f32; 2],
+    /// Size of the resized image inside the input `[w, h]`.
+    pub resized_size: [u32; 2],
+}
+
+impl LetterboxTransform {
+    /// The transform for an image of `width`×`height` into a square-or-not input.
+    pub fn new(width: u32, height: u32, input_w: u32, input_h: u32, style: Letterbox) -> Self {
+        let scale = (input_w as f32 / width as f32).min(input_h as f32 / height as f32);
+        let rw = ((width as f32 * scale).round() as u32).clamp(1, input_w);
+        let rh = ((height as f32 * scale).round() as u32).clamp(1, input_h);
+        let pad_px = match style {
+            Letterbox::YoloxTopLeftBgr => [0.0, 0.0],
+            Letterbox::CentredRgbUnit => [((input_w - rw) / 2) as f32, ((input_h - rh) / 2) as f32],
+        };
+        Self {
+            scale,
+            pad_px,
+            resized_size: [rw, rh],
+        }
+    }
+
+    /// Maps a box in input pixels back to image pixels, clamped to the image.
+    pub fn image_from_input(&self, b: [f32; 4], width: u32, height: u32) -> [f32; 4] {
+        let (w, h) = (width as f32, height as f32);
+        [
+            ((b[0] - self.pad_px[0]) / self.scale).clamp(0.0, w),
+            ((b[1] - self.pad_px[1]) / self.scale).clamp(0.0, h),
+            ((b[2] - self.pad_px[0]) / self.scale).clamp(0.0, w),
+            ((b[3] - self.pad_px[1]) / self.scale).clamp(0.0, h),
+        ]
+    }
+}
+
+/// Precomputed taps of a 1-D resampling filter (PIL-style bilinear: a triangle filter whose
+/// support widens with the downscale factor, so downscaling averages instead of aliasing).
+#[derive(Debug, Clone)]
+struct Taps {
+    /// First source index per output sample.
+    start: Vec<u32>,
+    /// Number of taps per output sample.
+    len: Vec<u32>,
+    /// Weights, `max_len` per output sample.
+    weights: Vec<f32>,
+    max_len: usize,
+}
+
+impl Taps {
+    fn new(src: u32, dst: u32) -> Self {
+        let scale = src as f64 / dst as f64;
+        let filter_scale = scale.max(1.0);
+        let support = filter_scale; // triangle support 1.0 scaled
+        let max_len = (support * 2.0).ceil() as usize + 1;
+        let mut start = Vec::with_capacity(dst as usize);
+        let mut len = Vec::with_capacity(dst as usize);
+        let mut weights = vec![0f32; dst as usize * max_len];
+        for i in 0..dst as usize {
+            let centre = (i as f64 + 0.5) * scale;
+            let lo = ((centre - support + 0.5).floor().max(0.0)) as usize;
+            let hi = ((centre + support + 0.5).floor() as usize).min(src as usize);
+            let n = (hi - lo).min(max_len);
+            let w = &mut weights[i * max_len..i * max_len + n];
+            let mut sum = 0.0;
+            for (k, wk) in w.iter_mut().enumerate() {
+                let x = ((lo + k) as f64 - centre + 0.5) / filter_scale;
+                let t = (1.0 - x.abs()).max(0.0);
+                *wk = t as f32;
+                sum += t;
+            }
+            if sum > 0.0 {
+                for wk in w.iter_mut() {
+                    *wk = (*wk as f64 / sum) as f32;
+                }
+            }
+            start.push(lo as u32);
+            len.push(n as u32);
+        }
+        Self {
+            start,
+            len,
+            weights,
+            max_len,
+        }
+    }
+}
+
+/// Resizes an interleaved RGB8 image with the PIL-style bilinear filter into `dst`
+/// (`dst_w*dst_h*3` bytes). Separable: horizontal pass into f32 rows, then vertical.
+pub fn resize_rgb_bilinear(src: &image::RgbImage, dst_w: u32, dst_h: u32, dst: &mut Vec<u8>) {
+    let (sw, sh) = src.dimensions();
+    let hx = Taps::new(sw, dst_w);
+    let vy = Taps::new(sh, dst_h);
+    let s = src.as_raw();
+    // Horizontal pass over only the source rows the vertical pass will read.
+    let mut tmp = vec![0f32; sh as usize * dst_w as usize * 3];
+    let row_needed = {
+        let mut need = vec![false; sh as usize];
+        for i in 0..dst_h as usize {
+            let lo = vy.start[i] as usize;
+            for flag in &mut need[lo..lo + vy.len[i] as usize] {
+                *flag = true;
+            }
+        }
+        need
+    };
+    for y in 0..sh as usize {
+        if !row_needed[y] {
+            continue;
+        }
+        let srow = &s[y * sw as usize * 3..(y + 1) * sw as usize * 3];
+        let trow = &mut tmp[y * dst_w as usize * 3..(y + 1) * dst_w as usize * 3];
+        for x in 0..dst_w as usize {
+            let lo = hx.start[x] as usize;
+            let n = hx.len[x] as usize;
+            let w = &hx.weights[x * hx.max_len..x * hx.max_len + n];
+            let (mut r, mut g, mut b) = (0f32, 0f32, 0f32);
+            for (k, &wk) in w.iter().enumerate() {
+                let p = (lo + k) * 3;
+                r += wk * srow[p] as f32;
+                g += wk * srow[p + 1] as f32;
+                b += wk * srow[p + 2] as f32;
+            }
+            trow[x * 3] = r;
+            trow[x * 3 + 1] = g;
+            trow[x * 3 + 2] = b;
+        }
+    }
+    let row_len = dst_w as usize * 3;
+    dst.clear();
+    dst.resize(dst_h as usize * row_len, 0);
+    let mut acc = vec![0f32; row_len];
+    for y in 0..dst_h as usize {
+        let lo = vy.start[y] as usize;
+        let n = vy.len[y] as usize;
+        let w = &vy.weights[y * vy.max_len..y * vy.max_len + n];
+        acc.iter_mut().for_each(|a| *a = 0.0);
+        for (k, &wk) in w.iter().enumerate() {
+            let trow = &tmp[(lo + k) * row_len..(lo + k + 1) * row_len];
+            for (a, &t) in acc.iter_mut().zip(trow) {
+                *a += wk * t;
+            }
+        }
+        for (d, &a) in dst[y * row_len..(y + 1) * row_len].iter_mut().zip(&acc) {
+            *d = a.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+}
+
+/// Letterboxes `image` into a planar NCHW f32 tensor of `input_w`×`input_h` (written into
+/// `tensor`, reused between frames) and returns where the image landed.
+pub fn letterbox_into(
+    image: &image::RgbImage,
+    input_w: u32,
+    input_h: u32,
+    style: Letterbox,
+    resized: &mut Vec<u8>,
+    tensor: &mut Vec<f32>,
+) -> LetterboxTransform {
+    let t = LetterboxTransform::new(image.width(), image.height(), input_w, input_h, style);
+    let [rw, rh] = t.resized_size;
+    resize_rgb_bilinear(image, rw, rh, resized);
+    let plane = input_w as usize * input_h as usize;
+    let (pad_value, norm, bgr) = match style {
+        Letterbox::YoloxTopLeftBgr => (114.0, 1.0, true),
+        Letterbox::CentredRgbUnit => (114.0 / 255.0, 1.0 / 255.0, false),
+    };
+    tensor.clear();
+    tensor.resize(plane * 3, pad_value);
+    let (px, py) = (t.pad_px[0] as usize, t.pad_px[1] as usize);
+    for c in 0..3 {
+        let src_c = if bgr { 2 - c } else { c };
+        let out = &mut tensor[c * plane..(c + 1) * plane];
+        for y in 0..rh as usize {
+            let srow = &resized[y * rw as usize * 3..(y + 1) * rw as usize * 3];
+            let orow = &mut out[(y + py) * input_w as usize + px..][..rw as usize];
+            for (o, p) in orow.iter_mut().zip(srow.chunks_exact(3)) {
+                *o = p[src_c] as f32 * norm;
+            }
+        }
+    }
+    t
+}
+
+// ---------------------------------------------------------------------------------------------
+// Decoding and NMS
+// ---------------------------------------------------------------------------------------------
+
+/// Decoding thresholds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DecodeParams {
+    /// Minimum score kept (YOLOX: obj × cls).
+    pub score_threshold: f32,
+    /// IoU above which a lower-scored box of the same class is suppressed.
+    pub nms_iou: f32,
+    /// Cap on candidates entering NMS (highest scores kept; bounded work per frame).
+    pub max_candidates: usize,
+    /// Cap on detections returned per frame.
+    pub max_detections: usize,
+}
+
+impl Default for DecodeParams {
+    /// Defaults of the reference run (`reference_detections.json`): score > 0.3, NMS 0.45.
+    fn default() -> Self {
+        Self {
+            score_threshold: 0.3,
+            nms_iou: 0.45,
+            max_candidates: 2000,
+            max_detections: 300,
+        }
+    }
+}
+
+/// Decodes a YOLOX output `[N, 5+nc]` (row-major `data`) on the grids of strides 8, 16, 32
+/// for an `input_w`×`input_h` input; boxes in input pixels.
+pub fn decode_yolox(
+    data: &[f32],
+    rows: usize,
+    cols: usize,
+    input_w: u32,
+    input_h: u32,
+    params: &DecodeParams,
+) -> Result<Vec<ModelDetection>, DetectError> {
+    let mut grids = Vec::new();
+    for stride in [8u32, 16, 32] {
+        grids.push((stride, input_w / stride, input_h / stride));
+    }
+    let expected: usize = grids.iter().map(|(_, gw, gh)| (*gw * *gh) as usize).sum();
+    if expected != rows || cols < 6 || data.len() < rows * cols {
+        return Err(DetectError::UnsupportedModel {
+            message: format!(
+                "YOLOX output [{rows}, {cols}] does not match the {expected} grid cells of a \
+                 {input_w}x{input_h} input"
+            ),
+        });
+    }
+    let nc = cols - 5;
+    let mut out = Vec::new();
+    let mut row = 0usize;
+    for (stride, gw, gh) in grids {
+        let s = stride as f32;
+        for gy in 0..gh {
+            for gx in 0..gw {
+                let r = &data[row * cols..(row + 1) * cols];
+                row += 1;
+                let obj = r[4];
+                if obj < params.score_threshold {
+                    continue;
+                }
+                let (mut best, mut best_c) = (0f32, 0usize);
+                for (c, &v) in r[5..5 + nc].iter().enumerate() {
+                    if v > best {
+                        best = v;
+                        best_c = c;
+                    }
+                }
+                let score = obj * best;
+                if score <= params.score_threshold {
+                    continue;
+                }
+                let cx = (r[0] + gx as f32) * s;
+                let cy = (r[1] + gy as f32) * s;
+                let w = r[2].exp() * s;
+                let h = r[3].exp() * s;
+                out.push(ModelDetection {
+                    model_class: best_c as u16,
+                    score,
+                    bbox_px: [cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0],
+                });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Decodes a YOLOv8/YOLO11 output `[4+nc, N]` (row-major `data`): boxes in input pixels.
+pub fn decode_yolov8(
+    data: &[f32],
+    channels: usize,
+    candidates: usize,
+    params: &DecodeParams,
+) -> Result<Vec<ModelDetection>, DetectError> {
+    if channels < 5 || data.len() < channels * candidates {
+        return Err(DetectError::UnsupportedModel {
+            message: format!("YOLOv8 output [{channels}, {candidates}] too small"),
+        });
+    }
+    let nc = channels - 4;
+    // Column-wise best class: walk class rows (contiguous) to stay cache friendly.
+    let mut best = vec![0f32; candidates];
+    let mut best_c = vec![0u16; candidates];
+    for c in 0..nc {
+        let row = &data[(4 + c) * candidates..(5 + c) * candidates];
+        for (i, &v) in row.iter().enumerate() {
+            if v > best[i] {
+                best[i] = v;
+                best_c[i] = c as u16;
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for i in 0..candidates {
+        if best[i] <= params.score_threshold {
+            continue;
+        }
+        let cx = data[i];
+        let cy = data[candidates + i];
+        let w = data[2 * candidates + i];
+        let h = data[3 * candidates + i];
+        out.push(ModelDetection {
+            model_class: best_c[i],
+            score: best[i],
+            bbox_px: [cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0],
+        });
+    }
+    Ok(out)
+}
+
+/// Intersection over union of two `[x0, y0, x1, y1]` boxes (0 when either is empty).
+pub fn iou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
+    let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
+    let ih = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+    let inter = iw * ih;
+    let area_a = (a[2] - a[0]).max(0.0) * (a[3] - a[1]).max(0.0);
+    let area_b = (b[2] - b[0]).max(0.0) * (b[3] - b[1]).max(0.0);
+    let union = area_a + area_b - inter;
+    if union <= 0.0 {
+        0.0
+    } else {
+        inter / union
+    }
+}
+
+/// Class-aware greedy NMS: highest score first; a box suppresses later boxes of the same
+/// class whose IoU with it exceeds `params.nms_iou`. Output sorted by descending score.
+pub fn nms_class_aware(
+    mut dets: Vec<ModelDetection>,
+    params: &DecodeParams,
+) -> Vec<ModelDetection> {
+    dets.sort_by(|a, b| b.score.total_cmp(&a.score));
+    dets.truncate(params.max_candidates);
+    let mut kept: Vec<ModelDetection> = Vec::new();
+    for d in dets {
+        if kept.len() >= params.max_detections {
+            break;
+        }
+        let suppressed = kept.iter().any(|k| {
+            k.model_class == d.model_class && iou(&k.bbox_px, &d.bbox_px) > params.nms_iou
+        });
+        if !suppressed {
+            kept.push(d);
+        }
+    }
+    kept
+}
+
+// ---------------------------------------------------------------------------------------------
+// ONNX Runtime detector
+// ---------------------------------------------------------------------------------------------
+
+/// Configuration of the ONNX Runtime detector. The model file is configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OrtDetectorConfig {
+    /// Path of the `.onnx` file.
+    pub model: PathBuf,
+    /// Output layout; guessed from the output shape when absent.
+    #[serde(default)]
+    pub layout: Option<OutputLayout>,
+    /// Input style; YOLOX → top-left BGR 0–255, YOLOv8 → centred RGB /255 when absent.
+    #[serde(default)]
+    pub letterbox: Option<Letterbox>,
+    /// Model class names; COCO-80 when absent.
+    #[serde(default)]
+    pub model_classes: Option<Vec<String>>,
+    /// Model class → site class map.
+    #[serde(default)]
+    pub class_map: ClassMapConfig,
+    /// Thresholds.
+    #[serde(default)]
+    pub decode: DecodeParams,
+    /// ONNX Runtime intra-op threads (1 = one core, as on the box's budget).
+    #[serde(default = "default_threads")]
+    pub intra_threads: usize,
+}
+
+fn default_threads() -> usize {
+    1
+}
+
+impl OrtDetectorConfig {
+    /// Config with defaults for a model file.
+    pub fn new(model: impl Into<PathBuf>) -> Self {
+        Self {
+            model: model.into(),
+            layout: None,
+            letterbox: None,
+            model_classes: None,
+            class_map: ClassMapConfig::default(),
+            decode: DecodeParams::default(),
+            intra_threads: default_threads(),
+        }
+    }
+}
+
+/// Milliseconds spent in each part of one detection.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct DetectTimings {
+    /// Letterbox: resize, colour order, NCHW float.
+    pub preprocess_ms: f64,
+    /// ONNX Runtime `run`.
+    pub inference_ms: f64,
+    /// Decode, NMS, back to image pixels.
+    pub postprocess_ms: f64,
+}
+
+/// The process-wide ONNX Runtime environment (ONNX Runtime allows one per process).
+static ORT_ENV: OnceLock<Result<ort::environment::Environment, String>> = OnceLock::new();
+
+/// Loads ONNX Runtime from `ORT_DYLIB_PATH` once per process.
+fn ort_environment() -> Result<&'static ort::environment::Environment, DetectError> {
+    let path = match std::env::var_os("ORT_DYLIB_PATH") {
+        Some(p) if !p.is_empty() => PathBuf::from(p),
+        _ => {
+            return Err(DetectError::RuntimeMissing {
+                reason: "ORT_DYLIB_PATH is not set".into(),
+            })
+        }
+    };
+    if !path.is_file() {
+        return Err(DetectError::RuntimeMissing {
+            reason: format!("ORT_DYLIB_PATH={} does not exist", path.display()),
+        });
+    }
+    let env = ORT_ENV.get_or_init(|| {
+        ort::init_from(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|b| {
+                b.with_name("edge")
+                    .with_telemetry(false)
+                    .build()
+                    .map_err(|e| e.to_string())
+            })
+    });
+    env.as_ref().map_err(|message| DetectError::RuntimeInit {
+        path: path.clone(),
+        message: message.clone(),
+    })
+}
+
+/// YOLO through ONNX Runtime: letterbox → session → decode → NMS → class map.
+pub struct OrtDetector {
+    session: ort::session::Session,
+    input_w: u32,
+    input_h: u32,
+    layout: OutputLayout,
+    letterbox: Letterbox,
+    decode: DecodeParams,
+    class_map: ClassMap,
+    resized: Vec<u8>,
+    tensor: Vec<f32>,
+    last_timings: DetectTimings,
+}
+
+impl std::fmt::Debug for OrtDetector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OrtDetector")
+            .field("input", &(self.input_w, self.input_h))
+            .field("layout", &self.layout)
+            .field("letterbox", &self.letterbox)
+            .finish_non_exhaustive()
+    }
+}
+
+impl OrtDetector {
+    /// Loads the model; needs ONNX Runtime (`eval "$(scripts/setup)"`).
+    pub fn new(config: &OrtDetectorConfig) -> Result<Self, DetectError> {
+        let env = ort_environment()?;
+        let model_err = |e: ort::Error| DetectError::ModelLoad {
+            path: config.model.clone(),
+            message: e.to_string(),
+        };
+        if !config.model.is_file() {
+            return Err(DetectError::ModelLoad {
+                path: config.model.clone(),
+                message: "file not found".into(),
+            });
+        }
+        let session = ort::session::Session::builder(env)
+            .map_err(model_err)?
+            .with_intra_threads(config.intra_threads.max(1))
+            .map_err(|e| model_err(e.into()))?
+            .commit_from_file(&config.model)
+            .map_err(model_err)?;
+        let input_shape: Vec<i64> = session
+            .inputs()
+            .first()
+            .and_then(|i| {
+                i.dtype()
+                    .tensor_shape()
+                    .map(|s| s.iter().copied().collect())
+            })
+            .ok_or_else(|| DetectError::UnsupportedModel {
+                message: "model has no tensor input".into(),
+            })?;
+        let (input_h, input_w) = match input_shape.as_slice() {
+            [_, 3, h, w] => (
+                if *h > 0 { *h as u32 } else { 640 },
+                if *w > 0 { *w as u32 } else { 640 },
+            ),
+            other => {
+                return Err(DetectError::UnsupportedModel {
+                    message: format!("input shape {other:?}, expected [1, 3, H, W]"),
+                })
+            }
+        };
+        let output_shape: Vec<i64> = session
+            .outputs()
+            .first()
+            .and_then(|o| {
+                o.dtype()
+                    .tensor_shape()
+                    .map(|s| s.iter().copied().collect())
+            })
+            .ok_or_else(|| DetectError::UnsupportedModel {
+                message: "model has no tensor output".into(),
+            })?;
+        let layout = match config.layout {
+            Some(l) => l,
+            None => OutputLayout::from_shape(&output_shape)?,
+        };
+        let letterbox = config.letterbox.unwrap_or(match layout {
+            OutputLayout::Yolox => Letterbox::YoloxTopLeftBgr,
+            OutputLayout::Yolov8 => Letterbox::CentredRgbUnit,
+        });
+        let model_classes = config
+            .model_classes
+            .clone()
+            .unwrap_or_else(|| COCO_CLASSES.iter().map(|s| s.to_string()).collect());
+        let class_map = ClassMap::new(&config.class_map, &model_classes)?;
+        Ok(Self {
+            session,
+            input_w,
+            input_h,
+            layout,
+            letterbox,
+            decode: config.decode,
+            class_map,
+            resized: Vec::new(),
+            tensor: Vec::new(),
+            last_timings: DetectTimings::default(),
+        })
+    }
+
+    /// The class map in use (model and site class names).
+    pub fn class_map(&self) -> &ClassMap {
+        &self.class_map
+    }
+
+    /// Model input size `[w, h]`.
+    pub fn input_size(&self) -> [u32; 2] {
+        [self.input_w, self.input_h]
+    }
+
+    /// The output layout in use.
+    pub fn layout(&self) -> OutputLayout {
+        self.layout
+    }
+
+    /// Timings of the last call.
+    pub fn last_timings(&self) -> DetectTimings {
+        self.last_timings
+    }
+
+    /// Detections with model classes (before the class map), in image pixels.
+    pub fn detect_model_classes(
+        &mut self,
+        image: &image::RgbImage,
+    ) -> Result<Vec<ModelDetection>, DetectError> {
+        let (w, h) = image.dimensions();
+        if w == 0 || h == 0 {
+            return Err(DetectError::EmptyImage {
+                width: w,
+                height: h,
+            });
+        }
+        let t0 = Instant::now();
+        let transform = letterbox_into(
+            image,
+            self.input_w,
+            self.input_h,
+            self.letterbox,
+            &mut self.resized,
+            &mut self.tensor,
+        );
+        let t1 = Instant::now();
+        let shape = [1usize, 3, self.input_h as usize, self.input_w as usize];
+        let infer_err = |e: ort::Error| DetectError::Inference {
+            message: e.to_string(),
+        };
+        let input = ort::value::TensorRef::from_array_view((shape, self.tensor.as_slice()))
+            .map_err(infer_err)?;
+        let outputs = self.session.run(ort::inputs![input]).map_err(infer_err)?;
+        let (out_shape, data) = outputs[0].try_extract_tensor::<f32>().map_err(infer_err)?;
+        let out_shape: Vec<i64> = out_shape.iter().copied().collect();
+        let t2 = Instant::now();
+        let (a, b) = match out_shape.as_slice() {
+            [1, a, b] => (*a as usize, *b as usize),
+            other => {
+                return Err(DetectError::UnsupportedModel {
+                    message: format!("output shape {other:?} at run time"),
+                })
+            }
+        };
+        let raw = match self.layout {
+            OutputLayout::Yolox => {
+                decode_yolox(data, a, b, self.input_w, self.input_h, &self.decode)?
+            }
+            OutputLayout::Yolov8 => decode_yolov8(data, a, b, &self.decode)?,
+        };
+        let mut kept = nms_class_aware(raw, &self.decode);
+        for d in &mut kept {
+            d.bbox_px = transform.image_from_input(d.bbox_px, w, h);
+        }
+        let t3 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        self.last_timings = DetectTimings {
+            preprocess_ms: ms(t0, t1),
+            inference_ms: ms(t1, t2),
+            postprocess_ms: ms(t2, t3),
+        };
+        Ok(kept)
+    }
+}
+
+impl ObjectDetector for OrtDetector {
+    fn detect(&mut self, image: &image::RgbImage) -> Result<Vec<PixelDetection>, DetectError> {
+        let dets = self.detect_model_classes(image)?;
+        Ok(self.class_map.apply(&dets))
+    }
+
+    fn site_classes(&self) -> Vec<String> {
+        self.class_map.site_classes().to_vec()
+    }
+}
+
+/// Whether a path looks like an ONNX model (for CLI checks).
+pub fn is_onnx(path: &Path) -> bool {
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("onnx"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn det(c: u16, s: f32, b: [f32; 4]) -> ModelDetection {
+        ModelDetection {
+            model_class: c,
+            score: s,
+            bbox_px: b,
+        }
+    }
+
+    #[test]
+    fn nms_suppresses_same_class_only() {
+        let p = DecodeParams::default();
+        let dets = vec![
+            det(0, 0.9, [0.0, 0.0, 10.0, 10.0]),
+            det(0, 0.8, [1.0, 1.0, 11.0, 11.0]),
+            det(1, 0.7, [1.0, 1.0, 11.0, 11.0]),
+            det(0, 0.6, [50.0, 50.0, 60.0, 60.0]),
+        ];
+        let kept = nms_class_aware(dets, &p);
+        assert_eq!(kept.len(), 3);
+        assert_eq!(kept[0].score, 0.9);
+        assert_eq!(kept[1].model_class, 1);
+        assert_eq!(kept[2].score, 0.6);
+    }
+
+    #[test]
+    fn layout_from_shape() {
+        assert_eq!(
+            OutputLayout::from_shape(&[1, 3549, 85]).unwrap(),
+            OutputLayout::Yolox
+        );
+        assert_eq!(
+            OutputLayout::from_shape(&[1, 84, 8400]).unwrap(),
+            OutputLayout::Yolov8
+        );
+        assert!(OutputLayout::from_shape(&[1, 84]).is_err());
+    }
+
+    #[test]
+    fn yolox_grid_decode_places_box() {
+        // 32x32 input: grids 4x4 (s8), 2x2 (s16), 1x1 (s32) = 21 rows, 1 class.
+        let (rows, cols) = (21, 6);
+        let mut data = vec![0f32; rows * cols];
+        // Row 5 = stride 8, gx=1, gy=1. dx=dy=0.5 → centre (12, 12); log w = ln 2 → w = 16.
+        let r = &mut data[5 * cols..6 * cols];
+        r.copy_from_slice(&[0.5, 0.5, 2f32.ln(), 2f32.ln(), 0.9, 0.8]);
+        let out = decode_yolox(&data, rows, cols, 32, 32, &DecodeParams::default()).unwrap();
+        assert_eq!(out.len(), 1);
+        let b = out[0].bbox_px;
+        for (got, want) in b.iter().zip([4.0, 4.0, 20.0, 20.0]) {
+            assert!((got - want).abs() < 1e-4, "{b:?}");
+        }
+        assert!((out[0].score - 0.72).abs() < 1e-6);
+        assert!(decode_yolox(&data, 20, cols, 32, 32, &DecodeParams::default()).is_err());
+    }
+
+    #[test]
+    fn yolov8_decode_picks_best_class() {
+        // 2 classes, 3 candidates.
+        let n = 3;
+        let mut data = vec![0f32; 6 * n];
+        data[1] = 50.0; // cx
+        data[n + 1] = 40.0; // cy
+        data[2 * n + 1] = 20.0; // w
+        data[3 * n + 1] = 10.0; // h
+        data[4 * n + 1] = 0.2;
+        data[5 * n + 1] = 0.7;
+        let out = decode_yolov8(&data, 6, n, &DecodeParams::default()).unwrap();
+        assert_eq!(out, vec![det(1, 0.7, [40.0, 35.0, 60.0, 45.0])]);
+    }
+
+    #[test]
+    fn class_map_drops_unmapped_and_rejects_unknown() {
+        let model: Vec<String> = COCO_CLASSES.iter().map(|s| s.to_string()).collect();
+        let map = ClassMap::new(&ClassMapConfig::default(), &model).unwrap();
+        assert_eq!(map.site_class(0), Some(0)); // person → worker
+        assert_eq!(map.site_class(2), Some(1)); // car → vehicle
+        assert_eq!(map.site_class(7), Some(2)); // truck → truck
+        assert_eq!(map.site_class(16), None); // dog dropped
+        let mut cfg = ClassMapConfig::default();
+        cfg.unmapped_as = Some("other".into());
+        let map = ClassMap::new(&cfg, &model).unwrap();
+        assert_eq!(map.site_class(16), Some(5));
+        cfg.map.insert("dog".into(), "wolf".into());
+        assert!(matches!(
+            ClassMap::new(&cfg, &model),
+            Err(DetectError::UnknownSiteClass { .. })
+        ));
+    }
+
+    #[test]
+    fn letterbox_yolox_top_left_bgr() {
+        let img = image::RgbImage::from_fn(8, 4, |_, _| image::Rgb([10, 20, 30]));
+        let (mut r, mut t) = (Vec::new(), Vec::new());
+        let lb = letterbox_into(&img, 16, 16, Letterbox::YoloxTopLeftBgr, &mut r, &mut t);
+        assert_eq!(lb.scale, 2.0);
+        assert_eq!(lb.resized_size, [16, 8]);
+        assert_eq!(t[0], 30.0); // B first
+        assert_eq!(t[256], 20.0);
+        assert_eq!(t[512 + 15 * 16], 114.0); // padding below
+        let lb = letterbox_into(&img, 16, 16, Letterbox::CentredRgbUnit, &mut r, &mut t);
+        assert_eq!(lb.pad_px, [0.0, 4.0]);
+        assert_eq!(t[0], 114.0 / 255.0);
+        assert!((t[4 * 16] - 10.0 / 255.0).abs() < 1e-6);
+        let back = lb.image_from_input([0.0, 4.0, 16.0, 12.0], 8, 4);
+        assert_eq!(back, [0.0, 0.0, 8.0, 4.0]);
+    }
+
+    #[test]
+    fn resize_downscale_averages() {
+        // A 1-px checker averaged 2:1 becomes flat grey.
+        let img = image::RgbImage::from_fn(8, 8, |x, y| {
+            if (x + y) % 2 == 0 {
+                image::Rgb([0, 0, 0])
+            } else {
+                image::Rgb([200, 200, 200])
+            }
+        });
+        let mut out = Vec::new();
+        resize_rgb_bilinear(&img, 4, 4, &mut out);
+        for v in &out[12..36] {
+            assert!((*v as i32 - 100).abs() <= 15, "{v}");
+        }
+    }
+
+    #[test]
+    fn missing_runtime_names_setup() {
+        // Only meaningful when not set; when it is set this test checks the model error.
+        let err = match std::env::var_os("ORT_DYLIB_PATH") {
+            None => OrtDetector::new(&OrtDetectorConfig::new("x.onnx"))
+                .unwrap_err()
+                .to_string(),
+            Some(_) => OrtDetector::new(&OrtDetectorConfig::new("/nonexistent/x.onnx"))
+                .unwrap_err()
+                .to_string(),
+        };
+        assert!(
+            err.contains("scripts/setup") || err.contains("/nonexistent/x.onnx"),
+            "{err}"
+        );
+    }
+
+    proptest! {
+        #[test]
+        fn iou_is_symmetric_and_bounded(a in proptest::array::uniform4(0f32..100.0),
+                                        b in proptest::array::uniform4(0f32..100.0)) {
+            let fa = [a[0].min(a[2]), a[1].min(a[3]), a[0].max(a[2]), a[1].max(a[3])];
+            let fb = [b[0].min(b[2]), b[1].min(b[3]), b[0].max(b[2]), b[1].max(b[3])];
+            let x = iou(&fa, &fb);
+            prop_assert!((0.0..=1.0 + 1e-6).contains(&x));
+            prop_assert!((x - iou(&fb, &fa)).abs() < 1e-6);
+        }
+
+        #[test]
+        fn letterbox_roundtrip(w in 1u32..3000, h in 1u32..3000, x in 0f32..1.0, y in 0f32..1.0) {
+            for style in [Letterbox::YoloxTopLeftBgr, Letterbox::CentredRgbUnit] {
+                let t = LetterboxTransform::new(w, h, 416, 416, style);
+                let p = [x * w as f32, y * h as f32];
+                let q = [p[0] * t.scale + t.pad_px[0], p[1] * t.scale + t.pad_px[1]];
+                let back = t.image_from_input([q[0], q[1], q[0], q[1]], w, h);
+                prop_assert!((back[0] - p[0]).abs() < 1e-2 * w as f32 + 1e-3);
+                prop_assert!((back[1] - p[1]).abs() < 1e-2 * h as f32 + 1e-3);
+            }
+        }
+    }
+}

@@ -1,13 +1,337 @@
-//! CLI subcommands `detect`, `heat`, `fuse` (placeholder until their owner lands them).
+//! CLI subcommands on image files: `edge detect` (YOLO through ONNX Runtime), `edge heat`
+//! (IR decoding + heat spots) and `edge fuse` (IR registered onto RGB, overlay PNG).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use serde_json::json;
+
+use crate::detect::{ClassMapConfig, DecodeParams, OrtDetector, OrtDetectorConfig};
+use crate::stages::{fuse_overlay, register_ir_into, Registration};
+use crate::thermal::{decode_ir_bytes, find_heat_spots, DecodedIr, HeatParams, LinearRadiometry};
 
 /// The one-shot image commands.
 #[derive(Debug, clap::Subcommand)]
 pub enum Command {
-    /// Detect objects in an image with a YOLO ONNX model.
-    Detect {},
+    /// Detect objects in an image with a YOLO ONNX model (YOLOX or YOLOv8/YOLO11 layout).
+    Detect(DetectArgs),
+    /// Decode an IR image (FLIR JPEG, 16-bit, 8-bit) and find its heat spots.
+    Heat(HeatArgs),
+    /// Register an IR image onto an RGB image and write a false-colour overlay.
+    Fuse(FuseArgs),
+}
+
+/// Arguments of `edge detect`.
+#[derive(Debug, clap::Args)]
+pub struct DetectArgs {
+    /// The ONNX model file.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// The image (JPEG, PNG, TIFF).
+    #[arg(long)]
+    pub image: PathBuf,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+    /// Minimum score.
+    #[arg(long, default_value_t = DecodeParams::default().score_threshold)]
+    pub score_threshold: f32,
+    /// NMS IoU threshold (class-aware).
+    #[arg(long, default_value_t = DecodeParams::default().nms_iou)]
+    pub nms_iou: f32,
+    /// A TOML class map (`site_classes`, `map`, `unmapped_as`); default: COCO → worker,
+    /// vehicle, truck, with other classes reported as "other".
+    #[arg(long)]
+    pub class_map: Option<PathBuf>,
+    /// ONNX Runtime intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+}
+
+/// Arguments of `edge heat`.
+#[derive(Debug, clap::Args)]
+pub struct HeatArgs {
+    /// The IR image: radiometric FLIR JPEG, 16-bit grey PNG/TIFF, or 8-bit grey/palette.
+    #[arg(long)]
+    pub image: PathBuf,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+    /// °C per raw count for 16-bit input (`celsius = raw * gain + offset`).
+    #[arg(long, default_value_t = LinearRadiometry::default().gain_c_per_count)]
+    pub radiometric_gain: f32,
+    /// °C at raw 0 for 16-bit input.
+    #[arg(long, default_value_t = LinearRadiometry::default().offset_c, allow_hyphen_values = true)]
+    pub radiometric_offset: f32,
+    /// S1 Eq. 10 coefficient k (hot when region mean > k · max region mean).
+    #[arg(long, default_value_t = HeatParams::default().k)]
+    pub k: f32,
+    /// S1 Eq. 11 region side as a share of the shorter image side.
+    #[arg(long, default_value_t = HeatParams::default().region_ratio)]
+    pub region_ratio: f32,
+    /// Absolute threshold on radiometric input, °C.
+    #[arg(long, default_value_t = HeatParams::default().min_temperature_c, allow_hyphen_values = true)]
+    pub min_temperature_c: f32,
+}
+
+/// Arguments of `edge fuse`.
+#[derive(Debug, clap::Args)]
+pub struct FuseArgs {
+    /// The RGB image.
+    #[arg(long)]
+    pub rgb: PathBuf,
+    /// The IR image (as for `edge heat`).
+    #[arg(long)]
+    pub ir: PathBuf,
+    /// The registration TOML (`ir_size`, `rgb_size`, `rgb_from_ir` homography).
+    #[arg(long)]
+    pub registration: PathBuf,
+    /// Where to write the overlay PNG.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Opacity of the IR layer, 0–1.
+    #[arg(long, default_value_t = 0.5)]
+    pub alpha: f32,
 }
 
 /// Runs the subcommand.
-pub fn run(_cmd: Command) -> anyhow::Result<()> {
-    anyhow::bail!("not built yet")
+pub fn run(cmd: Command) -> anyhow::Result<()> {
+    match cmd {
+        Command::Detect(a) => run_detect(a),
+        Command::Heat(a) => run_heat(a),
+        Command::Fuse(a) => run_fuse(a),
+    }
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn round1(v: f32) -> f64 {
+    (v as f64 * 10.0).round() / 10.0
+}
+
+fn round4(v: f32) -> f64 {
+    (v as f64 * 1e4).round() / 1e4
+}
+
+fn load_rgb(path: &Path) -> anyhow::Result<image::RgbImage> {
+    Ok(image::open(path)
+        .with_context(|| format!("cannot read image {}", path.display()))?
+        .to_rgb8())
+}
+
+fn run_detect(a: DetectArgs) -> anyhow::Result<()> {
+    let t_total = Instant::now();
+    let mut config = OrtDetectorConfig::new(&a.model);
+    config.decode.score_threshold = a.score_threshold;
+    config.decode.nms_iou = a.nms_iou;
+    config.intra_threads = a.threads;
+    config.class_map = match &a.class_map {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read class map {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("bad class map {}", p.display()))?
+        }
+        None => ClassMapConfig {
+            unmapped_as: Some("other".into()),
+            ..ClassMapConfig::default()
+        },
+    };
+    let t_load = Instant::now();
+    let mut detector = OrtDetector::new(&config).context("cannot set up the detector")?;
+    let load_ms = ms_since(t_load);
+    let t_read = Instant::now();
+    let img = load_rgb(&a.image)?;
+    let read_ms = ms_since(t_read);
+    let dets = detector
+        .detect_model_classes(&img)
+        .context("detection failed")?;
+    let timings = detector.last_timings();
+    let map = detector.class_map();
+    let mut out = Vec::new();
+    for d in &dets {
+        let model_class = map
+            .model_classes()
+            .get(d.model_class as usize)
+            .cloned()
+            .unwrap_or_else(|| d.model_class.to_string());
+        let Some(site) = map.site_class(d.model_class) else {
+            continue;
+        };
+        let class = map.site_classes()[site as usize].clone();
+        out.push(json!({
+            "class": class,
+            "model_class": model_class,
+            "score": round4(d.score),
+            "bbox": d.bbox_px.map(round1),
+        }));
+    }
+    let total_ms = ms_since(t_total);
+    if a.json {
+        let v = json!({
+            "image": {"path": a.image.display().to_string(), "width": img.width(), "height": img.height()},
+            "detections": out,
+            "timings_ms": {
+                "model_load": load_ms,
+                "image_read": read_ms,
+                "preprocess": timings.preprocess_ms,
+                "inference": timings.inference_ms,
+                "postprocess": timings.postprocess_ms,
+                "total": total_ms,
+            },
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        for d in &out {
+            println!(
+                "{} ({}) {:.3} {:?}",
+                d["class"], d["model_class"], d["score"], d["bbox"]
+            );
+        }
+        println!(
+            "pre {:.2} ms, inference {:.2} ms, post {:.2} ms",
+            timings.preprocess_ms, timings.inference_ms, timings.postprocess_ms
+        );
+    }
+    Ok(())
+}
+
+fn decode_ir_file(path: &Path, linear: LinearRadiometry) -> anyhow::Result<DecodedIr> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("cannot read IR image {}", path.display()))?;
+    decode_ir_bytes(&bytes, linear)
+        .with_context(|| format!("cannot decode IR image {}", path.display()))
+}
+
+fn run_heat(a: HeatArgs) -> anyhow::Result<()> {
+    let linear = LinearRadiometry {
+        gain_c_per_count: a.radiometric_gain,
+        offset_c: a.radiometric_offset,
+    };
+    let params = HeatParams {
+        k: a.k,
+        region_ratio: a.region_ratio,
+        min_temperature_c: a.min_temperature_c,
+        ..HeatParams::default()
+    };
+    let t0 = Instant::now();
+    let ir = decode_ir_file(&a.image, linear)?;
+    let decode_ms = ms_since(t0);
+    let t1 = Instant::now();
+    let spots = find_heat_spots(&ir.field, ir.radiometric, &params);
+    let heat_ms = ms_since(t1);
+    let f = &ir.field;
+    let (mut lo, mut hi, mut hot_i) = (f32::MAX, f32::MIN, 0usize);
+    for (i, &t) in f.celsius.iter().enumerate() {
+        lo = lo.min(t);
+        if t > hi {
+            hi = t;
+            hot_i = i;
+        }
+    }
+    if f.celsius.is_empty() {
+        bail!("IR image {} has no pixels", a.image.display());
+    }
+    let w = f.width as usize;
+    if a.json {
+        let v = json!({
+            "image": {"path": a.image.display().to_string(), "width": f.width, "height": f.height},
+            "radiometric": ir.radiometric,
+            "min_c": round4(lo),
+            "max_c": round4(hi),
+            "hottest_xy": [hot_i % w, hot_i / w],
+            "spots": spots.iter().map(|s| json!({
+                "bbox": s.bbox_px,
+                "centroid": s.centroid_px.map(round1),
+                "peak_c": round4(s.peak_c),
+                "mean_c": round4(s.mean_c),
+                "pixels": s.pixels,
+            })).collect::<Vec<_>>(),
+            "timings_ms": {"decode": decode_ms, "heat": heat_ms},
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        let unit = if ir.radiometric { "°C" } else { "(relative)" };
+        println!(
+            "{}x{} {unit}: min {lo:.2} max {hi:.2}; {} spot(s)",
+            f.width,
+            f.height,
+            spots.len()
+        );
+        for s in &spots {
+            println!(
+                "  box {:?} centroid {:?} peak {:.2} mean {:.2}",
+                s.bbox_px, s.centroid_px, s.peak_c, s.mean_c
+            );
+        }
+    }
+    Ok(())
+}
+
+fn run_fuse(a: FuseArgs) -> anyhow::Result<()> {
+    let reg = Registration::load(&a.registration).context("cannot load the registration")?;
+    let rgb = load_rgb(&a.rgb)?;
+    if [rgb.width(), rgb.height()] != reg.rgb_size {
+        bail!(
+            "RGB image {} is {}x{}, the registration {} expects {:?}",
+            a.rgb.display(),
+            rgb.width(),
+            rgb.height(),
+            a.registration.display(),
+            reg.rgb_size
+        );
+    }
+    let ir = decode_ir_file(&a.ir, LinearRadiometry::default())?;
+    let map = reg
+        .ir_to_rgb_map()
+        .context("cannot build the IR→RGB warp")?;
+    let mut on_rgb = Vec::new();
+    register_ir_into(&map, &ir.field, &mut on_rgb).with_context(|| {
+        format!(
+            "IR image {} does not match the registration",
+            a.ir.display()
+        )
+    })?;
+    let (lo, hi) = ir
+        .field
+        .celsius
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(l, h), &t| (l.min(t), h.max(t)));
+    let (rw, rh) = (reg.rgb_size[0] as usize, reg.rgb_size[1] as usize);
+    let valid = |i: usize| {
+        let p = reg.ir_from_rgb(geometry::nalgebra::Point2::new(
+            (i % rw) as f64,
+            (i / rw) as f64,
+        ));
+        p.x >= 0.0
+            && p.y >= 0.0
+            && p.x <= (reg.ir_size[0] - 1) as f64
+            && p.y <= (reg.ir_size[1] - 1) as f64
+    };
+    let mut overlay = fuse_overlay(&rgb, &on_rgb, valid, [lo, hi], a.alpha.clamp(0.0, 1.0));
+    // Heat-spot boxes, mapped into RGB, drawn in white.
+    for s in find_heat_spots(&ir.field, ir.radiometric, &HeatParams::default()) {
+        let b = reg.rgb_box_from_ir(s.bbox_px);
+        draw_box(&mut overlay, b, [255, 255, 255], rw, rh);
+    }
+    overlay
+        .save(&a.out)
+        .with_context(|| format!("cannot write overlay {}", a.out.display()))?;
+    println!("wrote {} ({}x{})", a.out.display(), rw, rh);
+    Ok(())
+}
+
+fn draw_box(img: &mut image::RgbImage, b: [f32; 4], colour: [u8; 3], w: usize, h: usize) {
+    let cl = |v: f32, e: usize| (v.max(0.0) as usize).min(e.saturating_sub(1));
+    let (x0, y0, x1, y1) = (cl(b[0], w), cl(b[1], h), cl(b[2], w), cl(b[3], h));
+    for x in x0..=x1 {
+        img.put_pixel(x as u32, y0 as u32, image::Rgb(colour));
+        img.put_pixel(x as u32, y1 as u32, image::Rgb(colour));
+    }
+    for y in y0..=y1 {
+        img.put_pixel(x0 as u32, y as u32, image::Rgb(colour));
+        img.put_pixel(x1 as u32, y as u32, image::Rgb(colour));
+    }
 }

@@ -15,6 +15,7 @@ pub mod detect;
 pub mod detect_cmd;
 pub mod frame;
 pub mod masks;
+pub mod pipeline;
 pub mod run_cmd;
 pub mod runtime;
 pub mod sources;
