@@ -515,7 +515,7 @@ mod tests {
     #[test]
     fn identity_map_copies_every_format() {
         let (w, h) = (7u32, 5u32);
-        let map = UndistortMap::from_fn(w, h, (w, h), |u, v| Point2::new(u, v)).unwrap();
+        let map = UndistortMap::from_fn(w, h, (w, h), Point2::new).unwrap();
         let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
         let mut out = vec![0u8; rgb.len()];
         remap_rgb8(&map, &rgb, &mut out).unwrap();
@@ -563,7 +563,7 @@ mod tests {
                 ..
             })
         ));
-        assert!(UndistortMap::from_fn(0, 4, (4, 4), |u, v| Point2::new(u, v)).is_err());
+        assert!(UndistortMap::from_fn(0, 4, (4, 4), Point2::new).is_err());
     }
 
     #[test]
