@@ -3,27 +3,113 @@
 //! and the CO2 inputs (design segments, machinery kinds, factor overrides).
 //!
 //! Sections live in their own modules: [`devices`] (boxes, keys, cameras), [`edge`]
-//! (per-box pipeline settings), [`zones`] (3D volumes), and `co2` (from the `co2` crate).
+//! (per-box pipeline settings), [`zones`] (host settings and 3D volumes), and `co2` (from
+//! the `co2` crate). `site/site.example.toml` is the commented reference file.
+//!
+//! Load with [`SiteConfig::load`] (or [`SiteConfig::from_str`]); every error names the
+//! file, the field path (`devices[1].rgb.fx`) and what was expected.
 
 pub mod devices;
 pub mod edge;
 pub mod zones;
 
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
 use serde::Deserialize;
 
-/// The whole site file.
+pub use devices::{CameraConfig, DeviceConfig, LinkConfig};
+
+/// Errors loading a site file.
+#[derive(Debug, thiserror::Error)]
+pub enum SiteError {
+    /// The file could not be read.
+    #[error("{}: cannot read: {source}", path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The TOML is malformed or a field has the wrong type, is unknown or missing.
+    #[error("{}: field `{field}`: {message}", path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// Field path, e.g. `devices[1].rgb.fx` (`.` for the document itself).
+        field: String,
+        /// What was wrong and what was expected (with line and column).
+        message: String,
+    },
+    /// A value parsed but is not acceptable (duplicate id, focal length ≤ 0, …).
+    #[error("{}: field `{field}`: {message}", path.display())]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// Field path, e.g. `devices[1].id`.
+        field: String,
+        /// What was wrong and what was expected.
+        message: String,
+    },
+}
+
+impl SiteError {
+    /// The field path the error is about.
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            Self::Read { .. } => None,
+            Self::Parse { field, .. } | Self::Invalid { field, .. } => Some(field),
+        }
+    }
+}
+
+/// Deserializes TOML text, reporting errors with the field path.
+pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    path: &Path,
+) -> Result<T, SiteError> {
+    let parse_error = |field: String, e: &toml::de::Error| SiteError::Parse {
+        path: path.to_path_buf(),
+        field,
+        message: e.to_string().trim_end().replace('\n', "\n  "),
+    };
+    let deserializer = toml::Deserializer::parse(text).map_err(|e| parse_error(".".into(), &e))?;
+    serde_path_to_error::deserialize(deserializer).map_err(|e| {
+        let field = e.path().to_string();
+        parse_error(field, e.inner())
+    })
+}
+
+/// The whole site file, with devices resolved (keys parsed, calibration files read).
+#[derive(Debug, Clone)]
+pub struct SiteConfig {
+    /// Identity and origin.
+    pub site: SiteInfo,
+    /// Host settings (`[host]`).
+    pub host: zones::HostSettings,
+    /// Camera boxes (`[[devices]]`).
+    pub devices: Vec<DeviceConfig>,
+    /// Zones (`[[zones]]`).
+    pub zones: Vec<zones::Zone>,
+    /// CO2 inputs (`[co2]`).
+    pub co2: co2::Co2Config,
+    /// The file this was loaded from (for messages), or the name given to `from_str`.
+    pub source: PathBuf,
+}
+
+/// The file as written.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct SiteConfig {
-    pub site: SiteInfo,
+struct RawSite {
+    site: SiteInfo,
     #[serde(default)]
-    pub host: zones::HostSettings,
+    host: zones::HostSettings,
     #[serde(default)]
-    pub devices: Vec<devices::DeviceConfig>,
+    devices: Vec<devices::RawDevice>,
     #[serde(default)]
-    pub zones: Vec<zones::Zone>,
+    zones: Vec<zones::Zone>,
     #[serde(default)]
-    pub co2: co2::Co2Config,
+    co2: co2::Co2Config,
 }
 
 /// Identity and geodetic origin of the site frame (ENU, metres, z up).
@@ -32,6 +118,7 @@ pub struct SiteConfig {
 pub struct SiteInfo {
     /// Globally unique site id, part of every record's idempotent key.
     pub id: String,
+    /// Human name.
     #[serde(default)]
     pub name: String,
     /// WGS84 latitude of the site origin, degrees.
@@ -41,4 +128,111 @@ pub struct SiteInfo {
     /// Ellipsoidal altitude of the site origin, metres.
     #[serde(default)]
     pub origin_alt_m: f64,
+}
+
+impl SiteConfig {
+    /// Reads and validates a site file; calibration files are relative to its folder.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, SiteError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| SiteError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_str_in(&text, path, path.parent().unwrap_or(Path::new(".")))
+    }
+
+    /// Parses site TOML; `path_for_messages` names it in errors and its folder anchors
+    /// relative calibration files.
+    #[allow(clippy::should_implement_trait)]
+    pub fn from_str(text: &str, path_for_messages: impl AsRef<Path>) -> Result<Self, SiteError> {
+        let path = path_for_messages.as_ref();
+        Self::from_str_in(text, path, path.parent().unwrap_or(Path::new(".")))
+    }
+
+    /// Like [`SiteConfig::from_str`] with an explicit folder for calibration files.
+    pub fn from_str_in(
+        text: &str,
+        path_for_messages: &Path,
+        base_dir: &Path,
+    ) -> Result<Self, SiteError> {
+        let file = path_for_messages;
+        let raw: RawSite = parse_toml(text, file)?;
+        let invalid = |field: String, message: String| SiteError::Invalid {
+            path: file.to_path_buf(),
+            field,
+            message,
+        };
+        let mut ids: HashMap<protocol::DeviceId, usize> = HashMap::new();
+        let mut names: HashMap<String, usize> = HashMap::new();
+        for (i, d) in raw.devices.iter().enumerate() {
+            if let Some(first) = ids.insert(d.id(), i) {
+                return Err(invalid(
+                    format!("devices[{i}].id"),
+                    format!(
+                        "duplicate device id {} (also devices[{first}]); expected unique ids",
+                        d.id()
+                    ),
+                ));
+            }
+            if let Some(first) = names.insert(d.name().to_string(), i) {
+                return Err(invalid(
+                    format!("devices[{i}].name"),
+                    format!(
+                        "duplicate device name {:?} (also devices[{first}]); expected unique names",
+                        d.name()
+                    ),
+                ));
+            }
+        }
+        if !(-90.0..=90.0).contains(&raw.site.origin_lat_deg) {
+            return Err(invalid(
+                "site.origin_lat_deg".into(),
+                "expected a latitude in [-90, 90] degrees".into(),
+            ));
+        }
+        if !(-180.0..=180.0).contains(&raw.site.origin_lon_deg) {
+            return Err(invalid(
+                "site.origin_lon_deg".into(),
+                "expected a longitude in [-180, 180] degrees".into(),
+            ));
+        }
+        let devices = raw
+            .devices
+            .into_iter()
+            .enumerate()
+            .map(|(i, d)| d.resolve(&format!("devices[{i}]"), base_dir, file))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            site: raw.site,
+            host: raw.host,
+            devices,
+            zones: raw.zones,
+            co2: raw.co2,
+            source: file.to_path_buf(),
+        })
+    }
+
+    /// The device with `id`.
+    pub fn device(&self, id: protocol::DeviceId) -> Option<&DeviceConfig> {
+        self.devices.iter().find(|d| d.id == id)
+    }
+
+    /// The device named `name`.
+    pub fn device_by_name(&self, name: &str) -> Option<&DeviceConfig> {
+        self.devices.iter().find(|d| d.name == name)
+    }
+
+    /// All device keys, as the host's key store (`protocol::KeyStore` is implemented for it).
+    pub fn keys(&self) -> BTreeMap<protocol::DeviceId, protocol::DeviceKey> {
+        self.devices.iter().map(|d| (d.id, d.key.clone())).collect()
+    }
+}
+
+impl std::str::FromStr for SiteConfig {
+    type Err = SiteError;
+
+    /// Parses with `site.toml` as the name in messages and the working directory as base.
+    fn from_str(text: &str) -> Result<Self, SiteError> {
+        Self::from_str_in(text, Path::new("site.toml"), Path::new("."))
+    }
 }
