@@ -1,0 +1,185 @@
+//! The JSON views the dashboard page draws: the site outline, one row per camera, and the
+//! live snapshot (tracks, alerts, inventory, heat sources and the CO2 report together).
+
+use crate::snapshot::{Alert, HeatSourceView, HostSnapshot, InventoryItem, LinkState, TrackView};
+use serde::Serialize;
+
+/// A zone as the plan draws it: its ground outline.
+#[derive(Debug, Clone, Serialize)]
+pub struct ZoneOutline {
+    pub name: String,
+    /// `danger`, `yard` or `no_go`.
+    pub kind: String,
+    /// Ground polygon `[x, y]` in the site frame, metres.
+    pub polygon_m: Vec<[f64; 2]>,
+}
+
+/// The site: identity, geodetic origin and zones (`GET /api/site`).
+#[derive(Debug, Clone, Serialize)]
+pub struct SiteView {
+    pub id: String,
+    pub name: String,
+    pub origin_lat_deg: f64,
+    pub origin_lon_deg: f64,
+    pub origin_alt_m: f64,
+    pub zones: Vec<ZoneOutline>,
+}
+
+impl SiteView {
+    /// The view of a site file.
+    pub fn from_site(site: &site::SiteConfig) -> Self {
+        let zones = site
+            .zones
+            .iter()
+            .map(|z| ZoneOutline {
+                name: z.name.clone(),
+                kind: match z.kind {
+                    site::zones::ZoneKind::Danger => "danger",
+                    site::zones::ZoneKind::Yard => "yard",
+                    site::zones::ZoneKind::NoGo => "no_go",
+                }
+                .to_string(),
+                polygon_m: match &z.shape {
+                    site::zones::ZoneShape::Box { min_m, max_m } => vec![
+                        [min_m[0], min_m[1]],
+                        [max_m[0], min_m[1]],
+                        [max_m[0], max_m[1]],
+                        [min_m[0], max_m[1]],
+                    ],
+                    site::zones::ZoneShape::Prism { polygon_m, .. } => polygon_m.clone(),
+                },
+            })
+            .collect();
+        Self {
+            id: site.site.id.clone(),
+            name: site.site.name.clone(),
+            origin_lat_deg: site.site.origin_lat_deg,
+            origin_lon_deg: site.site.origin_lon_deg,
+            origin_alt_m: site.site.origin_alt_m,
+            zones,
+        }
+    }
+}
+
+/// One camera of one box (`GET /api/cameras`).
+#[derive(Debug, Clone, Serialize)]
+pub struct CameraRow {
+    pub device: u16,
+    pub name: String,
+    /// `rgb` or `ir`.
+    pub camera: String,
+    /// Camera position in the site frame (None for a moving unit or before its Hello).
+    pub position_m: Option<[f64; 3]>,
+    /// Bearing of the optical axis, degrees clockwise from north.
+    pub heading_deg: Option<f64>,
+    pub hfov_deg: f64,
+    /// How far the plan draws the field of view, metres.
+    pub range_m: f64,
+    /// `tcp …` or `serial …`.
+    pub transport: String,
+    /// `never`, `connected`, `silent` or `disconnected`.
+    pub link_state: LinkState,
+    /// `running`, `stalled`, `failed`, `absent`, or `offline` when the box's link is down,
+    /// `never` when the box never connected. Anything but `running` is shown as dead.
+    pub state: String,
+    pub fps: f64,
+    pub dropped: u64,
+    /// Host time of the box's last message, UTC µs.
+    pub last_seen_us: Option<u64>,
+}
+
+/// How far the plan draws a field of view.
+const FOV_RANGE_M: f64 = 25.0;
+
+/// One row per camera of every configured or seen box.
+pub fn camera_rows(snap: &HostSnapshot, _site: &SiteView) -> Vec<CameraRow> {
+    let mut rows = Vec::new();
+    for d in &snap.devices {
+        for cam in &d.cameras {
+            let source = d.sources.iter().find(|s| s.camera == cam.kind);
+            let state = match d.link {
+                LinkState::Never => "never".to_string(),
+                LinkState::Disconnected | LinkState::Silent => "offline".to_string(),
+                LinkState::Connected => source.map(|s| s.state.clone()).unwrap_or_else(|| "unknown".into()),
+            };
+            rows.push(CameraRow {
+                device: d.device,
+                name: d.name.clone(),
+                camera: cam.kind.clone(),
+                position_m: cam.position_m,
+                heading_deg: cam.heading_deg,
+                hfov_deg: cam.hfov_deg,
+                range_m: FOV_RANGE_M,
+                transport: d.transport.clone(),
+                link_state: d.link,
+                state,
+                fps: source.map(|s| s.fps).unwrap_or(0.0),
+                dropped: source.map(|s| s.frames_dropped).unwrap_or(0),
+                last_seen_us: d.last_seen_us,
+            });
+        }
+    }
+    rows
+}
+
+/// Tracks the dashboard and `/api/tracks` show: the confirmed ones.
+pub fn confirmed_tracks(snap: &HostSnapshot) -> Vec<TrackView> {
+    snap.tracks.iter().filter(|t| t.confirmed).cloned().collect()
+}
+
+/// Everything the page redraws on each live update (`GET /api/snapshot`, SSE `snapshot`).
+#[derive(Debug, Clone, Serialize)]
+pub struct DashboardSnapshot {
+    /// Host clock, UTC µs.
+    pub now_us: u64,
+    /// Extent of the plan: cameras and zones, `[x, y]` metres.
+    pub bounds_min_m: [f64; 2],
+    pub bounds_max_m: [f64; 2],
+    pub cameras: Vec<CameraRow>,
+    pub tracks: Vec<TrackView>,
+    pub alerts: Vec<Alert>,
+    pub inventory: Vec<InventoryItem>,
+    pub heat_sources: Vec<HeatSourceView>,
+    /// The CO2 report, or null with `co2_error` saying why.
+    pub co2: Option<co2::Report>,
+    pub co2_error: Option<String>,
+}
+
+impl DashboardSnapshot {
+    /// Assembles the live view.
+    pub fn build(snap: &HostSnapshot, site: &SiteView, co2: Result<co2::Report, String>) -> Self {
+        let cameras = camera_rows(snap, site);
+        let mut points: Vec<[f64; 2]> = cameras
+            .iter()
+            .filter_map(|c| c.position_m.map(|p| [p[0], p[1]]))
+            .collect();
+        points.extend(site.zones.iter().flat_map(|z| z.polygon_m.iter().copied()));
+        points.extend(snap.tracks.iter().map(|t| [t.position_m[0], t.position_m[1]]));
+        let (mut min, mut max) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for p in &points {
+            for i in 0..2 {
+                min[i] = min[i].min(p[i]);
+                max[i] = max[i].max(p[i]);
+            }
+        }
+        if points.is_empty() {
+            (min, max) = ([-10.0, -10.0], [10.0, 10.0]);
+        }
+        let (co2, co2_error) = match co2 {
+            Ok(r) => (Some(r), None),
+            Err(e) => (None, Some(e)),
+        };
+        Self {
+            now_us: snap.time_us,
+            bounds_min_m: min,
+            bounds_max_m: max,
+            cameras,
+            tracks: confirmed_tracks(snap),
+            alerts: snap.alerts.clone(),
+            inventory: snap.inventory.clone(),
+            heat_sources: snap.heat_sources.clone(),
+            co2,
+            co2_error,
+        }
+    }
+}
