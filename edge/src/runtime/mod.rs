@@ -1,0 +1,714 @@
+//! The box's run loop: sources → bounded frame queue → processing → on-disk report buffer
+//! → uplink, with `Health` every period.
+//!
+//! ```text
+//!  capture thread per source ──push (drop oldest, counted)──► frame queue (bounded)
+//!                                                                  │ pop
+//!                              processing thread: FrameProcessor::process → FrameReport
+//!                                                                  │ seq = next per device
+//!                              ReportBuffer (on disk, bounded, survives a restart)
+//!                                                                  │ notify
+//!  uplink task: connect → edge_handshake → resend seq > Welcome.last_acked → stream;
+//!               Acks trim the buffer; any link error → reconnect with back-off
+//!  health task: Health every period → uplink (when connected) and a watch channel
+//! ```
+//!
+//! Capture never waits for processing or the link: the queue drops its oldest frame when
+//! full (preferring a frame of the same camera) and counts it in `Health.queue_dropped`. A
+//! source that fails is retried with back-off and reported `Failed`; a source that delivers
+//! nothing for `stall_timeout` (or has ended) is reported `Stalled`; neither stops the box.
+//!
+//! # Entry point for the simulator and tests
+//!
+//! [`run_box`] runs one virtual box on the caller's tokio runtime until `shutdown`
+//! resolves:
+//!
+//! ```no_run
+//! # async fn demo(key: protocol::DeviceKey, clock: protocol::time::SharedClock) -> Result<(), edge::runtime::RuntimeError> {
+//! use edge::runtime::{run_box, BoxSpec, LinkTarget, NullProcessor, RuntimeOptions};
+//! use edge::sources::channel::frame_channel;
+//! use protocol::CameraKind;
+//!
+//! let (rgb_tx, rgb_source) = frame_channel(CameraKind::Rgb, 4);
+//! let spec = BoxSpec {
+//!     device: 3,
+//!     key,
+//!     link: LinkTarget::Tcp("127.0.0.1:7700".into()),
+//!     rgb_calibration: None,
+//!     ir_calibration: None,
+//!     classes: vec!["worker".into()],
+//!     sources: vec![Box::new(rgb_source)],
+//!     processor: Box::new(NullProcessor), // or Box::new(edge::pipeline::Pipeline::new(..))
+//!     clock,
+//!     options: RuntimeOptions::default(),
+//!     health_out: None,
+//! };
+//! let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+//! let running = tokio::spawn(run_box(spec, async { let _ = stop_rx.await; }));
+//! // ... rgb_tx.push(frame) for every rendered frame ...
+//! # drop(rgb_tx);
+//! let _ = stop_tx.send(());
+//! let stats = running.await.expect("box task")?;
+//! println!("{} reports made, last acked {}", stats.reports_made, stats.last_acked_seq);
+//! # Ok(()) }
+//! ```
+//!
+//! All timestamps come from `spec.clock` (the simulator passes a scaled or offset clock);
+//! periods (health, back-off, stall timeout) are real time.
+
+pub mod buffer;
+pub mod queue;
+mod uplink;
+
+use std::future::Future;
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use protocol::link::{Link, LinkError};
+use protocol::time::SharedClock;
+use protocol::{
+    CameraCalibration, CameraKind, DeviceId, DeviceKey, FrameReport, Health, HeatSpot, MaskStats,
+    SourceHealth, SourceState,
+};
+use tokio::sync::{watch, Notify};
+
+use crate::frame::Frame;
+use crate::sources::{FrameSource, SourceStats};
+use buffer::{BufferError, ReportBuffer};
+use queue::{DropOldestQueue, Pop};
+
+/// Errors that stop [`run_box`] before it starts (everything later is retried, counted and
+/// reported in `Health` instead).
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    /// The on-disk report buffer could not be opened.
+    #[error(transparent)]
+    Buffer(#[from] BufferError),
+    /// A runtime thread could not be started.
+    #[error("cannot start thread {name}: {source}")]
+    Thread {
+        /// The thread's name.
+        name: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// Why a frame gave no report.
+#[derive(Debug, thiserror::Error)]
+#[error("processing failed: {reason}")]
+pub struct ProcessError {
+    /// What went wrong.
+    pub reason: String,
+}
+
+/// What one frame's processing found (the report minus seq, camera and time).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ReportContent {
+    /// Detections, quantised for the wire.
+    pub detections: Vec<protocol::Detection>,
+    /// Heat spots, quantised for the wire.
+    pub heat_spots: Vec<HeatSpot>,
+    /// GVI/SOI mask statistics.
+    pub mask: MaskStats,
+}
+
+/// Turns frames into report content: the vision pipeline, or a stand-in in tests.
+pub trait FrameProcessor: Send {
+    /// Processes one frame.
+    fn process(&mut self, frame: &Frame) -> Result<ReportContent, ProcessError>;
+
+    /// Applies run-time settings from the host (default: ignored).
+    fn apply_config(&mut self, config: &protocol::Config) {
+        let _ = config;
+    }
+}
+
+/// A processor that finds nothing (every frame gives an empty report): for tests and for a
+/// box without a model that still reports it is alive.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NullProcessor;
+
+impl FrameProcessor for NullProcessor {
+    fn process(&mut self, _frame: &Frame) -> Result<ReportContent, ProcessError> {
+        Ok(ReportContent::default())
+    }
+}
+
+impl<F> FrameProcessor for F
+where
+    F: FnMut(&Frame) -> Result<ReportContent, ProcessError> + Send,
+{
+    fn process(&mut self, frame: &Frame) -> Result<ReportContent, ProcessError> {
+        self(frame)
+    }
+}
+
+/// A boxed future that opens a link (see [`LinkTarget::Custom`]).
+pub type LinkFuture = Pin<Box<dyn Future<Output = Result<Link, LinkError>> + Send>>;
+
+/// Where the uplink connects.
+#[derive(Clone)]
+pub enum LinkTarget {
+    /// TCP `host:port`.
+    Tcp(String),
+    /// A serial port (8N1).
+    Serial {
+        /// Device path, e.g. `/dev/ttyUSB0` or a pty.
+        path: String,
+        /// Baud rate.
+        baud: u32,
+    },
+    /// Any way of opening a link, called again for each reconnect (a pty pair, a relay).
+    Custom(Arc<dyn Fn() -> LinkFuture + Send + Sync>),
+}
+
+impl std::fmt::Debug for LinkTarget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LinkTarget::Tcp(addr) => write!(f, "tcp:{addr}"),
+            LinkTarget::Serial { path, baud } => write!(f, "serial:{path}@{baud}"),
+            LinkTarget::Custom(_) => write!(f, "custom"),
+        }
+    }
+}
+
+/// Sizes and periods of the run loop.
+#[derive(Debug, Clone)]
+pub struct RuntimeOptions {
+    /// Frames waiting between capture and processing (all cameras together).
+    pub queue_capacity: usize,
+    /// Directory of the on-disk report buffer; `None` keeps reports in memory only.
+    pub buffer_dir: Option<PathBuf>,
+    /// Reports kept until acked.
+    pub buffer_capacity: usize,
+    /// Period of `Health`.
+    pub health_period: Duration,
+    /// A source silent for this long is `Stalled`.
+    pub stall_timeout: Duration,
+    /// First reconnect (and source retry) back-off; doubles up to `max_backoff`.
+    pub min_backoff: Duration,
+    /// Largest back-off.
+    pub max_backoff: Duration,
+    /// Limit for connecting plus the handshake.
+    pub connect_timeout: Duration,
+}
+
+impl Default for RuntimeOptions {
+    fn default() -> Self {
+        Self {
+            queue_capacity: 4,
+            buffer_dir: None,
+            buffer_capacity: 20_000,
+            health_period: Duration::from_secs(1),
+            stall_timeout: Duration::from_secs(3),
+            min_backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_secs(10),
+            connect_timeout: Duration::from_secs(5),
+        }
+    }
+}
+
+impl RuntimeOptions {
+    /// The options a site file's `[devices.edge]` table gives.
+    pub fn from_settings(settings: &site::edge::EdgeSettings) -> Self {
+        Self {
+            queue_capacity: settings.queue_capacity,
+            buffer_dir: settings.buffer_dir.clone(),
+            buffer_capacity: settings.buffer_capacity,
+            health_period: Duration::from_millis(settings.health_period_ms.max(10)),
+            stall_timeout: Duration::from_millis(settings.stall_timeout_ms.max(10)),
+            max_backoff: Duration::from_millis(settings.max_backoff_ms.max(10)),
+            ..Self::default()
+        }
+    }
+}
+
+/// Everything one box needs to run.
+pub struct BoxSpec {
+    /// The box's device id.
+    pub device: DeviceId,
+    /// Its provisioned key.
+    pub key: DeviceKey,
+    /// Where the host is.
+    pub link: LinkTarget,
+    /// RGB camera calibration sent in `Hello` (`None`: zeros, camera absent).
+    pub rgb_calibration: Option<CameraCalibration>,
+    /// IR camera calibration sent in `Hello`.
+    pub ir_calibration: Option<CameraCalibration>,
+    /// Site class names indexed by `Detection::class`.
+    pub classes: Vec<String>,
+    /// The frame sources (at most one per camera kind is expected).
+    pub sources: Vec<Box<dyn FrameSource>>,
+    /// Frames → report content.
+    pub processor: Box<dyn FrameProcessor>,
+    /// The box clock for every timestamp.
+    pub clock: SharedClock,
+    /// Sizes and periods.
+    pub options: RuntimeOptions,
+    /// Receives every `Health` the box makes (also while the link is down).
+    pub health_out: Option<watch::Sender<Health>>,
+}
+
+/// What a box did, returned when it stops.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoxStats {
+    /// Reports made (assigned a seq).
+    pub reports_made: u64,
+    /// Report messages sent (resends included).
+    pub reports_sent: u64,
+    /// Highest seq the host acked (0: none).
+    pub last_acked_seq: u32,
+    /// Reports still waiting for an ack.
+    pub buffer_len: usize,
+    /// Reports lost to a full buffer.
+    pub buffer_overflowed: u64,
+    /// Frames dropped by the frame queue.
+    pub queue_dropped: u64,
+    /// Frames whose processing failed.
+    pub process_failures: u64,
+    /// Sessions established.
+    pub connects: u64,
+    /// Connection attempts or sessions that ended in an error.
+    pub link_errors: u64,
+    /// The last health made.
+    pub last_health: Health,
+}
+
+/// Per-source bookkeeping shared between its capture thread and the health task.
+#[derive(Debug)]
+struct SourceMonitor {
+    camera: CameraKind,
+    name: String,
+    source_stats: SourceStats,
+    /// Errors the runtime saw from `next_frame`/`reopen`.
+    runtime_failures: u64,
+    /// Backing off after an error.
+    failing: bool,
+    ended: bool,
+    last_frame_at: Option<Instant>,
+    started_at: Instant,
+    frames_at_last_health: u64,
+    /// State in the previous health, to log changes once.
+    last_state: SourceState,
+}
+
+/// State shared by the threads and tasks of one box.
+struct Shared {
+    device: DeviceId,
+    clock: SharedClock,
+    options: RuntimeOptions,
+    started_us: u64,
+    stop: AtomicBool,
+    queue: DropOldestQueue<Frame>,
+    buffer: Mutex<ReportBuffer>,
+    report_ready: Notify,
+    sources: Vec<Mutex<SourceMonitor>>,
+    processed: AtomicU64,
+    process_failures: AtomicU64,
+    reports_sent: AtomicU64,
+    connects: AtomicU64,
+    link_errors: AtomicU64,
+    last_ack_times_us: Mutex<Option<(u64, u64)>>,
+    configs: Mutex<Vec<protocol::Config>>,
+    rates: Mutex<RateState>,
+}
+
+#[derive(Debug, Default)]
+struct RateState {
+    last_time_us: u64,
+    processed: u64,
+    sent: u64,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panicked thread leaves counters behind, which are still meaningful.
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl Shared {
+    fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+
+    /// Sleeps up to `d`, waking early on stop; false if stopped.
+    fn sleep_unless_stopped(&self, d: Duration) -> bool {
+        let deadline = Instant::now() + d;
+        while Instant::now() < deadline {
+            if self.stopped() {
+                return false;
+            }
+            std::thread::sleep((deadline - Instant::now()).min(Duration::from_millis(20)));
+        }
+        !self.stopped()
+    }
+
+    fn health(&self) -> Health {
+        let now_us = self.clock.now_us();
+        let mut rates = lock(&self.rates);
+        let dt_s = if rates.last_time_us == 0 {
+            now_us.saturating_sub(self.started_us) as f64 / 1e6
+        } else {
+            now_us.saturating_sub(rates.last_time_us) as f64 / 1e6
+        };
+        let per_s = |delta: u64| {
+            if dt_s > 0.0 {
+                ((delta as f64 / dt_s) * 100.0).round() as u32
+            } else {
+                0
+            }
+        };
+        let mut sources = Vec::new();
+        let mut stage_fps_centi = Vec::new();
+        for camera in [CameraKind::Rgb, CameraKind::Ir] {
+            let mut found = false;
+            for m in &self.sources {
+                let mut m = lock(m);
+                if m.camera != camera {
+                    continue;
+                }
+                found = true;
+                let since = m.last_frame_at.unwrap_or(m.started_at).elapsed();
+                let state = if m.failing {
+                    SourceState::Failed
+                } else if m.ended || since > self.options.stall_timeout {
+                    SourceState::Stalled
+                } else {
+                    SourceState::Running
+                };
+                if state != m.last_state {
+                    tracing::warn!(device = self.device, source = %m.name, from = ?m.last_state, to = ?state, "source state changed");
+                    m.last_state = state;
+                }
+                let fps = per_s(
+                    m.source_stats
+                        .frames
+                        .saturating_sub(m.frames_at_last_health),
+                );
+                m.frames_at_last_health = m.source_stats.frames;
+                let stage = match camera {
+                    CameraKind::Rgb => "capture_rgb",
+                    CameraKind::Ir => "capture_ir",
+                };
+                stage_fps_centi.push((stage.to_string(), fps));
+                sources.push(SourceHealth {
+                    camera,
+                    state,
+                    fps_centi: fps,
+                    frames_total: m.source_stats.frames,
+                    frames_dropped: m.source_stats.dropped,
+                    failures: m.source_stats.failures + m.runtime_failures,
+                });
+            }
+            if !found {
+                sources.push(SourceHealth {
+                    camera,
+                    state: SourceState::Absent,
+                    fps_centi: 0,
+                    frames_total: 0,
+                    frames_dropped: 0,
+                    failures: 0,
+                });
+            }
+        }
+        let processed = self.processed.load(Ordering::Relaxed);
+        let sent = self.reports_sent.load(Ordering::Relaxed);
+        stage_fps_centi.push((
+            "process".to_string(),
+            per_s(processed.saturating_sub(rates.processed)),
+        ));
+        stage_fps_centi.push(("uplink".to_string(), per_s(sent.saturating_sub(rates.sent))));
+        *rates = RateState {
+            last_time_us: now_us,
+            processed,
+            sent,
+        };
+        drop(rates);
+        let (buffer_len, buffer_capacity, buffer_overflowed) = {
+            let b = lock(&self.buffer);
+            (b.len() as u32, b.capacity() as u32, b.overflowed())
+        };
+        Health {
+            time_us: now_us,
+            uptime_s: (now_us.saturating_sub(self.started_us) / 1_000_000) as u32,
+            sources,
+            stage_fps_centi,
+            queue_depth: self.queue.len() as u32,
+            queue_dropped: self.queue.dropped(),
+            buffer_len,
+            buffer_capacity,
+            buffer_overflowed,
+            board_temp_centi_c: None,
+            last_ack_times_us: *lock(&self.last_ack_times_us),
+        }
+    }
+}
+
+/// Runs one box until `shutdown` resolves; see the module docs. Only a buffer directory that
+/// cannot be opened (or threads that cannot start) is an error: dead cameras and links are
+/// retried and reported.
+pub async fn run_box(
+    spec: BoxSpec,
+    shutdown: impl Future<Output = ()>,
+) -> Result<BoxStats, RuntimeError> {
+    let BoxSpec {
+        device,
+        key,
+        link,
+        rgb_calibration,
+        ir_calibration,
+        classes,
+        sources,
+        processor,
+        clock,
+        options,
+        health_out,
+    } = spec;
+    let buffer = match &options.buffer_dir {
+        Some(dir) => ReportBuffer::open(dir, options.buffer_capacity)?,
+        None => ReportBuffer::in_memory(options.buffer_capacity),
+    };
+    if buffer.recovered_torn() > 0 {
+        tracing::warn!(
+            device,
+            torn = buffer.recovered_torn(),
+            "report buffer had torn records; cut"
+        );
+    }
+    let reports_at_start = buffer.next_seq();
+    let started_at = Instant::now();
+    let shared = Arc::new(Shared {
+        device,
+        started_us: clock.now_us(),
+        clock: clock.clone(),
+        stop: AtomicBool::new(false),
+        queue: DropOldestQueue::new(options.queue_capacity),
+        buffer: Mutex::new(buffer),
+        report_ready: Notify::new(),
+        sources: sources
+            .iter()
+            .map(|s| {
+                Mutex::new(SourceMonitor {
+                    camera: s.camera(),
+                    name: s.name(),
+                    source_stats: s.stats(),
+                    runtime_failures: 0,
+                    failing: false,
+                    ended: false,
+                    last_frame_at: None,
+                    started_at,
+                    frames_at_last_health: 0,
+                    last_state: SourceState::Running,
+                })
+            })
+            .collect(),
+        processed: AtomicU64::new(0),
+        process_failures: AtomicU64::new(0),
+        reports_sent: AtomicU64::new(0),
+        connects: AtomicU64::new(0),
+        link_errors: AtomicU64::new(0),
+        last_ack_times_us: Mutex::new(None),
+        configs: Mutex::new(Vec::new()),
+        rates: Mutex::new(RateState::default()),
+        options,
+    });
+
+    for (index, source) in sources.into_iter().enumerate() {
+        let name = format!("capture-{}-{:?}", device, source.camera()).to_lowercase();
+        let shared = shared.clone();
+        // Capture threads are detached: one blocked in a hung device ends when it returns.
+        std::thread::Builder::new()
+            .name(name.clone())
+            .spawn(move || capture_loop(&shared, index, source))
+            .map_err(|source| RuntimeError::Thread { name, source })?;
+    }
+    let processing = {
+        let name = format!("process-{device}");
+        let shared = shared.clone();
+        std::thread::Builder::new()
+            .name(name.clone())
+            .spawn(move || process_loop(&shared, processor))
+            .map_err(|source| RuntimeError::Thread { name, source })?
+    };
+
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let (health_tx, health_rx) = watch::channel::<Option<Health>>(None);
+    let hello_parts = uplink::HelloParts {
+        rgb: rgb_calibration.unwrap_or_else(absent_calibration),
+        ir: ir_calibration.unwrap_or_else(absent_calibration),
+        classes,
+    };
+    let uplink_task = tokio::spawn(uplink::run(
+        shared.clone(),
+        key,
+        link,
+        hello_parts,
+        health_rx,
+        stop_rx.clone(),
+    ));
+    let health_task = {
+        let shared = shared.clone();
+        let mut stop_rx = stop_rx.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(shared.options.health_period);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            tick.tick().await;
+            let mut last = shared.health();
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    _ = stop_rx.changed() => break,
+                }
+                last = shared.health();
+                {
+                    let mut b = lock(&shared.buffer);
+                    if let Err(e) = b.sync() {
+                        tracing::warn!(device = shared.device, error = %e, "report buffer sync failed");
+                    }
+                }
+                tracing::debug!(device = shared.device, ?last, "health");
+                if let Some(out) = &health_out {
+                    out.send_replace(last.clone());
+                }
+                health_tx.send_replace(Some(last.clone()));
+            }
+            last
+        })
+    };
+
+    shutdown.await;
+    tracing::info!(device, "box shutting down");
+    shared.stop.store(true, Ordering::Relaxed);
+    shared.queue.close();
+    let _ = stop_tx.send(true);
+    let _ = uplink_task.await;
+    let last_health = match health_task.await {
+        Ok(h) => h,
+        Err(_) => shared.health(),
+    };
+    // The processing thread ends at its next queue poll (the queue is closed).
+    let joined = tokio::task::spawn_blocking(move || processing.join()).await;
+    if !matches!(joined, Ok(Ok(()))) {
+        tracing::error!(device, "processing thread panicked");
+    }
+    let mut b = lock(&shared.buffer);
+    if let Err(e) = b.sync() {
+        tracing::warn!(device, error = %e, "report buffer sync failed");
+    }
+    Ok(BoxStats {
+        reports_made: u64::from(b.next_seq().saturating_sub(reports_at_start)),
+        reports_sent: shared.reports_sent.load(Ordering::Relaxed),
+        last_acked_seq: b.floor(),
+        buffer_len: b.len(),
+        buffer_overflowed: b.overflowed(),
+        queue_dropped: shared.queue.dropped(),
+        process_failures: shared.process_failures.load(Ordering::Relaxed),
+        connects: shared.connects.load(Ordering::Relaxed),
+        link_errors: shared.link_errors.load(Ordering::Relaxed),
+        last_health,
+    })
+}
+
+/// Calibration of a camera the box does not have (all zeros).
+fn absent_calibration() -> CameraCalibration {
+    CameraCalibration {
+        width: 0,
+        height: 0,
+        fx: 0.0,
+        fy: 0.0,
+        cx: 0.0,
+        cy: 0.0,
+        distortion: [0.0; 5],
+        site_from_camera: None,
+    }
+}
+
+fn capture_loop(shared: &Shared, index: usize, mut source: Box<dyn FrameSource>) {
+    let camera = source.camera();
+    let name = source.name();
+    let mut backoff = shared.options.min_backoff;
+    while !shared.stopped() {
+        let result = source.next_frame();
+        let stats = source.stats();
+        {
+            let mut m = lock(&shared.sources[index]);
+            m.source_stats = stats;
+            match &result {
+                Ok(Some(_)) => {
+                    m.failing = false;
+                    m.last_frame_at = Some(Instant::now());
+                }
+                Ok(None) => m.ended = true,
+                Err(_) => {
+                    m.failing = true;
+                    m.runtime_failures += 1;
+                }
+            }
+        }
+        match result {
+            Ok(Some(frame)) => {
+                backoff = shared.options.min_backoff;
+                // Capture never blocks: a full queue drops its oldest frame of this camera.
+                shared.queue.push_replacing(frame, |f| f.camera == camera);
+            }
+            Ok(None) => {
+                tracing::warn!(device = shared.device, source = %name, "source ended");
+                return;
+            }
+            Err(e) => {
+                tracing::warn!(device = shared.device, source = %name, error = %e, retry_in = ?backoff, "source failed");
+                if !shared.sleep_unless_stopped(backoff) {
+                    return;
+                }
+                backoff = (backoff * 2).min(shared.options.max_backoff);
+                if let Err(e) = source.reopen() {
+                    lock(&shared.sources[index]).runtime_failures += 1;
+                    tracing::warn!(device = shared.device, source = %name, error = %e, "reopen failed");
+                }
+            }
+        }
+    }
+}
+
+fn process_loop(shared: &Shared, mut processor: Box<dyn FrameProcessor>) {
+    loop {
+        let configs = std::mem::take(&mut *lock(&shared.configs));
+        for config in &configs {
+            processor.apply_config(config);
+        }
+        let frame = match shared.queue.pop_timeout(Duration::from_millis(100)) {
+            Pop::Item(frame) => frame,
+            Pop::Timeout => continue,
+            Pop::Closed => return,
+        };
+        match processor.process(&frame) {
+            Ok(content) => {
+                shared.processed.fetch_add(1, Ordering::Relaxed);
+                let made = lock(&shared.buffer).push_with(|seq| FrameReport {
+                    seq,
+                    camera: frame.camera,
+                    capture_time_us: frame.capture_time_us,
+                    detections: content.detections,
+                    heat_spots: content.heat_spots,
+                    mask: content.mask,
+                    site_from_rig: frame.site_from_rig,
+                });
+                match made {
+                    Ok(_) => shared.report_ready.notify_one(),
+                    Err(e) => {
+                        tracing::error!(device = shared.device, error = %e, "cannot store report")
+                    }
+                }
+            }
+            Err(e) => {
+                let n = shared.process_failures.fetch_add(1, Ordering::Relaxed);
+                if n < 10 || n.is_power_of_two() {
+                    tracing::warn!(device = shared.device, error = %e, failures = n + 1, "frame not processed");
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! MLX90640 thermal array over I2C (driver being written).
