@@ -1,12 +1,335 @@
 //! The site-office service as a library, so the `host` binary, the simulator and the tests
 //! run the same code.
 //!
-//! - `ingest`: accepts boxes over TCP and serial (handshake, keys, dedup, acks, health).
-//! - `timesync`: per-box clock offsets, jump detection, cross-box matching windows.
-//! - `fusion`: rays, cross-camera association, triangulation, ground-plane fixes.
-//! - `tracker`: 3D Kalman tracker with stable ids; machine operating state.
-//! - `zones`, `inventory`, `heat`: events, static inventory (CSV/GeoJSON), heat sources.
-//! - `store`: SQLite state. [`co2_cmd`]: `host co2 …`. `dashboard`, `record`: site-office view.
+//! - [`ingest`]: accepts boxes over TCP and serial (handshake, keys, dedup, acks, health).
+//! - [`timesync`]: per-box clock offsets, jump detection; [`engine`] matches reports of
+//!   different boxes within `HostSettings::match_window_ms`.
+//! - [`fusion`]: rays, cross-camera association ([`hungarian`]), triangulation, ground fixes.
+//! - [`tracker`]: 3D Kalman tracker with stable ids; machine operating state in [`engine`].
+//! - [`zones`], [`inventory`], [`heat`]: events, static inventory (CSV/GeoJSON), heat sources.
+//! - [`store`]: SQLite state. [`co2_cmd`]: `host co2 …`. `dashboard`, `record`: site-office view.
+//!
+//! # Driving the host
+//! ```no_run
+//! # async fn demo(site: site::SiteConfig, keys: std::collections::BTreeMap<u16, protocol::DeviceKey>)
+//! # -> Result<(), host::HostError> {
+//! let clock: protocol::time::SharedClock = std::sync::Arc::new(protocol::time::SystemClock);
+//! let opts = host::HostOptions { keys, ..host::HostOptions::new(clock) };
+//! let (host, handle) = host::Host::new(site, opts)?; // inside a tokio runtime
+//! let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(|source| host::HostError::Io { source })?;
+//! tokio::spawn(host.clone().serve_tcp(listener));
+//! let snap = handle.snapshot(); // tracks, devices, alerts, inventory, metrics, activity
+//! handle.shutdown();
+//! # let _ = snap; Ok(()) }
+//! ```
+//!
+//! # Conventions
+//! - Detection boxes and heat-spot centroids are in the *undistorted* image of the camera's
+//!   own intrinsics (as sent in Hello), normalised u16: `q / 65535 · width` is the position
+//!   from the left image edge; the pixel-centre coordinate is that minus 0.5.
+//! - Camera poses: Hello's `site_from_camera` (OpenCV camera frame: x right, y down, z
+//!   forward). A report with `site_from_rig` is from a moving unit: its camera pose is
+//!   `site_from_rig · (Hello pose as rig_from_camera, or identity)`.
+//! - Track positions of workers, machines and equipment are the ground point under the
+//!   object's centre (z = 0, the site ground plane); heat sources are full 3D points.
+//!   Times in snapshots are host-clock UTC µs; box times are aligned by [`timesync`].
 
 pub mod co2_cmd;
+pub mod dashboard;
+pub mod engine;
+pub mod fusion;
+pub mod heat;
+pub mod hungarian;
+pub mod ingest;
+pub mod inventory;
+pub mod record;
 pub mod run_cmd;
+pub mod snapshot;
+pub mod store;
+pub mod timesync;
+pub mod tracker;
+pub mod zones;
+
+pub use engine::{Engine, Input};
+pub use snapshot::HostSnapshot;
+
+use protocol::link::Link;
+use protocol::time::SharedClock;
+use protocol::{DeviceId, DeviceKey};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+
+/// Errors of the host library.
+#[derive(Debug, thiserror::Error)]
+pub enum HostError {
+    /// `Host::new` was called outside a tokio runtime.
+    #[error("Host::new must be called inside a tokio runtime")]
+    NoRuntime,
+    /// The SQLite store could not be opened.
+    #[error(transparent)]
+    Store(#[from] store::StoreError),
+    /// Accepting connections failed.
+    #[error("accepting connections: {source}")]
+    Io {
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Options of a host instance.
+#[derive(Debug, Clone)]
+pub struct HostOptions {
+    /// SQLite file; `None` keeps state in memory.
+    pub db_path: Option<PathBuf>,
+    /// Host clock (the simulator passes a scaled clock).
+    pub clock: SharedClock,
+    /// Device keys (merged over keys from the site config).
+    pub keys: BTreeMap<DeviceId, DeviceKey>,
+    /// Period of published snapshots on [`HostHandle::watch`], ms.
+    pub snapshot_period_ms: u64,
+    /// Period of the fusion tick (frame sets whose window closed are fused), ms.
+    pub tick_ms: u64,
+    /// Period of SQLite writes, ms.
+    pub store_period_ms: u64,
+}
+
+impl HostOptions {
+    /// Defaults: in-memory store, no extra keys, snapshots at 5 Hz, 5 ms tick, store every 1 s.
+    pub fn new(clock: SharedClock) -> Self {
+        Self {
+            db_path: None,
+            clock,
+            keys: BTreeMap::new(),
+            snapshot_period_ms: 200,
+            tick_ms: 5,
+            store_period_ms: 1000,
+        }
+    }
+}
+
+struct Shared {
+    engine: Mutex<Engine>,
+    ledger: Arc<Mutex<ingest::Ledger>>,
+    clock: SharedClock,
+    site: site::SiteConfig,
+    shutdown_tx: watch::Sender<bool>,
+    snapshot_tx: watch::Sender<Arc<HostSnapshot>>,
+}
+
+fn lock_engine(shared: &Shared) -> std::sync::MutexGuard<'_, Engine> {
+    shared.engine.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The running host: serves links. Cheap to clone.
+#[derive(Clone)]
+pub struct Host {
+    shared: Arc<Shared>,
+    ctx: ingest::IngestCtx,
+}
+
+/// Read side of the host: snapshots, live updates, shutdown. Cheap to clone.
+#[derive(Clone)]
+pub struct HostHandle {
+    shared: Arc<Shared>,
+}
+
+impl std::fmt::Debug for Host {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Host")
+            .field("site", &self.shared.site.site.id)
+            .finish()
+    }
+}
+
+impl std::fmt::Debug for HostHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HostHandle")
+            .field("site", &self.shared.site.site.id)
+            .finish()
+    }
+}
+
+impl Host {
+    /// Builds the host and spawns its fusion task on the current tokio runtime.
+    pub fn new(site: site::SiteConfig, opts: HostOptions) -> Result<(Host, HostHandle), HostError> {
+        let rt = tokio::runtime::Handle::try_current().map_err(|_| HostError::NoRuntime)?;
+        let store = store::Store::open(opts.db_path.as_deref(), &site.site.id)?;
+        let now = opts.clock.now_us();
+        let engine = Engine::new(&site, Some(store), now);
+        let ledger = Arc::new(Mutex::new(ingest::Ledger::new(engine.last_acked())));
+        let (report_tx, report_rx) = mpsc::channel(site.host.fusion_queue.max(16));
+        let (control_tx, control_rx) = mpsc::channel(1024);
+        let (shutdown_tx, _) = watch::channel(false);
+        let first = Arc::new(engine.snapshot(now));
+        let (snapshot_tx, _) = watch::channel(first);
+        let keys = opts.keys.clone();
+        let shared = Arc::new(Shared {
+            engine: Mutex::new(engine),
+            ledger: ledger.clone(),
+            clock: opts.clock.clone(),
+            site,
+            shutdown_tx,
+            snapshot_tx,
+        });
+        let ctx = ingest::IngestCtx {
+            keys: Arc::new(keys),
+            ledger,
+            clock: opts.clock.clone(),
+            reports: report_tx,
+            control: control_tx,
+        };
+        rt.spawn(fusion_task(shared.clone(), report_rx, control_rx, opts));
+        Ok((
+            Host {
+                shared: shared.clone(),
+                ctx,
+            },
+            HostHandle { shared },
+        ))
+    }
+
+    /// Accepts TCP connections until shutdown; each connection gets its own task.
+    pub async fn serve_tcp(self, listener: tokio::net::TcpListener) -> Result<(), HostError> {
+        let mut shutdown = self.shared.shutdown_tx.subscribe();
+        loop {
+            tokio::select! {
+                _ = shutdown.wait_for(|s| *s) => return Ok(()),
+                accepted = listener.accept() => {
+                    let (stream, peer) = accepted.map_err(|source| HostError::Io { source })?;
+                    let _ = stream.set_nodelay(true);
+                    tracing::debug!(%peer, "tcp connection");
+                    tokio::spawn(self.clone().serve_link(Link::from_tcp(stream)));
+                }
+            }
+        }
+    }
+
+    /// Serves one link (a serial port, a pty, or an accepted TCP stream) until it closes or
+    /// the host shuts down. A box reconnecting over the same serial line needs another call.
+    pub async fn serve_link(self, link: Link) {
+        let mut shutdown = self.shared.shutdown_tx.subscribe();
+        tokio::select! {
+            _ = shutdown.wait_for(|s| *s) => {}
+            _ = ingest::serve_connection(self.ctx.clone(), link) => {}
+        }
+    }
+
+    /// The read handle.
+    pub fn handle(&self) -> HostHandle {
+        HostHandle {
+            shared: self.shared.clone(),
+        }
+    }
+}
+
+impl HostHandle {
+    /// The current state (built now from the engine).
+    pub fn snapshot(&self) -> HostSnapshot {
+        let now = self.shared.clock.now_us();
+        let mut engine = lock_engine(&self.shared);
+        let counters = self
+            .shared
+            .ledger
+            .lock()
+            .map(|l| l.counters())
+            .unwrap_or_default();
+        engine.set_ingest_counters(counters);
+        engine.snapshot(now)
+    }
+
+    /// Snapshots published every `snapshot_period_ms` (latest only: slow readers skip).
+    pub fn watch(&self) -> watch::Receiver<Arc<HostSnapshot>> {
+        self.shared.snapshot_tx.subscribe()
+    }
+
+    /// Inventory as CSV (site frame).
+    pub fn inventory_csv(&self) -> String {
+        inventory::csv_from_items(&lock_engine(&self.shared).inventory())
+    }
+
+    /// Inventory as GeoJSON (WGS84).
+    pub fn inventory_geojson(&self) -> serde_json::Value {
+        inventory::geojson_from_items(
+            &self.shared.site.site.id,
+            &lock_engine(&self.shared).inventory(),
+        )
+    }
+
+    /// The site this host serves.
+    pub fn site(&self) -> &site::SiteConfig {
+        &self.shared.site
+    }
+
+    /// The host clock.
+    pub fn clock(&self) -> SharedClock {
+        self.shared.clock.clone()
+    }
+
+    /// Asks every task to stop (listeners, connections, fusion after a final store write).
+    pub fn shutdown(&self) {
+        self.shared.shutdown_tx.send_replace(true);
+    }
+
+    /// Resolves when shutdown was requested.
+    pub async fn stopped(&self) {
+        let mut rx = self.shared.shutdown_tx.subscribe();
+        let _ = rx.wait_for(|s| *s).await;
+    }
+}
+
+async fn fusion_task(
+    shared: Arc<Shared>,
+    mut reports: mpsc::Receiver<Input>,
+    mut control: mpsc::Receiver<Input>,
+    opts: HostOptions,
+) {
+    let mut shutdown = shared.shutdown_tx.subscribe();
+    let mut tick = tokio::time::interval(Duration::from_millis(opts.tick_ms.max(1)));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut last_snapshot = std::time::Instant::now();
+    let mut last_store = std::time::Instant::now();
+    let mut batch = Vec::with_capacity(256);
+    loop {
+        tokio::select! {
+            biased;
+            _ = shutdown.wait_for(|s| *s) => break,
+            Some(c) = control.recv() => batch.push(c),
+            n = reports.recv_many(&mut batch, 256) => { if n == 0 { break; } }
+            _ = tick.tick() => {}
+        }
+        while let Ok(c) = control.try_recv() {
+            batch.push(c);
+        }
+        let now = shared.clock.now_us();
+        {
+            let mut engine = lock_engine(&shared);
+            for input in batch.drain(..) {
+                engine.handle(input);
+            }
+            engine.step(now);
+            if last_store.elapsed() >= Duration::from_millis(opts.store_period_ms) {
+                last_store = std::time::Instant::now();
+                let acks = shared.ledger.lock().map(|l| l.acks()).unwrap_or_default();
+                if let Err(e) = engine.flush_store(now, &acks) {
+                    tracing::warn!(error = %e, "store write failed");
+                }
+            }
+        }
+        if last_snapshot.elapsed() >= Duration::from_millis(opts.snapshot_period_ms) {
+            last_snapshot = std::time::Instant::now();
+            let snap = HostHandle {
+                shared: shared.clone(),
+            }
+            .snapshot();
+            shared.snapshot_tx.send_replace(Arc::new(snap));
+        }
+    }
+    let now = shared.clock.now_us();
+    let acks = shared.ledger.lock().map(|l| l.acks()).unwrap_or_default();
+    if let Err(e) = lock_engine(&shared).flush_store(now, &acks) {
+        tracing::warn!(error = %e, "final store write failed");
+    }
+}

@@ -1,0 +1,2 @@
+//! Ingest bench placeholder replaced below once the in-process edges exist.
+fn main() {}

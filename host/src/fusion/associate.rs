@@ -1,0 +1,308 @@
+//! Cross-camera association: detections of one class from different views are matched as an
+//! assignment problem on ray distances (plus ground-fix distance for objects on the ground),
+//! so one worker seen by four cameras becomes one object and two workers standing close stay
+//! two (S2 Fig. 5.4). Each cluster is then turned into one 3D fix.
+
+use super::geom::{angle_deg, ground_fix, ray_information, ray_ray, triangulate, Ray};
+use crate::hungarian;
+use nalgebra::{Matrix3, Vector3};
+
+/// One detection (or heat spot) of one view, turned into site-frame rays.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// Index of the view (one camera at one capture) within the frame set.
+    pub view: usize,
+    /// Site class name.
+    pub class: String,
+    /// Stands on the ground (workers, machines, equipment): ground fix from the box bottom.
+    pub on_ground: bool,
+    /// Ray through the box centre (or heat-spot centroid).
+    pub centre: Ray,
+    /// Ray through the bottom-centre of the box.
+    pub foot: Ray,
+    /// Ray through the top-centre of the box.
+    pub top: Ray,
+    /// Angular std of the box-centre measurement, radians.
+    pub sigma_rad: f64,
+    /// Horizontal radius of the object's footprint: the box bottom sees its near edge, so a
+    /// single-view ground fix is pushed this far away from the camera, metres.
+    pub footprint_radius_m: f64,
+    /// Confidence 0..1.
+    pub score: f64,
+}
+
+/// Parameters of association and fixing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AssocParams {
+    /// Rays farther apart than this are never the same object, metres.
+    pub max_ray_distance_m: f64,
+    /// Intersections sharper than this are not triangulated, degrees.
+    pub min_angle_deg: f64,
+    /// Height of the ground plane in the site frame, metres.
+    pub ground_z_m: f64,
+    /// Single-view ground fixes beyond this range are not made, metres.
+    pub max_range_m: f64,
+}
+
+impl Default for AssocParams {
+    fn default() -> Self {
+        Self {
+            max_ray_distance_m: 0.6,
+            min_angle_deg: 2.0,
+            ground_z_m: 0.0,
+            max_range_m: 150.0,
+        }
+    }
+}
+
+impl Observation {
+    /// Ground fix of the box bottom, pushed back by the footprint radius.
+    pub fn ground_point(&self, p: &AssocParams) -> Option<Vector3<f64>> {
+        let g = ground_fix(&self.foot, p.ground_z_m, p.max_range_m)?;
+        let h = Vector3::new(self.foot.dir.x, self.foot.dir.y, 0.0);
+        let n = h.norm();
+        Some(if n > 1e-9 {
+            g + h / n * self.footprint_radius_m
+        } else {
+            g
+        })
+    }
+}
+
+/// Indices into the observation slice that are one object.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Cluster {
+    pub members: Vec<usize>,
+}
+
+/// A 3D fix of one cluster.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fix {
+    pub class: String,
+    /// Position: for objects on the ground the ground point under the object's centre
+    /// (z = ground); otherwise the triangulated centre.
+    pub point_m: Vector3<f64>,
+    /// Triangulated 3D centre when ≥ 2 views allowed it.
+    pub centre_m: Option<Vector3<f64>>,
+    pub cov_m2: Matrix3<f64>,
+    /// Views in the cluster.
+    pub views: u32,
+    /// Triangulated (true) or a single-view / fallback ground fix (false).
+    pub triangulated: bool,
+    /// Height of the object's top above the ground, metres, when triangulated.
+    pub height_m: Option<f64>,
+    pub members: Vec<usize>,
+}
+
+fn horizontal(v: Vector3<f64>) -> Vector3<f64> {
+    Vector3::new(v.x, v.y, 0.0)
+}
+
+/// Groups observations of the same class across views; never two members of one view.
+pub fn associate(obs: &[Observation], p: &AssocParams) -> Vec<Cluster> {
+    let mut classes: Vec<&str> = obs.iter().map(|o| o.class.as_str()).collect();
+    classes.sort_unstable();
+    classes.dedup();
+    let mut out = Vec::new();
+    for class in classes {
+        let idx: Vec<usize> = (0..obs.len()).filter(|&i| obs[i].class == class).collect();
+        let mut views: Vec<usize> = idx.iter().map(|&i| obs[i].view).collect();
+        views.sort_unstable();
+        views.dedup();
+        // Views with most detections first: they seed the clusters.
+        views
+            .sort_by_key(|v| std::cmp::Reverse(idx.iter().filter(|&&i| obs[i].view == *v).count()));
+        let mut clusters: Vec<(Vec<usize>, Option<Vector3<f64>>)> = Vec::new();
+        for view in views {
+            let members: Vec<usize> = idx
+                .iter()
+                .copied()
+                .filter(|&i| obs[i].view == view)
+                .collect();
+            if clusters.is_empty() {
+                clusters.extend(members.iter().map(|&i| (vec![i], None)));
+                continue;
+            }
+            let rows = clusters.len();
+            let cols = members.len();
+            let mut costs = vec![f64::INFINITY; rows * cols];
+            for (r, (cl, centre)) in clusters.iter().enumerate() {
+                for (c, &m) in members.iter().enumerate() {
+                    costs[r * cols + c] = pair_cost(obs, cl, centre.as_ref(), m, p);
+                }
+            }
+            let assignment = hungarian::assign(&costs, rows, cols, f64::MAX);
+            let mut taken = vec![false; cols];
+            for (r, a) in assignment.iter().enumerate() {
+                if let Some(c) = *a {
+                    if costs[r * cols + c].is_finite() {
+                        taken[c] = true;
+                        clusters[r].0.push(members[c]);
+                        let rays: Vec<(Ray, f64)> = clusters[r]
+                            .0
+                            .iter()
+                            .map(|&i| (obs[i].centre, obs[i].sigma_rad))
+                            .collect();
+                        clusters[r].1 = triangulate(&rays, p.min_angle_deg).map(|t| t.point_m);
+                    }
+                }
+            }
+            for (c, &m) in members.iter().enumerate() {
+                if !taken[c] {
+                    clusters.push((vec![m], None));
+                }
+            }
+        }
+        out.extend(clusters.into_iter().map(|(members, _)| Cluster { members }));
+    }
+    out
+}
+
+/// Cost of adding observation `m` to a cluster; infinite when gated out.
+fn pair_cost(
+    obs: &[Observation],
+    cluster: &[usize],
+    centre: Option<&Vector3<f64>>,
+    m: usize,
+    p: &AssocParams,
+) -> f64 {
+    let o = &obs[m];
+    let ground_term = |g_cluster: Option<Vector3<f64>>| -> Option<f64> {
+        if !o.on_ground {
+            return Some(0.0);
+        }
+        match (g_cluster, o.ground_point(p)) {
+            (Some(a), Some(b)) => {
+                let range = (b - o.foot.origin_m).norm();
+                let g = horizontal(a - b).norm();
+                // Single-view ground fixes stretch along the ray with range.
+                (g <= 1.0 + 0.05 * range + 2.0 * o.footprint_radius_m).then_some(0.25 * g)
+            }
+            _ => Some(0.0),
+        }
+    };
+    if let Some(c) = centre {
+        if o.centre.along(c) <= 0.0 {
+            return f64::INFINITY;
+        }
+        let d = o.centre.distance_to(c);
+        if d > p.max_ray_distance_m {
+            return f64::INFINITY;
+        }
+        return ground_term(Some(Vector3::new(c.x, c.y, p.ground_z_m)))
+            .map_or(f64::INFINITY, |g| d + g);
+    }
+    let a = &obs[cluster[0]];
+    let (d, mid, ta, tb) = ray_ray(&a.centre, &o.centre);
+    let sharp = angle_deg(&a.centre.dir, &o.centre.dir) < p.min_angle_deg;
+    if !sharp {
+        if ta <= 0.0 || tb <= 0.0 || d > p.max_ray_distance_m {
+            return f64::INFINITY;
+        }
+        if o.on_ground && (mid.z < p.ground_z_m - 0.5 || mid.z > p.ground_z_m + 15.0) {
+            return f64::INFINITY;
+        }
+    }
+    let g = ground_term(a.ground_point(p)).unwrap_or(f64::INFINITY);
+    if sharp {
+        // Nearly parallel rays cannot tell objects apart along the ray: rely on the ground.
+        if !o.on_ground {
+            return f64::INFINITY;
+        }
+        return g * 4.0;
+    }
+    d + g
+}
+
+/// Turns a cluster into a fix; `None` when nothing can be placed (e.g. one view of an object
+/// that is not on the ground).
+pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> Option<Fix> {
+    let members: Vec<&Observation> = cluster.members.iter().map(|&i| &obs[i]).collect();
+    let first = members.first()?;
+    let rays: Vec<(Ray, f64)> = members.iter().map(|o| (o.centre, o.sigma_rad)).collect();
+    let views = members.len() as u32;
+    if let Some(t) = triangulate(&rays, p.min_angle_deg) {
+        let c = t.point_m;
+        if first.on_ground {
+            let heights: Vec<f64> = members
+                .iter()
+                .filter_map(|o| {
+                    // Where the top ray passes the object's vertical axis.
+                    let h = horizontal(o.top.dir);
+                    let hn = h.norm_squared();
+                    (hn > 1e-9).then(|| {
+                        let t_m = horizontal(c - o.top.origin_m).dot(&h) / hn;
+                        o.top.at(t_m).z - p.ground_z_m
+                    })
+                })
+                .filter(|h| h.is_finite() && *h > 0.0)
+                .collect();
+            let height_m =
+                (!heights.is_empty()).then(|| heights.iter().sum::<f64>() / heights.len() as f64);
+            let mut cov = t.cov_m2;
+            cov[(2, 2)] = 0.05 * 0.05;
+            for i in 0..2 {
+                cov[(i, 2)] = 0.0;
+                cov[(2, i)] = 0.0;
+            }
+            return Some(Fix {
+                class: first.class.clone(),
+                point_m: Vector3::new(c.x, c.y, p.ground_z_m),
+                centre_m: Some(c),
+                cov_m2: cov,
+                views,
+                triangulated: true,
+                height_m,
+                members: cluster.members.clone(),
+            });
+        }
+        return Some(Fix {
+            class: first.class.clone(),
+            point_m: c,
+            centre_m: Some(c),
+            cov_m2: t.cov_m2,
+            views,
+            triangulated: true,
+            height_m: None,
+            members: cluster.members.clone(),
+        });
+    }
+    if !first.on_ground {
+        return None;
+    }
+    // Ground fixes, information-weighted (sharp multi-view intersections fall back here).
+    let mut info = Matrix3::zeros();
+    let mut b = Vector3::zeros();
+    let mut any = false;
+    for o in &members {
+        if let Some(g) = o.ground_point(p) {
+            let range = (g - o.foot.origin_m).norm();
+            let mut i = ray_information(&o.foot, range, o.sigma_rad);
+            // The footprint correction is a guess: keep it from looking too certain.
+            let fp = (0.1f64).max(o.footprint_radius_m * 0.3);
+            i = (i.try_inverse().unwrap_or(Matrix3::identity()) + Matrix3::identity() * fp * fp)
+                .try_inverse()
+                .unwrap_or(Matrix3::identity());
+            i[(2, 2)] += 1.0 / (0.05 * 0.05);
+            info += i;
+            b += i * g;
+            any = true;
+        }
+    }
+    if !any {
+        return None;
+    }
+    let cov = info.try_inverse()?;
+    let mut point = cov * b;
+    point.z = p.ground_z_m;
+    Some(Fix {
+        class: first.class.clone(),
+        point_m: point,
+        centre_m: None,
+        cov_m2: cov,
+        views,
+        triangulated: false,
+        height_m: None,
+        members: cluster.members.clone(),
+    })
+}

@@ -1,0 +1,8 @@
+//! Localisation: per-detection rays, cross-camera association and 3D fixes (N-view
+//! triangulation, ground-plane fix from one view).
+
+pub mod associate;
+pub mod geom;
+
+pub use associate::{associate, Cluster, Fix, Observation};
+pub use geom::{ground_fix, ray_ray, triangulate, Ray, Triangulated, ViewGeom};

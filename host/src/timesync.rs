@@ -1,0 +1,169 @@
+//! Per-box clock offset (box clock − host clock) from the exchanges the protocol already has:
+//! NTP-style four timestamps from Health's `last_ack_times_us` and the Ack's host time, with a
+//! minimum-delay filter; one-way samples (Hello, report capture times) bound the offset from
+//! below until then. A step larger than the jump threshold is reported as a clock jump.
+
+use std::collections::VecDeque;
+
+/// How many NTP samples the min-delay filter keeps.
+const NTP_WINDOW: usize = 16;
+/// How many one-way samples are kept.
+const ONE_WAY_WINDOW: usize = 64;
+
+/// A detected clock step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClockJump {
+    /// Offset before, µs.
+    pub from_us: i64,
+    /// Offset after, µs.
+    pub to_us: i64,
+}
+
+/// Clock model of one box.
+#[derive(Debug, Clone, Default)]
+pub struct ClockSync {
+    /// (offset, delay) samples, µs.
+    ntp: VecDeque<(i64, i64)>,
+    /// One-way samples box_send − host_receive (= offset − delay), µs.
+    one_way: VecDeque<i64>,
+    estimate_us: Option<i64>,
+    jumps: u64,
+    jump_threshold_us: i64,
+}
+
+impl ClockSync {
+    /// A clock model that reports steps larger than `jump_threshold_us`.
+    pub fn new(jump_threshold_us: i64) -> Self {
+        Self {
+            jump_threshold_us: jump_threshold_us.max(1),
+            ..Default::default()
+        }
+    }
+
+    /// Current estimate of box − host, µs.
+    pub fn offset_us(&self) -> Option<i64> {
+        self.estimate_us
+    }
+
+    /// Jumps detected so far.
+    pub fn jumps(&self) -> u64 {
+        self.jumps
+    }
+
+    /// Host time of a box time.
+    pub fn host_time_of(&self, box_time_us: u64) -> u64 {
+        (box_time_us as i64 - self.estimate_us.unwrap_or(0)).max(0) as u64
+    }
+
+    /// NTP exchange: host sent at `t1` (host clock), box received at `t2`, box sent at `t3`
+    /// (box clock), host received at `t4`.
+    pub fn on_exchange(&mut self, t1: u64, t2: u64, t3: u64, t4: u64) -> Option<ClockJump> {
+        let (t1, t2, t3, t4) = (t1 as i64, t2 as i64, t3 as i64, t4 as i64);
+        let offset = ((t2 - t1) + (t3 - t4)) / 2;
+        let delay = ((t4 - t1) - (t3 - t2)).max(0);
+        let mut jump = None;
+        if let Some(est) = self.estimate_us {
+            if (offset - est).abs() > self.jump_threshold_us + delay {
+                jump = Some(ClockJump {
+                    from_us: est,
+                    to_us: offset,
+                });
+                self.ntp.clear();
+                self.one_way.clear();
+                self.jumps += 1;
+            }
+        }
+        self.ntp.push_back((offset, delay));
+        while self.ntp.len() > NTP_WINDOW {
+            self.ntp.pop_front();
+        }
+        self.recompute();
+        jump
+    }
+
+    /// One-way sample: the box stamped `box_time_us` before the host received it at
+    /// `host_recv_us` (Hello, Health, or a report's capture time).
+    pub fn on_one_way(&mut self, box_time_us: u64, host_recv_us: u64) -> Option<ClockJump> {
+        let sample = box_time_us as i64 - host_recv_us as i64;
+        let mut jump = None;
+        if let Some(est) = self.estimate_us {
+            // A message cannot arrive before it was sent: a sample above the estimate means
+            // the box clock stepped forward.
+            if sample > est + self.jump_threshold_us {
+                jump = Some(ClockJump {
+                    from_us: est,
+                    to_us: sample,
+                });
+            } else if self.one_way.len() >= 8 {
+                // Backward step: the recent samples all sit far below the estimate.
+                let recent_max = self
+                    .one_way
+                    .iter()
+                    .rev()
+                    .take(8)
+                    .copied()
+                    .max()
+                    .unwrap_or(sample)
+                    .max(sample);
+                if recent_max < est - self.jump_threshold_us - 1_000_000 {
+                    jump = Some(ClockJump {
+                        from_us: est,
+                        to_us: recent_max,
+                    });
+                }
+            }
+            if jump.is_some() {
+                self.ntp.clear();
+                self.one_way.clear();
+                self.jumps += 1;
+            }
+        }
+        self.one_way.push_back(sample);
+        while self.one_way.len() > ONE_WAY_WINDOW {
+            self.one_way.pop_front();
+        }
+        self.recompute();
+        jump
+    }
+
+    fn recompute(&mut self) {
+        if let Some(&(offset, _)) = self.ntp.iter().min_by_key(|(_, d)| *d) {
+            self.estimate_us = Some(offset);
+        } else if let Some(&m) = self.one_way.iter().max() {
+            self.estimate_us = Some(m);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn min_delay_sample_wins_and_jumps_are_reported() {
+        let mut c = ClockSync::new(200_000);
+        let offset = 5_000_000i64; // box is 5 s ahead
+        for (i, delay_ms) in [30i64, 4, 12, 50].iter().enumerate() {
+            let t1 = 1_000_000_000 + i as i64 * 1_000_000;
+            let t2 = t1 + offset + delay_ms * 500; // asymmetric halves
+            let t3 = t2 + 100;
+            let t4 = t3 - offset + delay_ms * 500;
+            assert!(c
+                .on_exchange(t1 as u64, t2 as u64, t3 as u64, t4 as u64)
+                .is_none());
+        }
+        assert!((c.offset_us().unwrap() - offset).abs() < 1_000);
+        let jump = c.on_one_way((1_100_000_000 + offset + 2_000_000) as u64, 1_100_000_000);
+        assert!(jump.is_some());
+        assert_eq!(c.jumps(), 1);
+    }
+
+    #[test]
+    fn one_way_samples_bound_the_offset_until_ntp_arrives() {
+        let mut c = ClockSync::new(200_000);
+        c.on_one_way(1_000_000 - 20_000, 1_000_000);
+        c.on_one_way(2_000_000 - 5_000, 2_000_000);
+        assert_eq!(c.offset_us(), Some(-5_000));
+        assert_eq!(c.host_time_of(3_000_000), 3_005_000);
+    }
+}

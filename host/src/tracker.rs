@@ -1,0 +1,302 @@
+//! 3D multi-object tracker: constant-velocity Kalman filter per track, Mahalanobis gating,
+//! Hungarian assignment per class, birth after `confirm_hits` updates, death after a
+//! timeout, stable ids that are never reused.
+
+use crate::hungarian;
+use nalgebra::{Matrix3, Matrix3x6, Matrix6, Vector3, Vector6};
+
+/// One measurement for the tracker: a fused 3D fix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Measurement {
+    pub class: String,
+    pub point_m: Vector3<f64>,
+    pub cov_m2: Matrix3<f64>,
+    pub views: u32,
+    /// Fix time, host clock, UTC µs.
+    pub time_us: u64,
+}
+
+/// Parameters of the tracker.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackerParams {
+    pub confirm_hits: u32,
+    pub timeout_s: f64,
+    pub gate_chi2: f64,
+    /// White-acceleration spectral density, m²/s³.
+    pub accel_psd: f64,
+    /// Tentative tracks die after this long without an update, seconds.
+    pub tentative_timeout_s: f64,
+}
+
+impl Default for TrackerParams {
+    fn default() -> Self {
+        Self {
+            confirm_hits: 3,
+            timeout_s: 2.0,
+            gate_chi2: 16.0,
+            accel_psd: 1.0,
+            tentative_timeout_s: 0.5,
+        }
+    }
+}
+
+/// One track.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Track {
+    pub id: u64,
+    pub class: String,
+    /// State `[x y z vx vy vz]` in the site frame.
+    pub x: Vector6<f64>,
+    pub p: Matrix6<f64>,
+    /// Time of the state, UTC µs.
+    pub time_us: u64,
+    pub first_seen_us: u64,
+    pub last_seen_us: u64,
+    pub hits: u32,
+    pub confirmed: bool,
+    pub views: u32,
+}
+
+impl Track {
+    /// Position, metres.
+    pub fn position(&self) -> Vector3<f64> {
+        Vector3::new(self.x[0], self.x[1], self.x[2])
+    }
+
+    /// Velocity, m/s.
+    pub fn velocity(&self) -> Vector3<f64> {
+        Vector3::new(self.x[3], self.x[4], self.x[5])
+    }
+
+    /// Position covariance, m².
+    pub fn position_cov(&self) -> Matrix3<f64> {
+        self.p.fixed_view::<3, 3>(0, 0).into_owned()
+    }
+
+    fn predicted(&self, time_us: u64, q: f64) -> (Vector6<f64>, Matrix6<f64>) {
+        let dt = (time_us as f64 - self.time_us as f64) / 1e6;
+        let dt = dt.max(0.0);
+        let mut f = Matrix6::identity();
+        for i in 0..3 {
+            f[(i, i + 3)] = dt;
+        }
+        let mut qm = Matrix6::zeros();
+        let (dt2, dt3) = (dt * dt, dt * dt * dt);
+        for i in 0..3 {
+            qm[(i, i)] = q * dt3 / 3.0;
+            qm[(i, i + 3)] = q * dt2 / 2.0;
+            qm[(i + 3, i)] = q * dt2 / 2.0;
+            qm[(i + 3, i + 3)] = q * dt;
+        }
+        (f * self.x, f * self.p * f.transpose() + qm)
+    }
+}
+
+fn h() -> Matrix3x6<f64> {
+    let mut h = Matrix3x6::zeros();
+    for i in 0..3 {
+        h[(i, i)] = 1.0;
+    }
+    h
+}
+
+/// The tracker.
+#[derive(Debug, Clone, Default)]
+pub struct Tracker {
+    pub params: TrackerParams,
+    pub tracks: Vec<Track>,
+    next_id: u64,
+}
+
+/// What one update did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct UpdateOutcome {
+    /// For each measurement, the id of the track it updated or created.
+    pub track_of_measurement: Vec<u64>,
+    /// Tracks that died in this step.
+    pub died: Vec<Track>,
+}
+
+impl Tracker {
+    /// An empty tracker; ids start at 1.
+    pub fn new(params: TrackerParams) -> Self {
+        Self {
+            params,
+            tracks: Vec::new(),
+            next_id: 1,
+        }
+    }
+
+    /// Predicts all tracks to `time_us`, assigns measurements per class, updates, births and
+    /// deaths. Measurements are of one frame set (same time).
+    pub fn update(&mut self, time_us: u64, measurements: &[Measurement]) -> UpdateOutcome {
+        let q = self.params.accel_psd;
+        let hm = h();
+        let mut out = UpdateOutcome {
+            track_of_measurement: vec![0; measurements.len()],
+            died: Vec::new(),
+        };
+        let mut classes: Vec<&str> = measurements.iter().map(|m| m.class.as_str()).collect();
+        classes.sort_unstable();
+        classes.dedup();
+        let mut new_tracks = Vec::new();
+        for class in classes {
+            let mi: Vec<usize> = (0..measurements.len())
+                .filter(|&i| measurements[i].class == class)
+                .collect();
+            let ti: Vec<usize> = (0..self.tracks.len())
+                .filter(|&i| self.tracks[i].class == class)
+                .collect();
+            let preds: Vec<(Vector6<f64>, Matrix6<f64>)> = ti
+                .iter()
+                .map(|&t| self.tracks[t].predicted(time_us, q))
+                .collect();
+            let rows = ti.len();
+            let cols = mi.len();
+            let mut costs = vec![f64::INFINITY; rows * cols];
+            for (r, (x, p)) in preds.iter().enumerate() {
+                for (c, &m) in mi.iter().enumerate() {
+                    let s = hm * p * hm.transpose() + measurements[m].cov_m2;
+                    if let Some(si) = s.try_inverse() {
+                        let y = measurements[m].point_m - hm * x;
+                        let d2 = (y.transpose() * si * y)[(0, 0)];
+                        // Confirmed tracks are preferred over tentative ones at equal distance.
+                        let bias = if self.tracks[ti[r]].confirmed {
+                            0.0
+                        } else {
+                            1.0
+                        };
+                        if d2 <= self.params.gate_chi2 {
+                            costs[r * cols + c] = d2 + bias;
+                        }
+                    }
+                }
+            }
+            let assignment = hungarian::assign(&costs, rows, cols, f64::MAX);
+            let mut used = vec![false; cols];
+            for (r, a) in assignment.iter().enumerate() {
+                let Some(c) = *a else { continue };
+                if !costs[r * cols + c].is_finite() {
+                    continue;
+                }
+                used[c] = true;
+                let m = &measurements[mi[c]];
+                let (x, p) = preds[r];
+                let s = hm * p * hm.transpose() + m.cov_m2;
+                let Some(si) = s.try_inverse() else { continue };
+                let k = p * hm.transpose() * si;
+                let track = &mut self.tracks[ti[r]];
+                track.x = x + k * (m.point_m - hm * x);
+                let ikh = Matrix6::identity() - k * hm;
+                track.p = ikh * p * ikh.transpose() + k * m.cov_m2 * k.transpose();
+                track.time_us = time_us;
+                track.last_seen_us = time_us;
+                track.hits += 1;
+                track.views = m.views;
+                if track.hits >= self.params.confirm_hits {
+                    track.confirmed = true;
+                }
+                out.track_of_measurement[mi[c]] = track.id;
+            }
+            for (c, &m) in mi.iter().enumerate() {
+                if used[c] {
+                    continue;
+                }
+                let meas = &measurements[m];
+                let mut p = Matrix6::zeros();
+                p.fixed_view_mut::<3, 3>(0, 0).copy_from(&meas.cov_m2);
+                for i in 3..6 {
+                    p[(i, i)] = 4.0; // (2 m/s)² a priori speed
+                }
+                let mut x = Vector6::zeros();
+                x.fixed_rows_mut::<3>(0).copy_from(&meas.point_m);
+                let id = self.next_id.max(1);
+                self.next_id = id + 1;
+                out.track_of_measurement[m] = id;
+                new_tracks.push(Track {
+                    id,
+                    class: meas.class.clone(),
+                    x,
+                    p,
+                    time_us,
+                    first_seen_us: time_us,
+                    last_seen_us: time_us,
+                    hits: 1,
+                    confirmed: self.params.confirm_hits <= 1,
+                    views: meas.views,
+                });
+            }
+        }
+        self.tracks.extend(new_tracks);
+        out.died = self.expire(time_us);
+        out
+    }
+
+    /// Removes tracks not updated within their timeout; returns them.
+    pub fn expire(&mut self, now_us: u64) -> Vec<Track> {
+        let (timeout, tentative) = (self.params.timeout_s, self.params.tentative_timeout_s);
+        let mut died = Vec::new();
+        self.tracks.retain(|t| {
+            let age_s = now_us.saturating_sub(t.last_seen_us) as f64 / 1e6;
+            let keep = age_s <= if t.confirmed { timeout } else { tentative };
+            if !keep {
+                died.push(t.clone());
+            }
+            keep
+        });
+        died
+    }
+
+    /// Track state predicted to `time_us` (for display between updates).
+    pub fn predicted_position(&self, track: &Track, time_us: u64) -> Vector3<f64> {
+        let (x, _) = track.predicted(time_us, self.params.accel_psd);
+        Vector3::new(x[0], x[1], x[2])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn meas(x: f64, y: f64, t: u64) -> Measurement {
+        Measurement {
+            class: "worker".into(),
+            point_m: Vector3::new(x, y, 0.0),
+            cov_m2: Matrix3::identity() * 0.01,
+            views: 2,
+            time_us: t,
+        }
+    }
+
+    #[test]
+    fn birth_confirm_follow_and_die() {
+        let mut tr = Tracker::new(TrackerParams::default());
+        for k in 0..20u64 {
+            let t = k * 40_000;
+            let out = tr.update(t, &[meas(k as f64 * 0.04, 0.0, t)]);
+            assert_eq!(out.track_of_measurement, vec![1]);
+        }
+        let track = &tr.tracks[0];
+        assert!(track.confirmed);
+        assert!(
+            (track.velocity().x - 1.0).abs() < 0.2,
+            "velocity {}",
+            track.velocity()
+        );
+        let died = tr.expire(20 * 40_000 + 3_000_000);
+        assert_eq!(died.len(), 1);
+        assert!(tr.tracks.is_empty());
+    }
+
+    #[test]
+    fn two_crossing_workers_keep_their_ids() {
+        let mut tr = Tracker::new(TrackerParams::default());
+        // Two workers walking towards each other 0.8 m apart laterally, 1.2 m/s each.
+        for k in 0..100u64 {
+            let t = k * 40_000;
+            let s = k as f64 * 0.04 * 1.2;
+            let out = tr.update(t, &[meas(-3.0 + s, 0.0, t), meas(3.0 - s, 0.8, t)]);
+            assert_eq!(out.track_of_measurement, vec![1, 2], "step {k}");
+        }
+    }
+}
