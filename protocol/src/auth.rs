@@ -274,6 +274,16 @@ impl Sealer {
         }
     }
 
+    /// A sealer whose next frame carries `next_counter` (tests, size estimates of long
+    /// sessions).
+    pub fn starting_at(key: [u8; 32], device: DeviceId, next_counter: u64) -> Self {
+        Self {
+            key,
+            device,
+            next_counter,
+        }
+    }
+
     /// The counter the next sealed frame will carry.
     pub fn next_counter(&self) -> u64 {
         self.next_counter

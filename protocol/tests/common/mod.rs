@@ -2,6 +2,8 @@
 
 #![allow(dead_code)]
 
+pub mod arb;
+
 use std::sync::Arc;
 
 use protocol::time::{SharedClock, SystemClock};

@@ -1,0 +1,73 @@
+//! The wire budget of the issue: one Detection ≤ 12 bytes; a FrameReport with 20 detections
+//! and 5 heat spots ≤ 360 bytes on the wire including header, tag, CRC, COBS and delimiters,
+//! with worst-case field values (so 25 reports/s fit 115200 baud with headroom).
+
+use protocol::auth::Sealer;
+use protocol::framing::encode_frame;
+use protocol::*;
+
+fn worst_report(n_det: usize, n_heat: usize) -> FrameReport {
+    FrameReport {
+        seq: u32::MAX,
+        camera: CameraKind::Ir,
+        // Year 2100 in µs: the varint of any realistic time is at most this long.
+        capture_time_us: 4_102_444_800_000_000,
+        detections: vec![
+            Detection {
+                class: 255,
+                score: 255,
+                bbox: QBox([65_535; 4])
+            };
+            n_det
+        ],
+        heat_spots: vec![
+            HeatSpot {
+                bbox: QBox([65_535; 4]),
+                centroid: QPoint([65_535; 2]),
+                peak_centi_c: i16::MIN,
+                mean_centi_c: i16::MAX,
+            };
+            n_heat
+        ],
+        mask: MaskStats {
+            gvi_e4: u16::MAX,
+            soi_e4: u16::MAX,
+        },
+        site_from_rig: None,
+    }
+}
+
+fn wire_len(message: &Message, counter: u64) -> usize {
+    let mut sealer = Sealer::starting_at([1; 32], u16::MAX, counter);
+    let payload = sealer.seal(message).unwrap();
+    let mut wire = Vec::new();
+    encode_frame(&payload, &mut wire).unwrap();
+    wire.len()
+}
+
+#[test]
+fn one_detection_is_at_most_12_bytes() {
+    let d = Detection {
+        class: 255,
+        score: 255,
+        bbox: QBox([65_535; 4]),
+    };
+    let len = postcard::to_allocvec(&d).unwrap().len();
+    assert!(len <= 12, "a Detection takes {len} bytes");
+    // Each added detection adds exactly its fixed size (no position-dependent varints).
+    let one = wire_len(&Message::FrameReport(worst_report(1, 0)), 1);
+    let two = wire_len(&Message::FrameReport(worst_report(2, 0)), 1);
+    assert_eq!(two - one, len);
+}
+
+#[test]
+fn budget_report_fits_360_bytes_on_the_wire() {
+    // Counter 2^35: 34 years at 25 frames/s in one session; a 6-byte varint.
+    let len = wire_len(&Message::FrameReport(worst_report(20, 5)), 1 << 35);
+    assert!(
+        len <= 360,
+        "20 detections + 5 heat spots take {len} bytes on the wire"
+    );
+    // And 25 of them per second fit 115200 baud 8N1 (11520 bytes/s).
+    assert!(25 * len < 11_520, "{len}");
+}
