@@ -1,1 +1,20 @@
 //! The simulator as a library: scenarios, ground truth, rendering, virtual boxes, scoring.
+//!
+//! - [`scenario`]: the scenario file format (documented in `hil-sim/SCENARIOS.md`).
+//! - [`world`]: actors and their ground truth as a pure function of time.
+//! - [`rig`]: camera boxes, their calibrated cameras and poses.
+//! - [`render`]: RGB and radiometric IR frames through the shared camera model.
+//! - [`tag`]: frame tags burnt into RGB frames so the truth detector knows the instant.
+//! - [`truth`], [`gt_detector`]: visibility, true boxes, the ground-truth detector.
+//! - [`relay`]: fault-injecting TCP and pty relays that also count what crossed the wire.
+//! - [`score`]: RMSE, identity switches, recall/precision, heat-source error.
+
+pub mod gt_detector;
+pub mod relay;
+pub mod render;
+pub mod rig;
+pub mod scenario;
+pub mod score;
+pub mod tag;
+pub mod truth;
+pub mod world;

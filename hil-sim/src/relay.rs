@@ -1,0 +1,586 @@
+//! Fault-injecting relays between a virtual box and the host, on real links: a TCP relay on
+//! 127.0.0.1 and a serial relay between two real pseudo-terminal pairs. They carry the bytes
+//! unchanged except for the scenario's faults (link drop, corrupted bytes, delay, bandwidth
+//! limit) and, on the side, parse the frames (protocol framing and envelope) to count what
+//! crossed the wire: FrameReport bytes and detections, report sequence numbers, acks.
+
+use std::collections::BTreeSet;
+use std::io::{Read, Write};
+use std::os::fd::{AsRawFd, OwnedFd};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use protocol::framing::{encode_frame, FrameDecoder};
+use protocol::time::SharedClock;
+use protocol::{CameraKind, Header, Message, MessageKind};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::{TcpListener, TcpStream};
+
+use crate::scenario::FaultSpec;
+
+/// Errors of the relays.
+#[derive(Debug, thiserror::Error)]
+pub enum RelayError {
+    /// Binding or accepting on the relay's TCP port failed.
+    #[error("relay for box {box_id}: {action}: {source}")]
+    Tcp {
+        box_id: u16,
+        action: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A pseudo-terminal could not be created or configured.
+    #[error("relay for box {box_id}: pseudo-terminal: {source}")]
+    Pty {
+        box_id: u16,
+        #[source]
+        source: nix::Error,
+    },
+    /// A relay thread could not be started.
+    #[error("relay for box {box_id}: cannot start a thread: {source}")]
+    Thread {
+        box_id: u16,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Length of the authentication tag after every sealed body (protocol::auth).
+const TAG_LEN: usize = 16;
+
+/// What crossed one box's link, counted by the relay.
+#[derive(Debug, Default)]
+pub struct LinkStats {
+    /// Bytes box → host (including retransmissions and corrupted ones).
+    pub bytes_up: AtomicU64,
+    /// Bytes host → box.
+    pub bytes_down: AtomicU64,
+    /// FrameReport frames box → host (with retransmissions).
+    pub report_frames: AtomicU64,
+    /// Wire bytes of FrameReport frames (header, body, tag, CRC, COBS, delimiter).
+    pub report_bytes: AtomicU64,
+    /// Wire bytes of RGB FrameReport frames (the ones that carry detections).
+    pub rgb_report_bytes: AtomicU64,
+    /// Detections in RGB FrameReport frames.
+    pub rgb_detections: AtomicU64,
+    /// Bytes the relay flipped.
+    pub corrupted_bytes: AtomicU64,
+    /// Connections the relay dropped or refused because of a disconnect fault.
+    pub drops: AtomicU64,
+    /// Highest cumulative ack seen host → box.
+    pub max_ack: AtomicU64,
+    /// Whether any ack was seen.
+    pub acked_any: AtomicBool,
+    /// The host sent `Refused`.
+    pub refused: AtomicBool,
+    /// Distinct FrameReport sequence numbers seen box → host.
+    pub seqs: Mutex<BTreeSet<u32>>,
+}
+
+impl LinkStats {
+    /// Distinct reports that crossed the link.
+    pub fn reports_seen(&self) -> u64 {
+        self.seqs.lock().map(|s| s.len() as u64).unwrap_or(0)
+    }
+
+    /// Distinct reports covered by the host's cumulative acks.
+    pub fn reports_acked(&self) -> u64 {
+        if !self.acked_any.load(Ordering::Relaxed) {
+            return 0;
+        }
+        let max = self.max_ack.load(Ordering::Relaxed) as u32;
+        self.seqs.lock().map(|s| s.range(..=max).count() as u64).unwrap_or(0)
+    }
+}
+
+/// The link faults of one box, in simulated seconds.
+#[derive(Debug, Clone, Default)]
+pub struct LinkFaults {
+    /// `[from, to)` windows with the link down.
+    pub down_s: Vec<[f64; 2]>,
+    /// `(at, count)`: flip `count` bytes box → host starting at `at` (one every 97 bytes).
+    pub corrupt: Vec<(f64, u32)>,
+    /// `([from, to), delay_ms)`: hold every chunk back.
+    pub delay: Vec<([f64; 2], u64)>,
+    /// Bandwidth limit, bytes per simulated second.
+    pub bandwidth_bytes_s: Option<u64>,
+}
+
+impl LinkFaults {
+    /// The link faults of box `box_id` from a scenario's fault list.
+    pub fn for_box(faults: &[FaultSpec], box_id: u16, bandwidth_bytes_s: Option<u64>) -> Self {
+        let mut out = LinkFaults {
+            bandwidth_bytes_s,
+            ..Default::default()
+        };
+        for f in faults.iter().filter(|f| f.box_id() == box_id) {
+            match f {
+                FaultSpec::Disconnect { at_s, duration_s, .. } => out.down_s.push([*at_s, at_s + duration_s]),
+                FaultSpec::Corrupt { at_s, count, .. } => out.corrupt.push((*at_s, *count)),
+                FaultSpec::Delay {
+                    at_s,
+                    duration_s,
+                    delay_ms,
+                    ..
+                } => out.delay.push(([*at_s, at_s + duration_s], *delay_ms)),
+                _ => {}
+            }
+        }
+        out
+    }
+
+    fn is_down(&self, t_s: f64) -> bool {
+        self.down_s.iter().any(|[a, b]| t_s >= *a && t_s < *b)
+    }
+
+    fn delay_ms(&self, t_s: f64) -> u64 {
+        self.delay
+            .iter()
+            .filter(|([a, b], _)| t_s >= *a && t_s < *b)
+            .map(|(_, d)| *d)
+            .max()
+            .unwrap_or(0)
+    }
+}
+
+/// Shared state of one relay (both directions).
+#[derive(Debug)]
+struct RelayCore {
+    box_id: u16,
+    faults: LinkFaults,
+    clock: SharedClock,
+    start_us: u64,
+    speed: f64,
+    stats: Arc<LinkStats>,
+    /// Bytes still to corrupt and the spacing counter.
+    corrupt_left: Mutex<(u32, u32)>,
+    corrupt_armed: Mutex<Vec<bool>>,
+    up_decoder: Mutex<FrameDecoder>,
+    down_decoder: Mutex<FrameDecoder>,
+    stop: AtomicBool,
+}
+
+impl RelayCore {
+    fn new(box_id: u16, faults: LinkFaults, clock: SharedClock, start_us: u64, speed: f64) -> Arc<Self> {
+        let armed = vec![false; faults.corrupt.len()];
+        Arc::new(Self {
+            box_id,
+            faults,
+            clock,
+            start_us,
+            speed,
+            stats: Arc::new(LinkStats::default()),
+            corrupt_left: Mutex::new((0, 0)),
+            corrupt_armed: Mutex::new(armed),
+            up_decoder: Mutex::new(FrameDecoder::new()),
+            down_decoder: Mutex::new(FrameDecoder::new()),
+            stop: AtomicBool::new(false),
+        })
+    }
+
+    fn now_s(&self) -> f64 {
+        (self.clock.now_us() as f64 - self.start_us as f64) / 1e6
+    }
+
+    fn wall(&self, sim_s: f64) -> Duration {
+        Duration::from_secs_f64((sim_s / self.speed).max(0.0))
+    }
+
+    /// Counts and faults a chunk going box → host; returns what to forward.
+    fn up(&self, chunk: &[u8]) -> Vec<u8> {
+        self.stats.bytes_up.fetch_add(chunk.len() as u64, Ordering::Relaxed);
+        if let Ok(mut dec) = self.up_decoder.lock() {
+            let stats = &self.stats;
+            dec.push(chunk, |payload| account_up(stats, payload));
+        }
+        let mut out = chunk.to_vec();
+        let t = self.now_s();
+        if let (Ok(mut armed), Ok(mut left)) = (self.corrupt_armed.lock(), self.corrupt_left.lock()) {
+            for (i, (at, count)) in self.faults.corrupt.iter().enumerate() {
+                if !armed[i] && t >= *at {
+                    armed[i] = true;
+                    left.0 += count;
+                }
+            }
+            for b in out.iter_mut() {
+                if left.0 == 0 {
+                    break;
+                }
+                left.1 += 1;
+                if left.1 % 97 == 0 {
+                    *b ^= 0x5A;
+                    left.0 -= 1;
+                    self.stats.corrupted_bytes.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+        out
+    }
+
+    /// Counts a chunk going host → box.
+    fn down(&self, chunk: &[u8]) {
+        self.stats.bytes_down.fetch_add(chunk.len() as u64, Ordering::Relaxed);
+        if let Ok(mut dec) = self.down_decoder.lock() {
+            let stats = &self.stats;
+            dec.push(chunk, |payload| account_down(stats, payload));
+        }
+    }
+
+    /// Wall time to wait before forwarding `n` bytes (bandwidth and delay faults).
+    fn hold(&self, n: usize) -> Duration {
+        let t = self.now_s();
+        let mut sim_s = self.faults.delay_ms(t) as f64 / 1e3;
+        if let Some(bw) = self.faults.bandwidth_bytes_s {
+            sim_s += n as f64 / bw.max(1) as f64;
+        }
+        self.wall(sim_s)
+    }
+}
+
+fn account_up(stats: &LinkStats, payload: &[u8]) {
+    let Ok((header, rest)) = Header::decode(payload) else {
+        return;
+    };
+    if header.kind != MessageKind::FrameReport as u8 || rest.len() < TAG_LEN {
+        return;
+    }
+    let mut wire = Vec::with_capacity(payload.len() + 8);
+    if encode_frame(payload, &mut wire).is_err() {
+        return;
+    }
+    let n = wire.len() as u64;
+    stats.report_frames.fetch_add(1, Ordering::Relaxed);
+    stats.report_bytes.fetch_add(n, Ordering::Relaxed);
+    let body = &rest[..rest.len() - TAG_LEN];
+    if let Ok(Message::FrameReport(r)) = Message::decode_body(MessageKind::FrameReport, body) {
+        if r.camera == CameraKind::Rgb {
+            stats.rgb_report_bytes.fetch_add(n, Ordering::Relaxed);
+            stats
+                .rgb_detections
+                .fetch_add(r.detections.len() as u64, Ordering::Relaxed);
+        }
+        if let Ok(mut s) = stats.seqs.lock() {
+            s.insert(r.seq);
+        }
+    }
+}
+
+fn account_down(stats: &LinkStats, payload: &[u8]) {
+    let Ok((header, rest)) = Header::decode(payload) else {
+        return;
+    };
+    if header.kind == MessageKind::Refused as u8 {
+        stats.refused.store(true, Ordering::Relaxed);
+        return;
+    }
+    if header.kind != MessageKind::Ack as u8 || rest.len() < TAG_LEN {
+        return;
+    }
+    let body = &rest[..rest.len() - TAG_LEN];
+    if let Ok(Message::Ack(a)) = Message::decode_body(MessageKind::Ack, body) {
+        stats.max_ack.fetch_max(a.seq as u64, Ordering::Relaxed);
+        stats.acked_any.store(true, Ordering::Relaxed);
+    }
+}
+
+/// A running relay; dropping it does not stop it, [`Relay::stop`] does.
+#[derive(Debug, Clone)]
+pub struct Relay {
+    core: Arc<RelayCore>,
+    /// Where the box connects: `127.0.0.1:port` for TCP, a pty slave path for serial.
+    pub box_endpoint: String,
+    /// Serial only: the pty slave path the host opens.
+    pub host_endpoint: Option<PathBuf>,
+}
+
+impl Relay {
+    /// Counters of this link.
+    pub fn stats(&self) -> Arc<LinkStats> {
+        self.core.stats.clone()
+    }
+
+    /// Stops forwarding (threads and tasks end within a few milliseconds).
+    pub fn stop(&self) {
+        self.core.stop.store(true, Ordering::Relaxed);
+    }
+
+    /// Starts a TCP relay on 127.0.0.1 (an ephemeral port) towards the host at `host_addr`.
+    /// Must be called inside a tokio runtime.
+    pub async fn tcp(
+        box_id: u16,
+        host_addr: std::net::SocketAddr,
+        faults: LinkFaults,
+        clock: SharedClock,
+        start_us: u64,
+        speed: f64,
+    ) -> Result<Self, RelayError> {
+        let listener = TcpListener::bind("127.0.0.1:0")
+            .await
+            .map_err(|source| RelayError::Tcp {
+                box_id,
+                action: "bind",
+                source,
+            })?;
+        let local = listener.local_addr().map_err(|source| RelayError::Tcp {
+            box_id,
+            action: "local_addr",
+            source,
+        })?;
+        let core = RelayCore::new(box_id, faults, clock, start_us, speed);
+        let c = core.clone();
+        tokio::spawn(async move {
+            loop {
+                if c.stop.load(Ordering::Relaxed) {
+                    return;
+                }
+                let accepted = tokio::time::timeout(Duration::from_millis(50), listener.accept()).await;
+                let Ok(Ok((inbound, _))) = accepted else { continue };
+                if c.faults.is_down(c.now_s()) {
+                    c.stats.drops.fetch_add(1, Ordering::Relaxed);
+                    drop(inbound);
+                    continue;
+                }
+                let Ok(outbound) = TcpStream::connect(host_addr).await else {
+                    tracing::warn!(box_id = c.box_id, %host_addr, "relay cannot reach the host");
+                    continue;
+                };
+                let _ = inbound.set_nodelay(true);
+                let _ = outbound.set_nodelay(true);
+                tokio::spawn(pump_tcp(c.clone(), inbound, outbound));
+            }
+        });
+        Ok(Self {
+            core,
+            box_endpoint: local.to_string(),
+            host_endpoint: None,
+        })
+    }
+
+    /// Starts a serial relay between two pseudo-terminal pairs: the box opens
+    /// [`Relay::box_endpoint`], the host opens [`Relay::host_endpoint`].
+    pub fn serial(
+        box_id: u16,
+        faults: LinkFaults,
+        clock: SharedClock,
+        start_us: u64,
+        speed: f64,
+    ) -> Result<Self, RelayError> {
+        let (box_master, box_path, box_slave) = open_pty(box_id)?;
+        let (host_master, host_path, host_slave) = open_pty(box_id)?;
+        let core = RelayCore::new(box_id, faults, clock, start_us, speed);
+        let box_r = std::fs::File::from(box_master);
+        let host_r = std::fs::File::from(host_master);
+        let clone = |f: &std::fs::File| f.try_clone().map_err(|source| RelayError::Thread { box_id, source });
+        let box_w = clone(&box_r)?;
+        let host_w = clone(&host_r)?;
+        let up = core.clone();
+        let down = core.clone();
+        // The slaves stay open in the relay so the masters never see a hang-up while a box
+        // reboots and reopens its port.
+        let keep = Arc::new((box_slave, host_slave));
+        let keep2 = keep.clone();
+        std::thread::Builder::new()
+            .name(format!("relay-up-{box_id}"))
+            .spawn(move || {
+                let _keep = keep;
+                pump_serial(&up, box_r, host_w, true)
+            })
+            .map_err(|source| RelayError::Thread { box_id, source })?;
+        std::thread::Builder::new()
+            .name(format!("relay-down-{box_id}"))
+            .spawn(move || {
+                let _keep = keep2;
+                pump_serial(&down, host_r, box_w, false)
+            })
+            .map_err(|source| RelayError::Thread { box_id, source })?;
+        Ok(Self {
+            core,
+            box_endpoint: box_path.to_string_lossy().into_owned(),
+            host_endpoint: Some(host_path),
+        })
+    }
+}
+
+fn open_pty(box_id: u16) -> Result<(OwnedFd, PathBuf, OwnedFd), RelayError> {
+    use nix::sys::termios;
+    let pty = nix::pty::openpty(None, None).map_err(|source| RelayError::Pty { box_id, source })?;
+    let mut t = termios::tcgetattr(&pty.slave).map_err(|source| RelayError::Pty { box_id, source })?;
+    termios::cfmakeraw(&mut t);
+    termios::tcsetattr(&pty.slave, termios::SetArg::TCSANOW, &t)
+        .map_err(|source| RelayError::Pty { box_id, source })?;
+    let path = nix::unistd::ttyname(&pty.slave).map_err(|source| RelayError::Pty { box_id, source })?;
+    // Non-blocking master so the pump threads can notice `stop`.
+    let fd = pty.master.as_raw_fd();
+    let flags =
+        nix::fcntl::fcntl(fd, nix::fcntl::FcntlArg::F_GETFL).map_err(|source| RelayError::Pty { box_id, source })?;
+    let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
+    nix::fcntl::fcntl(fd, nix::fcntl::FcntlArg::F_SETFL(flags)).map_err(|source| RelayError::Pty { box_id, source })?;
+    Ok((pty.master, path, pty.slave))
+}
+
+fn write_all_nonblocking(w: &mut std::fs::File, mut buf: &[u8], core: &RelayCore) {
+    while !buf.is_empty() && !core.stop.load(Ordering::Relaxed) {
+        match w.write(buf) {
+            Ok(0) => return,
+            Ok(n) => buf = &buf[n..],
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock || e.kind() == std::io::ErrorKind::Interrupted => {
+                std::thread::sleep(Duration::from_millis(1))
+            }
+            Err(_) => return,
+        }
+    }
+}
+
+fn pump_serial(core: &RelayCore, mut from: std::fs::File, mut to: std::fs::File, upstream: bool) {
+    let mut buf = vec![0u8; 1024];
+    while !core.stop.load(Ordering::Relaxed) {
+        match from.read(&mut buf) {
+            Ok(0) => std::thread::sleep(Duration::from_millis(2)),
+            Ok(n) => {
+                let chunk = &buf[..n];
+                // A pulled cable: bytes sent while the link is down are lost.
+                if core.faults.is_down(core.now_s()) {
+                    if upstream {
+                        core.stats.bytes_up.fetch_add(n as u64, Ordering::Relaxed);
+                    }
+                    continue;
+                }
+                let out = if upstream {
+                    core.up(chunk)
+                } else {
+                    core.down(chunk);
+                    chunk.to_vec()
+                };
+                let hold = core.hold(n);
+                if !hold.is_zero() {
+                    std::thread::sleep(hold);
+                }
+                write_all_nonblocking(&mut to, &out, core);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock || e.kind() == std::io::ErrorKind::Interrupted => {
+                std::thread::sleep(Duration::from_millis(2))
+            }
+            // EIO while no process holds the other end open: wait for it to come back.
+            Err(_) => std::thread::sleep(Duration::from_millis(5)),
+        }
+    }
+}
+
+async fn pump_tcp(core: Arc<RelayCore>, inbound: TcpStream, outbound: TcpStream) {
+    let (mut box_r, mut box_w) = inbound.into_split();
+    let (mut host_r, mut host_w) = outbound.into_split();
+    let c_up = core.clone();
+    let up = async move {
+        let mut buf = vec![0u8; 4096];
+        loop {
+            if c_up.stop.load(Ordering::Relaxed) || c_up.faults.is_down(c_up.now_s()) {
+                return;
+            }
+            match tokio::time::timeout(Duration::from_millis(20), box_r.read(&mut buf)).await {
+                Err(_) => continue,
+                Ok(Ok(0)) | Ok(Err(_)) => return,
+                Ok(Ok(n)) => {
+                    let out = c_up.up(&buf[..n]);
+                    let hold = c_up.hold(n);
+                    if !hold.is_zero() {
+                        tokio::time::sleep(hold).await;
+                    }
+                    if host_w.write_all(&out).await.is_err() {
+                        return;
+                    }
+                }
+            }
+        }
+    };
+    let c_down = core.clone();
+    let down = async move {
+        let mut buf = vec![0u8; 4096];
+        loop {
+            if c_down.stop.load(Ordering::Relaxed) || c_down.faults.is_down(c_down.now_s()) {
+                return;
+            }
+            match tokio::time::timeout(Duration::from_millis(20), host_r.read(&mut buf)).await {
+                Err(_) => continue,
+                Ok(Ok(0)) | Ok(Err(_)) => return,
+                Ok(Ok(n)) => {
+                    c_down.down(&buf[..n]);
+                    if box_w.write_all(&buf[..n]).await.is_err() {
+                        return;
+                    }
+                }
+            }
+        }
+    };
+    // Either direction ending (peer closed, link fault) tears the whole connection down.
+    tokio::select! {
+        _ = up => {}
+        _ = down => {}
+    }
+    if core.faults.is_down(core.now_s()) {
+        core.stats.drops.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use protocol::time::ScaledClock;
+
+    #[tokio::test]
+    async fn tcp_relay_forwards_both_ways_and_drops_during_an_outage() {
+        let host = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let host_addr = host.local_addr().unwrap();
+        let clock: SharedClock = Arc::new(ScaledClock::new(1_000_000, 1.0));
+        let faults = LinkFaults {
+            down_s: vec![[0.5, 100.0]],
+            ..Default::default()
+        };
+        let relay = Relay::tcp(1, host_addr, faults, clock, 1_000_000, 1.0).await.unwrap();
+        let mut edge = TcpStream::connect(&relay.box_endpoint).await.unwrap();
+        let (mut at_host, _) = host.accept().await.unwrap();
+        edge.write_all(b"hello").await.unwrap();
+        let mut buf = [0u8; 5];
+        at_host.read_exact(&mut buf).await.unwrap();
+        assert_eq!(&buf, b"hello");
+        at_host.write_all(b"ack").await.unwrap();
+        let mut b3 = [0u8; 3];
+        edge.read_exact(&mut b3).await.unwrap();
+        assert_eq!(&b3, b"ack");
+        assert_eq!(relay.stats().bytes_up.load(Ordering::Relaxed), 5);
+        // After 0.5 s the link goes down: the relay closes the connection.
+        tokio::time::sleep(Duration::from_millis(700)).await;
+        let n = tokio::time::timeout(Duration::from_secs(2), edge.read(&mut buf))
+            .await
+            .unwrap()
+            .unwrap_or(0);
+        assert_eq!(n, 0, "connection must be closed during the outage");
+        relay.stop();
+    }
+
+    #[test]
+    fn serial_relay_moves_bytes_between_two_real_ptys_and_corrupts_on_schedule() {
+        let clock: SharedClock = Arc::new(ScaledClock::new(0, 1.0));
+        let faults = LinkFaults {
+            corrupt: vec![(0.0, 3)],
+            ..Default::default()
+        };
+        let relay = Relay::serial(4, faults, clock, 0, 1.0).unwrap();
+        let open = |p: &str| std::fs::OpenOptions::new().read(true).write(true).open(p).unwrap();
+        let mut edge = open(&relay.box_endpoint);
+        let host_path = relay.host_endpoint.clone().unwrap();
+        let mut host = open(host_path.to_str().unwrap());
+        let sent: Vec<u8> = (0..400u32).map(|i| (i % 251) as u8).collect();
+        edge.write_all(&sent).unwrap();
+        let mut got = vec![0u8; sent.len()];
+        host.read_exact(&mut got).unwrap();
+        let diff = sent.iter().zip(&got).filter(|(a, b)| a != b).count();
+        assert_eq!(diff, 3, "exactly the scheduled bytes are corrupted");
+        host.write_all(b"down").unwrap();
+        let mut b4 = [0u8; 4];
+        edge.read_exact(&mut b4).unwrap();
+        assert_eq!(&b4, b"down");
+        relay.stop();
+    }
+}

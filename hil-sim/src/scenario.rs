@@ -1,0 +1,722 @@
+//! Scenario files: the TOML that describes a simulated site (area, cameras, actors, detector
+//! emulation, links and faults). The format is documented field by field in
+//! `hil-sim/SCENARIOS.md`; every struct denies unknown fields so a typo is an error.
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Errors while loading or validating a scenario.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    /// The file could not be read.
+    #[error("cannot read scenario {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The TOML did not parse or a field had the wrong type or name.
+    #[error("scenario {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    /// The values parsed but do not make a runnable scenario.
+    #[error("scenario {path}: field `{field}`: {message}")]
+    Invalid {
+        path: PathBuf,
+        field: String,
+        message: String,
+    },
+}
+
+/// A whole scenario.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Short name, used in logs and in the report.
+    pub name: String,
+    /// Seed of every random choice (paths, noise, detector errors): same seed, same run.
+    pub seed: u64,
+    /// Simulated duration, seconds.
+    pub duration_s: f64,
+    /// Simulated seconds per wall-clock second in `run` (`live` always uses 1.0).
+    #[serde(default = "default_speed")]
+    pub speed: f64,
+    /// Simulation start, UTC microseconds (default 2026-06-01T08:00:00Z).
+    #[serde(default = "default_start_us")]
+    pub start_time_us: u64,
+    pub site: SiteSpec,
+    pub cameras: CameraSpec,
+    /// Per-box settings; boxes not listed get the layout's defaults.
+    #[serde(default)]
+    pub boxes: Vec<BoxSpec>,
+    #[serde(default)]
+    pub workers: Vec<WorkerSpec>,
+    #[serde(default)]
+    pub machines: Vec<MachineSpec>,
+    #[serde(default)]
+    pub equipment: Vec<EquipmentSpec>,
+    #[serde(default)]
+    pub detector: DetectorSpec,
+    #[serde(default)]
+    pub faults: Vec<FaultSpec>,
+    #[serde(default)]
+    pub scoring: ScoringSpec,
+}
+
+fn default_speed() -> f64 {
+    1.0
+}
+fn default_start_us() -> u64 {
+    1_780_300_800_000_000
+}
+
+/// The site: a rectangle `[0, size_x] × [0, size_y]` in the site frame (ENU, z up, metres).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SiteSpec {
+    /// Site id written into the generated site config.
+    #[serde(default = "default_site_id")]
+    pub id: String,
+    /// Extent `[x, y]` in metres.
+    pub size_m: [f64; 2],
+    /// Ground texture: `gravel`, `grass` or `concrete`.
+    #[serde(default)]
+    pub ground: Ground,
+    /// WGS84 origin of the site frame, degrees and metres.
+    #[serde(default = "default_lat")]
+    pub origin_lat_deg: f64,
+    #[serde(default = "default_lon")]
+    pub origin_lon_deg: f64,
+    #[serde(default)]
+    pub origin_alt_m: f64,
+    /// Air temperature, °C.
+    #[serde(default = "default_ambient")]
+    pub ambient_c: f64,
+    /// Ground surface temperature, °C (sun-warmed ground is warmer than the air).
+    #[serde(default = "default_ground_c")]
+    pub ground_c: f64,
+    /// Apparent sky temperature, °C.
+    #[serde(default = "default_sky_c")]
+    pub sky_c: f64,
+}
+
+fn default_site_id() -> String {
+    "sim-site".into()
+}
+fn default_lat() -> f64 {
+    30.52
+}
+fn default_lon() -> f64 {
+    114.31
+}
+fn default_ambient() -> f64 {
+    18.0
+}
+fn default_ground_c() -> f64 {
+    22.0
+}
+fn default_sky_c() -> f64 {
+    -15.0
+}
+
+/// Ground texture kind.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ground {
+    #[default]
+    Gravel,
+    Grass,
+    Concrete,
+}
+
+/// Cameras of every box: layout and the two camera models.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    /// How boxes are placed when `[[boxes]]` gives no position.
+    #[serde(default)]
+    pub layout: Layout,
+    /// Number of boxes.
+    pub count: usize,
+    /// Mounting height of each box, metres.
+    #[serde(default = "default_mount_height")]
+    pub height_m: f64,
+    /// Corner layout: how far inside the site corners the masts stand, metres; ring layout:
+    /// how far outside the site rectangle's inscribed ellipse.
+    #[serde(default = "default_inset")]
+    pub inset_m: f64,
+    /// Point every generated box looks at (default: the site centre on the ground).
+    #[serde(default)]
+    pub look_at_m: Option<[f64; 3]>,
+    pub rgb: CameraModelSpec,
+    pub ir: CameraModelSpec,
+    /// Position of the IR camera in the RGB camera's frame (x right, y down, z forward), m.
+    #[serde(default = "default_ir_offset")]
+    pub ir_offset_m: [f64; 3],
+    /// RGB frames per simulated second.
+    #[serde(default = "default_rgb_fps")]
+    pub rgb_fps: f64,
+    /// IR frames per simulated second.
+    #[serde(default = "default_ir_fps")]
+    pub ir_fps: f64,
+}
+
+fn default_mount_height() -> f64 {
+    6.0
+}
+fn default_inset() -> f64 {
+    -2.0
+}
+fn default_ir_offset() -> [f64; 3] {
+    [0.06, 0.0, 0.0]
+}
+fn default_rgb_fps() -> f64 {
+    5.0
+}
+fn default_ir_fps() -> f64 {
+    5.0
+}
+
+/// Where generated boxes stand.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Layout {
+    /// At the site corners (up to 4, then edge midpoints), looking at the centre.
+    #[default]
+    Corners,
+    /// Evenly on an ellipse around the site, looking at the centre.
+    Ring,
+}
+
+/// One camera model: resolution, intrinsics (explicit or from a field of view), distortion.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraModelSpec {
+    pub width: u32,
+    pub height: u32,
+    /// Horizontal field of view, degrees (used when `fx` is not given; square pixels).
+    #[serde(default)]
+    pub hfov_deg: Option<f64>,
+    #[serde(default)]
+    pub fx: Option<f64>,
+    #[serde(default)]
+    pub fy: Option<f64>,
+    #[serde(default)]
+    pub cx: Option<f64>,
+    #[serde(default)]
+    pub cy: Option<f64>,
+    /// Brown–Conrady `[k1, k2, p1, p2, k3]`.
+    #[serde(default)]
+    pub distortion: [f64; 5],
+}
+
+/// Per-box overrides.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BoxSpec {
+    /// Device id on the wire (boxes from the layout are numbered 1, 2, …).
+    pub id: u16,
+    #[serde(default)]
+    pub name: Option<String>,
+    /// Explicit mast position (RGB camera centre), metres in the site frame.
+    #[serde(default)]
+    pub position_m: Option<[f64; 3]>,
+    #[serde(default)]
+    pub look_at_m: Option<[f64; 3]>,
+    /// `tcp` (default) or `serial` (a real pseudo-terminal pair).
+    #[serde(default)]
+    pub link: LinkKind,
+    /// Link bandwidth, bytes per second (serial default 11 520 = 115 200 baud 8N1).
+    #[serde(default)]
+    pub bandwidth_bytes_s: Option<u64>,
+    /// The box uses a key the site does not know (it must be refused).
+    #[serde(default)]
+    pub wrong_key: bool,
+    /// The box clock's constant error, milliseconds.
+    #[serde(default)]
+    pub clock_offset_ms: i64,
+}
+
+/// Physical link of a box.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinkKind {
+    #[default]
+    Tcp,
+    Serial,
+}
+
+/// A worker or a group of workers.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorkerSpec {
+    /// How many workers this entry makes (each gets its own random walk).
+    #[serde(default = "one_usize")]
+    pub count: usize,
+    /// Walking speed, m/s.
+    #[serde(default = "default_walk_speed")]
+    pub speed_m_s: f64,
+    /// Fixed route `[[x, y], …]` walked back and forth (count must be 1).
+    #[serde(default)]
+    pub waypoints: Option<Vec<[f64; 2]>>,
+    /// Random walk inside a rectangle `[x0, y0, x1, y1]` (default: the site inset by 4 m).
+    #[serde(default)]
+    pub area_m: Option<[f64; 4]>,
+    /// Pause at each random-walk waypoint, seconds.
+    #[serde(default)]
+    pub pause_s: f64,
+    /// Height, metres.
+    #[serde(default = "default_worker_height")]
+    pub height_m: f64,
+}
+
+fn one_usize() -> usize {
+    1
+}
+fn default_walk_speed() -> f64 {
+    1.2
+}
+fn default_worker_height() -> f64 {
+    1.75
+}
+
+/// A machine driving a route; it moves only while its engine runs.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MachineSpec {
+    /// Site class, e.g. `excavator`, `truck`, `crane`.
+    pub kind: String,
+    /// How many machines this entry makes (random routes in `area_m` when count > 1).
+    #[serde(default = "one_usize")]
+    pub count: usize,
+    /// `[length, width, height]`, metres.
+    pub size_m: [f64; 3],
+    /// Route `[[x, y], …]`, driven back and forth.
+    #[serde(default)]
+    pub waypoints: Option<Vec<[f64; 2]>>,
+    #[serde(default)]
+    pub area_m: Option<[f64; 4]>,
+    /// Driving speed, m/s.
+    #[serde(default = "default_drive_speed")]
+    pub speed_m_s: f64,
+    /// Intervals `[[from_s, to_s], …]` with the engine running (default: the whole run).
+    #[serde(default)]
+    pub engine_on_s: Option<Vec<[f64; 2]>>,
+    /// Engine-bay surface temperature when running, °C.
+    #[serde(default = "default_engine_c")]
+    pub engine_c: f64,
+    /// Fuel rate used for the truth CO2 when the host config has no kind of this name, L/h.
+    #[serde(default = "default_fuel_rate")]
+    pub fuel_rate_l_per_h: f64,
+}
+
+fn default_drive_speed() -> f64 {
+    2.0
+}
+fn default_engine_c() -> f64 {
+    85.0
+}
+fn default_fuel_rate() -> f64 {
+    18.0
+}
+
+/// Static equipment with an optional hot spot (e.g. a transformer bushing).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EquipmentSpec {
+    /// Site class, e.g. `transformer`.
+    pub kind: String,
+    /// Centre of the footprint on the ground, metres.
+    pub position_m: [f64; 2],
+    /// `[length, width, height]`, metres.
+    pub size_m: [f64; 3],
+    /// Rotation about z, degrees.
+    #[serde(default)]
+    pub yaw_deg: f64,
+    /// Surface temperature of the body, °C.
+    #[serde(default = "default_equipment_c")]
+    pub temperature_c: f64,
+    /// A small hot sphere (the heat source to localise).
+    #[serde(default)]
+    pub hot_spot: Option<HotSpotSpec>,
+}
+
+fn default_equipment_c() -> f64 {
+    35.0
+}
+
+/// A hot spot on equipment: a sphere, position relative to the footprint centre.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HotSpotSpec {
+    /// Centre relative to the equipment's footprint centre (x, y in its frame, z up), m.
+    pub offset_m: [f64; 3],
+    pub radius_m: f64,
+    pub temperature_c: f64,
+}
+
+/// Emulation of the object detector.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DetectorSpec {
+    /// `truth` (projects ground truth with errors) or `onnx` (the real model).
+    #[serde(default)]
+    pub kind: DetectorKind,
+    /// ONNX model path (relative to the workspace root), for `kind = "onnx"`.
+    #[serde(default)]
+    pub model: Option<PathBuf>,
+    /// Standard deviation of each box edge, pixels.
+    #[serde(default = "default_noise_px")]
+    pub box_noise_px: f64,
+    /// Probability that a visible object is not detected in a frame.
+    #[serde(default)]
+    pub miss_rate: f64,
+    /// Expected false detections per frame (Poisson).
+    #[serde(default)]
+    pub false_positives_per_frame: f64,
+    /// Share of an object that must be unoccluded for it to be detected.
+    #[serde(default = "default_min_visible")]
+    pub min_visible: f64,
+}
+
+impl Default for DetectorSpec {
+    fn default() -> Self {
+        Self {
+            kind: DetectorKind::Truth,
+            model: None,
+            box_noise_px: default_noise_px(),
+            miss_rate: 0.0,
+            false_positives_per_frame: 0.0,
+            min_visible: default_min_visible(),
+        }
+    }
+}
+
+fn default_noise_px() -> f64 {
+    1.0
+}
+fn default_min_visible() -> f64 {
+    0.3
+}
+
+/// Which detector the boxes run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DetectorKind {
+    #[default]
+    Truth,
+    Onnx,
+}
+
+/// Camera of a box named in a fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraName {
+    Rgb,
+    Ir,
+}
+
+/// Something that goes wrong at a given simulated time.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum FaultSpec {
+    /// The link carries nothing for `duration_s` (both directions; TCP is torn down).
+    Disconnect {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+        duration_s: f64,
+    },
+    /// `count` random bytes of the box → host stream are flipped starting at `at_s`.
+    Corrupt {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+        count: u32,
+    },
+    /// Every chunk is held back `delay_ms` for `duration_s`.
+    Delay {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+        duration_s: f64,
+        delay_ms: u64,
+    },
+    /// The box process stops and starts again after `down_s` (same on-disk buffer).
+    Reboot {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+        down_s: f64,
+    },
+    /// The box clock jumps by `offset_ms`.
+    ClockJump {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+        offset_ms: i64,
+    },
+    /// The camera delivers all-black (RGB) or uniform (IR) frames for `duration_s`.
+    BlackFrames {
+        #[serde(rename = "box")]
+        box_id: u16,
+        camera: CameraName,
+        at_s: f64,
+        duration_s: f64,
+    },
+    /// Sun glare: a saturated blob over part of the RGB image for `duration_s`.
+    Glare {
+        #[serde(rename = "box")]
+        box_id: u16,
+        camera: CameraName,
+        at_s: f64,
+        duration_s: f64,
+    },
+    /// The camera stops delivering frames for good.
+    CameraDead {
+        #[serde(rename = "box")]
+        box_id: u16,
+        camera: CameraName,
+        at_s: f64,
+    },
+}
+
+impl FaultSpec {
+    /// Box the fault applies to.
+    pub fn box_id(&self) -> u16 {
+        match self {
+            FaultSpec::Disconnect { box_id, .. }
+            | FaultSpec::Corrupt { box_id, .. }
+            | FaultSpec::Delay { box_id, .. }
+            | FaultSpec::Reboot { box_id, .. }
+            | FaultSpec::ClockJump { box_id, .. }
+            | FaultSpec::BlackFrames { box_id, .. }
+            | FaultSpec::Glare { box_id, .. }
+            | FaultSpec::CameraDead { box_id, .. } => *box_id,
+        }
+    }
+
+    /// Simulated time the fault starts, seconds.
+    pub fn at_s(&self) -> f64 {
+        match self {
+            FaultSpec::Disconnect { at_s, .. }
+            | FaultSpec::Corrupt { at_s, .. }
+            | FaultSpec::Delay { at_s, .. }
+            | FaultSpec::Reboot { at_s, .. }
+            | FaultSpec::ClockJump { at_s, .. }
+            | FaultSpec::BlackFrames { at_s, .. }
+            | FaultSpec::Glare { at_s, .. }
+            | FaultSpec::CameraDead { at_s, .. } => *at_s,
+        }
+    }
+}
+
+/// Scoring settings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScoringSpec {
+    /// Host snapshots are compared with truth this often, simulated seconds.
+    #[serde(default = "default_sample_s")]
+    pub sample_period_s: f64,
+    /// A track and a true object match when closer than this (horizontal), metres.
+    #[serde(default = "default_gate_m")]
+    pub match_gate_m: f64,
+    /// An object counts for recall once it has been in view this long, seconds.
+    #[serde(default = "default_min_in_view")]
+    pub min_in_view_s: f64,
+    /// Nothing is scored before this time (host start-up, first handshakes), seconds.
+    #[serde(default = "default_warmup")]
+    pub warmup_s: f64,
+}
+
+impl Default for ScoringSpec {
+    fn default() -> Self {
+        Self {
+            sample_period_s: default_sample_s(),
+            match_gate_m: default_gate_m(),
+            min_in_view_s: default_min_in_view(),
+            warmup_s: default_warmup(),
+        }
+    }
+}
+
+fn default_sample_s() -> f64 {
+    0.5
+}
+fn default_gate_m() -> f64 {
+    1.0
+}
+fn default_min_in_view() -> f64 {
+    1.0
+}
+fn default_warmup() -> f64 {
+    2.0
+}
+
+impl Scenario {
+    /// Reads and validates a scenario file.
+    pub fn load(path: &Path) -> Result<Self, ScenarioError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml(&text, path)
+    }
+
+    /// Parses and validates scenario text; `path` names it in errors.
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, ScenarioError> {
+        let scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        scenario.validate(path)?;
+        Ok(scenario)
+    }
+
+    fn validate(&self, path: &Path) -> Result<(), ScenarioError> {
+        let bad = |field: &str, message: String| ScenarioError::Invalid {
+            path: path.to_path_buf(),
+            field: field.to_string(),
+            message,
+        };
+        if !(self.duration_s > 0.0 && self.duration_s.is_finite()) {
+            return Err(bad("duration_s", format!("must be > 0, got {}", self.duration_s)));
+        }
+        if !(self.speed > 0.0 && self.speed.is_finite()) {
+            return Err(bad("speed", format!("must be > 0, got {}", self.speed)));
+        }
+        if self.site.size_m.iter().any(|s| *s <= 0.0) {
+            return Err(bad("site.size_m", "both extents must be > 0".into()));
+        }
+        if self.cameras.count == 0 || self.cameras.count > 64 {
+            return Err(bad(
+                "cameras.count",
+                format!("must be 1..=64, got {}", self.cameras.count),
+            ));
+        }
+        for (name, m) in [("cameras.rgb", &self.cameras.rgb), ("cameras.ir", &self.cameras.ir)] {
+            if m.width < 16 || m.height < 16 {
+                return Err(bad(name, "width and height must be ≥ 16".into()));
+            }
+            if m.fx.is_none() && m.hfov_deg.is_none() {
+                return Err(bad(name, "give either `fx` or `hfov_deg`".into()));
+            }
+        }
+        if self.cameras.rgb_fps <= 0.0 || self.cameras.ir_fps <= 0.0 {
+            return Err(bad("cameras.rgb_fps", "frame rates must be > 0".into()));
+        }
+        for b in &self.boxes {
+            if b.id == 0 || b.id as usize > self.cameras.count {
+                return Err(bad(
+                    "boxes.id",
+                    format!("box {} is outside 1..={}", b.id, self.cameras.count),
+                ));
+            }
+        }
+        for w in &self.workers {
+            if w.waypoints.as_ref().is_some_and(|p| p.is_empty()) {
+                return Err(bad("workers.waypoints", "a route needs at least one point".into()));
+            }
+            if w.waypoints.is_some() && w.count != 1 {
+                return Err(bad("workers.count", "a fixed route is for one worker".into()));
+            }
+        }
+        for m in &self.machines {
+            if m.waypoints.as_ref().is_some_and(|p| p.is_empty()) {
+                return Err(bad("machines.waypoints", "a route needs at least one point".into()));
+            }
+        }
+        let d = &self.detector;
+        if !(0.0..=1.0).contains(&d.miss_rate) {
+            return Err(bad("detector.miss_rate", "must be within 0..=1".into()));
+        }
+        if d.kind == DetectorKind::Onnx && d.model.is_none() {
+            return Err(bad("detector.model", "kind = \"onnx\" needs a model path".into()));
+        }
+        for f in &self.faults {
+            if f.box_id() == 0 || f.box_id() as usize > self.cameras.count {
+                return Err(bad("faults.box", format!("box {} does not exist", f.box_id())));
+            }
+        }
+        Ok(())
+    }
+
+    /// The settings of box `id` (explicit entry or defaults).
+    pub fn box_spec(&self, id: u16) -> BoxSpec {
+        self.boxes.iter().find(|b| b.id == id).cloned().unwrap_or(BoxSpec {
+            id,
+            name: None,
+            position_m: None,
+            look_at_m: None,
+            link: LinkKind::Tcp,
+            bandwidth_bytes_s: None,
+            wrong_key: false,
+            clock_offset_ms: 0,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"
+name = "t"
+seed = 1
+duration_s = 5.0
+[site]
+size_m = [40.0, 30.0]
+[cameras]
+count = 4
+rgb = { width = 640, height = 360, hfov_deg = 70.0 }
+ir = { width = 320, height = 256, hfov_deg = 50.0 }
+[[faults]]
+kind = "disconnect"
+box = 2
+at_s = 1.0
+duration_s = 2.0
+"#;
+
+    #[test]
+    fn minimal_scenario_parses_with_defaults() {
+        let s = Scenario::from_toml(MINIMAL, Path::new("t.toml")).unwrap();
+        assert_eq!(s.cameras.count, 4);
+        assert_eq!(s.speed, 1.0);
+        assert_eq!(s.faults.len(), 1);
+        assert_eq!(s.faults[0].box_id(), 2);
+    }
+
+    #[test]
+    fn unknown_field_is_an_error_naming_it() {
+        let text = MINIMAL.replace("seed = 1", "seed = 1\nsped = 3");
+        let err = Scenario::from_toml(&text, Path::new("t.toml")).unwrap_err().to_string();
+        assert!(err.contains("sped"), "{err}");
+    }
+
+    #[test]
+    fn unknown_fault_field_is_an_error() {
+        let text = MINIMAL.replace("duration_s = 2.0", "duration_s = 2.0\nlength = 4");
+        let err = Scenario::from_toml(&text, Path::new("t.toml")).unwrap_err().to_string();
+        assert!(err.contains("length"), "{err}");
+    }
+
+    #[test]
+    fn fault_on_missing_box_is_invalid() {
+        let text = MINIMAL.replace("box = 2", "box = 9");
+        let err = Scenario::from_toml(&text, Path::new("t.toml")).unwrap_err().to_string();
+        assert!(err.contains("faults.box"), "{err}");
+    }
+
+    #[test]
+    fn shipped_scenarios_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                Scenario::load(&path).unwrap();
+                n += 1;
+            }
+        }
+        assert!(n >= 3, "expected calm, faults and crowd in {}", dir.display());
+    }
+}

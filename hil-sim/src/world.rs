@@ -1,0 +1,466 @@
+//! The simulated world and its ground truth: workers walking routes or random walks,
+//! machines driving while their engine runs, static equipment with hot spots. Every state
+//! is a pure function of the scenario, its seed and the simulated time, so frames rendered
+//! in any order, on any thread, agree with the truth used for scoring.
+
+use crate::scenario::{Scenario, WorkerSpec};
+use geometry::nalgebra::{Vector2, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// What an actor is, for rendering, detection and scoring.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActorKind {
+    /// A person on foot (detected and tracked as `worker`).
+    Worker,
+    /// A vehicle (detected and tracked by its kind, its engine time counts for CO2).
+    Machine,
+    /// Static equipment (inventory; may carry a heat source).
+    Equipment,
+}
+
+/// Solid shape of an actor, standing on the ground at its position.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Shape {
+    /// Vertical cylinder.
+    Cylinder { radius_m: f64, height_m: f64 },
+    /// Box `[length along heading, width, height]`.
+    Cuboid { size_m: [f64; 3] },
+}
+
+impl Shape {
+    /// Height of the shape, metres.
+    pub fn height_m(&self) -> f64 {
+        match self {
+            Shape::Cylinder { height_m, .. } => *height_m,
+            Shape::Cuboid { size_m } => size_m[2],
+        }
+    }
+}
+
+/// A sphere in the site frame (a heat source).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sphere {
+    pub center_in_site: Vector3<f64>,
+    pub radius_m: f64,
+    pub temperature_c: f64,
+}
+
+/// One actor at one instant.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActorState {
+    /// Stable truth id (index in the world).
+    pub id: u32,
+    pub kind: ActorKind,
+    /// Site class name (`worker`, `excavator`, `transformer`, …).
+    pub class: String,
+    /// Centre of the footprint on the ground (z = 0), site frame, metres.
+    pub position_in_site: Vector3<f64>,
+    /// Heading about z, radians (0 = +x).
+    pub yaw_rad: f64,
+    pub velocity_m_s: Vector2<f64>,
+    pub shape: Shape,
+    /// Body surface temperature, °C.
+    pub body_c: f64,
+    /// Engine running (machines only).
+    pub engine_on: bool,
+    /// Engine-bay temperature now, °C (machines only).
+    pub engine_c: f64,
+    /// RGB albedo of the body, 0–255.
+    pub color: [u8; 3],
+    /// A hot sphere on the actor, if any.
+    pub hot_spot: Option<Sphere>,
+}
+
+/// A polyline parameterised by distance along it.
+#[derive(Debug, Clone)]
+struct Route {
+    points: Vec<Vector2<f64>>,
+    cumulative_m: Vec<f64>,
+}
+
+impl Route {
+    fn new(points: Vec<Vector2<f64>>) -> Self {
+        let mut cumulative_m = Vec::with_capacity(points.len());
+        let mut acc = 0.0;
+        for (i, p) in points.iter().enumerate() {
+            if i > 0 {
+                acc += (p - points[i - 1]).norm();
+            }
+            cumulative_m.push(acc);
+        }
+        Self { points, cumulative_m }
+    }
+
+    fn length_m(&self) -> f64 {
+        self.cumulative_m.last().copied().unwrap_or(0.0)
+    }
+
+    /// Position and unit direction at `distance_m` (clamped to the route).
+    fn at(&self, distance_m: f64) -> (Vector2<f64>, Vector2<f64>) {
+        if self.points.len() < 2 {
+            return (self.points[0], Vector2::new(1.0, 0.0));
+        }
+        let d = distance_m.clamp(0.0, self.length_m());
+        let i = match self.cumulative_m.binary_search_by(|c| c.total_cmp(&d)) {
+            Ok(i) => i.min(self.points.len() - 2),
+            Err(i) => i.saturating_sub(1).min(self.points.len() - 2),
+        };
+        let a = self.points[i];
+        let b = self.points[i + 1];
+        let seg = self.cumulative_m[i + 1] - self.cumulative_m[i];
+        let dir = if seg > 1e-9 {
+            (b - a) / seg
+        } else {
+            Vector2::new(1.0, 0.0)
+        };
+        let f = if seg > 1e-9 {
+            (d - self.cumulative_m[i]) / seg
+        } else {
+            0.0
+        };
+        (a + (b - a) * f, dir)
+    }
+}
+
+/// How an actor moves.
+#[derive(Debug, Clone)]
+enum Motion {
+    /// Walks a route at constant speed (with pauses at waypoints, folded into the route).
+    Walk { route: Route, speed_m_s: f64 },
+    /// Drives a route only while the engine is on.
+    Drive { route: Route, speed_m_s: f64 },
+    /// Stands still.
+    Fixed { position: Vector2<f64>, yaw_rad: f64 },
+}
+
+/// Static description of one actor.
+#[derive(Debug, Clone)]
+struct ActorDef {
+    kind: ActorKind,
+    class: String,
+    shape: Shape,
+    motion: Motion,
+    body_c: f64,
+    color: [u8; 3],
+    engine_on_s: Vec<[f64; 2]>,
+    engine_c: f64,
+    fuel_rate_l_per_h: f64,
+    /// Hot spot relative to the footprint centre, in the actor frame.
+    hot_spot: Option<(Vector3<f64>, f64, f64)>,
+}
+
+/// The world of a scenario.
+#[derive(Debug, Clone)]
+pub struct World {
+    actors: Vec<ActorDef>,
+    ambient_c: f64,
+    duration_s: f64,
+}
+
+/// Total true activity over a time span, the inputs of the truth CO2.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TrueActivity {
+    /// Σ over workers of the time on site, hours.
+    pub worker_hours: f64,
+    /// Per machine: (kind, engine-on hours, fuel rate L/h from the scenario).
+    pub machine_hours: Vec<(String, f64, f64)>,
+}
+
+const WORKER_COLORS: [[u8; 3]; 4] = [[250, 120, 20], [240, 220, 30], [60, 200, 80], [230, 60, 60]];
+
+fn random_route(rng: &mut ChaCha8Rng, area: [f64; 4], length_needed_m: f64, start: Option<Vector2<f64>>) -> Route {
+    let pick =
+        |rng: &mut ChaCha8Rng| Vector2::new(rng.random_range(area[0]..area[2]), rng.random_range(area[1]..area[3]));
+    let mut points = vec![start.unwrap_or_else(|| pick(rng))];
+    let mut total = 0.0;
+    // Bounded: at most 10 000 legs, far more than any scenario walks.
+    while total < length_needed_m && points.len() < 10_000 {
+        let last = points[points.len() - 1];
+        let next = pick(rng);
+        let d = (next - last).norm();
+        if d < 3.0 {
+            continue;
+        }
+        total += d;
+        points.push(next);
+    }
+    Route::new(points)
+}
+
+fn ping_pong(points: &[[f64; 2]], length_needed_m: f64) -> Route {
+    let pts: Vec<Vector2<f64>> = points.iter().map(|p| Vector2::new(p[0], p[1])).collect();
+    if pts.len() < 2 {
+        return Route::new(pts);
+    }
+    let one_way = Route::new(pts.clone()).length_m().max(1e-6);
+    let legs = ((length_needed_m / one_way).ceil() as usize + 1).min(10_000);
+    let mut out = pts.clone();
+    for leg in 1..legs {
+        let next: Vec<_> = if leg % 2 == 1 {
+            pts.iter().rev().skip(1).copied().collect()
+        } else {
+            pts.iter().skip(1).copied().collect()
+        };
+        out.extend(next);
+    }
+    Route::new(out)
+}
+
+impl World {
+    /// Builds the world of a scenario (deterministic in its seed).
+    pub fn new(scenario: &Scenario) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed ^ 0x5157_0001);
+        let [sx, sy] = scenario.site.size_m;
+        let default_area = [
+            4.0_f64.min(sx / 4.0),
+            4.0_f64.min(sy / 4.0),
+            sx - 4.0_f64.min(sx / 4.0),
+            sy - 4.0_f64.min(sy / 4.0),
+        ];
+        let mut actors = Vec::new();
+        let margin_s = scenario.duration_s + 10.0;
+        for w in &scenario.workers {
+            for _ in 0..w.count {
+                let route = worker_route(&mut rng, w, default_area, margin_s);
+                let color = WORKER_COLORS[actors.len() % WORKER_COLORS.len()];
+                actors.push(ActorDef {
+                    kind: ActorKind::Worker,
+                    class: "worker".into(),
+                    shape: Shape::Cylinder {
+                        radius_m: 0.25,
+                        height_m: w.height_m,
+                    },
+                    motion: Motion::Walk {
+                        route,
+                        speed_m_s: w.speed_m_s,
+                    },
+                    body_c: 31.0,
+                    color,
+                    engine_on_s: Vec::new(),
+                    engine_c: 0.0,
+                    fuel_rate_l_per_h: 0.0,
+                    hot_spot: None,
+                });
+            }
+        }
+        for m in &scenario.machines {
+            for _ in 0..m.count {
+                let need = m.speed_m_s * margin_s;
+                let route = match &m.waypoints {
+                    Some(p) => ping_pong(p, need),
+                    None => random_route(&mut rng, m.area_m.unwrap_or(default_area), need, None),
+                };
+                actors.push(ActorDef {
+                    kind: ActorKind::Machine,
+                    class: m.kind.clone(),
+                    shape: Shape::Cuboid { size_m: m.size_m },
+                    motion: Motion::Drive {
+                        route,
+                        speed_m_s: m.speed_m_s,
+                    },
+                    body_c: scenario.site.ambient_c + 4.0,
+                    color: [235, 190, 30],
+                    engine_on_s: m
+                        .engine_on_s
+                        .clone()
+                        .unwrap_or_else(|| vec![[0.0, scenario.duration_s + 1e6]]),
+                    engine_c: m.engine_c,
+                    fuel_rate_l_per_h: m.fuel_rate_l_per_h,
+                    hot_spot: None,
+                });
+            }
+        }
+        for e in &scenario.equipment {
+            actors.push(ActorDef {
+                kind: ActorKind::Equipment,
+                class: e.kind.clone(),
+                shape: Shape::Cuboid { size_m: e.size_m },
+                motion: Motion::Fixed {
+                    position: Vector2::new(e.position_m[0], e.position_m[1]),
+                    yaw_rad: e.yaw_deg.to_radians(),
+                },
+                body_c: e.temperature_c,
+                color: [150, 155, 160],
+                engine_on_s: Vec::new(),
+                engine_c: 0.0,
+                fuel_rate_l_per_h: 0.0,
+                hot_spot: e.hot_spot.as_ref().map(|h| {
+                    (
+                        Vector3::new(h.offset_m[0], h.offset_m[1], h.offset_m[2]),
+                        h.radius_m,
+                        h.temperature_c,
+                    )
+                }),
+            });
+        }
+        Self {
+            actors,
+            ambient_c: scenario.site.ambient_c,
+            duration_s: scenario.duration_s,
+        }
+    }
+
+    /// Number of actors.
+    pub fn len(&self) -> usize {
+        self.actors.len()
+    }
+
+    /// Whether the world has no actors.
+    pub fn is_empty(&self) -> bool {
+        self.actors.is_empty()
+    }
+
+    /// Engine-on seconds of actor `def` within `[0, t_s]`.
+    fn engine_seconds(def: &ActorDef, t_s: f64) -> f64 {
+        def.engine_on_s
+            .iter()
+            .map(|[a, b]| (b.min(t_s) - a.max(0.0)).max(0.0))
+            .sum()
+    }
+
+    fn engine_on(def: &ActorDef, t_s: f64) -> bool {
+        def.engine_on_s.iter().any(|[a, b]| t_s >= *a && t_s < *b)
+    }
+
+    /// Every actor at simulated time `t_s` (seconds since the scenario start).
+    pub fn state_at(&self, t_s: f64) -> Vec<ActorState> {
+        self.actors
+            .iter()
+            .enumerate()
+            .map(|(i, def)| self.actor_at(i, def, t_s))
+            .collect()
+    }
+
+    fn actor_at(&self, i: usize, def: &ActorDef, t_s: f64) -> ActorState {
+        let engine_on = def.kind == ActorKind::Machine && Self::engine_on(def, t_s);
+        let (pos, dir, speed) = match &def.motion {
+            Motion::Walk { route, speed_m_s } => {
+                let (p, d) = route.at(speed_m_s * t_s);
+                (p, d, *speed_m_s)
+            }
+            Motion::Drive { route, speed_m_s } => {
+                let (p, d) = route.at(speed_m_s * Self::engine_seconds(def, t_s));
+                (p, d, if engine_on { *speed_m_s } else { 0.0 })
+            }
+            Motion::Fixed { position, yaw_rad } => (*position, Vector2::new(yaw_rad.cos(), yaw_rad.sin()), 0.0),
+        };
+        let yaw_rad = dir.y.atan2(dir.x);
+        let position_in_site = Vector3::new(pos.x, pos.y, 0.0);
+        let hot_spot = def.hot_spot.map(|(offset, radius_m, temperature_c)| {
+            let (s, c) = yaw_rad.sin_cos();
+            let rotated = Vector3::new(c * offset.x - s * offset.y, s * offset.x + c * offset.y, offset.z);
+            Sphere {
+                center_in_site: position_in_site + rotated,
+                radius_m,
+                temperature_c,
+            }
+        });
+        ActorState {
+            id: i as u32,
+            kind: def.kind,
+            class: def.class.clone(),
+            position_in_site,
+            yaw_rad,
+            velocity_m_s: dir * speed,
+            shape: def.shape,
+            body_c: def.body_c,
+            engine_on,
+            engine_c: if engine_on { def.engine_c } else { self.ambient_c + 6.0 },
+            color: def.color,
+            hot_spot,
+        }
+    }
+
+    /// True activity between the start and `t_s` (clamped to the scenario's duration).
+    pub fn activity_until(&self, t_s: f64) -> TrueActivity {
+        let t = t_s.clamp(0.0, self.duration_s);
+        let mut out = TrueActivity::default();
+        for def in &self.actors {
+            match def.kind {
+                ActorKind::Worker => out.worker_hours += t / 3600.0,
+                ActorKind::Machine => out.machine_hours.push((
+                    def.class.clone(),
+                    Self::engine_seconds(def, t) / 3600.0,
+                    def.fuel_rate_l_per_h,
+                )),
+                ActorKind::Equipment => {}
+            }
+        }
+        out
+    }
+}
+
+fn worker_route(rng: &mut ChaCha8Rng, w: &WorkerSpec, area: [f64; 4], margin_s: f64) -> Route {
+    let need = w.speed_m_s * margin_s;
+    match &w.waypoints {
+        Some(p) => ping_pong(p, need),
+        None => random_route(rng, w.area_m.unwrap_or(area), need, None),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn scenario(extra: &str) -> Scenario {
+        let text = format!(
+            r#"
+name = "w"
+seed = 3
+duration_s = 60.0
+[site]
+size_m = [40.0, 30.0]
+[cameras]
+count = 1
+rgb = {{ width = 64, height = 48, hfov_deg = 60.0 }}
+ir = {{ width = 32, height = 24, hfov_deg = 50.0 }}
+{extra}
+"#
+        );
+        Scenario::from_toml(&text, Path::new("w.toml")).unwrap()
+    }
+
+    #[test]
+    fn walker_follows_route_at_its_speed() {
+        let s = scenario("[[workers]]\nwaypoints = [[0.0, 0.0], [10.0, 0.0]]\nspeed_m_s = 1.0");
+        let w = World::new(&s);
+        let a = &w.state_at(4.0)[0];
+        assert!((a.position_in_site.x - 4.0).abs() < 1e-9);
+        // Back and forth: at 14 s it is on the way back at x = 6.
+        let b = &w.state_at(14.0)[0];
+        assert!((b.position_in_site.x - 6.0).abs() < 1e-9, "{}", b.position_in_site);
+        assert!(b.velocity_m_s.x < 0.0);
+    }
+
+    #[test]
+    fn machine_moves_only_with_engine_on_and_counts_hours() {
+        let s = scenario(
+            "[[machines]]\nkind = \"excavator\"\nsize_m = [6.0, 3.0, 3.0]\nwaypoints = [[0.0, 5.0], [30.0, 5.0]]\nspeed_m_s = 2.0\nengine_on_s = [[0.0, 5.0], [20.0, 30.0]]",
+        );
+        let w = World::new(&s);
+        let at10 = w.state_at(10.0)[0].position_in_site.x;
+        let at15 = w.state_at(15.0)[0].position_in_site.x;
+        assert_eq!(at10, at15, "engine off: machine stands");
+        assert!((at10 - 10.0).abs() < 1e-9);
+        let act = w.activity_until(60.0);
+        assert!((act.machine_hours[0].1 - 15.0 / 3600.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn random_walks_stay_in_their_area_and_are_deterministic() {
+        let s = scenario("[[workers]]\ncount = 5\narea_m = [5.0, 5.0, 35.0, 25.0]");
+        let w1 = World::new(&s);
+        let w2 = World::new(&s);
+        for t in [0.0, 7.5, 33.3, 59.9] {
+            let a = w1.state_at(t);
+            assert_eq!(a, w2.state_at(t));
+            for x in &a {
+                let p = x.position_in_site;
+                assert!(p.x >= 5.0 && p.x <= 35.0 && p.y >= 5.0 && p.y <= 25.0, "{p}");
+            }
+        }
+        assert!((w1.activity_until(30.0).worker_hours - 5.0 * 30.0 / 3600.0).abs() < 1e-12);
+    }
+}
