@@ -424,8 +424,46 @@ pub fn remap<T: RemapPixel, const C: usize>(
     dst: &mut [T],
 ) -> Result<(), UndistortError> {
     map.check(src, dst, C)?;
+    remap_span::<T, C>(map, src, dst, 0);
+    remap_border::<T, C>(map, src, dst);
+    Ok(())
+}
+
+/// [`remap`] split by rows over `threads` scoped threads (1 = same as [`remap`]).
+pub fn remap_threads<T: RemapPixel + Send + Sync, const C: usize>(
+    map: &UndistortMap,
+    src: &[T],
+    dst: &mut [T],
+    threads: usize,
+) -> Result<(), UndistortError> {
+    map.check(src, dst, C)?;
+    let threads = threads.clamp(1, map.dst_height as usize);
+    let rows_per = (map.dst_height as usize).div_ceil(threads);
+    let chunk = rows_per * map.dst_width as usize * C;
+    std::thread::scope(|scope| {
+        for (i, part) in dst.chunks_mut(chunk).enumerate() {
+            let first_pixel = i * rows_per * map.dst_width as usize;
+            scope.spawn(move || remap_span::<T, C>(map, src, part, first_pixel));
+        }
+    });
+    remap_border::<T, C>(map, src, dst);
+    Ok(())
+}
+
+/// The fast path over destination pixels `first_pixel..` covered by `dst`; border pixels are
+/// left 0 here and filled by [`remap_border`].
+#[inline(always)]
+fn remap_span<T: RemapPixel, const C: usize>(
+    map: &UndistortMap,
+    src: &[T],
+    dst: &mut [T],
+    first_pixel: usize,
+) {
     let stride = map.src_width as usize * C;
-    for ((out, &idx), &f) in dst.chunks_exact_mut(C).zip(&map.tap_index).zip(&map.frac) {
+    let n = dst.len() / C;
+    let taps = &map.tap_index[first_pixel..first_pixel + n];
+    let fracs = &map.frac[first_pixel..first_pixel + n];
+    for ((out, &idx), &f) in dst.chunks_exact_mut(C).zip(taps).zip(fracs) {
         if idx == OUTSIDE {
             out.fill(T::default());
             continue;
@@ -443,6 +481,10 @@ pub fn remap<T: RemapPixel, const C: usize>(
             out[c] = T::blend([top[c], top[C + c], bottom[c], bottom[C + c]], w);
         }
     }
+}
+
+/// Destination pixels whose taps straddle the source border: out-of-image taps read 0.
+fn remap_border<T: RemapPixel, const C: usize>(map: &UndistortMap, src: &[T], dst: &mut [T]) {
     for b in &map.border {
         let w = weights(u32::from(b.fx), u32::from(b.fy));
         let tap = |x: i32, y: i32, c: usize| -> T {
@@ -465,12 +507,21 @@ pub fn remap<T: RemapPixel, const C: usize>(
             );
         }
     }
-    Ok(())
 }
 
 /// [`remap`] of interleaved RGB8.
 pub fn remap_rgb8(map: &UndistortMap, src: &[u8], dst: &mut [u8]) -> Result<(), UndistortError> {
     remap::<u8, 3>(map, src, dst)
+}
+
+/// [`remap_threads`] of interleaved RGB8.
+pub fn remap_rgb8_threads(
+    map: &UndistortMap,
+    src: &[u8],
+    dst: &mut [u8],
+    threads: usize,
+) -> Result<(), UndistortError> {
+    remap_threads::<u8, 3>(map, src, dst, threads)
 }
 
 /// [`remap`] of Gray8.
