@@ -1,0 +1,207 @@
+//! The live CO2 ledger of a running host: the worker-time and machine operating time the
+//! tracker accumulates ([`crate::snapshot::Activity`]) are recorded into a `co2::Ledger` as
+//! increments, each under a key unique to its interval (so re-recording is a no-op), and the
+//! dashboard's `/api/co2` is the ledger's period report — every total traceable to entries.
+//!
+//! Activity records from supervisors (the CSV of `host co2`) can be ingested into the same
+//! ledger at start-up, so the live view shows materials, transport and energy too.
+
+use crate::snapshot::Activity;
+use crate::HostHandle;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// Errors of the live ledger.
+#[derive(Debug, thiserror::Error)]
+pub enum LiveCo2Error {
+    /// The ledger refused a record or could not be opened.
+    #[error(transparent)]
+    Ledger(#[from] co2::LedgerError),
+    /// The report could not be built (e.g. a machine kind missing from `[[co2.machinery]]`).
+    #[error(transparent)]
+    Report(#[from] co2::ReportError),
+    /// An activity CSV could not be opened.
+    #[error("activity file {path}: {source}")]
+    Open {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A row of an activity CSV is wrong (the error names the line).
+    #[error("activity file {path}: {source}")]
+    Csv {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Which line and why.
+        #[source]
+        source: co2::CsvError,
+    },
+    /// The `[co2]` section does not resolve.
+    #[error(transparent)]
+    Config(#[from] co2::ConfigError),
+}
+
+/// The host's live ledger.
+pub struct LiveCo2 {
+    ledger: co2::Ledger,
+    config: co2::Co2Config,
+    site_id: String,
+    period: co2::PeriodSpec,
+    /// Cumulative activity already recorded.
+    recorded_worker_s: f64,
+    recorded_machine_s: BTreeMap<String, f64>,
+}
+
+impl std::fmt::Debug for LiveCo2 {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LiveCo2").field("site_id", &self.site_id).field("recorded_worker_s", &self.recorded_worker_s).finish()
+    }
+}
+
+impl LiveCo2 {
+    /// A live ledger for `site`, reporting in periods of `period`.
+    pub fn new(site: &site::SiteConfig, ledger: co2::Ledger, period: co2::PeriodSpec) -> Self {
+        Self {
+            ledger,
+            config: site.co2.clone(),
+            site_id: site.site.id.clone(),
+            period,
+            recorded_worker_s: 0.0,
+            recorded_machine_s: BTreeMap::new(),
+        }
+    }
+
+    /// Ingests a supervisor's activity CSV (idempotent: the same rows twice count once).
+    pub fn ingest_csv(&mut self, path: &Path) -> Result<co2::IngestSummary, LiveCo2Error> {
+        let file = std::fs::File::open(path).map_err(|source| LiveCo2Error::Open { path: path.to_path_buf(), source })?;
+        let resolved = self.config.resolve()?;
+        let rows = co2::activity::read_csv(std::io::BufReader::new(file), &resolved)
+            .map_err(|source| LiveCo2Error::Csv { path: path.to_path_buf(), source })?;
+        Ok(self.ledger.ingest_csv_rows(&self.site_id, &rows)?)
+    }
+
+    /// Records what accrued since the last call (host time `now_us` ends the interval).
+    pub fn update(&mut self, activity: &Activity, now_us: u64) -> Result<(), LiveCo2Error> {
+        let time_us = now_us as i64;
+        let worker_s = activity.worker_seconds - self.recorded_worker_s;
+        if worker_s > 0.0 {
+            let key = format!("labour/{}/{now_us}", activity.since_us);
+            self.ledger.record_live(&co2::LiveActivity {
+                site_id: &self.site_id,
+                source: "host",
+                key: &key,
+                time_us,
+                kind: co2::LiveKind::Labour { worker_seconds: worker_s },
+            })?;
+            self.recorded_worker_s = activity.worker_seconds;
+        }
+        for (kind, total_s) in &activity.machine_operating_seconds {
+            let done = self.recorded_machine_s.get(kind).copied().unwrap_or(0.0);
+            let delta = total_s - done;
+            if delta > 0.0 {
+                let key = format!("machinery/{kind}/{}/{now_us}", activity.since_us);
+                self.ledger.record_live(&co2::LiveActivity {
+                    site_id: &self.site_id,
+                    source: "host",
+                    key: &key,
+                    time_us,
+                    kind: co2::LiveKind::Machinery { kind, operating_seconds: delta },
+                })?;
+                self.recorded_machine_s.insert(kind.clone(), *total_s);
+            }
+        }
+        Ok(())
+    }
+
+    /// The period report over everything in the ledger.
+    pub fn report(&self) -> Result<co2::Report, LiveCo2Error> {
+        Ok(co2::Report::build(&self.ledger, &self.config, &self.site_id, self.period)?)
+    }
+}
+
+/// A [`LiveCo2`] shared between its update task and the dashboard.
+#[derive(Debug, Clone)]
+pub struct SharedLiveCo2(pub Arc<Mutex<LiveCo2>>);
+
+impl SharedLiveCo2 {
+    /// Wraps a live ledger.
+    pub fn new(live: LiveCo2) -> Self {
+        Self(Arc::new(Mutex::new(live)))
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, LiveCo2> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Records the host's activity every `period` until the host shuts down, then once more.
+    pub async fn run(self, handle: HostHandle, period: Duration) {
+        let mut tick = tokio::time::interval(period);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        loop {
+            tokio::select! {
+                _ = handle.stopped() => break,
+                _ = tick.tick() => {}
+            }
+            self.record_now(&handle);
+        }
+        self.record_now(&handle);
+    }
+
+    /// Records the activity of the host's current snapshot.
+    pub fn record_now(&self, handle: &HostHandle) {
+        let snap = handle.snapshot();
+        if let Err(e) = self.lock().update(&snap.activity, snap.time_us) {
+            tracing::warn!(error = %e, "live CO2 record failed");
+        }
+    }
+}
+
+impl crate::dashboard::Co2Source for SharedLiveCo2 {
+    fn report(&self) -> Result<co2::Report, String> {
+        self.lock().report().map_err(|e| e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn site() -> site::SiteConfig {
+        let text = r#"
+[site]
+id = "t"
+origin_lat_deg = 0.0
+origin_lon_deg = 0.0
+[co2]
+baseline_t = 1.0
+[[co2.machinery]]
+kind = "excavator"
+fuel_rate_l_per_h = 18.0
+fuel = "Diesel"
+"#;
+        site::SiteConfig::from_str(text, "test.toml").unwrap()
+    }
+
+    #[test]
+    fn increments_add_up_to_the_estimate_and_repeats_count_once() {
+        let site = site();
+        let mut live = LiveCo2::new(&site, co2::Ledger::open_in_memory().unwrap(), co2::PeriodSpec::seconds(10));
+        let mut activity = Activity { since_us: 1_000_000, worker_seconds: 0.0, machine_operating_seconds: BTreeMap::new() };
+        for step in 1..=20u64 {
+            activity.worker_seconds = 6.0 * step as f64;
+            activity.machine_operating_seconds.insert("excavator".into(), 0.5 * step as f64);
+            live.update(&activity, 1_000_000 + step * 1_000_000).unwrap();
+            // The same snapshot again records nothing new.
+            live.update(&activity, 1_000_000 + step * 1_000_000).unwrap();
+        }
+        let report = live.report().unwrap();
+        let expected = co2::estimate_live_t(120.0, [("excavator", 10.0)], &site.co2).unwrap();
+        assert!((report.total.total_t - expected).abs() < 1e-12, "{} vs {expected}", report.total.total_t);
+        assert_eq!(report.baseline_t, Some(1.0));
+        assert_eq!(report.periods.len(), 2, "20 s of activity in 10 s periods");
+    }
+}
