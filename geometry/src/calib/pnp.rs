@@ -102,9 +102,9 @@ fn planar_pose(
     Some(camera_from_plane * plane_from_world)
 }
 
-/// Frame with z along the points' normal when they are coplanar (smallest spread below 1e-3
-/// of the largest), else `None`.
-fn plane_frame(world: &[Vector3<f64>]) -> Option<Iso3> {
+/// Frame with z along the points' best-fit normal when they are coplanar within `flatness`
+/// (smallest spread over the largest), else `None`.
+fn plane_frame(world: &[Vector3<f64>], flatness: f64) -> Option<Iso3> {
     let mean = world.iter().fold(Vector3::zeros(), |a, p| a + p) / world.len() as f64;
     let mut cov = Matrix3::zeros();
     for p in world {
@@ -115,7 +115,10 @@ fn plane_frame(world: &[Vector3<f64>]) -> Option<Iso3> {
     let mut order = [0usize, 1, 2];
     order.sort_by(|a, b| eig.eigenvalues[*b].total_cmp(&eig.eigenvalues[*a]));
     let (l0, l2) = (eig.eigenvalues[order[0]], eig.eigenvalues[order[2]]);
-    if l0 <= 0.0 || l2.max(0.0).sqrt() > 1e-3 * l0.sqrt() {
+    if l0 <= 0.0
+        || eig.eigenvalues[order[1]] <= 1e-12 * l0
+        || l2.max(0.0).sqrt() > flatness * l0.sqrt()
+    {
         return None;
     }
     let e1: Vector3<f64> = eig.eigenvectors.column(order[0]).into_owned();
@@ -199,20 +202,38 @@ pub fn camera_from_world(
         .iter()
         .map(|p| Point2::from(camera.undistort_to_normalized(p)))
         .collect();
-    let start = match plane_frame(world) {
-        Some(plane_from_world) => planar_pose(world, &normalised, &plane_from_world),
-        None if world.len() >= 6 => dlt_pose(world, &normalised),
-        None => {
-            return Err(CalibError::TooFewPoints {
-                needed: 6,
-                got: world.len(),
-            })
+    // Starts: the (best-fit) plane's homography, and the 3D DLT when there are enough points;
+    // nearly planar sets make the DLT ill-conditioned, so both are refined and the best kept.
+    let (plane_from_world, planar) = match plane_frame(world, 1e-3) {
+        Some(f) => (Some(f), true),
+        None => (plane_frame(world, f64::INFINITY), false),
+    };
+    let mut starts = Vec::new();
+    if let Some(f) = plane_from_world {
+        starts.extend(planar_pose(world, &normalised, &f));
+    }
+    if !planar && world.len() >= 6 {
+        starts.extend(dlt_pose(world, &normalised));
+    }
+    let mut best: Option<(Iso3, Vec<f64>)> = None;
+    let mut last_err = CalibError::Degenerate {
+        what: "PnP start (collinear points?)",
+    };
+    for start in starts {
+        match refine_pose(camera, world, pixels, &start) {
+            Ok((pose, res)) => {
+                let ss: f64 = res.iter().map(|r| r * r).sum();
+                if best
+                    .as_ref()
+                    .is_none_or(|(_, b)| ss < b.iter().map(|r| r * r).sum::<f64>())
+                {
+                    best = Some((pose, res));
+                }
+            }
+            Err(e) => last_err = e,
         }
     }
-    .ok_or(CalibError::Degenerate {
-        what: "PnP start (collinear points?)",
-    })?;
-    refine_pose(camera, world, pixels, &start)
+    best.ok_or(last_err)
 }
 
 /// Site extrinsics of a camera from surveyed ground control points (site frame, metres).
