@@ -20,7 +20,10 @@ pub enum CameraKind {
 }
 
 /// Camera calibration as carried in `Hello` (OpenCV conventions: pixel centres at integer
-/// coordinates, distortion k1 k2 p1 p2 k3).
+/// coordinates, distortion k1 k2 p1 p2 k3). Frozen (nested in Hello).
+///
+/// Layout: `width` varint ‖ `height` varint ‖ fx fy cx cy 4×f64 LE ‖ distortion 5×f64 LE ‖
+/// `site_from_camera` (0x00 | 0x01 ‖ [`Pose`]) — 82 or 139 bytes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraCalibration {
     pub width: u32,
@@ -36,6 +39,8 @@ pub struct CameraCalibration {
 }
 
 /// A rigid transform `a_from_b`: translation in metres and a unit quaternion `[w, x, y, z]`.
+///
+/// Layout: 3×f64 LE ‖ 4×f64 LE — 56 bytes. Frozen.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Pose {
     pub translation_m: [f64; 3],
@@ -43,7 +48,11 @@ pub struct Pose {
 }
 
 /// One object detection. 10 bytes on the wire: fixed-width box so the size never depends
-/// on where the object is.
+/// on where the object is. Frozen (Vec element).
+///
+/// ```text
+/// | class u8 | score u8 | x0 u16 LE | y0 u16 LE | x1 u16 LE | y1 u16 LE |   = 10 B
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Detection {
     /// Index into the model class list sent in `Hello` (after the edge's class map).
@@ -55,7 +64,11 @@ pub struct Detection {
     pub bbox: QBox,
 }
 
-/// A heat spot found in the IR image (S1 §2.4.1). 16 bytes on the wire.
+/// A heat spot found in the IR image (S1 §2.4.1). 16 bytes on the wire. Frozen (Vec element).
+///
+/// ```text
+/// | bbox 4×u16 LE (8 B) | centroid 2×u16 LE (4 B) | peak i16 LE | mean i16 LE |   = 16 B
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct HeatSpot {
     /// Bounding box, normalised like [`Detection::bbox`], in IR image coordinates.
@@ -117,6 +130,8 @@ fixed_u16_array!(QBox, 4, 8);
 fixed_u16_array!(QPoint, 2, 4);
 
 /// Background statistics of S0 Eq. 9–11, each as a fraction ×10000.
+///
+/// Layout: `gvi_e4` varint ‖ `soi_e4` varint — 2–6 bytes. Frozen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct MaskStats {
     /// Green view index (share of vegetation pixels).
@@ -125,7 +140,13 @@ pub struct MaskStats {
     pub soi_e4: u16,
 }
 
-/// What one camera saw in one frame.
+/// What one camera saw in one frame (edge → host, kind 16).
+///
+/// ```text
+/// | seq varint u32 | camera u8 | capture_time_us varint u64 |
+/// | n_det varint | n_det × Detection (10 B) | n_heat varint | n_heat × HeatSpot (16 B) |
+/// | mask: gvi varint, soi varint | site_from_rig: 0x00 | 0x01 ‖ PoseF32 (40 B) | ← append here
+/// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FrameReport {
     /// Per-device report sequence number (dedup key with the device id); strictly increasing.
@@ -141,6 +162,8 @@ pub struct FrameReport {
 }
 
 /// A compact pose for per-frame rig poses: f64 position, f32 quaternion `[w, x, y, z]`.
+///
+/// Layout: 3×f64 LE ‖ 4×f32 LE — 40 bytes. Frozen.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PoseF32 {
     pub translation_m: [f64; 3],
@@ -160,7 +183,10 @@ pub enum SourceState {
     Absent,
 }
 
-/// Health of one source.
+/// Health of one source. Frozen (Vec element).
+///
+/// Layout: camera u8 ‖ state u8 ‖ fps_centi varint ‖ frames_total, frames_dropped,
+/// failures varints.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SourceHealth {
     pub camera: CameraKind,
@@ -172,7 +198,15 @@ pub struct SourceHealth {
     pub failures: u64,
 }
 
-/// Sent by the box every second.
+/// Sent by the box every second (edge → host, kind 17).
+///
+/// ```text
+/// | time_us varint | uptime_s varint | n varint | n × SourceHealth |
+/// | m varint | m × (name: len varint ‖ UTF-8, fps_centi varint) | queue_depth varint |
+/// | queue_dropped varint | buffer_len varint | buffer_capacity varint |
+/// | buffer_overflowed varint | board_temp: 0x00 | 0x01 ‖ zigzag varint i16 |
+/// | last_ack_times_us: 0x00 | 0x01 ‖ varint ‖ varint |                      ← append here
+/// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Health {
     /// Send time, UTC microseconds on the box's clock.
@@ -197,7 +231,14 @@ pub struct Health {
     pub last_ack_times_us: Option<(u64, u64)>,
 }
 
-/// Introduces a box (edge → host), first message of a connection.
+/// Introduces a box (edge → host, kind 1), first message of a connection; unauthenticated
+/// but bound into the handshake transcript (its exact payload bytes are hashed).
+///
+/// ```text
+/// | device varint u16 | protocol_version u8 | software_version len ‖ UTF-8 |
+/// | rgb CameraCalibration | ir CameraCalibration | n varint | n × (len ‖ UTF-8) |
+/// | time_us varint |                                                      ← append here
+/// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Hello {
     pub device: DeviceId,
@@ -211,7 +252,9 @@ pub struct Hello {
     pub time_us: u64,
 }
 
-/// Host → edge: cumulative acknowledgement of reports up to and including `seq`.
+/// Host → edge (kind 18): cumulative acknowledgement of reports up to and including `seq`.
+///
+/// Layout: `seq` varint u32 ‖ `host_time_us` varint u64 ‖ (append here).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Ack {
     pub seq: u32,
@@ -219,7 +262,10 @@ pub struct Ack {
     pub host_time_us: u64,
 }
 
-/// Host → edge: run-time settings; `None` leaves a setting as it is.
+/// Host → edge (kind 19): run-time settings; `None` leaves a setting as it is.
+///
+/// Layout: each field 0x00 (None) | 0x01 ‖ value (u8 raw, u16 varint, i16 zigzag varint,
+/// u8 raw), in declaration order ‖ (append here).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct Config {
     /// Minimum detection score sent, ×255.
@@ -232,7 +278,9 @@ pub struct Config {
     pub max_rate_hz: Option<u8>,
 }
 
-/// Either side ends the session on purpose.
+/// Either side ends the session on purpose (kind 20).
+///
+/// Layout: `reason` len varint ‖ UTF-8 ‖ (append here).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Bye {
     pub reason: String,

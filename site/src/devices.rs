@@ -56,6 +56,16 @@ pub enum LinkConfig {
     },
 }
 
+impl LinkConfig {
+    /// Opens this link from the box side (TCP connect, or opening the serial port).
+    pub async fn connect(&self) -> Result<protocol::link::Link, protocol::link::LinkError> {
+        match self {
+            Self::Tcp { addr } => protocol::link::Link::connect_tcp(addr.as_str()).await,
+            Self::Serial { path, baud } => protocol::link::Link::open_serial(path, *baud),
+        }
+    }
+}
+
 /// One camera: model and mounting.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CameraConfig {
@@ -144,6 +154,20 @@ impl DeviceConfig {
     /// Pose of the IR camera in the site frame (`None` for a moving box).
     pub fn site_from_ir(&self) -> Option<Iso3> {
         self.ir.site_from_camera()
+    }
+
+    /// The `Hello` this box introduces itself with: its id, both calibrations and the site
+    /// class list of its edge settings.
+    pub fn hello(&self, software_version: &str, time_us: u64) -> protocol::Hello {
+        protocol::Hello {
+            device: self.id,
+            protocol_version: protocol::PROTOCOL_VERSION,
+            software_version: software_version.into(),
+            rgb: self.rgb.to_calibration(),
+            ir: self.ir.to_calibration(),
+            classes: self.edge.classes.clone(),
+            time_us,
+        }
     }
 
     /// Whether the box moves (either camera has `pose = "moving"`).

@@ -55,6 +55,12 @@ fn example_parses_with_every_section() {
     assert_eq!(site.zones.len(), 2);
     assert_eq!(site.co2.machinery[0].fuel_rate_l_per_h, 18.0);
     assert_eq!(site.keys().len(), 3);
+    let hello = north.hello("edge 0.1.0", 5);
+    assert_eq!(
+        (hello.device, hello.classes.len(), hello.ir.width),
+        (1, 4, 640)
+    );
+    assert!(hello.rgb.site_from_camera.is_some());
 }
 
 #[test]
