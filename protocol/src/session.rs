@@ -25,7 +25,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::auth::{random_nonce, AuthError, DeviceKey, KeyStore, Opener, Sealer, Transcript};
-use crate::envelope::{decode_plain, encode_plain, EnvelopeError, Header, Message, MessageKind};
+use crate::envelope::{
+    decode_plain, encode_plain, kind_is_authenticated, EnvelopeError, Header, Message, MessageKind,
+};
 use crate::framing::{encode_frame, DecoderStats, FrameDecoder, FrameError};
 use crate::link::{Link, LinkError, LinkRx, LinkTx};
 use crate::messages::{Challenge, DeviceId, Hello, Proof, Refused, Welcome};
@@ -94,6 +96,14 @@ pub enum SessionError {
     /// An outgoing message is too large to frame.
     #[error(transparent)]
     Frame(#[from] FrameError),
+    /// A new Hello arrived inside the session: the box restarted on a link that stayed up
+    /// (serial). The session is over; run the host handshake again on the link (the box
+    /// retries its Hello after its handshake timeout).
+    #[error("device {device} started a new handshake inside the session")]
+    PeerRestarted {
+        /// The device of this session.
+        device: DeviceId,
+    },
 }
 
 impl SessionError {
@@ -329,6 +339,15 @@ impl SessionRx {
                     .fetch_add(1, Ordering::Relaxed);
                 Ok(v)
             }
+            Err(AuthError::NotAuthenticated { kind }) if kind == MessageKind::Hello as u8 => {
+                tracing::info!(
+                    device = self.device,
+                    "new Hello inside the session: peer restarted"
+                );
+                Err(SessionError::PeerRestarted {
+                    device: self.device,
+                })
+            }
             Err(e) => {
                 self.reader.counters.count_rejection(&e);
                 tracing::debug!(device = self.device, error = %e, "frame rejected");
@@ -350,6 +369,16 @@ impl SessionRx {
     /// Snapshot of the counters.
     pub fn stats(&self) -> SessionStats {
         self.reader.counters.snapshot()
+    }
+}
+
+/// Gives the link back from a session's halves (after [`SessionError::PeerRestarted`] on a
+/// serial line, to run [`host_handshake`] again on the same port). Bytes of a partly
+/// received frame are discarded.
+pub fn into_link(tx: SessionTx, rx: SessionRx) -> Link {
+    Link {
+        tx: tx.link,
+        rx: rx.reader.link,
     }
 }
 
@@ -391,12 +420,22 @@ async fn send_plain(
     Ok(payload)
 }
 
-/// Next handshake payload that decodes as a plain frame; authenticated kinds are returned
-/// raw for the caller to open.
+/// Next handshake payload with a readable header. Authenticated frames other than Welcome
+/// are leftovers of a previous session on the same line (a serial link survives a box
+/// restart) and are skipped; Welcome is returned raw for the caller to open.
 async fn next_handshake(reader: &mut FrameReader) -> Result<(Vec<u8>, Header), SessionError> {
     loop {
         let payload = reader.next_payload().await?;
         match Header::decode(&payload) {
+            Ok((header, _))
+                if kind_is_authenticated(header.kind)
+                    && header.kind != MessageKind::Welcome as u8 =>
+            {
+                tracing::debug!(
+                    kind = header.kind,
+                    "skipping a stale session frame during the handshake"
+                )
+            }
             Ok((header, _)) => return Ok((payload, header)),
             Err(e) => tracing::debug!(error = %e, "dropping undecodable handshake frame"),
         }

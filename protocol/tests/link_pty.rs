@@ -128,3 +128,92 @@ async fn serial_wrong_key_is_refused() {
         Err(SessionError::BadProof { device: 3 })
     ));
 }
+
+/// A box restarts on a serial line that stays up: the host sees its new Hello inside the old
+/// session, gets the link back, handshakes again; the box's retry gets through.
+#[tokio::test]
+async fn box_restart_on_the_same_serial_line_is_rehandshaked() {
+    use protocol::session::{edge_handshake_with_timeout, into_link};
+    use std::time::Duration;
+    let (master, _slave, slave_path) = raw_pty();
+    let keys = HashMap::from([(3u16, common::key(3))]);
+    let host = tokio::spawn(async move {
+        let mut link = host_link(master);
+        let mut sessions = 0;
+        let mut seqs = Vec::new();
+        loop {
+            let (_, session) =
+                match host_handshake(link, &keys, |_| seqs_last(&seqs), &common::clock()).await {
+                    Ok(ok) => ok,
+                    Err(e) => panic!("host handshake: {e}"),
+                };
+            sessions += 1;
+            let (tx, mut rx) = (session.tx, session.rx);
+            loop {
+                match rx.recv().await {
+                    Ok(Message::FrameReport(r)) => seqs.push(r.seq),
+                    Ok(Message::Bye(_)) => return (sessions, seqs),
+                    Ok(other) => panic!("unexpected {other:?}"),
+                    Err(SessionError::PeerRestarted { device: 3 }) => break,
+                    Err(e) if e.is_frame_rejection() => {}
+                    Err(e) => panic!("host: {e}"),
+                }
+            }
+            link = into_link(tx, rx);
+        }
+    });
+    fn seqs_last(seqs: &[u32]) -> Option<u32> {
+        seqs.last().copied()
+    }
+
+    // First life of the box.
+    let link = Link::open_serial(&slave_path, 115_200).unwrap();
+    let session = edge_handshake(link, &common::key(3), &common::hello(3), &common::clock())
+        .await
+        .unwrap();
+    let mut tx = session.tx;
+    tx.send(&Message::FrameReport(common::report(1, 2, 0)))
+        .await
+        .unwrap();
+    tx.send(&Message::FrameReport(common::report(2, 2, 0)))
+        .await
+        .unwrap();
+    drop((tx, session.rx));
+    // Second life: reopen the port (the old threads release it within their poll period) and
+    // retry the handshake as the edge runtime does.
+    let mut attempt = 0;
+    let session = loop {
+        attempt += 1;
+        assert!(attempt < 20, "no handshake after the restart");
+        let link = match Link::open_serial(&slave_path, 115_200) {
+            Ok(link) => link,
+            Err(_) => {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                continue;
+            }
+        };
+        let timeout = Duration::from_millis(300);
+        match edge_handshake_with_timeout(
+            link,
+            &common::key(3),
+            &common::hello(3),
+            &common::clock(),
+            timeout,
+        )
+        .await
+        {
+            Ok(s) => break s,
+            Err(SessionError::Timeout { .. }) => continue,
+            Err(e) => panic!("edge: {e}"),
+        }
+    };
+    assert_eq!(session.last_acked_seq, Some(2));
+    let mut tx = session.tx;
+    tx.send(&Message::FrameReport(common::report(3, 2, 0)))
+        .await
+        .unwrap();
+    tx.close("done").await.unwrap();
+    let (sessions, seqs) = host.await.unwrap();
+    assert_eq!(sessions, 2);
+    assert_eq!(seqs, vec![1, 2, 3]);
+}
