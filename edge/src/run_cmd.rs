@@ -1,10 +1,298 @@
-//! CLI subcommand (placeholder until its owner lands it).
+//! `edge run`: reads the site file, builds this box's sources and pipeline from its
+//! `[devices.edge]` settings, and runs [`crate::runtime::run_box`] until Ctrl-C (or
+//! `--duration-s`). A dead camera is logged, reported in `Health` and retried; only a broken
+//! configuration (file, model) stops the command.
 
-/// Arguments of this subcommand.
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use protocol::time::{SharedClock, SystemClock};
+use protocol::CameraKind;
+use site::devices::{DeviceConfig, LinkConfig};
+use site::edge::{EdgeSettings, SourceSettings};
+
+use crate::detect::{ClassMapConfig, DecodeParams, OrtDetector, OrtDetectorConfig};
+use crate::pipeline::{Pipeline, PipelineConfig};
+use crate::runtime::{run_box, BoxSpec, BoxStats, LinkTarget, RuntimeOptions};
+use crate::sources::{FrameSource, ReopeningSource};
+use crate::stages::UndistortStage;
+use crate::thermal::{HeatParams, LinearRadiometry};
+
+/// Arguments of `edge run`.
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// The site file (site.toml) that describes this box among the others.
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// This box: its numeric device id or its name in the site file.
+    #[arg(long, value_name = "ID|NAME")]
+    pub device: String,
+    /// Directory of the on-disk buffer of un-acked reports (overrides `buffer_dir`; default
+    /// `edge-buffer/device-<id>` in the working directory).
+    #[arg(long, value_name = "DIR")]
+    pub buffer_dir: Option<PathBuf>,
+    /// Connect to this `host:port` over TCP instead of the link in the site file.
+    #[arg(long, value_name = "HOST:PORT")]
+    pub host: Option<String>,
+    /// Stop after this many seconds instead of waiting for Ctrl-C (measurements, tests).
+    #[arg(long, value_name = "SECONDS")]
+    pub duration_s: Option<f64>,
+}
 
-/// Runs the subcommand.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("not built yet")
+/// Runs `edge run`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .try_init();
+    let site = site::SiteConfig::load(&args.config)
+        .with_context(|| format!("reading site file {}", args.config.display()))?;
+    let device = match args.device.parse::<protocol::DeviceId>() {
+        Ok(id) => site.device(id),
+        Err(_) => site.device_by_name(&args.device),
+    }
+    .with_context(|| {
+        format!(
+            "device `{}` is not in {}",
+            args.device,
+            args.config.display()
+        )
+    })?
+    .clone();
+    let base = args
+        .config
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let clock: SharedClock = Arc::new(SystemClock);
+    let spec = box_spec(&device, &base, &args, clock)?;
+
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("edge-io")
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let duration = args.duration_s.map(Duration::from_secs_f64);
+    let stats = runtime.block_on(async move {
+        let shutdown = async move {
+            match duration {
+                Some(d) => tokio::time::sleep(d).await,
+                None => {
+                    if let Err(e) = tokio::signal::ctrl_c().await {
+                        tracing::error!(error = %e, "cannot wait for Ctrl-C; running until killed");
+                        std::future::pending::<()>().await;
+                    }
+                }
+            }
+        };
+        run_box(spec, shutdown).await
+    })?;
+    print_stats(device.id, &stats);
+    Ok(())
+}
+
+fn print_stats(device: protocol::DeviceId, stats: &BoxStats) {
+    println!(
+        "box {device}: {} reports made, {} sent, last acked seq {}, {} waiting in the buffer, \
+         {} lost to a full buffer, {} frames dropped by the queue, {} sessions, {} link errors",
+        stats.reports_made,
+        stats.reports_sent,
+        stats.last_acked_seq,
+        stats.buffer_len,
+        stats.buffer_overflowed,
+        stats.queue_dropped,
+        stats.connects,
+        stats.link_errors
+    );
+    if let Some(vm_hwm_kib) = peak_rss_kib() {
+        println!(
+            "peak resident memory (VmHWM): {:.1} MiB",
+            vm_hwm_kib as f64 / 1024.0
+        );
+    }
+}
+
+/// Peak resident set size of this process, KiB (Linux `VmHWM`).
+pub fn peak_rss_kib() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    status
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse().ok())
+}
+
+/// A relative path in the site file: against the site file's folder if it exists there,
+/// else against the working directory.
+fn resolve(base: &Path, path: &Path) -> PathBuf {
+    if path.is_absolute() {
+        return path.to_path_buf();
+    }
+    let beside = base.join(path);
+    if beside.exists() {
+        beside
+    } else {
+        path.to_path_buf()
+    }
+}
+
+fn resolve_source(base: &Path, settings: &SourceSettings) -> SourceSettings {
+    let mut s = settings.clone();
+    match &mut s {
+        SourceSettings::Images { path, .. } | SourceSettings::Mcap { path, .. } => {
+            *path = resolve(base, path)
+        }
+        SourceSettings::None
+        | SourceSettings::V4l { .. }
+        | SourceSettings::Sim
+        | SourceSettings::I2c { .. } => {}
+    }
+    s
+}
+
+/// The pipeline settings of a site file's `[devices.edge]`.
+pub fn pipeline_config(edge: &EdgeSettings) -> PipelineConfig {
+    let d = HeatParams::default();
+    let h = &edge.heat;
+    PipelineConfig {
+        heat: HeatParams {
+            k: h.k.unwrap_or(d.k),
+            region_ratio: h.region_ratio.unwrap_or(d.region_ratio),
+            min_temperature_c: h.min_temperature_c.unwrap_or(d.min_temperature_c),
+            min_hot_neighbours: h.min_hot_neighbours.unwrap_or(d.min_hot_neighbours),
+            min_pixels: h.min_pixels.unwrap_or(d.min_pixels),
+            max_spots: h.max_spots.unwrap_or(d.max_spots),
+        },
+        ir_linear: LinearRadiometry {
+            gain_c_per_count: edge.ir_linear.gain_c_per_count,
+            offset_c: edge.ir_linear.offset_c,
+        },
+        ..PipelineConfig::default()
+    }
+}
+
+/// Everything `run_box` needs for a device of the site file.
+fn box_spec(
+    device: &DeviceConfig,
+    base: &Path,
+    args: &Args,
+    clock: SharedClock,
+) -> anyhow::Result<BoxSpec> {
+    let edge = &device.edge;
+    if matches!(edge.rgb, SourceSettings::Sim) || matches!(edge.ir, SourceSettings::Sim) {
+        bail!(
+            "device {}: source kind `sim` is only for hil-sim; configure images, mcap, v4l or i2c",
+            device.id
+        );
+    }
+    let mut pipeline = Pipeline::new(pipeline_config(edge));
+    let mut rgb_calibration = device.rgb.to_calibration();
+    if !matches!(edge.rgb, SourceSettings::None)
+        && device.rgb.camera.dist.to_array().iter().any(|c| *c != 0.0)
+    {
+        let stage = UndistortStage::new(&device.rgb.camera, 0.0)
+            .with_context(|| format!("device {}: building the RGB undistortion map", device.id))?;
+        // Detections are in the undistorted image: tell the host its intrinsics.
+        rgb_calibration.fx = stage.new_k.fx;
+        rgb_calibration.fy = stage.new_k.fy;
+        rgb_calibration.cx = stage.new_k.cx;
+        rgb_calibration.cy = stage.new_k.cy;
+        rgb_calibration.distortion = [0.0; 5];
+        pipeline = pipeline.with_rgb_undistort(stage);
+    }
+    if let Some(model) = &edge.model {
+        let model = resolve(base, model);
+        let mut config = OrtDetectorConfig::new(&model);
+        let defaults = ClassMapConfig::default();
+        config.class_map = ClassMapConfig {
+            site_classes: if edge.classes.is_empty() {
+                defaults.site_classes
+            } else {
+                edge.classes.clone()
+            },
+            map: if edge.class_map.is_empty() {
+                defaults.map
+            } else {
+                edge.class_map.clone()
+            },
+            unmapped_as: None,
+        };
+        config.decode = DecodeParams {
+            score_threshold: edge.min_score,
+            ..DecodeParams::default()
+        };
+        let detector = OrtDetector::new(&config).with_context(|| {
+            format!(
+                "device {}: loading detector {} (ONNX Runtime: run `eval \"$(scripts/setup)\"` to set ORT_DYLIB_PATH)",
+                device.id,
+                model.display()
+            )
+        })?;
+        pipeline = pipeline.with_detector(Box::new(detector));
+    }
+    let classes = if edge.model.is_some() {
+        pipeline.site_classes()
+    } else {
+        edge.classes.clone()
+    };
+
+    let mut sources: Vec<Box<dyn FrameSource>> = Vec::new();
+    for (camera, settings) in [(CameraKind::Rgb, &edge.rgb), (CameraKind::Ir, &edge.ir)] {
+        if matches!(settings, SourceSettings::None) {
+            continue;
+        }
+        let settings = resolve_source(base, settings);
+        sources.push(Box::new(ReopeningSource::new(
+            settings,
+            camera,
+            clock.clone(),
+        )));
+    }
+    if sources.is_empty() {
+        tracing::warn!(
+            device = device.id,
+            "no camera configured: the box will only send health"
+        );
+    }
+
+    let link = match (&args.host, &device.link) {
+        (Some(addr), _) => LinkTarget::Tcp(addr.clone()),
+        (None, LinkConfig::Tcp { addr }) => LinkTarget::Tcp(addr.clone()),
+        (None, LinkConfig::Serial { path, baud }) => LinkTarget::Serial {
+            path: path.clone(),
+            baud: *baud,
+        },
+    };
+    let mut options = RuntimeOptions::from_settings(edge);
+    options.buffer_dir = Some(match (&args.buffer_dir, &edge.buffer_dir) {
+        (Some(dir), _) => dir.clone(),
+        (None, Some(dir)) => resolve(base, dir),
+        (None, None) => PathBuf::from("edge-buffer").join(format!("device-{}", device.id)),
+    });
+    tracing::info!(
+        device = device.id,
+        name = %device.name,
+        link = ?link,
+        buffer = %options.buffer_dir.as_deref().unwrap_or(Path::new("-")).display(),
+        "starting box"
+    );
+    Ok(BoxSpec {
+        device: device.id,
+        key: device.key.clone(),
+        link,
+        rgb_calibration: Some(rgb_calibration),
+        ir_calibration: Some(device.ir.to_calibration()),
+        classes,
+        sources,
+        processor: Box::new(pipeline),
+        clock,
+        options,
+        health_out: None,
+    })
 }

@@ -30,6 +30,10 @@
 //! [devices.edge.ir_linear]
 //! gain_c_per_count = 0.01
 //! offset_c = -273.15
+//!
+//! [devices.edge.heat]
+//! k = 0.8
+//! min_temperature_c = 45.0
 //! ```
 
 use std::collections::BTreeMap;
@@ -181,29 +185,23 @@ impl Default for LinearMap {
     }
 }
 
-/// Heat-spot detection parameters (S1 §2.4.1, Eq. 10–11).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+/// Heat-spot detection parameters (S1 §2.4.1, Eq. 10–11); every field left out keeps the
+/// edge pipeline's documented default (`edge::thermal::HeatParams`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct HeatSettings {
     /// Proportionality coefficient k of Eq. 10: a region is hot when R_i > k·R_max.
-    pub k: f32,
-    /// Sub-region size as a share of the image size, p_r of Eq. 11.
-    pub region_fraction: f32,
-    /// Hot regions need at least this many hot neighbours out of 8.
-    pub min_hot_neighbours: u8,
+    pub k: Option<f32>,
+    /// Sub-region side as a share of the image's shorter side, p_r of Eq. 11.
+    pub region_ratio: Option<f32>,
+    /// Hot regions need at least this many hot neighbours out of 8 (S1: 4).
+    pub min_hot_neighbours: Option<u8>,
     /// On radiometric input, regions below this temperature are never hot, °C.
     pub min_temperature_c: Option<f32>,
-}
-
-impl Default for HeatSettings {
-    fn default() -> Self {
-        Self {
-            k: 0.85,
-            region_fraction: 0.02,
-            min_hot_neighbours: 4,
-            min_temperature_c: None,
-        }
-    }
+    /// Spots with fewer hot pixels are dropped.
+    pub min_pixels: Option<u32>,
+    /// At most this many spots per frame.
+    pub max_spots: Option<usize>,
 }
 
 fn default_width() -> u32 {

@@ -147,6 +147,22 @@ where
     }
 }
 
+/// The vision pipeline as the box's processor: its detections, heat spots and mask
+/// statistics go into the report as they are.
+impl FrameProcessor for crate::pipeline::Pipeline {
+    fn process(&mut self, frame: &Frame) -> Result<ReportContent, ProcessError> {
+        let content =
+            crate::pipeline::Pipeline::process(self, frame).map_err(|e| ProcessError {
+                reason: e.to_string(),
+            })?;
+        Ok(ReportContent {
+            detections: content.detections,
+            heat_spots: content.heat_spots,
+            mask: content.mask,
+        })
+    }
+}
+
 /// A boxed future that opens a link (see [`LinkTarget::Custom`]).
 pub type LinkFuture = Pin<Box<dyn Future<Output = Result<Link, LinkError>> + Send>>;
 

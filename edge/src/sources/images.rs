@@ -233,11 +233,20 @@ pub fn decode_image_bytes(bytes: &[u8], camera: CameraKind) -> Result<FrameData,
     })
 }
 
-/// Radiometric FLIR JPEG → °C through the vision engineer's decoder; `Ok(None)` lets the
-/// caller fall back to the visible JPEG.
+/// Radiometric FLIR JPEG → °C through [`crate::thermal::decode_flir_jpeg`]; `Ok(None)` (a
+/// FLIR JPEG without radiometric data) lets the caller fall back to the visible image.
 fn decode_flir(bytes: &[u8]) -> Result<Option<crate::frame::ThermalImage>, String> {
-    let _ = bytes;
-    Ok(None)
+    match crate::thermal::decode_flir_jpeg(bytes) {
+        Ok(flir) => Ok(Some(flir.to_thermal())),
+        Err(crate::thermal::ThermalError::MissingRecord { record }) => {
+            tracing::debug!(
+                record,
+                "FLIR JPEG without radiometric data; using its visible image"
+            );
+            Ok(None)
+        }
+        Err(e) => Err(format!("FLIR radiometric data: {e}")),
+    }
 }
 
 #[cfg(test)]
@@ -310,6 +319,27 @@ mod tests {
         let photo = std::fs::read(testdata("photos/darknet_dog.jpg"))
             .expect("testdata/photos/darknet_dog.jpg");
         assert!(!is_flir_jpeg(&photo));
+    }
+
+    #[test]
+    fn flir_jpeg_decodes_to_celsius() {
+        let path = testdata("thermal/thermal_flirone_mug.jpg");
+        match decode_image_file(&path, CameraKind::Ir).unwrap() {
+            FrameData::Thermal(t) => {
+                let max = t.celsius.iter().cloned().fold(f32::MIN, f32::max);
+                let min = t.celsius.iter().cloned().fold(f32::MAX, f32::min);
+                assert!(
+                    min > -40.0 && max < 150.0 && max > min + 5.0,
+                    "{min}..{max} °C"
+                );
+            }
+            other => panic!("FLIR JPEG decoded as {:?} non-thermal", other.dimensions()),
+        }
+        // The RGB camera sees the embedded visible JPEG.
+        assert!(matches!(
+            decode_image_file(&path, CameraKind::Rgb).unwrap(),
+            FrameData::Rgb(_)
+        ));
     }
 
     #[test]

@@ -263,3 +263,93 @@ pub fn open_source(
         }),
     }
 }
+
+/// A configured source that (re)opens itself: a camera that is missing at start-up, or fails
+/// later, is opened again on the next [`FrameSource::next_frame`] after the runtime's
+/// back-off, so a dead camera is reported `Failed` and retried instead of stopping the box.
+pub struct ReopeningSource {
+    settings: SourceSettings,
+    camera: CameraKind,
+    clock: SharedClock,
+    inner: Option<Box<dyn FrameSource>>,
+    label: String,
+    /// Counters of closed instances, so totals survive a reopen.
+    carried: SourceStats,
+}
+
+impl ReopeningSource {
+    /// A source for `settings` (not opened until the first frame is asked for).
+    pub fn new(settings: SourceSettings, camera: CameraKind, clock: SharedClock) -> Self {
+        let label = format!("{camera:?}:{}", settings_label(&settings)).to_lowercase();
+        Self {
+            settings,
+            camera,
+            clock,
+            inner: None,
+            label,
+            carried: SourceStats::default(),
+        }
+    }
+
+    fn close(&mut self) {
+        if let Some(inner) = self.inner.take() {
+            let s = inner.stats();
+            self.carried.frames += s.frames;
+            self.carried.dropped += s.dropped;
+            self.carried.failures += s.failures;
+        }
+    }
+}
+
+fn settings_label(settings: &SourceSettings) -> String {
+    match settings {
+        SourceSettings::None => "none".into(),
+        SourceSettings::V4l { device, .. } => format!("v4l:{}", device.display()),
+        SourceSettings::Images { path, .. } => format!("images:{}", path.display()),
+        SourceSettings::Mcap { path, .. } => format!("mcap:{}", path.display()),
+        SourceSettings::Sim => "sim".into(),
+        SourceSettings::I2c { bus, address, .. } => format!("i2c:{}@{address:#04x}", bus.display()),
+    }
+}
+
+impl FrameSource for ReopeningSource {
+    fn camera(&self) -> CameraKind {
+        self.camera
+    }
+
+    fn name(&self) -> String {
+        self.label.clone()
+    }
+
+    fn next_frame(&mut self) -> Result<Option<Frame>, SourceError> {
+        if self.inner.is_none() {
+            match open_source(&self.settings, self.camera, self.clock.clone())? {
+                Some(source) => self.inner = Some(source),
+                None => return Ok(None),
+            }
+        }
+        let Some(inner) = self.inner.as_mut() else {
+            return Ok(None);
+        };
+        match inner.next_frame() {
+            // One bad file or recorded frame: skip it, keep the source.
+            Err(e @ (SourceError::Decode { .. } | SourceError::FrameCodec { .. })) => Err(e),
+            Err(e) => {
+                self.close();
+                Err(e)
+            }
+            other => other,
+        }
+    }
+
+    fn stats(&self) -> SourceStats {
+        let mut s = self.inner.as_ref().map(|i| i.stats()).unwrap_or_default();
+        s.frames += self.carried.frames;
+        s.dropped += self.carried.dropped;
+        s.failures += self.carried.failures;
+        if self.inner.is_none() && self.carried.frames == 0 {
+            s.state = SourceState::Failed;
+        }
+        s
+    }
+}
