@@ -76,8 +76,31 @@ async fn handshake_then_reports_and_acks_flow() {
     assert_eq!(stats.decoder.bytes_dropped, 0);
 }
 
+/// Collects everything a `tracing_subscriber::fmt` subscriber writes.
+#[derive(Clone, Default)]
+struct LogSink(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for LogSink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
 #[tokio::test]
 async fn wrong_key_is_refused_on_both_sides() {
+    // The current-thread test runtime runs the spawned host task on this thread, so a
+    // thread-local subscriber sees its log.
+    let sink = LogSink::default();
+    let writer = sink.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_ansi(false)
+        .with_writer(move || writer.clone())
+        .finish();
+    let _log = tracing::subscriber::set_default(subscriber);
     let listener = LinkListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let host = tokio::spawn(async move {
@@ -96,6 +119,11 @@ async fn wrong_key_is_refused_on_both_sides() {
         host.await.unwrap(),
         Err(SessionError::BadProof { device: 7 })
     ));
+    let log = String::from_utf8(sink.0.lock().unwrap().clone()).unwrap();
+    assert!(
+        log.contains("WARN") && log.contains("refused device") && log.contains("device=7"),
+        "{log}"
+    );
 }
 
 #[tokio::test]
