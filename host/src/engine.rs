@@ -215,6 +215,7 @@ impl Engine {
             gate_chi2: s.gate_chi2,
             accel_psd: 1.0,
             tentative_timeout_s: (s.track_timeout_s / 4.0).clamp(0.2, 1.0),
+            ..TrackerParams::default()
         });
         let jump_us = (s.clock_jump_ms * 1000.0) as i64;
         let mut devices = BTreeMap::new();
@@ -641,7 +642,14 @@ impl Engine {
         }
 
         // Objects: association, fixes, tracker.
-        let clusters = associate(&obs, &self.params);
+        let seeds: Vec<(String, Vector3<f64>)> = self
+            .tracker
+            .tracks
+            .iter()
+            .filter(|t| t.confirmed)
+            .map(|t| (t.class.clone(), self.tracker.predicted_position(t, t_us)))
+            .collect();
+        let clusters = associate(&obs, &self.params, &seeds);
         let mut measurements = Vec::new();
         let mut equipment_fixes = Vec::new();
         for c in &clusters {
@@ -705,7 +713,7 @@ impl Engine {
         }
 
         // Heat sources.
-        let heat_clusters = associate(&heat_obs, &self.params);
+        let heat_clusters = associate(&heat_obs, &self.params, &[]);
         self.recent_heat.clear();
         for c in &heat_clusters {
             let peak = c

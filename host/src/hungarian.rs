@@ -96,6 +96,45 @@ pub fn assign(costs: &[f64], rows: usize, cols: usize, gate: f64) -> Vec<Option<
     out
 }
 
+/// Assignment where leaving a row or a column unmatched costs `miss_cost / 2` each, so a
+/// pair is only made when it beats not matching (one good pair wins over two mediocre ones).
+/// Pairs with non-finite cost or cost ≥ `miss_cost` are never made.
+pub fn assign_with_miss(
+    costs: &[f64],
+    rows: usize,
+    cols: usize,
+    miss_cost: f64,
+) -> Vec<Option<usize>> {
+    if rows == 0 || cols == 0 || costs.len() != rows * cols {
+        return vec![None; rows];
+    }
+    let n = rows + cols;
+    let half = miss_cost / 2.0;
+    let mut m = vec![f64::INFINITY; n * n];
+    for i in 0..n {
+        for j in 0..n {
+            m[i * n + j] = match (i < rows, j < cols) {
+                (true, true) => {
+                    let c = costs[i * cols + j];
+                    if c.is_finite() && c < miss_cost {
+                        c
+                    } else {
+                        f64::INFINITY
+                    }
+                }
+                (true, false) if j - cols == i => half,
+                (false, true) if i - rows == j => half,
+                (false, false) => 0.0,
+                _ => f64::INFINITY,
+            };
+        }
+    }
+    let full = assign(&m, n, n, f64::MAX);
+    (0..rows)
+        .map(|i| full[i].filter(|&j| j < cols && m[i * n + j].is_finite()))
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -128,6 +167,15 @@ mod tests {
             &mut vec![false; cols],
             costs,
         )
+    }
+
+    #[test]
+    fn one_good_pair_beats_two_mediocre_ones() {
+        // Rows A1 A2, cols B1 B2: A1-B1 is good; the crossing pairs are mediocre.
+        let costs = [0.1, 0.5, 0.5, f64::INFINITY];
+        assert_eq!(assign_with_miss(&costs, 2, 2, 0.6), vec![Some(0), None]);
+        assert_eq!(assign_with_miss(&costs, 2, 2, 2.0), vec![Some(1), Some(0)]);
+        assert_eq!(assign_with_miss(&[0.7], 1, 1, 0.6), vec![None]);
     }
 
     #[test]

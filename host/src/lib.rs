@@ -42,6 +42,7 @@ pub mod heat;
 pub mod hungarian;
 pub mod ingest;
 pub mod inventory;
+pub mod live_co2;
 pub mod record;
 pub mod run_cmd;
 pub mod snapshot;

@@ -26,6 +26,12 @@ pub struct TrackerParams {
     pub accel_psd: f64,
     /// Tentative tracks die after this long without an update, seconds.
     pub tentative_timeout_s: f64,
+    /// Model-error floor added to every measurement covariance (box-centre bias, timing),
+    /// metres std per axis.
+    pub measurement_floor_m: f64,
+    /// Two tracks of one class closer than this for `merge_after` updates are one object.
+    pub merge_distance_m: f64,
+    pub merge_after: u32,
 }
 
 impl Default for TrackerParams {
@@ -36,6 +42,9 @@ impl Default for TrackerParams {
             gate_chi2: 16.0,
             accel_psd: 1.0,
             tentative_timeout_s: 0.5,
+            measurement_floor_m: 0.08,
+            merge_distance_m: 0.3,
+            merge_after: 5,
         }
     }
 }
@@ -55,6 +64,8 @@ pub struct Track {
     pub hits: u32,
     pub confirmed: bool,
     pub views: u32,
+    /// Consecutive updates spent within `merge_distance_m` of an older track.
+    pub near_older: u32,
 }
 
 impl Track {
@@ -132,6 +143,15 @@ impl Tracker {
     pub fn update(&mut self, time_us: u64, measurements: &[Measurement]) -> UpdateOutcome {
         let q = self.params.accel_psd;
         let hm = h();
+        let floor = Matrix3::identity() * self.params.measurement_floor_m.powi(2);
+        let floored: Vec<Measurement> = measurements
+            .iter()
+            .map(|m| Measurement {
+                cov_m2: m.cov_m2 + floor,
+                ..m.clone()
+            })
+            .collect();
+        let measurements = &floored[..];
         let mut out = UpdateOutcome {
             track_of_measurement: vec![0; measurements.len()],
             died: Vec::new(),
@@ -172,7 +192,8 @@ impl Tracker {
                     }
                 }
             }
-            let assignment = hungarian::assign(&costs, rows, cols, f64::MAX);
+            let assignment =
+                hungarian::assign_with_miss(&costs, rows, cols, self.params.gate_chi2 + 1.5);
             let mut used = vec![false; cols];
             for (r, a) in assignment.iter().enumerate() {
                 let Some(c) = *a else { continue };
@@ -202,6 +223,13 @@ impl Tracker {
                 if used[c] {
                     continue;
                 }
+                // A measurement inside the gate of a confirmed track that was updated by
+                // another measurement is a split view of that object, not a new one.
+                let split = (0..rows)
+                    .any(|r| costs[r * cols + c].is_finite() && self.tracks[ti[r]].confirmed);
+                if split {
+                    continue;
+                }
                 let meas = &measurements[m];
                 let mut p = Matrix6::zeros();
                 p.fixed_view_mut::<3, 3>(0, 0).copy_from(&meas.cov_m2);
@@ -224,12 +252,45 @@ impl Tracker {
                     hits: 1,
                     confirmed: self.params.confirm_hits <= 1,
                     views: meas.views,
+                    near_older: 0,
                 });
             }
         }
         self.tracks.extend(new_tracks);
         out.died = self.expire(time_us);
+        out.died.extend(self.merge_duplicates());
         out
+    }
+
+    /// Drops the younger of two same-class tracks that stayed together (a duplicate).
+    fn merge_duplicates(&mut self) -> Vec<Track> {
+        let n = self.tracks.len();
+        let mut near = vec![false; n];
+        for i in 0..n {
+            for j in 0..n {
+                let (a, b) = (&self.tracks[i], &self.tracks[j]);
+                if i != j
+                    && a.class == b.class
+                    && (b.first_seen_us, b.id) < (a.first_seen_us, a.id)
+                    && (a.position() - b.position()).norm() < self.params.merge_distance_m
+                {
+                    near[i] = true;
+                }
+            }
+        }
+        for (t, n) in self.tracks.iter_mut().zip(near) {
+            t.near_older = if n { t.near_older + 1 } else { 0 };
+        }
+        let after = self.params.merge_after.max(1);
+        let mut died = Vec::new();
+        self.tracks.retain(|t| {
+            let keep = t.near_older < after;
+            if !keep {
+                died.push(t.clone());
+            }
+            keep
+        });
+        died
     }
 
     /// Removes tracks not updated within their timeout; returns them.

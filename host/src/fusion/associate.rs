@@ -99,7 +99,15 @@ fn horizontal(v: Vector3<f64>) -> Vector3<f64> {
 }
 
 /// Groups observations of the same class across views; never two members of one view.
-pub fn associate(obs: &[Observation], p: &AssocParams) -> Vec<Cluster> {
+///
+/// `seeds` are predicted ground positions of live tracks `(class, point)`: they start as empty
+/// clusters, so detections of a known object in different views join through its track
+/// rather than through each other (what keeps two close workers apart).
+pub fn associate(
+    obs: &[Observation],
+    p: &AssocParams,
+    seeds: &[(String, Vector3<f64>)],
+) -> Vec<Cluster> {
     let mut classes: Vec<&str> = obs.iter().map(|o| o.class.as_str()).collect();
     classes.sort_unstable();
     classes.dedup();
@@ -112,7 +120,11 @@ pub fn associate(obs: &[Observation], p: &AssocParams) -> Vec<Cluster> {
         // Views with most detections first: they seed the clusters.
         views
             .sort_by_key(|v| std::cmp::Reverse(idx.iter().filter(|&&i| obs[i].view == *v).count()));
-        let mut clusters: Vec<(Vec<usize>, Option<Vector3<f64>>)> = Vec::new();
+        let mut clusters: Vec<(Vec<usize>, Option<Vector3<f64>>, Option<Vector3<f64>>)> = seeds
+            .iter()
+            .filter(|(c, _)| c == class)
+            .map(|(_, s)| (Vec::new(), None, Some(*s)))
+            .collect();
         for view in views {
             let members: Vec<usize> = idx
                 .iter()
@@ -120,18 +132,23 @@ pub fn associate(obs: &[Observation], p: &AssocParams) -> Vec<Cluster> {
                 .filter(|&i| obs[i].view == view)
                 .collect();
             if clusters.is_empty() {
-                clusters.extend(members.iter().map(|&i| (vec![i], None)));
+                clusters.extend(members.iter().map(|&i| (vec![i], None, None)));
                 continue;
             }
             let rows = clusters.len();
             let cols = members.len();
             let mut costs = vec![f64::INFINITY; rows * cols];
-            for (r, (cl, centre)) in clusters.iter().enumerate() {
+            for (r, (cl, centre, seed)) in clusters.iter().enumerate() {
                 for (c, &m) in members.iter().enumerate() {
-                    costs[r * cols + c] = pair_cost(obs, cl, centre.as_ref(), m, p);
+                    costs[r * cols + c] = match (centre, seed) {
+                        (None, Some(s)) => seed_cost(&obs[m], s, p),
+                        _ if cl.is_empty() => f64::INFINITY,
+                        _ => pair_cost(obs, cl, centre.as_ref(), m, p),
+                    };
                 }
             }
-            let assignment = hungarian::assign(&costs, rows, cols, f64::MAX);
+            let assignment =
+                hungarian::assign_with_miss(&costs, rows, cols, 2.0 * p.max_ray_distance_m);
             let mut taken = vec![false; cols];
             for (r, a) in assignment.iter().enumerate() {
                 if let Some(c) = *a {
@@ -149,13 +166,51 @@ pub fn associate(obs: &[Observation], p: &AssocParams) -> Vec<Cluster> {
             }
             for (c, &m) in members.iter().enumerate() {
                 if !taken[c] {
-                    clusters.push((vec![m], None));
+                    clusters.push((vec![m], None, None));
                 }
             }
         }
-        out.extend(clusters.into_iter().map(|(members, _)| Cluster { members }));
+        out.extend(
+            clusters
+                .into_iter()
+                .filter(|(m, _, _)| !m.is_empty())
+                .map(|(members, _, _)| Cluster { members }),
+        );
     }
     out
+}
+
+/// Cost of explaining observation `o` by a track predicted at ground point `seed`: lateral
+/// distance of the centre ray from the track's vertical axis, plus the ground-fix distance
+/// (which carries the depth along the ray).
+fn seed_cost(o: &Observation, seed: &Vector3<f64>, p: &AssocParams) -> f64 {
+    let h = horizontal(o.centre.dir);
+    let hn = h.norm();
+    let v = horizontal(seed - o.centre.origin_m);
+    let lateral = if hn < 1e-6 {
+        v.norm()
+    } else {
+        let d = h / hn;
+        if v.dot(&d) <= 0.0 {
+            return f64::INFINITY;
+        }
+        (v - d * v.dot(&d)).norm()
+    };
+    if lateral > p.max_ray_distance_m {
+        return f64::INFINITY;
+    }
+    let ground = match o.ground_point(p) {
+        Some(g) => {
+            let range = (g - o.foot.origin_m).norm();
+            let dist = horizontal(g - seed).norm();
+            if dist > 1.0 + 0.05 * range + 2.0 * o.footprint_radius_m {
+                return f64::INFINITY;
+            }
+            0.25 * dist
+        }
+        None => 0.0,
+    };
+    lateral + ground
 }
 
 /// Cost of adding observation `m` to a cluster; infinite when gated out.

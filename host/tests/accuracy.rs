@@ -1,0 +1,326 @@
+//! Accuracy of localisation and tracking on synthetic detections: known 3D objects projected
+//! through the site cameras, quantised like the wire, with pixel noise; the engine is driven
+//! directly (no sockets) so the figures are deterministic.
+
+mod common;
+
+use common::*;
+use host::engine::{Engine, Input};
+use nalgebra::Vector3;
+use protocol::{CameraKind, FrameReport, HeatSpot, MaskStats, QBox, QPoint};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+const CLASSES: [&str; 3] = ["worker", "excavator", "transformer"];
+const FRAME_US: u64 = 40_000;
+
+fn engine_with(cams: &[SynthCamera]) -> Engine {
+    let site = site_config(cams.len() as u16, "");
+    let mut e = Engine::new(&site, None, 0);
+    for (i, c) in cams.iter().enumerate() {
+        let d = i as u16 + 1;
+        e.handle(Input::Connected {
+            device: d,
+            transport: "test".into(),
+            hello: Box::new(hello(d, c, None, &CLASSES)),
+            host_time_us: 0,
+        });
+    }
+    e
+}
+
+fn report(
+    seq: u32,
+    t_us: u64,
+    camera: CameraKind,
+    detections: Vec<protocol::Detection>,
+    heat_spots: Vec<HeatSpot>,
+) -> FrameReport {
+    FrameReport {
+        seq,
+        camera,
+        capture_time_us: t_us,
+        detections,
+        heat_spots,
+        mask: MaskStats::default(),
+        site_from_rig: None,
+    }
+}
+
+/// Feeds one frame of every camera at `t_us` and steps past the match window.
+fn feed(e: &mut Engine, seq: u32, t_us: u64, dets: Vec<Vec<protocol::Detection>>) {
+    for (i, d) in dets.into_iter().enumerate() {
+        e.handle(Input::Report {
+            device: i as u16 + 1,
+            report: Box::new(report(seq, t_us, CameraKind::Rgb, d, vec![])),
+            recv_time_us: t_us + 5_000,
+        });
+    }
+    e.step(t_us + 5_000);
+}
+
+fn worker_path(k: u64, start: (f64, f64), vel: (f64, f64)) -> Vector3<f64> {
+    let t = k as f64 * FRAME_US as f64 / 1e6;
+    Vector3::new(start.0 + vel.0 * t, start.1 + vel.1 * t, 0.0)
+}
+
+#[test]
+fn multi_view_rmse_within_15_cm() {
+    let cams = corner_cameras();
+    let mut e = engine_with(&cams);
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let starts = [
+        ((5.0, 5.0), (1.0, 0.5)),
+        ((30.0, 25.0), (-1.2, -0.3)),
+        ((20.0, 8.0), (0.0, 1.1)),
+        ((12.0, 22.0), (0.8, -0.8)),
+    ];
+    let mut sq = 0.0;
+    let mut n = 0usize;
+    for k in 0..250u64 {
+        let t = k * FRAME_US;
+        let truths: Vec<Vector3<f64>> =
+            starts.iter().map(|(s, v)| worker_path(k, *s, *v)).collect();
+        let dets: Vec<Vec<_>> = cams
+            .iter()
+            .map(|c| {
+                truths
+                    .iter()
+                    .filter_map(|p| c.detect_cylinder(0, *p, 0.25, 1.8, 2.0, &mut rng))
+                    .collect()
+            })
+            .collect();
+        let seen: Vec<usize> = truths
+            .iter()
+            .map(|p| {
+                cams.iter()
+                    .filter(|c| c.project(&(p + Vector3::new(0.0, 0.0, 0.9))).is_some())
+                    .count()
+            })
+            .collect();
+        feed(&mut e, k as u32, t, dets);
+        if k < 25 {
+            continue; // let tracks converge (1 s)
+        }
+        let snap = e.snapshot(t + 5_000);
+        for (p, views) in truths.iter().zip(&seen) {
+            if *views < 2 {
+                continue;
+            }
+            let best = snap
+                .tracks
+                .iter()
+                .filter(|tr| tr.confirmed && tr.class == "worker")
+                .map(|tr| {
+                    ((tr.position_m[0] - p.x).powi(2) + (tr.position_m[1] - p.y).powi(2)).sqrt()
+                })
+                .fold(f64::INFINITY, f64::min);
+            assert!(best < 1.0, "frame {k}: no track near worker at {p:?}");
+            sq += best * best;
+            n += 1;
+        }
+    }
+    let rmse = (sq / n as f64).sqrt();
+    println!("multi-view worker RMSE {rmse:.3} m over {n} samples");
+    assert!(rmse <= 0.15, "RMSE {rmse:.3} m > 0.15 m");
+}
+
+#[test]
+fn single_view_ground_fix_within_30_cm_at_30_m() {
+    let cams = corner_cameras();
+    let cam = &cams[0];
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let params = host::fusion::associate::AssocParams::default();
+    let view = host::engine::view_from_calibration(&cam.calibration(), None).unwrap();
+    let mut sq = 0.0;
+    let mut n = 0;
+    for i in 0..400 {
+        // Points within 30 m of the camera, in its view.
+        let r = 5.0 + 25.0 * (i as f64 / 400.0);
+        let a = 0.2 + 0.6 * ((i * 7919) % 400) as f64 / 400.0 * std::f64::consts::FRAC_PI_2;
+        let p = Vector3::new(r * a.cos(), r * a.sin(), 0.0);
+        let Some(d) = cam.detect_cylinder(0, p, 0.25, 1.8, 2.0, &mut rng) else {
+            continue;
+        };
+        let [x0, _y0, x1, y1] = d.bbox.0.map(f64::from);
+        let foot = view.ray_through_quantised((x0 + x1) / 2.0, y1);
+        let o = host::fusion::Observation {
+            view: 0,
+            class: "worker".into(),
+            on_ground: true,
+            centre: foot,
+            foot,
+            top: foot,
+            sigma_rad: 2e-3,
+            footprint_radius_m: 0.2,
+            score: 1.0,
+        };
+        let g = o.ground_point(&params).expect("ray hits the ground");
+        let err = ((g.x - p.x).powi(2) + (g.y - p.y).powi(2)).sqrt();
+        sq += err * err;
+        n += 1;
+    }
+    assert!(n > 300, "only {n} points in view");
+    let rmse = (sq / n as f64).sqrt();
+    println!("single-view ground-fix RMSE {rmse:.3} m over {n} points (5-30 m)");
+    assert!(rmse <= 0.30, "single-view RMSE {rmse:.3} m > 0.30 m");
+}
+
+#[test]
+fn heat_source_from_two_ir_views_within_20_mm() {
+    let source = Vector3::new(10.0, 10.0, 1.5);
+    // Two 640×512 IR cameras 10 m from the source, 60° apart.
+    let eye_a = source + Vector3::new(-10.0, 0.0, 1.0);
+    let eye_b = source + Vector3::new(-5.0, -8.66, 1.0);
+    let ir_a = SynthCamera::look_at(eye_a, source, 640, 512, 500.0);
+    let ir_b = SynthCamera::look_at(eye_b, source, 640, 512, 500.0);
+    let site = site_config(2, "");
+    let mut e = Engine::new(&site, None, 0);
+    for (d, c) in [(1u16, &ir_a), (2, &ir_b)] {
+        e.handle(Input::Connected {
+            device: d,
+            transport: "t".into(),
+            hello: Box::new(hello(d, c, Some(c), &CLASSES)),
+            host_time_us: 0,
+        });
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let noise = Normal::new(0.0, 0.3).unwrap();
+    let mut worst: f64 = 0.0;
+    for k in 0..50u64 {
+        let t = k * FRAME_US;
+        for (d, c) in [(1u16, &ir_a), (2, &ir_b)] {
+            let (u, v) = c.project(&source).unwrap();
+            let (u, v) = (u + noise.sample(&mut rng), v + noise.sample(&mut rng));
+            let qx = ((u + 0.5) / 640.0 * 65535.0).round() as u16;
+            let qy = ((v + 0.5) / 512.0 * 65535.0).round() as u16;
+            let spot = HeatSpot {
+                bbox: QBox([qx - 300, qy - 300, qx + 300, qy + 300]),
+                centroid: QPoint([qx, qy]),
+                peak_centi_c: 9500,
+                mean_centi_c: 7000,
+            };
+            e.handle(Input::Report {
+                device: d,
+                report: Box::new(report(k as u32, t, CameraKind::Ir, vec![], vec![spot])),
+                recv_time_us: t + 1000,
+            });
+        }
+        e.step(t + 1000);
+        let snap = e.snapshot(t + 1000);
+        assert_eq!(
+            snap.heat_sources.len(),
+            1,
+            "one source, got {:?}",
+            snap.heat_sources
+        );
+        let p = snap.heat_sources[0].position_m;
+        let err = (Vector3::from(p) - source).norm();
+        if k >= 1 {
+            worst = worst.max(err);
+        }
+    }
+    let snap = e.snapshot(50 * FRAME_US);
+    let final_err = (Vector3::from(snap.heat_sources[0].position_m) - source).norm();
+    println!(
+        "heat source error: final {:.1} mm, worst running mean {:.1} mm",
+        final_err * 1e3,
+        worst * 1e3
+    );
+    assert!(
+        final_err <= 0.020,
+        "heat source error {final_err} m > 20 mm"
+    );
+    let over: Vec<_> = snap
+        .alerts
+        .iter()
+        .filter(|a| a.kind == host::snapshot::AlertKind::OverTemperature)
+        .collect();
+    assert_eq!(over.len(), 1, "over-temperature alert exactly once");
+    assert_eq!(over[0].temperature_c.map(|t| t.round()), Some(95.0));
+}
+
+#[test]
+fn two_workers_passing_within_1_m_keep_ids_and_recall_precision_hold() {
+    let cams = corner_cameras();
+    let mut e = engine_with(&cams);
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    // Walk towards each other on parallel lines 0.8 m apart, pass at the site centre.
+    let a = ((10.0, 15.0), (1.2, 0.0));
+    let b = ((30.0, 15.8), (-1.2, 0.0));
+    let c = ((8.0, 6.0), (0.3, 0.9)); // a third, unrelated worker
+    let mut ids: [Option<u64>; 3] = [None; 3];
+    let mut switches = 0;
+    let (mut tp, mut fp, mut fneg) = (0usize, 0usize, 0usize);
+    for k in 0..400u64 {
+        let t = k * FRAME_US;
+        let truths = [
+            worker_path(k, a.0, a.1),
+            worker_path(k, b.0, b.1),
+            worker_path(k, c.0, c.1),
+        ];
+        let dets: Vec<Vec<_>> = cams
+            .iter()
+            .map(|cam| {
+                truths
+                    .iter()
+                    .filter_map(|p| cam.detect_cylinder(0, *p, 0.25, 1.8, 2.0, &mut rng))
+                    .collect()
+            })
+            .collect();
+        feed(&mut e, k as u32, t, dets);
+        if k < 25 {
+            continue;
+        }
+        let snap = e.snapshot(t + 5_000);
+        let confirmed: Vec<_> = snap.tracks.iter().filter(|t| t.confirmed).collect();
+        let mut matched = vec![false; confirmed.len()];
+        for (w, p) in truths.iter().enumerate() {
+            let best = confirmed
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| !matched[*i])
+                .map(|(i, tr)| {
+                    (
+                        i,
+                        ((tr.position_m[0] - p.x).powi(2) + (tr.position_m[1] - p.y).powi(2))
+                            .sqrt(),
+                    )
+                })
+                .filter(|(_, d)| *d < 0.5)
+                .min_by(|x, y| x.1.total_cmp(&y.1));
+            match best {
+                Some((i, _)) => {
+                    matched[i] = true;
+                    tp += 1;
+                    let id = confirmed[i].id;
+                    if ids[w].is_some_and(|old| old != id) {
+                        switches += 1;
+                    }
+                    ids[w] = Some(id);
+                }
+                None => fneg += 1,
+            }
+        }
+        fp += matched.iter().filter(|m| !**m).count();
+        if std::env::var("HOST_TEST_DEBUG").is_ok() && matched.iter().any(|m| !*m) {
+            eprintln!(
+                "frame {k}: truths {:?}",
+                truths.iter().map(|p| (p.x, p.y)).collect::<Vec<_>>()
+            );
+            for t in &confirmed {
+                eprintln!(
+                    "   track {} at {:?} views {} hits {}",
+                    t.id, t.position_m, t.views, t.hits
+                );
+            }
+        }
+    }
+    let recall = tp as f64 / (tp + fneg) as f64;
+    let precision = tp as f64 / (tp + fp) as f64;
+    println!("id switches {switches}, recall {recall:.4}, precision {precision:.4}");
+    assert_eq!(switches, 0, "identity switches");
+    assert!(recall >= 0.98, "recall {recall}");
+    assert!(precision >= 0.98, "precision {precision}");
+}
