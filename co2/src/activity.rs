@@ -73,15 +73,20 @@ impl ActivityKind {
 
     /// Parses a CSV/ledger name (case-insensitive; `labor` accepted).
     pub fn parse(name: &str) -> Option<ActivityKind> {
-        match name.trim().to_ascii_lowercase().as_str() {
-            "material" => Some(ActivityKind::Material),
-            "transport" => Some(ActivityKind::Transport),
-            "labour" | "labor" => Some(ActivityKind::Labour),
-            "machinery" => Some(ActivityKind::Machinery),
-            "energy" => Some(ActivityKind::Energy),
-            "progress" => Some(ActivityKind::Progress),
-            _ => None,
-        }
+        let name = name.trim();
+        const NAMES: [(&str, ActivityKind); 7] = [
+            ("material", ActivityKind::Material),
+            ("transport", ActivityKind::Transport),
+            ("labour", ActivityKind::Labour),
+            ("labor", ActivityKind::Labour),
+            ("machinery", ActivityKind::Machinery),
+            ("energy", ActivityKind::Energy),
+            ("progress", ActivityKind::Progress),
+        ];
+        NAMES
+            .iter()
+            .find(|(n, _)| n.eq_ignore_ascii_case(name))
+            .map(|(_, k)| *k)
     }
 }
 
@@ -195,6 +200,20 @@ impl Activity {
 
     /// Turns the activity into tCO2e with the resolved config (S0 Eq. 27–32).
     pub fn evaluate(&self, cfg: &Resolved) -> Result<Emission, EvalError> {
+        self.evaluate_with(cfg, true)
+    }
+
+    /// Like [`Activity::evaluate`] without formatting the basis text (report hot path).
+    pub fn evaluate_t(&self, cfg: &Resolved) -> Result<(Category, f64), EvalError> {
+        self.evaluate_with(cfg, false).map(|e| (e.category, e.t))
+    }
+
+    fn evaluate_with(&self, cfg: &Resolved, with_basis: bool) -> Result<Emission, EvalError> {
+        macro_rules! basis {
+            ($($arg:tt)*) => {
+                if with_basis { format!($($arg)*) } else { String::new() }
+            };
+        }
         let item_err = |e: crate::catalogue::CatalogueError| EvalError::Item {
             kind: self.kind,
             message: e.to_string(),
@@ -227,7 +246,7 @@ impl Activity {
                 Ok(Emission {
                     category,
                     t,
-                    basis: format!(
+                    basis: basis!(
                         "{eq} {} {} {}",
                         factor.qualified_name(),
                         factor.value,
@@ -249,7 +268,7 @@ impl Activity {
                     return Ok(Emission {
                         category: Category::Transport,
                         t,
-                        basis: format!(
+                        basis: basis!(
                             "Eq.28 given total {} {t} tCO2e (S0 Table 1)",
                             factor.qualified_name()
                         ),
@@ -272,7 +291,7 @@ impl Activity {
                 Ok(Emission {
                     category: Category::Transport,
                     t: equations::transport_t(mass_kg, distance_km, e),
-                    basis: format!(
+                    basis: basis!(
                         "Eq.28 M×D×e {} e={} kgCO2e/t·km",
                         factor.qualified_name(),
                         e * 1e6
@@ -293,7 +312,7 @@ impl Activity {
                 Ok(Emission {
                     category: Category::Labour,
                     t: equations::labour_t(worker_s, cfg.labour_t_per_worker_s),
-                    basis: format!("Eq.29 X×e e={} tCO2e/worker-s", cfg.labour_t_per_worker_s),
+                    basis: basis!("Eq.29 X×e e={} tCO2e/worker-s", cfg.labour_t_per_worker_s),
                 })
             }
             ActivityKind::Machinery => {
@@ -314,9 +333,11 @@ impl Activity {
                         machine.fuel_t_per_l,
                         operating_s / crate::units::SECONDS_PER_HOUR,
                     ),
-                    basis: format!(
+                    basis: basis!(
                         "Eq.30 FC×e×OT {} FC={} L/h e={} tCO2e/L",
-                        machine.kind, machine.fuel_rate_l_per_h, machine.fuel_t_per_l
+                        machine.kind,
+                        machine.fuel_rate_l_per_h,
+                        machine.fuel_t_per_l
                     ),
                 })
             }
@@ -339,7 +360,7 @@ impl Activity {
                 Ok(Emission {
                     category: Category::Materials,
                     t: equations::progress_t(seg.config.design_t, placed, seg.design_base),
-                    basis: format!(
+                    basis: basis!(
                         "Eq.32 CO2_d×X_m/X_d segment {} CO2_d={} t X_d={} {}",
                         seg.config.id,
                         seg.config.design_t,

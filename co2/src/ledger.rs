@@ -148,7 +148,8 @@ pub struct IngestSummary {
     pub duplicates: u64,
 }
 
-/// The SQLite-backed ledger.
+/// The SQLite-backed ledger (one connection; wrap in a `Mutex` to share across threads).
+#[derive(Debug)]
 pub struct Ledger {
     conn: Connection,
 }
@@ -212,12 +213,15 @@ pub fn content_key(activity: &Activity, occurrence: u32) -> String {
     );
     h.update(activity.segment.as_deref().unwrap_or("").as_bytes());
     let digest = h.finalize();
+    const HEX: &[u8; 16] = b"0123456789abcdef";
     let mut key = String::with_capacity(40);
     for b in &digest[..16] {
-        key.push_str(&format!("{b:02x}"));
+        key.push(char::from(HEX[usize::from(b >> 4)]));
+        key.push(char::from(HEX[usize::from(b & 0x0f)]));
     }
     if occurrence > 0 {
-        key.push_str(&format!("#{occurrence}"));
+        key.push('#');
+        key.push_str(&occurrence.to_string());
     }
     key
 }
@@ -241,6 +245,10 @@ impl Ledger {
     fn init(conn: Connection) -> Result<Ledger, LedgerError> {
         conn.busy_timeout(std::time::Duration::from_secs(5))
             .map_err(sql("busy timeout"))?;
+        // A 128 MiB page cache keeps the (site, source, key) index in memory for
+        // million-row ingests; it costs nothing for small ledgers.
+        conn.pragma_update(None, "cache_size", -131_072)
+            .map_err(sql("set cache size"))?;
         conn.execute_batch(SCHEMA).map_err(sql("create schema"))?;
         Ok(Ledger { conn })
     }
@@ -399,6 +407,63 @@ impl Ledger {
         Ok(())
     }
 
+    /// Calls `f(id, activity)` for every entry of `site_id` that counts, in id order — the
+    /// report's hot path (superseded ids are collected first, then one table scan).
+    pub fn for_each_effective_activity(
+        &self,
+        site_id: &str,
+        mut f: impl FnMut(i64, Activity) -> Result<(), LedgerError>,
+    ) -> Result<(), LedgerError> {
+        let mut superseded = std::collections::HashSet::new();
+        {
+            let mut stmt = self
+                .conn
+                .prepare_cached(
+                    "SELECT corrects FROM entries WHERE site_id = ?1 AND corrects IS NOT NULL",
+                )
+                .map_err(sql("prepare corrections"))?;
+            let mut rows = stmt.query([site_id]).map_err(sql("select corrections"))?;
+            while let Some(row) = rows.next().map_err(sql("read correction"))? {
+                superseded.insert(row.get::<_, i64>(0).map_err(sql("read correction"))?);
+            }
+        }
+        let mut stmt = self
+            .conn
+            .prepare_cached(
+                "SELECT id, time_us, kind, item, quantity, unit, distance_km, segment FROM entries
+                 WHERE site_id = ?1 ORDER BY id",
+            )
+            .map_err(sql("prepare select"))?;
+        let mut rows = stmt.query([site_id]).map_err(sql("select"))?;
+        while let Some(row) = rows.next().map_err(sql("read row"))? {
+            let get = |e| LedgerError::Sqlite {
+                context: "read column",
+                source: e,
+            };
+            let id: i64 = row.get(0).map_err(get)?;
+            if superseded.contains(&id) {
+                continue;
+            }
+            let kind_ref = row.get_ref(2).map_err(get)?;
+            let kind_text = kind_ref.as_str().map_err(|e| get(e.into()))?;
+            let kind = ActivityKind::parse(kind_text).ok_or_else(|| LedgerError::StoredKind {
+                id,
+                kind: kind_text.to_string(),
+            })?;
+            let activity = Activity {
+                time_us: row.get(1).map_err(get)?,
+                kind,
+                item: row.get(3).map_err(get)?,
+                quantity: row.get(4).map_err(get)?,
+                unit: row.get(5).map_err(get)?,
+                distance_km: row.get(6).map_err(get)?,
+                segment: row.get(7).map_err(get)?,
+            };
+            f(id, activity)?;
+        }
+        Ok(())
+    }
+
     /// Every entry of `site_id`, superseded ones included, in id order (the audit trail).
     pub fn entries(&self, site_id: &str) -> Result<Vec<Entry>, LedgerError> {
         let query =
@@ -413,6 +478,21 @@ impl Ledger {
             out.push(entry_from_row(row)?);
         }
         Ok(out)
+    }
+
+    /// One entry of `site_id` by id.
+    pub fn entry(&self, site_id: &str, id: i64) -> Result<Option<Entry>, LedgerError> {
+        let query =
+            format!("SELECT {SELECT_COLUMNS} FROM entries e WHERE e.site_id = ?1 AND e.id = ?2");
+        let mut stmt = self
+            .conn
+            .prepare_cached(&query)
+            .map_err(sql("prepare select"))?;
+        let mut rows = stmt.query(params![site_id, id]).map_err(sql("select"))?;
+        match rows.next().map_err(sql("read row"))? {
+            Some(row) => Ok(Some(entry_from_row(row)?)),
+            None => Ok(None),
+        }
     }
 
     /// Number of entries of `site_id` (superseded ones included).

@@ -227,11 +227,27 @@ impl Report {
         spec: PeriodSpec,
     ) -> Result<Report, ReportError> {
         let resolved = config.resolve()?;
-        let evaluated = evaluate_all(ledger, &resolved, site_id)?;
-        let (start_us, length_us, count) = layout(
-            &spec,
-            evaluated.entries.iter().map(|(e, _)| e.activity.time_us),
-        )?;
+        // One scan: (id, time, category, t) per effective entry; 24 bytes each.
+        let mut evaluated: Vec<(i64, i64, Category, f64)> = Vec::new();
+        let mut failed: Option<(i64, EvalError)> = None;
+        ledger.for_each_effective_activity(site_id, |id, activity| {
+            match activity.evaluate_t(&resolved) {
+                Ok((category, t)) => evaluated.push((id, activity.time_us, category, t)),
+                Err(error) if failed.is_none() => failed = Some((id, error)),
+                Err(_) => {}
+            }
+            Ok(())
+        })?;
+        if let Some((id, error)) = failed {
+            let entry = ledger.entry(site_id, id)?;
+            return Err(ReportError::Eval {
+                id,
+                source_name: entry.as_ref().map(|e| e.source.clone()).unwrap_or_default(),
+                key: entry.map(|e| e.key).unwrap_or_default(),
+                error: Box::new(error),
+            });
+        }
+        let (start_us, length_us, count) = layout(&spec, evaluated.iter().map(|e| e.1))?;
         let end_us = start_us.saturating_add(length_us.saturating_mul(count as i64));
         let mut periods: Vec<PeriodRow> = (0..count)
             .map(|i| {
@@ -245,18 +261,17 @@ impl Report {
                 }
             })
             .collect();
-        for (entry, emission) in &evaluated.entries {
-            let t = entry.activity.time_us;
+        for &(id, t, category, tco2) in &evaluated {
             if t < start_us || t >= end_us {
                 return Err(ReportError::OutOfRange {
-                    id: entry.id,
+                    id,
                     time: format_time_us(t),
                     start: format_time_us(start_us),
                     end: format_time_us(end_us),
                 });
             }
             let index = ((t - start_us) / length_us) as usize;
-            periods[index].breakdown.add(emission.category, emission.t);
+            periods[index].breakdown.add(category, tco2);
         }
         let mut total = Breakdown::default();
         let mut cumulative_t = Vec::with_capacity(periods.len());
@@ -287,7 +302,7 @@ impl Report {
             baseline_t: resolved.baseline_t,
             cumulative_t,
             en15978,
-            entries: evaluated.entries.len() as u64,
+            entries: evaluated.len() as u64,
         })
     }
 
