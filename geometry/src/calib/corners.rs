@@ -188,37 +188,46 @@ struct Candidate {
     response: f64,
 }
 
-/// Gaussian blur of the image into f64 (separable, kernel radius 3 sigma).
+/// Gaussian blur of the image (separable, kernel radius 3 sigma, replicated border). Rows are
+/// padded once, then both passes are plain multiply-adds over slices (auto-vectorised).
 fn blur(image: &GrayView<'_>, sigma: f64) -> Vec<f64> {
-    let radius = (3.0 * sigma).ceil() as isize;
-    let kernel: Vec<f64> = (-radius..=radius)
-        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp())
+    let radius = (3.0 * sigma).ceil() as usize;
+    let kernel: Vec<f32> = (0..=2 * radius)
+        .map(|i| {
+            let d = i as f64 - radius as f64;
+            (-(d * d) / (2.0 * sigma * sigma)).exp()
+        })
+        .map(|k| k as f32)
         .collect();
-    let sum: f64 = kernel.iter().sum();
-    let kernel: Vec<f64> = kernel.iter().map(|k| k / sum).collect();
+    let sum: f32 = kernel.iter().sum();
+    let kernel: Vec<f32> = kernel.iter().map(|k| k / sum).collect();
     let (w, h) = (image.width, image.height);
-    let mut tmp = vec![0.0; w * h];
+    let mut tmp = vec![0f32; w * h];
+    let mut padded = vec![0f32; w + 2 * radius];
     for y in 0..h {
-        for x in 0..w {
-            let mut acc = 0.0;
-            for (k, kv) in kernel.iter().enumerate() {
-                acc += kv * image.at(x as isize + k as isize - radius, y as isize);
+        let row = &image.pixels[y * w..(y + 1) * w];
+        for (i, p) in padded.iter_mut().enumerate() {
+            let x = i.saturating_sub(radius).min(w - 1);
+            *p = f32::from(row[x]);
+        }
+        let out = &mut tmp[y * w..(y + 1) * w];
+        for (k, kv) in kernel.iter().enumerate() {
+            for (o, p) in out.iter_mut().zip(&padded[k..k + w]) {
+                *o += kv * p;
             }
-            tmp[y * w + x] = acc;
         }
     }
-    let mut out = vec![0.0; w * h];
+    let mut out = vec![0f32; w * h];
     for y in 0..h {
-        for x in 0..w {
-            let mut acc = 0.0;
-            for (k, kv) in kernel.iter().enumerate() {
-                let yy = (y as isize + k as isize - radius).clamp(0, h as isize - 1) as usize;
-                acc += kv * tmp[yy * w + x];
+        let dst = &mut out[y * w..(y + 1) * w];
+        for (k, kv) in kernel.iter().enumerate() {
+            let yy = (y + k).saturating_sub(radius).min(h - 1);
+            for (o, p) in dst.iter_mut().zip(&tmp[yy * w..(yy + 1) * w]) {
+                *o += kv * p;
             }
-            out[y * w + x] = acc;
         }
     }
-    out
+    out.into_iter().map(f64::from).collect()
 }
 
 /// Saddle response `Hxy^2 - Hxx Hyy` (positive at X-junctions) with non-maximum suppression.
