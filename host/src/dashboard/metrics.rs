@@ -8,26 +8,93 @@ pub fn render(snap: &HostSnapshot) -> String {
     let m = &snap.ingest;
     let mut out = String::new();
     let mut gauge = |name: &str, help: &str, kind: &str, value: f64| {
-        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}");
+        let _ = writeln!(
+            out,
+            "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}"
+        );
     };
-    gauge("sitevision_reports_total", "Frame reports accepted (after dedup).", "counter", m.reports_total as f64);
-    gauge("sitevision_reports_per_second", "Ingest rate over the last seconds.", "gauge", m.reports_per_s);
-    gauge("sitevision_detections_total", "Detections carried by accepted reports.", "counter", m.detections_total as f64);
-    gauge("sitevision_duplicates_total", "Reports dropped as duplicates (device, seq).", "counter", m.duplicates as f64);
-    gauge("sitevision_fusion_dropped_total", "Reports dropped because fusion lagged.", "counter", m.dropped_fusion_lag as f64);
-    gauge("sitevision_sessions_refused_total", "Sessions refused (wrong key, bad hello).", "counter", m.sessions_refused as f64);
-    gauge("sitevision_tracks", "Confirmed tracks.", "gauge", snap.tracks.iter().filter(|t| t.confirmed).count() as f64);
-    gauge("sitevision_alerts", "Alerts raised in this run.", "gauge", snap.alerts.len() as f64);
+    gauge(
+        "sitevision_reports_total",
+        "Frame reports accepted (after dedup).",
+        "counter",
+        m.reports_total as f64,
+    );
+    gauge(
+        "sitevision_reports_per_second",
+        "Ingest rate over the last seconds.",
+        "gauge",
+        m.reports_per_s,
+    );
+    gauge(
+        "sitevision_detections_total",
+        "Detections carried by accepted reports.",
+        "counter",
+        m.detections_total as f64,
+    );
+    gauge(
+        "sitevision_duplicates_total",
+        "Reports dropped as duplicates (device, seq).",
+        "counter",
+        m.duplicates as f64,
+    );
+    gauge(
+        "sitevision_fusion_dropped_total",
+        "Reports dropped because fusion lagged.",
+        "counter",
+        m.dropped_fusion_lag as f64,
+    );
+    gauge(
+        "sitevision_sessions_refused_total",
+        "Sessions refused (wrong key, bad hello).",
+        "counter",
+        m.sessions_refused as f64,
+    );
+    gauge(
+        "sitevision_tracks",
+        "Confirmed tracks.",
+        "gauge",
+        snap.tracks.iter().filter(|t| t.confirmed).count() as f64,
+    );
+    gauge(
+        "sitevision_alerts",
+        "Alerts raised in this run.",
+        "gauge",
+        snap.alerts.len() as f64,
+    );
     let _ = writeln!(out, "# HELP sitevision_latency_ms Receive-to-track latency percentiles.\n# TYPE sitevision_latency_ms gauge");
-    for (q, v) in [("0.5", m.latency_p50_ms), ("0.95", m.latency_p95_ms), ("0.99", m.latency_p99_ms)] {
+    for (q, v) in [
+        ("0.5", m.latency_p50_ms),
+        ("0.95", m.latency_p95_ms),
+        ("0.99", m.latency_p99_ms),
+    ] {
         let _ = writeln!(out, "sitevision_latency_ms{{quantile=\"{q}\"}} {v}");
     }
     let per_device: [(&str, &str, &str); 5] = [
-        ("sitevision_device_reports_total", "counter", "Reports accepted from the device."),
-        ("sitevision_device_reports_per_second", "gauge", "Ingest rate of the device."),
-        ("sitevision_device_duplicates_total", "counter", "Duplicate reports from the device."),
-        ("sitevision_device_dropped_total", "counter", "Reports of the device dropped because fusion lagged."),
-        ("sitevision_device_latency_p99_ms", "gauge", "p99 receive-to-track latency of the device."),
+        (
+            "sitevision_device_reports_total",
+            "counter",
+            "Reports accepted from the device.",
+        ),
+        (
+            "sitevision_device_reports_per_second",
+            "gauge",
+            "Ingest rate of the device.",
+        ),
+        (
+            "sitevision_device_duplicates_total",
+            "counter",
+            "Duplicate reports from the device.",
+        ),
+        (
+            "sitevision_device_dropped_total",
+            "counter",
+            "Reports of the device dropped because fusion lagged.",
+        ),
+        (
+            "sitevision_device_latency_p99_ms",
+            "gauge",
+            "p99 receive-to-track latency of the device.",
+        ),
     ];
     for (name, kind, help) in per_device {
         let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
@@ -45,11 +112,20 @@ pub fn render(snap: &HostSnapshot) -> String {
     let _ = writeln!(out, "# HELP sitevision_device_up 1 when the device's link is connected.\n# TYPE sitevision_device_up gauge");
     for d in &snap.devices {
         let up = if d.link == LinkState::Connected { 1 } else { 0 };
-        let _ = writeln!(out, "sitevision_device_up{{device=\"{}\",name=\"{}\"}} {up}", d.device, d.name.replace('"', "'"));
+        let _ = writeln!(
+            out,
+            "sitevision_device_up{{device=\"{}\",name=\"{}\"}} {up}",
+            d.device,
+            d.name.replace('"', "'")
+        );
     }
     let _ = writeln!(out, "# HELP sitevision_device_buffer_overflowed_total Reports lost from the box's full buffer.\n# TYPE sitevision_device_buffer_overflowed_total counter");
     for d in &snap.devices {
-        let _ = writeln!(out, "sitevision_device_buffer_overflowed_total{{device=\"{}\"}} {}", d.device, d.buffer_overflowed);
+        let _ = writeln!(
+            out,
+            "sitevision_device_buffer_overflowed_total{{device=\"{}\"}} {}",
+            d.device, d.buffer_overflowed
+        );
     }
     out
 }
@@ -64,10 +140,19 @@ mod tests {
         let snap = HostSnapshot {
             ingest: IngestMetrics {
                 reports_total: 12,
-                per_device: vec![DeviceIngest { device: 3, reports: 12, ..Default::default() }],
+                per_device: vec![DeviceIngest {
+                    device: 3,
+                    reports: 12,
+                    ..Default::default()
+                }],
                 ..Default::default()
             },
-            devices: vec![DeviceStatus { device: 3, name: "box-\"3\"".into(), link: LinkState::Connected, ..Default::default() }],
+            devices: vec![DeviceStatus {
+                device: 3,
+                name: "box-\"3\"".into(),
+                link: LinkState::Connected,
+                ..Default::default()
+            }],
             ..Default::default()
         };
         let text = render(&snap);
@@ -77,7 +162,13 @@ mod tests {
         for line in text.lines().filter(|l| !l.starts_with('#')) {
             let (series, value) = line.rsplit_once(' ').expect("sample line has a value");
             assert!(value.parse::<f64>().is_ok(), "value of `{line}`");
-            assert!(series.chars().next().is_some_and(|c| c.is_ascii_alphabetic()), "name of `{line}`");
+            assert!(
+                series
+                    .chars()
+                    .next()
+                    .is_some_and(|c| c.is_ascii_alphabetic()),
+                "name of `{line}`"
+            );
         }
     }
 }

@@ -76,7 +76,7 @@ impl Dashboard {
 
     fn snapshot(&self) -> DashboardSnapshot {
         let snap = self.handle.snapshot();
-        DashboardSnapshot::build(&snap, &self.site, self.co2.report())
+        DashboardSnapshot::build(&snap, self.handle.site(), &self.site, self.co2.report())
     }
 }
 
@@ -85,11 +85,19 @@ async fn index() -> Html<&'static str> {
 }
 
 async fn app_js() -> Response {
-    ([(header::CONTENT_TYPE, "text/javascript; charset=utf-8")], include_str!("assets/app.js")).into_response()
+    (
+        [(header::CONTENT_TYPE, "text/javascript; charset=utf-8")],
+        include_str!("assets/app.js"),
+    )
+        .into_response()
 }
 
 async fn app_css() -> Response {
-    ([(header::CONTENT_TYPE, "text/css; charset=utf-8")], include_str!("assets/app.css")).into_response()
+    (
+        [(header::CONTENT_TYPE, "text/css; charset=utf-8")],
+        include_str!("assets/app.css"),
+    )
+        .into_response()
 }
 
 async fn api_site(State(d): State<Dashboard>) -> Json<SiteView> {
@@ -98,7 +106,7 @@ async fn api_site(State(d): State<Dashboard>) -> Json<SiteView> {
 
 async fn api_cameras(State(d): State<Dashboard>) -> Json<Vec<CameraRow>> {
     let snap = d.handle.snapshot();
-    Json(views::camera_rows(&snap, &d.site))
+    Json(views::camera_rows(&snap, d.handle.site()))
 }
 
 async fn api_tracks(State(d): State<Dashboard>) -> Json<Vec<crate::snapshot::TrackView>> {
@@ -126,13 +134,21 @@ async fn api_inventory_geojson(State(d): State<Dashboard>) -> Response {
 }
 
 async fn api_inventory_csv(State(d): State<Dashboard>) -> Response {
-    ([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], d.handle.inventory_csv()).into_response()
+    (
+        [(header::CONTENT_TYPE, "text/csv; charset=utf-8")],
+        d.handle.inventory_csv(),
+    )
+        .into_response()
 }
 
 async fn api_co2(State(d): State<Dashboard>) -> Response {
     match d.co2.report() {
         Ok(report) => Json(report).into_response(),
-        Err(e) => (StatusCode::SERVICE_UNAVAILABLE, format!("CO2 report unavailable: {e}")).into_response(),
+        Err(e) => (
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("CO2 report unavailable: {e}"),
+        )
+            .into_response(),
     }
 }
 
@@ -148,7 +164,10 @@ async fn api_events(
     let stream = futures_util::stream::unfold((d, interval), |(d, mut interval)| async move {
         interval.tick().await;
         let body = serde_json::to_string(&d.snapshot()).unwrap_or_else(|_| "{}".into());
-        Some((Ok(Event::default().event("snapshot").data(body)), (d, interval)))
+        Some((
+            Ok(Event::default().event("snapshot").data(body)),
+            (d, interval),
+        ))
     });
     Sse::new(stream).keep_alive(KeepAlive::default())
 }
@@ -156,7 +175,10 @@ async fn api_events(
 async fn prometheus(State(d): State<Dashboard>) -> Response {
     let snap = d.handle.snapshot();
     (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
         metrics::render(&snap),
     )
         .into_response()

@@ -1,7 +1,7 @@
 //! The JSON views the dashboard page draws: the site outline, one row per camera, and the
 //! live snapshot (tracks, alerts, inventory, heat sources and the CO2 report together).
 
-use crate::snapshot::{Alert, HeatSourceView, HostSnapshot, InventoryItem, LinkState, TrackView};
+use crate::snapshot::{Alert, CameraView, HeatSourceView, HostSnapshot, InventoryItem, LinkState, TrackView};
 use serde::Serialize;
 
 /// A zone as the plan draws it: its ground outline.
@@ -91,16 +91,36 @@ pub struct CameraRow {
 /// How far the plan draws a field of view.
 const FOV_RANGE_M: f64 = 25.0;
 
+/// The cameras of a box as the site file places them (for a box that never said Hello).
+fn configured_cameras(site: &site::SiteConfig, device: u16) -> Vec<CameraView> {
+    let Some(d) = site.device(device) else { return Vec::new() };
+    let view = |kind: &str, cam: geometry::Camera, pose: Option<geometry::Iso3>| {
+        let heading_deg = pose.map(|p| geometry::transform::ypr_deg_from_site_from_camera(&p).0);
+        CameraView {
+            kind: kind.into(),
+            width: cam.width,
+            height: cam.height,
+            position_m: pose.map(|p| p.translation.vector.into()),
+            heading_deg,
+            hfov_deg: 2.0 * (f64::from(cam.width) / (2.0 * cam.k.fx)).atan().to_degrees(),
+        }
+    };
+    vec![view("rgb", d.rgb_camera(), d.site_from_rgb()), view("ir", d.ir_camera(), d.site_from_ir())]
+}
+
 /// One row per camera of every configured or seen box.
-pub fn camera_rows(snap: &HostSnapshot, _site: &SiteView) -> Vec<CameraRow> {
+pub fn camera_rows(snap: &HostSnapshot, site: &site::SiteConfig) -> Vec<CameraRow> {
     let mut rows = Vec::new();
     for d in &snap.devices {
-        for cam in &d.cameras {
+        let cameras = if d.cameras.is_empty() { configured_cameras(site, d.device) } else { d.cameras.clone() };
+        for cam in &cameras {
             let source = d.sources.iter().find(|s| s.camera == cam.kind);
             let state = match d.link {
                 LinkState::Never => "never".to_string(),
                 LinkState::Disconnected | LinkState::Silent => "offline".to_string(),
-                LinkState::Connected => source.map(|s| s.state.clone()).unwrap_or_else(|| "unknown".into()),
+                LinkState::Connected => source
+                    .map(|s| s.state.clone())
+                    .unwrap_or_else(|| "unknown".into()),
             };
             rows.push(CameraRow {
                 device: d.device,
@@ -124,7 +144,11 @@ pub fn camera_rows(snap: &HostSnapshot, _site: &SiteView) -> Vec<CameraRow> {
 
 /// Tracks the dashboard and `/api/tracks` show: the confirmed ones.
 pub fn confirmed_tracks(snap: &HostSnapshot) -> Vec<TrackView> {
-    snap.tracks.iter().filter(|t| t.confirmed).cloned().collect()
+    snap.tracks
+        .iter()
+        .filter(|t| t.confirmed)
+        .cloned()
+        .collect()
 }
 
 /// Everything the page redraws on each live update (`GET /api/snapshot`, SSE `snapshot`).
@@ -147,14 +171,18 @@ pub struct DashboardSnapshot {
 
 impl DashboardSnapshot {
     /// Assembles the live view.
-    pub fn build(snap: &HostSnapshot, site: &SiteView, co2: Result<co2::Report, String>) -> Self {
-        let cameras = camera_rows(snap, site);
+    pub fn build(snap: &HostSnapshot, site_config: &site::SiteConfig, site: &SiteView, co2: Result<co2::Report, String>) -> Self {
+        let cameras = camera_rows(snap, site_config);
         let mut points: Vec<[f64; 2]> = cameras
             .iter()
             .filter_map(|c| c.position_m.map(|p| [p[0], p[1]]))
             .collect();
         points.extend(site.zones.iter().flat_map(|z| z.polygon_m.iter().copied()));
-        points.extend(snap.tracks.iter().map(|t| [t.position_m[0], t.position_m[1]]));
+        points.extend(
+            snap.tracks
+                .iter()
+                .map(|t| [t.position_m[0], t.position_m[1]]),
+        );
         let (mut min, mut max) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
         for p in &points {
             for i in 0..2 {

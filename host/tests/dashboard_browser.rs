@@ -1,0 +1,256 @@
+//! The dashboard in a real browser: headless Chromium driven over WebDriver (Debian
+//! packages `chromium` and `chromium-driver`, installed by `scripts/setup-system`). Two boxes
+//! stream over 127.0.0.1 to a real host; a third never connects and the second reports its
+//! IR camera failed. The page must show the tracks `/api/tracks` holds, the CO2 total
+//! `/api/co2` gives, and the dead cameras as dead. Screenshots go to
+//! `target/test-artifacts/`.
+
+mod common;
+
+use common::{corner_cameras, hello, key, site_config};
+use host::dashboard::Dashboard;
+use host::live_co2::{LiveCo2, SharedLiveCo2};
+use nalgebra::Vector3;
+use protocol::link::Link;
+use protocol::session::edge_handshake;
+use protocol::time::{Clock, SharedClock};
+use protocol::{CameraKind, FrameReport, Health, MaskStats, Message, SourceHealth, SourceState};
+use rand::SeedableRng;
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// A clock the test moves by hand (frozen while the browser looks).
+#[derive(Debug)]
+struct TestClock(AtomicU64);
+
+impl Clock for TestClock {
+    fn now_us(&self) -> u64 {
+        self.0.load(Ordering::SeqCst)
+    }
+}
+
+struct Driver {
+    child: Child,
+    base: String,
+}
+
+impl Drop for Driver {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn need(path: &str, package: &str) {
+    assert!(
+        Path::new(path).exists(),
+        "{path} is missing: install the Debian package `{package}` (scripts/setup-system does it)"
+    );
+}
+
+fn start_driver() -> Driver {
+    need("/usr/bin/chromium", "chromium");
+    need("/usr/bin/chromedriver", "chromium-driver");
+    let port = free_port();
+    let child = Command::new("/usr/bin/chromedriver")
+        .arg(format!("--port={port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("chromedriver starts");
+    let base = format!("http://127.0.0.1:{port}");
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        if let Ok(r) = ureq::get(&format!("{base}/status")).call() {
+            if r.into_json::<Value>().map(|v| v["value"]["ready"] == true).unwrap_or(false) {
+                break;
+            }
+        }
+        assert!(Instant::now() < deadline, "chromedriver did not become ready");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    Driver { child, base }
+}
+
+fn wd(method: &str, url: &str, body: Option<Value>) -> Value {
+    let req = ureq::request(method, url);
+    let resp = match body {
+        Some(b) => req.send_json(b),
+        None => req.call(),
+    };
+    match resp {
+        Ok(r) => r.into_json().expect("webdriver json"),
+        Err(ureq::Error::Status(code, r)) => panic!("webdriver {method} {url}: {code} {}", r.into_string().unwrap_or_default()),
+        Err(e) => panic!("webdriver {method} {url}: {e}"),
+    }
+}
+
+fn artefacts() -> PathBuf {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/test-artifacts");
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn get_json(url: &str) -> Value {
+    ureq::get(url).call().unwrap_or_else(|e| panic!("GET {url}: {e}")).into_json().unwrap()
+}
+
+#[test]
+fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
+    let driver = start_driver();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let t0 = 1_797_000_000_000_000u64;
+    let clock = Arc::new(TestClock(AtomicU64::new(t0)));
+    let shared: SharedClock = clock.clone();
+    let site = site_config(3, "[co2]\nbaseline_t = 40.0\n");
+    let csv = std::env::temp_dir().join(format!("sv-dash-{}.csv", std::process::id()));
+    std::fs::write(
+        &csv,
+        "time,kind,item,quantity,unit,distance_km,segment\n2026-12-13T08:00:00Z,material,Hot rolled carbon steel beam,10,t,,\n",
+    )
+    .unwrap();
+
+    let (http_addr, handle) = rt.block_on(async {
+        let opts = host::HostOptions { keys: site.keys(), ..host::HostOptions::new(shared.clone()) };
+        let (host, handle) = host::Host::new(site.clone(), opts).unwrap();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let ingest_addr = listener.local_addr().unwrap();
+        tokio::spawn(host.serve_tcp(listener));
+        let mut live = LiveCo2::new(&site, co2::Ledger::open_in_memory().unwrap(), co2::PeriodSpec::seconds(3600));
+        live.ingest_csv(&csv).unwrap();
+        let live = SharedLiveCo2::new(live);
+        tokio::spawn(live.clone().run(handle.clone(), Duration::from_millis(100)));
+        let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let http_addr = http.local_addr().unwrap();
+        tokio::spawn(Dashboard::new(handle.clone(), Arc::new(live)).serve(http));
+
+        // Boxes 1 and 2 (corner cameras 0 and 1) see two workers standing still; box 3
+        // never connects; box 2 says its IR camera failed.
+        let cams = corner_cameras();
+        let workers = [Vector3::new(12.0, 10.0, 0.0), Vector3::new(25.0, 18.0, 0.0)];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut sessions = Vec::new();
+        for d in 1..=2u16 {
+            let cam = &cams[d as usize - 1];
+            let link = Link::connect_tcp(&ingest_addr.to_string()).await.unwrap();
+            let s = edge_handshake(link, &key(d), &hello(d, cam, None, &["worker"]), &shared).await.unwrap();
+            let (tx, mut rx) = (s.tx, s.rx);
+            tokio::spawn(async move { while rx.recv().await.is_ok() {} });
+            sessions.push((d, cam.clone(), tx));
+        }
+        for step in 0..60u32 {
+            let now = clock.0.fetch_add(40_000, Ordering::SeqCst) + 40_000;
+            for (d, cam, tx) in sessions.iter_mut() {
+                let detections = workers.iter().filter_map(|w| cam.detect_cylinder(0, *w, 0.25, 1.8, 0.5, &mut rng)).collect();
+                let report = FrameReport { seq: step + 1, camera: CameraKind::Rgb, capture_time_us: now, detections, heat_spots: vec![], mask: MaskStats::default(), site_from_rig: None };
+                tx.send(&Message::FrameReport(report)).await.unwrap();
+                if step % 25 == 0 {
+                    let ir_state = if *d == 2 { SourceState::Failed } else { SourceState::Running };
+                    let source = |camera, state| SourceHealth { camera, state, fps_centi: 2500, frames_total: u64::from(step), frames_dropped: 0, failures: 0 };
+                    let health = Health {
+                        time_us: now,
+                        uptime_s: step / 25,
+                        sources: vec![source(CameraKind::Rgb, SourceState::Running), source(CameraKind::Ir, ir_state)],
+                        stage_fps_centi: vec![],
+                        queue_depth: 0,
+                        queue_dropped: 0,
+                        buffer_len: 0,
+                        buffer_capacity: 100,
+                        buffer_overflowed: 0,
+                        board_temp_centi_c: None,
+                        last_ack_times_us: None,
+                    };
+                    tx.send(&Message::Health(health)).await.unwrap();
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        // Let fusion catch up, then keep the sessions open while the browser looks (the
+        // clock is frozen from here on, so nothing ages out and the CO2 total is fixed).
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        std::mem::forget(sessions);
+        (http_addr, handle)
+    });
+    let base = format!("http://{http_addr}");
+    let api_tracks = get_json(&format!("{base}/api/tracks"));
+    let mut api_ids: Vec<String> = api_tracks.as_array().unwrap().iter().map(|t| t["id"].to_string()).collect();
+    api_ids.sort();
+    assert_eq!(api_ids.len(), 2, "two workers tracked: {api_tracks}");
+    let api_co2 = get_json(&format!("{base}/api/co2"));
+    let api_total = api_co2["total"]["total_t"].as_f64().unwrap();
+    assert!((api_total - 23.8).abs() < 0.01, "10 t of steel beam = 23.80 t plus a little labour: {api_total}");
+
+    // Drive the page.
+    let caps = json!({"capabilities": {"alwaysMatch": {"browserName": "chrome", "goog:chromeOptions": {
+        "binary": "/usr/bin/chromium",
+        "args": ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 "--window-size=1400,1000",
+                 format!("--user-data-dir={}", std::env::temp_dir().join(format!("sv-chrome-{}", std::process::id())).display())]
+    }}}});
+    let session = wd("POST", &format!("{}/session", driver.base), Some(caps));
+    let sid = session["value"]["sessionId"].as_str().expect("session id").to_string();
+    let s = format!("{}/session/{sid}", driver.base);
+    wd("POST", &format!("{s}/url"), Some(json!({"url": base})));
+    let exec = |script: &str| wd("POST", &format!("{s}/execute/sync"), Some(json!({"script": script, "args": []})))["value"].clone();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while exec("return Number(document.body.dataset.updates || 0);").as_f64().unwrap_or(0.0) < 3.0 {
+        assert!(Instant::now() < deadline, "the page received fewer than 3 live updates in 20 s");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let mut page_ids: Vec<String> = exec("return [...document.querySelectorAll('#plan circle.track')].map(e => e.getAttribute('data-track-id'));")
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    page_ids.sort();
+    assert_eq!(page_ids, api_ids, "the map shows exactly the tracks /api/tracks holds");
+    let page_total = exec("return document.getElementById('co2-total').textContent;");
+    assert_eq!(page_total.as_str().unwrap(), format!("{api_total:.4}"), "CO2 total on the page = /api/co2");
+    let rows = exec("return [...document.querySelectorAll('#cameras tbody tr')].map(r => [r.className, r.textContent]);");
+    let rows = rows.as_array().unwrap();
+    let dead: Vec<&str> = rows.iter().filter(|r| r[0] == "dead").map(|r| r[1].as_str().unwrap()).collect();
+    assert!(dead.iter().any(|t| t.starts_with("box-3") && t.contains("dead (never)")), "box-3 never connected: {rows:?}");
+    assert!(dead.iter().any(|t| t.starts_with("box-2ir") && t.contains("dead (failed)")), "box-2's IR camera failed: {rows:?}");
+    assert!(rows.iter().any(|r| r[0] == "" && r[1].as_str().unwrap().starts_with("box-1rgb")), "box-1 RGB is alive: {rows:?}");
+
+    let shot = wd("GET", &format!("{s}/screenshot"), None);
+    let png = base64_decode(shot["value"].as_str().unwrap());
+    assert_eq!(&png[1..4], b"PNG");
+    std::fs::write(artefacts().join("dashboard.png"), png).unwrap();
+    wd("DELETE", &s, None);
+
+    handle.shutdown();
+    let _ = std::fs::remove_file(&csv);
+}
+
+/// Standard base64 (the WebDriver screenshot encoding).
+fn base64_decode(s: &str) -> Vec<u8> {
+    let val = |c: u8| match c {
+        b'A'..=b'Z' => c - b'A',
+        b'a'..=b'z' => c - b'a' + 26,
+        b'0'..=b'9' => c - b'0' + 52,
+        b'+' => 62,
+        b'/' => 63,
+        _ => panic!("not base64: {c}"),
+    };
+    let bytes: Vec<u8> = s.bytes().filter(|&c| c != b'=' && !c.is_ascii_whitespace()).collect();
+    let mut out = Vec::with_capacity(bytes.len() * 3 / 4);
+    for chunk in bytes.chunks(4) {
+        let v: Vec<u32> = chunk.iter().map(|&c| u32::from(val(c))).collect();
+        let n = v.iter().enumerate().fold(0u32, |acc, (i, x)| acc | (x << (18 - 6 * i)));
+        for i in 0..chunk.len().saturating_sub(1) {
+            out.push((n >> (16 - 8 * i)) as u8);
+        }
+    }
+    out
+}
