@@ -18,9 +18,16 @@
 //!        s.rx.recv().await? -> FrameReport / Health / Bye; s.tx.send(&Message::Ack(..)).await?
 //! both:  rx.recv() Err(e) with e.is_frame_rejection() → one frame rejected, keep going;
 //!        any other Err → link gone, reconnect. rx.counters() / rx.stats() for health.
-//! sim:   Link::from_stream(reader, writer, name) over tokio::io::duplex or a faulty wrapper;
+//! sim:   Link::memory_pair(64 << 10, "edge-1", "host") for two connected in-memory links;
+//!        Link::from_stream(reader, writer, name) over any AsyncRead/AsyncWrite (fault injection);
 //!        Link::from_blocking(read, write, name) over a pty master.
+//! serial host: a line outlives the box: rx.recv() → Err(SessionError::PeerRestarted) when the
+//!        box sends a new Hello; session::into_link(tx, rx) and host_handshake again (the box's
+//!        next Hello, after its handshake timeout, gets through).
 //! ```
+//!
+//! Gotcha (pty only): when a pty master closes, serialport reports BrokenPipe on the slave
+//! even if bytes are still unread; keep the master open until the box is done reading.
 //!
 //! `keys` is anything implementing [`KeyStore`] (a `HashMap<DeviceId, DeviceKey>`, or a
 //! closure `|device| Option<DeviceKey>`). The report `seq` inside [`FrameReport`] is the

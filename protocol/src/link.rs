@@ -259,6 +259,18 @@ impl Link {
         }
     }
 
+    /// Two in-memory links connected to each other (a `tokio::io::duplex` of
+    /// `buffer_bytes` each way), for the simulator and tests.
+    pub fn memory_pair(buffer_bytes: usize, name_a: &str, name_b: &str) -> (Self, Self) {
+        let (a, b) = tokio::io::duplex(buffer_bytes);
+        let (ar, aw) = tokio::io::split(a);
+        let (br, bw) = tokio::io::split(b);
+        (
+            Self::from_stream(ar, aw, format!("mem:{name_b}")),
+            Self::from_stream(br, bw, format!("mem:{name_a}")),
+        )
+    }
+
     /// Splits into independent halves.
     pub fn split(self) -> (LinkTx, LinkRx) {
         (self.tx, self.rx)
@@ -432,6 +444,20 @@ mod tests {
             b_rx.recv(&mut buf).await,
             Err(LinkError::Closed { .. })
         ));
+    }
+
+    #[tokio::test]
+    async fn memory_pair_is_connected_both_ways() {
+        let (a, b) = Link::memory_pair(16, "edge", "host");
+        assert_eq!(a.peer(), "mem:host");
+        let (mut a_tx, mut a_rx) = a.split();
+        let (mut b_tx, mut b_rx) = b.split();
+        let mut buf = [0u8; 4];
+        a_tx.send(b"ping").await.unwrap();
+        assert_eq!(b_rx.recv(&mut buf).await.unwrap(), 4);
+        b_tx.send(b"pong").await.unwrap();
+        let n = a_rx.recv(&mut buf).await.unwrap();
+        assert_eq!(&buf[..n], b"pong");
     }
 
     #[tokio::test]
