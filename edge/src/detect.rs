@@ -359,8 +359,16 @@ impl LetterboxTransform {
     /// The transform for an image of `width`×`height` into a square-or-not input.
     pub fn new(width: u32, height: u32, input_w: u32, input_h: u32, style: Letterbox) -> Self {
         let scale = (input_w as f32 / width as f32).min(input_h as f32 / height as f32);
-        let rw = ((width as f32 * scale).round() as u32).clamp(1, input_w);
-        let rh = ((height as f32 * scale).round() as u32).clamp(1, input_h);
+        // YOLOX's reference pre-processing truncates (`int(w * r)`), ultralytics rounds.
+        let size = |v: u32, max: u32| {
+            let x = v as f32 * scale;
+            let x = match style {
+                Letterbox::YoloxTopLeftBgr => (x + 1e-3).floor(),
+                Letterbox::CentredRgbUnit => x.round(),
+            };
+            (x as u32).clamp(1, max)
+        };
+        let (rw, rh) = (size(width, input_w), size(height, input_h));
         let pad_px = match style {
             Letterbox::YoloxTopLeftBgr => [0.0, 0.0],
             Letterbox::CentredRgbUnit => [((input_w - rw) / 2) as f32, ((input_h - rh) / 2) as f32],

@@ -136,9 +136,9 @@ impl FlirParams {
         let e = self.emissivity.clamp(1e-3, 1.0);
         let irt = self.ir_window_transmission.clamp(1e-3, 1.0);
         let t_atm = self.atmospheric_temperature_c;
-        // Water vapour content from relative humidity (percent) and air temperature.
-        let rh_percent = self.relative_humidity * 100.0;
-        let h2o = rh_percent
+        // Water vapour content from relative humidity and air temperature.
+        // Thermimage: h2o = (RH% / 100) · exp(…), i.e. the fraction times exp(…).
+        let h2o = self.relative_humidity
             * (1.5587 + 0.06939 * t_atm - 0.00027816 * t_atm * t_atm
                 + 0.00000068455 * t_atm.powi(3))
             .exp();
@@ -538,12 +538,12 @@ pub struct HeatParams {
 }
 
 impl Default for HeatParams {
-    /// 2-px regions at 512 rows (p_r = 1/256) find the few-pixel animals of the aerial test
-    /// frame; k = 0.8; 45 °C absolute (hot equipment); S1's 4 of 8 neighbours.
+    /// 2-px regions at 512 rows (p_r = 1/256) and k = 0.7 find the 6–8 px animals of the
+    /// aerial 8-bit test frame; 45 °C absolute (hot equipment); S1's 4 of 8 neighbours.
     fn default() -> Self {
         Self {
             region_ratio: 1.0 / 256.0,
-            k: 0.8,
+            k: 0.7,
             min_temperature_c: 45.0,
             min_hot_neighbours: 4,
             min_pixels: 4,
