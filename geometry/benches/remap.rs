@@ -10,6 +10,7 @@ use geometry::undistort::{self, UndistortMap};
 use geometry::{Camera, Distortion, Intrinsics};
 
 const REPEATS: usize = 30;
+const ROUNDS: usize = 3;
 
 fn median_ms(mut f: impl FnMut(), repeats: usize) -> f64 {
     f();
@@ -63,14 +64,6 @@ fn main() {
         std::env::consts::ARCH
     );
     println!("map build (1920x1080): {build_ms:.1} ms");
-    let ours_before = median_ms(
-        || undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes match"),
-        REPEATS,
-    );
-    let ours_2t = median_ms(
-        || undistort::remap_rgb8_threads(&map, &src, &mut dst, 2).expect("sizes match"),
-        REPEATS,
-    );
     let gray_ms = median_ms(
         || undistort::remap_gray8(&map, &gray, &mut dst_gray).expect("sizes"),
         REPEATS,
@@ -78,6 +71,9 @@ fn main() {
     let gray16_ms = median_ms(
         || undistort::remap_gray16(&map, &gray16, &mut dst16).expect("sizes"),
         REPEATS,
+    );
+    println!(
+        "ours remap_gray8 1 thread: {gray_ms:.3} ms; remap_gray16 1 thread: {gray16_ms:.3} ms"
     );
 
     let k = new_k;
@@ -95,41 +91,79 @@ fn main() {
     );
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let script = root.join("scripts/bench/geometry_remap_opencv.py");
-    let output = Command::new("python3")
-        .arg(&script)
-        .arg(&cfg)
-        .env("PYTHONPATH", root.join(".cache/py"))
-        .output();
-    let ours_after = median_ms(
-        || undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes match"),
-        REPEATS,
-    );
-    let ours = ours_before.min(ours_after);
-    println!("ours remap_rgb8 1 thread: {ours:.3} ms (before OpenCV {ours_before:.3}, after {ours_after:.3})");
-    println!("ours remap_rgb8 2 threads: {ours_2t:.3} ms");
-    println!(
-        "ours remap_gray8 1 thread: {gray_ms:.3} ms; remap_gray16 1 thread: {gray16_ms:.3} ms"
-    );
-    match output {
-        Ok(out) if out.status.success() => {
-            let text = String::from_utf8_lossy(&out.stdout);
-            for line in text.lines() {
-                let mut parts = line.split_whitespace();
-                let (Some(key), Some(value)) = (parts.next(), parts.next()) else { continue };
-                match value.parse::<f64>() {
-                    Ok(ms) => {
-                        let ours_same_threads = if key.contains("threads1_") { ours } else { ours_2t };
-                        println!("{key}: {ms:.3} ms  -> OpenCV/ours = {:.2}", ms / ours_same_threads);
+    // Alternate ours and OpenCV in rounds so that load changes hit both; ratios per round.
+    let mut ratios: Vec<(String, f64)> = Vec::new();
+    for round in 0..ROUNDS {
+        let ours_1t = median_ms(
+            || undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes match"),
+            REPEATS,
+        );
+        let ours_2t = median_ms(
+            || undistort::remap_rgb8_threads(&map, &src, &mut dst, 2).expect("sizes match"),
+            REPEATS,
+        );
+        println!(
+            "round {round}: ours remap_rgb8 1 thread {ours_1t:.3} ms, 2 threads {ours_2t:.3} ms"
+        );
+        let output = Command::new("python3")
+            .arg(&script)
+            .arg(&cfg)
+            .env("PYTHONPATH", root.join(".cache/py"))
+            .output();
+        match output {
+            Ok(out) if out.status.success() => {
+                for line in String::from_utf8_lossy(&out.stdout).lines() {
+                    let mut parts = line.split_whitespace();
+                    let (Some(key), Some(value)) = (parts.next(), parts.next()) else {
+                        continue;
+                    };
+                    match value.parse::<f64>() {
+                        Ok(ms) => {
+                            let ours = if key.contains("threads1_") {
+                                ours_1t
+                            } else {
+                                ours_2t
+                            };
+                            println!(
+                                "round {round}: {key} {ms:.3} ms -> OpenCV/ours = {:.2}",
+                                ms / ours
+                            );
+                            ratios.push((key.to_string(), ms / ours));
+                        }
+                        Err(_) => println!("{key}: {value}"),
                     }
-                    Err(_) => println!("{key}: {value}"),
                 }
             }
+            Ok(out) => {
+                println!(
+                    "OpenCV reference failed ({}): {}\ninstall: python3 -m pip install --quiet --root-user-action=ignore --target .cache/py opencv-python-headless numpy",
+                    out.status,
+                    String::from_utf8_lossy(&out.stderr).trim()
+                );
+                return;
+            }
+            Err(e) => {
+                println!("cannot run python3 for the OpenCV reference: {e}");
+                return;
+            }
         }
-        Ok(out) => println!(
-            "OpenCV reference failed ({}): {}\ninstall: python3 -m pip install --quiet --root-user-action=ignore --target .cache/py opencv-python-headless numpy",
-            out.status,
-            String::from_utf8_lossy(&out.stderr).trim()
-        ),
-        Err(e) => println!("cannot run python3 for the OpenCV reference: {e}"),
+    }
+    let mut keys: Vec<&String> = ratios.iter().map(|(k, _)| k).collect();
+    keys.sort();
+    keys.dedup();
+    for key in keys {
+        let mut r: Vec<f64> = ratios
+            .iter()
+            .filter(|(k, _)| k == key)
+            .map(|(_, v)| *v)
+            .collect();
+        r.sort_by(f64::total_cmp);
+        println!(
+            "median over {} rounds: {key} OpenCV/ours = {:.2} (min {:.2}, max {:.2})",
+            r.len(),
+            r[r.len() / 2],
+            r[0],
+            r[r.len() - 1]
+        );
     }
 }

@@ -373,46 +373,46 @@ fn quantise(x: f64) -> i64 {
     }
 }
 
-/// Bilinear weights (sum `1 << WEIGHT_BITS`) of the four taps for fractions `fx`, `fy`.
-#[inline(always)]
-fn weights(fx: u32, fy: u32) -> [u32; 4] {
-    let (gx, gy) = (FRAC_ONE - fx, FRAC_ONE - fy);
-    [gx * gy, fx * gy, gx * fy, fx * fy]
-}
-
 /// Pixel types [`remap`] handles (integers rounded to nearest, floats exact).
 pub trait RemapPixel: Copy + Default {
-    /// `Σ wᵢ·tapᵢ / 2^WEIGHT_BITS` with weights summing to `2^WEIGHT_BITS`.
-    fn blend(taps: [Self; 4], w: [u32; 4]) -> Self;
+    /// Bilinear blend of taps `[top-left, top-right, bottom-left, bottom-right]` at
+    /// fractions `fx`, `fy` in 1/2^MAP_FRAC_BITS: `Σ wᵢ·tapᵢ` with the usual weights
+    /// `(1-fx)(1-fy), fx(1-fy), (1-fx)fy, fx·fy`, computed separably (3 multiplies).
+    fn blend(taps: [Self; 4], fx: i32, fy: i32) -> Self;
 }
 
 impl RemapPixel for u8 {
     #[inline(always)]
-    fn blend(t: [u8; 4], w: [u32; 4]) -> u8 {
-        let s = u32::from(t[0]) * w[0]
-            + u32::from(t[1]) * w[1]
-            + u32::from(t[2]) * w[2]
-            + u32::from(t[3]) * w[3];
-        ((s + (1 << (WEIGHT_BITS - 1))) >> WEIGHT_BITS) as u8
+    fn blend(t: [u8; 4], fx: i32, fy: i32) -> u8 {
+        let [a, b, c, d] = t.map(i32::from);
+        // Exactly Σ wᵢ·tapᵢ in 16-bit fixed point: top·(1−fy) + bottom·fy.
+        let top = (a << MAP_FRAC_BITS) + (b - a) * fx;
+        let bottom = (c << MAP_FRAC_BITS) + (d - c) * fx;
+        let v = (top << MAP_FRAC_BITS) + (bottom - top) * fy;
+        ((v + (1 << (WEIGHT_BITS - 1))) >> WEIGHT_BITS) as u8
     }
 }
 
 impl RemapPixel for u16 {
     #[inline(always)]
-    fn blend(t: [u16; 4], w: [u32; 4]) -> u16 {
-        let s = u32::from(t[0]) * w[0]
-            + u32::from(t[1]) * w[1]
-            + u32::from(t[2]) * w[2]
-            + u32::from(t[3]) * w[3];
-        ((s + (1 << (WEIGHT_BITS - 1))) >> WEIGHT_BITS) as u16
+    fn blend(t: [u16; 4], fx: i32, fy: i32) -> u16 {
+        let [a, b, c, d] = t.map(i64::from);
+        let (fx, fy) = (i64::from(fx), i64::from(fy));
+        let top = (a << MAP_FRAC_BITS) + (b - a) * fx;
+        let bottom = (c << MAP_FRAC_BITS) + (d - c) * fx;
+        let v = (top << MAP_FRAC_BITS) + (bottom - top) * fy;
+        ((v + (1 << (WEIGHT_BITS - 1))) >> WEIGHT_BITS) as u16
     }
 }
 
 impl RemapPixel for f32 {
     #[inline(always)]
-    fn blend(t: [f32; 4], w: [u32; 4]) -> f32 {
-        let s = t[0] * w[0] as f32 + t[1] * w[1] as f32 + t[2] * w[2] as f32 + t[3] * w[3] as f32;
-        s / (1u32 << WEIGHT_BITS) as f32
+    fn blend(t: [f32; 4], fx: i32, fy: i32) -> f32 {
+        let scale = 1.0 / FRAC_ONE as f32;
+        let (fx, fy) = (fx as f32 * scale, fy as f32 * scale);
+        let top = t[0] + (t[1] - t[0]) * fx;
+        let bottom = t[2] + (t[3] - t[2]) * fx;
+        top + (bottom - top) * fy
     }
 }
 
@@ -468,7 +468,7 @@ fn remap_span<T: RemapPixel, const C: usize>(
             out.fill(T::default());
             continue;
         }
-        let w = weights(u32::from(f & 0xff), u32::from(f >> 8));
+        let (fx, fy) = (i32::from(f & 0xff), i32::from(f >> 8));
         let base = idx as usize * C;
         // One bounds check for the whole 2×2 neighbourhood.
         let Some(top) = src.get(base..base + 2 * C) else {
@@ -478,7 +478,7 @@ fn remap_span<T: RemapPixel, const C: usize>(
             continue;
         };
         for c in 0..C {
-            out[c] = T::blend([top[c], top[C + c], bottom[c], bottom[C + c]], w);
+            out[c] = T::blend([top[c], top[C + c], bottom[c], bottom[C + c]], fx, fy);
         }
     }
 }
@@ -486,7 +486,7 @@ fn remap_span<T: RemapPixel, const C: usize>(
 /// Destination pixels whose taps straddle the source border: out-of-image taps read 0.
 fn remap_border<T: RemapPixel, const C: usize>(map: &UndistortMap, src: &[T], dst: &mut [T]) {
     for b in &map.border {
-        let w = weights(u32::from(b.fx), u32::from(b.fy));
+        let (fx, fy) = (i32::from(b.fx), i32::from(b.fy));
         let tap = |x: i32, y: i32, c: usize| -> T {
             if x < 0 || y < 0 || x >= map.src_width as i32 || y >= map.src_height as i32 {
                 T::default()
@@ -503,7 +503,8 @@ fn remap_border<T: RemapPixel, const C: usize>(map: &UndistortMap, src: &[T], ds
                     tap(b.x0, b.y0 + 1, c),
                     tap(b.x0 + 1, b.y0 + 1, c),
                 ],
-                w,
+                fx,
+                fy,
             );
         }
     }
