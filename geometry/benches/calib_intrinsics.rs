@@ -22,16 +22,19 @@ fn main() {
     let pattern = Pattern { cols: 9, rows: 6 };
     let options = DetectOptions::default();
     let repeats = 5;
-    let mut best = (f64::INFINITY, 0.0, 0.0);
+    let mut best = (f64::INFINITY, 0.0, 0.0, 0.0);
     let mut result = None;
     for _ in 0..repeats {
         let t0 = Instant::now();
         let mut views = Vec::new();
         let (mut w, mut h) = (0, 0);
+        let mut decode_s = 0.0;
         for p in &paths {
+            let td = Instant::now();
             let img = image::open(p).expect("decodable JPEG").to_luma8();
             (w, h) = (img.width(), img.height());
             let px = img.into_raw();
+            decode_s += td.elapsed().as_secs_f64();
             let view = GrayView::new(w as usize, h as usize, &px).expect("sized buffer");
             if let Ok(c) = calib::detect_chessboard(&view, pattern, &options) {
                 views.push(PlanarView {
@@ -47,6 +50,7 @@ fn main() {
             (t2 - t0).as_secs_f64(),
             (t1 - t0).as_secs_f64(),
             (t2 - t1).as_secs_f64(),
+            decode_s,
         );
         if run.0 < best.0 {
             best = run;
@@ -55,9 +59,10 @@ fn main() {
     }
     let (cal, n) = result.expect("ran");
     println!(
-        "rust   : total {:.1} ms (detect {:.1} ms, calibrate {:.1} ms), {} images, rms {:.4} px, fx {:.3}  [best of {repeats}, one thread]",
+        "rust   : total {:.1} ms (detect {:.1} ms incl. JPEG decode {:.1} ms, calibrate {:.1} ms), {} images, rms {:.4} px, fx {:.3}  [best of {repeats}, one thread]",
         best.0 * 1e3,
         best.1 * 1e3,
+        best.3 * 1e3,
         best.2 * 1e3,
         n,
         cal.rms_px,

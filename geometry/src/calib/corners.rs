@@ -255,13 +255,22 @@ fn saddle_candidates(image: &GrayView<'_>, sigma: f64) -> Vec<Candidate> {
             if r <= threshold {
                 continue;
             }
+            // Cheap 3x3 test first, then the full window (indices stay inside: y, x ≥ 5).
+            let i = y * w + x;
+            let beats = |o: f64, dy: isize, dx: isize| o > r || (o == r && (dy, dx) < (0, 0));
+            if beats(resp[i - 1], 0, -1)
+                || beats(resp[i + 1], 0, 1)
+                || beats(resp[i - w], -1, 0)
+                || beats(resp[i + w], 1, 0)
+            {
+                continue;
+            }
             let mut is_max = true;
             'win: for dy in -nms..=nms {
+                let row = ((y as isize + dy) as usize) * w;
                 for dx in -nms..=nms {
-                    let yy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
-                    let xx = (x as isize + dx).clamp(0, w as isize - 1) as usize;
-                    let o = resp[yy * w + xx];
-                    if o > r || (o == r && (dy, dx) < (0, 0)) {
+                    let o = resp[row + (x as isize + dx) as usize];
+                    if beats(o, dy, dx) {
                         is_max = false;
                         break 'win;
                     }
