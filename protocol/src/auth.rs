@@ -249,36 +249,50 @@ impl Transcript {
     }
 }
 
-fn tag(key: &[u8; 32], authenticated: &[u8]) -> [u8; TAG_LEN] {
-    let full = hmac(key, &[authenticated]).finalize().into_bytes();
+/// The direction key's HMAC state after the key schedule, cloned for every frame (saves
+/// two SHA-256 compressions per frame).
+fn keyed(key: &[u8; 32]) -> HmacSha256 {
+    hmac(key, &[])
+}
+
+fn tag(keyed: &HmacSha256, authenticated: &[u8]) -> [u8; TAG_LEN] {
+    let mut mac = keyed.clone();
+    mac.update(authenticated);
+    let full = mac.finalize().into_bytes();
     let mut out = [0u8; TAG_LEN];
     out.copy_from_slice(&full[..TAG_LEN]);
     out
 }
 
 /// Seals outgoing messages of one direction: header with the next counter, body, tag.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct Sealer {
-    key: [u8; 32],
+    mac: HmacSha256,
     device: DeviceId,
     next_counter: u64,
+}
+
+impl std::fmt::Debug for Sealer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Sealer(device {}, next #{}, key <redacted>)",
+            self.device, self.next_counter
+        )
+    }
 }
 
 impl Sealer {
     /// A sealer with direction key `key` for `device`; the first frame gets counter 1.
     pub fn new(key: [u8; 32], device: DeviceId) -> Self {
-        Self {
-            key,
-            device,
-            next_counter: 1,
-        }
+        Self::starting_at(key, device, 1)
     }
 
     /// A sealer whose next frame carries `next_counter` (tests, size estimates of long
     /// sessions).
     pub fn starting_at(key: [u8; 32], device: DeviceId, next_counter: u64) -> Self {
         Self {
-            key,
+            mac: keyed(&key),
             device,
             next_counter,
         }
@@ -297,25 +311,35 @@ impl Sealer {
         let mut payload = Vec::with_capacity(64);
         Header::for_message(message, self.device, counter).encode(&mut payload)?;
         message.encode_body(&mut payload)?;
-        let t = tag(&self.key, &payload);
+        let t = tag(&self.mac, &payload);
         payload.extend_from_slice(&t);
         Ok(payload)
     }
 }
 
 /// Opens incoming authenticated payloads of one direction: checks tag, device and counter.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct Opener {
-    key: [u8; 32],
+    mac: HmacSha256,
     device: DeviceId,
     last_counter: u64,
+}
+
+impl std::fmt::Debug for Opener {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Opener(device {}, last #{}, key <redacted>)",
+            self.device, self.last_counter
+        )
+    }
 }
 
 impl Opener {
     /// An opener with direction key `key` for `device`; accepts counters from 1.
     pub fn new(key: [u8; 32], device: DeviceId) -> Self {
         Self {
-            key,
+            mac: keyed(&key),
             device,
             last_counter: 0,
         }
@@ -339,9 +363,9 @@ impl Opener {
             return Err(AuthError::TooShort { len: payload.len() });
         }
         let (authenticated, received_tag) = payload.split_at(payload.len() - TAG_LEN);
-        let ok = hmac(&self.key, &[authenticated])
-            .verify_truncated_left(received_tag)
-            .is_ok();
+        let mut mac = self.mac.clone();
+        mac.update(authenticated);
+        let ok = mac.verify_truncated_left(received_tag).is_ok();
         if !ok {
             return Err(AuthError::BadTag {
                 counter: header.counter,
@@ -461,6 +485,8 @@ mod tests {
             Err(AuthError::BadKeyHex { .. })
         ));
         assert_eq!(format!("{key:?}"), "DeviceKey(<redacted>)");
+        let sealer = Sealer::new([0xab; 32], 1);
+        assert!(!format!("{sealer:?}").contains("171"), "{sealer:?}");
         assert_ne!(random_nonce(), random_nonce());
     }
 }
