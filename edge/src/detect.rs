@@ -445,14 +445,15 @@ impl Taps {
 }
 
 /// Resizes an interleaved RGB8 image with the PIL-style bilinear filter into `dst`
-/// (`dst_w*dst_h*3` bytes). Separable: horizontal pass into f32 rows, then vertical.
+/// (`dst_w*dst_h*3` bytes). Separable like PIL: horizontal pass rounded to 8-bit rows, then
+/// vertical, so results match PIL's `resize(BILINEAR)` to within rounding.
 pub fn resize_rgb_bilinear(src: &image::RgbImage, dst_w: u32, dst_h: u32, dst: &mut Vec<u8>) {
     let (sw, sh) = src.dimensions();
     let hx = Taps::new(sw, dst_w);
     let vy = Taps::new(sh, dst_h);
     let s = src.as_raw();
     // Horizontal pass over only the source rows the vertical pass will read.
-    let mut tmp = vec![0f32; sh as usize * dst_w as usize * 3];
+    let mut tmp = vec![0u8; sh as usize * dst_w as usize * 3];
     let row_needed = {
         let mut need = vec![false; sh as usize];
         for i in 0..dst_h as usize {
@@ -480,9 +481,9 @@ pub fn resize_rgb_bilinear(src: &image::RgbImage, dst_w: u32, dst_h: u32, dst: &
                 g += wk * srow[p + 1] as f32;
                 b += wk * srow[p + 2] as f32;
             }
-            trow[x * 3] = r;
-            trow[x * 3 + 1] = g;
-            trow[x * 3 + 2] = b;
+            trow[x * 3] = r.round().clamp(0.0, 255.0) as u8;
+            trow[x * 3 + 1] = g.round().clamp(0.0, 255.0) as u8;
+            trow[x * 3 + 2] = b.round().clamp(0.0, 255.0) as u8;
         }
     }
     let row_len = dst_w as usize * 3;
@@ -497,7 +498,7 @@ pub fn resize_rgb_bilinear(src: &image::RgbImage, dst_w: u32, dst_h: u32, dst: &
         for (k, &wk) in w.iter().enumerate() {
             let trow = &tmp[(lo + k) * row_len..(lo + k + 1) * row_len];
             for (a, &t) in acc.iter_mut().zip(trow) {
-                *a += wk * t;
+                *a += wk * t as f32;
             }
         }
         for (d, &a) in dst[y * row_len..(y + 1) * row_len].iter_mut().zip(&acc) {
