@@ -140,6 +140,21 @@ fn intrinsics_match_opencv_calibrate_camera() {
             "{name}: ours {ours}, OpenCV {theirs}"
         );
     }
+    let cv_dist: Vec<f64> = cv["dist_k1_k2_p1_p2_k3"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let ours = calib.camera.dist.to_array();
+    for (i, tol) in [0.005, 0.005, 1e-4, 1e-4, 0.01].iter().enumerate() {
+        assert!(
+            (ours[i] - cv_dist[i]).abs() < *tol,
+            "distortion[{i}]: ours {}, OpenCV {}",
+            ours[i],
+            cv_dist[i]
+        );
+    }
     let cv_rms = cv["rms_px"].as_f64().unwrap();
     assert!(
         calib.rms_px <= cv_rms * 1.10,
