@@ -23,8 +23,14 @@ pub enum DetectorImage {
     Undistorted { k_new: Intrinsics },
 }
 
+/// Something that counts frames whose tag could not be read.
+pub trait UntaggedSink: Send + Sync {
+    /// One more untagged frame.
+    fn untagged(&self);
+}
+
 /// Ground-truth detector of one box's RGB camera.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct GroundTruthDetector {
     world: Arc<World>,
     view: View,
@@ -37,6 +43,19 @@ pub struct GroundTruthDetector {
     last_index: u64,
     /// Frames without a readable tag (black frames, glare over the tag).
     pub untagged_frames: u64,
+    /// Pinhole intrinsics the output boxes are expressed in (default: the image's).
+    output_k: Option<Intrinsics>,
+    sink: Option<Arc<dyn UntaggedSink>>,
+}
+
+impl std::fmt::Debug for GroundTruthDetector {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GroundTruthDetector")
+            .field("image", &self.image)
+            .field("classes", &self.classes)
+            .field("untagged_frames", &self.untagged_frames)
+            .finish()
+    }
 }
 
 impl GroundTruthDetector {
@@ -64,13 +83,31 @@ impl GroundTruthDetector {
             rgb_fps,
             last_index: 0,
             untagged_frames: 0,
+            output_k: None,
+            sink: None,
         }
+    }
+
+    /// Expresses output boxes in the undistorted frame of `k` (the host's convention: the
+    /// camera's own intrinsics) whatever camera matrix the pipeline's undistortion used.
+    pub fn with_output_intrinsics(mut self, k: Intrinsics) -> Self {
+        self.output_k = Some(k);
+        self
+    }
+
+    /// Also reports untagged frames to `sink`.
+    pub fn with_untagged_counter(mut self, sink: Arc<dyn UntaggedSink>) -> Self {
+        self.sink = Some(sink);
+        self
     }
 
     /// Detections for `img` as `(site class name, score, box)`, without the class index.
     pub fn detect_named(&mut self, img: &image::RgbImage) -> Vec<crate::truth::TruthDetection> {
         let Some(tag) = self.reader.read(img) else {
             self.untagged_frames += 1;
+            if let Some(sink) = &self.sink {
+                sink.untagged();
+            }
             return Vec::new();
         };
         let index = unwrap_index(tag, self.last_index);
@@ -79,7 +116,10 @@ impl GroundTruthDetector {
         let actors = self.world.state_at(t_s);
         let (w, h) = img.dimensions();
         let mut dets = match self.image {
-            DetectorImage::Undistorted { k_new } => self.truth.detect(&self.view, &k_new, w, h, &actors, index),
+            DetectorImage::Undistorted { k_new } => {
+                let k = self.output_k.unwrap_or(k_new);
+                self.truth.detect(&self.view, &k, w, h, &actors, index)
+            }
             DetectorImage::Raw => {
                 let view = &self.view;
                 self.truth

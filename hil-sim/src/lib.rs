@@ -7,14 +7,22 @@
 //! - [`tag`]: frame tags burnt into RGB frames so the truth detector knows the instant.
 //! - [`truth`], [`gt_detector`]: visibility, true boxes, the ground-truth detector.
 //! - [`relay`]: fault-injecting TCP and pty relays that also count what crossed the wire.
+//! - [`sitegen`]: the host's `site.toml` generated from a scenario.
 //! - [`score`]: RMSE, identity switches, recall/precision, heat-source error.
+//! - [`report`]: the report JSON. [`sim`]: runs a scenario end to end through edge and host.
+//! - `*_cmd`: the CLI subcommands ([`run_cmd`], [`live_cmd`]); main.rs only dispatches.
 
 pub mod gt_detector;
+pub mod live_cmd;
 pub mod relay;
 pub mod render;
+pub mod report;
 pub mod rig;
+pub mod run_cmd;
 pub mod scenario;
 pub mod score;
+pub mod sim;
+pub mod sitegen;
 pub mod tag;
 pub mod truth;
 pub mod world;

@@ -13,13 +13,23 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run a scenario in real time until Ctrl-C, with the host's dashboard.
-    Live,
+    /// Run a scenario to its end (faster than real time) and write the scoring report JSON.
+    Run(hil_sim::run_cmd::Args),
+    /// Run a scenario in real time until Ctrl-C, printing positions and CO2, with the dashboard.
+    Live(hil_sim::live_cmd::Args),
 }
 
 fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     let cli = Cli::parse();
     match cli.command {
-        Command::Live => anyhow::bail!("`hil-sim live` is not built yet"),
+        Command::Run(args) => hil_sim::run_cmd::run(args),
+        Command::Live(args) => hil_sim::live_cmd::run(args),
     }
 }

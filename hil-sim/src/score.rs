@@ -11,6 +11,8 @@ pub struct TrackObs {
     pub class: String,
     /// Track position in the site frame, metres (only x and y are scored).
     pub position_in_site: [f64; 3],
+    /// Time of the track's last measurement, seconds since the scenario start.
+    pub time_s: f64,
 }
 
 /// The host's view at one instant.
@@ -70,16 +72,22 @@ fn dist_xy(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 
-/// Greedy global nearest-pair assignment within `gate_m` (pairs of the same class only).
+/// Greedy global nearest-pair assignment within `gate_m` (pairs of the same class only);
+/// `dist(i, j)` is the distance between truth `i` and track `j`.
 /// Returns (truth index, track index, distance).
-fn assign(truth: &[TruthObs], tracks: &[&TrackObs], gate_m: f64) -> Vec<(usize, usize, f64)> {
+fn assign(
+    truth: &[TruthObs],
+    tracks: &[&TrackObs],
+    gate_m: f64,
+    dist: &dyn Fn(usize, usize) -> f64,
+) -> Vec<(usize, usize, f64)> {
     let mut pairs = Vec::new();
     for (i, t) in truth.iter().enumerate() {
         for (j, k) in tracks.iter().enumerate() {
             if t.class != k.class {
                 continue;
             }
-            let d = dist_xy(&t.position_in_site, &k.position_in_site);
+            let d = dist(i, j);
             if d <= gate_m {
                 pairs.push((i, j, d));
             }
@@ -125,13 +133,27 @@ impl Scorer {
         hot_spots_in_site: &[[f64; 3]],
         scored_classes: &[String],
     ) {
+        let dist = |t: &TruthObs, k: &TrackObs| dist_xy(&t.position_in_site, &k.position_in_site);
+        self.add_with(truth, host, hot_spots_in_site, scored_classes, &dist);
+    }
+
+    /// Like [`Scorer::add`] with the truth–track distance given by `dist` (the simulator
+    /// compares each track with the truth at the track's own measurement time).
+    pub fn add_with(
+        &mut self,
+        truth: &[TruthObs],
+        host: &HostObs,
+        hot_spots_in_site: &[[f64; 3]],
+        scored_classes: &[String],
+        dist: &dyn Fn(&TruthObs, &TrackObs) -> f64,
+    ) {
         self.snapshots += 1;
         let tracks: Vec<&TrackObs> = host
             .tracks
             .iter()
             .filter(|t| scored_classes.contains(&t.class))
             .collect();
-        let matches = assign(truth, &tracks, self.gate_m);
+        let matches = assign(truth, &tracks, self.gate_m, &|i, j| dist(&truth[i], tracks[j]));
         let mut truth_matched = vec![None; truth.len()];
         let mut track_matched = vec![None; tracks.len()];
         for &(i, j, d) in &matches {

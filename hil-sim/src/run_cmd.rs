@@ -1,0 +1,55 @@
+//! `hil-sim run`: runs a scenario to its end, faster than real time where it can, and writes
+//! the scoring report JSON.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::scenario::Scenario;
+use crate::sim::{run_scenario, RunOptions};
+
+/// Arguments of `hil-sim run`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Scenario file (TOML, see hil-sim/SCENARIOS.md).
+    #[arg(long)]
+    pub scenario: PathBuf,
+    /// Where to write the report JSON (printed to stdout when absent).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Simulated seconds per wall second (default: the scenario's `speed`).
+    #[arg(long)]
+    pub speed: Option<f64>,
+    /// Simulated duration in seconds (default: the scenario's `duration_s`).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Also write the generated site.toml here.
+    #[arg(long)]
+    pub site_out: Option<PathBuf>,
+}
+
+/// Runs the command.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let scenario = Scenario::load(&args.scenario)?;
+    let outcome = run_scenario(
+        &scenario,
+        RunOptions {
+            speed: args.speed,
+            duration_s: args.duration,
+            ..RunOptions::default()
+        },
+    )
+    .with_context(|| format!("running scenario {}", args.scenario.display()))?;
+    let json = serde_json::to_string_pretty(&outcome.report).context("encoding the report")?;
+    match &args.report {
+        Some(path) => {
+            std::fs::write(path, &json).with_context(|| format!("writing report {}", path.display()))?;
+            eprintln!("report written to {}", path.display());
+        }
+        None => println!("{json}"),
+    }
+    if let Some(path) = &args.site_out {
+        std::fs::write(path, &outcome.site_toml).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,1061 @@
+//! Runs a scenario end to end: a real host (`host::Host`) on 127.0.0.1, one real edge
+//! runtime (`edge::runtime::run_box`) per box running the real `edge::pipeline::Pipeline`
+//! on rendered frames, real links through fault-injecting relays (TCP or pty pairs), box
+//! reboots and clock jumps, camera faults, and scoring of the host's snapshots against the
+//! world's truth. Time is one `ScaledClock` shared by everything (`speed` × real time).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use edge::frame::{Frame, FrameData};
+use edge::pipeline::{Pipeline, PipelineConfig};
+use edge::runtime::{run_box, BoxStats, LinkTarget, ProcessError, ReportContent, RuntimeOptions};
+use edge::sources::channel::{frame_channel, FrameSender};
+use protocol::link::Link;
+use protocol::time::{OffsetClock, ScaledClock, SharedClock};
+use protocol::CameraKind;
+
+use crate::gt_detector::{DetectorImage, GroundTruthDetector};
+use crate::relay::{LinkFaults, LinkStats, Relay};
+use crate::render::{apply_glare, Renderer, View};
+use crate::report::{error_pct, BoxReport, Report};
+use crate::rig::{build_rigs, BoxRig};
+use crate::scenario::{CameraName, DetectorKind, FaultSpec, LinkKind, Scenario};
+use crate::score::{HostObs, Scorer, TrackObs, TruthObs};
+use crate::sitegen::{device_key, site_classes, site_config, wrong_key, LinkAddr};
+use crate::truth::{visible_fraction, TruthDetector};
+use crate::world::{ActorKind, World};
+
+/// Errors that stop a run.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The tokio runtime could not be built.
+    #[error("cannot start the async runtime: {source}")]
+    Runtime {
+        #[source]
+        source: std::io::Error,
+    },
+    /// A socket could not be bound.
+    #[error("cannot bind {what}: {source}")]
+    Bind {
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A relay could not be started.
+    #[error(transparent)]
+    Relay(#[from] crate::relay::RelayError),
+    /// The generated site config did not load.
+    #[error(transparent)]
+    Site(#[from] crate::sitegen::SiteGenError),
+    /// The host could not start.
+    #[error("host: {source}")]
+    Host {
+        #[source]
+        source: host::HostError,
+    },
+    /// The ONNX detector could not be built (missing runtime or model).
+    #[error("ONNX detector for box {device}: {source}")]
+    Detector {
+        device: u16,
+        #[source]
+        source: edge::detect::DetectError,
+    },
+    /// The RGB undistortion stage could not be built.
+    #[error("undistortion stage for box {device}: {message}")]
+    Stage { device: u16, message: String },
+    /// A scratch directory could not be created.
+    #[error("cannot create scratch directory {path}: {source}")]
+    Scratch {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A thread could not be started.
+    #[error("cannot start thread {name}: {source}")]
+    Thread {
+        name: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// How to run a scenario.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Overrides the scenario's speed (live uses 1.0).
+    pub speed: Option<f64>,
+    /// Overrides the scenario's duration, simulated seconds.
+    pub duration_s: Option<f64>,
+    /// Run until this flag is set instead of until the duration (live mode).
+    pub until: Option<Arc<AtomicBool>>,
+    /// Serve the host's dashboard on this address.
+    pub http: Option<std::net::SocketAddr>,
+    /// Print positions and CO2 once per wall second.
+    pub print_live: bool,
+    /// Every rendered frame is also sent here (record mode), bounded; full = dropped+counted.
+    pub frame_tap: Option<std::sync::mpsc::SyncSender<(u16, Frame)>>,
+    /// Scratch directory for on-box buffers (default: a fresh folder under the temp dir).
+    pub scratch_dir: Option<PathBuf>,
+}
+
+/// What a run produced.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    /// The scores.
+    pub report: Report,
+    /// The host's last snapshot.
+    pub final_snapshot: host::HostSnapshot,
+    /// The generated site file.
+    pub site_toml: String,
+}
+
+/// Shared run state visible to producers and supervisors.
+struct Shared {
+    clock: SharedClock,
+    start_us: u64,
+    speed: f64,
+    stop_frames: AtomicBool,
+    stop_boxes: AtomicBool,
+    frames_rendered: AtomicU64,
+    frames_skipped: AtomicU64,
+    tap_dropped: AtomicU64,
+}
+
+impl Shared {
+    fn now_s(&self) -> f64 {
+        (self.clock.now_us() as f64 - self.start_us as f64) / 1e6
+    }
+}
+
+/// Control of one virtual box.
+struct BoxCtl {
+    rig: BoxRig,
+    senders: Mutex<Option<(FrameSender, FrameSender)>>,
+    clock: Arc<OffsetClock>,
+    relay: Relay,
+    lifetimes: Mutex<Vec<BoxStats>>,
+    untagged: AtomicU64,
+}
+
+fn box_clock_offset_us(ctl: &BoxCtl) -> i64 {
+    ctl.clock.offset_us.load(Ordering::Relaxed)
+}
+
+/// Runs `scenario` to its end (or until `opts.until`), blocking; builds its own runtime.
+pub fn run_scenario(scenario: &Scenario, opts: RunOptions) -> Result<RunOutcome, SimError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("hil-sim-rt")
+        .build()
+        .map_err(|source| SimError::Runtime { source })?;
+    rt.block_on(run_async(scenario.clone(), opts))
+}
+
+fn camera_fault_state(faults: &[FaultSpec], box_id: u16, camera: CameraName, t_s: f64) -> (bool, bool, bool) {
+    let (mut dead, mut black, mut glare) = (false, false, false);
+    for f in faults.iter().filter(|f| f.box_id() == box_id) {
+        match f {
+            FaultSpec::CameraDead { camera: c, at_s, .. } if *c == camera && t_s >= *at_s => dead = true,
+            FaultSpec::BlackFrames {
+                camera: c,
+                at_s,
+                duration_s,
+                ..
+            } if *c == camera && t_s >= *at_s && t_s < at_s + duration_s => black = true,
+            FaultSpec::Glare {
+                camera: c,
+                at_s,
+                duration_s,
+                ..
+            } if *c == camera && t_s >= *at_s && t_s < at_s + duration_s => glare = true,
+            _ => {}
+        }
+    }
+    (dead, black, glare)
+}
+
+/// Renders one box's frames on schedule and hands them to the box's current sources.
+fn produce_frames(
+    shared: Arc<Shared>,
+    ctl: Arc<BoxCtl>,
+    world: Arc<World>,
+    rgb: Renderer,
+    ir: Renderer,
+    scenario: Arc<Scenario>,
+    duration_s: f64,
+    tap: Option<std::sync::mpsc::SyncSender<(u16, Frame)>>,
+) {
+    let rgb_dt = 1.0 / scenario.cameras.rgb_fps;
+    let ir_dt = 1.0 / scenario.cameras.ir_fps;
+    let (mut k_rgb, mut k_ir) = (1u64, 1u64);
+    let box_id = ctl.rig.id;
+    let seed = scenario.seed ^ ((box_id as u64) << 40);
+    // A frame more than this late (simulated seconds) is skipped, as a real camera would.
+    let lag_limit_s = 0.5;
+    loop {
+        if shared.stop_frames.load(Ordering::Relaxed) {
+            return;
+        }
+        let (t_rgb, t_ir) = (k_rgb as f64 * rgb_dt, k_ir as f64 * ir_dt);
+        let (camera, t, k) = if t_rgb <= t_ir {
+            (CameraKind::Rgb, t_rgb, k_rgb)
+        } else {
+            (CameraKind::Ir, t_ir, k_ir)
+        };
+        if t > duration_s {
+            return;
+        }
+        match camera {
+            CameraKind::Rgb => k_rgb += 1,
+            CameraKind::Ir => k_ir += 1,
+        }
+        let now = shared.now_s();
+        if t > now {
+            std::thread::sleep(Duration::from_secs_f64(((t - now) / shared.speed).min(1.0)));
+            // Re-check the stop flag and the clock after a long sleep.
+            while shared.now_s() < t {
+                if shared.stop_frames.load(Ordering::Relaxed) {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        } else if now - t > lag_limit_s {
+            shared.frames_skipped.fetch_add(1, Ordering::Relaxed);
+            continue;
+        }
+        let name = match camera {
+            CameraKind::Rgb => CameraName::Rgb,
+            CameraKind::Ir => CameraName::Ir,
+        };
+        let (dead, black, glare) = camera_fault_state(&scenario.faults, box_id, name, t);
+        if dead {
+            continue;
+        }
+        let actors = world.state_at(t);
+        let frame_seed = seed ^ (k << 1) ^ (camera as u64);
+        let data = match camera {
+            CameraKind::Rgb => {
+                let mut img = if black {
+                    image::RgbImage::new(rgb.view.camera.width, rgb.view.camera.height)
+                } else {
+                    let mut img = rgb.render_rgb(&actors, frame_seed);
+                    crate::tag::stamp(&mut img, k);
+                    img
+                };
+                if glare {
+                    apply_glare(&mut img);
+                }
+                FrameData::Rgb(img)
+            }
+            CameraKind::Ir => {
+                let mut field = ir.render_ir(&actors, frame_seed);
+                if black {
+                    field
+                        .celsius
+                        .iter_mut()
+                        .for_each(|c| *c = scenario.site.ambient_c as f32);
+                }
+                FrameData::Thermal(field)
+            }
+        };
+        let capture_time_us = (shared.start_us as i64 + (t * 1e6) as i64 + box_clock_offset_us(&ctl)).max(0) as u64;
+        let frame = Frame {
+            camera,
+            capture_time_us,
+            frame_index: k,
+            data,
+            site_from_rig: None,
+        };
+        if let Some(tap) = &tap {
+            if tap.try_send((box_id, frame.clone())).is_err() {
+                shared.tap_dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        let guard = ctl.senders.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((rgb_tx, ir_tx)) = guard.as_ref() {
+            let pushed = match camera {
+                CameraKind::Rgb => rgb_tx.push(frame),
+                CameraKind::Ir => ir_tx.push(frame),
+            };
+            if pushed {
+                shared.frames_rendered.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+}
+
+/// A pipeline for one box lifetime: undistortion, the chosen detector, heat spots, masks.
+fn build_pipeline(
+    scenario: &Scenario,
+    world: &Arc<World>,
+    rig: &BoxRig,
+    classes: &[String],
+    ctl: &Arc<BoxCtl>,
+) -> Result<Pipeline, SimError> {
+    let stage = edge::stages::UndistortStage::new(&rig.rgb, 0.0).map_err(|e| SimError::Stage {
+        device: rig.id,
+        message: e.to_string(),
+    })?;
+    let k_image = stage.new_k;
+    let pipeline = Pipeline::new(PipelineConfig::default()).with_rgb_undistort(stage);
+    let pipeline = match scenario.detector.kind {
+        DetectorKind::Truth => {
+            let truth = TruthDetector::new(
+                scenario.detector.clone(),
+                classes.to_vec(),
+                scenario.seed ^ ((rig.id as u64) << 20),
+            );
+            let view = View::new(rig.rgb, rig.site_from_rgb);
+            let det = GroundTruthDetector::new(
+                world.clone(),
+                view,
+                DetectorImage::Undistorted { k_new: k_image },
+                truth,
+                classes.to_vec(),
+                scenario.cameras.rgb_fps,
+            )
+            .with_output_intrinsics(rig.rgb.k)
+            .with_untagged_counter(ctl.clone());
+            pipeline.with_detector(Box::new(det))
+        }
+        DetectorKind::Onnx => {
+            let model = scenario.detector.model.clone().unwrap_or_default();
+            let model = if model.is_relative() {
+                workspace_root().join(model)
+            } else {
+                model
+            };
+            let mut cfg = edge::detect::OrtDetectorConfig::new(model);
+            let mut map: std::collections::BTreeMap<String, String> =
+                classes.iter().map(|c| (c.clone(), c.clone())).collect();
+            map.insert("person".into(), "worker".into());
+            if classes.iter().any(|c| c == "truck") {
+                map.insert("truck".into(), "truck".into());
+            }
+            cfg.class_map = edge::detect::ClassMapConfig {
+                site_classes: classes.to_vec(),
+                map,
+                unmapped_as: None,
+            };
+            let det =
+                edge::detect::OrtDetector::new(&cfg).map_err(|source| SimError::Detector { device: rig.id, source })?;
+            pipeline.with_detector(Box::new(det))
+        }
+    };
+    Ok(pipeline)
+}
+
+/// The workspace root (where `testdata/` lives).
+pub fn workspace_root() -> PathBuf {
+    let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    manifest.parent().map(PathBuf::from).unwrap_or(manifest)
+}
+
+impl crate::gt_detector::UntaggedSink for BoxCtl {
+    fn untagged(&self) {
+        self.untagged.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// Keeps one box running across its reboots until the run ends.
+#[allow(clippy::too_many_arguments)]
+async fn supervise_box(
+    shared: Arc<Shared>,
+    ctl: Arc<BoxCtl>,
+    scenario: Arc<Scenario>,
+    world: Arc<World>,
+    site: Arc<site::SiteConfig>,
+    classes: Vec<String>,
+    buffer_dir: PathBuf,
+    health_tx: tokio::sync::watch::Sender<protocol::Health>,
+) -> Result<(), SimError> {
+    let id = ctl.rig.id;
+    let spec = scenario.box_spec(id);
+    let key = if spec.wrong_key {
+        wrong_key(scenario.seed, id)
+    } else {
+        device_key(scenario.seed, id)
+    };
+    let device = site.device(id).cloned();
+    let mut reboots: Vec<(f64, f64)> = scenario
+        .faults
+        .iter()
+        .filter_map(|f| match f {
+            FaultSpec::Reboot { box_id, at_s, down_s } if *box_id == id => Some((*at_s, *down_s)),
+            _ => None,
+        })
+        .collect();
+    reboots.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut next_reboot = reboots.into_iter();
+    let mut pending = next_reboot.next();
+    loop {
+        let (rgb_tx, rgb_src) = frame_channel(CameraKind::Rgb, 4);
+        let (ir_tx, ir_src) = frame_channel(CameraKind::Ir, 4);
+        *ctl.senders.lock().unwrap_or_else(|p| p.into_inner()) = Some((rgb_tx, ir_tx));
+        let mut pipeline = build_pipeline(&scenario, &world, &ctl.rig, &classes, &ctl)?;
+        let processor = move |frame: &Frame| {
+            pipeline
+                .process(frame)
+                .map(|c| ReportContent {
+                    detections: c.detections,
+                    heat_spots: c.heat_spots,
+                    mask: c.mask,
+                })
+                .map_err(|e| ProcessError { reason: e.to_string() })
+        };
+        let link = match spec.link {
+            LinkKind::Tcp => LinkTarget::Tcp(ctl.relay.box_endpoint.clone()),
+            LinkKind::Serial => LinkTarget::Serial {
+                path: ctl.relay.box_endpoint.clone(),
+                baud: site::devices::DEFAULT_BAUD,
+            },
+        };
+        let options = RuntimeOptions {
+            queue_capacity: 8,
+            buffer_dir: Some(buffer_dir.clone()),
+            buffer_capacity: 20_000,
+            health_period: Duration::from_millis(500),
+            stall_timeout: Duration::from_secs_f64((2.0 / shared.speed).max(0.5)),
+            min_backoff: Duration::from_millis(50),
+            max_backoff: Duration::from_millis(500),
+            connect_timeout: Duration::from_secs(3),
+        };
+        let box_spec = edge::runtime::BoxSpec {
+            device: id,
+            key: key.clone(),
+            link,
+            rgb_calibration: device.as_ref().map(|d| d.rgb.to_calibration()),
+            ir_calibration: device.as_ref().map(|d| d.ir.to_calibration()),
+            classes: classes.clone(),
+            sources: vec![
+                Box::new(rgb_src.with_name(format!("box{id}-rgb"))),
+                Box::new(ir_src.with_name(format!("box{id}-ir"))),
+            ],
+            processor: Box::new(processor),
+            clock: ctl.clock.clone(),
+            options,
+            health_out: Some(health_tx.clone()),
+        };
+        let reboot_at = pending;
+        let sh = shared.clone();
+        let stop = async move {
+            loop {
+                if sh.stop_boxes.load(Ordering::Relaxed) {
+                    return;
+                }
+                if let Some((at, _)) = reboot_at {
+                    if sh.now_s() >= at {
+                        return;
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+        };
+        let stats = run_box(box_spec, stop).await;
+        *ctl.senders.lock().unwrap_or_else(|p| p.into_inner()) = None;
+        match stats {
+            Ok(s) => ctl.lifetimes.lock().unwrap_or_else(|p| p.into_inner()).push(s),
+            Err(e) => tracing::warn!(box_id = id, error = %e, "box stopped with an error"),
+        }
+        if shared.stop_boxes.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        match pending {
+            Some((at, down)) if shared.now_s() >= at => {
+                tracing::info!(box_id = id, down_s = down, "box rebooting");
+                let until = at + down;
+                while shared.now_s() < until && !shared.stop_boxes.load(Ordering::Relaxed) {
+                    tokio::time::sleep(Duration::from_millis(10)).await;
+                }
+                pending = next_reboot.next();
+            }
+            _ => return Ok(()),
+        }
+        if shared.stop_boxes.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+    }
+}
+
+/// Per-actor "continuously in view since" bookkeeping for recall.
+#[derive(Default)]
+struct InView {
+    since_s: HashMap<u32, f64>,
+}
+
+/// Truth of the movable actors at `t_s` with their view counts.
+fn truth_obs(world: &World, views: &[View], t_s: f64, min_visible: f64, in_view: &mut InView) -> Vec<TruthObs> {
+    let actors = world.state_at(t_s);
+    let mut out = Vec::new();
+    for (i, a) in actors.iter().enumerate() {
+        if a.kind == ActorKind::Equipment {
+            continue;
+        }
+        let n = views
+            .iter()
+            .filter(|v| visible_fraction(v, i, &actors) >= min_visible)
+            .count();
+        let since = if n > 0 {
+            *in_view.since_s.entry(a.id).or_insert(t_s)
+        } else {
+            in_view.since_s.remove(&a.id);
+            t_s
+        };
+        out.push(TruthObs {
+            id: a.id,
+            class: a.class.clone(),
+            is_worker: a.kind == ActorKind::Worker,
+            position_in_site: [a.position_in_site.x, a.position_in_site.y, 0.0],
+            views: n,
+            in_view_for_s: if n > 0 { t_s - since } else { 0.0 },
+        });
+    }
+    out
+}
+
+fn print_live(snap: &host::HostSnapshot, t_s: f64, co2_t: Option<f64>) {
+    let confirmed: Vec<&host::snapshot::TrackView> = snap.tracks.iter().filter(|t| t.confirmed).collect();
+    let mut line = format!("t={t_s:7.1}s tracks={:2}", confirmed.len());
+    for t in confirmed.iter().take(12) {
+        line.push_str(&format!(
+            " {}#{}({:.1},{:.1})",
+            t.class, t.id, t.position_m[0], t.position_m[1]
+        ));
+    }
+    match co2_t {
+        Some(c) => line.push_str(&format!(" | CO2 {:.6} t", c)),
+        None => line.push_str(" | CO2 n/a"),
+    }
+    println!("{line}");
+}
+
+fn host_co2_t(snap: &host::HostSnapshot, site: &site::SiteConfig) -> Option<f64> {
+    co2::estimate_live_t(
+        snap.activity.worker_seconds,
+        &snap.activity.machine_operating_seconds,
+        &site.co2,
+    )
+    .ok()
+}
+
+async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcome, SimError> {
+    let wall_start = Instant::now();
+    if let Some(s) = opts.speed {
+        scenario.speed = s;
+    }
+    let live = opts.until.is_some();
+    let duration_s = if live {
+        1e7
+    } else {
+        opts.duration_s.unwrap_or(scenario.duration_s)
+    };
+    scenario.duration_s = if live { 24.0 * 3600.0 } else { duration_s };
+    let scenario = Arc::new(scenario);
+    let world = Arc::new(World::new(&scenario));
+    let rigs = build_rigs(&scenario);
+    let classes = site_classes(&scenario);
+
+    // Renderers (background casts) in parallel, one thread per box.
+    let renderers: Vec<(Renderer, Renderer)> = std::thread::scope(|s| {
+        let handles: Vec<_> = rigs
+            .iter()
+            .map(|r| {
+                let site = &scenario.site;
+                s.spawn(move || {
+                    (
+                        Renderer::new_rgb(View::new(r.rgb, r.site_from_rgb), site),
+                        Renderer::new_ir(View::new(r.ir, r.site_from_ir), site),
+                    )
+                })
+            })
+            .collect();
+        handles.into_iter().filter_map(|h| h.join().ok()).collect()
+    });
+
+    let host_listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .map_err(|source| SimError::Bind {
+            what: "host listener",
+            source,
+        })?;
+    let host_addr = host_listener.local_addr().map_err(|source| SimError::Bind {
+        what: "host listener",
+        source,
+    })?;
+
+    // The clock starts now: set-up above is not simulated time.
+    let clock_impl = Arc::new(ScaledClock::new(scenario.start_time_us, scenario.speed));
+    let clock: SharedClock = clock_impl.clone();
+    let shared = Arc::new(Shared {
+        clock: clock.clone(),
+        start_us: scenario.start_time_us,
+        speed: scenario.speed,
+        stop_frames: AtomicBool::new(false),
+        stop_boxes: AtomicBool::new(false),
+        frames_rendered: AtomicU64::new(0),
+        frames_skipped: AtomicU64::new(0),
+        tap_dropped: AtomicU64::new(0),
+    });
+
+    let mut relays = BTreeMap::new();
+    let mut links = BTreeMap::new();
+    for r in &rigs {
+        let spec = scenario.box_spec(r.id);
+        let bw = spec.bandwidth_bytes_s.or(match spec.link {
+            LinkKind::Serial => Some(11_520),
+            LinkKind::Tcp => None,
+        });
+        let faults = LinkFaults::for_box(&scenario.faults, r.id, bw);
+        let relay = match spec.link {
+            LinkKind::Tcp => {
+                Relay::tcp(
+                    r.id,
+                    host_addr,
+                    faults,
+                    clock.clone(),
+                    scenario.start_time_us,
+                    scenario.speed,
+                )
+                .await?
+            }
+            LinkKind::Serial => Relay::serial(r.id, faults, clock.clone(), scenario.start_time_us, scenario.speed)?,
+        };
+        links.insert(
+            r.id,
+            match spec.link {
+                LinkKind::Tcp => LinkAddr::Tcp(relay.box_endpoint.clone()),
+                LinkKind::Serial => LinkAddr::Serial(relay.box_endpoint.clone(), site::devices::DEFAULT_BAUD),
+            },
+        );
+        relays.insert(r.id, relay);
+    }
+    let (site_cfg, site_toml) = site_config(&scenario, &rigs, &links)?;
+    let site_cfg = Arc::new(site_cfg);
+    let host_opts = host::HostOptions {
+        keys: site_cfg.keys(),
+        ..host::HostOptions::new(clock.clone())
+    };
+    let (host, handle) = host::Host::new((*site_cfg).clone(), host_opts).map_err(|source| SimError::Host { source })?;
+    tokio::spawn(host.clone().serve_tcp(host_listener));
+    for (id, relay) in &relays {
+        if let Some(path) = relay.host_endpoint.clone() {
+            let host = host.clone();
+            let sh = shared.clone();
+            let id = *id;
+            tokio::spawn(async move {
+                let path = path.to_string_lossy().into_owned();
+                while !sh.stop_boxes.load(Ordering::Relaxed) {
+                    match Link::open_serial(&path, site::devices::DEFAULT_BAUD) {
+                        Ok(link) => host.clone().serve_link(link).await,
+                        Err(e) => {
+                            tracing::warn!(box_id = id, error = %e, "host cannot open its serial end");
+                            tokio::time::sleep(Duration::from_millis(200)).await;
+                        }
+                    }
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                }
+            });
+        }
+    }
+    if let Some(addr) = opts.http {
+        match tokio::net::TcpListener::bind(addr).await {
+            Ok(listener) => {
+                let dash =
+                    host::dashboard::Dashboard::new(handle.clone(), Arc::new(LiveCo2 { handle: handle.clone() }));
+                tokio::spawn(async move {
+                    if let Err(e) = dash.serve(listener).await {
+                        tracing::warn!(error = %e, "dashboard stopped");
+                    }
+                });
+                println!("dashboard: http://{addr}/");
+            }
+            Err(e) => println!("dashboard: cannot bind {addr}: {e} (running without it)"),
+        }
+    }
+
+    // Boxes.
+    let scratch = match &opts.scratch_dir {
+        Some(d) => d.clone(),
+        None => std::env::temp_dir().join(format!("hil-sim-{}-{}", std::process::id(), scenario.name)),
+    };
+    std::fs::create_dir_all(&scratch).map_err(|source| SimError::Scratch {
+        path: scratch.clone(),
+        source,
+    })?;
+    let mut ctls = Vec::new();
+    let mut supervisors = Vec::new();
+    let mut healths = BTreeMap::new();
+    for (r, (rgb_r, ir_r)) in rigs.iter().zip(renderers) {
+        let spec = scenario.box_spec(r.id);
+        let box_clock = Arc::new(OffsetClock {
+            inner: clock.clone(),
+            offset_us: AtomicI64::new(spec.clock_offset_ms * 1000),
+        });
+        let Some(relay) = relays.get(&r.id).cloned() else {
+            continue;
+        };
+        let ctl = Arc::new(BoxCtl {
+            rig: r.clone(),
+            senders: Mutex::new(None),
+            clock: box_clock,
+            relay,
+            lifetimes: Mutex::new(Vec::new()),
+            untagged: AtomicU64::new(0),
+        });
+        let (health_tx, health_rx) = tokio::sync::watch::channel(empty_health());
+        healths.insert(r.id, health_rx);
+        let buffer_dir = scratch.join(format!("box{}", r.id));
+        let _ = std::fs::remove_dir_all(&buffer_dir);
+        std::fs::create_dir_all(&buffer_dir).map_err(|source| SimError::Scratch {
+            path: buffer_dir.clone(),
+            source,
+        })?;
+        supervisors.push(tokio::spawn(supervise_box(
+            shared.clone(),
+            ctl.clone(),
+            scenario.clone(),
+            world.clone(),
+            site_cfg.clone(),
+            classes.clone(),
+            buffer_dir,
+            health_tx,
+        )));
+        let (sh, c, w, sc, tap) = (
+            shared.clone(),
+            ctl.clone(),
+            world.clone(),
+            scenario.clone(),
+            opts.frame_tap.clone(),
+        );
+        std::thread::Builder::new()
+            .name(format!("render-box{}", r.id))
+            .spawn(move || produce_frames(sh, c, w, rgb_r, ir_r, sc, duration_s, tap))
+            .map_err(|source| SimError::Thread {
+                name: format!("render-box{}", r.id),
+                source,
+            })?;
+        ctls.push(ctl);
+    }
+
+    // Clock jumps.
+    for f in &scenario.faults {
+        if let FaultSpec::ClockJump {
+            box_id,
+            at_s,
+            offset_ms,
+        } = f
+        {
+            if let Some(ctl) = ctls.iter().find(|c| c.rig.id == *box_id).cloned() {
+                let (sh, at, off) = (shared.clone(), *at_s, *offset_ms);
+                tokio::spawn(async move {
+                    while sh.now_s() < at && !sh.stop_boxes.load(Ordering::Relaxed) {
+                        tokio::time::sleep(Duration::from_millis(10)).await;
+                    }
+                    ctl.clock.offset_us.fetch_add(off * 1000, Ordering::Relaxed);
+                    tracing::info!(box_id = ctl.rig.id, offset_ms = off, "box clock jumped");
+                });
+            }
+        }
+    }
+
+    // Scoring loop.
+    let views: Vec<View> = rigs.iter().map(|r| View::new(r.rgb, r.site_from_rgb)).collect();
+    let mut scorer = Scorer::new(scenario.scoring.match_gate_m, scenario.scoring.min_in_view_s);
+    let mut in_view = InView::default();
+    let hot_spots: Vec<[f64; 3]> = world
+        .state_at(0.0)
+        .iter()
+        .filter_map(|a| {
+            a.hot_spot
+                .map(|h| [h.center_in_site.x, h.center_in_site.y, h.center_in_site.z])
+        })
+        .collect();
+    let scored_classes: Vec<String> = classes
+        .iter()
+        .filter(|c| !scenario.equipment.iter().any(|e| &e.kind == *c))
+        .cloned()
+        .collect();
+    let mut next_sample_s = scenario.scoring.warmup_s;
+    let mut last_print = Instant::now();
+    loop {
+        let now_s = shared.now_s();
+        let done = match &opts.until {
+            Some(flag) => flag.load(Ordering::Relaxed),
+            None => now_s >= duration_s,
+        };
+        if done {
+            break;
+        }
+        if now_s >= next_sample_s && !live {
+            next_sample_s += scenario.scoring.sample_period_s;
+            let snap = handle.snapshot();
+            let t_s = (snap.time_us as f64 - shared.start_us as f64) / 1e6;
+            let truth = truth_obs(&world, &views, t_s, scenario.detector.min_visible, &mut in_view);
+            let host_obs = HostObs {
+                time_s: t_s,
+                tracks: snap
+                    .tracks
+                    .iter()
+                    .filter(|t| t.confirmed)
+                    .map(|t| TrackObs {
+                        id: t.id,
+                        class: t.class.clone(),
+                        position_in_site: t.position_m,
+                        time_s: (t.last_seen_us as f64 - shared.start_us as f64) / 1e6,
+                    })
+                    .collect(),
+                heat_sources: snap.heat_sources.iter().map(|h| h.position_m).collect(),
+            };
+            let mut cache: HashMap<u64, Vec<crate::world::ActorState>> = HashMap::new();
+            for k in &host_obs.tracks {
+                let key = (k.time_s * 1e6) as u64;
+                cache.entry(key).or_insert_with(|| world.state_at(k.time_s));
+            }
+            let dist = |t: &TruthObs, k: &TrackObs| {
+                let key = (k.time_s * 1e6) as u64;
+                let p = cache
+                    .get(&key)
+                    .and_then(|actors| actors.iter().find(|a| a.id == t.id))
+                    .map(|a| [a.position_in_site.x, a.position_in_site.y])
+                    .unwrap_or([t.position_in_site[0], t.position_in_site[1]]);
+                ((p[0] - k.position_in_site[0]).powi(2) + (p[1] - k.position_in_site[1]).powi(2)).sqrt()
+            };
+            scorer.add_with(&truth, &host_obs, &hot_spots, &scored_classes, &dist);
+        }
+        if opts.print_live && last_print.elapsed() >= Duration::from_secs(1) {
+            last_print = Instant::now();
+            let snap = handle.snapshot();
+            print_live(&snap, now_s, host_co2_t(&snap, &site_cfg));
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+
+    // Drain: no more frames; let every box empty its buffer (bounded wait).
+    shared.stop_frames.store(true, Ordering::Relaxed);
+    let drain_deadline = Instant::now() + Duration::from_secs(if live { 2 } else { 8 });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    while Instant::now() < drain_deadline {
+        let all_empty = healths.values().all(|h| h.borrow().buffer_len == 0);
+        if all_empty {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let end_s = shared.now_s();
+    let final_snapshot = handle.snapshot();
+    // Final heat-source error from the last snapshot.
+    let host_heat: Vec<[f64; 3]> = final_snapshot.heat_sources.iter().map(|h| h.position_m).collect();
+    shared.stop_boxes.store(true, Ordering::Relaxed);
+    for s in supervisors {
+        match tokio::time::timeout(Duration::from_secs(10), s).await {
+            Ok(Ok(Err(e))) => tracing::warn!(error = %e, "box supervisor failed"),
+            Ok(_) => {}
+            Err(_) => tracing::warn!("a box did not stop within 10 s"),
+        }
+    }
+    for r in relays.values() {
+        r.stop();
+    }
+    handle.shutdown();
+    let _ = std::fs::remove_dir_all(&scratch);
+
+    let scores = scorer.finish();
+    let report = build_report(
+        &scenario,
+        &world,
+        &ctls,
+        &shared,
+        &final_snapshot,
+        &site_cfg,
+        &scores,
+        &host_heat,
+        &hot_spots,
+        end_s.min(duration_s),
+        wall_start.elapsed().as_secs_f64(),
+    );
+    Ok(RunOutcome {
+        report,
+        final_snapshot,
+        site_toml,
+    })
+}
+
+/// A health with nothing in it (before the box's first one).
+fn empty_health() -> protocol::Health {
+    protocol::Health {
+        time_us: 0,
+        uptime_s: 0,
+        sources: Vec::new(),
+        stage_fps_centi: Vec::new(),
+        queue_depth: 0,
+        queue_dropped: 0,
+        buffer_len: 0,
+        buffer_capacity: 0,
+        buffer_overflowed: 0,
+        board_temp_centi_c: None,
+        last_ack_times_us: None,
+    }
+}
+
+/// The dashboard's CO2 source in the simulator: the live estimate from the host's activity.
+struct LiveCo2 {
+    handle: host::HostHandle,
+}
+
+impl host::dashboard::Co2Source for LiveCo2 {
+    fn report(&self) -> Result<co2::Report, String> {
+        Err(format!(
+            "the simulator has no ledger; live estimate {:?} tCO2e",
+            host_co2_t(&self.handle.snapshot(), self.handle.site())
+        ))
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn build_report(
+    scenario: &Scenario,
+    world: &World,
+    ctls: &[Arc<BoxCtl>],
+    shared: &Shared,
+    snap: &host::HostSnapshot,
+    site: &site::SiteConfig,
+    scores: &crate::score::Scores,
+    host_heat: &[[f64; 3]],
+    hot_spots: &[[f64; 3]],
+    end_s: f64,
+    wall_s: f64,
+) -> Report {
+    let mut boxes = Vec::new();
+    let (mut sent, mut acked, mut lost, mut bytes, mut dets, mut rgb_bytes, mut processed, mut qdrop) =
+        (0, 0, 0, 0, 0, 0, 0, 0);
+    for c in ctls {
+        let stats: Arc<LinkStats> = c.relay.stats();
+        let lifetimes = c.lifetimes.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let b_made: u64 = lifetimes.iter().map(|s| s.reports_made).sum();
+        let b_sent: u64 = lifetimes.iter().map(|s| s.reports_sent).sum();
+        let last_acked = lifetimes.iter().map(|s| s.last_acked_seq).max().unwrap_or(0);
+        let b_acked = stats.reports_acked();
+        let overflowed = lifetimes.iter().map(|s| s.buffer_overflowed).max().unwrap_or(0);
+        let b_qdrop: u64 = lifetimes.iter().map(|s| s.queue_dropped).sum();
+        let refused = stats.refused.load(Ordering::Relaxed);
+        sent += b_sent;
+        acked += b_acked;
+        if !refused {
+            lost += b_made.saturating_sub(b_acked.max(last_acked as u64));
+        }
+        bytes += stats.bytes_up.load(Ordering::Relaxed) + stats.bytes_down.load(Ordering::Relaxed);
+        dets += stats.rgb_detections.load(Ordering::Relaxed);
+        rgb_bytes += stats.rgb_report_bytes.load(Ordering::Relaxed);
+        processed += b_made + lifetimes.iter().map(|s| s.process_failures).sum::<u64>();
+        qdrop += b_qdrop;
+        boxes.push(BoxReport {
+            id: c.rig.id,
+            link: match c.rig.spec.link {
+                LinkKind::Tcp => "tcp".into(),
+                LinkKind::Serial => "serial".into(),
+            },
+            reports_made: b_made,
+            reports_sent: b_sent,
+            reports_acked: b_acked,
+            last_acked_seq: last_acked,
+            buffer_overflowed: overflowed,
+            queue_dropped: b_qdrop,
+            connects: lifetimes.iter().map(|s| s.connects).sum(),
+            link_errors: lifetimes.iter().map(|s| s.link_errors).sum(),
+            lifetimes: lifetimes.len() as u32,
+            bytes_up: stats.bytes_up.load(Ordering::Relaxed),
+            bytes_down: stats.bytes_down.load(Ordering::Relaxed),
+            corrupted_bytes: stats.corrupted_bytes.load(Ordering::Relaxed),
+            refused,
+            frames_untagged: c.untagged.load(Ordering::Relaxed),
+        });
+    }
+    // CO2: host activity since it started vs truth over the same span.
+    let since_s = (snap.activity.since_us as f64 - shared.start_us as f64) / 1e6;
+    let snap_s = (snap.time_us as f64 - shared.start_us as f64) / 1e6;
+    let t_end = snap_s.min(end_s.max(0.0));
+    let truth_end = world.activity_until(t_end);
+    let truth_start = world.activity_until(since_s.max(0.0));
+    let worker_s_truth = (truth_end.worker_hours - truth_start.worker_hours) * 3600.0;
+    let mut machine_truth: BTreeMap<String, f64> = BTreeMap::new();
+    for ((kind, h1, _), (_, h0, _)) in truth_end.machine_hours.iter().zip(&truth_start.machine_hours) {
+        *machine_truth.entry(kind.clone()).or_insert(0.0) += (h1 - h0) * 3600.0;
+    }
+    let co2_host = host_co2_t(snap, site);
+    let co2_truth = co2::estimate_live_t(worker_s_truth, &machine_truth, &site.co2).ok();
+    let co2_error_pct = match (co2_host, co2_truth) {
+        (Some(h), Some(t)) => error_pct(h, t),
+        _ => None,
+    };
+    let heat_error = if hot_spots.is_empty() {
+        None
+    } else {
+        crate::score::heat_error(hot_spots, host_heat)
+    };
+    let dead_cameras = scenario
+        .faults
+        .iter()
+        .filter_map(|f| match f {
+            FaultSpec::CameraDead { box_id, camera, .. } => Some(format!(
+                "{box_id}/{}",
+                if *camera == CameraName::Rgb { "rgb" } else { "ir" }
+            )),
+            _ => None,
+        })
+        .collect();
+    let dead_cameras_reported = snap
+        .devices
+        .iter()
+        .flat_map(|d| {
+            d.sources
+                .iter()
+                .filter(|s| s.state == "stalled" || s.state == "failed")
+                .map(move |s| format!("{}/{}", d.device, s.camera))
+        })
+        .collect();
+    Report {
+        scenario: scenario.name.clone(),
+        duration_s: end_s,
+        wall_s,
+        speed: scenario.speed,
+        frames_processed: processed,
+        frames_rendered: shared.frames_rendered.load(Ordering::Relaxed),
+        frames_skipped_render: shared.frames_skipped.load(Ordering::Relaxed),
+        frames_dropped_queue: qdrop,
+        reports_sent: sent,
+        reports_acked: acked,
+        reports_lost: lost,
+        bytes_on_wire: bytes,
+        detections_sent: dets,
+        bytes_per_detection: (dets > 0).then(|| rgb_bytes as f64 / dets as f64),
+        worker_position_rmse_m: scores.worker_position_rmse_m,
+        machine_position_rmse_m: scores.machine_position_rmse_m,
+        heat_source_error_m: heat_error,
+        id_switches: scores.id_switches,
+        track_recall: scores.track_recall,
+        track_precision: scores.track_precision,
+        co2_total_t: co2_host,
+        co2_truth_t: co2_truth,
+        co2_error_pct,
+        host_p99_latency_ms: (snap.ingest.latency_p99_ms > 0.0).then(|| snap.ingest.latency_p99_ms / scenario.speed),
+        worker_seconds_host: snap.activity.worker_seconds,
+        worker_seconds_truth: worker_s_truth,
+        machine_seconds_host: snap.activity.machine_operating_seconds.values().sum(),
+        machine_seconds_truth: machine_truth.values().sum(),
+        snapshots_scored: scores.snapshots,
+        worker_samples: scores.worker_samples,
+        machine_samples: scores.machine_samples,
+        boxes,
+        dead_cameras,
+        dead_cameras_reported,
+        clock_jumps_detected: snap.devices.iter().map(|d| d.clock_jumps).sum(),
+        heat_sources_truth: hot_spots.to_vec(),
+        heat_sources_host: snap.heat_sources.iter().map(|h| (h.position_m, h.views)).collect(),
+        sessions_refused: snap.ingest.sessions_refused,
+    }
+}

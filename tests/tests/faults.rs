@@ -1,0 +1,40 @@
+//! The faults scenario: a link dropped for 10 s, corrupted bytes on a serial link, a box
+//! rebooted, a clock jump, glare, black frames and an IR camera that dies.
+
+mod common;
+
+#[test]
+fn faults_lose_no_report_and_are_all_seen() {
+    let scenario = common::load("faults");
+    let r = common::run(&scenario);
+    assert_eq!(
+        r.reports_lost, 0,
+        "reports lost although the on-box buffers did not overflow"
+    );
+    assert!(
+        r.boxes.iter().all(|b| b.buffer_overflowed == 0),
+        "a buffer overflowed: {:?}",
+        r.boxes
+    );
+    let serial = r.boxes.iter().find(|b| b.id == 3).expect("box 3");
+    assert_eq!(serial.link, "serial");
+    assert!(serial.corrupted_bytes > 0, "the serial relay corrupted nothing");
+    assert!(serial.reports_acked > 0, "nothing acked over the corrupted serial link");
+    let dropped = r.boxes.iter().find(|b| b.id == 2).expect("box 2");
+    assert!(
+        dropped.connects >= 2,
+        "box 2 did not reconnect after its outage: {dropped:?}"
+    );
+    let rebooted = r.boxes.iter().find(|b| b.id == 4).expect("box 4");
+    assert_eq!(rebooted.lifetimes, 2, "box 4 did not reboot: {rebooted:?}");
+    assert!(r.dead_cameras.contains(&"4/ir".to_string()));
+    assert!(
+        r.dead_cameras_reported.contains(&"4/ir".to_string()),
+        "the host does not report box 4's dead IR camera: reported {:?}",
+        r.dead_cameras_reported
+    );
+    assert!(
+        r.clock_jumps_detected >= 1,
+        "the host did not detect box 1's clock jump"
+    );
+}
