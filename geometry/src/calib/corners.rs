@@ -757,6 +757,30 @@ mod tests {
         assert!(worst < 0.1, "worst corner error {worst} px");
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(6))]
+        /// Any in-plane rotation: same corners, and corner 0 stays at the dark-square corner
+        /// (OpenCV's orientation rule), so the order follows the board, not the image.
+        #[test]
+        fn order_follows_the_board_under_rotation(theta in 0.0f64..std::f64::consts::TAU, s in 26.0f64..32.0) {
+            let u = Vector2::new(theta.cos(), theta.sin()) * s;
+            let v = Vector2::new(-theta.sin(), theta.cos()) * s;
+            let centre = Point2::new(240.0, 240.0);
+            let origin = centre - u * 4.0 - v * 2.5;
+            let img = render(480, 480, origin, u, v, (10, 7));
+            let view = GrayView::new(480, 480, &img).unwrap();
+            let options = DetectOptions { subpix_half_window: 5, ..Default::default() };
+            let corners = detect_chessboard(&view, Pattern { cols: 9, rows: 6 }, &options).unwrap();
+            for r in 0..6 {
+                for c in 0..9 {
+                    let expected = origin + u * c as f64 + v * r as f64;
+                    let err = (corners.points[r * 9 + c] - expected).norm();
+                    proptest::prop_assert!(err < 0.15, "corner ({r},{c}) off by {err} px at theta {theta}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn rejects_blank_image() {
         let img = vec![128u8; 200 * 100];
