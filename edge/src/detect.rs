@@ -407,7 +407,13 @@ struct Taps {
 
 impl Taps {
     fn new(src: u32, dst: u32) -> Self {
-        let scale = src as f64 / dst as f64;
+        Self::with_extent(src, src as f64, dst)
+    }
+
+    /// Taps over `src` samples when the resampled span is `extent` samples long (after a
+    /// box reduction whose last box is partial, `extent` < `src`).
+    fn with_extent(src: u32, extent: f64, dst: u32) -> Self {
+        let scale = extent / dst as f64;
         let filter_scale = scale.max(1.0);
         let support = filter_scale; // triangle support 1.0 scaled
         let max_len = (support * 2.0).ceil() as usize + 1;
@@ -449,8 +455,69 @@ impl Taps {
 /// vertical, so results match PIL's `resize(BILINEAR)` to within rounding.
 pub fn resize_rgb_bilinear(src: &image::RgbImage, dst_w: u32, dst_h: u32, dst: &mut Vec<u8>) {
     let (sw, sh) = src.dimensions();
+    // Large downscales first reduce by an integer box (PIL's `reducing_gap`), so the
+    // triangle filter runs on a small image: same look, a fraction of the work.
+    let factor =
+        ((sw as f64 / dst_w as f64).min(sh as f64 / dst_h as f64) / REDUCING_GAP).floor() as u32;
+    if factor >= 2 {
+        let reduced = box_reduce_rgb(src, factor);
+        let (rw, rh) = reduced.dimensions();
+        let hx = Taps::with_extent(rw, sw as f64 / factor as f64, dst_w);
+        let vy = Taps::with_extent(rh, sh as f64 / factor as f64, dst_h);
+        return resample_rgb(&reduced, &hx, &vy, dst_w, dst_h, dst);
+    }
     let hx = Taps::new(sw, dst_w);
     let vy = Taps::new(sh, dst_h);
+    resample_rgb(src, &hx, &vy, dst_w, dst_h, dst)
+}
+
+/// Downscale ratio above which [`resize_rgb_bilinear`] box-reduces first: the box factor is
+/// `floor(ratio / REDUCING_GAP)` (PIL's `reducing_gap`; 2 is "hard to tell apart").
+pub const REDUCING_GAP: f64 = 1.5;
+
+/// Mean over `n`×`n` boxes (partial boxes at the right and bottom edges average the pixels
+/// they have), PIL's `Image.reduce(n)`.
+pub fn box_reduce_rgb(src: &image::RgbImage, n: u32) -> image::RgbImage {
+    let (sw, sh) = src.dimensions();
+    let (rw, rh) = (sw.div_ceil(n), sh.div_ceil(n));
+    let s = src.as_raw();
+    let row_len = sw as usize * 3;
+    let mut out = vec![0u8; rw as usize * rh as usize * 3];
+    let mut acc = vec![0u32; row_len];
+    for ry in 0..rh as usize {
+        let y0 = ry * n as usize;
+        let y1 = (y0 + n as usize).min(sh as usize);
+        acc.iter_mut().for_each(|a| *a = 0);
+        for y in y0..y1 {
+            for (a, &v) in acc.iter_mut().zip(&s[y * row_len..(y + 1) * row_len]) {
+                *a += v as u32;
+            }
+        }
+        let rows = (y1 - y0) as u32;
+        let orow = &mut out[ry * rw as usize * 3..(ry + 1) * rw as usize * 3];
+        for rx in 0..rw as usize {
+            let x0 = rx * n as usize;
+            let x1 = (x0 + n as usize).min(sw as usize);
+            let count = rows * (x1 - x0) as u32;
+            for c in 0..3 {
+                let sum: u32 = (x0..x1).map(|x| acc[x * 3 + c]).sum();
+                orow[rx * 3 + c] = ((sum + count / 2) / count) as u8;
+            }
+        }
+    }
+    image::RgbImage::from_raw(rw, rh, out).unwrap_or_default()
+}
+
+/// The separable triangle-filter resample behind [`resize_rgb_bilinear`].
+fn resample_rgb(
+    src: &image::RgbImage,
+    hx: &Taps,
+    vy: &Taps,
+    dst_w: u32,
+    dst_h: u32,
+    dst: &mut Vec<u8>,
+) {
+    let (sw, sh) = src.dimensions();
     let s = src.as_raw();
     // Horizontal pass over only the source rows the vertical pass will read.
     let mut tmp = vec![0u8; sh as usize * dst_w as usize * 3];
@@ -1138,6 +1205,20 @@ mod tests {
         for v in &out[12..36] {
             assert!((*v as i32 - 100).abs() <= 15, "{v}");
         }
+    }
+
+    #[test]
+    fn box_reduce_averages_partial_boxes() {
+        let img = image::RgbImage::from_fn(5, 3, |x, y| image::Rgb([(10 * x + y) as u8, 0, 255]));
+        let r = box_reduce_rgb(&img, 2);
+        assert_eq!(r.dimensions(), (3, 2));
+        assert_eq!(r.get_pixel(0, 0).0, [6, 0, 255]); // (0+1+10+11)/4 = 5.5 → 6
+        assert_eq!(r.get_pixel(2, 1).0, [42, 0, 255]); // lone corner pixel (4, 2)
+                                                       // A big downscale goes through the box path and keeps a flat colour flat.
+        let flat = image::RgbImage::from_pixel(1920, 1080, image::Rgb([7, 99, 200]));
+        let mut out = Vec::new();
+        resize_rgb_bilinear(&flat, 416, 234, &mut out);
+        assert!(out.chunks_exact(3).all(|p| p == [7, 99, 200]));
     }
 
     #[test]
