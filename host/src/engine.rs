@@ -130,6 +130,7 @@ struct Pending {
 pub struct IngestCounters {
     pub duplicates: BTreeMap<u16, u64>,
     pub dropped: BTreeMap<u16, u64>,
+    pub last_acked: BTreeMap<u16, u32>,
 }
 
 /// Geometry of one view from a calibration and an optional per-frame rig pose.
@@ -197,6 +198,8 @@ pub struct Engine {
     sessions_refused: u64,
     ingest: IngestCounters,
     started_us: u64,
+    /// Calibrations from the site file per device (rgb, ir), used when Hello has no pose.
+    site_cals: BTreeMap<u16, (CameraCalibration, CameraCalibration)>,
 }
 
 impl Engine {
@@ -264,6 +267,11 @@ impl Engine {
             sessions_refused: 0,
             ingest: IngestCounters::default(),
             started_us: now_us,
+            site_cals: site
+                .devices
+                .iter()
+                .map(|d| (d.id, (d.rgb.to_calibration(), d.ir.to_calibration())))
+                .collect(),
             settings: s,
         };
         if let Some(store) = &engine.store {
@@ -362,13 +370,23 @@ impl Engine {
                 hello,
                 host_time_us,
             } => {
+                let site_cal = self.site_cals.get(&device).cloned();
                 let rt = self.device(device);
                 rt.link = LinkState::Connected;
                 rt.transport = transport;
                 rt.last_seen_us = Some(host_time_us);
                 rt.sessions += 1;
-                rt.rgb = view_from_calibration(&hello.rgb, None);
-                rt.ir = view_from_calibration(&hello.ir, None);
+                // The box's own calibration first; the site file's survey when Hello has no pose.
+                rt.rgb = view_from_calibration(&hello.rgb, None).or_else(|| {
+                    site_cal
+                        .as_ref()
+                        .and_then(|c| view_from_calibration(&c.0, None))
+                });
+                rt.ir = view_from_calibration(&hello.ir, None).or_else(|| {
+                    site_cal
+                        .as_ref()
+                        .and_then(|c| view_from_calibration(&c.1, None))
+                });
                 let jump = rt.clock.on_one_way(hello.time_us, host_time_us);
                 rt.hello = Some(*hello);
                 rt.dead_alerted = false;
@@ -1045,7 +1063,7 @@ impl Engine {
                         .and_then(|h| h.board_temp_centi_c)
                         .map(|t| t as f64 / 100.0),
                     uptime_s: h.map(|h| h.uptime_s),
-                    last_acked_seq: rt.last_acked_seq,
+                    last_acked_seq: self.ingest.last_acked.get(d).copied().or(rt.last_acked_seq),
                     sessions: rt.sessions,
                     refused: rt.refused,
                 }

@@ -94,6 +94,7 @@ impl Ledger {
                 .map(|(d, l)| (*d, l.duplicates))
                 .collect(),
             dropped: self.devices.iter().map(|(d, l)| (*d, l.dropped)).collect(),
+            last_acked: self.acks(),
         }
     }
 

@@ -87,7 +87,7 @@ pub struct HostOptions {
     pub db_path: Option<PathBuf>,
     /// Host clock (the simulator passes a scaled clock).
     pub clock: SharedClock,
-    /// Device keys (merged over keys from the site config).
+    /// Extra device keys, merged over the site config's keys (tests, simulator).
     pub keys: BTreeMap<DeviceId, DeviceKey>,
     /// Period of published snapshots on [`HostHandle::watch`], ms.
     pub snapshot_period_ms: u64,
@@ -166,7 +166,8 @@ impl Host {
         let (shutdown_tx, _) = watch::channel(false);
         let first = Arc::new(engine.snapshot(now));
         let (snapshot_tx, _) = watch::channel(first);
-        let keys = opts.keys.clone();
+        let mut keys = site.keys();
+        keys.extend(opts.keys.clone());
         let shared = Arc::new(Shared {
             engine: Mutex::new(engine),
             ledger: ledger.clone(),

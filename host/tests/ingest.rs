@@ -1,0 +1,270 @@
+//! Ingest over real links: in-test edges (the protocol crate's edge handshake) talk to a real
+//! host over 127.0.0.1 and over a pseudo-terminal pair. Dedup and cumulative acks, a silent
+//! or misbehaving device that does not stall the others, resume after reconnect (also across
+//! a host restart on the same SQLite file), and a wrong key refused and reported.
+
+mod common;
+
+use common::*;
+use host::{Host, HostHandle, HostOptions};
+use protocol::link::Link;
+use protocol::session::{edge_handshake, EdgeSession};
+use protocol::time::{SharedClock, SystemClock};
+use protocol::{Ack, CameraKind, FrameReport, MaskStats, Message};
+use std::sync::Arc;
+use std::time::Duration;
+
+fn clock() -> SharedClock {
+    Arc::new(SystemClock)
+}
+
+async fn start_host(n: u16, db: Option<std::path::PathBuf>) -> (Host, HostHandle, String) {
+    let site = site_config(n, "");
+    let opts = HostOptions {
+        db_path: db,
+        store_period_ms: 50,
+        ..HostOptions::new(clock())
+    };
+    let (host, handle) = Host::new(site, opts).expect("host starts");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind 127.0.0.1:0");
+    let addr = listener.local_addr().expect("local addr").to_string();
+    tokio::spawn(host.clone().serve_tcp(listener));
+    (host, handle, addr)
+}
+
+async fn connect(
+    addr: &str,
+    device: u16,
+    key_of: u16,
+) -> Result<EdgeSession, protocol::session::SessionError> {
+    let cams = corner_cameras();
+    let link = Link::connect_tcp(addr.to_string()).await?;
+    edge_handshake(
+        link,
+        &key(key_of),
+        &hello(device, &cams[(device as usize - 1) % 4], None, &["worker"]),
+        &clock(),
+    )
+    .await
+}
+
+fn report(seq: u32) -> FrameReport {
+    FrameReport {
+        seq,
+        camera: CameraKind::Rgb,
+        capture_time_us: SystemClock.now_us_helper(),
+        detections: vec![],
+        heat_spots: vec![],
+        mask: MaskStats::default(),
+        site_from_rig: None,
+    }
+}
+
+trait NowHelper {
+    fn now_us_helper(&self) -> u64;
+}
+
+impl NowHelper for SystemClock {
+    fn now_us_helper(&self) -> u64 {
+        protocol::time::Clock::now_us(self)
+    }
+}
+
+/// Sends reports `seqs` and returns the ack seq received after each.
+async fn send_and_ack(session: &mut EdgeSession, seqs: impl IntoIterator<Item = u32>) -> Vec<u32> {
+    let mut acks = Vec::new();
+    for seq in seqs {
+        session
+            .tx
+            .send(&Message::FrameReport(report(seq)))
+            .await
+            .expect("send report");
+        loop {
+            let msg = tokio::time::timeout(Duration::from_secs(5), session.rx.recv())
+                .await
+                .expect("ack within 5 s")
+                .expect("recv");
+            if let Message::Ack(Ack { seq, .. }) = msg {
+                acks.push(seq);
+                break;
+            }
+        }
+    }
+    acks
+}
+
+async fn wait_for(
+    handle: &HostHandle,
+    what: &str,
+    cond: impl Fn(&host::HostSnapshot) -> bool,
+) -> host::HostSnapshot {
+    for _ in 0..200 {
+        let s = handle.snapshot();
+        if cond(&s) {
+            return s;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("timed out waiting for: {what}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reports_are_deduped_and_acked_cumulatively() {
+    let (_host, handle, addr) = start_host(3, None).await;
+    let mut tasks = Vec::new();
+    for d in 1..=3u16 {
+        let addr = addr.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut s = connect(&addr, d, d).await.expect("handshake");
+            let acks = send_and_ack(&mut s, 1..=20).await;
+            assert_eq!(acks, (1..=20).collect::<Vec<_>>());
+            // A resend after a lost ack: duplicates are acked again with the cumulative seq.
+            let acks = send_and_ack(&mut s, 15..=20).await;
+            assert_eq!(acks, vec![20; 6]);
+        }));
+    }
+    for t in tasks {
+        t.await.expect("edge task");
+    }
+    let snap = wait_for(&handle, "60 reports fused", |s| {
+        s.ingest.reports_total == 60
+    })
+    .await;
+    assert_eq!(snap.ingest.duplicates, 18);
+    for d in 1..=3u16 {
+        let dev = snap
+            .devices
+            .iter()
+            .find(|x| x.device == d)
+            .expect("device listed");
+        assert_eq!(dev.sessions, 1);
+        assert_eq!(dev.last_acked_seq, Some(20));
+        assert!(
+            dev.transport.starts_with("tcp"),
+            "transport {}",
+            dev.transport
+        );
+    }
+    handle.shutdown();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn silent_and_misbehaving_devices_do_not_stall_others() {
+    let (_host, handle, addr) = start_host(2, None).await;
+    // Device 1 handshakes and then says nothing; a raw TCP peer never even says Hello.
+    let _silent = connect(&addr, 1, 1).await.expect("handshake");
+    let _mute = tokio::net::TcpStream::connect(&addr)
+        .await
+        .expect("connect");
+    let mut s = connect(&addr, 2, 2).await.expect("handshake");
+    let started = std::time::Instant::now();
+    let acks = send_and_ack(&mut s, 1..=100).await;
+    assert_eq!(acks.last(), Some(&100));
+    assert!(
+        started.elapsed() < Duration::from_secs(5),
+        "100 acked reports took {:?}",
+        started.elapsed()
+    );
+    let snap = wait_for(&handle, "device 2 reports", |s| {
+        s.ingest.reports_total >= 100
+    })
+    .await;
+    assert_eq!(
+        snap.devices.iter().find(|d| d.device == 1).map(|d| d.link),
+        Some(host::snapshot::LinkState::Connected)
+    );
+    handle.shutdown();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reconnect_resumes_after_last_acked_also_across_host_restart() {
+    let dir = std::env::temp_dir().join(format!("host-ingest-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let db = dir.join("host.db");
+    let _ = std::fs::remove_file(&db);
+    {
+        let (_host, handle, addr) = start_host(1, Some(db.clone())).await;
+        let mut s = connect(&addr, 1, 1).await.expect("handshake");
+        assert_eq!(s.last_acked_seq, None);
+        send_and_ack(&mut s, 1..=10).await;
+        drop(s);
+        let s = connect(&addr, 1, 1).await.expect("reconnect");
+        assert_eq!(s.last_acked_seq, Some(10), "resume point after reconnect");
+        wait_for(&handle, "disconnect seen", |_| true).await;
+        handle.shutdown();
+        tokio::time::sleep(Duration::from_millis(200)).await; // final store write
+    }
+    let (_host, handle, addr) = start_host(1, Some(db.clone())).await;
+    let mut s = connect(&addr, 1, 1).await.expect("handshake after restart");
+    assert_eq!(
+        s.last_acked_seq,
+        Some(10),
+        "resume point persisted in SQLite"
+    );
+    assert_eq!(send_and_ack(&mut s, [10, 11]).await, vec![10, 11]);
+    handle.shutdown();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wrong_key_is_refused_and_reported_with_the_device_id() {
+    let (_host, handle, addr) = start_host(2, None).await;
+    let refused = connect(&addr, 2, 1).await;
+    assert!(refused.is_err(), "wrong key must be refused");
+    let snap = wait_for(&handle, "refusal recorded", |s| {
+        s.ingest.sessions_refused == 1
+    })
+    .await;
+    let alert = snap
+        .alerts
+        .iter()
+        .find(|a| a.kind == host::snapshot::AlertKind::AuthFailure)
+        .expect("auth alert");
+    assert_eq!(alert.device, Some(2));
+    // The right key still works.
+    assert!(connect(&addr, 2, 2).await.is_ok());
+    handle.shutdown();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serial_link_over_a_pty_pair() {
+    use nix::sys::termios::{cfmakeraw, tcgetattr, tcsetattr, SetArg};
+    let pty = nix::pty::openpty(None, None)
+        .expect("openpty failed: this test needs /dev/ptmx (a Linux pty)");
+    let mut termios = tcgetattr(&pty.slave).expect("tcgetattr");
+    cfmakeraw(&mut termios);
+    tcsetattr(&pty.slave, SetArg::TCSANOW, &termios).expect("tcsetattr");
+    let slave_path = nix::unistd::ttyname(&pty.slave)
+        .expect("ttyname")
+        .to_string_lossy()
+        .into_owned();
+    let (host, handle, _addr) = start_host(1, None).await;
+    let reader = std::fs::File::from(pty.master);
+    let writer = reader.try_clone().expect("clone pty master");
+    tokio::spawn(host.serve_link(Link::from_blocking(
+        reader,
+        writer,
+        format!("serial:{slave_path}"),
+    )));
+    let link = Link::open_serial(&slave_path, 115_200).expect("open pty slave as serial");
+    let cams = corner_cameras();
+    let mut s = edge_handshake(
+        link,
+        &key(1),
+        &hello(1, &cams[0], None, &["worker"]),
+        &clock(),
+    )
+    .await
+    .expect("serial handshake");
+    assert_eq!(send_and_ack(&mut s, 1..=30).await.last(), Some(&30));
+    let snap = wait_for(&handle, "serial reports", |s| s.ingest.reports_total == 30).await;
+    assert!(
+        snap.devices[0].transport.starts_with("serial"),
+        "transport {}",
+        snap.devices[0].transport
+    );
+    drop(pty.slave);
+    handle.shutdown();
+}
