@@ -72,6 +72,15 @@ fn main() {
         || undistort::remap_gray16(&map, &gray16, &mut dst16).expect("sizes"),
         REPEATS,
     );
+    let scalar_ms = median_ms(
+        || undistort::remap::<u8, 3>(&map, &src, &mut dst).expect("sizes"),
+        REPEATS,
+    );
+    let fast_ms = median_ms(
+        || undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes"),
+        REPEATS,
+    );
+    println!("ours RGB8 portable scalar {scalar_ms:.3} ms vs remap_rgb8 fast path {fast_ms:.3} ms");
     println!(
         "ours remap_gray8 1 thread: {gray_ms:.3} ms; remap_gray16 1 thread: {gray16_ms:.3} ms"
     );

@@ -417,16 +417,14 @@ impl RemapPixel for f32 {
 }
 
 /// Bilinear remap of an interleaved image with `C` channels (`C = 1` grey, `C = 3` RGB) into
-/// `dst` (row-major, `dst_size` of the map); pixels outside the source become 0.
-pub fn remap<T: RemapPixel, const C: usize>(
+/// `dst` (row-major, `dst_size` of the map); pixels outside the source become 0. Portable
+/// scalar code; [`remap_rgb8`] has a faster RGB path with identical results.
+pub fn remap<T: RemapPixel + Send + Sync, const C: usize>(
     map: &UndistortMap,
     src: &[T],
     dst: &mut [T],
 ) -> Result<(), UndistortError> {
-    map.check(src, dst, C)?;
-    remap_span::<T, C>(map, src, dst, 0);
-    remap_border::<T, C>(map, src, dst);
-    Ok(())
+    run::<T, C>(map, src, dst, 1, remap_span::<T, C>)
 }
 
 /// [`remap`] split by rows over `threads` scoped threads (1 = same as [`remap`]).
@@ -436,18 +434,47 @@ pub fn remap_threads<T: RemapPixel + Send + Sync, const C: usize>(
     dst: &mut [T],
     threads: usize,
 ) -> Result<(), UndistortError> {
+    run::<T, C>(map, src, dst, threads, remap_span::<T, C>)
+}
+
+/// A function filling destination pixels `first_pixel..` (the slice it is given).
+type SpanFn<T> = fn(&UndistortMap, &[T], &mut [T], usize);
+
+fn run<T: RemapPixel + Send + Sync, const C: usize>(
+    map: &UndistortMap,
+    src: &[T],
+    dst: &mut [T],
+    threads: usize,
+    span: SpanFn<T>,
+) -> Result<(), UndistortError> {
     map.check(src, dst, C)?;
     let threads = threads.clamp(1, map.dst_height as usize);
-    let rows_per = (map.dst_height as usize).div_ceil(threads);
-    let chunk = rows_per * map.dst_width as usize * C;
-    std::thread::scope(|scope| {
-        for (i, part) in dst.chunks_mut(chunk).enumerate() {
-            let first_pixel = i * rows_per * map.dst_width as usize;
-            scope.spawn(move || remap_span::<T, C>(map, src, part, first_pixel));
-        }
-    });
+    if threads == 1 {
+        span(map, src, dst, 0);
+    } else {
+        let rows_per = (map.dst_height as usize).div_ceil(threads);
+        let chunk = rows_per * map.dst_width as usize * C;
+        std::thread::scope(|scope| {
+            for (i, part) in dst.chunks_mut(chunk).enumerate() {
+                let first_pixel = i * rows_per * map.dst_width as usize;
+                scope.spawn(move || span(map, src, part, first_pixel));
+            }
+        });
+    }
     remap_border::<T, C>(map, src, dst);
     Ok(())
+}
+
+/// The RGB8 span function: SSE2 on x86_64, scalar elsewhere.
+fn rgb8_span() -> SpanFn<u8> {
+    #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+    {
+        remap_span_rgb8
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "sse2")))]
+    {
+        remap_span::<u8, 3>
+    }
 }
 
 /// The fast path over destination pixels `first_pixel..` covered by `dst`; border pixels are
@@ -483,6 +510,74 @@ fn remap_span<T: RemapPixel, const C: usize>(
     }
 }
 
+/// RGB8 fast path: the same arithmetic as [`RemapPixel::blend`] for `u8` (bit-identical),
+/// three channels at once in SSE2 (baseline on x86_64, so no runtime detection): horizontal
+/// blend by `pmaddwd`, vertical in f32 (exact: every value stays below 2^24).
+#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+fn remap_span_rgb8(map: &UndistortMap, src: &[u8], dst: &mut [u8], first_pixel: usize) {
+    // SAFETY: the only requirement of the call is that the CPU has SSE2, which every x86_64
+    // CPU has (it is in the target's baseline, checked by the cfg on this function). The
+    // function itself is safe code: slices only, no pointers.
+    unsafe { remap_span_rgb8_sse2(map, src, dst, first_pixel) }
+}
+
+#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+#[target_feature(enable = "sse2")]
+fn remap_span_rgb8_sse2(map: &UndistortMap, src: &[u8], dst: &mut [u8], first_pixel: usize) {
+    use std::arch::x86_64::{
+        _mm_add_epi32, _mm_add_ps, _mm_cvtepi32_ps, _mm_cvtsi128_si32, _mm_cvtsi64_si128,
+        _mm_cvttps_epi32, _mm_madd_epi16, _mm_mul_ps, _mm_packs_epi32, _mm_packus_epi16,
+        _mm_set1_epi32, _mm_set1_ps, _mm_setzero_si128, _mm_srli_epi32, _mm_unpacklo_epi8,
+    };
+    let stride = map.src_width as usize * 3;
+    let n = dst.len() / 3;
+    let taps = &map.tap_index[first_pixel..first_pixel + n];
+    let fracs = &map.frac[first_pixel..first_pixel + n];
+    let zero = _mm_setzero_si128();
+    let round = _mm_set1_epi32(1 << (WEIGHT_BITS - 1));
+    let load8 = |at: usize| -> Option<u64> {
+        let bytes: [u8; 8] = src.get(at..at + 8)?.try_into().ok()?;
+        Some(u64::from_le_bytes(bytes))
+    };
+    for ((out, &idx), &f) in dst.chunks_exact_mut(3).zip(taps).zip(fracs) {
+        if idx == OUTSIDE {
+            out.fill(0);
+            continue;
+        }
+        let base = idx as usize * 3;
+        let (fx, fy) = (i32::from(f & 0xff), i32::from(f >> 8));
+        let (Some(top), Some(bottom)) = (load8(base), load8(base + stride)) else {
+            // The last pixels of the buffer: fewer than 8 readable bytes, go scalar.
+            let (Some(t), Some(b)) = (
+                src.get(base..base + 6),
+                src.get(base + stride..base + stride + 6),
+            ) else {
+                continue;
+            };
+            for c in 0..3 {
+                out[c] = u8::blend([t[c], t[3 + c], b[c], b[3 + c]], fx, fy);
+            }
+            continue;
+        };
+        // Bytes [r0 r1 g0 g1 b0 b1 ..] widened to u16: left/right taps side by side per channel.
+        let widen = |row: u64| {
+            let left = _mm_cvtsi64_si128(row as i64);
+            let right = _mm_cvtsi64_si128((row >> 24) as i64);
+            _mm_unpacklo_epi8(_mm_unpacklo_epi8(left, right), zero)
+        };
+        let wx = _mm_set1_epi32((fx << 16) | ((FRAC_ONE as i32) - fx));
+        let h_top = _mm_cvtepi32_ps(_mm_madd_epi16(widen(top), wx));
+        let h_bottom = _mm_cvtepi32_ps(_mm_madd_epi16(widen(bottom), wx));
+        let v = _mm_add_ps(
+            _mm_mul_ps(h_top, _mm_set1_ps((FRAC_ONE as i32 - fy) as f32)),
+            _mm_mul_ps(h_bottom, _mm_set1_ps(fy as f32)),
+        );
+        let v = _mm_srli_epi32::<{ WEIGHT_BITS as i32 }>(_mm_add_epi32(_mm_cvttps_epi32(v), round));
+        let px = _mm_cvtsi128_si32(_mm_packus_epi16(_mm_packs_epi32(v, zero), zero)) as u32;
+        out.copy_from_slice(&px.to_le_bytes()[..3]);
+    }
+}
+
 /// Destination pixels whose taps straddle the source border: out-of-image taps read 0.
 fn remap_border<T: RemapPixel, const C: usize>(map: &UndistortMap, src: &[T], dst: &mut [T]) {
     for b in &map.border {
@@ -512,7 +607,7 @@ fn remap_border<T: RemapPixel, const C: usize>(map: &UndistortMap, src: &[T], ds
 
 /// [`remap`] of interleaved RGB8.
 pub fn remap_rgb8(map: &UndistortMap, src: &[u8], dst: &mut [u8]) -> Result<(), UndistortError> {
-    remap::<u8, 3>(map, src, dst)
+    run::<u8, 3>(map, src, dst, 1, rgb8_span())
 }
 
 /// [`remap_threads`] of interleaved RGB8.
@@ -522,7 +617,7 @@ pub fn remap_rgb8_threads(
     dst: &mut [u8],
     threads: usize,
 ) -> Result<(), UndistortError> {
-    remap_threads::<u8, 3>(map, src, dst, threads)
+    run::<u8, 3>(map, src, dst, threads, rgb8_span())
 }
 
 /// [`remap`] of Gray8.
@@ -638,6 +733,29 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn rgb8_fast_path_is_bit_identical_to_scalar() {
+        let cam = camera();
+        let (k, _) = new_camera_matrix(&cam, 0.7, (64, 48));
+        let map = UndistortMap::new(&cam, &k, (64, 48)).unwrap();
+        let src: Vec<u8> = (0..64u32 * 48 * 3)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+            .collect();
+        let mut fast = vec![1u8; src.len()];
+        let mut scalar = vec![2u8; src.len()];
+        let mut threaded = vec![3u8; src.len()];
+        remap_rgb8(&map, &src, &mut fast).unwrap();
+        remap::<u8, 3>(&map, &src, &mut scalar).unwrap();
+        remap_rgb8_threads(&map, &src, &mut threaded, 2).unwrap();
+        assert_eq!(fast, scalar);
+        assert_eq!(threaded, scalar);
+        // Extreme values exercise the exactness of the f32 vertical pass.
+        let white = vec![255u8; src.len()];
+        remap_rgb8(&map, &white, &mut fast).unwrap();
+        remap::<u8, 3>(&map, &white, &mut scalar).unwrap();
+        assert_eq!(fast, scalar);
     }
 
     proptest! {
