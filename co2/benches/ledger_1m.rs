@@ -91,7 +91,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t_parse = t0.elapsed();
 
     let t1 = Instant::now();
-    let mut ledger = Ledger::open(&path)?;
+    let in_memory = std::env::var_os("CO2_BENCH_IN_MEMORY").is_some();
+    let mut ledger = if in_memory {
+        Ledger::open_in_memory()?
+    } else {
+        Ledger::open(&path)?
+    };
     let summary = ledger.ingest_activities("bench-site", "csv", &activities)?;
     let t_ingest = t1.elapsed();
 
@@ -99,11 +104,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let again = ledger.ingest_activities("bench-site", "csv", &activities)?;
     let t_reingest = t2.elapsed();
 
+    let t_scan0 = Instant::now();
+    let mut scanned = 0u64;
+    ledger.for_each_effective_activity("bench-site", |_, _| {
+        scanned += 1;
+        Ok(())
+    })?;
+    let t_scan = t_scan0.elapsed();
+
     let t3 = Instant::now();
     let report = Report::build(&ledger, &cfg, "bench-site", PeriodSpec::days(14))?;
     let t_report = t3.elapsed();
 
     let total = t_parse + t_ingest + t_report;
+    println!(
+        "ledger: {}",
+        if in_memory { "in memory" } else { "file (WAL)" }
+    );
     println!(
         "records: {n} (inserted {}, re-ingest duplicates {})",
         summary.inserted, again.duplicates
@@ -111,6 +128,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("parse+check CSV : {:>8.3} s", t_parse.as_secs_f64());
     println!("ingest (SQLite) : {:>8.3} s", t_ingest.as_secs_f64());
     println!("re-ingest (dups): {:>8.3} s", t_reingest.as_secs_f64());
+    println!(
+        "scan only       : {:>8.3} s ({scanned} rows; part of the report)",
+        t_scan.as_secs_f64()
+    );
     println!(
         "report 14-day   : {:>8.3} s ({} periods, total {:.3} tCO2e)",
         t_report.as_secs_f64(),

@@ -169,14 +169,16 @@ CREATE TABLE IF NOT EXISTS entries (
     segment     TEXT,
     corrects    INTEGER REFERENCES entries(id),
     recorded_us INTEGER NOT NULL,
-    UNIQUE (site_id, source, key)
+    -- SHA-256(site_id, source, key) truncated to 128 bits: a compact unique index that makes
+    -- (site, source, key) idempotent at a million rows.
+    uid         BLOB    NOT NULL UNIQUE
 );
 CREATE INDEX IF NOT EXISTS entries_corrects ON entries(corrects) WHERE corrects IS NOT NULL;
 ";
 
 const INSERT: &str = "INSERT OR IGNORE INTO entries
-    (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us)
-    VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)";
+    (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid)
+    VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)";
 
 const SELECT_COLUMNS: &str =
     "e.id, e.site_id, e.source, e.key, e.time_us, e.kind, e.item, e.quantity, e.unit, e.distance_km, e.segment, e.corrects, e.recorded_us";
@@ -245,9 +247,9 @@ impl Ledger {
     fn init(conn: Connection) -> Result<Ledger, LedgerError> {
         conn.busy_timeout(std::time::Duration::from_secs(5))
             .map_err(sql("busy timeout"))?;
-        // A 128 MiB page cache keeps the (site, source, key) index in memory for
+        // A page cache of up to 512 MiB (allocated only as used) keeps the (site, source, key) index in memory for
         // million-row ingests; it costs nothing for small ledgers.
-        conn.pragma_update(None, "cache_size", -131_072)
+        conn.pragma_update(None, "cache_size", -524_288)
             .map_err(sql("set cache size"))?;
         conn.execute_batch(SCHEMA).map_err(sql("create schema"))?;
         Ok(Ledger { conn })
@@ -291,26 +293,36 @@ impl Ledger {
         source: &str,
         activities: impl IntoIterator<Item = &'a Activity>,
     ) -> Result<IngestSummary, LedgerError> {
+        // Keys first, then insert in uid order: the unique index then fills almost
+        // sequentially instead of at random pages (3-4x faster at a million rows). Row ids
+        // follow uid order within one batch; time order lives in `time_us`.
+        let mut seen: HashMap<String, u32> = HashMap::new();
+        let mut batch: Vec<([u8; 16], String, &Activity)> = Vec::new();
+        for activity in activities {
+            let base = content_key(activity, 0);
+            let occurrence = seen.entry(base.clone()).or_insert(0);
+            let key = if *occurrence == 0 {
+                base
+            } else {
+                content_key(activity, *occurrence)
+            };
+            *occurrence += 1;
+            batch.push((uid(site_id, source, &key), key, activity));
+        }
+        drop(seen);
+        batch.sort_unstable_by_key(|b| b.0);
         let tx = self.conn.transaction().map_err(sql("begin"))?;
         let mut summary = IngestSummary::default();
         {
             let mut stmt = tx.prepare_cached(INSERT).map_err(sql("prepare insert"))?;
-            let mut seen: HashMap<String, u32> = HashMap::new();
             let recorded_us = now_us();
-            for activity in activities {
-                let base = content_key(activity, 0);
-                let occurrence = seen.entry(base.clone()).or_insert(0);
-                let key = if *occurrence == 0 {
-                    base
-                } else {
-                    content_key(activity, *occurrence)
-                };
-                *occurrence += 1;
-                match insert(
+            for (uid, key, activity) in &batch {
+                match insert_with_uid(
                     &mut stmt,
+                    uid,
                     site_id,
                     source,
-                    &key,
+                    key,
                     activity,
                     None,
                     recorded_us,
@@ -358,8 +370,8 @@ impl Ledger {
             let same_key: Option<i64> = self
                 .conn
                 .query_row(
-                    "SELECT id FROM entries WHERE site_id = ?1 AND source = ?2 AND key = ?3",
-                    params![site_id, source, key],
+                    "SELECT id FROM entries WHERE uid = ?1",
+                    params![&uid(site_id, source, key)[..]],
                     |r| r.get(0),
                 )
                 .optional()
@@ -430,8 +442,9 @@ impl Ledger {
         let mut stmt = self
             .conn
             .prepare_cached(
+                // `+site_id`: a plain table scan in rowid order, not an index walk plus sort.
                 "SELECT id, time_us, kind, item, quantity, unit, distance_km, segment FROM entries
-                 WHERE site_id = ?1 ORDER BY id",
+                 WHERE +site_id = ?1 ORDER BY id",
             )
             .map_err(sql("prepare select"))?;
         let mut rows = stmt.query([site_id]).map_err(sql("select"))?;
@@ -508,8 +521,36 @@ impl Ledger {
     }
 }
 
+/// The unique id of (site, source, key): SHA-256 over the three, length-prefixed, 16 bytes.
+fn uid(site_id: &str, source: &str, key: &str) -> [u8; 16] {
+    let mut h = Sha256::new();
+    for part in [site_id, source, key] {
+        h.update((part.len() as u64).to_le_bytes());
+        h.update(part.as_bytes());
+    }
+    let digest = h.finalize();
+    let mut out = [0u8; 16];
+    out.copy_from_slice(&digest[..16]);
+    out
+}
+
 fn insert(
     stmt: &mut rusqlite::CachedStatement<'_>,
+    site_id: &str,
+    source: &str,
+    key: &str,
+    a: &Activity,
+    corrects: Option<i64>,
+    recorded_us: i64,
+) -> Result<usize, LedgerError> {
+    let uid = uid(site_id, source, key);
+    insert_with_uid(stmt, &uid, site_id, source, key, a, corrects, recorded_us)
+}
+
+#[allow(clippy::too_many_arguments)] // one column each; a struct would only rename them
+fn insert_with_uid(
+    stmt: &mut rusqlite::CachedStatement<'_>,
+    uid: &[u8; 16],
     site_id: &str,
     source: &str,
     key: &str,
@@ -529,7 +570,8 @@ fn insert(
         a.distance_km,
         a.segment,
         corrects,
-        recorded_us
+        recorded_us,
+        &uid[..]
     ])
     .map_err(sql("insert"))
 }
