@@ -93,7 +93,7 @@ pub struct Calibration {
 /// datasheet counts from 1, so its "odd row" is an even 0-based row.
 fn parity_index(row: usize, col: usize) -> usize {
     // 0: row odd (1-based), col odd; 1: row even, col odd; 2: row odd, col even; 3: even/even.
-    match (row % 2 == 0, col % 2 == 0) {
+    match (row & 1 == 0, col & 1 == 0) {
         (true, true) => 0,
         (false, true) => 1,
         (true, false) => 2,
@@ -656,7 +656,7 @@ pub mod standin {
         }
 
         fn read(&mut self, addr: u16, out: &mut [u8]) -> Result<(), StandinError> {
-            if out.len() % 2 != 0 {
+            if out.len() & 1 != 0 {
                 return Err(StandinError::Protocol);
             }
             for (i, b) in out.chunks_exact_mut(2).enumerate() {
