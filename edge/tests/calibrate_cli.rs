@@ -5,7 +5,7 @@
 use geometry::calib::{iso_from_rvec_tvec, Registration};
 use geometry::nalgebra::{Point2, Vector3};
 use geometry::{Camera, Distortion, Intrinsics, Iso3};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn repo() -> PathBuf {
@@ -36,7 +36,7 @@ fn edge(args: &[String]) -> serde_json::Value {
     })
 }
 
-fn write_camera(path: &PathBuf, c: &Camera) {
+fn write_camera(path: &Path, c: &Camera) {
     let d = c.dist;
     let text = format!(
         "[intrinsics]\nwidth = {}\nheight = {}\nfx = {}\nfy = {}\ncx = {}\ncy = {}\nk1 = {}\nk2 = {}\np1 = {}\np2 = {}\nk3 = {}\n",
@@ -158,7 +158,7 @@ fn rejects_an_image_without_a_board_with_a_reason() {
 
 /// Synthetic board corners of two cameras on one box, in a corner file.
 fn synthetic_pair(
-    dir: &PathBuf,
+    dir: &Path,
     first: &Camera,
     second: &Camera,
     second_from_first: &Iso3,

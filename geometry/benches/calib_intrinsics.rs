@@ -1,5 +1,5 @@
-//! Full intrinsic calibration of the 13 shared photographs (decode + detection + cornerSubPix
-//! + Zhang + LM), timed next to OpenCV (`scripts/bench/calib_opencv.py`) in the same run.
+//! Full intrinsic calibration of the 13 shared photographs (decode, detection, cornerSubPix,
+//! Zhang and LM), timed next to OpenCV (`scripts/bench/calib_opencv.py`) in the same run.
 //! Run: `cargo bench -p geometry --bench calib_intrinsics` (OpenCV from `.cache/py`).
 
 use geometry::calib::{self, DetectOptions, GrayView, Pattern, PlanarView};
