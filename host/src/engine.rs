@@ -32,6 +32,12 @@ pub const CENTROID_NOISE_PX: f64 = 0.3;
 /// Moving-camera rays kept per (device, class) for triangulation across frames.
 const MAX_MOVING_RAYS: usize = 64;
 
+/// A ray of a moving camera kept for triangulation across frames: (ray, σ rad, time µs).
+type MovingRay = (Ray, f64, u64);
+
+/// Per-track values read before the per-track update: id, class, position, velocity, confirmed.
+type TrackRow = (u64, String, Vector3<f64>, Vector3<f64>, bool);
+
 /// What ingest tells the engine.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Input {
@@ -149,7 +155,13 @@ pub fn view_from_calibration(
         (Some(fixed), None) => fixed,
         (None, None) => return None,
     };
-    if cal.width == 0 || cal.height == 0 || !(cal.fx.abs() > 1e-9) || !(cal.fy.abs() > 1e-9) {
+    if cal.width == 0
+        || cal.height == 0
+        || cal.fx.abs() <= 1e-9
+        || cal.fy.abs() <= 1e-9
+        || !cal.fx.is_finite()
+        || !cal.fy.is_finite()
+    {
         return None;
     }
     Some(ViewGeom {
@@ -184,7 +196,7 @@ pub struct Engine {
     operating: HashMap<u64, OperatingState>,
     /// Heat fixes (or mono heat rays) of the last frame set, for engine-hot checks.
     recent_heat: Vec<(Ray, Option<Vector3<f64>>)>,
-    moving_rays: HashMap<(u16, String), VecDeque<(Ray, f64, u64)>>,
+    moving_rays: HashMap<(u16, String), VecDeque<MovingRay>>,
     activity: Activity,
     last_group_us: Option<u64>,
     history_due_us: HashMap<u64, u64>,
@@ -323,6 +335,8 @@ impl Engine {
             .or_insert_with(|| DeviceRt::new(String::new(), jump))
     }
 
+    // Each argument is one field of the alert; a builder would only add noise.
+    #[allow(clippy::too_many_arguments)]
     fn raise(
         &mut self,
         time_us: u64,
@@ -536,10 +550,7 @@ impl Engine {
     /// Processes every frame set whose match window has closed by `now_us` (host clock).
     pub fn step(&mut self, now_us: u64) {
         let window_us = self.settings.match_window_ms * 1000;
-        loop {
-            let Some(first) = self.pending.front() else {
-                break;
-            };
+        while let Some(first) = self.pending.front() {
             let t0 = first.aligned_us;
             // Cameras active in the last second: a frame set is complete when each has one.
             let mut active: HashSet<(u16, u8)> = HashSet::new();
@@ -623,7 +634,8 @@ impl Engine {
                 let o = Observation {
                     view: vi,
                     class: class.clone(),
-                    on_ground: kind != ObjectKind::Other || true,
+                    // Everything the detector boxes stands on the ground.
+                    on_ground: true,
                     centre: view.ray_through_quantised(cxq, (y0 + y1) / 2.0),
                     foot: view.ray_through_quantised(cxq, y1),
                     top: view.ray_through_quantised(cxq, y0),
@@ -681,7 +693,7 @@ impl Engine {
                     .members
                     .iter()
                     .all(|&i| moving.iter().any(|(_, o)| o == &obs[i]));
-                if !(moving_only && !fix.triangulated) {
+                if !moving_only || fix.triangulated {
                     let p = fix.centre_m.unwrap_or(fix.point_m);
                     equipment_fixes.push((fix.class.clone(), p, fix.height_m));
                 }
@@ -783,7 +795,7 @@ impl Engine {
             .last_group_us
             .map_or(0.0, |l| (t_us.saturating_sub(l) as f64 / 1e6).min(1.0));
         self.last_group_us = Some(t_us.max(self.last_group_us.unwrap_or(0)));
-        let tracks: Vec<(u64, String, Vector3<f64>, Vector3<f64>, bool)> = self
+        let tracks: Vec<TrackRow> = self
             .tracker
             .tracks
             .iter()

@@ -125,7 +125,7 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
         ticks += 1;
         let snap = handle.snapshot();
         println!("{}", status_line(&snap));
-        if ticks % 10 == 0 {
+        if ticks.is_multiple_of(10) {
             if let Some(ledger) = &ledger {
                 record_activity(ledger, &site_id, &snap, &mut recorded);
             }

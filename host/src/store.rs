@@ -234,7 +234,8 @@ mod tests {
                 views: 2,
                 operating: None,
             };
-            s.write_batch(10, &acks, &[t.clone()], &[], &[]).unwrap();
+            s.write_batch(10, &acks, std::slice::from_ref(&t), &[], &[])
+                .unwrap();
             s.write_batch(11, &acks, &[t], &[], &[]).unwrap();
             assert_eq!(s.count("track_history").unwrap(), 1);
         }

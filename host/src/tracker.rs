@@ -264,20 +264,18 @@ impl Tracker {
 
     /// Drops the younger of two same-class tracks that stayed together (a duplicate).
     fn merge_duplicates(&mut self) -> Vec<Track> {
-        let n = self.tracks.len();
-        let mut near = vec![false; n];
-        for i in 0..n {
-            for j in 0..n {
-                let (a, b) = (&self.tracks[i], &self.tracks[j]);
-                if i != j
-                    && a.class == b.class
-                    && (b.first_seen_us, b.id) < (a.first_seen_us, a.id)
-                    && (a.position() - b.position()).norm() < self.params.merge_distance_m
-                {
-                    near[i] = true;
-                }
-            }
-        }
+        let near: Vec<bool> = self
+            .tracks
+            .iter()
+            .map(|a| {
+                self.tracks.iter().any(|b| {
+                    a.id != b.id
+                        && a.class == b.class
+                        && (b.first_seen_us, b.id) < (a.first_seen_us, a.id)
+                        && (a.position() - b.position()).norm() < self.params.merge_distance_m
+                })
+            })
+            .collect();
         for (t, n) in self.tracks.iter_mut().zip(near) {
             t.near_older = if n { t.near_older + 1 } else { 0 };
         }

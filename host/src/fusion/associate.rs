@@ -69,6 +69,9 @@ impl Observation {
     }
 }
 
+/// A cluster being built: members, triangulated centre, seed (predicted track position).
+type Building = (Vec<usize>, Option<Vector3<f64>>, Option<Vector3<f64>>);
+
 /// Indices into the observation slice that are one object.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Cluster {
@@ -120,7 +123,7 @@ pub fn associate(
         // Views with most detections first: they seed the clusters.
         views
             .sort_by_key(|v| std::cmp::Reverse(idx.iter().filter(|&&i| obs[i].view == *v).count()));
-        let mut clusters: Vec<(Vec<usize>, Option<Vector3<f64>>, Option<Vector3<f64>>)> = seeds
+        let mut clusters: Vec<Building> = seeds
             .iter()
             .filter(|(c, _)| c == class)
             .map(|(_, s)| (Vec::new(), None, Some(*s)))

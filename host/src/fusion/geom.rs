@@ -109,7 +109,7 @@ impl ViewGeom {
 pub fn iso_from_wire(translation_m: [f64; 3], rotation_wxyz: [f64; 4]) -> Option<Isometry3<f64>> {
     let [w, x, y, z] = rotation_wxyz;
     let q = Quaternion::new(w, x, y, z);
-    if !(q.norm() > 1e-9) || translation_m.iter().any(|v| !v.is_finite()) {
+    if q.norm().is_nan() || q.norm() <= 1e-9 || translation_m.iter().any(|v| !v.is_finite()) {
         return None;
     }
     Some(Isometry3::from_parts(
