@@ -217,8 +217,8 @@ waypoints = [[6.0, 6.0], [14.0, 10.0]]
         assert_eq!(det.untagged_frames, 0, "tag must survive undistortion");
         assert_eq!(d.len(), 1);
         let exact = crate::truth::undistorted_box(&view, &world.state_at(t)[0], &k_new).unwrap();
-        for i in 0..4 {
-            assert!((d[0].bbox_px[i] as f64 - exact[i]).abs() < 1e-3);
+        for (got, want) in d[0].bbox_px.iter().zip(exact) {
+            assert!((*got as f64 - want).abs() < 1e-3);
         }
         // The worker's pixels in the undistorted image are where the box says (vest colour,
         // not ground): the rendered image and the truth agree through the real remap.

@@ -10,12 +10,14 @@
 //! - [`sitegen`]: the host's `site.toml` generated from a scenario.
 //! - [`score`]: RMSE, identity switches, recall/precision, heat-source error.
 //! - [`report`]: the report JSON. [`sim`]: runs a scenario end to end through edge and host.
-//! - `*_cmd`: the CLI subcommands ([`run_cmd`], [`live_cmd`]); main.rs only dispatches.
+//! - `*_cmd`: the CLI subcommands ([`run_cmd`], [`live_cmd`], [`record_cmd`], [`replay_cmd`]); main.rs only dispatches.
 
 pub mod gt_detector;
 pub mod live_cmd;
+pub mod record_cmd;
 pub mod relay;
 pub mod render;
+pub mod replay_cmd;
 pub mod report;
 pub mod rig;
 pub mod run_cmd;

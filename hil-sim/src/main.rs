@@ -17,6 +17,10 @@ enum Command {
     Run(hil_sim::run_cmd::Args),
     /// Run a scenario in real time until Ctrl-C, printing positions and CO2, with the dashboard.
     Live(hil_sim::live_cmd::Args),
+    /// Run a scenario and write its rendered frames to MCAP.
+    Record(hil_sim::record_cmd::Args),
+    /// Feed the frames of a recording back into edge pipelines.
+    Replay(hil_sim::replay_cmd::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -31,5 +35,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Run(args) => hil_sim::run_cmd::run(args),
         Command::Live(args) => hil_sim::live_cmd::run(args),
+        Command::Record(args) => hil_sim::record_cmd::run(args),
+        Command::Replay(args) => hil_sim::replay_cmd::run(args),
     }
 }

@@ -264,7 +264,12 @@ mod tests {
     }
 
     fn track(id: u64, x: f64) -> TrackObs {
-        TrackObs { id, class: "worker".into(), position_in_site: [x, 0.0, 0.9], time_s: 0.0 }
+        TrackObs {
+            id,
+            class: "worker".into(),
+            position_in_site: [x, 0.0, 0.9],
+            time_s: 0.0,
+        }
     }
 
     fn classes() -> Vec<String> {

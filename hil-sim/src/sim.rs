@@ -180,6 +180,7 @@ fn camera_fault_state(faults: &[FaultSpec], box_id: u16, camera: CameraName, t_s
 }
 
 /// Renders one box's frames on schedule and hands them to the box's current sources.
+#[allow(clippy::too_many_arguments)] // One thread's whole context, passed once at spawn.
 fn produce_frames(
     shared: Arc<Shared>,
     ctl: Arc<BoxCtl>,
@@ -835,6 +836,19 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 
+    // Camera health as the host sees it while frames still flow (after the drain every
+    // source is idle and would read as stalled).
+    let pre_drain = handle.snapshot();
+    let dead_cameras_reported: Vec<String> = pre_drain
+        .devices
+        .iter()
+        .flat_map(|d| {
+            d.sources
+                .iter()
+                .filter(|s| s.state == "stalled" || s.state == "failed")
+                .map(move |s| format!("{}/{}", d.device, s.camera))
+        })
+        .collect();
     // Drain: no more frames; let every box empty its buffer (bounded wait).
     shared.stop_frames.store(true, Ordering::Relaxed);
     let drain_deadline = Instant::now() + Duration::from_secs(if live { 2 } else { 8 });
@@ -865,7 +879,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     let _ = std::fs::remove_dir_all(&scratch);
 
     let scores = scorer.finish();
-    let report = build_report(
+    let mut report = build_report(
         &scenario,
         &world,
         &ctls,
@@ -878,6 +892,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         end_s.min(duration_s),
         wall_start.elapsed().as_secs_f64(),
     );
+    report.dead_cameras_reported = dead_cameras_reported;
     Ok(RunOutcome {
         report,
         final_snapshot,
