@@ -479,29 +479,42 @@ pub const REDUCING_GAP: f64 = 1.5;
 /// they have), PIL's `Image.reduce(n)`.
 pub fn box_reduce_rgb(src: &image::RgbImage, n: u32) -> image::RgbImage {
     let (sw, sh) = src.dimensions();
+    let n = n.clamp(1, 15); // u16 sums: 15·15·255 < 65536
     let (rw, rh) = (sw.div_ceil(n), sh.div_ceil(n));
     let s = src.as_raw();
     let row_len = sw as usize * 3;
+    let nu = n as usize;
     let mut out = vec![0u8; rw as usize * rh as usize * 3];
-    let mut acc = vec![0u32; row_len];
+    // Column sums over the box's rows (u16: vectorises), then sums over the box's columns.
+    let mut acc = vec![0u16; row_len];
+    let mut box_sums = vec![0u16; rw as usize * 3];
     for ry in 0..rh as usize {
-        let y0 = ry * n as usize;
-        let y1 = (y0 + n as usize).min(sh as usize);
+        let y0 = ry * nu;
+        let y1 = (y0 + nu).min(sh as usize);
         acc.iter_mut().for_each(|a| *a = 0);
         for y in y0..y1 {
             for (a, &v) in acc.iter_mut().zip(&s[y * row_len..(y + 1) * row_len]) {
-                *a += v as u32;
+                *a += v as u16;
             }
+        }
+        box_sums.iter_mut().for_each(|b| *b = 0);
+        for (x, px) in acc.chunks_exact(3).enumerate() {
+            let b = &mut box_sums[(x / nu) * 3..(x / nu) * 3 + 3];
+            b[0] += px[0];
+            b[1] += px[1];
+            b[2] += px[2];
         }
         let rows = (y1 - y0) as u32;
         let orow = &mut out[ry * rw as usize * 3..(ry + 1) * rw as usize * 3];
-        for rx in 0..rw as usize {
-            let x0 = rx * n as usize;
-            let x1 = (x0 + n as usize).min(sw as usize);
-            let count = rows * (x1 - x0) as u32;
+        for (rx, (o, b)) in orow
+            .chunks_exact_mut(3)
+            .zip(box_sums.chunks_exact(3))
+            .enumerate()
+        {
+            let cols = (sw as usize - rx * nu).min(nu) as u32;
+            let count = rows * cols;
             for c in 0..3 {
-                let sum: u32 = (x0..x1).map(|x| acc[x * 3 + c]).sum();
-                orow[rx * 3 + c] = ((sum + count / 2) / count) as u8;
+                o[c] = ((b[c] as u32 + count / 2) / count) as u8;
             }
         }
     }
@@ -1161,8 +1174,10 @@ mod tests {
         assert_eq!(map.site_class(2), Some(1)); // car → vehicle
         assert_eq!(map.site_class(7), Some(2)); // truck → truck
         assert_eq!(map.site_class(16), None); // dog dropped
-        let mut cfg = ClassMapConfig::default();
-        cfg.unmapped_as = Some("other".into());
+        let mut cfg = ClassMapConfig {
+            unmapped_as: Some("other".into()),
+            ..ClassMapConfig::default()
+        };
         let map = ClassMap::new(&cfg, &model).unwrap();
         assert_eq!(map.site_class(16), Some(5));
         cfg.map.insert("dog".into(), "wolf".into());

@@ -88,9 +88,9 @@ fn sky_soi(img: &image::RgbImage, p: &SkyParams, scratch: &mut MaskScratch) -> f
     );
     let stack = &mut scratch.stack;
     stack.clear();
-    for x in 0..w {
-        if sky[x] == 1 {
-            sky[x] = 2;
+    for (x, v) in sky.iter_mut().take(w).enumerate() {
+        if *v == 1 {
+            *v = 2;
             stack.push(x as u32);
         }
     }
