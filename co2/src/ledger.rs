@@ -45,6 +45,11 @@ pub enum LedgerError {
         /// The correcting entry.
         by: i64,
     },
+    /// The file was made by an earlier schema (before the `uid` column).
+    #[error(
+        "ledger file has an older schema without the `uid` column; re-create it from its CSVs"
+    )]
+    OldSchema,
     /// A stored row has a kind this build does not know.
     #[error("entry {id}: unknown stored kind `{kind}`")]
     StoredKind {
@@ -252,6 +257,9 @@ impl Ledger {
         conn.pragma_update(None, "cache_size", -524_288)
             .map_err(sql("set cache size"))?;
         conn.execute_batch(SCHEMA).map_err(sql("create schema"))?;
+        if conn.prepare("SELECT uid FROM entries LIMIT 0").is_err() {
+            return Err(LedgerError::OldSchema);
+        }
         Ok(Ledger { conn })
     }
 
