@@ -58,7 +58,10 @@ pub struct LiveCo2 {
 
 impl std::fmt::Debug for LiveCo2 {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("LiveCo2").field("site_id", &self.site_id).field("recorded_worker_s", &self.recorded_worker_s).finish()
+        f.debug_struct("LiveCo2")
+            .field("site_id", &self.site_id)
+            .field("recorded_worker_s", &self.recorded_worker_s)
+            .finish()
     }
 }
 
@@ -77,10 +80,17 @@ impl LiveCo2 {
 
     /// Ingests a supervisor's activity CSV (idempotent: the same rows twice count once).
     pub fn ingest_csv(&mut self, path: &Path) -> Result<co2::IngestSummary, LiveCo2Error> {
-        let file = std::fs::File::open(path).map_err(|source| LiveCo2Error::Open { path: path.to_path_buf(), source })?;
+        let file = std::fs::File::open(path).map_err(|source| LiveCo2Error::Open {
+            path: path.to_path_buf(),
+            source,
+        })?;
         let resolved = self.config.resolve()?;
-        let rows = co2::activity::read_csv(std::io::BufReader::new(file), &resolved)
-            .map_err(|source| LiveCo2Error::Csv { path: path.to_path_buf(), source })?;
+        let rows = co2::activity::read_csv(std::io::BufReader::new(file), &resolved).map_err(
+            |source| LiveCo2Error::Csv {
+                path: path.to_path_buf(),
+                source,
+            },
+        )?;
         Ok(self.ledger.ingest_csv_rows(&self.site_id, &rows)?)
     }
 
@@ -95,7 +105,9 @@ impl LiveCo2 {
                 source: "host",
                 key: &key,
                 time_us,
-                kind: co2::LiveKind::Labour { worker_seconds: worker_s },
+                kind: co2::LiveKind::Labour {
+                    worker_seconds: worker_s,
+                },
             })?;
             self.recorded_worker_s = activity.worker_seconds;
         }
@@ -109,7 +121,10 @@ impl LiveCo2 {
                     source: "host",
                     key: &key,
                     time_us,
-                    kind: co2::LiveKind::Machinery { kind, operating_seconds: delta },
+                    kind: co2::LiveKind::Machinery {
+                        kind,
+                        operating_seconds: delta,
+                    },
                 })?;
                 self.recorded_machine_s.insert(kind.clone(), *total_s);
             }
@@ -119,7 +134,12 @@ impl LiveCo2 {
 
     /// The period report over everything in the ledger.
     pub fn report(&self) -> Result<co2::Report, LiveCo2Error> {
-        Ok(co2::Report::build(&self.ledger, &self.config, &self.site_id, self.period)?)
+        Ok(co2::Report::build(
+            &self.ledger,
+            &self.config,
+            &self.site_id,
+            self.period,
+        )?)
     }
 }
 
@@ -189,18 +209,34 @@ fuel = "Diesel"
     #[test]
     fn increments_add_up_to_the_estimate_and_repeats_count_once() {
         let site = site();
-        let mut live = LiveCo2::new(&site, co2::Ledger::open_in_memory().unwrap(), co2::PeriodSpec::seconds(10));
-        let mut activity = Activity { since_us: 1_000_000, worker_seconds: 0.0, machine_operating_seconds: BTreeMap::new() };
+        let mut live = LiveCo2::new(
+            &site,
+            co2::Ledger::open_in_memory().unwrap(),
+            co2::PeriodSpec::seconds(10),
+        );
+        let mut activity = Activity {
+            since_us: 1_000_000,
+            worker_seconds: 0.0,
+            machine_operating_seconds: BTreeMap::new(),
+        };
         for step in 1..=20u64 {
             activity.worker_seconds = 6.0 * step as f64;
-            activity.machine_operating_seconds.insert("excavator".into(), 0.5 * step as f64);
-            live.update(&activity, 1_000_000 + step * 1_000_000).unwrap();
+            activity
+                .machine_operating_seconds
+                .insert("excavator".into(), 0.5 * step as f64);
+            live.update(&activity, 1_000_000 + step * 1_000_000)
+                .unwrap();
             // The same snapshot again records nothing new.
-            live.update(&activity, 1_000_000 + step * 1_000_000).unwrap();
+            live.update(&activity, 1_000_000 + step * 1_000_000)
+                .unwrap();
         }
         let report = live.report().unwrap();
         let expected = co2::estimate_live_t(120.0, [("excavator", 10.0)], &site.co2).unwrap();
-        assert!((report.total.total_t - expected).abs() < 1e-12, "{} vs {expected}", report.total.total_t);
+        assert!(
+            (report.total.total_t - expected).abs() < 1e-12,
+            "{} vs {expected}",
+            report.total.total_t
+        );
         assert_eq!(report.baseline_t, Some(1.0));
         assert_eq!(report.periods.len(), 2, "20 s of activity in 10 s periods");
     }

@@ -10,8 +10,9 @@
 
 use crate::snapshot::{HostSnapshot, ObjectKind};
 use foxglove::messages::{
-    points_annotation, Color, CubePrimitive, GeoJson, ImageAnnotations, LocationFix, Point2, PointsAnnotation,
-    Pose, Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp, Vector3,
+    points_annotation, Color, CubePrimitive, GeoJson, ImageAnnotations, LocationFix, Point2,
+    PointsAnnotation, Pose, Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive,
+    Timestamp, Vector3,
 };
 use foxglove::{Channel, Context, McapWriterHandle, PartialMetadata, RawChannel, Schema};
 use protocol::{CameraKind, DeviceId, FrameReport, Health};
@@ -59,27 +60,40 @@ pub struct Recorder {
 
 impl std::fmt::Debug for Recorder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Recorder").field("path", &self.path).finish()
+        f.debug_struct("Recorder")
+            .field("path", &self.path)
+            .finish()
     }
 }
 
 fn json_schema(name: &str, title: &str) -> Schema {
     // A permissive JSON Schema: readers learn the field names from the documents; the
     // version is in the schema name.
-    let text = format!(r#"{{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"{title}","type":"object"}}"#);
+    let text = format!(
+        r#"{{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"{title}","type":"object"}}"#
+    );
     Schema::new(name, "jsonschema", text.into_bytes())
 }
 
 fn stamp(time_us: u64) -> Timestamp {
-    Timestamp::new((time_us / 1_000_000) as u32, ((time_us % 1_000_000) * 1000) as u32)
+    Timestamp::new(
+        (time_us / 1_000_000) as u32,
+        ((time_us % 1_000_000) * 1000) as u32,
+    )
 }
 
 fn meta(time_us: u64) -> PartialMetadata {
-    PartialMetadata { log_time: Some(time_us.saturating_mul(1000)) }
+    PartialMetadata {
+        log_time: Some(time_us.saturating_mul(1000)),
+    }
 }
 
 fn v3(p: [f64; 3]) -> Vector3 {
-    Vector3 { x: p[0], y: p[1], z: p[2] }
+    Vector3 {
+        x: p[0],
+        y: p[1],
+        z: p[2],
+    }
 }
 
 fn color(r: f64, g: f64, b: f64, a: f64) -> Color {
@@ -89,9 +103,15 @@ fn color(r: f64, g: f64, b: f64, a: f64) -> Color {
 impl Recorder {
     /// Creates `path` and the channels; `origin` is the site origin (lat, lon deg; alt m).
     pub fn create(path: &Path, origin: (f64, f64, f64)) -> Result<Self, RecordError> {
-        let err = |source| RecordError::Mcap { path: path.to_path_buf(), source };
+        let err = |source| RecordError::Mcap {
+            path: path.to_path_buf(),
+            source,
+        };
         let ctx = Context::new();
-        let writer = ctx.mcap_writer().create_new_buffered_file(path).map_err(err)?;
+        let writer = ctx
+            .mcap_writer()
+            .create_new_buffered_file(path)
+            .map_err(err)?;
         let raw = |topic: &str, name: &str, title: &str| {
             ctx.channel_builder(topic)
                 .message_encoding("json")
@@ -99,9 +119,21 @@ impl Recorder {
                 .build_raw()
                 .map_err(err)
         };
-        let reports = raw("/reports", &format!("sitevision.FrameReport.v{RECORDING_VERSION}"), "FrameReport as received")?;
-        let health = raw("/health", &format!("sitevision.Health.v{RECORDING_VERSION}"), "Health as received")?;
-        let alerts = raw("/alerts", &format!("sitevision.Alert.v{RECORDING_VERSION}"), "Alert raised by the host")?;
+        let reports = raw(
+            "/reports",
+            &format!("sitevision.FrameReport.v{RECORDING_VERSION}"),
+            "FrameReport as received",
+        )?;
+        let health = raw(
+            "/health",
+            &format!("sitevision.Health.v{RECORDING_VERSION}"),
+            "Health as received",
+        )?;
+        let alerts = raw(
+            "/alerts",
+            &format!("sitevision.Alert.v{RECORDING_VERSION}"),
+            "Alert raised by the host",
+        )?;
         Ok(Self {
             path: path.to_path_buf(),
             scene: ctx.channel_builder("/site/scene").build(),
@@ -115,7 +147,11 @@ impl Recorder {
             alerts,
             annotations: BTreeMap::new(),
             site_origin: origin,
-            enu: geometry::geo::EnuFrame::new(geometry::geo::Wgs84 { lat_deg: origin.0, lon_deg: origin.1, alt_m: origin.2 }),
+            enu: geometry::geo::EnuFrame::new(geometry::geo::Wgs84 {
+                lat_deg: origin.0,
+                lon_deg: origin.1,
+                alt_m: origin.2,
+            }),
             alerts_written: BTreeSet::new(),
             last_entities: BTreeSet::new(),
         })
@@ -123,9 +159,17 @@ impl Recorder {
 
     /// Records a report as received (JSON) and its boxes as image annotations on
     /// `/box/<device>/<rgb|ir>/annotations` in the undistorted image of `width`×`height`.
-    pub fn record_report(&mut self, device: DeviceId, receive_time_us: u64, report: &FrameReport, width: u32, height: u32) {
+    pub fn record_report(
+        &mut self,
+        device: DeviceId,
+        receive_time_us: u64,
+        report: &FrameReport,
+        width: u32,
+        height: u32,
+    ) {
         let doc = serde_json::json!({ "device": device, "receive_time_us": receive_time_us, "report": report });
-        self.reports.log_with_meta(doc.to_string().as_bytes(), meta(receive_time_us));
+        self.reports
+            .log_with_meta(doc.to_string().as_bytes(), meta(receive_time_us));
         let cam = match report.camera {
             CameraKind::Rgb => 0u8,
             CameraKind::Ir => 1u8,
@@ -133,11 +177,16 @@ impl Recorder {
         let ctx = self.ctx.clone();
         let channel = self.annotations.entry((device, cam)).or_insert_with(|| {
             let name = if cam == 0 { "rgb" } else { "ir" };
-            ctx.channel_builder(format!("/box/{device}/{name}/annotations")).build()
+            ctx.channel_builder(format!("/box/{device}/{name}/annotations"))
+                .build()
         });
         let sx = f64::from(width) / 65535.0;
         let sy = f64::from(height) / 65535.0;
-        let boxes = report.detections.iter().map(|d| d.bbox).chain(report.heat_spots.iter().map(|h| h.bbox));
+        let boxes = report
+            .detections
+            .iter()
+            .map(|d| d.bbox)
+            .chain(report.heat_spots.iter().map(|h| h.bbox));
         let points = boxes
             .map(|b| {
                 let [x0, y0, x1, y1] = b.0.map(f64::from);
@@ -145,10 +194,22 @@ impl Recorder {
                     timestamp: Some(stamp(report.capture_time_us)),
                     r#type: points_annotation::Type::LineLoop as i32,
                     points: vec![
-                        Point2 { x: x0 * sx, y: y0 * sy },
-                        Point2 { x: x1 * sx, y: y0 * sy },
-                        Point2 { x: x1 * sx, y: y1 * sy },
-                        Point2 { x: x0 * sx, y: y1 * sy },
+                        Point2 {
+                            x: x0 * sx,
+                            y: y0 * sy,
+                        },
+                        Point2 {
+                            x: x1 * sx,
+                            y: y0 * sy,
+                        },
+                        Point2 {
+                            x: x1 * sx,
+                            y: y1 * sy,
+                        },
+                        Point2 {
+                            x: x0 * sx,
+                            y: y1 * sy,
+                        },
                     ],
                     outline_color: Some(color(1.0, 0.6, 0.0, 1.0)),
                     thickness: 2.0,
@@ -157,7 +218,11 @@ impl Recorder {
             })
             .collect();
         channel.log_with_meta(
-            &ImageAnnotations { timestamp: Some(stamp(report.capture_time_us)), points, ..Default::default() },
+            &ImageAnnotations {
+                timestamp: Some(stamp(report.capture_time_us)),
+                points,
+                ..Default::default()
+            },
             meta(receive_time_us),
         );
     }
@@ -165,7 +230,8 @@ impl Recorder {
     /// Records a Health message as received (JSON).
     pub fn record_health(&mut self, device: DeviceId, receive_time_us: u64, health: &Health) {
         let doc = serde_json::json!({ "device": device, "receive_time_us": receive_time_us, "health": health });
-        self.health.log_with_meta(doc.to_string().as_bytes(), meta(receive_time_us));
+        self.health
+            .log_with_meta(doc.to_string().as_bytes(), meta(receive_time_us));
     }
 
     /// Records what the host derived: the 3D scene (tracks as cubes/spheres with labels,
@@ -174,7 +240,14 @@ impl Recorder {
         let t = snap.time_us;
         let (lat, lon, alt) = self.site_origin;
         self.origin.log_with_meta(
-            &LocationFix { timestamp: Some(stamp(t)), frame_id: "site".into(), latitude: lat, longitude: lon, altitude: alt, ..Default::default() },
+            &LocationFix {
+                timestamp: Some(stamp(t)),
+                frame_id: "site".into(),
+                latitude: lat,
+                longitude: lon,
+                altitude: alt,
+                ..Default::default()
+            },
             meta(t),
         );
         let mut entities = Vec::new();
@@ -187,15 +260,34 @@ impl Recorder {
                 ObjectKind::Machine => ([3.0, 2.0, 2.5], color(0.85, 0.47, 0.02, 0.9)),
                 _ => ([1.0, 1.0, 1.0], color(0.4, 0.4, 0.4, 0.9)),
             };
-            let centre = [tr.position_m[0], tr.position_m[1], tr.position_m[2] + size[2] / 2.0];
-            let pose = Some(Pose { position: Some(v3(centre)), orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }) });
+            let centre = [
+                tr.position_m[0],
+                tr.position_m[1],
+                tr.position_m[2] + size[2] / 2.0,
+            ];
+            let pose = Some(Pose {
+                position: Some(v3(centre)),
+                orientation: Some(Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 1.0,
+                }),
+            });
             entities.push(SceneEntity {
                 timestamp: Some(stamp(t)),
                 frame_id: "site".into(),
                 id,
-                cubes: vec![CubePrimitive { pose, size: Some(v3(size)), color: Some(c) }],
+                cubes: vec![CubePrimitive {
+                    pose,
+                    size: Some(v3(size)),
+                    color: Some(c),
+                }],
                 texts: vec![TextPrimitive {
-                    pose: Some(Pose { position: Some(v3([centre[0], centre[1], centre[2] + size[2]])), orientation: None }),
+                    pose: Some(Pose {
+                        position: Some(v3([centre[0], centre[1], centre[2] + size[2]])),
+                        orientation: None,
+                    }),
                     billboard: true,
                     font_size: 14.0,
                     scale_invariant: true,
@@ -204,9 +296,18 @@ impl Recorder {
                 }],
                 ..Default::default()
             });
-            let fix = self.enu.wgs84_from_enu(&nalgebra::Vector3::from(tr.position_m));
+            let fix = self
+                .enu
+                .wgs84_from_enu(&nalgebra::Vector3::from(tr.position_m));
             self.track_fixes.log_with_meta(
-                &LocationFix { timestamp: Some(stamp(t)), frame_id: format!("track/{}", tr.id), latitude: fix.lat_deg, longitude: fix.lon_deg, altitude: fix.alt_m, ..Default::default() },
+                &LocationFix {
+                    timestamp: Some(stamp(t)),
+                    frame_id: format!("track/{}", tr.id),
+                    latitude: fix.lat_deg,
+                    longitude: fix.lon_deg,
+                    altitude: fix.alt_m,
+                    ..Default::default()
+                },
                 meta(t),
             );
         }
@@ -219,7 +320,10 @@ impl Recorder {
                 frame_id: "site".into(),
                 id,
                 spheres: vec![SpherePrimitive {
-                    pose: Some(Pose { position: Some(v3(h.position_m)), orientation: None }),
+                    pose: Some(Pose {
+                        position: Some(v3(h.position_m)),
+                        orientation: None,
+                    }),
                     size: Some(v3([0.6, 0.6, 0.6])),
                     color: Some(color(red, 0.1, 0.1, 0.9)),
                 }],
@@ -236,7 +340,13 @@ impl Recorder {
             })
             .collect();
         self.last_entities = ids;
-        self.scene.log_with_meta(&SceneUpdate { deletions, entities }, meta(t));
+        self.scene.log_with_meta(
+            &SceneUpdate {
+                deletions,
+                entities,
+            },
+            meta(t),
+        );
         for a in &snap.alerts {
             if self.alerts_written.insert(a.id) {
                 if let Ok(doc) = serde_json::to_string(a) {
@@ -244,13 +354,21 @@ impl Recorder {
                 }
             }
         }
-        self.inventory.log_with_meta(&GeoJson { geojson: inventory_geojson.to_string() }, meta(t));
+        self.inventory.log_with_meta(
+            &GeoJson {
+                geojson: inventory_geojson.to_string(),
+            },
+            meta(t),
+        );
     }
 
     /// Writes the summary and index and closes the file.
     pub fn finish(mut self) -> Result<PathBuf, RecordError> {
         if let Some(w) = self.writer.take() {
-            w.close().map_err(|source| RecordError::Mcap { path: self.path.clone(), source })?;
+            w.close().map_err(|source| RecordError::Mcap {
+                path: self.path.clone(),
+                source,
+            })?;
         }
         Ok(self.path.clone())
     }

@@ -1,7 +1,9 @@
 //! The JSON views the dashboard page draws: the site outline, one row per camera, and the
 //! live snapshot (tracks, alerts, inventory, heat sources and the CO2 report together).
 
-use crate::snapshot::{Alert, CameraView, HeatSourceView, HostSnapshot, InventoryItem, LinkState, TrackView};
+use crate::snapshot::{
+    Alert, CameraView, HeatSourceView, HostSnapshot, InventoryItem, LinkState, TrackView,
+};
 use serde::Serialize;
 
 /// A zone as the plan draws it: its ground outline.
@@ -93,7 +95,9 @@ const FOV_RANGE_M: f64 = 25.0;
 
 /// The cameras of a box as the site file places them (for a box that never said Hello).
 fn configured_cameras(site: &site::SiteConfig, device: u16) -> Vec<CameraView> {
-    let Some(d) = site.device(device) else { return Vec::new() };
+    let Some(d) = site.device(device) else {
+        return Vec::new();
+    };
     let view = |kind: &str, cam: geometry::Camera, pose: Option<geometry::Iso3>| {
         let heading_deg = pose.map(|p| geometry::transform::ypr_deg_from_site_from_camera(&p).0);
         CameraView {
@@ -102,17 +106,27 @@ fn configured_cameras(site: &site::SiteConfig, device: u16) -> Vec<CameraView> {
             height: cam.height,
             position_m: pose.map(|p| p.translation.vector.into()),
             heading_deg,
-            hfov_deg: 2.0 * (f64::from(cam.width) / (2.0 * cam.k.fx)).atan().to_degrees(),
+            hfov_deg: 2.0
+                * (f64::from(cam.width) / (2.0 * cam.k.fx))
+                    .atan()
+                    .to_degrees(),
         }
     };
-    vec![view("rgb", d.rgb_camera(), d.site_from_rgb()), view("ir", d.ir_camera(), d.site_from_ir())]
+    vec![
+        view("rgb", d.rgb_camera(), d.site_from_rgb()),
+        view("ir", d.ir_camera(), d.site_from_ir()),
+    ]
 }
 
 /// One row per camera of every configured or seen box.
 pub fn camera_rows(snap: &HostSnapshot, site: &site::SiteConfig) -> Vec<CameraRow> {
     let mut rows = Vec::new();
     for d in &snap.devices {
-        let cameras = if d.cameras.is_empty() { configured_cameras(site, d.device) } else { d.cameras.clone() };
+        let cameras = if d.cameras.is_empty() {
+            configured_cameras(site, d.device)
+        } else {
+            d.cameras.clone()
+        };
         for cam in &cameras {
             let source = d.sources.iter().find(|s| s.camera == cam.kind);
             let state = match d.link {
@@ -171,7 +185,12 @@ pub struct DashboardSnapshot {
 
 impl DashboardSnapshot {
     /// Assembles the live view.
-    pub fn build(snap: &HostSnapshot, site_config: &site::SiteConfig, site: &SiteView, co2: Result<co2::Report, String>) -> Self {
+    pub fn build(
+        snap: &HostSnapshot,
+        site_config: &site::SiteConfig,
+        site: &SiteView,
+        co2: Result<co2::Report, String>,
+    ) -> Self {
         let cameras = camera_rows(snap, site_config);
         let mut points: Vec<[f64; 2]> = cameras
             .iter()
