@@ -666,8 +666,21 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     if let Some(addr) = opts.http {
         match tokio::net::TcpListener::bind(addr).await {
             Ok(listener) => {
-                let dash =
-                    host::dashboard::Dashboard::new(handle.clone(), Arc::new(LiveCo2 { handle: handle.clone() }));
+                // The host's live CO2 ledger (in memory, hourly periods) behind /api/co2; the
+                // simulator's own estimate if the ledger cannot open.
+                let co2_source: Arc<dyn host::dashboard::Co2Source> = match co2::Ledger::open_in_memory() {
+                    Ok(ledger) => {
+                        let period = co2::PeriodSpec { length_s: 3600, start_us: None, count: None };
+                        let live = host::live_co2::SharedLiveCo2::new(host::live_co2::LiveCo2::new(&site_cfg, ledger, period));
+                        tokio::spawn(live.clone().run(handle.clone(), Duration::from_secs(1)));
+                        Arc::new(live)
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, "live CO2 ledger unavailable; dashboard shows the estimate");
+                        Arc::new(LiveCo2 { handle: handle.clone() })
+                    }
+                };
+                let dash = host::dashboard::Dashboard::new(handle.clone(), co2_source);
                 tokio::spawn(async move {
                     if let Err(e) = dash.serve(listener).await {
                         tracing::warn!(error = %e, "dashboard stopped");
