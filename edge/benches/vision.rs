@@ -12,7 +12,7 @@ use std::time::Instant;
 use edge::detect::{letterbox_into, Letterbox, OrtDetector, OrtDetectorConfig};
 use edge::frame::ThermalImage;
 use edge::masks::{mask_fractions_with, MaskScratch, SkyParams};
-use edge::stages::{register_ir_into, Registration, UndistortStage};
+use edge::stages::{register_ir_into, Registration, RegistrationStage, UndistortStage};
 use edge::thermal::{
     decode_ir_bytes, find_heat_spots_with, HeatParams, HeatScratch, LinearRadiometry,
 };
@@ -97,8 +97,15 @@ fn main() -> anyhow::Result<()> {
     });
     println!("| undistort (remap, bilinear) | 1920×1080 RGB8 | {t:.2} |");
 
-    let reg = Registration::from_scale_offset([640, 512], [1920, 1080], [2.0, 2.0], [320.0, 28.0]);
-    let map = reg.ir_to_rgb_map()?;
+    // rgb = 2·ir + (320, 28), in geometry's convention ir = 0.5·rgb − (160, 14).
+    let sizes = geometry::calib::RegistrationSizes {
+        rgb_width: 1920,
+        rgb_height: 1080,
+        ir_width: 640,
+        ir_height: 512,
+    };
+    let reg = Registration::from_scale_offset(sizes, [0.5, 0.5], [-160.0, -14.0])?;
+    let map = RegistrationStage::new(reg)?.ir_to_rgb_map()?;
     let mut on_rgb = Vec::new();
     let t = median_ms(runs, || {
         register_ir_into(&map, black_box(&field_c), &mut on_rgb).expect("sizes match")

@@ -8,7 +8,7 @@ use anyhow::{bail, Context};
 use serde_json::json;
 
 use crate::detect::{ClassMapConfig, DecodeParams, OrtDetector, OrtDetectorConfig};
-use crate::stages::{fuse_overlay, register_ir_into, Registration};
+use crate::stages::{fuse_overlay, register_ir_into, RegistrationStage};
 use crate::thermal::{decode_ir_bytes, find_heat_spots, DecodedIr, HeatParams, LinearRadiometry};
 
 /// The one-shot image commands.
@@ -84,7 +84,7 @@ pub struct FuseArgs {
     /// The IR image (as for `edge heat`).
     #[arg(long)]
     pub ir: PathBuf,
-    /// The registration TOML (`ir_size`, `rgb_size`, `rgb_from_ir` homography).
+    /// The registration TOML written by `edge calibrate register --out` (`[registration]`).
     #[arg(long)]
     pub registration: PathBuf,
     /// Where to write the overlay PNG.
@@ -271,16 +271,16 @@ fn run_heat(a: HeatArgs) -> anyhow::Result<()> {
 }
 
 fn run_fuse(a: FuseArgs) -> anyhow::Result<()> {
-    let reg = Registration::load(&a.registration).context("cannot load the registration")?;
+    let reg = RegistrationStage::load(&a.registration).context("cannot load the registration")?;
     let rgb = load_rgb(&a.rgb)?;
-    if [rgb.width(), rgb.height()] != reg.rgb_size {
+    let [rw, rh] = reg.rgb_size();
+    if (rgb.width(), rgb.height()) != (rw, rh) {
         bail!(
-            "RGB image {} is {}x{}, the registration {} expects {:?}",
+            "RGB image {} is {}x{}, the registration {} expects {rw}x{rh}",
             a.rgb.display(),
             rgb.width(),
             rgb.height(),
             a.registration.display(),
-            reg.rgb_size
         );
     }
     let ir = decode_ir_file(&a.ir, LinearRadiometry::default())?;
@@ -299,17 +299,8 @@ fn run_fuse(a: FuseArgs) -> anyhow::Result<()> {
         .celsius
         .iter()
         .fold((f32::MAX, f32::MIN), |(l, h), &t| (l.min(t), h.max(t)));
-    let (rw, rh) = (reg.rgb_size[0] as usize, reg.rgb_size[1] as usize);
-    let valid = |i: usize| {
-        let p = reg.ir_from_rgb(geometry::nalgebra::Point2::new(
-            (i % rw) as f64,
-            (i / rw) as f64,
-        ));
-        p.x >= 0.0
-            && p.y >= 0.0
-            && p.x <= (reg.ir_size[0] - 1) as f64
-            && p.y <= (reg.ir_size[1] - 1) as f64
-    };
+    let (rw, rh) = (rw as usize, rh as usize);
+    let valid = |i: usize| reg.rgb_pixel_seen_by_ir((i % rw) as f64, (i / rw) as f64);
     let mut overlay = fuse_overlay(&rgb, &on_rgb, valid, [lo, hi], a.alpha.clamp(0.0, 1.0));
     // Heat-spot boxes, mapped into RGB, drawn in white.
     for s in find_heat_spots(&ir.field, ir.radiometric, &HeatParams::default()) {

@@ -2,21 +2,15 @@
 //! [`geometry::undistort::UndistortMap`], IR→RGB registration (a homography `rgb_from_ir`,
 //! which covers S1's scale + offset model as a special case) and the fused RGB+IR overlay.
 //!
-//! The registration file is TOML:
-//!
-//! ```toml
-//! ir_size = [640, 512]
-//! rgb_size = [1920, 1080]
-//! # Row-major 3×3 homography from IR pixels to RGB pixels.
-//! rgb_from_ir = [[2.8, 0.0, 60.0], [0.0, 2.8, 20.0], [0.0, 0.0, 1.0]]
-//! ```
+//! The registration is [`geometry::calib::Registration`], exactly the file
+//! `edge calibrate register --out` writes (`[registration]` table, plus `[quality]` which is
+//! ignored here); [`RegistrationStage`] precomputes its inverse for per-frame use.
 
 use std::path::Path;
 
 use geometry::nalgebra::{Matrix3, Point2, Vector3};
 use geometry::undistort::{new_camera_matrix, remap_f32, remap_rgb8, UndistortError, UndistortMap};
 use geometry::Camera;
-use serde::{Deserialize, Serialize};
 
 use crate::frame::ThermalImage;
 
@@ -29,15 +23,11 @@ pub enum StageError {
         #[from]
         source: UndistortError,
     },
-    /// The registration file could not be read.
-    #[error("cannot read registration file {path}: {source}")]
-    ReadRegistration {
-        path: String,
-        source: std::io::Error,
+    /// The registration file (written by `edge calibrate register`) could not be loaded.
+    #[error("registration: {source}")]
+    Registration {
+        source: Box<geometry::calib::RegistrationError>,
     },
-    /// The registration file is not valid TOML of the expected shape.
-    #[error("bad registration file {path}: {message}")]
-    ParseRegistration { path: String, message: String },
     /// The homography is singular (cannot map RGB back to IR).
     #[error("registration homography is singular")]
     SingularHomography,
@@ -94,119 +84,49 @@ impl UndistortStage {
     }
 }
 
-/// The registration file's contents.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RegistrationFile {
-    /// IR image size `[w, h]`.
-    pub ir_size: [u32; 2],
-    /// RGB image size `[w, h]`.
-    pub rgb_size: [u32; 2],
-    /// Row-major homography from IR pixels to RGB pixels.
-    pub rgb_from_ir: [[f64; 3]; 3],
-}
+/// IR→RGB registration: the one type, written by `edge calibrate register --out`
+/// (`[registration]` + `[quality]` tables) and read with [`Registration::load`].
+pub use geometry::calib::Registration;
 
-/// IR→RGB registration: a homography and its inverse.
+/// The registration prepared for per-frame use: the homography and its inverse, computed once.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Registration {
-    pub ir_size: [u32; 2],
-    pub rgb_size: [u32; 2],
+pub struct RegistrationStage {
+    /// The calibrated registration (sizes, S1 scale/offset, homography, residuals).
+    pub registration: Registration,
     rgb_from_ir: Matrix3<f64>,
     ir_from_rgb: Matrix3<f64>,
 }
 
-impl Registration {
-    /// From a homography `rgb_from_ir`.
-    pub fn new(
-        ir_size: [u32; 2],
-        rgb_size: [u32; 2],
-        rgb_from_ir: Matrix3<f64>,
-    ) -> Result<Self, StageError> {
+impl RegistrationStage {
+    /// Prepares `registration`; fails if its homography is singular.
+    pub fn new(registration: Registration) -> Result<Self, StageError> {
+        let rgb_from_ir = registration.homography();
         let ir_from_rgb = rgb_from_ir
             .try_inverse()
             .ok_or(StageError::SingularHomography)?;
         Ok(Self {
-            ir_size,
-            rgb_size,
+            registration,
             rgb_from_ir,
             ir_from_rgb,
         })
     }
 
-    /// S1's model (Eq. 7–9): a scale and an offset, `rgb = ir * scale + offset`.
-    pub fn from_scale_offset(
-        ir_size: [u32; 2],
-        rgb_size: [u32; 2],
-        scale: [f64; 2],
-        offset_px: [f64; 2],
-    ) -> Self {
-        let h = Matrix3::new(
-            scale[0],
-            0.0,
-            offset_px[0],
-            0.0,
-            scale[1],
-            offset_px[1],
-            0.0,
-            0.0,
-            1.0,
-        );
-        let inv = Matrix3::new(
-            1.0 / scale[0],
-            0.0,
-            -offset_px[0] / scale[0],
-            0.0,
-            1.0 / scale[1],
-            -offset_px[1] / scale[1],
-            0.0,
-            0.0,
-            1.0,
-        );
-        Self {
-            ir_size,
-            rgb_size,
-            rgb_from_ir: h,
-            ir_from_rgb: inv,
-        }
-    }
-
-    /// Parses the TOML registration file text (`path` only names it in errors).
-    pub fn from_toml_str(text: &str, path: &str) -> Result<Self, StageError> {
-        let f: RegistrationFile =
-            toml::from_str(text).map_err(|e| StageError::ParseRegistration {
-                path: path.to_string(),
-                message: e.to_string(),
-            })?;
-        let m = f.rgb_from_ir;
-        let h = Matrix3::new(
-            m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
-        );
-        Self::new(f.ir_size, f.rgb_size, h)
-    }
-
-    /// Reads a TOML registration file.
+    /// Reads the file `edge calibrate register --out` writes.
     pub fn load(path: &Path) -> Result<Self, StageError> {
-        let name = path.display().to_string();
-        let text =
-            std::fs::read_to_string(path).map_err(|source| StageError::ReadRegistration {
-                path: name.clone(),
-                source,
-            })?;
-        Self::from_toml_str(&text, &name)
+        let registration = Registration::load(path).map_err(|source| StageError::Registration {
+            source: Box::new(source),
+        })?;
+        Self::new(registration)
     }
 
-    /// The file form (for writing).
-    pub fn to_file(&self) -> RegistrationFile {
-        let m = &self.rgb_from_ir;
-        RegistrationFile {
-            ir_size: self.ir_size,
-            rgb_size: self.rgb_size,
-            rgb_from_ir: [
-                [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
-                [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
-                [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
-            ],
-        }
+    /// IR image size `[w, h]` the registration was made for.
+    pub fn ir_size(&self) -> [u32; 2] {
+        [self.registration.ir_width, self.registration.ir_height]
+    }
+
+    /// RGB image size `[w, h]` the registration was made for.
+    pub fn rgb_size(&self) -> [u32; 2] {
+        [self.registration.rgb_width, self.registration.rgb_height]
     }
 
     /// RGB pixel of an IR pixel.
@@ -219,12 +139,22 @@ impl Registration {
         apply_h(&self.ir_from_rgb, p)
     }
 
+    /// True when RGB pixel `(u, v)` lies inside the IR image once mapped back.
+    pub fn rgb_pixel_seen_by_ir(&self, u: f64, v: f64) -> bool {
+        let p = self.ir_from_rgb(Point2::new(u, v));
+        let [w, h] = self.ir_size();
+        p.x >= 0.0
+            && p.y >= 0.0
+            && p.x <= f64::from(w.saturating_sub(1))
+            && p.y <= f64::from(h.saturating_sub(1))
+    }
+
     /// An IR box mapped into RGB pixels (bounding box of the four mapped corners).
     pub fn rgb_box_from_ir(&self, b: [f32; 4]) -> [f32; 4] {
         let corners = [(b[0], b[1]), (b[2], b[1]), (b[0], b[3]), (b[2], b[3])];
         let mut out = [f32::MAX, f32::MAX, f32::MIN, f32::MIN];
         for (x, y) in corners {
-            let q = self.rgb_from_ir(Point2::new(x as f64, y as f64));
+            let q = self.rgb_from_ir(Point2::new(f64::from(x), f64::from(y)));
             out[0] = out[0].min(q.x as f32);
             out[1] = out[1].min(q.y as f32);
             out[2] = out[2].max(q.x as f32);
@@ -236,12 +166,11 @@ impl Registration {
     /// The warp map that resamples IR images onto the RGB pixel grid.
     pub fn ir_to_rgb_map(&self) -> Result<UndistortMap, StageError> {
         let h = self.ir_from_rgb;
-        Ok(UndistortMap::from_fn(
-            self.ir_size[0],
-            self.ir_size[1],
-            (self.rgb_size[0], self.rgb_size[1]),
-            |u, v| apply_h(&h, Point2::new(u, v)),
-        )?)
+        let [iw, ih] = self.ir_size();
+        let [rw, rh] = self.rgb_size();
+        Ok(UndistortMap::from_fn(iw, ih, (rw, rh), |u, v| {
+            apply_h(&h, Point2::new(u, v))
+        })?)
     }
 }
 
@@ -321,29 +250,63 @@ pub fn fuse_overlay(
 mod tests {
     use super::*;
 
+    fn sizes(ir: [u32; 2], rgb: [u32; 2]) -> geometry::calib::RegistrationSizes {
+        geometry::calib::RegistrationSizes {
+            rgb_width: rgb[0],
+            rgb_height: rgb[1],
+            ir_width: ir[0],
+            ir_height: ir[1],
+        }
+    }
+
+    /// `rgb = ir * k + t`, written as geometry's `ir = rgb / k - t / k`.
+    fn scaled(ir: [u32; 2], rgb: [u32; 2], k: f64, t: [f64; 2]) -> RegistrationStage {
+        let reg = Registration::from_scale_offset(
+            sizes(ir, rgb),
+            [1.0 / k, 1.0 / k],
+            [-t[0] / k, -t[1] / k],
+        )
+        .unwrap();
+        RegistrationStage::new(reg).unwrap()
+    }
+
     #[test]
-    fn registration_toml_roundtrip_and_box_mapping() {
-        let text = "ir_size = [64, 48]\nrgb_size = [640, 480]\nrgb_from_ir = [[10.0, 0.0, 5.0], [0.0, 10.0, 2.0], [0.0, 0.0, 1.0]]\n";
-        let r = Registration::from_toml_str(text, "test.toml").unwrap();
+    fn calibrated_registration_file_loads_and_maps_boxes() {
+        let reg = Registration::from_scale_offset(
+            sizes([64, 48], [640, 480]),
+            [0.1, 0.1],
+            [-0.5, -0.2],
+        )
+        .unwrap();
+        // The file as `edge calibrate register` writes it, with its `[quality]` table.
+        let text = format!(
+            "{}\n[quality]\nmax_homography_px = 0.1\n",
+            reg.to_toml_string()
+        );
+        let dir = std::env::temp_dir().join(format!("edge-stages-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("reg.toml");
+        std::fs::write(&path, text).unwrap();
+        let r = RegistrationStage::load(&path).unwrap();
+        assert_eq!(r.registration, reg);
+        assert_eq!((r.ir_size(), r.rgb_size()), ([64, 48], [640, 480]));
         let p = r.rgb_from_ir(Point2::new(3.0, 4.0));
-        assert!((p.x - 35.0).abs() < 1e-9 && (p.y - 42.0).abs() < 1e-9);
+        assert!((p.x - 35.0).abs() < 1e-9 && (p.y - 42.0).abs() < 1e-9, "{p}");
         let q = r.ir_from_rgb(p);
         assert!((q.x - 3.0).abs() < 1e-9 && (q.y - 4.0).abs() < 1e-9);
-        assert_eq!(
-            r.rgb_box_from_ir([1.0, 1.0, 2.0, 3.0]),
-            [15.0, 12.0, 25.0, 32.0]
-        );
-        let again =
-            Registration::from_toml_str(&toml::to_string(&r.to_file()).unwrap(), "x").unwrap();
-        assert_eq!(again, r);
-        assert!(Registration::from_toml_str("ir_size = [1, 1]\nbogus = 1\n", "bad.toml").is_err());
-        let s = Registration::from_scale_offset([64, 48], [640, 480], [10.0, 10.0], [5.0, 2.0]);
-        assert!((s.ir_from_rgb(p).x - 3.0).abs() < 1e-9);
+        let b = r.rgb_box_from_ir([1.0, 1.0, 2.0, 3.0]);
+        let want = [15.0, 12.0, 25.0, 32.0];
+        assert!(b.iter().zip(want).all(|(x, y)| (x - y).abs() < 1e-4), "{b:?}");
+        assert!(r.rgb_pixel_seen_by_ir(35.0, 42.0) && !r.rgb_pixel_seen_by_ir(1.0, 1.0));
+        // The old edge-only format is refused, naming the file.
+        std::fs::write(&path, "ir_size = [1, 1]\nrgb_size = [1, 1]\n").unwrap();
+        let err = RegistrationStage::load(&path).unwrap_err().to_string();
+        assert!(err.contains("reg.toml"), "{err}");
     }
 
     #[test]
     fn ir_warp_lands_hot_pixel_at_mapped_place() {
-        let r = Registration::from_scale_offset([16, 16], [64, 64], [4.0, 4.0], [0.0, 0.0]);
+        let r = scaled([16, 16], [64, 64], 4.0, [0.0, 0.0]);
         let map = r.ir_to_rgb_map().unwrap();
         let mut celsius = vec![20.0; 256];
         celsius[5 * 16 + 7] = 80.0;

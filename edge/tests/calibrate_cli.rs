@@ -361,3 +361,87 @@ fn extrinsics_from_ground_control_points() {
     assert!((Vector3::new(t[0], t[1], t[2]) - eye).norm() < 1e-4, "{j}");
     assert!(j["rms_px"].as_f64().unwrap() < 1e-4);
 }
+
+/// The file `edge calibrate register --out` writes is what `edge fuse --registration` reads:
+/// synthetic corners for a 512×512 RGB camera and a 240×320 IR camera (the sizes of the
+/// vendored astronaut photo and FLIR One mug), then the overlay on those real images.
+#[test]
+fn register_then_fuse_on_vendored_images() {
+    let dir = tmp_dir("register-fuse");
+    let rgb = Camera {
+        width: 512,
+        height: 512,
+        k: Intrinsics {
+            fx: 400.0,
+            fy: 400.0,
+            cx: 256.0,
+            cy: 256.0,
+        },
+        dist: Distortion::default(),
+    };
+    let ir = Camera {
+        width: 240,
+        height: 320,
+        k: Intrinsics {
+            fx: 180.0,
+            fy: 180.0,
+            cx: 120.0,
+            cy: 160.0,
+        },
+        dist: Distortion::default(),
+    };
+    let truth = iso_from_rvec_tvec(&Vector3::zeros(), &Vector3::new(0.03, 0.0, 0.0));
+    let corners = synthetic_pair(&dir, &rgb, &ir, &truth, 20.0);
+    let reg_path = dir.join("reg.toml");
+    let args: Vec<String> = [
+        "calibrate",
+        "register",
+        "--json",
+        "--corners",
+        &corners.display().to_string(),
+        "--out",
+        &reg_path.display().to_string(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let j = edge(&args);
+    assert_eq!(j["ir_width"].as_u64(), Some(240), "{j}");
+    assert_eq!(j["rgb_width"].as_u64(), Some(512), "{j}");
+    let text = std::fs::read_to_string(&reg_path).unwrap();
+    assert!(
+        text.contains("[registration]") && text.contains("[quality]"),
+        "{text}"
+    );
+    let reg = Registration::load(&reg_path).unwrap();
+    // The IR principal point lands near the RGB one (3 cm baseline, board ~20 m away).
+    let p = reg.rgb_from_ir(Point2::new(120.0, 160.0));
+    assert!((p - Point2::new(256.0, 256.0)).norm() < 3.0, "{p}");
+
+    let photo = repo().join("testdata/photos/astronaut.png");
+    let mug = repo().join("testdata/thermal/thermal_flirone_mug.jpg");
+    let overlay = dir.join("overlay.png");
+    let out = Command::new(env!("CARGO_BIN_EXE_edge"))
+        .args(["fuse", "--rgb"])
+        .arg(&photo)
+        .arg("--ir")
+        .arg(&mug)
+        .arg("--registration")
+        .arg(&reg_path)
+        .arg("--out")
+        .arg(&overlay)
+        .output()
+        .expect("run edge fuse");
+    assert!(
+        out.status.success(),
+        "edge fuse failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let fused = image::open(&overlay)
+        .unwrap_or_else(|e| panic!("overlay {} not written: {e}", overlay.display()))
+        .to_rgb8();
+    assert_eq!(fused.dimensions(), (512, 512));
+    let original = image::open(&photo).unwrap().to_rgb8();
+    // The IR view (about 2.2× larger in RGB pixels) covers the centre: it is blended there.
+    assert_ne!(fused.get_pixel(256, 256), original.get_pixel(256, 256));
+}

@@ -166,15 +166,30 @@ fn detect_json_in_original_pixels_with_site_classes() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/m.onnx"));
 }
 
+/// A `[registration]` file as `edge calibrate register` writes it, for a 240×320 IR image
+/// mapped by `rgb = k·ir + t`.
+fn registration_toml(rgb_size: [u32; 2], k: f64, t: [f64; 2]) -> String {
+    format!(
+        "[registration]\nrgb_width = {}\nrgb_height = {}\nir_width = 240\nir_height = 320\n\
+         scale_x = {s}\nscale_y = {s}\noffset_x_px = {ox}\noffset_y_px = {oy}\n\
+         rgb_from_ir_h = [[{k}, 0.0, {tx}], [0.0, {k}, {ty}], [0.0, 0.0, 1.0]]\n\
+         rms_scale_offset_px = 0.0\nrms_homography_px = 0.0\n",
+        rgb_size[0],
+        rgb_size[1],
+        s = 1.0 / k,
+        ox = -t[0] / k,
+        oy = -t[1] / k,
+        tx = t[0],
+        ty = t[1],
+    )
+}
+
 #[test]
 fn fuse_writes_an_overlay_of_the_rgb_size() {
     let dir = tmp_dir("fuse");
     let reg = dir.join("registration.toml");
-    std::fs::write(
-        &reg,
-        "ir_size = [240, 320]\nrgb_size = [512, 512]\nrgb_from_ir = [[1.5, 0.0, 76.0], [0.0, 1.5, 16.0], [0.0, 0.0, 1.0]]\n",
-    )
-    .unwrap();
+    // rgb = 1.5·ir + (76, 16), i.e. ir = rgb / 1.5 − (76, 16) / 1.5.
+    std::fs::write(&reg, registration_toml([512, 512], 1.5, [76.0, 16.0])).unwrap();
     let out_png = dir.join("overlay.png");
     let rgb = testdata("photos/astronaut.png");
     let ir = testdata("thermal/thermal_flirone_mug.jpg");
@@ -201,8 +216,7 @@ fn fuse_writes_an_overlay_of_the_rgb_size() {
     assert_eq!(overlay.get_pixel(10, 200), original.get_pixel(10, 200));
     assert_ne!(overlay.get_pixel(250, 250), original.get_pixel(250, 250));
     // A registration for another RGB size is refused with both sizes named.
-    std::fs::write(&reg, "ir_size = [240, 320]\nrgb_size = [640, 480]\nrgb_from_ir = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\n")
-        .unwrap();
+    std::fs::write(&reg, registration_toml([640, 480], 1.0, [0.0, 0.0])).unwrap();
     let out = edge(&[
         "fuse",
         "--rgb",

@@ -66,6 +66,38 @@ pub enum RegistrationError {
 }
 
 impl Registration {
+    /// S1's model alone (Eq. 7–9, `ir = scale * rgb + offset` per axis), with the equivalent
+    /// homography; residual fields are 0 (no calibration data behind it).
+    pub fn from_scale_offset(
+        sizes: RegistrationSizes,
+        scale: [f64; 2],
+        offset_px: [f64; 2],
+    ) -> Result<Self, CalibError> {
+        if !(scale[0].is_finite() && scale[1].is_finite()) || scale[0] == 0.0 || scale[1] == 0.0 {
+            return Err(CalibError::Degenerate {
+                what: "registration scale must be finite and non-zero",
+            });
+        }
+        let (sx, sy) = (scale[0], scale[1]);
+        Ok(Self {
+            rgb_width: sizes.rgb_width,
+            rgb_height: sizes.rgb_height,
+            ir_width: sizes.ir_width,
+            ir_height: sizes.ir_height,
+            scale_x: sx,
+            scale_y: sy,
+            offset_x_px: offset_px[0],
+            offset_y_px: offset_px[1],
+            rgb_from_ir_h: [
+                [1.0 / sx, 0.0, -offset_px[0] / sx],
+                [0.0, 1.0 / sy, -offset_px[1] / sy],
+                [0.0, 0.0, 1.0],
+            ],
+            rms_scale_offset_px: 0.0,
+            rms_homography_px: 0.0,
+        })
+    }
+
     /// Loads a file holding a `[registration]` table.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, RegistrationError> {
         let path_s = path.as_ref().display().to_string();
@@ -338,6 +370,23 @@ mod tests {
     fn parallax_error_vanishes_at_the_optimal_distance() {
         assert_eq!(parallax_error_px(500.0, 0.05, 10.0, 10.0), 0.0);
         assert!((parallax_error_px(500.0, 0.05, 5.0, 10.0) - 2.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn scale_offset_constructor_agrees_with_its_homography() {
+        let sizes = RegistrationSizes {
+            rgb_width: 1920,
+            rgb_height: 1080,
+            ir_width: 640,
+            ir_height: 512,
+        };
+        let r = Registration::from_scale_offset(sizes, [0.5, 0.4], [-160.0, 30.0]).unwrap();
+        let ir = Point2::new(100.0, 200.0);
+        let a = r.rgb_from_ir(ir);
+        let b = r.rgb_from_ir_scale_offset(ir);
+        assert!((a - b).norm() < 1e-9, "{a} {b}");
+        assert!((a - Point2::new(520.0, 425.0)).norm() < 1e-9, "{a}");
+        assert!(Registration::from_scale_offset(sizes, [0.0, 1.0], [0.0, 0.0]).is_err());
     }
 
     #[test]
