@@ -196,11 +196,20 @@ fn now_us() -> i64 {
 /// number of identical records in the same batch (two identical deliveries in one file are
 /// two entries; the same file twice is still two entries).
 pub fn content_key(activity: &Activity, occurrence: u32) -> String {
+    let mut key = String::with_capacity(44);
+    push_key(&mut key, &content_digest(activity), occurrence);
+    key
+}
+
+/// The first 128 bits of SHA-256 over an activity's normalised fields: the content key
+/// without its text form (the bulk path hashes each row once and formats the key only when
+/// binding it).
+fn content_digest(activity: &Activity) -> [u8; 16] {
     let mut h = Sha256::new();
     h.update(activity.time_us.to_le_bytes());
     h.update(activity.kind.name().as_bytes());
     h.update([0]);
-    h.update(activity.item.to_lowercase().as_bytes());
+    update_lowercase(&mut h, &activity.item);
     h.update([0]);
     h.update(
         activity
@@ -220,17 +229,40 @@ pub fn content_key(activity: &Activity, occurrence: u32) -> String {
     );
     h.update(activity.segment.as_deref().unwrap_or("").as_bytes());
     let digest = h.finalize();
+    let mut out = [0u8; 16];
+    out.copy_from_slice(&digest[..16]);
+    out
+}
+
+/// Feeds `text.to_lowercase()` to the hasher; ASCII (every catalogue item) goes through a
+/// stack buffer instead of a new `String` per row (same bytes: ASCII lowercasing is what
+/// `to_lowercase` does to ASCII).
+fn update_lowercase(h: &mut Sha256, text: &str) {
+    if text.is_ascii() {
+        let mut buf = [0u8; 64];
+        for chunk in text.as_bytes().chunks(buf.len()) {
+            let lower = &mut buf[..chunk.len()];
+            lower.copy_from_slice(chunk);
+            lower.make_ascii_lowercase();
+            h.update(&*lower);
+        }
+    } else {
+        h.update(text.to_lowercase().as_bytes());
+    }
+}
+
+/// Appends the text form of a content key: 32 hex digits, then `#<occurrence>` if > 0.
+fn push_key(key: &mut String, digest: &[u8; 16], occurrence: u32) {
     const HEX: &[u8; 16] = b"0123456789abcdef";
-    let mut key = String::with_capacity(40);
-    for b in &digest[..16] {
+    for b in digest {
         key.push(char::from(HEX[usize::from(b >> 4)]));
         key.push(char::from(HEX[usize::from(b & 0x0f)]));
     }
     if occurrence > 0 {
-        key.push('#');
-        key.push_str(&occurrence.to_string());
+        use std::fmt::Write as _;
+        // Writing to a String cannot fail.
+        let _ = write!(key, "#{occurrence}");
     }
-    key
 }
 
 impl Ledger {
@@ -626,6 +658,65 @@ mod tests {
             time_us: 1_000,
             kind: LiveKind::Labour { worker_seconds },
         }
+    }
+
+    /// Content keys are stored in ledger files, so their definition must never drift: these
+    /// were computed independently with Python's hashlib over the documented byte layout
+    /// (time_us LE, kind NUL, lowercased item NUL, quantity bits LE or all-ones, unit NUL,
+    /// distance bits LE or all-ones, segment; first 16 bytes in hex, `#n` for n > 0).
+    #[test]
+    fn content_keys_keep_their_definition() {
+        let activity = |time_us,
+                        kind,
+                        item: &str,
+                        quantity,
+                        unit: &str,
+                        distance_km,
+                        segment: Option<&str>| Activity {
+            time_us,
+            kind,
+            item: item.to_string(),
+            quantity,
+            unit: unit.to_string(),
+            distance_km,
+            segment: segment.map(str::to_string),
+        };
+        let steel = activity(
+            1_772_323_200_000_000,
+            ActivityKind::Material,
+            "Hot rolled carbon steel beam",
+            Some(0.5),
+            "t",
+            None,
+            None,
+        );
+        assert_eq!(content_key(&steel, 0), "1e9f4da67cc7a5356f8de8f557b46f81");
+        let cement = activity(
+            1_772_323_200_000_000,
+            ActivityKind::Transport,
+            "Béton PRÊT",
+            Some(1.0),
+            "t",
+            Some(35.0),
+            None,
+        );
+        assert_eq!(
+            content_key(&cement, 2),
+            "b10672c5f84d05c057868a80fce49c10#2"
+        );
+        let progress = activity(
+            -5,
+            ActivityKind::Progress,
+            "",
+            Some(0.01),
+            "m3",
+            None,
+            Some("foundation"),
+        );
+        assert_eq!(
+            content_key(&progress, 0),
+            "10cbd2b9e7486ebb6dd7645d475af131"
+        );
     }
 
     #[test]
