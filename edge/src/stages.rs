@@ -272,12 +272,9 @@ mod tests {
 
     #[test]
     fn calibrated_registration_file_loads_and_maps_boxes() {
-        let reg = Registration::from_scale_offset(
-            sizes([64, 48], [640, 480]),
-            [0.1, 0.1],
-            [-0.5, -0.2],
-        )
-        .unwrap();
+        let reg =
+            Registration::from_scale_offset(sizes([64, 48], [640, 480]), [0.1, 0.1], [-0.5, -0.2])
+                .unwrap();
         // The file as `edge calibrate register` writes it, with its `[quality]` table.
         let text = format!(
             "{}\n[quality]\nmax_homography_px = 0.1\n",
@@ -291,12 +288,18 @@ mod tests {
         assert_eq!(r.registration, reg);
         assert_eq!((r.ir_size(), r.rgb_size()), ([64, 48], [640, 480]));
         let p = r.rgb_from_ir(Point2::new(3.0, 4.0));
-        assert!((p.x - 35.0).abs() < 1e-9 && (p.y - 42.0).abs() < 1e-9, "{p}");
+        assert!(
+            (p.x - 35.0).abs() < 1e-9 && (p.y - 42.0).abs() < 1e-9,
+            "{p}"
+        );
         let q = r.ir_from_rgb(p);
         assert!((q.x - 3.0).abs() < 1e-9 && (q.y - 4.0).abs() < 1e-9);
         let b = r.rgb_box_from_ir([1.0, 1.0, 2.0, 3.0]);
         let want = [15.0, 12.0, 25.0, 32.0];
-        assert!(b.iter().zip(want).all(|(x, y)| (x - y).abs() < 1e-4), "{b:?}");
+        assert!(
+            b.iter().zip(want).all(|(x, y)| (x - y).abs() < 1e-4),
+            "{b:?}"
+        );
         assert!(r.rgb_pixel_seen_by_ir(35.0, 42.0) && !r.rgb_pixel_seen_by_ir(1.0, 1.0));
         // The old edge-only format is refused, naming the file.
         std::fs::write(&path, "ir_size = [1, 1]\nrgb_size = [1, 1]\n").unwrap();
