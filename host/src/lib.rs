@@ -95,6 +95,8 @@ pub struct HostOptions {
     pub tick_ms: u64,
     /// Period of SQLite writes, ms.
     pub store_period_ms: u64,
+    /// MCAP recording of everything received and derived (`None`: no recording).
+    pub recorder: Option<record::SharedRecorder>,
 }
 
 impl HostOptions {
@@ -107,6 +109,7 @@ impl HostOptions {
             snapshot_period_ms: 200,
             tick_ms: 5,
             store_period_ms: 1000,
+            recorder: None,
         }
     }
 }
@@ -309,6 +312,9 @@ async fn fusion_task(
         {
             let mut engine = lock_engine(&shared);
             for input in batch.drain(..) {
+                if let Some(recorder) = &opts.recorder {
+                    recorder.observe(&input);
+                }
                 engine.handle(input);
             }
             engine.step(now);
@@ -326,6 +332,10 @@ async fn fusion_task(
                 shared: shared.clone(),
             }
             .snapshot();
+            if let Some(recorder) = &opts.recorder {
+                let geojson = inventory::geojson_from_items(&shared.site.site.id, &snap.inventory);
+                recorder.snapshot(&snap, &geojson);
+            }
             shared.snapshot_tx.send_replace(Arc::new(snap));
         }
     }

@@ -23,7 +23,7 @@ pub enum LiveCo2Error {
     #[error(transparent)]
     Report(#[from] co2::ReportError),
     /// An activity CSV could not be opened.
-    #[error("activity file {path}: {source}")]
+    #[error("cannot open activity file {path}")]
     Open {
         /// The file.
         path: std::path::PathBuf,
@@ -32,7 +32,7 @@ pub enum LiveCo2Error {
         source: std::io::Error,
     },
     /// A row of an activity CSV is wrong (the error names the line).
-    #[error("activity file {path}: {source}")]
+    #[error("activity file {path}")]
     Csv {
         /// The file.
         path: std::path::PathBuf,

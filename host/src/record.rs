@@ -8,6 +8,7 @@
 //! The summary and index are written at [`Recorder::finish`]; a host that may lose power
 //! should rotate files (a new [`Recorder`] per period).
 
+use crate::engine::Input;
 use crate::snapshot::{HostSnapshot, ObjectKind};
 use foxglove::messages::{
     points_annotation, Color, CubePrimitive, GeoJson, ImageAnnotations, LocationFix, Point2,
@@ -20,7 +21,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 /// Version of the `sitevision.*` JSON channels; part of their schema names.
 pub const RECORDING_VERSION: u32 = 1;
@@ -29,7 +30,7 @@ pub const RECORDING_VERSION: u32 = 1;
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
     /// The MCAP file could not be created, written or finished.
-    #[error("MCAP recording {path}: {source}")]
+    #[error("MCAP recording {path}")]
     Mcap {
         /// The file.
         path: PathBuf,
@@ -371,5 +372,59 @@ impl Recorder {
             })?;
         }
         Ok(self.path.clone())
+    }
+}
+
+/// A recorder shared between the host's fusion task (which feeds it every input and
+/// snapshot) and its owner (which finishes it).
+#[derive(Debug, Clone)]
+pub struct SharedRecorder {
+    inner: Arc<Mutex<Option<Recorder>>>,
+    image_sizes: Arc<Mutex<BTreeMap<(DeviceId, u8), (u32, u32)>>>,
+}
+
+impl SharedRecorder {
+    /// Shares `recorder`.
+    pub fn new(recorder: Recorder) -> Self {
+        Self { inner: Arc::new(Mutex::new(Some(recorder))), image_sizes: Arc::default() }
+    }
+
+    fn with(&self, f: impl FnOnce(&mut Recorder)) {
+        let mut guard = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(r) = guard.as_mut() {
+            f(r);
+        }
+    }
+
+    /// Records one input of the fusion engine (reports and health as received; the image
+    /// sizes of each box's cameras come from its Hello).
+    pub fn observe(&self, input: &Input) {
+        let mut sizes = self.image_sizes.lock().unwrap_or_else(|e| e.into_inner());
+        match input {
+            Input::Connected { device, hello, .. } => {
+                sizes.insert((*device, 0), (hello.rgb.width, hello.rgb.height));
+                sizes.insert((*device, 1), (hello.ir.width, hello.ir.height));
+            }
+            Input::Report { device, report, recv_time_us } => {
+                let cam = if report.camera == CameraKind::Rgb { 0 } else { 1 };
+                let (w, h) = sizes.get(&(*device, cam)).copied().unwrap_or((65535, 65535));
+                self.with(|r| r.record_report(*device, *recv_time_us, report, w, h));
+            }
+            Input::Health { device, health, recv_time_us } => {
+                self.with(|r| r.record_health(*device, *recv_time_us, health));
+            }
+            _ => {}
+        }
+    }
+
+    /// Records what the host derived at one instant.
+    pub fn snapshot(&self, snap: &HostSnapshot, inventory_geojson: &serde_json::Value) {
+        self.with(|r| r.record_snapshot(snap, inventory_geojson));
+    }
+
+    /// Finishes the file (later calls record nothing); returns its path.
+    pub fn finish(&self) -> Result<Option<PathBuf>, RecordError> {
+        let taken = self.inner.lock().unwrap_or_else(|e| e.into_inner()).take();
+        taken.map(Recorder::finish).transpose()
     }
 }

@@ -1,9 +1,10 @@
-//! `host run --config site.toml [--db host.db] [--listen 127.0.0.1:7700] [--serial PATH]…`:
-//! runs the host until Ctrl-C, printing one compact line of live positions per second and
-//! feeding worker and machine time into the CO2 ledger (the `co2` crate) every 10 s.
+//! `host run --config site.toml [--db host.db] [--listen 127.0.0.1:7700] [--serial PATH]…
+//! [--http 127.0.0.1:8080] [--record host.mcap] [--activity records.csv]…`: runs the host
+//! until Ctrl-C, printing one compact line of live positions per second, feeding worker and
+//! machine time into the live CO2 ledger ([`crate::live_co2`]) every second, serving the
+//! dashboard and recording to MCAP when asked.
 
 use anyhow::Context;
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -29,6 +30,18 @@ pub struct Args {
     /// Write the inventory as `<stem>.csv` and `<stem>.geojson` on exit.
     #[arg(long)]
     pub inventory_out: Option<PathBuf>,
+    /// Serve the dashboard, JSON API and /metrics on this address, e.g. 127.0.0.1:8080.
+    #[arg(long)]
+    pub http: Option<String>,
+    /// Record everything received and derived to this MCAP file (Foxglove schemas).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Supervisor activity CSVs ingested into the live CO2 ledger at start (repeatable).
+    #[arg(long)]
+    pub activity: Vec<PathBuf>,
+    /// Length of one CO2 report period, seconds.
+    #[arg(long, default_value_t = 3600)]
+    pub co2_period_s: u64,
 }
 
 fn protocol_default_baud() -> u32 {
@@ -55,11 +68,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
     let clock: protocol::time::SharedClock = Arc::new(protocol::time::SystemClock);
+    let recorder = match &args.record {
+        Some(path) => {
+            let origin = (site.site.origin_lat_deg, site.site.origin_lon_deg, site.site.origin_alt_m);
+            let rec = crate::record::Recorder::create(path, origin)
+                .with_context(|| format!("creating the recording {}", path.display()))?;
+            Some(crate::record::SharedRecorder::new(rec))
+        }
+        None => None,
+    };
     let opts = crate::HostOptions {
         db_path: args.db.clone(),
+        recorder: recorder.clone(),
         ..crate::HostOptions::new(clock.clone())
     };
-    let co2_config = site.co2.clone();
     let site_id = site.site.id.clone();
     let (host, handle) = crate::Host::new(site, opts).context("starting the host")?;
     let listener = tokio::net::TcpListener::bind(&args.listen)
@@ -106,45 +128,52 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
         });
     }
     let ledger = match &args.db {
-        Some(db) => co2::Ledger::open(db.with_extension("co2.db")).map(Some),
-        None => co2::Ledger::open_in_memory().map(Some),
+        Some(db) => co2::Ledger::open(db.with_extension("co2.db")),
+        None => co2::Ledger::open_in_memory(),
     }
-    .unwrap_or_else(|e| {
-        tracing::warn!(error = %e, "CO2 ledger unavailable; live activity is not recorded");
-        None
-    });
+    .context("opening the CO2 ledger")?;
+    let mut live = crate::live_co2::LiveCo2::new(
+        handle.site(),
+        ledger,
+        co2::PeriodSpec::seconds(args.co2_period_s.max(1)),
+    );
+    for csv in &args.activity {
+        let summary = live.ingest_csv(csv)?;
+        println!("host: activity {}: {summary:?}", csv.display());
+    }
+    let live = crate::live_co2::SharedLiveCo2::new(live);
+    tokio::spawn(live.clone().run(handle.clone(), Duration::from_secs(1)));
+    if let Some(addr) = &args.http {
+        let http = tokio::net::TcpListener::bind(addr)
+            .await
+            .with_context(|| format!("binding the dashboard on {addr}"))?;
+        println!("host: dashboard on http://{addr}/");
+        let dash = crate::dashboard::Dashboard::new(handle.clone(), Arc::new(live.clone()));
+        tokio::spawn(async move {
+            if let Err(e) = dash.serve(http).await {
+                tracing::error!(error = %e, "dashboard stopped");
+            }
+        });
+    }
 
     let mut ticker = tokio::time::interval(Duration::from_secs(1));
-    let mut recorded = crate::snapshot::Activity::default();
-    let mut ticks: u64 = 0;
     loop {
         tokio::select! {
             _ = tokio::signal::ctrl_c() => break,
             _ = ticker.tick() => {}
         }
-        ticks += 1;
         let snap = handle.snapshot();
         println!("{}", status_line(&snap));
-        if ticks.is_multiple_of(10) {
-            if let Some(ledger) = &ledger {
-                record_activity(ledger, &site_id, &snap, &mut recorded);
-            }
-        }
     }
     println!("host: shutting down");
     let snap = handle.snapshot();
-    if let Some(ledger) = &ledger {
-        record_activity(ledger, &site_id, &snap, &mut recorded);
-    }
-    if let Ok(t) = co2::estimate_live_t(
-        snap.activity.worker_seconds,
-        &snap.activity.machine_operating_seconds,
-        &co2_config,
-    ) {
-        println!(
-            "host: live activity {:.0} worker-s, CO2 estimate {t:.4} t",
-            snap.activity.worker_seconds
-        );
+    live.record_now(&handle);
+    match crate::dashboard::Co2Source::report(&live) {
+        Ok(r) => println!(
+            "host: live activity {:.0} worker-s, CO2 {:.4} tCO2e",
+            snap.activity.worker_seconds, r.total.total_t
+        ),
+        Err(e) => println!("host: CO2 report unavailable: {e}"),
     }
     if let Some(stem) = &args.inventory_out {
         crate::inventory::write_exports(&site_id, &snap.inventory, stem)
@@ -156,61 +185,12 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
     }
     handle.shutdown();
     tokio::time::sleep(Duration::from_millis(200)).await;
+    if let Some(recorder) = recorder {
+        if let Some(path) = recorder.finish().context("finishing the MCAP recording")? {
+            println!("host: recording written to {}", path.display());
+        }
+    }
     Ok(())
-}
-
-/// Records activity accrued since the last call as idempotent live increments.
-fn record_activity(
-    ledger: &co2::Ledger,
-    site_id: &str,
-    snap: &crate::snapshot::HostSnapshot,
-    recorded: &mut crate::snapshot::Activity,
-) {
-    let time_us = snap.time_us as i64;
-    let dw = snap.activity.worker_seconds - recorded.worker_seconds;
-    if dw > 0.0 {
-        let key = format!("labour/{}/{time_us}", snap.activity.since_us);
-        let live = co2::LiveActivity {
-            site_id,
-            source: "host",
-            key: &key,
-            time_us,
-            kind: co2::LiveKind::Labour { worker_seconds: dw },
-        };
-        match ledger.record_live(&live) {
-            Ok(_) => recorded.worker_seconds = snap.activity.worker_seconds,
-            Err(e) => tracing::warn!(error = %e, "recording labour"),
-        }
-    }
-    let mut done: BTreeMap<String, f64> = BTreeMap::new();
-    for (kind, secs) in &snap.activity.machine_operating_seconds {
-        let d = secs
-            - recorded
-                .machine_operating_seconds
-                .get(kind)
-                .copied()
-                .unwrap_or(0.0);
-        if d > 0.0 {
-            let key = format!("machinery/{kind}/{}/{time_us}", snap.activity.since_us);
-            let live = co2::LiveActivity {
-                site_id,
-                source: "host",
-                key: &key,
-                time_us,
-                kind: co2::LiveKind::Machinery {
-                    kind,
-                    operating_seconds: d,
-                },
-            };
-            match ledger.record_live(&live) {
-                Ok(_) => {
-                    done.insert(kind.clone(), *secs);
-                }
-                Err(e) => tracing::warn!(error = %e, kind, "recording machinery"),
-            }
-        }
-    }
-    recorded.machine_operating_seconds.extend(done);
 }
 
 /// One compact line: devices up, reports/s, p99 latency, and each confirmed track.
