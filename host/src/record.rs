@@ -375,18 +375,24 @@ impl Recorder {
     }
 }
 
+/// Image size `(width, height)` per (device, camera: 0 RGB, 1 IR), from each box's Hello.
+type ImageSizes = BTreeMap<(DeviceId, u8), (u32, u32)>;
+
 /// A recorder shared between the host's fusion task (which feeds it every input and
 /// snapshot) and its owner (which finishes it).
 #[derive(Debug, Clone)]
 pub struct SharedRecorder {
     inner: Arc<Mutex<Option<Recorder>>>,
-    image_sizes: Arc<Mutex<BTreeMap<(DeviceId, u8), (u32, u32)>>>,
+    image_sizes: Arc<Mutex<ImageSizes>>,
 }
 
 impl SharedRecorder {
     /// Shares `recorder`.
     pub fn new(recorder: Recorder) -> Self {
-        Self { inner: Arc::new(Mutex::new(Some(recorder))), image_sizes: Arc::default() }
+        Self {
+            inner: Arc::new(Mutex::new(Some(recorder))),
+            image_sizes: Arc::default(),
+        }
     }
 
     fn with(&self, f: impl FnOnce(&mut Recorder)) {
@@ -405,12 +411,27 @@ impl SharedRecorder {
                 sizes.insert((*device, 0), (hello.rgb.width, hello.rgb.height));
                 sizes.insert((*device, 1), (hello.ir.width, hello.ir.height));
             }
-            Input::Report { device, report, recv_time_us } => {
-                let cam = if report.camera == CameraKind::Rgb { 0 } else { 1 };
-                let (w, h) = sizes.get(&(*device, cam)).copied().unwrap_or((65535, 65535));
+            Input::Report {
+                device,
+                report,
+                recv_time_us,
+            } => {
+                let cam = if report.camera == CameraKind::Rgb {
+                    0
+                } else {
+                    1
+                };
+                let (w, h) = sizes
+                    .get(&(*device, cam))
+                    .copied()
+                    .unwrap_or((65535, 65535));
                 self.with(|r| r.record_report(*device, *recv_time_us, report, w, h));
             }
-            Input::Health { device, health, recv_time_us } => {
+            Input::Health {
+                device,
+                health,
+                recv_time_us,
+            } => {
                 self.with(|r| r.record_health(*device, *recv_time_us, health));
             }
             _ => {}

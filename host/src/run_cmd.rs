@@ -70,7 +70,11 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
     let clock: protocol::time::SharedClock = Arc::new(protocol::time::SystemClock);
     let recorder = match &args.record {
         Some(path) => {
-            let origin = (site.site.origin_lat_deg, site.site.origin_lon_deg, site.site.origin_alt_m);
+            let origin = (
+                site.site.origin_lat_deg,
+                site.site.origin_lon_deg,
+                site.site.origin_alt_m,
+            );
             let rec = crate::record::Recorder::create(path, origin)
                 .with_context(|| format!("creating the recording {}", path.display()))?;
             Some(crate::record::SharedRecorder::new(rec))

@@ -46,7 +46,11 @@ impl Drop for Driver {
 }
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 fn need(path: &str, package: &str) {
@@ -70,11 +74,17 @@ fn start_driver() -> Driver {
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
         if let Ok(r) = ureq::get(&format!("{base}/status")).call() {
-            if r.into_json::<Value>().map(|v| v["value"]["ready"] == true).unwrap_or(false) {
+            if r.into_json::<Value>()
+                .map(|v| v["value"]["ready"] == true)
+                .unwrap_or(false)
+            {
                 break;
             }
         }
-        assert!(Instant::now() < deadline, "chromedriver did not become ready");
+        assert!(
+            Instant::now() < deadline,
+            "chromedriver did not become ready"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     Driver { child, base }
@@ -88,7 +98,10 @@ fn wd(method: &str, url: &str, body: Option<Value>) -> Value {
     };
     match resp {
         Ok(r) => r.into_json().expect("webdriver json"),
-        Err(ureq::Error::Status(code, r)) => panic!("webdriver {method} {url}: {code} {}", r.into_string().unwrap_or_default()),
+        Err(ureq::Error::Status(code, r)) => panic!(
+            "webdriver {method} {url}: {code} {}",
+            r.into_string().unwrap_or_default()
+        ),
         Err(e) => panic!("webdriver {method} {url}: {e}"),
     }
 }
@@ -100,13 +113,21 @@ fn artefacts() -> PathBuf {
 }
 
 fn get_json(url: &str) -> Value {
-    ureq::get(url).call().unwrap_or_else(|e| panic!("GET {url}: {e}")).into_json().unwrap()
+    ureq::get(url)
+        .call()
+        .unwrap_or_else(|e| panic!("GET {url}: {e}"))
+        .into_json()
+        .unwrap()
 }
 
 #[test]
 fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
     let driver = start_driver();
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
     let t0 = 1_797_000_000_000_000u64;
     let clock = Arc::new(TestClock(AtomicU64::new(t0)));
     let shared: SharedClock = clock.clone();
@@ -119,12 +140,19 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
     .unwrap();
 
     let (http_addr, handle) = rt.block_on(async {
-        let opts = host::HostOptions { keys: site.keys(), ..host::HostOptions::new(shared.clone()) };
+        let opts = host::HostOptions {
+            keys: site.keys(),
+            ..host::HostOptions::new(shared.clone())
+        };
         let (host, handle) = host::Host::new(site.clone(), opts).unwrap();
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let ingest_addr = listener.local_addr().unwrap();
         tokio::spawn(host.serve_tcp(listener));
-        let mut live = LiveCo2::new(&site, co2::Ledger::open_in_memory().unwrap(), co2::PeriodSpec::seconds(3600));
+        let mut live = LiveCo2::new(
+            &site,
+            co2::Ledger::open_in_memory().unwrap(),
+            co2::PeriodSpec::seconds(3600),
+        );
         live.ingest_csv(&csv).unwrap();
         let live = SharedLiveCo2::new(live);
         tokio::spawn(live.clone().run(handle.clone(), Duration::from_millis(100)));
@@ -141,7 +169,9 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
         for d in 1..=2u16 {
             let cam = &cams[d as usize - 1];
             let link = Link::connect_tcp(&ingest_addr.to_string()).await.unwrap();
-            let s = edge_handshake(link, &key(d), &hello(d, cam, None, &["worker"]), &shared).await.unwrap();
+            let s = edge_handshake(link, &key(d), &hello(d, cam, None, &["worker"]), &shared)
+                .await
+                .unwrap();
             let (tx, mut rx) = (s.tx, s.rx);
             tokio::spawn(async move { while rx.recv().await.is_ok() {} });
             sessions.push((d, cam.clone(), tx));
@@ -149,16 +179,41 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
         for step in 0..60u32 {
             let now = clock.0.fetch_add(40_000, Ordering::SeqCst) + 40_000;
             for (d, cam, tx) in sessions.iter_mut() {
-                let detections = workers.iter().filter_map(|w| cam.detect_cylinder(0, *w, 0.25, 1.8, 0.5, &mut rng)).collect();
-                let report = FrameReport { seq: step + 1, camera: CameraKind::Rgb, capture_time_us: now, detections, heat_spots: vec![], mask: MaskStats::default(), site_from_rig: None };
+                let detections = workers
+                    .iter()
+                    .filter_map(|w| cam.detect_cylinder(0, *w, 0.25, 1.8, 0.5, &mut rng))
+                    .collect();
+                let report = FrameReport {
+                    seq: step + 1,
+                    camera: CameraKind::Rgb,
+                    capture_time_us: now,
+                    detections,
+                    heat_spots: vec![],
+                    mask: MaskStats::default(),
+                    site_from_rig: None,
+                };
                 tx.send(&Message::FrameReport(report)).await.unwrap();
                 if step % 25 == 0 {
-                    let ir_state = if *d == 2 { SourceState::Failed } else { SourceState::Running };
-                    let source = |camera, state| SourceHealth { camera, state, fps_centi: 2500, frames_total: u64::from(step), frames_dropped: 0, failures: 0 };
+                    let ir_state = if *d == 2 {
+                        SourceState::Failed
+                    } else {
+                        SourceState::Running
+                    };
+                    let source = |camera, state| SourceHealth {
+                        camera,
+                        state,
+                        fps_centi: 2500,
+                        frames_total: u64::from(step),
+                        frames_dropped: 0,
+                        failures: 0,
+                    };
                     let health = Health {
                         time_us: now,
                         uptime_s: step / 25,
-                        sources: vec![source(CameraKind::Rgb, SourceState::Running), source(CameraKind::Ir, ir_state)],
+                        sources: vec![
+                            source(CameraKind::Rgb, SourceState::Running),
+                            source(CameraKind::Ir, ir_state),
+                        ],
                         stage_fps_centi: vec![],
                         queue_depth: 0,
                         queue_dropped: 0,
@@ -181,12 +236,20 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
     });
     let base = format!("http://{http_addr}");
     let api_tracks = get_json(&format!("{base}/api/tracks"));
-    let mut api_ids: Vec<String> = api_tracks.as_array().unwrap().iter().map(|t| t["id"].to_string()).collect();
+    let mut api_ids: Vec<String> = api_tracks
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["id"].to_string())
+        .collect();
     api_ids.sort();
     assert_eq!(api_ids.len(), 2, "two workers tracked: {api_tracks}");
     let api_co2 = get_json(&format!("{base}/api/co2"));
     let api_total = api_co2["total"]["total_t"].as_f64().unwrap();
-    assert!((api_total - 23.8).abs() < 0.01, "10 t of steel beam = 23.80 t plus a little labour: {api_total}");
+    assert!(
+        (api_total - 23.8).abs() < 0.01,
+        "10 t of steel beam = 23.80 t plus a little labour: {api_total}"
+    );
 
     // Drive the page.
     let caps = json!({"capabilities": {"alwaysMatch": {"browserName": "chrome", "goog:chromeOptions": {
@@ -197,13 +260,30 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
                  format!("--user-data-dir={}", std::env::temp_dir().join(format!("sv-chrome-{}", std::process::id())).display())]
     }}}});
     let session = wd("POST", &format!("{}/session", driver.base), Some(caps));
-    let sid = session["value"]["sessionId"].as_str().expect("session id").to_string();
+    let sid = session["value"]["sessionId"]
+        .as_str()
+        .expect("session id")
+        .to_string();
     let s = format!("{}/session/{sid}", driver.base);
     wd("POST", &format!("{s}/url"), Some(json!({"url": base})));
-    let exec = |script: &str| wd("POST", &format!("{s}/execute/sync"), Some(json!({"script": script, "args": []})))["value"].clone();
+    let exec = |script: &str| {
+        wd(
+            "POST",
+            &format!("{s}/execute/sync"),
+            Some(json!({"script": script, "args": []})),
+        )["value"]
+            .clone()
+    };
     let deadline = Instant::now() + Duration::from_secs(20);
-    while exec("return Number(document.body.dataset.updates || 0);").as_f64().unwrap_or(0.0) < 3.0 {
-        assert!(Instant::now() < deadline, "the page received fewer than 3 live updates in 20 s");
+    while exec("return Number(document.body.dataset.updates || 0);")
+        .as_f64()
+        .unwrap_or(0.0)
+        < 3.0
+    {
+        assert!(
+            Instant::now() < deadline,
+            "the page received fewer than 3 live updates in 20 s"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     let mut page_ids: Vec<String> = exec("return [...document.querySelectorAll('#plan circle.track')].map(e => e.getAttribute('data-track-id'));")
@@ -213,15 +293,38 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
         .map(|v| v.as_str().unwrap().to_string())
         .collect();
     page_ids.sort();
-    assert_eq!(page_ids, api_ids, "the map shows exactly the tracks /api/tracks holds");
+    assert_eq!(
+        page_ids, api_ids,
+        "the map shows exactly the tracks /api/tracks holds"
+    );
     let page_total = exec("return document.getElementById('co2-total').textContent;");
-    assert_eq!(page_total.as_str().unwrap(), format!("{api_total:.4}"), "CO2 total on the page = /api/co2");
+    assert_eq!(
+        page_total.as_str().unwrap(),
+        format!("{api_total:.4}"),
+        "CO2 total on the page = /api/co2"
+    );
     let rows = exec("return [...document.querySelectorAll('#cameras tbody tr')].map(r => [r.className, r.textContent]);");
     let rows = rows.as_array().unwrap();
-    let dead: Vec<&str> = rows.iter().filter(|r| r[0] == "dead").map(|r| r[1].as_str().unwrap()).collect();
-    assert!(dead.iter().any(|t| t.starts_with("box-3") && t.contains("dead (never)")), "box-3 never connected: {rows:?}");
-    assert!(dead.iter().any(|t| t.starts_with("box-2ir") && t.contains("dead (failed)")), "box-2's IR camera failed: {rows:?}");
-    assert!(rows.iter().any(|r| r[0] == "" && r[1].as_str().unwrap().starts_with("box-1rgb")), "box-1 RGB is alive: {rows:?}");
+    let dead: Vec<&str> = rows
+        .iter()
+        .filter(|r| r[0] == "dead")
+        .map(|r| r[1].as_str().unwrap())
+        .collect();
+    assert!(
+        dead.iter()
+            .any(|t| t.starts_with("box-3") && t.contains("dead (never)")),
+        "box-3 never connected: {rows:?}"
+    );
+    assert!(
+        dead.iter()
+            .any(|t| t.starts_with("box-2ir") && t.contains("dead (failed)")),
+        "box-2's IR camera failed: {rows:?}"
+    );
+    assert!(
+        rows.iter()
+            .any(|r| r[0] == "" && r[1].as_str().unwrap().starts_with("box-1rgb")),
+        "box-1 RGB is alive: {rows:?}"
+    );
 
     let shot = wd("GET", &format!("{s}/screenshot"), None);
     let png = base64_decode(shot["value"].as_str().unwrap());
@@ -243,11 +346,17 @@ fn base64_decode(s: &str) -> Vec<u8> {
         b'/' => 63,
         _ => panic!("not base64: {c}"),
     };
-    let bytes: Vec<u8> = s.bytes().filter(|&c| c != b'=' && !c.is_ascii_whitespace()).collect();
+    let bytes: Vec<u8> = s
+        .bytes()
+        .filter(|&c| c != b'=' && !c.is_ascii_whitespace())
+        .collect();
     let mut out = Vec::with_capacity(bytes.len() * 3 / 4);
     for chunk in bytes.chunks(4) {
         let v: Vec<u32> = chunk.iter().map(|&c| u32::from(val(c))).collect();
-        let n = v.iter().enumerate().fold(0u32, |acc, (i, x)| acc | (x << (18 - 6 * i)));
+        let n = v
+            .iter()
+            .enumerate()
+            .fold(0u32, |acc, (i, x)| acc | (x << (18 - 6 * i)));
         for i in 0..chunk.len().saturating_sub(1) {
             out.push((n >> (16 - 8 * i)) as u8);
         }

@@ -42,14 +42,29 @@ fn recording_reads_back_with_the_pypi_mcap_reader() {
         seq: 7,
         camera: CameraKind::Rgb,
         capture_time_us: 1_700_000_000_000_000,
-        detections: vec![Detection { class: 0, score: 200, bbox: QBox([1000, 2000, 3000, 9000]) }],
-        heat_spots: vec![HeatSpot { bbox: QBox([1, 2, 3, 4]), centroid: QPoint([2, 3]), peak_centi_c: 8000, mean_centi_c: 6000 }],
+        detections: vec![Detection {
+            class: 0,
+            score: 200,
+            bbox: QBox([1000, 2000, 3000, 9000]),
+        }],
+        heat_spots: vec![HeatSpot {
+            bbox: QBox([1, 2, 3, 4]),
+            centroid: QPoint([2, 3]),
+            peak_centi_c: 8000,
+            mean_centi_c: 6000,
+        }],
         mask: MaskStats::default(),
         site_from_rig: None,
     };
     rec.record_report(3, 1_700_000_000_010_000, &report, 1920, 1080);
     for step in 0..3u64 {
-        let mut tracks = vec![track(1, ObjectKind::Worker, "worker", 1.0 + step as f64, 2.0)];
+        let mut tracks = vec![track(
+            1,
+            ObjectKind::Worker,
+            "worker",
+            1.0 + step as f64,
+            2.0,
+        )];
         if step < 2 {
             tracks.push(track(2, ObjectKind::Machine, "excavator", 10.0, 5.0));
         }
@@ -86,14 +101,21 @@ fn recording_reads_back_with_the_pypi_mcap_reader() {
     }
     rec.finish().unwrap();
 
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/readers/mcap_summary.py");
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../scripts/readers/mcap_summary.py"
+    );
     let out = Command::new("python3")
         .arg(script)
         .arg(&path)
         .env("PYTHONPATH", readers())
         .output()
         .expect("python3 runs");
-    assert!(out.status.success(), "reader failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "reader failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let topics = &summary["topics"];
 
@@ -102,23 +124,44 @@ fn recording_reads_back_with_the_pypi_mcap_reader() {
     assert_eq!(scene["message_encoding"], "protobuf");
     assert_eq!(scene["count"], 3);
     let first = &scene["messages"][0]["doc"];
-    let ids: Vec<&str> = first["entities"].as_array().unwrap().iter().map(|e| e["id"].as_str().unwrap()).collect();
+    let ids: Vec<&str> = first["entities"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["id"].as_str().unwrap())
+        .collect();
     assert_eq!(ids, ["track/1", "track/2", "heat/9"]);
     assert_eq!(first["entities"][0]["frameId"], "site");
     // The machine disappears in the third update: the reader sees its deletion.
     let third = &scene["messages"][2]["doc"];
     assert_eq!(third["deletions"][0]["id"], "track/2");
-    let x = third["entities"][0]["cubes"][0]["pose"]["position"]["x"].as_f64().unwrap();
+    let x = third["entities"][0]["cubes"][0]["pose"]["position"]["x"]
+        .as_f64()
+        .unwrap();
     assert!((x - 3.0).abs() < 1e-9, "worker x in the last update: {x}");
 
-    assert_eq!(topics["/box/3/rgb/annotations"]["schema"], "foxglove.ImageAnnotations");
+    assert_eq!(
+        topics["/box/3/rgb/annotations"]["schema"],
+        "foxglove.ImageAnnotations"
+    );
     let pts = &topics["/box/3/rgb/annotations"]["messages"][0]["doc"]["points"];
-    assert_eq!(pts.as_array().unwrap().len(), 2, "one detection box and one heat-spot box");
+    assert_eq!(
+        pts.as_array().unwrap().len(),
+        2,
+        "one detection box and one heat-spot box"
+    );
     let x0 = pts[0]["points"][0]["x"].as_f64().unwrap();
     assert!((x0 - 1000.0 / 65535.0 * 1920.0).abs() < 1e-6);
 
     assert_eq!(topics["/site/origin"]["schema"], "foxglove.LocationFix");
-    assert!((topics["/site/origin"]["messages"][0]["doc"]["latitude"].as_f64().unwrap() - 31.2).abs() < 1e-12);
+    assert!(
+        (topics["/site/origin"]["messages"][0]["doc"]["latitude"]
+            .as_f64()
+            .unwrap()
+            - 31.2)
+            .abs()
+            < 1e-12
+    );
     assert_eq!(topics["/site/track_fixes"]["count"], 5);
     assert_eq!(topics["/site/inventory"]["schema"], "foxglove.GeoJSON");
 
@@ -126,6 +169,9 @@ fn recording_reads_back_with_the_pypi_mcap_reader() {
     assert_eq!(reports["schema"], "sitevision.FrameReport.v1");
     assert_eq!(reports["message_encoding"], "json");
     assert_eq!(reports["messages"][0]["doc"]["report"]["seq"], 7);
-    assert_eq!(topics["/alerts"]["count"], 1, "an alert present in three snapshots is recorded once");
+    assert_eq!(
+        topics["/alerts"]["count"], 1,
+        "an alert present in three snapshots is recorded once"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
