@@ -156,11 +156,18 @@ pub fn run_scenario(scenario: &Scenario, opts: RunOptions) -> Result<RunOutcome,
     rt.block_on(run_async(scenario.clone(), opts))
 }
 
-fn camera_fault_state(faults: &[FaultSpec], box_id: u16, camera: CameraName, t_s: f64) -> (bool, bool, bool) {
+fn camera_fault_state(
+    faults: &[FaultSpec],
+    box_id: u16,
+    camera: CameraName,
+    t_s: f64,
+) -> (bool, bool, bool) {
     let (mut dead, mut black, mut glare) = (false, false, false);
     for f in faults.iter().filter(|f| f.box_id() == box_id) {
         match f {
-            FaultSpec::CameraDead { camera: c, at_s, .. } if *c == camera && t_s >= *at_s => dead = true,
+            FaultSpec::CameraDead {
+                camera: c, at_s, ..
+            } if *c == camera && t_s >= *at_s => dead = true,
             FaultSpec::BlackFrames {
                 camera: c,
                 at_s,
@@ -264,7 +271,8 @@ fn produce_frames(
                 FrameData::Thermal(field)
             }
         };
-        let capture_time_us = (shared.start_us as i64 + (t * 1e6) as i64 + box_clock_offset_us(&ctl)).max(0) as u64;
+        let capture_time_us =
+            (shared.start_us as i64 + (t * 1e6) as i64 + box_clock_offset_us(&ctl)).max(0) as u64;
         let frame = Frame {
             camera,
             capture_time_us,
@@ -344,7 +352,10 @@ fn build_pipeline(
                 unmapped_as: None,
             };
             let det =
-                edge::detect::OrtDetector::new(&cfg).map_err(|source| SimError::Detector { device: rig.id, source })?;
+                edge::detect::OrtDetector::new(&cfg).map_err(|source| SimError::Detector {
+                    device: rig.id,
+                    source,
+                })?;
             pipeline.with_detector(Box::new(det))
         }
     };
@@ -387,7 +398,11 @@ async fn supervise_box(
         .faults
         .iter()
         .filter_map(|f| match f {
-            FaultSpec::Reboot { box_id, at_s, down_s } if *box_id == id => Some((*at_s, *down_s)),
+            FaultSpec::Reboot {
+                box_id,
+                at_s,
+                down_s,
+            } if *box_id == id => Some((*at_s, *down_s)),
             _ => None,
         })
         .collect();
@@ -407,7 +422,9 @@ async fn supervise_box(
                     heat_spots: c.heat_spots,
                     mask: c.mask,
                 })
-                .map_err(|e| ProcessError { reason: e.to_string() })
+                .map_err(|e| ProcessError {
+                    reason: e.to_string(),
+                })
         };
         let link = match spec.link {
             LinkKind::Tcp => LinkTarget::Tcp(ctl.relay.box_endpoint.clone()),
@@ -460,7 +477,11 @@ async fn supervise_box(
         let stats = run_box(box_spec, stop).await;
         *ctl.senders.lock().unwrap_or_else(|p| p.into_inner()) = None;
         match stats {
-            Ok(s) => ctl.lifetimes.lock().unwrap_or_else(|p| p.into_inner()).push(s),
+            Ok(s) => ctl
+                .lifetimes
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(s),
             Err(e) => tracing::warn!(box_id = id, error = %e, "box stopped with an error"),
         }
         if shared.stop_boxes.load(Ordering::Relaxed) {
@@ -490,7 +511,13 @@ struct InView {
 }
 
 /// Truth of the movable actors at `t_s` with their view counts.
-fn truth_obs(world: &World, views: &[View], t_s: f64, min_visible: f64, in_view: &mut InView) -> Vec<TruthObs> {
+fn truth_obs(
+    world: &World,
+    views: &[View],
+    t_s: f64,
+    min_visible: f64,
+    in_view: &mut InView,
+) -> Vec<TruthObs> {
     let actors = world.state_at(t_s);
     let mut out = Vec::new();
     for (i, a) in actors.iter().enumerate() {
@@ -520,7 +547,8 @@ fn truth_obs(world: &World, views: &[View], t_s: f64, min_visible: f64, in_view:
 }
 
 fn print_live(snap: &host::HostSnapshot, t_s: f64, co2_t: Option<f64>) {
-    let confirmed: Vec<&host::snapshot::TrackView> = snap.tracks.iter().filter(|t| t.confirmed).collect();
+    let confirmed: Vec<&host::snapshot::TrackView> =
+        snap.tracks.iter().filter(|t| t.confirmed).collect();
     let mut line = format!("t={t_s:7.1}s tracks={:2}", confirmed.len());
     for t in confirmed.iter().take(12) {
         line.push_str(&format!(
@@ -584,10 +612,12 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             what: "host listener",
             source,
         })?;
-    let host_addr = host_listener.local_addr().map_err(|source| SimError::Bind {
-        what: "host listener",
-        source,
-    })?;
+    let host_addr = host_listener
+        .local_addr()
+        .map_err(|source| SimError::Bind {
+            what: "host listener",
+            source,
+        })?;
 
     // The clock starts now: set-up above is not simulated time.
     let clock_impl = Arc::new(ScaledClock::new(scenario.start_time_us, scenario.speed));
@@ -624,13 +654,21 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
                 )
                 .await?
             }
-            LinkKind::Serial => Relay::serial(r.id, faults, clock.clone(), scenario.start_time_us, scenario.speed)?,
+            LinkKind::Serial => Relay::serial(
+                r.id,
+                faults,
+                clock.clone(),
+                scenario.start_time_us,
+                scenario.speed,
+            )?,
         };
         links.insert(
             r.id,
             match spec.link {
                 LinkKind::Tcp => LinkAddr::Tcp(relay.box_endpoint.clone()),
-                LinkKind::Serial => LinkAddr::Serial(relay.box_endpoint.clone(), site::devices::DEFAULT_BAUD),
+                LinkKind::Serial => {
+                    LinkAddr::Serial(relay.box_endpoint.clone(), site::devices::DEFAULT_BAUD)
+                }
             },
         );
         relays.insert(r.id, relay);
@@ -641,7 +679,8 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         keys: site_cfg.keys(),
         ..host::HostOptions::new(clock.clone())
     };
-    let (host, handle) = host::Host::new((*site_cfg).clone(), host_opts).map_err(|source| SimError::Host { source })?;
+    let (host, handle) = host::Host::new((*site_cfg).clone(), host_opts)
+        .map_err(|source| SimError::Host { source })?;
     tokio::spawn(host.clone().serve_tcp(host_listener));
     for (id, relay) in &relays {
         if let Some(path) = relay.host_endpoint.clone() {
@@ -668,18 +707,27 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             Ok(listener) => {
                 // The host's live CO2 ledger (in memory, hourly periods) behind /api/co2; the
                 // simulator's own estimate if the ledger cannot open.
-                let co2_source: Arc<dyn host::dashboard::Co2Source> = match co2::Ledger::open_in_memory() {
-                    Ok(ledger) => {
-                        let period = co2::PeriodSpec { length_s: 3600, start_us: None, count: None };
-                        let live = host::live_co2::SharedLiveCo2::new(host::live_co2::LiveCo2::new(&site_cfg, ledger, period));
-                        tokio::spawn(live.clone().run(handle.clone(), Duration::from_secs(1)));
-                        Arc::new(live)
-                    }
-                    Err(e) => {
-                        tracing::warn!(error = %e, "live CO2 ledger unavailable; dashboard shows the estimate");
-                        Arc::new(LiveCo2 { handle: handle.clone() })
-                    }
-                };
+                let co2_source: Arc<dyn host::dashboard::Co2Source> =
+                    match co2::Ledger::open_in_memory() {
+                        Ok(ledger) => {
+                            let period = co2::PeriodSpec {
+                                length_s: 3600,
+                                start_us: None,
+                                count: None,
+                            };
+                            let live = host::live_co2::SharedLiveCo2::new(
+                                host::live_co2::LiveCo2::new(&site_cfg, ledger, period),
+                            );
+                            tokio::spawn(live.clone().run(handle.clone(), Duration::from_secs(1)));
+                            Arc::new(live)
+                        }
+                        Err(e) => {
+                            tracing::warn!(error = %e, "live CO2 ledger unavailable; dashboard shows the estimate");
+                            Arc::new(LiveCo2 {
+                                handle: handle.clone(),
+                            })
+                        }
+                    };
                 let dash = host::dashboard::Dashboard::new(handle.clone(), co2_source);
                 tokio::spawn(async move {
                     if let Err(e) = dash.serve(listener).await {
@@ -695,7 +743,9 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     // Boxes.
     let scratch = match &opts.scratch_dir {
         Some(d) => d.clone(),
-        None => std::env::temp_dir().join(format!("hil-sim-{}-{}", std::process::id(), scenario.name)),
+        None => {
+            std::env::temp_dir().join(format!("hil-sim-{}-{}", std::process::id(), scenario.name))
+        }
     };
     std::fs::create_dir_all(&scratch).map_err(|source| SimError::Scratch {
         path: scratch.clone(),
@@ -778,8 +828,14 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     }
 
     // Scoring loop.
-    let views: Vec<View> = rigs.iter().map(|r| View::new(r.rgb, r.site_from_rgb)).collect();
-    let mut scorer = Scorer::new(scenario.scoring.match_gate_m, scenario.scoring.min_in_view_s);
+    let views: Vec<View> = rigs
+        .iter()
+        .map(|r| View::new(r.rgb, r.site_from_rgb))
+        .collect();
+    let mut scorer = Scorer::new(
+        scenario.scoring.match_gate_m,
+        scenario.scoring.min_in_view_s,
+    );
     let mut in_view = InView::default();
     let hot_spots: Vec<[f64; 3]> = world
         .state_at(0.0)
@@ -809,7 +865,13 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             next_sample_s += scenario.scoring.sample_period_s;
             let snap = handle.snapshot();
             let t_s = (snap.time_us as f64 - shared.start_us as f64) / 1e6;
-            let truth = truth_obs(&world, &views, t_s, scenario.detector.min_visible, &mut in_view);
+            let truth = truth_obs(
+                &world,
+                &views,
+                t_s,
+                scenario.detector.min_visible,
+                &mut in_view,
+            );
             let host_obs = HostObs {
                 time_s: t_s,
                 tracks: snap
@@ -837,9 +899,37 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
                     .and_then(|actors| actors.iter().find(|a| a.id == t.id))
                     .map(|a| [a.position_in_site.x, a.position_in_site.y])
                     .unwrap_or([t.position_in_site[0], t.position_in_site[1]]);
-                ((p[0] - k.position_in_site[0]).powi(2) + (p[1] - k.position_in_site[1]).powi(2)).sqrt()
+                ((p[0] - k.position_in_site[0]).powi(2) + (p[1] - k.position_in_site[1]).powi(2))
+                    .sqrt()
             };
             scorer.add_with(&truth, &host_obs, &hot_spots, &scored_classes, &dist);
+            if std::env::var_os("HILSIM_DEBUG").is_some() {
+                for t in &truth {
+                    let best = host_obs
+                        .tracks
+                        .iter()
+                        .filter(|k| k.class == t.class)
+                        .map(|k| (dist(t, k), k))
+                        .min_by(|a, b| a.0.total_cmp(&b.0));
+                    eprintln!(
+                        "DBG t={t_s:.2} truth {} {} views={} inview={:.1} at [{:.2},{:.2}] -> {:?}",
+                        t.id,
+                        t.class,
+                        t.views,
+                        t.in_view_for_s,
+                        t.position_in_site[0],
+                        t.position_in_site[1],
+                        best.map(|(d, k)| (
+                            k.id,
+                            (d * 1000.0).round() / 1000.0,
+                            k.position_in_site[0],
+                            k.position_in_site[1],
+                            k.time_s
+                        ))
+                    );
+                }
+                eprintln!("DBG t={t_s:.2} tracks {}", host_obs.tracks.len());
+            }
         }
         if opts.print_live && last_print.elapsed() >= Duration::from_secs(1) {
             last_print = Instant::now();
@@ -876,7 +966,11 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     let end_s = shared.now_s();
     let final_snapshot = handle.snapshot();
     // Final heat-source error from the last snapshot.
-    let host_heat: Vec<[f64; 3]> = final_snapshot.heat_sources.iter().map(|h| h.position_m).collect();
+    let host_heat: Vec<[f64; 3]> = final_snapshot
+        .heat_sources
+        .iter()
+        .map(|h| h.position_m)
+        .collect();
     shared.stop_boxes.store(true, Ordering::Relaxed);
     for s in supervisors {
         match tokio::time::timeout(Duration::from_secs(10), s).await {
@@ -959,16 +1053,36 @@ fn build_report(
     wall_s: f64,
 ) -> Report {
     let mut boxes = Vec::new();
-    let (mut sent, mut acked, mut lost, mut bytes, mut dets, mut rgb_bytes, mut processed, mut qdrop) =
-        (0, 0, 0, 0, 0, 0, 0, 0);
+    let (
+        mut sent,
+        mut acked,
+        mut lost,
+        mut bytes,
+        mut dets,
+        mut rgb_bytes,
+        mut processed,
+        mut qdrop,
+    ) = (0, 0, 0, 0, 0, 0, 0, 0);
     for c in ctls {
         let stats: Arc<LinkStats> = c.relay.stats();
-        let lifetimes = c.lifetimes.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let lifetimes = c
+            .lifetimes
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone();
         let b_made: u64 = lifetimes.iter().map(|s| s.reports_made).sum();
         let b_sent: u64 = lifetimes.iter().map(|s| s.reports_sent).sum();
-        let last_acked = lifetimes.iter().map(|s| s.last_acked_seq).max().unwrap_or(0);
+        let last_acked = lifetimes
+            .iter()
+            .map(|s| s.last_acked_seq)
+            .max()
+            .unwrap_or(0);
         let b_acked = stats.reports_acked();
-        let overflowed = lifetimes.iter().map(|s| s.buffer_overflowed).max().unwrap_or(0);
+        let overflowed = lifetimes
+            .iter()
+            .map(|s| s.buffer_overflowed)
+            .max()
+            .unwrap_or(0);
         let b_qdrop: u64 = lifetimes.iter().map(|s| s.queue_dropped).sum();
         let refused = stats.refused.load(Ordering::Relaxed);
         sent += b_sent;
@@ -1011,7 +1125,11 @@ fn build_report(
     let truth_start = world.activity_until(since_s.max(0.0));
     let worker_s_truth = (truth_end.worker_hours - truth_start.worker_hours) * 3600.0;
     let mut machine_truth: BTreeMap<String, f64> = BTreeMap::new();
-    for ((kind, h1, _), (_, h0, _)) in truth_end.machine_hours.iter().zip(&truth_start.machine_hours) {
+    for ((kind, h1, _), (_, h0, _)) in truth_end
+        .machine_hours
+        .iter()
+        .zip(&truth_start.machine_hours)
+    {
         *machine_truth.entry(kind.clone()).or_insert(0.0) += (h1 - h0) * 3600.0;
     }
     let co2_host = host_co2_t(snap, site);
@@ -1031,7 +1149,11 @@ fn build_report(
         .filter_map(|f| match f {
             FaultSpec::CameraDead { box_id, camera, .. } => Some(format!(
                 "{box_id}/{}",
-                if *camera == CameraName::Rgb { "rgb" } else { "ir" }
+                if *camera == CameraName::Rgb {
+                    "rgb"
+                } else {
+                    "ir"
+                }
             )),
             _ => None,
         })
@@ -1070,7 +1192,8 @@ fn build_report(
         co2_total_t: co2_host,
         co2_truth_t: co2_truth,
         co2_error_pct,
-        host_p99_latency_ms: (snap.ingest.latency_p99_ms > 0.0).then(|| snap.ingest.latency_p99_ms / scenario.speed),
+        host_p99_latency_ms: (snap.ingest.latency_p99_ms > 0.0)
+            .then(|| snap.ingest.latency_p99_ms / scenario.speed),
         worker_seconds_host: snap.activity.worker_seconds,
         worker_seconds_truth: worker_s_truth,
         machine_seconds_host: snap.activity.machine_operating_seconds.values().sum(),
@@ -1083,7 +1206,11 @@ fn build_report(
         dead_cameras_reported,
         clock_jumps_detected: snap.devices.iter().map(|d| d.clock_jumps).sum(),
         heat_sources_truth: hot_spots.to_vec(),
-        heat_sources_host: snap.heat_sources.iter().map(|h| (h.position_m, h.views)).collect(),
+        heat_sources_host: snap
+            .heat_sources
+            .iter()
+            .map(|h| (h.position_m, h.views))
+            .collect(),
         sessions_refused: snap.ingest.sessions_refused,
     }
 }

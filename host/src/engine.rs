@@ -175,6 +175,10 @@ pub fn view_from_calibration(
     })
 }
 
+/// Longest a frame set waits, from its first report's arrival, for the other active
+/// cameras' reports of the same instant, µs.
+const FRAME_SET_WAIT_US: u64 = 400_000;
+
 /// The fusion engine.
 #[derive(Debug)]
 pub struct Engine {
@@ -573,12 +577,27 @@ impl Engine {
                 in_group.insert((p.device, p.report.camera as u8));
                 end += 1;
             }
-            let later_exists = end < self.pending.len();
-            let complete = active.iter().all(|k| in_group.contains(k));
-            if !(complete
-                || later_exists && now_us >= t0 + window_us
-                || now_us >= t0 + 2 * window_us)
-            {
+            // A camera missing from the set has moved on when it already has a later report
+            // pending (it dropped or skipped this frame): the set need not wait for it.
+            let moved_on = |k: &(u16, u8)| {
+                self.pending
+                    .iter()
+                    .skip(end)
+                    .any(|p| (p.device, p.report.camera as u8) == *k)
+            };
+            let complete = active.iter().all(|k| in_group.contains(k) || moved_on(k));
+            // Reports reach the host after capture by the box's processing and link latency,
+            // which varies per box: the wait for a set counts from the first report's arrival,
+            // never from its capture time (that closed every set with one report).
+            let first_recv_us = self
+                .pending
+                .iter()
+                .take(end)
+                .map(|p| p.recv_us)
+                .min()
+                .unwrap_or(now_us);
+            let waited_out = now_us >= first_recv_us + (2 * window_us).max(FRAME_SET_WAIT_US);
+            if !(complete || waited_out) {
                 break;
             }
             let group: Vec<Pending> = self.pending.drain(..end).collect();
@@ -782,6 +801,19 @@ impl Engine {
             }
         }
 
+        if std::env::var_os("HOST_DEBUG_FIXES").is_some() {
+            for m in &measurements {
+                eprintln!(
+                    "FIX t={} {} [{:.2},{:.2}] views={} groupsize={}",
+                    t_us,
+                    m.class,
+                    m.point_m.x,
+                    m.point_m.y,
+                    m.views,
+                    group.len()
+                );
+            }
+        }
         let outcome = self.tracker.update(t_us, &measurements);
         for t in &outcome.died {
             let events = self.zones.forget(t_us, t.id, &t.class);

@@ -210,8 +210,9 @@ impl Tracker {
                 track.x = x + k * (m.point_m - hm * x);
                 let ikh = Matrix6::identity() - k * hm;
                 track.p = ikh * p * ikh.transpose() + k * m.cov_m2 * k.transpose();
-                track.time_us = time_us;
-                track.last_seen_us = time_us;
+                // A late frame set must not move the state's time backwards.
+                track.time_us = track.time_us.max(time_us);
+                track.last_seen_us = track.last_seen_us.max(time_us);
                 track.hits += 1;
                 track.views = m.views;
                 if track.hits >= self.params.confirm_hits {
