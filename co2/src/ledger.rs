@@ -254,10 +254,13 @@ fn update_lowercase(h: &mut Sha256, text: &str) {
 /// Appends the text form of a content key: 32 hex digits, then `#<occurrence>` if > 0.
 fn push_key(key: &mut String, digest: &[u8; 16], occurrence: u32) {
     const HEX: &[u8; 16] = b"0123456789abcdef";
-    for b in digest {
-        key.push(char::from(HEX[usize::from(b >> 4)]));
-        key.push(char::from(HEX[usize::from(b & 0x0f)]));
+    let mut hex = [0u8; 32];
+    for (pair, b) in hex.chunks_exact_mut(2).zip(digest) {
+        pair[0] = HEX[usize::from(b >> 4)];
+        pair[1] = HEX[usize::from(b & 0x0f)];
     }
+    // Only ASCII hex digits were written, so this is always valid UTF-8.
+    key.push_str(std::str::from_utf8(&hex).unwrap_or_default());
     if occurrence > 0 {
         use std::fmt::Write as _;
         // Writing to a String cannot fail.
@@ -327,51 +330,77 @@ impl Ledger {
     }
 
     /// Records activities under `source` with content keys, in one transaction.
+    ///
+    /// Same keys, uids and dedup as recording each activity with [`content_key`] through
+    /// [`Ledger::record`], but built for a million rows: one content digest per row, no
+    /// per-row `String`s (item, unit and segment texts are interned, keys are formatted into
+    /// one reused buffer at bind time), and rows inserted in uid order from a compact
+    /// array, so both the unique index and the reads stay sequential.
     pub fn ingest_activities<'a>(
         &mut self,
         site_id: &str,
         source: &str,
         activities: impl IntoIterator<Item = &'a Activity>,
     ) -> Result<IngestSummary, LedgerError> {
-        // Keys first, then insert in uid order: the unique index then fills almost
-        // sequentially instead of at random pages (3-4x faster at a million rows). Row ids
-        // follow uid order within one batch; time order lives in `time_us`.
-        let mut seen: HashMap<String, u32> = HashMap::new();
-        let mut batch: Vec<([u8; 16], String, &Activity)> = Vec::new();
+        let activities = activities.into_iter();
+        let mut texts = Interner::default();
+        let mut seen: HashMap<u128, u32, DigestHash> =
+            HashMap::with_capacity_and_hasher(activities.size_hint().0, DigestHash);
+        let uid_prefix = uid_prefix(site_id, source);
+        let mut key = String::with_capacity(44);
+        let mut batch: Vec<Pending> = Vec::with_capacity(activities.size_hint().0);
         for activity in activities {
-            let base = content_key(activity, 0);
-            let occurrence = seen.entry(base.clone()).or_insert(0);
-            let key = if *occurrence == 0 {
-                base
-            } else {
-                content_key(activity, *occurrence)
-            };
-            *occurrence += 1;
-            batch.push((uid(site_id, source, &key), key, activity));
+            let digest = content_digest(activity);
+            let count = seen.entry(u128::from_be_bytes(digest)).or_insert(0);
+            let occurrence = *count;
+            *count += 1;
+            key.clear();
+            push_key(&mut key, &digest, occurrence);
+            batch.push(Pending {
+                uid: u128::from_be_bytes(uid_with_prefix(&uid_prefix, &key)),
+                digest,
+                occurrence,
+                time_us: activity.time_us,
+                quantity: activity.quantity,
+                distance_km: activity.distance_km,
+                kind: activity.kind,
+                item: texts.id(&activity.item),
+                unit: texts.id(&activity.unit),
+                segment: activity.segment.as_deref().map(|s| texts.id(s)),
+            });
         }
         drop(seen);
-        batch.sort_unstable_by_key(|b| b.0);
+        // Insert in uid order: the unique index then fills almost sequentially instead of at
+        // random pages (3-4x faster at a million rows). Row ids follow uid order within one
+        // batch; time order lives in `time_us`. (Big-endian u128 order = BLOB byte order.)
+        batch.sort_unstable_by_key(|p| p.uid);
         let tx = self.conn.transaction().map_err(sql("begin"))?;
-        let mut summary = IngestSummary::default();
+        let mut inserted = 0usize;
         {
-            let mut stmt = tx.prepare_cached(INSERT).map_err(sql("prepare insert"))?;
-            let recorded_us = now_us();
-            for (uid, key, activity) in &batch {
-                match insert_with_uid(
-                    &mut stmt,
-                    uid,
-                    site_id,
-                    source,
-                    key,
-                    activity,
-                    None,
-                    recorded_us,
-                )? {
-                    1 => summary.inserted += 1,
-                    _ => summary.duplicates += 1,
-                }
+            let mut many = tx
+                .prepare_cached(&bulk_insert_sql(ROWS_PER_INSERT))
+                .map_err(sql("prepare bulk insert"))?;
+            let mut one = tx
+                .prepare_cached(&bulk_insert_sql(1))
+                .map_err(sql("prepare insert"))?;
+            let bulk = BulkRows {
+                site_id,
+                source,
+                recorded_us: now_us(),
+                texts: &texts,
+            };
+            let mut chunks = batch.chunks_exact(ROWS_PER_INSERT);
+            for chunk in &mut chunks {
+                inserted += bulk.insert(&mut many, chunk, &mut key)?;
+            }
+            for row in chunks.remainder().chunks(1) {
+                inserted += bulk.insert(&mut one, row, &mut key)?;
             }
         }
+        let summary = IngestSummary {
+            inserted: inserted as u64,
+            duplicates: (batch.len() - inserted) as u64,
+        };
         tx.commit().map_err(sql("commit"))?;
         Ok(summary)
     }
@@ -563,15 +592,180 @@ impl Ledger {
 
 /// The unique id of (site, source, key): SHA-256 over the three, length-prefixed, 16 bytes.
 fn uid(site_id: &str, source: &str, key: &str) -> [u8; 16] {
+    uid_with_prefix(&uid_prefix(site_id, source), key)
+}
+
+/// The uid hasher fed with (site, source), to be cloned per key of a batch.
+fn uid_prefix(site_id: &str, source: &str) -> Sha256 {
     let mut h = Sha256::new();
-    for part in [site_id, source, key] {
+    for part in [site_id, source] {
         h.update((part.len() as u64).to_le_bytes());
         h.update(part.as_bytes());
     }
+    h
+}
+
+fn uid_with_prefix(prefix: &Sha256, key: &str) -> [u8; 16] {
+    let mut h = prefix.clone();
+    h.update((key.len() as u64).to_le_bytes());
+    h.update(key.as_bytes());
     let digest = h.finalize();
     let mut out = [0u8; 16];
     out.copy_from_slice(&digest[..16]);
     out
+}
+
+/// Rows per multi-row `INSERT` of a bulk ingest: 64 × 9 + 3 = 579 parameters, under the
+/// 999 of the most restrictive SQLite builds; per-statement overhead drops ~64-fold.
+const ROWS_PER_INSERT: usize = 64;
+
+/// Parameters per row of [`bulk_insert_sql`] (site, source and recorded time are shared).
+const PARAMS_PER_ROW: usize = 9;
+
+/// `INSERT OR IGNORE` of `rows` rows: ?1 site, ?2 source, ?3 recorded_us shared by all
+/// rows; then per row key, time_us, kind, item, quantity, unit, distance_km, segment, uid.
+fn bulk_insert_sql(rows: usize) -> String {
+    let mut sql = String::from(
+        "INSERT OR IGNORE INTO entries
+        (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid)
+        VALUES ",
+    );
+    for row in 0..rows {
+        let b = 4 + row * PARAMS_PER_ROW;
+        if row > 0 {
+            sql.push(',');
+        }
+        sql.push_str(&format!(
+            "(?1, ?2, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, NULL, ?3, ?{})",
+            b,
+            b + 1,
+            b + 2,
+            b + 3,
+            b + 4,
+            b + 5,
+            b + 6,
+            b + 7,
+            b + 8
+        ));
+    }
+    sql
+}
+
+/// What every row of one bulk ingest shares.
+struct BulkRows<'t, 'a> {
+    site_id: &'t str,
+    source: &'t str,
+    recorded_us: i64,
+    texts: &'t Interner<'a>,
+}
+
+impl BulkRows<'_, '_> {
+    /// Binds `rows` into a statement made by `bulk_insert_sql(rows.len())` and runs it;
+    /// returns how many rows were new. `key` is a scratch buffer.
+    fn insert(
+        &self,
+        stmt: &mut rusqlite::CachedStatement<'_>,
+        rows: &[Pending],
+        key: &mut String,
+    ) -> Result<usize, LedgerError> {
+        let bind = sql("bind insert");
+        let mut run = || -> Result<usize, rusqlite::Error> {
+            stmt.raw_bind_parameter(1, self.site_id)?;
+            stmt.raw_bind_parameter(2, self.source)?;
+            stmt.raw_bind_parameter(3, self.recorded_us)?;
+            for (row, p) in rows.iter().enumerate() {
+                let b = 4 + row * PARAMS_PER_ROW;
+                key.clear();
+                push_key(key, &p.digest, p.occurrence);
+                stmt.raw_bind_parameter(b, key.as_str())?;
+                stmt.raw_bind_parameter(b + 1, p.time_us)?;
+                stmt.raw_bind_parameter(b + 2, p.kind.name())?;
+                stmt.raw_bind_parameter(b + 3, self.texts.text(p.item))?;
+                stmt.raw_bind_parameter(b + 4, p.quantity)?;
+                stmt.raw_bind_parameter(b + 5, self.texts.text(p.unit))?;
+                stmt.raw_bind_parameter(b + 6, p.distance_km)?;
+                stmt.raw_bind_parameter(b + 7, p.segment.map(|s| self.texts.text(s)))?;
+                stmt.raw_bind_parameter(b + 8, &p.uid.to_be_bytes()[..])?;
+            }
+            stmt.raw_execute()
+        };
+        run().map_err(bind)
+    }
+}
+
+/// One row of a bulk ingest, compact and self-contained so the uid-ordered insert loop
+/// reads memory sequentially instead of chasing each `Activity`'s heap strings.
+struct Pending {
+    /// The 16 uid bytes as a big-endian integer (sorts like the BLOB).
+    uid: u128,
+    /// Content digest; the key is its hex form plus `#occurrence`.
+    digest: [u8; 16],
+    occurrence: u32,
+    time_us: i64,
+    quantity: Option<f64>,
+    distance_km: Option<f64>,
+    kind: ActivityKind,
+    /// Interned texts ([`Interner`]).
+    item: u32,
+    unit: u32,
+    segment: Option<u32>,
+}
+
+/// Distinct texts of a batch (items, units, segments repeat across rows), by id.
+#[derive(Default)]
+struct Interner<'a> {
+    ids: HashMap<&'a str, u32, DigestHash>,
+    texts: Vec<&'a str>,
+}
+
+impl<'a> Interner<'a> {
+    fn id(&mut self, text: &'a str) -> u32 {
+        if let Some(&id) = self.ids.get(text) {
+            return id;
+        }
+        let id = self.texts.len() as u32;
+        self.texts.push(text);
+        self.ids.insert(text, id);
+        id
+    }
+
+    fn text(&self, id: u32) -> &'a str {
+        self.texts.get(id as usize).copied().unwrap_or("")
+    }
+}
+
+/// Hashes a 128-bit digest by folding it (it is already uniformly distributed; SipHash
+/// over it would only cost time), and the short texts of [`Interner`] with FNV-1a (no
+/// adversary: the keys come from the caller's own batch).
+#[derive(Clone, Copy, Default)]
+struct DigestHash;
+
+impl std::hash::BuildHasher for DigestHash {
+    type Hasher = DigestHasher;
+    fn build_hasher(&self) -> DigestHasher {
+        DigestHasher(0)
+    }
+}
+
+/// The [`DigestHash`] hasher: `u128` keys fold their halves; other input is FNV-1a.
+struct DigestHasher(u64);
+
+impl std::hash::Hasher for DigestHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        let mut h = self.0 ^ 0xcbf2_9ce4_8422_2325;
+        for &b in bytes {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+        self.0 = h;
+    }
+
+    fn write_u128(&mut self, value: u128) {
+        self.0 ^= (value as u64) ^ ((value >> 64) as u64);
+    }
+
+    fn finish(&self) -> u64 {
+        self.0
+    }
 }
 
 fn insert(
@@ -717,6 +911,229 @@ mod tests {
             content_key(&progress, 0),
             "10cbd2b9e7486ebb6dd7645d475af131"
         );
+    }
+
+    /// The ingest before the bulk path, kept as the reference: a content key per row with
+    /// occurrence numbers in batch order, each row recorded through [`Ledger::record`].
+    fn ingest_row_by_row(
+        ledger: &Ledger,
+        site_id: &str,
+        source: &str,
+        batch: &[Activity],
+    ) -> IngestSummary {
+        let mut seen: HashMap<String, u32> = HashMap::new();
+        let mut summary = IngestSummary::default();
+        for activity in batch {
+            let occurrence = seen.entry(content_key(activity, 0)).or_insert(0);
+            let key = content_key(activity, *occurrence);
+            *occurrence += 1;
+            match ledger.record(site_id, source, &key, activity).unwrap() {
+                true => summary.inserted += 1,
+                false => summary.duplicates += 1,
+            }
+        }
+        summary
+    }
+
+    /// A mixed batch: all kinds, empty fields, a non-ASCII item, an item in two spellings
+    /// (one key: items are case-insensitive) and repeated identical rows; 64 × 4 + 41 rows so
+    /// both the multi-row statements and the single-row remainder run.
+    fn mixed_batch() -> Vec<Activity> {
+        let kinds = [
+            (
+                ActivityKind::Material,
+                "Hot rolled carbon steel beam",
+                "t",
+                None,
+                None,
+            ),
+            (
+                ActivityKind::Material,
+                "HOT ROLLED carbon steel beam",
+                "t",
+                None,
+                None,
+            ),
+            (
+                ActivityKind::Transport,
+                "Portland cement",
+                "t",
+                Some(35.0),
+                None,
+            ),
+            (ActivityKind::Transport, "Portland cement", "", None, None),
+            (ActivityKind::Labour, "worker", "worker-h", None, None),
+            (ActivityKind::Machinery, "excavator", "h", None, None),
+            (ActivityKind::Energy, "Electricity", "kWh", None, None),
+            (ActivityKind::Energy, "Diesel", "L", None, None),
+            (ActivityKind::Progress, "", "m3", None, Some("foundation")),
+            (ActivityKind::Material, "Béton prêt", "m3", None, None),
+        ];
+        (0..297)
+            .map(|i: i64| {
+                let (kind, item, unit, distance_km, segment) = kinds[(i % 10) as usize];
+                // Every 7th row repeats the previous day's row exactly.
+                let day = if i % 7 == 0 {
+                    (i - 1).max(0) / 3
+                } else {
+                    i / 3
+                };
+                Activity {
+                    time_us: 1_772_323_200_000_000 + day * 86_400_000_000,
+                    kind,
+                    item: item.to_string(),
+                    quantity: (!unit.is_empty()).then_some(0.5 + (i % 5) as f64),
+                    unit: unit.to_string(),
+                    distance_km,
+                    segment: segment.map(str::to_string),
+                }
+            })
+            .chain(std::iter::repeat_n(
+                Activity {
+                    time_us: 1_772_323_200_000_000,
+                    kind: ActivityKind::Energy,
+                    item: "Diesel".into(),
+                    quantity: Some(20.0),
+                    unit: "L".into(),
+                    distance_km: None,
+                    segment: None,
+                },
+                4,
+            ))
+            .collect()
+    }
+
+    fn report_of(ledger: &Ledger) -> crate::Report {
+        let config = crate::Co2Config {
+            transport_kg_per_t_km: Some(0.1),
+            machinery: vec![crate::MachineKind {
+                kind: "excavator".into(),
+                fuel_rate_l_per_h: 18.0,
+                fuel: "Diesel".into(),
+            }],
+            factors: vec![crate::FactorConfig {
+                category: "Concrete".into(),
+                item: "Béton prêt".into(),
+                factor: 300.0,
+                unit: "kgCO2e/m3".into(),
+                transport_t: None,
+                density_kg_per_m3: None,
+            }],
+            segments: vec![crate::SegmentConfig {
+                id: "foundation".into(),
+                design_t: 40.0,
+                design_quantity: 200.0,
+                design_unit: "m3".into(),
+                min_in_site_m: None,
+                max_in_site_m: None,
+            }],
+            ..crate::Co2Config::default()
+        };
+        crate::Report::build(ledger, &config, "s1", crate::PeriodSpec::days(7)).unwrap()
+    }
+
+    fn assert_same_report(a: &crate::Report, b: &crate::Report) {
+        assert_eq!(a.periods.len(), b.periods.len());
+        let close = |x: f64, y: f64| (x - y).abs() <= 1e-9 * x.abs().max(1.0);
+        let rows = a
+            .periods
+            .iter()
+            .map(|p| (p.start.as_str(), &p.breakdown))
+            .chain([("total", &a.total)]);
+        let other = b
+            .periods
+            .iter()
+            .map(|p| (p.start.as_str(), &p.breakdown))
+            .chain([("total", &b.total)]);
+        for ((start_a, x), (start_b, y)) in rows.zip(other) {
+            assert_eq!(start_a, start_b);
+            for (u, v) in [
+                (x.materials_t, y.materials_t),
+                (x.transport_t, y.transport_t),
+                (x.labour_t, y.labour_t),
+                (x.machinery_t, y.machinery_t),
+                (x.energy_t, y.energy_t),
+                (x.total_t, y.total_t),
+            ] {
+                assert!(close(u, v), "period {start_a}: {x:?} vs {y:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn bulk_ingest_matches_row_by_row_recording() {
+        let batch = mixed_batch();
+        let reference = Ledger::open_in_memory().unwrap();
+        let old = ingest_row_by_row(&reference, "s1", "csv", &batch);
+        let mut bulk = Ledger::open_in_memory().unwrap();
+        let new = bulk.ingest_activities("s1", "csv", &batch).unwrap();
+        assert_eq!(new, old);
+        assert_eq!(
+            new.inserted as usize,
+            batch.len(),
+            "identical rows in one batch all count"
+        );
+        // Same entries: keys, sources, sites and activities (ids may differ in order).
+        let strip = |ledger: &Ledger| {
+            let mut entries: Vec<_> = ledger
+                .entries("s1")
+                .unwrap()
+                .into_iter()
+                .map(|e| (e.key, e.site_id, e.source, e.corrects, e.activity))
+                .collect();
+            entries.sort_by(|a, b| a.0.cmp(&b.0));
+            entries
+        };
+        assert_eq!(strip(&bulk), strip(&reference));
+        let report = report_of(&bulk);
+        assert!(
+            report.total.total_t > 0.0
+                && report.total.machinery_t > 0.0
+                && report.total.transport_t > 0.0
+        );
+        assert_same_report(&report, &report_of(&reference));
+        // Idempotent within the bulk path and across paths (ledger files written before the
+        // bulk path keep deduplicating).
+        let again = bulk.ingest_activities("s1", "csv", &batch).unwrap();
+        assert_eq!(
+            again,
+            IngestSummary {
+                inserted: 0,
+                duplicates: batch.len() as u64
+            }
+        );
+        assert_eq!(ingest_row_by_row(&bulk, "s1", "csv", &batch), again);
+        let mut reference = reference;
+        assert_eq!(
+            reference.ingest_activities("s1", "csv", &batch).unwrap(),
+            again
+        );
+        assert_eq!(bulk.count("s1").unwrap(), batch.len() as u64);
+        assert_same_report(&report_of(&bulk), &report);
+        // Another source or site is another key space.
+        let other = bulk
+            .ingest_activities("s1", "csv-2", &batch[..100])
+            .unwrap();
+        assert_eq!(other.inserted, 100);
+    }
+
+    #[test]
+    fn bulk_ingest_of_an_overlapping_batch_adds_only_the_new_rows() {
+        let batch = mixed_batch();
+        let mut bulk = Ledger::open_in_memory().unwrap();
+        let reference = Ledger::open_in_memory().unwrap();
+        // The first 130 rows, then the whole batch: occurrence numbers are per batch, so the
+        // overlap deduplicates exactly as recording row by row does.
+        let first = bulk.ingest_activities("s1", "csv", &batch[..130]).unwrap();
+        assert_eq!(
+            first,
+            ingest_row_by_row(&reference, "s1", "csv", &batch[..130])
+        );
+        let whole = bulk.ingest_activities("s1", "csv", &batch).unwrap();
+        assert_eq!(whole, ingest_row_by_row(&reference, "s1", "csv", &batch));
+        assert_eq!(whole.duplicates, 130);
+        assert_eq!(bulk.count("s1").unwrap(), reference.count("s1").unwrap());
+        assert_same_report(&report_of(&bulk), &report_of(&reference));
     }
 
     #[test]
