@@ -9,7 +9,7 @@ use std::hint::black_box;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use edge::detect::{letterbox_into, Letterbox, OrtDetector, OrtDetectorConfig};
+use edge::detect::{letterbox_into, Letterbox, OrtDetector, OrtDetectorConfig, ResizeScratch};
 use edge::frame::ThermalImage;
 use edge::masks::{mask_fractions_with, MaskScratch, SkyParams};
 use edge::stages::{register_ir_into, Registration, RegistrationStage, UndistortStage};
@@ -140,7 +140,7 @@ fn main() -> anyhow::Result<()> {
     });
     println!("| masks: vegetation + sky, GVI + SOI | 1920×1080 RGB8 | {t:.2} |");
 
-    let (mut resized, mut tensor) = (Vec::new(), Vec::new());
+    let (mut resized, mut tensor) = (ResizeScratch::default(), Vec::new());
     let t = median_ms(runs, || {
         letterbox_into(
             black_box(&rgb),

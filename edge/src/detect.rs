@@ -392,53 +392,64 @@ impl LetterboxTransform {
     }
 }
 
+/// Fixed-point precision of the filter weights: each output sample's weights sum to `1 << 14`.
+const WEIGHT_BITS: u32 = 14;
+/// Fractional bits kept between the vertical and the horizontal pass (u16 intermediate).
+const MID_BITS: u32 = 8;
+
 /// Precomputed taps of a 1-D resampling filter (PIL-style bilinear: a triangle filter whose
-/// support widens with the downscale factor, so downscaling averages instead of aliasing).
-#[derive(Debug, Clone)]
+/// support widens with the downscale factor, so downscaling averages instead of aliasing),
+/// in fixed point.
+#[derive(Debug, Clone, Default)]
 struct Taps {
     /// First source index per output sample.
     start: Vec<u32>,
     /// Number of taps per output sample.
     len: Vec<u32>,
-    /// Weights, `max_len` per output sample.
-    weights: Vec<f32>,
+    /// Weights, `max_len` per output sample, summing to `1 << WEIGHT_BITS`.
+    weights: Vec<u16>,
     max_len: usize,
 }
 
 impl Taps {
+    /// PIL's `precompute_coeffs` for the triangle filter, then quantised so each sample's
+    /// weights sum exactly to `1 << WEIGHT_BITS` (a flat image stays flat).
     fn new(src: u32, dst: u32) -> Self {
-        Self::with_extent(src, src as f64, dst)
-    }
-
-    /// Taps over `src` samples when the resampled span is `extent` samples long (after a
-    /// box reduction whose last box is partial, `extent` < `src`).
-    fn with_extent(src: u32, extent: f64, dst: u32) -> Self {
-        let scale = extent / dst as f64;
+        let scale = src as f64 / dst as f64;
         let filter_scale = scale.max(1.0);
         let support = filter_scale; // triangle support 1.0 scaled
         let max_len = (support * 2.0).ceil() as usize + 1;
         let mut start = Vec::with_capacity(dst as usize);
         let mut len = Vec::with_capacity(dst as usize);
-        let mut weights = vec![0f32; dst as usize * max_len];
+        let mut weights = vec![0u16; dst as usize * max_len];
+        let mut real = vec![0f64; max_len];
+        let one = (1u32 << WEIGHT_BITS) as f64;
         for i in 0..dst as usize {
             let centre = (i as f64 + 0.5) * scale;
             let lo = ((centre - support + 0.5).floor().max(0.0)) as usize;
             let hi = ((centre + support + 0.5).floor() as usize).min(src as usize);
-            let n = (hi - lo).min(max_len);
-            let w = &mut weights[i * max_len..i * max_len + n];
+            let n = hi.saturating_sub(lo).clamp(1, max_len);
             let mut sum = 0.0;
-            for (k, wk) in w.iter_mut().enumerate() {
+            for (k, wk) in real[..n].iter_mut().enumerate() {
                 let x = ((lo + k) as f64 - centre + 0.5) / filter_scale;
-                let t = (1.0 - x.abs()).max(0.0);
-                *wk = t as f32;
-                sum += t;
+                *wk = (1.0 - x.abs()).max(0.0);
+                sum += *wk;
             }
-            if sum > 0.0 {
-                for wk in w.iter_mut() {
-                    *wk = (*wk as f64 / sum) as f32;
+            let w = &mut weights[i * max_len..i * max_len + n];
+            if sum <= 0.0 {
+                w[0] = 1 << WEIGHT_BITS;
+            } else {
+                let mut total = 0u32;
+                for (q, r) in w.iter_mut().zip(&real[..n]) {
+                    *q = (r / sum * one).round() as u16;
+                    total += u32::from(*q);
                 }
+                let biggest = (0..n).fold(0, |b, k| if real[k] > real[b] { k } else { b });
+                // Put the rounding remainder on the largest tap.
+                let fix = (1i32 << WEIGHT_BITS) - total as i32;
+                w[biggest] = (i32::from(w[biggest]) + fix).max(0) as u16;
             }
-            start.push(lo as u32);
+            start.push(lo.min(src.saturating_sub(1) as usize) as u32);
             len.push(n as u32);
         }
         Self {
@@ -448,177 +459,219 @@ impl Taps {
             max_len,
         }
     }
+
+    fn taps(&self, i: usize) -> (usize, &[u16]) {
+        let n = self.len[i] as usize;
+        (
+            self.start[i] as usize,
+            &self.weights[i * self.max_len..i * self.max_len + n],
+        )
+    }
+}
+
+/// Reusable buffers of the fixed-point resize: taps cached for the last (source, output)
+/// size pair and one row of intermediates; nothing is allocated per frame once sizes repeat.
+#[derive(Debug, Clone, Default)]
+pub struct ResizeScratch {
+    key: Option<[u32; 4]>,
+    hx: Taps,
+    vy: Taps,
+    /// Vertical-pass sums of one output row over the full source width (u32).
+    acc: Vec<u32>,
+    /// The same row with `MID_BITS` fractional bits.
+    column: Vec<u16>,
+    /// One output row, interleaved RGB8.
+    row: Vec<u8>,
+}
+
+impl ResizeScratch {
+    fn prepare(&mut self, sw: u32, sh: u32, dw: u32, dh: u32) {
+        if self.key != Some([sw, sh, dw, dh]) {
+            self.hx = Taps::new(sw, dw);
+            self.vy = Taps::new(sh, dh);
+            self.key = Some([sw, sh, dw, dh]);
+        }
+        let src_row = sw as usize * 3;
+        self.acc.resize(src_row, 0);
+        self.column.resize(src_row, 0);
+        self.row.resize(dw as usize * 3, 0);
+    }
+}
+
+/// Fixed-point separable PIL-style bilinear resize of an interleaved RGB8 image, one output
+/// row at a time: vertical pass first (contiguous, vectorises) keeping `MID_BITS` fractional
+/// bits, then the horizontal pass rounded to 8 bits; `emit(y, row)` receives each output row.
+/// Matches PIL's `resize(BILINEAR)` to within one grey level.
+fn resize_rows(
+    src: &image::RgbImage,
+    dst_w: u32,
+    dst_h: u32,
+    scratch: &mut ResizeScratch,
+    emit: impl FnMut(usize, &[u8]),
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above); the function is the portable
+        // integer code compiled with AVX2 enabled, so its result is bit-identical.
+        unsafe { resize_rows_avx2(src, dst_w, dst_h, scratch, emit) };
+        return;
+    }
+    resize_rows_portable(src, dst_w, dst_h, scratch, emit)
+}
+
+/// [`resize_rows_portable`] compiled with AVX2 (the vertical pass vectorises 8 lanes wide).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn resize_rows_avx2(
+    src: &image::RgbImage,
+    dst_w: u32,
+    dst_h: u32,
+    scratch: &mut ResizeScratch,
+    emit: impl FnMut(usize, &[u8]),
+) {
+    resize_rows_portable(src, dst_w, dst_h, scratch, emit)
+}
+
+/// The resize itself (integer arithmetic only, so every instruction set gives the same bytes).
+#[inline(always)]
+fn resize_rows_portable(
+    src: &image::RgbImage,
+    dst_w: u32,
+    dst_h: u32,
+    scratch: &mut ResizeScratch,
+    mut emit: impl FnMut(usize, &[u8]),
+) {
+    let (sw, sh) = src.dimensions();
+    if sw == 0 || sh == 0 || dst_w == 0 || dst_h == 0 {
+        return;
+    }
+    scratch.prepare(sw, sh, dst_w, dst_h);
+    let s = src.as_raw();
+    let row_len = sw as usize * 3;
+    let ResizeScratch {
+        hx,
+        vy,
+        acc,
+        column,
+        row,
+        ..
+    } = scratch;
+    let mid_round = 1u32 << (WEIGHT_BITS - MID_BITS - 1);
+    let out_shift = WEIGHT_BITS + MID_BITS;
+    let out_round = 1u32 << (out_shift - 1);
+    for y in 0..dst_h as usize {
+        let (lo, w) = vy.taps(y);
+        let first = &s[lo * row_len..(lo + 1) * row_len];
+        let w0 = u32::from(w[0]);
+        for (a, &v) in acc.iter_mut().zip(first) {
+            *a = u32::from(v) * w0;
+        }
+        for (k, &wk) in w.iter().enumerate().skip(1) {
+            let r = &s[(lo + k) * row_len..(lo + k + 1) * row_len];
+            let wk = u32::from(wk);
+            for (a, &v) in acc.iter_mut().zip(r) {
+                *a += u32::from(v) * wk;
+            }
+        }
+        for (c, &a) in column.iter_mut().zip(acc.iter()) {
+            *c = ((a + mid_round) >> (WEIGHT_BITS - MID_BITS)) as u16;
+        }
+        for (x, out) in row.chunks_exact_mut(3).enumerate() {
+            let (lo, w) = hx.taps(x);
+            let px = &column[lo * 3..(lo + w.len()) * 3];
+            let (mut r, mut g, mut b) = (out_round, out_round, out_round);
+            for (&wk, p) in w.iter().zip(px.chunks_exact(3)) {
+                let wk = u32::from(wk);
+                r += u32::from(p[0]) * wk;
+                g += u32::from(p[1]) * wk;
+                b += u32::from(p[2]) * wk;
+            }
+            out[0] = (r >> out_shift).min(255) as u8;
+            out[1] = (g >> out_shift).min(255) as u8;
+            out[2] = (b >> out_shift).min(255) as u8;
+        }
+        emit(y, row);
+    }
 }
 
 /// Resizes an interleaved RGB8 image with the PIL-style bilinear filter into `dst`
-/// (`dst_w*dst_h*3` bytes). Separable like PIL: horizontal pass rounded to 8-bit rows, then
-/// vertical, so results match PIL's `resize(BILINEAR)` to within rounding.
-pub fn resize_rgb_bilinear(src: &image::RgbImage, dst_w: u32, dst_h: u32, dst: &mut Vec<u8>) {
-    let (sw, sh) = src.dimensions();
-    // Large downscales first reduce by an integer box (PIL's `reducing_gap`), so the
-    // triangle filter runs on a small image: same look, a fraction of the work.
-    let factor =
-        ((sw as f64 / dst_w as f64).min(sh as f64 / dst_h as f64) / REDUCING_GAP).floor() as u32;
-    if factor >= 2 {
-        let reduced = box_reduce_rgb(src, factor);
-        let (rw, rh) = reduced.dimensions();
-        let hx = Taps::with_extent(rw, sw as f64 / factor as f64, dst_w);
-        let vy = Taps::with_extent(rh, sh as f64 / factor as f64, dst_h);
-        return resample_rgb(&reduced, &hx, &vy, dst_w, dst_h, dst);
-    }
-    let hx = Taps::new(sw, dst_w);
-    let vy = Taps::new(sh, dst_h);
-    resample_rgb(src, &hx, &vy, dst_w, dst_h, dst)
-}
-
-/// Downscale ratio above which [`resize_rgb_bilinear`] box-reduces first: the box factor is
-/// `floor(ratio / REDUCING_GAP)` (PIL's `reducing_gap`; 2 is "hard to tell apart").
-pub const REDUCING_GAP: f64 = 1.5;
-
-/// Mean over `n`×`n` boxes (partial boxes at the right and bottom edges average the pixels
-/// they have), PIL's `Image.reduce(n)`.
-pub fn box_reduce_rgb(src: &image::RgbImage, n: u32) -> image::RgbImage {
-    let (sw, sh) = src.dimensions();
-    let n = n.clamp(1, 15); // u16 sums: 15·15·255 < 65536
-    let (rw, rh) = (sw.div_ceil(n), sh.div_ceil(n));
-    let s = src.as_raw();
-    let row_len = sw as usize * 3;
-    let nu = n as usize;
-    let mut out = vec![0u8; rw as usize * rh as usize * 3];
-    // Column sums over the box's rows (u16: vectorises), then sums over the box's columns.
-    let mut acc = vec![0u16; row_len];
-    let mut box_sums = vec![0u16; rw as usize * 3];
-    for ry in 0..rh as usize {
-        let y0 = ry * nu;
-        let y1 = (y0 + nu).min(sh as usize);
-        acc.iter_mut().for_each(|a| *a = 0);
-        for y in y0..y1 {
-            for (a, &v) in acc.iter_mut().zip(&s[y * row_len..(y + 1) * row_len]) {
-                *a += v as u16;
-            }
-        }
-        box_sums.iter_mut().for_each(|b| *b = 0);
-        for (x, px) in acc.chunks_exact(3).enumerate() {
-            let b = &mut box_sums[(x / nu) * 3..(x / nu) * 3 + 3];
-            b[0] += px[0];
-            b[1] += px[1];
-            b[2] += px[2];
-        }
-        let rows = (y1 - y0) as u32;
-        let orow = &mut out[ry * rw as usize * 3..(ry + 1) * rw as usize * 3];
-        for (rx, (o, b)) in orow
-            .chunks_exact_mut(3)
-            .zip(box_sums.chunks_exact(3))
-            .enumerate()
-        {
-            let cols = (sw as usize - rx * nu).min(nu) as u32;
-            let count = rows * cols;
-            for c in 0..3 {
-                o[c] = ((b[c] as u32 + count / 2) / count) as u8;
-            }
-        }
-    }
-    image::RgbImage::from_raw(rw, rh, out).unwrap_or_default()
-}
-
-/// The separable triangle-filter resample behind [`resize_rgb_bilinear`].
-fn resample_rgb(
+/// (`dst_w*dst_h*3` bytes), with the same fixed-point code as [`letterbox_into`].
+pub fn resize_rgb_bilinear(
     src: &image::RgbImage,
-    hx: &Taps,
-    vy: &Taps,
     dst_w: u32,
     dst_h: u32,
+    scratch: &mut ResizeScratch,
     dst: &mut Vec<u8>,
 ) {
-    let (sw, sh) = src.dimensions();
-    let s = src.as_raw();
-    // Horizontal pass over only the source rows the vertical pass will read.
-    let mut tmp = vec![0u8; sh as usize * dst_w as usize * 3];
-    let row_needed = {
-        let mut need = vec![false; sh as usize];
-        for i in 0..dst_h as usize {
-            let lo = vy.start[i] as usize;
-            for flag in &mut need[lo..lo + vy.len[i] as usize] {
-                *flag = true;
-            }
-        }
-        need
-    };
-    for y in 0..sh as usize {
-        if !row_needed[y] {
-            continue;
-        }
-        let srow = &s[y * sw as usize * 3..(y + 1) * sw as usize * 3];
-        let trow = &mut tmp[y * dst_w as usize * 3..(y + 1) * dst_w as usize * 3];
-        for x in 0..dst_w as usize {
-            let lo = hx.start[x] as usize;
-            let n = hx.len[x] as usize;
-            let w = &hx.weights[x * hx.max_len..x * hx.max_len + n];
-            let (mut r, mut g, mut b) = (0f32, 0f32, 0f32);
-            for (k, &wk) in w.iter().enumerate() {
-                let p = (lo + k) * 3;
-                r += wk * srow[p] as f32;
-                g += wk * srow[p + 1] as f32;
-                b += wk * srow[p + 2] as f32;
-            }
-            trow[x * 3] = r.round().clamp(0.0, 255.0) as u8;
-            trow[x * 3 + 1] = g.round().clamp(0.0, 255.0) as u8;
-            trow[x * 3 + 2] = b.round().clamp(0.0, 255.0) as u8;
-        }
-    }
     let row_len = dst_w as usize * 3;
     dst.clear();
     dst.resize(dst_h as usize * row_len, 0);
-    let mut acc = vec![0f32; row_len];
-    for y in 0..dst_h as usize {
-        let lo = vy.start[y] as usize;
-        let n = vy.len[y] as usize;
-        let w = &vy.weights[y * vy.max_len..y * vy.max_len + n];
-        acc.iter_mut().for_each(|a| *a = 0.0);
-        for (k, &wk) in w.iter().enumerate() {
-            let trow = &tmp[(lo + k) * row_len..(lo + k + 1) * row_len];
-            for (a, &t) in acc.iter_mut().zip(trow) {
-                *a += wk * t as f32;
-            }
-        }
-        for (d, &a) in dst[y * row_len..(y + 1) * row_len].iter_mut().zip(&acc) {
-            *d = a.round().clamp(0.0, 255.0) as u8;
-        }
-    }
+    resize_rows(src, dst_w, dst_h, scratch, |y, row| {
+        dst[y * row_len..(y + 1) * row_len].copy_from_slice(row)
+    });
 }
 
 /// Letterboxes `image` into a planar NCHW f32 tensor of `input_w`×`input_h` (written into
-/// `tensor`, reused between frames) and returns where the image landed.
+/// `tensor`, reused between frames): the resize writes each output row straight into the
+/// three channel planes, and only the padding is filled separately. Returns where the
+/// image landed.
 pub fn letterbox_into(
     image: &image::RgbImage,
     input_w: u32,
     input_h: u32,
     style: Letterbox,
-    resized: &mut Vec<u8>,
+    scratch: &mut ResizeScratch,
     tensor: &mut Vec<f32>,
 ) -> LetterboxTransform {
     let t = LetterboxTransform::new(image.width(), image.height(), input_w, input_h, style);
     let [rw, rh] = t.resized_size;
-    resize_rgb_bilinear(image, rw, rh, resized);
-    let plane = input_w as usize * input_h as usize;
+    let (iw, plane) = (input_w as usize, input_w as usize * input_h as usize);
     let (pad_value, norm, bgr) = match style {
         Letterbox::YoloxTopLeftBgr => (114.0, 1.0, true),
         Letterbox::CentredRgbUnit => (114.0 / 255.0, 1.0 / 255.0, false),
     };
-    tensor.clear();
+    // Same length every frame: no allocation after the first.
     tensor.resize(plane * 3, pad_value);
     let (px, py) = (t.pad_px[0] as usize, t.pad_px[1] as usize);
+    let (rw, rh) = (rw as usize, rh as usize);
     for c in 0..3 {
-        let src_c = if bgr { 2 - c } else { c };
         let out = &mut tensor[c * plane..(c + 1) * plane];
-        for y in 0..rh as usize {
-            let srow = &resized[y * rw as usize * 3..(y + 1) * rw as usize * 3];
-            let orow = &mut out[(y + py) * input_w as usize + px..][..rw as usize];
-            for (o, p) in orow.iter_mut().zip(srow.chunks_exact(3)) {
-                *o = p[src_c] as f32 * norm;
+        for (y, orow) in out.chunks_exact_mut(iw).enumerate() {
+            if y < py || y >= py + rh {
+                orow.fill(pad_value);
+            } else {
+                orow[..px].fill(pad_value);
+                orow[px + rw..].fill(pad_value);
             }
         }
     }
+    let lut: [f32; 256] = std::array::from_fn(|v| v as f32 * norm);
+    let (first, rest) = tensor.split_at_mut(plane);
+    let (second, third) = rest.split_at_mut(plane);
+    let planes: [&mut [f32]; 3] = if bgr {
+        [third, second, first] // plane of R, G, B
+    } else {
+        [first, second, third]
+    };
+    let [pr, pg, pb] = planes;
+    resize_rows(image, rw as u32, rh as u32, scratch, |y, row| {
+        let at = (y + py) * iw + px;
+        let (r, g, b) = (
+            &mut pr[at..at + rw],
+            &mut pg[at..at + rw],
+            &mut pb[at..at + rw],
+        );
+        for (((p, r), g), b) in row
+            .chunks_exact(3)
+            .zip(r.iter_mut())
+            .zip(g.iter_mut())
+            .zip(b.iter_mut())
+        {
+            *r = lut[p[0] as usize];
+            *g = lut[p[1] as usize];
+            *b = lut[p[2] as usize];
+        }
+    });
     t
 }
 
@@ -898,7 +951,7 @@ pub struct OrtDetector {
     letterbox: Letterbox,
     decode: DecodeParams,
     class_map: ClassMap,
-    resized: Vec<u8>,
+    resize: ResizeScratch,
     tensor: Vec<f32>,
     last_timings: DetectTimings,
 }
@@ -987,7 +1040,7 @@ impl OrtDetector {
             letterbox,
             decode: config.decode,
             class_map,
-            resized: Vec::new(),
+            resize: ResizeScratch::default(),
             tensor: Vec::new(),
             last_timings: DetectTimings::default(),
         })
@@ -1031,7 +1084,7 @@ impl OrtDetector {
             self.input_w,
             self.input_h,
             self.letterbox,
-            &mut self.resized,
+            &mut self.resize,
             &mut self.tensor,
         );
         let t1 = Instant::now();
@@ -1190,7 +1243,7 @@ mod tests {
     #[test]
     fn letterbox_yolox_top_left_bgr() {
         let img = image::RgbImage::from_fn(8, 4, |_, _| image::Rgb([10, 20, 30]));
-        let (mut r, mut t) = (Vec::new(), Vec::new());
+        let (mut r, mut t) = (ResizeScratch::default(), Vec::new());
         let lb = letterbox_into(&img, 16, 16, Letterbox::YoloxTopLeftBgr, &mut r, &mut t);
         assert_eq!(lb.scale, 2.0);
         assert_eq!(lb.resized_size, [16, 8]);
@@ -1216,24 +1269,50 @@ mod tests {
             }
         });
         let mut out = Vec::new();
-        resize_rgb_bilinear(&img, 4, 4, &mut out);
+        resize_rgb_bilinear(&img, 4, 4, &mut ResizeScratch::default(), &mut out);
         for v in &out[12..36] {
             assert!((*v as i32 - 100).abs() <= 15, "{v}");
         }
     }
 
     #[test]
-    fn box_reduce_averages_partial_boxes() {
-        let img = image::RgbImage::from_fn(5, 3, |x, y| image::Rgb([(10 * x + y) as u8, 0, 255]));
-        let r = box_reduce_rgb(&img, 2);
-        assert_eq!(r.dimensions(), (3, 2));
-        assert_eq!(r.get_pixel(0, 0).0, [6, 0, 255]); // (0+1+10+11)/4 = 5.5 → 6
-        assert_eq!(r.get_pixel(2, 1).0, [42, 0, 255]); // lone corner pixel (4, 2)
-                                                       // A big downscale goes through the box path and keeps a flat colour flat.
+    fn fixed_point_resize_keeps_flat_flat_and_matches_float_filter() {
+        // A big downscale keeps a flat colour exactly flat (weights sum to 1 exactly).
         let flat = image::RgbImage::from_pixel(1920, 1080, image::Rgb([7, 99, 200]));
-        let mut out = Vec::new();
-        resize_rgb_bilinear(&flat, 416, 234, &mut out);
+        let (mut scratch, mut out) = (ResizeScratch::default(), Vec::new());
+        resize_rgb_bilinear(&flat, 416, 234, &mut scratch, &mut out);
         assert!(out.chunks_exact(3).all(|p| p == [7, 99, 200]));
+        // On a ramp the result is within one grey level of the float triangle filter.
+        let (sw, sh, dw, dh) = (97u32, 61u32, 40u32, 25u32);
+        let img = image::RgbImage::from_fn(sw, sh, |x, y| {
+            image::Rgb([(x * 2 + y) as u8, (y * 4) as u8, ((x * y) % 256) as u8])
+        });
+        resize_rgb_bilinear(&img, dw, dh, &mut scratch, &mut out);
+        let tri = |src: u32, dst: u32, i: u32| -> Vec<(u32, f64)> {
+            let scale = src as f64 / dst as f64;
+            let fs = scale.max(1.0);
+            let c = (i as f64 + 0.5) * scale;
+            let taps: Vec<(u32, f64)> = (0..src)
+                .map(|j| (j, (1.0 - ((j as f64 - c + 0.5) / fs).abs()).max(0.0)))
+                .filter(|t| t.1 > 0.0)
+                .collect();
+            let sum: f64 = taps.iter().map(|t| t.1).sum();
+            taps.into_iter().map(|(j, w)| (j, w / sum)).collect()
+        };
+        for y in 0..dh {
+            for x in 0..dw {
+                for c in 0..3 {
+                    let mut want = 0.0;
+                    for (sy, wy) in tri(sh, dh, y) {
+                        for (sx, wx) in tri(sw, dw, x) {
+                            want += wy * wx * img.get_pixel(sx, sy)[c] as f64;
+                        }
+                    }
+                    let got = out[((y * dw + x) * 3 + c as u32) as usize] as f64;
+                    assert!((got - want).abs() <= 1.0, "({x},{y},{c}) {got} vs {want}");
+                }
+            }
+        }
     }
 
     #[test]
