@@ -342,22 +342,29 @@ impl Ledger {
         source: &str,
         activities: impl IntoIterator<Item = &'a Activity>,
     ) -> Result<IngestSummary, LedgerError> {
-        let activities = activities.into_iter();
+        let activities: Vec<&Activity> = activities.into_iter().collect();
+        let uid_prefix = uid_prefix(site_id, source);
+        // The two SHA-256 per row (content digest, uid) are independent across rows: spread
+        // them over the cores; dedup and interning stay sequential (batch order matters).
+        let hashed = hash_rows(&activities, &uid_prefix);
         let mut texts = Interner::default();
         let mut seen: HashMap<u128, u32, DigestHash> =
-            HashMap::with_capacity_and_hasher(activities.size_hint().0, DigestHash);
-        let uid_prefix = uid_prefix(site_id, source);
+            HashMap::with_capacity_and_hasher(activities.len(), DigestHash);
         let mut key = String::with_capacity(44);
-        let mut batch: Vec<Pending> = Vec::with_capacity(activities.size_hint().0);
-        for activity in activities {
-            let digest = content_digest(activity);
+        let mut batch: Vec<Pending> = Vec::with_capacity(activities.len());
+        for (activity, (digest, first_uid)) in activities.iter().zip(hashed) {
             let count = seen.entry(u128::from_be_bytes(digest)).or_insert(0);
             let occurrence = *count;
             *count += 1;
-            key.clear();
-            push_key(&mut key, &digest, occurrence);
+            let uid = if occurrence == 0 {
+                first_uid
+            } else {
+                key.clear();
+                push_key(&mut key, &digest, occurrence);
+                uid_with_prefix(&uid_prefix, &key)
+            };
             batch.push(Pending {
-                uid: u128::from_be_bytes(uid_with_prefix(&uid_prefix, &key)),
+                uid: u128::from_be_bytes(uid),
                 digest,
                 occurrence,
                 time_us: activity.time_us,
@@ -613,6 +620,49 @@ fn uid_with_prefix(prefix: &Sha256, key: &str) -> [u8; 16] {
     let mut out = [0u8; 16];
     out.copy_from_slice(&digest[..16]);
     out
+}
+
+/// Below this many rows a bulk ingest hashes on the calling thread only.
+const PARALLEL_HASH_MIN_ROWS: usize = 20_000;
+
+/// (content digest, uid of occurrence 0) of every row, in order; on up to 4 threads for
+/// large batches.
+fn hash_rows(activities: &[&Activity], uid_prefix: &Sha256) -> Vec<([u8; 16], [u8; 16])> {
+    let hash_chunk = |chunk: &[&Activity]| -> Vec<([u8; 16], [u8; 16])> {
+        let mut key = String::with_capacity(44);
+        chunk
+            .iter()
+            .map(|activity| {
+                let digest = content_digest(activity);
+                key.clear();
+                push_key(&mut key, &digest, 0);
+                (digest, uid_with_prefix(uid_prefix, &key))
+            })
+            .collect()
+    };
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(4);
+    if threads < 2 || activities.len() < PARALLEL_HASH_MIN_ROWS {
+        return hash_chunk(activities);
+    }
+    let chunk_len = activities.len().div_ceil(threads);
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = activities
+            .chunks(chunk_len)
+            .map(|chunk| scope.spawn(move || hash_chunk(chunk)))
+            .collect();
+        let mut out = Vec::with_capacity(activities.len());
+        for handle in handles {
+            match handle.join() {
+                Ok(part) => out.extend(part),
+                // Hashing does not panic; if it ever did, keep the panic.
+                Err(panic) => std::panic::resume_unwind(panic),
+            }
+        }
+        out
+    })
 }
 
 /// Rows per multi-row `INSERT` of a bulk ingest: 64 × 9 + 3 = 579 parameters, under the
@@ -1115,6 +1165,48 @@ mod tests {
             .ingest_activities("s1", "csv-2", &batch[..100])
             .unwrap();
         assert_eq!(other.inserted, 100);
+    }
+
+    #[test]
+    fn bulk_ingest_hashing_on_threads_matches_row_by_row() {
+        // Large enough for the threaded hashing; identical rows straddle the chunk borders.
+        let batch: Vec<Activity> = (0..PARALLEL_HASH_MIN_ROWS as i64 + 3_001)
+            .map(|i| Activity {
+                time_us: (i / 3) * 1_000_000,
+                kind: ActivityKind::Energy,
+                item: "Electricity".into(),
+                quantity: Some((i % 2) as f64),
+                unit: "kWh".into(),
+                distance_km: None,
+                segment: None,
+            })
+            .collect();
+        let reference = Ledger::open_in_memory().unwrap();
+        let old = ingest_row_by_row(&reference, "s1", "csv", &batch);
+        let mut bulk = Ledger::open_in_memory().unwrap();
+        assert_eq!(bulk.ingest_activities("s1", "csv", &batch).unwrap(), old);
+        let keys = |ledger: &Ledger| {
+            let mut keys: Vec<String> = ledger
+                .entries("s1")
+                .unwrap()
+                .into_iter()
+                .map(|e| e.key)
+                .collect();
+            keys.sort();
+            keys
+        };
+        let bulk_keys = keys(&bulk);
+        assert!(
+            bulk_keys.iter().any(|k| k.ends_with("#1")),
+            "the batch has repeated rows"
+        );
+        assert_eq!(bulk_keys, keys(&reference));
+        assert_eq!(
+            bulk.ingest_activities("s1", "csv", &batch)
+                .unwrap()
+                .duplicates,
+            batch.len() as u64
+        );
     }
 
     #[test]
