@@ -64,6 +64,18 @@ fn make_csv(n: usize) -> String {
     out
 }
 
+/// This process's user + system CPU time in seconds (Linux `/proc/self/stat`, ticks of
+/// 1/100 s), or `None` elsewhere: on a shared machine CPU time is steadier than wall time.
+fn cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the `(comm)`: state is field 3, utime 14, stime 15.
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0)
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let n: usize = std::env::var("CO2_BENCH_RECORDS")
         .ok()
@@ -76,6 +88,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("ledger.db");
 
+    let cpu0 = cpu_s();
     let t0 = Instant::now();
     let mut activities = Vec::with_capacity(n);
     for_each_csv_row(csv.as_bytes(), |row| {
@@ -100,6 +113,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let summary = ledger.ingest_activities("bench-site", "csv", &activities)?;
     let t_ingest = t1.elapsed();
 
+    let cpu_ingest = cpu_s();
     let t2 = Instant::now();
     let again = ledger.ingest_activities("bench-site", "csv", &activities)?;
     let t_reingest = t2.elapsed();
@@ -112,9 +126,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     })?;
     let t_scan = t_scan0.elapsed();
 
+    let cpu_scan = cpu_s();
     let t3 = Instant::now();
     let report = Report::build(&ledger, &cfg, "bench-site", PeriodSpec::days(14))?;
     let t_report = t3.elapsed();
+    let cpu_report = cpu_s();
 
     let total = t_parse + t_ingest + t_report;
     println!(
@@ -142,6 +158,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "parse+ingest+report: {:.3} s (target <= 5 s)",
         total.as_secs_f64()
     );
+    match (cpu0, cpu_ingest, cpu_scan, cpu_report) {
+        (Some(a), Some(b), Some(c), Some(d)) => println!(
+            "CPU time of parse+ingest+report: {:.2} s (all threads; wall above includes waiting for the shared cores)",
+            (b - a) + (d - c)
+        ),
+        _ => println!("CPU time: unavailable (no /proc/self/stat)"),
+    }
     drop(ledger);
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
