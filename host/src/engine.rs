@@ -36,7 +36,7 @@ const MAX_MOVING_RAYS: usize = 64;
 type MovingRay = (Ray, f64, u64);
 
 /// Per-track values read before the per-track update: id, class, position, velocity, confirmed.
-type TrackRow = (u64, String, Vector3<f64>, Vector3<f64>, bool);
+type TrackRow = (u64, String, Vector3<f64>, Vector3<f64>, bool, u64);
 
 /// What ingest tells the engine.
 #[derive(Debug, Clone, PartialEq)]
@@ -204,6 +204,8 @@ pub struct Engine {
     activity: Activity,
     last_group_us: Option<u64>,
     history_due_us: HashMap<u64, u64>,
+    /// Confirmed tracks whose tentative span (first seen → confirmed) is in the activity.
+    activity_credited: HashSet<u64>,
     store: Option<Store>,
     store_errors: u64,
     unsaved_history: Vec<TrackView>,
@@ -273,6 +275,7 @@ impl Engine {
             },
             last_group_us: None,
             history_due_us: HashMap::new(),
+            activity_credited: HashSet::new(),
             store,
             store_errors: 0,
             unsaved_history: Vec::new(),
@@ -722,6 +725,10 @@ impl Engine {
                 point_m: fix.point_m,
                 cov_m2: fix.cov_m2,
                 views: fix.views,
+                extent_m: c
+                    .members
+                    .first()
+                    .map_or(0.0, |&i| obs[i].footprint_radius_m),
                 time_us: t_us,
             });
         }
@@ -820,6 +827,7 @@ impl Engine {
             self.push_events(events);
             self.operating.remove(&t.id);
             self.history_due_us.remove(&t.id);
+            self.activity_credited.remove(&t.id);
         }
 
         // Per-track state: machine operating state, zones, history, activity.
@@ -838,11 +846,19 @@ impl Engine {
                     t.position(),
                     t.velocity(),
                     t.confirmed,
+                    t.first_seen_us,
                 )
             })
             .collect();
-        for (id, class, pos, vel, confirmed) in tracks {
+        for (id, class, pos, vel, confirmed, first_seen_us) in tracks {
             let kind = self.kind_of(&class);
+            // The object was there while its track was tentative: once confirmed, that span
+            // counts too (else every track start loses `confirm_hits` frames of activity).
+            let tentative_s = if confirmed && self.activity_credited.insert(id) {
+                (t_us.saturating_sub(first_seen_us) as f64 / 1e6 - dt_s).clamp(0.0, 5.0)
+            } else {
+                0.0
+            };
             if kind == ObjectKind::Machine {
                 let moving = vel.xy().norm() > self.settings.machine_moving_m_per_s;
                 let r = self.settings.engine_heat_radius_m;
@@ -862,11 +878,11 @@ impl Engine {
                         .activity
                         .machine_operating_seconds
                         .entry(class.clone())
-                        .or_insert(0.0) += dt_s;
+                        .or_insert(0.0) += dt_s + tentative_s;
                 }
             }
             if confirmed && kind == ObjectKind::Worker {
-                self.activity.worker_seconds += dt_s;
+                self.activity.worker_seconds += dt_s + tentative_s;
             }
             if confirmed {
                 let (events, alerts) =

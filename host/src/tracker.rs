@@ -12,6 +12,9 @@ pub struct Measurement {
     pub point_m: Vector3<f64>,
     pub cov_m2: Matrix3<f64>,
     pub views: u32,
+    /// Horizontal half-size of the object (footprint radius), metres: two tracks of one
+    /// class closer than this are one big object seen twice.
+    pub extent_m: f64,
     /// Fix time, host clock, UTC µs.
     pub time_us: u64,
 }
@@ -66,6 +69,8 @@ pub struct Track {
     pub views: u32,
     /// Consecutive updates spent within `merge_distance_m` of an older track.
     pub near_older: u32,
+    /// Horizontal half-size of the object, metres (from its measurements).
+    pub extent_m: f64,
 }
 
 impl Track {
@@ -228,10 +233,16 @@ impl Tracker {
                 // another measurement is a split view of that object, not a new one.
                 let split = (0..rows)
                     .any(|r| costs[r * cols + c].is_finite() && self.tracks[ti[r]].confirmed);
-                if split {
+                let meas = &measurements[m];
+                // A big object's off-centre fix (one view of a 6 m machine) lands beside its
+                // own track: within twice its extent it is that object, not a new one.
+                let beside = ti.iter().any(|&t| {
+                    let d = (self.tracks[t].position() - meas.point_m).xy().norm();
+                    meas.extent_m >= 0.5 && d < 2.0 * meas.extent_m.min(self.tracks[t].extent_m)
+                });
+                if split || beside {
                     continue;
                 }
-                let meas = &measurements[m];
                 let mut p = Matrix6::zeros();
                 p.fixed_view_mut::<3, 3>(0, 0).copy_from(&meas.cov_m2);
                 for i in 3..6 {
@@ -254,6 +265,7 @@ impl Tracker {
                     confirmed: self.params.confirm_hits <= 1,
                     views: meas.views,
                     near_older: 0,
+                    extent_m: meas.extent_m,
                 });
             }
         }
@@ -273,7 +285,8 @@ impl Tracker {
                     a.id != b.id
                         && a.class == b.class
                         && (b.first_seen_us, b.id) < (a.first_seen_us, a.id)
-                        && (a.position() - b.position()).norm() < self.params.merge_distance_m
+                        && (a.position() - b.position()).norm()
+                            < self.params.merge_distance_m.max(a.extent_m.min(b.extent_m))
                 })
             })
             .collect();
@@ -324,6 +337,7 @@ mod tests {
             point_m: Vector3::new(x, y, 0.0),
             cov_m2: Matrix3::identity() * 0.01,
             views: 2,
+            extent_m: 0.2,
             time_us: t,
         }
     }

@@ -56,6 +56,12 @@ impl Default for AssocParams {
 }
 
 impl Observation {
+    /// Largest ray distance at which this observation may join a cluster: big objects (a
+    /// 7 m truck) have box-centre rays that miss each other by up to their half-size, metres.
+    pub fn ray_gate_m(&self, p: &AssocParams) -> f64 {
+        p.max_ray_distance_m.max(1.5 * self.footprint_radius_m)
+    }
+
     /// Ground fix of the box bottom, pushed back by the footprint radius.
     pub fn ground_point(&self, p: &AssocParams) -> Option<Vector3<f64>> {
         let g = ground_fix(&self.foot, p.ground_z_m, p.max_range_m)?;
@@ -150,8 +156,8 @@ pub fn associate(
                     };
                 }
             }
-            let assignment =
-                hungarian::assign_with_miss(&costs, rows, cols, 2.0 * p.max_ray_distance_m);
+            let gate_m = obs[members[0]].ray_gate_m(p);
+            let assignment = hungarian::assign_with_miss(&costs, rows, cols, 2.0 * gate_m);
             let mut taken = vec![false; cols];
             for (r, a) in assignment.iter().enumerate() {
                 if let Some(c) = *a {
@@ -199,7 +205,7 @@ fn seed_cost(o: &Observation, seed: &Vector3<f64>, p: &AssocParams) -> f64 {
         }
         (v - d * v.dot(&d)).norm()
     };
-    if lateral > p.max_ray_distance_m {
+    if lateral > o.ray_gate_m(p) {
         return f64::INFINITY;
     }
     let ground = match o.ground_point(p) {
@@ -244,7 +250,7 @@ fn pair_cost(
             return f64::INFINITY;
         }
         let d = o.centre.distance_to(c);
-        if d > p.max_ray_distance_m {
+        if d > o.ray_gate_m(p) {
             return f64::INFINITY;
         }
         return ground_term(Some(Vector3::new(c.x, c.y, p.ground_z_m)))
@@ -254,7 +260,7 @@ fn pair_cost(
     let (d, mid, ta, tb) = ray_ray(&a.centre, &o.centre);
     let sharp = angle_deg(&a.centre.dir, &o.centre.dir) < p.min_angle_deg;
     if !sharp {
-        if ta <= 0.0 || tb <= 0.0 || d > p.max_ray_distance_m {
+        if ta <= 0.0 || tb <= 0.0 || d > o.ray_gate_m(p) {
             return f64::INFINITY;
         }
         if o.on_ground && (mid.z < p.ground_z_m - 0.5 || mid.z > p.ground_z_m + 15.0) {
