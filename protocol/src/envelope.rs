@@ -13,8 +13,10 @@
 //!
 //! `counter` is the per-session, per-direction frame counter (0 for unauthenticated
 //! handshake frames, then 1, 2, … strictly increasing); `time_us` repeats the message's own
-//! timestamp (capture time, send time) or is 0 for messages without one, so a router can
-//! order frames without decoding bodies.
+//! timestamp (send time) or is 0 for messages without one, so a router can order frames
+//! without decoding bodies — except for `FrameReport`, the one message whose size is
+//! budgeted: its capture time travels only in the body and the header says 0 (7 bytes saved
+//! on every report; see [`Header::for_message`]).
 
 use serde::{Deserialize, Serialize};
 
@@ -260,7 +262,11 @@ impl Header {
             kind: message.kind() as u8,
             device,
             counter,
-            time_us: message.time_us().unwrap_or(0),
+            time_us: match message {
+                // The capture time is in the body; repeating it would cost 8 bytes a report.
+                Message::FrameReport(_) => 0,
+                _ => message.time_us().unwrap_or(0),
+            },
         }
     }
 
@@ -342,8 +348,11 @@ mod tests {
         assert_eq!(back, msg);
         assert_eq!(header.device, 300);
         assert_eq!(header.counter, 9);
-        assert_eq!(header.time_us, 1_765_000_000_000_000);
+        assert_eq!(header.time_us, 0, "a report's capture time travels only in its body");
         assert_eq!(header.kind, MessageKind::FrameReport as u8);
+        let health = Message::Ack(Ack { seq: 3, host_time_us: 42 });
+        let (header, _) = decode_plain(&encode_plain(&health, 300, 10).unwrap()).unwrap();
+        assert_eq!(header.time_us, 42, "other messages repeat their timestamp");
     }
 
     #[test]
