@@ -43,13 +43,19 @@ fn main() {
         let actors = world.state_at(k as f64 * 0.2);
         std::hint::black_box(rgb.render_rgb(&actors, k));
     }
-    println!("render RGB frame: {:.2} ms", t.elapsed().as_secs_f64() * 1e3 / n as f64);
+    println!(
+        "render RGB frame: {:.2} ms",
+        t.elapsed().as_secs_f64() * 1e3 / n as f64
+    );
     let t = Instant::now();
     for k in 0..n {
         let actors = world.state_at(k as f64 * 0.2);
         std::hint::black_box(ir.render_ir(&actors, k));
     }
-    println!("render IR frame: {:.2} ms", t.elapsed().as_secs_f64() * 1e3 / n as f64);
+    println!(
+        "render IR frame: {:.2} ms",
+        t.elapsed().as_secs_f64() * 1e3 / n as f64
+    );
     let stage = match edge::stages::UndistortStage::new(&rig.rgb, 0.0) {
         Ok(s) => s,
         Err(e) => {

@@ -122,8 +122,14 @@ impl GroundTruthDetector {
             }
             DetectorImage::Raw => {
                 let view = &self.view;
-                self.truth
-                    .detect_with(view, |a| crate::truth::distorted_box(view, a), w, h, &actors, index)
+                self.truth.detect_with(
+                    view,
+                    |a| crate::truth::distorted_box(view, a),
+                    w,
+                    h,
+                    &actors,
+                    index,
+                )
             }
         };
         dets.retain(|d| {
@@ -225,7 +231,10 @@ waypoints = [[6.0, 6.0], [14.0, 10.0]]
         let cx = ((exact[0] + exact[2]) / 2.0).round() as u32;
         let cy = (exact[1] + 0.45 * (exact[3] - exact[1])).round() as u32;
         let p = undistorted.get_pixel(cx, cy).0;
-        assert!(p[0] > p[2] + 60, "expected the orange vest at {cx},{cy}, got {p:?}");
+        assert!(
+            p[0] > p[2] + 60,
+            "expected the orange vest at {cx},{cy}, got {p:?}"
+        );
         // A black frame: no tag, no detections.
         let black = image::RgbImage::new(480, 270);
         assert!(det.detect(&black).unwrap().is_empty());

@@ -91,7 +91,10 @@ impl LinkStats {
             return 0;
         }
         let max = self.max_ack.load(Ordering::Relaxed) as u32;
-        self.seqs.lock().map(|s| s.range(..=max).count() as u64).unwrap_or(0)
+        self.seqs
+            .lock()
+            .map(|s| s.range(..=max).count() as u64)
+            .unwrap_or(0)
     }
 }
 
@@ -117,7 +120,9 @@ impl LinkFaults {
         };
         for f in faults.iter().filter(|f| f.box_id() == box_id) {
             match f {
-                FaultSpec::Disconnect { at_s, duration_s, .. } => out.down_s.push([*at_s, at_s + duration_s]),
+                FaultSpec::Disconnect {
+                    at_s, duration_s, ..
+                } => out.down_s.push([*at_s, at_s + duration_s]),
                 FaultSpec::Corrupt { at_s, count, .. } => out.corrupt.push((*at_s, *count)),
                 FaultSpec::Delay {
                     at_s,
@@ -163,7 +168,13 @@ struct RelayCore {
 }
 
 impl RelayCore {
-    fn new(box_id: u16, faults: LinkFaults, clock: SharedClock, start_us: u64, speed: f64) -> Arc<Self> {
+    fn new(
+        box_id: u16,
+        faults: LinkFaults,
+        clock: SharedClock,
+        start_us: u64,
+        speed: f64,
+    ) -> Arc<Self> {
         let armed = vec![false; faults.corrupt.len()];
         Arc::new(Self {
             box_id,
@@ -190,14 +201,17 @@ impl RelayCore {
 
     /// Counts and faults a chunk going box → host; returns what to forward.
     fn up(&self, chunk: &[u8]) -> Vec<u8> {
-        self.stats.bytes_up.fetch_add(chunk.len() as u64, Ordering::Relaxed);
+        self.stats
+            .bytes_up
+            .fetch_add(chunk.len() as u64, Ordering::Relaxed);
         if let Ok(mut dec) = self.up_decoder.lock() {
             let stats = &self.stats;
             dec.push(chunk, |payload| account_up(stats, payload));
         }
         let mut out = chunk.to_vec();
         let t = self.now_s();
-        if let (Ok(mut armed), Ok(mut left)) = (self.corrupt_armed.lock(), self.corrupt_left.lock()) {
+        if let (Ok(mut armed), Ok(mut left)) = (self.corrupt_armed.lock(), self.corrupt_left.lock())
+        {
             for (i, (at, count)) in self.faults.corrupt.iter().enumerate() {
                 if !armed[i] && t >= *at {
                     armed[i] = true;
@@ -221,7 +235,9 @@ impl RelayCore {
 
     /// Counts a chunk going host → box.
     fn down(&self, chunk: &[u8]) {
-        self.stats.bytes_down.fetch_add(chunk.len() as u64, Ordering::Relaxed);
+        self.stats
+            .bytes_down
+            .fetch_add(chunk.len() as u64, Ordering::Relaxed);
         if let Ok(mut dec) = self.down_decoder.lock() {
             let stats = &self.stats;
             dec.push(chunk, |payload| account_down(stats, payload));
@@ -316,13 +332,14 @@ impl Relay {
         start_us: u64,
         speed: f64,
     ) -> Result<Self, RelayError> {
-        let listener = TcpListener::bind("127.0.0.1:0")
-            .await
-            .map_err(|source| RelayError::Tcp {
-                box_id,
-                action: "bind",
-                source,
-            })?;
+        let listener =
+            TcpListener::bind("127.0.0.1:0")
+                .await
+                .map_err(|source| RelayError::Tcp {
+                    box_id,
+                    action: "bind",
+                    source,
+                })?;
         let local = listener.local_addr().map_err(|source| RelayError::Tcp {
             box_id,
             action: "local_addr",
@@ -335,8 +352,11 @@ impl Relay {
                 if c.stop.load(Ordering::Relaxed) {
                     return;
                 }
-                let accepted = tokio::time::timeout(Duration::from_millis(50), listener.accept()).await;
-                let Ok(Ok((inbound, _))) = accepted else { continue };
+                let accepted =
+                    tokio::time::timeout(Duration::from_millis(50), listener.accept()).await;
+                let Ok(Ok((inbound, _))) = accepted else {
+                    continue;
+                };
                 if c.faults.is_down(c.now_s()) {
                     c.stats.drops.fetch_add(1, Ordering::Relaxed);
                     drop(inbound);
@@ -372,7 +392,10 @@ impl Relay {
         let core = RelayCore::new(box_id, faults, clock, start_us, speed);
         let box_r = std::fs::File::from(box_master);
         let host_r = std::fs::File::from(host_master);
-        let clone = |f: &std::fs::File| f.try_clone().map_err(|source| RelayError::Thread { box_id, source });
+        let clone = |f: &std::fs::File| {
+            f.try_clone()
+                .map_err(|source| RelayError::Thread { box_id, source })
+        };
         let box_w = clone(&box_r)?;
         let host_w = clone(&host_r)?;
         let up = core.clone();
@@ -406,17 +429,20 @@ impl Relay {
 fn open_pty(box_id: u16) -> Result<(OwnedFd, PathBuf, OwnedFd), RelayError> {
     use nix::sys::termios;
     let pty = nix::pty::openpty(None, None).map_err(|source| RelayError::Pty { box_id, source })?;
-    let mut t = termios::tcgetattr(&pty.slave).map_err(|source| RelayError::Pty { box_id, source })?;
+    let mut t =
+        termios::tcgetattr(&pty.slave).map_err(|source| RelayError::Pty { box_id, source })?;
     termios::cfmakeraw(&mut t);
     termios::tcsetattr(&pty.slave, termios::SetArg::TCSANOW, &t)
         .map_err(|source| RelayError::Pty { box_id, source })?;
-    let path = nix::unistd::ttyname(&pty.slave).map_err(|source| RelayError::Pty { box_id, source })?;
+    let path =
+        nix::unistd::ttyname(&pty.slave).map_err(|source| RelayError::Pty { box_id, source })?;
     // Non-blocking master so the pump threads can notice `stop`.
     let fd = pty.master.as_raw_fd();
-    let flags =
-        nix::fcntl::fcntl(fd, nix::fcntl::FcntlArg::F_GETFL).map_err(|source| RelayError::Pty { box_id, source })?;
+    let flags = nix::fcntl::fcntl(fd, nix::fcntl::FcntlArg::F_GETFL)
+        .map_err(|source| RelayError::Pty { box_id, source })?;
     let flags = nix::fcntl::OFlag::from_bits_truncate(flags) | nix::fcntl::OFlag::O_NONBLOCK;
-    nix::fcntl::fcntl(fd, nix::fcntl::FcntlArg::F_SETFL(flags)).map_err(|source| RelayError::Pty { box_id, source })?;
+    nix::fcntl::fcntl(fd, nix::fcntl::FcntlArg::F_SETFL(flags))
+        .map_err(|source| RelayError::Pty { box_id, source })?;
     Ok((pty.master, path, pty.slave))
 }
 
@@ -425,7 +451,10 @@ fn write_all_nonblocking(w: &mut std::fs::File, mut buf: &[u8], core: &RelayCore
         match w.write(buf) {
             Ok(0) => return,
             Ok(n) => buf = &buf[n..],
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock || e.kind() == std::io::ErrorKind::Interrupted => {
+            Err(e)
+                if e.kind() == std::io::ErrorKind::WouldBlock
+                    || e.kind() == std::io::ErrorKind::Interrupted =>
+            {
                 std::thread::sleep(Duration::from_millis(1))
             }
             Err(_) => return,
@@ -459,7 +488,10 @@ fn pump_serial(core: &RelayCore, mut from: std::fs::File, mut to: std::fs::File,
                 }
                 write_all_nonblocking(&mut to, &out, core);
             }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock || e.kind() == std::io::ErrorKind::Interrupted => {
+            Err(e)
+                if e.kind() == std::io::ErrorKind::WouldBlock
+                    || e.kind() == std::io::ErrorKind::Interrupted =>
+            {
                 std::thread::sleep(Duration::from_millis(2))
             }
             // EIO while no process holds the other end open: wait for it to come back.
@@ -537,7 +569,9 @@ mod tests {
             down_s: vec![[0.5, 100.0]],
             ..Default::default()
         };
-        let relay = Relay::tcp(1, host_addr, faults, clock, 1_000_000, 1.0).await.unwrap();
+        let relay = Relay::tcp(1, host_addr, faults, clock, 1_000_000, 1.0)
+            .await
+            .unwrap();
         let mut edge = TcpStream::connect(&relay.box_endpoint).await.unwrap();
         let (mut at_host, _) = host.accept().await.unwrap();
         edge.write_all(b"hello").await.unwrap();
@@ -567,7 +601,13 @@ mod tests {
             ..Default::default()
         };
         let relay = Relay::serial(4, faults, clock, 0, 1.0).unwrap();
-        let open = |p: &str| std::fs::OpenOptions::new().read(true).write(true).open(p).unwrap();
+        let open = |p: &str| {
+            std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .open(p)
+                .unwrap()
+        };
         let mut edge = open(&relay.box_endpoint);
         let host_path = relay.host_endpoint.clone().unwrap();
         let mut host = open(host_path.to_str().unwrap());

@@ -34,7 +34,12 @@ pub enum Part {
 }
 
 /// Nearest hit of a ray with one actor (body or hot spot).
-pub fn intersect_actor(origin: &Vector3<f64>, dir: &Vector3<f64>, actor: &ActorState, index: usize) -> Option<Hit> {
+pub fn intersect_actor(
+    origin: &Vector3<f64>,
+    dir: &Vector3<f64>,
+    actor: &ActorState,
+    index: usize,
+) -> Option<Hit> {
     let mut best: Option<Hit> = None;
     let mut keep = |h: Option<Hit>| {
         if let Some(h) = h {
@@ -45,8 +50,17 @@ pub fn intersect_actor(origin: &Vector3<f64>, dir: &Vector3<f64>, actor: &ActorS
     };
     let p = actor.position_in_site;
     match actor.shape {
-        Shape::Cylinder { radius_m, height_m } => keep(intersect_cylinder(origin, dir, &p, radius_m, height_m, index)),
-        Shape::Cuboid { size_m } => keep(intersect_cuboid(origin, dir, &p, actor.yaw_rad, size_m, index)),
+        Shape::Cylinder { radius_m, height_m } => keep(intersect_cylinder(
+            origin, dir, &p, radius_m, height_m, index,
+        )),
+        Shape::Cuboid { size_m } => keep(intersect_cuboid(
+            origin,
+            dir,
+            &p,
+            actor.yaw_rad,
+            size_m,
+            index,
+        )),
     }
     if let Some(s) = &actor.hot_spot {
         keep(
@@ -60,7 +74,12 @@ pub fn intersect_actor(origin: &Vector3<f64>, dir: &Vector3<f64>, actor: &ActorS
     best
 }
 
-fn intersect_sphere(o: &Vector3<f64>, d: &Vector3<f64>, c: &Vector3<f64>, r: f64) -> Option<(f64, Vector3<f64>)> {
+fn intersect_sphere(
+    o: &Vector3<f64>,
+    d: &Vector3<f64>,
+    c: &Vector3<f64>,
+    r: f64,
+) -> Option<(f64, Vector3<f64>)> {
     let oc = o - c;
     let b = oc.dot(d);
     let cc = oc.dot(&oc) - r * r;
@@ -149,7 +168,11 @@ fn intersect_cuboid(
         }
         let t1 = (lo_b[k] - lo[k]) / ld[k];
         let t2 = (hi_b[k] - lo[k]) / ld[k];
-        let (tn, tf, sg) = if t1 < t2 { (t1, t2, -1.0) } else { (t2, t1, 1.0) };
+        let (tn, tf, sg) = if t1 < t2 {
+            (t1, t2, -1.0)
+        } else {
+            (t2, t1, 1.0)
+        };
         if tn > t_near {
             t_near = tn;
             axis = k;
@@ -228,7 +251,13 @@ pub fn bounding_points(actor: &ActorState) -> Vec<Vector3<f64>> {
         }
     }
     if let Some(h) = &actor.hot_spot {
-        for d in [Vector3::x(), -Vector3::x(), Vector3::y(), -Vector3::y(), Vector3::z()] {
+        for d in [
+            Vector3::x(),
+            -Vector3::x(),
+            Vector3::y(),
+            -Vector3::y(),
+            Vector3::z(),
+        ] {
             out.push(h.center_in_site + d * h.radius_m);
         }
     }
@@ -288,7 +317,9 @@ impl View {
     /// (the only ones a ray inside can hit), so a frame costs ~one intersection per pixel.
     pub fn actor_regions(&self, actors: &[ActorState]) -> Vec<([usize; 4], Vec<usize>)> {
         let bounds: Vec<Option<[usize; 4]>> = actors.iter().map(|a| self.actor_bounds(a)).collect();
-        let overlaps = |a: &[usize; 4], b: &[usize; 4]| a[0] < b[2] && b[0] < a[2] && a[1] < b[3] && b[1] < a[3];
+        let overlaps = |a: &[usize; 4], b: &[usize; 4]| {
+            a[0] < b[2] && b[0] < a[2] && a[1] < b[3] && b[1] < a[3]
+        };
         bounds
             .iter()
             .flatten()
@@ -333,7 +364,12 @@ impl View {
         if u0 >= u1 || v0 >= v1 {
             return None;
         }
-        Some([u0 as usize, v0 as usize, u1.ceil() as usize, v1.ceil() as usize])
+        Some([
+            u0 as usize,
+            v0 as usize,
+            u1.ceil() as usize,
+            v1.ceil() as usize,
+        ])
     }
 }
 
@@ -363,7 +399,8 @@ impl Noise {
 }
 
 fn hash2(x: i64, y: i64) -> f64 {
-    let mut h = (x as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (y as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+    let mut h = (x as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (y as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
     h ^= h >> 31;
     h = h.wrapping_mul(0xBF58_476D_1CE4_E5B9);
     h ^= h >> 29;
@@ -387,7 +424,9 @@ fn value_noise(x: f64, y: f64, cell_m: f64) -> f64 {
 
 /// Ground texture in [0, 1] (two octaves plus fine grain).
 fn ground_texture(x: f64, y: f64) -> f64 {
-    0.5 * value_noise(x, y, 1.7) + 0.3 * value_noise(x, y, 0.35) + 0.2 * hash2((x * 25.0) as i64, (y * 25.0) as i64)
+    0.5 * value_noise(x, y, 1.7)
+        + 0.3 * value_noise(x, y, 0.35)
+        + 0.2 * hash2((x * 25.0) as i64, (y * 25.0) as i64)
 }
 
 fn ground_rgb(ground: Ground, x: f64, y: f64, site: &SiteSpec) -> [f32; 3] {
@@ -413,7 +452,12 @@ fn sun() -> Vector3<f64> {
     Vector3::new(0.45, -0.45, 0.77).normalize()
 }
 
-fn actor_rgb(actors: &[ActorState], hit: &Hit, origin: &Vector3<f64>, dir: &Vector3<f64>) -> [f32; 3] {
+fn actor_rgb(
+    actors: &[ActorState],
+    hit: &Hit,
+    origin: &Vector3<f64>,
+    dir: &Vector3<f64>,
+) -> [f32; 3] {
     let shade = (0.35 + 0.65 * hit.normal.dot(&sun()).max(0.0)) as f32;
     let (index, hot) = match hit.part {
         Part::Body { index } => (index, false),
@@ -448,9 +492,17 @@ fn actor_rgb(actors: &[ActorState], hit: &Hit, origin: &Vector3<f64>, dir: &Vect
     [base[0] * shade, base[1] * shade, base[2] * shade]
 }
 
-fn actor_celsius(actors: &[ActorState], hit: &Hit, origin: &Vector3<f64>, dir: &Vector3<f64>) -> f32 {
+fn actor_celsius(
+    actors: &[ActorState],
+    hit: &Hit,
+    origin: &Vector3<f64>,
+    dir: &Vector3<f64>,
+) -> f32 {
     match hit.part {
-        Part::HotSpot { index } => actors[index].hot_spot.map(|s| s.temperature_c).unwrap_or(0.0) as f32,
+        Part::HotSpot { index } => actors[index]
+            .hot_spot
+            .map(|s| s.temperature_c)
+            .unwrap_or(0.0) as f32,
         Part::Body { index } => {
             let a = &actors[index];
             let p = origin + dir * hit.t_m;
@@ -512,7 +564,11 @@ impl Renderer {
                 } else {
                     sky_rgb(d.z)
                 };
-                img.put_pixel(u as u32, v as u32, image::Rgb([c[0] as u8, c[1] as u8, c[2] as u8]));
+                img.put_pixel(
+                    u as u32,
+                    v as u32,
+                    image::Rgb([c[0] as u8, c[1] as u8, c[2] as u8]),
+                );
             }
         }
         Self {
@@ -534,7 +590,8 @@ impl Renderer {
                 let d = view.ray(u, v);
                 c.push(if d.z < -1e-6 {
                     let t = -o.z / d.z;
-                    (site.ground_c + 3.0 * (ground_texture(o.x + t * d.x, o.y + t * d.y) - 0.5)) as f32
+                    (site.ground_c + 3.0 * (ground_texture(o.x + t * d.x, o.y + t * d.y) - 0.5))
+                        as f32
                 } else {
                     site.sky_c as f32
                 });
@@ -551,10 +608,9 @@ impl Renderer {
 
     /// Renders an RGB frame of `actors` (noise seeded by `seed`).
     pub fn render_rgb(&self, actors: &[ActorState], seed: u64) -> image::RgbImage {
-        let mut img = self
-            .background_rgb
-            .clone()
-            .unwrap_or_else(|| image::RgbImage::new(self.view.camera.width, self.view.camera.height));
+        let mut img = self.background_rgb.clone().unwrap_or_else(|| {
+            image::RgbImage::new(self.view.camera.width, self.view.camera.height)
+        });
         let o = self.view.origin();
         for (bounds, near) in self.view.actor_regions(actors) {
             let [u0, v0, u1, v1] = bounds;
@@ -563,7 +619,11 @@ impl Renderer {
                     let d = self.view.ray(u, v);
                     if let Some(hit) = cast_among(&o, &d, actors, &near) {
                         let c = actor_rgb(actors, &hit, &o, &d);
-                        img.put_pixel(u as u32, v as u32, image::Rgb([c[0] as u8, c[1] as u8, c[2] as u8]));
+                        img.put_pixel(
+                            u as u32,
+                            v as u32,
+                            image::Rgb([c[0] as u8, c[1] as u8, c[2] as u8]),
+                        );
                     }
                 }
             }
@@ -582,7 +642,10 @@ impl Renderer {
     /// Renders an IR frame in °C of `actors` (noise seeded by `seed`).
     pub fn render_ir(&self, actors: &[ActorState], seed: u64) -> edge::frame::ThermalImage {
         let (w, h) = (self.view.camera.width, self.view.camera.height);
-        let mut c = self.background_c.clone().unwrap_or_else(|| vec![0.0; (w * h) as usize]);
+        let mut c = self
+            .background_c
+            .clone()
+            .unwrap_or_else(|| vec![0.0; (w * h) as usize]);
         let o = self.view.origin();
         for (bounds, near) in self.view.actor_regions(actors) {
             let [u0, v0, u1, v1] = bounds;

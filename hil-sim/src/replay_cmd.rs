@@ -39,8 +39,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if let std::collections::btree_map::Entry::Vacant(slot) = pipelines.entry(device) {
             let mut p = Pipeline::new(PipelineConfig::default());
             if let Some(model) = &args.model {
-                let det = edge::detect::OrtDetector::new(&edge::detect::OrtDetectorConfig::new(model.clone()))
-                    .with_context(|| format!("loading {}", model.display()))?;
+                let det = edge::detect::OrtDetector::new(&edge::detect::OrtDetectorConfig::new(
+                    model.clone(),
+                ))
+                .with_context(|| format!("loading {}", model.display()))?;
                 p = p.with_detector(Box::new(det));
             }
             slot.insert(p);

@@ -114,8 +114,14 @@ mod tests {
 
     #[test]
     fn error_pct_is_relative_and_undefined_for_zero_truth() {
-        assert_eq!(error_pct(1.02, 1.0).map(|e| (e * 1e6).round() / 1e6), Some(2.0));
-        assert_eq!(error_pct(0.98, 1.0).map(|e| (e * 1e6).round() / 1e6), Some(2.0));
+        assert_eq!(
+            error_pct(1.02, 1.0).map(|e| (e * 1e6).round() / 1e6),
+            Some(2.0)
+        );
+        assert_eq!(
+            error_pct(0.98, 1.0).map(|e| (e * 1e6).round() / 1e6),
+            Some(2.0)
+        );
         assert_eq!(error_pct(1.0, 0.0), None);
     }
 }

@@ -72,10 +72,16 @@ fn layout_positions(scenario: &Scenario) -> Vec<Vector3<f64>> {
             // Beyond eight, continue on a ring.
             for k in spots.len()..n {
                 let a = k as f64 * 2.399_963;
-                spots.push([sx / 2.0 + (sx / 2.0 - i) * a.cos(), sy / 2.0 + (sy / 2.0 - i) * a.sin()]);
+                spots.push([
+                    sx / 2.0 + (sx / 2.0 - i) * a.cos(),
+                    sy / 2.0 + (sy / 2.0 - i) * a.sin(),
+                ]);
             }
             spots.truncate(n);
-            spots.into_iter().map(|[x, y]| Vector3::new(x, y, c.height_m)).collect()
+            spots
+                .into_iter()
+                .map(|[x, y]| Vector3::new(x, y, c.height_m))
+                .collect()
         }
         Layout::Ring => (0..n)
             .map(|k| {
@@ -107,7 +113,8 @@ pub fn build_rigs(scenario: &Scenario) -> Vec<BoxRig> {
             let target = Vector3::from(spec.look_at_m.unwrap_or(default_target));
             let site_from_rgb = look_at(eye, target);
             let ir_center = site_from_rgb.transform_point(&Point3::from(ir_offset));
-            let site_from_ir = Iso3::from_parts(Translation3::from(ir_center.coords), site_from_rgb.rotation);
+            let site_from_ir =
+                Iso3::from_parts(Translation3::from(ir_center.coords), site_from_rgb.rotation);
             BoxRig {
                 id,
                 name: spec.name.clone().unwrap_or_else(|| format!("box-{id}")),

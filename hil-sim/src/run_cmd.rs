@@ -43,13 +43,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let json = serde_json::to_string_pretty(&outcome.report).context("encoding the report")?;
     match &args.report {
         Some(path) => {
-            std::fs::write(path, &json).with_context(|| format!("writing report {}", path.display()))?;
+            std::fs::write(path, &json)
+                .with_context(|| format!("writing report {}", path.display()))?;
             eprintln!("report written to {}", path.display());
         }
         None => println!("{json}"),
     }
     if let Some(path) = &args.site_out {
-        std::fs::write(path, &outcome.site_toml).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(path, &outcome.site_toml)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }

@@ -579,7 +579,10 @@ impl Scenario {
             message,
         };
         if !(self.duration_s > 0.0 && self.duration_s.is_finite()) {
-            return Err(bad("duration_s", format!("must be > 0, got {}", self.duration_s)));
+            return Err(bad(
+                "duration_s",
+                format!("must be > 0, got {}", self.duration_s),
+            ));
         }
         if !(self.speed > 0.0 && self.speed.is_finite()) {
             return Err(bad("speed", format!("must be > 0, got {}", self.speed)));
@@ -593,7 +596,10 @@ impl Scenario {
                 format!("must be 1..=64, got {}", self.cameras.count),
             ));
         }
-        for (name, m) in [("cameras.rgb", &self.cameras.rgb), ("cameras.ir", &self.cameras.ir)] {
+        for (name, m) in [
+            ("cameras.rgb", &self.cameras.rgb),
+            ("cameras.ir", &self.cameras.ir),
+        ] {
             if m.width < 16 || m.height < 16 {
                 return Err(bad(name, "width and height must be ≥ 16".into()));
             }
@@ -614,15 +620,24 @@ impl Scenario {
         }
         for w in &self.workers {
             if w.waypoints.as_ref().is_some_and(|p| p.is_empty()) {
-                return Err(bad("workers.waypoints", "a route needs at least one point".into()));
+                return Err(bad(
+                    "workers.waypoints",
+                    "a route needs at least one point".into(),
+                ));
             }
             if w.waypoints.is_some() && w.count != 1 {
-                return Err(bad("workers.count", "a fixed route is for one worker".into()));
+                return Err(bad(
+                    "workers.count",
+                    "a fixed route is for one worker".into(),
+                ));
             }
         }
         for m in &self.machines {
             if m.waypoints.as_ref().is_some_and(|p| p.is_empty()) {
-                return Err(bad("machines.waypoints", "a route needs at least one point".into()));
+                return Err(bad(
+                    "machines.waypoints",
+                    "a route needs at least one point".into(),
+                ));
             }
         }
         let d = &self.detector;
@@ -630,11 +645,17 @@ impl Scenario {
             return Err(bad("detector.miss_rate", "must be within 0..=1".into()));
         }
         if d.kind == DetectorKind::Onnx && d.model.is_none() {
-            return Err(bad("detector.model", "kind = \"onnx\" needs a model path".into()));
+            return Err(bad(
+                "detector.model",
+                "kind = \"onnx\" needs a model path".into(),
+            ));
         }
         for f in &self.faults {
             if f.box_id() == 0 || f.box_id() as usize > self.cameras.count {
-                return Err(bad("faults.box", format!("box {} does not exist", f.box_id())));
+                return Err(bad(
+                    "faults.box",
+                    format!("box {} does not exist", f.box_id()),
+                ));
             }
         }
         Ok(())
@@ -642,16 +663,20 @@ impl Scenario {
 
     /// The settings of box `id` (explicit entry or defaults).
     pub fn box_spec(&self, id: u16) -> BoxSpec {
-        self.boxes.iter().find(|b| b.id == id).cloned().unwrap_or(BoxSpec {
-            id,
-            name: None,
-            position_m: None,
-            look_at_m: None,
-            link: LinkKind::Tcp,
-            bandwidth_bytes_s: None,
-            wrong_key: false,
-            clock_offset_ms: 0,
-        })
+        self.boxes
+            .iter()
+            .find(|b| b.id == id)
+            .cloned()
+            .unwrap_or(BoxSpec {
+                id,
+                name: None,
+                position_m: None,
+                look_at_m: None,
+                link: LinkKind::Tcp,
+                bandwidth_bytes_s: None,
+                wrong_key: false,
+                clock_offset_ms: 0,
+            })
     }
 }
 
@@ -688,21 +713,27 @@ duration_s = 2.0
     #[test]
     fn unknown_field_is_an_error_naming_it() {
         let text = MINIMAL.replace("seed = 1", "seed = 1\nsped = 3");
-        let err = Scenario::from_toml(&text, Path::new("t.toml")).unwrap_err().to_string();
+        let err = Scenario::from_toml(&text, Path::new("t.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("sped"), "{err}");
     }
 
     #[test]
     fn unknown_fault_field_is_an_error() {
         let text = MINIMAL.replace("duration_s = 2.0", "duration_s = 2.0\nlength = 4");
-        let err = Scenario::from_toml(&text, Path::new("t.toml")).unwrap_err().to_string();
+        let err = Scenario::from_toml(&text, Path::new("t.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("length"), "{err}");
     }
 
     #[test]
     fn fault_on_missing_box_is_invalid() {
         let text = MINIMAL.replace("box = 2", "box = 9");
-        let err = Scenario::from_toml(&text, Path::new("t.toml")).unwrap_err().to_string();
+        let err = Scenario::from_toml(&text, Path::new("t.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("faults.box"), "{err}");
     }
 
@@ -717,6 +748,10 @@ duration_s = 2.0
                 n += 1;
             }
         }
-        assert!(n >= 3, "expected calm, faults and crowd in {}", dir.display());
+        assert!(
+            n >= 3,
+            "expected calm, faults and crowd in {}",
+            dir.display()
+        );
     }
 }

@@ -153,7 +153,9 @@ impl Scorer {
             .iter()
             .filter(|t| scored_classes.contains(&t.class))
             .collect();
-        let matches = assign(truth, &tracks, self.gate_m, &|i, j| dist(&truth[i], tracks[j]));
+        let matches = assign(truth, &tracks, self.gate_m, &|i, j| {
+            dist(&truth[i], tracks[j])
+        });
         let mut truth_matched = vec![None; truth.len()];
         let mut track_matched = vec![None; tracks.len()];
         for &(i, j, d) in &matches {
@@ -284,7 +286,12 @@ mod tests {
             tracks: vec![track(10, 0.1), track(11, 5.0)],
             heat_sources: vec![],
         };
-        s.add(&[truth(0, 0.0, 2), truth(1, 5.0, 3)], &host, &[], &classes());
+        s.add(
+            &[truth(0, 0.0, 2), truth(1, 5.0, 3)],
+            &host,
+            &[],
+            &classes(),
+        );
         let r = s.finish();
         assert_eq!(r.track_recall, Some(1.0));
         assert_eq!(r.track_precision, Some(1.0));

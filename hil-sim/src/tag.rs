@@ -116,7 +116,8 @@ impl TagReader {
             let p = img.get_pixel(x as u32, y as u32).0;
             let lum = (p[0] as u32 + p[1] as u32 + p[2] as u32) / 3;
             // Blocks are pure black or white; anything in between means no tag here.
-            let spread = p.iter().max().copied().unwrap_or(0) - p.iter().min().copied().unwrap_or(0);
+            let spread =
+                p.iter().max().copied().unwrap_or(0) - p.iter().min().copied().unwrap_or(0);
             if spread > 40 || (60..196).contains(&lum) {
                 return None;
             }

@@ -16,7 +16,10 @@ pub fn visible_fraction(view: &View, actor_index: usize, actors: &[ActorState]) 
     let a = &actors[actor_index];
     // Sample points pulled slightly inside the shape so the actor's own surface does not hide them.
     let centre = a.position_in_site + Vector3::new(0.0, 0.0, a.shape.height_m() / 2.0);
-    let pts: Vec<Vector3<f64>> = bounding_points(a).iter().map(|p| centre + (p - centre) * 0.9).collect();
+    let pts: Vec<Vector3<f64>> = bounding_points(a)
+        .iter()
+        .map(|p| centre + (p - centre) * 0.9)
+        .collect();
     let o = view.origin();
     let (w, h) = (view.camera.width as f64, view.camera.height as f64);
     let mut seen = 0;
@@ -30,7 +33,9 @@ pub fn visible_fraction(view: &View, actor_index: usize, actors: &[ActorState]) 
         let dir = to / dist;
         let blocked = cast(&o, &dir, actors).is_some_and(|hit| {
             let idx = match hit.part {
-                crate::render::Part::Body { index } | crate::render::Part::HotSpot { index } => index,
+                crate::render::Part::Body { index } | crate::render::Part::HotSpot { index } => {
+                    index
+                }
             };
             idx != actor_index && hit.t_m < dist
         });
@@ -46,7 +51,9 @@ pub fn visible_fraction(view: &View, actor_index: usize, actors: &[ActorState]) 
 pub fn undistorted_box(view: &View, actor: &ActorState, k_new: &Intrinsics) -> Option<[f64; 4]> {
     let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
     for p in bounding_points(actor) {
-        let pc = view.site_from_camera.inverse_transform_point(&Point3::from(p));
+        let pc = view
+            .site_from_camera
+            .inverse_transform_point(&Point3::from(p));
         if pc.z < 0.05 {
             return None;
         }
@@ -62,13 +69,23 @@ pub fn distorted_box(view: &View, actor: &ActorState) -> Option<[f64; 4]> {
     let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
     for p in bounding_points(actor) {
         let px = view.project(&p)?;
-        b = [b[0].min(px.x), b[1].min(px.y), b[2].max(px.x), b[3].max(px.y)];
+        b = [
+            b[0].min(px.x),
+            b[1].min(px.y),
+            b[2].max(px.x),
+            b[3].max(px.y),
+        ];
     }
     Some(b)
 }
 
 /// How many of `views` see actor `index` with at least `min_visible` of it unoccluded.
-pub fn views_seeing(views: &[&View], index: usize, actors: &[ActorState], min_visible: f64) -> usize {
+pub fn views_seeing(
+    views: &[&View],
+    index: usize,
+    actors: &[ActorState],
+    min_visible: f64,
+) -> usize {
     views
         .iter()
         .filter(|v| visible_fraction(v, index, actors) >= min_visible)
@@ -109,7 +126,11 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
 impl TruthDetector {
     /// A detector with the scenario's error model.
     pub fn new(spec: DetectorSpec, classes: Vec<String>, seed: u64) -> Self {
-        Self { spec, classes, seed }
+        Self {
+            spec,
+            classes,
+            seed,
+        }
     }
 
     /// Detections of `actors` in the undistorted image (camera matrix `k_new`, size
@@ -123,7 +144,14 @@ impl TruthDetector {
         actors: &[ActorState],
         frame: u64,
     ) -> Vec<TruthDetection> {
-        self.detect_with(view, |a| undistorted_box(view, a, k_new), width, height, actors, frame)
+        self.detect_with(
+            view,
+            |a| undistorted_box(view, a, k_new),
+            width,
+            height,
+            actors,
+            frame,
+        )
     }
 
     /// Like [`TruthDetector::detect`] with the true box of each actor given by `true_box`
@@ -137,7 +165,8 @@ impl TruthDetector {
         actors: &[ActorState],
         frame: u64,
     ) -> Vec<TruthDetection> {
-        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ frame.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(self.seed ^ frame.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let (w, h) = (width as f64, height as f64);
         let mut out = Vec::new();
         for (i, a) in actors.iter().enumerate() {
@@ -243,13 +272,20 @@ mod tests {
             },
             dist: Distortion::default(),
         };
-        View::new(cam, look_at(Vector3::new(0.0, 0.0, 1.0), Vector3::new(10.0, 0.0, 1.0)))
+        View::new(
+            cam,
+            look_at(Vector3::new(0.0, 0.0, 1.0), Vector3::new(10.0, 0.0, 1.0)),
+        )
     }
 
     #[test]
     fn a_worker_behind_another_is_occluded() {
         let v = view();
-        let actors = vec![worker(0, 6.0, 0.0), worker(1, 12.0, 0.0), worker(2, 12.0, 3.0)];
+        let actors = vec![
+            worker(0, 6.0, 0.0),
+            worker(1, 12.0, 0.0),
+            worker(2, 12.0, 3.0),
+        ];
         assert!(visible_fraction(&v, 0, &actors) > 0.9);
         assert!(
             visible_fraction(&v, 1, &actors) < 0.3,

@@ -89,7 +89,10 @@ impl Route {
             }
             cumulative_m.push(acc);
         }
-        Self { points, cumulative_m }
+        Self {
+            points,
+            cumulative_m,
+        }
     }
 
     fn length_m(&self) -> f64 {
@@ -131,7 +134,10 @@ enum Motion {
     /// Drives a route only while the engine is on.
     Drive { route: Route, speed_m_s: f64 },
     /// Stands still.
-    Fixed { position: Vector2<f64>, yaw_rad: f64 },
+    Fixed {
+        position: Vector2<f64>,
+        yaw_rad: f64,
+    },
 }
 
 /// Static description of one actor.
@@ -169,9 +175,18 @@ pub struct TrueActivity {
 
 const WORKER_COLORS: [[u8; 3]; 4] = [[250, 120, 20], [240, 220, 30], [60, 200, 80], [230, 60, 60]];
 
-fn random_route(rng: &mut ChaCha8Rng, area: [f64; 4], length_needed_m: f64, start: Option<Vector2<f64>>) -> Route {
-    let pick =
-        |rng: &mut ChaCha8Rng| Vector2::new(rng.random_range(area[0]..area[2]), rng.random_range(area[1]..area[3]));
+fn random_route(
+    rng: &mut ChaCha8Rng,
+    area: [f64; 4],
+    length_needed_m: f64,
+    start: Option<Vector2<f64>>,
+) -> Route {
+    let pick = |rng: &mut ChaCha8Rng| {
+        Vector2::new(
+            rng.random_range(area[0]..area[2]),
+            rng.random_range(area[1]..area[3]),
+        )
+    };
     let mut points = vec![start.unwrap_or_else(|| pick(rng))];
     let mut total = 0.0;
     // Bounded: at most 10 000 legs, far more than any scenario walks.
@@ -343,13 +358,19 @@ impl World {
                 let (p, d) = route.at(speed_m_s * Self::engine_seconds(def, t_s));
                 (p, d, if engine_on { *speed_m_s } else { 0.0 })
             }
-            Motion::Fixed { position, yaw_rad } => (*position, Vector2::new(yaw_rad.cos(), yaw_rad.sin()), 0.0),
+            Motion::Fixed { position, yaw_rad } => {
+                (*position, Vector2::new(yaw_rad.cos(), yaw_rad.sin()), 0.0)
+            }
         };
         let yaw_rad = dir.y.atan2(dir.x);
         let position_in_site = Vector3::new(pos.x, pos.y, 0.0);
         let hot_spot = def.hot_spot.map(|(offset, radius_m, temperature_c)| {
             let (s, c) = yaw_rad.sin_cos();
-            let rotated = Vector3::new(c * offset.x - s * offset.y, s * offset.x + c * offset.y, offset.z);
+            let rotated = Vector3::new(
+                c * offset.x - s * offset.y,
+                s * offset.x + c * offset.y,
+                offset.z,
+            );
             Sphere {
                 center_in_site: position_in_site + rotated,
                 radius_m,
@@ -366,7 +387,11 @@ impl World {
             shape: def.shape,
             body_c: def.body_c,
             engine_on,
-            engine_c: if engine_on { def.engine_c } else { self.ambient_c + 6.0 },
+            engine_c: if engine_on {
+                def.engine_c
+            } else {
+                self.ambient_c + 6.0
+            },
             color: def.color,
             hot_spot,
         }
@@ -430,7 +455,11 @@ ir = {{ width = 32, height = 24, hfov_deg = 50.0 }}
         assert!((a.position_in_site.x - 4.0).abs() < 1e-9);
         // Back and forth: at 14 s it is on the way back at x = 6.
         let b = &w.state_at(14.0)[0];
-        assert!((b.position_in_site.x - 6.0).abs() < 1e-9, "{}", b.position_in_site);
+        assert!(
+            (b.position_in_site.x - 6.0).abs() < 1e-9,
+            "{}",
+            b.position_in_site
+        );
         assert!(b.velocity_m_s.x < 0.0);
     }
 
@@ -458,7 +487,10 @@ ir = {{ width = 32, height = 24, hfov_deg = 50.0 }}
             assert_eq!(a, w2.state_at(t));
             for x in &a {
                 let p = x.position_in_site;
-                assert!(p.x >= 5.0 && p.x <= 35.0 && p.y >= 5.0 && p.y <= 25.0, "{p}");
+                assert!(
+                    p.x >= 5.0 && p.x <= 35.0 && p.y >= 5.0 && p.y <= 25.0,
+                    "{p}"
+                );
             }
         }
         assert!((w1.activity_until(30.0).worker_hours - 5.0 * 30.0 / 3600.0).abs() < 1e-12);

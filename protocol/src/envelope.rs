@@ -348,9 +348,15 @@ mod tests {
         assert_eq!(back, msg);
         assert_eq!(header.device, 300);
         assert_eq!(header.counter, 9);
-        assert_eq!(header.time_us, 0, "a report's capture time travels only in its body");
+        assert_eq!(
+            header.time_us, 0,
+            "a report's capture time travels only in its body"
+        );
         assert_eq!(header.kind, MessageKind::FrameReport as u8);
-        let health = Message::Ack(Ack { seq: 3, host_time_us: 42 });
+        let health = Message::Ack(Ack {
+            seq: 3,
+            host_time_us: 42,
+        });
         let (header, _) = decode_plain(&encode_plain(&health, 300, 10).unwrap()).unwrap();
         assert_eq!(header.time_us, 42, "other messages repeat their timestamp");
     }

@@ -69,7 +69,7 @@ proptest! {
             };
             prop_assert_eq!(&back, m);
             prop_assert_eq!(header.device, device);
-            prop_assert_eq!(header, protocol::Header::for_message(&m, header.device, header.counter));
+            prop_assert_eq!(header, protocol::Header::for_message(m, header.device, header.counter));
             prop_assert_eq!(header.version, PROTOCOL_VERSION);
         }
     }

@@ -18,8 +18,14 @@ fn faults_lose_no_report_and_are_all_seen() {
     );
     let serial = r.boxes.iter().find(|b| b.id == 3).expect("box 3");
     assert_eq!(serial.link, "serial");
-    assert!(serial.corrupted_bytes > 0, "the serial relay corrupted nothing");
-    assert!(serial.reports_acked > 0, "nothing acked over the corrupted serial link");
+    assert!(
+        serial.corrupted_bytes > 0,
+        "the serial relay corrupted nothing"
+    );
+    assert!(
+        serial.reports_acked > 0,
+        "nothing acked over the corrupted serial link"
+    );
     let dropped = r.boxes.iter().find(|b| b.id == 2).expect("box 2");
     assert!(
         dropped.connects >= 2,

@@ -49,5 +49,8 @@ fn tcp_and_serial_boxes_stream_to_one_host_and_a_wrong_key_is_refused() {
     let bad = r.boxes.iter().find(|b| b.id == 4).unwrap();
     assert!(bad.refused, "the wrong-key box was not refused: {bad:?}");
     assert_eq!(bad.reports_acked, 0, "the wrong-key box had reports acked");
-    assert!(r.sessions_refused >= 1, "the host counted no refused session");
+    assert!(
+        r.sessions_refused >= 1,
+        "the host counted no refused session"
+    );
 }

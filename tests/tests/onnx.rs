@@ -18,6 +18,9 @@ fn onnx_box_runs_the_real_model_end_to_end() {
         "only {} frames went through the ONNX pipeline",
         r.frames_processed
     );
-    assert_eq!(b.reports_made, b.reports_acked, "reports lost on the ONNX box");
+    assert_eq!(
+        b.reports_made, b.reports_acked,
+        "reports lost on the ONNX box"
+    );
     assert_eq!(r.reports_lost, 0);
 }

@@ -30,7 +30,10 @@ pub fn run(scenario: &Scenario) -> Report {
     println!("report of {}:\n{json}", scenario.name);
     if let Ok(dir) = std::env::var("HIL_SIM_REPORT_DIR") {
         let _ = std::fs::create_dir_all(&dir);
-        let _ = std::fs::write(PathBuf::from(dir).join(format!("{}.json", scenario.name)), &json);
+        let _ = std::fs::write(
+            PathBuf::from(dir).join(format!("{}.json", scenario.name)),
+            &json,
+        );
     }
     outcome.report
 }
