@@ -94,32 +94,16 @@ pub fn robust_position(
     }
 }
 
-/// WGS84 geodetic (lat°, lon°, alt m) of an ENU point relative to a geodetic origin.
+/// WGS84 geodetic (lat°, lon°, alt m) of an ENU point relative to a geodetic origin
+/// (lat°, lon°, alt m), through the one geodesy of `geometry::geo`.
 pub fn wgs84_from_enu(origin: [f64; 3], enu_m: [f64; 3]) -> [f64; 3] {
-    const A: f64 = 6_378_137.0;
-    const F: f64 = 1.0 / 298.257_223_563;
-    let e2 = F * (2.0 - F);
-    let (lat0, lon0, h0) = (origin[0].to_radians(), origin[1].to_radians(), origin[2]);
-    let n0 = A / (1.0 - e2 * lat0.sin().powi(2)).sqrt();
-    let x0 = (n0 + h0) * lat0.cos() * lon0.cos();
-    let y0 = (n0 + h0) * lat0.cos() * lon0.sin();
-    let z0 = (n0 * (1.0 - e2) + h0) * lat0.sin();
-    let [e, n, u] = enu_m;
-    let (sl, cl, sp, cp) = (lon0.sin(), lon0.cos(), lat0.sin(), lat0.cos());
-    let x = x0 - sl * e - sp * cl * n + cp * cl * u;
-    let y = y0 + cl * e - sp * sl * n + cp * sl * u;
-    let z = z0 + cp * n + sp * u;
-    // Bowring-free iterative inverse.
-    let lon = y.atan2(x);
-    let p = (x * x + y * y).sqrt();
-    let mut lat = z.atan2(p * (1.0 - e2));
-    let mut h = 0.0;
-    for _ in 0..10 {
-        let n = A / (1.0 - e2 * lat.sin().powi(2)).sqrt();
-        h = p / lat.cos() - n;
-        lat = z.atan2(p * (1.0 - e2 * n / (n + h)));
-    }
-    [lat.to_degrees(), lon.to_degrees(), h]
+    let frame = geometry::geo::EnuFrame::new(geometry::geo::Wgs84 {
+        lat_deg: origin[0],
+        lon_deg: origin[1],
+        alt_m: origin[2],
+    });
+    let p = frame.wgs84_from_enu(&Vector3::from(enu_m));
+    [p.lat_deg, p.lon_deg, p.alt_m]
 }
 
 impl Inventory {
