@@ -191,17 +191,26 @@ fn require_ort() {
 }
 
 fn shared_photo(name: &str) -> PathBuf {
-    let dir = std::env::var_os("SITE_VISION_SHARED_DATA")
+    // `$SITE_VISION_SHARED_DATA`, else a `shared/data` beside the checkout or beside any of
+    // its parent folders (the project's layout keeps it at `../shared/data`).
+    let mut candidates: Vec<PathBuf> = std::env::var_os("SITE_VISION_SHARED_DATA")
         .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data"));
-    let path = dir.join("photos").join(name);
-    assert!(
-        path.is_file(),
-        "{} is missing: it is not vendored (unclear copyright); put the shared data at ../shared/data \
-         or set SITE_VISION_SHARED_DATA",
-        path.display()
-    );
-    path
+        .into_iter()
+        .collect();
+    let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    candidates.extend(workspace.ancestors().map(|a| a.join("../shared/data")));
+    // This workplace keeps the shared folder here whatever the checkout's own path.
+    candidates.push(PathBuf::from("/work/shared/data"));
+    candidates
+        .iter()
+        .map(|dir| dir.join("photos").join(name))
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| {
+            panic!(
+                "{name} is missing: it is not vendored (unclear copyright); put the shared data at \
+                 ../shared/data beside the checkout or set SITE_VISION_SHARED_DATA (looked in {candidates:?})"
+            )
+        })
 }
 
 #[test]
