@@ -688,7 +688,9 @@ pub fn corner_subpix(
 mod tests {
     use super::*;
 
-    /// Renders an anti-aliased chessboard through an affine map (supersampled).
+    /// Renders an anti-aliased chessboard through an affine map, 16×16 samples per pixel.
+    /// Coarser sampling (4×4 and truncation) biased near-axis-aligned edges by up to 0.27 px,
+    /// which is the renderer's error, not the detector's; at 16×16 the worst seen is 0.12 px.
     fn render(
         width: usize,
         height: usize,
@@ -697,17 +699,18 @@ mod tests {
         v: Vector2<f64>,
         squares: (i32, i32),
     ) -> Vec<u8> {
+        const SS: usize = 16;
         let m = Matrix2::from_columns(&[u, v]);
         let inv = m.try_inverse().unwrap();
         let mut img = vec![0u8; width * height];
         for y in 0..height {
             for x in 0..width {
                 let mut acc = 0.0;
-                for sy in 0..4 {
-                    for sx in 0..4 {
+                for sy in 0..SS {
+                    for sx in 0..SS {
                         let p = Vector2::new(
-                            x as f64 + (sx as f64 + 0.5) / 4.0 - 0.5,
-                            y as f64 + (sy as f64 + 0.5) / 4.0 - 0.5,
+                            x as f64 + (sx as f64 + 0.5) / SS as f64 - 0.5,
+                            y as f64 + (sy as f64 + 0.5) / SS as f64 - 0.5,
                         );
                         let q = inv * (p - origin.coords);
                         let (i, j) = (q.x.floor() as i32, q.y.floor() as i32);
@@ -716,7 +719,7 @@ mod tests {
                         acc += if white { 220.0 } else { 30.0 };
                     }
                 }
-                img[y * width + x] = (acc / 16.0) as u8;
+                img[y * width + x] = (acc / (SS * SS) as f64).round() as u8;
             }
         }
         img
