@@ -7,6 +7,9 @@
 //! - [`tag`]: frame tags burnt into RGB frames so the truth detector knows the instant.
 //! - [`truth`], [`gt_detector`]: visibility, true boxes, the ground-truth detector.
 //! - [`relay`]: fault-injecting TCP and pty relays that also count what crossed the wire.
+//! - [`recording`]: protocol messages (and the scenario) in a `hil-sim record` MCAP file.
+//! - [`replay`]: a recording's frames through the boxes' pipelines again, compared with
+//!   the recorded reports.
 //! - [`sitegen`]: the host's `site.toml` generated from a scenario.
 //! - [`score`]: RMSE, identity switches, recall/precision, heat-source error.
 //! - [`report`]: the report JSON. [`sim`]: runs a scenario end to end through edge and host.
@@ -15,8 +18,10 @@
 pub mod gt_detector;
 pub mod live_cmd;
 pub mod record_cmd;
+pub mod recording;
 pub mod relay;
 pub mod render;
+pub mod replay;
 pub mod replay_cmd;
 pub mod report;
 pub mod rig;

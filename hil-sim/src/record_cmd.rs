@@ -1,11 +1,16 @@
-//! `hil-sim record`: runs a scenario like `run` and writes every rendered frame to MCAP with
-//! the edge's frame writer (`edge::sources::mcap_frames`, one channel per box and camera), so
-//! `hil-sim replay` and the edge's MCAP source can feed the same frames again.
+//! `hil-sim record`: runs a scenario like `run` and writes one MCAP file with every rendered
+//! frame (the edge's frame writer, `edge::sources::mcap_frames`: `/box/<id>/<rgb|ir>`),
+//! every protocol message each box's link carried (`/box/<id>/messages/<kind>` and
+//! `/box/<id>/host_messages/<kind>`, JSON, see [`crate::recording`]) and the effective
+//! scenario (`/hil-sim/scenario`), so `hil-sim replay` can feed the frames through the same
+//! pipelines again and compare what they find with what the boxes reported.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 
+use crate::recording::{write_scenario, MessageChannels};
+use crate::relay::TappedMessage;
 use crate::scenario::Scenario;
 use crate::sim::{run_scenario, RunOptions};
 
@@ -26,45 +31,141 @@ pub struct Args {
     pub report: Option<PathBuf>,
 }
 
+/// What a recording run wrote.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordSummary {
+    /// Frames written.
+    pub frames: u64,
+    /// Messages written.
+    pub messages: u64,
+    /// Frames the bounded frame tap dropped (the writer fell behind).
+    pub frames_dropped: u64,
+    /// Messages the bounded message tap dropped.
+    pub messages_dropped: u64,
+}
+
+/// One item for the writer thread.
+enum Item {
+    Frame(u16, edge::frame::Frame),
+    Message(Box<TappedMessage>),
+}
+
+/// Frames waiting for the writer (each up to a few MB): full = the renderer drops, counted.
+const FRAME_TAP_CAPACITY: usize = 64;
+/// Messages waiting for the writer (tens of bytes each).
+const MESSAGE_TAP_CAPACITY: usize = 8192;
+
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let scenario = Scenario::load(&args.scenario)?;
+    let summary = record(&args)?;
+    eprintln!(
+        "recorded {} frames and {} messages to {} ({} frames, {} messages dropped by the taps)",
+        summary.frames,
+        summary.messages,
+        args.out.display(),
+        summary.frames_dropped,
+        summary.messages_dropped
+    );
+    Ok(())
+}
+
+/// Records a scenario (the library entry point of the command; tests call it directly).
+pub fn record(args: &Args) -> anyhow::Result<RecordSummary> {
+    let mut scenario = Scenario::load(&args.scenario)?;
+    anyhow::ensure!(
+        args.duration > 0.0 && args.duration.is_finite(),
+        "--duration must be > 0 s, got {}",
+        args.duration
+    );
+    // The recorded scenario is the one that runs: its duration shapes the world's routes.
+    scenario.duration_s = args.duration;
     let mut writer = edge::sources::mcap_frames::McapFrameWriter::create(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let (tx, rx) = std::sync::mpsc::sync_channel::<(u16, edge::frame::Frame)>(64);
+    write_scenario(writer.mcap_writer(), &scenario, scenario.start_time_us)
+        .with_context(|| format!("writing the scenario to {}", args.out.display()))?;
+
+    let (item_tx, item_rx) = std::sync::mpsc::sync_channel::<Item>(16);
+    let (frame_tx, frame_rx) =
+        std::sync::mpsc::sync_channel::<(u16, edge::frame::Frame)>(FRAME_TAP_CAPACITY);
+    let (message_tx, message_rx) =
+        std::sync::mpsc::sync_channel::<TappedMessage>(MESSAGE_TAP_CAPACITY);
+    // Two forwarders merge the taps into the writer's one queue (std channels cannot select).
+    let forward_frames = {
+        let tx = item_tx.clone();
+        std::thread::Builder::new()
+            .name("record-frames".into())
+            .spawn(move || {
+                for (device, frame) in frame_rx {
+                    if tx.send(Item::Frame(device, frame)).is_err() {
+                        return;
+                    }
+                }
+            })
+            .context("starting the frame forwarder")?
+    };
+    let forward_messages = {
+        let tx = item_tx;
+        std::thread::Builder::new()
+            .name("record-messages".into())
+            .spawn(move || {
+                for m in message_rx {
+                    if tx.send(Item::Message(Box::new(m))).is_err() {
+                        return;
+                    }
+                }
+            })
+            .context("starting the message forwarder")?
+    };
     let out = args.out.clone();
     let writer_thread = std::thread::Builder::new()
         .name("mcap-writer".into())
-        .spawn(move || -> anyhow::Result<u64> {
-            let mut n = 0;
-            for (device, frame) in rx {
-                writer
-                    .write(device, &frame)
-                    .with_context(|| format!("writing a frame to {}", out.display()))?;
-                n += 1;
+        .spawn(move || -> anyhow::Result<(u64, u64)> {
+            let mut frames = 0;
+            let mut channels = MessageChannels::new();
+            for item in item_rx {
+                match item {
+                    Item::Frame(device, frame) => {
+                        writer
+                            .write(device, &frame)
+                            .with_context(|| format!("writing a frame to {}", out.display()))?;
+                        frames += 1;
+                    }
+                    Item::Message(m) => channels
+                        .write(writer.mcap_writer(), &m)
+                        .with_context(|| format!("writing a message to {}", out.display()))?,
+                }
             }
             writer
                 .finish()
                 .with_context(|| format!("finishing {}", out.display()))?;
-            Ok(n)
+            Ok((frames, channels.written))
         })
         .context("starting the MCAP writer thread")?;
     let outcome = run_scenario(
         &scenario,
         RunOptions {
-            duration_s: Some(args.duration),
-            frame_tap: Some(tx),
+            frame_tap: Some(frame_tx),
+            message_tap: Some(message_tx),
             ..RunOptions::default()
         },
     )
-    .with_context(|| format!("running scenario {}", args.scenario.display()))?;
-    let frames = writer_thread
+    .with_context(|| format!("running scenario {}", args.scenario.display()));
+    // The taps are dropped with the run's options: the forwarders and the writer drain.
+    let joined = forward_frames.join().is_ok() & forward_messages.join().is_ok();
+    let written = writer_thread
         .join()
-        .map_err(|_| anyhow::anyhow!("the MCAP writer thread panicked"))??;
-    eprintln!("recorded {frames} frames to {}", args.out.display());
+        .map_err(|_| anyhow::anyhow!("the MCAP writer thread panicked"))?;
+    anyhow::ensure!(joined, "a tap forwarder thread panicked");
+    let outcome = outcome?;
+    let (frames, messages) = written?;
     if let Some(path) = &args.report {
         let json = serde_json::to_string_pretty(&outcome.report).context("encoding the report")?;
         std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
     }
-    Ok(())
+    Ok(RecordSummary {
+        frames,
+        messages,
+        frames_dropped: outcome.frames_tap_dropped,
+        messages_dropped: outcome.messages_tap_dropped,
+    })
 }

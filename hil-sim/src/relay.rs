@@ -3,6 +3,8 @@
 //! unchanged except for the scenario's faults (link drop, corrupted bytes, delay, bandwidth
 //! limit) and, on the side, parse the frames (protocol framing and envelope) to count what
 //! crossed the wire: FrameReport bytes and detections, report sequence numbers, acks.
+//! With a message tap ([`Relay::set_message_tap`]) every decoded message of either
+//! direction is also handed out as a [`TappedMessage`] (what `hil-sim record` writes).
 
 use std::collections::BTreeSet;
 use std::io::{Read, Write};
@@ -14,7 +16,7 @@ use std::time::Duration;
 
 use protocol::framing::{encode_frame, FrameDecoder};
 use protocol::time::SharedClock;
-use protocol::{CameraKind, Header, Message, MessageKind};
+use protocol::{CameraKind, DeviceId, Header, Message, MessageKind};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 
@@ -77,7 +79,39 @@ pub struct LinkStats {
     pub refused: AtomicBool,
     /// Distinct FrameReport sequence numbers seen box → host.
     pub seqs: Mutex<BTreeSet<u32>>,
+    /// Messages handed to the message tap.
+    pub messages_tapped: AtomicU64,
+    /// Messages the message tap had no room for (dropped, not recorded).
+    pub messages_tap_dropped: AtomicU64,
 }
+
+/// Which way a message crossed the link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Direction {
+    /// Box → host (Hello, Proof, FrameReport, Health, Bye).
+    Up,
+    /// Host → box (Challenge, Welcome, Refused, Ack, Config, Bye).
+    Down,
+}
+
+/// One message as the relay saw it cross the link, before any injected corruption.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TappedMessage {
+    /// The box whose link carried it.
+    pub box_id: DeviceId,
+    /// Which way it went.
+    pub direction: Direction,
+    /// Simulated time the relay read its last byte, UTC µs (the host's receive time, as
+    /// near as the wire gives it).
+    pub relay_time_us: u64,
+    /// Its envelope header (counter, the sender's timestamp).
+    pub header: Header,
+    /// The decoded body.
+    pub message: Message,
+}
+
+/// Where a relay hands its tapped messages (bounded: a full tap drops and counts).
+pub type MessageTap = std::sync::mpsc::SyncSender<TappedMessage>;
 
 impl LinkStats {
     /// Distinct reports that crossed the link.
@@ -164,6 +198,7 @@ struct RelayCore {
     corrupt_armed: Mutex<Vec<bool>>,
     up_decoder: Mutex<FrameDecoder>,
     down_decoder: Mutex<FrameDecoder>,
+    tap: Mutex<Option<MessageTap>>,
     stop: AtomicBool,
 }
 
@@ -187,6 +222,7 @@ impl RelayCore {
             corrupt_armed: Mutex::new(armed),
             up_decoder: Mutex::new(FrameDecoder::new()),
             down_decoder: Mutex::new(FrameDecoder::new()),
+            tap: Mutex::new(None),
             stop: AtomicBool::new(false),
         })
     }
@@ -206,7 +242,10 @@ impl RelayCore {
             .fetch_add(chunk.len() as u64, Ordering::Relaxed);
         if let Ok(mut dec) = self.up_decoder.lock() {
             let stats = &self.stats;
-            dec.push(chunk, |payload| account_up(stats, payload));
+            dec.push(chunk, |payload| {
+                account_up(stats, payload);
+                self.tap_payload(Direction::Up, payload);
+            });
         }
         let mut out = chunk.to_vec();
         let t = self.now_s();
@@ -240,7 +279,33 @@ impl RelayCore {
             .fetch_add(chunk.len() as u64, Ordering::Relaxed);
         if let Ok(mut dec) = self.down_decoder.lock() {
             let stats = &self.stats;
-            dec.push(chunk, |payload| account_down(stats, payload));
+            dec.push(chunk, |payload| {
+                account_down(stats, payload);
+                self.tap_payload(Direction::Down, payload);
+            });
+        }
+    }
+
+    /// Hands one frame payload to the message tap, if any, decoded (tag stripped).
+    fn tap_payload(&self, direction: Direction, payload: &[u8]) {
+        let Ok(guard) = self.tap.lock() else { return };
+        let Some(tap) = guard.as_ref() else { return };
+        let Some((header, message)) = decode_payload(payload) else {
+            return;
+        };
+        let tapped = TappedMessage {
+            box_id: self.box_id,
+            direction,
+            relay_time_us: self.clock.now_us(),
+            header,
+            message,
+        };
+        if tap.try_send(tapped).is_ok() {
+            self.stats.messages_tapped.fetch_add(1, Ordering::Relaxed);
+        } else {
+            self.stats
+                .messages_tap_dropped
+                .fetch_add(1, Ordering::Relaxed);
         }
     }
 
@@ -283,6 +348,20 @@ fn account_up(stats: &LinkStats, payload: &[u8]) {
     }
 }
 
+/// Header and body of one frame payload; the authentication tag (not checked: the relay has
+/// no keys, the host checks it) is cut off the kinds that carry one.
+pub fn decode_payload(payload: &[u8]) -> Option<(Header, Message)> {
+    let (header, rest) = Header::decode(payload).ok()?;
+    let kind = MessageKind::from_u8(header.kind)?;
+    let body = if kind.is_authenticated() {
+        rest.get(..rest.len().checked_sub(TAG_LEN)?)?
+    } else {
+        rest
+    };
+    let message = Message::decode_body(kind, body).ok()?;
+    Some((header, message))
+}
+
 fn account_down(stats: &LinkStats, payload: &[u8]) {
     let Ok((header, rest)) = Header::decode(payload) else {
         return;
@@ -317,9 +396,20 @@ impl Relay {
         self.core.stats.clone()
     }
 
+    /// From now on, every message crossing this link (both ways) is also sent to `tap`.
+    pub fn set_message_tap(&self, tap: MessageTap) {
+        if let Ok(mut slot) = self.core.tap.lock() {
+            *slot = Some(tap);
+        }
+    }
+
     /// Stops forwarding (threads and tasks end within a few milliseconds).
     pub fn stop(&self) {
         self.core.stop.store(true, Ordering::Relaxed);
+        // Release the tap now, so its receiver ends even while a pump winds down.
+        if let Ok(mut slot) = self.core.tap.lock() {
+            *slot = None;
+        }
     }
 
     /// Starts a TCP relay on 127.0.0.1 (an ephemeral port) towards the host at `host_addr`.
@@ -591,6 +681,64 @@ mod tests {
             .unwrap_or(0);
         assert_eq!(n, 0, "connection must be closed during the outage");
         relay.stop();
+    }
+
+    #[test]
+    fn the_message_tap_sees_every_frame_decoded_before_corruption_and_counts_overflow() {
+        let clock: SharedClock = Arc::new(ScaledClock::new(0, 1.0));
+        let faults = LinkFaults {
+            corrupt: vec![(0.0, 1000)],
+            ..Default::default()
+        };
+        let core = RelayCore::new(5, faults, clock, 0, 1.0);
+        let (tx, rx) = std::sync::mpsc::sync_channel(2);
+        *core.tap.lock().unwrap() = Some(tx);
+        let report = protocol::FrameReport {
+            seq: 11,
+            camera: CameraKind::Rgb,
+            capture_time_us: 123,
+            detections: Vec::new(),
+            heat_spots: Vec::new(),
+            mask: Default::default(),
+            site_from_rig: None,
+        };
+        let health = Message::Health(protocol::Health {
+            time_us: 9,
+            uptime_s: 1,
+            sources: Vec::new(),
+            stage_fps_centi: Vec::new(),
+            queue_depth: 0,
+            queue_dropped: 0,
+            buffer_len: 0,
+            buffer_capacity: 0,
+            buffer_overflowed: 0,
+            board_temp_centi_c: None,
+            last_ack_times_us: None,
+        });
+        let mut wire = Vec::new();
+        let messages = [Message::FrameReport(report), health.clone(), health];
+        for (i, m) in messages.iter().enumerate() {
+            let mut payload = protocol::envelope::encode_plain(m, 5, i as u64 + 1).unwrap();
+            payload.extend_from_slice(&[0xAB; TAG_LEN]); // a sealed frame's tag
+            encode_frame(&payload, &mut wire).unwrap();
+        }
+        // Byte by byte, as a slow serial link delivers them; the forwarded copy is corrupted.
+        let mut forwarded = Vec::new();
+        for b in &wire {
+            forwarded.extend(core.up(std::slice::from_ref(b)));
+        }
+        assert_ne!(forwarded, wire, "the fault corrupted the forwarded bytes");
+        let got: Vec<TappedMessage> = rx.try_iter().collect();
+        assert_eq!(got.len(), 2, "the third did not fit the tap");
+        assert_eq!(got[0].message, messages[0]);
+        assert_eq!(got[0].header.counter, 1);
+        assert_eq!(got[0].direction, Direction::Up);
+        assert_eq!(got[0].box_id, 5);
+        assert_eq!(got[1].message, messages[1]);
+        assert_eq!(core.stats.messages_tapped.load(Ordering::Relaxed), 2);
+        assert_eq!(core.stats.messages_tap_dropped.load(Ordering::Relaxed), 1);
+        // Garbage is not a message.
+        assert!(decode_payload(&[1, 16, 5]).is_none());
     }
 
     #[test]

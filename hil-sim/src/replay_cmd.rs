@@ -1,78 +1,89 @@
 //! `hil-sim replay`: feeds the frames of a recording back into real edge pipelines (one per
-//! recorded box: heat spots, masks, and detection when `--model` is given) and prints what
-//! each box found.
+//! recorded box) and, when the recording holds the boxes' FrameReports, compares what the
+//! pipelines find with what the boxes reported ([`crate::replay`] says what is compared);
+//! prints per box what was found and matched, `--strict` fails on any difference.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use edge::pipeline::{Pipeline, PipelineConfig};
+
+use crate::replay::{replay, ReplayOptions, ReplaySummary};
 
 /// Arguments of `hil-sim replay`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// A recording written by `hil-sim record`.
     pub file: PathBuf,
-    /// ONNX model to detect objects with (needs ORT_DYLIB_PATH: `eval "$(scripts/setup)"`).
+    /// Rebuild the boxes' pipelines from this scenario instead of the one recorded in the
+    /// file (the recorded duration is kept: it shapes the world).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// ONNX model to detect objects with (needs ORT_DYLIB_PATH: `eval "$(scripts/setup)"`);
+    /// detections are then counted, not compared.
     #[arg(long)]
     pub model: Option<PathBuf>,
-}
-
-#[derive(Debug, Default)]
-struct Counts {
-    rgb_frames: u64,
-    ir_frames: u64,
-    detections: u64,
-    heat_spots: u64,
-    failures: u64,
+    /// Exit non-zero if any replayed frame differs from its recorded report.
+    #[arg(long)]
+    pub strict: bool,
 }
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let reader = edge::sources::mcap_frames::McapFrameReader::open(&args.file)
-        .with_context(|| format!("opening {}", args.file.display()))?;
-    let mut pipelines: BTreeMap<u16, Pipeline> = BTreeMap::new();
-    let mut counts: BTreeMap<u16, Counts> = BTreeMap::new();
-    for item in reader {
-        let rec = item.with_context(|| format!("reading {}", args.file.display()))?;
-        let device = rec.device.unwrap_or(0);
-        if let std::collections::btree_map::Entry::Vacant(slot) = pipelines.entry(device) {
-            let mut p = Pipeline::new(PipelineConfig::default());
-            if let Some(model) = &args.model {
-                let det = edge::detect::OrtDetector::new(&edge::detect::OrtDetectorConfig::new(
-                    model.clone(),
-                ))
-                .with_context(|| format!("loading {}", model.display()))?;
-                p = p.with_detector(Box::new(det));
-            }
-            slot.insert(p);
-        }
-        let c = counts.entry(device).or_default();
-        match rec.frame.camera {
-            protocol::CameraKind::Rgb => c.rgb_frames += 1,
-            protocol::CameraKind::Ir => c.ir_frames += 1,
-        }
-        if let Some(p) = pipelines.get_mut(&device) {
-            match p.process(&rec.frame) {
-                Ok(content) => {
-                    c.detections += content.detections.len() as u64;
-                    c.heat_spots += content.heat_spots.len() as u64;
-                }
-                Err(e) => {
-                    c.failures += 1;
-                    tracing::warn!(device, error = %e, "frame failed");
-                }
-            }
-        }
-    }
-    for (device, c) in &counts {
-        println!(
-            "box {device}: {} RGB + {} IR frames, {} detections, {} heat spots, {} failures",
-            c.rgb_frames, c.ir_frames, c.detections, c.heat_spots, c.failures
+    let opts = ReplayOptions {
+        scenario: args.scenario.clone(),
+        model: args.model.clone(),
+    };
+    let summary =
+        replay(&args.file, &opts).with_context(|| format!("replaying {}", args.file.display()))?;
+    print!("{}", render(&summary));
+    if args.strict && summary.differing() > 0 {
+        anyhow::bail!(
+            "{} replayed frames differ from their recorded reports",
+            summary.differing()
         );
     }
-    if counts.is_empty() {
-        anyhow::bail!("{} holds no frames", args.file.display());
-    }
     Ok(())
+}
+
+/// The printout of a replay.
+pub fn render(s: &ReplaySummary) -> String {
+    let mut out = format!(
+        "pipelines: {}; compared: heat spots{}{}; {} recorded reports\n",
+        s.pipeline_source,
+        if s.compared_masks { ", masks" } else { "" },
+        if s.compared_detections {
+            ", detections"
+        } else {
+            ""
+        },
+        s.recorded_reports
+    );
+    for (device, b) in &s.boxes {
+        out.push_str(&format!(
+            "box {device}: {} RGB + {} IR frames, {} detections, {} heat spots, {} failures; \
+             {} matched, {} differing (heat {}, detections {}, mask {}), \
+             {} frames without report, {} reports without frame\n",
+            b.rgb_frames,
+            b.ir_frames,
+            b.detections,
+            b.heat_spots,
+            b.failures,
+            b.matched,
+            b.differing,
+            b.heat_differ,
+            b.detections_differ,
+            b.mask_differ,
+            b.frames_without_report,
+            b.reports_without_frame
+        ));
+        for e in &b.examples {
+            out.push_str(&format!("  differs: {e}\n"));
+        }
+    }
+    out.push_str(&format!(
+        "total: {} matched, {} differing\n",
+        s.matched(),
+        s.differing()
+    ));
+    out
 }

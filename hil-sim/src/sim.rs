@@ -98,6 +98,9 @@ pub struct RunOptions {
     pub print_live: bool,
     /// Every rendered frame is also sent here (record mode), bounded; full = dropped+counted.
     pub frame_tap: Option<std::sync::mpsc::SyncSender<(u16, Frame)>>,
+    /// Every message crossing a box's link (both ways, as the relay decodes it) is also
+    /// sent here (record mode), bounded; full = dropped and counted in the link stats.
+    pub message_tap: Option<crate::relay::MessageTap>,
     /// Scratch directory for on-box buffers (default: a fresh folder under the temp dir).
     pub scratch_dir: Option<PathBuf>,
 }
@@ -111,6 +114,12 @@ pub struct RunOutcome {
     pub final_snapshot: host::HostSnapshot,
     /// The generated site file.
     pub site_toml: String,
+    /// Frames the frame tap had no room for (not recorded).
+    pub frames_tap_dropped: u64,
+    /// Messages handed to the message tap.
+    pub messages_tapped: u64,
+    /// Messages the message tap had no room for (not recorded).
+    pub messages_tap_dropped: u64,
 }
 
 /// Shared run state visible to producers and supervisors.
@@ -298,13 +307,15 @@ fn produce_frames(
     }
 }
 
-/// A pipeline for one box lifetime: undistortion, the chosen detector, heat spots, masks.
-fn build_pipeline(
+/// The pipeline of one box lifetime as the simulator runs it: undistortion, the scenario's
+/// detector (ground truth or ONNX), heat spots, masks. Public so `hil-sim replay` rebuilds
+/// exactly the pipeline that made a recording's reports.
+pub fn build_box_pipeline(
     scenario: &Scenario,
     world: &Arc<World>,
     rig: &BoxRig,
     classes: &[String],
-    ctl: &Arc<BoxCtl>,
+    untagged: Option<Arc<dyn crate::gt_detector::UntaggedSink>>,
 ) -> Result<Pipeline, SimError> {
     let stage = edge::stages::UndistortStage::new(&rig.rgb, 0.0).map_err(|e| SimError::Stage {
         device: rig.id,
@@ -320,7 +331,7 @@ fn build_pipeline(
                 scenario.seed ^ ((rig.id as u64) << 20),
             );
             let view = View::new(rig.rgb, rig.site_from_rgb);
-            let det = GroundTruthDetector::new(
+            let mut det = GroundTruthDetector::new(
                 world.clone(),
                 view,
                 DetectorImage::Undistorted { k_new: k_image },
@@ -328,8 +339,10 @@ fn build_pipeline(
                 classes.to_vec(),
                 scenario.cameras.rgb_fps,
             )
-            .with_output_intrinsics(rig.rgb.k)
-            .with_untagged_counter(ctl.clone());
+            .with_output_intrinsics(rig.rgb.k);
+            if let Some(sink) = untagged {
+                det = det.with_untagged_counter(sink);
+            }
             pipeline.with_detector(Box::new(det))
         }
         DetectorKind::Onnx => {
@@ -413,7 +426,8 @@ async fn supervise_box(
         let (rgb_tx, rgb_src) = frame_channel(CameraKind::Rgb, 4);
         let (ir_tx, ir_src) = frame_channel(CameraKind::Ir, 4);
         *ctl.senders.lock().unwrap_or_else(|p| p.into_inner()) = Some((rgb_tx, ir_tx));
-        let mut pipeline = build_pipeline(&scenario, &world, &ctl.rig, &classes, &ctl)?;
+        let sink: Arc<dyn crate::gt_detector::UntaggedSink> = ctl.clone();
+        let mut pipeline = build_box_pipeline(&scenario, &world, &ctl.rig, &classes, Some(sink))?;
         let processor = move |frame: &Frame| {
             pipeline
                 .process(frame)
@@ -671,6 +685,9 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
                 }
             },
         );
+        if let Some(tap) = &opts.message_tap {
+            relay.set_message_tap(tap.clone());
+        }
         relays.insert(r.id, relay);
     }
     let (site_cfg, site_toml) = site_config(&scenario, &rigs, &links)?;
@@ -704,38 +721,31 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     }
     if let Some(addr) = opts.http {
         match tokio::net::TcpListener::bind(addr).await {
-            Ok(listener) => {
-                // The host's live CO2 ledger (in memory, hourly periods) behind /api/co2; the
-                // simulator's own estimate if the ledger cannot open.
-                let co2_source: Arc<dyn host::dashboard::Co2Source> =
-                    match co2::Ledger::open_in_memory() {
-                        Ok(ledger) => {
-                            let period = co2::PeriodSpec {
-                                length_s: 3600,
-                                start_us: None,
-                                count: None,
-                            };
-                            let live = host::live_co2::SharedLiveCo2::new(
-                                host::live_co2::LiveCo2::new(&site_cfg, ledger, period),
-                            );
-                            tokio::spawn(live.clone().run(handle.clone(), Duration::from_secs(1)));
-                            Arc::new(live)
-                        }
-                        Err(e) => {
-                            tracing::warn!(error = %e, "live CO2 ledger unavailable; dashboard shows the estimate");
-                            Arc::new(LiveCo2 {
-                                handle: handle.clone(),
-                            })
-                        }
+            // The host's live CO2 ledger (in memory, hourly periods) behind /api/co2, the
+            // same one `host run --http` serves.
+            Ok(listener) => match co2::Ledger::open_in_memory() {
+                Ok(ledger) => {
+                    let period = co2::PeriodSpec {
+                        length_s: 3600,
+                        start_us: None,
+                        count: None,
                     };
-                let dash = host::dashboard::Dashboard::new(handle.clone(), co2_source);
-                tokio::spawn(async move {
-                    if let Err(e) = dash.serve(listener).await {
-                        tracing::warn!(error = %e, "dashboard stopped");
-                    }
-                });
-                println!("dashboard: http://{addr}/");
-            }
+                    let live = host::live_co2::SharedLiveCo2::new(host::live_co2::LiveCo2::new(
+                        &site_cfg, ledger, period,
+                    ));
+                    tokio::spawn(live.clone().run(handle.clone(), Duration::from_secs(1)));
+                    let dash = host::dashboard::Dashboard::new(handle.clone(), Arc::new(live));
+                    tokio::spawn(async move {
+                        if let Err(e) = dash.serve(listener).await {
+                            tracing::warn!(error = %e, "dashboard stopped");
+                        }
+                    });
+                    println!("dashboard: http://{addr}/");
+                }
+                Err(e) => {
+                    println!("dashboard: cannot open the live CO2 ledger: {e} (running without it)")
+                }
+            },
             Err(e) => println!("dashboard: cannot bind {addr}: {e} (running without it)"),
         }
     }
@@ -874,10 +884,11 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             );
             let host_obs = HostObs {
                 time_s: t_s,
+                // Lost tracks (kept for re-identification) are not claims of a seen object.
                 tracks: snap
                     .tracks
                     .iter()
-                    .filter(|t| t.confirmed)
+                    .filter(|t| t.confirmed && !t.lost)
                     .map(|t| TrackObs {
                         id: t.id,
                         class: t.class.clone(),
@@ -1000,10 +1011,20 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         wall_start.elapsed().as_secs_f64(),
     );
     report.dead_cameras_reported = dead_cameras_reported;
+    let link_stats: Vec<Arc<LinkStats>> = relays.values().map(|r| r.stats()).collect();
     Ok(RunOutcome {
         report,
         final_snapshot,
         site_toml,
+        frames_tap_dropped: shared.tap_dropped.load(Ordering::Relaxed),
+        messages_tapped: link_stats
+            .iter()
+            .map(|s| s.messages_tapped.load(Ordering::Relaxed))
+            .sum(),
+        messages_tap_dropped: link_stats
+            .iter()
+            .map(|s| s.messages_tap_dropped.load(Ordering::Relaxed))
+            .sum(),
     })
 }
 
@@ -1021,20 +1042,6 @@ fn empty_health() -> protocol::Health {
         buffer_overflowed: 0,
         board_temp_centi_c: None,
         last_ack_times_us: None,
-    }
-}
-
-/// The dashboard's CO2 source in the simulator: the live estimate from the host's activity.
-struct LiveCo2 {
-    handle: host::HostHandle,
-}
-
-impl host::dashboard::Co2Source for LiveCo2 {
-    fn report(&self) -> Result<co2::Report, String> {
-        Err(format!(
-            "the simulator has no ledger; live estimate {:?} tCO2e",
-            host_co2_t(&self.handle.snapshot(), self.handle.site())
-        ))
     }
 }
 
