@@ -26,6 +26,11 @@ pub struct Args {
     /// Simulated seconds to record (frames are large: 1280×720 RGB is 2.7 MB raw).
     #[arg(long, default_value_t = 5.0)]
     pub duration: f64,
+    /// Simulated seconds per wall second instead of the scenario's `speed`: a frame the
+    /// renderer is over 0.5 simulated s late for is skipped, so a loaded machine records
+    /// every frame only at a lower speed.
+    #[arg(long)]
+    pub speed: Option<f64>,
     /// Also write the scoring report JSON here.
     #[arg(long)]
     pub report: Option<PathBuf>,
@@ -40,6 +45,8 @@ pub struct RecordSummary {
     pub messages: u64,
     /// Frames the bounded frame tap dropped (the writer fell behind).
     pub frames_dropped: u64,
+    /// Frames the renderer skipped because it was late (never rendered, never processed).
+    pub frames_skipped_render: u64,
     /// Messages the bounded message tap dropped.
     pub messages_dropped: u64,
 }
@@ -59,12 +66,14 @@ const MESSAGE_TAP_CAPACITY: usize = 8192;
 pub fn run(args: Args) -> anyhow::Result<()> {
     let summary = record(&args)?;
     eprintln!(
-        "recorded {} frames and {} messages to {} ({} frames, {} messages dropped by the taps)",
+        "recorded {} frames and {} messages to {} ({} frames, {} messages dropped by the taps; \
+         {} frames skipped by the renderer)",
         summary.frames,
         summary.messages,
         args.out.display(),
         summary.frames_dropped,
-        summary.messages_dropped
+        summary.messages_dropped,
+        summary.frames_skipped_render
     );
     Ok(())
 }
@@ -79,6 +88,13 @@ pub fn record(args: &Args) -> anyhow::Result<RecordSummary> {
     );
     // The recorded scenario is the one that runs: its duration shapes the world's routes.
     scenario.duration_s = args.duration;
+    if let Some(speed) = args.speed {
+        anyhow::ensure!(
+            speed > 0.0 && speed.is_finite(),
+            "--speed must be > 0, got {speed}"
+        );
+        scenario.speed = speed;
+    }
     let mut writer = edge::sources::mcap_frames::McapFrameWriter::create(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     write_scenario(writer.mcap_writer(), &scenario, scenario.start_time_us)
@@ -166,6 +182,7 @@ pub fn record(args: &Args) -> anyhow::Result<RecordSummary> {
         frames,
         messages,
         frames_dropped: outcome.frames_tap_dropped,
+        frames_skipped_render: outcome.report.frames_skipped_render,
         messages_dropped: outcome.messages_tap_dropped,
     })
 }
