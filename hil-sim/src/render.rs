@@ -264,6 +264,47 @@ pub fn bounding_points(actor: &ActorState) -> Vec<Vector3<f64>> {
     out
 }
 
+/// Screen-space extent of an actor's [`bounding_points`] under one projection.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProjectedBounds {
+    /// `[x0, y0, x1, y1]` over the points that project, unclipped; `None` if none does.
+    pub extent: Option<[f64; 4]>,
+    /// Points that did not project (behind the camera).
+    pub behind: usize,
+    /// Points projected.
+    pub points: usize,
+}
+
+/// Projects an actor's [`bounding_points`] with `project` (distorted pixels of a view, or a
+/// pinhole of the undistorted image) and bounds them: the one place screen boxes of actors
+/// are made, for the renderer's regions and the truth boxes alike.
+pub fn projected_bounds(
+    actor: &ActorState,
+    project: impl Fn(&Vector3<f64>) -> Option<Point2<f64>>,
+) -> ProjectedBounds {
+    let pts = bounding_points(actor);
+    let mut behind = 0;
+    let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
+    for p in &pts {
+        match project(p) {
+            Some(px) => {
+                b = [
+                    b[0].min(px.x),
+                    b[1].min(px.y),
+                    b[2].max(px.x),
+                    b[3].max(px.y),
+                ]
+            }
+            None => behind += 1,
+        }
+    }
+    ProjectedBounds {
+        extent: (behind < pts.len()).then_some(b),
+        behind,
+        points: pts.len(),
+    }
+}
+
 /// A camera placed in the site, with its per-pixel rays cached.
 #[derive(Debug, Clone)]
 pub struct View {
@@ -338,24 +379,9 @@ impl View {
     /// it is wholly behind the camera or outside the image.
     pub fn actor_bounds(&self, actor: &ActorState) -> Option<[usize; 4]> {
         let (w, h) = (self.camera.width as f64, self.camera.height as f64);
-        let pts = bounding_points(actor);
-        let mut behind = 0;
-        let (mut u0, mut v0, mut u1, mut v1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-        for p in &pts {
-            match self.project(p) {
-                Some(px) => {
-                    u0 = u0.min(px.x);
-                    v0 = v0.min(px.y);
-                    u1 = u1.max(px.x);
-                    v1 = v1.max(px.y);
-                }
-                None => behind += 1,
-            }
-        }
-        if behind == pts.len() {
-            return None;
-        }
-        if behind > 0 {
+        let bounds = projected_bounds(actor, |p| self.project(p));
+        let [u0, v0, u1, v1] = bounds.extent?;
+        if bounds.behind > 0 {
             return Some([0, 0, w as usize, h as usize]);
         }
         let pad = 4.0;
@@ -782,6 +808,31 @@ mod tests {
         let hit2 = cast(&eye, &dir2, std::slice::from_ref(&box_actor)).unwrap();
         assert!(matches!(hit2.part, Part::Body { .. }));
         assert!(hit2.normal.x < -0.99);
+    }
+
+    #[test]
+    fn projected_bounds_count_points_behind_and_the_screen_boxes_agree() {
+        let pose = look_at(Vector3::new(0.0, 0.0, 2.0), Vector3::new(10.0, 0.0, 1.0));
+        let view = View::new(camera([-0.1, 0.02, 0.0, 0.0, 0.0]), pose);
+        let ahead = worker_at(8.0, 0.5);
+        let b = projected_bounds(&ahead, |p| view.project(p));
+        assert_eq!((b.behind, b.points), (0, 24));
+        let extent = b.extent.unwrap();
+        assert_eq!(crate::truth::distorted_box(&view, &ahead), Some(extent));
+        let px = view.actor_bounds(&ahead).unwrap();
+        // The renderer's region is the same box, padded by 4 px and rounded outwards.
+        assert_eq!(px[0], (extent[0] - 4.0).max(0.0) as usize);
+        assert_eq!(px[3], ((extent[3] + 4.0).min(120.0)).ceil() as usize);
+        // Straddling the camera plane: the truth has no box, the renderer scans everything.
+        let straddling = worker_at(0.0, 0.0);
+        let b = projected_bounds(&straddling, |p| view.project(p));
+        assert!(b.behind > 0 && b.behind < b.points, "{b:?}");
+        assert_eq!(crate::truth::distorted_box(&view, &straddling), None);
+        assert_eq!(view.actor_bounds(&straddling), Some([0, 0, 160, 120]));
+        // Wholly behind: nothing at all.
+        let behind = worker_at(-5.0, 0.0);
+        assert_eq!(projected_bounds(&behind, |p| view.project(p)).extent, None);
+        assert_eq!(view.actor_bounds(&behind), None);
     }
 
     #[test]

@@ -3,10 +3,10 @@
 //! turns those boxes into detections with realistic errors (box noise, misses, false
 //! positives), standing in for the neural detector in fast scenarios.
 
-use crate::render::{bounding_points, cast, View};
+use crate::render::{bounding_points, cast, projected_bounds, View};
 use crate::scenario::DetectorSpec;
 use crate::world::ActorState;
-use geometry::nalgebra::{Point3, Vector3};
+use geometry::nalgebra::{Point2, Point3, Vector3};
 use geometry::Intrinsics;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -49,34 +49,31 @@ pub fn visible_fraction(view: &View, actor_index: usize, actors: &[ActorState]) 
 /// Box `[x0, y0, x1, y1]` of an actor in the *undistorted* image of `view` with camera
 /// matrix `k_new` (pinhole, no distortion), unclipped; `None` if any part is behind.
 pub fn undistorted_box(view: &View, actor: &ActorState, k_new: &Intrinsics) -> Option<[f64; 4]> {
-    let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
-    for p in bounding_points(actor) {
+    let bounds = projected_bounds(actor, |p| {
         let pc = view
             .site_from_camera
-            .inverse_transform_point(&Point3::from(p));
-        if pc.z < 0.05 {
-            return None;
-        }
-        let u = k_new.fx * pc.x / pc.z + k_new.cx;
-        let v = k_new.fy * pc.y / pc.z + k_new.cy;
-        b = [b[0].min(u), b[1].min(v), b[2].max(u), b[3].max(v)];
+            .inverse_transform_point(&Point3::from(*p));
+        (pc.z >= 0.05).then(|| {
+            Point2::new(
+                k_new.fx * pc.x / pc.z + k_new.cx,
+                k_new.fy * pc.y / pc.z + k_new.cy,
+            )
+        })
+    });
+    if bounds.behind > 0 {
+        return None;
     }
-    Some(b)
+    bounds.extent
 }
 
-/// Box of an actor in the *distorted* (raw) image of `view`, unclipped.
+/// Box of an actor in the *distorted* (raw) image of `view`, unclipped; `None` if any part
+/// is behind.
 pub fn distorted_box(view: &View, actor: &ActorState) -> Option<[f64; 4]> {
-    let mut b = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
-    for p in bounding_points(actor) {
-        let px = view.project(&p)?;
-        b = [
-            b[0].min(px.x),
-            b[1].min(px.y),
-            b[2].max(px.x),
-            b[3].max(px.y),
-        ];
+    let bounds = projected_bounds(actor, |p| view.project(p));
+    if bounds.behind > 0 {
+        return None;
     }
-    Some(b)
+    bounds.extent
 }
 
 /// How many of `views` see actor `index` with at least `min_visible` of it unoccluded.
