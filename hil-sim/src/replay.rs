@@ -441,3 +441,116 @@ pub fn replay(path: &Path, opts: &ReplayOptions) -> Result<ReplaySummary, Replay
     }
     Ok(summary)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::recording::MessageChannels;
+    use crate::relay::{Direction, TappedMessage};
+    use edge::frame::{FrameData, ThermalImage};
+    use protocol::{Header, Message};
+
+    fn hot_frame(time_us: u64, index: u64, x0: u32) -> Frame {
+        let (w, h) = (64u32, 48u32);
+        let celsius = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                if (x0..x0 + 8).contains(&x) && (10..18).contains(&y) {
+                    75.0
+                } else {
+                    20.0
+                }
+            })
+            .collect();
+        Frame::new(
+            CameraKind::Ir,
+            time_us,
+            index,
+            FrameData::Thermal(ThermalImage {
+                width: w,
+                height: h,
+                celsius,
+            }),
+        )
+    }
+
+    fn tapped(report: FrameReport) -> TappedMessage {
+        let message = Message::FrameReport(report);
+        TappedMessage {
+            box_id: 2,
+            direction: Direction::Up,
+            relay_time_us: 5_000_000,
+            header: Header::for_message(&message, 2, 1),
+            message,
+        }
+    }
+
+    /// Four frames: reported right, reported with the spot elsewhere, not reported, and
+    /// reported twice (a resend); plus a report whose frame is missing.
+    fn write_fixture(path: &Path) -> Vec<Frame> {
+        let frames: Vec<Frame> = (0..4)
+            .map(|i| hot_frame(1_000_000 + i * 200_000, i + 1, 5 + 10 * i as u32))
+            .collect();
+        let mut pipeline = Pipeline::new(PipelineConfig::default());
+        let mut w = edge::sources::mcap_frames::McapFrameWriter::create(path).unwrap();
+        let mut ch = MessageChannels::new();
+        for (i, f) in frames.iter().enumerate() {
+            w.write(2, f).unwrap();
+            let mut report = pipeline.report(f, i as u32 + 1).unwrap();
+            assert_eq!(report.heat_spots.len(), 1, "the fixture has one hot block");
+            match i {
+                1 => report.heat_spots[0].centroid.0[0] ^= 0x100,
+                2 => continue,
+                _ => {}
+            }
+            ch.write(w.mcap_writer(), &tapped(report.clone())).unwrap();
+            if i == 3 {
+                ch.write(w.mcap_writer(), &tapped(report)).unwrap();
+            }
+        }
+        let orphan = pipeline.report(&hot_frame(9_000_000, 99, 30), 99).unwrap();
+        ch.write(w.mcap_writer(), &tapped(orphan)).unwrap();
+        w.finish().unwrap();
+        frames
+    }
+
+    #[test]
+    fn replay_matches_counts_and_describes_differences() {
+        let path = std::env::temp_dir().join(format!("hil-sim-replay-{}.mcap", std::process::id()));
+        write_fixture(&path);
+        let s = replay(&path, &ReplayOptions::default()).unwrap();
+        let text = crate::replay_cmd::render(&s);
+        let strict = crate::replay_cmd::run(crate::replay_cmd::Args {
+            file: path.clone(),
+            scenario: None,
+            model: None,
+            strict: true,
+        });
+        std::fs::remove_file(&path).ok();
+        assert!(
+            !s.compared_detections && !s.compared_masks,
+            "no scenario in the file"
+        );
+        assert_eq!(s.recorded_reports, 4, "the resend counts once");
+        let b = &s.boxes[&2];
+        assert_eq!(b.ir_frames, 4);
+        assert_eq!(b.heat_spots, 4);
+        assert_eq!((b.matched, b.differing, b.heat_differ), (2, 1, 1));
+        assert_eq!(b.frames_without_report, 1);
+        assert_eq!(b.reports_without_frame, 1);
+        assert_eq!(b.examples.len(), 1);
+        assert!(b.examples[0].contains("heat spots"), "{}", b.examples[0]);
+        assert!(text.contains("total: 2 matched, 1 differing"), "{text}");
+        assert!(strict.is_err(), "--strict fails on a difference");
+    }
+
+    #[test]
+    fn a_file_without_frames_is_an_error_naming_it() {
+        let path = std::env::temp_dir().join(format!("hil-sim-empty-{}.mcap", std::process::id()));
+        let w = edge::sources::mcap_frames::McapFrameWriter::create(&path).unwrap();
+        w.finish().unwrap();
+        let e = replay(&path, &ReplayOptions::default()).unwrap_err();
+        std::fs::remove_file(&path).ok();
+        assert!(matches!(e, ReplayError::NoFrames { .. }), "{e}");
+    }
+}
