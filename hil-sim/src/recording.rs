@@ -14,8 +14,10 @@
 //!   "<body key>": message}` where the body key is `report` for a FrameReport and `health`
 //!   for a Health (as in the host's recording, whose documents are a subset of these) and the
 //!   kind's name otherwise; `receive_time_us` is the simulated time the relay read the
-//!   frame's last byte; log time = that, publish time = the message's own time (capture time
-//!   of a report), both in ns.
+//!   frame's last byte from the sender's side — the send time as near as the wire shows it
+//!   (the relay reads before it applies delay and bandwidth faults, so the peer gets it
+//!   later); log time = that, publish time = the message's own time (capture time of a
+//!   report), both in ns.
 //! - one more channel, `/hil-sim/scenario` (schema `sitevision.Scenario.v1`), holds the
 //!   effective scenario as JSON once, so a replay can rebuild the exact ground-truth
 //!   detectors and pipelines without being told the scenario.
@@ -143,7 +145,7 @@ pub fn schema_text(kind: MessageKind) -> String {
         "properties": {
             "device": {"type": "integer", "description": "box id"},
             "direction": {"enum": ["up", "down"], "description": "up: box → host"},
-            "receive_time_us": {"type": "integer", "description": "simulated UTC µs the relay read it"},
+            "receive_time_us": {"type": "integer", "description": "simulated UTC µs the relay read it off the sender's side (≈ send time)"},
             "counter": {"type": "integer", "description": "envelope frame counter"},
             "header_time_us": {"type": "integer", "description": "envelope time, UTC µs (0: none)"},
             key: {"type": "object", "description": format!("protocol::{kind:?}")},

@@ -101,8 +101,8 @@ pub struct TappedMessage {
     pub box_id: DeviceId,
     /// Which way it went.
     pub direction: Direction,
-    /// Simulated time the relay read its last byte, UTC µs (the host's receive time, as
-    /// near as the wire gives it).
+    /// Simulated time the relay read its last byte off the sender's side, UTC µs: the send
+    /// time as near as the wire shows it (delay and bandwidth faults apply after).
     pub relay_time_us: u64,
     /// Its envelope header (counter, the sender's timestamp).
     pub header: Header,
