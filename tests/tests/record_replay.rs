@@ -15,19 +15,23 @@ use serde_json::Value;
 
 const DURATION_S: f64 = 2.5;
 
-/// Reads `file` with tests/tests/common/mcap_recording.py and the PyPI `mcap` package.
-fn read_with_python(file: &Path) -> Value {
-    let readers = std::env::var("SITE_VISION_PY_READERS").unwrap_or_else(|_| {
+/// Where the PyPI `mcap` package is (scripts/setup installs it), or a failure saying so.
+fn py_readers() -> String {
+    std::env::var("SITE_VISION_PY_READERS").unwrap_or_else(|_| {
         panic!(
             "SITE_VISION_PY_READERS is not set: the independent MCAP reader (PyPI `mcap`) is \
              needed; run `eval \"$(scripts/setup)\"` first"
         )
-    });
+    })
+}
+
+/// Reads `file` with tests/tests/common/mcap_recording.py and the PyPI `mcap` package.
+fn read_with_python(file: &Path, readers: &str) -> Value {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/common/mcap_recording.py");
     let out = Command::new("python3")
         .arg(&script)
         .arg(file)
-        .env("PYTHONPATH", &readers)
+        .env("PYTHONPATH", readers)
         .output()
         .unwrap_or_else(|e| panic!("cannot run python3 (install python3): {e}"));
     assert!(
@@ -46,6 +50,7 @@ fn count(topics: &Value, topic: &str) -> u64 {
 
 #[test]
 fn recorded_frames_and_messages_replay_to_the_same_reports() {
+    let readers = py_readers(); // before the run: fail fast when the reader is missing
     let dir = std::env::temp_dir().join(format!("e2e-record-replay-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("calm.mcap");
@@ -61,7 +66,7 @@ fn recorded_frames_and_messages_replay_to_the_same_reports() {
     println!("recorded: {summary:?}");
 
     // The independent reader: frames and messages, per box.
-    let doc = read_with_python(&file);
+    let doc = read_with_python(&file, &readers);
     let topics = &doc["topics"];
     let scenario = common::load("calm");
     let boxes = scenario.cameras.count as u16;
