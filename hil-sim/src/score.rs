@@ -175,6 +175,17 @@ impl Scorer {
                 if let Some(prev) = self.last_track_of.insert(t.id, track_id) {
                     if prev != track_id {
                         self.id_switches += 1;
+                        if std::env::var_os("HILSIM_DEBUG").is_some() {
+                            let nearest = truth
+                                .iter()
+                                .filter(|o| o.id != t.id)
+                                .map(|o| (dist_xy(&o.position_in_site, &t.position_in_site), o.id))
+                                .min_by(|a, b| a.0.total_cmp(&b.0));
+                            eprintln!(
+                                "DBG switch at snapshot {}: truth {} ({}, {} views) track {prev} -> {track_id}, {d:.2} m off; nearest other truth {nearest:?}",
+                                self.snapshots, t.id, t.class, t.views
+                            );
+                        }
                     }
                 }
                 if t.is_worker && t.views >= 2 && eligible {

@@ -36,7 +36,8 @@ const MAX_MOVING_RAYS: usize = 64;
 type MovingRay = (Ray, f64, u64);
 
 /// Per-track values read before the per-track update: id, class, position, velocity, confirmed.
-type TrackRow = (u64, String, Vector3<f64>, Vector3<f64>, bool, u64);
+/// (id, class, position, velocity, confirmed, first seen µs, lost).
+type TrackRow = (u64, String, Vector3<f64>, Vector3<f64>, bool, u64, bool);
 
 /// What ingest tells the engine.
 #[derive(Debug, Clone, PartialEq)]
@@ -183,6 +184,8 @@ const FRAME_SET_WAIT_US: u64 = 400_000;
 #[derive(Debug)]
 pub struct Engine {
     site_id: String,
+    /// Tracks not updated for longer than this are reported lost, µs.
+    lost_after_us: u64,
     settings: HostSettings,
     params: AssocParams,
     devices: BTreeMap<u16, DeviceRt>,
@@ -235,7 +238,7 @@ impl Engine {
             timeout_s: s.track_timeout_s,
             gate_chi2: s.gate_chi2,
             accel_psd: 1.0,
-            tentative_timeout_s: (s.track_timeout_s / 4.0).clamp(0.2, 1.0),
+            tentative_timeout_s: (s.track_timeout_s / 4.0).clamp(0.2, 0.5),
             ..TrackerParams::default()
         });
         let jump_us = (s.clock_jump_ms * 1000.0) as i64;
@@ -274,6 +277,7 @@ impl Engine {
                 ..Default::default()
             },
             last_group_us: None,
+            lost_after_us: (s.track_lost_after_s.max(0.0) * 1e6) as u64,
             history_due_us: HashMap::new(),
             activity_credited: HashSet::new(),
             store,
@@ -694,13 +698,13 @@ impl Engine {
         }
 
         // Objects: association, fixes, tracker.
-        let seeds: Vec<(String, Vector3<f64>)> = self
-            .tracker
-            .tracks
+        let seeded: Vec<&crate::tracker::Track> =
+            self.tracker.tracks.iter().filter(|t| t.confirmed).collect();
+        let seeds: Vec<(String, Vector3<f64>)> = seeded
             .iter()
-            .filter(|t| t.confirmed)
             .map(|t| (t.class.clone(), self.tracker.predicted_position(t, t_us)))
             .collect();
+        let seed_ids: Vec<u64> = seeded.iter().map(|t| t.id).collect();
         let clusters = associate(&obs, &self.params, &seeds);
         let mut measurements = Vec::new();
         let mut equipment_fixes = Vec::new();
@@ -730,6 +734,7 @@ impl Engine {
                     .first()
                     .map_or(0.0, |&i| obs[i].footprint_radius_m),
                 time_us: t_us,
+                track_hint: c.seed.map(|k| seed_ids[k]),
             });
         }
         // Triangulation across frames of one moving camera (S2 Fig. 3.12).
@@ -768,7 +773,31 @@ impl Engine {
             self.inventory.add_fix(t_us, &class, p, h);
         }
 
-        // Heat sources.
+        // Heat sources. A warm spot on a tracked worker or machine is that object's own warmth
+        // (a body, a running engine at 85 °C): it feeds the machine's operating state but is
+        // not a heat source of the site, which are static by definition (else every path
+        // leaves a trail of sources, and a driving machine a trail of over-temperature
+        // alerts). Over-temperature alerts are for equipment.
+        let bodies: Vec<(Vector3<f64>, f64, f64)> = self
+            .tracker
+            .tracks
+            .iter()
+            .filter(|t| t.confirmed)
+            .filter_map(|t| {
+                let p = self.tracker.predicted_position(t, t_us);
+                match self.kind_of(&t.class) {
+                    ObjectKind::Worker => Some((p, 0.6, 2.5)),
+                    // Half the length of a 7 m truck plus margin: the engine may sit at either end.
+                    ObjectKind::Machine => Some((p, 4.0, 5.0)),
+                    _ => None,
+                }
+            })
+            .collect();
+        let on_body = |q: &Vector3<f64>| {
+            bodies
+                .iter()
+                .any(|(p, r, h)| (q.xy() - p.xy()).norm() <= *r && q.z <= p.z + h)
+        };
         let heat_clusters = associate(&heat_obs, &self.params, &[]);
         self.recent_heat.clear();
         for c in &heat_clusters {
@@ -780,6 +809,12 @@ impl Engine {
             let mean = c.members.iter().map(|&i| heat_temps[i].1).sum::<f64>()
                 / c.members.len().max(1) as f64;
             match fix_cluster(&heat_obs, c, &self.params) {
+                // Below the ground: a ghost of two unrelated rays.
+                Some(fix) if fix.point_m.z < self.params.ground_z_m - 0.5 => {}
+                Some(fix) if on_body(&fix.point_m) => {
+                    self.recent_heat
+                        .push((heat_obs[c.members[0]].centre, Some(fix.point_m)));
+                }
                 Some(fix) => {
                     let weight = 1.0 / fix.cov_m2.trace().max(1e-12);
                     let (id, alert) =
@@ -847,10 +882,11 @@ impl Engine {
                     t.velocity(),
                     t.confirmed,
                     t.first_seen_us,
+                    t_us.saturating_sub(t.last_seen_us) > self.lost_after_us,
                 )
             })
             .collect();
-        for (id, class, pos, vel, confirmed, first_seen_us) in tracks {
+        for (id, class, pos, vel, confirmed, first_seen_us, lost) in tracks {
             let kind = self.kind_of(&class);
             // The object was there while its track was tentative: once confirmed, that span
             // counts too (else every track start loses `confirm_hits` frames of activity).
@@ -860,7 +896,8 @@ impl Engine {
                 0.0
             };
             if kind == ObjectKind::Machine {
-                let moving = vel.xy().norm() > self.settings.machine_moving_m_per_s;
+                // A lost track's velocity is an extrapolation, not an observation of motion.
+                let moving = !lost && vel.xy().norm() > self.settings.machine_moving_m_per_s;
                 let r = self.settings.engine_heat_radius_m;
                 let engine_hot = self.recent_heat.iter().any(|(ray, fix)| match fix {
                     Some(p) => (p.xy() - pos.xy()).norm() <= r,
@@ -1040,6 +1077,9 @@ impl Engine {
             hits: t.hits,
             confirmed: t.confirmed,
             views: t.views,
+            lost: self
+                .last_group_us
+                .is_some_and(|now| now.saturating_sub(t.last_seen_us) > self.lost_after_us),
             operating: (kind == ObjectKind::Machine)
                 .then(|| self.operating.get(&t.id).copied().unwrap_or_default()),
         })

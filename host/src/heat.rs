@@ -1,9 +1,18 @@
 //! Heat sources in 3D (S1 §2.4.2): heat-spot centroids triangulated across IR views are
 //! merged into sources by distance; over-temperature alerts carry position and temperature
-//! and are raised once per source (de-duplicated by source id).
+//! and are raised once per source (de-duplicated by source id). A source is only reported
+//! once it persisted (`MIN_FIXES` fixes over `MIN_SPAN_S`): a wrong pairing of two warm
+//! spots in a crowd triangulates a ghost that never repeats, and dies as a candidate.
 
 use crate::snapshot::HeatSourceView;
 use nalgebra::Vector3;
+
+/// Fixes a source needs before it is reported (and may alert).
+const MIN_FIXES: u32 = 3;
+/// Time those fixes must span, seconds.
+const MIN_SPAN_S: f64 = 1.0;
+/// A candidate (not yet established) source is forgotten this long after its last fix, s.
+const CANDIDATE_FORGET_S: f64 = 3.0;
 
 /// One heat source.
 #[derive(Debug, Clone)]
@@ -33,6 +42,14 @@ pub struct HeatMap {
 
 /// An over-temperature alert to raise: (source id, position, peak temperature °C).
 pub type HeatAlert = (u64, [f64; 3], f64);
+
+impl Source {
+    /// Persisted long enough to be a real source.
+    fn established(&self) -> bool {
+        self.fixes >= MIN_FIXES
+            && self.last_seen_us.saturating_sub(self.first_seen_us) as f64 / 1e6 >= MIN_SPAN_S
+    }
+}
 
 impl HeatMap {
     /// An empty heat map.
@@ -104,7 +121,7 @@ impl HeatMap {
             0.8 * s.mean_c + 0.2 * mean_c
         };
         let mut alert = None;
-        if !s.alerted && s.peak_c >= self.over_temperature_c && s.fixes >= 2 {
+        if !s.alerted && s.peak_c >= self.over_temperature_c && s.established() {
             s.alerted = true;
             let p = s.sum / s.weight;
             alert = Some((s.id, [p.x, p.y, p.z], s.peak_c));
@@ -118,14 +135,18 @@ impl HeatMap {
     /// Forgets sources not seen for `forget_after_s`.
     pub fn expire(&mut self, now_us: u64) {
         let limit = (self.forget_after_s * 1e6) as u64;
-        self.sources
-            .retain(|s| now_us.saturating_sub(s.last_seen_us) <= limit);
+        let candidate = (CANDIDATE_FORGET_S * 1e6) as u64;
+        self.sources.retain(|s| {
+            let age = now_us.saturating_sub(s.last_seen_us);
+            age <= if s.established() { limit } else { candidate }
+        });
     }
 
-    /// The sources.
+    /// The established sources.
     pub fn views(&self) -> Vec<HeatSourceView> {
         self.sources
             .iter()
+            .filter(|s| s.established())
             .map(|s| {
                 let p = s.sum / s.weight.max(1e-12);
                 HeatSourceView {
@@ -154,7 +175,7 @@ mod tests {
         let mut alerts = 0;
         for k in 0..10 {
             let (id, a) = h.add_fix(
-                k,
+                k * 500_000,
                 Vector3::new(3.0 + 0.01 * k as f64, 2.0, 1.5),
                 1.0,
                 95.0,
@@ -165,9 +186,29 @@ mod tests {
             alerts += a.is_some() as u32;
         }
         assert_eq!(alerts, 1);
-        let (id, a) = h.add_fix(11, Vector3::new(10.0, 2.0, 1.5), 1.0, 40.0, 30.0, 2);
-        assert_eq!(id, 2);
-        assert!(a.is_none());
-        assert_eq!(h.views().len(), 2);
+        // A second source is reported once it persisted, never alerts below the threshold.
+        for k in 10..14 {
+            let (id, a) = h.add_fix(
+                k * 500_000,
+                Vector3::new(10.0, 2.0, 1.5),
+                1.0,
+                40.0,
+                30.0,
+                2,
+            );
+            assert_eq!(id, 2);
+            assert!(a.is_none());
+            assert_eq!(h.views().len(), if k < 12 { 1 } else { 2 }, "after fix {k}");
+        }
+    }
+
+    #[test]
+    fn a_ghost_that_never_repeats_is_not_reported_and_is_forgotten() {
+        let mut h = HeatMap::new(1.0, 80.0);
+        let (_, a) = h.add_fix(0, Vector3::new(5.0, 5.0, 1.0), 1.0, 120.0, 90.0, 2);
+        assert!(a.is_none(), "a single fix must not alert");
+        assert!(h.views().is_empty());
+        h.expire(3_100_000);
+        assert!(h.sources.is_empty());
     }
 }

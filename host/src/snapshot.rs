@@ -156,6 +156,11 @@ pub struct TrackView {
     pub confirmed: bool,
     /// Cameras in the last measurement.
     pub views: u32,
+    /// Not updated for longer than the host's `track_lost_after_s`: the object is out of
+    /// sight (occluded or gone). The track is kept, at its last fix, so the object keeps its
+    /// id when it reappears; it is not claimed as seen now.
+    #[serde(default)]
+    pub lost: bool,
     /// Machines only.
     pub operating: Option<OperatingState>,
 }

@@ -232,6 +232,7 @@ mod tests {
                 hits: 3,
                 confirmed: true,
                 views: 2,
+                lost: false,
                 operating: None,
             };
             s.write_batch(10, &acks, std::slice::from_ref(&t), &[], &[])

@@ -17,6 +17,9 @@ pub struct Measurement {
     pub extent_m: f64,
     /// Fix time, host clock, UTC µs.
     pub time_us: u64,
+    /// The track this fix was associated through (its prediction seeded the cluster): it
+    /// updates that track when within the gate, instead of being matched again.
+    pub track_hint: Option<u64>,
 }
 
 /// Parameters of the tracker.
@@ -35,6 +38,15 @@ pub struct TrackerParams {
     /// Two tracks of one class closer than this for `merge_after` updates are one object.
     pub merge_distance_m: f64,
     pub merge_after: u32,
+    /// Physical bound on the innovation, on top of the Mahalanobis gate: a fix farther than
+    /// `gate_floor_m + 3 · extent + coast_error_m_per_s · (time since the last update)` from the
+    /// prediction is not this object. Without it a coasting track's growing covariance lets
+    /// it grab a neighbour metres away (seen in the crowd scenario).
+    pub gate_floor_m: f64,
+    pub coast_error_m_per_s: f64,
+    /// Confirmed tracks with fewer hits than `established_hits` die after `young_timeout_s`.
+    pub young_timeout_s: f64,
+    pub established_hits: u32,
 }
 
 impl Default for TrackerParams {
@@ -48,6 +60,10 @@ impl Default for TrackerParams {
             measurement_floor_m: 0.08,
             merge_distance_m: 0.3,
             merge_after: 5,
+            gate_floor_m: 0.75,
+            coast_error_m_per_s: 1.0,
+            young_timeout_s: 1.0,
+            established_hits: 12,
         }
     }
 }
@@ -191,9 +207,38 @@ impl Tracker {
                         } else {
                             1.0
                         };
-                        if d2 <= self.params.gate_chi2 {
+                        let track = &self.tracks[ti[r]];
+                        let coast_s = time_us.saturating_sub(track.last_seen_us) as f64 / 1e6;
+                        let reach = self.params.gate_floor_m
+                            + 3.0 * track.extent_m.max(measurements[m].extent_m)
+                            + self.params.coast_error_m_per_s * coast_s;
+                        if d2 <= self.params.gate_chi2 && y.xy().norm() <= reach {
                             costs[r * cols + c] = d2 + bias;
                         }
+                    }
+                }
+            }
+            let gated = costs.clone();
+            // A fix made through a track's prediction belongs to that track: pin the pair
+            // (when inside the gate) so the assignment cannot trade it for a neighbour.
+            for (c, &m) in mi.iter().enumerate() {
+                let Some(hint) = measurements[m].track_hint else {
+                    continue;
+                };
+                let Some(r) = ti.iter().position(|&t| self.tracks[t].id == hint) else {
+                    continue;
+                };
+                if !costs[r * cols + c].is_finite() {
+                    continue;
+                }
+                for rr in 0..rows {
+                    if rr != r {
+                        costs[rr * cols + c] = f64::INFINITY;
+                    }
+                }
+                for cc in 0..cols {
+                    if cc != c {
+                        costs[r * cols + cc] = f64::INFINITY;
                     }
                 }
             }
@@ -232,7 +277,7 @@ impl Tracker {
                 // A measurement inside the gate of a confirmed track that was updated by
                 // another measurement is a split view of that object, not a new one.
                 let split = (0..rows)
-                    .any(|r| costs[r * cols + c].is_finite() && self.tracks[ti[r]].confirmed);
+                    .any(|r| gated[r * cols + c].is_finite() && self.tracks[ti[r]].confirmed);
                 let meas = &measurements[m];
                 // A big object's off-centre fix (one view of a 6 m machine) lands beside its
                 // own track: within twice its extent it is that object, not a new one.
@@ -308,10 +353,21 @@ impl Tracker {
     /// Removes tracks not updated within their timeout; returns them.
     pub fn expire(&mut self, now_us: u64) -> Vec<Track> {
         let (timeout, tentative) = (self.params.timeout_s, self.params.tentative_timeout_s);
+        let young = self.params.young_timeout_s.min(timeout);
+        let established = self.params.established_hits;
         let mut died = Vec::new();
         self.tracks.retain(|t| {
             let age_s = now_us.saturating_sub(t.last_seen_us) as f64 / 1e6;
-            let keep = age_s <= if t.confirmed { timeout } else { tentative };
+            // An established track coasts through an occlusion for the full timeout; a young
+            // one (often a ghost of a crowded frame set) only as long as a tentative one may.
+            let limit = if !t.confirmed {
+                tentative
+            } else if t.hits >= established {
+                timeout
+            } else {
+                young
+            };
+            let keep = age_s <= limit;
             if !keep {
                 died.push(t.clone());
             }
@@ -339,6 +395,7 @@ mod tests {
             views: 2,
             extent_m: 0.2,
             time_us: t,
+            track_hint: None,
         }
     }
 
@@ -360,6 +417,47 @@ mod tests {
         let died = tr.expire(20 * 40_000 + 3_000_000);
         assert_eq!(died.len(), 1);
         assert!(tr.tracks.is_empty());
+    }
+
+    /// Two confirmed tracks 1 m apart, at rest, after 10 updates at 4 Hz.
+    fn two_tracks() -> Tracker {
+        let mut tr = Tracker::new(TrackerParams::default());
+        for k in 0..10u64 {
+            let t = k * 250_000;
+            tr.update(t, &[meas(0.0, 0.0, t), meas(1.0, 0.0, t)]);
+        }
+        tr
+    }
+
+    #[test]
+    fn a_hinted_fix_updates_its_track_even_when_nearer_the_other() {
+        let mut tr = two_tracks();
+        let t = 10 * 250_000;
+        // Both fixes 0.6 m off towards the other track: unhinted, the matching would swap them.
+        let mut a = meas(0.6, 0.0, t);
+        a.track_hint = Some(1);
+        let mut b = meas(0.4, 0.0, t);
+        b.track_hint = Some(2);
+        let out = tr.update(t, &[b, a]);
+        assert_eq!(out.track_of_measurement, vec![2, 1]);
+    }
+
+    #[test]
+    fn a_coasting_track_does_not_grab_a_fix_beyond_physical_reach() {
+        let mut tr = Tracker::new(TrackerParams::default());
+        for k in 0..20u64 {
+            let t = k * 250_000;
+            tr.update(t, &[meas(k as f64 * 0.25, 0.0, t)]);
+        }
+        // 2 s unseen: predicted at x ≈ 6.75; a fix 4 m to the side is someone else, although
+        // the grown covariance alone would accept it.
+        let t = 27 * 250_000;
+        let out = tr.update(t, &[meas(6.75, 4.0, t)]);
+        assert_ne!(out.track_of_measurement, vec![1]);
+        // Near the prediction, the same track takes it.
+        let t = 28 * 250_000;
+        let out = tr.update(t, &[meas(7.0, 0.3, t)]);
+        assert_eq!(out.track_of_measurement[0], 1);
     }
 
     #[test]

@@ -209,12 +209,18 @@ fn heat_source_from_two_ir_views_within_20_mm() {
         }
         e.step(t + 1000);
         let snap = e.snapshot(t + 1000);
-        assert_eq!(
-            snap.heat_sources.len(),
-            1,
-            "one source, got {:?}",
-            snap.heat_sources
-        );
+        // A source is reported once it persisted (3 fixes over ≥ 1 s), then exactly one
+        // (the frames at the 1 s boundary may go either way with the clock alignment).
+        let n = snap.heat_sources.len();
+        assert!(n <= 1, "frame {k}: sources {:?}", snap.heat_sources);
+        if t < 900_000 {
+            assert_eq!(n, 0, "frame {k}: reported before it persisted");
+        } else if t > 1_100_000 {
+            assert_eq!(n, 1, "frame {k}: the source is not reported");
+        }
+        if n == 0 {
+            continue;
+        }
         let p = snap.heat_sources[0].position_m;
         let err = (Vector3::from(p) - source).norm();
         if k >= 1 {

@@ -28,6 +28,7 @@ fn track(id: u64, kind: ObjectKind, class: &str, x: f64, y: f64) -> TrackView {
         hits: 10,
         confirmed: true,
         views: 2,
+        lost: false,
         operating: None,
     }
 }

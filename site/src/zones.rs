@@ -20,8 +20,12 @@ pub struct HostSettings {
     pub equipment_classes: Vec<String>,
     /// Track is confirmed after this many associated updates. Default 3.
     pub confirm_hits: u32,
-    /// Track is dropped when not updated for this long, seconds. Default 2 s.
+    /// An established track is dropped when not updated for this long, seconds: it coasts
+    /// through occlusions (a worker behind a truck) so the object keeps its id. Default 5 s.
     pub track_timeout_s: f64,
+    /// A track not updated for this long is reported `lost` (kept, not claimed as seen),
+    /// seconds. Default 1 s.
+    pub track_lost_after_s: f64,
     /// Mahalanobis gate (squared, 3 dof) for track–measurement association. Default 16.
     pub gate_chi2: f64,
     /// Intersection angles below this are rejected for triangulation (S2 §4.4), degrees.
@@ -87,7 +91,8 @@ impl Default for HostSettings {
                 "cabinet",
             ]),
             confirm_hits: 3,
-            track_timeout_s: 2.0,
+            track_timeout_s: 5.0,
+            track_lost_after_s: 1.0,
             gate_chi2: 16.0,
             min_intersection_angle_deg: 2.0,
             max_ray_distance_m: 0.6,

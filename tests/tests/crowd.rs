@@ -1,8 +1,8 @@
 //! The crowd scenario (30 workers, 8 machines, 6 boxes on a ring).
 //!
 //! Two tests: what the host already achieves in a crowd runs in CI; the bars it still misses
-//! (identity switches in dense passes, precision, CO2) are one `#[ignore]`d test with its
-//! reason, so the gap stays visible and runs with `cargo test -p e2e --test crowd -- --ignored`.
+//! (identity switches, CO2 within 2 %) are one `#[ignore]`d test with its reason, so the gap
+//! stays visible and runs with `cargo test -p e2e --test crowd -- --ignored`.
 
 mod common;
 
@@ -17,12 +17,13 @@ fn crowd_site_positions_recall_wire_and_links_hold() {
         0.15,
     );
     common::at_least("track_recall", r.track_recall, 0.98);
+    common::at_least("track_precision", r.track_precision, 0.98);
     common::at_most("bytes_per_detection", r.bytes_per_detection, 16.0);
     assert_eq!(r.reports_lost, 0, "reports_lost");
 }
 
 #[test]
-#[ignore = "not met yet: 41-50 id switches in dense passes (< 0.5 m), precision 0.945, CO2 error 2.6 % (see the closing note of issue 7)"]
+#[ignore = "not met yet: 10-17 id switches (pairs occluded together for > 2 s that re-emerge side by side: geometry alone cannot tell them apart, no appearance cue is sent), CO2 error 2.5-2.8 % (machine time under-counted); see the closing note of issue 7"]
 fn crowd_site_meets_the_identity_precision_and_co2_bars() {
     let scenario = common::load("crowd");
     let r = common::run(&scenario);

@@ -75,13 +75,21 @@ impl Observation {
     }
 }
 
-/// A cluster being built: members, triangulated centre, seed (predicted track position).
-type Building = (Vec<usize>, Option<Vector3<f64>>, Option<Vector3<f64>>);
+/// A cluster being built: members, triangulated centre, seed (index and predicted position).
+type Building = (
+    Vec<usize>,
+    Option<Vector3<f64>>,
+    Option<(usize, Vector3<f64>)>,
+);
 
 /// Indices into the observation slice that are one object.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Cluster {
     pub members: Vec<usize>,
+    /// Index into `seeds` of the track this cluster grew from: its fix belongs to that track,
+    /// so the tracker need not match it again (a second, independent matching is where two
+    /// close workers used to swap identities).
+    pub seed: Option<usize>,
 }
 
 /// A 3D fix of one cluster.
@@ -131,8 +139,9 @@ pub fn associate(
             .sort_by_key(|v| std::cmp::Reverse(idx.iter().filter(|&&i| obs[i].view == *v).count()));
         let mut clusters: Vec<Building> = seeds
             .iter()
-            .filter(|(c, _)| c == class)
-            .map(|(_, s)| (Vec::new(), None, Some(*s)))
+            .enumerate()
+            .filter(|(_, (c, _))| c == class)
+            .map(|(k, (_, s))| (Vec::new(), None, Some((k, *s))))
             .collect();
         for view in views {
             let members: Vec<usize> = idx
@@ -150,7 +159,7 @@ pub fn associate(
             for (r, (cl, centre, seed)) in clusters.iter().enumerate() {
                 for (c, &m) in members.iter().enumerate() {
                     costs[r * cols + c] = match (centre, seed) {
-                        (None, Some(s)) => seed_cost(&obs[m], s, p),
+                        (None, Some((_, s))) => seed_cost(&obs[m], s, p),
                         _ if cl.is_empty() => f64::INFINITY,
                         _ => pair_cost(obs, cl, centre.as_ref(), m, p),
                     };
@@ -179,12 +188,12 @@ pub fn associate(
                 }
             }
         }
-        out.extend(
-            clusters
-                .into_iter()
-                .filter(|(m, _, _)| !m.is_empty())
-                .map(|(members, _, _)| Cluster { members }),
-        );
+        out.extend(clusters.into_iter().filter(|(m, _, _)| !m.is_empty()).map(
+            |(members, _, seed)| Cluster {
+                members,
+                seed: seed.map(|(k, _)| k),
+            },
+        ));
     }
     out
 }

@@ -56,7 +56,7 @@ function drawPlan(snap) {
   for (const t of snap.tracks) {
     const [x, y] = T(t.position_m);
     const machine = t.class !== "worker";
-    el("circle", { cx: x, cy: y, r: machine ? 1.6 * r : r, class: "track " + t.class, "data-track-id": t.id, fill: machine ? "#d97706" : "#2563eb" }, plan);
+    el("circle", { cx: x, cy: y, r: machine ? 1.6 * r : r, class: "track " + t.class + (t.lost ? " lost" : ""), "data-track-id": t.id, fill: machine ? "#d97706" : "#2563eb", "fill-opacity": t.lost ? 0.35 : 1 }, plan);
     const lbl = el("text", { x: x + 1.5 * r, y: y - 1.2 * r, "font-size": 2 * r, fill: "#111827" }, plan); lbl.textContent = t.id;
   }
   for (const a of snap.heat_sources) {
