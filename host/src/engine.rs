@@ -31,6 +31,10 @@ pub const PIXEL_NOISE_PX: f64 = 2.0;
 pub const CENTROID_NOISE_PX: f64 = 0.3;
 /// Moving-camera rays kept per (device, class) for triangulation across frames.
 const MAX_MOVING_RAYS: usize = 64;
+/// Heat spots cooler than this are not an engine (a body is 37 °C at most), °C.
+const ENGINE_MIN_C: f64 = 50.0;
+/// How long engine heat seen on a machine keeps it `engine_hot`, µs: two IR frames at 2 fps.
+const ENGINE_HEAT_HOLD_US: u64 = 1_000_000;
 
 /// A ray of a moving camera kept for triangulation across frames: (ray, σ rad, time µs).
 type MovingRay = (Ray, f64, u64);
@@ -94,10 +98,54 @@ struct DeviceRt {
     last_acked_seq: Option<u32>,
     /// Host time of the last report per camera kind (which cameras are active).
     last_report_us: [Option<u64>; 2],
+    /// Capture cadence per camera kind (which frame sets a camera is expected in).
+    cadence: [Cadence; 2],
     reports: u64,
     recent_recv_us: VecDeque<u64>,
     latencies_ms: VecDeque<f64>,
     dead_alerted: bool,
+}
+
+/// When a camera captures: its newest capture (host-aligned) and its frame period. An IR
+/// camera at 2 fps beside an RGB camera at 4 fps is not in every frame set; without this the
+/// sets it skips waited the full FRAME_SET_WAIT_US for it.
+#[derive(Debug, Clone, Copy, Default)]
+struct Cadence {
+    last_capture_us: Option<u64>,
+    period_us: Option<f64>,
+}
+
+impl Cadence {
+    /// Notes a capture at `aligned_us`; out-of-order and repeated captures are ignored.
+    fn observe(&mut self, aligned_us: u64) {
+        if let Some(last) = self.last_capture_us {
+            if aligned_us <= last {
+                return;
+            }
+            let dt = (aligned_us - last) as f64;
+            if dt < 2e6 {
+                // Follows a faster rate quickly, a dropped frame (a double gap) slowly.
+                self.period_us = Some(match self.period_us {
+                    None => dt,
+                    Some(p) if dt < p => 0.5 * p + 0.5 * dt,
+                    Some(p) => 0.95 * p + 0.05 * dt,
+                });
+            }
+        }
+        self.last_capture_us = Some(aligned_us);
+    }
+
+    /// Whether a frame of this camera is due in the set of capture time `t0_us` (± window).
+    /// Unknown cadence: due (the set waits, as before).
+    fn due_in(&self, t0_us: u64, window_us: u64) -> bool {
+        match (self.last_capture_us, self.period_us) {
+            (Some(last), Some(p)) => {
+                let next = last as f64 + p;
+                next <= (t0_us + window_us) as f64 + 0.25 * p
+            }
+            _ => true,
+        }
+    }
 }
 
 impl DeviceRt {
@@ -116,6 +164,7 @@ impl DeviceRt {
             refused: 0,
             last_acked_seq: None,
             last_report_us: [None, None],
+            cadence: [Cadence::default(); 2],
             reports: 0,
             recent_recv_us: VecDeque::new(),
             latencies_ms: VecDeque::new(),
@@ -201,7 +250,10 @@ pub struct Engine {
     zone_events: VecDeque<ZoneEvent>,
     latencies_ms: VecDeque<f64>,
     operating: HashMap<u64, OperatingState>,
-    /// Heat fixes (or mono heat rays) of the last frame set, for engine-hot checks.
+    /// Last time engine heat was seen on each machine track, host µs.
+    engine_heat_us: HashMap<u64, u64>,
+    /// Heat fixes (or mono heat rays) of the last frame set hot enough to be an engine
+    /// (≥ ENGINE_MIN_C), for engine-hot checks.
     recent_heat: Vec<(Ray, Option<Vector3<f64>>)>,
     moving_rays: HashMap<(u16, String), VecDeque<MovingRay>>,
     activity: Activity,
@@ -270,6 +322,7 @@ impl Engine {
             zone_events: VecDeque::new(),
             latencies_ms: VecDeque::new(),
             operating: HashMap::new(),
+            engine_heat_us: HashMap::new(),
             recent_heat: Vec::new(),
             moving_rays: HashMap::new(),
             activity: Activity {
@@ -443,6 +496,7 @@ impl Engine {
                 rt.last_report_us[report.camera as usize] = Some(recv_time_us);
                 let jump = rt.clock.on_one_way(report.capture_time_us, recv_time_us);
                 let aligned_us = rt.clock.host_time_of(report.capture_time_us);
+                rt.cadence[report.camera as usize].observe(aligned_us);
                 if let Some(j) = jump {
                     self.clock_jump(device, recv_time_us, j.from_us, j.to_us);
                 }
@@ -592,7 +646,16 @@ impl Engine {
                     .skip(end)
                     .any(|p| (p.device, p.report.camera as u8) == *k)
             };
-            let complete = active.iter().all(|k| in_group.contains(k) || moved_on(k));
+            // A camera whose next frame falls after this instant is not expected in the set.
+            let due = |k: &(u16, u8)| {
+                self.devices
+                    .get(&k.0)
+                    .and_then(|rt| rt.cadence.get(k.1 as usize))
+                    .is_none_or(|c| c.due_in(t0, window_us))
+            };
+            let complete = active
+                .iter()
+                .all(|k| in_group.contains(k) || moved_on(k) || !due(k));
             // Reports reach the host after capture by the box's processing and link latency,
             // which varies per box: the wait for a set counts from the first report's arrival,
             // never from its capture time (that closed every set with one report).
@@ -812,8 +875,10 @@ impl Engine {
                 // Below the ground: a ghost of two unrelated rays.
                 Some(fix) if fix.point_m.z < self.params.ground_z_m - 0.5 => {}
                 Some(fix) if on_body(&fix.point_m) => {
-                    self.recent_heat
-                        .push((heat_obs[c.members[0]].centre, Some(fix.point_m)));
+                    if peak >= ENGINE_MIN_C {
+                        self.recent_heat
+                            .push((heat_obs[c.members[0]].centre, Some(fix.point_m)));
+                    }
                 }
                 Some(fix) => {
                     let weight = 1.0 / fix.cov_m2.trace().max(1e-12);
@@ -832,12 +897,16 @@ impl Engine {
                             Some(temp),
                         );
                     }
-                    self.recent_heat
-                        .push((heat_obs[c.members[0]].centre, Some(fix.point_m)));
+                    if peak >= ENGINE_MIN_C {
+                        self.recent_heat
+                            .push((heat_obs[c.members[0]].centre, Some(fix.point_m)));
+                    }
                 }
                 None => {
                     for &i in &c.members {
-                        self.recent_heat.push((heat_obs[i].centre, None));
+                        if heat_temps[i].0 >= ENGINE_MIN_C {
+                            self.recent_heat.push((heat_obs[i].centre, None));
+                        }
                     }
                 }
             }
@@ -858,9 +927,22 @@ impl Engine {
         }
         let outcome = self.tracker.update(t_us, &measurements);
         for t in &outcome.died {
+            if std::env::var_os("HOST_DEBUG_FIXES").is_some() {
+                eprintln!(
+                    "DIED t={t_us} track {} {} hits={} confirmed={} unseen={:.2}s at [{:.2},{:.2}]",
+                    t.id,
+                    t.class,
+                    t.hits,
+                    t.confirmed,
+                    t_us.saturating_sub(t.last_seen_us) as f64 / 1e6,
+                    t.x[0],
+                    t.x[1]
+                );
+            }
             let events = self.zones.forget(t_us, t.id, &t.class);
             self.push_events(events);
             self.operating.remove(&t.id);
+            self.engine_heat_us.remove(&t.id);
             self.history_due_us.remove(&t.id);
             self.activity_credited.remove(&t.id);
         }
@@ -896,19 +978,41 @@ impl Engine {
                 0.0
             };
             if kind == ObjectKind::Machine {
-                // A lost track's velocity is an extrapolation, not an observation of motion.
-                let moving = !lost && vel.xy().norm() > self.settings.machine_moving_m_per_s;
+                let prev = self.operating.get(&id).copied().unwrap_or_default();
                 let r = self.settings.engine_heat_radius_m;
-                let engine_hot = self.recent_heat.iter().any(|(ray, fix)| match fix {
+                let engine_heat = self.recent_heat.iter().any(|(ray, fix)| match fix {
                     Some(p) => (p.xy() - pos.xy()).norm() <= r,
                     None => ray.distance_to(&(pos + Vector3::new(0.0, 0.0, 1.0))) <= r,
                 });
-                let prev = self.operating.get(&id).copied().unwrap_or_default();
-                // Engine heat lingers between IR frames: keep it unless the IR view had nothing.
-                let state = OperatingState {
-                    moving,
-                    engine_hot: engine_hot || (prev.engine_hot && self.recent_heat.is_empty()),
+                if engine_heat {
+                    self.engine_heat_us.insert(id, t_us);
+                }
+                // A running engine is not seen in every frame set (IR runs slower than RGB, a
+                // view may miss it): it counts as hot for ENGINE_HEAT_HOLD_US after it was seen.
+                let engine_hot = self
+                    .engine_heat_us
+                    .get(&id)
+                    .is_some_and(|&seen| t_us.saturating_sub(seen) <= ENGINE_HEAT_HOLD_US);
+                // A lost machine is not observed: its velocity is an extrapolation and the heat
+                // near its last fix is not its engine, so it keeps the state it was last seen in.
+                let state = if lost {
+                    prev
+                } else {
+                    OperatingState {
+                        moving: vel.xy().norm() > self.settings.machine_moving_m_per_s,
+                        engine_hot,
+                    }
                 };
+                if std::env::var_os("HOST_DEBUG_FIXES").is_some() && state != prev {
+                    eprintln!(
+                        "OPER t={t_us} track {id} {class} moving={} engine_hot={} lost={lost} speed={:.2} at [{:.2},{:.2}]",
+                        state.moving,
+                        state.engine_hot,
+                        vel.xy().norm(),
+                        pos.x,
+                        pos.y
+                    );
+                }
                 self.operating.insert(id, state);
                 if confirmed && state.operating() {
                     *self
@@ -1244,4 +1348,24 @@ fn rate(times_us: &VecDeque<u64>, now_us: u64) -> f64 {
         .unwrap_or(now_us);
     let span_s = (now_us.saturating_sub(first) as f64 / 1e6).max(1.0);
     recent as f64 / span_s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cadence;
+
+    #[test]
+    fn a_camera_at_half_the_rate_is_due_only_in_its_own_sets() {
+        let mut ir = Cadence::default();
+        assert!(ir.due_in(0, 40_000), "unknown cadence must wait");
+        for k in 0..4u64 {
+            ir.observe(k * 500_000);
+        }
+        // Last capture at 1.5 s: the RGB set at 1.75 s has no IR frame, the one at 2.0 s has.
+        assert!(!ir.due_in(1_750_000, 40_000));
+        assert!(ir.due_in(2_000_000, 40_000));
+        // A dropped frame does not make the camera look slower at once.
+        ir.observe(2_500_000);
+        assert!(ir.due_in(3_000_000, 40_000));
+    }
 }
