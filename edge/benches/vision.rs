@@ -152,6 +152,32 @@ fn main() -> anyhow::Result<()> {
         );
     });
     println!("| detector pre-processing (letterbox 416) | 1920×1080 RGB8 | {t:.2} |");
+    // The same with the frame out of the caches (as after inference): 64 MB touched before
+    // each timed call.
+    let mut evict = vec![0u8; 64 << 20];
+    let mut cold = Vec::new();
+    for i in 0..runs + 3 {
+        for v in evict.iter_mut().step_by(64) {
+            *v = v.wrapping_add(1);
+        }
+        black_box(&evict);
+        let t = Instant::now();
+        letterbox_into(
+            black_box(&rgb),
+            416,
+            416,
+            Letterbox::YoloxTopLeftBgr,
+            &mut resized,
+            &mut tensor,
+        );
+        if i >= 3 {
+            cold.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    println!(
+        "| detector pre-processing, cold cache | 1920×1080 RGB8 | {:.2} |",
+        median(cold)
+    );
     println!("\n(heat spots found: {n_rel} relative, {n_c} radiometric)");
 
     // Detector: our whole path vs Python on the same images.
@@ -173,26 +199,45 @@ fn main() -> anyhow::Result<()> {
         .iter()
         .map(|p| image::open(p).map(|i| i.to_rgb8()))
         .collect::<Result<_, _>>()?;
+    // Letterbox alone on each image (warm cache, back to back), to set against the "ours pre"
+    // column below, which is measured inside detection right after inference.
+    println!("\n| letterbox 416 alone | input | median ms |\n|---|---|---|");
+    for (img, path) in decoded.iter().zip(&images) {
+        let t = median_ms(runs, || {
+            letterbox_into(
+                black_box(img),
+                416,
+                416,
+                Letterbox::YoloxTopLeftBgr,
+                &mut resized,
+                &mut tensor,
+            );
+        });
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default();
+        println!("| {name} | {}×{} | {t:.3} |", img.width(), img.height());
+    }
+    // Images interleaved (one call per image per round) so a burst of load on the shared
+    // machine hits every image alike instead of whichever was being measured.
     let rust_pass = |det: &mut OrtDetector| -> Vec<[f64; 4]> {
-        decoded
-            .iter()
-            .map(|img| {
-                let (mut pre, mut inf, mut post, mut tot) = (vec![], vec![], vec![], vec![]);
-                for i in 0..runs + 2 {
-                    let t = Instant::now();
-                    det.detect_model_classes(img).expect("inference");
-                    let total = t.elapsed().as_secs_f64() * 1e3;
-                    if i >= 2 {
-                        let tm = det.last_timings();
-                        pre.push(tm.preprocess_ms);
-                        inf.push(tm.inference_ms);
-                        post.push(tm.postprocess_ms);
-                        tot.push(total);
-                    }
+        let mut samples = vec![[vec![], vec![], vec![], vec![]]; decoded.len()];
+        for i in 0..runs + 2 {
+            for (img, s) in decoded.iter().zip(samples.iter_mut()) {
+                let t = Instant::now();
+                det.detect_model_classes(img).expect("inference");
+                let total = t.elapsed().as_secs_f64() * 1e3;
+                if i >= 2 {
+                    let tm = det.last_timings();
+                    s[0].push(tm.preprocess_ms);
+                    s[1].push(tm.inference_ms);
+                    s[2].push(tm.postprocess_ms);
+                    s[3].push(total);
                 }
-                [median(pre), median(inf), median(post), median(tot)]
-            })
-            .collect()
+            }
+        }
+        samples.into_iter().map(|s| s.map(median)).collect()
     };
     let first = rust_pass(&mut det);
     let python = run_python(&root, &model, &images, runs);

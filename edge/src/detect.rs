@@ -392,23 +392,34 @@ impl LetterboxTransform {
     }
 }
 
-/// Fixed-point precision of the filter weights: each output sample's weights sum to `1 << 14`.
+/// Fixed-point precision of the filter weights: each output sample's weights sum to `1 << 14`
+/// (fits an i16, so AVX2 `vpmaddwd` can multiply-add two taps at once).
 const WEIGHT_BITS: u32 = 14;
-/// Fractional bits kept between the vertical and the horizontal pass (u16 intermediate).
-const MID_BITS: u32 = 8;
+/// Fractional bits kept between the vertical and the horizontal pass: 255·2⁷ = 32640 still
+/// fits the i16 intermediate that `vpmaddwd` needs.
+const MID_BITS: u32 = 7;
 
 /// Precomputed taps of a 1-D resampling filter (PIL-style bilinear: a triangle filter whose
 /// support widens with the downscale factor, so downscaling averages instead of aliasing),
-/// in fixed point.
+/// in fixed point, padded with zero weights to an even count so taps go in pairs.
 #[derive(Debug, Clone, Default)]
 struct Taps {
     /// First source index per output sample.
     start: Vec<u32>,
-    /// Number of taps per output sample.
-    len: Vec<u32>,
-    /// Weights, `max_len` per output sample, summing to `1 << WEIGHT_BITS`.
-    weights: Vec<u16>,
-    max_len: usize,
+    /// Weights, `stride` per output sample (zeros after the real taps), summing to
+    /// `1 << WEIGHT_BITS`.
+    weights: Vec<i16>,
+    /// The same weights two by two, `(w[2j] as u16) | w[2j+1] << 16`, `stride / 2` per
+    /// output sample: the operand of one `vpmaddwd` broadcast.
+    pairs: Vec<i32>,
+    /// The pairs again four taps at a time for the 256-bit horizontal pass: pair `2q`
+    /// broadcast over the low 128-bit lane, pair `2q + 1` (zero past the end) over the high
+    /// one; `quads_per` per output sample.
+    quads: Vec<[i32; 8]>,
+    /// Quads per output sample (`stride / 2` pairs rounded up to even, halved).
+    quads_per: usize,
+    /// Weights per output sample: the widest support rounded up to even.
+    stride: usize,
 }
 
 impl Taps {
@@ -419,9 +430,9 @@ impl Taps {
         let filter_scale = scale.max(1.0);
         let support = filter_scale; // triangle support 1.0 scaled
         let max_len = (support * 2.0).ceil() as usize + 1;
+        let stride = max_len.next_multiple_of(2);
         let mut start = Vec::with_capacity(dst as usize);
-        let mut len = Vec::with_capacity(dst as usize);
-        let mut weights = vec![0u16; dst as usize * max_len];
+        let mut weights = vec![0i16; dst as usize * stride];
         let mut real = vec![0f64; max_len];
         let one = (1u32 << WEIGHT_BITS) as f64;
         for i in 0..dst as usize {
@@ -435,37 +446,62 @@ impl Taps {
                 *wk = (1.0 - x.abs()).max(0.0);
                 sum += *wk;
             }
-            let w = &mut weights[i * max_len..i * max_len + n];
+            let w = &mut weights[i * stride..i * stride + n];
             if sum <= 0.0 {
                 w[0] = 1 << WEIGHT_BITS;
             } else {
-                let mut total = 0u32;
+                let mut total = 0i32;
                 for (q, r) in w.iter_mut().zip(&real[..n]) {
-                    *q = (r / sum * one).round() as u16;
-                    total += u32::from(*q);
+                    *q = (r / sum * one).round() as i16;
+                    total += i32::from(*q);
                 }
                 let biggest = (0..n).fold(0, |b, k| if real[k] > real[b] { k } else { b });
                 // Put the rounding remainder on the largest tap.
-                let fix = (1i32 << WEIGHT_BITS) - total as i32;
-                w[biggest] = (i32::from(w[biggest]) + fix).max(0) as u16;
+                let fix = (1i32 << WEIGHT_BITS) - total;
+                w[biggest] = (i32::from(w[biggest]) + fix).max(0) as i16;
             }
             start.push(lo.min(src.saturating_sub(1) as usize) as u32);
-            len.push(n as u32);
+        }
+        let pairs: Vec<i32> = weights
+            .chunks_exact(2)
+            .map(|p| i32::from(p[0] as u16) | (i32::from(p[1]) << 16))
+            .collect();
+        let half = stride / 2;
+        let quads_per = half.div_ceil(2);
+        let mut quads = Vec::with_capacity(dst as usize * quads_per);
+        for sample in pairs.chunks_exact(half) {
+            for q in 0..quads_per {
+                let (a, b) = (sample[2 * q], sample.get(2 * q + 1).copied().unwrap_or(0));
+                quads.push([a, a, a, a, b, b, b, b]);
+            }
         }
         Self {
             start,
-            len,
             weights,
-            max_len,
+            pairs,
+            quads,
+            quads_per,
+            stride,
         }
     }
 
-    fn taps(&self, i: usize) -> (usize, &[u16]) {
-        let n = self.len[i] as usize;
+    /// First source index and the `stride` (padded) weights of output sample `i`.
+    fn taps(&self, i: usize) -> (usize, &[i16]) {
         (
             self.start[i] as usize,
-            &self.weights[i * self.max_len..i * self.max_len + n],
+            &self.weights[i * self.stride..(i + 1) * self.stride],
         )
+    }
+
+    /// The weight quads of output sample `i` (`quads_per` of them).
+    fn quads(&self, i: usize) -> &[[i32; 8]] {
+        &self.quads[i * self.quads_per..(i + 1) * self.quads_per]
+    }
+
+    /// The weight pairs of output sample `i` (`stride / 2` of them).
+    fn pairs(&self, i: usize) -> &[i32] {
+        let half = self.stride / 2;
+        &self.pairs[i * half..(i + 1) * half]
     }
 }
 
@@ -476,12 +512,17 @@ pub struct ResizeScratch {
     key: Option<[u32; 4]>,
     hx: Taps,
     vy: Taps,
-    /// Vertical-pass sums of one output row over the full source width (u32).
-    acc: Vec<u32>,
-    /// The same row with `MID_BITS` fractional bits.
-    column: Vec<u16>,
-    /// One output row, interleaved RGB8.
-    row: Vec<u8>,
+    /// Byte offsets of the source rows of one output row's (padded) vertical taps.
+    row_offsets: Vec<usize>,
+    /// Byte offsets of the source rows the next output row adds (prefetched).
+    ahead_offsets: Vec<usize>,
+    /// Vertical-pass sums of one output row over the full source width (portable path).
+    acc: Vec<i32>,
+    /// The vertical pass of one output row, interleaved RGB with `MID_BITS` fractional bits,
+    /// followed by a zero tail so padded horizontal taps and 8-lane loads stay in bounds.
+    column: Vec<i16>,
+    /// One output row as three planes: R, then G, then B (`dst_w` bytes each).
+    planes: Vec<u8>,
 }
 
 impl ResizeScratch {
@@ -493,33 +534,42 @@ impl ResizeScratch {
         }
         let src_row = sw as usize * 3;
         self.acc.resize(src_row, 0);
-        self.column.resize(src_row, 0);
-        self.row.resize(dw as usize * 3, 0);
+        // The last output's padded taps (quads: up to 2 more) read up to
+        // `3 * (start + stride + 2) + 2`, start < sw.
+        self.column.resize(src_row + 3 * self.hx.stride + 16, 0);
+        self.column[src_row..].fill(0);
+        self.row_offsets.resize(self.vy.stride, 0);
+        self.ahead_offsets.reserve(self.vy.stride);
+        self.planes.resize(dw as usize * 3, 0);
     }
 }
 
 /// Fixed-point separable PIL-style bilinear resize of an interleaved RGB8 image, one output
-/// row at a time: vertical pass first (contiguous, vectorises) keeping `MID_BITS` fractional
-/// bits, then the horizontal pass rounded to 8 bits; `emit(y, row)` receives each output row.
-/// Matches PIL's `resize(BILINEAR)` to within one grey level.
+/// row at a time: vertical pass first (contiguous) keeping `MID_BITS` fractional bits, then
+/// the horizontal pass rounded to 8 bits; `emit(y, [r, g, b])` receives each output row as
+/// three planes. Matches PIL's `resize(BILINEAR)` to within one grey level. On x86_64 with
+/// AVX2 both passes use `vpmaddwd` (two taps per multiply-add); the portable path does the
+/// same integer arithmetic, so both give the same bytes.
 fn resize_rows(
     src: &image::RgbImage,
     dst_w: u32,
     dst_h: u32,
     scratch: &mut ResizeScratch,
-    emit: impl FnMut(usize, &[u8]),
+    emit: impl FnMut(usize, [&[u8]; 3]),
 ) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above); the function is the portable
-        // integer code compiled with AVX2 enabled, so its result is bit-identical.
+        // SAFETY: the CPU supports AVX2 (checked just above).
         unsafe { resize_rows_avx2(src, dst_w, dst_h, scratch, emit) };
         return;
     }
-    resize_rows_portable(src, dst_w, dst_h, scratch, emit)
+    resize_rows_with::<false>(src, dst_w, dst_h, scratch, emit)
 }
 
-/// [`resize_rows_portable`] compiled with AVX2 (the vertical pass vectorises 8 lanes wide).
+/// [`resize_rows_with`] with the AVX2 kernels, the glue compiled with AVX2 too.
+///
+/// # Safety
+/// The CPU must support AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn resize_rows_avx2(
@@ -527,19 +577,20 @@ unsafe fn resize_rows_avx2(
     dst_w: u32,
     dst_h: u32,
     scratch: &mut ResizeScratch,
-    emit: impl FnMut(usize, &[u8]),
+    emit: impl FnMut(usize, [&[u8]; 3]),
 ) {
-    resize_rows_portable(src, dst_w, dst_h, scratch, emit)
+    resize_rows_with::<true>(src, dst_w, dst_h, scratch, emit)
 }
 
-/// The resize itself (integer arithmetic only, so every instruction set gives the same bytes).
+/// The resize itself; `AVX2` selects the SIMD kernels (only ever true when called from
+/// [`resize_rows_avx2`], i.e. after the CPU check).
 #[inline(always)]
-fn resize_rows_portable(
+fn resize_rows_with<const AVX2: bool>(
     src: &image::RgbImage,
     dst_w: u32,
     dst_h: u32,
     scratch: &mut ResizeScratch,
-    mut emit: impl FnMut(usize, &[u8]),
+    mut emit: impl FnMut(usize, [&[u8]; 3]),
 ) {
     let (sw, sh) = src.dimensions();
     if sw == 0 || sh == 0 || dst_w == 0 || dst_h == 0 {
@@ -548,49 +599,237 @@ fn resize_rows_portable(
     scratch.prepare(sw, sh, dst_w, dst_h);
     let s = src.as_raw();
     let row_len = sw as usize * 3;
+    let dw = dst_w as usize;
     let ResizeScratch {
         hx,
         vy,
+        row_offsets,
+        ahead_offsets,
         acc,
         column,
-        row,
+        planes,
         ..
     } = scratch;
-    let mid_round = 1u32 << (WEIGHT_BITS - MID_BITS - 1);
-    let out_shift = WEIGHT_BITS + MID_BITS;
-    let out_round = 1u32 << (out_shift - 1);
     for y in 0..dst_h as usize {
-        let (lo, w) = vy.taps(y);
-        let first = &s[lo * row_len..(lo + 1) * row_len];
-        let w0 = u32::from(w[0]);
-        for (a, &v) in acc.iter_mut().zip(first) {
-            *a = u32::from(v) * w0;
+        let (lo, _) = vy.taps(y);
+        let last_row = sh as usize - 1;
+        for (k, off) in row_offsets.iter_mut().enumerate() {
+            // Padded taps (weight 0) reuse the last row so every offset is a real row.
+            *off = (lo + k).min(last_row) * row_len;
         }
-        for (k, &wk) in w.iter().enumerate().skip(1) {
-            let r = &s[(lo + k) * row_len..(lo + k + 1) * row_len];
-            let wk = u32::from(wk);
-            for (a, &v) in acc.iter_mut().zip(r) {
-                *a += u32::from(v) * wk;
+        // Rows the next output row reads that this one does not (prefetched on the way).
+        ahead_offsets.clear();
+        if y + 1 < dst_h as usize {
+            let this_end = (lo + vy.stride).min(last_row + 1);
+            let next_end = (vy.taps(y + 1).0 + vy.stride).min(last_row + 1);
+            ahead_offsets.extend((this_end..next_end).map(|r| r * row_len));
+        }
+        let ahead = &ahead_offsets[..];
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 {
+            // SAFETY: AVX2 is only true on the path checked by `resize_rows`; every offset
+            // is a whole row of `s` and `column` holds at least `row_len` values.
+            unsafe { vertical_avx2(s, row_len, row_offsets, vy.pairs(y), ahead, column) };
+        } else {
+            vertical_portable(s, row_len, row_offsets, vy.taps(y).1, acc, column);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        vertical_portable(s, row_len, row_offsets, vy.taps(y).1, acc, column);
+        let (r, gb) = planes.split_at_mut(dw);
+        let (g, b) = gb.split_at_mut(dw);
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 {
+            // SAFETY: as above; `prepare` sized `column` for the padded taps plus 8 lanes.
+            unsafe { horizontal_avx2(column, hx, [r, g, b]) };
+        } else {
+            horizontal_portable(column, hx, [r, g, b]);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        horizontal_portable(column, hx, [r, g, b]);
+        emit(y, [&*r, &*g, &*b]);
+    }
+}
+
+/// Vertical pass, portable: `column[i] = round(Σ_k w_k · src[off_k + i] / 2^(14-7))`.
+fn vertical_portable(
+    s: &[u8],
+    row_len: usize,
+    row_offsets: &[usize],
+    weights: &[i16],
+    acc: &mut [i32],
+    column: &mut [i16],
+) {
+    acc.fill(1 << (WEIGHT_BITS - MID_BITS - 1));
+    for (&off, &wk) in row_offsets.iter().zip(weights) {
+        if wk == 0 {
+            continue;
+        }
+        let wk = i32::from(wk);
+        for (a, &v) in acc.iter_mut().zip(&s[off..off + row_len]) {
+            *a += i32::from(v) * wk;
+        }
+    }
+    for (c, &a) in column.iter_mut().zip(acc.iter()) {
+        *c = (a >> (WEIGHT_BITS - MID_BITS)) as i16;
+    }
+}
+
+/// Horizontal pass, portable: each output channel is `round(Σ_k w_k · column / 2^21)`, at
+/// most 255, written to its plane.
+fn horizontal_portable(column: &[i16], hx: &Taps, planes: [&mut [u8]; 3]) {
+    let shift = WEIGHT_BITS + MID_BITS;
+    let [r, g, b] = planes;
+    for (x, ((r, g), b)) in r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut()).enumerate() {
+        let (lo, w) = hx.taps(x);
+        let px = &column[lo * 3..(lo + w.len()) * 3];
+        let mut sum = [1i32 << (shift - 1); 3];
+        for (&wk, p) in w.iter().zip(px.chunks_exact(3)) {
+            for (s, &v) in sum.iter_mut().zip(p) {
+                *s += i32::from(v) * i32::from(wk);
             }
         }
-        for (c, &a) in column.iter_mut().zip(acc.iter()) {
-            *c = ((a + mid_round) >> (WEIGHT_BITS - MID_BITS)) as u16;
-        }
-        for (x, out) in row.chunks_exact_mut(3).enumerate() {
-            let (lo, w) = hx.taps(x);
-            let px = &column[lo * 3..(lo + w.len()) * 3];
-            let (mut r, mut g, mut b) = (out_round, out_round, out_round);
-            for (&wk, p) in w.iter().zip(px.chunks_exact(3)) {
-                let wk = u32::from(wk);
-                r += u32::from(p[0]) * wk;
-                g += u32::from(p[1]) * wk;
-                b += u32::from(p[2]) * wk;
+        let [sr, sg, sb] = sum.map(|v| (v >> shift).clamp(0, 255) as u8);
+        (*r, *g, *b) = (sr, sg, sb);
+    }
+}
+
+/// Vertical pass with AVX2: 16 bytes of the row at a time, two source rows per `vpmaddwd`
+/// (bytes widened to i16 and interleaved with the next row's), all taps summed in registers
+/// before one rounded store; the tail (< 16 bytes) is done like the portable pass.
+///
+/// # Safety
+/// The CPU must support AVX2; `off + row_len <= s.len()` for every offset, and
+/// `column.len() >= row_len`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn vertical_avx2(
+    s: &[u8],
+    row_len: usize,
+    row_offsets: &[usize],
+    pairs: &[i32],
+    ahead: &[usize],
+    column: &mut [i16],
+) {
+    use std::arch::x86_64::*;
+    assert!(row_offsets.iter().all(|&o| o + row_len <= s.len()));
+    assert!(ahead.iter().all(|&o| o + row_len <= s.len()));
+    assert!(column.len() >= row_len && row_offsets.len() >= pairs.len() * 2);
+    let shift = WEIGHT_BITS - MID_BITS;
+    let round = _mm256_set1_epi32(1 << (shift - 1));
+    let base = s.as_ptr();
+    let mut i = 0;
+    while i + 16 <= row_len {
+        if i % 64 == 0 {
+            // The source rows the next output row adds: fetched while this one computes
+            // (the 1080p frame does not fit the cache; without this the loads stall).
+            for &o in ahead {
+                // SAFETY: inside `s` (asserted); a prefetch never faults anyway.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(base.add(o + i) as *const i8) };
             }
-            out[0] = (r >> out_shift).min(255) as u8;
-            out[1] = (g >> out_shift).min(255) as u8;
-            out[2] = (b >> out_shift).min(255) as u8;
         }
-        emit(y, row);
+        let (mut lo, mut hi) = (round, round);
+        for (j, &wp) in pairs.iter().enumerate() {
+            // SAFETY: i + 16 <= row_len and each offset + row_len is inside `s` (asserted).
+            let (a, b) = unsafe {
+                (
+                    _mm_loadu_si128(base.add(row_offsets[2 * j] + i) as *const __m128i),
+                    _mm_loadu_si128(base.add(row_offsets[2 * j + 1] + i) as *const __m128i),
+                )
+            };
+            let (a, b) = (_mm256_cvtepu8_epi16(a), _mm256_cvtepu8_epi16(b));
+            let w = _mm256_set1_epi32(wp);
+            lo = _mm256_add_epi32(lo, _mm256_madd_epi16(_mm256_unpacklo_epi16(a, b), w));
+            hi = _mm256_add_epi32(hi, _mm256_madd_epi16(_mm256_unpackhi_epi16(a, b), w));
+        }
+        // Per 128-bit lane, lo holds values 0-3 (8-11) and hi 4-7 (12-15): the in-lane
+        // pack puts them back in order. Values are at most 255·2⁷, no saturation.
+        let v = _mm256_packus_epi32(
+            _mm256_srli_epi32::<{ (WEIGHT_BITS - MID_BITS) as i32 }>(lo),
+            _mm256_srli_epi32::<{ (WEIGHT_BITS - MID_BITS) as i32 }>(hi),
+        );
+        // SAFETY: i + 16 <= row_len <= column.len().
+        unsafe { _mm256_storeu_si256(column.as_mut_ptr().add(i) as *mut __m256i, v) };
+        i += 16;
+    }
+    for (t, c) in column[..row_len].iter_mut().enumerate().skip(i) {
+        let mut a = 1i32 << (shift - 1);
+        for (j, &wp) in pairs.iter().enumerate() {
+            let (w0, w1) = (i32::from(wp as i16), wp >> 16);
+            a += i32::from(s[row_offsets[2 * j] + t]) * w0
+                + i32::from(s[row_offsets[2 * j + 1] + t]) * w1;
+        }
+        *c = (a >> shift) as i16;
+    }
+}
+
+/// Horizontal pass with AVX2 (128-bit lanes): per output pixel, two source pixels at a time:
+/// one load of 8 i16 (`R G B R' G' B' . .`), a shuffle to `R R' G G' B B' 0 0` and one
+/// `vpmaddwd` with the tap pair, giving the three channel sums together; then round, shift,
+/// saturate to u8 and store into the three planes.
+///
+/// # Safety
+/// The CPU must support AVX2; `column` must extend at least `3 * hx.stride + 8` values past
+/// the last source pixel (as `ResizeScratch::prepare` sizes it).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn horizontal_avx2(column: &[i16], hx: &Taps, planes: [&mut [u8]; 3]) {
+    use std::arch::x86_64::*;
+    let [r, g, b] = planes;
+    let dw = r.len().min(g.len()).min(b.len());
+    // Reads of output x end at 3·start + 12·quads + 2 ≤ 3·(start + stride + 2) + 2; starts
+    // never decrease, so checking the last output bounds them all.
+    if let Some(&last) = hx.start.get(dw.saturating_sub(1)) {
+        assert!(3 * (last as usize + 4 * hx.quads_per) + 2 <= column.len());
+        assert!(hx.start[..dw].windows(2).all(|w| w[0] <= w[1]));
+    }
+    let shuffle = _mm256_setr_epi8(
+        0, 1, 6, 7, 2, 3, 8, 9, 4, 5, 10, 11, -1, -1, -1, -1, //
+        0, 1, 6, 7, 2, 3, 8, 9, 4, 5, 10, 11, -1, -1, -1, -1,
+    );
+    // Bytes `R0 G0 B0 0 R1 G1 B1 0 ...` → `R0 R1 R2 R3 G0 .. G3 B0 .. B3`.
+    let planar = _mm_setr_epi8(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, -1, -1, -1, -1);
+    let round = _mm_set1_epi32(1 << (WEIGHT_BITS + MID_BITS - 1));
+    let base = column.as_ptr();
+    // The three channel sums of output x, shifted back to 0..=255 (one i32 lane each): four
+    // taps per step, pixels k, k+1 in the low lane and k+2, k+3 in the high lane.
+    let pixel = |x: usize| {
+        let lo = hx.start[x] as usize;
+        let mut acc = _mm256_setzero_si256();
+        for (q, w) in hx.quads(x).iter().enumerate() {
+            // SAFETY: inside `column` (asserted above); `w` is 8 i32 = 32 bytes.
+            let (v, w) = unsafe {
+                let p = base.add(3 * lo + 12 * q);
+                (
+                    _mm256_loadu2_m128i(p.add(6) as *const __m128i, p as *const __m128i),
+                    _mm256_loadu_si256(w.as_ptr() as *const __m256i),
+                )
+            };
+            let v = _mm256_shuffle_epi8(v, shuffle);
+            acc = _mm256_add_epi32(acc, _mm256_madd_epi16(v, w));
+        }
+        let sum = _mm_add_epi32(
+            _mm256_castsi256_si128(acc),
+            _mm256_extracti128_si256::<1>(acc),
+        );
+        _mm_srli_epi32::<{ (WEIGHT_BITS + MID_BITS) as i32 }>(_mm_add_epi32(sum, round))
+    };
+    let mut x = 0;
+    // Four pixels at a time: saturate to bytes, regroup per channel, three 4-byte stores.
+    while x + 4 <= dw {
+        let (p0, p1, p2, p3) = (pixel(x), pixel(x + 1), pixel(x + 2), pixel(x + 3));
+        let bytes = _mm_packus_epi16(_mm_packus_epi32(p0, p1), _mm_packus_epi32(p2, p3));
+        let v = _mm_shuffle_epi8(bytes, planar);
+        r[x..x + 4].copy_from_slice(&_mm_cvtsi128_si32(v).to_le_bytes());
+        g[x..x + 4].copy_from_slice(&_mm_extract_epi32::<1>(v).to_le_bytes());
+        b[x..x + 4].copy_from_slice(&_mm_extract_epi32::<2>(v).to_le_bytes());
+        x += 4;
+    }
+    while x < dw {
+        let p = pixel(x);
+        let zero = _mm_setzero_si128();
+        let rgb = _mm_cvtsi128_si32(_mm_packus_epi16(_mm_packus_epi32(p, zero), zero)) as u32;
+        (r[x], g[x], b[x]) = (rgb as u8, (rgb >> 8) as u8, (rgb >> 16) as u8);
+        x += 1;
     }
 }
 
@@ -606,8 +845,11 @@ pub fn resize_rgb_bilinear(
     let row_len = dst_w as usize * 3;
     dst.clear();
     dst.resize(dst_h as usize * row_len, 0);
-    resize_rows(src, dst_w, dst_h, scratch, |y, row| {
-        dst[y * row_len..(y + 1) * row_len].copy_from_slice(row)
+    resize_rows(src, dst_w, dst_h, scratch, |y, [r, g, b]| {
+        let out = &mut dst[y * row_len..(y + 1) * row_len];
+        for (((o, &r), &g), &b) in out.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
+            o.copy_from_slice(&[r, g, b]);
+        }
     });
 }
 
@@ -645,34 +887,48 @@ pub fn letterbox_into(
             }
         }
     }
-    let lut: [f32; 256] = std::array::from_fn(|v| v as f32 * norm);
     let (first, rest) = tensor.split_at_mut(plane);
     let (second, third) = rest.split_at_mut(plane);
-    let planes: [&mut [f32]; 3] = if bgr {
+    let mut planes: [&mut [f32]; 3] = if bgr {
         [third, second, first] // plane of R, G, B
     } else {
         [first, second, third]
     };
-    let [pr, pg, pb] = planes;
-    resize_rows(image, rw as u32, rh as u32, scratch, |y, row| {
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    resize_rows(image, rw as u32, rh as u32, scratch, |y, rows| {
         let at = (y + py) * iw + px;
-        let (r, g, b) = (
-            &mut pr[at..at + rw],
-            &mut pg[at..at + rw],
-            &mut pb[at..at + rw],
-        );
-        for (((p, r), g), b) in row
-            .chunks_exact(3)
-            .zip(r.iter_mut())
-            .zip(g.iter_mut())
-            .zip(b.iter_mut())
-        {
-            *r = lut[p[0] as usize];
-            *g = lut[p[1] as usize];
-            *b = lut[p[2] as usize];
+        for (plane, row) in planes.iter_mut().zip(rows) {
+            let out = &mut plane[at..at + rw];
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: the CPU supports AVX2 (checked above).
+                unsafe { bytes_to_f32_avx2(row, out, norm) };
+                continue;
+            }
+            bytes_to_f32(row, out, norm);
         }
     });
     t
+}
+
+/// `out[i] = row[i] as f32 * norm`: the same value a 256-entry table would hold, computed
+/// 8 lanes at a time instead of gathered.
+#[inline(always)]
+fn bytes_to_f32(row: &[u8], out: &mut [f32], norm: f32) {
+    for (o, &v) in out.iter_mut().zip(row) {
+        *o = f32::from(v) * norm;
+    }
+}
+
+/// [`bytes_to_f32`] compiled with AVX2 (same IEEE operations, so the same floats).
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn bytes_to_f32_avx2(row: &[u8], out: &mut [f32], norm: f32) {
+    bytes_to_f32(row, out, norm)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1315,6 +1571,40 @@ mod tests {
         }
     }
 
+    /// Runs the portable kernels (the reference the AVX2 kernels must match byte for byte).
+    fn resize_portable(src: &image::RgbImage, dw: u32, dh: u32) -> Vec<u8> {
+        let mut out = vec![0u8; (dw * dh * 3) as usize];
+        let row_len = dw as usize * 3;
+        resize_rows_with::<false>(
+            src,
+            dw,
+            dh,
+            &mut ResizeScratch::default(),
+            |y, [r, g, b]| {
+                let o = &mut out[y * row_len..(y + 1) * row_len];
+                for (((o, &r), &g), &b) in o.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
+                    o.copy_from_slice(&[r, g, b]);
+                }
+            },
+        );
+        out
+    }
+
+    #[test]
+    fn dispatched_resize_equals_portable_at_1080p() {
+        // The camera case: 1920×1080 → 416×234, a noisy image so every tap matters.
+        let img = image::RgbImage::from_fn(1920, 1080, |x, y| {
+            let h = (x.wrapping_mul(2654435761) ^ y.wrapping_mul(40503)) >> 7;
+            image::Rgb([h as u8, (h >> 8) as u8, (x / 8 + y / 4) as u8])
+        });
+        let mut out = Vec::new();
+        resize_rgb_bilinear(&img, 416, 234, &mut ResizeScratch::default(), &mut out);
+        assert!(
+            out == resize_portable(&img, 416, 234),
+            "AVX2 and portable differ"
+        );
+    }
+
     #[test]
     fn missing_runtime_names_setup() {
         // Only meaningful when not set; when it is set this test checks the model error.
@@ -1341,6 +1631,19 @@ mod tests {
             let x = iou(&fa, &fb);
             prop_assert!((0.0..=1.0 + 1e-6).contains(&x));
             prop_assert!((x - iou(&fb, &fa)).abs() < 1e-6);
+        }
+
+        #[test]
+        fn dispatched_resize_equals_portable(sw in 1u32..80, sh in 1u32..40, dw in 1u32..50,
+                                             dh in 1u32..30, seed in any::<u32>()) {
+            // Down- and upscales, widths that are not a multiple of the 16-byte SIMD step.
+            let img = image::RgbImage::from_fn(sw, sh, |x, y| {
+                let h = (x.wrapping_mul(2654435761) ^ y.wrapping_mul(40503) ^ seed) >> 5;
+                image::Rgb([h as u8, (h >> 8) as u8, (h >> 16) as u8])
+            });
+            let mut out = Vec::new();
+            resize_rgb_bilinear(&img, dw, dh, &mut ResizeScratch::default(), &mut out);
+            prop_assert!(out == resize_portable(&img, dw, dh));
         }
 
         #[test]
