@@ -406,6 +406,8 @@ const MID_BITS: u32 = 7;
 struct Taps {
     /// First source index per output sample.
     start: Vec<u32>,
+    /// Number of real (not padding) taps per output sample.
+    len: Vec<u32>,
     /// Weights, `stride` per output sample (zeros after the real taps), summing to
     /// `1 << WEIGHT_BITS`.
     weights: Vec<i16>,
@@ -420,6 +422,8 @@ struct Taps {
     quads_per: usize,
     /// Weights per output sample: the widest support rounded up to even.
     stride: usize,
+    /// The largest of `start` (bounds every read of the SIMD passes).
+    max_start: usize,
 }
 
 impl Taps {
@@ -432,6 +436,7 @@ impl Taps {
         let max_len = (support * 2.0).ceil() as usize + 1;
         let stride = max_len.next_multiple_of(2);
         let mut start = Vec::with_capacity(dst as usize);
+        let mut len = Vec::with_capacity(dst as usize);
         let mut weights = vec![0i16; dst as usize * stride];
         let mut real = vec![0f64; max_len];
         let one = (1u32 << WEIGHT_BITS) as f64;
@@ -461,6 +466,7 @@ impl Taps {
                 w[biggest] = (i32::from(w[biggest]) + fix).max(0) as i16;
             }
             start.push(lo.min(src.saturating_sub(1) as usize) as u32);
+            len.push(n as u32);
         }
         let pairs: Vec<i32> = weights
             .chunks_exact(2)
@@ -476,7 +482,9 @@ impl Taps {
             }
         }
         Self {
+            max_start: start.iter().copied().max().unwrap_or(0) as usize,
             start,
+            len,
             weights,
             pairs,
             quads,
@@ -493,17 +501,22 @@ impl Taps {
         )
     }
 
-    /// The weight quads of output sample `i` (`quads_per` of them).
+    /// The weight quads of output sample `i` that hold real taps (all-zero quads of the
+    /// padding are skipped).
     fn quads(&self, i: usize) -> &[[i32; 8]] {
-        &self.quads[i * self.quads_per..(i + 1) * self.quads_per]
+        let used = (self.len[i] as usize).div_ceil(4);
+        &self.quads[i * self.quads_per..i * self.quads_per + used]
     }
 
-    /// The weight pairs of output sample `i` (`stride / 2` of them).
+    /// The weight pairs of output sample `i` that hold real taps (at most `stride / 2`).
     fn pairs(&self, i: usize) -> &[i32] {
-        let half = self.stride / 2;
-        &self.pairs[i * half..(i + 1) * half]
+        let (half, used) = (self.stride / 2, (self.len[i] as usize).div_ceil(2));
+        &self.pairs[i * half..i * half + used]
     }
 }
+
+/// Size pairs besides the current one whose taps [`ResizeScratch`] keeps.
+const RECENT_TAPS: usize = 3;
 
 /// Reusable buffers of the fixed-point resize: taps cached for the last (source, output)
 /// size pair and one row of intermediates; nothing is allocated per frame once sizes repeat.
@@ -512,6 +525,8 @@ pub struct ResizeScratch {
     key: Option<[u32; 4]>,
     hx: Taps,
     vy: Taps,
+    /// Taps of the last few other size pairs (at most `RECENT_TAPS`, oldest first).
+    recent: Vec<([u32; 4], Taps, Taps)>,
     /// Byte offsets of the source rows of one output row's (padded) vertical taps.
     row_offsets: Vec<usize>,
     /// Byte offsets of the source rows the next output row adds (prefetched).
@@ -527,10 +542,27 @@ pub struct ResizeScratch {
 
 impl ResizeScratch {
     fn prepare(&mut self, sw: u32, sh: u32, dw: u32, dh: u32) {
-        if self.key != Some([sw, sh, dw, dh]) {
-            self.hx = Taps::new(sw, dw);
-            self.vy = Taps::new(sh, dh);
-            self.key = Some([sw, sh, dw, dh]);
+        let key = [sw, sh, dw, dh];
+        if self.key != Some(key) {
+            // A few streams of different sizes through one detector keep their taps.
+            let (hx, vy) = match self.recent.iter().position(|e| e.0 == key) {
+                Some(i) => {
+                    let (_, hx, vy) = self.recent.remove(i);
+                    (hx, vy)
+                }
+                None => (Taps::new(sw, dw), Taps::new(sh, dh)),
+            };
+            let old = (
+                std::mem::replace(&mut self.hx, hx),
+                std::mem::replace(&mut self.vy, vy),
+            );
+            if let Some(old_key) = self.key {
+                if self.recent.len() >= RECENT_TAPS {
+                    self.recent.remove(0); // least recently used
+                }
+                self.recent.push((old_key, old.0, old.1));
+            }
+            self.key = Some(key);
         }
         let src_row = sw as usize * 3;
         self.acc.resize(src_row, 0);
@@ -558,12 +590,43 @@ fn resize_rows(
     emit: impl FnMut(usize, [&[u8]; 3]),
 ) {
     #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512bw")
+        && std::arch::is_x86_feature_detected!("avx2")
+    {
+        // SAFETY: the CPU supports AVX-512BW and AVX2 (checked just above).
+        unsafe { resize_rows_avx512(src, dst_w, dst_h, scratch, emit) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2 (checked just above).
         unsafe { resize_rows_avx2(src, dst_w, dst_h, scratch, emit) };
         return;
     }
-    resize_rows_with::<false>(src, dst_w, dst_h, scratch, emit)
+    resize_rows_with::<SIMD_NONE>(src, dst_w, dst_h, scratch, emit)
+}
+
+/// Kernel sets of [`resize_rows_with`]: portable, AVX2, AVX2 + an AVX-512BW vertical pass.
+const SIMD_NONE: u8 = 0;
+/// AVX2 kernels (both passes).
+const SIMD_AVX2: u8 = 1;
+/// The AVX-512BW vertical pass (twice the lanes of the AVX2 one), AVX2 horizontal pass.
+const SIMD_AVX512: u8 = 2;
+
+/// [`resize_rows_with`] with the AVX-512BW vertical pass, the rest as with AVX2.
+///
+/// # Safety
+/// The CPU must support AVX-512BW and AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,avx512f,avx512bw")]
+unsafe fn resize_rows_avx512(
+    src: &image::RgbImage,
+    dst_w: u32,
+    dst_h: u32,
+    scratch: &mut ResizeScratch,
+    emit: impl FnMut(usize, [&[u8]; 3]),
+) {
+    resize_rows_with::<SIMD_AVX512>(src, dst_w, dst_h, scratch, emit)
 }
 
 /// [`resize_rows_with`] with the AVX2 kernels, the glue compiled with AVX2 too.
@@ -579,13 +642,14 @@ unsafe fn resize_rows_avx2(
     scratch: &mut ResizeScratch,
     emit: impl FnMut(usize, [&[u8]; 3]),
 ) {
-    resize_rows_with::<true>(src, dst_w, dst_h, scratch, emit)
+    resize_rows_with::<SIMD_AVX2>(src, dst_w, dst_h, scratch, emit)
 }
 
-/// The resize itself; `AVX2` selects the SIMD kernels (only ever true when called from
-/// [`resize_rows_avx2`], i.e. after the CPU check).
+/// The resize itself; `SIMD` selects the kernels (`SIMD_AVX2` only when called from
+/// [`resize_rows_avx2`], `SIMD_AVX512` only from [`resize_rows_avx512`], i.e. after the CPU
+/// check).
 #[inline(always)]
-fn resize_rows_with<const AVX2: bool>(
+fn resize_rows_with<const SIMD: u8>(
     src: &image::RgbImage,
     dst_w: u32,
     dst_h: u32,
@@ -617,18 +681,21 @@ fn resize_rows_with<const AVX2: bool>(
             // Padded taps (weight 0) reuse the last row so every offset is a real row.
             *off = (lo + k).min(last_row) * row_len;
         }
-        // Rows the next output row reads that this one does not (prefetched on the way).
+        // Rows that output row y + 2 reads and y + 1 does not: prefetched into L2 on the
+        // way, two rows ahead so they arrive in time even from a loaded memory bus.
         ahead_offsets.clear();
-        if y + 1 < dst_h as usize {
-            let this_end = (lo + vy.stride).min(last_row + 1);
-            let next_end = (vy.taps(y + 1).0 + vy.stride).min(last_row + 1);
-            ahead_offsets.extend((this_end..next_end).map(|r| r * row_len));
+        let end = |y: usize| (vy.start[y] + vy.len[y]) as usize;
+        if y + 2 < dst_h as usize {
+            ahead_offsets.extend((end(y + 1)..end(y + 2).min(last_row + 1)).map(|r| r * row_len));
         }
         let ahead = &ahead_offsets[..];
         #[cfg(target_arch = "x86_64")]
-        if AVX2 {
-            // SAFETY: AVX2 is only true on the path checked by `resize_rows`; every offset
-            // is a whole row of `s` and `column` holds at least `row_len` values.
+        if SIMD == SIMD_AVX512 {
+            // SAFETY: only on the path checked by `resize_rows`; every offset is a whole row
+            // of `s` and `column` holds at least `row_len` values.
+            unsafe { vertical_avx512(s, row_len, row_offsets, vy.pairs(y), ahead, column) };
+        } else if SIMD == SIMD_AVX2 {
+            // SAFETY: as above.
             unsafe { vertical_avx2(s, row_len, row_offsets, vy.pairs(y), ahead, column) };
         } else {
             vertical_portable(s, row_len, row_offsets, vy.taps(y).1, acc, column);
@@ -638,7 +705,7 @@ fn resize_rows_with<const AVX2: bool>(
         let (r, gb) = planes.split_at_mut(dw);
         let (g, b) = gb.split_at_mut(dw);
         #[cfg(target_arch = "x86_64")]
-        if AVX2 {
+        if SIMD != SIMD_NONE {
             // SAFETY: as above; `prepare` sized `column` for the padded taps plus 8 lanes.
             unsafe { horizontal_avx2(column, hx, [r, g, b]) };
         } else {
@@ -718,15 +785,56 @@ unsafe fn vertical_avx2(
     let round = _mm256_set1_epi32(1 << (shift - 1));
     let base = s.as_ptr();
     let mut i = 0;
-    while i + 16 <= row_len {
+    let out = column.as_mut_ptr();
+    // Round, shift and pack two accumulators (values 0-3 and 4-7 of each 128-bit lane, as
+    // `vpunpck*` left them) back into 16 ordered i16: at most 255·2⁷, no saturation.
+    let pack = |lo: __m256i, hi: __m256i| {
+        _mm256_packus_epi32(
+            _mm256_srli_epi32::<{ (WEIGHT_BITS - MID_BITS) as i32 }>(lo),
+            _mm256_srli_epi32::<{ (WEIGHT_BITS - MID_BITS) as i32 }>(hi),
+        )
+    };
+    // 32 bytes per step: the row offsets and the weight broadcast serve four multiply-adds.
+    while i + 32 <= row_len {
         if i % 64 == 0 {
-            // The source rows the next output row adds: fetched while this one computes
-            // (the 1080p frame does not fit the cache; without this the loads stall).
+            // Source rows a later output row adds: fetched while this one computes (the
+            // 1080p frame does not fit the cache; without this the loads stall).
             for &o in ahead {
                 // SAFETY: inside `s` (asserted); a prefetch never faults anyway.
-                unsafe { _mm_prefetch::<_MM_HINT_T0>(base.add(o + i) as *const i8) };
+                unsafe { _mm_prefetch::<_MM_HINT_T1>(base.add(o + i) as *const i8) };
             }
         }
+        let (mut lo0, mut hi0, mut lo1, mut hi1) = (round, round, round, round);
+        for (j, &wp) in pairs.iter().enumerate() {
+            // SAFETY: i + 32 <= row_len and each offset + row_len is inside `s` (asserted).
+            let (a0, a1, b0, b1) = unsafe {
+                let (pa, pb) = (
+                    base.add(row_offsets[2 * j] + i),
+                    base.add(row_offsets[2 * j + 1] + i),
+                );
+                (
+                    _mm_loadu_si128(pa as *const __m128i),
+                    _mm_loadu_si128(pa.add(16) as *const __m128i),
+                    _mm_loadu_si128(pb as *const __m128i),
+                    _mm_loadu_si128(pb.add(16) as *const __m128i),
+                )
+            };
+            let (a0, a1) = (_mm256_cvtepu8_epi16(a0), _mm256_cvtepu8_epi16(a1));
+            let (b0, b1) = (_mm256_cvtepu8_epi16(b0), _mm256_cvtepu8_epi16(b1));
+            let w = _mm256_set1_epi32(wp);
+            lo0 = _mm256_add_epi32(lo0, _mm256_madd_epi16(_mm256_unpacklo_epi16(a0, b0), w));
+            hi0 = _mm256_add_epi32(hi0, _mm256_madd_epi16(_mm256_unpackhi_epi16(a0, b0), w));
+            lo1 = _mm256_add_epi32(lo1, _mm256_madd_epi16(_mm256_unpacklo_epi16(a1, b1), w));
+            hi1 = _mm256_add_epi32(hi1, _mm256_madd_epi16(_mm256_unpackhi_epi16(a1, b1), w));
+        }
+        // SAFETY: i + 32 <= row_len <= column.len().
+        unsafe {
+            _mm256_storeu_si256(out.add(i) as *mut __m256i, pack(lo0, hi0));
+            _mm256_storeu_si256(out.add(i + 16) as *mut __m256i, pack(lo1, hi1));
+        }
+        i += 32;
+    }
+    while i + 16 <= row_len {
         let (mut lo, mut hi) = (round, round);
         for (j, &wp) in pairs.iter().enumerate() {
             // SAFETY: i + 16 <= row_len and each offset + row_len is inside `s` (asserted).
@@ -741,15 +849,76 @@ unsafe fn vertical_avx2(
             lo = _mm256_add_epi32(lo, _mm256_madd_epi16(_mm256_unpacklo_epi16(a, b), w));
             hi = _mm256_add_epi32(hi, _mm256_madd_epi16(_mm256_unpackhi_epi16(a, b), w));
         }
-        // Per 128-bit lane, lo holds values 0-3 (8-11) and hi 4-7 (12-15): the in-lane
-        // pack puts them back in order. Values are at most 255·2⁷, no saturation.
-        let v = _mm256_packus_epi32(
-            _mm256_srli_epi32::<{ (WEIGHT_BITS - MID_BITS) as i32 }>(lo),
-            _mm256_srli_epi32::<{ (WEIGHT_BITS - MID_BITS) as i32 }>(hi),
-        );
         // SAFETY: i + 16 <= row_len <= column.len().
-        unsafe { _mm256_storeu_si256(column.as_mut_ptr().add(i) as *mut __m256i, v) };
+        unsafe { _mm256_storeu_si256(out.add(i) as *mut __m256i, pack(lo, hi)) };
         i += 16;
+    }
+    for (t, c) in column[..row_len].iter_mut().enumerate().skip(i) {
+        let mut a = 1i32 << (shift - 1);
+        for (j, &wp) in pairs.iter().enumerate() {
+            let (w0, w1) = (i32::from(wp as i16), wp >> 16);
+            a += i32::from(s[row_offsets[2 * j] + t]) * w0
+                + i32::from(s[row_offsets[2 * j + 1] + t]) * w1;
+        }
+        *c = (a >> shift) as i16;
+    }
+}
+
+/// Vertical pass with AVX-512BW: [`vertical_avx2`] with 512-bit registers (32 bytes of the
+/// row widened to 32 i16 per source row and step); the tail (< 32 bytes) like the portable
+/// pass. Same integer sums, so the same bytes.
+///
+/// # Safety
+/// The CPU must support AVX-512BW; `off + row_len <= s.len()` for every offset, and
+/// `column.len() >= row_len`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,avx512f,avx512bw")]
+unsafe fn vertical_avx512(
+    s: &[u8],
+    row_len: usize,
+    row_offsets: &[usize],
+    pairs: &[i32],
+    ahead: &[usize],
+    column: &mut [i16],
+) {
+    use std::arch::x86_64::*;
+    assert!(row_offsets.iter().all(|&o| o + row_len <= s.len()));
+    assert!(ahead.iter().all(|&o| o + row_len <= s.len()));
+    assert!(column.len() >= row_len && row_offsets.len() >= pairs.len() * 2);
+    let shift = WEIGHT_BITS - MID_BITS;
+    let round = _mm512_set1_epi32(1 << (shift - 1));
+    let base = s.as_ptr();
+    let out = column.as_mut_ptr();
+    let mut i = 0;
+    while i + 32 <= row_len {
+        if i % 64 == 0 {
+            for &o in ahead {
+                // SAFETY: inside `s` (asserted); a prefetch never faults anyway.
+                unsafe { _mm_prefetch::<_MM_HINT_T1>(base.add(o + i) as *const i8) };
+            }
+        }
+        let (mut lo, mut hi) = (round, round);
+        for (j, &wp) in pairs.iter().enumerate() {
+            // SAFETY: i + 32 <= row_len and each offset + row_len is inside `s` (asserted).
+            let (a, b) = unsafe {
+                (
+                    _mm256_loadu_si256(base.add(row_offsets[2 * j] + i) as *const __m256i),
+                    _mm256_loadu_si256(base.add(row_offsets[2 * j + 1] + i) as *const __m256i),
+                )
+            };
+            let (a, b) = (_mm512_cvtepu8_epi16(a), _mm512_cvtepu8_epi16(b));
+            let w = _mm512_set1_epi32(wp);
+            lo = _mm512_add_epi32(lo, _mm512_madd_epi16(_mm512_unpacklo_epi16(a, b), w));
+            hi = _mm512_add_epi32(hi, _mm512_madd_epi16(_mm512_unpackhi_epi16(a, b), w));
+        }
+        // As with AVX2, per 128-bit lane: the in-lane pack restores the order.
+        let v = _mm512_packus_epi32(
+            _mm512_srli_epi32::<{ WEIGHT_BITS - MID_BITS }>(lo),
+            _mm512_srli_epi32::<{ WEIGHT_BITS - MID_BITS }>(hi),
+        );
+        // SAFETY: i + 32 <= row_len <= column.len().
+        unsafe { _mm512_storeu_si512(out.add(i) as *mut __m512i, v) };
+        i += 32;
     }
     for (t, c) in column[..row_len].iter_mut().enumerate().skip(i) {
         let mut a = 1i32 << (shift - 1);
@@ -776,12 +945,9 @@ unsafe fn horizontal_avx2(column: &[i16], hx: &Taps, planes: [&mut [u8]; 3]) {
     use std::arch::x86_64::*;
     let [r, g, b] = planes;
     let dw = r.len().min(g.len()).min(b.len());
-    // Reads of output x end at 3·start + 12·quads + 2 ≤ 3·(start + stride + 2) + 2; starts
-    // never decrease, so checking the last output bounds them all.
-    if let Some(&last) = hx.start.get(dw.saturating_sub(1)) {
-        assert!(3 * (last as usize + 4 * hx.quads_per) + 2 <= column.len());
-        assert!(hx.start[..dw].windows(2).all(|w| w[0] <= w[1]));
-    }
+    // Reads of output x end at 3·start + 12·quads + 2 ≤ 3·(max_start + 4·quads_per) + 2.
+    assert!(3 * (hx.max_start + 4 * hx.quads_per) + 2 <= column.len());
+    assert!(dw <= hx.start.len());
     let shuffle = _mm256_setr_epi8(
         0, 1, 6, 7, 2, 3, 8, 9, 4, 5, 10, 11, -1, -1, -1, -1, //
         0, 1, 6, 7, 2, 3, 8, 9, 4, 5, 10, 11, -1, -1, -1, -1,
@@ -1571,23 +1737,35 @@ mod tests {
         }
     }
 
-    /// Runs the portable kernels (the reference the AVX2 kernels must match byte for byte).
+    /// Interleaves the three planes of each output row into `out`.
+    fn collect_rows(out: &mut [u8], row_len: usize) -> impl FnMut(usize, [&[u8]; 3]) + '_ {
+        move |y, [r, g, b]| {
+            let o = &mut out[y * row_len..(y + 1) * row_len];
+            for (((o, &r), &g), &b) in o.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
+                o.copy_from_slice(&[r, g, b]);
+            }
+        }
+    }
+
+    /// Runs the portable kernels (the reference the SIMD kernels must match byte for byte).
     fn resize_portable(src: &image::RgbImage, dw: u32, dh: u32) -> Vec<u8> {
         let mut out = vec![0u8; (dw * dh * 3) as usize];
-        let row_len = dw as usize * 3;
-        resize_rows_with::<false>(
-            src,
-            dw,
-            dh,
-            &mut ResizeScratch::default(),
-            |y, [r, g, b]| {
-                let o = &mut out[y * row_len..(y + 1) * row_len];
-                for (((o, &r), &g), &b) in o.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
-                    o.copy_from_slice(&[r, g, b]);
-                }
-            },
-        );
+        let emit = collect_rows(&mut out, dw as usize * 3);
+        resize_rows_with::<SIMD_NONE>(src, dw, dh, &mut ResizeScratch::default(), emit);
         out
+    }
+
+    /// Runs the AVX2 kernels even where AVX-512 would be dispatched; `None` without AVX2.
+    fn resize_avx2_only(src: &image::RgbImage, dw: u32, dh: u32) -> Option<Vec<u8>> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            let mut out = vec![0u8; (dw * dh * 3) as usize];
+            let emit = collect_rows(&mut out, dw as usize * 3);
+            // SAFETY: AVX2 is supported (checked above).
+            unsafe { resize_rows_avx2(src, dw, dh, &mut ResizeScratch::default(), emit) };
+            return Some(out);
+        }
+        None
     }
 
     #[test]
@@ -1599,10 +1777,33 @@ mod tests {
         });
         let mut out = Vec::new();
         resize_rgb_bilinear(&img, 416, 234, &mut ResizeScratch::default(), &mut out);
-        assert!(
-            out == resize_portable(&img, 416, 234),
-            "AVX2 and portable differ"
-        );
+        let portable = resize_portable(&img, 416, 234);
+        assert!(out == portable, "dispatched and portable differ");
+        if let Some(avx2) = resize_avx2_only(&img, 416, 234) {
+            assert!(avx2 == portable, "AVX2 and portable differ");
+        }
+    }
+
+    #[test]
+    fn scratch_reused_across_sizes_gives_fresh_results() {
+        // Alternating sizes go through the recent-taps cache (and past its bound).
+        let img = |w: u32, h: u32| {
+            image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, 9]))
+        };
+        let sizes = [
+            (64, 48, 20, 15),
+            (50, 30, 25, 15),
+            (33, 33, 10, 10),
+            (40, 20, 13, 7),
+        ];
+        let mut shared = ResizeScratch::default();
+        for &(sw, sh, dw, dh) in sizes.iter().chain(&sizes).chain(sizes.iter().rev()) {
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            resize_rgb_bilinear(&img(sw, sh), dw, dh, &mut shared, &mut a);
+            resize_rgb_bilinear(&img(sw, sh), dw, dh, &mut ResizeScratch::default(), &mut b);
+            assert!(a == b, "{sw}x{sh} -> {dw}x{dh}");
+        }
+        assert!(shared.recent.len() <= RECENT_TAPS);
     }
 
     #[test]
@@ -1643,7 +1844,11 @@ mod tests {
             });
             let mut out = Vec::new();
             resize_rgb_bilinear(&img, dw, dh, &mut ResizeScratch::default(), &mut out);
-            prop_assert!(out == resize_portable(&img, dw, dh));
+            let portable = resize_portable(&img, dw, dh);
+            prop_assert!(out == portable);
+            if let Some(avx2) = resize_avx2_only(&img, dw, dh) {
+                prop_assert!(avx2 == portable);
+            }
         }
 
         #[test]
