@@ -199,25 +199,69 @@ fn main() -> anyhow::Result<()> {
         .iter()
         .map(|p| image::open(p).map(|i| i.to_rgb8()))
         .collect::<Result<_, _>>()?;
-    // Letterbox alone on each image (warm cache, back to back), to set against the "ours pre"
-    // column below, which is measured inside detection right after inference.
-    println!("\n| letterbox 416 alone | input | median ms |\n|---|---|---|");
+    // Letterbox alone on each image, current code against the Run 3 code (edge/VISION.md),
+    // alternating call by call so both see the same load; warm cache, and cold (64 MB
+    // touched before each call, as after inference), to set against the "ours pre" column
+    // below, measured inside detection right after inference.
+    let mut old_scratch = run3::ResizeScratch::default();
+    let mut time_pair = |img: &image::RgbImage, cold: bool| -> [f64; 2] {
+        let (mut new_ms, mut old_ms) = (Vec::new(), Vec::new());
+        for i in 0..runs + 3 {
+            for (which, out) in [&mut new_ms, &mut old_ms].into_iter().enumerate() {
+                if cold {
+                    for v in evict.iter_mut().step_by(64) {
+                        *v = v.wrapping_add(1);
+                    }
+                    black_box(&evict);
+                }
+                let t = Instant::now();
+                if which == 0 {
+                    letterbox_into(
+                        black_box(img),
+                        416,
+                        416,
+                        Letterbox::YoloxTopLeftBgr,
+                        &mut resized,
+                        &mut tensor,
+                    );
+                } else {
+                    run3::letterbox_into(
+                        black_box(img),
+                        416,
+                        416,
+                        Letterbox::YoloxTopLeftBgr,
+                        &mut old_scratch,
+                        &mut tensor,
+                    );
+                }
+                if i >= 3 {
+                    out.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+        }
+        [median(new_ms), median(old_ms)]
+    };
+    println!(
+        "\n| letterbox 416 alone | input | Run 3 code ms | current ms | speed-up |\n|---|---|---|---|---|"
+    );
     for (img, path) in decoded.iter().zip(&images) {
-        let t = median_ms(runs, || {
-            letterbox_into(
-                black_box(img),
-                416,
-                416,
-                Letterbox::YoloxTopLeftBgr,
-                &mut resized,
-                &mut tensor,
-            );
-        });
         let name = path
             .file_name()
             .map(|n| n.to_string_lossy().to_string())
             .unwrap_or_default();
-        println!("| {name} | {}×{} | {t:.3} |", img.width(), img.height());
+        for cold in [false, true] {
+            if cold && img.width() < 1920 {
+                continue;
+            }
+            let [new_ms, old_ms] = time_pair(img, cold);
+            println!(
+                "| {name}{} | {}×{} | {old_ms:.3} | {new_ms:.3} | {:.2}× |",
+                if cold { ", cold cache" } else { "" },
+                img.width(),
+                img.height(),
+                old_ms / new_ms
+            );
+        }
     }
     // Images interleaved (one call per image per round) so a burst of load on the shared
     // machine hits every image alike instead of whichever was being measured.
@@ -319,4 +363,277 @@ fn run_python(
         );
     }
     Ok(serde_json::from_slice(&out.stdout)?)
+}
+
+/// The letterbox of edge/VISION.md "Run 3" (u32 vertical sums, scalar-gather horizontal pass,
+/// u8 row + table to f32), kept verbatim here only as the baseline that the current
+/// `edge::detect::letterbox_into` is timed against in the same run.
+mod run3 {
+    use edge::detect::{Letterbox, LetterboxTransform};
+
+    /// Fixed-point precision of the filter weights: each output sample's weights sum to `1 << 14`.
+    const WEIGHT_BITS: u32 = 14;
+    /// Fractional bits kept between the vertical and the horizontal pass (u16 intermediate).
+    const MID_BITS: u32 = 8;
+
+    /// Precomputed taps of a 1-D resampling filter (PIL-style bilinear: a triangle filter whose
+    /// support widens with the downscale factor, so downscaling averages instead of aliasing),
+    /// in fixed point.
+    #[derive(Debug, Clone, Default)]
+    struct Taps {
+        /// First source index per output sample.
+        start: Vec<u32>,
+        /// Number of taps per output sample.
+        len: Vec<u32>,
+        /// Weights, `max_len` per output sample, summing to `1 << WEIGHT_BITS`.
+        weights: Vec<u16>,
+        max_len: usize,
+    }
+
+    impl Taps {
+        /// PIL's `precompute_coeffs` for the triangle filter, then quantised so each sample's
+        /// weights sum exactly to `1 << WEIGHT_BITS` (a flat image stays flat).
+        fn new(src: u32, dst: u32) -> Self {
+            let scale = src as f64 / dst as f64;
+            let filter_scale = scale.max(1.0);
+            let support = filter_scale; // triangle support 1.0 scaled
+            let max_len = (support * 2.0).ceil() as usize + 1;
+            let mut start = Vec::with_capacity(dst as usize);
+            let mut len = Vec::with_capacity(dst as usize);
+            let mut weights = vec![0u16; dst as usize * max_len];
+            let mut real = vec![0f64; max_len];
+            let one = (1u32 << WEIGHT_BITS) as f64;
+            for i in 0..dst as usize {
+                let centre = (i as f64 + 0.5) * scale;
+                let lo = ((centre - support + 0.5).floor().max(0.0)) as usize;
+                let hi = ((centre + support + 0.5).floor() as usize).min(src as usize);
+                let n = hi.saturating_sub(lo).clamp(1, max_len);
+                let mut sum = 0.0;
+                for (k, wk) in real[..n].iter_mut().enumerate() {
+                    let x = ((lo + k) as f64 - centre + 0.5) / filter_scale;
+                    *wk = (1.0 - x.abs()).max(0.0);
+                    sum += *wk;
+                }
+                let w = &mut weights[i * max_len..i * max_len + n];
+                if sum <= 0.0 {
+                    w[0] = 1 << WEIGHT_BITS;
+                } else {
+                    let mut total = 0u32;
+                    for (q, r) in w.iter_mut().zip(&real[..n]) {
+                        *q = (r / sum * one).round() as u16;
+                        total += u32::from(*q);
+                    }
+                    let biggest = (0..n).fold(0, |b, k| if real[k] > real[b] { k } else { b });
+                    // Put the rounding remainder on the largest tap.
+                    let fix = (1i32 << WEIGHT_BITS) - total as i32;
+                    w[biggest] = (i32::from(w[biggest]) + fix).max(0) as u16;
+                }
+                start.push(lo.min(src.saturating_sub(1) as usize) as u32);
+                len.push(n as u32);
+            }
+            Self {
+                start,
+                len,
+                weights,
+                max_len,
+            }
+        }
+
+        fn taps(&self, i: usize) -> (usize, &[u16]) {
+            let n = self.len[i] as usize;
+            (
+                self.start[i] as usize,
+                &self.weights[i * self.max_len..i * self.max_len + n],
+            )
+        }
+    }
+
+    /// Reusable buffers of the fixed-point resize: taps cached for the last (source, output)
+    /// size pair and one row of intermediates; nothing is allocated per frame once sizes repeat.
+    #[derive(Debug, Clone, Default)]
+    pub struct ResizeScratch {
+        key: Option<[u32; 4]>,
+        hx: Taps,
+        vy: Taps,
+        /// Vertical-pass sums of one output row over the full source width (u32).
+        acc: Vec<u32>,
+        /// The same row with `MID_BITS` fractional bits.
+        column: Vec<u16>,
+        /// One output row, interleaved RGB8.
+        row: Vec<u8>,
+    }
+
+    impl ResizeScratch {
+        fn prepare(&mut self, sw: u32, sh: u32, dw: u32, dh: u32) {
+            if self.key != Some([sw, sh, dw, dh]) {
+                self.hx = Taps::new(sw, dw);
+                self.vy = Taps::new(sh, dh);
+                self.key = Some([sw, sh, dw, dh]);
+            }
+            let src_row = sw as usize * 3;
+            self.acc.resize(src_row, 0);
+            self.column.resize(src_row, 0);
+            self.row.resize(dw as usize * 3, 0);
+        }
+    }
+
+    /// Fixed-point separable PIL-style bilinear resize of an interleaved RGB8 image, one output
+    /// row at a time: vertical pass first (contiguous, vectorises) keeping `MID_BITS` fractional
+    /// bits, then the horizontal pass rounded to 8 bits; `emit(y, row)` receives each output row.
+    /// Matches PIL's `resize(BILINEAR)` to within one grey level.
+    fn resize_rows(
+        src: &image::RgbImage,
+        dst_w: u32,
+        dst_h: u32,
+        scratch: &mut ResizeScratch,
+        emit: impl FnMut(usize, &[u8]),
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above); the function is the portable
+            // integer code compiled with AVX2 enabled, so its result is bit-identical.
+            unsafe { resize_rows_avx2(src, dst_w, dst_h, scratch, emit) };
+            return;
+        }
+        resize_rows_portable(src, dst_w, dst_h, scratch, emit)
+    }
+
+    /// [`resize_rows_portable`] compiled with AVX2 (the vertical pass vectorises 8 lanes wide).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn resize_rows_avx2(
+        src: &image::RgbImage,
+        dst_w: u32,
+        dst_h: u32,
+        scratch: &mut ResizeScratch,
+        emit: impl FnMut(usize, &[u8]),
+    ) {
+        resize_rows_portable(src, dst_w, dst_h, scratch, emit)
+    }
+
+    /// The resize itself (integer arithmetic only, so every instruction set gives the same bytes).
+    #[inline(always)]
+    fn resize_rows_portable(
+        src: &image::RgbImage,
+        dst_w: u32,
+        dst_h: u32,
+        scratch: &mut ResizeScratch,
+        mut emit: impl FnMut(usize, &[u8]),
+    ) {
+        let (sw, sh) = src.dimensions();
+        if sw == 0 || sh == 0 || dst_w == 0 || dst_h == 0 {
+            return;
+        }
+        scratch.prepare(sw, sh, dst_w, dst_h);
+        let s = src.as_raw();
+        let row_len = sw as usize * 3;
+        let ResizeScratch {
+            hx,
+            vy,
+            acc,
+            column,
+            row,
+            ..
+        } = scratch;
+        let mid_round = 1u32 << (WEIGHT_BITS - MID_BITS - 1);
+        let out_shift = WEIGHT_BITS + MID_BITS;
+        let out_round = 1u32 << (out_shift - 1);
+        for y in 0..dst_h as usize {
+            let (lo, w) = vy.taps(y);
+            let first = &s[lo * row_len..(lo + 1) * row_len];
+            let w0 = u32::from(w[0]);
+            for (a, &v) in acc.iter_mut().zip(first) {
+                *a = u32::from(v) * w0;
+            }
+            for (k, &wk) in w.iter().enumerate().skip(1) {
+                let r = &s[(lo + k) * row_len..(lo + k + 1) * row_len];
+                let wk = u32::from(wk);
+                for (a, &v) in acc.iter_mut().zip(r) {
+                    *a += u32::from(v) * wk;
+                }
+            }
+            for (c, &a) in column.iter_mut().zip(acc.iter()) {
+                *c = ((a + mid_round) >> (WEIGHT_BITS - MID_BITS)) as u16;
+            }
+            for (x, out) in row.chunks_exact_mut(3).enumerate() {
+                let (lo, w) = hx.taps(x);
+                let px = &column[lo * 3..(lo + w.len()) * 3];
+                let (mut r, mut g, mut b) = (out_round, out_round, out_round);
+                for (&wk, p) in w.iter().zip(px.chunks_exact(3)) {
+                    let wk = u32::from(wk);
+                    r += u32::from(p[0]) * wk;
+                    g += u32::from(p[1]) * wk;
+                    b += u32::from(p[2]) * wk;
+                }
+                out[0] = (r >> out_shift).min(255) as u8;
+                out[1] = (g >> out_shift).min(255) as u8;
+                out[2] = (b >> out_shift).min(255) as u8;
+            }
+            emit(y, row);
+        }
+    }
+
+    /// Letterboxes `image` into a planar NCHW f32 tensor of `input_w`×`input_h` (written into
+    /// `tensor`, reused between frames): the resize writes each output row straight into the
+    /// three channel planes, and only the padding is filled separately. Returns where the
+    /// image landed.
+    pub fn letterbox_into(
+        image: &image::RgbImage,
+        input_w: u32,
+        input_h: u32,
+        style: Letterbox,
+        scratch: &mut ResizeScratch,
+        tensor: &mut Vec<f32>,
+    ) -> LetterboxTransform {
+        let t = LetterboxTransform::new(image.width(), image.height(), input_w, input_h, style);
+        let [rw, rh] = t.resized_size;
+        let (iw, plane) = (input_w as usize, input_w as usize * input_h as usize);
+        let (pad_value, norm, bgr) = match style {
+            Letterbox::YoloxTopLeftBgr => (114.0, 1.0, true),
+            Letterbox::CentredRgbUnit => (114.0 / 255.0, 1.0 / 255.0, false),
+        };
+        // Same length every frame: no allocation after the first.
+        tensor.resize(plane * 3, pad_value);
+        let (px, py) = (t.pad_px[0] as usize, t.pad_px[1] as usize);
+        let (rw, rh) = (rw as usize, rh as usize);
+        for c in 0..3 {
+            let out = &mut tensor[c * plane..(c + 1) * plane];
+            for (y, orow) in out.chunks_exact_mut(iw).enumerate() {
+                if y < py || y >= py + rh {
+                    orow.fill(pad_value);
+                } else {
+                    orow[..px].fill(pad_value);
+                    orow[px + rw..].fill(pad_value);
+                }
+            }
+        }
+        let lut: [f32; 256] = std::array::from_fn(|v| v as f32 * norm);
+        let (first, rest) = tensor.split_at_mut(plane);
+        let (second, third) = rest.split_at_mut(plane);
+        let planes: [&mut [f32]; 3] = if bgr {
+            [third, second, first] // plane of R, G, B
+        } else {
+            [first, second, third]
+        };
+        let [pr, pg, pb] = planes;
+        resize_rows(image, rw as u32, rh as u32, scratch, |y, row| {
+            let at = (y + py) * iw + px;
+            let (r, g, b) = (
+                &mut pr[at..at + rw],
+                &mut pg[at..at + rw],
+                &mut pb[at..at + rw],
+            );
+            for (((p, r), g), b) in row
+                .chunks_exact(3)
+                .zip(r.iter_mut())
+                .zip(g.iter_mut())
+                .zip(b.iter_mut())
+            {
+                *r = lut[p[0] as usize];
+                *g = lut[p[1] as usize];
+                *b = lut[p[2] as usize];
+            }
+        });
+        t
+    }
 }
