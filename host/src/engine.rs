@@ -679,6 +679,15 @@ impl Engine {
     fn process_group(&mut self, group: Vec<Pending>, now_us: u64) {
         let n = group.len() as f64;
         let t_us = (group.iter().map(|p| p.aligned_us as f64).sum::<f64>() / n.max(1.0)) as u64;
+        if std::env::var_os("HOST_DEBUG_FIXES").is_some() {
+            if let Some(last) = self.last_group_us.filter(|&l| t_us + 20_000 < l) {
+                eprintln!(
+                    "LATE set t={t_us} {:.0} ms behind, {} reports",
+                    (last - t_us) as f64 / 1e3,
+                    group.len()
+                );
+            }
+        }
         let mut obs: Vec<Observation> = Vec::new();
         let mut heat_obs: Vec<Observation> = Vec::new();
         let mut heat_temps: Vec<(f64, f64)> = Vec::new();
