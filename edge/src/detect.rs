@@ -587,23 +587,23 @@ fn resize_rows(
     dst_w: u32,
     dst_h: u32,
     scratch: &mut ResizeScratch,
-    emit: impl FnMut(usize, [&[u8]; 3]),
+    sink: impl RowSink,
 ) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512bw")
         && std::arch::is_x86_feature_detected!("avx2")
     {
         // SAFETY: the CPU supports AVX-512BW and AVX2 (checked just above).
-        unsafe { resize_rows_avx512(src, dst_w, dst_h, scratch, emit) };
+        unsafe { resize_rows_avx512(src, dst_w, dst_h, scratch, sink) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU supports AVX2 (checked just above).
-        unsafe { resize_rows_avx2(src, dst_w, dst_h, scratch, emit) };
+        unsafe { resize_rows_avx2(src, dst_w, dst_h, scratch, sink) };
         return;
     }
-    resize_rows_with::<SIMD_NONE>(src, dst_w, dst_h, scratch, emit)
+    resize_rows_with::<SIMD_NONE>(src, dst_w, dst_h, scratch, sink)
 }
 
 /// Kernel sets of [`resize_rows_with`]: portable, AVX2, AVX2 + an AVX-512BW vertical pass.
@@ -624,9 +624,9 @@ unsafe fn resize_rows_avx512(
     dst_w: u32,
     dst_h: u32,
     scratch: &mut ResizeScratch,
-    emit: impl FnMut(usize, [&[u8]; 3]),
+    sink: impl RowSink,
 ) {
-    resize_rows_with::<SIMD_AVX512>(src, dst_w, dst_h, scratch, emit)
+    resize_rows_with::<SIMD_AVX512>(src, dst_w, dst_h, scratch, sink)
 }
 
 /// [`resize_rows_with`] with the AVX2 kernels, the glue compiled with AVX2 too.
@@ -640,9 +640,9 @@ unsafe fn resize_rows_avx2(
     dst_w: u32,
     dst_h: u32,
     scratch: &mut ResizeScratch,
-    emit: impl FnMut(usize, [&[u8]; 3]),
+    sink: impl RowSink,
 ) {
-    resize_rows_with::<SIMD_AVX2>(src, dst_w, dst_h, scratch, emit)
+    resize_rows_with::<SIMD_AVX2>(src, dst_w, dst_h, scratch, sink)
 }
 
 /// The resize itself; `SIMD` selects the kernels (`SIMD_AVX2` only when called from
@@ -654,7 +654,7 @@ fn resize_rows_with<const SIMD: u8>(
     dst_w: u32,
     dst_h: u32,
     scratch: &mut ResizeScratch,
-    mut emit: impl FnMut(usize, [&[u8]; 3]),
+    mut sink: impl RowSink,
 ) {
     let (sw, sh) = src.dimensions();
     if sw == 0 || sh == 0 || dst_w == 0 || dst_h == 0 {
@@ -704,17 +704,90 @@ fn resize_rows_with<const SIMD: u8>(
         vertical_portable(s, row_len, row_offsets, vy.taps(y).1, acc, column);
         let (r, gb) = planes.split_at_mut(dw);
         let (g, b) = gb.split_at_mut(dw);
-        #[cfg(target_arch = "x86_64")]
-        if SIMD != SIMD_NONE {
-            // SAFETY: as above; `prepare` sized `column` for the padded taps plus 8 lanes.
-            unsafe { horizontal_avx2(column, hx, [r, g, b]) };
-        } else {
-            horizontal_portable(column, hx, [r, g, b]);
+        if !sink.wants_floats() {
+            #[cfg(target_arch = "x86_64")]
+            if SIMD != SIMD_NONE {
+                // SAFETY: as above; `prepare` sized `column` for the padded taps plus 8 lanes.
+                unsafe { horizontal_avx2(column, hx, [&mut *r, &mut *g, &mut *b], None) };
+            } else {
+                horizontal_portable(column, hx, [&mut *r, &mut *g, &mut *b]);
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            horizontal_portable(column, hx, [&mut *r, &mut *g, &mut *b]);
+            sink.byte_row(y, [&*r, &*g, &*b]);
+        } else if let Some((floats, norm)) = sink.float_row(y) {
+            #[cfg(target_arch = "x86_64")]
+            if SIMD != SIMD_NONE {
+                // SAFETY: as above.
+                unsafe { horizontal_avx2(column, hx, [r, g, b], Some((floats, norm))) };
+                continue;
+            }
+            horizontal_portable(column, hx, [&mut *r, &mut *g, &mut *b]);
+            for (dst, row) in floats.into_iter().zip([&*r, &*g, &*b]) {
+                bytes_to_f32(row, dst, norm);
+            }
         }
-        #[cfg(not(target_arch = "x86_64"))]
-        horizontal_portable(column, hx, [r, g, b]);
-        emit(y, [&*r, &*g, &*b]);
     }
+}
+
+/// Receives the output rows of [`resize_rows`]: as three u8 planes, or written by the
+/// horizontal pass straight into three f32 rows (`byte as f32 * norm`, the letterbox).
+trait RowSink {
+    /// Whether rows go to [`RowSink::float_row`] instead of [`RowSink::byte_row`].
+    fn wants_floats(&self) -> bool;
+    /// The R, G, B f32 rows of output row `y` and the factor applied to each byte.
+    fn float_row(&mut self, y: usize) -> Option<([&mut [f32]; 3], f32)>;
+    /// Output row `y` as R, G, B byte planes.
+    fn byte_row(&mut self, y: usize, rows: [&[u8]; 3]);
+}
+
+/// A [`RowSink`] that hands each row's byte planes to a closure.
+struct ByteRows<F: FnMut(usize, [&[u8]; 3])>(F);
+
+impl<F: FnMut(usize, [&[u8]; 3])> RowSink for ByteRows<F> {
+    fn wants_floats(&self) -> bool {
+        false
+    }
+    fn float_row(&mut self, _y: usize) -> Option<([&mut [f32]; 3], f32)> {
+        None
+    }
+    fn byte_row(&mut self, y: usize, rows: [&[u8]; 3]) {
+        (self.0)(y, rows)
+    }
+}
+
+/// A [`RowSink`] writing into the R, G, B planes of a letterbox tensor.
+struct TensorRows<'a> {
+    /// Planes of R, G, B (whatever their order in the tensor).
+    planes: [&'a mut [f32]; 3],
+    /// Tensor row length.
+    input_w: usize,
+    /// Where the resized image starts in the tensor.
+    pad_px: [usize; 2],
+    /// Resized width.
+    width: usize,
+    /// Factor applied to each byte (1 or 1/255).
+    norm: f32,
+}
+
+impl RowSink for TensorRows<'_> {
+    fn wants_floats(&self) -> bool {
+        true
+    }
+    fn float_row(&mut self, y: usize) -> Option<([&mut [f32]; 3], f32)> {
+        let at = (y + self.pad_px[1]) * self.input_w + self.pad_px[0];
+        let end = at + self.width;
+        let [r, g, b] = &mut self.planes;
+        Some((
+            [
+                r.get_mut(at..end)?,
+                g.get_mut(at..end)?,
+                b.get_mut(at..end)?,
+            ],
+            self.norm,
+        ))
+    }
+    fn byte_row(&mut self, _y: usize, _rows: [&[u8]; 3]) {}
 }
 
 /// Vertical pass, portable: `column[i] = round(Σ_k w_k · src[off_k + i] / 2^(14-7))`.
@@ -941,10 +1014,18 @@ unsafe fn vertical_avx512(
 /// the last source pixel (as `ResizeScratch::prepare` sizes it).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn horizontal_avx2(column: &[i16], hx: &Taps, planes: [&mut [u8]; 3]) {
+unsafe fn horizontal_avx2(
+    column: &[i16],
+    hx: &Taps,
+    planes: [&mut [u8]; 3],
+    mut floats: Option<([&mut [f32]; 3], f32)>,
+) {
     use std::arch::x86_64::*;
     let [r, g, b] = planes;
-    let dw = r.len().min(g.len()).min(b.len());
+    let mut dw = r.len().min(g.len()).min(b.len());
+    if let Some(([fr, fg, fb], _)) = &floats {
+        dw = dw.min(fr.len()).min(fg.len()).min(fb.len());
+    }
     // Reads of output x end at 3·start + 12·quads + 2 ≤ 3·(max_start + 4·quads_per) + 2.
     assert!(3 * (hx.max_start + 4 * hx.quads_per) + 2 <= column.len());
     assert!(dw <= hx.start.len());
@@ -985,16 +1066,39 @@ unsafe fn horizontal_avx2(column: &[i16], hx: &Taps, planes: [&mut [u8]; 3]) {
         let (p0, p1, p2, p3) = (pixel(x), pixel(x + 1), pixel(x + 2), pixel(x + 3));
         let bytes = _mm_packus_epi16(_mm_packus_epi32(p0, p1), _mm_packus_epi32(p2, p3));
         let v = _mm_shuffle_epi8(bytes, planar);
-        r[x..x + 4].copy_from_slice(&_mm_cvtsi128_si32(v).to_le_bytes());
-        g[x..x + 4].copy_from_slice(&_mm_extract_epi32::<1>(v).to_le_bytes());
-        b[x..x + 4].copy_from_slice(&_mm_extract_epi32::<2>(v).to_le_bytes());
+        if let Some(([fr, fg, fb], norm)) = &mut floats {
+            // `byte as f32 * norm` four at a time (the same IEEE operations as the scalar).
+            let n = _mm_set1_ps(*norm);
+            let to_f32 = |v: __m128i| _mm_mul_ps(_mm_cvtepi32_ps(_mm_cvtepu8_epi32(v)), n);
+            for (dst, v) in [
+                (&mut fr[x..x + 4], v),
+                (&mut fg[x..x + 4], _mm_srli_si128::<4>(v)),
+                (&mut fb[x..x + 4], _mm_srli_si128::<8>(v)),
+            ] {
+                // SAFETY: `dst` is 4 f32 long (the slice above is bounds-checked).
+                unsafe { _mm_storeu_ps(dst.as_mut_ptr(), to_f32(v)) };
+            }
+        } else {
+            r[x..x + 4].copy_from_slice(&_mm_cvtsi128_si32(v).to_le_bytes());
+            g[x..x + 4].copy_from_slice(&_mm_extract_epi32::<1>(v).to_le_bytes());
+            b[x..x + 4].copy_from_slice(&_mm_extract_epi32::<2>(v).to_le_bytes());
+        }
         x += 4;
     }
     while x < dw {
         let p = pixel(x);
         let zero = _mm_setzero_si128();
         let rgb = _mm_cvtsi128_si32(_mm_packus_epi16(_mm_packus_epi32(p, zero), zero)) as u32;
-        (r[x], g[x], b[x]) = (rgb as u8, (rgb >> 8) as u8, (rgb >> 16) as u8);
+        let px = [rgb as u8, (rgb >> 8) as u8, (rgb >> 16) as u8];
+        if let Some(([fr, fg, fb], norm)) = &mut floats {
+            (fr[x], fg[x], fb[x]) = (
+                f32::from(px[0]) * *norm,
+                f32::from(px[1]) * *norm,
+                f32::from(px[2]) * *norm,
+            );
+        } else {
+            (r[x], g[x], b[x]) = (px[0], px[1], px[2]);
+        }
         x += 1;
     }
 }
@@ -1011,12 +1115,13 @@ pub fn resize_rgb_bilinear(
     let row_len = dst_w as usize * 3;
     dst.clear();
     dst.resize(dst_h as usize * row_len, 0);
-    resize_rows(src, dst_w, dst_h, scratch, |y, [r, g, b]| {
+    let sink = ByteRows(|y, [r, g, b]: [&[u8]; 3]| {
         let out = &mut dst[y * row_len..(y + 1) * row_len];
         for (((o, &r), &g), &b) in out.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
             o.copy_from_slice(&[r, g, b]);
         }
     });
+    resize_rows(src, dst_w, dst_h, scratch, sink);
 }
 
 /// Letterboxes `image` into a planar NCHW f32 tensor of `input_w`×`input_h` (written into
@@ -1055,26 +1160,19 @@ pub fn letterbox_into(
     }
     let (first, rest) = tensor.split_at_mut(plane);
     let (second, third) = rest.split_at_mut(plane);
-    let mut planes: [&mut [f32]; 3] = if bgr {
+    let planes: [&mut [f32]; 3] = if bgr {
         [third, second, first] // plane of R, G, B
     } else {
         [first, second, third]
     };
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::arch::is_x86_feature_detected!("avx2");
-    resize_rows(image, rw as u32, rh as u32, scratch, |y, rows| {
-        let at = (y + py) * iw + px;
-        for (plane, row) in planes.iter_mut().zip(rows) {
-            let out = &mut plane[at..at + rw];
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: the CPU supports AVX2 (checked above).
-                unsafe { bytes_to_f32_avx2(row, out, norm) };
-                continue;
-            }
-            bytes_to_f32(row, out, norm);
-        }
-    });
+    let sink = TensorRows {
+        planes,
+        input_w: iw,
+        pad_px: [px, py],
+        width: rw,
+        norm,
+    };
+    resize_rows(image, rw as u32, rh as u32, scratch, sink);
     t
 }
 
@@ -1085,16 +1183,6 @@ fn bytes_to_f32(row: &[u8], out: &mut [f32], norm: f32) {
     for (o, &v) in out.iter_mut().zip(row) {
         *o = f32::from(v) * norm;
     }
-}
-
-/// [`bytes_to_f32`] compiled with AVX2 (same IEEE operations, so the same floats).
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn bytes_to_f32_avx2(row: &[u8], out: &mut [f32], norm: f32) {
-    bytes_to_f32(row, out, norm)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1738,13 +1826,13 @@ mod tests {
     }
 
     /// Interleaves the three planes of each output row into `out`.
-    fn collect_rows(out: &mut [u8], row_len: usize) -> impl FnMut(usize, [&[u8]; 3]) + '_ {
-        move |y, [r, g, b]| {
+    fn collect_rows(out: &mut [u8], row_len: usize) -> impl RowSink + '_ {
+        ByteRows(move |y, [r, g, b]: [&[u8]; 3]| {
             let o = &mut out[y * row_len..(y + 1) * row_len];
             for (((o, &r), &g), &b) in o.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
                 o.copy_from_slice(&[r, g, b]);
             }
-        }
+        })
     }
 
     /// Runs the portable kernels (the reference the SIMD kernels must match byte for byte).
@@ -1781,6 +1869,47 @@ mod tests {
         assert!(out == portable, "dispatched and portable differ");
         if let Some(avx2) = resize_avx2_only(&img, 416, 234) {
             assert!(avx2 == portable, "AVX2 and portable differ");
+        }
+    }
+
+    #[test]
+    fn letterbox_tensor_equals_portable_bytes_scaled() {
+        // The SIMD horizontal pass writes f32 straight into the tensor: the values must be
+        // exactly the portable bytes times the norm, in the right plane and place.
+        let img = image::RgbImage::from_fn(1920, 1080, |x, y| {
+            let h = (x.wrapping_mul(2654435761) ^ y.wrapping_mul(40503)) >> 9;
+            image::Rgb([h as u8, (h >> 8) as u8, (x / 8 + y / 4) as u8])
+        });
+        for (style, w, h) in [
+            (Letterbox::YoloxTopLeftBgr, 416, 416),
+            (Letterbox::CentredRgbUnit, 418, 420),
+        ] {
+            let mut tensor = Vec::new();
+            let t = letterbox_into(
+                &img,
+                w,
+                h,
+                style,
+                &mut ResizeScratch::default(),
+                &mut tensor,
+            );
+            let [rw, rh] = t.resized_size;
+            let bytes = resize_portable(&img, rw, rh);
+            let (norm, order) = match style {
+                Letterbox::YoloxTopLeftBgr => (1.0f32, [2usize, 1, 0]),
+                Letterbox::CentredRgbUnit => (1.0 / 255.0, [0, 1, 2]),
+            };
+            let plane = (w * h) as usize;
+            let (px, py) = (t.pad_px[0] as usize, t.pad_px[1] as usize);
+            for y in 0..rh as usize {
+                for x in 0..rw as usize {
+                    for (c, &p) in order.iter().enumerate() {
+                        let want = f32::from(bytes[(y * rw as usize + x) * 3 + c]) * norm;
+                        let got = tensor[p * plane + (y + py) * w as usize + x + px];
+                        assert!(got == want, "{style:?} ({x},{y},{c}) {got} vs {want}");
+                    }
+                }
+            }
         }
     }
 
