@@ -578,10 +578,11 @@ impl ResizeScratch {
 
 /// Fixed-point separable PIL-style bilinear resize of an interleaved RGB8 image, one output
 /// row at a time: vertical pass first (contiguous) keeping `MID_BITS` fractional bits, then
-/// the horizontal pass rounded to 8 bits; `emit(y, [r, g, b])` receives each output row as
-/// three planes. Matches PIL's `resize(BILINEAR)` to within one grey level. On x86_64 with
-/// AVX2 both passes use `vpmaddwd` (two taps per multiply-add); the portable path does the
-/// same integer arithmetic, so both give the same bytes.
+/// the horizontal pass rounded to 8 bits; `sink` receives each output row as three byte
+/// planes or has it written as f32 ([`RowSink`]). Matches PIL's `resize(BILINEAR)` to within
+/// one grey level. On x86_64 with AVX2 both passes use `vpmaddwd` (two taps per
+/// multiply-add; the vertical one 512 bits wide with AVX-512BW); the portable path does the
+/// same integer arithmetic, so all give the same bytes.
 fn resize_rows(
     src: &image::RgbImage,
     dst_w: u32,
@@ -689,6 +690,8 @@ fn resize_rows_with<const SIMD: u8>(
             ahead_offsets.extend((end(y + 1)..end(y + 2).min(last_row + 1)).map(|r| r * row_len));
         }
         let ahead = &ahead_offsets[..];
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = ahead; // prefetching is only done by the x86_64 kernels
         #[cfg(target_arch = "x86_64")]
         if SIMD == SIMD_AVX512 {
             // SAFETY: only on the path checked by `resize_rows`; every offset is a whole row
@@ -1838,8 +1841,8 @@ mod tests {
     /// Runs the portable kernels (the reference the SIMD kernels must match byte for byte).
     fn resize_portable(src: &image::RgbImage, dw: u32, dh: u32) -> Vec<u8> {
         let mut out = vec![0u8; (dw * dh * 3) as usize];
-        let emit = collect_rows(&mut out, dw as usize * 3);
-        resize_rows_with::<SIMD_NONE>(src, dw, dh, &mut ResizeScratch::default(), emit);
+        let sink = collect_rows(&mut out, dw as usize * 3);
+        resize_rows_with::<SIMD_NONE>(src, dw, dh, &mut ResizeScratch::default(), sink);
         out
     }
 
@@ -1848,9 +1851,9 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             let mut out = vec![0u8; (dw * dh * 3) as usize];
-            let emit = collect_rows(&mut out, dw as usize * 3);
+            let sink = collect_rows(&mut out, dw as usize * 3);
             // SAFETY: AVX2 is supported (checked above).
-            unsafe { resize_rows_avx2(src, dw, dh, &mut ResizeScratch::default(), emit) };
+            unsafe { resize_rows_avx2(src, dw, dh, &mut ResizeScratch::default(), sink) };
             return Some(out);
         }
         None
