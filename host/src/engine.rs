@@ -100,6 +100,8 @@ struct DeviceRt {
     last_report_us: [Option<u64>; 2],
     /// Capture cadence per camera kind (which frame sets a camera is expected in).
     cadence: [Cadence; 2],
+    /// Host time of the last Hello (session start).
+    hello_us: Option<u64>,
     reports: u64,
     recent_recv_us: VecDeque<u64>,
     latencies_ms: VecDeque<f64>,
@@ -165,6 +167,7 @@ impl DeviceRt {
             last_acked_seq: None,
             last_report_us: [None, None],
             cadence: [Cadence::default(); 2],
+            hello_us: None,
             reports: 0,
             recent_recv_us: VecDeque::new(),
             latencies_ms: VecDeque::new(),
@@ -224,6 +227,10 @@ pub fn view_from_calibration(
         site_from_camera,
     })
 }
+
+/// For this long after its Hello a box's cameras are expected in frame sets before their
+/// first report, µs.
+const STARTUP_WAIT_US: u64 = 2_000_000;
 
 /// Longest a frame set waits, from its first report's arrival, for the other active
 /// cameras' reports of the same instant, µs.
@@ -466,6 +473,7 @@ impl Engine {
                         .and_then(|c| view_from_calibration(&c.1, None))
                 });
                 let jump = rt.clock.on_one_way(hello.time_us, host_time_us);
+                rt.hello_us = Some(host_time_us);
                 rt.hello = Some(*hello);
                 rt.dead_alerted = false;
                 if let Some(j) = jump {
@@ -624,7 +632,13 @@ impl Engine {
                     continue;
                 }
                 for (k, t) in rt.last_report_us.iter().enumerate() {
-                    if t.is_some_and(|t| now_us.saturating_sub(t) < 1_000_000) {
+                    // A box that just said Hello is expected too: without it the first sets
+                    // closed with the first box alone, and its single-view fixes of a long
+                    // machine started duplicate tracks.
+                    let starting = rt.hello_us.is_some_and(|h| {
+                        now_us.saturating_sub(h) < STARTUP_WAIT_US && t.is_none_or(|t| t < h)
+                    });
+                    if starting || t.is_some_and(|t| now_us.saturating_sub(t) < 1_000_000) {
                         active.insert((*d, k as u8));
                     }
                 }

@@ -280,11 +280,20 @@ impl Tracker {
                     .any(|r| gated[r * cols + c].is_finite() && self.tracks[ti[r]].confirmed);
                 let meas = &measurements[m];
                 // A big object's off-centre fix (one view of a 6 m machine) lands beside its
-                // own track: within twice its extent it is that object, not a new one.
-                let beside = ti.iter().any(|&t| {
-                    let d = (self.tracks[t].position() - meas.point_m).xy().norm();
-                    meas.extent_m >= 0.5 && d < 2.0 * meas.extent_m.min(self.tracks[t].extent_m)
-                });
+                // own track, or beside a track born for it in this very update: within three
+                // extents it is that object, not a new one.
+                // (A 6 m excavator's first fixes, before any track seeded the association,
+                // landed 2.7 m apart and made two tracks, both confirmed on a loaded machine.)
+                let beside = meas.extent_m >= 0.5
+                    && ti
+                        .iter()
+                        .map(|&t| &self.tracks[t])
+                        .chain(new_tracks.iter())
+                        .any(|t| {
+                            t.class == meas.class
+                                && (t.position() - meas.point_m).xy().norm()
+                                    < 3.0 * meas.extent_m.min(t.extent_m)
+                        });
                 if split || beside {
                     continue;
                 }

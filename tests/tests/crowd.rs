@@ -19,7 +19,11 @@ fn crowd_site_positions_recall_wire_and_links_hold() {
     common::at_least("track_recall", r.track_recall, 0.98);
     // The bar is 0.98 (asserted in the ignored test below with the others): runs reach
     // 0.984-0.994, but 0.981 on a machine loaded 4-9, so CI guards against regressions at 0.97.
-    common::at_least("track_precision (regression guard)", r.track_precision, 0.97);
+    common::at_least(
+        "track_precision (regression guard)",
+        r.track_precision,
+        0.97,
+    );
     common::at_most("bytes_per_detection", r.bytes_per_detection, 16.0);
     assert_eq!(r.reports_lost, 0, "reports_lost");
 }
