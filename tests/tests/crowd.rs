@@ -29,7 +29,7 @@ fn crowd_site_positions_recall_wire_and_links_hold() {
 }
 
 #[test]
-#[ignore = "not met yet: 10-17 id switches on a quiet machine, 18-31 under load 4-9 (pairs occluded together for > 2 s that re-emerge side by side: geometry alone cannot tell them apart, no appearance cue is sent), CO2 error 1.6-2.5 % (machine time under-counted); see the closing note of issue 7"]
+#[ignore = "not met yet: 10-31 id switches (pairs occluded together for > 2 s that re-emerge side by side: geometry alone cannot tell them apart, no appearance cue is sent), CO2 error 1.6-2.5 % (machine time under-counted); see the closing note of issue 7"]
 fn crowd_site_meets_the_identity_precision_and_co2_bars() {
     let scenario = common::load("crowd");
     let r = common::run(&scenario);
