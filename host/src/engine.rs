@@ -631,13 +631,15 @@ impl Engine {
                 if rt.link != LinkState::Connected {
                     continue;
                 }
+                // A box that just said Hello and has not reported yet is expected too: without
+                // it the first sets closed with the first box alone, and its single-view fixes
+                // of a long machine started duplicate tracks. Once it reports, only the cameras
+                // that report count (a dead camera must not hold every set).
+                let starting = rt.hello_us.is_some_and(|h| {
+                    now_us.saturating_sub(h) < STARTUP_WAIT_US
+                        && rt.last_report_us.iter().all(|t| t.is_none_or(|t| t < h))
+                });
                 for (k, t) in rt.last_report_us.iter().enumerate() {
-                    // A box that just said Hello is expected too: without it the first sets
-                    // closed with the first box alone, and its single-view fixes of a long
-                    // machine started duplicate tracks.
-                    let starting = rt.hello_us.is_some_and(|h| {
-                        now_us.saturating_sub(h) < STARTUP_WAIT_US && t.is_none_or(|t| t < h)
-                    });
                     if starting || t.is_some_and(|t| now_us.saturating_sub(t) < 1_000_000) {
                         active.insert((*d, k as u8));
                     }
