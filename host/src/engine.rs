@@ -242,6 +242,8 @@ pub struct Engine {
     site_id: String,
     /// Tracks not updated for longer than this are reported lost, µs.
     lost_after_us: u64,
+    /// `HOST_DEBUG_FIXES` was set at start: print fixes, late sets, deaths, operating states.
+    debug_fixes: bool,
     settings: HostSettings,
     params: AssocParams,
     devices: BTreeMap<u16, DeviceRt>,
@@ -338,6 +340,7 @@ impl Engine {
             },
             last_group_us: None,
             lost_after_us: (s.track_lost_after_s.max(0.0) * 1e6) as u64,
+            debug_fixes: std::env::var_os("HOST_DEBUG_FIXES").is_some(),
             history_due_us: HashMap::new(),
             activity_credited: HashSet::new(),
             store,
@@ -695,7 +698,7 @@ impl Engine {
     fn process_group(&mut self, group: Vec<Pending>, now_us: u64) {
         let n = group.len() as f64;
         let t_us = (group.iter().map(|p| p.aligned_us as f64).sum::<f64>() / n.max(1.0)) as u64;
-        if std::env::var_os("HOST_DEBUG_FIXES").is_some() {
+        if self.debug_fixes {
             if let Some(last) = self.last_group_us.filter(|&l| t_us + 20_000 < l) {
                 eprintln!(
                     "LATE set t={t_us} {:.0} ms behind, {} reports",
@@ -896,48 +899,44 @@ impl Engine {
                 .fold(f64::MIN, f64::max);
             let mean = c.members.iter().map(|&i| heat_temps[i].1).sum::<f64>()
                 / c.members.len().max(1) as f64;
-            match fix_cluster(&heat_obs, c, &self.params) {
-                // Below the ground: a ghost of two unrelated rays.
-                Some(fix) if fix.point_m.z < self.params.ground_z_m - 0.5 => {}
-                Some(fix) if on_body(&fix.point_m) => {
-                    if peak >= ENGINE_MIN_C {
-                        self.recent_heat
-                            .push((heat_obs[c.members[0]].centre, Some(fix.point_m)));
+            let Some(fix) = fix_cluster(&heat_obs, c, &self.params) else {
+                // No 3D point (one view): the rays still tell a machine's engine is hot.
+                for &i in &c.members {
+                    if heat_temps[i].0 >= ENGINE_MIN_C {
+                        self.recent_heat.push((heat_obs[i].centre, None));
                     }
                 }
-                Some(fix) => {
-                    let weight = 1.0 / fix.cov_m2.trace().max(1e-12);
-                    let (id, alert) =
-                        self.heat
-                            .add_fix(t_us, fix.point_m, weight, peak, mean, fix.views);
-                    if let Some((_, pos, temp)) = alert {
-                        self.raise(
-                            t_us,
-                            AlertKind::OverTemperature,
-                            format!("heat:{id}"),
-                            format!("heat source #{id} at {:.1} °C", temp),
-                            None,
-                            None,
-                            Some(pos),
-                            Some(temp),
-                        );
-                    }
-                    if peak >= ENGINE_MIN_C {
-                        self.recent_heat
-                            .push((heat_obs[c.members[0]].centre, Some(fix.point_m)));
-                    }
+                continue;
+            };
+            // Below the ground: a ghost of two unrelated rays.
+            if fix.point_m.z < self.params.ground_z_m - 0.5 {
+                continue;
+            }
+            if !on_body(&fix.point_m) {
+                let weight = 1.0 / fix.cov_m2.trace().max(1e-12);
+                let (id, alert) =
+                    self.heat
+                        .add_fix(t_us, fix.point_m, weight, peak, mean, fix.views);
+                if let Some((_, pos, temp)) = alert {
+                    self.raise(
+                        t_us,
+                        AlertKind::OverTemperature,
+                        format!("heat:{id}"),
+                        format!("heat source #{id} at {:.1} °C", temp),
+                        None,
+                        None,
+                        Some(pos),
+                        Some(temp),
+                    );
                 }
-                None => {
-                    for &i in &c.members {
-                        if heat_temps[i].0 >= ENGINE_MIN_C {
-                            self.recent_heat.push((heat_obs[i].centre, None));
-                        }
-                    }
-                }
+            }
+            if peak >= ENGINE_MIN_C {
+                self.recent_heat
+                    .push((heat_obs[c.members[0]].centre, Some(fix.point_m)));
             }
         }
 
-        if std::env::var_os("HOST_DEBUG_FIXES").is_some() {
+        if self.debug_fixes {
             for m in &measurements {
                 eprintln!(
                     "FIX t={} {} [{:.2},{:.2}] views={} groupsize={}",
@@ -952,7 +951,7 @@ impl Engine {
         }
         let outcome = self.tracker.update(t_us, &measurements);
         for t in &outcome.died {
-            if std::env::var_os("HOST_DEBUG_FIXES").is_some() {
+            if self.debug_fixes {
                 eprintln!(
                     "DIED t={t_us} track {} {} hits={} confirmed={} unseen={:.2}s at [{:.2},{:.2}]",
                     t.id,
@@ -989,7 +988,7 @@ impl Engine {
                     t.velocity(),
                     t.confirmed,
                     t.first_seen_us,
-                    t_us.saturating_sub(t.last_seen_us) > self.lost_after_us,
+                    self.is_lost(t.last_seen_us, t_us),
                 )
             })
             .collect();
@@ -1028,7 +1027,7 @@ impl Engine {
                         engine_hot,
                     }
                 };
-                if std::env::var_os("HOST_DEBUG_FIXES").is_some() && state != prev {
+                if self.debug_fixes && state != prev {
                     eprintln!(
                         "OPER t={t_us} track {id} {class} moving={} engine_hot={} lost={lost} speed={:.2} at [{:.2},{:.2}]",
                         state.moving,
@@ -1187,6 +1186,11 @@ impl Engine {
         self.store.as_ref()
     }
 
+    /// A track last updated at `last_seen_us` is lost at `now_us` (kept, not claimed seen).
+    fn is_lost(&self, last_seen_us: u64, now_us: u64) -> bool {
+        now_us.saturating_sub(last_seen_us) > self.lost_after_us
+    }
+
     fn track_view(&self, id: u64) -> Option<TrackView> {
         let t = self.tracker.tracks.iter().find(|t| t.id == id)?;
         let kind = self.kind_of(&t.class);
@@ -1208,7 +1212,7 @@ impl Engine {
             views: t.views,
             lost: self
                 .last_group_us
-                .is_some_and(|now| now.saturating_sub(t.last_seen_us) > self.lost_after_us),
+                .is_some_and(|now| self.is_lost(t.last_seen_us, now)),
             operating: (kind == ObjectKind::Machine)
                 .then(|| self.operating.get(&t.id).copied().unwrap_or_default()),
         })
