@@ -144,9 +144,11 @@ pub struct TrackView {
     pub id: u64,
     pub class: String,
     pub kind: ObjectKind,
+    /// Site frame, metres: in a snapshot, predicted to the snapshot's instant (at most 1 s
+    /// past the track's state) unless the track is lost; in stored history, the state.
     pub position_m: [f64; 3],
     pub velocity_m_per_s: [f64; 3],
-    /// Position covariance, m².
+    /// Position covariance at the state's time, m².
     pub position_cov_m2: [[f64; 3]; 3],
     pub first_seen_us: u64,
     pub last_seen_us: u64,

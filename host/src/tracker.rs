@@ -107,21 +107,75 @@ impl Track {
 
     fn predicted(&self, time_us: u64, q: f64) -> (Vector6<f64>, Matrix6<f64>) {
         let dt = (time_us as f64 - self.time_us as f64) / 1e6;
-        let dt = dt.max(0.0);
-        let mut f = Matrix6::identity();
-        for i in 0..3 {
-            f[(i, i + 3)] = dt;
-        }
-        let mut qm = Matrix6::zeros();
-        let (dt2, dt3) = (dt * dt, dt * dt * dt);
-        for i in 0..3 {
-            qm[(i, i)] = q * dt3 / 3.0;
-            qm[(i, i + 3)] = q * dt2 / 2.0;
-            qm[(i + 3, i)] = q * dt2 / 2.0;
-            qm[(i + 3, i + 3)] = q * dt;
-        }
+        let (f, qm) = transition(dt.max(0.0), q);
         (f * self.x, f * self.p * f.transpose() + qm)
     }
+
+    /// The prior for a measurement at `time_us`: the usual prediction when the measurement is
+    /// newer than the state; for an older one (out of sequence: a late frame set, reports
+    /// resent after an outage) the state is kept at its time and the measurement is mapped
+    /// through the backward transition. That is the approximate OOSM update of Bar-Shalom
+    /// (2002, "Bl1"): `x_m = F(−d)·x`, `P_m = F(−d)(P + Q(d))F(−d)ᵀ`, cross-covariance
+    /// `P·F(−d)ᵀ`, so an old fix corrects the present state by what it says about the past
+    /// instead of being read as a fix of now.
+    fn prior(&self, time_us: u64, q: f64) -> Prior {
+        if time_us >= self.time_us {
+            let (x, p) = self.predicted(time_us, q);
+            return Prior {
+                x_state: x,
+                p_state: p,
+                x_meas: x,
+                p_meas: p,
+                cross: p,
+                state_time_us: time_us,
+            };
+        }
+        let d = (self.time_us - time_us) as f64 / 1e6;
+        let (back, _) = transition(-d, q);
+        let (_, qd) = transition(d, q);
+        Prior {
+            x_state: self.x,
+            p_state: self.p,
+            x_meas: back * self.x,
+            p_meas: back * (self.p + qd) * back.transpose(),
+            cross: self.p * back.transpose(),
+            state_time_us: self.time_us,
+        }
+    }
+}
+
+/// A track's prior for one measurement (see [`Track::prior`]).
+#[derive(Debug, Clone, Copy)]
+struct Prior {
+    /// State (and covariance) that the update corrects.
+    x_state: Vector6<f64>,
+    p_state: Matrix6<f64>,
+    /// State (and covariance) at the measurement's time, for the innovation.
+    x_meas: Vector6<f64>,
+    p_meas: Matrix6<f64>,
+    /// Covariance between the corrected state and the state at the measurement's time.
+    cross: Matrix6<f64>,
+    /// Time of the state after the update, UTC µs.
+    state_time_us: u64,
+}
+
+/// Constant-velocity transition over `dt` seconds (negative: backwards) and the process noise
+/// of a white-acceleration model with spectral density `q` over `|dt|`.
+fn transition(dt: f64, q: f64) -> (Matrix6<f64>, Matrix6<f64>) {
+    let mut f = Matrix6::identity();
+    for i in 0..3 {
+        f[(i, i + 3)] = dt;
+    }
+    let a = dt.abs();
+    let mut qm = Matrix6::zeros();
+    let (a2, a3) = (a * a, a * a * a);
+    for i in 0..3 {
+        qm[(i, i)] = q * a3 / 3.0;
+        qm[(i, i + 3)] = q * a2 / 2.0;
+        qm[(i + 3, i)] = q * a2 / 2.0;
+        qm[(i + 3, i + 3)] = q * a;
+    }
+    (f, qm)
 }
 
 fn h() -> Matrix3x6<f64> {
@@ -188,18 +242,18 @@ impl Tracker {
             let ti: Vec<usize> = (0..self.tracks.len())
                 .filter(|&i| self.tracks[i].class == class)
                 .collect();
-            let preds: Vec<(Vector6<f64>, Matrix6<f64>)> = ti
+            let preds: Vec<Prior> = ti
                 .iter()
-                .map(|&t| self.tracks[t].predicted(time_us, q))
+                .map(|&t| self.tracks[t].prior(time_us, q))
                 .collect();
             let rows = ti.len();
             let cols = mi.len();
             let mut costs = vec![f64::INFINITY; rows * cols];
-            for (r, (x, p)) in preds.iter().enumerate() {
+            for (r, prior) in preds.iter().enumerate() {
                 for (c, &m) in mi.iter().enumerate() {
-                    let s = hm * p * hm.transpose() + measurements[m].cov_m2;
+                    let s = hm * prior.p_meas * hm.transpose() + measurements[m].cov_m2;
                     if let Some(si) = s.try_inverse() {
-                        let y = measurements[m].point_m - hm * x;
+                        let y = measurements[m].point_m - hm * prior.x_meas;
                         let d2 = (y.transpose() * si * y)[(0, 0)];
                         // Confirmed tracks are preferred over tentative ones at equal distance.
                         let bias = if self.tracks[ti[r]].confirmed {
@@ -252,16 +306,16 @@ impl Tracker {
                 }
                 used[c] = true;
                 let m = &measurements[mi[c]];
-                let (x, p) = preds[r];
-                let s = hm * p * hm.transpose() + m.cov_m2;
+                let prior = preds[r];
+                let s = hm * prior.p_meas * hm.transpose() + m.cov_m2;
                 let Some(si) = s.try_inverse() else { continue };
-                let k = p * hm.transpose() * si;
+                let k = prior.cross * hm.transpose() * si;
                 let track = &mut self.tracks[ti[r]];
-                track.x = x + k * (m.point_m - hm * x);
-                let ikh = Matrix6::identity() - k * hm;
-                track.p = ikh * p * ikh.transpose() + k * m.cov_m2 * k.transpose();
-                // A late frame set must not move the state's time backwards.
-                track.time_us = track.time_us.max(time_us);
+                track.x = prior.x_state + k * (m.point_m - hm * prior.x_meas);
+                let p = prior.p_state - k * s * k.transpose();
+                track.p = (p + p.transpose()) * 0.5;
+                // A late frame set never moves the state's time backwards.
+                track.time_us = prior.state_time_us;
                 track.last_seen_us = track.last_seen_us.max(time_us);
                 track.hits += 1;
                 track.views = m.views;
@@ -467,6 +521,31 @@ mod tests {
         let t = 28 * 250_000;
         let out = tr.update(t, &[meas(7.0, 0.3, t)]);
         assert_eq!(out.track_of_measurement[0], 1);
+    }
+
+    #[test]
+    fn an_out_of_sequence_fix_corrects_the_present_not_the_past() {
+        let mut tr = Tracker::new(TrackerParams::default());
+        // Walking at 1 m/s along x, fixes every 0.2 s up to t = 4 s.
+        for k in 0..=20u64 {
+            let t = k * 200_000;
+            tr.update(t, &[meas(k as f64 * 0.2, 0.0, t)]);
+        }
+        let before = tr.tracks[0].clone();
+        // A fix captured 0.3 s ago arrives now (a late frame set): where the walker was then.
+        let late_t = 20 * 200_000 - 300_000;
+        let out = tr.update(late_t, &[meas(3.7, 0.05, late_t)]);
+        assert_eq!(out.track_of_measurement, vec![1]);
+        let after = &tr.tracks[0];
+        assert_eq!(after.time_us, before.time_us, "state time must not go back");
+        // Read as a fix of now, it would pull x back towards 3.7 by several cm.
+        assert!(
+            (after.x[0] - before.x[0]).abs() < 0.01,
+            "x moved {} -> {}",
+            before.x[0],
+            after.x[0]
+        );
+        assert!(after.x[1] > before.x[1], "the lateral offset is still used");
     }
 
     #[test]

@@ -1,6 +1,8 @@
 //! Accuracy of localisation and tracking on synthetic detections: known 3D objects projected
 //! through the site cameras, quantised like the wire, with pixel noise; the engine is driven
-//! directly (no sockets) so the figures are deterministic.
+//! directly (no sockets) so the figures are deterministic. Cameras are free-running: each
+//! captures at its own phase with jitter, and tracks are scored at the snapshot instant
+//! against the truth of that instant (latency counts).
 
 mod common;
 
@@ -8,7 +10,7 @@ use common::*;
 use host::engine::{Engine, Input};
 use nalgebra::Vector3;
 use protocol::{CameraKind, FrameReport, HeatSpot, MaskStats, QBox, QPoint};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
@@ -48,20 +50,42 @@ fn report(
     }
 }
 
-/// Feeds one frame of every camera at `t_us` and steps past the match window.
-fn feed(e: &mut Engine, seq: u32, t_us: u64, dets: Vec<Vec<protocol::Detection>>) {
-    for (i, d) in dets.into_iter().enumerate() {
-        e.handle(Input::Report {
-            device: i as u16 + 1,
-            report: Box::new(report(seq, t_us, CameraKind::Rgb, d, vec![])),
-            recv_time_us: t_us + 5_000,
-        });
-    }
-    e.step(t_us + 5_000);
+/// Capture time of frame `k` of camera `i`: free-running cameras at one nominal rate, each
+/// with its own phase (spread over the frame period) and ±2 ms jitter.
+fn capture_us(k: u64, i: usize, rng: &mut ChaCha8Rng) -> u64 {
+    let phase = (i as u64 * FRAME_US * 3 / 8) % FRAME_US;
+    let jitter_us: i64 = rng.random_range(-2_000..=2_000);
+    ((k * FRAME_US + phase + 2_000) as i64 + jitter_us) as u64
 }
 
-fn worker_path(k: u64, start: (f64, f64), vel: (f64, f64)) -> Vector3<f64> {
-    let t = k as f64 * FRAME_US as f64 / 1e6;
+/// Feeds frame `k` of every camera, each at its own capture time with the detections `dets`
+/// gives for that instant, in arrival order, stepping the engine as reports arrive. Returns
+/// the newest capture time.
+fn feed(
+    e: &mut Engine,
+    k: u64,
+    n_cams: usize,
+    rng: &mut ChaCha8Rng,
+    mut dets: impl FnMut(usize, u64) -> Vec<protocol::Detection>,
+) -> u64 {
+    let times: Vec<u64> = (0..n_cams).map(|i| capture_us(k, i, rng)).collect();
+    let mut order: Vec<usize> = (0..n_cams).collect();
+    order.sort_by_key(|&i| times[i]);
+    for i in order {
+        let t = times[i];
+        let d = dets(i, t);
+        e.handle(Input::Report {
+            device: i as u16 + 1,
+            report: Box::new(report(k as u32, t, CameraKind::Rgb, d, vec![])),
+            recv_time_us: t + 5_000,
+        });
+        e.step(t + 5_000);
+    }
+    times.into_iter().max().unwrap_or(0)
+}
+
+fn worker_path(t_us: u64, start: (f64, f64), vel: (f64, f64)) -> Vector3<f64> {
+    let t = t_us as f64 / 1e6;
     Vector3::new(start.0 + vel.0 * t, start.1 + vel.1 * t, 0.0)
 }
 
@@ -79,18 +103,18 @@ fn multi_view_rmse_within_15_cm() {
     let mut sq = 0.0;
     let mut n = 0usize;
     for k in 0..250u64 {
-        let t = k * FRAME_US;
+        let mut det_rng = ChaCha8Rng::seed_from_u64(1000 + k);
+        let newest = feed(&mut e, k, cams.len(), &mut rng, |i, t| {
+            starts
+                .iter()
+                .filter_map(|(s, v)| {
+                    cams[i].detect_cylinder(0, worker_path(t, *s, *v), 0.25, 1.8, 2.0, &mut det_rng)
+                })
+                .collect()
+        });
+        let t = newest + 5_000;
         let truths: Vec<Vector3<f64>> =
-            starts.iter().map(|(s, v)| worker_path(k, *s, *v)).collect();
-        let dets: Vec<Vec<_>> = cams
-            .iter()
-            .map(|c| {
-                truths
-                    .iter()
-                    .filter_map(|p| c.detect_cylinder(0, *p, 0.25, 1.8, 2.0, &mut rng))
-                    .collect()
-            })
-            .collect();
+            starts.iter().map(|(s, v)| worker_path(t, *s, *v)).collect();
         let seen: Vec<usize> = truths
             .iter()
             .map(|p| {
@@ -99,11 +123,10 @@ fn multi_view_rmse_within_15_cm() {
                     .count()
             })
             .collect();
-        feed(&mut e, k as u32, t, dets);
         if k < 25 {
             continue; // let tracks converge (1 s)
         }
-        let snap = e.snapshot(t + 5_000);
+        let snap = e.snapshot(t);
         for (p, views) in truths.iter().zip(&seen) {
             if *views < 2 {
                 continue;
@@ -147,6 +170,7 @@ fn single_view_ground_fix_within_30_cm_at_30_m() {
         let foot = view.ray_through_quantised((x0 + x1) / 2.0, y1);
         let o = host::fusion::Observation {
             view: 0,
+            time_us: 0,
             class: "worker".into(),
             on_ground: true,
             centre: foot,
@@ -169,12 +193,29 @@ fn single_view_ground_fix_within_30_cm_at_30_m() {
 
 #[test]
 fn heat_source_from_two_ir_views_within_20_mm() {
+    heat_source_case([0.0; 5], Vector3::zeros());
+}
+
+/// A thermal lens (k1 = −0.25, k2 = 0.08) with the source off the image centre, where the
+/// lens moves it by ≈ 13 px (≈ 0.26 m at 10 m for a pinhole reading): spots in raw pixels,
+/// the lens in Hello.
+#[test]
+fn heat_source_through_a_thermal_lens_within_20_mm() {
+    heat_source_case([-0.25, 0.08, 0.0, 0.0, 0.0], Vector3::new(0.0, 4.0, 2.5));
+}
+
+/// Two 640×512 IR cameras 10 m from the source, 60° apart, looking at `source + look_off`.
+fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>) {
     let source = Vector3::new(10.0, 10.0, 1.5);
-    // Two 640×512 IR cameras 10 m from the source, 60° apart.
     let eye_a = source + Vector3::new(-10.0, 0.0, 1.0);
     let eye_b = source + Vector3::new(-5.0, -8.66, 1.0);
-    let ir_a = SynthCamera::look_at(eye_a, source, 640, 512, 500.0);
-    let ir_b = SynthCamera::look_at(eye_b, source, 640, 512, 500.0);
+    let ir_a = SynthCamera::with_lens(eye_a, source + look_off, 640, 512, 500.0, distortion);
+    let ir_b = SynthCamera::with_lens(eye_b, source + look_off, 640, 512, 500.0, distortion);
+    let pinhole = SynthCamera::look_at(eye_a, source + look_off, 640, 512, 500.0);
+    let (u_lens, v_lens) = ir_a.project(&source).expect("source in view");
+    let (u_pin, v_pin) = pinhole.project(&source).expect("source in view");
+    let shift_px = ((u_lens - u_pin).powi(2) + (v_lens - v_pin).powi(2)).sqrt();
+    println!("lens moves the source by {shift_px:.1} px in the raw image");
     let site = site_config(2, "");
     let mut e = Engine::new(&site, None, 0);
     for (d, c) in [(1u16, &ir_a), (2, &ir_b)] {
@@ -260,26 +301,22 @@ fn two_workers_passing_within_1_m_keep_ids_and_recall_precision_hold() {
     let mut switches = 0;
     let (mut tp, mut fp, mut fneg) = (0usize, 0usize, 0usize);
     for k in 0..400u64 {
-        let t = k * FRAME_US;
-        let truths = [
-            worker_path(k, a.0, a.1),
-            worker_path(k, b.0, b.1),
-            worker_path(k, c.0, c.1),
-        ];
-        let dets: Vec<Vec<_>> = cams
-            .iter()
-            .map(|cam| {
-                truths
-                    .iter()
-                    .filter_map(|p| cam.detect_cylinder(0, *p, 0.25, 1.8, 2.0, &mut rng))
-                    .collect()
-            })
-            .collect();
-        feed(&mut e, k as u32, t, dets);
+        let paths = [a, b, c];
+        let mut det_rng = ChaCha8Rng::seed_from_u64(5000 + k);
+        let newest = feed(&mut e, k, cams.len(), &mut rng, |i, t| {
+            paths
+                .iter()
+                .filter_map(|(s, v)| {
+                    cams[i].detect_cylinder(0, worker_path(t, *s, *v), 0.25, 1.8, 2.0, &mut det_rng)
+                })
+                .collect()
+        });
+        let t = newest + 5_000;
+        let truths = paths.map(|(s, v)| worker_path(t, s, v));
         if k < 25 {
             continue;
         }
-        let snap = e.snapshot(t + 5_000);
+        let snap = e.snapshot(t);
         let confirmed: Vec<_> = snap.tracks.iter().filter(|t| t.confirmed).collect();
         let mut matched = vec![false; confirmed.len()];
         for (w, p) in truths.iter().enumerate() {

@@ -5,13 +5,16 @@
 
 use super::geom::{angle_deg, ground_fix, ray_information, ray_ray, triangulate, Ray};
 use crate::hungarian;
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 
 /// One detection (or heat spot) of one view, turned into site-frame rays.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
     /// Index of the view (one camera at one capture) within the frame set.
     pub view: usize,
+    /// Capture time of the view, host clock, UTC µs: free-running cameras do not share an
+    /// instant, so each observation is placed at its own.
+    pub time_us: u64,
     /// Site class name.
     pub class: String,
     /// Stands on the ground (workers, machines, equipment): ground fix from the box bottom.
@@ -75,12 +78,27 @@ impl Observation {
     }
 }
 
-/// A cluster being built: members, triangulated centre, seed (index and predicted position).
-type Building = (
-    Vec<usize>,
-    Option<Vector3<f64>>,
-    Option<(usize, Vector3<f64>)>,
-);
+/// A live track offered to association: its class, its predicted ground position at
+/// `time_us` and its velocity, so that it can be placed at each view's own capture time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Seed {
+    pub class: String,
+    pub point_m: Vector3<f64>,
+    pub velocity_m_s: Vector3<f64>,
+    /// Instant of `point_m`, host clock, UTC µs.
+    pub time_us: u64,
+}
+
+impl Seed {
+    /// The track's predicted position at `time_us` (constant velocity, horizontal).
+    pub fn point_at(&self, time_us: u64) -> Vector3<f64> {
+        let dt_s = (time_us as f64 - self.time_us as f64) / 1e6;
+        self.point_m + horizontal(self.velocity_m_s) * dt_s
+    }
+}
+
+/// A cluster being built: members, triangulated centre, seed index.
+type Building = (Vec<usize>, Option<Vector3<f64>>, Option<usize>);
 
 /// Indices into the observation slice that are one object.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -117,14 +135,10 @@ fn horizontal(v: Vector3<f64>) -> Vector3<f64> {
 
 /// Groups observations of the same class across views; never two members of one view.
 ///
-/// `seeds` are predicted ground positions of live tracks `(class, point)`: they start as empty
-/// clusters, so detections of a known object in different views join through its track
-/// rather than through each other (what keeps two close workers apart).
-pub fn associate(
-    obs: &[Observation],
-    p: &AssocParams,
-    seeds: &[(String, Vector3<f64>)],
-) -> Vec<Cluster> {
+/// `seeds` are live tracks: they start as empty clusters, so detections of a known object in
+/// different views join through its track rather than through each other (what keeps two
+/// close workers apart); each view is compared with the track at that view's capture time.
+pub fn associate(obs: &[Observation], p: &AssocParams, seeds: &[Seed]) -> Vec<Cluster> {
     let mut classes: Vec<&str> = obs.iter().map(|o| o.class.as_str()).collect();
     classes.sort_unstable();
     classes.dedup();
@@ -140,8 +154,8 @@ pub fn associate(
         let mut clusters: Vec<Building> = seeds
             .iter()
             .enumerate()
-            .filter(|(_, (c, _))| c == class)
-            .map(|(k, (_, s))| (Vec::new(), None, Some((k, *s))))
+            .filter(|(_, s)| s.class == class)
+            .map(|(k, _)| (Vec::new(), None, Some(k)))
             .collect();
         for view in views {
             let members: Vec<usize> = idx
@@ -159,7 +173,9 @@ pub fn associate(
             for (r, (cl, centre, seed)) in clusters.iter().enumerate() {
                 for (c, &m) in members.iter().enumerate() {
                     costs[r * cols + c] = match (centre, seed) {
-                        (None, Some((_, s))) => seed_cost(&obs[m], s, p),
+                        (None, Some(k)) => {
+                            seed_cost(&obs[m], &seeds[*k].point_at(obs[m].time_us), p)
+                        }
                         _ if cl.is_empty() => f64::INFINITY,
                         _ => pair_cost(obs, cl, centre.as_ref(), m, p),
                     };
@@ -188,12 +204,12 @@ pub fn associate(
                 }
             }
         }
-        out.extend(clusters.into_iter().filter(|(m, _, _)| !m.is_empty()).map(
-            |(members, _, seed)| Cluster {
-                members,
-                seed: seed.map(|(k, _)| k),
-            },
-        ));
+        out.extend(
+            clusters
+                .into_iter()
+                .filter(|(m, _, _)| !m.is_empty())
+                .map(|(members, _, seed)| Cluster { members, seed }),
+        );
     }
     out
 }
@@ -294,24 +310,33 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
     let first = members.first()?;
     let rays: Vec<(Ray, f64)> = members.iter().map(|o| (o.centre, o.sigma_rad)).collect();
     let views = members.len() as u32;
-    if let Some(t) = triangulate(&rays, p.min_angle_deg) {
+    let triangulated = triangulate(&rays, p.min_angle_deg);
+    if first.on_ground && members.len() >= 2 {
+        if let Some((xy, cov_xy)) = axis_from_views(&members, p.min_angle_deg) {
+            let c =
+                triangulated
+                    .map(|t| t.point_m)
+                    .unwrap_or(Vector3::new(xy.x, xy.y, p.ground_z_m));
+            let axis = Vector3::new(xy.x, xy.y, c.z);
+            let mut cov = Matrix3::zeros();
+            cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&cov_xy);
+            cov[(2, 2)] = 0.05 * 0.05;
+            return Some(Fix {
+                class: first.class.clone(),
+                point_m: Vector3::new(xy.x, xy.y, p.ground_z_m),
+                centre_m: Some(axis),
+                cov_m2: cov,
+                views,
+                triangulated: true,
+                height_m: top_height_m(&members, &axis, p),
+                members: cluster.members.clone(),
+            });
+        }
+    }
+    if let Some(t) = triangulated {
         let c = t.point_m;
         if first.on_ground {
-            let heights: Vec<f64> = members
-                .iter()
-                .filter_map(|o| {
-                    // Where the top ray passes the object's vertical axis.
-                    let h = horizontal(o.top.dir);
-                    let hn = h.norm_squared();
-                    (hn > 1e-9).then(|| {
-                        let t_m = horizontal(c - o.top.origin_m).dot(&h) / hn;
-                        o.top.at(t_m).z - p.ground_z_m
-                    })
-                })
-                .filter(|h| h.is_finite() && *h > 0.0)
-                .collect();
-            let height_m =
-                (!heights.is_empty()).then(|| heights.iter().sum::<f64>() / heights.len() as f64);
+            let height_m = top_height_m(&members, &c, p);
             let mut cov = t.cov_m2;
             cov[(2, 2)] = 0.05 * 0.05;
             for i in 0..2 {
@@ -378,4 +403,91 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
         height_m: None,
         members: cluster.members.clone(),
     })
+}
+
+/// Height above the ground of the object's top: where each view's top ray passes the
+/// object's vertical axis through `axis_point`, averaged over views.
+fn top_height_m(
+    members: &[&Observation],
+    axis_point: &Vector3<f64>,
+    p: &AssocParams,
+) -> Option<f64> {
+    let heights: Vec<f64> = members
+        .iter()
+        .filter_map(|o| {
+            let h = horizontal(o.top.dir);
+            let hn = h.norm_squared();
+            (hn > 1e-9).then(|| {
+                let t_m = horizontal(axis_point - o.top.origin_m).dot(&h) / hn;
+                o.top.at(t_m).z - p.ground_z_m
+            })
+        })
+        .filter(|h| h.is_finite() && *h > 0.0)
+        .collect();
+    (!heights.is_empty()).then(|| heights.iter().sum::<f64>() / heights.len() as f64)
+}
+
+/// Horizontal position of an upright object's axis from ≥ 2 views, with its covariance.
+///
+/// Each box-centre ray spans, with the vertical, a plane that holds the object's axis
+/// whatever part of the object the box covers: a modal box of a half-hidden worker moves its
+/// centre up the axis, not off it, and box-height noise does not enter. The planes'
+/// information-weighted intersection (weights 1 / (horizontal range · σ)²) is the axis.
+/// `None` when the views' azimuths are closer than `min_angle_deg` (at least 5°) or the
+/// point falls behind a camera.
+pub fn axis_from_views(
+    members: &[&Observation],
+    min_angle_deg: f64,
+) -> Option<(Vector2<f64>, Matrix2<f64>)> {
+    let lines: Vec<(Vector2<f64>, Vector2<f64>, f64)> = members
+        .iter()
+        .filter_map(|o| {
+            let d = Vector2::new(o.centre.dir.x, o.centre.dir.y);
+            let n = d.norm();
+            (n > 1e-6).then(|| {
+                (
+                    Vector2::new(o.centre.origin_m.x, o.centre.origin_m.y),
+                    d / n,
+                    // Angular noise across the ray, seen in plan.
+                    o.sigma_rad / n.max(0.2),
+                )
+            })
+        })
+        .collect();
+    if lines.len() < 2 {
+        return None;
+    }
+    let mut widest = 0.0f64;
+    for i in 0..lines.len() {
+        for j in i + 1..lines.len() {
+            let c = lines[i].1.dot(&lines[j].1).abs().min(1.0);
+            widest = widest.max(c.acos().to_degrees());
+        }
+    }
+    if widest < min_angle_deg.max(5.0) {
+        return None;
+    }
+    let solve = |ranges: Option<&[f64]>| -> Option<(Vector2<f64>, Matrix2<f64>)> {
+        let mut a = Matrix2::zeros();
+        let mut b = Vector2::zeros();
+        for (i, (o, d, sigma)) in lines.iter().enumerate() {
+            let normal = Vector2::new(-d.y, d.x);
+            let s = (ranges.map_or(1.0, |r| r[i]) * sigma).max(1e-6);
+            let info = normal * normal.transpose() / (s * s);
+            a += info;
+            b += info * o;
+        }
+        let cov = a.try_inverse()?;
+        Some((cov * b, cov))
+    };
+    let (p0, _) = solve(None)?;
+    let ranges: Vec<f64> = lines
+        .iter()
+        .map(|(o, d, _)| (p0 - o).dot(d).max(0.5))
+        .collect();
+    let (p, cov) = solve(Some(&ranges))?;
+    if lines.iter().any(|(o, d, _)| (p - o).dot(d) <= 0.0) || !p.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    Some((p, cov))
 }

@@ -1,8 +1,9 @@
-//! Ray geometry in the site frame: rays through quantised undistorted pixels, ground-plane
+//! Ray geometry in the site frame: rays through quantised pixels (through `geometry::Camera`), ground-plane
 //! fixes, ray–ray distance and weighted N-view triangulation with a covariance from the ray
 //! information (each ray constrains the two directions across it with std `range · σ_angle`).
 
-use nalgebra::{Isometry3, Matrix3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use geometry::Camera;
+use nalgebra::{Isometry3, Matrix3, Point2, Quaternion, Translation3, UnitQuaternion, Vector3};
 
 /// A half-line in the site frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -31,20 +32,17 @@ impl Ray {
     }
 }
 
-/// Pinhole model of an undistorted camera image plus its pose in the site frame.
+/// One camera of the site as the host sees it: its model (`geometry::Camera`, the one camera
+/// model of the project, distortion included) and its pose in the site frame.
 ///
 /// Pixel convention (matches `protocol::Detection::bbox`): a quantised coordinate `q` in
 /// 0..=65535 maps to the image edge position `q / 65535 · width`; OpenCV pixel-centre
-/// coordinates are that minus 0.5. The image is the *undistorted* image with the camera's own
-/// intrinsics, so no distortion is applied here.
+/// coordinates are that minus 0.5. Boxes come in the image whose intrinsics the box sent in
+/// `Hello` (undistorted images have zero distortion there; a box that reports raw pixels
+/// sends its lens, and the rays honour it).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ViewGeom {
-    pub width: u32,
-    pub height: u32,
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
+    pub camera: Camera,
     pub site_from_camera: Isometry3<f64>,
 }
 
@@ -52,8 +50,8 @@ impl ViewGeom {
     /// Pixel-centre coordinates of a quantised normalised point.
     pub fn pixel_from_quantised(&self, qx: f64, qy: f64) -> (f64, f64) {
         (
-            qx / 65535.0 * self.width as f64 - 0.5,
-            qy / 65535.0 * self.height as f64 - 0.5,
+            qx / 65535.0 * self.camera.width as f64 - 0.5,
+            qy / 65535.0 * self.camera.height as f64 - 0.5,
         )
     }
 
@@ -61,14 +59,14 @@ impl ViewGeom {
     /// [`ViewGeom::pixel_from_quantised`], unclamped).
     pub fn quantised_from_pixel(&self, u: f64, v: f64) -> (f64, f64) {
         (
-            (u + 0.5) / self.width as f64 * 65535.0,
-            (v + 0.5) / self.height as f64 * 65535.0,
+            (u + 0.5) / self.camera.width as f64 * 65535.0,
+            (v + 0.5) / self.camera.height as f64 * 65535.0,
         )
     }
 
-    /// Site-frame ray through a pixel-centre coordinate.
+    /// Site-frame ray through a pixel-centre coordinate (through the lens model).
     pub fn ray_through_pixel(&self, u: f64, v: f64) -> Ray {
-        let dir_in_camera = Vector3::new((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0);
+        let dir_in_camera = self.camera.unproject(&Point2::new(u, v));
         Ray {
             origin_m: self.site_from_camera.translation.vector,
             dir: (self.site_from_camera.rotation * dir_in_camera).normalize(),
@@ -84,22 +82,19 @@ impl ViewGeom {
     /// Pixel-centre coordinates of a site point, `None` behind the camera.
     pub fn project(&self, point_in_site: &Vector3<f64>) -> Option<(f64, f64)> {
         let p = self
-            .site_from_camera
-            .inverse_transform_point(&Point3::from(*point_in_site));
-        if p.z <= 1e-6 {
-            return None;
-        }
-        Some((self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy))
+            .camera
+            .project_world(&self.site_from_camera.inverse(), point_in_site)?;
+        Some((p.x, p.y))
     }
 
-    /// Angular std of one pixel of noise, radians.
+    /// Angular std of one pixel of noise at the image centre, radians.
     pub fn rad_per_px(&self) -> f64 {
-        1.0 / self.fx.abs().max(self.fy.abs()).max(1e-9)
+        1.0 / self.camera.k.fx.abs().max(self.camera.k.fy.abs()).max(1e-9)
     }
 
-    /// Horizontal field of view, degrees.
+    /// Horizontal field of view of the pinhole part, degrees.
     pub fn hfov_deg(&self) -> f64 {
-        2.0 * (self.width as f64 / (2.0 * self.fx.abs().max(1e-9)))
+        2.0 * (self.camera.width as f64 / (2.0 * self.camera.k.fx.abs().max(1e-9)))
             .atan()
             .to_degrees()
     }
@@ -233,12 +228,17 @@ mod tests {
         let y = z.cross(&x);
         let rot = nalgebra::Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
         ViewGeom {
-            width,
-            height,
-            fx,
-            fy: fx,
-            cx: (width as f64 - 1.0) / 2.0,
-            cy: (height as f64 - 1.0) / 2.0,
+            camera: Camera::new(
+                width,
+                height,
+                geometry::Intrinsics {
+                    fx,
+                    fy: fx,
+                    cx: (width as f64 - 1.0) / 2.0,
+                    cy: (height as f64 - 1.0) / 2.0,
+                },
+                geometry::Distortion::default(),
+            ),
             site_from_camera: Isometry3::from_parts(
                 Translation3::from(eye),
                 UnitQuaternion::from_rotation_matrix(&rot),

@@ -4,23 +4,23 @@
 
 #![allow(dead_code)] // each test binary uses a different subset
 
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use protocol::{CameraCalibration, Detection, Hello, Pose, QBox};
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 
-/// A camera for the synthetic site.
+/// A camera for the synthetic site: `geometry::Camera` (the project's one camera model, lens
+/// distortion included) at a pose.
 #[derive(Debug, Clone)]
 pub struct SynthCamera {
     pub width: u32,
     pub height: u32,
-    pub f_px: f64,
-    pub eye: Vector3<f64>,
-    pub rot: UnitQuaternion<f64>, // site_from_camera rotation
+    pub camera: geometry::Camera,
+    pub site_from_camera: geometry::Iso3,
 }
 
 impl SynthCamera {
-    /// Looking from `eye` at `target` (OpenCV camera: x right, y down, z forward).
+    /// Looking from `eye` at `target` (OpenCV camera: x right, y down, z forward), pinhole.
     pub fn look_at(
         eye: Vector3<f64>,
         target: Vector3<f64>,
@@ -28,46 +28,68 @@ impl SynthCamera {
         height: u32,
         f_px: f64,
     ) -> Self {
-        let z = (target - eye).normalize();
-        let x = z.cross(&Vector3::z()).normalize();
-        let y = z.cross(&x);
-        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(
-            Matrix3::from_columns(&[x, y, z]),
-        ));
+        Self::with_lens(eye, target, width, height, f_px, [0.0; 5])
+    }
+
+    /// Like [`SynthCamera::look_at`] with Brown–Conrady distortion `[k1, k2, p1, p2, k3]`:
+    /// detections are then in raw (distorted) pixels and Hello carries the lens.
+    pub fn with_lens(
+        eye: Vector3<f64>,
+        target: Vector3<f64>,
+        width: u32,
+        height: u32,
+        f_px: f64,
+        distortion: [f64; 5],
+    ) -> Self {
+        let site_from_camera =
+            geometry::transform::look_at(eye, target).expect("eye and target differ");
+        let camera = geometry::Camera::new(
+            width,
+            height,
+            geometry::Intrinsics {
+                fx: f_px,
+                fy: f_px,
+                cx: (width as f64 - 1.0) / 2.0,
+                cy: (height as f64 - 1.0) / 2.0,
+            },
+            geometry::Distortion::from_array(distortion),
+        );
         Self {
             width,
             height,
-            f_px,
-            eye,
-            rot,
+            camera,
+            site_from_camera,
         }
     }
 
     pub fn calibration(&self) -> CameraCalibration {
-        let q = self.rot.quaternion();
+        let q = self.site_from_camera.rotation.quaternion();
+        let t = self.site_from_camera.translation.vector;
+        let k = self.camera.k;
         CameraCalibration {
             width: self.width,
             height: self.height,
-            fx: self.f_px,
-            fy: self.f_px,
-            cx: (self.width as f64 - 1.0) / 2.0,
-            cy: (self.height as f64 - 1.0) / 2.0,
-            distortion: [0.0; 5],
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            distortion: self.camera.dist.to_array(),
             site_from_camera: Some(Pose {
-                translation_m: [self.eye.x, self.eye.y, self.eye.z],
+                translation_m: [t.x, t.y, t.z],
                 rotation_wxyz: [q.w, q.i, q.j, q.k],
             }),
         }
     }
 
-    /// Pixel-centre coordinates of a site point, None behind or outside the image.
+    /// Pixel-centre coordinates (raw image, through the lens) of a site point, None behind
+    /// or outside the image.
     pub fn project(&self, p: &Vector3<f64>) -> Option<(f64, f64)> {
-        let c = self.rot.inverse() * (p - self.eye);
+        let c = self.site_from_camera.inverse_transform_point(&(*p).into());
         if c.z <= 0.1 {
             return None;
         }
-        let u = self.f_px * c.x / c.z + (self.width as f64 - 1.0) / 2.0;
-        let v = self.f_px * c.y / c.z + (self.height as f64 - 1.0) / 2.0;
+        let px = self.camera.project(&c.coords)?;
+        let (u, v) = (px.x, px.y);
         (u > -0.5 && v > -0.5 && u < self.width as f64 - 0.5 && v < self.height as f64 - 0.5)
             .then_some((u, v))
     }

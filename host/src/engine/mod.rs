@@ -1,21 +1,35 @@
 //! The fusion engine: a synchronous state machine fed by ingest (Hello, reports, health,
-//! link events) and stepped with the host clock. It matches reports of different boxes within
-//! the match window, turns detections into rays, associates them across cameras, fixes them
-//! in 3D, feeds the tracker, zones, inventory and heat map, and builds [`HostSnapshot`]s.
-//! No I/O here except the optional SQLite store, so tests and the simulator can drive it
-//! directly and deterministically.
+//! link events) and stepped with the host clock, and the [`HostSnapshot`]s it builds. No I/O
+//! here except the optional SQLite store, so tests and the simulator can drive it directly
+//! and deterministically.
+//!
+//! Fusion runs as stages, one module each, in this order for every frame set:
+//! 1. [`frame_set`]: pending reports → a frame set (one frame per camera, one frame period);
+//! 2. [`rays`]: detections and heat spots → site-frame rays, each at its capture time;
+//! 3. [`objects`]: association across views → fixes (rays brought to the set's instant with
+//!    the track's velocity) → tracker measurements, inventory fixes;
+//! 4. [`heat_fusion`]: heat rays → engine heat or static heat sources, over-temperature alerts;
+//! 5. the tracker update (`crate::tracker`, which also takes out-of-sequence sets);
+//! 6. [`per_track`]: operating states, activity, zones, history.
 
-use crate::fusion::associate::{associate, fix_cluster, AssocParams, Observation};
+mod frame_set;
+mod heat_fusion;
+mod objects;
+mod per_track;
+mod rays;
+
+use crate::fusion::associate::AssocParams;
 use crate::fusion::geom::{iso_from_wire, Ray, ViewGeom};
 use crate::heat::HeatMap;
 use crate::inventory::Inventory;
 use crate::snapshot::*;
 use crate::store::{Store, StoreError};
 use crate::timesync::ClockSync;
-use crate::tracker::{Measurement, Tracker, TrackerParams};
+use crate::tracker::{Tracker, TrackerParams};
 use crate::zones::ZoneMonitor;
+use frame_set::{Cadence, FrameSet, Pending};
 use nalgebra::{Isometry3, Vector3};
-use protocol::{CameraCalibration, CameraKind, FrameReport, Health, Hello, SourceState};
+use protocol::{CameraCalibration, FrameReport, Health, Hello, SourceState};
 use site::zones::HostSettings;
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 
@@ -23,6 +37,8 @@ use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 const MAX_PENDING: usize = 8192;
 /// Alerts and zone events kept for snapshots.
 const MAX_RECENT: usize = 256;
+/// Longest a snapshot predicts a track past its state, µs.
+const MAX_DISPLAY_PREDICTION_US: u64 = 1_000_000;
 /// Latency samples kept for percentiles.
 const MAX_LATENCIES: usize = 8192;
 /// Assumed box-centre noise, pixels (sets the ray information).
@@ -38,10 +54,6 @@ const ENGINE_HEAT_HOLD_US: u64 = 1_000_000;
 
 /// A ray of a moving camera kept for triangulation across frames: (ray, σ rad, time µs).
 type MovingRay = (Ray, f64, u64);
-
-/// Per-track values read before the per-track update: id, class, position, velocity, confirmed.
-/// (id, class, position, velocity, confirmed, first seen µs, lost).
-type TrackRow = (u64, String, Vector3<f64>, Vector3<f64>, bool, u64, bool);
 
 /// What ingest tells the engine.
 #[derive(Debug, Clone, PartialEq)]
@@ -108,48 +120,6 @@ struct DeviceRt {
     dead_alerted: bool,
 }
 
-/// When a camera captures: its newest capture (host-aligned) and its frame period. An IR
-/// camera at 2 fps beside an RGB camera at 4 fps is not in every frame set; without this the
-/// sets it skips waited the full FRAME_SET_WAIT_US for it.
-#[derive(Debug, Clone, Copy, Default)]
-struct Cadence {
-    last_capture_us: Option<u64>,
-    period_us: Option<f64>,
-}
-
-impl Cadence {
-    /// Notes a capture at `aligned_us`; out-of-order and repeated captures are ignored.
-    fn observe(&mut self, aligned_us: u64) {
-        if let Some(last) = self.last_capture_us {
-            if aligned_us <= last {
-                return;
-            }
-            let dt = (aligned_us - last) as f64;
-            if dt < 2e6 {
-                // Follows a faster rate quickly, a dropped frame (a double gap) slowly.
-                self.period_us = Some(match self.period_us {
-                    None => dt,
-                    Some(p) if dt < p => 0.5 * p + 0.5 * dt,
-                    Some(p) => 0.95 * p + 0.05 * dt,
-                });
-            }
-        }
-        self.last_capture_us = Some(aligned_us);
-    }
-
-    /// Whether a frame of this camera is due in the set of capture time `t0_us` (± window).
-    /// Unknown cadence: due (the set waits, as before).
-    fn due_in(&self, t0_us: u64, window_us: u64) -> bool {
-        match (self.last_capture_us, self.period_us) {
-            (Some(last), Some(p)) => {
-                let next = last as f64 + p;
-                next <= (t0_us + window_us) as f64 + 0.25 * p
-            }
-            _ => true,
-        }
-    }
-}
-
 impl DeviceRt {
     fn new(name: String, jump_us: i64) -> Self {
         Self {
@@ -174,14 +144,6 @@ impl DeviceRt {
             dead_alerted: false,
         }
     }
-}
-
-#[derive(Debug, Clone)]
-struct Pending {
-    device: u16,
-    report: FrameReport,
-    aligned_us: u64,
-    recv_us: u64,
 }
 
 /// Counters the ingest side keeps and the engine shows.
@@ -217,13 +179,21 @@ pub fn view_from_calibration(
     {
         return None;
     }
+    if cal.distortion.iter().any(|d| !d.is_finite()) {
+        return None;
+    }
     Some(ViewGeom {
-        width: cal.width,
-        height: cal.height,
-        fx: cal.fx,
-        fy: cal.fy,
-        cx: cal.cx,
-        cy: cal.cy,
+        camera: geometry::Camera::new(
+            cal.width,
+            cal.height,
+            geometry::Intrinsics {
+                fx: cal.fx,
+                fy: cal.fy,
+                cx: cal.cx,
+                cy: cal.cy,
+            },
+            geometry::Distortion::from_array(cal.distortion),
+        ),
         site_from_camera,
     })
 }
@@ -268,8 +238,8 @@ pub struct Engine {
     activity: Activity,
     last_group_us: Option<u64>,
     history_due_us: HashMap<u64, u64>,
-    /// Confirmed tracks whose tentative span (first seen → confirmed) is in the activity.
-    activity_credited: HashSet<u64>,
+    /// Per track, the instant up to which its activity is booked, host µs.
+    credited_until_us: HashMap<u64, u64>,
     store: Option<Store>,
     store_errors: u64,
     unsaved_history: Vec<TrackView>,
@@ -342,7 +312,7 @@ impl Engine {
             lost_after_us: (s.track_lost_after_s.max(0.0) * 1e6) as u64,
             debug_fixes: std::env::var_os("HOST_DEBUG_FIXES").is_some(),
             history_due_us: HashMap::new(),
-            activity_credited: HashSet::new(),
+            credited_until_us: HashMap::new(),
             store,
             store_errors: 0,
             unsaved_history: Vec::new(),
@@ -623,333 +593,46 @@ impl Engine {
         );
     }
 
-    /// Processes every frame set whose match window has closed by `now_us` (host clock).
+    /// Processes every frame set that has closed by `now_us` (host clock).
     pub fn step(&mut self, now_us: u64) {
-        let window_us = self.settings.match_window_ms * 1000;
-        while let Some(first) = self.pending.front() {
-            let t0 = first.aligned_us;
-            // Cameras active in the last second: a frame set is complete when each has one.
-            let mut active: HashSet<(u16, u8)> = HashSet::new();
-            for (d, rt) in &self.devices {
-                if rt.link != LinkState::Connected {
-                    continue;
-                }
-                // A box that just said Hello and has not reported yet is expected too: without
-                // it the first sets closed with the first box alone, and its single-view fixes
-                // of a long machine started duplicate tracks. Once it reports, only the cameras
-                // that report count (a dead camera must not hold every set).
-                let starting = rt.hello_us.is_some_and(|h| {
-                    now_us.saturating_sub(h) < STARTUP_WAIT_US
-                        && rt.last_report_us.iter().all(|t| t.is_none_or(|t| t < h))
-                });
-                for (k, t) in rt.last_report_us.iter().enumerate() {
-                    if starting || t.is_some_and(|t| now_us.saturating_sub(t) < 1_000_000) {
-                        active.insert((*d, k as u8));
-                    }
-                }
-            }
-            let mut in_group: HashSet<(u16, u8)> = HashSet::new();
-            let mut end = 0;
-            for p in self.pending.iter() {
-                if p.aligned_us > t0 + window_us {
-                    break;
-                }
-                in_group.insert((p.device, p.report.camera as u8));
-                end += 1;
-            }
-            // A camera missing from the set has moved on when it already has a later report
-            // pending (it dropped or skipped this frame): the set need not wait for it.
-            let moved_on = |k: &(u16, u8)| {
-                self.pending
-                    .iter()
-                    .skip(end)
-                    .any(|p| (p.device, p.report.camera as u8) == *k)
-            };
-            // A camera whose next frame falls after this instant is not expected in the set.
-            let due = |k: &(u16, u8)| {
-                self.devices
-                    .get(&k.0)
-                    .and_then(|rt| rt.cadence.get(k.1 as usize))
-                    .is_none_or(|c| c.due_in(t0, window_us))
-            };
-            let complete = active
-                .iter()
-                .all(|k| in_group.contains(k) || moved_on(k) || !due(k));
-            // Reports reach the host after capture by the box's processing and link latency,
-            // which varies per box: the wait for a set counts from the first report's arrival,
-            // never from its capture time (that closed every set with one report).
-            let first_recv_us = self
-                .pending
-                .iter()
-                .take(end)
-                .map(|p| p.recv_us)
-                .min()
-                .unwrap_or(now_us);
-            let waited_out = now_us >= first_recv_us + (2 * window_us).max(FRAME_SET_WAIT_US);
-            if !(complete || waited_out) {
-                break;
-            }
-            let group: Vec<Pending> = self.pending.drain(..end).collect();
-            self.process_group(group, now_us);
+        while let Some(set) = self.take_frame_set(now_us) {
+            self.process_set(set, now_us);
         }
         self.periodic(now_us);
     }
 
-    fn process_group(&mut self, group: Vec<Pending>, now_us: u64) {
-        let n = group.len() as f64;
-        let t_us = (group.iter().map(|p| p.aligned_us as f64).sum::<f64>() / n.max(1.0)) as u64;
+    /// Runs the fusion stages on one frame set (see the module docs for the order).
+    fn process_set(&mut self, set: FrameSet, now_us: u64) {
+        let t_us = set.instant_us;
         if self.debug_fixes {
             if let Some(last) = self.last_group_us.filter(|&l| t_us + 20_000 < l) {
                 eprintln!(
                     "LATE set t={t_us} {:.0} ms behind, {} reports",
                     (last - t_us) as f64 / 1e3,
-                    group.len()
+                    set.size
                 );
             }
         }
-        let mut obs: Vec<Observation> = Vec::new();
-        let mut heat_obs: Vec<Observation> = Vec::new();
-        let mut heat_temps: Vec<(f64, f64)> = Vec::new();
-        let mut moving: Vec<(u16, Observation)> = Vec::new();
-        let mut seen_views: HashSet<(u16, u8)> = HashSet::new();
-        for (vi, p) in group.iter().enumerate() {
-            if !seen_views.insert((p.device, p.report.camera as u8)) {
-                // Two frames of one camera in one window: keep the first, the next waits.
-                continue;
-            }
-            let Some(rt) = self.devices.get(&p.device) else {
-                continue;
-            };
-            let Some(hello) = &rt.hello else { continue };
-            let rig = p.report.site_from_rig.and_then(|r| {
-                let q = r.rotation_wxyz;
-                iso_from_wire(
-                    r.translation_m,
-                    [q[0] as f64, q[1] as f64, q[2] as f64, q[3] as f64],
-                )
-            });
-            let cal = match p.report.camera {
-                CameraKind::Rgb => &hello.rgb,
-                CameraKind::Ir => &hello.ir,
-            };
-            let view = if rig.is_some() {
-                view_from_calibration(cal, rig)
-            } else {
-                match p.report.camera {
-                    CameraKind::Rgb => rt.rgb,
-                    CameraKind::Ir => rt.ir,
-                }
-            };
-            let Some(view) = view else { continue };
-            for d in &p.report.detections {
-                let Some(class) = hello.classes.get(d.class as usize) else {
-                    continue;
-                };
-                let kind = self.kind_of(class);
-                let [x0, y0, x1, y1] = d.bbox.0.map(f64::from);
-                let cxq = (x0 + x1) / 2.0;
-                let o = Observation {
-                    view: vi,
-                    class: class.clone(),
-                    // Everything the detector boxes stands on the ground.
-                    on_ground: true,
-                    centre: view.ray_through_quantised(cxq, (y0 + y1) / 2.0),
-                    foot: view.ray_through_quantised(cxq, y1),
-                    top: view.ray_through_quantised(cxq, y0),
-                    sigma_rad: PIXEL_NOISE_PX * view.rad_per_px(),
-                    footprint_radius_m: match kind {
-                        ObjectKind::Worker => 0.2,
-                        ObjectKind::Machine => 1.0,
-                        ObjectKind::Equipment => 0.5,
-                        ObjectKind::Other => 0.3,
-                    },
-                    score: d.score as f64 / 255.0,
-                };
-                if rig.is_some() {
-                    moving.push((p.device, o.clone()));
-                }
-                obs.push(o);
-            }
-            for h in &p.report.heat_spots {
-                let [qx, qy] = h.centroid.0.map(f64::from);
-                let ray = view.ray_through_quantised(qx, qy);
-                heat_obs.push(Observation {
-                    view: vi,
-                    class: "heat".into(),
-                    on_ground: false,
-                    centre: ray,
-                    foot: ray,
-                    top: ray,
-                    sigma_rad: CENTROID_NOISE_PX * view.rad_per_px(),
-                    footprint_radius_m: 0.0,
-                    score: 1.0,
-                });
-                heat_temps.push((h.peak_centi_c as f64 / 100.0, h.mean_centi_c as f64 / 100.0));
-            }
-        }
-
-        // Objects: association, fixes, tracker.
-        let seeded: Vec<&crate::tracker::Track> =
-            self.tracker.tracks.iter().filter(|t| t.confirmed).collect();
-        let seeds: Vec<(String, Vector3<f64>)> = seeded
-            .iter()
-            .map(|t| (t.class.clone(), self.tracker.predicted_position(t, t_us)))
-            .collect();
-        let seed_ids: Vec<u64> = seeded.iter().map(|t| t.id).collect();
-        let clusters = associate(&obs, &self.params, &seeds);
-        let mut measurements = Vec::new();
-        let mut equipment_fixes = Vec::new();
-        for c in &clusters {
-            let Some(fix) = fix_cluster(&obs, c, &self.params) else {
-                continue;
-            };
-            if self.kind_of(&fix.class) == ObjectKind::Equipment {
-                // Equipment from fixed cameras: triangulated (or ground) fixes go to the inventory;
-                // moving-camera single views are triangulated across frames below.
-                let moving_only = c
-                    .members
-                    .iter()
-                    .all(|&i| moving.iter().any(|(_, o)| o == &obs[i]));
-                if !moving_only || fix.triangulated {
-                    let p = fix.centre_m.unwrap_or(fix.point_m);
-                    equipment_fixes.push((fix.class.clone(), p, fix.height_m));
-                }
-            }
-            measurements.push(Measurement {
-                class: fix.class.clone(),
-                point_m: fix.point_m,
-                cov_m2: fix.cov_m2,
-                views: fix.views,
-                extent_m: c
-                    .members
-                    .first()
-                    .map_or(0.0, |&i| obs[i].footprint_radius_m),
-                time_us: t_us,
-                track_hint: c.seed.map(|k| seed_ids[k]),
-            });
-        }
-        // Triangulation across frames of one moving camera (S2 Fig. 3.12).
-        for (device, o) in moving {
-            if self.kind_of(&o.class) != ObjectKind::Equipment {
-                continue;
-            }
-            let key = (device, o.class.clone());
-            let rays = self.moving_rays.entry(key).or_default();
-            let mut best: Option<(f64, Vector3<f64>)> = None;
-            for (r, sigma, _) in rays.iter() {
-                if crate::fusion::geom::angle_deg(&r.dir, &o.centre.dir) < self.params.min_angle_deg
-                {
-                    continue;
-                }
-                if let Some(t) = crate::fusion::triangulate(
-                    &[(*r, *sigma), (o.centre, o.sigma_rad)],
-                    self.params.min_angle_deg,
-                ) {
-                    if t.rms_residual_m <= self.params.max_ray_distance_m / 2.0
-                        && best.is_none_or(|b| t.rms_residual_m < b.0)
-                    {
-                        best = Some((t.rms_residual_m, t.point_m));
-                    }
-                }
-            }
-            rays.push_back((o.centre, o.sigma_rad, t_us));
-            while rays.len() > MAX_MOVING_RAYS {
-                rays.pop_front();
-            }
-            if let Some((_, p)) = best {
-                equipment_fixes.push((o.class.clone(), p, None));
-            }
-        }
-        for (class, p, h) in equipment_fixes {
-            self.inventory.add_fix(t_us, &class, p, h);
-        }
-
-        // Heat sources. A warm spot on a tracked worker or machine is that object's own warmth
-        // (a body, a running engine at 85 °C): it feeds the machine's operating state but is
-        // not a heat source of the site, which are static by definition (else every path
-        // leaves a trail of sources, and a driving machine a trail of over-temperature
-        // alerts). Over-temperature alerts are for equipment.
-        let bodies: Vec<(Vector3<f64>, f64, f64)> = self
-            .tracker
-            .tracks
-            .iter()
-            .filter(|t| t.confirmed)
-            .filter_map(|t| {
-                let p = self.tracker.predicted_position(t, t_us);
-                match self.kind_of(&t.class) {
-                    ObjectKind::Worker => Some((p, 0.6, 2.5)),
-                    // Half the length of a 7 m truck plus margin: the engine may sit at either end.
-                    ObjectKind::Machine => Some((p, 4.0, 5.0)),
-                    _ => None,
-                }
-            })
-            .collect();
-        let on_body = |q: &Vector3<f64>| {
-            bodies
-                .iter()
-                .any(|(p, r, h)| (q.xy() - p.xy()).norm() <= *r && q.z <= p.z + h)
-        };
-        let heat_clusters = associate(&heat_obs, &self.params, &[]);
-        self.recent_heat.clear();
-        for c in &heat_clusters {
-            let peak = c
-                .members
-                .iter()
-                .map(|&i| heat_temps[i].0)
-                .fold(f64::MIN, f64::max);
-            let mean = c.members.iter().map(|&i| heat_temps[i].1).sum::<f64>()
-                / c.members.len().max(1) as f64;
-            let Some(fix) = fix_cluster(&heat_obs, c, &self.params) else {
-                // No 3D point (one view): the rays still tell a machine's engine is hot.
-                for &i in &c.members {
-                    if heat_temps[i].0 >= ENGINE_MIN_C {
-                        self.recent_heat.push((heat_obs[i].centre, None));
-                    }
-                }
-                continue;
-            };
-            // Below the ground: a ghost of two unrelated rays.
-            if fix.point_m.z < self.params.ground_z_m - 0.5 {
-                continue;
-            }
-            if !on_body(&fix.point_m) {
-                let weight = 1.0 / fix.cov_m2.trace().max(1e-12);
-                let (id, alert) =
-                    self.heat
-                        .add_fix(t_us, fix.point_m, weight, peak, mean, fix.views);
-                if let Some((_, pos, temp)) = alert {
-                    self.raise(
-                        t_us,
-                        AlertKind::OverTemperature,
-                        format!("heat:{id}"),
-                        format!("heat source #{id} at {:.1} °C", temp),
-                        None,
-                        None,
-                        Some(pos),
-                        Some(temp),
-                    );
-                }
-            }
-            if peak >= ENGINE_MIN_C {
-                self.recent_heat
-                    .push((heat_obs[c.members[0]].centre, Some(fix.point_m)));
-            }
-        }
-
+        let rays = self.rays_of(&set);
+        let measurements = self.fix_objects(&rays, t_us);
+        self.fuse_heat(&rays, &measurements, t_us);
         if self.debug_fixes {
             for m in &measurements {
                 eprintln!(
-                    "FIX t={} {} [{:.2},{:.2}] views={} groupsize={}",
-                    t_us,
-                    m.class,
-                    m.point_m.x,
-                    m.point_m.y,
-                    m.views,
-                    group.len()
+                    "FIX t={} {} [{:.2},{:.2}] views={} setsize={}",
+                    t_us, m.class, m.point_m.x, m.point_m.y, m.views, set.size
                 );
             }
         }
-        let outcome = self.tracker.update(t_us, &measurements);
+        self.update_tracks(t_us, &measurements);
+        self.last_group_us = Some(t_us.max(self.last_group_us.unwrap_or(0)));
+        self.update_per_track(t_us);
+        self.record_fused(&set, now_us);
+    }
+
+    /// Stage 5: the tracker update, and the bookkeeping of tracks that died.
+    fn update_tracks(&mut self, t_us: u64, measurements: &[crate::tracker::Measurement]) {
+        let outcome = self.tracker.update(t_us, measurements);
         for t in &outcome.died {
             if self.debug_fixes {
                 eprintln!(
@@ -968,126 +651,14 @@ impl Engine {
             self.operating.remove(&t.id);
             self.engine_heat_us.remove(&t.id);
             self.history_due_us.remove(&t.id);
-            self.activity_credited.remove(&t.id);
+            self.credited_until_us.remove(&t.id);
         }
+    }
 
-        // Per-track state: machine operating state, zones, history, activity.
-        let dt_s = self
-            .last_group_us
-            .map_or(0.0, |l| (t_us.saturating_sub(l) as f64 / 1e6).min(1.0));
-        self.last_group_us = Some(t_us.max(self.last_group_us.unwrap_or(0)));
-        let tracks: Vec<TrackRow> = self
-            .tracker
-            .tracks
-            .iter()
-            .map(|t| {
-                (
-                    t.id,
-                    t.class.clone(),
-                    t.position(),
-                    t.velocity(),
-                    t.confirmed,
-                    t.first_seen_us,
-                    self.is_lost(t.last_seen_us, t_us),
-                )
-            })
-            .collect();
-        for (id, class, pos, vel, confirmed, first_seen_us, lost) in tracks {
-            let kind = self.kind_of(&class);
-            // The object was there while its track was tentative: once confirmed, that span
-            // counts too (else every track start loses `confirm_hits` frames of activity).
-            let tentative_s = if confirmed && self.activity_credited.insert(id) {
-                (t_us.saturating_sub(first_seen_us) as f64 / 1e6 - dt_s).clamp(0.0, 5.0)
-            } else {
-                0.0
-            };
-            if kind == ObjectKind::Machine {
-                let prev = self.operating.get(&id).copied().unwrap_or_default();
-                let r = self.settings.engine_heat_radius_m;
-                let engine_heat = self.recent_heat.iter().any(|(ray, fix)| match fix {
-                    Some(p) => (p.xy() - pos.xy()).norm() <= r,
-                    None => ray.distance_to(&(pos + Vector3::new(0.0, 0.0, 1.0))) <= r,
-                });
-                if engine_heat {
-                    self.engine_heat_us.insert(id, t_us);
-                }
-                // A running engine is not seen in every frame set (IR runs slower than RGB, a
-                // view may miss it): it counts as hot for ENGINE_HEAT_HOLD_US after it was seen.
-                let engine_hot = self
-                    .engine_heat_us
-                    .get(&id)
-                    .is_some_and(|&seen| t_us.saturating_sub(seen) <= ENGINE_HEAT_HOLD_US);
-                // A lost machine is not observed: its velocity is an extrapolation and the heat
-                // near its last fix is not its engine, so it keeps the state it was last seen in.
-                let state = if lost {
-                    prev
-                } else {
-                    OperatingState {
-                        moving: vel.xy().norm() > self.settings.machine_moving_m_per_s,
-                        engine_hot,
-                    }
-                };
-                if self.debug_fixes && state != prev {
-                    eprintln!(
-                        "OPER t={t_us} track {id} {class} moving={} engine_hot={} lost={lost} speed={:.2} at [{:.2},{:.2}]",
-                        state.moving,
-                        state.engine_hot,
-                        vel.xy().norm(),
-                        pos.x,
-                        pos.y
-                    );
-                }
-                self.operating.insert(id, state);
-                if confirmed && state.operating() {
-                    *self
-                        .activity
-                        .machine_operating_seconds
-                        .entry(class.clone())
-                        .or_insert(0.0) += dt_s + tentative_s;
-                }
-            }
-            if confirmed && kind == ObjectKind::Worker {
-                self.activity.worker_seconds += dt_s + tentative_s;
-            }
-            if confirmed {
-                let (events, alerts) =
-                    self.zones
-                        .observe(t_us, id, &class, kind, [pos.x, pos.y, pos.z]);
-                self.push_events(events);
-                for (k, key, msg, track, p) in alerts {
-                    self.raise(t_us, k, key, msg, None, Some(track), Some(p), None);
-                }
-                let due = self.history_due_us.get(&id).copied().unwrap_or(0);
-                if t_us >= due {
-                    self.history_due_us
-                        .insert(id, t_us + (self.settings.history_period_s * 1e6) as u64);
-                    if let Some(v) = self.track_view(id) {
-                        self.unsaved_history.push(v);
-                    }
-                }
-            }
-        }
-        // Zone alerts are re-armed once the track has left the zone.
-        let inside_keys: Vec<String> = self
-            .active_alert_keys
-            .iter()
-            .filter(|k| k.starts_with("zone:"))
-            .cloned()
-            .collect();
-        for k in inside_keys {
-            let still = self
-                .zone_events
-                .iter()
-                .rev()
-                .find(|e| k == format!("zone:{}:{}", e.zone, e.track_id))
-                .is_none_or(|e| e.kind != ZoneEventKind::Exit);
-            if !still {
-                self.active_alert_keys.remove(&k);
-            }
-        }
-
-        self.reports_fused += group.len() as u64;
-        for p in &group {
+    /// Counts the set as fused and records each report's receive → fused latency.
+    fn record_fused(&mut self, set: &FrameSet, now_us: u64) {
+        self.reports_fused += set.reports.len() as u64;
+        for p in &set.reports {
             let ms = now_us.saturating_sub(p.recv_us) as f64 / 1000.0;
             self.latencies_ms.push_back(ms);
             if let Some(rt) = self.devices.get_mut(&p.device) {
@@ -1191,10 +762,22 @@ impl Engine {
         now_us.saturating_sub(last_seen_us) > self.lost_after_us
     }
 
-    fn track_view(&self, id: u64) -> Option<TrackView> {
+    /// A track as the snapshot shows it. With `at_us`, a track that is not lost is shown
+    /// where it is predicted to be at that instant (at most `MAX_DISPLAY_PREDICTION_US` past
+    /// its state): a report reaches the host a frame period or more after capture, and a
+    /// map that shows where a worker was then is wrong by that latency times their speed.
+    fn track_view(&self, id: u64, at_us: Option<u64>) -> Option<TrackView> {
         let t = self.tracker.tracks.iter().find(|t| t.id == id)?;
         let kind = self.kind_of(&t.class);
-        let p = t.position();
+        let lost = self
+            .last_group_us
+            .is_some_and(|now| self.is_lost(t.last_seen_us, now));
+        let p = match at_us {
+            Some(at) if !lost && at > t.time_us => self
+                .tracker
+                .predicted_position(t, at.min(t.time_us + MAX_DISPLAY_PREDICTION_US)),
+            _ => t.position(),
+        };
         let v = t.velocity();
         let c = t.position_cov();
         let cov: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| c[(i, j)]));
@@ -1210,9 +793,7 @@ impl Engine {
             hits: t.hits,
             confirmed: t.confirmed,
             views: t.views,
-            lost: self
-                .last_group_us
-                .is_some_and(|now| self.is_lost(t.last_seen_us, now)),
+            lost,
             operating: (kind == ObjectKind::Machine)
                 .then(|| self.operating.get(&t.id).copied().unwrap_or_default()),
         })
@@ -1306,7 +887,7 @@ impl Engine {
             .tracker
             .tracks
             .iter()
-            .filter_map(|t| self.track_view(t.id))
+            .filter_map(|t| self.track_view(t.id, Some(now_us)))
             .collect();
         let pct = |v: &VecDeque<f64>, q: f64| -> f64 {
             if v.is_empty() {
@@ -1377,24 +958,4 @@ fn rate(times_us: &VecDeque<u64>, now_us: u64) -> f64 {
         .unwrap_or(now_us);
     let span_s = (now_us.saturating_sub(first) as f64 / 1e6).max(1.0);
     recent as f64 / span_s
-}
-
-#[cfg(test)]
-mod tests {
-    use super::Cadence;
-
-    #[test]
-    fn a_camera_at_half_the_rate_is_due_only_in_its_own_sets() {
-        let mut ir = Cadence::default();
-        assert!(ir.due_in(0, 40_000), "unknown cadence must wait");
-        for k in 0..4u64 {
-            ir.observe(k * 500_000);
-        }
-        // Last capture at 1.5 s: the RGB set at 1.75 s has no IR frame, the one at 2.0 s has.
-        assert!(!ir.due_in(1_750_000, 40_000));
-        assert!(ir.due_in(2_000_000, 40_000));
-        // A dropped frame does not make the camera look slower at once.
-        ir.observe(2_500_000);
-        assert!(ir.due_in(3_000_000, 40_000));
-    }
 }

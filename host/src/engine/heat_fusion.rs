@@ -1,0 +1,92 @@
+//! Stage 4 of fusion: heat. Heat-spot rays of a frame set are associated across IR views
+//! and triangulated; a fix on a worker or a machine is that object's own warmth (a body, a
+//! running engine) and only feeds the machine's operating state; any other fix goes to the
+//! heat map of static sources, which alerts on over-temperature once a source persists.
+
+use super::rays::SetRays;
+use super::{Engine, ENGINE_MIN_C};
+use crate::fusion::associate::{associate, fix_cluster};
+use crate::snapshot::{AlertKind, ObjectKind};
+use crate::tracker::Measurement;
+use nalgebra::Vector3;
+
+impl Engine {
+    /// Where warm bodies are at `t_us`: (ground point, horizontal radius, height) of every
+    /// worker and machine, tracked (tentative tracks too: a machine's engine is hot from its
+    /// first frame, before its track is confirmed) or fixed in this very set.
+    fn warm_bodies(&self, t_us: u64, fixes: &[Measurement]) -> Vec<(Vector3<f64>, f64, f64)> {
+        let body = |kind: ObjectKind| match kind {
+            ObjectKind::Worker => Some((0.6, 2.5)),
+            // Half the length of a 7 m truck plus margin: the engine may sit at either end.
+            ObjectKind::Machine => Some((4.0, 5.0)),
+            _ => None,
+        };
+        let tracked = self.tracker.tracks.iter().filter_map(|t| {
+            let (r, h) = body(self.kind_of(&t.class))?;
+            Some((self.tracker.predicted_position(t, t_us), r, h))
+        });
+        let fixed = fixes.iter().filter_map(|m| {
+            let (r, h) = body(self.kind_of(&m.class))?;
+            Some((m.point_m, r, h))
+        });
+        tracked.chain(fixed).collect()
+    }
+
+    /// Fuses the set's heat spots: engine heat for operating states, static sources to the
+    /// heat map (and over-temperature alerts).
+    pub(super) fn fuse_heat(&mut self, rays: &SetRays, fixes: &[Measurement], t_us: u64) {
+        let bodies = self.warm_bodies(t_us, fixes);
+        let on_body = |q: &Vector3<f64>| {
+            bodies
+                .iter()
+                .any(|(p, r, h)| (q.xy() - p.xy()).norm() <= *r && q.z <= p.z + h)
+        };
+        let temps = &rays.heat_temps;
+        let clusters = associate(&rays.heat, &self.params, &[]);
+        self.recent_heat.clear();
+        for c in &clusters {
+            let peak = c
+                .members
+                .iter()
+                .map(|&i| temps[i].0)
+                .fold(f64::MIN, f64::max);
+            let mean =
+                c.members.iter().map(|&i| temps[i].1).sum::<f64>() / c.members.len().max(1) as f64;
+            let Some(fix) = fix_cluster(&rays.heat, c, &self.params) else {
+                // No 3D point (one view): the rays still tell a machine's engine is hot.
+                for &i in &c.members {
+                    if temps[i].0 >= ENGINE_MIN_C {
+                        self.recent_heat.push((rays.heat[i].centre, None));
+                    }
+                }
+                continue;
+            };
+            // Below the ground: a ghost of two unrelated rays.
+            if fix.point_m.z < self.params.ground_z_m - 0.5 {
+                continue;
+            }
+            if !on_body(&fix.point_m) {
+                let weight = 1.0 / fix.cov_m2.trace().max(1e-12);
+                let (id, alert) =
+                    self.heat
+                        .add_fix(t_us, fix.point_m, weight, peak, mean, fix.views);
+                if let Some((_, pos, temp)) = alert {
+                    self.raise(
+                        t_us,
+                        AlertKind::OverTemperature,
+                        format!("heat:{id}"),
+                        format!("heat source #{id} at {:.1} °C", temp),
+                        None,
+                        None,
+                        Some(pos),
+                        Some(temp),
+                    );
+                }
+            }
+            if peak >= ENGINE_MIN_C {
+                self.recent_heat
+                    .push((rays.heat[c.members[0]].centre, Some(fix.point_m)));
+            }
+        }
+    }
+}

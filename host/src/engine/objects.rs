@@ -1,0 +1,131 @@
+//! Stage 3 of fusion: objects. Detections of a frame set are associated across views
+//! (seeded by the live tracks, each compared at the view's own capture time), the rays of a
+//! track's cluster are brought to the set's instant with the track's velocity, and each
+//! cluster becomes one fix: a tracker measurement, and for equipment an inventory fix.
+
+use super::rays::SetRays;
+use super::{Engine, MAX_MOVING_RAYS};
+use crate::fusion::associate::{associate, fix_cluster, Observation, Seed};
+use crate::fusion::geom::angle_deg;
+use crate::snapshot::ObjectKind;
+use crate::tracker::Measurement;
+use nalgebra::Vector3;
+
+/// Moves an observation's rays by `shift_m` (the object's displacement between the view's
+/// capture and the set's instant), so the rays point at where the object is at that instant.
+fn shifted(o: &Observation, shift_m: Vector3<f64>) -> Observation {
+    let mut s = o.clone();
+    s.centre.origin_m += shift_m;
+    s.foot.origin_m += shift_m;
+    s.top.origin_m += shift_m;
+    s
+}
+
+impl Engine {
+    /// The confirmed tracks offered to association, predicted to `t_us`.
+    fn seeds(&self, t_us: u64) -> (Vec<Seed>, Vec<u64>) {
+        let seeded: Vec<&crate::tracker::Track> =
+            self.tracker.tracks.iter().filter(|t| t.confirmed).collect();
+        let seeds = seeded
+            .iter()
+            .map(|t| Seed {
+                class: t.class.clone(),
+                point_m: self.tracker.predicted_position(t, t_us),
+                velocity_m_s: t.velocity(),
+                time_us: t_us,
+            })
+            .collect();
+        (seeds, seeded.iter().map(|t| t.id).collect())
+    }
+
+    /// Associates and fixes the set's detections; returns the tracker measurements (all at
+    /// `t_us`) and feeds equipment fixes to the inventory.
+    pub(super) fn fix_objects(&mut self, rays: &SetRays, t_us: u64) -> Vec<Measurement> {
+        let (seeds, seed_ids) = self.seeds(t_us);
+        let clusters = associate(&rays.objects, &self.params, &seeds);
+        // A tracked object moved between its views' captures: bring every member to `t_us`.
+        // New objects have no velocity yet; their views are fused as they are.
+        let mut at_instant = rays.objects.clone();
+        for c in &clusters {
+            let Some(k) = c.seed else { continue };
+            let v = seeds[k].velocity_m_s;
+            let v = Vector3::new(v.x, v.y, 0.0);
+            for &i in &c.members {
+                let dt_s = (t_us as f64 - rays.objects[i].time_us as f64) / 1e6;
+                at_instant[i] = shifted(&rays.objects[i], v * dt_s);
+            }
+        }
+        let obs = &at_instant;
+        let is_moving = |i: usize| rays.moving.iter().any(|&(_, m)| m == i);
+        let mut measurements = Vec::new();
+        let mut equipment_fixes = Vec::new();
+        for c in &clusters {
+            let Some(fix) = fix_cluster(obs, c, &self.params) else {
+                continue;
+            };
+            if self.kind_of(&fix.class) == ObjectKind::Equipment {
+                // Equipment from fixed cameras: triangulated (or ground) fixes go to the
+                // inventory; moving-camera single views are triangulated across frames below.
+                let moving_only = c.members.iter().all(|&i| is_moving(i));
+                if !moving_only || fix.triangulated {
+                    let p = fix.centre_m.unwrap_or(fix.point_m);
+                    equipment_fixes.push((fix.class.clone(), p, fix.height_m));
+                }
+            }
+            measurements.push(Measurement {
+                class: fix.class.clone(),
+                point_m: fix.point_m,
+                cov_m2: fix.cov_m2,
+                views: fix.views,
+                extent_m: c
+                    .members
+                    .first()
+                    .map_or(0.0, |&i| obs[i].footprint_radius_m),
+                time_us: t_us,
+                track_hint: c.seed.map(|k| seed_ids[k]),
+            });
+        }
+        equipment_fixes.extend(self.triangulate_moving(rays));
+        for (class, p, h) in equipment_fixes {
+            self.inventory.add_fix(t_us, &class, p, h);
+        }
+        measurements
+    }
+
+    /// Equipment seen by a moving camera: triangulated across its frames (S2 Fig. 3.12).
+    fn triangulate_moving(&mut self, rays: &SetRays) -> Vec<(String, Vector3<f64>, Option<f64>)> {
+        let mut fixes = Vec::new();
+        for &(device, i) in &rays.moving {
+            let o = &rays.objects[i];
+            if self.kind_of(&o.class) != ObjectKind::Equipment {
+                continue;
+            }
+            let key = (device, o.class.clone());
+            let kept = self.moving_rays.entry(key).or_default();
+            let mut best: Option<(f64, Vector3<f64>)> = None;
+            for (r, sigma, _) in kept.iter() {
+                if angle_deg(&r.dir, &o.centre.dir) < self.params.min_angle_deg {
+                    continue;
+                }
+                if let Some(t) = crate::fusion::triangulate(
+                    &[(*r, *sigma), (o.centre, o.sigma_rad)],
+                    self.params.min_angle_deg,
+                ) {
+                    if t.rms_residual_m <= self.params.max_ray_distance_m / 2.0
+                        && best.is_none_or(|b| t.rms_residual_m < b.0)
+                    {
+                        best = Some((t.rms_residual_m, t.point_m));
+                    }
+                }
+            }
+            kept.push_back((o.centre, o.sigma_rad, o.time_us));
+            while kept.len() > MAX_MOVING_RAYS {
+                kept.pop_front();
+            }
+            if let Some((_, p)) = best {
+                fixes.push((o.class.clone(), p, None));
+            }
+        }
+        fixes
+    }
+}

@@ -1,0 +1,170 @@
+//! Stage 6 of fusion: what each track means after the tracker update — a machine's operating
+//! state, activity for the CO2 ledger (worker-seconds, machine operating seconds), zones and
+//! the track history.
+//!
+//! Activity is booked per track up to the instant it was last credited: nothing accrues
+//! while a track is `lost`; when a lost track is re-acquired, the gap is booked then (an
+//! occlusion costs nothing), and a track that dies lost books nothing for its gap (a ghost
+//! adds nothing).
+
+use super::{Engine, ENGINE_HEAT_HOLD_US};
+use crate::snapshot::{ObjectKind, OperatingState, ZoneEventKind};
+use nalgebra::Vector3;
+
+/// Longest span one credit may book, µs: a re-acquisition after the full coasting timeout is
+/// still booked, a clock step is not.
+const MAX_CREDIT_US: u64 = 10_000_000;
+/// Longest tentative span credited when a track is confirmed, µs.
+const MAX_TENTATIVE_CREDIT_US: u64 = 5_000_000;
+
+/// What the per-track stage reads of a track.
+struct Row {
+    id: u64,
+    class: String,
+    position_m: Vector3<f64>,
+    velocity_m_s: Vector3<f64>,
+    confirmed: bool,
+    first_seen_us: u64,
+    lost: bool,
+}
+
+impl Engine {
+    /// Seconds of activity to book for track `id` at `t_us` (0 while lost or for a late set).
+    fn credit_s(&mut self, row: &Row, t_us: u64) -> f64 {
+        if !row.confirmed || row.lost {
+            return 0.0;
+        }
+        // The object was there while its track was tentative: once confirmed, that span
+        // counts too (else every track start loses `confirm_hits` frames of activity).
+        let from_us = *self.credited_until_us.entry(row.id).or_insert_with(|| {
+            row.first_seen_us
+                .max(t_us.saturating_sub(MAX_TENTATIVE_CREDIT_US))
+        });
+        if t_us <= from_us {
+            return 0.0;
+        }
+        self.credited_until_us.insert(row.id, t_us);
+        (t_us - from_us).min(MAX_CREDIT_US) as f64 / 1e6
+    }
+
+    /// A machine's operating state at `t_us`: moving, or engine heat seen on it recently.
+    fn operating_state(&mut self, row: &Row, t_us: u64) -> OperatingState {
+        let prev = self.operating.get(&row.id).copied().unwrap_or_default();
+        let pos = row.position_m;
+        let r = self.settings.engine_heat_radius_m;
+        let engine_heat = self.recent_heat.iter().any(|(ray, fix)| match fix {
+            Some(p) => (p.xy() - pos.xy()).norm() <= r,
+            None => ray.distance_to(&(pos + Vector3::new(0.0, 0.0, 1.0))) <= r,
+        });
+        if engine_heat {
+            self.engine_heat_us.insert(row.id, t_us);
+        }
+        // A running engine is not seen in every frame set (IR runs slower than RGB, a view
+        // may miss it): it counts as hot for ENGINE_HEAT_HOLD_US after it was seen.
+        let engine_hot = self
+            .engine_heat_us
+            .get(&row.id)
+            .is_some_and(|&seen| t_us.saturating_sub(seen) <= ENGINE_HEAT_HOLD_US);
+        // A lost machine is not observed: its velocity is an extrapolation and the heat near
+        // its last fix is not its engine, so it keeps the state it was last seen in.
+        let state = if row.lost {
+            prev
+        } else {
+            OperatingState {
+                moving: row.velocity_m_s.xy().norm() > self.settings.machine_moving_m_per_s,
+                engine_hot,
+            }
+        };
+        if self.debug_fixes && state != prev {
+            eprintln!(
+                "OPER t={t_us} track {} {} moving={} engine_hot={} lost={} speed={:.2} at [{:.2},{:.2}]",
+                row.id,
+                row.class,
+                state.moving,
+                state.engine_hot,
+                row.lost,
+                row.velocity_m_s.xy().norm(),
+                pos.x,
+                pos.y
+            );
+        }
+        self.operating.insert(row.id, state);
+        state
+    }
+
+    /// Operating states, activity, zones and history of every track at `t_us`.
+    pub(super) fn update_per_track(&mut self, t_us: u64) {
+        let rows: Vec<Row> = self
+            .tracker
+            .tracks
+            .iter()
+            .map(|t| Row {
+                id: t.id,
+                class: t.class.clone(),
+                position_m: t.position(),
+                velocity_m_s: t.velocity(),
+                confirmed: t.confirmed,
+                first_seen_us: t.first_seen_us,
+                lost: self.is_lost(t.last_seen_us, t_us),
+            })
+            .collect();
+        for row in rows {
+            let kind = self.kind_of(&row.class);
+            let credit_s = self.credit_s(&row, t_us);
+            if kind == ObjectKind::Machine {
+                let state = self.operating_state(&row, t_us);
+                if state.operating() && credit_s > 0.0 {
+                    *self
+                        .activity
+                        .machine_operating_seconds
+                        .entry(row.class.clone())
+                        .or_insert(0.0) += credit_s;
+                }
+            }
+            if kind == ObjectKind::Worker {
+                self.activity.worker_seconds += credit_s;
+            }
+            if !row.confirmed {
+                continue;
+            }
+            let pos = row.position_m;
+            let (events, alerts) =
+                self.zones
+                    .observe(t_us, row.id, &row.class, kind, [pos.x, pos.y, pos.z]);
+            self.push_events(events);
+            for (k, key, msg, track, p) in alerts {
+                self.raise(t_us, k, key, msg, None, Some(track), Some(p), None);
+            }
+            let due = self.history_due_us.get(&row.id).copied().unwrap_or(0);
+            if t_us >= due {
+                self.history_due_us
+                    .insert(row.id, t_us + (self.settings.history_period_s * 1e6) as u64);
+                if let Some(v) = self.track_view(row.id, None) {
+                    self.unsaved_history.push(v);
+                }
+            }
+        }
+        self.rearm_zone_alerts();
+    }
+
+    /// Zone alerts are re-armed once the track has left the zone.
+    fn rearm_zone_alerts(&mut self) {
+        let inside_keys: Vec<String> = self
+            .active_alert_keys
+            .iter()
+            .filter(|k| k.starts_with("zone:"))
+            .cloned()
+            .collect();
+        for k in inside_keys {
+            let still = self
+                .zone_events
+                .iter()
+                .rev()
+                .find(|e| k == format!("zone:{}:{}", e.zone, e.track_id))
+                .is_none_or(|e| e.kind != ZoneEventKind::Exit);
+            if !still {
+                self.active_alert_keys.remove(&k);
+            }
+        }
+    }
+}

@@ -1,0 +1,111 @@
+//! Stage 2 of fusion: a frame set's detections and heat spots as site-frame rays, each with
+//! its own capture time (host clock), through the one camera model (`geometry::Camera` in
+//! [`ViewGeom`]).
+
+use super::frame_set::FrameSet;
+use super::{view_from_calibration, Engine, CENTROID_NOISE_PX, PIXEL_NOISE_PX};
+use crate::fusion::associate::Observation;
+use crate::fusion::geom::{iso_from_wire, ViewGeom};
+use crate::snapshot::ObjectKind;
+use protocol::CameraKind;
+
+/// The rays of one frame set.
+#[derive(Debug, Default)]
+pub(super) struct SetRays {
+    /// Object detections.
+    pub objects: Vec<Observation>,
+    /// Heat-spot centroids.
+    pub heat: Vec<Observation>,
+    /// (peak °C, mean °C) per heat observation.
+    pub heat_temps: Vec<(f64, f64)>,
+    /// Indices into `objects` seen by a moving camera (a report with `site_from_rig`), with
+    /// the device.
+    pub moving: Vec<(u16, usize)>,
+}
+
+impl Engine {
+    /// Footprint radius of an object kind: the box bottom sees its near edge, metres.
+    pub(super) fn footprint_radius_m(kind: ObjectKind) -> f64 {
+        match kind {
+            ObjectKind::Worker => 0.2,
+            ObjectKind::Machine => 1.0,
+            ObjectKind::Equipment => 0.5,
+            ObjectKind::Other => 0.3,
+        }
+    }
+
+    /// Turns every report of the set into rays (one report per camera: the set holds one).
+    pub(super) fn rays_of(&self, set: &FrameSet) -> SetRays {
+        let mut out = SetRays::default();
+        for (vi, p) in set.reports.iter().enumerate() {
+            let Some(rt) = self.devices.get(&p.device) else {
+                continue;
+            };
+            let Some(hello) = &rt.hello else { continue };
+            let rig = p.report.site_from_rig.and_then(|r| {
+                let q = r.rotation_wxyz;
+                iso_from_wire(
+                    r.translation_m,
+                    [q[0] as f64, q[1] as f64, q[2] as f64, q[3] as f64],
+                )
+            });
+            let view: Option<ViewGeom> = if rig.is_some() {
+                let cal = match p.report.camera {
+                    CameraKind::Rgb => &hello.rgb,
+                    CameraKind::Ir => &hello.ir,
+                };
+                view_from_calibration(cal, rig)
+            } else {
+                match p.report.camera {
+                    CameraKind::Rgb => rt.rgb,
+                    CameraKind::Ir => rt.ir,
+                }
+            };
+            let Some(view) = view else { continue };
+            let time_us = p.aligned_us;
+            for d in &p.report.detections {
+                let Some(class) = hello.classes.get(d.class as usize) else {
+                    continue;
+                };
+                let kind = self.kind_of(class);
+                let [x0, y0, x1, y1] = d.bbox.0.map(f64::from);
+                let cxq = (x0 + x1) / 2.0;
+                if rig.is_some() {
+                    out.moving.push((p.device, out.objects.len()));
+                }
+                out.objects.push(Observation {
+                    view: vi,
+                    time_us,
+                    class: class.clone(),
+                    // Everything the detector boxes stands on the ground.
+                    on_ground: true,
+                    centre: view.ray_through_quantised(cxq, (y0 + y1) / 2.0),
+                    foot: view.ray_through_quantised(cxq, y1),
+                    top: view.ray_through_quantised(cxq, y0),
+                    sigma_rad: PIXEL_NOISE_PX * view.rad_per_px(),
+                    footprint_radius_m: Self::footprint_radius_m(kind),
+                    score: d.score as f64 / 255.0,
+                });
+            }
+            for h in &p.report.heat_spots {
+                let [qx, qy] = h.centroid.0.map(f64::from);
+                let ray = view.ray_through_quantised(qx, qy);
+                out.heat.push(Observation {
+                    view: vi,
+                    time_us,
+                    class: "heat".into(),
+                    on_ground: false,
+                    centre: ray,
+                    foot: ray,
+                    top: ray,
+                    sigma_rad: CENTROID_NOISE_PX * view.rad_per_px(),
+                    footprint_radius_m: 0.0,
+                    score: 1.0,
+                });
+                out.heat_temps
+                    .push((h.peak_centi_c as f64 / 100.0, h.mean_centi_c as f64 / 100.0));
+            }
+        }
+        out
+    }
+}
