@@ -1,6 +1,8 @@
 //! The scoring report of one run (`hil-sim run --report out.json`). Field definitions are in
 //! `hil-sim/SCENARIOS.md` ("Report"); a metric that could not be measured is `null`.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 /// What one run measured.
@@ -34,17 +36,45 @@ pub struct Report {
     pub detections_sent: u64,
     /// RGB FrameReport wire bytes (header, body, tag, CRC, COBS, delimiter) ÷ detections.
     pub bytes_per_detection: Option<f64>,
-    /// Horizontal RMSE of worker tracks, workers seen by ≥ 2 cameras, metres.
+    /// Horizontal RMSE over every matched (eligible worker, track) pair, metres.
     pub worker_position_rmse_m: Option<f64>,
-    /// Horizontal RMSE of machine tracks, metres.
+    /// The same over pairs whose worker was seen by ≥ 2 cameras (the former definition).
+    pub worker_position_rmse_2views_m: Option<f64>,
+    /// Horizontal RMSE over every matched (eligible machine, track) pair, metres.
     pub machine_position_rmse_m: Option<f64>,
+    /// Eligible (object, sample) pairs with no track of its class within the gate ÷ all.
+    pub gross_miss_rate: Option<f64>,
+    /// The same for workers only and for machines only.
+    pub worker_gross_miss_rate: Option<f64>,
+    pub machine_gross_miss_rate: Option<f64>,
     /// Worst 3D distance between a true heat source and the nearest host heat source, m.
     pub heat_source_error_m: Option<f64>,
-    /// Changes of the track id matched to the same true object.
+    /// Reported heat sources with a true hot sphere within 0.5 m ÷ reported, all samples.
+    pub heat_source_precision: Option<f64>,
+    /// Longest time a reported heat source id stayed ≥ 0.5 m from every true sphere, s.
+    pub heat_ghost_max_s: f64,
+    /// Distinct over-temperature alerts the host raised.
+    pub overtemp_alerts: usize,
+    /// Over-temperature alerts farther than 0.5 m from every true over-threshold sphere.
+    pub overtemp_alerts_false: usize,
+    /// Worst time from a true over-threshold sphere's first instant in view of ≥ 2 IR
+    /// cameras to its first alert, s; `null` if one was never alerted (or none was seen).
+    pub overtemp_alert_delay_s: Option<f64>,
+    /// Over-threshold spheres seen by ≥ 2 IR cameras that no alert matched.
+    pub overtemp_spheres_unalerted: usize,
+    /// CLEAR-MOT identity switches, all classes.
     pub id_switches: u64,
-    /// Matched (object, snapshot) pairs ÷ pairs with the object in view ≥ `min_in_view_s`.
+    /// CLEAR-MOT accuracy `1 − (fn + fp + idsw) ÷ num_gt`, all classes summed.
+    pub mota: Option<f64>,
+    /// ID F1 (global id assignment per class), all classes summed.
+    pub idf1: Option<f64>,
+    /// Mean horizontal distance of matched pairs, metres.
+    pub motp_m: Option<f64>,
+    /// MOT counts per class.
+    pub mot_by_class: BTreeMap<String, MotClassReport>,
+    /// Matched (object, sample) pairs ÷ eligible (object, sample) pairs.
     pub track_recall: Option<f64>,
-    /// Matched confirmed tracks ÷ confirmed tracks (of worker and machine classes).
+    /// Matched (track, sample) pairs ÷ scored (track, sample) pairs.
     pub track_precision: Option<f64>,
     /// CO2 of the host's live activity (labour + machinery), tCO2e.
     pub co2_total_t: Option<f64>,
@@ -54,15 +84,20 @@ pub struct Report {
     pub co2_error_pct: Option<f64>,
     /// The host's p99 receive-to-track latency, wall-clock milliseconds.
     pub host_p99_latency_ms: Option<f64>,
-    /// Host worker-seconds and true worker-seconds (the CO2 inputs).
+    /// Host worker-seconds and true worker-seconds on site over the host's span.
     pub worker_seconds_host: f64,
     pub worker_seconds_truth: f64,
-    /// Host and true machine operating seconds, all kinds.
+    /// `|host − truth| ÷ truth × 100` of worker-seconds.
+    pub worker_seconds_error_pct: Option<f64>,
+    /// Host machine operating seconds and true engine-on seconds, all kinds.
     pub machine_seconds_host: f64,
     pub machine_seconds_truth: f64,
+    /// `|host − truth| ÷ truth × 100` of machine seconds.
+    pub machine_seconds_error_pct: Option<f64>,
     /// Snapshots scored and matched samples behind the RMSEs.
     pub snapshots_scored: usize,
     pub worker_samples: usize,
+    pub worker_samples_2views: usize,
     pub machine_samples: usize,
     /// Per box.
     pub boxes: Vec<BoxReport>,
@@ -77,6 +112,43 @@ pub struct Report {
     pub heat_sources_host: Vec<([f64; 3], u32)>,
     /// Sessions the host refused (wrong key), all boxes.
     pub sessions_refused: u64,
+}
+
+/// CLEAR-MOT and ID figures of one class.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MotClassReport {
+    /// Eligible (object, sample) pairs.
+    pub num_gt: u64,
+    /// Scored (track, sample) pairs.
+    pub num_hyp: u64,
+    pub matches: u64,
+    pub fp: u64,
+    #[serde(rename = "fn")]
+    pub misses: u64,
+    pub idsw: u64,
+    /// (track, sample) pairs on objects not yet in view long enough: left out.
+    pub excused: u64,
+    /// Pairs explained by the best global one-to-one id mapping.
+    pub idtp: u64,
+    pub mota: Option<f64>,
+    pub idf1: Option<f64>,
+}
+
+impl From<&crate::score::MotCounts> for MotClassReport {
+    fn from(c: &crate::score::MotCounts) -> Self {
+        Self {
+            num_gt: c.num_gt,
+            num_hyp: c.num_hyp,
+            matches: c.matches,
+            fp: c.fp,
+            misses: c.misses,
+            idsw: c.idsw,
+            excused: c.excused,
+            idtp: c.idtp,
+            mota: c.mota(),
+            idf1: c.idf1(),
+        }
+    }
 }
 
 /// One box's figures.

@@ -1,5 +1,5 @@
 //! `hil-sim run`: runs a scenario to its end, faster than real time where it can, and writes
-//! the scoring report JSON.
+//! the scoring report JSON (and, with `--mot-out`, the scored tracks as MOTChallenge files).
 
 use std::path::PathBuf;
 
@@ -26,6 +26,11 @@ pub struct Args {
     /// Also write the generated site.toml here.
     #[arg(long)]
     pub site_out: Option<PathBuf>,
+    /// Also write the scored truth and host tracks into this folder as MOTChallenge files
+    /// per class (`gt_<class>.txt`, `hyp_<class>.txt`, `gate.txt`), for an independent
+    /// scorer such as `tests/tests/common/mot_score.py` (motmetrics).
+    #[arg(long)]
+    pub mot_out: Option<PathBuf>,
 }
 
 /// Runs the command.
@@ -36,6 +41,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         RunOptions {
             speed: args.speed,
             duration_s: args.duration,
+            mot_out: args.mot_out.clone(),
             ..RunOptions::default()
         },
     )

@@ -21,10 +21,10 @@ use protocol::CameraKind;
 use crate::gt_detector::{DetectorImage, GroundTruthDetector};
 use crate::relay::{LinkFaults, LinkStats, Relay};
 use crate::render::{apply_glare, Renderer, View};
-use crate::report::{error_pct, BoxReport, Report};
+use crate::report::{error_pct, BoxReport, MotClassReport, Report};
 use crate::rig::{build_rigs, BoxRig};
 use crate::scenario::{CameraName, DetectorKind, FaultSpec, LinkKind, Scenario};
-use crate::score::{HostObs, Scorer, TrackObs, TruthObs};
+use crate::score::{AlertObs, HeatObs, HostObs, OverTempTruth, Scorer, TrackObs, TruthObs};
 use crate::sitegen::{device_key, site_classes, site_config, wrong_key, LinkAddr};
 use crate::truth::{visible_fraction, TruthDetector};
 use crate::world::{ActorKind, World};
@@ -74,6 +74,13 @@ pub enum SimError {
         #[source]
         source: std::io::Error,
     },
+    /// The MOTChallenge files could not be written.
+    #[error("cannot write the MOT files to {path}: {source}")]
+    MotOut {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     /// A thread could not be started.
     #[error("cannot start thread {name}: {source}")]
     Thread {
@@ -103,6 +110,9 @@ pub struct RunOptions {
     pub message_tap: Option<crate::relay::MessageTap>,
     /// Scratch directory for on-box buffers (default: a fresh folder under the temp dir).
     pub scratch_dir: Option<PathBuf>,
+    /// Write the scored truth and host tracks here as MOTChallenge files, per class
+    /// (`gt_<class>.txt`, `hyp_<class>.txt`, see `Scorer::write_mot`).
+    pub mot_out: Option<PathBuf>,
 }
 
 /// What a run produced.
@@ -560,6 +570,110 @@ fn truth_obs(
     out
 }
 
+/// Whether `view` sees the hot sphere of actor `index`: its centre projects inside the
+/// image and the ray from the camera to it meets that sphere first (nothing in front,
+/// not behind the actor's own body).
+fn sees_hot_sphere(view: &View, actors: &[crate::world::ActorState], index: usize) -> bool {
+    let Some(sphere) = actors[index].hot_spot else {
+        return false;
+    };
+    let c = sphere.center_in_site;
+    let Some(px) = view.project(&c) else {
+        return false;
+    };
+    let (w, h) = (view.camera.width as f64, view.camera.height as f64);
+    if px.x < 0.0 || px.y < 0.0 || px.x > w - 1.0 || px.y > h - 1.0 {
+        return false;
+    }
+    let o = view.origin();
+    let dir = (c - o).normalize();
+    crate::render::cast(&o, &dir, actors)
+        .is_some_and(|hit| hit.part == crate::render::Part::HotSpot { index })
+}
+
+/// The true hot spheres at or above `threshold_c`, each with the first instant (scanned
+/// every 0.1 s from the start to `end_s`) it was seen by ≥ 2 IR cameras that were neither
+/// dead nor black then.
+fn over_temperature_truth(
+    world: &World,
+    scenario: &Scenario,
+    ir_views: &[(u16, View)],
+    threshold_c: f64,
+    end_s: f64,
+) -> Vec<OverTempTruth> {
+    let actors0 = world.state_at(0.0);
+    let hot: Vec<usize> = (0..actors0.len())
+        .filter(|&i| {
+            actors0[i]
+                .hot_spot
+                .is_some_and(|h| h.temperature_c >= threshold_c)
+        })
+        .collect();
+    let mut first: Vec<Option<f64>> = vec![None; hot.len()];
+    let step_s = 0.1;
+    let mut k = 0u64;
+    while first.iter().any(Option::is_none) {
+        let t = k as f64 * step_s;
+        if t > end_s {
+            break;
+        }
+        k += 1;
+        let actors = world.state_at(t);
+        let live: Vec<&View> = ir_views
+            .iter()
+            .filter(|(id, _)| {
+                let (dead, black, _) = camera_fault_state(&scenario.faults, *id, CameraName::Ir, t);
+                !dead && !black
+            })
+            .map(|(_, v)| v)
+            .collect();
+        for (n, &i) in hot.iter().enumerate() {
+            if first[n].is_none()
+                && live
+                    .iter()
+                    .filter(|v| sees_hot_sphere(v, &actors, i))
+                    .count()
+                    >= 2
+            {
+                first[n] = Some(t);
+            }
+        }
+    }
+    hot.iter()
+        .zip(first)
+        .filter_map(|(&i, t)| {
+            actors0[i].hot_spot.map(|h| OverTempTruth {
+                position_in_site: [h.center_in_site.x, h.center_in_site.y, h.center_in_site.z],
+                first_in_two_ir_views_s: t,
+            })
+        })
+        .collect()
+}
+
+/// The host's over-temperature alerts in a snapshot, times in simulated seconds.
+fn overtemp_alerts(snap: &host::HostSnapshot, start_us: u64) -> Vec<AlertObs> {
+    snap.alerts
+        .iter()
+        .filter(|a| a.kind == host::snapshot::AlertKind::OverTemperature)
+        .map(|a| AlertObs {
+            id: a.id,
+            time_s: (a.time_us as f64 - start_us as f64) / 1e6,
+            position_in_site: a.position_m,
+        })
+        .collect()
+}
+
+/// Centres of the true hot spheres among `actors`, site frame, metres.
+fn hot_sphere_centres(actors: &[crate::world::ActorState]) -> Vec<[f64; 3]> {
+    actors
+        .iter()
+        .filter_map(|a| {
+            a.hot_spot
+                .map(|h| [h.center_in_site.x, h.center_in_site.y, h.center_in_site.z])
+        })
+        .collect()
+}
+
 fn print_live(snap: &host::HostSnapshot, t_s: f64, co2_t: Option<f64>) {
     let confirmed: Vec<&host::snapshot::TrackView> =
         snap.tracks.iter().filter(|t| t.confirmed).collect();
@@ -837,7 +951,8 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         }
     }
 
-    // Scoring loop.
+    // Scoring loop: every sample compares the host's snapshot with the truth at the
+    // snapshot's instant (host clock → simulated seconds), so latency counts.
     let views: Vec<View> = rigs
         .iter()
         .map(|r| View::new(r.rgb, r.site_from_rgb))
@@ -847,14 +962,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         scenario.scoring.min_in_view_s,
     );
     let mut in_view = InView::default();
-    let hot_spots: Vec<[f64; 3]> = world
-        .state_at(0.0)
-        .iter()
-        .filter_map(|a| {
-            a.hot_spot
-                .map(|h| [h.center_in_site.x, h.center_in_site.y, h.center_in_site.z])
-        })
-        .collect();
+    let hot_spots: Vec<[f64; 3]> = hot_sphere_centres(&world.state_at(0.0));
     let scored_classes: Vec<String> = classes
         .iter()
         .filter(|c| !scenario.equipment.iter().any(|e| &e.kind == *c))
@@ -893,34 +1001,32 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
                         id: t.id,
                         class: t.class.clone(),
                         position_in_site: t.position_m,
-                        time_s: (t.last_seen_us as f64 - shared.start_us as f64) / 1e6,
                     })
                     .collect(),
-                heat_sources: snap.heat_sources.iter().map(|h| h.position_m).collect(),
+                heat_sources: snap
+                    .heat_sources
+                    .iter()
+                    .map(|h| HeatObs {
+                        id: h.id,
+                        position_in_site: h.position_m,
+                    })
+                    .collect(),
             };
-            let mut cache: HashMap<u64, Vec<crate::world::ActorState>> = HashMap::new();
-            for k in &host_obs.tracks {
-                let key = (k.time_s * 1e6) as u64;
-                cache.entry(key).or_insert_with(|| world.state_at(k.time_s));
-            }
-            let dist = |t: &TruthObs, k: &TrackObs| {
-                let key = (k.time_s * 1e6) as u64;
-                let p = cache
-                    .get(&key)
-                    .and_then(|actors| actors.iter().find(|a| a.id == t.id))
-                    .map(|a| [a.position_in_site.x, a.position_in_site.y])
-                    .unwrap_or([t.position_in_site[0], t.position_in_site[1]]);
-                ((p[0] - k.position_in_site[0]).powi(2) + (p[1] - k.position_in_site[1]).powi(2))
-                    .sqrt()
-            };
-            scorer.add_with(&truth, &host_obs, &hot_spots, &scored_classes, &dist);
+            let spheres_now = hot_sphere_centres(&world.state_at(t_s));
+            scorer.add(&truth, &host_obs, &spheres_now, &scored_classes);
+            scorer.add_alerts(&overtemp_alerts(&snap, shared.start_us));
             if std::env::var_os("HILSIM_DEBUG").is_some() {
                 for t in &truth {
                     let best = host_obs
                         .tracks
                         .iter()
                         .filter(|k| k.class == t.class)
-                        .map(|k| (dist(t, k), k))
+                        .map(|k| {
+                            let d = ((t.position_in_site[0] - k.position_in_site[0]).powi(2)
+                                + (t.position_in_site[1] - k.position_in_site[1]).powi(2))
+                            .sqrt();
+                            (d, k)
+                        })
                         .min_by(|a, b| a.0.total_cmp(&b.0));
                     eprintln!(
                         "DBG t={t_s:.2} truth {} {} views={} inview={:.1} at [{:.2},{:.2}] -> {:?}",
@@ -935,7 +1041,6 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
                             (d * 1000.0).round() / 1000.0,
                             k.position_in_site[0],
                             k.position_in_site[1],
-                            k.time_s
                         ))
                     );
                 }
@@ -996,7 +1101,26 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     handle.shutdown();
     let _ = std::fs::remove_dir_all(&scratch);
 
+    scorer.add_alerts(&overtemp_alerts(&final_snapshot, shared.start_us));
+    if let Some(dir) = &opts.mot_out {
+        scorer.write_mot(dir).map_err(|source| SimError::MotOut {
+            path: dir.clone(),
+            source,
+        })?;
+    }
     let scores = scorer.finish();
+    let end_s = end_s.min(duration_s);
+    let ir_views: Vec<(u16, View)> = rigs
+        .iter()
+        .map(|r| (r.id, View::new(r.ir, r.site_from_ir)))
+        .collect();
+    let overtemp = scorer.overtemp(&over_temperature_truth(
+        &world,
+        &scenario,
+        &ir_views,
+        site_cfg.host.over_temperature_c,
+        end_s,
+    ));
     let mut report = build_report(
         &scenario,
         &world,
@@ -1005,9 +1129,10 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         &final_snapshot,
         &site_cfg,
         &scores,
+        &overtemp,
         &host_heat,
         &hot_spots,
-        end_s.min(duration_s),
+        end_s,
         wall_start.elapsed().as_secs_f64(),
     );
     report.dead_cameras_reported = dead_cameras_reported;
@@ -1054,6 +1179,7 @@ fn build_report(
     snap: &host::HostSnapshot,
     site: &site::SiteConfig,
     scores: &crate::score::Scores,
+    overtemp: &crate::score::OverTempScores,
     host_heat: &[[f64; 3]],
     hot_spots: &[[f64; 3]],
     end_s: f64,
@@ -1139,6 +1265,8 @@ fn build_report(
     {
         *machine_truth.entry(kind.clone()).or_insert(0.0) += (h1 - h0) * 3600.0;
     }
+    let machine_seconds_host: f64 = snap.activity.machine_operating_seconds.values().sum();
+    let machine_seconds_truth: f64 = machine_truth.values().sum();
     let co2_host = host_co2_t(snap, site);
     let co2_truth = co2::estimate_live_t(worker_s_truth, &machine_truth, &site.co2).ok();
     let co2_error_pct = match (co2_host, co2_truth) {
@@ -1191,9 +1319,27 @@ fn build_report(
         detections_sent: dets,
         bytes_per_detection: (dets > 0).then(|| rgb_bytes as f64 / dets as f64),
         worker_position_rmse_m: scores.worker_position_rmse_m,
+        worker_position_rmse_2views_m: scores.worker_position_rmse_2views_m,
         machine_position_rmse_m: scores.machine_position_rmse_m,
+        gross_miss_rate: scores.gross_miss_rate,
+        worker_gross_miss_rate: scores.worker_gross_miss_rate,
+        machine_gross_miss_rate: scores.machine_gross_miss_rate,
         heat_source_error_m: heat_error,
+        heat_source_precision: scores.heat_source_precision,
+        heat_ghost_max_s: scores.heat_ghost_max_s,
+        overtemp_alerts: overtemp.alerts,
+        overtemp_alerts_false: overtemp.alerts_false,
+        overtemp_alert_delay_s: overtemp.delay_s,
+        overtemp_spheres_unalerted: overtemp.spheres_unalerted,
         id_switches: scores.id_switches,
+        mota: scores.mota,
+        idf1: scores.idf1,
+        motp_m: scores.motp_m,
+        mot_by_class: scores
+            .mot_by_class
+            .iter()
+            .map(|(c, m)| (c.clone(), MotClassReport::from(m)))
+            .collect(),
         track_recall: scores.track_recall,
         track_precision: scores.track_precision,
         co2_total_t: co2_host,
@@ -1203,10 +1349,13 @@ fn build_report(
             .then(|| snap.ingest.latency_p99_ms / scenario.speed),
         worker_seconds_host: snap.activity.worker_seconds,
         worker_seconds_truth: worker_s_truth,
-        machine_seconds_host: snap.activity.machine_operating_seconds.values().sum(),
-        machine_seconds_truth: machine_truth.values().sum(),
+        worker_seconds_error_pct: error_pct(snap.activity.worker_seconds, worker_s_truth),
+        machine_seconds_host,
+        machine_seconds_truth,
+        machine_seconds_error_pct: error_pct(machine_seconds_host, machine_seconds_truth),
         snapshots_scored: scores.snapshots,
         worker_samples: scores.worker_samples,
+        worker_samples_2views: scores.worker_samples_2views,
         machine_samples: scores.machine_samples,
         boxes,
         dead_cameras,

@@ -6,8 +6,13 @@ mod common;
 #[test]
 fn calm_site_meets_the_accuracy_bars() {
     let scenario = common::load("calm");
-    let r = common::run(&scenario);
+    common::py_readers(); // before the run: fail fast when the MOT scorer is missing
+    let mot = common::mot_dir("calm");
+    let r = common::run_with(&scenario, Some(&mot));
     assert!(r.frames_processed > 0, "no frame was processed");
+    // The independent ruler first, so it is checked whatever the bars below say.
+    common::assert_mot_agrees(&r, &mot);
+    let _ = std::fs::remove_dir_all(&mot);
     assert_eq!(
         r.id_switches, 0,
         "identity switches in calm (two workers pass 0.8 m apart)"

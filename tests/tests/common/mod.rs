@@ -1,9 +1,11 @@
 //! Shared helpers of the end-to-end tests: run a scenario through the real edge and host
-//! code and check a report against a bar with a message that says what was measured.
+//! code, check a report against a bar with a message that says what was measured, and check
+//! our tracking scores against an independent scorer (PyPI `motmetrics`).
 
 #![allow(dead_code)] // Each test binary uses a different subset.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::process::Command;
 
 use hil_sim::report::Report;
 use hil_sim::scenario::Scenario;
@@ -24,7 +26,17 @@ pub fn load(name: &str) -> Scenario {
 
 /// Runs a scenario and prints its report (kept in the test log for the figures).
 pub fn run(scenario: &Scenario) -> Report {
-    let outcome = run_scenario(scenario, RunOptions::default())
+    run_with(scenario, None)
+}
+
+/// Like [`run`], also writing the scored truth and host tracks as MOTChallenge files into
+/// `mot_out` (see `hil_sim::score::Scorer::write_mot`) for [`assert_mot_agrees`].
+pub fn run_with(scenario: &Scenario, mot_out: Option<&Path>) -> Report {
+    let opts = RunOptions {
+        mot_out: mot_out.map(Path::to_path_buf),
+        ..RunOptions::default()
+    };
+    let outcome = run_scenario(scenario, opts)
         .unwrap_or_else(|e| panic!("scenario {} failed to run: {e}", scenario.name));
     let json = serde_json::to_string_pretty(&outcome.report).unwrap_or_default();
     println!("report of {}:\n{json}", scenario.name);
@@ -36,6 +48,62 @@ pub fn run(scenario: &Scenario) -> Report {
         );
     }
     outcome.report
+}
+
+/// A fresh temporary folder for one test's MOT files.
+pub fn mot_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("e2e-mot-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// Where the Python readers are (scripts/setup installs `motmetrics` there), or a failure
+/// saying what to do.
+pub fn py_readers() -> String {
+    std::env::var("SITE_VISION_PY_READERS").unwrap_or_else(|_| {
+        panic!(
+            "SITE_VISION_PY_READERS is not set: the independent MOT scorer (PyPI `motmetrics`) \
+             is needed; run `eval \"$(scripts/setup)\"` first"
+        )
+    })
+}
+
+/// Scores the MOT files in `dir` with tests/tests/common/mot_score.py (PyPI `motmetrics`)
+/// and checks that it agrees with our report: the same ID switches and |MOTA − ours| ≤ 0.01.
+pub fn assert_mot_agrees(report: &Report, dir: &Path) {
+    let readers = py_readers();
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/common/mot_score.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(dir)
+        .env("PYTHONPATH", &readers)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run python3 (install python3): {e}"));
+    assert!(
+        out.status.success(),
+        "{} failed ({}): {}\n(if motmetrics is missing: eval \"$(scripts/setup)\")",
+        script.display(),
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let theirs: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("mot_score.py output is not JSON: {e}"));
+    println!("motmetrics on {}: {theirs}", dir.display());
+    let their_idsw = theirs["idsw"].as_u64();
+    assert_eq!(
+        their_idsw,
+        Some(report.id_switches),
+        "ID switches: motmetrics {their_idsw:?}, ours {}",
+        report.id_switches
+    );
+    let their_mota = theirs["mota"].as_f64();
+    match (their_mota, report.mota) {
+        (Some(a), Some(b)) => assert!(
+            (a - b).abs() <= 0.01,
+            "MOTA: motmetrics {a:.4}, ours {b:.4} (differ by more than 0.01)"
+        ),
+        (a, b) => panic!("MOTA: motmetrics {a:?}, ours {b:?} (one is not measured)"),
+    }
 }
 
 /// `value` must be present and ≤ `bar`.
