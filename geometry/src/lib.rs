@@ -7,6 +7,7 @@
 //! - [`geo`]: site ENU ↔ WGS84 through ECEF.
 //! - [`undistort`]: new camera matrix with OpenCV's `alpha`, precomputed maps, bilinear remap.
 //! - [`triangulate`]: N-view DLT + refinement, ray–ray closest approach, ground-plane intersection.
+//! - [`terrain`]: the ground — a plane plus an optional bilinear height grid, exact ray hits.
 //! - `calib`: chessboard corners, intrinsics, stereo, RGB↔IR registration, PnP.
 //!
 //! Frames: site = ENU (x east, y north, z up, metres); camera = OpenCV (x right, y down,
@@ -50,6 +51,7 @@
 pub mod calib;
 pub mod camera;
 pub mod geo;
+pub mod terrain;
 pub mod transform;
 pub mod triangulate;
 pub mod undistort;
