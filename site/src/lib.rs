@@ -3,14 +3,16 @@
 //! and the CO2 inputs (design segments, machinery kinds, factor overrides).
 //!
 //! Sections live in their own modules: [`devices`] (boxes, keys, cameras), [`edge`]
-//! (per-box pipeline settings), [`zones`] (host settings and 3D volumes), and `co2` (from
-//! the `co2` crate). `site/site.example.toml` is the commented reference file.
+//! (per-box pipeline settings), [`zones`] (host settings and 3D volumes), [`terrain`] (the
+//! ground: plane, height grid or surveyed points), and `co2` (from the `co2` crate).
+//! `site/site.example.toml` is the commented reference file.
 //!
 //! Load with [`SiteConfig::load`] (or [`SiteConfig::from_str`]); every error names the
 //! file, the field path (`devices[1].rgb.fx`) and what was expected.
 
 pub mod devices;
 pub mod edge;
+pub mod terrain;
 pub mod zones;
 
 use std::collections::{BTreeMap, HashMap};
@@ -93,6 +95,8 @@ pub struct SiteConfig {
     pub zones: Vec<zones::Zone>,
     /// CO2 inputs (`[co2]`).
     pub co2: co2::Co2Config,
+    /// The ground (`[terrain]`; flat at z = 0 when absent).
+    pub terrain: geometry::terrain::Terrain,
     /// The file this was loaded from (for messages), or the name given to `from_str`.
     pub source: PathBuf,
 }
@@ -110,6 +114,8 @@ struct RawSite {
     zones: Vec<zones::Zone>,
     #[serde(default)]
     co2: co2::Co2Config,
+    #[serde(default)]
+    terrain: terrain::TerrainSpec,
 }
 
 /// Identity and geodetic origin of the site frame (ENU, metres, z up).
@@ -202,12 +208,14 @@ impl SiteConfig {
             .enumerate()
             .map(|(i, d)| d.resolve(&format!("devices[{i}]"), base_dir, file))
             .collect::<Result<Vec<_>, _>>()?;
+        let terrain = raw.terrain.resolve(file)?;
         Ok(Self {
             site: raw.site,
             host: raw.host,
             devices,
             zones: raw.zones,
             co2: raw.co2,
+            terrain,
             source: file.to_path_buf(),
         })
     }
