@@ -18,7 +18,12 @@ const CLASSES: [&str; 3] = ["worker", "excavator", "transformer"];
 const FRAME_US: u64 = 40_000;
 
 fn engine_with(cams: &[SynthCamera]) -> Engine {
-    let site = site_config(cams.len() as u16, "");
+    engine_with_site(cams, "")
+}
+
+/// An engine for `cams` on a site whose file adds `site_extra` (e.g. a `[terrain]` table).
+fn engine_with_site(cams: &[SynthCamera], site_extra: &str) -> Engine {
+    let site = site_config(cams.len() as u16, site_extra);
     let mut e = Engine::new(&site, None, 0);
     for (i, c) in cams.iter().enumerate() {
         let d = i as u16 + 1;
@@ -91,8 +96,28 @@ fn worker_path(t_us: u64, start: (f64, f64), vel: (f64, f64)) -> Vector3<f64> {
 
 #[test]
 fn multi_view_rmse_within_15_cm() {
+    let rmse = multi_view_rmse("", |_, _| 0.0);
+    println!("multi-view worker RMSE {rmse:.3} m (flat ground)");
+    assert!(rmse <= 0.15, "RMSE {rmse:.3} m > 0.15 m");
+}
+
+/// Relief the host must know: a 3 % / 1 % slope (0.9 m across the site) and a 0.5 m pad.
+#[test]
+fn multi_view_rmse_within_15_cm_on_a_slope_and_a_pad() {
+    let terrain = "[terrain]\nplane = { z0_m = 0.0, slope_x = 0.03, slope_y = 0.01 }\n[terrain.grid]\norigin_m = [14.0, 10.0]\ncell_m = 2.0\nnx = 5\nny = 5\nheights_m = [0,0,0,0,0, 0,0.5,0.5,0.5,0, 0,0.5,0.5,0.5,0, 0,0.5,0.5,0.5,0, 0,0,0,0,0]\n";
+    let site = site_config(1, terrain);
+    let ground = |x: f64, y: f64| site.terrain.height_at(x, y);
+    let rmse = multi_view_rmse(terrain, ground);
+    println!("multi-view worker RMSE {rmse:.3} m (slope and pad)");
+    assert!(rmse <= 0.15, "RMSE {rmse:.3} m > 0.15 m");
+}
+
+/// Four workers walking across the corner cameras' site on the ground `ground(x, y)`;
+/// horizontal RMSE of the confirmed tracks at the snapshot instant.
+fn multi_view_rmse(site_extra: &str, ground: impl Fn(f64, f64) -> f64) -> f64 {
     let cams = corner_cameras();
-    let mut e = engine_with(&cams);
+    let mut e = engine_with_site(&cams, site_extra);
+    let on_ground = |p: Vector3<f64>| Vector3::new(p.x, p.y, ground(p.x, p.y));
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let starts = [
         ((5.0, 5.0), (1.0, 0.5)),
@@ -108,7 +133,14 @@ fn multi_view_rmse_within_15_cm() {
             starts
                 .iter()
                 .filter_map(|(s, v)| {
-                    cams[i].detect_cylinder(0, worker_path(t, *s, *v), 0.25, 1.8, 2.0, &mut det_rng)
+                    cams[i].detect_cylinder(
+                        0,
+                        on_ground(worker_path(t, *s, *v)),
+                        0.25,
+                        1.8,
+                        2.0,
+                        &mut det_rng,
+                    )
                 })
                 .collect()
         });
@@ -119,7 +151,10 @@ fn multi_view_rmse_within_15_cm() {
             .iter()
             .map(|p| {
                 cams.iter()
-                    .filter(|c| c.project(&(p + Vector3::new(0.0, 0.0, 0.9))).is_some())
+                    .filter(|c| {
+                        c.project(&(on_ground(*p) + Vector3::new(0.0, 0.0, 0.9)))
+                            .is_some()
+                    })
                     .count()
             })
             .collect();
@@ -144,9 +179,8 @@ fn multi_view_rmse_within_15_cm() {
             n += 1;
         }
     }
-    let rmse = (sq / n as f64).sqrt();
-    println!("multi-view worker RMSE {rmse:.3} m over {n} samples");
-    assert!(rmse <= 0.15, "RMSE {rmse:.3} m > 0.15 m");
+    println!("{n} samples");
+    (sq / n as f64).sqrt()
 }
 
 #[test]

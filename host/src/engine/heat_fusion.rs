@@ -62,7 +62,8 @@ impl Engine {
                 continue;
             };
             // Below the ground: a ghost of two unrelated rays.
-            if fix.point_m.z < self.params.ground_z_m - 0.5 {
+            let ground_z = self.params.ground_z_at(fix.point_m.x, fix.point_m.y);
+            if fix.point_m.z < ground_z - 0.5 {
                 continue;
             }
             if !on_body(&fix.point_m) {

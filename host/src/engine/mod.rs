@@ -261,7 +261,7 @@ impl Engine {
         let params = AssocParams {
             max_ray_distance_m: s.max_ray_distance_m,
             min_angle_deg: s.min_intersection_angle_deg,
-            ground_z_m: 0.0,
+            terrain: std::sync::Arc::new(site.terrain.clone()),
             max_range_m: 150.0,
         };
         let tracker = Tracker::new(TrackerParams {

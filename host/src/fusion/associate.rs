@@ -3,9 +3,11 @@
 //! so one worker seen by four cameras becomes one object and two workers standing close stay
 //! two (S2 Fig. 5.4). Each cluster is then turned into one 3D fix.
 
-use super::geom::{angle_deg, ground_fix, ray_information, ray_ray, triangulate, Ray};
+use super::geom::{angle_deg, ray_information, ray_ray, triangulate, Ray};
 use crate::hungarian;
+use geometry::terrain::Terrain;
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+use std::sync::Arc;
 
 /// One detection (or heat spot) of one view, turned into site-frame rays.
 #[derive(Debug, Clone, PartialEq)]
@@ -35,16 +37,28 @@ pub struct Observation {
 }
 
 /// Parameters of association and fixing.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct AssocParams {
     /// Rays farther apart than this are never the same object, metres.
     pub max_ray_distance_m: f64,
     /// Intersections sharper than this are not triangulated, degrees.
     pub min_angle_deg: f64,
-    /// Height of the ground plane in the site frame, metres.
-    pub ground_z_m: f64,
+    /// The ground (the site file's terrain): ground fixes, the below-ground and height gates.
+    pub terrain: Arc<Terrain>,
     /// Single-view ground fixes beyond this range are not made, metres.
     pub max_range_m: f64,
+}
+
+impl AssocParams {
+    /// Ground height under `(x, y)`, metres.
+    pub fn ground_z_at(&self, x_m: f64, y_m: f64) -> f64 {
+        self.terrain.height_at(x_m, y_m)
+    }
+
+    /// `point` with its z put on the ground under it.
+    pub fn on_ground(&self, point: Vector3<f64>) -> Vector3<f64> {
+        Vector3::new(point.x, point.y, self.ground_z_at(point.x, point.y))
+    }
 }
 
 impl Default for AssocParams {
@@ -52,7 +66,7 @@ impl Default for AssocParams {
         Self {
             max_ray_distance_m: 0.6,
             min_angle_deg: 2.0,
-            ground_z_m: 0.0,
+            terrain: Arc::new(Terrain::default()),
             max_range_m: 150.0,
         }
     }
@@ -67,11 +81,13 @@ impl Observation {
 
     /// Ground fix of the box bottom, pushed back by the footprint radius.
     pub fn ground_point(&self, p: &AssocParams) -> Option<Vector3<f64>> {
-        let g = ground_fix(&self.foot, p.ground_z_m, p.max_range_m)?;
+        let g = p
+            .terrain
+            .intersect_ray(&self.foot.origin_m, &self.foot.dir, p.max_range_m)?;
         let h = Vector3::new(self.foot.dir.x, self.foot.dir.y, 0.0);
         let n = h.norm();
         Some(if n > 1e-9 {
-            g + h / n * self.footprint_radius_m
+            p.on_ground(g + h / n * self.footprint_radius_m)
         } else {
             g
         })
@@ -278,8 +294,7 @@ fn pair_cost(
         if d > o.ray_gate_m(p) {
             return f64::INFINITY;
         }
-        return ground_term(Some(Vector3::new(c.x, c.y, p.ground_z_m)))
-            .map_or(f64::INFINITY, |g| d + g);
+        return ground_term(Some(p.on_ground(*c))).map_or(f64::INFINITY, |g| d + g);
     }
     let a = &obs[cluster[0]];
     let (d, mid, ta, tb) = ray_ray(&a.centre, &o.centre);
@@ -288,7 +303,8 @@ fn pair_cost(
         if ta <= 0.0 || tb <= 0.0 || d > o.ray_gate_m(p) {
             return f64::INFINITY;
         }
-        if o.on_ground && (mid.z < p.ground_z_m - 0.5 || mid.z > p.ground_z_m + 15.0) {
+        let ground_z = p.ground_z_at(mid.x, mid.y);
+        if o.on_ground && (mid.z < ground_z - 0.5 || mid.z > ground_z + 15.0) {
             return f64::INFINITY;
         }
     }
@@ -313,17 +329,16 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
     let triangulated = triangulate(&rays, p.min_angle_deg);
     if first.on_ground && members.len() >= 2 {
         if let Some((xy, cov_xy)) = axis_from_views(&members, p.min_angle_deg) {
-            let c =
-                triangulated
-                    .map(|t| t.point_m)
-                    .unwrap_or(Vector3::new(xy.x, xy.y, p.ground_z_m));
+            let c = triangulated
+                .map(|t| t.point_m)
+                .unwrap_or(p.on_ground(Vector3::new(xy.x, xy.y, 0.0)));
             let axis = Vector3::new(xy.x, xy.y, c.z);
             let mut cov = Matrix3::zeros();
             cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&cov_xy);
             cov[(2, 2)] = 0.05 * 0.05;
             return Some(Fix {
                 class: first.class.clone(),
-                point_m: Vector3::new(xy.x, xy.y, p.ground_z_m),
+                point_m: p.on_ground(Vector3::new(xy.x, xy.y, 0.0)),
                 centre_m: Some(axis),
                 cov_m2: cov,
                 views,
@@ -345,7 +360,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
             }
             return Some(Fix {
                 class: first.class.clone(),
-                point_m: Vector3::new(c.x, c.y, p.ground_z_m),
+                point_m: p.on_ground(c),
                 centre_m: Some(c),
                 cov_m2: cov,
                 views,
@@ -391,8 +406,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
         return None;
     }
     let cov = info.try_inverse()?;
-    let mut point = cov * b;
-    point.z = p.ground_z_m;
+    let point = p.on_ground(cov * b);
     Some(Fix {
         class: first.class.clone(),
         point_m: point,
@@ -419,7 +433,7 @@ fn top_height_m(
             let hn = h.norm_squared();
             (hn > 1e-9).then(|| {
                 let t_m = horizontal(axis_point - o.top.origin_m).dot(&h) / hn;
-                o.top.at(t_m).z - p.ground_z_m
+                o.top.at(t_m).z - p.ground_z_at(axis_point.x, axis_point.y)
             })
         })
         .filter(|h| h.is_finite() && *h > 0.0)

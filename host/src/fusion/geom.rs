@@ -1,6 +1,7 @@
-//! Ray geometry in the site frame: rays through quantised pixels (through `geometry::Camera`), ground-plane
-//! fixes, ray–ray distance and weighted N-view triangulation with a covariance from the ray
+//! Ray geometry in the site frame: rays through quantised pixels (through `geometry::Camera`),
+//! ray–ray distance and weighted N-view triangulation with a covariance from the ray
 //! information (each ray constrains the two directions across it with std `range · σ_angle`).
+//! Ground fixes intersect rays with the site's terrain (`geometry::terrain`).
 
 use geometry::Camera;
 use nalgebra::{Isometry3, Matrix3, Point2, Quaternion, Translation3, UnitQuaternion, Vector3};
@@ -111,15 +112,6 @@ pub fn iso_from_wire(translation_m: [f64; 3], rotation_wxyz: [f64; 4]) -> Option
         Translation3::from(Vector3::from(translation_m)),
         UnitQuaternion::from_quaternion(q),
     ))
-}
-
-/// Intersection of a ray with the horizontal plane `z = ground_z_m`, within `max_range_m`.
-pub fn ground_fix(ray: &Ray, ground_z_m: f64, max_range_m: f64) -> Option<Vector3<f64>> {
-    if ray.dir.z > -1e-6 {
-        return None;
-    }
-    let t = (ground_z_m - ray.origin_m.z) / ray.dir.z;
-    (t > 0.0 && t <= max_range_m).then(|| ray.at(t))
 }
 
 /// Closest approach of two rays' lines: (distance, midpoint, t_a, t_b).
@@ -260,22 +252,6 @@ mod tests {
         let (qx, qy) = cam.quantised_from_pixel(u, v);
         let ray = cam.ray_through_quantised(qx, qy);
         assert!(ray.distance_to(&p) < 1e-9);
-    }
-
-    #[test]
-    fn ground_fix_hits_the_plane_and_rejects_upward_rays() {
-        let r = Ray {
-            origin_m: Vector3::new(0.0, 0.0, 5.0),
-            dir: Vector3::new(1.0, 0.0, -1.0).normalize(),
-        };
-        let g = ground_fix(&r, 0.0, 100.0).unwrap();
-        assert!((g - Vector3::new(5.0, 0.0, 0.0)).norm() < 1e-12);
-        let up = Ray {
-            origin_m: Vector3::zeros(),
-            dir: Vector3::z(),
-        };
-        assert!(ground_fix(&up, 0.0, 100.0).is_none());
-        assert!(ground_fix(&r, 0.0, 3.0).is_none());
     }
 
     #[test]

@@ -5,4 +5,4 @@ pub mod associate;
 pub mod geom;
 
 pub use associate::{associate, Cluster, Fix, Observation};
-pub use geom::{ground_fix, ray_ray, triangulate, Ray, Triangulated, ViewGeom};
+pub use geom::{ray_ray, triangulate, Ray, Triangulated, ViewGeom};
