@@ -12,7 +12,11 @@
 //! ```
 //!
 //! RGB frames go through optional undistortion, the detector (if any) and the masks; IR
-//! frames (°C, 16-bit raw, 8-bit grey or palette) through the heat-spot stage.
+//! frames (°C, 16-bit raw, 8-bit grey or palette) through the heat-spot stage, whose
+//! centroids and boxes are then optionally mapped to the undistorted IR image
+//! ([`HeatSpotUndistort`]). A frame whose size is not its camera's calibrated size (known
+//! from an undistortion stage or [`Pipeline::with_frame_size`]) is an error, never passed
+//! through: its coordinates would be read in the wrong image.
 
 use std::time::Instant;
 
@@ -22,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::detect::{DetectError, ObjectDetector, PixelDetection};
 use crate::frame::{Frame, FrameData, ThermalImage};
 use crate::masks::{mask_fractions_with, MaskFractions, MaskScratch, SkyParams};
-use crate::stages::UndistortStage;
+use crate::stages::{HeatSpotUndistort, UndistortStage};
 use crate::thermal::{
     find_heat_spots_with, relative_from_gray, relative_from_rgb, thermal_from_gray16, HeatParams,
     HeatScratch, HeatSpotPx, LinearRadiometry,
@@ -42,6 +46,18 @@ pub enum PipelineError {
     UnsupportedFrame {
         camera: CameraKind,
         data: &'static str,
+    },
+    /// The frame is not the size its camera is calibrated for.
+    #[error(
+        "{camera:?} frame is {}x{} pixels but the {camera:?} calibration is {}x{}",
+        frame[0], frame[1], calibration[0], calibration[1]
+    )]
+    FrameSize {
+        camera: CameraKind,
+        /// `[w, h]` of the frame.
+        frame: [u32; 2],
+        /// `[w, h]` of the calibration.
+        calibration: [u32; 2],
     },
 }
 
@@ -98,6 +114,10 @@ pub struct Pipeline {
     config: PipelineConfig,
     detector: Option<Box<dyn ObjectDetector>>,
     undistort_rgb: Option<UndistortStage>,
+    undistort_ir: Option<HeatSpotUndistort>,
+    /// Calibrated `(w, h)` of the RGB and IR cameras, when known.
+    rgb_size: Option<(u32, u32)>,
+    ir_size: Option<(u32, u32)>,
     heat_scratch: HeatScratch,
     mask_scratch: MaskScratch,
     /// Frames whose detector call failed (the frame still reports heat/masks).
@@ -110,6 +130,9 @@ impl std::fmt::Debug for Pipeline {
             .field("config", &self.config)
             .field("has_detector", &self.detector.is_some())
             .field("undistort_rgb", &self.undistort_rgb.is_some())
+            .field("undistort_ir", &self.undistort_ir.is_some())
+            .field("rgb_size", &self.rgb_size)
+            .field("ir_size", &self.ir_size)
             .field("detector_failures", &self.detector_failures)
             .finish()
     }
@@ -122,6 +145,9 @@ impl Pipeline {
             config,
             detector: None,
             undistort_rgb: None,
+            undistort_ir: None,
+            rgb_size: None,
+            ir_size: None,
             heat_scratch: HeatScratch::default(),
             mask_scratch: MaskScratch::default(),
             detector_failures: 0,
@@ -135,10 +161,46 @@ impl Pipeline {
     }
 
     /// Undistorts RGB frames before detection (boxes then are in undistorted pixels, as
-    /// the protocol wants).
+    /// the protocol wants); RGB frames must then be the stage's size.
     pub fn with_rgb_undistort(mut self, stage: UndistortStage) -> Self {
+        self.rgb_size = Some(stage.size());
         self.undistort_rgb = Some(stage);
         self
+    }
+
+    /// Maps heat spots found on raw IR frames to the undistorted IR image of the stage's
+    /// new camera matrix (centroids and boxes then are in undistorted pixels, as the
+    /// protocol wants); IR frames must then be the stage's size.
+    pub fn with_ir_undistort(mut self, stage: HeatSpotUndistort) -> Self {
+        self.ir_size = Some(stage.size());
+        self.undistort_ir = Some(stage);
+        self
+    }
+
+    /// Frames of `camera` must be `(w, h)` pixels, its calibrated size (set by the
+    /// undistortion stages; use this for a camera without distortion).
+    pub fn with_frame_size(mut self, camera: CameraKind, size: (u32, u32)) -> Self {
+        match camera {
+            CameraKind::Rgb => self.rgb_size = Some(size),
+            CameraKind::Ir => self.ir_size = Some(size),
+        }
+        self
+    }
+
+    /// An error when a frame of `camera` of `(w, h)` pixels is not its calibrated size.
+    fn check_size(&self, camera: CameraKind, w: u32, h: u32) -> Result<(), PipelineError> {
+        let expected = match camera {
+            CameraKind::Rgb => self.rgb_size,
+            CameraKind::Ir => self.ir_size,
+        };
+        match expected {
+            Some((cw, ch)) if (cw, ch) != (w, h) => Err(PipelineError::FrameSize {
+                camera,
+                frame: [w, h],
+                calibration: [cw, ch],
+            }),
+            _ => Ok(()),
+        }
     }
 
     /// Site class names indexed by `Detection::class` (for `Hello`); empty without detector.
@@ -160,13 +222,13 @@ impl Pipeline {
         match (&frame.data, frame.camera) {
             (FrameData::Rgb(img), CameraKind::Rgb) => self.process_rgb(img),
             (FrameData::Rgb(img), CameraKind::Ir) => {
-                Ok(self.process_ir(&relative_from_rgb(img), false))
+                self.process_ir(&relative_from_rgb(img), false)
             }
-            (FrameData::Gray8(img), _) => Ok(self.process_ir(&relative_from_gray(img), false)),
+            (FrameData::Gray8(img), _) => self.process_ir(&relative_from_gray(img), false),
             (FrameData::Gray16(raw), CameraKind::Ir) => {
-                Ok(self.process_ir(&thermal_from_gray16(raw, self.config.ir_linear), true))
+                self.process_ir(&thermal_from_gray16(raw, self.config.ir_linear), true)
             }
-            (FrameData::Thermal(t), CameraKind::Ir) => Ok(self.process_ir(t, true)),
+            (FrameData::Thermal(t), CameraKind::Ir) => self.process_ir(t, true),
             (FrameData::Gray16(_), CameraKind::Rgb) => Err(PipelineError::UnsupportedFrame {
                 camera: frame.camera,
                 data: "16-bit grey",
@@ -192,8 +254,9 @@ impl Pipeline {
         })
     }
 
-    /// Detection and masks on one RGB image.
+    /// Detection and masks on one RGB image (an error if it is not the calibrated size).
     pub fn process_rgb(&mut self, img: &image::RgbImage) -> Result<FrameContent, PipelineError> {
+        self.check_size(CameraKind::Rgb, img.width(), img.height())?;
         let mut timings = StageTimings::default();
         let t0 = Instant::now();
         let undistorted;
@@ -240,21 +303,33 @@ impl Pipeline {
         })
     }
 
-    /// Heat spots on one temperature field (°C when `radiometric`, else relative 0–255).
-    pub fn process_ir(&mut self, field: &ThermalImage, radiometric: bool) -> FrameContent {
+    /// Heat spots on one temperature field (°C when `radiometric`, else relative 0–255), in
+    /// undistorted pixels when the pipeline has an IR undistortion stage; an error if the
+    /// field is not the calibrated size.
+    pub fn process_ir(
+        &mut self,
+        field: &ThermalImage,
+        radiometric: bool,
+    ) -> Result<FrameContent, PipelineError> {
+        self.check_size(CameraKind::Ir, field.width, field.height)?;
         let t0 = Instant::now();
-        let spots = find_heat_spots_with(
+        let mut spots = find_heat_spots_with(
             field,
             radiometric,
             &self.config.heat,
             &mut self.heat_scratch,
         );
+        if let Some(stage) = &self.undistort_ir {
+            for s in &mut spots {
+                *s = stage.apply(s);
+            }
+        }
         let timings = StageTimings {
             heat_ms: ms(t0, Instant::now()),
             ..StageTimings::default()
         };
         let (w, h) = (field.width, field.height);
-        FrameContent {
+        Ok(FrameContent {
             heat_spots: spots
                 .iter()
                 .map(|s| quantise_heat_spot(s, w, h, radiometric))
@@ -263,7 +338,7 @@ impl Pipeline {
             image_size: [w, h],
             timings,
             ..FrameContent::default()
-        }
+        })
     }
 }
 
@@ -431,6 +506,156 @@ mod tests {
         assert!(matches!(
             p.process(&frame(CameraKind::Rgb, FrameData::Thermal(t))),
             Err(PipelineError::UnsupportedFrame { .. })
+        ));
+    }
+
+    /// A 640×512 thermal camera (56° HFOV) behind a k1 = −0.25 lens.
+    fn thermal_lens() -> geometry::Camera {
+        let fx = 320.0 / 28f64.to_radians().tan();
+        geometry::Camera {
+            width: 640,
+            height: 512,
+            k: geometry::Intrinsics {
+                fx,
+                fy: fx,
+                cx: 319.5,
+                cy: 255.5,
+            },
+            dist: geometry::Distortion::from_array([-0.25, 0.08, 0.0, 0.0, 0.0]),
+        }
+    }
+
+    #[test]
+    fn heat_spot_at_a_lens_corner_reports_the_pinhole_projection() {
+        use geometry::nalgebra::{Point2, Vector2};
+        let cam = thermal_lens();
+        // A hot disc whose centre (a 3D point on the ray) falls 45 px from the top-left
+        // corner of the raw image, where k1 = −0.25 moves pixels the most: its pinhole
+        // projection is ~20 px away from where the raw image shows it.
+        let centre_n: Vector2<f64> = cam.undistort_to_normalized(&Point2::new(45.0, 40.0));
+        let point_in_camera = geometry::nalgebra::Vector3::new(centre_n.x, centre_n.y, 1.0) * 25.0;
+        let radius_n = 6.0 / cam.k.fx;
+        // Render the raw frame: 4×4 samples per pixel, each through the lens model.
+        let (w, h) = (cam.width, cam.height);
+        let mut celsius = Vec::with_capacity((w * h) as usize);
+        for v in 0..h {
+            for u in 0..w {
+                let mut hot = 0;
+                for sy in 0..4 {
+                    for sx in 0..4 {
+                        let p = Point2::new(
+                            u as f64 - 0.375 + 0.25 * sx as f64,
+                            v as f64 - 0.375 + 0.25 * sy as f64,
+                        );
+                        if (cam.undistort_to_normalized(&p) - centre_n).norm() < radius_n {
+                            hot += 1;
+                        }
+                    }
+                }
+                celsius.push(20.0 + 70.0 * hot as f32 / 16.0);
+            }
+        }
+        let field = ThermalImage {
+            width: w,
+            height: h,
+            celsius,
+        };
+        let stage = HeatSpotUndistort::new(&cam);
+        let new_k = stage.new_k;
+        let mut raw = Pipeline::new(PipelineConfig::default());
+        let mut p = Pipeline::new(PipelineConfig::default()).with_ir_undistort(stage);
+        let c = p
+            .process(&frame(CameraKind::Ir, FrameData::Thermal(field.clone())))
+            .unwrap();
+        assert_eq!(c.heat_spots_px.len(), 1, "{:?}", c.heat_spots_px);
+        let spot = c.heat_spots_px[0];
+        // Pinhole projection through the announced intrinsics (pixel edges at integers).
+        let n = point_in_camera.xy() / point_in_camera.z;
+        let want = new_k.pixel_from_normalized(&n) + Vector2::new(0.5, 0.5);
+        let err =
+            (Point2::new(spot.centroid_px[0] as f64, spot.centroid_px[1] as f64) - want).norm();
+        assert!(
+            err < 0.1,
+            "centroid {:?} vs pinhole {want}: {err} px",
+            spot.centroid_px
+        );
+        // Without the stage the raw centroid is far off: the test can fail.
+        let r = raw
+            .process(&frame(CameraKind::Ir, FrameData::Thermal(field)))
+            .unwrap();
+        let raw_err = (Point2::new(
+            r.heat_spots_px[0].centroid_px[0] as f64,
+            r.heat_spots_px[0].centroid_px[1] as f64,
+        ) - want)
+            .norm();
+        assert!(raw_err > 5.0, "raw centroid only {raw_err} px off");
+        // The box holds the undistorted disc.
+        let r_px = radius_n * new_k.fx;
+        let b = spot.bbox_px;
+        assert!(
+            b[0] as f64 <= want.x - r_px
+                && b[2] as f64 >= want.x + r_px
+                && b[1] as f64 <= want.y - r_px
+                && b[3] as f64 >= want.y + r_px,
+            "box {b:?} does not hold the disc at {want} r {r_px}"
+        );
+        // The wire form is normalised by the same image size the intrinsics are for.
+        assert_eq!(c.image_size, [640, 512]);
+    }
+
+    #[test]
+    fn frame_of_another_size_than_its_calibration_is_an_error() {
+        let cam = thermal_lens();
+        let mut p = Pipeline::new(PipelineConfig::default())
+            .with_ir_undistort(HeatSpotUndistort::new(&cam));
+        let small = ThermalImage {
+            width: 320,
+            height: 256,
+            celsius: vec![20.0; 320 * 256],
+        };
+        let err = p
+            .process(&frame(CameraKind::Ir, FrameData::Thermal(small)))
+            .unwrap_err();
+        assert!(matches!(
+            err,
+            PipelineError::FrameSize {
+                camera: CameraKind::Ir,
+                frame: [320, 256],
+                calibration: [640, 512]
+            }
+        ));
+        let msg = err.to_string();
+        assert!(
+            msg.contains("Ir") && msg.contains("320x256") && msg.contains("640x512"),
+            "{msg}"
+        );
+        // RGB through its undistortion stage.
+        let rgb_cam = geometry::Camera {
+            width: 64,
+            height: 48,
+            ..thermal_lens()
+        };
+        let mut p = Pipeline::new(PipelineConfig::default())
+            .with_rgb_undistort(UndistortStage::new(&rgb_cam, 0.0).unwrap());
+        let img = image::RgbImage::new(48, 64);
+        let err = p
+            .process(&frame(CameraKind::Rgb, FrameData::Rgb(img)))
+            .unwrap_err();
+        assert!(
+            err.to_string().contains("48x64") && err.to_string().contains("64x48"),
+            "{err}"
+        );
+        let ok = image::RgbImage::new(64, 48);
+        assert!(p
+            .process(&frame(CameraKind::Rgb, FrameData::Rgb(ok)))
+            .is_ok());
+        // A camera without distortion: the size comes from its calibration.
+        let mut p =
+            Pipeline::new(PipelineConfig::default()).with_frame_size(CameraKind::Ir, (32, 24));
+        let gray = image::GrayImage::new(24, 32);
+        assert!(matches!(
+            p.process(&frame(CameraKind::Ir, FrameData::Gray8(gray))),
+            Err(PipelineError::FrameSize { .. })
         ));
     }
 

@@ -17,7 +17,7 @@ use crate::detect::{ClassMapConfig, DecodeParams, OrtDetector, OrtDetectorConfig
 use crate::pipeline::{Pipeline, PipelineConfig};
 use crate::runtime::{run_box, BoxSpec, BoxStats, LinkTarget, RuntimeOptions};
 use crate::sources::{FrameSource, ReopeningSource};
-use crate::stages::UndistortStage;
+use crate::stages::{undistorted_calibration, HeatSpotUndistort, UndistortStage};
 use crate::thermal::{HeatParams, LinearRadiometry};
 
 /// Arguments of `edge run`.
@@ -193,18 +193,29 @@ fn box_spec(
     }
     let mut pipeline = Pipeline::new(pipeline_config(edge));
     let mut rgb_calibration = device.rgb.to_calibration();
-    if !matches!(edge.rgb, SourceSettings::None)
-        && device.rgb.camera.dist.to_array().iter().any(|c| *c != 0.0)
-    {
+    let mut ir_calibration = device.ir.to_calibration();
+    // Frames must be their calibration's size (a mismatch is a failed frame, not a report
+    // in the wrong image).
+    for (kind, cam) in [
+        (CameraKind::Rgb, &device.rgb.camera),
+        (CameraKind::Ir, &device.ir.camera),
+    ] {
+        pipeline = pipeline.with_frame_size(kind, (cam.width, cam.height));
+    }
+    let distorted = |c: &geometry::Camera| c.dist.to_array().iter().any(|k| *k != 0.0);
+    if !matches!(edge.rgb, SourceSettings::None) && distorted(&device.rgb.camera) {
         let stage = UndistortStage::new(&device.rgb.camera, 0.0)
             .with_context(|| format!("device {}: building the RGB undistortion map", device.id))?;
         // Detections are in the undistorted image: tell the host its intrinsics.
-        rgb_calibration.fx = stage.new_k.fx;
-        rgb_calibration.fy = stage.new_k.fy;
-        rgb_calibration.cx = stage.new_k.cx;
-        rgb_calibration.cy = stage.new_k.cy;
-        rgb_calibration.distortion = [0.0; 5];
+        rgb_calibration = undistorted_calibration(&rgb_calibration, &stage.new_k);
         pipeline = pipeline.with_rgb_undistort(stage);
+    }
+    if !matches!(edge.ir, SourceSettings::None) && distorted(&device.ir.camera) {
+        // Heat spots are found on the raw IR frame; their centroids and boxes are mapped to
+        // the undistorted image, whose intrinsics the host is told.
+        let stage = HeatSpotUndistort::new(&device.ir.camera);
+        ir_calibration = undistorted_calibration(&ir_calibration, &stage.new_k);
+        pipeline = pipeline.with_ir_undistort(stage);
     }
     if let Some(model) = &edge.model {
         let model = resolve(base, model);
@@ -287,7 +298,7 @@ fn box_spec(
         key: device.key.clone(),
         link,
         rgb_calibration: Some(rgb_calibration),
-        ir_calibration: Some(device.ir.to_calibration()),
+        ir_calibration: Some(ir_calibration),
         classes,
         sources,
         processor: Box::new(pipeline),

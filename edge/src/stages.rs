@@ -1,5 +1,6 @@
 //! Geometric stages on the box: undistortion of RGB frames with the shared
-//! [`geometry::undistort::UndistortMap`], IR→RGB registration (a homography `rgb_from_ir`,
+//! [`geometry::undistort::UndistortMap`], undistortion of heat-spot geometry found on raw IR
+//! frames ([`HeatSpotUndistort`]: only the points, not the image), IR→RGB registration (a homography `rgb_from_ir`,
 //! which covers S1's scale + offset model as a special case) and the fused RGB+IR overlay.
 //!
 //! The registration is [`geometry::calib::Registration`], exactly the file
@@ -9,10 +10,14 @@
 use std::path::Path;
 
 use geometry::nalgebra::{Matrix3, Point2, Vector3};
-use geometry::undistort::{new_camera_matrix, remap_f32, remap_rgb8, UndistortError, UndistortMap};
-use geometry::Camera;
+use geometry::undistort::{
+    new_camera_matrix, remap_f32, remap_rgb8, undistort_points, UndistortError, UndistortMap,
+};
+use geometry::{Camera, Intrinsics};
+use protocol::CameraCalibration;
 
 use crate::frame::ThermalImage;
+use crate::thermal::HeatSpotPx;
 
 /// Errors of the geometric stages.
 #[derive(Debug, thiserror::Error)]
@@ -59,6 +64,11 @@ impl UndistortStage {
         Ok(Self { map, new_k })
     }
 
+    /// Size `(w, h)` of the frames this stage takes (the calibration's) and gives.
+    pub fn size(&self) -> (u32, u32) {
+        self.map.src_size()
+    }
+
     /// Undistorts into a caller-supplied image of the map's size.
     pub fn apply_into(
         &self,
@@ -80,6 +90,96 @@ impl UndistortStage {
         match self.apply_into(src, &mut dst) {
             Ok(()) => dst,
             Err(_) => src.clone(),
+        }
+    }
+}
+
+/// The calibration a box announces for coordinates it reports in the undistorted image of
+/// `new_k`: `calibration`'s size and pose, the intrinsics of `new_k`, no distortion.
+pub fn undistorted_calibration(
+    calibration: &CameraCalibration,
+    new_k: &Intrinsics,
+) -> CameraCalibration {
+    CameraCalibration {
+        fx: new_k.fx,
+        fy: new_k.fy,
+        cx: new_k.cx,
+        cy: new_k.cy,
+        distortion: [0.0; 5],
+        ..calibration.clone()
+    }
+}
+
+/// Maps heat-spot geometry found on raw (distorted) IR frames to the undistorted image of a
+/// new camera matrix of the same size. Heat spots are found on the raw frame (a remap would
+/// blur the temperatures); only the centroid and the box are moved.
+///
+/// The new matrix keeps every raw pixel (`alpha` = 1): no image is resampled, so black
+/// borders cost nothing, while `alpha` = 0 would push spots near the raw corners outside the
+/// reported image (a barrel lens's corners undistort outwards).
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeatSpotUndistort {
+    camera: Camera,
+    /// Intrinsics of the undistorted image the spots are expressed in.
+    pub new_k: Intrinsics,
+}
+
+impl HeatSpotUndistort {
+    /// Share of the raw image kept by the new camera matrix (OpenCV `alpha`).
+    pub const ALPHA: f64 = 1.0;
+
+    /// The stage for the IR `camera` (its calibrated model, with distortion).
+    pub fn new(camera: &Camera) -> Self {
+        let (new_k, _roi) = new_camera_matrix(camera, Self::ALPHA, (camera.width, camera.height));
+        Self {
+            camera: *camera,
+            new_k,
+        }
+    }
+
+    /// Size `(w, h)` of the frames the spots come from (the calibration's).
+    pub fn size(&self) -> (u32, u32) {
+        (self.camera.width, self.camera.height)
+    }
+
+    /// `spot` with its centroid and box in undistorted pixels of `new_k` (same convention as
+    /// [`HeatSpotPx`]: pixel edges at integers, centres at +0.5). The box is the bounds of the
+    /// mapped corners and edge midpoints.
+    pub fn apply(&self, spot: &HeatSpotPx) -> HeatSpotPx {
+        let [x0, y0, x1, y1] = spot.bbox_px.map(f64::from);
+        let (mx, my) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+        let [cx, cy] = spot.centroid_px.map(f64::from);
+        // Edge coordinates → OpenCV pixel-centre coordinates (−0.5) and back (+0.5).
+        let raw: Vec<Point2<f64>> = [
+            (cx, cy),
+            (x0, y0),
+            (mx, y0),
+            (x1, y0),
+            (x1, my),
+            (x1, y1),
+            (mx, y1),
+            (x0, y1),
+            (x0, my),
+        ]
+        .into_iter()
+        .map(|(x, y)| Point2::new(x - 0.5, y - 0.5))
+        .collect();
+        let mut ideal = Vec::with_capacity(raw.len());
+        undistort_points(&self.camera, &self.new_k, &raw, &mut ideal);
+        let mut bbox = [f32::MAX, f32::MAX, f32::MIN, f32::MIN];
+        for p in &ideal[1..] {
+            let (x, y) = ((p.x + 0.5) as f32, (p.y + 0.5) as f32);
+            bbox = [
+                bbox[0].min(x),
+                bbox[1].min(y),
+                bbox[2].max(x),
+                bbox[3].max(y),
+            ];
+        }
+        HeatSpotPx {
+            bbox_px: bbox,
+            centroid_px: [(ideal[0].x + 0.5) as f32, (ideal[0].y + 0.5) as f32],
+            ..*spot
         }
     }
 }

@@ -10,6 +10,7 @@ use edge::detect::{DetectError, ObjectDetector, PixelDetection};
 use geometry::Intrinsics;
 
 use crate::render::View;
+use crate::schedule::CameraSchedule;
 use crate::tag::{unwrap_index, TagReader};
 use crate::truth::TruthDetector;
 use crate::world::World;
@@ -39,7 +40,8 @@ pub struct GroundTruthDetector {
     truth: TruthDetector,
     /// Site class names, indexed by `PixelDetection::class`.
     classes: Vec<String>,
-    rgb_fps: f64,
+    /// When each frame of this camera was captured (the renderer's schedule).
+    schedule: CameraSchedule,
     last_index: u64,
     /// Frames without a readable tag (black frames, glare over the tag).
     pub untagged_frames: u64,
@@ -59,15 +61,15 @@ impl std::fmt::Debug for GroundTruthDetector {
 }
 
 impl GroundTruthDetector {
-    /// A detector for the RGB camera `view` of a box whose frames are rendered at
-    /// `rgb_fps` (frame `i` shows the world at `i / rgb_fps` seconds).
+    /// A detector for the RGB camera `view` of a box whose frames are rendered on
+    /// `schedule` (frame `i` shows the world at `schedule.true_time_s(i)`).
     pub fn new(
         world: Arc<World>,
         view: View,
         image: DetectorImage,
         truth: TruthDetector,
         classes: Vec<String>,
-        rgb_fps: f64,
+        schedule: CameraSchedule,
     ) -> Self {
         let reader = match &image {
             DetectorImage::Raw => TagReader::distorted(&view.camera),
@@ -80,7 +82,7 @@ impl GroundTruthDetector {
             reader,
             truth,
             classes,
-            rgb_fps,
+            schedule,
             last_index: 0,
             untagged_frames: 0,
             output_k: None,
@@ -112,7 +114,7 @@ impl GroundTruthDetector {
         };
         let index = unwrap_index(tag, self.last_index);
         self.last_index = index;
-        let t_s = index as f64 / self.rgb_fps;
+        let t_s = self.schedule.true_time_s(index);
         let actors = self.world.state_at(t_s);
         let (w, h) = img.dimensions();
         let mut dets = match self.image {
@@ -201,7 +203,7 @@ waypoints = [[6.0, 6.0], [14.0, 10.0]]
         let view = View::new(rig.rgb, rig.site_from_rgb);
         let renderer = Renderer::new_rgb(view.clone(), &s.site);
         let frame_index = 17;
-        let t = frame_index as f64 / s.cameras.rgb_fps;
+        let t = rig.timing.rgb.true_time_s(frame_index);
         let mut img = renderer.render_rgb(&world.state_at(t), 1);
         crate::tag::stamp(&mut img, frame_index);
         let stage = edge::stages::UndistortStage::new(&rig.rgb, 0.0).unwrap();
@@ -217,7 +219,7 @@ waypoints = [[6.0, 6.0], [14.0, 10.0]]
             DetectorImage::Undistorted { k_new },
             TruthDetector::new(spec, vec!["worker".into()], 1),
             vec!["worker".into()],
-            s.cameras.rgb_fps,
+            rig.timing.rgb,
         );
         let d = det.detect(&undistorted).unwrap();
         assert_eq!(det.untagged_frames, 0, "tag must survive undistortion");

@@ -2,7 +2,8 @@
 //!
 //! - [`scenario`]: the scenario file format (documented in `hil-sim/SCENARIOS.md`).
 //! - [`world`]: actors and their ground truth as a pure function of time.
-//! - [`rig`]: camera boxes, their calibrated cameras and poses.
+//! - [`rig`]: camera boxes, their calibrated cameras, true and surveyed poses.
+//! - [`schedule`]: free-running cameras (when frame `k` was captured) and drifting box clocks.
 //! - [`render`]: RGB and radiometric IR frames through the shared camera model.
 //! - [`tag`]: frame tags burnt into RGB frames so the truth detector knows the instant.
 //! - [`truth`], [`gt_detector`]: visibility, true boxes, the ground-truth detector.
@@ -27,6 +28,7 @@ pub mod report;
 pub mod rig;
 pub mod run_cmd;
 pub mod scenario;
+pub mod schedule;
 pub mod score;
 pub mod sim;
 pub mod sitegen;

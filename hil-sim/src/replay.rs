@@ -6,7 +6,9 @@
 //! What is compared, and why it can be exact:
 //! - heat spots, always: IR frames are recorded as the °C field the box was given and the
 //!   heat stage is pure image processing with default parameters (the simulator's boxes
-//!   never apply a host `Config`);
+//!   never apply a host `Config`), then the spots' geometry is mapped through the IR lens
+//!   model of the scenario (without a scenario the replay cannot know the lens and compares
+//!   raw-frame spots, which match only a distortion-free IR lens);
 //! - mask statistics and detections, when the pipeline can be rebuilt as the simulator
 //!   built it: from the scenario recorded in the file (or `--scenario`, with the recorded
 //!   duration, which shapes the world's routes), [`crate::sim::build_box_pipeline`] gives the
@@ -187,12 +189,12 @@ fn pipeline_for(
                 .iter()
                 .find(|g| g.id == device)
                 .ok_or(ReplayError::UnknownBox { device })?;
-            crate::sim::build_box_pipeline(&r.scenario, &r.world, rig, &r.classes, None).map_err(
-                |e| ReplayError::Pipeline {
+            crate::sim::build_box_pipeline(&r.scenario, &r.world, rig, &r.classes, None)
+                .map_err(|e| ReplayError::Pipeline {
                     device,
                     source: Box::new(e),
-                },
-            )?
+                })?
+                .pipeline
         }
         None => Pipeline::new(PipelineConfig::default()),
     };

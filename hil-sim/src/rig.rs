@@ -1,9 +1,15 @@
-//! Camera boxes of a scenario: where each stands, where it looks, and its two calibrated
-//! cameras (RGB and IR) as `geometry::Camera` with their poses in the site frame.
+//! Camera boxes of a scenario: where each stands, where it looks, its two calibrated
+//! cameras (RGB and IR) as `geometry::Camera` with their true poses in the site frame (what
+//! the renderer and the truth use), their surveyed poses (what the site file says: the true
+//! ones with the scenario's `[survey]` error), and the box's timing (free-running cameras,
+//! drifting clock; see [`crate::schedule`]).
 
-use crate::scenario::{BoxSpec, CameraModelSpec, Layout, Scenario};
-use geometry::nalgebra::{Point3, Translation3, Vector3};
+use crate::scenario::{BoxSpec, CameraModelSpec, Layout, Scenario, SurveySpec};
+use crate::schedule::BoxTiming;
+use geometry::nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 use geometry::{Camera, Distortion, Intrinsics, Iso3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 /// One virtual camera box.
 #[derive(Debug, Clone)]
@@ -17,8 +23,64 @@ pub struct BoxRig {
     pub site_from_rgb: Iso3,
     /// Pose of the IR camera in the site frame.
     pub site_from_ir: Iso3,
+    /// The RGB camera's pose as surveyed (written into the site file; not the truth).
+    pub surveyed_site_from_rgb: Iso3,
+    /// The IR camera's pose as surveyed (written into the site file; not the truth).
+    pub surveyed_site_from_ir: Iso3,
+    /// When each camera captures and how the box clock drifts.
+    pub timing: BoxTiming,
     /// The scenario's settings for this box.
     pub spec: BoxSpec,
+}
+
+/// One standard normal draw (Box–Muller).
+fn normal(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = rng.random_range(1e-12..1.0);
+    let u2: f64 = rng.random_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// A small rigid error: rotation vector and translation with per-axis σ (radians, metres).
+fn small_error(rng: &mut ChaCha8Rng, rot_sigma_rad: f64, trans_sigma_m: f64) -> Iso3 {
+    let mut draw = |s: f64| Vector3::new(normal(rng) * s, normal(rng) * s, normal(rng) * s);
+    let rot = draw(rot_sigma_rad);
+    let trans = draw(trans_sigma_m);
+    Iso3::from_parts(
+        Translation3::from(trans),
+        UnitQuaternion::from_scaled_axis(rot),
+    )
+}
+
+/// The surveyed `(site_from_rgb, site_from_ir)` of box `id` from its true poses: the mast
+/// (the RGB camera frame) gets one rotation error about its own axes and one position error
+/// along the site axes, the IR camera keeps its true pose relative to RGB up to a smaller
+/// independent error in its own frame (the S1 registration residual). Deterministic in
+/// (seed, id).
+pub fn surveyed_poses(
+    survey: &SurveySpec,
+    seed: u64,
+    id: u16,
+    site_from_rgb: &Iso3,
+    site_from_ir: &Iso3,
+) -> (Iso3, Iso3) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7375_7276_6579_0000 ^ id as u64);
+    let mast = small_error(
+        &mut rng,
+        survey.rotation_sigma_deg.to_radians(),
+        survey.translation_sigma_m,
+    );
+    let ir = small_error(
+        &mut rng,
+        survey.ir_rotation_sigma_deg.to_radians(),
+        survey.ir_translation_sigma_m,
+    );
+    let surveyed_rgb = Iso3::from_parts(
+        Translation3::from(site_from_rgb.translation.vector + mast.translation.vector),
+        site_from_rgb.rotation * mast.rotation,
+    );
+    let rgb_from_ir = site_from_rgb.inverse() * site_from_ir;
+    let surveyed_ir = surveyed_rgb * rgb_from_ir * ir;
+    (surveyed_rgb, surveyed_ir)
 }
 
 /// A camera model from its scenario spec (fx from the field of view when not given).
@@ -115,6 +177,13 @@ pub fn build_rigs(scenario: &Scenario) -> Vec<BoxRig> {
             let ir_center = site_from_rgb.transform_point(&Point3::from(ir_offset));
             let site_from_ir =
                 Iso3::from_parts(Translation3::from(ir_center.coords), site_from_rgb.rotation);
+            let (surveyed_site_from_rgb, surveyed_site_from_ir) = surveyed_poses(
+                &scenario.survey,
+                scenario.seed,
+                id,
+                &site_from_rgb,
+                &site_from_ir,
+            );
             BoxRig {
                 id,
                 name: spec.name.clone().unwrap_or_else(|| format!("box-{id}")),
@@ -122,6 +191,9 @@ pub fn build_rigs(scenario: &Scenario) -> Vec<BoxRig> {
                 ir,
                 site_from_rgb,
                 site_from_ir,
+                surveyed_site_from_rgb,
+                surveyed_site_from_ir,
+                timing: BoxTiming::for_box(scenario, id),
                 spec,
             }
         })
@@ -132,6 +204,115 @@ pub fn build_rigs(scenario: &Scenario) -> Vec<BoxRig> {
 mod tests {
     use super::*;
     use geometry::nalgebra::Point2;
+
+    fn scenario(seed: u64, survey: &str) -> Scenario {
+        Scenario::from_toml(
+            &format!(
+                r#"
+name = "survey"
+seed = {seed}
+duration_s = 1.0
+[site]
+size_m = [40.0, 30.0]
+[cameras]
+count = 16
+layout = "ring"
+rgb = {{ width = 64, height = 48, hfov_deg = 75.0 }}
+ir = {{ width = 32, height = 24, hfov_deg = 50.0 }}
+{survey}
+"#
+            ),
+            std::path::Path::new("survey.toml"),
+        )
+        .unwrap()
+    }
+
+    /// Per-axis errors of `surveyed` against `truth`: rotation (degrees, in the camera frame)
+    /// and translation (metres, site frame).
+    fn errors(truth: &Iso3, surveyed: &Iso3) -> ([f64; 3], [f64; 3]) {
+        let r = (truth.rotation.inverse() * surveyed.rotation).scaled_axis();
+        let t = surveyed.translation.vector - truth.translation.vector;
+        (
+            [r.x.to_degrees(), r.y.to_degrees(), r.z.to_degrees()],
+            [t.x, t.y, t.z],
+        )
+    }
+
+    fn rms(v: &[f64]) -> f64 {
+        (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn surveyed_poses_differ_from_truth_with_the_configured_spread() {
+        let (mut rot, mut trans, mut ir_rot, mut ir_trans) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for seed in 0..40 {
+            let s = scenario(seed, "");
+            let rigs = build_rigs(&s);
+            assert_eq!(
+                rigs.iter()
+                    .map(|r| (r.surveyed_site_from_rgb, r.surveyed_site_from_ir))
+                    .collect::<Vec<_>>(),
+                build_rigs(&s)
+                    .iter()
+                    .map(|r| (r.surveyed_site_from_rgb, r.surveyed_site_from_ir))
+                    .collect::<Vec<_>>(),
+                "same seed, same survey"
+            );
+            for r in &rigs {
+                let (dr, dt) = errors(&r.site_from_rgb, &r.surveyed_site_from_rgb);
+                rot.extend(dr);
+                trans.extend(dt);
+                // IR relative to RGB, surveyed vs true, in the IR frame.
+                let true_rel = r.site_from_rgb.inverse() * r.site_from_ir;
+                let surv_rel = r.surveyed_site_from_rgb.inverse() * r.surveyed_site_from_ir;
+                let (dr, _) = errors(&true_rel, &surv_rel);
+                let dt = (true_rel.inverse() * surv_rel).translation.vector;
+                ir_rot.extend(dr);
+                ir_trans.extend([dt.x, dt.y, dt.z]);
+            }
+        }
+        // 40 seeds × 16 boxes × 3 axes = 1920 samples: σ within ±6 %.
+        let d = SurveySpec::default();
+        for (name, got, want) in [
+            ("rotation", rms(&rot), d.rotation_sigma_deg),
+            ("translation", rms(&trans), d.translation_sigma_m),
+            ("IR rotation", rms(&ir_rot), d.ir_rotation_sigma_deg),
+            ("IR translation", rms(&ir_trans), d.ir_translation_sigma_m),
+        ] {
+            assert!(
+                (got / want - 1.0).abs() < 0.06,
+                "{name}: σ {got} vs configured {want}"
+            );
+        }
+        // The IR camera moves with the mast: its absolute error is the mast's and more.
+        let s = scenario(3, "");
+        let r = &build_rigs(&s)[0];
+        assert_ne!(r.surveyed_site_from_rgb, r.site_from_rgb);
+        assert_ne!(r.surveyed_site_from_ir, r.site_from_ir);
+        // Another seed, another survey.
+        let other = &build_rigs(&scenario(4, ""))[0];
+        assert_ne!(other.surveyed_site_from_rgb, r.surveyed_site_from_rgb);
+    }
+
+    #[test]
+    fn zero_survey_error_is_the_truth() {
+        let s = scenario(
+            1,
+            "[survey]
+rotation_sigma_deg = 0.0
+translation_sigma_m = 0.0
+             ir_rotation_sigma_deg = 0.0
+ir_translation_sigma_m = 0.0",
+        );
+        for r in build_rigs(&s) {
+            let (dr, dt) = errors(&r.site_from_rgb, &r.surveyed_site_from_rgb);
+            let (ir_dr, ir_dt) = errors(&r.site_from_ir, &r.surveyed_site_from_ir);
+            for v in dr.iter().chain(&dt).chain(&ir_dr).chain(&ir_dt) {
+                assert!(v.abs() < 1e-9, "{v}");
+            }
+        }
+    }
 
     #[test]
     fn look_at_puts_target_on_the_optical_axis_with_image_up_towards_sky() {

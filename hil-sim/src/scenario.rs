@@ -60,6 +60,9 @@ pub struct Scenario {
     pub faults: Vec<FaultSpec>,
     #[serde(default)]
     pub scoring: ScoringSpec,
+    /// How far the surveyed camera poses (the site file) are from the true ones.
+    #[serde(default)]
+    pub survey: SurveySpec,
 }
 
 fn default_speed() -> f64 {
@@ -158,6 +161,21 @@ pub struct CameraSpec {
     /// IR frames per simulated second.
     #[serde(default = "default_ir_fps")]
     pub ir_fps: f64,
+    /// Start of each camera's frame train: `random` (free-running: a seeded phase uniform in
+    /// one frame period, per camera) or `aligned` (every camera captures at `k / fps`).
+    #[serde(default)]
+    pub phase: PhaseMode,
+    /// σ of each frame's capture instant about its camera's regular schedule, milliseconds.
+    #[serde(default = "default_frame_jitter_ms")]
+    pub frame_jitter_ms: f64,
+    /// σ of each camera's frame-rate error (its true period is nominal × (1 + e), e drawn
+    /// once per camera), parts per million.
+    #[serde(default = "default_rate_error_ppm")]
+    pub rate_error_ppm: f64,
+    /// σ of each box clock's drift (box clock = true time + offset + drift · t, drift drawn
+    /// once per box), parts per million.
+    #[serde(default = "default_clock_drift_ppm")]
+    pub clock_drift_ppm: f64,
 }
 
 fn default_mount_height() -> f64 {
@@ -174,6 +192,71 @@ fn default_rgb_fps() -> f64 {
 }
 fn default_ir_fps() -> f64 {
     5.0
+}
+fn default_frame_jitter_ms() -> f64 {
+    3.0
+}
+fn default_rate_error_ppm() -> f64 {
+    300.0
+}
+fn default_clock_drift_ppm() -> f64 {
+    20.0
+}
+
+/// Where each camera's frame train starts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PhaseMode {
+    /// Free-running cameras: a seeded phase uniform in one frame period, per camera.
+    #[default]
+    Random,
+    /// Every camera of every box captures frame `k` at `k / fps` (no phase).
+    Aligned,
+}
+
+/// Survey error of the camera poses written into the site file (the renderer and the truth
+/// keep the true poses). Each box's mast pose is perturbed once (both cameras move with it),
+/// then the IR camera gets a small independent perturbation relative to RGB (the residual
+/// of the S1 registration that gives IR-from-RGB). All σ are per axis; zero turns it off.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SurveySpec {
+    /// σ of the mast rotation error about each of its axes, degrees.
+    #[serde(default = "default_survey_rot_deg")]
+    pub rotation_sigma_deg: f64,
+    /// σ of the mast position error along each site axis, metres.
+    #[serde(default = "default_survey_trans_m")]
+    pub translation_sigma_m: f64,
+    /// σ of the IR camera's rotation error relative to RGB about each of its axes, degrees.
+    #[serde(default = "default_survey_ir_rot_deg")]
+    pub ir_rotation_sigma_deg: f64,
+    /// σ of the IR camera's position error relative to RGB along each axis, metres.
+    #[serde(default = "default_survey_ir_trans_m")]
+    pub ir_translation_sigma_m: f64,
+}
+
+impl Default for SurveySpec {
+    fn default() -> Self {
+        Self {
+            rotation_sigma_deg: default_survey_rot_deg(),
+            translation_sigma_m: default_survey_trans_m(),
+            ir_rotation_sigma_deg: default_survey_ir_rot_deg(),
+            ir_translation_sigma_m: default_survey_ir_trans_m(),
+        }
+    }
+}
+
+fn default_survey_rot_deg() -> f64 {
+    0.05
+}
+fn default_survey_trans_m() -> f64 {
+    0.01
+}
+fn default_survey_ir_rot_deg() -> f64 {
+    0.02
+}
+fn default_survey_ir_trans_m() -> f64 {
+    0.002
 }
 
 /// Where generated boxes stand.
@@ -234,6 +317,10 @@ pub struct BoxSpec {
     /// The box clock's constant error, milliseconds.
     #[serde(default)]
     pub clock_offset_ms: i64,
+    /// This box clock's drift, parts per million (default: drawn with σ
+    /// `cameras.clock_drift_ppm`).
+    #[serde(default)]
+    pub clock_drift_ppm: Option<f64>,
 }
 
 /// Physical link of a box.
@@ -610,6 +697,46 @@ impl Scenario {
         if self.cameras.rgb_fps <= 0.0 || self.cameras.ir_fps <= 0.0 {
             return Err(bad("cameras.rgb_fps", "frame rates must be > 0".into()));
         }
+        let c = &self.cameras;
+        for (field, v, max) in [
+            ("cameras.frame_jitter_ms", c.frame_jitter_ms, 1e3),
+            ("cameras.rate_error_ppm", c.rate_error_ppm, 1e5),
+            ("cameras.clock_drift_ppm", c.clock_drift_ppm, 1e5),
+            (
+                "survey.rotation_sigma_deg",
+                self.survey.rotation_sigma_deg,
+                10.0,
+            ),
+            (
+                "survey.translation_sigma_m",
+                self.survey.translation_sigma_m,
+                10.0,
+            ),
+            (
+                "survey.ir_rotation_sigma_deg",
+                self.survey.ir_rotation_sigma_deg,
+                10.0,
+            ),
+            (
+                "survey.ir_translation_sigma_m",
+                self.survey.ir_translation_sigma_m,
+                10.0,
+            ),
+        ] {
+            if !(0.0..=max).contains(&v) {
+                return Err(bad(field, format!("must be within 0..={max}, got {v}")));
+            }
+        }
+        for b in &self.boxes {
+            if let Some(d) = b.clock_drift_ppm {
+                if !(d.abs() <= 1e5) {
+                    return Err(bad(
+                        "boxes.clock_drift_ppm",
+                        format!("box {}: must be within ±100000, got {d}", b.id),
+                    ));
+                }
+            }
+        }
         for b in &self.boxes {
             if b.id == 0 || b.id as usize > self.cameras.count {
                 return Err(bad(
@@ -676,6 +803,7 @@ impl Scenario {
                 bandwidth_bytes_s: None,
                 wrong_key: false,
                 clock_offset_ms: 0,
+                clock_drift_ppm: None,
             })
     }
 }

@@ -2,11 +2,13 @@
 //! runtime (`edge::runtime::run_box`) per box running the real `edge::pipeline::Pipeline`
 //! on rendered frames, real links through fault-injecting relays (TCP or pty pairs), box
 //! reboots and clock jumps, camera faults, and scoring of the host's snapshots against the
-//! world's truth. Time is one `ScaledClock` shared by everything (`speed` × real time).
+//! world's truth. Time is one `ScaledClock` shared by everything (`speed` × real time); each
+//! box reads it through its own drifting [`BoxClock`], and each camera captures on its own
+//! free-running [`crate::schedule::CameraSchedule`].
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -15,8 +17,8 @@ use edge::pipeline::{Pipeline, PipelineConfig};
 use edge::runtime::{run_box, BoxStats, LinkTarget, ProcessError, ReportContent, RuntimeOptions};
 use edge::sources::channel::{frame_channel, FrameSender};
 use protocol::link::Link;
-use protocol::time::{OffsetClock, ScaledClock, SharedClock};
-use protocol::CameraKind;
+use protocol::time::{ScaledClock, SharedClock};
+use protocol::{CameraCalibration, CameraKind};
 
 use crate::gt_detector::{DetectorImage, GroundTruthDetector};
 use crate::relay::{LinkFaults, LinkStats, Relay};
@@ -24,6 +26,7 @@ use crate::render::{apply_glare, Renderer, View};
 use crate::report::{error_pct, BoxReport, Report};
 use crate::rig::{build_rigs, BoxRig};
 use crate::scenario::{CameraName, DetectorKind, FaultSpec, LinkKind, Scenario};
+use crate::schedule::BoxClock;
 use crate::score::{HostObs, Scorer, TrackObs, TruthObs};
 use crate::sitegen::{device_key, site_classes, site_config, wrong_key, LinkAddr};
 use crate::truth::{visible_fraction, TruthDetector};
@@ -144,14 +147,10 @@ impl Shared {
 struct BoxCtl {
     rig: BoxRig,
     senders: Mutex<Option<(FrameSender, FrameSender)>>,
-    clock: Arc<OffsetClock>,
+    clock: Arc<BoxClock>,
     relay: Relay,
     lifetimes: Mutex<Vec<BoxStats>>,
     untagged: AtomicU64,
-}
-
-fn box_clock_offset_us(ctl: &BoxCtl) -> i64 {
-    ctl.clock.offset_us.load(Ordering::Relaxed)
 }
 
 /// Runs `scenario` to its end (or until `opts.until`), blocking; builds its own runtime.
@@ -195,7 +194,9 @@ fn camera_fault_state(
     (dead, black, glare)
 }
 
-/// Renders one box's frames on schedule and hands them to the box's current sources.
+/// Renders one box's frames on its cameras' schedules (`rig.timing`: free-running phase,
+/// rate error, jitter) at the true instant each frame shows, stamps each with the box
+/// clock's reading at that instant, and hands them to the box's current sources.
 #[allow(clippy::too_many_arguments)] // One thread's whole context, passed once at spawn.
 fn produce_frames(
     shared: Arc<Shared>,
@@ -207,8 +208,7 @@ fn produce_frames(
     duration_s: f64,
     tap: Option<std::sync::mpsc::SyncSender<(u16, Frame)>>,
 ) {
-    let rgb_dt = 1.0 / scenario.cameras.rgb_fps;
-    let ir_dt = 1.0 / scenario.cameras.ir_fps;
+    let timing = ctl.rig.timing;
     let (mut k_rgb, mut k_ir) = (1u64, 1u64);
     let box_id = ctl.rig.id;
     let seed = scenario.seed ^ ((box_id as u64) << 40);
@@ -218,7 +218,7 @@ fn produce_frames(
         if shared.stop_frames.load(Ordering::Relaxed) {
             return;
         }
-        let (t_rgb, t_ir) = (k_rgb as f64 * rgb_dt, k_ir as f64 * ir_dt);
+        let (t_rgb, t_ir) = (timing.rgb.true_time_s(k_rgb), timing.ir.true_time_s(k_ir));
         let (camera, t, k) = if t_rgb <= t_ir {
             (CameraKind::Rgb, t_rgb, k_rgb)
         } else {
@@ -280,8 +280,9 @@ fn produce_frames(
                 FrameData::Thermal(field)
             }
         };
-        let capture_time_us =
-            (shared.start_us as i64 + (t * 1e6) as i64 + box_clock_offset_us(&ctl)).max(0) as u64;
+        // The box stamps its own clock's reading at the true instant the frame shows.
+        let true_us = (shared.start_us as i64 + (t * 1e6).round() as i64).max(0) as u64;
+        let capture_time_us = ctl.clock.at_true_us(true_us);
         let frame = Frame {
             camera,
             capture_time_us,
@@ -307,23 +308,57 @@ fn produce_frames(
     }
 }
 
+/// A box's pipeline and the intrinsics its reports are in (what its Hello announces).
+pub struct BoxPipeline {
+    /// The pipeline.
+    pub pipeline: Pipeline,
+    /// Pinhole intrinsics of the image the RGB detections are in.
+    pub rgb_k: geometry::Intrinsics,
+    /// Pinhole intrinsics of the image the heat spots are in.
+    pub ir_k: geometry::Intrinsics,
+}
+
+impl BoxPipeline {
+    /// `calibration` (the site file's, with the lens distortion) as the box announces it
+    /// for `camera`: the intrinsics its reports are in, no distortion
+    /// (`edge::stages::undistorted_calibration`, as `edge run` does).
+    pub fn announced(
+        &self,
+        camera: CameraKind,
+        calibration: &CameraCalibration,
+    ) -> CameraCalibration {
+        let k = match camera {
+            CameraKind::Rgb => &self.rgb_k,
+            CameraKind::Ir => &self.ir_k,
+        };
+        edge::stages::undistorted_calibration(calibration, k)
+    }
+}
+
 /// The pipeline of one box lifetime as the simulator runs it: undistortion, the scenario's
-/// detector (ground truth or ONNX), heat spots, masks. Public so `hil-sim replay` rebuilds
-/// exactly the pipeline that made a recording's reports.
+/// detector (ground truth or ONNX), heat spots mapped to the undistorted IR image, masks,
+/// frames checked against the calibrated sizes. Public so `hil-sim replay` rebuilds exactly
+/// the pipeline that made a recording's reports.
 pub fn build_box_pipeline(
     scenario: &Scenario,
     world: &Arc<World>,
     rig: &BoxRig,
     classes: &[String],
     untagged: Option<Arc<dyn crate::gt_detector::UntaggedSink>>,
-) -> Result<Pipeline, SimError> {
+) -> Result<BoxPipeline, SimError> {
     let stage = edge::stages::UndistortStage::new(&rig.rgb, 0.0).map_err(|e| SimError::Stage {
         device: rig.id,
         message: e.to_string(),
     })?;
     let k_image = stage.new_k;
-    let pipeline = Pipeline::new(PipelineConfig::default()).with_rgb_undistort(stage);
-    let pipeline = match scenario.detector.kind {
+    // Heat spots are found on the raw IR frame, their geometry mapped to the undistorted
+    // image (as `edge run` does for a calibrated IR lens).
+    let ir_stage = edge::stages::HeatSpotUndistort::new(&rig.ir);
+    let ir_k = ir_stage.new_k;
+    let pipeline = Pipeline::new(PipelineConfig::default())
+        .with_rgb_undistort(stage)
+        .with_ir_undistort(ir_stage);
+    let (pipeline, rgb_k) = match scenario.detector.kind {
         DetectorKind::Truth => {
             let truth = TruthDetector::new(
                 scenario.detector.clone(),
@@ -337,13 +372,13 @@ pub fn build_box_pipeline(
                 DetectorImage::Undistorted { k_new: k_image },
                 truth,
                 classes.to_vec(),
-                scenario.cameras.rgb_fps,
+                rig.timing.rgb,
             )
             .with_output_intrinsics(rig.rgb.k);
             if let Some(sink) = untagged {
                 det = det.with_untagged_counter(sink);
             }
-            pipeline.with_detector(Box::new(det))
+            (pipeline.with_detector(Box::new(det)), rig.rgb.k)
         }
         DetectorKind::Onnx => {
             let model = scenario.detector.model.clone().unwrap_or_default();
@@ -369,10 +404,15 @@ pub fn build_box_pipeline(
                     device: rig.id,
                     source,
                 })?;
-            pipeline.with_detector(Box::new(det))
+            // The model sees the undistorted image of the stage's new camera matrix.
+            (pipeline.with_detector(Box::new(det)), k_image)
         }
     };
-    Ok(pipeline)
+    Ok(BoxPipeline {
+        pipeline,
+        rgb_k,
+        ir_k,
+    })
 }
 
 /// The workspace root (where `testdata/` lives).
@@ -427,7 +467,15 @@ async fn supervise_box(
         let (ir_tx, ir_src) = frame_channel(CameraKind::Ir, 4);
         *ctl.senders.lock().unwrap_or_else(|p| p.into_inner()) = Some((rgb_tx, ir_tx));
         let sink: Arc<dyn crate::gt_detector::UntaggedSink> = ctl.clone();
-        let mut pipeline = build_box_pipeline(&scenario, &world, &ctl.rig, &classes, Some(sink))?;
+        let built = build_box_pipeline(&scenario, &world, &ctl.rig, &classes, Some(sink))?;
+        // Hello says the intrinsics the reports are in (undistorted), the site file's pose.
+        let rgb_calibration = device
+            .as_ref()
+            .map(|d| built.announced(CameraKind::Rgb, &d.rgb.to_calibration()));
+        let ir_calibration = device
+            .as_ref()
+            .map(|d| built.announced(CameraKind::Ir, &d.ir.to_calibration()));
+        let mut pipeline = built.pipeline;
         let processor = move |frame: &Frame| {
             pipeline
                 .process(frame)
@@ -461,8 +509,8 @@ async fn supervise_box(
             device: id,
             key: key.clone(),
             link,
-            rgb_calibration: device.as_ref().map(|d| d.rgb.to_calibration()),
-            ir_calibration: device.as_ref().map(|d| d.ir.to_calibration()),
+            rgb_calibration,
+            ir_calibration,
             classes: classes.clone(),
             sources: vec![
                 Box::new(rgb_src.with_name(format!("box{id}-rgb"))),
@@ -766,10 +814,21 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     let mut healths = BTreeMap::new();
     for (r, (rgb_r, ir_r)) in rigs.iter().zip(renderers) {
         let spec = scenario.box_spec(r.id);
-        let box_clock = Arc::new(OffsetClock {
-            inner: clock.clone(),
-            offset_us: AtomicI64::new(spec.clock_offset_ms * 1000),
-        });
+        let box_clock = Arc::new(BoxClock::new(
+            clock.clone(),
+            scenario.start_time_us,
+            spec.clock_offset_ms * 1000,
+            r.timing.clock_drift_ppm,
+        ));
+        tracing::info!(
+            box_id = r.id,
+            rgb_phase_ms = r.timing.rgb.phase_s * 1e3,
+            ir_phase_ms = r.timing.ir.phase_s * 1e3,
+            rgb_period_ms = r.timing.rgb.period_s * 1e3,
+            ir_period_ms = r.timing.ir.period_s * 1e3,
+            clock_drift_ppm = r.timing.clock_drift_ppm,
+            "box timing"
+        );
         let Some(relay) = relays.get(&r.id).cloned() else {
             continue;
         };

@@ -1,6 +1,6 @@
 //! The site config the host reads, generated from a scenario: site origin, one
-//! `[[devices]]` entry per box with its key, link and the calibration and pose of both
-//! cameras, the host's class lists, and the CO2 machinery kinds. Written as `site.toml`
+//! `[[devices]]` entry per box with its key, link and the calibration and *surveyed* pose
+//! of both cameras (the true poses with the scenario's `[survey]` error), the host's class lists, and the CO2 machinery kinds. Written as `site.toml`
 //! text and parsed by `site::SiteConfig`, so the simulator exercises the real loader.
 
 use std::collections::BTreeMap;
@@ -151,8 +151,14 @@ pub fn site_toml(scenario: &Scenario, rigs: &[BoxRig], links: &BTreeMap<u16, Lin
                 let _ = writeln!(out, "link = {{ tcp = \"127.0.0.1:7700\" }}");
             }
         }
-        camera_table(&mut out, "devices.rgb", &rig.rgb, &rig.site_from_rgb);
-        camera_table(&mut out, "devices.ir", &rig.ir, &rig.site_from_ir);
+        // The surveyed poses, not the true ones the renderer uses (`[survey]` error).
+        camera_table(
+            &mut out,
+            "devices.rgb",
+            &rig.rgb,
+            &rig.surveyed_site_from_rgb,
+        );
+        camera_table(&mut out, "devices.ir", &rig.ir, &rig.surveyed_site_from_ir);
         let _ = writeln!(out, "[devices.edge]\nclasses = {}", list(&classes));
         let _ = writeln!(
             out,
@@ -211,7 +217,7 @@ mod tests {
     use std::path::Path;
 
     #[test]
-    fn calm_site_loads_with_the_rig_poses_and_keys() {
+    fn calm_site_loads_with_the_surveyed_poses_and_keys() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/calm.toml");
         let s = Scenario::load(&path).unwrap();
         let rigs = build_rigs(&s);
@@ -220,10 +226,25 @@ mod tests {
         for (d, r) in cfg.devices.iter().zip(&rigs) {
             assert_eq!(d.id, r.id);
             assert_eq!(d.key().as_bytes(), device_key(s.seed, r.id).as_bytes());
-            let pose = d.site_from_rgb().unwrap();
-            let dt = (pose.translation.vector - r.site_from_rgb.translation.vector).norm();
-            let dr = pose.rotation.angle_to(&r.site_from_rgb.rotation);
-            assert!(dt < 1e-9 && dr < 1e-9, "pose round trip: {dt} m, {dr} rad");
+            for (pose, surveyed, truth) in [
+                (
+                    d.site_from_rgb().unwrap(),
+                    r.surveyed_site_from_rgb,
+                    r.site_from_rgb,
+                ),
+                (
+                    d.site_from_ir().unwrap(),
+                    r.surveyed_site_from_ir,
+                    r.site_from_ir,
+                ),
+            ] {
+                let dt = (pose.translation.vector - surveyed.translation.vector).norm();
+                let dr = pose.rotation.angle_to(&surveyed.rotation);
+                assert!(dt < 1e-9 && dr < 1e-9, "pose round trip: {dt} m, {dr} rad");
+                // The site file is the survey, not the truth.
+                let dt = (pose.translation.vector - truth.translation.vector).norm();
+                assert!(dt > 1e-4, "site file pose equals the true pose");
+            }
             assert_eq!(d.rgb_camera(), r.rgb);
         }
         assert_eq!(
