@@ -589,16 +589,18 @@ mod tests {
         ) - want)
             .norm();
         assert!(raw_err > 5.0, "raw centroid only {raw_err} px off");
-        // The box holds the undistorted disc.
+        // The box is the undistorted disc's (the heat stage's box covers the hot regions,
+        // which stop within a pixel of the disc's rim).
         let r_px = radius_n * new_k.fx;
-        let b = spot.bbox_px;
-        assert!(
-            b[0] as f64 <= want.x - r_px
-                && b[2] as f64 >= want.x + r_px
-                && b[1] as f64 <= want.y - r_px
-                && b[3] as f64 >= want.y + r_px,
-            "box {b:?} does not hold the disc at {want} r {r_px}"
-        );
+        let b = spot.bbox_px.map(f64::from);
+        let disc = [want.x - r_px, want.y - r_px, want.x + r_px, want.y + r_px];
+        for (i, (got, edge)) in b.iter().zip(disc).enumerate() {
+            let outward = if i < 2 { edge - got } else { got - edge };
+            assert!(
+                (-1.0..3.0).contains(&outward),
+                "box {b:?} vs disc {disc:?} (edge {i})"
+            );
+        }
         // The wire form is normalised by the same image size the intrinsics are for.
         assert_eq!(c.image_size, [640, 512]);
     }

@@ -5,10 +5,9 @@
 //! drifting clock; see [`crate::schedule`]).
 
 use crate::scenario::{BoxSpec, CameraModelSpec, Layout, Scenario, SurveySpec};
-use crate::schedule::BoxTiming;
+use crate::schedule::{normal, rng_for, BoxTiming};
 use geometry::nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 use geometry::{Camera, Distortion, Intrinsics, Iso3};
-use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// One virtual camera box.
@@ -33,12 +32,8 @@ pub struct BoxRig {
     pub spec: BoxSpec,
 }
 
-/// One standard normal draw (Box–Muller).
-fn normal(rng: &mut ChaCha8Rng) -> f64 {
-    let u1: f64 = rng.random_range(1e-12..1.0);
-    let u2: f64 = rng.random_range(0.0..1.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-}
+/// Purpose word of the survey's generator (`schedule::rng_for`).
+const SURVEY: u64 = 0x7375_7276_6579_0004;
 
 /// A small rigid error: rotation vector and translation with per-axis σ (radians, metres).
 fn small_error(rng: &mut ChaCha8Rng, rot_sigma_rad: f64, trans_sigma_m: f64) -> Iso3 {
@@ -63,7 +58,7 @@ pub fn surveyed_poses(
     site_from_rgb: &Iso3,
     site_from_ir: &Iso3,
 ) -> (Iso3, Iso3) {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7375_7276_6579_0000 ^ id as u64);
+    let mut rng = rng_for(seed, SURVEY, id as u64);
     let mast = small_error(
         &mut rng,
         survey.rotation_sigma_deg.to_radians(),

@@ -57,8 +57,10 @@ impl CameraSchedule {
             CameraName::Rgb => 0u64,
             CameraName::Ir => 1u64,
         };
-        let mut rng = ChaCha8Rng::seed_from_u64(
-            scenario.seed ^ 0x7363_6865_6400_0000 ^ ((box_id as u64) << 8) ^ cam_bit,
+        let mut rng = rng_for(
+            scenario.seed,
+            CAMERA_SCHEDULE,
+            ((box_id as u64) << 1) | cam_bit,
         );
         let u: f64 = rng.random_range(0.0..1.0);
         let rate_error = normal(&mut rng) * c.rate_error_ppm * 1e-6;
@@ -85,8 +87,7 @@ impl CameraSchedule {
         if self.jitter_sigma_s == 0.0 {
             return 0.0;
         }
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(self.jitter_seed ^ k.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut rng = rng_for(self.jitter_seed, FRAME_JITTER, k);
         let limit = MAX_JITTER_PERIODS * self.period_s;
         (normal(&mut rng) * self.jitter_sigma_s).clamp(-limit, limit)
     }
@@ -105,8 +106,7 @@ impl BoxTiming {
     /// The timing of box `box_id` in `scenario` (deterministic in its seed; a
     /// `[[boxes]] clock_drift_ppm` overrides the drawn drift).
     pub fn for_box(scenario: &Scenario, box_id: u16) -> Self {
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(scenario.seed ^ 0x6472_6966_7400_0000 ^ box_id as u64);
+        let mut rng = rng_for(scenario.seed, BOX_DRIFT, box_id as u64);
         let drawn = normal(&mut rng) * scenario.cameras.clock_drift_ppm;
         Self {
             rgb: CameraSchedule::for_camera(scenario, box_id, CameraName::Rgb),
@@ -165,8 +165,23 @@ impl Clock for BoxClock {
     }
 }
 
+/// A generator for one (seed, purpose, item) triple: the three words make the 256-bit key,
+/// so no two triples share a stream (XOR-mixing small ids into the seed would).
+pub fn rng_for(seed: u64, purpose: u64, item: u64) -> ChaCha8Rng {
+    let mut key = [0u8; 32];
+    key[..8].copy_from_slice(&seed.to_le_bytes());
+    key[8..16].copy_from_slice(&purpose.to_le_bytes());
+    key[16..24].copy_from_slice(&item.to_le_bytes());
+    ChaCha8Rng::from_seed(key)
+}
+
+/// Purpose words of [`rng_for`].
+const CAMERA_SCHEDULE: u64 = 0x7363_6865_6400_0001;
+const BOX_DRIFT: u64 = 0x6472_6966_7400_0002;
+const FRAME_JITTER: u64 = 0x6a69_7474_6572_0003;
+
 /// One standard normal draw (Box–Muller).
-fn normal(rng: &mut ChaCha8Rng) -> f64 {
+pub fn normal(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = rng.random_range(1e-12..1.0);
     let u2: f64 = rng.random_range(0.0..1.0);
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
