@@ -729,7 +729,7 @@ impl Scenario {
         }
         for b in &self.boxes {
             if let Some(d) = b.clock_drift_ppm {
-                if !(d.abs() <= 1e5) {
+                if !(-1e5..=1e5).contains(&d) {
                     return Err(bad(
                         "boxes.clock_drift_ppm",
                         format!("box {}: must be within ±100000, got {d}", b.id),
