@@ -1,8 +1,9 @@
 //! The ground-truth detector plugged into the real edge pipeline through the edge's
 //! `ObjectDetector` trait: it reads the frame tag from the image it is given, looks the
 //! instant up in the world, projects the true actors into that image and returns their
-//! boxes with the scenario's errors (see [`crate::truth::TruthDetector`]). Objects under sun
-//! glare (saturated pixels at the box centre) are missed, as a real detector would.
+//! visible boxes with the measured errors of the real detector (see
+//! [`crate::truth::TruthDetector`]). Objects under sun glare (saturated pixels at the box
+//! centre) are missed, as a real detector would.
 
 use std::sync::Arc;
 
@@ -122,14 +123,8 @@ impl GroundTruthDetector {
             }
             DetectorImage::Raw => {
                 let view = &self.view;
-                self.truth.detect_with(
-                    view,
-                    |a| crate::truth::distorted_box(view, a),
-                    w,
-                    h,
-                    &actors,
-                    index,
-                )
+                self.truth
+                    .detect_with(view, |p| view.project(p), w, h, &actors, index)
             }
         };
         dets.retain(|d| {
@@ -200,15 +195,11 @@ waypoints = [[6.0, 6.0], [14.0, 10.0]]
         let rig = &build_rigs(&s)[0];
         let view = View::new(rig.rgb, rig.site_from_rgb);
         let renderer = Renderer::new_rgb(view.clone(), &s.site);
-        let frame_index = 17;
-        let t = frame_index as f64 / s.cameras.rgb_fps;
-        let mut img = renderer.render_rgb(&world.state_at(t), 1);
-        crate::tag::stamp(&mut img, frame_index);
         let stage = edge::stages::UndistortStage::new(&rig.rgb, 0.0).unwrap();
-        let undistorted = stage.apply(&img);
         let (k_new, _) = geometry::undistort::new_camera_matrix(&rig.rgb, 0.0, (480, 270));
         let spec = DetectorSpec {
-            box_noise_px: 0.0,
+            box_noise_px: Some(0.0),
+            false_positives_per_frame: 0.0,
             ..DetectorSpec::default()
         };
         let mut det = GroundTruthDetector::new(
@@ -219,12 +210,28 @@ waypoints = [[6.0, 6.0], [14.0, 10.0]]
             vec!["worker".into()],
             s.cameras.rgb_fps,
         );
-        let d = det.detect(&undistorted).unwrap();
+        // The worker is detected with the curve's recall: the first frame from 17 on that
+        // has it.
+        let (t, undistorted, d) = (17..60)
+            .find_map(|frame_index: u64| {
+                let t = frame_index as f64 / s.cameras.rgb_fps;
+                let mut img = renderer.render_rgb(&world.state_at(t), 1);
+                crate::tag::stamp(&mut img, frame_index);
+                let undistorted = stage.apply(&img);
+                let d = det.detect(&undistorted).unwrap();
+                (!d.is_empty()).then_some((t, undistorted, d))
+            })
+            .expect("the worker is detected in one of 43 frames");
         assert_eq!(det.untagged_frames, 0, "tag must survive undistortion");
         assert_eq!(d.len(), 1);
         let exact = crate::truth::undistorted_box(&view, &world.state_at(t)[0], &k_new).unwrap();
+        // The visible box of an unoccluded worker is its projected box, up to the sampling.
         for (got, want) in d[0].bbox_px.iter().zip(exact) {
-            assert!((*got as f64 - want).abs() < 1e-3);
+            assert!(
+                (*got as f64 - want).abs() < 0.5,
+                "{:?} vs {exact:?}",
+                d[0].bbox_px
+            );
         }
         // The worker's pixels in the undistorted image are where the box says (vest colour,
         // not ground): the rendered image and the truth agree through the real remap.

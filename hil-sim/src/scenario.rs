@@ -364,16 +364,31 @@ pub struct DetectorSpec {
     /// ONNX model path (relative to the workspace root), for `kind = "onnx"`.
     #[serde(default)]
     pub model: Option<PathBuf>,
-    /// Standard deviation of each box edge, pixels.
-    #[serde(default = "default_noise_px")]
-    pub box_noise_px: f64,
-    /// Probability that a visible object is not detected in a frame.
+    /// Measured curve of the real detector (recall, box-edge σ and score by object height in
+    /// model-input pixels) the truth detector follows (default `yolox_nano_416`).
+    #[serde(default)]
+    pub model_curve: ModelCurve,
+    /// Model input side, pixels: image px × `input_size_px / max(width, height)` = model px
+    /// (416).
+    #[serde(default = "default_input_size_px")]
+    pub input_size_px: u32,
+    /// σ of every box edge in pixels of the detector's image, overriding the curve's
+    /// size-dependent σ (default: unset, the curve).
+    #[serde(default)]
+    pub box_noise_px: Option<f64>,
+    /// Probability that a visible object is not detected in a frame, on top of the curve's
+    /// misses (0).
     #[serde(default)]
     pub miss_rate: f64,
-    /// Expected false detections per frame (Poisson).
-    #[serde(default)]
+    /// Expected false detections per RGB frame (Poisson, 0.1).
+    #[serde(default = "default_false_positives")]
     pub false_positives_per_frame: f64,
-    /// Share of an object that must be unoccluded for it to be detected.
+    /// Probability that a machine detection takes another of the site's machine classes
+    /// (0.03).
+    #[serde(default = "default_class_confusion")]
+    pub class_confusion: f64,
+    /// Share of an object's surface samples that must be unoccluded and in the image for it
+    /// to be detected (0.3).
     #[serde(default = "default_min_visible")]
     pub min_visible: f64,
 }
@@ -383,19 +398,37 @@ impl Default for DetectorSpec {
         Self {
             kind: DetectorKind::Truth,
             model: None,
-            box_noise_px: default_noise_px(),
+            model_curve: ModelCurve::default(),
+            input_size_px: default_input_size_px(),
+            box_noise_px: None,
             miss_rate: 0.0,
-            false_positives_per_frame: 0.0,
+            false_positives_per_frame: default_false_positives(),
+            class_confusion: default_class_confusion(),
             min_visible: default_min_visible(),
         }
     }
 }
 
-fn default_noise_px() -> f64 {
-    1.0
+fn default_input_size_px() -> u32 {
+    416
+}
+fn default_false_positives() -> f64 {
+    0.1
+}
+fn default_class_confusion() -> f64 {
+    0.03
 }
 fn default_min_visible() -> f64 {
     0.3
+}
+
+/// A measured detector curve built into the simulator (`hil-sim/data/`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ModelCurve {
+    /// YOLOX-nano at 416 px (`hil-sim/data/detector_yolox_nano_416.csv`).
+    #[default]
+    #[serde(rename = "yolox_nano_416")]
+    YoloxNano416,
 }
 
 /// Which detector the boxes run.
@@ -643,6 +676,27 @@ impl Scenario {
         let d = &self.detector;
         if !(0.0..=1.0).contains(&d.miss_rate) {
             return Err(bad("detector.miss_rate", "must be within 0..=1".into()));
+        }
+        if !(0.0..=1.0).contains(&d.class_confusion) {
+            return Err(bad(
+                "detector.class_confusion",
+                "must be within 0..=1".into(),
+            ));
+        }
+        if !(d.false_positives_per_frame >= 0.0 && d.false_positives_per_frame.is_finite()) {
+            return Err(bad(
+                "detector.false_positives_per_frame",
+                "must be a finite number >= 0".into(),
+            ));
+        }
+        if d.box_noise_px.is_some_and(|s| !(s >= 0.0 && s.is_finite())) {
+            return Err(bad(
+                "detector.box_noise_px",
+                "must be a finite number >= 0".into(),
+            ));
+        }
+        if d.input_size_px == 0 {
+            return Err(bad("detector.input_size_px", "must be > 0".into()));
         }
         if d.kind == DetectorKind::Onnx && d.model.is_none() {
             return Err(bad(
