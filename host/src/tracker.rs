@@ -8,7 +8,12 @@ use nalgebra::{Matrix3, Matrix3x6, Matrix6, Vector3, Vector6};
 /// One measurement for the tracker: a fused 3D fix.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Measurement {
+    /// Site class the detector gave (the track's class is the majority over its fixes).
     pub class: String,
+    /// Association group: measurements and tracks of one group may match. Machine classes
+    /// share one group (a detector mislabels an excavator as a truck now and then); every
+    /// other class is its own group.
+    pub group: String,
     pub point_m: Vector3<f64>,
     pub cov_m2: Matrix3<f64>,
     pub views: u32,
@@ -72,7 +77,12 @@ impl Default for TrackerParams {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Track {
     pub id: u64,
+    /// The class most of its fixes had.
     pub class: String,
+    /// Association group (see [`Measurement::group`]).
+    pub group: String,
+    /// Fixes per detected class.
+    pub class_votes: std::collections::BTreeMap<String, u32>,
     /// State `[x y z vx vy vz]` in the site frame.
     pub x: Vector6<f64>,
     pub p: Matrix6<f64>,
@@ -231,16 +241,16 @@ impl Tracker {
             track_of_measurement: vec![0; measurements.len()],
             died: Vec::new(),
         };
-        let mut classes: Vec<&str> = measurements.iter().map(|m| m.class.as_str()).collect();
-        classes.sort_unstable();
-        classes.dedup();
+        let mut groups: Vec<&str> = measurements.iter().map(|m| m.group.as_str()).collect();
+        groups.sort_unstable();
+        groups.dedup();
         let mut new_tracks = Vec::new();
-        for class in classes {
+        for group in groups {
             let mi: Vec<usize> = (0..measurements.len())
-                .filter(|&i| measurements[i].class == class)
+                .filter(|&i| measurements[i].group == group)
                 .collect();
             let ti: Vec<usize> = (0..self.tracks.len())
-                .filter(|&i| self.tracks[i].class == class)
+                .filter(|&i| self.tracks[i].group == group)
                 .collect();
             let preds: Vec<Prior> = ti
                 .iter()
@@ -319,6 +329,16 @@ impl Tracker {
                 track.last_seen_us = track.last_seen_us.max(time_us);
                 track.hits += 1;
                 track.views = m.views;
+                *track.class_votes.entry(m.class.clone()).or_insert(0) += 1;
+                if let Some((c, _)) = track
+                    .class_votes
+                    .iter()
+                    .max_by_key(|(c, n)| (**n, std::cmp::Reverse(c.as_str())))
+                {
+                    if *c != track.class {
+                        track.class = c.clone();
+                    }
+                }
                 if track.hits >= self.params.confirm_hits {
                     track.confirmed = true;
                 }
@@ -344,7 +364,7 @@ impl Tracker {
                         .map(|&t| &self.tracks[t])
                         .chain(new_tracks.iter())
                         .any(|t| {
-                            t.class == meas.class
+                            t.group == meas.group
                                 && (t.position() - meas.point_m).xy().norm()
                                     < 3.0 * meas.extent_m.min(t.extent_m)
                         });
@@ -364,6 +384,8 @@ impl Tracker {
                 new_tracks.push(Track {
                     id,
                     class: meas.class.clone(),
+                    group: meas.group.clone(),
+                    class_votes: [(meas.class.clone(), 1)].into_iter().collect(),
                     x,
                     p,
                     time_us,
@@ -391,7 +413,7 @@ impl Tracker {
             .map(|a| {
                 self.tracks.iter().any(|b| {
                     a.id != b.id
-                        && a.class == b.class
+                        && a.group == b.group
                         && (b.first_seen_us, b.id) < (a.first_seen_us, a.id)
                         && (a.position() - b.position()).norm()
                             < self.params.merge_distance_m.max(a.extent_m.min(b.extent_m))
@@ -453,6 +475,7 @@ mod tests {
     fn meas(x: f64, y: f64, t: u64) -> Measurement {
         Measurement {
             class: "worker".into(),
+            group: "worker".into(),
             point_m: Vector3::new(x, y, 0.0),
             cov_m2: Matrix3::identity() * 0.01,
             views: 2,

@@ -206,6 +206,7 @@ fn single_view_ground_fix_within_30_cm_at_30_m() {
             view: 0,
             time_us: 0,
             class: "worker".into(),
+            group: "worker".into(),
             on_ground: true,
             centre: foot,
             foot,

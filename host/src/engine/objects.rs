@@ -29,7 +29,7 @@ impl Engine {
         let seeds = seeded
             .iter()
             .map(|t| Seed {
-                class: t.class.clone(),
+                group: t.group.clone(),
                 point_m: self.tracker.predicted_position(t, t_us),
                 velocity_m_s: t.velocity(),
                 time_us: t_us,
@@ -73,6 +73,7 @@ impl Engine {
                 }
             }
             measurements.push(Measurement {
+                group: self.group_of(&fix.class),
                 class: fix.class.clone(),
                 point_m: fix.point_m,
                 cov_m2: fix.cov_m2,

@@ -23,7 +23,20 @@ pub(super) struct SetRays {
     pub moving: Vec<(u16, usize)>,
 }
 
+/// The association group all machine classes share.
+const MACHINE_GROUP: &str = "machine";
+
 impl Engine {
+    /// Association group of a site class: machines are one group (a detector mislabels one
+    /// machine class as another now and then; the track keeps the majority class), every
+    /// other class its own.
+    pub(super) fn group_of(&self, class: &str) -> String {
+        match self.kind_of(class) {
+            ObjectKind::Machine => MACHINE_GROUP.to_string(),
+            _ => class.to_string(),
+        }
+    }
+
     /// Footprint radius of an object kind: the box bottom sees its near edge, metres.
     pub(super) fn footprint_radius_m(kind: ObjectKind) -> f64 {
         match kind {
@@ -76,6 +89,7 @@ impl Engine {
                 out.objects.push(Observation {
                     view: vi,
                     time_us,
+                    group: self.group_of(class),
                     class: class.clone(),
                     // Everything the detector boxes stands on the ground.
                     on_ground: true,
@@ -94,6 +108,7 @@ impl Engine {
                     view: vi,
                     time_us,
                     class: "heat".into(),
+                    group: "heat".into(),
                     on_ground: false,
                     centre: ray,
                     foot: ray,

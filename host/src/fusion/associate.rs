@@ -19,6 +19,9 @@ pub struct Observation {
     pub time_us: u64,
     /// Site class name.
     pub class: String,
+    /// Association group: observations of one group may be one object (all machine classes
+    /// share a group, since detectors confuse them; other classes are their own group).
+    pub group: String,
     /// Stands on the ground (workers, machines, equipment): ground fix from the box bottom.
     pub on_ground: bool,
     /// Ray through the box centre (or heat-spot centroid).
@@ -98,7 +101,8 @@ impl Observation {
 /// `time_us` and its velocity, so that it can be placed at each view's own capture time.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Seed {
-    pub class: String,
+    /// Association group of the track (see [`Observation::group`]).
+    pub group: String,
     pub point_m: Vector3<f64>,
     pub velocity_m_s: Vector3<f64>,
     /// Instant of `point_m`, host clock, UTC µs.
@@ -155,12 +159,12 @@ fn horizontal(v: Vector3<f64>) -> Vector3<f64> {
 /// different views join through its track rather than through each other (what keeps two
 /// close workers apart); each view is compared with the track at that view's capture time.
 pub fn associate(obs: &[Observation], p: &AssocParams, seeds: &[Seed]) -> Vec<Cluster> {
-    let mut classes: Vec<&str> = obs.iter().map(|o| o.class.as_str()).collect();
-    classes.sort_unstable();
-    classes.dedup();
+    let mut groups: Vec<&str> = obs.iter().map(|o| o.group.as_str()).collect();
+    groups.sort_unstable();
+    groups.dedup();
     let mut out = Vec::new();
-    for class in classes {
-        let idx: Vec<usize> = (0..obs.len()).filter(|&i| obs[i].class == class).collect();
+    for group in groups {
+        let idx: Vec<usize> = (0..obs.len()).filter(|&i| obs[i].group == group).collect();
         let mut views: Vec<usize> = idx.iter().map(|&i| obs[i].view).collect();
         views.sort_unstable();
         views.dedup();
@@ -170,7 +174,7 @@ pub fn associate(obs: &[Observation], p: &AssocParams, seeds: &[Seed]) -> Vec<Cl
         let mut clusters: Vec<Building> = seeds
             .iter()
             .enumerate()
-            .filter(|(_, s)| s.class == class)
+            .filter(|(_, s)| s.group == group)
             .map(|(k, _)| (Vec::new(), None, Some(k)))
             .collect();
         for view in views {
@@ -323,7 +327,19 @@ fn pair_cost(
 /// that is not on the ground).
 pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> Option<Fix> {
     let members: Vec<&Observation> = cluster.members.iter().map(|&i| &obs[i]).collect();
-    let first = members.first()?;
+    let first = *members.first()?;
+    // The class most views gave (ties: the first view's).
+    let class = members
+        .iter()
+        .map(|o| &o.class)
+        .max_by_key(|c| {
+            (
+                members.iter().filter(|o| &o.class == *c).count(),
+                std::cmp::Reverse(members.iter().position(|o| &o.class == *c)),
+            )
+        })
+        .unwrap_or(&first.class)
+        .clone();
     let rays: Vec<(Ray, f64)> = members.iter().map(|o| (o.centre, o.sigma_rad)).collect();
     let views = members.len() as u32;
     let triangulated = triangulate(&rays, p.min_angle_deg);
@@ -337,7 +353,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
             cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&cov_xy);
             cov[(2, 2)] = 0.05 * 0.05;
             return Some(Fix {
-                class: first.class.clone(),
+                class: class.clone(),
                 point_m: p.on_ground(Vector3::new(xy.x, xy.y, 0.0)),
                 centre_m: Some(axis),
                 cov_m2: cov,
@@ -359,7 +375,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
                 cov[(2, i)] = 0.0;
             }
             return Some(Fix {
-                class: first.class.clone(),
+                class: class.clone(),
                 point_m: p.on_ground(c),
                 centre_m: Some(c),
                 cov_m2: cov,
@@ -370,7 +386,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
             });
         }
         return Some(Fix {
-            class: first.class.clone(),
+            class: class.clone(),
             point_m: c,
             centre_m: Some(c),
             cov_m2: t.cov_m2,
@@ -408,7 +424,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
     let cov = info.try_inverse()?;
     let point = p.on_ground(cov * b);
     Some(Fix {
-        class: first.class.clone(),
+        class,
         point_m: point,
         centre_m: None,
         cov_m2: cov,
