@@ -5,12 +5,18 @@
 //!
 //! Every pixel is a ray cast from the camera centre through the pixel's *distorted*
 //! position (`Camera::unproject`), so the image carries the lens distortion the edge must
-//! remove. The static background (ground and sky) is cast once per camera; each frame only
-//! re-casts the pixels inside the actors' projected bounds.
+//! remove. The static background (ground and sky) is cast once per camera against the
+//! view's terrain (`geometry::terrain::Terrain::intersect_ray`), shaded by the ground's slope so
+//! relief shows in RGB; each frame only re-casts the pixels inside the actors' projected
+//! bounds, and keeps the ground where the terrain is nearer than the actor (a worker behind
+//! a pad edge).
 
 use crate::scenario::{Ground, SiteSpec};
 use crate::world::{ActorKind, ActorState, Shape};
+use std::sync::Arc;
+
 use geometry::nalgebra::{Point2, Point3, Vector3};
+use geometry::terrain::Terrain;
 use geometry::{Camera, Iso3};
 
 /// A ray-surface hit.
@@ -113,7 +119,7 @@ fn intersect_cylinder(
         if disc >= 0.0 {
             let t = (-b - disc.sqrt()) / a;
             let z = o.z + t * d.z;
-            if t > 1e-6 && (0.0..=h).contains(&z) {
+            if t > 1e-6 && (base.z..=base.z + h).contains(&z) {
                 let n = Vector3::new(ox + t * d.x, oy + t * d.y, 0.0) / r;
                 best = Some(Hit {
                     t_m: t,
@@ -305,14 +311,19 @@ pub fn projected_bounds(
     }
 }
 
-/// A camera placed in the site, with its per-pixel rays cached.
+/// A camera placed in the site, with its per-pixel rays cached, and the ground it looks at.
 #[derive(Debug, Clone)]
 pub struct View {
     pub camera: Camera,
     pub site_from_camera: Iso3,
     /// Unit ray in the site frame through each pixel's distorted position, row-major.
     rays: Vec<[f32; 3]>,
+    /// The ground (background casts, occlusion of actors by relief).
+    terrain: Arc<Terrain>,
 }
+
+/// Farthest ground a background ray is cast to, metres (beyond: sky).
+pub const MAX_GROUND_RANGE_M: f64 = 2000.0;
 
 impl View {
     /// Caches the rays of every pixel of `camera` at `site_from_camera`.
@@ -330,7 +341,26 @@ impl View {
             camera,
             site_from_camera,
             rays,
+            terrain: Arc::new(Terrain::default()),
         }
+    }
+
+    /// The same view over `terrain` (a new view is over flat ground at z = 0).
+    pub fn on_terrain(mut self, terrain: Arc<Terrain>) -> Self {
+        self.terrain = terrain;
+        self
+    }
+
+    /// The ground this view looks at.
+    pub fn terrain(&self) -> &Terrain {
+        &self.terrain
+    }
+
+    /// Distance along the unit ray `dir` from the camera centre to the ground, metres
+    /// (`None`: the ray meets no ground within [`MAX_GROUND_RANGE_M`]).
+    pub fn ground_distance_m(&self, dir: &Vector3<f64>) -> Option<f64> {
+        self.terrain
+            .intersect_ray_distance_m(&self.origin(), dir, MAX_GROUND_RANGE_M)
     }
 
     /// Camera centre in the site frame.
@@ -468,6 +498,13 @@ fn ground_rgb(ground: Ground, x: f64, y: f64, site: &SiteSpec) -> [f32; 3] {
     [base[0] * k, base[1] * k, base[2] * k]
 }
 
+/// Brightness of the ground under the sun relative to level ground (Lambert with the same
+/// ambient share as the actors), so a slope facing the sun is lighter and relief shows.
+fn ground_shade(terrain: &Terrain, x: f64, y: f64) -> f32 {
+    let lit = |n: &Vector3<f64>| 0.35 + 0.65 * n.dot(&sun()).max(0.0);
+    (lit(&terrain.normal_at(x, y)) / lit(&Vector3::z())) as f32
+}
+
 fn sky_rgb(dir_z: f64) -> [f32; 3] {
     let e = dir_z.clamp(0.0, 1.0) as f32;
     [150.0 - 60.0 * e, 190.0 - 40.0 * e, 235.0 - 10.0 * e]
@@ -490,7 +527,7 @@ fn actor_rgb(
         Part::HotSpot { index } => (index, true),
     };
     let a = &actors[index];
-    let z = origin.z + dir.z * hit.t_m;
+    let z = origin.z + dir.z * hit.t_m - a.position_in_site.z;
     let base: [f32; 3] = if hot {
         [90.0, 70.0, 60.0]
     } else {
@@ -535,9 +572,10 @@ fn actor_celsius(
             match a.kind {
                 ActorKind::Worker => {
                     let h = a.shape.height_m();
-                    if p.z > h - 0.25 {
+                    let z = p.z - a.position_in_site.z;
+                    if z > h - 0.25 {
                         34.0
-                    } else if p.z < 0.85 {
+                    } else if z < 0.85 {
                         27.5
                     } else {
                         a.body_c as f32
@@ -569,6 +607,8 @@ pub struct Renderer {
     pub view: View,
     background_rgb: Option<image::RgbImage>,
     background_c: Option<Vec<f32>>,
+    /// Distance to the ground along each pixel's ray, metres (infinite: sky).
+    ground_t_m: Vec<f32>,
     /// Standard deviation of the RGB sensor noise, grey levels.
     pub rgb_noise: f32,
     /// Standard deviation of the IR noise (NETD), °C.
@@ -576,24 +616,40 @@ pub struct Renderer {
 }
 
 impl Renderer {
+    /// Distance to the ground of every pixel's ray (infinite for sky), row-major.
+    fn cast_ground(view: &View) -> Vec<f32> {
+        let (w, h) = (view.camera.width as usize, view.camera.height as usize);
+        let mut out = Vec::with_capacity(w * h);
+        for v in 0..h {
+            for u in 0..w {
+                let t = view.ground_distance_m(&view.ray(u, v));
+                out.push(t.map_or(f32::INFINITY, |t| t as f32));
+            }
+        }
+        out
+    }
+
     /// A renderer for an RGB camera (background cast now).
     pub fn new_rgb(view: View, site: &SiteSpec) -> Self {
         let (w, h) = (view.camera.width, view.camera.height);
         let o = view.origin();
+        let ground_t_m = Self::cast_ground(&view);
         let mut img = image::RgbImage::new(w, h);
         for v in 0..h as usize {
             for u in 0..w as usize {
                 let d = view.ray(u, v);
-                let c = if d.z < -1e-6 {
-                    let t = -o.z / d.z;
-                    ground_rgb(site.ground, o.x + t * d.x, o.y + t * d.y, site)
+                let t = ground_t_m[v * w as usize + u] as f64;
+                let c = if t.is_finite() {
+                    let (x, y) = (o.x + t * d.x, o.y + t * d.y);
+                    let k = ground_shade(view.terrain(), x, y);
+                    ground_rgb(site.ground, x, y, site).map(|ch| ch * k)
                 } else {
                     sky_rgb(d.z)
                 };
                 img.put_pixel(
                     u as u32,
                     v as u32,
-                    image::Rgb([c[0] as u8, c[1] as u8, c[2] as u8]),
+                    image::Rgb(c.map(|ch| ch.clamp(0.0, 255.0) as u8)),
                 );
             }
         }
@@ -601,6 +657,7 @@ impl Renderer {
             view,
             background_rgb: Some(img),
             background_c: None,
+            ground_t_m,
             rgb_noise: 3.0,
             ir_noise_c: 0.05,
         }
@@ -610,12 +667,13 @@ impl Renderer {
     pub fn new_ir(view: View, site: &SiteSpec) -> Self {
         let (w, h) = (view.camera.width as usize, view.camera.height as usize);
         let o = view.origin();
+        let ground_t_m = Self::cast_ground(&view);
         let mut c = Vec::with_capacity(w * h);
         for v in 0..h {
             for u in 0..w {
                 let d = view.ray(u, v);
-                c.push(if d.z < -1e-6 {
-                    let t = -o.z / d.z;
+                let t = ground_t_m[v * w + u] as f64;
+                c.push(if t.is_finite() {
                     (site.ground_c + 3.0 * (ground_texture(o.x + t * d.x, o.y + t * d.y) - 0.5))
                         as f32
                 } else {
@@ -627,9 +685,15 @@ impl Renderer {
             view,
             background_rgb: None,
             background_c: Some(c),
+            ground_t_m,
             rgb_noise: 3.0,
             ir_noise_c: 0.05,
         }
+    }
+
+    /// Whether an actor hit at `t_m` along pixel `(u, v)`'s ray is in front of the ground.
+    fn before_ground(&self, u: usize, v: usize, t_m: f64) -> bool {
+        t_m < self.ground_t_m[v * self.view.camera.width as usize + u] as f64
     }
 
     /// Renders an RGB frame of `actors` (noise seeded by `seed`).
@@ -643,7 +707,9 @@ impl Renderer {
             for v in v0..v1 {
                 for u in u0..u1 {
                     let d = self.view.ray(u, v);
-                    if let Some(hit) = cast_among(&o, &d, actors, &near) {
+                    if let Some(hit) = cast_among(&o, &d, actors, &near)
+                        .filter(|hit| self.before_ground(u, v, hit.t_m))
+                    {
                         let c = actor_rgb(actors, &hit, &o, &d);
                         img.put_pixel(
                             u as u32,
@@ -678,7 +744,9 @@ impl Renderer {
             for v in v0..v1 {
                 for u in u0..u1 {
                     let d = self.view.ray(u, v);
-                    if let Some(hit) = cast_among(&o, &d, actors, &near) {
+                    if let Some(hit) = cast_among(&o, &d, actors, &near)
+                        .filter(|hit| self.before_ground(u, v, hit.t_m))
+                    {
                         c[v * w as usize + u] = actor_celsius(actors, &hit, &o, &d);
                     }
                 }
@@ -833,6 +901,102 @@ mod tests {
         let behind = worker_at(-5.0, 0.0);
         assert_eq!(projected_bounds(&behind, |p| view.project(p)).extent, None);
         assert_eq!(view.actor_bounds(&behind), None);
+    }
+
+    /// Flat ground with a 1 m high bank across x = 9.5 … 10.5 (1 m chamfers).
+    fn bank() -> Arc<Terrain> {
+        use geometry::terrain::{HeightGrid, Plane};
+        let (nx, ny) = (5, 41);
+        let mut h = vec![0.0; nx * ny];
+        for iy in 1..ny - 1 {
+            h[iy * nx + 2] = 1.0;
+        }
+        let grid = HeightGrid::new([8.0, -20.0], 1.0, nx, ny, h).unwrap();
+        Arc::new(Terrain::new(Plane::flat(0.0), Some(grid)).unwrap())
+    }
+
+    #[test]
+    fn relief_hides_what_is_behind_it_and_shades_the_slopes() {
+        let eye = Vector3::new(0.0, 0.0, 1.0);
+        let pose = look_at(eye, Vector3::new(15.0, 0.0, 0.6));
+        let view = View::new(camera([0.0; 5]), pose).on_terrain(bank());
+        let r = Renderer::new_ir(view.clone(), &site());
+        // A worker behind the bank: its legs are hidden, its head shows over the top.
+        let w = worker_at(14.0, 0.0);
+        let img = r.render_ir(std::slice::from_ref(&w), 3);
+        let at = |p: Vector3<f64>| {
+            let px = view.project(&p).unwrap();
+            img.celsius[px.y.round() as usize * 160 + px.x.round() as usize]
+        };
+        assert!(
+            (at(Vector3::new(14.0, 0.0, 0.3)) - 22.0).abs() < 3.0,
+            "legs show ground"
+        );
+        assert!(
+            (at(Vector3::new(14.0, 0.0, 1.6)) - 34.0).abs() < 0.5,
+            "head shows"
+        );
+        let seen = crate::truth::visible_fraction(&view, 0, std::slice::from_ref(&w));
+        let flat = View::new(camera([0.0; 5]), pose);
+        let seen_flat = crate::truth::visible_fraction(&flat, 0, std::slice::from_ref(&w));
+        assert!(seen < 0.6 && seen_flat > 0.9, "{seen} vs {seen_flat}");
+        // RGB: the bank's west face (turned away from the south-east sun) is darker than
+        // level ground, its east face lighter.
+        let high = look_at(Vector3::new(10.0, -12.0, 8.0), Vector3::new(10.0, 0.0, 0.0));
+        let rgb = Renderer::new_rgb(
+            View::new(camera([0.0; 5]), high).on_terrain(bank()),
+            &site(),
+        );
+        let mean = |x: f64| {
+            let (v, terrain) = (&rgb.view, bank());
+            let mut sum = 0.0;
+            for k in 0..41 {
+                let y = -4.0 + k as f64 * 0.2;
+                let px = v
+                    .project(&Vector3::new(x, y, terrain.height_at(x, y)))
+                    .unwrap();
+                let p = rgb
+                    .background_rgb
+                    .as_ref()
+                    .unwrap()
+                    .get_pixel(px.x as u32, px.y as u32);
+                sum += p.0.iter().map(|c| *c as f64).sum::<f64>();
+            }
+            sum
+        };
+        let (west, level, east) = (mean(9.5), mean(6.0), mean(10.5));
+        assert!(west < level && level < east, "{west} {level} {east}");
+    }
+
+    /// Writes one RGB frame of box 2 of the realistic scenario to `/tmp/terrain-frame.png`
+    /// and prints the background cast times (a look at the relief; not run by default).
+    #[test]
+    #[ignore]
+    fn write_a_realistic_frame() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/realistic.toml");
+        let s = crate::scenario::Scenario::load(&path).unwrap();
+        let world = crate::world::World::new(&s);
+        let rigs = crate::rig::build_rigs(&s);
+        for rig in &rigs {
+            let t0 = std::time::Instant::now();
+            let view = View::new(rig.rgb, rig.site_from_rgb).on_terrain(world.terrain().clone());
+            let t1 = std::time::Instant::now();
+            let r = Renderer::new_rgb(view, &s.site);
+            let t2 = std::time::Instant::now();
+            println!(
+                "box {}: rays {:.1} ms, background RGB {}x{} {:.1} ms",
+                rig.id,
+                (t1 - t0).as_secs_f64() * 1e3,
+                rig.rgb.width,
+                rig.rgb.height,
+                (t2 - t1).as_secs_f64() * 1e3
+            );
+            if rig.id == 5 {
+                let img = r.render_rgb(&world.state_at(10.0), 1);
+                img.save("/tmp/terrain-frame.png").unwrap();
+            }
+        }
     }
 
     #[test]

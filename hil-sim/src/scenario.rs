@@ -60,6 +60,9 @@ pub struct Scenario {
     pub faults: Vec<FaultSpec>,
     #[serde(default)]
     pub scoring: ScoringSpec,
+    /// The ground: base plane, concrete pads, trenches (default: flat at z = 0).
+    #[serde(default)]
+    pub terrain: TerrainSpec,
 }
 
 fn default_speed() -> f64 {
@@ -126,6 +129,160 @@ pub enum Ground {
     Gravel,
     Grass,
     Concrete,
+}
+
+/// `[terrain]`: the ground of the site — a base plane plus raised pads and sunken trenches,
+/// rasterised (`world::terrain_of`) into the height grid that the world, the renderer and
+/// the generated site file share. Absent: flat at z = 0.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TerrainSpec {
+    /// Height of the plane at the site origin, metres.
+    #[serde(default)]
+    pub z0_m: f64,
+    /// Slope of the plane along x (east), percent (1.5 = rises 1.5 cm per metre east).
+    #[serde(default)]
+    pub slope_x_pct: f64,
+    /// Slope of the plane along y (north), percent.
+    #[serde(default)]
+    pub slope_y_pct: f64,
+    /// Node spacing of the rasterised pads and trenches, metres.
+    #[serde(default = "default_terrain_cell")]
+    pub cell_m: f64,
+    /// Standard deviation of the surveyed heights the host gets (per grid node), metres.
+    #[serde(default = "default_survey_noise")]
+    pub survey_noise_m: f64,
+    #[serde(default)]
+    pub pads: Vec<PadSpec>,
+    #[serde(default)]
+    pub trenches: Vec<TrenchSpec>,
+}
+
+impl Default for TerrainSpec {
+    fn default() -> Self {
+        Self {
+            z0_m: 0.0,
+            slope_x_pct: 0.0,
+            slope_y_pct: 0.0,
+            cell_m: default_terrain_cell(),
+            survey_noise_m: default_survey_noise(),
+            pads: Vec::new(),
+            trenches: Vec::new(),
+        }
+    }
+}
+
+fn default_terrain_cell() -> f64 {
+    0.25
+}
+fn default_survey_noise() -> f64 {
+    0.02
+}
+fn default_pad_ramp() -> f64 {
+    0.3
+}
+fn default_trench_ramp() -> f64 {
+    0.2
+}
+
+/// `[[terrain.pads]]`: a raised rectangular concrete pad with a chamfered edge.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PadSpec {
+    /// Centre of the pad, metres.
+    pub center_m: [f64; 2],
+    /// `[length along yaw, width]` of the flat top, metres.
+    pub size_m: [f64; 2],
+    /// Height of the top above the plane, metres.
+    pub height_m: f64,
+    /// Rotation about z, degrees (0: length along +x).
+    #[serde(default)]
+    pub yaw_deg: f64,
+    /// Horizontal width of the chamfer from the top down to the plane, metres.
+    #[serde(default = "default_pad_ramp")]
+    pub ramp_m: f64,
+}
+
+/// `[[terrain.trenches]]`: a sunken straight strip.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrenchSpec {
+    /// Start of the centre line, metres.
+    pub from_m: [f64; 2],
+    /// End of the centre line, metres.
+    pub to_m: [f64; 2],
+    /// Width of the flat bottom, metres.
+    pub width_m: f64,
+    /// Depth of the bottom below the plane, metres.
+    pub depth_m: f64,
+    /// Horizontal width of each bank, metres.
+    #[serde(default = "default_trench_ramp")]
+    pub ramp_m: f64,
+}
+
+impl TerrainSpec {
+    /// Checks the values; `Err((field, message))`.
+    fn check(&self) -> Result<(), (String, String)> {
+        let finite = |field: &str, v: &[f64]| {
+            if v.iter().all(|x| x.is_finite()) {
+                Ok(())
+            } else {
+                Err((field.to_string(), "must be finite".to_string()))
+            }
+        };
+        finite(
+            "terrain",
+            &[
+                self.z0_m,
+                self.slope_x_pct,
+                self.slope_y_pct,
+                self.survey_noise_m,
+            ],
+        )?;
+        if !(0.05..=5.0).contains(&self.cell_m) {
+            return Err((
+                "terrain.cell_m".into(),
+                format!("must be within 0.05..=5 m, got {}", self.cell_m),
+            ));
+        }
+        if self.survey_noise_m < 0.0 {
+            return Err(("terrain.survey_noise_m".into(), "must be ≥ 0".into()));
+        }
+        for (i, p) in self.pads.iter().enumerate() {
+            let f = format!("terrain.pads[{i}]");
+            finite(
+                &f,
+                &[
+                    p.center_m[0],
+                    p.center_m[1],
+                    p.height_m,
+                    p.yaw_deg,
+                    p.ramp_m,
+                ],
+            )?;
+            if !(p.size_m.iter().all(|s| *s > 0.0 && s.is_finite()) && p.ramp_m >= 0.0) {
+                return Err((f, "size_m must be > 0 and ramp_m ≥ 0".into()));
+            }
+        }
+        for (i, t) in self.trenches.iter().enumerate() {
+            let f = format!("terrain.trenches[{i}]");
+            finite(
+                &f,
+                &[
+                    t.from_m[0],
+                    t.from_m[1],
+                    t.to_m[0],
+                    t.to_m[1],
+                    t.depth_m,
+                    t.ramp_m,
+                ],
+            )?;
+            if !(t.width_m > 0.0 && t.width_m.is_finite() && t.depth_m > 0.0 && t.ramp_m >= 0.0) {
+                return Err((f, "width_m and depth_m must be > 0 and ramp_m ≥ 0".into()));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Cameras of every box: layout and the two camera models.
@@ -649,6 +806,9 @@ impl Scenario {
                 "detector.model",
                 "kind = \"onnx\" needs a model path".into(),
             ));
+        }
+        if let Err((field, message)) = self.terrain.check() {
+            return Err(bad(&field, message));
         }
         for f in &self.faults {
             if f.box_id() == 0 || f.box_id() as usize > self.cameras.count {

@@ -330,7 +330,7 @@ pub fn build_box_pipeline(
                 classes.to_vec(),
                 scenario.seed ^ ((rig.id as u64) << 20),
             );
-            let view = View::new(rig.rgb, rig.site_from_rgb);
+            let view = View::new(rig.rgb, rig.site_from_rgb).on_terrain(world.terrain().clone());
             let mut det = GroundTruthDetector::new(
                 world.clone(),
                 view,
@@ -552,7 +552,11 @@ fn truth_obs(
             id: a.id,
             class: a.class.clone(),
             is_worker: a.kind == ActorKind::Worker,
-            position_in_site: [a.position_in_site.x, a.position_in_site.y, 0.0],
+            position_in_site: [
+                a.position_in_site.x,
+                a.position_in_site.y,
+                a.position_in_site.z,
+            ],
             views: n,
             in_view_for_s: if n > 0 { t_s - since } else { 0.0 },
         });
@@ -609,10 +613,17 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             .iter()
             .map(|r| {
                 let site = &scenario.site;
+                let terrain = world.terrain();
                 s.spawn(move || {
                     (
-                        Renderer::new_rgb(View::new(r.rgb, r.site_from_rgb), site),
-                        Renderer::new_ir(View::new(r.ir, r.site_from_ir), site),
+                        Renderer::new_rgb(
+                            View::new(r.rgb, r.site_from_rgb).on_terrain(terrain.clone()),
+                            site,
+                        ),
+                        Renderer::new_ir(
+                            View::new(r.ir, r.site_from_ir).on_terrain(terrain.clone()),
+                            site,
+                        ),
                     )
                 })
             })
@@ -840,7 +851,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     // Scoring loop.
     let views: Vec<View> = rigs
         .iter()
-        .map(|r| View::new(r.rgb, r.site_from_rgb))
+        .map(|r| View::new(r.rgb, r.site_from_rgb).on_terrain(world.terrain().clone()))
         .collect();
     let mut scorer = Scorer::new(
         scenario.scoring.match_gate_m,

@@ -1,7 +1,8 @@
 //! The site config the host reads, generated from a scenario: site origin, one
 //! `[[devices]]` entry per box with its key, link and the calibration and pose of both
-//! cameras, the host's class lists, and the CO2 machinery kinds. Written as `site.toml`
-//! text and parsed by `site::SiteConfig`, so the simulator exercises the real loader.
+//! cameras, the host's class lists, the CO2 machinery kinds and the surveyed terrain.
+//! Written as `site.toml` text and parsed by `site::SiteConfig`, so the simulator exercises
+//! the real loader.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -93,6 +94,58 @@ fn camera_table(out: &mut String, table: &str, cam: &Camera, pose: &Iso3) {
     );
 }
 
+/// The `[terrain]` table: the scenario's true terrain as a survey gives it — the plane exact,
+/// every grid node with Gaussian noise of `terrain.survey_noise_m` (deterministic in the
+/// seed). Nothing for flat ground at z = 0.
+fn terrain_table(out: &mut String, scenario: &Scenario) {
+    let terrain = match crate::world::terrain_of(&scenario.terrain) {
+        Ok(t) => t,
+        Err(e) => {
+            // Unreachable for a validated scenario; the host then sees flat ground.
+            let _ = writeln!(out, "# terrain does not rasterise: {e}\n");
+            return;
+        }
+    };
+    let p = terrain.plane();
+    if terrain.is_flat() && p.z0_m == 0.0 {
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "[terrain]\nplane = {{ z0_m = {:?}, slope_x = {:?}, slope_y = {:?} }}",
+        p.z0_m, p.slope_x, p.slope_y
+    );
+    let Some(g) = terrain.grid() else {
+        let _ = writeln!(out);
+        return;
+    };
+    let sigma = scenario.terrain.survey_noise_m;
+    let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed ^ 0x7465_7272_6169_6e00);
+    let mut gauss = || {
+        // Box–Muller on two uniforms in (0, 1].
+        let u1 = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+        let u2 = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+        (-2.0 * (1.0 - u1).ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    };
+    let [x0, y0] = g.origin_m();
+    let _ = writeln!(
+        out,
+        "[terrain.grid]\norigin_m = [{x0:?}, {y0:?}]\ncell_m = {:?}\nnx = {}\nny = {}\nheights_m = [",
+        g.cell_m(),
+        g.nx(),
+        g.ny()
+    );
+    for row in g.heights_m().chunks(g.nx()) {
+        let mut line = String::with_capacity(row.len() * 8);
+        for h in row {
+            let surveyed = h + if sigma > 0.0 { sigma * gauss() } else { 0.0 };
+            let _ = write!(line, "{surveyed:.4},");
+        }
+        let _ = writeln!(out, "{line}");
+    }
+    let _ = writeln!(out, "]\n");
+}
+
 /// The site file text for `scenario` with boxes `rigs` reaching the host at `links`.
 pub fn site_toml(scenario: &Scenario, rigs: &[BoxRig], links: &BTreeMap<u16, LinkAddr>) -> String {
     let s = &scenario.site;
@@ -131,6 +184,7 @@ pub fn site_toml(scenario: &Scenario, rigs: &[BoxRig], links: &BTreeMap<u16, Lin
         list(&machines),
         list(&equipment)
     );
+    terrain_table(&mut out, scenario);
     for rig in rigs {
         let key = device_key(scenario.seed, rig.id);
         let _ = writeln!(
@@ -209,6 +263,41 @@ mod tests {
     use super::*;
     use crate::rig::build_rigs;
     use std::path::Path;
+
+    #[test]
+    fn the_site_file_carries_the_surveyed_terrain() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/realistic.toml");
+        let mut s = Scenario::load(&path).unwrap();
+        let truth = crate::world::terrain_of(&s.terrain).unwrap();
+        let rigs = build_rigs(&s);
+        let (cfg, _) = site_config(&s, &rigs, &default_links(&s, &rigs)).unwrap();
+        let (mut n, mut sum2, mut worst) = (0, 0.0, 0.0_f64);
+        for k in 0..2000 {
+            let (x, y) = ((k % 50) as f64 + 0.37, (k / 50) as f64 + 0.21);
+            let e = cfg.terrain.height_at(x, y) - truth.height_at(x, y);
+            sum2 += e * e;
+            worst = worst.max(e.abs());
+            n += 1;
+        }
+        let rms = (sum2 / n as f64).sqrt();
+        // Off the grid the plane is exact; on it, 2 cm per node, averaged by the bilinear.
+        assert!(
+            rms > 0.002 && rms < 0.02 && worst < 0.1,
+            "rms {rms} worst {worst}"
+        );
+        // Without survey noise the host gets the truth to the written precision.
+        s.terrain.survey_noise_m = 0.0;
+        let (cfg, _) = site_config(&s, &rigs, &default_links(&s, &rigs)).unwrap();
+        for (x, y) in [(36.0, 12.0), (33.1, 9.6), (16.0, 30.0), (3.0, 3.0)] {
+            let e = cfg.terrain.height_at(x, y) - truth.height_at(x, y);
+            assert!(e.abs() < 1e-4, "{x},{y}: {e}");
+        }
+        // Flat scenarios write no terrain.
+        let calm =
+            Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/calm.toml"))
+                .unwrap();
+        assert!(!site_toml(&calm, &rigs, &default_links(&calm, &rigs)).contains("[terrain]"));
+    }
 
     #[test]
     fn calm_site_loads_with_the_rig_poses_and_keys() {

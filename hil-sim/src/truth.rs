@@ -11,7 +11,8 @@ use geometry::Intrinsics;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Share of an actor's sample points that `view` sees unoccluded and inside the image.
+/// Share of an actor's sample points that `view` sees unoccluded (by other actors or by the
+/// view's terrain) and inside the image.
 pub fn visible_fraction(view: &View, actor_index: usize, actors: &[ActorState]) -> f64 {
     let a = &actors[actor_index];
     // Sample points pulled slightly inside the shape so the actor's own surface does not hide them.
@@ -38,7 +39,10 @@ pub fn visible_fraction(view: &View, actor_index: usize, actors: &[ActorState]) 
                 }
             };
             idx != actor_index && hit.t_m < dist
-        });
+        }) || view
+            .terrain()
+            .intersect_ray_distance_m(&o, &dir, dist)
+            .is_some_and(|t| t < dist - 1e-3);
         if !blocked {
             seen += 1;
         }

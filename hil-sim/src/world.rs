@@ -1,10 +1,14 @@
 //! The simulated world and its ground truth: workers walking routes or random walks,
-//! machines driving while their engine runs, static equipment with hot spots. Every state
-//! is a pure function of the scenario, its seed and the simulated time, so frames rendered
-//! in any order, on any thread, agree with the truth used for scoring.
+//! machines driving while their engine runs, static equipment with hot spots, all standing
+//! on the terrain (the scenario's plane, pads and trenches rasterised by [`terrain_of`]).
+//! Every state is a pure function of the scenario, its seed and the simulated time, so
+//! frames rendered in any order, on any thread, agree with the truth used for scoring.
 
-use crate::scenario::{Scenario, WorkerSpec};
+use std::sync::Arc;
+
+use crate::scenario::{Scenario, TerrainSpec, WorkerSpec};
 use geometry::nalgebra::{Vector2, Vector3};
+use geometry::terrain::{HeightGrid, Plane, Terrain, TerrainError};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -54,7 +58,7 @@ pub struct ActorState {
     pub kind: ActorKind,
     /// Site class name (`worker`, `excavator`, `transformer`, …).
     pub class: String,
-    /// Centre of the footprint on the ground (z = 0), site frame, metres.
+    /// Centre of the footprint on the ground (z = terrain height there), site frame, metres.
     pub position_in_site: Vector3<f64>,
     /// Heading about z, radians (0 = +x).
     pub yaw_rad: f64,
@@ -152,7 +156,7 @@ struct ActorDef {
     engine_on_s: Vec<[f64; 2]>,
     engine_c: f64,
     fuel_rate_l_per_h: f64,
-    /// Hot spot relative to the footprint centre, in the actor frame.
+    /// Hot spot relative to the footprint centre on the ground, in the actor frame.
     hot_spot: Option<(Vector3<f64>, f64, f64)>,
 }
 
@@ -162,6 +166,7 @@ pub struct World {
     actors: Vec<ActorDef>,
     ambient_c: f64,
     duration_s: f64,
+    terrain: Arc<Terrain>,
 }
 
 /// Total true activity over a time span, the inputs of the truth CO2.
@@ -309,11 +314,23 @@ impl World {
                 }),
             });
         }
+        // The spec was checked by `Scenario::validate`; a spec built in code that does not
+        // rasterise is a bug, reported loudly instead of silently flattening the site.
+        let terrain = terrain_of(&scenario.terrain).unwrap_or_else(|e| {
+            tracing::error!("scenario terrain does not rasterise ({e}); using flat ground");
+            Terrain::default()
+        });
         Self {
             actors,
             ambient_c: scenario.site.ambient_c,
             duration_s: scenario.duration_s,
+            terrain: Arc::new(terrain),
         }
+    }
+
+    /// The true ground every actor stands on (shared with views and renderers).
+    pub fn terrain(&self) -> &Arc<Terrain> {
+        &self.terrain
     }
 
     /// Number of actors.
@@ -363,7 +380,7 @@ impl World {
             }
         };
         let yaw_rad = dir.y.atan2(dir.x);
-        let position_in_site = Vector3::new(pos.x, pos.y, 0.0);
+        let position_in_site = Vector3::new(pos.x, pos.y, self.terrain.height_at(pos.x, pos.y));
         let hot_spot = def.hot_spot.map(|(offset, radius_m, temperature_c)| {
             let (s, c) = yaw_rad.sin_cos();
             let rotated = Vector3::new(
@@ -414,6 +431,96 @@ impl World {
         }
         out
     }
+}
+
+/// The scenario's terrain: the plane, plus (when there are pads or trenches) a grid of
+/// `cell_m` over their bounding box with one empty cell of margin, so the grid meets the
+/// plane continuously. Overlapping pads: the highest counts; overlapping trenches: the
+/// deepest; a trench across a pad cuts into it.
+pub fn terrain_of(spec: &TerrainSpec) -> Result<Terrain, TerrainError> {
+    let plane = Plane {
+        z0_m: spec.z0_m,
+        slope_x: spec.slope_x_pct / 100.0,
+        slope_y: spec.slope_y_pct / 100.0,
+    };
+    let mut bounds = [f64::MAX, f64::MAX, f64::MIN, f64::MIN];
+    let mut grow = |x: f64, y: f64, r: f64| {
+        bounds = [
+            bounds[0].min(x - r),
+            bounds[1].min(y - r),
+            bounds[2].max(x + r),
+            bounds[3].max(y + r),
+        ];
+    };
+    for p in &spec.pads {
+        let r = 0.5 * p.size_m[0].hypot(p.size_m[1]) + p.ramp_m;
+        grow(p.center_m[0], p.center_m[1], r);
+    }
+    for t in &spec.trenches {
+        let r = 0.5 * t.width_m + t.ramp_m;
+        grow(t.from_m[0], t.from_m[1], r);
+        grow(t.to_m[0], t.to_m[1], r);
+    }
+    if spec.pads.is_empty() && spec.trenches.is_empty() {
+        return Terrain::new(plane, None);
+    }
+    let c = spec.cell_m;
+    let x0 = (bounds[0] / c).floor() * c - c;
+    let y0 = (bounds[1] / c).floor() * c - c;
+    let nx = ((bounds[2] - x0) / c).ceil() as usize + 2;
+    let ny = ((bounds[3] - y0) / c).ceil() as usize + 2;
+    let mut heights_m = Vec::with_capacity(nx * ny);
+    for iy in 0..ny {
+        for ix in 0..nx {
+            let (x, y) = (x0 + ix as f64 * c, y0 + iy as f64 * c);
+            heights_m.push(feature_height_m(spec, x, y));
+        }
+    }
+    Terrain::new(
+        plane,
+        Some(HeightGrid::new([x0, y0], c, nx, ny, heights_m)?),
+    )
+}
+
+/// Height of the pads and trenches above the plane at `(x, y)`, metres.
+fn feature_height_m(spec: &TerrainSpec, x: f64, y: f64) -> f64 {
+    // 1 on the top (bottom), falling linearly to 0 across the ramp of width `ramp`.
+    let profile = |outside_m: f64, ramp: f64| {
+        if outside_m <= 0.0 {
+            1.0
+        } else if ramp > 0.0 {
+            (1.0 - outside_m / ramp).max(0.0)
+        } else {
+            0.0
+        }
+    };
+    let mut pad: f64 = 0.0;
+    for p in &spec.pads {
+        let (s, co) = p.yaw_deg.to_radians().sin_cos();
+        let (dx, dy) = (x - p.center_m[0], y - p.center_m[1]);
+        let (lx, ly) = (co * dx + s * dy, -s * dx + co * dy);
+        let ox = (lx.abs() - p.size_m[0] / 2.0).max(0.0);
+        let oy = (ly.abs() - p.size_m[1] / 2.0).max(0.0);
+        let h = p.height_m * profile(ox.hypot(oy), p.ramp_m);
+        if h.abs() > pad.abs() {
+            pad = h;
+        }
+    }
+    let mut trench: f64 = 0.0;
+    for t in &spec.trenches {
+        let a = Vector2::new(t.from_m[0], t.from_m[1]);
+        let ab = Vector2::new(t.to_m[0], t.to_m[1]) - a;
+        let ap = Vector2::new(x, y) - a;
+        let f = if ab.norm_squared() > 1e-12 {
+            (ap.dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let dist = (ap - ab * f).norm();
+        let h = -t.depth_m * profile(dist - t.width_m / 2.0, t.ramp_m);
+        trench = trench.min(h);
+    }
+    pad + trench
 }
 
 fn worker_route(rng: &mut ChaCha8Rng, w: &WorkerSpec, area: [f64; 4], margin_s: f64) -> Route {
@@ -475,6 +582,87 @@ ir = {{ width = 32, height = 24, hfov_deg = 50.0 }}
         assert!((at10 - 10.0).abs() < 1e-9);
         let act = w.activity_until(60.0);
         assert!((act.machine_hours[0].1 - 15.0 / 3600.0).abs() < 1e-12);
+    }
+
+    const RELIEF: &str = r#"
+[terrain]
+z0_m = 0.5
+slope_x_pct = 2.0
+[[terrain.pads]]
+center_m = [20.0, 10.0]
+size_m = [4.0, 3.0]
+height_m = 0.4
+ramp_m = 0.4
+[[terrain.trenches]]
+from_m = [5.0, 20.0]
+to_m = [35.0, 20.0]
+width_m = 1.0
+depth_m = 0.6
+[[equipment]]
+kind = "transformer"
+position_m = [20.0, 10.0]
+size_m = [2.6, 1.8, 2.4]
+hot_spot = { offset_m = [0.6, 0.0, 2.75], radius_m = 0.35, temperature_c = 96.0 }
+[[workers]]
+waypoints = [[0.0, 5.0], [40.0, 5.0]]
+speed_m_s = 1.0
+"#;
+
+    #[test]
+    fn terrain_rasterises_pads_trenches_and_the_plane() {
+        let s = scenario(RELIEF);
+        let t = terrain_of(&s.terrain).unwrap();
+        let plane = |x: f64| 0.5 + 0.02 * x;
+        // Pad top (the whole flat top, corners included), half-way down the chamfer, beyond.
+        for (x, y) in [(20.0, 10.0), (21.9, 11.4), (18.1, 8.6)] {
+            assert!(
+                (t.height_at(x, y) - (plane(x) + 0.4)).abs() < 1e-9,
+                "{x},{y}"
+            );
+        }
+        assert!((t.height_at(22.2, 10.0) - (plane(22.2) + 0.2)).abs() < 0.02);
+        assert!((t.height_at(23.0, 10.0) - plane(23.0)).abs() < 1e-9);
+        // Trench bottom and bank; far away the plane alone (outside the grid).
+        assert!((t.height_at(12.0, 20.3) - (plane(12.0) - 0.6)).abs() < 1e-9);
+        // A bank narrower than a cell spans one cell: half depth between its nodes.
+        assert!((t.height_at(12.0, 20.625) - (plane(12.0) - 0.3)).abs() < 1e-9);
+        assert_eq!(t.height_at(-30.0, -30.0), plane(-30.0));
+        assert!(terrain_of(&scenario("").terrain).unwrap().is_flat());
+    }
+
+    #[test]
+    fn actors_stand_on_the_terrain_and_hot_spots_rise_with_the_pad() {
+        let w = World::new(&scenario(RELIEF));
+        for t_s in [0.0, 7.3, 21.0] {
+            for a in w.state_at(t_s) {
+                let p = a.position_in_site;
+                assert_eq!(p.z, w.terrain().height_at(p.x, p.y), "{:?}", a.kind);
+            }
+        }
+        let tr = &w.state_at(3.0)[1];
+        assert_eq!(tr.kind, ActorKind::Equipment);
+        let top = 0.5 + 0.02 * 20.0 + 0.4;
+        assert!((tr.position_in_site.z - top).abs() < 1e-9);
+        let hot = tr.hot_spot.unwrap().center_in_site;
+        assert!((hot.z - (top + 2.75)).abs() < 1e-9, "{hot}");
+        // The walker's x, y follow the route as on flat ground; z follows the slope.
+        let walker = &w.state_at(4.0)[0];
+        assert!((walker.position_in_site.x - 4.0).abs() < 1e-9);
+        assert!((walker.position_in_site.z - (0.5 + 0.08)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_bad_trench_is_a_scenario_error_naming_it() {
+        let text = RELIEF.replace("depth_m = 0.6", "depth_m = -0.6");
+        let full = format!(
+            "name = \"w\"\nseed = 3\nduration_s = 60.0\n[site]\nsize_m = [40.0, 30.0]\n\
+             [cameras]\ncount = 1\nrgb = {{ width = 64, height = 48, hfov_deg = 60.0 }}\n\
+             ir = {{ width = 32, height = 24, hfov_deg = 50.0 }}\n{text}"
+        );
+        let err = Scenario::from_toml(&full, Path::new("w.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("terrain.trenches[0]"), "{err}");
     }
 
     #[test]
