@@ -763,8 +763,16 @@ mod tests {
                 hi = hi.max(z);
             }
         }
-        assert!((t.min_height_m() - lo).abs() < 1e-12, "{} {lo}", t.min_height_m());
-        assert!((t.max_height_m() - hi).abs() < 1e-12, "{} {hi}", t.max_height_m());
+        assert!(
+            (t.min_height_m() - lo).abs() < 1e-12,
+            "{} {lo}",
+            t.min_height_m()
+        );
+        assert!(
+            (t.max_height_m() - hi).abs() < 1e-12,
+            "{} {hi}",
+            t.max_height_m()
+        );
     }
 
     #[test]
