@@ -141,13 +141,22 @@ pub fn visibility(
         if px.x < 0.0 || px.y < 0.0 || px.x > w - 1.0 || px.y > h - 1.0 {
             continue;
         }
-        if !occluders.is_empty() {
-            let to = p - o;
-            let dist = to.norm();
-            let dir = to / dist;
-            if cast_among(&o, &dir, actors, &occluders).is_some_and(|hit| hit.t_m < dist) {
-                continue;
-            }
+        let to = p - o;
+        let dist = to.norm();
+        let dir = to / dist;
+        if !occluders.is_empty()
+            && cast_among(&o, &dir, actors, &occluders).is_some_and(|hit| hit.t_m < dist)
+        {
+            continue;
+        }
+        // Relief hides what is behind a pad's edge or a slope's crest.
+        if !view.terrain().is_flat()
+            && view
+                .terrain()
+                .intersect_ray_distance_m(&o, &dir, dist)
+                .is_some_and(|t| t < dist - 1e-3)
+        {
+            continue;
         }
         seen += 1;
         modal = [
