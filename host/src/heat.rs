@@ -13,13 +13,22 @@ const MIN_FIXES: u32 = 3;
 const MIN_SPAN_S: f64 = 1.0;
 /// A candidate (not yet established) source is forgotten this long after its last fix, s.
 const CANDIDATE_FORGET_S: f64 = 3.0;
+/// Fixes a source keeps for its position (the newest), so a source follows a slow drift.
+const KEPT_FIXES: usize = 128;
+/// Fixes farther than this many robust σ (per axis, about the weighted median) from the
+/// source's median do not enter its position: a wrong pairing of a hot spot with another
+/// warm spot in a different view triangulates decimetres off, and a mean of every fix
+/// carried each such fix into the source (seen in calm: 6 cm off with 0.5 cm of noise).
+const OUTLIER_SIGMAS: f64 = 3.0;
 
 /// One heat source.
 #[derive(Debug, Clone)]
 struct Source {
     id: u64,
-    sum: Vector3<f64>,
-    weight: f64,
+    /// The newest fixes: (point, inverse-variance weight).
+    kept: std::collections::VecDeque<(Vector3<f64>, f64)>,
+    /// Robust position from `kept`.
+    position_m: Vector3<f64>,
     peak_c: f64,
     mean_c: f64,
     views: u32,
@@ -79,7 +88,7 @@ impl HeatMap {
             .sources
             .iter()
             .enumerate()
-            .map(|(i, s)| (i, (s.sum / s.weight - point_m).norm()))
+            .map(|(i, s)| (i, (s.position_m - point_m).norm()))
             .filter(|(_, d)| *d <= self.merge_radius_m)
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .map(|(i, _)| i);
@@ -90,8 +99,8 @@ impl HeatMap {
                 self.next_id = id + 1;
                 self.sources.push(Source {
                     id,
-                    sum: Vector3::zeros(),
-                    weight: 0.0,
+                    kept: std::collections::VecDeque::new(),
+                    position_m: point_m,
                     peak_c,
                     mean_c,
                     views,
@@ -104,8 +113,11 @@ impl HeatMap {
             }
         };
         let s = &mut self.sources[i];
-        s.sum += point_m * w;
-        s.weight += w;
+        s.kept.push_back((point_m, w));
+        while s.kept.len() > KEPT_FIXES {
+            s.kept.pop_front();
+        }
+        s.position_m = robust_position(&s.kept);
         s.fixes += 1;
         s.views = views;
         s.last_seen_us = time_us;
@@ -123,7 +135,7 @@ impl HeatMap {
         let mut alert = None;
         if !s.alerted && s.peak_c >= self.over_temperature_c && s.established() {
             s.alerted = true;
-            let p = s.sum / s.weight;
+            let p = s.position_m;
             alert = Some((s.id, [p.x, p.y, p.z], s.peak_c));
         } else if s.alerted && s.peak_c < self.over_temperature_c - 5.0 {
             // Hysteresis: the alert may be raised again after it cooled down clearly.
@@ -148,7 +160,7 @@ impl HeatMap {
             .iter()
             .filter(|s| s.established())
             .map(|s| {
-                let p = s.sum / s.weight.max(1e-12);
+                let p = s.position_m;
                 HeatSourceView {
                     id: s.id,
                     position_m: [p.x, p.y, p.z],
@@ -165,9 +177,70 @@ impl HeatMap {
     }
 }
 
+/// Weighted median of `values` (value, weight).
+fn weighted_median(values: &mut [(f64, f64)]) -> f64 {
+    values.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let total: f64 = values.iter().map(|v| v.1).sum();
+    let mut acc = 0.0;
+    for (v, w) in values.iter() {
+        acc += w;
+        if acc >= total / 2.0 {
+            return *v;
+        }
+    }
+    values.last().map_or(0.0, |v| v.0)
+}
+
+/// Inverse-variance weighted mean of the fixes within `OUTLIER_SIGMAS` robust σ (1.4826 ×
+/// the median absolute deviation, per axis, at least 5 mm) of their weighted median.
+fn robust_position(fixes: &std::collections::VecDeque<(Vector3<f64>, f64)>) -> Vector3<f64> {
+    let mut median = Vector3::zeros();
+    let mut sigma = Vector3::zeros();
+    for axis in 0..3 {
+        let mut v: Vec<(f64, f64)> = fixes.iter().map(|(p, w)| (p[axis], *w)).collect();
+        let m = weighted_median(&mut v);
+        let mut dev: Vec<(f64, f64)> = fixes
+            .iter()
+            .map(|(p, w)| ((p[axis] - m).abs(), *w))
+            .collect();
+        median[axis] = m;
+        sigma[axis] = (1.4826 * weighted_median(&mut dev)).max(0.005);
+    }
+    let (mut sum, mut weight) = (Vector3::zeros(), 0.0);
+    for (p, w) in fixes {
+        let inlier = (0..3).all(|a| (p[a] - median[a]).abs() <= OUTLIER_SIGMAS * sigma[a]);
+        if inlier {
+            sum += p * *w;
+            weight += w;
+        }
+    }
+    if weight > 0.0 {
+        sum / weight
+    } else {
+        median
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wrong_pairings_do_not_move_a_source() {
+        let mut h = HeatMap::new(1.0, 80.0);
+        let truth = Vector3::new(3.0, 2.0, 1.5);
+        for k in 0..40u64 {
+            // Every fifth fix is a ghost pairing 0.4 m off, as heavy as a good fix.
+            let off = if k % 5 == 4 {
+                Vector3::new(0.4, -0.3, 0.2)
+            } else {
+                Vector3::new(0.004 * ((k % 3) as f64 - 1.0), 0.0, 0.0)
+            };
+            h.add_fix(k * 200_000, truth + off, 1.0, 95.0, 70.0, 2);
+        }
+        let p = Vector3::from(h.views()[0].position_m);
+        assert!((p - truth).norm() < 0.01, "source at {p:?}");
+    }
 
     #[test]
     fn fixes_merge_and_alert_once() {
