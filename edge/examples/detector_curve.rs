@@ -79,6 +79,9 @@ const BINS: [f64; 21] = [
     96.0, 128.0, 192.0, 288.0, 416.0,
 ];
 
+/// Boxes `[x0, y0, x1, y1]`, pixels.
+type Boxes = Vec<[f32; 4]>;
+
 /// One reference person on one canvas.
 #[derive(Debug, Clone)]
 struct Sample {
@@ -172,8 +175,8 @@ fn shrink(src: &RgbImage, scale: f64, ox: f64, oy: f64) -> RgbImage {
 fn mean_colour(img: &RgbImage) -> [f64; 3] {
     let mut s = [0f64; 3];
     for p in img.pixels() {
-        for c in 0..3 {
-            s[c] += p.0[c] as f64;
+        for (acc, v) in s.iter_mut().zip(p.0) {
+            *acc += v as f64;
         }
     }
     let n = (img.width() * img.height()).max(1) as f64;
@@ -366,7 +369,8 @@ fn main() -> anyhow::Result<()> {
                 let copies = cells
                     .len()
                     .min((args.max_persons / photo.refs.len()).max(1));
-                let mut placed: Vec<(Vec<[f32; 4]>, Vec<[f32; 4]>)> = Vec::new();
+                // Per copy: its reference persons and every known object, canvas px.
+                let mut placed: Vec<(Boxes, Boxes)> = Vec::new();
                 for &(cx, cy) in cells.iter().take(copies) {
                     let (ox, oy) = (rng.unit() / s, rng.unit() / s);
                     let small = shrink(
