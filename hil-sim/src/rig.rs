@@ -108,8 +108,17 @@ pub fn look_at(eye: Vector3<f64>, target: Vector3<f64>) -> Iso3 {
         .unwrap_or_else(|_| Iso3::translation(eye.x, eye.y, eye.z))
 }
 
-/// Generated mast positions for a layout.
+/// Generated mast positions for a layout: `height_m` above the ground under each mast.
 fn layout_positions(scenario: &Scenario) -> Vec<Vector3<f64>> {
+    let ground = crate::world::terrain_of(&scenario.terrain).unwrap_or_default();
+    layout_xy(scenario)
+        .into_iter()
+        .map(|[x, y]| Vector3::new(x, y, ground.height_at(x, y) + scenario.cameras.height_m))
+        .collect()
+}
+
+/// Generated mast positions (x, y) for a layout.
+fn layout_xy(scenario: &Scenario) -> Vec<[f64; 2]> {
     let c = &scenario.cameras;
     let [sx, sy] = scenario.site.size_m;
     let i = c.inset_m;
@@ -136,18 +145,14 @@ fn layout_positions(scenario: &Scenario) -> Vec<Vector3<f64>> {
             }
             spots.truncate(n);
             spots
-                .into_iter()
-                .map(|[x, y]| Vector3::new(x, y, c.height_m))
-                .collect()
         }
         Layout::Ring => (0..n)
             .map(|k| {
                 let a = std::f64::consts::FRAC_PI_4 + k as f64 * std::f64::consts::TAU / n as f64;
-                Vector3::new(
+                [
                     sx / 2.0 + (sx / 2.0 - i) * std::f64::consts::SQRT_2 * a.cos(),
                     sy / 2.0 + (sy / 2.0 - i) * std::f64::consts::SQRT_2 * a.sin(),
-                    c.height_m,
-                )
+                ]
             })
             .collect(),
     }
@@ -157,7 +162,11 @@ fn layout_positions(scenario: &Scenario) -> Vec<Vector3<f64>> {
 pub fn build_rigs(scenario: &Scenario) -> Vec<BoxRig> {
     let c = &scenario.cameras;
     let [sx, sy] = scenario.site.size_m;
-    let default_target = c.look_at_m.unwrap_or([sx / 2.0, sy / 2.0, 0.0]);
+    // The default target is the ground at the site centre.
+    let centre_z = crate::world::terrain_of(&scenario.terrain)
+        .map(|t| t.height_at(sx / 2.0, sy / 2.0))
+        .unwrap_or(0.0);
+    let default_target = c.look_at_m.unwrap_or([sx / 2.0, sy / 2.0, centre_z]);
     let positions = layout_positions(scenario);
     let rgb = camera_from_spec(&c.rgb);
     let ir = camera_from_spec(&c.ir);
