@@ -144,6 +144,17 @@ impl HeatMap {
         (s.id, alert)
     }
 
+    /// Forgets every source within `radius_m` (horizontally) of one of `points` and below
+    /// `height_m` above it: warmth that turned out to belong to a machine or a body (a
+    /// parked machine's engine became a "source" while the machine was not tracked).
+    pub fn forget_near(&mut self, points: &[Vector3<f64>], radius_m: f64, height_m: f64) {
+        self.sources.retain(|s| {
+            !points.iter().any(|p| {
+                (s.position_m.xy() - p.xy()).norm() <= radius_m && s.position_m.z <= p.z + height_m
+            })
+        });
+    }
+
     /// Forgets sources not seen for `forget_after_s`.
     pub fn expire(&mut self, now_us: u64) {
         let limit = (self.forget_after_s * 1e6) as u64;

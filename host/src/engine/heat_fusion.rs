@@ -10,6 +10,16 @@ use crate::snapshot::{AlertKind, ObjectKind};
 use crate::tracker::Measurement;
 use nalgebra::Vector3;
 
+/// Reach of a machine's warmth from its track, horizontally: half the length of a 7 m truck
+/// plus margin (the engine may sit at either end), metres.
+const MACHINE_BODY_RADIUS_M: f64 = 4.0;
+/// A source this close to a machine (horizontally) is its engine: the engine bay of a 6–7 m
+/// machine is its rear third, about 2–2.5 m from its centre. Smaller than the body radius so
+/// that a truck passing equipment does not erase the equipment's source, metres.
+const MACHINE_ENGINE_RADIUS_M: f64 = 2.5;
+/// Height of a machine's warmth above its track's ground point, metres.
+const MACHINE_BODY_HEIGHT_M: f64 = 5.0;
+
 impl Engine {
     /// Where warm bodies are at `t_us`: (ground point, horizontal radius, height) of every
     /// worker and machine, tracked (tentative tracks too: a machine's engine is hot from its
@@ -17,8 +27,7 @@ impl Engine {
     fn warm_bodies(&self, t_us: u64, fixes: &[Measurement]) -> Vec<(Vector3<f64>, f64, f64)> {
         let body = |kind: ObjectKind| match kind {
             ObjectKind::Worker => Some((0.6, 2.5)),
-            // Half the length of a 7 m truck plus margin: the engine may sit at either end.
-            ObjectKind::Machine => Some((4.0, 5.0)),
+            ObjectKind::Machine => Some((MACHINE_BODY_RADIUS_M, MACHINE_BODY_HEIGHT_M)),
             _ => None,
         };
         let tracked = self.tracker.tracks.iter().filter_map(|t| {
@@ -36,6 +45,22 @@ impl Engine {
     /// heat map (and over-temperature alerts).
     pub(super) fn fuse_heat(&mut self, rays: &SetRays, fixes: &[Measurement], t_us: u64) {
         let bodies = self.warm_bodies(t_us, fixes);
+        // A "source" that a machine now stands on was its engine all along.
+        let machines: Vec<Vector3<f64>> = self
+            .tracker
+            .tracks
+            .iter()
+            .filter(|t| self.kind_of(&t.class) == ObjectKind::Machine)
+            .map(|t| self.tracker.predicted_position(t, t_us))
+            .chain(
+                fixes
+                    .iter()
+                    .filter(|m| self.kind_of(&m.class) == ObjectKind::Machine)
+                    .map(|m| m.point_m),
+            )
+            .collect();
+        self.heat
+            .forget_near(&machines, MACHINE_ENGINE_RADIUS_M, MACHINE_BODY_HEIGHT_M);
         let on_body = |q: &Vector3<f64>| {
             bodies
                 .iter()
