@@ -256,18 +256,25 @@ pub fn bounding_points(actor: &ActorState) -> Vec<Vector3<f64>> {
             }
         }
     }
-    if let Some(h) = &actor.hot_spot {
-        for d in [
-            Vector3::x(),
-            -Vector3::x(),
-            Vector3::y(),
-            -Vector3::y(),
-            Vector3::z(),
-        ] {
-            out.push(h.center_in_site + d * h.radius_m);
-        }
-    }
+    out.extend(hot_spot_points(actor));
     out
+}
+
+/// Five points on an actor's hot sphere (its sides and top), none without one.
+pub fn hot_spot_points(actor: &ActorState) -> Vec<Vector3<f64>> {
+    let Some(h) = &actor.hot_spot else {
+        return Vec::new();
+    };
+    [
+        Vector3::x(),
+        -Vector3::x(),
+        Vector3::y(),
+        -Vector3::y(),
+        Vector3::z(),
+    ]
+    .into_iter()
+    .map(|d| h.center_in_site + d * h.radius_m)
+    .collect()
 }
 
 /// Screen-space extent of an actor's [`bounding_points`] under one projection.

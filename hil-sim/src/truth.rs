@@ -79,17 +79,7 @@ pub fn surface_samples(actor: &ActorState, size_px: [f64; 2]) -> Vec<Vector3<f64
             }
         }
     }
-    if let Some(h) = &actor.hot_spot {
-        for d in [
-            Vector3::x(),
-            -Vector3::x(),
-            Vector3::y(),
-            -Vector3::y(),
-            Vector3::z(),
-        ] {
-            out.push(h.center_in_site + d * h.radius_m);
-        }
-    }
+    out.extend(crate::render::hot_spot_points(actor));
     out
 }
 
