@@ -120,7 +120,9 @@ impl HeatMap {
         s.position_m = robust_position(&s.kept);
         s.fixes += 1;
         s.views = views;
-        s.last_seen_us = time_us;
+        // A late fix (an old report after an outage) must not rewind the source's age.
+        s.last_seen_us = s.last_seen_us.max(time_us);
+        s.first_seen_us = s.first_seen_us.min(time_us);
         // Temperatures follow the latest readings (smoothed), peak keeps its maximum decay-free.
         s.peak_c = if s.fixes == 1 {
             peak_c

@@ -52,6 +52,11 @@ pub struct TrackerParams {
     /// Confirmed tracks with fewer hits than `established_hits` die after `young_timeout_s`.
     pub young_timeout_s: f64,
     pub established_hits: u32,
+    /// Measurements older than a track's state by more than this do not update it, and
+    /// measurements older than the newest state by more than this start no track (a burst of
+    /// old reports after an outage: the approximate OOSM update holds for short lags only,
+    /// and tracks born in the past would die at the next live set), seconds.
+    pub max_oosm_lag_s: f64,
 }
 
 impl Default for TrackerParams {
@@ -69,6 +74,7 @@ impl Default for TrackerParams {
             coast_error_m_per_s: 1.0,
             young_timeout_s: 1.0,
             established_hits: 12,
+            max_oosm_lag_s: 1.0,
         }
     }
 }
@@ -202,6 +208,8 @@ pub struct Tracker {
     pub params: TrackerParams,
     pub tracks: Vec<Track>,
     next_id: u64,
+    /// Newest measurement time seen, UTC µs.
+    latest_us: u64,
 }
 
 /// What one update did.
@@ -220,6 +228,7 @@ impl Tracker {
             params,
             tracks: Vec::new(),
             next_id: 1,
+            latest_us: 0,
         }
     }
 
@@ -237,6 +246,10 @@ impl Tracker {
             })
             .collect();
         let measurements = &floored[..];
+        let max_lag_us = (self.params.max_oosm_lag_s.max(0.0) * 1e6) as u64;
+        // Too old to start a track (see `max_oosm_lag_s`).
+        let may_birth = time_us + max_lag_us >= self.latest_us;
+        self.latest_us = self.latest_us.max(time_us);
         let mut out = UpdateOutcome {
             track_of_measurement: vec![0; measurements.len()],
             died: Vec::new(),
@@ -260,6 +273,9 @@ impl Tracker {
             let cols = mi.len();
             let mut costs = vec![f64::INFINITY; rows * cols];
             for (r, prior) in preds.iter().enumerate() {
+                if time_us + max_lag_us < self.tracks[ti[r]].time_us {
+                    continue; // too old for this track's state
+                }
                 for (c, &m) in mi.iter().enumerate() {
                     let s = hm * prior.p_meas * hm.transpose() + measurements[m].cov_m2;
                     if let Some(si) = s.try_inverse() {
@@ -368,7 +384,7 @@ impl Tracker {
                                 && (t.position() - meas.point_m).xy().norm()
                                     < 3.0 * meas.extent_m.min(t.extent_m)
                         });
-                if split || beside {
+                if split || beside || !may_birth {
                     continue;
                 }
                 let mut p = Matrix6::zeros();
@@ -461,10 +477,12 @@ impl Tracker {
         died
     }
 
-    /// Track state predicted to `time_us` (for display between updates).
+    /// Track position at `time_us` by constant velocity: forward from the state, or back
+    /// from it for an instant older than the state (a late frame set's seeds must sit where
+    /// the object was then, not where it is now).
     pub fn predicted_position(&self, track: &Track, time_us: u64) -> Vector3<f64> {
-        let (x, _) = track.predicted(time_us, self.params.accel_psd);
-        Vector3::new(x[0], x[1], x[2])
+        let dt_s = (time_us as f64 - track.time_us as f64) / 1e6;
+        track.position() + track.velocity() * dt_s
     }
 }
 

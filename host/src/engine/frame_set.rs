@@ -108,16 +108,17 @@ impl Engine {
         active
     }
 
-    /// Span of a frame set: one frame period of the slowest active camera (each camera then
-    /// gives one frame per set, whatever its phase), at least the configured match window.
+    /// Span of a frame set: one frame period of the slowest active RGB (object) camera, so
+    /// each of them gives one frame per set whatever its phase, at least the configured match
+    /// window. IR cameras do not widen it: heat is static, and a 2 fps thermal camera would
+    /// otherwise make every object set 450 ms wide; an IR frame joins the set it falls in.
     pub(super) fn set_span_us(&self) -> u64 {
         let window_us = self.settings.match_window_ms * 1000;
         let slowest = self
             .devices
             .values()
             .filter(|rt| rt.link == LinkState::Connected)
-            .flat_map(|rt| rt.cadence.iter())
-            .filter_map(|c| c.period_us())
+            .filter_map(|rt| rt.cadence[protocol::CameraKind::Rgb as usize].period_us())
             .fold(0.0f64, f64::max);
         // 0.9 of the period: jitter must not put two frames of one camera into one set.
         ((0.9 * slowest) as u64).clamp(window_us, MAX_SET_SPAN_US.max(window_us))

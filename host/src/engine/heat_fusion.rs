@@ -17,26 +17,32 @@ const MACHINE_BODY_RADIUS_M: f64 = 4.0;
 /// machine is its rear third, about 2–2.5 m from its centre. Smaller than the body radius so
 /// that a truck passing equipment does not erase the equipment's source, metres.
 const MACHINE_ENGINE_RADIUS_M: f64 = 2.5;
+/// The warmest a body (a worker) is: skin and clothes in the sun, °C.
+const BODY_MAX_C: f64 = 42.0;
 /// Height of a machine's warmth above its track's ground point, metres.
 const MACHINE_BODY_HEIGHT_M: f64 = 5.0;
 
 impl Engine {
-    /// Where warm bodies are at `t_us`: (ground point, horizontal radius, height) of every
-    /// worker and machine, tracked (tentative tracks too: a machine's engine is hot from its
-    /// first frame, before its track is confirmed) or fixed in this very set.
-    fn warm_bodies(&self, t_us: u64, fixes: &[Measurement]) -> Vec<(Vector3<f64>, f64, f64)> {
+    /// Where warm bodies are at `t_us`: (ground point, horizontal radius, height, hottest
+    /// warmth it explains °C) of every worker and machine, tracked (tentative tracks too: a
+    /// machine's engine is hot from its first frame, before its track is confirmed) or fixed
+    /// in this very set. A body explains at most `BODY_MAX_C`: a worker standing at an
+    /// overheating transformer must not hide it.
+    fn warm_bodies(&self, t_us: u64, fixes: &[Measurement]) -> Vec<(Vector3<f64>, f64, f64, f64)> {
         let body = |kind: ObjectKind| match kind {
-            ObjectKind::Worker => Some((0.6, 2.5)),
-            ObjectKind::Machine => Some((MACHINE_BODY_RADIUS_M, MACHINE_BODY_HEIGHT_M)),
+            ObjectKind::Worker => Some((0.6, 2.5, BODY_MAX_C)),
+            ObjectKind::Machine => {
+                Some((MACHINE_BODY_RADIUS_M, MACHINE_BODY_HEIGHT_M, f64::INFINITY))
+            }
             _ => None,
         };
         let tracked = self.tracker.tracks.iter().filter_map(|t| {
-            let (r, h) = body(self.kind_of(&t.class))?;
-            Some((self.tracker.predicted_position(t, t_us), r, h))
+            let (r, h, c) = body(self.kind_of(&t.class))?;
+            Some((self.tracker.predicted_position(t, t_us), r, h, c))
         });
         let fixed = fixes.iter().filter_map(|m| {
-            let (r, h) = body(self.kind_of(&m.class))?;
-            Some((m.point_m, r, h))
+            let (r, h, c) = body(self.kind_of(&m.class))?;
+            Some((m.point_m, r, h, c))
         });
         tracked.chain(fixed).collect()
     }
@@ -45,26 +51,26 @@ impl Engine {
     /// heat map (and over-temperature alerts).
     pub(super) fn fuse_heat(&mut self, rays: &SetRays, fixes: &[Measurement], t_us: u64) {
         let bodies = self.warm_bodies(t_us, fixes);
-        // A "source" that a machine now stands on was its engine all along.
+        // A "source" that a confirmed machine, seen now, stands on was its engine all along
+        // (tentative tracks and single fixes may be false positives: they must not erase a
+        // transformer's source).
         let machines: Vec<Vector3<f64>> = self
             .tracker
             .tracks
             .iter()
-            .filter(|t| self.kind_of(&t.class) == ObjectKind::Machine)
+            .filter(|t| {
+                t.confirmed
+                    && !self.is_lost(t.last_seen_us, t_us)
+                    && self.kind_of(&t.class) == ObjectKind::Machine
+            })
             .map(|t| self.tracker.predicted_position(t, t_us))
-            .chain(
-                fixes
-                    .iter()
-                    .filter(|m| self.kind_of(&m.class) == ObjectKind::Machine)
-                    .map(|m| m.point_m),
-            )
             .collect();
         self.heat
             .forget_near(&machines, MACHINE_ENGINE_RADIUS_M, MACHINE_BODY_HEIGHT_M);
-        let on_body = |q: &Vector3<f64>| {
-            bodies
-                .iter()
-                .any(|(p, r, h)| (q.xy() - p.xy()).norm() <= *r && q.z <= p.z + h)
+        let on_body = |q: &Vector3<f64>, peak_c: f64| {
+            bodies.iter().any(|(p, r, h, max_c)| {
+                (q.xy() - p.xy()).norm() <= *r && q.z <= p.z + h && peak_c <= *max_c
+            })
         };
         let temps = &rays.heat_temps;
         let clusters = associate(&rays.heat, &self.params, &[]);
@@ -91,7 +97,7 @@ impl Engine {
             if fix.point_m.z < ground_z - 0.5 {
                 continue;
             }
-            if !on_body(&fix.point_m) {
+            if !on_body(&fix.point_m, peak) {
                 let weight = 1.0 / fix.cov_m2.trace().max(1e-12);
                 let (id, alert) =
                     self.heat

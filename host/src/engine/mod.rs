@@ -37,6 +37,8 @@ use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 const MAX_PENDING: usize = 8192;
 /// Alerts and zone events kept for snapshots.
 const MAX_RECENT: usize = 256;
+/// Capture times at or beyond this are garbage (2^62 µs ≈ year 146 000), µs.
+const MAX_PLAUSIBLE_TIME_US: u64 = 1 << 62;
 /// Longest a snapshot predicts a track past its state, µs.
 const MAX_DISPLAY_PREDICTION_US: u64 = 1_000_000;
 /// Latency samples kept for percentiles.
@@ -434,17 +436,22 @@ impl Engine {
                 rt.transport = transport;
                 rt.last_seen_us = Some(host_time_us);
                 rt.sessions += 1;
-                // The box's own calibration first; the site file's survey when Hello has no pose.
-                rt.rgb = view_from_calibration(&hello.rgb, None).or_else(|| {
-                    site_cal
-                        .as_ref()
-                        .and_then(|c| view_from_calibration(&c.0, None))
-                });
-                rt.ir = view_from_calibration(&hello.ir, None).or_else(|| {
-                    site_cal
-                        .as_ref()
-                        .and_then(|c| view_from_calibration(&c.1, None))
-                });
+                // The intrinsics are the box's own (its reports are in the image Hello
+                // describes: undistorted, new K); the pose is Hello's, else the site file's
+                // survey. Only a Hello without a camera model takes the site file's whole.
+                let view = |announced: &CameraCalibration, site: Option<&CameraCalibration>| {
+                    let mut c = announced.clone();
+                    if c.site_from_camera.is_none() {
+                        c.site_from_camera = site.and_then(|s| s.site_from_camera);
+                    }
+                    view_from_calibration(&c, None).or_else(|| {
+                        (announced.width == 0)
+                            .then(|| site.and_then(|s| view_from_calibration(s, None)))
+                            .flatten()
+                    })
+                };
+                rt.rgb = view(&hello.rgb, site_cal.as_ref().map(|c| &c.0));
+                rt.ir = view(&hello.ir, site_cal.as_ref().map(|c| &c.1));
                 let jump = rt.clock.on_one_way(hello.time_us, host_time_us);
                 rt.hello_us = Some(host_time_us);
                 rt.hello = Some(*hello);
@@ -460,6 +467,12 @@ impl Engine {
                 recv_time_us,
             } => {
                 self.reports_total += 1;
+                if report.capture_time_us >= MAX_PLAUSIBLE_TIME_US {
+                    // Beyond any clock (year > 100 000): garbage from the box, not a time to
+                    // align (its i64 arithmetic would overflow). Counted, not fused.
+                    self.pending_dropped += 1;
+                    return;
+                }
                 self.detections_total += report.detections.len() as u64;
                 let rt = self.device(device);
                 rt.last_seen_us = Some(recv_time_us);
@@ -646,13 +659,18 @@ impl Engine {
                     t.x[1]
                 );
             }
-            let events = self.zones.forget(t_us, t.id, &t.class);
-            self.push_events(events);
-            self.operating.remove(&t.id);
-            self.engine_heat_us.remove(&t.id);
-            self.history_due_us.remove(&t.id);
-            self.credited_until_us.remove(&t.id);
+            self.forget_track(t, t_us);
         }
+    }
+
+    /// Everything the engine keeps per track, for a track that died.
+    fn forget_track(&mut self, t: &crate::tracker::Track, t_us: u64) {
+        let events = self.zones.forget(t_us, t.id, &t.class);
+        self.push_events(events);
+        self.operating.remove(&t.id);
+        self.engine_heat_us.remove(&t.id);
+        self.history_due_us.remove(&t.id);
+        self.credited_until_us.remove(&t.id);
     }
 
     /// Counts the set as fused and records each report's receive → fused latency.
@@ -717,8 +735,7 @@ impl Engine {
             let grace = (self.settings.track_timeout_s * 1e6) as u64;
             if now_us > latest + grace {
                 for t in self.tracker.expire(now_us.saturating_sub(grace / 2)) {
-                    let events = self.zones.forget(now_us, t.id, &t.class);
-                    self.push_events(events);
+                    self.forget_track(&t, now_us);
                 }
             }
         }
