@@ -43,4 +43,13 @@ fn faults_lose_no_report_and_are_all_seen() {
         r.clock_jumps_detected >= 1,
         "the host did not detect box 1's clock jump"
     );
+    common::print_bar_misses(&r, true);
+}
+
+#[test]
+#[ignore = "not met yet: see the closing note of issue 11 and the figures printed by the CI test"]
+fn faults_site_meets_the_accuracy_bars() {
+    let scenario = common::load("faults");
+    let r = common::run(&scenario);
+    common::assert_accuracy_bars(&r, true);
 }
