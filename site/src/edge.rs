@@ -1,6 +1,7 @@
 //! Per-box pipeline settings (`[devices.edge]` in `site.toml`): where each camera's frames
 //! come from, how raw infrared counts map to °C, the detector model and class map, the
-//! heat-spot parameters, and the sizes of the box's queues and on-disk buffer.
+//! heat-spot parameters, the detector's tiling, and the sizes of the box's queues and on-disk
+//! buffer.
 //!
 //! Every field has a default, so a device without an `edge` table runs with no cameras
 //! (`kind = "none"`), no detector, and the default heat parameters.
@@ -34,12 +35,18 @@
 //! [devices.edge.heat]
 //! k = 0.8
 //! min_temperature_c = 45.0
+//!
+//! [devices.edge.tiling]                       # tiled (SAHI-style) inference; absent: none
+//! cols = 3
+//! rows = 2
+//! overlap = 0.2
+//! full_frame = true
 //! ```
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Everything one camera box needs beyond its id, key and calibration.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -74,6 +81,9 @@ pub struct EdgeSettings {
     pub stall_timeout_ms: u64,
     /// Largest reconnect back-off of the uplink, milliseconds.
     pub max_backoff_ms: u64,
+    /// Tiled inference (`[devices.edge.tiling]`); `None` (the default) runs the detector
+    /// once on the whole frame.
+    pub tiling: Option<TilingSettings>,
 }
 
 impl Default for EdgeSettings {
@@ -93,7 +103,104 @@ impl Default for EdgeSettings {
             health_period_ms: 1000,
             stall_timeout_ms: 3000,
             max_backoff_ms: 10_000,
+            tiling: None,
         }
+    }
+}
+
+/// Tiled (SAHI-style) inference: the frame is cut into `cols × rows` equal tiles that overlap
+/// by `overlap` of a tile's side, each run through the detector at the model's input size,
+/// so a small far object is seen larger (`edge::tiling` computes the rectangles).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, try_from = "RawTiling")]
+pub struct TilingSettings {
+    /// Tiles across (1–16; default 1).
+    pub cols: u32,
+    /// Tiles down (1–16; default 1).
+    pub rows: u32,
+    /// Share of a tile's width (height) that neighbouring tiles have in common, 0 ≤ overlap
+    /// < 0.9 (default 0.2).
+    pub overlap: f64,
+    /// Also run the detector on the whole frame, for near objects larger than a tile
+    /// (default true).
+    pub full_frame: bool,
+}
+
+impl Default for TilingSettings {
+    /// One tile, i.e. the whole frame once.
+    fn default() -> Self {
+        Self {
+            cols: 1,
+            rows: 1,
+            overlap: 0.2,
+            full_frame: true,
+        }
+    }
+}
+
+impl TilingSettings {
+    /// Largest `cols` or `rows` accepted.
+    pub const MAX_TILES_PER_SIDE: u32 = 16;
+    /// Largest `overlap` accepted (exclusive).
+    pub const MAX_OVERLAP: f64 = 0.9;
+
+    /// Detector passes per frame: the tiles, plus the whole frame when `full_frame` (a
+    /// 1 × 1 grid is the whole frame already).
+    pub fn passes(&self) -> u32 {
+        let tiles = self.cols * self.rows;
+        if tiles > 1 && self.full_frame {
+            tiles + 1
+        } else {
+            tiles
+        }
+    }
+}
+
+/// `[devices.edge.tiling]` as written, before the range checks.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct RawTiling {
+    cols: u32,
+    rows: u32,
+    overlap: f64,
+    full_frame: bool,
+}
+
+impl Default for RawTiling {
+    fn default() -> Self {
+        let d = TilingSettings::default();
+        Self {
+            cols: d.cols,
+            rows: d.rows,
+            overlap: d.overlap,
+            full_frame: d.full_frame,
+        }
+    }
+}
+
+impl TryFrom<RawTiling> for TilingSettings {
+    type Error = String;
+
+    fn try_from(raw: RawTiling) -> Result<Self, String> {
+        let max = Self::MAX_TILES_PER_SIDE;
+        for (name, v) in [("cols", raw.cols), ("rows", raw.rows)] {
+            if !(1..=max).contains(&v) {
+                return Err(format!("{name} = {v}: expected 1 to {max} tiles"));
+            }
+        }
+        if !(0.0..Self::MAX_OVERLAP).contains(&raw.overlap) {
+            return Err(format!(
+                "overlap = {}: expected a share of the tile side, 0 <= overlap < {}",
+                raw.overlap,
+                Self::MAX_OVERLAP
+            ));
+        }
+        Ok(Self {
+            cols: raw.cols,
+            rows: raw.rows,
+            overlap: raw.overlap,
+            full_frame: raw.full_frame,
+        })
     }
 }
 
@@ -279,6 +386,35 @@ mod tests {
                 assert!(looping);
             }
             ref other => panic!("ir parsed as {other:?}"),
+        }
+        assert_eq!(
+            edge.tiling,
+            Some(TilingSettings {
+                cols: 3,
+                rows: 2,
+                overlap: 0.2,
+                full_frame: true
+            })
+        );
+        assert_eq!(edge.tiling.map(|t| t.passes()), Some(7));
+    }
+
+    #[test]
+    fn tiling_defaults_and_range_checks() {
+        let edge: EdgeSettings = toml::from_str("[tiling]\ncols = 2").unwrap();
+        let t = edge.tiling.unwrap();
+        assert_eq!((t.cols, t.rows, t.overlap, t.full_frame), (2, 1, 0.2, true));
+        assert_eq!(t.passes(), 3);
+        assert_eq!(TilingSettings::default().passes(), 1);
+        for (text, word) in [
+            ("[tiling]\ncols = 0", "cols"),
+            ("[tiling]\nrows = 17", "rows"),
+            ("[tiling]\noverlap = 0.9", "overlap"),
+            ("[tiling]\noverlap = -0.1", "overlap"),
+            ("[tiling]\ncolumns = 2", "columns"),
+        ] {
+            let err = toml::from_str::<EdgeSettings>(text).unwrap_err();
+            assert!(err.to_string().contains(word), "{text}: {err}");
         }
     }
 
