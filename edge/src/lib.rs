@@ -6,6 +6,7 @@
 //! - [`thermal`]: infrared decoding (16-bit radiometric, FLIR JPEG, 8-bit palette) and heat spots.
 //! - [`masks`]: vegetation and sky masks, GVI and SOI (S0 Eq. 9–11).
 //! - [`detect`]: YOLO through ONNX Runtime: letterbox, decoding, NMS, class map.
+//! - [`tiling`]: tiled (SAHI-style) inference: tile geometry and the merging detector wrapper.
 //! - [`stages`]: undistortion and IR→RGB registration with the shared camera model.
 //! - [`runtime`]: the run loop, bounded queues, on-disk report buffer, uplink, health.
 //! - `*_cmd`: the CLI subcommands' arguments and bodies (main.rs only dispatches).
@@ -21,3 +22,4 @@ pub mod runtime;
 pub mod sources;
 pub mod stages;
 pub mod thermal;
+pub mod tiling;

@@ -18,6 +18,7 @@ use crate::pipeline::{Pipeline, PipelineConfig};
 use crate::runtime::{run_box, BoxSpec, BoxStats, LinkTarget, RuntimeOptions};
 use crate::sources::{FrameSource, ReopeningSource};
 use crate::stages::{undistorted_calibration, HeatSpotUndistort, UndistortStage};
+use crate::tiling::TiledDetector;
 use crate::thermal::{HeatParams, LinearRadiometry};
 
 /// Arguments of `edge run`.
@@ -245,7 +246,21 @@ fn box_spec(
                 model.display()
             )
         })?;
-        pipeline = pipeline.with_detector(Box::new(detector));
+        pipeline = match edge.tiling {
+            Some(tiling) => {
+                tracing::info!(
+                    device = device.id,
+                    cols = tiling.cols,
+                    rows = tiling.rows,
+                    overlap = tiling.overlap,
+                    full_frame = tiling.full_frame,
+                    passes = tiling.passes(),
+                    "tiled inference"
+                );
+                pipeline.with_detector(Box::new(TiledDetector::new(detector, tiling)))
+            }
+            None => pipeline.with_detector(Box::new(detector)),
+        };
     }
     let classes = if edge.model.is_some() {
         pipeline.site_classes()
