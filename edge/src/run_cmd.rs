@@ -18,8 +18,8 @@ use crate::pipeline::{Pipeline, PipelineConfig};
 use crate::runtime::{run_box, BoxSpec, BoxStats, LinkTarget, RuntimeOptions};
 use crate::sources::{FrameSource, ReopeningSource};
 use crate::stages::{undistorted_calibration, HeatSpotUndistort, UndistortStage};
-use crate::tiling::TiledDetector;
 use crate::thermal::{HeatParams, LinearRadiometry};
+use crate::tiling::TiledDetector;
 
 /// Arguments of `edge run`.
 #[derive(Debug, clap::Args)]

@@ -16,8 +16,7 @@
 //! [`MERGE_NMS_IOU`] over all passes.
 
 use crate::detect::{
-    iou, nms_class_aware, DecodeParams, DetectError, ModelDetection, ObjectDetector,
-    PixelDetection,
+    iou, nms_class_aware, DecodeParams, DetectError, ModelDetection, ObjectDetector, PixelDetection,
 };
 
 pub use site::edge::TilingSettings;
@@ -427,10 +426,8 @@ mod tests {
         let img = frame_with_red(object);
         let want = object.map(|v| v as f32);
         for full_frame in [true, false] {
-            let mut det = TiledDetector::new(
-                RedBlob { calls: Vec::new() },
-                spec(3, 2, 0.2, full_frame),
-            );
+            let mut det =
+                TiledDetector::new(RedBlob { calls: Vec::new() }, spec(3, 2, 0.2, full_frame));
             let got = det.detect(&img).unwrap();
             assert_eq!(got.len(), 1, "full_frame {full_frame}: {got:?}");
             assert_eq!(got[0].bbox_px, want, "full_frame {full_frame}");

@@ -456,7 +456,7 @@ pub struct DetectorSpec {
     #[serde(default)]
     pub model_curve: ModelCurve,
     /// Model input side, pixels: image px × `input_size_px / max(width, height)` = model px
-    /// (416).
+    /// without tiling, `input_size_px / max(tile width, tile height)` with it (416).
     #[serde(default = "default_input_size_px")]
     pub input_size_px: u32,
     /// σ of every box edge in pixels of the detector's image, overriding the curve's
@@ -478,6 +478,12 @@ pub struct DetectorSpec {
     /// to be detected (0.3).
     #[serde(default = "default_min_visible")]
     pub min_visible: f64,
+    /// Tiled inference on every box, `{ cols, rows, overlap, full_frame }` (default: none,
+    /// one full-frame letterbox). Written into the site file's `[devices.edge]`, so the
+    /// edge (ONNX path) and the truth detector read the same spec; the truth detector reads
+    /// the curve at `edge::tiling::effective_input_scale`.
+    #[serde(default)]
+    pub tiling: Option<site::edge::TilingSettings>,
 }
 
 impl Default for DetectorSpec {
@@ -492,6 +498,7 @@ impl Default for DetectorSpec {
             false_positives_per_frame: default_false_positives(),
             class_confusion: default_class_confusion(),
             min_visible: default_min_visible(),
+            tiling: None,
         }
     }
 }

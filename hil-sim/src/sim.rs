@@ -414,8 +414,13 @@ pub fn build_box_pipeline(
                     device: rig.id,
                     source,
                 })?;
-            // The model sees the undistorted image of the stage's new camera matrix.
-            (pipeline.with_detector(Box::new(det)), k_image)
+            // The model sees the undistorted image of the stage's new camera matrix, tiled
+            // as the site file's edge settings say (the scenario's `[detector] tiling`).
+            let det: Box<dyn edge::detect::ObjectDetector> = match scenario.detector.tiling {
+                Some(tiling) => Box::new(edge::tiling::TiledDetector::new(det, tiling)),
+                None => Box::new(det),
+            };
+            (pipeline.with_detector(det), k_image)
         }
     };
     Ok(BoxPipeline {

@@ -160,6 +160,14 @@ pub fn site_toml(scenario: &Scenario, rigs: &[BoxRig], links: &BTreeMap<u16, Lin
         );
         camera_table(&mut out, "devices.ir", &rig.ir, &rig.surveyed_site_from_ir);
         let _ = writeln!(out, "[devices.edge]\nclasses = {}", list(&classes));
+        // The scenario's tiling: the edge's detector and the truth detector read this spec.
+        if let Some(t) = &scenario.detector.tiling {
+            let _ = writeln!(
+                out,
+                "tiling = {{ cols = {}, rows = {}, overlap = {:?}, full_frame = {} }}",
+                t.cols, t.rows, t.overlap, t.full_frame
+            );
+        }
         let _ = writeln!(
             out,
             "[devices.edge.rgb]\nkind = \"sim\"\n[devices.edge.ir]\nkind = \"sim\"\n"
@@ -252,5 +260,24 @@ mod tests {
             vec!["excavator".to_string(), "truck".to_string()]
         );
         assert!(co2::estimate_live_t(3600.0, [("excavator", 3600.0)], &cfg.co2).unwrap() > 0.0);
+    }
+
+    #[test]
+    fn the_scenario_tiling_reaches_every_box_edge_settings() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/calm.toml");
+        let mut s = Scenario::load(&path).unwrap();
+        let tiling = site::edge::TilingSettings {
+            cols: 4,
+            rows: 3,
+            overlap: 0.25,
+            full_frame: false,
+        };
+        s.detector.tiling = Some(tiling);
+        let rigs = build_rigs(&s);
+        let (cfg, _) = site_config(&s, &rigs, &default_links(&s, &rigs)).unwrap();
+        assert!(cfg.devices.iter().all(|d| d.edge.tiling == Some(tiling)));
+        s.detector.tiling = None;
+        let (cfg, _) = site_config(&s, &rigs, &default_links(&s, &rigs)).unwrap();
+        assert!(cfg.devices.iter().all(|d| d.edge.tiling.is_none()));
     }
 }

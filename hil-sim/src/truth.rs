@@ -549,8 +549,15 @@ impl TruthDetector {
         frame: u64,
     ) -> Vec<TruthDetection> {
         let (w, h) = (width as f64, height as f64);
-        // Image px → model-input px (letterbox of the image the detector is given).
-        let to_input = self.spec.input_size_px as f64 / w.max(h).max(1.0);
+        // Image px → model-input px: the letterbox of the image the detector is given, or
+        // of its finest tile with tiled inference (every object is taken as seen whole in
+        // one tile of the finest pass).
+        let to_input = edge::tiling::effective_input_scale(
+            width,
+            height,
+            &self.spec.tiling.unwrap_or_default(),
+            self.spec.input_size_px,
+        );
         let mut machine_classes: Vec<&str> = actors
             .iter()
             .filter(|a| a.kind == ActorKind::Machine)
@@ -936,6 +943,45 @@ mod tests {
             "{far} vs {}",
             curve.recall(h_far)
         );
+    }
+
+    #[test]
+    fn tiling_reads_the_curve_at_the_tile_scale() {
+        // 1280×720, 80°: a worker 25 m away is ~53 image px, 17 model px in the full-frame
+        // letterbox (never detected) and 45 in a 3 × 2 tile (493×400 px).
+        let v = view_sized(1280, 720, 640.0 / 40f64.to_radians().tan());
+        let tiling = site::edge::TilingSettings {
+            cols: 3,
+            rows: 2,
+            overlap: 0.2,
+            full_frame: true,
+        };
+        let spec = quiet(DetectorSpec {
+            tiling: Some(tiling),
+            ..DetectorSpec::default()
+        });
+        let det = TruthDetector::new(spec, vec!["worker".into()], 9);
+        let untiled = TruthDetector::new(quiet(DetectorSpec::default()), vec!["worker".into()], 9);
+        let frames = 3000;
+        let (rate, h_full, _) = hit_rate(&det, &v, 25.0, frames);
+        let (rate_full, _, _) = hit_rate(&untiled, &v, 25.0, frames);
+        let h_tile = h_full * 1280.0 / 493.0;
+        assert!((h_tile - 45.0).abs() < 2.0, "{h_tile}");
+        let want = det.curve().recall(h_tile);
+        assert!(want > 0.3, "{want}");
+        let tol = 4.0 * (want * (1.0 - want) / frames as f64).sqrt() + 0.005;
+        assert!((rate - want).abs() < tol, "tiled recall {rate}, curve {want} at {h_tile:.1} px");
+        assert!(rate_full < 0.01, "full frame recall {rate_full} at {h_full:.1} px");
+        // Without the full-frame pass the finest scale is the same.
+        let spec = quiet(DetectorSpec {
+            tiling: Some(site::edge::TilingSettings {
+                full_frame: false,
+                ..tiling
+            }),
+            ..DetectorSpec::default()
+        });
+        let det2 = TruthDetector::new(spec, vec!["worker".into()], 9);
+        assert_eq!(hit_rate(&det2, &v, 25.0, 200).2, hit_rate(&det, &v, 25.0, 200).2);
     }
 
     #[test]
