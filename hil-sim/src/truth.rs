@@ -970,8 +970,14 @@ mod tests {
         let want = det.curve().recall(h_tile);
         assert!(want > 0.3, "{want}");
         let tol = 4.0 * (want * (1.0 - want) / frames as f64).sqrt() + 0.005;
-        assert!((rate - want).abs() < tol, "tiled recall {rate}, curve {want} at {h_tile:.1} px");
-        assert!(rate_full < 0.01, "full frame recall {rate_full} at {h_full:.1} px");
+        assert!(
+            (rate - want).abs() < tol,
+            "tiled recall {rate}, curve {want} at {h_tile:.1} px"
+        );
+        assert!(
+            rate_full < 0.01,
+            "full frame recall {rate_full} at {h_full:.1} px"
+        );
         // Without the full-frame pass the finest scale is the same.
         let spec = quiet(DetectorSpec {
             tiling: Some(site::edge::TilingSettings {
@@ -981,7 +987,10 @@ mod tests {
             ..DetectorSpec::default()
         });
         let det2 = TruthDetector::new(spec, vec!["worker".into()], 9);
-        assert_eq!(hit_rate(&det2, &v, 25.0, 200).2, hit_rate(&det, &v, 25.0, 200).2);
+        assert_eq!(
+            hit_rate(&det2, &v, 25.0, 200).2,
+            hit_rate(&det, &v, 25.0, 200).2
+        );
     }
 
     #[test]
