@@ -73,7 +73,9 @@ impl HeatMap {
     }
 
     /// Adds a triangulated fix with its temperatures and inverse-variance weight; returns
-    /// the source id and an alert when the source first crosses the threshold.
+    /// the source id and an alert when the source first crosses the threshold. With
+    /// `may_alert` false (a machine stands near: the heat may be its engine) the alert waits
+    /// for a fix without one.
     pub fn add_fix(
         &mut self,
         time_us: u64,
@@ -82,6 +84,7 @@ impl HeatMap {
         peak_c: f64,
         mean_c: f64,
         views: u32,
+        may_alert: bool,
     ) -> (u64, Option<HeatAlert>) {
         let w = weight.max(1e-12);
         let best = self
@@ -135,7 +138,7 @@ impl HeatMap {
             0.8 * s.mean_c + 0.2 * mean_c
         };
         let mut alert = None;
-        if !s.alerted && s.peak_c >= self.over_temperature_c && s.established() {
+        if may_alert && !s.alerted && s.peak_c >= self.over_temperature_c && s.established() {
             s.alerted = true;
             let p = s.position_m;
             alert = Some((s.id, [p.x, p.y, p.z], s.peak_c));
@@ -239,6 +242,20 @@ mod tests {
     use super::*;
 
     #[test]
+    fn no_alert_while_a_machine_stands_near_and_one_when_clear() {
+        let mut h = HeatMap::new(1.0, 80.0);
+        let p = Vector3::new(3.0, 2.0, 1.5);
+        let mut alerts = 0;
+        for k in 0..10u64 {
+            let (_, a) = h.add_fix(k * 500_000, p, 1.0, 95.0, 70.0, 2, false);
+            alerts += a.is_some() as u32;
+        }
+        assert_eq!(alerts, 0, "alerted with a machine near");
+        let (_, a) = h.add_fix(10 * 500_000, p, 1.0, 95.0, 70.0, 2, true);
+        assert!(a.is_some(), "no alert once clear");
+    }
+
+    #[test]
     fn wrong_pairings_do_not_move_a_source() {
         let mut h = HeatMap::new(1.0, 80.0);
         let truth = Vector3::new(3.0, 2.0, 1.5);
@@ -249,7 +266,7 @@ mod tests {
             } else {
                 Vector3::new(0.004 * ((k % 3) as f64 - 1.0), 0.0, 0.0)
             };
-            h.add_fix(k * 200_000, truth + off, 1.0, 95.0, 70.0, 2);
+            h.add_fix(k * 200_000, truth + off, 1.0, 95.0, 70.0, 2, true);
         }
         let p = Vector3::from(h.views()[0].position_m);
         assert!((p - truth).norm() < 0.01, "source at {p:?}");
@@ -267,6 +284,7 @@ mod tests {
                 95.0,
                 70.0,
                 2,
+                true,
             );
             assert_eq!(id, 1);
             alerts += a.is_some() as u32;
@@ -281,6 +299,7 @@ mod tests {
                 40.0,
                 30.0,
                 2,
+                true,
             );
             assert_eq!(id, 2);
             assert!(a.is_none());
@@ -291,7 +310,7 @@ mod tests {
     #[test]
     fn a_ghost_that_never_repeats_is_not_reported_and_is_forgotten() {
         let mut h = HeatMap::new(1.0, 80.0);
-        let (_, a) = h.add_fix(0, Vector3::new(5.0, 5.0, 1.0), 1.0, 120.0, 90.0, 2);
+        let (_, a) = h.add_fix(0, Vector3::new(5.0, 5.0, 1.0), 1.0, 120.0, 90.0, 2, true);
         assert!(a.is_none(), "a single fix must not alert");
         assert!(h.views().is_empty());
         h.expire(3_100_000);

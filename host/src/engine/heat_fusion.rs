@@ -14,9 +14,9 @@ use nalgebra::Vector3;
 /// plus margin (the engine may sit at either end), metres.
 const MACHINE_BODY_RADIUS_M: f64 = 4.0;
 /// A source this close to a machine (horizontally) is its engine: the engine bay of a 6–7 m
-/// machine is its rear third, about 2–2.5 m from its centre. Smaller than the body radius so
-/// that a truck passing equipment does not erase the equipment's source, metres.
-const MACHINE_ENGINE_RADIUS_M: f64 = 2.5;
+/// machine is its rear third, 2–3.5 m from its centre (seen in calm: 3.5 m). Smaller than the
+/// body radius so that a truck passing equipment does not erase its source, metres.
+const MACHINE_ENGINE_RADIUS_M: f64 = 3.5;
 /// The warmest a body (a worker) is: skin and clothes in the sun, °C.
 const BODY_MAX_C: f64 = 42.0;
 /// Height of a machine's warmth above its track's ground point, metres.
@@ -67,6 +67,14 @@ impl Engine {
             .collect();
         self.heat
             .forget_near(&machines, MACHINE_ENGINE_RADIUS_M, MACHINE_BODY_HEIGHT_M);
+        // Machines seen recently (lost ones too, at their last fix), for the alert rule.
+        let machines_near: Vec<Vector3<f64>> = self
+            .tracker
+            .tracks
+            .iter()
+            .filter(|t| t.confirmed && self.kind_of(&t.class) == ObjectKind::Machine)
+            .map(|t| t.position())
+            .collect();
         let on_body = |q: &Vector3<f64>, peak_c: f64| {
             bodies.iter().any(|(p, r, h, max_c)| {
                 (q.xy() - p.xy()).norm() <= *r && q.z <= p.z + h && peak_c <= *max_c
@@ -98,10 +106,17 @@ impl Engine {
                 continue;
             }
             if !on_body(&fix.point_m, peak) {
+                // An engine's heat fixed while its machine's track was briefly off (a cut
+                // box at the image border) must not alert: no alert with a confirmed
+                // machine within its body radius; a real source alerts once it is clear.
+                let may_alert = !machines_near.iter().any(|p| {
+                    (fix.point_m.xy() - p.xy()).norm() <= MACHINE_BODY_RADIUS_M
+                        && fix.point_m.z <= p.z + MACHINE_BODY_HEIGHT_M
+                });
                 let weight = 1.0 / fix.cov_m2.trace().max(1e-12);
                 let (id, alert) =
                     self.heat
-                        .add_fix(t_us, fix.point_m, weight, peak, mean, fix.views);
+                        .add_fix(t_us, fix.point_m, weight, peak, mean, fix.views, may_alert);
                 if let Some((_, pos, temp)) = alert {
                     self.raise(
                         t_us,
