@@ -23,6 +23,31 @@ const BODY_MAX_C: f64 = 42.0;
 const MACHINE_BODY_HEIGHT_M: f64 = 5.0;
 
 impl Engine {
+    /// Whether an IR view of the set that is not among `members` sees `point` inside its
+    /// image (15 px from the border) and reports no heat spot within 3 px of it.
+    fn contradicted(rays: &SetRays, members: &[usize], point: &Vector3<f64>) -> bool {
+        let member_views: Vec<usize> = members.iter().map(|&i| rays.heat[i].view).collect();
+        rays.ir_views.iter().any(|(vi, view)| {
+            if member_views.contains(vi) {
+                return false;
+            }
+            let Some((u, v)) = view.project(point) else {
+                return false;
+            };
+            let (w, h) = (view.camera.width as f64, view.camera.height as f64);
+            if u < 15.0 || v < 15.0 || u > w - 15.0 || v > h - 15.0 {
+                return false;
+            }
+            let tolerance_rad = 3.0 * view.rad_per_px();
+            let to = (point - view.site_from_camera.translation.vector).normalize();
+            !rays
+                .heat
+                .iter()
+                .filter(|o| o.view == *vi)
+                .any(|o| o.centre.dir.dot(&to).clamp(-1.0, 1.0).acos() <= tolerance_rad)
+        })
+    }
+
     /// Where warm bodies are at `t_us`: (ground point, horizontal radius, height, hottest
     /// warmth it explains °C) of every worker and machine, tracked (tentative tracks too: a
     /// machine's engine is hot from its first frame, before its track is confirmed) or fixed
@@ -100,6 +125,11 @@ impl Engine {
                 }
                 continue;
             };
+            // Two views always triangulate something: a pairing that another IR camera of the
+            // set should have seen, and did not, is a ghost (two unrelated warm spots).
+            if c.members.len() == 2 && Self::contradicted(rays, &c.members, &fix.point_m) {
+                continue;
+            }
             // Below the ground: a ghost of two unrelated rays.
             let ground_z = self.params.ground_z_at(fix.point_m.x, fix.point_m.y);
             if fix.point_m.z < ground_z - 0.5 {

@@ -21,6 +21,9 @@ pub(super) struct SetRays {
     /// Indices into `objects` seen by a moving camera (a report with `site_from_rig`), with
     /// the device.
     pub moving: Vec<(u16, usize)>,
+    /// The IR views of the set (view index, geometry): what they did *not* see is evidence
+    /// too (a two-view heat fix that a third IR camera should have seen is a ghost pairing).
+    pub ir_views: Vec<(usize, ViewGeom)>,
 }
 
 /// The association group all machine classes share.
@@ -75,6 +78,9 @@ impl Engine {
                 }
             };
             let Some(view) = view else { continue };
+            if p.report.camera == CameraKind::Ir {
+                out.ir_views.push((vi, view));
+            }
             let time_us = p.aligned_us;
             for d in &p.report.detections {
                 let Some(class) = hello.classes.get(d.class as usize) else {
