@@ -19,10 +19,20 @@ fn realistic_site_holds_its_guards() {
     common::assert_guards(
         "realistic",
         &[
-            ("worker_position_rmse_m", r.worker_position_rmse_m, GUARD_WORKER_RMSE_M, true),
+            (
+                "worker_position_rmse_m",
+                r.worker_position_rmse_m,
+                GUARD_WORKER_RMSE_M,
+                true,
+            ),
             ("track_recall", r.track_recall, GUARD_RECALL, false),
             ("track_precision", r.track_precision, GUARD_PRECISION, false),
-            ("heat_source_error_m", r.heat_source_error_m, GUARD_HEAT_M, true),
+            (
+                "heat_source_error_m",
+                r.heat_source_error_m,
+                GUARD_HEAT_M,
+                true,
+            ),
             ("bytes_per_detection", r.bytes_per_detection, 16.0, true),
         ],
     );
@@ -36,7 +46,9 @@ fn realistic_site_meets_the_accuracy_bars() {
     common::assert_accuracy_bars(&r, true);
 }
 
-const GUARD_WORKER_RMSE_M: f64 = 0.0;
-const GUARD_RECALL: f64 = 1.0;
-const GUARD_PRECISION: f64 = 1.0;
-const GUARD_HEAT_M: f64 = 0.0;
+// Regression guards: what the host reached on this scenario (2026-12-17, 2-core VM, load
+// 1.5-4, `hil-sim run`), with a margin for run-to-run spread; the bars are in the ignored test.
+const GUARD_WORKER_RMSE_M: f64 = 0.30;
+const GUARD_RECALL: f64 = 0.90;
+const GUARD_PRECISION: f64 = 0.85;
+const GUARD_HEAT_M: f64 = 0.06;

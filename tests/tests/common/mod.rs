@@ -161,7 +161,10 @@ pub fn assert_guards(scenario: &str, guards: &[(&str, Option<f64>, f64, bool)]) 
             None => true,
         })
         .map(|(name, v, limit, at_most)| {
-            format!("{name} = {v:?} (guard {} {limit})", if *at_most { "≤" } else { "≥" })
+            format!(
+                "{name} = {v:?} (guard {} {limit})",
+                if *at_most { "≤" } else { "≥" }
+            )
         })
         .collect();
     assert!(
