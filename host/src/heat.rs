@@ -76,6 +76,9 @@ impl HeatMap {
     /// the source id and an alert when the source first crosses the threshold. With
     /// `may_alert` false (a machine stands near: the heat may be its engine) the alert waits
     /// for a fix without one.
+    // Each argument is one value of the fix as the heat stage has it; a struct would only
+    // be built to be taken apart here.
+    #[allow(clippy::too_many_arguments)]
     pub fn add_fix(
         &mut self,
         time_us: u64,
