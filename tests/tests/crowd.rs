@@ -24,7 +24,12 @@ fn crowd_site_holds_its_guards() {
             ),
             ("track_recall", r.track_recall, GUARD_RECALL, false),
             ("track_precision", r.track_precision, GUARD_PRECISION, false),
-            ("bytes_per_detection", r.bytes_per_detection, 16.0, true),
+            (
+                "bytes_per_detection",
+                r.bytes_per_detection,
+                GUARD_BYTES_PER_DETECTION,
+                true,
+            ),
         ],
     );
 }
@@ -43,3 +48,6 @@ fn crowd_site_meets_the_identity_precision_and_co2_bars() {
 const GUARD_WORKER_RMSE_M: f64 = 0.55;
 const GUARD_RECALL: f64 = 0.55;
 const GUARD_PRECISION: f64 = 0.55;
+// Wire bytes of RGB reports per detection: the 16 B bar holds in a crowd (many detections
+// share each frame's fixed cost); calm and realistic miss it (18-19 B).
+const GUARD_BYTES_PER_DETECTION: f64 = 16.0;
