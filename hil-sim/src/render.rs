@@ -978,7 +978,7 @@ mod tests {
     /// Writes one RGB frame of box 2 of the realistic scenario to `/tmp/terrain-frame.png`
     /// and prints the background cast times (a look at the relief; not run by default).
     #[test]
-    #[ignore]
+    #[ignore = "a look at the relief: writes a PNG to /tmp and prints timings, asserts nothing"]
     fn write_a_realistic_frame() {
         let path =
             std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/realistic.toml");

@@ -15,37 +15,10 @@ fn calm_site_holds_its_guards_and_motmetrics_agrees() {
     common::py_readers(); // before the run: fail fast when the MOT scorer is missing
     let mot = common::mot_dir("calm");
     let r = common::run_with(&scenario, Some(&mot));
-    assert!(r.frames_processed > 0, "no frame was processed");
     // The independent ruler first, so it is checked whatever the figures below say.
     common::assert_mot_agrees(&r, &mot);
     let _ = std::fs::remove_dir_all(&mot);
-    assert_eq!(r.reports_lost, 0, "reports_lost");
-    common::print_bar_misses(&r, true);
-    common::assert_guards(
-        "calm",
-        &[
-            (
-                "worker_position_rmse_m",
-                r.worker_position_rmse_m,
-                GUARD_WORKER_RMSE_M,
-                true,
-            ),
-            ("track_recall", r.track_recall, GUARD_RECALL, false),
-            ("track_precision", r.track_precision, GUARD_PRECISION, false),
-            (
-                "heat_source_error_m",
-                r.heat_source_error_m,
-                GUARD_HEAT_M,
-                true,
-            ),
-            (
-                "bytes_per_detection",
-                r.bytes_per_detection,
-                GUARD_BYTES_PER_DETECTION,
-                true,
-            ),
-        ],
-    );
+    common::assert_scenario_guards(&r, &GUARDS);
 }
 
 #[test]
@@ -62,10 +35,12 @@ fn calm_site_meets_the_accuracy_bars() {
 
 // Regression guards: what the host reached on this scenario (2026-12-17, 2-core VM, load
 // 1.5-4, `hil-sim run`), with a margin for run-to-run spread; the bars are in the ignored test.
-const GUARD_WORKER_RMSE_M: f64 = 0.30;
-const GUARD_RECALL: f64 = 0.95;
-const GUARD_PRECISION: f64 = 0.92;
-const GUARD_HEAT_M: f64 = 0.09;
-// Wire bytes of RGB reports per detection: the frame's fixed cost (header, tag, CRC) is shared
-// by fewer detections now that the detector misses far workers (bar 16 B: missed, 18-19 B).
-const GUARD_BYTES_PER_DETECTION: f64 = 22.0;
+const GUARDS: common::Guards = common::Guards {
+    worker_rmse_m: 0.30,
+    recall: 0.95,
+    precision: 0.92,
+    heat_m: Some(0.09),
+    // Wire bytes of RGB reports per detection: the frame's fixed cost (header, tag, CRC) is shared
+    // by fewer detections now that the detector misses far workers (bar 16 B: missed, 18-19 B).
+    bytes_per_detection: 22.0,
+};

@@ -174,6 +174,45 @@ pub fn assert_guards(scenario: &str, guards: &[(&str, Option<f64>, f64, bool)]) 
     );
 }
 
+/// A scenario's regression guards: what the host reached, with a margin (the bars are in
+/// each scenario's ignored test).
+pub struct Guards {
+    pub worker_rmse_m: f64,
+    pub recall: f64,
+    pub precision: f64,
+    /// `None` for a scenario without a hot source.
+    pub heat_m: Option<f64>,
+    pub bytes_per_detection: f64,
+}
+
+/// The CI check of a scenario run: frames were processed, nothing was lost, the bars it
+/// misses are printed, and `g` holds.
+pub fn assert_scenario_guards(r: &Report, g: &Guards) {
+    assert!(r.frames_processed > 0, "no frame was processed");
+    assert_eq!(r.reports_lost, 0, "reports_lost");
+    print_bar_misses(r, g.heat_m.is_some());
+    let mut guards = vec![
+        (
+            "worker_position_rmse_m",
+            r.worker_position_rmse_m,
+            g.worker_rmse_m,
+            true,
+        ),
+        ("track_recall", r.track_recall, g.recall, false),
+        ("track_precision", r.track_precision, g.precision, false),
+    ];
+    if let Some(heat_m) = g.heat_m {
+        guards.push(("heat_source_error_m", r.heat_source_error_m, heat_m, true));
+    }
+    guards.push((
+        "bytes_per_detection",
+        r.bytes_per_detection,
+        g.bytes_per_detection,
+        true,
+    ));
+    assert_guards(&r.scenario, &guards);
+}
+
 /// Which of the bars of [`assert_accuracy_bars`] `r` misses, each with its figure.
 pub fn accuracy_bar_misses(r: &Report, heat: bool) -> Vec<String> {
     let mut out = Vec::new();
