@@ -241,7 +241,7 @@ impl Pipeline {
     }
 
     /// [`Pipeline::process`] wrapped into a `FrameReport` with sequence number `seq`.
-    pub fn report(&mut self, frame: &Frame, seq: u32) -> Result<FrameReport, PipelineError> {
+    pub fn report(&mut self, frame: &Frame, seq: u64) -> Result<FrameReport, PipelineError> {
         let c = self.process(frame)?;
         Ok(FrameReport {
             seq,

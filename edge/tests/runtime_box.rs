@@ -41,11 +41,11 @@ enum Mode {
     Down,
 }
 
-/// A minimal host: accepts one box at a time, stores report seqs, acks the highest
-/// contiguous seq, keeps the last health.
+/// A minimal host: accepts one box at a time, stores report seqs, acks the highest seq up to
+/// which every seq is stored or declared gone by the box (`Delivery`), keeps the last health.
 struct MiniHost {
     addr: String,
-    seqs: Arc<Mutex<BTreeSet<u32>>>,
+    seqs: Arc<Mutex<Held>>,
     received: Arc<AtomicU64>,
     healths: Arc<Mutex<Vec<Health>>>,
     mode: watch::Sender<Mode>,
@@ -55,7 +55,7 @@ impl MiniHost {
     async fn start(mode: Mode) -> Self {
         let listener = LinkListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap().to_string();
-        let seqs = Arc::new(Mutex::new(BTreeSet::new()));
+        let seqs = Arc::new(Mutex::new(Held::default()));
         let received = Arc::new(AtomicU64::new(0));
         let healths = Arc::new(Mutex::new(Vec::new()));
         let (mode_tx, mode_rx) = watch::channel(mode);
@@ -71,7 +71,7 @@ impl MiniHost {
                         drop(link);
                         continue;
                     }
-                    let last = contiguous(&seqs.lock().unwrap());
+                    let last = seqs.lock().unwrap().contiguous();
                     let Ok((_hello, session)) =
                         host_handshake(link, &keys, |_| (last > 0).then_some(last), &clock()).await
                     else {
@@ -89,8 +89,8 @@ impl MiniHost {
                                 received.fetch_add(1, Ordering::SeqCst);
                                 let ack = {
                                     let mut s = seqs.lock().unwrap();
-                                    s.insert(r.seq);
-                                    contiguous(&s)
+                                    s.seqs.insert(r.seq);
+                                    s.contiguous()
                                 };
                                 if *mode_rx.borrow() == Mode::Up {
                                     let ack = Ack {
@@ -103,6 +103,10 @@ impl MiniHost {
                                 }
                             }
                             Ok(Message::Health(h)) => healths.lock().unwrap().push(h),
+                            Ok(Message::Delivery(d)) => {
+                                let mut s = seqs.lock().unwrap();
+                                s.declared = s.declared.max(d.lowest_pending.saturating_sub(1));
+                            }
                             Ok(Message::Bye(_)) => break,
                             Ok(_) => {}
                             Err(e) if e.is_frame_rejection() => {}
@@ -125,8 +129,8 @@ impl MiniHost {
         self.mode.send_replace(mode);
     }
 
-    fn seqs(&self) -> BTreeSet<u32> {
-        self.seqs.lock().unwrap().clone()
+    fn seqs(&self) -> BTreeSet<u64> {
+        self.seqs.lock().unwrap().seqs.clone()
     }
 
     fn last_health(&self) -> Option<Health> {
@@ -138,17 +142,40 @@ fn clock_now() -> u64 {
     clock().now_us()
 }
 
-/// Highest seq n such that 1..=n are all stored.
-fn contiguous(seqs: &BTreeSet<u32>) -> u32 {
-    let mut n = 0;
-    for &s in seqs {
-        if s == n + 1 {
+/// What the mini host holds: the seqs received and the box's declared floor.
+#[derive(Debug, Default)]
+struct Held {
+    seqs: BTreeSet<u64>,
+    /// Every seq up to this one that is missing will never come (from `Delivery`).
+    declared: u64,
+}
+
+impl Held {
+    /// Highest seq n such that every seq up to n is stored or declared gone.
+    fn contiguous(&self) -> u64 {
+        let mut n = self.declared;
+        for &s in self.seqs.range(n + 1..) {
+            if s != n + 1 {
+                break;
+            }
             n = s;
-        } else if s > n + 1 {
-            break;
         }
+        n
     }
-    n
+}
+
+/// Lengths of the runs of consecutive seqs (a box restart may skip seqs on purpose).
+fn runs(seqs: &BTreeSet<u64>) -> Vec<usize> {
+    let mut out: Vec<usize> = Vec::new();
+    let mut prev: Option<u64> = None;
+    for &s in seqs {
+        match (prev, out.last_mut()) {
+            (Some(p), Some(n)) if s == p + 1 => *n += 1,
+            _ => out.push(1),
+        }
+        prev = Some(s);
+    }
+    out
 }
 
 fn frame(camera: CameraKind, i: u64) -> Frame {
@@ -285,7 +312,7 @@ async fn reports_flow_and_are_acked() {
         host.seqs().len() == 30
     })
     .await;
-    assert_eq!(host.seqs(), (1..=30).collect());
+    assert_eq!(runs(&host.seqs()), vec![30], "{:?}", host.seqs());
     wait_health("buffer trimmed by acks", &health, |h| {
         h.buffer_len == 0 && h.last_ack_times_us.is_some()
     })
@@ -359,9 +386,10 @@ async fn link_outage_loses_nothing() {
     )
     .await;
     assert_eq!(
-        host.seqs(),
-        (1..=40).collect(),
-        "every seq arrives exactly once after dedup"
+        runs(&host.seqs()),
+        vec![40],
+        "every seq arrives exactly once after dedup: {:?}",
+        host.seqs()
     );
     wait_health("buffer trimmed", &health, |h| h.buffer_len == 0).await;
     let stats = running.stop().await;
@@ -371,7 +399,7 @@ async fn link_outage_loses_nothing() {
         stats.connects
     );
     assert!(stats.link_errors >= 1);
-    assert_eq!(stats.last_acked_seq, 40);
+    assert_eq!(Some(&stats.last_acked_seq), host.seqs().last());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -400,8 +428,9 @@ async fn restart_resends_unacked_from_disk() {
         .await;
         let stats = running.stop().await;
         assert_eq!(stats.buffer_len, 20, "nothing acked, everything kept");
-        assert_eq!(stats.last_acked_seq, 0);
+        assert!(stats.last_acked_seq < *host.seqs().first().unwrap());
     }
+    let first_life = host.seqs();
     // The host lost what it had not stored durably (it never acked): a new host, a new box
     // process on the same buffer directory.
     let host = MiniHost::start(Mode::Up).await;
@@ -418,10 +447,15 @@ async fn restart_resends_unacked_from_disk() {
         host.seqs().len() == 25
     })
     .await;
-    assert_eq!(
-        host.seqs(),
-        (1..=25).collect(),
-        "seqs continue after the restart"
+    let all = host.seqs();
+    assert!(
+        all.is_superset(&first_life),
+        "the unacked reports were resent"
+    );
+    assert!(
+        all.difference(&first_life)
+            .all(|s| s > first_life.last().unwrap()),
+        "seqs continue above the old ones after the restart: {all:?}"
     );
     wait_health("buffer trimmed", &health, |h| h.buffer_len == 0).await;
     let stats = running.stop().await;

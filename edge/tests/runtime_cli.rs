@@ -140,7 +140,7 @@ fps = 20.0
         reports.len()
     );
     assert!(reports.iter().all(|r| r.camera == CameraKind::Ir));
-    let seqs: Vec<u32> = reports.iter().map(|r| r.seq).collect();
+    let seqs: Vec<u64> = reports.iter().map(|r| r.seq).collect();
     assert!(
         seqs.windows(2).all(|w| w[1] == w[0] + 1),
         "seqs strictly increasing by one: {seqs:?}"

@@ -29,7 +29,7 @@ async fn reports_flow_over_a_pty_serial_link() {
         .into_owned();
     let key = DeviceKey::from_bytes([0x21; 32]);
     let clock: SharedClock = Arc::new(SystemClock);
-    let seqs: Arc<Mutex<BTreeSet<u32>>> = Arc::default();
+    let seqs: Arc<Mutex<BTreeSet<u64>>> = Arc::default();
     {
         let (seqs, key, clock) = (seqs.clone(), key.clone(), clock.clone());
         let master = File::from(pty.master);
@@ -93,7 +93,9 @@ async fn reports_flow_over_a_pty_serial_link() {
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    assert_eq!(*seqs.lock().unwrap(), (1..=20).collect());
+    let seqs = seqs.lock().unwrap().clone();
+    let first = *seqs.first().expect("reports arrived");
+    assert_eq!(seqs, (first..first + 20).collect(), "20 consecutive seqs");
     tokio::time::sleep(Duration::from_millis(200)).await;
     let _ = stop.send(());
     let stats = tokio::time::timeout(Duration::from_secs(10), running)

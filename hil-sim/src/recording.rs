@@ -101,6 +101,7 @@ pub fn kind_name(kind: MessageKind) -> &'static str {
         MessageKind::Ack => "ack",
         MessageKind::Config => "config",
         MessageKind::Bye => "bye",
+        MessageKind::Delivery => "delivery",
     }
 }
 
@@ -166,6 +167,7 @@ fn body_json(message: &Message) -> Value {
         Message::Ack(m) => serde_json::to_value(m),
         Message::Config(m) => serde_json::to_value(m),
         Message::Bye(m) => serde_json::to_value(m),
+        Message::Delivery(m) => serde_json::to_value(m),
     };
     // Plain data with string keys: serialising to a JSON value cannot fail.
     v.unwrap_or(Value::Null)
@@ -396,7 +398,7 @@ mod tests {
 
     fn report(seq: u32) -> FrameReport {
         FrameReport {
-            seq,
+            seq: seq.into(),
             camera: CameraKind::Ir,
             capture_time_us: 1_765_000_000_123_456,
             detections: vec![Detection {

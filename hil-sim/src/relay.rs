@@ -78,7 +78,7 @@ pub struct LinkStats {
     /// The host sent `Refused`.
     pub refused: AtomicBool,
     /// Distinct FrameReport sequence numbers seen box → host.
-    pub seqs: Mutex<BTreeSet<u32>>,
+    pub seqs: Mutex<BTreeSet<u64>>,
     /// Messages handed to the message tap.
     pub messages_tapped: AtomicU64,
     /// Messages the message tap had no room for (dropped, not recorded).
@@ -124,7 +124,7 @@ impl LinkStats {
         if !self.acked_any.load(Ordering::Relaxed) {
             return 0;
         }
-        let max = self.max_ack.load(Ordering::Relaxed) as u32;
+        let max = self.max_ack.load(Ordering::Relaxed);
         self.seqs
             .lock()
             .map(|s| s.range(..=max).count() as u64)
@@ -375,7 +375,7 @@ fn account_down(stats: &LinkStats, payload: &[u8]) {
     }
     let body = &rest[..rest.len() - TAG_LEN];
     if let Ok(Message::Ack(a)) = Message::decode_body(MessageKind::Ack, body) {
-        stats.max_ack.fetch_max(a.seq as u64, Ordering::Relaxed);
+        stats.max_ack.fetch_max(a.seq, Ordering::Relaxed);
         stats.acked_any.store(true, Ordering::Relaxed);
     }
 }

@@ -498,7 +498,7 @@ mod tests {
         let mut ch = MessageChannels::new();
         for (i, f) in frames.iter().enumerate() {
             w.write(2, f).unwrap();
-            let mut report = pipeline.report(f, i as u32 + 1).unwrap();
+            let mut report = pipeline.report(f, i as u64 + 1).unwrap();
             assert_eq!(report.heat_spots.len(), 1, "the fixture has one hot block");
             match i {
                 1 => report.heat_spots[0].centroid.0[0] ^= 0x100,

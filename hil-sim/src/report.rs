@@ -160,7 +160,7 @@ pub struct BoxReport {
     pub reports_made: u64,
     pub reports_sent: u64,
     pub reports_acked: u64,
-    pub last_acked_seq: u32,
+    pub last_acked_seq: u64,
     pub buffer_overflowed: u64,
     pub queue_dropped: u64,
     pub connects: u64,

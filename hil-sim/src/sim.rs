@@ -519,6 +519,7 @@ async fn supervise_box(
             min_backoff: Duration::from_millis(50),
             max_backoff: Duration::from_millis(500),
             connect_timeout: Duration::from_secs(3),
+            ..RuntimeOptions::default()
         };
         let box_spec = edge::runtime::BoxSpec {
             device: id,

@@ -195,7 +195,7 @@ fn main() {
                         (0..20).filter_map(|i| cam.detect(worker(i, t_s))).collect();
                     detections.truncate(20);
                     let report = FrameReport {
-                        seq,
+                        seq: seq.into(),
                         camera: CameraKind::Rgb,
                         capture_time_us: now,
                         detections,

@@ -1,131 +1,60 @@
 //! Ingest: one task per connection (TCP or serial), the protocol handshake with the site's
-//! keys, dedup by (device, seq), cumulative acks, and bounded hand-off into fusion. A slow or
-//! silent device only ever blocks its own task; when fusion lags, reports are dropped and
-//! counted (and still acked, so the box does not resend them forever).
+//! keys, then reports into the delivery [`journal`](crate::journal) and acks out. An ack is
+//! the journal's durable, contiguous ack point for the device (sent when it moves, and in
+//! answer to every Health as the host's heartbeat). Nothing is dropped: when the journal or
+//! fusion lags, the connection waits and the link backs up. A session that receives nothing
+//! authentic for `link_timeout_s` is ended (a dead box or a half-open connection).
 
-use crate::engine::{IngestCounters, Input};
+use crate::engine::Input;
+use crate::journal::JournalOp;
 use protocol::link::Link;
-use protocol::session::{host_handshake, SessionError};
+use protocol::session::{host_handshake, SessionError, SessionTx};
 use protocol::{Ack, DeviceId, DeviceKey, Message};
 use std::collections::BTreeMap;
-use std::sync::{Arc, Mutex};
-use tokio::sync::mpsc;
-
-/// Per-device ingest bookkeeping, shared by all connection tasks.
-#[derive(Debug, Default, Clone, PartialEq)]
-pub struct DeviceLedger {
-    /// Highest seq stored and acked.
-    pub last_acked: Option<u32>,
-    pub received: u64,
-    pub duplicates: u64,
-    pub dropped: u64,
-}
-
-/// What to do with a report.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Verdict {
-    /// New: fuse it.
-    New,
-    /// Already acked: ack again, do not fuse.
-    Duplicate,
-}
-
-/// Ledger of every device.
-#[derive(Debug, Default)]
-pub struct Ledger {
-    devices: BTreeMap<DeviceId, DeviceLedger>,
-}
-
-impl Ledger {
-    /// A ledger resuming from persisted acks.
-    pub fn new(last_acked: BTreeMap<DeviceId, u32>) -> Self {
-        Self {
-            devices: last_acked
-                .into_iter()
-                .map(|(d, s)| {
-                    (
-                        d,
-                        DeviceLedger {
-                            last_acked: Some(s),
-                            ..Default::default()
-                        },
-                    )
-                })
-                .collect(),
-        }
-    }
-
-    /// Resume point of a device.
-    pub fn last_acked(&self, device: DeviceId) -> Option<u32> {
-        self.devices.get(&device).and_then(|d| d.last_acked)
-    }
-
-    /// Registers a report seq (seqs are strictly increasing per device).
-    pub fn accept(&mut self, device: DeviceId, seq: u32) -> Verdict {
-        let d = self.devices.entry(device).or_default();
-        d.received += 1;
-        if d.last_acked.is_some_and(|last| seq <= last) {
-            d.duplicates += 1;
-            return Verdict::Duplicate;
-        }
-        d.last_acked = Some(seq);
-        Verdict::New
-    }
-
-    /// Counts a report dropped because fusion lagged.
-    pub fn dropped(&mut self, device: DeviceId) {
-        self.devices.entry(device).or_default().dropped += 1;
-    }
-
-    /// All acks (for persistence).
-    pub fn acks(&self) -> BTreeMap<DeviceId, u32> {
-        self.devices
-            .iter()
-            .filter_map(|(d, l)| l.last_acked.map(|s| (*d, s)))
-            .collect()
-    }
-
-    /// Counters for snapshots.
-    pub fn counters(&self) -> IngestCounters {
-        IngestCounters {
-            duplicates: self
-                .devices
-                .iter()
-                .map(|(d, l)| (*d, l.duplicates))
-                .collect(),
-            dropped: self.devices.iter().map(|(d, l)| (*d, l.dropped)).collect(),
-            last_acked: self.acks(),
-        }
-    }
-
-    /// One device's ledger.
-    pub fn device(&self, device: DeviceId) -> Option<&DeviceLedger> {
-        self.devices.get(&device)
-    }
-}
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
 
 /// What a connection task needs.
 #[derive(Clone)]
 pub(crate) struct IngestCtx {
     pub keys: Arc<BTreeMap<DeviceId, DeviceKey>>,
-    pub ledger: Arc<Mutex<Ledger>>,
     pub clock: protocol::time::SharedClock,
-    /// Reports (bounded, try_send; overflow dropped and counted).
-    pub reports: mpsc::Sender<Input>,
+    /// Reports and gap declarations (bounded, awaited: backpressure, never a drop).
+    pub journal: mpsc::Sender<JournalOp>,
+    /// The journal's durable ack point per device.
+    pub acked: watch::Receiver<Arc<BTreeMap<DeviceId, u64>>>,
     /// Control events (bounded, awaited: only the sending connection waits).
     pub control: mpsc::Sender<Input>,
+    /// Silence after which a session is ended.
+    pub link_timeout: Duration,
 }
 
-fn lock(ledger: &Mutex<Ledger>) -> std::sync::MutexGuard<'_, Ledger> {
-    // A panic while holding the ledger cannot leave it inconsistent (plain counters).
-    ledger.lock().unwrap_or_else(|e| e.into_inner())
+/// Why a session ended (for the log).
+enum Ended {
+    Bye(String),
+    Silent,
+    Link(SessionError),
+    HostStopping,
+}
+
+async fn send_ack(
+    tx: &mut SessionTx,
+    seq: u64,
+    clock: &protocol::time::SharedClock,
+) -> Result<(), SessionError> {
+    let ack = Ack {
+        seq,
+        host_time_us: clock.now_us(),
+    };
+    tx.send(&Message::Ack(ack)).await
 }
 
 /// Serves one link until it closes: handshake, then reports/health in, acks out.
 pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
     let peer = link.peer().to_string();
-    let ledger = ctx.ledger.clone();
-    let resume = move |d: DeviceId| lock(&ledger).last_acked(d);
+    let acked_at_start = ctx.acked.clone();
+    let resume = move |d: DeviceId| acked_at_start.borrow().get(&d).copied();
     let (hello, session) = match host_handshake(link, &*ctx.keys, resume, &ctx.clock).await {
         Ok(ok) => ok,
         Err(e) => {
@@ -148,7 +77,10 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
         }
     };
     let device = session.device;
-    tracing::info!(device, peer = %peer, "device connected");
+    // Version 1 boxes acked "highest seen" and never declare gaps: every report of theirs
+    // declares everything below it gone (their old semantics), so acks still move.
+    let legacy = hello.protocol_version < 2;
+    tracing::info!(device, peer = %peer, version = hello.protocol_version, "device connected");
     let _ = ctx
         .control
         .send(Input::Connected {
@@ -159,44 +91,73 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
         })
         .await;
     let (mut tx, mut rx) = (session.tx, session.rx);
-    loop {
-        let msg = match rx.recv().await {
+    let mut acked = ctx.acked.clone();
+    let mut last_sent: Option<u64> = acked.borrow_and_update().get(&device).copied();
+    let current = |acked: &watch::Receiver<Arc<BTreeMap<DeviceId, u64>>>| {
+        acked.borrow().get(&device).copied()
+    };
+    let mut silent_since = tokio::time::Instant::now();
+    let ended = loop {
+        let deadline = silent_since + ctx.link_timeout;
+        let msg = tokio::select! {
+            received = rx.recv() => received,
+            changed = acked.changed() => {
+                if changed.is_err() {
+                    break Ended::HostStopping;
+                }
+                let now_acked = current(&acked);
+                if now_acked > last_sent {
+                    if let Some(seq) = now_acked {
+                        if let Err(e) = send_ack(&mut tx, seq, &ctx.clock).await {
+                            break Ended::Link(e);
+                        }
+                    }
+                    last_sent = now_acked;
+                }
+                continue;
+            }
+            _ = tokio::time::sleep_until(deadline) => break Ended::Silent,
+        };
+        let msg = match msg {
             Ok(m) => m,
             Err(e) if e.is_frame_rejection() => {
                 tracing::debug!(device, error = %e, "frame rejected");
                 continue;
             }
-            Err(e) => {
-                tracing::info!(device, error = %e, "session ended");
-                break;
-            }
+            Err(e) => break Ended::Link(e),
         };
+        silent_since = tokio::time::Instant::now();
         let now = ctx.clock.now_us();
         match msg {
             Message::FrameReport(report) => {
                 let seq = report.seq;
-                let verdict = lock(&ctx.ledger).accept(device, seq);
-                if verdict == Verdict::New {
-                    let input = Input::Report {
-                        device,
-                        report: Box::new(report),
-                        recv_time_us: now,
-                    };
-                    if ctx.reports.try_send(input).is_err() {
-                        lock(&ctx.ledger).dropped(device);
-                    }
-                }
-                let ack_seq = lock(&ctx.ledger).last_acked(device).unwrap_or(seq);
-                let host_time_us = ctx.clock.now_us();
-                if let Err(e) = tx
-                    .send(&Message::Ack(Ack {
-                        seq: ack_seq,
-                        host_time_us,
-                    }))
-                    .await
+                if legacy
+                    && ctx
+                        .journal
+                        .send(JournalOp::Declare {
+                            device,
+                            lowest_pending: seq,
+                        })
+                        .await
+                        .is_err()
                 {
-                    tracing::info!(device, error = %e, "ack failed, closing");
-                    break;
+                    break Ended::HostStopping;
+                }
+                let op = JournalOp::Report {
+                    device,
+                    report: Box::new(report),
+                    recv_time_us: now,
+                };
+                if ctx.journal.send(op).await.is_err() {
+                    break Ended::HostStopping;
+                }
+                // A resend of something already held: the ack point does not move, so
+                // answer it here (the box trims on it).
+                if let Some(a) = current(&acked).filter(|a| seq <= *a) {
+                    if let Err(e) = send_ack(&mut tx, a, &ctx.clock).await {
+                        break Ended::Link(e);
+                    }
+                    last_sent = last_sent.max(Some(a));
                 }
             }
             Message::Health(health) => {
@@ -208,13 +169,43 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                         recv_time_us: now,
                     })
                     .await;
+                // The heartbeat answer (and the NTP exchange's host timestamp).
+                let a = current(&acked).unwrap_or(0);
+                if let Err(e) = send_ack(&mut tx, a, &ctx.clock).await {
+                    break Ended::Link(e);
+                }
+                last_sent = last_sent.max(current(&acked));
             }
-            Message::Bye(bye) => {
-                tracing::info!(device, reason = %bye.reason, "device said bye");
-                break;
+            Message::Delivery(delivery) => {
+                let op = JournalOp::Declare {
+                    device,
+                    lowest_pending: delivery.lowest_pending,
+                };
+                if ctx.journal.send(op).await.is_err() {
+                    break Ended::HostStopping;
+                }
+                let _ = ctx
+                    .control
+                    .send(Input::Delivery {
+                        device,
+                        delivery,
+                        recv_time_us: now,
+                    })
+                    .await;
             }
+            Message::Bye(bye) => break Ended::Bye(bye.reason),
             other => tracing::debug!(device, ?other, "ignoring unexpected message"),
         }
+    };
+    match ended {
+        Ended::Bye(reason) => tracing::info!(device, %reason, "device said bye"),
+        Ended::Silent => tracing::warn!(
+            device,
+            timeout_s = ctx.link_timeout.as_secs_f64(),
+            "nothing from the device within the link timeout: session ended"
+        ),
+        Ended::Link(e) => tracing::info!(device, error = %e, "session ended"),
+        Ended::HostStopping => tracing::info!(device, "host stopping: session ended"),
     }
     let _ = ctx
         .control
@@ -223,21 +214,4 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
             host_time_us: ctx.clock.now_us(),
         })
         .await;
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn dedup_and_resume() {
-        let mut l = Ledger::new(BTreeMap::from([(2, 10)]));
-        assert_eq!(l.accept(2, 9), Verdict::Duplicate);
-        assert_eq!(l.accept(2, 10), Verdict::Duplicate);
-        assert_eq!(l.accept(2, 11), Verdict::New);
-        assert_eq!(l.accept(5, 0), Verdict::New);
-        assert_eq!(l.accept(5, 0), Verdict::Duplicate);
-        assert_eq!(l.last_acked(2), Some(11));
-        assert_eq!(l.counters().duplicates[&2], 2);
-    }
 }

@@ -42,6 +42,7 @@ pub mod heat;
 pub mod hungarian;
 pub mod ingest;
 pub mod inventory;
+pub mod journal;
 pub mod live_co2;
 pub mod record;
 pub mod run_cmd;
@@ -116,7 +117,9 @@ impl HostOptions {
 
 struct Shared {
     engine: Mutex<Engine>,
-    ledger: Arc<Mutex<ingest::Ledger>>,
+    delivery: Arc<Mutex<BTreeMap<DeviceId, journal::DeviceDelivery>>>,
+    /// The journal thread; taken (and its sender dropped) at shutdown.
+    journal: Mutex<Option<journal::Journal>>,
     clock: SharedClock,
     site: site::SiteConfig,
     shutdown_tx: watch::Sender<bool>,
@@ -163,8 +166,17 @@ impl Host {
         let store = store::Store::open(opts.db_path.as_deref(), &site.site.id)?;
         let now = opts.clock.now_us();
         let engine = Engine::new(&site, Some(store), now);
-        let ledger = Arc::new(Mutex::new(ingest::Ledger::new(engine.last_acked())));
         let (report_tx, report_rx) = mpsc::channel(site.host.fusion_queue.max(16));
+        let journal = journal::Journal::open(
+            opts.db_path.as_deref(),
+            &site.site.id,
+            report_tx,
+            opts.clock.clone(),
+            journal::JournalOptions {
+                retention: Duration::from_secs_f64(site.host.journal_retention_h.max(0.0) * 3600.0),
+                ..Default::default()
+            },
+        )?;
         let (control_tx, control_rx) = mpsc::channel(1024);
         let (shutdown_tx, _) = watch::channel(false);
         let first = Arc::new(engine.snapshot(now));
@@ -173,19 +185,22 @@ impl Host {
         keys.extend(opts.keys.clone());
         let shared = Arc::new(Shared {
             engine: Mutex::new(engine),
-            ledger: ledger.clone(),
+            delivery: journal.stats(),
             clock: opts.clock.clone(),
             site,
+            journal: Mutex::new(None),
             shutdown_tx,
             snapshot_tx,
         });
         let ctx = ingest::IngestCtx {
             keys: Arc::new(keys),
-            ledger,
             clock: opts.clock.clone(),
-            reports: report_tx,
+            journal: journal.sender(),
+            acked: journal.acked(),
             control: control_tx,
+            link_timeout: Duration::from_secs_f64(shared.site.host.link_timeout_s.max(0.1)),
         };
+        *shared.journal.lock().unwrap_or_else(|e| e.into_inner()) = Some(journal);
         rt.spawn(fusion_task(shared.clone(), report_rx, control_rx, opts));
         Ok((
             Host {
@@ -237,9 +252,9 @@ impl HostHandle {
         let mut engine = lock_engine(&self.shared);
         let counters = self
             .shared
-            .ledger
+            .delivery
             .lock()
-            .map(|l| l.counters())
+            .map(|l| l.clone())
             .unwrap_or_default();
         engine.set_ingest_counters(counters);
         engine.snapshot(now)
@@ -276,6 +291,14 @@ impl HostHandle {
     /// Asks every task to stop (listeners, connections, fusion after a final store write).
     pub fn shutdown(&self) {
         self.shared.shutdown_tx.send_replace(true);
+        // The journal thread ends after its last commit once the connections are gone.
+        drop(
+            self.shared
+                .journal
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .take(),
+        );
     }
 
     /// Resolves when shutdown was requested.
@@ -320,8 +343,7 @@ async fn fusion_task(
             engine.step(now);
             if last_store.elapsed() >= Duration::from_millis(opts.store_period_ms) {
                 last_store = std::time::Instant::now();
-                let acks = shared.ledger.lock().map(|l| l.acks()).unwrap_or_default();
-                if let Err(e) = engine.flush_store(now, &acks) {
+                if let Err(e) = engine.flush_store() {
                     tracing::warn!(error = %e, "store write failed");
                 }
             }
@@ -339,9 +361,8 @@ async fn fusion_task(
             shared.snapshot_tx.send_replace(Arc::new(snap));
         }
     }
-    let now = shared.clock.now_us();
-    let acks = shared.ledger.lock().map(|l| l.acks()).unwrap_or_default();
-    if let Err(e) = lock_engine(&shared).flush_store(now, &acks) {
+
+    if let Err(e) = lock_engine(&shared).flush_store() {
         tracing::warn!(error = %e, "final store write failed");
     }
 }

@@ -98,8 +98,16 @@ pub struct DeviceStatus {
     pub board_temp_c: Option<f64>,
     /// Box uptime, seconds.
     pub uptime_s: Option<u32>,
-    /// Highest report seq acknowledged to the device.
-    pub last_acked_seq: Option<u32>,
+    /// The host durably holds every report of the device up to this seq (the ack point).
+    pub last_acked_seq: Option<u64>,
+    /// Reports held above a gap, waiting for the box to resend the missing ones.
+    pub reports_awaiting_gap: usize,
+    /// Reports the box dropped to free its full disk, from Delivery.
+    pub buffer_disk_full_dropped: u64,
+    /// Corrupt records the box skipped when it opened its store, from Delivery.
+    pub buffer_corrupt_records: u64,
+    /// Failed writes to the box's store (retried), from Delivery.
+    pub buffer_storage_errors: u64,
     /// Sessions opened so far.
     pub sessions: u64,
     /// Sessions refused (wrong key, bad hello).
@@ -266,8 +274,8 @@ pub struct DeviceIngest {
     pub reports: u64,
     pub reports_per_s: f64,
     pub duplicates: u64,
-    /// Reports dropped because fusion lagged (queue full).
-    pub dropped: u64,
+    /// Distinct reports stored in the delivery journal since the host started.
+    pub stored: u64,
     pub latency_p99_ms: f64,
 }
 
@@ -279,7 +287,7 @@ pub struct IngestMetrics {
     pub reports_per_s: f64,
     pub detections_total: u64,
     pub duplicates: u64,
-    /// Reports dropped because fusion lagged.
+    /// Reports fusion dropped from its match window (too many pending); the journal keeps them.
     pub dropped_fusion_lag: u64,
     pub sessions_refused: u64,
     /// Receive-to-track latency percentiles over recent reports, ms (host clock).

@@ -1,12 +1,11 @@
-//! SQLite state: last acked seq per device (so a reconnecting box resumes), downsampled
-//! track history, inventory and alerts. Every row carries the site id; rows are keyed
-//! idempotently ((site, device) for acks, (site, track, time) for history, (site, item) for
-//! inventory, (site, alert key, time) for alerts) so a replay writes nothing twice. Times are
-//! UTC microseconds.
+//! SQLite state of fusion: downsampled track history, inventory and alerts (the reports and
+//! ack points live in the same database, owned by the [`journal`](crate::journal)). Every
+//! row carries the site id; rows are keyed idempotently ((site, track, time) for history,
+//! (site, item) for inventory, (site, alert key, time) for alerts) so a replay writes nothing
+//! twice. Times are UTC microseconds.
 
 use crate::snapshot::{Alert, InventoryItem, TrackView};
 use rusqlite::{params, Connection};
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Errors of the store.
@@ -26,6 +25,15 @@ pub enum StoreError {
         #[source]
         source: rusqlite::Error,
     },
+    /// A value could not be encoded or a stored one decoded.
+    #[error("{what}: {detail}")]
+    Encode { what: &'static str, detail: String },
+    /// The journal thread could not be started.
+    #[error("starting the journal thread: {source}")]
+    Thread {
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 fn sql(what: &'static str) -> impl FnOnce(rusqlite::Error) -> StoreError {
@@ -40,9 +48,6 @@ pub struct Store {
 }
 
 const SCHEMA: &str = "
-CREATE TABLE IF NOT EXISTS acks (
-  site TEXT NOT NULL, device INTEGER NOT NULL, last_seq INTEGER NOT NULL, updated_us INTEGER NOT NULL,
-  PRIMARY KEY (site, device));
 CREATE TABLE IF NOT EXISTS track_history (
   site TEXT NOT NULL, track_id INTEGER NOT NULL, time_us INTEGER NOT NULL, class TEXT NOT NULL,
   x_m REAL NOT NULL, y_m REAL NOT NULL, z_m REAL NOT NULL, vx_m_per_s REAL NOT NULL, vy_m_per_s REAL NOT NULL,
@@ -82,32 +87,9 @@ impl Store {
         })
     }
 
-    /// Last acked seq per device of this site.
-    pub fn last_acked(&self) -> Result<BTreeMap<u16, u32>, StoreError> {
-        let mut stmt = self
-            .conn
-            .prepare("SELECT device, last_seq FROM acks WHERE site = ?1")
-            .map_err(sql("read acks"))?;
-        let rows = stmt
-            .query_map(params![self.site_id], |r| {
-                Ok((r.get::<_, i64>(0)?, r.get::<_, i64>(1)?))
-            })
-            .map_err(sql("read acks"))?;
-        let mut out = BTreeMap::new();
-        for row in rows {
-            let (d, s) = row.map_err(sql("read acks"))?;
-            if let (Ok(d), Ok(s)) = (u16::try_from(d), u32::try_from(s)) {
-                out.insert(d, s);
-            }
-        }
-        Ok(out)
-    }
-
-    /// Writes one batch in a transaction: acks, history rows, inventory, new alerts.
+    /// Writes one batch in a transaction: history rows, inventory, new alerts.
     pub fn write_batch(
         &mut self,
-        time_us: u64,
-        acks: &BTreeMap<u16, u32>,
         history: &[TrackView],
         inventory: &[InventoryItem],
         alerts: &[Alert],
@@ -115,13 +97,6 @@ impl Store {
         let site = self.site_id.clone();
         let tx = self.conn.transaction().map_err(sql("begin"))?;
         {
-            let mut s = tx
-                .prepare_cached("INSERT INTO acks (site, device, last_seq, updated_us) VALUES (?1, ?2, ?3, ?4) ON CONFLICT(site, device) DO UPDATE SET last_seq = excluded.last_seq, updated_us = excluded.updated_us")
-                .map_err(sql("prepare acks"))?;
-            for (d, seq) in acks {
-                s.execute(params![site, *d as i64, *seq as i64, time_us as i64])
-                    .map_err(sql("write ack"))?;
-            }
             let mut s = tx
                 .prepare_cached("INSERT OR IGNORE INTO track_history VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)")
                 .map_err(sql("prepare history"))?;
@@ -193,7 +168,7 @@ impl Store {
     /// Rows in a table of this site (for tests and reports).
     pub fn count(&self, table: &str) -> Result<u64, StoreError> {
         let table = match table {
-            "acks" | "track_history" | "inventory" | "alerts" => table,
+            "track_history" | "inventory" | "alerts" => table,
             _ => return Ok(0),
         };
         self.conn
@@ -212,14 +187,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn acks_persist_and_writes_are_idempotent() {
+    fn writes_are_idempotent_and_per_site() {
         let dir = std::env::temp_dir().join(format!("host-store-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("s.db");
         let _ = std::fs::remove_file(&path);
         {
             let mut s = Store::open(Some(&path), "site-a").unwrap();
-            let acks = BTreeMap::from([(3u16, 41u32)]);
             let t = TrackView {
                 id: 1,
                 class: "worker".into(),
@@ -235,15 +209,14 @@ mod tests {
                 lost: false,
                 operating: None,
             };
-            s.write_batch(10, &acks, std::slice::from_ref(&t), &[], &[])
-                .unwrap();
-            s.write_batch(11, &acks, &[t], &[], &[]).unwrap();
+            s.write_batch(std::slice::from_ref(&t), &[], &[]).unwrap();
+            s.write_batch(&[t], &[], &[]).unwrap();
             assert_eq!(s.count("track_history").unwrap(), 1);
         }
         let s = Store::open(Some(&path), "site-a").unwrap();
-        assert_eq!(s.last_acked().unwrap().get(&3), Some(&41));
+        assert_eq!(s.count("track_history").unwrap(), 1);
         let other = Store::open(Some(&path), "site-b").unwrap();
-        assert!(other.last_acked().unwrap().is_empty());
+        assert_eq!(other.count("track_history").unwrap(), 0);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -126,6 +126,37 @@ impl ClockSync {
         jump
     }
 
+    /// A report's capture time `box_time_us`, received at `host_recv_us`. A report may have
+    /// waited in the box's store (an outage, a resend), so its sample is only a lower bound
+    /// of the offset from a message of unknown age: it can reveal a forward step (nothing
+    /// arrives before it was captured) or tighten the bound while there is no better
+    /// estimate, but it never counts as a fresh sample for the backward-step rule.
+    pub fn on_report_time(&mut self, box_time_us: u64, host_recv_us: u64) -> Option<ClockJump> {
+        let sample = box_time_us as i64 - host_recv_us as i64;
+        match self.estimate_us {
+            Some(est) if sample > est + self.jump_threshold_us => {
+                self.ntp.clear();
+                self.one_way.clear();
+                self.jumps += 1;
+                self.one_way.push_back(sample);
+                self.recompute();
+                Some(ClockJump {
+                    from_us: est,
+                    to_us: sample,
+                })
+            }
+            Some(est) if !self.ntp.is_empty() || sample <= est => None,
+            _ => {
+                self.one_way.push_back(sample);
+                while self.one_way.len() > ONE_WAY_WINDOW {
+                    self.one_way.pop_front();
+                }
+                self.recompute();
+                None
+            }
+        }
+    }
+
     fn recompute(&mut self) {
         if let Some(&(offset, _)) = self.ntp.iter().min_by_key(|(_, d)| *d) {
             self.estimate_us = Some(offset);
@@ -155,6 +186,38 @@ mod tests {
         assert!((c.offset_us().unwrap() - offset).abs() < 1_000);
         let jump = c.on_one_way((1_100_000_000 + offset + 2_000_000) as u64, 1_100_000_000);
         assert!(jump.is_some());
+        assert_eq!(c.jumps(), 1);
+    }
+
+    #[test]
+    fn stale_reports_after_an_outage_are_not_a_clock_jump() {
+        let mut c = ClockSync::new(200_000);
+        let offset = -3_000_000i64;
+        // Fresh health one-way samples set the estimate.
+        for i in 0..10u64 {
+            let host = 1_000_000_000 + i * 1_000_000;
+            c.on_one_way((host as i64 + offset - 2_000) as u64, host);
+        }
+        // 15 s of buffered reports arrive at once after an outage, each older than the last
+        // fresh sample by up to 15 s: no jump, no change of the estimate.
+        let before = c.offset_us();
+        let host = 1_030_000_000u64;
+        for k in 0..300u64 {
+            let capture = (host as i64 + offset - 15_000_000 + k as i64 * 50_000) as u64;
+            assert!(c.on_report_time(capture, host + k * 100).is_none());
+        }
+        for i in 0..10u64 {
+            let h = host + 1_000_000 + i * 1_000_000;
+            assert!(c
+                .on_one_way((h as i64 + offset - 2_000) as u64, h)
+                .is_none());
+        }
+        assert_eq!(c.jumps(), 0);
+        assert_eq!(c.offset_us(), before);
+        // A report captured "after" it arrived is a forward step.
+        assert!(c
+            .on_report_time((host as i64 + offset + 5_000_000) as u64, host)
+            .is_some());
         assert_eq!(c.jumps(), 1);
     }
 

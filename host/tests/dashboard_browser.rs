@@ -176,7 +176,7 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
             tokio::spawn(async move { while rx.recv().await.is_ok() {} });
             sessions.push((d, cam.clone(), tx));
         }
-        for step in 0..60u32 {
+        for step in 0..60u64 {
             let now = clock.0.fetch_add(40_000, Ordering::SeqCst) + 40_000;
             for (d, cam, tx) in sessions.iter_mut() {
                 let detections = workers
@@ -209,7 +209,7 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
                     };
                     let health = Health {
                         time_us: now,
-                        uptime_s: step / 25,
+                        uptime_s: (step / 25) as u32,
                         sources: vec![
                             source(CameraKind::Rgb, SourceState::Running),
                             source(CameraKind::Ir, ir_state),

@@ -50,7 +50,7 @@ async fn connect(
     .await
 }
 
-fn report(seq: u32) -> FrameReport {
+fn report(seq: u64) -> FrameReport {
     FrameReport {
         seq,
         camera: CameraKind::Rgb,
@@ -73,7 +73,7 @@ impl NowHelper for SystemClock {
 }
 
 /// Sends reports `seqs` and returns the ack seq received after each.
-async fn send_and_ack(session: &mut EdgeSession, seqs: impl IntoIterator<Item = u32>) -> Vec<u32> {
+async fn send_and_ack(session: &mut EdgeSession, seqs: impl IntoIterator<Item = u64>) -> Vec<u64> {
     let mut acks = Vec::new();
     for seq in seqs {
         session
@@ -128,11 +128,13 @@ async fn reports_are_deduped_and_acked_cumulatively() {
     for t in tasks {
         t.await.expect("edge task");
     }
-    let snap = wait_for(&handle, "60 reports fused", |s| {
-        s.ingest.reports_total == 60
+    // Duplicates are acked at once (they are already held); the journal counts them when
+    // it gets to them.
+    let snap = wait_for(&handle, "60 reports fused, 18 duplicates counted", |s| {
+        s.ingest.reports_total == 60 && s.ingest.duplicates == 18
     })
     .await;
-    assert_eq!(snap.ingest.duplicates, 18);
+    assert_eq!(snap.ingest.reports_total, 60);
     for d in 1..=3u16 {
         let dev = snap
             .devices

@@ -11,11 +11,11 @@ use protocol::auth::{Opener, Sealer};
 use protocol::framing::encode_frame;
 use protocol::*;
 
-fn report(seq: u32) -> FrameReport {
+fn report(seq: u64) -> FrameReport {
     FrameReport {
         seq,
         camera: CameraKind::Rgb,
-        capture_time_us: 1_765_000_000_000_000 + seq as u64 * 40_000,
+        capture_time_us: 1_765_000_000_000_000 + seq * 40_000,
         detections: vec![
             Detection {
                 class: 1,
@@ -44,7 +44,9 @@ fn report(seq: u32) -> FrameReport {
 fn main() {
     const N: u32 = 50_000;
     let key = [9u8; 32];
-    let messages: Vec<Message> = (0..N).map(|s| Message::FrameReport(report(s))).collect();
+    let messages: Vec<Message> = (0..N)
+        .map(|s| Message::FrameReport(report(u64::from(s))))
+        .collect();
 
     let mut sealer = Sealer::new(key, 1);
     let start = Instant::now();

@@ -406,10 +406,10 @@ mod tests {
         )
     }
 
-    fn ack(seq: u32) -> Message {
+    fn ack(seq: u64) -> Message {
         Message::Ack(Ack {
             seq,
-            host_time_us: 1000 + seq as u64,
+            host_time_us: 1000 + seq,
         })
     }
 
@@ -420,7 +420,7 @@ mod tests {
             let p = s.seal(&ack(seq)).unwrap();
             let (h, m) = o.open(&p).unwrap();
             assert_eq!(m, ack(seq));
-            assert_eq!(h.counter, seq as u64 + 1);
+            assert_eq!(h.counter, seq + 1);
         }
     }
 

@@ -21,7 +21,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::messages::{
-    Ack, Bye, Challenge, Config, DeviceId, FrameReport, Health, Hello, Proof, Refused, Welcome,
+    Ack, Bye, Challenge, Config, Delivery, DeviceId, FrameReport, Health, Hello, Proof, Refused,
+    Welcome,
 };
 use crate::PROTOCOL_VERSION;
 
@@ -91,6 +92,8 @@ pub enum MessageKind {
     Config = 19,
     /// [`Bye`], either way.
     Bye = 20,
+    /// [`Delivery`], edge → host (protocol version 2).
+    Delivery = 21,
 }
 
 impl MessageKind {
@@ -107,6 +110,7 @@ impl MessageKind {
             18 => Self::Ack,
             19 => Self::Config,
             20 => Self::Bye,
+            21 => Self::Delivery,
             _ => return None,
         })
     }
@@ -168,6 +172,8 @@ pub enum Message {
     Config(Config),
     /// Orderly end of the session.
     Bye(Bye),
+    /// State of the box's report store (gaps that will never be filled).
+    Delivery(Delivery),
 }
 
 impl Message {
@@ -184,6 +190,7 @@ impl Message {
             Self::Ack(_) => MessageKind::Ack,
             Self::Config(_) => MessageKind::Config,
             Self::Bye(_) => MessageKind::Bye,
+            Self::Delivery(_) => MessageKind::Delivery,
         }
     }
 
@@ -195,6 +202,7 @@ impl Message {
             Self::FrameReport(m) => Some(m.capture_time_us),
             Self::Health(m) => Some(m.time_us),
             Self::Ack(m) => Some(m.host_time_us),
+            Self::Delivery(m) => Some(m.time_us),
             Self::Challenge(_)
             | Self::Proof(_)
             | Self::Refused(_)
@@ -223,6 +231,7 @@ impl Message {
             Self::Ack(m) => put(m, out),
             Self::Config(m) => put(m, out),
             Self::Bye(m) => put(m, out),
+            Self::Delivery(m) => put(m, out),
         }
     }
 
@@ -250,6 +259,7 @@ impl Message {
             MessageKind::Ack => Self::Ack(take(kind, body)?),
             MessageKind::Config => Self::Config(take(kind, body)?),
             MessageKind::Bye => Self::Bye(take(kind, body)?),
+            MessageKind::Delivery => Self::Delivery(take(kind, body)?),
         })
     }
 }

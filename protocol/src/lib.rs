@@ -86,4 +86,7 @@ pub use framing::{DecoderStats, FrameDecoder, MAX_FRAME_LEN};
 pub use messages::*;
 
 /// Version of the wire protocol spoken by this build; sent in `Hello` and in every envelope.
-pub const PROTOCOL_VERSION: u8 = 1;
+///
+/// 2: report seqs are u64 (same varint bytes below 2^32), [`Delivery`] (kind 21), and acks
+/// that mean "durably held, contiguously".
+pub const PROTOCOL_VERSION: u8 = 2;

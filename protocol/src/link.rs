@@ -111,6 +111,24 @@ pub struct Link {
     pub rx: LinkRx,
 }
 
+/// Idle time before the first TCP keepalive probe.
+pub const TCP_KEEPALIVE_IDLE: std::time::Duration = std::time::Duration::from_secs(5);
+/// Time unacknowledged sent data (or unanswered probes) may wait before the kernel resets.
+pub const TCP_USER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
+fn set_keepalive(stream: &TcpStream) -> std::io::Result<()> {
+    let socket = socket2::SockRef::from(stream);
+    let keepalive = socket2::TcpKeepalive::new().with_time(TCP_KEEPALIVE_IDLE);
+    #[cfg(any(target_os = "linux", target_os = "android", target_os = "macos"))]
+    let keepalive = keepalive
+        .with_interval(std::time::Duration::from_secs(1))
+        .with_retries(4);
+    socket.set_tcp_keepalive(&keepalive)?;
+    #[cfg(any(target_os = "linux", target_os = "android"))]
+    socket.set_tcp_user_timeout(Some(TCP_USER_TIMEOUT))?;
+    Ok(())
+}
+
 impl Link {
     /// Connects to a TCP address (`host:port`).
     pub async fn connect_tcp(
@@ -128,13 +146,18 @@ impl Link {
     }
 
     /// Wraps an accepted or connected TCP stream (Nagle off: frames are small and latency
-    /// matters more than packet count).
+    /// matters more than packet count). Keepalive probes after [`TCP_KEEPALIVE_IDLE`] and a
+    /// user timeout of [`TCP_USER_TIMEOUT`] let the kernel end a half-open connection even
+    /// when the application heartbeat of the session is not running.
     pub fn from_tcp(stream: TcpStream) -> Self {
         let peer = stream
             .peer_addr()
             .map(|a| format!("tcp:{a}"))
             .unwrap_or_else(|_| "tcp:?".into());
         let _ = stream.set_nodelay(true);
+        if let Err(e) = set_keepalive(&stream) {
+            tracing::debug!(%peer, error = %e, "TCP keepalive not set");
+        }
         let (r, w) = stream.into_split();
         Self::from_stream(r, w, peer)
     }

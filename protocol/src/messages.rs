@@ -143,14 +143,16 @@ pub struct MaskStats {
 /// What one camera saw in one frame (edge → host, kind 16).
 ///
 /// ```text
-/// | seq varint u32 | camera u8 | capture_time_us varint u64 |
+/// | seq varint u64 | camera u8 | capture_time_us varint u64 |
 /// | n_det varint | n_det × Detection (10 B) | n_heat varint | n_heat × HeatSpot (16 B) |
 /// | mask: gvi varint, soi varint | site_from_rig: 0x00 | 0x01 ‖ PoseF32 (40 B) | ← append here
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FrameReport {
-    /// Per-device report sequence number (dedup key with the device id); strictly increasing.
-    pub seq: u32,
+    /// Per-device report sequence number (dedup key with the device id); strictly increasing,
+    /// with deliberate gaps the box declares in [`Delivery`]. A varint: a value below 2^32
+    /// has the bytes the u32 of protocol version 1 had, so older readers read it.
+    pub seq: u64,
     pub camera: CameraKind,
     /// Capture time, UTC microseconds on the box's clock.
     pub capture_time_us: u64,
@@ -252,14 +254,44 @@ pub struct Hello {
     pub time_us: u64,
 }
 
-/// Host → edge (kind 18): cumulative acknowledgement of reports up to and including `seq`.
+/// Host → edge (kind 18): the host durably holds every report up to and including `seq`
+/// (each one stored, or declared gone by the box in [`Delivery`]): the box may delete them.
+/// Contiguous, never "the highest seen": a report lost on the link keeps the ack below it
+/// until the box resends it. Also the host's heartbeat: sent in answer to every `Health`.
 ///
-/// Layout: `seq` varint u32 ‖ `host_time_us` varint u64 ‖ (append here).
+/// Layout: `seq` varint u64 ‖ `host_time_us` varint u64 ‖ (append here).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Ack {
-    pub seq: u32,
+    pub seq: u64,
     /// Host clock at send, UTC microseconds.
     pub host_time_us: u64,
+}
+
+/// Edge → host (kind 21): the state of the box's report store, sent right after every
+/// handshake and with every `Health`. Its key field closes gaps: the host acks contiguously,
+/// so it must learn which missing seqs will never come.
+///
+/// Layout: `time_us` varint ‖ `lowest_pending` varint ‖ `next_seq` varint ‖ `overflowed`
+/// varint ‖ `disk_full_dropped` varint ‖ `corrupt_records` varint ‖ `storage_errors` varint ‖
+/// (append here).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Delivery {
+    /// Send time, UTC microseconds on the box's clock.
+    pub time_us: u64,
+    /// Every report with a seq below this that the host does not hold is gone for good
+    /// (acked earlier, dropped from a full store, lost to corruption, or a seq the box skipped
+    /// on restart so that none is ever reused): the host counts those as lost and acks past them.
+    pub lowest_pending: u64,
+    /// The seq the box's next report will get.
+    pub next_seq: u64,
+    /// Reports dropped because the store held `capacity` reports (oldest first), since boot.
+    pub overflowed: u64,
+    /// Reports dropped to free a full disk (oldest first), since boot.
+    pub disk_full_dropped: u64,
+    /// Records found corrupt (bit rot, torn writes) and skipped when the store was opened.
+    pub corrupt_records: u64,
+    /// Store writes that failed (retried; the report stays in memory), since boot.
+    pub storage_errors: u64,
 }
 
 /// Host → edge (kind 19): run-time settings; `None` leaves a setting as it is.
@@ -311,12 +343,12 @@ pub struct Proof {
 /// Host → edge, last handshake message on success; the first authenticated frame (its tag,
 /// made with the derived host → edge session key, proves the host holds the device key).
 ///
-/// Body: `last_acked_seq` (0x00 = None | 0x01 varint u32) ‖ `host_time_us` varint u64.
+/// Body: `last_acked_seq` (0x00 = None | 0x01 varint u64) ‖ `host_time_us` varint u64.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Welcome {
-    /// The highest report seq the host has stored from this device (cumulative), so the box
-    /// resends only what came after; `None` if the host never stored one.
-    pub last_acked_seq: Option<u32>,
+    /// The host durably holds every report of this device up to and including this seq (as
+    /// [`Ack::seq`]), so the box resends only what came after; `None` if it holds none.
+    pub last_acked_seq: Option<u64>,
     /// Host clock at send, UTC microseconds.
     pub host_time_us: u64,
 }

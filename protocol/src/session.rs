@@ -390,7 +390,7 @@ pub struct EdgeSession {
     /// Receiving half (acks, config, bye).
     pub rx: SessionRx,
     /// From Welcome: the host has every report up to and including this seq.
-    pub last_acked_seq: Option<u32>,
+    pub last_acked_seq: Option<u64>,
     /// From Welcome: host clock at send, UTC µs.
     pub host_time_us: u64,
     /// Box clock when Welcome arrived, UTC µs (with `host_time_us`: a first clock offset).
@@ -550,7 +550,7 @@ async fn edge_handshake_inner(
 pub async fn host_handshake<K: KeyStore + ?Sized>(
     link: Link,
     keys: &K,
-    last_acked_seq: impl FnOnce(DeviceId) -> Option<u32>,
+    last_acked_seq: impl FnOnce(DeviceId) -> Option<u64>,
     clock: &SharedClock,
 ) -> Result<(Hello, HostSession), SessionError> {
     host_handshake_with_timeout(link, keys, last_acked_seq, clock, HANDSHAKE_TIMEOUT).await
@@ -560,7 +560,7 @@ pub async fn host_handshake<K: KeyStore + ?Sized>(
 pub async fn host_handshake_with_timeout<K: KeyStore + ?Sized>(
     link: Link,
     keys: &K,
-    last_acked_seq: impl FnOnce(DeviceId) -> Option<u32>,
+    last_acked_seq: impl FnOnce(DeviceId) -> Option<u64>,
     clock: &SharedClock,
     timeout: Duration,
 ) -> Result<(Hello, HostSession), SessionError> {
@@ -588,7 +588,7 @@ pub async fn host_handshake_with_timeout<K: KeyStore + ?Sized>(
 async fn host_handshake_inner<K: KeyStore + ?Sized>(
     link: Link,
     keys: &K,
-    last_acked_seq: impl FnOnce(DeviceId) -> Option<u32>,
+    last_acked_seq: impl FnOnce(DeviceId) -> Option<u64>,
     clock: &SharedClock,
 ) -> Result<(Hello, HostSession), SessionError> {
     let (mut tx, rx) = link.split();

@@ -8,7 +8,9 @@ use protocol::*;
 
 fn worst_report(n_det: usize, n_heat: usize) -> FrameReport {
     FrameReport {
-        seq: u32::MAX,
+        // u64::MAX: the longest varint any seq can take (10 bytes; a real box stays far below,
+        // its seqs grow by one per report and by 2^20 per restart).
+        seq: u64::MAX,
         camera: CameraKind::Ir,
         // Year 2100 in µs: the varint of any realistic time is at most this long.
         capture_time_us: 4_102_444_800_000_000,

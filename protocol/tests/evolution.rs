@@ -13,7 +13,7 @@ use serde::Serialize;
 /// FrameReport as a hypothetical version 2 writes it: the same fields, then new ones.
 #[derive(Serialize)]
 struct FrameReportV2 {
-    seq: u32,
+    seq: u64,
     camera: CameraKind,
     capture_time_us: u64,
     detections: Vec<Detection>,
@@ -101,6 +101,33 @@ fn newer_report_with_appended_fields_decodes_on_this_reader() {
     let (header, message) = Opener::new(key, 9).open(&payloads[0]).unwrap();
     assert_eq!(header.version, PROTOCOL_VERSION + 1);
     assert_eq!(message, Message::FrameReport(current));
+}
+
+/// FrameReport as protocol version 1 declared it (seq u32), to show that a version-1 reader
+/// still reads this build's u64 seqs below 2^32 (postcard varints do not depend on the width).
+#[derive(serde::Deserialize, Debug, PartialEq)]
+struct FrameReportV1 {
+    seq: u32,
+    camera: CameraKind,
+    capture_time_us: u64,
+    detections: Vec<Detection>,
+    heat_spots: Vec<HeatSpot>,
+    mask: MaskStats,
+    site_from_rig: Option<PoseF32>,
+}
+
+#[test]
+fn version_1_reader_reads_u64_seqs_below_2_pow_32() {
+    for seq in [0u64, 1, 127, 128, 1 << 20, u64::from(u32::MAX)] {
+        let report = common::report(seq, 2, 1);
+        let bytes = postcard::to_stdvec(&report).unwrap();
+        let old: FrameReportV1 = postcard::from_bytes(&bytes).unwrap();
+        assert_eq!(u64::from(old.seq), seq);
+        assert_eq!(old.detections, report.detections);
+    }
+    // Above 2^32 a version-1 reader rejects the body (counted as a rejected frame).
+    let bytes = postcard::to_stdvec(&common::report(1 << 33, 0, 0)).unwrap();
+    assert!(postcard::from_bytes::<FrameReportV1>(&bytes).is_err());
 }
 
 #[test]

@@ -77,7 +77,7 @@ async fn serial_session_survives_line_noise() {
         .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
         .collect();
     let noise_non_delimiters = noise.iter().filter(|&&b| b != 0).count() as u64;
-    for seq in 1..=40u32 {
+    for seq in 1..=40u64 {
         tx.send(&Message::FrameReport(common::report(seq, 20, 5)))
             .await
             .unwrap();
@@ -162,7 +162,7 @@ async fn box_restart_on_the_same_serial_line_is_rehandshaked() {
             link = into_link(tx, rx);
         }
     });
-    fn seqs_last(seqs: &[u32]) -> Option<u32> {
+    fn seqs_last(seqs: &[u64]) -> Option<u64> {
         seqs.last().copied()
     }
 

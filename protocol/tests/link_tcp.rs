@@ -24,7 +24,7 @@ async fn handshake_then_reports_and_acks_flow() {
         let (hello, mut session) = host_handshake(
             link,
             &keystore(),
-            |device| Some(device as u32 * 10),
+            |device| Some(u64::from(device) * 10),
             &common::clock(),
         )
         .await

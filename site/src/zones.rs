@@ -54,9 +54,15 @@ pub struct HostSettings {
     /// A connected device without any message for this long is reported silent, seconds.
     /// Default 5 s.
     pub silent_after_s: f64,
-    /// Capacity of the bounded queue from all connections into fusion; overflow is dropped
-    /// and counted. Default 4096 reports.
+    /// Capacity of the bounded queue from all connections into fusion; when it is full the
+    /// connections wait (backpressure onto the links), nothing is dropped. Default 4096 reports.
     pub fusion_queue: usize,
+    /// A session that has received nothing authentic for this long is ended (a dead box or a
+    /// half-open connection; boxes send Health every second). Default 5 s.
+    pub link_timeout_s: f64,
+    /// Reports are kept in the host's delivery journal this long after receipt, hours.
+    /// Default 168 (7 days).
+    pub journal_retention_h: f64,
     /// Inventory altitude bounds in the site frame (S2 §3.8), metres. Default [-1, 30].
     pub inventory_z_bounds_m: [f64; 2],
     /// Inventory z-score threshold (S2 Eq. 3.3). Default 2.0.
@@ -105,6 +111,8 @@ impl Default for HostSettings {
             clock_jump_ms: 200.0,
             silent_after_s: 5.0,
             fusion_queue: 4096,
+            link_timeout_s: 5.0,
+            journal_retention_h: 168.0,
             inventory_z_bounds_m: [-1.0, 30.0],
             inventory_z_score: 2.0,
         }

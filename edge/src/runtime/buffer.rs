@@ -45,7 +45,7 @@ pub enum BufferError {
     #[error("cannot encode report seq {seq}: {reason}")]
     Encode {
         /// The report's seq.
-        seq: u32,
+        seq: u64,
         /// What postcard said.
         reason: String,
     },
@@ -54,7 +54,7 @@ pub enum BufferError {
 #[derive(Debug)]
 struct Segment {
     path: PathBuf,
-    last_seq: u32,
+    last_seq: u64,
     records: usize,
 }
 
@@ -66,9 +66,9 @@ pub struct ReportBuffer {
     segment_records: usize,
     reports: VecDeque<FrameReport>,
     /// Every report with `seq <= floor` is gone.
-    floor: u32,
-    floor_written: u32,
-    next_seq: u32,
+    floor: u64,
+    floor_written: u64,
+    next_seq: u64,
     overflowed: u64,
     /// Closed segments (oldest first) and the open one (last).
     segments: Vec<Segment>,
@@ -161,7 +161,7 @@ impl ReportBuffer {
 
     /// Stores a new report: `make` gets the report's seq and builds it. When full, the
     /// oldest report is dropped (counted in [`overflowed`](Self::overflowed)).
-    pub fn push_with(&mut self, make: impl FnOnce(u32) -> FrameReport) -> Result<u32, BufferError> {
+    pub fn push_with(&mut self, make: impl FnOnce(u64) -> FrameReport) -> Result<u64, BufferError> {
         let seq = self.next_seq;
         let mut report = make(seq);
         report.seq = seq;
@@ -228,7 +228,7 @@ impl ReportBuffer {
     }
 
     /// The host has everything up to and including `seq`: drop those reports.
-    pub fn ack(&mut self, seq: u32) -> Result<(), BufferError> {
+    pub fn ack(&mut self, seq: u64) -> Result<(), BufferError> {
         if seq <= self.floor {
             return Ok(());
         }
@@ -289,7 +289,7 @@ impl ReportBuffer {
     }
 
     /// The first report with a seq above `seq` (the next one to send after `seq`).
-    pub fn next_after(&self, seq: u32) -> Option<&FrameReport> {
+    pub fn next_after(&self, seq: u64) -> Option<&FrameReport> {
         let index = self.reports.partition_point(|r| r.seq <= seq);
         self.reports.get(index)
     }
@@ -315,12 +315,17 @@ impl ReportBuffer {
     }
 
     /// Highest seq acked or dropped.
-    pub fn floor(&self) -> u32 {
+    pub fn floor(&self) -> u64 {
         self.floor
     }
 
+    /// Every seq below this that the host does not hold will never be sent.
+    pub fn lowest_pending(&self) -> u64 {
+        self.reports.front().map_or(self.next_seq, |r| r.seq)
+    }
+
     /// The seq the next report gets.
-    pub fn next_seq(&self) -> u32 {
+    pub fn next_seq(&self) -> u64 {
         self.next_seq
     }
 
@@ -335,7 +340,7 @@ impl ReportBuffer {
     }
 }
 
-fn read_floor(path: &Path) -> Result<u32, BufferError> {
+fn read_floor(path: &Path) -> Result<u64, BufferError> {
     let bytes = match std::fs::read(path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
@@ -346,14 +351,15 @@ fn read_floor(path: &Path) -> Result<u32, BufferError> {
             })
         }
     };
-    if bytes.len() != 8 {
+    if bytes.len() != 12 {
         return Ok(0);
     }
-    let floor = [bytes[0], bytes[1], bytes[2], bytes[3]];
-    let crc = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]);
+    let mut floor = [0u8; 8];
+    floor.copy_from_slice(&bytes[..8]);
+    let crc = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
     // A corrupt floor only means resending reports the host already has (it dedups by seq).
     Ok(if CASTAGNOLI.checksum(&floor) == crc {
-        u32::from_le_bytes(floor)
+        u64::from_le_bytes(floor)
     } else {
         0
     })
@@ -397,7 +403,7 @@ mod tests {
     use super::*;
     use protocol::{CameraKind, Detection, MaskStats, QBox};
 
-    fn report(seq: u32) -> FrameReport {
+    fn report(seq: u64) -> FrameReport {
         FrameReport {
             seq,
             camera: CameraKind::Rgb,

@@ -211,6 +211,13 @@ pub struct RuntimeOptions {
     pub max_backoff: Duration,
     /// Limit for connecting plus the handshake.
     pub connect_timeout: Duration,
+    /// A session that has received nothing authentic from the host for this long is dead
+    /// (half-open TCP, a restarted host on a serial line): reconnect. The host answers every
+    /// Health with an Ack, so this must be a few health periods.
+    pub link_timeout: Duration,
+    /// When the host's ack has not moved for this long while sent reports wait above it,
+    /// resend from the ack (a report lost on the link); doubles while nothing moves.
+    pub resend_after: Duration,
 }
 
 impl Default for RuntimeOptions {
@@ -224,6 +231,8 @@ impl Default for RuntimeOptions {
             min_backoff: Duration::from_millis(100),
             max_backoff: Duration::from_secs(10),
             connect_timeout: Duration::from_secs(5),
+            link_timeout: Duration::from_secs(5),
+            resend_after: Duration::from_secs(2),
         }
     }
 }
@@ -277,7 +286,7 @@ pub struct BoxStats {
     /// Report messages sent (resends included).
     pub reports_sent: u64,
     /// Highest seq the host acked (0: none).
-    pub last_acked_seq: u32,
+    pub last_acked_seq: u64,
     /// Reports still waiting for an ack.
     pub buffer_len: usize,
     /// Reports lost to a full buffer.
@@ -290,6 +299,10 @@ pub struct BoxStats {
     pub connects: u64,
     /// Connection attempts or sessions that ended in an error.
     pub link_errors: u64,
+    /// Sessions ended because the host was silent for `link_timeout`.
+    pub link_timeouts: u64,
+    /// Times the uplink resent from the host's ack because it had stopped moving.
+    pub go_backs: u64,
     /// The last health made.
     pub last_health: Health,
 }
@@ -328,6 +341,10 @@ struct Shared {
     reports_sent: AtomicU64,
     connects: AtomicU64,
     link_errors: AtomicU64,
+    /// Sessions ended because the host was silent for `link_timeout`.
+    link_timeouts: AtomicU64,
+    /// Times the uplink went back to the host's ack to resend a gap.
+    go_backs: AtomicU64,
     last_ack_times_us: Mutex<Option<(u64, u64)>>,
     configs: Mutex<Vec<protocol::Config>>,
     rates: Mutex<RateState>,
@@ -526,6 +543,8 @@ pub async fn run_box(
         reports_sent: AtomicU64::new(0),
         connects: AtomicU64::new(0),
         link_errors: AtomicU64::new(0),
+        link_timeouts: AtomicU64::new(0),
+        go_backs: AtomicU64::new(0),
         last_ack_times_us: Mutex::new(None),
         configs: Mutex::new(Vec::new()),
         rates: Mutex::new(RateState::default()),
@@ -615,7 +634,7 @@ pub async fn run_box(
         tracing::warn!(device, error = %e, "report buffer sync failed");
     }
     Ok(BoxStats {
-        reports_made: u64::from(b.next_seq().saturating_sub(reports_at_start)),
+        reports_made: b.next_seq().saturating_sub(reports_at_start),
         reports_sent: shared.reports_sent.load(Ordering::Relaxed),
         last_acked_seq: b.floor(),
         buffer_len: b.len(),
@@ -624,6 +643,8 @@ pub async fn run_box(
         process_failures: shared.process_failures.load(Ordering::Relaxed),
         connects: shared.connects.load(Ordering::Relaxed),
         link_errors: shared.link_errors.load(Ordering::Relaxed),
+        link_timeouts: shared.link_timeouts.load(Ordering::Relaxed),
+        go_backs: shared.go_backs.load(Ordering::Relaxed),
         last_health,
     })
 }

@@ -1,14 +1,21 @@
-//! The uplink task: connect, handshake, resend what the host has not acked, stream new
-//! reports and health, apply acks and configs; after any link error, reconnect with
-//! exponential back-off. Nothing here is fatal to the box.
+//! The uplink task: connect, handshake, declare the store's gaps ([`Delivery`]), resend what
+//! the host has not acked, stream new reports and health, apply acks and configs; after any
+//! link error, reconnect with exponential back-off. Nothing here is fatal to the box.
+//!
+//! Delivery is at-least-once with the host deduplicating: the host's ack is contiguous and
+//! durable, so a report lost on the link holds it back; when the ack has not moved for
+//! `resend_after` while sent reports wait above it, the uplink goes back to the ack and sends
+//! again. Liveness: the host answers every Health with an Ack; a session that hears nothing
+//! authentic for `link_timeout` is dead (half-open TCP, a host restarted behind a serial
+//! line) and is reconnected, which starts with a new Hello.
 
 use std::sync::atomic::Ordering;
-use std::sync::Arc;
-use std::time::Duration;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use protocol::link::Link;
 use protocol::session::{edge_handshake_with_timeout, SessionError, SessionRx};
-use protocol::{CameraCalibration, DeviceKey, Health, Hello, Message, PROTOCOL_VERSION};
+use protocol::{CameraCalibration, Delivery, DeviceKey, Health, Hello, Message, PROTOCOL_VERSION};
 use tokio::sync::watch;
 
 use super::{lock, LinkTarget, Shared};
@@ -41,7 +48,12 @@ enum UplinkError {
         target: LinkTarget,
         timeout: Duration,
     },
+    #[error("nothing from the host for {silent:?} (link timeout): the link is dead")]
+    HostSilent { silent: Duration },
 }
+
+/// How often the session checks liveness and the ack's progress.
+const WATCH_PERIOD: Duration = Duration::from_millis(200);
 
 pub(super) async fn run(
     shared: Arc<Shared>,
@@ -153,9 +165,18 @@ async fn session(
     tracing::info!(device = shared.device, target = ?target, resume_after, "uplink connected");
 
     let mut tx = session.tx;
-    let mut rx_task = tokio::spawn(receive_loop(shared.clone(), session.rx));
+    let last_heard = Arc::new(Mutex::new(Instant::now()));
+    let mut rx_task = tokio::spawn(receive_loop(shared.clone(), session.rx, last_heard.clone()));
     let mut cursor = resume_after;
     let established = |e: SessionError| (UplinkError::from(e), true);
+    // The host must learn first which missing seqs will never come (it acks contiguously).
+    if let Err(e) = send_delivery(&mut tx, shared).await {
+        rx_task.abort();
+        return Err(established(e));
+    }
+    let mut watch = tokio::time::interval(WATCH_PERIOD);
+    watch.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut progress = AckProgress::new(resume_after, shared.options.resend_after);
     let result = loop {
         // Send everything buffered after the cursor (resends first, then new reports).
         let sent: Result<(), (UplinkError, bool)> = loop {
@@ -168,7 +189,7 @@ async fn session(
             cursor = seq;
             shared.reports_sent.fetch_add(1, Ordering::Relaxed);
             if health_rx.has_changed().unwrap_or(false) {
-                if let Err(e) = send_health(&mut tx, &mut health_rx).await {
+                if let Err(e) = send_health(&mut tx, &mut health_rx, shared).await {
                     break Err(established(e));
                 }
             }
@@ -183,9 +204,22 @@ async fn session(
             _ = shared.report_ready.notified() => {}
             changed = health_rx.changed() => {
                 if changed.is_ok() {
-                    if let Err(e) = send_health(&mut tx, &mut health_rx).await {
+                    if let Err(e) = send_health(&mut tx, &mut health_rx, shared).await {
                         break Err(established(e));
                     }
+                }
+            }
+            _ = watch.tick() => {
+                let silent = lock(&last_heard).elapsed();
+                if silent > shared.options.link_timeout {
+                    shared.link_timeouts.fetch_add(1, Ordering::Relaxed);
+                    break Err(established_silent(silent));
+                }
+                let floor = lock(&shared.buffer).floor();
+                if let Some(back_to) = progress.check(floor, cursor) {
+                    shared.go_backs.fetch_add(1, Ordering::Relaxed);
+                    tracing::info!(device = shared.device, ack = back_to, sent_up_to = cursor, "ack stalled below sent reports: resending from the ack");
+                    cursor = back_to;
                 }
             }
             ended = &mut rx_task => {
@@ -205,22 +239,95 @@ async fn session(
     result.map(|end| (end, true))
 }
 
+fn established_silent(silent: Duration) -> (UplinkError, bool) {
+    (UplinkError::HostSilent { silent }, true)
+}
+
+/// Watches the host's ack: when it has not moved for `wait` while reports above it were
+/// sent, says where to resend from; the wait doubles (up to 8×) while nothing moves, so a
+/// slow host is not flooded with resends.
+#[derive(Debug)]
+struct AckProgress {
+    floor: u64,
+    since: Instant,
+    base: Duration,
+    wait: Duration,
+}
+
+impl AckProgress {
+    fn new(floor: u64, base: Duration) -> Self {
+        Self {
+            floor,
+            since: Instant::now(),
+            base,
+            wait: base,
+        }
+    }
+
+    fn check(&mut self, floor: u64, cursor: u64) -> Option<u64> {
+        if floor != self.floor || cursor <= floor {
+            self.floor = floor;
+            self.since = Instant::now();
+            self.wait = self.base;
+            return None;
+        }
+        if self.since.elapsed() < self.wait {
+            return None;
+        }
+        self.since = Instant::now();
+        self.wait = (self.wait * 2).min(self.base * 8);
+        Some(floor)
+    }
+}
+
+/// Tells the host the state of the store, above all which missing seqs will never come.
+async fn send_delivery(
+    tx: &mut protocol::session::SessionTx,
+    shared: &Shared,
+) -> Result<(), SessionError> {
+    let delivery = {
+        let b = lock(&shared.buffer);
+        Delivery {
+            time_us: shared.clock.now_us(),
+            lowest_pending: b.lowest_pending(),
+            next_seq: b.next_seq(),
+            overflowed: b.overflowed(),
+            disk_full_dropped: 0,
+            corrupt_records: b.recovered_torn(),
+            storage_errors: 0,
+        }
+    };
+    tx.send(&Message::Delivery(delivery)).await
+}
+
 async fn send_health(
     tx: &mut protocol::session::SessionTx,
     health_rx: &mut watch::Receiver<Option<Health>>,
+    shared: &Shared,
 ) -> Result<(), SessionError> {
     let health = health_rx.borrow_and_update().clone();
     match health {
-        Some(h) => tx.send(&Message::Health(h)).await,
+        Some(h) => {
+            tx.send(&Message::Health(h)).await?;
+            send_delivery(tx, shared).await
+        }
         None => Ok(()),
     }
 }
 
 /// Applies what the host sends: acks trim the buffer, configs go to the processor.
 /// `Ok(())` when the host said Bye.
-async fn receive_loop(shared: Arc<Shared>, mut rx: SessionRx) -> Result<(), SessionError> {
+async fn receive_loop(
+    shared: Arc<Shared>,
+    mut rx: SessionRx,
+    last_heard: Arc<Mutex<Instant>>,
+) -> Result<(), SessionError> {
     loop {
-        match rx.recv().await {
+        let received = rx.recv().await;
+        if received.is_ok() {
+            *lock(&last_heard) = Instant::now();
+        }
+        match received {
             Ok(Message::Ack(ack)) => {
                 *lock(&shared.last_ack_times_us) = Some((ack.host_time_us, shared.clock.now_us()));
                 if let Err(e) = lock(&shared.buffer).ack(ack.seq) {

@@ -86,9 +86,9 @@ pub fn render(snap: &HostSnapshot) -> String {
             "Duplicate reports from the device.",
         ),
         (
-            "sitevision_device_dropped_total",
+            "sitevision_device_stored_total",
             "counter",
-            "Reports of the device dropped because fusion lagged.",
+            "Distinct reports of the device stored in the delivery journal.",
         ),
         (
             "sitevision_device_latency_p99_ms",
@@ -103,7 +103,7 @@ pub fn render(snap: &HostSnapshot) -> String {
                 "sitevision_device_reports_total" => d.reports as f64,
                 "sitevision_device_reports_per_second" => d.reports_per_s,
                 "sitevision_device_duplicates_total" => d.duplicates as f64,
-                "sitevision_device_dropped_total" => d.dropped as f64,
+                "sitevision_device_stored_total" => d.stored as f64,
                 _ => d.latency_p99_ms,
             };
             let _ = writeln!(out, "{name}{{device=\"{}\"}} {v}", d.device);

@@ -79,11 +79,11 @@ pub enum Input {
         health: Box<Health>,
         recv_time_us: u64,
     },
-    /// The host sent an ack (for the NTP exchange bookkeeping and display).
-    AckSent {
+    /// The state of the box's report store (gaps, drops), after each handshake and Health.
+    Delivery {
         device: u16,
-        seq: u32,
-        host_time_us: u64,
+        delivery: protocol::Delivery,
+        recv_time_us: u64,
     },
     /// A session ended.
     Disconnected { device: u16, host_time_us: u64 },
@@ -109,7 +109,8 @@ struct DeviceRt {
     health: Option<Health>,
     sessions: u64,
     refused: u64,
-    last_acked_seq: Option<u32>,
+    /// The box's last store state.
+    delivery: Option<protocol::Delivery>,
     /// Host time of the last report per camera kind (which cameras are active).
     last_report_us: [Option<u64>; 2],
     /// Capture cadence per camera kind (which frame sets a camera is expected in).
@@ -136,7 +137,7 @@ impl DeviceRt {
             health: None,
             sessions: 0,
             refused: 0,
-            last_acked_seq: None,
+            delivery: None,
             last_report_us: [None, None],
             cadence: [Cadence::default(); 2],
             hello_us: None,
@@ -148,13 +149,8 @@ impl DeviceRt {
     }
 }
 
-/// Counters the ingest side keeps and the engine shows.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct IngestCounters {
-    pub duplicates: BTreeMap<u16, u64>,
-    pub dropped: BTreeMap<u16, u64>,
-    pub last_acked: BTreeMap<u16, u32>,
-}
+/// Counters the delivery journal keeps and the engine shows.
+pub type IngestCounters = BTreeMap<u16, crate::journal::DeviceDelivery>;
 
 /// Geometry of one view from a calibration and an optional per-frame rig pose.
 pub fn view_from_calibration(
@@ -279,7 +275,7 @@ impl Engine {
         for d in &site.devices {
             devices.insert(d.id, DeviceRt::new(d.name.clone(), jump_us));
         }
-        let mut engine = Self {
+        let engine = Self {
             site_id: site.site.id.clone(),
             params,
             devices,
@@ -332,27 +328,7 @@ impl Engine {
                 .collect(),
             settings: s,
         };
-        if let Some(store) = &engine.store {
-            if let Ok(acks) = store.last_acked() {
-                for (d, seq) in acks {
-                    let jump = (engine.settings.clock_jump_ms * 1000.0) as i64;
-                    engine
-                        .devices
-                        .entry(d)
-                        .or_insert_with(|| DeviceRt::new(String::new(), jump))
-                        .last_acked_seq = Some(seq);
-                }
-            }
-        }
         engine
-    }
-
-    /// Last acked seq per device known at start (from the store).
-    pub fn last_acked(&self) -> BTreeMap<u16, u32> {
-        self.devices
-            .iter()
-            .filter_map(|(d, rt)| rt.last_acked_seq.map(|s| (*d, s)))
-            .collect()
     }
 
     /// Kind of a site class from the settings' class lists.
@@ -488,7 +464,11 @@ impl Engine {
                     rt.recent_recv_us.pop_front();
                 }
                 rt.last_report_us[report.camera as usize] = Some(recv_time_us);
-                let jump = rt.clock.on_one_way(report.capture_time_us, recv_time_us);
+                // A report may come from the box's store long after capture (resent after an
+                // outage): its time bounds a forward clock step only, never the offset.
+                let jump = rt
+                    .clock
+                    .on_report_time(report.capture_time_us, recv_time_us);
                 let aligned_us = rt.clock.host_time_of(report.capture_time_us);
                 rt.cadence[report.camera as usize].observe(aligned_us);
                 if let Some(j) = jump {
@@ -552,9 +532,14 @@ impl Engine {
                     );
                 }
             }
-            Input::AckSent { device, seq, .. } => {
+            Input::Delivery {
+                device,
+                delivery,
+                recv_time_us,
+            } => {
                 let rt = self.device(device);
-                rt.last_acked_seq = Some(rt.last_acked_seq.map_or(seq, |s| s.max(seq)));
+                rt.last_seen_us = Some(recv_time_us);
+                rt.delivery = Some(delivery);
             }
             Input::Disconnected {
                 device,
@@ -742,25 +727,15 @@ impl Engine {
         self.heat.expire(now_us);
     }
 
-    /// Writes acks, history, inventory and new alerts to the store (if any).
-    pub fn flush_store(
-        &mut self,
-        now_us: u64,
-        acks: &BTreeMap<u16, u32>,
-    ) -> Result<(), StoreError> {
+    /// Writes history, inventory and new alerts to the store (if any).
+    pub fn flush_store(&mut self) -> Result<(), StoreError> {
         let Some(store) = self.store.as_mut() else {
             self.unsaved_history.clear();
             self.unsaved_alerts.clear();
             return Ok(());
         };
         let inventory = self.inventory.items();
-        let result = store.write_batch(
-            now_us,
-            acks,
-            &self.unsaved_history,
-            &inventory,
-            &self.unsaved_alerts,
-        );
+        let result = store.write_batch(&self.unsaved_history, &inventory, &self.unsaved_alerts);
         self.unsaved_history.clear();
         self.unsaved_alerts.clear();
         if result.is_err() {
@@ -894,7 +869,11 @@ impl Engine {
                         .and_then(|h| h.board_temp_centi_c)
                         .map(|t| t as f64 / 100.0),
                     uptime_s: h.map(|h| h.uptime_s),
-                    last_acked_seq: self.ingest.last_acked.get(d).copied().or(rt.last_acked_seq),
+                    last_acked_seq: self.ingest.get(d).and_then(|i| i.acked),
+                    reports_awaiting_gap: self.ingest.get(d).map_or(0, |i| i.held_above),
+                    buffer_disk_full_dropped: rt.delivery.map_or(0, |v| v.disk_full_dropped),
+                    buffer_corrupt_records: rt.delivery.map_or(0, |v| v.corrupt_records),
+                    buffer_storage_errors: rt.delivery.map_or(0, |v| v.storage_errors),
                     sessions: rt.sessions,
                     refused: rt.refused,
                 }
@@ -921,8 +900,8 @@ impl Engine {
                 device: *d,
                 reports: rt.reports,
                 reports_per_s: rate(&rt.recent_recv_us, now_us),
-                duplicates: self.ingest.duplicates.get(d).copied().unwrap_or(0),
-                dropped: self.ingest.dropped.get(d).copied().unwrap_or(0),
+                duplicates: self.ingest.get(d).map_or(0, |i| i.duplicates),
+                stored: self.ingest.get(d).map_or(0, |i| i.stored),
                 latency_p99_ms: pct(&rt.latencies_ms, 0.99),
             })
             .collect::<Vec<_>>();
@@ -930,8 +909,8 @@ impl Engine {
             reports_total: self.reports_total,
             reports_per_s: per_device.iter().map(|d| d.reports_per_s).sum(),
             detections_total: self.detections_total,
-            duplicates: self.ingest.duplicates.values().sum(),
-            dropped_fusion_lag: self.ingest.dropped.values().sum::<u64>() + self.pending_dropped,
+            duplicates: self.ingest.values().map(|i| i.duplicates).sum(),
+            dropped_fusion_lag: self.pending_dropped,
             sessions_refused: self.sessions_refused,
             latency_p50_ms: pct(&self.latencies_ms, 0.5),
             latency_p95_ms: pct(&self.latencies_ms, 0.95),

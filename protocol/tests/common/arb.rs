@@ -69,7 +69,7 @@ pub fn camera() -> impl Strategy<Value = CameraKind> {
 
 pub fn report() -> impl Strategy<Value = FrameReport> {
     (
-        any::<u32>(),
+        any::<u64>(),
         camera(),
         any::<u64>(),
         proptest::collection::vec(detection(), 0..40),
@@ -193,7 +193,7 @@ pub fn message() -> impl Strategy<Value = Message> {
         any::<[u8; 32]>().prop_map(|host_nonce| Message::Challenge(Challenge { host_nonce })),
         (any::<[u8; 32]>(), any::<[u8; 32]>())
             .prop_map(|(edge_nonce, mac)| Message::Proof(Proof { edge_nonce, mac })),
-        (proptest::option::of(any::<u32>()), any::<u64>()).prop_map(
+        (proptest::option::of(any::<u64>()), any::<u64>()).prop_map(
             |(last_acked_seq, host_time_us)| Message::Welcome(Welcome {
                 last_acked_seq,
                 host_time_us
@@ -202,8 +202,17 @@ pub fn message() -> impl Strategy<Value = Message> {
         ".{0,40}".prop_map(|reason| Message::Refused(Refused { reason })),
         report().prop_map(Message::FrameReport),
         health().prop_map(Message::Health),
-        (any::<u32>(), any::<u64>())
+        (any::<u64>(), any::<u64>())
             .prop_map(|(seq, host_time_us)| Message::Ack(Ack { seq, host_time_us })),
+        any::<[u64; 7]>().prop_map(|v| Message::Delivery(Delivery {
+            time_us: v[0],
+            lowest_pending: v[1],
+            next_seq: v[2],
+            overflowed: v[3],
+            disk_full_dropped: v[4],
+            corrupt_records: v[5],
+            storage_errors: v[6],
+        })),
         config().prop_map(Message::Config),
         ".{0,40}".prop_map(|reason| Message::Bye(Bye { reason })),
     ]

@@ -50,11 +50,11 @@ pub fn hello(device: DeviceId) -> Hello {
 }
 
 /// A FrameReport with `n_det` detections and `n_heat` heat spots, worst-case coordinates.
-pub fn report(seq: u32, n_det: usize, n_heat: usize) -> FrameReport {
+pub fn report(seq: u64, n_det: usize, n_heat: usize) -> FrameReport {
     FrameReport {
         seq,
         camera: CameraKind::Rgb,
-        capture_time_us: 1_765_000_000_000_000 + seq as u64 * 40_000,
+        capture_time_us: 1_765_000_000_000_000 + seq * 40_000,
         detections: (0..n_det)
             .map(|i| Detection {
                 class: (i % 3) as u8,
