@@ -40,6 +40,11 @@ pub struct Args {
     /// Stop after this many seconds instead of waiting for Ctrl-C (measurements, tests).
     #[arg(long, value_name = "SECONDS")]
     pub duration_s: Option<f64>,
+    /// Append one line per report made (`seq capture_time_us crc32`, the CRC-32 of the
+    /// report's postcard bytes) to this file, outside the store: the record crash tests and
+    /// audits check the host against.
+    #[arg(long, value_name = "FILE")]
+    pub made_log: Option<PathBuf>,
 }
 
 /// Runs `edge run`.
@@ -117,6 +122,34 @@ fn print_stats(device: protocol::DeviceId, stats: &BoxStats) {
             vm_hwm_kib as f64 / 1024.0
         );
     }
+}
+
+/// A hook appending one line per report made to `path` (one write(2) per line, so a
+/// `kill -9` leaves whole lines behind, at most the last one missing).
+fn made_log(path: &Path) -> anyhow::Result<crate::runtime::MadeHook> {
+    use std::io::Write;
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("opening the made log {}", path.display()))?;
+    let file = std::sync::Mutex::new(file);
+    let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+    Ok(crate::runtime::MadeHook(Arc::new(
+        move |report: &protocol::FrameReport| {
+            let body = postcard::to_stdvec(report).unwrap_or_default();
+            let line = format!(
+                "{} {} {:08x}\n",
+                report.seq,
+                report.capture_time_us,
+                crc.checksum(&body)
+            );
+            let mut f = file.lock().unwrap_or_else(|e| e.into_inner());
+            if let Err(e) = f.write_all(line.as_bytes()) {
+                tracing::warn!(error = %e, "made log write failed");
+            }
+        },
+    )))
 }
 
 /// Peak resident set size of this process, KiB (Linux `VmHWM`).
@@ -296,6 +329,9 @@ fn box_spec(
         },
     };
     let mut options = RuntimeOptions::from_settings(edge);
+    if let Some(path) = &args.made_log {
+        options.on_made = Some(made_log(path)?);
+    }
     options.buffer_dir = Some(match (&args.buffer_dir, &edge.buffer_dir) {
         (Some(dir), _) => dir.clone(),
         (None, Some(dir)) => resolve(base, dir),

@@ -218,6 +218,20 @@ pub struct RuntimeOptions {
     /// When the host's ack has not moved for this long while sent reports wait above it,
     /// resend from the ack (a report lost on the link); doubles while nothing moves.
     pub resend_after: Duration,
+    /// Called with every report once its append to the store has returned (the moment it
+    /// counts as made): the simulator's and the crash tests' record of what the box made,
+    /// kept outside the store.
+    pub on_made: Option<MadeHook>,
+}
+
+/// A callback for every report made (see [`RuntimeOptions::on_made`]).
+#[derive(Clone)]
+pub struct MadeHook(pub Arc<dyn Fn(&FrameReport) + Send + Sync>);
+
+impl std::fmt::Debug for MadeHook {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("MadeHook")
+    }
 }
 
 impl Default for RuntimeOptions {
@@ -233,6 +247,7 @@ impl Default for RuntimeOptions {
             connect_timeout: Duration::from_secs(5),
             link_timeout: Duration::from_secs(5),
             resend_after: Duration::from_secs(2),
+            on_made: None,
         }
     }
 }
@@ -724,17 +739,30 @@ fn process_loop(shared: &Shared, mut processor: Box<dyn FrameProcessor>) {
         match processor.process(&frame) {
             Ok(content) => {
                 shared.processed.fetch_add(1, Ordering::Relaxed);
-                let made = lock(&shared.buffer).push_with(|seq| FrameReport {
-                    seq,
-                    camera: frame.camera,
-                    capture_time_us: frame.capture_time_us,
-                    detections: content.detections,
-                    heat_spots: content.heat_spots,
-                    mask: content.mask,
-                    site_from_rig: frame.site_from_rig,
+                let hook = shared.options.on_made.as_ref();
+                let mut made_report = None;
+                let made = lock(&shared.buffer).push_with(|seq| {
+                    let report = FrameReport {
+                        seq,
+                        camera: frame.camera,
+                        capture_time_us: frame.capture_time_us,
+                        detections: content.detections,
+                        heat_spots: content.heat_spots,
+                        mask: content.mask,
+                        site_from_rig: frame.site_from_rig,
+                    };
+                    if hook.is_some() {
+                        made_report = Some(report.clone());
+                    }
+                    report
                 });
                 match made {
-                    Ok(_) => shared.report_ready.notify_one(),
+                    Ok(_) => {
+                        if let (Some(MadeHook(f)), Some(r)) = (hook, &made_report) {
+                            f(r);
+                        }
+                        shared.report_ready.notify_one()
+                    }
                     Err(e) => {
                         tracing::error!(device = shared.device, error = %e, "cannot store report")
                     }
