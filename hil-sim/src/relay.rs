@@ -143,6 +143,10 @@ pub struct LinkFaults {
     pub delay: Vec<([f64; 2], u64)>,
     /// Bandwidth limit, bytes per simulated second.
     pub bandwidth_bytes_s: Option<u64>,
+    /// `([from, to), rate)`: flip each byte box → host with probability `rate`.
+    pub byte_errors: Vec<([f64; 2], f64)>,
+    /// TCP connections open at any of these times go half-open for good.
+    pub half_open_s: Vec<f64>,
 }
 
 impl LinkFaults {
@@ -158,6 +162,15 @@ impl LinkFaults {
                     at_s, duration_s, ..
                 } => out.down_s.push([*at_s, at_s + duration_s]),
                 FaultSpec::Corrupt { at_s, count, .. } => out.corrupt.push((*at_s, *count)),
+                FaultSpec::ByteErrors {
+                    at_s,
+                    duration_s,
+                    rate,
+                    ..
+                } => out
+                    .byte_errors
+                    .push(([*at_s, at_s + duration_s], rate.clamp(0.0, 1.0))),
+                FaultSpec::HalfOpen { at_s, .. } => out.half_open_s.push(*at_s),
                 FaultSpec::Delay {
                     at_s,
                     duration_s,
@@ -172,6 +185,19 @@ impl LinkFaults {
 
     fn is_down(&self, t_s: f64) -> bool {
         self.down_s.iter().any(|[a, b]| t_s >= *a && t_s < *b)
+    }
+
+    fn byte_error_rate(&self, t_s: f64) -> f64 {
+        self.byte_errors
+            .iter()
+            .filter(|([a, b], _)| t_s >= *a && t_s < *b)
+            .map(|(_, r)| *r)
+            .fold(0.0, f64::max)
+    }
+
+    /// Whether a connection opened at `opened_s` is half-open at `t_s`.
+    fn is_half_open(&self, opened_s: f64, t_s: f64) -> bool {
+        self.half_open_s.iter().any(|h| opened_s <= *h && t_s >= *h)
     }
 
     fn delay_ms(&self, t_s: f64) -> u64 {
@@ -195,6 +221,8 @@ struct RelayCore {
     stats: Arc<LinkStats>,
     /// Bytes still to corrupt and the spacing counter.
     corrupt_left: Mutex<(u32, u32)>,
+    /// Bytes seen by the byte-error burst (its deterministic random stream).
+    noise_counter: AtomicU64,
     corrupt_armed: Mutex<Vec<bool>>,
     up_decoder: Mutex<FrameDecoder>,
     down_decoder: Mutex<FrameDecoder>,
@@ -219,6 +247,7 @@ impl RelayCore {
             speed,
             stats: Arc::new(LinkStats::default()),
             corrupt_left: Mutex::new((0, 0)),
+            noise_counter: AtomicU64::new(0),
             corrupt_armed: Mutex::new(armed),
             up_decoder: Mutex::new(FrameDecoder::new()),
             down_decoder: Mutex::new(FrameDecoder::new()),
@@ -265,6 +294,17 @@ impl RelayCore {
                 if left.1 % 97 == 0 {
                     *b ^= 0x5A;
                     left.0 -= 1;
+                    self.stats.corrupted_bytes.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+        let rate = self.faults.byte_error_rate(t);
+        if rate > 0.0 {
+            for b in out.iter_mut() {
+                let k = self.noise_counter.fetch_add(1, Ordering::Relaxed);
+                let u = splitmix64(k ^ (u64::from(self.box_id) << 48));
+                if ((u >> 11) as f64 / (1u64 << 53) as f64) < rate {
+                    *b ^= 1 << (u & 7);
                     self.stats.corrupted_bytes.fetch_add(1, Ordering::Relaxed);
                 }
             }
@@ -590,7 +630,16 @@ fn pump_serial(core: &RelayCore, mut from: std::fs::File, mut to: std::fs::File,
     }
 }
 
+/// A 64-bit mix of `x` (SplitMix64): the byte-error burst's reproducible random stream.
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 async fn pump_tcp(core: Arc<RelayCore>, inbound: TcpStream, outbound: TcpStream) {
+    let opened_s = core.now_s();
     let (mut box_r, mut box_w) = inbound.into_split();
     let (mut host_r, mut host_w) = outbound.into_split();
     let c_up = core.clone();
@@ -603,6 +652,10 @@ async fn pump_tcp(core: Arc<RelayCore>, inbound: TcpStream, outbound: TcpStream)
             match tokio::time::timeout(Duration::from_millis(20), box_r.read(&mut buf)).await {
                 Err(_) => continue,
                 Ok(Ok(0)) | Ok(Err(_)) => return,
+                Ok(Ok(n)) if c_up.faults.is_half_open(opened_s, c_up.now_s()) => {
+                    // Half-open: the bytes vanish, the socket stays open.
+                    c_up.stats.bytes_up.fetch_add(n as u64, Ordering::Relaxed);
+                }
                 Ok(Ok(n)) => {
                     let out = c_up.up(&buf[..n]);
                     let hold = c_up.hold(n);
@@ -626,6 +679,7 @@ async fn pump_tcp(core: Arc<RelayCore>, inbound: TcpStream, outbound: TcpStream)
             match tokio::time::timeout(Duration::from_millis(20), host_r.read(&mut buf)).await {
                 Err(_) => continue,
                 Ok(Ok(0)) | Ok(Err(_)) => return,
+                Ok(Ok(_)) if c_down.faults.is_half_open(opened_s, c_down.now_s()) => {}
                 Ok(Ok(n)) => {
                     c_down.down(&buf[..n]);
                     if box_w.write_all(&buf[..n]).await.is_err() {

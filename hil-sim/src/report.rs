@@ -173,6 +173,19 @@ pub struct BoxReport {
     /// The host refused the box (wrong key).
     pub refused: bool,
     pub frames_untagged: u64,
+    /// Reports the box made that the host's journal holds with the same bytes.
+    pub reports_in_host: u64,
+    /// Reports the box made that the host does not hold (or holds different bytes under the
+    /// seq): made − held + mismatched.
+    pub reports_lost: u64,
+    /// Made seqs the host holds with other bytes (a reused seq).
+    pub reports_mismatched: u64,
+    /// Reports in the host's journal the box never made (must be 0).
+    pub reports_unknown_in_host: u64,
+    /// Clock jumps the scenario injected into this box.
+    pub clock_jumps_injected: u64,
+    /// Clock jumps the host detected for this box.
+    pub clock_jumps_detected: u64,
 }
 
 /// `|a − b| / b × 100`, `None` when `b` is 0.

@@ -717,6 +717,31 @@ pub enum FaultSpec {
         at_s: f64,
         count: u32,
     },
+    /// For `duration_s`, every byte box → host is flipped with probability `rate` (a burst
+    /// of line noise on a serial cable or a bad radio).
+    ByteErrors {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+        duration_s: f64,
+        rate: f64,
+    },
+    /// TCP: the connection open at `at_s` goes half-open — bytes vanish both ways, no FIN or
+    /// RST ever arrives (a peer that lost power, a NAT that forgot the flow). New
+    /// connections work.
+    HalfOpen {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+    },
+    /// Serial: the host's end of the line restarts (its session state is gone) and opens the
+    /// port again after `down_s`; the box is not touched.
+    HostSerialRestart {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+        down_s: f64,
+    },
     /// Every chunk is held back `delay_ms` for `duration_s`.
     Delay {
         #[serde(rename = "box")]
@@ -770,6 +795,9 @@ impl FaultSpec {
         match self {
             FaultSpec::Disconnect { box_id, .. }
             | FaultSpec::Corrupt { box_id, .. }
+            | FaultSpec::ByteErrors { box_id, .. }
+            | FaultSpec::HalfOpen { box_id, .. }
+            | FaultSpec::HostSerialRestart { box_id, .. }
             | FaultSpec::Delay { box_id, .. }
             | FaultSpec::Reboot { box_id, .. }
             | FaultSpec::ClockJump { box_id, .. }
@@ -784,6 +812,9 @@ impl FaultSpec {
         match self {
             FaultSpec::Disconnect { at_s, .. }
             | FaultSpec::Corrupt { at_s, .. }
+            | FaultSpec::ByteErrors { at_s, .. }
+            | FaultSpec::HalfOpen { at_s, .. }
+            | FaultSpec::HostSerialRestart { at_s, .. }
             | FaultSpec::Delay { at_s, .. }
             | FaultSpec::Reboot { at_s, .. }
             | FaultSpec::ClockJump { at_s, .. }

@@ -161,6 +161,17 @@ struct BoxCtl {
     relay: Relay,
     lifetimes: Mutex<Vec<BoxStats>>,
     untagged: AtomicU64,
+    /// Every report the box made (its append to the store returned): seq → digest of its
+    /// bytes, across reboots. The ruler for `reports_lost`: made minus held by the host.
+    made: Mutex<BTreeMap<u64, u64>>,
+}
+
+/// Digest of a report's wire bytes (tells a resent report from a different one of equal seq).
+fn report_digest(report: &protocol::FrameReport) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    postcard::to_stdvec(report).unwrap_or_default().hash(&mut h);
+    h.finish()
 }
 
 /// Runs `scenario` to its end (or until `opts.until`), blocking; builds its own runtime.
@@ -519,6 +530,15 @@ async fn supervise_box(
             min_backoff: Duration::from_millis(50),
             max_backoff: Duration::from_millis(500),
             connect_timeout: Duration::from_secs(3),
+            on_made: Some(edge::runtime::MadeHook({
+                let ctl = ctl.clone();
+                Arc::new(move |r: &protocol::FrameReport| {
+                    ctl.made
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .insert(r.seq, report_digest(r));
+                })
+            })),
             ..RuntimeOptions::default()
         };
         let box_spec = edge::runtime::BoxSpec {
@@ -871,8 +891,24 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     }
     let (site_cfg, site_toml) = site_config(&scenario, &rigs, &links)?;
     let site_cfg = Arc::new(site_cfg);
+    // Scratch files: the boxes' stores and the host's database (a real SQLite file).
+    let scratch = match &opts.scratch_dir {
+        Some(d) => d.clone(),
+        None => {
+            std::env::temp_dir().join(format!("hil-sim-{}-{}", std::process::id(), scenario.name))
+        }
+    };
+    std::fs::create_dir_all(&scratch).map_err(|source| SimError::Scratch {
+        path: scratch.clone(),
+        source,
+    })?;
+    let host_db = scratch.join("host.db");
+    for suffix in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(scratch.join(format!("host.db{suffix}")));
+    }
     let host_opts = host::HostOptions {
         keys: site_cfg.keys(),
+        db_path: Some(host_db.clone()),
         ..host::HostOptions::new(clock.clone())
     };
     let (host, handle) = host::Host::new((*site_cfg).clone(), host_opts)
@@ -883,11 +919,41 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             let host = host.clone();
             let sh = shared.clone();
             let id = *id;
+            // Restarts of the host's end of this line (sim times): the session is dropped
+            // mid-stream and the port opened again `down_s` later.
+            let mut restarts: Vec<(f64, f64)> = scenario
+                .faults
+                .iter()
+                .filter_map(|f| match f {
+                    FaultSpec::HostSerialRestart {
+                        box_id,
+                        at_s,
+                        down_s,
+                    } if *box_id == id => Some((*at_s, *down_s)),
+                    _ => None,
+                })
+                .collect();
+            restarts.sort_by(|a, b| a.0.total_cmp(&b.0));
             tokio::spawn(async move {
                 let path = path.to_string_lossy().into_owned();
+                let mut restarts = restarts.into_iter().peekable();
                 while !sh.stop_boxes.load(Ordering::Relaxed) {
                     match Link::open_serial(&path, site::devices::DEFAULT_BAUD) {
-                        Ok(link) => host.clone().serve_link(link).await,
+                        Ok(link) => {
+                            let Some(&(at_s, down_s)) = restarts.peek() else {
+                                host.clone().serve_link(link).await;
+                                continue;
+                            };
+                            let wait = ((at_s - sh.now_s()) / sh.speed).max(0.0);
+                            tokio::select! {
+                                _ = host.clone().serve_link(link) => {}
+                                _ = tokio::time::sleep(Duration::from_secs_f64(wait)) => {
+                                    restarts.next();
+                                    tracing::info!(box_id = id, "host end of the serial line restarts");
+                                    tokio::time::sleep(Duration::from_secs_f64(down_s / sh.speed)).await;
+                                }
+                            }
+                        }
                         Err(e) => {
                             tracing::warn!(box_id = id, error = %e, "host cannot open its serial end");
                             tokio::time::sleep(Duration::from_millis(200)).await;
@@ -930,16 +996,6 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     }
 
     // Boxes.
-    let scratch = match &opts.scratch_dir {
-        Some(d) => d.clone(),
-        None => {
-            std::env::temp_dir().join(format!("hil-sim-{}-{}", std::process::id(), scenario.name))
-        }
-    };
-    std::fs::create_dir_all(&scratch).map_err(|source| SimError::Scratch {
-        path: scratch.clone(),
-        source,
-    })?;
     let mut ctls = Vec::new();
     let mut supervisors = Vec::new();
     let mut healths = BTreeMap::new();
@@ -970,6 +1026,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             relay,
             lifetimes: Mutex::new(Vec::new()),
             untagged: AtomicU64::new(0),
+            made: Mutex::new(BTreeMap::new()),
         });
         let (health_tx, health_rx) = tokio::sync::watch::channel(empty_health());
         healths.insert(r.id, health_rx);
@@ -1175,6 +1232,8 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         r.stop();
     }
     handle.shutdown();
+    // What the host durably holds (every acked report is committed before its ack).
+    let held = read_host_journal(&host_db, &site_cfg.site.id);
     let _ = std::fs::remove_dir_all(&scratch);
 
     scorer.add_alerts(&overtemp_alerts(&final_snapshot, shared.start_us));
@@ -1208,6 +1267,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         &overtemp,
         &host_heat,
         &hot_spots,
+        &held,
         end_s,
         wall_start.elapsed().as_secs_f64(),
     );
@@ -1227,6 +1287,23 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             .map(|s| s.messages_tap_dropped.load(Ordering::Relaxed))
             .sum(),
     })
+}
+
+/// Per device, seq → digest of every report in the host's delivery journal (empty and
+/// logged if it cannot be read: every made report then counts as lost).
+fn read_host_journal(path: &std::path::Path, site: &str) -> BTreeMap<u16, BTreeMap<u64, u64>> {
+    let mut out: BTreeMap<u16, BTreeMap<u64, u64>> = BTreeMap::new();
+    match host::journal::read_reports(path, site) {
+        Ok(rows) => {
+            for (device, report) in rows {
+                out.entry(device)
+                    .or_default()
+                    .insert(report.seq, report_digest(&report));
+            }
+        }
+        Err(e) => tracing::error!(error = %e, "cannot read the host's journal"),
+    }
+    out
 }
 
 /// A health with nothing in it (before the box's first one).
@@ -1258,6 +1335,7 @@ fn build_report(
     overtemp: &crate::score::OverTempScores,
     host_heat: &[[f64; 3]],
     hot_spots: &[[f64; 3]],
+    held: &BTreeMap<u16, BTreeMap<u64, u64>>,
     end_s: f64,
     wall_s: f64,
 ) -> Report {
@@ -1279,7 +1357,8 @@ fn build_report(
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .clone();
-        let b_made: u64 = lifetimes.iter().map(|s| s.reports_made).sum();
+        let made = c.made.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let b_made = made.len() as u64;
         let b_sent: u64 = lifetimes.iter().map(|s| s.reports_sent).sum();
         let last_acked = lifetimes
             .iter()
@@ -1296,9 +1375,30 @@ fn build_report(
         let refused = stats.refused.load(Ordering::Relaxed);
         sent += b_sent;
         acked += b_acked;
+        // The ruler: every report the box made must be in the host's journal with the same
+        // bytes (a different report under a made seq is a reused seq: lost too).
+        let empty = BTreeMap::new();
+        let in_host = held.get(&c.rig.id).unwrap_or(&empty);
+        let b_held = made.keys().filter(|s| in_host.contains_key(s)).count() as u64;
+        let b_mismatched = made
+            .iter()
+            .filter(|(s, d)| in_host.get(s).is_some_and(|h| h != *d))
+            .count() as u64;
+        let b_unknown = in_host.keys().filter(|s| !made.contains_key(s)).count() as u64;
+        let b_lost = made.len() as u64 - b_held + b_mismatched;
         if !refused {
-            lost += b_made.saturating_sub(b_acked.max(last_acked as u64));
+            lost += b_lost;
         }
+        let jumps_injected = scenario
+            .faults
+            .iter()
+            .filter(|f| matches!(f, FaultSpec::ClockJump { box_id, .. } if *box_id == c.rig.id))
+            .count() as u64;
+        let jumps_detected = snap
+            .devices
+            .iter()
+            .find(|d| d.device == c.rig.id)
+            .map_or(0, |d| d.clock_jumps);
         bytes += stats.bytes_up.load(Ordering::Relaxed) + stats.bytes_down.load(Ordering::Relaxed);
         dets += stats.rgb_detections.load(Ordering::Relaxed);
         rgb_bytes += stats.rgb_report_bytes.load(Ordering::Relaxed);
@@ -1324,6 +1424,12 @@ fn build_report(
             corrupted_bytes: stats.corrupted_bytes.load(Ordering::Relaxed),
             refused,
             frames_untagged: c.untagged.load(Ordering::Relaxed),
+            reports_in_host: b_held,
+            reports_lost: b_lost,
+            reports_mismatched: b_mismatched,
+            reports_unknown_in_host: b_unknown,
+            clock_jumps_injected: jumps_injected,
+            clock_jumps_detected: jumps_detected,
         });
     }
     // CO2: host activity since it started vs truth over the same span.

@@ -63,7 +63,14 @@ impl ClockSync {
         let delay = ((t4 - t1) - (t3 - t2)).max(0);
         let mut jump = None;
         if let Some(est) = self.estimate_us {
-            if (offset - est).abs() > self.jump_threshold_us + delay {
+            // An estimate from one-way samples only is a lower bound (offset − delay): an
+            // exchange above it tightens it; only one below it contradicts it.
+            let stepped = if self.ntp.is_empty() {
+                offset + self.jump_threshold_us + delay < est
+            } else {
+                (offset - est).abs() > self.jump_threshold_us + delay
+            };
+            if stepped {
                 jump = Some(ClockJump {
                     from_us: est,
                     to_us: offset,
@@ -187,6 +194,32 @@ mod tests {
         let jump = c.on_one_way((1_100_000_000 + offset + 2_000_000) as u64, 1_100_000_000);
         assert!(jump.is_some());
         assert_eq!(c.jumps(), 1);
+    }
+
+    #[test]
+    fn one_jump_is_counted_once_even_when_a_report_shows_it_first() {
+        let mut c = ClockSync::new(200_000);
+        let exchange = |c: &mut ClockSync, host: i64, offset: i64| {
+            let t1 = host;
+            let t2 = t1 + offset + 2_000;
+            let t3 = t2 + 500;
+            let t4 = t3 - offset + 2_000;
+            c.on_exchange(t1 as u64, t2 as u64, t3 as u64, t4 as u64)
+        };
+        for i in 0..5 {
+            assert!(exchange(&mut c, 1_000_000_000 + i * 1_000_000, 0).is_none());
+        }
+        // The box clock steps +2 s; a report 400 ms old (processing + link) shows it first.
+        let host = 1_010_000_000i64;
+        assert!(c
+            .on_report_time((host + 2_000_000 - 400_000) as u64, host as u64)
+            .is_some());
+        // The next exchanges see the true offset, 400 ms above the report's bound: no second jump.
+        for i in 1..5 {
+            assert!(exchange(&mut c, host + i * 1_000_000, 2_000_000).is_none());
+        }
+        assert_eq!(c.jumps(), 1);
+        assert!((c.offset_us().unwrap() - 2_000_000).abs() < 5_000);
     }
 
     #[test]

@@ -81,7 +81,7 @@ fn feed(
         let d = dets(i, t);
         e.handle(Input::Report {
             device: i as u16 + 1,
-            report: Box::new(report(k as u64, t, CameraKind::Rgb, d, vec![])),
+            report: Box::new(report(k, t, CameraKind::Rgb, d, vec![])),
             recv_time_us: t + 5_000,
         });
         e.step(t + 5_000);
@@ -279,7 +279,7 @@ fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>) {
             };
             e.handle(Input::Report {
                 device: d,
-                report: Box::new(report(k as u64, t, CameraKind::Ir, vec![], vec![spot])),
+                report: Box::new(report(k, t, CameraKind::Ir, vec![], vec![spot])),
                 recv_time_us: t + 1000,
             });
         }

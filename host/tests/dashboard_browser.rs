@@ -203,7 +203,7 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
                         camera,
                         state,
                         fps_centi: 2500,
-                        frames_total: u64::from(step),
+                        frames_total: step,
                         frames_dropped: 0,
                         failures: 0,
                     };

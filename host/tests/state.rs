@@ -64,7 +64,7 @@ fn worker_entering_a_danger_zone_raises_one_alert_and_events() {
                 .collect();
             e.handle(Input::Report {
                 device: i as u16 + 1,
-                report: Box::new(report(k as u64, t, d)),
+                report: Box::new(report(k, t, d)),
                 recv_time_us: t + 2_000,
             });
         }
@@ -99,7 +99,7 @@ fn inventory_geojson_and_csv_are_accepted_by_an_independent_parser() {
                 .collect();
             e.handle(Input::Report {
                 device: i as u16 + 1,
-                report: Box::new(report(k as u64, t, d)),
+                report: Box::new(report(k, t, d)),
                 recv_time_us: t + 2_000,
             });
         }
@@ -183,7 +183,7 @@ fn a_box_with_a_wrong_clock_is_aligned_and_a_jump_is_reported() {
             };
             e.handle(Input::Report {
                 device: i as u16 + 1,
-                report: Box::new(report(k as u64, box_t, d)),
+                report: Box::new(report(k, box_t, d)),
                 recv_time_us: t + 3_000,
             });
             if i == 3 && k % 25 == 0 {

@@ -26,6 +26,10 @@ fn faults_lose_no_report_and_are_all_seen() {
         serial.reports_acked > 0,
         "nothing acked over the corrupted serial link"
     );
+    assert_eq!(
+        serial.reports_in_host, serial.reports_made,
+        "the frames the corrupted bytes destroyed were not resent"
+    );
     let dropped = r.boxes.iter().find(|b| b.id == 2).expect("box 2");
     assert!(
         dropped.connects >= 2,
@@ -39,10 +43,27 @@ fn faults_lose_no_report_and_are_all_seen() {
         "the host does not report box 4's dead IR camera: reported {:?}",
         r.dead_cameras_reported
     );
-    assert!(
-        r.clock_jumps_detected >= 1,
-        "the host did not detect box 1's clock jump"
-    );
+    for b in &r.boxes {
+        println!(
+            "box {} ({}): made {}, in host {}, lost {}, mismatched {}, unknown {}, clock jumps injected {} detected {}",
+            b.id,
+            b.link,
+            b.reports_made,
+            b.reports_in_host,
+            b.reports_lost,
+            b.reports_mismatched,
+            b.reports_unknown_in_host,
+            b.clock_jumps_injected,
+            b.clock_jumps_detected
+        );
+        assert_eq!(b.reports_lost, 0, "box {} lost reports: {b:?}", b.id);
+        assert_eq!(b.reports_unknown_in_host, 0, "box {}: {b:?}", b.id);
+        assert_eq!(
+            b.clock_jumps_detected, b.clock_jumps_injected,
+            "box {}: clock jumps detected ≠ injected",
+            b.id
+        );
+    }
     common::print_bar_misses(&r, true);
 }
 

@@ -407,7 +407,7 @@ mod tests {
         FrameReport {
             seq,
             camera: CameraKind::Rgb,
-            capture_time_us: 1_000_000 + seq as u64,
+            capture_time_us: 1_000_000 + seq,
             detections: vec![Detection {
                 class: 1,
                 score: 200,
