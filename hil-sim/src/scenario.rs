@@ -742,6 +742,9 @@ pub enum FaultSpec {
         at_s: f64,
         down_s: f64,
     },
+    /// The host process dies at `at_s` (everything in memory gone) and starts again after
+    /// `down_s` on the same database. Not tied to a box.
+    HostRestart { at_s: f64, down_s: f64 },
     /// Every chunk is held back `delay_ms` for `duration_s`.
     Delay {
         #[serde(rename = "box")]
@@ -790,9 +793,10 @@ pub enum FaultSpec {
 }
 
 impl FaultSpec {
-    /// Box the fault applies to.
+    /// Box the fault applies to (0 for a fault of the host).
     pub fn box_id(&self) -> u16 {
         match self {
+            FaultSpec::HostRestart { .. } => 0,
             FaultSpec::Disconnect { box_id, .. }
             | FaultSpec::Corrupt { box_id, .. }
             | FaultSpec::ByteErrors { box_id, .. }
@@ -815,6 +819,7 @@ impl FaultSpec {
             | FaultSpec::ByteErrors { at_s, .. }
             | FaultSpec::HalfOpen { at_s, .. }
             | FaultSpec::HostSerialRestart { at_s, .. }
+            | FaultSpec::HostRestart { at_s, .. }
             | FaultSpec::Delay { at_s, .. }
             | FaultSpec::Reboot { at_s, .. }
             | FaultSpec::ClockJump { at_s, .. }
@@ -1030,6 +1035,9 @@ impl Scenario {
             return Err(bad(&field, message));
         }
         for f in &self.faults {
+            if matches!(f, FaultSpec::HostRestart { .. }) {
+                continue;
+            }
             if f.box_id() == 0 || f.box_id() as usize > self.cameras.count {
                 return Err(bad(
                     "faults.box",

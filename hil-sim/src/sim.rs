@@ -153,6 +153,36 @@ impl Shared {
     }
 }
 
+/// The host as the simulator runs it; `None` while a `host_restart` fault has it down.
+/// Every user takes the current one each time, so a restart (a new host on the same files)
+/// is seen by the serial lines, the scorer and the drain alike.
+#[derive(Default)]
+struct HostSlot(Mutex<Option<(host::Host, host::HostHandle)>>);
+
+impl HostSlot {
+    fn get(&self) -> Option<(host::Host, host::HostHandle)> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    fn set(
+        &self,
+        h: Option<(host::Host, host::HostHandle)>,
+    ) -> Option<(host::Host, host::HostHandle)> {
+        std::mem::replace(&mut *self.0.lock().unwrap_or_else(|p| p.into_inner()), h)
+    }
+
+    /// A snapshot of the current host; an empty one (no tracks, no devices) while it is down.
+    fn snapshot(&self, clock: &SharedClock) -> host::HostSnapshot {
+        match self.get() {
+            Some((_, handle)) => handle.snapshot(),
+            None => host::HostSnapshot {
+                time_us: clock.now_us(),
+                ..Default::default()
+            },
+        }
+    }
+}
+
 /// Control of one virtual box.
 struct BoxCtl {
     rig: BoxRig,
@@ -911,12 +941,40 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         db_path: Some(host_db.clone()),
         ..host::HostOptions::new(clock.clone())
     };
-    let (host, handle) = host::Host::new((*site_cfg).clone(), host_opts)
+    let (host, handle) = host::Host::new((*site_cfg).clone(), host_opts.clone())
         .map_err(|source| SimError::Host { source })?;
     tokio::spawn(host.clone().serve_tcp(host_listener));
+    let slot = Arc::new(HostSlot::default());
+    slot.set(Some((host.clone(), handle.clone())));
+    for f in &scenario.faults {
+        if let FaultSpec::HostRestart { at_s, down_s } = *f {
+            let (slot, sh, site, opts) = (
+                slot.clone(),
+                shared.clone(),
+                site_cfg.clone(),
+                host_opts.clone(),
+            );
+            tokio::spawn(async move {
+                let wait = ((at_s - sh.now_s()) / sh.speed).max(0.0);
+                tokio::time::sleep(Duration::from_secs_f64(wait)).await;
+                if let Some((_, old)) = slot.set(None) {
+                    tracing::info!("host process dies");
+                    old.shutdown();
+                }
+                tokio::time::sleep(Duration::from_secs_f64(down_s / sh.speed)).await;
+                match restart_host(&site, opts, host_addr).await {
+                    Ok(h) => {
+                        tracing::info!("host process starts again on the same database");
+                        slot.set(Some(h));
+                    }
+                    Err(e) => tracing::error!(error = %e, "host restart failed"),
+                }
+            });
+        }
+    }
     for (id, relay) in &relays {
         if let Some(path) = relay.host_endpoint.clone() {
-            let host = host.clone();
+            let slot = slot.clone();
             let sh = shared.clone();
             let id = *id;
             // Restarts of the host's end of this line (sim times): the session is dropped
@@ -938,6 +996,10 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
                 let path = path.to_string_lossy().into_owned();
                 let mut restarts = restarts.into_iter().peekable();
                 while !sh.stop_boxes.load(Ordering::Relaxed) {
+                    let Some((host, _)) = slot.get() else {
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        continue;
+                    };
                     match Link::open_serial(&path, site::devices::DEFAULT_BAUD) {
                         Ok(link) => {
                             let Some(&(at_s, down_s)) = restarts.peek() else {
@@ -1114,7 +1176,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         }
         if now_s >= next_sample_s && !live {
             next_sample_s += scenario.scoring.sample_period_s;
-            let snap = handle.snapshot();
+            let snap = slot.snapshot(&clock);
             let t_s = (snap.time_us as f64 - shared.start_us as f64) / 1e6;
             let truth = truth_obs(
                 &world,
@@ -1182,7 +1244,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         }
         if opts.print_live && last_print.elapsed() >= Duration::from_secs(1) {
             last_print = Instant::now();
-            let snap = handle.snapshot();
+            let snap = slot.snapshot(&clock);
             print_live(&snap, now_s, host_co2_t(&snap, &site_cfg));
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -1190,7 +1252,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
 
     // Camera health as the host sees it while frames still flow (after the drain every
     // source is idle and would read as stalled).
-    let pre_drain = handle.snapshot();
+    let pre_drain = slot.snapshot(&clock);
     let dead_cameras_reported: Vec<String> = pre_drain
         .devices
         .iter()
@@ -1213,7 +1275,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let end_s = shared.now_s();
-    let final_snapshot = handle.snapshot();
+    let final_snapshot = slot.snapshot(&clock);
     // Final heat-source error from the last snapshot.
     let host_heat: Vec<[f64; 3]> = final_snapshot
         .heat_sources
@@ -1231,7 +1293,10 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     for r in relays.values() {
         r.stop();
     }
-    handle.shutdown();
+    if let Some((_, handle)) = slot.set(None) {
+        handle.shutdown();
+    }
+    drop(handle);
     // What the host durably holds (every acked report is committed before its ack).
     let held = read_host_journal(&host_db, &site_cfg.site.id);
     let _ = std::fs::remove_dir_all(&scratch);
@@ -1287,6 +1352,36 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             .map(|s| s.messages_tap_dropped.load(Ordering::Relaxed))
             .sum(),
     })
+}
+
+/// A new host on the same site, options and database, listening on `addr` again (the old
+/// listener may take a moment to close).
+async fn restart_host(
+    site: &site::SiteConfig,
+    opts: host::HostOptions,
+    addr: std::net::SocketAddr,
+) -> Result<(host::Host, host::HostHandle), SimError> {
+    let (host, handle) =
+        host::Host::new(site.clone(), opts).map_err(|source| SimError::Host { source })?;
+    let mut tries = 0;
+    let listener = loop {
+        match tokio::net::TcpListener::bind(addr).await {
+            Ok(l) => break l,
+            Err(source) if tries >= 100 => {
+                handle.shutdown();
+                return Err(SimError::Bind {
+                    what: "host listener after a restart",
+                    source,
+                });
+            }
+            Err(_) => {
+                tries += 1;
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        }
+    };
+    tokio::spawn(host.clone().serve_tcp(listener));
+    Ok((host, handle))
 }
 
 /// Per device, seq → digest of every report in the host's delivery journal (empty and
