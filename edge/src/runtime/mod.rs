@@ -276,12 +276,22 @@ pub struct BoxStats {
     pub reports_made: u64,
     /// Report messages sent (resends included).
     pub reports_sent: u64,
-    /// Highest seq the host acked (0: none).
-    pub last_acked_seq: u32,
+    /// Highest seq the host acked or the buffer dropped (0: none).
+    pub last_acked_seq: u64,
     /// Reports still waiting for an ack.
     pub buffer_len: usize,
     /// Reports lost to a full buffer.
     pub buffer_overflowed: u64,
+    /// Unacked reports lost because the disk was full (oldest segments deleted).
+    pub buffer_disk_full_dropped: u64,
+    /// Bad records skipped when the buffer was opened (bit rot, old format).
+    pub buffer_corrupt_records: u64,
+    /// Failed storage operations (appends, fsyncs, floor writes, deletions).
+    pub buffer_storage_errors: u64,
+    /// Torn segment tails cut when the buffer was opened.
+    pub buffer_recovered_torn: u64,
+    /// Every seq below this that the host does not hold will never be sent.
+    pub buffer_lowest_pending: u64,
     /// Frames dropped by the frame queue.
     pub queue_dropped: u64,
     /// Frames whose processing failed.
@@ -325,6 +335,8 @@ struct Shared {
     sources: Vec<Mutex<SourceMonitor>>,
     processed: AtomicU64,
     process_failures: AtomicU64,
+    /// Pushes that did not reach the disk (logged sparsely).
+    store_failures: AtomicU64,
     reports_sent: AtomicU64,
     connects: AtomicU64,
     link_errors: AtomicU64,
@@ -523,6 +535,7 @@ pub async fn run_box(
             .collect(),
         processed: AtomicU64::new(0),
         process_failures: AtomicU64::new(0),
+        store_failures: AtomicU64::new(0),
         reports_sent: AtomicU64::new(0),
         connects: AtomicU64::new(0),
         link_errors: AtomicU64::new(0),
@@ -579,12 +592,7 @@ pub async fn run_box(
                     _ = stop_rx.changed() => break,
                 }
                 last = shared.health();
-                {
-                    let mut b = lock(&shared.buffer);
-                    if let Err(e) = b.sync() {
-                        tracing::warn!(device = shared.device, error = %e, "report buffer sync failed");
-                    }
-                }
+                // No buffer sync here: the buffer's storage thread fsyncs every sync interval.
                 tracing::debug!(device = shared.device, ?last, "health");
                 if let Some(out) = &health_out {
                     out.send_replace(last.clone());
@@ -610,16 +618,26 @@ pub async fn run_box(
     if !matches!(joined, Ok(Ok(()))) {
         tracing::error!(device, "processing thread panicked");
     }
-    let mut b = lock(&shared.buffer);
-    if let Err(e) = b.sync() {
+    // The last fsync waits on the storage thread: off the async workers.
+    let synced = {
+        let shared = shared.clone();
+        tokio::task::spawn_blocking(move || lock(&shared.buffer).sync()).await
+    };
+    if let Ok(Err(e)) = synced {
         tracing::warn!(device, error = %e, "report buffer sync failed");
     }
+    let b = lock(&shared.buffer);
     Ok(BoxStats {
-        reports_made: u64::from(b.next_seq().saturating_sub(reports_at_start)),
+        reports_made: b.next_seq().saturating_sub(reports_at_start),
         reports_sent: shared.reports_sent.load(Ordering::Relaxed),
         last_acked_seq: b.floor(),
         buffer_len: b.len(),
         buffer_overflowed: b.overflowed(),
+        buffer_disk_full_dropped: b.disk_full_dropped(),
+        buffer_corrupt_records: b.corrupt_records(),
+        buffer_storage_errors: b.storage_errors(),
+        buffer_recovered_torn: b.recovered_torn(),
+        buffer_lowest_pending: b.lowest_pending(),
         queue_dropped: shared.queue.dropped(),
         process_failures: shared.process_failures.load(Ordering::Relaxed),
         connects: shared.connects.load(Ordering::Relaxed),
@@ -704,7 +722,8 @@ fn process_loop(shared: &Shared, mut processor: Box<dyn FrameProcessor>) {
             Ok(content) => {
                 shared.processed.fetch_add(1, Ordering::Relaxed);
                 let made = lock(&shared.buffer).push_with(|seq| FrameReport {
-                    seq,
+                    // `FrameReport::seq` is still u32 on this branch (u64 on main).
+                    seq: seq as u32,
                     camera: frame.camera,
                     capture_time_us: frame.capture_time_us,
                     detections: content.detections,
@@ -715,7 +734,14 @@ fn process_loop(shared: &Shared, mut processor: Box<dyn FrameProcessor>) {
                 match made {
                     Ok(_) => shared.report_ready.notify_one(),
                     Err(e) => {
-                        tracing::error!(device = shared.device, error = %e, "cannot store report")
+                        // A report held in memory only (disk failed or full) is still sent.
+                        if e.held_seq().is_some() {
+                            shared.report_ready.notify_one();
+                        }
+                        let n = shared.store_failures.fetch_add(1, Ordering::Relaxed);
+                        if n < 10 || n.is_power_of_two() {
+                            tracing::error!(device = shared.device, error = %e, failures = n + 1, "cannot store report on disk");
+                        }
                     }
                 }
             }
