@@ -418,24 +418,32 @@ async fn restart_resends_unacked_from_disk() {
         host.seqs().len() == 25
     })
     .await;
+    // Every open skips SKIP seqs (a power loss may have lost sent reports before their
+    // fsync; their seqs must never be reused), so the new reports start at 21 + SKIP.
+    let skip = edge::runtime::buffer::SKIP as u32;
     assert_eq!(
         host.seqs(),
-        (1..=25).collect(),
-        "seqs continue after the restart"
+        (1..=20).chain(21 + skip..=25 + skip).collect(),
+        "old seqs resent, new ones after the skip"
     );
-    wait_health("buffer trimmed", &health, |h| h.buffer_len == 0).await;
+    wait_health("old reports trimmed", &health, |h| h.buffer_len == 5).await;
     let stats = running.stop().await;
     assert_eq!(stats.reports_made, 5);
-    assert_eq!(stats.buffer_len, 0);
+    assert_eq!(stats.last_acked_seq, 20);
+    // This host acks the highest contiguous seq, so the skipped gap stays unacked until the
+    // protocol tells the host `lowest_pending`; the box holds exactly the 5 new reports.
+    assert_eq!(stats.buffer_len, 5);
+    assert_eq!(stats.buffer_lowest_pending, 21 + u64::from(skip));
     drop(host);
     let remaining: Vec<_> = std::fs::read_dir(&dir)
         .unwrap()
         .filter_map(|e| e.ok())
         .filter(|e| e.file_name().to_string_lossy().ends_with(".log"))
         .collect();
-    assert!(
-        remaining.is_empty(),
-        "acked segments deleted, left: {remaining:?}"
+    assert_eq!(
+        remaining.len(),
+        1,
+        "the acked segment deleted, the new one kept: {remaining:?}"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

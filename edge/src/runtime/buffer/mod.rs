@@ -8,8 +8,8 @@
 //!   (see [`format`]); a new segment starts every `segment_records` reports;
 //! - `floor`: `[magic][floor u64][seq mark u64][CRC-32C]`: every report with `seq <= floor`
 //!   is gone (acked or dropped); `seq mark` is the first seq the last opening process could
-//!   use. Written lazily (at most once per sync interval) by tmp file, fsync, rename and
-//!   directory fsync.
+//!   use. Written lazily (at most once per `floor_interval`, default 1 s, and on `sync` /
+//!   `close`) by tmp file, fsync, rename and directory fsync.
 //!
 //! Durability: a report is *made* when [`ReportBuffer::push_with`] returns Ok — its record
 //! is in the OS (`write(2)` returned), so `kill -9` loses nothing. The storage thread
@@ -64,6 +64,9 @@ pub const SKIP: u64 = 1 << 20;
 
 /// Default period of the group fsync.
 pub const DEFAULT_SYNC_INTERVAL: Duration = Duration::from_millis(200);
+
+/// Default least time between two floor writes.
+pub const DEFAULT_FLOOR_INTERVAL: Duration = Duration::from_secs(1);
 
 /// Errors of the report buffer.
 #[derive(Debug, thiserror::Error)]
@@ -125,6 +128,10 @@ pub struct BufferOptions {
     /// Period of the group fsync on the storage thread (default 200 ms): a power loss can
     /// lose at most this much of the newest records.
     pub sync_interval: Duration,
+    /// Least time between two floor writes (default 1 s; each is a tmp file, an fsync, a
+    /// rename and a directory fsync). A floor lost to a power loss only means resending
+    /// reports the host already has (it dedups by seq). `sync()` and `close()` always write it.
+    pub floor_interval: Duration,
     /// Reports per segment file; 0 (default) = `capacity / 16` within 16..=4096, so a full
     /// disk frees about a sixteenth of the buffer at a time.
     pub segment_records: usize,
@@ -138,6 +145,7 @@ impl BufferOptions {
         Self {
             capacity,
             sync_interval: DEFAULT_SYNC_INTERVAL,
+            floor_interval: DEFAULT_FLOOR_INTERVAL,
             segment_records: 0,
             fs: Arc::new(RealFs),
         }
@@ -498,6 +506,7 @@ impl ReportBuffer {
             dir.to_path_buf(),
             fs.clone(),
             options.sync_interval,
+            options.floor_interval,
             buffer.counters.clone(),
             buffer.next_seq,
             floor,

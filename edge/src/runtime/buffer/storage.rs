@@ -52,6 +52,9 @@ pub(super) struct Storage {
     pub dir: PathBuf,
     pub fs: Arc<dyn StorageFs>,
     pub interval: Duration,
+    /// Least time between two floor writes from the periodic sync.
+    pub floor_interval: Duration,
+    last_floor_write: Instant,
     pub counters: Arc<Counters>,
     /// Written into every floor file (see `format::encode_floor`).
     pub seq_mark: u64,
@@ -68,6 +71,7 @@ impl Storage {
         dir: PathBuf,
         fs: Arc<dyn StorageFs>,
         interval: Duration,
+        floor_interval: Duration,
         counters: Arc<Counters>,
         seq_mark: u64,
         floor: u64,
@@ -76,6 +80,8 @@ impl Storage {
             dir,
             fs,
             interval,
+            floor_interval,
+            last_floor_write: Instant::now(),
             counters,
             seq_mark,
             floor,
@@ -93,7 +99,7 @@ impl Storage {
         loop {
             let now = Instant::now();
             if now >= next_tick {
-                let _ = self.flush();
+                let _ = self.flush(false);
                 next_tick = Instant::now() + self.interval;
                 continue;
             }
@@ -109,15 +115,15 @@ impl Storage {
                 }
                 Ok(Command::Floor(floor)) => self.floor = self.floor.max(floor),
                 Ok(Command::Sync(reply)) => {
-                    let _ = reply.send(self.flush());
+                    let _ = reply.send(self.flush(true));
                 }
                 Ok(Command::Stop(reply)) => {
-                    let _ = reply.send(self.flush());
+                    let _ = reply.send(self.flush(true));
                     return;
                 }
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => {
-                    let _ = self.flush();
+                    let _ = self.flush(true);
                     return;
                 }
             }
@@ -139,9 +145,10 @@ impl Storage {
         }
     }
 
-    /// One group sync: segment data, then the floor (tmp, fsync, rename, dir fsync), then
-    /// deletions (after the floor that covers them is durable) and their dir fsync.
-    fn flush(&mut self) -> io::Result<()> {
+    /// One group sync: segment data, then the floor (tmp, fsync, rename, dir fsync; from
+    /// the periodic sync at most once per `floor_interval`, always when `force`d), then
+    /// deletions and their dir fsync.
+    fn flush(&mut self, force: bool) -> io::Result<()> {
         let mut first = None;
         let appended = self.counters.appended.load(Ordering::Acquire);
         if appended != self.synced_appended {
@@ -160,7 +167,9 @@ impl Storage {
                 self.files.retain(|(_, f)| Arc::strong_count(f) > 1);
             }
         }
-        if self.floor != self.floor_written {
+        let floor_due = force || self.last_floor_write.elapsed() >= self.floor_interval;
+        if self.floor != self.floor_written && floor_due {
+            self.last_floor_write = Instant::now();
             let tmp = self.dir.join("floor.tmp");
             let floor = self.floor;
             Counters::add(&self.counters.fsyncs, 1);

@@ -771,3 +771,39 @@ proptest! {
         std::fs::remove_dir_all(&dir).ok();
     }
 }
+
+#[test]
+fn floor_is_written_lazily_but_on_sync() {
+    let dir = temp_dir("lazyfloor");
+    let fs = FaultFs::default();
+    let mut b = ReportBuffer::open_with(
+        &dir,
+        BufferOptions {
+            sync_interval: Duration::from_millis(10),
+            floor_interval: Duration::from_secs(60),
+            ..fault_options(&fs, 100, 0)
+        },
+    )
+    .unwrap();
+    for _ in 0..5 {
+        b.push_with(report).unwrap();
+    }
+    fs.0.lock().unwrap().calls.clear();
+    for seq in 1..=5u64 {
+        b.ack(seq).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(150));
+    let renames = |fs: &FaultFs| {
+        fs.0.lock()
+            .unwrap()
+            .calls
+            .iter()
+            .filter(|c| c.0 == "rename")
+            .count()
+    };
+    assert_eq!(renames(&fs), 0, "no floor write within floor_interval");
+    b.sync().unwrap();
+    assert_eq!(renames(&fs), 1, "sync writes the floor");
+    drop(b);
+    std::fs::remove_dir_all(&dir).ok();
+}
