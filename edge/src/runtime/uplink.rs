@@ -292,9 +292,9 @@ async fn send_delivery(
             lowest_pending: b.lowest_pending(),
             next_seq: b.next_seq(),
             overflowed: b.overflowed(),
-            disk_full_dropped: 0,
-            corrupt_records: b.recovered_torn(),
-            storage_errors: 0,
+            disk_full_dropped: b.disk_full_dropped(),
+            corrupt_records: b.corrupt_records(),
+            storage_errors: b.storage_errors(),
         }
     };
     tx.send(&Message::Delivery(delivery)).await
