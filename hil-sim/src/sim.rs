@@ -157,18 +157,53 @@ impl Shared {
 /// Every user takes the current one each time, so a restart (a new host on the same files)
 /// is seen by the serial lines, the scorer and the drain alike.
 #[derive(Default)]
-struct HostSlot(Mutex<Option<(host::Host, host::HostHandle)>>);
+struct HostSlot {
+    current: Mutex<Option<(host::Host, host::HostHandle)>>,
+    /// Clock jumps per device detected by hosts that have since died (a restarted host
+    /// counts from zero; the report counts every detection).
+    jumps_of_dead_hosts: Mutex<BTreeMap<u16, u64>>,
+}
 
 impl HostSlot {
     fn get(&self) -> Option<(host::Host, host::HostHandle)> {
-        self.0.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.current
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     fn set(
         &self,
         h: Option<(host::Host, host::HostHandle)>,
     ) -> Option<(host::Host, host::HostHandle)> {
-        std::mem::replace(&mut *self.0.lock().unwrap_or_else(|p| p.into_inner()), h)
+        std::mem::replace(
+            &mut *self.current.lock().unwrap_or_else(|p| p.into_inner()),
+            h,
+        )
+    }
+
+    /// Takes the host down, keeping what it detected that the report counts.
+    fn kill(&self) {
+        if let Some((_, old)) = self.set(None) {
+            let snap = old.snapshot();
+            let mut jumps = self
+                .jumps_of_dead_hosts
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
+            for d in &snap.devices {
+                *jumps.entry(d.device).or_default() += d.clock_jumps;
+            }
+            old.shutdown();
+        }
+    }
+
+    fn jumps_of_dead_hosts(&self, device: u16) -> u64 {
+        self.jumps_of_dead_hosts
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(&device)
+            .copied()
+            .unwrap_or(0)
     }
 
     /// A snapshot of the current host; an empty one (no tracks, no devices) while it is down.
@@ -957,10 +992,8 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             tokio::spawn(async move {
                 let wait = ((at_s - sh.now_s()) / sh.speed).max(0.0);
                 tokio::time::sleep(Duration::from_secs_f64(wait)).await;
-                if let Some((_, old)) = slot.set(None) {
-                    tracing::info!("host process dies");
-                    old.shutdown();
-                }
+                tracing::info!("host process dies");
+                slot.kill();
                 tokio::time::sleep(Duration::from_secs_f64(down_s / sh.speed)).await;
                 match restart_host(&site, opts, host_addr).await {
                     Ok(h) => {
@@ -1333,6 +1366,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         &host_heat,
         &hot_spots,
         &held,
+        &slot,
         end_s,
         wall_start.elapsed().as_secs_f64(),
     );
@@ -1431,6 +1465,7 @@ fn build_report(
     host_heat: &[[f64; 3]],
     hot_spots: &[[f64; 3]],
     held: &BTreeMap<u16, BTreeMap<u64, u64>>,
+    slot: &HostSlot,
     end_s: f64,
     wall_s: f64,
 ) -> Report {
@@ -1493,7 +1528,8 @@ fn build_report(
             .devices
             .iter()
             .find(|d| d.device == c.rig.id)
-            .map_or(0, |d| d.clock_jumps);
+            .map_or(0, |d| d.clock_jumps)
+            + slot.jumps_of_dead_hosts(c.rig.id);
         bytes += stats.bytes_up.load(Ordering::Relaxed) + stats.bytes_down.load(Ordering::Relaxed);
         dets += stats.rgb_detections.load(Ordering::Relaxed);
         rgb_bytes += stats.rgb_report_bytes.load(Ordering::Relaxed);
@@ -1580,6 +1616,7 @@ fn build_report(
                 .map(move |s| format!("{}/{}", d.device, s.camera))
         })
         .collect();
+    let jumps_total = boxes.iter().map(|b| b.clock_jumps_detected).sum();
     Report {
         scenario: scenario.name.clone(),
         duration_s: end_s,
@@ -1637,7 +1674,7 @@ fn build_report(
         boxes,
         dead_cameras,
         dead_cameras_reported,
-        clock_jumps_detected: snap.devices.iter().map(|d| d.clock_jumps).sum(),
+        clock_jumps_detected: jumps_total,
         heat_sources_truth: hot_spots.to_vec(),
         heat_sources_host: snap
             .heat_sources

@@ -94,9 +94,11 @@ impl ClockSync {
         let sample = box_time_us as i64 - host_recv_us as i64;
         let mut jump = None;
         if let Some(est) = self.estimate_us {
-            // A message cannot arrive before it was sent: a sample above the estimate means
-            // the box clock stepped forward.
-            if sample > est + self.jump_threshold_us {
+            // A message cannot arrive before it was sent: a sample above an estimate from
+            // NTP exchanges means the box clock stepped forward. Above an estimate from
+            // one-way samples only (a lower bound, loose by the delay of its samples) it
+            // merely tightens the bound.
+            if !self.ntp.is_empty() && sample > est + self.jump_threshold_us {
                 jump = Some(ClockJump {
                     from_us: est,
                     to_us: sample,
@@ -141,7 +143,7 @@ impl ClockSync {
     pub fn on_report_time(&mut self, box_time_us: u64, host_recv_us: u64) -> Option<ClockJump> {
         let sample = box_time_us as i64 - host_recv_us as i64;
         match self.estimate_us {
-            Some(est) if sample > est + self.jump_threshold_us => {
+            Some(est) if !self.ntp.is_empty() && sample > est + self.jump_threshold_us => {
                 self.ntp.clear();
                 self.one_way.clear();
                 self.jumps += 1;
@@ -223,13 +225,29 @@ mod tests {
     }
 
     #[test]
+    fn a_slow_handshake_is_not_a_forward_jump() {
+        let mut c = ClockSync::new(200_000);
+        // Hello stamped 900 ms before the host registered it (a slow handshake).
+        c.on_one_way(5_000_000 - 900_000, 5_000_000);
+        // Fresh reports 50 ms after capture: far above that bound, but no jump.
+        assert!(c.on_report_time(6_000_000 - 50_000, 6_000_000).is_none());
+        assert_eq!(c.offset_us(), Some(-50_000));
+        assert_eq!(c.jumps(), 0);
+    }
+
+    #[test]
     fn stale_reports_after_an_outage_are_not_a_clock_jump() {
         let mut c = ClockSync::new(200_000);
         let offset = -3_000_000i64;
-        // Fresh health one-way samples set the estimate.
-        for i in 0..10u64 {
-            let host = 1_000_000_000 + i * 1_000_000;
-            c.on_one_way((host as i64 + offset - 2_000) as u64, host);
+        let exchange = |c: &mut ClockSync, t1: i64| {
+            let t2 = t1 + offset + 2_000;
+            let t3 = t2 + 300;
+            let t4 = t3 - offset + 2_000;
+            c.on_exchange(t1 as u64, t2 as u64, t3 as u64, t4 as u64)
+        };
+        // NTP exchanges with Health set the estimate.
+        for i in 0..10i64 {
+            assert!(exchange(&mut c, 1_000_000_000 + i * 1_000_000).is_none());
         }
         // 15 s of buffered reports arrive at once after an outage, each older than the last
         // fresh sample by up to 15 s: no jump, no change of the estimate.
@@ -239,11 +257,8 @@ mod tests {
             let capture = (host as i64 + offset - 15_000_000 + k as i64 * 50_000) as u64;
             assert!(c.on_report_time(capture, host + k * 100).is_none());
         }
-        for i in 0..10u64 {
-            let h = host + 1_000_000 + i * 1_000_000;
-            assert!(c
-                .on_one_way((h as i64 + offset - 2_000) as u64, h)
-                .is_none());
+        for i in 0..10i64 {
+            assert!(exchange(&mut c, host as i64 + 1_000_000 + i * 1_000_000).is_none());
         }
         assert_eq!(c.jumps(), 0);
         assert_eq!(c.offset_us(), before);

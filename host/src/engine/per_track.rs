@@ -40,6 +40,10 @@ impl Engine {
             row.first_seen_us
                 .max(t_us.saturating_sub(MAX_TENTATIVE_CREDIT_US))
         });
+        // Activity counts from the host's start (`Activity::since_us`): after a restart the
+        // boxes resend what they captured while it was down, and that time is not in the
+        // span this host reports on.
+        let from_us = from_us.max(self.started_us);
         if t_us <= from_us {
             return 0.0;
         }
