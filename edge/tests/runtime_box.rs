@@ -3,7 +3,7 @@
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -39,6 +39,8 @@ enum Mode {
     NoAck,
     /// Accept and drop at once (an outage).
     Down,
+    /// Like `Up`, but the first report with seq 3 is lost (as to a CRC error on the line).
+    LoseThird,
 }
 
 /// A minimal host: accepts one box at a time, stores report seqs, acks the highest seq up to
@@ -63,6 +65,7 @@ impl MiniHost {
             let (seqs, received, healths) = (seqs.clone(), received.clone(), healths.clone());
             tokio::spawn(async move {
                 let keys: HashMap<DeviceId, DeviceKey> = HashMap::from([(DEVICE, key())]);
+                let lost_once = AtomicBool::new(false);
                 loop {
                     let Ok(link) = listener.accept().await else {
                         return;
@@ -87,12 +90,18 @@ impl MiniHost {
                         match msg {
                             Ok(Message::FrameReport(r)) => {
                                 received.fetch_add(1, Ordering::SeqCst);
+                                if *mode_rx.borrow() == Mode::LoseThird
+                                    && r.seq == 3
+                                    && !lost_once.swap(true, Ordering::SeqCst)
+                                {
+                                    continue;
+                                }
                                 let ack = {
                                     let mut s = seqs.lock().unwrap();
                                     s.seqs.insert(r.seq);
                                     s.contiguous()
                                 };
-                                if *mode_rx.borrow() == Mode::Up {
+                                if matches!(*mode_rx.borrow(), Mode::Up | Mode::LoseThird) {
                                     let ack = Ack {
                                         seq: ack,
                                         host_time_us: clock_now(),
@@ -102,7 +111,19 @@ impl MiniHost {
                                     }
                                 }
                             }
-                            Ok(Message::Health(h)) => healths.lock().unwrap().push(h),
+                            Ok(Message::Health(h)) => {
+                                healths.lock().unwrap().push(h);
+                                // The heartbeat answer, as the real host gives it.
+                                if matches!(*mode_rx.borrow(), Mode::Up | Mode::LoseThird) {
+                                    let ack = Ack {
+                                        seq: seqs.lock().unwrap().contiguous(),
+                                        host_time_us: clock_now(),
+                                    };
+                                    if tx.send(&Message::Ack(ack)).await.is_err() {
+                                        break;
+                                    }
+                                }
+                            }
                             Ok(Message::Delivery(d)) => {
                                 let mut s = seqs.lock().unwrap();
                                 s.declared = s.declared.max(d.lowest_pending.saturating_sub(1));
@@ -607,4 +628,69 @@ async fn queue_overflow_is_counted_and_capture_never_blocks() {
     assert!(stats.queue_dropped > 50, "{} dropped", stats.queue_dropped);
     assert_eq!(stats.reports_made + stats.queue_dropped, 100);
     assert_eq!(host.seqs().len() as u64, stats.reports_made);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_report_lost_on_the_link_is_resent_from_the_ack() {
+    let host = MiniHost::start(Mode::LoseThird).await;
+    let (tx, source) = frame_channel(CameraKind::Ir, 64);
+    let opts = RuntimeOptions {
+        resend_after: Duration::from_millis(300),
+        ..options()
+    };
+    let (spec, health) = spec(
+        &host.addr,
+        vec![Box::new(source)],
+        Box::new(NullProcessor),
+        opts,
+    );
+    let running = start(spec);
+    push_frames(&tx, 0..10);
+    wait_until(
+        "all 10 reports, the lost one resent",
+        Duration::from_secs(10),
+        || host.seqs().len() == 10,
+    )
+    .await;
+    assert_eq!(runs(&host.seqs()), vec![10], "{:?}", host.seqs());
+    wait_health("buffer trimmed", &health, |h| h.buffer_len == 0).await;
+    let stats = running.stop().await;
+    assert!(stats.go_backs >= 1, "no go-back: {stats:?}");
+    assert_eq!(stats.connects, 1, "resent within the session: {stats:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_host_is_left_after_the_link_timeout() {
+    // The host takes the connection but never answers (half-open, or a host restarted
+    // behind a serial line that waits for a Hello): the box must reconnect on its own.
+    let host = MiniHost::start(Mode::NoAck).await;
+    let (tx, source) = frame_channel(CameraKind::Ir, 64);
+    let opts = RuntimeOptions {
+        link_timeout: Duration::from_millis(600),
+        health_period: Duration::from_millis(100),
+        ..options()
+    };
+    let (spec, _health) = spec(
+        &host.addr,
+        vec![Box::new(source)],
+        Box::new(NullProcessor),
+        opts,
+    );
+    let started = std::time::Instant::now();
+    let running = start(spec);
+    push_frames(&tx, 0..3);
+    tokio::time::sleep(Duration::from_millis(2_000)).await;
+    let stats = running.stop().await;
+    println!(
+        "{} link timeouts, {} sessions in {:?} (link timeout 600 ms)",
+        stats.link_timeouts,
+        stats.connects,
+        started.elapsed()
+    );
+    assert!(stats.link_timeouts >= 2, "{stats:?}");
+    assert!(stats.connects >= 3, "{stats:?}");
+    // The mini host's Welcome says it holds the 3 reports (it stored them), so the box
+    // trimmed them on a reconnect: nothing was dropped on the way.
+    assert_eq!(host.seqs().len(), 3);
+    assert_eq!(stats.buffer_len, 0);
 }

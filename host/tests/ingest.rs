@@ -1,7 +1,8 @@
 //! Ingest over real links: in-test edges (the protocol crate's edge handshake) talk to a real
 //! host over 127.0.0.1 and over a pseudo-terminal pair. Dedup and cumulative acks, a silent
 //! or misbehaving device that does not stall the others, resume after reconnect (also across
-//! a host restart on the same SQLite file), and a wrong key refused and reported.
+//! a host restart on the same SQLite file), acks that wait for a gap to be resent or declared
+//! gone, a silent session ended by the link timeout, and a wrong key refused and reported.
 
 mod common;
 
@@ -19,7 +20,15 @@ fn clock() -> SharedClock {
 }
 
 async fn start_host(n: u16, db: Option<std::path::PathBuf>) -> (Host, HostHandle, String) {
-    let site = site_config(n, "");
+    start_host_with(n, db, "").await
+}
+
+async fn start_host_with(
+    n: u16,
+    db: Option<std::path::PathBuf>,
+    extra_toml: &str,
+) -> (Host, HostHandle, String) {
+    let site = site_config(n, extra_toml);
     let opts = HostOptions {
         db_path: db,
         store_period_ms: 50,
@@ -268,5 +277,112 @@ async fn serial_link_over_a_pty_pair() {
         snap.devices[0].transport
     );
     drop(pty.slave);
+    handle.shutdown();
+}
+
+fn health(time_us: u64) -> protocol::Health {
+    protocol::Health {
+        time_us,
+        uptime_s: 1,
+        sources: vec![],
+        stage_fps_centi: vec![],
+        queue_depth: 0,
+        queue_dropped: 0,
+        buffer_len: 0,
+        buffer_capacity: 100,
+        buffer_overflowed: 0,
+        board_temp_centi_c: None,
+        last_ack_times_us: None,
+    }
+}
+
+/// The next Ack from the host (skipping anything else), within 5 s.
+async fn next_ack(session: &mut EdgeSession) -> u64 {
+    loop {
+        let msg = tokio::time::timeout(Duration::from_secs(5), session.rx.recv())
+            .await
+            .expect("ack within 5 s")
+            .expect("recv");
+        if let Message::Ack(Ack { seq, .. }) = msg {
+            return seq;
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_report_holds_the_ack_until_resent_and_a_declared_gap_is_passed() {
+    let dir = std::env::temp_dir().join(format!("host-ingest-gap-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let db = dir.join("host.db");
+    let _ = std::fs::remove_file(&db);
+    let (_host, handle, addr) = start_host(1, Some(db.clone())).await;
+    let mut s = connect(&addr, 1, 1).await.expect("handshake");
+    let declare = |lowest_pending| {
+        Message::Delivery(protocol::Delivery {
+            time_us: clock().now_us(),
+            lowest_pending,
+            next_seq: lowest_pending,
+            ..Default::default()
+        })
+    };
+    s.tx.send(&declare(1)).await.expect("send delivery");
+    assert_eq!(send_and_ack(&mut s, 1..=2).await, vec![1, 2]);
+    // Report 3 is lost on the link: 4 and 5 are stored but the ack stays at 2 (the heartbeat
+    // answer to a Health says where it stands).
+    for seq in [4, 5] {
+        s.tx.send(&Message::FrameReport(report(seq)))
+            .await
+            .expect("send");
+    }
+    s.tx.send(&Message::Health(health(clock().now_us())))
+        .await
+        .expect("send health");
+    assert_eq!(next_ack(&mut s).await, 2, "the ack must not pass the gap");
+    // The box resends from the ack: 3 fills the gap, 4 and 5 are duplicates.
+    assert_eq!(send_and_ack(&mut s, [3]).await, vec![5]);
+    assert_eq!(send_and_ack(&mut s, [4, 5]).await, vec![5, 5]);
+    // The box restarted and skipped seqs 6..=99 on purpose: once it says so, the ack passes.
+    s.tx.send(&declare(100)).await.expect("send delivery");
+    assert_eq!(next_ack(&mut s).await, 99);
+    assert_eq!(send_and_ack(&mut s, [100]).await, vec![100]);
+    let snap = wait_for(&handle, "duplicates counted", |s| s.ingest.duplicates == 2).await;
+    let dev = snap.devices.iter().find(|d| d.device == 1).expect("device");
+    assert_eq!(dev.last_acked_seq, Some(100));
+    assert_eq!(dev.reports_awaiting_gap, 0);
+    handle.shutdown();
+    // Exactly once in the journal.
+    let rows = host::journal::read_reports(&db, "test-site").expect("read journal");
+    let seqs: Vec<u64> = rows.iter().map(|(_, r)| r.seq).collect();
+    assert_eq!(seqs, vec![1, 2, 3, 4, 5, 100]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_session_is_ended_by_the_link_timeout() {
+    let (_host, handle, addr) = start_host_with(1, None, "[host]\nlink_timeout_s = 1.0\n").await;
+    let mut s = connect(&addr, 1, 1).await.expect("handshake");
+    let started = std::time::Instant::now();
+    // Say nothing: the host must end the session (a dead box or a half-open connection).
+    let ended = loop {
+        match tokio::time::timeout(Duration::from_secs(10), s.rx.recv()).await {
+            Err(_) => panic!("the host kept a silent session open for 10 s"),
+            Ok(Ok(_)) => continue,
+            Ok(Err(e)) if e.is_frame_rejection() => continue,
+            Ok(Err(e)) => break e,
+        }
+    };
+    let waited = started.elapsed();
+    println!("silent session ended after {waited:?} (link timeout 1 s): {ended}");
+    assert!(
+        waited >= Duration::from_millis(900),
+        "ended before the timeout: {waited:?}"
+    );
+    let snap = wait_for(&handle, "device disconnected", |s| {
+        s.devices
+            .iter()
+            .any(|d| d.device == 1 && d.link == host::snapshot::LinkState::Disconnected)
+    })
+    .await;
+    assert_eq!(snap.devices.len(), 1);
     handle.shutdown();
 }
