@@ -119,13 +119,44 @@ pub fn render(snap: &HostSnapshot) -> String {
             d.name.replace('"', "'")
         );
     }
-    let _ = writeln!(out, "# HELP sitevision_device_buffer_overflowed_total Reports lost from the box's full buffer.\n# TYPE sitevision_device_buffer_overflowed_total counter");
-    for d in &snap.devices {
-        let _ = writeln!(
-            out,
-            "sitevision_device_buffer_overflowed_total{{device=\"{}\"}} {}",
-            d.device, d.buffer_overflowed
-        );
+    type Field = fn(&crate::snapshot::DeviceStatus) -> u64;
+    let per_device: [(&str, &str, &str, Field); 5] = [
+        (
+            "sitevision_device_buffer_overflowed_total",
+            "counter",
+            "Reports lost from the box's full buffer.",
+            |d| d.buffer_overflowed,
+        ),
+        (
+            "sitevision_device_buffer_disk_full_dropped_total",
+            "counter",
+            "Reports the box dropped to free its full disk.",
+            |d| d.buffer_disk_full_dropped,
+        ),
+        (
+            "sitevision_device_buffer_corrupt_records_total",
+            "counter",
+            "Corrupt records the box skipped when opening its store.",
+            |d| d.buffer_corrupt_records,
+        ),
+        (
+            "sitevision_device_buffer_storage_errors_total",
+            "counter",
+            "Failed writes to the box's store (retried).",
+            |d| d.buffer_storage_errors,
+        ),
+        (
+            "sitevision_device_reports_awaiting_gap",
+            "gauge",
+            "Reports the host holds above a gap, waiting for a resend.",
+            |d| d.reports_awaiting_gap as u64,
+        ),
+    ];
+    for (name, kind, help, field) in per_device {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
+        for d in &snap.devices {
+            let _ = writeln!(out, "{name}{{device=\"{}\"}} {}", d.device, field(d));
+        }
     }
     out
 }

@@ -165,6 +165,45 @@ pub fn confirmed_tracks(snap: &HostSnapshot) -> Vec<TrackView> {
         .collect()
 }
 
+/// Delivery state of one box: what waits on the box, what the host holds, what was lost
+/// on the box and why (the dashboard's "Delivery" table).
+#[derive(Debug, Clone, Serialize)]
+pub struct DeliveryRow {
+    pub device: u16,
+    pub name: String,
+    /// Reports waiting on the box for an ack (from Health).
+    pub buffered: u32,
+    /// The host's durable ack point.
+    pub acked_seq: Option<u64>,
+    /// Reports the host holds above a gap, waiting for the box to resend.
+    pub awaiting_gap: usize,
+    /// Reports the box dropped: its store full (capacity or disk).
+    pub lost_store_full: u64,
+    pub lost_disk_full: u64,
+    /// Corrupt records the box skipped when it opened its store.
+    pub corrupt_records: u64,
+    /// Failed store writes on the box (retried).
+    pub storage_errors: u64,
+}
+
+/// The delivery rows of every box the host knows.
+pub fn delivery_rows(snap: &HostSnapshot) -> Vec<DeliveryRow> {
+    snap.devices
+        .iter()
+        .map(|d| DeliveryRow {
+            device: d.device,
+            name: d.name.clone(),
+            buffered: d.buffer_len,
+            acked_seq: d.last_acked_seq,
+            awaiting_gap: d.reports_awaiting_gap,
+            lost_store_full: d.buffer_overflowed,
+            lost_disk_full: d.buffer_disk_full_dropped,
+            corrupt_records: d.buffer_corrupt_records,
+            storage_errors: d.buffer_storage_errors,
+        })
+        .collect()
+}
+
 /// Everything the page redraws on each live update (`GET /api/snapshot`, SSE `snapshot`).
 #[derive(Debug, Clone, Serialize)]
 pub struct DashboardSnapshot {
@@ -174,6 +213,7 @@ pub struct DashboardSnapshot {
     pub bounds_min_m: [f64; 2],
     pub bounds_max_m: [f64; 2],
     pub cameras: Vec<CameraRow>,
+    pub delivery: Vec<DeliveryRow>,
     pub tracks: Vec<TrackView>,
     pub alerts: Vec<Alert>,
     pub inventory: Vec<InventoryItem>,
@@ -221,6 +261,7 @@ impl DashboardSnapshot {
             bounds_min_m: min,
             bounds_max_m: max,
             cameras,
+            delivery: delivery_rows(snap),
             tracks: confirmed_tracks(snap),
             alerts: snap.alerts.clone(),
             inventory: snap.inventory.clone(),

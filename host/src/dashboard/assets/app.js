@@ -106,6 +106,8 @@ function render(snap) {
   drawPlan(snap);
   fillTable("cameras", snap.cameras, c => [c.name || c.device, c.camera, c.state === "running" ? "ok" : "dead (" + c.state + ")", c.link_state + " " + c.transport, fmt(c.fps, 1), c.dropped, ago(c.last_seen_us, now)],
     c => c.state === "running" ? "" : "dead");
+  fillTable("delivery", snap.delivery, d => [d.name || d.device, d.buffered, d.acked_seq === null ? "–" : d.acked_seq, d.awaiting_gap, d.lost_store_full, d.lost_disk_full, d.corrupt_records, d.storage_errors],
+    d => (d.lost_store_full + d.lost_disk_full + d.corrupt_records + d.storage_errors) > 0 ? "dead" : "");
   document.getElementById("track-count").textContent = `(${snap.tracks.length})`;
   fillTable("tracks", snap.tracks, t => [t.id, t.class, fmt(t.position_m[0], 2), fmt(t.position_m[1], 2), fmt(t.position_m[2], 2), fmt(Math.hypot(t.velocity_m_per_s[0], t.velocity_m_per_s[1]), 2), t.operating ? ((t.operating.moving ? "moving " : "") + (t.operating.engine_hot ? "engine hot" : "") || "idle") : ""]);
   const ul = document.getElementById("alerts"); ul.innerHTML = "";
