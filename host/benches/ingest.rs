@@ -129,8 +129,26 @@ fn main() {
                 .build()
                 .expect("host runtime");
             rt.block_on(async move {
-                let (host, handle) =
-                    host::Host::new(site, host::HostOptions::new(host_clock)).expect("host");
+                // The journal on a real SQLite file (synchronous=FULL), as `host run --db`;
+                // INGEST_DB=memory for the in-memory database.
+                let db_path = (std::env::var("INGEST_DB").as_deref() != Ok("memory")).then(|| {
+                    let dir =
+                        std::env::temp_dir().join(format!("ingest-bench-{}", std::process::id()));
+                    let _ = std::fs::remove_dir_all(&dir);
+                    std::fs::create_dir_all(&dir).expect("bench temp dir");
+                    dir.join("host.db")
+                });
+                println!(
+                    "journal: {}",
+                    db_path
+                        .as_ref()
+                        .map_or("in memory".into(), |p| p.display().to_string())
+                );
+                let opts = host::HostOptions {
+                    db_path,
+                    ..host::HostOptions::new(host_clock)
+                };
+                let (host, handle) = host::Host::new(site, opts).expect("host");
                 let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
                     .await
                     .expect("bind");
@@ -240,4 +258,11 @@ fn main() {
         "  confirmed tracks  {}",
         snap.tracks.iter().filter(|t| t.confirmed).count()
     );
+    let stored: u64 = m.per_device.iter().map(|d| d.stored).sum();
+    let acked = snap
+        .devices
+        .iter()
+        .filter(|d| d.last_acked_seq.is_some())
+        .count();
+    println!("  journal: {stored} reports stored, {acked} of {boxes} boxes with an ack point");
 }

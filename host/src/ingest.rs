@@ -24,6 +24,10 @@ pub(crate) struct IngestCtx {
     pub journal: mpsc::Sender<JournalOp>,
     /// The journal's durable ack point per device.
     pub acked: watch::Receiver<Arc<BTreeMap<DeviceId, u64>>>,
+    /// What has been received (committed or not): the dedup for forwarding to fusion.
+    pub received: Arc<crate::journal::Received>,
+    /// Reports into fusion (bounded, awaited: backpressure, never a drop).
+    pub fusion: mpsc::Sender<Input>,
     /// Control events (bounded, awaited: only the sending connection waits).
     pub control: mpsc::Sender<Input>,
     /// Silence after which a session is ended.
@@ -131,17 +135,28 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
         match msg {
             Message::FrameReport(report) => {
                 let seq = report.seq;
-                if legacy
-                    && ctx
-                        .journal
-                        .send(JournalOp::Declare {
-                            device,
-                            lowest_pending: seq,
-                        })
-                        .await
-                        .is_err()
-                {
-                    break Ended::HostStopping;
+                if legacy {
+                    ctx.received.declare(device, seq);
+                    let op = JournalOp::Declare {
+                        device,
+                        lowest_pending: seq,
+                    };
+                    if ctx.journal.send(op).await.is_err() {
+                        break Ended::HostStopping;
+                    }
+                }
+                // Fusion gets a new report at once (it does not wait for the disk); the
+                // journal gets every report (it dedups against what is durable: a report
+                // whose commit failed comes again and is stored then).
+                if ctx.received.insert(device, seq) {
+                    let input = Input::Report {
+                        device,
+                        report: Box::new(report.clone()),
+                        recv_time_us: now,
+                    };
+                    if ctx.fusion.send(input).await.is_err() {
+                        break Ended::HostStopping;
+                    }
                 }
                 let op = JournalOp::Report {
                     device,
@@ -177,6 +192,7 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                 last_sent = last_sent.max(current(&acked));
             }
             Message::Delivery(delivery) => {
+                ctx.received.declare(device, delivery.lowest_pending);
                 let op = JournalOp::Declare {
                     device,
                     lowest_pending: delivery.lowest_pending,

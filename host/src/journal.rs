@@ -4,13 +4,14 @@
 //! keeps the ack below it until the box resends it; gaps the box declares gone for good
 //! ([`protocol::Delivery::lowest_pending`]) are passed.
 //!
-//! One thread owns the journal's connection. Connection tasks hand it reports through a
+//! One thread owns the journal's connection. Connection tasks hand it every report through a
 //! bounded channel (they wait when it is full: backpressure onto the link, never a drop); it
-//! dedups by (device, seq), forwards each new report to fusion (waiting when fusion's queue
-//! is full), commits in small batches and then publishes the new ack points. Rows are keyed
-//! (site, device, seq), so a report is in the journal at most once.
+//! dedups by (device, seq) against what is durable, commits in small batches and then
+//! publishes the new ack points. Rows are keyed (site, device, seq), so a report is in the
+//! journal at most once. Fusion does not wait for the disk: the connection tasks forward a
+//! report to fusion as soon as [`Received`] says it is new (a commit's fsync can take tens of
+//! milliseconds; fusion latency must not).
 
-use crate::engine::Input;
 use crate::store::StoreError;
 use protocol::{DeviceId, FrameReport};
 use rusqlite::{params, Connection, OptionalExtension};
@@ -137,6 +138,32 @@ pub struct DeviceDelivery {
     pub given_up: u64,
 }
 
+/// The seqs received per device (held in memory, committed or not): the connection tasks'
+/// dedup for forwarding to fusion. Starts as what the journal holds.
+#[derive(Debug, Default)]
+pub struct Received(Mutex<BTreeMap<DeviceId, Contiguity>>);
+
+impl Received {
+    /// Records a received report; true if it was not received before (forward it).
+    pub fn insert(&self, device: DeviceId, seq: u64) -> bool {
+        let mut map = lock(&self.0);
+        let c = map.entry(device).or_default();
+        let new = c.insert(seq);
+        if c.above.len() > MAX_HELD_ABOVE {
+            c.give_up_oldest_gap();
+        }
+        new
+    }
+
+    /// The box declared every missing seq below `lowest_pending` gone.
+    pub fn declare(&self, device: DeviceId, lowest_pending: u64) {
+        lock(&self.0)
+            .entry(device)
+            .or_default()
+            .declare(lowest_pending);
+    }
+}
+
 /// What a connection task hands the journal.
 #[derive(Debug)]
 pub enum JournalOp {
@@ -180,6 +207,7 @@ pub struct Journal {
     sender: mpsc::Sender<JournalOp>,
     acked: watch::Receiver<Arc<BTreeMap<DeviceId, u64>>>,
     stats: Arc<Mutex<BTreeMap<DeviceId, DeviceDelivery>>>,
+    received: Arc<Received>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -190,11 +218,10 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 
 impl Journal {
     /// Opens the journal in the database at `path` (`None`: in memory, lost on exit) and
-    /// starts its thread; new reports are forwarded to `fusion`.
+    /// starts its thread.
     pub fn open(
         path: Option<&Path>,
         site_id: &str,
-        fusion: mpsc::Sender<Input>,
         clock: protocol::time::SharedClock,
         options: JournalOptions,
     ) -> Result<Self, StoreError> {
@@ -217,6 +244,7 @@ impl Journal {
                 )
             })
             .collect();
+        let received = Arc::new(Received(Mutex::new(state.clone())));
         let (sender, receiver) = mpsc::channel(options.queue.max(1));
         let (acked_tx, acked_rx) = watch::channel(Arc::new(acked));
         let stats = Arc::new(Mutex::new(stats));
@@ -226,7 +254,6 @@ impl Journal {
             state,
             stats: stats.clone(),
             acked_tx,
-            fusion,
             clock,
             retention: options.retention,
             last_prune: Instant::now(),
@@ -239,8 +266,14 @@ impl Journal {
             sender,
             acked: acked_rx,
             stats,
+            received,
             thread: Some(thread),
         })
+    }
+
+    /// What has been received (the dedup for forwarding to fusion).
+    pub fn received(&self) -> Arc<Received> {
+        self.received.clone()
     }
 
     /// Where connection tasks send reports and declarations.
@@ -333,7 +366,6 @@ struct Writer {
     state: BTreeMap<DeviceId, Contiguity>,
     stats: Arc<Mutex<BTreeMap<DeviceId, DeviceDelivery>>>,
     acked_tx: watch::Sender<Arc<BTreeMap<DeviceId, u64>>>,
-    fusion: mpsc::Sender<Input>,
     clock: protocol::time::SharedClock,
     retention: Duration,
     last_prune: Instant,
@@ -409,16 +441,6 @@ impl Writer {
                             }
                             d.stored += 1;
                             changed = true;
-                            // Fusion gets it now (waiting if fusion lags); a failed commit
-                            // below means the box resends it and fusion may see it twice.
-                            let input = Input::Report {
-                                device,
-                                report,
-                                recv_time_us,
-                            };
-                            if self.fusion.blocking_send(input).is_err() {
-                                tracing::debug!("fusion gone; journal keeps storing");
-                            }
                         }
                         JournalOp::Declare {
                             device,

@@ -170,7 +170,6 @@ impl Host {
         let journal = journal::Journal::open(
             opts.db_path.as_deref(),
             &site.site.id,
-            report_tx,
             opts.clock.clone(),
             journal::JournalOptions {
                 retention: Duration::from_secs_f64(site.host.journal_retention_h.max(0.0) * 3600.0),
@@ -197,6 +196,8 @@ impl Host {
             clock: opts.clock.clone(),
             journal: journal.sender(),
             acked: journal.acked(),
+            received: journal.received(),
+            fusion: report_tx,
             control: control_tx,
             link_timeout: Duration::from_secs_f64(shared.site.host.link_timeout_s.max(0.1)),
         };
