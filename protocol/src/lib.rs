@@ -10,12 +10,14 @@
 //! ```text
 //! edge:  let link = Link::connect_tcp("10.0.0.2:7700").await?      // or Link::open_serial(path, baud)?
 //!        let s = edge_handshake(link, &key, &hello, &clock).await?  // EdgeSession
+//!        s.tx.send(&Message::Delivery(d)).await?                    // first: gaps that will never fill
 //!        s.last_acked_seq                                           // resend buffered reports after it
 //!        s.tx.send(&Message::FrameReport(r)).await?                 // SessionTx, own task
 //!        s.rx.recv().await? -> Message::Ack / Config / Bye          // SessionRx, own task
 //! host:  let listener = LinkListener::bind("0.0.0.0:7700").await?; let link = listener.accept().await?;
 //!        let (hello, s) = host_handshake(link, &keys, |device| last_acked(device), &clock).await?;
-//!        s.rx.recv().await? -> FrameReport / Health / Bye; s.tx.send(&Message::Ack(..)).await?
+//!        s.rx.recv().await? -> FrameReport / Health / Delivery / Bye; s.tx.send(&Message::Ack(..)).await?
+//!        // Ack.seq = the durable, contiguous ack point; answer every Health with an Ack
 //! both:  rx.recv() Err(e) with e.is_frame_rejection() → one frame rejected, keep going;
 //!        any other Err → link gone, reconnect. rx.counters() / rx.stats() for health.
 //! sim:   Link::memory_pair(64 << 10, "edge-1", "host") for two connected in-memory links;
@@ -31,8 +33,10 @@
 //!
 //! `keys` is anything implementing [`KeyStore`] (a `HashMap<DeviceId, DeviceKey>`, or a
 //! closure `|device| Option<DeviceKey>`). The report `seq` inside [`FrameReport`] is the
-//! box's own, persistent counter (host dedup and acks); it is independent of the session's
-//! frame counter, which restarts with every handshake.
+//! box's own, persistent counter (host dedup and acks), u64, with deliberate gaps the box
+//! declares in [`Delivery`]; it is independent of the session's frame counter, which restarts
+//! with every handshake. Delivery is at-least-once with host dedup: an [`Ack`] means "durably
+//! held up to here, contiguously", so the box resends anything lost on the link.
 //!
 //! # Wire format
 //!
