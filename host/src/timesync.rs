@@ -60,7 +60,14 @@ impl ClockSync {
     pub fn on_exchange(&mut self, t1: u64, t2: u64, t3: u64, t4: u64) -> Option<ClockJump> {
         let (t1, t2, t3, t4) = (t1 as i64, t2 as i64, t3 as i64, t4 as i64);
         let offset = ((t2 - t1) + (t3 - t4)) / 2;
-        let delay = ((t4 - t1) - (t3 - t2)).max(0);
+        let raw_delay = (t4 - t1) - (t3 - t2);
+        if raw_delay < -self.jump_threshold_us {
+            // The box's clock stepped forward between receiving the ack (t2) and sending
+            // this health (t3): the exchange mixes two clocks (its offset is half the step).
+            // Discard it; the next exchange, or a report, shows the step once.
+            return None;
+        }
+        let delay = raw_delay.max(0);
         let mut jump = None;
         if let Some(est) = self.estimate_us {
             // An estimate from one-way samples only is a lower bound (offset − delay): an
@@ -222,6 +229,26 @@ mod tests {
         }
         assert_eq!(c.jumps(), 1);
         assert!((c.offset_us().unwrap() - 2_000_000).abs() < 5_000);
+    }
+
+    #[test]
+    fn an_exchange_straddling_a_step_is_not_a_second_jump() {
+        let mut c = ClockSync::new(200_000);
+        let ex = |c: &mut ClockSync, t1: i64, off_at_t2: i64, off_at_t3: i64| {
+            let t2 = t1 + off_at_t2 + 2_000;
+            let t3 = t1 + 300_000 + off_at_t3;
+            let t4 = t1 + 302_300;
+            c.on_exchange(t1 as u64, t2 as u64, t3 as u64, t4 as u64)
+        };
+        for i in 0..5 {
+            assert!(ex(&mut c, 1_000_000_000 + i * 1_000_000, 0, 0).is_none());
+        }
+        // The ack was received before a +800 ms step, the health sent after it.
+        assert!(ex(&mut c, 1_006_000_000, 0, 800_000).is_none());
+        // The next exchange is clean: one jump.
+        assert!(ex(&mut c, 1_007_000_000, 800_000, 800_000).is_some());
+        assert!(ex(&mut c, 1_008_000_000, 800_000, 800_000).is_none());
+        assert_eq!(c.jumps(), 1);
     }
 
     #[test]
