@@ -199,6 +199,15 @@ fn main() {
                     .expect("handshake");
                 let (mut tx, mut rx) = (session.tx, session.rx);
                 tokio::spawn(async move { while rx.recv().await.is_ok() {} });
+                // As a box does first: its seqs start at 1.
+                let delivery = protocol::Delivery {
+                    lowest_pending: 1,
+                    next_seq: 1,
+                    ..Default::default()
+                };
+                tx.send(&Message::Delivery(delivery))
+                    .await
+                    .expect("delivery");
                 // Unsynchronised boxes: each starts at its own phase within a frame.
                 tokio::time::sleep(Duration::from_micros(d as u64 * 40_000 / boxes as u64)).await;
                 let mut tick = tokio::time::interval(Duration::from_millis(40));

@@ -32,6 +32,9 @@ pub(crate) struct IngestCtx {
     pub control: mpsc::Sender<Input>,
     /// Silence after which a session is ended.
     pub link_timeout: Duration,
+    /// Each device's health period from the site file: a session is never ended before
+    /// three of them have passed in silence.
+    pub health_periods: Arc<BTreeMap<DeviceId, Duration>>,
 }
 
 /// Why a session ended (for the log).
@@ -100,9 +103,13 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
     let current = |acked: &watch::Receiver<Arc<BTreeMap<DeviceId, u64>>>| {
         acked.borrow().get(&device).copied()
     };
+    let link_timeout = ctx
+        .health_periods
+        .get(&device)
+        .map_or(ctx.link_timeout, |p| ctx.link_timeout.max(*p * 3));
     let mut silent_since = tokio::time::Instant::now();
     let ended = loop {
-        let deadline = silent_since + ctx.link_timeout;
+        let deadline = silent_since + link_timeout;
         let msg = tokio::select! {
             received = rx.recv() => received,
             changed = acked.changed() => {
@@ -217,7 +224,7 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
         Ended::Bye(reason) => tracing::info!(device, %reason, "device said bye"),
         Ended::Silent => tracing::warn!(
             device,
-            timeout_s = ctx.link_timeout.as_secs_f64(),
+            timeout_s = link_timeout.as_secs_f64(),
             "nothing from the device within the link timeout: session ended"
         ),
         Ended::Link(e) => tracing::info!(device, error = %e, "session ended"),

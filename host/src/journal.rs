@@ -102,22 +102,24 @@ impl Contiguity {
             return 0;
         };
         let skipped = first - self.acked.map_or(0, |a| a + 1);
-        self.acked = first.checked_sub(1);
+        self.acked = Some(first.saturating_sub(1));
         self.advance();
         skipped
     }
 
+    /// Moves the ack point over seqs held right above it. Without an ack point (the box has
+    /// not declared where it starts) nothing is acked: the first seq that arrives is not
+    /// proof that none below it is missing.
     fn advance(&mut self) {
+        let Some(mut acked) = self.acked else { return };
         while let Some(&first) = self.above.iter().next() {
-            let next = self.acked.map_or(first, |a| a + 1);
-            if first > next {
+            if first > acked + 1 {
                 break;
             }
             self.above.remove(&first);
-            if self.acked.is_none_or(|a| first > a) {
-                self.acked = Some(first);
-            }
+            acked = acked.max(first);
         }
+        self.acked = Some(acked);
     }
 }
 
@@ -568,6 +570,19 @@ mod tests {
     use proptest::prelude::*;
 
     #[test]
+    fn without_a_declaration_nothing_is_acked() {
+        // The box's Delivery (and report 1) were lost on the line: report 2 must not be
+        // taken as the start.
+        let mut c = Contiguity::default();
+        assert!(c.insert(2));
+        assert_eq!(c.acked, None);
+        c.declare(1);
+        assert_eq!(c.acked, Some(0), "1 is still missing");
+        assert!(c.insert(1));
+        assert_eq!(c.acked, Some(2));
+    }
+
+    #[test]
     fn contiguity_waits_for_gaps_and_passes_declared_ones() {
         let mut c = Contiguity::default();
         c.declare(1);
@@ -596,6 +611,12 @@ mod tests {
         fn contiguity_converges(mut seqs in proptest::collection::btree_set(1u64..200, 1..60), shuffle in any::<u64>()) {
             let mut c = Contiguity::default();
             let lowest = *seqs.iter().next().unwrap_or(&1);
+            // Reports may arrive before the declaration: nothing is acked until it comes.
+            let early = (shuffle % 3) as usize;
+            for s in seqs.iter().rev().take(early) {
+                c.insert(*s);
+                prop_assert_eq!(c.acked, None);
+            }
             c.declare(lowest);
             let mut order: Vec<u64> = seqs.iter().copied().collect();
             let n = order.len();
@@ -605,6 +626,9 @@ mod tests {
             }
             let max = *seqs.iter().last().unwrap_or(&1);
             for s in &order {
+                if c.contains(*s) {
+                    continue;
+                }
                 prop_assert!(c.insert(*s));
                 prop_assert!(c.acked.is_some_and(|a| a >= lowest - 1));
                 prop_assert!(c.acked.is_some_and(|a| a <= max));

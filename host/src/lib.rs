@@ -200,6 +200,14 @@ impl Host {
             fusion: report_tx,
             control: control_tx,
             link_timeout: Duration::from_secs_f64(shared.site.host.link_timeout_s.max(0.1)),
+            health_periods: Arc::new(
+                shared
+                    .site
+                    .devices
+                    .iter()
+                    .map(|d| (d.id, Duration::from_millis(d.edge.health_period_ms)))
+                    .collect(),
+            ),
         };
         *shared.journal.lock().unwrap_or_else(|e| e.into_inner()) = Some(journal);
         rt.spawn(fusion_task(shared.clone(), report_rx, control_rx, opts));

@@ -50,13 +50,26 @@ async fn connect(
 ) -> Result<EdgeSession, protocol::session::SessionError> {
     let cams = corner_cameras();
     let link = Link::connect_tcp(addr.to_string()).await?;
-    edge_handshake(
+    let mut session = edge_handshake(
         link,
         &key(key_of),
         &hello(device, &cams[(device as usize - 1) % 4], None, &["worker"]),
         &clock(),
     )
-    .await
+    .await?;
+    // As a box does first: where its seqs start (nothing below 1 will come).
+    declare_start(&mut session).await?;
+    Ok(session)
+}
+
+async fn declare_start(session: &mut EdgeSession) -> Result<(), protocol::session::SessionError> {
+    let delivery = protocol::Delivery {
+        time_us: clock().now_us(),
+        lowest_pending: 1,
+        next_seq: 1,
+        ..Default::default()
+    };
+    session.tx.send(&Message::Delivery(delivery)).await
 }
 
 fn report(seq: u64) -> FrameReport {
@@ -269,6 +282,7 @@ async fn serial_link_over_a_pty_pair() {
     )
     .await
     .expect("serial handshake");
+    declare_start(&mut s).await.expect("send delivery");
     assert_eq!(send_and_ack(&mut s, 1..=30).await.last(), Some(&30));
     let snap = wait_for(&handle, "serial reports", |s| s.ingest.reports_total == 30).await;
     assert!(

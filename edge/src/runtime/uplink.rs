@@ -177,9 +177,22 @@ async fn session(
     let mut watch = tokio::time::interval(WATCH_PERIOD);
     watch.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut progress = AckProgress::new(resume_after, shared.options.resend_after);
+    let mut last_check = Instant::now();
     let result = loop {
-        // Send everything buffered after the cursor (resends first, then new reports).
+        // Send everything buffered after the cursor (resends first, then new reports). A long
+        // backlog on a slow line still gets its liveness and go-back checks every period.
         let sent: Result<(), (UplinkError, bool)> = loop {
+            if last_check.elapsed() >= WATCH_PERIOD {
+                last_check = Instant::now();
+                match check_link(shared, &last_heard, &mut progress, cursor) {
+                    Err(silent) => break Err(established_silent(silent)),
+                    Ok(Some(back_to)) => cursor = back_to,
+                    Ok(None) => {}
+                }
+                if rx_task.is_finished() {
+                    break Ok(());
+                }
+            }
             let next = lock(&shared.buffer).next_after(cursor).cloned();
             let Some(report) = next else { break Ok(()) };
             let seq = report.seq;
@@ -210,16 +223,11 @@ async fn session(
                 }
             }
             _ = watch.tick() => {
-                let silent = lock(&last_heard).elapsed();
-                if silent > shared.options.link_timeout {
-                    shared.link_timeouts.fetch_add(1, Ordering::Relaxed);
-                    break Err(established_silent(silent));
-                }
-                let floor = lock(&shared.buffer).floor();
-                if let Some(back_to) = progress.check(floor, cursor) {
-                    shared.go_backs.fetch_add(1, Ordering::Relaxed);
-                    tracing::info!(device = shared.device, ack = back_to, sent_up_to = cursor, "ack stalled below sent reports: resending from the ack");
-                    cursor = back_to;
+                last_check = Instant::now();
+                match check_link(shared, &last_heard, &mut progress, cursor) {
+                    Err(silent) => break Err(established_silent(silent)),
+                    Ok(Some(back_to)) => cursor = back_to,
+                    Ok(None) => {}
                 }
             }
             ended = &mut rx_task => {
@@ -237,6 +245,39 @@ async fn session(
     };
     rx_task.abort();
     result.map(|end| (end, true))
+}
+
+/// The periodic checks of a session: `Err(silent)` when the host has been silent past the
+/// link timeout; `Ok(Some(seq))` to resend from the host's ack.
+fn check_link(
+    shared: &Shared,
+    last_heard: &Mutex<Instant>,
+    progress: &mut AckProgress,
+    cursor: u64,
+) -> Result<Option<u64>, Duration> {
+    let silent = lock(last_heard).elapsed();
+    // The host answers Health: never give up on it before three health periods.
+    if silent
+        > shared
+            .options
+            .link_timeout
+            .max(shared.options.health_period * 3)
+    {
+        shared.link_timeouts.fetch_add(1, Ordering::Relaxed);
+        return Err(silent);
+    }
+    let floor = lock(&shared.buffer).floor();
+    let back_to = progress.check(floor, cursor);
+    if let Some(ack) = back_to {
+        shared.go_backs.fetch_add(1, Ordering::Relaxed);
+        tracing::info!(
+            device = shared.device,
+            ack,
+            sent_up_to = cursor,
+            "ack stalled below sent reports: resending from the ack"
+        );
+    }
+    Ok(back_to)
 }
 
 fn established_silent(silent: Duration) -> (UplinkError, bool) {
