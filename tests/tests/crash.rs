@@ -16,11 +16,15 @@
 //! record of the newest segment: the test finds it by its payload (the suffix of the file
 //! whose CRC-32 is a made-log line's) and lists that (seq, crc) as destroyed; a destroyed
 //! report may be missing from the host (it is not, if it was delivered before the kill).
-//! Everything else logged must be in the host with the same CRC: a different CRC means a seq
-//! was reused for a different report.
+//! Everything else logged must be in the host with the same CRC (a different CRC means the
+//! host holds another report under that seq), and no seq may appear twice in the made logs
+//! (a seq reused after a crash: a host that had the first report would drop the second).
 //!
-//! `cargo test -p e2e --test crash` runs 60 edge kills and 12 host kills (about a minute);
-//! `CRASH_SEED` replays a run, `CRASH_ROUNDS` sets the number of rounds, and
+//! `cargo test -p e2e --test crash` runs 60 edge kills and 24 host kills (every 5th round while
+//! the box streams, and before every tear round so the torn record is still unacked), in
+//! about 40 s;
+//! `CRASH_SEED` replays a run, `CRASH_ROUNDS` sets the number of rounds, `CRASH_KEEP=1` keeps
+//! the files (logs, buffer, journal) of a passing run, and
 //! `cargo test -p e2e --test crash -- --ignored` runs the 500-kill sweep. The binaries come
 //! from the same target directory (`cargo build -p edge -p host`; `cargo test --workspace`
 //! builds them). Storage-full uses `/usr/bin/prlimit` and `sh` (util-linux, POSIX), and SIGINT
@@ -48,8 +52,11 @@ const HOST_KILL_EVERY: usize = 5;
 const TEAR_EVERY: usize = 4;
 /// The round that runs with a file-size limit (storage full).
 const STORAGE_FULL_ROUND: usize = 7;
-/// File-size limit of that round, bytes: a few dozen records.
-const STORAGE_FULL_BYTES: u64 = 2048;
+/// File-size limit of that round, bytes: about ten records of the store (and the run's made
+/// log, which starts empty, fills after them).
+const STORAGE_FULL_BYTES: u64 = 512;
+/// How long the box runs in that round, milliseconds (past the limit).
+const STORAGE_FULL_MS: u64 = 2500;
 /// How long the final drain may take.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(20);
 
@@ -226,9 +233,15 @@ impl Files {
             .arg(self.made_log(run))
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
-            .stdout(log_file(&self.dir.join("edge.stdout")))
-            .stderr(log_file(&self.dir.join("edge.stderr")))
-            .spawn()
+            .stdout(log_file(&self.dir.join("edge.stdout")));
+        if fsize_limit.is_some() {
+            // A pipe: the log files are past the size limit already (and a few seconds of
+            // warnings fit its buffer).
+            cmd.stderr(Stdio::piped());
+        } else {
+            cmd.stderr(log_file(&self.dir.join("edge.stderr")));
+        }
+        cmd.spawn()
             .expect("starting edge run")
     }
 }
@@ -392,7 +405,15 @@ fn crash_run(rounds: usize) {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let port = free_port();
-    let ir_dir = root.join("testdata/thermal");
+    // The radiometric mug frame of testdata/thermal alone: the one that matches the IR
+    // calibration below (the others are other sizes and would not make reports).
+    let ir_dir = dir.join("ir");
+    std::fs::create_dir_all(&ir_dir).unwrap();
+    std::os::unix::fs::symlink(
+        root.join("testdata/thermal/thermal_flirone_mug.jpg"),
+        ir_dir.join("mug.jpg"),
+    )
+    .unwrap();
     let site = dir.join("site.toml");
     std::fs::write(&site, site_toml(port, &ir_dir, true)).unwrap();
     // The drain run's camera ends after the last image, so the box stops making reports.
@@ -417,9 +438,23 @@ fn crash_run(rounds: usize) {
     let mut storage_full_made = None;
     for round in 0..rounds {
         let limit = (round == STORAGE_FULL_ROUND).then_some(STORAGE_FULL_BYTES);
+        // A tear round runs with the host down (kill -9ed first), so the box's last records
+        // are still unacked (an acked segment is deleted and there would be nothing to tear).
+        let tear = round % TEAR_EVERY == TEAR_EVERY - 2
+            || (round + 10 >= rounds && destroyed.len() < 5);
+        if tear {
+            if let Some(status) = kill9(&mut host) {
+                panic!("round {round}: the host exited by itself ({status})");
+            }
+            host_kills += 1;
+        }
         let mut edge = files.start_edge(round, &files.site, limit);
-        let alive_ms = rng.random_range(150..=900);
-        if round % HOST_KILL_EVERY == HOST_KILL_EVERY - 1 {
+        let alive_ms = if limit.is_some() {
+            STORAGE_FULL_MS
+        } else {
+            rng.random_range(150..=900)
+        };
+        if round % HOST_KILL_EVERY == HOST_KILL_EVERY - 1 && !tear {
             // The host dies while the box streams to it, and comes back on the same --db.
             let host_dies_ms = rng.random_range(0..=alive_ms);
             std::thread::sleep(Duration::from_millis(host_dies_ms));
@@ -439,20 +474,30 @@ fn crash_run(rounds: usize) {
         edge_kills += 1;
         if limit.is_some() {
             let made = read_made_log(&files.made_log(round)).len();
+            let mut stderr = String::new();
+            if let Some(mut pipe) = edge.stderr.take() {
+                std::io::Read::read_to_string(&mut pipe, &mut stderr).unwrap();
+            }
+            let lines: Vec<&str> = stderr.lines().collect();
+            let errors: Vec<&&str> = lines
+                .iter()
+                .filter(|l| l.contains("ERROR") || l.contains("WARN"))
+                .collect();
             println!(
                 "round {round}: storage full (RLIMIT_FSIZE {STORAGE_FULL_BYTES} B, EFBIG): \
-                 {made} reports made in {alive_ms} ms"
+                 {made} reports made in {alive_ms} ms, {} warnings/errors logged, first: {}",
+                errors.len(),
+                errors.first().map_or("-", |l| l.as_ref())
             );
             storage_full_made = Some(made);
         }
-        let tear = round % TEAR_EVERY == TEAR_EVERY - 2
-            || (round + 10 >= rounds && destroyed.len() < 5);
         if tear {
             let recent = read_made_log(&files.made_log(round));
             match tear_last_record(&files.buffer, &recent, &mut rng) {
                 Some(m) => destroyed.push(m),
                 None => tear_misses += 1,
             }
+            host = files.start_host();
         }
     }
 
@@ -488,14 +533,21 @@ fn crash_run(rounds: usize) {
     for m in made.iter().filter(|m| !destroyed_set.contains(m)) {
         expected.entry(m.seq).or_default().push(m.crc);
     }
+    // A seq made twice, even if the first report was destroyed by a tear before the host got
+    // it: the store must never reuse a seq (a host that had the first would drop the second).
+    let mut made_count: BTreeMap<u64, usize> = BTreeMap::new();
+    for m in &made {
+        *made_count.entry(m.seq).or_default() += 1;
+    }
+    let reused: Vec<u64> = made_count
+        .iter()
+        .filter(|(_, n)| **n > 1)
+        .map(|(s, _)| *s)
+        .collect();
     let logged: BTreeSet<u64> = made.iter().map(|m| m.seq).collect();
     let mut missing = Vec::new();
     let mut mismatches = Vec::new();
-    let mut reused = Vec::new();
     for (seq, crcs) in &expected {
-        if crcs.len() > 1 {
-            reused.push(*seq);
-        }
         match held.get(seq) {
             None => missing.push(*seq),
             Some(crc) if crcs.iter().any(|c| c != crc) => mismatches.push(*seq),
@@ -570,6 +622,8 @@ fn crash_run(rounds: usize) {
         unlogged <= edge_kills,
         "more unlogged reports in the host ({unlogged}) than kills ({edge_kills}); {context}"
     );
-    let _ = std::fs::remove_dir_all(&dir);
+    if std::env::var_os("CRASH_KEEP").is_none() {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
     let _ = std::io::stdout().flush();
 }
