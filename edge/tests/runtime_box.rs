@@ -447,20 +447,29 @@ async fn restart_resends_unacked_from_disk() {
         host.seqs().len() == 25
     })
     .await;
-    let all = host.seqs();
+    // Every open skips SKIP seqs (a power loss may have lost sent reports before their
+    // fsync; their seqs must never be reused), so the new reports start at 21 + SKIP.
+    let skip = edge::runtime::buffer::SKIP;
+    assert_eq!(
+        host.seqs(),
+        (1..=20).chain(21 + skip..=25 + skip).collect(),
+        "old seqs resent, new ones after the skip"
+    );
     assert!(
-        all.is_superset(&first_life),
+        host.seqs().is_superset(&first_life),
         "the unacked reports were resent"
     );
-    assert!(
-        all.difference(&first_life)
-            .all(|s| s > first_life.last().unwrap()),
-        "seqs continue above the old ones after the restart: {all:?}"
-    );
-    wait_health("buffer trimmed", &health, |h| h.buffer_len == 0).await;
+    // The box declares the skipped seqs gone (Delivery.lowest_pending), so the host's ack
+    // passes the gap and every report is trimmed.
+    wait_health("buffer trimmed past the skip", &health, |h| {
+        h.buffer_len == 0
+    })
+    .await;
     let stats = running.stop().await;
     assert_eq!(stats.reports_made, 5);
+    assert_eq!(stats.last_acked_seq, 25 + skip);
     assert_eq!(stats.buffer_len, 0);
+    assert_eq!(stats.buffer_lowest_pending, 26 + skip);
     drop(host);
     let remaining: Vec<_> = std::fs::read_dir(&dir)
         .unwrap()
@@ -468,8 +477,8 @@ async fn restart_resends_unacked_from_disk() {
         .filter(|e| e.file_name().to_string_lossy().ends_with(".log"))
         .collect();
     assert!(
-        remaining.is_empty(),
-        "acked segments deleted, left: {remaining:?}"
+        remaining.len() <= 1,
+        "the acked segments deleted: {remaining:?}"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -717,6 +717,34 @@ pub enum FaultSpec {
         at_s: f64,
         count: u32,
     },
+    /// For `duration_s`, every byte box → host is flipped with probability `rate` (a burst
+    /// of line noise on a serial cable or a bad radio).
+    ByteErrors {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+        duration_s: f64,
+        rate: f64,
+    },
+    /// TCP: the connection open at `at_s` goes half-open — bytes vanish both ways, no FIN or
+    /// RST ever arrives (a peer that lost power, a NAT that forgot the flow). New
+    /// connections work.
+    HalfOpen {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+    },
+    /// Serial: the host's end of the line restarts (its session state is gone) and opens the
+    /// port again after `down_s`; the box is not touched.
+    HostSerialRestart {
+        #[serde(rename = "box")]
+        box_id: u16,
+        at_s: f64,
+        down_s: f64,
+    },
+    /// The host process dies at `at_s` (everything in memory gone) and starts again after
+    /// `down_s` on the same database. Not tied to a box.
+    HostRestart { at_s: f64, down_s: f64 },
     /// Every chunk is held back `delay_ms` for `duration_s`.
     Delay {
         #[serde(rename = "box")]
@@ -765,11 +793,15 @@ pub enum FaultSpec {
 }
 
 impl FaultSpec {
-    /// Box the fault applies to.
+    /// Box the fault applies to (0 for a fault of the host).
     pub fn box_id(&self) -> u16 {
         match self {
+            FaultSpec::HostRestart { .. } => 0,
             FaultSpec::Disconnect { box_id, .. }
             | FaultSpec::Corrupt { box_id, .. }
+            | FaultSpec::ByteErrors { box_id, .. }
+            | FaultSpec::HalfOpen { box_id, .. }
+            | FaultSpec::HostSerialRestart { box_id, .. }
             | FaultSpec::Delay { box_id, .. }
             | FaultSpec::Reboot { box_id, .. }
             | FaultSpec::ClockJump { box_id, .. }
@@ -784,6 +816,10 @@ impl FaultSpec {
         match self {
             FaultSpec::Disconnect { at_s, .. }
             | FaultSpec::Corrupt { at_s, .. }
+            | FaultSpec::ByteErrors { at_s, .. }
+            | FaultSpec::HalfOpen { at_s, .. }
+            | FaultSpec::HostSerialRestart { at_s, .. }
+            | FaultSpec::HostRestart { at_s, .. }
             | FaultSpec::Delay { at_s, .. }
             | FaultSpec::Reboot { at_s, .. }
             | FaultSpec::ClockJump { at_s, .. }
@@ -999,6 +1035,9 @@ impl Scenario {
             return Err(bad(&field, message));
         }
         for f in &self.faults {
+            if matches!(f, FaultSpec::HostRestart { .. }) {
+                continue;
+            }
             if f.box_id() == 0 || f.box_id() as usize > self.cameras.count {
                 return Err(bad(
                     "faults.box",

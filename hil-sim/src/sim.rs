@@ -153,6 +153,36 @@ impl Shared {
     }
 }
 
+/// The host as the simulator runs it; `None` while a `host_restart` fault has it down.
+/// Every user takes the current one each time, so a restart (a new host on the same files)
+/// is seen by the serial lines, the scorer and the drain alike.
+#[derive(Default)]
+struct HostSlot(Mutex<Option<(host::Host, host::HostHandle)>>);
+
+impl HostSlot {
+    fn get(&self) -> Option<(host::Host, host::HostHandle)> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    fn set(
+        &self,
+        h: Option<(host::Host, host::HostHandle)>,
+    ) -> Option<(host::Host, host::HostHandle)> {
+        std::mem::replace(&mut *self.0.lock().unwrap_or_else(|p| p.into_inner()), h)
+    }
+
+    /// A snapshot of the current host; an empty one (no tracks, no devices) while it is down.
+    fn snapshot(&self, clock: &SharedClock) -> host::HostSnapshot {
+        match self.get() {
+            Some((_, handle)) => handle.snapshot(),
+            None => host::HostSnapshot {
+                time_us: clock.now_us(),
+                ..Default::default()
+            },
+        }
+    }
+}
+
 /// Control of one virtual box.
 struct BoxCtl {
     rig: BoxRig,
@@ -161,6 +191,17 @@ struct BoxCtl {
     relay: Relay,
     lifetimes: Mutex<Vec<BoxStats>>,
     untagged: AtomicU64,
+    /// Every report the box made (its append to the store returned): seq → digest of its
+    /// bytes, across reboots. The ruler for `reports_lost`: made minus held by the host.
+    made: Mutex<BTreeMap<u64, u64>>,
+}
+
+/// Digest of a report's wire bytes (tells a resent report from a different one of equal seq).
+fn report_digest(report: &protocol::FrameReport) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    postcard::to_stdvec(report).unwrap_or_default().hash(&mut h);
+    h.finish()
 }
 
 /// Runs `scenario` to its end (or until `opts.until`), blocking; builds its own runtime.
@@ -519,6 +560,15 @@ async fn supervise_box(
             min_backoff: Duration::from_millis(50),
             max_backoff: Duration::from_millis(500),
             connect_timeout: Duration::from_secs(3),
+            on_made: Some(edge::runtime::MadeHook({
+                let ctl = ctl.clone();
+                Arc::new(move |r: &protocol::FrameReport| {
+                    ctl.made
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .insert(r.seq, report_digest(r));
+                })
+            })),
             ..RuntimeOptions::default()
         };
         let box_spec = edge::runtime::BoxSpec {
@@ -871,23 +921,101 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     }
     let (site_cfg, site_toml) = site_config(&scenario, &rigs, &links)?;
     let site_cfg = Arc::new(site_cfg);
+    // Scratch files: the boxes' stores and the host's database (a real SQLite file).
+    let scratch = match &opts.scratch_dir {
+        Some(d) => d.clone(),
+        None => {
+            std::env::temp_dir().join(format!("hil-sim-{}-{}", std::process::id(), scenario.name))
+        }
+    };
+    std::fs::create_dir_all(&scratch).map_err(|source| SimError::Scratch {
+        path: scratch.clone(),
+        source,
+    })?;
+    let host_db = scratch.join("host.db");
+    for suffix in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(scratch.join(format!("host.db{suffix}")));
+    }
     let host_opts = host::HostOptions {
         keys: site_cfg.keys(),
+        db_path: Some(host_db.clone()),
         ..host::HostOptions::new(clock.clone())
     };
-    let (host, handle) = host::Host::new((*site_cfg).clone(), host_opts)
+    let (host, handle) = host::Host::new((*site_cfg).clone(), host_opts.clone())
         .map_err(|source| SimError::Host { source })?;
     tokio::spawn(host.clone().serve_tcp(host_listener));
+    let slot = Arc::new(HostSlot::default());
+    slot.set(Some((host.clone(), handle.clone())));
+    for f in &scenario.faults {
+        if let FaultSpec::HostRestart { at_s, down_s } = *f {
+            let (slot, sh, site, opts) = (
+                slot.clone(),
+                shared.clone(),
+                site_cfg.clone(),
+                host_opts.clone(),
+            );
+            tokio::spawn(async move {
+                let wait = ((at_s - sh.now_s()) / sh.speed).max(0.0);
+                tokio::time::sleep(Duration::from_secs_f64(wait)).await;
+                if let Some((_, old)) = slot.set(None) {
+                    tracing::info!("host process dies");
+                    old.shutdown();
+                }
+                tokio::time::sleep(Duration::from_secs_f64(down_s / sh.speed)).await;
+                match restart_host(&site, opts, host_addr).await {
+                    Ok(h) => {
+                        tracing::info!("host process starts again on the same database");
+                        slot.set(Some(h));
+                    }
+                    Err(e) => tracing::error!(error = %e, "host restart failed"),
+                }
+            });
+        }
+    }
     for (id, relay) in &relays {
         if let Some(path) = relay.host_endpoint.clone() {
-            let host = host.clone();
+            let slot = slot.clone();
             let sh = shared.clone();
             let id = *id;
+            // Restarts of the host's end of this line (sim times): the session is dropped
+            // mid-stream and the port opened again `down_s` later.
+            let mut restarts: Vec<(f64, f64)> = scenario
+                .faults
+                .iter()
+                .filter_map(|f| match f {
+                    FaultSpec::HostSerialRestart {
+                        box_id,
+                        at_s,
+                        down_s,
+                    } if *box_id == id => Some((*at_s, *down_s)),
+                    _ => None,
+                })
+                .collect();
+            restarts.sort_by(|a, b| a.0.total_cmp(&b.0));
             tokio::spawn(async move {
                 let path = path.to_string_lossy().into_owned();
+                let mut restarts = restarts.into_iter().peekable();
                 while !sh.stop_boxes.load(Ordering::Relaxed) {
+                    let Some((host, _)) = slot.get() else {
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        continue;
+                    };
                     match Link::open_serial(&path, site::devices::DEFAULT_BAUD) {
-                        Ok(link) => host.clone().serve_link(link).await,
+                        Ok(link) => {
+                            let Some(&(at_s, down_s)) = restarts.peek() else {
+                                host.clone().serve_link(link).await;
+                                continue;
+                            };
+                            let wait = ((at_s - sh.now_s()) / sh.speed).max(0.0);
+                            tokio::select! {
+                                _ = host.clone().serve_link(link) => {}
+                                _ = tokio::time::sleep(Duration::from_secs_f64(wait)) => {
+                                    restarts.next();
+                                    tracing::info!(box_id = id, "host end of the serial line restarts");
+                                    tokio::time::sleep(Duration::from_secs_f64(down_s / sh.speed)).await;
+                                }
+                            }
+                        }
                         Err(e) => {
                             tracing::warn!(box_id = id, error = %e, "host cannot open its serial end");
                             tokio::time::sleep(Duration::from_millis(200)).await;
@@ -930,16 +1058,6 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     }
 
     // Boxes.
-    let scratch = match &opts.scratch_dir {
-        Some(d) => d.clone(),
-        None => {
-            std::env::temp_dir().join(format!("hil-sim-{}-{}", std::process::id(), scenario.name))
-        }
-    };
-    std::fs::create_dir_all(&scratch).map_err(|source| SimError::Scratch {
-        path: scratch.clone(),
-        source,
-    })?;
     let mut ctls = Vec::new();
     let mut supervisors = Vec::new();
     let mut healths = BTreeMap::new();
@@ -970,6 +1088,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             relay,
             lifetimes: Mutex::new(Vec::new()),
             untagged: AtomicU64::new(0),
+            made: Mutex::new(BTreeMap::new()),
         });
         let (health_tx, health_rx) = tokio::sync::watch::channel(empty_health());
         healths.insert(r.id, health_rx);
@@ -1057,7 +1176,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         }
         if now_s >= next_sample_s && !live {
             next_sample_s += scenario.scoring.sample_period_s;
-            let snap = handle.snapshot();
+            let snap = slot.snapshot(&clock);
             let t_s = (snap.time_us as f64 - shared.start_us as f64) / 1e6;
             let truth = truth_obs(
                 &world,
@@ -1125,7 +1244,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         }
         if opts.print_live && last_print.elapsed() >= Duration::from_secs(1) {
             last_print = Instant::now();
-            let snap = handle.snapshot();
+            let snap = slot.snapshot(&clock);
             print_live(&snap, now_s, host_co2_t(&snap, &site_cfg));
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -1133,7 +1252,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
 
     // Camera health as the host sees it while frames still flow (after the drain every
     // source is idle and would read as stalled).
-    let pre_drain = handle.snapshot();
+    let pre_drain = slot.snapshot(&clock);
     let dead_cameras_reported: Vec<String> = pre_drain
         .devices
         .iter()
@@ -1156,7 +1275,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let end_s = shared.now_s();
-    let final_snapshot = handle.snapshot();
+    let final_snapshot = slot.snapshot(&clock);
     // Final heat-source error from the last snapshot.
     let host_heat: Vec<[f64; 3]> = final_snapshot
         .heat_sources
@@ -1174,7 +1293,12 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     for r in relays.values() {
         r.stop();
     }
-    handle.shutdown();
+    if let Some((_, handle)) = slot.set(None) {
+        handle.shutdown();
+    }
+    drop(handle);
+    // What the host durably holds (every acked report is committed before its ack).
+    let held = read_host_journal(&host_db, &site_cfg.site.id);
     let _ = std::fs::remove_dir_all(&scratch);
 
     scorer.add_alerts(&overtemp_alerts(&final_snapshot, shared.start_us));
@@ -1208,6 +1332,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         &overtemp,
         &host_heat,
         &hot_spots,
+        &held,
         end_s,
         wall_start.elapsed().as_secs_f64(),
     );
@@ -1227,6 +1352,53 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             .map(|s| s.messages_tap_dropped.load(Ordering::Relaxed))
             .sum(),
     })
+}
+
+/// A new host on the same site, options and database, listening on `addr` again (the old
+/// listener may take a moment to close).
+async fn restart_host(
+    site: &site::SiteConfig,
+    opts: host::HostOptions,
+    addr: std::net::SocketAddr,
+) -> Result<(host::Host, host::HostHandle), SimError> {
+    let (host, handle) =
+        host::Host::new(site.clone(), opts).map_err(|source| SimError::Host { source })?;
+    let mut tries = 0;
+    let listener = loop {
+        match tokio::net::TcpListener::bind(addr).await {
+            Ok(l) => break l,
+            Err(source) if tries >= 100 => {
+                handle.shutdown();
+                return Err(SimError::Bind {
+                    what: "host listener after a restart",
+                    source,
+                });
+            }
+            Err(_) => {
+                tries += 1;
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        }
+    };
+    tokio::spawn(host.clone().serve_tcp(listener));
+    Ok((host, handle))
+}
+
+/// Per device, seq → digest of every report in the host's delivery journal (empty and
+/// logged if it cannot be read: every made report then counts as lost).
+fn read_host_journal(path: &std::path::Path, site: &str) -> BTreeMap<u16, BTreeMap<u64, u64>> {
+    let mut out: BTreeMap<u16, BTreeMap<u64, u64>> = BTreeMap::new();
+    match host::journal::read_reports(path, site) {
+        Ok(rows) => {
+            for (device, report) in rows {
+                out.entry(device)
+                    .or_default()
+                    .insert(report.seq, report_digest(&report));
+            }
+        }
+        Err(e) => tracing::error!(error = %e, "cannot read the host's journal"),
+    }
+    out
 }
 
 /// A health with nothing in it (before the box's first one).
@@ -1258,6 +1430,7 @@ fn build_report(
     overtemp: &crate::score::OverTempScores,
     host_heat: &[[f64; 3]],
     hot_spots: &[[f64; 3]],
+    held: &BTreeMap<u16, BTreeMap<u64, u64>>,
     end_s: f64,
     wall_s: f64,
 ) -> Report {
@@ -1279,7 +1452,8 @@ fn build_report(
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .clone();
-        let b_made: u64 = lifetimes.iter().map(|s| s.reports_made).sum();
+        let made = c.made.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let b_made = made.len() as u64;
         let b_sent: u64 = lifetimes.iter().map(|s| s.reports_sent).sum();
         let last_acked = lifetimes
             .iter()
@@ -1296,9 +1470,30 @@ fn build_report(
         let refused = stats.refused.load(Ordering::Relaxed);
         sent += b_sent;
         acked += b_acked;
+        // The ruler: every report the box made must be in the host's journal with the same
+        // bytes (a different report under a made seq is a reused seq: lost too).
+        let empty = BTreeMap::new();
+        let in_host = held.get(&c.rig.id).unwrap_or(&empty);
+        let b_held = made.keys().filter(|s| in_host.contains_key(s)).count() as u64;
+        let b_mismatched = made
+            .iter()
+            .filter(|(s, d)| in_host.get(s).is_some_and(|h| h != *d))
+            .count() as u64;
+        let b_unknown = in_host.keys().filter(|s| !made.contains_key(s)).count() as u64;
+        let b_lost = made.len() as u64 - b_held + b_mismatched;
         if !refused {
-            lost += b_made.saturating_sub(b_acked.max(last_acked as u64));
+            lost += b_lost;
         }
+        let jumps_injected = scenario
+            .faults
+            .iter()
+            .filter(|f| matches!(f, FaultSpec::ClockJump { box_id, .. } if *box_id == c.rig.id))
+            .count() as u64;
+        let jumps_detected = snap
+            .devices
+            .iter()
+            .find(|d| d.device == c.rig.id)
+            .map_or(0, |d| d.clock_jumps);
         bytes += stats.bytes_up.load(Ordering::Relaxed) + stats.bytes_down.load(Ordering::Relaxed);
         dets += stats.rgb_detections.load(Ordering::Relaxed);
         rgb_bytes += stats.rgb_report_bytes.load(Ordering::Relaxed);
@@ -1324,6 +1519,12 @@ fn build_report(
             corrupted_bytes: stats.corrupted_bytes.load(Ordering::Relaxed),
             refused,
             frames_untagged: c.untagged.load(Ordering::Relaxed),
+            reports_in_host: b_held,
+            reports_lost: b_lost,
+            reports_mismatched: b_mismatched,
+            reports_unknown_in_host: b_unknown,
+            clock_jumps_injected: jumps_injected,
+            clock_jumps_detected: jumps_detected,
         });
     }
     // CO2: host activity since it started vs truth over the same span.
