@@ -241,8 +241,7 @@ impl Files {
         } else {
             cmd.stderr(log_file(&self.dir.join("edge.stderr")));
         }
-        cmd.spawn()
-            .expect("starting edge run")
+        cmd.spawn().expect("starting edge run")
     }
 }
 
@@ -281,7 +280,9 @@ fn read_made_log(path: &Path) -> Vec<Made> {
 }
 
 fn read_all_made(files: &Files, runs: usize) -> Vec<Made> {
-    (0..runs).flat_map(|r| read_made_log(&files.made_log(r))).collect()
+    (0..runs)
+        .flat_map(|r| read_made_log(&files.made_log(r)))
+        .collect()
 }
 
 /// The newest segment file of the buffer (by modification time, then name), so the test
@@ -326,8 +327,7 @@ fn tear_last_record(buffer: &Path, last_made: &[Made], rng: &mut StdRng) -> Opti
         let header = if start >= 20 && &bytes[start - 20..start - 16] == b"SVR1" {
             20
         } else if start >= 8
-            && u32::from_le_bytes(bytes[start - 8..start - 4].try_into().unwrap()) as u64
-                == payload
+            && u32::from_le_bytes(bytes[start - 8..start - 4].try_into().unwrap()) as u64 == payload
         {
             8
         } else {
@@ -440,8 +440,8 @@ fn crash_run(rounds: usize) {
         let limit = (round == STORAGE_FULL_ROUND).then_some(STORAGE_FULL_BYTES);
         // A tear round runs with the host down (kill -9ed first), so the box's last records
         // are still unacked (an acked segment is deleted and there would be nothing to tear).
-        let tear = round % TEAR_EVERY == TEAR_EVERY - 2
-            || (round + 10 >= rounds && destroyed.len() < 5);
+        let tear =
+            round % TEAR_EVERY == TEAR_EVERY - 2 || (round + 10 >= rounds && destroyed.len() < 5);
         if tear {
             if let Some(status) = kill9(&mut host) {
                 panic!("round {round}: the host exited by itself ({status})");
@@ -558,7 +558,21 @@ fn crash_run(rounds: usize) {
         .iter()
         .filter(|m| held.get(&m.seq) != Some(&m.crc))
         .count();
-    let unlogged = held.keys().filter(|s| !logged.contains(s)).count();
+    // Seqs of the storage-full run: from its first made seq to the next run's first. A report
+    // the store could not write is held in memory and sent, but not logged as made.
+    let storage_full_seqs = {
+        let first = |run: usize| read_made_log(&files.made_log(run)).first().map(|m| m.seq);
+        let start = first(STORAGE_FULL_ROUND).unwrap_or(u64::MAX);
+        let end = (STORAGE_FULL_ROUND + 1..=drain_run)
+            .find_map(first)
+            .unwrap_or(u64::MAX);
+        start..end
+    };
+    let (unlogged_full, unlogged): (Vec<u64>, Vec<u64>) = held
+        .keys()
+        .filter(|s| !logged.contains(s))
+        .partition(|s| storage_full_seqs.contains(s));
+    let (unlogged_full, unlogged) = (unlogged_full.len(), unlogged.len());
     println!(
         "crash test: edge kills {edge_kills}, host kills {host_kills}, torn writes {} \
          ({tear_misses} tear attempts found no made record at the end of the newest segment), \
@@ -568,7 +582,8 @@ fn crash_run(rounds: usize) {
     );
     println!(
         "crash test: reports made {} (logged), in host {}, destroyed by torn writes {} ({} of \
-         them lost, the rest delivered before the tear), unlogged in host {unlogged}, \
+         them lost, the rest delivered before the tear), unlogged in host {unlogged} (+ {unlogged_full} held in memory only in the \
+         storage-full run), \
          duplicates {duplicates}, mismatches {}, seqs reused {}, missing {}, total {:.1} s",
         made.len(),
         held.len(),
@@ -591,9 +606,18 @@ fn crash_run(rounds: usize) {
         stdout_tail("edge.stderr"),
         stdout_tail("host.stderr")
     );
-    assert!(edge_status.success(), "edge run after SIGINT: {edge_status}; {context}");
-    assert!(host_status.success(), "host run after SIGINT: {host_status}; {context}");
-    assert_eq!(early_exits, 0, "the box exited before being killed; {context}");
+    assert!(
+        edge_status.success(),
+        "edge run after SIGINT: {edge_status}; {context}"
+    );
+    assert!(
+        host_status.success(),
+        "host run after SIGINT: {host_status}; {context}"
+    );
+    assert_eq!(
+        early_exits, 0,
+        "the box exited before being killed; {context}"
+    );
     assert!(edge_kills >= 50.min(rounds), "{context}");
     assert!(host_kills >= 10.min(rounds / HOST_KILL_EVERY), "{context}");
     assert!(
