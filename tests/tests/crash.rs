@@ -1,6 +1,6 @@
 //! Crash test of delivery with real processes: the `edge` binary streams to a real `host`
 //! binary over TCP and is `kill -9`ed at random instants (150–900 ms after each start) again
-//! and again, the host too (every 5th round), each restarted on its own files (buffer
+//! and again, the host too (24 times in 60 rounds), each restarted on its own files (buffer
 //! directory, SQLite `--db`). Some rounds tear the buffer's last write (the newest segment
 //! file is cut short inside its last record) and one round runs the box with a file-size
 //! limit (`RLIMIT_FSIZE`, `SIGXFSZ` ignored, so writes fail with `EFBIG`: the stand-in for a
@@ -21,10 +21,9 @@
 //! (a seq reused after a crash: a host that had the first report would drop the second).
 //!
 //! `cargo test -p e2e --test crash` runs 60 edge kills and 24 host kills (every 5th round while
-//! the box streams, and before every tear round so the torn record is still unacked), in
-//! about 40 s;
-//! `CRASH_SEED` replays a run, `CRASH_ROUNDS` sets the number of rounds, `CRASH_KEEP=1` keeps
-//! the files (logs, buffer, journal) of a passing run, and
+//! the box streams, and before every tear round so the torn record is still unacked) in about
+//! 40 s; `CRASH_SEED` replays a run, `CRASH_ROUNDS` sets the number of rounds, `CRASH_KEEP=1`
+//! keeps the files (logs, buffer, journal) of a passing run, and
 //! `cargo test -p e2e --test crash -- --ignored` runs the 500-kill sweep. The binaries come
 //! from the same target directory (`cargo build -p edge -p host`; `cargo test --workspace`
 //! builds them). Storage-full uses `/usr/bin/prlimit` and `sh` (util-linux, POSIX), and SIGINT
@@ -69,7 +68,7 @@ fn edge_and_host_killed_again_and_again_lose_nothing() {
     crash_run(rounds);
 }
 
-/// The long sweep (bench-like, about 8 minutes): 500 edge kills, 100 host kills.
+/// The long sweep (bench-like, about 5 minutes): 500 edge kills, 200 host kills, 125 tears.
 #[test]
 #[ignore = "long sweep: cargo test -p e2e --test crash -- --ignored"]
 fn crash_sweep_500_kills() {
