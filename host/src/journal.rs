@@ -458,7 +458,7 @@ impl Writer {
                 }
                 let now = self.clock.now_us();
                 let mut ack = tx
-                    .prepare_cached("INSERT INTO acks (site, device, last_seq, updated_us) VALUES (?1, ?2, ?3, ?4) ON CONFLICT(site, device) DO UPDATE SET last_seq = excluded.last_seq, updated_us = excluded.updated_us")
+                    .prepare_cached("INSERT INTO acks (site, device, last_seq, updated_us) VALUES (?1, ?2, ?3, ?4) ON CONFLICT(site, device) DO UPDATE SET last_seq = MAX(last_seq, excluded.last_seq), updated_us = excluded.updated_us")
                     .map_err(sql("journal prepare acks"))?;
                 for (device, c) in &self.state {
                     if let Some(a) = c.acked {

@@ -15,7 +15,8 @@ pub struct Args {
     /// The site file.
     #[arg(long)]
     pub config: PathBuf,
-    /// SQLite state (acks, track history, inventory, alerts, CO2 ledger); default in memory.
+    /// SQLite state (the delivery journal and ack points, track history, inventory, alerts,
+    /// CO2 ledger); default in memory — then a host restart forgets what it acked.
     #[arg(long)]
     pub db: Option<PathBuf>,
     /// TCP address boxes connect to.
@@ -81,6 +82,12 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
         }
         None => None,
     };
+    if args.db.is_none() {
+        println!(
+            "host: WARNING no --db: the delivery journal is in memory; acked reports are lost \
+             if this process stops (boxes have already deleted them)"
+        );
+    }
     let opts = crate::HostOptions {
         db_path: args.db.clone(),
         recorder: recorder.clone(),

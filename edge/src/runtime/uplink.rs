@@ -159,6 +159,20 @@ async fn session(
     shared.connects.fetch_add(1, Ordering::Relaxed);
     let resume_after = session.last_acked_seq.unwrap_or(0);
     *lock(&shared.last_ack_times_us) = Some((session.host_time_us, session.welcome_received_us));
+    if shared.reports_sent.load(Ordering::Relaxed) == 0 {
+        // Nothing sent yet by this process: a host ahead of this open's seqs means the store
+        // lost its memory, and acking would delete reports the host never had.
+        match lock(&shared.buffer).reissue_above_host(resume_after) {
+            Ok(0) => {}
+            Ok(n) => tracing::warn!(
+                device = shared.device,
+                host_ack = resume_after,
+                reissued = n,
+                "the host holds seqs this store issued again (its state was lost): reports reissued above them"
+            ),
+            Err(e) => tracing::warn!(device = shared.device, error = %e, "reissuing reports failed"),
+        }
+    }
     if let Err(e) = lock(&shared.buffer).ack(resume_after) {
         tracing::warn!(device = shared.device, error = %e, "report buffer trim failed");
     }

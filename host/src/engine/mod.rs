@@ -736,10 +736,19 @@ impl Engine {
         };
         let inventory = self.inventory.items();
         let result = store.write_batch(&self.unsaved_history, &inventory, &self.unsaved_alerts);
-        self.unsaved_history.clear();
-        self.unsaved_alerts.clear();
-        if result.is_err() {
-            self.store_errors += 1;
+        match result {
+            Ok(()) => {
+                self.unsaved_history.clear();
+                self.unsaved_alerts.clear();
+            }
+            Err(_) => {
+                // Kept for the next write (a busy database, a full disk), within a bound.
+                self.store_errors += 1;
+                let excess = self.unsaved_history.len().saturating_sub(100_000);
+                self.unsaved_history.drain(..excess);
+                let excess = self.unsaved_alerts.len().saturating_sub(10_000);
+                self.unsaved_alerts.drain(..excess);
+            }
         }
         result
     }

@@ -324,6 +324,8 @@ pub struct ReportBuffer {
     /// Every report with `seq <= floor` is gone.
     floor: u64,
     next_seq: u64,
+    /// The first seq this process could issue (`next_seq` right after opening).
+    first_seq_of_open: u64,
     overflowed: u64,
     disk_full_dropped: u64,
     corrupt_records: u64,
@@ -347,6 +349,7 @@ impl ReportBuffer {
             unwritten: 0,
             floor: 0,
             next_seq: 1,
+            first_seq_of_open: 1,
             overflowed: 0,
             disk_full_dropped: 0,
             corrupt_records: 0,
@@ -480,6 +483,7 @@ impl ReportBuffer {
             1
         };
 
+        buffer.first_seq_of_open = buffer.next_seq;
         // The seq mark is made durable before any report: a power loss right after this
         // open, before any record reached the medium, still skips past seqs it may use.
         let tmp = dir.join("floor.tmp");
@@ -667,6 +671,46 @@ impl ReportBuffer {
             self.next_seq = seq.saturating_add(1);
         }
         Ok(())
+    }
+
+    /// The host holds seqs up to `host_ack` although this process has sent it nothing yet:
+    /// if that reaches the seqs of this open, the store lost its memory (a wiped or replaced
+    /// card, a floor lost to bit rot) and issued seqs the host already has. Acking would
+    /// delete reports never sent; instead every report of this open gets a new seq above
+    /// `host_ack + SKIP` (appended again) and the old seqs are dropped. Returns how many were
+    /// reissued (0 when the store's memory is intact).
+    pub fn reissue_above_host(&mut self, host_ack: u64) -> Result<usize, BufferError> {
+        if host_ack < self.first_seq_of_open {
+            return Ok(0);
+        }
+        let mut reissue = Vec::new();
+        while self
+            .entries
+            .back()
+            .is_some_and(|e| e.seq >= self.first_seq_of_open)
+        {
+            if let Some(e) = self.entries.pop_back() {
+                if e.unwritten.is_some() {
+                    self.unwritten = self.unwritten.saturating_sub(1);
+                }
+                reissue.push(e.report);
+            }
+        }
+        reissue.reverse();
+        self.next_seq = host_ack.saturating_add(1).saturating_add(SKIP);
+        self.first_seq_of_open = self.next_seq;
+        self.ack(host_ack)?;
+        let n = reissue.len();
+        let mut first_error = None;
+        for report in reissue {
+            if let Err(e) = self.push_with(|_| report) {
+                first_error.get_or_insert(e);
+            }
+        }
+        match first_error {
+            Some(e) if e.held_seq().is_none() => Err(e),
+            _ => Ok(n),
+        }
     }
 
     /// Writes what is held but not on disk, then waits for a group fsync on the storage

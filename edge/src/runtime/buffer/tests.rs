@@ -807,3 +807,34 @@ fn floor_is_written_lazily_but_on_sync() {
     drop(b);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_store_that_lost_its_memory_reissues_instead_of_deleting() {
+    let dir = temp_dir("reissue");
+    // A box whose floor and segments were lost starts at 1 again...
+    let mut b = ReportBuffer::open(&dir, 100).unwrap();
+    for _ in 0..3 {
+        b.push_with(report).unwrap();
+    }
+    assert_eq!(b.next_after(0).map(|r| r.seq), Some(1));
+    // ...while the host already holds up to 5_000_000 from its earlier life.
+    assert_eq!(b.reissue_above_host(5_000_000).unwrap(), 3);
+    let seqs: Vec<u64> = std::iter::successors(b.next_after(0), |r| b.next_after(r.seq))
+        .map(|r| r.seq)
+        .collect();
+    let first = 5_000_000 + 1 + SKIP;
+    assert_eq!(
+        seqs,
+        vec![first, first + 1, first + 2],
+        "kept, with new seqs"
+    );
+    assert_eq!(b.lowest_pending(), first);
+    // An intact store (host behind this open's seqs) is left alone.
+    assert_eq!(b.reissue_above_host(10).unwrap(), 0);
+    drop(b);
+    // The reissued records are on disk: a reopen has them.
+    let b = ReportBuffer::open(&dir, 100).unwrap();
+    assert_eq!(b.len(), 3);
+    assert_eq!(b.next_after(5_000_000).map(|r| r.seq), Some(first));
+    std::fs::remove_dir_all(&dir).ok();
+}
