@@ -518,6 +518,16 @@ impl crate::gt_detector::UntaggedSink for BoxCtl {
     }
 }
 
+/// The `(at_s, down_s)` of the faults `pick` selects, in time order.
+fn down_windows(
+    faults: &[FaultSpec],
+    pick: impl Fn(&FaultSpec) -> Option<(f64, f64)>,
+) -> Vec<(f64, f64)> {
+    let mut windows: Vec<(f64, f64)> = faults.iter().filter_map(pick).collect();
+    windows.sort_by(|a, b| a.0.total_cmp(&b.0));
+    windows
+}
+
 /// Keeps one box running across its reboots until the run ends.
 #[allow(clippy::too_many_arguments)]
 async fn supervise_box(
@@ -538,19 +548,14 @@ async fn supervise_box(
         device_key(scenario.seed, id)
     };
     let device = site.device(id).cloned();
-    let mut reboots: Vec<(f64, f64)> = scenario
-        .faults
-        .iter()
-        .filter_map(|f| match f {
-            FaultSpec::Reboot {
-                box_id,
-                at_s,
-                down_s,
-            } if *box_id == id => Some((*at_s, *down_s)),
-            _ => None,
-        })
-        .collect();
-    reboots.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let reboots = down_windows(&scenario.faults, |f| match f {
+        FaultSpec::Reboot {
+            box_id,
+            at_s,
+            down_s,
+        } if *box_id == id => Some((*at_s, *down_s)),
+        _ => None,
+    });
     let mut next_reboot = reboots.into_iter();
     let mut pending = next_reboot.next();
     loop {
@@ -1012,19 +1017,14 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             let id = *id;
             // Restarts of the host's end of this line (sim times): the session is dropped
             // mid-stream and the port opened again `down_s` later.
-            let mut restarts: Vec<(f64, f64)> = scenario
-                .faults
-                .iter()
-                .filter_map(|f| match f {
-                    FaultSpec::HostSerialRestart {
-                        box_id,
-                        at_s,
-                        down_s,
-                    } if *box_id == id => Some((*at_s, *down_s)),
-                    _ => None,
-                })
-                .collect();
-            restarts.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let restarts = down_windows(&scenario.faults, |f| match f {
+                FaultSpec::HostSerialRestart {
+                    box_id,
+                    at_s,
+                    down_s,
+                } if *box_id == id => Some((*at_s, *down_s)),
+                _ => None,
+            });
             tokio::spawn(async move {
                 let path = path.to_string_lossy().into_owned();
                 let mut restarts = restarts.into_iter().peekable();

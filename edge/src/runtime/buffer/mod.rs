@@ -190,6 +190,23 @@ impl Disk {
         let _ = self.tx.send(command);
     }
 
+    /// Sends a command that answers (`Sync`, `Stop`) and waits for its answer.
+    fn request(
+        &self,
+        command: impl FnOnce(mpsc::Sender<std::io::Result<()>>) -> Command,
+    ) -> Result<(), BufferError> {
+        let (reply_tx, reply_rx) = mpsc::channel();
+        self.send(command(reply_tx));
+        match reply_rx.recv() {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(source)) => Err(BufferError::Io {
+                path: self.dir.clone(),
+                source,
+            }),
+            Err(_) => Err(BufferError::StorageThread),
+        }
+    }
+
     /// Appends one record, opening a segment if needed; a failed append is cut back.
     fn append(
         &mut self,
@@ -720,16 +737,7 @@ impl ReportBuffer {
         let Some(disk) = &self.disk else {
             return stored;
         };
-        let (reply_tx, reply_rx) = mpsc::channel();
-        disk.send(Command::Sync(reply_tx));
-        let synced = match reply_rx.recv() {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(source)) => Err(BufferError::Io {
-                path: disk.dir.clone(),
-                source,
-            }),
-            Err(_) => Err(BufferError::StorageThread),
-        };
+        let synced = disk.request(Command::Sync);
         stored.and(synced)
     }
 
@@ -755,16 +763,7 @@ impl ReportBuffer {
         {
             disk.close_active(floor);
         }
-        let (reply_tx, reply_rx) = mpsc::channel();
-        disk.send(Command::Stop(reply_tx));
-        let synced = match reply_rx.recv() {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(source)) => Err(BufferError::Io {
-                path: disk.dir.clone(),
-                source,
-            }),
-            Err(_) => Err(BufferError::StorageThread),
-        };
+        let synced = disk.request(Command::Stop);
         let joined = thread.join().map_err(|_| BufferError::StorageThread);
         stored.and(synced).and(joined)
     }
