@@ -19,6 +19,7 @@
 pub mod gt_detector;
 pub mod live_cmd;
 pub mod record_cmd;
+pub mod recovery;
 pub mod recording;
 pub mod relay;
 pub mod render;

@@ -112,6 +112,26 @@ pub struct Report {
     pub heat_sources_host: Vec<([f64; 3], u32)>,
     /// Sessions the host refused (wrong key), all boxes.
     pub sessions_refused: u64,
+    /// Per delivery fault and affected box: time from the fault's end until the host durably
+    /// held every report the box had made by then (`hil-sim/src/recovery.rs`).
+    #[serde(default)]
+    pub fault_recovery: Vec<FaultRecovery>,
+}
+
+/// Recovery after one delivery fault on one box.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FaultRecovery {
+    /// The fault's `kind` in the scenario file.
+    pub fault: String,
+    pub box_id: u16,
+    /// Simulated start and end of the fault, s (end = start for instantaneous faults).
+    pub at_s: f64,
+    pub end_s: f64,
+    /// The box's newest made report at the fault's end (`null`: it had made none).
+    pub made_seq_at_end: Option<u64>,
+    /// Simulated seconds from the end until the host's ack point reached that report, at
+    /// 0.1 s resolution; `null` if it did not within the run (the drain not counted).
+    pub recovered_after_s: Option<f64>,
 }
 
 /// CLEAR-MOT and ID figures of one class.

@@ -1198,6 +1198,8 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         .collect();
     let mut next_sample_s = scenario.scoring.warmup_s;
     let mut last_print = Instant::now();
+    let box_ids: Vec<u16> = ctls.iter().map(|c| c.rig.id).collect();
+    let mut recovery = crate::recovery::RecoveryWatch::new(&scenario.faults, &box_ids);
     loop {
         let now_s = shared.now_s();
         let done = match &opts.until {
@@ -1274,6 +1276,24 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
                 }
                 eprintln!("DBG t={t_s:.2} tracks {}", host_obs.tracks.len());
             }
+        }
+        if !live && recovery.due(now_s) {
+            let snap = slot.snapshot(&clock);
+            recovery.observe(
+                now_s,
+                |b| {
+                    ctls.iter().find(|c| c.rig.id == b).and_then(|c| {
+                        let made = c.made.lock().unwrap_or_else(|p| p.into_inner());
+                        made.keys().next_back().copied()
+                    })
+                },
+                |b| {
+                    snap.devices
+                        .iter()
+                        .find(|d| d.device == b)
+                        .and_then(|d| d.last_acked_seq)
+                },
+            );
         }
         if opts.print_live && last_print.elapsed() >= Duration::from_secs(1) {
             last_print = Instant::now();
@@ -1370,6 +1390,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         end_s,
         wall_start.elapsed().as_secs_f64(),
     );
+    report.fault_recovery = recovery.finish();
     report.dead_cameras_reported = dead_cameras_reported;
     let link_stats: Vec<Arc<LinkStats>> = relays.values().map(|r| r.stats()).collect();
     Ok(RunOutcome {
@@ -1682,5 +1703,6 @@ fn build_report(
             .map(|h| (h.position_m, h.views))
             .collect(),
         sessions_refused: snap.ingest.sessions_refused,
+        fault_recovery: Vec::new(),
     }
 }

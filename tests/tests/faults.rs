@@ -64,6 +64,31 @@ fn faults_lose_no_report_and_are_all_seen() {
             b.id
         );
     }
+    for f in &r.fault_recovery {
+        println!(
+            "recovery: {} on box {} ({:.1}–{:.1} s): host held box's seq {:?} {} after the fault's end",
+            f.fault,
+            f.box_id,
+            f.at_s,
+            f.end_s,
+            f.made_seq_at_end,
+            f.recovered_after_s
+                .map_or("never".to_string(), |s| format!("{s:.1} s")),
+        );
+    }
+    assert!(
+        !r.fault_recovery.is_empty(),
+        "the scenario's delivery faults were not watched"
+    );
+    let unrecovered: Vec<_> = r
+        .fault_recovery
+        .iter()
+        .filter(|f| f.recovered_after_s.is_none())
+        .collect();
+    assert!(
+        unrecovered.is_empty(),
+        "the host never caught up after these faults: {unrecovered:?}"
+    );
     common::print_bar_misses(&r, true);
 }
 
