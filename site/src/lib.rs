@@ -1,6 +1,8 @@
 //! The site model: one TOML file (`site.toml`) that the host reads and that gives each edge
 //! its part — site origin, devices with their keys, links and cameras, zones, edge settings
-//! and the CO2 inputs (design segments, machinery kinds, factor overrides).
+//! and the CO2 inputs (design segments, machinery kinds, factor overrides), and the design
+//! model (`[design]`: IFC path, model -> site frame, plain elements, item mapping; the types
+//! come from the `design` crate, the IFC path is resolved relative to the site file).
 //!
 //! Sections live in their own modules: [`devices`] (boxes, keys, cameras), [`edge`]
 //! (per-box pipeline settings), [`zones`] (host settings and 3D volumes), [`terrain`] (the
@@ -97,6 +99,9 @@ pub struct SiteConfig {
     pub co2: co2::Co2Config,
     /// The ground (`[terrain]`; flat at z = 0 when absent).
     pub terrain: geometry::terrain::Terrain,
+    /// The design model inputs (`[design]`), with `ifc` made relative to the working
+    /// directory (joined to the site file's folder); `None` when the section is absent.
+    pub design: Option<design::DesignConfig>,
     /// The file this was loaded from (for messages), or the name given to `from_str`.
     pub source: PathBuf,
 }
@@ -116,6 +121,8 @@ struct RawSite {
     co2: co2::Co2Config,
     #[serde(default)]
     terrain: terrain::TerrainSpec,
+    #[serde(default)]
+    design: Option<design::DesignConfig>,
 }
 
 /// Identity and geodetic origin of the site frame (ENU, metres, z up).
@@ -209,6 +216,10 @@ impl SiteConfig {
             .map(|(i, d)| d.resolve(&format!("devices[{i}]"), base_dir, file))
             .collect::<Result<Vec<_>, _>>()?;
         let terrain = raw.terrain.resolve(file)?;
+        let design = raw
+            .design
+            .map(|d| resolve_design(d, base_dir, file))
+            .transpose()?;
         Ok(Self {
             site: raw.site,
             host: raw.host,
@@ -216,6 +227,7 @@ impl SiteConfig {
             zones: raw.zones,
             co2: raw.co2,
             terrain,
+            design,
             source: file.to_path_buf(),
         })
     }
@@ -236,11 +248,87 @@ impl SiteConfig {
     }
 }
 
+/// Makes `[design] ifc` relative to the site file's folder and checks the file exists.
+fn resolve_design(
+    mut d: design::DesignConfig,
+    base_dir: &Path,
+    file: &Path,
+) -> Result<design::DesignConfig, SiteError> {
+    if let Some(ifc) = &d.ifc {
+        let path = base_dir.join(ifc);
+        if !path.is_file() {
+            return Err(SiteError::Invalid {
+                path: file.to_path_buf(),
+                field: "design.ifc".into(),
+                message: format!(
+                    "no IFC file at {} (paths are relative to the site file)",
+                    path.display()
+                ),
+            });
+        }
+        d.ifc = Some(path);
+    }
+    if d.model_to_site.is_none()
+        && d.crs_origin.is_none()
+        && d.ifc.is_none()
+        && d.elements.is_empty()
+    {
+        return Err(SiteError::Invalid {
+            path: file.to_path_buf(),
+            field: "design".into(),
+            message: "empty [design] section; expected `ifc` or `[[design.elements]]`".into(),
+        });
+    }
+    Ok(d)
+}
+
 impl std::str::FromStr for SiteConfig {
     type Err = SiteError;
 
     /// Parses with `site.toml` as the name in messages and the working directory as base.
     fn from_str(text: &str) -> Result<Self, SiteError> {
         Self::from_str_in(text, Path::new("site.toml"), Path::new("."))
+    }
+}
+
+#[cfg(test)]
+mod design_section {
+    use super::*;
+
+    const BASE: &str = "[site]\nid = \"s\"\norigin_lat_deg = 48.0\norigin_lon_deg = 11.0\n";
+
+    #[test]
+    fn ifc_path_is_relative_to_the_site_file() {
+        // The design crate's fixture, seen from a site file in design/tests/.
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../design/tests");
+        let text = format!(
+            "{BASE}[design]\nifc = \"data/substation_ifc4_m.ifc\"\ncrs_origin = {{ easting_m = 500000.0, northing_m = 5400000.0 }}\n[[design.map]]\nitem = \"Concrete C30\"\nquantity = \"volume\"\n"
+        );
+        let site = SiteConfig::from_str(&text, dir.join("site.toml")).unwrap();
+        let d = site.design.unwrap();
+        assert_eq!(
+            d.ifc.as_deref(),
+            Some(dir.join("data/substation_ifc4_m.ifc").as_path())
+        );
+        assert_eq!(d.map.len(), 1);
+        assert_eq!(d.crs_origin.unwrap().height_m, 0.0);
+    }
+
+    #[test]
+    fn errors_name_the_file_and_field() {
+        let text = format!("{BASE}[design]\nifc = \"nope.ifc\"\n");
+        let e = SiteConfig::from_str(&text, "/tmp/x/site.toml").unwrap_err();
+        assert_eq!(e.field(), Some("design.ifc"));
+        assert!(
+            e.to_string().contains("/tmp/x/site.toml") && e.to_string().contains("nope.ifc"),
+            "{e}"
+        );
+        let text = format!("{BASE}[[design.elements]]\nid = \"a\"\nitem = \"x\"\nquantity = \"lots\"\nunit = \"m3\"\n");
+        let e = SiteConfig::from_str(&text, "site.toml").unwrap_err();
+        assert_eq!(e.field(), Some("design.elements[0].quantity"), "{e}");
+        assert!(SiteConfig::from_str(BASE, "site.toml")
+            .unwrap()
+            .design
+            .is_none());
     }
 }
