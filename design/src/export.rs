@@ -184,7 +184,7 @@ pub fn write_progress_pset(
         if e.type_name == "IFCOWNERHISTORY" && owner_history.is_none() {
             owner_history = Some(*id);
         }
-        if let (Some(g), Some(_)) = (e.arg(0).as_str(), e.arg(1).as_ref_id().or(Some(0))) {
+        if let Some(g) = e.arg(0).as_str() {
             if g.len() == 22 && e.type_name != "IFCOWNERHISTORY" {
                 by_gid.entry(g.to_string()).or_insert(*id);
             }

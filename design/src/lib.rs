@@ -338,8 +338,6 @@ impl Model {
                     source: ElementSource::Ifc { entity: raw.id },
                 });
             }
-        } else if cfg.crs_origin.is_some() && cfg.model_to_site.is_none() {
-            // Harmless, but say nothing silently wrong: crs_origin without an IFC does nothing.
         }
         for (i, p) in cfg.elements.iter().enumerate() {
             elements.push(

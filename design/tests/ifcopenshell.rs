@@ -102,16 +102,18 @@ fn compare(model: &Model, reference: &Value, to_site: impl Fn([f64; 3]) -> [f64;
         let b = e
             .bounds
             .unwrap_or_else(|| panic!("{} has no geometry: {:?}", e.name, e.geometry_note));
+        let mut elem_bound = 0.0f64;
         for k in 0..3 {
             let lo = verts.iter().map(|p| p[k]).fold(f64::INFINITY, f64::min);
             let hi = verts.iter().map(|p| p[k]).fold(f64::NEG_INFINITY, f64::max);
-            max_bound = max_bound
+            elem_bound = elem_bound
                 .max((b.min[k] - lo).abs())
                 .max((b.max[k] - hi).abs());
         }
+        max_bound = max_bound.max(elem_bound);
         assert!(
-            max_bound <= 1e-3,
-            "{}: bounds {:?} differ by {max_bound} m",
+            elem_bound <= 1e-3,
+            "{}: bounds {:?} differ by {elem_bound} m",
             e.name,
             b
         );
@@ -119,6 +121,14 @@ fn compare(model: &Model, reference: &Value, to_site: impl Fn([f64; 3]) -> [f64;
         let got = e.mesh_volume_m3.unwrap();
         let rel = (got - want).abs() / want;
         max_vol = max_vol.max(rel);
+        if elem_bound > 1e-6 || rel > 1e-6 {
+            eprintln!(
+                "  {} ({}): bound error {elem_bound:.2e} m, volume error {:.3} %",
+                e.name,
+                e.ifc_type,
+                rel * 100.0
+            );
+        }
         assert!(
             rel <= 0.005,
             "{}: volume ours {got} IfcOpenShell {want}",
