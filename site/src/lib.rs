@@ -315,6 +315,18 @@ mod design_section {
     }
 
     #[test]
+    fn the_commented_example_has_a_design_section() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("site.example.toml");
+        let d = SiteConfig::load(&path).unwrap().design.unwrap();
+        assert_eq!(d.elements[0].id, "foundations");
+        assert_eq!(d.map[0].quantity, design::QuantityChoice::Volume);
+        // The plain element becomes a box of 30 x 20 x 1.5 = 900 m3 in the site frame.
+        let model = design::Model::load(&path, &d, path.parent().unwrap()).unwrap();
+        let v = model.elements()[0].mesh_volume_m3.unwrap();
+        assert!((v - 900.0).abs() < 1e-9, "{v}");
+    }
+
+    #[test]
     fn errors_name_the_file_and_field() {
         let text = format!("{BASE}[design]\nifc = \"nope.ifc\"\n");
         let e = SiteConfig::from_str(&text, "/tmp/x/site.toml").unwrap_err();
