@@ -88,6 +88,9 @@ pub struct MapConversion {
     pub x_axis_ordinate: f64,
     /// Scale (1 when not given).
     pub scale: f64,
+    /// Whether the file states Scale. Without it, model metres map to CRS metres whatever
+    /// the two units are (the common reading of files that omit it), instead of 1:1 units.
+    pub scale_given: bool,
     /// Metres per map unit (`IfcProjectedCRS.MapUnit`, else the project length unit).
     pub map_unit_m: f64,
 }
@@ -98,7 +101,11 @@ impl MapConversion {
         let yaw = self.x_axis_ordinate.atan2(self.x_axis_abscissa);
         // p_map_units = Scale * R * p_project_units + E ; p_m = map_unit * p_map_units,
         // with p_project_units = p_m / project_length.
-        let k = self.map_unit_m * self.scale / project_length_m;
+        let k = if self.scale_given {
+            self.map_unit_m * self.scale / project_length_m
+        } else {
+            1.0
+        };
         let rot = Affine::yaw_then_translate(yaw, [0.0; 3]);
         let lin = rot.then_after(&Affine::scaling(k));
         Affine {
@@ -810,6 +817,7 @@ impl<'a> Reader<'a> {
             x_axis_abscissa: e.arg(5).as_f64().unwrap_or(1.0),
             x_axis_ordinate: e.arg(6).as_f64().unwrap_or(0.0),
             scale: e.arg(7).as_f64().unwrap_or(1.0),
+            scale_given: e.arg(7).as_f64().is_some(),
             map_unit_m,
         }))
     }
@@ -1251,4 +1259,45 @@ fn element_type_name(f: &StepFile, e: &Entity) -> Option<String> {
         .and_then(|p| f.get(p))
         .is_some_and(|p| p.type_name == "IFCPRODUCTDEFINITIONSHAPE");
     (gid_ok && placed && shaped).then(|| format!("Ifc{}", t[3..].to_ascii_lowercase()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mc(scale: Option<f64>, map_unit_m: f64) -> MapConversion {
+        MapConversion {
+            eastings: 1000.0,
+            northings: 2000.0,
+            orthogonal_height: 10.0,
+            x_axis_abscissa: 0.0,
+            x_axis_ordinate: 1.0, // model x points north: 90°
+            scale: scale.unwrap_or(1.0),
+            scale_given: scale.is_some(),
+            map_unit_m,
+        }
+    }
+
+    #[test]
+    fn map_conversion_units_and_scale() {
+        // Metre project, metre CRS: model (1, 0, 0) m rotates to (0, 1, 0), plus E/N/H.
+        let p = mc(Some(1.0), 1.0).to_crs(1.0).apply([1.0, 0.0, 2.0]);
+        assert!((p[0] - 1000.0).abs() < 1e-9 && (p[1] - 2001.0).abs() < 1e-9);
+        assert!((p[2] - 12.0).abs() < 1e-9);
+        // Millimetre project, metre CRS, Scale 0.001 as the spec asks: same metres.
+        let q = mc(Some(0.001), 1.0).to_crs(0.001).apply([1.0, 0.0, 2.0]);
+        assert!((q[1] - 2001.0).abs() < 1e-9);
+        // Scale omitted: metres to metres as well.
+        let r = mc(None, 1.0).to_crs(0.001).apply([1.0, 0.0, 2.0]);
+        assert!((r[1] - 2001.0).abs() < 1e-9);
+        // Scale 0.5 stated in a metre model: 1 m -> 0.5 m.
+        let s = mc(Some(0.5), 1.0).to_crs(1.0).apply([1.0, 0.0, 0.0]);
+        assert!((s[1] - 2000.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn si_prefixes() {
+        assert_eq!(prefix_factor("MILLI"), Some(1e-3));
+        assert_eq!(prefix_factor("BOGUS"), None);
+    }
 }

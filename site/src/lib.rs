@@ -266,7 +266,9 @@ fn resolve_design(
                 ),
             });
         }
-        d.ifc = Some(path);
+        // Absolute, so that `design::Model::load` gives the same file whatever folder it is
+        // handed (joining an absolute path keeps it).
+        d.ifc = Some(std::path::absolute(&path).unwrap_or(path));
     }
     if d.model_to_site.is_none()
         && d.crs_origin.is_none()
@@ -306,10 +308,16 @@ mod design_section {
         );
         let site = SiteConfig::from_str(&text, dir.join("site.toml")).unwrap();
         let d = site.design.unwrap();
-        assert_eq!(
-            d.ifc.as_deref(),
-            Some(dir.join("data/substation_ifc4_m.ifc").as_path())
-        );
+        let want = std::path::absolute(dir.join("data/substation_ifc4_m.ifc")).unwrap();
+        assert_eq!(d.ifc.as_deref(), Some(want.as_path()));
+        // A relative site folder (tests run in site/) gives the same absolute file.
+        let rel = SiteConfig::from_str_in(
+            &text,
+            Path::new("x/site.toml"),
+            Path::new("../design/tests"),
+        )
+        .unwrap();
+        assert_eq!(rel.design.unwrap().ifc, Some(want));
         assert_eq!(d.map.len(), 1);
         assert_eq!(d.crs_origin.unwrap().height_m, 0.0);
     }
