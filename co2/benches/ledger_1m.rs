@@ -19,17 +19,18 @@ fn config() -> Co2Config {
         }],
         segments: vec![SegmentConfig {
             id: "foundation".into(),
-            design_t: 40.0,
+            design_t: Some(40.0),
             design_quantity: 200.0,
             design_unit: "m3".into(),
-            min_in_site_m: None,
-            max_in_site_m: None,
+            ..SegmentConfig::default()
         }],
         ..Co2Config::default()
     }
 }
 
-/// A deterministic CSV of `n` records spread over 280 days, all six kinds.
+/// A deterministic CSV of `n` records spread over 280 days, all six kinds (diesel through
+/// machine hours only: an energy row of diesel is refused by default; transport by road;
+/// progress rows are states, X_m growing with the row index).
 fn make_csv(n: usize) -> String {
     let rows = [
         (
@@ -41,12 +42,12 @@ fn make_csv(n: usize) -> String {
             "",
         ),
         ("material", "Concrete C30", "2", "m3", "", ""),
-        ("transport", "Portland cement", "1", "t", "35", ""),
+        ("transport", "Portland cement", "1", "t", "35", "road"),
         ("labour", "worker", "8", "worker-h", "", ""),
         ("machinery", "excavator", "0.5", "h", "", ""),
         ("energy", "Electricity", "12", "kWh", "", ""),
-        ("energy", "Diesel", "20", "L", "", ""),
-        ("progress", "", "0.01", "m3", "", "foundation"),
+        ("energy", "Electricity", "20", "kWh", "", ""),
+        ("progress", "", "", "m3", "", "foundation"),
     ];
     let start = 1_772_323_200i64; // 2026-03-01T00:00:00Z
     let span_s = 280 * 86_400i64;
@@ -58,8 +59,13 @@ fn make_csv(n: usize) -> String {
         let time = chrono::DateTime::from_timestamp(t, 0)
             .map(|d| d.format("%Y-%m-%dT%H:%M:%SZ").to_string())
             .unwrap_or_default();
-        let (kind, item, q, unit, d, seg) = rows[i % rows.len()];
-        out.push_str(&format!("{time},{kind},{item},{q},{unit},{d},{seg}\n"));
+        let (kind, item, q, unit, d, mode) = rows[i % rows.len()];
+        if kind == "progress" {
+            let built = 200.0 * i as f64 / n as f64;
+            out.push_str(&format!("{time},{kind},,{built},{unit},,,{mode}\n"));
+        } else {
+            out.push_str(&format!("{time},{kind},{item},{q},{unit},{d},{mode},\n"));
+        }
     }
     out
 }
@@ -96,6 +102,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .evaluate(&resolved)
             .map_err(|source| co2::CsvError::Eval {
                 line: row.line,
+                content: row.content.clone(),
                 source,
             })?;
         activities.push(row.activity);
@@ -128,7 +135,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     let cpu_scan = cpu_s();
     let t3 = Instant::now();
-    let report = Report::build(&ledger, &cfg, "bench-site", PeriodSpec::days(14))?;
+    let lines = cfg.design_lines();
+    let report = Report::build(&ledger, &cfg, &lines, "bench-site", PeriodSpec::days(14))?;
     let t_report = t3.elapsed();
     let cpu_report = cpu_s();
 
@@ -149,10 +157,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         t_scan.as_secs_f64()
     );
     println!(
-        "report 14-day   : {:>8.3} s ({} periods, total {:.3} tCO2e)",
+        "report 14-day   : {:>8.3} s ({} periods, Eq. 26 {:.3} tCO2e, Eq. 32 {:.3} tCO2e)",
         t_report.as_secs_f64(),
         report.periods.len(),
-        report.total.total_t
+        report.eq26.total.total_t,
+        report.eq32.total_t
     );
     println!(
         "parse+ingest+report: {:.3} s (target <= 5 s)",

@@ -1,15 +1,31 @@
-//! Charts of a [`crate::report::Report`]: per-period bars stacked by Eq. 26 part, the
-//! cumulative line and the design baseline (S0 Fig. 11 A and B on one axis), as hand-written
-//! SVG or as a PNG drawn pixel by pixel with the `image` crate. The PNG has no text (no font
-//! dependency): the SVG is the labelled one.
+//! Charts of a [`crate::report::Report`] drawn with `plotters`: periods on a time axis, each
+//! period's Eq. 26 stacked by its five parts, the cumulative Eq. 26 line against the design
+//! baseline, and the Eq. 32 cumulative estimate as a separate line (never stacked onto Eq. 26);
+//! labelled axes in tCO2e and a legend. SVG, or PNG (drawn into a buffer and encoded with
+//! `image`). Text uses DejaVu Sans shipped in `co2/data/` (licence beside it), so no system
+//! font is needed. Negative parts (e.g. laminated wood's negative factor) are left out of the
+//! stack; the lines use the true totals.
 
-use std::fmt::Write as _;
 use std::path::Path;
+use std::sync::OnceLock;
 
-use image::{Rgb, RgbImage};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
 
+use crate::activity::format_time_us;
 use crate::equations::Category;
 use crate::report::Report;
+
+/// DejaVu Sans (Bitstream Vera licence, `co2/data/DejaVuSans.LICENSE`).
+const FONT: &[u8] = include_bytes!("../data/DejaVuSans.ttf");
+/// The family name the font is registered under.
+const FAMILY: &str = "sans-serif";
+
+/// Chart size in pixels.
+pub const WIDTH: u32 = 1100;
+/// Chart height in pixels.
+pub const HEIGHT: u32 = 600;
 
 /// Errors of writing a chart.
 #[derive(Debug, thiserror::Error)]
@@ -20,15 +36,18 @@ pub enum ChartError {
         /// The path as given.
         path: String,
     },
-    /// Writing the SVG failed.
-    #[error("writing chart `{path}`: {source}")]
-    Io {
-        /// The path.
+    /// The embedded font could not be registered.
+    #[error("the embedded chart font is not a valid TTF")]
+    Font,
+    /// Drawing failed (backend error, including file writes of the SVG).
+    #[error("drawing chart `{path}`: {message}")]
+    Draw {
+        /// The path (or `<memory>`).
         path: String,
-        /// The I/O error.
-        source: std::io::Error,
+        /// What failed.
+        message: String,
     },
-    /// Encoding the PNG failed.
+    /// Encoding or writing the PNG failed.
     #[error("writing chart `{path}`: {source}")]
     Png {
         /// The path.
@@ -38,428 +57,297 @@ pub enum ChartError {
     },
 }
 
-const WIDTH: u32 = 960;
-const HEIGHT: u32 = 540;
-const LEFT: f64 = 80.0;
-const RIGHT: f64 = 150.0;
-const TOP: f64 = 40.0;
-const BOTTOM: f64 = 60.0;
-
-/// Colours per category (materials, transport, labour, machinery, energy).
-const COLOURS: [(u8, u8, u8); 5] = [
-    (76, 114, 176),
-    (221, 132, 82),
-    (85, 168, 104),
-    (196, 78, 82),
-    (129, 114, 179),
+/// Colours per Eq. 26 part (materials, transport, labour, machinery, energy).
+const COLOURS: [RGBColor; 5] = [
+    RGBColor(76, 114, 176),
+    RGBColor(221, 132, 82),
+    RGBColor(85, 168, 104),
+    RGBColor(196, 78, 82),
+    RGBColor(129, 114, 179),
 ];
-const CUMULATIVE: (u8, u8, u8) = (31, 31, 31);
-const BASELINE: (u8, u8, u8) = (255, 127, 14);
+const EQ26_LINE: RGBColor = RGBColor(20, 20, 20);
+const EQ32_LINE: RGBColor = RGBColor(0, 150, 160);
+const BASELINE: RGBColor = RGBColor(230, 120, 0);
 
-/// Plot geometry shared by SVG and PNG.
-struct Plot {
-    n: usize,
-    y_max: f64,
-}
-
-impl Plot {
-    fn new(report: &Report) -> Plot {
-        let mut y_max = report.baseline_t.unwrap_or(0.0);
-        for (p, c) in report.periods.iter().zip(&report.cumulative_t) {
-            y_max = y_max.max(p.breakdown.total_t).max(*c);
-        }
-        let y_max = if y_max > 0.0 {
-            nice_ceiling(y_max * 1.05)
-        } else {
-            1.0
-        };
-        Plot {
-            n: report.periods.len().max(1),
-            y_max,
-        }
-    }
-    fn plot_w(&self) -> f64 {
-        f64::from(WIDTH) - LEFT - RIGHT
-    }
-    fn plot_h(&self) -> f64 {
-        f64::from(HEIGHT) - TOP - BOTTOM
-    }
-    fn slot(&self) -> f64 {
-        self.plot_w() / self.n as f64
-    }
-    fn x_centre(&self, i: usize) -> f64 {
-        LEFT + self.slot() * (i as f64 + 0.5)
-    }
-    /// Pixel y of a value (clamped to the plot; negative parts draw at the axis).
-    fn y(&self, t: f64) -> f64 {
-        TOP + self.plot_h() * (1.0 - (t / self.y_max).clamp(0.0, 1.0))
+/// Legend label of each part.
+fn part_label(c: Category) -> &'static str {
+    match c {
+        Category::Materials => "materials C_jc (Eq. 27)",
+        Category::Transport => "transport C_ys (Eq. 28)",
+        Category::Labour => "labour C_x (Eq. 29)",
+        Category::Machinery => "machinery C_m (Eq. 30)",
+        Category::Energy => "energy C_jn (Eq. 31)",
     }
 }
 
-/// The smallest 1/2/2.5/5 × 10^k at or above `v`.
-fn nice_ceiling(v: f64) -> f64 {
-    let mag = 10f64.powf(v.log10().floor());
-    for m in [1.0, 2.0, 2.5, 5.0, 10.0] {
-        if m * mag >= v {
-            return m * mag;
-        }
-    }
-    10.0 * mag
-}
-
-/// Stacked bar segments `(category index, bottom t, top t)` of one period (negative parts,
-/// such as laminated wood's, are left out of the stack).
-fn stack(report: &Report, i: usize) -> Vec<(usize, f64, f64)> {
-    let mut bottom = 0.0;
-    let mut out = Vec::new();
-    for (ci, c) in Category::ALL.iter().enumerate() {
-        let v = report.periods[i].breakdown.get(*c);
-        if v > 0.0 {
-            out.push((ci, bottom, bottom + v));
-            bottom += v;
-        }
-    }
-    out
-}
-
-/// The chart as an SVG document.
-pub fn svg(report: &Report, title: &str) -> String {
-    let plot = Plot::new(report);
-    let mut s = String::new();
-    let rgb = |c: (u8, u8, u8)| format!("rgb({},{},{})", c.0, c.1, c.2);
-    // Writing to a String cannot fail.
-    let _ = writeln!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="12">"#
-    );
-    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(
-        s,
-        r#"<text x="{}" y="24" text-anchor="middle" font-size="16">{}</text>"#,
-        LEFT + plot.plot_w() / 2.0,
-        escape(title)
-    );
-    // Y grid and ticks.
-    for k in 0..=5 {
-        let t = plot.y_max * f64::from(k) / 5.0;
-        let y = plot.y(t);
-        let _ = writeln!(
-            s,
-            r##"<line x1="{LEFT}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#ddd"/><text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##,
-            LEFT + plot.plot_w(),
-            LEFT - 6.0,
-            y + 4.0,
-            trim_number(t)
-        );
-    }
-    // Bars.
-    let bar_w = plot.slot() * 0.7;
-    for i in 0..report.periods.len() {
-        for (ci, lo, hi) in stack(report, i) {
-            let (y_hi, y_lo) = (plot.y(hi), plot.y(lo));
-            let _ = writeln!(
-                s,
-                r#"<rect x="{:.1}" y="{y_hi:.1}" width="{bar_w:.1}" height="{:.1}" fill="{}"/>"#,
-                plot.x_centre(i) - bar_w / 2.0,
-                (y_lo - y_hi).max(0.0),
-                rgb(COLOURS[ci])
-            );
-        }
-        let label_every = report.periods.len().div_ceil(20);
-        if i % label_every == 0 {
-            let _ = writeln!(
-                s,
-                r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">T{}</text>"#,
-                plot.x_centre(i),
-                TOP + plot.plot_h() + 16.0,
-                i + 1
-            );
-        }
-    }
-    // Cumulative line with points.
-    if !report.cumulative_t.is_empty() {
-        let points: Vec<String> = report
-            .cumulative_t
-            .iter()
-            .enumerate()
-            .map(|(i, c)| format!("{:.1},{:.1}", plot.x_centre(i), plot.y(*c)))
-            .collect();
-        let _ = writeln!(
-            s,
-            r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"/>"#,
-            points.join(" "),
-            rgb(CUMULATIVE)
-        );
-        for p in &points {
-            let (x, y) = p.split_once(',').unwrap_or(("0", "0"));
-            let _ = writeln!(
-                s,
-                r#"<circle cx="{x}" cy="{y}" r="3" fill="{}"/>"#,
-                rgb(CUMULATIVE)
-            );
-        }
-    }
-    // Baseline.
-    if let Some(b) = report.baseline_t {
-        let y = plot.y(b);
-        let _ = writeln!(
-            s,
-            r#"<line x1="{LEFT}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="{}" stroke-width="2" stroke-dasharray="8 5"/>"#,
-            LEFT + plot.plot_w(),
-            rgb(BASELINE)
-        );
-        let _ = writeln!(
-            s,
-            r#"<text x="{:.1}" y="{:.1}" fill="{}">baseline {} t</text>"#,
-            LEFT + 4.0,
-            y - 6.0,
-            rgb(BASELINE),
-            trim_number(b)
-        );
-    }
-    // Axes and labels.
-    let _ = writeln!(
-        s,
-        r#"<line x1="{LEFT}" y1="{TOP}" x2="{LEFT}" y2="{:.1}" stroke="black"/><line x1="{LEFT}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="black"/>"#,
-        TOP + plot.plot_h(),
-        TOP + plot.plot_h(),
-        LEFT + plot.plot_w(),
-        TOP + plot.plot_h()
-    );
-    let _ = writeln!(
-        s,
-        r#"<text x="{:.1}" y="{}" text-anchor="middle">period</text>"#,
-        LEFT + plot.plot_w() / 2.0,
-        HEIGHT - 16
-    );
-    let _ = writeln!(
-        s,
-        r#"<text x="20" y="{:.1}" text-anchor="middle" transform="rotate(-90 20 {:.1})">tCO2e</text>"#,
-        TOP + plot.plot_h() / 2.0,
-        TOP + plot.plot_h() / 2.0
-    );
-    // Legend.
-    let lx = LEFT + plot.plot_w() + 16.0;
-    for (ci, c) in Category::ALL.iter().enumerate() {
-        let y = TOP + 10.0 + 20.0 * ci as f64;
-        let _ = writeln!(
-            s,
-            r#"<rect x="{lx:.1}" y="{:.1}" width="12" height="12" fill="{}"/><text x="{:.1}" y="{:.1}">{}</text>"#,
-            y - 10.0,
-            rgb(COLOURS[ci]),
-            lx + 18.0,
-            y,
-            c.name()
-        );
-    }
-    let y = TOP + 10.0 + 20.0 * 5.0;
-    let _ = writeln!(
-        s,
-        r#"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="2"/><text x="{:.1}" y="{y:.1}">cumulative</text>"#,
-        y - 4.0,
-        lx + 12.0,
-        y - 4.0,
-        rgb(CUMULATIVE),
-        lx + 18.0
-    );
-    let y = y + 20.0;
-    let _ = writeln!(
-        s,
-        r#"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="2" stroke-dasharray="4 3"/><text x="{:.1}" y="{y:.1}">baseline</text>"#,
-        y - 4.0,
-        lx + 12.0,
-        y - 4.0,
-        rgb(BASELINE),
-        lx + 18.0
-    );
-    s.push_str("</svg>\n");
-    s
-}
-
-fn trim_number(v: f64) -> String {
-    let s = format!("{v:.2}");
-    s.trim_end_matches('0').trim_end_matches('.').to_string()
-}
-
-fn escape(text: &str) -> String {
-    text.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-}
-
-/// The chart as an RGB image (same layout as the SVG, without text).
-pub fn png_image(report: &Report) -> RgbImage {
-    let plot = Plot::new(report);
-    let mut img = RgbImage::from_pixel(WIDTH, HEIGHT, Rgb([255, 255, 255]));
-    let px = |c: (u8, u8, u8)| Rgb([c.0, c.1, c.2]);
-    for k in 0..=5 {
-        let y = plot.y(plot.y_max * f64::from(k) / 5.0);
-        fill_rect(
-            &mut img,
-            LEFT,
-            y,
-            LEFT + plot.plot_w(),
-            y + 1.0,
-            Rgb([221, 221, 221]),
-        );
-    }
-    let bar_w = plot.slot() * 0.7;
-    for i in 0..report.periods.len() {
-        let x0 = plot.x_centre(i) - bar_w / 2.0;
-        for (ci, lo, hi) in stack(report, i) {
-            fill_rect(
-                &mut img,
-                x0,
-                plot.y(hi),
-                x0 + bar_w,
-                plot.y(lo),
-                px(COLOURS[ci]),
-            );
-        }
-    }
-    if let Some(b) = report.baseline_t {
-        let y = plot.y(b);
-        let mut x = LEFT;
-        while x < LEFT + plot.plot_w() {
-            fill_rect(
-                &mut img,
-                x,
-                y - 1.0,
-                (x + 8.0).min(LEFT + plot.plot_w()),
-                y + 1.0,
-                px(BASELINE),
-            );
-            x += 13.0;
-        }
-    }
-    for w in report.cumulative_t.windows(2).enumerate() {
-        let (i, pair) = w;
-        let (x0, y0) = (plot.x_centre(i), plot.y(pair[0]));
-        let (x1, y1) = (plot.x_centre(i + 1), plot.y(pair[1]));
-        draw_line(&mut img, x0, y0, x1, y1, px(CUMULATIVE));
-    }
-    for (i, c) in report.cumulative_t.iter().enumerate() {
-        let (x, y) = (plot.x_centre(i), plot.y(*c));
-        fill_rect(&mut img, x - 3.0, y - 3.0, x + 3.0, y + 3.0, px(CUMULATIVE));
-    }
-    let black = Rgb([0, 0, 0]);
-    fill_rect(&mut img, LEFT - 1.0, TOP, LEFT, TOP + plot.plot_h(), black);
-    fill_rect(
-        &mut img,
-        LEFT,
-        TOP + plot.plot_h(),
-        LEFT + plot.plot_w(),
-        TOP + plot.plot_h() + 1.0,
-        black,
-    );
-    let lx = LEFT + plot.plot_w() + 16.0;
-    for (ci, _) in Category::ALL.iter().enumerate() {
-        let y = TOP + 20.0 * ci as f64;
-        fill_rect(&mut img, lx, y, lx + 12.0, y + 12.0, px(COLOURS[ci]));
-    }
-    img
-}
-
-fn fill_rect(img: &mut RgbImage, x0: f64, y0: f64, x1: f64, y1: f64, colour: Rgb<u8>) {
-    let clamp_x = |v: f64| v.round().clamp(0.0, f64::from(img.width())) as u32;
-    let clamp_y = |v: f64| v.round().clamp(0.0, f64::from(img.height())) as u32;
-    let (xa, xb) = (clamp_x(x0.min(x1)), clamp_x(x0.max(x1)));
-    let (ya, yb) = (clamp_y(y0.min(y1)), clamp_y(y0.max(y1)));
-    for y in ya..yb {
-        for x in xa..xb {
-            img.put_pixel(x, y, colour);
-        }
+fn register_font() -> Result<(), ChartError> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED
+        .get_or_init(|| plotters::style::register_font(FAMILY, FontStyle::Normal, FONT).is_ok());
+    if ok {
+        Ok(())
+    } else {
+        Err(ChartError::Font)
     }
 }
 
-/// A 3-pixel-wide line by sampling along its length.
-fn draw_line(img: &mut RgbImage, x0: f64, y0: f64, x1: f64, y1: f64, colour: Rgb<u8>) {
-    let steps = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
-    for k in 0..=steps {
-        let f = k as f64 / steps as f64;
-        let (x, y) = (x0 + (x1 - x0) * f, y0 + (y1 - y0) * f);
-        fill_rect(img, x - 1.0, y - 1.0, x + 2.0, y + 2.0, colour);
-    }
-}
-
-/// Writes the chart to `path`, SVG or PNG by extension.
+/// Writes the chart to `path` (`.svg` or `.png`).
 pub fn write(report: &Report, title: &str, path: &Path) -> Result<(), ChartError> {
-    let shown = path.display().to_string();
+    let name = path.display().to_string();
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
-        .map(|e| e.to_ascii_lowercase());
+        .map(str::to_ascii_lowercase);
     match ext.as_deref() {
-        Some("svg") => std::fs::write(path, svg(report, title)).map_err(|source| ChartError::Io {
-            path: shown,
-            source,
-        }),
-        Some("png") => png_image(report)
-            .save_with_format(path, image::ImageFormat::Png)
-            .map_err(|source| ChartError::Png {
-                path: shown,
-                source,
-            }),
-        _ => Err(ChartError::Extension { path: shown }),
+        Some("svg") => {
+            let svg = svg_string(report, title)?;
+            std::fs::write(path, svg).map_err(|e| ChartError::Draw {
+                path: name,
+                message: e.to_string(),
+            })
+        }
+        Some("png") => {
+            let pixels = rgb_pixels(report, title)?;
+            let img = image::RgbImage::from_raw(WIDTH, HEIGHT, pixels).ok_or_else(|| {
+                ChartError::Draw {
+                    path: name.clone(),
+                    message: "pixel buffer has the wrong size".into(),
+                }
+            })?;
+            img.save_with_format(path, image::ImageFormat::Png)
+                .map_err(|source| ChartError::Png { path: name, source })
+        }
+        _ => Err(ChartError::Extension { path: name }),
     }
+}
+
+/// The chart as an SVG document.
+pub fn svg_string(report: &Report, title: &str) -> Result<String, ChartError> {
+    register_font()?;
+    let mut out = String::new();
+    {
+        let root = SVGBackend::with_string(&mut out, (WIDTH, HEIGHT)).into_drawing_area();
+        draw(&root, report, title)?;
+    }
+    Ok(out)
+}
+
+/// The chart as RGB8 pixels, row-major, `WIDTH × HEIGHT × 3` bytes.
+pub fn rgb_pixels(report: &Report, title: &str) -> Result<Vec<u8>, ChartError> {
+    register_font()?;
+    let mut buf = vec![0u8; (WIDTH * HEIGHT * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (WIDTH, HEIGHT)).into_drawing_area();
+        draw(&root, report, title)?;
+    }
+    Ok(buf)
+}
+
+/// Time-axis tick label: a date for day-scale reports, a clock time for live (seconds) ones.
+fn time_label(start_us: i64, x_s: f64, span_s: f64) -> String {
+    let text = format_time_us(start_us + (x_s * 1e6) as i64);
+    if span_s >= 2.0 * 86_400.0 {
+        text.get(..10).unwrap_or(&text).to_string()
+    } else {
+        text.get(11..19).unwrap_or(&text).to_string()
+    }
+}
+
+fn draw<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    report: &Report,
+    title: &str,
+) -> Result<(), ChartError> {
+    let err = |e: &dyn std::fmt::Display| ChartError::Draw {
+        path: "<chart>".into(),
+        message: e.to_string(),
+    };
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let start_us = report.periods.first().map_or(0, |p| p.start_us);
+    let end_us = report.periods.last().map_or(1_000_000, |p| p.end_us);
+    let span_s = ((end_us - start_us) as f64 / 1e6).max(1.0);
+    let x_of = |t_us: i64| (t_us - start_us) as f64 / 1e6;
+    let mut y_max = report.baseline_t.unwrap_or(0.0);
+    for p in &report.periods {
+        let positive: f64 = Category::ALL.iter().map(|c| p.eq26.get(*c).max(0.0)).sum();
+        y_max = y_max
+            .max(positive)
+            .max(p.eq26_cumulative_t)
+            .max(p.eq32.cumulative_t);
+    }
+    let y_max = if y_max > 0.0 { y_max * 1.08 } else { 1.0 };
+    let x_title = if span_s >= 2.0 * 86_400.0 {
+        "period (UTC date)"
+    } else {
+        "period (UTC time)"
+    };
+
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, (FAMILY, 20))
+        .margin(12)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..span_s, 0.0..y_max)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_title)
+        .y_desc("tCO2e")
+        .x_labels(8)
+        .y_labels(8)
+        .x_label_formatter(&|x| time_label(start_us, *x, span_s))
+        .y_label_formatter(&|y| format!("{y:.1}"))
+        .label_style((FAMILY, 13))
+        .axis_desc_style((FAMILY, 15))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| err(&e))?;
+
+    // Stacked Eq. 26 parts per period, one series per part (for the legend).
+    let mut bottoms = vec![0.0f64; report.periods.len()];
+    for (ci, c) in Category::ALL.iter().enumerate() {
+        let colour = COLOURS[ci];
+        let mut rects = Vec::new();
+        for (i, p) in report.periods.iter().enumerate() {
+            let v = p.eq26.get(*c);
+            if v <= 0.0 {
+                continue;
+            }
+            let gap = (p.end_us - p.start_us) as f64 / 1e6 * 0.1;
+            let x0 = x_of(p.start_us) + gap;
+            let x1 = x_of(p.end_us) - gap;
+            rects.push(Rectangle::new(
+                [(x0, bottoms[i]), (x1, bottoms[i] + v)],
+                colour.filled(),
+            ));
+            bottoms[i] += v;
+        }
+        chart
+            .draw_series(rects)
+            .map_err(|e| err(&e))?
+            .label(format!("{} per period", part_label(*c)))
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled()));
+    }
+
+    // Cumulative Eq. 26 and Eq. 32 at the period ends (from 0 at the first start).
+    let line = |values: &dyn Fn(&crate::report::PeriodRow) -> f64| -> Vec<(f64, f64)> {
+        std::iter::once((0.0, 0.0))
+            .chain(report.periods.iter().map(|p| (x_of(p.end_us), values(p))))
+            .collect()
+    };
+    let eq26 = line(&|p| p.eq26_cumulative_t);
+    chart
+        .draw_series(LineSeries::new(eq26.clone(), EQ26_LINE.stroke_width(3)))
+        .map_err(|e| err(&e))?
+        .label("Eq. 26 cumulative C_js (activity-based)")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 14, y)], EQ26_LINE.stroke_width(3)));
+    chart
+        .draw_series(
+            eq26.iter()
+                .skip(1)
+                .map(|&(x, y)| Circle::new((x, y), 3, EQ26_LINE.filled())),
+        )
+        .map_err(|e| err(&e))?;
+    let eq32 = line(&|p| p.eq32.cumulative_t);
+    chart
+        .draw_series(DashedLineSeries::new(eq32, 8, 4, EQ32_LINE.stroke_width(3)))
+        .map_err(|e| err(&e))?
+        .label("Eq. 32 estimate CO2_md (progress x design), not added to Eq. 26")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 14, y)], EQ32_LINE.stroke_width(3)));
+    if let Some(b) = report.baseline_t {
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(0.0, b), (span_s, b)],
+                4,
+                4,
+                BASELINE.stroke_width(2),
+            ))
+            .map_err(|e| err(&e))?
+            .label(format!("design baseline {b:.1} tCO2e"))
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 14, y)], BASELINE.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .label_font((FAMILY, 12))
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(180, 180, 180))
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Co2Config;
-    use crate::ledger::{Ledger, LiveActivity, LiveKind};
+    use crate::activity::{read_csv, CSV_HEADER};
+    use crate::config::{Co2Config, SegmentConfig};
+    use crate::ledger::Ledger;
     use crate::report::PeriodSpec;
 
     fn report() -> Report {
-        let ledger = Ledger::open_in_memory().unwrap();
-        for i in 0..4 {
-            let key = format!("labour/{i}");
-            ledger
-                .record_live(&LiveActivity {
-                    site_id: "s",
-                    source: "host",
-                    key: &key,
-                    time_us: i * 1_000_000,
-                    kind: LiveKind::Labour {
-                        worker_seconds: 8.0 * 3600.0 * 1000.0,
-                    },
-                })
-                .unwrap();
-        }
         let cfg = Co2Config {
-            baseline_t: Some(5.0),
+            baseline_t: Some(60.0),
+            segments: vec![SegmentConfig {
+                id: "f".into(),
+                design_t: Some(40.0),
+                design_quantity: 100.0,
+                design_unit: "m3".into(),
+                ..SegmentConfig::default()
+            }],
             ..Co2Config::default()
         };
-        Report::build(&ledger, &cfg, "s", PeriodSpec::seconds(1)).unwrap()
+        let text = format!(
+            "{}\n2026-03-01,material,Gravel,1000,t,,,\n2026-03-09,energy,Electricity,10,MWh,,,\n2026-03-09,progress,,50,m3,,,f\n",
+            CSV_HEADER.join(",")
+        );
+        let rows = read_csv(text.as_bytes(), &cfg.resolve().unwrap()).unwrap();
+        let mut ledger = Ledger::open_in_memory().unwrap();
+        ledger.ingest_csv_rows("s", &rows).unwrap();
+        Report::build(&ledger, &cfg, &cfg.design_lines(), "s", PeriodSpec::days(7)).unwrap()
     }
 
     #[test]
-    fn svg_has_bars_cumulative_and_baseline() {
-        let s = svg(&report(), "test & chart");
-        assert!(s.starts_with("<svg"));
-        assert_eq!(s.matches("<polyline").count(), 1);
-        assert!(s.contains("stroke-dasharray=\"8 5\""), "baseline line");
-        assert!(s.contains("baseline 5 t"));
-        assert!(s.contains("tCO2e") && s.contains("period"));
-        assert!(s.contains("test &amp; chart"));
-        // Four labour bars (0.95 t each).
-        assert_eq!(s.matches("fill=\"rgb(85,168,104)\"").count(), 4 + 1);
+    fn svg_has_labelled_axes_legend_and_both_equations() {
+        let svg = svg_string(&report(), "CO2 test").unwrap();
+        for needle in [
+            "CO2 test",
+            "tCO2e",
+            "period (UTC date)",
+            "materials C_jc (Eq. 27)",
+            "Eq. 26 cumulative",
+            "Eq. 32 estimate",
+            "design baseline 60.0",
+            "2026-03-0",
+        ] {
+            assert!(svg.contains(needle), "{needle} missing");
+        }
     }
 
     #[test]
-    fn png_draws_baseline_colour_and_bars() {
-        let img = png_image(&report());
-        assert_eq!(img.dimensions(), (WIDTH, HEIGHT));
-        let count = |c: (u8, u8, u8)| img.pixels().filter(|p| p.0 == [c.0, c.1, c.2]).count();
-        assert!(count(BASELINE) > 500, "baseline drawn");
-        assert!(count(COLOURS[2]) > 1000, "labour bars drawn");
-        assert!(count(CUMULATIVE) > 100, "cumulative drawn");
-    }
-
-    #[test]
-    fn unknown_extension_is_an_error() {
-        let err = write(&report(), "t", Path::new("chart.pdf")).unwrap_err();
-        assert!(err.to_string().contains("chart.pdf"));
+    fn png_has_text_pixels_and_bars() {
+        let r = report();
+        let pixels = rgb_pixels(&r, "CO2 test").unwrap();
+        assert_eq!(pixels.len(), (WIDTH * HEIGHT * 3) as usize);
+        // The materials colour fills the first bar; dark (text/line) pixels exist.
+        let has = |c: RGBColor| pixels.chunks_exact(3).any(|p| p == [c.0, c.1, c.2]);
+        assert!(has(COLOURS[0]) && has(COLOURS[4]));
+        let dark = pixels
+            .chunks_exact(3)
+            .filter(|p| p.iter().all(|v| *v < 90))
+            .count();
+        assert!(dark > 500, "{dark} dark pixels");
+        let dir = std::env::temp_dir().join(format!("co2-chart-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        write(&r, "t", &dir.join("c.png")).unwrap();
+        write(&r, "t", &dir.join("c.svg")).unwrap();
+        assert!(matches!(
+            write(&r, "t", &dir.join("c.gif")),
+            Err(ChartError::Extension { .. })
+        ));
+        let png = image::open(dir.join("c.png")).unwrap();
+        assert_eq!((png.width(), png.height()), (WIDTH, HEIGHT));
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -1,11 +1,15 @@
 //! The `[co2]` section of site.toml: labour unit and factor, machinery kinds with fuel rates,
-//! factor additions/overrides, design segments (S0 Eq. 25, 32) and the design baseline.
+//! freight factors per transport mode (Eq. 28), which record books diesel, factor
+//! additions/overrides, design segments (S0 Eq. 25, 32) and the design baseline.
 //!
-//! Every field has a default taken from S0 so that an empty `[co2]` (or none) is valid:
-//! labour 0.95 kgCO2 per worker-day of 8 h (S0 §3, Jiang et al. 2018), diesel density
-//! 0.835 kg/L (S0 §2). [`Co2Config::resolve`] checks it all against the catalogue once.
+//! Every field has a default so that an empty `[co2]` (or none) is valid: labour 0.95 kgCO2
+//! per worker-day of 8 h (S0 §3 after Jiang et al. 2018 gives 0.95 kg per "unit" without
+//! defining the unit; the 8-h worker-day is this project's reading, kept configurable),
+//! diesel density 0.835 kg/L (S0 §2), freight factors per mode from [`DEFAULT_TRANSPORT_MODES`]
+//! and diesel booked through machine hours ([`DieselSource::Machinery`]).
+//! [`Co2Config::resolve`] checks it all against the catalogue once.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 use serde::Deserialize;
 
@@ -25,9 +29,15 @@ pub struct Co2Config {
     pub worker_day_hours: f64,
     /// Diesel density, kg/L (S0: 0.835), applied to the catalogue's `Diesel` row.
     pub diesel_density_kg_per_l: f64,
-    /// Freight factor for Eq. 28 (C_ys = M·D·e), kgCO2e per tonne-kilometre. No default:
-    /// S0 gives only per-item transport totals; a transport row with a distance needs it.
+    /// Legacy single freight factor, kgCO2e per tonne-kilometre: read as the `road` mode's
+    /// factor (an explicit `[[co2.transport_modes]] mode = "road"` wins over it).
     pub transport_kg_per_t_km: Option<f64>,
+    /// Freight factors per mode for Eq. 28 (`[[co2.transport_modes]]`), added to or
+    /// overriding [`DEFAULT_TRANSPORT_MODES`].
+    pub transport_modes: Vec<TransportModeConfig>,
+    /// Which record books diesel: machine hours (Eq. 30, default) or energy rows (Eq. 31).
+    /// The other one is refused, so diesel is never counted twice.
+    pub diesel_source: DieselSource,
     /// Design baseline for the whole construction, tCO2e (S0: 225). Default: the sum of the
     /// segments' `design_t`.
     pub baseline_t: Option<f64>,
@@ -47,10 +57,52 @@ impl Default for Co2Config {
             worker_day_hours: 8.0,
             diesel_density_kg_per_l: 0.835,
             transport_kg_per_t_km: None,
+            transport_modes: Vec::new(),
+            diesel_source: DieselSource::Machinery,
             baseline_t: None,
             machinery: Vec::new(),
             factors: Vec::new(),
             segments: Vec::new(),
+        }
+    }
+}
+
+/// Default freight factors, kgCO2e per tonne-kilometre, per mode: EU 2014 averages by CE Delft
+/// and KiM as tabulated in European Transport Research Review 11 (2019), Table 9 (road 90.3,
+/// rail 11.3 (80 % electric traction), inland waterways 38.6 g per t·km). S0 gives no freight
+/// factor; a site with better figures sets `[[co2.transport_modes]]`.
+pub const DEFAULT_TRANSPORT_MODES: [(&str, f64); 3] =
+    [("road", 0.0903), ("rail", 0.0113), ("water", 0.0386)];
+
+/// A freight factor for one transport mode (`[[co2.transport_modes]]`), Eq. 28's e.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TransportModeConfig {
+    /// Mode name as activity rows write it (`road`, `rail`, `water`, …; case-insensitive).
+    pub mode: String,
+    /// kgCO2e per tonne-kilometre.
+    pub kg_per_t_km: f64,
+}
+
+/// Which record books diesel (so it is booked once).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DieselSource {
+    /// Machine operating time × fuel rate (Eq. 30), from tracks or `machinery` rows; an
+    /// `energy` row of Diesel is refused.
+    #[default]
+    Machinery,
+    /// Diesel delivered/consumed as `energy` rows (Eq. 31); `machinery` rows of diesel
+    /// machines are refused and live machine hours of diesel machines are not booked.
+    Energy,
+}
+
+impl DieselSource {
+    /// `machinery` or `energy`.
+    pub fn name(self) -> &'static str {
+        match self {
+            DieselSource::Machinery => "machinery",
+            DieselSource::Energy => "energy",
         }
     }
 }
@@ -97,14 +149,31 @@ fn default_category() -> String {
     "Site".into()
 }
 
-/// A design segment (`[[co2.segments]]`): S0 Eq. 32 CO2_m = CO2_d × X_m / X_d.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+/// A design segment (`[[co2.segments]]`): S0 Eq. 32 CO2_m = CO2_d × X_m / X_d. Turned into a
+/// [`crate::design::DesignLine`] (the same input the IFC design model gives) by
+/// [`Co2Config::design_lines`].
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SegmentConfig {
-    /// Segment id, referenced by `progress` activity rows.
+    /// Segment id, referenced by `progress` activity rows (`segment` column).
     pub id: String,
-    /// Design emissions of the whole segment, tCO2e (CO2_d).
-    pub design_t: f64,
+    /// Design emissions of the whole segment, tCO2e (CO2_d), if known as one figure; else
+    /// computed from `item` and the design quantity (Eq. 27).
+    #[serde(default)]
+    pub design_t: Option<f64>,
+    /// Catalogue item the segment is made of (needed without `design_t`).
+    #[serde(default)]
+    pub item: Option<String>,
+    /// Readable name.
+    #[serde(default)]
+    pub name: Option<String>,
+    /// Transport distance of the design quantity, km (with `transport_mode`: Eq. 28 added to
+    /// the design emission; only with `item`).
+    #[serde(default)]
+    pub transport_distance_km: Option<f64>,
+    /// Transport mode for `transport_distance_km`.
+    #[serde(default)]
+    pub transport_mode: Option<String>,
     /// Design quantity of the segment (X_d), in `design_unit`.
     pub design_quantity: f64,
     /// Unit of the design quantity (e.g. `m3`, `t`).
@@ -181,17 +250,8 @@ pub struct ResolvedMachine {
     pub fuel_rate_l_per_h: f64,
     /// e, tCO2e per litre of its fuel.
     pub fuel_t_per_l: f64,
-}
-
-/// A segment ready for Eq. 32.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ResolvedSegment {
-    /// The config it came from.
-    pub config: SegmentConfig,
-    /// Dimension of the design quantity.
-    pub dimension: Dimension,
-    /// X_d in base units.
-    pub design_base: f64,
+    /// The fuel is the catalogue's Diesel (subject to [`DieselSource`]).
+    pub diesel: bool,
 }
 
 /// A checked config: the catalogue in force, labour, machines and segments by name.
@@ -203,13 +263,17 @@ pub struct Resolved {
     pub units: UnitContext,
     /// Labour factor, tCO2e per worker-second (from the labour unit and factor).
     pub labour_t_per_worker_s: f64,
-    /// Freight factor, tCO2e per kg·km (Eq. 28), if configured.
-    pub transport_t_per_kg_km: Option<f64>,
+    /// The labour unit as configured (`worker-day`, …).
+    pub labour_unit: String,
+    /// kgCO2e per labour unit.
+    pub labour_kg_per_unit: f64,
+    /// Freight factors by lower-case mode, tCO2e per kg·km (Eq. 28).
+    pub transport_modes: BTreeMap<String, f64>,
+    /// Which record books diesel.
+    pub diesel_source: DieselSource,
     /// Machine kinds by lower-case name.
     pub machines: HashMap<String, ResolvedMachine>,
-    /// Segments by id (case-sensitive).
-    pub segments: HashMap<String, ResolvedSegment>,
-    /// Baseline, tCO2e: configured, else the sum of segment design CO2, else `None`.
+    /// Configured baseline, tCO2e (the report falls back to the design lines' sum).
     pub baseline_t: Option<f64>,
 }
 
@@ -274,17 +338,48 @@ impl Co2Config {
             }
         }
 
-        let transport_t_per_kg_km = match self.transport_kg_per_t_km {
-            Some(v) if !v.is_finite() || v < 0.0 => {
-                return Err(ConfigError::Range {
-                    field: "transport_kg_per_t_km".into(),
+        let mut transport_modes: BTreeMap<String, f64> = DEFAULT_TRANSPORT_MODES
+            .iter()
+            .map(|(m, v)| (m.to_string(), v * 1e-6))
+            .collect();
+        let non_negative = |field: String, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(ConfigError::Range {
+                    field,
                     value: v,
                     reason: "must be finite and >= 0",
                 })
             }
-            Some(v) => Some(v * 1e-3 / 1000.0),
-            None => None,
         };
+        if let Some(v) = self.transport_kg_per_t_km {
+            non_negative("transport_kg_per_t_km".into(), v)?;
+            transport_modes.insert("road".into(), v * 1e-6);
+        }
+        let mut seen_modes = std::collections::HashSet::new();
+        for m in &self.transport_modes {
+            let mode = m.mode.trim().to_lowercase();
+            non_negative(
+                format!("transport_modes `{}` kg_per_t_km", m.mode),
+                m.kg_per_t_km,
+            )?;
+            if mode.is_empty() {
+                return Err(ConfigError::Range {
+                    field: "transport_modes mode (empty)".into(),
+                    value: m.kg_per_t_km,
+                    reason: "the mode needs a name",
+                });
+            }
+            if !seen_modes.insert(mode.clone()) {
+                return Err(ConfigError::Duplicate {
+                    section: "transport_modes",
+                    name: m.mode.clone(),
+                });
+            }
+            // kgCO2e per t·km = 1e-3 t per 1000 kg·km = 1e-6 t per kg·km.
+            transport_modes.insert(mode, m.kg_per_t_km * 1e-6);
+        }
 
         let mut machines = HashMap::new();
         for m in &self.machinery {
@@ -314,6 +409,7 @@ impl Co2Config {
                 kind: m.kind.clone(),
                 fuel_rate_l_per_h: m.fuel_rate_l_per_h,
                 fuel_t_per_l,
+                diesel: fuel.item.eq_ignore_ascii_case("diesel"),
             };
             if machines.insert(m.kind.to_lowercase(), resolved).is_some() {
                 return Err(ConfigError::Duplicate {
@@ -323,52 +419,55 @@ impl Co2Config {
             }
         }
 
-        let mut segments = HashMap::new();
-        for s in &self.segments {
-            positive(
-                &format!("segments `{}` design_quantity", s.id),
-                s.design_quantity,
-            )?;
-            if !s.design_t.is_finite() {
-                return Err(ConfigError::Range {
-                    field: format!("segments `{}` design_t", s.id),
-                    value: s.design_t,
-                    reason: "must be finite",
-                });
-            }
-            let q =
-                Quantity::parse(s.design_quantity, &s.design_unit, &units).map_err(|source| {
-                    ConfigError::SegmentUnit {
-                        id: s.id.clone(),
-                        source,
-                    }
-                })?;
-            let resolved = ResolvedSegment {
-                config: s.clone(),
-                dimension: q.dimension,
-                design_base: q.base_value,
-            };
-            if segments.insert(s.id.clone(), resolved).is_some() {
+        let mut ids = std::collections::HashSet::new();
+        for seg in &self.segments {
+            if !ids.insert(seg.id.as_str()) {
                 return Err(ConfigError::Duplicate {
                     section: "segments",
-                    name: s.id.clone(),
+                    name: seg.id.clone(),
                 });
             }
         }
-        let design_sum: f64 = self.segments.iter().map(|s| s.design_t).sum();
-        let baseline_t = self
-            .baseline_t
-            .or((!self.segments.is_empty()).then_some(design_sum));
+
+        if let Some(b) = self.baseline_t {
+            if !b.is_finite() || b < 0.0 {
+                return Err(ConfigError::Range {
+                    field: "baseline_t".into(),
+                    value: b,
+                    reason: "must be finite and >= 0",
+                });
+            }
+        }
 
         Ok(Resolved {
             catalogue,
             units,
             labour_t_per_worker_s,
-            transport_t_per_kg_km,
+            labour_unit: self.labour_unit.clone(),
+            labour_kg_per_unit: self.labour_kg_per_unit,
+            transport_modes,
+            diesel_source: self.diesel_source,
             machines,
-            segments,
-            baseline_t,
+            baseline_t: self.baseline_t,
         })
+    }
+
+    /// The `[[co2.segments]]` as Eq. 32 design lines (the same input the IFC design model
+    /// gives the report).
+    pub fn design_lines(&self) -> Vec<crate::design::DesignLine> {
+        self.segments
+            .iter()
+            .map(|s| crate::design::DesignLine {
+                id: s.id.clone(),
+                item: s.item.clone().unwrap_or_default(),
+                quantity: s.design_quantity,
+                unit: s.design_unit.clone(),
+                name: s.name.clone(),
+                design_t: s.design_t,
+                transport_distance_km: s.transport_distance_km,
+                transport_mode: s.transport_mode.clone(),
+            })
+            .collect()
     }
 }
 

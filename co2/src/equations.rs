@@ -31,18 +31,19 @@ pub fn energy_t(t_per_base: f64, usage_count: f64, quantity_base: f64) -> f64 {
     t_per_base * usage_count.abs() * quantity_base
 }
 
-/// Eq. 32 term: CO2_m = CO2_d × X_m / X_d (design emission weighted by progress).
+/// Eq. 32 term: CO2_m = CO2_d × X_m / X_d (design emission weighted by progress). A parallel
+/// estimate: never part of [`Breakdown`] (see [`crate::design`]).
 pub fn progress_t(design_t: f64, progress_base: f64, design_base: f64) -> f64 {
     design_t * progress_base / design_base
 }
 
-/// The five parts of Eq. 26, tCO2e. Progress-weighted design emissions (Eq. 32) count as
-/// materials.
+/// The five parts of Eq. 26 and their total, tCO2e. Only Eq. 27–31 terms go in; Eq. 32 (the
+/// progress-based estimate) is reported apart and never added.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct Breakdown {
-    /// C_jc (Eq. 27) plus CO2_m of design segments (Eq. 32).
+    /// C_jc (Eq. 27).
     pub materials_t: f64,
-    /// C_ys (Eq. 28), including Table 1's given per-item totals.
+    /// C_ys (Eq. 28): M × D × e per transport row, e per mode.
     pub transport_t: f64,
     /// C_x (Eq. 29).
     pub labour_t: f64,
@@ -58,7 +59,7 @@ pub struct Breakdown {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Category {
-    /// C_jc and Eq. 32.
+    /// C_jc (Eq. 27).
     Materials,
     /// C_ys.
     Transport,

@@ -1,7 +1,8 @@
 //! The CO2 ledger: an append-only SQLite table of activity entries, idempotent by key.
 //!
 //! Each entry carries the site id, a source (`host`, `csv`, …), a key unique within
-//! (site, source), the activity (UTC µs time, kind, item, quantity, unit, distance, segment),
+//! (site, source), the activity (UTC µs time, kind, item, quantity, unit, distance, transport
+//! mode, segment and, for progress, who observed it),
 //! the time it was recorded and, for a correction, the id of the entry it supersedes.
 //! Recording the same key twice is a no-op, so replaying a recording or re-ingesting a CSV
 //! gives the same totals. Entries are never updated or deleted: a correction is a new entry
@@ -9,6 +10,10 @@
 //! correct the newest entry of the chain. Emissions are computed at report time from the
 //! stored activity with the config in force, so every total can be traced back to entries
 //! ([`crate::report::trace`]).
+//!
+//! Progress entries are observations of a state (built quantity X_m so far), not flows: the
+//! report takes the latest one per element at each period end ([`crate::design`]); they are
+//! never summed.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -17,6 +22,7 @@ use rusqlite::{params, Connection, OptionalExtension};
 use sha2::{Digest, Sha256};
 
 use crate::activity::{Activity, ActivityKind, CsvRow};
+use crate::design::{Progress, ProgressSource, ProgressValue};
 
 /// Errors of the ledger.
 #[derive(Debug, thiserror::Error)]
@@ -120,7 +126,31 @@ impl LiveActivity<'_> {
             quantity: Some(quantity),
             unit: unit.to_string(),
             distance_km: None,
+            mode: None,
             segment: None,
+            progress_source: None,
+        }
+    }
+}
+
+impl Progress {
+    /// The activity record a progress observation is stored as (kind `progress`, the element
+    /// in `segment`, a fraction as unit `fraction`).
+    pub fn activity(&self) -> Activity {
+        let (quantity, unit) = match &self.value {
+            ProgressValue::Built { value, unit } => (*value, unit.clone()),
+            ProgressValue::Fraction(f) => (*f, "fraction".to_string()),
+        };
+        Activity {
+            time_us: self.time_us,
+            kind: ActivityKind::Progress,
+            item: String::new(),
+            quantity: Some(quantity),
+            unit,
+            distance_km: None,
+            mode: None,
+            segment: Some(self.element.clone()),
+            progress_source: Some(self.source),
         }
     }
 }
@@ -173,6 +203,8 @@ CREATE TABLE IF NOT EXISTS entries (
     distance_km REAL,
     segment     TEXT,
     corrects    INTEGER REFERENCES entries(id),
+    mode        TEXT,
+    progress_source TEXT,
     recorded_us INTEGER NOT NULL,
     -- SHA-256(site_id, source, key) truncated to 128 bits: a compact unique index that makes
     -- (site, source, key) idempotent at a million rows.
@@ -182,11 +214,11 @@ CREATE INDEX IF NOT EXISTS entries_corrects ON entries(corrects) WHERE corrects 
 ";
 
 const INSERT: &str = "INSERT OR IGNORE INTO entries
-    (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid)
-    VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)";
+    (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid, mode, progress_source)
+    VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)";
 
 const SELECT_COLUMNS: &str =
-    "e.id, e.site_id, e.source, e.key, e.time_us, e.kind, e.item, e.quantity, e.unit, e.distance_km, e.segment, e.corrects, e.recorded_us";
+    "e.id, e.site_id, e.source, e.key, e.time_us, e.kind, e.item, e.quantity, e.unit, e.distance_km, e.segment, e.corrects, e.recorded_us, e.mode, e.progress_source";
 
 fn now_us() -> i64 {
     chrono::Utc::now().timestamp_micros()
@@ -228,6 +260,19 @@ fn content_digest(activity: &Activity) -> [u8; 16] {
             .to_le_bytes(),
     );
     h.update(activity.segment.as_deref().unwrap_or("").as_bytes());
+    // Added with transport modes and progress sources: hashed only when present (and the
+    // source only when not the CSV default), so keys of rows without them are unchanged.
+    if let Some(mode) = &activity.mode {
+        h.update(b"\0mode\0");
+        update_lowercase(&mut h, mode);
+    }
+    if let Some(src) = activity
+        .progress_source
+        .filter(|s| *s != ProgressSource::Activity)
+    {
+        h.update(b"\0progress_source\0");
+        h.update(src.name().as_bytes());
+    }
     let digest = h.finalize();
     let mut out = [0u8; 16];
     out.copy_from_slice(&digest[..16]);
@@ -295,12 +340,33 @@ impl Ledger {
         if conn.prepare("SELECT uid FROM entries LIMIT 0").is_err() {
             return Err(LedgerError::OldSchema);
         }
+        // Files made before transport modes and progress sources: add the two columns
+        // (NULL in old rows, which is what those rows meant).
+        if conn.prepare("SELECT mode FROM entries LIMIT 0").is_err() {
+            conn.execute_batch(
+                "ALTER TABLE entries ADD COLUMN mode TEXT;
+                 ALTER TABLE entries ADD COLUMN progress_source TEXT;",
+            )
+            .map_err(sql("add mode and progress_source columns"))?;
+        }
         Ok(Ledger { conn })
     }
 
     /// Records one live measurement; `Ok(false)` if its key was already recorded.
     pub fn record_live(&self, live: &LiveActivity<'_>) -> Result<bool, LedgerError> {
         self.record(live.site_id, live.source, live.key, &live.activity())
+    }
+
+    /// Records one progress observation (a state: the latest per element counts) under
+    /// (site, source, key); `Ok(false)` if already recorded.
+    pub fn record_progress(
+        &self,
+        site_id: &str,
+        source: &str,
+        key: &str,
+        progress: &Progress,
+    ) -> Result<bool, LedgerError> {
+        self.record(site_id, source, key, &progress.activity())
     }
 
     /// Records one activity under (site, source, key); `Ok(false)` if already recorded.
@@ -374,6 +440,8 @@ impl Ledger {
                 item: texts.id(&activity.item),
                 unit: texts.id(&activity.unit),
                 segment: activity.segment.as_deref().map(|s| texts.id(s)),
+                mode: activity.mode.as_deref().map(|s| texts.id(s)),
+                progress_source: activity.progress_source,
             });
         }
         drop(seen);
@@ -519,8 +587,8 @@ impl Ledger {
             .conn
             .prepare_cached(
                 // `+site_id`: a plain table scan in rowid order, not an index walk plus sort.
-                "SELECT id, time_us, kind, item, quantity, unit, distance_km, segment FROM entries
-                 WHERE +site_id = ?1 ORDER BY id",
+                "SELECT id, time_us, kind, item, quantity, unit, distance_km, segment, mode,
+                 progress_source FROM entries WHERE +site_id = ?1 ORDER BY id",
             )
             .map_err(sql("prepare select"))?;
         let mut rows = stmt.query([site_id]).map_err(sql("select"))?;
@@ -546,7 +614,9 @@ impl Ledger {
                 quantity: row.get(4).map_err(get)?,
                 unit: row.get(5).map_err(get)?,
                 distance_km: row.get(6).map_err(get)?,
+                mode: row.get(8).map_err(get)?,
                 segment: row.get(7).map_err(get)?,
+                progress_source: stored_source(id, row.get(9).map_err(get)?)?,
             };
             f(id, activity)?;
         }
@@ -665,19 +735,20 @@ fn hash_rows(activities: &[&Activity], uid_prefix: &Sha256) -> Vec<([u8; 16], [u
     })
 }
 
-/// Rows per multi-row `INSERT` of a bulk ingest: 64 × 9 + 3 = 579 parameters, under the
+/// Rows per multi-row `INSERT` of a bulk ingest: 64 × 11 + 3 = 707 parameters, under the
 /// 999 of the most restrictive SQLite builds; per-statement overhead drops ~64-fold.
 const ROWS_PER_INSERT: usize = 64;
 
 /// Parameters per row of [`bulk_insert_sql`] (site, source and recorded time are shared).
-const PARAMS_PER_ROW: usize = 9;
+const PARAMS_PER_ROW: usize = 11;
 
 /// `INSERT OR IGNORE` of `rows` rows: ?1 site, ?2 source, ?3 recorded_us shared by all
-/// rows; then per row key, time_us, kind, item, quantity, unit, distance_km, segment, uid.
+/// rows; then per row key, time_us, kind, item, quantity, unit, distance_km, segment, uid,
+/// mode, progress_source.
 fn bulk_insert_sql(rows: usize) -> String {
     let mut sql = String::from(
         "INSERT OR IGNORE INTO entries
-        (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid)
+        (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid, mode, progress_source)
         VALUES ",
     );
     for row in 0..rows {
@@ -686,7 +757,7 @@ fn bulk_insert_sql(rows: usize) -> String {
             sql.push(',');
         }
         sql.push_str(&format!(
-            "(?1, ?2, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, NULL, ?3, ?{})",
+            "(?1, ?2, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, NULL, ?3, ?{}, ?{}, ?{})",
             b,
             b + 1,
             b + 2,
@@ -695,7 +766,9 @@ fn bulk_insert_sql(rows: usize) -> String {
             b + 5,
             b + 6,
             b + 7,
-            b + 8
+            b + 8,
+            b + 9,
+            b + 10
         ));
     }
     sql
@@ -736,6 +809,8 @@ impl BulkRows<'_, '_> {
                 stmt.raw_bind_parameter(b + 6, p.distance_km)?;
                 stmt.raw_bind_parameter(b + 7, p.segment.map(|s| self.texts.text(s)))?;
                 stmt.raw_bind_parameter(b + 8, &p.uid.to_be_bytes()[..])?;
+                stmt.raw_bind_parameter(b + 9, p.mode.map(|s| self.texts.text(s)))?;
+                stmt.raw_bind_parameter(b + 10, p.progress_source.map(ProgressSource::name))?;
             }
             stmt.raw_execute()
         };
@@ -759,6 +834,8 @@ struct Pending {
     item: u32,
     unit: u32,
     segment: Option<u32>,
+    mode: Option<u32>,
+    progress_source: Option<ProgressSource>,
 }
 
 /// Distinct texts of a batch (items, units, segments repeat across rows), by id.
@@ -855,7 +932,9 @@ fn insert_with_uid(
         a.segment,
         corrects,
         recorded_us,
-        &uid[..]
+        &uid[..],
+        a.mode,
+        a.progress_source.map(ProgressSource::name)
     ])
     .map_err(sql("insert"))
 }
@@ -885,9 +964,21 @@ fn entry_from_row(row: &rusqlite::Row<'_>) -> Result<Entry, LedgerError> {
             quantity: row.get(7).map_err(get)?,
             unit: row.get(8).map_err(get)?,
             distance_km: row.get(9).map_err(get)?,
+            mode: row.get(13).map_err(get)?,
             segment: row.get(10).map_err(get)?,
+            progress_source: stored_source(id, row.get(14).map_err(get)?)?,
         },
     })
+}
+
+/// A stored progress source (`activity`, `cameras` or NULL).
+fn stored_source(id: i64, text: Option<String>) -> Result<Option<ProgressSource>, LedgerError> {
+    match text {
+        None => Ok(None),
+        Some(t) => ProgressSource::parse(&t)
+            .map(Some)
+            .ok_or(LedgerError::StoredKind { id, kind: t }),
+    }
 }
 
 #[cfg(test)]
@@ -923,7 +1014,9 @@ mod tests {
             quantity,
             unit: unit.to_string(),
             distance_km,
+            mode: None,
             segment: segment.map(str::to_string),
+            progress_source: None,
         };
         let steel = activity(
             1_772_323_200_000_000,
@@ -1011,11 +1104,17 @@ mod tests {
                 Some(35.0),
                 None,
             ),
-            (ActivityKind::Transport, "Portland cement", "", None, None),
+            (
+                ActivityKind::Transport,
+                "Portland cement",
+                "kg",
+                Some(12.0),
+                None,
+            ),
             (ActivityKind::Labour, "worker", "worker-h", None, None),
             (ActivityKind::Machinery, "excavator", "h", None, None),
             (ActivityKind::Energy, "Electricity", "kWh", None, None),
-            (ActivityKind::Energy, "Diesel", "L", None, None),
+            (ActivityKind::Energy, "Electricity", "MWh", None, None),
             (ActivityKind::Progress, "", "m3", None, Some("foundation")),
             (ActivityKind::Material, "Béton prêt", "m3", None, None),
         ];
@@ -1035,18 +1134,23 @@ mod tests {
                     quantity: (!unit.is_empty()).then_some(0.5 + (i % 5) as f64),
                     unit: unit.to_string(),
                     distance_km,
+                    mode: (kind == ActivityKind::Transport).then(|| "road".to_string()),
                     segment: segment.map(str::to_string),
+                    progress_source: (kind == ActivityKind::Progress)
+                        .then_some(ProgressSource::Activity),
                 }
             })
             .chain(std::iter::repeat_n(
                 Activity {
                     time_us: 1_772_323_200_000_000,
                     kind: ActivityKind::Energy,
-                    item: "Diesel".into(),
+                    item: "Electricity".into(),
                     quantity: Some(20.0),
-                    unit: "L".into(),
+                    unit: "kWh".into(),
                     distance_km: None,
+                    mode: None,
                     segment: None,
+                    progress_source: None,
                 },
                 4,
             ))
@@ -1071,15 +1175,15 @@ mod tests {
             }],
             segments: vec![crate::SegmentConfig {
                 id: "foundation".into(),
-                design_t: 40.0,
+                design_t: Some(40.0),
                 design_quantity: 200.0,
                 design_unit: "m3".into(),
-                min_in_site_m: None,
-                max_in_site_m: None,
+                ..crate::SegmentConfig::default()
             }],
             ..crate::Co2Config::default()
         };
-        crate::Report::build(ledger, &config, "s1", crate::PeriodSpec::days(7)).unwrap()
+        let lines = config.design_lines();
+        crate::Report::build(ledger, &config, &lines, "s1", crate::PeriodSpec::days(7)).unwrap()
     }
 
     fn assert_same_report(a: &crate::Report, b: &crate::Report) {
@@ -1088,13 +1192,13 @@ mod tests {
         let rows = a
             .periods
             .iter()
-            .map(|p| (p.start.as_str(), &p.breakdown))
-            .chain([("total", &a.total)]);
+            .map(|p| (p.start.as_str(), &p.eq26))
+            .chain([("total", &a.eq26.total)]);
         let other = b
             .periods
             .iter()
-            .map(|p| (p.start.as_str(), &p.breakdown))
-            .chain([("total", &b.total)]);
+            .map(|p| (p.start.as_str(), &p.eq26))
+            .chain([("total", &b.eq26.total)]);
         for ((start_a, x), (start_b, y)) in rows.zip(other) {
             assert_eq!(start_a, start_b);
             for (u, v) in [
@@ -1137,9 +1241,9 @@ mod tests {
         assert_eq!(strip(&bulk), strip(&reference));
         let report = report_of(&bulk);
         assert!(
-            report.total.total_t > 0.0
-                && report.total.machinery_t > 0.0
-                && report.total.transport_t > 0.0
+            report.eq26.total.total_t > 0.0
+                && report.eq26.total.machinery_t > 0.0
+                && report.eq26.total.transport_t > 0.0
         );
         assert_same_report(&report, &report_of(&reference));
         // Idempotent within the bulk path and across paths (ledger files written before the
@@ -1178,7 +1282,9 @@ mod tests {
                 quantity: Some((i % 2) as f64),
                 unit: "kWh".into(),
                 distance_km: None,
+                mode: None,
                 segment: None,
+                progress_source: None,
             })
             .collect();
         let reference = Ledger::open_in_memory().unwrap();

@@ -1,11 +1,15 @@
 //! CO2 accounting of S0 §2 (Eq. 26–32) with the factors of S0 Table 1: a factor catalogue,
-//! typed quantities, activity records (CSV and live), an idempotent SQLite ledger and period
-//! reports (JSON, CSV, SVG/PNG charts).
+//! typed quantities, activity records (CSV and live), progress observations, an idempotent
+//! SQLite ledger and period reports (JSON, CSV, SVG/PNG charts).
+//!
+//! Two figures, never summed: Eq. 26 (C_js, the activity-based account of materials,
+//! transport, labour, machinery and energy, Eq. 27–31) and Eq. 32 (CO2_md, the progress-based
+//! estimate from design emissions, which already contain what Eq. 27–31 count).
 //!
 //! Modules: [`units`] (typed quantities), [`catalogue`] (S0 Table 1 + site factors),
 //! [`config`] (the `[co2]` section of site.toml), [`equations`] (Eq. 26–32), [`activity`]
-//! (records, CSV, evaluation), [`ledger`] (SQLite), [`report`] (periods, EN 15978, trace),
-//! [`chart`] (SVG and PNG).
+//! (records, CSV, evaluation), [`design`] (Eq. 32 design lines and progress), [`ledger`]
+//! (SQLite), [`report`] (periods, EN 15978, trace), [`chart`] (SVG and PNG via `plotters`).
 //!
 //! # Live activity API (for the host)
 //! ```no_run
@@ -29,24 +33,31 @@
 //!     time_us: 1_797_156_000_000_000,
 //!     kind: LiveKind::Machinery { kind: "excavator", operating_seconds: 60.0 },
 //! })?;
-//! let report = Report::build(&ledger, &config, "chengbei-110kv", PeriodSpec::seconds(10))?;
-//! println!("{} tCO2e", report.total.total_t);
+//! let design = config.design_lines(); // or lines from the design model
+//! let report = Report::build(&ledger, &config, &design, "chengbei-110kv", PeriodSpec::seconds(10))?;
+//! println!("Eq. 26: {} tCO2e, Eq. 32: {} tCO2e", report.eq26.total.total_t, report.eq32.total_t);
 //! # Ok(()) }
 //! ```
 //! Labour is worker-time: worker-seconds are converted to the configured labour unit
 //! (`labour_unit`, default `worker-day` of `worker_day_hours` = 8 h) and multiplied by
-//! `labour_kg_per_unit` (S0: 0.95 kg). So one worker present for 8 h = 0.95 kgCO2e, and a
+//! `labour_kg_per_unit` (S0: 0.95 kg). S0 gives 0.95 kgCO2 per "unit" without defining the
+//! unit; the 8-h worker-day is this project's reading (every report says so). So one worker present for 8 h = 0.95 kgCO2e, and a
 //! 60 s scenario with 6 workers is 360 worker-s = 0.0125 worker-day = 1.19e-5 tCO2e.
 //! Machinery is operating seconds × the kind's `fuel_rate_l_per_h` × the fuel's factor
 //! (diesel 3.15 tCO2/t at 0.835 kg/L = 2.630 kgCO2e/L). A machine kind missing from
 //! `[[co2.machinery]]` is an error at report time naming the entry (never a guessed rate).
 //!
-//! [`estimate_live_t`] computes the same figure without a ledger (the simulator's truth).
+//! With `diesel_source = "energy"` machine hours of diesel machines are not booked (diesel
+//! comes from energy rows instead).
+//!
+//! [`estimate_live_t`] computes the same figure without a ledger (the simulator's truth): the
+//! live part of Eq. 26 only (labour + machinery), never Eq. 32.
 
 pub mod activity;
 pub mod catalogue;
 pub mod chart;
 pub mod config;
+pub mod design;
 pub mod equations;
 pub mod ledger;
 pub mod report;
@@ -56,10 +67,14 @@ use std::borrow::Borrow;
 
 pub use activity::{Activity, ActivityKind, CsvError, EvalError};
 pub use catalogue::{Catalogue, CatalogueError, Factor};
-pub use config::{Co2Config, ConfigError, FactorConfig, MachineKind, SegmentConfig};
+pub use config::{
+    Co2Config, ConfigError, DieselSource, FactorConfig, MachineKind, SegmentConfig,
+    TransportModeConfig,
+};
+pub use design::{DesignError, DesignLine, Progress, ProgressSource, ProgressValue};
 pub use equations::{Breakdown, Category};
 pub use ledger::{Entry, IngestSummary, Ledger, LedgerError, LiveActivity, LiveKind};
-pub use report::{trace, PeriodSpec, Report, ReportError};
+pub use report::{trace, Eq26Report, Eq32Report, PeriodSpec, Report, ReportError};
 
 /// Errors of [`estimate_live_t`].
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -83,9 +98,11 @@ pub enum EstimateError {
     },
 }
 
-/// tCO2e of live activity — labour (Eq. 29) plus machinery (Eq. 30) — with the same factors
-/// the ledger's reports use: `worker_seconds` summed over workers, and operating seconds per
-/// machine kind (any map or list of `(kind, seconds)`, e.g. `&HashMap<String, f64>`).
+/// tCO2e of live activity — labour (Eq. 29) plus machinery (Eq. 30), the live part of Eq. 26
+/// — with the same factors the ledger's reports use: `worker_seconds` summed over workers,
+/// and operating seconds per machine kind (any map or list of `(kind, seconds)`, e.g.
+/// `&HashMap<String, f64>`). Diesel machines count nothing when the site books diesel from
+/// energy rows (`diesel_source = "energy"`), as the live ledger then does not book them.
 pub fn estimate_live_t<I, K, V>(
     worker_seconds: f64,
     machine_seconds_by_kind: I,
@@ -120,6 +137,9 @@ where
             .ok_or_else(|| EstimateError::UnknownMachine {
                 kind: kind.to_string(),
             })?;
+        if machine.diesel && resolved.diesel_source == DieselSource::Energy {
+            continue;
+        }
         t += equations::machinery_t(
             machine.fuel_rate_l_per_h,
             machine.fuel_t_per_l,
@@ -166,6 +186,17 @@ mod tests {
     }
 
     #[test]
+    fn diesel_machines_count_nothing_live_when_diesel_comes_from_energy_rows() {
+        let cfg = Co2Config {
+            diesel_source: DieselSource::Energy,
+            ..config()
+        };
+        // Only labour: 8 h × 3600 worker-s = 1 worker-day = 0.95 kg.
+        let t = estimate_live_t(8.0 * 3600.0, [("excavator", 3600.0)], &cfg).unwrap();
+        assert!((t - 0.95e-3).abs() < 1e-15, "{t}");
+    }
+
+    #[test]
     fn estimate_equals_ledger_report() {
         let ledger = Ledger::open_in_memory().unwrap();
         ledger
@@ -191,9 +222,9 @@ mod tests {
                 },
             })
             .unwrap();
-        let report = Report::build(&ledger, &config(), "s", PeriodSpec::seconds(60)).unwrap();
+        let report = Report::build(&ledger, &config(), &[], "s", PeriodSpec::seconds(60)).unwrap();
         let estimate = estimate_live_t(360.0, [("excavator", 60.0)], &config()).unwrap();
-        assert!((report.total.total_t - estimate).abs() < 1e-15);
+        assert!((report.eq26.total.total_t - estimate).abs() < 1e-15);
         assert_eq!(report.periods.len(), 1);
     }
 }
