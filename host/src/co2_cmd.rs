@@ -1,6 +1,7 @@
 //! `host co2 …`: ingest activity CSVs into the CO2 ledger, print period reports against the
-//! design baseline (JSON, CSV, SVG/PNG chart), list the entries behind a total, and append
-//! corrections. The accounting itself lives in the `co2` crate.
+//! design baseline (JSON, CSV, SVG/PNG chart) with Eq. 26 (activity-based) and Eq. 32
+//! (progress-based estimate over the `[[co2.segments]]` design lines) side by side, list the
+//! entries behind a total, and append corrections. The accounting lives in the `co2` crate.
 
 use std::fs::File;
 use std::io::BufReader;
@@ -20,8 +21,8 @@ pub struct Args {
 
 #[derive(Debug, clap::Subcommand)]
 enum Co2Command {
-    /// Report per period: materials, transport, labour, machinery, energy, total (tCO2e),
-    /// cumulative and baseline.
+    /// Report per period: Eq. 26 (materials, transport, labour, machinery, energy, total,
+    /// tCO2e) and, beside it, the Eq. 32 estimate; cumulative and baseline.
     Report(ReportArgs),
     /// Ingest activity CSVs into a ledger file (idempotent: the same rows twice count once).
     Ingest(IngestArgs),
@@ -37,7 +38,7 @@ struct Source {
     /// Site file (site.toml) with the `[co2]` section.
     #[arg(long)]
     site: PathBuf,
-    /// Activity CSV(s): `time,kind,item,quantity,unit,distance_km,segment`.
+    /// Activity CSV(s): `time,kind,item,quantity,unit,distance_km,mode,segment`.
     #[arg(long, num_args = 1..)]
     activity: Vec<PathBuf>,
     /// Ledger file (SQLite); the CSVs are ingested into it first. Default: in memory.
@@ -78,7 +79,7 @@ struct ReportArgs {
     /// Write the report as CSV to this file (`-` for stdout).
     #[arg(long)]
     csv: Option<PathBuf>,
-    /// Draw the chart to this file (`.svg`, or `.png` without text).
+    /// Draw the chart to this file (`.svg` or `.png`).
     #[arg(long)]
     chart: Option<PathBuf>,
 }
@@ -200,8 +201,10 @@ fn report(a: ReportArgs) -> anyhow::Result<()> {
     let site = load_site(&a.source.site)?;
     let ledger = load(&site, &a.source.activity, a.source.ledger.as_deref())?;
     let spec = spec(&a.periods)?;
-    let report = Report::build(&ledger, &site.co2, &site.site.id, spec)
-        .context("building the CO2 report")?;
+    // Eq. 32 design lines from [[co2.segments]]; the design model will supply them later.
+    let design = site.co2.design_lines();
+    let report = Report::build(&ledger, &site.co2, &design, &site.site.id, spec)
+        .with_context(|| format!("building the CO2 report of {}", site.source.display()))?;
     let mut wrote = false;
     if let Some(path) = &a.csv {
         if path.as_os_str() == "-" {
@@ -219,7 +222,7 @@ fn report(a: ReportArgs) -> anyhow::Result<()> {
     }
     if let Some(path) = &a.chart {
         let title = format!(
-            "CO2 of {} per period, cumulative and baseline (tCO2e)",
+            "CO2 of {}: Eq. 26 per period and cumulative, Eq. 32 estimate, baseline (tCO2e)",
             if site.site.name.is_empty() {
                 &site.site.id
             } else {
@@ -267,7 +270,7 @@ fn trace(a: TraceArgs) -> anyhow::Result<()> {
     };
     let traced = co2::trace(&ledger, &site.co2, &site.site.id, spec, period, category)
         .context("tracing the CO2 report")?;
-    println!("period,entry,source,key,time,kind,item,quantity,unit,distance_km,segment,corrects,category,t,basis");
+    println!("period,entry,source,key,time,kind,item,quantity,unit,distance_km,mode,segment,corrects,category,t,basis");
     let mut sum = 0.0;
     for t in &traced {
         let e = &t.entry;
@@ -275,7 +278,7 @@ fn trace(a: TraceArgs) -> anyhow::Result<()> {
         sum += t.emission.t;
         let opt = |v: Option<f64>| v.map(|v| v.to_string()).unwrap_or_default();
         println!(
-            "T{},{},{},{},{},{},{},{},{},{},{},{},{},{:.6},\"{}\"",
+            "T{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.6},\"{}\"",
             t.period + 1,
             e.id,
             e.source,
@@ -286,6 +289,7 @@ fn trace(a: TraceArgs) -> anyhow::Result<()> {
             opt(a.quantity),
             a.unit,
             opt(a.distance_km),
+            a.mode.as_deref().unwrap_or(""),
             a.segment.as_deref().unwrap_or(""),
             e.corrects.map(|c| c.to_string()).unwrap_or_default(),
             t.emission.category.name(),

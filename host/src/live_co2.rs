@@ -4,7 +4,13 @@
 //! dashboard's `/api/co2` is the ledger's period report — every total traceable to entries.
 //!
 //! Activity records from supervisors (the CSV of `host co2`) can be ingested into the same
-//! ledger at start-up, so the live view shows materials, transport and energy too.
+//! ledger at start-up, so the live view shows materials, transport and energy too. The report
+//! carries Eq. 26 (these records) and, apart, the Eq. 32 estimate over the design lines
+//! (`[[co2.segments]]` by default; [`LiveCo2::set_design_lines`] for the design model) from
+//! the progress observations in the ledger ([`LiveCo2::record_progress`]).
+//!
+//! With `[co2] diesel_source = "energy"` machine hours of diesel machines are not booked
+//! (diesel then comes from energy rows), so diesel is never counted twice.
 
 use crate::snapshot::Activity;
 use crate::HostHandle;
@@ -51,6 +57,11 @@ pub struct LiveCo2 {
     config: co2::Co2Config,
     site_id: String,
     period: co2::PeriodSpec,
+    /// Eq. 32 design lines.
+    design: Vec<co2::DesignLine>,
+    /// Machine kinds (lower case) whose hours are not booked: diesel machines when the site
+    /// books diesel from energy rows.
+    unbooked_kinds: std::collections::HashSet<String>,
     /// Cumulative activity already recorded.
     recorded_worker_s: f64,
     recorded_machine_s: BTreeMap<String, f64>,
@@ -68,11 +79,23 @@ impl std::fmt::Debug for LiveCo2 {
 impl LiveCo2 {
     /// A live ledger for `site`, reporting in periods of `period`.
     pub fn new(site: &site::SiteConfig, ledger: co2::Ledger, period: co2::PeriodSpec) -> Self {
+        // A config that does not resolve books every kind; the report then names the error.
+        let unbooked_kinds = match site.co2.resolve() {
+            Ok(r) if r.diesel_source == co2::DieselSource::Energy => r
+                .machines
+                .iter()
+                .filter(|(_, m)| m.diesel)
+                .map(|(k, _)| k.clone())
+                .collect(),
+            _ => Default::default(),
+        };
         Self {
             ledger,
             config: site.co2.clone(),
             site_id: site.site.id.clone(),
             period,
+            design: site.co2.design_lines(),
+            unbooked_kinds,
             recorded_worker_s: 0.0,
             recorded_machine_s: BTreeMap::new(),
         }
@@ -112,6 +135,9 @@ impl LiveCo2 {
             self.recorded_worker_s = activity.worker_seconds;
         }
         for (kind, total_s) in &activity.machine_operating_seconds {
+            if self.unbooked_kinds.contains(&kind.trim().to_lowercase()) {
+                continue;
+            }
             let done = self.recorded_machine_s.get(kind).copied().unwrap_or(0.0);
             let delta = total_s - done;
             if delta > 0.0 {
@@ -132,11 +158,29 @@ impl LiveCo2 {
         Ok(())
     }
 
-    /// The period report over everything in the ledger.
+    /// Replaces the Eq. 32 design lines (e.g. with lines from the design model).
+    pub fn set_design_lines(&mut self, lines: Vec<co2::DesignLine>) {
+        self.design = lines;
+    }
+
+    /// Records a progress observation (a state; the latest per element counts) under `key`
+    /// (`Ok(false)` if already recorded).
+    pub fn record_progress(
+        &self,
+        key: &str,
+        progress: &co2::Progress,
+    ) -> Result<bool, LiveCo2Error> {
+        Ok(self
+            .ledger
+            .record_progress(&self.site_id, "host", key, progress)?)
+    }
+
+    /// The period report over everything in the ledger: Eq. 26 and, apart, Eq. 32.
     pub fn report(&self) -> Result<co2::Report, LiveCo2Error> {
         Ok(co2::Report::build(
             &self.ledger,
             &self.config,
+            &self.design,
             &self.site_id,
             self.period,
         )?)
@@ -233,11 +277,68 @@ fuel = "Diesel"
         let report = live.report().unwrap();
         let expected = co2::estimate_live_t(120.0, [("excavator", 10.0)], &site.co2).unwrap();
         assert!(
-            (report.total.total_t - expected).abs() < 1e-12,
+            (report.eq26.total.total_t - expected).abs() < 1e-12,
             "{} vs {expected}",
-            report.total.total_t
+            report.eq26.total.total_t
         );
         assert_eq!(report.baseline_t, Some(1.0));
         assert_eq!(report.periods.len(), 2, "20 s of activity in 10 s periods");
+    }
+
+    #[test]
+    fn diesel_from_energy_rows_leaves_diesel_machine_hours_unbooked() {
+        let text = r#"
+[site]
+id = "t"
+origin_lat_deg = 0.0
+origin_lon_deg = 0.0
+[co2]
+diesel_source = "energy"
+[[co2.machinery]]
+kind = "excavator"
+fuel_rate_l_per_h = 18.0
+[[co2.segments]]
+id = "pad"
+design_t = 10.0
+design_quantity = 4.0
+design_unit = "m3"
+"#;
+        let site = site::SiteConfig::from_str(text, "test.toml").unwrap();
+        let mut live = LiveCo2::new(
+            &site,
+            co2::Ledger::open_in_memory().unwrap(),
+            co2::PeriodSpec::seconds(10),
+        );
+        let mut machines = BTreeMap::new();
+        machines.insert("excavator".to_string(), 3600.0);
+        let activity = Activity {
+            since_us: 0,
+            worker_seconds: 8.0 * 3600.0,
+            machine_operating_seconds: machines,
+        };
+        live.update(&activity, 1_000_000).unwrap();
+        // Progress from the cameras: 1 m³ of 4 m³ → Eq. 32 = 10 × 1/4 = 2.5 t, apart from Eq. 26.
+        let progress = co2::Progress {
+            element: "pad".into(),
+            value: co2::ProgressValue::Built {
+                value: 1.0,
+                unit: "m3".into(),
+            },
+            time_us: 2_000_000,
+            source: co2::ProgressSource::Cameras,
+        };
+        assert!(live.record_progress("progress/pad/2", &progress).unwrap());
+        let report = live.report().unwrap();
+        // Only labour is booked: 1 worker-day × 0.95 kg; the excavator's diesel is not.
+        assert!((report.eq26.total.total_t - 0.95e-3).abs() < 1e-15);
+        assert_eq!(report.eq26.total.machinery_t, 0.0);
+        let estimate =
+            co2::estimate_live_t(8.0 * 3600.0, [("excavator", 3600.0)], &site.co2).unwrap();
+        assert!((report.eq26.total.total_t - estimate).abs() < 1e-15);
+        assert!((report.eq32.total_t - 2.5).abs() < 1e-12);
+        assert_eq!(
+            report.eq32.elements[0].progress_source,
+            Some(co2::ProgressSource::Cameras)
+        );
     }
 }

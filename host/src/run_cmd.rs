@@ -181,8 +181,8 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
     live.record_now(&handle);
     match crate::dashboard::Co2Source::report(&live) {
         Ok(r) => println!(
-            "host: live activity {:.0} worker-s, CO2 {:.4} tCO2e",
-            snap.activity.worker_seconds, r.total.total_t
+            "host: live activity {:.0} worker-s, CO2 (Eq. 26) {:.4} tCO2e",
+            snap.activity.worker_seconds, r.eq26.total.total_t
         ),
         Err(e) => println!("host: CO2 report unavailable: {e}"),
     }

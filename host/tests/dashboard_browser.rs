@@ -1,8 +1,9 @@
 //! The dashboard in a real browser: headless Chromium driven over WebDriver (Debian
 //! packages `chromium` and `chromium-driver`, installed by `scripts/setup-system`). Two boxes
 //! stream over 127.0.0.1 to a real host; a third never connects and the second reports its
-//! IR camera failed. The page must show the tracks `/api/tracks` holds, the CO2 total
-//! `/api/co2` gives, and the dead cameras as dead. Screenshots go to
+//! IR camera failed. The page must show the tracks `/api/tracks` holds, the CO2 figures
+//! `/api/co2` gives (Eq. 26 total and its five parts, the Eq. 32 estimate, with their labels and
+//! units), and the dead cameras as dead. Screenshots (the page, and the CO2 panel alone) go to
 //! `target/test-artifacts/`.
 
 mod common;
@@ -131,11 +132,18 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
     let t0 = 1_797_000_000_000_000u64;
     let clock = Arc::new(TestClock(AtomicU64::new(t0)));
     let shared: SharedClock = clock.clone();
-    let site = site_config(3, "[co2]\nbaseline_t = 40.0\n");
+    // One design element for Eq. 32: 40 m³ of C30 → CO2_d = 40 × 0.175 = 7 t.
+    let site = site_config(
+        3,
+        "[co2]\nbaseline_t = 40.0\n[[co2.segments]]\nid = \"pad\"\nitem = \"Concrete C30\"\ndesign_quantity = 40.0\ndesign_unit = \"m3\"\n",
+    );
     let csv = std::env::temp_dir().join(format!("sv-dash-{}.csv", std::process::id()));
     std::fs::write(
         &csv,
-        "time,kind,item,quantity,unit,distance_km,segment\n2026-12-13T08:00:00Z,material,Hot rolled carbon steel beam,10,t,,\n",
+        "time,kind,item,quantity,unit,distance_km,mode,segment\n\
+         2026-12-13T08:00:00Z,material,Hot rolled carbon steel beam,10,t,,,\n\
+         2026-12-13T08:00:00Z,transport,Hot rolled carbon steel beam,10,t,100,road,\n\
+         2026-12-13T08:30:00Z,progress,,10,m3,,,pad\n",
     )
     .unwrap();
 
@@ -245,11 +253,16 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
     api_ids.sort();
     assert_eq!(api_ids.len(), 2, "two workers tracked: {api_tracks}");
     let api_co2 = get_json(&format!("{base}/api/co2"));
-    let api_total = api_co2["total"]["total_t"].as_f64().unwrap();
+    let api_total = api_co2["eq26"]["total_t"].as_f64().unwrap();
+    // 10 t of beam = 23.80 t (Eq. 27) + 10 t × 100 km × 0.0903 kg/t·km = 0.0903 t (Eq. 28,
+    // default road factor) + a little labour from the tracked workers.
     assert!(
-        (api_total - 23.8).abs() < 0.01,
-        "10 t of steel beam = 23.80 t plus a little labour: {api_total}"
+        (api_total - 23.8903).abs() < 0.01,
+        "Eq. 26 = materials + transport + a little labour: {api_total}"
     );
+    // Eq. 32: 10 of 40 m³ built → 7 t × 0.25 = 1.75 t, apart from Eq. 26.
+    let api_eq32 = api_co2["eq32"]["total_t"].as_f64().unwrap();
+    assert!((api_eq32 - 1.75).abs() < 1e-9, "Eq. 32: {api_eq32}");
 
     // Drive the page.
     let caps = json!({"capabilities": {"alwaysMatch": {"browserName": "chrome", "goog:chromeOptions": {
@@ -297,11 +310,67 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
         page_ids, api_ids,
         "the map shows exactly the tracks /api/tracks holds"
     );
-    let page_total = exec("return document.getElementById('co2-total').textContent;");
+    // The page may have redrawn since /api/co2 was read; the clock is frozen, so the live
+    // ledger no longer changes: read /api/co2 again for the figures the page shows now.
+    let api_co2 = get_json(&format!("{base}/api/co2"));
+    let text_of = |id: &str| {
+        exec(&format!(
+            "return document.getElementById('{id}').textContent;"
+        ))
+        .as_str()
+        .unwrap_or_default()
+        .to_string()
+    };
     assert_eq!(
-        page_total.as_str().unwrap(),
-        format!("{api_total:.4}"),
-        "CO2 total on the page = /api/co2"
+        text_of("co2-eq26-total"),
+        format!("{:.4}", api_co2["eq26"]["total_t"].as_f64().unwrap()),
+        "Eq. 26 total on the page = /api/co2"
+    );
+    assert_eq!(
+        text_of("co2-eq32-total"),
+        format!("{:.4}", api_co2["eq32"]["total_t"].as_f64().unwrap()),
+        "Eq. 32 total on the page = /api/co2"
+    );
+    let parts = exec("return [...document.querySelectorAll('#co2-breakdown tbody tr')].map(r => [r.dataset.key, r.lastChild.textContent]);");
+    let parts = parts.as_array().unwrap();
+    assert_eq!(parts.len(), 6, "five parts and the total: {parts:?}");
+    for part in parts {
+        let key = part[0].as_str().unwrap();
+        assert_eq!(
+            part[1].as_str().unwrap(),
+            format!("{:.4}", api_co2["eq26"][key].as_f64().unwrap()),
+            "{key} on the page = /api/co2"
+        );
+    }
+    // Labels a site manager needs: units, both equations named, the labour reading.
+    let panel = text_of("co2-panel");
+    for needle in [
+        "tCO2e",
+        "Eq. 26",
+        "Eq. 32",
+        "not added to Eq. 26",
+        "worker-day",
+        "this site's reading",
+        "design baseline",
+    ] {
+        assert!(
+            panel.contains(needle),
+            "CO2 panel lacks `{needle}`: {panel}"
+        );
+    }
+    let chart = exec("const s = document.getElementById('co2-chart'); return [s.querySelectorAll('rect.period').length, s.querySelectorAll('polyline.eq26').length, s.querySelectorAll('polyline.eq32').length, s.querySelectorAll('line.baseline').length, [...s.querySelectorAll('text')].map(t => t.textContent).join('|')];");
+    assert!(chart[0].as_u64().unwrap() >= 3, "stacked bars: {chart}");
+    assert_eq!(chart[1], 1, "Eq. 26 cumulative line: {chart}");
+    assert_eq!(chart[2], 1, "Eq. 32 line: {chart}");
+    assert_eq!(chart[3], 1, "baseline: {chart}");
+    let labels = chart[4].as_str().unwrap();
+    assert!(
+        labels.contains("tCO2e") && labels.contains("period start"),
+        "axis titles: {labels}"
+    );
+    assert!(
+        !labels.split('|').any(|l| l == "0.00"),
+        "no bare 0.00 axis: {labels}"
     );
     let rows = exec("return [...document.querySelectorAll('#cameras tbody tr')].map(r => [r.className, r.textContent]);");
     let rows = rows.as_array().unwrap();
@@ -330,6 +399,22 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
     let png = base64_decode(shot["value"].as_str().unwrap());
     assert_eq!(&png[1..4], b"PNG");
     std::fs::write(artefacts().join("dashboard.png"), png).unwrap();
+    // The CO2 panel alone.
+    let found = wd(
+        "POST",
+        &format!("{s}/element"),
+        Some(json!({"using": "css selector", "value": "#co2-panel"})),
+    );
+    let element = found["value"]
+        .as_object()
+        .and_then(|o| o.values().next())
+        .and_then(Value::as_str)
+        .expect("the CO2 panel element")
+        .to_string();
+    let shot = wd("GET", &format!("{s}/element/{element}/screenshot"), None);
+    let png = base64_decode(shot["value"].as_str().unwrap());
+    assert_eq!(&png[1..4], b"PNG");
+    std::fs::write(artefacts().join("dashboard-co2-panel.png"), png).unwrap();
     wd("DELETE", &s, None);
 
     handle.shutdown();

@@ -77,28 +77,98 @@ function fillTable(id, rows, cells, rowClass) {
   }
 }
 
+// Eq. 26 parts in stacking order, with their equation, EN 15978 module and colour.
+const CO2_PARTS = [
+  { key: "materials_t", name: "materials C_jc", eq: "Eq. 27", module: "A1-A3", colour: "#4c72b0" },
+  { key: "transport_t", name: "transport C_ys", eq: "Eq. 28", module: "A4", colour: "#dd8452" },
+  { key: "labour_t", name: "labour C_x", eq: "Eq. 29", module: "A5", colour: "#55a868" },
+  { key: "machinery_t", name: "machinery C_m", eq: "Eq. 30", module: "A5", colour: "#c44e52" },
+  { key: "energy_t", name: "energy C_jn", eq: "Eq. 31", module: "A5", colour: "#8172b3" },
+];
+
+// Round axis steps: 1, 2, 2.5 or 5 × 10^k giving about `n` ticks up to `max`.
+function niceStep(max, n) {
+  const raw = max / n, mag = Math.pow(10, Math.floor(Math.log10(raw)));
+  for (const m of [1, 2, 2.5, 5, 10]) if (m * mag >= raw) return m * mag;
+  return 10 * mag;
+}
+function text(parent, x, y, s, attrs) { const t = el("text", Object.assign({ x, y, "font-size": 10, fill: "#374151" }, attrs || {}), parent); t.textContent = s; return t; }
+
 function drawCo2(co2) {
-  document.getElementById("co2-total").textContent = fmt(co2.total.total_t, 4);
+  const e26 = co2.eq26, e32 = co2.eq32;
+  document.getElementById("co2-error").textContent = "";
+  document.getElementById("co2-eq26-total").textContent = fmt(e26.total_t, 4);
+  document.getElementById("co2-eq32-total").textContent = fmt(e32.total_t, 4);
   document.getElementById("co2-baseline").textContent = fmt(co2.baseline_t, 1);
-  const keys = ["materials_t", "transport_t", "labour_t", "machinery_t", "energy_t"];
-  fillTable("co2-breakdown", keys, k => [k.replace("_t", ""), fmt(co2.total[k], 4) + " t"]);
+  document.getElementById("co2-used").textContent = co2.baseline_t ? `Eq. 26 so far = ${fmt(100 * e26.total_t / co2.baseline_t, 1)} % of it` : "no baseline configured";
+  const unitLabel = `${fmt(e26.labour_kg_per_unit, 2)} kgCO2e per ${e26.labour_unit}`;
+  fillTable("co2-breakdown", CO2_PARTS.concat([{ key: "total_t", name: "total C_js", eq: "Eq. 26", module: "A1-A5" }]),
+    p => [p.key === "labour_t" ? `${p.name} (${unitLabel}*)` : p.name, p.eq, p.module, fmt(e26[p.key], 4)],
+    p => "part " + p.key);
+  document.querySelectorAll("#co2-breakdown tbody tr").forEach((tr, i) => { tr.dataset.key = i < CO2_PARTS.length ? CO2_PARTS[i].key : "total_t"; });
+  document.getElementById("co2-labour-note").textContent = `* labour unit: ${e26.labour_unit_note}. Diesel is booked once, from ${e26.diesel_source === "energy" ? "energy records (Eq. 31)" : "machine hours (Eq. 30)"}.`;
+  fillTable("co2-elements", e32.elements, x => [x.name ? `${x.name} (${x.id})` : x.id, `${fmt(x.x_m, 2)} / ${fmt(x.x_d, 2)} ${x.unit}`, fmt(100 * x.fraction, 1) + " %", fmt(x.co2_m_t, 4), x.progress_source ? `${x.progress_source}, ${x.progress_time.substring(0, 16).replace("T", " ")}` : "no progress yet"]);
+
+  // Chart: periods on a time axis, stacked Eq. 26 parts per period, cumulative Eq. 26 and
+  // Eq. 32 lines and the baseline, y in tCO2e.
   const svg = document.getElementById("co2-chart");
   while (svg.firstChild) svg.removeChild(svg.firstChild);
-  const n = co2.periods.length, W = 400, H = 200, L = 40, B = 20;
-  const cum = co2.cumulative_t;
-  const maxY = Math.max(co2.baseline_t || 0, ...cum, ...co2.periods.map(p => p.total_t), 1e-9) * 1.1;
-  const y = v => H - B - (H - B - 10) * v / maxY;
-  el("line", { x1: L, y1: H - B, x2: W - 5, y2: H - B, stroke: "#6b7280" }, svg);
-  el("line", { x1: L, y1: 10, x2: L, y2: H - B, stroke: "#6b7280" }, svg);
-  const bw = n ? (W - L - 10) / n : 0;
-  co2.periods.forEach((p, i) => el("rect", { x: L + i * bw + 1, y: y(p.total_t), width: Math.max(bw - 2, 1), height: H - B - y(p.total_t), fill: "#93c5fd", class: "period" }, svg));
-  if (n) el("polyline", { points: cum.map((v, i) => `${L + (i + 0.5) * bw},${y(v)}`).join(" "), fill: "none", stroke: "#1d4ed8", "stroke-width": 2, class: "cumulative" }, svg);
-  if (co2.baseline_t) {
-    el("line", { x1: L, y1: y(co2.baseline_t), x2: W - 5, y2: y(co2.baseline_t), stroke: "#dc2626", "stroke-dasharray": "4 3", class: "baseline" }, svg);
-    const t = el("text", { x: W - 90, y: y(co2.baseline_t) - 4, "font-size": 10, fill: "#dc2626" }, svg); t.textContent = "design baseline";
+  const W = 520, H = 270, L = 58, R = 12, T = 12, B = 46;
+  const periods = co2.periods, n = periods.length;
+  const t0 = n ? Date.parse(periods[0].start) : 0, t1 = n ? Date.parse(periods[n - 1].end) : 1;
+  const x = t => L + (W - L - R) * (t - t0) / Math.max(t1 - t0, 1);
+  const stackTop = p => CO2_PARTS.reduce((s, c) => s + Math.max(p.eq26[c.key], 0), 0);
+  const maxY = Math.max(co2.baseline_t || 0, ...periods.map(p => Math.max(p.eq26_cumulative_t, p.eq32.cumulative_t, stackTop(p))), 1e-6) * 1.08;
+  const step = niceStep(maxY, 5), top = Math.ceil(maxY / step) * step;
+  const y = v => H - B - (H - B - T) * v / top;
+  for (let v = 0; v <= top + 1e-9; v += step) {
+    el("line", { x1: L, y1: y(v), x2: W - R, y2: y(v), stroke: v === 0 ? "#6b7280" : "#e5e7eb" }, svg);
+    text(svg, L - 5, y(v) + 3, v === 0 ? "0" : v.toFixed(step < 0.1 ? 3 : step < 1 ? 2 : step < 10 ? 1 : 0), { "text-anchor": "end", class: "y-tick" });
   }
-  const t0 = el("text", { x: 2, y: 14, "font-size": 10 }, svg); t0.textContent = fmt(maxY, 2);
-  const t1 = el("text", { x: 2, y: H - B, "font-size": 10 }, svg); t1.textContent = "0";
+  el("line", { x1: L, y1: T, x2: L, y2: H - B, stroke: "#6b7280" }, svg);
+  text(svg, 12, (T + H - B) / 2, "tCO2e", { transform: `rotate(-90 12 ${(T + H - B) / 2})`, "text-anchor": "middle", "font-size": 11, class: "y-title" });
+  const days = (t1 - t0) / 86400e3;
+  const label = t => { const iso = new Date(t).toISOString(); return days >= 2 ? iso.substring(5, 10) : days > 0.5 ? iso.substring(5, 10) + " " + iso.substring(11, 16) : iso.substring(11, 16); };
+  const every = Math.max(1, Math.ceil(n / 8));
+  periods.forEach((p, i) => {
+    if (i % every) return;
+    const s = Date.parse(p.start);
+    el("line", { x1: x(s), y1: H - B, x2: x(s), y2: H - B + 4, stroke: "#6b7280" }, svg);
+    text(svg, x(s), H - B + 15, label(s), { "text-anchor": "middle", class: "x-tick" });
+  });
+  text(svg, (L + W - R) / 2, H - 8, days >= 2 ? `period start (UTC, month-day; ${periods.length ? periods[0].start.substring(0, 4) : ""})` : (days > 0.5 ? "period start (UTC, month-day time)" : "period start (UTC time)"), { "text-anchor": "middle", "font-size": 11, class: "x-title" });
+  for (const p of periods) {
+    const s = Date.parse(p.start), e = Date.parse(p.end), gap = 0.1 * (x(e) - x(s));
+    let base = 0;
+    for (const c of CO2_PARTS) {
+      const v = p.eq26[c.key];
+      if (v <= 0) continue;
+      el("rect", { x: x(s) + gap, y: y(base + v), width: Math.max(x(e) - x(s) - 2 * gap, 1), height: y(base) - y(base + v), fill: c.colour, class: "period " + c.key }, svg);
+      base += v;
+    }
+  }
+  const line = (key, attrs) => {
+    const pts = [[x(t0), y(0)]].concat(periods.map(p => [x(Date.parse(p.end)), y(key(p))]));
+    return el("polyline", Object.assign({ points: pts.map(q => q.join(",")).join(" "), fill: "none" }, attrs), svg);
+  };
+  if (n) {
+    line(p => p.eq26_cumulative_t, { stroke: "#111827", "stroke-width": 2.5, class: "cumulative eq26" });
+    line(p => p.eq32.cumulative_t, { stroke: "#0f9aa6", "stroke-width": 2.5, "stroke-dasharray": "7 4", class: "cumulative eq32" });
+  }
+  if (co2.baseline_t) {
+    el("line", { x1: L, y1: y(co2.baseline_t), x2: W - R, y2: y(co2.baseline_t), stroke: "#e67800", "stroke-width": 1.5, "stroke-dasharray": "4 3", class: "baseline" }, svg);
+    text(svg, W - R - 2, y(co2.baseline_t) - 4, `design baseline ${fmt(co2.baseline_t, 1)} tCO2e`, { "text-anchor": "end", fill: "#b45309" });
+  }
+  const legend = document.getElementById("co2-legend");
+  legend.innerHTML = "";
+  const item = (cls, colour, label) => {
+    const sw = document.createElement("span"); sw.className = "swatch " + cls; sw.style.background = colour; sw.style.borderColor = colour;
+    legend.appendChild(sw); legend.appendChild(document.createTextNode(label));
+  };
+  for (const c of CO2_PARTS) item("", c.colour, `${c.name} (${c.eq}) per period`);
+  item("line", "#111827", "Eq. 26 cumulative");
+  item("dashed", "#0f9aa6", "Eq. 32 estimate (cumulative, separate)");
+  item("dashed", "#e67800", "design baseline");
 }
 
 function render(snap) {
@@ -117,7 +187,7 @@ function render(snap) {
     ul.appendChild(li);
   }
   fillTable("inventory", snap.inventory, o => [o.id, o.class, fmt(o.position_m[0], 2), fmt(o.position_m[1], 2), fmt(o.position_m[2], 2), fmt(o.height_m, 2), o.fixes_kept + "/" + o.fixes_total]);
-  if (snap.co2) drawCo2(snap.co2); else document.getElementById("co2-total").textContent = "unavailable: " + snap.co2_error;
+  if (snap.co2) drawCo2(snap.co2); else document.getElementById("co2-error").textContent = "CO2 report unavailable: " + snap.co2_error;
   const st = document.getElementById("status");
   st.textContent = "live · " + new Date(now / 1000).toISOString().substring(11, 19) + " UTC";
   st.className = "live";
