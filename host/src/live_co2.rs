@@ -42,9 +42,9 @@ pub enum LiveCo2Error {
     Csv {
         /// The file.
         path: std::path::PathBuf,
-        /// Which line and why.
+        /// Which line and why (boxed: it carries the row's text).
         #[source]
-        source: co2::CsvError,
+        source: Box<co2::CsvError>,
     },
     /// The `[co2]` section does not resolve.
     #[error(transparent)]
@@ -111,7 +111,7 @@ impl LiveCo2 {
         let rows = co2::activity::read_csv(std::io::BufReader::new(file), &resolved).map_err(
             |source| LiveCo2Error::Csv {
                 path: path.to_path_buf(),
-                source,
+                source: Box::new(source),
             },
         )?;
         Ok(self.ledger.ingest_csv_rows(&self.site_id, &rows)?)
