@@ -19,8 +19,8 @@
 pub mod gt_detector;
 pub mod live_cmd;
 pub mod record_cmd;
-pub mod recovery;
 pub mod recording;
+pub mod recovery;
 pub mod relay;
 pub mod render;
 pub mod replay;

@@ -162,9 +162,13 @@ mod tests {
         assert_eq!(r[0].fault, "disconnect");
         assert_eq!(r[0].made_seq_at_end, Some(40));
         assert!((r[0].recovered_after_s.unwrap() - 0.7).abs() < 1e-9);
-        let box1 = r.iter().find(|x| x.fault == "host_restart" && x.box_id == 1);
+        let box1 = r
+            .iter()
+            .find(|x| x.fault == "host_restart" && x.box_id == 1);
         assert_eq!(box1.unwrap().recovered_after_s, Some(0.0));
-        let box2 = r.iter().find(|x| x.fault == "host_restart" && x.box_id == 2);
+        let box2 = r
+            .iter()
+            .find(|x| x.fault == "host_restart" && x.box_id == 2);
         assert!((box2.unwrap().recovered_after_s.unwrap() - 0.4).abs() < 1e-9);
     }
 

@@ -1,6 +1,6 @@
 //! `host co2 …`: ingest activity CSVs into the CO2 ledger, print period reports against the
 //! design baseline (JSON, CSV, SVG/PNG chart) with Eq. 26 (activity-based) and Eq. 32
-//! (progress-based estimate over the `[[co2.segments]]` design lines) side by side, list the
+//! (progress-based estimate over the design model's elements and any `[[co2.segments]]`) side by side, list the
 //! entries behind a total, and append corrections. The accounting lives in the `co2` crate.
 
 use std::fs::File;
@@ -201,8 +201,8 @@ fn report(a: ReportArgs) -> anyhow::Result<()> {
     let site = load_site(&a.source.site)?;
     let ledger = load(&site, &a.source.activity, a.source.ledger.as_deref())?;
     let spec = spec(&a.periods)?;
-    // Eq. 32 design lines from [[co2.segments]]; the design model will supply them later.
-    let design = site.co2.design_lines();
+    // Eq. 32 design lines: the design model's elements and any [[co2.segments]].
+    let design = crate::design_cmd::design_lines(&site)?;
     let report = Report::build(&ledger, &site.co2, &design, &site.site.id, spec)
         .with_context(|| format!("building the CO2 report of {}", site.source.display()))?;
     let mut wrote = false;

@@ -36,6 +36,7 @@
 
 pub mod co2_cmd;
 pub mod dashboard;
+pub mod design_cmd;
 pub mod engine;
 pub mod fusion;
 pub mod heat;

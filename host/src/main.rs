@@ -18,6 +18,8 @@ enum Command {
     Run(host::run_cmd::Args),
     /// CO2 ledger: ingest activity records, print period reports against the baseline.
     Co2(host::co2_cmd::Args),
+    /// Design model (IFC / plain elements): summary, element table, progress back to BIM.
+    Design(host::design_cmd::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -25,5 +27,6 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Run(args) => host::run_cmd::run(args),
         Command::Co2(args) => host::co2_cmd::run(args),
+        Command::Design(args) => host::design_cmd::run(args),
     }
 }

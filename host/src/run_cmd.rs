@@ -148,6 +148,8 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
         ledger,
         co2::PeriodSpec::seconds(args.co2_period_s.max(1)),
     );
+    // Eq. 32 lines from the design model ([design]) and any [[co2.segments]].
+    live.set_design_lines(crate::design_cmd::design_lines(handle.site())?);
     for csv in &args.activity {
         let summary = live.ingest_csv(csv)?;
         println!("host: activity {}: {summary:?}", csv.display());

@@ -182,11 +182,11 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
                 .unwrap();
             let (tx, mut rx) = (s.tx, s.rx);
             tokio::spawn(async move { while rx.recv().await.is_ok() {} });
-            sessions.push((d, cam.clone(), tx));
+            sessions.push((d, cam.clone(), tx, None::<Health>));
         }
         for step in 0..60u64 {
             let now = clock.0.fetch_add(40_000, Ordering::SeqCst) + 40_000;
-            for (d, cam, tx) in sessions.iter_mut() {
+            for (d, cam, tx, last_health) in sessions.iter_mut() {
                 let detections = workers
                     .iter()
                     .filter_map(|w| cam.detect_cylinder(0, *w, 0.25, 1.8, 0.5, &mut rng))
@@ -231,15 +231,29 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
                         board_temp_centi_c: None,
                         last_ack_times_us: None,
                     };
-                    tx.send(&Message::Health(health)).await.unwrap();
+                    tx.send(&Message::Health(health.clone())).await.unwrap();
+                    *last_health = Some(health);
                 }
             }
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
         // Let fusion catch up, then keep the sessions open while the browser looks (the
-        // clock is frozen from here on, so nothing ages out and the CO2 total is fixed).
+        // clock is frozen from here on, so nothing ages out and the CO2 total is fixed). Like
+        // real boxes, the sessions keep sending Health once a second: the host ends a session
+        // silent for longer than its link timeout (5 s), and a loaded machine can take that
+        // long to start the browser.
         tokio::time::sleep(Duration::from_millis(500)).await;
-        std::mem::forget(sessions);
+        for (_, _, mut tx, last_health) in sessions {
+            let health = last_health.expect("each box sent a Health");
+            tokio::spawn(async move {
+                loop {
+                    if tx.send(&Message::Health(health.clone())).await.is_err() {
+                        break;
+                    }
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                }
+            });
+        }
         (http_addr, handle)
     });
     let base = format!("http://{http_addr}");
