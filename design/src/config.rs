@@ -120,8 +120,14 @@ pub struct MapRule {
     /// Glob matched against the element name (case-insensitive).
     #[serde(default)]
     pub name: Option<String>,
-    /// Catalogue item.
+    /// Catalogue item (ignored, and may be omitted, with `skip = true`).
+    #[serde(default)]
     pub item: String,
-    /// Which quantity.
-    pub quantity: QuantityChoice,
+    /// Which quantity (required unless `skip = true`).
+    #[serde(default)]
+    pub quantity: Option<QuantityChoice>,
+    /// Leave the matched elements out of the design CO2 on purpose (furniture, terrain,
+    /// annotations, temporary works); counted in the summary as skipped.
+    #[serde(default)]
+    pub skip: bool,
 }

@@ -159,6 +159,25 @@ pub fn guid_from(seed: &str) -> String {
     out
 }
 
+/// An ISO 10303-21 REAL: always a decimal point in the mantissa (`1.E-7`, `3.`), which
+/// strict STEP parsers require.
+fn step_real(v: f64) -> String {
+    let s = format!("{v:?}");
+    let (mantissa, exponent) = match s.find(['e', 'E']) {
+        Some(i) => (&s[..i], Some(&s[i + 1..])),
+        None => (s.as_str(), None),
+    };
+    let mantissa = if mantissa.contains('.') {
+        mantissa.to_string()
+    } else {
+        format!("{mantissa}.")
+    };
+    match exponent {
+        Some(e) => format!("{mantissa}E{e}"),
+        None => mantissa,
+    }
+}
+
 /// Copies `ifc_in` to `ifc_out`, appending per element an `IfcPropertySet`
 /// "SiteVision_Progress" (Progress, Source, ObservedAt, DesignQuantity, BuiltQuantity) and
 /// its `IfcRelDefinesByProperties`, with ids above the file's maximum.
@@ -220,10 +239,11 @@ pub fn write_progress_pset(
                 path: ifc_in.to_path_buf(),
                 global_id: gid.clone(),
             })?;
-        if !(0.0..=1.0).contains(&r.progress) {
+        // Above 1 is built beyond the design (Eq. 32 allows it; IfcRatioMeasure is unbounded).
+        if !(r.progress.is_finite() && r.progress >= 0.0) {
             return Err(DesignError::Progress {
                 global_id: gid.clone(),
-                message: format!("progress {} is outside 0..=1", r.progress),
+                message: format!("progress {} is not a finite ratio ≥ 0", r.progress),
             });
         }
         if !(r.design_quantity.is_finite() && r.built_quantity.is_finite()) {
@@ -232,14 +252,7 @@ pub fn write_progress_pset(
                 message: "quantities must be finite".into(),
             });
         }
-        let real = |v: f64| {
-            let s = format!("{v:?}");
-            if s.contains(['.', 'e', 'E']) {
-                s.replace('e', "E")
-            } else {
-                format!("{s}.")
-            }
-        };
+        let real = step_real;
         let prop = |name: &str,
                     value: String,
                     next: &mut u64,
@@ -321,5 +334,13 @@ mod tests {
         assert!(matches!(g.as_bytes()[0], b'0'..=b'3'));
         assert_eq!(g, guid_from("abc"));
         assert_ne!(g, guid_from("abd"));
+    }
+
+    #[test]
+    fn step_reals_always_have_a_decimal_point() {
+        assert_eq!(super::step_real(1e-7), "1.E-7");
+        assert_eq!(super::step_real(3.0), "3.0");
+        assert_eq!(super::step_real(1.5e300), "1.5E300");
+        assert_eq!(super::step_real(0.25), "0.25");
     }
 }

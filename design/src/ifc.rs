@@ -143,6 +143,10 @@ pub struct RawElement {
     pub storey: Option<String>,
     /// Group name.
     pub group: Option<String>,
+    /// GlobalId of the element this one is a part of (IfcRelAggregates / IfcRelNests).
+    pub whole: Option<String>,
+    /// Elements that are parts of this one (an assembly is booked by its parts).
+    pub parts: usize,
 }
 
 /// The whole IFC content this crate uses.
@@ -162,6 +166,20 @@ struct Reader<'a> {
     f: &'a StepFile,
     units: Units,
     placements: HashMap<u64, Affine>,
+}
+
+/// IFC's FirstProjAxis: the x axis from `z` and a reference direction, projected onto the
+/// plane normal to `z`; when the reference was not stated and is parallel to `z` (an axis
+/// along x), the rule's fallback (0, 0, 1) is used.
+fn first_proj_axis(z: V3, x_ref: V3, defaulted: bool) -> Option<V3> {
+    let project = |v: V3| normalize(mesh::sub(v, mesh::scale(z, dot(v, z))));
+    project(x_ref).or_else(|| {
+        if defaulted {
+            project([0.0, 0.0, 1.0])
+        } else {
+            None
+        }
+    })
 }
 
 fn bad(id: u64, e: &Entity, message: impl Into<String>) -> IfcError {
@@ -247,7 +265,7 @@ impl<'a> Reader<'a> {
             "IFCAXIS2PLACEMENT2D" => ([0.0, 0.0, 1.0], self.direction(e.arg(1), [1.0, 0.0, 0.0])?),
             _ => return Err(bad(id, e, "expected IfcAxis2Placement3D/2D")),
         };
-        let x = normalize(mesh::sub(x_ref, mesh::scale(z, dot(x_ref, z))))
+        let x = first_proj_axis(z, x_ref, e.arg(2).as_ref_id().is_none())
             .ok_or_else(|| bad(id, e, "RefDirection parallel to Axis"))?;
         let y = cross(z, x);
         Ok(Affine::from_axes(x, y, z, origin))
@@ -296,9 +314,18 @@ impl<'a> Reader<'a> {
             [0.0, 0.0, 1.0]
         };
         let x_ref = self.direction(e.arg(0), [1.0, 0.0, 0.0])?;
-        let x = normalize(mesh::sub(x_ref, mesh::scale(z, dot(x_ref, z))))
+        let x = first_proj_axis(z, x_ref, e.arg(0).as_ref_id().is_none())
             .ok_or_else(|| bad(id, e, "Axis1 parallel to Axis3"))?;
-        let y = cross(z, x);
+        // SecondProjAxis: a stated Axis2 keeps its sign (a mirrored instance); else z × x.
+        let y = match e.arg(1).as_ref_id() {
+            Some(_) => {
+                let v = self.direction(e.arg(1), [0.0, 1.0, 0.0])?;
+                let v = mesh::sub(v, mesh::scale(z, dot(v, z)));
+                normalize(mesh::sub(v, mesh::scale(x, dot(v, x))))
+                    .ok_or_else(|| bad(id, e, "Axis2 parallel to Axis1 or Axis3"))?
+            }
+            None => cross(z, x),
+        };
         let (s2, s3) = if e.type_name.ends_with("NONUNIFORM") {
             (
                 e.arg(if is_3d { 5 } else { 4 }).as_f64().unwrap_or(s),
@@ -931,6 +958,8 @@ pub fn read(f: &StepFile) -> R<IfcContent> {
     let mut storey: HashMap<u64, String> = HashMap::new();
     let mut group: HashMap<u64, String> = HashMap::new();
     let mut type_of: HashMap<u64, u64> = HashMap::new();
+    // Decomposition (IfcRelAggregates / IfcRelNests): part -> whole.
+    let mut whole_of: HashMap<u64, u64> = HashMap::new();
     for &id in &ids {
         let e = &f.entities[&id];
         let related = |i: usize| -> Vec<u64> {
@@ -996,6 +1025,13 @@ pub fn read(f: &StepFile) -> R<IfcContent> {
                     }
                 }
             }
+            "IFCRELAGGREGATES" | "IFCRELNESTS" => {
+                if let Some(whole) = e.arg(4).as_ref_id() {
+                    for part in related(5) {
+                        whole_of.entry(part).or_insert(whole);
+                    }
+                }
+            }
             "IFCRELDEFINESBYTYPE" => {
                 if let Some(t) = e.arg(5).as_ref_id() {
                     for o in related(4) {
@@ -1057,14 +1093,67 @@ pub fn read(f: &StepFile) -> R<IfcContent> {
             materials: mats,
             storey: storey.remove(&id),
             group: group.remove(&id),
+            whole: None,
+            parts: 0,
         });
     }
+    link_parts(&mut elements, &whole_of);
     Ok(IfcContent {
         schema: f.schema.first().cloned().unwrap_or_default(),
         units: r.units,
         map_conversion,
         elements,
     })
+}
+
+/// Links parts to their wholes among the elements (a whole that is not an element, e.g. a
+/// storey, does not count) and lets a part inherit the whole's storey, group and materials
+/// when it has none (containment is usually stated on the assembly only).
+fn link_parts(elements: &mut [RawElement], whole_of: &HashMap<u64, u64>) {
+    let index: HashMap<u64, usize> = elements
+        .iter()
+        .enumerate()
+        .map(|(i, e)| (e.id, i))
+        .collect();
+    for i in 0..elements.len() {
+        // Nearest whole that is an element, following nested decompositions (bounded).
+        let mut at = elements[i].id;
+        let mut whole = None;
+        for _ in 0..64 {
+            match whole_of.get(&at) {
+                Some(&w) if index.contains_key(&w) => {
+                    whole = Some(index[&w]);
+                    break;
+                }
+                Some(&w) => at = w,
+                None => break,
+            }
+        }
+        let Some(w) = whole.filter(|&w| w != i) else {
+            continue;
+        };
+        elements[w].parts += 1;
+        let (gid, storey, group, materials) = {
+            let we = &elements[w];
+            (
+                we.global_id.clone(),
+                we.storey.clone(),
+                we.group.clone(),
+                we.materials.clone(),
+            )
+        };
+        let part = &mut elements[i];
+        part.whole = Some(gid);
+        if part.storey.is_none() {
+            part.storey = storey;
+        }
+        if part.group.is_none() {
+            part.group = group;
+        }
+        if part.materials.is_empty() {
+            part.materials = materials;
+        }
+    }
 }
 
 /// Products that are not physical elements (spatial structure, voids, annotations, ports…).
@@ -1299,5 +1388,69 @@ mod tests {
     fn si_prefixes() {
         assert_eq!(prefix_factor("MILLI"), Some(1e-3));
         assert_eq!(prefix_factor("BOGUS"), None);
+    }
+
+    #[test]
+    fn an_axis_along_x_without_ref_direction_takes_the_spec_fallback() {
+        // FirstProjAxis(Z = (1,0,0), no Arg) = (0,0,1): x is up, y = z × x = (0,1,0)·…
+        let x = super::first_proj_axis([1.0, 0.0, 0.0], [1.0, 0.0, 0.0], true).unwrap();
+        assert_eq!(x, [0.0, 0.0, 1.0]);
+        // A stated RefDirection parallel to the axis stays an error.
+        assert!(super::first_proj_axis([1.0, 0.0, 0.0], [1.0, 0.0, 0.0], false).is_none());
+    }
+
+    #[test]
+    fn a_mirrored_mapped_item_lands_on_the_mirror_side() {
+        // IfcCartesianTransformationOperator3D with Axis2 = (0,-1,0): y flips (IfcOpenShell
+        // places such an instance at y ∈ [-2.5, -1.5] for a unit box at y ∈ [1.5, 2.5]).
+        let text = "ISO-10303-21;HEADER;FILE_DESCRIPTION((''),'2;1');FILE_NAME('','',(''),(''),'','','');FILE_SCHEMA(('IFC4'));ENDSEC;DATA;\n#1=IFCDIRECTION((0.,-1.,0.));\n#2=IFCCARTESIANPOINT((0.,0.,0.));\n#3=IFCCARTESIANTRANSFORMATIONOPERATOR3D($,#1,#2,$,$);\nENDSEC;END-ISO-10303-21;";
+        let f = crate::step::parse(text.as_bytes()).unwrap();
+        let r = Reader {
+            f: &f,
+            units: Units::default(),
+            placements: HashMap::new(),
+        };
+        let a = r
+            .transformation_operator(&crate::step::Value::Ref(3))
+            .unwrap();
+        let p = a.apply([0.0, 2.0, 0.0]);
+        assert!((p[1] + 2.0).abs() < 1e-12, "{p:?}");
+    }
+
+    fn raw(id: u64, gid: &str) -> RawElement {
+        RawElement {
+            id,
+            global_id: gid.into(),
+            ifc_type: "IfcMember".into(),
+            name: String::new(),
+            mesh: Mesh::default(),
+            mesh_volume_m3: None,
+            geometry_note: None,
+            quantities: Vec::new(),
+            materials: Vec::new(),
+            storey: None,
+            group: None,
+            whole: None,
+            parts: 0,
+        }
+    }
+
+    #[test]
+    fn parts_point_at_their_assembly_and_inherit_its_storey_and_material() {
+        // #10 an IfcElementAssembly (a gantry) in storey "Yard" of steel; #11, #12 its
+        // members; #13 a part of a whole that is not an element (a storey, #99): no whole.
+        let mut gantry = raw(10, "G");
+        gantry.ifc_type = "IfcElementAssembly".into();
+        gantry.storey = Some("Yard".into());
+        gantry.materials = vec!["Steel S355".into()];
+        let mut els = vec![gantry, raw(11, "M1"), raw(12, "M2"), raw(13, "X")];
+        let whole_of: HashMap<u64, u64> = [(11, 10), (12, 10), (13, 99)].into_iter().collect();
+        link_parts(&mut els, &whole_of);
+        assert_eq!(els[0].parts, 2);
+        assert_eq!(els[1].whole.as_deref(), Some("G"));
+        assert_eq!(els[2].storey.as_deref(), Some("Yard"));
+        assert_eq!(els[2].materials, vec!["Steel S355".to_string()]);
+        assert_eq!(els[3].whole, None);
+        assert_eq!(els[3].parts, 0);
     }
 }

@@ -168,6 +168,11 @@ pub struct Element {
     pub storey: Option<String>,
     /// Group name (`IfcRelAssignsToGroup`).
     pub group: Option<String>,
+    /// GlobalId of the assembly this element is a part of (`IfcRelAggregates`/`IfcRelNests`).
+    pub whole: Option<String>,
+    /// How many elements are parts of this one. An assembly with parts is not mapped (its
+    /// parts are, so nothing is counted twice).
+    pub parts: usize,
     /// Origin.
     pub source: ElementSource,
 }
@@ -335,6 +340,8 @@ impl Model {
                     materials: raw.materials,
                     storey: raw.storey,
                     group: raw.group,
+                    whole: raw.whole,
+                    parts: raw.parts,
                     source: ElementSource::Ifc { entity: raw.id },
                 });
             }
@@ -364,6 +371,23 @@ impl Model {
                         ),
                     ),
                 });
+            }
+        }
+        for (i, rule) in cfg.map.iter().enumerate() {
+            if rule.skip {
+                continue;
+            }
+            if rule.item.trim().is_empty() {
+                return Err(config_err(
+                    &format!("design.map[{i}].item"),
+                    "missing (or set `skip = true` to leave the elements out)".into(),
+                ));
+            }
+            if rule.quantity.is_none() {
+                return Err(config_err(
+                    &format!("design.map[{i}].quantity"),
+                    "missing: volume, area, length, weight or count".into(),
+                ));
             }
         }
         Ok(Model {
@@ -432,6 +456,8 @@ fn plain_element(index: usize, p: &PlainElement) -> Result<Element, (String, Str
         materials: Vec::new(),
         storey: p.storey.clone(),
         group: None,
+        whole: None,
+        parts: 0,
         source: ElementSource::Plain {
             index,
             item: p.item.clone(),
@@ -471,6 +497,10 @@ pub struct Summary {
     pub by_item: BTreeMap<String, ItemTotal>,
     /// Elements no rule maps (or whose quantity is absent).
     pub unmapped: Vec<Unmapped>,
+    /// Assemblies booked by their parts (not mapped themselves).
+    pub assemblies: usize,
+    /// Elements a `skip = true` rule leaves out of the design CO2.
+    pub skipped: usize,
 }
 
 /// Counts by type, by item (after the model's mapping) and the unmapped list.
@@ -504,5 +534,11 @@ pub fn summary(model: &Model) -> Summary {
         by_type,
         by_item,
         unmapped,
+        assemblies: model.elements().iter().filter(|e| e.parts > 0).count(),
+        skipped: model
+            .elements()
+            .iter()
+            .filter(|e| e.parts == 0 && model.mapping.skips(e))
+            .count(),
     }
 }

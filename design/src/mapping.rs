@@ -108,7 +108,18 @@ impl Mapping {
         Mapping { rules }
     }
 
-    fn one(&self, e: &Element) -> Result<Resolved, Unmapped> {
+    /// True when the first rule matching `e` is a `skip = true` rule.
+    pub fn skips(&self, e: &Element) -> bool {
+        matches!(e.source, ElementSource::Ifc { .. })
+            && self
+                .rules
+                .iter()
+                .find(|r| r.matches(e))
+                .is_some_and(|r| r.skip)
+    }
+
+    /// `Ok(None)`: left out on purpose (a skip rule, or an assembly booked by its parts).
+    fn one(&self, e: &Element) -> Result<Option<Resolved>, Unmapped> {
         let unmapped = |reason: String| Unmapped {
             global_id: e.global_id.clone(),
             ifc_type: e.ifc_type.clone(),
@@ -131,7 +142,10 @@ impl Mapping {
             ..
         } = &e.source
         {
-            return Ok(mk(item, *quantity, unit, None));
+            return Ok(Some(mk(item, *quantity, unit, None)));
+        }
+        if e.parts > 0 {
+            return Ok(None);
         }
         let Some((i, rule)) = self.rules.iter().enumerate().find(|(_, r)| r.matches(e)) else {
             return Err(unmapped(format!(
@@ -139,7 +153,13 @@ impl Mapping {
                 e.materials
             )));
         };
-        let (q, unit) = match rule.quantity {
+        if rule.skip {
+            return Ok(None);
+        }
+        let choice = rule
+            .quantity
+            .ok_or_else(|| unmapped(format!("rule design.map[{i}] states no `quantity`")))?;
+        let (q, unit) = match choice {
             QuantityChoice::Volume => (e.volume_m3(), "m3"),
             QuantityChoice::Area => (e.area_m2(), "m2"),
             QuantityChoice::Length => (e.length_m(), "m"),
@@ -147,10 +167,9 @@ impl Mapping {
             QuantityChoice::Count => (Some(1.0), "piece"),
         };
         match q {
-            Some(q) => Ok(mk(&rule.item, q, unit, Some(i))),
+            Some(q) => Ok(Some(mk(&rule.item, q, unit, Some(i)))),
             None => Err(unmapped(format!(
-                "rule design.map[{i}] takes {:?} but the element has none",
-                rule.quantity
+                "rule design.map[{i}] takes {choice:?} but the element has none"
             ))),
         }
     }
@@ -171,7 +190,8 @@ impl Mapping {
         let mut bad = Vec::new();
         for e in model.elements() {
             match self.one(e) {
-                Ok(r) => ok.push(r),
+                Ok(Some(r)) => ok.push(r),
+                Ok(None) => {}
                 Err(u) => bad.push(u),
             }
         }

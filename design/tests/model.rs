@@ -229,3 +229,29 @@ fn truncated_and_flipped_step_never_panics() {
         }
     }
 }
+
+/// A `skip = true` rule leaves elements out on purpose, and a rule without a quantity is a
+/// config error naming it.
+#[test]
+fn skip_rules_leave_elements_out_and_incomplete_rules_are_named() {
+    let dir = std::env::temp_dir().join(format!("design-skip-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/substation_ifc4_m.ifc");
+    let base = |rules: &str| -> Result<design::Model, design::DesignError> {
+        let cfg: design::DesignConfig = toml::from_str(&format!(
+            "ifc = {:?}\ncrs_origin = {{ easting_m = 500000.0, northing_m = 5400000.0, height_m = 100.0 }}\n{rules}",
+            model.display().to_string()
+        ))
+        .unwrap();
+        design::Model::load(&dir.join("site.toml"), &cfg, &dir)
+    };
+    let m = base("[[map]]\nname = \"Cable*\"\nskip = true\n[[map]]\nname = \"*\"\nitem = \"X\"\nquantity = \"count\"\n").unwrap();
+    let s = design::summary(&m);
+    assert_eq!(s.skipped, 1);
+    assert!(s.unmapped.is_empty(), "{:?}", s.unmapped);
+    let (lines, _) = m.mapping.resolve_lenient(&m);
+    assert_eq!(lines.len(), 9, "the cable tray is left out");
+    let e = base("[[map]]\nname = \"*\"\nitem = \"X\"\n").unwrap_err();
+    assert!(e.to_string().contains("design.map[0].quantity"), "{e}");
+}

@@ -104,16 +104,24 @@ pub fn load_model(site: &site::SiteConfig) -> anyhow::Result<Option<design::Mode
 /// Eq. 32 design lines of the design model (every element mapped, strictly: an unmapped
 /// element is an error naming it) followed by the `[[co2.segments]]`.
 pub fn design_lines(site: &site::SiteConfig) -> anyhow::Result<Vec<DesignLine>> {
-    let mut lines = Vec::new();
-    if let Some(model) = load_model(site)? {
-        let resolved = model.mapping.resolve(&model).with_context(|| {
-            format!(
-                "mapping the design elements of {} to catalogue items ([[design.map]])",
-                site.source.display()
-            )
-        })?;
-        lines.extend(resolved.into_iter().map(line_of));
+    match load_model(site)? {
+        Some(model) => lines_of_model(site, &model),
+        None => Ok(site.co2.design_lines()),
     }
+}
+
+/// [`design_lines`] of a model already loaded.
+fn lines_of_model(
+    site: &site::SiteConfig,
+    model: &design::Model,
+) -> anyhow::Result<Vec<DesignLine>> {
+    let resolved = model.mapping.resolve(model).with_context(|| {
+        format!(
+            "mapping the design elements of {} to catalogue items ([[design.map]])",
+            site.source.display()
+        )
+    })?;
+    let mut lines: Vec<DesignLine> = resolved.into_iter().map(line_of).collect();
     let segments = site.co2.design_lines();
     for s in &segments {
         if lines.iter().any(|l| l.id == s.id) {
@@ -225,6 +233,11 @@ fn summary_text(o: &SummaryOut) -> String {
         "  {} elements, {} without geometry",
         m.elements, m.without_geometry
     );
+    let _ = writeln!(
+        s,
+        "  {} assemblies booked by their parts, {} elements skipped by rule",
+        m.assemblies, m.skipped
+    );
     let _ = writeln!(s, "by type:");
     for (t, n) in &m.by_type {
         let _ = writeln!(s, "  {t:<32} {n:>5}");
@@ -292,12 +305,14 @@ fn write_out(path: Option<&Path>, text: &str) -> anyhow::Result<()> {
     }
 }
 
-/// Progress of every design element with a line, from the report's Eq. 32 part.
+/// Progress of every design element someone observed, from the report's Eq. 32 part (an
+/// element never observed is left out: writing 0 % would claim a report that was not made).
 fn progress_records(report: &Report) -> Vec<(String, design::ProgressRecord)> {
     report
         .eq32
         .elements
         .iter()
+        .filter(|e| e.progress_source.is_some())
         .map(|e| {
             (
                 e.id.clone(),
@@ -319,7 +334,10 @@ fn progress_records(report: &Report) -> Vec<(String, design::ProgressRecord)> {
 fn progress(a: ProgressArgs) -> anyhow::Result<()> {
     let site = load_site(&a.site)?;
     let model = load_model(&site)?;
-    let lines = design_lines(&site)?;
+    let lines = match &model {
+        Some(m) => lines_of_model(&site, m)?,
+        None => design_lines(&site)?,
+    };
     let mut ledger = match &a.ledger {
         Some(p) => Ledger::open(p).with_context(|| format!("opening ledger {}", p.display()))?,
         None => Ledger::open_in_memory().context("opening an in-memory ledger")?,
@@ -368,9 +386,15 @@ fn progress(a: ProgressArgs) -> anyhow::Result<()> {
                 site.source.display()
             );
         };
+        let in_model: std::collections::HashSet<&str> = model
+            .iter()
+            .flat_map(|m| m.elements().iter())
+            .filter(|e| matches!(e.source, design::ElementSource::Ifc { .. }))
+            .map(|e| e.global_id.as_str())
+            .collect();
         let in_ifc: Vec<(String, design::ProgressRecord)> = records
             .iter()
-            .filter(|(id, _)| model.as_ref().is_some_and(|m| m.element(id).is_some()))
+            .filter(|(id, _)| in_model.contains(id.as_str()))
             .cloned()
             .collect();
         design::write_progress_pset(&ifc, out, &in_ifc).with_context(|| {

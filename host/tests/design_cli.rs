@@ -238,12 +238,13 @@ fn progress_by_global_id_gives_eq32_beside_eq26_and_goes_back_into_the_ifc() {
             .arg("--ifc-out")
             .arg(&out_ifc),
     );
-    assert!(said.contains("for 10 elements"), "{said}");
+    // Only the two observed elements get a property set (no claim of 0 % for the rest).
+    assert!(said.contains("for 2 elements"), "{said}");
     let progress: Value =
         serde_json::from_str(&std::fs::read_to_string(&out_json).unwrap()).unwrap();
     println!("{progress}");
     let text = std::fs::read_to_string(&out_ifc).unwrap();
-    assert_eq!(text.matches("'SiteVision_Progress'").count(), 10);
+    assert_eq!(text.matches("'SiteVision_Progress'").count(), 2);
     // The copy is still a model our reader loads, element for element.
     let again = design::Model::load(
         &dir.join("site.toml"),

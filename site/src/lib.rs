@@ -248,7 +248,9 @@ impl SiteConfig {
     }
 }
 
-/// Makes `[design] ifc` relative to the site file's folder and checks the file exists.
+/// Makes `[design] ifc` relative to the site file's folder. Whether the file exists is
+/// checked where the model is read (the host), not here: an edge box loads the same site
+/// file and must start without a copy of a model that may be hundreds of MB.
 fn resolve_design(
     mut d: design::DesignConfig,
     base_dir: &Path,
@@ -256,16 +258,6 @@ fn resolve_design(
 ) -> Result<design::DesignConfig, SiteError> {
     if let Some(ifc) = &d.ifc {
         let path = base_dir.join(ifc);
-        if !path.is_file() {
-            return Err(SiteError::Invalid {
-                path: file.to_path_buf(),
-                field: "design.ifc".into(),
-                message: format!(
-                    "no IFC file at {} (paths are relative to the site file)",
-                    path.display()
-                ),
-            });
-        }
         // Absolute, so that `design::Model::load` gives the same file whatever folder it is
         // handed (joining an absolute path keeps it).
         d.ifc = Some(std::path::absolute(&path).unwrap_or(path));
@@ -327,7 +319,7 @@ mod design_section {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("site.example.toml");
         let d = SiteConfig::load(&path).unwrap().design.unwrap();
         assert_eq!(d.elements[0].id, "foundations");
-        assert_eq!(d.map[0].quantity, design::QuantityChoice::Volume);
+        assert_eq!(d.map[0].quantity, Some(design::QuantityChoice::Volume));
         // The plain element becomes a box of 30 x 20 x 1.5 = 900 m3 in the site frame.
         let model = design::Model::load(&path, &d, path.parent().unwrap()).unwrap();
         let v = model.elements()[0].mesh_volume_m3.unwrap();
@@ -335,20 +327,15 @@ mod design_section {
     }
 
     #[test]
-    fn errors_name_the_file_and_field() {
+    fn a_missing_ifc_does_not_stop_the_site_loading_but_the_model_names_it() {
+        // An edge box loads the site file without the model beside it.
         let text = format!("{BASE}[design]\nifc = \"nope.ifc\"\n");
-        let e = SiteConfig::from_str(&text, "/tmp/x/site.toml").unwrap_err();
-        assert_eq!(e.field(), Some("design.ifc"));
-        assert!(
-            e.to_string().contains("/tmp/x/site.toml") && e.to_string().contains("nope.ifc"),
-            "{e}"
-        );
-        let text = format!("{BASE}[[design.elements]]\nid = \"a\"\nitem = \"x\"\nquantity = \"lots\"\nunit = \"m3\"\n");
-        let e = SiteConfig::from_str(&text, "site.toml").unwrap_err();
-        assert_eq!(e.field(), Some("design.elements[0].quantity"), "{e}");
-        assert!(SiteConfig::from_str(BASE, "site.toml")
-            .unwrap()
-            .design
-            .is_none());
+        let site =
+            SiteConfig::from_str_in(&text, Path::new("/tmp/x/site.toml"), Path::new("/tmp/x"))
+                .unwrap();
+        let d = site.design.unwrap();
+        let e = design::Model::load(Path::new("/tmp/x/site.toml"), &d, Path::new("/tmp/x"))
+            .unwrap_err();
+        assert!(e.to_string().contains("/tmp/x/nope.ifc"), "{e}");
     }
 }
