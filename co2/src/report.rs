@@ -234,6 +234,19 @@ pub struct Eq32Report {
     pub cumulative_t: Vec<f64>,
     /// `total_t` by EN 15978 module.
     pub en15978: Vec<ModuleRow>,
+    /// Progress entries left out because they do not fit the current design.
+    pub unmatched: Vec<UnmatchedProgress>,
+}
+
+/// A progress ledger entry that names no current design element or does not fit its unit.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UnmatchedProgress {
+    /// Ledger entry id.
+    pub entry: i64,
+    /// The element it names.
+    pub element: String,
+    /// Why it was left out.
+    pub reason: String,
 }
 
 /// Transport of one item: what Eq. 28 booked, beside S0 Table 1's total (a reference only).
@@ -432,19 +445,30 @@ impl Report {
             .map(|(i, l)| (l.line.id.as_str(), i))
             .collect();
         let mut observations = Vec::with_capacity(progress.len());
+        // A progress entry that no longer fits the design (the element was deleted or
+        // re-GUIDed in a design revision, or its unit changed) is listed, not fatal: one
+        // revision must not stop every report.
+        let mut unmatched = Vec::new();
         for (id, p) in &progress {
-            let design_err = |error: DesignError| ReportError::Design {
-                id: *id,
-                error: Box::new(error),
-            };
-            let &i = index.get(p.element.as_str()).ok_or_else(|| {
-                design_err(DesignError::UnknownElement {
+            let Some(&i) = index.get(p.element.as_str()) else {
+                unmatched.push(UnmatchedProgress {
+                    entry: *id,
                     element: p.element.clone(),
-                })
-            })?;
-            let fraction =
-                design::progress_fraction(p, &lines[i], &resolved).map_err(design_err)?;
-            observations.push((p.time_us, *id, i, fraction, p.source));
+                    reason: DesignError::UnknownElement {
+                        element: p.element.clone(),
+                    }
+                    .to_string(),
+                });
+                continue;
+            };
+            match design::progress_fraction(p, &lines[i], &resolved) {
+                Ok(fraction) => observations.push((p.time_us, *id, i, fraction, p.source)),
+                Err(e) => unmatched.push(UnmatchedProgress {
+                    entry: *id,
+                    element: p.element.clone(),
+                    reason: e.to_string(),
+                }),
+            }
         }
         observations.sort_by_key(|o| (o.0, o.1));
 
@@ -558,6 +582,7 @@ impl Report {
             total_t: eq32_total,
             design_total_t,
             elements,
+            unmatched,
             cumulative_t: eq32_cumulative,
             en15978: vec![
                 ModuleRow {
@@ -901,7 +926,7 @@ mod tests {
             r.eq32.elements[0].progress_source,
             Some(ProgressSource::Cameras)
         );
-        // An element no design line has is an error naming it.
+        // An element no design line has is listed as unmatched, naming it (not fatal).
         let bad = Progress {
             element: "roof".into(),
             ..p
@@ -909,11 +934,13 @@ mod tests {
         ledger
             .record_progress("s", "host", "progress/roof/1", &bad)
             .unwrap();
-        let cfg = config();
-        let err = Report::build(&ledger, &cfg, &cfg.design_lines(), "s", PeriodSpec::days(7))
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("roof"), "{err}");
+        let r = build(&ledger);
+        assert_eq!(r.eq32.unmatched.len(), 1);
+        assert!(
+            r.eq32.unmatched[0].reason.contains("roof"),
+            "{:?}",
+            r.eq32.unmatched
+        );
     }
 
     #[test]
@@ -1015,5 +1042,24 @@ mod tests {
         );
         assert!(lines[4].starts_with("total,"));
         assert!(lines[4].ends_with(",225"));
+    }
+
+    #[test]
+    fn progress_of_an_element_gone_from_the_design_is_listed_not_fatal() {
+        // A design revision deleted `old-pier`: its progress row is reported as unmatched and
+        // the rest of Eq. 32 stands (foundation 80 of its design quantity as in PROGRESS).
+        let ledger = ledger_with(
+            "2026-03-05T08:00:00Z,progress,,80,m3,,,foundation\n2026-03-06T08:00:00Z,progress,,3,m3,,,old-pier\n",
+        );
+        let r = build(&ledger);
+        assert_eq!(r.eq32.unmatched.len(), 1, "{:?}", r.eq32.unmatched);
+        assert_eq!(r.eq32.unmatched[0].element, "old-pier");
+        let foundation = r
+            .eq32
+            .elements
+            .iter()
+            .find(|e| e.id == "foundation")
+            .unwrap();
+        assert!(foundation.x_m > 0.0 && foundation.co2_m_t > 0.0);
     }
 }

@@ -118,7 +118,8 @@ function drawCo2(co2) {
   const t0 = n ? Date.parse(periods[0].start) : 0, t1 = n ? Date.parse(periods[n - 1].end) : 1;
   const x = t => L + (W - L - R) * (t - t0) / Math.max(t1 - t0, 1);
   const stackTop = p => CO2_PARTS.reduce((s, c) => s + Math.max(p.eq26[c.key], 0), 0);
-  const maxY = Math.max(co2.baseline_t || 0, ...periods.map(p => Math.max(p.eq26_cumulative_t, p.eq32.cumulative_t, stackTop(p))), 1e-6) * 1.08;
+  // reduce, not a spread: a long run at short periods exceeds the engine's argument limit.
+  const maxY = periods.reduce((m, p) => Math.max(m, p.eq26_cumulative_t, p.eq32.cumulative_t, stackTop(p)), Math.max(co2.baseline_t || 0, 1e-6)) * 1.08;
   const step = niceStep(maxY, 5), top = Math.ceil(maxY / step) * step;
   const y = v => H - B - (H - B - T) * v / top;
   for (let v = 0; v <= top + 1e-9; v += step) {
