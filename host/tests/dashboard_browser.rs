@@ -132,10 +132,11 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
     let t0 = 1_797_000_000_000_000u64;
     let clock = Arc::new(TestClock(AtomicU64::new(t0)));
     let shared: SharedClock = clock.clone();
-    // One design element for Eq. 32: 40 m³ of C30 → CO2_d = 40 × 0.175 = 7 t.
+    // One design element (a plain [design] element, drawn on the plan) for Eq. 32: 40 m³ of
+    // C30 → CO2_d = 40 × 0.175 = 7 t.
     let site = site_config(
         3,
-        "[co2]\nbaseline_t = 40.0\n[[co2.segments]]\nid = \"pad\"\nitem = \"Concrete C30\"\ndesign_quantity = 40.0\ndesign_unit = \"m3\"\n",
+        "[co2]\nbaseline_t = 40.0\n[design]\n[[design.elements]]\nid = \"pad\"\nname = \"Transformer pad\"\ntype = \"IfcFooting\"\nitem = \"Concrete C30\"\nquantity = 40.0\nunit = \"m3\"\nmin_in_site_m = [10.0, 4.0, -0.5]\nmax_in_site_m = [18.0, 8.0, 0.0]\n",
     );
     let csv = std::env::temp_dir().join(format!("sv-dash-{}.csv", std::process::id()));
     std::fs::write(
@@ -161,6 +162,7 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
             co2::Ledger::open_in_memory().unwrap(),
             co2::PeriodSpec::seconds(3600),
         );
+        live.set_design_lines(host::design_cmd::design_lines(&site).unwrap());
         live.ingest_csv(&csv).unwrap();
         let live = SharedLiveCo2::new(live);
         tokio::spawn(live.clone().run(handle.clone(), Duration::from_millis(100)));
@@ -385,6 +387,13 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
     assert!(
         !labels.split('|').any(|l| l == "0.00"),
         "no bare 0.00 axis: {labels}"
+    );
+    // The plan draws the design element, coloured by its built fraction (10 of 40 m³).
+    let design = exec("return [...document.querySelectorAll('#plan polygon.design-element')].map(p => [p.dataset.id, p.dataset.progress]);");
+    assert_eq!(
+        design,
+        json!([["pad", "0.250"]]),
+        "design elements on the plan"
     );
     let rows = exec("return [...document.querySelectorAll('#cameras tbody tr')].map(r => [r.className, r.textContent]);");
     let rows = rows.as_array().unwrap();

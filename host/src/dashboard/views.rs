@@ -16,7 +16,18 @@ pub struct ZoneOutline {
     pub polygon_m: Vec<[f64; 2]>,
 }
 
-/// The site: identity, geodetic origin and zones (`GET /api/site`).
+/// A design element as the plan draws it: the convex hull of its geometry on the ground.
+#[derive(Debug, Clone, Serialize)]
+pub struct DesignOutline {
+    /// GlobalId (or plain element id): the key of `eq32.elements` in `/api/co2`.
+    pub id: String,
+    pub name: String,
+    pub ifc_type: String,
+    /// Ground polygon `[x, y]` in the site frame, metres (counter-clockwise).
+    pub outline_m: Vec<[f64; 2]>,
+}
+
+/// The site: identity, geodetic origin, zones and design elements (`GET /api/site`).
 #[derive(Debug, Clone, Serialize)]
 pub struct SiteView {
     pub id: String,
@@ -25,11 +36,72 @@ pub struct SiteView {
     pub origin_lon_deg: f64,
     pub origin_alt_m: f64,
     pub zones: Vec<ZoneOutline>,
+    /// Design elements with geometry (`[design]`), empty without a model.
+    pub design: Vec<DesignOutline>,
+    /// Why the design model could not be read, if it could not (the plan then has none).
+    pub design_error: Option<String>,
+}
+
+/// Convex hull of points (Andrew's monotone chain), counter-clockwise, no repeated end.
+fn convex_hull(mut pts: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
+    pts.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+    pts.dedup();
+    if pts.len() < 3 {
+        return pts;
+    }
+    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
+        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    };
+    let mut hull: Vec<[f64; 2]> = Vec::with_capacity(pts.len() + 1);
+    for pass in 0..2 {
+        let start = hull.len();
+        let it: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 {
+            Box::new(pts.iter())
+        } else {
+            Box::new(pts.iter().rev())
+        };
+        for &p in it {
+            while hull.len() >= start + 2
+                && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0
+            {
+                hull.pop();
+            }
+            hull.push(p);
+        }
+        hull.pop();
+    }
+    hull
+}
+
+/// The plan outlines of the site's design model, or why it could not be read.
+fn design_outlines(site: &site::SiteConfig) -> (Vec<DesignOutline>, Option<String>) {
+    match crate::design_cmd::load_model(site) {
+        Ok(None) => (Vec::new(), None),
+        Ok(Some(model)) => {
+            let outlines = model
+                .elements()
+                .iter()
+                .filter(|e| !e.mesh.positions.is_empty())
+                .map(|e| DesignOutline {
+                    id: e.global_id.clone(),
+                    name: e.name.clone(),
+                    ifc_type: e.ifc_type.clone(),
+                    outline_m: convex_hull(e.mesh.positions.iter().map(|p| [p[0], p[1]]).collect()),
+                })
+                .collect();
+            (outlines, None)
+        }
+        Err(e) => {
+            tracing::warn!(error = %format!("{e:#}"), "the dashboard's plan has no design elements");
+            (Vec::new(), Some(format!("{e:#}")))
+        }
+    }
 }
 
 impl SiteView {
     /// The view of a site file.
     pub fn from_site(site: &site::SiteConfig) -> Self {
+        let (design, design_error) = design_outlines(site);
         let zones = site
             .zones
             .iter()
@@ -59,6 +131,8 @@ impl SiteView {
             origin_lon_deg: site.site.origin_lon_deg,
             origin_alt_m: site.site.origin_alt_m,
             zones,
+            design,
+            design_error,
         }
     }
 }
@@ -237,6 +311,7 @@ impl DashboardSnapshot {
             .filter_map(|c| c.position_m.map(|p| [p[0], p[1]]))
             .collect();
         points.extend(site.zones.iter().flat_map(|z| z.polygon_m.iter().copied()));
+        points.extend(site.design.iter().flat_map(|d| d.outline_m.iter().copied()));
         points.extend(
             snap.tracks
                 .iter()
@@ -269,5 +344,22 @@ impl DashboardSnapshot {
             co2,
             co2_error,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_hull_of_a_box_and_its_inner_points_is_the_box() {
+        let pts = vec![
+            [0.0, 0.0],
+            [2.0, 0.0],
+            [2.0, 1.0],
+            [0.0, 1.0],
+            [1.0, 0.5],
+            [2.0, 0.5],
+        ];
+        let h = super::convex_hull(pts);
+        assert_eq!(h, vec![[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [0.0, 1.0]]);
     }
 }

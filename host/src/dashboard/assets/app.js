@@ -43,6 +43,22 @@ function drawPlan(snap) {
     const c = T(z.polygon_m[0]);
     const t = el("text", { x: c[0] + r, y: c[1] + 2.5 * r, "font-size": 2.2 * r, fill: "#7f1d1d" }, plan); t.textContent = z.name;
   }
+  // Design elements: outline, name, fill by built fraction (Eq. 32's X_m / X_d) from /api/co2.
+  const built = {};
+  for (const e of (snap.co2 && snap.co2.eq32 ? snap.co2.eq32.elements : [])) built[e.id] = e;
+  for (const d of site.design || []) {
+    if (d.outline_m.length < 3) continue;
+    const e = built[d.id], f = e ? e.fraction : 0, seen = e && e.progress_source;
+    const pts = d.outline_m.map(p => T(p).join(",")).join(" ");
+    const fill = seen ? `hsl(${Math.round(120 * Math.min(f, 1))},55%,55%)` : "#e5e7eb";
+    const poly = el("polygon", { points: pts, class: "design-element", "data-id": d.id, "data-progress": seen ? f.toFixed(3) : "", fill, "fill-opacity": 0.75, stroke: "#374151", "stroke-width": r / 5 }, plan);
+    const tip = document.createElementNS(SVG, "title");
+    tip.textContent = `${d.name || d.ifc_type} (${d.ifc_type}): ${seen ? fmt(100 * f, 0) + " % built (" + e.progress_source + ")" : "no progress reported"}`;
+    poly.appendChild(tip);
+    const c = T(d.outline_m[0]);
+    const t = el("text", { x: c[0], y: c[1] - r / 2, "font-size": 1.4 * r, fill: "#111827", class: "design-label" }, plan);
+    t.textContent = (d.name || d.ifc_type) + (seen ? " " + fmt(100 * f, 0) + "%" : "");
+  }
   for (const cam of snap.cameras) {
     if (!cam.position_m || cam.camera !== "rgb") continue;
     const [cx, cy] = T(cam.position_m);
