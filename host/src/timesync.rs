@@ -72,10 +72,14 @@ impl ClockSync {
         if let Some(est) = self.estimate_us {
             // An estimate from one-way samples only is a lower bound (offset − delay): an
             // exchange above it tightens it; only one below it contradicts it.
+            // Each NTP offset is within half its delay of the truth, so two that agree to
+            // within the threshold plus half of both delays are the same clock: a first
+            // exchange queued behind a busy host (hundreds of ms one way) is loose, not a step.
             let stepped = if self.ntp.is_empty() {
                 offset + self.jump_threshold_us + delay < est
             } else {
-                (offset - est).abs() > self.jump_threshold_us + delay
+                (offset - est).abs()
+                    > self.jump_threshold_us + (delay + self.estimate_delay_us()) / 2
             };
             if stepped {
                 jump = Some(ClockJump {
@@ -105,7 +109,9 @@ impl ClockSync {
             // NTP exchanges means the box clock stepped forward. Above an estimate from
             // one-way samples only (a lower bound, loose by the delay of its samples) it
             // merely tightens the bound.
-            if !self.ntp.is_empty() && sample > est + self.jump_threshold_us {
+            if !self.ntp.is_empty()
+                && sample > est + self.jump_threshold_us + self.estimate_delay_us() / 2
+            {
                 jump = Some(ClockJump {
                     from_us: est,
                     to_us: sample,
@@ -150,7 +156,10 @@ impl ClockSync {
     pub fn on_report_time(&mut self, box_time_us: u64, host_recv_us: u64) -> Option<ClockJump> {
         let sample = box_time_us as i64 - host_recv_us as i64;
         match self.estimate_us {
-            Some(est) if !self.ntp.is_empty() && sample > est + self.jump_threshold_us => {
+            Some(est)
+                if !self.ntp.is_empty()
+                    && sample > est + self.jump_threshold_us + self.estimate_delay_us() / 2 =>
+            {
                 self.ntp.clear();
                 self.one_way.clear();
                 self.jumps += 1;
@@ -173,6 +182,12 @@ impl ClockSync {
         }
     }
 
+    /// Round-trip delay of the NTP sample the estimate comes from (0 without one), µs: the
+    /// estimate is within half of it of the true offset.
+    fn estimate_delay_us(&self) -> i64 {
+        self.ntp.iter().map(|(_, d)| *d).min().unwrap_or(0)
+    }
+
     fn recompute(&mut self) {
         if let Some(&(offset, _)) = self.ntp.iter().min_by_key(|(_, d)| *d) {
             self.estimate_us = Some(offset);
@@ -185,6 +200,37 @@ impl ClockSync {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_loose_first_exchange_then_a_tight_one_is_not_a_jump() {
+        // A host that just restarted answers late: its first ack waited 420 ms to go out, so
+        // that exchange's offset is 210 ms off. The next, prompt exchange is the same clock.
+        let mut c = ClockSync::new(200_000);
+        let offset = -5_000i64;
+        let t1 = 2_000_000_000i64;
+        let (t2, t3) = (t1 + offset + 420_000, t1 + offset + 420_100);
+        let t4 = t3 - offset + 500;
+        assert!(c
+            .on_exchange(t1 as u64, t2 as u64, t3 as u64, t4 as u64)
+            .is_none());
+        assert!((c.offset_us().unwrap() - offset - 209_800).abs() < 1_000);
+        let t1 = t1 + 1_000_000;
+        let (t2, t3) = (t1 + offset + 500, t1 + offset + 600);
+        let t4 = t3 - offset + 500;
+        assert!(c
+            .on_exchange(t1 as u64, t2 as u64, t3 as u64, t4 as u64)
+            .is_none());
+        assert_eq!(c.jumps(), 0);
+        assert!((c.offset_us().unwrap() - offset).abs() < 1_000);
+        // A real step of 800 ms is still one.
+        let t1 = t1 + 1_000_000;
+        let (t2, t3) = (t1 + offset + 800_500, t1 + offset + 800_600);
+        let t4 = t3 - offset - 800_000 + 500;
+        assert!(c
+            .on_exchange(t1 as u64, t2 as u64, t3 as u64, t4 as u64)
+            .is_some());
+        assert_eq!(c.jumps(), 1);
+    }
 
     #[test]
     fn min_delay_sample_wins_and_jumps_are_reported() {
