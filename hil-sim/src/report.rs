@@ -116,6 +116,10 @@ pub struct Report {
     /// held every report the box had made by then (`hil-sim/src/recovery.rs`).
     #[serde(default)]
     pub fault_recovery: Vec<FaultRecovery>,
+    /// The host's inventory at the end against the scenario's static equipment
+    /// (`hil-sim/src/inventory_score.rs`); `null` without equipment.
+    #[serde(default)]
+    pub inventory: Option<crate::inventory_score::InventoryScore>,
 }
 
 /// Recovery after one delivery fault on one box.

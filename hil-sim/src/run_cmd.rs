@@ -31,6 +31,9 @@ pub struct Args {
     /// scorer such as `tests/tests/common/mot_score.py` (motmetrics).
     #[arg(long)]
     pub mot_out: Option<PathBuf>,
+    /// Also write the host's final inventory here as CSV (`host::inventory::csv_from_items`).
+    #[arg(long)]
+    pub inventory_out: Option<PathBuf>,
 }
 
 /// Runs the command.
@@ -54,6 +57,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             eprintln!("report written to {}", path.display());
         }
         None => println!("{json}"),
+    }
+    if let Some(path) = &args.inventory_out {
+        std::fs::write(
+            path,
+            host::inventory::csv_from_items(&outcome.final_snapshot.inventory),
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &args.site_out {
         std::fs::write(path, &outcome.site_toml)

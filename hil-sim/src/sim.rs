@@ -1704,5 +1704,37 @@ fn build_report(
             .collect(),
         sessions_refused: snap.ingest.sessions_refused,
         fault_recovery: Vec::new(),
+        inventory: inventory_score(scenario, snap),
     }
+}
+
+/// The host's inventory against the scenario's static equipment (`None` without any).
+fn inventory_score(
+    scenario: &Scenario,
+    snap: &host::HostSnapshot,
+) -> Option<crate::inventory_score::InventoryScore> {
+    use crate::inventory_score::{score_inventory, HostItem, TruthObject};
+    if scenario.equipment.is_empty() {
+        return None;
+    }
+    let truth: Vec<TruthObject> = scenario
+        .equipment
+        .iter()
+        .map(|e| TruthObject {
+            class: e.kind.clone(),
+            position_m: e.position_m,
+            height_m: e.size_m[2],
+        })
+        .collect();
+    let items: Vec<HostItem> = snap
+        .inventory
+        .iter()
+        .map(|i| HostItem {
+            id: i.id,
+            class: i.class.clone(),
+            position_m: [i.position_m[0], i.position_m[1]],
+            height_m: i.height_m,
+        })
+        .collect();
+    Some(score_inventory(&truth, &items))
 }

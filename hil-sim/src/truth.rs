@@ -31,6 +31,10 @@ pub struct Visibility {
     pub amodal_box: Option<[f64; 4]>,
 }
 
+/// Width ÷ height of a standing person's box, the shape the detector curve was measured on
+/// (`data/DETECTOR.md`): an object narrower than that is detected like a person as wide.
+pub const PERSON_BOX_ASPECT: f64 = 0.4;
+
 /// Points over an actor's surface for visibility and the modal box: a grid on a cylinder's
 /// side and top, or on a cuboid's four sides and top, plus its hot sphere. `spacing_px`
 /// (the actor's projected size in pixels divided by the grid steps) sets the density so that
@@ -576,12 +580,14 @@ impl TruthDetector {
                 continue;
             }
             let mut rng = self.rng(frame, a.id as u64);
-            // Size the curve is read at: a person's box height; a machine's or equipment's
-            // smaller box side (as detectable as a person that tall).
+            // Size the curve is read at: a person's box height; for a machine or equipment
+            // the height of the person-shaped box it fits in: its height, or its width over a
+            // person box's aspect when it is narrower than a person (a 0.6 m breaker 2.2 m
+            // tall is as detectable as a person 1.5 m tall, not as one 0.6 m tall).
             let (bw, bh) = (b[2] - b[0], b[3] - b[1]);
             let size_px = match a.kind {
                 ActorKind::Worker => bh,
-                ActorKind::Machine | ActorKind::Equipment => bw.min(bh),
+                ActorKind::Machine | ActorKind::Equipment => bh.min(bw / PERSON_BOX_ASPECT),
             } * to_input;
             let p_detect = self.curve.recall(size_px) * (1.0 - self.spec.miss_rate.clamp(0.0, 1.0));
             if !rng.random_bool(p_detect.clamp(0.0, 1.0)) {

@@ -18,6 +18,7 @@ fn calm_site_holds_its_guards_and_motmetrics_agrees() {
     // The independent ruler first, so it is checked whatever the figures below say.
     common::assert_mot_agrees(&r, &mot);
     let _ = std::fs::remove_dir_all(&mot);
+    common::print_inventory(&r);
     common::assert_scenario_guards(&r, &GUARDS);
 }
 

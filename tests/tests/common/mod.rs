@@ -250,3 +250,56 @@ pub fn accuracy_bar_misses(r: &Report, heat: bool) -> Vec<String> {
     }
     out
 }
+
+/// The inventory bars of issue 20 that `r` misses, each with its figure: kept ≥ 98 %,
+/// merged 0, extra ≤ 1 %, position RMSE ≤ 5 cm, height RMSE ≤ 10 cm.
+pub fn inventory_bar_misses(r: &Report) -> Vec<String> {
+    let Some(inv) = &r.inventory else {
+        return vec!["no inventory score (the scenario has no equipment)".into()];
+    };
+    let mut out = Vec::new();
+    let mut check = |name: &str, v: Option<f64>, bar: f64, at_most: bool| match v {
+        Some(v) if (at_most && v <= bar) || (!at_most && v >= bar) => {}
+        _ => out.push(format!(
+            "inventory {name} = {v:?} (bar {} {bar})",
+            if at_most { "≤" } else { "≥" }
+        )),
+    };
+    check("kept_ratio", inv.kept_ratio, 0.98, false);
+    check("merged", Some(inv.total.merged as f64), 0.0, true);
+    check("extra_ratio", inv.extra_ratio, 0.01, true);
+    check("position_rmse_m", inv.position_rmse_m, 0.05, true);
+    check("height_rmse_m", inv.height_rmse_m, 0.10, true);
+    out
+}
+
+/// Prints the inventory figures and the bars they miss.
+pub fn print_inventory(r: &Report) {
+    if let Some(inv) = &r.inventory {
+        println!(
+            "{} inventory: objects {}, items {}, kept {}, merged {}, missed {}, split {}, extra {}; \
+             position RMSE {:?} m, height RMSE {:?} m (worst {:?} m, {} kept without height)",
+            r.scenario,
+            inv.total.objects,
+            inv.total.items,
+            inv.total.kept,
+            inv.total.merged,
+            inv.total.missed,
+            inv.total.split,
+            inv.total.extra,
+            inv.position_rmse_m,
+            inv.height_rmse_m,
+            inv.height_worst_m,
+            inv.kept_without_height
+        );
+        for (class, c) in &inv.by_class {
+            println!(
+                "  {class}: objects {}, items {}, kept {}, merged {}, missed {}, split {}, extra {}",
+                c.objects, c.items, c.kept, c.merged, c.missed, c.split, c.extra
+            );
+        }
+    }
+    for m in inventory_bar_misses(r) {
+        println!("{}: misses {m}", r.scenario);
+    }
+}

@@ -1,0 +1,43 @@
+//! The yard scenario (a 3 × 6 breaker bay 1.5 m apart, rows of disconnectors, post insulators
+//! and cabinets, two transformers; four corner boxes, workers and a truck passing) through the
+//! real edge pipelines, real links and the real host, scored for the inventory: objects kept,
+//! merged, missed, split and extra, position and height error (`hil-sim/src/inventory_score.rs`).
+//!
+//! The CI test checks that nothing is lost and regression guards at what the host reaches,
+//! and prints which of issue 20's bars it misses; the bars themselves are the `#[ignore]`d
+//! test (`cargo test -p e2e --test yard -- --ignored`).
+
+mod common;
+
+#[test]
+fn a_yard_of_rows_holds_its_inventory_guards() {
+    let scenario = common::load("yard");
+    let r = common::run(&scenario);
+    assert!(r.frames_processed > 0, "no frame was processed");
+    assert_eq!(r.reports_lost, 0, "reports_lost");
+    common::print_inventory(&r);
+    let inv = r.inventory.as_ref().expect("the yard has equipment");
+    // What the host reached over six runs of three yards (seeds 20, 33, 41; 2026-12-17, 2-core
+    // VM): kept 0.94-1.0, merged 0-2, extra 0-3 %, position RMSE 4.1-8.6 cm, height 1.3-4 cm;
+    // with a margin for run-to-run spread. The old host kept 12-13 of the 35 (merged 22-23).
+    common::assert_guards(
+        &r.scenario,
+        &[
+            ("inventory kept_ratio", inv.kept_ratio, 0.90, false),
+            ("inventory merged", Some(inv.total.merged as f64), 3.0, true),
+            ("inventory extra_ratio", inv.extra_ratio, 0.06, true),
+            ("inventory position_rmse_m", inv.position_rmse_m, 0.10, true),
+            ("inventory height_rmse_m", inv.height_rmse_m, 0.06, true),
+        ],
+    );
+}
+
+#[test]
+#[ignore = "not met reliably yet: see the closing note of issue 20 and the figures the CI test prints"]
+fn a_yard_of_rows_meets_the_inventory_bars() {
+    let scenario = common::load("yard");
+    let r = common::run(&scenario);
+    common::print_inventory(&r);
+    let misses = common::inventory_bar_misses(&r);
+    assert!(misses.is_empty(), "yard misses:\n  {}", misses.join("\n  "));
+}
