@@ -1,12 +1,48 @@
 //! Static equipment inventory: fixes per object collected over time, a robust position per
-//! object by S2 Algorithm 3.1 (altitude bounds, then an iterative z-score filter, Eq. 3.3),
-//! export as CSV in the site frame and as GeoJSON in WGS84.
+//! object by S2 Algorithm 3.1 (altitude bounds, then an iterative z-score filter, Eq. 3.3) on
+//! information-weighted fixes, export as CSV in the site frame and as GeoJSON in WGS84.
+//!
+//! Neighbours are never merged by a fixed radius: a fix joins the object whose gate holds it,
+//! the gate being the larger of the fix's own uncertainty (3σ) and the object's footprint
+//! radius (from its boxes' widths), and never more than half the way to the nearest other
+//! object of the class. Two objects are one only when they are closer than their footprints
+//! allow (two real objects cannot overlap). Ids are kept across restarts
+//! ([`Inventory::restore`]) and items no camera fixes any more are marked removed.
 
 use crate::snapshot::InventoryItem;
 use nalgebra::Vector3;
 
 /// Fixes kept per object (oldest dropped first).
 const MAX_FIXES: usize = 512;
+/// Fixes an object needs before it is reported (one stray pairing is not an object).
+const MIN_FIXES: u32 = 5;
+/// Smallest gate, metres: triangulated fixes of a small object are centimetres apart.
+const MIN_GATE_M: f64 = 0.15;
+/// Largest gate, metres (a transformer's footprint).
+const MAX_GATE_M: f64 = 1.5;
+/// Footprint radius assumed before any box width was measured, metres.
+const DEFAULT_RADIUS_M: f64 = 0.3;
+/// Single-view bearings kept per item.
+const KEPT_BEARINGS: usize = 8;
+/// Horizontal 1σ assumed for a fix that states none, metres.
+const DEFAULT_SIGMA_M: f64 = 0.3;
+
+/// One fix of a static object, as fusion makes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EquipmentFix {
+    pub time_us: u64,
+    pub class: String,
+    /// Ground point under the object's axis, site frame.
+    pub point_m: Vector3<f64>,
+    /// Top above the ground, when the views gave one.
+    pub height_m: Option<f64>,
+    /// Horizontal 1σ of `point_m`, metres.
+    pub sigma_m: f64,
+    /// Horizontal half-extent from the boxes' widths, metres.
+    pub radius_m: Option<f64>,
+    /// The box-centre ray of every view in the fix (origin, unit direction), site frame.
+    pub bearings: Vec<(Vector3<f64>, Vector3<f64>)>,
+}
 
 /// One object being inventoried.
 #[derive(Debug, Clone)]
@@ -14,13 +50,78 @@ struct Entry {
     id: u64,
     class: String,
     fixes: Vec<Vector3<f64>>,
+    /// Information weight (1 / σ²) of each fix, parallel to `fixes`.
+    weights: Vec<f64>,
     heights: Vec<f64>,
+    radii: Vec<f64>,
     fixes_total: u32,
     robust: Vector3<f64>,
     kept: u32,
     spread_m: f64,
+    sigma_m: f64,
     first_seen_us: u64,
     last_seen_us: u64,
+    removed_us: Option<u64>,
+    /// What a restart brought back: position, its information weight, height, radius.
+    prior: Option<Prior>,
+    /// Bearings of its latest single-view fixes (at most [`KEPT_BEARINGS`]): an item only
+    /// single views placed may be the shadow of a known item along them.
+    bearings: Vec<(Vector3<f64>, Vector3<f64>)>,
+}
+
+#[derive(Debug, Clone)]
+struct Prior {
+    position: Vector3<f64>,
+    weight: f64,
+    height_m: Option<f64>,
+    height_sigma_m: Option<f64>,
+    radius_m: Option<f64>,
+    fixes_kept: u32,
+}
+
+impl Entry {
+    fn radius_m(&self) -> f64 {
+        median(&self.radii)
+            .or(self.prior.as_ref().and_then(|p| p.radius_m))
+            .unwrap_or(DEFAULT_RADIUS_M)
+    }
+
+    fn reported(&self) -> bool {
+        self.prior.is_some() || self.fixes_total >= MIN_FIXES
+    }
+
+    /// Placed by views that intersect (a height needs ≥ 2 views) or restored: such an item
+    /// can explain what a single bearing sees.
+    fn anchored(&self) -> bool {
+        self.reported() && (!self.heights.is_empty() || self.prior.is_some())
+    }
+
+    /// Recomputes the robust position from the fixes (and the prior).
+    fn update(&mut self, z_bounds_m: [f64; 2], z_max: f64) {
+        let Some(r) = robust_weighted(&self.fixes, &self.weights, z_bounds_m, z_max) else {
+            return;
+        };
+        let (mut p, mut w) = (r.mean * r.weight, r.weight);
+        if let Some(prior) = &self.prior {
+            p += prior.position * prior.weight;
+            w += prior.weight;
+        }
+        if w > 0.0 {
+            self.robust = p / w;
+        }
+        self.kept = r.kept as u32;
+        self.spread_m = r.spread_m;
+        self.sigma_m = r.sigma_m;
+    }
+}
+
+fn median(v: &[f64]) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    Some(s[s.len() / 2])
 }
 
 /// Errors of the inventory exports.
@@ -39,33 +140,60 @@ pub enum InventoryError {
 pub struct Inventory {
     entries: Vec<Entry>,
     next_id: u64,
-    /// Fixes closer than this to an object's robust position belong to it, metres.
-    pub merge_radius_m: f64,
     pub z_bounds_m: [f64; 2],
     pub z_score: f64,
     /// WGS84 origin of the site frame: lat, lon (degrees), altitude (m).
     pub origin: [f64; 3],
+    /// An item without a fix for this long is marked removed, µs.
+    pub removed_after_us: u64,
+    /// Ids merged into another item since the last [`Inventory::take_merged`].
+    merged: Vec<u64>,
+    /// Fixes dropped because their views see different known items (a cross-view pairing
+    /// of neighbours: a ghost).
+    pub ghost_fixes: u64,
+    /// Fixes that only confirmed a known item along their bearing (a single view of it
+    /// whose depth is off, e.g. its base hidden by something in front).
+    pub bearing_only_fixes: u64,
 }
 
-/// Robust mean of points by S2 Algorithm 3.1: drop points outside the altitude bounds, then
-/// repeatedly drop points whose distance to the mean has a z-score above `z_max` (Eq. 3.3)
-/// until none is dropped. Returns (mean, kept count, horizontal spread).
-pub fn robust_position(
+/// A weighted robust mean (see [`robust_weighted`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RobustMean {
+    pub mean: Vector3<f64>,
+    /// Points kept.
+    pub kept: usize,
+    /// Summed weight of the kept points.
+    pub weight: f64,
+    /// Weighted horizontal standard deviation of the kept points, metres.
+    pub spread_m: f64,
+    /// Horizontal standard error of the mean, metres.
+    pub sigma_m: f64,
+}
+
+/// S2 Algorithm 3.1 on weighted points: altitude bounds, then the z-score filter on distances
+/// to the weighted mean (Eq. 3.3), repeated until nothing is dropped.
+pub fn robust_weighted(
     points: &[Vector3<f64>],
+    weights: &[f64],
     z_bounds_m: [f64; 2],
     z_max: f64,
-) -> Option<(Vector3<f64>, usize, f64)> {
-    let mut kept: Vec<Vector3<f64>> = points
+) -> Option<RobustMean> {
+    let mut kept: Vec<(Vector3<f64>, f64)> = points
         .iter()
-        .copied()
-        .filter(|p| p.z >= z_bounds_m[0] && p.z <= z_bounds_m[1])
+        .zip(weights)
+        .filter(|(p, w)| p.z >= z_bounds_m[0] && p.z <= z_bounds_m[1] && **w > 0.0)
+        .map(|(p, w)| (*p, *w))
         .collect();
+    let mean_of = |k: &[(Vector3<f64>, f64)]| {
+        let w: f64 = k.iter().map(|(_, w)| w).sum();
+        (k.iter().map(|(p, w)| p * *w).sum::<Vector3<f64>>() / w, w)
+    };
     loop {
         if kept.is_empty() {
             return None;
         }
-        let mean = kept.iter().sum::<Vector3<f64>>() / kept.len() as f64;
-        let dists: Vec<f64> = kept.iter().map(|p| (p - mean).norm()).collect();
+        let (mean, _) = mean_of(&kept);
+        let dists: Vec<f64> = kept.iter().map(|(p, _)| (p - mean).norm()).collect();
         let mu = dists.iter().sum::<f64>() / dists.len() as f64;
         let sd = (dists.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / dists.len() as f64).sqrt();
         let before = kept.len();
@@ -78,18 +206,26 @@ pub fn robust_position(
             });
         }
         if kept.len() == before || kept.is_empty() {
-            let mean = if kept.is_empty() {
-                mean
-            } else {
-                kept.iter().sum::<Vector3<f64>>() / kept.len() as f64
-            };
-            let spread = (kept
+            if kept.is_empty() {
+                return None;
+            }
+            let (mean, w) = mean_of(&kept);
+            let w2: f64 = kept.iter().map(|(_, w)| w * w).sum();
+            let var = kept
                 .iter()
-                .map(|p| (p.xy() - mean.xy()).norm_squared())
+                .map(|(p, wi)| wi * (p.xy() - mean.xy()).norm_squared())
                 .sum::<f64>()
-                / kept.len().max(1) as f64)
-                .sqrt();
-            return Some((mean, kept.len(), spread));
+                / w;
+            // Effective number of points of the weighted mean, (Σw)² / Σw².
+            let n_eff = (w * w / w2).max(1.0);
+            let sigma = (var / n_eff).max(1.0 / w).sqrt();
+            return Some(RobustMean {
+                mean,
+                kept: kept.len(),
+                weight: w,
+                spread_m: var.sqrt(),
+                sigma_m: sigma,
+            });
         }
     }
 }
@@ -112,91 +248,340 @@ impl Inventory {
         Self {
             entries: Vec::new(),
             next_id: 1,
-            merge_radius_m: 2.0,
             z_bounds_m,
             z_score,
             origin,
+            removed_after_us: 3_600_000_000,
+            merged: Vec::new(),
+            ghost_fixes: 0,
+            bearing_only_fixes: 0,
         }
     }
 
-    /// Adds one fix of an equipment object; returns the object id.
-    pub fn add_fix(
-        &mut self,
-        time_us: u64,
-        class: &str,
-        point_m: Vector3<f64>,
-        height_m: Option<f64>,
-    ) -> u64 {
-        let best = self
+    /// Brings back stored items (a host restart): their ids, positions and heights, so
+    /// fixes of the same objects continue them. Ids after the highest stored one are new.
+    pub fn restore(&mut self, items: &[InventoryItem]) {
+        for i in items {
+            if self.entries.iter().any(|e| e.id == i.id) {
+                continue;
+            }
+            let sigma = if i.position_sigma_m > 0.0 {
+                i.position_sigma_m
+            } else {
+                DEFAULT_SIGMA_M
+            }
+            .max(0.01);
+            let position = Vector3::from(i.position_m);
+            self.entries.push(Entry {
+                id: i.id,
+                class: i.class.clone(),
+                fixes: Vec::new(),
+                weights: Vec::new(),
+                heights: Vec::new(),
+                radii: Vec::new(),
+                fixes_total: i.fixes_total,
+                robust: position,
+                kept: i.fixes_kept,
+                spread_m: i.spread_m,
+                sigma_m: sigma,
+                first_seen_us: i.first_seen_us,
+                last_seen_us: i.last_seen_us,
+                removed_us: i.removed_us,
+                bearings: Vec::new(),
+                prior: Some(Prior {
+                    position,
+                    weight: 1.0 / (sigma * sigma),
+                    height_m: i.height_m,
+                    height_sigma_m: i.height_sigma_m,
+                    radius_m: i.radius_m,
+                    fixes_kept: i.fixes_kept,
+                }),
+            });
+            self.next_id = self.next_id.max(i.id + 1);
+        }
+    }
+
+    /// The gate of entry `k` for a fix of horizontal σ `sigma_m`: the larger of 3σ and the
+    /// object's footprint radius, at most half the way to its nearest neighbour of the class.
+    fn gate_m(&self, k: usize, sigma_m: f64) -> f64 {
+        let e = &self.entries[k];
+        let nearest = self
             .entries
             .iter()
-            .filter(|e| e.class == class)
-            .map(|e| ((e.robust.xy() - point_m.xy()).norm(), e.id))
-            .min_by(|a, b| a.0.total_cmp(&b.0));
-        let radius = self.merge_radius_m;
-        let index = match best {
-            Some((d, id)) if d <= radius => id,
-            _ => {
+            .enumerate()
+            // A one-fix entry (a stray pairing, or an object just seen) does not narrow gates.
+            .filter(|(j, o)| *j != k && o.class == e.class && o.fixes_total >= 2)
+            .map(|(_, o)| (o.robust.xy() - e.robust.xy()).norm())
+            .fold(f64::INFINITY, f64::min);
+        let g = (3.0 * (sigma_m * sigma_m + e.sigma_m * e.sigma_m).sqrt())
+            .max(e.radius_m())
+            .clamp(MIN_GATE_M, MAX_GATE_M);
+        g.min(nearest / 2.0)
+    }
+
+    /// The anchored item of `class` a bearing passes through (horizontal distance from the
+    /// ray within the item's radius, in front of the camera), the one nearest in depth to
+    /// `near`.
+    fn explaining(
+        &self,
+        class: &str,
+        exclude: Option<usize>,
+        bearing: &(Vector3<f64>, Vector3<f64>),
+        near: &Vector3<f64>,
+    ) -> Option<usize> {
+        let (o, d) = bearing;
+        let h = Vector3::new(d.x, d.y, 0.0);
+        let hn = h.norm();
+        if hn < 1e-9 {
+            return None;
+        }
+        let h = h / hn;
+        let depth = |p: &Vector3<f64>| (p - o).xy().dot(&h.xy());
+        let fix_depth = depth(near);
+        (0..self.entries.len())
+            .filter(|&k| {
+                Some(k) != exclude && self.entries[k].class == class && self.entries[k].anchored()
+            })
+            .filter_map(|k| {
+                let e = &self.entries[k];
+                let v = (e.robust - o).xy();
+                let along = v.dot(&h.xy());
+                let lateral = (v - h.xy() * along).norm();
+                (along > 0.0 && lateral <= e.radius_m().max(MIN_GATE_M))
+                    .then_some(((along - fix_depth).abs(), k))
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, k)| k)
+    }
+
+    /// Adds one fix of an equipment object; returns the object id, or `None` when the fix
+    /// was dropped as a ghost (its views see different known items).
+    pub fn add_fix(&mut self, fix: &EquipmentFix) -> Option<u64> {
+        let sigma = if fix.sigma_m.is_finite() && fix.sigma_m > 0.0 {
+            fix.sigma_m
+        } else {
+            DEFAULT_SIGMA_M
+        }
+        .max(0.005);
+        let explained: Vec<Option<usize>> = fix
+            .bearings
+            .iter()
+            .map(|b| self.explaining(&fix.class, None, b, &fix.point_m))
+            .collect();
+        let all_explained = !explained.is_empty() && explained.iter().all(Option::is_some);
+        let mut by: Vec<usize> = explained.iter().flatten().copied().collect();
+        by.sort_unstable();
+        by.dedup();
+        if all_explained && by.len() >= 2 {
+            self.ghost_fixes += 1;
+            return None;
+        }
+        let best = (0..self.entries.len())
+            .filter(|&k| self.entries[k].class == fix.class)
+            .filter_map(|k| {
+                let d = (self.entries[k].robust.xy() - fix.point_m.xy()).norm();
+                let g = self.gate_m(k, sigma);
+                (d <= g).then_some((d / g, k))
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, k)| k);
+        let best_anchored = best.is_some_and(|k| self.entries[k].anchored());
+        if !best_anchored && all_explained && by.len() == 1 {
+            // Every view looks straight at one known item, but the fix is not where it is:
+            // the depth is wrong (a hidden base, a box cut by an occluder), not a new object.
+            let e = &mut self.entries[by[0]];
+            e.fixes_total += 1;
+            e.last_seen_us = e.last_seen_us.max(fix.time_us);
+            e.removed_us = None;
+            self.bearing_only_fixes += 1;
+            return Some(e.id);
+        }
+        let k = match best {
+            Some(k) => k,
+            None => {
                 let id = self.next_id;
                 self.next_id += 1;
                 self.entries.push(Entry {
                     id,
-                    class: class.into(),
+                    class: fix.class.clone(),
                     fixes: Vec::new(),
+                    weights: Vec::new(),
                     heights: Vec::new(),
+                    radii: Vec::new(),
                     fixes_total: 0,
-                    robust: point_m,
+                    robust: fix.point_m,
                     kept: 0,
                     spread_m: 0.0,
-                    first_seen_us: time_us,
-                    last_seen_us: time_us,
+                    sigma_m: sigma,
+                    first_seen_us: fix.time_us,
+                    last_seen_us: fix.time_us,
+                    removed_us: None,
+                    prior: None,
+                    bearings: Vec::new(),
                 });
-                id
+                self.entries.len() - 1
             }
         };
-        let Some(entry) = self.entries.iter_mut().find(|e| e.id == index) else {
-            return index;
-        };
+        let (z_bounds, z_score) = (self.z_bounds_m, self.z_score);
+        let entry = &mut self.entries[k];
         if entry.fixes.len() >= MAX_FIXES {
             entry.fixes.remove(0);
+            entry.weights.remove(0);
         }
-        entry.fixes.push(point_m);
-        if let Some(h) = height_m {
+        entry.fixes.push(fix.point_m);
+        entry.weights.push(1.0 / (sigma * sigma));
+        if let Some(h) = fix.height_m.filter(|h| h.is_finite()) {
             if entry.heights.len() >= MAX_FIXES {
                 entry.heights.remove(0);
             }
             entry.heights.push(h);
         }
-        entry.fixes_total += 1;
-        entry.last_seen_us = time_us;
-        if let Some((p, kept, spread)) =
-            robust_position(&entry.fixes, self.z_bounds_m, self.z_score)
-        {
-            entry.robust = p;
-            entry.kept = kept as u32;
-            entry.spread_m = spread;
+        if let Some(r) = fix.radius_m.filter(|r| r.is_finite() && *r > 0.0) {
+            if entry.radii.len() >= MAX_FIXES {
+                entry.radii.remove(0);
+            }
+            entry.radii.push(r);
         }
-        entry.id
+        if let [b] = fix.bearings.as_slice() {
+            if entry.bearings.len() >= KEPT_BEARINGS {
+                entry.bearings.remove(0);
+            }
+            entry.bearings.push(*b);
+        }
+        entry.fixes_total += 1;
+        entry.last_seen_us = entry.last_seen_us.max(fix.time_us);
+        entry.removed_us = None;
+        entry.update(z_bounds, z_score);
+        let id = entry.id;
+        self.merge_overlapping(k);
+        Some(id)
     }
 
-    /// The items.
+    /// Merges entry `k` with another of its class closer than their footprints allow (80 %
+    /// of the sum of their radii): two real objects cannot overlap, so these are one object
+    /// seen twice. The older id (the lower) survives.
+    fn merge_overlapping(&mut self, k: usize) {
+        let (class, pos, r) = {
+            let e = &self.entries[k];
+            (e.class.clone(), e.robust, e.radius_m())
+        };
+        let Some(j) = (0..self.entries.len()).find(|&j| {
+            j != k
+                && self.entries[j].class == class
+                && (self.entries[j].robust.xy() - pos.xy()).norm()
+                    < 0.8 * (r + self.entries[j].radius_m())
+        }) else {
+            return;
+        };
+        let (keep, gone) = if self.entries[j].id < self.entries[k].id {
+            (j, k)
+        } else {
+            (k, j)
+        };
+        let g = self.entries[gone].clone();
+        let e = &mut self.entries[keep];
+        e.fixes.extend(g.fixes);
+        e.weights.extend(g.weights);
+        e.heights.extend(g.heights);
+        e.radii.extend(g.radii);
+        let excess = e.fixes.len().saturating_sub(MAX_FIXES);
+        e.fixes.drain(..excess);
+        e.weights.drain(..excess);
+        let excess = e.heights.len().saturating_sub(MAX_FIXES);
+        e.heights.drain(..excess);
+        let excess = e.radii.len().saturating_sub(MAX_FIXES);
+        e.radii.drain(..excess);
+        e.fixes_total += g.fixes_total;
+        e.first_seen_us = e.first_seen_us.min(g.first_seen_us);
+        e.last_seen_us = e.last_seen_us.max(g.last_seen_us);
+        if e.prior.is_none() {
+            e.prior = g.prior;
+        }
+        e.update(self.z_bounds_m, self.z_score);
+        self.merged.push(g.id);
+        self.entries.remove(gone);
+    }
+
+    /// An item only single views placed, most of whose bearings pass through one other,
+    /// anchored item: those views saw that item with a wrong depth (its base hidden), so it
+    /// is not reported.
+    fn is_shadow(&self, k: usize) -> bool {
+        let e = &self.entries[k];
+        if e.anchored() || e.bearings.is_empty() {
+            return false;
+        }
+        let mut by: Vec<usize> = e
+            .bearings
+            .iter()
+            .filter_map(|b| self.explaining(&e.class, Some(k), b, &e.robust))
+            .collect();
+        by.sort_unstable();
+        let most = by
+            .chunk_by(|a, b| a == b)
+            .map(<[usize]>::len)
+            .max()
+            .unwrap_or(0);
+        2 * most > e.bearings.len()
+    }
+
+    /// Marks items without a fix for `removed_after_us` before `now_us` as removed.
+    pub fn mark_removed(&mut self, now_us: u64) {
+        for e in &mut self.entries {
+            if e.removed_us.is_none()
+                && now_us.saturating_sub(e.last_seen_us) > self.removed_after_us
+            {
+                e.removed_us = Some(now_us);
+            }
+        }
+    }
+
+    /// Ids merged into other items since the last call (their stored rows are stale).
+    pub fn take_merged(&mut self) -> Vec<u64> {
+        std::mem::take(&mut self.merged)
+    }
+
+    /// Gives back ids [`Inventory::take_merged`] took whose rows could not be deleted.
+    pub fn keep_merged(&mut self, mut ids: Vec<u64>) {
+        ids.append(&mut self.merged);
+        self.merged = ids;
+    }
+
+    /// The items (objects with enough fixes, and every restored one).
     pub fn items(&self) -> Vec<InventoryItem> {
         self.entries
             .iter()
-            .map(|e| {
+            .enumerate()
+            .filter(|(k, e)| e.reported() && !self.is_shadow(*k))
+            .map(|(_, e)| {
                 let [lat, lon, alt] =
                     wgs84_from_enu(self.origin, [e.robust.x, e.robust.y, e.robust.z]);
-                let height_m = (!e.heights.is_empty()).then(|| {
-                    let mut h = e.heights.clone();
-                    h.sort_by(f64::total_cmp);
-                    h[h.len() / 2]
-                });
+                let (height_m, height_sigma_m) = match median(&e.heights) {
+                    Some(h) => {
+                        let n = e.heights.len() as f64;
+                        let var = e.heights.iter().map(|x| (x - h).powi(2)).sum::<f64>() / n;
+                        // Median's standard error ≈ 1.25 σ / √n.
+                        (Some(h), Some(1.25 * var.sqrt() / n.sqrt()))
+                    }
+                    None => (
+                        e.prior.as_ref().and_then(|p| p.height_m),
+                        e.prior.as_ref().and_then(|p| p.height_sigma_m),
+                    ),
+                };
+                let radius_m = median(&e.radii).or(e.prior.as_ref().and_then(|p| p.radius_m));
+                let kept = if e.fixes.is_empty() {
+                    e.prior.as_ref().map_or(e.kept, |p| p.fixes_kept)
+                } else {
+                    e.kept
+                };
                 InventoryItem {
                     id: e.id,
                     class: e.class.clone(),
                     position_m: [e.robust.x, e.robust.y, e.robust.z],
                     height_m,
-                    fixes_kept: e.kept,
+                    position_sigma_m: e.sigma_m,
+                    height_sigma_m,
+                    radius_m,
+                    fixes_kept: kept,
                     fixes_total: e.fixes_total,
                     spread_m: e.spread_m,
                     lat_deg: lat,
@@ -204,33 +589,48 @@ impl Inventory {
                     alt_m: alt,
                     first_seen_us: e.first_seen_us,
                     last_seen_us: e.last_seen_us,
+                    removed_us: e.removed_us,
                 }
             })
             .collect()
     }
 }
 
+/// Microseconds since the Unix epoch as RFC 3339 UTC (an export a person reads).
+fn rfc3339(us: u64) -> String {
+    chrono::DateTime::from_timestamp_micros(us.min(i64::MAX as u64) as i64)
+        .map(|t| t.to_rfc3339_opts(chrono::SecondsFormat::Millis, true))
+        .unwrap_or_default()
+}
+
 /// CSV of the inventory in the site frame (header line, one row per item).
 pub fn csv_from_items(items: &[InventoryItem]) -> String {
     let mut s = String::from(
-        "id,class,x_m,y_m,z_m,height_m,fixes_kept,fixes_total,spread_m,lat_deg,lon_deg,alt_m\n",
+        "id,class,x_m,y_m,z_m,position_sigma_m,height_m,height_sigma_m,radius_m,fixes_kept,fixes_total,spread_m,lat_deg,lon_deg,alt_m,first_seen,last_seen,removed\n",
     );
+    let opt = |v: Option<f64>| v.map(|h| format!("{h:.3}")).unwrap_or_default();
     for i in items {
         let class = i.class.replace(['"', ',', '\n'], "_");
         s.push_str(&format!(
-            "{},{},{:.3},{:.3},{:.3},{},{},{},{:.3},{:.8},{:.8},{:.3}\n",
+            "{},{},{:.3},{:.3},{:.3},{:.3},{},{},{},{},{},{:.3},{:.8},{:.8},{:.3},{},{},{}\n",
             i.id,
             class,
             i.position_m[0],
             i.position_m[1],
             i.position_m[2],
-            i.height_m.map(|h| format!("{h:.3}")).unwrap_or_default(),
+            i.position_sigma_m,
+            opt(i.height_m),
+            opt(i.height_sigma_m),
+            opt(i.radius_m),
             i.fixes_kept,
             i.fixes_total,
             i.spread_m,
             i.lat_deg,
             i.lon_deg,
-            i.alt_m
+            i.alt_m,
+            rfc3339(i.first_seen_us),
+            rfc3339(i.last_seen_us),
+            i.removed_us.map(rfc3339).unwrap_or_default(),
         ));
     }
     s
@@ -249,9 +649,15 @@ pub fn geojson_from_items(site_id: &str, items: &[InventoryItem]) -> serde_json:
                     "site": site_id,
                     "class": i.class,
                     "x_m": i.position_m[0], "y_m": i.position_m[1], "z_m": i.position_m[2],
+                    "position_sigma_m": i.position_sigma_m,
                     "height_m": i.height_m,
+                    "height_sigma_m": i.height_sigma_m,
+                    "radius_m": i.radius_m,
                     "fixes_kept": i.fixes_kept, "fixes_total": i.fixes_total,
                     "spread_m": i.spread_m,
+                    "first_seen": rfc3339(i.first_seen_us),
+                    "last_seen": rfc3339(i.last_seen_us),
+                    "removed": i.removed_us.map(rfc3339),
                 }
             })
         })
@@ -285,9 +691,15 @@ mod tests {
             .collect();
         pts.push(Vector3::new(14.0, 5.0, 1.0));
         pts.push(Vector3::new(10.0, 5.0, 90.0));
-        let (p, kept, _) = robust_position(&pts, [-1.0, 30.0], 2.0).unwrap();
-        assert_eq!(kept, 40);
-        assert!((p - Vector3::new(10.02, 5.0, 1.0)).norm() < 1e-9);
+        let w = vec![1.0; pts.len()];
+        let r = robust_weighted(&pts, &w, [-1.0, 30.0], 2.0).unwrap();
+        assert_eq!(r.kept, 40);
+        assert!((r.mean - Vector3::new(10.02, 5.0, 1.0)).norm() < 1e-9);
+        // A heavier point pulls the weighted mean towards itself.
+        let mut w = w;
+        w[0] = 40.0;
+        let r = robust_weighted(&pts, &w, [-1.0, 30.0], 2.0).unwrap();
+        assert!(r.mean.x < 10.02 - 1e-3, "{:?}", r.mean);
     }
 
     #[test]
@@ -310,18 +722,151 @@ mod tests {
         assert!((n[0] - 47.0 - 100.0 / 111_200.0).abs() < 2e-5);
     }
 
+    fn fix(t: u64, class: &str, x: f64, y: f64, sigma: f64) -> EquipmentFix {
+        EquipmentFix {
+            time_us: t,
+            class: class.into(),
+            point_m: Vector3::new(x, y, 0.0),
+            height_m: Some(2.2),
+            sigma_m: sigma,
+            radius_m: Some(0.3),
+            bearings: Vec::new(),
+        }
+    }
+
     #[test]
     fn fixes_merge_into_one_item_per_object() {
         let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
-        let a = inv.add_fix(1, "transformer", Vector3::new(5.0, 5.0, 1.0), Some(3.0));
-        let b = inv.add_fix(2, "transformer", Vector3::new(5.3, 5.1, 1.0), None);
-        let c = inv.add_fix(3, "transformer", Vector3::new(15.0, 5.0, 1.0), None);
-        assert_eq!(a, b);
-        assert_ne!(a, c);
+        let mut ids = Vec::new();
+        for k in 0..6 {
+            let d = 0.02 * (k % 3) as f64;
+            ids.push(
+                inv.add_fix(&fix(k, "transformer", 5.0 + d, 5.0, 0.05))
+                    .unwrap(),
+            );
+            ids.push(
+                inv.add_fix(&fix(k, "transformer", 15.0, 5.0 - d, 0.05))
+                    .unwrap(),
+            );
+        }
+        assert!(ids.iter().step_by(2).all(|&i| i == ids[0]));
+        assert!(ids.iter().skip(1).step_by(2).all(|&i| i == ids[1]));
+        assert_ne!(ids[0], ids[1]);
         let items = inv.items();
         assert_eq!(items.len(), 2);
         let gj = geojson_from_items("s", &items);
         assert_eq!(gj["features"].as_array().unwrap().len(), 2);
-        assert!(csv_from_items(&items).lines().count() == 3);
+        assert!(gj["features"][0]["properties"]["first_seen"]
+            .as_str()
+            .unwrap()
+            .starts_with("1970-01-01T00:00:00"));
+        assert_eq!(csv_from_items(&items).lines().count(), 3);
+    }
+
+    #[test]
+    fn a_row_1_5_m_apart_stays_one_item_per_object() {
+        // Five breakers 1.5 m apart; triangulated fixes with 5 cm noise, a few single-view
+        // fixes with 0.5 m noise, interleaved. The old fixed 2 m radius made three of them.
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        let mut noise = 0.37f64;
+        let mut next = || {
+            noise = (noise * 9301.0 + 49297.0) % 233280.0;
+            noise / 233280.0 - 0.5
+        };
+        for t in 0..60u64 {
+            for b in 0..5 {
+                let x = 10.0 + 1.5 * b as f64;
+                let (sigma, amp) = if t % 10 == 3 { (0.5, 1.0) } else { (0.05, 0.1) };
+                inv.add_fix(&fix(
+                    t,
+                    "breaker",
+                    x + amp * next(),
+                    4.0 + amp * next(),
+                    sigma,
+                ));
+            }
+        }
+        let mut items = inv.items();
+        items.sort_by(|a, b| a.position_m[0].total_cmp(&b.position_m[0]));
+        assert_eq!(items.len(), 5, "{items:#?}");
+        for (b, i) in items.iter().enumerate() {
+            let x = 10.0 + 1.5 * b as f64;
+            assert!(
+                (i.position_m[0] - x).abs() < 0.05,
+                "{b}: {:?}",
+                i.position_m
+            );
+            assert!(i.position_sigma_m < 0.05);
+        }
+    }
+
+    #[test]
+    fn a_restart_keeps_ids_and_an_unseen_item_is_marked_removed() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        for t in 0..10 {
+            inv.add_fix(&fix(t, "cabinet", 3.0, 3.0, 0.05));
+            inv.add_fix(&fix(t, "cabinet", 6.0, 3.0, 0.05));
+        }
+        let before = inv.items();
+        let mut again = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        again.removed_after_us = 1_000;
+        again.restore(&before);
+        let id = again
+            .add_fix(&fix(5_000, "cabinet", 6.02, 3.0, 0.05))
+            .unwrap();
+        assert_eq!(id, before[1].id, "the same object keeps its id");
+        let new = again
+            .add_fix(&fix(5_000, "cabinet", 12.0, 3.0, 0.05))
+            .unwrap();
+        assert!(new > before[1].id);
+        again.mark_removed(5_500);
+        let items = again.items();
+        let first = items.iter().find(|i| i.id == before[0].id).unwrap();
+        assert_eq!(first.removed_us, Some(5_500), "not fixed since t = 9 µs");
+        assert_eq!(items.iter().find(|i| i.id == id).unwrap().removed_us, None);
+    }
+
+    #[test]
+    fn two_entries_inside_one_footprint_become_one() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        // A wide first fix far off, then the object's own fixes drift it within its footprint.
+        let a = inv.add_fix(&fix(0, "transformer", 5.0, 5.0, 0.02)).unwrap();
+        let b = inv.add_fix(&fix(1, "transformer", 5.4, 5.0, 0.02)).unwrap();
+        assert_ne!(
+            a, b,
+            "0.4 m away is outside the 0.3 m footprint gate at first"
+        );
+        for t in 2..8 {
+            inv.add_fix(&fix(t, "transformer", 5.2, 5.0, 0.02));
+        }
+        assert_eq!(inv.items().len(), 1, "{:#?}", inv.items());
+        assert_eq!(inv.take_merged().len(), 1);
+    }
+
+    #[test]
+    fn a_cross_pairing_is_a_ghost_and_a_far_single_view_is_its_item() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        for t in 0..6 {
+            inv.add_fix(&fix(t, "breaker", 10.0, 10.0, 0.03));
+            inv.add_fix(&fix(t, "breaker", 11.5, 10.0, 0.03));
+        }
+        let cam_a = Vector3::new(0.0, 0.0, 6.0);
+        let cam_b = Vector3::new(20.0, 0.0, 6.0);
+        let towards = |from: Vector3<f64>, x: f64| (Vector3::new(x, 10.0, 1.1) - from).normalize();
+        // Camera A sees breaker 10.0, camera B breaker 11.5: their rays cross elsewhere.
+        let mut ghost = fix(7, "breaker", 10.8, 8.7, 0.03);
+        ghost.bearings = vec![(cam_a, towards(cam_a, 10.0)), (cam_b, towards(cam_b, 11.5))];
+        assert_eq!(inv.add_fix(&ghost), None);
+        assert_eq!(inv.ghost_fixes, 1);
+        // One view of breaker 10.0 whose ground fix fell 3 m behind it (base hidden).
+        let dir = towards(cam_a, 10.0);
+        let behind = cam_a + dir * ((Vector3::new(10.0, 10.0, 1.1) - cam_a).norm() + 3.0);
+        let mut far = fix(8, "breaker", behind.x, behind.y, 0.3);
+        far.height_m = None;
+        far.bearings = vec![(cam_a, dir)];
+        let id = inv.add_fix(&far);
+        assert_eq!(inv.items().len(), 2, "no third item: {:#?}", inv.items());
+        assert_eq!(id, Some(inv.items()[0].id));
+        assert_eq!(inv.bearing_only_fixes, 1);
     }
 }

@@ -233,13 +233,26 @@ pub struct Alert {
 /// One piece of static equipment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct InventoryItem {
+    /// Stable id: kept across host restarts (matched to the stored inventory).
     pub id: u64,
     pub class: String,
-    /// Robust position (S2 Algorithm 3.1), site frame.
+    /// Robust position (S2 Algorithm 3.1 on information-weighted fixes), site frame; z is
+    /// the ground under the object.
     pub position_m: [f64; 3],
-    /// Height estimated from the box top where the views allow.
+    /// Top above the ground, from the views' geometry (each top ray cut at the object's far
+    /// side), median over fixes; `None` when no fix gave one.
     pub height_m: Option<f64>,
-    /// Fixes kept after the filter / total fixes.
+    /// Standard error of `position_m` (horizontal, 1σ), metres.
+    #[serde(default)]
+    pub position_sigma_m: f64,
+    /// Standard error of `height_m` (1σ), metres.
+    #[serde(default)]
+    pub height_sigma_m: Option<f64>,
+    /// Horizontal half-extent from the boxes' widths, metres.
+    #[serde(default)]
+    pub radius_m: Option<f64>,
+    /// Fixes kept after the filter / total fixes (this host's run; restored items start at
+    /// the stored counts).
     pub fixes_kept: u32,
     pub fixes_total: u32,
     /// Standard deviation of the kept fixes, metres (horizontal).
@@ -250,6 +263,10 @@ pub struct InventoryItem {
     pub alt_m: f64,
     pub first_seen_us: u64,
     pub last_seen_us: u64,
+    /// When the item was marked removed (no fix for `[host] inventory_removed_after_s`);
+    /// `None` while it is there.
+    #[serde(default)]
+    pub removed_us: Option<u64>,
 }
 
 /// A heat source placed in 3D.

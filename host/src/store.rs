@@ -40,6 +40,31 @@ fn sql(what: &'static str) -> impl FnOnce(rusqlite::Error) -> StoreError {
     move |source| StoreError::Sql { what, source }
 }
 
+/// Adds the inventory columns a database from before stable ids lacks.
+fn migrate_inventory(conn: &Connection) -> Result<(), StoreError> {
+    let mut st = conn
+        .prepare("SELECT name FROM pragma_table_info('inventory')")
+        .map_err(sql("inventory columns"))?;
+    let have: Vec<String> = st
+        .query_map([], |r| r.get(0))
+        .map_err(sql("inventory columns"))?
+        .collect::<Result<_, _>>()
+        .map_err(sql("inventory columns"))?;
+    for (col, ty) in [
+        ("position_sigma_m", "REAL"),
+        ("height_sigma_m", "REAL"),
+        ("radius_m", "REAL"),
+        ("spread_m", "REAL"),
+        ("removed_us", "INTEGER"),
+    ] {
+        if !have.iter().any(|h| h == col) {
+            conn.execute_batch(&format!("ALTER TABLE inventory ADD COLUMN {col} {ty}"))
+                .map_err(sql("inventory migration"))?;
+        }
+    }
+    Ok(())
+}
+
 /// The host database.
 #[derive(Debug)]
 pub struct Store {
@@ -58,6 +83,7 @@ CREATE TABLE IF NOT EXISTS inventory (
   x_m REAL NOT NULL, y_m REAL NOT NULL, z_m REAL NOT NULL, height_m REAL,
   lat_deg REAL NOT NULL, lon_deg REAL NOT NULL, alt_m REAL NOT NULL,
   fixes_kept INTEGER NOT NULL, fixes_total INTEGER NOT NULL, first_seen_us INTEGER NOT NULL, last_seen_us INTEGER NOT NULL,
+  position_sigma_m REAL, height_sigma_m REAL, radius_m REAL, spread_m REAL, removed_us INTEGER,
   PRIMARY KEY (site, item_id));
 CREATE TABLE IF NOT EXISTS alerts (
   site TEXT NOT NULL, alert_key TEXT NOT NULL, time_us INTEGER NOT NULL, kind TEXT NOT NULL, message TEXT NOT NULL,
@@ -81,6 +107,7 @@ impl Store {
         conn.execute_batch("PRAGMA journal_mode=WAL; PRAGMA synchronous=NORMAL;")
             .map_err(sql("pragmas"))?;
         conn.execute_batch(SCHEMA).map_err(sql("schema"))?;
+        migrate_inventory(&conn)?;
         Ok(Self {
             conn,
             site_id: site_id.to_string(),
@@ -117,7 +144,7 @@ impl Store {
                 .map_err(sql("write history"))?;
             }
             let mut s = tx
-                .prepare_cached("INSERT OR REPLACE INTO inventory VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)")
+                .prepare_cached("INSERT OR REPLACE INTO inventory (site, item_id, class, x_m, y_m, z_m, height_m, lat_deg, lon_deg, alt_m, fixes_kept, fixes_total, first_seen_us, last_seen_us, position_sigma_m, height_sigma_m, radius_m, spread_m, removed_us) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)")
                 .map_err(sql("prepare inventory"))?;
             for i in inventory {
                 s.execute(params![
@@ -134,7 +161,12 @@ impl Store {
                     i.fixes_kept as i64,
                     i.fixes_total as i64,
                     i.first_seen_us as i64,
-                    i.last_seen_us as i64
+                    i.last_seen_us as i64,
+                    i.position_sigma_m,
+                    i.height_sigma_m,
+                    i.radius_m,
+                    i.spread_m,
+                    i.removed_us.map(|t| t as i64)
                 ])
                 .map_err(sql("write inventory"))?;
             }
@@ -160,6 +192,60 @@ impl Store {
                     a.temperature_c
                 ])
                 .map_err(sql("write alert"))?;
+            }
+        }
+        tx.commit().map_err(sql("commit"))
+    }
+
+    /// The stored inventory of this site (what a restarted host continues).
+    pub fn inventory(&self) -> Result<Vec<InventoryItem>, StoreError> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT item_id, class, x_m, y_m, z_m, height_m, lat_deg, lon_deg, alt_m, fixes_kept, \
+                 fixes_total, first_seen_us, last_seen_us, position_sigma_m, height_sigma_m, radius_m, \
+                 spread_m, removed_us FROM inventory WHERE site = ?1 ORDER BY item_id",
+            )
+            .map_err(sql("prepare inventory read"))?;
+        let rows = st
+            .query_map(params![self.site_id], |r| {
+                Ok(InventoryItem {
+                    id: r.get::<_, i64>(0)?.max(0) as u64,
+                    class: r.get(1)?,
+                    position_m: [r.get(2)?, r.get(3)?, r.get(4)?],
+                    height_m: r.get(5)?,
+                    lat_deg: r.get(6)?,
+                    lon_deg: r.get(7)?,
+                    alt_m: r.get(8)?,
+                    fixes_kept: r.get::<_, i64>(9)?.clamp(0, u32::MAX as i64) as u32,
+                    fixes_total: r.get::<_, i64>(10)?.clamp(0, u32::MAX as i64) as u32,
+                    first_seen_us: r.get::<_, i64>(11)?.max(0) as u64,
+                    last_seen_us: r.get::<_, i64>(12)?.max(0) as u64,
+                    position_sigma_m: r.get::<_, Option<f64>>(13)?.unwrap_or(0.0),
+                    height_sigma_m: r.get(14)?,
+                    radius_m: r.get(15)?,
+                    spread_m: r.get::<_, Option<f64>>(16)?.unwrap_or(0.0),
+                    removed_us: r.get::<_, Option<i64>>(17)?.map(|t| t.max(0) as u64),
+                })
+            })
+            .map_err(sql("read inventory"))?;
+        rows.collect::<Result<Vec<_>, _>>()
+            .map_err(sql("read inventory row"))
+    }
+
+    /// Deletes inventory rows (items merged into others).
+    pub fn delete_inventory(&mut self, ids: &[u64]) -> Result<(), StoreError> {
+        if ids.is_empty() {
+            return Ok(());
+        }
+        let tx = self.conn.transaction().map_err(sql("begin"))?;
+        {
+            let mut st = tx
+                .prepare_cached("DELETE FROM inventory WHERE site = ?1 AND item_id = ?2")
+                .map_err(sql("prepare inventory delete"))?;
+            for id in ids {
+                st.execute(params![self.site_id, *id as i64])
+                    .map_err(sql("delete inventory"))?;
             }
         }
         tx.commit().map_err(sql("commit"))

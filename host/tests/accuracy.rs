@@ -213,6 +213,7 @@ fn single_view_ground_fix_within_30_cm_at_30_m() {
             top: foot,
             sigma_rad: 2e-3,
             footprint_radius_m: 0.2,
+            half_width_rad: 0.0,
             score: 1.0,
         };
         let g = o.ground_point(&params).expect("ray hits the ground");

@@ -162,6 +162,102 @@ print("ok")
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Feeds `frames` frame sets of static cylinders (class 2, radius 0.4 m, 2.2 m tall) seen
+/// by every camera, starting at `t0_us`.
+fn feed_equipment(
+    e: &mut Engine,
+    cams: &[SynthCamera],
+    items: &[Vector3<f64>],
+    t0_us: u64,
+    frames: u64,
+    rng: &mut ChaCha8Rng,
+) {
+    for k in 0..frames {
+        let t = t0_us + k * 40_000;
+        for (i, c) in cams.iter().enumerate() {
+            let d: Vec<_> = items
+                .iter()
+                .filter_map(|p| c.detect_cylinder(2, *p, 0.4, 2.2, 1.0, rng))
+                .collect();
+            e.handle(Input::Report {
+                device: i as u16 + 1,
+                report: Box::new(report(t0_us / 40_000 + k, t, d)),
+                recv_time_us: t + 2_000,
+            });
+        }
+        e.step(t + 2_000);
+    }
+}
+
+#[test]
+fn a_row_1_5_m_apart_keeps_every_item_and_a_restart_keeps_their_ids() {
+    let dir = std::env::temp_dir().join(format!("host-inv-restart-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let db = dir.join("host.db");
+    let _ = std::fs::remove_file(&db);
+    let row: Vec<Vector3<f64>> = (0..5)
+        .map(|k| Vector3::new(14.0 + 1.5 * k as f64, 12.0, 0.0))
+        .collect();
+    let cams = corner_cameras();
+    let site = site_config(4, "");
+    let connect = |e: &mut Engine, t_us: u64| {
+        for (i, c) in cams.iter().enumerate() {
+            let d = i as u16 + 1;
+            let mut h = hello(d, c, None, &CLASSES);
+            h.time_us = t_us;
+            e.handle(Input::Connected {
+                device: d,
+                transport: "t".into(),
+                hello: Box::new(h),
+                host_time_us: t_us,
+            });
+        }
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let first = {
+        let store = host::store::Store::open(Some(&db), "test-site").unwrap();
+        let mut e = Engine::new(&site, Some(store), 0);
+        connect(&mut e, 1_000_000);
+        feed_equipment(&mut e, &cams, &row, 1_000_000, 60, &mut rng);
+        e.flush_store().unwrap();
+        e.inventory()
+    };
+    let by_x = |inv: &[host::snapshot::InventoryItem], x: f64| {
+        inv.iter()
+            .find(|i| (i.position_m[0] - x).abs() < 0.5 && (i.position_m[1] - 12.0).abs() < 0.5)
+            .map(|i| i.id)
+    };
+    assert_eq!(first.len(), 5, "five breakers, five items: {first:#?}");
+    for p in &row {
+        let i = first
+            .iter()
+            .find(|i| (i.position_m[0] - p.x).abs() < 0.5)
+            .unwrap_or_else(|| panic!("an item at {p:?}: {first:#?}"));
+        assert!(
+            (i.position_m[0] - p.x).abs() < 0.1 && (i.position_m[1] - p.y).abs() < 0.1,
+            "{i:?} for {p:?}"
+        );
+        let h = i.height_m.expect("a height");
+        assert!((h - 2.2).abs() < 0.15, "height {h} for 2.2 m");
+    }
+    // A new host on the same database: the same objects keep their ids.
+    let store = host::store::Store::open(Some(&db), "test-site").unwrap();
+    let mut e = Engine::new(&site, Some(store), 10_000_000);
+    assert_eq!(e.inventory().len(), 5, "restored before any fix");
+    connect(&mut e, 11_000_000);
+    feed_equipment(&mut e, &cams, &row, 11_000_000, 30, &mut rng);
+    let second = e.inventory();
+    assert_eq!(second.len(), 5, "{second:#?}");
+    for p in &row {
+        assert_eq!(
+            by_x(&first, p.x),
+            by_x(&second, p.x),
+            "id of the item at {p:?}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn a_box_with_a_wrong_clock_is_aligned_and_a_jump_is_reported() {
     let offset_us: i64 = 7_000_000; // box 4 runs 7 s ahead

@@ -275,7 +275,7 @@ impl Engine {
         for d in &site.devices {
             devices.insert(d.id, DeviceRt::new(d.name.clone(), jump_us));
         }
-        let engine = Self {
+        let mut engine = Self {
             site_id: site.site.id.clone(),
             params,
             devices,
@@ -328,6 +328,17 @@ impl Engine {
                 .collect(),
             settings: s,
         };
+        engine.inventory.removed_after_us =
+            (engine.settings.inventory_removed_after_s.max(0.0) * 1e6) as u64;
+        // A restart continues the stored inventory: same ids for the same objects.
+        let stored = engine.store.as_ref().map(|st| st.inventory());
+        match stored {
+            Some(Ok(items)) => engine.inventory.restore(&items),
+            Some(Err(e)) => {
+                tracing::warn!(error = %e, "the stored inventory could not be read; ids start afresh")
+            }
+            None => {}
+        }
         engine
     }
 
@@ -576,6 +587,14 @@ impl Engine {
 
     fn clock_jump(&mut self, device: u16, time_us: u64, from_us: i64, to_us: i64) {
         let jumps = self.devices.get(&device).map_or(0, |d| d.clock.jumps());
+        tracing::warn!(
+            device,
+            time_us,
+            from_us,
+            to_us,
+            jumps,
+            "clock jump detected"
+        );
         self.raise(
             time_us,
             AlertKind::ClockJump,
@@ -725,6 +744,13 @@ impl Engine {
             }
         }
         self.heat.expire(now_us);
+        // Only while the cameras report: a host whose boxes are all away removes nothing.
+        if self
+            .last_group_us
+            .is_some_and(|t| now_us.saturating_sub(t) < 60_000_000)
+        {
+            self.inventory.mark_removed(now_us);
+        }
     }
 
     /// Writes history, inventory and new alerts to the store (if any).
@@ -735,7 +761,13 @@ impl Engine {
             return Ok(());
         };
         let inventory = self.inventory.items();
-        let result = store.write_batch(&self.unsaved_history, &inventory, &self.unsaved_alerts);
+        let merged = self.inventory.take_merged();
+        let result = store.delete_inventory(&merged).and_then(|()| {
+            store.write_batch(&self.unsaved_history, &inventory, &self.unsaved_alerts)
+        });
+        if result.is_err() {
+            self.inventory.keep_merged(merged);
+        }
         match result {
             Ok(()) => {
                 self.unsaved_history.clear();

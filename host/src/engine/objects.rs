@@ -7,6 +7,7 @@ use super::rays::SetRays;
 use super::{Engine, MAX_MOVING_RAYS};
 use crate::fusion::associate::{associate, fix_cluster, Observation, Seed};
 use crate::fusion::geom::angle_deg;
+use crate::inventory::EquipmentFix;
 use crate::snapshot::ObjectKind;
 use crate::tracker::Measurement;
 use nalgebra::Vector3;
@@ -19,6 +20,13 @@ fn shifted(o: &Observation, shift_m: Vector3<f64>) -> Observation {
     s.foot.origin_m += shift_m;
     s.top.origin_m += shift_m;
     s
+}
+
+/// Horizontal 1σ of a fix: the square root of the larger eigenvalue of its x-y covariance.
+fn horizontal_sigma_m(cov: &nalgebra::Matrix3<f64>) -> f64 {
+    let (a, b, d) = (cov[(0, 0)], cov[(0, 1)], cov[(1, 1)]);
+    let l = (a + d) / 2.0 + (((a - d) / 2.0).powi(2) + b * b).sqrt();
+    l.max(0.0).sqrt()
 }
 
 impl Engine {
@@ -68,8 +76,19 @@ impl Engine {
                 // inventory; moving-camera single views are triangulated across frames below.
                 let moving_only = c.members.iter().all(|&i| is_moving(i));
                 if !moving_only || fix.triangulated {
-                    let p = fix.centre_m.unwrap_or(fix.point_m);
-                    equipment_fixes.push((fix.class.clone(), p, fix.height_m));
+                    equipment_fixes.push(EquipmentFix {
+                        time_us: t_us,
+                        class: fix.class.clone(),
+                        point_m: fix.point_m,
+                        height_m: fix.height_m,
+                        sigma_m: horizontal_sigma_m(&fix.cov_m2),
+                        radius_m: fix.radius_m,
+                        bearings: c
+                            .members
+                            .iter()
+                            .map(|&i| (obs[i].centre.origin_m, obs[i].centre.dir))
+                            .collect(),
+                    });
                 }
             }
             measurements.push(Measurement {
@@ -86,15 +105,21 @@ impl Engine {
                 track_hint: c.seed.map(|k| seed_ids[k]),
             });
         }
-        equipment_fixes.extend(self.triangulate_moving(rays));
-        for (class, p, h) in equipment_fixes {
-            self.inventory.add_fix(t_us, &class, p, h);
+        equipment_fixes.extend(self.triangulate_moving(rays, t_us));
+        for f in &equipment_fixes {
+            let id = self.inventory.add_fix(f);
+            if self.debug_fixes {
+                eprintln!(
+                    "EQFIX t={} class={} x={:.3} y={:.3} sigma={:.3} h={:?} r={:?} item={id:?}",
+                    f.time_us, f.class, f.point_m.x, f.point_m.y, f.sigma_m, f.height_m, f.radius_m
+                );
+            }
         }
         measurements
     }
 
     /// Equipment seen by a moving camera: triangulated across its frames (S2 Fig. 3.12).
-    fn triangulate_moving(&mut self, rays: &SetRays) -> Vec<(String, Vector3<f64>, Option<f64>)> {
+    fn triangulate_moving(&mut self, rays: &SetRays, t_us: u64) -> Vec<EquipmentFix> {
         let mut fixes = Vec::new();
         for &(device, i) in &rays.moving {
             let o = &rays.objects[i];
@@ -123,8 +148,16 @@ impl Engine {
             while kept.len() > MAX_MOVING_RAYS {
                 kept.pop_front();
             }
-            if let Some((_, p)) = best {
-                fixes.push((o.class.clone(), p, None));
+            if let Some((residual, p)) = best {
+                fixes.push(EquipmentFix {
+                    time_us: t_us,
+                    class: o.class.clone(),
+                    point_m: self.params.on_ground(p),
+                    height_m: None,
+                    sigma_m: residual.max(0.05),
+                    radius_m: None,
+                    bearings: Vec::new(),
+                });
             }
         }
         fixes

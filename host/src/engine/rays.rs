@@ -104,6 +104,11 @@ impl Engine {
                     top: view.ray_through_quantised(cxq, y0),
                     sigma_rad: PIXEL_NOISE_PX * view.rad_per_px(),
                     footprint_radius_m: Self::footprint_radius_m(kind),
+                    half_width_rad: view
+                        .ray_through_quantised(x0, (y0 + y1) / 2.0)
+                        .dir
+                        .angle(&view.ray_through_quantised(x1, (y0 + y1) / 2.0).dir)
+                        / 2.0,
                     score: d.score as f64 / 255.0,
                 });
             }
@@ -121,6 +126,7 @@ impl Engine {
                     top: ray,
                     sigma_rad: CENTROID_NOISE_PX * view.rad_per_px(),
                     footprint_radius_m: 0.0,
+                    half_width_rad: 0.0,
                     score: 1.0,
                 });
                 out.heat_temps

@@ -35,6 +35,9 @@ pub struct Observation {
     /// Horizontal radius of the object's footprint: the box bottom sees its near edge, so a
     /// single-view ground fix is pushed this far away from the camera, metres.
     pub footprint_radius_m: f64,
+    /// Half the box's width as an angle at the camera, radians (0 for heat spots): with the
+    /// range it gives the object's horizontal extent across the view.
+    pub half_width_rad: f64,
     /// Confidence 0..1.
     pub score: f64,
 }
@@ -146,6 +149,9 @@ pub struct Fix {
     pub triangulated: bool,
     /// Height of the object's top above the ground, metres, when triangulated.
     pub height_m: Option<f64>,
+    /// Horizontal half-extent of the object from its boxes' widths at the fixed range (median
+    /// over views), metres, when triangulated.
+    pub radius_m: Option<f64>,
     pub members: Vec<usize>,
 }
 
@@ -349,6 +355,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
                 .map(|t| t.point_m)
                 .unwrap_or(p.on_ground(Vector3::new(xy.x, xy.y, 0.0)));
             let axis = Vector3::new(xy.x, xy.y, c.z);
+            let radius = radius_from_widths(&members, &axis);
             let mut cov = Matrix3::zeros();
             cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&cov_xy);
             cov[(2, 2)] = 0.05 * 0.05;
@@ -359,7 +366,8 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
                 cov_m2: cov,
                 views,
                 triangulated: true,
-                height_m: top_height_m(&members, &axis, p),
+                height_m: top_height_m(&members, &axis, radius, p),
+                radius_m: radius,
                 members: cluster.members.clone(),
             });
         }
@@ -367,7 +375,8 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
     if let Some(t) = triangulated {
         let c = t.point_m;
         if first.on_ground {
-            let height_m = top_height_m(&members, &c, p);
+            let radius = radius_from_widths(&members, &c);
+            let height_m = top_height_m(&members, &c, radius, p);
             let mut cov = t.cov_m2;
             cov[(2, 2)] = 0.05 * 0.05;
             for i in 0..2 {
@@ -382,6 +391,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
                 views,
                 triangulated: true,
                 height_m,
+                radius_m: radius,
                 members: cluster.members.clone(),
             });
         }
@@ -393,6 +403,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
             views,
             triangulated: true,
             height_m: None,
+            radius_m: None,
             members: cluster.members.clone(),
         });
     }
@@ -431,25 +442,59 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
         views,
         triangulated: false,
         height_m: None,
+        radius_m: None,
         members: cluster.members.clone(),
     })
 }
 
-/// Height above the ground of the object's top: where each view's top ray passes the
-/// object's vertical axis through `axis_point`, averaged over views.
+/// Horizontal half-extent of an upright object on the vertical axis through `axis_point`:
+/// each view's box half-width (an angle) at that view's horizontal range, median over views.
+fn radius_from_widths(members: &[&Observation], axis_point: &Vector3<f64>) -> Option<f64> {
+    let mut r: Vec<f64> = members
+        .iter()
+        .filter(|o| o.half_width_rad > 0.0)
+        .map(|o| horizontal(axis_point - o.centre.origin_m).norm() * o.half_width_rad.tan())
+        .filter(|r| r.is_finite())
+        .collect();
+    if r.is_empty() {
+        return None;
+    }
+    r.sort_by(f64::total_cmp);
+    Some(r[r.len() / 2])
+}
+
+/// Height above the ground of the object's top, averaged over views.
+///
+/// A box's top edge is the highest point of the object in the image, which is not on its
+/// axis: seen from above (a mast over the equipment) it is the far edge of the top, from below
+/// the near edge. Each view's top ray is therefore cut at the object's far (or near) side,
+/// `radius_m` beyond (or before) the axis along the view; without a radius, at the axis (the
+/// top ray then overstates a top seen from above by about `(H − h) · r / d`).
 fn top_height_m(
     members: &[&Observation],
     axis_point: &Vector3<f64>,
+    radius_m: Option<f64>,
     p: &AssocParams,
 ) -> Option<f64> {
+    let ground = p.ground_z_at(axis_point.x, axis_point.y);
+    let r = radius_m.unwrap_or(0.0).max(0.0);
     let heights: Vec<f64> = members
         .iter()
         .filter_map(|o| {
             let h = horizontal(o.top.dir);
-            let hn = h.norm_squared();
-            (hn > 1e-9).then(|| {
-                let t_m = horizontal(axis_point - o.top.origin_m).dot(&h) / hn;
-                o.top.at(t_m).z - p.ground_z_at(axis_point.x, axis_point.y)
+            let hn = h.norm();
+            if hn <= 1e-9 {
+                return None;
+            }
+            let along = horizontal(axis_point - o.top.origin_m).dot(&h) / hn;
+            let at = |d: f64| o.top.at(d / hn).z - ground;
+            let cam_above_ground = o.top.origin_m.z - ground;
+            // From above the top face: its far edge; if that top is above the camera, the near.
+            let far = at(along + r);
+            Some(if far <= cam_above_ground || along - r <= 0.0 {
+                far
+            } else {
+                at(along - r)
             })
         })
         .filter(|h| h.is_finite() && *h > 0.0)
