@@ -1723,7 +1723,11 @@ fn inventory_score(
         .map(|e| TruthObject {
             class: e.kind.clone(),
             position_m: e.position_m,
-            height_m: e.size_m[2],
+            // The highest point: a hot spot (a bushing) may stand above the body.
+            height_m: e
+                .hot_spot
+                .as_ref()
+                .map_or(e.size_m[2], |h| e.size_m[2].max(h.offset_m[2] + h.radius_m)),
         })
         .collect();
     let items: Vec<HostItem> = snap

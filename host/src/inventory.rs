@@ -22,6 +22,13 @@ const MIN_GATE_M: f64 = 0.15;
 const MAX_GATE_M: f64 = 1.5;
 /// Footprint radius assumed before any box width was measured, metres.
 const DEFAULT_RADIUS_M: f64 = 0.3;
+/// Fix instants kept per item: two items fixed in one frame set are two objects.
+const KEPT_SETS: usize = 32;
+/// An item never reported is forgotten after this long without a fix, µs (strays).
+const UNREPORTED_TTL_US: u64 = 300_000_000;
+/// Fixes of its class per item of the class, since an item was last fixed, before it may be
+/// marked removed: the cameras kept seeing its neighbours and not it.
+const REMOVAL_EVIDENCE_PER_ITEM: u64 = 20;
 /// Single-view bearings kept per item.
 const KEPT_BEARINGS: usize = 8;
 /// Horizontal 1σ assumed for a fix that states none, metres.
@@ -67,6 +74,12 @@ struct Entry {
     /// Bearings of its latest single-view fixes (at most [`KEPT_BEARINGS`]): an item only
     /// single views placed may be the shadow of a known item along them.
     bearings: Vec<(Vector3<f64>, Vector3<f64>)>,
+    /// Median radius of its fixes (or the prior's), capped at [`MAX_GATE_M`], metres.
+    radius_cache: f64,
+    /// Frame-set instants of its latest fixes (at most [`KEPT_SETS`]).
+    sets: Vec<u64>,
+    /// The class's fix counter when this item was last fixed.
+    class_fixes_at_seen: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -81,19 +94,58 @@ struct Prior {
 
 impl Entry {
     fn radius_m(&self) -> f64 {
-        median(&self.radii)
+        self.radius_cache
+    }
+
+    fn refresh_radius(&mut self) {
+        self.radius_cache = median(&self.radii)
             .or(self.prior.as_ref().and_then(|p| p.radius_m))
             .unwrap_or(DEFAULT_RADIUS_M)
+            .clamp(0.05, MAX_GATE_M);
+    }
+
+    /// Top above the ground for the ray test of [`Inventory::explaining`], metres.
+    fn top_m(&self) -> f64 {
+        median(&self.heights)
+            .or(self.prior.as_ref().and_then(|p| p.height_m))
+            .unwrap_or(3.0)
+    }
+
+    fn new(id: u64, class: &str, at: Vector3<f64>, sigma_m: f64, time_us: u64) -> Self {
+        Self {
+            id,
+            class: class.to_string(),
+            fixes: Vec::new(),
+            weights: Vec::new(),
+            heights: Vec::new(),
+            radii: Vec::new(),
+            fixes_total: 0,
+            robust: at,
+            kept: 0,
+            spread_m: 0.0,
+            sigma_m,
+            first_seen_us: time_us,
+            last_seen_us: time_us,
+            removed_us: None,
+            prior: None,
+            bearings: Vec::new(),
+            radius_cache: DEFAULT_RADIUS_M,
+            sets: Vec::new(),
+            class_fixes_at_seen: 0,
+        }
     }
 
     fn reported(&self) -> bool {
         self.prior.is_some() || self.fixes_total >= MIN_FIXES
     }
 
-    /// Placed by views that intersect (a height needs ≥ 2 views) or restored: such an item
-    /// can explain what a single bearing sees.
+    /// Placed by views that intersect (a height needs ≥ 2 views; a restored item had one)
+    /// and not marked removed: such an item can explain what a single bearing sees.
     fn anchored(&self) -> bool {
-        self.reported() && (!self.heights.is_empty() || self.prior.is_some())
+        self.reported()
+            && self.removed_us.is_none()
+            && (!self.heights.is_empty()
+                || self.prior.as_ref().is_some_and(|p| p.height_m.is_some()))
     }
 
     /// Recomputes the robust position from the fixes (and the prior).
@@ -146,8 +198,10 @@ pub struct Inventory {
     pub origin: [f64; 3],
     /// An item without a fix for this long is marked removed, µs.
     pub removed_after_us: u64,
-    /// Ids merged into another item since the last [`Inventory::take_merged`].
-    merged: Vec<u64>,
+    /// (merged id, surviving id) since the last [`Inventory::take_merged`].
+    merged: Vec<(u64, u64)>,
+    /// Fixes per class so far (the removal rule's evidence).
+    class_fixes: std::collections::HashMap<String, u64>,
     /// Fixes dropped because their views see different known items (a cross-view pairing
     /// of neighbours: a ghost).
     pub ghost_fixes: u64,
@@ -251,52 +305,51 @@ impl Inventory {
             z_bounds_m,
             z_score,
             origin,
-            removed_after_us: 3_600_000_000,
+            removed_after_us: 86_400_000_000,
             merged: Vec::new(),
+            class_fixes: std::collections::HashMap::new(),
             ghost_fixes: 0,
             bearing_only_fixes: 0,
         }
     }
 
     /// Brings back stored items (a host restart): their ids, positions and heights, so
-    /// fixes of the same objects continue them. Ids after the highest stored one are new.
-    pub fn restore(&mut self, items: &[InventoryItem]) {
+    /// fixes of the same objects continue them. Rows from before stable ids (no position σ)
+    /// come back unconfirmed: their id is kept for the object at that place, but they are not
+    /// reported, and explain nothing, until fresh fixes confirm them. New ids start above
+    /// `highest_id` (every id ever stored, merged ones included, so none is reused).
+    pub fn restore(&mut self, items: &[InventoryItem], highest_id: u64) {
+        self.next_id = self.next_id.max(highest_id + 1);
         for i in items {
             if self.entries.iter().any(|e| e.id == i.id) {
                 continue;
             }
-            let sigma = if i.position_sigma_m > 0.0 {
-                i.position_sigma_m
-            } else {
+            let position = Vector3::from(i.position_m);
+            let legacy = i.position_sigma_m <= 0.0;
+            let sigma = if legacy {
                 DEFAULT_SIGMA_M
+            } else {
+                i.position_sigma_m
             }
             .max(0.01);
-            let position = Vector3::from(i.position_m);
-            self.entries.push(Entry {
-                id: i.id,
-                class: i.class.clone(),
-                fixes: Vec::new(),
-                weights: Vec::new(),
-                heights: Vec::new(),
-                radii: Vec::new(),
-                fixes_total: i.fixes_total,
-                robust: position,
-                kept: i.fixes_kept,
-                spread_m: i.spread_m,
-                sigma_m: sigma,
-                first_seen_us: i.first_seen_us,
-                last_seen_us: i.last_seen_us,
-                removed_us: i.removed_us,
-                bearings: Vec::new(),
-                prior: Some(Prior {
+            let mut e = Entry::new(i.id, &i.class, position, sigma, i.first_seen_us);
+            e.last_seen_us = i.last_seen_us;
+            e.removed_us = i.removed_us;
+            if !legacy {
+                e.fixes_total = i.fixes_total;
+                e.kept = i.fixes_kept;
+                e.spread_m = i.spread_m;
+                e.prior = Some(Prior {
                     position,
                     weight: 1.0 / (sigma * sigma),
                     height_m: i.height_m,
                     height_sigma_m: i.height_sigma_m,
                     radius_m: i.radius_m,
                     fixes_kept: i.fixes_kept,
-                }),
-            });
+                });
+            }
+            e.refresh_radius();
+            self.entries.push(e);
             self.next_id = self.next_id.max(i.id + 1);
         }
     }
@@ -312,32 +365,34 @@ impl Inventory {
             // A one-fix entry (a stray pairing, or an object just seen) does not narrow gates.
             .filter(|(j, o)| *j != k && o.class == e.class && o.fixes_total >= 2)
             .map(|(_, o)| (o.robust.xy() - e.robust.xy()).norm())
-            .fold(f64::INFINITY, f64::min);
+            .fold(2.0 * MAX_GATE_M, f64::min);
         let g = (3.0 * (sigma_m * sigma_m + e.sigma_m * e.sigma_m).sqrt())
             .max(e.radius_m())
             .clamp(MIN_GATE_M, MAX_GATE_M);
         g.min(nearest / 2.0)
     }
 
-    /// The anchored item of `class` a bearing passes through (horizontal distance from the
-    /// ray within the item's radius, in front of the camera), the one nearest in depth to
-    /// `near`.
+    /// The anchored item of `class` a bearing passes through — horizontally within the item's
+    /// radius, in front of the camera, and at a range where the ray is between the ground and
+    /// the item's top (a ray that has hit the ground explains nothing beyond) — the one
+    /// nearest in depth to `near`. With `in_front`, only an item no farther than `near`
+    /// (plus its radius) counts: a hidden base pushes a single view's ground fix away from the
+    /// camera, never towards it.
     fn explaining(
         &self,
         class: &str,
         exclude: Option<usize>,
         bearing: &(Vector3<f64>, Vector3<f64>),
         near: &Vector3<f64>,
+        in_front: bool,
     ) -> Option<usize> {
         let (o, d) = bearing;
-        let h = Vector3::new(d.x, d.y, 0.0);
-        let hn = h.norm();
+        let hn = d.xy().norm();
         if hn < 1e-9 {
             return None;
         }
-        let h = h / hn;
-        let depth = |p: &Vector3<f64>| (p - o).xy().dot(&h.xy());
-        let fix_depth = depth(near);
+        let h = d.xy() / hn;
+        let fix_depth = (near - o).xy().dot(&h);
         (0..self.entries.len())
             .filter(|&k| {
                 Some(k) != exclude && self.entries[k].class == class && self.entries[k].anchored()
@@ -345,10 +400,15 @@ impl Inventory {
             .filter_map(|k| {
                 let e = &self.entries[k];
                 let v = (e.robust - o).xy();
-                let along = v.dot(&h.xy());
-                let lateral = (v - h.xy() * along).norm();
-                (along > 0.0 && lateral <= e.radius_m().max(MIN_GATE_M))
-                    .then_some(((along - fix_depth).abs(), k))
+                let along = v.dot(&h);
+                let lateral = (v - h * along).norm();
+                let r = e.radius_m().max(MIN_GATE_M);
+                if along <= 0.0 || lateral > r || (in_front && along > fix_depth + r) {
+                    return None;
+                }
+                // Height of the ray above the item's ground where it passes the item.
+                let z = o.z + d.z * (along / hn) - e.robust.z;
+                (z >= -0.2 && z <= e.top_m() + 0.3).then_some(((along - fix_depth).abs(), k))
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|(_, k)| k)
@@ -363,21 +423,12 @@ impl Inventory {
             DEFAULT_SIGMA_M
         }
         .max(0.005);
-        let explained: Vec<Option<usize>> = fix
-            .bearings
-            .iter()
-            .map(|b| self.explaining(&fix.class, None, b, &fix.point_m))
-            .collect();
-        let all_explained = !explained.is_empty() && explained.iter().all(Option::is_some);
-        let mut by: Vec<usize> = explained.iter().flatten().copied().collect();
-        by.sort_unstable();
-        by.dedup();
-        if all_explained && by.len() >= 2 {
-            self.ghost_fixes += 1;
-            return None;
-        }
+        // Only items within the largest gate can hold the fix: O(items) per fix.
         let best = (0..self.entries.len())
-            .filter(|&k| self.entries[k].class == fix.class)
+            .filter(|&k| {
+                let e = &self.entries[k];
+                e.class == fix.class && (e.robust.xy() - fix.point_m.xy()).norm() <= MAX_GATE_M
+            })
             .filter_map(|k| {
                 let d = (self.entries[k].robust.xy() - fix.point_m.xy()).norm();
                 let g = self.gate_m(k, sigma);
@@ -386,42 +437,46 @@ impl Inventory {
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|(_, k)| k);
         let best_anchored = best.is_some_and(|k| self.entries[k].anchored());
-        if !best_anchored && all_explained && by.len() == 1 {
-            // Every view looks straight at one known item, but the fix is not where it is:
-            // the depth is wrong (a hidden base, a box cut by an occluder), not a new object.
-            let e = &mut self.entries[by[0]];
-            e.fixes_total += 1;
-            e.last_seen_us = e.last_seen_us.max(fix.time_us);
-            e.removed_us = None;
-            self.bearing_only_fixes += 1;
-            return Some(e.id);
+        if !best_anchored && !fix.bearings.is_empty() {
+            // Not where a known item is: is it a known item seen wrongly?
+            let single = fix.bearings.len() == 1;
+            let explained: Vec<Option<usize>> = fix
+                .bearings
+                .iter()
+                .map(|b| self.explaining(&fix.class, None, b, &fix.point_m, single))
+                .collect();
+            let all_explained = explained.iter().all(Option::is_some);
+            let mut by: Vec<usize> = explained.iter().flatten().copied().collect();
+            by.sort_unstable();
+            by.dedup();
+            if all_explained && by.len() >= 2 {
+                // Its views look at different known items: a cross-view pairing of neighbours.
+                self.ghost_fixes += 1;
+                return None;
+            }
+            if all_explained && by.len() == 1 {
+                // Every view looks straight at one known item, but the fix is not where it is:
+                // the depth is wrong (a hidden base, a box cut by an occluder), not a new object.
+                let class_fixes = self.count_class_fix(&fix.class);
+                let e = &mut self.entries[by[0]];
+                e.fixes_total += 1;
+                e.last_seen_us = e.last_seen_us.max(fix.time_us);
+                e.class_fixes_at_seen = class_fixes;
+                self.bearing_only_fixes += 1;
+                return Some(e.id);
+            }
         }
         let k = match best {
             Some(k) => k,
             None => {
                 let id = self.next_id;
                 self.next_id += 1;
-                self.entries.push(Entry {
-                    id,
-                    class: fix.class.clone(),
-                    fixes: Vec::new(),
-                    weights: Vec::new(),
-                    heights: Vec::new(),
-                    radii: Vec::new(),
-                    fixes_total: 0,
-                    robust: fix.point_m,
-                    kept: 0,
-                    spread_m: 0.0,
-                    sigma_m: sigma,
-                    first_seen_us: fix.time_us,
-                    last_seen_us: fix.time_us,
-                    removed_us: None,
-                    prior: None,
-                    bearings: Vec::new(),
-                });
+                self.entries
+                    .push(Entry::new(id, &fix.class, fix.point_m, sigma, fix.time_us));
                 self.entries.len() - 1
             }
         };
+        let class_fixes = self.count_class_fix(&fix.class);
         let (z_bounds, z_score) = (self.z_bounds_m, self.z_score);
         let entry = &mut self.entries[k];
         if entry.fixes.len() >= MAX_FIXES {
@@ -441,7 +496,15 @@ impl Inventory {
                 entry.radii.remove(0);
             }
             entry.radii.push(r);
+            entry.refresh_radius();
         }
+        if entry.sets.last() != Some(&fix.time_us) {
+            if entry.sets.len() >= KEPT_SETS {
+                entry.sets.remove(0);
+            }
+            entry.sets.push(fix.time_us);
+        }
+        entry.class_fixes_at_seen = class_fixes;
         if let [b] = fix.bearings.as_slice() {
             if entry.bearings.len() >= KEPT_BEARINGS {
                 entry.bearings.remove(0);
@@ -452,28 +515,43 @@ impl Inventory {
         entry.last_seen_us = entry.last_seen_us.max(fix.time_us);
         entry.removed_us = None;
         entry.update(z_bounds, z_score);
-        let id = entry.id;
-        self.merge_overlapping(k);
-        Some(id)
+        Some(self.merge_overlapping(k))
     }
 
-    /// Merges entry `k` with another of its class closer than their footprints allow (80 %
-    /// of the sum of their radii): two real objects cannot overlap, so these are one object
-    /// seen twice. The older id (the lower) survives.
-    fn merge_overlapping(&mut self, k: usize) {
+    /// Counts one fix of `class`; returns the class's count.
+    fn count_class_fix(&mut self, class: &str) -> u64 {
+        let n = self.class_fixes.entry(class.to_string()).or_insert(0);
+        *n += 1;
+        *n
+    }
+
+    /// Merges entry `k` with the nearest other of its class closer than their footprints
+    /// allow (80 % of the sum of their radii): two real objects cannot overlap, so these are
+    /// one object seen twice — unless both were fixed in one frame set (then they are two).
+    /// The item users know survives: reported before unreported, then the one with more
+    /// fixes, then the older id. Returns the id of the item that holds entry `k`'s fixes.
+    fn merge_overlapping(&mut self, k: usize) -> u64 {
         let (class, pos, r) = {
             let e = &self.entries[k];
             (e.class.clone(), e.robust, e.radius_m())
         };
-        let Some(j) = (0..self.entries.len()).find(|&j| {
-            j != k
-                && self.entries[j].class == class
-                && (self.entries[j].robust.xy() - pos.xy()).norm()
-                    < 0.8 * (r + self.entries[j].radius_m())
-        }) else {
-            return;
+        let candidate = (0..self.entries.len())
+            .filter(|&j| {
+                let o = &self.entries[j];
+                j != k
+                    && o.class == class
+                    && (o.robust.xy() - pos.xy()).norm() < 0.8 * (r + o.radius_m())
+                    && !o.sets.iter().any(|t| self.entries[k].sets.contains(t))
+            })
+            .min_by(|&a, &b| {
+                let d = |j: usize| (self.entries[j].robust.xy() - pos.xy()).norm();
+                d(a).total_cmp(&d(b))
+            });
+        let Some(j) = candidate else {
+            return self.entries[k].id;
         };
-        let (keep, gone) = if self.entries[j].id < self.entries[k].id {
+        let rank = |e: &Entry| (e.reported(), e.fixes_total, std::cmp::Reverse(e.id));
+        let (keep, gone) = if rank(&self.entries[j]) > rank(&self.entries[k]) {
             (j, k)
         } else {
             (k, j)
@@ -484,6 +562,10 @@ impl Inventory {
         e.weights.extend(g.weights);
         e.heights.extend(g.heights);
         e.radii.extend(g.radii);
+        e.bearings.extend(g.bearings);
+        e.sets.extend(g.sets);
+        e.sets.sort_unstable();
+        e.sets.dedup();
         let excess = e.fixes.len().saturating_sub(MAX_FIXES);
         e.fixes.drain(..excess);
         e.weights.drain(..excess);
@@ -491,15 +573,23 @@ impl Inventory {
         e.heights.drain(..excess);
         let excess = e.radii.len().saturating_sub(MAX_FIXES);
         e.radii.drain(..excess);
+        let excess = e.bearings.len().saturating_sub(KEPT_BEARINGS);
+        e.bearings.drain(..excess);
+        let excess = e.sets.len().saturating_sub(KEPT_SETS);
+        e.sets.drain(..excess);
         e.fixes_total += g.fixes_total;
         e.first_seen_us = e.first_seen_us.min(g.first_seen_us);
         e.last_seen_us = e.last_seen_us.max(g.last_seen_us);
+        e.class_fixes_at_seen = e.class_fixes_at_seen.max(g.class_fixes_at_seen);
         if e.prior.is_none() {
             e.prior = g.prior;
         }
+        e.refresh_radius();
         e.update(self.z_bounds_m, self.z_score);
-        self.merged.push(g.id);
+        let survivor = e.id;
+        self.merged.push((g.id, survivor));
         self.entries.remove(gone);
+        survivor
     }
 
     /// An item only single views placed, most of whose bearings pass through one other,
@@ -513,7 +603,7 @@ impl Inventory {
         let mut by: Vec<usize> = e
             .bearings
             .iter()
-            .filter_map(|b| self.explaining(&e.class, Some(k), b, &e.robust))
+            .filter_map(|b| self.explaining(&e.class, Some(k), b, &e.robust, true))
             .collect();
         by.sort_unstable();
         let most = by
@@ -524,24 +614,41 @@ impl Inventory {
         2 * most > e.bearings.len()
     }
 
-    /// Marks items without a fix for `removed_after_us` before `now_us` as removed.
+    /// Marks as removed each item without a fix for `removed_after_us` while the cameras
+    /// kept fixing the rest of its class ([`REMOVAL_EVIDENCE_PER_ITEM`] fixes per item of the
+    /// class since it was last fixed: a dark night or a dead camera is not evidence), and
+    /// forgets never-reported strays after [`UNREPORTED_TTL_US`].
     pub fn mark_removed(&mut self, now_us: u64) {
-        for e in &mut self.entries {
-            if e.removed_us.is_none()
-                && now_us.saturating_sub(e.last_seen_us) > self.removed_after_us
-            {
-                e.removed_us = Some(now_us);
-            }
+        self.entries
+            .retain(|e| e.reported() || now_us.saturating_sub(e.last_seen_us) <= UNREPORTED_TTL_US);
+        let mut per_class: std::collections::HashMap<&str, u64> = std::collections::HashMap::new();
+        for e in self.entries.iter().filter(|e| e.reported()) {
+            *per_class.entry(e.class.as_str()).or_insert(0) += 1;
+        }
+        let due: Vec<usize> = (0..self.entries.len())
+            .filter(|&k| {
+                let e = &self.entries[k];
+                let class_now = self.class_fixes.get(&e.class).copied().unwrap_or(0);
+                let items = per_class.get(e.class.as_str()).copied().unwrap_or(1);
+                e.reported()
+                    && e.removed_us.is_none()
+                    && now_us.saturating_sub(e.last_seen_us) > self.removed_after_us
+                    && class_now.saturating_sub(e.class_fixes_at_seen)
+                        >= REMOVAL_EVIDENCE_PER_ITEM * items
+            })
+            .collect();
+        for k in due {
+            self.entries[k].removed_us = Some(now_us);
         }
     }
 
-    /// Ids merged into other items since the last call (their stored rows are stale).
-    pub fn take_merged(&mut self) -> Vec<u64> {
+    /// (merged id, surviving id) pairs since the last call (their stored rows are stale).
+    pub fn take_merged(&mut self) -> Vec<(u64, u64)> {
         std::mem::take(&mut self.merged)
     }
 
-    /// Gives back ids [`Inventory::take_merged`] took whose rows could not be deleted.
-    pub fn keep_merged(&mut self, mut ids: Vec<u64>) {
+    /// Gives back pairs [`Inventory::take_merged`] took whose rows could not be updated.
+    pub fn keep_merged(&mut self, mut ids: Vec<(u64, u64)>) {
         ids.append(&mut self.merged);
         self.merged = ids;
     }
@@ -810,7 +917,8 @@ mod tests {
         let before = inv.items();
         let mut again = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
         again.removed_after_us = 1_000;
-        again.restore(&before);
+        // Id 7 was merged away in the earlier run: it is never given again.
+        again.restore(&before, 7);
         let id = again
             .add_fix(&fix(5_000, "cabinet", 6.02, 3.0, 0.05))
             .unwrap();
@@ -818,29 +926,38 @@ mod tests {
         let new = again
             .add_fix(&fix(5_000, "cabinet", 12.0, 3.0, 0.05))
             .unwrap();
-        assert!(new > before[1].id);
-        again.mark_removed(5_500);
+        assert_eq!(new, 8, "new ids start above every stored one");
+        // Darkness: time passes without fixes; nothing is removed without evidence.
+        again.mark_removed(50_000);
+        assert!(again.items().iter().all(|i| i.removed_us.is_none()));
+        // The cameras keep fixing its neighbour, not it: then it is removed.
+        for t in 0..60 {
+            again.add_fix(&fix(50_000 + t, "cabinet", 6.0, 3.0, 0.05));
+        }
+        again.mark_removed(60_000);
         let items = again.items();
         let first = items.iter().find(|i| i.id == before[0].id).unwrap();
-        assert_eq!(first.removed_us, Some(5_500), "not fixed since t = 9 µs");
+        assert_eq!(first.removed_us, Some(60_000), "not fixed since t = 9 µs");
         assert_eq!(items.iter().find(|i| i.id == id).unwrap().removed_us, None);
     }
 
     #[test]
     fn two_entries_inside_one_footprint_become_one() {
         let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
-        // A wide first fix far off, then the object's own fixes drift it within its footprint.
+        // A fix 0.4 m off the first: outside the 0.3 m footprint gate, so a second entry, but
+        // closer than two footprints allow (0.48 m): one object, merged into the first.
         let a = inv.add_fix(&fix(0, "transformer", 5.0, 5.0, 0.02)).unwrap();
         let b = inv.add_fix(&fix(1, "transformer", 5.4, 5.0, 0.02)).unwrap();
-        assert_ne!(
-            a, b,
-            "0.4 m away is outside the 0.3 m footprint gate at first"
-        );
+        assert_eq!(a, b, "the fix ends in the surviving item");
         for t in 2..8 {
             inv.add_fix(&fix(t, "transformer", 5.2, 5.0, 0.02));
         }
         assert_eq!(inv.items().len(), 1, "{:#?}", inv.items());
-        assert_eq!(inv.take_merged().len(), 1);
+        assert_eq!(
+            inv.take_merged(),
+            vec![(a + 1, a)],
+            "the older, larger item survives"
+        );
     }
 
     #[test]
@@ -868,5 +985,35 @@ mod tests {
         assert_eq!(inv.items().len(), 2, "no third item: {:#?}", inv.items());
         assert_eq!(id, Some(inv.items()[0].id));
         assert_eq!(inv.bearing_only_fixes, 1);
+    }
+
+    #[test]
+    fn items_fixed_in_one_frame_set_are_never_merged() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        // Two cabinets side by side 0.45 m apart (closer than 80 % of their radii sum, 0.48).
+        for t in 0..8 {
+            inv.add_fix(&fix(t, "cabinet", 3.0, 3.0, 0.02));
+            inv.add_fix(&fix(t, "cabinet", 3.45, 3.0, 0.02));
+        }
+        assert_eq!(inv.items().len(), 2, "{:#?}", inv.items());
+    }
+
+    #[test]
+    fn a_row_from_an_old_database_is_unconfirmed_until_fixed() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        for t in 0..6 {
+            inv.add_fix(&fix(t, "breaker", 3.0, 3.0, 0.03));
+        }
+        let mut old = inv.items();
+        old[0].position_sigma_m = 0.0; // a row written before stable ids: no σ column
+        let mut again = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        again.restore(&old, old[0].id);
+        assert!(again.items().is_empty(), "not reported before fresh fixes");
+        let mut id = None;
+        for t in 10..16 {
+            id = again.add_fix(&fix(t, "breaker", 3.02, 3.0, 0.03));
+        }
+        assert_eq!(id, Some(old[0].id), "the same place keeps its old id");
+        assert_eq!(again.items().len(), 1);
     }
 }

@@ -56,6 +56,7 @@ fn migrate_inventory(conn: &Connection) -> Result<(), StoreError> {
         ("radius_m", "REAL"),
         ("spread_m", "REAL"),
         ("removed_us", "INTEGER"),
+        ("merged_into", "INTEGER"),
     ] {
         if !have.iter().any(|h| h == col) {
             conn.execute_batch(&format!("ALTER TABLE inventory ADD COLUMN {col} {ty}"))
@@ -84,6 +85,7 @@ CREATE TABLE IF NOT EXISTS inventory (
   lat_deg REAL NOT NULL, lon_deg REAL NOT NULL, alt_m REAL NOT NULL,
   fixes_kept INTEGER NOT NULL, fixes_total INTEGER NOT NULL, first_seen_us INTEGER NOT NULL, last_seen_us INTEGER NOT NULL,
   position_sigma_m REAL, height_sigma_m REAL, radius_m REAL, spread_m REAL, removed_us INTEGER,
+  merged_into INTEGER,
   PRIMARY KEY (site, item_id));
 CREATE TABLE IF NOT EXISTS alerts (
   site TEXT NOT NULL, alert_key TEXT NOT NULL, time_us INTEGER NOT NULL, kind TEXT NOT NULL, message TEXT NOT NULL,
@@ -204,7 +206,8 @@ impl Store {
             .prepare(
                 "SELECT item_id, class, x_m, y_m, z_m, height_m, lat_deg, lon_deg, alt_m, fixes_kept, \
                  fixes_total, first_seen_us, last_seen_us, position_sigma_m, height_sigma_m, radius_m, \
-                 spread_m, removed_us FROM inventory WHERE site = ?1 ORDER BY item_id",
+                 spread_m, removed_us FROM inventory WHERE site = ?1 AND merged_into IS NULL \
+                 ORDER BY item_id",
             )
             .map_err(sql("prepare inventory read"))?;
         let rows = st
@@ -233,19 +236,35 @@ impl Store {
             .map_err(sql("read inventory row"))
     }
 
-    /// Deletes inventory rows (items merged into others).
-    pub fn delete_inventory(&mut self, ids: &[u64]) -> Result<(), StoreError> {
-        if ids.is_empty() {
+    /// The highest inventory id this site ever stored, merged ones included (0 if none), so
+    /// a restarted host never gives an old id to another object.
+    pub fn max_inventory_id(&self) -> Result<u64, StoreError> {
+        self.conn
+            .query_row(
+                "SELECT COALESCE(MAX(item_id), 0) FROM inventory WHERE site = ?1",
+                params![self.site_id],
+                |r| r.get::<_, i64>(0),
+            )
+            .map(|n| n.max(0) as u64)
+            .map_err(sql("max inventory id"))
+    }
+
+    /// Marks inventory rows as merged into another item (kept as tombstones: the id is not
+    /// reused, and a user's old id still leads to its item).
+    pub fn mark_inventory_merged(&mut self, pairs: &[(u64, u64)]) -> Result<(), StoreError> {
+        if pairs.is_empty() {
             return Ok(());
         }
         let tx = self.conn.transaction().map_err(sql("begin"))?;
         {
             let mut st = tx
-                .prepare_cached("DELETE FROM inventory WHERE site = ?1 AND item_id = ?2")
-                .map_err(sql("prepare inventory delete"))?;
-            for id in ids {
-                st.execute(params![self.site_id, *id as i64])
-                    .map_err(sql("delete inventory"))?;
+                .prepare_cached(
+                    "UPDATE inventory SET merged_into = ?3 WHERE site = ?1 AND item_id = ?2",
+                )
+                .map_err(sql("prepare inventory merge"))?;
+            for (gone, into) in pairs {
+                st.execute(params![self.site_id, *gone as i64, *into as i64])
+                    .map_err(sql("mark inventory merged"))?;
             }
         }
         tx.commit().map_err(sql("commit"))
@@ -303,6 +322,41 @@ mod tests {
         assert_eq!(s.count("track_history").unwrap(), 1);
         let other = Store::open(Some(&path), "site-b").unwrap();
         assert_eq!(other.count("track_history").unwrap(), 0);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn an_old_inventory_table_is_migrated_and_merged_ids_are_not_reused() {
+        let dir = std::env::temp_dir().join(format!("host-store-mig-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("old.db");
+        let _ = std::fs::remove_file(&path);
+        {
+            // The table as hosts before stable inventory ids wrote it.
+            let c = Connection::open(&path).unwrap();
+            c.execute_batch(
+                "CREATE TABLE inventory (site TEXT NOT NULL, item_id INTEGER NOT NULL, \
+                 class TEXT NOT NULL, x_m REAL NOT NULL, y_m REAL NOT NULL, z_m REAL NOT NULL, \
+                 height_m REAL, lat_deg REAL NOT NULL, lon_deg REAL NOT NULL, alt_m REAL NOT NULL, \
+                 fixes_kept INTEGER NOT NULL, fixes_total INTEGER NOT NULL, \
+                 first_seen_us INTEGER NOT NULL, last_seen_us INTEGER NOT NULL, \
+                 PRIMARY KEY (site, item_id)); \
+                 INSERT INTO inventory VALUES ('s', 3, 'breaker', 1, 2, 0, 2.3, 47, 8, 400, 9, 9, 1, 2); \
+                 INSERT INTO inventory VALUES ('s', 5, 'breaker', 4, 2, 0, 2.3, 47, 8, 400, 9, 9, 1, 2);",
+            )
+            .unwrap();
+        }
+        let mut st = Store::open(Some(&path), "s").unwrap();
+        let items = st.inventory().unwrap();
+        assert_eq!(items.len(), 2);
+        assert_eq!(items[0].position_sigma_m, 0.0, "old rows have no σ");
+        st.mark_inventory_merged(&[(5, 3)]).unwrap();
+        assert_eq!(
+            st.inventory().unwrap().len(),
+            1,
+            "the merged row is a tombstone"
+        );
+        assert_eq!(st.max_inventory_id().unwrap(), 5, "its id stays taken");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -25,7 +25,12 @@ fn a_yard_of_rows_holds_its_inventory_guards() {
         &[
             ("inventory kept_ratio", inv.kept_ratio, 0.90, false),
             ("inventory merged", Some(inv.total.merged as f64), 3.0, true),
-            ("inventory extra_ratio", inv.extra_ratio, 0.06, true),
+            (
+                "inventory (extra + split) / objects",
+                Some((inv.total.extra + inv.total.split) as f64 / inv.total.objects.max(1) as f64),
+                0.12,
+                true,
+            ),
             ("inventory position_rmse_m", inv.position_rmse_m, 0.10, true),
             ("inventory height_rmse_m", inv.height_rmse_m, 0.06, true),
         ],

@@ -331,9 +331,12 @@ impl Engine {
         engine.inventory.removed_after_us =
             (engine.settings.inventory_removed_after_s.max(0.0) * 1e6) as u64;
         // A restart continues the stored inventory: same ids for the same objects.
-        let stored = engine.store.as_ref().map(|st| st.inventory());
+        let stored = engine
+            .store
+            .as_ref()
+            .map(|st| st.inventory().and_then(|i| Ok((i, st.max_inventory_id()?))));
         match stored {
-            Some(Ok(items)) => engine.inventory.restore(&items),
+            Some(Ok((items, highest))) => engine.inventory.restore(&items, highest),
             Some(Err(e)) => {
                 tracing::warn!(error = %e, "the stored inventory could not be read; ids start afresh")
             }
@@ -762,9 +765,9 @@ impl Engine {
         };
         let inventory = self.inventory.items();
         let merged = self.inventory.take_merged();
-        let result = store.delete_inventory(&merged).and_then(|()| {
-            store.write_batch(&self.unsaved_history, &inventory, &self.unsaved_alerts)
-        });
+        let result = store
+            .write_batch(&self.unsaved_history, &inventory, &self.unsaved_alerts)
+            .and_then(|()| store.mark_inventory_merged(&merged));
         if result.is_err() {
             self.inventory.keep_merged(merged);
         }

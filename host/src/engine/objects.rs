@@ -128,7 +128,7 @@ impl Engine {
             }
             let key = (device, o.class.clone());
             let kept = self.moving_rays.entry(key).or_default();
-            let mut best: Option<(f64, Vector3<f64>)> = None;
+            let mut best: Option<(f64, Vector3<f64>, f64, crate::fusion::geom::Ray)> = None;
             for (r, sigma, _) in kept.iter() {
                 if angle_deg(&r.dir, &o.centre.dir) < self.params.min_angle_deg {
                     continue;
@@ -140,7 +140,10 @@ impl Engine {
                     if t.rms_residual_m <= self.params.max_ray_distance_m / 2.0
                         && best.is_none_or(|b| t.rms_residual_m < b.0)
                     {
-                        best = Some((t.rms_residual_m, t.point_m));
+                        // The triangulation's own covariance (range × σθ ÷ sin parallax), not
+                        // the rays' miss distance, is what the fix is worth.
+                        let sigma = horizontal_sigma_m(&t.cov_m2).max(t.rms_residual_m);
+                        best = Some((t.rms_residual_m, t.point_m, sigma, *r));
                     }
                 }
             }
@@ -148,15 +151,18 @@ impl Engine {
             while kept.len() > MAX_MOVING_RAYS {
                 kept.pop_front();
             }
-            if let Some((residual, p)) = best {
+            if let Some((_, p, sigma, earlier)) = best {
                 fixes.push(EquipmentFix {
                     time_us: t_us,
                     class: o.class.clone(),
                     point_m: self.params.on_ground(p),
                     height_m: None,
-                    sigma_m: residual.max(0.05),
+                    sigma_m: sigma.max(0.05),
                     radius_m: None,
-                    bearings: Vec::new(),
+                    bearings: vec![
+                        (earlier.origin_m, earlier.dir),
+                        (o.centre.origin_m, o.centre.dir),
+                    ],
                 });
             }
         }

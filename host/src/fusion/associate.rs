@@ -448,19 +448,16 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
 }
 
 /// Horizontal half-extent of an upright object on the vertical axis through `axis_point`:
-/// each view's box half-width (an angle) at that view's horizontal range, median over views.
+/// each view's box half-width (an angle) at that view's slant range to the axis, the smallest
+/// over views (a long object seen broadside is wide in one view only; its footprint is no
+/// smaller than its narrowest view).
 fn radius_from_widths(members: &[&Observation], axis_point: &Vector3<f64>) -> Option<f64> {
-    let mut r: Vec<f64> = members
+    members
         .iter()
         .filter(|o| o.half_width_rad > 0.0)
-        .map(|o| horizontal(axis_point - o.centre.origin_m).norm() * o.half_width_rad.tan())
+        .map(|o| (axis_point - o.centre.origin_m).norm() * o.half_width_rad.tan())
         .filter(|r| r.is_finite())
-        .collect();
-    if r.is_empty() {
-        return None;
-    }
-    r.sort_by(f64::total_cmp);
-    Some(r[r.len() / 2])
+        .min_by(f64::total_cmp)
 }
 
 /// Height above the ground of the object's top, averaged over views.

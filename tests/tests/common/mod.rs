@@ -252,7 +252,8 @@ pub fn accuracy_bar_misses(r: &Report, heat: bool) -> Vec<String> {
 }
 
 /// The inventory bars of issue 20 that `r` misses, each with its figure: kept ≥ 98 %,
-/// merged 0, extra ≤ 1 %, position RMSE ≤ 5 cm, height RMSE ≤ 10 cm.
+/// merged 0, extra ≤ 1 % (counting split items as extra: a duplicate beside an object is as
+/// false as one far from any), position RMSE ≤ 5 cm, height RMSE ≤ 10 cm.
 pub fn inventory_bar_misses(r: &Report) -> Vec<String> {
     let Some(inv) = &r.inventory else {
         return vec!["no inventory score (the scenario has no equipment)".into()];
@@ -267,7 +268,9 @@ pub fn inventory_bar_misses(r: &Report) -> Vec<String> {
     };
     check("kept_ratio", inv.kept_ratio, 0.98, false);
     check("merged", Some(inv.total.merged as f64), 0.0, true);
-    check("extra_ratio", inv.extra_ratio, 0.01, true);
+    // Items that are no object of their own, whether near one (split) or not (extra).
+    let false_items = (inv.total.extra + inv.total.split) as f64 / inv.total.objects.max(1) as f64;
+    check("(extra + split) / objects", Some(false_items), 0.01, true);
     check("position_rmse_m", inv.position_rmse_m, 0.05, true);
     check("height_rmse_m", inv.height_rmse_m, 0.10, true);
     out
