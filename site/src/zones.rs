@@ -67,8 +67,9 @@ pub struct HostSettings {
     pub inventory_z_bounds_m: [f64; 2],
     /// Inventory z-score threshold (S2 Eq. 3.3). Default 2.0.
     pub inventory_z_score: f64,
-    /// An inventory item no camera has fixed for this long is marked removed (with the time;
-    /// a later fix brings it back), seconds. Default 3600.
+    /// An inventory item no camera has fixed for this long, while the cameras kept fixing the
+    /// rest of its class, is marked removed (a later fix brings it back), seconds. Default
+    /// 86 400 (a day).
     pub inventory_removed_after_s: f64,
 }
 
@@ -118,7 +119,7 @@ impl Default for HostSettings {
             journal_retention_h: 168.0,
             inventory_z_bounds_m: [-1.0, 30.0],
             inventory_z_score: 2.0,
-            inventory_removed_after_s: 3600.0,
+            inventory_removed_after_s: 86_400.0,
         }
     }
 }
