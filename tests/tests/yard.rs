@@ -17,22 +17,23 @@ fn a_yard_of_rows_holds_its_inventory_guards() {
     assert_eq!(r.reports_lost, 0, "reports_lost");
     common::print_inventory(&r);
     let inv = r.inventory.as_ref().expect("the yard has equipment");
-    // What the host reached over six runs of three yards (seeds 20, 33, 41; 2026-12-17, 2-core
-    // VM): kept 0.94-1.0, merged 0-2, extra 0-3 %, position RMSE 4.1-8.6 cm, height 1.3-4 cm;
-    // with a margin for run-to-run spread. The old host kept 12-13 of the 35 (merged 22-23).
+    // What the host reached over six runs of three yards (seeds 20, 33, 41 with other
+    // spacings; 2026-12-17, 2-core VM): kept 34-35 of 35, merged 0, split 1-3, extra 0-2,
+    // position RMSE 3.9-5.1 cm, height RMSE 1.8-4.8 cm; guards with a margin for run-to-run
+    // spread. The old host kept 12-13 of the 35 (merged 22-23).
     common::assert_guards(
         &r.scenario,
         &[
-            ("inventory kept_ratio", inv.kept_ratio, 0.90, false),
-            ("inventory merged", Some(inv.total.merged as f64), 3.0, true),
+            ("inventory kept_ratio", inv.kept_ratio, 0.94, false),
+            ("inventory merged", Some(inv.total.merged as f64), 1.0, true),
             (
                 "inventory (extra + split) / objects",
                 Some((inv.total.extra + inv.total.split) as f64 / inv.total.objects.max(1) as f64),
-                0.12,
+                0.15,
                 true,
             ),
-            ("inventory position_rmse_m", inv.position_rmse_m, 0.10, true),
-            ("inventory height_rmse_m", inv.height_rmse_m, 0.06, true),
+            ("inventory position_rmse_m", inv.position_rmse_m, 0.07, true),
+            ("inventory height_rmse_m", inv.height_rmse_m, 0.07, true),
         ],
     );
 }
