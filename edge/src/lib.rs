@@ -5,7 +5,8 @@
 //! - [`sources`]: frame sources (V4L2, image files, MCAP replay, simulator, I2C thermal array).
 //! - [`thermal`]: infrared decoding (16-bit radiometric, FLIR JPEG, 8-bit palette) and heat spots.
 //! - [`masks`]: vegetation and sky masks, GVI and SOI (S0 Eq. 9–11).
-//! - [`detect`]: YOLO through ONNX Runtime: letterbox, decoding, NMS, class map.
+//! - [`detect`]: YOLO through ONNX Runtime: model input layout, decoding, NMS, class map
+//!   (the resampling is `geometry::resample`).
 //! - [`tiling`]: tiled (SAHI-style) inference: tile geometry and the merging detector wrapper.
 //! - [`stages`]: undistortion and IR→RGB registration with the shared camera model.
 //! - [`runtime`]: the run loop, bounded queues, on-disk report buffer, uplink, health.

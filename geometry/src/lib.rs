@@ -5,7 +5,9 @@
 //! - [`camera`]: pinhole + Brown–Conrady model, projection, unprojection, Jacobians.
 //! - [`transform`]: rigid transforms `a_from_b`, rig chains, yaw/pitch/roll (S2 Eq. 2.5), look-at.
 //! - [`geo`]: site ENU ↔ WGS84 through ECEF.
-//! - [`undistort`]: new camera matrix with OpenCV's `alpha`, precomputed maps, bilinear remap.
+//! - [`undistort`]: new camera matrix with OpenCV's `alpha`, point maps, the remap (re-exported).
+//! - [`resample`]: map building and resampling in one place: remap kernels, area resize
+//!   (the detector's letterbox).
 //! - [`triangulate`]: N-view DLT + refinement, ray–ray closest approach, ground-plane intersection.
 //! - [`terrain`]: the ground — a plane plus an optional bilinear height grid, exact ray hits.
 //! - `calib`: chessboard corners, intrinsics, stereo, RGB↔IR registration, PnP.
@@ -51,6 +53,7 @@
 pub mod calib;
 pub mod camera;
 pub mod geo;
+pub mod resample;
 pub mod terrain;
 pub mod transform;
 pub mod triangulate;
