@@ -13,9 +13,15 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use std::time::Instant;
 
+use geometry::nalgebra::Point2;
 use geometry::resample::area::{resize_into_planes, PlaneTarget};
-use geometry::resample::RgbRef;
+use geometry::resample::composed::{area_factor_for, min_footprint_px, rgb8_into_planes, AreaMap};
+use geometry::resample::{ResampleError, RgbRef};
+use geometry::undistort::UndistortLens;
 use serde::{Deserialize, Serialize};
+
+use crate::stages::RawRgb;
+use crate::tiling::TileRect;
 
 /// The 80 COCO class names in the standard order used by YOLO models trained on COCO.
 pub const COCO_CLASSES: [&str; 80] = [
@@ -132,6 +138,19 @@ pub trait ObjectDetector: Send {
 
     /// Site class names indexed by [`PixelDetection::class`] (sent in `Hello`).
     fn site_classes(&self) -> Vec<String>;
+
+    /// Detects objects in `region` of the undistorted frame by sampling the raw frame
+    /// straight into the model input (composed maps: no undistorted full frame); boxes in
+    /// pixels of `region`, as [`ObjectDetector::detect`] on that crop would give them.
+    /// `None` (the default): this detector needs the undistorted image itself, and the
+    /// caller undistorts the frame and calls [`ObjectDetector::detect`].
+    fn detect_raw(
+        &mut self,
+        _raw: &mut RawRgb<'_>,
+        _region: TileRect,
+    ) -> Option<Result<Vec<PixelDetection>, DetectError>> {
+        None
+    }
 }
 
 /// Errors of the detector.
@@ -164,6 +183,12 @@ pub enum DetectError {
     /// The image is empty.
     #[error("empty image {width}x{height}")]
     EmptyImage { width: u32, height: u32 },
+    /// The composed map raw frame → model input could not be built or applied.
+    #[error("model input from the raw frame: {source}")]
+    Resample {
+        #[from]
+        source: ResampleError,
+    },
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -754,7 +779,24 @@ pub struct OrtDetector {
     class_map: ClassMap,
     resize: ResizeScratch,
     tensor: Vec<f32>,
+    /// Composed maps raw frame → model input, one per (lens, frame size, region) seen.
+    composed: Vec<ComposedInput>,
+    /// The composed map's RGB8 output before it goes into the tensor planes.
+    composed_rgb: Vec<u8>,
     last_timings: DetectTimings,
+}
+
+/// At most this many composed maps are kept per detector (the whole frame plus tiles).
+const COMPOSED_MAPS: usize = 16;
+
+/// One composed model input: raw frame of `lens` → letterbox of `region`.
+#[derive(Debug, Clone)]
+struct ComposedInput {
+    lens: UndistortLens,
+    raw_size: (u32, u32),
+    region: TileRect,
+    transform: LetterboxTransform,
+    map: AreaMap,
 }
 
 impl std::fmt::Debug for OrtDetector {
@@ -843,6 +885,8 @@ impl OrtDetector {
             class_map,
             resize: ResizeScratch::default(),
             tensor: Vec::new(),
+            composed: Vec::new(),
+            composed_rgb: Vec::new(),
             last_timings: DetectTimings::default(),
         })
     }
@@ -890,6 +934,89 @@ impl OrtDetector {
         );
         let t1 = Instant::now();
         self.run_model(transform, w, h, t0, t1)
+    }
+
+    /// Detections with model classes in `region` of the undistorted frame (boxes in pixels of
+    /// `region`), the model input sampled straight from the raw frame by a composed map
+    /// (built on the first frame of each region, then reused).
+    pub fn detect_raw_model_classes(
+        &mut self,
+        raw: &mut RawRgb<'_>,
+        region: TileRect,
+    ) -> Result<Vec<ModelDetection>, DetectError> {
+        if region.width == 0 || region.height == 0 {
+            return Err(DetectError::EmptyImage {
+                width: region.width,
+                height: region.height,
+            });
+        }
+        let t0 = Instant::now();
+        let i = self.composed_input(raw, region)?;
+        let c = &self.composed[i];
+        let (ow, oh) = c.map.out_size();
+        self.composed_rgb.resize(ow as usize * oh as usize * 3, 0);
+        c.map.apply(&mut raw.frame, &mut self.composed_rgb)?;
+        let transform = c.transform;
+        let target = letterbox_target(
+            &mut self.tensor,
+            self.input_w,
+            self.input_h,
+            self.letterbox,
+            &transform,
+        );
+        rgb8_into_planes(&self.composed_rgb, ow as usize, target);
+        let t1 = Instant::now();
+        self.run_model(transform, region.width, region.height, t0, t1)
+    }
+
+    /// Index in `self.composed` of the map for `region` of `raw`'s undistorted image.
+    fn composed_input(&mut self, raw: &RawRgb<'_>, region: TileRect) -> Result<usize, DetectError> {
+        let raw_size = raw.size();
+        let lens = *raw.lens;
+        if let Some(i) = self
+            .composed
+            .iter()
+            .position(|c| c.region == region && c.raw_size == raw_size && c.lens == lens)
+        {
+            return Ok(i);
+        }
+        let transform = LetterboxTransform::new(
+            region.width,
+            region.height,
+            self.input_w,
+            self.input_h,
+            self.letterbox,
+        );
+        let [rw, rh] = transform.resized_size;
+        // The footprint of an output pixel (PIL's convention: centre u ↔ (u + ½)·s − ½)
+        // picks the box factor; the taps are PIL's triangle over the region's pixels.
+        let sx = f64::from(region.width) / f64::from(rw);
+        let sy = f64::from(region.height) / f64::from(rh);
+        let (ox, oy) = (f64::from(region.x), f64::from(region.y));
+        let footprint = min_footprint_px((rw, rh), |u, v| {
+            lens.raw_from_undistorted(Point2::new(
+                ox + (u + 0.5) * sx - 0.5,
+                oy + (v + 0.5) * sy - 0.5,
+            ))
+        });
+        let map = AreaMap::new(
+            raw_size,
+            (region.width, region.height),
+            (rw, rh),
+            area_factor_for(footprint),
+            |x, y| lens.raw_from_undistorted(Point2::new(ox + x, oy + y)),
+        )?;
+        if self.composed.len() >= COMPOSED_MAPS {
+            self.composed.remove(0);
+        }
+        self.composed.push(ComposedInput {
+            lens,
+            raw_size,
+            region,
+            transform,
+            map,
+        });
+        Ok(self.composed.len() - 1)
     }
 
     /// Inference on the tensor, decoding, NMS, boxes back to the `w`×`h` image; records the
@@ -949,6 +1076,17 @@ impl ObjectDetector for OrtDetector {
 
     fn site_classes(&self) -> Vec<String> {
         self.class_map.site_classes().to_vec()
+    }
+
+    fn detect_raw(
+        &mut self,
+        raw: &mut RawRgb<'_>,
+        region: TileRect,
+    ) -> Option<Result<Vec<PixelDetection>, DetectError>> {
+        Some(
+            self.detect_raw_model_classes(raw, region)
+                .map(|dets| self.class_map.apply(&dets)),
+        )
     }
 }
 

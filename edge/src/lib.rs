@@ -8,7 +8,8 @@
 //! - [`detect`]: YOLO through ONNX Runtime: model input layout, decoding, NMS, class map
 //!   (the resampling is `geometry::resample`).
 //! - [`tiling`]: tiled (SAHI-style) inference: tile geometry and the merging detector wrapper.
-//! - [`stages`]: undistortion and IR→RGB registration with the shared camera model.
+//! - [`stages`]: undistortion (the lens, raw frames for composed maps, the full frame on
+//!   demand) and IR→RGB registration with the shared camera model.
 //! - [`runtime`]: the run loop, bounded queues, on-disk report buffer, uplink, health.
 //! - `*_cmd`: the CLI subcommands' arguments and bodies (main.rs only dispatches).
 

@@ -26,11 +26,15 @@ use serde::{Deserialize, Serialize};
 use crate::detect::{DetectError, ObjectDetector, PixelDetection};
 use crate::frame::{Frame, FrameData, ThermalImage};
 use crate::masks::{mask_fractions_with, MaskFractions, MaskScratch, SkyParams};
-use crate::stages::{HeatSpotUndistort, UndistortStage};
+use crate::stages::{HeatSpotUndistort, RawRgb, StageError, UndistortStage};
 use crate::thermal::{
     find_heat_spots_with, relative_from_gray, relative_from_rgb, thermal_from_gray16, HeatParams,
     HeatScratch, HeatSpotPx, LinearRadiometry,
 };
+use crate::tiling::TileRect;
+use geometry::nalgebra::Point2;
+use geometry::resample::composed::{ComposedMap, RawFrame, Reductions};
+use geometry::resample::{ResampleError, RgbRef};
 
 /// Errors of the pipeline.
 #[derive(Debug, thiserror::Error)]
@@ -46,6 +50,18 @@ pub enum PipelineError {
     UnsupportedFrame {
         camera: CameraKind,
         data: &'static str,
+    },
+    /// The undistortion of the frame failed (full frame on demand, or the reduced masks image).
+    #[error("undistortion: {source}")]
+    Undistort {
+        #[from]
+        source: StageError,
+    },
+    /// Sampling the raw frame through a composed map failed.
+    #[error("resampling the raw frame: {source}")]
+    Resample {
+        #[from]
+        source: ResampleError,
     },
     /// The frame is not the size its camera is calibrated for.
     #[error(
@@ -79,12 +95,20 @@ pub struct PipelineConfig {
     pub disable_masks: bool,
 }
 
+/// Masks are computed on the undistorted image reduced to about this width (S0's fractions
+/// are means over the image: a 480×270 image gives those of 1080p within 0.5 pp).
+pub const MASK_WIDTH_PX: u32 = 480;
+
 /// Milliseconds per stage for the last frame.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct StageTimings {
+    /// Full-frame undistortion (only when the detector needs the undistorted image).
     pub undistort_ms: f64,
+    /// Detection, including its model input sampled from the raw frame.
     pub detect_ms: f64,
+    /// Masks, including their reduced undistorted image.
     pub masks_ms: f64,
+    /// Heat spots.
     pub heat_ms: f64,
 }
 
@@ -120,6 +144,14 @@ pub struct Pipeline {
     ir_size: Option<(u32, u32)>,
     heat_scratch: HeatScratch,
     mask_scratch: MaskScratch,
+    /// Box reductions of the current raw RGB frame, shared by the composed maps.
+    reductions: Reductions,
+    /// The undistorted full frame, made only for detectors that need it.
+    undistorted: image::RgbImage,
+    /// Composed map raw frame → reduced undistorted image for the masks.
+    mask_map: Option<ComposedMap>,
+    /// The reduced undistorted image the masks are computed on.
+    mask_image: image::RgbImage,
     /// Frames whose detector call failed (the frame still reports heat/masks).
     detector_failures: u64,
 }
@@ -150,6 +182,10 @@ impl Pipeline {
             ir_size: None,
             heat_scratch: HeatScratch::default(),
             mask_scratch: MaskScratch::default(),
+            reductions: Reductions::default(),
+            undistorted: image::RgbImage::new(0, 0),
+            mask_map: None,
+            mask_image: image::RgbImage::new(0, 0),
             detector_failures: 0,
         }
     }
@@ -161,9 +197,13 @@ impl Pipeline {
     }
 
     /// Undistorts RGB frames before detection (boxes then are in undistorted pixels, as
-    /// the protocol wants); RGB frames must then be the stage's size.
+    /// the protocol wants); RGB frames must then be the stage's size. Detectors that can
+    /// (`ObjectDetector::detect_raw`) sample the raw frame straight into their model input,
+    /// the masks use a reduced undistorted image ([`mask_map`]); the full frame is
+    /// undistorted only for a detector that needs it.
     pub fn with_rgb_undistort(mut self, stage: UndistortStage) -> Self {
         self.rgb_size = Some(stage.size());
+        self.mask_map = mask_map(&stage).ok();
         self.undistort_rgb = Some(stage);
         self
     }
@@ -257,18 +297,34 @@ impl Pipeline {
     /// Detection and masks on one RGB image (an error if it is not the calibrated size).
     pub fn process_rgb(&mut self, img: &image::RgbImage) -> Result<FrameContent, PipelineError> {
         self.check_size(CameraKind::Rgb, img.width(), img.height())?;
-        let mut timings = StageTimings::default();
-        let t0 = Instant::now();
-        let undistorted;
-        let img = match &mut self.undistort_rgb {
-            Some(stage) => {
-                undistorted = stage.apply(img);
-                &undistorted
-            }
-            None => img,
+        let (w, h) = img.dimensions();
+        let (detections_px, masks, timings) = if self.undistort_rgb.is_some() {
+            self.rgb_from_raw(img)?
+        } else {
+            self.rgb_plain(img)?
         };
+        Ok(FrameContent {
+            detections: detections_px
+                .iter()
+                .map(|d| quantise_detection(d, w, h))
+                .collect(),
+            detections_px,
+            heat_spots_px: Vec::new(),
+            heat_spots: Vec::new(),
+            mask: quantise_masks(&masks),
+            masks,
+            image_size: [w, h],
+            timings,
+        })
+    }
+
+    /// A camera without undistortion: detector and masks on the frame itself.
+    fn rgb_plain(
+        &mut self,
+        img: &image::RgbImage,
+    ) -> Result<(Vec<PixelDetection>, MaskFractions, StageTimings), PipelineError> {
+        let mut timings = StageTimings::default();
         let t1 = Instant::now();
-        timings.undistort_ms = ms(t0, t1);
         let detections_px = match &mut self.detector {
             Some(d) => match d.detect(img) {
                 Ok(v) => v,
@@ -287,20 +343,73 @@ impl Pipeline {
             mask_fractions_with(img, &self.config.sky, &mut self.mask_scratch)
         };
         timings.masks_ms = ms(t2, Instant::now());
+        Ok((detections_px, masks, timings))
+    }
+
+    /// A raw frame of an undistorted camera: the detector samples the raw frame through its
+    /// composed maps (or, if it cannot, gets the undistorted full frame, made here); the
+    /// masks are computed on the reduced undistorted image of [`mask_map`].
+    fn rgb_from_raw(
+        &mut self,
+        img: &image::RgbImage,
+    ) -> Result<(Vec<PixelDetection>, MaskFractions, StageTimings), PipelineError> {
+        let Some(stage) = &self.undistort_rgb else {
+            return self.rgb_plain(img);
+        };
+        let mut timings = StageTimings::default();
         let (w, h) = img.dimensions();
-        Ok(FrameContent {
-            detections: detections_px
-                .iter()
-                .map(|d| quantise_detection(d, w, h))
-                .collect(),
-            detections_px,
-            heat_spots_px: Vec::new(),
-            heat_spots: Vec::new(),
-            mask: quantise_masks(&masks),
-            masks,
-            image_size: [w, h],
-            timings,
-        })
+        let mut raw = RawRgb {
+            frame: RawFrame::new(RgbRef::new(img.as_raw(), w, h)?, &mut self.reductions),
+            lens: stage.lens(),
+        };
+        let t1 = Instant::now();
+        let detections_px = match &mut self.detector {
+            Some(d) => {
+                let region = TileRect {
+                    x: 0,
+                    y: 0,
+                    width: w,
+                    height: h,
+                };
+                let result = match d.detect_raw(&mut raw, region) {
+                    Some(r) => r,
+                    None => {
+                        let t = Instant::now();
+                        stage.apply_into(img, &mut self.undistorted)?;
+                        timings.undistort_ms = ms(t, Instant::now());
+                        d.detect(&self.undistorted)
+                    }
+                };
+                match result {
+                    Ok(v) => v,
+                    Err(e) => {
+                        self.detector_failures += 1;
+                        return Err(e.into());
+                    }
+                }
+            }
+            None => Vec::new(),
+        };
+        let t2 = Instant::now();
+        timings.detect_ms = ms(t1, t2) - timings.undistort_ms;
+        let masks = if self.config.disable_masks {
+            MaskFractions::default()
+        } else if let Some(map) = &self.mask_map {
+            let (mw, mh) = map.out_size();
+            if self.mask_image.dimensions() != (mw, mh) {
+                self.mask_image = image::RgbImage::new(mw, mh);
+            }
+            map.apply(&mut raw.frame, &mut self.mask_image)?;
+            mask_fractions_with(&self.mask_image, &self.config.sky, &mut self.mask_scratch)
+        } else {
+            // No reduced map (it could not be built): the masks on the full undistorted frame.
+            if timings.undistort_ms == 0.0 {
+                stage.apply_into(img, &mut self.undistorted)?;
+            }
+            mask_fractions_with(&self.undistorted, &self.config.sky, &mut self.mask_scratch)
+        };
+        timings.masks_ms = ms(t2, Instant::now());
+        Ok((detections_px, masks, timings))
     }
 
     /// Heat spots on one temperature field (°C when `radiometric`, else relative 0–255), in
@@ -340,6 +449,20 @@ impl Pipeline {
             ..FrameContent::default()
         })
     }
+}
+
+/// The composed map from raw frames of `stage`'s camera to their undistorted image reduced
+/// to about [`MASK_WIDTH_PX`] wide (by an integer factor: 1920×1080 → 480×270), which the
+/// masks are computed on.
+pub fn mask_map(stage: &UndistortStage) -> Result<ComposedMap, ResampleError> {
+    let (w, h) = stage.size();
+    let factor = (w / MASK_WIDTH_PX).max(1);
+    let (mw, mh) = (w.div_ceil(factor), h.div_ceil(factor));
+    let (sx, sy) = (f64::from(w) / f64::from(mw), f64::from(h) / f64::from(mh));
+    let lens = *stage.lens();
+    ComposedMap::with_factor((w, h), (mw, mh), factor, |u, v| {
+        lens.raw_from_undistorted(Point2::new((u + 0.5) * sx - 0.5, (v + 0.5) * sy - 0.5))
+    })
 }
 
 fn ms(a: Instant, b: Instant) -> f64 {

@@ -10,8 +10,10 @@
 use std::path::Path;
 
 use geometry::nalgebra::{Matrix3, Point2, Vector3};
+use geometry::resample::composed::RawFrame;
 use geometry::undistort::{
-    new_camera_matrix, remap_f32, remap_rgb8, undistort_points, UndistortError, UndistortMap,
+    new_camera_matrix, remap_f32, remap_rgb8, undistort_points, UndistortError, UndistortLens,
+    UndistortMap,
 };
 use geometry::{Camera, Intrinsics};
 use protocol::CameraCalibration;
@@ -47,10 +49,13 @@ pub enum StageError {
     },
 }
 
-/// Undistorts RGB frames of one camera with a precomputed map (bilinear, OpenCV `alpha`).
+/// Undistortion of one RGB camera's frames (OpenCV `alpha`): the lens (raw ↔ undistorted)
+/// that composed maps sample raw frames through, and the full-frame map (bilinear), used
+/// only on demand (detectors that need the whole undistorted image, overlays, recordings).
 #[derive(Debug, Clone)]
 pub struct UndistortStage {
     map: UndistortMap,
+    lens: UndistortLens,
     /// Intrinsics of the undistorted image (what detections are expressed in).
     pub new_k: geometry::Intrinsics,
 }
@@ -61,7 +66,16 @@ impl UndistortStage {
         let size = (camera.width, camera.height);
         let (new_k, _roi) = new_camera_matrix(camera, alpha, size);
         let map = UndistortMap::new(camera, &new_k, size)?;
-        Ok(Self { map, new_k })
+        Ok(Self {
+            map,
+            lens: UndistortLens::new(*camera, new_k),
+            new_k,
+        })
+    }
+
+    /// The raw ↔ undistorted relation (undistorted image of the same size as the raw frame).
+    pub fn lens(&self) -> &UndistortLens {
+        &self.lens
     }
 
     /// Size `(w, h)` of the frames this stage takes (the calibration's) and gives.
@@ -91,6 +105,25 @@ impl UndistortStage {
             Ok(()) => dst,
             Err(_) => src.clone(),
         }
+    }
+}
+
+/// A raw (distorted) RGB frame as detectors sample it through composed maps: the pixels with
+/// their box reductions (made at most once per frame, shared by every map) and the lens to
+/// the undistorted image the reports are in (same size as the raw frame).
+#[derive(Debug)]
+pub struct RawRgb<'a> {
+    /// The raw pixels and their reductions.
+    pub frame: RawFrame<'a>,
+    /// Raw ↔ undistorted.
+    pub lens: &'a UndistortLens,
+}
+
+impl RawRgb<'_> {
+    /// Size `(w, h)` of the undistorted image (and of the raw frame).
+    pub fn size(&self) -> (u32, u32) {
+        let raw = self.frame.raw();
+        (raw.width, raw.height)
     }
 }
 

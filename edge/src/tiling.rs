@@ -18,6 +18,7 @@
 use crate::detect::{
     iou, nms_class_aware, DecodeParams, DetectError, ModelDetection, ObjectDetector, PixelDetection,
 };
+use crate::stages::RawRgb;
 
 pub use site::edge::TilingSettings;
 
@@ -211,6 +212,52 @@ impl<D: ObjectDetector> TiledDetector<D> {
     }
 }
 
+impl<D: ObjectDetector> TiledDetector<D> {
+    /// The tiles of a `w`×`h` frame (cached for the last size).
+    fn rects(&mut self, w: u32, h: u32) -> Vec<TileRect> {
+        match &self.layout {
+            Some((size, rects)) if *size == (w, h) => rects.clone(),
+            _ => {
+                let rects = tiles(w, h, &self.spec);
+                self.layout = Some(((w, h), rects.clone()));
+                rects
+            }
+        }
+    }
+}
+
+/// A tile's detections (tile pixels) as merge candidates in frame pixels of a `w`×`h` frame,
+/// marked `cut` when they touch one of the tile's inner borders.
+fn tile_candidates(
+    dets: Vec<PixelDetection>,
+    tile: TileRect,
+    pass: usize,
+    (w, h): (u32, u32),
+    out: &mut Vec<Candidate>,
+) {
+    let inner_left = tile.x > 0;
+    let inner_top = tile.y > 0;
+    let inner_right = tile.x_end() < w;
+    let inner_bottom = tile.y_end() < h;
+    let (tw, th) = (tile.width as f32, tile.height as f32);
+    let (ox, oy) = (tile.x as f32, tile.y as f32);
+    for d in dets {
+        let b = d.bbox_px;
+        let cut = (inner_left && b[0] <= BORDER_TOUCH_PX)
+            || (inner_top && b[1] <= BORDER_TOUCH_PX)
+            || (inner_right && b[2] >= tw - BORDER_TOUCH_PX)
+            || (inner_bottom && b[3] >= th - BORDER_TOUCH_PX);
+        out.push(Candidate {
+            det: PixelDetection {
+                bbox_px: [b[0] + ox, b[1] + oy, b[2] + ox, b[3] + oy],
+                ..d
+            },
+            pass,
+            cut,
+        });
+    }
+}
+
 impl<D: ObjectDetector> ObjectDetector for TiledDetector<D> {
     fn detect(&mut self, image: &image::RgbImage) -> Result<Vec<PixelDetection>, DetectError> {
         let (w, h) = image.dimensions();
@@ -220,14 +267,7 @@ impl<D: ObjectDetector> ObjectDetector for TiledDetector<D> {
                 height: h,
             });
         }
-        let rects = match &self.layout {
-            Some((size, rects)) if *size == (w, h) => rects.clone(),
-            _ => {
-                let rects = tiles(w, h, &self.spec);
-                self.layout = Some(((w, h), rects.clone()));
-                rects
-            }
-        };
+        let rects = self.rects(w, h);
         if rects.len() == 1 {
             // One tile is the whole frame.
             return self.inner.detect(image);
@@ -235,27 +275,8 @@ impl<D: ObjectDetector> ObjectDetector for TiledDetector<D> {
         let mut candidates = Vec::new();
         for (pass, tile) in rects.iter().enumerate() {
             self.crop_into(image, *tile);
-            let inner_left = tile.x > 0;
-            let inner_top = tile.y > 0;
-            let inner_right = tile.x_end() < w;
-            let inner_bottom = tile.y_end() < h;
-            let (tw, th) = (tile.width as f32, tile.height as f32);
-            let (ox, oy) = (tile.x as f32, tile.y as f32);
-            for d in self.inner.detect(&self.crop)? {
-                let b = d.bbox_px;
-                let cut = (inner_left && b[0] <= BORDER_TOUCH_PX)
-                    || (inner_top && b[1] <= BORDER_TOUCH_PX)
-                    || (inner_right && b[2] >= tw - BORDER_TOUCH_PX)
-                    || (inner_bottom && b[3] >= th - BORDER_TOUCH_PX);
-                candidates.push(Candidate {
-                    det: PixelDetection {
-                        bbox_px: [b[0] + ox, b[1] + oy, b[2] + ox, b[3] + oy],
-                        ..d
-                    },
-                    pass,
-                    cut,
-                });
-            }
+            let dets = self.inner.detect(&self.crop)?;
+            tile_candidates(dets, *tile, pass, (w, h), &mut candidates);
         }
         if self.spec.full_frame {
             let pass = rects.len();
@@ -270,6 +291,52 @@ impl<D: ObjectDetector> ObjectDetector for TiledDetector<D> {
 
     fn site_classes(&self) -> Vec<String> {
         self.inner.site_classes()
+    }
+
+    /// The same passes and merge as [`ObjectDetector::detect`], each tile sampled from the
+    /// raw frame by the inner detector's own composed map (no crop, no undistorted frame).
+    fn detect_raw(
+        &mut self,
+        raw: &mut RawRgb<'_>,
+        region: TileRect,
+    ) -> Option<Result<Vec<PixelDetection>, DetectError>> {
+        let (w, h) = (region.width, region.height);
+        if w == 0 || h == 0 {
+            return Some(Err(DetectError::EmptyImage {
+                width: w,
+                height: h,
+            }));
+        }
+        let rects = self.rects(w, h);
+        if rects.len() == 1 {
+            return self.inner.detect_raw(raw, region);
+        }
+        let mut candidates = Vec::new();
+        for (pass, tile) in rects.iter().enumerate() {
+            let in_frame = TileRect {
+                x: region.x + tile.x,
+                y: region.y + tile.y,
+                ..*tile
+            };
+            let dets = match self.inner.detect_raw(raw, in_frame)? {
+                Ok(d) => d,
+                Err(e) => return Some(Err(e)),
+            };
+            tile_candidates(dets, *tile, pass, (w, h), &mut candidates);
+        }
+        if self.spec.full_frame {
+            let pass = rects.len();
+            let dets = match self.inner.detect_raw(raw, region)? {
+                Ok(d) => d,
+                Err(e) => return Some(Err(e)),
+            };
+            candidates.extend(dets.into_iter().map(|det| Candidate {
+                det,
+                pass,
+                cut: false,
+            }));
+        }
+        Some(Ok(merge(candidates)))
     }
 }
 

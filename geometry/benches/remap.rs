@@ -1,16 +1,38 @@
-//! Remap of a 1920×1080 RGB8 image with a precomputed undistortion map, against OpenCV's
-//! `cv2.remap` (bilinear) run in the same session by scripts/bench/geometry_remap_opencv.py.
-//! `cargo bench -p geometry --bench remap`; figures go to geometry/BENCHMARKS.md.
+//! The per-frame resampling budget of a 1920×1080 RGB8 camera, ours against OpenCV in the
+//! same run (`geometry/benches/remap_opencv.py`, interleaved round by round):
+//!
+//! - full-frame undistortion: `remap_rgb8` (1 thread) and `remap_rgb8_threads(.., 2)` vs
+//!   `cv2.remap` with float and fixed-point (CV_16SC2) maps at 1 and 2 threads;
+//! - everything before inference: our composed map (box reduction + one tap set per output
+//!   pixel from the raw frame into the 416×234 letterbox, written as the f32 BGR tensor with
+//!   its padding) vs OpenCV's chain `cv2.remap` (CV_16SC2) + `cv2.resize(INTER_AREA)`, 1 thread;
+//!   also with the 480×270 masks image from the same reduction;
+//! - the instruction counts of both (`valgrind --tool=callgrind`, which load does not move):
+//!   each side run for two repeat counts, the difference divided by the difference.
+//!
+//! `cargo bench -j 1 -p geometry --bench remap` (OpenCV in `.cache/py`, see the script);
+//! `REMAP_BENCH_CALLGRIND=0` skips the valgrind part. Figures: geometry/BENCHMARKS.md.
 
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
 
-use geometry::undistort::{self, UndistortMap};
+use geometry::nalgebra::Point2;
+use geometry::resample::area::PlaneTarget;
+use geometry::resample::composed::{
+    area_factor_for, min_footprint_px, rgb8_into_planes, AreaMap, ComposedMap, RawFrame, Reductions,
+};
+use geometry::resample::RgbRef;
+use geometry::undistort::{self, UndistortLens, UndistortMap};
 use geometry::{Camera, Distortion, Intrinsics};
 
 const REPEATS: usize = 30;
-const ROUNDS: usize = 3;
+const ROUNDS: usize = 5;
+/// The detector's input and the letterboxed image inside it (YOLOX: top-left, 416 wide).
+const INPUT: u32 = 416;
+const LETTERBOX: (u32, u32) = (416, 234);
+/// The masks image: the undistorted frame reduced 4×.
+const MASKS: (u32, u32) = (480, 270);
 
 fn median_ms(mut f: impl FnMut(), repeats: usize) -> f64 {
     f();
@@ -25,11 +47,10 @@ fn median_ms(mut f: impl FnMut(), repeats: usize) -> f64 {
     times[times.len() / 2]
 }
 
-fn main() {
-    let (w, h) = (1920u32, 1080u32);
-    let camera = Camera::new(
-        w,
-        h,
+fn camera() -> Camera {
+    Camera::new(
+        1920,
+        1080,
         Intrinsics {
             fx: 1100.0,
             fy: 1101.0,
@@ -37,71 +58,194 @@ fn main() {
             cy: 538.2,
         },
         Distortion::from_array([-0.29, 0.11, 0.0012, -0.00014, -0.02]),
-    );
-    let (new_k, _) = undistort::new_camera_matrix(&camera, 0.0, (w, h));
-    let t0 = Instant::now();
-    let map = UndistortMap::new(&camera, &new_k, (w, h)).expect("valid size");
-    let build_ms = t0.elapsed().as_secs_f64() * 1e3;
-    // Deterministic noise image (content does not change the timing of either side).
+    )
+}
+
+/// Deterministic noise (content does not change the timing of either side).
+fn noise(len: usize) -> Vec<u8> {
     let mut state = 0x2545_f491_4f6c_dd1du64;
-    let src: Vec<u8> = (0..w * h * 3)
+    (0..len)
         .map(|_| {
             state ^= state << 13;
             state ^= state >> 7;
             state ^= state << 17;
             (state >> 56) as u8
         })
-        .collect();
-    let mut dst = vec![0u8; src.len()];
-    let mut dst_gray = vec![0u8; (w * h) as usize];
-    let gray: Vec<u8> = src.iter().step_by(3).copied().collect();
-    let gray16: Vec<u16> = gray.iter().map(|&g| u16::from(g) * 257).collect();
-    let mut dst16 = vec![0u16; gray16.len()];
+        .collect()
+}
 
+/// The composed map raw frame → `out` image of the whole undistorted frame.
+fn composed(lens: &UndistortLens, out: (u32, u32)) -> ComposedMap {
+    let (w, h) = (lens.camera.width, lens.camera.height);
+    let sx = f64::from(w) / f64::from(out.0);
+    let sy = f64::from(h) / f64::from(out.1);
+    ComposedMap::new((w, h), out, |u, v| {
+        lens.raw_from_undistorted(Point2::new((u + 0.5) * sx - 0.5, (v + 0.5) * sy - 0.5))
+    })
+    .expect("valid sizes")
+}
+
+/// The detector's map raw frame → letterbox (what `edge::detect::OrtDetector` builds).
+fn area(lens: &UndistortLens, out: (u32, u32)) -> AreaMap {
+    let (w, h) = (lens.camera.width, lens.camera.height);
+    let sx = f64::from(w) / f64::from(out.0);
+    let sy = f64::from(h) / f64::from(out.1);
+    let footprint = min_footprint_px(out, |u, v| {
+        lens.raw_from_undistorted(Point2::new((u + 0.5) * sx - 0.5, (v + 0.5) * sy - 0.5))
+    });
+    AreaMap::new((w, h), (w, h), out, area_factor_for(footprint), |x, y| {
+        lens.raw_from_undistorted(Point2::new(x, y))
+    })
+    .expect("valid sizes")
+}
+
+/// Everything our detector does before inference, on its own buffers.
+struct Preprocess {
+    letterbox: AreaMap,
+    masks: ComposedMap,
+    reductions: Reductions,
+    rgb: Vec<u8>,
+    tensor: Vec<f32>,
+    masks_rgb: Vec<u8>,
+}
+
+impl Preprocess {
+    fn new(lens: &UndistortLens) -> Self {
+        Self {
+            letterbox: area(lens, LETTERBOX),
+            masks: composed(lens, MASKS),
+            reductions: Reductions::default(),
+            rgb: vec![0; (LETTERBOX.0 * LETTERBOX.1 * 3) as usize],
+            tensor: vec![0.0; (INPUT * INPUT * 3) as usize],
+            masks_rgb: vec![0; (MASKS.0 * MASKS.1 * 3) as usize],
+        }
+    }
+
+    /// Raw frame → BGR f32 tensor (pad 114 below the image), and optionally the masks image.
+    fn run(&mut self, raw: &[u8], with_masks: bool) {
+        let mut frame = RawFrame::new(
+            RgbRef::new(raw, 1920, 1080).expect("size"),
+            &mut self.reductions,
+        );
+        self.letterbox
+            .apply(&mut frame, &mut self.rgb)
+            .expect("sizes");
+        let plane = (INPUT * INPUT) as usize;
+        let (b, rest) = self.tensor.split_at_mut(plane);
+        let (g, r) = rest.split_at_mut(plane);
+        let image_end = (LETTERBOX.1 * INPUT) as usize;
+        for p in [&mut *b, &mut *g, &mut *r] {
+            p[image_end..].fill(114.0);
+        }
+        let target = PlaneTarget {
+            planes: [r, g, b],
+            plane_w: INPUT as usize,
+            offset_px: [0, 0],
+            norm: 1.0,
+        };
+        rgb8_into_planes(&self.rgb, LETTERBOX.0 as usize, target);
+        if with_masks {
+            self.masks
+                .apply(&mut frame, &mut self.masks_rgb)
+                .expect("sizes");
+        }
+    }
+}
+
+/// The instruction count callgrind reports for `cmd` (its "Collected" line).
+fn callgrind_instructions(mut cmd: Command) -> Option<u64> {
+    let out = cmd.output().ok()?;
+    let text = String::from_utf8_lossy(&out.stderr);
+    text.lines()
+        .find_map(|l| l.split("Collected :").nth(1))
+        .and_then(|n| n.trim().parse().ok())
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let camera = camera();
+    let (w, h) = (camera.width, camera.height);
+    let (new_k, _) = undistort::new_camera_matrix(&camera, 0.0, (w, h));
+    let lens = UndistortLens::new(camera, new_k);
+    let src = noise((w * h * 3) as usize);
+    let mut dst = vec![0u8; src.len()];
+
+    // `--count remap|preprocess N`: the work alone, N times (for callgrind).
+    if let Some(i) = args.iter().position(|a| a == "--count") {
+        let what = args.get(i + 1).map(String::as_str).unwrap_or("remap");
+        let n: usize = args.get(i + 2).and_then(|v| v.parse().ok()).unwrap_or(1);
+        let map = UndistortMap::new(&camera, &new_k, (w, h)).expect("valid size");
+        let mut pre = Preprocess::new(&lens);
+        for _ in 0..n {
+            match what {
+                "remap" => undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes"),
+                _ => pre.run(&src, false),
+            }
+        }
+        return;
+    }
+
+    let t0 = Instant::now();
+    let map = UndistortMap::new(&camera, &new_k, (w, h)).expect("valid size");
+    let build_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t0 = Instant::now();
+    let mut pre = Preprocess::new(&lens);
+    let composed_build_ms = t0.elapsed().as_secs_f64() * 1e3;
     println!(
-        "machine: {} cores, {}",
+        "machine: {} cores, {}; load: {}",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
-        std::env::consts::ARCH
+        std::env::consts::ARCH,
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
     );
-    println!("map build (1920x1080): {build_ms:.1} ms");
+    println!(
+        "map build: full frame {build_ms:.1} ms; composed letterbox {:?} (box {}, {:?} taps) + masks {:?} (box {}, bilinear) {composed_build_ms:.1} ms",
+        LETTERBOX,
+        pre.letterbox.factor(),
+        pre.letterbox.block(),
+        MASKS,
+        pre.masks.factor()
+    );
+    let gray: Vec<u8> = src.iter().step_by(3).copied().collect();
+    let mut dst_gray = vec![0u8; gray.len()];
     let gray_ms = median_ms(
         || undistort::remap_gray8(&map, &gray, &mut dst_gray).expect("sizes"),
-        REPEATS,
-    );
-    let gray16_ms = median_ms(
-        || undistort::remap_gray16(&map, &gray16, &mut dst16).expect("sizes"),
         REPEATS,
     );
     let scalar_ms = median_ms(
         || undistort::remap::<u8, 3>(&map, &src, &mut dst).expect("sizes"),
         REPEATS,
     );
-    let fast_ms = median_ms(
-        || undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes"),
-        REPEATS,
-    );
-    println!("ours RGB8 portable scalar {scalar_ms:.3} ms vs remap_rgb8 fast path {fast_ms:.3} ms");
-    println!(
-        "ours remap_gray8 1 thread: {gray_ms:.3} ms; remap_gray16 1 thread: {gray16_ms:.3} ms"
-    );
+    println!("ours RGB8 portable scalar {scalar_ms:.3} ms; Gray8 {gray_ms:.3} ms (1 thread)");
 
-    let k = new_k;
     let cfg = format!(
-        r#"{{"width":{w},"height":{h},"K":[[{},0,{}],[0,{},{}],[0,0,1]],"D":{:?},"newK":[[{},0,{}],[0,{},{}],[0,0,1]],"repeats":{REPEATS}}}"#,
+        r#"{{"width":{w},"height":{h},"K":[[{},0,{}],[0,{},{}],[0,0,1]],"D":{:?},"newK":[[{},0,{}],[0,{},{}],[0,0,1]],"repeats":{REPEATS},"letterbox":[{},{}]}}"#,
         camera.k.fx,
         camera.k.cx,
         camera.k.fy,
         camera.k.cy,
         camera.dist.to_array(),
-        k.fx,
-        k.cx,
-        k.fy,
-        k.cy
+        new_k.fx,
+        new_k.cx,
+        new_k.fy,
+        new_k.cy,
+        LETTERBOX.0,
+        LETTERBOX.1,
     );
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
-    let script = root.join("scripts/bench/geometry_remap_opencv.py");
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("benches/remap_opencv.py");
+    let python = |extra: &[&str]| {
+        let mut c = Command::new("python3");
+        c.arg(&script)
+            .arg(&cfg)
+            .args(extra)
+            .env("PYTHONPATH", root.join(".cache/py"));
+        c
+    };
     // Alternate ours and OpenCV in rounds so that load changes hit both; ratios per round.
     let mut ratios: Vec<(String, f64)> = Vec::new();
+    let mut ours_all: Vec<(&str, f64)> = Vec::new();
     for round in 0..ROUNDS {
         let ours_1t = median_ms(
             || undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes match"),
@@ -111,14 +255,19 @@ fn main() {
             || undistort::remap_rgb8_threads(&map, &src, &mut dst, 2).expect("sizes match"),
             REPEATS,
         );
+        let ours_pre = median_ms(|| pre.run(&src, false), REPEATS);
+        let ours_pre_masks = median_ms(|| pre.run(&src, true), REPEATS);
         println!(
-            "round {round}: ours remap_rgb8 1 thread {ours_1t:.3} ms, 2 threads {ours_2t:.3} ms"
+            "round {round}: ours remap_rgb8 1 thread {ours_1t:.3} ms, 2 threads {ours_2t:.3} ms; \
+             pre-processing (composed letterbox tensor) {ours_pre:.3} ms, + masks image {ours_pre_masks:.3} ms"
         );
-        let output = Command::new("python3")
-            .arg(&script)
-            .arg(&cfg)
-            .env("PYTHONPATH", root.join(".cache/py"))
-            .output();
+        ours_all.extend([
+            ("remap 1 thread", ours_1t),
+            ("remap 2 threads", ours_2t),
+            ("pre-processing", ours_pre),
+            ("pre-processing + masks image", ours_pre_masks),
+        ]);
+        let output = python(&[]).output();
         match output {
             Ok(out) if out.status.success() => {
                 for line in String::from_utf8_lossy(&out.stdout).lines() {
@@ -128,7 +277,9 @@ fn main() {
                     };
                     match value.parse::<f64>() {
                         Ok(ms) => {
-                            let ours = if key.contains("threads1_") {
+                            let ours = if key.contains("chain") {
+                                ours_pre
+                            } else if key.contains("threads1_") {
                                 ours_1t
                             } else {
                                 ours_2t
@@ -157,22 +308,89 @@ fn main() {
             }
         }
     }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        (v[v.len() / 2], v[0], v[v.len() - 1])
+    };
+    for what in [
+        "remap 1 thread",
+        "remap 2 threads",
+        "pre-processing",
+        "pre-processing + masks image",
+    ] {
+        let (m, lo, hi) = median(
+            ours_all
+                .iter()
+                .filter(|(k, _)| *k == what)
+                .map(|(_, v)| *v)
+                .collect(),
+        );
+        println!("median over {ROUNDS} rounds: ours {what} {m:.3} ms (min {lo:.3}, max {hi:.3})");
+    }
     let mut keys: Vec<&String> = ratios.iter().map(|(k, _)| k).collect();
     keys.sort();
     keys.dedup();
     for key in keys {
-        let mut r: Vec<f64> = ratios
-            .iter()
-            .filter(|(k, _)| k == key)
-            .map(|(_, v)| *v)
-            .collect();
-        r.sort_by(f64::total_cmp);
-        println!(
-            "median over {} rounds: {key} OpenCV/ours = {:.2} (min {:.2}, max {:.2})",
-            r.len(),
-            r[r.len() / 2],
-            r[0],
-            r[r.len() - 1]
+        let (m, lo, hi) = median(
+            ratios
+                .iter()
+                .filter(|(k, _)| k == key)
+                .map(|(_, v)| *v)
+                .collect(),
         );
+        println!(
+            "median over {ROUNDS} rounds: {key} OpenCV/ours = {m:.2} (min {lo:.2}, max {hi:.2})"
+        );
+    }
+
+    if std::env::var("REMAP_BENCH_CALLGRIND").as_deref() == Ok("0") {
+        return;
+    }
+    if Command::new("valgrind").arg("--version").output().is_err() {
+        println!("callgrind: valgrind not installed (apt-get install valgrind), skipped");
+        return;
+    }
+    let Ok(exe) = std::env::current_exe() else {
+        return;
+    };
+    let (n1, n2) = (1usize, 6usize);
+    let valgrind = || {
+        let mut c = Command::new("valgrind");
+        c.args(["--tool=callgrind", "--callgrind-out-file=/dev/null"]);
+        c
+    };
+    for (ours_op, cv_op, label) in [
+        ("remap", "remap", "full-frame remap"),
+        ("preprocess", "chain", "pre-processing"),
+    ] {
+        let count = |n: usize, ours: bool| {
+            let mut c = valgrind();
+            if ours {
+                c.arg(&exe).args(["--count", ours_op, &n.to_string()]);
+            } else {
+                let py = python(&["--count", cv_op, &n.to_string()]);
+                c.arg(py.get_program()).args(py.get_args());
+                c.env("PYTHONPATH", root.join(".cache/py"));
+            }
+            callgrind_instructions(c)
+        };
+        let per_frame = |ours: bool| -> Option<f64> {
+            let (a, b) = (count(n1, ours)?, count(n2, ours)?);
+            Some((b as f64 - a as f64) / (n2 - n1) as f64)
+        };
+        match (per_frame(true), per_frame(false)) {
+            (Some(ours), Some(cv)) => println!(
+                "callgrind {label}: ours {:.1} M instructions/frame, OpenCV {:.1} M ({}) -> OpenCV/ours = {:.2}",
+                ours / 1e6,
+                cv / 1e6,
+                if cv_op == "chain" {
+                    "cv2.remap CV_16SC2 + cv2.resize INTER_AREA"
+                } else {
+                    "cv2.remap CV_16SC2"
+                },
+                cv / ours
+            ),
+            _ => println!("callgrind {label}: no instruction count (valgrind failed)"),
+        }
     }
 }

@@ -5,9 +5,9 @@
 //! - [`camera`]: pinhole + Brown–Conrady model, projection, unprojection, Jacobians.
 //! - [`transform`]: rigid transforms `a_from_b`, rig chains, yaw/pitch/roll (S2 Eq. 2.5), look-at.
 //! - [`geo`]: site ENU ↔ WGS84 through ECEF.
-//! - [`undistort`]: new camera matrix with OpenCV's `alpha`, point maps, the remap (re-exported).
+//! - [`undistort`]: new camera matrix with OpenCV's `alpha`, the raw ↔ undistorted lens.
 //! - [`resample`]: map building and resampling in one place: remap kernels, area resize
-//!   (the detector's letterbox).
+//!   (the detector's letterbox), box reduction, composed raw → undistorted-output maps.
 //! - [`triangulate`]: N-view DLT + refinement, ray–ray closest approach, ground-plane intersection.
 //! - [`terrain`]: the ground — a plane plus an optional bilinear height grid, exact ray hits.
 //! - `calib`: chessboard corners, intrinsics, stereo, RGB↔IR registration, PnP.

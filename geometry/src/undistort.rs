@@ -167,6 +167,53 @@ pub fn undistort_points(
     );
 }
 
+/// The raw ↔ undistorted pixel relation of one camera: its calibrated (distorted) model and
+/// the intrinsics `new_k` of the undistorted pinhole image. Composed maps sample raw frames
+/// through [`UndistortLens::raw_from_undistorted`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UndistortLens {
+    /// The calibrated camera (size, intrinsics, distortion) of the raw frames.
+    pub camera: Camera,
+    /// Intrinsics of the undistorted image.
+    pub new_k: Intrinsics,
+}
+
+impl UndistortLens {
+    /// The lens of `camera` undistorted to `new_k`.
+    pub fn new(camera: Camera, new_k: Intrinsics) -> Self {
+        Self { camera, new_k }
+    }
+
+    /// The lens of a camera without distortion, undistorted to itself (raw = undistorted).
+    pub fn identity(width: u32, height: u32) -> Self {
+        let k = Intrinsics {
+            fx: 1.0,
+            fy: 1.0,
+            cx: 0.0,
+            cy: 0.0,
+        };
+        Self::new(
+            Camera::new(
+                width,
+                height,
+                k,
+                crate::camera::Distortion::from_array([0.0; 5]),
+            ),
+            k,
+        )
+    }
+
+    /// Raw pixel (centres at integers) of an undistorted pixel: the same arithmetic as
+    /// [`UndistortMap::new`]'s map, so composed maps and the full-frame remap agree.
+    #[inline]
+    pub fn raw_from_undistorted(&self, p: Point2<f64>) -> Point2<f64> {
+        let k = &self.new_k;
+        let n = Vector2::new((p.x - k.cx) / k.fx, (p.y - k.cy) / k.fy);
+        self.camera
+            .pixel_from_normalized(self.camera.dist.distort(n))
+    }
+}
+
 /// Distorted source pixel of an ideal pixel through `new_k` (inverse of
 /// [`undistort_points`]); `None` only for non-finite input.
 pub fn distort_point(

@@ -1,0 +1,320 @@
+//! The composed path (raw frame → model input / masks image in one resampling pass,
+//! `geometry::resample::composed`) against the two-step path (undistort the full frame,
+//! then letterbox it / compute the masks on it), on the real photographs: as they are (no
+//! distortion) and upscaled to 1920×1080 and distorted synthetically through a real wide
+//! lens (k1 = −0.29), so the undistortion part is exercised.
+//!
+//! Detections: same count, same classes, IoU ≥ 0.98, score within 0.01, real YOLOX-Nano
+//! through real ONNX Runtime (`eval "$(scripts/setup)"` first). Masks: GVI and SOI within
+//! 0.5 percentage points of the full-resolution result. Each test prints its worst case.
+
+use std::path::{Path, PathBuf};
+
+use edge::detect::{
+    iou, ClassMapConfig, ModelDetection, ObjectDetector, OrtDetector, OrtDetectorConfig,
+    PixelDetection, COCO_CLASSES,
+};
+use edge::masks::{mask_fractions, SkyParams};
+use edge::stages::{RawRgb, UndistortStage};
+use edge::tiling::{TileRect, TiledDetector, TilingSettings};
+use geometry::nalgebra::Point2;
+use geometry::resample::composed::{RawFrame, Reductions};
+use geometry::resample::RgbRef;
+use geometry::undistort::{new_camera_matrix, remap_rgb8, UndistortMap};
+use geometry::{Camera, Distortion, Intrinsics};
+
+fn testdata(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../testdata")
+        .join(rel)
+}
+
+/// `name` from testdata/photos, or (`shwd_image_5.jpg`, not vendorable) from the shared data.
+fn photo(name: &str) -> image::RgbImage {
+    let mut candidates = vec![testdata(&format!("photos/{name}"))];
+    if let Some(dir) = std::env::var_os("SITE_VISION_SHARED_DATA") {
+        candidates.push(PathBuf::from(dir).join("photos").join(name));
+    }
+    let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    candidates.extend(
+        workspace
+            .ancestors()
+            .map(|a| a.join("../shared/data/photos").join(name)),
+    );
+    candidates.push(PathBuf::from("/work/shared/data/photos").join(name));
+    let path = candidates
+        .iter()
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| panic!("{name} not found (looked in {candidates:?})"));
+    image::open(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .to_rgb8()
+}
+
+const PHOTOS: [&str; 4] = [
+    "astronaut.png",
+    "darknet_dog.jpg",
+    "darknet_person.jpg",
+    "shwd_image_5.jpg",
+];
+
+/// A 1080p camera behind a wide lens (the geometry bench's lens: k1 = −0.29).
+fn wide_lens(w: u32, h: u32) -> Camera {
+    let s = f64::from(w) / 1920.0;
+    Camera::new(
+        w,
+        h,
+        Intrinsics {
+            fx: 1100.0 * s,
+            fy: 1101.0 * s,
+            cx: 961.3 * s,
+            cy: 538.2 * s,
+        },
+        Distortion::from_array([-0.29, 0.11, 0.0012, -0.00014, -0.02]),
+    )
+}
+
+/// The raw frame `camera` would take of a scene whose pinhole image (intrinsics of
+/// `new_camera_matrix(camera, alpha = 1)`, which keeps every raw pixel inside it) is `scene`.
+fn distort(scene: &image::RgbImage, camera: &Camera) -> image::RgbImage {
+    let (w, h) = (camera.width, camera.height);
+    let (k_scene, _) = new_camera_matrix(camera, 1.0, (w, h));
+    let map = UndistortMap::from_fn(w, h, (w, h), |u, v| {
+        k_scene.pixel_from_normalized(&camera.undistort_to_normalized(&Point2::new(u, v)))
+    })
+    .expect("map");
+    let mut raw = image::RgbImage::new(w, h);
+    remap_rgb8(&map, scene.as_raw(), &mut raw).expect("sizes");
+    raw
+}
+
+/// The camera cases: each photo as it is with a distortion-free camera, and each photo
+/// upscaled to 1920×1080 and distorted through [`wide_lens`]. `(label, raw frame, camera)`.
+fn cases() -> Vec<(String, image::RgbImage, Camera)> {
+    let mut out = Vec::new();
+    for name in PHOTOS {
+        let img = photo(name);
+        let (w, h) = img.dimensions();
+        let k = Intrinsics {
+            fx: f64::from(w),
+            fy: f64::from(w),
+            cx: f64::from(w) / 2.0 - 0.5,
+            cy: f64::from(h) / 2.0 - 0.5,
+        };
+        let pinhole = Camera::new(w, h, k, Distortion::from_array([0.0; 5]));
+        let big = image::imageops::resize(&img, 1920, 1080, image::imageops::FilterType::Triangle);
+        let lens = wide_lens(1920, 1080);
+        out.push((format!("{name} {w}x{h} no distortion"), img, pinhole));
+        out.push((
+            format!("{name} 1920x1080 k1=-0.29"),
+            distort(&big, &lens),
+            lens,
+        ));
+    }
+    out
+}
+
+fn require_ort() {
+    match std::env::var_os("ORT_DYLIB_PATH") {
+        Some(p) if Path::new(&p).is_file() => {}
+        _ => panic!("ONNX Runtime is missing: run `eval \"$(scripts/setup)\"` (sets ORT_DYLIB_PATH) before the tests"),
+    }
+}
+
+fn detector() -> OrtDetector {
+    require_ort();
+    let names: Vec<String> = COCO_CLASSES.iter().map(|s| s.to_string()).collect();
+    let mut config = OrtDetectorConfig::new(testdata("models/yolox_nano.onnx"));
+    config.class_map = ClassMapConfig::identity(&names);
+    OrtDetector::new(&config).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Worst IoU and worst score difference of `got` against `want` (same classes, matched
+/// greedily by IoU); panics when the counts or a match fail the limits.
+fn compare(label: &str, want: &[(u16, f32, [f32; 4])], got: &[(u16, f32, [f32; 4])]) -> (f32, f32) {
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{label}: {} detections composed vs {} two-step\ncomposed {got:?}\ntwo-step {want:?}",
+        got.len(),
+        want.len()
+    );
+    let mut used = vec![false; got.len()];
+    let (mut worst_iou, mut worst_score) = (1f32, 0f32);
+    for w in want {
+        let (i, overlap) = got
+            .iter()
+            .enumerate()
+            .filter(|(i, g)| !used[*i] && g.0 == w.0)
+            .map(|(i, g)| (i, iou(&g.2, &w.2)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap_or_else(|| panic!("{label}: no class {} in {got:?}", w.0));
+        used[i] = true;
+        let ds = (got[i].1 - w.1).abs();
+        assert!(
+            overlap >= 0.98,
+            "{label}: class {} IoU {overlap} ({:?} vs {:?})",
+            w.0,
+            got[i].2,
+            w.2
+        );
+        assert!(
+            ds <= 0.01,
+            "{label}: class {} score {} vs {}",
+            w.0,
+            got[i].1,
+            w.1
+        );
+        worst_iou = worst_iou.min(overlap);
+        worst_score = worst_score.max(ds);
+    }
+    (worst_iou, worst_score)
+}
+
+fn model(d: &[ModelDetection]) -> Vec<(u16, f32, [f32; 4])> {
+    d.iter()
+        .map(|d| (d.model_class, d.score, d.bbox_px))
+        .collect()
+}
+
+fn site(d: &[PixelDetection]) -> Vec<(u16, f32, [f32; 4])> {
+    d.iter()
+        .map(|d| (u16::from(d.class), d.score, d.bbox_px))
+        .collect()
+}
+
+#[test]
+fn composed_detections_match_the_two_step_path() {
+    let mut det = detector();
+    let mut reductions = Reductions::default();
+    let (mut worst_iou, mut worst_score, mut n) = (1f32, 0f32, 0usize);
+    for (label, raw, camera) in cases() {
+        let stage = UndistortStage::new(&camera, 0.0).expect("stage");
+        let undistorted = stage.apply(&raw);
+        let two_step = det.detect_model_classes(&undistorted).expect("two-step");
+        let (w, h) = raw.dimensions();
+        let mut frame = RawRgb {
+            frame: RawFrame::new(
+                RgbRef::new(raw.as_raw(), w, h).expect("rgb"),
+                &mut reductions,
+            ),
+            lens: stage.lens(),
+        };
+        let region = TileRect {
+            x: 0,
+            y: 0,
+            width: w,
+            height: h,
+        };
+        let composed = det
+            .detect_raw_model_classes(&mut frame, region)
+            .expect("composed");
+        let (i, s) = compare(&label, &model(&two_step), &model(&composed));
+        eprintln!(
+            "{label}: {} detections, worst IoU {i:.4}, worst score difference {s:.4}",
+            two_step.len()
+        );
+        n += two_step.len();
+        worst_iou = worst_iou.min(i);
+        worst_score = worst_score.max(s);
+    }
+    assert!(
+        n >= 10,
+        "only {n} detections over all cases: the test would prove little"
+    );
+    eprintln!(
+        "composed vs two-step over {n} detections: worst IoU {worst_iou:.4}, worst score difference {worst_score:.4}"
+    );
+}
+
+#[test]
+fn composed_tiles_match_the_two_step_tiles() {
+    // Tiles are regions of the undistorted frame with their own composed maps.
+    let inner = detector();
+    let spec = TilingSettings {
+        cols: 2,
+        rows: 1,
+        overlap: 0.2,
+        full_frame: true,
+    };
+    let mut tiled = TiledDetector::new(inner, spec);
+    let mut reductions = Reductions::default();
+    let camera = wide_lens(1920, 1080);
+    let stage = UndistortStage::new(&camera, 0.0).expect("stage");
+    for name in ["shwd_image_5.jpg", "darknet_dog.jpg"] {
+        let big = image::imageops::resize(
+            &photo(name),
+            1920,
+            1080,
+            image::imageops::FilterType::Triangle,
+        );
+        let raw = distort(&big, &camera);
+        let two_step = tiled.detect(&stage.apply(&raw)).expect("two-step");
+        let mut frame = RawRgb {
+            frame: RawFrame::new(
+                RgbRef::new(raw.as_raw(), 1920, 1080).expect("rgb"),
+                &mut reductions,
+            ),
+            lens: stage.lens(),
+        };
+        let region = TileRect {
+            x: 0,
+            y: 0,
+            width: 1920,
+            height: 1080,
+        };
+        let composed = tiled
+            .detect_raw(&mut frame, region)
+            .expect("the ORT detector samples raw frames")
+            .expect("composed");
+        let (i, s) = compare(name, &site(&two_step), &site(&composed));
+        eprintln!(
+            "{name} 2x1 tiles + full frame: {} detections, worst IoU {i:.4}, worst score difference {s:.4}",
+            two_step.len()
+        );
+    }
+}
+
+#[test]
+fn masks_from_the_reduced_image_match_full_resolution() {
+    let sky = SkyParams::default();
+    let mut reductions = Reductions::default();
+    let (mut worst_gvi, mut worst_soi) = (0f32, 0f32);
+    for (label, raw, camera) in cases() {
+        let stage = UndistortStage::new(&camera, 0.0).expect("stage");
+        let full = mask_fractions(&stage.apply(&raw), &sky);
+        let map = edge::pipeline::mask_map(&stage).expect("mask map");
+        let (w, h) = raw.dimensions();
+        let (mw, mh) = map.out_size();
+        let mut small = image::RgbImage::new(mw, mh);
+        let mut frame = RawFrame::new(
+            RgbRef::new(raw.as_raw(), w, h).expect("rgb"),
+            &mut reductions,
+        );
+        map.apply(&mut frame, &mut small).expect("apply");
+        let reduced = mask_fractions(&small, &sky);
+        let (dg, ds) = (
+            (reduced.gvi - full.gvi).abs(),
+            (reduced.soi - full.soi).abs(),
+        );
+        eprintln!(
+            "{label}: masks image {mw}x{mh}; GVI {:.4} vs {:.4}, SOI {:.4} vs {:.4}",
+            reduced.gvi, full.gvi, reduced.soi, full.soi
+        );
+        assert!(
+            dg <= 0.005,
+            "{label}: GVI {} vs full {}",
+            reduced.gvi,
+            full.gvi
+        );
+        assert!(
+            ds <= 0.005,
+            "{label}: SOI {} vs full {}",
+            reduced.soi,
+            full.soi
+        );
+        worst_gvi = worst_gvi.max(dg);
+        worst_soi = worst_soi.max(ds);
+    }
+    eprintln!("reduced masks vs full resolution: worst |ΔGVI| {worst_gvi:.4}, worst |ΔSOI| {worst_soi:.4}");
+}
