@@ -86,15 +86,14 @@ fn distort(scene: &image::RgbImage, camera: &Camera) -> image::RgbImage {
     raw
 }
 
-fn detector(root: &Path) -> Option<OrtDetector> {
+fn detector(root: &Path, composed: bool) -> Option<OrtDetector> {
     let path = std::env::var_os("ORT_DYLIB_PATH")?;
     if !Path::new(&path).is_file() {
         return None;
     }
-    OrtDetector::new(&OrtDetectorConfig::new(
-        root.join("testdata/models/yolox_nano.onnx"),
-    ))
-    .ok()
+    let mut config = OrtDetectorConfig::new(root.join("testdata/models/yolox_nano.onnx"));
+    config.composed_input = composed;
+    OrtDetector::new(&config).ok()
 }
 
 fn peak_rss_mib() -> f64 {
@@ -139,7 +138,7 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     let full_masks_ms = median_ms(|| {
         std::hint::black_box(mask_fractions_with(&undistorted, &sky, &mut mask_scratch));
     });
-    let Some(mut det) = detector(root) else {
+    let Some(mut det) = detector(root, true) else {
         println!("| masks: {mw}×{mh} undistorted image (composed) + GVI/SOI | {masks_ms:.2} |");
         println!("(no ONNX Runtime: run `eval \"$(scripts/setup)\"` for the detector rows)");
         return Ok(());
@@ -163,24 +162,33 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     }
     let (pre, inf, post) = (median(pre), median(inf), median(post));
     let (pre2, inf2) = (median(pre2), median(inf2));
-    let mut pipeline = Pipeline::new(PipelineConfig::default())
-        .with_detector(Box::new(detector(root).expect("second session")))
-        .with_rgb_undistort(stage.clone());
     let frame = Frame::new(CameraKind::Rgb, 0, 0, FrameData::Rgb(raw.clone()));
-    let total_ms = median_ms(|| {
-        pipeline.process(&frame).expect("pipeline");
-    });
+    let mut totals = [0.0; 2];
+    for (total, composed) in totals.iter_mut().zip([false, true]) {
+        let mut pipeline = Pipeline::new(PipelineConfig::default())
+            .with_detector(Box::new(detector(root, composed).expect("second session")))
+            .with_rgb_undistort(stage.clone());
+        *total = median_ms(|| {
+            pipeline.process(&frame).expect("pipeline");
+        });
+    }
+    let [total_ms, total_composed_ms] = totals;
+    println!("| full-frame undistortion (remap, bilinear) | {remap_ms:.2} |");
+    println!("| letterbox of the undistorted frame (area resize into the tensor) | {pre2:.2} |");
+    println!("| *or*: model input straight from the raw frame (composed tap sets) | {pre:.2} |");
     println!(
-        "| model input from the raw frame (composed: box reduction, remap, tensor) | {pre:.2} |"
+        "| inference (YOLOX-Nano 416, 1 thread) | {inf:.2} (in the two-step calls {inf2:.2}) |"
     );
-    println!("| inference (YOLOX-Nano 416, 1 thread) | {inf:.2} |");
     println!("| decoding + NMS | {post:.3} |");
     println!("| masks: {mw}×{mh} undistorted image (composed) + GVI/SOI | {masks_ms:.2} |");
-    println!("| **whole `Pipeline::process`** | **{total_ms:.2}** |");
-    println!("| *everything but inference* | *{:.2}* |", total_ms - inf);
+    println!("| (masks on the full undistorted frame, as before) | {full_masks_ms:.2} |");
     println!(
-        "| (two-step, replaced) full-frame remap + letterbox + full-size masks | {remap_ms:.2} + {pre2:.2} + {full_masks_ms:.2} = {:.2} (inference in that run {inf2:.2}) |",
-        remap_ms + pre2 + full_masks_ms
+        "| **whole `Pipeline::process`, default (two-step detector input)** | **{total_ms:.2}** |"
+    );
+    println!("| whole `Pipeline::process`, `composed_input = true` | {total_composed_ms:.2} |");
+    println!(
+        "| *everything but inference, default* | *{:.2}* |",
+        total_ms - inf2
     );
     Ok(())
 }

@@ -702,6 +702,12 @@ pub struct OrtDetectorConfig {
     /// ONNX Runtime intra-op threads (1 = one core, as on the box's budget).
     #[serde(default = "default_threads")]
     pub intra_threads: usize,
+    /// Sample the model input straight from the raw frame through a composed map
+    /// (`ObjectDetector::detect_raw`) instead of being given the undistorted frame. Off by
+    /// default: at parity with the two-step path the composed map is still slower than it
+    /// at 1080p (edge/VISION.md "Frame budget").
+    #[serde(default)]
+    pub composed_input: bool,
 }
 
 fn default_threads() -> usize {
@@ -719,6 +725,7 @@ impl OrtDetectorConfig {
             class_map: ClassMapConfig::default(),
             decode: DecodeParams::default(),
             intra_threads: default_threads(),
+            composed_input: false,
         }
     }
 }
@@ -781,6 +788,8 @@ pub struct OrtDetector {
     tensor: Vec<f32>,
     /// Composed maps raw frame → model input, one per (lens, frame size, region) seen.
     composed: Vec<ComposedInput>,
+    /// Whether `detect_raw` takes the composed path (`OrtDetectorConfig::composed_input`).
+    composed_input: bool,
     /// The composed map's RGB8 output before it goes into the tensor planes.
     composed_rgb: Vec<u8>,
     last_timings: DetectTimings,
@@ -886,6 +895,7 @@ impl OrtDetector {
             resize: ResizeScratch::default(),
             tensor: Vec::new(),
             composed: Vec::new(),
+            composed_input: config.composed_input,
             composed_rgb: Vec::new(),
             last_timings: DetectTimings::default(),
         })
@@ -1083,6 +1093,9 @@ impl ObjectDetector for OrtDetector {
         raw: &mut RawRgb<'_>,
         region: TileRect,
     ) -> Option<Result<Vec<PixelDetection>, DetectError>> {
+        if !self.composed_input {
+            return None;
+        }
         Some(
             self.detect_raw_model_classes(raw, region)
                 .map(|dets| self.class_map.apply(&dets)),

@@ -126,6 +126,7 @@ fn detector() -> OrtDetector {
     let names: Vec<String> = COCO_CLASSES.iter().map(|s| s.to_string()).collect();
     let mut config = OrtDetectorConfig::new(testdata("models/yolox_nano.onnx"));
     config.class_map = ClassMapConfig::identity(&names);
+    config.composed_input = true;
     OrtDetector::new(&config).unwrap_or_else(|e| panic!("{e}"))
 }
 

@@ -37,32 +37,33 @@ pub struct ComposedMap {
     map: UndistortMap,
 }
 
-/// The smallest distance, in raw pixels, between the raw positions of neighbouring output
-/// pixel centres (along x and along y), over a 17 × 17 grid of the output: how many raw
-/// pixels an output pixel covers where it covers the fewest.
-pub fn min_footprint_px(out_size: (u32, u32), raw_of: impl Fn(f64, f64) -> Point2<f64>) -> f64 {
+/// Distances, in raw pixels, between the raw positions of neighbouring output pixel centres
+/// (along x and along y) over a 17 × 17 grid of the output, sorted.
+fn footprints_px(out_size: (u32, u32), raw_of: impl Fn(f64, f64) -> Point2<f64>) -> Vec<f64> {
     const N: u32 = 17;
     let (w, h) = (f64::from(out_size.0), f64::from(out_size.1));
-    let mut least = f64::INFINITY;
+    let mut all = Vec::with_capacity((2 * N * N) as usize);
     for gy in 0..N {
         for gx in 0..N {
             let u = (w - 1.0) * f64::from(gx) / f64::from(N - 1);
             let v = (h - 1.0) * f64::from(gy) / f64::from(N - 1);
             let p = raw_of(u, v);
-            let along_x = (raw_of(u + 1.0, v) - p).norm();
-            let along_y = (raw_of(u, v + 1.0) - p).norm();
-            for d in [along_x, along_y] {
-                if d.is_finite() {
-                    least = least.min(d);
-                }
-            }
+            all.push((raw_of(u + 1.0, v) - p).norm());
+            all.push((raw_of(u, v + 1.0) - p).norm());
         }
     }
-    if least.is_finite() {
-        least
-    } else {
-        1.0
-    }
+    all.retain(|d| d.is_finite());
+    all.sort_by(f64::total_cmp);
+    all
+}
+
+/// How many raw pixels an output pixel covers where it covers the fewest (see
+/// [`footprints_px`]); 1 when nothing is finite.
+pub fn min_footprint_px(out_size: (u32, u32), raw_of: impl Fn(f64, f64) -> Point2<f64>) -> f64 {
+    footprints_px(out_size, raw_of)
+        .first()
+        .copied()
+        .unwrap_or(1.0)
 }
 
 /// The box-reduction factor for an output whose pixels cover at least `footprint_px` raw
@@ -276,8 +277,12 @@ fn pil_triangle_taps(src: u32, dst: u32) -> Vec<(usize, Vec<f64>)> {
 }
 
 /// The box-reduction factor for an [`AreaMap`] whose output pixels cover at least
-/// `footprint_px` raw pixels: at least two reduced pixels per output pixel remain, so the
-/// triangle taps still fall on several reduced pixels (the extra blur of the box stays small).
+/// `footprint_px` raw pixels ([`min_footprint_px`]): at least two reduced pixels per output
+/// pixel remain everywhere. Measured on the parity test (YOLOX-Nano, real photos through a
+/// k1 = −0.29 lens): a factor near the footprint moved scores by 0.02, a factor near half
+/// the *median* footprint (2 at 1080p) still let a detection at score 0.313 (threshold 0.3)
+/// appear; half the smallest footprint gives 1 for that lens at 1080p, i.e. the two-step
+/// path folded exactly into one tap set.
 pub fn area_factor_for(footprint_px: f64) -> u32 {
     factor_for(footprint_px / 2.0)
 }
@@ -475,6 +480,62 @@ impl AreaMap {
         }
         let src = frame.reduced(self.factor)?;
         let stride = self.reduced_size.0 as usize * 3;
+        // Every block lies inside the reduced frame (the builder clamps it there).
+        let last = self.base.iter().copied().max().unwrap_or(0) as usize * 3
+            + (self.ky - 1) * stride
+            + self.kx * 3;
+        if last > src.pixels.len() {
+            return Err(ResampleError::BufferSize {
+                which: "source",
+                actual: src.pixels.len(),
+                expected: last,
+                width: self.reduced_size.0,
+                height: self.reduced_size.1,
+                channels: 3,
+            });
+        }
+        match self.kx {
+            3 => self.apply_block::<3>(src.pixels, stride, dst),
+            4 => self.apply_block::<4>(src.pixels, stride, dst),
+            5 => self.apply_block::<5>(src.pixels, stride, dst),
+            6 => self.apply_block::<6>(src.pixels, stride, dst),
+            7 => self.apply_block::<7>(src.pixels, stride, dst),
+            8 => self.apply_block::<8>(src.pixels, stride, dst),
+            _ => self.apply_any(src.pixels, stride, dst),
+        }
+        Ok(())
+    }
+}
+
+impl AreaMap {
+    /// The weighted sums with the block width known at compile time (unrolled rows).
+    fn apply_block<const KX: usize>(&self, src: &[u8], stride: usize, dst: &mut [u8]) {
+        let round = 1i32 << (AREA_WEIGHT_BITS - 1);
+        for ((o, &base), w) in dst
+            .chunks_exact_mut(3)
+            .zip(&self.base)
+            .zip(self.weights.chunks_exact(KX * self.ky))
+        {
+            let mut acc = [round; 3];
+            let at = base as usize * 3;
+            for (r, wr) in w.chunks_exact(KX).enumerate() {
+                let start = at + r * stride;
+                let row = &src[start..start + KX * 3];
+                for k in 0..KX {
+                    let wk = i32::from(wr[k]);
+                    acc[0] += i32::from(row[3 * k]) * wk;
+                    acc[1] += i32::from(row[3 * k + 1]) * wk;
+                    acc[2] += i32::from(row[3 * k + 2]) * wk;
+                }
+            }
+            for (o, a) in o.iter_mut().zip(acc) {
+                *o = (a >> AREA_WEIGHT_BITS).clamp(0, 255) as u8;
+            }
+        }
+    }
+
+    /// The weighted sums for any block width.
+    fn apply_any(&self, src: &[u8], stride: usize, dst: &mut [u8]) {
         let (kx, ky) = (self.kx, self.ky);
         let round = 1i32 << (AREA_WEIGHT_BITS - 1);
         for ((o, &base), w) in dst
@@ -485,9 +546,7 @@ impl AreaMap {
             let mut acc = [round; 3];
             let at = base as usize * 3;
             for (r, wr) in w.chunks_exact(kx).enumerate() {
-                let Some(row) = src.pixels.get(at + r * stride..at + r * stride + kx * 3) else {
-                    continue;
-                };
+                let row = &src[at + r * stride..at + r * stride + kx * 3];
                 for (p, &wk) in row.chunks_exact(3).zip(wr) {
                     let wk = i32::from(wk);
                     acc[0] += i32::from(p[0]) * wk;
@@ -499,7 +558,6 @@ impl AreaMap {
                 *o = (a >> AREA_WEIGHT_BITS).clamp(0, 255) as u8;
             }
         }
-        Ok(())
     }
 }
 
