@@ -243,10 +243,15 @@ fn main() {
             .env("PYTHONPATH", root.join(".cache/py"));
         c
     };
+    // `REMAP_BENCH_ROUNDS=0`: only the instruction counts.
+    let rounds = std::env::var("REMAP_BENCH_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(ROUNDS);
     // Alternate ours and OpenCV in rounds so that load changes hit both; ratios per round.
     let mut ratios: Vec<(String, f64)> = Vec::new();
     let mut ours_all: Vec<(&str, f64)> = Vec::new();
-    for round in 0..ROUNDS {
+    for round in 0..rounds {
         let ours_1t = median_ms(
             || undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes match"),
             REPEATS,
@@ -310,7 +315,10 @@ fn main() {
     }
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
-        (v[v.len() / 2], v[0], v[v.len() - 1])
+        match v.len() {
+            0 => (f64::NAN, f64::NAN, f64::NAN),
+            n => (v[n / 2], v[0], v[n - 1]),
+        }
     };
     for what in [
         "remap 1 thread",
@@ -325,7 +333,7 @@ fn main() {
                 .map(|(_, v)| *v)
                 .collect(),
         );
-        println!("median over {ROUNDS} rounds: ours {what} {m:.3} ms (min {lo:.3}, max {hi:.3})");
+        println!("median over {rounds} rounds: ours {what} {m:.3} ms (min {lo:.3}, max {hi:.3})");
     }
     let mut keys: Vec<&String> = ratios.iter().map(|(k, _)| k).collect();
     keys.sort();
@@ -339,7 +347,7 @@ fn main() {
                 .collect(),
         );
         println!(
-            "median over {ROUNDS} rounds: {key} OpenCV/ours = {m:.2} (min {lo:.2}, max {hi:.2})"
+            "median over {rounds} rounds: {key} OpenCV/ours = {m:.2} (min {lo:.2}, max {hi:.2})"
         );
     }
 
@@ -356,7 +364,10 @@ fn main() {
     let (n1, n2) = (1usize, 6usize);
     let valgrind = || {
         let mut c = Command::new("valgrind");
-        c.args(["--tool=callgrind", "--callgrind-out-file=/dev/null"]);
+        // Callgrind cannot write its profile to /dev/null; a scratch file it overwrites.
+        let out = std::env::temp_dir().join(format!("remap-callgrind-{}.out", std::process::id()));
+        c.arg("--tool=callgrind")
+            .arg(format!("--callgrind-out-file={}", out.display()));
         c
     };
     for (ours_op, cv_op, label) in [
