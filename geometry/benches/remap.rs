@@ -362,6 +362,13 @@ fn main() {
         return;
     };
     let (n1, n2) = (1usize, 6usize);
+    let interpreter = Command::new("python3")
+        .args(["-c", "import sys; print(sys.executable)"])
+        .output()
+        .ok()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .filter(|p| !p.is_empty())
+        .unwrap_or_else(|| "python3".into());
     let valgrind = || {
         let mut c = Command::new("valgrind");
         // Callgrind cannot write its profile to /dev/null; a scratch file it overwrites.
@@ -379,8 +386,10 @@ fn main() {
             if ours {
                 c.arg(&exe).args(["--count", ours_op, &n.to_string()]);
             } else {
+                // The interpreter itself, not a launcher script (pyenv's `python3` is a shell
+                // script, and callgrind would count the shell).
                 let py = python(&["--count", cv_op, &n.to_string()]);
-                c.arg(py.get_program()).args(py.get_args());
+                c.arg(&interpreter).args(py.get_args());
                 c.env("PYTHONPATH", root.join(".cache/py"));
             }
             callgrind_instructions(c)

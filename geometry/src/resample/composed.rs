@@ -10,8 +10,8 @@
 //!   block of the reduced frame, made by folding the two-step path into it: PIL's triangle
 //!   taps of the output pixel over the undistorted image, each tap's bilinear read of the raw
 //!   frame moved onto the reduced frame. `f = ⌊footprint / 2⌋` (footprint = the fewest raw
-//!   pixels an output pixel covers), so at least two reduced pixels per output pixel remain
-//!   and the box adds little blur: 1080p → 416 uses `f` = 2 and 6 × 6 taps.
+//!   pixels an output pixel covers, see [`area_factor_for`]); for a k1 = −0.29 lens at 1080p
+//!   that is 1 (corners cover ≈ 2.9 raw px), i.e. the two-step path exactly, 14 × 12 taps.
 //! - [`ComposedMap`] (the masks image): one bilinear remap (the SSE2 kernel) of the reduced
 //!   frame, `f = ⌊footprint⌋`: cheaper, but its blur varies with the sub-pixel phase.
 //!
@@ -19,7 +19,8 @@
 //! through a k1 = −0.29 lens; YOLOX-Nano through ONNX Runtime): with [`ComposedMap`] for
 //! the detector (box 4 + bilinear) scores moved by up to 0.033 and low-score detections
 //! came and went, failing the ±0.01 parity; [`AreaMap`] gives worst IoU 0.9987 and worst
-//! score difference 0.0016 against the two-step path over 36 detections. The masks'
+//! score difference 0.0016 against the two-step path over 36 detections. It is exact but not
+//! fast (no SIMD kernel yet): geometry/BENCHMARKS.md has the cost. The masks'
 //! fractions are means over the image, and the bilinear map keeps them within 0.5 pp.
 
 use nalgebra::Point2;
