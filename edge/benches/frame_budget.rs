@@ -165,7 +165,13 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     let frame = Frame::new(CameraKind::Rgb, 0, 0, FrameData::Rgb(raw.clone()));
     let mut totals = [0.0; 2];
     for (total, composed) in totals.iter_mut().zip([false, true]) {
-        let mut pipeline = Pipeline::new(PipelineConfig::default())
+        // The table's pipeline rows are with reduced masks (opt-in; the default computes the
+        // masks on the full undistorted frame, the "masks, full frame" row).
+        let config = PipelineConfig {
+            reduced_masks: true,
+            ..PipelineConfig::default()
+        };
+        let mut pipeline = Pipeline::new(config)
             .with_detector(Box::new(detector(root, composed).expect("second session")))
             .with_rgb_undistort(stage.clone());
         *total = median_ms(|| {

@@ -93,6 +93,13 @@ pub struct PipelineConfig {
     /// Skip the masks (saves a pass over the RGB frame).
     #[serde(default)]
     pub disable_masks: bool,
+    /// Masks from a reduced (≈ [`MASK_WIDTH_PX`] wide) undistorted image sampled straight from
+    /// the raw frame, instead of the full undistorted frame: 2.9 against 10.6 ms at 1080p
+    /// (`edge/VISION.md`). Opt-in: within 0.5 pp of full resolution on the vendored photos, but
+    /// not yet checked on native-resolution site frames, where thin structures (lattices,
+    /// wires) that split the sky, and foliage edges, are what a 4×4 reduction changes.
+    #[serde(default)]
+    pub reduced_masks: bool,
 }
 
 /// Masks are computed on the undistorted image reduced to about this width (S0's fractions
@@ -199,11 +206,21 @@ impl Pipeline {
     /// Undistorts RGB frames before detection (boxes then are in undistorted pixels, as
     /// the protocol wants); RGB frames must then be the stage's size. Detectors that can
     /// (`ObjectDetector::detect_raw`) sample the raw frame straight into their model input,
-    /// the masks use a reduced undistorted image ([`mask_map`]); the full frame is
-    /// undistorted only for a detector that needs it.
+    /// and with `reduced_masks` the masks use a reduced undistorted image ([`mask_map`]); the
+    /// full frame is undistorted only when something needs it.
     pub fn with_rgb_undistort(mut self, stage: UndistortStage) -> Self {
         self.rgb_size = Some(stage.size());
-        self.mask_map = mask_map(&stage).ok();
+        self.mask_map = if self.config.reduced_masks {
+            match mask_map(&stage) {
+                Ok(m) => Some(m),
+                Err(e) => {
+                    tracing::warn!(error = %e, "no reduced mask map: masks on the full undistorted frame");
+                    None
+                }
+            }
+        } else {
+            None
+        };
         self.undistort_rgb = Some(stage);
         self
     }
