@@ -1,66 +1,24 @@
-//! Authentication: per-device 32-byte keys, the HMAC-SHA256 challenge–response handshake
-//! transcript, per-session key derivation, and sealing/opening of authenticated frames
-//! (truncated HMAC tag + strictly increasing per-direction counter). Sans-IO: the async
-//! session on top lives in `session` (feature `link`).
-//!
-//! Handshake (K = the device key from the site config, H = SHA-256, nonces 32 random bytes):
-//!
-//! ```text
-//! edge                                             host
-//!  | Hello (plain, counter 0)           ------------> |  looks up K for hello.device
-//!  | <------------ Challenge{host_nonce} (plain)      |
-//!  | Proof{edge_nonce, mac} (plain)     ------------> |  mac == HMAC(K, "site-vision/v1 edge-proof"
-//!  |                                                  |         ‖ H(hello payload) ‖ host_nonce ‖ edge_nonce)
-//!  | <------------ Welcome (tagged with k_h2e, #1)    |  or Refused{reason} (plain), logged
-//! ```
-//!
-//! Session keys: `k_e2h = HMAC(K, "site-vision/v1 key e2h" ‖ H(hello) ‖ host_nonce ‖
-//! edge_nonce)`, `k_h2e` likewise with `"... key h2e"`. The edge's proof shows the host the
-//! edge holds K; a Welcome whose tag verifies under `k_h2e` (which depends on the edge's
-//! fresh nonce) shows the edge the host holds K. Binding the Hello bytes means a
-//! man-in-the-middle cannot alter the calibration or class list the host will trust.
-//!
-//! Every authenticated payload is `header ‖ body ‖ tag` with `tag = HMAC(k_dir, header ‖
-//! body)[..16]`; the receiver checks the tag, then that the header's counter is strictly
-//! above the last accepted one, so tampered, injected or replayed frames are rejected.
+//! Sealing and opening of the frames of an established session: every payload after the
+//! handshake ([`crate::noise`]) is `header ‖ ChaCha20-Poly1305(body) ‖ tag`, with the
+//! direction's transport key, the header as associated data and the header's counter as the
+//! explicit nonce (`0u32 ‖ counter as u64 LE`, Noise's nonce layout). The receiver checks the
+//! tag, then that the counter is strictly above the last accepted one, so tampered,
+//! injected or replayed frames are rejected, and a lost frame (a noisy serial line) only
+//! makes the counter skip. Frame counters start at 1; the body is confidential, the header
+//! (version, kind, device, counter, time) is not.
 
-use std::collections::{BTreeMap, HashMap};
-
-use hmac::{Hmac, Mac};
-use rand::RngCore;
-use sha2::{Digest, Sha256};
+use chacha20poly1305::aead::{AeadInOut, KeyInit};
+use chacha20poly1305::ChaCha20Poly1305;
 
 use crate::envelope::{kind_is_authenticated, EnvelopeError, Header, Message, MessageKind};
 use crate::messages::DeviceId;
 
-type HmacSha256 = Hmac<Sha256>;
-
-/// Length of the truncated HMAC tag on every authenticated frame, bytes.
+/// Length of the Poly1305 tag on every sealed frame, bytes.
 pub const TAG_LEN: usize = 16;
 
-/// Length of a device key, bytes.
-pub const KEY_LEN: usize = 32;
-
-/// Length of a handshake nonce, bytes.
-pub const NONCE_LEN: usize = 32;
-
-const LABEL_PROOF: &[u8] = b"site-vision/v1 edge-proof";
-const LABEL_E2H: &[u8] = b"site-vision/v1 key e2h";
-const LABEL_H2E: &[u8] = b"site-vision/v1 key h2e";
-
-/// Errors of key parsing and of opening authenticated frames.
+/// Errors of opening sealed frames.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum AuthError {
-    /// A hex key string was not 64 hex digits.
-    #[error("device key must be {expected} hex digits, got {len} characters{detail}")]
-    BadKeyHex {
-        /// Characters received.
-        len: usize,
-        /// Characters expected (64).
-        expected: usize,
-        /// Extra explanation (e.g. a non-hex character).
-        detail: String,
-    },
     /// The envelope inside an authenticated frame could not be read.
     #[error(transparent)]
     Envelope(#[from] EnvelopeError),
@@ -104,170 +62,16 @@ pub enum AuthError {
     CounterExhausted,
 }
 
-/// A 32-byte per-device key as provisioned in the site config. `Debug` does not print it.
-#[derive(Clone, PartialEq, Eq)]
-pub struct DeviceKey([u8; KEY_LEN]);
-
-impl std::fmt::Debug for DeviceKey {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("DeviceKey(<redacted>)")
-    }
-}
-
-impl DeviceKey {
-    /// Wraps raw key bytes.
-    pub fn from_bytes(bytes: [u8; KEY_LEN]) -> Self {
-        Self(bytes)
-    }
-
-    /// Parses 64 hex digits (either case).
-    pub fn from_hex(text: &str) -> Result<Self, AuthError> {
-        let text = text.trim();
-        let bad = |detail: String| AuthError::BadKeyHex {
-            len: text.chars().count(),
-            expected: 2 * KEY_LEN,
-            detail,
-        };
-        if text.len() != 2 * KEY_LEN || !text.is_ascii() {
-            return Err(bad(String::new()));
-        }
-        let mut key = [0u8; KEY_LEN];
-        for (i, pair) in text.as_bytes().chunks_exact(2).enumerate() {
-            let digits = std::str::from_utf8(pair).map_err(|_| bad(String::new()))?;
-            key[i] = u8::from_str_radix(digits, 16)
-                .map_err(|_| bad(format!(" (not hex at position {}: {digits:?})", 2 * i)))?;
-        }
-        Ok(Self(key))
-    }
-
-    /// The raw key bytes.
-    pub fn as_bytes(&self) -> &[u8; KEY_LEN] {
-        &self.0
-    }
-}
-
-/// Where the host finds device keys (the site config). Implemented for maps and closures.
-pub trait KeyStore {
-    /// The key of `device`, `None` if the device is not provisioned.
-    fn key_for(&self, device: DeviceId) -> Option<DeviceKey>;
-}
-
-impl KeyStore for HashMap<DeviceId, DeviceKey> {
-    fn key_for(&self, device: DeviceId) -> Option<DeviceKey> {
-        self.get(&device).cloned()
-    }
-}
-
-impl KeyStore for BTreeMap<DeviceId, DeviceKey> {
-    fn key_for(&self, device: DeviceId) -> Option<DeviceKey> {
-        self.get(&device).cloned()
-    }
-}
-
-impl<F: Fn(DeviceId) -> Option<DeviceKey>> KeyStore for F {
-    fn key_for(&self, device: DeviceId) -> Option<DeviceKey> {
-        self(device)
-    }
-}
-
-/// A fresh random handshake nonce from the OS-seeded thread RNG.
-pub fn random_nonce() -> [u8; NONCE_LEN] {
-    let mut nonce = [0u8; NONCE_LEN];
-    rand::rng().fill_bytes(&mut nonce);
-    nonce
-}
-
-fn hmac(key: &[u8], parts: &[&[u8]]) -> HmacSha256 {
-    // HMAC accepts keys of any length, so this cannot fail.
-    let mut mac = <HmacSha256 as Mac>::new_from_slice(key).unwrap_or_else(|_| unreachable!());
-    for part in parts {
-        mac.update(part);
-    }
-    mac
-}
-
-/// The handshake transcript both sides compute: the Hello payload's hash and both nonces.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Transcript {
-    hello_hash: [u8; 32],
-    host_nonce: [u8; NONCE_LEN],
-    edge_nonce: [u8; NONCE_LEN],
-}
-
-/// The two per-direction session keys derived from the device key and the transcript.
-#[derive(Clone, PartialEq, Eq)]
-pub struct SessionKeys {
-    /// Key of the edge → host direction.
-    pub edge_to_host: [u8; 32],
-    /// Key of the host → edge direction.
-    pub host_to_edge: [u8; 32],
-}
-
-impl std::fmt::Debug for SessionKeys {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("SessionKeys(<redacted>)")
-    }
-}
-
-impl Transcript {
-    /// The transcript of a handshake whose Hello frame payload was `hello_payload`.
-    pub fn new(
-        hello_payload: &[u8],
-        host_nonce: [u8; NONCE_LEN],
-        edge_nonce: [u8; NONCE_LEN],
-    ) -> Self {
-        Self {
-            hello_hash: Sha256::digest(hello_payload).into(),
-            host_nonce,
-            edge_nonce,
-        }
-    }
-
-    fn mac(&self, key: &DeviceKey, label: &[u8]) -> HmacSha256 {
-        hmac(
-            key.as_bytes(),
-            &[label, &self.hello_hash, &self.host_nonce, &self.edge_nonce],
-        )
-    }
-
-    /// The edge's proof of holding `key`.
-    pub fn edge_proof(&self, key: &DeviceKey) -> [u8; 32] {
-        self.mac(key, LABEL_PROOF).finalize().into_bytes().into()
-    }
-
-    /// Checks an edge proof in constant time.
-    pub fn verify_edge_proof(&self, key: &DeviceKey, proof: &[u8; 32]) -> bool {
-        self.mac(key, LABEL_PROOF).verify_slice(proof).is_ok()
-    }
-
-    /// The per-direction session keys.
-    pub fn session_keys(&self, key: &DeviceKey) -> SessionKeys {
-        SessionKeys {
-            edge_to_host: self.mac(key, LABEL_E2H).finalize().into_bytes().into(),
-            host_to_edge: self.mac(key, LABEL_H2E).finalize().into_bytes().into(),
-        }
-    }
-}
-
-/// The direction key's HMAC state after the key schedule, cloned for every frame (saves
-/// two SHA-256 compressions per frame).
-fn keyed(key: &[u8; 32]) -> HmacSha256 {
-    hmac(key, &[])
-}
-
-fn tag(keyed: &HmacSha256, authenticated: &[u8]) -> [u8; TAG_LEN] {
-    let mut mac = keyed.clone();
-    mac.update(authenticated);
-    let full = mac.finalize().into_bytes();
-    let mut out = [0u8; TAG_LEN];
-    out.copy_from_slice(&full[..TAG_LEN]);
-    out
+fn nonce(counter: u64) -> chacha20poly1305::Nonce {
+    let mut n = [0u8; 12];
+    n[4..].copy_from_slice(&counter.to_le_bytes());
+    n.into()
 }
 
 /// Seals outgoing messages of one direction: header with the next counter, body, tag.
 #[derive(Clone)]
 pub struct Sealer {
-    mac: HmacSha256,
+    cipher: ChaCha20Poly1305,
     device: DeviceId,
     next_counter: u64,
 }
@@ -292,7 +96,7 @@ impl Sealer {
     /// sessions).
     pub fn starting_at(key: [u8; 32], device: DeviceId, next_counter: u64) -> Self {
         Self {
-            mac: keyed(&key),
+            cipher: ChaCha20Poly1305::new(&key.into()),
             device,
             next_counter,
         }
@@ -310,9 +114,14 @@ impl Sealer {
         self.next_counter = counter.checked_add(1).ok_or(AuthError::CounterExhausted)?;
         let mut payload = Vec::with_capacity(64);
         Header::for_message(message, self.device, counter).encode(&mut payload)?;
+        let header_len = payload.len();
         message.encode_body(&mut payload)?;
-        let t = tag(&self.mac, &payload);
-        payload.extend_from_slice(&t);
+        let (header, body) = payload.split_at_mut(header_len);
+        let tag = self
+            .cipher
+            .encrypt_inout_detached(&nonce(counter), header, body.into())
+            .map_err(|_| AuthError::CounterExhausted)?;
+        payload.extend_from_slice(tag.as_slice());
         Ok(payload)
     }
 }
@@ -320,7 +129,7 @@ impl Sealer {
 /// Opens incoming authenticated payloads of one direction: checks tag, device and counter.
 #[derive(Clone)]
 pub struct Opener {
-    mac: HmacSha256,
+    cipher: ChaCha20Poly1305,
     device: DeviceId,
     last_counter: u64,
 }
@@ -339,7 +148,7 @@ impl Opener {
     /// An opener with direction key `key` for `device`; accepts counters from 1.
     pub fn new(key: [u8; 32], device: DeviceId) -> Self {
         Self {
-            mac: keyed(&key),
+            cipher: ChaCha20Poly1305::new(&key.into()),
             device,
             last_counter: 0,
         }
@@ -362,11 +171,22 @@ impl Opener {
         if payload.len() < header_len + TAG_LEN {
             return Err(AuthError::TooShort { len: payload.len() });
         }
-        let (authenticated, received_tag) = payload.split_at(payload.len() - TAG_LEN);
-        let mut mac = self.mac.clone();
-        mac.update(authenticated);
-        let ok = mac.verify_truncated_left(received_tag).is_ok();
-        if !ok {
+        let (sealed, received_tag) = payload.split_at(payload.len() - TAG_LEN);
+        let (header_bytes, ciphertext) = sealed.split_at(header_len);
+        let mut body = ciphertext.to_vec();
+        let tag = chacha20poly1305::Tag::try_from(received_tag).map_err(|_| AuthError::TooShort {
+            len: payload.len(),
+        })?;
+        if self
+            .cipher
+            .decrypt_inout_detached(
+                &nonce(header.counter),
+                header_bytes,
+                body.as_mut_slice().into(),
+                &tag,
+            )
+            .is_err()
+        {
             return Err(AuthError::BadTag {
                 counter: header.counter,
             });
@@ -387,8 +207,7 @@ impl Opener {
         let kind = MessageKind::from_u8(header.kind).ok_or(AuthError::Envelope(
             EnvelopeError::UnknownKind { kind: header.kind },
         ))?;
-        let body = &authenticated[header_len..];
-        Ok((header, Message::decode_body(kind, body)?))
+        Ok((header, Message::decode_body(kind, &body)?))
     }
 }
 
@@ -397,13 +216,11 @@ mod tests {
     use super::*;
     use crate::messages::{Ack, Bye};
 
+    const E2H: [u8; 32] = [9; 32];
+    const H2E: [u8; 32] = [10; 32];
+
     fn pair() -> (Sealer, Opener) {
-        let t = Transcript::new(b"hello bytes", [1; 32], [2; 32]);
-        let keys = t.session_keys(&DeviceKey::from_bytes([9; 32]));
-        (
-            Sealer::new(keys.edge_to_host, 5),
-            Opener::new(keys.edge_to_host, 5),
-        )
+        (Sealer::new(E2H, 5), Opener::new(E2H, 5))
     }
 
     fn ack(seq: u64) -> Message {
@@ -414,7 +231,7 @@ mod tests {
     }
 
     #[test]
-    fn sealed_frames_open_in_order() {
+    fn sealed_frames_open_in_order_and_bodies_are_encrypted() {
         let (mut s, mut o) = pair();
         for seq in 0..5 {
             let p = s.seal(&ack(seq)).unwrap();
@@ -422,13 +239,17 @@ mod tests {
             assert_eq!(m, ack(seq));
             assert_eq!(h.counter, seq + 1);
         }
+        let reason = "a very recognisable plaintext";
+        let p = s.seal(&Message::Bye(Bye { reason: reason.into() })).unwrap();
+        assert!(!p.windows(reason.len()).any(|w| w == reason.as_bytes()));
     }
 
     #[test]
-    fn replay_and_tamper_are_rejected() {
+    fn replay_tamper_and_lost_frames() {
         let (mut s, mut o) = pair();
         let first = s.seal(&ack(1)).unwrap();
-        let second = s.seal(&ack(2)).unwrap();
+        let lost = s.seal(&ack(2)).unwrap();
+        let third = s.seal(&ack(3)).unwrap();
         o.open(&first).unwrap();
         assert_eq!(
             o.open(&first),
@@ -437,56 +258,26 @@ mod tests {
                 last: 1
             })
         );
-        let mut tampered = second.clone();
+        let mut tampered = third.clone();
         let body_at = tampered.len() - TAG_LEN - 1;
         tampered[body_at] ^= 1;
         assert!(matches!(o.open(&tampered), Err(AuthError::BadTag { .. })));
-        // The genuine frame still opens after the rejected ones.
-        assert_eq!(o.open(&second).unwrap().1, ack(2));
+        // A header changed (the counter is the nonce, the header the associated data).
+        let mut moved = third.clone();
+        moved[3] ^= 1;
+        assert!(o.open(&moved).is_err());
+        // The genuine frame opens after the rejected ones, although #2 was lost.
+        assert_eq!(o.open(&third).unwrap().1, ack(3));
+        drop(lost);
     }
 
     #[test]
     fn other_key_or_direction_is_rejected() {
-        let t = Transcript::new(b"hello bytes", [1; 32], [2; 32]);
-        let keys = t.session_keys(&DeviceKey::from_bytes([9; 32]));
-        let mut s = Sealer::new(keys.edge_to_host, 5);
-        let mut reflected = Opener::new(keys.host_to_edge, 5);
+        let mut s = Sealer::new(E2H, 5);
+        let mut reflected = Opener::new(H2E, 5);
         let p = s.seal(&Message::Bye(Bye { reason: "x".into() })).unwrap();
         assert!(matches!(reflected.open(&p), Err(AuthError::BadTag { .. })));
-        let other = Transcript::new(b"hello bytes", [1; 32], [3; 32])
-            .session_keys(&DeviceKey::from_bytes([9; 32]));
-        assert_ne!(other.edge_to_host, keys.edge_to_host);
-    }
-
-    #[test]
-    fn proof_depends_on_key_hello_and_nonces() {
-        let key = DeviceKey::from_bytes([7; 32]);
-        let t = Transcript::new(b"hello", [1; 32], [2; 32]);
-        let proof = t.edge_proof(&key);
-        assert!(t.verify_edge_proof(&key, &proof));
-        assert!(!t.verify_edge_proof(&DeviceKey::from_bytes([8; 32]), &proof));
-        assert!(!Transcript::new(b"hellO", [1; 32], [2; 32]).verify_edge_proof(&key, &proof));
-        assert!(!Transcript::new(b"hello", [0; 32], [2; 32]).verify_edge_proof(&key, &proof));
-    }
-
-    #[test]
-    fn key_hex_parses_and_rejects() {
-        let hex = "00112233445566778899aabbccddeeff00112233445566778899AABBCCDDEEFF";
-        let key = DeviceKey::from_hex(hex).unwrap();
-        assert_eq!(key.as_bytes()[1], 0x11);
-        assert_eq!(key.as_bytes()[31], 0xff);
-        assert!(matches!(
-            DeviceKey::from_hex("abcd"),
-            Err(AuthError::BadKeyHex { len: 4, .. })
-        ));
-        let bad = hex.replace('a', "g");
-        assert!(matches!(
-            DeviceKey::from_hex(&bad),
-            Err(AuthError::BadKeyHex { .. })
-        ));
-        assert_eq!(format!("{key:?}"), "DeviceKey(<redacted>)");
         let sealer = Sealer::new([0xab; 32], 1);
         assert!(!format!("{sealer:?}").contains("171"), "{sealer:?}");
-        assert_ne!(random_nonce(), random_nonce());
     }
 }

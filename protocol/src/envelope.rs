@@ -21,13 +21,14 @@
 use serde::{Deserialize, Serialize};
 
 use crate::messages::{
-    Ack, Bye, Challenge, Config, Delivery, DeviceId, FrameReport, Health, Hello, Proof, Refused,
+    Ack, Bye, Config, Delivery, Denied, DeviceId, FrameReport, Health, Hello, NoiseMessage,
     Welcome,
 };
 use crate::PROTOCOL_VERSION;
 
 /// Oldest envelope version this build still reads.
-pub const MIN_PROTOCOL_VERSION: u8 = 1;
+/// Protocol 3 replaced the shared-key handshake: older peers cannot open a session.
+pub const MIN_PROTOCOL_VERSION: u8 = 3;
 
 /// Errors decoding an envelope.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
@@ -72,16 +73,19 @@ pub enum EnvelopeError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum MessageKind {
-    /// [`Hello`], edge → host, opens the handshake (unauthenticated).
+    /// [`Hello`]: only inside `HandshakeFinish` since protocol 3 (kinds 2, 3 and 5, the
+    /// shared-key handshake's Challenge, Proof and Refused, are retired).
     Hello = 1,
-    /// [`Challenge`], host → edge (unauthenticated).
-    Challenge = 2,
-    /// [`Proof`], edge → host (unauthenticated, carries an HMAC).
-    Proof = 3,
-    /// [`Welcome`], host → edge, first authenticated frame.
+    /// [`Welcome`], host → edge, first sealed frame.
     Welcome = 4,
-    /// [`Refused`], host → edge (unauthenticated).
-    Refused = 5,
+    /// [`NoiseMessage`] `-> e, es`, box → host (no tag).
+    HandshakeInit = 6,
+    /// [`NoiseMessage`] `<- e, ee`, host → box (no tag).
+    HandshakeResponse = 7,
+    /// [`NoiseMessage`] `-> s, se` with the Hello, box → host (no tag).
+    HandshakeFinish = 8,
+    /// [`Denied`], host → box, sealed.
+    Denied = 9,
     /// [`FrameReport`], edge → host.
     FrameReport = 16,
     /// [`Health`], edge → host.
@@ -101,10 +105,11 @@ impl MessageKind {
     pub fn from_u8(tag: u8) -> Option<Self> {
         Some(match tag {
             1 => Self::Hello,
-            2 => Self::Challenge,
-            3 => Self::Proof,
             4 => Self::Welcome,
-            5 => Self::Refused,
+            6 => Self::HandshakeInit,
+            7 => Self::HandshakeResponse,
+            8 => Self::HandshakeFinish,
+            9 => Self::Denied,
             16 => Self::FrameReport,
             17 => Self::Health,
             18 => Self::Ack,
@@ -115,13 +120,13 @@ impl MessageKind {
         })
     }
 
-    /// Whether frames of this kind carry an authentication tag. Only the handshake's
-    /// Hello/Challenge/Proof/Refused travel without one; every unknown (future) kind is
-    /// authenticated, so a reader can always strip the tag before skipping it.
+    /// Whether frames of this kind are sealed (carry a tag). Only the Noise handshake
+    /// messages (and a protocol-2 box's plain Hello) travel without one; every unknown
+    /// (future) kind is sealed, so a reader can always strip the tag before skipping it.
     pub fn is_authenticated(self) -> bool {
         !matches!(
             self,
-            Self::Hello | Self::Challenge | Self::Proof | Self::Refused
+            Self::Hello | Self::HandshakeInit | Self::HandshakeResponse | Self::HandshakeFinish
         )
     }
 }
@@ -152,16 +157,18 @@ pub struct Header {
 #[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum Message {
-    /// Edge introduces itself.
+    /// Edge introduces itself (inside `HandshakeFinish`).
     Hello(Hello),
-    /// Host's nonce.
-    Challenge(Challenge),
-    /// Edge's nonce and key proof.
-    Proof(Proof),
     /// Host accepts the session.
     Welcome(Welcome),
-    /// Host refuses the session.
-    Refused(Refused),
+    /// Noise message 1, box → host.
+    HandshakeInit(NoiseMessage),
+    /// Noise message 2, host → box.
+    HandshakeResponse(NoiseMessage),
+    /// Noise message 3 (carries the Hello), box → host.
+    HandshakeFinish(NoiseMessage),
+    /// Host refuses the box (sealed).
+    Denied(Denied),
     /// What one camera saw in one frame.
     FrameReport(FrameReport),
     /// Box health, every second.
@@ -181,10 +188,11 @@ impl Message {
     pub fn kind(&self) -> MessageKind {
         match self {
             Self::Hello(_) => MessageKind::Hello,
-            Self::Challenge(_) => MessageKind::Challenge,
-            Self::Proof(_) => MessageKind::Proof,
             Self::Welcome(_) => MessageKind::Welcome,
-            Self::Refused(_) => MessageKind::Refused,
+            Self::HandshakeInit(_) => MessageKind::HandshakeInit,
+            Self::HandshakeResponse(_) => MessageKind::HandshakeResponse,
+            Self::HandshakeFinish(_) => MessageKind::HandshakeFinish,
+            Self::Denied(_) => MessageKind::Denied,
             Self::FrameReport(_) => MessageKind::FrameReport,
             Self::Health(_) => MessageKind::Health,
             Self::Ack(_) => MessageKind::Ack,
@@ -203,9 +211,10 @@ impl Message {
             Self::Health(m) => Some(m.time_us),
             Self::Ack(m) => Some(m.host_time_us),
             Self::Delivery(m) => Some(m.time_us),
-            Self::Challenge(_)
-            | Self::Proof(_)
-            | Self::Refused(_)
+            Self::HandshakeInit(_)
+            | Self::HandshakeResponse(_)
+            | Self::HandshakeFinish(_)
+            | Self::Denied(_)
             | Self::Config(_)
             | Self::Bye(_) => None,
         }
@@ -222,10 +231,11 @@ impl Message {
         }
         match self {
             Self::Hello(m) => put(m, out),
-            Self::Challenge(m) => put(m, out),
-            Self::Proof(m) => put(m, out),
             Self::Welcome(m) => put(m, out),
-            Self::Refused(m) => put(m, out),
+            Self::HandshakeInit(m) | Self::HandshakeResponse(m) | Self::HandshakeFinish(m) => {
+                put(m, out)
+            }
+            Self::Denied(m) => put(m, out),
             Self::FrameReport(m) => put(m, out),
             Self::Health(m) => put(m, out),
             Self::Ack(m) => put(m, out),
@@ -250,10 +260,11 @@ impl Message {
         }
         Ok(match kind {
             MessageKind::Hello => Self::Hello(take(kind, body)?),
-            MessageKind::Challenge => Self::Challenge(take(kind, body)?),
-            MessageKind::Proof => Self::Proof(take(kind, body)?),
             MessageKind::Welcome => Self::Welcome(take(kind, body)?),
-            MessageKind::Refused => Self::Refused(take(kind, body)?),
+            MessageKind::HandshakeInit => Self::HandshakeInit(take(kind, body)?),
+            MessageKind::HandshakeResponse => Self::HandshakeResponse(take(kind, body)?),
+            MessageKind::HandshakeFinish => Self::HandshakeFinish(take(kind, body)?),
+            MessageKind::Denied => Self::Denied(take(kind, body)?),
             MessageKind::FrameReport => Self::FrameReport(take(kind, body)?),
             MessageKind::Health => Self::Health(take(kind, body)?),
             MessageKind::Ack => Self::Ack(take(kind, body)?),

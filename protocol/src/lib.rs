@@ -80,11 +80,12 @@ pub mod framing;
 #[cfg(feature = "link")]
 pub mod link;
 pub mod messages;
+pub mod noise;
 #[cfg(feature = "link")]
 pub mod session;
 pub mod time;
 
-pub use auth::{DeviceKey, KeyStore};
+pub use noise::{PublicKey, SecretKey};
 pub use envelope::{Header, Message, MessageKind};
 pub use framing::{DecoderStats, FrameDecoder, MAX_FRAME_LEN};
 pub use messages::*;
@@ -92,5 +93,6 @@ pub use messages::*;
 /// Version of the wire protocol spoken by this build; sent in `Hello` and in every envelope.
 ///
 /// 2: report seqs are u64 (same varint bytes below 2^32), [`Delivery`] (kind 21), and acks
-/// that mean "durably held, contiguously".
-pub const PROTOCOL_VERSION: u8 = 2;
+/// that mean "durably held, contiguously". 3: per-box static keys and the Noise XK handshake
+/// ([`noise`]), encrypted frames; the shared-key handshake of 1 and 2 is gone.
+pub const PROTOCOL_VERSION: u8 = 3;

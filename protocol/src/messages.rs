@@ -233,8 +233,8 @@ pub struct Health {
     pub last_ack_times_us: Option<(u64, u64)>,
 }
 
-/// Introduces a box (edge → host, kind 1), first message of a connection; unauthenticated
-/// but bound into the handshake transcript (its exact payload bytes are hashed).
+/// Introduces a box (edge → host): since protocol 3 it travels only encrypted, as the
+/// payload of the `HandshakeFinish` Noise message (kind 1 is a protocol-2 box's plain Hello).
 ///
 /// ```text
 /// | device varint u16 | protocol_version u8 | software_version len ‖ UTF-8 |
@@ -318,30 +318,18 @@ pub struct Bye {
     pub reason: String,
 }
 
-/// Host → edge, second handshake message: the host's fresh nonce.
+/// A Noise handshake message (kinds 6, 7, 8: `HandshakeInit` box → host, `HandshakeResponse`
+/// host → box, `HandshakeFinish` box → host; see [`crate::noise`]). Travels without a tag: the
+/// Noise message authenticates itself.
 ///
-/// Body: `host_nonce` 32 raw bytes.
+/// Body: `noise` varint length ‖ the Noise message bytes.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Challenge {
-    /// Fresh random nonce chosen by the host for this handshake.
-    pub host_nonce: [u8; 32],
+pub struct NoiseMessage {
+    /// The raw Noise handshake message.
+    pub noise: Vec<u8>,
 }
 
-/// Edge → host, third handshake message: the edge's fresh nonce and its proof of the key.
-///
-/// Body: `edge_nonce` 32 raw bytes ‖ `mac` 32 raw bytes, where
-/// `mac = HMAC-SHA256(device_key, "site-vision/v1 edge-proof" ‖ SHA256(hello payload) ‖
-/// host_nonce ‖ edge_nonce)`.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Proof {
-    /// Fresh random nonce chosen by the edge for this handshake.
-    pub edge_nonce: [u8; 32],
-    /// HMAC-SHA256 over the transcript (see [`crate::auth`]).
-    pub mac: [u8; 32],
-}
-
-/// Host → edge, last handshake message on success; the first authenticated frame (its tag,
-/// made with the derived host → edge session key, proves the host holds the device key).
+/// Host → edge (kind 4), the first sealed frame of a session on success.
 ///
 /// Body: `last_acked_seq` (0x00 = None | 0x01 varint u64) ‖ `host_time_us` varint u64.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -353,12 +341,15 @@ pub struct Welcome {
     pub host_time_us: u64,
 }
 
-/// Host → edge, last handshake message on failure (unknown device, wrong key, unsupported
-/// version). Unauthenticated by necessity.
+/// Host → edge (kind 9), sealed with the new session's keys instead of a Welcome: the box's
+/// key is not enrolled for the device it claims, or was revoked (one reason for all, so a
+/// refusal tells nobody whether a device id exists). Also sent inside a session when the
+/// box's key is revoked. Only the holder of the box key can read it; nothing unsealed can
+/// refuse a box.
 ///
 /// Body: `reason` varint length ‖ UTF-8 bytes.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Refused {
+pub struct Denied {
     /// Human-readable cause, for the box's log.
     pub reason: String,
 }

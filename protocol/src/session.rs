@@ -1,13 +1,20 @@
-//! Authenticated sessions over a [`Link`]: the handshake of [`crate::auth`] with timeouts,
-//! then [`SessionTx::send`] / [`SessionRx::recv`] that do envelope, MAC, counters and
-//! framing. The halves are independent (send acks from one task while another receives).
+//! Encrypted sessions over a [`Link`]: the Noise handshake of [`crate::noise`] with
+//! timeouts, then [`SessionTx::send`] / [`SessionRx::recv`] that do envelope, AEAD, counters
+//! and framing ([`crate::auth`]). The halves are independent (send acks from one task while
+//! another receives).
+//!
+//! Nothing unsealed changes an established session: plain frames are counted and dropped,
+//! except handshake messages on the host side, which [`SessionRx::recv`] hands back as
+//! [`SessionError::Handshake`] so that [`Renewal`] runs a new handshake beside the session
+//! (a box restarting on a serial line); the old session is replaced only when the new one
+//! completes.
 //!
 //! ```no_run
-//! # async fn demo(key: protocol::DeviceKey, hello: protocol::Hello, clock: protocol::time::SharedClock)
+//! # async fn demo(keys: protocol::session::BoxKeys, hello: protocol::Hello, clock: protocol::time::SharedClock)
 //! # -> Result<(), protocol::session::SessionError> {
 //! use protocol::{link::Link, session::edge_handshake, Message};
 //! let link = Link::connect_tcp("127.0.0.1:7700").await?;
-//! let session = edge_handshake(link, &key, &hello, &clock).await?;
+//! let session = edge_handshake(link, &keys, &hello, &clock).await?;
 //! let resend_after = session.last_acked_seq; // resend buffered reports with seq > this
 //! let (mut tx, mut rx) = (session.tx, session.rx);
 //! tx.send(&Message::Bye(protocol::Bye { reason: "done".into() })).await?;
@@ -24,15 +31,13 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use crate::auth::{random_nonce, AuthError, DeviceKey, KeyStore, Opener, Sealer, Transcript};
-use crate::envelope::{
-    decode_plain, encode_plain, kind_is_authenticated, EnvelopeError, Header, Message, MessageKind,
-};
+use crate::auth::{AuthError, Opener, Sealer};
+use crate::envelope::{decode_plain, encode_plain, EnvelopeError, Header, Message, MessageKind};
 use crate::framing::{encode_frame, DecoderStats, FrameDecoder, FrameError};
 use crate::link::{Link, LinkError, LinkRx, LinkTx};
-use crate::messages::{Challenge, DeviceId, Hello, Proof, Refused, Welcome};
+use crate::messages::{Denied, DeviceId, Hello, NoiseMessage, Welcome};
+use crate::noise::{Completed, Initiator, NoiseError, PublicKey, Responder, SecretKey};
 use crate::time::SharedClock;
-use crate::PROTOCOL_VERSION;
 
 /// Default limit for a whole handshake.
 pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
@@ -54,30 +59,26 @@ pub enum SessionError {
         /// The limit.
         timeout: Duration,
     },
-    /// The host refused this box (wrong key, unknown device, version).
-    #[error("host refused the session: {reason}")]
-    Refused {
+    /// The host denied this box (sealed: the key is not enrolled for the device, or was
+    /// revoked).
+    #[error("host denied the session: {reason}")]
+    Denied {
         /// The host's reason.
         reason: String,
     },
-    /// The device in Hello is not in the key store.
-    #[error("unknown device {device}")]
-    UnknownDevice {
-        /// The device id claimed.
-        device: DeviceId,
+    /// Host side: the handshake completed with a key the registry does not accept for the
+    /// device the Hello claims (unknown key, another box's id, revoked). The box got one
+    /// generic `Denied`.
+    #[error("box key {key} is not enrolled for device {claimed} (or was revoked)")]
+    NotEnrolled {
+        /// The device id the Hello claimed.
+        claimed: DeviceId,
+        /// Fingerprint of the key the box proved.
+        key: String,
     },
-    /// The edge's proof did not verify: it does not hold the provisioned key.
-    #[error("device {device} failed the key proof (wrong key)")]
-    BadProof {
-        /// The device id claimed.
-        device: DeviceId,
-    },
-    /// The Welcome's tag did not verify: the host does not hold this device's key.
-    #[error("host failed to prove the key of device {device}")]
-    HostNotAuthentic {
-        /// This box's device id.
-        device: DeviceId,
-    },
+    /// A Noise message did not verify.
+    #[error(transparent)]
+    Noise(#[from] NoiseError),
     /// A handshake message arrived out of order.
     #[error("expected {expected} during the handshake, got kind {got}")]
     Unexpected {
@@ -96,13 +97,14 @@ pub enum SessionError {
     /// An outgoing message is too large to frame.
     #[error(transparent)]
     Frame(#[from] FrameError),
-    /// A new Hello arrived inside the session: the box restarted on a link that stayed up
-    /// (serial). The session is over; run the host handshake again on the link (the box
-    /// retries its Hello after its handshake timeout).
-    #[error("device {device} started a new handshake inside the session")]
-    PeerRestarted {
-        /// The device of this session.
-        device: DeviceId,
+    /// Host side: a handshake frame arrived inside the session (a box restarting on a line
+    /// that stayed up, or an injection). Not fatal: hand it to [`Renewal::feed`].
+    #[error("handshake frame of kind {kind} inside the session")]
+    Handshake {
+        /// The frame's kind byte.
+        kind: u8,
+        /// The frame payload.
+        payload: Vec<u8>,
     },
 }
 
@@ -264,14 +266,7 @@ impl SessionTx {
     /// sent part of a frame, which the receiver then drops as a broken frame).
     pub async fn send(&mut self, message: &Message) -> Result<(), SessionError> {
         let payload = self.sealer.seal(message)?;
-        let mut wire = Vec::with_capacity(payload.len() + payload.len() / 254 + 8);
-        encode_frame(&payload, &mut wire)?;
-        self.link.send(&wire).await?;
-        self.counters.messages_out.fetch_add(1, Ordering::Relaxed);
-        self.counters
-            .bytes_out
-            .fetch_add(wire.len() as u64, Ordering::Relaxed);
-        Ok(())
+        self.send_sealed(&payload).await
     }
 
     /// Sends `Bye` and shuts the link's sending direction.
@@ -295,6 +290,18 @@ impl SessionTx {
         self.counters.clone()
     }
 
+    /// Frames and sends an already sealed payload.
+    async fn send_sealed(&mut self, payload: &[u8]) -> Result<(), SessionError> {
+        let mut wire = Vec::with_capacity(payload.len() + payload.len() / 254 + 8);
+        encode_frame(payload, &mut wire)?;
+        self.link.send(&wire).await?;
+        self.counters.messages_out.fetch_add(1, Ordering::Relaxed);
+        self.counters
+            .bytes_out
+            .fetch_add(wire.len() as u64, Ordering::Relaxed);
+        Ok(())
+    }
+
     /// Sends raw bytes, bypassing sealing and framing (tests and fault injection only).
     #[doc(hidden)]
     pub async fn send_raw(&mut self, bytes: &[u8]) -> Result<(), SessionError> {
@@ -307,6 +314,8 @@ pub struct SessionRx {
     reader: FrameReader,
     opener: Opener,
     device: DeviceId,
+    /// Host side: hand handshake frames back (for [`Renewal`]) instead of dropping them.
+    accepts_handshakes: bool,
 }
 
 impl std::fmt::Debug for SessionRx {
@@ -339,14 +348,12 @@ impl SessionRx {
                     .fetch_add(1, Ordering::Relaxed);
                 Ok(v)
             }
-            Err(AuthError::NotAuthenticated { kind }) if kind == MessageKind::Hello as u8 => {
-                tracing::info!(
-                    device = self.device,
-                    "new Hello inside the session: peer restarted"
-                );
-                Err(SessionError::PeerRestarted {
-                    device: self.device,
-                })
+            Err(AuthError::NotAuthenticated { kind })
+                if self.accepts_handshakes
+                    && (kind == MessageKind::HandshakeInit as u8
+                        || kind == MessageKind::HandshakeFinish as u8) =>
+            {
+                Err(SessionError::Handshake { kind, payload })
             }
             Err(e) => {
                 self.reader.counters.count_rejection(&e);
@@ -372,15 +379,54 @@ impl SessionRx {
     }
 }
 
-/// Gives the link back from a session's halves (after [`SessionError::PeerRestarted`] on a
-/// serial line, to run [`host_handshake`] again on the same port). Bytes of a partly
-/// received frame are discarded.
-pub fn into_link(tx: SessionTx, rx: SessionRx) -> Link {
-    Link {
-        tx: tx.link,
-        rx: rx.reader.link,
+/// What a box holds: its own static secret and the host's public key. Nothing in it lets the
+/// box pass for another box or for the host.
+#[derive(Debug, Clone)]
+pub struct BoxKeys {
+    /// This box's static secret (its key file).
+    pub secret: SecretKey,
+    /// The host's static public key.
+    pub host: PublicKey,
+}
+
+/// The host's view of enrolled box keys, asked at every handshake and again during a
+/// session (revocation, the end of a rotation's grace period).
+pub trait Registry: Send + Sync {
+    /// The device `key` is enrolled for and accepted now; `None` if unknown, revoked or past
+    /// its grace period.
+    fn device_for(&self, key: &PublicKey) -> Option<DeviceId>;
+}
+
+impl Registry for std::collections::HashMap<PublicKey, DeviceId> {
+    fn device_for(&self, key: &PublicKey) -> Option<DeviceId> {
+        self.get(key).copied()
     }
 }
+
+impl Registry for std::collections::BTreeMap<PublicKey, DeviceId> {
+    fn device_for(&self, key: &PublicKey) -> Option<DeviceId> {
+        self.get(key).copied()
+    }
+}
+
+/// What the host holds: its static secret and the registry of box keys.
+#[derive(Clone)]
+pub struct HostKeys {
+    /// The host's static secret (its key file).
+    pub secret: SecretKey,
+    /// Enrolled box keys.
+    pub registry: Arc<dyn Registry>,
+}
+
+impl std::fmt::Debug for HostKeys {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "HostKeys(host {})", self.secret.public())
+    }
+}
+
+/// The one reason every refusal gives (nothing about whether a device id exists).
+pub const DENIED_REASON: &str =
+    "this box's key is not enrolled for the device it claims, or was revoked";
 
 /// An established session on the box side.
 #[derive(Debug)]
@@ -406,70 +452,79 @@ pub struct HostSession {
     pub rx: SessionRx,
     /// The authenticated device.
     pub device: DeviceId,
+    /// The static key the box proved (check it against the registry during the session).
+    pub box_key: PublicKey,
 }
 
-async fn send_plain(
-    link: &mut LinkTx,
-    message: &Message,
-    device: DeviceId,
-) -> Result<Vec<u8>, SessionError> {
-    let payload = encode_plain(message, device, 0)?;
+async fn send_plain(link: &mut LinkTx, message: &Message) -> Result<(), SessionError> {
+    // Handshake frames name no device: the box's identity is only in the encrypted Hello.
+    let payload = encode_plain(message, 0, 0)?;
     let mut wire = Vec::new();
     encode_frame(&payload, &mut wire)?;
     link.send(&wire).await?;
-    Ok(payload)
+    Ok(())
 }
 
-/// Next handshake payload with a readable header. Authenticated frames other than Welcome
-/// are leftovers of a previous session on the same line (a serial link survives a box
-/// restart) and are skipped; Welcome is returned raw for the caller to open.
-async fn next_handshake(reader: &mut FrameReader) -> Result<(Vec<u8>, Header), SessionError> {
-    loop {
-        let payload = reader.next_payload().await?;
-        match Header::decode(&payload) {
-            Ok((header, _))
-                if kind_is_authenticated(header.kind)
-                    && header.kind != MessageKind::Welcome as u8 =>
-            {
-                tracing::debug!(
-                    kind = header.kind,
-                    "skipping a stale session frame during the handshake"
-                )
-            }
-            Ok((header, _)) => return Ok((payload, header)),
-            Err(e) => tracing::debug!(error = %e, "dropping undecodable handshake frame"),
+/// The body of the plain handshake frame `payload` if it is of `kind`; `None` (logged) for
+/// anything else: stale frames of a previous session, injections, a protocol-2 peer.
+fn handshake_body(payload: &[u8], kind: MessageKind) -> Option<Vec<u8>> {
+    match decode_plain(payload) {
+        Ok((_, Message::HandshakeInit(m))) if kind == MessageKind::HandshakeInit => Some(m.noise),
+        Ok((_, Message::HandshakeResponse(m))) if kind == MessageKind::HandshakeResponse => {
+            Some(m.noise)
+        }
+        Ok((_, Message::HandshakeFinish(m))) if kind == MessageKind::HandshakeFinish => {
+            Some(m.noise)
+        }
+        Ok((h, _)) => {
+            tracing::debug!(kind = h.kind, want = ?kind, "skipping a frame during the handshake");
+            None
+        }
+        Err(EnvelopeError::UnsupportedVersion { version, .. }) => {
+            tracing::warn!(
+                version,
+                "a peer speaking protocol {version} (shared-key handshake) tried to connect: \
+                 update it to protocol 3 and enrol its key"
+            );
+            None
+        }
+        Err(e) => {
+            tracing::debug!(error = %e, "dropping an undecodable frame during the handshake");
+            None
         }
     }
 }
 
-/// Box side: sends `hello`, answers the challenge with a proof of `key`, verifies the host's
-/// Welcome. Gives up after [`HANDSHAKE_TIMEOUT`].
+/// Box side: Noise XK towards the host's key, the Hello inside the last message, then the
+/// host's sealed Welcome (or Denied). Unsealed frames, forged responses and anything that
+/// does not verify are skipped, never fatal: only the time limit ends a handshake that the
+/// host does not complete. Gives up after [`HANDSHAKE_TIMEOUT`].
 pub async fn edge_handshake(
     link: Link,
-    key: &DeviceKey,
+    keys: &BoxKeys,
     hello: &Hello,
     clock: &SharedClock,
 ) -> Result<EdgeSession, SessionError> {
-    edge_handshake_with_timeout(link, key, hello, clock, HANDSHAKE_TIMEOUT).await
+    edge_handshake_with_timeout(link, keys, hello, clock, HANDSHAKE_TIMEOUT).await
 }
 
 /// [`edge_handshake`] with an explicit time limit.
 pub async fn edge_handshake_with_timeout(
     link: Link,
-    key: &DeviceKey,
+    keys: &BoxKeys,
     hello: &Hello,
     clock: &SharedClock,
     timeout: Duration,
 ) -> Result<EdgeSession, SessionError> {
     let peer = link.peer().to_string();
-    tokio::time::timeout(timeout, edge_handshake_inner(link, key, hello, clock))
+    tokio::time::timeout(timeout, edge_handshake_inner(link, keys, hello, clock))
         .await
         .unwrap_or(Err(SessionError::Timeout { peer, timeout }))
 }
 
 async fn edge_handshake_inner(
     link: Link,
-    key: &DeviceKey,
+    keys: &BoxKeys,
     hello: &Hello,
     clock: &SharedClock,
 ) -> Result<EdgeSession, SessionError> {
@@ -477,59 +532,49 @@ async fn edge_handshake_inner(
     let (mut tx, rx) = link.split();
     let counters = Arc::new(SessionCounters::default());
     let mut reader = FrameReader::new(rx, counters.clone());
-    let hello_payload = send_plain(&mut tx, &Message::Hello(hello.clone()), device).await?;
-
-    let (payload, header) = next_handshake(&mut reader).await?;
-    let host_nonce = match decode_plain(&payload) {
-        Ok((_, Message::Challenge(Challenge { host_nonce }))) => host_nonce,
-        Ok((_, Message::Refused(Refused { reason }))) => {
-            return Err(SessionError::Refused { reason })
-        }
-        _ => {
-            return Err(SessionError::Unexpected {
-                expected: "Challenge",
-                got: header.kind,
-            })
-        }
-    };
-    let edge_nonce = random_nonce();
-    let transcript = Transcript::new(&hello_payload, host_nonce, edge_nonce);
-    let proof = Proof {
-        edge_nonce,
-        mac: transcript.edge_proof(key),
-    };
-    send_plain(&mut tx, &Message::Proof(proof), device).await?;
-    let keys = transcript.session_keys(key);
-    let mut opener = Opener::new(keys.host_to_edge, device);
-
-    let (payload, header) = next_handshake(&mut reader).await?;
-    if header.kind == MessageKind::Refused as u8 {
-        if let Ok((_, Message::Refused(Refused { reason }))) = decode_plain(&payload) {
-            return Err(SessionError::Refused { reason });
+    let (mut initiator, init) = Initiator::start(&keys.secret, &keys.host)?;
+    send_plain(&mut tx, &Message::HandshakeInit(NoiseMessage { noise: init })).await?;
+    loop {
+        let payload = reader.next_payload().await?;
+        let Some(response) = handshake_body(&payload, MessageKind::HandshakeResponse) else {
+            counters.other_rejected.fetch_add(1, Ordering::Relaxed);
+            continue;
+        };
+        match initiator.read_response(&response) {
+            Ok(()) => break,
+            Err(e) => {
+                counters.bad_tags.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(device, error = %e, "a handshake response that does not verify (not our host, or forged): skipped");
+            }
         }
     }
-    if header.kind != MessageKind::Welcome as u8 {
-        return Err(SessionError::Unexpected {
-            expected: "Welcome",
-            got: header.kind,
-        });
-    }
-    let welcome = match opener.open(&payload) {
-        Ok((_, Message::Welcome(w))) => w,
-        Ok((h, _)) => {
-            return Err(SessionError::Unexpected {
-                expected: "Welcome",
-                got: h.kind,
-            })
+    let mut hello_body = Vec::with_capacity(256);
+    Message::Hello(hello.clone()).encode_body(&mut hello_body)?;
+    let (finish, session_keys) = initiator.finish(&hello_body)?;
+    send_plain(&mut tx, &Message::HandshakeFinish(NoiseMessage { noise: finish })).await?;
+    let mut opener = Opener::new(session_keys.host_to_edge, device);
+    let welcome = loop {
+        let payload = reader.next_payload().await?;
+        match opener.open(&payload) {
+            Ok((_, Message::Welcome(w))) => break w,
+            Ok((_, Message::Denied(d))) => return Err(SessionError::Denied { reason: d.reason }),
+            Ok((h, _)) => {
+                return Err(SessionError::Unexpected {
+                    expected: "Welcome",
+                    got: h.kind,
+                })
+            }
+            Err(e) => {
+                counters.count_rejection(&e);
+                tracing::debug!(device, error = %e, "skipping a frame while waiting for Welcome");
+            }
         }
-        Err(AuthError::BadTag { .. }) => return Err(SessionError::HostNotAuthentic { device }),
-        Err(e) => return Err(SessionError::Rejected(e)),
     };
     counters.messages_in.fetch_add(1, Ordering::Relaxed);
     Ok(EdgeSession {
         tx: SessionTx {
             link: tx,
-            sealer: Sealer::new(keys.edge_to_host, device),
+            sealer: Sealer::new(session_keys.edge_to_host, device),
             device,
             counters: counters.clone(),
         },
@@ -537,6 +582,7 @@ async fn edge_handshake_inner(
             reader,
             opener,
             device,
+            accepts_handshakes: false,
         },
         last_acked_seq: welcome.last_acked_seq,
         host_time_us: welcome.host_time_us,
@@ -544,12 +590,14 @@ async fn edge_handshake_inner(
     })
 }
 
-/// Host side: reads Hello, challenges, checks the proof against `keys`, answers Welcome with
-/// `last_acked_seq(device)` (the resume point) or Refused. Refusals are logged (warn) with
-/// the device id. Gives up after [`HANDSHAKE_TIMEOUT`].
-pub async fn host_handshake<K: KeyStore + ?Sized>(
+/// Host side: answers a box's Noise handshake with the host key, looks the proven box key up
+/// in the registry and answers with a sealed Welcome carrying `last_acked_seq(device)` (the
+/// resume point) or a sealed, generic Denied. A newer `HandshakeInit` restarts the pending
+/// handshake; frames that do not verify are skipped. Failures are logged (warn) with the
+/// claimed device id and the key's fingerprint. Gives up after [`HANDSHAKE_TIMEOUT`].
+pub async fn host_handshake(
     link: Link,
-    keys: &K,
+    keys: &HostKeys,
     last_acked_seq: impl FnOnce(DeviceId) -> Option<u64>,
     clock: &SharedClock,
 ) -> Result<(Hello, HostSession), SessionError> {
@@ -557,9 +605,9 @@ pub async fn host_handshake<K: KeyStore + ?Sized>(
 }
 
 /// [`host_handshake`] with an explicit time limit.
-pub async fn host_handshake_with_timeout<K: KeyStore + ?Sized>(
+pub async fn host_handshake_with_timeout(
     link: Link,
-    keys: &K,
+    keys: &HostKeys,
     last_acked_seq: impl FnOnce(DeviceId) -> Option<u64>,
     clock: &SharedClock,
     timeout: Duration,
@@ -576,8 +624,8 @@ pub async fn host_handshake_with_timeout<K: KeyStore + ?Sized>(
     }));
     if let Err(e) = &result {
         match e {
-            SessionError::UnknownDevice { device } | SessionError::BadProof { device } => {
-                tracing::warn!(device = *device, peer = %peer, error = %e, "refused device")
+            SessionError::NotEnrolled { claimed, key } => {
+                tracing::warn!(device = *claimed, key = %key, peer = %peer, "refused box")
             }
             _ => tracing::warn!(peer = %peer, error = %e, "handshake failed"),
         }
@@ -585,95 +633,112 @@ pub async fn host_handshake_with_timeout<K: KeyStore + ?Sized>(
     result
 }
 
-async fn host_handshake_inner<K: KeyStore + ?Sized>(
-    link: Link,
-    keys: &K,
-    last_acked_seq: impl FnOnce(DeviceId) -> Option<u64>,
-    clock: &SharedClock,
-) -> Result<(Hello, HostSession), SessionError> {
-    let (mut tx, rx) = link.split();
-    let counters = Arc::new(SessionCounters::default());
-    let mut reader = FrameReader::new(rx, counters.clone());
-
-    let (hello_payload, header) = next_handshake(&mut reader).await?;
-    let hello = match decode_plain(&hello_payload) {
-        Ok((_, Message::Hello(h))) => h,
-        _ => {
+/// Decodes the Hello of a completed handshake and checks the registry: the sealers of the
+/// new session, or `NotEnrolled` after sending the sealed Denied.
+async fn accept(
+    done: Completed,
+    tx: &mut LinkTx,
+    keys: &HostKeys,
+    counters: &Arc<SessionCounters>,
+) -> Result<(Hello, Sealer, Opener), SessionError> {
+    let hello = match Message::decode_body(MessageKind::Hello, &done.hello)? {
+        Message::Hello(h) => h,
+        other => {
             return Err(SessionError::Unexpected {
                 expected: "Hello",
-                got: header.kind,
+                got: other.kind() as u8,
             })
         }
     };
     let device = hello.device;
-    let refuse = |reason: String| Message::Refused(Refused { reason });
-    if header.device != device {
-        send_plain(
-            &mut tx,
-            &refuse("header device differs from Hello".into()),
-            device,
-        )
-        .await?;
-        return Err(SessionError::Unexpected {
-            expected: "Hello of the header's device",
-            got: header.kind,
+    let mut sealer = Sealer::new(done.keys.host_to_edge, device);
+    let opener = Opener::new(done.keys.edge_to_host, device);
+    if keys.registry.device_for(&done.remote) != Some(device) {
+        let denied = Message::Denied(Denied {
+            reason: DENIED_REASON.into(),
+        });
+        let payload = sealer.seal(&denied)?;
+        let mut wire = Vec::new();
+        encode_frame(&payload, &mut wire)?;
+        tx.send(&wire).await?;
+        counters.messages_out.fetch_add(1, Ordering::Relaxed);
+        return Err(SessionError::NotEnrolled {
+            claimed: device,
+            key: done.remote.fingerprint(),
         });
     }
-    let Some(key) = keys.key_for(device) else {
-        send_plain(&mut tx, &refuse(format!("unknown device {device}")), device).await?;
-        return Err(SessionError::UnknownDevice { device });
-    };
-    let host_nonce = random_nonce();
-    send_plain(
-        &mut tx,
-        &Message::Challenge(Challenge { host_nonce }),
-        device,
-    )
-    .await?;
-
-    let (payload, header) = next_handshake(&mut reader).await?;
-    let proof = match decode_plain(&payload) {
-        Ok((_, Message::Proof(p))) => p,
-        _ => {
-            return Err(SessionError::Unexpected {
-                expected: "Proof",
-                got: header.kind,
-            })
-        }
-    };
-    let transcript = Transcript::new(&hello_payload, host_nonce, proof.edge_nonce);
-    if !transcript.verify_edge_proof(&key, &proof.mac) {
-        send_plain(
-            &mut tx,
-            &refuse(format!("device {device}: key proof failed")),
-            device,
-        )
-        .await?;
-        return Err(SessionError::BadProof { device });
-    }
-    let session_keys = transcript.session_keys(&key);
-    let mut session_tx = SessionTx {
-        link: tx,
-        sealer: Sealer::new(session_keys.host_to_edge, device),
-        device,
-        counters: counters.clone(),
-    };
-    let welcome = Welcome {
-        last_acked_seq: last_acked_seq(device),
-        host_time_us: clock.now_us(),
-    };
-    session_tx.send(&Message::Welcome(welcome)).await?;
-    if hello.protocol_version != PROTOCOL_VERSION {
+    if hello.protocol_version != crate::PROTOCOL_VERSION {
         tracing::info!(
             device,
             version = hello.protocol_version,
             "device speaks another protocol version"
         );
     }
+    Ok((hello, sealer, opener))
+}
+
+async fn host_handshake_inner(
+    link: Link,
+    keys: &HostKeys,
+    last_acked_seq: impl FnOnce(DeviceId) -> Option<u64>,
+    clock: &SharedClock,
+) -> Result<(Hello, HostSession), SessionError> {
+    let (mut tx, rx) = link.split();
+    let counters = Arc::new(SessionCounters::default());
+    let mut reader = FrameReader::new(rx, counters.clone());
+    let mut pending: Option<Responder> = None;
+    let done = loop {
+        let payload = reader.next_payload().await?;
+        if let Some(init) = handshake_body(&payload, MessageKind::HandshakeInit) {
+            match Responder::start(&keys.secret, &init) {
+                Ok((responder, response)) => {
+                    send_plain(&mut tx, &Message::HandshakeResponse(NoiseMessage { noise: response }))
+                        .await?;
+                    pending = Some(responder);
+                }
+                Err(e) => {
+                    counters.bad_tags.fetch_add(1, Ordering::Relaxed);
+                    tracing::debug!(error = %e, "a handshake init that does not verify: skipped");
+                }
+            }
+            continue;
+        }
+        let Some(responder) = pending.as_mut() else {
+            counters.other_rejected.fetch_add(1, Ordering::Relaxed);
+            continue;
+        };
+        let Some(finish) = handshake_body(&payload, MessageKind::HandshakeFinish) else {
+            counters.other_rejected.fetch_add(1, Ordering::Relaxed);
+            continue;
+        };
+        match responder.finish(&finish) {
+            Ok(done) => break done,
+            Err(e) => {
+                counters.bad_tags.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!(error = %e, "a handshake finish that does not verify: skipped");
+            }
+        }
+    };
+    let box_key = done.remote;
+    let (hello, mut sealer, opener) = accept(done, &mut tx, keys, &counters).await?;
+    let device = hello.device;
+    let welcome = Message::Welcome(Welcome {
+        last_acked_seq: last_acked_seq(device),
+        host_time_us: clock.now_us(),
+    });
+    let payload = sealer.seal(&welcome)?;
+    let mut session_tx = SessionTx {
+        link: tx,
+        sealer,
+        device,
+        counters: counters.clone(),
+    };
+    session_tx.send_sealed(&payload).await?;
     let rx = SessionRx {
         reader,
-        opener: Opener::new(session_keys.edge_to_host, device),
+        opener,
         device,
+        accepts_handshakes: true,
     };
     Ok((
         hello,
@@ -681,6 +746,73 @@ async fn host_handshake_inner<K: KeyStore + ?Sized>(
             tx: session_tx,
             rx,
             device,
+            box_key,
         },
     ))
+}
+
+/// A handshake run inside an established host session, on the same link: a box that
+/// restarted on a serial line (which stays up) handshakes again. The old session goes on
+/// until the new handshake completes and the registry accepts its key; then the halves are
+/// switched to the new keys (and possibly another device) in place.
+#[derive(Debug, Default)]
+pub struct Renewal {
+    pending: Option<Responder>,
+}
+
+/// A completed renewal: the session now belongs to this Hello's device and key.
+#[derive(Debug)]
+pub struct Renewed {
+    /// The new Hello.
+    pub hello: Hello,
+    /// The key the box proved.
+    pub box_key: PublicKey,
+}
+
+impl Renewal {
+    /// Feeds one handshake frame from [`SessionError::Handshake`]. `Ok(None)`: more to come;
+    /// `Ok(Some(..))`: the session was switched (Welcome sent under the new keys); `Err`:
+    /// this attempt failed (logged by the caller), the old session is untouched.
+    pub async fn feed(
+        &mut self,
+        payload: &[u8],
+        tx: &mut SessionTx,
+        rx: &mut SessionRx,
+        keys: &HostKeys,
+        last_acked_seq: impl FnOnce(DeviceId) -> Option<u64>,
+        clock: &SharedClock,
+    ) -> Result<Option<Renewed>, SessionError> {
+        if let Some(init) = handshake_body(payload, MessageKind::HandshakeInit) {
+            let (responder, response) = Responder::start(&keys.secret, &init)?;
+            send_plain(
+                &mut tx.link,
+                &Message::HandshakeResponse(NoiseMessage { noise: response }),
+            )
+            .await?;
+            self.pending = Some(responder);
+            return Ok(None);
+        }
+        let Some(finish) = handshake_body(payload, MessageKind::HandshakeFinish) else {
+            return Ok(None);
+        };
+        let Some(responder) = self.pending.as_mut() else {
+            return Ok(None);
+        };
+        let done = responder.finish(&finish)?;
+        self.pending = None;
+        let box_key = done.remote;
+        let (hello, mut sealer, opener) = accept(done, &mut tx.link, keys, &tx.counters).await?;
+        let device = hello.device;
+        let welcome = Message::Welcome(Welcome {
+            last_acked_seq: last_acked_seq(device),
+            host_time_us: clock.now_us(),
+        });
+        let sealed = sealer.seal(&welcome)?;
+        tx.sealer = sealer;
+        tx.device = device;
+        rx.opener = opener;
+        rx.device = device;
+        tx.send_sealed(&sealed).await?;
+        Ok(Some(Renewed { hello, box_key }))
+    }
 }

@@ -60,13 +60,20 @@ fn v2_payload<T: Serialize>(
     payload
 }
 
-/// Appends a tag as the newer peer's sealer would (same rule: HMAC over header ‖ body).
+/// Seals the body as the newer peer's sealer would (same rule: ChaCha20-Poly1305 with the
+/// header's counter as nonce and the header as associated data).
 fn tag_with(key: [u8; 32], payload: &mut Vec<u8>) {
-    use hmac::{Hmac, Mac};
-    let mut mac = <Hmac<sha2::Sha256> as Mac>::new_from_slice(&key).unwrap();
-    mac.update(payload);
-    let tag = mac.finalize().into_bytes();
-    payload.extend_from_slice(&tag[..protocol::auth::TAG_LEN]);
+    use chacha20poly1305::aead::{AeadInOut, KeyInit};
+    let (header, _) = Header::decode(payload).unwrap();
+    let header_len = postcard::to_allocvec(&header).unwrap().len();
+    let mut nonce = [0u8; 12];
+    nonce[4..].copy_from_slice(&header.counter.to_le_bytes());
+    let cipher = chacha20poly1305::ChaCha20Poly1305::new(&key.into());
+    let (head, body) = payload.split_at_mut(header_len);
+    let tag = cipher
+        .encrypt_inout_detached(&nonce.into(), head, body.into())
+        .unwrap();
+    payload.extend_from_slice(tag.as_slice());
 }
 
 #[test]

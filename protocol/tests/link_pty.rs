@@ -5,7 +5,6 @@
 
 mod common;
 
-use std::collections::HashMap;
 use std::fs::File;
 use std::io::Write;
 use std::os::fd::OwnedFd;
@@ -35,7 +34,7 @@ fn host_link(master: OwnedFd) -> Link {
 #[tokio::test]
 async fn serial_session_survives_line_noise() {
     let (master, slave, slave_path) = raw_pty();
-    let keys = HashMap::from([(3u16, common::key(3))]);
+    let keys = common::host_keys(1, &[(3, 3)]);
     let host = tokio::spawn(async move {
         let (hello, mut session) =
             host_handshake(host_link(master), &keys, |_| Some(0), &common::clock())
@@ -66,7 +65,7 @@ async fn serial_session_survives_line_noise() {
     });
 
     let link = Link::open_serial(&slave_path, 115_200).unwrap();
-    let session = edge_handshake(link, &common::key(3), &common::hello(3), &common::clock())
+    let session = edge_handshake(link, &common::box_keys(3, 1), &common::hello(3), &common::clock())
         .await
         .unwrap();
     assert_eq!(session.last_acked_seq, Some(0));
@@ -110,56 +109,66 @@ async fn serial_wrong_key_is_refused() {
     // raises POLLHUP on the slave, and serialport then reports BrokenPipe even with the
     // refusal still unread (a real serial line has no hang-up).
     let _master_alive = master.try_clone().unwrap();
-    let keys = HashMap::from([(3u16, common::key(3))]);
+    let keys = common::host_keys(1, &[(3, 3)]);
     let host = tokio::spawn(async move {
         host_handshake(host_link(master), &keys, |_| None, &common::clock())
             .await
             .map(|_| ())
     });
     let link = Link::open_serial(&slave_path, 115_200).unwrap();
-    let edge = edge_handshake(link, &common::key(4), &common::hello(3), &common::clock()).await;
+    let edge =
+        edge_handshake(link, &common::box_keys(4, 1), &common::hello(3), &common::clock()).await;
     drop(_master_alive);
     assert!(
-        matches!(edge, Err(SessionError::Refused { .. })),
+        matches!(edge, Err(SessionError::Denied { .. })),
         "{edge:?}"
     );
     assert!(matches!(
         host.await.unwrap(),
-        Err(SessionError::BadProof { device: 3 })
+        Err(SessionError::NotEnrolled { claimed: 3, .. })
     ));
 }
 
-/// A box restarts on a serial line that stays up: the host sees its new Hello inside the old
-/// session, gets the link back, handshakes again; the box's retry gets through.
+/// A box restarts on a serial line that stays up: the host sees its new handshake inside the
+/// old session, runs it beside the session (a [`Renewal`]) and switches to the new keys when
+/// it completes; the box's retry gets through and nothing is lost.
 #[tokio::test]
 async fn box_restart_on_the_same_serial_line_is_rehandshaked() {
-    use protocol::session::{edge_handshake_with_timeout, into_link};
+    use protocol::session::{edge_handshake_with_timeout, Renewal};
     use std::time::Duration;
     let (master, _slave, slave_path) = raw_pty();
-    let keys = HashMap::from([(3u16, common::key(3))]);
+    let keys = common::host_keys(1, &[(3, 3)]);
     let host = tokio::spawn(async move {
-        let mut link = host_link(master);
-        let mut sessions = 0;
+        let link = host_link(master);
         let mut seqs = Vec::new();
+        let (_, session) = host_handshake(link, &keys, |_| None, &common::clock())
+            .await
+            .unwrap();
+        let mut sessions = 1;
+        let (mut tx, mut rx) = (session.tx, session.rx);
+        let mut renewal = Renewal::default();
         loop {
-            let (_, session) =
-                match host_handshake(link, &keys, |_| seqs_last(&seqs), &common::clock()).await {
-                    Ok(ok) => ok,
-                    Err(e) => panic!("host handshake: {e}"),
-                };
-            sessions += 1;
-            let (tx, mut rx) = (session.tx, session.rx);
-            loop {
-                match rx.recv().await {
-                    Ok(Message::FrameReport(r)) => seqs.push(r.seq),
-                    Ok(Message::Bye(_)) => return (sessions, seqs),
-                    Ok(other) => panic!("unexpected {other:?}"),
-                    Err(SessionError::PeerRestarted { device: 3 }) => break,
-                    Err(e) if e.is_frame_rejection() => {}
-                    Err(e) => panic!("host: {e}"),
+            match rx.recv().await {
+                Ok(Message::FrameReport(r)) => seqs.push(r.seq),
+                Ok(Message::Bye(_)) => return (sessions, seqs),
+                Ok(other) => panic!("unexpected {other:?}"),
+                Err(SessionError::Handshake { payload, .. }) => {
+                    let last = seqs_last(&seqs);
+                    match renewal
+                        .feed(&payload, &mut tx, &mut rx, &keys, |_| last, &common::clock())
+                        .await
+                    {
+                        Ok(Some(renewed)) => {
+                            assert_eq!(renewed.hello.device, 3);
+                            sessions += 1;
+                        }
+                        Ok(None) => {}
+                        Err(e) => panic!("renewal: {e}"),
+                    }
                 }
+                Err(e) if e.is_frame_rejection() => {}
+                Err(e) => panic!("host: {e}"),
             }
-            link = into_link(tx, rx);
         }
     });
     fn seqs_last(seqs: &[u64]) -> Option<u64> {
@@ -168,7 +177,7 @@ async fn box_restart_on_the_same_serial_line_is_rehandshaked() {
 
     // First life of the box.
     let link = Link::open_serial(&slave_path, 115_200).unwrap();
-    let session = edge_handshake(link, &common::key(3), &common::hello(3), &common::clock())
+    let session = edge_handshake(link, &common::box_keys(3, 1), &common::hello(3), &common::clock())
         .await
         .unwrap();
     let mut tx = session.tx;
@@ -195,7 +204,7 @@ async fn box_restart_on_the_same_serial_line_is_rehandshaked() {
         let timeout = Duration::from_millis(300);
         match edge_handshake_with_timeout(
             link,
-            &common::key(3),
+            &common::box_keys(3, 1),
             &common::hello(3),
             &common::clock(),
             timeout,

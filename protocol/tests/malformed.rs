@@ -83,7 +83,7 @@ fn valid_crc_but_garbage_payload_is_a_header_or_body_error() {
     ));
     // A Vec length claiming far more elements than bytes follow: an error, no huge allocation.
     let header = Header {
-        version: 1,
+        version: PROTOCOL_VERSION,
         kind: MessageKind::FrameReport as u8,
         device: 2,
         counter: 0,
@@ -122,7 +122,7 @@ fn authenticated_kinds_without_a_tag_or_with_a_short_one_are_rejected() {
         Err(AuthError::BadTag { .. }) | Err(AuthError::TooShort { .. })
     ));
     let header_only = postcard::to_allocvec(&Header {
-        version: 1,
+        version: PROTOCOL_VERSION,
         kind: MessageKind::Ack as u8,
         device: 2,
         counter: 1,

@@ -1,4 +1,4 @@
-//! Camera boxes (`[[devices]]`): id, name, key, the link the box connects over, its edge
+//! Camera boxes (`[[devices]]`): id, name, the link the box connects over, its edge
 //! pipeline settings, and the calibration and pose of its two cameras.
 //!
 //! Each camera takes its eleven intrinsics (`width, height, fx, fy, cx, cy, k1, k2, p1, p2,
@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use geometry::transform::site_from_camera_ypr;
 use geometry::{Camera, Distortion, Intrinsics, Iso3};
-use protocol::{CameraCalibration, DeviceId, DeviceKey, Pose};
+use protocol::{CameraCalibration, DeviceId, Pose};
 use serde::Deserialize;
 
 use crate::SiteError;
@@ -27,8 +27,6 @@ pub struct DeviceConfig {
     pub id: DeviceId,
     /// Human name, e.g. `box-north` (unique).
     pub name: String,
-    /// The 32-byte key shared by this box and the host (`key_hex` in the file).
-    pub key: DeviceKey,
     /// How the box reaches the host.
     pub link: LinkConfig,
     /// The visible-light camera.
@@ -131,11 +129,6 @@ pub fn pose_from_iso(iso: &Iso3) -> Pose {
 }
 
 impl DeviceConfig {
-    /// The device key.
-    pub fn key(&self) -> &DeviceKey {
-        &self.key
-    }
-
     /// The RGB camera model.
     pub fn rgb_camera(&self) -> Camera {
         self.rgb.camera
@@ -182,18 +175,13 @@ impl DeviceConfig {
 pub(crate) struct RawDevice {
     id: DeviceId,
     name: String,
-    #[serde(deserialize_with = "key_from_hex")]
-    key_hex: DeviceKey,
+    /// Protocol 2's shared key: refused with a pointer to `host keys enrol`.
+    key_hex: Option<String>,
     link: RawLink,
     rgb: RawCamera,
     ir: RawCamera,
     #[serde(default)]
     edge: crate::edge::EdgeSettings,
-}
-
-fn key_from_hex<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<DeviceKey, D::Error> {
-    let text = String::deserialize(deserializer)?;
-    DeviceKey::from_hex(&text).map_err(serde::de::Error::custom)
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -293,6 +281,15 @@ impl RawDevice {
             field: format!("{field}.{sub}"),
             message,
         };
+        if self.key_hex.is_some() {
+            return Err(invalid(
+                "key_hex",
+                "shared device keys are gone since protocol 3: delete key_hex and enrol the \
+                 box with `host keys enrol` (its secret goes in its own key file, the host \
+                 keeps only its public key in the registry named by [keys])"
+                    .into(),
+            ));
+        }
         let link = match (self.link.tcp, self.link.serial, self.link.baud) {
             (Some(addr), None, None) => LinkConfig::Tcp { addr },
             (None, Some(path), baud) => LinkConfig::Serial {
@@ -320,7 +317,6 @@ impl RawDevice {
         Ok(DeviceConfig {
             id: self.id,
             name: self.name,
-            key: self.key_hex,
             link,
             rgb,
             ir,

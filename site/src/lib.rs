@@ -1,5 +1,6 @@
 //! The site model: one TOML file (`site.toml`) that the host reads and that gives each edge
-//! its part — site origin, devices with their keys, links and cameras, zones, edge settings
+//! its part — site origin, devices with their links and cameras (no secrets: [`keys`] names
+//! the host's key file and the device registry), zones, edge settings
 //! and the CO2 inputs (design segments, machinery kinds, factor overrides), and the design
 //! model (`[design]`: IFC path, model -> site frame, plain elements, item mapping; the types
 //! come from the `design` crate, the IFC path is resolved relative to the site file).
@@ -14,10 +15,11 @@
 
 pub mod devices;
 pub mod edge;
+pub mod keys;
 pub mod terrain;
 pub mod zones;
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
@@ -102,6 +104,8 @@ pub struct SiteConfig {
     /// The design model inputs (`[design]`), with `ifc` made relative to the working
     /// directory (joined to the site file's folder); `None` when the section is absent.
     pub design: Option<design::DesignConfig>,
+    /// Where the host's key file and the device registry are (`[keys]`).
+    pub keys: keys::KeysConfig,
     /// The file this was loaded from (for messages), or the name given to `from_str`.
     pub source: PathBuf,
 }
@@ -123,6 +127,8 @@ struct RawSite {
     terrain: terrain::TerrainSpec,
     #[serde(default)]
     design: Option<design::DesignConfig>,
+    #[serde(default)]
+    keys: keys::RawKeys,
 }
 
 /// Identity and geodetic origin of the site frame (ENU, metres, z up).
@@ -228,6 +234,7 @@ impl SiteConfig {
             co2: raw.co2,
             terrain,
             design,
+            keys: raw.keys.resolve(base_dir),
             source: file.to_path_buf(),
         })
     }
@@ -240,11 +247,6 @@ impl SiteConfig {
     /// The device named `name`.
     pub fn device_by_name(&self, name: &str) -> Option<&DeviceConfig> {
         self.devices.iter().find(|d| d.name == name)
-    }
-
-    /// All device keys, as the host's key store (`protocol::KeyStore` is implemented for it).
-    pub fn keys(&self) -> BTreeMap<protocol::DeviceId, protocol::DeviceKey> {
-        self.devices.iter().map(|d| (d.id, d.key.clone())).collect()
     }
 }
 

@@ -190,16 +190,19 @@ pub fn config() -> impl Strategy<Value = Config> {
 pub fn message() -> impl Strategy<Value = Message> {
     prop_oneof![
         hello().prop_map(Message::Hello),
-        any::<[u8; 32]>().prop_map(|host_nonce| Message::Challenge(Challenge { host_nonce })),
-        (any::<[u8; 32]>(), any::<[u8; 32]>())
-            .prop_map(|(edge_nonce, mac)| Message::Proof(Proof { edge_nonce, mac })),
+        proptest::collection::vec(any::<u8>(), 0..120)
+            .prop_map(|noise| Message::HandshakeInit(NoiseMessage { noise })),
+        proptest::collection::vec(any::<u8>(), 0..120)
+            .prop_map(|noise| Message::HandshakeResponse(NoiseMessage { noise })),
+        proptest::collection::vec(any::<u8>(), 0..200)
+            .prop_map(|noise| Message::HandshakeFinish(NoiseMessage { noise })),
         (proptest::option::of(any::<u64>()), any::<u64>()).prop_map(
             |(last_acked_seq, host_time_us)| Message::Welcome(Welcome {
                 last_acked_seq,
                 host_time_us
             })
         ),
-        ".{0,40}".prop_map(|reason| Message::Refused(Refused { reason })),
+        ".{0,40}".prop_map(|reason| Message::Denied(Denied { reason })),
         report().prop_map(Message::FrameReport),
         health().prop_map(Message::Health),
         (any::<u64>(), any::<u64>())

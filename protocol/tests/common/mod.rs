@@ -9,9 +9,29 @@ use std::sync::Arc;
 use protocol::time::{SharedClock, SystemClock};
 use protocol::*;
 
-/// The test device's key.
-pub fn key(byte: u8) -> DeviceKey {
-    DeviceKey::from_bytes([byte; 32])
+/// A box or host secret made of one repeated byte.
+pub fn secret(byte: u8) -> SecretKey {
+    SecretKey::from_bytes([byte; 32])
+}
+
+/// The host's keys with `boxes` (secret byte, device) enrolled.
+pub fn host_keys(host: u8, boxes: &[(u8, DeviceId)]) -> protocol::session::HostKeys {
+    let registry: std::collections::HashMap<PublicKey, DeviceId> = boxes
+        .iter()
+        .map(|&(b, d)| (secret(b).public(), d))
+        .collect();
+    protocol::session::HostKeys {
+        secret: secret(host),
+        registry: Arc::new(registry),
+    }
+}
+
+/// What box `byte` holds, towards host `host`.
+pub fn box_keys(byte: u8, host: u8) -> protocol::session::BoxKeys {
+    protocol::session::BoxKeys {
+        secret: secret(byte),
+        host: secret(host).public(),
+    }
 }
 
 /// The wall clock as a shared clock.
