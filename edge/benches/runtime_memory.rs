@@ -8,7 +8,6 @@
 //! Prints the child's VmHWM (read by `edge run` from /proc/self/status at exit), reports
 //! received by the host, and reports per second.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -17,9 +16,8 @@ use std::sync::Arc;
 use protocol::link::LinkListener;
 use protocol::session::host_handshake;
 use protocol::time::{SharedClock, SystemClock};
-use protocol::{Ack, DeviceId, DeviceKey, Message};
+use protocol::{Ack, Message};
 
-const KEY_HEX: &str = "6b8f1c2d3e4f5a6b7c8d9e0f1a2b3c4d5e6f708192a3b4c5d6e7f8091a2b3c4d";
 
 fn env_or(name: &str, default: f64) -> f64 {
     std::env::var(name)
@@ -64,7 +62,6 @@ origin_lon_deg = 8.0
 [[devices]]
 id = 1
 name = "bench-box"
-key_hex = "{KEY_HEX}"
 link = {{ tcp = "{addr}" }}
 
 [devices.rgb]
@@ -136,8 +133,7 @@ fn main() -> anyhow::Result<()> {
         let addr = listener.local_addr()?.to_string();
         let received = received.clone();
         tokio::spawn(async move {
-            let key = DeviceKey::from_hex(KEY_HEX).expect("bench key");
-            let keys: HashMap<DeviceId, DeviceKey> = HashMap::from([(1, key)]);
+            let keys = site::keys::derived_host_keys(0, [1]);
             let clock: SharedClock = Arc::new(SystemClock);
             while let Ok(link) = listener.accept().await {
                 let Ok((_hello, session)) = host_handshake(link, &keys, |_| None, &clock).await
@@ -173,9 +169,13 @@ fn main() -> anyhow::Result<()> {
         ),
     )?;
 
+    let key = site.with_extension("key");
+    site::keys::write_derived_box_key(0, 1, &key)?;
     let output = Command::new(env!("CARGO_BIN_EXE_edge"))
         .args(["run", "--config"])
         .arg(&site)
+        .arg("--key")
+        .arg(&key)
         .args(["--device", "1", "--duration-s", &seconds.to_string()])
         .env("RUST_LOG", "warn")
         .output()?;

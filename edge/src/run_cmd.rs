@@ -1,5 +1,6 @@
-//! `edge run`: reads the site file, builds this box's sources and pipeline from its
-//! `[devices.edge]` settings, and runs [`crate::runtime::run_box`] until Ctrl-C (or
+//! `edge run`: reads this box's part of the site (`host keys enrol` writes it: `[site]` and
+//! its own `[[devices]]` entry, nothing of other boxes) and its key file, builds its sources
+//! and pipeline from its `[devices.edge]` settings, and runs [`crate::runtime::run_box`] until Ctrl-C (or
 //! `--duration-s`). A dead camera is logged, reported in `Health` and retried; only a broken
 //! configuration (file, model) stops the command.
 
@@ -24,12 +25,16 @@ use crate::tiling::TiledDetector;
 /// Arguments of `edge run`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// The site file (site.toml) that describes this box among the others.
+    /// This box's part of the site (`box-<id>.toml` from `host keys enrol`): one device.
     #[arg(long, value_name = "FILE")]
     pub config: PathBuf,
-    /// This box: its numeric device id or its name in the site file.
+    /// This box's key file (`box-<id>.key`, mode 0600); re-read before every handshake, so a
+    /// rotated key is picked up without a restart.
+    #[arg(long, value_name = "FILE")]
+    pub key: PathBuf,
+    /// This box: its numeric device id or its name (default: the file's one device).
     #[arg(long, value_name = "ID|NAME")]
-    pub device: String,
+    pub device: Option<String>,
     /// Directory of the on-disk buffer of un-acked reports (overrides `buffer_dir`; default
     /// `edge-buffer/device-<id>` in the working directory).
     #[arg(long, value_name = "DIR")]
@@ -58,25 +63,44 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .try_init();
     let site = site::SiteConfig::load(&args.config)
         .with_context(|| format!("reading site file {}", args.config.display()))?;
-    let device = match args.device.parse::<protocol::DeviceId>() {
-        Ok(id) => site.device(id),
-        Err(_) => site.device_by_name(&args.device),
+    if site.devices.len() != 1 {
+        bail!(
+            "{} describes {} devices: a box reads only its own part of the site (no other \
+             box's calibration); give it the box-<id>.toml that `host keys enrol` writes",
+            args.config.display(),
+            site.devices.len()
+        );
     }
-    .with_context(|| {
-        format!(
-            "device `{}` is not in {}",
-            args.device,
-            args.config.display()
-        )
-    })?
-    .clone();
+    let device = site.devices[0].clone();
+    if let Some(which) = &args.device {
+        if which != &device.id.to_string() && which != &device.name {
+            bail!(
+                "{} is the part of device {} ({}), not `{which}`",
+                args.config.display(),
+                device.id,
+                device.name
+            );
+        }
+    }
+    let key_file = site::keys::BoxKeyFile::load(&args.key)
+        .with_context(|| format!("reading the key file {}", args.key.display()))?;
+    if key_file.device != device.id {
+        bail!(
+            "{} is the key of device {}, but {} is device {}",
+            args.key.display(),
+            key_file.device,
+            args.config.display(),
+            device.id
+        );
+    }
     let base = args
         .config
         .parent()
         .map(Path::to_path_buf)
         .unwrap_or_default();
     let clock: SharedClock = Arc::new(SystemClock);
-    let spec = box_spec(&device, &base, &args, clock)?;
+    let mut spec = box_spec(&device, &base, &args, clock, key_file.box_keys())?;
+    spec.options.key_file = Some(args.key.clone());
 
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -217,6 +241,7 @@ fn box_spec(
     base: &Path,
     args: &Args,
     clock: SharedClock,
+    key: protocol::session::BoxKeys,
 ) -> anyhow::Result<BoxSpec> {
     let edge = &device.edge;
     if matches!(edge.rgb, SourceSettings::Sim) || matches!(edge.ir, SourceSettings::Sim) {
@@ -346,7 +371,7 @@ fn box_spec(
     );
     Ok(BoxSpec {
         device: device.id,
-        key: device.key.clone(),
+        key,
         link,
         rgb_calibration: Some(rgb_calibration),
         ir_calibration: Some(ir_calibration),

@@ -1,7 +1,7 @@
 //! The run loop end to end over 127.0.0.1: a box (`edge::runtime::run_box`) streams to a
 //! minimal in-test host built on the protocol crate's host-side handshake.
 
-use std::collections::{BTreeSet, HashMap};
+use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -17,13 +17,13 @@ use edge::sources::{FrameSource, SourceError, SourceStats};
 use protocol::link::LinkListener;
 use protocol::session::host_handshake;
 use protocol::time::{SharedClock, SystemClock};
-use protocol::{Ack, CameraKind, DeviceId, DeviceKey, Health, Message, SourceState};
+use protocol::{Ack, CameraKind, DeviceId, Health, Message, SourceState};
 use tokio::sync::{oneshot, watch};
 
 const DEVICE: DeviceId = 5;
 
-fn key() -> DeviceKey {
-    DeviceKey::from_bytes([0x5a; 32])
+fn key() -> protocol::session::BoxKeys {
+    site::keys::derived_box_keys(0x5a, DEVICE)
 }
 
 fn clock() -> SharedClock {
@@ -64,7 +64,7 @@ impl MiniHost {
         {
             let (seqs, received, healths) = (seqs.clone(), received.clone(), healths.clone());
             tokio::spawn(async move {
-                let keys: HashMap<DeviceId, DeviceKey> = HashMap::from([(DEVICE, key())]);
+                let keys = site::keys::derived_host_keys(0x5a, [DEVICE]);
                 let lost_once = AtomicBool::new(false);
                 loop {
                     let Ok(link) = listener.accept().await else {

@@ -1,16 +1,13 @@
 //! `edge run` as a process: a site file with an image-directory IR camera and a dead RGB
 //! camera streams to an in-test host; the dead camera is reported `Failed`, not fatal.
 
-use std::collections::HashMap;
 use std::process::Command;
 use std::sync::{Arc, Mutex};
 
 use protocol::link::LinkListener;
 use protocol::session::host_handshake;
 use protocol::time::{SharedClock, SystemClock};
-use protocol::{Ack, CameraKind, DeviceId, DeviceKey, FrameReport, Health, Message, SourceState};
-
-const KEY_HEX: &str = "0f1e2d3c4b5a69788796a5b4c3d2e1f00f1e2d3c4b5a69788796a5b4c3d2e1f0";
+use protocol::{Ack, CameraKind, FrameReport, Health, Message, SourceState};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn edge_run_streams_and_survives_a_dead_camera() {
@@ -21,8 +18,7 @@ async fn edge_run_streams_and_survives_a_dead_camera() {
     {
         let (reports, healths) = (reports.clone(), healths.clone());
         tokio::spawn(async move {
-            let keys: HashMap<DeviceId, DeviceKey> =
-                HashMap::from([(9, DeviceKey::from_hex(KEY_HEX).unwrap())]);
+            let keys = site::keys::derived_host_keys(0, [9]);
             let clock: SharedClock = Arc::new(SystemClock);
             while let Ok(link) = listener.accept().await {
                 let Ok((hello, session)) = host_handshake(link, &keys, |_| None, &clock).await
@@ -63,7 +59,6 @@ origin_lon_deg = 8.0
 [[devices]]
 id = 9
 name = "box-cli"
-key_hex = "{KEY_HEX}"
 link = {{ tcp = "{addr}" }}
 
 [devices.rgb]
@@ -112,10 +107,14 @@ fps = 20.0
     );
     let site_path = dir.join("site.toml");
     std::fs::write(&site_path, site).unwrap();
+    let key_path = dir.join("box-9.key");
+    site::keys::write_derived_box_key(0, 9, &key_path).unwrap();
     let output = tokio::task::spawn_blocking(move || {
         Command::new(env!("CARGO_BIN_EXE_edge"))
             .args(["run", "--config"])
             .arg(&site_path)
+            .arg("--key")
+            .arg(&key_path)
             .args(["--device", "box-cli", "--duration-s", "2.5", "--buffer-dir"])
             .arg(dir.join("buffer"))
             .env("RUST_LOG", "warn")

@@ -2,7 +2,7 @@
 //! pseudo-terminal pair (the serialport code path of /dev/ttyUSB*), the in-test host serves
 //! the master side; reports flow and are acked.
 
-use std::collections::{BTreeSet, HashMap};
+use std::collections::BTreeSet;
 use std::fs::File;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -14,7 +14,7 @@ use nix::sys::termios::{cfmakeraw, tcgetattr, tcsetattr, SetArg};
 use protocol::link::Link;
 use protocol::session::host_handshake;
 use protocol::time::{SharedClock, SystemClock};
-use protocol::{Ack, CameraKind, DeviceId, DeviceKey, Message};
+use protocol::{Ack, CameraKind, Message};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reports_flow_over_a_pty_serial_link() {
@@ -27,7 +27,7 @@ async fn reports_flow_over_a_pty_serial_link() {
         .unwrap()
         .to_string_lossy()
         .into_owned();
-    let key = DeviceKey::from_bytes([0x21; 32]);
+    let key = site::keys::derived_box_keys(21, 4);
     let clock: SharedClock = Arc::new(SystemClock);
     let seqs: Arc<Mutex<BTreeSet<u64>>> = Arc::default();
     {
@@ -36,7 +36,8 @@ async fn reports_flow_over_a_pty_serial_link() {
         let writer = master.try_clone().unwrap();
         tokio::spawn(async move {
             let link = Link::from_blocking(master, writer, "pty-master");
-            let keys: HashMap<DeviceId, DeviceKey> = HashMap::from([(4, key)]);
+            let keys = site::keys::derived_host_keys(21, [4]);
+            drop(key);
             let (_hello, session) = host_handshake(link, &keys, |_| None, &clock).await.unwrap();
             let (mut tx, mut rx) = (session.tx, session.rx);
             while let Ok(msg) = rx.recv().await {

@@ -3,10 +3,12 @@
 //! `hil-sim replay` reads them back.
 //!
 //! Channel format (one MCAP channel per box, direction and message kind):
-//! - topic `/box/<id>/messages/<kind>` for box → host (`hello`, `proof`, `frame_report`,
-//!   `health`, `bye`) and `/box/<id>/host_messages/<kind>` for host → box (`challenge`,
-//!   `welcome`, `ack`, `config`, `refused`, `bye`), see [`message_topic`]; channel metadata
-//!   `device`, `direction`, `kind`;
+//! - topic `/box/<id>/messages/<kind>` for box → host (`handshake_init`,
+//!   `handshake_finish`, `frame_report`, `health`, `delivery`, `bye`) and
+//!   `/box/<id>/host_messages/<kind>` for host → box (`handshake_response`, `welcome`, `ack`,
+//!   `config`, `denied`, `bye`), see [`message_topic`]; channel metadata `device`,
+//!   `direction`, `kind`; sealed frames are read with the session keys the box's key log gave
+//!   the relay (the Hello travels encrypted inside `handshake_finish` and is not recorded);
 //! - message encoding `json`, schema encoding `jsonschema`, schema name
 //!   `sitevision.<Kind>.v<host::record::RECORDING_VERSION>` — the names the host recorder
 //!   uses for the same messages (`sitevision.FrameReport.v1`, `sitevision.Health.v1`);
@@ -92,10 +94,11 @@ pub enum RecordingError {
 pub fn kind_name(kind: MessageKind) -> &'static str {
     match kind {
         MessageKind::Hello => "hello",
-        MessageKind::Challenge => "challenge",
-        MessageKind::Proof => "proof",
         MessageKind::Welcome => "welcome",
-        MessageKind::Refused => "refused",
+        MessageKind::HandshakeInit => "handshake_init",
+        MessageKind::HandshakeResponse => "handshake_response",
+        MessageKind::HandshakeFinish => "handshake_finish",
+        MessageKind::Denied => "denied",
         MessageKind::FrameReport => "frame_report",
         MessageKind::Health => "health",
         MessageKind::Ack => "ack",
@@ -158,10 +161,11 @@ pub fn schema_text(kind: MessageKind) -> String {
 fn body_json(message: &Message) -> Value {
     let v = match message {
         Message::Hello(m) => serde_json::to_value(m),
-        Message::Challenge(m) => serde_json::to_value(m),
-        Message::Proof(m) => serde_json::to_value(m),
+        Message::HandshakeInit(m)
+        | Message::HandshakeResponse(m)
+        | Message::HandshakeFinish(m) => serde_json::to_value(m),
         Message::Welcome(m) => serde_json::to_value(m),
-        Message::Refused(m) => serde_json::to_value(m),
+        Message::Denied(m) => serde_json::to_value(m),
         Message::FrameReport(m) => serde_json::to_value(m),
         Message::Health(m) => serde_json::to_value(m),
         Message::Ack(m) => serde_json::to_value(m),

@@ -75,7 +75,7 @@ pub struct LinkStats {
     pub max_ack: AtomicU64,
     /// Whether any ack was seen.
     pub acked_any: AtomicBool,
-    /// The host sent `Refused`.
+    /// The host sent `Denied`.
     pub refused: AtomicBool,
     /// Distinct FrameReport sequence numbers seen box → host.
     pub seqs: Mutex<BTreeSet<u64>>,
@@ -90,7 +90,7 @@ pub struct LinkStats {
 pub enum Direction {
     /// Box → host (Hello, Proof, FrameReport, Health, Bye).
     Up,
-    /// Host → box (Challenge, Welcome, Refused, Ack, Config, Bye).
+    /// Host → box (HandshakeResponse, Welcome, Denied, Ack, Config, Bye).
     Down,
 }
 
@@ -227,6 +227,8 @@ struct RelayCore {
     up_decoder: Mutex<FrameDecoder>,
     down_decoder: Mutex<FrameDecoder>,
     tap: Mutex<Option<MessageTap>>,
+    /// The current session's keys, from the box's key log (frames are sealed).
+    keys: Mutex<Option<protocol::noise::TransportKeys>>,
     stop: AtomicBool,
 }
 
@@ -252,6 +254,7 @@ impl RelayCore {
             up_decoder: Mutex::new(FrameDecoder::new()),
             down_decoder: Mutex::new(FrameDecoder::new()),
             tap: Mutex::new(None),
+            keys: Mutex::new(None),
             stop: AtomicBool::new(false),
         })
     }
@@ -269,10 +272,11 @@ impl RelayCore {
         self.stats
             .bytes_up
             .fetch_add(chunk.len() as u64, Ordering::Relaxed);
+        let key = self.key(Direction::Up);
         if let Ok(mut dec) = self.up_decoder.lock() {
             let stats = &self.stats;
             dec.push(chunk, |payload| {
-                account_up(stats, payload);
+                account_up(stats, payload, key.as_ref());
                 self.tap_payload(Direction::Up, payload);
             });
         }
@@ -317,20 +321,31 @@ impl RelayCore {
         self.stats
             .bytes_down
             .fetch_add(chunk.len() as u64, Ordering::Relaxed);
+        let key = self.key(Direction::Down);
         if let Ok(mut dec) = self.down_decoder.lock() {
             let stats = &self.stats;
             dec.push(chunk, |payload| {
-                account_down(stats, payload);
+                account_down(stats, payload, key.as_ref());
                 self.tap_payload(Direction::Down, payload);
             });
         }
     }
 
-    /// Hands one frame payload to the message tap, if any, decoded (tag stripped).
+    /// The direction's key of the current session, if the box logged one.
+    fn key(&self, direction: Direction) -> Option<[u8; 32]> {
+        let keys = self.keys.lock().ok()?;
+        keys.as_ref().map(|k| match direction {
+            Direction::Up => k.edge_to_host,
+            Direction::Down => k.host_to_edge,
+        })
+    }
+
+    /// Hands one frame payload to the message tap, if any, decoded (unsealed with the
+    /// logged session key).
     fn tap_payload(&self, direction: Direction, payload: &[u8]) {
         let Ok(guard) = self.tap.lock() else { return };
         let Some(tap) = guard.as_ref() else { return };
-        let Some((header, message)) = decode_payload(payload) else {
+        let Some((header, message)) = decode_payload(payload, self.key(direction).as_ref()) else {
             return;
         };
         let tapped = TappedMessage {
@@ -360,7 +375,7 @@ impl RelayCore {
     }
 }
 
-fn account_up(stats: &LinkStats, payload: &[u8]) {
+fn account_up(stats: &LinkStats, payload: &[u8], key: Option<&[u8; 32]>) {
     let Ok((header, rest)) = Header::decode(payload) else {
         return;
     };
@@ -374,8 +389,7 @@ fn account_up(stats: &LinkStats, payload: &[u8]) {
     let n = wire.len() as u64;
     stats.report_frames.fetch_add(1, Ordering::Relaxed);
     stats.report_bytes.fetch_add(n, Ordering::Relaxed);
-    let body = &rest[..rest.len() - TAG_LEN];
-    if let Ok(Message::FrameReport(r)) = Message::decode_body(MessageKind::FrameReport, body) {
+    if let Some((_, Message::FrameReport(r))) = decode_payload(payload, key) {
         if r.camera == CameraKind::Rgb {
             stats.rgb_report_bytes.fetch_add(n, Ordering::Relaxed);
             stats
@@ -388,33 +402,30 @@ fn account_up(stats: &LinkStats, payload: &[u8]) {
     }
 }
 
-/// Header and body of one frame payload; the authentication tag (not checked: the relay has
-/// no keys, the host checks it) is cut off the kinds that carry one.
-pub fn decode_payload(payload: &[u8]) -> Option<(Header, Message)> {
+/// Header and body of one frame payload: plain handshake frames as they are, sealed ones
+/// opened with the direction's session `key` (from the box's key log; `None` if no key).
+pub fn decode_payload(payload: &[u8], key: Option<&[u8; 32]>) -> Option<(Header, Message)> {
     let (header, rest) = Header::decode(payload).ok()?;
     let kind = MessageKind::from_u8(header.kind)?;
-    let body = if kind.is_authenticated() {
-        rest.get(..rest.len().checked_sub(TAG_LEN)?)?
-    } else {
-        rest
-    };
-    let message = Message::decode_body(kind, body).ok()?;
+    if kind.is_authenticated() {
+        return protocol::auth::unseal(key?, payload).ok();
+    }
+    let message = Message::decode_body(kind, rest).ok()?;
     Some((header, message))
 }
 
-fn account_down(stats: &LinkStats, payload: &[u8]) {
-    let Ok((header, rest)) = Header::decode(payload) else {
+fn account_down(stats: &LinkStats, payload: &[u8], key: Option<&[u8; 32]>) {
+    let Ok((header, _)) = Header::decode(payload) else {
         return;
     };
-    if header.kind == MessageKind::Refused as u8 {
+    if header.kind == MessageKind::Denied as u8 {
         stats.refused.store(true, Ordering::Relaxed);
         return;
     }
-    if header.kind != MessageKind::Ack as u8 || rest.len() < TAG_LEN {
+    if header.kind != MessageKind::Ack as u8 {
         return;
     }
-    let body = &rest[..rest.len() - TAG_LEN];
-    if let Ok(Message::Ack(a)) = Message::decode_body(MessageKind::Ack, body) {
+    if let Some((_, Message::Ack(a))) = decode_payload(payload, key) {
         stats.max_ack.fetch_max(a.seq, Ordering::Relaxed);
         stats.acked_any.store(true, Ordering::Relaxed);
     }
@@ -434,6 +445,16 @@ impl Relay {
     /// Counters of this link.
     pub fn stats(&self) -> Arc<LinkStats> {
         self.core.stats.clone()
+    }
+
+    /// The key log to give the box: the relay reads its sealed frames with the logged keys.
+    pub fn key_log(&self) -> protocol::session::KeyLog {
+        let core = self.core.clone();
+        protocol::session::KeyLog(Arc::new(move |_device, keys| {
+            if let Ok(mut k) = core.keys.lock() {
+                *k = Some(keys.clone());
+            }
+        }))
     }
 
     /// From now on, every message crossing this link (both ways) is also sent to `tap`.
@@ -792,7 +813,7 @@ mod tests {
         assert_eq!(core.stats.messages_tapped.load(Ordering::Relaxed), 2);
         assert_eq!(core.stats.messages_tap_dropped.load(Ordering::Relaxed), 1);
         // Garbage is not a message.
-        assert!(decode_payload(&[1, 16, 5]).is_none());
+        assert!(decode_payload(&[1, 16, 5], None).is_none());
     }
 
     #[test]

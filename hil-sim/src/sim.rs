@@ -28,7 +28,7 @@ use crate::rig::{build_rigs, BoxRig};
 use crate::scenario::{CameraName, DetectorKind, FaultSpec, LinkKind, Scenario};
 use crate::schedule::BoxClock;
 use crate::score::{AlertObs, HeatObs, HostObs, OverTempTruth, Scorer, TrackObs, TruthObs};
-use crate::sitegen::{device_key, site_classes, site_config, wrong_key, LinkAddr};
+use crate::sitegen::{box_keys, host_key, registry, site_classes, site_config, LinkAddr};
 use crate::truth::{visible_fraction, TruthDetector};
 use crate::world::{ActorKind, World};
 
@@ -542,11 +542,7 @@ async fn supervise_box(
 ) -> Result<(), SimError> {
     let id = ctl.rig.id;
     let spec = scenario.box_spec(id);
-    let key = if spec.wrong_key {
-        wrong_key(scenario.seed, id)
-    } else {
-        device_key(scenario.seed, id)
-    };
+    let key = box_keys(scenario.seed, id, spec.wrong_key);
     let device = site.device(id).cloned();
     let reboots = down_windows(&scenario.faults, |f| match f {
         FaultSpec::Reboot {
@@ -609,6 +605,7 @@ async fn supervise_box(
                         .insert(r.seq, report_digest(r));
                 })
             })),
+            key_log: Some(ctl.relay.key_log()),
             ..RuntimeOptions::default()
         };
         let box_spec = edge::runtime::BoxSpec {
@@ -977,7 +974,11 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         let _ = std::fs::remove_file(scratch.join(format!("host.db{suffix}")));
     }
     let host_opts = host::HostOptions {
-        keys: site_cfg.keys(),
+        host_secret: Some(host_key(scenario.seed)),
+        registry: Some(registry(
+            scenario.seed,
+            site_cfg.devices.iter().map(|d| d.id),
+        )),
         db_path: Some(host_db.clone()),
         ..host::HostOptions::new(clock.clone())
     };

@@ -1,5 +1,5 @@
 //! The site config the host reads, generated from a scenario: site origin, one
-//! `[[devices]]` entry per box with its key, link and the calibration and *surveyed* pose
+//! `[[devices]]` entry per box with its link and the calibration and *surveyed* pose
 //! of both cameras (the true poses with the scenario's `[survey]` error), the host's class
 //! lists, the CO2 machinery kinds and the surveyed terrain. Written as `site.toml` text and
 //! parsed by `site::SiteConfig`, so the simulator exercises the real loader.
@@ -9,7 +9,7 @@ use std::fmt::Write as _;
 
 use geometry::transform::ypr_deg_from_site_from_camera;
 use geometry::{Camera, Iso3};
-use protocol::DeviceKey;
+use protocol::SecretKey;
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -37,17 +37,36 @@ pub enum LinkAddr {
     Serial(String, u32),
 }
 
-/// The provisioned key of a box (deterministic in the scenario seed).
-pub fn device_key(seed: u64, device: u16) -> DeviceKey {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6B65_7900 ^ ((device as u64) << 32));
-    let mut k = [0u8; 32];
-    rng.fill_bytes(&mut k);
-    DeviceKey::from_bytes(k)
+/// The static secret of a box (deterministic in the scenario seed).
+pub fn device_key(seed: u64, device: u16) -> SecretKey {
+    site::keys::derived_box_secret(seed, device)
 }
 
-/// A key the site does not know (for a box that must be refused).
-pub fn wrong_key(seed: u64, device: u16) -> DeviceKey {
-    device_key(seed ^ 0xBAD0_BAD0, device)
+/// A key the registry does not know (for a box that must be refused).
+pub fn wrong_key(seed: u64, device: u16) -> SecretKey {
+    site::keys::derived_box_secret(seed ^ 0xBAD0_BAD0, device)
+}
+
+/// The host's static secret (deterministic in the scenario seed).
+pub fn host_key(seed: u64) -> SecretKey {
+    site::keys::derived_host_secret(seed)
+}
+
+/// What a box of the scenario holds: its secret (or the unenrolled one) and the host's key.
+pub fn box_keys(seed: u64, device: u16, wrong: bool) -> protocol::session::BoxKeys {
+    protocol::session::BoxKeys {
+        secret: if wrong {
+            wrong_key(seed, device)
+        } else {
+            device_key(seed, device)
+        },
+        host: host_key(seed).public(),
+    }
+}
+
+/// The host's registry: every box's key enrolled for its id.
+pub fn registry(seed: u64, devices: impl IntoIterator<Item = u16>) -> site::keys::Registry {
+    site::keys::derived_registry(seed, devices)
 }
 
 /// Site class names in wire order: `worker`, then machine kinds, then equipment kinds.
@@ -186,14 +205,7 @@ pub fn site_toml(scenario: &Scenario, rigs: &[BoxRig], links: &BTreeMap<u16, Lin
     );
     terrain_table(&mut out, scenario);
     for rig in rigs {
-        let key = device_key(scenario.seed, rig.id);
-        let _ = writeln!(
-            out,
-            "[[devices]]\nid = {}\nname = {:?}\nkey_hex = {:?}",
-            rig.id,
-            rig.name,
-            hex::encode(key.as_bytes())
-        );
+        let _ = writeln!(out, "[[devices]]\nid = {}\nname = {:?}", rig.id, rig.name);
         match links.get(&rig.id) {
             Some(LinkAddr::Serial(path, baud)) => {
                 let _ = writeln!(out, "link = {{ serial = {path:?}, baud = {baud} }}");
@@ -322,7 +334,6 @@ mod tests {
         assert_eq!(cfg.devices.len(), 4);
         for (d, r) in cfg.devices.iter().zip(&rigs) {
             assert_eq!(d.id, r.id);
-            assert_eq!(d.key().as_bytes(), device_key(s.seed, r.id).as_bytes());
             for (pose, surveyed, truth) in [
                 (
                     d.site_from_rgb().unwrap(),

@@ -98,15 +98,13 @@ fn main() {
     let seconds = env("BENCH_SECONDS", 10);
     let window_ms = env("BENCH_WINDOW_MS", 40);
     let boxes = env("BENCH_BOXES", 32) as u16;
-    let key_hex = |d: u16| format!("{:04x}", d).repeat(16);
     let mut toml = format!(
         "[site]\nid = \"bench\"\norigin_lat_deg = 47.0\norigin_lon_deg = 8.0\n[host]\nmatch_window_ms = {window_ms}\n"
     );
     let cam_toml = "width = 1920\nheight = 1080\nfx = 1000.0\nfy = 1000.0\ncx = 959.5\ncy = 539.5\nk1 = 0.0\nk2 = 0.0\np1 = 0.0\np2 = 0.0\nk3 = 0.0\nposition_m = [0.0, 0.0, 6.0]\nyaw_deg = 0.0\npitch_deg = -10.0\nroll_deg = 0.0\n";
     for d in 1..=boxes {
         toml.push_str(&format!(
-            "\n[[devices]]\nid = {d}\nname = \"box-{d}\"\nkey_hex = \"{}\"\nlink = {{ tcp = \"127.0.0.1:7700\" }}\n[devices.rgb]\n{cam_toml}[devices.ir]\n{cam_toml}",
-            key_hex(d)
+            "\n[[devices]]\nid = {d}\nname = \"box-{d}\"\nlink = {{ tcp = \"127.0.0.1:7700\" }}\n[devices.rgb]\n{cam_toml}[devices.ir]\n{cam_toml}"
         ));
     }
     let site: site::SiteConfig = match toml.parse() {
@@ -146,6 +144,8 @@ fn main() {
                 );
                 let opts = host::HostOptions {
                     db_path,
+                    host_secret: Some(site::keys::derived_host_secret(0)),
+                    registry: Some(site::keys::derived_registry(0, 1..=boxes)),
                     ..host::HostOptions::new(host_clock)
                 };
                 let (host, handle) = host::Host::new(site, opts).expect("host");
@@ -182,7 +182,7 @@ fn main() {
             );
             let addr = addr.clone();
             let clock = clock.clone();
-            let key = protocol::DeviceKey::from_hex(&key_hex(d)).expect("key");
+            let key = site::keys::derived_box_keys(0, d);
             tasks.push(tokio::spawn(async move {
                 let hello = Hello {
                     device: d,

@@ -1,5 +1,8 @@
-//! Ingest: one task per connection (TCP or serial), the protocol handshake with the site's
-//! keys, then reports into the delivery [`journal`](crate::journal) and acks out. An ack is
+//! Ingest: one task per connection (TCP or serial), the Noise handshake with the host key and
+//! the device registry, then reports into the delivery [`journal`](crate::journal) and acks
+//! out. A handshake inside a live session (a box restarting on a serial line) runs beside it
+//! and replaces it only when it completes; a revoked key (or one past its rotation grace) is
+//! cut off within [`REGISTRY_CHECK`]; sources that keep failing handshakes are made to wait. An ack is
 //! the journal's durable, contiguous ack point for the device (sent when it moves, and in
 //! answer to every Health as the host's heartbeat). Nothing is dropped: when the journal or
 //! fusion lags, the connection waits and the link backs up. A session that receives nothing
@@ -8,8 +11,9 @@
 use crate::engine::Input;
 use crate::journal::JournalOp;
 use protocol::link::Link;
-use protocol::session::{host_handshake, SessionError, SessionTx};
-use protocol::{Ack, DeviceId, DeviceKey, Message};
+use crate::keyring::{source_of, HandshakeLimiter, KeyRing};
+use protocol::session::{host_handshake, Renewal, SessionError, SessionTx, DENIED_REASON};
+use protocol::{Ack, Denied, DeviceId, Message};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Duration;
@@ -18,7 +22,9 @@ use tokio::sync::{mpsc, watch};
 /// What a connection task needs.
 #[derive(Clone)]
 pub(crate) struct IngestCtx {
-    pub keys: Arc<BTreeMap<DeviceId, DeviceKey>>,
+    pub keys: KeyRing,
+    /// Failed handshakes per source.
+    pub limiter: Arc<HandshakeLimiter>,
     pub clock: protocol::time::SharedClock,
     /// Reports and gap declarations (bounded, awaited: backpressure, never a drop).
     pub journal: mpsc::Sender<JournalOp>,
@@ -37,8 +43,12 @@ pub(crate) struct IngestCtx {
     pub health_periods: Arc<BTreeMap<DeviceId, Duration>>,
 }
 
+/// How often a live session's key is checked against the registry.
+pub const REGISTRY_CHECK: Duration = Duration::from_millis(250);
+
 /// Why a session ended (for the log).
 enum Ended {
+    Revoked,
     Bye(String),
     Silent,
     Link(SessionError),
@@ -57,20 +67,34 @@ async fn send_ack(
     tx.send(&Message::Ack(ack)).await
 }
 
+fn current(acked: &watch::Receiver<Arc<BTreeMap<DeviceId, u64>>>, device: DeviceId) -> Option<u64> {
+    acked.borrow().get(&device).copied()
+}
+
 /// Serves one link until it closes: handshake, then reports/health in, acks out.
 pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
     let peer = link.peer().to_string();
+    let source = source_of(&peer);
+    let wait = ctx.limiter.delay(&source);
+    if !wait.is_zero() {
+        tracing::warn!(%peer, wait_s = wait.as_secs_f64(), "source keeps failing handshakes: waiting");
+        tokio::time::sleep(wait).await;
+    }
     let acked_at_start = ctx.acked.clone();
     let resume = move |d: DeviceId| acked_at_start.borrow().get(&d).copied();
-    let (hello, session) = match host_handshake(link, &*ctx.keys, resume, &ctx.clock).await {
-        Ok(ok) => ok,
+    let (hello, session) = match host_handshake(link, &ctx.keys.keys, resume, &ctx.clock).await {
+        Ok(ok) => {
+            ctx.limiter.succeeded(&source);
+            ok
+        }
         Err(e) => {
             let device = match &e {
-                SessionError::UnknownDevice { device } | SessionError::BadProof { device } => {
-                    Some(*device)
-                }
+                SessionError::NotEnrolled { claimed, .. } => Some(*claimed),
                 _ => None,
             };
+            if !matches!(e, SessionError::Link(_) | SessionError::Timeout { .. }) {
+                ctx.limiter.failed(&source);
+            }
             let _ = ctx
                 .control
                 .send(Input::Refused {
@@ -83,11 +107,9 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
             return;
         }
     };
-    let device = session.device;
-    // Version 1 boxes acked "highest seen" and never declare gaps: every report of theirs
-    // declares everything below it gone (their old semantics), so acks still move.
-    let legacy = hello.protocol_version < 2;
-    tracing::info!(device, peer = %peer, version = hello.protocol_version, "device connected");
+    let mut device = session.device;
+    let mut box_key = session.box_key;
+    tracing::info!(device, peer = %peer, version = hello.protocol_version, key = %box_key, "device connected");
     let _ = ctx
         .control
         .send(Input::Connected {
@@ -98,16 +120,17 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
         })
         .await;
     let (mut tx, mut rx) = (session.tx, session.rx);
+    let mut renewal = Renewal::default();
     let mut acked = ctx.acked.clone();
     let mut last_sent: Option<u64> = acked.borrow_and_update().get(&device).copied();
-    let current = |acked: &watch::Receiver<Arc<BTreeMap<DeviceId, u64>>>| {
-        acked.borrow().get(&device).copied()
+    let timeout_of = |device: DeviceId| {
+        ctx.health_periods
+            .get(&device)
+            .map_or(ctx.link_timeout, |p| ctx.link_timeout.max(*p * 3))
     };
-    let link_timeout = ctx
-        .health_periods
-        .get(&device)
-        .map_or(ctx.link_timeout, |p| ctx.link_timeout.max(*p * 3));
+    let mut link_timeout = timeout_of(device);
     let mut silent_since = tokio::time::Instant::now();
+    let mut registry_check = tokio::time::interval(REGISTRY_CHECK);
     let ended = loop {
         let deadline = silent_since + link_timeout;
         let msg = tokio::select! {
@@ -116,7 +139,7 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                 if changed.is_err() {
                     break Ended::HostStopping;
                 }
-                let now_acked = current(&acked);
+                let now_acked = current(&acked, device);
                 if now_acked > last_sent {
                     if let Some(seq) = now_acked {
                         if let Err(e) = send_ack(&mut tx, seq, &ctx.clock).await {
@@ -128,9 +151,78 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                 continue;
             }
             _ = tokio::time::sleep_until(deadline) => break Ended::Silent,
+            _ = registry_check.tick() => {
+                if !ctx.keys.still_accepted(&box_key, device) {
+                    let denied = Message::Denied(Denied { reason: DENIED_REASON.into() });
+                    let _ = tx.send(&denied).await;
+                    break Ended::Revoked;
+                }
+                continue;
+            }
         };
         let msg = match msg {
             Ok(m) => m,
+            Err(SessionError::Handshake { payload, .. }) => {
+                if !ctx.limiter.delay(&source).is_zero() {
+                    continue;
+                }
+                let acked_now = ctx.acked.clone();
+                let resume = move |d: DeviceId| acked_now.borrow().get(&d).copied();
+                match renewal
+                    .feed(&payload, &mut tx, &mut rx, &ctx.keys.keys, resume, &ctx.clock)
+                    .await
+                {
+                    Ok(None) => {}
+                    Ok(Some(renewed)) => {
+                        ctx.limiter.succeeded(&source);
+                        tracing::info!(
+                            old = device,
+                            device = renewed.hello.device,
+                            key = %renewed.box_key,
+                            "new handshake on the live link: session renewed"
+                        );
+                        if renewed.hello.device != device {
+                            let _ = ctx
+                                .control
+                                .send(Input::Disconnected {
+                                    device,
+                                    host_time_us: ctx.clock.now_us(),
+                                })
+                                .await;
+                        }
+                        device = renewed.hello.device;
+                        box_key = renewed.box_key;
+                        link_timeout = timeout_of(device);
+                        last_sent = current(&acked, device);
+                        silent_since = tokio::time::Instant::now();
+                        let _ = ctx
+                            .control
+                            .send(Input::Connected {
+                                device,
+                                transport: peer.clone(),
+                                hello: Box::new(renewed.hello),
+                                host_time_us: ctx.clock.now_us(),
+                            })
+                            .await;
+                    }
+                    Err(e) => {
+                        ctx.limiter.failed(&source);
+                        tracing::warn!(device, peer = %peer, error = %e, "handshake beside the live session failed; the session goes on");
+                        if let SessionError::NotEnrolled { claimed, .. } = &e {
+                            let _ = ctx
+                                .control
+                                .send(Input::Refused {
+                                    device: Some(*claimed),
+                                    peer: peer.clone(),
+                                    reason: e.to_string(),
+                                    host_time_us: ctx.clock.now_us(),
+                                })
+                                .await;
+                        }
+                    }
+                }
+                continue;
+            }
             Err(e) if e.is_frame_rejection() => {
                 tracing::debug!(device, error = %e, "frame rejected");
                 continue;
@@ -142,16 +234,6 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
         match msg {
             Message::FrameReport(report) => {
                 let seq = report.seq;
-                if legacy {
-                    ctx.received.declare(device, seq);
-                    let op = JournalOp::Declare {
-                        device,
-                        lowest_pending: seq,
-                    };
-                    if ctx.journal.send(op).await.is_err() {
-                        break Ended::HostStopping;
-                    }
-                }
                 // Fusion gets a new report at once (it does not wait for the disk); the
                 // journal gets every report (it dedups against what is durable: a report
                 // whose commit failed comes again and is stored then).
@@ -175,7 +257,7 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                 }
                 // A resend of something already held: the ack point does not move, so
                 // answer it here (the box trims on it).
-                if let Some(a) = current(&acked).filter(|a| seq <= *a) {
+                if let Some(a) = current(&acked, device).filter(|a| seq <= *a) {
                     if let Err(e) = send_ack(&mut tx, a, &ctx.clock).await {
                         break Ended::Link(e);
                     }
@@ -192,11 +274,11 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                     })
                     .await;
                 // The heartbeat answer (and the NTP exchange's host timestamp).
-                let a = current(&acked).unwrap_or(0);
+                let a = current(&acked, device).unwrap_or(0);
                 if let Err(e) = send_ack(&mut tx, a, &ctx.clock).await {
                     break Ended::Link(e);
                 }
-                last_sent = last_sent.max(current(&acked));
+                last_sent = last_sent.max(current(&acked, device));
             }
             Message::Delivery(delivery) => {
                 ctx.received.declare(device, delivery.lowest_pending);
@@ -221,6 +303,11 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
         }
     };
     match ended {
+        Ended::Revoked => tracing::warn!(
+            device,
+            key = %box_key,
+            "the device's key was revoked (or its rotation grace ended): session cut off"
+        ),
         Ended::Bye(reason) => tracing::info!(device, %reason, "device said bye"),
         Ended::Silent => tracing::warn!(
             device,

@@ -11,10 +11,11 @@
 //!
 //! # Driving the host
 //! ```no_run
-//! # async fn demo(site: site::SiteConfig, keys: std::collections::BTreeMap<u16, protocol::DeviceKey>)
+//! # async fn demo(site: site::SiteConfig, secret: protocol::SecretKey, registry: site::keys::Registry)
 //! # -> Result<(), host::HostError> {
 //! let clock: protocol::time::SharedClock = std::sync::Arc::new(protocol::time::SystemClock);
-//! let opts = host::HostOptions { keys, ..host::HostOptions::new(clock) };
+//! // Without these two, the host reads the files named by the site's [keys].
+//! let opts = host::HostOptions { host_secret: Some(secret), registry: Some(registry), ..host::HostOptions::new(clock) };
 //! let (host, handle) = host::Host::new(site, opts)?; // inside a tokio runtime
 //! let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(|source| host::HostError::Io { source })?;
 //! tokio::spawn(host.clone().serve_tcp(listener));
@@ -44,6 +45,8 @@ pub mod hungarian;
 pub mod ingest;
 pub mod inventory;
 pub mod journal;
+pub mod keyring;
+pub mod keys_cmd;
 pub mod live_co2;
 pub mod record;
 pub mod run_cmd;
@@ -58,7 +61,7 @@ pub use snapshot::HostSnapshot;
 
 use protocol::link::Link;
 use protocol::time::SharedClock;
-use protocol::{DeviceId, DeviceKey};
+use protocol::{DeviceId, SecretKey};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -74,6 +77,12 @@ pub enum HostError {
     /// The SQLite store could not be opened.
     #[error(transparent)]
     Store(#[from] store::StoreError),
+    /// The host's key file or the device registry is missing or does not load.
+    #[error("keys: {message}")]
+    Keys {
+        /// What is wrong and what to do.
+        message: String,
+    },
     /// Accepting connections failed.
     #[error("accepting connections: {source}")]
     Io {
@@ -89,8 +98,10 @@ pub struct HostOptions {
     pub db_path: Option<PathBuf>,
     /// Host clock (the simulator passes a scaled clock).
     pub clock: SharedClock,
-    /// Extra device keys, merged over the site config's keys (tests, simulator).
-    pub keys: BTreeMap<DeviceId, DeviceKey>,
+    /// The host's static secret; `None` reads `[keys] host_key_file` (tests, simulator).
+    pub host_secret: Option<SecretKey>,
+    /// The device registry; `None` reads (and watches) `[keys] registry_file`.
+    pub registry: Option<site::keys::Registry>,
     /// Period of published snapshots on [`HostHandle::watch`], ms.
     pub snapshot_period_ms: u64,
     /// Period of the fusion tick (frame sets whose window closed are fused), ms.
@@ -102,12 +113,14 @@ pub struct HostOptions {
 }
 
 impl HostOptions {
-    /// Defaults: in-memory store, no extra keys, snapshots at 5 Hz, 5 ms tick, store every 1 s.
+    /// Defaults: in-memory store, keys from the site's files, snapshots at 5 Hz, 5 ms tick,
+    /// store every 1 s.
     pub fn new(clock: SharedClock) -> Self {
         Self {
             db_path: None,
             clock,
-            keys: BTreeMap::new(),
+            host_secret: None,
+            registry: None,
             snapshot_period_ms: 200,
             tick_ms: 5,
             store_period_ms: 1000,
@@ -160,6 +173,37 @@ impl std::fmt::Debug for HostHandle {
     }
 }
 
+/// The host's secret and registry: from the options, else from the site's `[keys]` files.
+fn key_ring(site: &site::SiteConfig, opts: &HostOptions) -> Result<keyring::KeyRing, HostError> {
+    let keys_err = |message: String| HostError::Keys { message };
+    let secret = match (&opts.host_secret, &site.keys.host_key_file) {
+        (Some(s), _) => s.clone(),
+        (None, Some(path)) => site::keys::HostKeyFile::load(path)
+            .map_err(|e| keys_err(e.to_string()))?
+            .secret,
+        (None, None) => {
+            return Err(keys_err(format!(
+                "{} has no [keys] host_key_file: run `host keys init --config {}`",
+                site.source.display(),
+                site.source.display()
+            )))
+        }
+    };
+    let registry = match (&opts.registry, &site.keys.registry_file) {
+        (Some(r), _) => keyring::LiveRegistry::fixed(r.clone(), opts.clock.clone()),
+        (None, Some(path)) => keyring::LiveRegistry::from_file(path, opts.clock.clone())
+            .map_err(|e| keys_err(e.to_string()))?,
+        (None, None) => {
+            return Err(keys_err(format!(
+                "{} has no [keys] registry_file: run `host keys init --config {}`",
+                site.source.display(),
+                site.source.display()
+            )))
+        }
+    };
+    Ok(keyring::KeyRing::new(secret, Arc::new(registry)))
+}
+
 impl Host {
     /// Builds the host and spawns its fusion task on the current tokio runtime.
     pub fn new(site: site::SiteConfig, opts: HostOptions) -> Result<(Host, HostHandle), HostError> {
@@ -181,8 +225,8 @@ impl Host {
         let (shutdown_tx, _) = watch::channel(false);
         let first = Arc::new(engine.snapshot(now));
         let (snapshot_tx, _) = watch::channel(first);
-        let mut keys = site.keys();
-        keys.extend(opts.keys.clone());
+        let keys = key_ring(&site, &opts)?;
+        rt.spawn(keys.registry.clone().watch());
         let shared = Arc::new(Shared {
             engine: Mutex::new(engine),
             delivery: journal.stats(),
@@ -193,7 +237,8 @@ impl Host {
             snapshot_tx,
         });
         let ctx = ingest::IngestCtx {
-            keys: Arc::new(keys),
+            keys,
+            limiter: Arc::new(keyring::HandshakeLimiter::default()),
             clock: opts.clock.clone(),
             journal: journal.sender(),
             acked: journal.acked(),
@@ -245,6 +290,11 @@ impl Host {
             _ = shutdown.wait_for(|s| *s) => {}
             _ = ingest::serve_connection(self.ctx.clone(), link) => {}
         }
+    }
+
+    /// The live device registry (revocations and rotations take effect on live sessions).
+    pub fn registry(&self) -> Arc<keyring::LiveRegistry> {
+        self.ctx.keys.registry.clone()
     }
 
     /// The read handle.

@@ -20,6 +20,8 @@ enum Command {
     Co2(host::co2_cmd::Args),
     /// Design model (IFC / plain elements): summary, element table, progress back to BIM.
     Design(host::design_cmd::Args),
+    /// Box keys: init, enrol, list, rotate, revoke.
+    Keys(host::keys_cmd::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -28,5 +30,6 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => host::run_cmd::run(args),
         Command::Co2(args) => host::co2_cmd::run(args),
         Command::Design(args) => host::design_cmd::run(args),
+        Command::Keys(args) => host::keys_cmd::run(args),
     }
 }

@@ -8,7 +8,7 @@
 
 mod common;
 
-use common::{corner_cameras, hello, key, site_config};
+use common::{corner_cameras, hello, host_options, key, site_config};
 use host::dashboard::Dashboard;
 use host::live_co2::{LiveCo2, SharedLiveCo2};
 use nalgebra::Vector3;
@@ -149,10 +149,7 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
     .unwrap();
 
     let (http_addr, handle) = rt.block_on(async {
-        let opts = host::HostOptions {
-            keys: site.keys(),
-            ..host::HostOptions::new(shared.clone())
-        };
+        let opts = host_options(shared.clone());
         let (host, handle) = host::Host::new(site.clone(), opts).unwrap();
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let ingest_addr = listener.local_addr().unwrap();

@@ -32,7 +32,7 @@ async fn start_host_with(
     let opts = HostOptions {
         db_path: db,
         store_period_ms: 50,
-        ..HostOptions::new(clock())
+        ..host_options(clock())
     };
     let (host, handle) = Host::new(site, opts).expect("host starts");
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")

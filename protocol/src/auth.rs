@@ -211,6 +211,14 @@ impl Opener {
     }
 }
 
+/// Opens one sealed payload with a direction key and no counter history: for a holder of
+/// the session keys (the simulator's key log, which lets its wire tap read the stream),
+/// never for a receiver, which must keep the replay check of [`Opener`].
+pub fn unseal(key: &[u8; 32], payload: &[u8]) -> Result<(Header, Message), AuthError> {
+    let (header, _) = Header::decode(payload)?;
+    Opener::new(*key, header.device).open(payload)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -36,11 +36,27 @@ use crate::envelope::{decode_plain, encode_plain, EnvelopeError, Header, Message
 use crate::framing::{encode_frame, DecoderStats, FrameDecoder, FrameError};
 use crate::link::{Link, LinkError, LinkRx, LinkTx};
 use crate::messages::{Denied, DeviceId, Hello, NoiseMessage, Welcome};
-use crate::noise::{Completed, Initiator, NoiseError, PublicKey, Responder, SecretKey};
+use crate::noise::{
+    Completed, Initiator, NoiseError, PublicKey, Responder, SecretKey, TransportKeys,
+};
+
+/// Receives each new session's transport keys on the box side: the simulator's key log (like
+/// TLS's SSLKEYLOGFILE) so its wire tap can read sealed frames. Never set on a real box.
+#[derive(Clone)]
+pub struct KeyLog(pub Arc<dyn Fn(DeviceId, &TransportKeys) + Send + Sync>);
+
+impl std::fmt::Debug for KeyLog {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("KeyLog")
+    }
+}
 use crate::time::SharedClock;
 
 /// Default limit for a whole handshake.
 pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Handshake inits one `host_handshake` answers before it gives up.
+const MAX_INITS: u32 = 4;
 
 /// Bytes read from the link per call.
 const READ_CHUNK: usize = 2048;
@@ -516,8 +532,20 @@ pub async fn edge_handshake_with_timeout(
     clock: &SharedClock,
     timeout: Duration,
 ) -> Result<EdgeSession, SessionError> {
+    edge_handshake_logged(link, keys, hello, clock, timeout, None).await
+}
+
+/// [`edge_handshake_with_timeout`] that hands the session's keys to `key_log`.
+pub async fn edge_handshake_logged(
+    link: Link,
+    keys: &BoxKeys,
+    hello: &Hello,
+    clock: &SharedClock,
+    timeout: Duration,
+    key_log: Option<&KeyLog>,
+) -> Result<EdgeSession, SessionError> {
     let peer = link.peer().to_string();
-    tokio::time::timeout(timeout, edge_handshake_inner(link, keys, hello, clock))
+    tokio::time::timeout(timeout, edge_handshake_inner(link, keys, hello, clock, key_log))
         .await
         .unwrap_or(Err(SessionError::Timeout { peer, timeout }))
 }
@@ -527,6 +555,7 @@ async fn edge_handshake_inner(
     keys: &BoxKeys,
     hello: &Hello,
     clock: &SharedClock,
+    key_log: Option<&KeyLog>,
 ) -> Result<EdgeSession, SessionError> {
     let device = hello.device;
     let (mut tx, rx) = link.split();
@@ -551,6 +580,9 @@ async fn edge_handshake_inner(
     let mut hello_body = Vec::with_capacity(256);
     Message::Hello(hello.clone()).encode_body(&mut hello_body)?;
     let (finish, session_keys) = initiator.finish(&hello_body)?;
+    if let Some(log) = key_log {
+        (log.0)(device, &session_keys);
+    }
     send_plain(&mut tx, &Message::HandshakeFinish(NoiseMessage { noise: finish })).await?;
     let mut opener = Opener::new(session_keys.host_to_edge, device);
     let welcome = loop {
@@ -687,9 +719,19 @@ async fn host_handshake_inner(
     let counters = Arc::new(SessionCounters::default());
     let mut reader = FrameReader::new(rx, counters.clone());
     let mut pending: Option<Responder> = None;
+    let mut inits = 0;
     let done = loop {
         let payload = reader.next_payload().await?;
         if let Some(init) = handshake_body(&payload, MessageKind::HandshakeInit) {
+            inits += 1;
+            if inits > MAX_INITS {
+                // Every init costs two X25519 operations: a peer that keeps sending them is
+                // not a box retrying.
+                return Err(SessionError::Unexpected {
+                    expected: "at most 4 handshake inits per connection",
+                    got: MessageKind::HandshakeInit as u8,
+                });
+            }
             match Responder::start(&keys.secret, &init) {
                 Ok((responder, response)) => {
                     send_plain(&mut tx, &Message::HandshakeResponse(NoiseMessage { noise: response }))

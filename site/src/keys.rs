@@ -364,6 +364,78 @@ impl BoxKeyFile {
     }
 }
 
+fn derive(seed: u64, label: &[u8], index: u64) -> SecretKey {
+    use sha2::Digest;
+    let mut h = sha2::Sha256::new();
+    h.update(b"site-vision derived key/");
+    h.update(label);
+    h.update(seed.to_le_bytes());
+    h.update(index.to_le_bytes());
+    SecretKey::from_bytes(h.finalize().into())
+}
+
+/// A box secret derived from `seed` (the simulator, tests and benches: never a real box,
+/// whose key `host keys enrol` draws from the OS).
+pub fn derived_box_secret(seed: u64, device: DeviceId) -> SecretKey {
+    derive(seed, b"box", u64::from(device))
+}
+
+/// The host secret derived from `seed` (simulator, tests, benches).
+pub fn derived_host_secret(seed: u64) -> SecretKey {
+    derive(seed, b"host", 0)
+}
+
+/// What box `device` holds under `seed`.
+pub fn derived_box_keys(seed: u64, device: DeviceId) -> protocol::session::BoxKeys {
+    protocol::session::BoxKeys {
+        secret: derived_box_secret(seed, device),
+        host: derived_host_secret(seed).public(),
+    }
+}
+
+/// The host's keys with every one of `devices` enrolled under its derived key (a fixed
+/// registry: tests and benches that run a bare `host_handshake`).
+pub fn derived_host_keys(
+    seed: u64,
+    devices: impl IntoIterator<Item = DeviceId>,
+) -> protocol::session::HostKeys {
+    let registry: HashMap<PublicKey, DeviceId> = devices
+        .into_iter()
+        .map(|d| (derived_box_secret(seed, d).public(), d))
+        .collect();
+    protocol::session::HostKeys {
+        secret: derived_host_secret(seed),
+        registry: std::sync::Arc::new(registry),
+    }
+}
+
+/// The key file of box `device` under `seed`, written to `path` (mode 0600).
+pub fn write_derived_box_key(seed: u64, device: DeviceId, path: &Path) -> std::io::Result<()> {
+    let file = BoxKeyFile {
+        device,
+        secret: derived_box_secret(seed, device),
+        host_public_key: derived_host_secret(seed).public(),
+    };
+    write_private(path, &file.to_toml())
+}
+
+/// A registry with every one of `devices` enrolled under its derived key.
+pub fn derived_registry(seed: u64, devices: impl IntoIterator<Item = DeviceId>) -> Registry {
+    Registry {
+        boxes: devices
+            .into_iter()
+            .map(|device| Enrolment {
+                device,
+                public_key: derived_box_secret(seed, device).public(),
+                previous_key: None,
+                previous_until_unix_s: None,
+                enrolled_unix_s: 0,
+                revoked: false,
+            })
+            .collect(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

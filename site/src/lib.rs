@@ -341,3 +341,71 @@ mod design_section {
         assert!(e.to_string().contains("/tmp/x/nope.ifc"), "{e}");
     }
 }
+
+/// The part of the site one box needs — `[site]` and its own `[[devices]]` entry, with any
+/// `calibration_file` written inline — and nothing else: no other box, no host settings, no
+/// zones, no key paths. What `host keys enrol` writes and `edge run` reads.
+pub fn box_part(site: &SiteConfig, device: protocol::DeviceId) -> Result<String, SiteError> {
+    let file = &site.source;
+    let text = std::fs::read_to_string(file).map_err(|source| SiteError::Read {
+        path: file.clone(),
+        source,
+    })?;
+    let invalid = |field: &str, message: String| SiteError::Invalid {
+        path: file.clone(),
+        field: field.into(),
+        message,
+    };
+    let table: toml::Table = parse_toml(&text, file)?;
+    let resolved = site
+        .device(device)
+        .ok_or_else(|| invalid("devices", format!("no device {device}")))?;
+    let mut entry = table
+        .get("devices")
+        .and_then(|d| d.as_array())
+        .and_then(|a| {
+            a.iter().find(|d| {
+                d.get("id").and_then(|v| v.as_integer()) == Some(i64::from(device))
+            })
+        })
+        .and_then(|d| d.as_table())
+        .cloned()
+        .ok_or_else(|| invalid("devices", format!("no device {device}")))?;
+    for (name, cam) in [("rgb", &resolved.rgb), ("ir", &resolved.ir)] {
+        let Some(t) = entry.get_mut(name).and_then(|c| c.as_table_mut()) else {
+            continue;
+        };
+        if t.remove("calibration_file").is_some() {
+            let c = &cam.camera;
+            let d = c.dist.to_array();
+            t.insert("width".into(), i64::from(c.width).into());
+            t.insert("height".into(), i64::from(c.height).into());
+            for (k, v) in [
+                ("fx", c.k.fx),
+                ("fy", c.k.fy),
+                ("cx", c.k.cx),
+                ("cy", c.k.cy),
+                ("k1", d[0]),
+                ("k2", d[1]),
+                ("p1", d[2]),
+                ("p2", d[3]),
+                ("k3", d[4]),
+            ] {
+                t.insert(k.into(), v.into());
+            }
+        }
+    }
+    let mut out = toml::Table::new();
+    if let Some(s) = table.get("site") {
+        out.insert("site".into(), s.clone());
+    }
+    out.insert(
+        "devices".into(),
+        toml::Value::Array(vec![toml::Value::Table(entry)]),
+    );
+    let body = toml::to_string(&out).map_err(|e| invalid(".", e.to_string()))?;
+    Ok(format!(
+        "# The part of site {:?} that box {device} needs (written by `host keys enrol`).\n{body}",
+        site.site.id
+    ))
+}

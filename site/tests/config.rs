@@ -16,7 +16,6 @@ fn example_parses_with_every_section() {
     assert_eq!(site.devices.len(), 3);
     let north = site.device(1).unwrap();
     assert_eq!(north.name, "box-north");
-    assert_eq!(north.key().as_bytes()[0], 0x6b);
     assert_eq!(
         north.link,
         LinkConfig::Tcp {
@@ -54,7 +53,12 @@ fn example_parses_with_every_section() {
     assert!(crane.rgb.to_calibration().site_from_camera.is_none());
     assert_eq!(site.zones.len(), 2);
     assert_eq!(site.co2.machinery[0].fuel_rate_l_per_h, 18.0);
-    assert_eq!(site.keys().len(), 3);
+    assert!(site
+        .keys
+        .registry_file
+        .as_ref()
+        .unwrap()
+        .ends_with("keys/registry.toml"));
     let hello = north.hello("edge 0.1.0", 5);
     assert_eq!(
         (hello.device, hello.classes.len(), hello.ir.width),
@@ -127,9 +131,9 @@ fn unknown_field_is_rejected_with_the_allowed_ones() {
 }
 
 #[test]
-fn bad_key_hex_names_key_hex() {
+fn a_shared_key_hex_is_refused_with_what_to_do() {
     let text = broken("bad_key_hex.toml", "devices[1].key_hex");
-    assert!(text.contains("64 hex digits"), "{text}");
+    assert!(text.contains("host keys enrol"), "{text}");
 }
 
 #[test]

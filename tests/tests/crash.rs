@@ -41,7 +41,6 @@ use protocol::{DeviceId, FrameReport};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-const KEY_HEX: &str = "0f1e2d3c4b5a69788796a5b4c3d2e1f00f1e2d3c4b5a69788796a5b4c3d2e1f0";
 const SITE_ID: &str = "crash-test";
 const DEVICE: DeviceId = 9;
 const CRC32: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
@@ -101,10 +100,13 @@ id = "{SITE_ID}"
 origin_lat_deg = 47.0
 origin_lon_deg = 8.0
 
+[keys]
+host_key_file = "keys/host.key"
+registry_file = "keys/registry.toml"
+
 [[devices]]
 id = {DEVICE}
 name = "box-crash"
-key_hex = "{KEY_HEX}"
 link = {{ tcp = "127.0.0.1:{port}" }}
 
 [devices.rgb]
@@ -172,6 +174,8 @@ struct Files {
     host_bin: PathBuf,
     site: PathBuf,
     drain_site: PathBuf,
+    /// The box's key file, made by `host keys enrol`.
+    key: PathBuf,
     db: PathBuf,
     buffer: PathBuf,
     port: u16,
@@ -225,6 +229,8 @@ impl Files {
         };
         cmd.args(["run", "--config"])
             .arg(site)
+            .arg("--key")
+            .arg(&self.key)
             .args(["--device", &DEVICE.to_string(), "--buffer-dir"])
             .arg(&self.buffer)
             .args(["--host", &format!("127.0.0.1:{}", self.port)])
@@ -418,7 +424,28 @@ fn crash_run(rounds: usize) {
     // The drain run's camera ends after the last image, so the box stops making reports.
     let drain_site = dir.join("drain.toml");
     std::fs::write(&drain_site, site_toml(port, &ir_dir, false)).unwrap();
+    // Keys as an operator makes them: the host key and registry, then the box enrolled.
+    let box_dir = dir.join("box");
+    let init: Vec<&std::ffi::OsStr> = ["keys", "init", "--config"]
+        .iter()
+        .map(std::ffi::OsStr::new)
+        .chain([site.as_os_str()])
+        .collect();
+    let enrol: Vec<&std::ffi::OsStr> = ["keys", "enrol", "--device", "9", "--out"]
+        .iter()
+        .map(std::ffi::OsStr::new)
+        .chain([box_dir.as_os_str(), "--config".as_ref(), site.as_os_str()])
+        .collect();
+    for args in [init, enrol] {
+        let out = Command::new(&host_bin).args(&args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "host {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
     let files = Files {
+        key: box_dir.join(format!("box-{DEVICE}.key")),
         buffer: dir.join("buffer"),
         db: dir.join("host.db"),
         dir: dir.clone(),

@@ -24,7 +24,7 @@
 //! resolves:
 //!
 //! ```no_run
-//! # async fn demo(key: protocol::DeviceKey, clock: protocol::time::SharedClock) -> Result<(), edge::runtime::RuntimeError> {
+//! # async fn demo(key: protocol::session::BoxKeys, clock: protocol::time::SharedClock) -> Result<(), edge::runtime::RuntimeError> {
 //! use edge::runtime::{run_box, BoxSpec, LinkTarget, NullProcessor, RuntimeOptions};
 //! use edge::sources::channel::frame_channel;
 //! use protocol::CameraKind;
@@ -70,7 +70,7 @@ use std::time::{Duration, Instant};
 use protocol::link::{Link, LinkError};
 use protocol::time::SharedClock;
 use protocol::{
-    CameraCalibration, CameraKind, DeviceId, DeviceKey, FrameReport, Health, HeatSpot, MaskStats,
+    CameraCalibration, CameraKind, DeviceId, FrameReport, Health, HeatSpot, MaskStats,
     SourceHealth, SourceState,
 };
 use tokio::sync::{watch, Notify};
@@ -222,6 +222,11 @@ pub struct RuntimeOptions {
     /// counts as made): the simulator's and the crash tests' record of what the box made,
     /// kept outside the store.
     pub on_made: Option<MadeHook>,
+    /// The box's key file, read again before every handshake (a rotated key is picked up
+    /// on the next connection, without a restart); `None` keeps `BoxSpec::key`.
+    pub key_file: Option<PathBuf>,
+    /// The simulator's key log (its wire tap reads sealed frames); never set by `edge run`.
+    pub key_log: Option<protocol::session::KeyLog>,
 }
 
 /// A callback for every report made (see [`RuntimeOptions::on_made`]).
@@ -248,6 +253,8 @@ impl Default for RuntimeOptions {
             link_timeout: Duration::from_secs(5),
             resend_after: Duration::from_secs(2),
             on_made: None,
+            key_file: None,
+            key_log: None,
         }
     }
 }
@@ -271,8 +278,8 @@ impl RuntimeOptions {
 pub struct BoxSpec {
     /// The box's device id.
     pub device: DeviceId,
-    /// Its provisioned key.
-    pub key: DeviceKey,
+    /// Its own key and the host's public key (its key file).
+    pub key: protocol::session::BoxKeys,
     /// Where the host is.
     pub link: LinkTarget,
     /// RGB camera calibration sent in `Hello` (`None`: zeros, camera absent).

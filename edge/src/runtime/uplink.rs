@@ -14,8 +14,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use protocol::link::Link;
-use protocol::session::{edge_handshake_with_timeout, SessionError, SessionRx};
-use protocol::{CameraCalibration, Delivery, DeviceKey, Health, Hello, Message, PROTOCOL_VERSION};
+use protocol::session::{edge_handshake_logged, BoxKeys, SessionError, SessionRx};
+use protocol::{CameraCalibration, Delivery, Health, Hello, Message, PROTOCOL_VERSION};
 use tokio::sync::watch;
 
 use super::{lock, LinkTarget, Shared};
@@ -52,12 +52,18 @@ enum UplinkError {
     HostSilent { silent: Duration },
 }
 
+impl UplinkError {
+    fn is_denied(&self) -> bool {
+        matches!(self, Self::Session(SessionError::Denied { .. }))
+    }
+}
+
 /// How often the session checks liveness and the ack's progress.
 const WATCH_PERIOD: Duration = Duration::from_millis(200);
 
 pub(super) async fn run(
     shared: Arc<Shared>,
-    key: DeviceKey,
+    key: BoxKeys,
     target: LinkTarget,
     hello: HelloParts,
     health_rx: watch::Receiver<Option<Health>>,
@@ -65,9 +71,21 @@ pub(super) async fn run(
 ) {
     let min = shared.options.min_backoff;
     let mut backoff = min;
+    let mut key = key;
     loop {
         if *stop_rx.borrow() {
             return;
+        }
+        if let Some(path) = &shared.options.key_file {
+            match site::keys::BoxKeyFile::load(path) {
+                Ok(file) if file.device == shared.device => key = file.box_keys(),
+                Ok(file) => tracing::error!(
+                    device = shared.device,
+                    file_device = file.device,
+                    "the key file is for another device; keeping the key in use"
+                ),
+                Err(e) => tracing::error!(device = shared.device, error = %e, "key file does not load; keeping the key in use"),
+            }
         }
         let mut session = Box::pin(session(
             &shared,
@@ -95,9 +113,15 @@ pub(super) async fn run(
             }
             Err((e, established)) => {
                 shared.link_errors.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(device = shared.device, target = ?target, error = %e, retry_in = ?backoff, "uplink down");
-                if established {
-                    backoff = min;
+                if e.is_denied() {
+                    // Retrying fast will not help: the operator must enrol or rotate the key.
+                    backoff = shared.options.max_backoff.max(min);
+                    tracing::error!(device = shared.device, target = ?target, error = %e, retry_in = ?backoff, "the host denies this box's key: run `host keys enrol`/`rotate` for it and install the new key file");
+                } else {
+                    tracing::warn!(device = shared.device, target = ?target, error = %e, retry_in = ?backoff, "uplink down");
+                    if established {
+                        backoff = min;
+                    }
                 }
             }
         }
@@ -125,7 +149,7 @@ async fn open_link(target: &LinkTarget) -> Result<Link, SessionError> {
 /// One session; the bool says whether the handshake had succeeded (for the back-off).
 async fn session(
     shared: &Arc<Shared>,
-    key: &DeviceKey,
+    key: &BoxKeys,
     target: &LinkTarget,
     parts: &HelloParts,
     mut health_rx: watch::Receiver<Option<Health>>,
@@ -153,8 +177,15 @@ async fn session(
         classes: parts.classes.clone(),
         time_us: shared.clock.now_us(),
     };
-    let session = edge_handshake_with_timeout(link, key, &hello, &shared.clock, timeout)
-        .await
+    let session = edge_handshake_logged(
+        link,
+        key,
+        &hello,
+        &shared.clock,
+        timeout,
+        shared.options.key_log.as_ref(),
+    )
+    .await
         .map_err(|e| (e.into(), false))?;
     shared.connects.fetch_add(1, Ordering::Relaxed);
     let resume_after = session.last_acked_seq.unwrap_or(0);
@@ -399,6 +430,9 @@ async fn receive_loop(
             Ok(Message::Bye(bye)) => {
                 tracing::info!(device = shared.device, reason = %bye.reason, "host said bye");
                 return Ok(());
+            }
+            Ok(Message::Denied(d)) => {
+                return Err(SessionError::Denied { reason: d.reason });
             }
             Ok(other) => {
                 tracing::debug!(device = shared.device, kind = ?other.kind(), "ignored message from host")

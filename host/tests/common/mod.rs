@@ -168,14 +168,18 @@ pub fn hello(device: u16, rgb: &SynthCamera, ir: Option<&SynthCamera>, classes: 
     }
 }
 
-/// The test key of device `d` (64 hex digits).
-pub fn key_hex(d: u16) -> String {
-    format!("{:04x}", d).repeat(16)
+/// What box `d` holds (its derived test key and the host's public key).
+pub fn key(d: u16) -> protocol::session::BoxKeys {
+    site::keys::derived_box_keys(0, d)
 }
 
-/// The test key of device `d`.
-pub fn key(d: u16) -> protocol::DeviceKey {
-    protocol::DeviceKey::from_hex(&key_hex(d)).expect("valid test key")
+/// Host options on `clock` with the derived test keys: boxes 1..=64 enrolled.
+pub fn host_options(clock: protocol::time::SharedClock) -> host::HostOptions {
+    host::HostOptions {
+        host_secret: Some(site::keys::derived_host_secret(0)),
+        registry: Some(site::keys::derived_registry(0, 1..=64)),
+        ..host::HostOptions::new(clock)
+    }
 }
 
 /// A site config with `n` devices numbered 1..=n (keys [`key`]; placeholder cameras: the
@@ -187,8 +191,7 @@ pub fn site_config(n: u16, extra: &str) -> site::SiteConfig {
     let cam = "width = 1920\nheight = 1080\nfx = 1000.0\nfy = 1000.0\ncx = 959.5\ncy = 539.5\nk1 = 0.0\nk2 = 0.0\np1 = 0.0\np2 = 0.0\nk3 = 0.0\nposition_m = [0.0, 0.0, 6.0]\nyaw_deg = 45.0\npitch_deg = -10.0\nroll_deg = 0.0\n";
     for d in 1..=n {
         s.push_str(&format!(
-            "\n[[devices]]\nid = {d}\nname = \"box-{d}\"\nkey_hex = \"{}\"\nlink = {{ tcp = \"127.0.0.1:7700\" }}\n[devices.rgb]\n{cam}[devices.ir]\n{cam}",
-            key_hex(d)
+            "\n[[devices]]\nid = {d}\nname = \"box-{d}\"\nlink = {{ tcp = \"127.0.0.1:7700\" }}\n[devices.rgb]\n{cam}[devices.ir]\n{cam}"
         ));
     }
     s.parse()
