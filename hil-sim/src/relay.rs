@@ -792,9 +792,15 @@ mod tests {
         });
         let mut wire = Vec::new();
         let messages = [Message::FrameReport(report), health.clone(), health];
-        for (i, m) in messages.iter().enumerate() {
-            let mut payload = protocol::envelope::encode_plain(m, 5, i as u64 + 1).unwrap();
-            payload.extend_from_slice(&[0xAB; TAG_LEN]); // a sealed frame's tag
+        // Sealed as a box does; the box's key log gave the relay the session keys.
+        let mut sealer = protocol::auth::Sealer::new([0x31; 32], 5);
+        *core.keys.lock().unwrap() = Some(protocol::noise::TransportKeys {
+            edge_to_host: [0x31; 32],
+            host_to_edge: [0x32; 32],
+        });
+        for m in &messages {
+            let payload = sealer.seal(m).unwrap();
+            assert!(decode_payload(&payload, None).is_none(), "sealed: unreadable without the key");
             encode_frame(&payload, &mut wire).unwrap();
         }
         // Byte by byte, as a slow serial link delivers them; the forwarded copy is corrupted.

@@ -200,10 +200,11 @@ impl HandshakeLimiter {
     }
 }
 
-/// The rate-limit key of a peer description: the IP of `ip:port`, else the whole string
-/// (a serial port path).
+/// The rate-limit key of a peer description: the IP of `tcp:ip:port` (or `ip:port`), else
+/// the whole string (a serial port path).
 pub fn source_of(peer: &str) -> String {
-    match peer.parse::<std::net::SocketAddr>() {
+    let addr = peer.strip_prefix("tcp:").unwrap_or(peer);
+    match addr.parse::<std::net::SocketAddr>() {
         Ok(addr) => addr.ip().to_string(),
         Err(_) => peer.to_string(),
     }
@@ -228,6 +229,8 @@ mod tests {
         l.succeeded("10.0.0.9");
         assert_eq!(l.delay("10.0.0.9"), Duration::ZERO);
         assert_eq!(source_of("10.1.2.3:5555"), "10.1.2.3");
+        assert_eq!(source_of("tcp:10.1.2.3:5555"), "10.1.2.3");
+        assert_eq!(source_of("tcp:[::1]:7"), "::1");
         assert_eq!(source_of("/dev/ttyUSB0"), "/dev/ttyUSB0");
     }
 }

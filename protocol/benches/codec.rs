@@ -1,6 +1,7 @@
 //! Throughput of the wire path for the budget report (20 detections + 5 heat spots): seal +
 //! frame on the sending side, stream-decode + open on the receiving side, and the decoder
-//! alone on garbage. Prints figures; no assertions (the machine is shared and noisy).
+//! alone on garbage, and the Noise XK handshake (bytes per message, time per handshake on
+//! each side). Prints figures; no assertions (the machine is shared and noisy).
 //!
 //! `cargo bench -p protocol --bench codec`
 
@@ -103,5 +104,49 @@ fn main() {
         "decoder on garbage:    {:>9.1} MB/s  ({:?})",
         mb / garbage_s,
         decoder.stats()
+    );
+
+    handshakes();
+}
+
+/// Times whole handshakes, box side and host side apart, as the runtime runs them.
+fn handshakes() {
+    use protocol::noise::{Initiator, Responder};
+    const H: u32 = 500;
+    let host = SecretKey::from_bytes([0x11; 32]);
+    let boxk = SecretKey::from_bytes([0x22; 32]);
+    let host_public = host.public();
+    let hello = vec![0x5a; 180]; // a Hello body is about 180 bytes
+    let (mut box_s, mut host_s) = (0.0f64, 0.0f64);
+    let mut sizes = (0, 0, 0);
+    for _ in 0..H {
+        let t = Instant::now();
+        let (mut init, m1) = Initiator::start(&boxk, &host_public).expect("start");
+        box_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let (mut resp, m2) = Responder::start(&host, &m1).expect("init");
+        host_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        init.read_response(&m2).expect("response");
+        let (m3, k) = init.finish(&hello).expect("finish");
+        box_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let done = resp.finish(&m3).expect("finish");
+        host_s += t.elapsed().as_secs_f64();
+        black_box((&k, &done));
+        sizes = (m1.len(), m2.len(), m3.len());
+    }
+    println!(
+        "noise XK handshake:    messages {} + {} + {} bytes (Hello of {} bytes inside the third; \
+         + envelope and framing ~8 bytes each)",
+        sizes.0,
+        sizes.1,
+        sizes.2,
+        hello.len()
+    );
+    println!(
+        "  CPU per handshake:   box {:.0} µs, host {:.0} µs ({H} handshakes)",
+        box_s / f64::from(H) * 1e6,
+        host_s / f64::from(H) * 1e6
     );
 }

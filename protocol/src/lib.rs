@@ -1,21 +1,22 @@
 //! The wire contract between camera boxes (`edge`) and the site office (`host`).
 //!
 //! Plain-data messages ([`messages`]), their versioned envelope ([`envelope`]), COBS + CRC
-//! framing with a sans-IO streaming decoder ([`framing`]), per-device authentication
-//! ([`auth`]), and (feature `link`, on by default) the TCP and serial transports ([`link`])
-//! with the authenticated session on top ([`session`]). [`time`] holds the clock seam.
+//! framing with a sans-IO streaming decoder ([`framing`]), per-box static keys and the Noise
+//! XK handshake ([`noise`]), sealing of every frame after it ([`auth`]: ChaCha20-Poly1305,
+//! explicit counters), and (feature `link`, on by default) the TCP and serial transports
+//! ([`link`]) with the encrypted session on top ([`session`]). [`time`] holds the clock seam.
 //!
 //! # Using it (edge, host, simulator)
 //!
 //! ```text
 //! edge:  let link = Link::connect_tcp("10.0.0.2:7700").await?      // or Link::open_serial(path, baud)?
-//!        let s = edge_handshake(link, &key, &hello, &clock).await?  // EdgeSession
+//!        let s = edge_handshake(link, &box_keys, &hello, &clock).await?  // EdgeSession
 //!        s.tx.send(&Message::Delivery(d)).await?                    // first: gaps that will never fill
 //!        s.last_acked_seq                                           // resend buffered reports after it
 //!        s.tx.send(&Message::FrameReport(r)).await?                 // SessionTx, own task
 //!        s.rx.recv().await? -> Message::Ack / Config / Bye          // SessionRx, own task
 //! host:  let listener = LinkListener::bind("0.0.0.0:7700").await?; let link = listener.accept().await?;
-//!        let (hello, s) = host_handshake(link, &keys, |device| last_acked(device), &clock).await?;
+//!        let (hello, s) = host_handshake(link, &host_keys, |device| last_acked(device), &clock).await?;
 //!        s.rx.recv().await? -> FrameReport / Health / Delivery / Bye; s.tx.send(&Message::Ack(..)).await?
 //!        // Ack.seq = the durable, contiguous ack point; answer every Health with an Ack
 //! both:  rx.recv() Err(e) with e.is_frame_rejection() → one frame rejected, keep going;
@@ -23,16 +24,19 @@
 //! sim:   Link::memory_pair(64 << 10, "edge-1", "host") for two connected in-memory links;
 //!        Link::from_stream(reader, writer, name) over any AsyncRead/AsyncWrite (fault injection);
 //!        Link::from_blocking(read, write, name) over a pty master.
-//! serial host: a line outlives the box: rx.recv() → Err(SessionError::PeerRestarted) when the
-//!        box sends a new Hello; session::into_link(tx, rx) and host_handshake again (the box's
-//!        next Hello, after its handshake timeout, gets through).
+//! serial host: a line outlives the box: rx.recv() → Err(SessionError::Handshake { payload, .. })
+//!        when the box starts a new handshake; Renewal::feed(&payload, &mut tx, &mut rx, ..)
+//!        answers it beside the live session and switches the halves to the new keys only
+//!        when it completes (Ok(Some(Renewed))). Nothing unsealed ends a session.
 //! ```
 //!
 //! Gotcha (pty only): when a pty master closes, serialport reports BrokenPipe on the slave
 //! even if bytes are still unread; keep the master open until the box is done reading.
 //!
-//! `keys` is anything implementing [`KeyStore`] (a `HashMap<DeviceId, DeviceKey>`, or a
-//! closure `|device| Option<DeviceKey>`). The report `seq` inside [`FrameReport`] is the
+//! `box_keys` ([`session::BoxKeys`]) is what a box holds: its own static secret and the host's
+//! public key. `host_keys` ([`session::HostKeys`]) is the host's secret and a
+//! [`session::Registry`] of box public keys (a `HashMap<PublicKey, DeviceId>`, or the host's
+//! live registry). The report `seq` inside [`FrameReport`] is the
 //! box's own, persistent counter (host dedup and acks), u64, with deliberate gaps the box
 //! declares in [`Delivery`]; it is independent of the session's frame counter, which restarts
 //! with every handshake. Delivery is at-least-once with host dedup: an [`Ack`] means "durably
@@ -42,14 +46,17 @@
 //!
 //! ```text
 //! frame   = 0x00 ‖ COBS(payload ‖ CRC-32 LE) ‖ 0x00          (framing)
-//! payload = header ‖ body [‖ tag16]                          (envelope, auth)
+//! payload = header ‖ body                                     (handshake: no tag)
+//!         | header ‖ ChaCha20-Poly1305(k_dir, nonce = 0u32 ‖ counter LE, ad = header, body) ‖ tag16
 //! header  = version u8 ‖ kind u8 ‖ device varint ‖ counter varint ‖ time_us varint
 //! body    = postcard encoding of the message struct (layouts in each message's docs)
-//! tag16   = HMAC-SHA256(session key of the direction, header ‖ body)[..16]
 //! ```
 //!
-//! Handshake frames (Hello, Challenge, Proof, Refused) carry no tag; every other kind,
-//! including kinds unknown to the reader, does. Sizes (`cargo run -p protocol --example
+//! Handshake frames (HandshakeInit, HandshakeResponse, HandshakeFinish: kinds 6–8, device 0,
+//! counter 0) carry Noise messages and no tag; every other kind, including kinds unknown to
+//! the reader, is sealed: its body is encrypted, its header (kind, device, counter, time) is
+//! readable and authenticated. The seal costs the same 16 bytes the HMAC tag of protocol 2
+//! did. Sizes (`cargo run -p protocol --example
 //! wire_sizes`): a Detection is 10 bytes, a FrameReport with 20 detections and 5 heat spots
 //! is at most 360 bytes on the wire including everything.
 //!

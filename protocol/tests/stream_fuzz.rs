@@ -17,6 +17,7 @@ use proptest::strategy::{Strategy, ValueTree};
 use proptest::test_runner::{Config, RngAlgorithm, TestRng, TestRunner};
 use protocol::auth::{Opener, Sealer};
 use protocol::envelope::{decode_plain, encode_plain, Header};
+use protocol::noise::{Initiator, Responder};
 use protocol::framing::{encode_frame, MAX_FRAME_LEN};
 use protocol::*;
 
@@ -114,6 +115,10 @@ fn hundred_thousand_arbitrary_and_mutated_inputs_never_panic() {
     );
     let mut decoder = FrameDecoder::new();
     let mut opener = Opener::new(KEY, DEVICE);
+    let host = protocol::SecretKey::from_bytes([0x11; 32]);
+    let (mut initiator, _) =
+        Initiator::start(&protocol::SecretKey::from_bytes([0x22; 32]), &host.public()).unwrap();
+    let mut handshake_inputs = 0u64;
     let (mut payloads, mut messages) = (0u64, 0u64);
     let mut intact_ok = 0u64;
     LARGEST_ALLOC.store(0, Ordering::Relaxed);
@@ -147,8 +152,22 @@ fn hundred_thousand_arbitrary_and_mutated_inputs_never_panic() {
                 payloads += 1;
                 assert!(payload.len() <= MAX_FRAME_LEN);
                 let _ = Header::decode(payload);
-                if decode_plain(payload).is_ok() {
-                    messages += 1;
+                match decode_plain(payload) {
+                    // The host's and the box's handshake readers on what arrived.
+                    Ok((_, Message::HandshakeInit(m) | Message::HandshakeFinish(m))) => {
+                        messages += 1;
+                        handshake_inputs += 1;
+                        if let Ok((mut r, _)) = Responder::start(&host, &m.noise) {
+                            assert!(r.finish(&m.noise).is_err());
+                        }
+                    }
+                    Ok((_, Message::HandshakeResponse(m))) => {
+                        messages += 1;
+                        handshake_inputs += 1;
+                        assert!(initiator.read_response(&m.noise).is_err());
+                    }
+                    Ok(_) => messages += 1,
+                    Err(_) => {}
                 }
                 if opener.open(payload).is_ok() {
                     messages += 1;
@@ -164,7 +183,7 @@ fn hundred_thousand_arbitrary_and_mutated_inputs_never_panic() {
     let largest = LARGEST_ALLOC.load(Ordering::Relaxed);
     let stats = decoder.stats();
     eprintln!(
-        "{INPUTS} inputs: {payloads} payloads, {messages} messages decoded, largest allocation {largest} B, last decoder {stats:?}"
+        "{INPUTS} inputs: {payloads} payloads, {messages} messages decoded ({handshake_inputs} handshake messages through the Noise readers), largest allocation {largest} B, last decoder {stats:?}"
     );
     assert!(
         largest <= ALLOC_BOUND,
