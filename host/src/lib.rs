@@ -8,6 +8,8 @@
 //! - [`tracker`]: 3D Kalman tracker with stable ids; machine operating state in [`engine`].
 //! - [`zones`], [`inventory`], [`heat`]: events, static inventory (CSV/GeoJSON), heat sources.
 //! - [`store`]: SQLite state. [`co2_cmd`]: `host co2 …`. `dashboard`, `record`: site-office view.
+//! - [`retention`]: deletes old track history, alerts and recordings on schedule;
+//!   [`access_cmd`]: `host tokens …`, `host tls self-signed` (dashboard access off loopback).
 //!
 //! # Driving the host
 //! ```no_run
@@ -34,6 +36,7 @@
 //!   object's centre (z = 0, the site ground plane); heat sources are full 3D points.
 //!   Times in snapshots are host-clock UTC µs; box times are aligned by [`timesync`].
 
+pub mod access_cmd;
 pub mod co2_cmd;
 pub mod dashboard;
 pub mod design_cmd;
@@ -46,6 +49,7 @@ pub mod inventory;
 pub mod journal;
 pub mod live_co2;
 pub mod record;
+pub mod retention;
 pub mod run_cmd;
 pub mod snapshot;
 pub mod store;

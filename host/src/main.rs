@@ -20,6 +20,10 @@ enum Command {
     Co2(host::co2_cmd::Args),
     /// Design model (IFC / plain elements): summary, element table, progress back to BIM.
     Design(host::design_cmd::Args),
+    /// Dashboard access tokens (viewer/admin): add (prints the token once), list, remove.
+    Tokens(host::access_cmd::TokensArgs),
+    /// TLS for the dashboard: a self-signed certificate for a first install.
+    Tls(host::access_cmd::TlsArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -28,5 +32,7 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => host::run_cmd::run(args),
         Command::Co2(args) => host::co2_cmd::run(args),
         Command::Design(args) => host::design_cmd::run(args),
+        Command::Tokens(args) => host::access_cmd::run_tokens(args),
+        Command::Tls(args) => host::access_cmd::run_tls(args),
     }
 }

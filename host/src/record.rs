@@ -6,7 +6,12 @@
 //! health and alerts (`sitevision.*`, version in the schema name).
 //!
 //! The summary and index are written at [`Recorder::finish`]; a host that may lose power
-//! should rotate files (a new [`Recorder`] per period).
+//! should rotate files (a new [`Recorder`] per period: [`SharedRecorder::rotate`]).
+//!
+//! Retention: under a recording folder (`host run --record-dir`) files are named
+//! [`recording_file_name`] and deleted by [`delete_old_recordings`] once their end time (the
+//! file's modification time: its last write, the summary at finish) is older than the limit;
+//! the file being written is never deleted.
 
 use crate::engine::Input;
 use crate::snapshot::{HostSnapshot, ObjectKind};
@@ -38,6 +43,68 @@ pub enum RecordError {
         #[source]
         source: foxglove::FoxgloveError,
     },
+    /// The recording folder could not be listed or a file in it removed.
+    #[error("recording folder {path}: {source}")]
+    Dir {
+        /// The folder or file.
+        path: PathBuf,
+        /// What the OS said.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// The name of the recording started at `start_us` (UTC µs) in a recording folder:
+/// `host-YYYYMMDDTHHMMSSZ.mcap`, so the folder lists in time order.
+pub fn recording_file_name(start_us: u64) -> String {
+    let t = chrono::DateTime::from_timestamp_micros(start_us.min(i64::MAX as u64) as i64)
+        .unwrap_or_default();
+    format!("host-{}.mcap", t.format("%Y%m%dT%H%M%SZ"))
+}
+
+/// Deletes the `*.mcap` files in `dir` whose end time (modification time) is before
+/// `before`, except `current` (the file being written); returns the deleted paths.
+pub fn delete_old_recordings(
+    dir: &Path,
+    before: std::time::SystemTime,
+    current: Option<&Path>,
+) -> Result<Vec<PathBuf>, RecordError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| RecordError::Dir { path, source }
+    };
+    let mut deleted = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(io(dir))? {
+        let entry = entry.map_err(io(dir))?;
+        let path = entry.path();
+        if path.extension().and_then(|e| e.to_str()) != Some("mcap")
+            || current.is_some_and(|c| same_file(c, &path))
+        {
+            continue;
+        }
+        let meta = entry.metadata().map_err(io(&path))?;
+        if !meta.is_file() {
+            continue;
+        }
+        let ended = meta.modified().map_err(io(&path))?;
+        if ended < before {
+            match std::fs::remove_file(&path) {
+                Ok(()) => deleted.push(path),
+                // Deleted meanwhile by someone else: what we wanted.
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(io(&path)(e)),
+            }
+        }
+    }
+    deleted.sort();
+    Ok(deleted)
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    }
 }
 
 /// Writes one MCAP file.
@@ -441,6 +508,23 @@ impl SharedRecorder {
     /// Records what the host derived at one instant.
     pub fn snapshot(&self, snap: &HostSnapshot, inventory_geojson: &serde_json::Value) {
         self.with(|r| r.record_snapshot(snap, inventory_geojson));
+    }
+
+    /// The file being written, if any.
+    pub fn path(&self) -> Option<PathBuf> {
+        let guard = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        guard.as_ref().map(|r| r.path.clone())
+    }
+
+    /// Continues in `next` and finishes the file written so far; returns the finished path.
+    /// Nothing recorded is lost: the swap happens under the lock the fusion task writes with.
+    pub fn rotate(&self, next: Recorder) -> Result<Option<PathBuf>, RecordError> {
+        let old = self
+            .inner
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .replace(next);
+        old.map(Recorder::finish).transpose()
     }
 
     /// Finishes the file (later calls record nothing); returns its path.

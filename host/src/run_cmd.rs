@@ -1,8 +1,10 @@
 //! `host run --config site.toml [--db host.db] [--listen 127.0.0.1:7700] [--serial PATH]…
-//! [--http 127.0.0.1:8080] [--record host.mcap] [--activity records.csv]…`: runs the host
-//! until Ctrl-C, printing one compact line of live positions per second, feeding worker and
-//! machine time into the live CO2 ledger ([`crate::live_co2`]) every second, serving the
-//! dashboard and recording to MCAP when asked.
+//! [--http 127.0.0.1:8080] [--record host.mcap | --record-dir DIR] [--activity records.csv]…`:
+//! runs the host until Ctrl-C, printing one compact line of live positions per second,
+//! feeding worker and machine time into the live CO2 ledger ([`crate::live_co2`]) every
+//! second, serving the dashboard (TLS + tokens from `[host.dashboard]`; refused beyond
+//! loopback without them) and recording to MCAP when asked, and deleting what is past its
+//! `[host.retention]` limit on schedule ([`crate::retention`]).
 
 use anyhow::Context;
 use std::path::PathBuf;
@@ -34,9 +36,14 @@ pub struct Args {
     /// Serve the dashboard, JSON API and /metrics on this address, e.g. 127.0.0.1:8080.
     #[arg(long)]
     pub http: Option<String>,
-    /// Record everything received and derived to this MCAP file (Foxglove schemas).
-    #[arg(long)]
+    /// Record everything received and derived to this MCAP file (Foxglove schemas); one
+    /// file, not rotated nor aged out (see --record-dir).
+    #[arg(long, conflicts_with = "record_dir")]
     pub record: Option<PathBuf>,
+    /// Record into this folder instead: a new file every `[host.retention] record_rotate_min`,
+    /// files deleted `recordings_h` after their end.
+    #[arg(long)]
+    pub record_dir: Option<PathBuf>,
     /// Supervisor activity CSVs ingested into the live CO2 ledger at start (repeatable).
     #[arg(long)]
     pub activity: Vec<PathBuf>,
@@ -44,6 +51,9 @@ pub struct Args {
     #[arg(long, default_value_t = 3600)]
     pub co2_period_s: u64,
 }
+
+/// How often the retention schedule looks at the clock (it acts per `[host.retention]`).
+const RETENTION_POLL: Duration = Duration::from_secs(10);
 
 fn protocol_default_baud() -> u32 {
     site::devices::DEFAULT_BAUD
@@ -69,18 +79,37 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
     let clock: protocol::time::SharedClock = Arc::new(protocol::time::SystemClock);
-    let recorder = match &args.record {
-        Some(path) => {
-            let origin = (
-                site.site.origin_lat_deg,
-                site.site.origin_lon_deg,
-                site.site.origin_alt_m,
-            );
+    // Settings first: a bad [host.dashboard] or [host.retention] stops the host before it
+    // accepts anything.
+    let policy =
+        crate::retention::RetentionPolicy::from_settings(&site.host.retention, &args.config)?;
+    let security = match &args.http {
+        Some(_) => Some(crate::dashboard::security::Security::load(
+            &site.host.dashboard,
+            &args.config,
+        )?),
+        None => None,
+    };
+    let origin = (
+        site.site.origin_lat_deg,
+        site.site.origin_lon_deg,
+        site.site.origin_alt_m,
+    );
+    let mut record_dir = None;
+    let recorder = match (&args.record, &args.record_dir) {
+        (Some(path), _) => {
             let rec = crate::record::Recorder::create(path, origin)
                 .with_context(|| format!("creating the recording {}", path.display()))?;
             Some(crate::record::SharedRecorder::new(rec))
         }
-        None => None,
+        (None, Some(dir)) => {
+            let rd = crate::retention::RecordingDir::create(dir, origin, clock.now_us())
+                .with_context(|| format!("creating the recording folder {}", dir.display()))?;
+            let rec = rd.recorder.clone();
+            record_dir = Some(rd);
+            Some(rec)
+        }
+        (None, None) => None,
     };
     if args.db.is_none() {
         println!(
@@ -156,17 +185,54 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
     }
     let live = crate::live_co2::SharedLiveCo2::new(live);
     tokio::spawn(live.clone().run(handle.clone(), Duration::from_secs(1)));
-    if let Some(addr) = &args.http {
+    let retention = Arc::new(crate::retention::Retention::new(
+        policy,
+        args.db.clone(),
+        &site_id,
+        record_dir,
+        clock.clone(),
+    ));
+    tokio::spawn({
+        let handle = handle.clone();
+        retention
+            .clone()
+            .run(RETENTION_POLL, async move { handle.stopped().await })
+    });
+    if let (Some(addr), Some(security)) = (&args.http, security) {
         let http = tokio::net::TcpListener::bind(addr)
             .await
             .with_context(|| format!("binding the dashboard on {addr}"))?;
-        println!("host: dashboard on http://{addr}/");
-        let dash = crate::dashboard::Dashboard::new(handle.clone(), Arc::new(live.clone()));
-        tokio::spawn(async move {
-            if let Err(e) = dash.serve(http).await {
-                tracing::error!(error = %e, "dashboard stopped");
+        let local = http
+            .local_addr()
+            .with_context(|| format!("the dashboard address {addr}"))?;
+        security.check_bind(local)?;
+        let mut dash = crate::dashboard::Dashboard::new(handle.clone(), Arc::new(live.clone()))
+            .with_retention(retention.clone());
+        let access = match &security.access {
+            Some(access) => {
+                dash = dash.with_access(access.clone());
+                format!("{} tokens", security.tokens)
             }
-        });
+            None => "no tokens: open to this machine".into(),
+        };
+        match security.tls.clone() {
+            Some(tls) => {
+                println!("host: dashboard on https://{local}/ (TLS, {access})");
+                tokio::spawn(async move {
+                    if let Err(e) = dash.serve_tls(http, tls).await {
+                        tracing::error!(error = %e, "dashboard stopped");
+                    }
+                });
+            }
+            None => {
+                println!("host: dashboard on http://{local}/ ({access})");
+                tokio::spawn(async move {
+                    if let Err(e) = dash.serve(http).await {
+                        tracing::error!(error = %e, "dashboard stopped");
+                    }
+                });
+            }
+        }
     }
 
     let mut ticker = tokio::time::interval(Duration::from_secs(1));

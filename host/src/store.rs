@@ -3,6 +3,10 @@
 //! row carries the site id; rows are keyed idempotently ((site, track, time) for history,
 //! (site, item) for inventory, (site, alert key, time) for alerts) so a replay writes nothing
 //! twice. Times are UTC microseconds.
+//!
+//! Retention ([`Store::delete_older`]): track history and alerts are deleted by their
+//! `time_us` through a (site, time_us) index, on the schedule of
+//! [`crate::retention`].
 
 use crate::snapshot::{Alert, InventoryItem, TrackView};
 use rusqlite::{params, Connection};
@@ -91,7 +95,18 @@ CREATE TABLE IF NOT EXISTS alerts (
   site TEXT NOT NULL, alert_key TEXT NOT NULL, time_us INTEGER NOT NULL, kind TEXT NOT NULL, message TEXT NOT NULL,
   device INTEGER, track_id INTEGER, x_m REAL, y_m REAL, z_m REAL, temperature_c REAL,
   PRIMARY KEY (site, alert_key, time_us));
+CREATE INDEX IF NOT EXISTS track_history_by_time ON track_history (site, time_us);
+CREATE INDEX IF NOT EXISTS alerts_by_time ON alerts (site, time_us);
 ";
+
+/// Rows one retention pass deleted.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Deleted {
+    /// Track history rows.
+    pub track_history: u64,
+    /// Alert rows.
+    pub alerts: u64,
+}
 
 impl Store {
     /// Opens (creating if needed) the database at `path`; `None` is an in-memory database.
@@ -270,6 +285,34 @@ impl Store {
         tx.commit().map_err(sql("commit"))
     }
 
+    /// Deletes this site's track history older than `history_before_us` and alerts older
+    /// than `alerts_before_us` (UTC µs, strictly before), in one transaction.
+    pub fn delete_older(
+        &mut self,
+        history_before_us: u64,
+        alerts_before_us: u64,
+    ) -> Result<Deleted, StoreError> {
+        let clamp = |t: u64| t.min(i64::MAX as u64) as i64;
+        let tx = self.conn.transaction().map_err(sql("begin"))?;
+        let track_history = tx
+            .execute(
+                "DELETE FROM track_history WHERE site = ?1 AND time_us < ?2",
+                params![self.site_id, clamp(history_before_us)],
+            )
+            .map_err(sql("delete old track history"))? as u64;
+        let alerts = tx
+            .execute(
+                "DELETE FROM alerts WHERE site = ?1 AND time_us < ?2",
+                params![self.site_id, clamp(alerts_before_us)],
+            )
+            .map_err(sql("delete old alerts"))? as u64;
+        tx.commit().map_err(sql("commit"))?;
+        Ok(Deleted {
+            track_history,
+            alerts,
+        })
+    }
+
     /// Rows in a table of this site (for tests and reports).
     pub fn count(&self, table: &str) -> Result<u64, StoreError> {
         let table = match table {
@@ -323,6 +366,74 @@ mod tests {
         let other = Store::open(Some(&path), "site-b").unwrap();
         assert_eq!(other.count("track_history").unwrap(), 0);
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    fn track_at(id: u64, time_us: u64) -> TrackView {
+        TrackView {
+            id,
+            class: "worker".into(),
+            kind: crate::snapshot::ObjectKind::Worker,
+            position_m: [1.0, 2.0, 0.0],
+            velocity_m_per_s: [0.0; 3],
+            position_cov_m2: [[0.0; 3]; 3],
+            first_seen_us: 1,
+            last_seen_us: time_us,
+            hits: 3,
+            confirmed: true,
+            views: 2,
+            lost: false,
+            operating: None,
+        }
+    }
+
+    #[test]
+    fn delete_older_removes_only_old_rows_of_this_site_and_uses_the_index() {
+        let mut a = Store::open(None, "site-a").unwrap();
+        let tracks: Vec<_> = (0..10).map(|k| track_at(1, k * 100)).collect();
+        a.write_batch(&tracks, &[], &[]).unwrap();
+        // Another site in the same database keeps its rows.
+        a.conn
+            .execute(
+                "INSERT INTO track_history VALUES ('site-b', 1, 5, 'worker', 0, 0, 0, 0, 0, 0, 1)",
+                [],
+            )
+            .unwrap();
+        a.conn
+            .execute_batch(
+                "INSERT INTO alerts VALUES ('site-a', 'k', 50, 'danger_zone', 'm', NULL, NULL, NULL, NULL, NULL, NULL); \
+                 INSERT INTO alerts VALUES ('site-a', 'k', 950, 'danger_zone', 'm', NULL, NULL, NULL, NULL, NULL, NULL);",
+            )
+            .unwrap();
+        let d = a.delete_older(500, 100).unwrap();
+        assert_eq!(
+            d,
+            Deleted {
+                track_history: 5,
+                alerts: 1
+            }
+        );
+        assert_eq!(a.count("track_history").unwrap(), 5);
+        assert_eq!(a.count("alerts").unwrap(), 1);
+        let others: i64 = a
+            .conn
+            .query_row(
+                "SELECT COUNT(*) FROM track_history WHERE site = 'site-b'",
+                [],
+                |r| r.get(0),
+            )
+            .unwrap();
+        assert_eq!(others, 1);
+        // A second pass finds nothing more.
+        assert_eq!(a.delete_older(500, 100).unwrap(), Deleted::default());
+        let plan: String = a
+            .conn
+            .query_row(
+                "EXPLAIN QUERY PLAN DELETE FROM track_history WHERE site = 'x' AND time_us < 1",
+                [],
+                |r| r.get(3),
+            )
+            .unwrap();
+        assert!(plan.contains("track_history_by_time"), "{plan}");
     }
 
     #[test]

@@ -4,6 +4,7 @@
 //! and a site without `[[zones]]` simply raises no zone events.
 
 use serde::Deserialize;
+use std::path::PathBuf;
 
 /// Settings of the host service (`[host]`). Every field defaults (see [`HostSettings::default`]).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -71,6 +72,76 @@ pub struct HostSettings {
     /// rest of its class, is marked removed (a later fix brings it back), seconds. Default
     /// 86 400 (a day).
     pub inventory_removed_after_s: f64,
+    /// How the dashboard and API are served off loopback (`[host.dashboard]`).
+    pub dashboard: DashboardSettings,
+    /// How long the host keeps what identifies where people were (`[host.retention]`).
+    pub retention: RetentionSettings,
+}
+
+/// TLS and credentials of the dashboard/API (`[host.dashboard]`). A loopback bind needs none
+/// of them; a bind beyond loopback is refused unless `tls_cert`, `tls_key` and `tokens_file`
+/// are all set. Relative paths are joined to the site file's folder by the host.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DashboardSettings {
+    /// Certificate chain (PEM), leaf first. Default none.
+    pub tls_cert: Option<PathBuf>,
+    /// Private key of the certificate (PEM: PKCS#8, PKCS#1 or SEC1). Default none.
+    pub tls_key: Option<PathBuf>,
+    /// Access tokens (one per line: id, role, name, argon2id hash), written by
+    /// `host tokens add`. Default none.
+    pub tokens_file: Option<PathBuf>,
+    /// A browser session (cookie after `/login`) ends this long after login, hours.
+    /// Default 12 h (one shift).
+    pub session_ttl_h: f64,
+    /// Failed logins/tokens from one source address allowed per minute before it is refused
+    /// with 429 for the rest of the minute. Default 10.
+    pub max_failed_auth_per_min: u32,
+}
+
+impl Default for DashboardSettings {
+    fn default() -> Self {
+        Self {
+            tls_cert: None,
+            tls_key: None,
+            tokens_file: None,
+            session_ttl_h: 12.0,
+            max_failed_auth_per_min: 10,
+        }
+    }
+}
+
+/// Retention limits of the host's own records (`[host.retention]`); the delivery journal's is
+/// `journal_retention_h`. A periodic task deletes what is older, by the row's time or the
+/// recording file's end time.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RetentionSettings {
+    /// Track history rows (positions of workers and machines) are kept this long, hours.
+    /// Default 168 (7 days).
+    pub track_history_h: f64,
+    /// Alert rows are kept this long, hours. Default 720 (30 days: incident reviews).
+    pub alerts_h: f64,
+    /// MCAP recordings under `host run --record-dir` are kept this long after their end,
+    /// hours. Default 72 (3 days).
+    pub recordings_h: f64,
+    /// A new recording file is started this often under `--record-dir`, minutes (so old
+    /// hours can be deleted while the host runs). Default 60.
+    pub record_rotate_min: f64,
+    /// Retention runs this often, minutes (and once at start). Default 10.
+    pub check_period_min: f64,
+}
+
+impl Default for RetentionSettings {
+    fn default() -> Self {
+        Self {
+            track_history_h: 168.0,
+            alerts_h: 720.0,
+            recordings_h: 72.0,
+            record_rotate_min: 60.0,
+            check_period_min: 10.0,
+        }
+    }
 }
 
 impl Default for HostSettings {
@@ -120,6 +191,8 @@ impl Default for HostSettings {
             inventory_z_bounds_m: [-1.0, 30.0],
             inventory_z_score: 2.0,
             inventory_removed_after_s: 86_400.0,
+            dashboard: DashboardSettings::default(),
+            retention: RetentionSettings::default(),
         }
     }
 }
@@ -256,6 +329,30 @@ mod tests {
         assert!(!doc.zones[1].shape.contains([5.0, 2.0, 6.0]));
         assert!(doc.zones[0].applies_to("worker") && !doc.zones[0].applies_to("truck"));
         assert!(doc.zones[1].applies_to("truck"));
+    }
+
+    #[test]
+    fn parses_dashboard_and_retention_tables() {
+        let host: HostSettings = toml::from_str(
+            r#"
+            [dashboard]
+            tls_cert = "tls/cert.pem"
+            tls_key = "tls/key.pem"
+            tokens_file = "tokens"
+            [retention]
+            track_history_h = 24
+            "#,
+        )
+        .unwrap();
+        let d = &host.dashboard;
+        let path = |p: &str| Some(PathBuf::from(p));
+        assert_eq!(d.tls_cert, path("tls/cert.pem"));
+        assert_eq!(d.tokens_file, path("tokens"));
+        assert_eq!(d.session_ttl_h, 12.0);
+        assert_eq!(host.retention.track_history_h, 24.0);
+        assert_eq!(host.retention.alerts_h, 720.0);
+        assert!(toml::from_str::<HostSettings>("[dashboard]\ntls_crt = 'x'").is_err());
+        assert!(toml::from_str::<HostSettings>("[retention]\ntracks_h = 1").is_err());
     }
 
     #[test]

@@ -4,20 +4,31 @@
 //! The API is documented in `host/API.md`. Every route reads the host's [`HostHandle`]; the
 //! CO2 figures come from a [`Co2Source`] (the host's live ledger), so the page shows exactly
 //! what `/api/co2` returns.
+//!
+//! Off loopback ([`security`]) every route but the login page needs a token ([`auth`]) and is
+//! served over TLS only ([`tls`]); `/api/admin/*` needs the admin role.
 
+pub mod auth;
 mod metrics;
+pub mod security;
+pub mod tls;
 mod views;
 
 pub use views::{CameraRow, DashboardSnapshot, SiteView, ZoneOutline};
 
+use crate::retention::Retention;
 use crate::HostHandle;
-use axum::extract::State;
-use axum::http::{header, StatusCode};
+use auth::{Access, Denied, Principal, Role};
+use axum::extract::connect_info::{ConnectInfo, Connected};
+use axum::extract::{Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::Next;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{Html, IntoResponse, Response};
-use axum::routing::get;
-use axum::{Json, Router};
+use axum::routing::{get, post};
+use axum::{Extension, Json, Router};
 use std::convert::Infallible;
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -36,17 +47,69 @@ pub struct Dashboard {
     handle: HostHandle,
     co2: Arc<dyn Co2Source>,
     site: Arc<SiteView>,
+    access: Option<Access>,
+    retention: Option<Arc<Retention>>,
+}
+
+/// The source address of a connection (plain or TLS), for per-source failure limits.
+#[derive(Debug, Clone, Copy)]
+pub struct PeerAddr(pub SocketAddr);
+
+impl Connected<axum::serve::IncomingStream<'_, tokio::net::TcpListener>> for PeerAddr {
+    fn connect_info(stream: axum::serve::IncomingStream<'_, tokio::net::TcpListener>) -> Self {
+        PeerAddr(*stream.remote_addr())
+    }
+}
+
+impl Connected<axum::serve::IncomingStream<'_, tls::TlsListener>> for PeerAddr {
+    fn connect_info(stream: axum::serve::IncomingStream<'_, tls::TlsListener>) -> Self {
+        PeerAddr(*stream.remote_addr())
+    }
 }
 
 impl Dashboard {
-    /// A dashboard over a running host.
+    /// A dashboard over a running host (open to whoever reaches it: loopback use).
     pub fn new(handle: HostHandle, co2: Arc<dyn Co2Source>) -> Self {
         let site = Arc::new(SiteView::from_site(handle.site()));
-        Self { handle, co2, site }
+        Self {
+            handle,
+            co2,
+            site,
+            access: None,
+            retention: None,
+        }
     }
 
-    /// The axum router with every route.
+    /// Requires a token or session on every route but the login page.
+    pub fn with_access(mut self, access: Access) -> Self {
+        self.access = Some(access);
+        self
+    }
+
+    /// Enables `POST /api/admin/retention` (run the retention pass now).
+    pub fn with_retention(mut self, retention: Arc<Retention>) -> Self {
+        self.retention = Some(retention);
+        self
+    }
+
+    /// The axum router with every route (behind the access layer when tokens are set).
     pub fn router(self) -> Router {
+        let access = self.access.clone();
+        let routes = self.routes();
+        match access {
+            Some(access) => routes
+                .route("/login", get(login_page))
+                .route("/api/login", post(login))
+                .layer(axum::middleware::from_fn_with_state(
+                    access.clone(),
+                    require_access,
+                ))
+                .layer(Extension(access)),
+            None => routes,
+        }
+    }
+
+    fn routes(self) -> Router {
         Router::new()
             .route("/", get(index))
             .route("/assets/app.js", get(app_js))
@@ -63,13 +126,38 @@ impl Dashboard {
             .route("/api/snapshot", get(api_snapshot))
             .route("/api/events", get(api_events))
             .route("/metrics", get(prometheus))
+            .route("/api/whoami", get(whoami))
+            .route("/api/logout", post(logout))
+            .route("/api/admin/retention", post(admin_retention))
             .with_state(self)
     }
 
-    /// Serves on `listener` until the host shuts down.
+    /// Serves plain HTTP on `listener` until the host shuts down (loopback; see
+    /// [`security::Security::check_bind`]).
     pub async fn serve(self, listener: tokio::net::TcpListener) -> std::io::Result<()> {
         let handle = self.handle.clone();
-        axum::serve(listener, self.router())
+        let app = self
+            .router()
+            .into_make_service_with_connect_info::<PeerAddr>();
+        axum::serve(listener, app)
+            .with_graceful_shutdown(async move { handle.stopped().await })
+            .await
+    }
+
+    /// Serves HTTPS on `listener` with `tls` until the host shuts down; a connection that
+    /// does not complete a TLS handshake is closed without a byte of HTTP.
+    pub async fn serve_tls(
+        self,
+        listener: tokio::net::TcpListener,
+        tls: Arc<rustls::ServerConfig>,
+    ) -> std::io::Result<()> {
+        let handle = self.handle.clone();
+        let listener = tls::TlsListener::new(listener, tls)?;
+        let app = self
+            .router()
+            .layer(axum::middleware::map_response(strict_transport))
+            .into_make_service_with_connect_info::<PeerAddr>();
+        axum::serve(listener, app)
             .with_graceful_shutdown(async move { handle.stopped().await })
             .await
     }
@@ -182,4 +270,185 @@ async fn prometheus(State(d): State<Dashboard>) -> Response {
         metrics::render(&snap),
     )
         .into_response()
+}
+
+async fn strict_transport(mut res: Response) -> Response {
+    res.headers_mut().insert(
+        header::STRICT_TRANSPORT_SECURITY,
+        HeaderValue::from_static("max-age=31536000"),
+    );
+    res
+}
+
+fn peer_ip(req: &Request) -> std::net::IpAddr {
+    req.extensions()
+        .get::<ConnectInfo<PeerAddr>>()
+        .map(|c| c.0 .0.ip())
+        .unwrap_or(std::net::IpAddr::V4(std::net::Ipv4Addr::UNSPECIFIED))
+}
+
+fn denied(status: StatusCode, why: &str) -> Response {
+    let mut res = (status, Json(serde_json::json!({ "error": why }))).into_response();
+    if status == StatusCode::UNAUTHORIZED {
+        res.headers_mut().insert(
+            header::WWW_AUTHENTICATE,
+            HeaderValue::from_static("Bearer realm=\"site-vision\""),
+        );
+    }
+    res
+}
+
+/// The access layer: the login page and `POST /api/login` are open; everything else needs a
+/// bearer token or a session cookie; `/api/admin/*` needs the admin role. A browser page
+/// without credentials is sent to `/login`; an API call gets 401.
+async fn require_access(State(access): State<Access>, mut req: Request, next: Next) -> Response {
+    let path = req.uri().path();
+    if path == "/login" || path == "/api/login" {
+        return next.run(req).await;
+    }
+    let is_api = path.starts_with("/api/") || path == "/metrics";
+    let admin_only = path.starts_with("/api/admin/");
+    let ip = peer_ip(&req);
+    let bearer = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(auth::bearer)
+        .map(str::to_string);
+    let session = req
+        .headers()
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .find_map(|c| auth::cookie(c, auth::SESSION_COOKIE).map(str::to_string));
+    let result = if access.rate_limited(ip) {
+        Err(Denied::RateLimited)
+    } else if let Some(token) = bearer {
+        access.verify_token(&token).await
+    } else if let Some(id) = session {
+        access.session(&id)
+    } else {
+        Err(Denied::Missing)
+    };
+    match result {
+        Ok(principal) => {
+            if admin_only && principal.role != Role::Admin {
+                return denied(StatusCode::FORBIDDEN, "this route needs the admin role");
+            }
+            req.extensions_mut().insert(principal);
+            next.run(req).await
+        }
+        Err(Denied::RateLimited) => denied(
+            StatusCode::TOO_MANY_REQUESTS,
+            "too many failed attempts from this address; retry in a minute",
+        ),
+        Err(why) => {
+            if why == Denied::Invalid {
+                access.record_failure(ip);
+            }
+            if is_api {
+                denied(
+                    StatusCode::UNAUTHORIZED,
+                    "a valid bearer token or session is required",
+                )
+            } else {
+                (StatusCode::SEE_OTHER, [(header::LOCATION, "/login")]).into_response()
+            }
+        }
+    }
+}
+
+async fn login_page() -> Html<&'static str> {
+    Html(include_str!("assets/login.html"))
+}
+
+/// Body of `POST /api/login`.
+#[derive(serde::Deserialize)]
+struct LoginBody {
+    token: String,
+}
+
+fn session_cookie(value: &str, max_age_s: u64) -> String {
+    format!(
+        "{}={value}; Path=/; HttpOnly; Secure; SameSite=Strict; Max-Age={max_age_s}",
+        auth::SESSION_COOKIE
+    )
+}
+
+async fn login(Extension(access): Extension<Access>, req: Request) -> Response {
+    let ip = peer_ip(&req);
+    if access.rate_limited(ip) {
+        return denied(
+            StatusCode::TOO_MANY_REQUESTS,
+            "too many failed attempts from this address; retry in a minute",
+        );
+    }
+    // Small body: a token is ~80 bytes.
+    let bytes = match axum::body::to_bytes(req.into_body(), 4096).await {
+        Ok(b) => b,
+        Err(_) => return denied(StatusCode::PAYLOAD_TOO_LARGE, "login body too large"),
+    };
+    let Ok(body) = serde_json::from_slice::<LoginBody>(&bytes) else {
+        return denied(StatusCode::BAD_REQUEST, "expected {\"token\": \"sv1.…\"}");
+    };
+    match access.verify_token(body.token.trim()).await {
+        Ok(principal) => {
+            let id = access.start_session(principal.clone());
+            let cookie = session_cookie(&id, access.session_ttl().as_secs());
+            (
+                [(header::SET_COOKIE, cookie)],
+                Json(serde_json::json!({ "name": principal.name, "role": principal.role })),
+            )
+                .into_response()
+        }
+        Err(_) => {
+            access.record_failure(ip);
+            denied(StatusCode::UNAUTHORIZED, "token not accepted")
+        }
+    }
+}
+
+async fn logout(access: Option<Extension<Access>>, req: Request) -> Response {
+    if let Some(Extension(access)) = access {
+        for c in req.headers().get_all(header::COOKIE) {
+            if let Some(id) = c
+                .to_str()
+                .ok()
+                .and_then(|c| auth::cookie(c, auth::SESSION_COOKIE))
+            {
+                access.end_session(id);
+            }
+        }
+    }
+    (
+        [(header::SET_COOKIE, session_cookie("", 0))],
+        StatusCode::NO_CONTENT,
+    )
+        .into_response()
+}
+
+async fn whoami(principal: Option<Extension<Principal>>) -> Json<Principal> {
+    Json(match principal {
+        Some(Extension(p)) => p,
+        // No tokens configured (loopback): whoever reaches the port may do everything.
+        None => Principal {
+            name: "loopback".into(),
+            role: Role::Admin,
+            via: "none",
+        },
+    })
+}
+
+async fn admin_retention(State(d): State<Dashboard>) -> Response {
+    let Some(retention) = d.retention.clone() else {
+        return denied(
+            StatusCode::NOT_FOUND,
+            "retention is not scheduled by this host",
+        );
+    };
+    match tokio::task::spawn_blocking(move || retention.run_now()).await {
+        Ok(Ok(report)) => Json(report).into_response(),
+        Ok(Err(e)) => denied(StatusCode::INTERNAL_SERVER_ERROR, &e.to_string()),
+        Err(e) => denied(StatusCode::INTERNAL_SERVER_ERROR, &e.to_string()),
+    }
 }

@@ -15,8 +15,15 @@ function el(tag, attrs, parent) {
 function fmt(x, d) { return (x === null || x === undefined || Number.isNaN(x)) ? "–" : Number(x).toFixed(d); }
 function ago(us, nowUs) { if (!us) return "never"; const s = (nowUs - us) / 1e6; return s < 1 ? "now" : fmt(s, 0) + " s ago"; }
 
+// Behind a token (off loopback) an expired session answers 401: back to the login page.
+async function get(url) {
+  const r = await fetch(url);
+  if (r.status === 401) { location.href = "/login"; throw new Error("signed out"); }
+  return r;
+}
+
 async function loadSite() {
-  const r = await fetch("/api/site");
+  const r = await get("/api/site");
   site = await r.json();
   document.getElementById("site-name").textContent = "— " + (site.name || site.id);
 }
@@ -212,7 +219,7 @@ function render(snap) {
 }
 
 async function poll() {
-  try { render(await (await fetch("/api/snapshot")).json()); } catch (e) { document.getElementById("status").className = "stale"; }
+  try { render(await (await get("/api/snapshot")).json()); } catch (e) { document.getElementById("status").className = "stale"; }
   setTimeout(poll, 500);
 }
 

@@ -1,0 +1,591 @@
+//! Who may read the dashboard and API, and who may change things: access tokens with a role
+//! (`viewer`: every read route; `admin`: also `/api/admin/*`), stored only as argon2id hashes
+//! in a tokens file, presented as `Authorization: Bearer <token>` or exchanged at `/login` for
+//! a session cookie (HttpOnly, Secure, SameSite=Strict).
+//!
+//! A token is `sv1.<id>.<secret>`: the id (8 hex digits, public) picks the one file line to
+//! verify, so a request costs one argon2 verification at most; a verified token is cached as
+//! the SHA-256 of the token, compared in constant time, so later requests cost a hash. Failed
+//! attempts are counted per source address and refused with 429 past the limit; at most
+//! [`MAX_CONCURRENT_VERIFY`] argon2 verifications run at once (19 MiB each).
+
+use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
+use argon2::{Algorithm, Argon2, Params, Version};
+use rand::RngCore;
+use sha2::{Digest, Sha256};
+use std::collections::HashMap;
+use std::net::IpAddr;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Argon2id memory cost, KiB (OWASP's first recommended set: m = 19 MiB, t = 2, p = 1).
+pub const ARGON2_M_KIB: u32 = 19 * 1024;
+/// Argon2id passes.
+pub const ARGON2_T: u32 = 2;
+/// Argon2id lanes.
+pub const ARGON2_P: u32 = 1;
+/// Argon2 verifications running at once at most (each holds `ARGON2_M_KIB` of memory).
+pub const MAX_CONCURRENT_VERIFY: usize = 2;
+/// Sessions held at most; past it the oldest is ended.
+pub const MAX_SESSIONS: usize = 1024;
+/// Source addresses whose failures are tracked at most (the oldest window is forgotten).
+const MAX_TRACKED_SOURCES: usize = 4096;
+/// Name of the session cookie.
+pub const SESSION_COOKIE: &str = "sv_session";
+/// Prefix (and version) of every token.
+const TOKEN_PREFIX: &str = "sv1";
+
+/// Errors of the tokens file and of hashing.
+#[derive(Debug, thiserror::Error)]
+pub enum AuthError {
+    /// The tokens file could not be read or written.
+    #[error("tokens file {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What the OS said.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A line of the tokens file is malformed.
+    #[error("tokens file {path} line {line}: {what}")]
+    Line {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        what: String,
+    },
+    /// A role name is neither `viewer` nor `admin`.
+    #[error("unknown role {0:?} (roles: viewer, admin)")]
+    Role(String),
+    /// A token name is empty or has whitespace.
+    #[error("token name {0:?} must be non-empty without spaces")]
+    Name(String),
+    /// Hashing failed (parameters).
+    #[error("argon2: {0}")]
+    Hash(String),
+}
+
+/// What a credential allows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Every read route (the site office screen).
+    Viewer,
+    /// Reads plus `/api/admin/*` (state and config changes).
+    Admin,
+}
+
+impl std::str::FromStr for Role {
+    type Err = AuthError;
+    fn from_str(s: &str) -> Result<Self, AuthError> {
+        match s {
+            "viewer" => Ok(Role::Viewer),
+            "admin" => Ok(Role::Admin),
+            other => Err(AuthError::Role(other.to_string())),
+        }
+    }
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Role::Viewer => "viewer",
+            Role::Admin => "admin",
+        })
+    }
+}
+
+/// One line of the tokens file: the hash of a token, never the token.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TokenEntry {
+    /// Public id (8 hex digits), also inside the token.
+    pub id: String,
+    /// What the token allows.
+    pub role: Role,
+    /// Who or what holds it (e.g. `office-screen`).
+    pub name: String,
+    /// Argon2id PHC string of the whole token.
+    pub hash: String,
+}
+
+/// The argon2id hasher with the project's parameters.
+pub fn argon2() -> Argon2<'static> {
+    // The constants are valid argon2 parameters (checked by a unit test).
+    let params = Params::new(ARGON2_M_KIB, ARGON2_T, ARGON2_P, None).unwrap_or_default();
+    Argon2::new(Algorithm::Argon2id, Version::V0x13, params)
+}
+
+fn random_hex(bytes: usize) -> String {
+    let mut b = vec![0u8; bytes];
+    rand::rng().fill_bytes(&mut b);
+    hex::encode(b)
+}
+
+/// A new token for `name` with `role`: the entry to store and the token to show once.
+pub fn new_token(name: &str, role: Role) -> Result<(TokenEntry, String), AuthError> {
+    if name.is_empty() || name.chars().any(char::is_whitespace) {
+        return Err(AuthError::Name(name.to_string()));
+    }
+    let id = random_hex(4);
+    let token = format!("{TOKEN_PREFIX}.{id}.{}", random_hex(32));
+    let mut salt = [0u8; 16];
+    rand::rng().fill_bytes(&mut salt);
+    let salt = SaltString::encode_b64(&salt).map_err(|e| AuthError::Hash(e.to_string()))?;
+    let hash = argon2()
+        .hash_password(token.as_bytes(), &salt)
+        .map_err(|e| AuthError::Hash(e.to_string()))?
+        .to_string();
+    Ok((
+        TokenEntry {
+            id,
+            role,
+            name: name.to_string(),
+            hash,
+        },
+        token,
+    ))
+}
+
+/// The id inside a well-formed token, else `None`.
+pub fn token_id(token: &str) -> Option<&str> {
+    let mut parts = token.split('.');
+    let (prefix, id, secret) = (parts.next()?, parts.next()?, parts.next()?);
+    let hex = |s: &str, n: usize| s.len() == n && s.bytes().all(|b| b.is_ascii_hexdigit());
+    (prefix == TOKEN_PREFIX && hex(id, 8) && hex(secret, 64) && parts.next().is_none())
+        .then_some(id)
+}
+
+/// Reads a tokens file (`#` comments, blank lines; `id role name hash` per line).
+pub fn read_tokens(path: &Path) -> Result<Vec<TokenEntry>, AuthError> {
+    let text = std::fs::read_to_string(path).map_err(|source| AuthError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    parse_tokens(&text, path)
+}
+
+/// Parses the text of a tokens file (`path` only names it in errors).
+pub fn parse_tokens(text: &str, path: &Path) -> Result<Vec<TokenEntry>, AuthError> {
+    let mut out: Vec<TokenEntry> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let err = |what: String| AuthError::Line {
+            path: path.to_path_buf(),
+            line: i + 1,
+            what,
+        };
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let f: Vec<&str> = line.split_whitespace().collect();
+        let [id, role, name, hash] = f[..] else {
+            return Err(err(format!(
+                "expected 4 fields `id role name argon2id-hash`, found {}",
+                f.len()
+            )));
+        };
+        if id.len() != 8 || !id.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err(err(format!("id {id:?} is not 8 hex digits")));
+        }
+        let role = role.parse::<Role>().map_err(|e| err(e.to_string()))?;
+        let parsed = PasswordHash::new(hash).map_err(|e| err(format!("hash: {e}")))?;
+        if parsed.algorithm.as_str() != "argon2id" {
+            return Err(err(format!(
+                "hash algorithm {} (only argon2id is accepted)",
+                parsed.algorithm
+            )));
+        }
+        if out.iter().any(|e| e.id == id) {
+            return Err(err(format!("id {id} appears twice")));
+        }
+        out.push(TokenEntry {
+            id: id.to_string(),
+            role,
+            name: name.to_string(),
+            hash: hash.to_string(),
+        });
+    }
+    Ok(out)
+}
+
+/// The text of a tokens file holding `entries`.
+pub fn render_tokens(entries: &[TokenEntry]) -> String {
+    let mut s = String::from(
+        "# Site Vision dashboard tokens, written by `host tokens add`: id role name argon2id-hash.\n\
+         # Only hashes are stored; a lost token is replaced (remove its line, add a new one).\n",
+    );
+    for e in entries {
+        s.push_str(&format!("{} {} {} {}\n", e.id, e.role, e.name, e.hash));
+    }
+    s
+}
+
+/// Writes a tokens file readable by its owner only (it names who holds access).
+pub fn write_tokens(path: &Path, entries: &[TokenEntry]) -> Result<(), AuthError> {
+    let io = |source| AuthError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let tmp = path.with_extension("tmp");
+    {
+        use std::io::Write;
+        let mut opts = std::fs::OpenOptions::new();
+        opts.write(true).create(true).truncate(true);
+        #[cfg(unix)]
+        std::os::unix::fs::OpenOptionsExt::mode(&mut opts, 0o600);
+        let mut f = opts.open(&tmp).map_err(io)?;
+        f.write_all(render_tokens(entries).as_bytes()).map_err(io)?;
+        f.sync_all().map_err(io)?;
+    }
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// Who made a request (inserted into the request's extensions by the access layer).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct Principal {
+    /// The token's name.
+    pub name: String,
+    /// Its role.
+    pub role: Role,
+    /// How it was presented: `bearer`, `session` or `none` (loopback without tokens).
+    pub via: &'static str,
+}
+
+/// Why a credential was not accepted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Denied {
+    /// No credential at all.
+    Missing,
+    /// A credential that is wrong, unknown or expired.
+    Invalid,
+    /// Too many failures from this source address lately.
+    RateLimited,
+}
+
+#[derive(Debug)]
+struct Session {
+    principal: Principal,
+    expires: Instant,
+    created: Instant,
+}
+
+#[derive(Debug, Default)]
+struct State {
+    /// Token id → SHA-256 of the token that verified.
+    verified: HashMap<String, [u8; 32]>,
+    /// SHA-256 of the session id → session.
+    sessions: HashMap<[u8; 32], Session>,
+    /// Source → (window start, failures in it).
+    failures: HashMap<IpAddr, (Instant, u32)>,
+}
+
+/// Checks credentials: the token entries, the verified-token cache, sessions and the
+/// per-source failure counts. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct Access {
+    entries: Arc<HashMap<String, TokenEntry>>,
+    state: Arc<Mutex<State>>,
+    verify_slots: Arc<tokio::sync::Semaphore>,
+    session_ttl: Duration,
+    max_failures_per_min: u32,
+}
+
+fn sha256(bytes: &[u8]) -> [u8; 32] {
+    Sha256::digest(bytes).into()
+}
+
+/// Equality of two digests in time independent of where they differ.
+fn ct_eq(a: &[u8; 32], b: &[u8; 32]) -> bool {
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+const FAILURE_WINDOW: Duration = Duration::from_secs(60);
+
+impl Access {
+    /// Access over `entries`, sessions lasting `session_ttl`, at most `max_failures_per_min`
+    /// failures per source address per minute.
+    pub fn new(entries: Vec<TokenEntry>, session_ttl: Duration, max_failures_per_min: u32) -> Self {
+        Self {
+            entries: Arc::new(entries.into_iter().map(|e| (e.id.clone(), e)).collect()),
+            state: Arc::default(),
+            verify_slots: Arc::new(tokio::sync::Semaphore::new(MAX_CONCURRENT_VERIFY)),
+            session_ttl,
+            max_failures_per_min: max_failures_per_min.max(1),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// How long a session lasts.
+    pub fn session_ttl(&self) -> Duration {
+        self.session_ttl
+    }
+
+    /// Whether `source` is over its failure limit now.
+    pub fn rate_limited(&self, source: IpAddr) -> bool {
+        let now = Instant::now();
+        self.lock().failures.get(&source).is_some_and(|(start, n)| {
+            now.duration_since(*start) < FAILURE_WINDOW && *n >= self.max_failures_per_min
+        })
+    }
+
+    /// Counts one failure of `source`.
+    pub fn record_failure(&self, source: IpAddr) {
+        let now = Instant::now();
+        let mut st = self.lock();
+        if st.failures.len() >= MAX_TRACKED_SOURCES && !st.failures.contains_key(&source) {
+            st.failures
+                .retain(|_, (start, _)| now.duration_since(*start) < FAILURE_WINDOW);
+            if st.failures.len() >= MAX_TRACKED_SOURCES {
+                st.failures.clear();
+            }
+        }
+        let e = st.failures.entry(source).or_insert((now, 0));
+        if now.duration_since(e.0) >= FAILURE_WINDOW {
+            *e = (now, 0);
+        }
+        e.1 = e.1.saturating_add(1);
+    }
+
+    /// The principal of a bearer token (argon2 on first use, then the cache).
+    pub async fn verify_token(&self, token: &str) -> Result<Principal, Denied> {
+        let id = token_id(token).ok_or(Denied::Invalid)?;
+        let entry = self.entries.get(id).ok_or(Denied::Invalid)?.clone();
+        let digest = sha256(token.as_bytes());
+        let principal = Principal {
+            name: entry.name.clone(),
+            role: entry.role,
+            via: "bearer",
+        };
+        if let Some(known) = self.lock().verified.get(id) {
+            return if ct_eq(known, &digest) {
+                Ok(principal)
+            } else {
+                Err(Denied::Invalid)
+            };
+        }
+        let _slot = self
+            .verify_slots
+            .acquire()
+            .await
+            .map_err(|_| Denied::Invalid)?;
+        let token = token.to_string();
+        let hash = entry.hash.clone();
+        let ok = tokio::task::spawn_blocking(move || {
+            PasswordHash::new(&hash)
+                .map(|h| argon2().verify_password(token.as_bytes(), &h).is_ok())
+                .unwrap_or(false)
+        })
+        .await
+        .unwrap_or(false);
+        if ok {
+            self.lock().verified.insert(id.to_string(), digest);
+            Ok(principal)
+        } else {
+            Err(Denied::Invalid)
+        }
+    }
+
+    /// Starts a session for `principal`; returns the session id (the cookie value).
+    pub fn start_session(&self, principal: Principal) -> String {
+        let id = random_hex(32);
+        let now = Instant::now();
+        let mut st = self.lock();
+        st.sessions.retain(|_, s| s.expires > now);
+        if st.sessions.len() >= MAX_SESSIONS {
+            if let Some(oldest) = st
+                .sessions
+                .iter()
+                .min_by_key(|(_, s)| s.created)
+                .map(|(k, _)| *k)
+            {
+                st.sessions.remove(&oldest);
+            }
+        }
+        st.sessions.insert(
+            sha256(id.as_bytes()),
+            Session {
+                principal: Principal {
+                    via: "session",
+                    ..principal
+                },
+                expires: now + self.session_ttl,
+                created: now,
+            },
+        );
+        id
+    }
+
+    /// The principal of a live session.
+    pub fn session(&self, session_id: &str) -> Result<Principal, Denied> {
+        let key = sha256(session_id.as_bytes());
+        let now = Instant::now();
+        let mut st = self.lock();
+        match st.sessions.get(&key) {
+            Some(s) if s.expires > now => Ok(s.principal.clone()),
+            Some(_) => {
+                st.sessions.remove(&key);
+                Err(Denied::Invalid)
+            }
+            None => Err(Denied::Invalid),
+        }
+    }
+
+    /// Ends a session (logout); unknown ids are ignored.
+    pub fn end_session(&self, session_id: &str) {
+        self.lock().sessions.remove(&sha256(session_id.as_bytes()));
+    }
+
+    /// Live sessions (for tests and metrics).
+    pub fn session_count(&self) -> usize {
+        let now = Instant::now();
+        self.lock()
+            .sessions
+            .values()
+            .filter(|s| s.expires > now)
+            .count()
+    }
+}
+
+/// The value of cookie `name` in a `Cookie` header value, if present.
+pub fn cookie<'a>(header: &'a str, name: &str) -> Option<&'a str> {
+    header.split(';').find_map(|pair| {
+        let (k, v) = pair.trim().split_once('=')?;
+        (k.trim() == name).then(|| v.trim().trim_matches('"'))
+    })
+}
+
+/// The token of an `Authorization: Bearer <token>` header value, if it is one.
+pub fn bearer(header: &str) -> Option<&str> {
+    let (scheme, rest) = header.trim().split_once(' ')?;
+    scheme
+        .eq_ignore_ascii_case("bearer")
+        .then(|| rest.trim())
+        .filter(|t| !t.is_empty())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn argon2_parameters_are_valid_and_used() {
+        let p = Params::new(ARGON2_M_KIB, ARGON2_T, ARGON2_P, None).unwrap();
+        assert_eq!(argon2().params(), &p);
+        let (entry, token) = new_token("office", Role::Viewer).unwrap();
+        assert!(
+            entry.hash.starts_with("$argon2id$v=19$m=19456,t=2,p=1$"),
+            "{}",
+            entry.hash
+        );
+        assert!(
+            !entry.hash.contains(&token[10..]),
+            "the secret is not stored"
+        );
+        assert_eq!(token_id(&token), Some(entry.id.as_str()));
+    }
+
+    #[test]
+    fn tokens_file_round_trips_and_errors_name_the_line() {
+        let (a, _) = new_token("office-screen", Role::Viewer).unwrap();
+        let (b, _) = new_token("site-manager", Role::Admin).unwrap();
+        let path = Path::new("tokens");
+        let text = render_tokens(&[a.clone(), b.clone()]);
+        assert_eq!(parse_tokens(&text, path).unwrap(), vec![a.clone(), b]);
+        let bad = format!("{text}{} boss x {}\n", "0badc0de", a.hash);
+        let e = parse_tokens(&bad, path).unwrap_err().to_string();
+        assert!(e.contains("line 5") && e.contains("\"boss\""), "{e}");
+        let dup = format!("{text}{} viewer y {}\n", a.id, a.hash);
+        let e = parse_tokens(&dup, path).unwrap_err().to_string();
+        assert!(e.contains("appears twice"), "{e}");
+        let weak = format!("0000abcd viewer z $argon2i$v=19$m=16,t=2,p=1$c2FsdHNhbHQ$YWFhYWFhYWFhYWFhYWFhYWFhYWFhYWFhYWFhYWFhYWE\n");
+        let e = parse_tokens(&weak, path).unwrap_err().to_string();
+        assert!(e.contains("only argon2id"), "{e}");
+        let short = "0000abcd viewer\n";
+        assert!(parse_tokens(short, path)
+            .unwrap_err()
+            .to_string()
+            .contains("4 fields"));
+    }
+
+    #[tokio::test]
+    async fn a_token_verifies_once_then_from_the_cache_and_wrong_ones_fail() {
+        let (entry, token) = new_token("office", Role::Admin).unwrap();
+        let access = Access::new(vec![entry.clone()], Duration::from_secs(60), 5);
+        let p = access.verify_token(&token).await.unwrap();
+        assert_eq!((p.name.as_str(), p.role), ("office", Role::Admin));
+        assert!(access.lock().verified.contains_key(&entry.id));
+        // Cached: same answer; a different secret under the same id still fails.
+        assert_eq!(access.verify_token(&token).await.unwrap(), p);
+        let mut forged = token.clone();
+        let last = forged.pop().unwrap();
+        forged.push(if last == '0' { '1' } else { '0' });
+        assert_eq!(access.verify_token(&forged).await, Err(Denied::Invalid));
+        assert_eq!(access.verify_token("sv1.zz.zz").await, Err(Denied::Invalid));
+        // A fresh Access (no cache) rejects the forged token through argon2 as well.
+        let fresh = Access::new(vec![entry], Duration::from_secs(60), 5);
+        assert_eq!(fresh.verify_token(&forged).await, Err(Denied::Invalid));
+    }
+
+    #[test]
+    fn failures_are_limited_per_source() {
+        let access = Access::new(Vec::new(), Duration::from_secs(60), 3);
+        let a: IpAddr = "10.0.0.1".parse().unwrap();
+        let b: IpAddr = "10.0.0.2".parse().unwrap();
+        for _ in 0..3 {
+            assert!(!access.rate_limited(a));
+            access.record_failure(a);
+        }
+        assert!(access.rate_limited(a));
+        assert!(!access.rate_limited(b));
+    }
+
+    #[test]
+    fn sessions_expire_and_end() {
+        let access = Access::new(Vec::new(), Duration::from_millis(50), 3);
+        let who = Principal {
+            name: "n".into(),
+            role: Role::Viewer,
+            via: "bearer",
+        };
+        let s = access.start_session(who.clone());
+        assert_eq!(access.session(&s).unwrap().via, "session");
+        assert_eq!(access.session("nope"), Err(Denied::Invalid));
+        std::thread::sleep(Duration::from_millis(80));
+        assert_eq!(access.session(&s), Err(Denied::Invalid));
+        let s = Access::new(Vec::new(), Duration::from_secs(60), 3);
+        let id = s.start_session(who);
+        s.end_session(&id);
+        assert_eq!(s.session(&id), Err(Denied::Invalid));
+    }
+
+    #[test]
+    fn headers_parse() {
+        assert_eq!(
+            cookie("a=1; sv_session=abc; b=2", SESSION_COOKIE),
+            Some("abc")
+        );
+        assert_eq!(cookie("a=1", SESSION_COOKIE), None);
+        assert_eq!(bearer("Bearer  tok "), Some("tok"));
+        assert_eq!(bearer("bearer tok"), Some("tok"));
+        assert_eq!(bearer("Basic dXNlcg=="), None);
+        assert_eq!(bearer("Bearer "), None);
+    }
+
+    proptest! {
+        #[test]
+        fn header_parsers_never_panic(s in ".{0,200}") {
+            let _ = cookie(&s, SESSION_COOKIE);
+            let _ = bearer(&s);
+            let _ = token_id(&s);
+            let _ = parse_tokens(&s, Path::new("t"));
+        }
+    }
+}
