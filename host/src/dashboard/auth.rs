@@ -505,8 +505,8 @@ mod tests {
         let dup = format!("{text}{} viewer y {}\n", a.id, a.hash);
         let e = parse_tokens(&dup, path).unwrap_err().to_string();
         assert!(e.contains("appears twice"), "{e}");
-        let weak = format!("0000abcd viewer z $argon2i$v=19$m=16,t=2,p=1$c2FsdHNhbHQ$YWFhYWFhYWFhYWFhYWFhYWFhYWFhYWFhYWFhYWFhYWE\n");
-        let e = parse_tokens(&weak, path).unwrap_err().to_string();
+        let weak = "0000abcd viewer z $argon2i$v=19$m=16,t=2,p=1$c2FsdHNhbHQ$YWFhYWFhYWFhYWFhYWFhYWFhYWFhYWFhYWFhYWFhYWE\n";
+        let e = parse_tokens(weak, path).unwrap_err().to_string();
         assert!(e.contains("only argon2id"), "{e}");
         let short = "0000abcd viewer\n";
         assert!(parse_tokens(short, path)

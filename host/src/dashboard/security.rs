@@ -38,9 +38,9 @@ pub enum SecurityError {
     Tls {
         /// The site file.
         file: PathBuf,
-        /// What failed.
+        /// What failed (boxed: rustls errors are large).
         #[source]
-        source: TlsError,
+        source: Box<TlsError>,
     },
     /// The tokens file could not be loaded.
     #[error("{file}: [host.dashboard] tokens_file: {source}")]
@@ -124,7 +124,7 @@ impl Security {
                 tls::server_config(&resolve(base, c), &resolve(base, k)).map_err(|source| {
                     SecurityError::Tls {
                         file: file.clone(),
-                        source,
+                        source: Box::new(source),
                     }
                 })?,
             ),
