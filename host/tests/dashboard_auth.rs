@@ -494,5 +494,47 @@ fn host_run_refuses_a_non_loopback_bind_without_tls_and_tokens() {
     let (ok, out) = host_run(&bare, "127.0.0.1:0");
     assert!(ok, "{out}");
     assert!(out.contains("dashboard on http://127.0.0.1:"), "{out}");
+    assert!(out.contains("no tokens: open to this machine"), "{out}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn loopback_without_configuration_is_served_as_before() {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let site: site::SiteConfig =
+        "[site]\nid = \"s\"\norigin_lat_deg = 47.0\norigin_lon_deg = 8.0\n"
+            .parse()
+            .unwrap();
+    let (handle, addr) = rt.block_on(async {
+        let clock: protocol::time::SharedClock = Arc::new(protocol::time::SystemClock);
+        let (_host, handle) = host::Host::new(site, host::HostOptions::new(clock)).unwrap();
+        let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = http.local_addr().unwrap();
+        let security = Security::default();
+        security.check_bind(addr).expect("loopback needs nothing");
+        tokio::spawn(Dashboard::new(handle.clone(), Arc::new(NoCo2)).serve(http));
+        (handle, addr)
+    });
+    let agent = ureq::AgentBuilder::new()
+        .timeout(Duration::from_secs(10))
+        .build();
+    let r = agent
+        .get(&format!("http://{addr}/api/tracks"))
+        .call()
+        .unwrap();
+    assert_eq!(r.into_string().unwrap(), "[]");
+    let who: serde_json::Value = agent
+        .get(&format!("http://{addr}/api/whoami"))
+        .call()
+        .unwrap()
+        .into_json()
+        .unwrap();
+    assert_eq!(who["via"], "none");
+    let r = agent.get(&format!("http://{addr}/")).call().unwrap();
+    assert!(r.into_string().unwrap().contains("Site Vision"));
+    handle.shutdown();
 }
