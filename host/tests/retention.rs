@@ -188,3 +188,80 @@ fn bad_settings_name_the_file_and_field() {
         "{e}"
     );
 }
+
+/// `host run --db … --record-dir …`: the schedule runs at start, so rows stored long ago are
+/// gone within seconds, young ones stay, and the first recording file is being written.
+#[test]
+fn host_run_deletes_old_rows_at_start() {
+    use std::io::Read;
+    let dir = std::env::temp_dir().join(format!("sv-retention-run-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let site = dir.join("site.toml");
+    std::fs::write(
+        &site,
+        "[site]\nid = \"run-site\"\norigin_lat_deg = 47.0\norigin_lon_deg = 8.0\n\
+         [host.retention]\ntrack_history_h = 1\nalerts_h = 2\n",
+    )
+    .unwrap();
+    let db = dir.join("host.db");
+    let now = host::retention::system_time_us(SystemTime::now());
+    {
+        let mut s = Store::open(Some(&db), "run-site").unwrap();
+        s.write_batch(
+            &[track(1, now - 2 * H), track(1, now - 60_000_000)],
+            &[],
+            &[alert("old", now - 3 * H), alert("new", now - H)],
+        )
+        .unwrap();
+    }
+    let rec = dir.join("rec");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_host"))
+        .args([
+            "run",
+            "--config",
+            site.to_str().unwrap(),
+            "--listen",
+            "127.0.0.1:0",
+        ])
+        .args([
+            "--db",
+            db.to_str().unwrap(),
+            "--record-dir",
+            rec.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    let counts = || {
+        let s = Store::open(Some(&db), "run-site").unwrap();
+        (
+            s.count("track_history").unwrap(),
+            s.count("alerts").unwrap(),
+        )
+    };
+    while counts() != (1, 1) {
+        if std::time::Instant::now() > deadline || child.try_wait().unwrap().is_some() {
+            let _ = child.kill();
+            let mut out = String::new();
+            let _ = child.stdout.take().unwrap().read_to_string(&mut out);
+            panic!("old rows not deleted within 30 s: {:?}\n{out}", counts());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let files: Vec<_> = std::fs::read_dir(&rec)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    child.kill().unwrap();
+    let _ = child.wait();
+    assert_eq!(files.len(), 1, "{files:?}");
+    let name = files[0].file_name().unwrap().to_str().unwrap().to_string();
+    assert!(
+        name.starts_with("host-") && name.ends_with("Z.mcap"),
+        "{name}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
