@@ -380,6 +380,17 @@ fn failed_attempts_are_rate_limited_per_source() {
     } else {
         wrong
     };
+    // Stale session cookies are not guesses: they do not count.
+    for _ in 0..5 {
+        let (code, _) = status(
+            s.agent
+                .get(&s.url("/api/tracks"))
+                .set("Cookie", &format!("sv_session={}", "0".repeat(64)))
+                .call(),
+        );
+        assert_eq!(code, 401);
+    }
+    assert_eq!(get(&s.viewer), 200);
     for _ in 0..3 {
         assert_eq!(get(&wrong), 401);
     }

@@ -321,6 +321,10 @@ async fn require_access(State(access): State<Access>, mut req: Request, next: Ne
         .iter()
         .filter_map(|v| v.to_str().ok())
         .find_map(|c| auth::cookie(c, auth::SESSION_COOKIE).map(str::to_string));
+    // Only tokens count as failed attempts: a stale session cookie (expired, or from before
+    // a host restart) is a 256-bit random id nobody guesses, and counting it would lock the
+    // office screen out of the login it is sent to.
+    let guessable = bearer.is_some();
     let result = if access.rate_limited(ip) {
         Err(Denied::RateLimited)
     } else if let Some(token) = bearer {
@@ -343,7 +347,7 @@ async fn require_access(State(access): State<Access>, mut req: Request, next: Ne
             "too many failed attempts from this address; retry in a minute",
         ),
         Err(why) => {
-            if why == Denied::Invalid {
+            if why == Denied::Invalid && guessable {
                 access.record_failure(ip);
             }
             if is_api {
