@@ -43,7 +43,7 @@ enum TokensCommand {
         #[command(flatten)]
         file: TokensFile,
     },
-    /// Removes a token by id (effective at the next host start).
+    /// Removes a token by id (a running host refuses it, and ends its sessions, within 5 s).
     Remove {
         #[command(flatten)]
         file: TokensFile,
@@ -129,8 +129,8 @@ pub fn run_tokens(args: TokensArgs) -> anyhow::Result<()> {
             entries.push(entry);
             auth::write_tokens(&path, &entries)?;
             eprintln!(
-                "host: token {id} ({role}, {name}) added to {}; restart the host to use it. \
-                 The token is shown once, only its hash is stored:",
+                "host: token {id} ({role}, {name}) added to {}; a running host applies it within \
+                 5 s. The token is shown once, only its hash is stored:",
                 path.display()
             );
             println!("{token}");
@@ -151,7 +151,7 @@ pub fn run_tokens(args: TokensArgs) -> anyhow::Result<()> {
             }
             auth::write_tokens(&path, &entries)?;
             println!(
-                "host: token {id} removed from {}; restart the host to refuse it",
+                "host: token {id} removed from {}; a running host refuses it within 5 s",
                 path.display()
             );
         }

@@ -52,6 +52,9 @@ pub struct Args {
     pub co2_period_s: u64,
 }
 
+/// How often the tokens file is re-read (an added or removed token applies within this).
+const TOKENS_POLL: Duration = Duration::from_secs(5);
+
 /// How often the retention schedule looks at the clock (it acts per `[host.retention]`).
 const RETENTION_POLL: Duration = Duration::from_secs(10);
 
@@ -211,6 +214,14 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
         let access = match &security.access {
             Some(access) => {
                 dash = dash.with_access(access.clone());
+                if let Some(path) = security.tokens_file.clone() {
+                    let handle = handle.clone();
+                    tokio::spawn(
+                        access
+                            .clone()
+                            .watch_file(path, TOKENS_POLL, async move { handle.stopped().await }),
+                    );
+                }
                 format!("{} tokens", security.tokens)
             }
             None => "no tokens: open to this machine".into(),

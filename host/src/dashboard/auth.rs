@@ -216,7 +216,8 @@ pub fn parse_tokens(text: &str, path: &Path) -> Result<Vec<TokenEntry>, AuthErro
 pub fn render_tokens(entries: &[TokenEntry]) -> String {
     let mut s = String::from(
         "# Site Vision dashboard tokens, written by `host tokens add`: id role name argon2id-hash.\n\
-         # Only hashes are stored; a lost token is replaced (remove its line, add a new one).\n",
+         # Only hashes are stored; a lost token is replaced (remove its line, add a new one).\n\
+         # A running host re-reads this file every 5 s.\n",
     );
     for e in entries {
         s.push_str(&format!("{} {} {} {}\n", e.id, e.role, e.name, e.hash));
@@ -247,6 +248,8 @@ pub fn write_tokens(path: &Path, entries: &[TokenEntry]) -> Result<(), AuthError
 /// Who made a request (inserted into the request's extensions by the access layer).
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct Principal {
+    /// The token's id (empty without tokens).
+    pub id: String,
     /// The token's name.
     pub name: String,
     /// Its role.
@@ -275,6 +278,8 @@ struct Session {
 
 #[derive(Debug, Default)]
 struct State {
+    /// Token id → its line of the tokens file.
+    entries: HashMap<String, TokenEntry>,
     /// Token id → SHA-256 of the token that verified.
     verified: HashMap<String, [u8; 32]>,
     /// SHA-256 of the session id → session.
@@ -287,7 +292,6 @@ struct State {
 /// per-source failure counts. Cheap to clone.
 #[derive(Debug, Clone)]
 pub struct Access {
-    entries: Arc<HashMap<String, TokenEntry>>,
     state: Arc<Mutex<State>>,
     verify_slots: Arc<tokio::sync::Semaphore>,
     session_ttl: Duration,
@@ -309,9 +313,12 @@ impl Access {
     /// Access over `entries`, sessions lasting `session_ttl`, at most `max_failures_per_min`
     /// failures per source address per minute.
     pub fn new(entries: Vec<TokenEntry>, session_ttl: Duration, max_failures_per_min: u32) -> Self {
+        let state = State {
+            entries: entries.into_iter().map(|e| (e.id.clone(), e)).collect(),
+            ..Default::default()
+        };
         Self {
-            entries: Arc::new(entries.into_iter().map(|e| (e.id.clone(), e)).collect()),
-            state: Arc::default(),
+            state: Arc::new(Mutex::new(state)),
             verify_slots: Arc::new(tokio::sync::Semaphore::new(MAX_CONCURRENT_VERIFY)),
             session_ttl,
             max_failures_per_min: max_failures_per_min.max(1),
@@ -356,9 +363,10 @@ impl Access {
     /// The principal of a bearer token (argon2 on first use, then the cache).
     pub async fn verify_token(&self, token: &str) -> Result<Principal, Denied> {
         let id = token_id(token).ok_or(Denied::Invalid)?;
-        let entry = self.entries.get(id).ok_or(Denied::Invalid)?.clone();
+        let entry = self.lock().entries.get(id).ok_or(Denied::Invalid)?.clone();
         let digest = sha256(token.as_bytes());
         let principal = Principal {
+            id: entry.id.clone(),
             name: entry.name.clone(),
             role: entry.role,
             via: "bearer",
@@ -384,11 +392,68 @@ impl Access {
         })
         .await
         .unwrap_or(false);
-        if ok {
-            self.lock().verified.insert(id.to_string(), digest);
+        let mut st = self.lock();
+        // The file may have been reloaded meanwhile: cache only a token still on it.
+        let current = st.entries.get(id).is_some_and(|e| e.hash == entry.hash);
+        if ok && current {
+            st.verified.insert(id.to_string(), digest);
             Ok(principal)
         } else {
             Err(Denied::Invalid)
+        }
+    }
+
+    /// Replaces the token entries (the tokens file changed): removed or changed tokens stop
+    /// working at once, their cached verifications and sessions included.
+    pub fn replace_entries(&self, entries: Vec<TokenEntry>) {
+        let entries: HashMap<String, TokenEntry> =
+            entries.into_iter().map(|e| (e.id.clone(), e)).collect();
+        let mut st = self.lock();
+        let same = |old: &HashMap<String, TokenEntry>, id: &str| matches!((old.get(id), entries.get(id)), (Some(a), Some(b)) if a == b);
+        let old = std::mem::take(&mut st.entries);
+        st.verified.retain(|id, _| same(&old, id));
+        st.sessions.retain(|_, s| same(&old, &s.principal.id));
+        st.entries = entries;
+    }
+
+    /// Re-reads `path` every `period` until `stop` resolves, and applies it when its text
+    /// changed ([`Access::replace_entries`]); a file that fails to parse keeps the tokens in
+    /// force (logged).
+    pub async fn watch_file(
+        self,
+        path: PathBuf,
+        period: Duration,
+        stop: impl std::future::Future<Output = ()>,
+    ) {
+        let mut last = std::fs::read_to_string(&path).ok();
+        let mut interval = tokio::time::interval(period);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        tokio::pin!(stop);
+        loop {
+            tokio::select! {
+                _ = &mut stop => return,
+                _ = interval.tick() => {}
+            }
+            let text = match std::fs::read_to_string(&path) {
+                Ok(t) => t,
+                Err(e) => {
+                    tracing::warn!(file = %path.display(), error = %e, "tokens file unreadable; keeping the tokens in force");
+                    continue;
+                }
+            };
+            if last.as_deref() == Some(text.as_str()) {
+                continue;
+            }
+            match parse_tokens(&text, &path) {
+                Ok(entries) => {
+                    tracing::info!(file = %path.display(), tokens = entries.len(), "tokens file reloaded");
+                    self.replace_entries(entries);
+                    last = Some(text);
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "tokens file not reloaded; keeping the tokens in force")
+                }
+            }
         }
     }
 
@@ -501,7 +566,7 @@ mod tests {
         assert_eq!(parse_tokens(&text, path).unwrap(), vec![a.clone(), b]);
         let bad = format!("{text}{} boss x {}\n", "0badc0de", a.hash);
         let e = parse_tokens(&bad, path).unwrap_err().to_string();
-        assert!(e.contains("line 5") && e.contains("\"boss\""), "{e}");
+        assert!(e.contains("line 6") && e.contains("\"boss\""), "{e}");
         let dup = format!("{text}{} viewer y {}\n", a.id, a.hash);
         let e = parse_tokens(&dup, path).unwrap_err().to_string();
         assert!(e.contains("appears twice"), "{e}");
@@ -534,6 +599,74 @@ mod tests {
         assert_eq!(fresh.verify_token(&forged).await, Err(Denied::Invalid));
     }
 
+    #[tokio::test]
+    async fn a_reloaded_file_revokes_removed_tokens_and_their_sessions_at_once() {
+        let (a, token_a) = new_token("tablet", Role::Viewer).unwrap();
+        let (b, token_b) = new_token("manager", Role::Admin).unwrap();
+        let access = Access::new(vec![a.clone(), b.clone()], Duration::from_secs(60), 50);
+        let pa = access.verify_token(&token_a).await.unwrap();
+        let pb = access.verify_token(&token_b).await.unwrap();
+        let (sa, sb) = (access.start_session(pa), access.start_session(pb));
+        // The tablet is lost: its line is removed.
+        access.replace_entries(vec![b.clone()]);
+        assert_eq!(access.verify_token(&token_a).await, Err(Denied::Invalid));
+        assert_eq!(access.session(&sa), Err(Denied::Invalid));
+        assert_eq!(
+            access.verify_token(&token_b).await.unwrap().role,
+            Role::Admin
+        );
+        assert!(
+            access.session(&sb).is_ok(),
+            "unchanged tokens keep their sessions"
+        );
+        // A role change ends the sessions of that token too.
+        let demoted = TokenEntry {
+            role: Role::Viewer,
+            ..b
+        };
+        access.replace_entries(vec![demoted]);
+        assert_eq!(access.session(&sb), Err(Denied::Invalid));
+        assert_eq!(
+            access.verify_token(&token_b).await.unwrap().role,
+            Role::Viewer
+        );
+    }
+
+    #[tokio::test]
+    async fn watch_file_applies_an_edited_tokens_file() {
+        let dir = std::env::temp_dir().join(format!("host-auth-watch-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("tokens");
+        let (a, token_a) = new_token("tablet", Role::Viewer).unwrap();
+        let (b, token_b) = new_token("screen", Role::Viewer).unwrap();
+        write_tokens(&path, &[a.clone()]).unwrap();
+        let access = Access::new(read_tokens(&path).unwrap(), Duration::from_secs(60), 50);
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(access.clone().watch_file(
+            path.clone(),
+            Duration::from_millis(20),
+            async move {
+                let _ = stop_rx.await;
+            },
+        ));
+        assert!(access.verify_token(&token_a).await.is_ok());
+        assert!(access.verify_token(&token_b).await.is_err());
+        write_tokens(&path, &[b]).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while access.verify_token(&token_b).await.is_err() {
+            assert!(Instant::now() < deadline, "the edited file was not applied");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        assert_eq!(access.verify_token(&token_a).await, Err(Denied::Invalid));
+        // A broken file keeps the tokens in force.
+        std::fs::write(&path, "garbage line\n").unwrap();
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert!(access.verify_token(&token_b).await.is_ok());
+        let _ = stop_tx.send(());
+        task.await.unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn failures_are_limited_per_source() {
         let access = Access::new(Vec::new(), Duration::from_secs(60), 3);
@@ -551,6 +684,7 @@ mod tests {
     fn sessions_expire_and_end() {
         let access = Access::new(Vec::new(), Duration::from_millis(50), 3);
         let who = Principal {
+            id: "00000000".into(),
             name: "n".into(),
             role: Role::Viewer,
             via: "bearer",

@@ -436,6 +436,7 @@ async fn whoami(principal: Option<Extension<Principal>>) -> Json<Principal> {
         Some(Extension(p)) => p,
         // No tokens configured (loopback): whoever reaches the port may do everything.
         None => Principal {
+            id: String::new(),
             name: "loopback".into(),
             role: Role::Admin,
             via: "none",

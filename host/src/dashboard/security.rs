@@ -76,6 +76,8 @@ pub struct Security {
     pub access: Option<Access>,
     /// Number of tokens in the file (for the start message).
     pub tokens: usize,
+    /// The tokens file, resolved (the host re-reads it: [`Access::watch_file`]).
+    pub tokens_file: Option<PathBuf>,
     /// The site file (for messages).
     pub file: PathBuf,
 }
@@ -144,13 +146,12 @@ impl Security {
             }
             (None, None) => None,
         };
-        let (access, tokens) = match &settings.tokens_file {
+        let tokens_file = settings.tokens_file.as_ref().map(|t| resolve(base, t));
+        let (access, tokens) = match &tokens_file {
             Some(t) => {
-                let entries = auth::read_tokens(&resolve(base, t)).map_err(|source| {
-                    SecurityError::Tokens {
-                        file: file.clone(),
-                        source,
-                    }
+                let entries = auth::read_tokens(t).map_err(|source| SecurityError::Tokens {
+                    file: file.clone(),
+                    source,
                 })?;
                 let n = entries.len();
                 let access = Access::new(
@@ -166,6 +167,7 @@ impl Security {
             tls,
             access,
             tokens,
+            tokens_file,
             file,
         })
     }
