@@ -639,7 +639,7 @@ mod tests {
         let path = dir.join("tokens");
         let (a, token_a) = new_token("tablet", Role::Viewer).unwrap();
         let (b, token_b) = new_token("screen", Role::Viewer).unwrap();
-        write_tokens(&path, &[a.clone()]).unwrap();
+        write_tokens(&path, std::slice::from_ref(&a)).unwrap();
         let access = Access::new(read_tokens(&path).unwrap(), Duration::from_secs(60), 50);
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let task = tokio::spawn(access.clone().watch_file(
