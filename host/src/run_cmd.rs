@@ -86,11 +86,21 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
     // accepts anything.
     let policy =
         crate::retention::RetentionPolicy::from_settings(&site.host.retention, &args.config)?;
-    let security = match &args.http {
-        Some(_) => Some(crate::dashboard::security::Security::load(
-            &site.host.dashboard,
-            &args.config,
-        )?),
+    // The dashboard's address is bound and checked before the host starts: a refused
+    // (exposed) bind stops it before any box is accepted.
+    let dashboard = match &args.http {
+        Some(addr) => {
+            let security =
+                crate::dashboard::security::Security::load(&site.host.dashboard, &args.config)?;
+            let http = tokio::net::TcpListener::bind(addr)
+                .await
+                .with_context(|| format!("binding the dashboard on {addr}"))?;
+            let local = http
+                .local_addr()
+                .with_context(|| format!("the dashboard address {addr}"))?;
+            security.check_bind(local)?;
+            Some((security, http, local))
+        }
         None => None,
     };
     let origin = (
@@ -201,14 +211,7 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
             .clone()
             .run(RETENTION_POLL, async move { handle.stopped().await })
     });
-    if let (Some(addr), Some(security)) = (&args.http, security) {
-        let http = tokio::net::TcpListener::bind(addr)
-            .await
-            .with_context(|| format!("binding the dashboard on {addr}"))?;
-        let local = http
-            .local_addr()
-            .with_context(|| format!("the dashboard address {addr}"))?;
-        security.check_bind(local)?;
+    if let Some((security, http, local)) = dashboard {
         let mut dash = crate::dashboard::Dashboard::new(handle.clone(), Arc::new(live.clone()))
             .with_retention(retention.clone());
         let access = match &security.access {

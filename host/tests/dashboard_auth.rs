@@ -481,6 +481,10 @@ fn host_run_refuses_a_non_loopback_bind_without_tls_and_tokens() {
         "{out}"
     );
     assert!(out.contains("bare/site.toml"), "{out}");
+    assert!(
+        !out.contains("listening on tcp"),
+        "refused before any box is accepted: {out}"
+    );
 
     // Tokens alone are not enough.
     let tokens_only = write_site(
