@@ -22,6 +22,10 @@ enum Command {
     Design(host::design_cmd::Args),
     /// Box keys: init, enrol, list, rotate, revoke.
     Keys(host::keys_cmd::Args),
+    /// Dashboard access tokens (viewer/admin): add (prints the token once), list, remove.
+    Tokens(host::access_cmd::TokensArgs),
+    /// TLS for the dashboard: a self-signed certificate for a first install.
+    Tls(host::access_cmd::TlsArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -31,5 +35,7 @@ fn main() -> anyhow::Result<()> {
         Command::Co2(args) => host::co2_cmd::run(args),
         Command::Design(args) => host::design_cmd::run(args),
         Command::Keys(args) => host::keys_cmd::run(args),
+        Command::Tokens(args) => host::access_cmd::run_tokens(args),
+        Command::Tls(args) => host::access_cmd::run_tls(args),
     }
 }
