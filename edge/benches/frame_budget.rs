@@ -20,7 +20,7 @@ use edge::masks::{mask_fractions_with, MaskScratch, SkyParams};
 use edge::pipeline::{mask_map, Pipeline, PipelineConfig};
 use edge::stages::{HeatSpotUndistort, RawRgb, UndistortStage};
 use edge::thermal::{
-    decode_ir_bytes, find_heat_spots_with, HeatParams, HeatScratch, LinearRadiometry,
+    decode_ir_bytes, find_heat_spots_with, HeatParams, HeatScratch, IrField, IrView,
 };
 use edge::tiling::TileRect;
 use geometry::nalgebra::Point2;
@@ -218,14 +218,16 @@ impl<'a> RgbRaw<'a> {
 fn ir_budget(root: &Path) -> anyhow::Result<()> {
     let ir = decode_ir_bytes(
         &std::fs::read(root.join("testdata/thermal/thermal_flirpy_baboons.jpg"))?,
-        LinearRadiometry::default(),
+        None,
     )?;
+    let IrField::Relative(rel) = ir else {
+        anyhow::bail!("the 8-bit aerial frame decoded as °C");
+    };
     let field = ThermalImage {
-        width: ir.field.width,
-        height: ir.field.height,
-        celsius: ir
-            .field
-            .celsius
+        width: rel.width,
+        height: rel.height,
+        celsius: rel
+            .level
             .iter()
             .map(|v| 15.0 + v * (65.0 / 255.0))
             .collect(),
@@ -248,7 +250,7 @@ fn ir_budget(root: &Path) -> anyhow::Result<()> {
     let mut scratch = HeatScratch::default();
     let stage = HeatSpotUndistort::new(&camera);
     let mut spots = Vec::new();
-    let heat_ms = median_ms(|| spots = find_heat_spots_with(&field, true, &params, &mut scratch));
+    let heat_ms = median_ms(|| spots = find_heat_spots_with(IrView::Celsius(&field), &params, &mut scratch));
     let points_ms = median_ms(|| {
         for s in &spots {
             std::hint::black_box(stage.apply(s));

@@ -14,7 +14,7 @@ use edge::frame::ThermalImage;
 use edge::masks::{mask_fractions_with, MaskScratch, SkyParams};
 use edge::stages::{register_ir_into, Registration, RegistrationStage, UndistortStage};
 use edge::thermal::{
-    decode_ir_bytes, find_heat_spots_with, HeatParams, HeatScratch, LinearRadiometry,
+    decode_ir_bytes, find_heat_spots_with, HeatParams, HeatScratch, IrField, IrView,
 };
 
 fn root() -> PathBuf {
@@ -56,15 +56,17 @@ fn main() -> anyhow::Result<()> {
     rgb.save(&rgb_path)?;
     let ir = decode_ir_bytes(
         &std::fs::read(root.join("testdata/thermal/thermal_flirpy_baboons.jpg"))?,
-        LinearRadiometry::default(),
+        None,
     )?;
-    let field_rel = ir.field;
+    let IrField::Relative(field_rel) = ir else {
+        anyhow::bail!("the 8-bit aerial frame decoded as °C");
+    };
     // Radiometric 640×512: the aerial frame mapped to 15–80 °C.
     let field_c = ThermalImage {
         width: field_rel.width,
         height: field_rel.height,
         celsius: field_rel
-            .celsius
+            .level
             .iter()
             .map(|v| 15.0 + v * (65.0 / 255.0))
             .collect(),
@@ -108,7 +110,7 @@ fn main() -> anyhow::Result<()> {
     let map = RegistrationStage::new(reg)?.ir_to_rgb_map()?;
     let mut on_rgb = Vec::new();
     let t = median_ms(runs, || {
-        register_ir_into(&map, black_box(&field_c), &mut on_rgb).expect("sizes match")
+        register_ir_into(&map, IrView::Celsius(black_box(&field_c)), &mut on_rgb).expect("sizes match")
     });
     println!("| register IR→RGB (warp °C) | 640×512 f32 → 1920×1080 | {t:.2} |");
 
@@ -116,12 +118,12 @@ fn main() -> anyhow::Result<()> {
     let mut scratch = HeatScratch::default();
     let mut n_rel = 0;
     let t = median_ms(runs, || {
-        n_rel = find_heat_spots_with(black_box(&field_rel), false, &params, &mut scratch).len()
+        n_rel = find_heat_spots_with(IrView::Relative(black_box(&field_rel)), &params, &mut scratch).len()
     });
     println!("| heat spots, 8-bit relative (S1, 2-px regions) | 640×512 | {t:.3} |");
     let mut n_c = 0;
     let t = median_ms(runs, || {
-        n_c = find_heat_spots_with(black_box(&field_c), true, &params, &mut scratch).len()
+        n_c = find_heat_spots_with(IrView::Celsius(black_box(&field_c)), &params, &mut scratch).len()
     });
     println!("| heat spots, radiometric (+45 °C threshold) | 640×512 | {t:.3} |");
     let coarse = HeatParams {
@@ -129,7 +131,7 @@ fn main() -> anyhow::Result<()> {
         ..params
     };
     let t = median_ms(runs, || {
-        find_heat_spots_with(black_box(&field_c), true, &coarse, &mut scratch);
+        find_heat_spots_with(IrView::Celsius(black_box(&field_c)), &coarse, &mut scratch);
     });
     println!("| heat spots, radiometric, 8-px regions | 640×512 | {t:.3} |");
 

@@ -9,7 +9,9 @@ use serde_json::json;
 
 use crate::detect::{ClassMapConfig, DecodeParams, OrtDetector, OrtDetectorConfig};
 use crate::stages::{fuse_overlay, register_ir_into, RegistrationStage};
-use crate::thermal::{decode_ir_bytes, find_heat_spots, DecodedIr, HeatParams, LinearRadiometry};
+use crate::thermal::{
+    decode_ir_bytes, find_heat_spots, HeatParams, IrField, SpotLevel, Y16Semantics,
+};
 
 /// The one-shot image commands.
 #[derive(Debug, clap::Subcommand)]
@@ -58,12 +60,8 @@ pub struct HeatArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     pub json: bool,
-    /// °C per raw count for 16-bit input (`celsius = raw * gain + offset`).
-    #[arg(long, default_value_t = LinearRadiometry::default().gain_c_per_count)]
-    pub radiometric_gain: f32,
-    /// °C at raw 0 for 16-bit input.
-    #[arg(long, default_value_t = LinearRadiometry::default().offset_c, allow_hyphen_values = true)]
-    pub radiometric_offset: f32,
+    #[command(flatten)]
+    pub y16: Y16Args,
     /// S1 Eq. 10 coefficient k (hot when region mean > k · max region mean).
     #[arg(long, default_value_t = HeatParams::default().k)]
     pub k: f32,
@@ -73,6 +71,53 @@ pub struct HeatArgs {
     /// Absolute threshold on radiometric input, °C.
     #[arg(long, default_value_t = HeatParams::default().min_temperature_c, allow_hyphen_values = true)]
     pub min_temperature_c: f32,
+}
+
+/// What 16-bit input means (no default: a 16-bit image without one of these is an error).
+#[derive(Debug, clap::Args)]
+pub struct Y16Args {
+    /// Meaning of 16-bit values: `centi-kelvin` or `tlinear` (with `--tlinear-resolution-k`).
+    #[arg(long, value_enum)]
+    pub y16: Option<Y16Kind>,
+    /// Kelvin per count of FLIR TLinear input (Lepton: 0.01 or 0.1).
+    #[arg(long, default_value_t = 0.01)]
+    pub tlinear_resolution_k: f32,
+    /// °C per raw count of a calibrated core (`celsius = raw * gain + offset`; with
+    /// `--radiometric-offset`).
+    #[arg(long, requires = "radiometric_offset", conflicts_with = "y16")]
+    pub radiometric_gain: Option<f32>,
+    /// °C at raw 0 of a calibrated core.
+    #[arg(long, requires = "radiometric_gain", allow_hyphen_values = true)]
+    pub radiometric_offset: Option<f32>,
+}
+
+/// Named meanings of 16-bit values on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Y16Kind {
+    /// Kelvin × 100.
+    CentiKelvin,
+    /// FLIR TLinear at `--tlinear-resolution-k`.
+    Tlinear,
+}
+
+impl Y16Args {
+    /// The semantics asked for, if any.
+    pub fn semantics(&self) -> Option<Y16Semantics> {
+        if let (Some(gain_c_per_count), Some(offset_c)) =
+            (self.radiometric_gain, self.radiometric_offset)
+        {
+            return Some(Y16Semantics::Linear {
+                gain_c_per_count,
+                offset_c,
+            });
+        }
+        self.y16.map(|k| match k {
+            Y16Kind::CentiKelvin => Y16Semantics::CentiKelvin,
+            Y16Kind::Tlinear => Y16Semantics::Tlinear {
+                resolution_k: self.tlinear_resolution_k,
+            },
+        })
+    }
 }
 
 /// Arguments of `edge fuse`.
@@ -93,6 +138,8 @@ pub struct FuseArgs {
     /// Opacity of the IR layer, 0–1.
     #[arg(long, default_value_t = 0.5)]
     pub alpha: f32,
+    #[command(flatten)]
+    pub y16: Y16Args,
 }
 
 /// Runs the subcommand.
@@ -198,18 +245,14 @@ fn run_detect(a: DetectArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn decode_ir_file(path: &Path, linear: LinearRadiometry) -> anyhow::Result<DecodedIr> {
+fn decode_ir_file(path: &Path, y16: Option<Y16Semantics>) -> anyhow::Result<IrField> {
     let bytes =
         std::fs::read(path).with_context(|| format!("cannot read IR image {}", path.display()))?;
-    decode_ir_bytes(&bytes, linear)
+    decode_ir_bytes(&bytes, y16.as_ref())
         .with_context(|| format!("cannot decode IR image {}", path.display()))
 }
 
 fn run_heat(a: HeatArgs) -> anyhow::Result<()> {
-    let linear = LinearRadiometry {
-        gain_c_per_count: a.radiometric_gain,
-        offset_c: a.radiometric_offset,
-    };
     let params = HeatParams {
         k: a.k,
         region_ratio: a.region_ratio,
@@ -217,54 +260,80 @@ fn run_heat(a: HeatArgs) -> anyhow::Result<()> {
         ..HeatParams::default()
     };
     let t0 = Instant::now();
-    let ir = decode_ir_file(&a.image, linear)?;
+    let ir = decode_ir_file(&a.image, a.y16.semantics())?;
     let decode_ms = ms_since(t0);
     let t1 = Instant::now();
-    let spots = find_heat_spots(&ir.field, ir.radiometric, &params);
+    let spots = find_heat_spots(ir.view(), &params);
     let heat_ms = ms_since(t1);
-    let f = &ir.field;
+    let (width, height) = ir.dimensions();
+    let values = ir.values();
     let (mut lo, mut hi, mut hot_i) = (f32::MAX, f32::MIN, 0usize);
-    for (i, &t) in f.celsius.iter().enumerate() {
+    for (i, &t) in values.iter().enumerate() {
         lo = lo.min(t);
         if t > hi {
             hi = t;
             hot_i = i;
         }
     }
-    if f.celsius.is_empty() {
+    if values.is_empty() {
         bail!("IR image {} has no pixels", a.image.display());
     }
-    let w = f.width as usize;
+    let w = width as usize;
+    let celsius = ir.is_celsius();
+    // °C fields only for a radiometric image; a relative level is named as such.
+    let (min_key, max_key) = if celsius {
+        ("min_c", "max_c")
+    } else {
+        ("min_level", "max_level")
+    };
     if a.json {
-        let v = json!({
-            "image": {"path": a.image.display().to_string(), "width": f.width, "height": f.height},
-            "radiometric": ir.radiometric,
-            "min_c": round4(lo),
-            "max_c": round4(hi),
+        let spots_json: Vec<_> = spots
+            .iter()
+            .map(|s| {
+                let mut o = json!({
+                    "bbox": s.bbox_px,
+                    "centroid": s.centroid_px.map(round1),
+                    "pixels": s.pixels,
+                });
+                match s.level {
+                    SpotLevel::Celsius { peak_c, mean_c } => {
+                        o["peak_c"] = json!(round4(peak_c));
+                        o["mean_c"] = json!(round4(mean_c));
+                    }
+                    SpotLevel::Relative { peak, mean } => {
+                        o["peak_level"] = json!(round4(peak));
+                        o["mean_level"] = json!(round4(mean));
+                    }
+                }
+                o
+            })
+            .collect();
+        let mut v = json!({
+            "image": {"path": a.image.display().to_string(), "width": width, "height": height},
+            "radiometric": celsius,
             "hottest_xy": [hot_i % w, hot_i / w],
-            "spots": spots.iter().map(|s| json!({
-                "bbox": s.bbox_px,
-                "centroid": s.centroid_px.map(round1),
-                "peak_c": round4(s.peak_c),
-                "mean_c": round4(s.mean_c),
-                "pixels": s.pixels,
-            })).collect::<Vec<_>>(),
+            "spots": spots_json,
             "timings_ms": {"decode": decode_ms, "heat": heat_ms},
         });
+        v[min_key] = json!(round4(lo));
+        v[max_key] = json!(round4(hi));
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        let unit = if ir.radiometric { "°C" } else { "(relative)" };
+        let unit = if celsius { "°C" } else { "(relative level, not °C)" };
         println!(
-            "{}x{} {unit}: min {lo:.2} max {hi:.2}; {} spot(s)",
-            f.width,
-            f.height,
+            "{width}x{height} {unit}: min {lo:.2} max {hi:.2}; {} spot(s)",
             spots.len()
         );
         for s in &spots {
-            println!(
-                "  box {:?} centroid {:?} peak {:.2} mean {:.2}",
-                s.bbox_px, s.centroid_px, s.peak_c, s.mean_c
-            );
+            let level = match s.level {
+                SpotLevel::Celsius { peak_c, mean_c } => {
+                    format!("peak {peak_c:.2} °C mean {mean_c:.2} °C")
+                }
+                SpotLevel::Relative { peak, mean } => {
+                    format!("peak level {peak:.2} mean level {mean:.2}")
+                }
+            };
+            println!("  box {:?} centroid {:?} {level}", s.bbox_px, s.centroid_px);
         }
     }
     Ok(())
@@ -283,27 +352,26 @@ fn run_fuse(a: FuseArgs) -> anyhow::Result<()> {
             a.registration.display(),
         );
     }
-    let ir = decode_ir_file(&a.ir, LinearRadiometry::default())?;
+    let ir = decode_ir_file(&a.ir, a.y16.semantics())?;
     let map = reg
         .ir_to_rgb_map()
         .context("cannot build the IR→RGB warp")?;
     let mut on_rgb = Vec::new();
-    register_ir_into(&map, &ir.field, &mut on_rgb).with_context(|| {
+    register_ir_into(&map, ir.view(), &mut on_rgb).with_context(|| {
         format!(
             "IR image {} does not match the registration",
             a.ir.display()
         )
     })?;
     let (lo, hi) = ir
-        .field
-        .celsius
+        .values()
         .iter()
         .fold((f32::MAX, f32::MIN), |(l, h), &t| (l.min(t), h.max(t)));
     let (rw, rh) = (rw as usize, rh as usize);
     let valid = |i: usize| reg.rgb_pixel_seen_by_ir((i % rw) as f64, (i / rw) as f64);
     let mut overlay = fuse_overlay(&rgb, &on_rgb, valid, [lo, hi], a.alpha.clamp(0.0, 1.0));
     // Heat-spot boxes, mapped into RGB, drawn in white.
-    for s in find_heat_spots(&ir.field, ir.radiometric, &HeatParams::default()) {
+    for s in find_heat_spots(ir.view(), &HeatParams::default()) {
         let b = reg.rgb_box_from_ir(s.bbox_px);
         draw_box(&mut overlay, b, [255, 255, 255], rw, rh);
     }

@@ -24,12 +24,12 @@ use protocol::{CameraKind, Detection, FrameReport, HeatSpot, MaskStats, QBox, QP
 use serde::{Deserialize, Serialize};
 
 use crate::detect::{DetectError, ObjectDetector, PixelDetection};
-use crate::frame::{Frame, FrameData, ThermalImage};
+use crate::frame::{Frame, FrameData};
 use crate::masks::{mask_fractions_with, MaskFractions, MaskScratch, SkyParams};
 use crate::stages::{HeatSpotUndistort, RawRgb, StageError, UndistortStage};
 use crate::thermal::{
-    find_heat_spots_with, relative_from_gray, relative_from_rgb, thermal_from_gray16, HeatParams,
-    HeatScratch, HeatSpotPx, LinearRadiometry,
+    find_heat_spots_with, relative_from_gray, relative_from_rgb, HeatParams, HeatScratch,
+    HeatSpotPx, IrView, SpotLevel, ThermalError, Y16Semantics,
 };
 use crate::tiling::TileRect;
 use geometry::nalgebra::Point2;
@@ -63,6 +63,12 @@ pub enum PipelineError {
         #[from]
         source: ResampleError,
     },
+    /// A 16-bit IR frame could not be read as temperatures (no or wrong Y16 semantics).
+    #[error("IR frame: {source}")]
+    Thermal {
+        #[from]
+        source: ThermalError,
+    },
     /// The frame is not the size its camera is calibrated for.
     #[error(
         "{camera:?} frame is {}x{} pixels but the {camera:?} calibration is {}x{}",
@@ -87,9 +93,10 @@ pub struct PipelineConfig {
     /// Sky colour thresholds for the SOI.
     #[serde(default)]
     pub sky: SkyParams,
-    /// Raw → °C of 16-bit IR frames.
+    /// What the values of 16-bit IR frames mean; `None`: such a frame is an error (raw
+    /// counts are not temperatures, and no meaning is assumed).
     #[serde(default)]
-    pub ir_linear: LinearRadiometry,
+    pub ir_y16: Option<Y16Semantics>,
     /// Skip the masks (saves a pass over the RGB frame).
     #[serde(default)]
     pub disable_masks: bool,
@@ -279,13 +286,16 @@ impl Pipeline {
         match (&frame.data, frame.camera) {
             (FrameData::Rgb(img), CameraKind::Rgb) => self.process_rgb(img),
             (FrameData::Rgb(img), CameraKind::Ir) => {
-                self.process_ir(&relative_from_rgb(img), false)
+                self.process_ir(IrView::Relative(&relative_from_rgb(img)))
             }
-            (FrameData::Gray8(img), _) => self.process_ir(&relative_from_gray(img), false),
+            (FrameData::Gray8(img), _) => {
+                self.process_ir(IrView::Relative(&relative_from_gray(img)))
+            }
             (FrameData::Gray16(raw), CameraKind::Ir) => {
-                self.process_ir(&thermal_from_gray16(raw, self.config.ir_linear), true)
+                let y16 = self.config.ir_y16.ok_or(ThermalError::Y16Unconfigured)?;
+                self.process_ir(IrView::Celsius(&y16.to_celsius(raw)?))
             }
-            (FrameData::Thermal(t), CameraKind::Ir) => self.process_ir(t, true),
+            (FrameData::Thermal(t), CameraKind::Ir) => self.process_ir(IrView::Celsius(t)),
             (FrameData::Gray16(_), CameraKind::Rgb) => Err(PipelineError::UnsupportedFrame {
                 camera: frame.camera,
                 data: "16-bit grey",
@@ -429,22 +439,16 @@ impl Pipeline {
         Ok((detections_px, masks, timings))
     }
 
-    /// Heat spots on one temperature field (°C when `radiometric`, else relative 0–255), in
-    /// undistorted pixels when the pipeline has an IR undistortion stage; an error if the
-    /// field is not the calibrated size.
-    pub fn process_ir(
-        &mut self,
-        field: &ThermalImage,
-        radiometric: bool,
-    ) -> Result<FrameContent, PipelineError> {
-        self.check_size(CameraKind::Ir, field.width, field.height)?;
+    /// Heat spots on one IR field (°C or relative 0–255), in undistorted pixels when the
+    /// pipeline has an IR undistortion stage; an error if the field is not the calibrated size.
+    pub fn process_ir(&mut self, field: IrView<'_>) -> Result<FrameContent, PipelineError> {
+        let (w, h) = match field {
+            IrView::Celsius(t) => (t.width, t.height),
+            IrView::Relative(r) => (r.width, r.height),
+        };
+        self.check_size(CameraKind::Ir, w, h)?;
         let t0 = Instant::now();
-        let mut spots = find_heat_spots_with(
-            field,
-            radiometric,
-            &self.config.heat,
-            &mut self.heat_scratch,
-        );
+        let mut spots = find_heat_spots_with(field, &self.config.heat, &mut self.heat_scratch);
         if let Some(stage) = &self.undistort_ir {
             for s in &mut spots {
                 *s = stage.apply(s);
@@ -454,12 +458,8 @@ impl Pipeline {
             heat_ms: ms(t0, Instant::now()),
             ..StageTimings::default()
         };
-        let (w, h) = (field.width, field.height);
         Ok(FrameContent {
-            heat_spots: spots
-                .iter()
-                .map(|s| quantise_heat_spot(s, w, h, radiometric))
-                .collect(),
+            heat_spots: spots.iter().map(|s| quantise_heat_spot(s, w, h)).collect(),
             heat_spots_px: spots,
             image_size: [w, h],
             timings,
@@ -531,16 +531,26 @@ pub fn centi_c(temperature_c: f32) -> i16 {
         .clamp(i16::MIN as f32, i16::MAX as f32) as i16
 }
 
-/// Pixel heat spot → wire heat spot. Relative (non-radiometric) values are sent ×100 too.
-pub fn quantise_heat_spot(s: &HeatSpotPx, width: u32, height: u32, _radiometric: bool) -> HeatSpot {
+/// Sent as a heat spot's peak and mean when the frame has no temperatures (a palette or grey
+/// frame): −327.68 °C, below absolute zero, so no reader can take it for a temperature and no
+/// over-temperature rule fires on it.
+pub const NO_TEMPERATURE_CENTI_C: i16 = i16::MIN;
+
+/// Pixel heat spot → wire heat spot. A relative spot (non-radiometric frame) sends
+/// [`NO_TEMPERATURE_CENTI_C`], never its 0–255 level, in the °C fields.
+pub fn quantise_heat_spot(s: &HeatSpotPx, width: u32, height: u32) -> HeatSpot {
+    let (peak_centi_c, mean_centi_c) = match s.level {
+        SpotLevel::Celsius { peak_c, mean_c } => (centi_c(peak_c), centi_c(mean_c)),
+        SpotLevel::Relative { .. } => (NO_TEMPERATURE_CENTI_C, NO_TEMPERATURE_CENTI_C),
+    };
     HeatSpot {
         bbox: quantise_box(s.bbox_px, width, height),
         centroid: QPoint([
             quantise_coord(s.centroid_px[0], width),
             quantise_coord(s.centroid_px[1], height),
         ]),
-        peak_centi_c: centi_c(s.peak_c),
-        mean_centi_c: centi_c(s.mean_c),
+        peak_centi_c,
+        mean_centi_c,
     }
 }
 
@@ -556,6 +566,7 @@ pub fn quantise_masks(m: &MaskFractions) -> MaskStats {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frame::ThermalImage;
     use proptest::prelude::*;
 
     /// A fixed detector for tests: always returns the same boxes.
@@ -633,6 +644,56 @@ mod tests {
         assert_eq!(r.heat_spots[0].peak_centi_c, 7000);
         assert_eq!(r.heat_spots[0].centroid, QPoint([15360, 15360]));
         assert!(r.detections.is_empty());
+    }
+
+    #[test]
+    fn palette_frame_spots_never_carry_a_temperature() {
+        // An 8-bit frame with a bright square: spots, but no °C on the wire.
+        let img = image::GrayImage::from_fn(64, 64, |x, y| {
+            image::Luma([if (10..20).contains(&x) && (10..20).contains(&y) {
+                255
+            } else {
+                30
+            }])
+        });
+        let mut p = Pipeline::new(PipelineConfig::default());
+        let r = p
+            .report(&frame(CameraKind::Ir, FrameData::Gray8(img)), 1)
+            .unwrap();
+        assert_eq!(r.heat_spots.len(), 1, "{:?}", r.heat_spots);
+        assert_eq!(r.heat_spots[0].peak_centi_c, NO_TEMPERATURE_CENTI_C);
+        assert_eq!(r.heat_spots[0].mean_centi_c, NO_TEMPERATURE_CENTI_C);
+    }
+
+    #[test]
+    fn y16_frames_need_their_semantics() {
+        let raw = crate::frame::Gray16Image::from_fn(64, 64, |x, y| {
+            image::Luma([if (10..20).contains(&x) && (10..20).contains(&y) {
+                34315 // 70 °C in centi-kelvin
+            } else {
+                29315
+            }])
+        });
+        let f = frame(CameraKind::Ir, FrameData::Gray16(raw.clone()));
+        let mut p = Pipeline::new(PipelineConfig::default());
+        assert!(matches!(
+            p.process(&f),
+            Err(PipelineError::Thermal {
+                source: ThermalError::Y16Unconfigured
+            })
+        ));
+        let mut p = Pipeline::new(PipelineConfig {
+            ir_y16: Some(Y16Semantics::CentiKelvin),
+            ..PipelineConfig::default()
+        });
+        let r = p.report(&f, 1).unwrap();
+        assert_eq!(r.heat_spots[0].peak_centi_c, 7000);
+        // Raw counts of a core (≈ 8000) read as centi-kelvin: an error, not −193 °C.
+        let counts = crate::frame::Gray16Image::from_pixel(64, 64, image::Luma([8000]));
+        let err = p
+            .process(&frame(CameraKind::Ir, FrameData::Gray16(counts)))
+            .unwrap_err();
+        assert!(err.to_string().contains("cannot be a scene"), "{err}");
     }
 
     #[test]

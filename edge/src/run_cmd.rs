@@ -18,7 +18,7 @@ use crate::pipeline::{Pipeline, PipelineConfig};
 use crate::runtime::{run_box, BoxSpec, BoxStats, LinkTarget, RuntimeOptions};
 use crate::sources::{FrameSource, ReopeningSource};
 use crate::stages::{undistorted_calibration, HeatSpotUndistort, UndistortStage};
-use crate::thermal::{HeatParams, LinearRadiometry};
+use crate::thermal::{HeatParams, Y16Semantics};
 use crate::tiling::TiledDetector;
 
 /// Arguments of `edge run`.
@@ -190,6 +190,31 @@ fn resolve_source(base: &Path, settings: &SourceSettings) -> SourceSettings {
     s
 }
 
+/// What the box's 16-bit IR values mean: `ir_y16`, else the older `ir_linear` map, else
+/// nothing (a 16-bit frame is then an error).
+pub fn y16_semantics(edge: &EdgeSettings) -> Option<Y16Semantics> {
+    use site::edge::Y16Setting;
+    match (edge.ir_y16, edge.ir_linear) {
+        (Some(s), _) => Some(match s {
+            Y16Setting::CentiKelvin => Y16Semantics::CentiKelvin,
+            Y16Setting::Tlinear { resolution_k } => Y16Semantics::Tlinear { resolution_k },
+            Y16Setting::Linear {
+                gain_c_per_count,
+                offset_c,
+            } => Y16Semantics::Linear {
+                gain_c_per_count,
+                offset_c,
+            },
+            Y16Setting::Planck { r1, b, f, o, r2 } => Y16Semantics::Planck { r1, b, f, o, r2 },
+        }),
+        (None, Some(m)) => Some(Y16Semantics::Linear {
+            gain_c_per_count: m.gain_c_per_count,
+            offset_c: m.offset_c,
+        }),
+        (None, None) => None,
+    }
+}
+
 /// The pipeline settings of a site file's `[devices.edge]`.
 pub fn pipeline_config(edge: &EdgeSettings) -> PipelineConfig {
     let d = HeatParams::default();
@@ -203,10 +228,7 @@ pub fn pipeline_config(edge: &EdgeSettings) -> PipelineConfig {
             min_pixels: h.min_pixels.unwrap_or(d.min_pixels),
             max_spots: h.max_spots.unwrap_or(d.max_spots),
         },
-        ir_linear: LinearRadiometry {
-            gain_c_per_count: edge.ir_linear.gain_c_per_count,
-            offset_c: edge.ir_linear.offset_c,
-        },
+        ir_y16: y16_semantics(edge),
         ..PipelineConfig::default()
     }
 }

@@ -18,8 +18,7 @@ use geometry::undistort::{
 use geometry::{Camera, Intrinsics};
 use protocol::CameraCalibration;
 
-use crate::frame::ThermalImage;
-use crate::thermal::HeatSpotPx;
+use crate::thermal::{HeatSpotPx, IrView};
 
 /// Errors of the geometric stages.
 #[derive(Debug, thiserror::Error)]
@@ -312,18 +311,23 @@ fn apply_h(h: &Matrix3<f64>, p: Point2<f64>) -> Point2<f64> {
     Point2::new(q.x / q.z, q.y / q.z)
 }
 
-/// Resamples an IR temperature field onto the RGB grid (°C; 0 outside the IR view).
+/// Resamples an IR field onto the RGB grid, in the field's own scale (°C or relative level; 0
+/// outside the IR view).
 pub fn register_ir_into(
     map: &UndistortMap,
-    field: &ThermalImage,
+    field: IrView<'_>,
     out: &mut Vec<f32>,
 ) -> Result<(), StageError> {
     let (sw, sh) = map.src_size();
-    if (field.width, field.height) != (sw, sh) {
+    let (fw, fh, values) = match field {
+        IrView::Celsius(t) => (t.width, t.height, &t.celsius),
+        IrView::Relative(r) => (r.width, r.height, &r.level),
+    };
+    if (fw, fh) != (sw, sh) {
         return Err(StageError::ImageSize {
             which: "IR",
-            actual_w: field.width,
-            actual_h: field.height,
+            actual_w: fw,
+            actual_h: fh,
             expected_w: sw,
             expected_h: sh,
         });
@@ -331,7 +335,7 @@ pub fn register_ir_into(
     let (w, h) = map.dst_size();
     out.clear();
     out.resize(w as usize * h as usize, 0.0);
-    remap_f32(map, &field.celsius, out)?;
+    remap_f32(map, values, out)?;
     Ok(())
 }
 
@@ -382,6 +386,7 @@ pub fn fuse_overlay(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frame::ThermalImage;
 
     fn sizes(ir: [u32; 2], rgb: [u32; 2]) -> geometry::calib::RegistrationSizes {
         geometry::calib::RegistrationSizes {
@@ -452,7 +457,7 @@ mod tests {
             celsius,
         };
         let mut out = Vec::new();
-        register_ir_into(&map, &field, &mut out).unwrap();
+        register_ir_into(&map, IrView::Celsius(&field), &mut out).unwrap();
         // IR (7, 5) → RGB (28, 20).
         assert!(
             (out[20 * 64 + 28] - 80.0).abs() < 1e-3,

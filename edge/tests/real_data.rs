@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use edge::detect::{ClassMapConfig, OrtDetector, OrtDetectorConfig, COCO_CLASSES};
 use edge::thermal::{
-    decode_flir_jpeg, decode_ir_bytes, find_heat_spots, HeatParams, LinearRadiometry,
+    decode_flir_jpeg, decode_ir_bytes, find_heat_spots, HeatParams, IrField, IrView, RawFormat,
 };
 use serde_json::Value;
 
@@ -46,7 +46,12 @@ fn flir_jpegs_match_reference_temperatures() {
     for (name, r) in images {
         let flir = decode_flir_jpeg(&read(&testdata(&format!("thermal/{name}"))))
             .unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert!(flir.raw_was_png, "{name}: raw type {}", r["raw_type"]);
+        assert_eq!(
+            flir.raw_format,
+            RawFormat::Png,
+            "{name}: raw type {}",
+            r["raw_type"]
+        );
         assert_eq!(
             flir.raw.width() as u64,
             r["raw_width"].as_u64().unwrap(),
@@ -88,7 +93,7 @@ fn flir_jpegs_match_reference_temperatures() {
                 "{name} {key}: {got} vs {want}"
             );
         }
-        let t = flir.to_thermal();
+        let t = flir.to_thermal().unwrap_or_else(|e| panic!("{name}: {e}"));
         let (mut lo, mut hi, mut hot) = (f32::MAX, f32::MIN, 0usize);
         for (i, &c) in t.celsius.iter().enumerate() {
             lo = lo.min(c);
@@ -131,17 +136,17 @@ fn flir_jpegs_match_reference_temperatures() {
         );
 
         // Heat spots: the mug gives exactly one, overlapping the reference region; AX8 none.
-        let spots = find_heat_spots(&t, true, &HeatParams::default());
+        let spots = find_heat_spots(IrView::Celsius(&t), &HeatParams::default());
         let regions = r["regions_above_threshold_min20px"].as_array().unwrap();
         assert_eq!(spots.len(), regions.len(), "{name}: spots {spots:?}");
         for (s, reg) in spots.iter().zip(regions) {
             let rb = [0, 1, 2, 3].map(|i| f(&reg["bbox"][i]));
             let sb = s.bbox_px.map(|v| v as f64);
             assert!(overlaps(sb, rb), "{name}: spot {sb:?} vs reference {rb:?}");
+            let peak = s.peak_c().expect("a radiometric spot has a °C peak");
             assert!(
-                (s.peak_c as f64 - f(&reg["peak_c"])).abs() <= 0.5,
-                "{name}: peak {}",
-                s.peak_c
+                (peak as f64 - f(&reg["peak_c"])).abs() <= 0.5,
+                "{name}: peak {peak}"
             );
             // The spot's centroid lies inside the reference region.
             let [cx, cy] = s.centroid_px.map(|v| v as f64);
@@ -155,14 +160,15 @@ fn flir_jpegs_match_reference_temperatures() {
 
 #[test]
 fn aerial_8bit_frame_gives_the_warm_animals() {
-    let ir = decode_ir_bytes(
-        &read(&testdata("thermal/thermal_flirpy_baboons.jpg")),
-        LinearRadiometry::default(),
-    )
-    .expect("decode baboons");
-    assert!(!ir.radiometric);
-    assert_eq!((ir.field.width, ir.field.height), (640, 512));
-    let spots = find_heat_spots(&ir.field, false, &HeatParams::default());
+    let ir = decode_ir_bytes(&read(&testdata("thermal/thermal_flirpy_baboons.jpg")), None)
+        .expect("decode baboons");
+    let IrField::Relative(field) = &ir else {
+        panic!("the 8-bit aerial frame decoded as °C");
+    };
+    assert_eq!((field.width, field.height), (640, 512));
+    let spots = find_heat_spots(ir.view(), &HeatParams::default());
+    // A palette frame's spots carry no temperature.
+    assert!(spots.iter().all(|s| s.peak_c().is_none() && s.mean_c().is_none()));
     for (ax, ay) in [(407.0f32, 181.0f32), (390.0, 192.0), (421.0, 222.0)] {
         let near = spots.iter().find(|s| {
             let [cx, cy] = s.centroid_px;

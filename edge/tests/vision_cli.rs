@@ -68,7 +68,7 @@ fn heat_json_on_flir_jpegs() {
 }
 
 #[test]
-fn heat_on_16bit_png_uses_the_linear_map() {
+fn heat_on_16bit_png_needs_its_semantics() {
     let dir = tmp_dir("png16");
     let path = dir.join("ir16.png");
     // 300 K background (26.85 °C), a 350 K square (76.85 °C) in centi-kelvin counts.
@@ -80,7 +80,19 @@ fn heat_on_16bit_png_uses_the_linear_map() {
         }])
     });
     img.save(&path).unwrap();
-    let v = ok_json(&["heat", "--image", path.to_str().unwrap(), "--json"]);
+    // No meaning given: an error naming what to set, never a silent centi-kelvin reading.
+    let out = edge(&["heat", "--image", path.to_str().unwrap(), "--json"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("Y16 semantics"), "{err}");
+    let v = ok_json(&[
+        "heat",
+        "--image",
+        path.to_str().unwrap(),
+        "--json",
+        "--y16",
+        "centi-kelvin",
+    ]);
     let spots = v["spots"].as_array().unwrap();
     assert_eq!(spots.len(), 1, "{v}");
     assert!((spots[0]["peak_c"].as_f64().unwrap() - 76.85).abs() < 1e-3);
@@ -101,6 +113,32 @@ fn heat_on_16bit_png_uses_the_linear_map() {
     ]);
     assert!((v["max_c"].as_f64().unwrap() - 35.0).abs() < 1e-3, "{v}");
     assert_eq!(v["spots"].as_array().unwrap().len(), 0);
+}
+
+#[test]
+fn heat_json_on_a_palette_frame_has_no_celsius_fields() {
+    let path = testdata("thermal/thermal_flirpy_baboons.jpg");
+    let v = ok_json(&["heat", "--image", path.to_str().unwrap(), "--json"]);
+    assert_eq!(v["radiometric"], false);
+    assert!(v.get("max_c").is_none() && v.get("min_c").is_none(), "{v}");
+    assert!(v["max_level"].as_f64().is_some(), "{v}");
+    let spots = v["spots"].as_array().unwrap();
+    assert!(!spots.is_empty(), "{v}");
+    for s in spots {
+        assert!(s.get("peak_c").is_none() && s.get("mean_c").is_none(), "{s}");
+        assert!(s["peak_level"].as_f64().is_some(), "{s}");
+    }
+}
+
+#[test]
+fn heat_on_the_zenmuse_xt_r_frame_reports_celsius() {
+    let path = testdata("thermal/thermal_dji_xtr.jpg");
+    let v = ok_json(&["heat", "--image", path.to_str().unwrap(), "--json"]);
+    assert_eq!(v["radiometric"], true, "{v}");
+    let max = v["max_c"].as_f64().unwrap();
+    // exiftool + the Planck formula give 58.85 °C for its hottest pixel (radiometric_formats.rs
+    // checks every pixel); a palette reading would say 255.
+    assert!((max - 58.85).abs() < 0.5, "{max}");
 }
 
 #[test]

@@ -28,9 +28,9 @@
 //! path = "testdata/thermal"
 //! fps = 2.0
 //!
-//! [devices.edge.ir_linear]
-//! gain_c_per_count = 0.01
-//! offset_c = -273.15
+//! [devices.edge.ir_y16]                       # what 16-bit IR values mean; absent: an error
+//! kind = "tlinear"                            # or "centi_kelvin", "linear", "planck"
+//! resolution_k = 0.01
 //!
 //! [devices.edge.heat]
 //! k = 0.8
@@ -56,8 +56,11 @@ pub struct EdgeSettings {
     pub rgb: SourceSettings,
     /// Where the infrared frames come from.
     pub ir: SourceSettings,
-    /// Raw 16-bit IR counts → °C.
-    pub ir_linear: LinearMap,
+    /// Raw 16-bit IR counts → °C by a linear map (kept for older site files; `ir_y16` says
+    /// more and wins). Neither given: a 16-bit IR frame is an error, no meaning is assumed.
+    pub ir_linear: Option<LinearMap>,
+    /// What the values of 16-bit IR frames mean (`[devices.edge.ir_y16]`, see [`Y16Setting`]).
+    pub ir_y16: Option<Y16Setting>,
     /// ONNX detector model; `None` runs without object detection.
     pub model: Option<PathBuf>,
     /// Site class names, indexed by `Detection::class` on the wire (sent in `Hello`).
@@ -91,7 +94,8 @@ impl Default for EdgeSettings {
         Self {
             rgb: SourceSettings::None,
             ir: SourceSettings::None,
-            ir_linear: LinearMap::default(),
+            ir_linear: None,
+            ir_y16: None,
             model: None,
             classes: Vec::new(),
             class_map: BTreeMap::new(),
@@ -290,6 +294,27 @@ impl Default for LinearMap {
             offset_c: -273.15,
         }
     }
+}
+
+/// The meaning of 16-bit IR values (`[devices.edge.ir_y16]`, tagged by `kind`); mirrors
+/// `edge::thermal::Y16Semantics`.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Y16Setting {
+    /// Kelvin × 100 (FLIR TLinear at 0.01 K).
+    CentiKelvin,
+    /// FLIR TLinear: kelvin = value × `resolution_k` (Lepton: 0.01 or 0.1).
+    Tlinear { resolution_k: f32 },
+    /// Raw counts: °C = value × `gain_c_per_count` + `offset_c` (the core's calibration).
+    Linear { gain_c_per_count: f32, offset_c: f32 },
+    /// Raw counts through the core's Planck constants (emissivity 1).
+    Planck {
+        r1: f64,
+        b: f64,
+        f: f64,
+        o: f64,
+        r2: f64,
+    },
 }
 
 /// Heat-spot detection parameters (S1 §2.4.1, Eq. 10–11); every field left out keeps the

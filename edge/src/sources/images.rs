@@ -2,11 +2,13 @@
 //! a fixed rate, looping or ending after the last.
 //!
 //! Decoding by camera kind: for RGB every image becomes 8-bit RGB; for IR a 16-bit grey
-//! image (PNG/TIFF) stays raw counts ([`FrameData::Gray16`], mapped to °C by the pipeline's
-//! linear map), an 8-bit grey image stays [`FrameData::Gray8`], a colour image gives its R
-//! channel as [`FrameData::Gray8`] (S1: the R channel is proportional to temperature), and a
-//! radiometric FLIR JPEG is decoded to °C ([`FrameData::Thermal`]) by
-//! [`crate::thermal`]'s FLIR decoder.
+//! image (PNG/TIFF) stays raw values ([`FrameData::Gray16`], read as °C by the pipeline's
+//! configured Y16 semantics), an 8-bit grey image stays [`FrameData::Gray8`], a colour image
+//! gives its R channel as [`FrameData::Gray8`] (S1: the R channel is proportional to
+//! temperature; both are relative levels, never °C), and a radiometric FLIR JPEG is decoded
+//! to °C ([`FrameData::Thermal`]) by [`crate::thermal`]'s FLIR decoder; its failure is an
+//! error, never a fallback to the palette picture. A DJI R-JPEG (DJI's own encoding) is
+//! refused ([`crate::thermal::ThermalError::DjiRJpeg`]).
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -213,6 +215,9 @@ pub fn decode_image_bytes(bytes: &[u8], camera: CameraKind) -> Result<FrameData,
             return Ok(FrameData::Thermal(thermal));
         }
     }
+    if camera == CameraKind::Ir && crate::thermal::is_dji_rjpeg(bytes) {
+        return Err(crate::thermal::ThermalError::DjiRJpeg.to_string());
+    }
     let image = image::load_from_memory(bytes).map_err(|e| e.to_string())?;
     Ok(match camera {
         CameraKind::Rgb => FrameData::Rgb(image.into_rgb8()),
@@ -237,7 +242,10 @@ pub fn decode_image_bytes(bytes: &[u8], camera: CameraKind) -> Result<FrameData,
 /// FLIR JPEG without radiometric data) lets the caller fall back to the visible image.
 fn decode_flir(bytes: &[u8]) -> Result<Option<crate::frame::ThermalImage>, String> {
     match crate::thermal::decode_flir_jpeg(bytes) {
-        Ok(flir) => Ok(Some(flir.to_thermal())),
+        Ok(flir) => flir
+            .to_thermal()
+            .map(Some)
+            .map_err(|e| format!("FLIR radiometric data: {e}")),
         Err(crate::thermal::ThermalError::MissingRecord { record }) => {
             tracing::debug!(
                 record,
