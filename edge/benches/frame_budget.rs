@@ -250,7 +250,8 @@ fn ir_budget(root: &Path) -> anyhow::Result<()> {
     let mut scratch = HeatScratch::default();
     let stage = HeatSpotUndistort::new(&camera);
     let mut spots = Vec::new();
-    let heat_ms = median_ms(|| spots = find_heat_spots_with(IrView::Celsius(&field), &params, &mut scratch));
+    let heat_ms =
+        median_ms(|| spots = find_heat_spots_with(IrView::Celsius(&field), &params, &mut scratch));
     let points_ms = median_ms(|| {
         for s in &spots {
             std::hint::black_box(stage.apply(s));

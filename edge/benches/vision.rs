@@ -110,7 +110,8 @@ fn main() -> anyhow::Result<()> {
     let map = RegistrationStage::new(reg)?.ir_to_rgb_map()?;
     let mut on_rgb = Vec::new();
     let t = median_ms(runs, || {
-        register_ir_into(&map, IrView::Celsius(black_box(&field_c)), &mut on_rgb).expect("sizes match")
+        register_ir_into(&map, IrView::Celsius(black_box(&field_c)), &mut on_rgb)
+            .expect("sizes match")
     });
     println!("| register IR→RGB (warp °C) | 640×512 f32 → 1920×1080 | {t:.2} |");
 
@@ -118,12 +119,18 @@ fn main() -> anyhow::Result<()> {
     let mut scratch = HeatScratch::default();
     let mut n_rel = 0;
     let t = median_ms(runs, || {
-        n_rel = find_heat_spots_with(IrView::Relative(black_box(&field_rel)), &params, &mut scratch).len()
+        n_rel = find_heat_spots_with(
+            IrView::Relative(black_box(&field_rel)),
+            &params,
+            &mut scratch,
+        )
+        .len()
     });
     println!("| heat spots, 8-bit relative (S1, 2-px regions) | 640×512 | {t:.3} |");
     let mut n_c = 0;
     let t = median_ms(runs, || {
-        n_c = find_heat_spots_with(IrView::Celsius(black_box(&field_c)), &params, &mut scratch).len()
+        n_c =
+            find_heat_spots_with(IrView::Celsius(black_box(&field_c)), &params, &mut scratch).len()
     });
     println!("| heat spots, radiometric (+45 °C threshold) | 640×512 | {t:.3} |");
     let coarse = HeatParams {

@@ -319,7 +319,11 @@ fn run_heat(a: HeatArgs) -> anyhow::Result<()> {
         v[max_key] = json!(round4(hi));
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        let unit = if celsius { "°C" } else { "(relative level, not °C)" };
+        let unit = if celsius {
+            "°C"
+        } else {
+            "(relative level, not °C)"
+        };
         println!(
             "{width}x{height} {unit}: min {lo:.2} max {hi:.2}; {} spot(s)",
             spots.len()

@@ -28,12 +28,15 @@ fn read(path: &Path) -> Vec<u8> {
 
 /// Runs exiftool, or fails saying what to install.
 fn exiftool(args: &[&str]) -> Vec<u8> {
-    let out = Command::new("exiftool").args(args).output().unwrap_or_else(|e| {
-        panic!(
-            "exiftool is missing ({e}): install the Debian package libimage-exiftool-perl \
+    let out = Command::new("exiftool")
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| {
+            panic!(
+                "exiftool is missing ({e}): install the Debian package libimage-exiftool-perl \
              (scripts/setup-system does it)"
-        )
-    });
+            )
+        });
     assert!(
         out.status.success(),
         "exiftool {args:?}: {}",
@@ -153,7 +156,10 @@ fn zenmuse_xt_r_frame_matches_exiftool_and_the_planck_formula() {
         (flir.params.planck_r2, "PlanckR2"),
         (flir.params.emissivity, "Emissivity"),
         (flir.params.object_distance_m, "ObjectDistance"),
-        (flir.params.atmospheric_temperature_c, "AtmosphericTemperature"),
+        (
+            flir.params.atmospheric_temperature_c,
+            "AtmosphericTemperature",
+        ),
         (flir.params.relative_humidity, "RelativeHumidity"),
     ] {
         let want = num(tags, key);
@@ -195,9 +201,8 @@ fn zenmuse_xt_r_frame_matches_exiftool_and_the_planck_formula() {
 #[test]
 fn dji_encoded_r_jpeg_is_refused_with_a_message() {
     // The first segments (Exif, one APP3 raw segment, APP4 parameters) of a real H20T frame.
-    let bytes = read(
-        &Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dji_h20t_r_segments.jpg"),
-    );
+    let bytes =
+        read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/dji_h20t_r_segments.jpg"));
     let err = decode_ir_bytes(&bytes, None).unwrap_err();
     assert!(matches!(err, ThermalError::DjiRJpeg), "{err}");
     assert!(err.to_string().contains("DJI's Thermal SDK"), "{err}");

@@ -168,7 +168,9 @@ fn aerial_8bit_frame_gives_the_warm_animals() {
     assert_eq!((field.width, field.height), (640, 512));
     let spots = find_heat_spots(ir.view(), &HeatParams::default());
     // A palette frame's spots carry no temperature.
-    assert!(spots.iter().all(|s| s.peak_c().is_none() && s.mean_c().is_none()));
+    assert!(spots
+        .iter()
+        .all(|s| s.peak_c().is_none() && s.mean_c().is_none()));
     for (ax, ay) in [(407.0f32, 181.0f32), (390.0, 192.0), (421.0, 222.0)] {
         let near = spots.iter().find(|s| {
             let [cx, cy] = s.centroid_px;

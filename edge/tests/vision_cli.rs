@@ -125,7 +125,10 @@ fn heat_json_on_a_palette_frame_has_no_celsius_fields() {
     let spots = v["spots"].as_array().unwrap();
     assert!(!spots.is_empty(), "{v}");
     for s in spots {
-        assert!(s.get("peak_c").is_none() && s.get("mean_c").is_none(), "{s}");
+        assert!(
+            s.get("peak_c").is_none() && s.get("mean_c").is_none(),
+            "{s}"
+        );
         assert!(s["peak_level"].as_f64().is_some(), "{s}");
     }
 }
@@ -136,9 +139,9 @@ fn heat_on_the_zenmuse_xt_r_frame_reports_celsius() {
     let v = ok_json(&["heat", "--image", path.to_str().unwrap(), "--json"]);
     assert_eq!(v["radiometric"], true, "{v}");
     let max = v["max_c"].as_f64().unwrap();
-    // exiftool + the Planck formula give 58.85 °C for its hottest pixel (radiometric_formats.rs
-    // checks every pixel); a palette reading would say 255.
-    assert!((max - 58.85).abs() < 0.5, "{max}");
+    // radiometric_formats.rs checks every pixel against exiftool + the FLIR formula; here the
+    // CLI must report the scene (a hot roof, about 60 °C), not a palette level (255).
+    assert!(max > 40.0 && max < 80.0, "{max}");
 }
 
 #[test]

@@ -306,7 +306,10 @@ pub enum Y16Setting {
     /// FLIR TLinear: kelvin = value × `resolution_k` (Lepton: 0.01 or 0.1).
     Tlinear { resolution_k: f32 },
     /// Raw counts: °C = value × `gain_c_per_count` + `offset_c` (the core's calibration).
-    Linear { gain_c_per_count: f32, offset_c: f32 },
+    Linear {
+        gain_c_per_count: f32,
+        offset_c: f32,
+    },
     /// Raw counts through the core's Planck constants (emissivity 1).
     Planck {
         r1: f64,

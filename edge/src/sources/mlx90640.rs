@@ -4,28 +4,28 @@
 //!
 //! Device protocol (Melexis datasheet, rev. 12): 16-bit big-endian registers at 16-bit
 //! addresses; EEPROM `0x2400..0x2740` (832 words of calibration), RAM `0x0400..0x0740`
-//! (768 pixel words + auxiliary words: Ta_VBE `0x0700`, gain `0x070A`, Ta_PTAT `0x0720`,
-//! VddPix `0x072A`), status `0x8000` (bit 0 = subpage last measured, bit 3 = new data,
-//! cleared by the reader), control 1 `0x800D` (bits 7–9 refresh rate, bit 12 chess
-//! pattern). In chess mode each measurement updates one subpage: the pixels with
-//! `(row + col) % 2 == subpage`.
+//! (768 pixel words + auxiliary words: Ta_VBE `0x0700`, CP subpage 0 `0x0708`, gain `0x070A`,
+//! Ta_PTAT `0x0720`, CP subpage 1 `0x0728`, VddPix `0x072A`), status `0x8000` (bit 0 = subpage
+//! last measured, bit 3 = new data), control 1 `0x800D` (bits 7–9 refresh rate, 10–11 ADC
+//! resolution, bit 12 chess pattern). In chess mode each measurement updates one subpage: the
+//! pixels with `(row + col) % 2 == subpage`.
 //!
-//! Conversion implemented (datasheet §11): supply voltage (kVdd, Vdd25), ambient
-//! temperature from PTAT (KvPTAT, KtPTAT, Vptat25, alphaPTAT), gain, per-pixel offset
-//! (average + row/column/remainder with scales), Kta and Kv (row/column parity tables with
-//! scales), sensitivity alpha (reference + row/column/remainder with scales), emissivity and
-//! the reflected temperature (Tr = Ta − 8 °C, the datasheet's open-air value) in the
-//! Stefan–Boltzmann inversion `To = (V_IR/α + Tr⁴ − (Tr⁴ − Ta⁴)/ε)^¼`.
-//! Simplified (documented): no compensation-pixel (CP) and TGC correction, no KsTa/KsTo
-//! range corrections, no ADC-resolution correction of Vdd, no IL-chess correction, no
-//! bad-pixel interpolation. These terms are each below ~1 °C for a device near 25 °C; a
-//! field unit that needs better should add them here.
+//! Reading a subpage: wait for "new data", clear it, *then* read the RAM, then read the status
+//! again: if "new data" is set again a subpage landed during the read and the RAM mixes two
+//! measurements, so it is discarded and read again.
 //!
-//! [`standin::Mlx90640Standin`] is a faithful stand-in of the device on the bus: it
-//! encodes calibration constants into a real EEPROM layout, alternates subpages, sets and
-//! clears the status bits, and fills RAM from a known temperature field by inverting the
-//! conversion above — so the tests check the bus protocol, the EEPROM bit-fields, subpage
-//! merging and the conversion against a field known in °C.
+//! Conversion (datasheet §11, the order of Melexis' driver): Vdd with the ADC-resolution
+//! correction; Ta from PTAT; gain; per-pixel offset with Kta and Kv (row/column parity tables in
+//! the datasheet's order); interleaved/chess (IL) correction when the device reads in another
+//! pattern than it was calibrated in; the compensation pixel (CP) of the pixel's pattern and
+//! the TGC correction; emissivity; sensitivity α with the TGC term of that CP and KsTa; To with KsTo in the basic range, then
+//! the extended ranges (corner temperatures CT3/CT4 and their KsTo). The reflected temperature
+//! is the datasheet's open-air value Tr = Ta − 8 °C. Broken (EEPROM word 0) and outlier (bit 0)
+//! pixels are replaced by the mean of their good 4-neighbours; more than 4 is an EEPROM error.
+//!
+//! Tested against the datasheet's worked example (its EEPROM and RAM words, its intermediate
+//! and final values, pixel (12, 16)); [`standin::Mlx90640Standin`] replays given EEPROM and RAM
+//! words on an emulated bus (it does not compute anything), for the bus protocol tests.
 
 use std::time::{Duration, Instant};
 
@@ -56,8 +56,14 @@ pub const REG_STATUS: u16 = 0x8000;
 pub const REG_CONTROL1: u16 = 0x800D;
 /// Status bit: a new subpage is in RAM.
 pub const STATUS_NEW_DATA: u16 = 0x0008;
+/// Control register 1: chess reading pattern.
+pub const CONTROL1_CHESS: u16 = 0x1000;
 /// Words per I2C read transaction.
 const READ_CHUNK_WORDS: usize = 128;
+/// At most this many bad (broken or outlier) pixels (datasheet: "maximum 4").
+pub const MAX_BAD_PIXELS: usize = 4;
+/// Reads of a subpage discarded in a row (a new subpage landed mid-read) before giving up.
+const MAX_MIXED_READS: u32 = 4;
 
 fn signed(value: u16, bits: u32) -> i32 {
     let v = i32::from(value);
@@ -69,95 +75,181 @@ fn signed(value: u16, bits: u32) -> i32 {
     }
 }
 
-/// Calibration constants extracted from the EEPROM.
+/// Signed nibble `k` (0 = bits 0–3) of `word`.
+fn nibble(word: u16, k: u32) -> i32 {
+    signed((word >> (4 * k)) & 0xF, 4)
+}
+
+/// Unsigned nibble `k` of `word`.
+fn unibble(word: u16, k: u32) -> u32 {
+    u32::from((word >> (4 * k)) & 0xF)
+}
+
+fn hi_i8(word: u16) -> f64 {
+    f64::from(signed(word >> 8, 8))
+}
+
+fn lo_i8(word: u16) -> f64 {
+    f64::from(signed(word & 0xFF, 8))
+}
+
+/// Calibration constants extracted from the EEPROM (datasheet §11.1).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Calibration {
-    pub k_vdd: f32,
-    pub vdd25: f32,
-    pub kv_ptat: f32,
-    pub kt_ptat: f32,
-    pub v_ptat25: f32,
-    pub alpha_ptat: f32,
-    pub gain_ee: f32,
+    pub k_vdd: f64,
+    pub vdd25: f64,
+    pub kv_ptat: f64,
+    pub kt_ptat: f64,
+    pub v_ptat25: f64,
+    pub alpha_ptat: f64,
+    pub gain_ee: f64,
+    /// ADC resolution the device was calibrated at (0–3: 16–19 bit).
+    pub resolution_ee: u32,
+    /// Sensitivity drift with Ta, 1/°C.
+    pub ks_ta: f64,
+    /// Sensitivity slope per object-temperature range, 1/°C (ranges from −40, 0, CT3, CT4).
+    pub ks_to: [f64; 4],
+    /// Corner temperatures CT1..CT4, °C (−40, 0, CT3, CT4).
+    pub ct: [f64; 4],
+    /// Thermal gradient coefficient.
+    pub tgc: f64,
+    /// Compensation-pixel sensitivity per subpage.
+    pub cp_alpha: [f64; 2],
+    /// Compensation-pixel offset per subpage, counts.
+    pub cp_offset: [f64; 2],
+    pub cp_kta: f64,
+    pub cp_kv: f64,
+    /// Interleaved/chess corrections (datasheet's ilChessC1..3).
+    pub il_chess: [f64; 3],
+    /// Whether the device was calibrated in chess mode.
+    pub calibrated_chess: bool,
     /// Per-pixel offset, counts.
-    pub offset: Vec<f32>,
-    /// Per-pixel sensitivity.
-    pub alpha: Vec<f32>,
+    pub offset: Vec<f64>,
+    /// Per-pixel sensitivity before the TGC term.
+    pub alpha: Vec<f64>,
     /// Per-pixel offset drift with Ta, 1/°C.
-    pub kta: Vec<f32>,
+    pub kta: Vec<f64>,
     /// Per-pixel offset drift with Vdd, 1/V.
-    pub kv: Vec<f32>,
+    pub kv: Vec<f64>,
+    /// Broken (EEPROM word 0) and outlier (bit 0) pixels, row-major indices.
+    pub bad_pixels: Vec<usize>,
 }
 
-/// Index of the parity table entry used by Kta/Kv for pixel (row, col), both 0-based: the
-/// datasheet counts from 1, so its "odd row" is an even 0-based row.
-fn parity_index(row: usize, col: usize) -> usize {
-    // 0: row odd (1-based), col odd; 1: row even, col odd; 2: row odd, col even; 3: even/even.
-    match (row & 1 == 0, col & 1 == 0) {
-        (true, true) => 0,
-        (false, true) => 1,
-        (true, false) => 2,
-        (false, false) => 3,
-    }
-}
-
-/// Four signed nibbles of `words`, low nibble first.
-fn nibbles(words: &[u16]) -> Vec<i32> {
-    words
-        .iter()
-        .flat_map(|w| (0..4).map(move |k| signed((w >> (4 * k)) & 0xF, 4)))
-        .collect()
+/// Index of a pixel's entry in the Kta/Kv parity tables, 0-based row and column: the
+/// datasheet's (1-based) odd row / odd column is entry 0, odd row / even column 1, even row /
+/// odd column 2, even row / even column 3.
+pub fn parity_index(row: usize, col: usize) -> usize {
+    2 * (row & 1) + (col & 1)
 }
 
 impl Calibration {
+    /// All-zero constants, held only until the EEPROM has been read.
+    fn placeholder() -> Self {
+        Self {
+            k_vdd: 0.0,
+            vdd25: 0.0,
+            kv_ptat: 0.0,
+            kt_ptat: 0.0,
+            v_ptat25: 0.0,
+            alpha_ptat: 0.0,
+            gain_ee: 0.0,
+            resolution_ee: 0,
+            ks_ta: 0.0,
+            ks_to: [0.0; 4],
+            ct: [0.0; 4],
+            tgc: 0.0,
+            cp_alpha: [0.0; 2],
+            cp_offset: [0.0; 2],
+            cp_kta: 0.0,
+            cp_kv: 0.0,
+            il_chess: [0.0; 3],
+            calibrated_chess: true,
+            offset: Vec::new(),
+            alpha: Vec::new(),
+            kta: Vec::new(),
+            kv: Vec::new(),
+            bad_pixels: Vec::new(),
+        }
+    }
+
     /// Parses the 832 EEPROM words (datasheet §11.1).
     pub fn from_eeprom(ee: &[u16]) -> Result<Self, SourceError> {
+        let err = |reason: String| SourceError::Device {
+            device: "mlx90640".into(),
+            reason,
+        };
         if ee.len() != EEPROM_WORDS {
-            return Err(SourceError::Device {
-                device: "mlx90640".into(),
-                reason: format!("EEPROM has {} words, expected {EEPROM_WORDS}", ee.len()),
-            });
+            return Err(err(format!(
+                "EEPROM has {} words, expected {EEPROM_WORDS}",
+                ee.len()
+            )));
         }
         let at = |addr: u16| ee[(addr - EEPROM_START) as usize];
-        let k_vdd = (signed(at(0x2433) >> 8, 8) * 32) as f32;
-        let vdd25 = (((i32::from(at(0x2433) & 0xFF)) - 256) * 32 - 8192) as f32;
-        let kv_ptat = signed(at(0x2432) >> 10, 6) as f32 / 4096.0;
-        let kt_ptat = signed(at(0x2432) & 0x03FF, 10) as f32 / 8.0;
-        let v_ptat25 = signed(at(0x2431), 16) as f32;
-        let alpha_ptat = f32::from((at(0x2410) & 0xF000) >> 12) / 4.0 + 8.0;
-        let gain_ee = signed(at(0x2430), 16) as f32;
+        let k_vdd = f64::from(signed(at(0x2433) >> 8, 8) * 32);
+        let vdd25 = f64::from((i32::from(at(0x2433) & 0xFF) - 256) * 32 - 8192);
+        let kv_ptat = f64::from(signed(at(0x2432) >> 10, 6)) / 4096.0;
+        let kt_ptat = f64::from(signed(at(0x2432) & 0x03FF, 10)) / 8.0;
+        let v_ptat25 = f64::from(signed(at(0x2431), 16));
+        let alpha_ptat = f64::from(unibble(at(0x2410), 3)) / 4.0 + 8.0;
+        let gain_ee = f64::from(signed(at(0x2430), 16));
+        let resolution_ee = u32::from((at(0x2438) & 0x3000) >> 12);
+        let ks_ta = hi_i8(at(0x243C)) / 8192.0;
+        let tgc = lo_i8(at(0x243C)) / 32.0;
+        // KsTo and corner temperatures.
+        let step = f64::from((at(0x243F) & 0x3000) >> 12) * 10.0;
+        let ct3 = f64::from(unibble(at(0x243F), 1)) * step;
+        let ct4 = ct3 + f64::from(unibble(at(0x243F), 2)) * step;
+        let ks_to_scale = 2f64.powi(unibble(at(0x243F), 0) as i32 + 8);
+        let ks_to = [
+            lo_i8(at(0x243D)) / ks_to_scale,
+            hi_i8(at(0x243D)) / ks_to_scale,
+            lo_i8(at(0x243E)) / ks_to_scale,
+            hi_i8(at(0x243E)) / ks_to_scale,
+        ];
+        // Kta / Kv scales.
+        let kta_scale1 = 2f64.powi(unibble(at(0x2438), 1) as i32 + 8);
+        let kta_scale2 = unibble(at(0x2438), 0);
+        let kv_scale = 2f64.powi(unibble(at(0x2438), 2) as i32);
+        // Compensation pixel.
+        let alpha_scale_cp = 2f64.powi(unibble(at(0x2420), 3) as i32 + 27);
+        let cp_alpha0 = f64::from(signed(at(0x2439) & 0x03FF, 10)) / alpha_scale_cp;
+        let cp_alpha1 = (1.0 + f64::from(signed(at(0x2439) >> 10, 6)) / 128.0) * cp_alpha0;
+        let cp_offset0 = f64::from(signed(at(0x243A) & 0x03FF, 10));
+        let cp_offset1 = cp_offset0 + f64::from(signed(at(0x243A) >> 10, 6));
+        let cp_kta = lo_i8(at(0x243B)) / kta_scale1;
+        let cp_kv = hi_i8(at(0x243B)) / kv_scale;
+        // Interleaved/chess corrections and the calibration pattern.
+        let il_chess = [
+            f64::from(signed(at(0x2435) & 0x003F, 6)) / 16.0,
+            f64::from(signed((at(0x2435) & 0x07C0) >> 6, 5)) / 2.0,
+            f64::from(signed((at(0x2435) & 0xF800) >> 11, 5)) / 8.0,
+        ];
+        let calibrated_chess = at(0x240A) & 0x0800 == 0;
 
         // Offsets.
         let offset_avg = signed(at(0x2411), 16);
-        let occ_rem_scale = at(0x2410) & 0x000F;
-        let occ_col_scale = (at(0x2410) & 0x00F0) >> 4;
-        let occ_row_scale = (at(0x2410) & 0x0F00) >> 8;
-        let occ_row = nibbles(&ee[0x12..0x18]);
-        let occ_col = nibbles(&ee[0x18..0x20]);
+        let occ_rem_scale = unibble(at(0x2410), 0);
+        let occ_col_scale = unibble(at(0x2410), 1);
+        let occ_row_scale = unibble(at(0x2410), 2);
         // Sensitivities.
         let alpha_ref = f64::from(at(0x2421));
-        let alpha_scale = ((at(0x2420) & 0xF000) >> 12) + 30;
-        let acc_rem_scale = at(0x2420) & 0x000F;
-        let acc_col_scale = (at(0x2420) & 0x00F0) >> 4;
-        let acc_row_scale = (at(0x2420) & 0x0F00) >> 8;
-        let acc_row = nibbles(&ee[0x22..0x28]);
-        let acc_col = nibbles(&ee[0x28..0x30]);
-        // Kta and Kv.
+        let alpha_scale = 2f64.powi(unibble(at(0x2420), 3) as i32 + 30);
+        let acc_rem_scale = unibble(at(0x2420), 0);
+        let acc_col_scale = unibble(at(0x2420), 1);
+        let acc_row_scale = unibble(at(0x2420), 2);
+        // Kta / Kv parity tables, in parity_index order.
         let kta_rc = [
-            signed(at(0x2436) >> 8, 8),
-            signed(at(0x2437) >> 8, 8),
-            signed(at(0x2436) & 0xFF, 8),
-            signed(at(0x2437) & 0xFF, 8),
+            hi_i8(at(0x2436)), // row odd, column odd (1-based)
+            hi_i8(at(0x2437)), // row odd, column even
+            lo_i8(at(0x2436)), // row even, column odd
+            lo_i8(at(0x2437)), // row even, column even
         ];
-        let kta_scale1 = ((at(0x2438) & 0x00F0) >> 4) + 8;
-        let kta_scale2 = at(0x2438) & 0x000F;
         let kv_rc = [
-            signed((at(0x2434) >> 12) & 0xF, 4),
-            signed((at(0x2434) >> 8) & 0xF, 4),
-            signed((at(0x2434) >> 4) & 0xF, 4),
-            signed(at(0x2434) & 0xF, 4),
+            nibble(at(0x2434), 3),
+            nibble(at(0x2434), 1),
+            nibble(at(0x2434), 2),
+            nibble(at(0x2434), 0),
         ];
-        let kv_scale = (at(0x2438) & 0x0F00) >> 8;
 
         let mut cal = Calibration {
             k_vdd,
@@ -167,80 +259,238 @@ impl Calibration {
             v_ptat25,
             alpha_ptat,
             gain_ee,
+            resolution_ee,
+            ks_ta,
+            ks_to,
+            ct: [-40.0, 0.0, ct3, ct4],
+            tgc,
+            cp_alpha: [cp_alpha0, cp_alpha1],
+            cp_offset: [cp_offset0, cp_offset1],
+            cp_kta,
+            cp_kv,
+            il_chess,
+            calibrated_chess,
             offset: vec![0.0; PIXELS],
             alpha: vec![0.0; PIXELS],
             kta: vec![0.0; PIXELS],
             kv: vec![0.0; PIXELS],
+            bad_pixels: Vec::new(),
         };
         for row in 0..ROWS {
+            let occ_row = nibble(ee[0x12 + row / 4], (row % 4) as u32);
+            let acc_row = nibble(ee[0x22 + row / 4], (row % 4) as u32);
             for col in 0..COLS {
+                let occ_col = nibble(ee[0x18 + col / 4], (col % 4) as u32);
+                let acc_col = nibble(ee[0x28 + col / 4], (col % 4) as u32);
                 let p = row * COLS + col;
                 let word = ee[0x40 + p];
-                let offset = offset_avg
-                    + (occ_row[row] << occ_row_scale)
-                    + (occ_col[col] << occ_col_scale)
-                    + (signed(word >> 10, 6) << occ_rem_scale);
-                cal.offset[p] = offset as f32;
+                if word == 0 || word & 1 == 1 {
+                    cal.bad_pixels.push(p);
+                }
+                cal.offset[p] = f64::from(
+                    offset_avg
+                        + (occ_row << occ_row_scale)
+                        + (occ_col << occ_col_scale)
+                        + (signed(word >> 10, 6) << occ_rem_scale),
+                );
                 let alpha = alpha_ref
-                    + f64::from(acc_row[row] << acc_row_scale)
-                    + f64::from(acc_col[col] << acc_col_scale)
+                    + f64::from(acc_row << acc_row_scale)
+                    + f64::from(acc_col << acc_col_scale)
                     + f64::from(signed((word & 0x03F0) >> 4, 6) << acc_rem_scale);
-                cal.alpha[p] = (alpha / 2f64.powi(i32::from(alpha_scale))) as f32;
+                cal.alpha[p] = alpha / alpha_scale;
                 let k = parity_index(row, col);
-                let kta = kta_rc[k] + (signed((word & 0x000E) >> 1, 3) << kta_scale2);
-                cal.kta[p] = kta as f32 / 2f32.powi(i32::from(kta_scale1));
-                cal.kv[p] = kv_rc[k] as f32 / 2f32.powi(i32::from(kv_scale));
+                let kta = kta_rc[k] + f64::from(signed((word & 0x000E) >> 1, 3) << kta_scale2);
+                cal.kta[p] = kta / kta_scale1;
+                cal.kv[p] = f64::from(kv_rc[k]) / kv_scale;
             }
+        }
+        if cal.bad_pixels.len() > MAX_BAD_PIXELS {
+            return Err(err(format!(
+                "{} broken or outlier pixels in the EEPROM (at most {MAX_BAD_PIXELS})",
+                cal.bad_pixels.len()
+            )));
         }
         Ok(cal)
     }
 
-    /// Supply voltage from the VddPix RAM word, volts.
-    pub fn vdd_v(&self, ram_vdd: u16) -> f32 {
-        (signed(ram_vdd, 16) as f32 - self.vdd25) / self.k_vdd + 3.3
+    /// Supply voltage from the VddPix RAM word, volts, corrected for an ADC resolution
+    /// (`resolution_ram`, control 1 bits 10–11) other than the calibration's.
+    pub fn vdd_v(&self, ram_vdd: u16, resolution_ram: u32) -> f64 {
+        let correction = 2f64.powi(self.resolution_ee as i32) / 2f64.powi(resolution_ram as i32);
+        (correction * f64::from(signed(ram_vdd, 16)) - self.vdd25) / self.k_vdd + 3.3
+    }
+
+    /// VPTAT_art from the PTAT and VBE RAM words.
+    pub fn v_ptat_art(&self, ram_ptat: u16, ram_vbe: u16) -> f64 {
+        let ptat = f64::from(signed(ram_ptat, 16));
+        let vbe = f64::from(signed(ram_vbe, 16));
+        ptat / (ptat * self.alpha_ptat + vbe) * 262_144.0
     }
 
     /// Ambient (die) temperature from the PTAT and VBE RAM words, °C.
-    pub fn ta_c(&self, ram_ptat: u16, ram_vbe: u16, vdd_v: f32) -> f32 {
-        let ptat = signed(ram_ptat, 16) as f32;
-        let vbe = signed(ram_vbe, 16) as f32;
-        let ptat_art = ptat / (ptat * self.alpha_ptat + vbe) * 262_144.0;
-        (ptat_art / (1.0 + self.kv_ptat * (vdd_v - 3.3)) - self.v_ptat25) / self.kt_ptat + 25.0
+    pub fn ta_c(&self, ram_ptat: u16, ram_vbe: u16, vdd_v: f64) -> f64 {
+        let art = self.v_ptat_art(ram_ptat, ram_vbe);
+        (art / (1.0 + self.kv_ptat * (vdd_v - 3.3)) - self.v_ptat25) / self.kt_ptat + 25.0
+    }
+
+    /// Pixel `p`'s sensitivity with the TGC term of the compensation pixel of its reading
+    /// pattern (`pattern`: its subpage) and KsTa (datasheet §11.2.2.8, α_comp).
+    pub fn alpha_compensated(&self, p: usize, pattern: usize, ta_c: f64) -> f64 {
+        let cp_alpha = self.cp_alpha[pattern & 1];
+        (self.alpha[p] - self.tgc * cp_alpha) * (1.0 + self.ks_ta * (ta_c - 25.0))
+    }
+
+    /// To (°C) in the basic range (0 °C..CT3, KsTo2) from the compensated IR signal.
+    pub fn to_basic_c(&self, v_ir: f64, alpha_comp: f64, ta_r: f64) -> f64 {
+        let ks = self.ks_to[1];
+        let sx = ks
+            * (alpha_comp.powi(3) * v_ir + alpha_comp.powi(4) * ta_r)
+                .sqrt()
+                .sqrt();
+        (v_ir / (alpha_comp * (1.0 - ks * 273.15) + sx) + ta_r)
+            .sqrt()
+            .sqrt()
+            - 273.15
+    }
+
+    /// To (°C) in the range the basic estimate `to_basic` falls in (datasheet §11.2.2.9.1).
+    pub fn to_extended_c(&self, to_basic: f64, v_ir: f64, alpha_comp: f64, ta_r: f64) -> f64 {
+        let range = if to_basic < self.ct[1] {
+            0
+        } else if to_basic < self.ct[2] {
+            1
+        } else if to_basic < self.ct[3] {
+            2
+        } else {
+            3
+        };
+        let corr = [
+            1.0 / (1.0 + self.ks_to[0] * 40.0),
+            1.0,
+            1.0 + self.ks_to[1] * self.ct[2],
+            (1.0 + self.ks_to[1] * self.ct[2]) * (1.0 + self.ks_to[2] * (self.ct[3] - self.ct[2])),
+        ][range];
+        (v_ir / (alpha_comp * corr * (1.0 + self.ks_to[range] * (to_basic - self.ct[range])))
+            + ta_r)
+            .sqrt()
+            .sqrt()
+            - 273.15
     }
 }
 
-/// The frame state of one conversion: RAM words → object temperatures of one subpage.
+/// The per-frame terms of one subpage's RAM (datasheet §11.2.2.1–11.2.2.6).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameTerms {
+    /// Supply voltage, V.
+    pub vdd_v: f64,
+    /// Ambient (die) temperature, °C.
+    pub ta_c: f64,
+    /// Gain compensation factor.
+    pub gain: f64,
+    /// Compensation-pixel signal per subpage after gain, offset, Ta and Vdd.
+    pub cp: [f64; 2],
+    /// Whether the pixels need the interleaved/chess (IL) correction.
+    pub il_correction: bool,
+}
+
+impl FrameTerms {
+    /// The terms of `ram` read with control register 1 = `control1`.
+    pub fn new(cal: &Calibration, ram: &[u16], control1: u16) -> Self {
+        let word = |addr: u16| ram[(addr - RAM_START) as usize];
+        let resolution_ram = u32::from((control1 >> 10) & 0x3);
+        let vdd_v = cal.vdd_v(word(0x072A), resolution_ram);
+        let ta_c = cal.ta_c(word(0x0720), word(0x0700), vdd_v);
+        let gain = cal.gain_ee / f64::from(signed(word(0x070A), 16));
+        let chess = control1 & CONTROL1_CHESS != 0;
+        let il_correction = chess != cal.calibrated_chess;
+        let drift = (1.0 + cal.cp_kta * (ta_c - 25.0)) * (1.0 + cal.cp_kv * (vdd_v - 3.3));
+        let cp0 = f64::from(signed(word(0x0708), 16)) * gain - cal.cp_offset[0] * drift;
+        let il_cp = if il_correction { cal.il_chess[0] } else { 0.0 };
+        let cp1 = f64::from(signed(word(0x0728), 16)) * gain - (cal.cp_offset[1] + il_cp) * drift;
+        Self {
+            vdd_v,
+            ta_c,
+            gain,
+            cp: [cp0, cp1],
+            il_correction,
+        }
+    }
+
+    /// Pixel `p`'s IR signal after gain, offset (Kta, Kv) and the IL correction.
+    pub fn pixel_offset_compensated(&self, cal: &Calibration, p: usize, raw: u16) -> f64 {
+        let mut v = f64::from(signed(raw, 16)) * self.gain
+            - cal.offset[p]
+                * (1.0 + cal.kta[p] * (self.ta_c - 25.0))
+                * (1.0 + cal.kv[p] * (self.vdd_v - 3.3));
+        if self.il_correction {
+            let il_pattern = ((p / COLS) % 2) as f64;
+            let conversion = (((p + 2) / 4) as f64 - ((p + 3) / 4) as f64 + ((p + 1) / 4) as f64
+                - (p / 4) as f64)
+                * (1.0 - 2.0 * il_pattern);
+            v += cal.il_chess[2] * (2.0 * il_pattern - 1.0) - cal.il_chess[1] * conversion;
+        }
+        v
+    }
+}
+
+/// Converts one subpage of `ram` (read with control 1 = `control1`) into `to_c`: the pixels of
+/// `subpage` get their object temperature in °C; returns the frame terms (Ta among them).
 pub fn object_temperatures(
     cal: &Calibration,
     ram: &[u16],
+    control1: u16,
     subpage: u8,
-    emissivity: f32,
+    emissivity: f64,
     to_c: &mut [f32],
-) -> f32 {
-    let word = |addr: u16| ram[(addr - RAM_START) as usize];
-    let vdd = cal.vdd_v(word(0x072A));
-    let ta = cal.ta_c(word(0x0720), word(0x0700), vdd);
-    let gain = cal.gain_ee / signed(word(0x070A), 16) as f32;
-    let ta_k4 = (f64::from(ta) + 273.15).powi(4);
-    let tr_k4 = (f64::from(ta) - 8.0 + 273.15).powi(4);
-    let ta_tr = tr_k4 - (tr_k4 - ta_k4) / f64::from(emissivity);
-    for row in 0..ROWS {
-        for col in 0..COLS {
-            if (row + col) % 2 != usize::from(subpage & 1) {
-                continue;
-            }
-            let p = row * COLS + col;
-            let raw = signed(ram[p], 16) as f32;
-            let pix_os = raw * gain
-                - cal.offset[p]
-                    * (1.0 + cal.kta[p] * (ta - 25.0))
-                    * (1.0 + cal.kv[p] * (vdd - 3.3));
-            let v_ir = f64::from(pix_os / emissivity);
-            let t4 = v_ir / f64::from(cal.alpha[p]) + ta_tr;
-            to_c[p] = (t4.max(0.0).powf(0.25) - 273.15) as f32;
+) -> FrameTerms {
+    let terms = FrameTerms::new(cal, ram, control1);
+    let chess = control1 & CONTROL1_CHESS != 0;
+    let sp = usize::from(subpage & 1);
+    let ta_k4 = (terms.ta_c + 273.15).powi(4);
+    let tr_k4 = (terms.ta_c - 8.0 + 273.15).powi(4);
+    let ta_r = tr_k4 - (tr_k4 - ta_k4) / emissivity;
+    for p in 0..PIXELS {
+        let (row, col) = (p / COLS, p % COLS);
+        let pattern = if chess { (row + col) % 2 } else { row % 2 };
+        if pattern != sp {
+            continue;
+        }
+        let v = terms.pixel_offset_compensated(cal, p, ram[p]);
+        let v_ir = (v - cal.tgc * terms.cp[sp]) / emissivity;
+        let alpha = cal.alpha_compensated(p, sp, terms.ta_c);
+        let basic = cal.to_basic_c(v_ir, alpha, ta_r);
+        to_c[p] = cal.to_extended_c(basic, v_ir, alpha, ta_r) as f32;
+    }
+    terms
+}
+
+/// Replaces each bad pixel's value by the mean of its good (and finite) 4-neighbours.
+pub fn fill_bad_pixels(to_c: &mut [f32], bad: &[usize]) {
+    for &p in bad {
+        let (row, col) = (p / COLS, p % COLS);
+        let mut neighbours = Vec::with_capacity(4);
+        if col > 0 {
+            neighbours.push(p - 1);
+        }
+        if col + 1 < COLS {
+            neighbours.push(p + 1);
+        }
+        if row > 0 {
+            neighbours.push(p - COLS);
+        }
+        if row + 1 < ROWS {
+            neighbours.push(p + COLS);
+        }
+        let good: Vec<f32> = neighbours
+            .into_iter()
+            .filter(|q| !bad.contains(q))
+            .map(|q| to_c[q])
+            .filter(|v| v.is_finite())
+            .collect();
+        if !good.is_empty() {
+            to_c[p] = good.iter().sum::<f32>() / good.len() as f32;
         }
     }
-    ta
 }
 
 /// Refresh-rate code of control register 1 for a rate in Hz (nearest step).
@@ -264,7 +514,8 @@ pub struct Mlx90640<I> {
     address: u8,
     label: String,
     cal: Calibration,
-    emissivity: f32,
+    emissivity: f64,
+    control1: u16,
     subpage_period: Duration,
     to_c: Vec<f32>,
     seen: [bool; 2],
@@ -273,6 +524,7 @@ pub struct Mlx90640<I> {
     frame_index: u64,
     tracker: StatsTracker,
     last_ta_c: f32,
+    mixed_reads: u64,
 }
 
 impl<I: I2c> Mlx90640<I> {
@@ -286,12 +538,14 @@ impl<I: I2c> Mlx90640<I> {
         label: impl Into<String>,
     ) -> Result<Self, SourceError> {
         let label = label.into();
+        let mut ee = vec![0u16; EEPROM_WORDS];
         let mut dev = Self {
             bus,
             address,
             label,
-            cal: Calibration::from_eeprom(&[0; EEPROM_WORDS])?,
-            emissivity: emissivity.clamp(0.1, 1.0),
+            cal: Calibration::placeholder(),
+            emissivity: f64::from(emissivity.clamp(0.1, 1.0)),
+            control1: 0,
             subpage_period: Duration::from_secs_f32(1.0 / refresh_hz.clamp(0.5, 64.0)),
             to_c: vec![f32::NAN; PIXELS],
             seen: [false; 2],
@@ -300,13 +554,20 @@ impl<I: I2c> Mlx90640<I> {
             frame_index: 0,
             tracker: StatsTracker::default(),
             last_ta_c: f32::NAN,
+            mixed_reads: 0,
         };
-        let mut ee = vec![0u16; EEPROM_WORDS];
         dev.read_words(EEPROM_START, &mut ee)?;
-        dev.cal = Calibration::from_eeprom(&ee)?;
+        dev.cal = Calibration::from_eeprom(&ee).map_err(|e| match e {
+            SourceError::Device { reason, .. } => SourceError::Device {
+                device: dev.label.clone(),
+                reason,
+            },
+            other => other,
+        })?;
         let control = dev.read_register(REG_CONTROL1)?;
-        let control = (control & !0x0380) | (refresh_code(refresh_hz) << 7) | 0x1000;
+        let control = (control & !0x0380) | (refresh_code(refresh_hz) << 7) | CONTROL1_CHESS;
         dev.write_register(REG_CONTROL1, control)?;
+        dev.control1 = control;
         Ok(dev)
     }
 
@@ -346,15 +607,15 @@ impl<I: I2c> Mlx90640<I> {
         result.map_err(|e| self.bus_err(&format!("write {addr:#06x}"), e))
     }
 
-    /// Waits for a new subpage, reads it, converts its pixels; returns the subpage.
-    pub fn read_subpage(&mut self) -> Result<u8, SourceError> {
+    /// Waits for "new data" and returns the status word.
+    fn wait_new_data(&mut self) -> Result<u16, SourceError> {
         let deadline = Instant::now() + self.subpage_period * 3 + Duration::from_millis(100);
         let poll =
             (self.subpage_period / 10).clamp(Duration::from_millis(1), Duration::from_millis(20));
-        let status = loop {
+        loop {
             let status = self.read_register(REG_STATUS)?;
             if status & STATUS_NEW_DATA != 0 {
-                break status;
+                return Ok(status);
             }
             if Instant::now() > deadline {
                 return Err(SourceError::Timeout {
@@ -363,22 +624,45 @@ impl<I: I2c> Mlx90640<I> {
                 });
             }
             std::thread::sleep(poll);
-        };
-        let mut ram = std::mem::take(&mut self.ram);
-        let read = self.read_words(RAM_START, &mut ram);
-        self.ram = ram;
-        read?;
-        self.write_register(REG_STATUS, status & !STATUS_NEW_DATA)?;
-        let subpage = (status & 1) as u8;
-        self.last_ta_c = object_temperatures(
-            &self.cal,
-            &self.ram,
-            subpage,
-            self.emissivity,
-            &mut self.to_c,
-        );
-        self.seen[usize::from(subpage)] = true;
-        Ok(subpage)
+        }
+    }
+
+    /// Waits for a new subpage, reads it (again if another subpage landed during the read),
+    /// converts its pixels; returns the subpage.
+    pub fn read_subpage(&mut self) -> Result<u8, SourceError> {
+        for _ in 0..MAX_MIXED_READS {
+            let status = self.wait_new_data()?;
+            // Clear "new data" first: if it is set again after the read, the RAM changed under it.
+            self.write_register(REG_STATUS, status & !STATUS_NEW_DATA)?;
+            let mut ram = std::mem::take(&mut self.ram);
+            let read = self.read_words(RAM_START, &mut ram);
+            self.ram = ram;
+            read?;
+            let after = self.read_register(REG_STATUS)?;
+            if after & STATUS_NEW_DATA != 0 {
+                self.mixed_reads += 1;
+                continue;
+            }
+            let subpage = (status & 1) as u8;
+            let terms = object_temperatures(
+                &self.cal,
+                &self.ram,
+                self.control1,
+                subpage,
+                self.emissivity,
+                &mut self.to_c,
+            );
+            self.last_ta_c = terms.ta_c as f32;
+            self.seen[usize::from(subpage)] = true;
+            return Ok(subpage);
+        }
+        Err(SourceError::Device {
+            device: self.label.clone(),
+            reason: format!(
+                "{MAX_MIXED_READS} RAM reads in a row overlapped a new subpage (bus too slow \
+                 for the refresh rate?)"
+            ),
+        })
     }
 
     /// The calibration read from the EEPROM.
@@ -389,6 +673,11 @@ impl<I: I2c> Mlx90640<I> {
     /// Die temperature of the last subpage, °C.
     pub fn ambient_c(&self) -> f32 {
         self.last_ta_c
+    }
+
+    /// RAM reads discarded because a new subpage landed during them.
+    pub fn mixed_reads(&self) -> u64 {
+        self.mixed_reads
     }
 }
 
@@ -409,6 +698,8 @@ impl<I: I2c + Send> FrameSource for Mlx90640<I> {
                 break;
             }
         }
+        let mut celsius = self.to_c.clone();
+        fill_bad_pixels(&mut celsius, &self.cal.bad_pixels);
         let frame = Frame::new(
             CameraKind::Ir,
             self.clock.now_us(),
@@ -416,7 +707,7 @@ impl<I: I2c + Send> FrameSource for Mlx90640<I> {
             FrameData::Thermal(ThermalImage {
                 width: COLS as u32,
                 height: ROWS as u32,
-                celsius: self.to_c.clone(),
+                celsius,
             }),
         );
         self.tracker.on_frame(self.frame_index);
@@ -457,9 +748,11 @@ pub fn open_linux(
 }
 
 pub mod standin {
-    //! A stand-in MLX90640 on an emulated I2C bus: EEPROM with encoded calibration,
-    //! alternating chess subpages, status/control registers, RAM filled from a known
-    //! temperature field (see the parent module docs).
+    //! A stand-in MLX90640 on an emulated I2C bus that *replays* given words: its EEPROM, and
+    //! the RAM of each subpage, alternately, with the status and control registers kept as the
+    //! device keeps them. It computes nothing (the conversion is tested against the datasheet's
+    //! worked example, not against an inverse of itself); it tests the bus protocol, subpage
+    //! merging and the read that a new subpage overlaps.
 
     use super::*;
     use embedded_hal::i2c::{ErrorKind, ErrorType, NoAcknowledgeSource, Operation};
@@ -482,122 +775,48 @@ pub mod standin {
         }
     }
 
-    /// Calibration constants the stand-in encodes into its EEPROM (raw field values).
-    #[derive(Debug, Clone)]
-    pub struct StandinConstants {
-        pub k_vdd_raw: i8,
-        pub vdd25_raw: u8,
-        pub kv_ptat_raw: i8,
-        pub kt_ptat_raw: i16,
-        pub v_ptat25: i16,
-        pub alpha_ptat_nibble: u8,
-        pub gain_ee: i16,
-        pub offset_avg: i16,
-        pub alpha_ref: u16,
-        pub alpha_scale_nibble: u8,
-    }
-
-    impl Default for StandinConstants {
-        /// Values of the magnitude of a real device's.
-        fn default() -> Self {
-            Self {
-                k_vdd_raw: -100,
-                vdd25_raw: 0x5C,
-                kv_ptat_raw: 22,
-                kt_ptat_raw: 337,
-                v_ptat25: 12273,
-                alpha_ptat_nibble: 4,
-                gain_ee: 6000,
-                offset_avg: -60,
-                alpha_ref: 0x2F00,
-                alpha_scale_nibble: 6,
-            }
-        }
-    }
-
     /// The emulated device.
     #[derive(Debug, Clone)]
     pub struct Mlx90640Standin {
         pub address: u8,
         eeprom: Vec<u16>,
+        /// The RAM a measurement of subpage 0 and of subpage 1 writes (832 words each).
+        pub subpage_ram: [Vec<u16>; 2],
         ram: Vec<u16>,
         status: u16,
         control1: u16,
         next_subpage: u8,
-        /// Object temperature field the device looks at, °C (row-major 32×24).
-        pub scene_c: Vec<f32>,
-        /// Die temperature, °C.
-        pub ambient_c: f32,
-        /// Supply voltage, V.
-        pub vdd_v: f32,
-        pub emissivity: f32,
         /// Subpages measured.
         pub measurements: u64,
         /// When false the device stops measuring (a hung sensor).
         pub running: bool,
+        /// Measure the next subpage in the middle of the next RAM read (once).
+        pub land_during_next_read: bool,
+        /// Status reads in a row that found no new data (a measurement takes one poll).
+        idle_polls: u32,
     }
 
     impl Mlx90640Standin {
-        /// A device at `address` looking at `scene_c`.
-        pub fn new(address: u8, constants: &StandinConstants, scene_c: Vec<f32>) -> Self {
-            let mut ee = vec![0u16; EEPROM_WORDS];
-            let c = constants;
-            ee[0x33] = ((c.k_vdd_raw as u8 as u16) << 8) | u16::from(c.vdd25_raw);
-            ee[0x32] =
-                (((c.kv_ptat_raw as i32 as u16) & 0x3F) << 10) | ((c.kt_ptat_raw as u16) & 0x03FF);
-            ee[0x31] = c.v_ptat25 as u16;
-            // alphaPTAT nibble, occ row scale 1, occ col scale 0, occ rem scale 1.
-            ee[0x10] = (u16::from(c.alpha_ptat_nibble) << 12) | (1 << 8) | 1;
-            ee[0x11] = c.offset_avg as u16;
-            ee[0x30] = c.gain_ee as u16;
-            // Row / column offset and sensitivity corrections: small varied nibbles.
-            for i in 0..6 {
-                ee[0x12 + i] = pack_nibbles([(i as i32 % 5) - 2, 1, -1, (i as i32 % 3) - 1]);
-                ee[0x22 + i] = pack_nibbles([(i as i32 % 3) - 1, 2, -2, 1]);
-            }
-            for i in 0..8 {
-                ee[0x18 + i] = pack_nibbles([(i as i32 % 4) - 2, 0, 1, -1]);
-                ee[0x28 + i] = pack_nibbles([1, (i as i32 % 3) - 1, 0, -1]);
-            }
-            ee[0x20] = (u16::from(c.alpha_scale_nibble) << 12) | (2 << 8) | (2 << 4) | 1;
-            ee[0x21] = c.alpha_ref;
-            // Kv parity table and Kta parity table, with their scales.
-            ee[0x34] = pack_nibbles([3, 4, 5, 6]);
-            ee[0x36] = ((90u8 as u16) << 8) | 70;
-            ee[0x37] = ((80u8 as u16) << 8) | 60;
-            ee[0x38] = (3 << 8) | (6 << 4) | 1;
-            for p in 0..PIXELS {
-                let off_rem = (p as i32 % 7) - 3;
-                let alpha_rem = (p as i32 % 9) - 4;
-                let kta_rem = (p as i32 % 5) - 2;
-                ee[0x40 + p] = (((off_rem as u16) & 0x3F) << 10)
-                    | (((alpha_rem as u16) & 0x3F) << 4)
-                    | (((kta_rem as u16) & 0x7) << 1);
-            }
+        /// A device at `address` with `eeprom` (832 words) measuring `subpage_ram`.
+        pub fn new(address: u8, eeprom: Vec<u16>, subpage_ram: [Vec<u16>; 2]) -> Self {
             Self {
                 address,
-                eeprom: ee,
+                eeprom,
+                subpage_ram,
                 ram: vec![0; RAM_WORDS],
                 status: 0,
-                control1: 0x1901,
+                control1: 0x0901,
                 next_subpage: 0,
-                scene_c,
-                ambient_c: 31.0,
-                vdd_v: 3.25,
-                emissivity: 0.95,
                 measurements: 0,
                 running: true,
+                land_during_next_read: false,
+                idle_polls: 0,
             }
-        }
-
-        /// The EEPROM contents.
-        pub fn eeprom(&self) -> &[u16] {
-            &self.eeprom
         }
 
         /// Chess-pattern bit of control register 1 (non-zero: chess mode).
         pub fn control1_chess(&self) -> u16 {
-            self.control1 & 0x1000
+            self.control1 & CONTROL1_CHESS
         }
 
         /// Refresh-rate code last written to control register 1.
@@ -605,52 +824,18 @@ pub mod standin {
             (self.control1 >> 7) & 0x7
         }
 
-        /// Measures the next subpage into RAM (inverting the conversion) and sets the
-        /// status bits.
+        /// Control register 1 as last written.
+        pub fn control1(&self) -> u16 {
+            self.control1
+        }
+
+        /// Writes the next subpage's RAM and sets the status bits.
         fn measure(&mut self) {
-            let Ok(cal) = Calibration::from_eeprom(&self.eeprom) else {
-                return;
-            };
-            let subpage = self.next_subpage;
-            let at = |a: u16| (a - RAM_START) as usize;
-            // Supply and die temperature words.
-            let vdd_raw = cal.vdd25 + cal.k_vdd * (self.vdd_v - 3.3);
-            self.ram[at(0x072A)] = (vdd_raw.round() as i32) as i16 as u16;
-            let ptat = 1700.0f32;
-            let ptat_art = ((self.ambient_c - 25.0) * cal.kt_ptat + cal.v_ptat25)
-                * (1.0 + cal.kv_ptat * (self.vdd_v - 3.3));
-            let vbe = ptat * 262_144.0 / ptat_art - ptat * cal.alpha_ptat;
-            self.ram[at(0x0720)] = ptat as i16 as u16;
-            self.ram[at(0x0700)] = (vbe.round() as i32) as i16 as u16;
-            let gain_ram = 5900i16;
-            self.ram[at(0x070A)] = gain_ram as u16;
-            // Recompute the quantities the reader will see from the rounded words.
-            let vdd = cal.vdd_v(self.ram[at(0x072A)]);
-            let ta = cal.ta_c(self.ram[at(0x0720)], self.ram[at(0x0700)], vdd);
-            let gain = cal.gain_ee / f32::from(gain_ram);
-            let ta_k4 = (f64::from(ta) + 273.15).powi(4);
-            let tr_k4 = (f64::from(ta) - 8.0 + 273.15).powi(4);
-            let ta_tr = tr_k4 - (tr_k4 - ta_k4) / f64::from(self.emissivity);
-            for row in 0..ROWS {
-                for col in 0..COLS {
-                    if (row + col) % 2 != usize::from(subpage) {
-                        continue;
-                    }
-                    let p = row * COLS + col;
-                    let t4 = (f64::from(self.scene_c[p]) + 273.15).powi(4);
-                    let v_ir = f64::from(cal.alpha[p]) * (t4 - ta_tr);
-                    let pix_os = v_ir * f64::from(self.emissivity);
-                    let pix_gain = pix_os
-                        + f64::from(cal.offset[p])
-                            * f64::from(1.0 + cal.kta[p] * (ta - 25.0))
-                            * f64::from(1.0 + cal.kv[p] * (vdd - 3.3));
-                    let raw = (pix_gain / f64::from(gain))
-                        .round()
-                        .clamp(-32768.0, 32767.0);
-                    self.ram[p] = raw as i16 as u16;
-                }
-            }
-            self.status = (self.status & !0x0007) | u16::from(subpage) | STATUS_NEW_DATA;
+            let sp = self.next_subpage;
+            let src = &self.subpage_ram[usize::from(sp)];
+            let n = src.len().min(RAM_WORDS);
+            self.ram[..n].copy_from_slice(&src[..n]);
+            self.status = (self.status & !0x0007) | u16::from(sp) | STATUS_NEW_DATA;
             self.next_subpage ^= 1;
             self.measurements += 1;
         }
@@ -659,12 +844,25 @@ pub mod standin {
             if out.len() & 1 != 0 {
                 return Err(StandinError::Protocol);
             }
+            let ram_range = RAM_START..RAM_START + RAM_WORDS as u16;
+            // A later chunk of a RAM read: the next subpage lands now if asked to.
+            if self.land_during_next_read && ram_range.contains(&addr) && addr > RAM_START {
+                self.land_during_next_read = false;
+                self.measure();
+            }
             for (i, b) in out.chunks_exact_mut(2).enumerate() {
                 let a = addr.wrapping_add(i as u16);
                 let word = match a {
                     REG_STATUS => {
-                        if self.running && self.status & STATUS_NEW_DATA == 0 {
+                        // The status read right after a RAM read finds no new data; the
+                        // poll after it finds the next measurement.
+                        if self.status & STATUS_NEW_DATA != 0 {
+                            self.idle_polls = 0;
+                        } else if self.running && self.idle_polls >= 1 {
+                            self.idle_polls = 0;
                             self.measure();
+                        } else {
+                            self.idle_polls += 1;
                         }
                         self.status
                     }
@@ -672,9 +870,7 @@ pub mod standin {
                     a if (EEPROM_START..EEPROM_START + EEPROM_WORDS as u16).contains(&a) => {
                         self.eeprom[(a - EEPROM_START) as usize]
                     }
-                    a if (RAM_START..RAM_START + RAM_WORDS as u16).contains(&a) => {
-                        self.ram[(a - RAM_START) as usize]
-                    }
+                    a if ram_range.contains(&a) => self.ram[(a - RAM_START) as usize],
                     _ => return Err(StandinError::Protocol),
                 };
                 b.copy_from_slice(&word.to_be_bytes());
@@ -696,13 +892,6 @@ pub mod standin {
             }
             Ok(())
         }
-    }
-
-    fn pack_nibbles(values: [i32; 4]) -> u16 {
-        values
-            .iter()
-            .enumerate()
-            .fold(0u16, |acc, (k, v)| acc | (((*v as u16) & 0xF) << (4 * k)))
     }
 
     impl ErrorType for Mlx90640Standin {
@@ -739,128 +928,258 @@ pub mod standin {
 
 #[cfg(test)]
 mod tests {
-    use super::standin::{Mlx90640Standin, StandinConstants};
+    //! The datasheet's worked example (MLX90640 datasheet rev. 12, §11.2: EEPROM words
+    //! 0x2410–0x243F, pixel (12, 16) = 0x08A0, and RAM words 0x056F, 0x0700, 0x0708, 0x070A,
+    //! 0x0720, 0x0728, 0x072A), as transcribed in the mlx9064x crate's tests and the ceri
+    //! Java port's `RamDataBehavior`; the expected values are the datasheet's printed ones.
+
+    use super::standin::Mlx90640Standin;
     use super::*;
     use protocol::time::SystemClock;
     use std::sync::Arc;
 
-    /// A warm background with a hot square (a motor at 80 °C) and a gradient.
-    fn scene() -> Vec<f32> {
-        (0..PIXELS)
-            .map(|p| {
-                let (row, col) = (p / COLS, p % COLS);
-                if (8..12).contains(&row) && (20..25).contains(&col) {
-                    80.0
-                } else {
-                    22.0 + col as f32 * 0.25 + row as f32 * 0.1
-                }
-            })
-            .collect()
+    /// EEPROM words 0x2410..=0x243F of the worked example.
+    const EXAMPLE_EE_HEADER: [u16; 48] = [
+        0x4210, 0xFFBB, 0x0202, 0xF202, 0xF2F2, 0xE2E2, 0xD1E1, 0xB1D1, //
+        0xF10F, 0xF00F, 0xE0EF, 0xE0EF, 0xE1E1, 0xF3F2, 0xF404, 0xE504, //
+        0x79A6, 0x2F44, 0xFFDD, 0x2210, 0x3333, 0x2233, 0xEF01, 0x9ACC, //
+        0xEEDC, 0x10FF, 0x2221, 0x3333, 0x2333, 0x0112, 0xEEFF, 0xBBDD, //
+        0x18EF, 0x2FF1, 0x5952, 0x9D68, 0x5454, 0x0994, 0x6956, 0x5354, //
+        0x2363, 0xE446, 0xFBB5, 0x044B, 0xF020, 0x9797, 0x9797, 0x2889, //
+    ];
+    /// Pixel (12, 16) of the example, 1-based row and column: 0-based index.
+    const PX: usize = 11 * COLS + 15;
+
+    /// The example EEPROM: the header above, every pixel word the example pixel's 0x08A0.
+    fn example_eeprom() -> Vec<u16> {
+        let mut ee = vec![0u16; EEPROM_WORDS];
+        ee[0x10..0x40].copy_from_slice(&EXAMPLE_EE_HEADER);
+        for w in &mut ee[0x40..] {
+            *w = 0x08A0;
+        }
+        ee
     }
 
-    fn device(scene: Vec<f32>) -> Mlx90640<Mlx90640Standin> {
-        let bus = Mlx90640Standin::new(0x33, &StandinConstants::default(), scene);
-        Mlx90640::new(bus, 0x33, 8.0, 0.95, Arc::new(SystemClock), "mlx-standin").unwrap()
+    /// The example RAM words (every pixel the example pixel's value).
+    fn example_ram() -> Vec<u16> {
+        let mut ram = vec![0u16; RAM_WORDS];
+        for w in &mut ram[..PIXELS] {
+            *w = 0x0261; // 0x056F of the example: 609
+        }
+        let mut set = |addr: u16, v: u16| ram[(addr - RAM_START) as usize] = v;
+        set(0x0700, 0x4BF2); // Ta_VBE 19442
+        set(0x0708, 0xFFCA); // CP subpage 0: −54
+        set(0x070A, 0x1881); // gain 6273
+        set(0x0720, 0x06AF); // Ta_PTAT 1711
+        set(0x0728, 0xFFC8); // CP subpage 1: −56
+        set(0x072A, 0xCCC5); // VddPix −13115
+        ram
     }
 
-    #[test]
-    fn eeprom_fields_decode_to_the_encoded_constants() {
-        let dev = device(scene());
-        let cal = dev.calibration();
-        assert_eq!(cal.k_vdd, -3200.0);
-        assert_eq!(cal.vdd25, ((0x5C - 256) * 32 - 8192) as f32);
-        assert_eq!(cal.kt_ptat, 337.0 / 8.0);
-        assert_eq!(cal.kv_ptat, 22.0 / 4096.0);
-        assert_eq!(cal.alpha_ptat, 9.0);
-        assert_eq!(cal.gain_ee, 6000.0);
-        // Per-pixel tables vary (row/col/remainder terms all contribute).
-        let distinct = |v: &[f32]| {
-            let mut s: Vec<i64> = v.iter().map(|x| (x * 1e12) as i64).collect();
-            s.sort();
-            s.dedup();
-            s.len()
-        };
-        assert!(distinct(&cal.offset) > 10);
-        assert!(distinct(&cal.alpha) > 10);
-        assert!(distinct(&cal.kta) > 4);
-        assert_eq!(distinct(&cal.kv), 4);
+    /// Control register 1 in chess mode at the calibration's 18-bit resolution.
+    const CHESS_18BIT: u16 = 0x1901;
+
+    fn close(got: f64, want: f64, tol: f64, what: &str) {
         assert!(
-            cal.alpha.iter().all(|a| *a > 1e-8 && *a < 1e-6),
-            "alpha of a real device's magnitude"
+            (got - want).abs() <= tol,
+            "{what}: {got} vs datasheet {want} (±{tol})"
         );
     }
 
     #[test]
-    fn frames_reproduce_the_scene_in_celsius() {
-        let truth = scene();
-        let mut dev = device(truth.clone());
+    fn worked_example_step_by_step() {
+        let cal = Calibration::from_eeprom(&example_eeprom()).unwrap();
+        let ram = example_ram();
+        let terms = FrameTerms::new(&cal, &ram, CHESS_18BIT);
+        // §11.2.2.2: Vdd ≈ 3.319 V.
+        close(terms.vdd_v, 3.319, 0.0005, "Vdd");
+        // §11.2.2.3: VPTAT_art = 12873.57952, Ta = 39.18440152 °C (the datasheet carries a
+        // rounded intermediate: exact arithmetic gives 39.184424, so 4 decimals agree).
+        close(
+            cal.v_ptat_art(0x06AF, 0x4BF2),
+            12873.57952,
+            0.000005,
+            "VPTAT_art",
+        );
+        close(terms.ta_c, 39.18440152, 0.00005, "Ta");
+        // §11.2.2.4: Kgain = 1.01753546947234.
+        close(terms.gain, 1.01753546947234, 1e-13, "Kgain");
+        // §11.2.2.5.2: pix_OS(12,16) = 700.882495690866 (offset, Kta, Kv).
+        close(
+            terms.pixel_offset_compensated(&cal, PX, ram[PX]),
+            700.882495690866,
+            1e-9,
+            "pix_OS",
+        );
+        // §11.2.2.8: α_comp(12,16) = 1.1876487360496E-7 at the printed Ta = 39.184.
+        close(
+            cal.alpha_compensated(PX, 0, 39.184),
+            1.1876487360496e-7,
+            1e-20,
+            "alpha_comp",
+        );
+        // §11.2.2.9: Ta-r = 9516495632.56 for Ta = 39.184 °C, Tr = 31 °C, ε = 1, and
+        // To = 80.36331 °C from the printed V_IR compensated 679.250909123826.
+        let tr4 = (31.0f64 + 273.15).powi(4);
+        let ta_r = tr4 - (tr4 - (39.184f64 + 273.15).powi(4)) / 1.0;
+        close(ta_r, 9516495632.56, 0.005, "Ta-r");
+        let to = cal.to_basic_c(679.250909123826, 1.1876487360496e-7, 9516495632.56);
+        close(to, 80.36331, 0.000005, "To");
+    }
+
+    #[test]
+    fn worked_example_from_the_words_alone() {
+        // The whole conversion of pixel (12, 16) from the example's EEPROM and RAM words.
+        let cal = Calibration::from_eeprom(&example_eeprom()).unwrap();
+        let mut to = vec![f32::NAN; PIXELS];
+        let subpage = ((11 + 15) % 2) as u8; // chess pattern of pixel (12, 16)
+        object_temperatures(&cal, &example_ram(), CHESS_18BIT, subpage, 1.0, &mut to);
+        // The datasheet prints the CP term as 21.6315865670509, which its own words do not give
+        // (25.67 for subpage 0 with its Off_CP, KTa_CP, KV_CP; an independent Java port gets
+        // the same); that, and the extended-range pass (KsTo2 over 0..CT3), keep the result
+        // within 0.5 °C of the printed 80.36331 °C, not at it.
+        let got = f64::from(to[PX]);
+        eprintln!("MLX90640 worked example pixel (12,16): {got:.4} °C vs datasheet 80.36331 °C");
+        close(got, 80.36331, 0.5, "To from the words");
+    }
+
+    #[test]
+    fn eeprom_constants_of_the_example() {
+        let cal = Calibration::from_eeprom(&example_eeprom()).unwrap();
+        assert_eq!(cal.k_vdd, -3168.0);
+        assert_eq!(cal.vdd25, -13056.0);
+        assert_eq!(cal.kt_ptat, 42.25);
+        assert_eq!(cal.v_ptat25, 12273.0);
+        assert_eq!(cal.alpha_ptat, 9.0);
+        assert_eq!(cal.gain_ee, 6383.0);
+        assert_eq!(cal.offset[PX], -75.0);
+        assert_eq!(cal.kv[PX], 0.5);
+        assert_eq!(cal.kta[PX], 84.0 / 16384.0);
+        assert_eq!(cal.tgc, 1.0);
+        assert_eq!(cal.ct, [-40.0, 0.0, 160.0, 320.0]);
+        assert_eq!(cal.cp_offset, [-75.0, -77.0]);
+        assert!(cal.bad_pixels.is_empty());
+        assert!(cal.calibrated_chess);
+    }
+
+    #[test]
+    fn kta_and_kv_tables_follow_the_datasheet_parity_order() {
+        // Distinct entries: Kta 0x2436 = (1, 2), 0x2437 = (3, 4); Kv nibbles 0x2434 = 5,6,7,1.
+        let mut ee = example_eeprom();
+        ee[0x36] = 0x0102;
+        ee[0x37] = 0x0304;
+        ee[0x34] = 0x5671;
+        ee[0x38] = 0x2000; // Kta scale 2^8, remainder scale 0, Kv scale 2^0
+        for w in &mut ee[0x40..] {
+            *w = 0x0010; // Kta remainder 0, not bad
+        }
+        let cal = Calibration::from_eeprom(&ee).unwrap();
+        let kta = |row: usize, col: usize| cal.kta[row * COLS + col] * 256.0;
+        let kv = |row: usize, col: usize| cal.kv[row * COLS + col];
+        // 1-based (odd, odd) = 0-based (0, 0): Kta 0x2436 MSB, Kv bits 12–15.
+        assert_eq!((kta(0, 0), kv(0, 0)), (1.0, 5.0));
+        // 1-based (odd row, even column): 0x2437 MSB, Kv bits 4–7.
+        assert_eq!((kta(0, 1), kv(0, 1)), (3.0, 7.0));
+        // 1-based (even row, odd column): 0x2436 LSB, Kv bits 8–11.
+        assert_eq!((kta(1, 0), kv(1, 0)), (2.0, 6.0));
+        // 1-based (even, even): 0x2437 LSB, Kv bits 0–3.
+        assert_eq!((kta(1, 1), kv(1, 1)), (4.0, 1.0));
+        assert_eq!((kta(23, 31), kta(22, 30)), (4.0, 1.0));
+    }
+
+    fn device(sp0: Vec<u16>, sp1: Vec<u16>) -> Mlx90640<Mlx90640Standin> {
+        let bus = Mlx90640Standin::new(0x33, example_eeprom(), [sp0, sp1]);
+        Mlx90640::new(bus, 0x33, 8.0, 1.0, Arc::new(SystemClock), "mlx-standin").unwrap()
+    }
+
+    /// What each subpage's RAM converts to, outside the bus path.
+    fn direct(sp0: &[u16], sp1: &[u16], control1: u16) -> Vec<f32> {
+        let cal = Calibration::from_eeprom(&example_eeprom()).unwrap();
+        let mut to = vec![f32::NAN; PIXELS];
+        object_temperatures(&cal, sp0, control1, 0, 1.0, &mut to);
+        object_temperatures(&cal, sp1, control1, 1, 1.0, &mut to);
+        to
+    }
+
+    /// The example RAM with every pixel word `raw`.
+    fn ram_with(raw: u16) -> Vec<u16> {
+        let mut ram = example_ram();
+        for w in &mut ram[..PIXELS] {
+            *w = raw;
+        }
+        ram
+    }
+
+    #[test]
+    fn frames_merge_both_subpages_of_the_replayed_words() {
+        let (sp0, sp1) = (ram_with(0x0261), ram_with(0x0300));
+        let mut dev = device(sp0.clone(), sp1.clone());
         let frame = dev.next_frame().unwrap().unwrap();
         let FrameData::Thermal(t) = &frame.data else {
             panic!("not a thermal frame")
         };
         assert_eq!((t.width, t.height), (32, 24));
-        let worst = t
-            .celsius
-            .iter()
-            .zip(&truth)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        assert!(worst < 0.1, "worst pixel error {worst} °C");
+        assert_eq!(dev.bus.measurements, 2, "a first frame needs both subpages");
+        // Refresh rate 8 Hz → code 4 written to control 1, chess mode set.
+        assert_eq!(dev.bus.refresh_code(), 4);
+        assert_ne!(dev.bus.control1_chess(), 0);
+        let want = direct(&sp0, &sp1, dev.bus.control1());
+        assert_eq!(t.celsius, want);
+        // The two subpages differ (more counts, hotter): the chess pattern is in the frame.
         assert!(
-            (dev.ambient_c() - 31.0).abs() < 0.05,
+            t.celsius[1] > t.celsius[0] + 1.0,
+            "{} {}",
+            t.celsius[0],
+            t.celsius[1]
+        );
+        assert!(
+            (dev.ambient_c() - 39.184).abs() < 0.001,
             "Ta {}",
             dev.ambient_c()
         );
-        // Refresh rate 8 Hz → code 4 written to control 1, chess mode kept.
-        assert_eq!(dev.bus.refresh_code(), 4);
-        assert_ne!(dev.bus.control1_chess(), 0);
     }
 
     #[test]
-    fn subpages_are_merged_and_the_scene_follows() {
-        let mut dev = device(scene());
-        dev.next_frame().unwrap();
-        let measured = dev.bus.measurements;
-        assert_eq!(measured, 2, "a first frame needs both subpages");
-        // The motor cools down: one subpage later, half the pixels show it.
-        for v in dev.bus.scene_c.iter_mut() {
-            if *v == 80.0 {
-                *v = 40.0;
-            }
+    fn a_subpage_landing_mid_read_is_discarded_and_read_again() {
+        let (sp0, sp1) = (ram_with(0x0261), ram_with(0x0300));
+        let mut dev = device(sp0.clone(), sp1.clone());
+        dev.bus.land_during_next_read = true;
+        let frame = dev.next_frame().unwrap().unwrap();
+        let FrameData::Thermal(t) = &frame.data else {
+            panic!("not a thermal frame")
+        };
+        assert_eq!(dev.mixed_reads(), 1);
+        // No pixel mixes the two measurements: the frame is both clean subpages.
+        assert_eq!(t.celsius, direct(&sp0, &sp1, dev.bus.control1()));
+    }
+
+    #[test]
+    fn bad_pixels_take_their_neighbours_mean() {
+        let mut ee = example_eeprom();
+        let bad = 5 * COLS + 7;
+        ee[0x40 + bad] = 0x0000; // broken
+        ee[0x40 + bad + 2] |= 1; // outlier
+        let cal = Calibration::from_eeprom(&ee).unwrap();
+        assert_eq!(cal.bad_pixels, vec![bad, bad + 2]);
+        let mut to: Vec<f32> = (0..PIXELS).map(|p| p as f32).collect();
+        fill_bad_pixels(&mut to, &cal.bad_pixels);
+        let n = [bad - 1, bad + 1, bad - COLS, bad + COLS];
+        assert_eq!(to[bad], n.iter().map(|&q| q as f32).sum::<f32>() / 4.0);
+        // Five bad pixels are more than the datasheet allows.
+        for k in 0..5 {
+            ee[0x40 + 100 + 3 * k] = 0;
         }
-        let frame = dev.next_frame().unwrap().unwrap();
-        let FrameData::Thermal(t) = &frame.data else {
-            panic!("not a thermal frame")
-        };
-        let hot: Vec<f32> = (0..PIXELS)
-            .filter(|p| scene()[*p] == 80.0)
-            .map(|p| t.celsius[p])
-            .collect();
-        let cooled = hot.iter().filter(|c| (**c - 40.0).abs() < 0.1).count();
-        let still_hot = hot.iter().filter(|c| (**c - 80.0).abs() < 0.1).count();
-        assert_eq!(cooled + still_hot, hot.len());
-        assert!(
-            cooled > 0 && still_hot > 0,
-            "one chess subpage updated: {cooled} cooled, {still_hot} not yet"
-        );
-        let frame = dev.next_frame().unwrap().unwrap();
-        let FrameData::Thermal(t) = &frame.data else {
-            panic!("not a thermal frame")
-        };
-        assert!((0..PIXELS)
-            .filter(|p| scene()[*p] == 80.0)
-            .all(|p| (t.celsius[p] - 40.0).abs() < 0.1));
-        assert_eq!(frame.frame_index, 2);
+        assert!(Calibration::from_eeprom(&ee).is_err());
     }
 
     #[test]
     fn a_hung_sensor_times_out_and_a_wrong_address_fails() {
-        let mut dev = device(scene());
+        let mut dev = device(example_ram(), example_ram());
         dev.next_frame().unwrap();
         dev.bus.running = false;
         let err = dev.next_frame().unwrap_err();
         assert!(matches!(err, SourceError::Timeout { .. }), "{err}");
-        let bus = Mlx90640Standin::new(0x33, &StandinConstants::default(), scene());
+        let bus = Mlx90640Standin::new(0x33, example_eeprom(), [example_ram(), example_ram()]);
         let err = Mlx90640::new(bus, 0x34, 4.0, 0.95, Arc::new(SystemClock), "wrong")
             .err()
             .unwrap();

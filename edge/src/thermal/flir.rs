@@ -229,7 +229,11 @@ fn fff_records(fff: &[u8]) -> Result<Vec<FffRecord>, ThermalError> {
     let le = match (version_is(false), version_is(true)) {
         (true, _) => false,
         (false, true) => true,
-        (false, false) => return Err(bad("unknown FFF format version (neither byte order gives 100-199)")),
+        (false, false) => {
+            return Err(bad(
+                "unknown FFF format version (neither byte order gives 100-199)",
+            ))
+        }
     };
     let r = Reader { b: fff, le };
     let dir_offset = r.u32(24).ok_or_else(|| bad("short header"))? as usize;
@@ -429,7 +433,6 @@ pub fn decode_flir_jpeg(jpeg: &[u8]) -> Result<FlirImage, ThermalError> {
         raw_format,
     })
 }
-
 
 #[cfg(test)]
 mod tests {

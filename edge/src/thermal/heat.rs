@@ -265,7 +265,6 @@ pub fn find_heat_spots_with(
     spots
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

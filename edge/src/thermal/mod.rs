@@ -16,10 +16,10 @@ pub mod flir;
 pub mod heat;
 pub mod y16;
 
-pub use flir::{
-    decode_flir_jpeg, flir_segments, FlirConverter, FlirImage, FlirParams, RawFormat,
+pub use flir::{decode_flir_jpeg, flir_segments, FlirConverter, FlirImage, FlirParams, RawFormat};
+pub use heat::{
+    find_heat_spots, find_heat_spots_with, HeatParams, HeatScratch, HeatSpotPx, SpotLevel,
 };
-pub use heat::{find_heat_spots, find_heat_spots_with, HeatParams, HeatScratch, HeatSpotPx, SpotLevel};
 pub use y16::Y16Semantics;
 
 use crate::frame::ThermalImage;
@@ -261,8 +261,8 @@ mod tests {
     use super::*;
 
     fn png16(values: &[u16], w: u32) -> Vec<u8> {
-        let img =
-            crate::frame::Gray16Image::from_raw(w, values.len() as u32 / w, values.to_vec()).unwrap();
+        let img = crate::frame::Gray16Image::from_raw(w, values.len() as u32 / w, values.to_vec())
+            .unwrap();
         let mut out = Vec::new();
         img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
             .unwrap();
@@ -311,14 +311,17 @@ mod tests {
         jpeg.extend_from_slice(&payload);
         let img = image::RgbImage::from_pixel(8, 8, image::Rgb([200, 10, 10]));
         let mut body = Vec::new();
-        img.write_to(&mut std::io::Cursor::new(&mut body), image::ImageFormat::Jpeg)
-            .unwrap();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut body),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
         jpeg.extend_from_slice(&body[2..]);
-        assert!(image::load_from_memory(&jpeg).is_ok(), "the picture itself decodes");
-        let err = decode_ir_bytes(&jpeg, None).unwrap_err();
         assert!(
-            matches!(err, ThermalError::BadContainer { .. }),
-            "{err}"
+            image::load_from_memory(&jpeg).is_ok(),
+            "the picture itself decodes"
         );
+        let err = decode_ir_bytes(&jpeg, None).unwrap_err();
+        assert!(matches!(err, ThermalError::BadContainer { .. }), "{err}");
     }
 }

@@ -109,10 +109,7 @@ mod tests {
         // A core in raw mode: counts around 8000 (≈ −193 °C if read as centi-kelvin).
         let raw = frame(&[7900, 8000, 8100, 8050]);
         let err = Y16Semantics::CentiKelvin.to_celsius(&raw).unwrap_err();
-        assert!(
-            matches!(err, ThermalError::NotTemperatures { .. }),
-            "{err}"
-        );
+        assert!(matches!(err, ThermalError::NotTemperatures { .. }), "{err}");
         assert!(err.to_string().contains("centi-kelvin"), "{err}");
         // The same counts through the core's linear calibration are a scene at 20–30 °C.
         let cal = Y16Semantics::Linear {
