@@ -380,3 +380,33 @@ fn box_spec(
         health_out: None,
     })
 }
+
+#[cfg(test)]
+mod y16_tests {
+    use super::*;
+
+    fn edge_settings(toml_text: &str) -> EdgeSettings {
+        toml::from_str(toml_text).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    #[test]
+    fn y16_semantics_come_from_the_site_file_or_nowhere() {
+        assert_eq!(y16_semantics(&edge_settings("")), None);
+        assert_eq!(
+            y16_semantics(&edge_settings(
+                "[ir_y16]\nkind = \"tlinear\"\nresolution_k = 0.1\n"
+            )),
+            Some(Y16Semantics::Tlinear { resolution_k: 0.1 })
+        );
+        assert_eq!(
+            y16_semantics(&edge_settings(
+                "[ir_linear]\ngain_c_per_count = 0.05\noffset_c = -375.0\n"
+            )),
+            Some(Y16Semantics::Linear {
+                gain_c_per_count: 0.05,
+                offset_c: -375.0
+            })
+        );
+        assert!(toml::from_str::<EdgeSettings>("[ir_y16]\nkind = \"kelvin\"\n").is_err());
+    }
+}
