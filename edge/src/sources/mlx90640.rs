@@ -424,7 +424,9 @@ impl FrameTerms {
                 * (1.0 + cal.kv[p] * (self.vdd_v - 3.3));
         if self.il_correction {
             let il_pattern = ((p / COLS) % 2) as f64;
-            let conversion = (((p + 2) / 4) as f64 - ((p + 3) / 4) as f64 + ((p + 1) / 4) as f64
+            // The datasheet's ConversionPattern: ((p+2)/4 − (p+3)/4 + (p+1)/4 − p/4) of integer
+            // divisions, which is +1, 0 or −1 by p mod 4.
+            let conversion = (((p + 2) / 4) as f64 - p.div_ceil(4) as f64 + ((p + 1) / 4) as f64
                 - (p / 4) as f64)
                 * (1.0 - 2.0 * il_pattern);
             v += cal.il_chess[2] * (2.0 * il_pattern - 1.0) - cal.il_chess[1] * conversion;
@@ -1041,6 +1043,23 @@ mod tests {
         let got = f64::from(to[PX]);
         eprintln!("MLX90640 worked example pixel (12,16): {got:.4} °C vs datasheet 80.36331 °C");
         close(got, 80.36331, 0.5, "To from the words");
+    }
+
+    #[test]
+    fn interleaved_reading_of_a_chess_calibrated_device_gets_the_il_correction() {
+        // The example read in interleaved mode (control 1 = 0x0901): pix_OS moves by
+        // ilChessC3 · (2·IL pattern − 1) − ilChessC2 · ConversionPattern = 0.125 + 3; the ceri
+        // Java port of the datasheet gets the same 704.0074956908766.
+        let cal = Calibration::from_eeprom(&example_eeprom()).unwrap();
+        let ram = example_ram();
+        let terms = FrameTerms::new(&cal, &ram, 0x0901);
+        assert!(terms.il_correction);
+        close(
+            terms.pixel_offset_compensated(&cal, PX, ram[PX]),
+            704.0074956908766,
+            1e-9,
+            "pix_OS interleaved",
+        );
     }
 
     #[test]
