@@ -289,6 +289,27 @@ mod tests {
     }
 
     #[test]
+    fn sixteen_bit_tiffs_take_the_explicit_scale_only() {
+        // A 16-bit radiometric TIFF (as a Duo Pro R writes): no scale given, no temperatures.
+        let img = crate::frame::Gray16Image::from_raw(2, 2, vec![7500, 7500, 8000, 7500]).unwrap();
+        let mut tiff = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut tiff),
+            image::ImageFormat::Tiff,
+        )
+        .unwrap();
+        assert!(matches!(
+            decode_ir_bytes(&tiff, None),
+            Err(ThermalError::Y16Unconfigured)
+        ));
+        let scale = Y16Semantics::Tlinear { resolution_k: 0.04 };
+        match decode_ir_bytes(&tiff, Some(&scale)).unwrap() {
+            IrField::Celsius(t) => assert!((t.celsius[2] - 46.85).abs() < 1e-3, "{:?}", t.celsius),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
     fn eight_bit_images_are_relative() {
         let rgb = image::RgbImage::from_pixel(3, 2, image::Rgb([255, 0, 0]));
         let mut png = Vec::new();
