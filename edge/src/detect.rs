@@ -1,7 +1,9 @@
 //! Object detection: the [`ObjectDetector`] seam, the model's input layout (letterbox
 //! placement, colour order, scaling), output decoding (YOLOv8/YOLO11 `[1, 4+nc, N]` and
-//! YOLOX `[1, N, 5+nc]`), class-aware NMS, the model-class → site-class map, and the ONNX
-//! Runtime implementation [`OrtDetector`].
+//! YOLOX `[1, N, 5+nc]`), the model-class → site-class map, class-aware NMS on the *site*
+//! classes (after the map, so a vehicle seen as both `car` and `truck` by the model is one
+//! `vehicle` box), the model's class names (from the ONNX metadata [`names`], checked
+//! against the output's class count), and the ONNX Runtime implementation [`OrtDetector`].
 //!
 //! The resampling itself (the area-aware letterbox resize and its SIMD kernels, the
 //! composed raw → model-input maps) lives in [`geometry::resample`]. Everything except the
@@ -22,6 +24,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::stages::RawRgb;
 use crate::tiling::TileRect;
+
+pub mod names;
+
+pub use names::{parse_class_names, NamesError};
 
 /// The 80 COCO class names in the standard order used by YOLO models trained on COCO.
 pub const COCO_CLASSES: [&str; 80] = [
@@ -180,6 +186,29 @@ pub enum DetectError {
     /// More than 255 site classes (the wire carries a u8).
     #[error("{count} site classes, at most 255 fit the wire format")]
     TooManySiteClasses { count: usize },
+    /// The model's class names do not match the number of classes its output scores.
+    #[error("model {path}: {names} class names (from {source_of_names}) but the output scores {outputs} classes")]
+    ClassCountMismatch {
+        path: PathBuf,
+        names: usize,
+        source_of_names: &'static str,
+        outputs: usize,
+    },
+    /// The model carries no class names and its class count is not COCO's 80, so its labels
+    /// are unknown.
+    #[error("model {path} scores {outputs} classes and carries no `names` metadata; set the model's class names (`model_classes`)")]
+    ClassNamesUnknown { path: PathBuf, outputs: usize },
+    /// The model's `names` metadata is there but unreadable.
+    #[error("model {path}: {source}")]
+    ClassNames {
+        path: PathBuf,
+        #[source]
+        source: NamesError,
+    },
+    /// No class of the map is a class of the model: every detection would be dropped (a
+    /// site model whose names the map does not know, or the wrong model).
+    #[error("the class map names none of the model's classes ({model_classes}); map the model's names to site classes")]
+    NoMappedClass { model_classes: String },
     /// The image is empty.
     #[error("empty image {width}x{height}")]
     EmptyImage { width: u32, height: u32 },
@@ -318,7 +347,12 @@ impl ClassMap {
             .flatten()
     }
 
-    /// Applies the map, dropping unmapped detections.
+    /// Whether at least one model class has a site class.
+    pub fn maps_any(&self) -> bool {
+        self.site_from_model.iter().any(Option::is_some)
+    }
+
+    /// Applies the map, dropping unmapped detections (no NMS: see [`detect_site_classes`]).
     pub fn apply(&self, detections: &[ModelDetection]) -> Vec<PixelDetection> {
         detections
             .iter()
@@ -362,13 +396,16 @@ impl OutputLayout {
     /// (4+nc) than candidates, YOLOX the other way round.
     pub fn from_shape(shape: &[i64]) -> Result<Self, DetectError> {
         match shape {
-            [1, a, b] if *a > 4 && *b > 4 => Ok(if a < b {
+            [1, a, b] if *a > 4 && *b > 4 && a != b => Ok(if a < b {
                 OutputLayout::Yolov8
             } else {
                 OutputLayout::Yolox
             }),
             _ => Err(DetectError::UnsupportedModel {
-                message: format!("output shape {shape:?}, expected [1, N, 5+nc] or [1, 4+nc, N]"),
+                message: format!(
+                    "output shape {shape:?}, expected [1, N, 5+nc] or [1, 4+nc, N] with N \
+                     candidates ≠ the class rows (set `layout` when they are equal)"
+                ),
             }),
         }
     }
@@ -651,27 +688,190 @@ pub fn iou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
     }
 }
 
+/// A box that NMS can rank and compare: its class (the one NMS groups by), score and box.
+pub trait NmsBox {
+    /// The class NMS keeps apart (a model class before the map, a site class after it).
+    fn nms_class(&self) -> u16;
+    /// Confidence.
+    fn score(&self) -> f32;
+    /// `[x0, y0, x1, y1]`.
+    fn bbox(&self) -> &[f32; 4];
+}
+
+impl NmsBox for ModelDetection {
+    fn nms_class(&self) -> u16 {
+        self.model_class
+    }
+    fn score(&self) -> f32 {
+        self.score
+    }
+    fn bbox(&self) -> &[f32; 4] {
+        &self.bbox_px
+    }
+}
+
+impl NmsBox for PixelDetection {
+    fn nms_class(&self) -> u16 {
+        u16::from(self.class)
+    }
+    fn score(&self) -> f32 {
+        self.score
+    }
+    fn bbox(&self) -> &[f32; 4] {
+        &self.bbox_px
+    }
+}
+
+/// A site-class detection that remembers the model class it came from (the CLI prints
+/// both; NMS groups by the site class).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MappedDetection {
+    /// The detection under its site class.
+    pub site: PixelDetection,
+    /// The model class of the box that was kept.
+    pub model_class: u16,
+}
+
+impl NmsBox for MappedDetection {
+    fn nms_class(&self) -> u16 {
+        u16::from(self.site.class)
+    }
+    fn score(&self) -> f32 {
+        self.site.score
+    }
+    fn bbox(&self) -> &[f32; 4] {
+        &self.site.bbox_px
+    }
+}
+
 /// Class-aware greedy NMS: highest score first; a box suppresses later boxes of the same
-/// class whose IoU with it exceeds `params.nms_iou`. Output sorted by descending score.
-pub fn nms_class_aware(
-    mut dets: Vec<ModelDetection>,
-    params: &DecodeParams,
-) -> Vec<ModelDetection> {
-    dets.sort_by(|a, b| b.score.total_cmp(&a.score));
+/// class ([`NmsBox::nms_class`]) whose IoU with it exceeds `params.nms_iou`. Output sorted by
+/// descending score.
+pub fn nms_class_aware<D: NmsBox>(mut dets: Vec<D>, params: &DecodeParams) -> Vec<D> {
+    dets.sort_by(|a, b| b.score().total_cmp(&a.score()));
     dets.truncate(params.max_candidates);
-    let mut kept: Vec<ModelDetection> = Vec::new();
+    let mut kept: Vec<D> = Vec::new();
     for d in dets {
         if kept.len() >= params.max_detections {
             break;
         }
-        let suppressed = kept.iter().any(|k| {
-            k.model_class == d.model_class && iou(&k.bbox_px, &d.bbox_px) > params.nms_iou
-        });
+        let suppressed = kept
+            .iter()
+            .any(|k| k.nms_class() == d.nms_class() && iou(k.bbox(), d.bbox()) > params.nms_iou);
         if !suppressed {
             kept.push(d);
         }
     }
     kept
+}
+
+/// Decoded candidates (model classes, before any NMS) → site classes → NMS on the site
+/// classes. Mapping first means two model classes that are one site class (`car`, `truck`
+/// → `vehicle`) on one object give one box, and unmapped classes never take a place in the
+/// candidate budget.
+pub fn detect_site_classes(
+    candidates: &[ModelDetection],
+    map: &ClassMap,
+    params: &DecodeParams,
+) -> Vec<MappedDetection> {
+    let mapped = candidates
+        .iter()
+        .filter_map(|d| {
+            map.site_class(d.model_class).map(|class| MappedDetection {
+                site: PixelDetection {
+                    class,
+                    score: d.score,
+                    bbox_px: d.bbox_px,
+                },
+                model_class: d.model_class,
+            })
+        })
+        .collect();
+    nms_class_aware(mapped, params)
+}
+
+/// Number of classes a model's output scores, from the output shape `[1, a, b]` and the
+/// layout (`None` when the dimension is dynamic).
+pub fn output_class_count(layout: OutputLayout, shape: &[i64]) -> Option<usize> {
+    match (layout, shape) {
+        (OutputLayout::Yolox, [_, _, cols]) if *cols > 5 => Some(*cols as usize - 5),
+        (OutputLayout::Yolov8, [_, ch, _]) if *ch > 4 => Some(*ch as usize - 4),
+        _ => None,
+    }
+}
+
+/// Where a model's class names came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClassNamesSource {
+    /// `OrtDetectorConfig::model_classes` (the operator's list wins).
+    Config,
+    /// The model's `names` metadata (Ultralytics exports).
+    Metadata,
+    /// Neither: the model scores 80 classes, taken as COCO-80 in the standard order.
+    Coco80,
+}
+
+impl ClassNamesSource {
+    /// Name for messages.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ClassNamesSource::Config => "the configuration",
+            ClassNamesSource::Metadata => "the model's `names` metadata",
+            ClassNamesSource::Coco80 => "the COCO-80 default",
+        }
+    }
+}
+
+/// Picks the model's class names: the configured list, else the model's `names` metadata,
+/// else COCO-80 only when the output scores exactly 80 classes; the count is checked against
+/// the output (`outputs`, `None` when the shape is dynamic: checked on the first frame).
+pub fn resolve_model_classes(
+    path: &Path,
+    configured: Option<&[String]>,
+    metadata_names: Option<&str>,
+    outputs: Option<usize>,
+) -> Result<(Vec<String>, ClassNamesSource), DetectError> {
+    let (names, source) = match (configured, metadata_names) {
+        (Some(names), _) => (names.to_vec(), ClassNamesSource::Config),
+        (None, Some(text)) => (
+            parse_class_names(text).map_err(|source| DetectError::ClassNames {
+                path: path.to_path_buf(),
+                source,
+            })?,
+            ClassNamesSource::Metadata,
+        ),
+        (None, None) => match outputs {
+            Some(80) => (
+                COCO_CLASSES.iter().map(|s| s.to_string()).collect(),
+                ClassNamesSource::Coco80,
+            ),
+            Some(n) => {
+                return Err(DetectError::ClassNamesUnknown {
+                    path: path.to_path_buf(),
+                    outputs: n,
+                })
+            }
+            None => {
+                return Err(DetectError::UnsupportedModel {
+                    message: format!(
+                        "{}: dynamic class count and no `names` metadata; set model_classes",
+                        path.display()
+                    ),
+                })
+            }
+        },
+    };
+    if let Some(n) = outputs {
+        if n != names.len() {
+            return Err(DetectError::ClassCountMismatch {
+                path: path.to_path_buf(),
+                names: names.len(),
+                source_of_names: source.as_str(),
+                outputs: n,
+            });
+        }
+    }
+    Ok((names, source))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -690,7 +890,9 @@ pub struct OrtDetectorConfig {
     /// Input style; YOLOX → top-left BGR 0–255, YOLOv8 → centred RGB /255 when absent.
     #[serde(default)]
     pub letterbox: Option<Letterbox>,
-    /// Model class names; COCO-80 when absent.
+    /// Model class names in output order; when absent, the model's `names` metadata
+    /// (Ultralytics exports), else COCO-80 when the output scores exactly 80 classes. Either
+    /// way the count must match the output.
     #[serde(default)]
     pub model_classes: Option<Vec<String>>,
     /// Model class → site class map.
@@ -784,6 +986,10 @@ pub struct OrtDetector {
     letterbox: Letterbox,
     decode: DecodeParams,
     class_map: ClassMap,
+    /// Where the model's class names came from.
+    names_source: ClassNamesSource,
+    /// The model file (for errors found at run time).
+    model_path: PathBuf,
     resize: ResizeScratch,
     tensor: Vec<f32>,
     /// Composed maps raw frame → model input, one per (lens, frame size, region) seen.
@@ -879,11 +1085,28 @@ impl OrtDetector {
             OutputLayout::Yolox => Letterbox::YoloxTopLeftBgr,
             OutputLayout::Yolov8 => Letterbox::CentredRgbUnit,
         });
-        let model_classes = config
-            .model_classes
-            .clone()
-            .unwrap_or_else(|| COCO_CLASSES.iter().map(|s| s.to_string()).collect());
+        let metadata_names = session
+            .metadata()
+            .ok()
+            .and_then(|m| m.custom(names::NAMES_KEY));
+        let (model_classes, names_source) = resolve_model_classes(
+            &config.model,
+            config.model_classes.as_deref(),
+            metadata_names.as_deref(),
+            output_class_count(layout, &output_shape),
+        )?;
         let class_map = ClassMap::new(&config.class_map, &model_classes)?;
+        if !class_map.maps_any() {
+            return Err(DetectError::NoMappedClass {
+                model_classes: preview(&model_classes),
+            });
+        }
+        tracing::info!(
+            model = %config.model.display(),
+            classes = model_classes.len(),
+            names_from = names_source.as_str(),
+            "detector class names"
+        );
         Ok(Self {
             session,
             input_w,
@@ -892,6 +1115,8 @@ impl OrtDetector {
             letterbox,
             decode: config.decode,
             class_map,
+            names_source,
+            model_path: config.model.clone(),
             resize: ResizeScratch::default(),
             tensor: Vec::new(),
             composed: Vec::new(),
@@ -904,6 +1129,11 @@ impl OrtDetector {
     /// The class map in use (model and site class names).
     pub fn class_map(&self) -> &ClassMap {
         &self.class_map
+    }
+
+    /// Where the model's class names came from (configuration, metadata, COCO default).
+    pub fn class_names_source(&self) -> ClassNamesSource {
+        self.names_source
     }
 
     /// Model input size `[w, h]`.
@@ -943,7 +1173,69 @@ impl OrtDetector {
             &mut self.tensor,
         );
         let t1 = Instant::now();
-        self.run_model(transform, w, h, t0, t1)
+        let candidates = self.run_model(t0, t1)?;
+        Ok(self.finish_model_classes(candidates, transform, w, h))
+    }
+
+    /// Detections under site classes (NMS after the class map), each with the model class
+    /// of the kept box, in image pixels.
+    pub fn detect_mapped(
+        &mut self,
+        image: &image::RgbImage,
+    ) -> Result<Vec<MappedDetection>, DetectError> {
+        let (w, h) = image.dimensions();
+        if w == 0 || h == 0 {
+            return Err(DetectError::EmptyImage {
+                width: w,
+                height: h,
+            });
+        }
+        let t0 = Instant::now();
+        let transform = letterbox_into(
+            image,
+            self.input_w,
+            self.input_h,
+            self.letterbox,
+            &mut self.resize,
+            &mut self.tensor,
+        );
+        let t1 = Instant::now();
+        let candidates = self.run_model(t0, t1)?;
+        Ok(self.finish_site_classes(candidates, transform, w, h))
+    }
+
+    /// Model-class NMS (no class map), boxes back to the `w`×`h` image.
+    fn finish_model_classes(
+        &mut self,
+        candidates: Vec<ModelDetection>,
+        transform: LetterboxTransform,
+        w: u32,
+        h: u32,
+    ) -> Vec<ModelDetection> {
+        let t = Instant::now();
+        let mut kept = nms_class_aware(candidates, &self.decode);
+        for d in &mut kept {
+            d.bbox_px = transform.image_from_input(d.bbox_px, w, h);
+        }
+        self.last_timings.postprocess_ms += (t.elapsed()).as_secs_f64() * 1e3;
+        kept
+    }
+
+    /// Class map, then site-class NMS, boxes back to the `w`×`h` image.
+    fn finish_site_classes(
+        &mut self,
+        candidates: Vec<ModelDetection>,
+        transform: LetterboxTransform,
+        w: u32,
+        h: u32,
+    ) -> Vec<MappedDetection> {
+        let t = Instant::now();
+        let mut kept = detect_site_classes(&candidates, &self.class_map, &self.decode);
+        for d in &mut kept {
+            d.site.bbox_px = transform.image_from_input(d.site.bbox_px, w, h);
+        }
+        self.last_timings.postprocess_ms += (t.elapsed()).as_secs_f64() * 1e3;
+        kept
     }
 
     /// Detections with model classes in `region` of the undistorted frame (boxes in pixels of
@@ -954,6 +1246,26 @@ impl OrtDetector {
         raw: &mut RawRgb<'_>,
         region: TileRect,
     ) -> Result<Vec<ModelDetection>, DetectError> {
+        let (candidates, transform) = self.raw_candidates(raw, region)?;
+        Ok(self.finish_model_classes(candidates, transform, region.width, region.height))
+    }
+
+    /// As [`OrtDetector::detect_raw_model_classes`], under site classes (NMS after the map).
+    pub fn detect_raw_mapped(
+        &mut self,
+        raw: &mut RawRgb<'_>,
+        region: TileRect,
+    ) -> Result<Vec<MappedDetection>, DetectError> {
+        let (candidates, transform) = self.raw_candidates(raw, region)?;
+        Ok(self.finish_site_classes(candidates, transform, region.width, region.height))
+    }
+
+    /// Composed model input for `region`, inference and decoding: candidates in input pixels.
+    fn raw_candidates(
+        &mut self,
+        raw: &mut RawRgb<'_>,
+        region: TileRect,
+    ) -> Result<(Vec<ModelDetection>, LetterboxTransform), DetectError> {
         if region.width == 0 || region.height == 0 {
             return Err(DetectError::EmptyImage {
                 width: region.width,
@@ -976,7 +1288,7 @@ impl OrtDetector {
         );
         rgb8_into_planes(&self.composed_rgb, ow as usize, target);
         let t1 = Instant::now();
-        self.run_model(transform, region.width, region.height, t0, t1)
+        Ok((self.run_model(t0, t1)?, transform))
     }
 
     /// Index in `self.composed` of the map for `region` of `raw`'s undistorted image.
@@ -1029,16 +1341,10 @@ impl OrtDetector {
         Ok(self.composed.len() - 1)
     }
 
-    /// Inference on the tensor, decoding, NMS, boxes back to the `w`×`h` image; records the
-    /// timings (pre-processing from `t0` to `t1`).
-    fn run_model(
-        &mut self,
-        transform: LetterboxTransform,
-        w: u32,
-        h: u32,
-        t0: Instant,
-        t1: Instant,
-    ) -> Result<Vec<ModelDetection>, DetectError> {
+    /// Inference on the tensor and decoding: candidates above the score threshold in input
+    /// pixels, before any NMS; records the timings (pre-processing from `t0` to `t1`; the
+    /// NMS adds to `postprocess_ms`).
+    fn run_model(&mut self, t0: Instant, t1: Instant) -> Result<Vec<ModelDetection>, DetectError> {
         let shape = [1usize, 3, self.input_h as usize, self.input_w as usize];
         let infer_err = |e: ort::Error| DetectError::Inference {
             message: e.to_string(),
@@ -1057,16 +1363,23 @@ impl OrtDetector {
                 })
             }
         };
+        // A dynamic output shape is only known now: the class names must still fit it.
+        let outputs = output_class_count(self.layout, &out_shape).unwrap_or(0);
+        let names = self.class_map.model_classes().len();
+        if outputs != names {
+            return Err(DetectError::ClassCountMismatch {
+                path: self.model_path.clone(),
+                names,
+                source_of_names: self.names_source.as_str(),
+                outputs,
+            });
+        }
         let raw = match self.layout {
             OutputLayout::Yolox => {
                 decode_yolox(data, a, b, self.input_w, self.input_h, &self.decode)?
             }
             OutputLayout::Yolov8 => decode_yolov8(data, a, b, &self.decode)?,
         };
-        let mut kept = nms_class_aware(raw, &self.decode);
-        for d in &mut kept {
-            d.bbox_px = transform.image_from_input(d.bbox_px, w, h);
-        }
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         self.last_timings = DetectTimings {
@@ -1074,14 +1387,14 @@ impl OrtDetector {
             inference_ms: ms(t1, t2),
             postprocess_ms: ms(t2, t3),
         };
-        Ok(kept)
+        Ok(raw)
     }
 }
 
 impl ObjectDetector for OrtDetector {
     fn detect(&mut self, image: &image::RgbImage) -> Result<Vec<PixelDetection>, DetectError> {
-        let dets = self.detect_model_classes(image)?;
-        Ok(self.class_map.apply(&dets))
+        let dets = self.detect_mapped(image)?;
+        Ok(dets.into_iter().map(|d| d.site).collect())
     }
 
     fn site_classes(&self) -> Vec<String> {
@@ -1097,10 +1410,24 @@ impl ObjectDetector for OrtDetector {
             return None;
         }
         Some(
-            self.detect_raw_model_classes(raw, region)
-                .map(|dets| self.class_map.apply(&dets)),
+            self.detect_raw_mapped(raw, region)
+                .map(|dets| dets.into_iter().map(|d| d.site).collect()),
         )
     }
+}
+
+/// The first few names of a list, for messages.
+fn preview(names: &[String]) -> String {
+    let mut s = names
+        .iter()
+        .take(8)
+        .map(String::as_str)
+        .collect::<Vec<_>>()
+        .join(", ");
+    if names.len() > 8 {
+        s.push_str(&format!(", … {} in all", names.len()));
+    }
+    s
 }
 
 /// Whether a path looks like an ONNX model (for CLI checks).
@@ -1139,6 +1466,115 @@ mod tests {
     }
 
     #[test]
+    fn car_and_truck_on_one_vehicle_give_one_site_box() {
+        // The model calls one vehicle car (0.8) and truck (0.7): model-class NMS keeps both;
+        // after a map that sends both to `vehicle`, site-class NMS keeps the car box only.
+        let model: Vec<String> = ["person", "car", "truck"].map(String::from).to_vec();
+        let cfg = ClassMapConfig {
+            site_classes: vec!["worker".into(), "vehicle".into()],
+            map: [
+                ("person", "worker"),
+                ("car", "vehicle"),
+                ("truck", "vehicle"),
+            ]
+            .into_iter()
+            .map(|(a, b)| (a.to_string(), b.to_string()))
+            .collect(),
+            unmapped_as: None,
+        };
+        let map = ClassMap::new(&cfg, &model).unwrap();
+        let p = DecodeParams::default();
+        let candidates = vec![
+            det(2, 0.7, [102.0, 50.0, 202.0, 120.0]),
+            det(1, 0.8, [100.0, 48.0, 200.0, 118.0]),
+            det(0, 0.9, [110.0, 40.0, 130.0, 90.0]), // a worker beside it stays
+        ];
+        assert_eq!(nms_class_aware(candidates.clone(), &p).len(), 3);
+        let site = detect_site_classes(&candidates, &map, &p);
+        assert_eq!(site.len(), 2, "{site:?}");
+        assert_eq!((site[0].site.class, site[0].model_class), (0, 0));
+        assert_eq!((site[1].site.class, site[1].model_class), (1, 1));
+        assert_eq!(site[1].site.score, 0.8);
+        // Under a map that keeps them apart (car → vehicle, truck → truck), both stay.
+        let mut apart = cfg.clone();
+        apart.site_classes.push("truck".into());
+        apart.map.insert("truck".into(), "truck".into());
+        let map = ClassMap::new(&apart, &model).unwrap();
+        assert_eq!(detect_site_classes(&candidates, &map, &p).len(), 3);
+    }
+
+    #[test]
+    fn unmapped_classes_take_no_candidate_place() {
+        // 3 dog candidates score above the one person; with a budget of 2 candidates,
+        // mapping first keeps the person.
+        let model: Vec<String> = ["person", "dog"].map(String::from).to_vec();
+        let map = ClassMap::new(&ClassMapConfig::default(), &model).unwrap();
+        let p = DecodeParams {
+            max_candidates: 2,
+            ..DecodeParams::default()
+        };
+        let candidates = vec![
+            det(1, 0.9, [0.0, 0.0, 5.0, 5.0]),
+            det(1, 0.9, [10.0, 0.0, 15.0, 5.0]),
+            det(1, 0.9, [20.0, 0.0, 25.0, 5.0]),
+            det(0, 0.5, [30.0, 0.0, 35.0, 5.0]),
+        ];
+        let site = detect_site_classes(&candidates, &map, &p);
+        assert_eq!(site.len(), 1);
+        assert_eq!(site[0].site.class, 0);
+    }
+
+    #[test]
+    fn class_names_come_from_config_metadata_or_coco_and_must_fit() {
+        let path = Path::new("site.onnx");
+        let meta = "{0: 'worker', 1: 'excavator', 2: 'dump_truck'}";
+        let (names, from) = resolve_model_classes(path, None, Some(meta), Some(3)).unwrap();
+        assert_eq!(names, ["worker", "excavator", "dump_truck"]);
+        assert_eq!(from, ClassNamesSource::Metadata);
+        // The operator's list wins over the metadata, but must still fit the output.
+        let own: Vec<String> = ["a", "b", "c"].map(String::from).to_vec();
+        let (names, from) = resolve_model_classes(path, Some(&own), Some(meta), Some(3)).unwrap();
+        assert_eq!((names, from), (own.clone(), ClassNamesSource::Config));
+        let err = resolve_model_classes(path, Some(&own), None, Some(4)).unwrap_err();
+        assert!(matches!(
+            err,
+            DetectError::ClassCountMismatch {
+                names: 3,
+                outputs: 4,
+                ..
+            }
+        ));
+        let err = resolve_model_classes(path, None, Some(meta), Some(80)).unwrap_err();
+        assert!(err.to_string().contains("3 class names"), "{err}");
+        // No names: COCO-80 only for an 80-class output.
+        let (names, from) = resolve_model_classes(path, None, None, Some(80)).unwrap();
+        assert_eq!(
+            (names.len(), names[7].as_str(), from),
+            (80, "truck", ClassNamesSource::Coco80)
+        );
+        let err = resolve_model_classes(path, None, None, Some(5)).unwrap_err();
+        assert!(
+            matches!(err, DetectError::ClassNamesUnknown { outputs: 5, .. }),
+            "{err}"
+        );
+        assert!(resolve_model_classes(path, None, Some("{0: worker}"), Some(1)).is_err());
+        assert!(resolve_model_classes(path, None, None, None).is_err());
+        // Output class counts by layout.
+        assert_eq!(
+            output_class_count(OutputLayout::Yolox, &[1, 3549, 85]),
+            Some(80)
+        );
+        assert_eq!(
+            output_class_count(OutputLayout::Yolov8, &[1, 7, 8400]),
+            Some(3)
+        );
+        assert_eq!(
+            output_class_count(OutputLayout::Yolov8, &[1, -1, 8400]),
+            None
+        );
+    }
+
+    #[test]
     fn layout_from_shape() {
         assert_eq!(
             OutputLayout::from_shape(&[1, 3549, 85]).unwrap(),
@@ -1149,6 +1585,8 @@ mod tests {
             OutputLayout::Yolov8
         );
         assert!(OutputLayout::from_shape(&[1, 84]).is_err());
+        // As many candidates as class rows: ambiguous, refused rather than guessed.
+        assert!(OutputLayout::from_shape(&[1, 8, 8]).is_err());
     }
 
     #[test]

@@ -44,6 +44,9 @@ pub struct DetectArgs {
     /// vehicle, truck, with other classes reported as "other".
     #[arg(long)]
     pub class_map: Option<PathBuf>,
+    /// Report the model's own class names (identity class map; overrides `--class-map`).
+    #[arg(long)]
+    pub model_labels: bool,
     /// ONNX Runtime intra-op threads.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
@@ -140,14 +143,22 @@ fn run_detect(a: DetectArgs) -> anyhow::Result<()> {
         },
     };
     let t_load = Instant::now();
+    if a.model_labels {
+        let names = OrtDetector::new(&config)
+            .context("cannot set up the detector")?
+            .class_map()
+            .model_classes()
+            .to_vec();
+        config.class_map = ClassMapConfig::identity(&names);
+    }
     let mut detector = OrtDetector::new(&config).context("cannot set up the detector")?;
     let load_ms = ms_since(t_load);
     let t_read = Instant::now();
     let img = load_rgb(&a.image)?;
     let read_ms = ms_since(t_read);
-    let dets = detector
-        .detect_model_classes(&img)
-        .context("detection failed")?;
+    // Site classes, NMS after the class map (what the box reports), each with the model
+    // class of the box that was kept.
+    let dets = detector.detect_mapped(&img).context("detection failed")?;
     let timings = detector.last_timings();
     let map = detector.class_map();
     let mut out = Vec::new();
@@ -157,21 +168,27 @@ fn run_detect(a: DetectArgs) -> anyhow::Result<()> {
             .get(d.model_class as usize)
             .cloned()
             .unwrap_or_else(|| d.model_class.to_string());
-        let Some(site) = map.site_class(d.model_class) else {
-            continue;
-        };
-        let class = map.site_classes()[site as usize].clone();
+        let class = map
+            .site_classes()
+            .get(d.site.class as usize)
+            .cloned()
+            .unwrap_or_else(|| d.site.class.to_string());
         out.push(json!({
             "class": class,
             "model_class": model_class,
-            "score": round4(d.score),
-            "bbox": d.bbox_px.map(round1),
+            "score": round4(d.site.score),
+            "bbox": d.site.bbox_px.map(round1),
         }));
     }
     let total_ms = ms_since(t_total);
     if a.json {
         let v = json!({
             "image": {"path": a.image.display().to_string(), "width": img.width(), "height": img.height()},
+            "model": {
+                "path": a.model.display().to_string(),
+                "classes": map.model_classes().len(),
+                "class_names_from": detector.class_names_source().as_str(),
+            },
             "detections": out,
             "timings_ms": {
                 "model_load": load_ms,
