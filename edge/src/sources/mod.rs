@@ -24,6 +24,7 @@ pub mod channel;
 pub mod images;
 pub mod mcap_frames;
 pub mod mlx90640;
+pub mod pixfmt;
 #[cfg(feature = "v4l")]
 pub mod v4l;
 
