@@ -71,8 +71,8 @@ fn regenerate() {
                 let mut r = Vec::new();
                 for x in (0..W).step_by(2) {
                     let (a, b) = (yuv(px(x, y)), yuv(px(x + 1, y)));
-                    let u = ((u16::from(a[1]) + u16::from(b[1]) + 1) / 2) as u8;
-                    let v = ((u16::from(a[2]) + u16::from(b[2]) + 1) / 2) as u8;
+                    let u = (u16::from(a[1]) + u16::from(b[1])).div_ceil(2) as u8;
+                    let v = (u16::from(a[2]) + u16::from(b[2])).div_ceil(2) as u8;
                     let q = [a[0], u, b[0], v]; // Y0 U Y1 V
                     let mut out = [0u8; 4];
                     for (i, &o) in order.iter().enumerate() {

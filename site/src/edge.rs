@@ -260,7 +260,7 @@ fn height_px<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
 
 /// The FourCCs the V4L2 source converts (`edge::sources::pixfmt`); empty lets it pick.
 pub const V4L_FOURCCS: [&str; 13] = [
-    "MJPG", "JPEG", "YUYV", "UYVY", "NV12", "GREY", "Y16 ", "RGB3", "BGR3", "RGGB", "BGGR", "GRBG",
+    "MJPG", "JPEG", "YUYV", "UYVY", "NV12", "GREY", "Y16 ", "RGB3", "BGR3", "RGGB", "BA81", "GRBG",
     "GBRG",
 ];
 
@@ -513,7 +513,7 @@ pub enum SourceSettings {
         #[serde(default = "default_height", deserialize_with = "height_px")]
         height: u32,
         /// FourCC of the pixel format (one of [`V4L_FOURCCS`]: `MJPG`, `YUYV`, `UYVY`,
-        /// `NV12`, `RGB3`, `BGR3`, `GREY`, `Y16 `, Bayer `RGGB`/`BGGR`/`GRBG`/`GBRG`); empty
+        /// `NV12`, `RGB3`, `BGR3`, `GREY`, `Y16 `, 8-bit Bayer `RGGB`, `BA81` (BGGR), `GRBG`, `GBRG`); empty
         /// lets the source pick (RGB: MJPG, IR: Y16).
         #[serde(default, deserialize_with = "fourcc")]
         fourcc: String,

@@ -20,6 +20,7 @@
 //! (e.g. a watchdog reopen); errors it *returns* are counted by the runtime. `dropped`
 //! counts frames the source knows it lost (sequence gaps, full channel).
 
+pub mod capture;
 pub mod channel;
 pub mod images;
 pub mod mcap_frames;

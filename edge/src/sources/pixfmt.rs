@@ -308,8 +308,8 @@ fn demosaic_bilinear(raw: &[&[u8]], w: usize, pattern: [[usize; 2]; 2]) -> Vec<u
             if c == 1 {
                 let hc = pattern[y & 1][(x + 1) & 1];
                 let vc = pattern[(y + 1) & 1][x & 1];
-                px[hc] = ((at(xi - 1, yi) + at(xi + 1, yi) + 1) / 2) as u8;
-                px[vc] = ((at(xi, yi - 1) + at(xi, yi + 1) + 1) / 2) as u8;
+                px[hc] = (at(xi - 1, yi) + at(xi + 1, yi)).div_ceil(2) as u8;
+                px[vc] = (at(xi, yi - 1) + at(xi, yi + 1)).div_ceil(2) as u8;
             } else {
                 let edge = at(xi - 1, yi) + at(xi + 1, yi) + at(xi, yi - 1) + at(xi, yi + 1);
                 let corner = at(xi - 1, yi - 1)

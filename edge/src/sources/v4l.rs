@@ -1,34 +1,51 @@
-//! A V4L2 camera (feature `v4l`): MJPG/YUYV/RGB3 for the RGB camera, Y16/GREY for the IR
-//! camera.
+//! A V4L2 camera (feature `v4l`): any format of [`super::pixfmt`] (MJPG, YUYV, UYVY, NV12,
+//! RGB3, BGR3, Bayer for the RGB camera; Y16/GREY for the IR camera), rows read with the
+//! driver's `bytesperline`.
 //!
-//! Watchdog: `v4l` can block forever in a dequeue on an unplugged or wedged camera, so the
-//! device is owned by a capture worker thread that hands frames over a bounded channel
-//! (2 frames; a full channel drops the frame and counts it). [`FrameSource::next_frame`]
-//! waits at most `watchdog` for a frame; on expiry the worker is abandoned (it exits when its
-//! ioctl returns, if ever), a fresh worker reopens the device on the next call, and the
-//! timeout is returned so the runtime reports the camera `Failed` and backs off. The stream
-//! also gets a poll timeout of `watchdog`, so a worker that is merely slow exits on its own.
+//! Capture time: the driver's buffer timestamp (CLOCK_MONOTONIC, when the sensor finished
+//! the frame) mapped to UTC by a sampled monotonic/realtime offset ([`MonoToUtc`], re-sampled
+//! every second); a buffer without a monotonic timestamp gets its dequeue time, counted in
+//! the log. Never the time after decoding or after waiting in the hand-over.
+//!
+//! Hand-over: the device is owned by a capture worker thread that copies each buffer out of
+//! the driver's ring into a [`DropOldest`] of 2 buffers: when the consumer is behind, the
+//! *oldest* waiting buffer is dropped (counted) and nothing is decoded until the consumer
+//! takes a buffer in [`FrameSource::next_frame`], so no time goes into decoding a frame that
+//! is thrown away.
+//!
+//! Size: the size the driver negotiated must be the one asked for (the calibration's); a
+//! camera that cannot deliver it fails at stream start instead of streaming frames the
+//! calibration does not describe.
+//!
+//! Watchdog: `v4l` can block forever in a dequeue on an unplugged or wedged camera, so
+//! [`FrameSource::next_frame`] waits at most `watchdog` for a buffer; on expiry the worker is
+//! abandoned (it exits when its ioctl returns, if ever), a fresh worker reopens the device on
+//! the next call, and the timeout is returned so the runtime reports the camera `Failed` and
+//! backs off. The stream also gets a poll timeout of `watchdog`, so a worker that is merely
+//! slow exits on its own.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
 use protocol::time::SharedClock;
 use protocol::CameraKind;
+use v4l::buffer::Flags;
 use v4l::io::traits::CaptureStream;
 use v4l::video::Capture;
 
+use super::capture::{check_negotiated_size, DropOldest, MonoToUtc, Popped};
+use super::pixfmt::{decode_buffer, BufferFormat, FOURCCS};
 use super::{FrameSource, SourceError, SourceStats, StatsTracker};
-use crate::frame::{Frame, FrameData, Gray16Image};
+use crate::frame::Frame;
 
 /// How to open the device.
 #[derive(Debug, Clone)]
 pub struct V4lOptions {
     /// Device node.
     pub device: PathBuf,
-    /// Requested width.
+    /// Requested width (the calibration's; the negotiated one must equal it).
     pub width: u32,
     /// Requested height.
     pub height: u32,
@@ -38,10 +55,20 @@ pub struct V4lOptions {
     pub watchdog: Duration,
 }
 
-type Delivery = Result<FrameData, SourceError>;
+/// One buffer copied out of the driver's ring, not yet decoded.
+#[derive(Debug)]
+struct RawBuffer {
+    bytes: Vec<u8>,
+    format: BufferFormat,
+    capture_time_us: u64,
+    /// The driver's frame counter (gaps are frames the driver dropped).
+    sequence: u32,
+}
+
+type Delivery = Result<RawBuffer, SourceError>;
 
 struct Worker {
-    rx: Receiver<Delivery>,
+    handover: Arc<DropOldest<Delivery>>,
     abandon: Arc<AtomicBool>,
 }
 
@@ -52,8 +79,11 @@ pub struct V4lSource {
     clock: SharedClock,
     worker: Option<Worker>,
     frame_index: u64,
+    /// Driver sequence of the last delivered buffer (per worker).
+    last_sequence: Option<u32>,
     tracker: StatsTracker,
-    dropped: Arc<AtomicU64>,
+    /// Buffers dropped by abandoned workers' hand-overs.
+    dropped_before: u64,
     label: String,
 }
 
@@ -72,33 +102,37 @@ impl V4lSource {
             clock,
             worker: None,
             frame_index: 0,
+            last_sequence: None,
             tracker: StatsTracker::default(),
-            dropped: Arc::new(AtomicU64::new(0)),
+            dropped_before: 0,
             label,
         })
     }
 
     fn spawn_worker(&mut self) -> Result<(), SourceError> {
-        let (tx, rx) = sync_channel::<Delivery>(2);
+        let handover = Arc::new(DropOldest::new(2));
         let abandon = Arc::new(AtomicBool::new(false));
         let options = self.options.clone();
         let camera = self.camera;
+        let clock = self.clock.clone();
         let flag = abandon.clone();
-        let dropped = self.dropped.clone();
+        let out = handover.clone();
         std::thread::Builder::new()
             .name(format!("v4l-{}", options.device.display()))
-            .spawn(move || capture_worker(options, camera, tx, flag, dropped))
+            .spawn(move || capture_worker(options, camera, clock, out, flag))
             .map_err(|e| SourceError::Device {
                 device: self.label.clone(),
                 reason: format!("thread: {e}"),
             })?;
-        self.worker = Some(Worker { rx, abandon });
+        self.worker = Some(Worker { handover, abandon });
+        self.last_sequence = None;
         Ok(())
     }
 
     fn abandon_worker(&mut self) {
         if let Some(w) = self.worker.take() {
             w.abandon.store(true, Ordering::Relaxed);
+            self.dropped_before += w.handover.dropped();
         }
     }
 }
@@ -116,12 +150,37 @@ fn default_fourcc(camera: CameraKind) -> [u8; 4] {
     }
 }
 
+/// CLOCK_MONOTONIC now, microseconds (the clock V4L2 stamps buffers with).
+// `i64::from`: time_t and c_long are 32 bits on some boards (a no-op on 64-bit ones).
+#[allow(clippy::useless_conversion)]
+fn monotonic_now_us() -> i64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    if rc != 0 {
+        return 0;
+    }
+    i64::from(ts.tv_sec) * 1_000_000 + i64::from(ts.tv_nsec) / 1000
+}
+
+/// The buffer's driver timestamp in monotonic µs, when the driver says it is monotonic.
+// `i64::from`: time_t is 32 bits on some boards (a no-op on 64-bit ones).
+#[allow(clippy::useless_conversion)]
+fn driver_time_us(meta: &v4l::buffer::Metadata) -> Option<i64> {
+    let kind = meta.flags & Flags::TIMESTAMP_MASK;
+    (kind == Flags::TIMESTAMP_MONOTONIC)
+        .then(|| i64::from(meta.timestamp.sec) * 1_000_000 + i64::from(meta.timestamp.usec))
+}
+
 fn capture_worker(
     options: V4lOptions,
     camera: CameraKind,
-    tx: SyncSender<Delivery>,
+    clock: SharedClock,
+    out: Arc<DropOldest<Delivery>>,
     abandon: Arc<AtomicBool>,
-    dropped: Arc<AtomicU64>,
 ) {
     let device = options.device.display().to_string();
     let fail = |reason: String| SourceError::Device {
@@ -142,6 +201,15 @@ fn capture_worker(
         let fmt = dev
             .set_format(&fmt)
             .map_err(|e| fail(format!("set format: {e}")))?;
+        check_negotiated_size((options.width, options.height), (fmt.width, fmt.height))
+            .map_err(fail)?;
+        if fmt.fourcc.repr != wanted || !FOURCCS.contains(&&fmt.fourcc.repr) {
+            return Err(fail(format!(
+                "the camera negotiated pixel format {}, asked for {}",
+                fmt.fourcc,
+                String::from_utf8_lossy(&wanted)
+            )));
+        }
         let mut stream =
             v4l::io::mmap::Stream::with_buffers(&dev, v4l::buffer::Type::VideoCapture, 4)
                 .map_err(|e| fail(format!("buffers: {e}")))?;
@@ -151,126 +219,52 @@ fn capture_worker(
     let (_dev, fmt, mut stream) = match opened {
         Ok(v) => v,
         Err(e) => {
-            let _ = tx.send(Err(e));
+            out.push(Err(e));
+            out.close();
             return;
         }
     };
-    tracing::info!(device = %device, width = fmt.width, height = fmt.height, fourcc = %fmt.fourcc, "camera opened");
+    let format = BufferFormat {
+        fourcc: fmt.fourcc.repr,
+        width: fmt.width,
+        height: fmt.height,
+        bytesperline: fmt.stride,
+    };
+    tracing::info!(device = %device, width = fmt.width, height = fmt.height, stride = fmt.stride, fourcc = %fmt.fourcc, "camera opened");
+    let sample = || MonoToUtc::sample(&mut monotonic_now_us, &mut || clock.now_us());
+    let mut to_utc = sample();
+    let mut untimed = 0u64;
     while !abandon.load(Ordering::Relaxed) {
-        let delivery = match stream.next() {
+        match stream.next() {
             Ok((bytes, meta)) => {
+                let now = monotonic_now_us();
+                if to_utc.stale(now) {
+                    to_utc = sample();
+                }
+                let (capture_time_us, from_driver) =
+                    to_utc.capture_utc_us(driver_time_us(meta), now);
+                if !from_driver {
+                    untimed += 1;
+                    if untimed.is_power_of_two() {
+                        tracing::warn!(device = %device, buffers = untimed, "buffers without a monotonic driver timestamp: using the dequeue time");
+                    }
+                }
                 let used = (meta.bytesused as usize).min(bytes.len());
-                decode(
-                    &bytes[..used],
-                    fmt.width,
-                    fmt.height,
-                    &fmt.fourcc.repr,
-                    camera,
-                )
-                .map_err(|reason| SourceError::Decode {
-                    path: options.device.clone(),
-                    reason,
-                })
+                out.push(Ok(RawBuffer {
+                    bytes: bytes[..used].to_vec(),
+                    format,
+                    capture_time_us,
+                    sequence: meta.sequence,
+                }));
             }
             Err(e) => {
-                let _ = tx.send(Err(fail(format!("capture: {e}"))));
+                out.push(Err(fail(format!("capture: {e}"))));
+                out.close();
                 return;
             }
-        };
-        match tx.try_send(delivery) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_)) => {
-                dropped.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(TrySendError::Disconnected(_)) => return,
         }
     }
-}
-
-/// Decodes one V4L2 buffer into frame data.
-pub fn decode(
-    bytes: &[u8],
-    width: u32,
-    height: u32,
-    fourcc: &[u8; 4],
-    camera: CameraKind,
-) -> Result<FrameData, String> {
-    let pixels = width as usize * height as usize;
-    let need = |n: usize| {
-        if bytes.len() < n {
-            Err(format!(
-                "{} bytes for a {width}x{height} {} frame, need {n}",
-                bytes.len(),
-                String::from_utf8_lossy(fourcc)
-            ))
-        } else {
-            Ok(())
-        }
-    };
-    match fourcc {
-        b"MJPG" | b"JPEG" => {
-            let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg)
-                .map_err(|e| e.to_string())?;
-            Ok(match camera {
-                CameraKind::Rgb => FrameData::Rgb(img.into_rgb8()),
-                CameraKind::Ir => FrameData::Gray8(img.into_luma8()),
-            })
-        }
-        b"YUYV" => {
-            need(pixels * 2)?;
-            Ok(FrameData::Rgb(rgb_from_yuyv(
-                &bytes[..pixels * 2],
-                width,
-                height,
-            )))
-        }
-        b"RGB3" => {
-            need(pixels * 3)?;
-            image::RgbImage::from_raw(width, height, bytes[..pixels * 3].to_vec())
-                .map(FrameData::Rgb)
-                .ok_or_else(|| "RGB3 size".to_string())
-        }
-        b"GREY" => {
-            need(pixels)?;
-            image::GrayImage::from_raw(width, height, bytes[..pixels].to_vec())
-                .map(FrameData::Gray8)
-                .ok_or_else(|| "GREY size".to_string())
-        }
-        b"Y16 " => {
-            need(pixels * 2)?;
-            let raw = bytes[..pixels * 2]
-                .chunks_exact(2)
-                .map(|c| u16::from_le_bytes([c[0], c[1]]))
-                .collect();
-            Gray16Image::from_raw(width, height, raw)
-                .map(FrameData::Gray16)
-                .ok_or_else(|| "Y16 size".to_string())
-        }
-        other => Err(format!(
-            "unsupported pixel format {}",
-            String::from_utf8_lossy(other)
-        )),
-    }
-}
-
-/// YUYV 4:2:2 (BT.601, limited range) → RGB.
-pub fn rgb_from_yuyv(yuyv: &[u8], width: u32, height: u32) -> image::RgbImage {
-    let mut out = Vec::with_capacity(width as usize * height as usize * 3);
-    for quad in yuyv.chunks_exact(4) {
-        let (y0, u, y1, v) = (quad[0], quad[1], quad[2], quad[3]);
-        for y in [y0, y1] {
-            let c = (i32::from(y) - 16) * 298;
-            let d = i32::from(u) - 128;
-            let e = i32::from(v) - 128;
-            let clamp = |x: i32| ((x + 128) >> 8).clamp(0, 255) as u8;
-            out.push(clamp(c + 409 * e));
-            out.push(clamp(c - 100 * d - 208 * e));
-            out.push(clamp(c + 516 * d));
-        }
-    }
-    out.resize(width as usize * height as usize * 3, 0);
-    image::RgbImage::from_raw(width, height, out)
-        .unwrap_or_else(|| image::RgbImage::new(width, height))
+    out.close();
 }
 
 impl FrameSource for V4lSource {
@@ -289,19 +283,33 @@ impl FrameSource for V4lSource {
         let Some(worker) = self.worker.as_ref() else {
             return Ok(None);
         };
-        match worker.rx.recv_timeout(self.options.watchdog) {
-            Ok(Ok(data)) => {
-                let frame = Frame::new(self.camera, self.clock.now_us(), self.frame_index, data);
+        match worker.handover.pop_timeout(self.options.watchdog) {
+            Popped::Item(Ok(raw)) => {
+                // Frames the driver itself dropped show as sequence gaps.
+                if let Some(last) = self.last_sequence {
+                    let gap = raw.sequence.wrapping_sub(last).saturating_sub(1);
+                    if gap > 0 && gap < 1 << 16 {
+                        self.tracker.on_dropped(u64::from(gap));
+                    }
+                }
+                self.last_sequence = Some(raw.sequence);
+                // Decoded only now: a buffer dropped in the hand-over never was.
+                let data = decode_buffer(&raw.bytes, &raw.format, self.camera).map_err(|e| {
+                    SourceError::Decode {
+                        path: self.options.device.clone(),
+                        reason: e.to_string(),
+                    }
+                })?;
+                let frame = Frame::new(self.camera, raw.capture_time_us, self.frame_index, data);
                 self.tracker.on_frame(self.frame_index);
                 self.frame_index += 1;
                 Ok(Some(frame))
             }
-            Ok(Err(e @ SourceError::Decode { .. })) => Err(e),
-            Ok(Err(e)) => {
+            Popped::Item(Err(e)) => {
                 self.abandon_worker();
                 Err(e)
             }
-            Err(RecvTimeoutError::Timeout) => {
+            Popped::Timeout => {
                 // Hung: abandon the worker (it may never return) and reopen next time.
                 self.abandon_worker();
                 self.tracker.on_failure();
@@ -310,7 +318,7 @@ impl FrameSource for V4lSource {
                     waited_ms: self.options.watchdog.as_millis() as u64,
                 })
             }
-            Err(RecvTimeoutError::Disconnected) => {
+            Popped::Closed => {
                 self.abandon_worker();
                 Err(SourceError::Device {
                     device: self.label.clone(),
@@ -322,7 +330,7 @@ impl FrameSource for V4lSource {
 
     fn stats(&self) -> SourceStats {
         let mut s = self.tracker.stats();
-        s.dropped += self.dropped.load(Ordering::Relaxed);
+        s.dropped += self.dropped_before + self.worker.as_ref().map_or(0, |w| w.handover.dropped());
         s
     }
 
@@ -336,25 +344,6 @@ impl FrameSource for V4lSource {
 mod tests {
     use super::*;
     use protocol::time::SystemClock;
-
-    #[test]
-    fn yuyv_grey_and_y16_decode() {
-        // Y=235 (white), U=V=128 → white; Y=16 → black.
-        let yuyv = [235, 128, 16, 128];
-        let FrameData::Rgb(rgb) = decode(&yuyv, 2, 1, b"YUYV", CameraKind::Rgb).unwrap() else {
-            panic!()
-        };
-        assert_eq!(rgb.get_pixel(0, 0).0, [255, 255, 255]);
-        assert_eq!(rgb.get_pixel(1, 0).0, [0, 0, 0]);
-        let FrameData::Gray16(g) =
-            decode(&[0x34, 0x12, 0xff, 0x00], 2, 1, b"Y16 ", CameraKind::Ir).unwrap()
-        else {
-            panic!()
-        };
-        assert_eq!(g.as_raw(), &vec![0x1234, 0x00ff]);
-        assert!(decode(&[1, 2, 3], 2, 1, b"Y16 ", CameraKind::Ir).is_err());
-        assert!(decode(&[1, 2], 2, 1, b"NV12", CameraKind::Rgb).is_err());
-    }
 
     #[test]
     fn a_missing_camera_fails_without_hanging() {
