@@ -324,9 +324,48 @@ fn demosaic_bilinear(raw: &[&[u8]], w: usize, pattern: [[usize; 2]; 2]) -> Vec<u
     out
 }
 
-/// MJPEG: decoded with the `image` crate (zune-jpeg, which also fills in the default Huffman
-/// tables UVC cameras leave out), and refused when its size is not the negotiated one.
+/// Whether a JPEG stream carries Huffman tables (a DHT segment before its first scan) and the
+/// `AVI1` APP0 tag by which decoders know an MJPEG frame. Walks the marker segments only.
+fn jpeg_tables(bytes: &[u8]) -> (bool, bool) {
+    let (mut dht, mut avi1) = (false, false);
+    let mut i = 2; // after SOI
+    while i + 4 <= bytes.len() && bytes[i] == 0xff {
+        let marker = bytes[i + 1];
+        if marker == 0xda || marker == 0xd9 {
+            break; // start of scan / end of image
+        }
+        let len = usize::from(u16::from_be_bytes([bytes[i + 2], bytes[i + 3]]));
+        if marker == 0xc4 {
+            dht = true;
+        }
+        if marker == 0xe0 && bytes.get(i + 4..i + 9) == Some(b"AVI1\0") {
+            avi1 = true;
+        }
+        if len < 2 {
+            break;
+        }
+        i += 2 + len;
+    }
+    (dht, avi1)
+}
+
+/// MJPEG: decoded with the `image` crate, and refused when its size is not the negotiated
+/// one. Many UVC cameras leave the Huffman tables out of each frame (MJPEG's fixed tables,
+/// JPEG Annex K); the decoder fills them in for frames tagged `AVI1`, so an untagged frame
+/// without tables gets the tag (an APP0 segment after SOI) before decoding.
 fn decode_jpeg(bytes: &[u8], w: u32, h: u32, camera: CameraKind) -> Result<FrameData, PixfmtError> {
+    let tagged;
+    let bytes = match jpeg_tables(bytes) {
+        (false, false) if bytes.starts_with(&[0xff, 0xd8]) => {
+            let mut b = Vec::with_capacity(bytes.len() + 9);
+            b.extend_from_slice(&[0xff, 0xd8, 0xff, 0xe0, 0x00, 0x07]);
+            b.extend_from_slice(b"AVI1\0");
+            b.extend_from_slice(&bytes[2..]);
+            tagged = b;
+            &tagged[..]
+        }
+        _ => bytes,
+    };
     let img =
         image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg).map_err(|e| {
             PixfmtError::Jpeg {
@@ -440,6 +479,43 @@ mod tests {
             decode_buffer(&jpeg, &fmt(b"MJPG", 1920, 1080, 0), CameraKind::Rgb),
             Err(PixfmtError::JpegSize { got_w: 16, .. })
         ));
+    }
+
+    #[test]
+    fn mjpeg_without_huffman_tables_decodes_as_with_them() {
+        // A UVC-style frame: the encoder's standard (Annex K) tables stripped out.
+        let img = image::RgbImage::from_fn(32, 16, |x, y| {
+            image::Rgb([(x * 8) as u8, (y * 16) as u8, ((x + y) * 5) as u8])
+        });
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+            .encode_image(&img)
+            .unwrap();
+        let mut stripped = jpeg[..2].to_vec();
+        let mut i = 2;
+        loop {
+            let marker = jpeg[i + 1];
+            if marker == 0xda {
+                stripped.extend_from_slice(&jpeg[i..]);
+                break;
+            }
+            let len = usize::from(u16::from_be_bytes([jpeg[i + 2], jpeg[i + 3]]));
+            if marker != 0xc4 {
+                stripped.extend_from_slice(&jpeg[i..i + 2 + len]);
+            }
+            i += 2 + len;
+        }
+        assert_eq!(jpeg_tables(&jpeg), (true, false));
+        assert_eq!(jpeg_tables(&stripped), (false, false));
+        // The decoder alone cannot read it; with the tag it gives the original's pixels.
+        assert!(image::load_from_memory_with_format(&stripped, image::ImageFormat::Jpeg).is_err());
+        let want = image::load_from_memory(&jpeg).unwrap().to_rgb8();
+        let FrameData::Rgb(got) =
+            decode_buffer(&stripped, &fmt(b"MJPG", 32, 16, 0), CameraKind::Rgb).unwrap()
+        else {
+            panic!()
+        };
+        assert_eq!(got, want);
     }
 
     #[test]
