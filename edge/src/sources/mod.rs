@@ -20,10 +20,12 @@
 //! (e.g. a watchdog reopen); errors it *returns* are counted by the runtime. `dropped`
 //! counts frames the source knows it lost (sequence gaps, full channel).
 
+pub mod capture;
 pub mod channel;
 pub mod images;
 pub mod mcap_frames;
 pub mod mlx90640;
+pub mod pixfmt;
 #[cfg(feature = "v4l")]
 pub mod v4l;
 
