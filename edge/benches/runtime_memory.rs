@@ -18,7 +18,6 @@ use protocol::session::host_handshake;
 use protocol::time::{SharedClock, SystemClock};
 use protocol::{Ack, Message};
 
-
 fn env_or(name: &str, default: f64) -> f64 {
     std::env::var(name)
         .ok()

@@ -19,6 +19,7 @@ pub mod detect_cmd;
 pub mod frame;
 pub mod masks;
 pub mod pipeline;
+pub mod privacy;
 pub mod run_cmd;
 pub mod runtime;
 pub mod sources;

@@ -288,8 +288,13 @@ impl Pipeline {
             (FrameData::Rgb(img), CameraKind::Ir) => {
                 self.process_ir(IrView::Relative(&relative_from_rgb(img)))
             }
-            (FrameData::Gray8(img), _) => {
+            (FrameData::Gray8(img), CameraKind::Ir) => {
                 self.process_ir(IrView::Relative(&relative_from_gray(img)))
+            }
+            // A monochrome visible camera: the detector's input, never heat.
+            (FrameData::Gray8(img), CameraKind::Rgb) => {
+                let rgb = image::DynamicImage::ImageLuma8(img.clone()).into_rgb8();
+                self.process_rgb(&rgb)
             }
             (FrameData::Gray16(raw), CameraKind::Ir) => {
                 let y16 = self.config.ir_y16.ok_or(ThermalError::Y16Unconfigured)?;
@@ -528,13 +533,13 @@ pub fn quantise_detection(d: &PixelDetection, width: u32, height: u32) -> Detect
 pub fn centi_c(temperature_c: f32) -> i16 {
     (temperature_c * 100.0)
         .round()
-        .clamp(i16::MIN as f32, i16::MAX as f32) as i16
+        .clamp(f32::from(i16::MIN) + 1.0, f32::from(i16::MAX)) as i16
 }
 
 /// Sent as a heat spot's peak and mean when the frame has no temperatures (a palette or grey
 /// frame): −327.68 °C, below absolute zero, so no reader can take it for a temperature and no
 /// over-temperature rule fires on it.
-pub const NO_TEMPERATURE_CENTI_C: i16 = i16::MIN;
+pub use protocol::NO_TEMPERATURE_CENTI_C;
 
 /// Pixel heat spot → wire heat spot. A relative spot (non-radiometric frame) sends
 /// [`NO_TEMPERATURE_CENTI_C`], never its 0–255 level, in the °C fields.

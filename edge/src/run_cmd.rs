@@ -101,6 +101,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let clock: SharedClock = Arc::new(SystemClock);
     let mut spec = box_spec(&device, &base, &args, clock, key_file.box_keys())?;
     spec.options.key_file = Some(args.key.clone());
+    spec.options.privacy = privacy_masks(&device)?;
 
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -125,6 +126,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     })?;
     print_stats(device.id, &stats);
     Ok(())
+}
+
+/// The privacy masks of `device`'s cameras at their calibrated (raw) sizes.
+fn privacy_masks(device: &DeviceConfig) -> anyhow::Result<crate::runtime::PrivacyMasks> {
+    let build = |polygons: &[Vec<[f64; 2]>], cam: &geometry::Camera, which: &str| {
+        crate::privacy::PrivacyMask::new(polygons, cam.width, cam.height)
+            .with_context(|| format!("device {}: [devices.edge.privacy] {which}", device.id))
+    };
+    let masks = crate::runtime::PrivacyMasks {
+        rgb: build(&device.edge.privacy.rgb, &device.rgb.camera, "rgb")?,
+        ir: build(&device.edge.privacy.ir, &device.ir.camera, "ir")?,
+    };
+    for (which, m) in [("rgb", &masks.rgb), ("ir", &masks.ir)] {
+        if let Some(m) = m {
+            tracing::info!(
+                device = device.id,
+                camera = which,
+                masked_percent = m.masked_fraction() * 100.0,
+                "privacy mask"
+            );
+        }
+    }
+    Ok(masks)
 }
 
 fn print_stats(device: protocol::DeviceId, stats: &BoxStats) {

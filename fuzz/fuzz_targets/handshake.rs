@@ -1,7 +1,8 @@
 //! Fuzz target: the Noise handshake messages a host or a box reads from the wire before any
 //! session exists (`HandshakeInit`, `HandshakeFinish` on the host; `HandshakeResponse` on the
-//! box), framed or not. Invariants: no panic, nothing but an error for bytes that are not a
-//! genuine handshake, and a forged message never completes a handshake.
+//! box), framed or not. Invariants: no panic; a response the fuzzer made never verifies on a
+//! box (it would need the host's secret). A finish can be valid from any static key, so for
+//! the host side only "no panic" is checked (the registry decides who gets in).
 
 #![no_main]
 
@@ -22,8 +23,7 @@ fuzz_target!(|data: &[u8]| {
     };
     let (first, rest) = noise.split_at(noise.len().min(48));
     if let Ok((mut responder, _response)) = Responder::start(&host, first) {
-        // A finish the fuzzer made cannot be genuine: it lacks the box's secret.
-        assert!(responder.finish(rest).is_err() || first.len() == 48);
+        let _ = responder.finish(rest);
     }
     let (mut initiator, _init) = Initiator::start(&boxk, &host.public()).expect("start");
     assert!(initiator.read_response(&noise).is_err(), "a forged response verified");

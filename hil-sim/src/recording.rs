@@ -3,12 +3,13 @@
 //! `hil-sim replay` reads them back.
 //!
 //! Channel format (one MCAP channel per box, direction and message kind):
-//! - topic `/box/<id>/messages/<kind>` for box → host (`handshake_init`,
+//! - topic `/box/<id>/messages/<kind>` for box → host (`hello`, `handshake_init`,
 //!   `handshake_finish`, `frame_report`, `health`, `delivery`, `bye`) and
 //!   `/box/<id>/host_messages/<kind>` for host → box (`handshake_response`, `welcome`, `ack`,
 //!   `config`, `denied`, `bye`), see [`message_topic`]; channel metadata `device`,
 //!   `direction`, `kind`; sealed frames are read with the session keys the box's key log gave
-//!   the relay (the Hello travels encrypted inside `handshake_finish` and is not recorded);
+//!   the relay (the Hello, which travels encrypted inside `handshake_finish`, is recorded as
+//!   `hello` from the key log, counter 0);
 //! - message encoding `json`, schema encoding `jsonschema`, schema name
 //!   `sitevision.<Kind>.v<host::record::RECORDING_VERSION>` — the names the host recorder
 //!   uses for the same messages (`sitevision.FrameReport.v1`, `sitevision.Health.v1`);
@@ -161,9 +162,9 @@ pub fn schema_text(kind: MessageKind) -> String {
 fn body_json(message: &Message) -> Value {
     let v = match message {
         Message::Hello(m) => serde_json::to_value(m),
-        Message::HandshakeInit(m)
-        | Message::HandshakeResponse(m)
-        | Message::HandshakeFinish(m) => serde_json::to_value(m),
+        Message::HandshakeInit(m) | Message::HandshakeResponse(m) | Message::HandshakeFinish(m) => {
+            serde_json::to_value(m)
+        }
         Message::Welcome(m) => serde_json::to_value(m),
         Message::Denied(m) => serde_json::to_value(m),
         Message::FrameReport(m) => serde_json::to_value(m),

@@ -343,11 +343,19 @@ impl RelayCore {
     /// Hands one frame payload to the message tap, if any, decoded (unsealed with the
     /// logged session key).
     fn tap_payload(&self, direction: Direction, payload: &[u8]) {
-        let Ok(guard) = self.tap.lock() else { return };
-        let Some(tap) = guard.as_ref() else { return };
+        if self.tap.lock().map_or(true, |g| g.is_none()) {
+            return;
+        }
         let Some((header, message)) = decode_payload(payload, self.key(direction).as_ref()) else {
             return;
         };
+        self.tap_message(direction, header, message);
+    }
+
+    /// Hands one decoded message to the message tap, if any.
+    fn tap_message(&self, direction: Direction, header: Header, message: Message) {
+        let Ok(guard) = self.tap.lock() else { return };
+        let Some(tap) = guard.as_ref() else { return };
         let tapped = TappedMessage {
             box_id: self.box_id,
             direction,
@@ -450,10 +458,14 @@ impl Relay {
     /// The key log to give the box: the relay reads its sealed frames with the logged keys.
     pub fn key_log(&self) -> protocol::session::KeyLog {
         let core = self.core.clone();
-        protocol::session::KeyLog(Arc::new(move |_device, keys| {
+        protocol::session::KeyLog(Arc::new(move |hello, keys| {
             if let Ok(mut k) = core.keys.lock() {
                 *k = Some(keys.clone());
             }
+            // The Hello crosses the wire encrypted inside the handshake's last message.
+            let message = Message::Hello(hello.clone());
+            let header = Header::for_message(&message, hello.device, 0);
+            core.tap_message(Direction::Up, header, message);
         }))
     }
 
@@ -800,7 +812,10 @@ mod tests {
         });
         for m in &messages {
             let payload = sealer.seal(m).unwrap();
-            assert!(decode_payload(&payload, None).is_none(), "sealed: unreadable without the key");
+            assert!(
+                decode_payload(&payload, None).is_none(),
+                "sealed: unreadable without the key"
+            );
             encode_frame(&payload, &mut wire).unwrap();
         }
         // Byte by byte, as a slow serial link delivers them; the forwarded copy is corrupted.

@@ -10,8 +10,8 @@
 
 use crate::engine::Input;
 use crate::journal::JournalOp;
-use protocol::link::Link;
 use crate::keyring::{source_of, HandshakeLimiter, KeyRing};
+use protocol::link::Link;
 use protocol::session::{host_handshake, Renewal, SessionError, SessionTx, DENIED_REASON};
 use protocol::{Ack, Denied, DeviceId, Message};
 use std::collections::BTreeMap;
@@ -25,6 +25,9 @@ pub(crate) struct IngestCtx {
     pub keys: KeyRing,
     /// Failed handshakes per source.
     pub limiter: Arc<HandshakeLimiter>,
+    /// Handshakes in progress, all sources ([`MAX_HANDSHAKES`]): a flood of idle or
+    /// replaying connections cannot hold more.
+    pub handshakes: Arc<tokio::sync::Semaphore>,
     pub clock: protocol::time::SharedClock,
     /// Reports and gap declarations (bounded, awaited: backpressure, never a drop).
     pub journal: mpsc::Sender<JournalOp>,
@@ -42,6 +45,10 @@ pub(crate) struct IngestCtx {
     /// three of them have passed in silence.
     pub health_periods: Arc<BTreeMap<DeviceId, Duration>>,
 }
+
+/// Handshakes served at once; further connections wait for a slot (each handshake costs two
+/// X25519 operations and holds a socket up to the handshake timeout).
+pub const MAX_HANDSHAKES: usize = 32;
 
 /// How often a live session's key is checked against the registry.
 pub const REGISTRY_CHECK: Duration = Duration::from_millis(250);
@@ -82,17 +89,31 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
     }
     let acked_at_start = ctx.acked.clone();
     let resume = move |d: DeviceId| acked_at_start.borrow().get(&d).copied();
-    let (hello, session) = match host_handshake(link, &ctx.keys.keys, resume, &ctx.clock).await {
+    let Ok(slot) = ctx.handshakes.clone().acquire_owned().await else {
+        return;
+    };
+    let handshake = host_handshake(link, &ctx.keys.keys, resume, &ctx.clock).await;
+    drop(slot);
+    let (hello, session) = match handshake {
         Ok(ok) => {
             ctx.limiter.succeeded(&source);
             ok
         }
         Err(e) => {
+            // A claimed id is only named when the site has it (the Hello is the peer's word):
+            // strangers cannot make phantom devices or blame a real box by guessing ids.
             let device = match &e {
-                SessionError::NotEnrolled { claimed, .. } => Some(*claimed),
+                SessionError::NotEnrolled { claimed, .. }
+                    if ctx.health_periods.contains_key(claimed) =>
+                {
+                    Some(*claimed)
+                }
                 _ => None,
             };
-            if !matches!(e, SessionError::Link(_) | SessionError::Timeout { .. }) {
+            // Every handshake that does not complete counts (silent or replayed inits cost
+            // DH operations too); a link that closed before sending anything does not.
+            let silent_close = matches!(e, SessionError::Link(_));
+            if !silent_close {
                 ctx.limiter.failed(&source);
             }
             let _ = ctx
@@ -169,7 +190,14 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                 let acked_now = ctx.acked.clone();
                 let resume = move |d: DeviceId| acked_now.borrow().get(&d).copied();
                 match renewal
-                    .feed(&payload, &mut tx, &mut rx, &ctx.keys.keys, resume, &ctx.clock)
+                    .feed(
+                        &payload,
+                        &mut tx,
+                        &mut rx,
+                        &ctx.keys.keys,
+                        resume,
+                        &ctx.clock,
+                    )
                     .await
                 {
                     Ok(None) => {}
@@ -206,13 +234,20 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                             .await;
                     }
                     Err(e) => {
-                        ctx.limiter.failed(&source);
+                        // Only a completed handshake with a refused key counts: injected junk
+                        // on a serial line must not make the genuine box's renewal wait.
+                        if matches!(e, SessionError::NotEnrolled { .. }) {
+                            ctx.limiter.failed(&source);
+                        }
                         tracing::warn!(device, peer = %peer, error = %e, "handshake beside the live session failed; the session goes on");
                         if let SessionError::NotEnrolled { claimed, .. } = &e {
                             let _ = ctx
                                 .control
                                 .send(Input::Refused {
-                                    device: Some(*claimed),
+                                    device: ctx
+                                        .health_periods
+                                        .contains_key(claimed)
+                                        .then_some(*claimed),
                                     peer: peer.clone(),
                                     reason: e.to_string(),
                                     host_time_us: ctx.clock.now_us(),

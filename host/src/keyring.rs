@@ -26,7 +26,7 @@ pub const FAILURE_WINDOW: Duration = Duration::from_secs(60);
 pub struct LiveRegistry {
     registry: RwLock<Registry>,
     file: Option<PathBuf>,
-    stamp: Mutex<Option<(std::time::SystemTime, u64)>>,
+    stamp: Mutex<Option<(std::time::SystemTime, u64, u64)>>,
     clock: SharedClock,
     version: AtomicU64,
 }
@@ -37,9 +37,15 @@ impl std::fmt::Debug for LiveRegistry {
     }
 }
 
-fn stamp_of(path: &Path) -> Option<(std::time::SystemTime, u64)> {
+/// What tells a changed registry file: modification time, size and inode (a rename-into-
+/// place always changes the inode, even within one coarse timestamp tick).
+fn stamp_of(path: &Path) -> Option<(std::time::SystemTime, u64, u64)> {
     let meta = std::fs::metadata(path).ok()?;
-    Some((meta.modified().ok()?, meta.len()))
+    #[cfg(unix)]
+    let ino = std::os::unix::fs::MetadataExt::ino(&meta);
+    #[cfg(not(unix))]
+    let ino = 0;
+    Some((meta.modified().ok()?, meta.len(), ino))
 }
 
 impl LiveRegistry {
@@ -82,6 +88,14 @@ impl LiveRegistry {
             *stamp = now;
         }
         match Registry::load(path) {
+            Ok(r) if r.boxes.is_empty() && !self.is_empty() => {
+                // A truncated or half-written file would cut off every box at once.
+                tracing::error!(
+                    file = %path.display(),
+                    "the device registry now lists no box; keeping the last one (revoke boxes with `host keys revoke`)"
+                );
+                false
+            }
             Ok(r) => {
                 *self.registry.write().unwrap_or_else(|e| e.into_inner()) = r;
                 self.version.fetch_add(1, Ordering::Relaxed);
@@ -105,6 +119,14 @@ impl LiveRegistry {
             tick.tick().await;
             self.reload_if_changed();
         }
+    }
+
+    fn is_empty(&self) -> bool {
+        self.registry
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .boxes
+            .is_empty()
     }
 
     /// Bumped at every reload.

@@ -127,7 +127,10 @@ fn init(config: &Path) -> anyhow::Result<()> {
             p.host_key.display()
         );
     }
-    for dir in [p.host_key.parent(), p.registry.parent()].into_iter().flatten() {
+    for dir in [p.host_key.parent(), p.registry.parent()]
+        .into_iter()
+        .flatten()
+    {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let host = HostKeyFile {
@@ -163,8 +166,14 @@ fn enrol(args: &DeviceArgs, rotate_grace_s: Option<u64>) -> anyhow::Result<()> {
         ),
         (None, Some(_)) => bail!("device {device} is not enrolled: use `host keys enrol`"),
         (Some(entry), Some(grace)) => {
-            entry.previous_key = Some(entry.public_key);
-            entry.previous_until_unix_s = Some(now + grace);
+            if entry.revoked {
+                // A revoked key (a stolen box) never comes back, not even for a grace period.
+                entry.previous_key = None;
+                entry.previous_until_unix_s = None;
+            } else {
+                entry.previous_key = Some(entry.public_key);
+                entry.previous_until_unix_s = Some(now.saturating_add(grace));
+            }
             entry.public_key = public_key;
             entry.enrolled_unix_s = now;
             entry.revoked = false;
@@ -234,7 +243,9 @@ fn list(config: &Path) -> anyhow::Result<()> {
     let now = now_unix_s();
     println!("device  name                 key                       state");
     for b in &registry.boxes {
-        let name = site.device(b.device).map_or("(not in site)", |d| d.name.as_str());
+        let name = site
+            .device(b.device)
+            .map_or("(not in site)", |d| d.name.as_str());
         let state = if b.revoked {
             "revoked".to_string()
         } else {

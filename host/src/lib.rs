@@ -182,9 +182,11 @@ fn key_ring(site: &site::SiteConfig, opts: &HostOptions) -> Result<keyring::KeyR
     let keys_err = |message: String| HostError::Keys { message };
     let secret = match (&opts.host_secret, &site.keys.host_key_file) {
         (Some(s), _) => s.clone(),
-        (None, Some(path)) => site::keys::HostKeyFile::load(path)
-            .map_err(|e| keys_err(e.to_string()))?
-            .secret,
+        (None, Some(path)) => {
+            site::keys::HostKeyFile::load(path)
+                .map_err(|e| keys_err(e.to_string()))?
+                .secret
+        }
         (None, None) => {
             return Err(keys_err(format!(
                 "{} has no [keys] host_key_file: run `host keys init --config {}`",
@@ -243,6 +245,7 @@ impl Host {
         let ctx = ingest::IngestCtx {
             keys,
             limiter: Arc::new(keyring::HandshakeLimiter::default()),
+            handshakes: Arc::new(tokio::sync::Semaphore::new(ingest::MAX_HANDSHAKES)),
             clock: opts.clock.clone(),
             journal: journal.sender(),
             acked: journal.acked(),
@@ -274,15 +277,23 @@ impl Host {
     pub async fn serve_tcp(self, listener: tokio::net::TcpListener) -> Result<(), HostError> {
         let mut shutdown = self.shared.shutdown_tx.subscribe();
         loop {
-            tokio::select! {
+            let accepted = tokio::select! {
                 _ = shutdown.wait_for(|s| *s) => return Ok(()),
-                accepted = listener.accept() => {
-                    let (stream, peer) = accepted.map_err(|source| HostError::Io { source })?;
-                    let _ = stream.set_nodelay(true);
-                    tracing::debug!(%peer, "tcp connection");
-                    tokio::spawn(self.clone().serve_link(Link::from_tcp(stream)));
+                accepted = listener.accept() => accepted,
+            };
+            let (stream, peer) = match accepted {
+                Ok(ok) => ok,
+                Err(e) => {
+                    // Out of file descriptors (a flood of idle sockets) or a reset before
+                    // accept: the listener must survive it.
+                    tracing::warn!(error = %e, "accept failed; retrying in 100 ms");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    continue;
                 }
-            }
+            };
+            let _ = stream.set_nodelay(true);
+            tracing::debug!(%peer, "tcp connection");
+            tokio::spawn(self.clone().serve_link(Link::from_tcp(stream)));
         }
     }
 

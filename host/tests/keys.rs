@@ -163,7 +163,10 @@ async fn a_revoked_box_is_cut_off_within_a_second() {
     registry.boxes[0].revoked = true;
     registry.save(&reg).unwrap();
     let (took, denied) = until_cut_off(&mut s, Duration::from_secs(3)).await;
-    println!("revoked box cut off after {:.0} ms", took.as_secs_f64() * 1e3);
+    println!(
+        "revoked box cut off after {:.0} ms",
+        took.as_secs_f64() * 1e3
+    );
     assert!(denied, "the host said why (sealed Denied)");
     assert!(took < Duration::from_secs(1), "cut off after {took:?}");
     // And it cannot come back.
@@ -202,7 +205,10 @@ async fn a_rotation_loses_no_report() {
     assert_eq!(dev.last_acked_seq, Some(120), "every report held");
     // When the grace ends, a session still on the old key is cut off.
     let (took, _) = until_cut_off(&mut s, Duration::from_secs(6)).await;
-    println!("old-key session cut off {:.1} s after the rotation's last check", took.as_secs_f64());
+    println!(
+        "old-key session cut off {:.1} s after the rotation's last check",
+        took.as_secs_f64()
+    );
     let late = connect(&addr, 2, &box_keys(&old)).await;
     assert!(matches!(late, Err(SessionError::Denied { .. })), "{late:?}");
     stream(&mut s2, 121..=125).await;
@@ -274,19 +280,49 @@ fn host_keys_cli_enrols_rotates_lists_and_revokes() {
     let part = site::SiteConfig::load(out.join("box-1.toml")).unwrap();
     assert_eq!(part.devices.len(), 1);
     assert_eq!(part.devices[0].id, 1);
-    assert!(part.keys.registry_file.is_none(), "no key paths in a box part");
+    assert!(
+        part.keys.registry_file.is_none(),
+        "no key paths in a box part"
+    );
     let reg = Registry::load(&dir.join("keys/registry.toml")).unwrap();
     assert_eq!(reg.accepted(&key1.secret.public(), now_s()), Some(1));
-    assert!(host(&["keys", "rotate", "--device", "1", "--out", out_s, "--grace-s", "60"]).0);
+    assert!(
+        host(&[
+            "keys",
+            "rotate",
+            "--device",
+            "1",
+            "--out",
+            out_s,
+            "--grace-s",
+            "60"
+        ])
+        .0
+    );
     let key1b = site::keys::BoxKeyFile::load(&out.join("box-1.key")).unwrap();
     let reg = Registry::load(&dir.join("keys/registry.toml")).unwrap();
     assert_eq!(reg.accepted(&key1b.secret.public(), now_s()), Some(1));
-    assert_eq!(reg.accepted(&key1.secret.public(), now_s()), Some(1), "grace");
+    assert_eq!(
+        reg.accepted(&key1.secret.public(), now_s()),
+        Some(1),
+        "grace"
+    );
     assert_eq!(reg.accepted(&key1.secret.public(), now_s() + 61), None);
+    assert!(host(&["keys", "revoke", "--device", "b"]).0);
+    // Re-keying a revoked box: the revoked key gets no grace period.
+    let revoked = site::keys::BoxKeyFile::load(&out.join("box-2.key")).unwrap();
+    assert!(host(&["keys", "rotate", "--device", "2", "--out", out_s]).0);
+    let reg = Registry::load(&dir.join("keys/registry.toml")).unwrap();
+    assert_eq!(reg.accepted(&revoked.secret.public(), now_s()), None);
+    let replaced = site::keys::BoxKeyFile::load(&out.join("box-2.key")).unwrap();
+    assert_eq!(reg.accepted(&replaced.secret.public(), now_s()), Some(2));
     assert!(host(&["keys", "revoke", "--device", "b"]).0);
     let (ok, text) = host(&["keys", "list"]);
     assert!(ok, "{text}");
-    assert!(text.contains("rotating") && text.contains("revoked"), "{text}");
+    assert!(
+        text.contains("rotating") && text.contains("revoked"),
+        "{text}"
+    );
     let reg = Registry::load(&dir.join("keys/registry.toml")).unwrap();
     let key2 = site::keys::BoxKeyFile::load(&out.join("box-2.key")).unwrap();
     assert_eq!(reg.accepted(&key2.secret.public(), now_s()), None);

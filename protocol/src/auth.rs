@@ -174,9 +174,8 @@ impl Opener {
         let (sealed, received_tag) = payload.split_at(payload.len() - TAG_LEN);
         let (header_bytes, ciphertext) = sealed.split_at(header_len);
         let mut body = ciphertext.to_vec();
-        let tag = chacha20poly1305::Tag::try_from(received_tag).map_err(|_| AuthError::TooShort {
-            len: payload.len(),
-        })?;
+        let tag = chacha20poly1305::Tag::try_from(received_tag)
+            .map_err(|_| AuthError::TooShort { len: payload.len() })?;
         if self
             .cipher
             .decrypt_inout_detached(
@@ -248,7 +247,11 @@ mod tests {
             assert_eq!(h.counter, seq + 1);
         }
         let reason = "a very recognisable plaintext";
-        let p = s.seal(&Message::Bye(Bye { reason: reason.into() })).unwrap();
+        let p = s
+            .seal(&Message::Bye(Bye {
+                reason: reason.into(),
+            }))
+            .unwrap();
         assert!(!p.windows(reason.len()).any(|w| w == reason.as_bytes()));
     }
 

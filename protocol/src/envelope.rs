@@ -21,8 +21,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::messages::{
-    Ack, Bye, Config, Delivery, Denied, DeviceId, FrameReport, Health, Hello, NoiseMessage,
-    Welcome,
+    Ack, Bye, Config, Delivery, Denied, DeviceId, FrameReport, Health, Hello, NoiseMessage, Welcome,
 };
 use crate::PROTOCOL_VERSION;
 

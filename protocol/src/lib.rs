@@ -92,10 +92,10 @@ pub mod noise;
 pub mod session;
 pub mod time;
 
-pub use noise::{PublicKey, SecretKey};
 pub use envelope::{Header, Message, MessageKind};
 pub use framing::{DecoderStats, FrameDecoder, MAX_FRAME_LEN};
 pub use messages::*;
+pub use noise::{PublicKey, SecretKey};
 
 /// Version of the wire protocol spoken by this build; sent in `Hello` and in every envelope.
 ///

@@ -75,12 +75,30 @@ pub struct HeatSpot {
     pub bbox: QBox,
     /// Sub-pixel centroid `[x, y]`, normalised to 0..=65535.
     pub centroid: QPoint,
-    /// Peak temperature in centi-°C (or the relative value ×100 for non-radiometric input).
+    /// Peak temperature in centi-°C, or [`NO_TEMPERATURE_CENTI_C`] when the camera gives
+    /// no temperatures (a palette image: the spot is only relatively hot).
     #[serde(with = "postcard::fixint::le")]
     pub peak_centi_c: i16,
-    /// Mean temperature in centi-°C.
+    /// Mean temperature in centi-°C, or [`NO_TEMPERATURE_CENTI_C`].
     #[serde(with = "postcard::fixint::le")]
     pub mean_centi_c: i16,
+}
+
+/// A heat spot's temperature fields when its camera gives no temperatures: −327.68 °C, below
+/// absolute zero, so it is never a reading; readers map it to "unknown".
+pub const NO_TEMPERATURE_CENTI_C: i16 = i16::MIN;
+
+impl HeatSpot {
+    /// Peak and mean in °C, `None` when the camera gives no temperatures.
+    pub fn temperatures_c(&self) -> Option<(f64, f64)> {
+        (self.peak_centi_c != NO_TEMPERATURE_CENTI_C && self.mean_centi_c != NO_TEMPERATURE_CENTI_C)
+            .then(|| {
+                (
+                    f64::from(self.peak_centi_c) / 100.0,
+                    f64::from(self.mean_centi_c) / 100.0,
+                )
+            })
+    }
 }
 
 /// A box `[x0, y0, x1, y1]` quantised to u16 per coordinate, encoded fixed-width (8 bytes,

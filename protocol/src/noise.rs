@@ -16,8 +16,10 @@
 //! XK was chosen over IK because the responder only accepts a session after the initiator's
 //! third message, which depends on the host's fresh ephemeral key: a recorded handshake
 //! replayed later cannot complete, and the Hello (calibration, class list) travels with
-//! forward secrecy. The box's identity is hidden from a passive observer during the
-//! handshake. Transport keys are the Noise split; frames are sealed with explicit counters
+//! forward secrecy. The box's static key is hidden from a passive observer, but not its
+//! device id: every sealed frame's header (readable, authenticated) names the device, and
+//! its counter and time show traffic volume and the box clock. Transport keys are the Noise
+//! split; frames are sealed with explicit counters
 //! (see [`crate::auth`]), so a frame lost on a serial line does not desynchronise the stream.
 
 use snow::params::NoiseParams;
@@ -35,11 +37,17 @@ pub const KEY_LEN: usize = 32;
 /// Largest Noise message this build writes or reads during the handshake, bytes.
 pub const MAX_HANDSHAKE_LEN: usize = 4096;
 
-/// Public keys printed in this project's example files and docs: refused at load.
+/// Published example X25519 keys (RFC 7748 §6.1, Alice and Bob: the pairs every tutorial
+/// pastes): refused at load as public keys, and their secrets refused as secrets.
 pub const EXAMPLE_PUBLIC_KEYS: &[&str] = &[
-    // site/site.example.toml, site/README.md
-    "9f3c3a0e6f4d8b2a1c5e7d9b0a2c4e6f8a1b3c5d7e9f0a2b4c6d8e0f1a3b5c7d",
-    "2b4d6f8a0c1e3a5c7e9b1d3f5a7c9e0b2d4f6a8c0e1b3d5f7a9c0e2b4d6f8a1c",
+    "8520f0098930a754748b7ddcb43ef75a0dbf3a0d26381af4eba4a98eaa9b4e6a",
+    "de9edb7d7b7dc1b4d35b61c2ece435373f8343c85b78674dadfc7e146f882b4f",
+];
+
+/// The secrets of [`EXAMPLE_PUBLIC_KEYS`] (RFC 7748 §6.1).
+pub const EXAMPLE_SECRET_KEYS: &[&str] = &[
+    "77076d0a7318a57d3c16c17251b26645df4c2f87ebc0992ab177fba51db92c2a",
+    "5dab087e624a8a4b79e17f8b83800ee66f3bb1292618b6fd1c2f8b27ff88e0eb",
 ];
 
 /// Errors of keys and of the handshake.
@@ -158,6 +166,23 @@ impl SecretKey {
     /// The raw secret bytes.
     pub fn as_bytes(&self) -> &[u8; KEY_LEN] {
         &self.0
+    }
+
+    /// Refuses secrets anyone could guess: all one byte (all zero included) or a published
+    /// example ([`EXAMPLE_SECRET_KEYS`]). X25519 clamping makes every 32 bytes a valid key,
+    /// so the public key alone cannot show this.
+    pub fn check(&self) -> Result<(), NoiseError> {
+        let weak = |why| NoiseError::WeakKey {
+            fingerprint: self.public().fingerprint(),
+            why,
+        };
+        if self.0.iter().all(|b| *b == self.0[0]) {
+            return Err(weak("a secret of one repeated byte"));
+        }
+        if EXAMPLE_SECRET_KEYS.contains(&self.to_hex().as_str()) {
+            return Err(weak("a published example secret"));
+        }
+        Ok(())
     }
 
     /// The matching public key (X25519 base-point multiplication).
@@ -404,7 +429,10 @@ mod tests {
     use super::*;
 
     fn pair() -> (SecretKey, SecretKey) {
-        (SecretKey::from_bytes([3; 32]), SecretKey::from_bytes([4; 32]))
+        (
+            SecretKey::from_bytes([3; 32]),
+            SecretKey::from_bytes([4; 32]),
+        )
     }
 
     #[test]
@@ -461,6 +489,17 @@ mod tests {
         assert_eq!(SecretKey::from_hex(&s.to_hex()).unwrap(), s);
         assert!(!format!("{s:?}").contains(&s.to_hex()));
         p.check().unwrap();
+        // The RFC 7748 example pairs are what the constants say they are.
+        for (sk, pk) in EXAMPLE_SECRET_KEYS.iter().zip(EXAMPLE_PUBLIC_KEYS) {
+            let secret = SecretKey::from_hex(sk).unwrap();
+            assert_eq!(secret.public().to_hex(), *pk);
+            assert!(secret.check().is_err());
+        }
+        assert!(SecretKey::from_bytes([0; 32]).check().is_err());
+        assert!(s.check().is_err(), "one repeated byte");
+        let mut fine = [7u8; 32];
+        fine[9] = 8;
+        SecretKey::from_bytes(fine).check().unwrap();
         assert!(PublicKey::from_bytes([0; 32]).check().is_err());
         let mut one = [0u8; 32];
         one[0] = 1; // the point of order 4 with u = 1

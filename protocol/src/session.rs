@@ -40,10 +40,11 @@ use crate::noise::{
     Completed, Initiator, NoiseError, PublicKey, Responder, SecretKey, TransportKeys,
 };
 
-/// Receives each new session's transport keys on the box side: the simulator's key log (like
-/// TLS's SSLKEYLOGFILE) so its wire tap can read sealed frames. Never set on a real box.
+/// Receives each new session's Hello and transport keys on the box side: the simulator's key
+/// log (like TLS's SSLKEYLOGFILE) so its wire tap can read sealed frames and record the Hello
+/// that travels encrypted. Never set on a real box (no CLI or config path sets it).
 #[derive(Clone)]
-pub struct KeyLog(pub Arc<dyn Fn(DeviceId, &TransportKeys) + Send + Sync>);
+pub struct KeyLog(pub Arc<dyn Fn(&Hello, &TransportKeys) + Send + Sync>);
 
 impl std::fmt::Debug for KeyLog {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -56,7 +57,36 @@ use crate::time::SharedClock;
 pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Handshake inits one `host_handshake` answers before it gives up.
-const MAX_INITS: u32 = 4;
+const MAX_INITS: u32 = 16;
+
+/// Handshakes kept pending at once (the newest): an injected init does not push out the
+/// genuine one, whose finish is tried against each.
+const MAX_PENDING: usize = 4;
+
+/// Tries `finish` against every pending responder; the one it completes is removed.
+fn finish_any(
+    pending: &mut VecDeque<Responder>,
+    finish: &[u8],
+) -> Option<Result<Completed, NoiseError>> {
+    let mut last = None;
+    for i in 0..pending.len() {
+        match pending[i].finish(finish) {
+            Ok(done) => {
+                pending.remove(i);
+                return Some(Ok(done));
+            }
+            Err(e) => last = Some(Err(e)),
+        }
+    }
+    last
+}
+
+fn push_pending(pending: &mut VecDeque<Responder>, responder: Responder) {
+    if pending.len() == MAX_PENDING {
+        pending.pop_front();
+    }
+    pending.push_back(responder);
+}
 
 /// Bytes read from the link per call.
 const READ_CHUNK: usize = 2048;
@@ -545,9 +575,12 @@ pub async fn edge_handshake_logged(
     key_log: Option<&KeyLog>,
 ) -> Result<EdgeSession, SessionError> {
     let peer = link.peer().to_string();
-    tokio::time::timeout(timeout, edge_handshake_inner(link, keys, hello, clock, key_log))
-        .await
-        .unwrap_or(Err(SessionError::Timeout { peer, timeout }))
+    tokio::time::timeout(
+        timeout,
+        edge_handshake_inner(link, keys, hello, clock, key_log),
+    )
+    .await
+    .unwrap_or(Err(SessionError::Timeout { peer, timeout }))
 }
 
 async fn edge_handshake_inner(
@@ -562,7 +595,11 @@ async fn edge_handshake_inner(
     let counters = Arc::new(SessionCounters::default());
     let mut reader = FrameReader::new(rx, counters.clone());
     let (mut initiator, init) = Initiator::start(&keys.secret, &keys.host)?;
-    send_plain(&mut tx, &Message::HandshakeInit(NoiseMessage { noise: init })).await?;
+    send_plain(
+        &mut tx,
+        &Message::HandshakeInit(NoiseMessage { noise: init }),
+    )
+    .await?;
     loop {
         let payload = reader.next_payload().await?;
         let Some(response) = handshake_body(&payload, MessageKind::HandshakeResponse) else {
@@ -581,9 +618,13 @@ async fn edge_handshake_inner(
     Message::Hello(hello.clone()).encode_body(&mut hello_body)?;
     let (finish, session_keys) = initiator.finish(&hello_body)?;
     if let Some(log) = key_log {
-        (log.0)(device, &session_keys);
+        (log.0)(hello, &session_keys);
     }
-    send_plain(&mut tx, &Message::HandshakeFinish(NoiseMessage { noise: finish })).await?;
+    send_plain(
+        &mut tx,
+        &Message::HandshakeFinish(NoiseMessage { noise: finish }),
+    )
+    .await?;
     let mut opener = Opener::new(session_keys.host_to_edge, device);
     let welcome = loop {
         let payload = reader.next_payload().await?;
@@ -718,7 +759,7 @@ async fn host_handshake_inner(
     let (mut tx, rx) = link.split();
     let counters = Arc::new(SessionCounters::default());
     let mut reader = FrameReader::new(rx, counters.clone());
-    let mut pending: Option<Responder> = None;
+    let mut pending: VecDeque<Responder> = VecDeque::new();
     let mut inits = 0;
     let done = loop {
         let payload = reader.next_payload().await?;
@@ -728,15 +769,18 @@ async fn host_handshake_inner(
                 // Every init costs two X25519 operations: a peer that keeps sending them is
                 // not a box retrying.
                 return Err(SessionError::Unexpected {
-                    expected: "at most 4 handshake inits per connection",
+                    expected: "at most 16 handshake inits per connection",
                     got: MessageKind::HandshakeInit as u8,
                 });
             }
             match Responder::start(&keys.secret, &init) {
                 Ok((responder, response)) => {
-                    send_plain(&mut tx, &Message::HandshakeResponse(NoiseMessage { noise: response }))
-                        .await?;
-                    pending = Some(responder);
+                    send_plain(
+                        &mut tx,
+                        &Message::HandshakeResponse(NoiseMessage { noise: response }),
+                    )
+                    .await?;
+                    push_pending(&mut pending, responder);
                 }
                 Err(e) => {
                     counters.bad_tags.fetch_add(1, Ordering::Relaxed);
@@ -745,19 +789,18 @@ async fn host_handshake_inner(
             }
             continue;
         }
-        let Some(responder) = pending.as_mut() else {
-            counters.other_rejected.fetch_add(1, Ordering::Relaxed);
-            continue;
-        };
         let Some(finish) = handshake_body(&payload, MessageKind::HandshakeFinish) else {
             counters.other_rejected.fetch_add(1, Ordering::Relaxed);
             continue;
         };
-        match responder.finish(&finish) {
-            Ok(done) => break done,
-            Err(e) => {
+        match finish_any(&mut pending, &finish) {
+            Some(Ok(done)) => break done,
+            Some(Err(e)) => {
                 counters.bad_tags.fetch_add(1, Ordering::Relaxed);
                 tracing::debug!(error = %e, "a handshake finish that does not verify: skipped");
+            }
+            None => {
+                counters.other_rejected.fetch_add(1, Ordering::Relaxed);
             }
         }
     };
@@ -799,7 +842,7 @@ async fn host_handshake_inner(
 /// switched to the new keys (and possibly another device) in place.
 #[derive(Debug, Default)]
 pub struct Renewal {
-    pending: Option<Responder>,
+    pending: VecDeque<Responder>,
 }
 
 /// A completed renewal: the session now belongs to this Hello's device and key.
@@ -831,17 +874,17 @@ impl Renewal {
                 &Message::HandshakeResponse(NoiseMessage { noise: response }),
             )
             .await?;
-            self.pending = Some(responder);
+            push_pending(&mut self.pending, responder);
             return Ok(None);
         }
         let Some(finish) = handshake_body(payload, MessageKind::HandshakeFinish) else {
             return Ok(None);
         };
-        let Some(responder) = self.pending.as_mut() else {
-            return Ok(None);
+        let done = match finish_any(&mut self.pending, &finish) {
+            None => return Ok(None),
+            Some(r) => r?,
         };
-        let done = responder.finish(&finish)?;
-        self.pending = None;
+        self.pending.clear();
         let box_key = done.remote;
         let (hello, mut sealer, opener) = accept(done, &mut tx.link, keys, &tx.counters).await?;
         let device = hello.device;

@@ -65,9 +65,14 @@ async fn serial_session_survives_line_noise() {
     });
 
     let link = Link::open_serial(&slave_path, 115_200).unwrap();
-    let session = edge_handshake(link, &common::box_keys(3, 1), &common::hello(3), &common::clock())
-        .await
-        .unwrap();
+    let session = edge_handshake(
+        link,
+        &common::box_keys(3, 1),
+        &common::hello(3),
+        &common::clock(),
+    )
+    .await
+    .unwrap();
     assert_eq!(session.last_acked_seq, Some(0));
     let (mut tx, mut rx) = (session.tx, session.rx);
     let mut noise_writer = File::from(slave);
@@ -116,13 +121,15 @@ async fn serial_wrong_key_is_refused() {
             .map(|_| ())
     });
     let link = Link::open_serial(&slave_path, 115_200).unwrap();
-    let edge =
-        edge_handshake(link, &common::box_keys(4, 1), &common::hello(3), &common::clock()).await;
+    let edge = edge_handshake(
+        link,
+        &common::box_keys(4, 1),
+        &common::hello(3),
+        &common::clock(),
+    )
+    .await;
     drop(_master_alive);
-    assert!(
-        matches!(edge, Err(SessionError::Denied { .. })),
-        "{edge:?}"
-    );
+    assert!(matches!(edge, Err(SessionError::Denied { .. })), "{edge:?}");
     assert!(matches!(
         host.await.unwrap(),
         Err(SessionError::NotEnrolled { claimed: 3, .. })
@@ -155,7 +162,14 @@ async fn box_restart_on_the_same_serial_line_is_rehandshaked() {
                 Err(SessionError::Handshake { payload, .. }) => {
                     let last = seqs_last(&seqs);
                     match renewal
-                        .feed(&payload, &mut tx, &mut rx, &keys, |_| last, &common::clock())
+                        .feed(
+                            &payload,
+                            &mut tx,
+                            &mut rx,
+                            &keys,
+                            |_| last,
+                            &common::clock(),
+                        )
                         .await
                     {
                         Ok(Some(renewed)) => {
@@ -177,9 +191,14 @@ async fn box_restart_on_the_same_serial_line_is_rehandshaked() {
 
     // First life of the box.
     let link = Link::open_serial(&slave_path, 115_200).unwrap();
-    let session = edge_handshake(link, &common::box_keys(3, 1), &common::hello(3), &common::clock())
-        .await
-        .unwrap();
+    let session = edge_handshake(
+        link,
+        &common::box_keys(3, 1),
+        &common::hello(3),
+        &common::clock(),
+    )
+    .await
+    .unwrap();
     let mut tx = session.tx;
     tx.send(&Message::FrameReport(common::report(1, 2, 0)))
         .await

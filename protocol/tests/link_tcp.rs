@@ -52,9 +52,14 @@ async fn handshake_then_reports_and_acks_flow() {
         (seqs, session.rx.stats())
     });
     let link = Link::connect_tcp(addr).await.unwrap();
-    let session = edge_handshake(link, &common::box_keys(7, 1), &common::hello(7), &common::clock())
-        .await
-        .unwrap();
+    let session = edge_handshake(
+        link,
+        &common::box_keys(7, 1),
+        &common::hello(7),
+        &common::clock(),
+    )
+    .await
+    .unwrap();
     assert_eq!(session.last_acked_seq, Some(70));
     let (mut tx, mut rx) = (session.tx, session.rx);
     for seq in 71..171 {
@@ -111,8 +116,13 @@ async fn wrong_key_is_refused_on_both_sides() {
     });
     let link = Link::connect_tcp(addr).await.unwrap();
     // Box 99's own (valid, unenrolled) key, claiming to be box 7.
-    let edge =
-        edge_handshake(link, &common::box_keys(99, 1), &common::hello(7), &common::clock()).await;
+    let edge = edge_handshake(
+        link,
+        &common::box_keys(99, 1),
+        &common::hello(7),
+        &common::clock(),
+    )
+    .await;
     match edge {
         Err(SessionError::Denied { reason }) => {
             assert_eq!(reason, protocol::session::DENIED_REASON)
@@ -278,9 +288,14 @@ async fn replayed_tampered_and_injected_frames_are_rejected() {
     });
 
     let link = Link::connect_tcp(proxy_addr).await.unwrap();
-    let session = edge_handshake(link, &common::box_keys(7, 1), &common::hello(7), &common::clock())
-        .await
-        .unwrap();
+    let session = edge_handshake(
+        link,
+        &common::box_keys(7, 1),
+        &common::hello(7),
+        &common::clock(),
+    )
+    .await
+    .unwrap();
     let mut tx = session.tx;
     for seq in 1..=5 {
         tx.send(&Message::FrameReport(common::report(seq, 3, 1)))
@@ -353,12 +368,11 @@ async fn recording_proxy(
 }
 
 /// A host that serves one session, collecting report seqs until Bye or the link ends.
-fn serving_host(
-    listener: LinkListener,
-) -> tokio::task::JoinHandle<Result<Vec<u64>, SessionError>> {
+fn serving_host(listener: LinkListener) -> tokio::task::JoinHandle<Result<Vec<u64>, SessionError>> {
     tokio::spawn(async move {
         let link = listener.accept().await?;
-        let (_, mut session) = host_handshake(link, &keystore(), |_| None, &common::clock()).await?;
+        let (_, mut session) =
+            host_handshake(link, &keystore(), |_| None, &common::clock()).await?;
         let mut seqs = Vec::new();
         loop {
             match session.rx.recv().await {
@@ -405,7 +419,10 @@ async fn a_passive_capture_holds_none_of_the_plaintext() {
     assert!(contains(&plain, &detection));
     // ...and nowhere in what crossed the wire.
     for bytes in [&up, &down] {
-        assert!(!contains(bytes, &detection), "a detection's bytes in the capture");
+        assert!(
+            !contains(bytes, &detection),
+            "a detection's bytes in the capture"
+        );
         assert!(!contains(bytes, b"distinctive-class-name"));
         assert!(!contains(bytes, b"edge 0.1.0"));
     }
@@ -546,7 +563,14 @@ async fn unsealed_frames_injected_mid_session_change_nothing() {
                     handshakes += 1;
                     // A forged init is answered beside the session; it completes nothing.
                     let r = renewal
-                        .feed(&payload, &mut tx, &mut rx, &keystore(), |_| None, &common::clock())
+                        .feed(
+                            &payload,
+                            &mut tx,
+                            &mut rx,
+                            &keystore(),
+                            |_| None,
+                            &common::clock(),
+                        )
                         .await;
                     assert!(!matches!(r, Ok(Some(_))), "{r:?}");
                 }
@@ -604,6 +628,84 @@ async fn unsealed_frames_injected_mid_session_change_nothing() {
     tx.close("done").await.unwrap();
     let (seqs, handshakes, stats) = host.await.unwrap();
     assert_eq!(seqs, vec![1, 2], "the session went on");
-    assert_eq!(handshakes, 2, "the forged init and finish reached the renewal");
+    assert_eq!(
+        handshakes, 2,
+        "the forged init and finish reached the renewal"
+    );
     assert!(stats.other_rejected >= 1, "{stats:?}");
+}
+
+#[tokio::test]
+async fn an_injected_init_does_not_abort_the_handshake_in_progress() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = LinkListener::bind("127.0.0.1:0").await.unwrap();
+    let host_addr = listener.local_addr().unwrap();
+    let host = serving_host(listener);
+    let proxy = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let proxy_addr = proxy.local_addr().unwrap();
+    let mitm = tokio::spawn(async move {
+        let (mut from_edge, _) = proxy.accept().await.unwrap();
+        let to_host = tokio::net::TcpStream::connect(host_addr).await.unwrap();
+        let (mut host_r, mut host_w) = to_host.into_split();
+        let (mut edge_r, mut edge_w) = from_edge.split();
+        let back = async {
+            let mut buf = [0u8; 4096];
+            loop {
+                let n = host_r.read(&mut buf).await.unwrap_or(0);
+                if n == 0 || edge_w.write_all(&buf[..n]).await.is_err() {
+                    break;
+                }
+            }
+        };
+        let forth = async {
+            let mut dec = FrameDecoder::new();
+            let mut first = true;
+            let mut buf = [0u8; 4096];
+            loop {
+                let n = edge_r.read(&mut buf).await.unwrap_or(0);
+                if n == 0 {
+                    break;
+                }
+                for payload in dec.push_collect(&buf[..n]) {
+                    let mut wire = Vec::new();
+                    protocol::framing::encode_frame(&payload, &mut wire).unwrap();
+                    host_w.write_all(&wire).await.unwrap();
+                    if std::mem::take(&mut first) {
+                        // A valid init of the attacker's own, right behind the box's.
+                        let (_i, init) = protocol::noise::Initiator::start(
+                            &common::secret(0x66),
+                            &common::secret(1).public(),
+                        )
+                        .unwrap();
+                        let forged = protocol::envelope::encode_plain(
+                            &Message::HandshakeInit(NoiseMessage { noise: init }),
+                            0,
+                            0,
+                        )
+                        .unwrap();
+                        let mut bad = Vec::new();
+                        protocol::framing::encode_frame(&forged, &mut bad).unwrap();
+                        host_w.write_all(&bad).await.unwrap();
+                    }
+                }
+            }
+            let _ = host_w.shutdown().await;
+        };
+        tokio::join!(back, forth);
+    });
+    let session = edge_handshake(
+        Link::connect_tcp(proxy_addr).await.unwrap(),
+        &common::box_keys(7, 1),
+        &common::hello(7),
+        &common::clock(),
+    )
+    .await
+    .expect("the genuine handshake completes");
+    let mut tx = session.tx;
+    tx.send(&Message::FrameReport(common::report(1, 1, 0)))
+        .await
+        .unwrap();
+    tx.close("done").await.unwrap();
+    assert_eq!(host.await.unwrap().unwrap(), vec![1]);
+    mitm.await.unwrap();
 }

@@ -98,6 +98,20 @@ pub struct EdgeSettings {
     /// Tiled inference (`[devices.edge.tiling]`); `None` (the default) runs the detector
     /// once on the whole frame.
     pub tiling: Option<TilingSettings>,
+    /// Privacy masks (`[devices.edge.privacy]`): areas blanked on the box in every frame
+    /// before any processing or recording.
+    pub privacy: PrivacySettings,
+}
+
+/// `[devices.edge.privacy]`: polygons per camera, corners `[x, y]` in pixels of the raw
+/// (distorted) image as the camera delivers it, e.g. `rgb = [[[0, 0], [400, 0], [400, 300]]]`.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PrivacySettings {
+    /// Polygons blanked in every RGB frame.
+    pub rgb: Vec<Vec<[f64; 2]>>,
+    /// Polygons blanked in every IR frame.
+    pub ir: Vec<Vec<[f64; 2]>>,
 }
 
 impl<'de> Deserialize<'de> for EdgeSettings {
@@ -115,6 +129,20 @@ impl EdgeSettings {
 
     /// The checks that involve more than one field; the message names the field.
     fn check(&self) -> Result<(), String> {
+        for (camera, polygons) in [("rgb", &self.privacy.rgb), ("ir", &self.privacy.ir)] {
+            for (i, p) in polygons.iter().enumerate() {
+                if p.len() < 3 {
+                    return Err(format!(
+                        "privacy.{camera}[{i}]: a polygon needs at least three corners"
+                    ));
+                }
+                if p.iter().flatten().any(|v| !v.is_finite()) {
+                    return Err(format!(
+                        "privacy.{camera}[{i}]: corners must be finite pixels"
+                    ));
+                }
+            }
+        }
         if self.classes.len() > Self::MAX_CLASSES {
             return Err(format!(
                 "classes: {} names, at most {} fit the wire format",
@@ -399,6 +427,7 @@ impl Default for EdgeSettings {
             stall_timeout_ms: 3000,
             max_backoff_ms: 10_000,
             tiling: None,
+            privacy: PrivacySettings::default(),
         }
     }
 }

@@ -106,28 +106,42 @@ fn invalid(path: &Path, field: impl Into<String>, message: impl Into<String>) ->
 
 fn public(path: &Path, field: &str, hex: &str) -> Result<PublicKey, SiteError> {
     let key = PublicKey::from_hex(hex).map_err(|e| invalid(path, field, e.to_string()))?;
-    key.check().map_err(|e| invalid(path, field, e.to_string()))?;
+    key.check()
+        .map_err(|e| invalid(path, field, e.to_string()))?;
     Ok(key)
 }
 
 fn secret(path: &Path, field: &str, hex: &str) -> Result<SecretKey, SiteError> {
     let key = SecretKey::from_hex(hex).map_err(|e| invalid(path, field, e.to_string()))?;
+    key.check()
+        .map_err(|e| invalid(path, field, e.to_string()))?;
     key.public()
         .check()
         .map_err(|e| invalid(path, field, e.to_string()))?;
     Ok(key)
 }
 
-/// Refuses a secret file that others can read (like ssh does).
-fn check_private(path: &Path) -> Result<(), SiteError> {
+/// Reads a secret file: opened once without following a symlink, its mode checked on the
+/// open file (no window between check and read), refused when group or others may read it
+/// (like ssh does).
+fn read_private(path: &Path) -> Result<String, SiteError> {
+    use std::io::Read;
+    let read_err = |source| SiteError::Read {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut options = std::fs::OpenOptions::new();
+    options.read(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        options.custom_flags(libc::O_NOFOLLOW);
+    }
+    let mut file = options.open(path).map_err(read_err)?;
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
-        let meta = std::fs::metadata(path).map_err(|source| SiteError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let mode = meta.permissions().mode() & 0o777;
+        let mode = file.metadata().map_err(read_err)?.permissions().mode() & 0o777;
         if mode & 0o077 != 0 {
             return Err(invalid(
                 path,
@@ -136,25 +150,66 @@ fn check_private(path: &Path) -> Result<(), SiteError> {
             ));
         }
     }
+    let mut text = String::new();
+    file.read_to_string(&mut text).map_err(read_err)?;
+    Ok(text)
+}
+
+/// A fresh temporary file next to `path` (random name, created new: never an existing file
+/// or a planted symlink), mode `mode`.
+fn create_temp(path: &Path, mode: u32) -> std::io::Result<(PathBuf, std::fs::File)> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("key");
+    for _ in 0..16 {
+        let tag: u64 = rand::random();
+        let tmp = dir.join(format!(".{name}.{tag:016x}.tmp"));
+        let mut options = std::fs::OpenOptions::new();
+        options.write(true).create_new(true);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::OpenOptionsExt;
+            options.mode(mode);
+        }
+        #[cfg(not(unix))]
+        let _ = mode;
+        match options.open(&tmp) {
+            Ok(f) => return Ok((tmp, f)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(e),
+        }
+    }
+    Err(std::io::Error::other("no free temporary file name"))
+}
+
+/// Writes `text` to `path` atomically with mode `mode`: a fresh temporary file, fsync,
+/// rename, fsync of the folder, so a crash never leaves half a file and nobody else ever
+/// holds the bytes.
+fn write_atomic(path: &Path, text: &str, mode: u32) -> std::io::Result<()> {
+    use std::io::Write;
+    let (tmp, mut f) = create_temp(path, mode)?;
+    let result = f
+        .write_all(text.as_bytes())
+        .and_then(|()| f.sync_all())
+        .and_then(|()| std::fs::rename(&tmp, path));
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result?;
+    if let Some(dir) = path.parent() {
+        if let Ok(d) = std::fs::File::open(if dir.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            dir
+        }) {
+            let _ = d.sync_all();
+        }
+    }
     Ok(())
 }
 
-/// Writes `text` to `path` with mode 0600 (created or truncated), via a temporary file and a
-/// rename so a crash never leaves half a key.
+/// Writes a secret `text` to `path` with mode 0600 (see `write_atomic`).
 pub fn write_private(path: &Path, text: &str) -> std::io::Result<()> {
-    use std::io::Write;
-    let tmp = path.with_extension("tmp");
-    let mut options = std::fs::OpenOptions::new();
-    options.write(true).create(true).truncate(true);
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::OpenOptionsExt;
-        options.mode(0o600);
-    }
-    let mut f = options.open(&tmp)?;
-    f.write_all(text.as_bytes())?;
-    f.sync_all()?;
-    std::fs::rename(&tmp, path)
+    write_atomic(path, text, 0o600)
 }
 
 impl Registry {
@@ -176,7 +231,10 @@ impl Registry {
                 return Err(invalid(
                     path,
                     format!("{field}.device"),
-                    format!("device {} is enrolled twice (also boxes[{first}])", b.device),
+                    format!(
+                        "device {} is enrolled twice (also boxes[{first}])",
+                        b.device
+                    ),
                 ));
             }
             let public_key = public(path, &format!("{field}.public_key"), &b.public_key)?;
@@ -185,7 +243,10 @@ impl Registry {
                 .as_deref()
                 .map(|k| public(path, &format!("{field}.previous_key"), k))
                 .transpose()?;
-            for (name, key) in [("public_key", Some(public_key)), ("previous_key", previous_key)] {
+            for (name, key) in [
+                ("public_key", Some(public_key)),
+                ("previous_key", previous_key),
+            ] {
                 let Some(key) = key else { continue };
                 let here = format!("{field}.{name}");
                 if let Some(other) = seen_keys.insert(key, here.clone()) {
@@ -259,12 +320,10 @@ impl Registry {
         out
     }
 
-    /// Writes the registry atomically (temporary file and rename: the host polling it never
-    /// reads half a file).
+    /// Writes the registry atomically, mode 0640 (a fresh temporary file, fsync, rename:
+    /// the host polling it never reads half a file, a crash never leaves an empty one).
     pub fn save(&self, path: &Path) -> std::io::Result<()> {
-        let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, self.to_toml())?;
-        std::fs::rename(&tmp, path)
+        write_atomic(path, &self.to_toml(), 0o640)
     }
 }
 
@@ -284,8 +343,7 @@ struct RawHostKey {
 impl HostKeyFile {
     /// Reads a host key file (must be mode 0600).
     pub fn load(path: &Path) -> Result<Self, SiteError> {
-        check_private(path)?;
-        let raw: RawHostKey = parse_toml(&read(path)?, path)?;
+        let raw: RawHostKey = parse_toml(&read_private(path)?, path)?;
         Ok(Self {
             secret: secret(path, "secret_key", &raw.secret_key)?,
         })
@@ -323,8 +381,7 @@ struct RawBoxKey {
 impl BoxKeyFile {
     /// Reads a box key file (must be mode 0600).
     pub fn load(path: &Path) -> Result<Self, SiteError> {
-        check_private(path)?;
-        let raw: RawBoxKey = parse_toml(&read(path)?, path)?;
+        let raw: RawBoxKey = parse_toml(&read_private(path)?, path)?;
         let secret = secret(path, "secret_key", &raw.secret_key)?;
         let host_public_key = public(path, "host_public_key", &raw.host_public_key)?;
         if host_public_key == secret.public() {
@@ -484,7 +541,10 @@ mod tests {
         let e = Registry::from_str(&dup, Path::new("reg.toml")).unwrap_err();
         assert_eq!(e.field(), Some("boxes[1].public_key"), "{e}");
         assert!(e.to_string().contains("reg.toml"), "{e}");
-        let zero = format!("[[boxes]]\ndevice = 1\npublic_key = \"{}\"\n", "0".repeat(64));
+        let zero = format!(
+            "[[boxes]]\ndevice = 1\npublic_key = \"{}\"\n",
+            "0".repeat(64)
+        );
         let e = Registry::from_str(&zero, Path::new("reg.toml")).unwrap_err();
         assert!(e.to_string().contains("all zero"), "{e}");
         let example = format!(
@@ -505,9 +565,11 @@ mod tests {
     fn key_files_are_private_and_round_trip() {
         let dir = std::env::temp_dir().join(format!("site-keys-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
+        let mut b = [4u8; 32];
+        b[0] = 5;
         let file = BoxKeyFile {
             device: 4,
-            secret: SecretKey::from_bytes([4; 32]),
+            secret: SecretKey::from_bytes(b),
             host_public_key: key(1),
         };
         let path = dir.join("box.key");
@@ -523,8 +585,26 @@ mod tests {
             assert!(e.to_string().contains("chmod 600"), "{e}");
         }
         let host = HostKeyFile {
-            secret: SecretKey::from_bytes([1; 32]),
+            secret: derived_host_secret(3),
         };
+        // A secret anyone could guess is refused with the field.
+        let weak = HostKeyFile {
+            secret: SecretKey::from_bytes([0; 32]),
+        };
+        let wp = dir.join("weak.key");
+        write_private(&wp, &weak.to_toml()).unwrap();
+        let e = HostKeyFile::load(&wp).unwrap_err();
+        assert_eq!(e.field(), Some("secret_key"), "{e}");
+        // A symlink to a key file is not followed.
+        #[cfg(unix)]
+        {
+            let link = dir.join("link.key");
+            std::os::unix::fs::symlink(&wp, &link).unwrap();
+            assert!(matches!(
+                HostKeyFile::load(&link),
+                Err(SiteError::Read { .. })
+            ));
+        }
         let hp = dir.join("host.key");
         write_private(&hp, &host.to_toml()).unwrap();
         assert_eq!(HostKeyFile::load(&hp).unwrap().secret, host.secret);

@@ -364,9 +364,8 @@ pub fn box_part(site: &SiteConfig, device: protocol::DeviceId) -> Result<String,
         .get("devices")
         .and_then(|d| d.as_array())
         .and_then(|a| {
-            a.iter().find(|d| {
-                d.get("id").and_then(|v| v.as_integer()) == Some(i64::from(device))
-            })
+            a.iter()
+                .find(|d| d.get("id").and_then(|v| v.as_integer()) == Some(i64::from(device)))
         })
         .and_then(|d| d.as_table())
         .cloned()

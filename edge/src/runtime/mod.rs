@@ -227,6 +227,28 @@ pub struct RuntimeOptions {
     pub key_file: Option<PathBuf>,
     /// The simulator's key log (its wire tap reads sealed frames); never set by `edge run`.
     pub key_log: Option<protocol::session::KeyLog>,
+    /// Privacy masks, applied to every frame as it leaves its source (before the queue and
+    /// anything else); a frame the mask cannot be applied to is dropped, never passed on.
+    pub privacy: PrivacyMasks,
+}
+
+/// The privacy mask of each camera (`None`: nothing masked).
+#[derive(Debug, Clone, Default)]
+pub struct PrivacyMasks {
+    /// The RGB camera's mask.
+    pub rgb: Option<crate::privacy::PrivacyMask>,
+    /// The IR camera's mask.
+    pub ir: Option<crate::privacy::PrivacyMask>,
+}
+
+impl PrivacyMasks {
+    /// The mask of `camera`.
+    pub fn of(&self, camera: CameraKind) -> Option<&crate::privacy::PrivacyMask> {
+        match camera {
+            CameraKind::Rgb => self.rgb.as_ref(),
+            CameraKind::Ir => self.ir.as_ref(),
+        }
+    }
 }
 
 /// A callback for every report made (see [`RuntimeOptions::on_made`]).
@@ -255,6 +277,7 @@ impl Default for RuntimeOptions {
             on_made: None,
             key_file: None,
             key_log: None,
+            privacy: PrivacyMasks::default(),
         }
     }
 }
@@ -347,6 +370,8 @@ struct SourceMonitor {
     source_stats: SourceStats,
     /// Errors the runtime saw from `next_frame`/`reopen`.
     runtime_failures: u64,
+    /// Frames dropped because the privacy mask could not be applied (counted as dropped).
+    privacy_dropped: u64,
     /// Backing off after an error.
     failing: bool,
     ended: bool,
@@ -466,7 +491,7 @@ impl Shared {
                     state,
                     fps_centi: fps,
                     frames_total: m.source_stats.frames,
-                    frames_dropped: m.source_stats.dropped,
+                    frames_dropped: m.source_stats.dropped + m.privacy_dropped,
                     failures: m.source_stats.failures + m.runtime_failures,
                 });
             }
@@ -563,6 +588,7 @@ pub async fn run_box(
                     name: s.name(),
                     source_stats: s.stats(),
                     runtime_failures: 0,
+                    privacy_dropped: 0,
                     failing: false,
                     ended: false,
                     last_frame_at: None,
@@ -726,8 +752,16 @@ fn capture_loop(shared: &Shared, index: usize, mut source: Box<dyn FrameSource>)
             }
         }
         match result {
-            Ok(Some(frame)) => {
+            Ok(Some(mut frame)) => {
                 backoff = shared.options.min_backoff;
+                if let Some(mask) = shared.options.privacy.of(camera) {
+                    if let Err(e) = mask.apply(&mut frame.data) {
+                        // Never pass on a frame whose private area could not be blanked.
+                        tracing::warn!(device = shared.device, source = %name, error = %e, "privacy mask not applicable: frame dropped");
+                        lock(&shared.sources[index]).privacy_dropped += 1;
+                        continue;
+                    }
+                }
                 // Capture never blocks: a full queue drops its oldest frame of this camera.
                 shared.queue.push_replacing(frame, |f| f.camera == camera);
             }

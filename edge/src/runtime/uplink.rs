@@ -84,7 +84,9 @@ pub(super) async fn run(
                     file_device = file.device,
                     "the key file is for another device; keeping the key in use"
                 ),
-                Err(e) => tracing::error!(device = shared.device, error = %e, "key file does not load; keeping the key in use"),
+                Err(e) => {
+                    tracing::error!(device = shared.device, error = %e, "key file does not load; keeping the key in use")
+                }
             }
         }
         let mut session = Box::pin(session(
@@ -186,7 +188,7 @@ async fn session(
         shared.options.key_log.as_ref(),
     )
     .await
-        .map_err(|e| (e.into(), false))?;
+    .map_err(|e| (e.into(), false))?;
     shared.connects.fetch_add(1, Ordering::Relaxed);
     let resume_after = session.last_acked_seq.unwrap_or(0);
     *lock(&shared.last_ack_times_us) = Some((session.host_time_us, session.welcome_received_us));

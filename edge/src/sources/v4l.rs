@@ -81,6 +81,8 @@ pub struct V4lSource {
     frame_index: u64,
     /// Driver sequence of the last delivered buffer (per worker).
     last_sequence: Option<u32>,
+    /// Buffers that did not decode (dropped, counted).
+    undecodable: u64,
     tracker: StatsTracker,
     /// Buffers dropped by abandoned workers' hand-overs.
     dropped_before: u64,
@@ -88,6 +90,36 @@ pub struct V4lSource {
 }
 
 impl V4lSource {
+    /// What a hand-over result other than a buffer means for the source.
+    fn failed(
+        &mut self,
+        popped: Popped<Result<RawBuffer, SourceError>>,
+    ) -> Result<Option<Frame>, SourceError> {
+        match popped {
+            Popped::Item(Ok(_)) => unreachable!("handled by next_frame"),
+            Popped::Item(Err(e)) => {
+                self.abandon_worker();
+                Err(e)
+            }
+            Popped::Timeout => {
+                // Hung: abandon the worker (it may never return) and reopen next time.
+                self.abandon_worker();
+                self.tracker.on_failure();
+                Err(SourceError::Timeout {
+                    device: self.label.clone(),
+                    waited_ms: self.options.watchdog.as_millis() as u64,
+                })
+            }
+            Popped::Closed => {
+                self.abandon_worker();
+                Err(SourceError::Device {
+                    device: self.label.clone(),
+                    reason: "capture thread ended".into(),
+                })
+            }
+        }
+    }
+
     /// Prepares the source; the device is opened by the first `next_frame` (so a camera
     /// that is missing at start-up is retried like one that fails later).
     pub fn open(
@@ -103,6 +135,7 @@ impl V4lSource {
             worker: None,
             frame_index: 0,
             last_sequence: None,
+            undecodable: 0,
             tracker: StatsTracker::default(),
             dropped_before: 0,
             label,
@@ -234,8 +267,17 @@ fn capture_worker(
     let sample = || MonoToUtc::sample(&mut monotonic_now_us, &mut || clock.now_us());
     let mut to_utc = sample();
     let mut untimed = 0u64;
+    let mut errored = 0u64;
     while !abandon.load(Ordering::Relaxed) {
         match stream.next() {
+            Ok((_, meta)) if meta.flags.contains(v4l::buffer::Flags::ERROR) => {
+                // The driver says the buffer is damaged (an incomplete UVC frame): drop it,
+                // it is not a camera failure.
+                errored += 1;
+                if errored.is_power_of_two() {
+                    tracing::warn!(device = %device, buffers = errored, "buffers the driver flagged as damaged: dropped");
+                }
+            }
             Ok((bytes, meta)) => {
                 let now = monotonic_now_us();
                 if to_utc.stale(now) {
@@ -280,51 +322,40 @@ impl FrameSource for V4lSource {
         if self.worker.is_none() {
             self.spawn_worker()?;
         }
-        let Some(worker) = self.worker.as_ref() else {
-            return Ok(None);
-        };
-        match worker.handover.pop_timeout(self.options.watchdog) {
-            Popped::Item(Ok(raw)) => {
-                // Frames the driver itself dropped show as sequence gaps.
-                if let Some(last) = self.last_sequence {
-                    let gap = raw.sequence.wrapping_sub(last).saturating_sub(1);
-                    if gap > 0 && gap < 1 << 16 {
-                        self.tracker.on_dropped(u64::from(gap));
-                    }
+        loop {
+            let Some(worker) = self.worker.as_ref() else {
+                return Ok(None);
+            };
+            let raw = match worker.handover.pop_timeout(self.options.watchdog) {
+                Popped::Item(Ok(raw)) => raw,
+                other => return self.failed(other),
+            };
+            // Frames the driver itself dropped show as sequence gaps.
+            if let Some(last) = self.last_sequence {
+                let gap = raw.sequence.wrapping_sub(last).saturating_sub(1);
+                if gap > 0 && gap < 1 << 16 {
+                    self.tracker.on_dropped(u64::from(gap));
                 }
-                self.last_sequence = Some(raw.sequence);
-                // Decoded only now: a buffer dropped in the hand-over never was.
-                let data = decode_buffer(&raw.bytes, &raw.format, self.camera).map_err(|e| {
-                    SourceError::Decode {
-                        path: self.options.device.clone(),
-                        reason: e.to_string(),
+            }
+            self.last_sequence = Some(raw.sequence);
+            // Decoded only now: a buffer dropped in the hand-over never was. A buffer that
+            // does not decode (a corrupt MJPEG frame) is dropped and counted; the next one is
+            // taken at once (no back-off: the camera is fine).
+            let data = match decode_buffer(&raw.bytes, &raw.format, self.camera) {
+                Ok(data) => data,
+                Err(e) => {
+                    self.tracker.on_dropped(1);
+                    self.undecodable += 1;
+                    if self.undecodable.is_power_of_two() {
+                        tracing::warn!(device = %self.label, buffers = self.undecodable, error = %e, "buffers that do not decode: dropped");
                     }
-                })?;
-                let frame = Frame::new(self.camera, raw.capture_time_us, self.frame_index, data);
-                self.tracker.on_frame(self.frame_index);
-                self.frame_index += 1;
-                Ok(Some(frame))
-            }
-            Popped::Item(Err(e)) => {
-                self.abandon_worker();
-                Err(e)
-            }
-            Popped::Timeout => {
-                // Hung: abandon the worker (it may never return) and reopen next time.
-                self.abandon_worker();
-                self.tracker.on_failure();
-                Err(SourceError::Timeout {
-                    device: self.label.clone(),
-                    waited_ms: self.options.watchdog.as_millis() as u64,
-                })
-            }
-            Popped::Closed => {
-                self.abandon_worker();
-                Err(SourceError::Device {
-                    device: self.label.clone(),
-                    reason: "capture thread ended".into(),
-                })
-            }
+                    continue;
+                }
+            };
+            let frame = Frame::new(self.camera, raw.capture_time_us, self.frame_index, data);
+            self.tracker.on_frame(self.frame_index);
+            self.frame_index += 1;
+            return Ok(Some(frame));
         }
     }
 

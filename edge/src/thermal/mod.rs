@@ -84,23 +84,32 @@ pub const PLAUSIBLE_MIN_C: f32 = -100.0;
 /// The highest median temperature a frame can have, °C (above any uncooled core's high range).
 pub const PLAUSIBLE_MAX_C: f32 = 2000.0;
 
-/// An error unless `t` can be a scene's temperatures: every value finite, the median within
-/// [`PLAUSIBLE_MIN_C`]..=[`PLAUSIBLE_MAX_C`] (a median, so dead pixels do not fail a frame).
+/// Share of pixels that may be non-finite (dead pixels: a Planck conversion of a raw 0 is
+/// NaN) before a frame is refused; the heat stage skips them.
+pub const MAX_NON_FINITE_SHARE: f64 = 0.01;
+
+/// An error unless `t` can be a scene's temperatures: at most [`MAX_NON_FINITE_SHARE`] of the
+/// values non-finite, the median of the finite ones within [`PLAUSIBLE_MIN_C`]..=
+/// [`PLAUSIBLE_MAX_C`] (a median, so dead pixels do not fail a frame).
 pub fn check_celsius(t: &ThermalImage, semantics: &str) -> Result<(), ThermalError> {
     if t.celsius.is_empty() {
         return Ok(());
     }
-    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
-    let mut finite = true;
-    for &c in &t.celsius {
-        finite &= c.is_finite();
-        lo = lo.min(c);
-        hi = hi.max(c);
-    }
-    let mut sorted = t.celsius.clone();
+    let mut sorted: Vec<f32> = t
+        .celsius
+        .iter()
+        .copied()
+        .filter(|c| c.is_finite())
+        .collect();
+    let non_finite = t.celsius.len() - sorted.len();
     sorted.sort_by(f32::total_cmp);
-    let median = sorted[sorted.len() / 2];
-    if !finite || !(PLAUSIBLE_MIN_C..=PLAUSIBLE_MAX_C).contains(&median) {
+    let (lo, hi) = (
+        sorted.first().copied().unwrap_or(f32::NAN),
+        sorted.last().copied().unwrap_or(f32::NAN),
+    );
+    let median = sorted.get(sorted.len() / 2).copied().unwrap_or(f32::NAN);
+    let too_many = non_finite as f64 > MAX_NON_FINITE_SHARE * t.celsius.len() as f64;
+    if too_many || !(PLAUSIBLE_MIN_C..=PLAUSIBLE_MAX_C).contains(&median) {
         return Err(ThermalError::NotTemperatures {
             semantics: semantics.to_string(),
             median_c: median,
@@ -259,6 +268,28 @@ pub fn decode_ir_bytes(bytes: &[u8], y16: Option<&Y16Semantics>) -> Result<IrFie
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_few_dead_pixels_do_not_fail_a_frame_many_do() {
+        let mut celsius = vec![21.5f32; 1000];
+        celsius[3] = f32::NAN;
+        celsius[4] = f32::INFINITY;
+        let t = ThermalImage {
+            width: 100,
+            height: 10,
+            celsius: celsius.clone(),
+        };
+        check_celsius(&t, "test").unwrap();
+        for c in celsius.iter_mut().take(20) {
+            *c = f32::NAN;
+        }
+        let t = ThermalImage {
+            width: 100,
+            height: 10,
+            celsius,
+        };
+        assert!(check_celsius(&t, "test").is_err());
+    }
 
     fn png16(values: &[u16], w: u32) -> Vec<u8> {
         let img = crate::frame::Gray16Image::from_raw(w, values.len() as u32 / w, values.to_vec())

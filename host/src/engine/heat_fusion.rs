@@ -109,17 +109,18 @@ impl Engine {
         let clusters = associate(&rays.heat, &self.params, &[]);
         self.recent_heat.clear();
         for c in &clusters {
-            let peak = c
-                .members
-                .iter()
-                .map(|&i| temps[i].0)
-                .fold(f64::MIN, f64::max);
-            let mean =
-                c.members.iter().map(|&i| temps[i].1).sum::<f64>() / c.members.len().max(1) as f64;
+            // Only cameras that give temperatures count (a palette camera's spot says "hot
+            // here", not how hot); a cluster seen by none of them has no temperature.
+            let known: Vec<(f64, f64)> = c.members.iter().filter_map(|&i| temps[i]).collect();
+            if known.is_empty() {
+                continue;
+            }
+            let peak = known.iter().map(|t| t.0).fold(f64::MIN, f64::max);
+            let mean = known.iter().map(|t| t.1).sum::<f64>() / known.len() as f64;
             let Some(fix) = fix_cluster(&rays.heat, c, &self.params) else {
                 // No 3D point (one view): the rays still tell a machine's engine is hot.
                 for &i in &c.members {
-                    if temps[i].0 >= ENGINE_MIN_C {
+                    if temps[i].is_some_and(|t| t.0 >= ENGINE_MIN_C) {
                         self.recent_heat.push((rays.heat[i].centre, None));
                     }
                 }

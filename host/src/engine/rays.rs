@@ -17,7 +17,7 @@ pub(super) struct SetRays {
     /// Heat-spot centroids.
     pub heat: Vec<Observation>,
     /// (peak °C, mean °C) per heat observation.
-    pub heat_temps: Vec<(f64, f64)>,
+    pub heat_temps: Vec<Option<(f64, f64)>>,
     /// Indices into `objects` seen by a moving camera (a report with `site_from_rig`), with
     /// the device.
     pub moving: Vec<(u16, usize)>,
@@ -129,8 +129,7 @@ impl Engine {
                     half_width_rad: 0.0,
                     score: 1.0,
                 });
-                out.heat_temps
-                    .push((h.peak_centi_c as f64 / 100.0, h.mean_centi_c as f64 / 100.0));
+                out.heat_temps.push(h.temperatures_c());
             }
         }
         out
