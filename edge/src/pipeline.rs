@@ -883,7 +883,8 @@ mod tests {
             if t.abs() < 327.0 {
                 prop_assert!((c as f32 / 100.0 - t).abs() <= 0.006);
             } else if t.abs() > 327.7 {
-                prop_assert!(c == i16::MAX || c == i16::MIN);
+                // The lowest value is the "no temperature" sentinel, never a reading.
+                prop_assert!(c == i16::MAX || c == i16::MIN + 1);
             }
         }
     }

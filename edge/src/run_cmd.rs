@@ -296,6 +296,24 @@ fn box_spec(
             device.id
         );
     }
+    // A camera asked for another size than its calibration would give reports in the wrong
+    // image: refused at start, not discovered frame by frame.
+    for (which, settings, cam) in [
+        ("rgb", &edge.rgb, &device.rgb.camera),
+        ("ir", &edge.ir, &device.ir.camera),
+    ] {
+        if let SourceSettings::V4l { width, height, .. } = settings {
+            if (*width, *height) != (cam.width, cam.height) {
+                bail!(
+                    "device {}: [devices.edge.{which}] asks the camera for {width}x{height} but \
+                     its calibration is {}x{}: calibrate at the capture size or fix width/height",
+                    device.id,
+                    cam.width,
+                    cam.height
+                );
+            }
+        }
+    }
     let mut pipeline = Pipeline::new(pipeline_config(edge));
     let mut rgb_calibration = device.rgb.to_calibration();
     let mut ir_calibration = device.ir.to_calibration();

@@ -1,7 +1,8 @@
 //! The IR file decoders on damaged real files (stable-toolchain companion of the libFuzzer
 //! target `fuzz/fuzz_targets/ir_decode.rs`): truncations and byte flips of the vendored FLIR
 //! JPEGs (big-endian FFF with PNG raw; little-endian FFF with raw words) and of the DJI R-JPEG
-//! segments never panic, and whatever decodes to °C has the image's size and no NaN.
+//! segments never panic, and whatever decodes to °C has the image's size and at most the
+//! allowed share of non-finite (dead) pixels.
 
 use std::path::Path;
 
@@ -19,7 +20,13 @@ fn check(bytes: &[u8]) {
         let (w, h) = field.dimensions();
         assert_eq!(field.values().len(), w as usize * h as usize);
         if let IrField::Celsius(t) = &field {
-            assert!(t.celsius.iter().all(|c| !c.is_nan()));
+            // Dead pixels may be non-finite, up to the share a frame is allowed.
+            let bad = t.celsius.iter().filter(|c| !c.is_finite()).count();
+            assert!(
+                bad as f64 <= edge::thermal::MAX_NON_FINITE_SHARE * t.celsius.len() as f64,
+                "{bad} non-finite of {}",
+                t.celsius.len()
+            );
         }
     }
 }

@@ -44,7 +44,10 @@ use crate::noise::{
 /// log (like TLS's SSLKEYLOGFILE) so its wire tap can read sealed frames and record the Hello
 /// that travels encrypted. Never set on a real box (no CLI or config path sets it).
 #[derive(Clone)]
-pub struct KeyLog(pub Arc<dyn Fn(&Hello, &TransportKeys) + Send + Sync>);
+pub struct KeyLog(pub Arc<KeyLogFn>);
+
+/// The callback inside a [`KeyLog`].
+pub type KeyLogFn = dyn Fn(&Hello, &TransportKeys) + Send + Sync;
 
 impl std::fmt::Debug for KeyLog {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {

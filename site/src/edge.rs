@@ -784,7 +784,6 @@ origin_lon_deg = 8.0
 [[devices]]
 id = 1
 name = "a"
-key_hex = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff"
 link = {{ tcp = "127.0.0.1:7700" }}
 
 [devices.rgb]

@@ -287,61 +287,6 @@ impl std::str::FromStr for SiteConfig {
     }
 }
 
-#[cfg(test)]
-mod design_section {
-    use super::*;
-
-    const BASE: &str = "[site]\nid = \"s\"\norigin_lat_deg = 48.0\norigin_lon_deg = 11.0\n";
-
-    #[test]
-    fn ifc_path_is_relative_to_the_site_file() {
-        // The design crate's fixture, seen from a site file in design/tests/.
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../design/tests");
-        let text = format!(
-            "{BASE}[design]\nifc = \"data/substation_ifc4_m.ifc\"\ncrs_origin = {{ easting_m = 500000.0, northing_m = 5400000.0 }}\n[[design.map]]\nitem = \"Concrete C30\"\nquantity = \"volume\"\n"
-        );
-        let site = SiteConfig::from_str(&text, dir.join("site.toml")).unwrap();
-        let d = site.design.unwrap();
-        let want = std::path::absolute(dir.join("data/substation_ifc4_m.ifc")).unwrap();
-        assert_eq!(d.ifc.as_deref(), Some(want.as_path()));
-        // A relative site folder (tests run in site/) gives the same absolute file.
-        let rel = SiteConfig::from_str_in(
-            &text,
-            Path::new("x/site.toml"),
-            Path::new("../design/tests"),
-        )
-        .unwrap();
-        assert_eq!(rel.design.unwrap().ifc, Some(want));
-        assert_eq!(d.map.len(), 1);
-        assert_eq!(d.crs_origin.unwrap().height_m, 0.0);
-    }
-
-    #[test]
-    fn the_commented_example_has_a_design_section() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("site.example.toml");
-        let d = SiteConfig::load(&path).unwrap().design.unwrap();
-        assert_eq!(d.elements[0].id, "foundations");
-        assert_eq!(d.map[0].quantity, Some(design::QuantityChoice::Volume));
-        // The plain element becomes a box of 30 x 20 x 1.5 = 900 m3 in the site frame.
-        let model = design::Model::load(&path, &d, path.parent().unwrap()).unwrap();
-        let v = model.elements()[0].mesh_volume_m3.unwrap();
-        assert!((v - 900.0).abs() < 1e-9, "{v}");
-    }
-
-    #[test]
-    fn a_missing_ifc_does_not_stop_the_site_loading_but_the_model_names_it() {
-        // An edge box loads the site file without the model beside it.
-        let text = format!("{BASE}[design]\nifc = \"nope.ifc\"\n");
-        let site =
-            SiteConfig::from_str_in(&text, Path::new("/tmp/x/site.toml"), Path::new("/tmp/x"))
-                .unwrap();
-        let d = site.design.unwrap();
-        let e = design::Model::load(Path::new("/tmp/x/site.toml"), &d, Path::new("/tmp/x"))
-            .unwrap_err();
-        assert!(e.to_string().contains("/tmp/x/nope.ifc"), "{e}");
-    }
-}
-
 /// The part of the site one box needs — `[site]` and its own `[[devices]]` entry, with any
 /// `calibration_file` written inline — and nothing else: no other box, no host settings, no
 /// zones, no key paths. What `host keys enrol` writes and `edge run` reads.
@@ -407,4 +352,59 @@ pub fn box_part(site: &SiteConfig, device: protocol::DeviceId) -> Result<String,
         "# The part of site {:?} that box {device} needs (written by `host keys enrol`).\n{body}",
         site.site.id
     ))
+}
+
+#[cfg(test)]
+mod design_section {
+    use super::*;
+
+    const BASE: &str = "[site]\nid = \"s\"\norigin_lat_deg = 48.0\norigin_lon_deg = 11.0\n";
+
+    #[test]
+    fn ifc_path_is_relative_to_the_site_file() {
+        // The design crate's fixture, seen from a site file in design/tests/.
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../design/tests");
+        let text = format!(
+            "{BASE}[design]\nifc = \"data/substation_ifc4_m.ifc\"\ncrs_origin = {{ easting_m = 500000.0, northing_m = 5400000.0 }}\n[[design.map]]\nitem = \"Concrete C30\"\nquantity = \"volume\"\n"
+        );
+        let site = SiteConfig::from_str(&text, dir.join("site.toml")).unwrap();
+        let d = site.design.unwrap();
+        let want = std::path::absolute(dir.join("data/substation_ifc4_m.ifc")).unwrap();
+        assert_eq!(d.ifc.as_deref(), Some(want.as_path()));
+        // A relative site folder (tests run in site/) gives the same absolute file.
+        let rel = SiteConfig::from_str_in(
+            &text,
+            Path::new("x/site.toml"),
+            Path::new("../design/tests"),
+        )
+        .unwrap();
+        assert_eq!(rel.design.unwrap().ifc, Some(want));
+        assert_eq!(d.map.len(), 1);
+        assert_eq!(d.crs_origin.unwrap().height_m, 0.0);
+    }
+
+    #[test]
+    fn the_commented_example_has_a_design_section() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("site.example.toml");
+        let d = SiteConfig::load(&path).unwrap().design.unwrap();
+        assert_eq!(d.elements[0].id, "foundations");
+        assert_eq!(d.map[0].quantity, Some(design::QuantityChoice::Volume));
+        // The plain element becomes a box of 30 x 20 x 1.5 = 900 m3 in the site frame.
+        let model = design::Model::load(&path, &d, path.parent().unwrap()).unwrap();
+        let v = model.elements()[0].mesh_volume_m3.unwrap();
+        assert!((v - 900.0).abs() < 1e-9, "{v}");
+    }
+
+    #[test]
+    fn a_missing_ifc_does_not_stop_the_site_loading_but_the_model_names_it() {
+        // An edge box loads the site file without the model beside it.
+        let text = format!("{BASE}[design]\nifc = \"nope.ifc\"\n");
+        let site =
+            SiteConfig::from_str_in(&text, Path::new("/tmp/x/site.toml"), Path::new("/tmp/x"))
+                .unwrap();
+        let d = site.design.unwrap();
+        let e = design::Model::load(Path::new("/tmp/x/site.toml"), &d, Path::new("/tmp/x"))
+            .unwrap_err();
+        assert!(e.to_string().contains("/tmp/x/nope.ifc"), "{e}");
+    }
 }

@@ -127,20 +127,23 @@ pub fn find_heat_spots_with(
     let means = &mut scratch.means;
     means.clear();
     means.resize(n, 0.0);
-    // Region sums row by row (cache friendly), then divide by the region's pixel count.
+    // Region sums row by row (cache friendly), then divide by the region's count of finite
+    // pixels: a dead (non-finite) pixel neither poisons its region nor counts as cold.
+    let mut counts = vec![0u32; n];
     for y in 0..h {
         let row = &t[y * w..(y + 1) * w];
-        let mrow = &mut means[(y / side) * gw..(y / side + 1) * gw];
+        let at = (y / side) * gw;
         for (gx, chunk) in row.chunks(side).enumerate() {
-            mrow[gx] += chunk.iter().sum::<f32>();
+            let (sum, k) = chunk
+                .iter()
+                .filter(|v| v.is_finite())
+                .fold((0.0f32, 0u32), |(s, k), v| (s + v, k + 1));
+            means[at + gx] += sum;
+            counts[at + gx] += k;
         }
     }
-    for gy in 0..gh {
-        let rh = (h - gy * side).min(side);
-        for gx in 0..gw {
-            let rw = (w - gx * side).min(side);
-            means[gy * gw + gx] /= (rw * rh) as f32;
-        }
+    for (m, k) in means.iter_mut().zip(&counts) {
+        *m = if *k > 0 { *m / *k as f32 } else { f32::NAN };
     }
     let r_max = means.iter().copied().fold(f32::MIN, f32::max);
     // Eq. 10 (and the absolute threshold on radiometric input).
