@@ -178,8 +178,29 @@ impl std::fmt::Debug for HostHandle {
 }
 
 /// The host's secret and registry: from the options, else from the site's `[keys]` files.
+/// A site without `[keys]` gets a throw-away host key and an empty registry: the host runs
+/// (dashboard, CO2 ledger from activity files) but every box is denied — it fails closed,
+/// and says so.
 fn key_ring(site: &site::SiteConfig, opts: &HostOptions) -> Result<keyring::KeyRing, HostError> {
     let keys_err = |message: String| HostError::Keys { message };
+    let no_keys = opts.host_secret.is_none()
+        && opts.registry.is_none()
+        && site.keys.host_key_file.is_none()
+        && site.keys.registry_file.is_none();
+    if no_keys {
+        tracing::warn!(
+            site = %site.source.display(),
+            "no [keys] in the site file: no box can connect (run `host keys init --config {}` \
+             and enrol the boxes)",
+            site.source.display()
+        );
+        let registry =
+            keyring::LiveRegistry::fixed(site::keys::Registry::default(), opts.clock.clone());
+        return Ok(keyring::KeyRing::new(
+            SecretKey::generate(),
+            Arc::new(registry),
+        ));
+    }
     let secret = match (&opts.host_secret, &site.keys.host_key_file) {
         (Some(s), _) => s.clone(),
         (None, Some(path)) => {
@@ -187,25 +208,21 @@ fn key_ring(site: &site::SiteConfig, opts: &HostOptions) -> Result<keyring::KeyR
                 .map_err(|e| keys_err(e.to_string()))?
                 .secret
         }
-        (None, None) => {
-            return Err(keys_err(format!(
-                "{} has no [keys] host_key_file: run `host keys init --config {}`",
-                site.source.display(),
-                site.source.display()
-            )))
-        }
+        (None, None) => return Err(keys_err(format!(
+            "{} has [keys] registry_file but no host_key_file: run `host keys init --config {}`",
+            site.source.display(),
+            site.source.display()
+        ))),
     };
     let registry = match (&opts.registry, &site.keys.registry_file) {
         (Some(r), _) => keyring::LiveRegistry::fixed(r.clone(), opts.clock.clone()),
         (None, Some(path)) => keyring::LiveRegistry::from_file(path, opts.clock.clone())
             .map_err(|e| keys_err(e.to_string()))?,
-        (None, None) => {
-            return Err(keys_err(format!(
-                "{} has no [keys] registry_file: run `host keys init --config {}`",
-                site.source.display(),
-                site.source.display()
-            )))
-        }
+        (None, None) => return Err(keys_err(format!(
+            "{} has [keys] host_key_file but no registry_file: run `host keys init --config {}`",
+            site.source.display(),
+            site.source.display()
+        ))),
     };
     Ok(keyring::KeyRing::new(secret, Arc::new(registry)))
 }
