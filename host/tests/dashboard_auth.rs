@@ -37,6 +37,9 @@ fn host_cli(args: &[&str]) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
+/// How often the tests' hosts re-read the tokens file.
+const TOKENS_RELOAD: Duration = Duration::from_millis(200);
+
 struct Server {
     _rt: tokio::runtime::Runtime,
     handle: host::HostHandle,
@@ -144,8 +147,15 @@ fn start(tag: &str, max_failed: u32) -> Server {
         security
             .check_bind(local)
             .expect("TLS and tokens are configured");
-        let dash = Dashboard::new(handle.clone(), Arc::new(NoCo2))
-            .with_access(security.access.clone().unwrap());
+        let access = security.access.clone().unwrap();
+        // The tokens file is re-read as `host run` does, faster (TOKENS_RELOAD).
+        let stopped = handle.clone();
+        tokio::spawn(access.clone().watch_file(
+            security.tokens_file.clone().unwrap(),
+            TOKENS_RELOAD,
+            async move { stopped.stopped().await },
+        ));
+        let dash = Dashboard::new(handle.clone(), Arc::new(NoCo2)).with_access(access);
         tokio::spawn(dash.serve_tls(http, security.tls.clone().unwrap()));
         (handle, local.port())
     });
@@ -391,17 +401,130 @@ fn failed_attempts_are_rate_limited_per_source() {
         assert_eq!(code, 401);
     }
     assert_eq!(get(&s.viewer), 200);
+    let (code, r) = status(
+        s.agent
+            .post(&s.url("/api/login"))
+            .send_json(serde_json::json!({ "token": s.viewer })),
+    );
+    assert_eq!(code, 200);
+    let session = r
+        .header("set-cookie")
+        .and_then(|c| c.split(';').next())
+        .unwrap()
+        .to_string();
     for _ in 0..3 {
         assert_eq!(get(&wrong), 401);
     }
-    // Over the limit: refused even with a valid token, and at the login route too.
-    assert_eq!(get(&s.viewer), 429);
+    // Over the limit (an attacker behind the office's NAT): the office screen's cached
+    // token and its session still work, at the login route too ...
+    assert_eq!(get(&s.viewer), 200);
+    let (code, _) = status(
+        s.agent
+            .get(&s.url("/api/tracks"))
+            .set("Cookie", &session)
+            .call(),
+    );
+    assert_eq!(code, 200, "a live session is accepted over the limit");
     let (code, _) = status(
         s.agent
             .post(&s.url("/api/login"))
             .send_json(serde_json::json!({ "token": s.viewer })),
     );
+    assert_eq!(code, 200, "a cached token logs in over the limit");
+    // ... while every attempt that would reach argon2 or name an unknown id is refused: a
+    // token not verified yet, a wrong one, garbage.
+    assert_eq!(get(&s.admin), 429);
+    assert_eq!(get(&wrong), 429);
+    assert_eq!(get("sv1.nonsense"), 429);
+    let (code, _) = status(
+        s.agent
+            .post(&s.url("/api/login"))
+            .send_json(serde_json::json!({ "token": s.admin })),
+    );
     assert_eq!(code, 429);
+}
+
+/// Reads an SSE response until it ends; sends `()` on `first` at the first snapshot event.
+fn read_events(r: ureq::Response, first: std::sync::mpsc::Sender<()>) -> std::io::Result<()> {
+    use std::io::BufRead;
+    let mut lines = std::io::BufReader::new(r.into_reader());
+    let mut sent = false;
+    let mut line = String::new();
+    loop {
+        line.clear();
+        if lines.read_line(&mut line)? == 0 {
+            return Ok(());
+        }
+        if !sent && line.starts_with("event: snapshot") {
+            let _ = first.send(());
+            sent = true;
+        }
+    }
+}
+
+#[test]
+fn live_updates_end_when_the_token_is_removed() {
+    let s = start("sse", 50);
+    let open_stream = |auth: (&str, String)| {
+        let r = s
+            .agent
+            .get(&s.url("/api/events"))
+            .set(auth.0, &auth.1)
+            .call()
+            .unwrap();
+        // The reader reports when the stream ended on its own channel (a stream that never
+        // ends fails the test at the deadline instead of hanging it).
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (end_tx, end_rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = end_tx.send(read_events(r, tx).map(|()| std::time::Instant::now()));
+        });
+        rx.recv_timeout(Duration::from_secs(5))
+            .expect("a first snapshot");
+        end_rx
+    };
+    let by_token = open_stream(("Authorization", format!("Bearer {}", s.viewer)));
+    // A session of the same token.
+    let (code, r) = status(
+        s.agent
+            .post(&s.url("/api/login"))
+            .send_json(serde_json::json!({ "token": s.viewer })),
+    );
+    assert_eq!(code, 200);
+    let cookie = r
+        .header("set-cookie")
+        .unwrap()
+        .split(';')
+        .next()
+        .unwrap()
+        .to_string();
+    let by_session = open_stream(("Cookie", cookie));
+    // The admin's stream is not affected.
+    let admin = open_stream(("Authorization", format!("Bearer {}", s.admin)));
+    let viewer_id = s.viewer.split('.').nth(1).unwrap().to_string();
+    host_cli(&[
+        "tokens",
+        "remove",
+        "--config",
+        s.dir.join("site.toml").to_str().unwrap(),
+        "--id",
+        &viewer_id,
+    ]);
+    let removed = std::time::Instant::now();
+    // Within the reload period + one tick (+ slack for a loaded test machine).
+    let bound = TOKENS_RELOAD + host::dashboard::LIVE_PERIOD + Duration::from_secs(2);
+    for (what, ended) in [("token", by_token), ("session", by_session)] {
+        let ended = ended
+            .recv_timeout(bound + Duration::from_secs(5))
+            .unwrap_or_else(|_| panic!("the {what} stream did not end"))
+            .expect("the stream ends cleanly");
+        let after = ended.duration_since(removed);
+        assert!(
+            after < bound,
+            "{what} stream ended {after:?} after the removal"
+        );
+    }
+    assert!(admin.try_recv().is_err(), "the admin's stream goes on");
 }
 
 fn write_site(dir: &Path, extra: &str) -> PathBuf {
@@ -551,5 +674,92 @@ fn loopback_without_configuration_is_served_as_before() {
     assert_eq!(who["via"], "none");
     let r = agent.get(&format!("http://{addr}/")).call().unwrap();
     assert!(r.into_string().unwrap().contains("Site Vision"));
+    handle.shutdown();
+}
+
+#[test]
+fn open_loopback_refuses_rebound_hosts_cross_site_posts_and_public_binds() {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let site: site::SiteConfig =
+        "[site]\nid = \"s\"\norigin_lat_deg = 47.0\norigin_lon_deg = 8.0\n"
+            .parse()
+            .unwrap();
+    let (handle, addr, public) = rt.block_on(async {
+        let clock: protocol::time::SharedClock = Arc::new(protocol::time::SystemClock);
+        let (_host, handle) = host::Host::new(site, host::HostOptions::new(clock)).unwrap();
+        let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = http.local_addr().unwrap();
+        tokio::spawn(Dashboard::new(handle.clone(), Arc::new(NoCo2)).serve(http));
+        // Plain serving refuses a listener beyond loopback by itself (whoever calls it).
+        let wide = tokio::net::TcpListener::bind("0.0.0.0:0").await.unwrap();
+        let public = Dashboard::new(handle.clone(), Arc::new(NoCo2))
+            .serve(wide)
+            .await
+            .unwrap_err()
+            .to_string();
+        (handle, addr, public)
+    });
+    assert!(
+        public.contains("refusing") && public.contains("0.0.0.0"),
+        "{public}"
+    );
+    let agent = ureq::AgentBuilder::new()
+        .timeout(Duration::from_secs(10))
+        .build();
+    let url = |p: &str| format!("http://{addr}{p}");
+    let code = |r: Result<ureq::Response, ureq::Error>| status(r).0;
+    for ok in [
+        format!("127.0.0.1:{}", addr.port()),
+        "localhost".into(),
+        format!("LOCALHOST:{}", addr.port()),
+        "[::1]:8080".into(),
+    ] {
+        assert_eq!(
+            code(agent.get(&url("/api/tracks")).set("Host", &ok).call()),
+            200,
+            "{ok}"
+        );
+    }
+    for rebound in ["evil.example:8080", "127.0.0.1.evil.example", "192.168.1.5"] {
+        assert_eq!(
+            code(agent.get(&url("/api/tracks")).set("Host", rebound).call()),
+            403,
+            "{rebound}"
+        );
+    }
+    let host_hdr = format!("127.0.0.1:{}", addr.port());
+    let post = || agent.post(&url("/api/logout")).set("Host", &host_hdr);
+    // A cross-site form post (foreign Origin, or none and a form content type): refused.
+    assert_eq!(
+        code(post().set("Origin", "http://evil.example").call()),
+        403
+    );
+    assert_eq!(code(post().set("Origin", "null").call()), 403);
+    assert_eq!(
+        code(
+            post()
+                .set("Content-Type", "application/x-www-form-urlencoded")
+                .send_string("a=1")
+        ),
+        403
+    );
+    assert_eq!(code(post().call()), 403, "no Origin and no JSON type");
+    // Same origin, or a JSON call without Origin (curl, scripts): served.
+    assert_eq!(
+        code(post().set("Origin", &format!("http://{host_hdr}")).call()),
+        204
+    );
+    assert_eq!(
+        code(
+            post()
+                .set("Content-Type", "application/json")
+                .send_string("{}")
+        ),
+        204
+    );
     handle.shutdown();
 }

@@ -5,9 +5,16 @@
 //!
 //! A token is `sv1.<id>.<secret>`: the id (8 hex digits, public) picks the one file line to
 //! verify, so a request costs one argon2 verification at most; a verified token is cached as
-//! the SHA-256 of the token, compared in constant time, so later requests cost a hash. Failed
-//! attempts are counted per source address and refused with 429 past the limit; at most
-//! [`MAX_CONCURRENT_VERIFY`] argon2 verifications run at once (19 MiB each).
+//! the SHA-256 of the token, compared in constant time, so later requests cost a hash. A live
+//! session or a cached token is accepted before any limit applies (an attacker behind the
+//! same NAT cannot lock the office screen out). Every other attempt (one that would reach
+//! argon2, or names an unknown id) is counted per source address (IPv6 per /64) *before* it
+//! is verified and refunded when it succeeds, so parallel guesses cannot overrun the limit;
+//! past it the answer is 429. At most [`MAX_CONCURRENT_VERIFY`] argon2 verification runs at
+//! once (19 MiB); a further one is answered 503 at once instead of queueing.
+//!
+//! The tokens file fails closed: when it becomes unreadable, is deleted, fails to parse or is
+//! readable by group/others, no token is accepted until it is fixed (logged as an error).
 
 use argon2::password_hash::{PasswordHash, PasswordHasher, PasswordVerifier, SaltString};
 use argon2::{Algorithm, Argon2, Params, Version};
@@ -26,7 +33,7 @@ pub const ARGON2_T: u32 = 2;
 /// Argon2id lanes.
 pub const ARGON2_P: u32 = 1;
 /// Argon2 verifications running at once at most (each holds `ARGON2_M_KIB` of memory).
-pub const MAX_CONCURRENT_VERIFY: usize = 2;
+pub const MAX_CONCURRENT_VERIFY: usize = 1;
 /// Sessions held at most; past it the oldest is ended.
 pub const MAX_SESSIONS: usize = 1024;
 /// Source addresses whose failures are tracked at most (the oldest window is forgotten).
@@ -67,6 +74,17 @@ pub enum AuthError {
     /// Hashing failed (parameters).
     #[error("argon2: {0}")]
     Hash(String),
+    /// The tokens file is readable by group or others.
+    #[error(
+        "tokens file {path} has mode {mode:o}: it must be readable by its owner only \
+         (`chmod 600 {path}`)"
+    )]
+    Mode {
+        /// The file.
+        path: PathBuf,
+        /// Its permission bits.
+        mode: u32,
+    },
 }
 
 /// What a credential allows.
@@ -159,13 +177,54 @@ pub fn token_id(token: &str) -> Option<&str> {
         .then_some(id)
 }
 
-/// Reads a tokens file (`#` comments, blank lines; `id role name hash` per line).
+/// Reads a tokens file (`#` comments, blank lines; `id role name hash` per line); refuses a
+/// file readable by group or others ([`AuthError::Mode`]).
 pub fn read_tokens(path: &Path) -> Result<Vec<TokenEntry>, AuthError> {
-    let text = std::fs::read_to_string(path).map_err(|source| AuthError::Io {
+    parse_tokens(&read_tokens_text(path)?, path)
+}
+
+/// The text of a tokens file, refused when group or others may read it.
+fn read_tokens_text(path: &Path) -> Result<String, AuthError> {
+    let io = |source| AuthError::Io {
         path: path.to_path_buf(),
         source,
+    };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    check_private(path, &f).map_err(|e| match e {
+        PrivateError::Io(source) => io(source),
+        PrivateError::Mode(mode) => AuthError::Mode {
+            path: path.to_path_buf(),
+            mode,
+        },
     })?;
-    parse_tokens(&text, path)
+    let mut text = String::new();
+    std::io::Read::read_to_string(&mut f, &mut text).map_err(io)?;
+    Ok(text)
+}
+
+/// Why a secret file is not private.
+#[derive(Debug)]
+pub enum PrivateError {
+    /// Its metadata could not be read.
+    Io(std::io::Error),
+    /// Its permission bits let group or others read or write it.
+    Mode(u32),
+}
+
+/// Checks that the open file `f` (at `_path`) has no group/other permission bits (unix; elsewhere
+/// nothing is checked).
+pub fn check_private(_path: &Path, f: &std::fs::File) -> Result<(), PrivateError> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = f.metadata().map_err(PrivateError::Io)?.permissions().mode() & 0o7777;
+        if mode & 0o077 != 0 {
+            return Err(PrivateError::Mode(mode));
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = f;
+    Ok(())
 }
 
 /// Parses the text of a tokens file (`path` only names it in errors).
@@ -231,18 +290,34 @@ pub fn write_tokens(path: &Path, entries: &[TokenEntry]) -> Result<(), AuthError
         path: path.to_path_buf(),
         source,
     };
-    let tmp = path.with_extension("tmp");
-    {
+    // A fresh temp file (create_new: never an existing file with a looser mode, nor a
+    // symlink planted there), mode 0600 set again after creation (the umask may narrow
+    // but never widens it; set_permissions makes it exact).
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("tokens");
+    let tmp = path.with_file_name(format!(".{name}.{}.tmp", random_hex(8)));
+    let written = (|| {
         use std::io::Write;
         let mut opts = std::fs::OpenOptions::new();
-        opts.write(true).create(true).truncate(true);
+        opts.write(true).create_new(true);
         #[cfg(unix)]
         std::os::unix::fs::OpenOptionsExt::mode(&mut opts, 0o600);
-        let mut f = opts.open(&tmp).map_err(io)?;
-        f.write_all(render_tokens(entries).as_bytes()).map_err(io)?;
-        f.sync_all().map_err(io)?;
+        let mut f = opts.open(&tmp)?;
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            f.set_permissions(std::fs::Permissions::from_mode(0o600))?;
+        }
+        f.write_all(render_tokens(entries).as_bytes())?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, path).map_err(io)
+    written.map_err(io)
 }
 
 /// Who made a request (inserted into the request's extensions by the access layer).
@@ -267,6 +342,33 @@ pub enum Denied {
     Invalid,
     /// Too many failures from this source address lately.
     RateLimited,
+    /// An argon2 verification is already running: retry shortly (503).
+    Busy,
+}
+
+/// How a request presented its credential (kept with the request so a long-lived response,
+/// the live updates, can check it is still valid: [`Access::still_valid`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Credential {
+    /// The SHA-256 of a bearer token that verified.
+    Bearer([u8; 32]),
+    /// The SHA-256 of a session id.
+    Session([u8; 32]),
+}
+
+/// The key failures of `ip` are counted under: IPv4 as is, IPv6 by its /64 (one host holds a
+/// whole /64), IPv4-mapped IPv6 as the IPv4 address.
+pub fn source_key(ip: IpAddr) -> IpAddr {
+    match ip {
+        IpAddr::V4(_) => ip,
+        IpAddr::V6(v6) => match v6.to_ipv4_mapped() {
+            Some(v4) => IpAddr::V4(v4),
+            None => {
+                let s = v6.segments();
+                IpAddr::V6(std::net::Ipv6Addr::new(s[0], s[1], s[2], s[3], 0, 0, 0, 0))
+            }
+        },
+    }
 }
 
 #[derive(Debug)]
@@ -334,55 +436,125 @@ impl Access {
         self.session_ttl
     }
 
-    /// Whether `source` is over its failure limit now.
+    /// Whether `source` (counted by [`source_key`]) is over its failure limit now.
     pub fn rate_limited(&self, source: IpAddr) -> bool {
         let now = Instant::now();
-        self.lock().failures.get(&source).is_some_and(|(start, n)| {
+        let key = source_key(source);
+        self.lock().failures.get(&key).is_some_and(|(start, n)| {
             now.duration_since(*start) < FAILURE_WINDOW && *n >= self.max_failures_per_min
         })
     }
 
-    /// Counts one failure of `source`.
+    /// Counts one failure of `source`; at the table cap the expired windows and then the
+    /// oldest one are forgotten (never the whole table: that would reset an attacker too).
     pub fn record_failure(&self, source: IpAddr) {
         let now = Instant::now();
+        let key = source_key(source);
         let mut st = self.lock();
-        if st.failures.len() >= MAX_TRACKED_SOURCES && !st.failures.contains_key(&source) {
+        if st.failures.len() >= MAX_TRACKED_SOURCES && !st.failures.contains_key(&key) {
             st.failures
                 .retain(|_, (start, _)| now.duration_since(*start) < FAILURE_WINDOW);
-            if st.failures.len() >= MAX_TRACKED_SOURCES {
-                st.failures.clear();
+            while st.failures.len() >= MAX_TRACKED_SOURCES {
+                let Some(oldest) = st
+                    .failures
+                    .iter()
+                    .min_by_key(|(_, (start, _))| *start)
+                    .map(|(k, _)| *k)
+                else {
+                    break;
+                };
+                st.failures.remove(&oldest);
             }
         }
-        let e = st.failures.entry(source).or_insert((now, 0));
+        let e = st.failures.entry(key).or_insert((now, 0));
         if now.duration_since(e.0) >= FAILURE_WINDOW {
             *e = (now, 0);
         }
         e.1 = e.1.saturating_add(1);
     }
 
-    /// The principal of a bearer token (argon2 on first use, then the cache).
-    pub async fn verify_token(&self, token: &str) -> Result<Principal, Denied> {
-        let id = token_id(token).ok_or(Denied::Invalid)?;
-        let entry = self.lock().entries.get(id).ok_or(Denied::Invalid)?.clone();
-        let digest = sha256(token.as_bytes());
-        let principal = Principal {
+    /// Takes back one counted failure of `source` (the attempt succeeded or never ran).
+    fn refund(&self, source: IpAddr) {
+        let key = source_key(source);
+        if let Some(e) = self.lock().failures.get_mut(&key) {
+            e.1 = e.1.saturating_sub(1);
+        }
+    }
+
+    /// Checks the limit and counts the attempt in one step (so parallel attempts cannot all
+    /// pass the check before any is counted).
+    fn begin_attempt(&self, source: IpAddr) -> Result<(), Denied> {
+        if self.rate_limited(source) {
+            return Err(Denied::RateLimited);
+        }
+        self.record_failure(source);
+        Ok(())
+    }
+
+    /// Sources whose failures are tracked (for tests).
+    pub fn tracked_sources(&self) -> usize {
+        self.lock().failures.len()
+    }
+
+    fn principal_of(entry: &TokenEntry) -> Principal {
+        Principal {
             id: entry.id.clone(),
             name: entry.name.clone(),
             role: entry.role,
             via: "bearer",
-        };
-        if let Some(known) = self.lock().verified.get(id) {
-            return if ct_eq(known, &digest) {
-                Ok(principal)
-            } else {
-                Err(Denied::Invalid)
-            };
         }
-        let _slot = self
-            .verify_slots
-            .acquire()
-            .await
-            .map_err(|_| Denied::Invalid)?;
+    }
+
+    /// The principal of a token whose verification is cached (a hash, no argon2, no limit),
+    /// else `None`.
+    pub fn cached_token(&self, token: &str) -> Option<Principal> {
+        let id = token_id(token)?;
+        let digest = sha256(token.as_bytes());
+        let st = self.lock();
+        let known = st.verified.get(id)?;
+        let entry = st.entries.get(id)?;
+        ct_eq(known, &digest).then(|| Self::principal_of(entry))
+    }
+
+    /// The principal of a bearer token (argon2 on first use, then the cache), without the
+    /// failure limit (see [`Access::authenticate`]).
+    pub async fn verify_token(&self, token: &str) -> Result<Principal, Denied> {
+        if let Some(p) = self.cached_token(token) {
+            return Ok(p);
+        }
+        self.verify_uncached(token).await
+    }
+
+    /// A bearer token from `source`: a cached token is accepted at once; any other attempt
+    /// is refused past the limit, else counted before it is verified and refunded when it
+    /// verifies (or could not run: [`Denied::Busy`]).
+    pub async fn authenticate(
+        &self,
+        token: &str,
+        source: IpAddr,
+    ) -> Result<(Principal, Credential), Denied> {
+        let cred = Credential::Bearer(sha256(token.as_bytes()));
+        if let Some(p) = self.cached_token(token) {
+            return Ok((p, cred));
+        }
+        self.begin_attempt(source)?;
+        let result = self.verify_uncached(token).await;
+        if matches!(result, Ok(_) | Err(Denied::Busy)) {
+            self.refund(source);
+        }
+        result.map(|p| (p, cred))
+    }
+
+    async fn verify_uncached(&self, token: &str) -> Result<Principal, Denied> {
+        let id = token_id(token).ok_or(Denied::Invalid)?;
+        let entry = self.lock().entries.get(id).ok_or(Denied::Invalid)?.clone();
+        let digest = sha256(token.as_bytes());
+        if self.lock().verified.contains_key(id) {
+            // Another token verified under this id: this one differs (cached_token failed).
+            return Err(Denied::Invalid);
+        }
+        // One verification at a time; a second is answered at once, never queued.
+        let _slot = self.verify_slots.try_acquire().map_err(|_| Denied::Busy)?;
         let token = token.to_string();
         let hash = entry.hash.clone();
         let ok = tokio::task::spawn_blocking(move || {
@@ -397,9 +569,33 @@ impl Access {
         let current = st.entries.get(id).is_some_and(|e| e.hash == entry.hash);
         if ok && current {
             st.verified.insert(id.to_string(), digest);
-            Ok(principal)
+            Ok(Self::principal_of(&entry))
         } else {
             Err(Denied::Invalid)
+        }
+    }
+
+    /// Whether the credential a request was accepted with still stands for `principal`: the
+    /// token is still on the file unchanged (its cached verification survives only then) or
+    /// the session is alive, with the same role. Checked on every tick of a live stream.
+    pub fn still_valid(&self, credential: &Credential, principal: &Principal) -> bool {
+        let now = Instant::now();
+        let st = self.lock();
+        match credential {
+            Credential::Bearer(digest) => {
+                st.entries
+                    .get(&principal.id)
+                    .is_some_and(|e| e.role == principal.role)
+                    && st
+                        .verified
+                        .get(&principal.id)
+                        .is_some_and(|known| ct_eq(known, digest))
+            }
+            Credential::Session(key) => st.sessions.get(key).is_some_and(|s| {
+                s.expires > now
+                    && s.principal.id == principal.id
+                    && s.principal.role == principal.role
+            }),
         }
     }
 
@@ -417,15 +613,16 @@ impl Access {
     }
 
     /// Re-reads `path` every `period` until `stop` resolves, and applies it when its text
-    /// changed ([`Access::replace_entries`]); a file that fails to parse keeps the tokens in
-    /// force (logged).
+    /// changed ([`Access::replace_entries`]). Fails closed: a file that cannot be read (or
+    /// was deleted), is readable by group/others, or fails to parse revokes every token
+    /// until it is fixed (logged as an error on each change of state).
     pub async fn watch_file(
         self,
         path: PathBuf,
         period: Duration,
         stop: impl std::future::Future<Output = ()>,
     ) {
-        let mut last = std::fs::read_to_string(&path).ok();
+        let mut last = read_tokens_text(&path).ok();
         let mut interval = tokio::time::interval(period);
         interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         tokio::pin!(stop);
@@ -434,27 +631,38 @@ impl Access {
                 _ = &mut stop => return,
                 _ = interval.tick() => {}
             }
-            let text = match std::fs::read_to_string(&path) {
-                Ok(t) => t,
-                Err(e) => {
-                    tracing::warn!(file = %path.display(), error = %e, "tokens file unreadable; keeping the tokens in force");
-                    continue;
-                }
-            };
-            if last.as_deref() == Some(text.as_str()) {
-                continue;
-            }
-            match parse_tokens(&text, &path) {
-                Ok(entries) => {
+            let parsed = read_tokens_text(&path)
+                .and_then(|text| parse_tokens(&text, &path).map(|entries| (text, entries)));
+            match parsed {
+                Ok((text, _)) if last.as_deref() == Some(text.as_str()) => {}
+                Ok((text, entries)) => {
                     tracing::info!(file = %path.display(), tokens = entries.len(), "tokens file reloaded");
                     self.replace_entries(entries);
                     last = Some(text);
                 }
                 Err(e) => {
-                    tracing::warn!(error = %e, "tokens file not reloaded; keeping the tokens in force")
+                    if last.is_some() {
+                        tracing::error!(error = %e, "tokens file broken: NO token is accepted until it is fixed");
+                    }
+                    self.replace_entries(Vec::new());
+                    last = None;
                 }
             }
         }
+    }
+
+    /// Starts a session for `principal`; returns the session id (the cookie value) and the
+    /// credential it stands for.
+    pub fn start_session_credential(&self, principal: Principal) -> (String, Credential) {
+        let id = self.start_session(principal);
+        let key = sha256(id.as_bytes());
+        (id, Credential::Session(key))
+    }
+
+    /// The principal of a live session and the credential to re-check it by.
+    pub fn session_credential(&self, session_id: &str) -> Result<(Principal, Credential), Denied> {
+        self.session(session_id)
+            .map(|p| (p, Credential::Session(sha256(session_id.as_bytes()))))
     }
 
     /// Starts a session for `principal`; returns the session id (the cookie value).
@@ -633,7 +841,7 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn watch_file_applies_an_edited_tokens_file() {
+    async fn watch_file_applies_an_edited_tokens_file_and_fails_closed() {
         let dir = std::env::temp_dir().join(format!("host-auth-watch-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("tokens");
@@ -658,10 +866,36 @@ mod tests {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         assert_eq!(access.verify_token(&token_a).await, Err(Denied::Invalid));
-        // A broken file keeps the tokens in force.
+        // Fail closed: a broken, a deleted and a world-readable file each revoke every
+        // token; the fixed file brings them back.
+        let b_line = read_tokens(&path).unwrap();
+        let wait_for = |want_ok: bool, what: &'static str| {
+            let access = access.clone();
+            let token_b = token_b.clone();
+            async move {
+                let deadline = Instant::now() + Duration::from_secs(10);
+                while access.verify_token(&token_b).await.is_ok() != want_ok {
+                    assert!(Instant::now() < deadline, "{what}");
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                }
+            }
+        };
         std::fs::write(&path, "garbage line\n").unwrap();
-        tokio::time::sleep(Duration::from_millis(100)).await;
-        assert!(access.verify_token(&token_b).await.is_ok());
+        wait_for(false, "a broken file kept the tokens").await;
+        write_tokens(&path, &b_line).unwrap();
+        wait_for(true, "the fixed file was not applied").await;
+        std::fs::remove_file(&path).unwrap();
+        wait_for(false, "a deleted file kept the tokens").await;
+        write_tokens(&path, &b_line).unwrap();
+        wait_for(true, "the restored file was not applied").await;
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o644)).unwrap();
+            wait_for(false, "a world-readable file kept the tokens").await;
+            let e = read_tokens(&path).unwrap_err().to_string();
+            assert!(e.contains("chmod 600"), "{e}");
+        }
         let _ = stop_tx.send(());
         task.await.unwrap();
         let _ = std::fs::remove_dir_all(&dir);
@@ -678,6 +912,89 @@ mod tests {
         }
         assert!(access.rate_limited(a));
         assert!(!access.rate_limited(b));
+    }
+
+    #[tokio::test]
+    async fn attempts_are_counted_before_verifying_and_refunded_on_success() {
+        let (entry, token) = new_token("office", Role::Viewer).unwrap();
+        let access = Access::new(vec![entry], Duration::from_secs(60), 2);
+        let ip: IpAddr = "10.0.0.9".parse().unwrap();
+        // A success costs nothing.
+        access.authenticate(&token, ip).await.unwrap();
+        assert!(!access.rate_limited(ip));
+        let fresh = Access::new(
+            access.lock().entries.values().cloned().collect(),
+            Duration::from_secs(60),
+            2,
+        );
+        let (_, wrong) = new_token("x", Role::Viewer).unwrap();
+        assert_eq!(
+            fresh.authenticate(&wrong, ip).await.unwrap_err(),
+            Denied::Invalid
+        );
+        assert_eq!(
+            fresh.authenticate("sv1.nope", ip).await.unwrap_err(),
+            Denied::Invalid
+        );
+        assert!(fresh.rate_limited(ip));
+        // Over the limit an uncached token is refused unverified ...
+        assert_eq!(
+            fresh.authenticate(&token, ip).await.unwrap_err(),
+            Denied::RateLimited
+        );
+        // ... while a cached one still passes.
+        assert!(access.authenticate(&token, ip).await.is_ok());
+        for _ in 0..2 {
+            access.record_failure(ip);
+        }
+        assert!(
+            access.authenticate(&token, ip).await.is_ok(),
+            "cached token before the limit"
+        );
+    }
+
+    #[tokio::test]
+    async fn a_second_concurrent_verification_is_answered_busy() {
+        let (entry, token) = new_token("office", Role::Viewer).unwrap();
+        let access = Access::new(vec![entry], Duration::from_secs(60), 50);
+        let ip: IpAddr = "10.0.0.9".parse().unwrap();
+        let held = access.verify_slots.clone().try_acquire_owned().unwrap();
+        assert_eq!(
+            access.authenticate(&token, ip).await.unwrap_err(),
+            Denied::Busy
+        );
+        assert!(!access.rate_limited(ip));
+        assert_eq!(
+            access.lock().failures.get(&ip).map(|e| e.1),
+            Some(0),
+            "busy is refunded"
+        );
+        drop(held);
+        assert!(access.authenticate(&token, ip).await.is_ok());
+    }
+
+    #[test]
+    fn ipv6_sources_count_by_64_and_the_table_evicts_the_oldest() {
+        let access = Access::new(Vec::new(), Duration::from_secs(60), 2);
+        let a: IpAddr = "2001:db8:1:2::1".parse().unwrap();
+        let b: IpAddr = "2001:db8:1:2:ffff::7".parse().unwrap();
+        let other: IpAddr = "2001:db8:1:3::1".parse().unwrap();
+        access.record_failure(a);
+        access.record_failure(b);
+        assert!(access.rate_limited(a) && access.rate_limited(b));
+        assert!(!access.rate_limited(other));
+        let mapped: IpAddr = "::ffff:10.1.2.3".parse().unwrap();
+        assert_eq!(source_key(mapped), "10.1.2.3".parse::<IpAddr>().unwrap());
+        // At the cap the oldest entry goes, the attacker's fresh one stays.
+        for i in 0..MAX_TRACKED_SOURCES as u32 {
+            access.record_failure(IpAddr::V4(std::net::Ipv4Addr::from(0x0a00_0000 + i)));
+        }
+        assert_eq!(access.tracked_sources(), MAX_TRACKED_SOURCES);
+        assert!(!access.rate_limited(a), "the oldest (a's /64) was evicted");
+        access.record_failure(other);
+        access.record_failure(other);
+        assert!(access.rate_limited(other), "not cleared wholesale");
+        assert_eq!(access.tracked_sources(), MAX_TRACKED_SOURCES);
     }
 
     #[test]

@@ -18,7 +18,7 @@ pub use views::{CameraRow, DashboardSnapshot, SiteView, ZoneOutline};
 
 use crate::retention::Retention;
 use crate::HostHandle;
-use auth::{Access, Denied, Principal, Role};
+use auth::{Access, Credential, Denied, Principal, Role};
 use axum::extract::connect_info::{ConnectInfo, Connected};
 use axum::extract::{Request, State};
 use axum::http::{header, HeaderValue, StatusCode};
@@ -105,7 +105,9 @@ impl Dashboard {
                     require_access,
                 ))
                 .layer(Extension(access)),
-            None => routes,
+            // No tokens (loopback): whoever reaches the port may do everything, so only
+            // requests naming this machine, and no cross-site POST, are served.
+            None => routes.layer(axum::middleware::from_fn(open_loopback_guard)),
         }
     }
 
@@ -132,9 +134,20 @@ impl Dashboard {
             .with_state(self)
     }
 
-    /// Serves plain HTTP on `listener` until the host shuts down (loopback; see
-    /// [`security::Security::check_bind`]).
+    /// Serves plain HTTP on `listener` until the host shuts down. Loopback only: a listener
+    /// on any other address (0.0.0.0 included) is refused here, whoever calls (see
+    /// [`security::Security::check_bind`]; beyond loopback use [`Dashboard::serve_tls`]).
     pub async fn serve(self, listener: tokio::net::TcpListener) -> std::io::Result<()> {
+        let local = listener.local_addr()?;
+        if !local.ip().is_loopback() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::PermissionDenied,
+                format!(
+                    "refusing to serve the dashboard over plain HTTP on {local} (beyond \
+                     loopback): bind 127.0.0.1, or serve TLS with tokens"
+                ),
+            ));
+        }
         let handle = self.handle.clone();
         let app = self
             .router()
@@ -244,19 +257,39 @@ async fn api_snapshot(State(d): State<Dashboard>) -> Json<DashboardSnapshot> {
     Json(d.snapshot())
 }
 
+/// Live snapshots every [`LIVE_PERIOD`]. With tokens, the credential the stream was opened
+/// with is checked again on every tick: a removed or changed token, an ended or expired
+/// session ends the stream (the client must log in again).
 async fn api_events(
     State(d): State<Dashboard>,
+    principal: Option<Extension<Principal>>,
+    credential: Option<Extension<Credential>>,
 ) -> Sse<impl futures_util::Stream<Item = Result<Event, Infallible>>> {
     let mut interval = tokio::time::interval(LIVE_PERIOD);
     interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let stream = futures_util::stream::unfold((d, interval), |(d, mut interval)| async move {
-        interval.tick().await;
-        let body = serde_json::to_string(&d.snapshot()).unwrap_or_else(|_| "{}".into());
-        Some((
-            Ok(Event::default().event("snapshot").data(body)),
-            (d, interval),
-        ))
-    });
+    let guard = match (d.access.clone(), principal, credential) {
+        (Some(access), Some(Extension(p)), Some(Extension(c))) => Some((access, p, c)),
+        _ => None,
+    };
+    let open = d.access.is_none();
+    let stream = futures_util::stream::unfold(
+        (d, interval, guard),
+        move |(d, mut interval, guard)| async move {
+            interval.tick().await;
+            match &guard {
+                Some((access, p, c)) if access.still_valid(c, p) => {}
+                // Tokens are configured but the credential is gone (or was never recorded).
+                Some(_) => return None,
+                None if !open => return None,
+                None => {}
+            }
+            let body = serde_json::to_string(&d.snapshot()).unwrap_or_else(|_| "{}".into());
+            Some((
+                Ok(Event::default().event("snapshot").data(body)),
+                (d, interval, guard),
+            ))
+        },
+    );
     Sse::new(stream).keep_alive(KeepAlive::default())
 }
 
@@ -321,35 +354,33 @@ async fn require_access(State(access): State<Access>, mut req: Request, next: Ne
         .iter()
         .filter_map(|v| v.to_str().ok())
         .find_map(|c| auth::cookie(c, auth::SESSION_COOKIE).map(str::to_string));
-    // Only tokens count as failed attempts: a stale session cookie (expired, or from before
-    // a host restart) is a 256-bit random id nobody guesses, and counting it would lock the
-    // office screen out of the login it is sent to.
-    let guessable = bearer.is_some();
-    let result = if access.rate_limited(ip) {
-        Err(Denied::RateLimited)
-    } else if let Some(token) = bearer {
-        access.verify_token(&token).await
-    } else if let Some(id) = session {
-        access.session(&id)
-    } else {
-        Err(Denied::Missing)
+    // A live session or a cached token is accepted before the failure limit: an attacker
+    // sharing the office's NAT address cannot lock the office screen out. Only attempts that
+    // reach argon2 or name an unknown id are limited and counted ([`Access::authenticate`]);
+    // a stale session cookie (expired, or from before a host restart) is a 256-bit random
+    // id nobody guesses, and counting it would lock the screen out of the login it is sent
+    // to.
+    let session_ok = session
+        .as_deref()
+        .and_then(|id| access.session_credential(id).ok());
+    let result = match (session_ok, bearer) {
+        (Some(ok), _) => Ok(ok),
+        (None, Some(token)) => access.authenticate(&token, ip).await,
+        (None, None) if session.is_some() => Err(Denied::Invalid),
+        (None, None) => Err(Denied::Missing),
     };
     match result {
-        Ok(principal) => {
+        Ok((principal, credential)) => {
             if admin_only && principal.role != Role::Admin {
                 return denied(StatusCode::FORBIDDEN, "this route needs the admin role");
             }
             req.extensions_mut().insert(principal);
+            req.extensions_mut().insert(credential);
             next.run(req).await
         }
-        Err(Denied::RateLimited) => denied(
-            StatusCode::TOO_MANY_REQUESTS,
-            "too many failed attempts from this address; retry in a minute",
-        ),
-        Err(why) => {
-            if why == Denied::Invalid && guessable {
-                access.record_failure(ip);
-            }
+        Err(Denied::RateLimited) => rate_limited(),
+        Err(Denied::Busy) => busy(),
+        Err(_) => {
             if is_api {
                 denied(
                     StatusCode::UNAUTHORIZED,
@@ -360,6 +391,90 @@ async fn require_access(State(access): State<Access>, mut req: Request, next: Ne
             }
         }
     }
+}
+
+fn rate_limited() -> Response {
+    denied(
+        StatusCode::TOO_MANY_REQUESTS,
+        "too many failed attempts from this address; retry in a minute",
+    )
+}
+
+fn busy() -> Response {
+    let mut res = denied(
+        StatusCode::SERVICE_UNAVAILABLE,
+        "a token is being verified; retry in a second",
+    );
+    res.headers_mut()
+        .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+    res
+}
+
+/// The host part of a `Host` header value (`name`, `1.2.3.4`, `[::1]`; the port dropped).
+fn host_name(host: &str) -> &str {
+    let host = host.trim();
+    if let Some(rest) = host.strip_prefix('[') {
+        return match rest.split_once(']') {
+            Some((inner, _)) => inner,
+            None => host,
+        };
+    }
+    host.split_once(':').map_or(host, |(name, _)| name)
+}
+
+/// Whether a `Host` header names this machine by its loopback name or address.
+fn is_loopback_host(host: &str) -> bool {
+    let name = host_name(host);
+    name.eq_ignore_ascii_case("localhost") || name == "127.0.0.1" || name == "::1"
+}
+
+/// Open mode (no tokens, loopback): a page of another site must not reach the dashboard
+/// through the user's browser. DNS rebinding (an attacker's name resolving to 127.0.0.1)
+/// is refused by the `Host` check (only `localhost`, `127.0.0.1`, `[::1]`, any port); a
+/// cross-site POST by requiring a same-origin `Origin`, or no `Origin` and a JSON content
+/// type (which a cross-site form cannot send without a CORS preflight, which is never
+/// answered).
+async fn open_loopback_guard(req: Request, next: Next) -> Response {
+    let host = req
+        .headers()
+        .get(header::HOST)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string)
+        .or_else(|| req.uri().authority().map(|a| a.to_string()));
+    let Some(host) = host.filter(|h| is_loopback_host(h)) else {
+        return denied(
+            StatusCode::FORBIDDEN,
+            "without tokens the dashboard answers only to localhost, 127.0.0.1 or [::1]",
+        );
+    };
+    if req.method() == axum::http::Method::POST {
+        let origin = req
+            .headers()
+            .get(header::ORIGIN)
+            .map(|v| v.to_str().unwrap_or("invalid"));
+        let allowed = match origin {
+            Some(o) => {
+                let rest = o
+                    .strip_prefix("http://")
+                    .or_else(|| o.strip_prefix("https://"));
+                rest.is_some_and(|r| r.eq_ignore_ascii_case(&host))
+            }
+            None => req
+                .headers()
+                .get(header::CONTENT_TYPE)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.split(';').next())
+                .is_some_and(|t| t.trim().eq_ignore_ascii_case("application/json")),
+        };
+        if !allowed {
+            return denied(
+                StatusCode::FORBIDDEN,
+                "a POST needs a same-origin Origin header, or no Origin and \
+                 Content-Type: application/json",
+            );
+        }
+    }
+    next.run(req).await
 }
 
 async fn login_page() -> Html<&'static str> {
@@ -381,12 +496,6 @@ fn session_cookie(value: &str, max_age_s: u64) -> String {
 
 async fn login(Extension(access): Extension<Access>, req: Request) -> Response {
     let ip = peer_ip(&req);
-    if access.rate_limited(ip) {
-        return denied(
-            StatusCode::TOO_MANY_REQUESTS,
-            "too many failed attempts from this address; retry in a minute",
-        );
-    }
     // Small body: a token is ~80 bytes.
     let bytes = match axum::body::to_bytes(req.into_body(), 4096).await {
         Ok(b) => b,
@@ -395,8 +504,10 @@ async fn login(Extension(access): Extension<Access>, req: Request) -> Response {
     let Ok(body) = serde_json::from_slice::<LoginBody>(&bytes) else {
         return denied(StatusCode::BAD_REQUEST, "expected {\"token\": \"sv1.…\"}");
     };
-    match access.verify_token(body.token.trim()).await {
-        Ok(principal) => {
+    // A cached token logs in before the failure limit applies; anything else is limited
+    // and counted before argon2 runs ([`Access::authenticate`]).
+    match access.authenticate(body.token.trim(), ip).await {
+        Ok((principal, _)) => {
             let id = access.start_session(principal.clone());
             let cookie = session_cookie(&id, access.session_ttl().as_secs());
             (
@@ -405,10 +516,9 @@ async fn login(Extension(access): Extension<Access>, req: Request) -> Response {
             )
                 .into_response()
         }
-        Err(_) => {
-            access.record_failure(ip);
-            denied(StatusCode::UNAUTHORIZED, "token not accepted")
-        }
+        Err(Denied::RateLimited) => rate_limited(),
+        Err(Denied::Busy) => busy(),
+        Err(_) => denied(StatusCode::UNAUTHORIZED, "token not accepted"),
     }
 }
 
