@@ -62,8 +62,26 @@ pub fn recording_file_name(start_us: u64) -> String {
     format!("host-{}.mcap", t.format("%Y%m%dT%H%M%SZ"))
 }
 
-/// Deletes the `*.mcap` files in `dir` whose end time (modification time) is before
-/// `before`, except `current` (the file being written); returns the deleted paths.
+/// Whether `name` is one the host gives its recordings ([`recording_file_name`]:
+/// `host-YYYYMMDDTHHMMSSZ.mcap`); retention deletes nothing else.
+pub fn is_recording_file_name(name: &str) -> bool {
+    let Some(stamp) = name
+        .strip_prefix("host-")
+        .and_then(|r| r.strip_suffix(".mcap"))
+    else {
+        return false;
+    };
+    let b = stamp.as_bytes();
+    b.len() == 16
+        && b[8] == b'T'
+        && b[15] == b'Z'
+        && b[..8].iter().chain(&b[9..15]).all(u8::is_ascii_digit)
+}
+
+/// Deletes the recordings in `dir` (only files named as the host names them,
+/// [`is_recording_file_name`]; any other `*.mcap` is someone else's and kept) whose end time
+/// (modification time) is before `before`, except `current` (the file being written);
+/// returns the deleted paths.
 pub fn delete_old_recordings(
     dir: &Path,
     before: std::time::SystemTime,
@@ -74,12 +92,20 @@ pub fn delete_old_recordings(
         move |source| RecordError::Dir { path, source }
     };
     let mut deleted = Vec::new();
-    for entry in std::fs::read_dir(dir).map_err(io(dir))? {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        // No folder (unmounted, removed): no recording to delete.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io(dir)(e)),
+    };
+    for entry in entries {
         let entry = entry.map_err(io(dir))?;
         let path = entry.path();
-        if path.extension().and_then(|e| e.to_str()) != Some("mcap")
-            || current.is_some_and(|c| same_file(c, &path))
-        {
+        let ours = entry
+            .file_name()
+            .to_str()
+            .is_some_and(is_recording_file_name);
+        if !ours || current.is_some_and(|c| same_file(c, &path)) {
             continue;
         }
         let meta = entry.metadata().map_err(io(&path))?;

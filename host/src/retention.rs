@@ -82,6 +82,9 @@ pub struct RetentionReport {
     pub deleted: Deleted,
     /// Recording files deleted.
     pub recordings_deleted: Vec<PathBuf>,
+    /// Why rotating the recording failed at this tick, if it did (deletion ran anyway).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rotation_error: Option<String>,
 }
 
 /// A recording folder: the file being written rotates every `record_rotate`.
@@ -178,29 +181,44 @@ impl Retention {
 
     /// Does what is due at the host clock's now: rotates the recording file when it is
     /// `record_rotate` old, deletes when `check_period` passed since the last pass (or none
-    /// ran). Returns the pass when one ran.
+    /// ran). Returns the pass when one ran. A failed rotation (disk full, folder gone) does
+    /// not stop the deletion: the pass runs and carries the rotation error in
+    /// [`RetentionReport::rotation_error`]; with no pass due the rotation error is returned.
     pub fn tick(&self) -> Result<Option<RetentionReport>, RetentionError> {
         let now = self.clock.now_us();
-        if let Some(rec) = &self.recordings {
-            let started = self.lock().file_started_us.unwrap_or(now);
-            if now.saturating_sub(started) >= us(self.policy.record_rotate) {
-                let next =
-                    Recorder::create(&rec.dir.join(record::recording_file_name(now)), rec.origin)?;
-                self.lock().file_started_us = Some(now);
-                if let Some(done) = rec.recorder.rotate(next)? {
-                    tracing::info!(file = %done.display(), "recording finished (rotation)");
-                }
-            }
+        let rotation = self.rotate_if_due(now);
+        if let Err(e) = &rotation {
+            tracing::warn!(error = %e, "recording rotation failed; retention deletion runs anyway");
         }
         let due = self
             .lock()
             .last_prune_us
             .is_none_or(|t| now.saturating_sub(t) >= us(self.policy.check_period));
-        if due {
-            self.run_now().map(Some)
-        } else {
-            Ok(None)
+        if !due {
+            return rotation.map(|()| None);
         }
+        let mut report = self.run_now()?;
+        if let Err(e) = rotation {
+            report.rotation_error = Some(e.to_string());
+            self.lock().last = Some(report.clone());
+        }
+        Ok(Some(report))
+    }
+
+    fn rotate_if_due(&self, now: u64) -> Result<(), RetentionError> {
+        let Some(rec) = &self.recordings else {
+            return Ok(());
+        };
+        let started = self.lock().file_started_us.unwrap_or(now);
+        if now.saturating_sub(started) >= us(self.policy.record_rotate) {
+            let next =
+                Recorder::create(&rec.dir.join(record::recording_file_name(now)), rec.origin)?;
+            self.lock().file_started_us = Some(now);
+            if let Some(done) = rec.recorder.rotate(next)? {
+                tracing::info!(file = %done.display(), "recording finished (rotation)");
+            }
+        }
+        Ok(())
     }
 
     /// Deletes now whatever is past its limit (the schedule's pass, also the admin route).
@@ -226,6 +244,7 @@ impl Retention {
             time_us: now,
             deleted,
             recordings_deleted,
+            rotation_error: None,
         };
         let mut s = self.lock();
         s.last_prune_us = Some(now);

@@ -102,9 +102,16 @@ fn retention_deletes_old_rows_and_recordings_on_schedule() {
     }
     let rd = RecordingDir::create(&recdir, (47.0, 8.0, 400.0), t0).unwrap();
     let first_file = rd.recorder.path().unwrap();
-    let gone = old_recording(&recdir, "host-old.mcap", t0 - 100 * H);
-    let kept = old_recording(&recdir, "host-recent.mcap", t0 - 10 * H);
+    let name = host::record::recording_file_name;
+    let gone = old_recording(&recdir, &name(t0 - 101 * H), t0 - 100 * H);
+    let kept = old_recording(&recdir, &name(t0 - 11 * H), t0 - 10 * H);
     let other = old_recording(&recdir, "notes.txt", t0 - 1000 * H);
+    // Someone else's files in the folder: old *.mcap not named as the host names them.
+    let foreign = [
+        old_recording(&recdir, "survey-2025.mcap", t0 - 1000 * H),
+        old_recording(&recdir, "host-old.mcap", t0 - 1000 * H),
+        old_recording(&recdir, "host-20250101T000000Z.mcap.bak", t0 - 1000 * H),
+    ];
 
     let retention = Retention::new(policy, Some(db.clone()), "site-a", Some(rd), clock.clone());
     // First tick: nothing ran yet, so it runs.
@@ -152,6 +159,9 @@ fn retention_deletes_old_rows_and_recordings_on_schedule() {
     assert_eq!(r.recordings_deleted, vec![first_file.clone()]);
     assert!(current.exists(), "the file being written is never deleted");
     assert!(other.exists(), "only *.mcap files are recordings");
+    for f in &foreign {
+        assert!(f.exists(), "{} is not the host's: kept", f.display());
+    }
     let s = Store::open(Some(&db), "site-a").unwrap();
     assert_eq!(
         s.count("track_history").unwrap(),
@@ -168,10 +178,51 @@ fn retention_current(dir: &std::path::Path, first: &std::path::Path) -> PathBuf 
     let files: Vec<PathBuf> = std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap") && p != first)
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(host::record::is_recording_file_name)
+                && p != first
+        })
         .collect();
     assert_eq!(files.len(), 1, "one rotated-in file: {files:?}");
     files[0].clone()
+}
+
+/// A rotation that fails (the recording folder is gone) does not stop the deletion pass: the
+/// old rows go and the pass reports the rotation error separately.
+#[test]
+fn a_failed_rotation_does_not_skip_deletion() {
+    let dir = std::env::temp_dir().join(format!("sv-retention-rot-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let db = dir.join("host.db");
+    let recdir = dir.join("rec");
+    let t0 = host::retention::system_time_us(SystemTime::now());
+    let clock = Arc::new(ManualClock(AtomicU64::new(t0)));
+    let policy = RetentionPolicy::from_settings(
+        &site::zones::RetentionSettings::default(),
+        std::path::Path::new("site.toml"),
+    )
+    .unwrap();
+    {
+        let mut s = Store::open(Some(&db), "site-a").unwrap();
+        s.write_batch(&[track(1, t0 - 200 * H)], &[], &[]).unwrap();
+    }
+    let rd = RecordingDir::create(&recdir, (47.0, 8.0, 400.0), t0).unwrap();
+    let retention = Retention::new(policy, Some(db.clone()), "site-a", Some(rd), clock.clone());
+    // The folder disappears (unmounted disk); the rotation is due at the same tick.
+    std::fs::remove_dir_all(&recdir).unwrap();
+    clock.0.store(t0 + 2 * H, Ordering::SeqCst);
+    let r = retention
+        .tick()
+        .expect("deletion ran despite the rotation error")
+        .expect("the first tick runs a pass");
+    assert_eq!(r.deleted.track_history, 1, "{r:?}");
+    let why = r.rotation_error.expect("the rotation error is reported");
+    assert!(why.contains("rec"), "{why}");
+    assert!(retention.last().unwrap().rotation_error.is_some());
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
