@@ -108,6 +108,11 @@ pub struct Deleted {
     pub alerts: u64,
 }
 
+/// How long a connection waits for another one's lock before SQLITE_BUSY.
+pub const BUSY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
+/// Rows deleted per transaction by retention.
+pub const DELETE_CHUNK: usize = 10_000;
+
 impl Store {
     /// Opens (creating if needed) the database at `path`; `None` is an in-memory database.
     pub fn open(path: Option<&Path>, site_id: &str) -> Result<Self, StoreError> {
@@ -121,6 +126,10 @@ impl Store {
                 source,
             })?,
         };
+        // Retention opens its own connection while the journal writes: wait for a lock up to
+        // BUSY_TIMEOUT instead of failing at once with SQLITE_BUSY.
+        conn.busy_timeout(BUSY_TIMEOUT)
+            .map_err(sql("busy_timeout"))?;
         conn.execute_batch("PRAGMA journal_mode=WAL; PRAGMA synchronous=NORMAL;")
             .map_err(sql("pragmas"))?;
         conn.execute_batch(SCHEMA).map_err(sql("schema"))?;
@@ -286,31 +295,66 @@ impl Store {
     }
 
     /// Deletes this site's track history older than `history_before_us` and alerts older
-    /// than `alerts_before_us` (UTC µs, strictly before), in one transaction.
+    /// than `alerts_before_us` (UTC µs, strictly before), [`DELETE_CHUNK`] rows per
+    /// transaction (a first pass over weeks of history never holds the write lock long
+    /// enough to stall the journal).
     pub fn delete_older(
         &mut self,
         history_before_us: u64,
         alerts_before_us: u64,
     ) -> Result<Deleted, StoreError> {
-        let clamp = |t: u64| t.min(i64::MAX as u64) as i64;
-        let tx = self.conn.transaction().map_err(sql("begin"))?;
-        let track_history = tx
-            .execute(
-                "DELETE FROM track_history WHERE site = ?1 AND time_us < ?2",
-                params![self.site_id, clamp(history_before_us)],
-            )
-            .map_err(sql("delete old track history"))? as u64;
-        let alerts = tx
-            .execute(
-                "DELETE FROM alerts WHERE site = ?1 AND time_us < ?2",
-                params![self.site_id, clamp(alerts_before_us)],
-            )
-            .map_err(sql("delete old alerts"))? as u64;
-        tx.commit().map_err(sql("commit"))?;
+        self.delete_older_chunked(history_before_us, alerts_before_us, DELETE_CHUNK)
+    }
+
+    fn delete_older_chunked(
+        &mut self,
+        history_before_us: u64,
+        alerts_before_us: u64,
+        chunk: usize,
+    ) -> Result<Deleted, StoreError> {
+        let track_history = self.delete_chunks(
+            "DELETE FROM track_history WHERE rowid IN (SELECT rowid FROM track_history \
+             WHERE site = ?1 AND time_us < ?2 LIMIT ?3)",
+            history_before_us,
+            chunk,
+            "delete old track history",
+        )?;
+        let alerts = self.delete_chunks(
+            "DELETE FROM alerts WHERE rowid IN (SELECT rowid FROM alerts \
+             WHERE site = ?1 AND time_us < ?2 LIMIT ?3)",
+            alerts_before_us,
+            chunk,
+            "delete old alerts",
+        )?;
         Ok(Deleted {
             track_history,
             alerts,
         })
+    }
+
+    /// Runs `stmt` (site, before, limit) in its own transaction until it deletes fewer
+    /// than `chunk` rows; returns the rows deleted.
+    fn delete_chunks(
+        &mut self,
+        stmt: &str,
+        before_us: u64,
+        chunk: usize,
+        what: &'static str,
+    ) -> Result<u64, StoreError> {
+        let before = before_us.min(i64::MAX as u64) as i64;
+        let limit = chunk.clamp(1, i64::MAX as usize) as i64;
+        let mut total = 0u64;
+        loop {
+            let tx = self.conn.transaction().map_err(sql("begin"))?;
+            let n = tx
+                .execute(stmt, params![self.site_id, before, limit])
+                .map_err(sql(what))?;
+            tx.commit().map_err(sql("commit"))?;
+            total += n as u64;
+            if (n as i64) < limit {
+                return Ok(total);
+            }
+        }
     }
 
     /// Rows in a table of this site (for tests and reports).
@@ -425,6 +469,21 @@ mod tests {
         assert_eq!(others, 1);
         // A second pass finds nothing more.
         assert_eq!(a.delete_older(500, 100).unwrap(), Deleted::default());
+        // In chunks (3 rows per transaction here): the same rows go.
+        let tracks: Vec<_> = (0..10).map(|k| track_at(2, k * 100)).collect();
+        a.write_batch(&tracks, &[], &[]).unwrap();
+        let d = a.delete_older_chunked(750, 100, 3).unwrap();
+        assert_eq!(
+            d.track_history,
+            8 + 3,
+            "track 2: 0..=700, track 1: 500..=700"
+        );
+        assert_eq!(a.count("track_history").unwrap(), 4);
+        let timeout: i64 = a
+            .conn
+            .query_row("PRAGMA busy_timeout", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(timeout, 5000);
         let plan: String = a
             .conn
             .query_row(
