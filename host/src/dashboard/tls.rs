@@ -83,6 +83,27 @@ pub fn server_config(cert: &Path, key: &Path) -> Result<Arc<rustls::ServerConfig
             "no CERTIFICATE block".into(),
         ));
     }
+    // The key must be the owner's alone (as `host tls self-signed` writes it).
+    let f = std::fs::File::open(key)
+        .map_err(|e| pem_err("[host.dashboard] tls_key", key, e.to_string()))?;
+    match super::auth::check_private(key, &f) {
+        Ok(()) => {}
+        Err(super::auth::PrivateError::Io(e)) => {
+            return Err(pem_err("[host.dashboard] tls_key", key, e.to_string()))
+        }
+        Err(super::auth::PrivateError::Mode(mode)) => {
+            return Err(pem_err(
+                "[host.dashboard] tls_key",
+                key,
+                format!(
+                    "mode {mode:o}: the private key must be readable by its owner only \
+                     (`chmod 600 {}`)",
+                    key.display()
+                ),
+            ))
+        }
+    }
+    drop(f);
     let private = PrivateKeyDer::from_pem_file(key)
         .map_err(|e| pem_err("[host.dashboard] tls_key", key, e.to_string()))?;
     let config = rustls::ServerConfig::builder_with_provider(crypto_provider())
@@ -223,6 +244,14 @@ mod tests {
             use std::os::unix::fs::PermissionsExt;
             let mode = std::fs::metadata(&k).unwrap().permissions().mode();
             assert_eq!(mode & 0o077, 0, "key readable by others: {mode:o}");
+        }
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&k, std::fs::Permissions::from_mode(0o640)).unwrap();
+            let e = server_config(&c, &k).unwrap_err().to_string();
+            assert!(e.contains("chmod 600") && e.contains("key.pem"), "{e}");
+            std::fs::set_permissions(&k, std::fs::Permissions::from_mode(0o600)).unwrap();
         }
         let e = server_config(&k, &k).unwrap_err().to_string();
         assert!(e.contains("tls_cert") && e.contains("key.pem"), "{e}");
