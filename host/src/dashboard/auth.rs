@@ -565,8 +565,9 @@ impl Access {
         .await
         .unwrap_or(false);
         let mut st = self.lock();
-        // The file may have been reloaded meanwhile: cache only a token still on it.
-        let current = st.entries.get(id).is_some_and(|e| e.hash == entry.hash);
+        // The file may have been reloaded meanwhile: cache only a token whose line is still
+        // the one verified (same hash, same role: a demotion during argon2 wins).
+        let current = st.entries.get(id).is_some_and(|e| *e == entry);
         if ok && current {
             st.verified.insert(id.to_string(), digest);
             Ok(Self::principal_of(&entry))
@@ -651,25 +652,27 @@ impl Access {
         }
     }
 
-    /// Starts a session for `principal`; returns the session id (the cookie value) and the
-    /// credential it stands for.
-    pub fn start_session_credential(&self, principal: Principal) -> (String, Credential) {
-        let id = self.start_session(principal);
-        let key = sha256(id.as_bytes());
-        (id, Credential::Session(key))
-    }
-
     /// The principal of a live session and the credential to re-check it by.
     pub fn session_credential(&self, session_id: &str) -> Result<(Principal, Credential), Denied> {
         self.session(session_id)
             .map(|p| (p, Credential::Session(sha256(session_id.as_bytes()))))
     }
 
-    /// Starts a session for `principal`; returns the session id (the cookie value).
-    pub fn start_session(&self, principal: Principal) -> String {
+    /// Starts a session for `principal`; returns the session id (the cookie value). Refused
+    /// ([`Denied::Invalid`]) when the token's line changed or went since it verified (a
+    /// demotion or removal racing the login must not leave a session of the old role).
+    pub fn start_session(&self, principal: Principal) -> Result<String, Denied> {
         let id = random_hex(32);
         let now = Instant::now();
         let mut st = self.lock();
+        let current = st
+            .entries
+            .get(&principal.id)
+            .is_some_and(|e| e.role == principal.role && e.name == principal.name)
+            && st.verified.contains_key(&principal.id);
+        if !current {
+            return Err(Denied::Invalid);
+        }
         st.sessions.retain(|_, s| s.expires > now);
         if st.sessions.len() >= MAX_SESSIONS {
             if let Some(oldest) = st
@@ -692,7 +695,7 @@ impl Access {
                 created: now,
             },
         );
-        id
+        Ok(id)
     }
 
     /// The principal of a live session.
@@ -814,7 +817,10 @@ mod tests {
         let access = Access::new(vec![a.clone(), b.clone()], Duration::from_secs(60), 50);
         let pa = access.verify_token(&token_a).await.unwrap();
         let pb = access.verify_token(&token_b).await.unwrap();
-        let (sa, sb) = (access.start_session(pa), access.start_session(pb));
+        let (sa, sb) = (
+            access.start_session(pa).unwrap(),
+            access.start_session(pb).unwrap(),
+        );
         // The tablet is lost: its line is removed.
         access.replace_entries(vec![b.clone()]);
         assert_eq!(access.verify_token(&token_a).await, Err(Denied::Invalid));
@@ -898,6 +904,28 @@ mod tests {
         }
         let _ = stop_tx.send(());
         task.await.unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn the_tokens_file_is_written_0600_over_a_loose_one_and_no_temp_is_left() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("host-auth-mode-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("tokens");
+        std::fs::write(&path, "").unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o644)).unwrap();
+        let e = read_tokens(&path).unwrap_err().to_string();
+        assert!(e.contains("chmod 600") && e.contains("644"), "{e}");
+        let (a, _) = new_token("tablet", Role::Viewer).unwrap();
+        write_tokens(&path, std::slice::from_ref(&a)).unwrap();
+        let mode = std::fs::metadata(&path).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o600, "{mode:o}");
+        assert_eq!(read_tokens(&path).unwrap(), vec![a]);
+        let left: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
+        assert_eq!(left.len(), 1, "{left:?}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
@@ -999,22 +1027,29 @@ mod tests {
 
     #[test]
     fn sessions_expire_and_end() {
-        let access = Access::new(Vec::new(), Duration::from_millis(50), 3);
-        let who = Principal {
-            id: "00000000".into(),
-            name: "n".into(),
-            role: Role::Viewer,
-            via: "bearer",
-        };
-        let s = access.start_session(who.clone());
+        let (entry, token) = new_token("n", Role::Viewer).unwrap();
+        let access = Access::new(vec![entry.clone()], Duration::from_millis(50), 3);
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let who = rt.block_on(access.verify_token(&token)).unwrap();
+        let s = access.start_session(who.clone()).unwrap();
         assert_eq!(access.session(&s).unwrap().via, "session");
         assert_eq!(access.session("nope"), Err(Denied::Invalid));
         std::thread::sleep(Duration::from_millis(80));
         assert_eq!(access.session(&s), Err(Denied::Invalid));
-        let s = Access::new(Vec::new(), Duration::from_secs(60), 3);
-        let id = s.start_session(who);
+        let s = Access::new(vec![entry.clone()], Duration::from_secs(60), 3);
+        rt.block_on(s.verify_token(&token)).unwrap();
+        let id = s.start_session(who.clone()).unwrap();
         s.end_session(&id);
         assert_eq!(s.session(&id), Err(Denied::Invalid));
+        // A demotion between verification and session start: no session of the old role.
+        s.replace_entries(vec![TokenEntry {
+            role: Role::Admin,
+            ..entry
+        }]);
+        assert_eq!(s.start_session(who), Err(Denied::Invalid));
     }
 
     #[test]

@@ -508,7 +508,10 @@ async fn login(Extension(access): Extension<Access>, req: Request) -> Response {
     // and counted before argon2 runs ([`Access::authenticate`]).
     match access.authenticate(body.token.trim(), ip).await {
         Ok((principal, _)) => {
-            let id = access.start_session(principal.clone());
+            // The token's line may have changed since it verified: no session then.
+            let Ok(id) = access.start_session(principal.clone()) else {
+                return denied(StatusCode::UNAUTHORIZED, "token not accepted");
+            };
             let cookie = session_cookie(&id, access.session_ttl().as_secs());
             (
                 [(header::SET_COOKIE, cookie)],
