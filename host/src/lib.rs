@@ -208,21 +208,25 @@ fn key_ring(site: &site::SiteConfig, opts: &HostOptions) -> Result<keyring::KeyR
                 .map_err(|e| keys_err(e.to_string()))?
                 .secret
         }
-        (None, None) => return Err(keys_err(format!(
+        (None, None) => {
+            return Err(keys_err(format!(
             "{} has [keys] registry_file but no host_key_file: run `host keys init --config {}`",
             site.source.display(),
             site.source.display()
-        ))),
+        )))
+        }
     };
     let registry = match (&opts.registry, &site.keys.registry_file) {
         (Some(r), _) => keyring::LiveRegistry::fixed(r.clone(), opts.clock.clone()),
         (None, Some(path)) => keyring::LiveRegistry::from_file(path, opts.clock.clone())
             .map_err(|e| keys_err(e.to_string()))?,
-        (None, None) => return Err(keys_err(format!(
+        (None, None) => {
+            return Err(keys_err(format!(
             "{} has [keys] host_key_file but no registry_file: run `host keys init --config {}`",
             site.source.display(),
             site.source.display()
-        ))),
+        )))
+        }
     };
     Ok(keyring::KeyRing::new(secret, Arc::new(registry)))
 }
