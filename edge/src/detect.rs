@@ -1156,24 +1156,8 @@ impl OrtDetector {
         &mut self,
         image: &image::RgbImage,
     ) -> Result<Vec<ModelDetection>, DetectError> {
+        let (candidates, transform) = self.infer_letterboxed(image)?;
         let (w, h) = image.dimensions();
-        if w == 0 || h == 0 {
-            return Err(DetectError::EmptyImage {
-                width: w,
-                height: h,
-            });
-        }
-        let t0 = Instant::now();
-        let transform = letterbox_into(
-            image,
-            self.input_w,
-            self.input_h,
-            self.letterbox,
-            &mut self.resize,
-            &mut self.tensor,
-        );
-        let t1 = Instant::now();
-        let candidates = self.run_model(t0, t1)?;
         Ok(self.finish_model_classes(candidates, transform, w, h))
     }
 
@@ -1183,6 +1167,17 @@ impl OrtDetector {
         &mut self,
         image: &image::RgbImage,
     ) -> Result<Vec<MappedDetection>, DetectError> {
+        let (candidates, transform) = self.infer_letterboxed(image)?;
+        let (w, h) = image.dimensions();
+        Ok(self.finish_site_classes(candidates, transform, w, h))
+    }
+
+    /// Letterboxes `image` into the input tensor and runs the model: its raw candidates,
+    /// and the letterbox transform (an empty image is an error).
+    fn infer_letterboxed(
+        &mut self,
+        image: &image::RgbImage,
+    ) -> Result<(Vec<ModelDetection>, LetterboxTransform), DetectError> {
         let (w, h) = image.dimensions();
         if w == 0 || h == 0 {
             return Err(DetectError::EmptyImage {
@@ -1201,7 +1196,7 @@ impl OrtDetector {
         );
         let t1 = Instant::now();
         let candidates = self.run_model(t0, t1)?;
-        Ok(self.finish_site_classes(candidates, transform, w, h))
+        Ok((candidates, transform))
     }
 
     /// Model-class NMS (no class map), boxes back to the `w`×`h` image.
