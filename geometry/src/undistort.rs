@@ -214,6 +214,58 @@ impl UndistortLens {
     }
 }
 
+/// Which borders of the raw frame a box comes within a margin of: a box cut by the frame
+/// edge holds only part of its object, so its centre (and, cut at the bottom, its foot) is
+/// not the object's.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BorderContact {
+    pub left: bool,
+    pub top: bool,
+    pub right: bool,
+    pub bottom: bool,
+}
+
+impl BorderContact {
+    /// Touches any border.
+    pub fn any(&self) -> bool {
+        self.left || self.top || self.right || self.bottom
+    }
+
+    /// Touches the left or right border: the box's horizontal centre is biased.
+    pub fn sideways(&self) -> bool {
+        self.left || self.right
+    }
+}
+
+impl UndistortLens {
+    /// Which raw-frame borders the undistorted box `[x0, y0, x1, y1]` (pixel edges at
+    /// integers, centres at +0.5) comes within `margin_px` raw pixels of. With `alpha` > 0
+    /// the raw border is a curve in the undistorted image, so the box outline (corners and
+    /// quarter points of each side) is mapped back to the raw frame and tested there.
+    pub fn raw_border_contact(&self, bbox: [f64; 4], margin_px: f64) -> BorderContact {
+        let [x0, y0, x1, y1] = bbox;
+        let (w, h) = (self.camera.width as f64, self.camera.height as f64);
+        let mut c = BorderContact::default();
+        for i in 0..4 {
+            let f = i as f64 / 4.0;
+            let (xa, ya) = (x0 + f * (x1 - x0), y0 + f * (y1 - y0));
+            let (xb, yb) = (x1 - f * (x1 - x0), y1 - f * (y1 - y0));
+            for (x, y) in [(xa, y0), (x1, ya), (xb, y1), (x0, yb)] {
+                let r = self.raw_from_undistorted(Point2::new(x - 0.5, y - 0.5));
+                let (rx, ry) = (r.x + 0.5, r.y + 0.5);
+                if !(rx.is_finite() && ry.is_finite()) {
+                    continue;
+                }
+                c.left |= rx <= margin_px;
+                c.top |= ry <= margin_px;
+                c.right |= rx >= w - margin_px;
+                c.bottom |= ry >= h - margin_px;
+            }
+        }
+        c
+    }
+}
+
 /// Distorted source pixel of an ideal pixel through `new_k` (inverse of
 /// [`undistort_points`]); `None` only for non-finite input.
 pub fn distort_point(
@@ -244,6 +296,52 @@ mod tests {
             },
             Distortion::from_array([-0.3, 0.1, 0.001, -0.0005, 0.0]),
         )
+    }
+
+    #[test]
+    fn a_box_at_the_raw_border_touches_it_through_the_lens() {
+        let cam = camera();
+        let (new_k, _) = new_camera_matrix(&cam, 1.0, (cam.width, cam.height));
+        let lens = UndistortLens::new(cam, new_k);
+        // The undistorted box of a raw box [0, 20, 6, 26] (edge coordinates).
+        let raw = [
+            (0.0, 20.0),
+            (6.0, 20.0),
+            (6.0, 26.0),
+            (0.0, 26.0),
+            (0.0, 23.0),
+        ];
+        let pts: Vec<Point2<f64>> = raw
+            .iter()
+            .map(|&(x, y)| Point2::new(x - 0.5, y - 0.5))
+            .collect();
+        let mut ideal = Vec::new();
+        undistort_points(&cam, &new_k, &pts, &mut ideal);
+        let xs = ideal.iter().map(|p| p.x + 0.5);
+        let ys = ideal.iter().map(|p| p.y + 0.5);
+        let bbox = [
+            xs.clone().fold(f64::MAX, f64::min),
+            ys.clone().fold(f64::MAX, f64::min),
+            xs.fold(f64::MIN, f64::max),
+            ys.fold(f64::MIN, f64::max),
+        ];
+        let c = lens.raw_border_contact(bbox, 1.0);
+        assert!(
+            c.left && !c.right && !c.top && !c.bottom,
+            "{c:?} for {bbox:?}"
+        );
+        // The same box 10 raw pixels in touches nothing; identity lens: the image border.
+        let inner =
+            lens.raw_border_contact([bbox[0] + 12.0, bbox[1], bbox[2] + 12.0, bbox[3]], 1.0);
+        assert!(!inner.any(), "{inner:?}");
+        let id = UndistortLens::identity(64, 48);
+        assert_eq!(
+            id.raw_border_contact([10.0, 30.0, 20.0, 48.0], 1.0),
+            BorderContact {
+                bottom: true,
+                ..Default::default()
+            }
+        );
     }
 
     #[test]

@@ -215,6 +215,7 @@ fn single_view_ground_fix_within_30_cm_at_30_m() {
             footprint_radius_m: 0.2,
             half_width_rad: 0.0,
             score: 1.0,
+            cut: Default::default(),
         };
         let g = o.ground_point(&params).expect("ray hits the ground");
         let err = ((g.x - p.x).powi(2) + (g.y - p.y).powi(2)).sqrt();
@@ -229,7 +230,7 @@ fn single_view_ground_fix_within_30_cm_at_30_m() {
 
 #[test]
 fn heat_source_from_two_ir_views_within_20_mm() {
-    heat_source_case([0.0; 5], Vector3::zeros());
+    heat_source_case([0.0; 5], Vector3::zeros(), false);
 }
 
 /// A thermal lens (k1 = −0.25, k2 = 0.08) with the source off the image centre, where the
@@ -237,11 +238,27 @@ fn heat_source_from_two_ir_views_within_20_mm() {
 /// the lens in Hello.
 #[test]
 fn heat_source_through_a_thermal_lens_within_20_mm() {
-    heat_source_case([-0.25, 0.08, 0.0, 0.0, 0.0], Vector3::new(0.0, 4.0, 2.5));
+    heat_source_case(
+        [-0.25, 0.08, 0.0, 0.0, 0.0],
+        Vector3::new(0.0, 4.0, 2.5),
+        false,
+    );
 }
 
-/// Two 640×512 IR cameras 10 m from the source, 60° apart, looking at `source + look_off`.
-fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>) {
+/// A third IR camera sees the source cut by its frame's left edge (its spot's centroid is
+/// the visible part's, 3 px inside): that view says "hot" but must not place the source.
+#[test]
+fn a_heat_spot_cut_by_the_frame_edge_does_not_move_the_source() {
+    heat_source_case(
+        [-0.25, 0.08, 0.0, 0.0, 0.0],
+        Vector3::new(0.0, 4.0, 2.5),
+        true,
+    );
+}
+
+/// Two 640×512 IR cameras 10 m from the source, 60° apart, looking at `source + look_off`;
+/// with `cut_third`, a third whose frame edge cuts the source.
+fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>, cut_third: bool) {
     let source = Vector3::new(10.0, 10.0, 1.5);
     let eye_a = source + Vector3::new(-10.0, 0.0, 1.0);
     let eye_b = source + Vector3::new(-5.0, -8.66, 1.0);
@@ -252,9 +269,24 @@ fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>) {
     let (u_pin, v_pin) = pinhole.project(&source).expect("source in view");
     let shift_px = ((u_lens - u_pin).powi(2) + (v_lens - v_pin).powi(2)).sqrt();
     println!("lens moves the source by {shift_px:.1} px in the raw image");
-    let site = site_config(2, "");
+    // The third camera's axis turned 32.6° left of the source: the source at its left edge.
+    let eye_c = source + Vector3::new(6.0, -8.0, 1.0);
+    let to = source - eye_c;
+    let (s31, c31) = (32.6f64).to_radians().sin_cos();
+    let axis = Vector3::new(c31 * to.x + s31 * to.y, -s31 * to.x + c31 * to.y, to.z);
+    let ir_c = SynthCamera::look_at(eye_c, eye_c + axis, 640, 512, 500.0);
+    let mut cams = vec![(1u16, &ir_a), (2, &ir_b)];
+    if cut_third {
+        let (u, _) = ir_c.project(&source).expect("source in the third view");
+        assert!(
+            (0.0..4.0).contains(&u),
+            "third view sees the source at u = {u:.1}"
+        );
+        cams.push((3, &ir_c));
+    }
+    let site = site_config(cams.len() as u16, "");
     let mut e = Engine::new(&site, None, 0);
-    for (d, c) in [(1u16, &ir_a), (2, &ir_b)] {
+    for &(d, c) in &cams {
         e.handle(Input::Connected {
             device: d,
             transport: "t".into(),
@@ -267,13 +299,16 @@ fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>) {
     let mut worst: f64 = 0.0;
     for k in 0..50u64 {
         let t = k * FRAME_US;
-        for (d, c) in [(1u16, &ir_a), (2, &ir_b)] {
+        for &(d, c) in &cams {
             let (u, v) = c.project(&source).unwrap();
             let (u, v) = (u + noise.sample(&mut rng), v + noise.sample(&mut rng));
+            // Cut by the frame's left edge: the visible part's centroid, a box from x = 0.
+            let cut = d == 3;
+            let u = if cut { u + 3.0 } else { u };
             let qx = ((u + 0.5) / 640.0 * 65535.0).round() as u16;
             let qy = ((v + 0.5) / 512.0 * 65535.0).round() as u16;
             let spot = HeatSpot {
-                bbox: QBox([qx - 300, qy - 300, qx + 300, qy + 300]),
+                bbox: QBox([if cut { 0 } else { qx - 300 }, qy - 300, qx + 300, qy + 300]),
                 centroid: QPoint([qx, qy]),
                 peak_centi_c: 9500,
                 mean_centi_c: 7000,

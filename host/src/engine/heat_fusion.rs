@@ -5,7 +5,7 @@
 
 use super::rays::SetRays;
 use super::{Engine, ENGINE_MIN_C};
-use crate::fusion::associate::{associate, fix_cluster};
+use crate::fusion::associate::{associate, fix_cluster, Cluster};
 use crate::snapshot::{AlertKind, ObjectKind};
 use crate::tracker::Measurement;
 use nalgebra::Vector3;
@@ -117,7 +117,20 @@ impl Engine {
             }
             let peak = known.iter().map(|t| t.0).fold(f64::MIN, f64::max);
             let mean = known.iter().map(|t| t.1).sum::<f64>() / known.len() as f64;
-            let Some(fix) = fix_cluster(&rays.heat, c, &self.params) else {
+            // A spot the frame edge cut has its centroid inside the image, not on the source:
+            // it tells "hot" but places nothing (seen through a real thermal lens: the wide
+            // corners of a barrel lens show sources a pinhole would not).
+            let whole: Vec<usize> = c
+                .members
+                .iter()
+                .copied()
+                .filter(|&i| !rays.heat[i].cut.any())
+                .collect();
+            let placed = (whole.len() >= 2 || whole.len() == c.members.len()).then(|| Cluster {
+                members: whole,
+                seed: c.seed,
+            });
+            let Some(fix) = placed.and_then(|c| fix_cluster(&rays.heat, &c, &self.params)) else {
                 // No 3D point (one view): the rays still tell a machine's engine is hot.
                 for &i in &c.members {
                     if temps[i].is_some_and(|t| t.0 >= ENGINE_MIN_C) {

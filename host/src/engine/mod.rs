@@ -28,6 +28,7 @@ use crate::timesync::ClockSync;
 use crate::tracker::{Tracker, TrackerParams};
 use crate::zones::ZoneMonitor;
 use frame_set::{Cadence, FrameSet, Pending};
+use geometry::undistort::UndistortLens;
 use nalgebra::{Isometry3, Vector3};
 use protocol::{CameraCalibration, FrameReport, Health, Hello, SourceState};
 use site::zones::HostSettings;
@@ -102,6 +103,9 @@ struct DeviceRt {
     hello: Option<Hello>,
     rgb: Option<ViewGeom>,
     ir: Option<ViewGeom>,
+    /// Raw frame ↔ the image the reports are in, per camera kind: which boxes the frame
+    /// edge cut ([`border_lens`]).
+    lenses: [UndistortLens; 2],
     clock: ClockSync,
     link: LinkState,
     transport: String,
@@ -130,6 +134,7 @@ impl DeviceRt {
             hello: None,
             rgb: None,
             ir: None,
+            lenses: [UndistortLens::identity(1, 1); 2],
             clock: ClockSync::new(jump_us),
             link: LinkState::Never,
             transport: String::new(),
@@ -194,6 +199,55 @@ pub fn view_from_calibration(
         ),
         site_from_camera,
     })
+}
+
+/// How a camera's reported image relates to its raw frame, for telling boxes the frame edge
+/// cut: the site file's raw calibration undistorted to the announced intrinsics when the box
+/// announces an undistorted image of the same size; otherwise the reported image is the raw
+/// frame (its own border is the frame edge).
+pub fn border_lens(
+    announced: &CameraCalibration,
+    site: Option<&CameraCalibration>,
+) -> UndistortLens {
+    let k = |c: &CameraCalibration| geometry::Intrinsics {
+        fx: c.fx,
+        fy: c.fy,
+        cx: c.cx,
+        cy: c.cy,
+    };
+    let identity = |c: &CameraCalibration| UndistortLens::identity(c.width.max(1), c.height.max(1));
+    let Some(site) = site else {
+        return identity(announced);
+    };
+    if announced.width == 0 {
+        // No camera model in Hello: the reports are in the site file's raw frame.
+        return identity(site);
+    }
+    let undistorted = announced.distortion.iter().all(|d| *d == 0.0);
+    let raw_lens = site.distortion.iter().any(|d| *d != 0.0);
+    let usable = site.width == announced.width
+        && site.height == announced.height
+        && site.fx.abs() > 1e-9
+        && site.fy.abs() > 1e-9
+        && site
+            .distortion
+            .iter()
+            .chain(&[site.fx, site.fy, site.cx, site.cy])
+            .all(|v| v.is_finite())
+        && announced.fx.abs() > 1e-9
+        && announced.fy.abs() > 1e-9;
+    if !(undistorted && raw_lens && usable) {
+        return identity(announced);
+    }
+    UndistortLens::new(
+        geometry::Camera::new(
+            site.width,
+            site.height,
+            k(site),
+            geometry::Distortion::from_array(site.distortion),
+        ),
+        k(announced),
+    )
 }
 
 /// For this long after its Hello a box's cameras are expected in frame sets before their
@@ -442,6 +496,10 @@ impl Engine {
                 };
                 rt.rgb = view(&hello.rgb, site_cal.as_ref().map(|c| &c.0));
                 rt.ir = view(&hello.ir, site_cal.as_ref().map(|c| &c.1));
+                rt.lenses = [
+                    border_lens(&hello.rgb, site_cal.as_ref().map(|c| &c.0)),
+                    border_lens(&hello.ir, site_cal.as_ref().map(|c| &c.1)),
+                ];
                 let jump = rt.clock.on_one_way(hello.time_us, host_time_us);
                 rt.hello_us = Some(host_time_us);
                 rt.hello = Some(*hello);

@@ -26,6 +26,9 @@ pub(super) struct SetRays {
     pub ir_views: Vec<(usize, ViewGeom)>,
 }
 
+/// A box this close to the raw frame's edge (raw pixels) was cut by it.
+const BORDER_MARGIN_PX: f64 = 1.0;
+
 /// The association group all machine classes share.
 const MACHINE_GROUP: &str = "machine";
 
@@ -81,6 +84,23 @@ impl Engine {
             if p.report.camera == CameraKind::Ir {
                 out.ir_views.push((vi, view));
             }
+            let lens = &rt.lenses[match p.report.camera {
+                CameraKind::Rgb => 0,
+                CameraKind::Ir => 1,
+            }];
+            let (w, h) = (view.camera.width as f64, view.camera.height as f64);
+            // A box within a pixel of the raw frame's edge was cut by it.
+            let cut = |b: [f64; 4]| {
+                lens.raw_border_contact(
+                    [
+                        b[0] / 65535.0 * w,
+                        b[1] / 65535.0 * h,
+                        b[2] / 65535.0 * w,
+                        b[3] / 65535.0 * h,
+                    ],
+                    BORDER_MARGIN_PX,
+                )
+            };
             let time_us = p.aligned_us;
             for d in &p.report.detections {
                 let Some(class) = hello.classes.get(d.class as usize) else {
@@ -110,6 +130,7 @@ impl Engine {
                         .angle(&view.ray_through_quantised(x1, (y0 + y1) / 2.0).dir)
                         / 2.0,
                     score: d.score as f64 / 255.0,
+                    cut: cut(d.bbox.0.map(f64::from)),
                 });
             }
             for h in &p.report.heat_spots {
@@ -128,6 +149,7 @@ impl Engine {
                     footprint_radius_m: 0.0,
                     half_width_rad: 0.0,
                     score: 1.0,
+                    cut: cut(h.bbox.0.map(f64::from)),
                 });
                 out.heat_temps.push(h.temperatures_c());
             }

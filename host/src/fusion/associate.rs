@@ -6,6 +6,7 @@
 use super::geom::{angle_deg, ray_information, ray_ray, triangulate, Ray};
 use crate::hungarian;
 use geometry::terrain::Terrain;
+use geometry::undistort::BorderContact;
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use std::sync::Arc;
 
@@ -40,6 +41,9 @@ pub struct Observation {
     pub half_width_rad: f64,
     /// Confidence 0..1.
     pub score: f64,
+    /// Borders of the raw frame the box (or heat spot) touches: cut by the frame edge, its
+    /// centre is not the object's.
+    pub cut: BorderContact,
 }
 
 /// Parameters of association and fixing.
