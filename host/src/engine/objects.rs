@@ -10,7 +10,7 @@ use crate::fusion::geom::angle_deg;
 use crate::inventory::EquipmentFix;
 use crate::snapshot::ObjectKind;
 use crate::tracker::Measurement;
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 
 /// Moves an observation's rays by `shift_m` (the object's displacement between the view's
 /// capture and the set's instant), so the rays point at where the object is at that instant.
@@ -20,6 +20,28 @@ fn shifted(o: &Observation, shift_m: Vector3<f64>) -> Observation {
     s.foot.origin_m += shift_m;
     s.top.origin_m += shift_m;
     s
+}
+
+/// Along a single view's vertical plane the view says nothing: 1σ of the measurement there
+/// (uninformative next to any track's own spread), metres.
+const ALONG_VIEW_SIGMA_M: f64 = 10.0;
+
+/// A single view of a tracked object as a measurement: the track's prediction `predicted`
+/// moved onto the vertical plane through the view's box-centre ray, with a covariance that
+/// is the ray's angular noise across the plane (at the range of the prediction) and
+/// uninformative along it.
+fn on_view_plane(o: &Observation, predicted: &Vector3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
+    let d = Vector3::new(o.centre.dir.x, o.centre.dir.y, 0.0);
+    let along = d.try_normalize(1e-9).unwrap_or_else(Vector3::x);
+    let across = Vector3::new(-along.y, along.x, 0.0);
+    let rel = predicted - o.centre.origin_m;
+    let range_m = Vector3::new(rel.x, rel.y, 0.0).norm();
+    let point = predicted - across * across.dot(&rel);
+    let lateral = (range_m * o.sigma_rad).max(0.02);
+    let cov = along * along.transpose() * ALONG_VIEW_SIGMA_M.powi(2)
+        + across * across.transpose() * lateral.powi(2)
+        + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2);
+    (point, cov)
 }
 
 /// Horizontal 1σ of a fix: the square root of the larger eigenvalue of its x-y covariance.
@@ -91,11 +113,22 @@ impl Engine {
                     });
                 }
             }
+            // One view of a tracked object: its box's horizontal centre puts the object on a
+            // vertical plane through the camera (to a few centimetres), while its range from
+            // the box bottom is the weakest thing a view measures (a pixel of the bottom edge
+            // is 15 cm at 30 m from a 6 m mast, and a half-hidden worker's modal box ends at
+            // the occluder). The track keeps its range; the view corrects it across the plane.
+            let (point_m, cov_m2) = match (c.seed, c.members.as_slice()) {
+                (Some(k), &[i]) if !fix.triangulated && !obs[i].cut.sideways() => {
+                    on_view_plane(&obs[i], &seeds[k].point_at(t_us))
+                }
+                _ => (fix.point_m, fix.cov_m2),
+            };
             measurements.push(Measurement {
                 group: self.group_of(&fix.class),
                 class: fix.class.clone(),
-                point_m: fix.point_m,
-                cov_m2: fix.cov_m2,
+                point_m,
+                cov_m2,
                 views: fix.views,
                 extent_m: c
                     .members

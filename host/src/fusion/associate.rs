@@ -350,8 +350,33 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
         })
         .unwrap_or(&first.class)
         .clone();
-    let rays: Vec<(Ray, f64)> = members.iter().map(|o| (o.centre, o.sigma_rad)).collect();
     let views = members.len() as u32;
+    // A box the frame edge cut at a side has its centre and width off the object's: it
+    // joins the cluster (and its class vote) but places nothing while two whole views do.
+    let whole: Vec<&Observation> = members
+        .iter()
+        .copied()
+        .filter(|o| !o.cut.sideways())
+        .collect();
+    let members = if whole.len() >= 2 { whole } else { members };
+    // Cut at the top or bottom, its top or foot is not the object's.
+    let uncut = |o: &&&Observation, cut: fn(&BorderContact) -> bool| !cut(&o.cut);
+    let tops: Vec<&Observation> = members
+        .iter()
+        .filter(|o| uncut(o, |c| c.top))
+        .copied()
+        .collect();
+    let feet: Vec<&Observation> = members
+        .iter()
+        .filter(|o| uncut(o, |c| c.bottom))
+        .copied()
+        .collect();
+    let feet = if feet.is_empty() {
+        members.clone()
+    } else {
+        feet
+    };
+    let rays: Vec<(Ray, f64)> = members.iter().map(|o| (o.centre, o.sigma_rad)).collect();
     let triangulated = triangulate(&rays, p.min_angle_deg);
     if first.on_ground && members.len() >= 2 {
         if let Some((xy, cov_xy)) = axis_from_views(&members, p.min_angle_deg) {
@@ -370,7 +395,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
                 cov_m2: cov,
                 views,
                 triangulated: true,
-                height_m: top_height_m(&members, &axis, radius, p),
+                height_m: top_height_m(&tops, &axis, radius, p),
                 radius_m: radius,
                 members: cluster.members.clone(),
             });
@@ -380,7 +405,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
         let c = t.point_m;
         if first.on_ground {
             let radius = radius_from_widths(&members, &c);
-            let height_m = top_height_m(&members, &c, radius, p);
+            let height_m = top_height_m(&tops, &c, radius, p);
             let mut cov = t.cov_m2;
             cov[(2, 2)] = 0.05 * 0.05;
             for i in 0..2 {
@@ -418,7 +443,7 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
     let mut info = Matrix3::zeros();
     let mut b = Vector3::zeros();
     let mut any = false;
-    for o in &members {
+    for o in &feet {
         if let Some(g) = o.ground_point(p) {
             let range = (g - o.foot.origin_m).norm();
             let mut i = ray_information(&o.foot, range, o.sigma_rad);
