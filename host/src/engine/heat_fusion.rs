@@ -149,6 +149,16 @@ impl Engine {
             if fix.point_m.z < ground_z - 0.5 {
                 continue;
             }
+            if self.debug_fixes {
+                eprintln!(
+                    "HEAT t={t_us} [{:.3},{:.3},{:.3}] views={} peak={peak:.1} on_body={}",
+                    fix.point_m.x,
+                    fix.point_m.y,
+                    fix.point_m.z,
+                    fix.views,
+                    on_body(&fix.point_m, peak)
+                );
+            }
             if !on_body(&fix.point_m, peak) {
                 // An engine's heat fixed while its machine's track was briefly off (a cut
                 // box at the image border) must not alert: no alert with a confirmed

@@ -22,26 +22,28 @@ fn shifted(o: &Observation, shift_m: Vector3<f64>) -> Observation {
     s
 }
 
-/// Along a single view's vertical plane the view says nothing: 1σ of the measurement there
-/// (uninformative next to any track's own spread), metres.
-const ALONG_VIEW_SIGMA_M: f64 = 10.0;
+/// A single view's range from its box bottom is uncertain by at least this much, metres: the
+/// bottom edge's jitter at the detector's scale and partial occlusion (a modal box ends at
+/// the occluder) put it there even close to the mast.
+const MIN_VIEW_RANGE_SIGMA_M: f64 = 0.3;
 
-/// A single view of a tracked object as a measurement: the track's prediction `predicted`
-/// moved onto the vertical plane through the view's box-centre ray, with a covariance that
-/// is the ray's angular noise across the plane (at the range of the prediction) and
-/// uninformative along it.
-fn on_view_plane(o: &Observation, predicted: &Vector3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
+/// A single view of a tracked object as a measurement: its ground fix `ground_m`, with a
+/// covariance that is the box-centre ray's angular noise across the view (at the fix's range)
+/// and, along the view, the range error of a box-bottom fix: `range² / height · σ_bottom`,
+/// where the bottom edge's noise is twice the centre's.
+fn single_view_cov(o: &Observation, ground_m: &Vector3<f64>) -> Matrix3<f64> {
     let d = Vector3::new(o.centre.dir.x, o.centre.dir.y, 0.0);
     let along = d.try_normalize(1e-9).unwrap_or_else(Vector3::x);
     let across = Vector3::new(-along.y, along.x, 0.0);
-    let rel = predicted - o.centre.origin_m;
+    let rel = ground_m - o.centre.origin_m;
     let range_m = Vector3::new(rel.x, rel.y, 0.0).norm();
-    let point = predicted - across * across.dot(&rel);
+    let height_m = (-rel.z).max(0.5);
     let lateral = (range_m * o.sigma_rad).max(0.02);
-    let cov = along * along.transpose() * ALONG_VIEW_SIGMA_M.powi(2)
+    let range_sigma =
+        (range_m * range_m / height_m * 2.0 * o.sigma_rad).max(MIN_VIEW_RANGE_SIGMA_M);
+    along * along.transpose() * range_sigma.powi(2)
         + across * across.transpose() * lateral.powi(2)
-        + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2);
-    (point, cov)
+        + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2)
 }
 
 /// Horizontal 1σ of a fix: the square root of the larger eigenvalue of its x-y covariance.
@@ -113,21 +115,27 @@ impl Engine {
                     });
                 }
             }
-            // One view of a tracked object: its box's horizontal centre puts the object on a
+            // One view of a tracked worker: its box's horizontal centre puts the worker on a
             // vertical plane through the camera (to a few centimetres), while its range from
             // the box bottom is the weakest thing a view measures (a pixel of the bottom edge
             // is 15 cm at 30 m from a 6 m mast, and a half-hidden worker's modal box ends at
-            // the occluder). The track keeps its range; the view corrects it across the plane.
-            let (point_m, cov_m2) = match (c.seed, c.members.as_slice()) {
-                (Some(k), &[i]) if !fix.triangulated && !obs[i].cut.sideways() => {
-                    on_view_plane(&obs[i], &seeds[k].point_at(t_us))
+            // the occluder): the fix's covariance says so, and the track keeps its range
+            // from the views that triangulate. (A machine's single box centre is not on its
+            // axis: its fixes keep their own covariance.)
+            let cov_m2 = match (c.seed, c.members.as_slice()) {
+                (Some(_), &[i])
+                    if !fix.triangulated
+                        && !obs[i].cut.sideways()
+                        && self.kind_of(&fix.class) == ObjectKind::Worker =>
+                {
+                    single_view_cov(&obs[i], &fix.point_m)
                 }
-                _ => (fix.point_m, fix.cov_m2),
+                _ => fix.cov_m2,
             };
             measurements.push(Measurement {
                 group: self.group_of(&fix.class),
                 class: fix.class.clone(),
-                point_m,
+                point_m: fix.point_m,
                 cov_m2,
                 views: fix.views,
                 extent_m: c
