@@ -20,6 +20,11 @@ const KEPT_FIXES: usize = 128;
 /// warm spot in a different view triangulates decimetres off, and a mean of every fix
 /// carried each such fix into the source (seen in calm: 6 cm off with 0.5 cm of noise).
 const OUTLIER_SIGMAS: f64 = 3.0;
+/// A source whose older and newer fixes (weighted medians of each half) are farther apart
+/// than this, horizontally, is moving: a machine's engine carried across the site while its
+/// track was away (seen on faults after a host restart: an excavator's engine became a
+/// chain of "sources" 1.8 m apart, each alerting), not hot equipment, metres.
+const MAX_DRIFT_M: f64 = 0.25;
 
 /// One heat source.
 #[derive(Debug, Clone)]
@@ -36,6 +41,8 @@ struct Source {
     first_seen_us: u64,
     last_seen_us: u64,
     alerted: bool,
+    /// Once established, a source stays so (its later fixes may scatter more).
+    settled: bool,
 }
 
 /// The heat map of the site.
@@ -53,10 +60,33 @@ pub struct HeatMap {
 pub type HeatAlert = (u64, [f64; 3], f64);
 
 impl Source {
-    /// Persisted long enough to be a real source.
+    /// Persisted long enough, in one place, to be a real source.
     fn established(&self) -> bool {
-        self.fixes >= MIN_FIXES
-            && self.last_seen_us.saturating_sub(self.first_seen_us) as f64 / 1e6 >= MIN_SPAN_S
+        self.settled
+            || (self.fixes >= MIN_FIXES
+                && self.last_seen_us.saturating_sub(self.first_seen_us) as f64 / 1e6 >= MIN_SPAN_S
+                && self.stationary())
+    }
+
+    /// Whether the older and the newer half of the kept fixes agree on where the source is
+    /// (within [`MAX_DRIFT_M`] horizontally).
+    fn stationary(&self) -> bool {
+        let n = self.kept.len();
+        if n < 2 {
+            return true;
+        }
+        let median_xy = |part: &mut dyn Iterator<Item = &(Vector3<f64>, f64)>| {
+            let part: Vec<&(Vector3<f64>, f64)> = part.collect();
+            let mut m = [0.0; 2];
+            for (axis, m) in m.iter_mut().enumerate() {
+                let mut v: Vec<(f64, f64)> = part.iter().map(|(p, w)| (p[axis], *w)).collect();
+                *m = weighted_median(&mut v);
+            }
+            m
+        };
+        let old = median_xy(&mut self.kept.iter().take(n / 2));
+        let new = median_xy(&mut self.kept.iter().skip(n / 2));
+        (old[0] - new[0]).hypot(old[1] - new[1]) <= MAX_DRIFT_M
     }
 }
 
@@ -114,6 +144,7 @@ impl HeatMap {
                     first_seen_us: time_us,
                     last_seen_us: time_us,
                     alerted: false,
+                    settled: false,
                 });
                 self.sources.len() - 1
             }
@@ -140,6 +171,7 @@ impl HeatMap {
         } else {
             0.8 * s.mean_c + 0.2 * mean_c
         };
+        s.settled = s.established();
         let mut alert = None;
         if may_alert && !s.alerted && s.peak_c >= self.over_temperature_c && s.established() {
             s.alerted = true;
@@ -256,6 +288,31 @@ mod tests {
         assert_eq!(alerts, 0, "alerted with a machine near");
         let (_, a) = h.add_fix(10 * 500_000, p, 1.0, 95.0, 70.0, 2, true);
         assert!(a.is_some(), "no alert once clear");
+    }
+
+    #[test]
+    fn a_moving_engine_is_no_source_and_never_alerts() {
+        let mut h = HeatMap::new(1.0, 80.0);
+        // An engine carried at 1 m/s, fixed 5 times a second for 6 s, with no track near.
+        for k in 0..30u64 {
+            let p = Vector3::new(5.0 + 0.2 * k as f64, 26.0, 1.8);
+            let (_, a) = h.add_fix(k * 200_000, p, 1.0, 85.0, 70.0, 2, true);
+            assert!(a.is_none(), "alert at fix {k}");
+        }
+        assert!(h.views().is_empty(), "reported {:?}", h.views());
+        // The same engine parked: a source (the machine rule, not this one, holds it back).
+        for k in 30..40u64 {
+            h.add_fix(
+                k * 200_000,
+                Vector3::new(11.0, 26.0, 1.8),
+                1.0,
+                85.0,
+                70.0,
+                2,
+                true,
+            );
+        }
+        assert_eq!(h.views().len(), 1);
     }
 
     #[test]
