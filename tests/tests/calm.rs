@@ -36,11 +36,12 @@ fn calm_site_meets_the_accuracy_bars() {
 
 // Regression guards: what the host reached on this scenario (2026-12-17, 2-core VM, load
 // 1.5-4, `hil-sim run`), with a margin for run-to-run spread; the bars are in the ignored test.
+// Reached (one run each, this VM): RMSE 0.153-0.158 m, precision 0.98-0.99, heat 0.0155 m.
 const GUARDS: common::Guards = common::Guards {
-    worker_rmse_m: 0.30,
+    worker_rmse_m: 0.25,
     recall: 0.95,
-    precision: 0.92,
-    heat_m: Some(0.09),
+    precision: 0.94,
+    heat_m: Some(0.04),
     // Wire bytes of RGB reports per detection: the frame's fixed cost (header, tag, CRC) is shared
     // by fewer detections now that the detector misses far workers (bar 16 B: missed, 18-19 B).
     bytes_per_detection: 22.0,
