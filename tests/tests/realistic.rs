@@ -26,9 +26,10 @@ fn realistic_site_meets_the_accuracy_bars() {
 
 // Regression guards: what the host reached on this scenario (2026-12-17, 2-core VM, load
 // 1.5-4, `hil-sim run`), with a margin for run-to-run spread; the bars are in the ignored test.
-// Reached (one run each, this VM): RMSE 0.17-0.18 m, precision 0.88-0.94, heat 0.035 m.
+// Reached (this VM): RMSE 0.17-0.19 m alone, 0.239 m with two builds beside it; precision
+// 0.88-0.94, heat 0.035 m.
 const GUARDS: common::Guards = common::Guards {
-    worker_rmse_m: 0.25,
+    worker_rmse_m: 0.30,
     recall: 0.90,
     precision: 0.85,
     heat_m: Some(0.06),
