@@ -289,9 +289,13 @@ impl Tracker {
                         };
                         let track = &self.tracks[ti[r]];
                         let coast_s = time_us.saturating_sub(track.last_seen_us) as f64 / 1e6;
+                        // A loose fix (one view's range) reaches as far as its own 3σ.
+                        let r_xy = measurements[m].cov_m2.fixed_view::<2, 2>(0, 0).into_owned();
+                        let loose_m = 3.0 * r_xy.symmetric_eigenvalues().max().max(0.0).sqrt();
                         let reach = self.params.gate_floor_m
                             + 3.0 * track.extent_m.max(measurements[m].extent_m)
                             + self.params.coast_error_m_per_s * coast_s;
+                        let reach = reach.max(loose_m);
                         if d2 <= self.params.gate_chi2 && y.xy().norm() <= reach {
                             costs[r * cols + c] = d2 + bias;
                         }
@@ -384,7 +388,9 @@ impl Tracker {
                                 && (t.position() - meas.point_m).xy().norm()
                                     < 3.0 * meas.extent_m.min(t.extent_m)
                         });
-                if split || beside || !may_birth {
+                // A fix made through a track's prediction that its track's gate refused is
+                // that object measured badly, not a new one.
+                if split || beside || !may_birth || meas.track_hint.is_some() {
                     continue;
                 }
                 let mut p = Matrix6::zeros();

@@ -239,15 +239,49 @@ pub fn border_lens(
     if !(undistorted && raw_lens && usable) {
         return identity(announced);
     }
-    UndistortLens::new(
-        geometry::Camera::new(
-            site.width,
-            site.height,
-            k(site),
-            geometry::Distortion::from_array(site.distortion),
-        ),
-        k(announced),
-    )
+    let raw = geometry::Camera::new(
+        site.width,
+        site.height,
+        k(site),
+        geometry::Distortion::from_array(site.distortion),
+    );
+    // The box undistorts with its own copy of the calibration: only when Hello's intrinsics
+    // are what this one gives (OpenCV alpha 0 or 1, as the edge uses, or the camera's own
+    // matrix, as OpenCV's plain `undistort`) is it the same lens.
+    let announced_k = k(announced);
+    let candidates = [0.0, 1.0].map(|alpha| {
+        geometry::undistort::new_camera_matrix(&raw, alpha, (raw.width, raw.height)).0
+    });
+    let same = candidates.iter().chain([&raw.k]).any(|nk| {
+        [
+            nk.fx - announced_k.fx,
+            nk.fy - announced_k.fy,
+            nk.cx - announced_k.cx,
+            nk.cy - announced_k.cy,
+        ]
+        .iter()
+        .all(|d| d.abs() <= 0.5)
+    });
+    if !same {
+        let k0 = candidates[0];
+        tracing::warn!(
+            "camera {}x{}: Hello's intrinsics (f {:.2} {:.2}, c {:.2} {:.2}) are not the site \
+             file's calibration undistorted (alpha 0: f {:.2} {:.2}, c {:.2} {:.2}; a \
+             recalibrated or swapped camera?): boxes cut by its raw frame edge are not told",
+            announced.width,
+            announced.height,
+            announced_k.fx,
+            announced_k.fy,
+            announced_k.cx,
+            announced_k.cy,
+            k0.fx,
+            k0.fy,
+            k0.cx,
+            k0.cy
+        );
+        return identity(announced);
+    }
+    UndistortLens::new(raw, announced_k)
 }
 
 /// For this long after its Hello a box's cameras are expected in frame sets before their

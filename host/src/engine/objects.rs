@@ -46,6 +46,27 @@ fn single_view_cov(o: &Observation, ground_m: &Vector3<f64>) -> Matrix3<f64> {
         + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2)
 }
 
+/// Along a single view's vertical plane a view without a foot says nothing: 1σ there,
+/// metres (uninformative next to any track's own spread).
+const ALONG_VIEW_SIGMA_M: f64 = 10.0;
+
+/// A view of a tracked object without a usable foot (cut at the bottom) as a measurement:
+/// the track's prediction `predicted` moved onto the vertical plane of the view's box-centre
+/// ray, with the ray's angular noise across the plane and nothing along it.
+fn on_view_plane(o: &Observation, predicted: &Vector3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
+    let d = Vector3::new(o.centre.dir.x, o.centre.dir.y, 0.0);
+    let along = d.try_normalize(1e-9).unwrap_or_else(Vector3::x);
+    let across = Vector3::new(-along.y, along.x, 0.0);
+    let rel = predicted - o.centre.origin_m;
+    let range_m = Vector3::new(rel.x, rel.y, 0.0).norm();
+    let point = predicted - across * across.dot(&rel);
+    let lateral = (range_m * o.sigma_rad).max(0.02);
+    let cov = along * along.transpose() * ALONG_VIEW_SIGMA_M.powi(2)
+        + across * across.transpose() * lateral.powi(2)
+        + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2);
+    (point, cov)
+}
+
 /// Horizontal 1σ of a fix: the square root of the larger eigenvalue of its x-y covariance.
 fn horizontal_sigma_m(cov: &nalgebra::Matrix3<f64>) -> f64 {
     let (a, b, d) = (cov[(0, 0)], cov[(0, 1)], cov[(1, 1)]);
@@ -122,20 +143,26 @@ impl Engine {
             // the occluder): the fix's covariance says so, and the track keeps its range
             // from the views that triangulate. (A machine's single box centre is not on its
             // axis: its fixes keep their own covariance.)
-            let cov_m2 = match (c.seed, c.members.as_slice()) {
-                (Some(_), &[i])
+            // A box the frame edge cut at the bottom has no foot at all: the view then gives
+            // the plane only, the range stays the track's.
+            let (point_m, cov_m2) = match (c.seed, c.members.as_slice()) {
+                (Some(k), &[i])
                     if !fix.triangulated
                         && !obs[i].cut.sideways()
                         && self.kind_of(&fix.class) == ObjectKind::Worker =>
                 {
-                    single_view_cov(&obs[i], &fix.point_m)
+                    if obs[i].cut.bottom {
+                        on_view_plane(&obs[i], &seeds[k].point_at(t_us))
+                    } else {
+                        (fix.point_m, single_view_cov(&obs[i], &fix.point_m))
+                    }
                 }
-                _ => fix.cov_m2,
+                _ => (fix.point_m, fix.cov_m2),
             };
             measurements.push(Measurement {
                 group: self.group_of(&fix.class),
                 class: fix.class.clone(),
-                point_m: fix.point_m,
+                point_m,
                 cov_m2,
                 views: fix.views,
                 extent_m: c

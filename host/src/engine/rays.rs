@@ -7,6 +7,7 @@ use super::{view_from_calibration, Engine, CENTROID_NOISE_PX, PIXEL_NOISE_PX};
 use crate::fusion::associate::Observation;
 use crate::fusion::geom::{iso_from_wire, ViewGeom};
 use crate::snapshot::ObjectKind;
+use geometry::undistort::BorderContact;
 use protocol::CameraKind;
 
 /// The rays of one frame set.
@@ -28,6 +29,9 @@ pub(super) struct SetRays {
 
 /// A box this close to the raw frame's edge (raw pixels) was cut by it.
 const BORDER_MARGIN_PX: f64 = 1.0;
+/// Side of a typical detector input (YOLOX-nano's 416): sets the box-edge scatter in image
+/// pixels for the detections' margin.
+const DETECTOR_INPUT_PX: f64 = 416.0;
 
 /// The association group all machine classes share.
 const MACHINE_GROUP: &str = "machine";
@@ -89,17 +93,29 @@ impl Engine {
                 CameraKind::Ir => 1,
             }];
             let (w, h) = (view.camera.width as f64, view.camera.height as f64);
-            // A box within a pixel of the raw frame's edge was cut by it.
-            let cut = |b: [f64; 4]| {
-                lens.raw_border_contact(
-                    [
-                        b[0] / 65535.0 * w,
-                        b[1] / 65535.0 * h,
-                        b[2] / 65535.0 * w,
-                        b[3] / 65535.0 * h,
-                    ],
-                    BORDER_MARGIN_PX,
-                )
+            // A box near the edge of the raw frame, or of the image the box was found in (an
+            // RGB image undistorted with alpha 0 is cropped inside the raw frame), was cut.
+            // A detector's box edges scatter by 1-2 pixels of its input: the margin is two
+            // of them for detections, one pixel for heat spots (whole 2-px cells).
+            let cut = |b: [f64; 4], heat: bool| {
+                let b = [
+                    b[0] / 65535.0 * w,
+                    b[1] / 65535.0 * h,
+                    b[2] / 65535.0 * w,
+                    b[3] / 65535.0 * h,
+                ];
+                let raw = lens.raw_border_contact(b, BORDER_MARGIN_PX);
+                let m = if heat {
+                    BORDER_MARGIN_PX
+                } else {
+                    2.0 * w / DETECTOR_INPUT_PX
+                };
+                BorderContact {
+                    left: raw.left || b[0] <= m,
+                    top: raw.top || b[1] <= m,
+                    right: raw.right || b[2] >= w - m,
+                    bottom: raw.bottom || b[3] >= h - m,
+                }
             };
             let time_us = p.aligned_us;
             for d in &p.report.detections {
@@ -130,7 +146,7 @@ impl Engine {
                         .angle(&view.ray_through_quantised(x1, (y0 + y1) / 2.0).dir)
                         / 2.0,
                     score: d.score as f64 / 255.0,
-                    cut: cut(d.bbox.0.map(f64::from)),
+                    cut: cut(d.bbox.0.map(f64::from), false),
                 });
             }
             for h in &p.report.heat_spots {
@@ -149,7 +165,7 @@ impl Engine {
                     footprint_radius_m: 0.0,
                     half_width_rad: 0.0,
                     score: 1.0,
-                    cut: cut(h.bbox.0.map(f64::from)),
+                    cut: cut(h.bbox.0.map(f64::from), true),
                 });
                 out.heat_temps.push(h.temperatures_c());
             }
