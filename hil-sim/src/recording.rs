@@ -103,7 +103,6 @@ pub fn kind_name(kind: MessageKind) -> &'static str {
         MessageKind::FrameReport => "frame_report",
         MessageKind::Health => "health",
         MessageKind::Ack => "ack",
-        MessageKind::Config => "config",
         MessageKind::Bye => "bye",
         MessageKind::Delivery => "delivery",
     }
@@ -170,7 +169,6 @@ fn body_json(message: &Message) -> Value {
         Message::FrameReport(m) => serde_json::to_value(m),
         Message::Health(m) => serde_json::to_value(m),
         Message::Ack(m) => serde_json::to_value(m),
-        Message::Config(m) => serde_json::to_value(m),
         Message::Bye(m) => serde_json::to_value(m),
         Message::Delivery(m) => serde_json::to_value(m),
     };

@@ -21,7 +21,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::messages::{
-    Ack, Bye, Config, Delivery, Denied, DeviceId, FrameReport, Health, Hello, NoiseMessage, Welcome,
+    Ack, Bye, Delivery, Denied, DeviceId, FrameReport, Health, Hello, NoiseMessage, Welcome,
 };
 use crate::PROTOCOL_VERSION;
 
@@ -91,8 +91,9 @@ pub enum MessageKind {
     Health = 17,
     /// [`Ack`], host → edge.
     Ack = 18,
-    /// [`Config`], host → edge.
-    Config = 19,
+    // 19 is reserved: it was `Config` (host → edge run-time settings), removed because no
+    // host ever sent it and a box's settings come from the site file (`site::box_part`).
+    // A frame of kind 19 is an unknown kind (counted and skipped); the number is never reused.
     /// [`Bye`], either way.
     Bye = 20,
     /// [`Delivery`], edge → host (protocol version 2).
@@ -112,7 +113,6 @@ impl MessageKind {
             16 => Self::FrameReport,
             17 => Self::Health,
             18 => Self::Ack,
-            19 => Self::Config,
             20 => Self::Bye,
             21 => Self::Delivery,
             _ => return None,
@@ -175,7 +175,6 @@ pub enum Message {
     /// Cumulative acknowledgement.
     Ack(Ack),
     /// Run-time settings.
-    Config(Config),
     /// Orderly end of the session.
     Bye(Bye),
     /// State of the box's report store (gaps that will never be filled).
@@ -195,7 +194,6 @@ impl Message {
             Self::FrameReport(_) => MessageKind::FrameReport,
             Self::Health(_) => MessageKind::Health,
             Self::Ack(_) => MessageKind::Ack,
-            Self::Config(_) => MessageKind::Config,
             Self::Bye(_) => MessageKind::Bye,
             Self::Delivery(_) => MessageKind::Delivery,
         }
@@ -214,7 +212,6 @@ impl Message {
             | Self::HandshakeResponse(_)
             | Self::HandshakeFinish(_)
             | Self::Denied(_)
-            | Self::Config(_)
             | Self::Bye(_) => None,
         }
     }
@@ -238,7 +235,6 @@ impl Message {
             Self::FrameReport(m) => put(m, out),
             Self::Health(m) => put(m, out),
             Self::Ack(m) => put(m, out),
-            Self::Config(m) => put(m, out),
             Self::Bye(m) => put(m, out),
             Self::Delivery(m) => put(m, out),
         }
@@ -267,7 +263,6 @@ impl Message {
             MessageKind::FrameReport => Self::FrameReport(take(kind, body)?),
             MessageKind::Health => Self::Health(take(kind, body)?),
             MessageKind::Ack => Self::Ack(take(kind, body)?),
-            MessageKind::Config => Self::Config(take(kind, body)?),
             MessageKind::Bye => Self::Bye(take(kind, body)?),
             MessageKind::Delivery => Self::Delivery(take(kind, body)?),
         })
@@ -395,6 +390,20 @@ mod tests {
             decode_plain(&bytes),
             Err(EnvelopeError::UnknownKind { kind: 99 })
         );
+    }
+
+    #[test]
+    fn reserved_kinds_are_unknown() {
+        // 19 was Config; 2, 3, 5 the shared-key handshake. Reserved, never reused (rule 6).
+        for tag in [2u8, 3, 5, 19] {
+            assert_eq!(MessageKind::from_u8(tag), None, "kind {tag} is reserved");
+            let mut bytes = encode_plain(&Message::Bye(Bye { reason: "x".into() }), 1, 1).unwrap();
+            bytes[1] = tag;
+            assert_eq!(
+                decode_plain(&bytes),
+                Err(EnvelopeError::UnknownKind { kind: tag })
+            );
+        }
     }
 
     #[test]

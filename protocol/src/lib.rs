@@ -14,7 +14,7 @@
 //!        s.tx.send(&Message::Delivery(d)).await?                    // first: gaps that will never fill
 //!        s.last_acked_seq                                           // resend buffered reports after it
 //!        s.tx.send(&Message::FrameReport(r)).await?                 // SessionTx, own task
-//!        s.rx.recv().await? -> Message::Ack / Config / Bye          // SessionRx, own task
+//!        s.rx.recv().await? -> Message::Ack / Bye                   // SessionRx, own task
 //! host:  let listener = LinkListener::bind("0.0.0.0:7700").await?; let link = listener.accept().await?;
 //!        let (hello, s) = host_handshake(link, &host_keys, |device| last_acked(device), &clock).await?;
 //!        s.rx.recv().await? -> FrameReport / Health / Delivery / Bye; s.tx.send(&Message::Ack(..)).await?
@@ -78,6 +78,10 @@
 //! 5. Enum variants are only appended; a reader rejects a body with an unknown variant
 //!    (counted as a rejected frame), so a writer only sends a new variant once the reader's
 //!    version is known to have it (from Hello.protocol_version).
+//! 6. A removed message kind keeps its number reserved forever, so an old peer's frame of
+//!    that kind is an unknown kind (rule 4), never misread as something new: 2, 3 and 5 (the
+//!    shared-key handshake) and 19 (`Config`, host → box settings that no host ever sent; a
+//!    box's settings come from the site file) are reserved.
 //!
 //! `tests/evolution.rs` checks this with a "newer peer" struct carrying extra fields.
 

@@ -312,22 +312,6 @@ pub struct Delivery {
     pub storage_errors: u64,
 }
 
-/// Host → edge (kind 19): run-time settings; `None` leaves a setting as it is.
-///
-/// Layout: each field 0x00 (None) | 0x01 ‖ value (u8 raw, u16 varint, i16 zigzag varint,
-/// u8 raw), in declaration order ‖ (append here).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-pub struct Config {
-    /// Minimum detection score sent, ×255.
-    pub min_score: Option<u8>,
-    /// Heat-spot relative threshold k of S1 Eq. 10, ×1000.
-    pub heat_k_milli: Option<u16>,
-    /// Absolute heat threshold in centi-°C for radiometric input.
-    pub heat_abs_centi_c: Option<i16>,
-    /// Maximum reports per second per camera.
-    pub max_rate_hz: Option<u8>,
-}
-
 /// Either side ends the session on purpose (kind 20).
 ///
 /// Layout: `reason` len varint ‖ UTF-8 ‖ (append here).

@@ -120,11 +120,6 @@ pub struct ReportContent {
 pub trait FrameProcessor: Send {
     /// Processes one frame.
     fn process(&mut self, frame: &Frame) -> Result<ReportContent, ProcessError>;
-
-    /// Applies run-time settings from the host (default: ignored).
-    fn apply_config(&mut self, config: &protocol::Config) {
-        let _ = config;
-    }
 }
 
 /// A processor that finds nothing (every frame gives an empty report): for tests and for a
@@ -405,7 +400,6 @@ struct Shared {
     /// Times the uplink went back to the host's ack to resend a gap.
     go_backs: AtomicU64,
     last_ack_times_us: Mutex<Option<(u64, u64)>>,
-    configs: Mutex<Vec<protocol::Config>>,
     rates: Mutex<RateState>,
 }
 
@@ -607,7 +601,6 @@ pub async fn run_box(
         link_timeouts: AtomicU64::new(0),
         go_backs: AtomicU64::new(0),
         last_ack_times_us: Mutex::new(None),
-        configs: Mutex::new(Vec::new()),
         rates: Mutex::new(RateState::default()),
         options,
     });
@@ -786,10 +779,6 @@ fn capture_loop(shared: &Shared, index: usize, mut source: Box<dyn FrameSource>)
 
 fn process_loop(shared: &Shared, mut processor: Box<dyn FrameProcessor>) {
     loop {
-        let configs = std::mem::take(&mut *lock(&shared.configs));
-        for config in &configs {
-            processor.apply_config(config);
-        }
         let frame = match shared.queue.pop_timeout(Duration::from_millis(100)) {
             Pop::Item(frame) => frame,
             Pop::Timeout => continue,

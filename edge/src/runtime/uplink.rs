@@ -1,5 +1,5 @@
 //! The uplink task: connect, handshake, declare the store's gaps ([`Delivery`]), resend what
-//! the host has not acked, stream new reports and health, apply acks and configs; after any
+//! the host has not acked, stream new reports and health, apply acks; after any
 //! link error, reconnect with exponential back-off. Nothing here is fatal to the box.
 //!
 //! Delivery is at-least-once with the host deduplicating: the host's ack is contiguous and
@@ -403,7 +403,7 @@ async fn send_health(
     }
 }
 
-/// Applies what the host sends: acks trim the buffer, configs go to the processor.
+/// Applies what the host sends: acks trim the buffer.
 /// `Ok(())` when the host said Bye.
 async fn receive_loop(
     shared: Arc<Shared>,
@@ -420,13 +420,6 @@ async fn receive_loop(
                 *lock(&shared.last_ack_times_us) = Some((ack.host_time_us, shared.clock.now_us()));
                 if let Err(e) = lock(&shared.buffer).ack(ack.seq) {
                     tracing::warn!(device = shared.device, error = %e, "report buffer trim failed");
-                }
-            }
-            Ok(Message::Config(config)) => {
-                tracing::info!(device = shared.device, ?config, "config from host");
-                let mut pending = lock(&shared.configs);
-                if pending.len() < 16 {
-                    pending.push(config);
                 }
             }
             Ok(Message::Bye(bye)) => {

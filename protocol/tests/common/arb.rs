@@ -169,23 +169,6 @@ pub fn hello() -> impl Strategy<Value = Hello> {
         )
 }
 
-pub fn config() -> impl Strategy<Value = Config> {
-    (
-        proptest::option::of(any::<u8>()),
-        proptest::option::of(any::<u16>()),
-        proptest::option::of(any::<i16>()),
-        proptest::option::of(any::<u8>()),
-    )
-        .prop_map(
-            |(min_score, heat_k_milli, heat_abs_centi_c, max_rate_hz)| Config {
-                min_score,
-                heat_k_milli,
-                heat_abs_centi_c,
-                max_rate_hz,
-            },
-        )
-}
-
 /// Any message of any kind.
 pub fn message() -> impl Strategy<Value = Message> {
     prop_oneof![
@@ -216,7 +199,6 @@ pub fn message() -> impl Strategy<Value = Message> {
             corrupt_records: v[5],
             storage_errors: v[6],
         })),
-        config().prop_map(Message::Config),
         ".{0,40}".prop_map(|reason| Message::Bye(Bye { reason })),
     ]
 }
