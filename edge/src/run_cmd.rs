@@ -110,7 +110,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .build()
         .context("starting the async runtime")?;
     let duration = args.duration_s.map(Duration::from_secs_f64);
+    // Under systemd (Type=notify): ready once the site, key and detector are loaded and the
+    // runtime is up; watchdog pings from the runtime itself, so a wedged runtime is restarted.
+    let notifier = crate::service::Notifier::from_env();
     let stats = runtime.block_on(async move {
+        if let Some(every) = crate::service::watchdog_interval() {
+            let n = notifier.clone();
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval(every);
+                loop {
+                    tick.tick().await;
+                    n.notify_or_log("WATCHDOG=1");
+                }
+            });
+        }
+        notifier.notify_or_log("READY=1");
         let shutdown = async move {
             match duration {
                 Some(d) => tokio::time::sleep(d).await,
@@ -122,7 +136,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 }
             }
         };
-        run_box(spec, shutdown).await
+        let stats = run_box(spec, shutdown).await;
+        notifier.notify_or_log("STOPPING=1");
+        stats
     })?;
     print_stats(device.id, &stats);
     Ok(())

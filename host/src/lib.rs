@@ -54,6 +54,7 @@ pub mod live_co2;
 pub mod record;
 pub mod retention;
 pub mod run_cmd;
+pub mod service;
 pub mod snapshot;
 pub mod store;
 pub mod timesync;

@@ -249,7 +249,13 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
         }
     }
 
-    let mut ticker = tokio::time::interval(Duration::from_secs(1));
+    // Under systemd (Type=notify): ready once the listeners are bound; the watchdog is
+    // pinged from this loop after a snapshot, so a host whose state is stuck gets restarted.
+    let notifier = crate::service::Notifier::from_env();
+    let watchdog = crate::service::watchdog_interval();
+    notifier.notify_or_log("READY=1");
+    let mut ticker =
+        tokio::time::interval(Duration::from_secs(1).min(watchdog.unwrap_or(Duration::MAX)));
     loop {
         tokio::select! {
             _ = tokio::signal::ctrl_c() => break,
@@ -257,7 +263,12 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
         }
         let snap = handle.snapshot();
         println!("{}", status_line(&snap));
+        // A tick is at most half the watchdog period, so a ping per tick is always in time.
+        if watchdog.is_some() {
+            notifier.notify_or_log("WATCHDOG=1");
+        }
     }
+    notifier.notify_or_log("STOPPING=1");
     println!("host: shutting down");
     let snap = handle.snapshot();
     live.record_now(&handle);
