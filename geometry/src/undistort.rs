@@ -346,6 +346,29 @@ mod tests {
     }
 
     proptest! {
+        /// The RGB8 fast path (SSE2 on x86_64, NEON on aarch64) against the scalar blend on
+        /// random warps: scaled, shifted and sheared, partly outside the source (border
+        /// pixels and all-outside pixels), odd sizes so the last pixels take the short path.
+        #[test]
+        fn rgb8_fast_path_is_bit_identical_on_random_warps(
+            sw in 2u32..40, sh in 2u32..30, dw in 1u32..40, dh in 1u32..30,
+            a in 0.3f64..2.5, b in -0.5f64..0.5, c in -0.5f64..0.5, d in 0.3f64..2.5,
+            tx in -8.0f64..8.0, ty in -8.0f64..8.0, seed in any::<u32>(),
+        ) {
+            let map = UndistortMap::from_fn(sw, sh, (dw, dh), |u, v| {
+                Point2::new(a * u + b * v + tx, c * u + d * v + ty)
+            })
+            .unwrap();
+            let src: Vec<u8> = (0..sw * sh * 3)
+                .map(|i| ((i ^ seed).wrapping_mul(2_654_435_761) >> 11) as u8)
+                .collect();
+            let n = (dw * dh * 3) as usize;
+            let (mut fast, mut scalar) = (vec![1u8; n], vec![2u8; n]);
+            remap_rgb8(&map, &src, &mut fast).unwrap();
+            remap::<u8, 3>(&map, &src, &mut scalar).unwrap();
+            prop_assert_eq!(fast, scalar);
+        }
+
         #[test]
         fn map_and_point_functions_agree(u in 0u32..64, v in 0u32..48) {
             let cam = camera();

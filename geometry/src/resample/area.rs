@@ -1,15 +1,16 @@
 //! Area-aware resize (PIL's `resize(BILINEAR)`: a triangle filter whose support widens with
 //! the downscale factor, so downscaling averages instead of aliasing) of interleaved RGB8,
 //! in fixed point, one output row at a time into bytes or straight into f32 planes (the
-//! detector's letterbox tensor). AVX2 / AVX-512BW kernels picked at run time give the same
-//! bytes as the portable one ([`Kernels`] lets tests force each).
+//! detector's letterbox tensor). AVX2 / AVX-512BW kernels picked at run time on x86_64, and
+//! NEON kernels on aarch64 (baseline there), give the same bytes as the portable one
+//! ([`Kernels`] lets tests force each).
 
 use super::RgbRef;
 
 /// Which kernels a resize runs (tests pin the SIMD ones to [`Kernels::Portable`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Kernels {
-    /// The fastest this CPU has (AVX-512BW, AVX2, else portable).
+    /// The fastest this CPU has (x86_64: AVX-512BW, AVX2, else portable; aarch64: NEON).
     #[default]
     Auto,
     /// Plain Rust on every target.
@@ -52,16 +53,20 @@ struct Taps {
     weights: Vec<i16>,
     /// The same weights two by two, `(w[2j] as u16) | w[2j+1] << 16`, `stride / 2` per
     /// output sample: the operand of one `vpmaddwd` broadcast.
+    #[cfg(target_arch = "x86_64")]
     pairs: Vec<i32>,
     /// The pairs again four taps at a time for the 256-bit horizontal pass: pair `2q`
     /// broadcast over the low 128-bit lane, pair `2q + 1` (zero past the end) over the high
     /// one; `quads_per` per output sample.
+    #[cfg(target_arch = "x86_64")]
     quads: Vec<[i32; 8]>,
     /// Quads per output sample (`stride / 2` pairs rounded up to even, halved).
+    #[cfg(target_arch = "x86_64")]
     quads_per: usize,
     /// Weights per output sample: the widest support rounded up to even.
     stride: usize,
-    /// The largest of `start` (bounds every read of the SIMD passes).
+    /// The largest of `start` (bounds every read of the x86 SIMD passes).
+    #[cfg(target_arch = "x86_64")]
     max_start: usize,
 }
 
@@ -107,26 +112,35 @@ impl Taps {
             start.push(lo.min(src.saturating_sub(1) as usize) as u32);
             len.push(n as u32);
         }
-        let pairs: Vec<i32> = weights
-            .chunks_exact(2)
-            .map(|p| i32::from(p[0] as u16) | (i32::from(p[1]) << 16))
-            .collect();
-        let half = stride / 2;
-        let quads_per = half.div_ceil(2);
-        let mut quads = Vec::with_capacity(dst as usize * quads_per);
-        for sample in pairs.chunks_exact(half) {
-            for q in 0..quads_per {
-                let (a, b) = (sample[2 * q], sample.get(2 * q + 1).copied().unwrap_or(0));
-                quads.push([a, a, a, a, b, b, b, b]);
+        // The x86 kernels' operands (the NEON ones read `weights` directly).
+        #[cfg(target_arch = "x86_64")]
+        let (pairs, quads, quads_per) = {
+            let pairs: Vec<i32> = weights
+                .chunks_exact(2)
+                .map(|p| i32::from(p[0] as u16) | (i32::from(p[1]) << 16))
+                .collect();
+            let half = stride / 2;
+            let quads_per = half.div_ceil(2);
+            let mut quads = Vec::with_capacity(dst as usize * quads_per);
+            for sample in pairs.chunks_exact(half) {
+                for q in 0..quads_per {
+                    let (a, b) = (sample[2 * q], sample.get(2 * q + 1).copied().unwrap_or(0));
+                    quads.push([a, a, a, a, b, b, b, b]);
+                }
             }
-        }
+            (pairs, quads, quads_per)
+        };
         Self {
+            #[cfg(target_arch = "x86_64")]
             max_start: start.iter().copied().max().unwrap_or(0) as usize,
             start,
             len,
             weights,
+            #[cfg(target_arch = "x86_64")]
             pairs,
+            #[cfg(target_arch = "x86_64")]
             quads,
+            #[cfg(target_arch = "x86_64")]
             quads_per,
             stride,
         }
@@ -142,12 +156,14 @@ impl Taps {
 
     /// The weight quads of output sample `i` that hold real taps (all-zero quads of the
     /// padding are skipped).
+    #[cfg(target_arch = "x86_64")]
     fn quads(&self, i: usize) -> &[[i32; 8]] {
         let used = (self.len[i] as usize).div_ceil(4);
         &self.quads[i * self.quads_per..i * self.quads_per + used]
     }
 
     /// The weight pairs of output sample `i` that hold real taps (at most `stride / 2`).
+    #[cfg(target_arch = "x86_64")]
     fn pairs(&self, i: usize) -> &[i32] {
         let (half, used) = (self.stride / 2, (self.len[i] as usize).div_ceil(2));
         &self.pairs[i * half..i * half + used]
@@ -245,6 +261,12 @@ fn resize_rows(
             return;
         }
     }
+    #[cfg(target_arch = "aarch64")]
+    if kernels == Kernels::Auto {
+        // NEON is in the aarch64 baseline: nothing to detect.
+        resize_rows_with::<SIMD_NEON>(src, dst_w, dst_h, scratch, sink);
+        return;
+    }
     let _ = kernels;
     resize_rows_with::<SIMD_NONE>(src, dst_w, dst_h, scratch, sink)
 }
@@ -252,9 +274,14 @@ fn resize_rows(
 /// Kernel sets of [`resize_rows_with`]: portable, AVX2, AVX2 + an AVX-512BW vertical pass.
 const SIMD_NONE: u8 = 0;
 /// AVX2 kernels (both passes).
+#[cfg(target_arch = "x86_64")]
 const SIMD_AVX2: u8 = 1;
 /// The AVX-512BW vertical pass (twice the lanes of the AVX2 one), AVX2 horizontal pass.
+#[cfg(target_arch = "x86_64")]
 const SIMD_AVX512: u8 = 2;
+/// The NEON kernels (aarch64; both passes).
+#[cfg(target_arch = "aarch64")]
+const SIMD_NEON: u8 = 3;
 
 /// [`resize_rows_with`] with the AVX-512BW vertical pass, the rest as with AVX2.
 ///
@@ -345,7 +372,14 @@ fn resize_rows_with<const SIMD: u8>(
         } else {
             vertical_portable(s, row_len, row_offsets, vy.taps(y).1, acc, column);
         }
-        #[cfg(not(target_arch = "x86_64"))]
+        #[cfg(target_arch = "aarch64")]
+        if SIMD == SIMD_NEON {
+            // SAFETY: NEON is in the aarch64 baseline (every aarch64 CPU has it).
+            unsafe { vertical_neon(s, row_len, row_offsets, vy.taps(y).1, column) };
+        } else {
+            vertical_portable(s, row_len, row_offsets, vy.taps(y).1, acc, column);
+        }
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
         vertical_portable(s, row_len, row_offsets, vy.taps(y).1, acc, column);
         let (r, gb) = planes.split_at_mut(dw);
         let (g, b) = gb.split_at_mut(dw);
@@ -357,7 +391,14 @@ fn resize_rows_with<const SIMD: u8>(
             } else {
                 horizontal_portable(column, hx, [&mut *r, &mut *g, &mut *b]);
             }
-            #[cfg(not(target_arch = "x86_64"))]
+            #[cfg(target_arch = "aarch64")]
+            if SIMD == SIMD_NEON {
+                // SAFETY: NEON is in the aarch64 baseline (every aarch64 CPU has it).
+                unsafe { horizontal_neon(column, hx, [&mut *r, &mut *g, &mut *b]) };
+            } else {
+                horizontal_portable(column, hx, [&mut *r, &mut *g, &mut *b]);
+            }
+            #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
             horizontal_portable(column, hx, [&mut *r, &mut *g, &mut *b]);
             sink.byte_row(y, [&*r, &*g, &*b]);
         } else if let Some((floats, norm)) = sink.float_row(y) {
@@ -367,6 +408,14 @@ fn resize_rows_with<const SIMD: u8>(
                 unsafe { horizontal_avx2(column, hx, [r, g, b], Some((floats, norm))) };
                 continue;
             }
+            #[cfg(target_arch = "aarch64")]
+            if SIMD == SIMD_NEON {
+                // SAFETY: NEON is in the aarch64 baseline (every aarch64 CPU has it).
+                unsafe { horizontal_neon(column, hx, [&mut *r, &mut *g, &mut *b]) };
+            } else {
+                horizontal_portable(column, hx, [&mut *r, &mut *g, &mut *b]);
+            }
+            #[cfg(not(target_arch = "aarch64"))]
             horizontal_portable(column, hx, [&mut *r, &mut *g, &mut *b]);
             for (dst, row) in floats.into_iter().zip([&*r, &*g, &*b]) {
                 bytes_to_f32(row, dst, norm);
@@ -476,6 +525,91 @@ fn horizontal_portable(column: &[i16], hx: &Taps, planes: [&mut [u8]; 3]) {
         }
         let [sr, sg, sb] = sum.map(|v| (v >> shift).clamp(0, 255) as u8);
         (*r, *g, *b) = (sr, sg, sb);
+    }
+}
+
+/// Vertical pass with NEON: 16 bytes of the row at a time, widened to i16 and multiplied by
+/// each tap's weight into four i32x4 sums (`vmlal`), then shifted and narrowed like the
+/// portable pass (`vshrn`: arithmetic shift, truncation to i16, as `(a >> 7) as i16`); the
+/// tail (< 16 bytes) is done like the portable pass. Same integer sums, so the same bytes.
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon")]
+fn vertical_neon(
+    s: &[u8],
+    row_len: usize,
+    row_offsets: &[usize],
+    weights: &[i16],
+    column: &mut [i16],
+) {
+    use std::arch::aarch64::*;
+    const SHIFT: i32 = (WEIGHT_BITS - MID_BITS) as i32;
+    let round = 1i32 << (SHIFT - 1);
+    let column = &mut column[..row_len];
+    let mut i = 0;
+    while i + 16 <= row_len {
+        let mut acc = [vdupq_n_s32(round); 4];
+        for (&off, &w) in row_offsets.iter().zip(weights) {
+            if w == 0 {
+                continue;
+            }
+            let row = &s[off + i..off + i + 16];
+            // SAFETY: `row` is 16 bytes (the slice above), what vld1q_u8 reads.
+            let v = unsafe { vld1q_u8(row.as_ptr()) };
+            let lo = vreinterpretq_s16_u16(vmovl_u8(vget_low_u8(v)));
+            let hi = vreinterpretq_s16_u16(vmovl_high_u8(v));
+            acc[0] = vmlal_n_s16(acc[0], vget_low_s16(lo), w);
+            acc[1] = vmlal_high_n_s16(acc[1], lo, w);
+            acc[2] = vmlal_n_s16(acc[2], vget_low_s16(hi), w);
+            acc[3] = vmlal_high_n_s16(acc[3], hi, w);
+        }
+        let lo = vcombine_s16(vshrn_n_s32::<SHIFT>(acc[0]), vshrn_n_s32::<SHIFT>(acc[1]));
+        let hi = vcombine_s16(vshrn_n_s32::<SHIFT>(acc[2]), vshrn_n_s32::<SHIFT>(acc[3]));
+        let out = &mut column[i..i + 16];
+        // SAFETY: `out` is 16 i16 (the slice above), what the two 8-lane stores write.
+        unsafe {
+            vst1q_s16(out.as_mut_ptr(), lo);
+            vst1q_s16(out.as_mut_ptr().add(8), hi);
+        }
+        i += 16;
+    }
+    for (t, c) in column.iter_mut().enumerate().skip(i) {
+        let mut a = round;
+        for (&off, &w) in row_offsets.iter().zip(weights) {
+            a += i32::from(s[off + t]) * i32::from(w);
+        }
+        *c = (a >> SHIFT) as i16;
+    }
+}
+
+/// Horizontal pass with NEON: per output pixel, each real tap's source pixel loaded as four
+/// i16 (`R G B` and the next pixel's R, a lane that is ignored) and multiplied into one i32x4
+/// sum (`vmlal`), then rounded, shifted and clamped to 0..=255 as in the portable pass.
+/// `column` must extend at least 3 values past the last tap (as `ResizeScratch::prepare`
+/// sizes it: `3 * hx.stride + 16` past the row).
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon")]
+fn horizontal_neon(column: &[i16], hx: &Taps, planes: [&mut [u8]; 3]) {
+    use std::arch::aarch64::*;
+    const SHIFT: i32 = (WEIGHT_BITS + MID_BITS) as i32;
+    let [r, g, b] = planes;
+    let (zero, top) = (vdupq_n_s32(0), vdupq_n_s32(255));
+    for (x, ((r, g), b)) in r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut()).enumerate() {
+        let (lo, w) = hx.taps(x);
+        let n = hx.len[x] as usize;
+        let mut acc = vdupq_n_s32(1 << (SHIFT - 1));
+        for (k, &wk) in w[..n].iter().enumerate() {
+            let at = 3 * (lo + k);
+            let px = &column[at..at + 4];
+            // SAFETY: `px` is 4 i16 (the slice above), what vld1_s16 reads.
+            let v = unsafe { vld1_s16(px.as_ptr()) };
+            acc = vmlal_n_s16(acc, v, wk);
+        }
+        let v = vminq_s32(vmaxq_s32(vshrq_n_s32::<SHIFT>(acc), zero), top);
+        (*r, *g, *b) = (
+            vgetq_lane_s32::<0>(v) as u8,
+            vgetq_lane_s32::<1>(v) as u8,
+            vgetq_lane_s32::<2>(v) as u8,
+        );
     }
 }
 

@@ -271,13 +271,20 @@ fn run<T: RemapPixel + Send + Sync, const C: usize>(
     Ok(())
 }
 
-/// The RGB8 span function: SSE2 on x86_64, scalar elsewhere.
+/// The RGB8 span function: SSE2 on x86_64, NEON on aarch64 (both baseline), scalar elsewhere.
 fn rgb8_span() -> SpanFn<u8> {
     #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
     {
         remap_span_rgb8
     }
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "sse2")))]
+    #[cfg(target_arch = "aarch64")]
+    {
+        remap_span_rgb8_neon
+    }
+    #[cfg(not(any(
+        all(target_arch = "x86_64", target_feature = "sse2"),
+        target_arch = "aarch64"
+    )))]
     {
         remap_span::<u8, 3>
     }
@@ -381,6 +388,74 @@ fn remap_span_rgb8_sse2(map: &UndistortMap, src: &[u8], dst: &mut [u8], first_pi
         let v = _mm_srli_epi32::<{ WEIGHT_BITS as i32 }>(_mm_add_epi32(_mm_cvttps_epi32(v), round));
         let px = _mm_cvtsi128_si32(_mm_packus_epi16(_mm_packs_epi32(v, zero), zero)) as u32;
         out.copy_from_slice(&px.to_le_bytes()[..3]);
+    }
+}
+
+/// RGB8 fast path with NEON (baseline on aarch64, so no run-time detection): the three
+/// channels of one pixel in the lanes of one vector, the same integer arithmetic as
+/// [`RemapPixel::blend`] for `u8` (`top = a·(256−fx) + b·fx`, then
+/// `(top·(256−fy) + bottom·fy + 2¹⁵) >> 16`, all below 2²⁵), so the bytes are identical.
+#[cfg(target_arch = "aarch64")]
+fn remap_span_rgb8_neon(map: &UndistortMap, src: &[u8], dst: &mut [u8], first_pixel: usize) {
+    // SAFETY: the only requirement of the call is NEON, which every aarch64 CPU has (it is in
+    // the target's baseline). The function itself reads memory through slices only.
+    unsafe { remap_span_rgb8_neon_kernel(map, src, dst, first_pixel) }
+}
+
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon")]
+fn remap_span_rgb8_neon_kernel(map: &UndistortMap, src: &[u8], dst: &mut [u8], first_pixel: usize) {
+    use std::arch::aarch64::{
+        vext_u16, vget_high_u16, vget_lane_u16, vget_low_u16, vld1_u8, vmlal_n_u16, vmlaq_n_u32,
+        vmovl_u8, vmovn_u32, vmull_n_u16, vmulq_n_u32, vrshrq_n_u32,
+    };
+    let stride = map.src_width as usize * 3;
+    let n = dst.len() / 3;
+    let taps = &map.tap_index[first_pixel..first_pixel + n];
+    let fracs = &map.frac[first_pixel..first_pixel + n];
+    for ((out, &idx), &f) in dst.chunks_exact_mut(3).zip(taps).zip(fracs) {
+        if idx == OUTSIDE {
+            out.fill(0);
+            continue;
+        }
+        let base = idx as usize * 3;
+        let (fx, fy) = (u32::from(f & 0xff), u32::from(f >> 8));
+        let (Some(top), Some(bottom)) = (
+            src.get(base..base + 8),
+            src.get(base + stride..base + stride + 8),
+        ) else {
+            // The last pixels of the buffer: fewer than 8 readable bytes, go scalar.
+            let (Some(t), Some(b)) = (
+                src.get(base..base + 6),
+                src.get(base + stride..base + stride + 6),
+            ) else {
+                continue;
+            };
+            for c in 0..3 {
+                out[c] = u8::blend([t[c], t[3 + c], b[c], b[3 + c]], fx as i32, fy as i32);
+            }
+            continue;
+        };
+        // SAFETY: `top` and `bottom` are 8 bytes each (the slices above), what vld1_u8 reads.
+        let (top, bottom) = unsafe { (vld1_u8(top.as_ptr()), vld1_u8(bottom.as_ptr())) };
+        // [r0 g0 b0 r1 g1 b1 . .] widened: lanes 0-3 the left tap, lanes 3-6 the right one.
+        let horizontal = |row| {
+            let wide = vmovl_u8(row);
+            let (lo, hi) = (vget_low_u16(wide), vget_high_u16(wide));
+            let right = vext_u16::<3>(lo, hi);
+            vmlal_n_u16(vmull_n_u16(lo, (FRAC_ONE - fx) as u16), right, fx as u16)
+        };
+        let v = vmlaq_n_u32(
+            vmulq_n_u32(horizontal(top), FRAC_ONE - fy),
+            horizontal(bottom),
+            fy,
+        );
+        let v = vmovn_u32(vrshrq_n_u32::<{ WEIGHT_BITS as i32 }>(v));
+        out.copy_from_slice(&[
+            vget_lane_u16::<0>(v) as u8,
+            vget_lane_u16::<1>(v) as u8,
+            vget_lane_u16::<2>(v) as u8,
+        ]);
     }
 }
 
