@@ -529,6 +529,10 @@ mod tests {
     /// missed there (the measured curve: recall ≈ 0 below 20 px), found in a 3 × 2 tile
     /// (416/493 of the image px, 52 px).
     #[test]
+    #[cfg_attr(
+        target_arch = "aarch64",
+        ignore = "needs ONNX Runtime, which does not start under qemu-aarch64 (scripts/test-aarch64); on aarch64 hardware run with --include-ignored"
+    )]
     fn real_model_finds_a_far_person_only_with_tiling() {
         use crate::detect::{OrtDetector, OrtDetectorConfig};
         match std::env::var_os("ORT_DYLIB_PATH") {

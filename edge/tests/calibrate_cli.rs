@@ -2,11 +2,12 @@
 //! numbers), stereo / register on synthetic corner files (there are no real RGB+IR chessboard
 //! pairs in the data), extrinsics on synthetic ground control points.
 
+mod common;
+
 use geometry::calib::{iso_from_rvec_tvec, Registration};
 use geometry::nalgebra::{Point2, Vector3};
 use geometry::{Camera, Distortion, Intrinsics, Iso3};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -19,7 +20,7 @@ fn tmp_dir(name: &str) -> PathBuf {
 }
 
 fn edge(args: &[String]) -> serde_json::Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_edge"))
+    let out = common::edge_command()
         .args(args)
         .output()
         .expect("run edge");
@@ -421,7 +422,7 @@ fn register_then_fuse_on_vendored_images() {
     let photo = repo().join("testdata/photos/astronaut.png");
     let mug = repo().join("testdata/thermal/thermal_flirone_mug.jpg");
     let overlay = dir.join("overlay.png");
-    let out = Command::new(env!("CARGO_BIN_EXE_edge"))
+    let out = common::edge_command()
         .args(["fuse", "--rgb"])
         .arg(&photo)
         .arg("--ir")

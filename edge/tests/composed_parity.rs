@@ -185,6 +185,10 @@ fn site(d: &[PixelDetection]) -> Vec<(u16, f32, [f32; 4])> {
 }
 
 #[test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "needs ONNX Runtime, which does not start under qemu-aarch64 (scripts/test-aarch64); on aarch64 hardware run with --include-ignored"
+)]
 fn composed_detections_match_the_two_step_path() {
     let mut det = detector();
     let mut reductions = Reductions::default();
@@ -229,6 +233,10 @@ fn composed_detections_match_the_two_step_path() {
 }
 
 #[test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "needs ONNX Runtime, which does not start under qemu-aarch64 (scripts/test-aarch64); on aarch64 hardware run with --include-ignored"
+)]
 fn composed_tiles_match_the_two_step_tiles() {
     // Tiles are regions of the undistorted frame with their own composed maps.
     let inner = detector();

@@ -222,6 +222,10 @@ fn shared_photo(name: &str) -> PathBuf {
 }
 
 #[test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "needs ONNX Runtime, which does not start under qemu-aarch64 (scripts/test-aarch64); on aarch64 hardware run with --include-ignored"
+)]
 fn yolox_matches_python_reference_on_photos() {
     require_ort();
     let reference = json(&testdata("photos/reference_detections.json"));

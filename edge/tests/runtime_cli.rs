@@ -1,7 +1,8 @@
 //! `edge run` as a process: a site file with an image-directory IR camera and a dead RGB
 //! camera streams to an in-test host; the dead camera is reported `Failed`, not fatal.
 
-use std::process::Command;
+mod common;
+
 use std::sync::{Arc, Mutex};
 
 use protocol::link::LinkListener;
@@ -110,7 +111,7 @@ fps = 20.0
     let key_path = dir.join("box-9.key");
     site::keys::write_derived_box_key(0, 9, &key_path).unwrap();
     let output = tokio::task::spawn_blocking(move || {
-        Command::new(env!("CARGO_BIN_EXE_edge"))
+        common::edge_command()
             .args(["run", "--config"])
             .arg(&site_path)
             .arg("--key")

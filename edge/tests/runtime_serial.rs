@@ -17,6 +17,10 @@ use protocol::time::{SharedClock, SystemClock};
 use protocol::{Ack, CameraKind, Message};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "qemu-user does not emulate the serial ioctls serialport sets a pty up with (ENOSYS: Function not implemented); on aarch64 hardware run with --include-ignored"
+)]
 async fn reports_flow_over_a_pty_serial_link() {
     let pty = nix::pty::openpty(None, None)
         .expect("openpty failed: this test needs /dev/ptmx (a Linux pty)");

@@ -4,6 +4,8 @@
 //! `onnx`, installed by `scripts/setup`): a YOLOv8-shaped output with a known candidate table
 //! (`site_yolov8.json`), whose expected labels and boxes are worked out here from that table.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -87,6 +89,10 @@ fn close(a: [f32; 4], b: [f32; 4]) -> bool {
 }
 
 #[test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "needs ONNX Runtime, which does not start under qemu-aarch64 (scripts/test-aarch64); on aarch64 hardware run with --include-ignored"
+)]
 fn site_model_labels_come_from_its_metadata_and_nms_runs_on_site_classes() {
     require_ort();
     let dir = site_models();
@@ -150,6 +156,10 @@ fn site_model_labels_come_from_its_metadata_and_nms_runs_on_site_classes() {
 }
 
 #[test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "needs ONNX Runtime, which does not start under qemu-aarch64 (scripts/test-aarch64); on aarch64 hardware run with --include-ignored"
+)]
 fn class_names_that_do_not_fit_the_output_are_refused() {
     require_ort();
     let dir = site_models();
@@ -193,6 +203,10 @@ fn class_names_that_do_not_fit_the_output_are_refused() {
 }
 
 #[test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "needs ONNX Runtime, which does not start under qemu-aarch64 (scripts/test-aarch64); on aarch64 hardware run with --include-ignored"
+)]
 fn the_cli_prints_site_and_model_labels() {
     require_ort();
     let dir = site_models();
@@ -200,7 +214,7 @@ fn the_cli_prints_site_and_model_labels() {
     image::RgbImage::from_pixel(128, 128, image::Rgb([90, 90, 90]))
         .save(&img)
         .unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_edge"))
+    let out = common::edge_command()
         .args(["detect", "--json", "--model-labels", "--model"])
         .arg(dir.join("site_yolov8.onnx"))
         .arg("--image")
@@ -230,6 +244,10 @@ fn the_cli_prints_site_and_model_labels() {
 }
 
 #[test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "needs ONNX Runtime, which does not start under qemu-aarch64 (scripts/test-aarch64); on aarch64 hardware run with --include-ignored"
+)]
 fn the_coco_model_without_names_is_taken_as_coco80() {
     require_ort();
     let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../testdata/models/yolox_nano.onnx");

@@ -1,8 +1,10 @@
 //! The `edge detect|heat|fuse` commands run as a user runs them, on the vendored real files.
 //! `detect` needs ONNX Runtime (`eval "$(scripts/setup)"`).
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use serde_json::Value;
 
@@ -13,7 +15,7 @@ fn testdata(rel: &str) -> PathBuf {
 }
 
 fn edge(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_edge"))
+    common::edge_command()
         .args(args)
         .output()
         .expect("run the edge binary")
@@ -145,6 +147,10 @@ fn heat_on_the_zenmuse_xt_r_frame_reports_celsius() {
 }
 
 #[test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "needs ONNX Runtime, which does not start under qemu-aarch64 (scripts/test-aarch64); on aarch64 hardware run with --include-ignored"
+)]
 fn detect_json_in_original_pixels_with_site_classes() {
     if std::env::var_os("ORT_DYLIB_PATH").is_none() {
         // The command must say how to fix it.

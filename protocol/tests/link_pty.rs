@@ -32,6 +32,10 @@ fn host_link(master: OwnedFd) -> Link {
 }
 
 #[tokio::test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "qemu-user does not emulate the serial ioctls serialport sets a pty up with (ENOSYS: Function not implemented); on aarch64 hardware run with --include-ignored"
+)]
 async fn serial_session_survives_line_noise() {
     let (master, slave, slave_path) = raw_pty();
     let keys = common::host_keys(1, &[(3, 3)]);
@@ -108,6 +112,10 @@ async fn serial_session_survives_line_noise() {
 }
 
 #[tokio::test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "qemu-user does not emulate the serial ioctls serialport sets a pty up with (ENOSYS: Function not implemented); on aarch64 hardware run with --include-ignored"
+)]
 async fn serial_wrong_key_is_refused() {
     let (master, _slave, slave_path) = raw_pty();
     // Keep the master open until the box has read the refusal: a pty whose master closes
@@ -140,6 +148,10 @@ async fn serial_wrong_key_is_refused() {
 /// old session, runs it beside the session (a [`Renewal`]) and switches to the new keys when
 /// it completes; the box's retry gets through and nothing is lost.
 #[tokio::test]
+#[cfg_attr(
+    target_arch = "aarch64",
+    ignore = "qemu-user does not emulate the serial ioctls serialport sets a pty up with (ENOSYS: Function not implemented); on aarch64 hardware run with --include-ignored"
+)]
 async fn box_restart_on_the_same_serial_line_is_rehandshaked() {
     use protocol::session::{edge_handshake_with_timeout, Renewal};
     use std::time::Duration;
