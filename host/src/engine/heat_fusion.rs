@@ -126,7 +126,7 @@ impl Engine {
                 .copied()
                 .filter(|&i| !rays.heat[i].cut.any())
                 .collect();
-            let placed = (whole.len() >= 2 || whole.len() == c.members.len()).then(|| Cluster {
+            let placed = (whole.len() >= 2 || whole.len() == c.members.len()).then_some(Cluster {
                 members: whole,
                 seed: c.seed,
             });
