@@ -155,6 +155,13 @@ fn layout_xy(scenario: &Scenario) -> Vec<[f64; 2]> {
                 ]
             })
             .collect(),
+        // Every box has an explicit position from the layout file (`Scenario::load`).
+        Layout::File => (1..=n as u16)
+            .map(|id| {
+                let p = scenario.box_spec(id).position_m.unwrap_or([0.0; 3]);
+                [p[0], p[1]]
+            })
+            .collect(),
     }
 }
 

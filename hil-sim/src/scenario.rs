@@ -295,6 +295,10 @@ pub struct CameraSpec {
     /// How boxes are placed when `[[boxes]]` gives no position.
     #[serde(default)]
     pub layout: Layout,
+    /// `layout = "file"`: a planned layout (`host plan-cameras --out`), relative to the
+    /// scenario; its `[[boxes]]` give every box's `position_m` and `look_at_m`.
+    #[serde(default)]
+    pub layout_file: Option<PathBuf>,
     /// Number of boxes.
     pub count: usize,
     /// Mounting height of each box, metres.
@@ -425,6 +429,23 @@ pub enum Layout {
     Corners,
     /// Evenly on an ellipse around the site, looking at the centre.
     Ring,
+    /// Positions and targets of every box from `layout_file` (a planned layout).
+    File,
+}
+
+/// The part of a planned layout file a scenario reads (other tables, e.g. `[[devices]]`,
+/// are the site file's).
+#[derive(Debug, Deserialize)]
+struct LayoutFile {
+    boxes: Vec<PlannedBox>,
+}
+
+/// One planned box.
+#[derive(Debug, Deserialize)]
+struct PlannedBox {
+    id: u16,
+    position_m: [f64; 3],
+    look_at_m: [f64; 3],
 }
 
 /// One camera model: resolution, intrinsics (explicit or from a field of view), distortion.
@@ -884,12 +905,56 @@ impl Scenario {
 
     /// Parses and validates scenario text; `path` names it in errors.
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ScenarioError> {
-        let scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+        let mut scenario: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
+        scenario.apply_layout_file(path)?;
         scenario.validate(path)?;
         Ok(scenario)
+    }
+
+    /// `layout = "file"`: every box `1..=count` takes `position_m` and `look_at_m` from the
+    /// layout file (other `[[boxes]]` settings, e.g. the link, stay the scenario's).
+    fn apply_layout_file(&mut self, path: &Path) -> Result<(), ScenarioError> {
+        let bad = |message: String| ScenarioError::Invalid {
+            path: path.to_path_buf(),
+            field: "cameras.layout_file".into(),
+            message,
+        };
+        if self.cameras.layout != Layout::File {
+            return match self.cameras.layout_file {
+                Some(_) => Err(bad("set only with layout = \"file\"".into())),
+                None => Ok(()),
+            };
+        }
+        let rel = self
+            .cameras
+            .layout_file
+            .clone()
+            .ok_or_else(|| bad("layout = \"file\" needs layout_file".into()))?;
+        let file = path.parent().map_or(rel.clone(), |d| d.join(&rel));
+        let text = std::fs::read_to_string(&file)
+            .map_err(|e| bad(format!("reading {}: {e}", file.display())))?;
+        let planned: LayoutFile =
+            toml::from_str(&text).map_err(|e| bad(format!("{}: {e}", file.display())))?;
+        for id in 1..=self.cameras.count as u16 {
+            let b = planned
+                .boxes
+                .iter()
+                .find(|b| b.id == id)
+                .ok_or_else(|| bad(format!("{} has no box {id}", file.display())))?;
+            if b.position_m.iter().chain(&b.look_at_m).any(|v| !v.is_finite()) {
+                return Err(bad(format!("box {id}: positions must be finite")));
+            }
+            let mut spec = self.box_spec(id);
+            spec.position_m = Some(b.position_m);
+            spec.look_at_m = Some(b.look_at_m);
+            self.boxes.retain(|x| x.id != id);
+            self.boxes.push(spec);
+        }
+        self.boxes.sort_by_key(|b| b.id);
+        Ok(())
     }
 
     fn validate(&self, path: &Path) -> Result<(), ScenarioError> {
@@ -1123,6 +1188,32 @@ duration_s = 2.0
             .unwrap_err()
             .to_string();
         assert!(err.contains("faults.box"), "{err}");
+    }
+
+    #[test]
+    fn a_layout_file_places_every_box_and_keeps_its_link() {
+        let dir = std::env::temp_dir().join(format!("hil-sim-layout-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let boxes: String = (1..=4)
+            .map(|i| {
+                format!("[[boxes]]\nid = {i}\nposition_m = [{i}.0, 2.0, 7.0]\nlook_at_m = [20.0, 15.0, 0.0]\n")
+            })
+            .collect();
+        std::fs::write(dir.join("planned.toml"), boxes).unwrap();
+        let text = MINIMAL.replace(
+            "count = 4",
+            "count = 4\nlayout = \"file\"\nlayout_file = \"planned.toml\"",
+        ) + "[[boxes]]\nid = 3\nlink = \"serial\"\n";
+        let s = Scenario::from_toml(&text, &dir.join("s.toml")).unwrap();
+        assert_eq!(s.box_spec(3).position_m, Some([3.0, 2.0, 7.0]));
+        assert_eq!(s.box_spec(3).link, LinkKind::Serial);
+        let rigs = crate::rig::build_rigs(&s);
+        assert!((rigs[1].site_from_rgb.translation.vector.x - 2.0).abs() < 1e-12);
+        // A file short of a box is an error naming the field.
+        std::fs::write(dir.join("planned.toml"), "[[boxes]]\nid = 1\nposition_m = [1.0, 2.0, 7.0]\nlook_at_m = [20.0, 15.0, 0.0]\n").unwrap();
+        let err = Scenario::from_toml(&text, &dir.join("s.toml")).unwrap_err().to_string();
+        assert!(err.contains("layout_file") && err.contains("box 2"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
