@@ -51,6 +51,7 @@ pub mod journal;
 pub mod keyring;
 pub mod keys_cmd;
 pub mod live_co2;
+pub mod plan_cmd;
 pub mod record;
 pub mod retention;
 pub mod run_cmd;

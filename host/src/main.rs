@@ -22,6 +22,8 @@ enum Command {
     Design(host::design_cmd::Args),
     /// Box keys: init, enrol, list, rotate, revoke.
     Keys(host::keys_cmd::Args),
+    /// Plan where the masts go (S0 Eq. 1–3 + stereo angle, IR px/m, detectable height).
+    PlanCameras(host::plan_cmd::Args),
     /// Dashboard access tokens (viewer/admin): add (prints the token once), list, remove.
     Tokens(host::access_cmd::TokensArgs),
     /// TLS for the dashboard: a self-signed certificate for a first install.
@@ -35,6 +37,7 @@ fn main() -> anyhow::Result<()> {
         Command::Co2(args) => host::co2_cmd::run(args),
         Command::Design(args) => host::design_cmd::run(args),
         Command::Keys(args) => host::keys_cmd::run(args),
+        Command::PlanCameras(args) => host::plan_cmd::run(args),
         Command::Tokens(args) => host::access_cmd::run_tokens(args),
         Command::Tls(args) => host::access_cmd::run_tls(args),
     }
