@@ -944,7 +944,11 @@ impl Scenario {
                 .iter()
                 .find(|b| b.id == id)
                 .ok_or_else(|| bad(format!("{} has no box {id}", file.display())))?;
-            if b.position_m.iter().chain(&b.look_at_m).any(|v| !v.is_finite()) {
+            if b.position_m
+                .iter()
+                .chain(&b.look_at_m)
+                .any(|v| !v.is_finite())
+            {
                 return Err(bad(format!("box {id}: positions must be finite")));
             }
             let mut spec = self.box_spec(id);
@@ -1210,9 +1214,18 @@ duration_s = 2.0
         let rigs = crate::rig::build_rigs(&s);
         assert!((rigs[1].site_from_rgb.translation.vector.x - 2.0).abs() < 1e-12);
         // A file short of a box is an error naming the field.
-        std::fs::write(dir.join("planned.toml"), "[[boxes]]\nid = 1\nposition_m = [1.0, 2.0, 7.0]\nlook_at_m = [20.0, 15.0, 0.0]\n").unwrap();
-        let err = Scenario::from_toml(&text, &dir.join("s.toml")).unwrap_err().to_string();
-        assert!(err.contains("layout_file") && err.contains("box 2"), "{err}");
+        std::fs::write(
+            dir.join("planned.toml"),
+            "[[boxes]]\nid = 1\nposition_m = [1.0, 2.0, 7.0]\nlook_at_m = [20.0, 15.0, 0.0]\n",
+        )
+        .unwrap();
+        let err = Scenario::from_toml(&text, &dir.join("s.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("layout_file") && err.contains("box 2"),
+            "{err}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -48,10 +48,11 @@ fn profile() -> &'static str {
 
 fn score_line(s: &plan::Score) -> String {
     format!(
-        "eq1_coverage {:.3}  stereo {:.3}  recall {:.3}  ir {}  total {:.4}",
+        "eq1_coverage {:.3}  stereo {:.3}  recall {:.3}  precision {:.3}  ir {}  total {:.4}",
         s.coverage,
         s.stereo,
         s.recall,
+        s.precision,
         s.ir.map_or("-".to_string(), |v| format!("{v:.3}")),
         s.total
     )
@@ -71,7 +72,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("reading {}", path.display()))?;
             let poses = plan::output::poses_from_layout(&text, &path.display().to_string())?;
-            println!("{}  {}", path.display(), score_line(&problem.score_poses(&poses)));
+            println!(
+                "{}  {}",
+                path.display(),
+                score_line(&problem.score_poses(&poses))
+            );
             if let (0, Some(map)) = (i, &args.map) {
                 let cells = problem.cell_views(&poses);
                 let svg = plan::output::coverage_svg(
@@ -110,7 +115,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => print!("{text}"),
     }
     if let Some(map) = &args.map {
-        let poses: Vec<_> = planned.masts.iter().map(plan::Mast::site_from_rgb).collect();
+        let poses: Vec<_> = planned
+            .masts
+            .iter()
+            .map(plan::Mast::site_from_rgb)
+            .collect();
         let cells = problem.cell_views(&poses);
         let title = format!(
             "Planned layout, {} boxes: Eq. 1 coverage {:.2}, >= 2 views at >= 30 deg {:.2}, expected recall {:.2}",

@@ -30,7 +30,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if files.is_empty() {
         return Err("give plan files (e.g. plan/sites/calm.toml)".into());
     }
-    let marks = [evaluations / 10, evaluations / 4, evaluations / 2, evaluations];
+    let marks = [
+        evaluations / 10,
+        evaluations / 4,
+        evaluations / 2,
+        evaluations,
+    ];
     println!(
         "| plan | method | seed | best @{} | @{} | @{} | @{} | Eq. 1 | stereo | recall | wall s |",
         marks[0], marks[1], marks[2], marks[3]

@@ -196,11 +196,20 @@ pub struct Objective {
     pub ir: f64,
     #[serde(default = "one")]
     pub recall: f64,
+    /// Weight of the localisation-precision term.
+    #[serde(default = "one")]
+    pub precision: f64,
+    /// Ground error per pixel of the best view that counts as fully precise, metres.
+    #[serde(default = "default_precision_ref")]
+    pub precision_ref_m: f64,
     /// Smallest intersection angle of a good view pair, degrees.
     #[serde(default = "default_min_angle")]
     pub min_angle_deg: f64,
 }
 
+fn default_precision_ref() -> f64 {
+    0.05
+}
 fn default_ir_weight() -> f64 {
     0.25
 }
@@ -215,6 +224,8 @@ impl Default for Objective {
             stereo: 1.0,
             ir: default_ir_weight(),
             recall: 1.0,
+            precision: 1.0,
+            precision_ref_m: default_precision_ref(),
             min_angle_deg: default_min_angle(),
         }
     }
@@ -359,7 +370,10 @@ impl PlanConfig {
         if !(m.tilt_deg[0] >= 0.0 && m.tilt_deg[0] <= m.tilt_deg[1] && m.tilt_deg[1] < 90.0) {
             return Err(("masts.tilt_deg".into(), "needs 0 ≤ lo ≤ hi < 90".into()));
         }
-        for (name, c) in [("cameras.rgb", &self.cameras.rgb), ("cameras.ir", &self.cameras.ir)] {
+        for (name, c) in [
+            ("cameras.rgb", &self.cameras.rgb),
+            ("cameras.ir", &self.cameras.ir),
+        ] {
             if c.width == 0 || c.height == 0 {
                 return Err((name.into(), "width and height must be > 0".into()));
             }
@@ -371,20 +385,29 @@ impl PlanConfig {
         }
         let d = &self.detector;
         if !(d.model_px_per_image_px > 0.0 && d.model_px_per_image_px.is_finite()) {
-            return Err(("detector.model_px_per_image_px".into(), "must be > 0".into()));
+            return Err((
+                "detector.model_px_per_image_px".into(),
+                "must be > 0".into(),
+            ));
         }
         if !(0.0..=1.0).contains(&d.min_recall) {
             return Err(("detector.min_recall".into(), "must be within 0..=1".into()));
         }
         let o = &self.objective;
-        if [o.coverage, o.stereo, o.ir, o.recall]
+        if !(o.precision_ref_m > 0.0 && o.precision_ref_m.is_finite()) {
+            return Err(("objective.precision_ref_m".into(), "must be > 0".into()));
+        }
+        if [o.coverage, o.stereo, o.ir, o.recall, o.precision]
             .iter()
             .any(|w| !(*w >= 0.0 && w.is_finite()))
         {
             return Err(("objective".into(), "weights must be ≥ 0".into()));
         }
         if !(0.0..90.0).contains(&o.min_angle_deg) {
-            return Err(("objective.min_angle_deg".into(), "must be within 0..90".into()));
+            return Err((
+                "objective.min_angle_deg".into(),
+                "must be within 0..90".into(),
+            ));
         }
         if self.optimiser.evaluations < 10 {
             return Err(("optimiser.evaluations".into(), "must be ≥ 10".into()));

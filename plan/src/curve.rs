@@ -57,7 +57,10 @@ impl RecallCurve {
             };
             let (l, h, r) = (num(lo)?, num(hi)?, num(rc)?);
             if !(h > l && (0.0..=1.0).contains(&r)) {
-                return Err(bad(i + 1, "needs height_hi > height_lo, 0 ≤ recall ≤ 1".into()));
+                return Err(bad(
+                    i + 1,
+                    "needs height_hi > height_lo, 0 ≤ recall ≤ 1".into(),
+                ));
             }
             let c = 0.5 * (l + h);
             if points.last().is_some_and(|&(p, _)| p >= c) {
@@ -104,7 +107,8 @@ impl RecallCurve {
 mod tests {
     use super::*;
 
-    const CSV: &str = "# c\nheight_lo,height_hi,samples,recall\n0,10,5,0.0\n10,20,5,0.5\n20,40,5,1.0\n";
+    const CSV: &str =
+        "# c\nheight_lo,height_hi,samples,recall\n0,10,5,0.0\n10,20,5,0.5\n20,40,5,1.0\n";
 
     #[test]
     fn interpolates_between_bin_centres_and_is_flat_outside() {
@@ -128,6 +132,9 @@ mod tests {
     #[test]
     fn a_bad_cell_names_its_line() {
         let e = RecallCurve::parse("height_lo,height_hi,recall\n0,x,0.1\n", "f.csv").unwrap_err();
-        assert!(e.to_string().contains("f.csv") && e.to_string().contains("line 2"), "{e}");
+        assert!(
+            e.to_string().contains("f.csv") && e.to_string().contains("line 2"),
+            "{e}"
+        );
     }
 }

@@ -10,6 +10,9 @@
 //!   `[min_angle, 180° − min_angle]` (what the host needs for a triangulated fix);
 //! - **recall**: the weighted mean of `1 − Π_k (1 − r_k)` over all cameras (expected
 //!   probability that at least one camera detects a worker there);
+//! - **precision**: the weighted mean of `min(1, e_ref / e)`, `e` the ground error of the
+//!   unit's best view for a 1 px error of the foot point (`range² / (fx · mast height
+//!   above the unit)`: the ray meets the ground at a grazing angle from far away);
 //! - **ir**: per hot spot, the best IR camera's pixels per metre (`fx / depth`, spot inside
 //!   the IR image and unblocked) over its `min_px_per_m`, capped at 1; weighted mean.
 //!
@@ -73,6 +76,7 @@ pub struct Score {
     pub coverage: f64,
     pub stereo: f64,
     pub recall: f64,
+    pub precision: f64,
     /// `None` without hot spots.
     pub ir: Option<f64>,
     pub total: f64,
@@ -158,7 +162,10 @@ impl Problem {
                     y0 + (iy as f64 + 0.5) * s.cell_m,
                 ];
                 if !poly::contains(&s.outline_m, p)
-                    || config.keepout.iter().any(|k| poly::contains(&k.polygon_m, p))
+                    || config
+                        .keepout
+                        .iter()
+                        .any(|k| poly::contains(&k.polygon_m, p))
                 {
                     continue;
                 }
@@ -335,8 +342,9 @@ impl Problem {
     }
 
     /// Per camera, the expected recall of a worker at `cell` (0 when out of view or
-    /// blocked), and the unit direction from the worker's chest to the camera.
-    fn views_of(&self, placed: &[Placed], cell: &Cell, out: &mut Vec<(f64, Vector3<f64>)>) {
+    /// blocked), the unit direction from the worker's chest to the camera and the ground
+    /// error of a 1 px foot-point error, metres.
+    fn views_of(&self, placed: &[Placed], cell: &Cell, out: &mut Vec<(f64, Vector3<f64>, f64)>) {
         out.clear();
         let z = self.config.site.ground_z_m;
         let h = self.config.site.worker_height_m;
@@ -359,7 +367,9 @@ impl Problem {
                 _ => 0.0,
             };
             let d = (c.centre - chest).normalize();
-            out.push((r, d));
+            let up = (c.centre.z - z).max(0.1);
+            let err = (c.centre - foot).norm_squared() / (self.rgb.k.fx * up);
+            out.push((r, d, err));
         }
     }
 
@@ -369,23 +379,29 @@ impl Problem {
         let placed = self.place(poses);
         let min_r = self.config.detector.min_recall;
         let cos_max = self.config.objective.min_angle_deg.to_radians().cos();
-        let (mut cov, mut st, mut rec) = (0.0, 0.0, 0.0);
+        let e_ref = self.config.objective.precision_ref_m;
+        let (mut cov, mut st, mut rec, mut prec) = (0.0, 0.0, 0.0, 0.0);
         let mut v = Vec::with_capacity(placed.len());
         for cell in &self.cells {
             self.views_of(&placed, cell, &mut v);
             let mut miss = 1.0;
             let mut any = false;
             let mut pair = false;
-            for (i, (ri, di)) in v.iter().enumerate() {
+            let mut best_err = f64::INFINITY;
+            for (i, (ri, di, ei)) in v.iter().enumerate() {
                 miss *= 1.0 - ri;
                 if *ri >= min_r {
                     any = true;
+                    best_err = best_err.min(*ei);
                     if !pair {
                         pair = v[i + 1..]
                             .iter()
-                            .any(|(rj, dj)| *rj >= min_r && di.dot(dj).abs() <= cos_max);
+                            .any(|(rj, dj, _)| *rj >= min_r && di.dot(dj).abs() <= cos_max);
                     }
                 }
+            }
+            if any {
+                prec += cell.weight * (e_ref / best_err).min(1.0);
             }
             let w = cell.weight;
             if any {
@@ -403,6 +419,7 @@ impl Problem {
             (o.coverage, cov / tw),
             (o.stereo, st / tw),
             (o.recall, rec / tw),
+            (o.precision, prec / tw),
         ];
         if let Some(ir) = ir {
             terms.push((o.ir, ir));
@@ -417,6 +434,7 @@ impl Problem {
             coverage: cov / tw,
             stereo: st / tw,
             recall: rec / tw,
+            precision: prec / tw,
             ir,
             total,
             feasible: true,
@@ -459,8 +477,11 @@ impl Problem {
             .iter()
             .map(|cell| {
                 self.views_of(&placed, cell, &mut v);
-                let seen: Vec<&Vector3<f64>> =
-                    v.iter().filter(|(r, _)| *r >= min_r).map(|(_, d)| d).collect();
+                let seen: Vec<&Vector3<f64>> = v
+                    .iter()
+                    .filter(|(r, _, _)| *r >= min_r)
+                    .map(|(_, d, _)| d)
+                    .collect();
                 let mut best: f64 = 0.0;
                 for i in 0..seen.len() {
                     for j in i + 1..seen.len() {
@@ -472,7 +493,7 @@ impl Problem {
                     cell: *cell,
                     views: seen.len(),
                     best_angle_deg: best,
-                    recall: 1.0 - v.iter().map(|(r, _)| 1.0 - r).product::<f64>(),
+                    recall: 1.0 - v.iter().map(|(r, _, _)| 1.0 - r).product::<f64>(),
                 }
             })
             .collect()

@@ -4,7 +4,7 @@
 //!
 //! A plan file ([`config::PlanConfig`]) describes the problem; [`eval::Problem`] scores a
 //! layout (S0 Eq. 1 coverage, stereo share, expected recall from the measured detector curve,
-//! IR pixels per metre; hard limits from Eq. 2–3 and the keep-out areas); [`opt::optimise`]
+//! ground precision of the best view, IR pixels per metre; hard limits from Eq. 2–3 and the keep-out areas); [`opt::optimise`]
 //! searches with S0's GA or with simulated annealing + local refinement (the default: it won
 //! the comparison in `plan/README.md`); [`output`] writes the `[[boxes]]`/`[[devices]]` part
 //! of a site and an SVG coverage map. The CLI is `host plan-cameras`.

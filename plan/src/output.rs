@@ -139,13 +139,13 @@ pub fn poses_from_layout(text: &str, origin: &str) -> Result<Vec<Iso3>, PlanErro
         .iter()
         .enumerate()
         .map(|(i, b)| match (b.position_m, b.look_at_m) {
-            (Some(p), Some(l)) => geometry::transform::look_at(p.into(), l.into()).map_err(|e| {
-                PlanError::Invalid {
+            (Some(p), Some(l)) => {
+                geometry::transform::look_at(p.into(), l.into()).map_err(|e| PlanError::Invalid {
                     path: origin.into(),
                     field: format!("boxes[{i}]"),
                     message: e.to_string(),
-                }
-            }),
+                })
+            }
             _ => Err(PlanError::Invalid {
                 path: origin.into(),
                 field: format!("boxes[{i}]"),
@@ -204,13 +204,21 @@ pub fn coverage_svg(problem: &Problem, poses: &[Iso3], cells: &[CellView], title
         xml(title)
     );
     let cell = cfg.site.cell_m * scale;
-    for (panel, label) in [(0, "cameras that detect a worker (expected recall >= min_recall)"),
-        (1, "best intersection angle of two such views")]
-    {
+    for (panel, label) in [
+        (
+            0,
+            "cameras that detect a worker (expected recall >= min_recall)",
+        ),
+        (1, "best intersection angle of two such views"),
+    ] {
         let ox = gap + panel as f64 * (pw + gap);
         let px = |x: f64| ox + (x - x0) * scale;
         let py = |y: f64| top + (y1 - y) * scale;
-        let _ = writeln!(s, "<text x=\"{ox:.1}\" y=\"{:.1}\">{label}</text>", top - 8.0);
+        let _ = writeln!(
+            s,
+            "<text x=\"{ox:.1}\" y=\"{:.1}\">{label}</text>",
+            top - 8.0
+        );
         for c in cells {
             let fill = if panel == 0 {
                 views_colour(c.views)
@@ -326,5 +334,7 @@ pub fn coverage_svg(problem: &Problem, poses: &[Iso3], cells: &[CellView], title
 }
 
 fn xml(t: &str) -> String {
-    t.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+    t.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
 }

@@ -50,7 +50,12 @@ pub fn nearest_on_boundary(poly: &[[f64; 2]], p: [f64; 2]) -> [f64; 2] {
 
 /// Axis-aligned bounds `[x0, y0, x1, y1]` of polygons.
 pub fn bounds<'a>(polys: impl IntoIterator<Item = &'a Polygon>) -> [f64; 4] {
-    let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    let mut b = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
     for p in polys {
         for v in p {
             b[0] = b[0].min(v[0]);

@@ -45,11 +45,9 @@ fn eq1_coverage_of_a_camera_over_the_west_half_is_three_quarters() {
     // Eq. 1 = 3·50 / (3·50 + 1·50) = 0.75.
     let p = small("");
     assert_eq!(p.cells.len(), 100);
-    let pose = geometry::transform::look_at(
-        Vector3::new(2.5, 5.0, 20.0),
-        Vector3::new(2.5, 5.0, 0.0),
-    )
-    .unwrap();
+    let pose =
+        geometry::transform::look_at(Vector3::new(2.5, 5.0, 20.0), Vector3::new(2.5, 5.0, 0.0))
+            .unwrap();
     let s = p.score_poses(&[pose]);
     assert!((s.coverage - 0.75).abs() < 1e-12, "{s:?}");
     assert!((s.recall - 0.75).abs() < 1e-12);
@@ -74,12 +72,11 @@ fn two_cameras_at_a_right_angle_give_stereo_one_at_a_shallow_angle_not() {
 #[test]
 fn a_keepout_building_blocks_the_view_behind_it() {
     let open = small("");
-    let walled = small("[[keepout]]\npolygon_m = [[0, 2], [10, 2], [10, 3], [0, 3]]\nheight_m = 30.0\n");
-    let pose = geometry::transform::look_at(
-        Vector3::new(5.0, -20.0, 6.0),
-        Vector3::new(5.0, 6.0, 0.0),
-    )
-    .unwrap();
+    let walled =
+        small("[[keepout]]\npolygon_m = [[0, 2], [10, 2], [10, 3], [0, 3]]\nheight_m = 30.0\n");
+    let pose =
+        geometry::transform::look_at(Vector3::new(5.0, -20.0, 6.0), Vector3::new(5.0, 6.0, 0.0))
+            .unwrap();
     let (a, b) = (open.score_poses(&[pose]), walled.score_poses(&[pose]));
     assert!(a.coverage > 0.5, "{a:?}");
     // Only the two rows in front of the wall remain (and the wall's own units are gone).
