@@ -77,7 +77,8 @@ impl RecallCurve {
     /// Expected recall of one view of a person `height_px` tall in the model input.
     pub fn recall(&self, height_px: f64) -> f64 {
         let p = &self.points;
-        if !(height_px > p[0].0) {
+        // NaN heights fall to the first bin too.
+        if height_px.is_nan() || height_px <= p[0].0 {
             return p[0].1;
         }
         match p.iter().position(|&(c, _)| c >= height_px) {
