@@ -256,9 +256,13 @@ async fn run_async(args: Args, site: site::SiteConfig) -> anyhow::Result<()> {
     notifier.notify_or_log("READY=1");
     let mut ticker =
         tokio::time::interval(Duration::from_secs(1).min(watchdog.unwrap_or(Duration::MAX)));
+    // One future for the whole loop: a SIGINT that lands while the loop body runs (a snapshot,
+    // a blocked journal write) is still seen at the next select (a fresh `ctrl_c()` per pass
+    // would miss it, and systemd would SIGKILL after its stop timeout).
+    let mut interrupt = std::pin::pin!(tokio::signal::ctrl_c());
     loop {
         tokio::select! {
-            _ = tokio::signal::ctrl_c() => break,
+            _ = &mut interrupt => break,
             _ = ticker.tick() => {}
         }
         let snap = handle.snapshot();

@@ -174,7 +174,6 @@ pub enum Message {
     Health(Health),
     /// Cumulative acknowledgement.
     Ack(Ack),
-    /// Run-time settings.
     /// Orderly end of the session.
     Bye(Bye),
     /// State of the box's report store (gaps that will never be filled).
