@@ -102,6 +102,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut spec = box_spec(&device, &base, &args, clock, key_file.box_keys())?;
     spec.options.key_file = Some(args.key.clone());
     spec.options.privacy = privacy_masks(&device)?;
+    let heartbeat = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    spec.options.heartbeat = Some(heartbeat.clone());
 
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -111,18 +113,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .context("starting the async runtime")?;
     let duration = args.duration_s.map(Duration::from_secs_f64);
     // Under systemd (Type=notify): ready once the site, key and detector are loaded and the
-    // runtime is up; watchdog pings from the runtime itself, so a wedged runtime is restarted.
+    // runtime is up; the watchdog is pinged only while the processing thread's heartbeat
+    // moves (it beats at least every 100 ms), so a box whose processing died or hangs in the
+    // detector is restarted, not left sending Health without reports.
     let notifier = crate::service::Notifier::from_env();
     let stats = runtime.block_on(async move {
         if let Some(every) = crate::service::watchdog_interval() {
-            let n = notifier.clone();
-            tokio::spawn(async move {
-                let mut tick = tokio::time::interval(every);
-                loop {
-                    tick.tick().await;
-                    n.notify_or_log("WATCHDOG=1");
-                }
-            });
+            tokio::spawn(crate::service::watchdog_while_beating(
+                notifier.clone(),
+                every,
+                heartbeat,
+            ));
         }
         notifier.notify_or_log("READY=1");
         let shutdown = async move {

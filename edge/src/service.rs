@@ -53,6 +53,32 @@ impl Notifier {
     }
 }
 
+/// Pings the watchdog every `every` while `heartbeat` moves between two pings (the
+/// processing thread counts it up on every pass of its loop), and logs instead while it does
+/// not: a box whose processing died or hangs in the detector is then restarted by systemd,
+/// not left sending Health without reports. Runs until its task is dropped.
+pub async fn watchdog_while_beating(
+    notifier: Notifier,
+    every: Duration,
+    heartbeat: std::sync::Arc<std::sync::atomic::AtomicU64>,
+) {
+    use std::sync::atomic::Ordering;
+    let mut tick = tokio::time::interval(every);
+    // The first tick is immediate: compare from one period on.
+    tick.tick().await;
+    let mut seen = heartbeat.load(Ordering::Relaxed);
+    loop {
+        tick.tick().await;
+        let now = heartbeat.load(Ordering::Relaxed);
+        if now != seen {
+            notifier.notify_or_log("WATCHDOG=1");
+        } else {
+            tracing::error!("processing has not moved for a watchdog period: no watchdog ping");
+        }
+        seen = now;
+    }
+}
+
 /// The watchdog ping interval systemd asked for: half of `WATCHDOG_USEC`, when that is set
 /// (and `WATCHDOG_PID`, if set, is this process). `None`: no watchdog.
 pub fn watchdog_interval() -> Option<Duration> {
@@ -116,6 +142,55 @@ mod tests {
         let off = Notifier { socket: None };
         assert!(!off.enabled());
         off.notify("READY=1").unwrap();
+    }
+
+    #[test]
+    fn the_watchdog_is_pinged_only_while_processing_beats() {
+        use std::sync::atomic::{AtomicU64, Ordering};
+        use std::sync::Arc;
+        let dir = std::env::temp_dir().join(format!("watchdog-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("notify.sock");
+        let _ = std::fs::remove_file(&path);
+        let server = UnixDatagram::bind(&path).unwrap();
+        server.set_nonblocking(true).unwrap();
+        let notifier = Notifier {
+            socket: Some(path.to_string_lossy().into_owned()),
+        };
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_time()
+            .build()
+            .unwrap();
+        let pings = |beating: bool| {
+            let beat = Arc::new(AtomicU64::new(0));
+            rt.block_on(async {
+                let task = tokio::spawn(watchdog_while_beating(
+                    notifier.clone(),
+                    Duration::from_millis(50),
+                    beat.clone(),
+                ));
+                for _ in 0..20 {
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                    if beating {
+                        beat.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                task.abort();
+            });
+            let mut n = 0;
+            let mut buf = [0u8; 64];
+            while let Ok(len) = server.recv(&mut buf) {
+                assert_eq!(&buf[..len], b"WATCHDOG=1");
+                n += 1;
+            }
+            n
+        };
+        assert!(
+            pings(true) >= 2,
+            "a beating loop must keep the watchdog fed"
+        );
+        assert_eq!(pings(false), 0, "a frozen loop must starve the watchdog");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -225,6 +225,10 @@ pub struct RuntimeOptions {
     /// Privacy masks, applied to every frame as it leaves its source (before the queue and
     /// anything else); a frame the mask cannot be applied to is dropped, never passed on.
     pub privacy: PrivacyMasks,
+    /// Counted up by the processing thread on every pass of its loop (a frame or a 100 ms
+    /// wait): a service watchdog pings only while it moves, so a processing thread that died
+    /// or hangs in the detector gets the box restarted.
+    pub heartbeat: Option<Arc<AtomicU64>>,
 }
 
 /// The privacy mask of each camera (`None`: nothing masked).
@@ -273,6 +277,7 @@ impl Default for RuntimeOptions {
             key_file: None,
             key_log: None,
             privacy: PrivacyMasks::default(),
+            heartbeat: None,
         }
     }
 }
@@ -779,6 +784,9 @@ fn capture_loop(shared: &Shared, index: usize, mut source: Box<dyn FrameSource>)
 
 fn process_loop(shared: &Shared, mut processor: Box<dyn FrameProcessor>) {
     loop {
+        if let Some(beat) = &shared.options.heartbeat {
+            beat.fetch_add(1, Ordering::Relaxed);
+        }
         let frame = match shared.queue.pop_timeout(Duration::from_millis(100)) {
             Pop::Item(frame) => frame,
             Pop::Timeout => continue,
