@@ -186,19 +186,24 @@ pub fn view_from_calibration(
         return None;
     }
     Some(ViewGeom {
-        camera: geometry::Camera::new(
-            cal.width,
-            cal.height,
-            geometry::Intrinsics {
-                fx: cal.fx,
-                fy: cal.fy,
-                cx: cal.cx,
-                cy: cal.cy,
-            },
-            geometry::Distortion::from_array(cal.distortion),
-        ),
+        camera: camera_of(cal),
         site_from_camera,
     })
+}
+
+/// The camera model a calibration describes (unchecked: callers validate what they need).
+fn camera_of(cal: &CameraCalibration) -> geometry::Camera {
+    geometry::Camera::new(
+        cal.width,
+        cal.height,
+        geometry::Intrinsics {
+            fx: cal.fx,
+            fy: cal.fy,
+            cx: cal.cx,
+            cy: cal.cy,
+        },
+        geometry::Distortion::from_array(cal.distortion),
+    )
 }
 
 /// How a camera's reported image relates to its raw frame, for telling boxes the frame edge
@@ -209,12 +214,6 @@ pub fn border_lens(
     announced: &CameraCalibration,
     site: Option<&CameraCalibration>,
 ) -> UndistortLens {
-    let k = |c: &CameraCalibration| geometry::Intrinsics {
-        fx: c.fx,
-        fy: c.fy,
-        cx: c.cx,
-        cy: c.cy,
-    };
     let identity = |c: &CameraCalibration| UndistortLens::identity(c.width.max(1), c.height.max(1));
     let Some(site) = site else {
         return identity(announced);
@@ -239,16 +238,11 @@ pub fn border_lens(
     if !(undistorted && raw_lens && usable) {
         return identity(announced);
     }
-    let raw = geometry::Camera::new(
-        site.width,
-        site.height,
-        k(site),
-        geometry::Distortion::from_array(site.distortion),
-    );
+    let raw = camera_of(site);
     // The box undistorts with its own copy of the calibration: only when Hello's intrinsics
     // are what this one gives (OpenCV alpha 0 or 1, as the edge uses, or the camera's own
     // matrix, as OpenCV's plain `undistort`) is it the same lens.
-    let announced_k = k(announced);
+    let announced_k = camera_of(announced).k;
     let candidates = [0.0, 1.0].map(|alpha| {
         geometry::undistort::new_camera_matrix(&raw, alpha, (raw.width, raw.height)).0
     });

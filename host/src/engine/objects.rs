@@ -27,23 +27,51 @@ fn shifted(o: &Observation, shift_m: Vector3<f64>) -> Observation {
 /// the occluder) put it there even close to the mast.
 const MIN_VIEW_RANGE_SIGMA_M: f64 = 0.3;
 
+/// A view's horizontal frame at a point `at`: unit directions along and across the view's
+/// box-centre ray, the point relative to the camera, and the ray's angular noise across the
+/// view at that range, metres.
+struct ViewFrame {
+    along: Vector3<f64>,
+    across: Vector3<f64>,
+    rel: Vector3<f64>,
+    range_m: f64,
+    lateral_m: f64,
+}
+
+impl ViewFrame {
+    fn at(o: &Observation, at: &Vector3<f64>) -> Self {
+        let d = Vector3::new(o.centre.dir.x, o.centre.dir.y, 0.0);
+        let along = d.try_normalize(1e-9).unwrap_or_else(Vector3::x);
+        let rel = at - o.centre.origin_m;
+        let range_m = Vector3::new(rel.x, rel.y, 0.0).norm();
+        Self {
+            along,
+            across: Vector3::new(-along.y, along.x, 0.0),
+            rel,
+            range_m,
+            lateral_m: (range_m * o.sigma_rad).max(0.02),
+        }
+    }
+
+    /// Covariance with `along_sigma_m` along the view, the ray's noise across it and 5 cm in
+    /// height.
+    fn cov(&self, along_sigma_m: f64) -> Matrix3<f64> {
+        self.along * self.along.transpose() * along_sigma_m.powi(2)
+            + self.across * self.across.transpose() * self.lateral_m.powi(2)
+            + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2)
+    }
+}
+
 /// A single view of a tracked object as a measurement: its ground fix `ground_m`, with a
 /// covariance that is the box-centre ray's angular noise across the view (at the fix's range)
 /// and, along the view, the range error of a box-bottom fix: `range² / height · σ_bottom`,
 /// where the bottom edge's noise is twice the centre's.
 fn single_view_cov(o: &Observation, ground_m: &Vector3<f64>) -> Matrix3<f64> {
-    let d = Vector3::new(o.centre.dir.x, o.centre.dir.y, 0.0);
-    let along = d.try_normalize(1e-9).unwrap_or_else(Vector3::x);
-    let across = Vector3::new(-along.y, along.x, 0.0);
-    let rel = ground_m - o.centre.origin_m;
-    let range_m = Vector3::new(rel.x, rel.y, 0.0).norm();
-    let height_m = (-rel.z).max(0.5);
-    let lateral = (range_m * o.sigma_rad).max(0.02);
+    let f = ViewFrame::at(o, ground_m);
+    let height_m = (-f.rel.z).max(0.5);
     let range_sigma =
-        (range_m * range_m / height_m * 2.0 * o.sigma_rad).max(MIN_VIEW_RANGE_SIGMA_M);
-    along * along.transpose() * range_sigma.powi(2)
-        + across * across.transpose() * lateral.powi(2)
-        + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2)
+        (f.range_m * f.range_m / height_m * 2.0 * o.sigma_rad).max(MIN_VIEW_RANGE_SIGMA_M);
+    f.cov(range_sigma)
 }
 
 /// Along a single view's vertical plane a view without a foot says nothing: 1σ there,
@@ -54,17 +82,9 @@ const ALONG_VIEW_SIGMA_M: f64 = 10.0;
 /// the track's prediction `predicted` moved onto the vertical plane of the view's box-centre
 /// ray, with the ray's angular noise across the plane and nothing along it.
 fn on_view_plane(o: &Observation, predicted: &Vector3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
-    let d = Vector3::new(o.centre.dir.x, o.centre.dir.y, 0.0);
-    let along = d.try_normalize(1e-9).unwrap_or_else(Vector3::x);
-    let across = Vector3::new(-along.y, along.x, 0.0);
-    let rel = predicted - o.centre.origin_m;
-    let range_m = Vector3::new(rel.x, rel.y, 0.0).norm();
-    let point = predicted - across * across.dot(&rel);
-    let lateral = (range_m * o.sigma_rad).max(0.02);
-    let cov = along * along.transpose() * ALONG_VIEW_SIGMA_M.powi(2)
-        + across * across.transpose() * lateral.powi(2)
-        + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2);
-    (point, cov)
+    let f = ViewFrame::at(o, predicted);
+    let point = predicted - f.across * f.across.dot(&f.rel);
+    (point, f.cov(ALONG_VIEW_SIGMA_M))
 }
 
 /// Horizontal 1σ of a fix: the square root of the larger eigenvalue of its x-y covariance.
