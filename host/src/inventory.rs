@@ -49,6 +49,30 @@ pub struct EquipmentFix {
     pub radius_m: Option<f64>,
     /// The box-centre ray of every view in the fix (origin, unit direction), site frame.
     pub bearings: Vec<(Vector3<f64>, Vector3<f64>)>,
+    /// Whether `point_m` stands on a seen ground point (views that intersect, or a box bottom
+    /// that is the object's foot). A view whose box a nearer object or the frame edge cut at
+    /// the bottom has no range: its fix can only confirm a known item along its bearing.
+    pub ground_seen: bool,
+    /// For a fix of views that intersect: the median over its seen feet of how far each
+    /// view's own ground fix lies from `point_m` along the view, in that fix's σ
+    /// ([`crate::fusion::associate::foot_offsets`]). A pairing of neighbours whose rays
+    /// happen to cross has its feet metres off; the object's own views agree.
+    pub foot_z: Option<f64>,
+}
+
+/// A fix whose feet disagree by more than this (median, in σ) is a pairing of neighbours
+/// whose rays cross where nothing stands. On the `yard` scenario's equipment (seed 41,
+/// this VM) 95 % of the fixes within 0.3 m of an object had a median below 0.92, while half
+/// of those 0.5 m or more from every object were above 1.56.
+const MAX_FOOT_Z: f64 = 1.0;
+
+/// A single view's bearing kept by an item: the box-centre ray and how far in front of the
+/// item its ground fix may fall (the fix's own 2σ), metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Bearing {
+    origin: Vector3<f64>,
+    dir: Vector3<f64>,
+    margin_m: f64,
 }
 
 /// One object being inventoried.
@@ -73,13 +97,16 @@ struct Entry {
     prior: Option<Prior>,
     /// Bearings of its latest single-view fixes (at most [`KEPT_BEARINGS`]): an item only
     /// single views placed may be the shadow of a known item along them.
-    bearings: Vec<(Vector3<f64>, Vector3<f64>)>,
+    bearings: Vec<Bearing>,
     /// Median radius of its fixes (or the prior's), capped at [`MAX_GATE_M`], metres.
     radius_cache: f64,
     /// Frame-set instants of its latest fixes (at most [`KEPT_SETS`]).
     sets: Vec<u64>,
     /// The class's fix counter when this item was last fixed.
     class_fixes_at_seen: u64,
+    /// Fixes of intersecting views whose feet did not agree with them ([`MAX_FOOT_Z`]): an
+    /// item most of whose fixes are these is a ghost.
+    feet_disagree: u32,
 }
 
 #[derive(Debug, Clone)]
@@ -132,11 +159,19 @@ impl Entry {
             radius_cache: DEFAULT_RADIUS_M,
             sets: Vec::new(),
             class_fixes_at_seen: 0,
+            feet_disagree: 0,
         }
     }
 
+    /// Enough fixes, and not mostly fixes whose feet disagree (a ghost of crossing rays);
+    /// a restored item always.
     fn reported(&self) -> bool {
-        self.prior.is_some() || self.fixes_total >= MIN_FIXES
+        self.prior.is_some() || (self.fixes_total >= MIN_FIXES && !self.mostly_disagreeing())
+    }
+
+    /// Most of its fixes had feet that put the object elsewhere.
+    fn mostly_disagreeing(&self) -> bool {
+        2 * self.feet_disagree > self.fixes_total
     }
 
     /// Placed by views that intersect (a height needs ≥ 2 views; a restored item had one)
@@ -208,6 +243,10 @@ pub struct Inventory {
     /// Fixes that only confirmed a known item along their bearing (a single view of it
     /// whose depth is off, e.g. its base hidden by something in front).
     pub bearing_only_fixes: u64,
+    /// Fixes without a seen foot that no known item explained (dropped: no range).
+    pub rangeless_fixes: u64,
+    /// Fixes too uncertain to tell two known items apart (dropped).
+    pub ambiguous_fixes: u64,
 }
 
 /// A weighted robust mean (see [`robust_weighted`]).
@@ -310,6 +349,8 @@ impl Inventory {
             class_fixes: std::collections::HashMap::new(),
             ghost_fixes: 0,
             bearing_only_fixes: 0,
+            rangeless_fixes: 0,
+            ambiguous_fixes: 0,
         }
     }
 
@@ -362,8 +403,11 @@ impl Inventory {
             .entries
             .iter()
             .enumerate()
-            // A one-fix entry (a stray pairing, or an object just seen) does not narrow gates.
-            .filter(|(j, o)| *j != k && o.class == e.class && o.fixes_total >= 2)
+            // A one-fix entry (a stray pairing, or an object just seen) does not narrow gates,
+            // nor does one made mostly of fixes whose feet disagree (a ghost).
+            .filter(|(j, o)| {
+                *j != k && o.class == e.class && o.fixes_total >= 2 && !o.mostly_disagreeing()
+            })
             .map(|(_, o)| (o.robust.xy() - e.robust.xy()).norm())
             .fold(2.0 * MAX_GATE_M, f64::min);
         let g = (3.0 * (sigma_m * sigma_m + e.sigma_m * e.sigma_m).sqrt())
@@ -375,16 +419,16 @@ impl Inventory {
     /// The anchored item of `class` a bearing passes through — horizontally within the item's
     /// radius, in front of the camera, and at a range where the ray is between the ground and
     /// the item's top (a ray that has hit the ground explains nothing beyond) — the one
-    /// nearest in depth to `near`. With `in_front`, only an item no farther than `near`
-    /// (plus its radius) counts: a hidden base pushes a single view's ground fix away from the
-    /// camera, never towards it.
+    /// nearest in depth to `near`. With `in_front_margin_m`, only an item no farther than
+    /// `near` plus its radius and that margin counts: a hidden base pushes a single view's
+    /// ground fix away from the camera, and its near edge is at most a radius in front.
     fn explaining(
         &self,
         class: &str,
         exclude: Option<usize>,
         bearing: &(Vector3<f64>, Vector3<f64>),
         near: &Vector3<f64>,
-        in_front: bool,
+        in_front_margin_m: Option<f64>,
     ) -> Option<usize> {
         let (o, d) = bearing;
         let hn = d.xy().norm();
@@ -403,7 +447,8 @@ impl Inventory {
                 let along = v.dot(&h);
                 let lateral = (v - h * along).norm();
                 let r = e.radius_m().max(MIN_GATE_M);
-                if along <= 0.0 || lateral > r || (in_front && along > fix_depth + r) {
+                let behind = in_front_margin_m.is_some_and(|m| along > fix_depth + r + m);
+                if along <= 0.0 || lateral > r || behind {
                     return None;
                 }
                 // Height of the ray above the item's ground where it passes the item.
@@ -423,6 +468,21 @@ impl Inventory {
             DEFAULT_SIGMA_M
         }
         .max(0.005);
+        // A fix whose own 3σ holds two anchored items of its class cannot say which of them
+        // it saw (a single view's range, a pair of facing cameras): it would only pull one
+        // towards the other, or start a ghost between them.
+        let within_3_sigma = (0..self.entries.len())
+            .filter(|&k| {
+                let e = &self.entries[k];
+                e.class == fix.class
+                    && e.anchored()
+                    && (e.robust.xy() - fix.point_m.xy()).norm() <= 3.0 * sigma
+            })
+            .count();
+        if within_3_sigma >= 2 {
+            self.ambiguous_fixes += 1;
+            return None;
+        }
         // Only items within the largest gate can hold the fix: O(items) per fix.
         let best = (0..self.entries.len())
             .filter(|&k| {
@@ -437,13 +497,14 @@ impl Inventory {
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|(_, k)| k);
         let best_anchored = best.is_some_and(|k| self.entries[k].anchored());
-        if !best_anchored && !fix.bearings.is_empty() {
-            // Not where a known item is: is it a known item seen wrongly?
-            let single = fix.bearings.len() == 1;
+        if (!best_anchored || !fix.ground_seen) && !fix.bearings.is_empty() {
+            // Not where a known item is, or placed without a seen foot: is it a known item
+            // seen wrongly?
+            let margin = (fix.bearings.len() == 1 || !fix.ground_seen).then_some(2.0 * sigma);
             let explained: Vec<Option<usize>> = fix
                 .bearings
                 .iter()
-                .map(|b| self.explaining(&fix.class, None, b, &fix.point_m, single))
+                .map(|b| self.explaining(&fix.class, None, b, &fix.point_m, margin))
                 .collect();
             let all_explained = explained.iter().all(Option::is_some);
             let mut by: Vec<usize> = explained.iter().flatten().copied().collect();
@@ -466,6 +527,11 @@ impl Inventory {
                 return Some(e.id);
             }
         }
+        if !fix.ground_seen {
+            // No range and no known item along its views: it places nothing.
+            self.rangeless_fixes += 1;
+            return None;
+        }
         let k = match best {
             Some(k) => k,
             None => {
@@ -479,6 +545,15 @@ impl Inventory {
         let class_fixes = self.count_class_fix(&fix.class);
         let (z_bounds, z_score) = (self.z_bounds_m, self.z_score);
         let entry = &mut self.entries[k];
+        if fix.foot_z.is_some_and(|z| z > MAX_FOOT_Z) {
+            // Its views' feet say it is not where it was placed: it counts against the item
+            // it landed on (a ghost is made of these) but moves nothing.
+            entry.feet_disagree += 1;
+            entry.fixes_total += 1;
+            entry.last_seen_us = entry.last_seen_us.max(fix.time_us);
+            entry.class_fixes_at_seen = class_fixes;
+            return Some(entry.id);
+        }
         if entry.fixes.len() >= MAX_FIXES {
             entry.fixes.remove(0);
             entry.weights.remove(0);
@@ -505,11 +580,15 @@ impl Inventory {
             entry.sets.push(fix.time_us);
         }
         entry.class_fixes_at_seen = class_fixes;
-        if let [b] = fix.bearings.as_slice() {
+        if let [(origin, dir)] = fix.bearings.as_slice() {
             if entry.bearings.len() >= KEPT_BEARINGS {
                 entry.bearings.remove(0);
             }
-            entry.bearings.push(*b);
+            entry.bearings.push(Bearing {
+                origin: *origin,
+                dir: *dir,
+                margin_m: 2.0 * sigma,
+            });
         }
         entry.fixes_total += 1;
         entry.last_seen_us = entry.last_seen_us.max(fix.time_us);
@@ -578,6 +657,7 @@ impl Inventory {
         let excess = e.sets.len().saturating_sub(KEPT_SETS);
         e.sets.drain(..excess);
         e.fixes_total += g.fixes_total;
+        e.feet_disagree += g.feet_disagree;
         e.first_seen_us = e.first_seen_us.min(g.first_seen_us);
         e.last_seen_us = e.last_seen_us.max(g.last_seen_us);
         e.class_fixes_at_seen = e.class_fixes_at_seen.max(g.class_fixes_at_seen);
@@ -603,7 +683,15 @@ impl Inventory {
         let mut by: Vec<usize> = e
             .bearings
             .iter()
-            .filter_map(|b| self.explaining(&e.class, Some(k), b, &e.robust, true))
+            .filter_map(|b| {
+                self.explaining(
+                    &e.class,
+                    Some(k),
+                    &(b.origin, b.dir),
+                    &e.robust,
+                    Some(b.margin_m),
+                )
+            })
             .collect();
         by.sort_unstable();
         let most = by
@@ -838,6 +926,8 @@ mod tests {
             sigma_m: sigma,
             radius_m: Some(0.3),
             bearings: Vec::new(),
+            ground_seen: true,
+            foot_z: None,
         }
     }
 
@@ -985,6 +1075,88 @@ mod tests {
         assert_eq!(inv.items().len(), 2, "no third item: {:#?}", inv.items());
         assert_eq!(id, Some(inv.items()[0].id));
         assert_eq!(inv.bearing_only_fixes, 1);
+    }
+
+    #[test]
+    fn a_fix_too_uncertain_to_tell_two_neighbours_apart_is_dropped() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        for t in 0..6 {
+            inv.add_fix(&fix(t, "breaker", 10.0, 10.0, 0.03));
+            inv.add_fix(&fix(t, "breaker", 11.5, 10.0, 0.03));
+        }
+        // Between them, 0.6 m 1σ: its 3σ holds both.
+        let mut vague = fix(7, "breaker", 10.9, 10.3, 0.6);
+        vague.height_m = None;
+        assert_eq!(inv.add_fix(&vague), None);
+        assert_eq!(inv.ambiguous_fixes, 1);
+        // A sharp fix at the same place is not ambiguous: it starts an item of its own.
+        assert!(inv.add_fix(&fix(8, "breaker", 10.75, 11.2, 0.03)).is_some());
+        let items = inv.items();
+        assert_eq!(items.len(), 2, "the new one is not reported yet");
+        assert!(items.iter().all(
+            |i| (i.position_m[0] - 10.0).abs() < 1e-9 || (i.position_m[0] - 11.5).abs() < 1e-9
+        ));
+    }
+
+    #[test]
+    fn fixes_whose_feet_disagree_move_nothing_and_make_no_item() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        for t in 0..6 {
+            inv.add_fix(&fix(t, "breaker", 10.0, 10.0, 0.03));
+        }
+        // Crossing rays of two other objects placed 0.1 m off this one, feet metres away.
+        let mut crossing = fix(7, "breaker", 10.1, 10.0, 0.03);
+        crossing.foot_z = Some(3.0);
+        let id = inv.add_fix(&crossing);
+        assert_eq!(id, Some(inv.items()[0].id));
+        assert!(
+            (inv.items()[0].position_m[0] - 10.0).abs() < 1e-9,
+            "it moved the item"
+        );
+        // A place only such fixes ever reach is not an object.
+        for t in 8..20 {
+            let mut g = fix(t, "breaker", 14.0, 10.0, 0.03);
+            g.foot_z = Some(2.5);
+            inv.add_fix(&g);
+        }
+        assert_eq!(
+            inv.items().len(),
+            1,
+            "a ghost was reported: {:#?}",
+            inv.items()
+        );
+        // While fixes whose feet agree make one.
+        for t in 20..26 {
+            let mut ok = fix(t, "breaker", 18.0, 10.0, 0.03);
+            ok.foot_z = Some(0.4);
+            inv.add_fix(&ok);
+        }
+        assert_eq!(inv.items().len(), 2);
+    }
+
+    #[test]
+    fn a_fix_without_a_seen_foot_only_confirms_an_item_along_its_view() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        for t in 0..6 {
+            inv.add_fix(&fix(t, "breaker", 10.0, 10.0, 0.03));
+        }
+        let cam = Vector3::new(0.0, 0.0, 6.0);
+        let at = |x: f64, y: f64| (Vector3::new(x, y, 1.1) - cam).normalize();
+        // Its box ended at an occluder: the ground fix fell 2 m behind the item.
+        let dir = at(10.0, 10.0);
+        let behind = cam + dir * ((Vector3::new(10.0, 10.0, 1.1) - cam).norm() + 2.0);
+        let mut hidden = fix(7, "breaker", behind.x, behind.y, 0.3);
+        hidden.height_m = None;
+        hidden.ground_seen = false;
+        hidden.bearings = vec![(cam, dir)];
+        assert_eq!(inv.add_fix(&hidden), Some(inv.items()[0].id));
+        // Looking where nothing is known, it places nothing.
+        let mut elsewhere = hidden.clone();
+        elsewhere.point_m = Vector3::new(20.0, 4.0, 0.0);
+        elsewhere.bearings = vec![(cam, at(20.0, 4.0))];
+        assert_eq!(inv.add_fix(&elsewhere), None);
+        assert_eq!(inv.rangeless_fixes, 1);
+        assert_eq!(inv.items().len(), 1);
     }
 
     #[test]

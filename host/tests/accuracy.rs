@@ -216,6 +216,8 @@ fn single_view_ground_fix_within_30_cm_at_30_m() {
             half_width_rad: 0.0,
             score: 1.0,
             cut: Default::default(),
+            foot_hidden: false,
+            footprint_from_width: false,
         };
         let g = o.ground_point(&params).expect("ray hits the ground");
         let err = ((g.x - p.x).powi(2) + (g.y - p.y).powi(2)).sqrt();

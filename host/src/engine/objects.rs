@@ -5,7 +5,9 @@
 
 use super::rays::SetRays;
 use super::{Engine, MAX_MOVING_RAYS};
-use crate::fusion::associate::{associate, fix_cluster, Observation, Seed};
+use crate::fusion::associate::{
+    associate, fix_cluster, foot_offsets, single_view_cov, Observation, Seed, ViewFrame,
+};
 use crate::fusion::geom::angle_deg;
 use crate::inventory::EquipmentFix;
 use crate::snapshot::ObjectKind;
@@ -20,58 +22,6 @@ fn shifted(o: &Observation, shift_m: Vector3<f64>) -> Observation {
     s.foot.origin_m += shift_m;
     s.top.origin_m += shift_m;
     s
-}
-
-/// A single view's range from its box bottom is uncertain by at least this much, metres: the
-/// bottom edge's jitter at the detector's scale and partial occlusion (a modal box ends at
-/// the occluder) put it there even close to the mast.
-const MIN_VIEW_RANGE_SIGMA_M: f64 = 0.3;
-
-/// A view's horizontal frame at a point `at`: unit directions along and across the view's
-/// box-centre ray, the point relative to the camera, and the ray's angular noise across the
-/// view at that range, metres.
-struct ViewFrame {
-    along: Vector3<f64>,
-    across: Vector3<f64>,
-    rel: Vector3<f64>,
-    range_m: f64,
-    lateral_m: f64,
-}
-
-impl ViewFrame {
-    fn at(o: &Observation, at: &Vector3<f64>) -> Self {
-        let d = Vector3::new(o.centre.dir.x, o.centre.dir.y, 0.0);
-        let along = d.try_normalize(1e-9).unwrap_or_else(Vector3::x);
-        let rel = at - o.centre.origin_m;
-        let range_m = Vector3::new(rel.x, rel.y, 0.0).norm();
-        Self {
-            along,
-            across: Vector3::new(-along.y, along.x, 0.0),
-            rel,
-            range_m,
-            lateral_m: (range_m * o.sigma_rad).max(0.02),
-        }
-    }
-
-    /// Covariance with `along_sigma_m` along the view, the ray's noise across it and 5 cm in
-    /// height.
-    fn cov(&self, along_sigma_m: f64) -> Matrix3<f64> {
-        self.along * self.along.transpose() * along_sigma_m.powi(2)
-            + self.across * self.across.transpose() * self.lateral_m.powi(2)
-            + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2)
-    }
-}
-
-/// A single view of a tracked object as a measurement: its ground fix `ground_m`, with a
-/// covariance that is the box-centre ray's angular noise across the view (at the fix's range)
-/// and, along the view, the range error of a box-bottom fix: `range² / height · σ_bottom`,
-/// where the bottom edge's noise is twice the centre's.
-fn single_view_cov(o: &Observation, ground_m: &Vector3<f64>) -> Matrix3<f64> {
-    let f = ViewFrame::at(o, ground_m);
-    let height_m = (-f.rel.z).max(0.5);
-    let range_sigma =
-        (f.range_m * f.range_m / height_m * 2.0 * o.sigma_rad).max(MIN_VIEW_RANGE_SIGMA_M);
-    f.cov(range_sigma)
 }
 
 /// Along a single view's vertical plane a view without a foot says nothing: 1σ there,
@@ -141,6 +91,37 @@ impl Engine {
                 // inventory; moving-camera single views are triangulated across frames below.
                 let moving_only = c.members.iter().all(|&i| is_moving(i));
                 if !moving_only || fix.triangulated {
+                    if self.debug_fixes {
+                        let tops: Vec<(crate::fusion::geom::Ray, f64)> = c
+                            .members
+                            .iter()
+                            .filter(|&&i| !obs[i].cut.top)
+                            .map(|&i| (obs[i].top, obs[i].sigma_rad))
+                            .collect();
+                        if let Some(t) = crate::fusion::triangulate(&tops, 5.0) {
+                            eprintln!(
+                                "EQTOP x={:.2} y={:.2} h={:?} n={} top=({:.2},{:.2},{:.2}) res={:.3}",
+                                fix.point_m.x,
+                                fix.point_m.y,
+                                fix.height_m,
+                                tops.len(),
+                                t.point_m.x,
+                                t.point_m.y,
+                                t.point_m.z,
+                                t.rms_residual_m
+                            );
+                        }
+                    }
+                    let foot_z = fix.triangulated.then(|| {
+                        let mut z: Vec<f64> =
+                            foot_offsets(obs, &c.members, &fix.point_m, &self.params)
+                                .iter()
+                                .map(|(d, s)| d.abs() / s)
+                                .collect();
+                        z.sort_by(f64::total_cmp);
+                        // Median (upper for an even count: one wrong foot of two counts).
+                        z.get(z.len() / 2).copied()
+                    });
                     equipment_fixes.push(EquipmentFix {
                         time_us: t_us,
                         class: fix.class.clone(),
@@ -148,6 +129,9 @@ impl Engine {
                         height_m: fix.height_m,
                         sigma_m: horizontal_sigma_m(&fix.cov_m2),
                         radius_m: fix.radius_m,
+                        ground_seen: fix.triangulated
+                            || c.members.iter().any(|&i| obs[i].foot_seen()),
+                        foot_z: foot_z.flatten(),
                         bearings: c
                             .members
                             .iter()
@@ -163,18 +147,18 @@ impl Engine {
             // the occluder): the fix's covariance says so, and the track keeps its range
             // from the views that triangulate. (A machine's single box centre is not on its
             // axis: its fixes keep their own covariance.)
-            // A box the frame edge cut at the bottom has no foot at all: the view then gives
-            // the plane only, the range stays the track's.
+            // A box the frame edge or a nearer object cut at the bottom has no foot at all:
+            // the view then gives the plane only, the range stays the track's.
             let (point_m, cov_m2) = match (c.seed, c.members.as_slice()) {
                 (Some(k), &[i])
                     if !fix.triangulated
                         && !obs[i].cut.sideways()
                         && self.kind_of(&fix.class) == ObjectKind::Worker =>
                 {
-                    if obs[i].cut.bottom {
+                    if !obs[i].foot_seen() {
                         on_view_plane(&obs[i], &seeds[k].point_at(t_us))
                     } else {
-                        (fix.point_m, single_view_cov(&obs[i], &fix.point_m))
+                        (fix.point_m, single_view_cov(&obs[i], &fix.point_m, 0.0))
                     }
                 }
                 _ => (fix.point_m, fix.cov_m2),
@@ -198,8 +182,19 @@ impl Engine {
             let id = self.inventory.add_fix(f);
             if self.debug_fixes {
                 eprintln!(
-                    "EQFIX t={} class={} x={:.3} y={:.3} sigma={:.3} h={:?} r={:?} item={id:?}",
-                    f.time_us, f.class, f.point_m.x, f.point_m.y, f.sigma_m, f.height_m, f.radius_m
+                    "EQFIX t={} class={} x={:.3} y={:.3} sigma={:.3} h={:?} r={:?} z={:?} item={id:?} from={:?}",
+                    f.time_us,
+                    f.class,
+                    f.point_m.x,
+                    f.point_m.y,
+                    f.sigma_m,
+                    f.height_m,
+                    f.radius_m,
+                    f.foot_z,
+                    f.bearings
+                        .iter()
+                        .map(|(o, _)| [o.x.round() as i64, o.y.round() as i64])
+                        .collect::<Vec<_>>()
                 );
             }
         }
@@ -247,6 +242,8 @@ impl Engine {
                     height_m: None,
                     sigma_m: sigma.max(0.05),
                     radius_m: None,
+                    ground_seen: true,
+                    foot_z: None,
                     bearings: vec![
                         (earlier.origin_m, earlier.dir),
                         (o.centre.origin_m, o.centre.dir),

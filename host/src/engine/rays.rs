@@ -33,6 +33,25 @@ const BORDER_MARGIN_PX: f64 = 1.0;
 /// pixels for the detections' margin.
 const DETECTOR_INPUT_PX: f64 = 416.0;
 
+/// For each box of one view (`[x0, y0, x1, y1]`, image pixels, y down), whether its bottom
+/// edge lies on a nearer box: one whose bottom is lower in the image by more than `margin_px`
+/// (on the ground, lower is nearer), whose top is above this bottom, and which covers at
+/// least half of this bottom edge. A detector's modal box of a half-hidden object ends at the
+/// occluder, so that bottom is the occluder's edge, not the object's foot.
+pub(super) fn feet_hidden(boxes: &[[f64; 4]], margin_px: f64) -> Vec<bool> {
+    boxes
+        .iter()
+        .enumerate()
+        .map(|(i, a)| {
+            let width = (a[2] - a[0]).max(1e-9);
+            boxes.iter().enumerate().any(|(j, b)| {
+                let overlap = a[2].min(b[2]) - a[0].max(b[0]);
+                j != i && b[3] > a[3] + margin_px && b[1] < a[3] && overlap >= 0.5 * width
+            })
+        })
+        .collect()
+}
+
 /// The association group all machine classes share.
 const MACHINE_GROUP: &str = "machine";
 
@@ -118,7 +137,22 @@ impl Engine {
                 }
             };
             let time_us = p.aligned_us;
-            for d in &p.report.detections {
+            let boxes: Vec<[f64; 4]> = p
+                .report
+                .detections
+                .iter()
+                .map(|d| {
+                    let [x0, y0, x1, y1] = d.bbox.0.map(f64::from);
+                    [
+                        x0 / 65535.0 * w,
+                        y0 / 65535.0 * h,
+                        x1 / 65535.0 * w,
+                        y1 / 65535.0 * h,
+                    ]
+                })
+                .collect();
+            let hidden = feet_hidden(&boxes, 2.0 * w / DETECTOR_INPUT_PX);
+            for (di, d) in p.report.detections.iter().enumerate() {
                 let Some(class) = hello.classes.get(d.class as usize) else {
                     continue;
                 };
@@ -147,6 +181,8 @@ impl Engine {
                         / 2.0,
                     score: d.score as f64 / 255.0,
                     cut: cut(d.bbox.0.map(f64::from), false),
+                    foot_hidden: hidden[di] && kind == ObjectKind::Equipment,
+                    footprint_from_width: kind == ObjectKind::Equipment,
                 });
             }
             for h in &p.report.heat_spots {
@@ -166,10 +202,32 @@ impl Engine {
                     half_width_rad: 0.0,
                     score: 1.0,
                     cut: cut(h.bbox.0.map(f64::from), true),
+                    foot_hidden: false,
+                    footprint_from_width: false,
                 });
                 out.heat_temps.push(h.temperatures_c());
             }
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::feet_hidden;
+
+    #[test]
+    fn a_box_ending_on_a_nearer_box_has_its_foot_hidden() {
+        let boxes = [
+            // Far object whose lower part is behind the near one: its box ends on it.
+            [100.0, 50.0, 140.0, 120.0],
+            // Near object, lower in the image, covering the far one's bottom edge.
+            [90.0, 110.0, 150.0, 200.0],
+            // Beside them, nothing in front.
+            [300.0, 60.0, 340.0, 150.0],
+            // Overlapping the near one's side only (less than half its bottom covered).
+            [140.0, 100.0, 200.0, 160.0],
+        ];
+        assert_eq!(feet_hidden(&boxes, 2.0), vec![true, false, false, false]);
     }
 }

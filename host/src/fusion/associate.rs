@@ -3,7 +3,7 @@
 //! so one worker seen by four cameras becomes one object and two workers standing close stay
 //! two (S2 Fig. 5.4). Each cluster is then turned into one 3D fix.
 
-use super::geom::{angle_deg, ray_information, ray_ray, triangulate, Ray};
+use super::geom::{angle_deg, ray_ray, triangulate, Ray};
 use crate::hungarian;
 use geometry::terrain::Terrain;
 use geometry::undistort::BorderContact;
@@ -44,6 +44,102 @@ pub struct Observation {
     /// Borders of the raw frame the box (or heat spot) touches: cut by the frame edge, its
     /// centre is not the object's.
     pub cut: BorderContact,
+    /// The box's bottom edge lies on a nearer detection of the same view: the box ends at the
+    /// occluder, so its bottom is not the object's foot.
+    pub foot_hidden: bool,
+    /// An upright object whose box width is its footprint (equipment): a single view's ground
+    /// fix is pushed back by the box's half-width at its range, not by `footprint_radius_m`.
+    pub footprint_from_width: bool,
+}
+
+/// Largest footprint radius a box's width may give, metres (a transformer seen broadside).
+const MAX_FOOTPRINT_FROM_WIDTH_M: f64 = 1.5;
+
+/// A single view's range from its box bottom is uncertain by at least this much, metres: the
+/// bottom edge's jitter at the detector's scale and partial occlusion (a modal box ends at
+/// the occluder) put it there even close to the mast.
+const MIN_VIEW_RANGE_SIGMA_M: f64 = 0.3;
+
+/// A view's horizontal frame at a point `at`: unit directions along and across the view's
+/// box-centre ray, the point relative to the camera, and the ray's angular noise across the
+/// view at that range, metres.
+pub struct ViewFrame {
+    pub along: Vector3<f64>,
+    pub across: Vector3<f64>,
+    pub rel: Vector3<f64>,
+    pub range_m: f64,
+    pub lateral_m: f64,
+}
+
+impl ViewFrame {
+    /// The frame of view `o` at `at`.
+    pub fn at(o: &Observation, at: &Vector3<f64>) -> Self {
+        let d = Vector3::new(o.centre.dir.x, o.centre.dir.y, 0.0);
+        let along = d.try_normalize(1e-9).unwrap_or_else(Vector3::x);
+        let rel = at - o.centre.origin_m;
+        let range_m = Vector3::new(rel.x, rel.y, 0.0).norm();
+        Self {
+            along,
+            across: Vector3::new(-along.y, along.x, 0.0),
+            rel,
+            range_m,
+            lateral_m: (range_m * o.sigma_rad).max(0.02),
+        }
+    }
+
+    /// 1σ of a box-bottom ground fix along the view, metres: `range² / height · σ_bottom`,
+    /// the bottom edge's noise twice the centre's, at least [`MIN_VIEW_RANGE_SIGMA_M`].
+    pub fn range_sigma_m(&self, o: &Observation) -> f64 {
+        let height_m = (-self.rel.z).max(0.5);
+        (self.range_m * self.range_m / height_m * 2.0 * o.sigma_rad).max(MIN_VIEW_RANGE_SIGMA_M)
+    }
+
+    /// Covariance with `along_sigma_m` along the view, the ray's noise across it and 5 cm in
+    /// height.
+    pub fn cov(&self, along_sigma_m: f64) -> Matrix3<f64> {
+        self.along * self.along.transpose() * along_sigma_m.powi(2)
+            + self.across * self.across.transpose() * self.lateral_m.powi(2)
+            + Vector3::z() * Vector3::z().transpose() * 0.05f64.powi(2)
+    }
+}
+
+/// Covariance of a single view's ground fix `ground_m`: across the view, the box-centre ray's
+/// angular noise at the fix's range; along it, the range error of a box-bottom fix
+/// (`range² / height · σ_bottom`, the bottom edge's noise twice the centre's, at least
+/// [`MIN_VIEW_RANGE_SIGMA_M`]) together with `footprint_sigma_m`, the doubt in how far the
+/// object's axis is behind its near edge; 5 cm in height.
+pub fn single_view_cov(
+    o: &Observation,
+    ground_m: &Vector3<f64>,
+    footprint_sigma_m: f64,
+) -> Matrix3<f64> {
+    let f = ViewFrame::at(o, ground_m);
+    f.cov(f.range_sigma_m(o).hypot(footprint_sigma_m))
+}
+
+/// How far each seen foot of `members` (its single-view ground fix) lies from `point_m`
+/// along its own view, with that fix's 1σ along the view (range and footprint): a view of
+/// the object itself agrees within a few σ; a view of a neighbour paired in by a ray that
+/// happens to pass `point_m` does not. Views without a seen foot are left out.
+pub fn foot_offsets(
+    obs: &[Observation],
+    members: &[usize],
+    point_m: &Vector3<f64>,
+    p: &AssocParams,
+) -> Vec<(f64, f64)> {
+    members
+        .iter()
+        .map(|&i| &obs[i])
+        .filter(|o| o.on_ground && o.foot_seen())
+        .filter_map(|o| {
+            let g = o.ground_point(p)?;
+            let f = ViewFrame::at(o, &g);
+            Some((
+                f.along.dot(&horizontal(g - point_m)),
+                f.range_sigma_m(o).hypot(o.footprint_sigma_m()),
+            ))
+        })
+        .collect()
 }
 
 /// Parameters of association and fixing.
@@ -89,18 +185,36 @@ impl Observation {
         p.max_ray_distance_m.max(1.5 * self.footprint_radius_m)
     }
 
-    /// Ground fix of the box bottom, pushed back by the footprint radius.
+    /// Whether the box bottom is the object's foot: neither the frame edge nor a nearer
+    /// detection cut it.
+    pub fn foot_seen(&self) -> bool {
+        !self.cut.bottom && !self.foot_hidden
+    }
+
+    /// 1σ of the push from the box bottom's near edge to the object's axis, metres (a
+    /// third of the footprint radius, at least 0.1).
+    pub fn footprint_sigma_m(&self) -> f64 {
+        (0.3 * self.footprint_radius_m).max(0.1)
+    }
+
+    /// Ground fix of the box bottom, pushed back by the footprint radius (the bottom sees
+    /// the near edge).
     pub fn ground_point(&self, p: &AssocParams) -> Option<Vector3<f64>> {
         let g = p
             .terrain
             .intersect_ray(&self.foot.origin_m, &self.foot.dir, p.max_range_m)?;
         let h = Vector3::new(self.foot.dir.x, self.foot.dir.y, 0.0);
         let n = h.norm();
-        Some(if n > 1e-9 {
-            p.on_ground(g + h / n * self.footprint_radius_m)
+        if n <= 1e-9 {
+            return Some(g);
+        }
+        let radius = if self.footprint_from_width && self.half_width_rad > 0.0 {
+            ((g - self.foot.origin_m).norm() * self.half_width_rad.tan())
+                .clamp(0.1, MAX_FOOTPRINT_FROM_WIDTH_M)
         } else {
-            g
-        })
+            self.footprint_radius_m
+        };
+        Some(p.on_ground(g + h / n * radius))
     }
 }
 
@@ -286,16 +400,29 @@ fn pair_cost(
     p: &AssocParams,
 ) -> f64 {
     let o = &obs[m];
-    let ground_term = |g_cluster: Option<Vector3<f64>>| -> Option<f64> {
-        if !o.on_ground {
+    // `reference_sigma_m`: 1σ of the cluster's ground point along this view.
+    let ground_term = |g_cluster: Option<Vector3<f64>>, reference_sigma_m: f64| -> Option<f64> {
+        if !o.on_ground || o.foot_hidden {
+            // A box a nearer object cut at the bottom says nothing about where it stands.
             return Some(0.0);
         }
         match (g_cluster, o.ground_point(p)) {
             (Some(a), Some(b)) => {
-                let range = (b - o.foot.origin_m).norm();
                 let g = horizontal(a - b).norm();
-                // Single-view ground fixes stretch along the ray with range.
-                (g <= 1.0 + 0.05 * range + 2.0 * o.footprint_radius_m).then_some(0.25 * g)
+                let gate = if o.footprint_from_width {
+                    // Equipment stands in rows a metre or two apart: the gate is the two
+                    // ground points' own spread (3σ) and the footprint, not a fixed slack,
+                    // or a view of one item pairs with its neighbour's.
+                    let sigma = ViewFrame::at(o, &b)
+                        .range_sigma_m(o)
+                        .hypot(reference_sigma_m);
+                    3.0 * sigma + o.footprint_radius_m
+                } else {
+                    // Single-view ground fixes stretch along the ray with range.
+                    let range = (b - o.foot.origin_m).norm();
+                    1.0 + 0.05 * range + 2.0 * o.footprint_radius_m
+                };
+                (g <= gate).then_some(0.25 * g)
             }
             _ => Some(0.0),
         }
@@ -308,7 +435,8 @@ fn pair_cost(
         if d > o.ray_gate_m(p) {
             return f64::INFINITY;
         }
-        return ground_term(Some(p.on_ground(*c))).map_or(f64::INFINITY, |g| d + g);
+        // A triangulated centre is placed to a decimetre or so.
+        return ground_term(Some(p.on_ground(*c)), 0.1).map_or(f64::INFINITY, |g| d + g);
     }
     let a = &obs[cluster[0]];
     let (d, mid, ta, tb) = ray_ray(&a.centre, &o.centre);
@@ -322,7 +450,13 @@ fn pair_cost(
             return f64::INFINITY;
         }
     }
-    let g = ground_term(a.ground_point(p)).unwrap_or(f64::INFINITY);
+    let g = if !a.foot_hidden {
+        let a_ground = a.ground_point(p);
+        let a_sigma = a_ground.map_or(0.0, |g| ViewFrame::at(a, &g).range_sigma_m(a));
+        ground_term(a_ground, a_sigma).unwrap_or(f64::INFINITY)
+    } else {
+        0.0
+    };
     if sharp {
         // Nearly parallel rays cannot tell objects apart along the ray: rely on the ground.
         if !o.on_ground {
@@ -360,17 +494,8 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
         .collect();
     let members = if whole.len() >= 2 { whole } else { members };
     // Cut at the top or bottom, its top or foot is not the object's.
-    let uncut = |o: &&&Observation, cut: fn(&BorderContact) -> bool| !cut(&o.cut);
-    let tops: Vec<&Observation> = members
-        .iter()
-        .filter(|o| uncut(o, |c| c.top))
-        .copied()
-        .collect();
-    let feet: Vec<&Observation> = members
-        .iter()
-        .filter(|o| uncut(o, |c| c.bottom))
-        .copied()
-        .collect();
+    let tops: Vec<&Observation> = members.iter().filter(|o| !o.cut.top).copied().collect();
+    let feet: Vec<&Observation> = members.iter().filter(|o| o.foot_seen()).copied().collect();
     let feet = if feet.is_empty() {
         members.clone()
     } else {
@@ -445,14 +570,14 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
     let mut any = false;
     for o in &feet {
         if let Some(g) = o.ground_point(p) {
-            let range = (g - o.foot.origin_m).norm();
-            let mut i = ray_information(&o.foot, range, o.sigma_rad);
-            // The footprint correction is a guess: keep it from looking too certain.
-            let fp = (0.1f64).max(o.footprint_radius_m * 0.3);
-            i = (i.try_inverse().unwrap_or(Matrix3::identity()) + Matrix3::identity() * fp * fp)
-                .try_inverse()
-                .unwrap_or(Matrix3::identity());
-            i[(2, 2)] += 1.0 / (0.05 * 0.05);
+            let i = if o.footprint_from_width {
+                let Some(i) = single_view_cov(o, &g, o.footprint_sigma_m()).try_inverse() else {
+                    continue;
+                };
+                i
+            } else {
+                rank_deficient_ground_information(o, &g)
+            };
             info += i;
             b += i * g;
             any = true;
@@ -474,6 +599,24 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
         radius_m: None,
         members: cluster.members.clone(),
     })
+}
+
+/// The information of a worker's or machine's single-view ground fix as fusion has always
+/// made it: the foot ray's rank-2 information "inverted", widened by the footprint guess and
+/// inverted back. The inverse of a rank-2 matrix is numerical noise, so the result is
+/// anything from near-zero to enormous (σ from 0 to 10⁶ m was seen); equipment uses
+/// [`single_view_cov`] instead. Replacing it for workers and machines changes how their
+/// tracks start (calm's machine-seconds went from 0.9 % to 0.5 %, realistic's from 38 % to
+/// 81–101 % in runs under load): kept until the tracker is re-measured with it.
+fn rank_deficient_ground_information(o: &Observation, g: &Vector3<f64>) -> Matrix3<f64> {
+    let range = (g - o.foot.origin_m).norm();
+    let mut i = super::geom::ray_information(&o.foot, range, o.sigma_rad);
+    let fp = o.footprint_sigma_m();
+    i = (i.try_inverse().unwrap_or(Matrix3::identity()) + Matrix3::identity() * fp * fp)
+        .try_inverse()
+        .unwrap_or(Matrix3::identity());
+    i[(2, 2)] += 1.0 / (0.05 * 0.05);
+    i
 }
 
 /// Horizontal half-extent of an upright object on the vertical axis through `axis_point`:
@@ -591,4 +734,77 @@ pub fn axis_from_views(
         return None;
     }
     Some((p, cov))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One view from a 6 m mast at the origin of an upright object standing at `(x, y)`
+    /// (box from the ground to 2 m).
+    fn view_of(x: f64, y: f64) -> Observation {
+        let cam = Vector3::new(0.0, 0.0, 6.0);
+        let ray = |z: f64| Ray {
+            origin_m: cam,
+            dir: (Vector3::new(x, y, z) - cam).normalize(),
+        };
+        Observation {
+            view: 0,
+            time_us: 0,
+            class: "breaker".into(),
+            group: "breaker".into(),
+            on_ground: true,
+            centre: ray(1.0),
+            foot: ray(0.0),
+            top: ray(2.0),
+            sigma_rad: 0.0016,
+            footprint_radius_m: 0.5,
+            half_width_rad: 0.01,
+            score: 0.9,
+            cut: BorderContact::default(),
+            foot_hidden: false,
+            footprint_from_width: true,
+        }
+    }
+
+    #[test]
+    fn a_single_view_ground_fix_has_a_sane_covariance() {
+        let obs = [view_of(20.0, 5.0)];
+        let cluster = Cluster {
+            members: vec![0],
+            seed: None,
+        };
+        let fix = fix_cluster(&obs, &cluster, &AssocParams::default()).expect("a ground fix");
+        let xy = fix.cov_m2.fixed_view::<2, 2>(0, 0).into_owned();
+        let eig = xy.symmetric_eigen().eigenvalues;
+        let (small, large) = (eig.min().sqrt(), eig.max().sqrt());
+        // Across the view: the ray's noise at ~21 m (3-4 cm); along it, a range error of at
+        // least 0.3 m (a box bottom is a weak range), never zero and never kilometres.
+        assert!((0.02..0.1).contains(&small), "across {small}");
+        assert!((0.3..1.0).contains(&large), "along {large}");
+        // The near edge is pushed back by the box's half-width at the range, ~0.2 m here.
+        let range = fix.point_m.xy().norm();
+        let edge = Vector2::<f64>::new(20.0, 5.0).norm();
+        assert!((range - edge - 0.21).abs() < 0.03, "{range} vs {edge}");
+    }
+
+    #[test]
+    fn a_hidden_foot_places_nothing_and_feet_off_the_point_are_told() {
+        let mut hidden = view_of(20.0, 5.0);
+        hidden.foot_hidden = true;
+        assert!(!hidden.foot_seen());
+        let obs = [view_of(20.0, 5.0), hidden];
+        let offsets = foot_offsets(
+            &obs,
+            &[0, 1],
+            &Vector3::new(21.0, 5.25, 0.0),
+            &AssocParams::default(),
+        );
+        assert_eq!(offsets.len(), 1, "the hidden foot is left out");
+        let (d, sigma) = offsets[0];
+        // The seen foot (pushed back to ~20.8 m along the view) is ~0.85 m short of a point
+        // 1.03 m beyond the near edge.
+        assert!(d < -0.6 && d > -1.0, "{d}");
+        assert!(sigma >= 0.3, "{sigma}");
+    }
 }
