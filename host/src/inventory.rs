@@ -60,11 +60,20 @@ pub struct EquipmentFix {
     pub foot_z: Option<f64>,
 }
 
-/// A fix whose feet disagree by more than this (median, in σ) is a pairing of neighbours
-/// whose rays cross where nothing stands. On the `yard` scenario's equipment (seed 41,
-/// this VM) 95 % of the fixes within 0.3 m of an object had a median below 0.92, while half
-/// of those 0.5 m or more from every object were above 1.56.
-const MAX_FOOT_Z: f64 = 1.0;
+/// A fix whose feet disagree by more than this (median, in σ) is likely a pairing of
+/// neighbours whose rays cross where nothing stands: it moves nothing. With σ right, a true
+/// object's fix of two feet passes this 9 times in 10; a shared bias of 1σ (terrain, a
+/// plinth, the mast's pitch) still leaves most of its fixes agreeing. On the `yard`
+/// scenario (seed 41, this VM) half of the fixes 0.5 m or more from every object had a
+/// median above 1.56, and 95 % of those within 0.3 m of one were below 0.92.
+const MAX_FOOT_Z: f64 = 1.5;
+/// An item whose fixes' feet disagreed this many times more often than they agreed (and at
+/// least [`MIN_FIXES`] times) is a ghost: a true object's disagree only by noise and bias.
+const GHOST_DISAGREE_RATIO: u32 = 3;
+/// Largest distance behind a single view's ground fix at which a known item may still
+/// explain it, beyond the item's radius, metres (its range error; the hidden-base case puts
+/// the item in front of the fix, never far behind it).
+const EXPLAIN_BEHIND_M: f64 = 0.3;
 
 /// A single view's bearing kept by an item: the box-centre ray and how far in front of the
 /// item its ground fix may fall (the fix's own 2σ), metres.
@@ -104,8 +113,9 @@ struct Entry {
     sets: Vec<u64>,
     /// The class's fix counter when this item was last fixed.
     class_fixes_at_seen: u64,
-    /// Fixes of intersecting views whose feet did not agree with them ([`MAX_FOOT_Z`]): an
-    /// item most of whose fixes are these is a ghost.
+    /// Fixes of intersecting views whose feet agreed with them, and those whose feet did
+    /// not ([`MAX_FOOT_Z`]); see [`GHOST_DISAGREE_RATIO`].
+    feet_agree: u32,
     feet_disagree: u32,
 }
 
@@ -159,6 +169,7 @@ impl Entry {
             radius_cache: DEFAULT_RADIUS_M,
             sets: Vec::new(),
             class_fixes_at_seen: 0,
+            feet_agree: 0,
             feet_disagree: 0,
         }
     }
@@ -169,9 +180,10 @@ impl Entry {
         self.prior.is_some() || (self.fixes_total >= MIN_FIXES && !self.mostly_disagreeing())
     }
 
-    /// Most of its fixes had feet that put the object elsewhere.
+    /// Its fixes' feet put the object elsewhere far more often than here.
     fn mostly_disagreeing(&self) -> bool {
-        2 * self.feet_disagree > self.fixes_total
+        self.feet_disagree >= MIN_FIXES
+            && self.feet_disagree > GHOST_DISAGREE_RATIO.saturating_mul(self.feet_agree)
     }
 
     /// Placed by views that intersect (a height needs ≥ 2 views; a restored item had one)
@@ -468,20 +480,23 @@ impl Inventory {
             DEFAULT_SIGMA_M
         }
         .max(0.005);
-        // A fix whose own 3σ holds two anchored items of its class cannot say which of them
-        // it saw (a single view's range, a pair of facing cameras): it would only pull one
-        // towards the other, or start a ghost between them.
-        let within_3_sigma = (0..self.entries.len())
-            .filter(|&k| {
-                let e = &self.entries[k];
-                e.class == fix.class
-                    && e.anchored()
-                    && (e.robust.xy() - fix.point_m.xy()).norm() <= 3.0 * sigma
-            })
-            .count();
-        if within_3_sigma >= 2 {
-            self.ambiguous_fixes += 1;
-            return None;
+        // A fix whose own 3σ holds two anchored items of its class, neither clearly the
+        // nearer (a single view's range, a pair of facing cameras), cannot say which of them
+        // it saw: it would only pull one towards the other, or start a ghost between them.
+        // It still tells that the nearer is there (its last sighting).
+        let mut near: Vec<(f64, usize)> = (0..self.entries.len())
+            .filter(|&k| self.entries[k].class == fix.class && self.entries[k].anchored())
+            .map(|k| ((self.entries[k].robust.xy() - fix.point_m.xy()).norm(), k))
+            .filter(|(d, _)| *d <= 3.0 * sigma)
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        if let [(d1, k1), (d2, _), ..] = near.as_slice() {
+            if *d2 < 2.0 * d1 {
+                let e = &mut self.entries[*k1];
+                e.last_seen_us = e.last_seen_us.max(fix.time_us);
+                self.ambiguous_fixes += 1;
+                return None;
+            }
         }
         // Only items within the largest gate can hold the fix: O(items) per fix.
         let best = (0..self.entries.len())
@@ -500,7 +515,8 @@ impl Inventory {
         if (!best_anchored || !fix.ground_seen) && !fix.bearings.is_empty() {
             // Not where a known item is, or placed without a seen foot: is it a known item
             // seen wrongly?
-            let margin = (fix.bearings.len() == 1 || !fix.ground_seen).then_some(2.0 * sigma);
+            let margin = (fix.bearings.len() == 1 || !fix.ground_seen)
+                .then_some((2.0 * sigma).min(EXPLAIN_BEHIND_M));
             let explained: Vec<Option<usize>> = fix
                 .bearings
                 .iter()
@@ -545,14 +561,16 @@ impl Inventory {
         let class_fixes = self.count_class_fix(&fix.class);
         let (z_bounds, z_score) = (self.z_bounds_m, self.z_score);
         let entry = &mut self.entries[k];
-        if fix.foot_z.is_some_and(|z| z > MAX_FOOT_Z) {
+        if fix.foot_z.is_some_and(|z| z.is_nan() || z > MAX_FOOT_Z) {
             // Its views' feet say it is not where it was placed: it counts against the item
-            // it landed on (a ghost is made of these) but moves nothing.
-            entry.feet_disagree += 1;
-            entry.fixes_total += 1;
-            entry.last_seen_us = entry.last_seen_us.max(fix.time_us);
-            entry.class_fixes_at_seen = class_fixes;
+            // it landed on (a ghost is made of these) but moves nothing, and is no sighting
+            // (a removed item where neighbours' rays cross must still be marked removed).
+            entry.feet_disagree = entry.feet_disagree.saturating_add(1);
+            entry.fixes_total = entry.fixes_total.saturating_add(1);
             return Some(entry.id);
+        }
+        if fix.foot_z.is_some() {
+            entry.feet_agree = entry.feet_agree.saturating_add(1);
         }
         if entry.fixes.len() >= MAX_FIXES {
             entry.fixes.remove(0);
@@ -587,7 +605,7 @@ impl Inventory {
             entry.bearings.push(Bearing {
                 origin: *origin,
                 dir: *dir,
-                margin_m: 2.0 * sigma,
+                margin_m: (2.0 * sigma).min(EXPLAIN_BEHIND_M),
             });
         }
         entry.fixes_total += 1;
@@ -657,7 +675,9 @@ impl Inventory {
         let excess = e.sets.len().saturating_sub(KEPT_SETS);
         e.sets.drain(..excess);
         e.fixes_total += g.fixes_total;
-        e.feet_disagree += g.feet_disagree;
+        // The survivor keeps its own disagreements: a ghost next to a real item must not
+        // carry its ghost-making into it.
+        e.feet_agree = e.feet_agree.saturating_add(g.feet_agree);
         e.first_seen_us = e.first_seen_us.min(g.first_seen_us);
         e.last_seen_us = e.last_seen_us.max(g.last_seen_us);
         e.class_fixes_at_seen = e.class_fixes_at_seen.max(g.class_fixes_at_seen);

@@ -91,27 +91,6 @@ impl Engine {
                 // inventory; moving-camera single views are triangulated across frames below.
                 let moving_only = c.members.iter().all(|&i| is_moving(i));
                 if !moving_only || fix.triangulated {
-                    if self.debug_fixes {
-                        let tops: Vec<(crate::fusion::geom::Ray, f64)> = c
-                            .members
-                            .iter()
-                            .filter(|&&i| !obs[i].cut.top)
-                            .map(|&i| (obs[i].top, obs[i].sigma_rad))
-                            .collect();
-                        if let Some(t) = crate::fusion::triangulate(&tops, 5.0) {
-                            eprintln!(
-                                "EQTOP x={:.2} y={:.2} h={:?} n={} top=({:.2},{:.2},{:.2}) res={:.3}",
-                                fix.point_m.x,
-                                fix.point_m.y,
-                                fix.height_m,
-                                tops.len(),
-                                t.point_m.x,
-                                t.point_m.y,
-                                t.point_m.z,
-                                t.rms_residual_m
-                            );
-                        }
-                    }
                     let foot_z = fix.triangulated.then(|| {
                         let mut z: Vec<f64> =
                             foot_offsets(obs, &c.members, &fix.point_m, &self.params)
@@ -119,8 +98,8 @@ impl Engine {
                                 .map(|(d, s)| d.abs() / s)
                                 .collect();
                         z.sort_by(f64::total_cmp);
-                        // Median (upper for an even count: one wrong foot of two counts).
-                        z.get(z.len() / 2).copied()
+                        let n = z.len();
+                        (n > 0).then(|| (z[(n - 1) / 2] + z[n / 2]) / 2.0)
                     });
                     equipment_fixes.push(EquipmentFix {
                         time_us: t_us,

@@ -35,10 +35,13 @@ const DETECTOR_INPUT_PX: f64 = 416.0;
 
 /// For each box of one view (`[x0, y0, x1, y1]`, image pixels, y down), whether its bottom
 /// edge lies on a nearer box: one whose bottom is lower in the image by more than `margin_px`
-/// (on the ground, lower is nearer), whose top is above this bottom, and which covers at
-/// least half of this bottom edge. A detector's modal box of a half-hidden object ends at the
-/// occluder, so that bottom is the occluder's edge, not the object's foot.
+/// (on the ground, lower is nearer), whose top is above this bottom by more than that, which
+/// covers at least half of this bottom edge, and which is not the same object boxed twice
+/// (IoU ≥ 0.7, two classes for one object). A detector's modal box of a half-hidden object
+/// ends at the occluder, so that bottom is the occluder's edge, not the object's foot.
+/// O(n²) in the view's detections (a report carries at most a few hundred).
 pub(super) fn feet_hidden(boxes: &[[f64; 4]], margin_px: f64) -> Vec<bool> {
+    let area = |b: &[f64; 4]| (b[2] - b[0]).max(0.0) * (b[3] - b[1]).max(0.0);
     boxes
         .iter()
         .enumerate()
@@ -46,7 +49,13 @@ pub(super) fn feet_hidden(boxes: &[[f64; 4]], margin_px: f64) -> Vec<bool> {
             let width = (a[2] - a[0]).max(1e-9);
             boxes.iter().enumerate().any(|(j, b)| {
                 let overlap = a[2].min(b[2]) - a[0].max(b[0]);
-                j != i && b[3] > a[3] + margin_px && b[1] < a[3] && overlap >= 0.5 * width
+                let inter = overlap.max(0.0) * (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+                let iou = inter / (area(a) + area(b) - inter).max(1e-9);
+                j != i
+                    && b[3] > a[3] + margin_px
+                    && b[1] < a[3] - margin_px
+                    && overlap >= 0.5 * width
+                    && iou < 0.7
             })
         })
         .collect()
@@ -227,7 +236,12 @@ mod tests {
             [300.0, 60.0, 340.0, 150.0],
             // Overlapping the near one's side only (less than half its bottom covered).
             [140.0, 100.0, 200.0, 160.0],
+            // The object beside them boxed twice (a second class), bottoms 4 px apart.
+            [300.0, 58.0, 341.0, 154.0],
         ];
-        assert_eq!(feet_hidden(&boxes, 2.0), vec![true, false, false, false]);
+        assert_eq!(
+            feet_hidden(&boxes, 2.0),
+            vec![true, false, false, false, false]
+        );
     }
 }
