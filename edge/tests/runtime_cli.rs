@@ -110,13 +110,26 @@ fps = 20.0
     std::fs::write(&site_path, site).unwrap();
     let key_path = dir.join("box-9.key");
     site::keys::write_derived_box_key(0, 9, &key_path).unwrap();
+    // Under qemu-aarch64 (scripts/test-aarch64) the box runs many times slower than native,
+    // more so on a busy CI machine (9 reports in 2.5 s once): the same bar, more time.
+    let duration_s = if cfg!(target_arch = "aarch64") {
+        "6"
+    } else {
+        "2.5"
+    };
     let output = tokio::task::spawn_blocking(move || {
         common::edge_command()
             .args(["run", "--config"])
             .arg(&site_path)
             .arg("--key")
             .arg(&key_path)
-            .args(["--device", "box-cli", "--duration-s", "2.5", "--buffer-dir"])
+            .args([
+                "--device",
+                "box-cli",
+                "--duration-s",
+                duration_s,
+                "--buffer-dir",
+            ])
             .arg(dir.join("buffer"))
             .env("RUST_LOG", "warn")
             .output()
