@@ -977,6 +977,12 @@ fn ort_environment() -> Result<&'static ort::environment::Environment, DetectErr
     })
 }
 
+/// Loads ONNX Runtime from `ORT_DYLIB_PATH` as [`OrtDetector::new`] does, without a model:
+/// `edge self-check` on an installed box.
+pub fn load_runtime() -> Result<(), DetectError> {
+    ort_environment().map(|_| ())
+}
+
 /// YOLO through ONNX Runtime: letterbox → session → decode → NMS → class map.
 pub struct OrtDetector {
     session: ort::session::Session,

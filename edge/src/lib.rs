@@ -22,6 +22,7 @@ pub mod pipeline;
 pub mod privacy;
 pub mod run_cmd;
 pub mod runtime;
+pub mod self_check_cmd;
 pub mod service;
 pub mod sources;
 pub mod stages;

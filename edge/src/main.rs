@@ -21,6 +21,8 @@ enum Command {
     /// Detect objects, heat spots, or fuse IR onto RGB, on image files.
     #[command(flatten)]
     Detect(edge::detect_cmd::Command),
+    /// Check an installed box without starting it: ONNX Runtime and, given, the box's files.
+    SelfCheck(edge::self_check_cmd::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -29,5 +31,6 @@ fn main() -> anyhow::Result<()> {
         Command::Run(args) => edge::run_cmd::run(args),
         Command::Calibrate(args) => edge::calibrate_cmd::run(args),
         Command::Detect(cmd) => edge::detect_cmd::run(cmd),
+        Command::SelfCheck(args) => edge::self_check_cmd::run(args),
     }
 }

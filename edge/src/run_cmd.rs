@@ -61,47 +61,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .try_init();
-    let site = site::SiteConfig::load(&args.config)
-        .with_context(|| format!("reading site file {}", args.config.display()))?;
-    if site.devices.len() != 1 {
-        bail!(
-            "{} describes {} devices: a box reads only its own part of the site (no other \
-             box's calibration); give it the box-<id>.toml that `host keys enrol` writes",
-            args.config.display(),
-            site.devices.len()
-        );
-    }
-    let device = site.devices[0].clone();
-    if let Some(which) = &args.device {
-        if which != &device.id.to_string() && which != &device.name {
-            bail!(
-                "{} is the part of device {} ({}), not `{which}`",
-                args.config.display(),
-                device.id,
-                device.name
-            );
-        }
-    }
-    let key_file = site::keys::BoxKeyFile::load(&args.key)
-        .with_context(|| format!("reading the key file {}", args.key.display()))?;
-    if key_file.device != device.id {
-        bail!(
-            "{} is the key of device {}, but {} is device {}",
-            args.key.display(),
-            key_file.device,
-            args.config.display(),
-            device.id
-        );
-    }
-    let base = args
-        .config
-        .parent()
-        .map(Path::to_path_buf)
-        .unwrap_or_default();
-    let clock: SharedClock = Arc::new(SystemClock);
-    let mut spec = box_spec(&device, &base, &args, clock, key_file.box_keys())?;
-    spec.options.key_file = Some(args.key.clone());
-    spec.options.privacy = privacy_masks(&device)?;
+    let (device, mut spec) = prepare(&args)?;
     let heartbeat = Arc::new(std::sync::atomic::AtomicU64::new(0));
     spec.options.heartbeat = Some(heartbeat.clone());
 
@@ -143,6 +103,53 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     })?;
     print_stats(device.id, &stats);
     Ok(())
+}
+
+/// Everything `edge run` loads before it starts (site file, key, detector, privacy masks,
+/// sources built but not opened); `edge self-check` stops here.
+pub(crate) fn prepare(args: &Args) -> anyhow::Result<(DeviceConfig, BoxSpec)> {
+    let site = site::SiteConfig::load(&args.config)
+        .with_context(|| format!("reading site file {}", args.config.display()))?;
+    if site.devices.len() != 1 {
+        bail!(
+            "{} describes {} devices: a box reads only its own part of the site (no other \
+             box's calibration); give it the box-<id>.toml that `host keys enrol` writes",
+            args.config.display(),
+            site.devices.len()
+        );
+    }
+    let device = site.devices[0].clone();
+    if let Some(which) = &args.device {
+        if which != &device.id.to_string() && which != &device.name {
+            bail!(
+                "{} is the part of device {} ({}), not `{which}`",
+                args.config.display(),
+                device.id,
+                device.name
+            );
+        }
+    }
+    let key_file = site::keys::BoxKeyFile::load(&args.key)
+        .with_context(|| format!("reading the key file {}", args.key.display()))?;
+    if key_file.device != device.id {
+        bail!(
+            "{} is the key of device {}, but {} is device {}",
+            args.key.display(),
+            key_file.device,
+            args.config.display(),
+            device.id
+        );
+    }
+    let base = args
+        .config
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let clock: SharedClock = Arc::new(SystemClock);
+    let mut spec = box_spec(&device, &base, args, clock, key_file.box_keys())?;
+    spec.options.key_file = Some(args.key.clone());
+    spec.options.privacy = privacy_masks(&device)?;
+    Ok((device, spec))
 }
 
 /// The privacy masks of `device`'s cameras at their calibrated (raw) sizes.

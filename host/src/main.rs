@@ -1,6 +1,9 @@
 //! `host`: the site-office service. The CLI parses and dispatches to the library's `*_cmd`
 //! modules.
 
+use std::path::PathBuf;
+
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 /// Site office: accepts camera boxes over TCP and serial, fuses their views into 3D tracks,
@@ -28,6 +31,41 @@ enum Command {
     Tokens(host::access_cmd::TokensArgs),
     /// TLS for the dashboard: a self-signed certificate for a first install.
     Tls(host::access_cmd::TlsArgs),
+    /// Check an installed host without starting it: version and, given, the site file.
+    SelfCheck(SelfCheckArgs),
+}
+
+/// Arguments of `host self-check`.
+#[derive(clap::Args)]
+struct SelfCheckArgs {
+    /// The site file as the service reads it (the unit's is /etc/site-vision/site.toml).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+}
+
+/// Loads what `host run` refuses to start without (site file, retention and dashboard
+/// settings with the token and TLS files they name), binding nothing.
+fn self_check(args: SelfCheckArgs) -> anyhow::Result<()> {
+    println!(
+        "host {} ({}-{})",
+        env!("CARGO_PKG_VERSION"),
+        std::env::consts::ARCH,
+        std::env::consts::OS
+    );
+    let Some(config) = args.config else {
+        println!("site file: not checked (give --config)");
+        return Ok(());
+    };
+    let site = site::SiteConfig::load(&config)
+        .with_context(|| format!("loading site file {}", config.display()))?;
+    host::retention::RetentionPolicy::from_settings(&site.host.retention, &config)?;
+    host::dashboard::security::Security::load(&site.host.dashboard, &config)?;
+    println!(
+        "site file {}: {} device(s), retention and dashboard settings valid",
+        config.display(),
+        site.devices.len()
+    );
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
@@ -40,5 +78,6 @@ fn main() -> anyhow::Result<()> {
         Command::PlanCameras(args) => host::plan_cmd::run(args),
         Command::Tokens(args) => host::access_cmd::run_tokens(args),
         Command::Tls(args) => host::access_cmd::run_tls(args),
+        Command::SelfCheck(args) => self_check(args),
     }
 }
