@@ -60,6 +60,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        // Colour codes only on a terminal: under systemd the journal would store every line
+        // as raw bytes.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
     let (device, mut spec) = prepare(&args)?;
     let heartbeat = Arc::new(std::sync::atomic::AtomicU64::new(0));

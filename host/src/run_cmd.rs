@@ -69,6 +69,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
+        // Colour codes only on a terminal: under systemd the journal would store every line
+        // as raw bytes.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
     let site = site::SiteConfig::load(&args.config)
         .with_context(|| format!("loading site file {}", args.config.display()))?;
