@@ -171,6 +171,40 @@ impl Mesh {
     }
 
     /// Signed volume by the divergence theorem (positive for outward-facing closed meshes).
+    /// First hit of the ray `origin + t dir` (t > `min_t`) with any triangle, either side:
+    /// the distance `t` (in units of `dir`) and the unit normal of the triangle hit
+    /// (Möller–Trumbore). Used for visibility from cameras (host: which element a pixel sees).
+    pub fn ray_hit(&self, origin: V3, dir: V3, min_t: f64) -> Option<(f64, V3)> {
+        let mut best: Option<(f64, V3)> = None;
+        for tri in &self.triangles {
+            let [a, b, c] = tri.map(|i| self.positions[i as usize]);
+            let (e1, e2) = (sub(b, a), sub(c, a));
+            let p = cross(dir, e2);
+            let det = dot(e1, p);
+            if det.abs() < 1e-12 {
+                continue;
+            }
+            let inv = 1.0 / det;
+            let s = sub(origin, a);
+            let u = dot(s, p) * inv;
+            if !(0.0..=1.0).contains(&u) {
+                continue;
+            }
+            let q = cross(s, e1);
+            let v = dot(dir, q) * inv;
+            if v < 0.0 || u + v > 1.0 {
+                continue;
+            }
+            let t = dot(e2, q) * inv;
+            if t > min_t && best.is_none_or(|(bt, _)| t < bt) {
+                if let Some(n) = normalize(cross(e1, e2)) {
+                    best = Some((t, n));
+                }
+            }
+        }
+        best
+    }
+
     pub fn signed_volume(&self) -> f64 {
         self.triangles
             .iter()
@@ -428,6 +462,18 @@ pub fn box_mesh(min: V3, max: V3) -> Mesh {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_ray_hits_the_nearest_face_of_a_box_and_misses_beside_it() {
+        let m = box_mesh([0.0, 0.0, 0.0], [2.0, 1.0, 1.0]);
+        let (t, n) = m.ray_hit([1.0, 0.5, 5.0], [0.0, 0.0, -1.0], 0.0).unwrap();
+        assert!((t - 4.0).abs() < 1e-12);
+        assert!((n[2].abs() - 1.0).abs() < 1e-12);
+        assert!(m.ray_hit([3.0, 0.5, 5.0], [0.0, 0.0, -1.0], 0.0).is_none());
+        // From inside, the far face (min_t excludes the start).
+        let (t, _) = m.ray_hit([0.5, 0.5, 0.5], [1.0, 0.0, 0.0], 1e-9).unwrap();
+        assert!((t - 1.5).abs() < 1e-12);
+    }
+
     use super::*;
 
     #[test]

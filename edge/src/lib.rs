@@ -20,6 +20,7 @@ pub mod frame;
 pub mod masks;
 pub mod pipeline;
 pub mod privacy;
+pub mod progress;
 pub mod run_cmd;
 pub mod runtime;
 pub mod service;

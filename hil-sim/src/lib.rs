@@ -4,6 +4,7 @@
 //! - [`world`]: actors and their ground truth as a pure function of time.
 //! - [`rig`]: camera boxes, their calibrated cameras, true and surveyed poses.
 //! - [`schedule`]: free-running cameras (when frame `k` was captured) and drifting box clocks.
+//! - [`construction`]: the design model built over the run (`[[build]]`): true X_m/X_d, built solids.
 //! - [`render`]: RGB and radiometric IR frames through the shared camera model.
 //! - [`tag`]: frame tags burnt into RGB frames so the truth detector knows the instant.
 //! - [`truth`], [`gt_detector`]: visibility, true boxes, the ground-truth detector.
@@ -13,12 +14,15 @@
 //!   the recorded reports.
 //! - [`sitegen`]: the host's `site.toml` generated from a scenario.
 //! - [`score`]: RMSE, identity switches, recall/precision, heat-source error.
+//! - [`progress_score`]: per-element progress, states, unobserved elements, Eq. 32 against the truth.
 //! - [`report`]: the report JSON. [`sim`]: runs a scenario end to end through edge and host.
 //! - `*_cmd`: the CLI subcommands ([`run_cmd`], [`live_cmd`], [`record_cmd`], [`replay_cmd`]); main.rs only dispatches.
 
+pub mod construction;
 pub mod gt_detector;
 pub mod inventory_score;
 pub mod live_cmd;
+pub mod progress_score;
 pub mod record_cmd;
 pub mod recording;
 pub mod recovery;

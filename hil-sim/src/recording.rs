@@ -105,6 +105,8 @@ pub fn kind_name(kind: MessageKind) -> &'static str {
         MessageKind::Ack => "ack",
         MessageKind::Bye => "bye",
         MessageKind::Delivery => "delivery",
+        MessageKind::ElementRegions => "element_regions",
+        MessageKind::ElementEvidence => "element_evidence",
     }
 }
 
@@ -171,6 +173,8 @@ fn body_json(message: &Message) -> Value {
         Message::Ack(m) => serde_json::to_value(m),
         Message::Bye(m) => serde_json::to_value(m),
         Message::Delivery(m) => serde_json::to_value(m),
+        Message::ElementRegions(m) => serde_json::to_value(m),
+        Message::ElementEvidence(m) => serde_json::to_value(m),
     };
     // Plain data with string keys: serialising to a JSON value cannot fail.
     v.unwrap_or(Value::Null)

@@ -10,7 +10,13 @@
 //! relief shows in RGB; each frame only re-casts the pixels inside the actors' projected
 //! bounds, and keeps the ground where the terrain is nearer than the actor (a worker behind
 //! a pad edge).
+//!
+//! The design elements as built ([`crate::construction`]) join the static layer: when the
+//! built state changes ([`Renderer::build_to`]) the layer is re-cast with every element's
+//! built solid z-buffered against the ground and each other, so actors in front of an element
+//! cover it and an element behind a taller one is hidden.
 
+use crate::construction::{Built, Construction};
 use crate::scenario::{Ground, SiteSpec};
 use crate::world::{ActorKind, ActorState, Shape};
 use std::sync::Arc;
@@ -616,6 +622,14 @@ pub struct Renderer {
     background_c: Option<Vec<f32>>,
     /// Distance to the ground along each pixel's ray, metres (infinite: sky).
     ground_t_m: Vec<f32>,
+    /// The design elements and their built state now (see [`Renderer::build_to`]).
+    construction: Option<(Arc<Construction>, Vec<Built>)>,
+    /// Background with the built elements: RGB or °C, and the depth of each pixel.
+    layer_rgb: Option<image::RgbImage>,
+    layer_c: Option<Vec<f32>>,
+    layer_t_m: Vec<f32>,
+    /// Ground temperature, °C (elements are drawn relative to it in IR).
+    ground_c: f32,
     /// Standard deviation of the RGB sensor noise, grey levels.
     pub rgb_noise: f32,
     /// Standard deviation of the IR noise (NETD), °C.
@@ -664,6 +678,11 @@ impl Renderer {
             view,
             background_rgb: Some(img),
             background_c: None,
+            construction: None,
+            layer_rgb: None,
+            layer_c: None,
+            layer_t_m: ground_t_m.clone(),
+            ground_c: site.ground_c as f32,
             ground_t_m,
             rgb_noise: 3.0,
             ir_noise_c: 0.05,
@@ -692,22 +711,139 @@ impl Renderer {
             view,
             background_rgb: None,
             background_c: Some(c),
+            construction: None,
+            layer_rgb: None,
+            layer_c: None,
+            layer_t_m: ground_t_m.clone(),
+            ground_c: site.ground_c as f32,
             ground_t_m,
             rgb_noise: 3.0,
             ir_noise_c: 0.05,
         }
     }
 
-    /// Whether an actor hit at `t_m` along pixel `(u, v)`'s ray is in front of the ground.
+    /// Whether an actor hit at `t_m` along pixel `(u, v)`'s ray is in front of the ground
+    /// and of every built element.
     fn before_ground(&self, u: usize, v: usize, t_m: f64) -> bool {
-        t_m < self.ground_t_m[v * self.view.camera.width as usize + u] as f64
+        t_m < self.layer_t_m[v * self.view.camera.width as usize + u] as f64
+    }
+
+    /// The same renderer drawing `construction`'s elements (nothing built until
+    /// [`Renderer::build_to`]).
+    pub fn with_construction(mut self, construction: Arc<Construction>) -> Self {
+        let n = construction.len();
+        self.construction = Some((construction, vec![Built::Nothing; n]));
+        self
+    }
+
+    /// Brings the static layer to the built state at `t_s` (re-cast only when it changed).
+    pub fn build_to(&mut self, t_s: f64) {
+        let Some((c, last)) = &self.construction else {
+            return;
+        };
+        let built = c.built_at(t_s);
+        if &built == last && (self.layer_rgb.is_some() || self.layer_c.is_some()) {
+            return;
+        }
+        let c = c.clone();
+        let w = self.view.camera.width as usize;
+        let mut depth = self.ground_t_m.clone();
+        let mut rgb = self.background_rgb.clone();
+        let mut celsius = self.background_c.clone();
+        let o = self.view.origin();
+        let all: Vec<usize> = (0..c.len())
+            .filter(|&i| built[i] != Built::Nothing)
+            .collect();
+        let mut union: Option<[usize; 4]> = None;
+        for &i in &all {
+            if let Some(b) = self.solid_bounds(&c.solids[i].corners) {
+                union = Some(match union {
+                    None => b,
+                    Some(u) => [
+                        u[0].min(b[0]),
+                        u[1].min(b[1]),
+                        u[2].max(b[2]),
+                        u[3].max(b[3]),
+                    ],
+                });
+            }
+        }
+        if let Some([u0, v0, u1, v1]) = union {
+            for v in v0..v1 {
+                for u in u0..u1 {
+                    let d = self.view.ray(u, v);
+                    let k = v * w + u;
+                    let Some((i, t, n)) = c.cast(&o, &d, &built, &all) else {
+                        continue;
+                    };
+                    if t >= depth[k] as f64 {
+                        continue;
+                    }
+                    depth[k] = t as f32;
+                    let s = &c.solids[i];
+                    let p = o + d * t;
+                    if let Some(img) = rgb.as_mut() {
+                        let shade = (0.35 + 0.65 * n.dot(&sun()).max(0.0)) as f32;
+                        // Fine material texture (formwork joints, grain) on the element's face.
+                        let tex = 0.9 + 0.2 * value_noise(p.x + p.z, p.y - p.z, 0.4) as f32;
+                        let px = s
+                            .colour
+                            .map(|ch| (ch * shade * tex).clamp(0.0, 255.0) as u8);
+                        img.put_pixel(u as u32, v as u32, image::Rgb(px));
+                    }
+                    if let Some(cs) = celsius.as_mut() {
+                        cs[k] = self.ground_c + s.ir_offset_c;
+                    }
+                }
+            }
+        }
+        self.layer_t_m = depth;
+        self.layer_rgb = rgb;
+        self.layer_c = celsius;
+        if let Some((_, last)) = self.construction.as_mut() {
+            *last = built;
+        }
+    }
+
+    /// Pixel bounds of a solid's corners, clipped (the whole image when one is behind).
+    fn solid_bounds(&self, corners: &[Vector3<f64>]) -> Option<[usize; 4]> {
+        let (w, h) = (
+            self.view.camera.width as f64,
+            self.view.camera.height as f64,
+        );
+        let mut b = [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        for p in corners {
+            let Some(q) = self.view.project(p) else {
+                return Some([0, 0, w as usize, h as usize]);
+            };
+            b = [b[0].min(q.x), b[1].min(q.y), b[2].max(q.x), b[3].max(q.y)];
+        }
+        let (u0, v0) = ((b[0] - 4.0).max(0.0), (b[1] - 4.0).max(0.0));
+        let (u1, v1) = ((b[2] + 4.0).min(w), (b[3] + 4.0).min(h));
+        (u0 < u1 && v0 < v1).then(|| {
+            [
+                u0 as usize,
+                v0 as usize,
+                u1.ceil() as usize,
+                v1.ceil() as usize,
+            ]
+        })
     }
 
     /// Renders an RGB frame of `actors` (noise seeded by `seed`).
     pub fn render_rgb(&self, actors: &[ActorState], seed: u64) -> image::RgbImage {
-        let mut img = self.background_rgb.clone().unwrap_or_else(|| {
-            image::RgbImage::new(self.view.camera.width, self.view.camera.height)
-        });
+        let mut img = self
+            .layer_rgb
+            .clone()
+            .or_else(|| self.background_rgb.clone())
+            .unwrap_or_else(|| {
+                image::RgbImage::new(self.view.camera.width, self.view.camera.height)
+            });
         let o = self.view.origin();
         for (bounds, near) in self.view.actor_regions(actors) {
             let [u0, v0, u1, v1] = bounds;
@@ -742,8 +878,9 @@ impl Renderer {
     pub fn render_ir(&self, actors: &[ActorState], seed: u64) -> edge::frame::ThermalImage {
         let (w, h) = (self.view.camera.width, self.view.camera.height);
         let mut c = self
-            .background_c
+            .layer_c
             .clone()
+            .or_else(|| self.background_c.clone())
             .unwrap_or_else(|| vec![0.0; (w * h) as usize]);
         let o = self.view.origin();
         for (bounds, near) in self.view.actor_regions(actors) {

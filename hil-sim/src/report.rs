@@ -120,6 +120,10 @@ pub struct Report {
     /// (`hil-sim/src/inventory_score.rs`); `null` without equipment.
     #[serde(default)]
     pub inventory: Option<crate::inventory_score::InventoryScore>,
+    /// Construction progress from the cameras against the build schedule
+    /// (`hil-sim/src/progress_score.rs`); `null` without a design model.
+    #[serde(default)]
+    pub progress: Option<crate::progress_score::ProgressScore>,
 }
 
 /// Recovery after one delivery fault on one box.

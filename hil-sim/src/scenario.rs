@@ -66,6 +66,39 @@ pub struct Scenario {
     /// The ground: base plane, concrete pads, trenches (default: flat at z = 0).
     #[serde(default)]
     pub terrain: TerrainSpec,
+    /// The design model (`[design]`: an IFC file relative to the scenario, or plain
+    /// `[[design.elements]]`), given to the host's site file as it is.
+    #[serde(default)]
+    pub design: Option<design::DesignConfig>,
+    /// When each design element is built and how it grows (`[[build]]`).
+    #[serde(default)]
+    pub build: Vec<crate::construction::BuildSpec>,
+    /// Time quantum of the built state, seconds (frames and truth show the same state).
+    #[serde(default = "default_build_step")]
+    pub build_step_s: f64,
+    /// Period of the boxes' evidence pass over the design elements, seconds.
+    #[serde(default = "default_evidence_period")]
+    pub evidence_period_s: f64,
+    /// Evidence passes that learn each camera's background (nothing may be built before
+    /// they are done: schedule the first element after them).
+    #[serde(default = "default_commissioning")]
+    pub commissioning_passes: usize,
+    /// Host progress is sampled for scoring from this simulated second (after
+    /// commissioning: before it the host cannot have evidence by design).
+    #[serde(default)]
+    pub progress_scoring_from_s: f64,
+}
+
+fn default_commissioning() -> usize {
+    3
+}
+
+fn default_evidence_period() -> f64 {
+    2.0
+}
+
+fn default_build_step() -> f64 {
+    1.0
 }
 
 fn default_speed() -> f64 {
@@ -910,6 +943,14 @@ impl Scenario {
             message: e.to_string(),
         })?;
         scenario.apply_layout_file(path)?;
+        if let Some(d) = scenario.design.as_mut() {
+            // Absolute, so the host's generated site file finds the same IFC.
+            if let (Some(ifc), Some(dir)) = (d.ifc.as_mut(), path.parent()) {
+                if ifc.is_relative() {
+                    *ifc = dir.join(&*ifc);
+                }
+            }
+        }
         scenario.validate(path)?;
         Ok(scenario)
     }
@@ -979,6 +1020,8 @@ impl Scenario {
         if self.site.size_m.iter().any(|s| *s <= 0.0) {
             return Err(bad("site.size_m", "both extents must be > 0".into()));
         }
+        crate::construction::Construction::of_scenario(self)
+            .map_err(|e| bad("build", e.to_string()))?;
         if self.cameras.count == 0 || self.cameras.count > 64 {
             return Err(bad(
                 "cameras.count",

@@ -54,6 +54,9 @@ pub enum SimError {
     /// The generated site config did not load.
     #[error(transparent)]
     Site(#[from] crate::sitegen::SiteGenError),
+    /// The design model or its build schedule is not usable.
+    #[error(transparent)]
+    Construction(#[from] crate::construction::ConstructionError),
     /// The host could not start.
     #[error("host: {source}")]
     Host {
@@ -288,8 +291,8 @@ fn produce_frames(
     shared: Arc<Shared>,
     ctl: Arc<BoxCtl>,
     world: Arc<World>,
-    rgb: Renderer,
-    ir: Renderer,
+    mut rgb: Renderer,
+    mut ir: Renderer,
     scenario: Arc<Scenario>,
     duration_s: f64,
     tap: Option<std::sync::mpsc::SyncSender<(u16, Frame)>>,
@@ -340,6 +343,10 @@ fn produce_frames(
             continue;
         }
         let actors = world.state_at(t);
+        match camera {
+            CameraKind::Rgb => rgb.build_to(t),
+            CameraKind::Ir => ir.build_to(t),
+        }
         let frame_seed = seed ^ (k << 1) ^ (camera as u64);
         let data = match camera {
             CameraKind::Rgb => {
@@ -606,6 +613,18 @@ async fn supervise_box(
                 })
             })),
             key_log: Some(ctl.relay.key_log()),
+            // The evidence pass when the scenario has a design model: the raw lens is the
+            // site file's (the box's own part of it), the period the scenario's.
+            evidence: scenario.design.as_ref().and(device.as_ref()).map(|d| {
+                edge::runtime::EvidenceOptions {
+                    config: edge::progress::EvidenceConfig {
+                        period_us: (scenario.evidence_period_s.max(0.1) * 1e6) as u64,
+                        commissioning_passes: scenario.commissioning_passes,
+                        ..edge::progress::EvidenceConfig::default()
+                    },
+                    raw_rgb: d.rgb.to_calibration(),
+                }
+            }),
             ..RuntimeOptions::default()
         };
         let box_spec = edge::runtime::BoxSpec {
@@ -861,6 +880,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     let world = Arc::new(World::new(&scenario));
     let rigs = build_rigs(&scenario);
     let classes = site_classes(&scenario);
+    let construction = crate::construction::Construction::of_scenario(&scenario)?.map(Arc::new);
 
     // Renderers (background casts) in parallel, one thread per box.
     let renderers: Vec<(Renderer, Renderer)> = std::thread::scope(|s| {
@@ -869,17 +889,20 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             .map(|r| {
                 let site = &scenario.site;
                 let terrain = world.terrain();
+                let construction = construction.clone();
                 s.spawn(move || {
-                    (
-                        Renderer::new_rgb(
-                            View::new(r.rgb, r.site_from_rgb).on_terrain(terrain.clone()),
-                            site,
-                        ),
-                        Renderer::new_ir(
-                            View::new(r.ir, r.site_from_ir).on_terrain(terrain.clone()),
-                            site,
-                        ),
-                    )
+                    let rgb = Renderer::new_rgb(
+                        View::new(r.rgb, r.site_from_rgb).on_terrain(terrain.clone()),
+                        site,
+                    );
+                    let ir = Renderer::new_ir(
+                        View::new(r.ir, r.site_from_ir).on_terrain(terrain.clone()),
+                        site,
+                    );
+                    match construction {
+                        Some(c) => (rgb.with_construction(c.clone()), ir.with_construction(c)),
+                        None => (rgb, ir),
+                    }
                 })
             })
             .collect();
@@ -1199,6 +1222,9 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         .collect();
     let mut next_sample_s = scenario.scoring.warmup_s;
     let mut last_print = Instant::now();
+    // Host progress samples (scored after the run), from when the boxes can have evidence.
+    let mut progress_samples: Vec<crate::progress_score::Sample> = Vec::new();
+    let mut next_progress_s = scenario.progress_scoring_from_s;
     let box_ids: Vec<u16> = ctls.iter().map(|c| c.rig.id).collect();
     let mut recovery = crate::recovery::RecoveryWatch::new(&scenario.faults, &box_ids);
     loop {
@@ -1296,6 +1322,12 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
                 },
             );
         }
+        if construction.is_some() && now_s >= next_progress_s {
+            next_progress_s = now_s + PROGRESS_SAMPLE_S;
+            if let Some(p) = slot.get().and_then(|(_, h)| h.progress()) {
+                progress_samples.push((now_s, p));
+            }
+        }
         if opts.print_live && last_print.elapsed() >= Duration::from_secs(1) {
             last_print = Instant::now();
             let snap = slot.snapshot(&clock);
@@ -1392,6 +1424,29 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         wall_start.elapsed().as_secs_f64(),
     );
     report.fault_recovery = recovery.finish();
+    if let Some(c) = &construction {
+        let views: Vec<View> = rigs
+            .iter()
+            .map(|r| View::new(r.rgb, r.site_from_rgb).on_terrain(world.terrain().clone()))
+            .collect();
+        let seeing = crate::progress_score::cameras_seeing(c, &views, 8);
+        let lines = host::design_cmd::design_lines(&site_cfg)
+            .map_err(|e| format!("{e:#}"))
+            .and_then(|l| {
+                site_cfg
+                    .co2
+                    .resolve()
+                    .map_err(|e| e.to_string())
+                    .and_then(|cfg| co2::design::resolve_lines(&l, &cfg).map_err(|e| e.to_string()))
+            });
+        report.progress = Some(crate::progress_score::score(
+            c,
+            &seeing,
+            &progress_samples,
+            shared.start_us,
+            lines.as_deref().map_err(Clone::clone),
+        ));
+    }
     report.dead_cameras_reported = dead_cameras_reported;
     let link_stats: Vec<Arc<LinkStats>> = relays.values().map(|r| r.stats()).collect();
     Ok(RunOutcome {
@@ -1409,6 +1464,9 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             .sum(),
     })
 }
+
+/// Simulated seconds between host progress samples.
+const PROGRESS_SAMPLE_S: f64 = 1.0;
 
 /// A new host on the same site, options and database, listening on `addr` again (the old
 /// listener may take a moment to close).
@@ -1706,6 +1764,7 @@ fn build_report(
         sessions_refused: snap.ingest.sessions_refused,
         fault_recovery: Vec::new(),
         inventory: inventory_score(scenario, snap),
+        progress: None,
     }
 }
 

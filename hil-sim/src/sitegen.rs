@@ -253,6 +253,19 @@ pub fn site_toml(scenario: &Scenario, rigs: &[BoxRig], links: &BTreeMap<u16, Lin
             );
         }
     }
+    if let Some(design) = &scenario.design {
+        // The design model as the scenario gives it (IFC path made absolute on load).
+        #[derive(serde::Serialize)]
+        struct Section<'a> {
+            design: &'a design::DesignConfig,
+        }
+        match toml::to_string(&Section { design }) {
+            Ok(text) => out.push_str(&text),
+            Err(e) => {
+                let _ = writeln!(out, "# design section not written: {e}");
+            }
+        }
+    }
     out
 }
 

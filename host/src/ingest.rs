@@ -44,6 +44,24 @@ pub(crate) struct IngestCtx {
     /// Each device's health period from the site file: a session is never ended before
     /// three of them have passed in silence.
     pub health_periods: Arc<BTreeMap<DeviceId, Duration>>,
+    /// Construction progress: regions out after each handshake, evidence in.
+    pub progress: Option<Arc<crate::progress::Progress>>,
+}
+
+/// Sends the box the design elements its cameras see (nothing without a design model).
+async fn send_regions(
+    tx: &mut SessionTx,
+    progress: Option<&crate::progress::Progress>,
+    hello: &protocol::Hello,
+    now_us: u64,
+) -> Result<(), SessionError> {
+    let Some(p) = progress else {
+        return Ok(());
+    };
+    for regions in p.regions_for(hello, now_us) {
+        tx.send(&Message::ElementRegions(regions)).await?;
+    }
+    Ok(())
 }
 
 /// Handshakes served at once; further connections wait for a slot (each handshake costs two
@@ -131,6 +149,11 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
     let mut device = session.device;
     let mut box_key = session.box_key;
     tracing::info!(device, peer = %peer, version = hello.protocol_version, key = %box_key, "device connected");
+    let (mut tx, mut rx) = (session.tx, session.rx);
+    if let Err(e) = send_regions(&mut tx, ctx.progress.as_deref(), &hello, ctx.clock.now_us()).await
+    {
+        tracing::info!(device, error = %e, "element regions not sent");
+    }
     let _ = ctx
         .control
         .send(Input::Connected {
@@ -140,7 +163,6 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
             host_time_us: ctx.clock.now_us(),
         })
         .await;
-    let (mut tx, mut rx) = (session.tx, session.rx);
     let mut renewal = Renewal::default();
     let mut acked = ctx.acked.clone();
     let mut last_sent: Option<u64> = acked.borrow_and_update().get(&device).copied();
@@ -220,6 +242,16 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                         }
                         device = renewed.hello.device;
                         box_key = renewed.box_key;
+                        if let Err(e) = send_regions(
+                            &mut tx,
+                            ctx.progress.as_deref(),
+                            &renewed.hello,
+                            ctx.clock.now_us(),
+                        )
+                        .await
+                        {
+                            break Ended::Link(e);
+                        }
                         link_timeout = timeout_of(device);
                         last_sent = current(&acked, device);
                         silent_since = tokio::time::Instant::now();
@@ -332,6 +364,11 @@ pub(crate) async fn serve_connection(ctx: IngestCtx, link: Link) {
                         recv_time_us: now,
                     })
                     .await;
+            }
+            Message::ElementEvidence(ev) => {
+                if let Some(p) = &ctx.progress {
+                    p.observe(device, &ev, now);
+                }
             }
             Message::Bye(bye) => break Ended::Bye(bye.reason),
             other => tracing::debug!(device, ?other, "ignoring unexpected message"),

@@ -52,6 +52,7 @@ pub mod keyring;
 pub mod keys_cmd;
 pub mod live_co2;
 pub mod plan_cmd;
+pub mod progress;
 pub mod record;
 pub mod retention;
 pub mod run_cmd;
@@ -144,6 +145,8 @@ struct Shared {
     site: site::SiteConfig,
     shutdown_tx: watch::Sender<bool>,
     snapshot_tx: watch::Sender<Arc<HostSnapshot>>,
+    /// Construction progress from the cameras (a site with a design model).
+    progress: Option<Arc<progress::Progress>>,
 }
 
 fn lock_engine(shared: &Shared) -> std::sync::MutexGuard<'_, Engine> {
@@ -256,7 +259,15 @@ impl Host {
         let (snapshot_tx, _) = watch::channel(first);
         let keys = key_ring(&site, &opts)?;
         rt.spawn(keys.registry.clone().watch());
+        let progress = match progress::Progress::of_site(&site) {
+            Ok(p) => p.map(Arc::new),
+            Err(e) => {
+                tracing::warn!(error = %e, "design model not usable: no progress from the cameras");
+                None
+            }
+        };
         let shared = Arc::new(Shared {
+            progress: progress.clone(),
             engine: Mutex::new(engine),
             delivery: journal.stats(),
             clock: opts.clock.clone(),
@@ -276,6 +287,7 @@ impl Host {
             fusion: report_tx,
             control: control_tx,
             link_timeout: Duration::from_secs_f64(shared.site.host.link_timeout_s.max(0.1)),
+            progress,
             health_periods: Arc::new(
                 shared
                     .site
@@ -374,6 +386,12 @@ impl HostHandle {
             &self.shared.site.site.id,
             &lock_engine(&self.shared).inventory(),
         )
+    }
+
+    /// Construction progress per design element (`None`: the site has no design model).
+    pub fn progress(&self) -> Option<progress::ProgressReport> {
+        let now = self.shared.clock.now_us();
+        self.shared.progress.as_ref().map(|p| p.report(now))
     }
 
     /// The site this host serves.

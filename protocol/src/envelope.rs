@@ -21,7 +21,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::messages::{
-    Ack, Bye, Delivery, Denied, DeviceId, FrameReport, Health, Hello, NoiseMessage, Welcome,
+    Ack, Bye, Delivery, Denied, DeviceId, ElementEvidence, ElementRegions, FrameReport, Health,
+    Hello, NoiseMessage, Welcome,
 };
 use crate::PROTOCOL_VERSION;
 
@@ -98,6 +99,10 @@ pub enum MessageKind {
     Bye = 20,
     /// [`Delivery`], edge → host (protocol version 2).
     Delivery = 21,
+    /// [`ElementRegions`], host → edge: where each design element is in a camera's image.
+    ElementRegions = 22,
+    /// [`ElementEvidence`], edge → host: built fraction per element from one pass.
+    ElementEvidence = 23,
 }
 
 impl MessageKind {
@@ -115,6 +120,8 @@ impl MessageKind {
             18 => Self::Ack,
             20 => Self::Bye,
             21 => Self::Delivery,
+            22 => Self::ElementRegions,
+            23 => Self::ElementEvidence,
             _ => return None,
         })
     }
@@ -178,6 +185,10 @@ pub enum Message {
     Bye(Bye),
     /// State of the box's report store (gaps that will never be filled).
     Delivery(Delivery),
+    /// Where the design elements are in one camera's image (host → box).
+    ElementRegions(ElementRegions),
+    /// One evidence pass of one camera (box → host).
+    ElementEvidence(ElementEvidence),
 }
 
 impl Message {
@@ -195,6 +206,8 @@ impl Message {
             Self::Ack(_) => MessageKind::Ack,
             Self::Bye(_) => MessageKind::Bye,
             Self::Delivery(_) => MessageKind::Delivery,
+            Self::ElementRegions(_) => MessageKind::ElementRegions,
+            Self::ElementEvidence(_) => MessageKind::ElementEvidence,
         }
     }
 
@@ -207,6 +220,8 @@ impl Message {
             Self::Health(m) => Some(m.time_us),
             Self::Ack(m) => Some(m.host_time_us),
             Self::Delivery(m) => Some(m.time_us),
+            Self::ElementRegions(m) => Some(m.time_us),
+            Self::ElementEvidence(m) => Some(m.time_us),
             Self::HandshakeInit(_)
             | Self::HandshakeResponse(_)
             | Self::HandshakeFinish(_)
@@ -236,6 +251,8 @@ impl Message {
             Self::Ack(m) => put(m, out),
             Self::Bye(m) => put(m, out),
             Self::Delivery(m) => put(m, out),
+            Self::ElementRegions(m) => put(m, out),
+            Self::ElementEvidence(m) => put(m, out),
         }
     }
 
@@ -264,6 +281,8 @@ impl Message {
             MessageKind::Ack => Self::Ack(take(kind, body)?),
             MessageKind::Bye => Self::Bye(take(kind, body)?),
             MessageKind::Delivery => Self::Delivery(take(kind, body)?),
+            MessageKind::ElementRegions => Self::ElementRegions(take(kind, body)?),
+            MessageKind::ElementEvidence => Self::ElementEvidence(take(kind, body)?),
         })
     }
 }

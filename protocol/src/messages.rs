@@ -355,3 +355,96 @@ pub struct Denied {
     /// Human-readable cause, for the box's log.
     pub reason: String,
 }
+
+/// One horizontal run of grid cells an element occupies in a camera's image. 5–10 bytes on
+/// the wire. Frozen (Vec element).
+///
+/// Layout: `row` varint ‖ `col` varint ‖ `len` varint ‖ `weight` u8 ‖ `behind` varint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CellRun {
+    /// Cell row (0 = top).
+    pub row: u16,
+    /// First cell column of the run.
+    pub col: u16,
+    /// Cells in the run (≥ 1).
+    pub len: u16,
+    /// Surface area one cell of the run covers on the element, relative (1–255; 255 = the
+    /// element's largest), so a cell far away or seen at a grazing angle counts more.
+    pub weight: u8,
+    /// The element seen through these cells while this one is not built: its
+    /// [`ElementRegion::element`] + 1, or 0 for the ground or the sky. The box must not
+    /// take that element's material for this one.
+    pub behind: u16,
+}
+
+/// Where one design element is visible in one camera's image: cells whose whole footprint
+/// shows the element (design model z-buffered against the other elements and the terrain).
+/// Frozen (Vec element).
+///
+/// Layout: `element` varint ‖ `global_id` len varint ‖ UTF-8 ‖ n varint ‖ n × [`CellRun`].
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ElementRegion {
+    /// The host's number for the element, used by [`ElementObservation::element`].
+    pub element: u16,
+    /// The element's id in the design model (IFC GlobalId), for the box's log.
+    pub global_id: String,
+    /// Its cells, by row.
+    pub runs: Vec<CellRun>,
+}
+
+/// Host → edge (kind 22): the design elements one camera of the box sees and where, for the
+/// box's evidence pass. Sent after every handshake (and again when the design changes); the
+/// box answers with [`ElementEvidence`] of the same `version`.
+///
+/// ```text
+/// | time_us varint | version varint u32 | camera u8 | cell_px varint u16 |
+/// | cols varint u16 | rows varint u16 | n varint | n × ElementRegion |         ← append here
+/// ```
+/// The grid is `cols × rows` cells of `cell_px` pixels over the camera's image as announced
+/// in `Hello` (the undistorted image its reports are in).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ElementRegions {
+    /// Host clock at send, UTC microseconds.
+    pub time_us: u64,
+    /// The host's design/visibility generation; evidence names it so that evidence about an
+    /// older set of regions is never read against a newer one.
+    pub version: u32,
+    pub camera: CameraKind,
+    /// Cell size, pixels.
+    pub cell_px: u16,
+    pub cols: u16,
+    pub rows: u16,
+    pub elements: Vec<ElementRegion>,
+}
+
+/// What one evidence pass measured for one element. 5–9 bytes on the wire. Frozen (Vec
+/// element).
+///
+/// Layout: `element` varint ‖ `fraction_e4` varint ‖ `confidence` u8 ‖ `pixels` varint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ElementObservation {
+    /// [`ElementRegion::element`].
+    pub element: u16,
+    /// Observed share of the element's visible surface that shows built material, ×10000.
+    pub fraction_e4: u16,
+    /// 0–255: share of the element's region weight that could be measured (not under a
+    /// worker or a machine, background known).
+    pub confidence: u8,
+    /// Image pixels the measurement used.
+    pub pixels: u32,
+}
+
+/// Edge → host (kind 23): one evidence pass of one camera over the elements it was sent.
+///
+/// ```text
+/// | time_us varint | version varint u32 | camera u8 | n varint | n × ElementObservation | ← append here
+/// ```
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ElementEvidence {
+    /// Capture time of the frame measured, UTC microseconds on the box's clock.
+    pub time_us: u64,
+    /// [`ElementRegions::version`] the pass measured against.
+    pub version: u32,
+    pub camera: CameraKind,
+    pub observations: Vec<ElementObservation>,
+}

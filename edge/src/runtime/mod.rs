@@ -229,7 +229,35 @@ pub struct RuntimeOptions {
     /// wait): a service watchdog pings only while it moves, so a processing thread that died
     /// or hangs in the detector gets the box restarted.
     pub heartbeat: Option<Arc<AtomicU64>>,
+    /// The evidence pass over the design elements the host sends (`None`: off; the host's
+    /// regions are then ignored).
+    pub evidence: Option<EvidenceOptions>,
 }
+
+/// What the evidence pass needs besides the host's regions: its settings and the RGB
+/// camera's raw lens (frames are sampled through it; regions are in the announced image).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvidenceOptions {
+    pub config: crate::progress::EvidenceConfig,
+    /// The raw RGB camera (with distortion) the frames come through.
+    pub raw_rgb: CameraCalibration,
+}
+
+/// The evidence pass's state shared by the uplink (regions in, evidence out) and the
+/// processing thread (the passes).
+#[derive(Debug, Default)]
+struct EvidenceShared {
+    /// Regions received and not yet taken by the processing thread.
+    pending: Option<protocol::ElementRegions>,
+    /// Evidence made and not yet sent (newest kept; older passes dropped first).
+    outbox: std::collections::VecDeque<protocol::ElementEvidence>,
+    /// Passes made and sent, for the box's stats.
+    passes: u64,
+}
+
+/// Evidence passes waiting for a connection beyond this are dropped oldest first (each is a
+/// state: the newest says everything).
+const EVIDENCE_OUTBOX: usize = 4;
 
 /// The privacy mask of each camera (`None`: nothing masked).
 #[derive(Debug, Clone, Default)]
@@ -278,6 +306,7 @@ impl Default for RuntimeOptions {
             key_log: None,
             privacy: PrivacyMasks::default(),
             heartbeat: None,
+            evidence: None,
         }
     }
 }
@@ -406,6 +435,23 @@ struct Shared {
     go_backs: AtomicU64,
     last_ack_times_us: Mutex<Option<(u64, u64)>>,
     rates: Mutex<RateState>,
+    evidence: Mutex<EvidenceShared>,
+    /// The announced RGB calibration (the image the host's regions are in).
+    rgb_announced: Option<CameraCalibration>,
+}
+
+impl Shared {
+    /// Regions from the host, kept for the processing thread (RGB only, when the pass is on).
+    fn regions_received(&self, regions: protocol::ElementRegions) {
+        if self.options.evidence.is_some() && regions.camera == CameraKind::Rgb {
+            lock(&self.evidence).pending = Some(regions);
+        }
+    }
+
+    /// Evidence waiting to be sent, oldest first.
+    fn take_evidence(&self) -> Vec<protocol::ElementEvidence> {
+        lock(&self.evidence).outbox.drain(..).collect()
+    }
 }
 
 #[derive(Debug, Default)]
@@ -607,6 +653,8 @@ pub async fn run_box(
         go_backs: AtomicU64::new(0),
         last_ack_times_us: Mutex::new(None),
         rates: Mutex::new(RateState::default()),
+        evidence: Mutex::new(EvidenceShared::default()),
+        rgb_announced: rgb_calibration.clone(),
         options,
     });
 
@@ -782,7 +830,59 @@ fn capture_loop(shared: &Shared, index: usize, mut source: Box<dyn FrameSource>)
     }
 }
 
+/// The evidence pass of the processing thread: takes new regions, measures a due RGB frame
+/// with its detections, queues the evidence for the uplink.
+fn evidence_step(
+    shared: &Shared,
+    state: &mut Option<crate::progress::CameraEvidence>,
+    frame: &Frame,
+    detections: &[protocol::Detection],
+) {
+    let Some(opts) = &shared.options.evidence else {
+        return;
+    };
+    if let Some(regions) = lock(&shared.evidence).pending.take() {
+        let announced = shared.rgb_announced.as_ref().unwrap_or(&opts.raw_rgb);
+        match crate::progress::CameraEvidence::new(
+            regions,
+            announced,
+            &opts.raw_rgb,
+            opts.config.clone(),
+        ) {
+            Ok(s) => {
+                tracing::info!(
+                    device = shared.device,
+                    elements = s.regions().elements.len(),
+                    cells = s.cell_count(),
+                    "element regions from the host: evidence pass on"
+                );
+                *state = Some(s);
+            }
+            Err(e) => {
+                tracing::warn!(device = shared.device, error = %e, "element regions not usable")
+            }
+        }
+    }
+    let (Some(s), crate::frame::FrameData::Rgb(img)) = (state.as_mut(), &frame.data) else {
+        return;
+    };
+    if frame.camera != CameraKind::Rgb || !s.due(frame.capture_time_us) {
+        return;
+    }
+    if let Some(ev) = s.pass(img, detections, frame.capture_time_us) {
+        let mut e = lock(&shared.evidence);
+        e.outbox.push_back(ev);
+        while e.outbox.len() > EVIDENCE_OUTBOX {
+            e.outbox.pop_front();
+        }
+        e.passes += 1;
+        drop(e);
+        shared.report_ready.notify_one();
+    }
+}
+
 fn process_loop(shared: &Shared, mut processor: Box<dyn FrameProcessor>) {
+    let mut evidence: Option<crate::progress::CameraEvidence> = None;
     loop {
         if let Some(beat) = &shared.options.heartbeat {
             beat.fetch_add(1, Ordering::Relaxed);
@@ -795,6 +895,7 @@ fn process_loop(shared: &Shared, mut processor: Box<dyn FrameProcessor>) {
         match processor.process(&frame) {
             Ok(content) => {
                 shared.processed.fetch_add(1, Ordering::Relaxed);
+                evidence_step(shared, &mut evidence, &frame, &content.detections);
                 let hook = shared.options.on_made.as_ref();
                 let mut made_report = None;
                 let made = lock(&shared.buffer).push_with(|seq| {

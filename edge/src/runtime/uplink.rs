@@ -229,6 +229,16 @@ async fn session(
         // Send everything buffered after the cursor (resends first, then new reports). A long
         // backlog on a slow line still gets its liveness and go-back checks every period.
         let sent: Result<(), (UplinkError, bool)> = loop {
+            let mut failed = None;
+            for ev in shared.take_evidence() {
+                if let Err(e) = tx.send(&Message::ElementEvidence(ev)).await {
+                    failed = Some(e);
+                    break;
+                }
+            }
+            if let Some(e) = failed {
+                break Err(established(e));
+            }
             if last_check.elapsed() >= WATCH_PERIOD {
                 last_check = Instant::now();
                 match check_link(shared, &last_heard, &mut progress, cursor) {
@@ -422,6 +432,7 @@ async fn receive_loop(
                     tracing::warn!(device = shared.device, error = %e, "report buffer trim failed");
                 }
             }
+            Ok(Message::ElementRegions(regions)) => shared.regions_received(regions),
             Ok(Message::Bye(bye)) => {
                 tracing::info!(device = shared.device, reason = %bye.reason, "host said bye");
                 return Ok(());

@@ -1,0 +1,585 @@
+//! The evidence pass (issue 14): how much of each design element the host said this camera
+//! sees ([`protocol::ElementRegions`]) shows built material, on a slow cadence.
+//!
+//! The regions are cells of the announced (undistorted) image. Each region cell is sampled
+//! straight from the raw frame at 4×4 points mapped through the lens (announced pinhole →
+//! ray → raw camera with distortion), so no full undistortion is needed. The first
+//! [`EvidenceConfig::commissioning_passes`] passes learn the background: per cell, the
+//! temporal median of its colour over the passes where no detected worker or machine covers
+//! it. After that, a cell counts as built when its colour differs from the background by more
+//! than [`EvidenceConfig::change_threshold`] (change cue) and lies within
+//! [`EvidenceConfig::material_tolerance`] of the median colour of the element's changed cells
+//! (appearance cue: one material per element; a passer-by the detector missed is a different
+//! colour). Cells under a detection (grown by one cell) are not measured. The observed
+//! fraction is the weight of built cells over the weight of measured cells (weights from the
+//! host: surface area per cell), the confidence the measured share of the region's weight.
+
+use geometry::nalgebra::Point2;
+use geometry::{Camera, Distortion, Intrinsics};
+use protocol::{CameraCalibration, Detection, ElementEvidence, ElementObservation, ElementRegions};
+
+/// Settings of the evidence pass.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvidenceConfig {
+    /// Time between passes of one camera, µs of capture time (minutes on a site; seconds in
+    /// the simulator's compressed schedules).
+    pub period_us: u64,
+    /// Passes that learn the background before any evidence is sent.
+    pub commissioning_passes: usize,
+    /// Colour distance (RGB, grey levels) from the background that counts as a change.
+    pub change_threshold: f32,
+    /// Colour distance from the element's material colour that still counts as material.
+    pub material_tolerance: f32,
+}
+
+impl Default for EvidenceConfig {
+    fn default() -> Self {
+        Self {
+            period_us: 120_000_000,
+            commissioning_passes: 5,
+            change_threshold: 24.0,
+            material_tolerance: 32.0,
+        }
+    }
+}
+
+/// Samples per cell side (4 × 4 points per cell).
+const SUB: usize = 4;
+
+/// One region cell: its element, weight and raw-frame sample offsets.
+#[derive(Debug, Clone)]
+struct Cell {
+    element: usize,
+    row: u16,
+    col: u16,
+    weight: f32,
+    /// Index (into the regions' elements) of the element seen here while this one is not
+    /// built.
+    behind: Option<usize>,
+    samples: Vec<u32>,
+    background: Option<[f32; 3]>,
+    learning: Vec<[f32; 3]>,
+}
+
+/// Evidence state of one camera.
+#[derive(Debug, Clone)]
+pub struct CameraEvidence {
+    config: EvidenceConfig,
+    regions: ElementRegions,
+    cells: Vec<Cell>,
+    raw_width: u32,
+    raw_height: u32,
+    passes: usize,
+    next_pass_us: u64,
+}
+
+/// Why regions cannot be measured on this camera.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EvidenceError {
+    /// The host's grid does not fit the announced image.
+    #[error("regions grid {cols}×{rows} of {cell_px} px does not fit the {width}×{height} image")]
+    Grid {
+        cols: u16,
+        rows: u16,
+        cell_px: u16,
+        width: u32,
+        height: u32,
+    },
+}
+
+fn camera_of(c: &CameraCalibration) -> Camera {
+    Camera::new(
+        c.width,
+        c.height,
+        Intrinsics {
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+        },
+        Distortion::from_array(c.distortion),
+    )
+}
+
+fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+fn median3(values: &mut [[f32; 3]]) -> Option<[f32; 3]> {
+    if values.is_empty() {
+        return None;
+    }
+    let mut out = [0.0; 3];
+    for (k, o) in out.iter_mut().enumerate() {
+        let mut ch: Vec<f32> = values.iter().map(|v| v[k]).collect();
+        ch.sort_by(f32::total_cmp);
+        *o = ch[ch.len() / 2];
+    }
+    Some(out)
+}
+
+impl CameraEvidence {
+    /// Evidence state for `regions` on a camera whose reports are in the `announced` image
+    /// and whose frames come through the `raw` lens.
+    pub fn new(
+        regions: ElementRegions,
+        announced: &CameraCalibration,
+        raw: &CameraCalibration,
+        config: EvidenceConfig,
+    ) -> Result<Self, EvidenceError> {
+        let cell = f64::from(regions.cell_px.max(1));
+        if f64::from(regions.cols) * cell < f64::from(announced.width) - cell
+            || f64::from(regions.rows) * cell < f64::from(announced.height) - cell
+            || regions.cell_px == 0
+        {
+            return Err(EvidenceError::Grid {
+                cols: regions.cols,
+                rows: regions.rows,
+                cell_px: regions.cell_px,
+                width: announced.width,
+                height: announced.height,
+            });
+        }
+        let (a, r) = (camera_of(announced), camera_of(raw));
+        let index: std::collections::HashMap<u16, usize> = regions
+            .elements
+            .iter()
+            .enumerate()
+            .map(|(i, e)| (e.element, i))
+            .collect();
+        let mut cells = Vec::new();
+        for (element, region) in regions.elements.iter().enumerate() {
+            for run in &region.runs {
+                for c in run.col..run.col.saturating_add(run.len) {
+                    let mut samples = Vec::with_capacity(SUB * SUB);
+                    for sy in 0..SUB {
+                        for sx in 0..SUB {
+                            let px = Point2::new(
+                                (f64::from(c) + (sx as f64 + 0.5) / SUB as f64) * cell,
+                                (f64::from(run.row) + (sy as f64 + 0.5) / SUB as f64) * cell,
+                            );
+                            let ray = a.unproject(&px);
+                            let Some(q) = r.project(&ray) else { continue };
+                            let (x, y) = (q.x.round(), q.y.round());
+                            if x >= 0.0
+                                && y >= 0.0
+                                && x < f64::from(raw.width)
+                                && y < f64::from(raw.height)
+                            {
+                                samples.push(y as u32 * raw.width + x as u32);
+                            }
+                        }
+                    }
+                    if samples.len() >= SUB * SUB / 2 {
+                        cells.push(Cell {
+                            element,
+                            row: run.row,
+                            col: c,
+                            weight: f32::from(run.weight.max(1)),
+                            behind: run
+                                .behind
+                                .checked_sub(1)
+                                .and_then(|b| index.get(&b).copied()),
+                            samples,
+                            background: None,
+                            learning: Vec::new(),
+                        });
+                    }
+                }
+            }
+        }
+        Ok(Self {
+            config,
+            regions,
+            cells,
+            raw_width: raw.width,
+            raw_height: raw.height,
+            passes: 0,
+            next_pass_us: 0,
+        })
+    }
+
+    /// The regions this state measures.
+    pub fn regions(&self) -> &ElementRegions {
+        &self.regions
+    }
+
+    /// Whether a pass is due for a frame captured at `time_us`.
+    pub fn due(&self, time_us: u64) -> bool {
+        time_us >= self.next_pass_us
+    }
+
+    /// Region cells (all elements).
+    pub fn cell_count(&self) -> usize {
+        self.cells.len()
+    }
+
+    /// One pass over a raw RGB frame with that frame's detections (announced-image
+    /// coordinates). `None` while commissioning (or when the frame has the wrong size).
+    pub fn pass(
+        &mut self,
+        frame: &image::RgbImage,
+        detections: &[Detection],
+        time_us: u64,
+    ) -> Option<ElementEvidence> {
+        if frame.width() != self.raw_width || frame.height() != self.raw_height {
+            return None;
+        }
+        self.next_pass_us = time_us.saturating_add(self.config.period_us);
+        let (cols, rows) = (self.regions.cols, self.regions.rows);
+        // Cells under a detection, grown by one cell.
+        let mut masked = vec![false; usize::from(cols) * usize::from(rows)];
+        for d in detections {
+            let to = |v: u16, n: u16| (f64::from(v) / 65535.0 * f64::from(n)) as i64;
+            let (c0, r0) = (to(d.bbox.0[0], cols) - 1, to(d.bbox.0[1], rows) - 1);
+            let (c1, r1) = (to(d.bbox.0[2], cols) + 1, to(d.bbox.0[3], rows) + 1);
+            for r in r0.max(0)..=r1.min(i64::from(rows) - 1) {
+                for c in c0.max(0)..=c1.min(i64::from(cols) - 1) {
+                    masked[r as usize * usize::from(cols) + c as usize] = true;
+                }
+            }
+        }
+        let raw = frame.as_raw();
+        let colour = |cell: &Cell| {
+            let mut sum = [0.0f32; 3];
+            for &s in &cell.samples {
+                let i = s as usize * 3;
+                for k in 0..3 {
+                    sum[k] += f32::from(raw[i + k]);
+                }
+            }
+            sum.map(|v| v / cell.samples.len() as f32)
+        };
+        let is_masked =
+            |cell: &Cell| masked[usize::from(cell.row) * usize::from(cols) + usize::from(cell.col)];
+        self.passes += 1;
+        if self.passes <= self.config.commissioning_passes {
+            for i in 0..self.cells.len() {
+                if !is_masked(&self.cells[i]) {
+                    let c = colour(&self.cells[i]);
+                    self.cells[i].learning.push(c);
+                }
+            }
+            if self.passes == self.config.commissioning_passes {
+                for cell in &mut self.cells {
+                    cell.background = median3(&mut cell.learning);
+                    cell.learning = Vec::new();
+                }
+            }
+            return None;
+        }
+        let n = self.regions.elements.len();
+        let tol = self.config.material_tolerance;
+        // Per measurable cell: (colour, changed from the background).
+        let seen: Vec<Option<([f32; 3], bool)>> = self
+            .cells
+            .iter()
+            .map(|cell| {
+                let bg = cell.background?;
+                if is_masked(cell) {
+                    return None;
+                }
+                let c = colour(cell);
+                Some((c, distance(c, bg) > self.config.change_threshold))
+            })
+            .collect();
+        // Material of each element: its changed cells with nothing behind them, then (for an
+        // element only seen in front of others) those that do not show the one behind.
+        let median_of = |pick: &dyn Fn(usize, &Cell, [f32; 3]) -> bool| {
+            let mut by: Vec<Vec<[f32; 3]>> = vec![Vec::new(); n];
+            for (k, cell) in self.cells.iter().enumerate() {
+                if let Some((c, true)) = seen[k] {
+                    if pick(k, cell, c) {
+                        by[cell.element].push(c);
+                    }
+                }
+            }
+            by.into_iter()
+                .map(|mut v| median3(&mut v))
+                .collect::<Vec<_>>()
+        };
+        let free = median_of(&|_, cell, _| cell.behind.is_none());
+        // The materials of every element seen behind each element somewhere in its region.
+        let mut others: Vec<Vec<[f32; 3]>> = vec![Vec::new(); n];
+        for cell in &self.cells {
+            if let Some(m) = cell.behind.and_then(|b| free[b]) {
+                if !others[cell.element].contains(&m) {
+                    others[cell.element].push(m);
+                }
+            }
+        }
+        // A colour the elements behind explain (a pose error can show them even in cells
+        // marked as having nothing behind).
+        let explained = |e: usize, c: [f32; 3]| others[e].iter().any(|m| distance(c, *m) <= tol);
+        let own = median_of(&|_, cell, c| !explained(cell.element, c));
+        let shows_behind = |cell: &Cell, c: [f32; 3]| explained(cell.element, c);
+        let mut total_w = vec![0.0f32; n];
+        let (mut built_w, mut seen_w, mut cells_used) =
+            (vec![0.0f32; n], vec![0.0f32; n], vec![0u32; n]);
+        for (k, cell) in self.cells.iter().enumerate() {
+            let e = cell.element;
+            total_w[e] += cell.weight;
+            let Some((c, changed)) = seen[k] else {
+                continue;
+            };
+            let is_own = own[e].is_some_and(|m| distance(c, m) <= tol);
+            let counted = if !changed || (shows_behind(cell, c) && !is_own) {
+                // Ground, sky or the element behind: this one is not built here.
+                Some(false)
+            } else if is_own {
+                Some(true)
+            } else {
+                // Changed, but neither this element's material nor what is behind it: an
+                // occluder the detector missed. Not measured.
+                None
+            };
+            if let Some(built) = counted {
+                seen_w[e] += cell.weight;
+                cells_used[e] += 1;
+                if built {
+                    built_w[e] += cell.weight;
+                }
+            }
+        }
+        let cell_px = u32::from(self.regions.cell_px);
+        let observations = (0..n)
+            .map(|i| {
+                let fraction = if seen_w[i] > 0.0 {
+                    built_w[i] / seen_w[i]
+                } else {
+                    0.0
+                };
+                let confidence = if total_w[i] > 0.0 {
+                    seen_w[i] / total_w[i]
+                } else {
+                    0.0
+                };
+                ElementObservation {
+                    element: self.regions.elements[i].element,
+                    fraction_e4: (fraction * 1e4).round().clamp(0.0, 1e4) as u16,
+                    confidence: (confidence * 255.0).round().clamp(0.0, 255.0) as u8,
+                    pixels: cells_used[i] * cell_px * cell_px,
+                }
+            })
+            .collect();
+        Some(ElementEvidence {
+            time_us,
+            version: self.regions.version,
+            camera: self.regions.camera,
+            observations,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use protocol::{CameraKind, CellRun, ElementRegion, QBox};
+
+    fn pinhole(w: u32, h: u32) -> CameraCalibration {
+        CameraCalibration {
+            width: w,
+            height: h,
+            fx: 100.0,
+            fy: 100.0,
+            cx: w as f64 / 2.0,
+            cy: h as f64 / 2.0,
+            distortion: [0.0; 5],
+            site_from_camera: None,
+        }
+    }
+
+    /// One element over cell rows 2..6, columns 2..10 of a 16×8 grid of 8 px cells.
+    fn regions() -> ElementRegions {
+        ElementRegions {
+            time_us: 0,
+            version: 7,
+            camera: CameraKind::Rgb,
+            cell_px: 8,
+            cols: 16,
+            rows: 8,
+            elements: vec![ElementRegion {
+                element: 3,
+                global_id: "slab".into(),
+                runs: (2..6)
+                    .map(|row| CellRun {
+                        row,
+                        col: 2,
+                        len: 8,
+                        weight: 200,
+                        behind: 0,
+                    })
+                    .collect(),
+            }],
+        }
+    }
+
+    fn ground() -> image::RgbImage {
+        image::RgbImage::from_fn(128, 64, |x, y| {
+            let t = ((x * 7 + y * 13) % 17) as u8;
+            image::Rgb([120 + t, 112 + t, 104 + t])
+        })
+    }
+
+    /// Paints the slab's cells from column 2 up to (not including) column `to` concrete.
+    fn built_to(to: u32) -> image::RgbImage {
+        let mut img = ground();
+        for y in 16..48 {
+            for x in 16..(to * 8) {
+                img.put_pixel(x, y, image::Rgb([200, 200, 205]));
+            }
+        }
+        img
+    }
+
+    fn commissioned(config: EvidenceConfig) -> CameraEvidence {
+        let cal = pinhole(128, 64);
+        let mut ev = CameraEvidence::new(regions(), &cal, &cal, config).unwrap();
+        for k in 0..5 {
+            assert!(ev.pass(&ground(), &[], k).is_none(), "commissioning");
+        }
+        ev
+    }
+
+    #[test]
+    fn the_built_share_of_the_region_is_measured() {
+        let mut ev = commissioned(EvidenceConfig::default());
+        assert_eq!(ev.cell_count(), 32);
+        let e = ev.pass(&ground(), &[], 10).unwrap();
+        assert_eq!(e.version, 7);
+        assert_eq!(e.observations[0].element, 3);
+        assert_eq!(e.observations[0].fraction_e4, 0);
+        assert_eq!(e.observations[0].confidence, 255);
+        let e = ev.pass(&built_to(6), &[], 11).unwrap();
+        assert_eq!(e.observations[0].fraction_e4, 5000, "4 of 8 columns");
+        let e = ev.pass(&built_to(10), &[], 12).unwrap();
+        assert_eq!(e.observations[0].fraction_e4, 10_000);
+        assert_eq!(e.observations[0].pixels, 32 * 64);
+    }
+
+    #[test]
+    fn a_detected_worker_is_not_measured_and_a_missed_one_is_not_material() {
+        let mut ev = commissioned(EvidenceConfig::default());
+        let mut img = built_to(6);
+        // A dark-blue worker over cells (8..10, 3..5), not built yet.
+        for y in 24..40 {
+            for x in 64..80 {
+                img.put_pixel(x, y, image::Rgb([40, 50, 90]));
+            }
+        }
+        let e = ev.pass(&img, &[], 20).unwrap();
+        assert_eq!(
+            e.observations[0].fraction_e4,
+            16 * 10_000 / 28,
+            "worker cells not measured"
+        );
+        assert_eq!(
+            e.observations[0].pixels,
+            28 * 64,
+            "changed, but not the material"
+        );
+        let worker = Detection {
+            class: 0,
+            score: 200,
+            bbox: QBox([
+                (64 * 65535 / 128) as u16,
+                (24 * 65535 / 64) as u16,
+                (80 * 65535 / 128) as u16,
+                (40 * 65535 / 64) as u16,
+            ]),
+        };
+        let e = ev.pass(&img, &[worker], 21).unwrap();
+        assert!(
+            e.observations[0].confidence < 200,
+            "cells under the worker not measured"
+        );
+        assert!(e.observations[0].pixels < 32 * 64);
+    }
+
+    #[test]
+    fn the_background_ignores_passers_by_under_detections() {
+        let cal = pinhole(128, 64);
+        let mut ev = CameraEvidence::new(regions(), &cal, &cal, EvidenceConfig::default()).unwrap();
+        let whole = Detection {
+            class: 0,
+            score: 200,
+            bbox: QBox([0, 0, 65535, 65535]),
+        };
+        // Two commissioning passes show a machine over everything, detected: not learnt.
+        for k in 0..2 {
+            assert!(ev.pass(&built_to(10), &[whole], k).is_none());
+        }
+        for k in 2..5 {
+            assert!(ev.pass(&ground(), &[], k).is_none());
+        }
+        let e = ev.pass(&ground(), &[], 6).unwrap();
+        assert_eq!(e.observations[0].fraction_e4, 0);
+    }
+
+    #[test]
+    fn the_element_behind_is_not_taken_for_the_one_in_front() {
+        // Element 1 (rows 2..4) has nothing behind; element 2 (rows 4..6) is seen in front
+        // of element 1 (a transformer in front of its slab).
+        let mut r = regions();
+        let run = |row, behind| CellRun {
+            row,
+            col: 2,
+            len: 8,
+            weight: 100,
+            behind,
+        };
+        r.elements = vec![
+            ElementRegion {
+                element: 1,
+                global_id: "slab".into(),
+                runs: vec![run(2, 0), run(3, 0)],
+            },
+            ElementRegion {
+                element: 2,
+                global_id: "trafo".into(),
+                runs: vec![run(4, 2), run(5, 2)],
+            },
+        ];
+        let cal = pinhole(128, 64);
+        let mut ev = CameraEvidence::new(r, &cal, &cal, EvidenceConfig::default()).unwrap();
+        for k in 0..5 {
+            assert!(ev.pass(&ground(), &[], k).is_none());
+        }
+        // The slab is poured everywhere (its colour also where the transformer will stand).
+        let slab = built_to(10);
+        let e = ev.pass(&slab, &[], 10).unwrap();
+        assert_eq!(e.observations[0].fraction_e4, 10_000);
+        assert_eq!(
+            e.observations[1].fraction_e4, 0,
+            "slab seen through the transformer's cells"
+        );
+        assert_eq!(e.observations[1].confidence, 255);
+        let mut set = slab.clone();
+        for y in 32..48 {
+            for x in 16..80 {
+                set.put_pixel(x, y, image::Rgb([92, 126, 96]));
+            }
+        }
+        let e = ev.pass(&set, &[], 11).unwrap();
+        assert_eq!(e.observations[1].fraction_e4, 10_000);
+    }
+
+    #[test]
+    fn passes_follow_the_period_and_a_bad_grid_is_refused() {
+        let mut ev = commissioned(EvidenceConfig {
+            period_us: 1000,
+            ..EvidenceConfig::default()
+        });
+        assert!(!ev.due(4 + 999));
+        assert!(ev.due(4 + 1000));
+        let _ = ev.pass(&ground(), &[], 5000);
+        assert!(!ev.due(5500));
+        let mut small = regions();
+        small.cols = 4;
+        let cal = pinhole(128, 64);
+        assert!(matches!(
+            CameraEvidence::new(small, &cal, &cal, EvidenceConfig::default()),
+            Err(EvidenceError::Grid { .. })
+        ));
+    }
+}

@@ -1,0 +1,296 @@
+//! Construction progress scoring (issue 14): the host's per-element progress, sampled during
+//! the run, against the true built fraction of [`crate::construction`].
+//!
+//! Each sample of each element is scored against the truth at the host's own `as_of` time
+//! (the capture of the last evidence it used), so link and cadence lag are not counted as
+//! measurement error; the age of the host's figures is reported apart (`mean_age_s`).
+//! Which elements a camera can see at all is decided here independently of the host: rays
+//! through a pixel grid of each true camera pose against the complete solids and the terrain
+//! (the host uses its own meshes and surveyed poses). Eq. 32 is evaluated with the co2
+//! crate on the site's design lines, host fractions (unobserved: nothing) against true ones.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::construction::{Built, Construction};
+use crate::render::View;
+
+/// True state of an element at an instant.
+fn true_state(f: f64) -> &'static str {
+    if f <= 0.0 {
+        "not_started"
+    } else if f >= 1.0 {
+        "complete"
+    } else {
+        "in_progress"
+    }
+}
+
+/// One element's figures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ElementScore {
+    pub id: String,
+    pub name: String,
+    pub ifc_type: String,
+    /// Cameras that truly see some of it (sampled pixels on its complete solid).
+    pub cameras_true: usize,
+    /// Cameras the host says see it in the design model.
+    pub cameras_host: usize,
+    /// Mean absolute error over the samples where the host had a figure, percentage points.
+    pub mae_pp: Option<f64>,
+    /// Samples whose state matched the truth / all scored samples.
+    pub state_hits: usize,
+    pub state_samples: usize,
+    /// At the last sample: the host's fraction and the truth at its as_of time.
+    pub final_host: Option<f64>,
+    pub final_truth: f64,
+    pub final_state: String,
+}
+
+/// Mean error by the number of cameras that truly see an element.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ByCameras {
+    pub cameras: usize,
+    pub elements: usize,
+    pub mae_pp: Option<f64>,
+}
+
+/// The progress part of the report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProgressScore {
+    pub elements: usize,
+    /// Elements some camera truly sees.
+    pub observable: usize,
+    /// Host samples taken during the run.
+    pub samples: usize,
+    /// Mean absolute progress error over all scored (element, sample) pairs, pp.
+    pub mean_abs_error_pp: Option<f64>,
+    /// Largest single error, pp.
+    pub max_abs_error_pp: Option<f64>,
+    /// Share of (element, sample) pairs whose state matched; an element no camera sees is
+    /// right only when reported unobserved.
+    pub state_accuracy: Option<f64>,
+    /// (element, sample) pairs reported started (in progress or complete) while the truth at
+    /// the host's as_of time had not started.
+    pub built_before_start: usize,
+    /// Elements no camera truly sees, and how many of them the host reports unobserved at
+    /// the end.
+    pub unobservable: Vec<String>,
+    pub unobservable_reported_unobserved: usize,
+    /// Observable elements the host still reports unobserved at the end.
+    pub observable_reported_unobserved: Vec<String>,
+    /// Mean age of the host's figures at sampling, seconds.
+    pub mean_age_s: Option<f64>,
+    /// Eq. 32 at the last sample: truth and host, tCO2e, and the error.
+    pub co2_truth_t: f64,
+    pub co2_host_t: f64,
+    pub co2_error_pct_final: Option<f64>,
+    /// Worst Eq. 32 error over the samples where the truth is at least 10 % of the design
+    /// total, percent.
+    pub co2_error_pct_max: Option<f64>,
+    pub by_cameras: Vec<ByCameras>,
+    pub per_element: Vec<ElementScore>,
+    /// Why Eq. 32 was not evaluated, if it was not.
+    pub co2_note: Option<String>,
+}
+
+/// One host sample: simulated time and the host's report.
+pub type Sample = (f64, host::progress::ProgressReport);
+
+/// How many cameras truly see each element (a pixel every `step` px of every view).
+pub fn cameras_seeing(construction: &Construction, views: &[View], step: usize) -> Vec<usize> {
+    let all: Vec<usize> = (0..construction.len()).collect();
+    let whole = vec![Built::Whole; construction.len()];
+    let mut out = vec![0; construction.len()];
+    for view in views {
+        let mut hits = vec![0usize; construction.len()];
+        let o = view.origin();
+        let (w, h) = (view.camera.width as usize, view.camera.height as usize);
+        for v in (step / 2..h).step_by(step.max(1)) {
+            for u in (step / 2..w).step_by(step.max(1)) {
+                let px = geometry::nalgebra::Point2::new(u as f64, v as f64);
+                let d = (view.site_from_camera.rotation * view.camera.unproject(&px)).normalize();
+                let ground = view.ground_distance_m(&d).unwrap_or(f64::INFINITY);
+                if let Some((i, t, _)) = construction.cast(&o, &d, &whole, &all) {
+                    if t < ground {
+                        hits[i] += 1;
+                    }
+                }
+            }
+        }
+        for (i, n) in hits.into_iter().enumerate() {
+            if n >= 4 {
+                out[i] += 1;
+            }
+        }
+    }
+    out
+}
+
+/// Scores the host samples. `lines` are the site's Eq. 32 design lines resolved (`None`:
+/// Eq. 32 not evaluated, with `co2_note` saying why).
+pub fn score(
+    construction: &Construction,
+    cameras_true: &[usize],
+    samples: &[Sample],
+    start_us: u64,
+    lines: Result<&[co2::design::ResolvedLine], String>,
+) -> ProgressScore {
+    let n = construction.len();
+    let to_s = |us: u64| (us as f64 - start_us as f64) / 1e6;
+    let index: BTreeMap<&str, usize> = construction
+        .solids
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.id.as_str(), i))
+        .collect();
+    let mut errs: Vec<Vec<f64>> = vec![Vec::new(); n];
+    let mut hits = vec![0usize; n];
+    let mut scored = vec![0usize; n];
+    let mut before = 0;
+    let mut ages = Vec::new();
+    let mut co2_max: Option<f64> = None;
+    let (mut co2_truth_t, mut co2_host_t, mut co2_final) = (0.0, 0.0, None);
+    let design_total: f64 = lines
+        .as_ref()
+        .map_or(0.0, |l| l.iter().map(|x| x.design_t).sum());
+    let mut last: Vec<Option<host::progress::ElementProgress>> = vec![None; n];
+    // Every scored sample on stderr, for looking into a miss.
+    let trace = std::env::var_os("HIL_SIM_PROGRESS_TRACE").is_some();
+    for (t_s, report) in samples {
+        let (mut truth_t, mut host_t) = (0.0, 0.0);
+        for e in &report.elements {
+            let Some(&i) = index.get(e.id.as_str()) else {
+                continue;
+            };
+            last[i] = Some(e.clone());
+            let observable = cameras_true[i] > 0;
+            let at_s = e.as_of_us.map_or(*t_s, to_s);
+            let truth = construction.fraction(i, at_s);
+            if trace {
+                eprintln!(
+                    "progress-trace t={t_s:.1} asof={at_s:.1} {} host={:?} truth={truth:.3} state={:?} views={}",
+                    e.name, e.fraction, e.state, e.views_used
+                );
+            }
+            if let Ok(lines) = &lines {
+                if let Some(l) = lines.iter().find(|l| l.line.id == e.id) {
+                    truth_t += co2::design::element_t(l, construction.fraction(i, at_s));
+                    host_t += co2::design::element_t(l, e.fraction.unwrap_or(0.0));
+                }
+            }
+            if !observable {
+                scored[i] += 1;
+                hits[i] += usize::from(e.state == host::progress::State::Unobserved);
+                continue;
+            }
+            let Some(f) = e.fraction else {
+                // Not measured yet: the state is scored (unobserved is wrong), the error not.
+                scored[i] += 1;
+                continue;
+            };
+            if let Some(asof) = e.as_of_us {
+                ages.push(t_s - to_s(asof));
+            }
+            errs[i].push((f - truth).abs() * 100.0);
+            scored[i] += 1;
+            let host_state = match e.state {
+                host::progress::State::Unobserved => "unobserved",
+                host::progress::State::NotStarted => "not_started",
+                host::progress::State::InProgress => "in_progress",
+                host::progress::State::Complete => "complete",
+            };
+            hits[i] += usize::from(host_state == true_state(truth));
+            if truth <= 0.0 && matches!(host_state, "in_progress" | "complete") {
+                before += 1;
+            }
+        }
+        if lines.is_ok() {
+            if truth_t >= 0.1 * design_total && truth_t > 0.0 {
+                let pct = (host_t - truth_t).abs() / truth_t * 100.0;
+                co2_max = Some(co2_max.map_or(pct, |m: f64| m.max(pct)));
+            }
+            co2_truth_t = truth_t;
+            co2_host_t = host_t;
+            co2_final = (truth_t > 0.0).then(|| (host_t - truth_t).abs() / truth_t * 100.0);
+        }
+    }
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let all_errs: Vec<f64> = errs.iter().flatten().copied().collect();
+    let per_element: Vec<ElementScore> = (0..n)
+        .map(|i| {
+            let s = &construction.solids[i];
+            let l = last[i].as_ref();
+            let at_s = l
+                .and_then(|e| e.as_of_us)
+                .map_or(samples.last().map_or(0.0, |s| s.0), to_s);
+            ElementScore {
+                id: s.id.clone(),
+                name: l.map_or(String::new(), |e| e.name.clone()),
+                ifc_type: s.ifc_type.clone(),
+                cameras_true: cameras_true[i],
+                cameras_host: l.map_or(0, |e| e.visible_in),
+                mae_pp: mean(&errs[i]),
+                state_hits: hits[i],
+                state_samples: scored[i],
+                final_host: l.and_then(|e| e.fraction),
+                final_truth: construction.fraction(i, at_s),
+                final_state: l.map_or("none".into(), |e| {
+                    serde_json::to_value(e.state)
+                        .ok()
+                        .and_then(|v| v.as_str().map(String::from))
+                        .unwrap_or_default()
+                }),
+            }
+        })
+        .collect();
+    let mut by: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    for (i, e) in errs.iter().enumerate() {
+        by.entry(cameras_true[i]).or_default().extend(e);
+    }
+    let by_cameras = by
+        .into_iter()
+        .map(|(cameras, e)| ByCameras {
+            cameras,
+            elements: cameras_true.iter().filter(|c| **c == cameras).count(),
+            mae_pp: mean(&e),
+        })
+        .collect();
+    let unobservable: Vec<String> = (0..n)
+        .filter(|i| cameras_true[*i] == 0)
+        .map(|i| construction.solids[i].id.clone())
+        .collect();
+    let unobserved_at_end = |i: usize| {
+        last[i]
+            .as_ref()
+            .is_none_or(|e| e.state == host::progress::State::Unobserved)
+    };
+    let total_scored: usize = scored.iter().sum();
+    ProgressScore {
+        elements: n,
+        observable: cameras_true.iter().filter(|c| **c > 0).count(),
+        samples: samples.len(),
+        mean_abs_error_pp: mean(&all_errs),
+        max_abs_error_pp: all_errs.iter().copied().reduce(f64::max),
+        state_accuracy: (total_scored > 0)
+            .then(|| hits.iter().sum::<usize>() as f64 / total_scored as f64),
+        built_before_start: before,
+        unobservable_reported_unobserved: (0..n)
+            .filter(|i| cameras_true[*i] == 0 && unobserved_at_end(*i))
+            .count(),
+        unobservable,
+        observable_reported_unobserved: (0..n)
+            .filter(|i| cameras_true[*i] > 0 && unobserved_at_end(*i))
+            .map(|i| construction.solids[i].id.clone())
+            .collect(),
+        mean_age_s: mean(&ages),
+        co2_truth_t,
+        co2_host_t,
+        co2_error_pct_final: co2_final,
+        co2_error_pct_max: co2_max,
+        by_cameras,
+        per_element,
+        co2_note: lines.err(),
+    }
+}

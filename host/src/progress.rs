@@ -1,0 +1,566 @@
+//! Construction progress from the cameras (issue 14, S0 Sec. 2 and Eq. 32): which design
+//! elements each camera sees and where (visibility from the design model itself), the boxes'
+//! evidence fused per element into X_m/X_d with an uncertainty, and states with the time of
+//! each change.
+//!
+//! ```text
+//! Hello ─► view (announced intrinsics, pose) ─► cells of CELL_PX px: 2×2 rays each against
+//!          every element mesh and the terrain; a cell whose four rays hit the same element
+//!          first belongs to it, weighted by the surface it covers (t² / |cos|)
+//!       ─► ElementRegions (kind 22) to the box
+//! ElementEvidence (kind 23) ─► per view: median of its last 3 passes
+//!       ─► per element: weighted mean over fresh views (weight = confidence × √pixels),
+//!          σ from the per-view noise and the spread between views
+//!       ─► monotone (a drop counts only after REMOVAL_PASSES fusions below by REMOVAL_DROP)
+//!       ─► state: not started < STARTED, complete ≥ COMPLETE; never seen: unobserved
+//! ```
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::Mutex;
+
+use geometry::nalgebra::{Isometry3, Point2, Vector3};
+use protocol::{
+    CameraCalibration, CameraKind, CellRun, DeviceId, ElementEvidence, ElementRegion,
+    ElementRegions, Hello,
+};
+use serde::Serialize;
+
+/// Cell size of the region grid, pixels of the announced image.
+pub const CELL_PX: u16 = 8;
+/// Progress below this is "not started".
+pub const STARTED: f64 = 0.05;
+/// Progress at or above this is "complete".
+pub const COMPLETE: f64 = 0.95;
+/// A fused value this far below the current progress, this many fusions in a row, is a
+/// removal (progress goes down); anything less is noise and progress stays.
+pub const REMOVAL_DROP: f64 = 0.25;
+/// See [`REMOVAL_DROP`].
+pub const REMOVAL_PASSES: u32 = 3;
+/// A view whose last pass is older than this is left out of the fusion, µs.
+pub const VIEW_STALE_US: u64 = 60_000_000;
+/// Least confidence (0–1) and pixels for a pass to count.
+pub const MIN_CONFIDENCE: f64 = 0.2;
+/// See [`MIN_CONFIDENCE`].
+pub const MIN_PIXELS: u32 = 4 * (CELL_PX as u32) * (CELL_PX as u32);
+
+/// The state of one element.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum State {
+    /// No camera has measured it (not 0 %: unknown).
+    Unobserved,
+    /// Measured, nothing built.
+    NotStarted,
+    /// Partly built.
+    InProgress,
+    /// Built.
+    Complete,
+}
+
+/// One design element as the cameras see it (GET /api/progress).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ElementProgress {
+    /// IFC GlobalId (or plain element id).
+    pub id: String,
+    pub name: String,
+    pub ifc_type: String,
+    pub state: State,
+    /// X_m / X_d, `None` while unobserved.
+    pub fraction: Option<f64>,
+    /// One standard deviation of `fraction`.
+    pub sigma: Option<f64>,
+    /// Views (device, camera) that see it in the design model.
+    pub visible_in: usize,
+    /// Views whose evidence went into `fraction`.
+    pub views_used: usize,
+    /// Host time of the last evidence used, UTC µs.
+    pub as_of_us: Option<u64>,
+    /// Every state change with its host time (UTC µs), oldest first.
+    pub changes: Vec<(State, u64)>,
+}
+
+/// All elements (GET /api/progress).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ProgressReport {
+    /// Host time of the report, UTC µs.
+    pub time_us: u64,
+    /// Grid cell size of the regions, pixels.
+    pub cell_px: u16,
+    pub elements: Vec<ElementProgress>,
+}
+
+#[derive(Debug, Clone)]
+struct SceneElement {
+    id: String,
+    name: String,
+    ifc_type: String,
+    mesh: design::Mesh,
+    lo: Vector3<f64>,
+    hi: Vector3<f64>,
+}
+
+/// The last passes of one view of one element.
+#[derive(Debug, Clone, Default)]
+struct ViewTrack {
+    recent: VecDeque<(f64, f64, u32)>, // (fraction, confidence, pixels)
+    last_us: u64,
+}
+
+#[derive(Debug, Clone)]
+struct Track {
+    views: BTreeMap<(DeviceId, u8), ViewTrack>,
+    visible_in: usize,
+    progress: Option<f64>,
+    sigma: Option<f64>,
+    views_used: usize,
+    as_of_us: Option<u64>,
+    below: u32,
+    state: State,
+    changes: Vec<(State, u64)>,
+}
+
+#[derive(Debug, Default)]
+struct Inner {
+    /// Per (device, camera): element number → visible.
+    visible: BTreeMap<(DeviceId, u8), Vec<u16>>,
+    tracks: Vec<Option<Track>>,
+}
+
+/// The host's progress state: the design scene and the fused evidence.
+#[derive(Debug)]
+pub struct Progress {
+    elements: Vec<SceneElement>,
+    terrain: geometry::terrain::Terrain,
+    /// Survey poses from the site file (used when a Hello carries none).
+    site_poses: BTreeMap<DeviceId, [Option<protocol::Pose>; 2]>,
+    version: u32,
+    inner: Mutex<Inner>,
+}
+
+fn camera_byte(c: CameraKind) -> u8 {
+    c as u8
+}
+
+impl Progress {
+    /// The progress state of `site`'s design model; `None` without one (or one that does
+    /// not load: the caller logs why).
+    pub fn of_site(site: &site::SiteConfig) -> Result<Option<Progress>, String> {
+        let model = crate::design_cmd::load_model(site).map_err(|e| format!("{e:#}"))?;
+        let Some(model) = model else {
+            return Ok(None);
+        };
+        let site_poses = site
+            .devices
+            .iter()
+            .map(|d| {
+                (
+                    d.id,
+                    [
+                        d.rgb.to_calibration().site_from_camera,
+                        d.ir.to_calibration().site_from_camera,
+                    ],
+                )
+            })
+            .collect();
+        Ok(Some(Progress::new(
+            &model,
+            site.terrain.clone(),
+            site_poses,
+        )))
+    }
+
+    /// The progress state of `model`'s elements with geometry over `terrain`.
+    pub fn new(
+        model: &design::Model,
+        terrain: geometry::terrain::Terrain,
+        site_poses: BTreeMap<DeviceId, [Option<protocol::Pose>; 2]>,
+    ) -> Progress {
+        let elements: Vec<SceneElement> = model
+            .elements()
+            .iter()
+            .filter_map(|e| {
+                let b = e.mesh.bounds()?;
+                Some(SceneElement {
+                    id: e.global_id.clone(),
+                    name: e.name.clone(),
+                    ifc_type: e.ifc_type.clone(),
+                    mesh: e.mesh.clone(),
+                    lo: Vector3::from(b.min),
+                    hi: Vector3::from(b.max),
+                })
+            })
+            .take(u16::MAX as usize)
+            .collect();
+        let n = elements.len();
+        Progress {
+            elements,
+            terrain,
+            site_poses,
+            version: 1,
+            inner: Mutex::new(Inner {
+                visible: BTreeMap::new(),
+                tracks: vec![None; n],
+            }),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The two nearest elements along a ray before the terrain: (element, distance,
+    /// normal) of the first, and the element behind it (`None`: the ground or the sky).
+    fn hits(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+    ) -> Option<((usize, f64, Vector3<f64>), Option<usize>)> {
+        let ground = self
+            .terrain
+            .intersect_ray_distance_m(o, d, 2000.0)
+            .unwrap_or(f64::INFINITY);
+        let mut found: Vec<(usize, f64, Vector3<f64>)> = Vec::new();
+        for (i, e) in self.elements.iter().enumerate() {
+            if !ray_meets_box(o, d, &e.lo, &e.hi) {
+                continue;
+            }
+            if let Some((t, n)) = e.mesh.ray_hit([o.x, o.y, o.z], [d.x, d.y, d.z], 1e-6) {
+                if t < ground {
+                    found.push((i, t, Vector3::from(n)));
+                }
+            }
+        }
+        found.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let first = *found.first()?;
+        Some((first, found.get(1).map(|h| h.0)))
+    }
+
+    /// Where each element is in the image of `cal` (announced intrinsics) at `pose`.
+    pub fn regions_of_view(
+        &self,
+        cal: &CameraCalibration,
+        site_from_camera: &Isometry3<f64>,
+    ) -> Vec<ElementRegion> {
+        let camera = geometry::Camera::new(
+            cal.width,
+            cal.height,
+            geometry::Intrinsics {
+                fx: cal.fx,
+                fy: cal.fy,
+                cx: cal.cx,
+                cy: cal.cy,
+            },
+            geometry::Distortion::from_array(cal.distortion),
+        );
+        let cell = f64::from(CELL_PX);
+        let cols = cal.width.div_ceil(u32::from(CELL_PX)) as usize;
+        let rows = cal.height.div_ceil(u32::from(CELL_PX)) as usize;
+        let o = site_from_camera.translation.vector;
+        // Owner, surface weight and the element behind (+1; 0: none) of every cell.
+        let mut owner: Vec<Option<(usize, f64, u16)>> = vec![None; cols * rows];
+        for r in 0..rows {
+            for c in 0..cols {
+                let mut first: Option<usize> = None;
+                let mut behind: Option<Option<usize>> = None;
+                let mut weight = 0.0;
+                let mut same = true;
+                for (du, dv) in [(0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75)] {
+                    let px = Point2::new((c as f64 + du) * cell, (r as f64 + dv) * cell);
+                    if px.x >= f64::from(cal.width) || px.y >= f64::from(cal.height) {
+                        same = false;
+                        break;
+                    }
+                    let d = (site_from_camera.rotation * camera.unproject(&px)).normalize();
+                    match self.hits(&o, &d) {
+                        Some(((i, t, n), b))
+                            if first.is_none_or(|f| f == i) && behind.is_none_or(|x| x == b) =>
+                        {
+                            first = Some(i);
+                            behind = Some(b);
+                            weight += t * t / n.dot(&d).abs().max(0.15);
+                        }
+                        _ => {
+                            same = false;
+                            break;
+                        }
+                    }
+                }
+                if same {
+                    let b = behind.flatten().map_or(0, |b| b as u16 + 1);
+                    owner[r * cols + c] = first.map(|i| (i, weight / 4.0, b));
+                }
+            }
+        }
+        let mut max_w = vec![0.0_f64; self.elements.len()];
+        for (i, w, _) in owner.iter().flatten() {
+            max_w[*i] = max_w[*i].max(*w);
+        }
+        let mut runs: Vec<Vec<CellRun>> = vec![Vec::new(); self.elements.len()];
+        for r in 0..rows {
+            let mut c = 0;
+            while c < cols {
+                let Some((i, w, b)) = owner[r * cols + c] else {
+                    c += 1;
+                    continue;
+                };
+                let q = |w: f64| ((w / max_w[i] * 255.0).round() as u16).clamp(1, 255) as u8;
+                let weight = q(w);
+                let start = c;
+                c += 1;
+                while c < cols {
+                    match owner[r * cols + c] {
+                        Some((j, w2, b2))
+                            if j == i && b2 == b && q(w2).abs_diff(weight) <= weight / 12 + 1 =>
+                        {
+                            c += 1
+                        }
+                        _ => break,
+                    }
+                }
+                runs[i].push(CellRun {
+                    row: r as u16,
+                    col: start as u16,
+                    len: (c - start) as u16,
+                    weight,
+                    behind: b,
+                });
+            }
+        }
+        runs.into_iter()
+            .enumerate()
+            .filter(|(_, r)| !r.is_empty())
+            .map(|(i, runs)| ElementRegion {
+                element: i as u16,
+                global_id: self.elements[i].id.clone(),
+                runs,
+            })
+            .collect()
+    }
+
+    /// The regions to send a box that said `hello` (one message per camera with a usable
+    /// model and pose), remembering what each of its views sees.
+    pub fn regions_for(&self, hello: &Hello, now_us: u64) -> Vec<ElementRegions> {
+        let device = hello.device;
+        let mut out = Vec::new();
+        for (k, (camera, announced)) in [(CameraKind::Rgb, &hello.rgb), (CameraKind::Ir, &hello.ir)]
+            .into_iter()
+            .enumerate()
+        {
+            // Evidence comes from the RGB camera; IR has no material texture to measure.
+            if camera != CameraKind::Rgb {
+                continue;
+            }
+            let mut cal = announced.clone();
+            if cal.site_from_camera.is_none() {
+                cal.site_from_camera = self.site_poses.get(&device).and_then(|p| p[k]);
+            }
+            let Some(view) = crate::engine::view_from_calibration(&cal, None) else {
+                continue;
+            };
+            let elements = self.regions_of_view(&cal, &view.site_from_camera);
+            let seen: Vec<u16> = elements.iter().map(|e| e.element).collect();
+            {
+                let mut inner = self.lock();
+                inner.visible.insert((device, camera_byte(camera)), seen);
+                let counts = visible_counts(&inner.visible, self.elements.len());
+                for (i, n) in counts.into_iter().enumerate() {
+                    let t = inner.tracks[i].get_or_insert_with(|| Track::new(n));
+                    t.visible_in = n;
+                }
+            }
+            out.push(ElementRegions {
+                time_us: now_us,
+                version: self.version,
+                camera,
+                cell_px: CELL_PX,
+                cols: cal.width.div_ceil(u32::from(CELL_PX)) as u16,
+                rows: cal.height.div_ceil(u32::from(CELL_PX)) as u16,
+                elements,
+            });
+        }
+        out
+    }
+
+    /// Takes one evidence pass of `device` received at host time `now_us`; returns the
+    /// elements whose progress changed (for the ledger).
+    pub fn observe(&self, device: DeviceId, ev: &ElementEvidence, now_us: u64) -> Vec<usize> {
+        if ev.version != self.version {
+            return Vec::new();
+        }
+        let key = (device, camera_byte(ev.camera));
+        let mut inner = self.lock();
+        let mut changed = Vec::new();
+        for o in &ev.observations {
+            let i = usize::from(o.element);
+            let Some(slot) = inner.tracks.get_mut(i) else {
+                continue;
+            };
+            let track = slot.get_or_insert_with(|| Track::new(0));
+            let view = track.views.entry(key).or_default();
+            view.recent.push_back((
+                f64::from(o.fraction_e4.min(10_000)) / 1e4,
+                f64::from(o.confidence) / 255.0,
+                o.pixels,
+            ));
+            while view.recent.len() > 3 {
+                view.recent.pop_front();
+            }
+            view.last_us = now_us;
+            let before = (track.progress, track.state);
+            track.fuse(now_us);
+            if (track.progress, track.state) != before {
+                changed.push(i);
+            }
+        }
+        changed
+    }
+
+    /// Every element's progress now.
+    pub fn report(&self, now_us: u64) -> ProgressReport {
+        let inner = self.lock();
+        let elements = self
+            .elements
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                let t = inner.tracks[i].clone().unwrap_or_else(|| Track::new(0));
+                ElementProgress {
+                    id: e.id.clone(),
+                    name: e.name.clone(),
+                    ifc_type: e.ifc_type.clone(),
+                    state: t.state,
+                    fraction: t.progress,
+                    sigma: t.sigma,
+                    visible_in: t.visible_in,
+                    views_used: t.views_used,
+                    as_of_us: t.as_of_us,
+                    changes: t.changes,
+                }
+            })
+            .collect();
+        ProgressReport {
+            time_us: now_us,
+            cell_px: CELL_PX,
+            elements,
+        }
+    }
+}
+
+fn visible_counts(visible: &BTreeMap<(DeviceId, u8), Vec<u16>>, n: usize) -> Vec<usize> {
+    let mut counts = vec![0; n];
+    for seen in visible.values() {
+        for &e in seen {
+            if let Some(c) = counts.get_mut(usize::from(e)) {
+                *c += 1;
+            }
+        }
+    }
+    counts
+}
+
+impl Track {
+    fn new(visible_in: usize) -> Track {
+        Track {
+            views: BTreeMap::new(),
+            visible_in,
+            progress: None,
+            sigma: None,
+            views_used: 0,
+            as_of_us: None,
+            below: 0,
+            state: State::Unobserved,
+            changes: Vec::new(),
+        }
+    }
+
+    /// Fuses the fresh views into progress, σ and state (see the module docs).
+    fn fuse(&mut self, now_us: u64) {
+        let mut parts: Vec<(f64, f64, f64)> = Vec::new(); // (value, weight, sigma)
+        let mut latest = 0;
+        for v in self.views.values() {
+            if now_us.saturating_sub(v.last_us) > VIEW_STALE_US {
+                continue;
+            }
+            let usable: Vec<&(f64, f64, u32)> = v
+                .recent
+                .iter()
+                .filter(|(_, c, p)| *c >= MIN_CONFIDENCE && *p >= MIN_PIXELS)
+                .collect();
+            let Some(&&(_, conf, pixels)) = usable.last() else {
+                continue;
+            };
+            let mut values: Vec<f64> = usable.iter().map(|(f, _, _)| *f).collect();
+            values.sort_by(f64::total_cmp);
+            let median = values[values.len() / 2];
+            let cells = f64::from(pixels) / f64::from(CELL_PX).powi(2);
+            let sigma = 0.03 + 0.5 / cells.max(1.0).sqrt();
+            parts.push((median, conf * f64::from(pixels).sqrt(), sigma));
+            latest = latest.max(v.last_us);
+        }
+        let total_w: f64 = parts.iter().map(|p| p.1).sum();
+        if parts.is_empty() || total_w <= 0.0 {
+            return;
+        }
+        let mean = parts.iter().map(|p| p.0 * p.1).sum::<f64>() / total_w;
+        let noise = (parts.iter().map(|p| (p.1 * p.2).powi(2)).sum::<f64>()).sqrt() / total_w;
+        let spread = (parts
+            .iter()
+            .map(|p| p.1 * (p.0 - mean).powi(2))
+            .sum::<f64>()
+            / total_w)
+            .sqrt();
+        let fused = mean.clamp(0.0, 1.0);
+        let next = match self.progress {
+            None => fused,
+            Some(p) if fused < p - REMOVAL_DROP => {
+                // Strong evidence of removal only when it persists.
+                self.below += 1;
+                if self.below >= REMOVAL_PASSES {
+                    self.below = 0;
+                    fused
+                } else {
+                    p
+                }
+            }
+            Some(p) => {
+                self.below = 0;
+                fused.max(p)
+            }
+        };
+        self.progress = Some(next);
+        self.sigma = Some((noise * noise + spread * spread).sqrt());
+        self.views_used = parts.len();
+        self.as_of_us = Some(latest);
+        let state = if next >= COMPLETE {
+            State::Complete
+        } else if next >= STARTED {
+            State::InProgress
+        } else {
+            State::NotStarted
+        };
+        if state != self.state {
+            self.state = state;
+            self.changes.push((state, now_us));
+        }
+    }
+}
+
+/// Whether the ray `o + t d` (t > 0) meets the box `[lo, hi]` (slab test).
+fn ray_meets_box(o: &Vector3<f64>, d: &Vector3<f64>, lo: &Vector3<f64>, hi: &Vector3<f64>) -> bool {
+    let (mut t0, mut t1) = (0.0_f64, f64::INFINITY);
+    for k in 0..3 {
+        if d[k].abs() < 1e-12 {
+            if o[k] < lo[k] - 1e-9 || o[k] > hi[k] + 1e-9 {
+                return false;
+            }
+            continue;
+        }
+        let (a, b) = ((lo[k] - o[k]) / d[k], (hi[k] - o[k]) / d[k]);
+        t0 = t0.max(a.min(b));
+        t1 = t1.min(a.max(b));
+        if t0 > t1 + 1e-9 {
+            return false;
+        }
+    }
+    true
+}
