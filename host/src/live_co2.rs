@@ -175,6 +175,31 @@ impl LiveCo2 {
             .record_progress(&self.site_id, "host", key, progress)?)
     }
 
+    /// Records every measured element's X_m/X_d from the cameras (source `cameras`, Eq. 32)
+    /// as of its last evidence; an unobserved element records nothing (unknown, not 0 %).
+    /// Idempotent: one ledger key per element and evidence time.
+    pub fn record_camera_progress(
+        &self,
+        report: &crate::progress::ProgressReport,
+    ) -> Result<usize, LiveCo2Error> {
+        let mut n = 0;
+        for e in &report.elements {
+            let (Some(f), Some(t)) = (e.fraction, e.as_of_us) else {
+                continue;
+            };
+            let progress = co2::Progress {
+                element: e.id.clone(),
+                value: co2::ProgressValue::Fraction(f),
+                time_us: t as i64,
+                source: co2::ProgressSource::Cameras,
+            };
+            if self.record_progress(&format!("cameras/{}/{t}", e.id), &progress)? {
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
     /// The period report over everything in the ledger: Eq. 26 and, apart, Eq. 32.
     pub fn report(&self) -> Result<co2::Report, LiveCo2Error> {
         Ok(co2::Report::build(
@@ -215,11 +240,16 @@ impl SharedLiveCo2 {
         self.record_now(&handle);
     }
 
-    /// Records the activity of the host's current snapshot.
+    /// Records the activity of the host's current snapshot, and the cameras' progress.
     pub fn record_now(&self, handle: &HostHandle) {
         let snap = handle.snapshot();
         if let Err(e) = self.lock().update(&snap.activity, snap.time_us) {
             tracing::warn!(error = %e, "live CO2 record failed");
+        }
+        if let Some(progress) = handle.progress() {
+            if let Err(e) = self.lock().record_camera_progress(&progress) {
+                tracing::warn!(error = %e, "camera progress not recorded");
+            }
         }
     }
 }

@@ -564,3 +564,211 @@ fn ray_meets_box(o: &Vector3<f64>, d: &Vector3<f64>, lo: &Vector3<f64>, hi: &Vec
     }
     true
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use protocol::{ElementObservation, Pose};
+    use std::path::Path;
+
+    /// A slab on the ground and, 10 m north of it, a wall.
+    fn progress() -> Progress {
+        let cfg: design::DesignConfig = toml::from_str(
+            r#"
+[[elements]]
+id = "slab"
+type = "IfcSlab"
+item = "Concrete C30"
+quantity = 12.0
+unit = "m3"
+min_in_site_m = [-5.0, -3.0, 0.0]
+max_in_site_m = [5.0, 3.0, 0.3]
+
+[[elements]]
+id = "wall"
+type = "IfcWall"
+item = "Concrete C30"
+quantity = 3.0
+unit = "m3"
+min_in_site_m = [-5.0, 10.0, 0.0]
+max_in_site_m = [5.0, 10.3, 3.0]
+"#,
+        )
+        .unwrap();
+        let model = design::Model::load(Path::new("t.toml"), &cfg, Path::new(".")).unwrap();
+        Progress::new(
+            &model,
+            geometry::terrain::Terrain::default(),
+            BTreeMap::new(),
+        )
+    }
+
+    fn calibration(pose: Option<Pose>) -> CameraCalibration {
+        CameraCalibration {
+            width: 320,
+            height: 240,
+            fx: 250.0,
+            fy: 250.0,
+            cx: 160.0,
+            cy: 120.0,
+            distortion: [0.0; 5],
+            site_from_camera: pose,
+        }
+    }
+
+    /// A camera 20 m up above the slab, looking straight down (camera z = site −z).
+    fn looking_down() -> Pose {
+        Pose {
+            translation_m: [0.0, 0.0, 20.0],
+            rotation_wxyz: [0.0, 1.0, 0.0, 0.0],
+        }
+    }
+
+    fn hello(pose: Option<Pose>) -> Hello {
+        Hello {
+            device: 3,
+            protocol_version: protocol::PROTOCOL_VERSION,
+            software_version: "t".into(),
+            rgb: calibration(pose),
+            ir: calibration(pose),
+            classes: vec![],
+            time_us: 0,
+        }
+    }
+
+    fn evidence(element: u16, fraction: f64) -> ElementEvidence {
+        ElementEvidence {
+            time_us: 0,
+            version: 1,
+            camera: CameraKind::Rgb,
+            observations: vec![ElementObservation {
+                element,
+                fraction_e4: (fraction * 1e4) as u16,
+                confidence: 255,
+                pixels: 4000,
+            }],
+        }
+    }
+
+    #[test]
+    fn a_camera_above_sees_the_slab_where_it_projects_and_not_the_wall_beyond_its_view() {
+        let p = progress();
+        let regions = p.regions_for(&hello(Some(looking_down())), 7);
+        assert_eq!(regions.len(), 1, "one message, the RGB camera");
+        let r = &regions[0];
+        assert_eq!((r.cols, r.rows, r.cell_px, r.version), (40, 30, CELL_PX, 1));
+        let slab = r.elements.iter().find(|e| e.global_id == "slab").unwrap();
+        // 10 × 6 m at 19.7 m with f = 250 px: 127 × 76 px, i.e. ~15 × 9 whole cells.
+        let cells: u32 = slab.runs.iter().map(|r| u32::from(r.len)).sum();
+        assert!((110..=160).contains(&cells), "{cells} cells");
+        assert!(slab.runs.iter().all(|r| r.behind == 0 && r.weight >= 1));
+        // The wall (y 10 m) projects 127 px off the centre: outside the 240 px image.
+        assert!(r.elements.iter().all(|e| e.global_id != "wall"));
+        let rep = p.report(8);
+        assert_eq!(rep.elements[0].visible_in, 1);
+        assert_eq!(rep.elements[1].visible_in, 0);
+        assert_eq!(rep.elements[1].state, State::Unobserved);
+    }
+
+    #[test]
+    fn an_element_in_front_names_the_one_behind_it() {
+        use geometry::nalgebra::{UnitQuaternion, Vector3 as V};
+        let p = progress();
+        // From the north, 4 m up, looking south and down: the wall is in front of the slab.
+        let q = UnitQuaternion::from_axis_angle(&V::z_axis(), std::f64::consts::PI)
+            * UnitQuaternion::from_axis_angle(&V::x_axis(), -std::f64::consts::FRAC_PI_2 - 0.2);
+        let q = q.quaternion();
+        let pose = Pose {
+            translation_m: [0.0, 22.0, 4.0],
+            rotation_wxyz: [q.w, q.i, q.j, q.k],
+        };
+        let regions = p.regions_for(&hello(Some(pose)), 0);
+        let r = &regions[0];
+        let id = |name: &str| r.elements.iter().find(|e| e.global_id == name);
+        let (wall, slab) = (
+            id("wall").expect("wall in view"),
+            id("slab").expect("slab in view"),
+        );
+        assert!(
+            wall.runs.iter().any(|run| run.behind == slab.element + 1),
+            "some wall cells have the slab behind them"
+        );
+        assert!(
+            slab.runs.iter().all(|run| run.behind == 0),
+            "nothing behind the slab"
+        );
+    }
+
+    #[test]
+    fn progress_is_monotone_unless_a_drop_persists_and_states_keep_their_times() {
+        let p = progress();
+        let _ = p.regions_for(&hello(Some(looking_down())), 0);
+        assert_eq!(
+            p.report(0).elements[0].fraction,
+            None,
+            "unobserved, not 0 %"
+        );
+        let steps = [
+            (0.0, 1),
+            (0.3, 2),
+            (0.5, 3),
+            (0.45, 4),
+            (0.5, 5),
+            (1.0, 6),
+            (1.0, 7),
+        ];
+        for (f, t) in steps {
+            p.observe(3, &evidence(0, f), t);
+        }
+        let e = &p.report(8).elements[0];
+        assert_eq!(e.state, State::Complete);
+        assert_eq!(e.fraction, Some(1.0));
+        let states: Vec<State> = e.changes.iter().map(|c| c.0).collect();
+        assert_eq!(
+            states,
+            [State::NotStarted, State::InProgress, State::Complete]
+        );
+        // The median of the view's last passes: (0.0, 0.3) → 0.3, in progress from t = 2.
+        assert_eq!(e.changes[1].1, 2);
+        // One low pass is noise; a drop that persists for REMOVAL_PASSES is a removal.
+        for t in 10..12 {
+            p.observe(3, &evidence(0, 0.0), t);
+        }
+        assert_eq!(p.report(20).elements[0].fraction, Some(1.0));
+        for t in 12..15 {
+            p.observe(3, &evidence(0, 0.0), t);
+        }
+        let e = &p.report(20).elements[0];
+        assert_eq!(e.fraction, Some(0.0));
+        assert_eq!(e.state, State::NotStarted);
+        // Evidence against other regions (another version) is ignored.
+        let mut old = evidence(0, 1.0);
+        old.version = 9;
+        assert!(p.observe(3, &old, 30).is_empty());
+    }
+
+    #[test]
+    fn views_are_fused_by_confidence_and_pixels_with_their_spread_in_sigma() {
+        let p = progress();
+        let mut a = evidence(0, 0.4);
+        let mut b = evidence(0, 0.6);
+        b.camera = CameraKind::Rgb;
+        a.observations[0].pixels = 6400;
+        b.observations[0].pixels = 6400;
+        p.observe(1, &a, 1);
+        p.observe(2, &b, 1);
+        let e = &p.report(2).elements[0];
+        assert!((e.fraction.unwrap() - 0.5).abs() < 1e-9);
+        assert_eq!(e.views_used, 2);
+        assert!(
+            e.sigma.unwrap() >= 0.1,
+            "spread of the views in σ: {:?}",
+            e.sigma
+        );
+        // A pass with too little confidence does not count.
+        let mut weak = evidence(1, 1.0);
+        weak.observations[0].confidence = 10;
+        p.observe(1, &weak, 3);
+        assert_eq!(p.report(4).elements[1].fraction, None);
+    }
+}

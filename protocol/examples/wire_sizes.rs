@@ -91,6 +91,47 @@ fn main() -> anyhow_free::Result {
         on_wire(&Message::Ack(ack)),
         serde_json::to_vec(&ack)?.len(),
     );
+    // Construction progress (kinds 22/23): one observation, and a pass over 14 elements.
+    let obs = ElementObservation {
+        element: 300,
+        fraction_e4: 10_000,
+        confidence: 255,
+        pixels: 40_000,
+    };
+    row(
+        "ElementObservation, worst case (postcard body)",
+        postcard::to_allocvec(&obs)?.len(),
+        serde_json::to_vec(&obs)?.len(),
+    );
+    let evidence = ElementEvidence {
+        time_us: 1_765_000_000_000_000,
+        version: 1,
+        camera: CameraKind::Rgb,
+        observations: vec![obs; 14],
+    };
+    let json = serde_json::to_vec(&evidence)?.len();
+    let ev_wire = on_wire(&Message::ElementEvidence(evidence.clone()));
+    row("ElementEvidence, 14 elements (frame)", ev_wire, json);
+    let empty = on_wire(&Message::ElementEvidence(ElementEvidence {
+        observations: Vec::new(),
+        ..evidence
+    }));
+    println!(
+        "  per element on the wire: {:.1} B (frame fixed cost {empty} B)",
+        (ev_wire - empty) as f64 / 14.0
+    );
+    let run = CellRun {
+        row: 70,
+        col: 100,
+        len: 30,
+        weight: 200,
+        behind: 3,
+    };
+    row(
+        "CellRun (postcard body)",
+        postcard::to_allocvec(&run)?.len(),
+        serde_json::to_vec(&run)?.len(),
+    );
     let budget = on_wire(&Message::FrameReport(report(20, 5, false)));
     let per_s = 115_200.0 / 10.0 / budget as f64;
     println!("\nat 115200 baud (8N1, 11520 B/s): {per_s:.1} budget reports/s fit (need 25)");

@@ -125,6 +125,7 @@ impl Dashboard {
             .route("/api/inventory.geojson", get(api_inventory_geojson))
             .route("/api/inventory.csv", get(api_inventory_csv))
             .route("/api/co2", get(api_co2))
+            .route("/api/progress", get(api_progress))
             .route("/api/snapshot", get(api_snapshot))
             .route("/api/events", get(api_events))
             .route("/metrics", get(prometheus))
@@ -224,6 +225,11 @@ async fn api_heat(State(d): State<Dashboard>) -> Json<Vec<crate::snapshot::HeatS
 
 async fn api_inventory(State(d): State<Dashboard>) -> Json<Vec<crate::snapshot::InventoryItem>> {
     Json(d.handle.snapshot().inventory)
+}
+
+/// Construction progress per design element from the cameras (`null`: no design model).
+async fn api_progress(State(d): State<Dashboard>) -> Json<Option<crate::progress::ProgressReport>> {
+    Json(d.handle.progress())
 }
 
 async fn api_inventory_geojson(State(d): State<Dashboard>) -> Response {

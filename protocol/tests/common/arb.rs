@@ -169,6 +169,72 @@ pub fn hello() -> impl Strategy<Value = Hello> {
         )
 }
 
+pub fn element_regions() -> impl Strategy<Value = ElementRegions> {
+    let run = (
+        any::<u16>(),
+        any::<u16>(),
+        1u16..200,
+        1u8..=255,
+        any::<u16>(),
+    )
+        .prop_map(|(row, col, len, weight, behind)| CellRun {
+            row,
+            col,
+            len,
+            weight,
+            behind,
+        });
+    let region = (
+        any::<u16>(),
+        "[0-9A-Za-z_$]{22}",
+        proptest::collection::vec(run, 0..12),
+    )
+        .prop_map(|(element, global_id, runs)| ElementRegion {
+            element,
+            global_id,
+            runs,
+        });
+    (
+        any::<u64>(),
+        any::<u32>(),
+        camera(),
+        any::<[u16; 3]>(),
+        proptest::collection::vec(region, 0..6),
+    )
+        .prop_map(|(time_us, version, camera, g, elements)| ElementRegions {
+            time_us,
+            version,
+            camera,
+            cell_px: g[0],
+            cols: g[1],
+            rows: g[2],
+            elements,
+        })
+}
+
+pub fn element_evidence() -> impl Strategy<Value = ElementEvidence> {
+    let obs = (any::<u16>(), 0u16..=10_000, any::<u8>(), any::<u32>()).prop_map(
+        |(element, fraction_e4, confidence, pixels)| ElementObservation {
+            element,
+            fraction_e4,
+            confidence,
+            pixels,
+        },
+    );
+    (
+        any::<u64>(),
+        any::<u32>(),
+        camera(),
+        proptest::collection::vec(obs, 0..30),
+    )
+        .prop_map(|(time_us, version, camera, observations)| ElementEvidence {
+            time_us,
+            version,
+            camera,
+            observations,
+        })
+}
+
 /// Any message of any kind.
 pub fn message() -> impl Strategy<Value = Message> {
     prop_oneof![
@@ -200,5 +266,7 @@ pub fn message() -> impl Strategy<Value = Message> {
             storage_errors: v[6],
         })),
         ".{0,40}".prop_map(|reason| Message::Bye(Bye { reason })),
+        element_regions().prop_map(Message::ElementRegions),
+        element_evidence().prop_map(Message::ElementEvidence),
     ]
 }

@@ -51,20 +51,24 @@ function drawPlan(snap) {
     const t = el("text", { x: c[0] + r, y: c[1] + 2.5 * r, "font-size": 2.2 * r, fill: "#7f1d1d" }, plan); t.textContent = z.name;
   }
   // Design elements: outline, name, fill by built fraction (Eq. 32's X_m / X_d) from /api/co2.
+  // Elements no camera has measured (/api/progress) are dashed and say so: unknown, not 0 %.
   const built = {};
   for (const e of (snap.co2 && snap.co2.eq32 ? snap.co2.eq32.elements : [])) built[e.id] = e;
   for (const d of site.design || []) {
     if (d.outline_m.length < 3) continue;
-    const e = built[d.id], f = e ? e.fraction : 0, seen = e && e.progress_source;
+    const cam = cameraProgress[d.id], unobserved = cam && cam.state === "unobserved";
+    let e = built[d.id];
+    if ((!e || !e.progress_source) && cam && cam.fraction != null) e = { fraction: cam.fraction, progress_source: "cameras" };
+    const f = e ? e.fraction : 0, seen = e && e.progress_source;
     const pts = d.outline_m.map(p => T(p).join(",")).join(" ");
     const fill = seen ? `hsl(${Math.round(120 * Math.min(f, 1))},55%,55%)` : "#e5e7eb";
-    const poly = el("polygon", { points: pts, class: "design-element", "data-id": d.id, "data-progress": seen ? f.toFixed(3) : "", fill, "fill-opacity": 0.75, stroke: "#374151", "stroke-width": r / 5 }, plan);
+    const poly = el("polygon", { points: pts, class: "design-element", "data-id": d.id, "data-progress": seen ? f.toFixed(3) : "", "data-state": cam ? cam.state : "", fill, "fill-opacity": 0.75, stroke: "#374151", "stroke-width": r / 5, "stroke-dasharray": unobserved ? `${r} ${r / 2}` : "none" }, plan);
     const tip = document.createElementNS(SVG, "title");
-    tip.textContent = `${d.name || d.ifc_type} (${d.ifc_type}): ${seen ? fmt(100 * f, 0) + " % built (" + e.progress_source + ")" : "no progress reported"}`;
+    tip.textContent = `${d.name || d.ifc_type} (${d.ifc_type}): ${seen ? fmt(100 * f, 0) + " % built (" + e.progress_source + ")" : unobserved ? "unobserved by the cameras" : "no progress reported"}`;
     poly.appendChild(tip);
     const c = T(d.outline_m[0]);
     const t = el("text", { x: c[0], y: c[1] - r / 2, "font-size": 1.4 * r, fill: "#111827", class: "design-label" }, plan);
-    t.textContent = (d.name || d.ifc_type) + (seen ? " " + fmt(100 * f, 0) + "%" : "");
+    t.textContent = (d.name || d.ifc_type) + (seen ? " " + fmt(100 * f, 0) + "%" : unobserved ? " unobserved" : "");
   }
   for (const cam of snap.cameras) {
     if (!cam.position_m || cam.camera !== "rgb") continue;
@@ -218,6 +222,17 @@ function render(snap) {
   document.body.dataset.updates = String(Number(document.body.dataset.updates || 0) + 1);
 }
 
+// Camera progress per design element (GET /api/progress), refreshed every 5 s.
+let cameraProgress = {};
+async function pollProgress() {
+  try {
+    const p = await (await get("/api/progress")).json();
+    cameraProgress = {};
+    for (const e of (p ? p.elements : [])) cameraProgress[e.id] = e;
+  } catch (e) { /* keep the last */ }
+  setTimeout(pollProgress, 5000);
+}
+
 async function poll() {
   try { render(await (await get("/api/snapshot")).json()); } catch (e) { document.getElementById("status").className = "stale"; }
   setTimeout(poll, 500);
@@ -225,6 +240,7 @@ async function poll() {
 
 (async function main() {
   await loadSite();
+  pollProgress();
   if (window.EventSource) {
     const es = new EventSource("/api/events");
     es.addEventListener("snapshot", ev => render(JSON.parse(ev.data)));
