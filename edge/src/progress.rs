@@ -470,7 +470,7 @@ mod tests {
         let e = ev.pass(&img, &[], 20).unwrap();
         assert_eq!(
             e.observations[0].fraction_e4,
-            16 * 10_000 / 28,
+            (16 * 10_000 / 28) as u16,
             "worker cells not measured"
         );
         assert_eq!(

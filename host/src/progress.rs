@@ -674,7 +674,8 @@ max_in_site_m = [5.0, 10.3, 3.0]
     fn an_element_in_front_names_the_one_behind_it() {
         use geometry::nalgebra::{UnitQuaternion, Vector3 as V};
         let p = progress();
-        // From the north, 4 m up, looking south and down: the wall is in front of the slab.
+        // From the north, 4 m up, looking south and down: the 3 m wall is in front of the slab
+        // and hides all of it.
         let q = UnitQuaternion::from_axis_angle(&V::z_axis(), std::f64::consts::PI)
             * UnitQuaternion::from_axis_angle(&V::x_axis(), -std::f64::consts::FRAC_PI_2 - 0.2);
         let q = q.quaternion();
@@ -685,17 +686,23 @@ max_in_site_m = [5.0, 10.3, 3.0]
         let regions = p.regions_for(&hello(Some(pose)), 0);
         let r = &regions[0];
         let id = |name: &str| r.elements.iter().find(|e| e.global_id == name);
-        let (wall, slab) = (
-            id("wall").expect("wall in view"),
-            id("slab").expect("slab in view"),
+        let wall = id("wall").expect("wall in view");
+        assert!(
+            id("slab").is_none(),
+            "the slab is hidden: this camera does not see it"
         );
         assert!(
-            wall.runs.iter().any(|run| run.behind == slab.element + 1),
-            "some wall cells have the slab behind them"
+            wall.runs.iter().any(|run| run.behind == 1),
+            "some wall cells have the slab (element 0) behind them"
         );
         assert!(
-            slab.runs.iter().all(|run| run.behind == 0),
-            "nothing behind the slab"
+            wall.runs.iter().any(|run| run.behind == 0),
+            "others the ground"
+        );
+        let rep = p.report(0);
+        assert_eq!(
+            (rep.elements[0].visible_in, rep.elements[1].visible_in),
+            (0, 1)
         );
     }
 

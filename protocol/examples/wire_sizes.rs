@@ -99,7 +99,7 @@ fn main() -> anyhow_free::Result {
         pixels: 40_000,
     };
     row(
-        "ElementObservation, worst case (postcard body)",
+        "ElementObservation, element 300, 40000 px (body)",
         postcard::to_allocvec(&obs)?.len(),
         serde_json::to_vec(&obs)?.len(),
     );

@@ -19,6 +19,8 @@
 //!        let (hello, s) = host_handshake(link, &host_keys, |device| last_acked(device), &clock).await?;
 //!        s.rx.recv().await? -> FrameReport / Health / Delivery / Bye; s.tx.send(&Message::Ack(..)).await?
 //!        // Ack.seq = the durable, contiguous ack point; answer every Health with an Ack
+//! progress: host → box Message::ElementRegions after each handshake (a site with a design
+//!        model); box → host Message::ElementEvidence once per evidence pass and camera
 //! both:  rx.recv() Err(e) with e.is_frame_rejection() → one frame rejected, keep going;
 //!        any other Err → link gone, reconnect. rx.counters() / rx.stats() for health.
 //! sim:   Link::memory_pair(64 << 10, "edge-1", "host") for two connected in-memory links;
@@ -74,7 +76,10 @@
 //!    `Hello`) are **frozen**: growing them would shift what follows. To extend them,
 //!    append a parallel `Vec` (one entry per element) at the end of the top-level body.
 //! 4. New message kinds get new kind bytes; an authentic frame of an unknown kind is
-//!    counted ([`session::SessionCounters::unknown_kinds`]) and skipped.
+//!    counted ([`session::SessionCounters::unknown_kinds`]) and skipped. Kinds 22
+//!    ([`ElementRegions`], host → box) and 23 ([`ElementEvidence`], box → host), construction
+//!    progress, came this way without a version bump: an older box skips the regions and
+//!    never sends evidence; an older host skips evidence.
 //! 5. Enum variants are only appended; a reader rejects a body with an unknown variant
 //!    (counted as a rejected frame), so a writer only sends a new variant once the reader's
 //!    version is known to have it (from Hello.protocol_version).

@@ -417,7 +417,8 @@ pub struct ElementRegions {
     pub elements: Vec<ElementRegion>,
 }
 
-/// What one evidence pass measured for one element. 5–9 bytes on the wire. Frozen (Vec
+/// What one evidence pass measured for one element. 4–11 bytes on the wire (7 for an element
+/// number below 128 and fewer than 2^21 pixels, as on a 1280×720 camera). Frozen (Vec
 /// element).
 ///
 /// Layout: `element` varint ‖ `fraction_e4` varint ‖ `confidence` u8 ‖ `pixels` varint.

@@ -44,10 +44,10 @@ proptest! {
     }
 
     #[test]
-    fn an_observation_is_5_to_9_bytes(e in arb::element_evidence()) {
+    fn an_observation_is_4_to_11_bytes(e in arb::element_evidence()) {
         for o in &e.observations {
             let n = postcard::to_allocvec(o).unwrap().len();
-            prop_assert!((5..=9).contains(&n), "{n} B");
+            prop_assert!((4..=11).contains(&n), "{n} B");
         }
     }
 
