@@ -137,6 +137,9 @@ pub struct Progress {
     inner: Mutex<Inner>,
 }
 
+/// A ray's hit on an element: (element index, distance, unit normal).
+type Hit = (usize, f64, Vector3<f64>);
+
 fn camera_byte(c: CameraKind) -> u8 {
     c as u8
 }
@@ -210,11 +213,7 @@ impl Progress {
 
     /// The two nearest elements along a ray before the terrain: (element, distance,
     /// normal) of the first, and the element behind it (`None`: the ground or the sky).
-    fn hits(
-        &self,
-        o: &Vector3<f64>,
-        d: &Vector3<f64>,
-    ) -> Option<((usize, f64, Vector3<f64>), Option<usize>)> {
+    fn hits(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(Hit, Option<usize>)> {
         let ground = self
             .terrain
             .intersect_ray_distance_m(o, d, 2000.0)
