@@ -9,8 +9,8 @@
 //!          first belongs to it, weighted by the surface it covers (t² / |cos|)
 //!       ─► ElementRegions (kind 22) to the box
 //! ElementEvidence (kind 23) ─► per view: median of its last 3 passes
-//!       ─► per element: weighted mean over fresh views (weight = confidence × √pixels),
-//!          σ from the per-view noise and the spread between views
+//!       ─► per element: weighted median over fresh views (weight = confidence × √pixels;
+//!          two views: their weighted mean), σ from the per-view noise and the spread
 //!       ─► monotone (a drop counts only after REMOVAL_PASSES fusions below by REMOVAL_DROP)
 //!       ─► state: not started < STARTED, complete ≥ COMPLETE; never seen: unobserved
 //! ```
@@ -501,6 +501,22 @@ impl Track {
             return;
         }
         let mean = parts.iter().map(|p| p.0 * p.1).sum::<f64>() / total_w;
+        // The weighted median of the views: one view fooled (a machine the detector missed
+        // passing behind a column) does not move the element; with two views, their mean.
+        let mut sorted = parts.clone();
+        sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let median = if sorted.len() <= 2 {
+            mean
+        } else {
+            let mut acc = 0.0;
+            sorted
+                .iter()
+                .find(|p| {
+                    acc += p.1;
+                    acc >= total_w / 2.0
+                })
+                .map_or(mean, |p| p.0)
+        };
         let noise = (parts.iter().map(|p| (p.1 * p.2).powi(2)).sum::<f64>()).sqrt() / total_w;
         let spread = (parts
             .iter()
@@ -508,7 +524,7 @@ impl Track {
             .sum::<f64>()
             / total_w)
             .sqrt();
-        let fused = mean.clamp(0.0, 1.0);
+        let fused = median.clamp(0.0, 1.0);
         let next = match self.progress {
             None => fused,
             Some(p) if fused < p - REMOVAL_DROP => {
