@@ -16,9 +16,10 @@ const BAR_STATE_ACCURACY: f64 = 0.95;
 const BAR_CO2_PCT: f64 = 3.0;
 
 // Regression guards: what the host reached on this scenario (2026-12-17, 2-core VM shared with
-// two other builds, load 6-9, `hil-sim run`, three runs after the last change: mean error
-// 10.3-12.0 pp, state accuracy 0.59-0.69, started-too-early pairs 71-164, final Eq. 32 error
-// 8.2-13.7 %), with a margin for run-to-run spread. Not the bars: see the ignored test.
+// two other builds, load 2-9, five runs of `hil-sim run` / this test over the last changes: mean
+// error 10.0-12.2 pp, state accuracy 0.59-0.69, started-too-early pairs 71-173, final Eq. 32
+// error 8.2-13.7 %, worst Eq. 32 error 22-44 %), with a margin for run-to-run spread. Not the
+// bars: see the ignored test.
 const GUARD_MAE_PP: f64 = 16.0;
 const GUARD_STATE_ACCURACY: f64 = 0.5;
 const GUARD_CO2_FINAL_PCT: f64 = 20.0;
