@@ -435,6 +435,14 @@ fn box_spec(
         },
     };
     let mut options = RuntimeOptions::from_settings(edge);
+    // The evidence pass over the design elements the host sends (issue 14; default period
+    // two minutes): a host without a design model sends no regions and it never runs.
+    if !matches!(edge.rgb, SourceSettings::None) {
+        options.evidence = Some(crate::runtime::EvidenceOptions {
+            config: crate::progress::EvidenceConfig::default(),
+            raw_rgb: device.rgb.to_calibration(),
+        });
+    }
     if let Some(path) = &args.made_log {
         options.on_made = Some(made_log(path)?);
     }
