@@ -123,6 +123,9 @@ struct Track {
 struct Inner {
     /// Per (device, camera): element number → visible.
     visible: BTreeMap<(DeviceId, u8), Vec<u16>>,
+    /// Per (device, camera): the pixels each element's regions sent to it cover (an evidence
+    /// pass cannot have used more).
+    region_pixels: BTreeMap<(DeviceId, u8), BTreeMap<u16, u32>>,
     tracks: Vec<Option<Track>>,
 }
 
@@ -202,6 +205,7 @@ impl Progress {
             version: 1,
             inner: Mutex::new(Inner {
                 visible: BTreeMap::new(),
+                region_pixels: BTreeMap::new(),
                 tracks: vec![None; n],
             }),
         }
@@ -358,9 +362,20 @@ impl Progress {
             };
             let elements = self.regions_of_view(&cal, &view.site_from_camera);
             let seen: Vec<u16> = elements.iter().map(|e| e.element).collect();
+            let cell_area = u32::from(CELL_PX).pow(2);
+            let pixels: BTreeMap<u16, u32> = elements
+                .iter()
+                .map(|e| {
+                    let cells: u32 = e.runs.iter().map(|r| u32::from(r.len)).sum();
+                    (e.element, cells.saturating_mul(cell_area))
+                })
+                .collect();
             {
                 let mut inner = self.lock();
                 inner.visible.insert((device, camera_byte(camera)), seen);
+                inner
+                    .region_pixels
+                    .insert((device, camera_byte(camera)), pixels);
                 let counts = visible_counts(&inner.visible, self.elements.len());
                 for (i, n) in counts.into_iter().enumerate() {
                     let t = inner.tracks[i].get_or_insert_with(|| Track::new(n));
@@ -382,14 +397,29 @@ impl Progress {
 
     /// Takes one evidence pass of `device` received at host time `now_us`; returns the
     /// elements whose progress changed (for the ledger).
+    ///
+    /// A box is believed only about what it was asked: elements in the regions sent to that
+    /// view (RGB only), one observation per element per pass, and no more pixels than its
+    /// regions cover — a corrupt or hostile box cannot outweigh the other views or fake a
+    /// removal by repeating an element.
     pub fn observe(&self, device: DeviceId, ev: &ElementEvidence, now_us: u64) -> Vec<usize> {
-        if ev.version != self.version {
+        if ev.version != self.version || ev.camera != CameraKind::Rgb {
             return Vec::new();
         }
         let key = (device, camera_byte(ev.camera));
         let mut inner = self.lock();
+        let Some(allowed) = inner.region_pixels.get(&key).cloned() else {
+            return Vec::new();
+        };
         let mut changed = Vec::new();
+        let mut taken = std::collections::BTreeSet::new();
         for o in &ev.observations {
+            let Some(&max_pixels) = allowed.get(&o.element) else {
+                continue;
+            };
+            if !taken.insert(o.element) {
+                continue;
+            }
             let i = usize::from(o.element);
             let Some(slot) = inner.tracks.get_mut(i) else {
                 continue;
@@ -399,7 +429,7 @@ impl Progress {
             view.recent.push_back((
                 f64::from(o.fraction_e4.min(10_000)) / 1e4,
                 f64::from(o.confidence) / 255.0,
-                o.pixels,
+                o.pixels.min(max_pixels),
             ));
             while view.recent.len() > 3 {
                 view.recent.pop_front();
@@ -772,6 +802,11 @@ max_in_site_m = [5.0, 10.3, 3.0]
     #[test]
     fn views_are_fused_by_confidence_and_pixels_with_their_spread_in_sigma() {
         let p = progress();
+        for device in [1, 2] {
+            let mut h = hello(Some(looking_down()));
+            h.device = device;
+            let _ = p.regions_for(&h, 0);
+        }
         let mut a = evidence(0, 0.4);
         let mut b = evidence(0, 0.6);
         b.camera = CameraKind::Rgb;
@@ -788,9 +823,39 @@ max_in_site_m = [5.0, 10.3, 3.0]
             e.sigma
         );
         // A pass with too little confidence does not count.
-        let mut weak = evidence(1, 1.0);
+        let mut weak = evidence(0, 1.0);
         weak.observations[0].confidence = 10;
         p.observe(1, &weak, 3);
-        assert_eq!(p.report(4).elements[1].fraction, None);
+        assert!((p.report(4).elements[0].fraction.unwrap() - 0.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_box_is_believed_only_about_what_it_was_asked() {
+        let p = progress();
+        // Nothing sent to device 3 yet: its evidence is ignored.
+        assert!(p.observe(3, &evidence(0, 1.0), 1).is_empty());
+        let _ = p.regions_for(&hello(Some(looking_down())), 0);
+        let sent = p.lock().region_pixels[&(3, camera_byte(CameraKind::Rgb))].clone();
+        // An element not in its regions, an IR "view", a repeated element: all ignored.
+        let unsent = (0..p.elements.len() as u16).find(|e| !sent.contains_key(e));
+        if let Some(e) = unsent {
+            assert!(p.observe(3, &evidence(e, 1.0), 2).is_empty());
+        }
+        let mut ir = evidence(0, 1.0);
+        ir.camera = CameraKind::Ir;
+        assert!(p.observe(3, &ir, 2).is_empty());
+        let mut repeated = evidence(0, 0.0);
+        repeated.observations = vec![repeated.observations[0]; 5];
+        p.observe(3, &repeated, 3);
+        let track = p.lock().tracks[0].clone().expect("a track");
+        let view = &track.views[&(3, camera_byte(CameraKind::Rgb))];
+        assert_eq!(view.recent.len(), 1, "one observation per element per pass");
+        // Pixels beyond what its regions cover are capped.
+        let mut huge = evidence(0, 1.0);
+        huge.observations[0].pixels = u32::MAX;
+        p.observe(3, &huge, 4);
+        let track = p.lock().tracks[0].clone().expect("a track");
+        let view = &track.views[&(3, camera_byte(CameraKind::Rgb))];
+        assert_eq!(view.recent.back().map(|r| r.2), Some(sent[&0]));
     }
 }

@@ -21,9 +21,12 @@ const BAR_CO2_PCT: f64 = 3.0;
 // error 8.2-13.7 %, worst Eq. 32 error 22-44 %), with a margin for run-to-run spread. Not the
 // bars: see the ignored test.
 const GUARD_MAE_PP: f64 = 16.0;
-const GUARD_STATE_ACCURACY: f64 = 0.5;
+const GUARD_STATE_ACCURACY: f64 = 0.55;
 const GUARD_CO2_FINAL_PCT: f64 = 20.0;
-const GUARD_BUILT_BEFORE_START: usize = 250;
+// At most about 221 (element, sample) pairs exist before their elements' starts in this
+// scenario: a guard above that could never fail (review). 190 is the worst run (173) with a
+// margin.
+const GUARD_BUILT_BEFORE_START: usize = 190;
 
 fn progress_of(r: &hil_sim::report::Report) -> &ProgressScore {
     r.progress

@@ -841,7 +841,19 @@ fn evidence_step(
     let Some(opts) = &shared.options.evidence else {
         return;
     };
-    if let Some(regions) = lock(&shared.evidence).pending.take() {
+    let pending = lock(&shared.evidence).pending.take();
+    // The host sends the regions after every handshake: the same regions again (a link drop,
+    // a host restart) keep the background learnt at commissioning — relearning it now would
+    // take everything built since for background.
+    let same = |r: &protocol::ElementRegions| {
+        state.as_ref().is_some_and(|s| {
+            let (mut a, mut b) = (s.regions().clone(), r.clone());
+            a.time_us = 0;
+            b.time_us = 0;
+            a == b
+        })
+    };
+    if let Some(regions) = pending.filter(|r| !same(r)) {
         let announced = shared.rgb_announced.as_ref().unwrap_or(&opts.raw_rgb);
         match crate::progress::CameraEvidence::new(
             regions,
