@@ -244,17 +244,7 @@ impl Progress {
         cal: &CameraCalibration,
         site_from_camera: &Isometry3<f64>,
     ) -> Vec<ElementRegion> {
-        let camera = geometry::Camera::new(
-            cal.width,
-            cal.height,
-            geometry::Intrinsics {
-                fx: cal.fx,
-                fy: cal.fy,
-                cx: cal.cx,
-                cy: cal.cy,
-            },
-            geometry::Distortion::from_array(cal.distortion),
-        );
+        let camera = crate::engine::camera_of(cal);
         let cell = f64::from(CELL_PX);
         let cols = cal.width.div_ceil(u32::from(CELL_PX)) as usize;
         let rows = cal.height.div_ceil(u32::from(CELL_PX)) as usize;

@@ -192,7 +192,7 @@ pub fn view_from_calibration(
 }
 
 /// The camera model a calibration describes (unchecked: callers validate what they need).
-fn camera_of(cal: &CameraCalibration) -> geometry::Camera {
+pub(crate) fn camera_of(cal: &CameraCalibration) -> geometry::Camera {
     geometry::Camera::new(
         cal.width,
         cal.height,
