@@ -289,13 +289,19 @@ impl Tracker {
                         };
                         let track = &self.tracks[ti[r]];
                         let coast_s = time_us.saturating_sub(track.last_seen_us) as f64 / 1e6;
-                        // A loose fix (one view's range) reaches as far as its own 3σ.
-                        let r_xy = measurements[m].cov_m2.fixed_view::<2, 2>(0, 0).into_owned();
-                        let loose_m = 3.0 * r_xy.symmetric_eigenvalues().max().max(0.0).sqrt();
+                        // A loose fix (one view's range) made through this track's
+                        // prediction reaches as far as its own 3σ; one that association
+                        // did not link to the track is another object along that ray (fed
+                        // to a far track, it kept a ghost alive for seconds).
                         let reach = self.params.gate_floor_m
                             + 3.0 * track.extent_m.max(measurements[m].extent_m)
                             + self.params.coast_error_m_per_s * coast_s;
-                        let reach = reach.max(loose_m);
+                        let reach = if measurements[m].track_hint == Some(track.id) {
+                            let r_xy = measurements[m].cov_m2.fixed_view::<2, 2>(0, 0).into_owned();
+                            reach.max(3.0 * r_xy.symmetric_eigenvalues().max().max(0.0).sqrt())
+                        } else {
+                            reach
+                        };
                         if d2 <= self.params.gate_chi2 && y.xy().norm() <= reach {
                             costs[r * cols + c] = d2 + bias;
                         }
@@ -455,6 +461,12 @@ impl Tracker {
             keep
         });
         died
+    }
+
+    /// Removes the track `id` (found to be another track's object); returns it.
+    pub fn remove(&mut self, id: u64) -> Option<Track> {
+        let i = self.tracks.iter().position(|t| t.id == id)?;
+        Some(self.tracks.remove(i))
     }
 
     /// Removes tracks not updated within their timeout; returns them.

@@ -9,9 +9,11 @@
 //! 3. [`objects`]: association across views → fixes (rays brought to the set's instant with
 //!    the track's velocity) → tracker measurements, inventory fixes;
 //! 4. [`heat_fusion`]: heat rays → engine heat or static heat sources, over-temperature alerts;
-//! 5. the tracker update (`crate::tracker`, which also takes out-of-sequence sets);
+//! 5. the tracker update (`crate::tracker`, which also takes out-of-sequence sets), then
+//!    [`duplicates`]: one machine tracked twice is found in the set's boxes and dropped;
 //! 6. [`per_track`]: operating states, activity, zones, history.
 
+mod duplicates;
 mod frame_set;
 mod heat_fusion;
 mod objects;
@@ -330,6 +332,9 @@ pub struct Engine {
     sessions_refused: u64,
     ingest: IngestCounters,
     started_us: u64,
+    /// Per pair of machine tracks (lower id first), the consecutive frame sets in which one
+    /// box explained both (`duplicates`).
+    shadowed_sets: HashMap<(u64, u64), u32>,
     /// Calibrations from the site file per device (rgb, ir), used when Hello has no pose.
     site_cals: BTreeMap<u16, (CameraCalibration, CameraCalibration)>,
 }
@@ -403,6 +408,7 @@ impl Engine {
             sessions_refused: 0,
             ingest: IngestCounters::default(),
             started_us: now_us,
+            shadowed_sets: HashMap::new(),
             site_cals: site
                 .devices
                 .iter()
@@ -731,6 +737,9 @@ impl Engine {
             }
         }
         self.update_tracks(t_us, &measurements);
+        for t in self.drop_shadowed_machines(&rays, t_us) {
+            self.forget_track(&t, t_us);
+        }
         self.last_group_us = Some(t_us.max(self.last_group_us.unwrap_or(0)));
         self.update_per_track(t_us);
         self.record_fused(&set, now_us);

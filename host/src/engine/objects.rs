@@ -37,6 +37,14 @@ fn on_view_plane(o: &Observation, predicted: &Vector3<f64>) -> (Vector3<f64>, Ma
     (point, f.cov(ALONG_VIEW_SIGMA_M))
 }
 
+/// 1σ of how far a machine's centre lies behind the near edge its box bottom sees, metres:
+/// between half its width and half its length, so its box's half-width at the fix's range
+/// (the extent across the view) together with a metre for the extent along it.
+fn machine_depth_sigma_m(o: &Observation, at: &Vector3<f64>) -> f64 {
+    let range_m = ViewFrame::at(o, at).range_m;
+    (range_m * o.half_width_rad.tan()).hypot(1.0)
+}
+
 /// Horizontal 1σ of a fix: the square root of the larger eigenvalue of its x-y covariance.
 fn horizontal_sigma_m(cov: &nalgebra::Matrix3<f64>) -> f64 {
     let (a, b, d) = (cov[(0, 0)], cov[(0, 1)], cov[(1, 1)]);
@@ -124,21 +132,32 @@ impl Engine {
             // the box bottom is the weakest thing a view measures (a pixel of the bottom edge
             // is 15 cm at 30 m from a 6 m mast, and a half-hidden worker's modal box ends at
             // the occluder): the fix's covariance says so, and the track keeps its range
-            // from the views that triangulate. (A machine's single box centre is not on its
-            // axis: its fixes keep their own covariance.)
+            // from the views that triangulate. One view of a machine likewise, with the doubt
+            // in where its centre is behind the near edge its box bottom sees (a 7 m truck
+            // seen end-on is 3.5 m deep).
             // A box the frame edge or a nearer object cut at the bottom has no foot at all:
-            // the view then gives the plane only, the range stays the track's.
-            let (point_m, cov_m2) = match (c.seed, c.members.as_slice()) {
-                (Some(k), &[i])
-                    if !fix.triangulated
-                        && !obs[i].cut.sideways()
-                        && self.kind_of(&fix.class) == ObjectKind::Worker =>
-                {
-                    if !obs[i].foot_seen() {
-                        on_view_plane(&obs[i], &seeds[k].point_at(t_us))
-                    } else {
-                        (fix.point_m, single_view_cov(&obs[i], &fix.point_m, 0.0))
-                    }
+            // the view then gives the plane only, the range stays the track's; without a
+            // track it places nothing (its ground point is the occluder's edge).
+            let kind = self.kind_of(&fix.class);
+            let placed_by_feet = matches!(kind, ObjectKind::Worker | ObjectKind::Machine);
+            let single = match c.members.as_slice() {
+                &[i] if placed_by_feet && !fix.triangulated && !obs[i].cut.sideways() => Some(i),
+                _ => None,
+            };
+            let (point_m, cov_m2) = match (c.seed, single) {
+                (Some(k), Some(i)) if !obs[i].foot_seen() => {
+                    on_view_plane(&obs[i], &seeds[k].point_at(t_us))
+                }
+                (None, Some(i)) if !obs[i].foot_seen() => continue,
+                (Some(_), Some(i)) => {
+                    let depth_sigma_m = match kind {
+                        ObjectKind::Machine => machine_depth_sigma_m(&obs[i], &fix.point_m),
+                        _ => 0.0,
+                    };
+                    (
+                        fix.point_m,
+                        single_view_cov(&obs[i], &fix.point_m, depth_sigma_m),
+                    )
                 }
                 _ => (fix.point_m, fix.cov_m2),
             };

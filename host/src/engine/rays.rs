@@ -25,6 +25,16 @@ pub(super) struct SetRays {
     /// The IR views of the set (view index, geometry): what they did *not* see is evidence
     /// too (a two-view heat fix that a third IR camera should have seen is a ghost pairing).
     pub ir_views: Vec<(usize, ViewGeom)>,
+    /// The views that boxed machines, with those boxes: whether two machine tracks are one
+    /// machine is read off them (`super::duplicates`).
+    pub machine_views: Vec<MachineView>,
+}
+
+/// One view's machine boxes, pixel-centre coordinates `[x0, y0, x1, y1]`.
+#[derive(Debug)]
+pub(super) struct MachineView {
+    pub geom: ViewGeom,
+    pub boxes: Vec<[f64; 4]>,
 }
 
 /// A box this close to the raw frame's edge (raw pixels) was cut by it.
@@ -161,6 +171,29 @@ impl Engine {
                 })
                 .collect();
             let hidden = feet_hidden(&boxes, 2.0 * w / DETECTOR_INPUT_PX);
+            let machine_boxes: Vec<[f64; 4]> = p
+                .report
+                .detections
+                .iter()
+                .filter(|d| {
+                    hello
+                        .classes
+                        .get(d.class as usize)
+                        .is_some_and(|c| self.kind_of(c) == ObjectKind::Machine)
+                })
+                .map(|d| {
+                    let [x0, y0, x1, y1] = d.bbox.0.map(f64::from);
+                    let (u0, v0) = view.pixel_from_quantised(x0, y0);
+                    let (u1, v1) = view.pixel_from_quantised(x1, y1);
+                    [u0, v0, u1, v1]
+                })
+                .collect();
+            if !machine_boxes.is_empty() && rig.is_none() {
+                out.machine_views.push(MachineView {
+                    geom: view,
+                    boxes: machine_boxes,
+                });
+            }
             for (di, d) in p.report.detections.iter().enumerate() {
                 let Some(class) = hello.classes.get(d.class as usize) else {
                     continue;
@@ -190,7 +223,7 @@ impl Engine {
                         / 2.0,
                     score: d.score as f64 / 255.0,
                     cut: cut(d.bbox.0.map(f64::from), false),
-                    foot_hidden: hidden[di] && kind == ObjectKind::Equipment,
+                    foot_hidden: hidden[di],
                     footprint_from_width: kind == ObjectKind::Equipment,
                 });
             }

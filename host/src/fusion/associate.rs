@@ -377,7 +377,8 @@ fn seed_cost(o: &Observation, seed: &Vector3<f64>, p: &AssocParams) -> f64 {
     if lateral > o.ray_gate_m(p) {
         return f64::INFINITY;
     }
-    let ground = match o.ground_point(p) {
+    // A box a nearer object cut at the bottom says nothing about the depth along the ray.
+    let ground = match o.ground_point(p).filter(|_| !o.foot_hidden) {
         Some(g) => {
             let range = (g - o.foot.origin_m).norm();
             let dist = horizontal(g - seed).norm();
