@@ -311,6 +311,8 @@ pub struct Engine {
     zone_events: VecDeque<ZoneEvent>,
     latencies_ms: VecDeque<f64>,
     operating: HashMap<u64, OperatingState>,
+    /// Recent (time, ground position) of each machine track, for its displacement speed.
+    recent_positions: HashMap<u64, VecDeque<(u64, nalgebra::Vector2<f64>)>>,
     /// Last time engine heat was seen on each machine track, host µs.
     engine_heat_us: HashMap<u64, u64>,
     /// Heat fixes (or mono heat rays) of the last frame set hot enough to be an engine
@@ -409,6 +411,7 @@ impl Engine {
             ingest: IngestCounters::default(),
             started_us: now_us,
             shadowed_sets: HashMap::new(),
+            recent_positions: HashMap::new(),
             site_cals: site
                 .devices
                 .iter()
@@ -770,6 +773,7 @@ impl Engine {
         let events = self.zones.forget(t_us, t.id, &t.class);
         self.push_events(events);
         self.operating.remove(&t.id);
+        self.recent_positions.remove(&t.id);
         self.engine_heat_us.remove(&t.id);
         self.history_due_us.remove(&t.id);
         self.credited_until_us.remove(&t.id);

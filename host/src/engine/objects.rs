@@ -94,6 +94,30 @@ impl Engine {
             let Some(fix) = fix_cluster(obs, c, &self.params) else {
                 continue;
             };
+            if self.debug_fixes && self.kind_of(&fix.class) == ObjectKind::Machine {
+                let views: Vec<String> = c
+                    .members
+                    .iter()
+                    .map(|&i| {
+                        let o = &obs[i];
+                        format!(
+                            "{}@[{:.0},{:.0}]{}{}{}",
+                            o.class,
+                            o.centre.origin_m.x,
+                            o.centre.origin_m.y,
+                            if o.cut.sideways() { " cut" } else { "" },
+                            if o.foot_hidden { " hidden" } else { "" },
+                            o.ground_point(&self.params)
+                                .map(|g| format!(" g=[{:.1},{:.1}]", g.x, g.y))
+                                .unwrap_or_default()
+                        )
+                    })
+                    .collect();
+                eprintln!(
+                    "MCLUSTER t={t_us} [{:.2},{:.2}] seed={:?} tri={} views={views:?}",
+                    fix.point_m.x, fix.point_m.y, c.seed, fix.triangulated
+                );
+            }
             if self.kind_of(&fix.class) == ObjectKind::Equipment {
                 // Equipment from fixed cameras: triangulated (or ground) fixes go to the
                 // inventory; moving-camera single views are triangulated across frames below.
@@ -140,8 +164,16 @@ impl Engine {
             // track it places nothing (its ground point is the occluder's edge).
             let kind = self.kind_of(&fix.class);
             let placed_by_feet = matches!(kind, ObjectKind::Worker | ObjectKind::Machine);
-            let single = match c.members.as_slice() {
-                &[i] if placed_by_feet && !fix.triangulated && !obs[i].cut.sideways() => Some(i),
+            // The view that placed an untriangulated fix: the only one, or the only whole one
+            // beside views the frame edge cut (see `fix_cluster`).
+            let whole: Vec<usize> = c
+                .members
+                .iter()
+                .copied()
+                .filter(|&i| !obs[i].cut.sideways())
+                .collect();
+            let single = match whole.as_slice() {
+                &[i] if placed_by_feet && !fix.triangulated => Some(i),
                 _ => None,
             };
             let (point_m, cov_m2) = match (c.seed, single) {

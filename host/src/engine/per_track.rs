@@ -17,6 +17,11 @@ const MAX_CREDIT_US: u64 = 10_000_000;
 /// Longest tentative span credited when a track is confirmed, µs.
 const MAX_TENTATIVE_CREDIT_US: u64 = 5_000_000;
 
+/// A machine's displacement speed compares the mean position of its last
+/// `MOTION_RECENT_US` with the mean of the same span `MOTION_WINDOW_US` back, µs.
+const MOTION_WINDOW_US: u64 = 3_000_000;
+const MOTION_RECENT_US: u64 = 1_000_000;
+
 /// What the per-track stage reads of a track.
 struct Row {
     id: u64,
@@ -74,8 +79,14 @@ impl Engine {
         let state = if row.lost {
             prev
         } else {
+            // Both must say so: the displacement lags a stop by a second or two, the
+            // tracker's velocity scatters while parked.
+            let velocity = row.velocity_m_s.xy().norm();
+            let speed = self
+                .displacement_speed(row.id, t_us, pos)
+                .map_or(velocity, |d| d.min(velocity));
             OperatingState {
-                moving: row.velocity_m_s.xy().norm() > self.settings.machine_moving_m_per_s,
+                moving: speed > self.settings.machine_moving_m_per_s,
                 engine_hot,
             }
         };
@@ -94,6 +105,37 @@ impl Engine {
         }
         self.operating.insert(row.id, state);
         state
+    }
+
+    /// A machine's ground speed from its displacement: the mean position of its last second
+    /// against the mean of two to three seconds before, m/s; `None` until the track has that
+    /// much history. The tracker's velocity of a parked 7 m truck, whose fixes scatter by
+    /// decimetres between view subsets, read 0.3–1 m/s and booked an engine-off truck as
+    /// operating; averaged positions over seconds do not scatter like that.
+    fn displacement_speed(&mut self, id: u64, t_us: u64, pos: Vector3<f64>) -> Option<f64> {
+        let h = self.recent_positions.entry(id).or_default();
+        if h.back().is_none_or(|&(t, _)| t < t_us) {
+            h.push_back((t_us, pos.xy()));
+        }
+        while h.front().is_some_and(|&(t, _)| t + MOTION_WINDOW_US < t_us) {
+            h.pop_front();
+        }
+        let mean = |from_us: u64, to_us: u64| {
+            let (mut n, mut t, mut p) = (0.0, 0.0, nalgebra::Vector2::zeros());
+            for &(ti, pi) in h.iter().filter(|(ti, _)| (from_us..=to_us).contains(ti)) {
+                n += 1.0;
+                t += ti as f64;
+                p += pi;
+            }
+            (n > 0.0).then(|| (t / n, p / n))
+        };
+        let (t1, p1) = mean(t_us.saturating_sub(MOTION_RECENT_US), t_us)?;
+        let (t0, p0) = mean(
+            t_us.saturating_sub(MOTION_WINDOW_US),
+            t_us.saturating_sub(MOTION_WINDOW_US - MOTION_RECENT_US),
+        )?;
+        let dt_s = (t1 - t0) / 1e6;
+        (dt_s >= 1.0).then(|| (p1 - p0).norm() / dt_s)
     }
 
     /// Operating states, activity, zones and history of every track at `t_us`.

@@ -52,6 +52,10 @@ pub struct Observation {
     pub footprint_from_width: bool,
 }
 
+/// Objects with a footprint radius of at least this (machines, equipment) are big: a box of
+/// theirs cut by the frame edge is centred metres off them, metres.
+pub const BIG_OBJECT_RADIUS_M: f64 = 0.5;
+
 /// Largest footprint radius a box's width may give, metres (a transformer seen broadside).
 const MAX_FOOTPRINT_FROM_WIDTH_M: f64 = 1.5;
 
@@ -487,13 +491,20 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
         .clone();
     let views = members.len() as u32;
     // A box the frame edge cut at a side has its centre and width off the object's: it
-    // joins the cluster (and its class vote) but places nothing while two whole views do.
+    // joins the cluster (and its class vote) but places nothing while two whole views do,
+    // or, for a big object (a machine at the frame edge: its cut box's centre plane missed
+    // by 1.6 m), while one whole view does.
     let whole: Vec<&Observation> = members
         .iter()
         .copied()
         .filter(|o| !o.cut.sideways())
         .collect();
-    let members = if whole.len() >= 2 { whole } else { members };
+    let big = first.footprint_radius_m >= BIG_OBJECT_RADIUS_M;
+    let members = if whole.len() >= 2 || (big && whole.len() == 1) {
+        whole
+    } else {
+        members
+    };
     // Cut at the top or bottom, its top or foot is not the object's.
     let tops: Vec<&Observation> = members.iter().filter(|o| !o.cut.top).copied().collect();
     let feet: Vec<&Observation> = members.iter().filter(|o| o.foot_seen()).copied().collect();
