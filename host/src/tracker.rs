@@ -27,6 +27,22 @@ pub struct Measurement {
     pub track_hint: Option<u64>,
 }
 
+/// The manoeuvre prior's process noise, in multiples of the track's (a worker turning round
+/// within half a second, a machine braking).
+const MANOEUVRE_Q_FACTOR: f64 = 25.0;
+/// Only a fix this sharp (horizontal 1σ, metres, with the floor) may pull a track through the
+/// manoeuvre prior: a single view's range is not evidence of a turn.
+const MANOEUVRE_FIX_SIGMA_M: f64 = 0.3;
+/// Added to the gate distance of a pair gated through the manoeuvre prior: an ordinary pair
+/// wins at equal distance.
+const MANOEUVRE_COST: f64 = 2.0;
+
+/// Horizontal 1σ of a covariance along its worst direction, metres.
+fn horizontal_sigma_max(cov: &Matrix3<f64>) -> f64 {
+    let xy = cov.fixed_view::<2, 2>(0, 0).into_owned();
+    xy.symmetric_eigenvalues().max().max(0.0).sqrt()
+}
+
 /// Parameters of the tracker.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrackerParams {
@@ -272,6 +288,8 @@ impl Tracker {
             let rows = ti.len();
             let cols = mi.len();
             let mut costs = vec![f64::INFINITY; rows * cols];
+            // Pairs gated through the manoeuvre prior (see `MANOEUVRE_Q_FACTOR`).
+            let mut manoeuvre: Vec<Option<Prior>> = vec![None; rows * cols];
             for (r, prior) in preds.iter().enumerate() {
                 if time_us + max_lag_us < self.tracks[ti[r]].time_us {
                     continue; // too old for this track's state
@@ -280,7 +298,28 @@ impl Tracker {
                     let s = hm * prior.p_meas * hm.transpose() + measurements[m].cov_m2;
                     if let Some(si) = s.try_inverse() {
                         let y = measurements[m].point_m - hm * prior.x_meas;
-                        let d2 = (y.transpose() * si * y)[(0, 0)];
+                        let mut d2 = (y.transpose() * si * y)[(0, 0)];
+                        // A sharp fix outside a confirmed track's gate: the object may have
+                        // turned (a worker reversing at the end of a path was gated out for a
+                        // second and the track ran on 1.7 m past it). Under the manoeuvre
+                        // prior it may still be this track, at a cost.
+                        let track = &self.tracks[ti[r]];
+                        if d2 > self.params.gate_chi2
+                            && track.confirmed
+                            && horizontal_sigma_max(&measurements[m].cov_m2)
+                                <= MANOEUVRE_FIX_SIGMA_M
+                        {
+                            let pm = track.prior(time_us, q * MANOEUVRE_Q_FACTOR);
+                            let sm = hm * pm.p_meas * hm.transpose() + measurements[m].cov_m2;
+                            if let Some(smi) = sm.try_inverse() {
+                                let ym = measurements[m].point_m - hm * pm.x_meas;
+                                let d2m = (ym.transpose() * smi * ym)[(0, 0)];
+                                if d2m <= self.params.gate_chi2 {
+                                    d2 = d2m + MANOEUVRE_COST;
+                                    manoeuvre[r * cols + c] = Some(pm);
+                                }
+                            }
+                        }
                         // Confirmed tracks are preferred over tentative ones at equal distance.
                         let bias = if self.tracks[ti[r]].confirmed {
                             0.0
@@ -302,7 +341,9 @@ impl Tracker {
                         } else {
                             reach
                         };
-                        if d2 <= self.params.gate_chi2 && y.xy().norm() <= reach {
+                        let gated_in =
+                            d2 <= self.params.gate_chi2 || manoeuvre[r * cols + c].is_some();
+                        if gated_in && y.xy().norm() <= reach {
                             costs[r * cols + c] = d2 + bias;
                         }
                     }
@@ -342,7 +383,7 @@ impl Tracker {
                 }
                 used[c] = true;
                 let m = &measurements[mi[c]];
-                let prior = preds[r];
+                let prior = manoeuvre[r * cols + c].unwrap_or(preds[r]);
                 let s = hm * prior.p_meas * hm.transpose() + m.cov_m2;
                 let Some(si) = s.try_inverse() else { continue };
                 let k = prior.cross * hm.transpose() * si;

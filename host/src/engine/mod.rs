@@ -734,8 +734,20 @@ impl Engine {
         if self.debug_fixes {
             for m in &measurements {
                 eprintln!(
-                    "FIX t={} {} [{:.2},{:.2}] views={} setsize={}",
-                    t_us, m.class, m.point_m.x, m.point_m.y, m.views, set.size
+                    "FIX t={} {} [{:.2},{:.2}] views={} setsize={} hint={:?} sigma={:.2}",
+                    t_us,
+                    m.class,
+                    m.point_m.x,
+                    m.point_m.y,
+                    m.views,
+                    set.size,
+                    m.track_hint,
+                    m.cov_m2
+                        .fixed_view::<2, 2>(0, 0)
+                        .symmetric_eigenvalues()
+                        .max()
+                        .max(0.0)
+                        .sqrt()
                 );
             }
         }

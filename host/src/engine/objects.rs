@@ -37,14 +37,6 @@ fn on_view_plane(o: &Observation, predicted: &Vector3<f64>) -> (Vector3<f64>, Ma
     (point, f.cov(ALONG_VIEW_SIGMA_M))
 }
 
-/// 1σ of how far a machine's centre lies behind the near edge its box bottom sees, metres:
-/// between half its width and half its length, so its box's half-width at the fix's range
-/// (the extent across the view) together with a metre for the extent along it.
-fn machine_depth_sigma_m(o: &Observation, at: &Vector3<f64>) -> f64 {
-    let range_m = ViewFrame::at(o, at).range_m;
-    (range_m * o.half_width_rad.tan()).hypot(1.0)
-}
-
 /// Horizontal 1σ of a fix: the square root of the larger eigenvalue of its x-y covariance.
 fn horizontal_sigma_m(cov: &nalgebra::Matrix3<f64>) -> f64 {
     let (a, b, d) = (cov[(0, 0)], cov[(0, 1)], cov[(1, 1)]);
@@ -183,7 +175,7 @@ impl Engine {
                 (None, Some(i)) if !obs[i].foot_seen() => continue,
                 (Some(_), Some(i)) => {
                     let depth_sigma_m = match kind {
-                        ObjectKind::Machine => machine_depth_sigma_m(&obs[i], &fix.point_m),
+                        ObjectKind::Machine => obs[i].depth_sigma_m(&fix.point_m),
                         _ => 0.0,
                     };
                     (

@@ -201,6 +201,19 @@ impl Observation {
         (0.3 * self.footprint_radius_m).max(0.1)
     }
 
+    /// 1σ of where the object's axis lies behind the near edge its box bottom sees, for its
+    /// ground fix at `at`, metres: a third of the footprint radius (workers, equipment); for a
+    /// machine, between half its width and half its length, so its box's half-width at that
+    /// range (its extent across the view) together with a metre (a 7 m truck seen end-on is
+    /// 3.5 m deep).
+    pub fn depth_sigma_m(&self, at: &Vector3<f64>) -> f64 {
+        if self.footprint_from_width || self.footprint_radius_m < BIG_OBJECT_RADIUS_M {
+            return self.footprint_sigma_m();
+        }
+        let range_m = ViewFrame::at(self, at).range_m;
+        (range_m * self.half_width_rad.tan()).hypot(1.0)
+    }
+
     /// Ground fix of the box bottom, pushed back by the footprint radius (the bottom sees
     /// the near edge).
     pub fn ground_point(&self, p: &AssocParams) -> Option<Vector3<f64>> {
@@ -582,13 +595,8 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
     let mut any = false;
     for o in &feet {
         if let Some(g) = o.ground_point(p) {
-            let i = if o.footprint_from_width {
-                let Some(i) = single_view_cov(o, &g, o.footprint_sigma_m()).try_inverse() else {
-                    continue;
-                };
-                i
-            } else {
-                rank_deficient_ground_information(o, &g)
+            let Some(i) = single_view_cov(o, &g, o.depth_sigma_m(&g)).try_inverse() else {
+                continue;
             };
             info += i;
             b += i * g;
@@ -611,24 +619,6 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
         radius_m: None,
         members: cluster.members.clone(),
     })
-}
-
-/// The information of a worker's or machine's single-view ground fix as fusion has always
-/// made it: the foot ray's rank-2 information "inverted", widened by the footprint guess and
-/// inverted back. The inverse of a rank-2 matrix is numerical noise, so the result is
-/// anything from near-zero to enormous (σ from 0 to 10⁶ m was seen); equipment uses
-/// [`single_view_cov`] instead. Replacing it for workers and machines changes how their
-/// tracks start (calm's machine-seconds went from 0.9 % to 0.5 %, realistic's from 38 % to
-/// 81–101 % in runs under load): kept until the tracker is re-measured with it.
-fn rank_deficient_ground_information(o: &Observation, g: &Vector3<f64>) -> Matrix3<f64> {
-    let range = (g - o.foot.origin_m).norm();
-    let mut i = super::geom::ray_information(&o.foot, range, o.sigma_rad);
-    let fp = o.footprint_sigma_m();
-    i = (i.try_inverse().unwrap_or(Matrix3::identity()) + Matrix3::identity() * fp * fp)
-        .try_inverse()
-        .unwrap_or(Matrix3::identity());
-    i[(2, 2)] += 1.0 / (0.05 * 0.05);
-    i
 }
 
 /// Horizontal half-extent of an upright object on the vertical axis through `axis_point`:
