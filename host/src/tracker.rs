@@ -582,6 +582,42 @@ mod tests {
         assert!(tr.tracks.is_empty());
     }
 
+    #[test]
+    fn a_sharp_fix_beyond_the_gate_of_a_sudden_move_keeps_its_track() {
+        // A worker standing still for 3 s, then 1 m away a quarter second later (turned and
+        // stepped; or its views were missed through a turn): far outside the
+        // constant-velocity gate, inside the manoeuvre prior's and the physical reach. It
+        // is this track moving, not a new worker; a single view's loose range is not.
+        let sharp = |x: f64, t: u64| Measurement {
+            cov_m2: Matrix3::identity() * 0.05f64.powi(2),
+            ..meas(x, 0.0, t)
+        };
+        let mut tr = Tracker::new(TrackerParams::default());
+        for k in 0..12u64 {
+            tr.update(k * 250_000, &[sharp(0.0, k * 250_000)]);
+        }
+        let t = 12 * 250_000;
+        let out = tr.update(t, &[sharp(1.0, t)]);
+        assert_eq!(out.track_of_measurement, vec![1]);
+        assert_eq!(tr.tracks.len(), 1, "a second track was born");
+        assert!(
+            tr.tracks[0].position().x > 0.5,
+            "{}",
+            tr.tracks[0].position()
+        );
+        // The same move seen by one view only (1 m along its ray) does not pull the track.
+        let mut tr = Tracker::new(TrackerParams::default());
+        for k in 0..12u64 {
+            tr.update(k * 250_000, &[sharp(0.0, k * 250_000)]);
+        }
+        let loose = Measurement {
+            cov_m2: Matrix3::from_diagonal(&Vector3::new(0.6f64.powi(2), 0.02, 0.0025)),
+            ..meas(3.5, 0.0, t)
+        };
+        let out = tr.update(t, &[loose]);
+        assert_ne!(out.track_of_measurement, vec![1]);
+    }
+
     /// Two confirmed tracks 1 m apart, at rest, after 10 updates at 4 Hz.
     fn two_tracks() -> Tracker {
         let mut tr = Tracker::new(TrackerParams::default());

@@ -89,8 +89,21 @@ fn faults_lose_no_report_and_are_all_seen() {
         unrecovered.is_empty(),
         "the host never caught up after these faults: {unrecovered:?}"
     );
-    common::print_bar_misses(&r, true);
+    common::assert_scenario_guards(&r, &GUARDS);
 }
+
+// Regression guards: what the host reached on this scenario (2026-12-18, 2-core VM, load 2-4,
+// `hil-sim run`: RMSE 0.20-0.25 m, recall 0.87-0.93, precision 0.94-0.97, heat 0.022 m) with a
+// margin for run-to-run spread under CI load; the bars are in the ignored test. The 2 s the
+// host is down (`host_restart`) are scored as misses of every worker, 5.8 % of the samples.
+const GUARDS: common::Guards = common::Guards {
+    worker_rmse_m: 0.35,
+    recall: 0.80,
+    precision: 0.85,
+    heat_m: Some(0.04),
+    // Reports resent after the outages share fewer detections per byte: 21 B reached.
+    bytes_per_detection: 25.0,
+};
 
 #[test]
 #[ignore = "not met yet: see the closing note of issue 11 and the figures printed by the CI test"]

@@ -26,12 +26,12 @@ fn realistic_site_meets_the_accuracy_bars() {
 
 // Regression guards: what the host reached on this scenario (2026-12-17, 2-core VM, load
 // 1.5-4, `hil-sim run`), with a margin for run-to-run spread; the bars are in the ignored test.
-// Reached (this VM): RMSE 0.17-0.19 m alone, 0.239 m with two builds beside it; precision
-// 0.88-0.94, heat 0.035 m.
+// Reached (this VM, 2026-12-18, load 2-4): RMSE 0.16-0.18 m, recall 0.98-0.99, precision
+// 0.98-0.99, heat 0.035 m (0.018 m with the survey error off: the masts' 0.05 deg).
 const GUARDS: common::Guards = common::Guards {
-    worker_rmse_m: 0.30,
-    recall: 0.90,
-    precision: 0.85,
+    worker_rmse_m: 0.28,
+    recall: 0.93,
+    precision: 0.92,
     heat_m: Some(0.06),
     // Wire bytes of RGB reports per detection: the frame's fixed cost (header, tag, CRC) is shared
     // by fewer detections now that the detector misses far workers (bar 16 B: missed, 18-19 B).
