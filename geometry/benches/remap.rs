@@ -235,12 +235,21 @@ fn main() {
     );
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("benches/remap_opencv.py");
+    // `.cache/py` first, then any PYTHONPATH of the caller (OpenCV installed elsewhere).
+    let pythonpath = std::env::join_paths(
+        std::iter::once(root.join(".cache/py")).chain(
+            std::env::var_os("PYTHONPATH")
+                .map(|p| std::env::split_paths(&p).collect::<Vec<_>>())
+                .unwrap_or_default(),
+        ),
+    )
+    .unwrap_or_else(|_| root.join(".cache/py").into_os_string());
     let python = |extra: &[&str]| {
         let mut c = Command::new("python3");
         c.arg(&script)
             .arg(&cfg)
             .args(extra)
-            .env("PYTHONPATH", root.join(".cache/py"));
+            .env("PYTHONPATH", &pythonpath);
         c
     };
     // `REMAP_BENCH_ROUNDS=0`: only the instruction counts.
@@ -390,7 +399,7 @@ fn main() {
                 // script, and callgrind would count the shell).
                 let py = python(&["--count", cv_op, &n.to_string()]);
                 c.arg(&interpreter).args(py.get_args());
-                c.env("PYTHONPATH", root.join(".cache/py"));
+                c.env("PYTHONPATH", &pythonpath);
             }
             callgrind_instructions(c)
         };

@@ -7,6 +7,7 @@
 
 use nalgebra::{Point2, Vector2};
 
+use super::area::Kernels;
 use super::ResampleError as UndistortError;
 use crate::camera::{Camera, Intrinsics};
 
@@ -258,21 +259,37 @@ fn run<T: RemapPixel + Send + Sync, const C: usize>(
     if threads == 1 {
         span(map, src, dst, 0);
     } else {
+        // One band of rows per thread; the calling thread takes the last band itself, so
+        // only `threads − 1` threads are started (and nothing else is allocated).
         let rows_per = (map.dst_height as usize).div_ceil(threads);
-        let chunk = rows_per * map.dst_width as usize * C;
+        let band_px = rows_per * map.dst_width as usize;
+        let bands = (map.dst_height as usize).div_ceil(rows_per);
+        let (head, last) = dst.split_at_mut((bands - 1) * band_px * C);
+        let last_first = head.len() / C;
         std::thread::scope(|scope| {
-            for (i, part) in dst.chunks_mut(chunk).enumerate() {
-                let first_pixel = i * rows_per * map.dst_width as usize;
-                scope.spawn(move || span(map, src, part, first_pixel));
+            for (i, part) in head.chunks_mut(band_px * C).enumerate() {
+                scope.spawn(move || span(map, src, part, i * band_px));
             }
+            span(map, src, last, last_first);
         });
     }
     remap_border::<T, C>(map, src, dst);
     Ok(())
 }
 
-/// The RGB8 span function: SSE2 on x86_64, NEON on aarch64 (both baseline), scalar elsewhere.
-fn rgb8_span() -> SpanFn<u8> {
+/// The RGB8 span function for `kernels`: `Auto` is AVX2 where the CPU has it (checked at
+/// run time), else SSE2 on x86_64 and NEON on aarch64 (both baseline), scalar elsewhere;
+/// `Avx2` is AVX2 or, without it, the portable code; `Portable` the scalar blend.
+fn rgb8_span(kernels: Kernels) -> SpanFn<u8> {
+    match kernels {
+        Kernels::Portable => return remap_span::<u8, 3>,
+        Kernels::Avx2 if !Kernels::Avx2.available() => return remap_span::<u8, 3>,
+        _ => {}
+    }
+    #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+    if Kernels::Avx2.available() {
+        return remap_span_rgb8_avx2;
+    }
     #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
     {
         remap_span_rgb8
@@ -391,6 +408,155 @@ fn remap_span_rgb8_sse2(map: &UndistortMap, src: &[u8], dst: &mut [u8], first_pi
     }
 }
 
+/// RGB8 with AVX2, eight destination pixels per iteration, bit-identical to
+/// [`RemapPixel::blend`] for `u8`: the 8-byte rows of each pixel's 2×2 neighbourhood come in
+/// by `vpgatherdq`, the horizontal blend `a·(256−fx) + b·fx` is one `vpmaddwd` per two
+/// pixels, the vertical one a second `vpmaddwd` on the (top, bottom) pairs biased by −2¹⁵
+/// (to fit i16; the bias comes back as a constant), then `(v + 2¹⁵) >> 16`. Groups with a
+/// pixel outside the source, or too near the end of the buffer for an 8-byte read, and the
+/// last `n mod 8` pixels go through the one-pixel SSE2 path.
+#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+fn remap_span_rgb8_avx2(map: &UndistortMap, src: &[u8], dst: &mut [u8], first_pixel: usize) {
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above), the kernel's only requirement; its
+        // memory reads are bounds-checked as its comments say.
+        unsafe { remap_span_rgb8_avx2_kernel(map, src, dst, first_pixel) }
+    } else {
+        remap_span_rgb8(map, src, dst, first_pixel)
+    }
+}
+
+#[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+#[target_feature(enable = "avx2")]
+fn remap_span_rgb8_avx2_kernel(map: &UndistortMap, src: &[u8], dst: &mut [u8], first_pixel: usize) {
+    use std::arch::x86_64::{
+        __m256i, _mm256_add_epi32, _mm256_and_si256, _mm256_castsi256_si128, _mm256_cmpeq_epi32,
+        _mm256_cvtepu16_epi32, _mm256_extracti128_si256, _mm256_i32gather_epi64,
+        _mm256_loadu_si256, _mm256_madd_epi16, _mm256_max_epu32, _mm256_movemask_epi8,
+        _mm256_or_si256, _mm256_packs_epi32, _mm256_packus_epi16, _mm256_permutevar8x32_epi32,
+        _mm256_set1_epi32, _mm256_setr_epi32, _mm256_setr_epi8, _mm256_shuffle_epi8,
+        _mm256_slli_epi32, _mm256_srli_epi32, _mm256_sub_epi32, _mm256_xor_si256, _mm_loadu_si128,
+        _mm_storel_epi64, _mm_storeu_si128,
+    };
+    let stride = map.src_width as usize * 3;
+    let n = dst.len() / 3;
+    let taps = &map.tap_index[first_pixel..first_pixel + n];
+    let fracs = &map.frac[first_pixel..first_pixel + n];
+    // The largest tap index whose two 8-byte reads (at 3·idx and 3·idx + stride) stay inside
+    // `src`; the gathers take i32 offsets, so the buffer must also fit an i32.
+    if src.len() < stride + 8 || src.len() > i32::MAX as usize {
+        remap_span_rgb8(map, src, dst, first_pixel);
+        return;
+    }
+    let max_ok = _mm256_set1_epi32(((src.len() - stride - 8) / 3) as i32);
+    let stride_v = _mm256_set1_epi32(stride as i32);
+    let low_byte = _mm256_set1_epi32(0xff);
+    let one = _mm256_set1_epi32(FRAC_ONE as i32);
+    let bias = _mm256_set1_epi32(0x8000_8000u32 as i32);
+    // 2²³ undoes the −2¹⁵ bias times the weights' sum 2⁸; 2¹⁵ rounds.
+    let round = _mm256_set1_epi32((1 << 23) + (1 << (WEIGHT_BITS - 1)));
+    const Z: i8 = -128;
+    // Per 128-bit lane, [r0 g0 b0 r1 g1 b1 . .] of one pixel (the first or the second qword)
+    // to the u16 pairs (r0 r1) (g0 g1) (b0 b1) (0 0).
+    #[rustfmt::skip]
+    let pairs_first = _mm256_setr_epi8(
+        0, Z, 3, Z, 1, Z, 4, Z, 2, Z, 5, Z, Z, Z, Z, Z,
+        0, Z, 3, Z, 1, Z, 4, Z, 2, Z, 5, Z, Z, Z, Z, Z,
+    );
+    #[rustfmt::skip]
+    let pairs_second = _mm256_setr_epi8(
+        8, Z, 11, Z, 9, Z, 12, Z, 10, Z, 13, Z, Z, Z, Z, Z,
+        8, Z, 11, Z, 9, Z, 12, Z, 10, Z, 13, Z, Z, Z, Z, Z,
+    );
+    // Which pixel's weights each register's lanes need: [p0 | p2], [p1 | p3], [p4 | p6], [p5 | p7].
+    let lanes_of = [
+        _mm256_setr_epi32(0, 0, 0, 0, 2, 2, 2, 2),
+        _mm256_setr_epi32(1, 1, 1, 1, 3, 3, 3, 3),
+        _mm256_setr_epi32(4, 4, 4, 4, 6, 6, 6, 6),
+        _mm256_setr_epi32(5, 5, 5, 5, 7, 7, 7, 7),
+    ];
+    let order = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
+    #[rustfmt::skip]
+    let compact = _mm256_setr_epi8(
+        0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, Z, Z, Z, Z,
+        0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, Z, Z, Z, Z,
+    );
+    let join = _mm256_setr_epi32(0, 1, 2, 4, 5, 6, 3, 7);
+    let base = src.as_ptr().cast::<i64>();
+    let groups = n / 8;
+    for g in 0..groups {
+        let p = g * 8;
+        let (Some(idx8), Some(frac8)) = (taps.get(p..p + 8), fracs.get(p..p + 8)) else {
+            break;
+        };
+        // SAFETY: `idx8` is 8 u32 (32 bytes), `frac8` 8 u16 (16 bytes); unaligned loads.
+        let (idx, f) = unsafe {
+            (
+                _mm256_loadu_si256(idx8.as_ptr().cast::<__m256i>()),
+                _mm256_cvtepu16_epi32(_mm_loadu_si128(frac8.as_ptr().cast())),
+            )
+        };
+        let out = &mut dst[3 * p..3 * p + 24];
+        // Unsigned idx ≤ max_ok for all 8 (OUTSIDE = u32::MAX fails it).
+        let ok = _mm256_cmpeq_epi32(_mm256_max_epu32(idx, max_ok), max_ok);
+        if _mm256_movemask_epi8(ok) != -1 {
+            remap_span_rgb8(map, src, out, first_pixel + p);
+            continue;
+        }
+        let top_at = _mm256_add_epi32(_mm256_add_epi32(idx, idx), idx);
+        let bottom_at = _mm256_add_epi32(top_at, stride_v);
+        // (fx << 16) | (256 − fx): the (left, right) weights of one vpmaddwd pair.
+        let fx = _mm256_and_si256(f, low_byte);
+        let fy = _mm256_srli_epi32::<8>(f);
+        let wx = _mm256_add_epi32(_mm256_slli_epi32::<16>(fx), _mm256_sub_epi32(one, fx));
+        let wy = _mm256_add_epi32(_mm256_slli_epi32::<16>(fy), _mm256_sub_epi32(one, fy));
+        // SAFETY: every offset is 3·idx or 3·idx + stride with idx ≤ max_ok, so each 8-byte
+        // read ends at or before src.len() (checked above), and offsets fit an i32.
+        let rows = unsafe {
+            [
+                _mm256_i32gather_epi64::<1>(base, _mm256_castsi256_si128(top_at)),
+                _mm256_i32gather_epi64::<1>(base, _mm256_extracti128_si256::<1>(top_at)),
+                _mm256_i32gather_epi64::<1>(base, _mm256_castsi256_si128(bottom_at)),
+                _mm256_i32gather_epi64::<1>(base, _mm256_extracti128_si256::<1>(bottom_at)),
+            ]
+        };
+        let [top_lo, top_hi, bottom_lo, bottom_hi] = rows;
+        let blend = |top: __m256i, bottom: __m256i, pick: __m256i, lanes: __m256i| {
+            let wx = _mm256_permutevar8x32_epi32(wx, lanes);
+            let wy = _mm256_permutevar8x32_epi32(wy, lanes);
+            let h_top = _mm256_madd_epi16(_mm256_shuffle_epi8(top, pick), wx);
+            let h_bottom = _mm256_madd_epi16(_mm256_shuffle_epi8(bottom, pick), wx);
+            // (top − 2¹⁵, bottom − 2¹⁵) as an i16 pair (both are below 2¹⁶).
+            let pair = _mm256_xor_si256(
+                _mm256_or_si256(h_top, _mm256_slli_epi32::<16>(h_bottom)),
+                bias,
+            );
+            _mm256_srli_epi32::<{ WEIGHT_BITS as i32 }>(_mm256_add_epi32(
+                _mm256_madd_epi16(pair, wy),
+                round,
+            ))
+        };
+        let p02 = blend(top_lo, bottom_lo, pairs_first, lanes_of[0]);
+        let p13 = blend(top_lo, bottom_lo, pairs_second, lanes_of[1]);
+        let p46 = blend(top_hi, bottom_hi, pairs_first, lanes_of[2]);
+        let p57 = blend(top_hi, bottom_hi, pairs_second, lanes_of[3]);
+        // [p0 p1 p4 p5 | p2 p3 p6 p7] as RGB0 bytes → p0..p7 → 24 packed bytes.
+        let bytes = _mm256_packus_epi16(_mm256_packs_epi32(p02, p13), _mm256_packs_epi32(p46, p57));
+        let bytes = _mm256_permutevar8x32_epi32(bytes, order);
+        let bytes = _mm256_permutevar8x32_epi32(_mm256_shuffle_epi8(bytes, compact), join);
+        // SAFETY: `out` is exactly 24 bytes: 16 then 8 at offset 16.
+        unsafe {
+            _mm_storeu_si128(out.as_mut_ptr().cast(), _mm256_castsi256_si128(bytes));
+            _mm_storel_epi64(
+                out.as_mut_ptr().add(16).cast(),
+                _mm256_extracti128_si256::<1>(bytes),
+            );
+        }
+    }
+    let done = groups * 8;
+    remap_span_rgb8(map, src, &mut dst[3 * done..], first_pixel + done);
+}
+
 /// RGB8 fast path with NEON (baseline on aarch64, so no run-time detection): the three
 /// channels of one pixel in the lanes of one vector, the same integer arithmetic as
 /// [`RemapPixel::blend`] for `u8` (`top = a·(256−fx) + b·fx`, then
@@ -488,7 +654,7 @@ fn remap_border<T: RemapPixel, const C: usize>(map: &UndistortMap, src: &[T], ds
 
 /// [`remap`] of interleaved RGB8.
 pub fn remap_rgb8(map: &UndistortMap, src: &[u8], dst: &mut [u8]) -> Result<(), UndistortError> {
-    run::<u8, 3>(map, src, dst, 1, rgb8_span())
+    run::<u8, 3>(map, src, dst, 1, rgb8_span(Kernels::Auto))
 }
 
 /// [`remap_threads`] of interleaved RGB8.
@@ -498,7 +664,19 @@ pub fn remap_rgb8_threads(
     dst: &mut [u8],
     threads: usize,
 ) -> Result<(), UndistortError> {
-    run::<u8, 3>(map, src, dst, threads, rgb8_span())
+    run::<u8, 3>(map, src, dst, threads, rgb8_span(Kernels::Auto))
+}
+
+/// [`remap_rgb8_threads`] with the kernels chosen (tests pin each SIMD path to
+/// [`Kernels::Portable`]; all give the same bytes).
+pub fn remap_rgb8_with(
+    kernels: Kernels,
+    map: &UndistortMap,
+    src: &[u8],
+    dst: &mut [u8],
+    threads: usize,
+) -> Result<(), UndistortError> {
+    run::<u8, 3>(map, src, dst, threads, rgb8_span(kernels))
 }
 
 /// [`remap`] of Gray8.
@@ -518,4 +696,101 @@ pub fn remap_gray16(
 /// [`remap`] of a single-channel f32 image (temperatures in °C).
 pub fn remap_f32(map: &UndistortMap, src: &[f32], dst: &mut [f32]) -> Result<(), UndistortError> {
     remap::<f32, 1>(map, src, dst)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Every RGB8 span function this target has, with its name.
+    fn rgb8_kernels() -> Vec<(&'static str, SpanFn<u8>)> {
+        let mut all: Vec<(&'static str, SpanFn<u8>)> = vec![("portable", remap_span::<u8, 3>)];
+        #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
+        {
+            all.push(("sse2", remap_span_rgb8));
+            // Without AVX2 the wrapper runs SSE2: the test then says so instead of passing
+            // on a kernel it did not run.
+            assert!(
+                Kernels::Avx2.available(),
+                "this x86_64 CPU lacks AVX2: the AVX2 remap kernel cannot be tested here"
+            );
+            all.push(("avx2", remap_span_rgb8_avx2));
+        }
+        #[cfg(target_arch = "aarch64")]
+        all.push(("neon", remap_span_rgb8_neon));
+        all
+    }
+
+    fn warp_and_image(
+        (sw, sh, dw, dh): (u32, u32, u32, u32),
+        [a, b, c, d, tx, ty]: [f64; 6],
+        seed: u32,
+    ) -> (UndistortMap, Vec<u8>) {
+        let map = UndistortMap::from_fn(sw, sh, (dw, dh), |u, v| {
+            Point2::new(a * u + b * v + tx, c * u + d * v + ty)
+        })
+        .unwrap();
+        let src: Vec<u8> = (0..sw * sh * 3)
+            .map(|i| ((i ^ seed).wrapping_mul(2_654_435_761) >> 11) as u8)
+            .collect();
+        (map, src)
+    }
+
+    #[test]
+    fn every_rgb8_kernel_matches_the_portable_blend_on_extremes() {
+        // All-255 and a 0/255 checkerboard: the largest sums the exact arithmetic must hold.
+        let (sw, sh) = (67u32, 41u32);
+        let map = UndistortMap::from_fn(sw, sh, (61, 37), |u, v| {
+            Point2::new(u * 1.07 + 0.3, v * 1.05 + 0.6)
+        })
+        .unwrap();
+        for src in [
+            vec![255u8; (sw * sh * 3) as usize],
+            (0..sw * sh * 3)
+                .map(|i| {
+                    if (i / 3 + i / 3 / sw) % 2 == 0 {
+                        255
+                    } else {
+                        0
+                    }
+                })
+                .collect(),
+        ] {
+            let n = 61 * 37 * 3;
+            let mut want = vec![7u8; n];
+            run::<u8, 3>(&map, &src, &mut want, 1, remap_span::<u8, 3>).unwrap();
+            for (name, span) in rgb8_kernels() {
+                let mut got = vec![9u8; n];
+                run::<u8, 3>(&map, &src, &mut got, 1, span).unwrap();
+                assert!(got == want, "{name} differs from the portable blend");
+            }
+        }
+    }
+
+    proptest! {
+        /// Each RGB8 kernel (SSE2 and AVX2 on x86_64, NEON on aarch64), at 1 to 4 threads,
+        /// against the portable blend on random warps: scaled, sheared, shifted partly
+        /// outside the source (groups of 8 with outside pixels go one by one), widths not a
+        /// multiple of 8, taps next to the end of the buffer.
+        #[test]
+        fn every_rgb8_kernel_is_bit_identical_on_random_warps(
+            sw in 2u32..90, sh in 2u32..40, dw in 1u32..90, dh in 1u32..30,
+            a in 0.3f64..2.5, b in -0.5f64..0.5, c in -0.5f64..0.5, d in 0.3f64..2.5,
+            tx in -8.0f64..8.0, ty in -8.0f64..8.0, seed in any::<u32>(), threads in 1usize..5,
+        ) {
+            let (map, src) = warp_and_image((sw, sh, dw, dh), [a, b, c, d, tx, ty], seed);
+            let n = (dw * dh * 3) as usize;
+            let mut want = vec![1u8; n];
+            run::<u8, 3>(&map, &src, &mut want, 1, remap_span::<u8, 3>).unwrap();
+            for (name, span) in rgb8_kernels() {
+                let mut got = vec![2u8; n];
+                run::<u8, 3>(&map, &src, &mut got, threads, span).unwrap();
+                prop_assert!(got == want, "{} at {} threads differs", name, threads);
+            }
+            let mut auto = vec![3u8; n];
+            remap_rgb8_with(Kernels::Auto, &map, &src, &mut auto, threads).unwrap();
+            prop_assert!(auto == want, "dispatched kernel differs");
+        }
+    }
 }
