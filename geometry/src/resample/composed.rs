@@ -25,6 +25,7 @@
 
 use nalgebra::Point2;
 
+use super::area::Kernels;
 use super::reduce::{box_reduce_rgb8, reduced_size, ReduceScratch, MAX_FACTOR};
 use super::remap::{remap_rgb8, UndistortMap};
 use super::{ResampleError, RgbRef};
@@ -453,8 +454,19 @@ impl AreaMap {
     }
 
     /// Resamples `frame` into `dst` (`out_size` RGB8, interleaved): per output pixel the
-    /// rounded weighted sum of its block, per channel.
+    /// rounded weighted sum of its block, per channel (AVX2 where the CPU has it).
     pub fn apply(&self, frame: &mut RawFrame<'_>, dst: &mut [u8]) -> Result<(), ResampleError> {
+        self.apply_with(Kernels::Auto, frame, dst)
+    }
+
+    /// [`AreaMap::apply`] with the kernels chosen (all give the same bytes: the sums are
+    /// exact in i32 whatever their order).
+    pub fn apply_with(
+        &self,
+        kernels: Kernels,
+        frame: &mut RawFrame<'_>,
+        dst: &mut [u8],
+    ) -> Result<(), ResampleError> {
         let raw = frame.raw();
         let expected = self.out_size.0 as usize * self.out_size.1 as usize * 3;
         if (raw.width, raw.height) != self.raw_size || dst.len() != expected {
@@ -495,6 +507,14 @@ impl AreaMap {
                 channels: 3,
             });
         }
+        #[cfg(target_arch = "x86_64")]
+        if kernels != Kernels::Portable && Kernels::Avx2.available() && self.kx >= 2 {
+            // SAFETY: the CPU has AVX2 (checked on this line); the kernel bounds-checks
+            // every block it reads with SIMD and sends the others to the scalar sum.
+            unsafe { self.apply_avx2(src.pixels, stride, dst) };
+            return Ok(());
+        }
+        let _ = kernels;
         match self.kx {
             3 => self.apply_block::<3>(src.pixels, stride, dst),
             4 => self.apply_block::<4>(src.pixels, stride, dst),
@@ -532,6 +552,132 @@ impl AreaMap {
             for (o, a) in o.iter_mut().zip(acc) {
                 *o = (a >> AREA_WEIGHT_BITS).clamp(0, 255) as u8;
             }
+        }
+    }
+
+    /// One output pixel's weighted sums (the reference the kernels match).
+    fn pixel_scalar(&self, src: &[u8], stride: usize, at: usize, w: &[i16], out: &mut [u8]) {
+        let mut acc = [1i32 << (AREA_WEIGHT_BITS - 1); 3];
+        for (r, wr) in w.chunks_exact(self.kx).enumerate() {
+            let row = &src[at + r * stride..at + r * stride + self.kx * 3];
+            for (p, &wk) in row.chunks_exact(3).zip(wr) {
+                let wk = i32::from(wk);
+                acc[0] += i32::from(p[0]) * wk;
+                acc[1] += i32::from(p[1]) * wk;
+                acc[2] += i32::from(p[2]) * wk;
+            }
+        }
+        for (o, a) in out.iter_mut().zip(acc) {
+            *o = (a >> AREA_WEIGHT_BITS).clamp(0, 255) as u8;
+        }
+    }
+
+    /// The weighted sums in AVX2: per block row, four taps per `vpmaddwd` (two pixels of
+    /// u16 (left, right) pairs per 128-bit lane against their i16 weights), then a pair,
+    /// then the odd tap as a pair with a zero weight on its left neighbour.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn apply_avx2(&self, src: &[u8], stride: usize, dst: &mut [u8]) {
+        use std::arch::x86_64::{
+            _mm256_add_epi32, _mm256_broadcastsi128_si256, _mm256_castsi128_si256,
+            _mm256_castsi256_si128, _mm256_extracti128_si256, _mm256_madd_epi16,
+            _mm256_permutevar8x32_epi32, _mm256_setr_epi32, _mm256_setr_epi8, _mm256_setzero_si256,
+            _mm256_shuffle_epi8, _mm_add_epi32, _mm_cvtsi128_si32, _mm_loadl_epi64,
+            _mm_loadu_si128, _mm_madd_epi16, _mm_packs_epi32, _mm_packus_epi16, _mm_set1_epi32,
+            _mm_setr_epi8, _mm_setzero_si128, _mm_shuffle_epi8, _mm_srai_epi32,
+        };
+        let (kx, ky) = (self.kx, self.ky);
+        let quads = kx / 4;
+        let pair = kx % 4 >= 2;
+        let odd = kx % 2 == 1;
+        // Bytes read past a block row's start: a quad reads 16 from pixel 4q, a pair 8 from
+        // pixel 4·quads, the odd tap 8 from pixel kx − 2.
+        let mut reach = 3 * kx;
+        if quads > 0 {
+            reach = reach.max(12 * (quads - 1) + 16);
+        }
+        if pair {
+            reach = reach.max(12 * quads + 8);
+        }
+        if odd {
+            reach = reach.max(3 * (kx - 2) + 8);
+        }
+        let block_end = (ky - 1) * stride + reach;
+        const Z: i8 = -128;
+        #[rustfmt::skip]
+        let quad_pick = _mm256_setr_epi8(
+            0, Z, 3, Z, 1, Z, 4, Z, 2, Z, 5, Z, Z, Z, Z, Z,
+            6, Z, 9, Z, 7, Z, 10, Z, 8, Z, 11, Z, Z, Z, Z, Z,
+        );
+        let pair_pick = _mm_setr_epi8(0, Z, 3, Z, 1, Z, 4, Z, 2, Z, 5, Z, Z, Z, Z, Z);
+        let quad_weights = _mm256_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1);
+        let round = _mm_set1_epi32(1 << (AREA_WEIGHT_BITS - 1));
+        let weight_pair =
+            |a: i16, b: i16| _mm_set1_epi32(i32::from(a as u16) | (i32::from(b) << 16));
+        for ((out, &base), w) in dst
+            .chunks_exact_mut(3)
+            .zip(&self.base)
+            .zip(self.weights.chunks_exact(kx * ky))
+        {
+            let at = base as usize * 3;
+            if at + block_end > src.len() {
+                self.pixel_scalar(src, stride, at, w, out);
+                continue;
+            }
+            let mut acc = _mm256_setzero_si256();
+            let mut acc2 = _mm_setzero_si128();
+            for (r, wr) in w.chunks_exact(kx).enumerate() {
+                let row = at + r * stride;
+                for q in 0..quads {
+                    // SAFETY: row + 12q + 16 ≤ at + block_end ≤ src.len() (checked above);
+                    // wr holds kx ≥ 4q + 4 weights, 8 bytes read from 4q.
+                    let (px, wq) = unsafe {
+                        (
+                            _mm256_broadcastsi128_si256(_mm_loadu_si128(
+                                src.as_ptr().add(row + 12 * q).cast(),
+                            )),
+                            _mm_loadl_epi64(wr.as_ptr().add(4 * q).cast()),
+                        )
+                    };
+                    let wq = _mm256_permutevar8x32_epi32(_mm256_castsi128_si256(wq), quad_weights);
+                    acc = _mm256_add_epi32(
+                        acc,
+                        _mm256_madd_epi16(_mm256_shuffle_epi8(px, quad_pick), wq),
+                    );
+                }
+                if pair {
+                    let k = 4 * quads;
+                    // SAFETY: row + 3k + 8 ≤ at + block_end ≤ src.len().
+                    let px = unsafe { _mm_loadl_epi64(src.as_ptr().add(row + 3 * k).cast()) };
+                    acc2 = _mm_add_epi32(
+                        acc2,
+                        _mm_madd_epi16(
+                            _mm_shuffle_epi8(px, pair_pick),
+                            weight_pair(wr[k], wr[k + 1]),
+                        ),
+                    );
+                }
+                if odd {
+                    let k = kx - 2;
+                    // SAFETY: row + 3k + 8 ≤ at + block_end ≤ src.len().
+                    let px = unsafe { _mm_loadl_epi64(src.as_ptr().add(row + 3 * k).cast()) };
+                    acc2 = _mm_add_epi32(
+                        acc2,
+                        _mm_madd_epi16(_mm_shuffle_epi8(px, pair_pick), weight_pair(0, wr[k + 1])),
+                    );
+                }
+            }
+            let sum = _mm_add_epi32(
+                _mm_add_epi32(
+                    _mm256_castsi256_si128(acc),
+                    _mm256_extracti128_si256::<1>(acc),
+                ),
+                _mm_add_epi32(acc2, round),
+            );
+            let v = _mm_srai_epi32::<{ AREA_WEIGHT_BITS as i32 }>(sum);
+            let zero = _mm_setzero_si128();
+            let px = _mm_cvtsi128_si32(_mm_packus_epi16(_mm_packs_epi32(v, zero), zero)) as u32;
+            out.copy_from_slice(&px.to_le_bytes()[..3]);
         }
     }
 
@@ -739,5 +885,37 @@ mod tests {
         let mut out = vec![0u8; 20 * 12 * 3];
         map.apply(&mut frame, &mut out).unwrap();
         assert!(out.iter().all(|&v| v == 123));
+    }
+
+    proptest::proptest! {
+        /// The AVX2 tap-set kernel against the portable sums on random warps and sizes:
+        /// block widths from 2 to ~20 (quads, a pair, an odd tap), blocks at the buffer's
+        /// end (the scalar fallback), box factors 1 to 3.
+        #[test]
+        fn area_map_kernels_are_bit_identical(
+            rw in 8u32..70, rh in 6u32..40, ow in 1u32..30, oh in 1u32..20,
+            shear in -0.3f64..0.3, bend in -0.004f64..0.004, factor in 1u32..4, seed in 0u32..1000,
+        ) {
+            assert!(
+                Kernels::Avx2.available() || !cfg!(target_arch = "x86_64"),
+                "this x86_64 CPU lacks AVX2: the AVX2 tap-set kernel cannot be tested here"
+            );
+            let (cx, cy) = (f64::from(rw) / 2.0, f64::from(rh) / 2.0);
+            let map = AreaMap::new((rw, rh), (rw, rh), (ow, oh), factor, |x, y| {
+                let r2 = (x - cx).powi(2) + (y - cy).powi(2);
+                Point2::new(cx + (x - cx + shear * (y - cy)) * (1.0 + bend * r2), cy + (y - cy) * (1.0 + bend * r2))
+            })
+            .unwrap();
+            let src: Vec<u8> = (0..rw * rh * 3)
+                .map(|i| ((i ^ seed).wrapping_mul(2_654_435_761) >> 13) as u8)
+                .collect();
+            let mut cache = Reductions::default();
+            let n = (ow * oh * 3) as usize;
+            let (mut fast, mut portable) = (vec![1u8; n], vec![2u8; n]);
+            let mut frame = RawFrame::new(RgbRef::new(&src, rw, rh).unwrap(), &mut cache);
+            map.apply_with(Kernels::Auto, &mut frame, &mut fast).unwrap();
+            map.apply_with(Kernels::Portable, &mut frame, &mut portable).unwrap();
+            proptest::prop_assert!(fast == portable, "block {:?}", map.block());
+        }
     }
 }
