@@ -19,8 +19,10 @@
 //! through a k1 = −0.29 lens; YOLOX-Nano through ONNX Runtime): with [`ComposedMap`] for
 //! the detector (box 4 + bilinear) scores moved by up to 0.033 and low-score detections
 //! came and went, failing the ±0.01 parity; [`AreaMap`] gives worst IoU 0.9987 and worst
-//! score difference 0.0016 against the two-step path over 36 detections. It is exact but not
-//! fast (no SIMD kernel yet): geometry/BENCHMARKS.md has the cost. The masks'
+//! score difference 0.0016 against the two-step path over 36 detections. Each pixel keeps only
+//! the rectangle of its non-zero weights (widened to whole quads of taps), summed four
+//! taps per `vpmaddwd` in AVX2, the same bytes as the scalar sum; geometry/BENCHMARKS.md
+//! has the cost. The masks'
 //! fractions are means over the image, and the bilinear map keeps them within 0.5 pp.
 
 use nalgebra::Point2;
@@ -309,10 +311,28 @@ pub struct AreaMap {
     reduced_size: (u32, u32),
     kx: usize,
     ky: usize,
-    /// Per output pixel: index of the block's top-left pixel in the reduced frame.
-    base: Vec<u32>,
-    /// Per output pixel: `kx * ky` weights, row by row, summing to `1 << AREA_WEIGHT_BITS`.
+    /// Per output pixel: its trimmed block (see [`TapBlock`]).
+    blocks: Vec<TapBlock>,
+    /// All pixels' weights, each pixel's `rows × 4·quads` row by row.
     weights: Vec<i16>,
+    /// One past the last byte of the reduced frame any non-zero weight reads.
+    reads_to: usize,
+}
+
+/// One output pixel's taps: the smallest rectangle of the reduced frame holding its
+/// non-zero weights, widened to a multiple of four taps (zero weights) for the AVX2 quads.
+/// Dropping zero weights leaves every sum as it was; the blocks cover on average ≈ 0.6 of
+/// the largest one at 1080p (the footprint shrinks towards the image centre).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct TapBlock {
+    /// Reduced-frame pixel index of the rectangle's top-left tap.
+    start: u32,
+    /// Index of its first weight in [`AreaMap::weights`].
+    weights_at: u32,
+    /// Rows of taps.
+    rows: u16,
+    /// Taps per row / 4.
+    quads: u16,
 }
 
 impl AreaMap {
@@ -389,10 +409,13 @@ impl AreaMap {
         }
         kx = kx.min(rw as usize);
         ky = ky.min(rh as usize);
-        // Pass 2: the weights, splatted into each pixel's block, then quantised.
-        let mut base = Vec::with_capacity(ow * oh);
-        let mut weights = vec![0i16; ow * oh * kx * ky];
+        // Pass 2: the weights, splatted into each pixel's block, quantised, then trimmed to
+        // the non-zero rectangle (widened to whole quads).
+        let mut blocks = Vec::with_capacity(ow * oh);
+        let mut weights = Vec::new();
         let mut block = vec![0f64; kx * ky];
+        let mut quantised = vec![0i16; kx * ky];
+        let mut reads_to = 0usize;
         for v in 0..oh {
             for u in 0..ow {
                 let (lx, ly, _, _) = bounds(u, v);
@@ -421,9 +444,48 @@ impl AreaMap {
                         }
                     }
                 }
-                let out = &mut weights[(v * ow + u) * kx * ky..(v * ow + u + 1) * kx * ky];
-                quantise_weights(&block, out);
-                base.push((by * rw as usize + bx) as u32);
+                quantise_weights(&block, &mut quantised);
+                // The non-zero rectangle, in block coordinates.
+                let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (kx, 0, ky, 0);
+                for (i, _) in quantised.iter().enumerate().filter(|(_, &w)| w != 0) {
+                    x_lo = x_lo.min(i % kx);
+                    x_hi = x_hi.max(i % kx + 1);
+                    y_lo = y_lo.min(i / kx);
+                    y_hi = y_hi.max(i / kx + 1);
+                }
+                if x_lo >= x_hi {
+                    (x_lo, x_hi, y_lo, y_hi) = (0, 1, 0, 1);
+                }
+                let quads = (x_hi - x_lo).div_ceil(4);
+                let width = 4 * quads;
+                // Frame column of the widened rectangle: to the right of the non-zero taps,
+                // or ending at the frame's right edge when that is nearer.
+                let col = (bx + x_lo).min((rw as usize).saturating_sub(width));
+                let rows = y_hi - y_lo;
+                let row0 = by + y_lo;
+                let too_big = || ResampleError::ImageSize {
+                    width: out_size.0,
+                    height: out_size.1,
+                };
+                blocks.push(TapBlock {
+                    start: (row0 * rw as usize + col) as u32,
+                    weights_at: u32::try_from(weights.len()).map_err(|_| too_big())?,
+                    rows: u16::try_from(rows).map_err(|_| too_big())?,
+                    quads: u16::try_from(quads).map_err(|_| too_big())?,
+                });
+                for y in y_lo..y_hi {
+                    for c in col..col + width {
+                        let w = if (bx..bx + kx).contains(&c) {
+                            quantised[y * kx + (c - bx)]
+                        } else {
+                            0
+                        };
+                        if w != 0 {
+                            reads_to = reads_to.max(((by + y) * rw as usize + c) * 3 + 3);
+                        }
+                        weights.push(w);
+                    }
+                }
             }
         }
         Ok(Self {
@@ -433,8 +495,9 @@ impl AreaMap {
             reduced_size: (rw, rh),
             kx,
             ky,
-            base,
+            blocks,
             weights,
+            reads_to,
         })
     }
 
@@ -493,79 +556,50 @@ impl AreaMap {
         }
         let src = frame.reduced(self.factor)?;
         let stride = self.reduced_size.0 as usize * 3;
-        // Every block lies inside the reduced frame (the builder clamps it there).
-        let last = self.base.iter().copied().max().unwrap_or(0) as usize * 3
-            + (self.ky - 1) * stride
-            + self.kx * 3;
-        if last > src.pixels.len() {
+        // Every non-zero weight reads inside the reduced frame (the builder keeps it there).
+        if self.reads_to > src.pixels.len() {
             return Err(ResampleError::BufferSize {
                 which: "source",
                 actual: src.pixels.len(),
-                expected: last,
+                expected: self.reads_to,
                 width: self.reduced_size.0,
                 height: self.reduced_size.1,
                 channels: 3,
             });
         }
         #[cfg(target_arch = "x86_64")]
-        if kernels != Kernels::Portable && Kernels::Avx2.available() && self.kx >= 2 {
+        if kernels != Kernels::Portable && Kernels::Avx2.available() {
             // SAFETY: the CPU has AVX2 (checked on this line); the kernel bounds-checks
             // every block it reads with SIMD and sends the others to the scalar sum.
             unsafe { self.apply_avx2(src.pixels, stride, dst) };
             return Ok(());
         }
         let _ = kernels;
-        match self.kx {
-            3 => self.apply_block::<3>(src.pixels, stride, dst),
-            4 => self.apply_block::<4>(src.pixels, stride, dst),
-            5 => self.apply_block::<5>(src.pixels, stride, dst),
-            6 => self.apply_block::<6>(src.pixels, stride, dst),
-            7 => self.apply_block::<7>(src.pixels, stride, dst),
-            8 => self.apply_block::<8>(src.pixels, stride, dst),
-            _ => self.apply_any(src.pixels, stride, dst),
+        for (out, b) in dst.chunks_exact_mut(3).zip(&self.blocks) {
+            self.pixel_scalar(src.pixels, stride, b, out);
         }
         Ok(())
     }
 }
 
 impl AreaMap {
-    /// The weighted sums with the block width known at compile time (unrolled rows).
-    fn apply_block<const KX: usize>(&self, src: &[u8], stride: usize, dst: &mut [u8]) {
-        let round = 1i32 << (AREA_WEIGHT_BITS - 1);
-        for ((o, &base), w) in dst
-            .chunks_exact_mut(3)
-            .zip(&self.base)
-            .zip(self.weights.chunks_exact(KX * self.ky))
-        {
-            let mut acc = [round; 3];
-            let at = base as usize * 3;
-            for (r, wr) in w.chunks_exact(KX).enumerate() {
-                let start = at + r * stride;
-                let row = &src[start..start + KX * 3];
-                for k in 0..KX {
-                    let wk = i32::from(wr[k]);
-                    acc[0] += i32::from(row[3 * k]) * wk;
-                    acc[1] += i32::from(row[3 * k + 1]) * wk;
-                    acc[2] += i32::from(row[3 * k + 2]) * wk;
-                }
-            }
-            for (o, a) in o.iter_mut().zip(acc) {
-                *o = (a >> AREA_WEIGHT_BITS).clamp(0, 255) as u8;
-            }
-        }
-    }
-
-    /// One output pixel's weighted sums (the reference the kernels match).
-    fn pixel_scalar(&self, src: &[u8], stride: usize, at: usize, w: &[i16], out: &mut [u8]) {
+    /// One output pixel's weighted sums, taps with weight 0 skipped (so the widening of a
+    /// block never reads outside the frame): the reference the kernels match.
+    #[inline]
+    fn pixel_scalar(&self, src: &[u8], stride: usize, b: &TapBlock, out: &mut [u8]) {
+        let width = 4 * usize::from(b.quads);
+        let n = usize::from(b.rows) * width;
+        let at = b.weights_at as usize;
         let mut acc = [1i32 << (AREA_WEIGHT_BITS - 1); 3];
-        for (r, wr) in w.chunks_exact(self.kx).enumerate() {
-            let row = &src[at + r * stride..at + r * stride + self.kx * 3];
-            for (p, &wk) in row.chunks_exact(3).zip(wr) {
-                let wk = i32::from(wk);
-                acc[0] += i32::from(p[0]) * wk;
-                acc[1] += i32::from(p[1]) * wk;
-                acc[2] += i32::from(p[2]) * wk;
+        for (i, &w) in self.weights[at..at + n].iter().enumerate() {
+            if w == 0 {
+                continue;
             }
+            let p = b.start as usize * 3 + (i / width) * stride + (i % width) * 3;
+            let w = i32::from(w);
+            acc[0] += i32::from(src[p]) * w;
+            acc[1] += i32::from(src[p + 1]) * w;
+            acc[2] += i32::from(src[p + 2]) * w;
         }
         for (o, a) in out.iter_mut().zip(acc) {
             *o = (a >> AREA_WEIGHT_BITS).clamp(0, 255) as u8;
@@ -573,8 +607,7 @@ impl AreaMap {
     }
 
     /// The weighted sums in AVX2: per block row, four taps per `vpmaddwd` (two pixels of
-    /// u16 (left, right) pairs per 128-bit lane against their i16 weights), then a pair,
-    /// then the odd tap as a pair with a zero weight on its left neighbour.
+    /// u16 (left, right) pairs per 128-bit lane against their i16 weights).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn apply_avx2(&self, src: &[u8], stride: usize, dst: &mut [u8]) {
@@ -583,54 +616,36 @@ impl AreaMap {
             _mm256_castsi256_si128, _mm256_extracti128_si256, _mm256_madd_epi16,
             _mm256_permutevar8x32_epi32, _mm256_setr_epi32, _mm256_setr_epi8, _mm256_setzero_si256,
             _mm256_shuffle_epi8, _mm_add_epi32, _mm_cvtsi128_si32, _mm_loadl_epi64,
-            _mm_loadu_si128, _mm_madd_epi16, _mm_packs_epi32, _mm_packus_epi16, _mm_set1_epi32,
-            _mm_setr_epi8, _mm_setzero_si128, _mm_shuffle_epi8, _mm_srai_epi32,
+            _mm_loadu_si128, _mm_packs_epi32, _mm_packus_epi16, _mm_set1_epi32, _mm_setzero_si128,
+            _mm_srai_epi32,
         };
-        let (kx, ky) = (self.kx, self.ky);
-        let quads = kx / 4;
-        let pair = kx % 4 >= 2;
-        let odd = kx % 2 == 1;
-        // Bytes read past a block row's start: a quad reads 16 from pixel 4q, a pair 8 from
-        // pixel 4·quads, the odd tap 8 from pixel kx − 2.
-        let mut reach = 3 * kx;
-        if quads > 0 {
-            reach = reach.max(12 * (quads - 1) + 16);
-        }
-        if pair {
-            reach = reach.max(12 * quads + 8);
-        }
-        if odd {
-            reach = reach.max(3 * (kx - 2) + 8);
-        }
-        let block_end = (ky - 1) * stride + reach;
         const Z: i8 = -128;
         #[rustfmt::skip]
         let quad_pick = _mm256_setr_epi8(
             0, Z, 3, Z, 1, Z, 4, Z, 2, Z, 5, Z, Z, Z, Z, Z,
             6, Z, 9, Z, 7, Z, 10, Z, 8, Z, 11, Z, Z, Z, Z, Z,
         );
-        let pair_pick = _mm_setr_epi8(0, Z, 3, Z, 1, Z, 4, Z, 2, Z, 5, Z, Z, Z, Z, Z);
         let quad_weights = _mm256_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1);
         let round = _mm_set1_epi32(1 << (AREA_WEIGHT_BITS - 1));
-        let weight_pair =
-            |a: i16, b: i16| _mm_set1_epi32(i32::from(a as u16) | (i32::from(b) << 16));
-        for ((out, &base), w) in dst
-            .chunks_exact_mut(3)
-            .zip(&self.base)
-            .zip(self.weights.chunks_exact(kx * ky))
-        {
-            let at = base as usize * 3;
-            if at + block_end > src.len() {
-                self.pixel_scalar(src, stride, at, w, out);
+        for (out, b) in dst.chunks_exact_mut(3).zip(&self.blocks) {
+            let (rows, quads) = (usize::from(b.rows), usize::from(b.quads));
+            let at = b.start as usize * 3;
+            let w_at = b.weights_at as usize;
+            // The last quad of the last row reads 16 bytes from its first tap.
+            let reach = at + rows.saturating_sub(1) * stride + 12 * quads + 4;
+            let Some(w) = self.weights.get(w_at..w_at + rows * 4 * quads) else {
+                continue;
+            };
+            if quads == 0 || reach > src.len() {
+                self.pixel_scalar(src, stride, b, out);
                 continue;
             }
             let mut acc = _mm256_setzero_si256();
-            let mut acc2 = _mm_setzero_si128();
-            for (r, wr) in w.chunks_exact(kx).enumerate() {
+            for (r, wr) in w.chunks_exact(4 * quads).enumerate() {
                 let row = at + r * stride;
                 for q in 0..quads {
-                    // SAFETY: row + 12q + 16 ≤ at + block_end ≤ src.len() (checked above);
-                    // wr holds kx ≥ 4q + 4 weights, 8 bytes read from 4q.
+                    // SAFETY: row + 12q + 16 ≤ reach ≤ src.len() (checked above); wr holds
+                    // 4·quads weights, 8 bytes read from 4q.
                     let (px, wq) = unsafe {
                         (
                             _mm256_broadcastsi128_si256(_mm_loadu_si128(
@@ -645,65 +660,18 @@ impl AreaMap {
                         _mm256_madd_epi16(_mm256_shuffle_epi8(px, quad_pick), wq),
                     );
                 }
-                if pair {
-                    let k = 4 * quads;
-                    // SAFETY: row + 3k + 8 ≤ at + block_end ≤ src.len().
-                    let px = unsafe { _mm_loadl_epi64(src.as_ptr().add(row + 3 * k).cast()) };
-                    acc2 = _mm_add_epi32(
-                        acc2,
-                        _mm_madd_epi16(
-                            _mm_shuffle_epi8(px, pair_pick),
-                            weight_pair(wr[k], wr[k + 1]),
-                        ),
-                    );
-                }
-                if odd {
-                    let k = kx - 2;
-                    // SAFETY: row + 3k + 8 ≤ at + block_end ≤ src.len().
-                    let px = unsafe { _mm_loadl_epi64(src.as_ptr().add(row + 3 * k).cast()) };
-                    acc2 = _mm_add_epi32(
-                        acc2,
-                        _mm_madd_epi16(_mm_shuffle_epi8(px, pair_pick), weight_pair(0, wr[k + 1])),
-                    );
-                }
             }
             let sum = _mm_add_epi32(
                 _mm_add_epi32(
                     _mm256_castsi256_si128(acc),
                     _mm256_extracti128_si256::<1>(acc),
                 ),
-                _mm_add_epi32(acc2, round),
+                round,
             );
             let v = _mm_srai_epi32::<{ AREA_WEIGHT_BITS as i32 }>(sum);
             let zero = _mm_setzero_si128();
             let px = _mm_cvtsi128_si32(_mm_packus_epi16(_mm_packs_epi32(v, zero), zero)) as u32;
             out.copy_from_slice(&px.to_le_bytes()[..3]);
-        }
-    }
-
-    /// The weighted sums for any block width.
-    fn apply_any(&self, src: &[u8], stride: usize, dst: &mut [u8]) {
-        let (kx, ky) = (self.kx, self.ky);
-        let round = 1i32 << (AREA_WEIGHT_BITS - 1);
-        for ((o, &base), w) in dst
-            .chunks_exact_mut(3)
-            .zip(&self.base)
-            .zip(self.weights.chunks_exact(kx * ky))
-        {
-            let mut acc = [round; 3];
-            let at = base as usize * 3;
-            for (r, wr) in w.chunks_exact(kx).enumerate() {
-                let row = &src[at + r * stride..at + r * stride + kx * 3];
-                for (p, &wk) in row.chunks_exact(3).zip(wr) {
-                    let wk = i32::from(wk);
-                    acc[0] += i32::from(p[0]) * wk;
-                    acc[1] += i32::from(p[1]) * wk;
-                    acc[2] += i32::from(p[2]) * wk;
-                }
-            }
-            for (o, a) in o.iter_mut().zip(acc) {
-                *o = (a >> AREA_WEIGHT_BITS).clamp(0, 255) as u8;
-            }
         }
     }
 }
