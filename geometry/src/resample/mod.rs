@@ -2,13 +2,14 @@
 //! positions than its own pixels.
 //!
 //! - [`remap`]: the fixed-point bilinear map ([`remap::UndistortMap`]) and its kernels
-//!   (RGB8 in SSE2, Gray8, Gray16, f32; threads).
+//!   (RGB8 in AVX2 / SSE2 / NEON, Gray8, Gray16, f32; row bands over threads).
 //! - [`area`]: PIL-style area-aware resize (triangle filter widening with the downscale)
 //!   into bytes or straight into the f32 planes of a letterbox tensor (AVX2 / AVX-512BW).
 //! - [`reduce`]: integer box reduction (the area average of `f × f` blocks).
 //! - [`composed`]: one map from a raw, distorted frame to any undistorted output (a model's
 //!   letterbox, a tile, a reduced image for the masks): box reduction, then one bilinear
-//!   remap whose map already holds undistortion and scaling.
+//!   remap whose map already holds undistortion and scaling; or a per-pixel tap set
+//!   ([`composed::AreaMap`], AVX2) that folds the two-step path exactly.
 //!
 //! Everything writes into caller-supplied buffers and keeps its scratch between frames: no
 //! allocation per frame once the sizes repeat.

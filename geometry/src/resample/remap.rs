@@ -1,5 +1,7 @@
 //! Bilinear remap through a precomputed fixed-point map ([`UndistortMap`]): RGB8, Gray8,
-//! Gray16 and f32 images into caller-supplied buffers, one or more threads, SSE2 for RGB8.
+//! Gray16 and f32 images into caller-supplied buffers, one or more threads; RGB8 in AVX2
+//! (eight pixels per iteration, picked at run time), SSE2 or NEON (one pixel), all giving
+//! the bytes of the portable blend.
 //!
 //! Sampling follows `cv2.remap(INTER_LINEAR, BORDER_CONSTANT, 0)`: source coordinates are
 //! quantised to 1/256 pixel, weights are 16-bit fixed point, taps that fall outside the
