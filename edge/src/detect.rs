@@ -906,8 +906,8 @@ pub struct OrtDetectorConfig {
     pub intra_threads: usize,
     /// Sample the model input straight from the raw frame through a composed map
     /// (`ObjectDetector::detect_raw`) instead of being given the undistorted frame. Off by
-    /// default: at parity with the two-step path the composed map is still slower than it
-    /// at 1080p (edge/VISION.md "Frame budget").
+    /// default: the default pipeline undistorts the full frame for the masks anyway, and at
+    /// 720p the composed map is slower than remap + letterbox (edge/VISION.md "Frame budget").
     #[serde(default)]
     pub composed_input: bool,
 }
