@@ -416,14 +416,13 @@ impl AreaMap {
         let mut block = vec![0f64; kx * ky];
         let mut quantised = vec![0i16; kx * ky];
         let mut reads_to = 0usize;
-        for v in 0..oh {
-            for u in 0..ow {
+        for (v, (y0, yw)) in yt.iter().enumerate() {
+            for (u, (x0, xw)) in xt.iter().enumerate() {
                 let (lx, ly, _, _) = bounds(u, v);
                 let bx = lx.min(rw as usize - kx);
                 let by = ly.min(rh as usize - ky);
                 block.fill(0.0);
-                let (x0, xw) = (xt[u].0, &xt[u].1);
-                let (y0, yw) = (yt[v].0, &yt[v].1);
+                let (x0, y0) = (*x0, *y0);
                 for (b, &wy) in yw.iter().enumerate() {
                     for (a, &wx) in xw.iter().enumerate() {
                         let q = pos[(y0 + b).min(gh - 1) * gw + (x0 + a).min(gw - 1)];
