@@ -262,7 +262,7 @@ fn run<T: RemapPixel + Send + Sync, const C: usize>(
         span(map, src, dst, 0);
     } else {
         // One band of rows per thread; the calling thread takes the last band itself, so
-        // only `threads − 1` threads are started (and nothing else is allocated).
+        // only `threads − 1` threads are started (each call allocates their stacks).
         let rows_per = (map.dst_height as usize).div_ceil(threads);
         let band_px = rows_per * map.dst_width as usize;
         let bands = (map.dst_height as usize).div_ceil(rows_per);
