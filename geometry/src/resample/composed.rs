@@ -605,26 +605,27 @@ impl AreaMap {
         }
     }
 
-    /// The weighted sums in AVX2: per block row, four taps per `vpmaddwd` (two pixels of
-    /// u16 (left, right) pairs per 128-bit lane against their i16 weights).
+    /// The weighted sums in AVX2: per block row, four taps per `vpmaddwd`. The quad's four
+    /// weights are broadcast as they are stored, (w0 w1) (w2 w3) in every pair of i32 lanes,
+    /// and one byte shuffle of its pixels lines up (R0 R1) (R2 R3) (G0 G1) (G2 G3) |
+    /// (B0 B1) (B2 B3) (0 0) (0 0) against them: one shuffle and two loads per quad; the
+    /// lane pairs are added once per pixel at the end.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn apply_avx2(&self, src: &[u8], stride: usize, dst: &mut [u8]) {
         use std::arch::x86_64::{
-            _mm256_add_epi32, _mm256_broadcastsi128_si256, _mm256_castsi128_si256,
-            _mm256_castsi256_si128, _mm256_extracti128_si256, _mm256_madd_epi16,
-            _mm256_permutevar8x32_epi32, _mm256_setr_epi32, _mm256_setr_epi8, _mm256_setzero_si256,
-            _mm256_shuffle_epi8, _mm_add_epi32, _mm_cvtsi128_si32, _mm_loadl_epi64,
-            _mm_loadu_si128, _mm_packs_epi32, _mm_packus_epi16, _mm_set1_epi32, _mm_setzero_si128,
-            _mm_srai_epi32,
+            _mm256_add_epi32, _mm256_broadcastsi128_si256, _mm256_castsi256_si128,
+            _mm256_extracti128_si256, _mm256_madd_epi16, _mm256_set1_epi64x, _mm256_setr_epi8,
+            _mm256_setzero_si256, _mm256_shuffle_epi8, _mm_add_epi32, _mm_cvtsi128_si32,
+            _mm_hadd_epi32, _mm_loadu_si128, _mm_packs_epi32, _mm_packus_epi16, _mm_set1_epi32,
+            _mm_setzero_si128, _mm_srai_epi32,
         };
         const Z: i8 = -128;
         #[rustfmt::skip]
         let quad_pick = _mm256_setr_epi8(
-            0, Z, 3, Z, 1, Z, 4, Z, 2, Z, 5, Z, Z, Z, Z, Z,
-            6, Z, 9, Z, 7, Z, 10, Z, 8, Z, 11, Z, Z, Z, Z, Z,
+            0, Z, 3, Z, 6, Z, 9, Z, 1, Z, 4, Z, 7, Z, 10, Z,
+            2, Z, 5, Z, 8, Z, 11, Z, Z, Z, Z, Z, Z, Z, Z, Z,
         );
-        let quad_weights = _mm256_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1);
         let round = _mm_set1_epi32(1 << (AREA_WEIGHT_BITS - 1));
         for (out, b) in dst.chunks_exact_mut(3).zip(&self.blocks) {
             let (rows, quads) = (usize::from(b.rows), usize::from(b.quads));
@@ -642,26 +643,29 @@ impl AreaMap {
             let mut acc = _mm256_setzero_si256();
             for (r, wr) in w.chunks_exact(4 * quads).enumerate() {
                 let row = at + r * stride;
-                for q in 0..quads {
-                    // SAFETY: row + 12q + 16 ≤ reach ≤ src.len() (checked above); wr holds
-                    // 4·quads weights, 8 bytes read from 4q.
-                    let (px, wq) = unsafe {
-                        (
-                            _mm256_broadcastsi128_si256(_mm_loadu_si128(
-                                src.as_ptr().add(row + 12 * q).cast(),
-                            )),
-                            _mm_loadl_epi64(wr.as_ptr().add(4 * q).cast()),
-                        )
+                for (q, wq) in wr.chunks_exact(4).enumerate() {
+                    // SAFETY: row + 12q + 16 ≤ reach ≤ src.len() (checked above).
+                    let px = unsafe {
+                        _mm256_broadcastsi128_si256(_mm_loadu_si128(
+                            src.as_ptr().add(row + 12 * q).cast(),
+                        ))
                     };
-                    let wq = _mm256_permutevar8x32_epi32(_mm256_castsi128_si256(wq), quad_weights);
+                    let weights = i64::from(wq[0] as u16)
+                        | i64::from(wq[1] as u16) << 16
+                        | i64::from(wq[2] as u16) << 32
+                        | i64::from(wq[3] as u16) << 48;
                     acc = _mm256_add_epi32(
                         acc,
-                        _mm256_madd_epi16(_mm256_shuffle_epi8(px, quad_pick), wq),
+                        _mm256_madd_epi16(
+                            _mm256_shuffle_epi8(px, quad_pick),
+                            _mm256_set1_epi64x(weights),
+                        ),
                     );
                 }
             }
+            // [R01 R23 G01 G23] and [B01 B23 0 0] → [R G B 0].
             let sum = _mm_add_epi32(
-                _mm_add_epi32(
+                _mm_hadd_epi32(
                     _mm256_castsi256_si128(acc),
                     _mm256_extracti128_si256::<1>(acc),
                 ),
