@@ -303,11 +303,23 @@ impl Tracker {
                         // turned (a worker reversing at the end of a path was gated out for a
                         // second and the track ran on 1.7 m past it). Under the manoeuvre
                         // prior it may still be this track, at a cost.
+                        // Not for a late fix (25x the process noise backwards would move the
+                        // present a lot), nor one of a single view, nor where another track
+                        // is within its reach (a neighbour's fix is not a turn).
                         let track = &self.tracks[ti[r]];
+                        let fix = &measurements[m];
+                        let neighbour = (0..rows).any(|rr| {
+                            rr != r
+                                && (hm * preds[rr].x_meas - fix.point_m).xy().norm()
+                                    <= self.params.gate_floor_m
+                                        + 3.0 * self.tracks[ti[rr]].extent_m.max(fix.extent_m)
+                        });
                         if d2 > self.params.gate_chi2
                             && track.confirmed
-                            && horizontal_sigma_max(&measurements[m].cov_m2)
-                                <= MANOEUVRE_FIX_SIGMA_M
+                            && time_us >= track.time_us
+                            && fix.views >= 2
+                            && !neighbour
+                            && horizontal_sigma_max(&fix.cov_m2) <= MANOEUVRE_FIX_SIGMA_M
                         {
                             let pm = track.prior(time_us, q * MANOEUVRE_Q_FACTOR);
                             let sm = hm * pm.p_meas * hm.transpose() + measurements[m].cov_m2;
@@ -349,7 +361,12 @@ impl Tracker {
                     }
                 }
             }
-            let gated = costs.clone();
+            // What the plain gate admits (a manoeuvre pair does not make a fix a split view).
+            let gated: Vec<f64> = costs
+                .iter()
+                .zip(&manoeuvre)
+                .map(|(&c, m)| if m.is_some() { f64::INFINITY } else { c })
+                .collect();
             // A fix made through a track's prediction belongs to that track: pin the pair
             // (when inside the gate) so the assignment cannot trade it for a neighbour.
             for (c, &m) in mi.iter().enumerate() {

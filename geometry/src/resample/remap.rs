@@ -272,12 +272,14 @@ fn run<T: RemapPixel + Send + Sync, const C: usize>(
         // could not start (EAGAIN under a pids limit) is done by the calling thread instead
         // of panicking on a box that must keep running.
         use std::sync::Mutex;
-        let slots: Vec<Mutex<Option<(usize, &mut [T])>>> = head
+        /// A band of rows (its first band index, its pixels) waiting for a thread.
+        type Band<'a, T> = Mutex<Option<(usize, &'a mut [T])>>;
+        let slots: Vec<Band<'_, T>> = head
             .chunks_mut(band_px * C)
             .enumerate()
             .map(|b| Mutex::new(Some(b)))
             .collect();
-        fn take<'a, T>(slot: &Mutex<Option<(usize, &'a mut [T])>>) -> Option<(usize, &'a mut [T])> {
+        fn take<'a, T>(slot: &Band<'a, T>) -> Option<(usize, &'a mut [T])> {
             slot.lock().unwrap_or_else(|e| e.into_inner()).take()
         }
         std::thread::scope(|scope| {

@@ -4,9 +4,12 @@
 //! one machine side by side, metres apart, each fed by its own subset of views. The image
 //! settles it: when, in every view of the set that sees them, both tracks fall inside one
 //! and the same detection box (and inside no other), the views saw one object there. After
-//! [`SHADOWED_SETS`] such sets in a row the track the boxes explain worse is dropped. Two
-//! machines working side by side (an excavator loading a truck) have boxes of their own in
-//! at least one view, which resets the count.
+//! [`SHADOWED_SETS`] such sets in a row the younger track is dropped. Only tracks this set
+//! updated, closer than [`MAX_DUPLICATE_DISTANCE_M`], are compared, and only in live sets.
+//! Two machines side by side (an excavator loading a truck) are kept apart only by a view in
+//! which each falls in a box of its own; where their boxes overlap a view says nothing, so a
+//! truck visible only in overlapped views while both its track and the excavator's are fed
+//! could still be dropped (not seen in any scenario; left).
 
 use super::rays::SetRays;
 use super::Engine;
@@ -19,6 +22,10 @@ use std::collections::HashMap;
 const SHADOWED_SETS: u32 = 3;
 /// Views in one set that must show both tracks in one box.
 const MIN_SHARED_VIEWS: usize = 2;
+/// Two machine tracks farther apart than this are two machines whatever the boxes say (two
+/// trucks queued along one camera's line), metres: one machine's duplicates were 2.5-3.6 m
+/// apart on calm.
+const MAX_DUPLICATE_DISTANCE_M: f64 = 5.0;
 /// Height above the ground at which a machine track is projected into a view (the middle
 /// of a 3 m machine), metres.
 const PROJECT_AT_HEIGHT_M: f64 = 1.5;
@@ -55,14 +62,6 @@ fn verdict(boxes: &[[f64; 4]], a: Option<(f64, f64)>, b: Option<(f64, f64)>) -> 
     }
 }
 
-/// How far `p` lies from the centre of box `q`, in half-widths and half-heights (0 at the
-/// centre, 1 on the edge).
-fn off_centre(q: &[f64; 4], p: (f64, f64)) -> f64 {
-    let hw = ((q[2] - q[0]) / 2.0).max(1.0);
-    let hh = ((q[3] - q[1]) / 2.0).max(1.0);
-    (((p.0 - (q[0] + q[2]) / 2.0) / hw).powi(2) + ((p.1 - (q[1] + q[3]) / 2.0) / hh).powi(2)).sqrt()
-}
-
 impl Engine {
     /// Drops one of two machine tracks that the set's boxes show to be one machine (see the
     /// module docs); returns the dropped tracks.
@@ -71,69 +70,80 @@ impl Engine {
         rays: &SetRays,
         t_us: u64,
     ) -> Vec<crate::tracker::Track> {
-        let machines: Vec<(u64, Vector3<f64>)> = self
+        // Late sets (resends after an outage) hold boxes of the past, not of where the tracks
+        // are now.
+        if self.last_group_us.is_some_and(|l| t_us < l) {
+            return Vec::new();
+        }
+        // Only tracks this set updated: a coasting track (a truck wholly hidden behind the
+        // excavator loading it) has no view of its own to show, and that is not evidence that
+        // it is the excavator.
+        let machines: Vec<Candidate> = self
             .tracker
             .tracks
             .iter()
-            .filter(|t| self.kind_of(&t.class) == ObjectKind::Machine)
+            .filter(|t| self.kind_of(&t.class) == ObjectKind::Machine && t.last_seen_us >= t_us)
             .map(|t| {
                 let p = t.position();
                 let z = self.params.ground_z_at(p.x, p.y) + PROJECT_AT_HEIGHT_M;
-                (t.id, Vector3::new(p.x, p.y, z))
+                Candidate {
+                    id: t.id,
+                    age: (t.first_seen_us, t.id),
+                    at: Vector3::new(p.x, p.y, z),
+                }
             })
             .collect();
         let mut shadowed: HashMap<(u64, u64), u32> = HashMap::new();
-        let mut worse = Vec::new();
-        for (ai, (a, pa)) in machines.iter().enumerate() {
-            for (b, pb) in machines.iter().skip(ai + 1) {
+        let mut younger = Vec::new();
+        for (ai, a) in machines.iter().enumerate() {
+            for b in machines.iter().skip(ai + 1) {
+                if (a.at - b.at).xy().norm() > MAX_DUPLICATE_DISTANCE_M {
+                    continue;
+                }
                 let (mut one, mut two) = (0usize, 0usize);
-                // Summed off-centre distance of each track in the shared boxes.
-                let (mut off_a, mut off_b) = (0.0, 0.0);
                 for v in &rays.machine_views {
-                    let qa = v.geom.project(pa);
-                    let qb = v.geom.project(pb);
-                    match verdict(&v.boxes, qa, qb) {
-                        Verdict::OneBox => {
-                            one += 1;
-                            if let (Some(qa), Some(qb)) = (qa, qb) {
-                                let inside = |p: (f64, f64), q: &[f64; 4]| {
-                                    p.0 >= q[0] && p.0 <= q[2] && p.1 >= q[1] && p.1 <= q[3]
-                                };
-                                if let Some(q) = v.boxes.iter().find(|q| inside(qa, q)) {
-                                    off_a += off_centre(q, qa);
-                                    off_b += off_centre(q, qb);
-                                }
-                            }
-                        }
+                    match verdict(&v.boxes, v.geom.project(&a.at), v.geom.project(&b.at)) {
+                        Verdict::OneBox => one += 1,
                         Verdict::TwoBoxes => two += 1,
                         Verdict::Silent => {}
                     }
                 }
-                let key = (*a.min(b), *a.max(b));
+                let key = (a.id.min(b.id), a.id.max(b.id));
                 if one >= MIN_SHARED_VIEWS && two == 0 {
                     let n = self.shadowed_sets.get(&key).copied().unwrap_or(0) + 1;
                     shadowed.insert(key, n);
                     if n >= SHADOWED_SETS {
-                        worse.push(if off_a > off_b { *a } else { *b });
+                        // The older track keeps the machine (its id, history and zone state):
+                        // with every view back in one cluster it converges on the machine.
+                        younger.push(if a.age > b.age { a.id } else { b.id });
                     }
                 }
             }
         }
         self.shadowed_sets = shadowed;
+        younger.sort_unstable();
+        younger.dedup();
         if self.debug_fixes {
-            for id in &worse {
+            for id in &younger {
                 eprintln!(
-                    "SHADOWED t={t_us} track {id} dropped: one box explains it and another track"
+                    "SHADOWED t={t_us} track {id} dropped: one box explains it and an older track"
                 );
             }
         }
-        worse.sort_unstable();
-        worse.dedup();
-        worse
+        younger
             .into_iter()
             .filter_map(|id| self.tracker.remove(id))
             .collect()
     }
+}
+
+/// A machine track as the duplicate test sees it.
+struct Candidate {
+    id: u64,
+    /// (first seen, id): the smaller is the older.
+    age: (u64, u64),
+    /// Where it is projected from: its ground position raised to a machine's middle.
+    at: Vector3<f64>,
 }
 
 #[cfg(test)]

@@ -82,13 +82,13 @@ impl Engine {
             // Both must say so: the displacement lags a stop by a second or two, the
             // tracker's velocity scatters while parked.
             let velocity = row.velocity_m_s.xy().norm();
-            let speed = self
-                .displacement_speed(row.id, t_us, pos)
-                .map_or(velocity, |d| d.min(velocity));
-            OperatingState {
-                moving: speed > self.settings.machine_moving_m_per_s,
-                engine_hot,
-            }
+            // Without seconds of history (a new track, one back after a gap) the velocity
+            // alone scatters too much: the machine keeps the state it had.
+            let moving = match self.displacement_speed(row.id, t_us, pos) {
+                Some(d) => d.min(velocity) > self.settings.machine_moving_m_per_s,
+                None => prev.moving,
+            };
+            OperatingState { moving, engine_hot }
         };
         if self.debug_fixes && state != prev {
             eprintln!(

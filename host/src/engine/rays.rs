@@ -5,9 +5,10 @@
 use super::frame_set::FrameSet;
 use super::{view_from_calibration, Engine, CENTROID_NOISE_PX, PIXEL_NOISE_PX};
 use crate::fusion::associate::Observation;
-use crate::fusion::geom::{iso_from_wire, ViewGeom};
+use crate::fusion::geom::{iso_from_wire, Ray, ViewGeom};
 use crate::snapshot::ObjectKind;
 use geometry::undistort::BorderContact;
+use nalgebra::Vector3;
 use protocol::CameraKind;
 
 /// The rays of one frame set.
@@ -71,6 +72,9 @@ pub(super) fn feet_hidden(boxes: &[[f64; 4]], margin_px: f64) -> Vec<bool> {
         .collect()
 }
 
+/// A worker's box this tall (metres, at the range its bottom gives) is a whole person.
+const WHOLE_WORKER_MIN_HEIGHT_M: f64 = 1.3;
+
 /// The association group all machine classes share.
 const MACHINE_GROUP: &str = "machine";
 
@@ -93,6 +97,24 @@ impl Engine {
             ObjectKind::Equipment => 0.5,
             ObjectKind::Other => 0.3,
         }
+    }
+
+    /// Height of a box's top above the ground where its bottom ray meets the ground, metres
+    /// (0 when the bottom ray misses the ground).
+    fn height_at_foot_m(&self, foot: &Ray, top: &Ray) -> f64 {
+        let Some(g) =
+            self.params
+                .terrain
+                .intersect_ray(&foot.origin_m, &foot.dir, self.params.max_range_m)
+        else {
+            return 0.0;
+        };
+        let d = Vector3::new(g.x - top.origin_m.x, g.y - top.origin_m.y, 0.0).norm();
+        let h = Vector3::new(top.dir.x, top.dir.y, 0.0).norm();
+        if h <= 1e-9 {
+            return 0.0;
+        }
+        top.origin_m.z + top.dir.z * d / h - g.z
     }
 
     /// Turns every report of the set into rays (one report per camera: the set holds one).
@@ -204,6 +226,14 @@ impl Engine {
                 if rig.is_some() {
                     out.moving.push((p.device, out.objects.len()));
                 }
+                let foot = view.ray_through_quantised(cxq, y1);
+                let top = view.ray_through_quantised(cxq, y0);
+                // A worker whose bottom lies on a nearer box but who is as tall as a person at
+                // the range that bottom gives is standing there in full (beside an excavator,
+                // under its boom: a machine's box is mostly empty).
+                let foot_hidden = hidden[di]
+                    && !(kind == ObjectKind::Worker
+                        && self.height_at_foot_m(&foot, &top) >= WHOLE_WORKER_MIN_HEIGHT_M);
                 out.objects.push(Observation {
                     view: vi,
                     time_us,
@@ -212,8 +242,8 @@ impl Engine {
                     // Everything the detector boxes stands on the ground.
                     on_ground: true,
                     centre: view.ray_through_quantised(cxq, (y0 + y1) / 2.0),
-                    foot: view.ray_through_quantised(cxq, y1),
-                    top: view.ray_through_quantised(cxq, y0),
+                    foot,
+                    top,
                     sigma_rad: PIXEL_NOISE_PX * view.rad_per_px(),
                     footprint_radius_m: Self::footprint_radius_m(kind),
                     half_width_rad: view
@@ -223,7 +253,7 @@ impl Engine {
                         / 2.0,
                     score: d.score as f64 / 255.0,
                     cut: cut(d.bbox.0.map(f64::from), false),
-                    foot_hidden: hidden[di],
+                    foot_hidden,
                     footprint_from_width: kind == ObjectKind::Equipment,
                 });
             }

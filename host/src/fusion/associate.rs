@@ -521,6 +521,13 @@ pub fn fix_cluster(obs: &[Observation], cluster: &Cluster, p: &AssocParams) -> O
     // Cut at the top or bottom, its top or foot is not the object's.
     let tops: Vec<&Observation> = members.iter().filter(|o| !o.cut.top).copied().collect();
     let feet: Vec<&Observation> = members.iter().filter(|o| o.foot_seen()).copied().collect();
+    // No seen foot in two or more views that neither triangulate nor meet as an axis: the
+    // ground points are occluders' edges; equipment keeps them (its inventory only confirms
+    // along the rays), workers and machines place nothing. One view is left to the caller
+    // (a tracked one gives its plane).
+    if feet.is_empty() && members.len() >= 2 && !first.footprint_from_width {
+        return None;
+    }
     let feet = if feet.is_empty() {
         members.clone()
     } else {
