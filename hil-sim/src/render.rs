@@ -546,14 +546,19 @@ fn actor_rgb(
     } else {
         match a.kind {
             ActorKind::Worker => {
+                // Helmet (top 12 cm), face, vest, trousers below 48.5 % of the height
+                // (0.85 m of a 1.75 m worker).
                 let h = a.shape.height_m();
-                if z > h - 0.25 {
-                    [205.0, 160.0, 130.0]
-                } else if z < 0.85 {
-                    [40.0, 50.0, 90.0]
+                let albedo = if z > h - 0.12 {
+                    a.dress.helmet
+                } else if z > h - 0.25 {
+                    [205, 160, 130]
+                } else if z < 0.485 * h {
+                    a.dress.trousers
                 } else {
-                    [a.color[0] as f32, a.color[1] as f32, a.color[2] as f32]
-                }
+                    a.color
+                };
+                albedo.map(f32::from)
             }
             ActorKind::Machine => {
                 if z < 0.6 {
@@ -964,6 +969,7 @@ mod tests {
             engine_on: false,
             engine_c: 0.0,
             color: [250, 120, 20],
+            dress: Default::default(),
             hot_spot: None,
         }
     }

@@ -52,6 +52,9 @@ pub struct Scenario {
     pub workers: Vec<WorkerSpec>,
     #[serde(default)]
     pub machines: Vec<MachineSpec>,
+    /// How workers and machines are dressed (default: a seeded random palette).
+    #[serde(default)]
+    pub appearance: AppearanceSpec,
     #[serde(default)]
     pub equipment: Vec<EquipmentSpec>,
     #[serde(default)]
@@ -562,9 +565,42 @@ pub struct WorkerSpec {
     /// Pause at each random-walk waypoint, seconds.
     #[serde(default)]
     pub pause_s: f64,
-    /// Height, metres.
-    #[serde(default = "default_worker_height")]
-    pub height_m: f64,
+    /// Height, metres (default: drawn from 1.55–1.95 m when `[appearance] dress = "random"`,
+    /// 1.75 m when `"uniform"`).
+    #[serde(default)]
+    pub height_m: Option<f64>,
+    /// Vest colour `[r, g, b]` of every worker of this entry (default: the palette's draw).
+    #[serde(default)]
+    pub vest: Option<[u8; 3]>,
+    /// Helmet colour (default: the palette's draw).
+    #[serde(default)]
+    pub helmet: Option<[u8; 3]>,
+    /// Trousers colour (default: the palette's draw).
+    #[serde(default)]
+    pub trousers: Option<[u8; 3]>,
+}
+
+/// How workers and machines are dressed (`[appearance]`, SCENARIOS.md "Appearance").
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AppearanceSpec {
+    /// `random` (default): vest, helmet, trousers, height and machine livery drawn from a
+    /// seeded palette; `uniform`: the old look (four vest colours in turn, white helmet, navy
+    /// trousers, 1.75 m, yellow machines), for comparisons with runs made before it.
+    #[serde(default)]
+    pub dress: DressMode,
+    /// Seed of the palette draw (default: the scenario seed).
+    #[serde(default)]
+    pub seed: Option<u64>,
+}
+
+/// See [`AppearanceSpec::dress`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DressMode {
+    #[default]
+    Random,
+    Uniform,
 }
 
 fn one_usize() -> usize {
@@ -572,9 +608,6 @@ fn one_usize() -> usize {
 }
 fn default_walk_speed() -> f64 {
     1.2
-}
-fn default_worker_height() -> f64 {
-    1.75
 }
 
 /// A machine driving a route; it moves only while its engine runs.
@@ -605,6 +638,9 @@ pub struct MachineSpec {
     /// Fuel rate used for the truth CO2 when the host config has no kind of this name, L/h.
     #[serde(default = "default_fuel_rate")]
     pub fuel_rate_l_per_h: f64,
+    /// Livery colour `[r, g, b]` (default: the palette's draw).
+    #[serde(default)]
+    pub livery: Option<[u8; 3]>,
 }
 
 fn default_drive_speed() -> f64 {

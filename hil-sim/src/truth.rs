@@ -743,6 +743,7 @@ mod tests {
             engine_on: false,
             engine_c: 0.0,
             color: [250, 120, 20],
+            dress: Default::default(),
             hot_spot: None,
         }
     }

@@ -6,7 +6,7 @@
 
 use std::sync::Arc;
 
-use crate::scenario::{Scenario, TerrainSpec, WorkerSpec};
+use crate::scenario::{DressMode, Scenario, TerrainSpec, WorkerSpec};
 use geometry::nalgebra::{Vector2, Vector3};
 use geometry::terrain::{HeightGrid, Plane, Terrain, TerrainError};
 use rand::{Rng, SeedableRng};
@@ -70,10 +70,29 @@ pub struct ActorState {
     pub engine_on: bool,
     /// Engine-bay temperature now, °C (machines only).
     pub engine_c: f64,
-    /// RGB albedo of the body, 0–255.
+    /// RGB albedo of the body, 0–255: a worker's vest, a machine's livery.
     pub color: [u8; 3],
+    /// A worker's helmet and trousers (machines and equipment: [`Dress::default`], unused).
+    pub dress: Dress,
     /// A hot sphere on the actor, if any.
     pub hot_spot: Option<Sphere>,
+}
+
+/// What a worker wears besides the vest ([`ActorState::color`]), 0–255 albedo.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Dress {
+    pub helmet: [u8; 3],
+    pub trousers: [u8; 3],
+}
+
+impl Default for Dress {
+    /// The uniform look: white helmet, navy trousers.
+    fn default() -> Self {
+        Self {
+            helmet: [240, 240, 240],
+            trousers: [40, 50, 90],
+        }
+    }
 }
 
 /// A polyline parameterised by distance along it.
@@ -153,6 +172,7 @@ struct ActorDef {
     motion: Motion,
     body_c: f64,
     color: [u8; 3],
+    dress: Dress,
     engine_on_s: Vec<[f64; 2]>,
     engine_c: f64,
     fuel_rate_l_per_h: f64,
@@ -179,6 +199,79 @@ pub struct TrueActivity {
 }
 
 const WORKER_COLORS: [[u8; 3]; 4] = [[250, 120, 20], [240, 220, 30], [60, 200, 80], [230, 60, 60]];
+
+/// Vest colours of the random palette: hi-vis orange, yellow and lime first (what sites
+/// mostly wear), then the colours some crews and visitors wear.
+const VESTS: [[u8; 3]; 10] = [
+    [250, 120, 20],
+    [240, 220, 30],
+    [160, 225, 40],
+    [230, 60, 60],
+    [40, 90, 210],
+    [215, 60, 170],
+    [235, 235, 230],
+    [40, 160, 80],
+    [120, 60, 170],
+    [250, 170, 120],
+];
+/// Helmet colours (white, yellow, orange, blue, red, green).
+const HELMETS: [[u8; 3]; 6] = [
+    [240, 240, 240],
+    [240, 210, 20],
+    [245, 130, 20],
+    [30, 80, 200],
+    [210, 40, 40],
+    [40, 150, 60],
+];
+/// Trousers (navy, black, khaki, grey, brown, denim).
+const TROUSERS: [[u8; 3]; 6] = [
+    [40, 50, 90],
+    [35, 35, 38],
+    [150, 135, 95],
+    [110, 110, 115],
+    [100, 70, 45],
+    [70, 95, 140],
+];
+/// Machine liveries (the old yellow first).
+const LIVERIES: [[u8; 3]; 6] = [
+    [235, 190, 30],
+    [240, 120, 25],
+    [225, 225, 220],
+    [200, 40, 35],
+    [50, 120, 60],
+    [40, 70, 150],
+];
+
+/// One worker's look: vest, dress and height, from the palette (`random`) or the old cycle
+/// (`uniform`), with the entry's fixed colours/height on top. Every worker takes the same
+/// number of draws whatever is fixed, so fixing one entry never changes the others' look.
+fn dress_worker(
+    rng: &mut ChaCha8Rng,
+    mode: DressMode,
+    index: usize,
+    w: &WorkerSpec,
+) -> ([u8; 3], Dress, f64) {
+    let vest = VESTS[rng.random_range(0..VESTS.len())];
+    let helmet = HELMETS[rng.random_range(0..HELMETS.len())];
+    let trousers = TROUSERS[rng.random_range(0..TROUSERS.len())];
+    let height = rng.random_range(1.55..1.95);
+    let (vest, dress, height) = match mode {
+        DressMode::Random => (vest, Dress { helmet, trousers }, height),
+        DressMode::Uniform => (
+            WORKER_COLORS[index % WORKER_COLORS.len()],
+            Dress::default(),
+            1.75,
+        ),
+    };
+    (
+        w.vest.unwrap_or(vest),
+        Dress {
+            helmet: w.helmet.unwrap_or(dress.helmet),
+            trousers: w.trousers.unwrap_or(dress.trousers),
+        },
+        w.height_m.unwrap_or(height),
+    )
+}
 
 fn random_route(
     rng: &mut ChaCha8Rng,
@@ -238,18 +331,23 @@ impl World {
             sx - 4.0_f64.min(sx / 4.0),
             sy - 4.0_f64.min(sy / 4.0),
         ];
+        // The palette has its own stream, so dressing never moves a route.
+        let mut palette = ChaCha8Rng::seed_from_u64(
+            scenario.appearance.seed.unwrap_or(scenario.seed) ^ 0xd7e5_5e5d,
+        );
+        let mode = scenario.appearance.dress;
         let mut actors = Vec::new();
         let margin_s = scenario.duration_s + 10.0;
         for w in &scenario.workers {
             for _ in 0..w.count {
                 let route = worker_route(&mut rng, w, default_area, margin_s);
-                let color = WORKER_COLORS[actors.len() % WORKER_COLORS.len()];
+                let (color, dress, height_m) = dress_worker(&mut palette, mode, actors.len(), w);
                 actors.push(ActorDef {
                     kind: ActorKind::Worker,
                     class: "worker".into(),
                     shape: Shape::Cylinder {
                         radius_m: 0.25,
-                        height_m: w.height_m,
+                        height_m,
                     },
                     motion: Motion::Walk {
                         route,
@@ -257,6 +355,7 @@ impl World {
                     },
                     body_c: 31.0,
                     color,
+                    dress,
                     engine_on_s: Vec::new(),
                     engine_c: 0.0,
                     fuel_rate_l_per_h: 0.0,
@@ -271,6 +370,11 @@ impl World {
                     Some(p) => ping_pong(p, need),
                     None => random_route(&mut rng, m.area_m.unwrap_or(default_area), need, None),
                 };
+                let livery = LIVERIES[palette.random_range(0..LIVERIES.len())];
+                let livery = m.livery.unwrap_or(match mode {
+                    DressMode::Random => livery,
+                    DressMode::Uniform => LIVERIES[0],
+                });
                 actors.push(ActorDef {
                     kind: ActorKind::Machine,
                     class: m.kind.clone(),
@@ -280,7 +384,8 @@ impl World {
                         speed_m_s: m.speed_m_s,
                     },
                     body_c: scenario.site.ambient_c + 4.0,
-                    color: [235, 190, 30],
+                    color: livery,
+                    dress: Dress::default(),
                     engine_on_s: m
                         .engine_on_s
                         .clone()
@@ -302,6 +407,7 @@ impl World {
                 },
                 body_c: e.temperature_c,
                 color: [150, 155, 160],
+                dress: Dress::default(),
                 engine_on_s: Vec::new(),
                 engine_c: 0.0,
                 fuel_rate_l_per_h: 0.0,
@@ -410,6 +516,7 @@ impl World {
                 self.ambient_c + 6.0
             },
             color: def.color,
+            dress: def.dress,
             hot_spot,
         }
     }
