@@ -13,6 +13,7 @@
 //! - [`runtime`]: the run loop, bounded queues, on-disk report buffer, uplink, health.
 //! - `*_cmd`: the CLI subcommands' arguments and bodies (main.rs only dispatches).
 
+pub mod appearance;
 pub mod calibrate_cmd;
 pub mod detect;
 pub mod detect_cmd;

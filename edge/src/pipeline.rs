@@ -20,7 +20,9 @@
 
 use std::time::Instant;
 
-use protocol::{CameraKind, Detection, FrameReport, HeatSpot, MaskStats, QBox, QPoint};
+use protocol::{
+    Appearance, CameraKind, Detection, FrameReport, HeatSpot, MaskStats, QBox, QPoint,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::detect::{DetectError, ObjectDetector, PixelDetection};
@@ -124,6 +126,9 @@ pub struct StageTimings {
     pub masks_ms: f64,
     /// Heat spots.
     pub heat_ms: f64,
+    /// Appearance descriptors of the detections.
+    #[serde(default)]
+    pub appearance_ms: f64,
 }
 
 /// What one frame produced, in pixels and quantised.
@@ -137,6 +142,9 @@ pub struct FrameContent {
     pub masks: MaskFractions,
     /// Wire form of `detections_px`.
     pub detections: Vec<Detection>,
+    /// One appearance descriptor per detection (RGB frames; empty for IR), see
+    /// [`crate::appearance`].
+    pub appearance: Vec<Appearance>,
     /// Wire form of `heat_spots_px`.
     pub heat_spots: Vec<HeatSpot>,
     /// Wire form of `masks`.
@@ -323,6 +331,7 @@ impl Pipeline {
             heat_spots: c.heat_spots,
             mask: c.mask,
             site_from_rig: frame.site_from_rig,
+            appearance: c.appearance,
         })
     }
 
@@ -330,12 +339,23 @@ impl Pipeline {
     pub fn process_rgb(&mut self, img: &image::RgbImage) -> Result<FrameContent, PipelineError> {
         self.check_size(CameraKind::Rgb, img.width(), img.height())?;
         let (w, h) = img.dimensions();
-        let (detections_px, masks, timings) = if self.undistort_rgb.is_some() {
+        let (detections_px, masks, mut timings) = if self.undistort_rgb.is_some() {
             self.rgb_from_raw(img)?
         } else {
             self.rgb_plain(img)?
         };
+        // Appearance from the undistorted box: through the lens on the raw frame.
+        let t = Instant::now();
+        let appearance = detections_px
+            .iter()
+            .map(|d| match &self.undistort_rgb {
+                Some(stage) => crate::appearance::describe_raw(img, stage.lens(), d.bbox_px),
+                None => crate::appearance::describe_image(img, d.bbox_px),
+            })
+            .collect();
+        timings.appearance_ms = ms(t, Instant::now());
         Ok(FrameContent {
+            appearance,
             detections: detections_px
                 .iter()
                 .map(|d| quantise_detection(d, w, h))
@@ -606,6 +626,10 @@ mod tests {
             .unwrap();
         assert_eq!(r.seq, 9);
         assert_eq!(r.capture_time_us, 1_000);
+        // One descriptor per detection: the frame's green in every band.
+        assert_eq!(r.appearance.len(), 1);
+        let bands = r.appearance[0].bands().unwrap();
+        assert!(bands.upper[1] > 0.5 && bands.lower[1] > 0.5, "{bands:?}");
         assert_eq!(
             r.detections,
             vec![Detection {

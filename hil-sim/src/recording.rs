@@ -424,6 +424,7 @@ mod tests {
                 soi_e4: 9999,
             },
             site_from_rig: None,
+            appearance: Vec::new(),
         }
     }
 

@@ -788,6 +788,7 @@ mod tests {
             heat_spots: Vec::new(),
             mask: Default::default(),
             site_from_rig: None,
+            appearance: Vec::new(),
         };
         let health = Message::Health(protocol::Health {
             time_us: 9,

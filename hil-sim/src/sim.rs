@@ -582,6 +582,7 @@ async fn supervise_box(
                     detections: c.detections,
                     heat_spots: c.heat_spots,
                     mask: c.mask,
+                    appearance: c.appearance,
                 })
                 .map_err(|e| ProcessError {
                     reason: e.to_string(),

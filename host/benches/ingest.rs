@@ -229,6 +229,7 @@ fn main() {
                         heat_spots: vec![],
                         mask: MaskStats::default(),
                         site_from_rig: None,
+                        appearance: Vec::new(),
                     };
                     if tx.send(&Message::FrameReport(report)).await.is_err() {
                         break;

@@ -52,6 +52,7 @@ fn report(
         heat_spots,
         mask: MaskStats::default(),
         site_from_rig: None,
+        appearance: Vec::new(),
     }
 }
 

@@ -198,6 +198,7 @@ fn dashboard_shows_what_the_api_holds_in_headless_chromium() {
                     heat_spots: vec![],
                     mask: MaskStats::default(),
                     site_from_rig: None,
+                    appearance: Vec::new(),
                 };
                 tx.send(&Message::FrameReport(report)).await.unwrap();
                 if step % 25 == 0 {

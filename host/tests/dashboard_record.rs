@@ -56,6 +56,7 @@ fn recording_reads_back_with_the_pypi_mcap_reader() {
         }],
         mask: MaskStats::default(),
         site_from_rig: None,
+        appearance: Vec::new(),
     };
     rec.record_report(3, 1_700_000_000_010_000, &report, 1920, 1080);
     for step in 0..3u64 {

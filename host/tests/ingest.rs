@@ -81,6 +81,7 @@ fn report(seq: u64) -> FrameReport {
         heat_spots: vec![],
         mask: MaskStats::default(),
         site_from_rig: None,
+        appearance: Vec::new(),
     }
 }
 

@@ -46,6 +46,7 @@ fn report(seq: u64, t_us: u64, detections: Vec<protocol::Detection>) -> FrameRep
         heat_spots: vec![],
         mask: MaskStats::default(),
         site_from_rig: None,
+        appearance: Vec::new(),
     }
 }
 

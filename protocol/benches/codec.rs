@@ -39,6 +39,7 @@ fn report(seq: u64) -> FrameReport {
             soi_e4: 4_321,
         },
         site_from_rig: None,
+        appearance: Vec::new(),
     }
 }
 

@@ -1,5 +1,5 @@
 //! Prints the wire size of typical messages next to the same message as JSON: one
-//! Detection, one HeatSpot, and FrameReports (the budget case: 20 detections + 5 heat spots)
+//! Detection, its Appearance descriptor, one HeatSpot, and FrameReports (the budget case: 20 detections + 5 heat spots)
 //! with header, 16-byte tag, CRC, COBS and both delimiters included.
 //!
 //! `cargo run -p protocol --example wire_sizes`
@@ -36,6 +36,8 @@ fn report(n_det: usize, n_heat: usize, moving: bool) -> FrameReport {
             translation_m: [12.5, -3.25, 7.0],
             rotation_wxyz: [0.9, 0.1, 0.3, 0.3],
         }),
+        // Protocol 4: one 20-bit appearance descriptor per detection (2.5 B).
+        appearance: vec![Appearance(0x000b_5a5a); n_det],
     }
 }
 
@@ -59,6 +61,16 @@ fn main() -> anyhow_free::Result {
         postcard::to_allocvec(&det)?.len(),
         serde_json::to_vec(&det)?.len(),
     );
+    let with_app = on_wire(&Message::FrameReport(report(20, 0, false)));
+    let without = on_wire(&Message::FrameReport(FrameReport {
+        appearance: Vec::new(),
+        ..report(20, 0, false)
+    }));
+    println!(
+        "  appearance of 20 detections on the wire: {} B ({:.2} B per detection)",
+        with_app - without,
+        (with_app - without) as f64 / 20.0
+    );
     row(
         "HeatSpot (postcard body)",
         postcard::to_allocvec(&heat)?.len(),
@@ -67,7 +79,7 @@ fn main() -> anyhow_free::Result {
     for (name, r) in [
         ("FrameReport 0 det, 0 heat (frame)", report(0, 0, false)),
         (
-            "FrameReport 20 det + 5 heat (frame) [budget 360]",
+            "FrameReport 20 det + 5 heat (frame) [budget 400]",
             report(20, 5, false),
         ),
         (

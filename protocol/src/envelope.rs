@@ -276,7 +276,15 @@ impl Message {
             MessageKind::HandshakeResponse => Self::HandshakeResponse(take(kind, body)?),
             MessageKind::HandshakeFinish => Self::HandshakeFinish(take(kind, body)?),
             MessageKind::Denied => Self::Denied(take(kind, body)?),
-            MessageKind::FrameReport => Self::FrameReport(take(kind, body)?),
+            // Protocol-3 bodies lack the appended appearance (evolution rule 2).
+            MessageKind::FrameReport => Self::FrameReport(
+                FrameReport::take_from_bytes(body)
+                    .map(|(value, _newer_fields)| value)
+                    .map_err(|e| EnvelopeError::BadBody {
+                        kind,
+                        detail: e.to_string(),
+                    })?,
+            ),
             MessageKind::Health => Self::Health(take(kind, body)?),
             MessageKind::Ack => Self::Ack(take(kind, body)?),
             MessageKind::Bye => Self::Bye(take(kind, body)?),
@@ -370,6 +378,7 @@ mod tests {
                 soi_e4: 3000,
             },
             site_from_rig: None,
+            appearance: Vec::new(),
         }
     }
 

@@ -110,5 +110,6 @@ pub use noise::{PublicKey, SecretKey};
 ///
 /// 2: report seqs are u64 (same varint bytes below 2^32), [`Delivery`] (kind 21), and acks
 /// that mean "durably held, contiguously". 3: per-box static keys and the Noise XK handshake
-/// ([`noise`]), encrypted frames; the shared-key handshake of 1 and 2 is gone.
-pub const PROTOCOL_VERSION: u8 = 3;
+/// ([`noise`]), encrypted frames; the shared-key handshake of 1 and 2 is gone. 4: one
+/// [`Appearance`] per detection appended to [`FrameReport`] (a 3 body reads with none).
+pub const PROTOCOL_VERSION: u8 = 4;

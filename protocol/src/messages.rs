@@ -158,13 +158,145 @@ pub struct MaskStats {
     pub soi_e4: u16,
 }
 
+/// Appearance descriptor of one detection (protocol 4): 20 bits, computed on the box from
+/// the undistorted box crop; in [`FrameReport::appearance`] two descriptors take 5 bytes.
+///
+/// ```text
+/// bits 19..12  upper band (vest):     r' (4 bits) ‖ g' (4 bits), r' = round(15 · r / (r + g + b))
+/// bits 11..6   head band (helmet):    r' (3 bits) ‖ g' (3 bits), r' = round(7 · r / (r + g + b))
+/// bits  5..0   lower band (trousers): r' (3 bits) ‖ g' (3 bits)
+/// ```
+/// Chromaticity is independent of the box's size and of a global change of light. The
+/// head band is the top 12 % of the box, upper 22–50 %, lower 58–90 %.
+/// [`Appearance::NONE`] (all 20 bits set: r' + g' > 1, no colour has it) means "not computed".
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Appearance(pub u32);
+
+impl Default for Appearance {
+    fn default() -> Self {
+        Self::NONE
+    }
+}
+
+/// Chromaticities `[r', g']` of an [`Appearance`]'s three bands.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AppearanceBands {
+    pub upper: [f32; 2],
+    pub head: [f32; 2],
+    pub lower: [f32; 2],
+}
+
+impl Appearance {
+    /// Bits a descriptor takes.
+    pub const BITS: u32 = 20;
+    /// No descriptor (a camera that cannot compute one, a box too small to sample).
+    pub const NONE: Appearance = Appearance((1 << Self::BITS) - 1);
+
+    /// Whether this is a computed descriptor (not [`Appearance::NONE`]).
+    pub fn is_some(&self) -> bool {
+        *self != Self::NONE
+    }
+
+    /// Quantises three bands' chromaticities (each `[r', g']` in 0..=1).
+    pub fn encode(bands: &AppearanceBands) -> Self {
+        let q = |v: f32, levels: f32| (v.clamp(0.0, 1.0) * levels).round() as u32;
+        let upper = (q(bands.upper[0], 15.0) << 4) | q(bands.upper[1], 15.0);
+        let head = (q(bands.head[0], 7.0) << 3) | q(bands.head[1], 7.0);
+        let lower = (q(bands.lower[0], 7.0) << 3) | q(bands.lower[1], 7.0);
+        Self((upper << 12) | (head << 6) | lower)
+    }
+
+    /// The bands back (each coordinate to the centre of its step); `None` for
+    /// [`Appearance::NONE`].
+    pub fn bands(&self) -> Option<AppearanceBands> {
+        if !self.is_some() {
+            return None;
+        }
+        let v = self.0;
+        let d = |bits: u32, levels: f32| bits as f32 / levels;
+        Some(AppearanceBands {
+            upper: [d((v >> 16) & 15, 15.0), d((v >> 12) & 15, 15.0)],
+            head: [d((v >> 9) & 7, 7.0), d((v >> 6) & 7, 7.0)],
+            lower: [d((v >> 3) & 7, 7.0), d(v & 7, 7.0)],
+        })
+    }
+}
+
+/// Wire form of `Vec<Appearance>`: a byte string (length varint ‖ bytes) of the descriptors'
+/// 20 bits each, most significant first, packed back to back (2 descriptors = 5 bytes; the
+/// last byte zero-padded). The count is `bytes · 8 / 20` rounded down.
+mod packed_appearance {
+    use super::Appearance;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[Appearance], serializer: S) -> Result<S::Ok, S::Error> {
+        if serializer.is_human_readable() {
+            return v.serialize(serializer);
+        }
+        let bits = Appearance::BITS as usize;
+        let mut out = vec![0u8; (v.len() * bits).div_ceil(8)];
+        for (i, a) in v.iter().enumerate() {
+            for b in 0..bits {
+                if (a.0 >> (bits - 1 - b)) & 1 == 1 {
+                    let pos = i * bits + b;
+                    out[pos / 8] |= 0x80 >> (pos % 8);
+                }
+            }
+        }
+        serializer.serialize_bytes(&out)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(
+        deserializer: D,
+    ) -> Result<Vec<Appearance>, D::Error> {
+        if deserializer.is_human_readable() {
+            return Vec::<Appearance>::deserialize(deserializer);
+        }
+        struct Bytes;
+        impl<'de> serde::de::Visitor<'de> for Bytes {
+            type Value = Vec<u8>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("packed appearance bytes")
+            }
+            fn visit_bytes<E: serde::de::Error>(self, v: &[u8]) -> Result<Vec<u8>, E> {
+                Ok(v.to_vec())
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut a: A) -> Result<Vec<u8>, A::Error> {
+                let mut out = Vec::new();
+                while let Some(b) = a.next_element::<u8>()? {
+                    out.push(b);
+                }
+                Ok(out)
+            }
+        }
+        let bytes = deserializer.deserialize_bytes(Bytes)?;
+        let bits = Appearance::BITS as usize;
+        let n = bytes.len() * 8 / bits;
+        Ok((0..n)
+            .map(|i| {
+                let mut v = 0u32;
+                for b in 0..bits {
+                    let pos = i * bits + b;
+                    v = (v << 1) | u32::from((bytes[pos / 8] >> (7 - pos % 8)) & 1);
+                }
+                Appearance(v)
+            })
+            .collect())
+    }
+}
+
 /// What one camera saw in one frame (edge → host, kind 16).
 ///
 /// ```text
 /// | seq varint u64 | camera u8 | capture_time_us varint u64 |
 /// | n_det varint | n_det × Detection (10 B) | n_heat varint | n_heat × HeatSpot (16 B) |
-/// | mask: gvi varint, soi varint | site_from_rig: 0x00 | 0x01 ‖ PoseF32 (40 B) | ← append here
+/// | mask: gvi varint, soi varint | site_from_rig: 0x00 | 0x01 ‖ PoseF32 (40 B) |
+/// | appearance: len varint ‖ 20 bits per detection, packed (2.5 B each) |   (protocol 4) ← append here
 /// ```
+///
+/// A protocol-3 reader ignores the appended appearance (trailing bytes); this build reads
+/// a protocol-3 body (which ends after `site_from_rig`) with an empty `appearance`
+/// ([`FrameReport::take_from_bytes`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FrameReport {
     /// Per-device report sequence number (dedup key with the device id); strictly increasing,
@@ -179,6 +311,63 @@ pub struct FrameReport {
     pub mask: MaskStats,
     /// Pose of the rig in the site frame at capture, for a moving unit (S2 §3.6).
     pub site_from_rig: Option<PoseF32>,
+    /// One descriptor per detection, in the same order (protocol 4); empty when the box
+    /// computes none (an IR report, an older box). A length other than `detections.len()`
+    /// means "no descriptors" to the host.
+    #[serde(default, with = "packed_appearance")]
+    pub appearance: Vec<Appearance>,
+}
+
+/// The frozen protocol-3 layout of [`FrameReport`], read when a body ends before the
+/// appended fields.
+#[derive(Deserialize)]
+struct FrameReportV3 {
+    seq: u64,
+    camera: CameraKind,
+    capture_time_us: u64,
+    detections: Vec<Detection>,
+    heat_spots: Vec<HeatSpot>,
+    mask: MaskStats,
+    site_from_rig: Option<PoseF32>,
+}
+
+impl FrameReport {
+    /// Decodes a postcard body of any protocol version ≥ 3, returning the unread rest
+    /// (fields appended by a newer writer): a body without the protocol-4 appearance gets
+    /// an empty one. Used by the envelope and by the box's on-disk store (records written
+    /// by an older build).
+    pub fn take_from_bytes(bytes: &[u8]) -> Result<(Self, &[u8]), postcard::Error> {
+        match postcard::take_from_bytes::<FrameReport>(bytes) {
+            Ok(v) => Ok(v),
+            Err(full) => match postcard::take_from_bytes::<FrameReportV3>(bytes) {
+                // Only a body that ends exactly after the v3 fields is a v3 body; anything
+                // else is the error of the full decode.
+                Ok((v3, rest)) if rest.is_empty() => Ok((
+                    FrameReport {
+                        seq: v3.seq,
+                        camera: v3.camera,
+                        capture_time_us: v3.capture_time_us,
+                        detections: v3.detections,
+                        heat_spots: v3.heat_spots,
+                        mask: v3.mask,
+                        site_from_rig: v3.site_from_rig,
+                        appearance: Vec::new(),
+                    },
+                    rest,
+                )),
+                _ => Err(full),
+            },
+        }
+    }
+
+    /// The descriptor of detection `i`, if the report carries one per detection and it was
+    /// computed.
+    pub fn appearance_of(&self, i: usize) -> Option<Appearance> {
+        (self.appearance.len() == self.detections.len())
+            .then(|| self.appearance.get(i).copied())
+            .flatten()
+            .filter(Appearance::is_some)
+    }
 }
 
 /// A compact pose for per-frame rig poses: f64 position, f32 quaternion `[w, x, y, z]`.

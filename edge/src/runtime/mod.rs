@@ -114,6 +114,8 @@ pub struct ReportContent {
     pub heat_spots: Vec<HeatSpot>,
     /// GVI/SOI mask statistics.
     pub mask: MaskStats,
+    /// One appearance descriptor per detection (empty: none computed).
+    pub appearance: Vec<protocol::Appearance>,
 }
 
 /// Turns frames into report content: the vision pipeline, or a stand-in in tests.
@@ -154,6 +156,7 @@ impl FrameProcessor for crate::pipeline::Pipeline {
             detections: content.detections,
             heat_spots: content.heat_spots,
             mask: content.mask,
+            appearance: content.appearance,
         })
     }
 }
@@ -919,6 +922,7 @@ fn process_loop(shared: &Shared, mut processor: Box<dyn FrameProcessor>) {
                         heat_spots: content.heat_spots,
                         mask: content.mask,
                         site_from_rig: frame.site_from_rig,
+                        appearance: content.appearance,
                     };
                     if hook.is_some() {
                         made_report = Some(report.clone());

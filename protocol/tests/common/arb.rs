@@ -76,9 +76,10 @@ pub fn report() -> impl Strategy<Value = FrameReport> {
         proptest::collection::vec(heat_spot(), 0..10),
         any::<[u16; 2]>(),
         proptest::option::of(([finite(), finite(), finite()], any::<[u8; 4]>())),
+        proptest::collection::vec(0u32..(1 << 20), 0..40),
     )
         .prop_map(
-            |(seq, camera, capture_time_us, detections, heat_spots, m, rig)| FrameReport {
+            |(seq, camera, capture_time_us, detections, heat_spots, m, rig, app)| FrameReport {
                 seq,
                 camera,
                 capture_time_us,
@@ -92,6 +93,7 @@ pub fn report() -> impl Strategy<Value = FrameReport> {
                     translation_m: t,
                     rotation_wxyz: q.map(|b| b as f32 / 255.0),
                 }),
+                appearance: app.into_iter().map(Appearance).collect(),
             },
         )
 }

@@ -95,5 +95,6 @@ pub fn report(seq: u64, n_det: usize, n_heat: usize) -> FrameReport {
             soi_e4: 4_321,
         },
         site_from_rig: None,
+        appearance: Vec::new(),
     }
 }

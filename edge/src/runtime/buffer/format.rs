@@ -67,7 +67,11 @@ fn record_at(bytes: &[u8], pos: usize) -> Option<(u64, FrameReport, usize)> {
     if digest.finalize() != crc {
         return None;
     }
-    let report = postcard::from_bytes::<FrameReport>(payload).ok()?;
+    // Any protocol version this build reads (records written before an upgrade).
+    let report = match FrameReport::take_from_bytes(payload) {
+        Ok((report, [])) => report,
+        _ => return None,
+    };
     Some((seq, report, start + len))
 }
 
@@ -187,6 +191,7 @@ mod tests {
             heat_spots: vec![],
             mask: MaskStats::default(),
             site_from_rig: None,
+            appearance: Vec::new(),
         }
     }
 

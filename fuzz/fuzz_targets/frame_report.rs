@@ -1,0 +1,21 @@
+//! Fuzz target: FrameReport bodies of protocol 3 (no appearance) and 4 (packed 20-bit
+//! appearance descriptors appended), decoded as a reader does after opening a sealed frame.
+//! Invariants: no panic; whatever decodes encodes again to a body that decodes to the same
+//! report; a decoded report's descriptors are 20-bit values.
+
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+use protocol::{Appearance, FrameReport, Message, MessageKind};
+
+fuzz_target!(|body: &[u8]| {
+    if let Ok((report, _rest)) = FrameReport::take_from_bytes(body) {
+        assert!(report.appearance.iter().all(|a| a.0 < 1 << Appearance::BITS));
+        let message = Message::FrameReport(report);
+        let mut again = Vec::new();
+        message.encode_body(&mut again).expect("a decoded report encodes");
+        let back = Message::decode_body(MessageKind::FrameReport, &again)
+            .expect("its own encoding decodes");
+        assert_eq!(back, message);
+    }
+});
