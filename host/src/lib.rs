@@ -54,6 +54,7 @@ pub mod live_co2;
 pub mod plan_cmd;
 pub mod progress;
 pub mod record;
+pub mod reid;
 pub mod retention;
 pub mod run_cmd;
 pub mod service;

@@ -294,6 +294,8 @@ pub struct Engine {
     lost_after_us: u64,
     /// `HOST_DEBUG_FIXES` was set at start: print fixes, late sets, deaths, operating states.
     debug_fixes: bool,
+    /// Re-identification by appearance and height (`crate::reid`).
+    reid: crate::reid::Reid,
     settings: HostSettings,
     params: AssocParams,
     devices: BTreeMap<u16, DeviceRt>,
@@ -391,6 +393,7 @@ impl Engine {
             last_group_us: None,
             lost_after_us: (s.track_lost_after_s.max(0.0) * 1e6) as u64,
             debug_fixes: std::env::var_os("HOST_DEBUG_FIXES").is_some(),
+            reid: crate::reid::Reid::from_env(),
             history_due_us: HashMap::new(),
             credited_until_us: HashMap::new(),
             store,
@@ -739,6 +742,9 @@ impl Engine {
     /// Stage 5: the tracker update, and the bookkeeping of tracks that died.
     fn update_tracks(&mut self, t_us: u64, measurements: &[crate::tracker::Measurement]) {
         let outcome = self.tracker.update(t_us, measurements);
+        // reid hook: track looks, lost tracks, re-acquisition (may rename a new track).
+        self.reid
+            .after_update(&mut self.tracker, measurements, &outcome, t_us);
         for t in &outcome.died {
             if self.debug_fixes {
                 eprintln!(

@@ -65,7 +65,11 @@ impl Engine {
     /// `t_us`) and feeds equipment fixes to the inventory.
     pub(super) fn fix_objects(&mut self, rays: &SetRays, t_us: u64) -> Vec<Measurement> {
         let (seeds, seed_ids) = self.seeds(t_us);
-        let clusters = associate(&rays.objects, &self.params, &seeds);
+        let mut clusters = associate(&rays.objects, &self.params, &seeds);
+        // reid hook: nearby seeded clusters may swap tracks by appearance.
+        self.reid.begin_set();
+        self.reid
+            .reassign(&mut clusters, &rays.objects, &rays.appearance, &seeds, &seed_ids, t_us);
         // A tracked object moved between its views' captures: bring every member to `t_us`.
         // New objects have no velocity yet; their views are fused as they are.
         let mut at_instant = rays.objects.clone();
@@ -142,6 +146,8 @@ impl Engine {
                 }
                 _ => (fix.point_m, fix.cov_m2),
             };
+            // reid hook: the measurement's appearance and height, in measurement order.
+            self.reid.note(&c.members, &rays.appearance, fix.height_m);
             measurements.push(Measurement {
                 group: self.group_of(&fix.class),
                 class: fix.class.clone(),

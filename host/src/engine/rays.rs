@@ -25,6 +25,8 @@ pub(super) struct SetRays {
     /// The IR views of the set (view index, geometry): what they did *not* see is evidence
     /// too (a two-view heat fix that a third IR camera should have seen is a ghost pairing).
     pub ir_views: Vec<(usize, ViewGeom)>,
+    /// reid hook: each object's appearance descriptor and camera (parallel to `objects`).
+    pub appearance: Vec<crate::reid::ObsAppearance>,
 }
 
 /// A box this close to the raw frame's edge (raw pixels) was cut by it.
@@ -171,6 +173,11 @@ impl Engine {
                 if rig.is_some() {
                     out.moving.push((p.device, out.objects.len()));
                 }
+                // reid hook: the descriptor travels beside the observation.
+                out.appearance.push(crate::reid::ObsAppearance {
+                    camera: (p.device, p.report.camera),
+                    code: p.report.appearance_of(di),
+                });
                 out.objects.push(Observation {
                     view: vi,
                     time_us,
