@@ -569,6 +569,10 @@ pub struct WorkerSpec {
     /// 1.75 m when `"uniform"`).
     #[serde(default)]
     pub height_m: Option<f64>,
+    /// Intervals `[[from_s, to_s], …]` of simulated time the worker stands still (its walk
+    /// resumes where it stopped).
+    #[serde(default)]
+    pub stand_s: Vec<[f64; 2]>,
     /// Vest colour `[r, g, b]` of every worker of this entry (default: the palette's draw).
     #[serde(default)]
     pub vest: Option<[u8; 3]>,

@@ -152,8 +152,13 @@ impl Route {
 /// How an actor moves.
 #[derive(Debug, Clone)]
 enum Motion {
-    /// Walks a route at constant speed (with pauses at waypoints, folded into the route).
-    Walk { route: Route, speed_m_s: f64 },
+    /// Walks a route at constant speed (with pauses at waypoints, folded into the route),
+    /// standing still during `stand_s`.
+    Walk {
+        route: Route,
+        speed_m_s: f64,
+        stand_s: Vec<[f64; 2]>,
+    },
     /// Drives a route only while the engine is on.
     Drive { route: Route, speed_m_s: f64 },
     /// Stands still.
@@ -352,6 +357,7 @@ impl World {
                     motion: Motion::Walk {
                         route,
                         speed_m_s: w.speed_m_s,
+                        stand_s: w.stand_s.clone(),
                     },
                     body_c: 31.0,
                     color,
@@ -473,9 +479,18 @@ impl World {
     fn actor_at(&self, i: usize, def: &ActorDef, t_s: f64) -> ActorState {
         let engine_on = def.kind == ActorKind::Machine && Self::engine_on(def, t_s);
         let (pos, dir, speed) = match &def.motion {
-            Motion::Walk { route, speed_m_s } => {
-                let (p, d) = route.at(speed_m_s * t_s);
-                (p, d, *speed_m_s)
+            Motion::Walk {
+                route,
+                speed_m_s,
+                stand_s,
+            } => {
+                let stood: f64 = stand_s
+                    .iter()
+                    .map(|[a, b]| (b.min(t_s) - a.max(0.0)).max(0.0))
+                    .sum();
+                let standing = stand_s.iter().any(|[a, b]| t_s >= *a && t_s < *b);
+                let (p, d) = route.at(speed_m_s * (t_s - stood));
+                (p, d, if standing { 0.0 } else { *speed_m_s })
             }
             Motion::Drive { route, speed_m_s } => {
                 let (p, d) = route.at(speed_m_s * Self::engine_seconds(def, t_s));
@@ -659,6 +674,51 @@ ir = {{ width = 32, height = 24, hfov_deg = 50.0 }}
 "#
         );
         Scenario::from_toml(&text, Path::new("w.toml")).unwrap()
+    }
+
+    #[test]
+    fn a_worker_stands_still_in_its_stand_intervals_and_walks_on() {
+        let s = scenario(
+            "[[workers]]\nwaypoints = [[0.0, 0.0], [20.0, 0.0]]\nspeed_m_s = 1.0\nstand_s = [[4.0, 9.0]]",
+        );
+        let w = World::new(&s);
+        for t in [4.0, 6.0, 8.9] {
+            let a = &w.state_at(t)[0];
+            assert!((a.position_in_site.x - 4.0).abs() < 1e-9, "{t}");
+            assert_eq!(a.velocity_m_s.norm(), 0.0);
+        }
+        let a = &w.state_at(11.0)[0];
+        assert!((a.position_in_site.x - 6.0).abs() < 1e-9);
+        assert!((a.velocity_m_s.norm() - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn palette_dresses_workers_apart_and_uniform_keeps_the_old_look() {
+        let s = scenario("[[workers]]\ncount = 12");
+        let w = World::new(&s);
+        let states = w.state_at(0.0);
+        let mut looks: Vec<_> = states.iter().map(|a| (a.color, a.dress.helmet, a.dress.trousers)).collect();
+        looks.sort();
+        looks.dedup();
+        assert!(looks.len() >= 10, "{looks:?}");
+        for a in &states {
+            let h = a.shape.height_m();
+            assert!((1.55..1.95).contains(&h), "{h}");
+        }
+        // Fixed vest on an entry; the others keep their draws.
+        let fixed = World::new(&scenario(
+            "[[workers]]\ncount = 12\nvest = [1, 2, 3]\nheight_m = 1.8",
+        ));
+        for (a, b) in fixed.state_at(0.0).iter().zip(&states) {
+            assert_eq!(a.color, [1, 2, 3]);
+            assert_eq!(a.dress, b.dress);
+            assert_eq!(a.shape.height_m(), 1.8);
+        }
+        let uniform = World::new(&scenario("[appearance]\ndress = \"uniform\"\n[[workers]]\ncount = 5"));
+        let u = uniform.state_at(0.0);
+        assert_eq!(u[0].color, u[4].color);
+        assert_eq!(u[1].dress, Dress::default());
+        assert_eq!(u[2].shape.height_m(), 1.75);
     }
 
     #[test]
