@@ -165,8 +165,15 @@ mod tests {
         let a = describe_image(&big, [150.0, 40.0, 210.0, 240.0]);
         let b = describe_image(&small, [150.0, 40.0, 165.0, 90.0]);
         let (ba, bb) = (a.bands().unwrap(), b.bands().unwrap());
-        for (x, y) in [(ba.upper, bb.upper), (ba.head, bb.head), (ba.lower, bb.lower)] {
-            assert!((x[0] - y[0]).abs() <= 0.15 && (x[1] - y[1]).abs() <= 0.15, "{ba:?} vs {bb:?}");
+        for (x, y) in [
+            (ba.upper, bb.upper),
+            (ba.head, bb.head),
+            (ba.lower, bb.lower),
+        ] {
+            assert!(
+                (x[0] - y[0]).abs() <= 0.15 && (x[1] - y[1]).abs() <= 0.15,
+                "{ba:?} vs {bb:?}"
+            );
         }
         assert_eq!(a.0 >> 12, b.0 >> 12, "the vest's 8 bits");
         // A different vest is a different descriptor.
@@ -180,8 +187,14 @@ mod tests {
     #[test]
     fn tiny_or_empty_boxes_have_no_descriptor() {
         let img = worker_image((50, 50), [10, 10, 14, 20], WHITE, ORANGE, NAVY, 1.0);
-        assert_eq!(describe_image(&img, [10.0, 10.0, 14.0, 20.0]), Appearance::NONE);
-        assert_eq!(describe_image(&img, [10.0, 10.0, 10.0, 40.0]), Appearance::NONE);
+        assert_eq!(
+            describe_image(&img, [10.0, 10.0, 14.0, 20.0]),
+            Appearance::NONE
+        );
+        assert_eq!(
+            describe_image(&img, [10.0, 10.0, 10.0, 40.0]),
+            Appearance::NONE
+        );
         // Entirely outside the image.
         assert_eq!(
             describe_image(&img, [100.0, 100.0, 120.0, 140.0]),

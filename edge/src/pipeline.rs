@@ -20,9 +20,7 @@
 
 use std::time::Instant;
 
-use protocol::{
-    Appearance, CameraKind, Detection, FrameReport, HeatSpot, MaskStats, QBox, QPoint,
-};
+use protocol::{Appearance, CameraKind, Detection, FrameReport, HeatSpot, MaskStats, QBox, QPoint};
 use serde::{Deserialize, Serialize};
 
 use crate::detect::{DetectError, ObjectDetector, PixelDetection};

@@ -697,7 +697,10 @@ ir = {{ width = 32, height = 24, hfov_deg = 50.0 }}
         let s = scenario("[[workers]]\ncount = 12");
         let w = World::new(&s);
         let states = w.state_at(0.0);
-        let mut looks: Vec<_> = states.iter().map(|a| (a.color, a.dress.helmet, a.dress.trousers)).collect();
+        let mut looks: Vec<_> = states
+            .iter()
+            .map(|a| (a.color, a.dress.helmet, a.dress.trousers))
+            .collect();
         looks.sort();
         looks.dedup();
         assert!(looks.len() >= 10, "{looks:?}");
@@ -714,7 +717,9 @@ ir = {{ width = 32, height = 24, hfov_deg = 50.0 }}
             assert_eq!(a.dress, b.dress);
             assert_eq!(a.shape.height_m(), 1.8);
         }
-        let uniform = World::new(&scenario("[appearance]\ndress = \"uniform\"\n[[workers]]\ncount = 5"));
+        let uniform = World::new(&scenario(
+            "[appearance]\ndress = \"uniform\"\n[[workers]]\ncount = 5",
+        ));
         let u = uniform.state_at(0.0);
         assert_eq!(u[0].color, u[4].color);
         assert_eq!(u[1].dress, Dress::default());

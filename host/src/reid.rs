@@ -8,14 +8,20 @@
 //!   corrected for its camera's colour cast ([`Reid::correction`]: the mean difference
 //!   between what that camera sees of tracked objects seen by several cameras and what the
 //!   tracks look like, learnt as the site runs — cameras differ in white balance);
-//! - per track, the running mean and spread of its descriptor over every fix, and its
+//! - per track, the running mean and spread of its descriptor over the fixes made while no
+//!   other track is within 1.5 m (next to another its boxes mix the two), and its
 //!   triangulated height (a second cue: 1.55–1.95 m between people);
-//! - **seed swaps** ([`Reid::reassign`]): after association, two seeded clusters of one
-//!   group whose tracks are within [`SWAP_DISTANCE_M`] are given each other's track when
-//!   their appearance (and height) say so by a clear margin;
-//! - **re-acquisition** ([`Reid::after_update`]): a track that has just been confirmed takes
-//!   the id of a recently lost (died or coasting) track of its group that was within reach
-//!   and looks the same, so an occlusion longer than the tracker's timeout costs no new id.
+//! - **view swaps** ([`Reid::reassign`], off unless `HOST_REID_SWAP` is set: measured worse,
+//!   see `HOST.md` "Re-identification"): after association, two seeded clusters of workers
+//!   whose tracks are within [`SWAP_DISTANCE_M`] swap one camera's detections when the
+//!   tracks' looks say so by a clear margin and geometry allows it;
+//! - **re-acquisition** ([`Reid::after_update`]): a worker track that has just been confirmed
+//!   takes the id of a recently lost (died or coasting) worker track that was within reach
+//!   and looks the same (appearance and height are the cost), so an occlusion longer than
+//!   the tracker's timeout costs no new id.
+
+// Six-coordinate arithmetic over parallel arrays (mean, spread, σ) reads clearest indexed.
+#![allow(clippy::needless_range_loop)]
 
 use crate::fusion::associate::{Cluster, Observation, Seed};
 use crate::tracker::{Measurement, Track, Tracker, UpdateOutcome};
@@ -63,6 +69,13 @@ const REACH_FLOOR_M: f64 = 1.0;
 const REACH_SPEED_M_S: f64 = 1.0;
 /// Largest appearance cost (χ², 6 coordinates + height) a revival accepts.
 const REVIVE_MAX_COST: f64 = 14.0;
+/// Descriptor fixes a newly confirmed track needs before it may take a lost id.
+const MIN_NEW_FIXES: u32 = 2;
+/// The association groups re-identification is for: people. (Machines rarely lose their
+/// identity, and a ghost taking a machine's id books engine hours: calm's CO2 error rose.)
+const REID_GROUPS: &[&str] = &["worker"];
+/// A revival this close (cost) also gives back the old track's standing (its hits).
+const STRONG_MATCH: f64 = REVIVE_MAX_COST;
 /// Lost tracks kept at most.
 const MAX_LOST: usize = 256;
 
@@ -200,8 +213,10 @@ pub struct Reid {
     pub disabled: bool,
     /// `HOST_DEBUG_REID`: print re-acquisitions and view swaps.
     debug: bool,
-    /// `HOST_REID_NO_SWAP` / `HOST_REID_NO_REVIVE`: one part off, to measure the other.
-    no_swap: bool,
+    /// View swaps in association (`HOST_REID_SWAP`): off by default, measured worse (calm
+    /// worker RMSE 0.165 → 0.185 m, crowd switches within noise).
+    pub swaps_on: bool,
+    /// `HOST_REID_NO_REVIVE`: re-acquisition off, to measure the rest.
     no_revive: bool,
     pub stats: ReidStats,
 }
@@ -213,7 +228,7 @@ impl Reid {
         Self {
             disabled: std::env::var_os("HOST_NO_REID").is_some(),
             debug: std::env::var_os("HOST_DEBUG_REID").is_some(),
-            no_swap: std::env::var_os("HOST_REID_NO_SWAP").is_some(),
+            swaps_on: std::env::var_os("HOST_REID_SWAP").is_some(),
             no_revive: std::env::var_os("HOST_REID_NO_REVIVE").is_some(),
             ..Self::default()
         }
@@ -283,7 +298,7 @@ impl Reid {
         seed_ids: &[u64],
         t_us: u64,
     ) {
-        if self.disabled || self.no_swap {
+        if self.disabled || !self.swaps_on {
             return;
         }
         let look = |k: usize| {
@@ -305,7 +320,10 @@ impl Reid {
                     continue;
                 };
                 if seeds[ka].group != seeds[kb].group
-                    || (seeds[ka].point_at(t_us) - seeds[kb].point_at(t_us)).xy().norm()
+                    || !REID_GROUPS.contains(&seeds[ka].group.as_str())
+                    || (seeds[ka].point_at(t_us) - seeds[kb].point_at(t_us))
+                        .xy()
+                        .norm()
                         > SWAP_DISTANCE_M
                 {
                     continue;
@@ -323,33 +341,30 @@ impl Reid {
                 cameras.sort_unstable_by_key(|c| (c.0, c.1 as u8));
                 cameras.dedup();
                 for camera in cameras {
-                    let pos = |c: &Cluster| c.members.iter().position(|&i| camera_of(i) == Some(camera));
-                    match (pos(&clusters[a]), pos(&clusters[b])) {
-                        (Some(pa), Some(pb)) => {
-                            let (i, j) = (clusters[a].members[pa], clusters[b].members[pb]);
-                            let (Some(aa), Some(bb), Some(ab), Some(ba)) =
-                                (cost(&la, i), cost(&lb, j), cost(&lb, i), cost(&la, j))
-                            else {
-                                continue;
-                            };
-                            // Geometry must allow it: each detection's box centre stays
-                            // about as close to its new track's position as to its old one.
-                            let (pa_m, pb_m) = (seeds[ka].point_at(t_us), seeds[kb].point_at(t_us));
-                            let geometry_allows = match (rays.get(i), rays.get(j)) {
-                                (Some(oi), Some(oj)) => {
-                                    lateral_m(oi, &pb_m) <= lateral_m(oi, &pa_m) + SWAP_SLACK_M
-                                        && lateral_m(oj, &pa_m)
-                                            <= lateral_m(oj, &pb_m) + SWAP_SLACK_M
-                                }
-                                _ => false,
-                            };
-                            if geometry_allows && ab + ba + SWAP_MARGIN < aa + bb {
-                                clusters[a].members[pa] = j;
-                                clusters[b].members[pb] = i;
-                                swaps += 1;
+                    let pos =
+                        |c: &Cluster| c.members.iter().position(|&i| camera_of(i) == Some(camera));
+                    if let (Some(pa), Some(pb)) = (pos(&clusters[a]), pos(&clusters[b])) {
+                        let (i, j) = (clusters[a].members[pa], clusters[b].members[pb]);
+                        let (Some(aa), Some(bb), Some(ab), Some(ba)) =
+                            (cost(&la, i), cost(&lb, j), cost(&lb, i), cost(&la, j))
+                        else {
+                            continue;
+                        };
+                        // Geometry must allow it: each detection's box centre stays
+                        // about as close to its new track's position as to its old one.
+                        let (pa_m, pb_m) = (seeds[ka].point_at(t_us), seeds[kb].point_at(t_us));
+                        let geometry_allows = match (rays.get(i), rays.get(j)) {
+                            (Some(oi), Some(oj)) => {
+                                lateral_m(oi, &pb_m) <= lateral_m(oi, &pa_m) + SWAP_SLACK_M
+                                    && lateral_m(oj, &pa_m) <= lateral_m(oj, &pb_m) + SWAP_SLACK_M
                             }
+                            _ => false,
+                        };
+                        if geometry_allows && ab + ba + SWAP_MARGIN < aa + bb {
+                            clusters[a].members[pa] = j;
+                            clusters[b].members[pb] = i;
+                            swaps += 1;
                         }
-                        _ => {}
                     }
                 }
             }
@@ -399,13 +414,17 @@ impl Reid {
                 }
                 // A look is learnt only while the object stands apart: next to another its
                 // boxes mix the two.
-                let crowded = tracker.tracks.iter().find(|t| t.id == *m).is_some_and(|me| {
-                    tracker.tracks.iter().any(|o| {
-                        o.id != me.id
-                            && o.group == me.group
-                            && (o.position() - me.position()).xy().norm() < ISOLATION_M
-                    })
-                });
+                let crowded = tracker
+                    .tracks
+                    .iter()
+                    .find(|t| t.id == *m)
+                    .is_some_and(|me| {
+                        tracker.tracks.iter().any(|o| {
+                            o.id != me.id
+                                && o.group == me.group
+                                && (o.position() - me.position()).xy().norm() < ISOLATION_M
+                        })
+                    });
                 if crowded {
                     self.looks.entry(*m).or_default();
                     continue;
@@ -466,7 +485,11 @@ impl Reid {
             .collect();
         for i in fresh {
             let new = tracker.tracks[i].clone();
-            let Some(look) = self.looks.get(&new.id).copied() else {
+            let Some(look) =
+                self.looks.get(&new.id).copied().filter(|l| {
+                    l.look.n >= MIN_NEW_FIXES && REID_GROUPS.contains(&new.group.as_str())
+                })
+            else {
                 self.confirmed.insert(new.id);
                 continue;
             };
@@ -491,7 +514,10 @@ impl Reid {
                 {
                     continue;
                 }
-                let Some(cl) = self.looks.get(&c.id).filter(|l| l.look.n >= MIN_TRACK_FIXES)
+                let Some(cl) = self
+                    .looks
+                    .get(&c.id)
+                    .filter(|l| l.look.n >= MIN_TRACK_FIXES)
                 else {
                     continue;
                 };
@@ -501,7 +527,7 @@ impl Reid {
                     }
                 }
             }
-            let Some((_, candidate)) = best else {
+            let Some((best_cost, candidate)) = best else {
                 self.confirmed.insert(new.id);
                 continue;
             };
@@ -526,9 +552,13 @@ impl Reid {
             let Some(track) = tracker.tracks.iter_mut().find(|t| t.id == new.id) else {
                 continue;
             };
+            // The identity comes back; its standing (coasting as long as an established
+            // track) only on a close look: always inheriting the old hits let ghosts coast
+            // (calm precision 0.99 → 0.97), never inheriting them lost the gain in crowd.
             track.id = old_id;
-            // An established identity coasts as long as before.
-            track.hits = track.hits.max(old_hits);
+            if best_cost <= STRONG_MATCH {
+                track.hits = track.hits.max(old_hits);
+            }
             let mut merged = old_look;
             merge_look(&mut merged, &look);
             self.looks.remove(&new.id);
@@ -537,8 +567,8 @@ impl Reid {
             self.stats.revived += 1;
             if self.debug {
                 eprintln!(
-                    "REID t={t_us} track {} takes id {old_id} at [{:.2},{:.2}]",
-                    new.id, new.x[0], new.x[1]
+                    "REID t={t_us} {} track {} takes id {old_id} at [{:.2},{:.2}]",
+                    new.class, new.id, new.x[0], new.x[1]
                 );
             }
         }
@@ -702,7 +732,12 @@ mod tests {
         let mut id = 0;
         for k in 0..15 {
             t = k * 250_000;
-            let out = step(&mut reid, &mut tracker, t, &[(10.0 + 0.1 * k as f64, 5.0, &ORANGE)]);
+            let out = step(
+                &mut reid,
+                &mut tracker,
+                t,
+                &[(10.0 + 0.1 * k as f64, 5.0, &ORANGE)],
+            );
             id = out.track_of_measurement[0];
         }
         assert!(tracker.tracks[0].confirmed);
@@ -713,7 +748,12 @@ mod tests {
         assert!(tracker.tracks.is_empty());
         let back = t + 25 * 250_000;
         for k in 0..4 {
-            step(&mut reid, &mut tracker, back + k * 250_000, &[(13.0, 5.0, &ORANGE)]);
+            step(
+                &mut reid,
+                &mut tracker,
+                back + k * 250_000,
+                &[(13.0, 5.0, &ORANGE)],
+            );
         }
         assert_eq!(tracker.tracks.len(), 1);
         assert!(tracker.tracks[0].confirmed);
@@ -736,7 +776,12 @@ mod tests {
         }
         let back = t + 25 * 250_000;
         for k in 0..4 {
-            step(&mut reid, &mut tracker, back + k * 250_000, &[(10.5, 5.0, &LIME)]);
+            step(
+                &mut reid,
+                &mut tracker,
+                back + k * 250_000,
+                &[(10.5, 5.0, &LIME)],
+            );
         }
         assert_eq!(tracker.tracks.len(), 1);
         assert_ne!(tracker.tracks[0].id, id);
@@ -745,7 +790,10 @@ mod tests {
 
     #[test]
     fn swapped_views_are_given_back_by_appearance() {
-        let mut reid = Reid::default();
+        let mut reid = Reid {
+            swaps_on: true,
+            ..Reid::default()
+        };
         let (o, l) = (
             descriptor(Appearance::encode(&ORANGE)).unwrap(),
             descriptor(Appearance::encode(&LIME)).unwrap(),
@@ -801,11 +849,25 @@ mod tests {
             },
         ];
         let looks = [obs(1, &LIME), obs(1, &ORANGE)];
-        reid.reassign(&mut fit, &[ray_at(0.0), ray_at(0.5)], &looks, &seeds, &[1, 2], 0);
+        reid.reassign(
+            &mut fit,
+            &[ray_at(0.0), ray_at(0.5)],
+            &looks,
+            &seeds,
+            &[1, 2],
+            0,
+        );
         assert_eq!(fit[0].members, vec![0]);
         // Far apart: never touched.
         let far = [seed(0.0), seed(5.0)];
-        reid.reassign(&mut fit, &[ray_at(5.0), ray_at(0.0)], &looks, &far, &[1, 2], 0);
+        reid.reassign(
+            &mut fit,
+            &[ray_at(5.0), ray_at(0.0)],
+            &looks,
+            &far,
+            &[1, 2],
+            0,
+        );
         assert_eq!(fit[0].members, vec![0]);
         assert_eq!(reid.stats.swaps, 1);
     }

@@ -59,8 +59,9 @@
 //! the reader, is sealed: its body is encrypted, its header (kind, device, counter, time) is
 //! readable and authenticated. The seal costs the same 16 bytes the HMAC tag of protocol 2
 //! did. Sizes (`cargo run -p protocol --example
-//! wire_sizes`): a Detection is 10 bytes, a FrameReport with 20 detections and 5 heat spots
-//! is at most 360 bytes on the wire including everything.
+//! wire_sizes`): a Detection is 10 bytes and its appearance descriptor (protocol 4) 2.5, a
+//! FrameReport with 20 detections (and their descriptors) and 5 heat spots is at most 400
+//! bytes on the wire including everything (386 typical, 395 worst case).
 //!
 //! # Evolution rule (how a newer peer adds fields without breaking an older one)
 //!

@@ -29,7 +29,8 @@ const GUARDS: common::Guards = common::Guards {
     recall: 0.55,
     precision: 0.55,
     heat_m: None,
-    // Wire bytes of RGB reports per detection: the 16 B bar holds in a crowd (many detections
-    // share each frame's fixed cost); calm and realistic miss it (18-19 B).
-    bytes_per_detection: 16.0,
+    // Wire bytes of RGB reports per detection, with protocol 4's 2.5 B appearance descriptor
+    // (issue 18's bar: 18 B): 17.5-17.6 B measured (2026-12-18), many detections sharing
+    // each frame's fixed cost.
+    bytes_per_detection: 18.0,
 };

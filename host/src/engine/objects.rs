@@ -68,8 +68,14 @@ impl Engine {
         let mut clusters = associate(&rays.objects, &self.params, &seeds);
         // reid hook: nearby seeded clusters may swap tracks by appearance.
         self.reid.begin_set();
-        self.reid
-            .reassign(&mut clusters, &rays.objects, &rays.appearance, &seeds, &seed_ids, t_us);
+        self.reid.reassign(
+            &mut clusters,
+            &rays.objects,
+            &rays.appearance,
+            &seeds,
+            &seed_ids,
+            t_us,
+        );
         // A tracked object moved between its views' captures: bring every member to `t_us`.
         // New objects have no velocity yet; their views are fused as they are.
         let mut at_instant = rays.objects.clone();

@@ -228,7 +228,8 @@ pub fn accuracy_bar_misses(r: &Report, heat: bool) -> Vec<String> {
         r.machine_seconds_error_pct,
         3.0,
     );
-    most("bytes_per_detection", r.bytes_per_detection, 16.0);
+    // Issue 18: 18 B with the 2.5 B appearance descriptor of protocol 4 (was 16 B).
+    most("bytes_per_detection", r.bytes_per_detection, 18.0);
     if heat {
         most("heat_source_error_m", r.heat_source_error_m, 0.03);
         most("heat_ghost_max_s", Some(r.heat_ghost_max_s), 5.0);
