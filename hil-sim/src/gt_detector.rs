@@ -184,6 +184,7 @@ rgb = { width = 480, height = 270, hfov_deg = 75.0, distortion = [-0.12, 0.03, 0
 ir = { width = 160, height = 128, hfov_deg = 50.0 }
 [[workers]]
 waypoints = [[6.0, 6.0], [14.0, 10.0]]
+vest = [250, 120, 20]
 "#,
             Path::new("gt.toml"),
         )
