@@ -59,8 +59,9 @@
 //! the reader, is sealed: its body is encrypted, its header (kind, device, counter, time) is
 //! readable and authenticated. The seal costs the same 16 bytes the HMAC tag of protocol 2
 //! did. Sizes (`cargo run -p protocol --example
-//! wire_sizes`): a Detection is 10 bytes, a FrameReport with 20 detections and 5 heat spots
-//! is at most 360 bytes on the wire including everything.
+//! wire_sizes`): a Detection is 10 bytes and its appearance descriptor (protocol 4) 2.5, a
+//! FrameReport with 20 detections (and their descriptors) and 5 heat spots is at most 400
+//! bytes on the wire including everything (386 typical, 395 worst case).
 //!
 //! # Evolution rule (how a newer peer adds fields without breaking an older one)
 //!
@@ -110,5 +111,6 @@ pub use noise::{PublicKey, SecretKey};
 ///
 /// 2: report seqs are u64 (same varint bytes below 2^32), [`Delivery`] (kind 21), and acks
 /// that mean "durably held, contiguously". 3: per-box static keys and the Noise XK handshake
-/// ([`noise`]), encrypted frames; the shared-key handshake of 1 and 2 is gone.
-pub const PROTOCOL_VERSION: u8 = 3;
+/// ([`noise`]), encrypted frames; the shared-key handshake of 1 and 2 is gone. 4: one
+/// [`Appearance`] per detection appended to [`FrameReport`] (a 3 body reads with none).
+pub const PROTOCOL_VERSION: u8 = 4;

@@ -101,8 +101,9 @@ const GUARDS: common::Guards = common::Guards {
     recall: 0.80,
     precision: 0.85,
     heat_m: Some(0.04),
-    // Reports resent after the outages share fewer detections per byte: 21 B reached.
-    bytes_per_detection: 25.0,
+    // Reports resent after the outages share fewer detections per byte: 21 B reached before
+    // the 2.5 B appearance descriptor (issue 18), 23.9 B with it.
+    bytes_per_detection: 27.0,
 };
 
 #[test]

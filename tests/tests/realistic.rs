@@ -34,6 +34,7 @@ const GUARDS: common::Guards = common::Guards {
     precision: 0.92,
     heat_m: Some(0.06),
     // Wire bytes of RGB reports per detection: the frame's fixed cost (header, tag, CRC) is shared
-    // by fewer detections now that the detector misses far workers (bar 16 B: missed, 18-19 B).
-    bytes_per_detection: 22.0,
+    // by fewer detections now that the detector misses far workers (bar 16 B: missed, 18-19 B
+    // before the 2.5 B appearance descriptor of issue 18, 20.8-21.3 B with it).
+    bytes_per_detection: 24.0,
 };

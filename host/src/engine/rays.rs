@@ -29,6 +29,8 @@ pub(super) struct SetRays {
     /// The views that boxed machines, with those boxes: whether two machine tracks are one
     /// machine is read off them (`super::duplicates`).
     pub machine_views: Vec<MachineView>,
+    /// reid hook: each object's appearance descriptor and camera (parallel to `objects`).
+    pub appearance: Vec<crate::reid::ObsAppearance>,
 }
 
 /// One view's machine boxes, pixel-centre coordinates `[x0, y0, x1, y1]`.
@@ -234,6 +236,11 @@ impl Engine {
                 let foot_hidden = hidden[di]
                     && !(kind == ObjectKind::Worker
                         && self.height_at_foot_m(&foot, &top) >= WHOLE_WORKER_MIN_HEIGHT_M);
+                // reid hook: the descriptor travels beside the observation.
+                out.appearance.push(crate::reid::ObsAppearance {
+                    camera: (p.device, p.report.camera),
+                    code: p.report.appearance_of(di),
+                });
                 out.objects.push(Observation {
                     view: vi,
                     time_us,
