@@ -1,7 +1,7 @@
 //! Fuzz target: FrameReport bodies of protocol 3 (no appearance) and 4 (packed 20-bit
 //! appearance descriptors appended), decoded as a reader does after opening a sealed frame.
-//! Invariants: no panic; whatever decodes encodes again to a body that decodes to the same
-//! report; a decoded report's descriptors are 20-bit values.
+//! Invariants: no panic; whatever decodes encodes again to a body that decodes and encodes to
+//! the same bytes; a decoded report's descriptors are 20-bit values.
 
 #![no_main]
 
@@ -16,6 +16,9 @@ fuzz_target!(|body: &[u8]| {
         message.encode_body(&mut again).expect("a decoded report encodes");
         let back = Message::decode_body(MessageKind::FrameReport, &again)
             .expect("its own encoding decodes");
-        assert_eq!(back, message);
+        // Bytes, not structs: a pose may decode as NaN, and NaN != NaN.
+        let mut twice = Vec::new();
+        back.encode_body(&mut twice).expect("it encodes again");
+        assert_eq!(twice, again);
     }
 });

@@ -552,11 +552,12 @@ pub fn read_reports(path: &Path, site: &str) -> Result<Vec<(DeviceId, FrameRepor
     let mut out = Vec::new();
     for row in rows {
         let (d, body) = row.map_err(sql("journal read"))?;
-        let report =
-            postcard::from_bytes::<FrameReport>(&body).map_err(|e| StoreError::Encode {
-                what: "stored report",
-                detail: e.to_string(),
-            })?;
+        // Any protocol version this build reads: rows written before an upgrade (protocol 3,
+        // no appearance) are kept for days.
+        let (report, _) = FrameReport::take_from_bytes(&body).map_err(|e| StoreError::Encode {
+            what: "stored report",
+            detail: e.to_string(),
+        })?;
         if let Ok(d) = DeviceId::try_from(d) {
             out.push((d, report));
         }

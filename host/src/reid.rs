@@ -16,9 +16,11 @@
 //!   whose tracks are within [`SWAP_DISTANCE_M`] swap one camera's detections when the
 //!   tracks' looks say so by a clear margin and geometry allows it;
 //! - **re-acquisition** ([`Reid::after_update`]): a worker track that has just been confirmed
-//!   takes the id of a recently lost (died or coasting) worker track that was within reach
-//!   and looks the same (appearance and height are the cost), so an occlusion longer than
-//!   the tracker's timeout costs no new id.
+//!   takes the id of a recently lost (died) worker track that was within reach and looks the
+//!   same (appearance and height are the cost), so an occlusion longer than the tracker's
+//!   timeout costs no new id; not when two lost tracks match about as well.
+//!
+//! Off by default (`HOST_REID=1` turns it on; `HOST.md` says why).
 
 // Six-coordinate arithmetic over parallel arrays (mean, spread, σ) reads clearest indexed.
 #![allow(clippy::needless_range_loop)]
@@ -62,8 +64,8 @@ const SWAP_MARGIN: f64 = 6.0;
 const MIN_TRACK_FIXES: u32 = 5;
 /// Lost tracks are remembered this long for re-acquisition, µs (a 10 s huddle and more).
 const REACQUIRE_US: u64 = 20_000_000;
-/// A confirmed track not updated for this long is coasting (a candidate to be taken over).
-const COASTING_US: u64 = 600_000;
+/// The best revival must be cheaper than the second best by this much, or none is made.
+const AMBIGUITY_MARGIN: f64 = 2.0;
 /// Reach of a lost track: this much plus [`REACH_SPEED_M_S`] per second since last seen, m.
 const REACH_FLOOR_M: f64 = 1.0;
 const REACH_SPEED_M_S: f64 = 1.0;
@@ -192,8 +194,8 @@ pub struct ReidStats {
     pub swaps: u64,
     /// Confirmed tracks that took a lost track's id.
     pub revived: u64,
-    /// Of them, taken over from a coasting (not yet dead) track.
-    pub taken_over: u64,
+    /// Revivals not made because two lost tracks matched about as well.
+    pub ambiguous: u64,
 }
 
 /// Re-identification state of the engine.
@@ -222,11 +224,15 @@ pub struct Reid {
 }
 
 impl Reid {
-    /// Re-identification on, unless the environment sets `HOST_NO_REID` (before/after
-    /// comparisons on one build); `HOST_DEBUG_REID` prints what it does.
+    /// Re-identification off unless the environment sets `HOST_REID` (before/after
+    /// comparisons on one build); `HOST_DEBUG_REID` prints what it does. Looks are learnt
+    /// either way.
     pub fn from_env() -> Self {
         Self {
-            disabled: std::env::var_os("HOST_NO_REID").is_some(),
+            // Off unless asked for: it has not shown a gain over the same seeds yet, and a
+            // wrong revival hands one worker's identity (zone dwell, evacuation list) to
+            // another (hostile review, 2026-12-18). `HOST_REID=1` turns it on to measure.
+            disabled: std::env::var_os("HOST_REID").is_none(),
             debug: std::env::var_os("HOST_DEBUG_REID").is_some(),
             swaps_on: std::env::var_os("HOST_REID_SWAP").is_some(),
             no_revive: std::env::var_os("HOST_REID_NO_REVIVE").is_some(),
@@ -475,16 +481,20 @@ impl Reid {
         }
     }
 
-    /// Newly confirmed tracks take the id of the best-matching lost or coasting track.
+    /// Newly confirmed tracks take the id of the best-matching lost track, when one is
+    /// clearly the best.
     fn reacquire(&mut self, tracker: &mut Tracker, t_us: u64) {
-        let fresh: Vec<usize> = (0..tracker.tracks.len())
-            .filter(|&i| {
-                let t = &tracker.tracks[i];
-                t.confirmed && !self.confirmed.contains(&t.id)
-            })
+        // By id, not by position: a revival below may change the list.
+        let fresh: Vec<u64> = tracker
+            .tracks
+            .iter()
+            .filter(|t| t.confirmed && !self.confirmed.contains(&t.id))
+            .map(|t| t.id)
             .collect();
-        for i in fresh {
-            let new = tracker.tracks[i].clone();
+        for id in fresh {
+            let Some(new) = tracker.tracks.iter().find(|t| t.id == id).cloned() else {
+                continue;
+            };
             let Some(look) =
                 self.looks.get(&new.id).copied().filter(|l| {
                     l.look.n >= MIN_NEW_FIXES && REID_GROUPS.contains(&new.group.as_str())
@@ -493,62 +503,38 @@ impl Reid {
                 self.confirmed.insert(new.id);
                 continue;
             };
-            // Candidates: the dead, then live confirmed tracks of the group that coast.
-            let mut best: Option<(f64, Candidate)> = None;
-            for (li, l) in self.lost.iter().enumerate() {
-                if l.group != new.group {
-                    continue;
+            // Candidates: the dead of the group. (Taking over a live track that coasts was
+            // removed: it deleted that track without its zone and activity bookkeeping, and
+            // could merge two people seen at once.) Two candidates about as good is no
+            // evidence for either: a new id is safer than another person's.
+            let mut costs: Vec<(f64, usize)> = self
+                .lost
+                .iter()
+                .enumerate()
+                .filter(|(_, l)| l.group == new.group)
+                .filter_map(|(li, l)| {
+                    revive_cost(&look, &new, &l.look, l.position_m, l.last_seen_us).map(|c| (c, li))
+                })
+                .collect();
+            costs.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let best = match costs.as_slice() {
+                [(c, li)] => Some((*c, Candidate::Lost(*li))),
+                [(c, li), (c2, _), ..] if c2 - c >= AMBIGUITY_MARGIN => {
+                    Some((*c, Candidate::Lost(*li)))
                 }
-                if let Some(c) = revive_cost(&look, &new, &l.look, l.position_m, l.last_seen_us) {
-                    if best.as_ref().is_none_or(|b| c < b.0) {
-                        best = Some((c, Candidate::Lost(li)));
-                    }
+                [_, _, ..] => {
+                    self.stats.ambiguous += 1;
+                    None
                 }
-            }
-            for (ci, c) in tracker.tracks.iter().enumerate() {
-                if ci == i
-                    || !c.confirmed
-                    || c.group != new.group
-                    || c.first_seen_us >= new.first_seen_us
-                    || t_us.saturating_sub(c.last_seen_us) < COASTING_US
-                {
-                    continue;
-                }
-                let Some(cl) = self
-                    .looks
-                    .get(&c.id)
-                    .filter(|l| l.look.n >= MIN_TRACK_FIXES)
-                else {
-                    continue;
-                };
-                if let Some(cost) = revive_cost(&look, &new, cl, c.position(), c.last_seen_us) {
-                    if best.as_ref().is_none_or(|b| cost < b.0) {
-                        best = Some((cost, Candidate::Coasting(c.id)));
-                    }
-                }
-            }
+                [] => None,
+            };
             let Some((best_cost, candidate)) = best else {
                 self.confirmed.insert(new.id);
                 continue;
             };
-            let (old_id, old_look, old_hits) = match candidate {
-                Candidate::Lost(li) => {
-                    let l = self.lost.remove(li);
-                    (l.id, l.look, l.hits)
-                }
-                Candidate::Coasting(id) => {
-                    let Some(pos) = tracker.tracks.iter().position(|t| t.id == id) else {
-                        self.confirmed.insert(new.id);
-                        continue;
-                    };
-                    let old = tracker.tracks.remove(pos);
-                    self.stats.taken_over += 1;
-                    self.confirmed.remove(&id);
-                    let l = self.looks.remove(&id).unwrap_or_default();
-                    (id, l, old.hits)
-                }
-            };
-            // The track index may have moved if a coasting track before it was removed.
+            let Candidate::Lost(li) = candidate;
+            let l = self.lost.remove(li);
+            let (old_id, old_look, old_hits) = (l.id, l.look, l.hits);
             let Some(track) = tracker.tracks.iter_mut().find(|t| t.id == new.id) else {
                 continue;
             };
@@ -593,7 +579,6 @@ fn lateral_m(o: &Observation, p: &Vector3<f64>) -> f64 {
 
 enum Candidate {
     Lost(usize),
-    Coasting(u64),
 }
 
 /// Cost of `new` (look `look`) being the object last seen at `position_m` at `last_seen_us`

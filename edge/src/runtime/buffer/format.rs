@@ -67,10 +67,12 @@ fn record_at(bytes: &[u8], pos: usize) -> Option<(u64, FrameReport, usize)> {
     if digest.finalize() != crc {
         return None;
     }
-    // Any protocol version this build reads (records written before an upgrade).
+    // Any protocol version this build reads (records written before an upgrade); bytes
+    // after the fields it knows are a newer writer's (a rollback), which the CRC vouches for:
+    // the report is kept, as the evolution rule keeps them on the wire.
     let report = match FrameReport::take_from_bytes(payload) {
-        Ok((report, [])) => report,
-        _ => return None,
+        Ok((report, _newer_fields)) => report,
+        Err(_) => return None,
     };
     Some((seq, report, start + len))
 }
