@@ -37,8 +37,9 @@ const MANOEUVRE_FIX_SIGMA_M: f64 = 0.3;
 /// wins at equal distance.
 const MANOEUVRE_COST: f64 = 2.0;
 
-/// Horizontal 1σ of a covariance along its worst direction, metres.
-fn horizontal_sigma_max(cov: &Matrix3<f64>) -> f64 {
+/// Horizontal 1σ of a covariance along its worst direction (the square root of the larger
+/// eigenvalue of its x-y block), metres.
+pub(crate) fn horizontal_sigma_m(cov: &Matrix3<f64>) -> f64 {
     let xy = cov.fixed_view::<2, 2>(0, 0).into_owned();
     xy.symmetric_eigenvalues().max().max(0.0).sqrt()
 }
@@ -319,7 +320,7 @@ impl Tracker {
                             && time_us >= track.time_us
                             && fix.views >= 2
                             && !neighbour
-                            && horizontal_sigma_max(&fix.cov_m2) <= MANOEUVRE_FIX_SIGMA_M
+                            && horizontal_sigma_m(&fix.cov_m2) <= MANOEUVRE_FIX_SIGMA_M
                         {
                             let pm = track.prior(time_us, q * MANOEUVRE_Q_FACTOR);
                             let sm = hm * pm.p_meas * hm.transpose() + measurements[m].cov_m2;
@@ -348,8 +349,7 @@ impl Tracker {
                             + 3.0 * track.extent_m.max(measurements[m].extent_m)
                             + self.params.coast_error_m_per_s * coast_s;
                         let reach = if measurements[m].track_hint == Some(track.id) {
-                            let r_xy = measurements[m].cov_m2.fixed_view::<2, 2>(0, 0).into_owned();
-                            reach.max(3.0 * r_xy.symmetric_eigenvalues().max().max(0.0).sqrt())
+                            reach.max(3.0 * horizontal_sigma_m(&measurements[m].cov_m2))
                         } else {
                             reach
                         };

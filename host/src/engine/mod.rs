@@ -745,12 +745,7 @@ impl Engine {
                     m.views,
                     set.size,
                     m.track_hint,
-                    m.cov_m2
-                        .fixed_view::<2, 2>(0, 0)
-                        .symmetric_eigenvalues()
-                        .max()
-                        .max(0.0)
-                        .sqrt()
+                    crate::tracker::horizontal_sigma_m(&m.cov_m2)
                 );
             }
         }

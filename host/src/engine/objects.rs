@@ -11,7 +11,7 @@ use crate::fusion::associate::{
 use crate::fusion::geom::angle_deg;
 use crate::inventory::EquipmentFix;
 use crate::snapshot::ObjectKind;
-use crate::tracker::Measurement;
+use crate::tracker::{horizontal_sigma_m, Measurement};
 use nalgebra::{Matrix3, Vector3};
 
 /// Moves an observation's rays by `shift_m` (the object's displacement between the view's
@@ -35,13 +35,6 @@ fn on_view_plane(o: &Observation, predicted: &Vector3<f64>) -> (Vector3<f64>, Ma
     let f = ViewFrame::at(o, predicted);
     let point = predicted - f.across * f.across.dot(&f.rel);
     (point, f.cov(ALONG_VIEW_SIGMA_M))
-}
-
-/// Horizontal 1σ of a fix: the square root of the larger eigenvalue of its x-y covariance.
-fn horizontal_sigma_m(cov: &nalgebra::Matrix3<f64>) -> f64 {
-    let (a, b, d) = (cov[(0, 0)], cov[(0, 1)], cov[(1, 1)]);
-    let l = (a + d) / 2.0 + (((a - d) / 2.0).powi(2) + b * b).sqrt();
-    l.max(0.0).sqrt()
 }
 
 impl Engine {
