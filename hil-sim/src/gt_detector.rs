@@ -130,8 +130,9 @@ impl GroundTruthDetector {
             }
         };
         dets.retain(|d| {
-            let cx = ((d.bbox[0] + d.bbox[2]) / 2.0).round() as u32;
-            let cy = ((d.bbox[1] + d.bbox[3]) / 2.0).round() as u32;
+            // Edge coordinates: the pixel holding the box centre.
+            let cx = ((d.bbox[0] + d.bbox[2]) / 2.0).floor() as u32;
+            let cy = ((d.bbox[1] + d.bbox[3]) / 2.0).floor() as u32;
             match img.get_pixel_checked(cx, cy) {
                 Some(p) => p.0.iter().any(|c| *c < 250),
                 None => false,
@@ -231,7 +232,7 @@ vest = [250, 120, 20]
         // The visible box of an unoccluded worker is its projected box, up to the sampling.
         for (got, want) in d[0].bbox_px.iter().zip(exact) {
             assert!(
-                (*got as f64 - want).abs() < 0.5,
+                ((got - crate::truth::EDGE_FROM_CENTRE_PX) as f64 - want).abs() < 0.5,
                 "{:?} vs {exact:?}",
                 d[0].bbox_px
             );

@@ -49,6 +49,13 @@ pub struct Report {
     pub machine_gross_miss_rate: Option<f64>,
     /// Worst 3D distance between a true heat source and the nearest host heat source, m.
     pub heat_source_error_m: Option<f64>,
+    /// How far the host's RGB rays miss the site points they look at (RMS over boxes and a
+    /// 2 m grid at 0.9 m above the ground), metres, with the surveyed poses.
+    #[serde(default)]
+    pub ray_miss_survey_m: Option<f64>,
+    /// The same after the host's online refinement of the masts' rotations.
+    #[serde(default)]
+    pub ray_miss_refined_m: Option<f64>,
     /// Reported heat sources with a true hot sphere within 0.5 m ÷ reported, all samples.
     pub heat_source_precision: Option<f64>,
     /// Longest time a reported heat source id stayed ≥ 0.5 m from every true sphere, s.

@@ -78,6 +78,66 @@ pub fn surveyed_poses(
     (surveyed_rgb, surveyed_ir)
 }
 
+/// How far the host's RGB rays miss the points they look at, metres: RMS over boxes and
+/// over a 2 m grid of the site at a worker's mid-height (0.9 m above the ground) that each
+/// camera sees, of the distance from the point to the ray the host draws through the
+/// point's true pixel. As surveyed (the site file's poses), and after the host's refinement
+/// (each device's `mast_correction_deg`, a site-frame rotation about the surveyed RGB
+/// centre; `None` when the host reports no correction for any box). A pose error's cost in
+/// the site's own units: a rotation that offsets a position error where the workers are
+/// counts as the correction it is.
+pub fn ray_miss_rms_m(
+    rigs: &[BoxRig],
+    devices: &[host::snapshot::DeviceStatus],
+    size_m: [f64; 2],
+    terrain: &geometry::terrain::Terrain,
+) -> (Option<f64>, Option<f64>) {
+    let rms = |v: &[f64]| {
+        (!v.is_empty()).then(|| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt())
+    };
+    let (mut survey, mut refined) = (Vec::new(), Vec::new());
+    let mut any = false;
+    for r in rigs {
+        let correction = devices
+            .iter()
+            .find(|d| d.device == r.id)
+            .and_then(|d| d.mast_correction_deg);
+        any |= correction.is_some();
+        let q = correction.map_or_else(UnitQuaternion::identity, |c| {
+            UnitQuaternion::from_scaled_axis(Vector3::new(c[0], c[1], c[2]).map(f64::to_radians))
+        });
+        let truth = &r.site_from_rgb;
+        let surveyed = &r.surveyed_site_from_rgb;
+        let centre = surveyed.translation.vector;
+        let mut x = 1.0;
+        while x < size_m[0] {
+            let mut y = 1.0;
+            while y < size_m[1] {
+                let p = Vector3::new(x, y, terrain.height_at(x, y) + 0.9);
+                let in_camera = truth.inverse_transform_point(&Point3::from(p)).coords;
+                let seen = r
+                    .rgb
+                    .project(&in_camera)
+                    .is_some_and(|px| r.rgb.contains(&px));
+                if seen {
+                    // The true pixel's direction in the camera, drawn from the host's pose.
+                    let d_cam = in_camera.normalize();
+                    for (rotation, out) in [
+                        (surveyed.rotation, &mut survey),
+                        (q * surveyed.rotation, &mut refined),
+                    ] {
+                        let d = rotation * d_cam;
+                        out.push((p - centre).cross(&d).norm());
+                    }
+                }
+                y += 2.0;
+            }
+            x += 2.0;
+        }
+    }
+    (rms(&survey), if any { rms(&refined) } else { None })
+}
+
 /// A camera model from its scenario spec (fx from the field of view when not given).
 pub fn camera_from_spec(spec: &CameraModelSpec) -> Camera {
     let w = spec.width as f64;

@@ -1425,6 +1425,12 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         wall_start.elapsed().as_secs_f64(),
     );
     report.fault_recovery = recovery.finish();
+    (report.ray_miss_survey_m, report.ray_miss_refined_m) = crate::rig::ray_miss_rms_m(
+        &rigs,
+        &final_snapshot.devices,
+        scenario.site.size_m,
+        world.terrain(),
+    );
     if let Some(c) = &construction {
         let views: Vec<View> = rigs
             .iter()
@@ -1720,6 +1726,9 @@ fn build_report(
         worker_gross_miss_rate: scores.worker_gross_miss_rate,
         machine_gross_miss_rate: scores.machine_gross_miss_rate,
         heat_source_error_m: heat_error,
+        // Set by the caller, which has the rigs.
+        ray_miss_survey_m: None,
+        ray_miss_refined_m: None,
         heat_source_precision: scores.heat_source_precision,
         heat_ghost_max_s: scores.heat_ghost_max_s,
         overtemp_alerts: overtemp.alerts,

@@ -445,6 +445,9 @@ pub const FALSE_POSITIVE_SCORES: [f64; 3] = [0.32, 0.39, 0.57];
 // The truth detector
 // ---------------------------------------------------------------------------------------------
 
+/// Pixel-centre coordinates (projections) to edge coordinates (boxes), pixels.
+pub const EDGE_FROM_CENTRE_PX: f32 = 0.5;
+
 /// One emulated detection, in pixels of the image the detector was given.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TruthDetection {
@@ -452,7 +455,8 @@ pub struct TruthDetection {
     pub class: String,
     /// Confidence 0..1.
     pub score: f32,
-    /// `[x0, y0, x1, y1]` pixels, clipped to the image.
+    /// `[x0, y0, x1, y1]` pixels, edge coordinates (the image spans 0..width, as a real
+    /// detector's boxes), clipped to the image.
     pub bbox: [f32; 4],
     /// Truth id of the actor, `None` for a false positive.
     pub truth_id: Option<u32>,
@@ -637,6 +641,17 @@ impl TruthDetector {
             });
         }
         out.extend(self.false_positives(view, &project, width, height, frame));
+        // Projections are pixel-centre coordinates (OpenCV: pixel 0's centre is 0); a real
+        // detector's boxes, and the wire's, are edge coordinates (pixel 0 spans 0..1, YOLOX
+        // and PIL alike): the same extent is half a pixel further right and down. Without
+        // this every simulated box sat half a pixel up-left of the real detector's, a bias
+        // shared by every camera that the host's extrinsic refinement read as a mast
+        // rotation (seen on realistic: a common 0.03–0.07° yaw).
+        for d in &mut out {
+            let [x0, y0, x1, y1] = d.bbox;
+            let edge = |v: f32, extent: f64| (v + EDGE_FROM_CENTRE_PX).clamp(0.0, extent as f32);
+            d.bbox = [edge(x0, w), edge(y0, h), edge(x1, w), edge(y1, h)];
+        }
         out
     }
 
@@ -853,7 +868,7 @@ mod tests {
         let exact = undistorted_box(&v, &actors[0], &k).unwrap();
         for (got, want) in d[0].bbox.iter().zip(exact) {
             assert!(
-                (*got as f64 - want).abs() < 0.5,
+                ((got - EDGE_FROM_CENTRE_PX) as f64 - want).abs() < 0.5,
                 "{:?} vs {exact:?}",
                 d[0].bbox
             );
@@ -875,7 +890,7 @@ mod tests {
         let frames = 3000;
         for f in 0..frames {
             for d in det.detect(&v, &v.camera.k, 320, 240, &actors, f) {
-                sum2 += (d.bbox[0] as f64 - exact[0]).powi(2);
+                sum2 += ((d.bbox[0] - EDGE_FROM_CENTRE_PX) as f64 - exact[0]).powi(2);
                 n += 1;
             }
         }
@@ -1054,12 +1069,12 @@ mod tests {
         let feet = undistorted_box(&v, &actors[0], &k).unwrap()[3];
         assert!(feet > occluder_top + 10.0, "{feet} {occluder_top}");
         assert!(
-            (d.bbox[3] as f64 - occluder_top).abs() < 1.5,
+            ((d.bbox[3] - EDGE_FROM_CENTRE_PX) as f64 - occluder_top).abs() < 1.5,
             "box bottom {} vs occluder top {occluder_top} (feet at {feet})",
             d.bbox[3]
         );
         let head = undistorted_box(&v, &actors[0], &k).unwrap()[1];
-        assert!((d.bbox[1] as f64 - head).abs() < 0.5);
+        assert!(((d.bbox[1] - EDGE_FROM_CENTRE_PX) as f64 - head).abs() < 0.5);
     }
 
     #[test]

@@ -112,6 +112,10 @@ pub struct DeviceStatus {
     pub sessions: u64,
     /// Sessions refused (wrong key, bad hello).
     pub refused: u64,
+    /// The host's refinement of the mast's surveyed rotation (both cameras), degrees about
+    /// the site x, y, z axes; `None` until the cameras' shared views have set it.
+    #[serde(default)]
+    pub mast_correction_deg: Option<[f64; 3]>,
 }
 
 /// What a track is.

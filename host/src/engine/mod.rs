@@ -8,12 +8,15 @@
 //! 2. [`rays`]: detections and heat spots → site-frame rays, each at its capture time;
 //! 3. [`objects`]: association across views → fixes (rays brought to the set's instant with
 //!    the track's velocity) → tracker measurements, inventory fixes;
+//!    Good multi-view worker fixes also feed [`extrinsics`], which refines each mast's
+//!    surveyed rotation every few seconds (the next sets' rays use it);
 //! 4. [`heat_fusion`]: heat rays → engine heat or static heat sources, over-temperature alerts;
 //! 5. the tracker update (`crate::tracker`, which also takes out-of-sequence sets), then
 //!    [`duplicates`]: one machine tracked twice is found in the set's boxes and dropped;
 //! 6. [`per_track`]: operating states, activity, zones, history.
 
 mod duplicates;
+mod extrinsics;
 mod frame_set;
 mod heat_fusion;
 mod objects;
@@ -298,6 +301,8 @@ pub struct Engine {
     debug_fixes: bool,
     /// Re-identification by appearance and height (`crate::reid`).
     reid: crate::reid::Reid,
+    /// Online refinement of the masts' surveyed rotations ([`extrinsics`]).
+    extrinsics: extrinsics::ExtrinsicRefiner,
     settings: HostSettings,
     params: AssocParams,
     devices: BTreeMap<u16, DeviceRt>,
@@ -401,6 +406,7 @@ impl Engine {
             lost_after_us: (s.track_lost_after_s.max(0.0) * 1e6) as u64,
             debug_fixes: std::env::var_os("HOST_DEBUG_FIXES").is_some(),
             reid: crate::reid::Reid::from_env(),
+            extrinsics: extrinsics::ExtrinsicRefiner::from_env(),
             history_due_us: HashMap::new(),
             credited_until_us: HashMap::new(),
             store,
@@ -534,8 +540,11 @@ impl Engine {
                             .flatten()
                     })
                 };
+                let (old_rgb, old_ir) = (rt.rgb, rt.ir);
                 rt.rgb = view(&hello.rgb, site_cal.as_ref().map(|c| &c.0));
                 rt.ir = view(&hello.ir, site_cal.as_ref().map(|c| &c.1));
+                let resurveyed = old_rgb.is_some_and(|o| Some(o) != rt.rgb)
+                    || old_ir.is_some_and(|o| Some(o) != rt.ir);
                 rt.lenses = [
                     border_lens(&hello.rgb, site_cal.as_ref().map(|c| &c.0)),
                     border_lens(&hello.ir, site_cal.as_ref().map(|c| &c.1)),
@@ -544,6 +553,9 @@ impl Engine {
                 rt.hello_us = Some(host_time_us);
                 rt.hello = Some(*hello);
                 rt.dead_alerted = false;
+                if resurveyed {
+                    self.extrinsics.forget(device);
+                }
                 if let Some(j) = jump {
                     self.clock_jump(device, host_time_us, j.from_us, j.to_us);
                 }
@@ -733,6 +745,7 @@ impl Engine {
         }
         let rays = self.rays_of(&set);
         let measurements = self.fix_objects(&rays, t_us);
+        self.refine_extrinsics(t_us);
         self.fuse_heat(&rays, &measurements, t_us);
         if self.debug_fixes {
             for m in &measurements {
@@ -1032,6 +1045,7 @@ impl Engine {
                     buffer_storage_errors: rt.delivery.map_or(0, |v| v.storage_errors),
                     sessions: rt.sessions,
                     refused: rt.refused,
+                    mast_correction_deg: self.extrinsics.correction_deg(*d),
                 }
             })
             .collect();

@@ -31,6 +31,14 @@ pub(super) struct SetRays {
     pub machine_views: Vec<MachineView>,
     /// reid hook: each object's appearance descriptor and camera (parallel to `objects`).
     pub appearance: Vec<crate::reid::ObsAppearance>,
+    /// Per view (report index), the device and camera rotation (camera → site) of a fixed
+    /// RGB camera (`None` for IR, moving or unusable views): the views the extrinsic
+    /// refinement learns from.
+    pub fixed_rgb: Vec<Option<(u16, nalgebra::UnitQuaternion<f64>)>>,
+    /// Per object (parallel to `objects`): no other box of its view touches its box, so no
+    /// detected object can have hidden a side of it (a modal box cut at the side has its
+    /// centre off the object's axis).
+    pub isolated: Vec<bool>,
 }
 
 /// One view's machine boxes, pixel-centre coordinates `[x0, y0, x1, y1]`.
@@ -69,6 +77,23 @@ pub(super) fn feet_hidden(boxes: &[[f64; 4]], margin_px: f64) -> Vec<bool> {
                     && b[1] < a[3] - margin_px
                     && overlap >= 0.5 * width
                     && iou < 0.7
+            })
+        })
+        .collect()
+}
+
+/// For each box of one view, whether no other box comes within `margin_px` of it.
+pub(super) fn isolated_boxes(boxes: &[[f64; 4]], margin_px: f64) -> Vec<bool> {
+    boxes
+        .iter()
+        .enumerate()
+        .map(|(i, a)| {
+            !boxes.iter().enumerate().any(|(j, b)| {
+                j != i
+                    && a[0] - margin_px < b[2]
+                    && b[0] < a[2] + margin_px
+                    && a[1] - margin_px < b[3]
+                    && b[1] < a[3] + margin_px
             })
         })
         .collect()
@@ -123,6 +148,7 @@ impl Engine {
     pub(super) fn rays_of(&self, set: &FrameSet) -> SetRays {
         let mut out = SetRays::default();
         for (vi, p) in set.reports.iter().enumerate() {
+            out.fixed_rgb.push(None);
             let Some(rt) = self.devices.get(&p.device) else {
                 continue;
             };
@@ -141,12 +167,22 @@ impl Engine {
                 };
                 view_from_calibration(cal, rig)
             } else {
-                match p.report.camera {
+                // A fixed camera: its surveyed pose with the mast's refined rotation.
+                let view = match p.report.camera {
                     CameraKind::Rgb => rt.rgb,
                     CameraKind::Ir => rt.ir,
-                }
+                };
+                let pivot = rt
+                    .rgb
+                    .or(view)
+                    .map(|v| v.site_from_camera.translation.vector);
+                view.zip(pivot)
+                    .map(|(v, c)| self.extrinsics.corrected(p.device, v, c))
             };
             let Some(view) = view else { continue };
+            if rig.is_none() && p.report.camera == CameraKind::Rgb {
+                out.fixed_rgb[vi] = Some((p.device, view.site_from_camera.rotation));
+            }
             if p.report.camera == CameraKind::Ir {
                 out.ir_views.push((vi, view));
             }
@@ -195,6 +231,7 @@ impl Engine {
                 })
                 .collect();
             let hidden = feet_hidden(&boxes, 2.0 * w / DETECTOR_INPUT_PX);
+            let isolated = isolated_boxes(&boxes, 2.0 * w / DETECTOR_INPUT_PX);
             let machine_boxes: Vec<[f64; 4]> = p
                 .report
                 .detections
@@ -241,6 +278,7 @@ impl Engine {
                     camera: (p.device, p.report.camera),
                     code: p.report.appearance_of(di),
                 });
+                out.isolated.push(isolated[di]);
                 out.objects.push(Observation {
                     view: vi,
                     time_us,
@@ -313,5 +351,18 @@ mod tests {
             feet_hidden(&boxes, 2.0),
             vec![true, false, false, false, false]
         );
+    }
+
+    #[test]
+    fn a_box_near_another_is_not_isolated() {
+        let boxes = [
+            [0.0, 0.0, 10.0, 20.0],
+            // 1 px right of the first: within the margin.
+            [11.0, 0.0, 20.0, 20.0],
+            // Far from both.
+            [100.0, 0.0, 110.0, 20.0],
+        ];
+        assert_eq!(super::isolated_boxes(&boxes, 2.0), vec![false, false, true]);
+        assert_eq!(super::isolated_boxes(&boxes, 0.5), vec![true, true, true]);
     }
 }

@@ -1,0 +1,752 @@
+//! Online refinement of each box's mast rotation from what several cameras see at once: a
+//! small bundle adjustment over recent multi-view fixes of tracked workers.
+//!
+//! The site file's poses come from a survey (a careful PnP against targets is good to about
+//! 0.05° per axis); at 28 m that moves a ray 2.4 cm, which is most of a heat source's error
+//! and a share of a worker's. The mast (the RGB camera and the IR camera bolted to it) is one
+//! rigid body, so one small rotation per box, about its RGB camera's centre, corrects both
+//! cameras. It is estimated from the RGB box-centre rays of workers that two or more boxes
+//! see at a good angle: every such fix gives, per view, the angle between the view's ray and
+//! where that ray should pass. A box's centre is the midpoint of its top and bottom in the
+//! image, which is not the projection of the body's mid-height: seen from a 6 m mast at
+//! 25 m the two differ by about a centimetre, the same sign in every fix of a camera, which
+//! an adjustment would take for a pitch error. So each view's ray is compared with the
+//! point of the worker's vertical axis that the view's box midpoint sees (from the fix's
+//! height and ground), not with one point shared by all views. Unknowns: one rotation per box and one point per fix;
+//! the points are eliminated (Schur complement), one Gauss–Newton step is taken every
+//! [`SOLVE_EVERY_US`] over the buffered fixes, relinearised at the current rotations (the
+//! buffer keeps each ray under its surveyed pose), with a Huber weight per ray and a prior
+//! that keeps each rotation near the survey ([`PRIOR_SIGMA_RAD`]). The camera centres are
+//! not moved (a 1 cm position error is 1 cm at any range: rotation is what range amplifies).
+//!
+//! What it cannot correct: the IR camera's own small rotation relative to RGB (the S1
+//! registration residual), and a rotation no worker's rays constrain (a box that sees no
+//! worker another box sees keeps its survey).
+//!
+//! On by default; `HOST_REFINE_EXTRINSICS=0` turns it off (for the with/without figures).
+
+use super::rays::SetRays;
+use super::Engine;
+use crate::fusion::associate::{Cluster, Fix, Observation};
+use crate::fusion::geom::{angle_deg, triangulate, Ray, ViewGeom};
+use crate::snapshot::ObjectKind;
+use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
+use std::collections::{BTreeMap, VecDeque};
+
+/// Fixes kept for the adjustment (the newest): a few minutes of a small site's workers.
+const MAX_FIXES: usize = 4000;
+/// Fixes older than this leave the buffer, µs: a mast that settles or is knocked is
+/// followed within a few minutes.
+const MAX_AGE_US: u64 = 300_000_000;
+/// One Gauss–Newton step this often (set time), µs.
+pub(super) const SOLVE_EVERY_US: u64 = 2_000_000;
+/// No rotation is estimated from fewer fixes than this.
+const MIN_FIXES: usize = 100;
+/// Prior σ of each mast rotation axis about the survey, radians (0.1°: twice a careful
+/// survey's, so the rays, not the prior, decide wherever they say something).
+const PRIOR_SIGMA_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
+/// No correction beyond this, radians (1°: beyond it the survey, not its noise, is wrong).
+const MAX_CORRECTION_RAD: f64 = std::f64::consts::PI / 180.0;
+/// Two rays of a fix must meet at this angle at least, degrees.
+const MIN_ANGLE_DEG: f64 = 15.0;
+/// A ray this many σ from its fix's point means a wrong pairing: the whole fix is left out.
+const REJECT_SIGMAS: f64 = 6.0;
+/// Huber threshold, σ.
+const HUBER_SIGMAS: f64 = 2.5;
+/// How far a box centre's ray may pass the body's axis, metres (the silhouette's centre
+/// moves with the pose and the side seen).
+const BODY_SIGMA_M: f64 = 0.05;
+/// Share of a view's motion shift (speed × time to the set's instant) that may be wrong.
+const MOTION_DOUBT: f64 = 0.25;
+/// Workers faster than this are left out (their rays were moved furthest), m/s.
+const MAX_SPEED_M_S: f64 = 2.0;
+
+/// One ray of a buffered fix.
+#[derive(Debug, Clone, Copy)]
+struct BufferedRay {
+    device: u16,
+    origin_m: Vector3<f64>,
+    /// Direction under the surveyed pose (the current correction undone).
+    surveyed_dir: Vector3<f64>,
+    /// The camera's rotation (camera → site) under the surveyed pose.
+    surveyed_rotation: UnitQuaternion<f64>,
+    sigma_rad: f64,
+}
+
+#[derive(Debug, Clone)]
+struct BufferedFix {
+    time_us: u64,
+    /// Ground height under the worker, metres.
+    ground_z_m: f64,
+    /// The worker's height (its boxes' top above the ground), metres.
+    height_m: f64,
+    rays: Vec<BufferedRay>,
+}
+
+/// One view of a fix as the engine hands it over: the box-centre ray under the current
+/// correction, the camera's current rotation (camera → site), the ray's σ in radians.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct FixRay {
+    pub device: u16,
+    pub ray: Ray,
+    pub rotation: UnitQuaternion<f64>,
+    pub sigma_rad: f64,
+}
+
+/// The refiner's state: buffered fixes and the current rotation per box.
+#[derive(Debug)]
+pub(super) struct ExtrinsicRefiner {
+    enabled: bool,
+    fixes: VecDeque<BufferedFix>,
+    /// Per device, the correction as a rotation vector in the site frame about the RGB
+    /// camera's centre, radians.
+    rotation: BTreeMap<u16, Vector3<f64>>,
+    next_solve_us: Option<u64>,
+    solves: u64,
+}
+
+/// What one adjustment step did, for the log and tests.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct Step {
+    pub fixes_used: usize,
+    pub fixes_rejected: usize,
+}
+
+impl ExtrinsicRefiner {
+    /// A refiner, on unless `HOST_REFINE_EXTRINSICS=0`.
+    pub fn from_env() -> Self {
+        let enabled = std::env::var("HOST_REFINE_EXTRINSICS").map_or(true, |v| v != "0");
+        Self::new(enabled)
+    }
+
+    pub fn new(enabled: bool) -> Self {
+        Self {
+            enabled,
+            fixes: VecDeque::new(),
+            rotation: BTreeMap::new(),
+            next_solve_us: None,
+            solves: 0,
+        }
+    }
+
+    /// The current correction of a device, degrees about the site axes (x, y, z).
+    pub fn correction_deg(&self, device: u16) -> Option<[f64; 3]> {
+        self.rotation
+            .get(&device)
+            .map(|w| [w.x.to_degrees(), w.y.to_degrees(), w.z.to_degrees()])
+    }
+
+    fn rotation_of(&self, device: u16) -> UnitQuaternion<f64> {
+        self.rotation
+            .get(&device)
+            .map_or_else(UnitQuaternion::identity, |w| {
+                UnitQuaternion::from_scaled_axis(*w)
+            })
+    }
+
+    /// A camera of `device` with the mast correction applied: rotated about `mast_centre_m`
+    /// (the box's RGB camera centre, the rotation's pivot for both cameras).
+    pub fn corrected(&self, device: u16, view: ViewGeom, mast_centre_m: Vector3<f64>) -> ViewGeom {
+        if !self.enabled || !self.rotation.contains_key(&device) {
+            return view;
+        }
+        let r = self.rotation_of(device);
+        let pivot = Translation3::from(mast_centre_m);
+        let about_pivot: Isometry3<f64> = Isometry3::from_parts(pivot, r)
+            * Isometry3::from_parts(pivot.inverse(), UnitQuaternion::identity());
+        ViewGeom {
+            camera: view.camera,
+            site_from_camera: about_pivot * view.site_from_camera,
+        }
+    }
+
+    /// Drops what was learnt about `device` (its pose in the site file or Hello changed: a
+    /// re-surveyed or moved box starts again from its new survey).
+    pub fn forget(&mut self, device: u16) {
+        self.rotation.remove(&device);
+        for f in &mut self.fixes {
+            f.rays.retain(|r| r.device != device);
+        }
+        self.fixes.retain(|f| f.rays.len() >= 2);
+    }
+
+    /// Buffers one fix: its views, the ground height under it and its height.
+    fn push(&mut self, time_us: u64, ground_z_m: f64, height_m: f64, rays: &[FixRay]) {
+        let rays = rays
+            .iter()
+            .map(|r| {
+                let undo = self.rotation_of(r.device).inverse();
+                BufferedRay {
+                    device: r.device,
+                    origin_m: r.ray.origin_m,
+                    surveyed_dir: undo * r.ray.dir,
+                    surveyed_rotation: undo * r.rotation,
+                    sigma_rad: r.sigma_rad,
+                }
+            })
+            .collect();
+        self.fixes.push_back(BufferedFix {
+            time_us,
+            ground_z_m,
+            height_m,
+            rays,
+        });
+        while self.fixes.len() > MAX_FIXES {
+            self.fixes.pop_front();
+        }
+    }
+
+    /// Runs a step when one is due at set time `t_us`; returns what it did.
+    pub fn maybe_solve(&mut self, t_us: u64) -> Option<Step> {
+        if !self.enabled {
+            return None;
+        }
+        let due = *self.next_solve_us.get_or_insert(t_us + SOLVE_EVERY_US);
+        if t_us < due {
+            return None;
+        }
+        self.next_solve_us = Some(t_us + SOLVE_EVERY_US);
+        while self
+            .fixes
+            .front()
+            .is_some_and(|f| f.time_us + MAX_AGE_US < t_us)
+        {
+            self.fixes.pop_front();
+        }
+        if self.fixes.len() < MIN_FIXES {
+            return None;
+        }
+        let step = self.solve();
+        self.solves += 1;
+        Some(step)
+    }
+
+    /// One Gauss–Newton step over the buffer (points eliminated), applied to the rotations.
+    fn solve(&mut self) -> Step {
+        let devices: Vec<u16> = {
+            let mut d: Vec<u16> = self
+                .fixes
+                .iter()
+                .flat_map(|f| f.rays.iter().map(|r| r.device))
+                .collect();
+            d.sort_unstable();
+            d.dedup();
+            d
+        };
+        let index: BTreeMap<u16, usize> =
+            devices.iter().enumerate().map(|(i, &d)| (d, i)).collect();
+        let n = devices.len();
+        let mut s = DMatrix::<f64>::zeros(3 * n, 3 * n);
+        let mut g = DVector::<f64>::zeros(3 * n);
+        let rotations: Vec<UnitQuaternion<f64>> =
+            devices.iter().map(|&d| self.rotation_of(d)).collect();
+        let (mut used, mut rejected) = (0, 0);
+        for fix in &self.fixes {
+            let current = |r: &BufferedRay| rotations[index[&r.device]];
+            let rays: Vec<(Ray, f64)> = fix
+                .rays
+                .iter()
+                .map(|r| {
+                    (
+                        Ray {
+                            origin_m: r.origin_m,
+                            dir: (current(r) * r.surveyed_dir).normalize(),
+                        },
+                        r.sigma_rad,
+                    )
+                })
+                .collect();
+            let Some(first) = triangulate(&rays, MIN_ANGLE_DEG) else {
+                continue;
+            };
+            // Where on the worker's axis each view's box midpoint looks, relative to the
+            // body's mid-height; the point is then triangulated from rays moved by it.
+            let lift: Vec<f64> = fix
+                .rays
+                .iter()
+                .zip(&rays)
+                .map(|(r, (ray, _))| {
+                    midpoint_lift_m(
+                        &ray.origin_m,
+                        &(current(r) * r.surveyed_rotation),
+                        &first.point_m.xy(),
+                        fix.ground_z_m,
+                        fix.height_m,
+                    )
+                })
+                .collect();
+            let moved: Vec<(Ray, f64)> = rays
+                .iter()
+                .zip(&lift)
+                .map(|((ray, s), dz)| {
+                    (
+                        Ray {
+                            origin_m: ray.origin_m - Vector3::z() * *dz,
+                            dir: ray.dir,
+                        },
+                        *s,
+                    )
+                })
+                .collect();
+            let Some(t) = triangulate(&moved, MIN_ANGLE_DEG) else {
+                continue;
+            };
+            let p0 = t.point_m;
+            // Residual rows (e, ∂e/∂point, ∂e/∂rotation, weight) and the camera of each.
+            let mut rows: Vec<Row> = Vec::new();
+            let mut worst = 0.0f64;
+            for (k, (ray, sigma)) in moved.iter().enumerate() {
+                let ci = index[&fix.rays[k].device];
+                let rel = p0 - ray.origin_m;
+                let rho = rel.norm().max(0.1);
+                let (b1, b2) = basis_across(&ray.dir);
+                let e = [b1.dot(&rel) / rho, b2.dot(&rel) / rho];
+                let z = (e[0] * e[0] + e[1] * e[1]).sqrt() / sigma;
+                worst = worst.max(z);
+                let huber = if z <= HUBER_SIGMAS {
+                    1.0
+                } else {
+                    HUBER_SIGMAS / z
+                };
+                let w = huber / (sigma * sigma);
+                for (e, b) in e.into_iter().zip([b1, b2]) {
+                    rows.push(Row {
+                        cam: ci,
+                        e,
+                        j_p: b / rho,
+                        j_w: b.cross(&ray.dir),
+                        w,
+                    });
+                }
+            }
+            if worst > REJECT_SIGMAS {
+                rejected += 1;
+                continue;
+            }
+            let mut a = Matrix3::zeros();
+            let mut gp = Vector3::zeros();
+            for r in &rows {
+                a += r.j_p * r.j_p.transpose() * r.w;
+                gp += r.j_p * r.e * r.w;
+            }
+            let Some(a_inv) = a.try_inverse() else {
+                continue;
+            };
+            used += 1;
+            // Per camera of the fix: Σ J_wᵀ w J_w, Σ J_pᵀ w J_w (point × rotation), Σ J_wᵀ w e.
+            let mut per_cam: Vec<CamBlock> = Vec::new();
+            for r in &rows {
+                let k = match per_cam.iter().position(|c| c.cam == r.cam) {
+                    Some(k) => k,
+                    None => {
+                        per_cam.push(CamBlock {
+                            cam: r.cam,
+                            ww: Matrix3::zeros(),
+                            pw: Matrix3::zeros(),
+                            we: Vector3::zeros(),
+                        });
+                        per_cam.len() - 1
+                    }
+                };
+                per_cam[k].ww += r.j_w * r.j_w.transpose() * r.w;
+                per_cam[k].pw += r.j_p * r.j_w.transpose() * r.w;
+                per_cam[k].we += r.j_w * r.e * r.w;
+            }
+            for bi in &per_cam {
+                let mut block = s.fixed_view_mut::<3, 3>(3 * bi.cam, 3 * bi.cam);
+                block += bi.ww;
+                let gw = bi.we - bi.pw.transpose() * a_inv * gp;
+                let mut gv = g.fixed_rows_mut::<3>(3 * bi.cam);
+                gv += gw;
+                for bj in &per_cam {
+                    let cross = bi.pw.transpose() * a_inv * bj.pw;
+                    let mut block = s.fixed_view_mut::<3, 3>(3 * bi.cam, 3 * bj.cam);
+                    block -= cross;
+                }
+            }
+        }
+        let prior = 1.0 / (PRIOR_SIGMA_RAD * PRIOR_SIGMA_RAD);
+        for (i, &d) in devices.iter().enumerate() {
+            let w = self
+                .rotation
+                .get(&d)
+                .copied()
+                .unwrap_or_else(Vector3::zeros);
+            for k in 0..3 {
+                s[(3 * i + k, 3 * i + k)] += prior;
+                g[3 * i + k] += w[k] * prior;
+            }
+        }
+        if used > 0 {
+            if let Some(chol) = s.cholesky() {
+                let delta = chol.solve(&(-g));
+                for (i, &d) in devices.iter().enumerate() {
+                    let old = self
+                        .rotation
+                        .get(&d)
+                        .copied()
+                        .unwrap_or_else(Vector3::zeros);
+                    let mut w =
+                        old + Vector3::new(delta[3 * i], delta[3 * i + 1], delta[3 * i + 2]);
+                    if w.norm() > MAX_CORRECTION_RAD {
+                        w *= MAX_CORRECTION_RAD / w.norm();
+                    }
+                    self.rotation.insert(d, w);
+                }
+            }
+        }
+        Step {
+            fixes_used: used,
+            fixes_rejected: rejected,
+        }
+    }
+}
+
+/// How far above the body's mid-height a camera's box midpoint looks, metres: the box of a
+/// vertical body on `axis_xy` from `ground_z_m` to `ground_z_m + height_m` spans the
+/// projections of its bottom and top; the ray through their image midpoint crosses the
+/// axis here (pinhole: the boxes are in the undistorted image).
+fn midpoint_lift_m(
+    centre_m: &Vector3<f64>,
+    site_from_camera: &UnitQuaternion<f64>,
+    axis_xy: &nalgebra::Vector2<f64>,
+    ground_z_m: f64,
+    height_m: f64,
+) -> f64 {
+    let normalised = |z: f64| {
+        let p = site_from_camera.inverse() * (Vector3::new(axis_xy.x, axis_xy.y, z) - centre_m);
+        (p.z > 1e-3).then(|| nalgebra::Vector2::new(p.x / p.z, p.y / p.z))
+    };
+    let (Some(bottom), Some(top)) = (normalised(ground_z_m), normalised(ground_z_m + height_m))
+    else {
+        return 0.0;
+    };
+    let m = (bottom + top) / 2.0;
+    let dir = site_from_camera * Vector3::new(m.x, m.y, 1.0);
+    let h = dir.xy().norm();
+    let d = (axis_xy - centre_m.xy()).norm();
+    if h < 1e-9 {
+        return 0.0;
+    }
+    let z = centre_m.z + dir.z * d / h;
+    z - (ground_z_m + height_m / 2.0)
+}
+
+/// One residual row of a view: the angle `e` across its ray, its derivatives by the fix's
+/// point and by the camera's rotation, its weight.
+struct Row {
+    cam: usize,
+    e: f64,
+    j_p: Vector3<f64>,
+    j_w: Vector3<f64>,
+    w: f64,
+}
+
+/// One camera's sums over its rows in one fix: Σ w J_w J_wᵀ, Σ w J_p J_wᵀ, Σ w J_w e.
+struct CamBlock {
+    cam: usize,
+    ww: Matrix3<f64>,
+    pw: Matrix3<f64>,
+    we: Vector3<f64>,
+}
+
+/// Two unit vectors across `d` (and across each other).
+fn basis_across(d: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if d.z.abs() < 0.9 {
+        Vector3::z()
+    } else {
+        Vector3::x()
+    };
+    let b1 = d.cross(&helper).normalize();
+    let b2 = d.cross(&b1).normalize();
+    (b1, b2)
+}
+
+impl Engine {
+    /// Buffers a worker's fix for the extrinsic refinement when it is a good one: a
+    /// confirmed, slow track, triangulated from whole boxes (no frame edge, no other box
+    /// touching it in its view) of two or more fixed RGB cameras of different boxes.
+    pub(super) fn note_for_extrinsics(
+        &mut self,
+        obs: &[Observation],
+        cluster: &Cluster,
+        fix: &Fix,
+        velocity_m_s: Option<Vector3<f64>>,
+        set: &SetRays,
+        t_us: u64,
+    ) {
+        if !self.extrinsics.enabled || !fix.triangulated {
+            return;
+        }
+        if self.kind_of(&fix.class) != ObjectKind::Worker {
+            return;
+        }
+        let Some(v) = velocity_m_s else { return };
+        let speed = v.xy().norm();
+        if speed > MAX_SPEED_M_S {
+            return;
+        }
+        let (Some(centre), Some(height_m)) = (fix.centre_m, fix.height_m) else {
+            return;
+        };
+        let mut rays: Vec<FixRay> = Vec::new();
+        for &i in &cluster.members {
+            let o = &obs[i];
+            let Some((device, rotation)) = set.fixed_rgb.get(o.view).copied().flatten() else {
+                continue;
+            };
+            let c = o.cut;
+            let alone = set.isolated.get(i).copied().unwrap_or(false);
+            if c.left || c.right || c.top || c.bottom || o.foot_hidden || !alone {
+                continue;
+            }
+            if rays.iter().any(|r| r.device == device) {
+                continue;
+            }
+            let rho = (centre - o.centre.origin_m).norm().max(1.0);
+            let dt_s = (t_us as f64 - o.time_us as f64).abs() / 1e6;
+            let motion_m = MOTION_DOUBT * speed * dt_s;
+            let sigma =
+                (o.sigma_rad.powi(2) + (BODY_SIGMA_M / rho).powi(2) + (motion_m / rho).powi(2))
+                    .sqrt();
+            rays.push(FixRay {
+                device,
+                ray: o.centre,
+                rotation,
+                sigma_rad: sigma,
+            });
+        }
+        let wide = rays.iter().enumerate().any(|(a, ra)| {
+            rays[a + 1..]
+                .iter()
+                .any(|rb| angle_deg(&ra.ray.dir, &rb.ray.dir) >= MIN_ANGLE_DEG)
+        });
+        if wide {
+            self.extrinsics.push(t_us, fix.point_m.z, height_m, &rays);
+        }
+    }
+
+    /// Runs the refinement's step when due (after a set's fixes are buffered).
+    pub(super) fn refine_extrinsics(&mut self, t_us: u64) {
+        let Some(step) = self.extrinsics.maybe_solve(t_us) else {
+            return;
+        };
+        if self.debug_fixes {
+            let c: Vec<String> = self
+                .extrinsics
+                .rotation
+                .iter()
+                .map(|(d, w)| {
+                    format!(
+                        "{d}:[{:.3},{:.3},{:.3}]°",
+                        w.x.to_degrees(),
+                        w.y.to_degrees(),
+                        w.z.to_degrees()
+                    )
+                })
+                .collect();
+            eprintln!(
+                "EXTRINSICS t={t_us} fixes={} rejected={} {}",
+                step.fixes_used,
+                step.fixes_rejected,
+                c.join(" ")
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Four masts at the corners of a 40 × 30 m site, 6 m up.
+    fn masts() -> Vec<Vector3<f64>> {
+        vec![
+            Vector3::new(0.0, 0.0, 6.0),
+            Vector3::new(40.0, 0.0, 6.0),
+            Vector3::new(40.0, 30.0, 6.0),
+            Vector3::new(0.0, 30.0, 6.0),
+        ]
+    }
+
+    /// Feeds `steps` rounds of `per_step` fixes of random points seen by every mast through
+    /// its surveyed pose (true pose rotated by `errors`), with `noise_rad` of ray noise.
+    fn run(
+        errors: &[Vector3<f64>],
+        steps: usize,
+        per_step: usize,
+        noise_rad: f64,
+    ) -> ExtrinsicRefiner {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let mut refiner = ExtrinsicRefiner::new(true);
+        let masts = masts();
+        let truth: Vec<UnitQuaternion<f64>> = masts
+            .iter()
+            .map(|c| {
+                geometry::transform::look_at(*c, Vector3::new(20.0, 15.0, 0.0))
+                    .expect("a mast looks at the site")
+                    .rotation
+            })
+            .collect();
+        let height = 1.8;
+        let mut t = 0u64;
+        for _ in 0..steps {
+            for _ in 0..per_step {
+                let (x, y) = (rng.random_range(2.0..38.0), rng.random_range(2.0..28.0));
+                let rays: Vec<FixRay> = masts
+                    .iter()
+                    .enumerate()
+                    .map(|(i, c)| {
+                        // The box midpoint of a vertical body in the true camera.
+                        let n = |z: f64| {
+                            let p = truth[i].inverse() * (Vector3::new(x, y, z) - c);
+                            nalgebra::Vector2::new(p.x / p.z, p.y / p.z)
+                        };
+                        let m = (n(0.0) + n(height)) / 2.0;
+                        let d_true = (truth[i] * Vector3::new(m.x, m.y, 1.0)).normalize();
+                        let noisy = (d_true
+                            + Vector3::new(
+                                rng.random_range(-1.0..1.0),
+                                rng.random_range(-1.0..1.0),
+                                rng.random_range(-1.0..1.0),
+                            ) * noise_rad)
+                            .normalize();
+                        let error = UnitQuaternion::from_scaled_axis(errors[i]);
+                        let now = refiner.rotation_of(i as u16);
+                        FixRay {
+                            device: i as u16,
+                            ray: Ray {
+                                origin_m: *c,
+                                dir: now * error * noisy,
+                            },
+                            rotation: now * error * truth[i],
+                            sigma_rad: noise_rad,
+                        }
+                    })
+                    .collect();
+                refiner.push(t, 0.0, height, &rays);
+                t += 10_000;
+            }
+            t += SOLVE_EVERY_US;
+            refiner.maybe_solve(t);
+        }
+        refiner
+    }
+
+    #[test]
+    fn the_box_midpoint_looks_where_its_projection_says() {
+        let c = Vector3::new(0.0, 0.0, 6.0);
+        let r = geometry::transform::look_at(c, Vector3::new(20.0, 15.0, 0.0))
+            .expect("looks at the site")
+            .rotation;
+        let axis = nalgebra::Vector2::new(18.0, 12.0);
+        let lift = midpoint_lift_m(&c, &r, &axis, 0.0, 1.8);
+        // Independently: the height on the axis whose image row is the box's middle row.
+        let v = |z: f64| {
+            let p = r.inverse() * (Vector3::new(axis.x, axis.y, z) - c);
+            p.y / p.z
+        };
+        let target = (v(0.0) + v(1.8)) / 2.0;
+        let (mut lo, mut hi) = (0.0, 1.8);
+        for _ in 0..60 {
+            let mid = (lo + hi) / 2.0;
+            // Image y grows downwards: higher points have smaller v.
+            if v(mid) > target {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let want = (lo + hi) / 2.0 - 0.9;
+        assert!((lift - want).abs() < 2e-3, "lift {lift} vs {want}");
+        assert!(
+            lift.abs() > 1e-3,
+            "a mast above the worker sees a shifted midpoint: {lift}"
+        );
+    }
+
+    #[test]
+    fn survey_rotations_are_recovered_from_shared_points() {
+        let deg = |x: f64, y: f64, z: f64| Vector3::new(x, y, z) * std::f64::consts::PI / 180.0;
+        let errors = [
+            deg(0.05, -0.04, 0.06),
+            deg(-0.06, 0.03, -0.02),
+            deg(0.02, 0.07, 0.04),
+            deg(-0.03, -0.05, -0.07),
+        ];
+        let refiner = run(&errors, 8, 300, 0.001);
+        for (i, e) in errors.iter().enumerate() {
+            let w = refiner.rotation[&(i as u16)];
+            let left = (w + e).norm().to_degrees();
+            assert!(
+                left < 0.012,
+                "mast {i}: error {:.3}°, corrected to {:.4}° ({w:?})",
+                e.norm().to_degrees(),
+                left
+            );
+        }
+    }
+
+    #[test]
+    fn a_resurveyed_box_starts_again() {
+        let deg = std::f64::consts::PI / 180.0;
+        let errors = [Vector3::new(0.05, 0.0, 0.0) * deg; 4];
+        let mut refiner = run(&errors, 3, 300, 0.001);
+        assert!(refiner.rotation.contains_key(&2));
+        refiner.forget(2);
+        assert!(!refiner.rotation.contains_key(&2));
+        assert!(refiner
+            .fixes
+            .iter()
+            .all(|f| f.rays.iter().all(|r| r.device != 2)));
+        assert!(refiner.fixes.iter().all(|f| f.rays.len() == 3));
+    }
+
+    #[test]
+    fn a_surveyed_site_without_error_stays_put() {
+        let refiner = run(&[Vector3::zeros(); 4], 4, 300, 0.001);
+        for w in refiner.rotation.values() {
+            assert!(w.norm().to_degrees() < 0.01, "{w:?}");
+        }
+    }
+
+    #[test]
+    fn correction_turns_both_cameras_of_a_mast_about_the_rgb_centre() {
+        let mut refiner = ExtrinsicRefiner::new(true);
+        let w = Vector3::new(0.0, 0.0, 0.01);
+        refiner.rotation.insert(3, w);
+        let cam = geometry::Camera::new(
+            640,
+            480,
+            geometry::Intrinsics {
+                fx: 500.0,
+                fy: 500.0,
+                cx: 319.5,
+                cy: 239.5,
+            },
+            geometry::Distortion::default(),
+        );
+        let rgb = ViewGeom {
+            camera: cam,
+            site_from_camera: Isometry3::translation(1.0, 2.0, 6.0),
+        };
+        let ir = ViewGeom {
+            camera: cam,
+            site_from_camera: Isometry3::translation(1.1, 2.0, 6.0),
+        };
+        let c = rgb.site_from_camera.translation.vector;
+        let rgb2 = refiner.corrected(3, rgb, c);
+        let ir2 = refiner.corrected(3, ir, c);
+        assert!((rgb2.site_from_camera.translation.vector - c).norm() < 1e-12);
+        // The IR camera 10 cm beside the pivot swings with the mast.
+        let moved =
+            ir2.site_from_camera.translation.vector - ir.site_from_camera.translation.vector;
+        assert!(
+            (moved - Vector3::new(0.0, 0.001, 0.0)).norm() < 1e-5,
+            "{moved:?}"
+        );
+        // A device without a correction is untouched.
+        assert_eq!(refiner.corrected(4, rgb, c), rgb);
+    }
+}
