@@ -47,6 +47,14 @@ pub struct Report {
     /// The same for workers only and for machines only.
     pub worker_gross_miss_rate: Option<f64>,
     pub machine_gross_miss_rate: Option<f64>,
+    /// Every true worker inside the site, seen by a camera or not (after warm-up), that a
+    /// one-to-one gated assignment gave a confirmed worker track ÷ all of them: the recall
+    /// that does not excuse blind spots (the other figures keep their eligible-only meaning).
+    #[serde(default)]
+    pub worker_site_recall: Option<f64>,
+    /// The (true worker on site, sample) pairs behind `worker_site_recall`.
+    #[serde(default)]
+    pub worker_site_samples: u64,
     /// Worst 3D distance between a true heat source and the nearest host heat source, m.
     pub heat_source_error_m: Option<f64>,
     /// Reported heat sources with a true hot sphere within 0.5 m ÷ reported, all samples.

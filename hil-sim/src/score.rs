@@ -3,8 +3,10 @@
 //! implemented by `motmetrics`), so an independent tool can check our figures: per class,
 //! optimal matching within a gate with kept correspondences, ID switches, MOTA, IDF1, MOTP,
 //! position RMSE over every matched pair, gross misses, heat-source precision and ghosts,
-//! over-temperature alert correctness and delay. Definitions are in `hil-sim/SCENARIOS.md`
-//! ("Report", "Matching").
+//! over-temperature alert correctness and delay, and (apart from all of these) the recall over
+//! every true worker on site, seen or not (`worker_site_recall`: the figure that does not
+//! excuse a layout's blind spots). Definitions are in `hil-sim/SCENARIOS.md` ("Report",
+//! "Matching").
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write as _;
@@ -174,6 +176,11 @@ pub struct Scorer {
     last_time_s: Option<f64>,
     alerts: BTreeMap<u64, AlertObs>,
     snapshots: usize,
+    /// Site rectangle `[x0, y0, x1, y1]` of the site recall (`None`: every worker counts).
+    site_bounds: Option<[f64; 4]>,
+    /// (true workers on site with a track of their class assigned within the gate, all true
+    /// workers on site), over every sample: the site recall, blind spots included.
+    site_workers: (u64, u64),
 }
 
 /// The scores of a run.
@@ -203,6 +210,11 @@ pub struct Scores {
     pub heat_source_precision: Option<f64>,
     pub heat_ghost_max_s: f64,
     pub snapshots: usize,
+    /// True workers on site (seen by a camera or not) that a one-to-one gated assignment
+    /// gave a worker track ÷ all true workers on site, over every sample; `None` without any.
+    pub worker_site_recall: Option<f64>,
+    /// The (worker, sample) pairs behind it.
+    pub worker_site_samples: u64,
 }
 
 /// Over-temperature alert scores.
@@ -309,6 +321,60 @@ impl Scorer {
             last_time_s: None,
             alerts: BTreeMap::new(),
             snapshots: 0,
+            site_bounds: None,
+            site_workers: (0, 0),
+        }
+    }
+
+    /// Counts the site recall only over true workers inside the site rectangle
+    /// `[0, size_x] × [0, size_y]` (the scenario's `[site] size_m`).
+    pub fn with_site(mut self, size_m: [f64; 2]) -> Self {
+        self.site_bounds = Some([0.0, 0.0, size_m[0], size_m[1]]);
+        self
+    }
+
+    /// The site recall's share of one sample: every true worker on site, whatever the
+    /// cameras see, against the confirmed tracks of its class, one to one within the gate
+    /// (its own assignment: the CLEAR-MOT counts and every other figure stay as they are).
+    fn add_site_workers(&mut self, truth: &[TruthObs], host: &HostObs, scored_classes: &[String]) {
+        let on_site = |t: &&TruthObs| {
+            self.site_bounds.is_none_or(|[x0, y0, x1, y1]| {
+                let [x, y, _] = t.position_in_site;
+                x >= x0 && x <= x1 && y >= y0 && y <= y1
+            })
+        };
+        let workers: Vec<&TruthObs> = truth
+            .iter()
+            .filter(|t| t.is_worker)
+            .filter(on_site)
+            .collect();
+        let mut classes: Vec<&str> = workers.iter().map(|t| t.class.as_str()).collect();
+        classes.sort_unstable();
+        classes.dedup();
+        for class in classes {
+            let rows: Vec<&TruthObs> = workers
+                .iter()
+                .copied()
+                .filter(|t| t.class == class)
+                .collect();
+            let cols: Vec<&TrackObs> = if scored_classes.iter().any(|c| c == class) {
+                host.tracks.iter().filter(|k| k.class == class).collect()
+            } else {
+                Vec::new()
+            };
+            let d =
+                |i: usize, j: usize| dist_xy(&rows[i].position_in_site, &cols[j].position_in_site);
+            let found = gated_assignment(
+                rows.len(),
+                cols.len(),
+                &vec![false; rows.len()],
+                &vec![false; cols.len()],
+                self.gate_m,
+                &d,
+            )
+            .len() as u64;
+            self.site_workers.0 += found;
+            self.site_workers.1 += rows.len() as u64;
         }
     }
 
@@ -338,6 +404,7 @@ impl Scorer {
         for class in classes {
             self.add_class(class, truth, host, scored_classes.contains(class), frame);
         }
+        self.add_site_workers(truth, host, scored_classes);
         self.add_heat(host, hot_spheres_in_site);
         self.last_time_s = Some(host.time_s);
     }
@@ -619,6 +686,8 @@ impl Scorer {
             heat_source_precision: ratio(self.heat_near.0, self.heat_near.1),
             heat_ghost_max_s: ghost_max_s,
             snapshots: self.snapshots,
+            worker_site_recall: ratio(self.site_workers.0, self.site_workers.1),
+            worker_site_samples: self.site_workers.1,
         }
     }
 
@@ -827,6 +896,38 @@ mod tests {
         // Single-view workers enter the RMSE but not the ≥ 2-views one.
         assert_eq!(r.worker_samples, 1);
         assert_eq!(r.worker_position_rmse_2views_m, None);
+    }
+
+    #[test]
+    fn site_recall_counts_unseen_workers_on_site_and_leaves_the_recall_alone() {
+        let mut s = Scorer::new(1.0, 1.0).with_site([20.0, 10.0]);
+        // 0: seen and tracked; 1: seen, no track; 2: in no camera's view but tracked (a
+        // coasting track); 3: in no view, no track (a blind spot); 4: off site, not counted.
+        // One track sits between 0 and 1: one to one, it finds only one of them.
+        let mut hidden = truth(2, 8.0, 0);
+        hidden.in_view_for_s = 0.0;
+        let mut blind = truth(3, 15.0, 0);
+        blind.in_view_for_s = 0.0;
+        let mut off = truth(4, 25.0, 0);
+        off.in_view_for_s = 0.0;
+        s.add(
+            &[truth(0, 1.0, 1), truth(1, 1.5, 2), hidden, blind, off],
+            &host(0.0, vec![track(5, 1.2), track(6, 8.3)]),
+            &[],
+            &classes(),
+        );
+        let r = s.finish();
+        assert_eq!(r.worker_site_samples, 4);
+        assert_eq!(r.worker_site_recall, Some(2.0 / 4.0));
+        // The existing recall is over the eligible (seen) workers only, as before: 1 of 2,
+        // with the track on the unseen worker excused.
+        assert_eq!(r.track_recall, Some(0.5));
+        assert_eq!(r.mot.excused, 1);
+        // Without a site rectangle every worker counts; no workers: no figure.
+        let mut all = Scorer::new(1.0, 1.0);
+        all.add(&[truth(4, 25.0, 0)], &host(0.0, vec![]), &[], &classes());
+        assert_eq!(all.finish().worker_site_recall, Some(0.0));
+        assert_eq!(Scorer::new(1.0, 1.0).finish().worker_site_recall, None);
     }
 
     #[test]

@@ -1213,7 +1213,8 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     let mut scorer = Scorer::new(
         scenario.scoring.match_gate_m,
         scenario.scoring.min_in_view_s,
-    );
+    )
+    .with_site(scenario.site.size_m);
     let mut in_view = InView::default();
     let hot_spots: Vec<[f64; 3]> = hot_sphere_centres(&world.state_at(0.0));
     let scored_classes: Vec<String> = classes
@@ -1719,6 +1720,8 @@ fn build_report(
         gross_miss_rate: scores.gross_miss_rate,
         worker_gross_miss_rate: scores.worker_gross_miss_rate,
         machine_gross_miss_rate: scores.machine_gross_miss_rate,
+        worker_site_recall: scores.worker_site_recall,
+        worker_site_samples: scores.worker_site_samples,
         heat_source_error_m: heat_error,
         heat_source_precision: scores.heat_source_precision,
         heat_ghost_max_s: scores.heat_ghost_max_s,
