@@ -34,6 +34,55 @@ pub struct PlanConfig {
     pub objective: Objective,
     #[serde(default)]
     pub optimiser: OptimiserConfig,
+    #[serde(default)]
+    pub output: Output,
+}
+
+/// What the written `[[devices]]` need that the plan does not decide.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Output {
+    /// The link every planned box gets (the site file's `link`; edit per box after).
+    #[serde(default = "default_link")]
+    pub link: Link,
+    /// Device names are `{name_prefix}{id}`.
+    #[serde(default = "default_name_prefix")]
+    pub name_prefix: String,
+}
+
+/// A box's link as the site file writes it: `{ tcp = "host:port" }` or
+/// `{ serial = "/dev/ttyUSB0", baud = 115200 }`.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Link {
+    #[serde(default)]
+    pub tcp: Option<String>,
+    #[serde(default)]
+    pub serial: Option<String>,
+    #[serde(default)]
+    pub baud: Option<u32>,
+}
+
+/// The host on the same machine at the host's default port (what `hil-sim --site-out`
+/// writes too); a real site names its host.
+fn default_link() -> Link {
+    Link {
+        tcp: Some("127.0.0.1:7700".into()),
+        serial: None,
+        baud: None,
+    }
+}
+fn default_name_prefix() -> String {
+    "box-".into()
+}
+
+impl Default for Output {
+    fn default() -> Self {
+        Self {
+            link: default_link(),
+            name_prefix: default_name_prefix(),
+        }
+    }
 }
 
 /// The site: outline, ground cells and the worker the cameras must see.
@@ -407,6 +456,29 @@ impl PlanConfig {
             return Err((
                 "objective.min_angle_deg".into(),
                 "must be within 0..90".into(),
+            ));
+        }
+        let l = &self.output.link;
+        // Written between TOML quotes as they are.
+        let plain = |t: &str| {
+            !t.is_empty()
+                && t.chars()
+                    .all(|c| c.is_ascii_graphic() && c != '"' && c != '\\')
+        };
+        match (&l.tcp, &l.serial) {
+            (Some(a), None) if plain(a) && l.baud.is_none() => {}
+            (None, Some(p)) if plain(p) => {}
+            _ => {
+                return Err((
+                    "output.link".into(),
+                    "needs exactly one of tcp = \"host:port\" or serial = \"/dev/…\" (printable ASCII; baud only with serial)".into(),
+                ))
+            }
+        }
+        if !plain(&self.output.name_prefix) {
+            return Err((
+                "output.name_prefix".into(),
+                "must be printable ASCII without quotes or backslashes".into(),
             ));
         }
         if self.optimiser.evaluations < 10 {

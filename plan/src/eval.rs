@@ -18,6 +18,13 @@
 //!
 //! The total is the weighted mean of the terms; an infeasible layout (a mast outside the
 //! region or in a keep-out area after repair) scores −1, so hard limits are never traded.
+//!
+//! Workers are projected through the camera the detector really sees: the edge undistorts
+//! RGB frames with OpenCV's `alpha = 0` new camera matrix (`edge::stages::UndistortStage`,
+//! `geometry::undistort::new_camera_matrix`) and detects in that image — for the barrel
+//! lenses here a wider field on the same pixels, so workers ≈ 7 % shorter than through the
+//! raw intrinsics; [`detector_camera`] is that camera. IR stays
+//! raw (heat spots are found on the raw IR field, then mapped).
 
 use geometry::nalgebra::{Point3, Translation3, Vector3};
 use geometry::{Camera, Distortion, Intrinsics, Iso3};
@@ -115,6 +122,22 @@ pub fn camera_of(m: &CameraModel) -> Camera {
     )
 }
 
+/// OpenCV `alpha` of the undistorted RGB image the edge's detector runs on (the value
+/// `edge run` builds its `UndistortStage` with).
+pub const DETECTOR_ALPHA: f64 = 0.0;
+
+/// The camera of the image the detector sees: `raw` undistorted with
+/// [`DETECTOR_ALPHA`] to the same size (`geometry::undistort::new_camera_matrix`), no
+/// distortion left. Equal to `raw` for a camera without distortion.
+pub fn detector_camera(raw: &Camera) -> Camera {
+    if raw.dist.is_zero() {
+        return *raw;
+    }
+    let (k, _roi) =
+        geometry::undistort::new_camera_matrix(raw, DETECTOR_ALPHA, (raw.width, raw.height));
+    Camera::new(raw.width, raw.height, k, Distortion::from_array([0.0; 5]))
+}
+
 /// One blocking prism with its bounds.
 #[derive(Debug, Clone)]
 struct Prism {
@@ -136,7 +159,11 @@ struct Placed {
 pub struct Problem {
     pub config: PlanConfig,
     pub cells: Vec<Cell>,
+    /// The RGB camera as calibrated (raw frames; what the site file holds).
     pub rgb: Camera,
+    /// The RGB camera the detector sees ([`detector_camera`] of `rgb`): what views,
+    /// worker heights and ground precision are computed through.
+    pub rgb_seen: Camera,
     pub ir: Camera,
     pub curve: RecallCurve,
     prisms: Vec<Prism>,
@@ -195,8 +222,10 @@ impl Problem {
             .collect();
         let region_bounds = poly::bounds(&config.masts.region_m);
         let total_weight = cells.iter().map(|c| c.weight).sum();
+        let rgb = camera_of(&config.cameras.rgb);
         Self {
-            rgb: camera_of(&config.cameras.rgb),
+            rgb_seen: detector_camera(&rgb),
+            rgb,
             ir: camera_of(&config.cameras.ir),
             config,
             cells,
@@ -353,11 +382,12 @@ impl Problem {
         let chest = Vector3::new(cell.x, cell.y, z + 0.6 * h);
         let scale = self.config.detector.model_px_per_image_px;
         for c in placed {
+            let cam = &self.rgb_seen;
             let r = match (
-                self.rgb.project_world(&c.rgb_from_site, &foot),
-                self.rgb.project_world(&c.rgb_from_site, &head),
+                cam.project_world(&c.rgb_from_site, &foot),
+                cam.project_world(&c.rgb_from_site, &head),
             ) {
-                (Some(f), Some(hd)) if self.rgb.contains(&f) && self.rgb.contains(&hd) => {
+                (Some(f), Some(hd)) if cam.contains(&f) && cam.contains(&hd) => {
                     if self.blocked(&c.centre, &chest) {
                         0.0
                     } else {
@@ -368,7 +398,7 @@ impl Problem {
             };
             let d = (c.centre - chest).normalize();
             let up = (c.centre.z - z).max(0.1);
-            let err = (c.centre - foot).norm_squared() / (self.rgb.k.fx * up);
+            let err = (c.centre - foot).norm_squared() / (self.rgb_seen.k.fx * up);
             out.push((r, d, err));
         }
     }

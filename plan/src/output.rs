@@ -1,6 +1,6 @@
-//! What the planner writes: the `[[boxes]]` part of a hil-sim scenario and the `[[devices]]`
-//! camera tables of a site file (same keys as `site.toml`: intrinsics, `position_m`, yaw /
-//! pitch / roll), and an SVG coverage map by hand (two panels: views per unit and best
+//! What the planner writes: the `[[boxes]]` layout file of a hil-sim scenario, the
+//! `[[devices]]` part of a site file (a file of its own, loadable by the `site` crate: id,
+//! name, link, intrinsics, `position_m`, yaw / pitch / roll), and an SVG coverage map by hand (two panels: views per unit and best
 //! intersection angle, with the masts, their pan and field of view, keep-out areas and the
 //! feasible region), readable without a legend lookup.
 
@@ -10,6 +10,7 @@ use geometry::transform::ypr_deg_from_site_from_camera;
 use geometry::{Camera, Iso3};
 use serde::Deserialize;
 
+use crate::config::Link;
 use crate::eval::{CellView, Mast, Problem, Score};
 use crate::PlanError;
 
@@ -36,10 +37,7 @@ fn camera_table(out: &mut String, table: &str, cam: &Camera, pose: &Iso3) {
     );
 }
 
-/// The planned layout as TOML: a header with the scores, `[[boxes]]` (hil-sim) and
-/// `[[devices]]` camera tables (site file; the link and edge settings are the site's).
-pub fn layout_toml(problem: &Problem, masts: &[Mast], score: &Score, header: &str) -> String {
-    let mut out = String::new();
+fn header_lines(out: &mut String, problem: &Problem, score: &Score, header: &str) {
     for line in header.lines() {
         let _ = writeln!(out, "# {line}");
     }
@@ -52,6 +50,14 @@ pub fn layout_toml(problem: &Problem, masts: &[Mast], score: &Score, header: &st
         score.recall,
         score.ir.map_or("-".to_string(), |v| format!("{v:.3}")),
     );
+}
+
+/// The planned layout for hil-sim (`layout = "file"`): a header with the scores and one
+/// `[[boxes]]` entry per mast (`id`, `position_m`, `look_at_m`). Nothing else, so that the
+/// site-file part ([`devices_toml`]) is a file of its own.
+pub fn layout_toml(problem: &Problem, masts: &[Mast], score: &Score, header: &str) -> String {
+    let mut out = String::new();
+    header_lines(&mut out, problem, score, header);
     let z = problem.config.site.ground_z_m;
     for (k, m) in masts.iter().enumerate() {
         let p = m.position_m;
@@ -62,6 +68,35 @@ pub fn layout_toml(problem: &Problem, masts: &[Mast], score: &Score, header: &st
             k + 1, p[0], p[1], p[2], l[0], l[1], l[2], m.pan_deg, m.tilt_deg, p[2] - z
         );
     }
+    out
+}
+
+fn link_line(link: &Link) -> String {
+    match (&link.tcp, &link.serial) {
+        (Some(addr), _) => format!("link = {{ tcp = {addr:?} }}"),
+        (None, Some(path)) => match link.baud {
+            Some(b) => format!("link = {{ serial = {path:?}, baud = {b} }}"),
+            None => format!("link = {{ serial = {path:?} }}"),
+        },
+        // `PlanConfig::check` refuses a link with neither.
+        (None, None) => "link = {}".to_string(),
+    }
+}
+
+/// The planned layout as the `[[devices]]` part of a site file (`site` crate: `id`, `name`,
+/// `link` from the plan's `[output]`, and per camera the calibration — the raw RGB and IR
+/// intrinsics with their distortion — and the planned pose: `position_m`, yaw / pitch /
+/// roll). Appended to a site file's `[site]` table it loads (tested in
+/// `host/src/plan_cmd.rs`). The poses are planned, not surveyed: survey the masts once they
+/// stand.
+pub fn devices_toml(problem: &Problem, masts: &[Mast], score: &Score, header: &str) -> String {
+    let mut out = String::new();
+    header_lines(&mut out, problem, score, header);
+    let _ = writeln!(
+        out,
+        "# Planned poses (survey the masts once they stand); the link is the plan's [output].\n"
+    );
+    let o = &problem.config.output;
     let off = problem.config.cameras.ir_offset_m;
     for (k, m) in masts.iter().enumerate() {
         let rgb_pose = m.site_from_rgb();
@@ -72,9 +107,10 @@ pub fn layout_toml(problem: &Problem, masts: &[Mast], score: &Score, header: &st
         );
         let _ = writeln!(
             out,
-            "[[devices]]\nid = {}\nname = \"box-{}\"\n# link = {{ tcp = \"…\" }}  (the site's)",
+            "[[devices]]\nid = {}\nname = {:?}\n{}",
             k + 1,
-            k + 1
+            format!("{}{}", o.name_prefix, k + 1),
+            link_line(&o.link)
         );
         camera_table(&mut out, "devices.rgb", &problem.rgb, &rgb_pose);
         camera_table(&mut out, "devices.ir", &problem.ir, &ir_pose);
@@ -267,7 +303,8 @@ pub fn coverage_svg(problem: &Problem, poses: &[Iso3], cells: &[CellView], title
                 py(h.position_m[1])
             );
         }
-        let half_fov = (problem.rgb.width as f64 / 2.0 / problem.rgb.k.fx).atan();
+        let seen = &problem.rgb_seen;
+        let half_fov = (seen.width as f64 / 2.0 / seen.k.fx).atan();
         for (i, pose) in poses.iter().enumerate() {
             let c = pose.translation.vector;
             let f = pose.rotation * geometry::nalgebra::Vector3::z();

@@ -126,3 +126,68 @@ proptest! {
         prop_assert!(p.feasible(&masts));
     }
 }
+
+#[test]
+fn workers_are_projected_as_the_detector_sees_them_in_the_alpha0_image() {
+    // The calm site's RGB camera: where the raw frame shows a point, undistorting that pixel
+    // into the edge's alpha-0 image (`geometry::undistort::undistort_points`, the arithmetic
+    // of the edge's stage) lands where `detector_camera` projects it.
+    let raw = eval::camera_of(&config::CameraModel {
+        width: 1280,
+        height: 720,
+        hfov_deg: Some(80.0),
+        fx: None,
+        fy: None,
+        cx: None,
+        cy: None,
+        distortion: [-0.12, 0.04, 0.0005, -0.0003, 0.0],
+    });
+    let seen = eval::detector_camera(&raw);
+    assert!(seen.dist.is_zero());
+    // Barrel distortion undistorted to valid pixels only spreads the wider undistorted field
+    // over the same width: workers are ≈ 7 % shorter than through the raw intrinsics.
+    assert!(seen.k.fx < raw.k.fx * 0.95, "{} vs {}", seen.k.fx, raw.k.fx);
+    let pose =
+        geometry::transform::look_at(Vector3::new(0.0, 0.0, 6.0), Vector3::new(20.0, 12.0, 0.0))
+            .unwrap();
+    let inv = pose.inverse();
+    let mut raw_px = Vec::new();
+    let mut want = Vec::new();
+    for (x, y, z) in [
+        (20.0, 12.0, 0.0),
+        (14.0, 15.0, 1.75),
+        (26.0, 6.0, 0.0),
+        (12.0, 4.0, 0.0),
+    ] {
+        let p = Vector3::new(x, y, z);
+        if let (Some(r), Some(s)) = (raw.project_world(&inv, &p), seen.project_world(&inv, &p)) {
+            raw_px.push(r);
+            want.push(s);
+        }
+    }
+    assert!(want.len() >= 3);
+    let mut got = Vec::new();
+    geometry::undistort::undistort_points(&raw, &seen.k, &raw_px, &mut got);
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).norm() < 1e-3, "{g:?} vs {w:?}");
+    }
+    // No distortion: the camera as it is.
+    let plain = geometry::Camera::new(640, 360, raw.k, geometry::Distortion::from_array([0.0; 5]));
+    assert_eq!(eval::detector_camera(&plain), plain);
+}
+
+#[test]
+fn a_link_that_is_neither_tcp_nor_serial_names_its_field() {
+    let base = "[site]\noutline_m = [[0,0],[1,0],[1,1]]\n[masts]\ncount = 1\nregion_m = [[[0,0],[1,0],[1,1]]]\nheight_m = [6, 6]\ntilt_deg = [10, 45]\n[cameras]\nrgb = { width = 10, height = 10, hfov_deg = 60 }\nir = { width = 10, height = 10, hfov_deg = 60 }\n[detector]\ncurve = \"c\"\nmodel_px_per_image_px = 1\n";
+    for bad in [
+        "[output]\nlink = {}\n",
+        "[output]\nlink = { tcp = \"a:1\", serial = \"/dev/x\" }\n",
+        "[output]\nlink = { tcp = \"a:1\", baud = 9600 }\n",
+        "[output]\nlink = { tcp = \"a \\\"b\" }\n",
+    ] {
+        let e = PlanConfig::from_toml(&format!("{base}{bad}"), Path::new("p.toml")).unwrap_err();
+        assert!(e.to_string().contains("output.link"), "{bad}: {e}");
+    }
+    let ok = PlanConfig::from_toml(base, Path::new("p.toml")).unwrap();
+    assert_eq!(ok.output.link.tcp.as_deref(), Some("127.0.0.1:7700"));
+}
