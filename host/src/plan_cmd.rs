@@ -224,4 +224,19 @@ name_prefix = "mast-"
             assert!((a.translation.vector - b.translation.vector).norm() < 2e-3);
         }
     }
+
+    #[test]
+    fn the_committed_planned_devices_load_as_site_files() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../plan/sites");
+        for (name, n) in [("calm", 4), ("yard60", 6)] {
+            let path = dir.join(format!("{name}-planned-devices.toml"));
+            let devices = std::fs::read_to_string(&path)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let text = format!(
+                "[site]\nid = \"sim-{name}\"\norigin_lat_deg = 52.0\norigin_lon_deg = 4.0\n{devices}"
+            );
+            let site = site::SiteConfig::from_str(&text, &path).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(site.devices.len(), n, "{}", path.display());
+        }
+    }
 }
