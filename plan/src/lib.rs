@@ -5,9 +5,10 @@
 //! A plan file ([`config::PlanConfig`]) describes the problem; [`eval::Problem`] scores a
 //! layout (S0 Eq. 1 coverage, stereo share, expected recall from the measured detector curve,
 //! ground precision of the best view, IR pixels per metre; hard limits from Eq. 2–3 and the keep-out areas); [`opt::optimise`]
-//! searches with S0's GA or with simulated annealing + local refinement (the default: it won
-//! the comparison in `plan/README.md`); [`output`] writes the `[[boxes]]`/`[[devices]]` part
-//! of a site and an SVG coverage map. The CLI is `host plan-cameras`.
+//! searches with S0's GA or with simulated annealing + local refinement (the default: ahead
+//! on the larger site, level on the smaller, `plan/README.md`); [`output`] writes the
+//! `[[boxes]]` layout for hil-sim, the `[[devices]]` part of a site file (a file of its own)
+//! and an SVG coverage map. The CLI is `host plan-cameras`.
 
 pub mod config;
 pub mod curve;
