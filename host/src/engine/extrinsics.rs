@@ -33,6 +33,21 @@ use crate::snapshot::ObjectKind;
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 use std::collections::{BTreeMap, VecDeque};
 
+/// What the refinement estimates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Mode {
+    Off,
+    /// Yaw and roll from the boxes' horizontal centres only; pitch stays the survey's. A
+    /// detector's horizontal box centre has no systematic offset to speak of (trained with
+    /// mirrored images); its vertical edges do (`hil-sim/data/DETECTOR.md`: edge medians
+    /// within ±1.1 model px, the bottom high on small people), and fitted as a pitch that
+    /// offset would be handed to the IR camera, which does not share it.
+    Bearing,
+    /// All three axes, the vertical box centre included (opt-in: trusts the detector's
+    /// vertical box centre to a fraction of a pixel).
+    Full,
+}
+
 /// Fixes kept for the adjustment (the newest): a few minutes of a small site's workers.
 const MAX_FIXES: usize = 4000;
 /// Fixes older than this leave the buffer, µs: a mast that settles or is knocked is
@@ -42,14 +57,32 @@ const MAX_AGE_US: u64 = 300_000_000;
 pub(super) const SOLVE_EVERY_US: u64 = 2_000_000;
 /// No rotation is estimated from fewer fixes than this.
 const MIN_FIXES: usize = 100;
+/// A box is moved only by a step with this many of its fixes.
+const MIN_FIXES_PER_BOX: usize = 30;
 /// Prior σ of each mast rotation axis about the survey, radians (0.1°: twice a careful
 /// survey's, so the rays, not the prior, decide wherever they say something).
 const PRIOR_SIGMA_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
-/// No correction beyond this, radians (1°: beyond it the survey, not its noise, is wrong).
-const MAX_CORRECTION_RAD: f64 = std::f64::consts::PI / 180.0;
+/// Prior σ about the camera's own x axis (its pitch) in [`Mode::Bearing`]: held, radians.
+const PITCH_HELD_SIGMA_RAD: f64 = 0.002 * std::f64::consts::PI / 180.0;
+/// A box is corrected only when the adjustment knows its rotation about some axis to this,
+/// radians (posterior σ).
+const MAX_POSTERIOR_SIGMA_RAD: f64 = 0.02 * std::f64::consts::PI / 180.0;
+/// A box whose fixes all left the buffer drifts back to its survey with this time
+/// constant, µs (a correction learnt yesterday afternoon is not trusted all night).
+const DECAY_US: f64 = 1.8e9;
+/// One fix per track this often at most, µs: a crew standing at one bay for minutes would
+/// otherwise fill the buffer with one image spot.
+const TRACK_EVERY_US: u64 = 1_000_000;
+/// Workers whose triangulated height is outside this are crouching, kneeling or on
+/// something: the box-midpoint model does not hold, metres.
+const WORKER_HEIGHT_M: std::ops::RangeInclusive<f64> = 1.4..=2.1;
+/// No correction beyond this, radians (0.15°: three survey σ; beyond it the survey, not its
+/// noise, is wrong, and a box knocked that far is an alert, not a refinement).
+const MAX_CORRECTION_RAD: f64 = 0.15 * std::f64::consts::PI / 180.0;
 /// Two rays of a fix must meet at this angle at least, degrees.
 const MIN_ANGLE_DEG: f64 = 15.0;
 /// A ray this many σ from its fix's point means a wrong pairing: the whole fix is left out.
+/// Two views share their misclosure, so for them the limit is halved.
 const REJECT_SIGMAS: f64 = 6.0;
 /// Huber threshold, σ.
 const HUBER_SIGMAS: f64 = 2.5;
@@ -59,7 +92,7 @@ const BODY_SIGMA_M: f64 = 0.05;
 /// Share of a view's motion shift (speed × time to the set's instant) that may be wrong.
 const MOTION_DOUBT: f64 = 0.25;
 /// Workers faster than this are left out (their rays were moved furthest), m/s.
-const MAX_SPEED_M_S: f64 = 2.0;
+const MAX_SPEED_M_S: f64 = 1.0;
 
 /// One ray of a buffered fix.
 #[derive(Debug, Clone, Copy)]
@@ -96,8 +129,14 @@ pub(super) struct FixRay {
 /// The refiner's state: buffered fixes and the current rotation per box.
 #[derive(Debug)]
 pub(super) struct ExtrinsicRefiner {
-    enabled: bool,
+    mode: Mode,
     fixes: VecDeque<BufferedFix>,
+    /// Per track, the set time of its last buffered fix.
+    last_fix_of_track: BTreeMap<u64, u64>,
+    /// Per device, the set time of the step that last updated it.
+    updated_us: BTreeMap<u16, u64>,
+    /// Per device, the posterior σ per axis of the last step, radians.
+    sigma_rad: BTreeMap<u16, Vector3<f64>>,
     /// Per device, the correction as a rotation vector in the site frame about the RGB
     /// camera's centre, radians.
     rotation: BTreeMap<u16, Vector3<f64>>,
@@ -115,14 +154,21 @@ pub(super) struct Step {
 impl ExtrinsicRefiner {
     /// A refiner, on unless `HOST_REFINE_EXTRINSICS=0`.
     pub fn from_env() -> Self {
-        let enabled = std::env::var("HOST_REFINE_EXTRINSICS").map_or(true, |v| v != "0");
-        Self::new(enabled)
+        let mode = match std::env::var("HOST_REFINE_EXTRINSICS").as_deref() {
+            Ok("0") | Ok("off") => Mode::Off,
+            Ok("full") => Mode::Full,
+            _ => Mode::Bearing,
+        };
+        Self::new(mode)
     }
 
-    pub fn new(enabled: bool) -> Self {
+    pub fn new(mode: Mode) -> Self {
         Self {
-            enabled,
+            mode,
             fixes: VecDeque::new(),
+            last_fix_of_track: BTreeMap::new(),
+            updated_us: BTreeMap::new(),
+            sigma_rad: BTreeMap::new(),
             rotation: BTreeMap::new(),
             next_solve_us: None,
             solves: 0,
@@ -147,7 +193,7 @@ impl ExtrinsicRefiner {
     /// A camera of `device` with the mast correction applied: rotated about `mast_centre_m`
     /// (the box's RGB camera centre, the rotation's pivot for both cameras).
     pub fn corrected(&self, device: u16, view: ViewGeom, mast_centre_m: Vector3<f64>) -> ViewGeom {
-        if !self.enabled || !self.rotation.contains_key(&device) {
+        if (self.mode == Mode::Off) || !self.rotation.contains_key(&device) {
             return view;
         }
         let r = self.rotation_of(device);
@@ -198,31 +244,40 @@ impl ExtrinsicRefiner {
 
     /// Runs a step when one is due at set time `t_us`; returns what it did.
     pub fn maybe_solve(&mut self, t_us: u64) -> Option<Step> {
-        if !self.enabled {
+        if (self.mode == Mode::Off) {
             return None;
         }
         let due = *self.next_solve_us.get_or_insert(t_us + SOLVE_EVERY_US);
-        if t_us < due {
+        // Set time that steps back (a host clock step, a replay) does not stall the steps.
+        if t_us < due && t_us + 2 * SOLVE_EVERY_US >= due {
             return None;
         }
         self.next_solve_us = Some(t_us + SOLVE_EVERY_US);
-        while self
-            .fixes
-            .front()
-            .is_some_and(|f| f.time_us + MAX_AGE_US < t_us)
-        {
-            self.fixes.pop_front();
+        self.fixes
+            .retain(|f| f.time_us.abs_diff(t_us) <= MAX_AGE_US);
+        self.last_fix_of_track
+            .retain(|_, &mut last| last.abs_diff(t_us) <= MAX_AGE_US);
+        // Boxes no step has updated lately drift back to their survey.
+        let decay = (-(SOLVE_EVERY_US as f64) / DECAY_US).exp();
+        for (d, w) in self.rotation.iter_mut() {
+            let stale = self
+                .updated_us
+                .get(d)
+                .is_none_or(|&u| u.abs_diff(t_us) > 2 * SOLVE_EVERY_US);
+            if stale {
+                *w *= decay;
+            }
         }
         if self.fixes.len() < MIN_FIXES {
             return None;
         }
-        let step = self.solve();
+        let step = self.solve(t_us);
         self.solves += 1;
         Some(step)
     }
 
     /// One Gauss–Newton step over the buffer (points eliminated), applied to the rotations.
-    fn solve(&mut self) -> Step {
+    fn solve(&mut self, t_us: u64) -> Step {
         let devices: Vec<u16> = {
             let mut d: Vec<u16> = self
                 .fixes
@@ -241,7 +296,14 @@ impl ExtrinsicRefiner {
         let rotations: Vec<UnitQuaternion<f64>> =
             devices.iter().map(|&d| self.rotation_of(d)).collect();
         let (mut used, mut rejected) = (0, 0);
+        let mut used_by = vec![0usize; n];
+        // Each camera's current rotation (camera → site), for its pitch axis.
+        let mut camera_rotation: Vec<Option<UnitQuaternion<f64>>> = vec![None; n];
         for fix in &self.fixes {
+            if self.mode == Mode::Bearing && fix.rays.len() < 3 {
+                // Two vertical planes always meet: no bearing is checked by two views.
+                continue;
+            }
             let current = |r: &BufferedRay| rotations[index[&r.device]];
             let rays: Vec<(Ray, f64)> = fix
                 .rays
@@ -297,11 +359,30 @@ impl ExtrinsicRefiner {
             let mut worst = 0.0f64;
             for (k, (ray, sigma)) in moved.iter().enumerate() {
                 let ci = index[&fix.rays[k].device];
+                camera_rotation[ci] = Some(current(&fix.rays[k]) * fix.rays[k].surveyed_rotation);
                 let rel = p0 - ray.origin_m;
-                let rho = rel.norm().max(0.1);
-                let (b1, b2) = basis_across(&ray.dir);
-                let e = [b1.dot(&rel) / rho, b2.dot(&rel) / rho];
-                let z = (e[0] * e[0] + e[1] * e[1]).sqrt() / sigma;
+                // (residual, ∂/∂point, ∂/∂rotation) per row.
+                let mut ray_rows: Vec<(f64, Vector3<f64>, Vector3<f64>)> = Vec::with_capacity(2);
+                match self.mode {
+                    Mode::Full | Mode::Off => {
+                        let rho = rel.norm().max(0.1);
+                        let (b1, b2) = basis_across(&ray.dir);
+                        for b in [b1, b2] {
+                            ray_rows.push((b.dot(&rel) / rho, b / rho, b.cross(&ray.dir)));
+                        }
+                    }
+                    Mode::Bearing => {
+                        // The angle across the ray's vertical plane only.
+                        let dh = ray.dir.xy().norm();
+                        if dh < 0.05 {
+                            continue;
+                        }
+                        let rho = rel.xy().norm().max(0.1);
+                        let a = Vector3::new(-ray.dir.y, ray.dir.x, 0.0) / dh;
+                        ray_rows.push((a.dot(&rel) / rho, a / rho, -ray.dir.cross(&a) / dh));
+                    }
+                }
+                let z = ray_rows.iter().map(|r| r.0 * r.0).sum::<f64>().sqrt() / sigma;
                 worst = worst.max(z);
                 let huber = if z <= HUBER_SIGMAS {
                     1.0
@@ -309,17 +390,22 @@ impl ExtrinsicRefiner {
                     HUBER_SIGMAS / z
                 };
                 let w = huber / (sigma * sigma);
-                for (e, b) in e.into_iter().zip([b1, b2]) {
+                for (e, j_p, j_w) in ray_rows {
                     rows.push(Row {
                         cam: ci,
                         e,
-                        j_p: b / rho,
-                        j_w: b.cross(&ray.dir),
+                        j_p,
+                        j_w,
                         w,
                     });
                 }
             }
-            if worst > REJECT_SIGMAS {
+            let limit = if fix.rays.len() == 2 {
+                REJECT_SIGMAS / 2.0
+            } else {
+                REJECT_SIGMAS
+            };
+            if worst > limit {
                 rejected += 1;
                 continue;
             }
@@ -329,10 +415,17 @@ impl ExtrinsicRefiner {
                 a += r.j_p * r.j_p.transpose() * r.w;
                 gp += r.j_p * r.e * r.w;
             }
+            if self.mode == Mode::Bearing {
+                // The point's height is not measured by bearings: any value does.
+                a[(2, 2)] += 1.0;
+            }
             let Some(a_inv) = a.try_inverse() else {
                 continue;
             };
             used += 1;
+            for r in &fix.rays {
+                used_by[index[&r.device]] += 1;
+            }
             // Per camera of the fix: Σ J_wᵀ w J_w, Σ J_pᵀ w J_w (point × rotation), Σ J_wᵀ w e.
             let mut per_cam: Vec<CamBlock> = Vec::new();
             for r in &rows {
@@ -365,22 +458,41 @@ impl ExtrinsicRefiner {
                 }
             }
         }
-        let prior = 1.0 / (PRIOR_SIGMA_RAD * PRIOR_SIGMA_RAD);
         for (i, &d) in devices.iter().enumerate() {
             let w = self
                 .rotation
                 .get(&d)
                 .copied()
                 .unwrap_or_else(Vector3::zeros);
-            for k in 0..3 {
-                s[(3 * i + k, 3 * i + k)] += prior;
-                g[3 * i + k] += w[k] * prior;
+            let mut prior = Matrix3::identity() / (PRIOR_SIGMA_RAD * PRIOR_SIGMA_RAD);
+            if self.mode == Mode::Bearing {
+                if let Some(r) = camera_rotation[i] {
+                    let pitch = r * Vector3::x();
+                    prior += pitch
+                        * pitch.transpose()
+                        * (1.0 / PITCH_HELD_SIGMA_RAD.powi(2) - 1.0 / PRIOR_SIGMA_RAD.powi(2));
+                }
             }
+            let mut block = s.fixed_view_mut::<3, 3>(3 * i, 3 * i);
+            block += prior;
+            let mut gv = g.fixed_rows_mut::<3>(3 * i);
+            gv += prior * w;
         }
         if used > 0 {
             if let Some(chol) = s.cholesky() {
                 let delta = chol.solve(&(-g));
+                let cov = chol.inverse();
                 for (i, &d) in devices.iter().enumerate() {
+                    let sigma =
+                        Vector3::from_fn(|k, _| cov[(3 * i + k, 3 * i + k)].max(0.0).sqrt());
+                    self.sigma_rad.insert(d, sigma);
+                    // Only a box the fixes pin down is moved; the others keep (and slowly
+                    // lose) what they had.
+                    // (A direction the rays do not see stays at the prior's mean, the
+                    // survey: the test is that some direction is known.)
+                    if used_by[i] < MIN_FIXES_PER_BOX || sigma.min() > MAX_POSTERIOR_SIGMA_RAD {
+                        continue;
+                    }
                     let old = self
                         .rotation
                         .get(&d)
@@ -392,6 +504,7 @@ impl ExtrinsicRefiner {
                         w *= MAX_CORRECTION_RAD / w.norm();
                     }
                     self.rotation.insert(d, w);
+                    self.updated_us.insert(d, t_us);
                 }
             }
         }
@@ -471,17 +584,17 @@ impl Engine {
         obs: &[Observation],
         cluster: &Cluster,
         fix: &Fix,
-        velocity_m_s: Option<Vector3<f64>>,
+        track: Option<(u64, Vector3<f64>)>,
         set: &SetRays,
         t_us: u64,
     ) {
-        if !self.extrinsics.enabled || !fix.triangulated {
+        if (self.extrinsics.mode == Mode::Off) || !fix.triangulated {
             return;
         }
         if self.kind_of(&fix.class) != ObjectKind::Worker {
             return;
         }
-        let Some(v) = velocity_m_s else { return };
+        let Some((track_id, v)) = track else { return };
         let speed = v.xy().norm();
         if speed > MAX_SPEED_M_S {
             return;
@@ -489,6 +602,17 @@ impl Engine {
         let (Some(centre), Some(height_m)) = (fix.centre_m, fix.height_m) else {
             return;
         };
+        if !WORKER_HEIGHT_M.contains(&height_m) {
+            return;
+        }
+        let recent = self
+            .extrinsics
+            .last_fix_of_track
+            .get(&track_id)
+            .is_some_and(|&last| last.abs_diff(t_us) < TRACK_EVERY_US);
+        if recent {
+            return;
+        }
         let mut rays: Vec<FixRay> = Vec::new();
         for &i in &cluster.members {
             let o = &obs[i];
@@ -521,8 +645,12 @@ impl Engine {
                 .iter()
                 .any(|rb| angle_deg(&ra.ray.dir, &rb.ray.dir) >= MIN_ANGLE_DEG)
         });
-        if wide {
+        let finite = rays
+            .iter()
+            .all(|r| r.sigma_rad.is_finite() && r.sigma_rad > 0.0);
+        if wide && finite {
             self.extrinsics.push(t_us, fix.point_m.z, height_m, &rays);
+            self.extrinsics.last_fix_of_track.insert(track_id, t_us);
         }
     }
 
@@ -572,14 +700,18 @@ mod tests {
 
     /// Feeds `steps` rounds of `per_step` fixes of random points seen by every mast through
     /// its surveyed pose (true pose rotated by `errors`), with `noise_rad` of ray noise.
-    fn run(
+    /// `down_bias_rad`: every box centre of every camera this far down the image (a
+    /// detector's vertical offset).
+    fn run_with(
+        mode: Mode,
         errors: &[Vector3<f64>],
         steps: usize,
         per_step: usize,
         noise_rad: f64,
+        down_bias_rad: f64,
     ) -> ExtrinsicRefiner {
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
-        let mut refiner = ExtrinsicRefiner::new(true);
+        let mut refiner = ExtrinsicRefiner::new(mode);
         let masts = masts();
         let truth: Vec<UnitQuaternion<f64>> = masts
             .iter()
@@ -604,7 +736,8 @@ mod tests {
                             nalgebra::Vector2::new(p.x / p.z, p.y / p.z)
                         };
                         let m = (n(0.0) + n(height)) / 2.0;
-                        let d_true = (truth[i] * Vector3::new(m.x, m.y, 1.0)).normalize();
+                        let d_true =
+                            (truth[i] * Vector3::new(m.x, m.y + down_bias_rad, 1.0)).normalize();
                         let noisy = (d_true
                             + Vector3::new(
                                 rng.random_range(-1.0..1.0),
@@ -632,6 +765,46 @@ mod tests {
             refiner.maybe_solve(t);
         }
         refiner
+    }
+
+    fn run(
+        errors: &[Vector3<f64>],
+        steps: usize,
+        per_step: usize,
+        noise_rad: f64,
+    ) -> ExtrinsicRefiner {
+        run_with(Mode::Full, errors, steps, per_step, noise_rad, 0.0)
+    }
+
+    #[test]
+    fn bearings_recover_yaw_and_leave_a_detectors_vertical_offset_alone() {
+        let deg = std::f64::consts::PI / 180.0;
+        let yaw = [0.05, -0.06, 0.04, -0.03].map(|z| Vector3::new(0.0, 0.0, z * deg));
+        let refiner = run_with(Mode::Bearing, &yaw, 8, 300, 0.001, 0.0);
+        for (i, e) in yaw.iter().enumerate() {
+            let sigma = refiner
+                .sigma_rad
+                .get(&(i as u16))
+                .map(|s| s.map(f64::to_degrees));
+            let w = *refiner
+                .rotation
+                .get(&(i as u16))
+                .unwrap_or_else(|| panic!("mast {i} not corrected, σ {sigma:?}°"));
+            let left = (w + e).norm().to_degrees();
+            assert!(left < 0.02, "mast {i}: corrected to {left:.4}° ({w:?})");
+        }
+        // Every box 1 mrad low (about a pixel): bearings hardly see it; the full model reads
+        // it as the masts' pitch (why that model is opt-in).
+        let worst = |mode| {
+            run_with(mode, &[Vector3::zeros(); 4], 4, 300, 0.001, 0.001)
+                .rotation
+                .values()
+                .map(|w| w.norm().to_degrees())
+                .fold(0.0, f64::max)
+        };
+        let (bearing, full) = (worst(Mode::Bearing), worst(Mode::Full));
+        assert!(bearing < 0.015, "bearing {bearing}°");
+        assert!(full > 2.0 * bearing, "full {full}° vs bearing {bearing}°");
     }
 
     #[test]
@@ -713,7 +886,7 @@ mod tests {
 
     #[test]
     fn correction_turns_both_cameras_of_a_mast_about_the_rgb_centre() {
-        let mut refiner = ExtrinsicRefiner::new(true);
+        let mut refiner = ExtrinsicRefiner::new(Mode::Full);
         let w = Vector3::new(0.0, 0.0, 0.01);
         refiner.rotation.insert(3, w);
         let cam = geometry::Camera::new(

@@ -89,8 +89,8 @@ impl Engine {
             let Some(fix) = fix_cluster(obs, c, &self.params) else {
                 continue;
             };
-            let velocity = c.seed.map(|k| seeds[k].velocity_m_s);
-            self.note_for_extrinsics(obs, c, &fix, velocity, rays, t_us);
+            let track = c.seed.map(|k| (seed_ids[k], seeds[k].velocity_m_s));
+            self.note_for_extrinsics(obs, c, &fix, track, rays, t_us);
             if self.debug_fixes && self.kind_of(&fix.class) == ObjectKind::Machine {
                 let views: Vec<String> = c
                     .members
