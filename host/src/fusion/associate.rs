@@ -59,6 +59,14 @@ pub const BIG_OBJECT_RADIUS_M: f64 = 0.5;
 /// Largest footprint radius a box's width may give, metres (a transformer seen broadside).
 const MAX_FOOTPRINT_FROM_WIDTH_M: f64 = 1.5;
 
+/// 1σ of an equipment box's footprint push per metre of push: the depth of a rectangle
+/// along the view differs from its half-width across it by up to a third (2.6 × 1.8 m).
+const PUSH_SIGMA_PER_M: f64 = 0.3;
+
+/// 1σ of a seeded (tracked) equipment item's ground point, metres: a static object's track
+/// has settled to a decimetre.
+const SEED_GROUND_SIGMA_M: f64 = 0.1;
+
 /// A single view's range from its box bottom is uncertain by at least this much, metres: the
 /// bottom edge's jitter at the detector's scale and partial occlusion (a modal box ends at
 /// the occluder) put it there even close to the mast.
@@ -140,7 +148,7 @@ pub fn foot_offsets(
             let f = ViewFrame::at(o, &g);
             Some((
                 f.along.dot(&horizontal(g - point_m)),
-                f.range_sigma_m(o).hypot(o.footprint_sigma_m()),
+                f.range_sigma_m(o).hypot(o.push_sigma_m(&g)),
             ))
         })
         .collect()
@@ -201,13 +209,38 @@ impl Observation {
         (0.3 * self.footprint_radius_m).max(0.1)
     }
 
+    /// How far the ground fix of this view's box bottom is pushed back from the near edge to
+    /// the object's axis, and that push's 1σ, metres, at `slant_range_m` from the camera.
+    /// Equipment (`footprint_from_width`): the box's half-width at that range, at most
+    /// [`MAX_FOOTPRINT_FROM_WIDTH_M`]; its doubt scales with it (a rectangle's depth along
+    /// the view is not its width across it: a 2.6 × 1.8 m transformer seen broadside is 1.3 m
+    /// wide and 0.9 m deep) plus whatever the cap cut off. Others: the kind's footprint radius.
+    pub fn footprint_push_m(&self, slant_range_m: f64) -> (f64, f64) {
+        if self.footprint_from_width && self.half_width_rad > 0.0 {
+            let w = (slant_range_m * self.half_width_rad.tan()).max(0.0);
+            let push = w.clamp(0.1, MAX_FOOTPRINT_FROM_WIDTH_M);
+            let sigma = (PUSH_SIGMA_PER_M * w).hypot(w - push).max(0.1);
+            return (push, sigma);
+        }
+        (self.footprint_radius_m, self.footprint_sigma_m())
+    }
+
+    /// 1σ of the footprint push of this view's ground fix at `at` ([`Self::footprint_push_m`]).
+    pub fn push_sigma_m(&self, at: &Vector3<f64>) -> f64 {
+        self.footprint_push_m((at - self.foot.origin_m).norm()).1
+    }
+
     /// 1σ of where the object's axis lies behind the near edge its box bottom sees, for its
-    /// ground fix at `at`, metres: a third of the footprint radius (workers, equipment); for a
+    /// ground fix at `at`, metres: for equipment the push's own doubt
+    /// ([`Self::footprint_push_m`]); a third of the footprint radius for workers; for a
     /// machine, between half its width and half its length, so its box's half-width at that
     /// range (its extent across the view) together with a metre (a 7 m truck seen end-on is
     /// 3.5 m deep).
     pub fn depth_sigma_m(&self, at: &Vector3<f64>) -> f64 {
-        if self.footprint_from_width || self.footprint_radius_m < BIG_OBJECT_RADIUS_M {
+        if self.footprint_from_width {
+            return self.push_sigma_m(at);
+        }
+        if self.footprint_radius_m < BIG_OBJECT_RADIUS_M {
             return self.footprint_sigma_m();
         }
         let range_m = ViewFrame::at(self, at).range_m;
@@ -225,12 +258,7 @@ impl Observation {
         if n <= 1e-9 {
             return Some(g);
         }
-        let radius = if self.footprint_from_width && self.half_width_rad > 0.0 {
-            ((g - self.foot.origin_m).norm() * self.half_width_rad.tan())
-                .clamp(0.1, MAX_FOOTPRINT_FROM_WIDTH_M)
-        } else {
-            self.footprint_radius_m
-        };
+        let (radius, _) = self.footprint_push_m((g - self.foot.origin_m).norm());
         Some(p.on_ground(g + h / n * radius))
     }
 }
@@ -394,12 +422,30 @@ fn seed_cost(o: &Observation, seed: &Vector3<f64>, p: &AssocParams) -> f64 {
     if lateral > o.ray_gate_m(p) {
         return f64::INFINITY;
     }
-    // A box a nearer object cut at the bottom says nothing about the depth along the ray.
-    let ground = match o.ground_point(p).filter(|_| !o.foot_hidden) {
+    // A box a nearer object cut at the bottom says nothing about the depth along the ray;
+    // for equipment neither does one the frame edge cut there.
+    let foot = if o.footprint_from_width {
+        o.foot_seen()
+    } else {
+        !o.foot_hidden
+    };
+    let ground = match o.ground_point(p).filter(|_| foot) {
         Some(g) => {
             let range = (g - o.foot.origin_m).norm();
             let dist = horizontal(g - seed).norm();
-            if dist > 1.0 + 0.05 * range + 2.0 * o.footprint_radius_m {
+            let gate = if o.footprint_from_width {
+                // Equipment in rows a metre or two apart: the ground points' own spread (as
+                // `pair_cost`), not the slack of moving objects, or a view of one item joins
+                // its neighbour's track.
+                let sigma = ViewFrame::at(o, &g)
+                    .range_sigma_m(o)
+                    .hypot(o.push_sigma_m(&g))
+                    .hypot(SEED_GROUND_SIGMA_M);
+                3.0 * sigma + o.footprint_radius_m
+            } else {
+                1.0 + 0.05 * range + 2.0 * o.footprint_radius_m
+            };
+            if dist > gate {
                 return f64::INFINITY;
             }
             0.25 * dist
@@ -433,6 +479,7 @@ fn pair_cost(
                     // or a view of one item pairs with its neighbour's.
                     let sigma = ViewFrame::at(o, &b)
                         .range_sigma_m(o)
+                        .hypot(o.push_sigma_m(&b))
                         .hypot(reference_sigma_m);
                     3.0 * sigma + o.footprint_radius_m
                 } else {
@@ -795,6 +842,45 @@ mod tests {
         let range = fix.point_m.xy().norm();
         let edge = Vector2::<f64>::new(20.0, 5.0).norm();
         assert!((range - edge - 0.21).abs() < 0.03, "{range} vs {edge}");
+    }
+
+    #[test]
+    fn an_equipment_push_doubt_scales_with_the_push_and_the_cap() {
+        let mut o = view_of(20.0, 5.0);
+        // A breaker's box: 0.2 m half-width at 20 m, the floor of 0.1 m σ.
+        let (push, sigma) = o.footprint_push_m(20.0);
+        assert!((push - 0.2).abs() < 0.01 && (sigma - 0.1).abs() < 1e-9, "{push} {sigma}");
+        // A transformer broadside, 1.3 m: 0.39 m.
+        o.half_width_rad = (1.3f64 / 20.0).atan();
+        let (push, sigma) = o.footprint_push_m(20.0);
+        assert!((push - 1.3).abs() < 1e-6 && (sigma - 0.39).abs() < 1e-6, "{push} {sigma}");
+        // Wider than the cap (2.8 m): the push stops at 1.5 m, its doubt holds the rest.
+        o.half_width_rad = (2.8f64 / 20.0).atan();
+        let (push, sigma) = o.footprint_push_m(20.0);
+        assert!((push - 1.5).abs() < 1e-9, "{push}");
+        assert!((sigma - 0.84f64.hypot(1.3)).abs() < 1e-6, "{sigma}");
+        // Workers keep their kind's constant push.
+        o.footprint_from_width = false;
+        assert_eq!(o.footprint_push_m(20.0), (0.5, 0.15));
+    }
+
+    #[test]
+    fn a_tracked_item_gates_its_views_by_their_spread_not_a_metre_and_range() {
+        let p = AssocParams::default();
+        let o = view_of(20.0, 5.0);
+        let g = o.ground_point(&p).expect("a ground point");
+        let along = horizontal(o.centre.dir).normalize();
+        // A track 0.5 m behind the view's ground point joins; one 2 m behind (the next item
+        // of a row seen end-on) does not, though 1 m + 5 % of range + 2 footprints held it.
+        assert!(seed_cost(&o, &(g + along * 0.5), &p).is_finite());
+        assert!(seed_cost(&o, &(g + along * 2.0), &p).is_infinite());
+        let mut worker = o.clone();
+        worker.footprint_from_width = false;
+        assert!(seed_cost(&worker, &(g + along * 2.0), &p).is_finite());
+        // A box the frame edge cut at the bottom has no range: only its bearing counts.
+        let mut cut = o.clone();
+        cut.cut.bottom = true;
+        assert!(seed_cost(&cut, &(g + along * 2.0), &p).is_finite());
     }
 
     #[test]
