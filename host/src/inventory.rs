@@ -10,7 +10,7 @@
 //! ([`Inventory::restore`]) and items no camera fixes any more are marked removed.
 
 use crate::snapshot::InventoryItem;
-use nalgebra::Vector3;
+use nalgebra::{Matrix2, Vector3};
 
 /// Fixes kept per object (oldest dropped first).
 const MAX_FIXES: usize = 512;
@@ -33,6 +33,9 @@ const REMOVAL_EVIDENCE_PER_ITEM: u64 = 20;
 const KEPT_BEARINGS: usize = 8;
 /// Horizontal 1σ assumed for a fix that states none, metres.
 const DEFAULT_SIGMA_M: f64 = 0.3;
+
+/// A view's ray: origin and unit direction, site frame.
+type Ray = (Vector3<f64>, Vector3<f64>);
 
 /// One fix of a static object, as fusion makes it.
 #[derive(Debug, Clone, PartialEq)]
@@ -58,18 +61,127 @@ pub struct EquipmentFix {
     /// ([`crate::fusion::associate::foot_offsets`]). A pairing of neighbours whose rays
     /// happen to cross has its feet metres off; the object's own views agree.
     pub foot_z: Option<f64>,
+    /// Horizontal covariance of `point_m`, m² (a two-view fix is sharp across one view and
+    /// long along the other); `None`: `sigma_m²` in every direction.
+    pub cov_xy: Option<Matrix2<f64>>,
+    /// Each view's seen foot: where that view's own box bottom puts the object.
+    pub feet: Vec<FootView>,
+    /// Each view's top edge at the object's axis, for the height fit over views.
+    pub tops: Vec<TopView>,
+    /// Views that intersect, none with a seen foot (every box ends on a nearer one): nothing
+    /// on the ground says an object stands where their rays cross.
+    pub footless: bool,
 }
 
-/// A fix whose feet disagree by more than this (median, in σ) is likely a pairing of
-/// neighbours whose rays cross where nothing stands: it moves nothing. With σ right, a true
-/// object's fix of two feet passes this 9 times in 10; a shared bias of 1σ (terrain, a
-/// plinth, the mast's pitch) still leaves most of its fixes agreeing. On the `yard`
-/// scenario (seed 41, this VM) half of the fixes 0.5 m or more from every object had a
-/// median above 1.56, and 95 % of those within 0.3 m of one were below 0.92.
-const MAX_FOOT_Z: f64 = 1.5;
+/// One view's seen foot in a fix: its single-view ground fix (box bottom pushed back to the
+/// axis), the view's horizontal direction and that ground fix's 1σ along it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FootView {
+    /// Index into [`EquipmentFix::bearings`].
+    pub bearing: usize,
+    pub ground_m: Vector3<f64>,
+    /// Unit horizontal direction of the view (camera to object).
+    pub along: Vector3<f64>,
+    /// 1σ of `ground_m` along the view (range and footprint push), metres.
+    pub sigma_m: f64,
+    /// Horizontal range over the camera's height above the foot: a ground or plinth height
+    /// error `δ` moves this foot `δ · range_per_height` along the view.
+    pub range_per_height: f64,
+}
+
+/// One view's top edge in a fix: the box's top ray, as its height above the ground where it
+/// passes the object's axis and its drop per metre beyond the axis along the view.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TopView {
+    /// The camera, site frame (views of one camera share their geometry).
+    pub origin_m: Vector3<f64>,
+    /// Unit horizontal direction of the view (camera to object).
+    pub along: Vector3<f64>,
+    /// Height above the ground of the top ray over the axis, metres.
+    pub at_axis_m: f64,
+    /// Metres the ray descends per metre beyond the axis (positive looking down).
+    pub slope: f64,
+    /// Half-extent of the object from the fix's box widths, metres.
+    pub radius_m: f64,
+}
+
+/// Above this half-extent the feet of an item are not tested (metres): a transformer seen
+/// corner-on has its near corner 1.6 m from its axis, more than a box's half-width says, so
+/// its single views' feet land off its axis by their push's error, not by a pairing.
+const BIG_ITEM_RADIUS_M: f64 = 0.7;
+
+/// 1σ of a height error shared by every foot of one object, metres: the surveyed ground
+/// under it, or a plinth its boxes do not show. It moves each view's foot along that view
+/// by `δ · range / height`, all away from (or all towards) their cameras.
+const SHARED_GROUND_SIGMA_M: f64 = 0.1;
+
+/// How far the seen feet of a fix of intersecting views disagree with its point `point_m`,
+/// in σ: the root mean square of the feet's offsets along their views, whitened by their
+/// own σ together with one ground-height error that all of them share
+/// ([`SHARED_GROUND_SIGMA_M`]), i.e. `√(dᵀ Σ⁻¹ d / n)` with `Σ = diag(σᵢ²) + σ_δ² · a aᵀ`,
+/// `aᵢ` the foot's range over the camera's height. Feet that agree with each other up to such
+/// a shared shift pass; feet each at a different neighbour do not. `None` without a seen
+/// foot, or for an object wider than [`BIG_ITEM_RADIUS_M`] (`radius_m`).
+pub fn feet_disagreement_z(
+    point_m: &Vector3<f64>,
+    feet: &[FootView],
+    radius_m: Option<f64>,
+) -> Option<f64> {
+    if feet.is_empty() || radius_m.is_some_and(|r| r > BIG_ITEM_RADIUS_M) {
+        return None;
+    }
+    // Σ⁻¹ by Sherman–Morrison: D⁻¹ − D⁻¹ a aᵀ D⁻¹ σ_δ² / (1 + σ_δ² aᵀ D⁻¹ a).
+    let (mut dd, mut ad, mut aa) = (0.0, 0.0, 0.0);
+    for f in feet {
+        let d = f.ground_m - point_m;
+        let off = f.along.x * d.x + f.along.y * d.y;
+        let inv = 1.0 / f.sigma_m.max(1e-3).powi(2);
+        let a = f.range_per_height.max(0.0);
+        dd += off * off * inv;
+        ad += a * off * inv;
+        aa += a * a * inv;
+    }
+    let s2 = SHARED_GROUND_SIGMA_M * SHARED_GROUND_SIGMA_M;
+    let chi2 = dd - ad * ad * s2 / (1.0 + s2 * aa);
+    Some((chi2.max(0.0) / feet.len() as f64).sqrt())
+}
+
+/// A fix whose feet disagree by more than this ([`feet_disagreement_z`]) is likely a pairing
+/// of neighbours whose rays cross where nothing stands: it moves nothing. Measured on the
+/// yard and four variants (seeds 20, 33, 57, 71; this VM): 0.2–0.7 % of the fixes within
+/// 0.3 m of an object exceed it, 45–59 % of those 0.5 m or more from every object do.
+const MAX_FOOT_Z: f64 = 1.25;
 /// An item whose fixes' feet disagreed this many times more often than they agreed (and at
 /// least [`MIN_FIXES`] times) is a ghost: a true object's disagree only by noise and bias.
 const GHOST_DISAGREE_RATIO: u32 = 3;
+/// Fixes standing on a seen foot an item needs before it is reported: a back row seen only
+/// with hidden feet (every box ends on a nearer one) has rays that cross where two far views
+/// of different objects happen to meet (the yard, seed 20: an item 3.6 m beyond the bay,
+/// 1.73 m tall among 2.2 m breakers).
+const MIN_FOOTED: u32 = 2;
+/// A fix's ambiguity test: anchored items within this Mahalanobis distance of it (fix and
+/// item covariance combined) are candidates.
+const AMBIGUOUS_MAHALANOBIS: f64 = 3.0;
+
+/// Seen feet kept per item for the re-test against items anchored after them.
+const KEPT_FEET: usize = 48;
+/// A foot stands at another item rather than at the fix when it is nearer that item, along
+/// its view, by more than this share of its own 1σ. Measured on the yard and two variants
+/// with the true objects as the items: no fix within 0.3 m of an object had most of its
+/// feet elsewhere (of 8 200), about half of those 0.5 m or more from every object did.
+const ELSEWHERE_MARGIN_SIGMA: f64 = 0.5;
+
+/// Top edges kept per item for its height fit.
+const MAX_TOPS: usize = 1024;
+/// Top edges (and distinct cameras) the peaked-top fit needs.
+const MIN_TOPS_FOR_PEAK: usize = 20;
+/// The peaked-top model is taken when its residual is below this share of the flat one's.
+/// Measured over the yard and four variants (95 flat-topped items of five classes, this VM):
+/// the ratio was 0.79–0.98 for every transformer and at least 0.57 for any item (a breaker,
+/// where the two models differ by 5 cm); calm's transformer with its bushing 0.6 m off
+/// its axis: 0.55.
+const PEAK_RESIDUAL_RATIO: f64 = 0.7;
+
 /// Largest distance behind a single view's ground fix at which a known item may still
 /// explain it, beyond the item's radius, metres (its range error; the hidden-base case puts
 /// the item in front of the fix, never far behind it).
@@ -93,6 +205,11 @@ struct Entry {
     /// Information weight (1 / σ²) of each fix, parallel to `fixes`.
     weights: Vec<f64>,
     heights: Vec<f64>,
+    /// Top edges of its views (at most [`MAX_TOPS`]), for [`height_from_tops`].
+    tops: Vec<TopView>,
+    /// Seen feet of its latest fixes of intersecting views with their bearings (at most
+    /// [`KEPT_FEET`]): re-tested against items anchored later ([`Inventory::feet_elsewhere`]).
+    feet_log: Vec<(Ray, FootView)>,
     radii: Vec<f64>,
     fixes_total: u32,
     robust: Vector3<f64>,
@@ -117,6 +234,10 @@ struct Entry {
     /// not ([`MAX_FOOT_Z`]); see [`GHOST_DISAGREE_RATIO`].
     feet_agree: u32,
     feet_disagree: u32,
+    /// Fixes it took that stand on a seen foot (anything but `footless` pairings): an item
+    /// none of whose views ever saw its foot is where two far views' rays cross, not an
+    /// object ([`MIN_FOOTED`]).
+    footed: u32,
 }
 
 #[derive(Debug, Clone)]
@@ -155,6 +276,8 @@ impl Entry {
             fixes: Vec::new(),
             weights: Vec::new(),
             heights: Vec::new(),
+            tops: Vec::new(),
+            feet_log: Vec::new(),
             radii: Vec::new(),
             fixes_total: 0,
             robust: at,
@@ -171,13 +294,17 @@ impl Entry {
             class_fixes_at_seen: 0,
             feet_agree: 0,
             feet_disagree: 0,
+            footed: 0,
         }
     }
 
     /// Enough fixes, and not mostly fixes whose feet disagree (a ghost of crossing rays);
     /// a restored item always.
     fn reported(&self) -> bool {
-        self.prior.is_some() || (self.fixes_total >= MIN_FIXES && !self.mostly_disagreeing())
+        self.prior.is_some()
+            || (self.fixes_total >= MIN_FIXES
+                && self.footed >= MIN_FOOTED
+                && !self.mostly_disagreeing())
     }
 
     /// Its fixes' feet put the object elsewhere far more often than here.
@@ -221,6 +348,96 @@ fn median(v: &[f64]) -> Option<f64> {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     Some(s[s.len() / 2])
+}
+
+/// An item's height and its 1σ from its views' top edges, given its flat-top reading `flat`
+/// (the median over fixes of each view's top ray cut at the far edge, and its σ).
+///
+/// A box's top edge grazes the object's highest point as that view sees it. A flat top is
+/// grazed at its far edge, `r` beyond the axis: then every view's ray at `r` is at the top
+/// (the flat model, `hᵢ − kᵢ r = H`, `hᵢ` the ray's height over the axis, `kᵢ` its drop per
+/// metre). A peak (a bushing, an insulator cap) is one point `o` off the axis that every
+/// view grazes: `hᵢ = H + kᵢ (uᵢ · o)` (`uᵢ` the view's direction), which the flat model
+/// reads low by `kᵢ (r − uᵢ · o)` — differently from each side. The peak is fitted by least
+/// squares over all kept top edges (with a 1σ = `r` prior on `o`, one 3σ trim) and taken
+/// when it explains the views clearly better than a flat top does
+/// ([`PEAK_RESIDUAL_RATIO`]) and stands higher, with views from three cameras at least.
+fn height_from_tops(tops: &[TopView], flat: (f64, f64)) -> (f64, f64) {
+    let mut cams: Vec<(i64, i64)> = tops
+        .iter()
+        .map(|t| {
+            (
+                (t.origin_m.x * 2.0).round() as i64,
+                (t.origin_m.y * 2.0).round() as i64,
+            )
+        })
+        .collect();
+    cams.sort_unstable();
+    cams.dedup();
+    if tops.len() < MIN_TOPS_FOR_PEAK || cams.len() < 3 {
+        return flat;
+    }
+    let n = tops.len() as f64;
+    let flat_of = |t: &TopView| t.at_axis_m - t.slope * t.radius_m;
+    let flat_mean = tops.iter().map(flat_of).sum::<f64>() / n;
+    let rms_about = |keep: &dyn Fn(f64) -> bool| {
+        let d: Vec<f64> = tops
+            .iter()
+            .map(|t| flat_of(t) - flat_mean)
+            .filter(|d| keep(*d))
+            .collect();
+        (d.iter().map(|d| d * d).sum::<f64>() / d.len().max(1) as f64).sqrt()
+    };
+    let untrimmed = rms_about(&|_| true);
+    // Trimmed as the peak fit is, so that neither model gains by dropping outliers.
+    let flat_rms = rms_about(&|d| d.abs() <= 3.0 * untrimmed.max(0.01));
+    let mut radii: Vec<f64> = tops.iter().map(|t| t.radius_m).collect();
+    radii.sort_by(f64::total_cmp);
+    let r = radii[radii.len() / 2].max(0.05);
+    let row = |t: &TopView| nalgebra::Vector3::new(1.0, t.slope * t.along.x, t.slope * t.along.y);
+    // Observations of 5 cm (the information unit), the prior on `o` in the same units.
+    let solve = |keep: &dyn Fn(&TopView) -> bool| {
+        let mut a = nalgebra::Matrix3::from_diagonal(&Vector3::new(
+            0.0,
+            0.05f64.powi(2) / (r * r),
+            0.05f64.powi(2) / (r * r),
+        ));
+        let mut b = Vector3::zeros();
+        let mut used = 0usize;
+        for t in tops.iter().filter(|t| keep(t)) {
+            let x = row(t);
+            a += x * x.transpose();
+            b += x * t.at_axis_m;
+            used += 1;
+        }
+        let inv = a.try_inverse()?;
+        let sol = inv * b;
+        let rms = (tops
+            .iter()
+            .filter(|t| keep(t))
+            .map(|t| (t.at_axis_m - row(t).dot(&sol)).powi(2))
+            .sum::<f64>()
+            / used.max(1) as f64)
+            .sqrt();
+        Some((sol, rms, inv[(0, 0)], used))
+    };
+    let Some((sol, rms, _, _)) = solve(&|_| true) else {
+        return flat;
+    };
+    let Some((sol, peak_rms, var_h, used)) =
+        solve(&|t| (t.at_axis_m - row(t).dot(&sol)).abs() <= 3.0 * rms.max(0.01))
+    else {
+        return flat;
+    };
+    if used < MIN_TOPS_FOR_PEAK
+        || !sol.iter().all(|v| v.is_finite())
+        || peak_rms >= PEAK_RESIDUAL_RATIO * flat_rms
+        || sol.x <= flat.0
+    {
+        return flat;
+    }
+    // Standard error of the fitted height (views of one camera are correlated: a lower bound).
+    (sol.x, peak_rms * var_h.max(0.0).sqrt())
 }
 
 /// Errors of the inventory exports.
@@ -484,10 +701,28 @@ impl Inventory {
         // nearer (a single view's range, a pair of facing cameras), cannot say which of them
         // it saw: it would only pull one towards the other, or start a ghost between them.
         // It still tells that the nearer is there (its last sighting).
+        // Distances in the fix's own 2 × 2 covariance (with the item's σ): a two-view fix
+        // 6 cm across and 0.7 m along does not hold a neighbour across the row.
+        let cov = fix
+            .cov_xy
+            .filter(|c| c.iter().all(|v| v.is_finite()) && c[(0, 0)] > 0.0 && c.determinant() > 0.0)
+            .unwrap_or_else(|| Matrix2::identity() * (sigma * sigma));
+        let mahalanobis = |e: &Entry| {
+            let d = (e.robust - fix.point_m).xy();
+            let c = cov + Matrix2::identity() * (e.sigma_m * e.sigma_m + 1e-6);
+            c.try_inverse()
+                .map_or(f64::INFINITY, |i| d.dot(&(i * d)).max(0.0).sqrt())
+        };
         let mut near: Vec<(f64, usize)> = (0..self.entries.len())
-            .filter(|&k| self.entries[k].class == fix.class && self.entries[k].anchored())
-            .map(|k| ((self.entries[k].robust.xy() - fix.point_m.xy()).norm(), k))
-            .filter(|(d, _)| *d <= 3.0 * sigma)
+            .filter(|&k| {
+                let e = &self.entries[k];
+                e.class == fix.class
+                    && e.anchored()
+                    && (e.robust.xy() - fix.point_m.xy()).norm()
+                        <= AMBIGUOUS_MAHALANOBIS * (sigma + e.sigma_m)
+            })
+            .map(|k| (mahalanobis(&self.entries[k]), k))
+            .filter(|(d, _)| *d <= AMBIGUOUS_MAHALANOBIS)
             .collect();
         near.sort_by(|a, b| a.0.total_cmp(&b.0));
         if let [(d1, k1), (d2, _), ..] = near.as_slice() {
@@ -511,6 +746,17 @@ impl Inventory {
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|(_, k)| k);
+        if self.feet_elsewhere(fix, best) {
+            // Most of its seen feet stand at other known items its rays pass through: views
+            // of neighbours whose rays cross here. It moves nothing and counts against
+            // the item it landed on (a ghost is made of these).
+            self.ghost_fixes += 1;
+            let k = best?;
+            let e = &mut self.entries[k];
+            e.feet_disagree = e.feet_disagree.saturating_add(1);
+            e.fixes_total = e.fixes_total.saturating_add(1);
+            return Some(e.id);
+        }
         let best_anchored = best.is_some_and(|k| self.entries[k].anchored());
         if (!best_anchored || !fix.ground_seen) && !fix.bearings.is_empty() {
             // Not where a known item is, or placed without a seen foot: is it a known item
@@ -572,6 +818,9 @@ impl Inventory {
         if fix.foot_z.is_some() {
             entry.feet_agree = entry.feet_agree.saturating_add(1);
         }
+        if !fix.footless {
+            entry.footed = entry.footed.saturating_add(1);
+        }
         if entry.fixes.len() >= MAX_FIXES {
             entry.fixes.remove(0);
             entry.weights.remove(0);
@@ -583,6 +832,17 @@ impl Inventory {
                 entry.heights.remove(0);
             }
             entry.heights.push(h);
+        }
+        let excess = (entry.tops.len() + fix.tops.len()).saturating_sub(MAX_TOPS);
+        entry.tops.drain(..excess.min(entry.tops.len()));
+        entry.tops.extend(fix.tops.iter().copied());
+        for f in &fix.feet {
+            if let Some(b) = fix.bearings.get(f.bearing) {
+                if entry.feet_log.len() >= KEPT_FEET {
+                    entry.feet_log.remove(0);
+                }
+                entry.feet_log.push((*b, *f));
+            }
         }
         if let Some(r) = fix.radius_m.filter(|r| r.is_finite() && *r > 0.0) {
             if entry.radii.len() >= MAX_FIXES {
@@ -613,6 +873,62 @@ impl Inventory {
         entry.removed_us = None;
         entry.update(z_bounds, z_score);
         Some(self.merge_overlapping(k))
+    }
+
+    /// Whether most (and at least two) of a fix's seen feet stand at another anchored item
+    /// of its class that their view's ray passes through rather than at the fix: each such
+    /// foot is nearer that item than the fix by more than its own 1σ along the view. A true
+    /// object's feet are at itself, whatever stands behind or in front of it along the view;
+    /// where the rays of neighbours cross (four corner views of a bay can all meet 0.9 m
+    /// behind the breakers they look at) each foot is at its own breaker. `landed` (the item
+    /// the fix would join) is not such another item.
+    fn feet_elsewhere(&self, fix: &EquipmentFix, landed: Option<usize>) -> bool {
+        if fix.feet.len() < 2 {
+            return false;
+        }
+        let elsewhere = fix
+            .feet
+            .iter()
+            .filter(|f| {
+                fix.bearings
+                    .get(f.bearing)
+                    .is_some_and(|b| self.foot_elsewhere(&fix.class, landed, b, f, &fix.point_m))
+            })
+            .count();
+        elsewhere >= 2 && 2 * elsewhere > fix.feet.len()
+    }
+
+    /// Whether foot `f` of the view along `bearing` stands at another anchored item of
+    /// `class` (not `landed`) that the ray passes through, rather than at `point_m`.
+    fn foot_elsewhere(
+        &self,
+        class: &str,
+        landed: Option<usize>,
+        bearing: &(Vector3<f64>, Vector3<f64>),
+        f: &FootView,
+        point_m: &Vector3<f64>,
+    ) -> bool {
+        let Some(x) = self.explaining(class, landed, bearing, &f.ground_m, None) else {
+            return false;
+        };
+        let off = |p: &Vector3<f64>| f.along.xy().dot(&(f.ground_m - p).xy()).abs();
+        off(&self.entries[x].robust) + ELSEWHERE_MARGIN_SIGMA * f.sigma_m < off(point_m)
+    }
+
+    /// An item most of whose logged feet (at least three) stand at other anchored items: it
+    /// was made where neighbours' rays cross before those neighbours were known (the first
+    /// seconds of a run), and is not reported.
+    fn feet_stand_elsewhere(&self, k: usize) -> bool {
+        let e = &self.entries[k];
+        if e.prior.is_some() || e.feet_log.len() < 3 {
+            return false;
+        }
+        let elsewhere = e
+            .feet_log
+            .iter()
+            .filter(|(b, f)| self.foot_elsewhere(&e.class, Some(k), b, f, &e.robust))
+            .count();
+        elsewhere >= 3 && 2 * elsewhere > e.feet_log.len()
     }
 
     /// Counts one fix of `class`; returns the class's count.
@@ -658,6 +974,12 @@ impl Inventory {
         e.fixes.extend(g.fixes);
         e.weights.extend(g.weights);
         e.heights.extend(g.heights);
+        e.tops.extend(g.tops);
+        e.feet_log.extend(g.feet_log);
+        let excess = e.feet_log.len().saturating_sub(KEPT_FEET);
+        e.feet_log.drain(..excess);
+        let excess = e.tops.len().saturating_sub(MAX_TOPS);
+        e.tops.drain(..excess);
         e.radii.extend(g.radii);
         e.bearings.extend(g.bearings);
         e.sets.extend(g.sets);
@@ -678,6 +1000,7 @@ impl Inventory {
         // The survivor keeps its own disagreements: a ghost next to a real item must not
         // carry its ghost-making into it.
         e.feet_agree = e.feet_agree.saturating_add(g.feet_agree);
+        e.footed = e.footed.saturating_add(g.footed);
         e.first_seen_us = e.first_seen_us.min(g.first_seen_us);
         e.last_seen_us = e.last_seen_us.max(g.last_seen_us);
         e.class_fixes_at_seen = e.class_fixes_at_seen.max(g.class_fixes_at_seen);
@@ -766,7 +1089,7 @@ impl Inventory {
         self.entries
             .iter()
             .enumerate()
-            .filter(|(k, e)| e.reported() && !self.is_shadow(*k))
+            .filter(|(k, e)| e.reported() && !self.is_shadow(*k) && !self.feet_stand_elsewhere(*k))
             .map(|(_, e)| {
                 let [lat, lon, alt] =
                     wgs84_from_enu(self.origin, [e.robust.x, e.robust.y, e.robust.z]);
@@ -775,7 +1098,9 @@ impl Inventory {
                         let n = e.heights.len() as f64;
                         let var = e.heights.iter().map(|x| (x - h).powi(2)).sum::<f64>() / n;
                         // Median's standard error ≈ 1.25 σ / √n.
-                        (Some(h), Some(1.25 * var.sqrt() / n.sqrt()))
+                        let flat = (h, 1.25 * var.sqrt() / n.sqrt());
+                        let (h, s) = height_from_tops(&e.tops, flat);
+                        (Some(h), Some(s))
                     }
                     None => (
                         e.prior.as_ref().and_then(|p| p.height_m),
@@ -948,6 +1273,10 @@ mod tests {
             bearings: Vec::new(),
             ground_seen: true,
             foot_z: None,
+            cov_xy: None,
+            feet: Vec::new(),
+            tops: Vec::new(),
+            footless: false,
         }
     }
 
@@ -1177,6 +1506,206 @@ mod tests {
         assert_eq!(inv.add_fix(&elsewhere), None);
         assert_eq!(inv.rangeless_fixes, 1);
         assert_eq!(inv.items().len(), 1);
+    }
+
+    /// Six fixes of an anchored breaker at `(x, y)` from `t`.
+    fn anchor(inv: &mut Inventory, t: u64, x: f64, y: f64) {
+        for k in 0..6 {
+            inv.add_fix(&fix(t + k, "breaker", x, y, 0.03));
+        }
+    }
+
+    #[test]
+    fn a_sharp_fix_is_ambiguous_only_along_its_long_axis() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        anchor(&mut inv, 0, 10.0, 10.0);
+        anchor(&mut inv, 0, 11.5, 10.0);
+        // 0.9 m north of the first breaker: with one σ of 0.7 m in every direction both are
+        // in its 3σ and the second (1.73 m) is less than twice as far: dropped.
+        let mut vague = fix(10, "breaker", 10.02, 10.9, 0.7);
+        vague.height_m = None;
+        assert_eq!(inv.add_fix(&vague), None);
+        assert_eq!(inv.ambiguous_fixes, 1);
+        // The same fix sharp east–west (6 cm) and long north–south (0.7 m): the second
+        // breaker is 24σ away across its sharp axis, so nothing is ambiguous.
+        let mut sharp = vague.clone();
+        sharp.cov_xy = Some(Matrix2::new(0.06f64.powi(2), 0.0, 0.0, 0.7f64.powi(2)));
+        let second = inv.items()[1].id;
+        let id = inv.add_fix(&sharp);
+        assert_eq!(inv.ambiguous_fixes, 1, "counted ambiguous again");
+        assert!(id.is_some() && id != Some(second), "{id:?}");
+        // Long along the row instead: both stay candidates, and it is dropped.
+        let mut along = vague.clone();
+        along.point_m = Vector3::new(10.75, 10.05, 0.0);
+        along.cov_xy = Some(Matrix2::new(0.7f64.powi(2), 0.0, 0.0, 0.06f64.powi(2)));
+        assert_eq!(inv.add_fix(&along), None);
+        assert_eq!(inv.ambiguous_fixes, 2);
+    }
+
+    /// A fix at `at` of views from `cams` aimed at `targets` (box-centre rays at 1.1 m),
+    /// each with its seen foot at its own target (σ 0.3 m), from a 6 m mast.
+    fn crossing(
+        t: u64,
+        at: (f64, f64),
+        cams: &[(f64, f64)],
+        targets: &[(f64, f64)],
+    ) -> EquipmentFix {
+        let mut f = fix(t, "breaker", at.0, at.1, 0.05);
+        f.bearings = cams
+            .iter()
+            .zip(targets)
+            .map(|(c, g)| {
+                let o = Vector3::new(c.0, c.1, 6.0);
+                (o, (Vector3::new(g.0, g.1, 1.1) - o).normalize())
+            })
+            .collect();
+        f.feet = cams
+            .iter()
+            .zip(targets)
+            .enumerate()
+            .map(|(b, (c, g))| FootView {
+                bearing: b,
+                ground_m: Vector3::new(g.0, g.1, 0.0),
+                along: Vector3::new(g.0 - c.0, g.1 - c.1, 0.0).normalize(),
+                sigma_m: 0.3,
+                range_per_height: 3.0,
+            })
+            .collect();
+        f
+    }
+
+    #[test]
+    fn a_fix_whose_feet_stand_at_other_items_is_a_ghost_even_if_made_first() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        // Two views, of breakers at (10, 10) and (11.5, 10), whose rays meet at (10.75, 10.9),
+        // and a third aimed at that point (no foot): fixes made before the breakers are known.
+        let cams = [(0.0, 0.0), (20.0, 0.0), (10.75, 30.0)];
+        let targets = [(10.0, 10.0), (11.5, 10.0), (10.75, 10.9)];
+        let ghost = |t| {
+            let mut f = crossing(t, (10.75, 10.9), &cams, &targets);
+            f.feet.truncate(2);
+            f
+        };
+        for t in 0..6 {
+            inv.add_fix(&ghost(t));
+        }
+        assert_eq!(inv.items().len(), 1, "made first, it is an item for now");
+        anchor(&mut inv, 10, 10.0, 10.0);
+        anchor(&mut inv, 10, 11.5, 10.0);
+        let items = inv.items();
+        assert_eq!(items.len(), 2, "its feet stand at the breakers: {items:#?}");
+        assert!(items.iter().all(|i| (i.position_m[1] - 10.0).abs() < 1e-9));
+        // Fixes like it now move nothing.
+        let ghosts = inv.ghost_fixes;
+        assert!(inv.add_fix(&ghost(20)).is_some_and(|id| id != items[0].id));
+        assert_eq!(inv.ghost_fixes, ghosts + 1);
+        // A true object there, its two feet at itself, is kept.
+        let mut inv2 = inv.clone();
+        let here = [(10.75, 10.9), (10.75, 10.9), (10.75, 10.9)];
+        for t in 30..40 {
+            let mut f = crossing(t, (10.75, 10.9), &cams, &here);
+            f.feet.truncate(2);
+            inv2.add_fix(&f);
+        }
+        assert_eq!(inv2.items().len(), 3, "{:#?}", inv2.items());
+    }
+
+    #[test]
+    fn an_item_no_view_saw_the_foot_of_is_not_reported() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        for t in 0..10 {
+            let mut f = fix(t, "breaker", 25.0, 13.6, 0.05);
+            f.footless = true;
+            inv.add_fix(&f);
+        }
+        assert!(inv.items().is_empty(), "{:#?}", inv.items());
+        for t in 10..12 {
+            inv.add_fix(&fix(t, "breaker", 25.0, 13.6, 0.05));
+        }
+        assert_eq!(inv.items().len(), 1, "two fixes with a seen foot anchor it");
+    }
+
+    #[test]
+    fn feet_shifted_alike_by_a_ground_error_agree_and_scattered_feet_do_not() {
+        let p = Vector3::new(10.0, 10.0, 0.0);
+        // Four views from the corners of a 20 m square; σ 0.3 m, range/height 2.4.
+        let dirs = [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)];
+        let feet = |off: &[f64]| -> Vec<FootView> {
+            dirs.iter()
+                .zip(off)
+                .enumerate()
+                .map(|(b, (d, o))| {
+                    let a = Vector3::new(d.0, d.1, 0.0).normalize();
+                    FootView {
+                        bearing: b,
+                        ground_m: p + a * *o,
+                        along: a,
+                        sigma_m: 0.3,
+                        range_per_height: 2.4,
+                    }
+                })
+                .collect()
+        };
+        // A plinth 0.25 m high under it moves every foot 0.6 m away from its camera: 2σ off
+        // the fix each (the old median test said 2.0), but alike.
+        let plinth = feet_disagreement_z(&p, &feet(&[0.6; 4]), Some(0.3)).unwrap();
+        assert!(plinth < MAX_FOOT_Z, "{plinth}");
+        // The same sizes of offset each way (each view at a different neighbour): rejected.
+        let scattered = feet_disagreement_z(&p, &feet(&[0.6, -0.6, 0.6, -0.6]), Some(0.3)).unwrap();
+        assert!(scattered > MAX_FOOT_Z, "{scattered}");
+        assert!((scattered - 2.0).abs() < 1e-9, "{scattered}");
+        // A transformer's feet are not tested, nor a fix without a seen foot.
+        assert_eq!(feet_disagreement_z(&p, &feet(&[3.0; 4]), Some(1.3)), None);
+        assert_eq!(feet_disagreement_z(&p, &[], Some(0.3)), None);
+    }
+
+    /// Top edges of an object at the origin seen from four masts (6 m) at `ranges`, its top
+    /// grazed at `grazed(u)` beyond the axis along the view `u` and height `h`.
+    fn tops(ranges: &[f64], h: f64, r: f64, grazed: &dyn Fn(Vector3<f64>) -> f64) -> Vec<TopView> {
+        let dirs = [(1.0, 0.3), (-0.4, 1.0), (-1.0, -0.2), (0.2, -1.0)];
+        let mut out = Vec::new();
+        for k in 0..40 {
+            let (d, range) = (dirs[k % 4], ranges[k % 4]);
+            let along = Vector3::new(d.0, d.1, 0.0).normalize();
+            let s = grazed(along);
+            let slope = (6.0 - h) / (range + s);
+            out.push(TopView {
+                origin_m: -along * range + Vector3::z() * 6.0,
+                along,
+                at_axis_m: h + slope * s + 0.01 * ((k * 7 % 5) as f64 - 2.0),
+                slope,
+                radius_m: r,
+            });
+        }
+        out
+    }
+
+    #[test]
+    fn heights_of_flat_and_peaked_tops_are_both_read() {
+        let ranges = [12.0, 20.0, 28.0, 35.0];
+        // A flat top 2.4 m high, grazed at its far edge 1.3 m beyond the axis: flat.
+        let flat = tops(&ranges, 2.4, 1.3, &|_| 1.3);
+        let mean = flat
+            .iter()
+            .map(|t| t.at_axis_m - t.slope * 1.3)
+            .sum::<f64>()
+            / 40.0;
+        let (h, _) = height_from_tops(&flat, (mean, 0.01));
+        assert!((h - 2.4).abs() < 0.01, "{h}");
+        // A bushing 0.6 m east of the axis at 3.1 m: every view grazes it; the flat model
+        // reads it low from most sides, the fit finds it.
+        let bushing = Vector3::new(0.6, 0.0, 0.0);
+        let peaked = tops(&ranges, 3.1, 1.3, &|u| u.dot(&bushing));
+        let mut f: Vec<f64> = peaked.iter().map(|t| t.at_axis_m - t.slope * 1.3).collect();
+        f.sort_by(f64::total_cmp);
+        let flat_reading = f[f.len() / 2];
+        assert!(flat_reading < 3.0, "{flat_reading}");
+        let (h, sigma) = height_from_tops(&peaked, (flat_reading, 0.01));
+        assert!((h - 3.1).abs() < 0.02, "{h}");
+        assert!(sigma > 0.0 && sigma < 0.05, "{sigma}");
+        // Seen from two cameras only, the offset is not determined: the flat reading stays.
+        let two: Vec<TopView> = peaked.iter().step_by(2).copied().collect();
+        assert_eq!(height_from_tops(&two, (flat_reading, 0.01)).0, flat_reading);
     }
 
     #[test]

@@ -6,10 +6,10 @@
 use super::rays::SetRays;
 use super::{Engine, MAX_MOVING_RAYS};
 use crate::fusion::associate::{
-    associate, fix_cluster, foot_offsets, single_view_cov, Observation, Seed, ViewFrame,
+    associate, fix_cluster, single_view_cov, Fix, Observation, Seed, ViewFrame,
 };
 use crate::fusion::geom::angle_deg;
-use crate::inventory::EquipmentFix;
+use crate::inventory::{feet_disagreement_z, EquipmentFix, FootView, TopView};
 use crate::snapshot::ObjectKind;
 use crate::tracker::{horizontal_sigma_m, Measurement};
 use nalgebra::{Matrix3, Vector3};
@@ -118,32 +118,8 @@ impl Engine {
                 // inventory; moving-camera single views are triangulated across frames below.
                 let moving_only = c.members.iter().all(|&i| is_moving(i));
                 if !moving_only || fix.triangulated {
-                    let foot_z = fix.triangulated.then(|| {
-                        let mut z: Vec<f64> =
-                            foot_offsets(obs, &c.members, &fix.point_m, &self.params)
-                                .iter()
-                                .map(|(d, s)| d.abs() / s)
-                                .collect();
-                        z.sort_by(f64::total_cmp);
-                        let n = z.len();
-                        (n > 0).then(|| (z[(n - 1) / 2] + z[n / 2]) / 2.0)
-                    });
-                    equipment_fixes.push(EquipmentFix {
-                        time_us: t_us,
-                        class: fix.class.clone(),
-                        point_m: fix.point_m,
-                        height_m: fix.height_m,
-                        sigma_m: horizontal_sigma_m(&fix.cov_m2),
-                        radius_m: fix.radius_m,
-                        ground_seen: fix.triangulated
-                            || c.members.iter().any(|&i| obs[i].foot_seen()),
-                        foot_z: foot_z.flatten(),
-                        bearings: c
-                            .members
-                            .iter()
-                            .map(|&i| (obs[i].centre.origin_m, obs[i].centre.dir))
-                            .collect(),
-                    });
+                    let f = self.equipment_fix(obs, &c.members, &fix, t_us);
+                    equipment_fixes.push(f);
                 }
             }
             // One view of a tracked worker: its box's horizontal centre puts the worker on a
@@ -208,6 +184,7 @@ impl Engine {
         for f in &equipment_fixes {
             let id = self.inventory.add_fix(f);
             if self.debug_fixes {
+                eprintln!("EQJSON {}", fix_debug_json(f, id));
                 eprintln!(
                     "EQFIX t={} class={} x={:.3} y={:.3} sigma={:.3} h={:?} r={:?} z={:?} item={id:?} from={:?}",
                     f.time_us,
@@ -226,6 +203,75 @@ impl Engine {
             }
         }
         measurements
+    }
+
+    /// The inventory fix of an equipment cluster's fix: its point, covariance, every view's
+    /// bearing, seen foot and top edge, and how far its feet disagree with it.
+    fn equipment_fix(
+        &self,
+        obs: &[Observation],
+        members: &[usize],
+        fix: &Fix,
+        t_us: u64,
+    ) -> EquipmentFix {
+        let bearings: Vec<(Vector3<f64>, Vector3<f64>)> = members
+            .iter()
+            .map(|&i| (obs[i].centre.origin_m, obs[i].centre.dir))
+            .collect();
+        let mut feet = Vec::new();
+        let mut tops = Vec::new();
+        for (b, &i) in members.iter().enumerate() {
+            let o = &obs[i];
+            if fix.triangulated && o.on_ground && o.foot_seen() {
+                if let Some(g) = o.ground_point(&self.params) {
+                    let f = ViewFrame::at(o, &g);
+                    feet.push(FootView {
+                        bearing: b,
+                        ground_m: g,
+                        along: f.along,
+                        sigma_m: f.range_sigma_m(o).hypot(o.push_sigma_m(&g)),
+                        range_per_height: f.range_m / (-f.rel.z).max(0.5),
+                    });
+                }
+            }
+            if let (Some(axis), false) = (fix.centre_m, o.cut.top) {
+                let h = Vector3::new(o.top.dir.x, o.top.dir.y, 0.0);
+                let hn = h.norm();
+                if hn > 1e-9 {
+                    let along = h / hn;
+                    let ground = self.params.ground_z_at(axis.x, axis.y);
+                    let s = (axis - o.top.origin_m).dot(&along);
+                    tops.push(TopView {
+                        origin_m: o.top.origin_m,
+                        along,
+                        at_axis_m: o.top.origin_m.z + o.top.dir.z * (s / hn) - ground,
+                        slope: -o.top.dir.z / hn,
+                        radius_m: fix.radius_m.unwrap_or(0.0),
+                    });
+                }
+            }
+        }
+        let footless = fix.triangulated && feet.is_empty();
+        let foot_z = fix
+            .triangulated
+            .then(|| feet_disagreement_z(&fix.point_m, &feet, fix.radius_m))
+            .flatten();
+        let xy = fix.cov_m2.fixed_view::<2, 2>(0, 0).into_owned();
+        EquipmentFix {
+            time_us: t_us,
+            class: fix.class.clone(),
+            point_m: fix.point_m,
+            height_m: fix.height_m,
+            sigma_m: horizontal_sigma_m(&fix.cov_m2),
+            radius_m: fix.radius_m,
+            ground_seen: fix.triangulated || members.iter().any(|&i| obs[i].foot_seen()),
+            foot_z,
+            cov_xy: xy.iter().all(|v| v.is_finite()).then_some(xy),
+            feet,
+            tops: if fix.triangulated { tops } else { Vec::new() },
+            footless,
+            bearings,
+        }
     }
 
     /// Equipment seen by a moving camera: triangulated across its frames (S2 Fig. 3.12).
@@ -271,6 +317,10 @@ impl Engine {
                     radius_m: None,
                     ground_seen: true,
                     foot_z: None,
+                    cov_xy: None,
+                    feet: Vec::new(),
+                    tops: Vec::new(),
+                    footless: false,
                     bearings: vec![
                         (earlier.origin_m, earlier.dir),
                         (o.centre.origin_m, o.centre.dir),
@@ -280,4 +330,32 @@ impl Engine {
         }
         fixes
     }
+}
+
+/// One inventory fix as a JSON line for `HOST_DEBUG_FIXES` (offline analysis of the feet and
+/// tops of fixes near and far from true objects).
+fn fix_debug_json(f: &EquipmentFix, item: Option<u64>) -> serde_json::Value {
+    let v3 = |v: &Vector3<f64>| [v.x, v.y, v.z];
+    serde_json::json!({
+        "t": f.time_us,
+        "class": f.class,
+        "p": v3(&f.point_m),
+        "sigma": f.sigma_m,
+        "cov": f.cov_xy.map(|c| [c[(0, 0)], c[(0, 1)], c[(1, 1)]]),
+        "h": f.height_m,
+        "r": f.radius_m,
+        "z": f.foot_z,
+        "ground_seen": f.ground_seen,
+        "footless": f.footless,
+        "item": item,
+        "views": f.bearings.iter().map(|(o, d)| [o.x, o.y, o.z, d.x, d.y, d.z]).collect::<Vec<_>>(),
+        "feet": f.feet.iter().map(|g| serde_json::json!({
+            "b": g.bearing, "g": v3(&g.ground_m), "a": v3(&g.along), "s": g.sigma_m,
+            "rh": g.range_per_height,
+        })).collect::<Vec<_>>(),
+        "tops": f.tops.iter().map(|t| serde_json::json!({
+            "o": v3(&t.origin_m), "a": v3(&t.along), "h": t.at_axis_m, "k": t.slope,
+            "r": t.radius_m,
+        })).collect::<Vec<_>>(),
+    })
 }
