@@ -849,11 +849,17 @@ mod tests {
         let mut o = view_of(20.0, 5.0);
         // A breaker's box: 0.2 m half-width at 20 m, the floor of 0.1 m σ.
         let (push, sigma) = o.footprint_push_m(20.0);
-        assert!((push - 0.2).abs() < 0.01 && (sigma - 0.1).abs() < 1e-9, "{push} {sigma}");
+        assert!(
+            (push - 0.2).abs() < 0.01 && (sigma - 0.1).abs() < 1e-9,
+            "{push} {sigma}"
+        );
         // A transformer broadside, 1.3 m: 0.39 m.
         o.half_width_rad = (1.3f64 / 20.0).atan();
         let (push, sigma) = o.footprint_push_m(20.0);
-        assert!((push - 1.3).abs() < 1e-6 && (sigma - 0.39).abs() < 1e-6, "{push} {sigma}");
+        assert!(
+            (push - 1.3).abs() < 1e-6 && (sigma - 0.39).abs() < 1e-6,
+            "{push} {sigma}"
+        );
         // Wider than the cap (2.8 m): the push stops at 1.5 m, its doubt holds the rest.
         o.half_width_rad = (2.8f64 / 20.0).atan();
         let (push, sigma) = o.footprint_push_m(20.0);
