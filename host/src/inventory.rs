@@ -166,6 +166,12 @@ const MIN_FOOTED: u32 = 2;
 /// Measured over 20 yard runs (seeds 20, 33, 57, 71, 88; 30 s): every real item had at least
 /// 37 kept fixes (class medians above 100), 22 of the 32 false items fewer than 24.
 const SUPPORT_SHARE: f64 = 0.2;
+/// An anchored item more than this share of whose placing fixes were single views is
+/// tested as a shadow too ([`Inventory::is_shadow`]): one made in the first second by a far
+/// view of a breaker whose base a nearer one hid (its ground fix 5.6 m behind it) and then fed
+/// by that view all run long. Measured on five yard runs: real items at most 0.69 (each with
+/// 44 or more fixes of several views), that one 0.84 (5).
+const SHADOW_SINGLE_SHARE: f64 = 0.75;
 /// A fix's ambiguity test: anchored items within this Mahalanobis distance of it (fix and
 /// item covariance combined) are candidates.
 const AMBIGUOUS_MAHALANOBIS: f64 = 3.0;
@@ -247,6 +253,8 @@ struct Entry {
     footed: u32,
     /// Fixes that placed it (moved its position), merged ones included ([`SUPPORT_SHARE`]).
     placed: u32,
+    /// Of those, fixes of two or more views.
+    multi_placed: u32,
 }
 
 #[derive(Debug, Clone)]
@@ -305,6 +313,7 @@ impl Entry {
             feet_disagree: 0,
             footed: 0,
             placed: 0,
+            multi_placed: 0,
         }
     }
 
@@ -842,6 +851,9 @@ impl Inventory {
             entry.footed = entry.footed.saturating_add(1);
         }
         entry.placed = entry.placed.saturating_add(1);
+        if fix.bearings.len() != 1 {
+            entry.multi_placed = entry.multi_placed.saturating_add(1);
+        }
         if entry.fixes.len() >= MAX_FIXES {
             entry.fixes.remove(0);
             entry.weights.remove(0);
@@ -1027,6 +1039,7 @@ impl Inventory {
         e.feet_agree = e.feet_agree.saturating_add(g.feet_agree);
         e.footed = e.footed.saturating_add(g.footed);
         e.placed = e.placed.saturating_add(g.placed);
+        e.multi_placed = e.multi_placed.saturating_add(g.multi_placed);
         e.first_seen_us = e.first_seen_us.min(g.first_seen_us);
         e.last_seen_us = e.last_seen_us.max(g.last_seen_us);
         e.class_fixes_at_seen = e.class_fixes_at_seen.max(g.class_fixes_at_seen);
@@ -1041,12 +1054,14 @@ impl Inventory {
         survivor
     }
 
-    /// An item only single views placed, most of whose bearings pass through one other,
-    /// anchored item: those views saw that item with a wrong depth (its base hidden), so it
-    /// is not reported.
+    /// An item only (or, anchored, mostly: [`SHADOW_SINGLE_SHARE`]) single views placed,
+    /// most of whose bearings pass through one other, anchored item: those views saw that
+    /// item with a wrong depth (its base hidden), so it is not reported.
     fn is_shadow(&self, k: usize) -> bool {
         let e = &self.entries[k];
-        if e.anchored() || e.bearings.is_empty() {
+        let mostly_single = f64::from(e.placed - e.multi_placed.min(e.placed))
+            > SHADOW_SINGLE_SHARE * f64::from(e.placed);
+        if e.prior.is_some() || (e.anchored() && !mostly_single) || e.bearings.is_empty() {
             return false;
         }
         let mut by: Vec<usize> = e
@@ -1708,6 +1723,35 @@ mod tests {
         f.point_m = Vector3::new(16.0, 14.3, 0.0);
         assert_eq!(inv.add_fix(&f), None);
         assert_eq!(inv.ghost_fixes, 1);
+    }
+
+    #[test]
+    fn an_item_mostly_single_views_placed_behind_a_known_one_is_its_shadow() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        let cam = Vector3::new(0.0, 0.0, 6.0);
+        let dir = (Vector3::new(10.0, 10.0, 1.1) - cam).normalize();
+        // Made before the breaker at (10, 10) was known: two fixes of two views, then one
+        // camera whose view of that breaker (base hidden) lands 3 m behind it.
+        let behind: Vector3<f64> = cam + dir * ((Vector3::new(10.0, 10.0, 1.1) - cam).norm() + 3.0);
+        let single = |t: u64| {
+            let mut f = fix(t, "breaker", behind.x, behind.y, 0.8);
+            f.height_m = None;
+            f.bearings = vec![(cam, dir)];
+            f
+        };
+        inv.add_fix(&fix(0, "breaker", behind.x, behind.y, 0.1));
+        inv.add_fix(&fix(1, "breaker", behind.x, behind.y, 0.1));
+        for t in 2..12 {
+            inv.add_fix(&single(t));
+        }
+        assert_eq!(inv.items().len(), 1, "alone it is an item");
+        anchor(&mut inv, 20, 10.0, 10.0);
+        for t in 30..36 {
+            inv.add_fix(&fix(t, "breaker", 10.0, 10.0, 0.03));
+        }
+        let items = inv.items();
+        assert_eq!(items.len(), 1, "{items:#?}");
+        assert!((items[0].position_m[0] - 10.0).abs() < 1e-9);
     }
 
     #[test]
