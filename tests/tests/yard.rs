@@ -20,11 +20,17 @@ fn a_yard_of_rows_holds_its_inventory_guards() {
     // What the host reached over seven yards (seeds 20, 33, 41, 57, 71, 88, 99 with bay
     // pitches 1.5-2.0 m and insulator pitches 1.5-2.5 m; 2026-12-17, 2-core VM, load 5-8):
     // kept 34-35 of 35, merged 0-1, false items (split + extra) 0-2, position RMSE 3.3-5.4 cm,
-    // height RMSE 1.7-4.8 cm; but a clean-clone CI run (the test binaries competing with
-    // each other) gave 4 false items and 34 kept on seed 20, so the guards stay where they were
-    // (the spread under load is wider than these figures). Before the
-    // crossing-rays rules (stop 25) every run had 2-3 false items; the first host kept 12-13
-    // of the 35 (merged 22-23).
+    // height RMSE 1.7-4.8 cm; a clean-clone CI run (the test binaries competing with each
+    // other) gave 4 false items and 34 kept on seed 20. After the review fixes of issue 20
+    // (feet at other items and their re-test, Mahalanobis ambiguity, footless items, support
+    // against the class, shadows of mostly single-view items; 2026-12-18, load 1.5-5): this
+    // yard and four variants (seeds 33, 57, 71, 88), one run each: 35 of 35 kept, merged 0,
+    // false items 0, position RMSE 3.6-5.8 cm (the transformers' and disconnectors' axes
+    // 5-15 cm off: box-centre rays of a wide box seen close), height RMSE 2.0-4.1 cm; the
+    // same five yards with the host before those fixes: false items 0-4 (2-4 in four), merged
+    // 0-1, kept 33-35. One run each is not the spread under CI load, so the guards keep a
+    // margin: false items at most 3 of 35. Before the crossing-rays rules (stop 25) every run
+    // had 2-3 false items; the first host kept 12-13 of the 35 (merged 22-23).
     common::assert_guards(
         &r.scenario,
         &[
@@ -33,7 +39,7 @@ fn a_yard_of_rows_holds_its_inventory_guards() {
             (
                 "inventory (extra + split) / objects",
                 Some((inv.total.extra + inv.total.split) as f64 / inv.total.objects.max(1) as f64),
-                0.15,
+                0.09,
                 true,
             ),
             ("inventory position_rmse_m", inv.position_rmse_m, 0.07, true),
