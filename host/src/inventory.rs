@@ -607,14 +607,33 @@ impl Inventory {
     /// come back unconfirmed: their id is kept for the object at that place, but they are not
     /// reported, and explain nothing, until fresh fixes confirm them. New ids start above
     /// `highest_id` (every id ever stored, merged ones included, so none is reused).
+    ///
+    /// A row stored with fewer kept fixes than [`SUPPORT_SHARE`] of its class's median comes
+    /// back unconfirmed too: an item reported in a run's first seconds and then found a
+    /// ghost (its row is no longer written, so its count stays where it was while its
+    /// neighbours' grow) must not return as a confirmed item.
     pub fn restore(&mut self, items: &[InventoryItem], highest_id: u64) {
         self.next_id = self.next_id.max(highest_id + 1);
+        let mut kept_by_class: std::collections::HashMap<&str, Vec<f64>> =
+            std::collections::HashMap::new();
+        for i in items.iter().filter(|i| i.position_sigma_m > 0.0) {
+            kept_by_class
+                .entry(i.class.as_str())
+                .or_default()
+                .push(f64::from(i.fixes_kept));
+        }
+        let class_median: std::collections::HashMap<&str, f64> = kept_by_class
+            .iter()
+            .filter_map(|(c, v)| median(v).map(|m| (*c, m)))
+            .collect();
         for i in items {
             if self.entries.iter().any(|e| e.id == i.id) {
                 continue;
             }
             let position = Vector3::from(i.position_m);
-            let legacy = i.position_sigma_m <= 0.0;
+            let weak = f64::from(i.fixes_kept)
+                < SUPPORT_SHARE * class_median.get(i.class.as_str()).copied().unwrap_or(0.0);
+            let legacy = i.position_sigma_m <= 0.0 || weak;
             let sigma = if legacy {
                 DEFAULT_SIGMA_M
             } else {
@@ -1688,7 +1707,8 @@ mod tests {
         let items = inv.items();
         assert_eq!(items.len(), 3, "{items:#?}");
         assert!(items.iter().all(|i| i.position_m[0] != 14.3));
-        // Restored items keep their place whatever their count.
+        // Its row, written while it was reported, comes back unconfirmed after a restart
+        // (its id kept for that place); the others come back as they were.
         let mut again = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
         let mut stored = items.clone();
         stored.push(InventoryItem {
@@ -1699,7 +1719,9 @@ mod tests {
             ..items[0].clone()
         });
         again.restore(&stored, 99);
-        assert_eq!(again.items().len(), 4);
+        let back = again.items();
+        assert_eq!(back.len(), 3, "{back:#?}");
+        assert!(back.iter().all(|i| i.id != 99));
     }
 
     #[test]
