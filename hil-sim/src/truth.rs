@@ -607,11 +607,13 @@ impl TruthDetector {
                 b[2] + sx * normal(&mut rng),
                 b[3] + s_bottom * normal(&mut rng),
             ];
+            // The image in pixel-centre coordinates spans -0.5..w-0.5 (edge coordinates 0..w,
+            // where the boxes end up below).
             let clipped = [
-                noisy[0].clamp(0.0, w - 1.0) as f32,
-                noisy[1].clamp(0.0, h - 1.0) as f32,
-                noisy[2].clamp(0.0, w - 1.0) as f32,
-                noisy[3].clamp(0.0, h - 1.0) as f32,
+                noisy[0].clamp(-0.5, w - 0.5) as f32,
+                noisy[1].clamp(-0.5, h - 0.5) as f32,
+                noisy[2].clamp(-0.5, w - 0.5) as f32,
+                noisy[3].clamp(-0.5, h - 0.5) as f32,
             ];
             if clipped[2] - clipped[0] < 2.0 || clipped[3] - clipped[1] < 2.0 {
                 continue;
@@ -719,9 +721,9 @@ impl TruthDetector {
                     continue;
                 }
                 let bbox = [
-                    (f.x - half_w).clamp(0.0, w - 1.0) as f32,
+                    (f.x - half_w).clamp(-0.5, w - 0.5) as f32,
                     t.y as f32,
-                    (f.x + half_w).clamp(0.0, w - 1.0) as f32,
+                    (f.x + half_w).clamp(-0.5, w - 0.5) as f32,
                     f.y as f32,
                 ];
                 out.push(TruthDetection {

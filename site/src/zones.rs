@@ -21,6 +21,11 @@ pub struct HostSettings {
     pub equipment_classes: Vec<String>,
     /// Track is confirmed after this many associated updates. Default 3.
     pub confirm_hits: u32,
+    /// Online refinement of the masts' surveyed rotations from what several cameras see at
+    /// once (`host/HOST.md` "Surveyed poses, refined online"): `full` (default), `bearing`
+    /// (yaw and roll from the boxes' horizontal centres only, pitch stays the survey's) or
+    /// `off`.
+    pub refine_extrinsics: RefineExtrinsics,
     /// An established track is dropped when not updated for this long, seconds: it coasts
     /// through occlusions (a worker behind a truck) so the object keeps its id. Default 5 s.
     pub track_timeout_s: f64,
@@ -144,6 +149,19 @@ impl Default for RetentionSettings {
     }
 }
 
+/// What the host refines of the surveyed camera poses (`[host] refine_extrinsics`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefineExtrinsics {
+    /// Nothing: the site file's poses as they are.
+    Off,
+    /// Yaw and roll from horizontal box centres; pitch stays the survey's (for a detector
+    /// whose vertical box centre has an offset every camera shares).
+    Bearing,
+    /// All three axes of each mast's rotation.
+    Full,
+}
+
 impl Default for HostSettings {
     fn default() -> Self {
         let names = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
@@ -172,6 +190,7 @@ impl Default for HostSettings {
                 "cabinet",
             ]),
             confirm_hits: 3,
+            refine_extrinsics: RefineExtrinsics::Full,
             track_timeout_s: 5.0,
             track_lost_after_s: 1.0,
             gate_chi2: 16.0,

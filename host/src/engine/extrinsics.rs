@@ -23,7 +23,8 @@
 //! registration residual), and a rotation no worker's rays constrain (a box that sees no
 //! worker another box sees keeps its survey).
 //!
-//! On by default; `HOST_REFINE_EXTRINSICS=0` turns it off (for the with/without figures).
+//! Mode: `[host] refine_extrinsics` (`full` by default, `bearing`, `off`); the environment's
+//! `HOST_REFINE_EXTRINSICS` overrides it (for the with/without figures).
 
 use super::rays::SetRays;
 use super::Engine;
@@ -65,14 +66,14 @@ const PRIOR_SIGMA_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
 /// Prior σ about the camera's own x axis (its pitch) in [`Mode::Bearing`]: held, radians.
 const PITCH_HELD_SIGMA_RAD: f64 = 0.002 * std::f64::consts::PI / 180.0;
 /// A box is corrected only when the adjustment knows its rotation about some axis to this,
-/// radians (posterior σ).
-const MAX_POSTERIOR_SIGMA_RAD: f64 = 0.02 * std::f64::consts::PI / 180.0;
+/// radians (posterior σ): as well as a careful survey (0.05°) at least.
+const MAX_POSTERIOR_SIGMA_RAD: f64 = 0.05 * std::f64::consts::PI / 180.0;
 /// A box whose fixes all left the buffer drifts back to its survey with this time
 /// constant, µs (a correction learnt yesterday afternoon is not trusted all night).
 const DECAY_US: f64 = 1.8e9;
 /// One fix per track this often at most, µs: a crew standing at one bay for minutes would
 /// otherwise fill the buffer with one image spot.
-const TRACK_EVERY_US: u64 = 1_000_000;
+const TRACK_EVERY_US: u64 = 250_000;
 /// Workers whose triangulated height is outside this are crouching, kneeling or on
 /// something: the box-midpoint model does not hold, metres.
 const WORKER_HEIGHT_M: std::ops::RangeInclusive<f64> = 1.4..=2.1;
@@ -92,7 +93,7 @@ const BODY_SIGMA_M: f64 = 0.05;
 /// Share of a view's motion shift (speed × time to the set's instant) that may be wrong.
 const MOTION_DOUBT: f64 = 0.25;
 /// Workers faster than this are left out (their rays were moved furthest), m/s.
-const MAX_SPEED_M_S: f64 = 1.0;
+const MAX_SPEED_M_S: f64 = 2.0;
 
 /// One ray of a buffered fix.
 #[derive(Debug, Clone, Copy)]
@@ -152,12 +153,18 @@ pub(super) struct Step {
 }
 
 impl ExtrinsicRefiner {
-    /// A refiner, on unless `HOST_REFINE_EXTRINSICS=0`.
-    pub fn from_env() -> Self {
+    /// A refiner in the site's mode (`[host] refine_extrinsics`), which the environment's
+    /// `HOST_REFINE_EXTRINSICS` (`off` or `0`, `bearing`, `full`) overrides.
+    pub fn from_settings(setting: site::zones::RefineExtrinsics) -> Self {
         let mode = match std::env::var("HOST_REFINE_EXTRINSICS").as_deref() {
             Ok("0") | Ok("off") => Mode::Off,
+            Ok("bearing") => Mode::Bearing,
             Ok("full") => Mode::Full,
-            _ => Mode::Bearing,
+            _ => match setting {
+                site::zones::RefineExtrinsics::Off => Mode::Off,
+                site::zones::RefineExtrinsics::Bearing => Mode::Bearing,
+                site::zones::RefineExtrinsics::Full => Mode::Full,
+            },
         };
         Self::new(mode)
     }
@@ -193,7 +200,7 @@ impl ExtrinsicRefiner {
     /// A camera of `device` with the mast correction applied: rotated about `mast_centre_m`
     /// (the box's RGB camera centre, the rotation's pivot for both cameras).
     pub fn corrected(&self, device: u16, view: ViewGeom, mast_centre_m: Vector3<f64>) -> ViewGeom {
-        if (self.mode == Mode::Off) || !self.rotation.contains_key(&device) {
+        if self.mode == Mode::Off || !self.rotation.contains_key(&device) {
             return view;
         }
         let r = self.rotation_of(device);
@@ -244,7 +251,7 @@ impl ExtrinsicRefiner {
 
     /// Runs a step when one is due at set time `t_us`; returns what it did.
     pub fn maybe_solve(&mut self, t_us: u64) -> Option<Step> {
-        if (self.mode == Mode::Off) {
+        if self.mode == Mode::Off {
             return None;
         }
         let due = *self.next_solve_us.get_or_insert(t_us + SOLVE_EVERY_US);
@@ -490,7 +497,13 @@ impl ExtrinsicRefiner {
                     // lose) what they had.
                     // (A direction the rays do not see stays at the prior's mean, the
                     // survey: the test is that some direction is known.)
-                    if used_by[i] < MIN_FIXES_PER_BOX || sigma.min() > MAX_POSTERIOR_SIGMA_RAD {
+                    // (In bearing mode the held pitch axis is "known" by construction: the
+                    // yaw, about the site's vertical, is what must be.)
+                    let known = match self.mode {
+                        Mode::Bearing => sigma.z,
+                        _ => sigma.min(),
+                    };
+                    if used_by[i] < MIN_FIXES_PER_BOX || known > MAX_POSTERIOR_SIGMA_RAD {
                         continue;
                     }
                     let old = self
@@ -588,7 +601,7 @@ impl Engine {
         set: &SetRays,
         t_us: u64,
     ) {
-        if (self.extrinsics.mode == Mode::Off) || !fix.triangulated {
+        if self.extrinsics.mode == Mode::Off || !fix.triangulated {
             return;
         }
         if self.kind_of(&fix.class) != ObjectKind::Worker {
@@ -660,17 +673,21 @@ impl Engine {
             return;
         };
         if self.debug_fixes {
+            let deg = |v: &Vector3<f64>| {
+                format!(
+                    "[{:.3},{:.3},{:.3}]",
+                    v.x.to_degrees(),
+                    v.y.to_degrees(),
+                    v.z.to_degrees()
+                )
+            };
             let c: Vec<String> = self
                 .extrinsics
-                .rotation
+                .sigma_rad
                 .iter()
-                .map(|(d, w)| {
-                    format!(
-                        "{d}:[{:.3},{:.3},{:.3}]°",
-                        w.x.to_degrees(),
-                        w.y.to_degrees(),
-                        w.z.to_degrees()
-                    )
+                .map(|(d, sigma)| {
+                    let w = self.extrinsics.rotation.get(d).map(deg).unwrap_or_default();
+                    format!("{d}:{w}° σ{}°", deg(sigma))
                 })
                 .collect();
             eprintln!(

@@ -406,7 +406,7 @@ impl Engine {
             lost_after_us: (s.track_lost_after_s.max(0.0) * 1e6) as u64,
             debug_fixes: std::env::var_os("HOST_DEBUG_FIXES").is_some(),
             reid: crate::reid::Reid::from_env(),
-            extrinsics: extrinsics::ExtrinsicRefiner::from_env(),
+            extrinsics: extrinsics::ExtrinsicRefiner::from_settings(site.host.refine_extrinsics),
             history_due_us: HashMap::new(),
             credited_until_us: HashMap::new(),
             store,
