@@ -143,6 +143,10 @@ pub fn feet_disagreement_z(
     }
     let s2 = SHARED_GROUND_SIGMA_M * SHARED_GROUND_SIGMA_M;
     let chi2 = dd - ad * ad * s2 / (1.0 + s2 * aa);
+    // A NaN (a non-finite foot) is no agreement: `f64::max` would have made it 0.
+    if !chi2.is_finite() {
+        return Some(f64::NAN);
+    }
     Some((chi2.max(0.0) / feet.len() as f64).sqrt())
 }
 
@@ -253,6 +257,10 @@ struct Entry {
     footed: u32,
     /// Fixes that placed it (moved its position), merged ones included ([`SUPPORT_SHARE`]).
     placed: u32,
+    /// Brought back from the store (a host restart): kept, reported or not, so its id
+    /// survives until fresh fixes confirm it (an unconfirmed row must not be forgotten as a
+    /// stray five minutes after a restart and come back under a new id).
+    restored: bool,
     /// Of those, fixes of two or more views.
     multi_placed: u32,
 }
@@ -313,6 +321,7 @@ impl Entry {
             feet_disagree: 0,
             footed: 0,
             placed: 0,
+            restored: false,
             multi_placed: 0,
         }
     }
@@ -643,6 +652,7 @@ impl Inventory {
             let mut e = Entry::new(i.id, &i.class, position, sigma, i.first_seen_us);
             e.last_seen_us = i.last_seen_us;
             e.removed_us = i.removed_us;
+            e.restored = true;
             if !legacy {
                 e.fixes_total = i.fixes_total;
                 e.kept = i.fixes_kept;
@@ -1110,8 +1120,9 @@ impl Inventory {
     /// class since it was last fixed: a dark night or a dead camera is not evidence), and
     /// forgets never-reported strays after [`UNREPORTED_TTL_US`].
     pub fn mark_removed(&mut self, now_us: u64) {
-        self.entries
-            .retain(|e| e.reported() || now_us.saturating_sub(e.last_seen_us) <= UNREPORTED_TTL_US);
+        self.entries.retain(|e| {
+            e.reported() || e.restored || now_us.saturating_sub(e.last_seen_us) <= UNREPORTED_TTL_US
+        });
         let mut per_class: std::collections::HashMap<&str, u64> = std::collections::HashMap::new();
         for e in self.entries.iter().filter(|e| e.reported()) {
             *per_class.entry(e.class.as_str()).or_insert(0) += 1;
@@ -1722,6 +1733,10 @@ mod tests {
         let back = again.items();
         assert_eq!(back.len(), 3, "{back:#?}");
         assert!(back.iter().all(|i| i.id != 99));
+        // Hours after the restart (no fix of it yet), the unconfirmed row is still kept: its
+        // id is not forgotten as a stray's.
+        again.mark_removed(stored[3].last_seen_us + 3 * UNREPORTED_TTL_US);
+        assert!(again.entries.iter().any(|e| e.id == 99));
     }
 
     #[test]
