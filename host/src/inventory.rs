@@ -164,7 +164,8 @@ const GHOST_DISAGREE_RATIO: u32 = 3;
 /// 1.73 m tall among 2.2 m breakers).
 const MIN_FOOTED: u32 = 2;
 /// An item placed by fewer fixes than this share of the median of its class's anchored
-/// items is not reported: a ghost where neighbours' rays cross is placed in the first
+/// items (each counted as a share of its class's fixes since it first appeared) is not
+/// reported: a ghost where neighbours' rays cross is placed in the first
 /// seconds, before its neighbours are known, and then no more (every later fix there is a
 /// ghost, ambiguous or a confirmation of a neighbour), while real items keep being fixed.
 /// Measured over 20 yard runs (seeds 20, 33, 57, 71, 88; 30 s): every real item had at least
@@ -257,6 +258,10 @@ struct Entry {
     footed: u32,
     /// Fixes that placed it (moved its position), merged ones included ([`SUPPORT_SHARE`]).
     placed: u32,
+    /// The class's fix counter at its first placing fix: `placed` is judged against the
+    /// class's fixes since then (a rate), not against items placed for months before it
+    /// was installed.
+    class_fixes_at_first: Option<u64>,
     /// Brought back from the store (a host restart): kept, reported or not, so its id
     /// survives until fresh fixes confirm it (an unconfirmed row must not be forgotten as a
     /// stray five minutes after a restart and come back under a new id).
@@ -321,6 +326,7 @@ impl Entry {
             feet_disagree: 0,
             footed: 0,
             placed: 0,
+            class_fixes_at_first: None,
             restored: false,
             multi_placed: 0,
         }
@@ -920,6 +926,7 @@ impl Inventory {
             entry.sets.push(fix.time_us);
         }
         entry.class_fixes_at_seen = class_fixes;
+        entry.class_fixes_at_first.get_or_insert(class_fixes);
         if let [(origin, dir)] = fix.bearings.as_slice() {
             if entry.bearings.len() >= KEPT_BEARINGS {
                 entry.bearings.remove(0);
@@ -1068,6 +1075,10 @@ impl Inventory {
         e.feet_agree = e.feet_agree.saturating_add(g.feet_agree);
         e.footed = e.footed.saturating_add(g.footed);
         e.placed = e.placed.saturating_add(g.placed);
+        e.class_fixes_at_first = match (e.class_fixes_at_first, g.class_fixes_at_first) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
         e.multi_placed = e.multi_placed.saturating_add(g.multi_placed);
         e.first_seen_us = e.first_seen_us.min(g.first_seen_us);
         e.last_seen_us = e.last_seen_us.max(g.last_seen_us);
@@ -1157,14 +1168,20 @@ impl Inventory {
 
     /// The items (objects with enough fixes, and every restored one).
     pub fn items(&self) -> Vec<InventoryItem> {
-        // Median placing fixes of each class's anchored items.
+        // Median share of each class's anchored items in their class's fixes since each
+        // first appeared: a rate, so an item installed on day 90 is judged by its fixes
+        // since day 90, not against counts its neighbours built up over 90 days.
+        let share = |e: &Entry| {
+            let now = self.class_fixes.get(&e.class).copied().unwrap_or(0);
+            let since = now
+                .saturating_sub(e.class_fixes_at_first.unwrap_or(0))
+                .max(1);
+            f64::from(e.placed) / since as f64
+        };
         let mut by_class: std::collections::HashMap<&str, Vec<f64>> =
             std::collections::HashMap::new();
         for e in self.entries.iter().filter(|e| e.anchored()) {
-            by_class
-                .entry(e.class.as_str())
-                .or_default()
-                .push(f64::from(e.placed));
+            by_class.entry(e.class.as_str()).or_default().push(share(e));
         }
         let support: std::collections::HashMap<&str, f64> = by_class
             .iter()
@@ -1176,7 +1193,7 @@ impl Inventory {
             .filter(|(k, e)| {
                 e.reported()
                     && (e.prior.is_some()
-                        || f64::from(e.placed)
+                        || share(e)
                             >= SUPPORT_SHARE
                                 * support.get(e.class.as_str()).copied().unwrap_or(0.0))
                     && !self.is_shadow(*k)
@@ -1737,6 +1754,26 @@ mod tests {
         // id is not forgotten as a stray's.
         again.mark_removed(stored[3].last_seen_us + 3 * UNREPORTED_TTL_US);
         assert!(again.entries.iter().any(|e| e.id == 99));
+    }
+
+    #[test]
+    fn an_item_installed_late_is_judged_by_its_fixes_since_then() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        // Three breakers fixed for a long time, then a fourth installed beside them and
+        // fixed as often as they are from then on.
+        for t in 0..400 {
+            for x in [10.0, 12.0, 16.0] {
+                inv.add_fix(&fix(t, "breaker", x, 10.0, 0.05));
+            }
+        }
+        for t in 400..440 {
+            for x in [10.0, 12.0, 16.0, 19.0] {
+                inv.add_fix(&fix(t, "breaker", x, 10.0, 0.05));
+            }
+        }
+        let items = inv.items();
+        assert_eq!(items.len(), 4, "{items:#?}");
+        assert!(items.iter().any(|i| (i.position_m[0] - 19.0).abs() < 0.1));
     }
 
     #[test]
