@@ -142,7 +142,6 @@ pub(super) struct ExtrinsicRefiner {
     /// camera's centre, radians.
     rotation: BTreeMap<u16, Vector3<f64>>,
     next_solve_us: Option<u64>,
-    solves: u64,
 }
 
 /// What one adjustment step did, for the log and tests.
@@ -178,7 +177,6 @@ impl ExtrinsicRefiner {
             sigma_rad: BTreeMap::new(),
             rotation: BTreeMap::new(),
             next_solve_us: None,
-            solves: 0,
         }
     }
 
@@ -279,7 +277,6 @@ impl ExtrinsicRefiner {
             return None;
         }
         let step = self.solve(t_us);
-        self.solves += 1;
         Some(step)
     }
 

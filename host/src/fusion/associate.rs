@@ -225,6 +225,25 @@ impl Observation {
         (self.footprint_radius_m, self.footprint_sigma_m())
     }
 
+    /// How far another ground point (a cluster's, a track's, 1σ `reference_sigma_m` along
+    /// this view) may be from this view's ground point `ground` and still be the same object,
+    /// metres. Equipment stands in rows a metre or two apart: the two points' own spread (3σ)
+    /// and the footprint, not a fixed slack, or a view of one item joins its neighbour's.
+    /// Anything else: a slack that grows with range (single-view ground fixes stretch along
+    /// the ray).
+    pub fn ground_gate_m(&self, ground: &Vector3<f64>, reference_sigma_m: f64) -> f64 {
+        if self.footprint_from_width {
+            let sigma = ViewFrame::at(self, ground)
+                .range_sigma_m(self)
+                .hypot(self.push_sigma_m(ground))
+                .hypot(reference_sigma_m);
+            3.0 * sigma + self.footprint_radius_m
+        } else {
+            let range = (ground - self.foot.origin_m).norm();
+            1.0 + 0.05 * range + 2.0 * self.footprint_radius_m
+        }
+    }
+
     /// 1σ of the footprint push of this view's ground fix at `at` ([`Self::footprint_push_m`]).
     pub fn push_sigma_m(&self, at: &Vector3<f64>) -> f64 {
         self.footprint_push_m((at - self.foot.origin_m).norm()).1
@@ -431,21 +450,8 @@ fn seed_cost(o: &Observation, seed: &Vector3<f64>, p: &AssocParams) -> f64 {
     };
     let ground = match o.ground_point(p).filter(|_| foot) {
         Some(g) => {
-            let range = (g - o.foot.origin_m).norm();
             let dist = horizontal(g - seed).norm();
-            let gate = if o.footprint_from_width {
-                // Equipment in rows a metre or two apart: the ground points' own spread (as
-                // `pair_cost`), not the slack of moving objects, or a view of one item joins
-                // its neighbour's track.
-                let sigma = ViewFrame::at(o, &g)
-                    .range_sigma_m(o)
-                    .hypot(o.push_sigma_m(&g))
-                    .hypot(SEED_GROUND_SIGMA_M);
-                3.0 * sigma + o.footprint_radius_m
-            } else {
-                1.0 + 0.05 * range + 2.0 * o.footprint_radius_m
-            };
-            if dist > gate {
+            if dist > o.ground_gate_m(&g, SEED_GROUND_SIGMA_M) {
                 return f64::INFINITY;
             }
             0.25 * dist
@@ -473,21 +479,7 @@ fn pair_cost(
         match (g_cluster, o.ground_point(p)) {
             (Some(a), Some(b)) => {
                 let g = horizontal(a - b).norm();
-                let gate = if o.footprint_from_width {
-                    // Equipment stands in rows a metre or two apart: the gate is the two
-                    // ground points' own spread (3σ) and the footprint, not a fixed slack,
-                    // or a view of one item pairs with its neighbour's.
-                    let sigma = ViewFrame::at(o, &b)
-                        .range_sigma_m(o)
-                        .hypot(o.push_sigma_m(&b))
-                        .hypot(reference_sigma_m);
-                    3.0 * sigma + o.footprint_radius_m
-                } else {
-                    // Single-view ground fixes stretch along the ray with range.
-                    let range = (b - o.foot.origin_m).norm();
-                    1.0 + 0.05 * range + 2.0 * o.footprint_radius_m
-                };
-                (g <= gate).then_some(0.25 * g)
+                (g <= o.ground_gate_m(&b, reference_sigma_m)).then_some(0.25 * g)
             }
             _ => Some(0.0),
         }
