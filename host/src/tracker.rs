@@ -1,6 +1,13 @@
-//! 3D multi-object tracker: constant-velocity Kalman filter per track, Mahalanobis gating,
-//! Hungarian assignment per class, birth after `confirm_hits` updates, death after a
-//! timeout, stable ids that are never reused.
+//! 3D multi-object tracker: an interacting-multiple-model filter per track (two
+//! constant-velocity models, a quiet one for walking and driving straight and a manoeuvre one
+//! for turns and stops), Mahalanobis gating, Hungarian assignment per class, birth after
+//! `confirm_hits` updates, death after a timeout, stable ids that are never reused.
+//!
+//! Why two models: with one process noise the filter either follows straight walking
+//! closely and overshoots every turn by a second of motion (low noise), or turns quickly and
+//! is noisy everywhere (high noise); tuned on calm, the median and the tail moved in opposite
+//! directions. The IMM (Blom and Bar-Shalom 1988) mixes the two by how well each predicted
+//! the fixes, so it is quiet on a straight and quick at a turn.
 
 use crate::hungarian;
 use nalgebra::{Matrix3, Matrix3x6, Matrix6, Vector3, Vector6};
@@ -27,9 +34,14 @@ pub struct Measurement {
     pub track_hint: Option<u64>,
 }
 
-/// The manoeuvre prior's process noise, in multiples of the track's (a worker turning round
-/// within half a second, a machine braking).
-const MANOEUVRE_Q_FACTOR: f64 = 25.0;
+/// The manoeuvre gate's process noise, in multiples of the manoeuvre model's (a worker
+/// turning round within half a second, a machine braking): a sharp fix beyond every model's
+/// gate may still be the track's, at a cost.
+const MANOEUVRE_GATE_FACTOR: f64 = 3.0;
+/// The manoeuvre model's probability at a track's birth (its velocity is not known yet).
+const BIRTH_MANOEUVRE_PROB: f64 = 0.5;
+/// The manoeuvre model's probability after a fix taken through the manoeuvre gate.
+const MANOEUVRE_GATE_PROB: f64 = 0.9;
 /// Only a fix this sharp (horizontal 1σ, metres, with the floor) may pull a track through the
 /// manoeuvre prior: a single view's range is not evidence of a turn.
 const MANOEUVRE_FIX_SIGMA_M: f64 = 0.3;
@@ -50,8 +62,13 @@ pub struct TrackerParams {
     pub confirm_hits: u32,
     pub timeout_s: f64,
     pub gate_chi2: f64,
-    /// White-acceleration spectral density, m²/s³.
+    /// White-acceleration spectral density of the quiet model, m²/s³.
     pub accel_psd: f64,
+    /// White-acceleration spectral density of the manoeuvre model, m²/s³.
+    pub manoeuvre_psd: f64,
+    /// Rates of switching between the models, per second: quiet → manoeuvre (how often an
+    /// object turns or stops) and manoeuvre → quiet (how long a turn lasts, inverted).
+    pub switch_rates_per_s: [f64; 2],
     /// Tentative tracks die after this long without an update, seconds.
     pub tentative_timeout_s: f64,
     /// Model-error floor added to every measurement covariance (box-centre bias, timing),
@@ -82,7 +99,9 @@ impl Default for TrackerParams {
             confirm_hits: 3,
             timeout_s: 2.0,
             gate_chi2: 16.0,
-            accel_psd: 1.0,
+            accel_psd: 0.25,
+            manoeuvre_psd: 8.0,
+            switch_rates_per_s: [0.3, 1.5],
             tentative_timeout_s: 0.5,
             measurement_floor_m: 0.08,
             merge_distance_m: 0.3,
@@ -106,9 +125,11 @@ pub struct Track {
     pub group: String,
     /// Fixes per detected class.
     pub class_votes: std::collections::BTreeMap<String, u32>,
-    /// State `[x y z vx vy vz]` in the site frame.
+    /// State `[x y z vx vy vz]` in the site frame: the models' mixture (what users see).
     pub x: Vector6<f64>,
     pub p: Matrix6<f64>,
+    /// The IMM's models: quiet, then manoeuvre (see the module docs).
+    pub models: [Mode; 2],
     /// Time of the state, UTC µs.
     pub time_us: u64,
     pub first_seen_us: u64,
@@ -138,43 +159,208 @@ impl Track {
         self.p.fixed_view::<3, 3>(0, 0).into_owned()
     }
 
-    fn predicted(&self, time_us: u64, q: f64) -> (Vector6<f64>, Matrix6<f64>) {
-        let dt = (time_us as f64 - self.time_us as f64) / 1e6;
-        let (f, qm) = transition(dt.max(0.0), q);
-        (f * self.x, f * self.p * f.transpose() + qm)
-    }
-
-    /// The prior for a measurement at `time_us`: the usual prediction when the measurement is
-    /// newer than the state; for an older one (out of sequence: a late frame set, reports
-    /// resent after an outage) the state is kept at its time and the measurement is mapped
-    /// through the backward transition. That is the approximate OOSM update of Bar-Shalom
-    /// (2002, "Bl1"): `x_m = F(−d)·x`, `P_m = F(−d)(P + Q(d))F(−d)ᵀ`, cross-covariance
-    /// `P·F(−d)ᵀ`, so an old fix corrects the present state by what it says about the past
-    /// instead of being read as a fix of now.
+    /// The prior for a measurement at `time_us` from the mixture with process noise `q`: the
+    /// usual prediction when the measurement is newer than the state; for an older one (out
+    /// of sequence: a late frame set, reports resent after an outage) the state is kept at
+    /// its time and the measurement is mapped through the backward transition. That is the
+    /// approximate OOSM update of Bar-Shalom (2002, "Bl1"): `x_m = F(−d)·x`,
+    /// `P_m = F(−d)(P + Q(d))F(−d)ᵀ`, cross-covariance `P·F(−d)ᵀ`, so an old fix corrects the
+    /// present state by what it says about the past instead of being read as a fix of now.
     fn prior(&self, time_us: u64, q: f64) -> Prior {
-        if time_us >= self.time_us {
-            let (x, p) = self.predicted(time_us, q);
-            return Prior {
-                x_state: x,
-                p_state: p,
-                x_meas: x,
-                p_meas: p,
-                cross: p,
-                state_time_us: time_us,
-            };
-        }
-        let d = (self.time_us - time_us) as f64 / 1e6;
-        let (back, _) = transition(-d, q);
-        let (_, qd) = transition(d, q);
-        Prior {
+        prior_from(&self.x, &self.p, self.time_us, time_us, q)
+    }
+}
+
+/// One model of a track's IMM filter: its own state, covariance and probability.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mode {
+    pub x: Vector6<f64>,
+    pub p: Matrix6<f64>,
+    pub prob: f64,
+}
+
+/// No model's probability falls below this: a model written off cannot come back in time
+/// for the next turn.
+const MIN_MODE_PROB: f64 = 1e-3;
+
+impl Track {
+    /// The IMM prior for a measurement at `time_us`: each model mixed by the switching
+    /// probabilities over the interval and predicted with its own noise, and the mixture for
+    /// gating. An out-of-sequence measurement is not mixed (the switching already happened
+    /// in the present state); each model takes the backward prior of [`Track::prior`].
+    fn imm_prior(&self, time_us: u64, params: &TrackerParams) -> ImmPrior {
+        let q = [params.accel_psd, params.manoeuvre_psd];
+        let probs = [self.models[0].prob, self.models[1].prob];
+        let (mixed, weights) = if time_us >= self.time_us {
+            let dt = (time_us - self.time_us) as f64 / 1e6;
+            let pi = switching(dt, params.switch_rates_per_s);
+            let c: [f64; 2] = std::array::from_fn(|j| pi[0][j] * probs[0] + pi[1][j] * probs[1]);
+            let mixed: [(Vector6<f64>, Matrix6<f64>); 2] = std::array::from_fn(|j| {
+                let w: [f64; 2] = std::array::from_fn(|i| pi[i][j] * probs[i] / c[j].max(1e-300));
+                moment_match(self.models.iter().zip(w).map(|(m, wi)| (wi, &m.x, &m.p)))
+            });
+            (mixed, c)
+        } else {
+            let own = std::array::from_fn(|j| (self.models[j].x, self.models[j].p));
+            (own, probs)
+        };
+        let modes: [Prior; 2] = std::array::from_fn(|j| {
+            let (x, p) = &mixed[j];
+            prior_from(x, p, self.time_us, time_us, q[j])
+        });
+        let (x_meas, p_meas) = moment_match(
+            modes
+                .iter()
+                .zip(weights)
+                .map(|(m, w)| (w, &m.x_meas, &m.p_meas)),
+        );
+        let cross = modes[0].cross * weights[0] + modes[1].cross * weights[1];
+        let combined = Prior {
             x_state: self.x,
             p_state: self.p,
-            x_meas: back * self.x,
-            p_meas: back * (self.p + qd) * back.transpose(),
-            cross: self.p * back.transpose(),
-            state_time_us: self.time_us,
+            x_meas,
+            p_meas,
+            cross,
+            state_time_us: modes[0].state_time_us,
+        };
+        ImmPrior {
+            modes,
+            weights,
+            combined,
         }
     }
+
+    /// Updates every model with the fix `z` (covariance `r`), the models' probabilities by
+    /// how well each predicted it, and the mixture. `false` when no model could be updated
+    /// (a singular innovation covariance).
+    fn imm_update(&mut self, prior: &ImmPrior, z: &Vector3<f64>, r: &Matrix3<f64>) -> bool {
+        let hm = h();
+        let mut updated: Vec<(Vector6<f64>, Matrix6<f64>, f64)> = Vec::with_capacity(2);
+        for (m, &w) in prior.modes.iter().zip(&prior.weights) {
+            let s = hm * m.p_meas * hm.transpose() + r;
+            let Some(si) = s.try_inverse() else {
+                return false;
+            };
+            let y = z - hm * m.x_meas;
+            let k = m.cross * hm.transpose() * si;
+            let x = m.x_state + k * y;
+            let p = m.p_state - k * s * k.transpose();
+            let d2 = (y.transpose() * si * y)[(0, 0)];
+            let log_l = -0.5 * (d2 + s.determinant().max(1e-300).ln()) + w.max(1e-300).ln();
+            updated.push((x, (p + p.transpose()) * 0.5, log_l));
+        }
+        let top = updated
+            .iter()
+            .map(|u| u.2)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let mut probs: Vec<f64> = updated.iter().map(|u| (u.2 - top).exp()).collect();
+        normalise_probs(&mut probs);
+        for ((mode, (x, p, _)), prob) in self.models.iter_mut().zip(updated).zip(probs) {
+            *mode = Mode { x, p, prob };
+        }
+        self.mix_out();
+        self.time_us = prior.modes[0].state_time_us;
+        true
+    }
+
+    /// Sets the user-facing state to the models' mixture.
+    fn mix_out(&mut self) {
+        let (x, p) = moment_match(self.models.iter().map(|m| (m.prob, &m.x, &m.p)));
+        self.x = x;
+        self.p = p;
+    }
+
+    /// Replaces both models by one state (a fix taken through the manoeuvre gate, a birth)
+    /// with the given manoeuvre probability.
+    fn reset_models(&mut self, manoeuvre_prob: f64) {
+        let mode = |prob| Mode {
+            x: self.x,
+            p: self.p,
+            prob,
+        };
+        self.models = [mode(1.0 - manoeuvre_prob), mode(manoeuvre_prob)];
+    }
+}
+
+/// Floors each probability at [`MIN_MODE_PROB`] and makes them sum to one.
+fn normalise_probs(probs: &mut [f64]) {
+    let sum: f64 = probs.iter().sum();
+    if !(sum.is_finite() && sum > 0.0) {
+        let n = probs.len() as f64;
+        probs.iter_mut().for_each(|p| *p = 1.0 / n);
+        return;
+    }
+    probs
+        .iter_mut()
+        .for_each(|p| *p = (*p / sum).max(MIN_MODE_PROB));
+    let sum: f64 = probs.iter().sum();
+    probs.iter_mut().for_each(|p| *p /= sum);
+}
+
+/// The mixture's mean and covariance (spread of the means included) of weighted Gaussians.
+fn moment_match<'a>(
+    parts: impl Iterator<Item = (f64, &'a Vector6<f64>, &'a Matrix6<f64>)> + Clone,
+) -> (Vector6<f64>, Matrix6<f64>) {
+    let total: f64 = parts.clone().map(|(w, _, _)| w).sum::<f64>().max(1e-300);
+    let mean = parts
+        .clone()
+        .fold(Vector6::zeros(), |acc, (w, x, _)| acc + x * (w / total));
+    let cov = parts.fold(Matrix6::zeros(), |acc, (w, x, p)| {
+        let d = x - mean;
+        acc + (p + d * d.transpose()) * (w / total)
+    });
+    (mean, cov)
+}
+
+/// Probabilities of going from model i to model j over `dt` seconds of a two-state Markov
+/// chain with the given rates (quiet → manoeuvre, manoeuvre → quiet).
+fn switching(dt: f64, rates: [f64; 2]) -> [[f64; 2]; 2] {
+    let (a, b) = (rates[0].max(0.0), rates[1].max(0.0));
+    let sum = a + b;
+    if sum <= 0.0 {
+        return [[1.0, 0.0], [0.0, 1.0]];
+    }
+    let moved = 1.0 - (-sum * dt.max(0.0)).exp();
+    let (p01, p10) = (a / sum * moved, b / sum * moved);
+    [[1.0 - p01, p01], [p10, 1.0 - p10]]
+}
+
+/// A prior for a measurement at `time_us` from a state `(x, p)` of `state_us` (see
+/// [`Track::prior`]).
+fn prior_from(x: &Vector6<f64>, p: &Matrix6<f64>, state_us: u64, time_us: u64, q: f64) -> Prior {
+    if time_us >= state_us {
+        let dt = (time_us - state_us) as f64 / 1e6;
+        let (f, qm) = transition(dt, q);
+        let (x, p) = (f * x, f * p * f.transpose() + qm);
+        return Prior {
+            x_state: x,
+            p_state: p,
+            x_meas: x,
+            p_meas: p,
+            cross: p,
+            state_time_us: time_us,
+        };
+    }
+    let d = (state_us - time_us) as f64 / 1e6;
+    let (back, _) = transition(-d, q);
+    let (_, qd) = transition(d, q);
+    Prior {
+        x_state: *x,
+        p_state: *p,
+        x_meas: back * x,
+        p_meas: back * (p + qd) * back.transpose(),
+        cross: p * back.transpose(),
+        state_time_us: state_us,
+    }
+}
+
+/// A track's IMM prior for one measurement: one [`Prior`] per model, the models' predicted
+/// probabilities, and their mixture (for gating).
+#[derive(Debug, Clone, Copy)]
+struct ImmPrior {
+    modes: [Prior; 2],
+    weights: [f64; 2],
+    combined: Prior,
 }
 
 /// A track's prior for one measurement (see [`Track::prior`]).
@@ -252,7 +438,7 @@ impl Tracker {
     /// Predicts all tracks to `time_us`, assigns measurements per class, updates, births and
     /// deaths. Measurements are of one frame set (same time).
     pub fn update(&mut self, time_us: u64, measurements: &[Measurement]) -> UpdateOutcome {
-        let q = self.params.accel_psd;
+        let q_gate = self.params.manoeuvre_psd * MANOEUVRE_GATE_FACTOR;
         let hm = h();
         let floor = Matrix3::identity() * self.params.measurement_floor_m.powi(2);
         let floored: Vec<Measurement> = measurements
@@ -282,14 +468,15 @@ impl Tracker {
             let ti: Vec<usize> = (0..self.tracks.len())
                 .filter(|&i| self.tracks[i].group == group)
                 .collect();
-            let preds: Vec<Prior> = ti
+            let imm: Vec<ImmPrior> = ti
                 .iter()
-                .map(|&t| self.tracks[t].prior(time_us, q))
+                .map(|&t| self.tracks[t].imm_prior(time_us, &self.params))
                 .collect();
+            let preds: Vec<Prior> = imm.iter().map(|p| p.combined).collect();
             let rows = ti.len();
             let cols = mi.len();
             let mut costs = vec![f64::INFINITY; rows * cols];
-            // Pairs gated through the manoeuvre prior (see `MANOEUVRE_Q_FACTOR`).
+            // Pairs gated through the manoeuvre prior (see `MANOEUVRE_GATE_FACTOR`).
             let mut manoeuvre: Vec<Option<Prior>> = vec![None; rows * cols];
             for (r, prior) in preds.iter().enumerate() {
                 if time_us + max_lag_us < self.tracks[ti[r]].time_us {
@@ -322,7 +509,7 @@ impl Tracker {
                             && !neighbour
                             && horizontal_sigma_m(&fix.cov_m2) <= MANOEUVRE_FIX_SIGMA_M
                         {
-                            let pm = track.prior(time_us, q * MANOEUVRE_Q_FACTOR);
+                            let pm = track.prior(time_us, q_gate);
                             let sm = hm * pm.p_meas * hm.transpose() + measurements[m].cov_m2;
                             if let Some(smi) = sm.try_inverse() {
                                 let ym = measurements[m].point_m - hm * pm.x_meas;
@@ -400,16 +587,23 @@ impl Tracker {
                 }
                 used[c] = true;
                 let m = &measurements[mi[c]];
-                let prior = manoeuvre[r * cols + c].unwrap_or(preds[r]);
-                let s = hm * prior.p_meas * hm.transpose() + m.cov_m2;
-                let Some(si) = s.try_inverse() else { continue };
-                let k = prior.cross * hm.transpose() * si;
                 let track = &mut self.tracks[ti[r]];
-                track.x = prior.x_state + k * (m.point_m - hm * prior.x_meas);
-                let p = prior.p_state - k * s * k.transpose();
-                track.p = (p + p.transpose()) * 0.5;
-                // A late frame set never moves the state's time backwards.
-                track.time_us = prior.state_time_us;
+                // A late frame set never moves the state's time backwards (each prior keeps
+                // the state's time for an older fix).
+                if let Some(prior) = manoeuvre[r * cols + c] {
+                    // Taken through the manoeuvre gate: one update under that prior, and
+                    // the track is now turning.
+                    let s = hm * prior.p_meas * hm.transpose() + m.cov_m2;
+                    let Some(si) = s.try_inverse() else { continue };
+                    let k = prior.cross * hm.transpose() * si;
+                    track.x = prior.x_state + k * (m.point_m - hm * prior.x_meas);
+                    let p = prior.p_state - k * s * k.transpose();
+                    track.p = (p + p.transpose()) * 0.5;
+                    track.time_us = prior.state_time_us;
+                    track.reset_models(MANOEUVRE_GATE_PROB);
+                } else if !track.imm_update(&imm[r], &m.point_m, &m.cov_m2) {
+                    continue;
+                }
                 track.last_seen_us = track.last_seen_us.max(time_us);
                 track.hits += 1;
                 track.views = m.views;
@@ -474,6 +668,18 @@ impl Tracker {
                     class_votes: [(meas.class.clone(), 1)].into_iter().collect(),
                     x,
                     p,
+                    models: [
+                        Mode {
+                            x,
+                            p,
+                            prob: 1.0 - BIRTH_MANOEUVRE_PROB,
+                        },
+                        Mode {
+                            x,
+                            p,
+                            prob: BIRTH_MANOEUVRE_PROB,
+                        },
+                    ],
                     time_us,
                     first_seen_us: time_us,
                     last_seen_us: time_us,
@@ -699,6 +905,130 @@ mod tests {
             after.x[0]
         );
         assert!(after.x[1] > before.x[1], "the lateral offset is still used");
+    }
+
+    /// Fixes of a worker walking 8 s along x at 1.2 m/s, then turning back, at 5 Hz with
+    /// 0.1 m of deterministic noise; the position error on the straight (after 2 s) and in
+    /// the 1.5 s after the turn, RMS, for one tracker configuration.
+    fn straight_and_reversal(params: TrackerParams) -> (f64, f64) {
+        let mut tr = Tracker::new(params);
+        let (mut straight, mut turn) = ((0.0, 0), (0.0, 0));
+        let mut noise = 0x9e37_79b9_7f4a_7c15u64;
+        let mut gauss = move || {
+            // Irwin–Hall: the sum of 12 uniforms less 6 is close to a unit normal.
+            (0..12)
+                .map(|_| {
+                    noise ^= noise << 13;
+                    noise ^= noise >> 7;
+                    noise ^= noise << 17;
+                    (noise >> 11) as f64 / (1u64 << 53) as f64
+                })
+                .sum::<f64>()
+                - 6.0
+        };
+        for k in 0..60u64 {
+            let t_s = k as f64 * 0.2;
+            let x = if t_s <= 8.0 {
+                1.2 * t_s
+            } else {
+                1.2 * (16.0 - t_s)
+            };
+            let t = k * 200_000;
+            let fix = Measurement {
+                cov_m2: Matrix3::identity() * 0.01,
+                ..meas(x + 0.1 * gauss(), 0.1 * gauss(), t)
+            };
+            tr.update(t, &[fix]);
+            let Some(track) = tr.tracks.first() else {
+                continue;
+            };
+            let e2 = (track.position().x - x).powi(2) + track.position().y.powi(2);
+            if (2.0..8.0).contains(&t_s) {
+                straight = (straight.0 + e2, straight.1 + 1);
+            } else if t_s > 8.0 && t_s <= 9.5 {
+                turn = (turn.0 + e2, turn.1 + 1);
+            }
+        }
+        assert_eq!(tr.tracks.len(), 1, "one worker, one track");
+        (
+            (straight.0 / straight.1 as f64).sqrt(),
+            (turn.0 / turn.1 as f64).sqrt(),
+        )
+    }
+
+    #[test]
+    fn two_models_are_quiet_on_a_straight_and_quick_at_a_turn() {
+        let imm = TrackerParams::default();
+        let (imm_straight, imm_turn) = straight_and_reversal(imm);
+        // Either model alone: the quiet one overshoots the turn, the manoeuvre one is noisy.
+        let quiet = TrackerParams {
+            manoeuvre_psd: imm.accel_psd,
+            ..imm
+        };
+        let agile = TrackerParams {
+            accel_psd: imm.manoeuvre_psd,
+            ..imm
+        };
+        let (quiet_straight, quiet_turn) = straight_and_reversal(quiet);
+        let (agile_straight, agile_turn) = straight_and_reversal(agile);
+        println!(
+            "straight / turn RMS, m: IMM {imm_straight:.3} / {imm_turn:.3}, quiet \
+             {quiet_straight:.3} / {quiet_turn:.3}, manoeuvre {agile_straight:.3} / {agile_turn:.3}"
+        );
+        assert!(
+            imm_turn < 0.85 * quiet_turn,
+            "turn: IMM {imm_turn:.3} m, quiet model {quiet_turn:.3} m"
+        );
+        assert!(
+            imm_straight < 0.9 * agile_straight,
+            "straight: IMM {imm_straight:.3} m, manoeuvre model {agile_straight:.3} m"
+        );
+        // And not much worse than the better single model on its own ground.
+        assert!(
+            imm_straight < 1.25 * quiet_straight,
+            "{imm_straight} vs {quiet_straight}"
+        );
+        assert!(imm_turn < 1.25 * agile_turn, "{imm_turn} vs {agile_turn}");
+    }
+
+    #[test]
+    fn mode_probabilities_follow_the_motion() {
+        let mut tr = Tracker::new(TrackerParams::default());
+        for k in 0..40u64 {
+            let t = k * 200_000;
+            tr.update(t, &[meas(k as f64 * 0.24, 0.0, t)]);
+        }
+        let quiet = tr.tracks[0].models[1].prob;
+        assert!(quiet < 0.2, "manoeuvre probability {quiet} on a straight");
+        // A turn back: the manoeuvre model explains the fixes better.
+        let mut peak: f64 = 0.0;
+        for k in 40..46u64 {
+            let t = k * 200_000;
+            let x = 39.0 * 0.24 - (k - 39) as f64 * 0.24;
+            tr.update(t, &[meas(x, 0.0, t)]);
+            peak = peak.max(tr.tracks[0].models[1].prob);
+        }
+        assert!(
+            peak > 0.3 && peak > 3.0 * quiet,
+            "manoeuvre probability peaked at {peak} through a turn ({quiet} before)"
+        );
+        let sum: f64 = tr.tracks[0].models.iter().map(|m| m.prob).sum();
+        assert!((sum - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn switching_probabilities_are_a_stochastic_matrix() {
+        for dt in [0.0, 0.04, 0.25, 1.0, 100.0] {
+            let pi = switching(dt, [0.3, 1.5]);
+            for row in pi {
+                assert!((row[0] + row[1] - 1.0).abs() < 1e-12);
+                assert!(row.iter().all(|p| (0.0..=1.0).contains(p)));
+            }
+        }
+        assert_eq!(switching(0.0, [0.3, 1.5]), [[1.0, 0.0], [0.0, 1.0]]);
+        // Long after, the chain forgets where it was: the stationary split 1.5 : 0.3.
+        let far = switching(100.0, [0.3, 1.5]);
+        assert!((far[0][0] - 1.5 / 1.8).abs() < 1e-9 && (far[1][0] - 1.5 / 1.8).abs() < 1e-9);
     }
 
     #[test]

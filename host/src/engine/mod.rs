@@ -362,7 +362,6 @@ impl Engine {
             confirm_hits: s.confirm_hits.max(1),
             timeout_s: s.track_timeout_s,
             gate_chi2: s.gate_chi2,
-            accel_psd: 1.0,
             tentative_timeout_s: (s.track_timeout_s / 4.0).clamp(0.2, 0.5),
             ..TrackerParams::default()
         });
