@@ -331,6 +331,9 @@ pub struct Engine {
     history_due_us: HashMap<u64, u64>,
     /// Per track, the instant up to which its activity is booked, host µs.
     credited_until_us: HashMap<u64, u64>,
+    /// Per machine track, operating seconds covered only by the engine-heat hold, booked
+    /// once evidence comes back (see `operating_credit_s`).
+    pending_operating_s: HashMap<u64, f64>,
     store: Option<Store>,
     store_errors: u64,
     unsaved_history: Vec<TrackView>,
@@ -408,6 +411,7 @@ impl Engine {
             extrinsics: extrinsics::ExtrinsicRefiner::from_settings(site.host.refine_extrinsics),
             history_due_us: HashMap::new(),
             credited_until_us: HashMap::new(),
+            pending_operating_s: HashMap::new(),
             store,
             store_errors: 0,
             unsaved_history: Vec::new(),
@@ -802,6 +806,7 @@ impl Engine {
         self.engine_heat_us.remove(&t.id);
         self.history_due_us.remove(&t.id);
         self.credited_until_us.remove(&t.id);
+        self.pending_operating_s.remove(&t.id);
     }
 
     /// Counts the set as fused and records each report's receive → fused latency.

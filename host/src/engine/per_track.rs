@@ -22,6 +22,24 @@ const MAX_TENTATIVE_CREDIT_US: u64 = 5_000_000;
 const MOTION_WINDOW_US: u64 = 3_000_000;
 const MOTION_RECENT_US: u64 = 1_000_000;
 
+/// Seconds of operation to book for one step of `credit_s`. A step that is operating without
+/// evidence (only by the engine-heat hold, or moving for a single set) is kept in
+/// `pending`: booked with the next step that has evidence, dropped when the machine is found
+/// stopped. So an engine switched off is booked up to its last sighting, not for the hold
+/// after it (about a second per stop: 3–9 % of a machine's time in a scenario with a few).
+fn book_operating_s(pending: &mut f64, operating: bool, evidence: bool, credit_s: f64) -> f64 {
+    if !operating {
+        *pending = 0.0;
+        return 0.0;
+    }
+    if evidence {
+        std::mem::take(pending) + credit_s
+    } else {
+        *pending += credit_s;
+        0.0
+    }
+}
+
 /// What the per-track stage reads of a track.
 struct Row {
     id: u64,
@@ -65,7 +83,7 @@ impl Engine {
             Some(p) => (p.xy() - pos.xy()).norm() <= r,
             None => ray.distance_to(&(pos + Vector3::new(0.0, 0.0, 1.0))) <= r,
         });
-        if engine_heat {
+        if engine_heat && !row.lost {
             self.engine_heat_us.insert(row.id, t_us);
         }
         // A running engine is not seen in every frame set (IR runs slower than RGB, a view
@@ -105,6 +123,26 @@ impl Engine {
         }
         self.operating.insert(row.id, state);
         state
+    }
+
+    /// Operating seconds to book for a machine at `t_us`, given its state, whether it was
+    /// moving at the previous set, and the span `credit_s` its activity advanced by (see
+    /// [`book_operating_s`]). Evidence is engine heat seen in this set, or motion in this set
+    /// and the one before: a machine that stops reads "moving" for a set or two more while
+    /// its displacement window still holds the drive (calm's excavator, realistic's truck),
+    /// and a single such set must not book the seconds held since its engine was last seen.
+    fn operating_credit_s(
+        &mut self,
+        row: &Row,
+        state: OperatingState,
+        was_moving: bool,
+        credit_s: f64,
+        t_us: u64,
+    ) -> f64 {
+        let heat_now = self.engine_heat_us.get(&row.id) == Some(&t_us);
+        let evidence = heat_now || (state.moving && was_moving);
+        let pending = self.pending_operating_s.entry(row.id).or_insert(0.0);
+        book_operating_s(pending, state.operating(), evidence, credit_s)
     }
 
     /// A machine's ground speed from its displacement: the mean position of its last second
@@ -158,13 +196,15 @@ impl Engine {
             let kind = self.kind_of(&row.class);
             let credit_s = self.credit_s(&row, t_us);
             if kind == ObjectKind::Machine {
+                let was_moving = self.operating.get(&row.id).is_some_and(|s| s.moving);
                 let state = self.operating_state(&row, t_us);
-                if state.operating() && credit_s > 0.0 {
+                let booked = self.operating_credit_s(&row, state, was_moving, credit_s, t_us);
+                if booked > 0.0 {
                     *self
                         .activity
                         .machine_operating_seconds
                         .entry(row.class.clone())
-                        .or_insert(0.0) += credit_s;
+                        .or_insert(0.0) += booked;
                 }
             }
             if kind == ObjectKind::Worker {
@@ -212,5 +252,33 @@ impl Engine {
                 self.active_alert_keys.remove(&k);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::book_operating_s;
+
+    #[test]
+    fn the_heat_hold_is_booked_only_when_evidence_comes_back() {
+        // Heat seen, then two frame sets without it (a missed IR view), then seen again:
+        // everything is booked, the gap with the next sighting.
+        let mut pending = 0.0;
+        let steps = [(true, true), (true, false), (true, false), (true, true)];
+        let booked: Vec<f64> = steps
+            .iter()
+            .map(|&(op, ev)| book_operating_s(&mut pending, op, ev, 0.25))
+            .collect();
+        assert_eq!(booked, vec![0.25, 0.0, 0.0, 0.75]);
+        assert_eq!(pending, 0.0);
+        // Engine off: heat last seen, the hold runs out, the machine is found stopped; the
+        // hold's seconds are not booked.
+        let steps = [(true, true), (true, false), (true, false), (false, false)];
+        let total: f64 = steps
+            .iter()
+            .map(|&(op, ev)| book_operating_s(&mut pending, op, ev, 0.25))
+            .sum();
+        assert_eq!(total, 0.25);
+        assert_eq!(pending, 0.0);
     }
 }
