@@ -116,6 +116,13 @@ pub struct DeviceStatus {
     /// the site x, y, z axes; `None` until the cameras' shared views have set it.
     #[serde(default)]
     pub mast_correction_deg: Option<[f64; 3]>,
+    /// Posterior 1σ of that correction from the last step, degrees about the site axes.
+    #[serde(default)]
+    pub mast_correction_sigma_deg: Option<[f64; 3]>,
+    /// Share of the box's three-view fixes in which its ray missed the others' point the
+    /// most (beyond 4σ): about 0 for a sound mast, most for a knocked one (then an alert).
+    #[serde(default)]
+    pub mast_pose_blamed: Option<f64>,
 }
 
 /// What a track is.

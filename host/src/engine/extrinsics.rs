@@ -138,18 +138,55 @@ pub(super) struct ExtrinsicRefiner {
     updated_us: BTreeMap<u16, u64>,
     /// Per device, the posterior σ per axis of the last step, radians.
     sigma_rad: BTreeMap<u16, Vector3<f64>>,
+    /// Per device, how its rays agreed with the others' at the last step.
+    pose: BTreeMap<u16, PoseCheck>,
     /// Per device, the correction as a rotation vector in the site frame about the RGB
     /// camera's centre, radians.
     rotation: BTreeMap<u16, Vector3<f64>>,
     next_solve_us: Option<u64>,
 }
 
-/// What one adjustment step did, for the log and tests.
+/// What one adjustment step did, for the log, the pose alert and tests.
 #[derive(Debug, Clone, PartialEq)]
 pub(super) struct Step {
     pub fixes_used: usize,
     pub fixes_rejected: usize,
+    /// Per device with enough three-view fixes: whether its pose disagrees with the others
+    /// (see [`PoseCheck`]).
+    pub pose: BTreeMap<u16, PoseCheck>,
 }
+
+/// How one box's rays agree with the other boxes', over the buffer: each fix seen by three
+/// or more boxes is triangulated without each of its rays in turn, and the ray that then
+/// misses by the most sigmas is blamed. A box knocked beyond what the refinement may correct
+/// is blamed in most of its fixes; a sound one in about one in its number of views.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct PoseCheck {
+    /// Three-view fixes the box was in.
+    pub fixes: usize,
+    /// Share of them in which its ray was the worst, and missed by more than
+    /// [`BLAME_SIGMAS`].
+    pub blamed: f64,
+    /// Median of its rays' leave-one-out miss, in sigmas.
+    pub median_sigmas: f64,
+    /// The correction sits at [`MAX_CORRECTION_RAD`]: the refinement wants more.
+    pub saturated: bool,
+}
+
+impl PoseCheck {
+    /// The box's pose is off: alert (re-survey the mast).
+    pub fn suspect(&self) -> bool {
+        self.saturated || (self.blamed > SUSPECT_BLAMED && self.median_sigmas > SUSPECT_SIGMAS)
+    }
+}
+
+/// A ray missing the others' point by more than this many sigmas may be blamed.
+const BLAME_SIGMAS: f64 = 4.0;
+/// A box blamed in more than this share of its fixes, with a median miss above
+/// `SUSPECT_SIGMAS`, is suspect (a sound box in a four-view fix is the worst one in a quarter,
+/// and seldom beyond `BLAME_SIGMAS`).
+const SUSPECT_BLAMED: f64 = 0.5;
+const SUSPECT_SIGMAS: f64 = 3.0;
 
 impl ExtrinsicRefiner {
     /// A refiner in the site's mode (`[host] refine_extrinsics`), which the environment's
@@ -175,6 +212,7 @@ impl ExtrinsicRefiner {
             last_fix_of_track: BTreeMap::new(),
             updated_us: BTreeMap::new(),
             sigma_rad: BTreeMap::new(),
+            pose: BTreeMap::new(),
             rotation: BTreeMap::new(),
             next_solve_us: None,
         }
@@ -185,6 +223,18 @@ impl ExtrinsicRefiner {
         self.rotation
             .get(&device)
             .map(|w| [w.x.to_degrees(), w.y.to_degrees(), w.z.to_degrees()])
+    }
+
+    /// The last step's posterior 1σ of a device's correction, degrees about the site axes.
+    pub fn correction_sigma_deg(&self, device: u16) -> Option<[f64; 3]> {
+        self.sigma_rad
+            .get(&device)
+            .map(|s| [s.x.to_degrees(), s.y.to_degrees(), s.z.to_degrees()])
+    }
+
+    /// How a device's rays agreed with the other boxes' at the last step.
+    pub fn pose_check(&self, device: u16) -> Option<PoseCheck> {
+        self.pose.get(&device).copied()
     }
 
     fn rotation_of(&self, device: u16) -> UnitQuaternion<f64> {
@@ -215,6 +265,7 @@ impl ExtrinsicRefiner {
     /// re-surveyed or moved box starts again from its new survey).
     pub fn forget(&mut self, device: u16) {
         self.rotation.remove(&device);
+        self.pose.remove(&device);
         for f in &mut self.fixes {
             f.rays.retain(|r| r.device != device);
         }
@@ -301,6 +352,9 @@ impl ExtrinsicRefiner {
             devices.iter().map(|&d| self.rotation_of(d)).collect();
         let (mut used, mut rejected) = (0, 0);
         let mut used_by = vec![0usize; n];
+        // Per camera, its rays' leave-one-out misses (sigmas) and the fixes it was blamed in.
+        let mut pose_misses: Vec<Vec<f64>> = vec![Vec::new(); n];
+        let mut pose_blamed = vec![0usize; n];
         // Each camera's current rotation (camera → site), for its pitch axis.
         let mut camera_rotation: Vec<Option<UnitQuaternion<f64>>> = vec![None; n];
         for fix in &self.fixes {
@@ -357,6 +411,24 @@ impl ExtrinsicRefiner {
             let Some(t) = triangulate(&moved, MIN_ANGLE_DEG) else {
                 continue;
             };
+            if moved.len() >= 3 {
+                let misses: Vec<Option<f64>> = (0..moved.len())
+                    .map(|k| leave_one_out_sigmas(&moved, k))
+                    .collect();
+                let worst = misses
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(k, m)| m.map(|m| (k, m)))
+                    .max_by(|a, b| a.1.total_cmp(&b.1));
+                for (k, m) in misses.iter().enumerate() {
+                    let Some(m) = m else { continue };
+                    let ci = index[&fix.rays[k].device];
+                    pose_misses[ci].push(*m);
+                    if worst.is_some_and(|(wk, wm)| wk == k && wm > BLAME_SIGMAS) {
+                        pose_blamed[ci] += 1;
+                    }
+                }
+            }
             let p0 = t.point_m;
             // Residual rows (e, ∂e/∂point, ∂e/∂rotation, weight) and the camera of each.
             let mut rows: Vec<Row> = Vec::new();
@@ -518,11 +590,55 @@ impl ExtrinsicRefiner {
                 }
             }
         }
+        let mut pose = BTreeMap::new();
+        for (i, &d) in devices.iter().enumerate() {
+            let misses = &mut pose_misses[i];
+            if misses.len() < MIN_FIXES_PER_BOX {
+                continue;
+            }
+            misses.sort_unstable_by(f64::total_cmp);
+            let saturated = self
+                .rotation
+                .get(&d)
+                .is_some_and(|w| w.norm() >= 0.999 * MAX_CORRECTION_RAD);
+            pose.insert(
+                d,
+                PoseCheck {
+                    fixes: misses.len(),
+                    blamed: pose_blamed[i] as f64 / misses.len() as f64,
+                    median_sigmas: misses[misses.len() / 2],
+                    saturated,
+                },
+            );
+        }
+        self.pose = pose.clone();
         Step {
             fixes_used: used,
             fixes_rejected: rejected,
+            pose,
         }
     }
+}
+
+/// How far ray `k` misses the point the other rays triangulate, in sigmas of its own noise
+/// and the point's uncertainty across it; `None` when the others do not triangulate.
+fn leave_one_out_sigmas(rays: &[(Ray, f64)], k: usize) -> Option<f64> {
+    let others: Vec<(Ray, f64)> = rays
+        .iter()
+        .enumerate()
+        .filter(|&(i, _)| i != k)
+        .map(|(_, r)| *r)
+        .collect();
+    let t = triangulate(&others, MIN_ANGLE_DEG)?;
+    let (ray, sigma) = rays[k];
+    let rel = t.point_m - ray.origin_m;
+    let range = rel.norm().max(0.1);
+    let across = rel - ray.dir * rel.dot(&ray.dir);
+    // The point's spread across this ray (its largest axis there), as an angle at this camera.
+    let off = Matrix3::identity() - ray.dir * ray.dir.transpose();
+    let across_cov = off * t.cov_m2 * off;
+    let point_sigma_rad = across_cov.symmetric_eigenvalues().max().max(0.0).sqrt() / range;
+    Some(across.norm() / range / sigma.hypot(point_sigma_rad))
 }
 
 /// How far above the body's mid-height a camera's box midpoint looks, metres: the box of a
@@ -669,6 +785,40 @@ impl Engine {
         let Some(step) = self.extrinsics.maybe_solve(t_us) else {
             return;
         };
+        for (&device, check) in &step.pose {
+            let key = format!("pose-disagrees-{device}");
+            if !check.suspect() {
+                self.clear_alert(&key);
+                continue;
+            }
+            let name = self
+                .devices
+                .get(&device)
+                .map_or_else(|| format!("box {device}"), |d| d.name.clone());
+            let message = format!(
+                "{name}: its rays miss the other boxes' fixes by {:.1}σ (median; worst ray in \
+                 {:.0} % of {} fixes{}): the mast has moved beyond what the host corrects — \
+                 re-survey it",
+                check.median_sigmas,
+                100.0 * check.blamed,
+                check.fixes,
+                if check.saturated {
+                    ", correction at its limit"
+                } else {
+                    ""
+                }
+            );
+            self.raise(
+                t_us,
+                crate::snapshot::AlertKind::DeviceFault,
+                key,
+                message,
+                Some(device),
+                None,
+                None,
+                None,
+            );
+        }
         if self.debug_fixes {
             let deg = |v: &Vector3<f64>| {
                 format!(
@@ -888,6 +1038,35 @@ mod tests {
             .iter()
             .all(|f| f.rays.iter().all(|r| r.device != 2)));
         assert!(refiner.fixes.iter().all(|f| f.rays.len() == 3));
+    }
+
+    #[test]
+    fn a_knocked_mast_is_told_from_survey_error() {
+        let deg = |x: f64, y: f64, z: f64| Vector3::new(x, y, z) * std::f64::consts::PI / 180.0;
+        // Survey error within what the refinement corrects: nobody is suspect.
+        let errors = [
+            deg(0.05, -0.04, 0.06),
+            deg(-0.06, 0.03, -0.02),
+            deg(0.02, 0.07, 0.04),
+            deg(-0.03, -0.05, -0.07),
+        ];
+        let refiner = run(&errors, 4, 300, 0.001);
+        for d in 0..4u16 {
+            let check = refiner
+                .pose_check(d)
+                .expect("every mast is in three-view fixes");
+            assert!(!check.suspect(), "mast {d}: {check:?}");
+        }
+        // Mast 2 knocked by 1° (a truck hit it): it is suspect, the others are not.
+        let mut knocked = errors;
+        knocked[2] = deg(0.0, 0.3, 1.0);
+        let refiner = run(&knocked, 4, 300, 0.001);
+        for d in 0..4u16 {
+            let check = refiner
+                .pose_check(d)
+                .expect("every mast is in three-view fixes");
+            assert_eq!(check.suspect(), d == 2, "mast {d}: {check:?}");
+        }
     }
 
     #[test]

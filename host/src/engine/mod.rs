@@ -1050,6 +1050,8 @@ impl Engine {
                     sessions: rt.sessions,
                     refused: rt.refused,
                     mast_correction_deg: self.extrinsics.correction_deg(*d),
+                    mast_correction_sigma_deg: self.extrinsics.correction_sigma_deg(*d),
+                    mast_pose_blamed: self.extrinsics.pose_check(*d).map(|c| c.blamed),
                 }
             })
             .collect();
