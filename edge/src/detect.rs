@@ -17,7 +17,9 @@ use std::time::Instant;
 
 use geometry::nalgebra::Point2;
 use geometry::resample::area::{resize_into_planes, PlaneTarget};
-use geometry::resample::composed::{area_factor_for, min_footprint_px, rgb8_into_planes, AreaMap};
+use geometry::resample::composed::{
+    area_reduction_for, min_footprint_px, rgb8_into_planes, AreaMap,
+};
 use geometry::resample::{ResampleError, RgbRef};
 use geometry::undistort::UndistortLens;
 use serde::{Deserialize, Serialize};
@@ -1322,11 +1324,12 @@ impl OrtDetector {
                 oy + (v + 0.5) * sy - 0.5,
             ))
         });
-        let map = AreaMap::new(
+        let reduction = area_reduction_for(footprint);
+        let map = AreaMap::with_reduction(
             raw_size,
             (region.width, region.height),
             (rw, rh),
-            area_factor_for(footprint),
+            reduction,
             |x, y| lens.raw_from_undistorted(Point2::new(ox + x, oy + y)),
         )?;
         if self.composed.len() >= COMPOSED_MAPS {

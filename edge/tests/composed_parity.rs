@@ -7,6 +7,10 @@
 //! Detections: same count, same classes, IoU ≥ 0.98, score within 0.01, real YOLOX-Nano
 //! through real ONNX Runtime (`eval "$(scripts/setup)"` first). Masks: GVI and SOI within
 //! 0.5 percentage points of the full-resolution result. Each test prints its worst case.
+//!
+//! The vendored photos are 512–825 px wide, so their 1080p cases are upscaled and hold no
+//! sensor-scale texture; the ignored tests at the end repeat the comparisons on native
+//! ≥ 1080p photographs (Debian's `mate-backgrounds`), cropped, not resampled.
 
 use std::path::{Path, PathBuf};
 
@@ -326,4 +330,141 @@ fn masks_from_the_reduced_image_match_full_resolution() {
         worst_soi = worst_soi.max(ds);
     }
     eprintln!("reduced masks vs full resolution: worst |ΔGVI| {worst_gvi:.4}, worst |ΔSOI| {worst_soi:.4}");
+}
+
+/// Native ≥ 1080p photographs (real sensor-scale texture: foliage, sky, water, wood): the
+/// nature backgrounds of Debian's `mate-backgrounds` package (GPL-2+, not vendorable, so read
+/// where the package installs them).
+const NATIVE_DIR: &str = "/usr/share/backgrounds/mate/nature";
+const NATIVE: [&str; 9] = [
+    "Aqua.jpg",
+    "Blinds.jpg",
+    "Garden.jpg",
+    "LadyBird.jpg",
+    "RainDrops.jpg",
+    "Storm.jpg",
+    "TwoWings.jpg",
+    "Wood.jpg",
+    "YellowFlower.jpg",
+];
+
+/// Each native photo's centre 1920×1080 crop (no resampling: the texture stays at sensor
+/// scale) with a distortion-free camera, and distorted through [`wide_lens`].
+fn native_cases() -> Vec<(String, image::RgbImage, Camera)> {
+    let mut out = Vec::new();
+    for name in NATIVE {
+        let path = Path::new(NATIVE_DIR).join(name);
+        let img = image::open(&path)
+            .unwrap_or_else(|e| {
+                panic!(
+                    "{}: {e} (install the native photographs: apt-get install mate-backgrounds)",
+                    path.display()
+                )
+            })
+            .to_rgb8();
+        let (w, h) = img.dimensions();
+        assert!(w >= 1920 && h >= 1080, "{name} is {w}x{h}, not ≥ 1080p");
+        let crop =
+            image::imageops::crop_imm(&img, (w - 1920) / 2, (h - 1080) / 2, 1920, 1080).to_image();
+        let k = Intrinsics {
+            fx: 1920.0,
+            fy: 1920.0,
+            cx: 959.5,
+            cy: 539.5,
+        };
+        let pinhole = Camera::new(1920, 1080, k, Distortion::from_array([0.0; 5]));
+        let lens = wide_lens(1920, 1080);
+        out.push((
+            format!("{name} 1920x1080 crop, no distortion"),
+            crop.clone(),
+            pinhole,
+        ));
+        out.push((
+            format!("{name} 1920x1080 crop, k1=-0.29"),
+            distort(&crop, &lens),
+            lens,
+        ));
+    }
+    out
+}
+
+/// The bar `PipelineConfig::reduced_masks` would need before it could be the default. It
+/// is **not met** (2026-12-18: |ΔGVI| 0.025 on `Wood.jpg`, |ΔSOI| 0.010: sky through thin
+/// branches, which the reduction merges), so the switch stays opt-in and this test fails
+/// when run; it is ignored for that reason, not skipped silently.
+#[test]
+#[ignore = "fails: reduced masks miss the 0.5 pp bar on native photographs (why reduced_masks is opt-in); needs apt-get install mate-backgrounds; run with --ignored to re-measure"]
+fn masks_on_native_1080p_photos_match_full_resolution() {
+    let sky = SkyParams::default();
+    let mut reductions = Reductions::default();
+    let (mut worst_gvi, mut worst_soi) = (0f32, 0f32);
+    for (label, raw, camera) in native_cases() {
+        let stage = UndistortStage::new(&camera, 0.0).expect("stage");
+        let full = mask_fractions(&stage.apply(&raw), &sky);
+        let map = edge::pipeline::mask_map(&stage).expect("mask map");
+        let (mw, mh) = map.out_size();
+        let mut small = image::RgbImage::new(mw, mh);
+        let mut frame = RawFrame::new(
+            RgbRef::new(raw.as_raw(), 1920, 1080).expect("rgb"),
+            &mut reductions,
+        );
+        map.apply(&mut frame, &mut small).expect("apply");
+        let reduced = mask_fractions(&small, &sky);
+        let (dg, ds) = (
+            (reduced.gvi - full.gvi).abs(),
+            (reduced.soi - full.soi).abs(),
+        );
+        eprintln!(
+            "{label}: masks image {mw}x{mh}; GVI {:.4} vs {:.4}, SOI {:.4} vs {:.4}",
+            reduced.gvi, full.gvi, reduced.soi, full.soi
+        );
+        worst_gvi = worst_gvi.max(dg);
+        worst_soi = worst_soi.max(ds);
+    }
+    eprintln!("native photos, reduced masks vs full resolution: worst |ΔGVI| {worst_gvi:.4}, worst |ΔSOI| {worst_soi:.4}");
+    assert!(worst_gvi <= 0.005, "worst |ΔGVI| {worst_gvi}");
+    assert!(worst_soi <= 0.005, "worst |ΔSOI| {worst_soi}");
+}
+
+/// The composed detector input on native-resolution texture (passes: 9 detections, worst
+/// IoU 0.9959, worst score difference 0.0098 on 2026-12-18).
+#[test]
+#[ignore = "needs the native ≥ 1080p photographs of Debian's mate-backgrounds (apt-get install mate-backgrounds) and ONNX Runtime; run with --ignored"]
+fn composed_detections_on_native_1080p_photos_match_the_two_step_path() {
+    let mut det = detector();
+    let mut reductions = Reductions::default();
+    let (mut worst_iou, mut worst_score, mut n) = (1f32, 0f32, 0usize);
+    for (label, raw, camera) in native_cases() {
+        let stage = UndistortStage::new(&camera, 0.0).expect("stage");
+        let two_step = det
+            .detect_model_classes(&stage.apply(&raw))
+            .expect("two-step");
+        let mut frame = RawRgb {
+            frame: RawFrame::new(
+                RgbRef::new(raw.as_raw(), 1920, 1080).expect("rgb"),
+                &mut reductions,
+            ),
+            lens: stage.lens(),
+        };
+        let region = TileRect {
+            x: 0,
+            y: 0,
+            width: 1920,
+            height: 1080,
+        };
+        let composed = det
+            .detect_raw_model_classes(&mut frame, region)
+            .expect("composed");
+        let (i, s) = compare(&label, &model(&two_step), &model(&composed));
+        eprintln!(
+            "{label}: {} detections, worst IoU {i:.4}, worst score difference {s:.4}",
+            two_step.len()
+        );
+        n += two_step.len();
+        worst_iou = worst_iou.min(i);
+        worst_score = worst_score.max(s);
+    }
+    eprintln!(
+        "native photos, composed vs two-step over {n} detections: worst IoU {worst_iou:.4}, worst score difference {worst_score:.4}"
+    );
 }

@@ -20,7 +20,8 @@ use std::time::Instant;
 use geometry::nalgebra::Point2;
 use geometry::resample::area::PlaneTarget;
 use geometry::resample::composed::{
-    area_factor_for, min_footprint_px, rgb8_into_planes, AreaMap, ComposedMap, RawFrame, Reductions,
+    area_reduction_for, min_footprint_px, rgb8_into_planes, AreaMap, ComposedMap, RawFrame,
+    Reductions,
 };
 use geometry::resample::RgbRef;
 use geometry::undistort::{self, UndistortLens, UndistortMap};
@@ -93,9 +94,13 @@ fn area(lens: &UndistortLens, out: (u32, u32)) -> AreaMap {
     let footprint = min_footprint_px(out, |u, v| {
         lens.raw_from_undistorted(Point2::new((u + 0.5) * sx - 0.5, (v + 0.5) * sy - 0.5))
     });
-    AreaMap::new((w, h), (w, h), out, area_factor_for(footprint), |x, y| {
-        lens.raw_from_undistorted(Point2::new(x, y))
-    })
+    AreaMap::with_reduction(
+        (w, h),
+        (w, h),
+        out,
+        area_reduction_for(footprint),
+        |x, y| lens.raw_from_undistorted(Point2::new(x, y)),
+    )
     .expect("valid sizes")
 }
 
@@ -119,6 +124,17 @@ impl Preprocess {
             tensor: vec![0.0; (INPUT * INPUT * 3) as usize],
             masks_rgb: vec![0; (MASKS.0 * MASKS.1 * 3) as usize],
         }
+    }
+
+    /// Only the raw frame's reduction the letterbox reads (part of [`Preprocess::run`]).
+    fn reduce(&mut self, raw: &[u8]) {
+        let mut frame = RawFrame::new(
+            RgbRef::new(raw, 1920, 1080).expect("size"),
+            &mut self.reductions,
+        );
+        frame
+            .reduced_by(self.letterbox.reduction())
+            .expect("valid reduction");
     }
 
     /// Raw frame → BGR f32 tensor (pad 114 below the image), and optionally the masks image.
@@ -200,10 +216,11 @@ fn main() {
             .trim()
     );
     println!(
-        "map build: full frame {build_ms:.1} ms; composed letterbox {:?} (box {}, {:?} taps) + masks {:?} (box {}, bilinear) {composed_build_ms:.1} ms",
+        "map build: full frame {build_ms:.1} ms; composed letterbox {:?} ({:?}, {:?} taps at most, {:.1} on average) + masks {:?} (box {}, bilinear) {composed_build_ms:.1} ms",
         LETTERBOX,
-        pre.letterbox.factor(),
+        pre.letterbox.reduction(),
         pre.letterbox.block(),
+        pre.letterbox.mean_taps(),
         MASKS,
         pre.masks.factor()
     );
@@ -271,15 +288,18 @@ fn main() {
         );
         let ours_pre = median_ms(|| pre.run(&src, false), REPEATS);
         let ours_pre_masks = median_ms(|| pre.run(&src, true), REPEATS);
+        let ours_reduce = median_ms(|| pre.reduce(&src), REPEATS);
         println!(
             "round {round}: ours remap_rgb8 1 thread {ours_1t:.3} ms, 2 threads {ours_2t:.3} ms; \
-             pre-processing (composed letterbox tensor) {ours_pre:.3} ms, + masks image {ours_pre_masks:.3} ms"
+             pre-processing (composed letterbox tensor) {ours_pre:.3} ms (of which the raw frame's \
+             reduction {ours_reduce:.3} ms), + masks image {ours_pre_masks:.3} ms"
         );
         ours_all.extend([
             ("remap 1 thread", ours_1t),
             ("remap 2 threads", ours_2t),
             ("pre-processing", ours_pre),
             ("pre-processing + masks image", ours_pre_masks),
+            ("pre-processing: the reduction alone", ours_reduce),
         ]);
         let output = python(&[]).output();
         match output {

@@ -2,33 +2,40 @@
 //! the whole frame or of a tile, a reduced image for the masks) in one pass over the raw
 //! pixels, with area averaging when the output is smaller. No undistorted full frame.
 //!
-//! Both maps start from the raw frame box-reduced by an integer factor `f` (exact means of
-//! `f × f` blocks, [`super::reduce`]), made once per frame and factor however many outputs
-//! use it ([`RawFrame`] keeps the reductions). Then:
+//! Both maps read the raw frame or a [`Reduction`] of it (exact `f × f` box means,
+//! [`super::reduce`], or PIL's triangle resize by `f`, [`super::area`]), made once per frame
+//! however many outputs use it ([`RawFrame`] keeps the reductions). Then:
 //!
-//! - [`AreaMap`] (the detector's input): per output pixel a fixed-point tap set over a small
-//!   block of the reduced frame, made by folding the two-step path into it: PIL's triangle
-//!   taps of the output pixel over the undistorted image, each tap's bilinear read of the raw
-//!   frame moved onto the reduced frame. `f = ⌊footprint / 2⌋` (footprint = the fewest raw
-//!   pixels an output pixel covers, see [`area_factor_for`]); for a k1 = −0.29 lens at 1080p
-//!   that is 1 (corners cover ≈ 2.9 raw px), i.e. the two-step path exactly, 14 × 12 taps.
-//! - [`ComposedMap`] (the masks image): one bilinear remap (the SSE2 kernel) of the reduced
-//!   frame, `f = ⌊footprint⌋`: cheaper, but its blur varies with the sub-pixel phase.
+//! - [`AreaMap`] (the detector's input): per output pixel a fixed-point tap set. Its exact
+//!   kernel over the raw frame comes from folding the two-step path (PIL's triangle taps of
+//!   the output pixel over the undistorted image, each a bilinear read of the raw frame); on
+//!   a reduced frame the taps are the least-squares fit of that kernel by the reduced
+//!   pixels' own kernels (tents for the triangle resize), so the reduction costs accuracy
+//!   only where the kernel has detail finer than the coarser basis, and adds no blur. The
+//!   reduction is [`area_reduction_for`] the smallest footprint: for a k1 = −0.29 lens at
+//!   1080p (corners cover ≈ 2.9 raw px) the triangle by 2, ≈ 30 taps per output pixel
+//!   instead of the exact kernel's ≈ 116.
+//! - [`ComposedMap`] (the masks image): one bilinear remap (the SSE2 kernel) of the
+//!   box-reduced frame, `f = ⌊footprint⌋`: cheaper, but its blur varies with the sub-pixel
+//!   phase.
 //!
 //! Chosen by measurement (`edge/tests/composed_parity.rs`, real photos, also distorted
 //! through a k1 = −0.29 lens; YOLOX-Nano through ONNX Runtime): with [`ComposedMap`] for
 //! the detector (box 4 + bilinear) scores moved by up to 0.033 and low-score detections
-//! came and went, failing the ±0.01 parity; [`AreaMap`] gives worst IoU 0.9987 and worst
-//! score difference 0.0016 against the two-step path over 36 detections. Each pixel keeps only
-//! the rectangle of its non-zero weights (widened to whole quads of taps), summed four
+//! came and went, failing the ±0.01 parity; [`AreaMap`] on the raw frame gives worst IoU
+//! 0.9987 and worst score difference 0.0016 against the two-step path over 36 detections,
+//! on the triangle by 2 0.9921 and 0.0052 (edge/VISION.md "Frame budget"). Each pixel keeps
+//! only the rectangle of its non-zero weights (widened to whole quads of taps), summed four
 //! taps per `vpmaddwd` in AVX2, the same bytes as the scalar sum; geometry/BENCHMARKS.md
-//! has the cost. The masks'
-//! fractions are means over the image, and the bilinear map keeps them within 0.5 pp.
+//! has the cost. The masks' fractions are means over the image, and the bilinear map keeps
+//! them within 0.5 pp.
 
 use nalgebra::Point2;
 
-use super::area::Kernels;
-use super::reduce::{box_reduce_rgb8, reduced_size, ReduceScratch, MAX_FACTOR};
+use super::area::{resize_rgb8_into, Kernels, ResizeScratch};
+use super::reduce::{
+    box_reduce_rgb8, reduced_size, tent2_reduce_rgb8, tent2_taps, ReduceScratch, MAX_FACTOR,
+};
 use super::remap::{remap_rgb8, UndistortMap};
 use super::{ResampleError, RgbRef};
 
@@ -161,24 +168,90 @@ impl ComposedMap {
     }
 }
 
-/// One box reduction of the current frame.
-#[derive(Debug, Clone, Default)]
+/// How a raw frame is reduced before a map reads it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Reduction {
+    /// Exact means of `f × f` blocks ([`super::reduce`]); `Box(1)` is the raw frame.
+    Box(u32),
+    /// PIL's triangle resize to `1/f` of the size ([`super::area`]): a separable tent of
+    /// half-width `f` per reduced pixel, i.e. a piecewise-linear basis over the raw frame.
+    Triangle(u32),
+    /// The tent (1, 3, 3, 1) ÷ 8 by 2 with replicated edges ([`tent2_reduce_rgb8`]): in the
+    /// interior the weights of `Triangle(2)`, in one exact integer pass about 3× faster.
+    Tent2,
+}
+
+impl Reduction {
+    /// The reduction factor (1 = none).
+    pub fn factor(self) -> u32 {
+        match self {
+            Reduction::Box(f) | Reduction::Triangle(f) => f,
+            Reduction::Tent2 => 2,
+        }
+    }
+
+    /// Size `(w, h)` of the reduction of a `width × height` frame.
+    pub fn size(self, width: u32, height: u32) -> (u32, u32) {
+        match self {
+            Reduction::Box(f) => reduced_size(width, height, f),
+            Reduction::Tent2 => reduced_size(width, height, 2),
+            Reduction::Triangle(f) => {
+                let side = |n: u32| ((f64::from(n) / f64::from(f.max(1))).round() as u32).max(1);
+                (side(width), side(height))
+            }
+        }
+    }
+
+    /// Along an axis of `n` raw pixels: per reduced pixel, the first raw index it averages
+    /// and its weights (summing to 1) — the basis the reduced frame's pixels are over.
+    fn basis(self, n: u32) -> Vec<(usize, Vec<f64>)> {
+        match self {
+            Reduction::Box(f) => {
+                let f = f.max(1) as usize;
+                (0..(n as usize).div_ceil(f))
+                    .map(|q| {
+                        let len = f.min(n as usize - q * f);
+                        (q * f, vec![1.0 / len as f64; len])
+                    })
+                    .collect()
+            }
+            Reduction::Triangle(_) => {
+                let (m, _) = self.size(n, 1);
+                pil_triangle_taps(n, m)
+            }
+            Reduction::Tent2 => (0..(n as usize).div_ceil(2))
+                .map(|j| {
+                    let taps = tent2_taps(n as usize, j);
+                    let mut w = vec![0.0; taps[3] - taps[0] + 1];
+                    for (&t, k) in taps.iter().zip([1.0, 3.0, 3.0, 1.0]) {
+                        w[t - taps[0]] += k / 8.0;
+                    }
+                    (taps[0], w)
+                })
+                .collect(),
+        }
+    }
+}
+
+/// One reduction of the current frame.
+#[derive(Debug, Clone)]
 struct Level {
-    factor: u32,
+    reduction: Reduction,
     pixels: Vec<u8>,
     /// Computed for the current frame.
     fresh: bool,
 }
 
-/// The buffers of a frame's box reductions, kept between frames (one per factor in use).
+/// The buffers of a frame's reductions, kept between frames (one per reduction in use).
 #[derive(Debug, Clone, Default)]
 pub struct Reductions {
     levels: Vec<Level>,
     scratch: ReduceScratch,
+    resize: ResizeScratch,
 }
 
-/// A raw RGB8 frame with its box reductions, each computed at most once for this frame,
-/// when a map first asks for its factor.
+/// A raw RGB8 frame with its reductions, each computed at most once for this frame, when a
+/// map first asks for it.
 #[derive(Debug)]
 pub struct RawFrame<'a> {
     raw: RgbRef<'a>,
@@ -202,24 +275,56 @@ impl<'a> RawFrame<'a> {
 
     /// The frame box-reduced by `factor` (1 = the raw frame itself).
     pub fn reduced(&mut self, factor: u32) -> Result<RgbRef<'_>, ResampleError> {
+        self.reduced_by(Reduction::Box(factor))
+    }
+
+    /// The frame reduced by `reduction` (factor 1 = the raw frame itself).
+    pub fn reduced_by(&mut self, reduction: Reduction) -> Result<RgbRef<'_>, ResampleError> {
+        let factor = reduction.factor();
         if factor == 1 {
             return Ok(self.raw);
         }
-        let (w, h) = reduced_size(self.raw.width, self.raw.height, factor);
-        let i = match self.cache.levels.iter().position(|l| l.factor == factor) {
+        if factor == 0 || factor > MAX_FACTOR {
+            return Err(ResampleError::ImageSize {
+                width: self.raw.width,
+                height: self.raw.height,
+            });
+        }
+        let (w, h) = reduction.size(self.raw.width, self.raw.height);
+        let i = match self
+            .cache
+            .levels
+            .iter()
+            .position(|l| l.reduction == reduction)
+        {
             Some(i) => i,
             None => {
                 self.cache.levels.push(Level {
-                    factor,
-                    ..Level::default()
+                    reduction,
+                    pixels: Vec::new(),
+                    fresh: false,
                 });
                 self.cache.levels.len() - 1
             }
         };
-        let Reductions { levels, scratch } = &mut *self.cache;
+        let Reductions {
+            levels,
+            scratch,
+            resize,
+        } = &mut *self.cache;
         let level = &mut levels[i];
         if !level.fresh {
-            box_reduce_rgb8(self.raw, factor, scratch, &mut level.pixels)?;
+            match reduction {
+                Reduction::Box(f) => {
+                    box_reduce_rgb8(self.raw, f, scratch, &mut level.pixels)?;
+                }
+                Reduction::Triangle(_) => {
+                    resize_rgb8_into(self.raw, w, h, resize, &mut level.pixels);
+                }
+                Reduction::Tent2 => {
+                    tent2_reduce_rgb8(self.raw, scratch, &mut level.pixels)?;
+                }
+            }
             level.fresh = true;
         }
         RgbRef::new(&level.pixels, w, h)
@@ -280,32 +385,40 @@ fn pil_triangle_taps(src: u32, dst: u32) -> Vec<(usize, Vec<f64>)> {
         .collect()
 }
 
-/// The box-reduction factor for an [`AreaMap`] whose output pixels cover at least
-/// `footprint_px` raw pixels ([`min_footprint_px`]): at least two reduced pixels per output
-/// pixel remain everywhere. Measured on the parity test (YOLOX-Nano, real photos through a
-/// k1 = −0.29 lens): a factor near the footprint moved scores by 0.02, a factor near half
-/// the *median* footprint (2 at 1080p) still let a detection at score 0.313 (threshold 0.3)
-/// appear; half the smallest footprint gives 1 for that lens at 1080p, i.e. the two-step
-/// path folded exactly into one tap set.
-pub fn area_factor_for(footprint_px: f64) -> u32 {
-    factor_for(footprint_px / 2.0)
+/// The reduction an [`AreaMap`] reads for output pixels covering at least `footprint_px`
+/// raw pixels ([`min_footprint_px`]): PIL's triangle resize by 2 from a footprint of 2.5,
+/// else none.
+///
+/// Chosen on the parity test (`edge/tests/composed_parity.rs`: YOLOX-Nano, real photos, also
+/// through a k1 = −0.29 lens whose smallest footprint at 1080p is ≈ 2.9): the triangle by 2
+/// keeps parity with 4× fewer taps; by 3, or boxes by 2, a detection near the score
+/// threshold came or went. Larger footprints (above 1080p) are untested, so 2 stays the
+/// largest factor. Figures in edge/VISION.md "Frame budget".
+pub fn area_reduction_for(footprint_px: f64) -> Reduction {
+    if footprint_px >= 2.5 {
+        Reduction::Tent2
+    } else {
+        Reduction::Box(1)
+    }
 }
 
 /// Fixed-point precision of [`AreaMap`] weights: each output pixel's sum to `1 << 14`.
 const AREA_WEIGHT_BITS: u32 = 14;
 
 /// A composed map with a full tap set per output pixel: the two-step path (bilinear
-/// undistortion, then PIL's triangle resize) folded into one weighted sum over a `kx × ky`
-/// block of the raw frame box-reduced by `factor`.
+/// undistortion, then PIL's triangle resize) folded into one weighted sum over a block of
+/// the raw frame, or of the raw frame reduced by a [`Reduction`].
 ///
 /// Built by splatting: each triangle tap of an output pixel is an undistorted pixel, which
-/// the two-step path would have read bilinearly from the raw frame; here its bilinear
-/// weights land on the reduced frame's pixels instead. With `factor` 1 this is the two-step
-/// path exactly (up to the 14-bit weights); a larger factor trades a little extra blur
-/// (the box) for fewer taps.
+/// the two-step path would have read bilinearly from the raw frame; its bilinear weights
+/// land on the raw pixels, giving the output pixel's exact kernel over the raw frame. With
+/// no reduction those are the taps (the two-step path exactly, up to the 14-bit weights).
+/// With one, each reduced pixel is a known combination of raw pixels (a box or a tent), and
+/// the taps are the least-squares fit of the exact kernel by those combinations: the only
+/// approximation is the part of the kernel the coarser basis cannot express, not extra blur.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AreaMap {
-    factor: u32,
+    reduction: Reduction,
     raw_size: (u32, u32),
     out_size: (u32, u32),
     reduced_size: (u32, u32),
@@ -335,10 +448,92 @@ struct TapBlock {
     quads: u16,
 }
 
+/// One axis of a reduction's basis for a kernel over a range of raw pixels: the reduced
+/// pixels `first..first + n` centred in the range (widened by a margin), and their weights
+/// over every raw pixel any of them reads (`lo..lo + len`, the kernel being 0 outside its
+/// range: the fit sees the tails of the basis too).
+struct AxisFit {
+    first: usize,
+    lo: usize,
+    /// `n × len`: row `q` holds reduced pixel `first + q`'s weight on each raw pixel.
+    psi: nalgebra::DMatrix<f64>,
+    /// `(Ψ Ψᵀ)⁻¹`, `n × n`.
+    gram_inv: nalgebra::DMatrix<f64>,
+}
+
+impl AxisFit {
+    /// The fit for a kernel over raw pixels `lo..lo + len` (non-empty); `basis` from
+    /// [`Reduction::basis`], `centres` its reduced pixels' centres.
+    fn new(
+        basis: &[(usize, Vec<f64>)],
+        centres: &[f64],
+        lo: usize,
+        len: usize,
+        margin: f64,
+    ) -> Self {
+        let (a, b) = (lo as f64 - margin, (lo + len - 1) as f64 + margin);
+        // Reduced pixels centred in the range; at least the nearest one.
+        let mut first = centres.partition_point(|&c| c < a - 1e-9);
+        let mut last = centres.partition_point(|&c| c <= b + 1e-9);
+        if last <= first {
+            let mid = (a + b) / 2.0;
+            let i = centres.partition_point(|&c| c < mid).min(centres.len() - 1);
+            let i = if i > 0 && (centres[i - 1] - mid).abs() < (centres[i] - mid).abs() {
+                i - 1
+            } else {
+                i
+            };
+            (first, last) = (i, i + 1);
+        }
+        let n = last - first;
+        let span_lo = basis[first..last]
+            .iter()
+            .map(|b| b.0)
+            .min()
+            .unwrap_or(lo)
+            .min(lo);
+        let span_hi = basis[first..last]
+            .iter()
+            .map(|b| b.0 + b.1.len())
+            .max()
+            .unwrap_or(lo + len)
+            .max(lo + len);
+        let mut psi = nalgebra::DMatrix::<f64>::zeros(n, span_hi - span_lo);
+        for q in 0..n {
+            let (start, w) = &basis[first + q];
+            for (k, &wk) in w.iter().enumerate() {
+                psi[(q, start + k - span_lo)] = wk;
+            }
+        }
+        let mut gram = &psi * psi.transpose();
+        // A hair of ridge so nearly dependent reduced pixels cannot make it singular.
+        let ridge = 1e-9 * gram.trace().max(1e-12);
+        for q in 0..n {
+            gram[(q, q)] += ridge;
+        }
+        let gram_inv = gram
+            .clone()
+            .try_inverse()
+            .unwrap_or_else(|| nalgebra::DMatrix::identity(n, n));
+        Self {
+            first,
+            lo: span_lo,
+            psi,
+            gram_inv,
+        }
+    }
+
+    /// Raw pixels the fit spans.
+    fn len(&self) -> usize {
+        self.psi.ncols()
+    }
+}
+
 impl AreaMap {
     /// The map from raw frames of `raw_size` to the `out_size` resize of a `region_size`
-    /// region of the undistorted image; `raw_of(x, y)` is the raw pixel (centres at
-    /// integers) of the region's undistorted pixel `(x, y)`.
+    /// region of the undistorted image, reading the raw frame box-reduced by `factor`;
+    /// `raw_of(x, y)` is the raw pixel (centres at integers) of the region's undistorted pixel
+    /// `(x, y)`.
     pub fn new(
         raw_size: (u32, u32),
         region_size: (u32, u32),
@@ -346,33 +541,49 @@ impl AreaMap {
         factor: u32,
         raw_of: impl Fn(f64, f64) -> Point2<f64>,
     ) -> Result<Self, ResampleError> {
+        Self::with_reduction(
+            raw_size,
+            region_size,
+            out_size,
+            Reduction::Box(factor),
+            raw_of,
+        )
+    }
+
+    /// [`AreaMap::new`] reading the raw frame reduced by `reduction`.
+    pub fn with_reduction(
+        raw_size: (u32, u32),
+        region_size: (u32, u32),
+        out_size: (u32, u32),
+        reduction: Reduction,
+        raw_of: impl Fn(f64, f64) -> Point2<f64>,
+    ) -> Result<Self, ResampleError> {
         for (width, height) in [raw_size, region_size, out_size] {
             if width == 0 || height == 0 || u64::from(width) * u64::from(height) >= 1 << 31 {
                 return Err(ResampleError::ImageSize { width, height });
             }
         }
+        let factor = reduction.factor();
         if factor == 0 || factor > MAX_FACTOR {
             return Err(ResampleError::ImageSize {
                 width: raw_size.0,
                 height: raw_size.1,
             });
         }
-        let (rw, rh) = reduced_size(raw_size.0, raw_size.1, factor);
-        let f = f64::from(factor);
-        let half = (f - 1.0) / 2.0;
+        let (w, h) = raw_size;
+        let (rw, rh) = reduction.size(w, h);
         let xt = pil_triangle_taps(region_size.0, out_size.0);
         let yt = pil_triangle_taps(region_size.1, out_size.1);
-        // Reduced-frame position of every undistorted pixel of the region (computed once).
+        // Raw position of every undistorted pixel of the region (computed once).
         let (gw, gh) = (region_size.0 as usize, region_size.1 as usize);
         let mut pos = Vec::with_capacity(gw * gh);
         for y in 0..gh {
             for x in 0..gw {
                 let p = raw_of(x as f64, y as f64);
-                let q = [
-                    ((p.x - half) / f).clamp(0.0, f64::from(rw - 1)),
-                    ((p.y - half) / f).clamp(0.0, f64::from(rh - 1)),
-                ];
-                pos.push([q[0] as f32, q[1] as f32]);
+                pos.push([
+                    p.x.clamp(0.0, f64::from(w - 1)) as f32,
+                    p.y.clamp(0.0, f64::from(h - 1)) as f32,
+                ]);
             }
         }
         // Bilinear top-left tap of a position (the last pixel splits towards its left).
@@ -380,8 +591,7 @@ impl AreaMap {
             let x0 = (v.floor() as usize).min(n.saturating_sub(2) as usize);
             (x0, (f64::from(v) - x0 as f64).clamp(0.0, 1.0))
         };
-        // Pass 1: the block size every output pixel fits in.
-        let (mut kx, mut ky) = (1usize, 1usize);
+        // Pass 1: the raw block every output pixel's exact kernel fits in.
         let bounds = |u: usize, v: usize| {
             let (x0, xw) = (&xt[u].0, &xt[u].1);
             let (y0, yw) = (&yt[v].0, &yt[v].1);
@@ -389,17 +599,18 @@ impl AreaMap {
             for b in 0..yw.len() {
                 for a in 0..xw.len() {
                     let q = pos[(y0 + b).min(gh - 1) * gw + (x0 + a).min(gw - 1)];
-                    let (tx, _) = tap(q[0], rw);
-                    let (ty, _) = tap(q[1], rh);
+                    let (tx, _) = tap(q[0], w);
+                    let (ty, _) = tap(q[1], h);
                     lx = lx.min(tx);
                     ly = ly.min(ty);
                     hx = hx.max(tx + 1);
                     hy = hy.max(ty + 1);
                 }
             }
-            (lx, ly, hx.min(rw as usize - 1), hy.min(rh as usize - 1))
+            (lx, ly, hx.min(w as usize - 1), hy.min(h as usize - 1))
         };
         let (ow, oh) = (out_size.0 as usize, out_size.1 as usize);
+        let (mut kx, mut ky) = (1usize, 1usize);
         for v in 0..oh {
             for u in 0..ow {
                 let (lx, ly, hx, hy) = bounds(u, v);
@@ -407,46 +618,67 @@ impl AreaMap {
                 ky = ky.max(hy - ly + 1);
             }
         }
-        kx = kx.min(rw as usize);
-        ky = ky.min(rh as usize);
-        // Pass 2: the weights, splatted into each pixel's block, quantised, then trimmed to
-        // the non-zero rectangle (widened to whole quads).
+        kx = kx.min(w as usize);
+        ky = ky.min(h as usize);
+        let basis_x = reduction.basis(w);
+        let basis_y = reduction.basis(h);
+        let centre = |(start, w): &(usize, Vec<f64>)| {
+            w.iter()
+                .enumerate()
+                .map(|(k, &wk)| (start + k) as f64 * wk)
+                .sum::<f64>()
+                / w.iter().sum::<f64>()
+        };
+        let centres_x: Vec<f64> = basis_x.iter().map(centre).collect();
+        let centres_y: Vec<f64> = basis_y.iter().map(centre).collect();
+        // Reduced pixels taking part in a fit: boxes overlapping the kernel's support (their
+        // fit is then the kernel's sum over each box), tents centred in or near it.
+        let margin = match reduction {
+            Reduction::Box(f) => f64::from(f - 1) / 2.0,
+            // Tents centred up to 2 raw px outside the support as well: with only those inside
+            // (29.5 taps per pixel at 1080p instead of 51.8) a low-score detection on a
+            // native photograph moved by 0.011 (edge/VISION.md "Frame budget").
+            Reduction::Triangle(_) | Reduction::Tent2 => 2.0,
+        };
+        // Pass 2: each pixel's exact kernel splatted into its raw block, fitted in the
+        // reduced frame's basis, quantised, then trimmed to the non-zero rectangle (widened
+        // to whole quads).
         let mut blocks = Vec::with_capacity(ow * oh);
         let mut weights = Vec::new();
         let mut block = vec![0f64; kx * ky];
-        let mut quantised = vec![0i16; kx * ky];
+        let mut quantised = Vec::new();
         let mut reads_to = 0usize;
+        let (mut max_nx, mut max_ny) = (1usize, 1usize);
         for (v, (y0, yw)) in yt.iter().enumerate() {
             for (u, (x0, xw)) in xt.iter().enumerate() {
                 let (lx, ly, _, _) = bounds(u, v);
-                let bx = lx.min(rw as usize - kx);
-                let by = ly.min(rh as usize - ky);
+                let bx = lx.min(w as usize - kx);
+                let by = ly.min(h as usize - ky);
                 block.fill(0.0);
                 let (x0, y0) = (*x0, *y0);
                 for (b, &wy) in yw.iter().enumerate() {
                     for (a, &wx) in xw.iter().enumerate() {
                         let q = pos[(y0 + b).min(gh - 1) * gw + (x0 + a).min(gw - 1)];
-                        let (tx, fx) = tap(q[0], rw);
-                        let (ty, fy) = tap(q[1], rh);
-                        let w = wx * wy;
+                        let (tx, fx) = tap(q[0], w);
+                        let (ty, fy) = tap(q[1], h);
+                        let wt = wx * wy;
                         let (cx, cy) = (tx - bx, ty - by);
                         let at = |x: usize, y: usize| y * kx + x;
-                        block[at(cx, cy)] += w * (1.0 - fx) * (1.0 - fy);
+                        block[at(cx, cy)] += wt * (1.0 - fx) * (1.0 - fy);
                         if cx + 1 < kx {
-                            block[at(cx + 1, cy)] += w * fx * (1.0 - fy);
+                            block[at(cx + 1, cy)] += wt * fx * (1.0 - fy);
                         }
                         if cy + 1 < ky {
-                            block[at(cx, cy + 1)] += w * (1.0 - fx) * fy;
+                            block[at(cx, cy + 1)] += wt * (1.0 - fx) * fy;
                             if cx + 1 < kx {
-                                block[at(cx + 1, cy + 1)] += w * fx * fy;
+                                block[at(cx + 1, cy + 1)] += wt * fx * fy;
                             }
                         }
                     }
                 }
-                quantise_weights(&block, &mut quantised);
-                // The non-zero rectangle, in block coordinates.
+                // The kernel's non-zero rectangle in raw block coordinates.
                 let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (kx, 0, ky, 0);
-                for (i, _) in quantised.iter().enumerate().filter(|(_, &w)| w != 0) {
+                for (i, _) in block.iter().enumerate().filter(|(_, &wt)| wt != 0.0) {
                     x_lo = x_lo.min(i % kx);
                     x_hi = x_hi.max(i % kx + 1);
                     y_lo = y_lo.min(i / kx);
@@ -455,13 +687,60 @@ impl AreaMap {
                 if x_lo >= x_hi {
                     (x_lo, x_hi, y_lo, y_hi) = (0, 1, 0, 1);
                 }
+                // The taps over the reduced frame: window origin, size and weights.
+                let (wx0, wy0, nx, ny) = if factor == 1 {
+                    let (nx, ny) = (x_hi - x_lo, y_hi - y_lo);
+                    quantised.resize(nx * ny, 0);
+                    let mut sub = vec![0f64; nx * ny];
+                    for y in 0..ny {
+                        for x in 0..nx {
+                            sub[y * nx + x] = block[(y_lo + y) * kx + x_lo + x];
+                        }
+                    }
+                    quantise_weights(&sub, &mut quantised);
+                    (bx + x_lo, by + y_lo, nx, ny)
+                } else {
+                    let fx = AxisFit::new(&basis_x, &centres_x, bx + x_lo, x_hi - x_lo, margin);
+                    let fy = AxisFit::new(&basis_y, &centres_y, by + y_lo, y_hi - y_lo, margin);
+                    // The kernel over the fits' spans (0 outside its non-zero rectangle).
+                    let k = nalgebra::DMatrix::<f64>::from_fn(fy.len(), fx.len(), |r, c| {
+                        let (x, y) = (fx.lo + c, fy.lo + r);
+                        if (bx + x_lo..bx + x_hi).contains(&x)
+                            && (by + y_lo..by + y_hi).contains(&y)
+                        {
+                            block[(y - by) * kx + (x - bx)]
+                        } else {
+                            0.0
+                        }
+                    });
+                    // min ‖Ψyᵀ W Ψx − K‖: W = (Ψy Ψyᵀ)⁻¹ Ψy K Ψxᵀ (Ψx Ψxᵀ)⁻¹.
+                    let fit = &fy.gram_inv * (&fy.psi * k * fx.psi.transpose()) * &fx.gram_inv;
+                    let (ny, nx) = fit.shape();
+                    let flat: Vec<f64> = (0..ny * nx).map(|i| fit[(i / nx, i % nx)]).collect();
+                    quantised.resize(nx * ny, 0);
+                    quantise_weights(&flat, &mut quantised);
+                    (fx.first, fy.first, nx, ny)
+                };
+                max_nx = max_nx.max(nx);
+                max_ny = max_ny.max(ny);
+                // The non-zero rectangle of the quantised taps.
+                let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (nx, 0, ny, 0);
+                for (i, _) in quantised.iter().enumerate().filter(|(_, &wt)| wt != 0) {
+                    x_lo = x_lo.min(i % nx);
+                    x_hi = x_hi.max(i % nx + 1);
+                    y_lo = y_lo.min(i / nx);
+                    y_hi = y_hi.max(i / nx + 1);
+                }
+                if x_lo >= x_hi {
+                    (x_lo, x_hi, y_lo, y_hi) = (0, 1, 0, 1);
+                }
                 let quads = (x_hi - x_lo).div_ceil(4);
                 let width = 4 * quads;
                 // Frame column of the widened rectangle: to the right of the non-zero taps,
                 // or ending at the frame's right edge when that is nearer.
-                let col = (bx + x_lo).min((rw as usize).saturating_sub(width));
+                let col = (wx0 + x_lo).min((rw as usize).saturating_sub(width));
                 let rows = y_hi - y_lo;
-                let row0 = by + y_lo;
+                let row0 = wy0 + y_lo;
                 let too_big = || ResampleError::ImageSize {
                     width: out_size.0,
                     height: out_size.1,
@@ -474,35 +753,45 @@ impl AreaMap {
                 });
                 for y in y_lo..y_hi {
                     for c in col..col + width {
-                        let w = if (bx..bx + kx).contains(&c) {
-                            quantised[y * kx + (c - bx)]
+                        let wt = if (wx0..wx0 + nx).contains(&c) {
+                            quantised[y * nx + (c - wx0)]
                         } else {
                             0
                         };
-                        if w != 0 {
-                            reads_to = reads_to.max(((by + y) * rw as usize + c) * 3 + 3);
+                        if wt != 0 {
+                            reads_to = reads_to.max(((wy0 + y) * rw as usize + c) * 3 + 3);
                         }
-                        weights.push(w);
+                        weights.push(wt);
                     }
                 }
             }
         }
         Ok(Self {
-            factor,
+            reduction,
             raw_size,
             out_size,
             reduced_size: (rw, rh),
-            kx,
-            ky,
+            kx: max_nx,
+            ky: max_ny,
             blocks,
             weights,
             reads_to,
         })
     }
 
-    /// The box-reduction factor of the raw frame.
+    /// The reduction of the raw frame the taps read.
+    pub fn reduction(&self) -> Reduction {
+        self.reduction
+    }
+
+    /// The box-reduction factor of the raw frame (the reduction's factor).
     pub fn factor(&self) -> u32 {
-        self.factor
+        self.reduction.factor()
+    }
+
+    /// Taps per output pixel, on average (with the zero taps of the widening to quads).
+    pub fn mean_taps(&self) -> f64 {
+        self.weights.len() as f64 / self.blocks.len().max(1) as f64
     }
 
     /// Size `(w, h)` of the output.
@@ -553,7 +842,7 @@ impl AreaMap {
                 channels: 3,
             });
         }
-        let src = frame.reduced(self.factor)?;
+        let src = frame.reduced_by(self.reduction)?;
         let stride = self.reduced_size.0 as usize * 3;
         // Every non-zero weight reads inside the reduced frame (the builder keeps it there).
         if self.reads_to > src.pixels.len() {
@@ -645,26 +934,24 @@ impl AreaMap {
                 continue;
             }
             let mut acc = _mm256_setzero_si256();
-            for (r, wr) in w.chunks_exact(4 * quads).enumerate() {
-                let row = at + r * stride;
-                for (q, wq) in wr.chunks_exact(4).enumerate() {
-                    // SAFETY: row + 12q + 16 ≤ reach ≤ src.len() (checked above).
-                    let px = unsafe {
-                        _mm256_broadcastsi128_si256(_mm_loadu_si128(
-                            src.as_ptr().add(row + 12 * q).cast(),
-                        ))
+            let mut wp = w.as_ptr();
+            for r in 0..rows {
+                let mut px_at = src.as_ptr().wrapping_add(at + r * stride);
+                for _ in 0..quads {
+                    // SAFETY: `px_at` + 16 ≤ src + reach ≤ src + src.len() (checked above);
+                    // `wp` walks the `rows * 4 * quads` weights of `w`, four at a time.
+                    let (px, weights) = unsafe {
+                        (
+                            _mm256_broadcastsi128_si256(_mm_loadu_si128(px_at.cast())),
+                            _mm256_set1_epi64x(std::ptr::read_unaligned(wp.cast::<i64>())),
+                        )
                     };
-                    let weights = i64::from(wq[0] as u16)
-                        | i64::from(wq[1] as u16) << 16
-                        | i64::from(wq[2] as u16) << 32
-                        | i64::from(wq[3] as u16) << 48;
                     acc = _mm256_add_epi32(
                         acc,
-                        _mm256_madd_epi16(
-                            _mm256_shuffle_epi8(px, quad_pick),
-                            _mm256_set1_epi64x(weights),
-                        ),
+                        _mm256_madd_epi16(_mm256_shuffle_epi8(px, quad_pick), weights),
                     );
+                    px_at = px_at.wrapping_add(12);
+                    wp = wp.wrapping_add(4);
                 }
             }
             // [R01 R23 G01 G23] and [B01 B23 0 0] → [R G B 0].
@@ -862,14 +1149,101 @@ mod tests {
         assert!(out.iter().all(|&v| v == 123));
     }
 
+    #[test]
+    fn triangle_reduction_is_the_pil_resize() {
+        use crate::resample::area::{resize_rgb8_into, ResizeScratch};
+        let (w, h) = (61u32, 37u32);
+        let src = smooth_image(w, h);
+        let view = RgbRef::new(&src, w, h).unwrap();
+        let mut cache = Reductions::default();
+        let mut frame = RawFrame::new(view, &mut cache);
+        let got = frame.reduced_by(Reduction::Triangle(2)).unwrap();
+        assert_eq!((got.width, got.height), (31, 19));
+        let mut want = Vec::new();
+        resize_rgb8_into(view, 31, 19, &mut ResizeScratch::default(), &mut want);
+        assert_eq!(got.pixels, &want[..]);
+    }
+
+    /// Mean and largest |a − b| over two byte images.
+    fn differences(a: &[u8], b: &[u8]) -> (f64, i32) {
+        let d: Vec<i32> = a
+            .iter()
+            .zip(b)
+            .map(|(&x, &y)| (i32::from(x) - i32::from(y)).abs())
+            .collect();
+        (
+            d.iter().sum::<i32>() as f64 / d.len() as f64,
+            d.iter().copied().max().unwrap_or(0),
+        )
+    }
+
+    #[test]
+    fn fitted_triangle_taps_stay_close_to_the_exact_kernel() {
+        // A wide lens at 1/5 of 1080p to a 1/5 letterbox (footprint ≈ 2.9 raw px, as at
+        // 1080p): the taps over the triangle-reduced frame against the exact taps over the
+        // raw frame, and the naive alternative (boxes by 2) for scale.
+        let cam = Camera::new(
+            384,
+            216,
+            Intrinsics {
+                fx: 220.0,
+                fy: 220.2,
+                cx: 192.3,
+                cy: 107.6,
+            },
+            Distortion::from_array([-0.29, 0.11, 0.0012, -0.00014, -0.02]),
+        );
+        let (w, h) = (cam.width, cam.height);
+        let (new_k, _) = new_camera_matrix(&cam, 0.0, (w, h));
+        let lens = UndistortLens::new(cam, new_k);
+        // Texture at every scale: the smooth image plus hashed noise.
+        let src: Vec<u8> = smooth_image(w, h)
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let n = ((i as u32).wrapping_mul(2_654_435_761) >> 27) as u8;
+                v / 2 + n * 4
+            })
+            .collect();
+        let out = (83u32, 47u32);
+        let raw_of = |x: f64, y: f64| lens.raw_from_undistorted(Point2::new(x, y));
+        let run = |reduction: Reduction| {
+            let map = AreaMap::with_reduction((w, h), (w, h), out, reduction, raw_of).unwrap();
+            let mut cache = Reductions::default();
+            let mut frame = RawFrame::new(RgbRef::new(&src, w, h).unwrap(), &mut cache);
+            let mut dst = vec![0u8; (out.0 * out.1 * 3) as usize];
+            map.apply(&mut frame, &mut dst).unwrap();
+            (dst, map.mean_taps())
+        };
+        let (exact, exact_taps) = run(Reduction::Box(1));
+        let (tri, tri_taps) = run(Reduction::Triangle(2));
+        let (boxed, _) = run(Reduction::Box(2));
+        let (tri_mean, tri_max) = differences(&tri, &exact);
+        let (box_mean, _) = differences(&boxed, &exact);
+        eprintln!(
+            "taps {exact_taps:.1} → {tri_taps:.1}; |triangle 2 − exact| mean {tri_mean:.3} max {tri_max}; |box 2 − exact| mean {box_mean:.3}"
+        );
+        assert!(
+            tri_taps * 2.0 < exact_taps,
+            "{tri_taps} vs {exact_taps} taps"
+        );
+        assert!(
+            tri_mean < 0.8 && tri_max <= 12,
+            "mean {tri_mean}, max {tri_max}"
+        );
+        assert!(tri_mean < box_mean, "{tri_mean} vs {box_mean}");
+    }
+
     proptest::proptest! {
         /// The AVX2 tap-set kernel against the portable sums on random warps and sizes:
         /// block widths from 2 to ~20 (quads, a pair, an odd tap), blocks at the buffer's
-        /// end (the scalar fallback), box factors 1 to 3.
+        /// end (the scalar fallback), box and triangle reductions by 1 to 3 and the tent by
+        /// 2 (the fitted weights of tents may be negative).
         #[test]
         fn area_map_kernels_are_bit_identical(
             rw in 8u32..70, rh in 6u32..40, ow in 1u32..30, oh in 1u32..20,
             shear in -0.3f64..0.3, bend in -0.004f64..0.004, factor in 1u32..4, seed in 0u32..1000,
+            kind in 0u8..3,
         ) {
             // Without AVX2, `Auto` runs the portable sums and this compares them with
             // themselves: say so (the kernel is x86 AVX2 only; aarch64 has no NEON one yet).
@@ -877,7 +1251,12 @@ mod tests {
                 eprintln!("no AVX2 on this CPU: the AVX2 tap-set kernel is not exercised");
             }
             let (cx, cy) = (f64::from(rw) / 2.0, f64::from(rh) / 2.0);
-            let map = AreaMap::new((rw, rh), (rw, rh), (ow, oh), factor, |x, y| {
+            let reduction = match kind {
+                0 => Reduction::Box(factor),
+                1 => Reduction::Triangle(factor),
+                _ => Reduction::Tent2,
+            };
+            let map = AreaMap::with_reduction((rw, rh), (rw, rh), (ow, oh), reduction, |x, y| {
                 let r2 = (x - cx).powi(2) + (y - cy).powi(2);
                 Point2::new(cx + (x - cx + shear * (y - cy)) * (1.0 + bend * r2), cy + (y - cy) * (1.0 + bend * r2))
             })

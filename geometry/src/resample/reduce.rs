@@ -7,6 +7,7 @@
 //! loops the compiler vectorises), then each block's `f` columns; the mean is a multiply by
 //! an f32 reciprocal and a round (values stay below 2^24, so it is exact to the rounding).
 
+use super::area::Kernels;
 use super::{ResampleError, RgbRef};
 
 /// The largest factor: `f² · 255` must fit the u16 row sums of `f` rows times `f` columns
@@ -19,10 +20,148 @@ pub fn reduced_size(width: u32, height: u32, factor: u32) -> (u32, u32) {
     (width.div_ceil(f), height.div_ceil(f))
 }
 
-/// Reusable buffer of [`box_reduce_rgb8`]: one row of column sums.
+/// Reusable buffers of [`box_reduce_rgb8`] and [`tent2_reduce_rgb8`]: rows of sums.
 #[derive(Debug, Clone, Default)]
 pub struct ReduceScratch {
     rows: Vec<u16>,
+    pairs: Vec<u16>,
+}
+
+/// The raw pixels reduced pixel `j` of [`tent2_reduce_rgb8`] averages along an axis of `n`
+/// pixels, with weights 1, 3, 3, 1 (÷ 8): `2j − 1 … 2j + 2`, clamped into the axis.
+pub fn tent2_taps(n: usize, j: usize) -> [usize; 4] {
+    let last = n.saturating_sub(1) as isize;
+    let at = |i: isize| i.clamp(0, last) as usize;
+    let c = 2 * j as isize;
+    [at(c - 1), at(c), at(c + 1), at(c + 2)]
+}
+
+/// Reduces `src` by 2 with the separable tent (1, 3, 3, 1) ÷ 8 per axis ([`tent2_taps`]:
+/// edges replicated), into `dst`, resized to `⌈w/2⌉ × ⌈h/2⌉ × 3` bytes. Exact integer
+/// arithmetic (`(Σ + 32) >> 6`), in plain loops the compiler vectorises (compiled for AVX2
+/// too, picked at run time: the same integer operations, so the same bytes); in the
+/// interior it is PIL's triangle resize by 2, whose weights are the same. Returns the size.
+pub fn tent2_reduce_rgb8(
+    src: RgbRef<'_>,
+    scratch: &mut ReduceScratch,
+    dst: &mut Vec<u8>,
+) -> Result<(u32, u32), ResampleError> {
+    tent2_reduce_rgb8_with(Kernels::Auto, src, scratch, dst)
+}
+
+/// [`tent2_reduce_rgb8`] with the kernels chosen (tests pin AVX2 to the portable build).
+pub fn tent2_reduce_rgb8_with(
+    kernels: Kernels,
+    src: RgbRef<'_>,
+    scratch: &mut ReduceScratch,
+    dst: &mut Vec<u8>,
+) -> Result<(u32, u32), ResampleError> {
+    if src.width == 0 || src.height == 0 {
+        return Err(ResampleError::ImageSize {
+            width: src.width,
+            height: src.height,
+        });
+    }
+    #[cfg(target_arch = "x86_64")]
+    if kernels != Kernels::Portable && Kernels::Avx2.available() {
+        // SAFETY: the CPU has AVX2 (checked on this line).
+        return Ok(unsafe { tent2_avx2(src, scratch, dst) });
+    }
+    let _ = kernels;
+    Ok(tent2(src, scratch, dst))
+}
+
+/// [`tent2`] compiled for AVX2.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn tent2_avx2(
+    src: RgbRef<'_>,
+    scratch: &mut ReduceScratch,
+    dst: &mut Vec<u8>,
+) -> (u32, u32) {
+    tent2(src, scratch, dst)
+}
+
+/// `o = a + 3 (b + c) + d` (≤ 2040), in blocks of 32 so the loop vectorises.
+#[inline(always)]
+fn vertical_tent(o: &mut [u16], a: &[u8], b: &[u8], c: &[u8], d: &[u8]) {
+    const N: usize = 32;
+    let one = |o: &mut [u16], a: &[u8], b: &[u8], c: &[u8], d: &[u8]| {
+        for ((((o, &a), &b), &c), &d) in o.iter_mut().zip(a).zip(b).zip(c).zip(d) {
+            *o = u16::from(a) + 3 * (u16::from(b) + u16::from(c)) + u16::from(d);
+        }
+    };
+    let full = o.len() / N * N;
+    let (oh, ot) = o.split_at_mut(full);
+    for ((((o, a), b), c), d) in oh
+        .chunks_exact_mut(N)
+        .zip(a.chunks_exact(N))
+        .zip(b.chunks_exact(N))
+        .zip(c.chunks_exact(N))
+        .zip(d.chunks_exact(N))
+    {
+        let (o, a, b, c, d): (&mut [u16; N], &[u8; N], &[u8; N], &[u8; N], &[u8; N]) = (
+            o.try_into().expect("N"),
+            a.try_into().expect("N"),
+            b.try_into().expect("N"),
+            c.try_into().expect("N"),
+            d.try_into().expect("N"),
+        );
+        for i in 0..N {
+            o[i] = u16::from(a[i]) + 3 * (u16::from(b[i]) + u16::from(c[i])) + u16::from(d[i]);
+        }
+    }
+    one(ot, &a[full..], &b[full..], &c[full..], &d[full..]);
+}
+
+/// The tent reduction (non-empty `src`).
+#[inline(always)]
+fn tent2(src: RgbRef<'_>, scratch: &mut ReduceScratch, dst: &mut Vec<u8>) -> (u32, u32) {
+    let (w, h) = (src.width as usize, src.height as usize);
+    let (ow, oh) = (w.div_ceil(2), h.div_ceil(2));
+    // Every byte is written below: no zeroing once the size repeats.
+    dst.resize(ow * oh * 3, 0);
+    let row_len = w * 3;
+    // One column sum row, padded with one replicated pixel on the left and three on the
+    // right (raw pixel p sits at padded pixel p + 1), and the filtered row at full
+    // resolution (the odd pixels are computed too: a plain loop beats picking).
+    let padded = (w + 4) * 3;
+    let full = 2 * ow * 3;
+    let ReduceScratch { rows, pairs, .. } = scratch;
+    rows.resize(padded, 0);
+    pairs.resize(full, 0);
+    for (oy, out) in dst.chunks_exact_mut(ow * 3).enumerate() {
+        let [a, b, c, d] = tent2_taps(h, oy).map(|y| &src.pixels[y * row_len..(y + 1) * row_len]);
+        // Vertical: a + 3 (b + c) + d ≤ 2040 (equal-length slices: no bounds checks, so
+        // the loop vectorises).
+        vertical_tent(&mut rows[3..3 + row_len], a, b, c, d);
+        rows.copy_within(3..6, 0);
+        rows.copy_within(row_len..row_len + 3, row_len + 3);
+        rows.copy_within(row_len..row_len + 3, row_len + 6);
+        rows.copy_within(row_len..row_len + 3, row_len + 9);
+        // Horizontal at full resolution, neighbours 3 values apart: (1, 3, 3, 1) over padded
+        // pixels P .. P + 3 is the output at P = 2i (≤ 16320, then rounded ÷ 64).
+        let (r0, r1, r2, r3) = (
+            &rows[..full],
+            &rows[3..3 + full],
+            &rows[6..6 + full],
+            &rows[9..9 + full],
+        );
+        let f = &mut pairs[..full];
+        for k in 0..full {
+            f[k] = (r0[k] + 3 * (r1[k] + r2[k]) + r3[k] + 32) >> 6;
+        }
+        // Every other pixel.
+        for (o, p) in out.chunks_exact_mut(3).zip(f.chunks_exact(6)) {
+            o[0] = p[0] as u8;
+            o[1] = p[1] as u8;
+            o[2] = p[2] as u8;
+        }
+    }
+    (ow as u32, oh as u32)
 }
 
 /// Box-reduces `src` by `factor` (1..=[`MAX_FACTOR`]) into `dst`, resized to
@@ -179,6 +318,45 @@ mod tests {
                                        &mut ReduceScratch::default(), &mut dst).unwrap();
             prop_assert_eq!(size, reduced_size(w, h, f));
             prop_assert_eq!(dst, reference(&src, w as usize, h as usize, f as usize));
+        }
+    }
+
+    /// The tent by 2 from its definition ([`tent2_taps`]), in f64.
+    fn tent2_reference(src: &[u8], w: usize, h: usize) -> Vec<u8> {
+        let (ow, oh) = (w.div_ceil(2), h.div_ceil(2));
+        let wt = [1.0, 3.0, 3.0, 1.0];
+        let mut out = vec![0u8; ow * oh * 3];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                for c in 0..3 {
+                    let mut s = 0f64;
+                    for (&y, wy) in tent2_taps(h, oy).iter().zip(wt) {
+                        for (&x, wx) in tent2_taps(w, ox).iter().zip(wt) {
+                            s += wy * wx * f64::from(src[(y * w + x) * 3 + c]);
+                        }
+                    }
+                    out[(oy * ow + ox) * 3 + c] = (s / 64.0 + 0.5).floor() as u8;
+                }
+            }
+        }
+        out
+    }
+
+    proptest! {
+        #[test]
+        fn tent2_reduction_is_its_definition(w in 1u32..70, h in 1u32..40, seed in any::<u32>()) {
+            let src: Vec<u8> = (0..w * h * 3)
+                .map(|i| ((i ^ seed).wrapping_mul(2_654_435_761) >> 24) as u8)
+                .collect();
+            let want = tent2_reference(&src, w as usize, h as usize);
+            // The portable build always, the AVX2 one where the CPU has it (`Auto`).
+            for kernels in [Kernels::Portable, Kernels::Auto] {
+                let mut dst = Vec::new();
+                let size = tent2_reduce_rgb8_with(kernels, RgbRef::new(&src, w, h).unwrap(),
+                                                  &mut ReduceScratch::default(), &mut dst).unwrap();
+                prop_assert_eq!(size, (w.div_ceil(2), h.div_ceil(2)));
+                prop_assert_eq!(&dst, &want, "{:?}", kernels);
+            }
         }
     }
 
