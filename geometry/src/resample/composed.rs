@@ -13,8 +13,8 @@
 //!   pixels' own kernels (tents for the triangle resize), so the reduction costs accuracy
 //!   only where the kernel has detail finer than the coarser basis, and adds no blur. The
 //!   reduction is [`area_reduction_for`] the smallest footprint: for a k1 = −0.29 lens at
-//!   1080p (corners cover ≈ 2.9 raw px) the triangle by 2, ≈ 30 taps per output pixel
-//!   instead of the exact kernel's ≈ 116.
+//!   1080p (corners cover ≈ 2.9 raw px) the tent by 2 ([`Reduction::Tent2`]), ≈ 52 taps per
+//!   output pixel instead of the exact kernel's ≈ 116.
 //! - [`ComposedMap`] (the masks image): one bilinear remap (the SSE2 kernel) of the
 //!   box-reduced frame, `f = ⌊footprint⌋`: cheaper, but its blur varies with the sub-pixel
 //!   phase.
@@ -24,7 +24,7 @@
 //! the detector (box 4 + bilinear) scores moved by up to 0.033 and low-score detections
 //! came and went, failing the ±0.01 parity; [`AreaMap`] on the raw frame gives worst IoU
 //! 0.9987 and worst score difference 0.0016 against the two-step path over 36 detections,
-//! on the triangle by 2 0.9921 and 0.0052 (edge/VISION.md "Frame budget"). Each pixel keeps
+//! on the tent by 2 0.9956 and 0.0064 (edge/VISION.md "Frame budget"). Each pixel keeps
 //! only the rectangle of its non-zero weights (widened to whole quads of taps), summed four
 //! taps per `vpmaddwd` in AVX2, the same bytes as the scalar sum; geometry/BENCHMARKS.md
 //! has the cost. The masks' fractions are means over the image, and the bilinear map keeps
@@ -386,13 +386,12 @@ fn pil_triangle_taps(src: u32, dst: u32) -> Vec<(usize, Vec<f64>)> {
 }
 
 /// The reduction an [`AreaMap`] reads for output pixels covering at least `footprint_px`
-/// raw pixels ([`min_footprint_px`]): PIL's triangle resize by 2 from a footprint of 2.5,
-/// else none.
+/// raw pixels ([`min_footprint_px`]): the tent by 2 from a footprint of 2.5, else none.
 ///
 /// Chosen on the parity test (`edge/tests/composed_parity.rs`: YOLOX-Nano, real photos, also
-/// through a k1 = −0.29 lens whose smallest footprint at 1080p is ≈ 2.9): the triangle by 2
-/// keeps parity with 4× fewer taps; by 3, or boxes by 2, a detection near the score
-/// threshold came or went. Larger footprints (above 1080p) are untested, so 2 stays the
+/// through a k1 = −0.29 lens whose smallest footprint at 1080p is ≈ 2.9): the tent by 2
+/// keeps parity with 2.2× fewer taps; the triangle by 3, or boxes by 2, let a detection near
+/// the score threshold come or go. Larger footprints (above 1080p) are untested, so 2 stays the
 /// largest factor. Figures in edge/VISION.md "Frame budget".
 pub fn area_reduction_for(footprint_px: f64) -> Reduction {
     if footprint_px >= 2.5 {

@@ -103,13 +103,8 @@ fn vertical_tent(o: &mut [u16], a: &[u8], b: &[u8], c: &[u8], d: &[u8]) {
         .zip(c.chunks_exact(N))
         .zip(d.chunks_exact(N))
     {
-        let (o, a, b, c, d): (&mut [u16; N], &[u8; N], &[u8; N], &[u8; N], &[u8; N]) = (
-            o.try_into().expect("N"),
-            a.try_into().expect("N"),
-            b.try_into().expect("N"),
-            c.try_into().expect("N"),
-            d.try_into().expect("N"),
-        );
+        let o: &mut [u16; N] = o.try_into().expect("N");
+        let [a, b, c, d]: [&[u8; N]; 4] = [a, b, c, d].map(|r| r.try_into().expect("N"));
         for i in 0..N {
             o[i] = u16::from(a[i]) + 3 * (u16::from(b[i]) + u16::from(c[i])) + u16::from(d[i]);
         }
