@@ -908,8 +908,8 @@ pub struct OrtDetectorConfig {
     pub intra_threads: usize,
     /// Sample the model input straight from the raw frame through a composed map
     /// (`ObjectDetector::detect_raw`) instead of being given the undistorted frame. Off by
-    /// default: the default pipeline undistorts the full frame for the masks anyway, and at
-    /// 720p the composed map is slower than remap + letterbox (edge/VISION.md "Frame budget").
+    /// default: the default pipeline undistorts the full frame for its full-resolution masks
+    /// anyway, so this would replace only the letterbox (edge/VISION.md "Frame budget").
     #[serde(default)]
     pub composed_input: bool,
 }
