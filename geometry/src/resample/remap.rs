@@ -306,9 +306,29 @@ fn run<T: RemapPixel + Send + Sync, const C: usize>(
     Ok(())
 }
 
+/// The environment variable that keeps `Auto` off the AVX2 RGB8 remap: its `vpgatherdq`
+/// loads are slow on CPUs with the Downfall (GDS) microcode mitigation and on AMD Zen 1/2,
+/// where the SSE2 kernel (no gathers, same bytes) may be faster. Set to `1` to force SSE2.
+pub const NO_GATHER_ENV: &str = "SITE_VISION_REMAP_NO_GATHER";
+
+/// Whether a value of [`NO_GATHER_ENV`] asks for the gather-free kernel (`1`, `true`, `yes`).
+pub fn no_gather_requested(value: Option<&str>) -> bool {
+    matches!(
+        value.map(str::trim).map(str::to_ascii_lowercase).as_deref(),
+        Some("1" | "true" | "yes")
+    )
+}
+
+/// [`NO_GATHER_ENV`] as this process found it (read once).
+fn gathers_disabled() -> bool {
+    static DISABLED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DISABLED.get_or_init(|| no_gather_requested(std::env::var(NO_GATHER_ENV).ok().as_deref()))
+}
+
 /// The RGB8 span function for `kernels`: `Auto` is AVX2 where the CPU has it (checked at
-/// run time), else SSE2 on x86_64 and NEON on aarch64 (both baseline), scalar elsewhere;
-/// `Avx2` is AVX2 or, without it, the portable code; `Portable` the scalar blend.
+/// run time) unless [`NO_GATHER_ENV`] says otherwise, else SSE2 on x86_64 and NEON on
+/// aarch64 (both baseline), scalar elsewhere; `Avx2` is AVX2 or, without it, the portable
+/// code; `Portable` the scalar blend.
 fn rgb8_span(kernels: Kernels) -> SpanFn<u8> {
     match kernels {
         Kernels::Portable => return remap_span::<u8, 3>,
@@ -316,7 +336,7 @@ fn rgb8_span(kernels: Kernels) -> SpanFn<u8> {
         _ => {}
     }
     #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
-    if Kernels::Avx2.available() {
+    if Kernels::Avx2.available() && (kernels == Kernels::Avx2 || !gathers_disabled()) {
         return remap_span_rgb8_avx2;
     }
     #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
@@ -730,6 +750,16 @@ pub fn remap_f32(map: &UndistortMap, src: &[f32], dst: &mut [f32]) -> Result<(),
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_no_gather_switch_reads_its_values() {
+        for v in ["1", "true", " YES "] {
+            assert!(no_gather_requested(Some(v)), "{v}");
+        }
+        for v in [None, Some(""), Some("0"), Some("no"), Some("avx2")] {
+            assert!(!no_gather_requested(v), "{v:?}");
+        }
+    }
     use proptest::prelude::*;
 
     /// Every RGB8 span function this target has, with its name.
