@@ -240,6 +240,24 @@ pub struct PadSpec {
     /// Horizontal width of the chamfer from the top down to the plane, metres.
     #[serde(default = "default_pad_ramp")]
     pub ramp_m: f64,
+    /// Whether the site survey the host gets has it (default). `false`: a plinth under a
+    /// piece of equipment that the world, the renderer and the detector see but the host's
+    /// ground does not (real plinths are 0.2–0.5 m and rarely surveyed).
+    #[serde(default = "default_surveyed")]
+    pub surveyed: bool,
+}
+
+fn default_surveyed() -> bool {
+    true
+}
+
+impl TerrainSpec {
+    /// The terrain as the site survey has it: without the pads that are not `surveyed`.
+    pub fn surveyed(&self) -> TerrainSpec {
+        let mut s = self.clone();
+        s.pads.retain(|p| p.surveyed);
+        s
+    }
 }
 
 /// `[[terrain.trenches]]`: a sunken straight strip.

@@ -115,9 +115,9 @@ fn camera_table(out: &mut String, table: &str, cam: &Camera, pose: &Iso3) {
 
 /// The `[terrain]` table: the scenario's true terrain as a survey gives it — the plane exact,
 /// every grid node with Gaussian noise of `terrain.survey_noise_m` (deterministic in the
-/// seed). Nothing for flat ground at z = 0.
+/// seed). Nothing for flat ground at z = 0. Pads not `surveyed` (plinths) are not in it.
 fn terrain_table(out: &mut String, scenario: &Scenario) {
-    let terrain = match crate::world::terrain_of(&scenario.terrain) {
+    let terrain = match crate::world::terrain_of(&scenario.terrain.surveyed()) {
         Ok(t) => t,
         Err(e) => {
             // Unreachable for a validated scenario; the host then sees flat ground.

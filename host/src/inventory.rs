@@ -9,7 +9,7 @@
 //! allow (two real objects cannot overlap). Ids are kept across restarts
 //! ([`Inventory::restore`]) and items no camera fixes any more are marked removed.
 
-use crate::snapshot::InventoryItem;
+use crate::snapshot::{InventoryItem, ItemEvidence};
 use nalgebra::{Matrix2, Vector3};
 
 /// Fixes kept per object (oldest dropped first).
@@ -110,15 +110,65 @@ pub struct TopView {
 /// its single views' feet land off its axis by their push's error, not by a pairing.
 const BIG_ITEM_RADIUS_M: f64 = 0.7;
 
-/// 1σ of a height error shared by every foot of one object, metres: the surveyed ground
-/// under it, or a plinth its boxes do not show. It moves each view's foot along that view
-/// by `δ · range / height`, all away from (or all towards) their cameras.
-const SHARED_GROUND_SIGMA_M: f64 = 0.1;
+/// 1σ prior of an object's own ground offset `δ`, metres: a plinth its boxes do not show
+/// (real plinths are 0.2–0.5 m) or an error of the surveyed ground under it. It moves each
+/// view's foot along that view by `δ · range / height`, all away from (or all towards)
+/// their cameras: at range/height 5 a 0.3 m plinth puts every foot 1.5 m beyond the item,
+/// at the neighbour behind it in a 1.5 m row.
+const GROUND_OFFSET_SIGMA_M: f64 = 0.3;
+/// 1σ of the offset below the surveyed ground, metres: only the survey's error (equipment
+/// stands on plinths, not in pits). Feet all in front of a point (towards their cameras)
+/// are a pairing of the items in front of it far more often than a sunken object.
+const GROUND_SINK_SIGMA_M: f64 = 0.1;
+
+/// The prior σ of the ground offset given the sums `Σ aᵢ oᵢ / σᵢ²` and `Σ aᵢ² / σᵢ²`:
+/// [`GROUND_OFFSET_SIGMA_M`] when the feet lie beyond the point (raised),
+/// [`GROUND_SINK_SIGMA_M`] when they lie in front of it. The estimate itself never goes
+/// below `−GROUND_SINK_SIGMA_M` ([`ground_offset_m`]): many feet of a pairing of the items
+/// in front of a point would otherwise outweigh any prior and read as a pit.
+fn offset_prior_sigma(ao: f64) -> f64 {
+    if ao >= 0.0 {
+        GROUND_OFFSET_SIGMA_M
+    } else {
+        GROUND_SINK_SIGMA_M
+    }
+}
+
+/// Seen feet a fix needs for its own ground offset to be estimated from them
+/// ([`ground_offset_m`]); with two, a plinth and a pairing of the two items behind the
+/// fix fit equally well.
+const MIN_FEET_FOR_OFFSET: usize = 3;
+
+/// The ground offset `δ` (metres, positive: the feet beyond the point, as on a plinth) that
+/// best explains how `feet` lie along their views about `point_m`, under the prior
+/// [`offset_prior_sigma`]: `Σ aᵢ oᵢ / σᵢ² ÷ (1/σ_δ² + Σ aᵢ² / σᵢ²)`, `oᵢ` a foot's offset
+/// along its view, `aᵢ` its range over the camera's height. 0 without feet.
+pub fn ground_offset_m<'a>(
+    point_m: &Vector3<f64>,
+    feet: impl IntoIterator<Item = &'a FootView>,
+) -> f64 {
+    let (mut ao, mut aa) = (0.0, 0.0);
+    for f in feet {
+        let off = f.along.xy().dot(&(f.ground_m - point_m).xy());
+        let inv = 1.0 / f.sigma_m.max(1e-3).powi(2);
+        let a = f.range_per_height.max(0.0);
+        if off.is_finite() && a.is_finite() {
+            ao += a * off * inv;
+            aa += a * a * inv;
+        }
+    }
+    let d = ao / (1.0 / offset_prior_sigma(ao).powi(2) + aa);
+    if d.is_finite() {
+        d.max(-GROUND_SINK_SIGMA_M)
+    } else {
+        0.0
+    }
+}
 
 /// How far the seen feet of a fix of intersecting views disagree with its point `point_m`,
 /// in σ: the root mean square of the feet's offsets along their views, whitened by their
 /// own σ together with one ground-height error that all of them share
-/// ([`SHARED_GROUND_SIGMA_M`]), i.e. `√(dᵀ Σ⁻¹ d / n)` with `Σ = diag(σᵢ²) + σ_δ² · a aᵀ`,
+/// ([`offset_prior_sigma`]: wide raised, narrow sunk), i.e. `√(dᵀ Σ⁻¹ d / n)` with `Σ = diag(σᵢ²) + σ_δ² · a aᵀ`,
 /// `aᵢ` the foot's range over the camera's height. Feet that agree with each other up to such
 /// a shared shift pass; feet each at a different neighbour do not. `None` without a seen
 /// foot, or for an object wider than [`BIG_ITEM_RADIUS_M`] (`radius_m`).
@@ -141,7 +191,7 @@ pub fn feet_disagreement_z(
         ad += a * off * inv;
         aa += a * a * inv;
     }
-    let s2 = SHARED_GROUND_SIGMA_M * SHARED_GROUND_SIGMA_M;
+    let s2 = offset_prior_sigma(ad).powi(2);
     let chi2 = dd - ad * ad * s2 / (1.0 + s2 * aa);
     // A NaN (a non-finite foot) is no agreement: `f64::max` would have made it 0.
     if !chi2.is_finite() {
@@ -268,6 +318,14 @@ struct Entry {
     restored: bool,
     /// Of those, fixes of two or more views.
     multi_placed: u32,
+    /// Reported but held back by the export's filters (support, shadow, feet at other
+    /// items) when they were last evaluated ([`Inventory::refresh_hidden`]): such an item
+    /// is no anchor, so a hidden ghost neither explains nor gates its neighbours.
+    hidden: bool,
+    /// Its ground offset from its logged feet ([`ground_offset_m`]), metres, refreshed with
+    /// its position: a plinth moves every foot of it alike, and the foot tests compare feet
+    /// with that shift taken out.
+    ground_offset_m: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -329,16 +387,29 @@ impl Entry {
             class_fixes_at_first: None,
             restored: false,
             multi_placed: 0,
+            hidden: false,
+            ground_offset_m: 0.0,
         }
     }
 
-    /// Enough fixes, and not mostly fixes whose feet disagree (a ghost of crossing rays);
-    /// a restored item always.
+    /// Enough fixes, and not mostly fixes whose feet disagree (a ghost of crossing rays).
+    /// A restored item is judged by its stored counters and the fixes since: a ghost
+    /// written while it looked real does not come back exempt.
     fn reported(&self) -> bool {
-        self.prior.is_some()
-            || (self.fixes_total >= MIN_FIXES
-                && self.footed >= MIN_FOOTED
-                && !self.mostly_disagreeing())
+        self.fixes_total >= MIN_FIXES && self.footed >= MIN_FOOTED && !self.mostly_disagreeing()
+    }
+
+    /// Its counters, for the store ([`Inventory::restore`] continues them).
+    fn evidence(&self) -> ItemEvidence {
+        ItemEvidence {
+            placed: self.placed,
+            multi_placed: self.multi_placed,
+            footed: self.footed,
+            feet_agree: self.feet_agree,
+            feet_disagree: self.feet_disagree,
+            class_fixes_at_first: self.class_fixes_at_first,
+            class_fixes_at_seen: self.class_fixes_at_seen,
+        }
     }
 
     /// Its fixes' feet put the object elsewhere far more often than here.
@@ -351,6 +422,7 @@ impl Entry {
     /// and not marked removed: such an item can explain what a single bearing sees.
     fn anchored(&self) -> bool {
         self.reported()
+            && !self.hidden
             && self.removed_us.is_none()
             && (!self.heights.is_empty()
                 || self.prior.as_ref().is_some_and(|p| p.height_m.is_some()))
@@ -369,6 +441,7 @@ impl Entry {
         if w > 0.0 {
             self.robust = p / w;
         }
+        self.ground_offset_m = ground_offset_m(&self.robust, self.feet_log.iter().map(|(_, f)| f));
         self.kept = r.kept as u32;
         self.spread_m = r.spread_m;
         self.sigma_m = r.sigma_m;
@@ -510,7 +583,13 @@ pub struct Inventory {
     pub rangeless_fixes: u64,
     /// Fixes too uncertain to tell two known items apart (dropped).
     pub ambiguous_fixes: u64,
+    /// Fixes since the last [`Inventory::refresh_hidden`].
+    since_refresh: u32,
 }
+
+/// Fixes between two evaluations of the export's filters for the anchors
+/// ([`Inventory::refresh_hidden`]): the yard makes about 100 fixes a second.
+const HIDDEN_REFRESH_FIXES: u32 = 25;
 
 /// A weighted robust mean (see [`robust_weighted`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -614,6 +693,7 @@ impl Inventory {
             bearing_only_fixes: 0,
             rangeless_fixes: 0,
             ambiguous_fixes: 0,
+            since_refresh: 0,
         }
     }
 
@@ -648,7 +728,9 @@ impl Inventory {
             let position = Vector3::from(i.position_m);
             let weak = f64::from(i.fixes_kept)
                 < SUPPORT_SHARE * class_median.get(i.class.as_str()).copied().unwrap_or(0.0);
-            let legacy = i.position_sigma_m <= 0.0 || weak;
+            // A row without the evidence counters (written before they were stored) has
+            // nothing the ghost rules could judge it by: unconfirmed too.
+            let legacy = i.position_sigma_m <= 0.0 || weak || i.evidence.is_none();
             let sigma = if legacy {
                 DEFAULT_SIGMA_M
             } else {
@@ -659,7 +741,19 @@ impl Inventory {
             e.last_seen_us = i.last_seen_us;
             e.removed_us = i.removed_us;
             e.restored = true;
-            if !legacy {
+            if let (false, Some(ev)) = (legacy, i.evidence) {
+                e.placed = ev.placed;
+                e.multi_placed = ev.multi_placed;
+                e.footed = ev.footed;
+                e.feet_agree = ev.feet_agree;
+                e.feet_disagree = ev.feet_disagree;
+                e.class_fixes_at_first = ev.class_fixes_at_first;
+                e.class_fixes_at_seen = ev.class_fixes_at_seen;
+                // The class's counter continues from the highest stamp stored: a row not
+                // written for long (hidden, or gone) is then judged against the fixes its
+                // class had since, not against the counter of its own last write.
+                let n = self.class_fixes.entry(i.class.clone()).or_insert(0);
+                *n = (*n).max(ev.class_fixes_at_seen);
                 e.fixes_total = i.fixes_total;
                 e.kept = i.fixes_kept;
                 e.spread_m = i.spread_m;
@@ -689,7 +783,11 @@ impl Inventory {
             // A one-fix entry (a stray pairing, or an object just seen) does not narrow gates,
             // nor does one made mostly of fixes whose feet disagree (a ghost).
             .filter(|(j, o)| {
-                *j != k && o.class == e.class && o.fixes_total >= 2 && !o.mostly_disagreeing()
+                *j != k
+                    && o.class == e.class
+                    && o.fixes_total >= 2
+                    && !o.hidden
+                    && !o.mostly_disagreeing()
             })
             .map(|(_, o)| (o.robust.xy() - e.robust.xy()).norm())
             .fold(2.0 * MAX_GATE_M, f64::min);
@@ -745,6 +843,11 @@ impl Inventory {
     /// Adds one fix of an equipment object; returns the object id, or `None` when the fix
     /// was dropped as a ghost (its views see different known items).
     pub fn add_fix(&mut self, fix: &EquipmentFix) -> Option<u64> {
+        self.since_refresh += 1;
+        if self.since_refresh >= HIDDEN_REFRESH_FIXES {
+            self.since_refresh = 0;
+            self.refresh_hidden();
+        }
         let sigma = if fix.sigma_m.is_finite() && fix.sigma_m > 0.0 {
             fix.sigma_m
         } else {
@@ -817,6 +920,7 @@ impl Inventory {
             // seen wrongly?
             let margin = (fix.bearings.len() == 1 || !fix.ground_seen)
                 .then_some((2.0 * sigma).min(EXPLAIN_BEHIND_M));
+            let offset = self.fix_offset_m(fix, best);
             let explained: Vec<Option<usize>> = fix
                 .bearings
                 .iter()
@@ -827,7 +931,7 @@ impl Inventory {
                     // else its ray passes through (a bay's centre breaker has a neighbour
                     // behind or in front of it along every corner's view).
                     match fix.feet.iter().find(|f| f.bearing == i) {
-                        Some(f) if !self.foot_at(x, f, &fix.point_m) => None,
+                        Some(f) if !self.foot_at(x, f, &fix.point_m, offset) => None,
                         _ => Some(x),
                     }
                 })
@@ -868,17 +972,20 @@ impl Inventory {
                 self.entries.len() - 1
             }
         };
-        let class_fixes = self.count_class_fix(&fix.class);
-        let (z_bounds, z_score) = (self.z_bounds_m, self.z_score);
-        let entry = &mut self.entries[k];
         if fix.foot_z.is_some_and(|z| z.is_nan() || z > MAX_FOOT_Z) {
             // Its views' feet say it is not where it was placed: it counts against the item
             // it landed on (a ghost is made of these) but moves nothing, and is no sighting
             // (a removed item where neighbours' rays cross must still be marked removed).
+            // Nor is it the class's removal evidence: a fix that refreshes no item must not
+            // count towards removing the item it was a view of.
+            let entry = &mut self.entries[k];
             entry.feet_disagree = entry.feet_disagree.saturating_add(1);
             entry.fixes_total = entry.fixes_total.saturating_add(1);
             return Some(entry.id);
         }
+        let class_fixes = self.count_class_fix(&fix.class);
+        let (z_bounds, z_score) = (self.z_bounds_m, self.z_score);
+        let entry = &mut self.entries[k];
         if fix.foot_z.is_some() {
             entry.feet_agree = entry.feet_agree.saturating_add(1);
         }
@@ -955,13 +1062,14 @@ impl Inventory {
         if fix.feet.len() < 2 {
             return false;
         }
+        let offset = self.fix_offset_m(fix, landed);
         let elsewhere = fix
             .feet
             .iter()
             .filter(|f| {
-                fix.bearings
-                    .get(f.bearing)
-                    .is_some_and(|b| self.foot_elsewhere(&fix.class, landed, b, f, &fix.point_m))
+                fix.bearings.get(f.bearing).is_some_and(|b| {
+                    self.foot_elsewhere(&fix.class, landed, b, f, &fix.point_m, offset)
+                })
             })
             .count();
         elsewhere >= 2 && 2 * elsewhere > fix.feet.len()
@@ -976,16 +1084,33 @@ impl Inventory {
         bearing: &(Vector3<f64>, Vector3<f64>),
         f: &FootView,
         point_m: &Vector3<f64>,
+        offset_m: f64,
     ) -> bool {
         self.explaining(class, landed, bearing, &f.ground_m, None)
-            .is_some_and(|x| self.foot_at(x, f, point_m))
+            .is_some_and(|x| self.foot_at(x, f, point_m, offset_m))
     }
 
     /// Whether foot `f` stands at item `x` rather than at `point_m`: nearer it along its
-    /// view by more than [`ELSEWHERE_MARGIN_SIGMA`] of its σ.
-    fn foot_at(&self, x: usize, f: &FootView, point_m: &Vector3<f64>) -> bool {
-        let off = |p: &Vector3<f64>| f.along.xy().dot(&(f.ground_m - p).xy()).abs();
-        off(&self.entries[x].robust) + ELSEWHERE_MARGIN_SIGMA * f.sigma_m < off(point_m)
+    /// view by more than [`ELSEWHERE_MARGIN_SIGMA`] of its σ, each side with its own ground
+    /// offset taken out (`x`'s, and `offset_m` for `point_m`): an item on a plinth has all
+    /// its feet beyond it, and they are its feet, not the neighbour's behind it.
+    fn foot_at(&self, x: usize, f: &FootView, point_m: &Vector3<f64>, offset_m: f64) -> bool {
+        let a = f.range_per_height.max(0.0);
+        let off =
+            |p: &Vector3<f64>, d: f64| (f.along.xy().dot(&(f.ground_m - p).xy()) - a * d).abs();
+        let e = &self.entries[x];
+        off(&e.robust, e.ground_offset_m) + ELSEWHERE_MARGIN_SIGMA * f.sigma_m
+            < off(point_m, offset_m)
+    }
+
+    /// The ground offset a fix's feet are judged with: that of the item it lands on, else
+    /// its own from its feet when it has [`MIN_FEET_FOR_OFFSET`] of them, else 0.
+    fn fix_offset_m(&self, fix: &EquipmentFix, landed: Option<usize>) -> f64 {
+        match landed {
+            Some(k) if !self.entries[k].feet_log.is_empty() => self.entries[k].ground_offset_m,
+            _ if fix.feet.len() >= MIN_FEET_FOR_OFFSET => ground_offset_m(&fix.point_m, &fix.feet),
+            _ => 0.0,
+        }
     }
 
     /// An item most of whose logged feet (at least three) stand at other anchored items: it
@@ -993,13 +1118,15 @@ impl Inventory {
     /// seconds of a run), and is not reported.
     fn feet_stand_elsewhere(&self, k: usize) -> bool {
         let e = &self.entries[k];
-        if e.prior.is_some() || e.feet_log.len() < 3 {
+        if e.feet_log.len() < 3 {
             return false;
         }
         let elsewhere = e
             .feet_log
             .iter()
-            .filter(|(b, f)| self.foot_elsewhere(&e.class, Some(k), b, f, &e.robust))
+            .filter(|(b, f)| {
+                self.foot_elsewhere(&e.class, Some(k), b, f, &e.robust, e.ground_offset_m)
+            })
             .count();
         elsewhere >= 3 && 2 * elsewhere > e.feet_log.len()
     }
@@ -1101,7 +1228,7 @@ impl Inventory {
         let e = &self.entries[k];
         let mostly_single = f64::from(e.placed - e.multi_placed.min(e.placed))
             > SHADOW_SINGLE_SHARE * f64::from(e.placed);
-        if e.prior.is_some() || (e.anchored() && !mostly_single) || e.bearings.is_empty() {
+        if (e.anchored() && !mostly_single) || e.bearings.is_empty() {
             return false;
         }
         let mut by: Vec<usize> = e
@@ -1131,6 +1258,7 @@ impl Inventory {
     /// class since it was last fixed: a dark night or a dead camera is not evidence), and
     /// forgets never-reported strays after [`UNREPORTED_TTL_US`].
     pub fn mark_removed(&mut self, now_us: u64) {
+        self.refresh_hidden();
         self.entries.retain(|e| {
             e.reported() || e.restored || now_us.saturating_sub(e.last_seen_us) <= UNREPORTED_TTL_US
         });
@@ -1143,7 +1271,10 @@ impl Inventory {
                 let e = &self.entries[k];
                 let class_now = self.class_fixes.get(&e.class).copied().unwrap_or(0);
                 let items = per_class.get(e.class.as_str()).copied().unwrap_or(1);
+                // A hidden item (a ghost the export holds back) is never marked removed:
+                // that would show it again, as removed.
                 e.reported()
+                    && !e.hidden
                     && e.removed_us.is_none()
                     && now_us.saturating_sub(e.last_seen_us) > self.removed_after_us
                     && class_now.saturating_sub(e.class_fixes_at_seen)
@@ -1166,8 +1297,9 @@ impl Inventory {
         self.merged = ids;
     }
 
-    /// The items (objects with enough fixes, and every restored one).
-    pub fn items(&self) -> Vec<InventoryItem> {
+    /// Which entries the export shows: reported, placed often enough for their class
+    /// ([`SUPPORT_SHARE`]), not a shadow and without most feet at other items. O(48 n²).
+    fn shown(&self) -> Vec<bool> {
         // Median share of each class's anchored items in their class's fixes since each
         // first appeared: a rate, so an item installed on day 90 is judged by its fixes
         // since day 90, not against counts its neighbours built up over 90 days.
@@ -1190,16 +1322,38 @@ impl Inventory {
         self.entries
             .iter()
             .enumerate()
-            .filter(|(k, e)| {
+            .map(|(k, e)| {
+                // A removed item is shown as removed: its share falls once it is gone, and
+                // it was judged when it was marked ([`Inventory::mark_removed`]).
                 e.reported()
-                    && (e.prior.is_some()
+                    && (e.removed_us.is_some()
                         || share(e)
                             >= SUPPORT_SHARE
                                 * support.get(e.class.as_str()).copied().unwrap_or(0.0))
-                    && !self.is_shadow(*k)
-                    && !self.feet_stand_elsewhere(*k)
+                    && !self.is_shadow(k)
+                    && !self.feet_stand_elsewhere(k)
             })
-            .map(|(_, e)| {
+            .collect()
+    }
+
+    /// Re-evaluates the export's filters into each entry's `hidden` flag, which
+    /// [`Entry::anchored`] reads. Run every [`HIDDEN_REFRESH_FIXES`] fixes and on each
+    /// [`Inventory::mark_removed`] (the filters cost O(48 n²), too much per fix).
+    pub fn refresh_hidden(&mut self) {
+        let shown = self.shown();
+        for (e, s) in self.entries.iter_mut().zip(shown) {
+            e.hidden = e.reported() && !s;
+        }
+    }
+
+    /// The items the export shows ([`Inventory::shown`]).
+    pub fn items(&self) -> Vec<InventoryItem> {
+        let shown = self.shown();
+        self.entries
+            .iter()
+            .zip(shown)
+            .filter(|(_, s)| *s)
+            .map(|(e, _)| {
                 let [lat, lon, alt] =
                     wgs84_from_enu(self.origin, [e.robust.x, e.robust.y, e.robust.z]);
                 let (height_m, height_sigma_m) = match median(&e.heights) {
@@ -1239,6 +1393,7 @@ impl Inventory {
                     first_seen_us: e.first_seen_us,
                     last_seen_us: e.last_seen_us,
                     removed_us: e.removed_us,
+                    evidence: Some(e.evidence()),
                 }
             })
             .collect()
@@ -1458,7 +1613,10 @@ mod tests {
     #[test]
     fn a_restart_keeps_ids_and_an_unseen_item_is_marked_removed() {
         let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
-        for t in 0..10 {
+        // Fixed as often as its neighbour for a while (with ten fixes against the 60 of its
+        // neighbour below it would be held back by the support rule before it could be
+        // marked removed).
+        for t in 0..30 {
             inv.add_fix(&fix(t, "cabinet", 3.0, 3.0, 0.05));
             inv.add_fix(&fix(t, "cabinet", 6.0, 3.0, 0.05));
         }
@@ -1485,7 +1643,7 @@ mod tests {
         again.mark_removed(60_000);
         let items = again.items();
         let first = items.iter().find(|i| i.id == before[0].id).unwrap();
-        assert_eq!(first.removed_us, Some(60_000), "not fixed since t = 9 µs");
+        assert_eq!(first.removed_us, Some(60_000), "not fixed since t = 29 µs");
         assert_eq!(items.iter().find(|i| i.id == id).unwrap().removed_us, None);
     }
 
@@ -1681,6 +1839,121 @@ mod tests {
             })
             .collect();
         f
+    }
+
+    #[test]
+    fn an_item_on_a_plinth_keeps_its_feet_beyond_it() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        // A breaker at (10, 10) on a 0.5 m plinth its boxes do not show, with neighbours
+        // 1.5 m north, east and west. At range/height 3 each view's foot lands 1.5 m beyond
+        // it: at the neighbour behind it along that view.
+        anchor(&mut inv, 0, 10.0, 11.5);
+        anchor(&mut inv, 0, 11.5, 10.0);
+        anchor(&mut inv, 0, 8.5, 10.0);
+        let cams = [(10.0, -8.0), (-8.0, 10.0), (28.0, 10.0)];
+        let feet = [(10.0, 11.5), (11.5, 10.0), (8.5, 10.0)];
+        let plinth = |t| {
+            let mut f = crossing(t, (10.0, 10.0), &cams, &feet);
+            f.foot_z = feet_disagreement_z(&f.point_m, &f.feet, f.radius_m);
+            f
+        };
+        // Its feet agree up to the shared shift (a 0.1 m prior said 2.5 σ: rejected).
+        let z = plinth(10).foot_z.unwrap();
+        assert!(z < MAX_FOOT_Z, "{z}");
+        for t in 10..20 {
+            assert!(inv.add_fix(&plinth(t)).is_some(), "dropped as a pairing");
+        }
+        assert_eq!(inv.ghost_fixes, 0);
+        let items = inv.items();
+        assert_eq!(items.len(), 4, "{items:#?}");
+        let k = inv
+            .entries
+            .iter()
+            .position(|e| (e.robust.xy() - Vector3::new(10.0, 10.0, 0.0).xy()).norm() < 1e-6)
+            .expect("the breaker on the plinth");
+        let d = inv.entries[k].ground_offset_m;
+        assert!((d - 0.5).abs() < 0.05, "its offset reads the plinth: {d}");
+        assert!(!inv.feet_stand_elsewhere(k));
+        // Feet all in front of a point (the items before it) are no pit: still a pairing.
+        assert!(
+            (ground_offset_m(&Vector3::new(10.0, 10.0, 0.0), &plinth(30).feet) - 0.48).abs() < 0.01
+        );
+        let mut sunk = plinth(30);
+        for f in &mut sunk.feet {
+            f.ground_m -= f.along * 3.0;
+        }
+        assert_eq!(
+            ground_offset_m(&sunk.point_m, &sunk.feet),
+            -GROUND_SINK_SIGMA_M
+        );
+    }
+
+    #[test]
+    fn a_fix_its_feet_reject_is_no_evidence_for_removing_its_neighbours() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        inv.removed_after_us = 1_000;
+        for t in 0..20 {
+            let mut a = fix(t, "breaker", 10.0, 10.0, 0.03);
+            a.foot_z = Some(0.4);
+            inv.add_fix(&a);
+            inv.add_fix(&fix(t, "breaker", 12.0, 10.0, 0.03));
+        }
+        // Then only fixes of the first whose feet disagree (crossing rays through it, a
+        // plinth): they refresh nothing, so they are not the class seeing past either item
+        // (they were: 40 + 50 class fixes, 40 needed, and both would be marked removed).
+        for t in 0..50 {
+            let mut f = fix(10_000 + t, "breaker", 10.0, 10.0, 0.03);
+            f.foot_z = Some(3.0);
+            inv.add_fix(&f);
+        }
+        inv.mark_removed(1_000_000);
+        let items = inv.items();
+        assert_eq!(items.len(), 2, "{items:#?}");
+        assert!(items.iter().all(|i| i.removed_us.is_none()), "{items:#?}");
+    }
+
+    #[test]
+    fn a_hidden_item_explains_nothing_and_comes_back_hidden_after_a_restart() {
+        let mut inv = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        // A stray placed six times in the first seconds, three breakers fixed all along.
+        for t in 0..6 {
+            inv.add_fix(&fix(t, "breaker", 14.3, 10.5, 0.05));
+        }
+        let stray = inv.items()[0].clone();
+        for t in 0..40 {
+            for x in [10.0, 12.0, 16.0] {
+                inv.add_fix(&fix(t, "breaker", x, 10.0, 0.05));
+            }
+        }
+        inv.mark_removed(41);
+        assert!(inv.items().iter().all(|i| i.id != stray.id));
+        // A view through it with no seen foot: a shown item would take it as a sighting.
+        let cam = Vector3::new(14.3, 0.0, 6.0);
+        let dir = (Vector3::new(14.3, 10.5, 1.1) - cam).normalize();
+        let mut hidden_base = fix(50, "breaker", 14.3, 12.0, 0.3);
+        hidden_base.ground_seen = false;
+        hidden_base.bearings = vec![(cam, dir)];
+        assert_eq!(
+            inv.add_fix(&hidden_base),
+            None,
+            "the hidden stray explained it"
+        );
+        assert_eq!(inv.rangeless_fixes, 1);
+        // Its row, written while it was shown, comes back after a restart judged by its
+        // stored counters against its class's: still hidden, explaining nothing.
+        let mut stored = inv.items();
+        stored.push(stray.clone());
+        let mut again = Inventory::new([47.0, 8.0, 0.0], [-1.0, 30.0], 2.0);
+        again.restore(&stored, 99);
+        again.refresh_hidden();
+        let back = again.items();
+        assert_eq!(back.len(), 3, "{back:#?}");
+        assert!(back.iter().all(|i| i.id != stray.id));
+        hidden_base.time_us = 60;
+        assert_eq!(again.add_fix(&hidden_base), None);
+        // The real rows come back with their counters.
+        let first = back.iter().find(|i| i.position_m[0] == 10.0).unwrap();
+        assert_eq!(first.evidence.map(|e| e.placed), Some(40));
     }
 
     #[test]

@@ -271,6 +271,30 @@ pub struct InventoryItem {
     /// `None` while it is there.
     #[serde(default)]
     pub removed_us: Option<u64>,
+    /// What the inventory's ghost rules judged the item by, for the store: a restarted host
+    /// continues these counts instead of exempting restored rows from the rules. Not part
+    /// of the snapshot's JSON.
+    #[serde(skip)]
+    pub evidence: Option<ItemEvidence>,
+}
+
+/// An inventory item's evidence counters (see `host/src/inventory.rs`), persisted so the
+/// ghost and removal rules survive a restart.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ItemEvidence {
+    /// Fixes that placed it (moved its position).
+    pub placed: u32,
+    /// Of those, fixes of two or more views.
+    pub multi_placed: u32,
+    /// Fixes it took that stood on a seen foot.
+    pub footed: u32,
+    /// Fixes of intersecting views whose feet agreed with it, and those whose did not.
+    pub feet_agree: u32,
+    pub feet_disagree: u32,
+    /// Its class's fix counter at its first placing fix (`None`: never placed).
+    pub class_fixes_at_first: Option<u64>,
+    /// Its class's fix counter when it was last fixed.
+    pub class_fixes_at_seen: u64,
 }
 
 /// A heat source placed in 3D.

@@ -8,7 +8,7 @@
 //! `time_us` through a (site, time_us) index, on the schedule of
 //! [`crate::retention`].
 
-use crate::snapshot::{Alert, InventoryItem, TrackView};
+use crate::snapshot::{Alert, InventoryItem, ItemEvidence, TrackView};
 use rusqlite::{params, Connection};
 use std::path::{Path, PathBuf};
 
@@ -44,7 +44,8 @@ fn sql(what: &'static str) -> impl FnOnce(rusqlite::Error) -> StoreError {
     move |source| StoreError::Sql { what, source }
 }
 
-/// Adds the inventory columns a database from before stable ids lacks.
+/// Adds the inventory columns a database from before stable ids (or before the persisted
+/// evidence counters, `ev_*`) lacks.
 fn migrate_inventory(conn: &Connection) -> Result<(), StoreError> {
     let mut st = conn
         .prepare("SELECT name FROM pragma_table_info('inventory')")
@@ -61,6 +62,13 @@ fn migrate_inventory(conn: &Connection) -> Result<(), StoreError> {
         ("spread_m", "REAL"),
         ("removed_us", "INTEGER"),
         ("merged_into", "INTEGER"),
+        ("ev_placed", "INTEGER"),
+        ("ev_multi_placed", "INTEGER"),
+        ("ev_footed", "INTEGER"),
+        ("ev_feet_agree", "INTEGER"),
+        ("ev_feet_disagree", "INTEGER"),
+        ("ev_class_first", "INTEGER"),
+        ("ev_class_seen", "INTEGER"),
     ] {
         if !have.iter().any(|h| h == col) {
             conn.execute_batch(&format!("ALTER TABLE inventory ADD COLUMN {col} {ty}"))
@@ -68,6 +76,28 @@ fn migrate_inventory(conn: &Connection) -> Result<(), StoreError> {
         }
     }
     Ok(())
+}
+
+/// The evidence counters of an inventory row read by [`Store::inventory`] (columns 18–24),
+/// `None` for a row written before they were stored.
+fn evidence_of(r: &rusqlite::Row<'_>) -> rusqlite::Result<Option<ItemEvidence>> {
+    let count = |i: usize| -> rusqlite::Result<Option<u32>> {
+        Ok(r.get::<_, Option<i64>>(i)?
+            .map(|v| v.clamp(0, i64::from(u32::MAX)) as u32))
+    };
+    let Some(placed) = count(18)? else {
+        return Ok(None);
+    };
+    let big = |v: i64| v.max(0) as u64;
+    Ok(Some(ItemEvidence {
+        placed,
+        multi_placed: count(19)?.unwrap_or(0),
+        footed: count(20)?.unwrap_or(0),
+        feet_agree: count(21)?.unwrap_or(0),
+        feet_disagree: count(22)?.unwrap_or(0),
+        class_fixes_at_first: r.get::<_, Option<i64>>(23)?.map(big),
+        class_fixes_at_seen: r.get::<_, Option<i64>>(24)?.map_or(0, big),
+    }))
 }
 
 /// The host database.
@@ -90,6 +120,8 @@ CREATE TABLE IF NOT EXISTS inventory (
   fixes_kept INTEGER NOT NULL, fixes_total INTEGER NOT NULL, first_seen_us INTEGER NOT NULL, last_seen_us INTEGER NOT NULL,
   position_sigma_m REAL, height_sigma_m REAL, radius_m REAL, spread_m REAL, removed_us INTEGER,
   merged_into INTEGER,
+  ev_placed INTEGER, ev_multi_placed INTEGER, ev_footed INTEGER, ev_feet_agree INTEGER,
+  ev_feet_disagree INTEGER, ev_class_first INTEGER, ev_class_seen INTEGER,
   PRIMARY KEY (site, item_id));
 CREATE TABLE IF NOT EXISTS alerts (
   site TEXT NOT NULL, alert_key TEXT NOT NULL, time_us INTEGER NOT NULL, kind TEXT NOT NULL, message TEXT NOT NULL,
@@ -170,9 +202,11 @@ impl Store {
                 .map_err(sql("write history"))?;
             }
             let mut s = tx
-                .prepare_cached("INSERT OR REPLACE INTO inventory (site, item_id, class, x_m, y_m, z_m, height_m, lat_deg, lon_deg, alt_m, fixes_kept, fixes_total, first_seen_us, last_seen_us, position_sigma_m, height_sigma_m, radius_m, spread_m, removed_us) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)")
+                .prepare_cached("INSERT OR REPLACE INTO inventory (site, item_id, class, x_m, y_m, z_m, height_m, lat_deg, lon_deg, alt_m, fixes_kept, fixes_total, first_seen_us, last_seen_us, position_sigma_m, height_sigma_m, radius_m, spread_m, removed_us, ev_placed, ev_multi_placed, ev_footed, ev_feet_agree, ev_feet_disagree, ev_class_first, ev_class_seen) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19, ?20, ?21, ?22, ?23, ?24, ?25, ?26)")
                 .map_err(sql("prepare inventory"))?;
             for i in inventory {
+                let ev = i.evidence;
+                let clamp = |v: u64| v.min(i64::MAX as u64) as i64;
                 s.execute(params![
                     site,
                     i.id as i64,
@@ -192,7 +226,14 @@ impl Store {
                     i.height_sigma_m,
                     i.radius_m,
                     i.spread_m,
-                    i.removed_us.map(|t| t as i64)
+                    i.removed_us.map(|t| t as i64),
+                    ev.map(|e| i64::from(e.placed)),
+                    ev.map(|e| i64::from(e.multi_placed)),
+                    ev.map(|e| i64::from(e.footed)),
+                    ev.map(|e| i64::from(e.feet_agree)),
+                    ev.map(|e| i64::from(e.feet_disagree)),
+                    ev.and_then(|e| e.class_fixes_at_first).map(clamp),
+                    ev.map(|e| clamp(e.class_fixes_at_seen)),
                 ])
                 .map_err(sql("write inventory"))?;
             }
@@ -223,14 +264,16 @@ impl Store {
         tx.commit().map_err(sql("commit"))
     }
 
-    /// The stored inventory of this site (what a restarted host continues).
+    /// The stored inventory of this site (what a restarted host continues); rows written
+    /// before the evidence counters come back without them.
     pub fn inventory(&self) -> Result<Vec<InventoryItem>, StoreError> {
         let mut st = self
             .conn
             .prepare(
                 "SELECT item_id, class, x_m, y_m, z_m, height_m, lat_deg, lon_deg, alt_m, fixes_kept, \
                  fixes_total, first_seen_us, last_seen_us, position_sigma_m, height_sigma_m, radius_m, \
-                 spread_m, removed_us FROM inventory WHERE site = ?1 AND merged_into IS NULL \
+                 spread_m, removed_us, ev_placed, ev_multi_placed, ev_footed, ev_feet_agree, \
+                 ev_feet_disagree, ev_class_first, ev_class_seen FROM inventory WHERE site = ?1 AND merged_into IS NULL \
                  ORDER BY item_id",
             )
             .map_err(sql("prepare inventory read"))?;
@@ -253,6 +296,7 @@ impl Store {
                     radius_m: r.get(15)?,
                     spread_m: r.get::<_, Option<f64>>(16)?.unwrap_or(0.0),
                     removed_us: r.get::<_, Option<i64>>(17)?.map(|t| t.max(0) as u64),
+                    evidence: evidence_of(r)?,
                 })
             })
             .map_err(sql("read inventory"))?;

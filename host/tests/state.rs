@@ -244,7 +244,14 @@ fn a_row_1_5_m_apart_keeps_every_item_and_a_restart_keeps_their_ids() {
     // A new host on the same database: the same objects keep their ids.
     let store = host::store::Store::open(Some(&db), "test-site").unwrap();
     let mut e = Engine::new(&site, Some(store), 10_000_000);
-    assert_eq!(e.inventory().len(), 5, "restored before any fix");
+    let restored = e.inventory();
+    assert_eq!(restored.len(), 5, "restored before any fix");
+    // Each comes back with the evidence its ghost rules judged it by, not exempt from them.
+    for i in &restored {
+        let before = first.iter().find(|f| f.id == i.id).expect("the same id");
+        assert!(i.evidence.is_some_and(|e| e.placed > 0), "{i:?}");
+        assert_eq!(i.evidence, before.evidence, "the counters of {}", i.id);
+    }
     connect(&mut e, 11_000_000);
     feed_equipment(&mut e, &cams, &row, 11_000_000, 30, &mut rng);
     let second = e.inventory();
