@@ -339,6 +339,17 @@ mod tests {
     }
 
     #[test]
+    fn plinths_stand_in_the_world_but_not_in_the_survey() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/yard_plinth.toml");
+        let s = Scenario::load(&path).unwrap();
+        let truth = crate::world::terrain_of(&s.terrain).unwrap();
+        let rigs = build_rigs(&s);
+        // The world has the breaker's 0.3 m plinth; the host's site file has flat ground.
+        assert!((truth.height_at(12.0, 10.0) - 0.3).abs() < 1e-6);
+        assert!(!site_toml(&s, &rigs, &default_links(&s, &rigs)).contains("[terrain]"));
+    }
+
+    #[test]
     fn calm_site_loads_with_the_surveyed_poses_and_keys() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/calm.toml");
         let s = Scenario::load(&path).unwrap();
