@@ -31,19 +31,24 @@ fn a_yard_of_rows_holds_its_inventory_guards() {
     // 0-1, kept 33-35. One run each is not the spread under CI load, so the guards keep a
     // margin: false items at most 3 of 35. Before the crossing-rays rules (stop 25) every run
     // had 2-3 false items; the first host kept 12-13 of the 35 (merged 22-23).
+    // After the second review's must-fixes (plinth offset per item, hidden items no anchors,
+    // persisted counters; 2026-12-18, load 3.5-8.6): this yard 35 of 35, 0 false, position
+    // 4.2-4.4 cm, height 1.8-2.0 cm in each of six runs (host before and after, two of them
+    // at full speed with 260-270 frames skipped under load 5-7), so the guards are one item
+    // kept and two false items of margin, position 6 cm, height 5 cm.
     common::assert_guards(
         &r.scenario,
         &[
-            ("inventory kept_ratio", inv.kept_ratio, 0.94, false),
+            ("inventory kept_ratio", inv.kept_ratio, 0.97, false),
             ("inventory merged", Some(inv.total.merged as f64), 1.0, true),
             (
                 "inventory (extra + split) / objects",
                 Some((inv.total.extra + inv.total.split) as f64 / inv.total.objects.max(1) as f64),
-                0.09,
+                0.06,
                 true,
             ),
-            ("inventory position_rmse_m", inv.position_rmse_m, 0.07, true),
-            ("inventory height_rmse_m", inv.height_rmse_m, 0.07, true),
+            ("inventory position_rmse_m", inv.position_rmse_m, 0.06, true),
+            ("inventory height_rmse_m", inv.height_rmse_m, 0.05, true),
         ],
     );
 }
