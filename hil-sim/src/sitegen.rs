@@ -115,9 +115,9 @@ fn camera_table(out: &mut String, table: &str, cam: &Camera, pose: &Iso3) {
 
 /// The `[terrain]` table: the scenario's true terrain as a survey gives it — the plane exact,
 /// every grid node with Gaussian noise of `terrain.survey_noise_m` (deterministic in the
-/// seed). Nothing for flat ground at z = 0.
+/// seed). Nothing for flat ground at z = 0. Pads not `surveyed` (plinths) are not in it.
 fn terrain_table(out: &mut String, scenario: &Scenario) {
-    let terrain = match crate::world::terrain_of(&scenario.terrain) {
+    let terrain = match crate::world::terrain_of(&scenario.terrain.surveyed()) {
         Ok(t) => t,
         Err(e) => {
             // Unreachable for a validated scenario; the host then sees flat ground.
@@ -336,6 +336,17 @@ mod tests {
             Scenario::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/calm.toml"))
                 .unwrap();
         assert!(!site_toml(&calm, &rigs, &default_links(&calm, &rigs)).contains("[terrain]"));
+    }
+
+    #[test]
+    fn plinths_stand_in_the_world_but_not_in_the_survey() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/yard_plinth.toml");
+        let s = Scenario::load(&path).unwrap();
+        let truth = crate::world::terrain_of(&s.terrain).unwrap();
+        let rigs = build_rigs(&s);
+        // The world has the breaker's 0.3 m plinth; the host's site file has flat ground.
+        assert!((truth.height_at(12.0, 10.0) - 0.3).abs() < 1e-6);
+        assert!(!site_toml(&s, &rigs, &default_links(&s, &rigs)).contains("[terrain]"));
     }
 
     #[test]
