@@ -1790,15 +1790,6 @@ fn inventory_score(
     if scenario.equipment.is_empty() {
         return None;
     }
-    // The host reads heights above its surveyed ground: an unsurveyed plinth under an item
-    // is part of its top's height above that ground.
-    let plinth_m = |x: f64, y: f64| match (
-        crate::world::terrain_of(&scenario.terrain),
-        crate::world::terrain_of(&scenario.terrain.surveyed()),
-    ) {
-        (Ok(t), Ok(s)) => t.height_at(x, y) - s.height_at(x, y),
-        _ => 0.0,
-    };
     let truth: Vec<TruthObject> = scenario
         .equipment
         .iter()
@@ -1806,10 +1797,13 @@ fn inventory_score(
             class: e.kind.clone(),
             position_m: e.position_m,
             // The highest point: a hot spot (a bushing) may stand above the body.
-            height_m: plinth_m(e.position_m[0], e.position_m[1])
-                + e.hot_spot
-                    .as_ref()
-                    .map_or(e.size_m[2], |h| e.size_m[2].max(h.offset_m[2] + h.radius_m)),
+            // The object's own height, above its base: an unsurveyed plinth under it is not
+            // part of it (a host that reads the top above its surveyed ground is off by the
+            // plinth, and the score says so; review of the plinth change).
+            height_m: e
+                .hot_spot
+                .as_ref()
+                .map_or(e.size_m[2], |h| e.size_m[2].max(h.offset_m[2] + h.radius_m)),
         })
         .collect();
     let items: Vec<HostItem> = snap

@@ -143,6 +143,11 @@ const MIN_FEET_FOR_OFFSET: usize = 3;
 /// best explains how `feet` lie along their views about `point_m`, under the prior
 /// [`offset_prior_sigma`]: `Σ aᵢ oᵢ / σᵢ² ÷ (1/σ_δ² + Σ aᵢ² / σᵢ²)`, `oᵢ` a foot's offset
 /// along its view, `aᵢ` its range over the camera's height. 0 without feet.
+/// The highest plinth an item's ground offset may explain, metres: beyond it, feet lying
+/// uniformly beyond a point are the items behind an empty slot of a bay, not a plinth
+/// (review of the plinth change).
+const MAX_PLINTH_M: f64 = 0.5;
+
 pub fn ground_offset_m<'a>(
     point_m: &Vector3<f64>,
     feet: impl IntoIterator<Item = &'a FootView>,
@@ -159,7 +164,7 @@ pub fn ground_offset_m<'a>(
     }
     let d = ao / (1.0 / offset_prior_sigma(ao).powi(2) + aa);
     if d.is_finite() {
-        d.max(-GROUND_SINK_SIGMA_M)
+        d.clamp(-GROUND_SINK_SIGMA_M, MAX_PLINTH_M)
     } else {
         0.0
     }

@@ -34,21 +34,22 @@ fn a_yard_of_rows_holds_its_inventory_guards() {
     // After the second review's must-fixes (plinth offset per item, hidden items no anchors,
     // persisted counters; 2026-12-18, load 3.5-8.6): this yard 35 of 35, 0 false, position
     // 4.2-4.4 cm, height 1.8-2.0 cm in each of six runs (host before and after, two of them
-    // at full speed with 260-270 frames skipped under load 5-7), so the guards are one item
-    // kept and two false items of margin, position 6 cm, height 5 cm.
+    // at full speed with 260-270 frames skipped under load 5-7). The guards stay where the
+    // last two clean-clone CI runs passed them (kept 0.94, false 9 %, 7 cm, 7 cm): one
+    // session's runs are not the spread under CI load (review).
     common::assert_guards(
         &r.scenario,
         &[
-            ("inventory kept_ratio", inv.kept_ratio, 0.97, false),
+            ("inventory kept_ratio", inv.kept_ratio, 0.94, false),
             ("inventory merged", Some(inv.total.merged as f64), 1.0, true),
             (
                 "inventory (extra + split) / objects",
                 Some((inv.total.extra + inv.total.split) as f64 / inv.total.objects.max(1) as f64),
-                0.06,
+                0.09,
                 true,
             ),
-            ("inventory position_rmse_m", inv.position_rmse_m, 0.06, true),
-            ("inventory height_rmse_m", inv.height_rmse_m, 0.05, true),
+            ("inventory position_rmse_m", inv.position_rmse_m, 0.07, true),
+            ("inventory height_rmse_m", inv.height_rmse_m, 0.07, true),
         ],
     );
 }

@@ -386,15 +386,17 @@ fn pil_triangle_taps(src: u32, dst: u32) -> Vec<(usize, Vec<f64>)> {
 }
 
 /// The reduction an [`AreaMap`] reads for output pixels covering at least `footprint_px`
-/// raw pixels ([`min_footprint_px`]): the tent by 2 from a footprint of 2.5, else none.
+/// raw pixels ([`min_footprint_px`]): the tent by 2 from a footprint of 2.9, else none.
 ///
 /// Chosen on the parity test (`edge/tests/composed_parity.rs`: YOLOX-Nano, real photos, also
-/// through a k1 = −0.29 lens whose smallest footprint at 1080p is ≈ 2.9): the tent by 2
+/// through a k1 = −0.29 lens whose smallest footprint at 1080p is ≈ 2.9; narrower footprints,
+/// where tents at spacing 2 fit the kernel worst, were not measured, so they keep the exact
+/// path — review): the tent by 2
 /// keeps parity with 2.2× fewer taps; the triangle by 3, or boxes by 2, let a detection near
 /// the score threshold come or go. Larger footprints (above 1080p) are untested, so 2 stays the
 /// largest factor. Figures in edge/VISION.md "Frame budget".
 pub fn area_reduction_for(footprint_px: f64) -> Reduction {
-    if footprint_px >= 2.5 {
+    if footprint_px >= 2.9 {
         Reduction::Tent2
     } else {
         Reduction::Box(1)
