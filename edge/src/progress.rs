@@ -46,6 +46,10 @@ impl Default for EvidenceConfig {
 /// Samples per cell side (4 × 4 points per cell).
 const SUB: usize = 4;
 
+/// Least share of an element's region weight with nothing behind for the changed colour
+/// there to be taken as its material even when an element behind it is of that colour.
+const FREE_SHARE: f32 = 0.25;
+
 /// One region cell: its element, weight and raw-frame sample offsets.
 #[derive(Debug, Clone)]
 struct Cell {
@@ -311,19 +315,53 @@ impl CameraEvidence {
         // A colour the elements behind explain (a pose error can show them even in cells
         // marked as having nothing behind).
         let explained = |e: usize, c: [f32; 3]| others[e].iter().any(|m| distance(c, *m) <= tol);
-        let own = median_of(&|_, cell, c| !explained(cell.element, c));
+        // The element's own material: from its cells with nothing behind first (there a
+        // changed cell can only be this element, a passer-by or a pose error), even when an
+        // element behind it is of the same material (a wall seen in front of a wall, a slab
+        // next to a slab); only an element seen nowhere but in front of others takes the
+        // changed cells the elements behind do not explain.
+        let free_unexplained = median_of(&|_, cell, c| {
+            cell.behind.is_none() && !explained(cell.element, c)
+        });
+        let any_unexplained = median_of(&|_, cell, c| !explained(cell.element, c));
+        // (Only where such cells are a real part of the region, not the few at its border
+        // that a pose error shows the element behind in.)
+        let (mut free_w, mut all_w) = (vec![0.0f32; n], vec![0.0f32; n]);
+        for cell in &self.cells {
+            all_w[cell.element] += cell.weight;
+            if cell.behind.is_none() {
+                free_w[cell.element] += cell.weight;
+            }
+        }
+        let own: Vec<Option<[f32; 3]>> = (0..n)
+            .map(|e| {
+                let free_part = free[e].filter(|_| free_w[e] >= FREE_SHARE * all_w[e]);
+                free_unexplained[e].or(free_part).or(any_unexplained[e])
+            })
+            .collect();
+        // Where the element behind is of this element's material, colour cannot tell them
+        // apart: such cells are not measured (rather than read as "not built").
+        let ambiguous: Vec<bool> = (0..n)
+            .map(|e| own[e].is_some_and(|m| explained(e, m)))
+            .collect();
         let shows_behind = |cell: &Cell, c: [f32; 3]| explained(cell.element, c);
         let mut total_w = vec![0.0f32; n];
         let (mut built_w, mut seen_w, mut cells_used) =
             (vec![0.0f32; n], vec![0.0f32; n], vec![0u32; n]);
+        // Per element, weight of cells: not measurable (masked or no background), changed
+        // but unexplained (a missed occluder), for the debug log.
+        let (mut unmeasurable_w, mut unexplained_w) = (vec![0.0f32; n], vec![0.0f32; n]);
         for (k, cell) in self.cells.iter().enumerate() {
             let e = cell.element;
             total_w[e] += cell.weight;
             let Some((c, changed)) = seen[k] else {
+                unmeasurable_w[e] += cell.weight;
                 continue;
             };
             let is_own = own[e].is_some_and(|m| distance(c, m) <= tol);
-            let counted = if !changed || (shows_behind(cell, c) && !is_own) {
+            let counted = if changed && is_own && ambiguous[e] && cell.behind.is_some() {
+                None
+            } else if !changed || (shows_behind(cell, c) && !is_own) {
                 // Ground, sky or the element behind: this one is not built here.
                 Some(false)
             } else if is_own {
@@ -333,12 +371,30 @@ impl CameraEvidence {
                 // occluder the detector missed. Not measured.
                 None
             };
+            if counted.is_none() {
+                unexplained_w[e] += cell.weight;
+            }
             if let Some(built) = counted {
                 seen_w[e] += cell.weight;
                 cells_used[e] += 1;
                 if built {
                     built_w[e] += cell.weight;
                 }
+            }
+        }
+        if tracing::enabled!(tracing::Level::DEBUG) {
+            for e in 0..n {
+                tracing::debug!(
+                    element = %self.regions.elements[e].global_id,
+                    total = total_w[e],
+                    built = built_w[e],
+                    measured = seen_w[e],
+                    unmeasurable = unmeasurable_w[e],
+                    unexplained = unexplained_w[e],
+                    own = ?own[e],
+                    ambiguous = ambiguous[e],
+                    "evidence cells"
+                );
             }
         }
         let cell_px = u32::from(self.regions.cell_px);
@@ -562,6 +618,57 @@ mod tests {
         }
         let e = ev.pass(&set, &[], 11).unwrap();
         assert_eq!(e.observations[1].fraction_e4, 10_000);
+    }
+
+    #[test]
+    fn an_element_in_front_of_one_of_its_own_material_is_still_measured() {
+        // Element 1 (rows 2..4) has nothing behind; element 2 (rows 4..6, columns 2..6) has
+        // element 1 behind it, columns 6..10 nothing: two walls of one brick.
+        let mut r = regions();
+        let run = |row, col, behind| CellRun {
+            row,
+            col,
+            len: 4,
+            weight: 100,
+            behind,
+        };
+        r.elements = vec![
+            ElementRegion {
+                element: 1,
+                global_id: "far wall".into(),
+                runs: vec![run(2, 2, 0), run(2, 6, 0), run(3, 2, 0), run(3, 6, 0)],
+            },
+            ElementRegion {
+                element: 2,
+                global_id: "near wall".into(),
+                runs: vec![run(4, 2, 2), run(4, 6, 0), run(5, 2, 2), run(5, 6, 0)],
+            },
+        ];
+        let cal = pinhole(128, 64);
+        let mut ev = CameraEvidence::new(r, &cal, &cal, EvidenceConfig::default()).unwrap();
+        for k in 0..5 {
+            assert!(ev.pass(&ground(), &[], k).is_none());
+        }
+        // Both built, one colour: the near wall's cells with nothing behind are its material,
+        // those in front of the far wall cannot be told apart and are not measured.
+        let both = built_to(10);
+        let e = ev.pass(&both, &[], 10).unwrap();
+        assert_eq!(e.observations[0].fraction_e4, 10_000);
+        assert_eq!(e.observations[1].fraction_e4, 10_000, "not read as not built");
+        assert_eq!(e.observations[1].pixels, 16 * 64, "ambiguous cells not measured");
+        // Only the far wall built: seen through the near wall's cells in front of it; the
+        // near wall's other cells show the ground.
+        let mut far = ground();
+        for (ys, xs) in [(16..32, 16..80), (32..48, 16..48)] {
+            for y in ys {
+                for x in xs.clone() {
+                    far.put_pixel(x, y, image::Rgb([200, 200, 205]));
+                }
+            }
+        }
+        let e = ev.pass(&far, &[], 11).unwrap();
+        assert_eq!(e.observations[0].fraction_e4, 10_000);
+        assert_eq!(e.observations[1].fraction_e4, 0);
     }
 
     #[test]

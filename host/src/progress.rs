@@ -36,12 +36,18 @@ pub const COMPLETE: f64 = 0.95;
 pub const REMOVAL_DROP: f64 = 0.25;
 /// See [`REMOVAL_DROP`].
 pub const REMOVAL_PASSES: u32 = 3;
+/// Passes of one view kept; the view's value is their median (a noise peak or a passer-by
+/// the detector missed in up to two of five passes does not move it), timed as that pass.
+pub const RECENT_PASSES: usize = 5;
 /// A view whose last pass is older than this is left out of the fusion, µs.
 pub const VIEW_STALE_US: u64 = 60_000_000;
 /// Least confidence (0–1) and pixels for a pass to count.
 pub const MIN_CONFIDENCE: f64 = 0.2;
 /// See [`MIN_CONFIDENCE`].
 pub const MIN_PIXELS: u32 = 4 * (CELL_PX as u32) * (CELL_PX as u32);
+/// Weight factors of region cells one and two cells from the region's border (see
+/// `border_factors`).
+pub const BORDER_FACTORS: [f64; 2] = [0.2, 0.6];
 
 /// The state of one element.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -102,7 +108,8 @@ struct SceneElement {
 /// The last passes of one view of one element.
 #[derive(Debug, Clone, Default)]
 struct ViewTrack {
-    recent: VecDeque<(f64, f64, u32)>, // (fraction, confidence, pixels)
+    /// (fraction, confidence, pixels, host receive time µs), oldest first.
+    recent: VecDeque<(f64, f64, u32, u64)>,
     last_us: u64,
 }
 
@@ -114,6 +121,7 @@ struct Track {
     sigma: Option<f64>,
     views_used: usize,
     as_of_us: Option<u64>,
+    /// Fusions in a row in which every view read well below the progress (a removal).
     below: u32,
     state: State,
     changes: Vec<(State, u64)>,
@@ -284,6 +292,13 @@ impl Progress {
                 }
             }
         }
+        // Cells at the border of an element's region count less: a pose or lens error of a
+        // pixel or two shows the ground or a neighbour there, which would read as "not built".
+        for (k, f) in border_factors(&owner, cols, rows).into_iter().enumerate() {
+            if let Some((_, w, _)) = owner[k].as_mut() {
+                *w *= f;
+            }
+        }
         let mut max_w = vec![0.0_f64; self.elements.len()];
         for (i, w, _) in owner.iter().flatten() {
             max_w[*i] = max_w[*i].max(*w);
@@ -420,8 +435,17 @@ impl Progress {
                 f64::from(o.fraction_e4.min(10_000)) / 1e4,
                 f64::from(o.confidence) / 255.0,
                 o.pixels.min(max_pixels),
+                now_us,
             ));
-            while view.recent.len() > 3 {
+            tracing::debug!(
+                device,
+                element = %self.elements[i].name,
+                fraction = o.fraction_e4,
+                confidence = o.confidence,
+                pixels = o.pixels,
+                "progress evidence"
+            );
+            while view.recent.len() > RECENT_PASSES {
                 view.recent.pop_front();
             }
             view.last_us = now_us;
@@ -465,6 +489,37 @@ impl Progress {
     }
 }
 
+/// Weight factor of every cell by its distance (in cells, 8-neighbourhood) to the border of
+/// its element's region: [`BORDER_FACTORS`] for distance 1, 2, and 1 from 3 on. A region with
+/// no interior (a thin column) keeps its cells' relative weights, all being scaled alike.
+fn border_factors(owner: &[Option<(usize, f64, u16)>], cols: usize, rows: usize) -> Vec<f64> {
+    let of = |r: i64, c: i64| -> Option<usize> {
+        if r < 0 || c < 0 || r >= rows as i64 || c >= cols as i64 {
+            return None;
+        }
+        owner[r as usize * cols + c as usize].map(|o| o.0)
+    };
+    let mut out = vec![1.0; cols * rows];
+    for r in 0..rows as i64 {
+        for c in 0..cols as i64 {
+            let Some(me) = of(r, c) else { continue };
+            let ring = |d: i64| {
+                (-d..=d).any(|dr| {
+                    (-d..=d).any(|dc| {
+                        (dr.abs() == d || dc.abs() == d) && of(r + dr, c + dc) != Some(me)
+                    })
+                })
+            };
+            if ring(1) {
+                out[r as usize * cols + c as usize] = BORDER_FACTORS[0];
+            } else if ring(2) {
+                out[r as usize * cols + c as usize] = BORDER_FACTORS[1];
+            }
+        }
+    }
+    out
+}
+
 fn visible_counts(visible: &BTreeMap<(DeviceId, u8), Vec<u16>>, n: usize) -> Vec<usize> {
     let mut counts = vec![0; n];
     for seen in visible.values() {
@@ -494,27 +549,27 @@ impl Track {
 
     /// Fuses the fresh views into progress, σ and state (see the module docs).
     fn fuse(&mut self, now_us: u64) {
-        let mut parts: Vec<(f64, f64, f64)> = Vec::new(); // (value, weight, sigma)
-        let mut latest = 0;
+        // (value, weight, sigma, time of the pass the value is) per fresh view.
+        let mut parts: Vec<(f64, f64, f64, u64)> = Vec::new();
         for v in self.views.values() {
             if now_us.saturating_sub(v.last_us) > VIEW_STALE_US {
                 continue;
             }
-            let usable: Vec<&(f64, f64, u32)> = v
+            let mut usable: Vec<&(f64, f64, u32, u64)> = v
                 .recent
                 .iter()
-                .filter(|(_, c, p)| *c >= MIN_CONFIDENCE && *p >= MIN_PIXELS)
+                .filter(|(_, c, p, _)| *c >= MIN_CONFIDENCE && *p >= MIN_PIXELS)
                 .collect();
-            let Some(&&(_, conf, pixels)) = usable.last() else {
+            let Some(&&(_, conf, pixels, _)) = usable.last() else {
                 continue;
             };
-            let mut values: Vec<f64> = usable.iter().map(|(f, _, _)| *f).collect();
-            values.sort_by(f64::total_cmp);
-            let median = values[values.len() / 2];
+            // The median pass (a noise peak in one pass does not count), timed as that pass:
+            // during growth the value is what was built when that pass was received.
+            usable.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.3.cmp(&b.3)));
+            let &&(median, _, _, at_us) = &usable[usable.len() / 2];
             let cells = f64::from(pixels) / f64::from(CELL_PX).powi(2);
             let sigma = 0.03 + 0.5 / cells.max(1.0).sqrt();
-            parts.push((median, conf * f64::from(pixels).sqrt(), sigma));
-            latest = latest.max(v.last_us);
+            parts.push((median, conf * f64::from(pixels).sqrt(), sigma, at_us));
         }
         let total_w: f64 = parts.iter().map(|p| p.1).sum();
         if parts.is_empty() || total_w <= 0.0 {
@@ -525,8 +580,11 @@ impl Track {
         // passing behind a column) does not move the element; with two views, their mean.
         let mut sorted = parts.clone();
         sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let median = if sorted.len() <= 2 {
-            mean
+        // The time the fused value stands for: that view's pass (two views: their pass
+        // times, weighted).
+        let mean_at = (parts.iter().map(|p| p.3 as f64 * p.1).sum::<f64>() / total_w) as u64;
+        let (median, at_us) = if sorted.len() <= 2 {
+            (mean, mean_at)
         } else {
             let mut acc = 0.0;
             sorted
@@ -535,7 +593,7 @@ impl Track {
                     acc += p.1;
                     acc >= total_w / 2.0
                 })
-                .map_or(mean, |p| p.0)
+                .map_or((mean, mean_at), |p| (p.0, p.3))
         };
         let noise = (parts.iter().map(|p| (p.1 * p.2).powi(2)).sum::<f64>()).sqrt() / total_w;
         let spread = (parts
@@ -545,12 +603,27 @@ impl Track {
             / total_w)
             .sqrt();
         let fused = median.clamp(0.0, 1.0);
+        let highest = parts.iter().map(|p| p.0).fold(0.0_f64, f64::max);
+        // A start needs support, not a noise peak: at least half the fresh views read it,
+        // and two of them when more than one view has a usable figure (a lone view's figure
+        // is already the median of its last passes).
+        let views_started = parts.iter().filter(|p| p.0 >= STARTED).count();
+        let start_supported =
+            views_started * 2 >= parts.len() && (views_started >= 2 || parts.len() == 1);
+        let was_started = self.progress.is_some_and(|p| p >= STARTED);
+        let fused = if fused >= STARTED && !was_started && !start_supported {
+            self.progress.unwrap_or(0.0).min(fused)
+        } else {
+            fused
+        };
         let next = match self.progress {
             None => fused,
-            Some(p) if fused < p - REMOVAL_DROP => {
-                // Strong evidence of removal only when it persists.
+            Some(p) if highest < p - REMOVAL_DROP => {
+                // A removal needs every view to agree, persistently: REMOVAL_PASSES fusions
+                // for each view that sees it (each view's value already the median of its
+                // last passes).
                 self.below += 1;
-                if self.below >= REMOVAL_PASSES {
+                if self.below >= REMOVAL_PASSES * parts.len() as u32 {
                     self.below = 0;
                     fused
                 } else {
@@ -565,7 +638,7 @@ impl Track {
         self.progress = Some(next);
         self.sigma = Some((noise * noise + spread * spread).sqrt());
         self.views_used = parts.len();
-        self.as_of_us = Some(latest);
+        self.as_of_us = Some(self.as_of_us.map_or(at_us, |a| a.max(at_us)));
         let state = if next >= COMPLETE {
             State::Complete
         } else if next >= STARTED {
@@ -758,11 +831,12 @@ max_in_site_m = [5.0, 10.3, 3.0]
             (0.5, 5),
             (1.0, 6),
             (1.0, 7),
+            (1.0, 8),
         ];
         for (f, t) in steps {
             p.observe(3, &evidence(0, f), t);
         }
-        let e = &p.report(8).elements[0];
+        let e = &p.report(9).elements[0];
         assert_eq!(e.state, State::Complete);
         assert_eq!(e.fraction, Some(1.0));
         let states: Vec<State> = e.changes.iter().map(|c| c.0).collect();
@@ -770,9 +844,14 @@ max_in_site_m = [5.0, 10.3, 3.0]
             states,
             [State::NotStarted, State::InProgress, State::Complete]
         );
-        // The median of the view's last passes: (0.0, 0.3) → 0.3, in progress from t = 2.
+        // The median of the view's last passes: (0.0, 0.3) → 0.3, in progress from t = 2;
+        // complete once three of its last five passes say so.
         assert_eq!(e.changes[1].1, 2);
-        // One low pass is noise; a drop that persists for REMOVAL_PASSES is a removal.
+        assert_eq!(e.changes[2].1, 8);
+        // As of the median pass: the first of the three complete ones.
+        assert_eq!(e.as_of_us, Some(6));
+        // Two low passes are noise (the median of five does not move); a drop that persists
+        // in the view's median for REMOVAL_PASSES fusions is a removal.
         for t in 10..12 {
             p.observe(3, &evidence(0, 0.0), t);
         }
