@@ -30,6 +30,10 @@ pub struct EvidenceConfig {
     pub change_threshold: f32,
     /// Colour distance from the element's material colour that still counts as material.
     pub material_tolerance: f32,
+    /// Passes after commissioning in which a cell that was under a detection in every
+    /// commissioning pass (a machine parked near the camera) still learns its background
+    /// from the passes where it is clear, so it is not left unmeasured for good.
+    pub late_learning_passes: usize,
 }
 
 impl Default for EvidenceConfig {
@@ -39,6 +43,7 @@ impl Default for EvidenceConfig {
             commissioning_passes: 5,
             change_threshold: 24.0,
             material_tolerance: 32.0,
+            late_learning_passes: 3,
         }
     }
 }
@@ -61,6 +66,8 @@ struct Cell {
     /// built.
     behind: Option<usize>,
     samples: Vec<u32>,
+    /// The lowest row of this element's region in this cell's column (its base there).
+    base_row: u16,
     background: Option<[f32; 3]>,
     learning: Vec<[f32; 3]>,
 }
@@ -185,12 +192,25 @@ impl CameraEvidence {
                                 .checked_sub(1)
                                 .and_then(|b| index.get(&b).copied()),
                             samples,
+                            base_row: run.row,
                             background: None,
                             learning: Vec::new(),
                         });
                     }
                 }
             }
+        }
+        let mut base: std::collections::HashMap<(usize, u16), u16> =
+            std::collections::HashMap::new();
+        for cell in &cells {
+            let b = base.entry((cell.element, cell.col)).or_insert(cell.row);
+            *b = (*b).max(cell.row);
+        }
+        for cell in &mut cells {
+            cell.base_row = base
+                .get(&(cell.element, cell.col))
+                .copied()
+                .unwrap_or(cell.row);
         }
         Ok(Self {
             config,
@@ -231,15 +251,18 @@ impl CameraEvidence {
         }
         self.next_pass_us = time_us.saturating_add(self.config.period_us);
         let (cols, rows) = (self.regions.cols, self.regions.rows);
-        // Cells under a detection, grown by one cell.
-        let mut masked = vec![false; usize::from(cols) * usize::from(rows)];
+        // Cells under a detection, grown by one cell, with the lowest image row of the
+        // nearest detection there (its foot on the ground: lower in the image is nearer).
+        let mut masked: Vec<Option<i64>> = vec![None; usize::from(cols) * usize::from(rows)];
         for d in detections {
             let to = |v: u16, n: u16| (f64::from(v) / 65535.0 * f64::from(n)) as i64;
+            let foot = to(d.bbox.0[3], rows);
             let (c0, r0) = (to(d.bbox.0[0], cols) - 1, to(d.bbox.0[1], rows) - 1);
-            let (c1, r1) = (to(d.bbox.0[2], cols) + 1, to(d.bbox.0[3], rows) + 1);
+            let (c1, r1) = (to(d.bbox.0[2], cols) + 1, foot + 1);
             for r in r0.max(0)..=r1.min(i64::from(rows) - 1) {
                 for c in c0.max(0)..=c1.min(i64::from(cols) - 1) {
-                    masked[r as usize * usize::from(cols) + c as usize] = true;
+                    let m = &mut masked[r as usize * usize::from(cols) + c as usize];
+                    *m = Some(m.map_or(foot, |f| f.max(foot)));
                 }
             }
         }
@@ -254,12 +277,20 @@ impl CameraEvidence {
             }
             sum.map(|v| v / cell.samples.len() as f32)
         };
-        let is_masked =
+        // A detection whose foot is above the element's lowest cell in that column stands
+        // farther away than the element's base: it is behind the element and hides nothing
+        // of it (a machine passing behind a wall).
+        let foot_at =
             |cell: &Cell| masked[usize::from(cell.row) * usize::from(cols) + usize::from(cell.col)];
+        let is_masked =
+            |cell: &Cell| foot_at(cell).is_some_and(|foot| foot + 1 >= i64::from(cell.base_row));
+        // Under a detection at all: while the element is not built there, the one behind
+        // shows through, so such cells never learn the background nor give the material.
+        let under_detection = |cell: &Cell| foot_at(cell).is_some();
         self.passes += 1;
         if self.passes <= self.config.commissioning_passes {
             for i in 0..self.cells.len() {
-                if !is_masked(&self.cells[i]) {
+                if !under_detection(&self.cells[i]) {
                     let c = colour(&self.cells[i]);
                     self.cells[i].learning.push(c);
                 }
@@ -271,6 +302,26 @@ impl CameraEvidence {
                 }
             }
             return None;
+        }
+        if self.passes <= self.config.commissioning_passes + self.config.late_learning_passes {
+            let last =
+                self.passes == self.config.commissioning_passes + self.config.late_learning_passes;
+            for i in 0..self.cells.len() {
+                if self.cells[i].background.is_some() {
+                    continue;
+                }
+                if !under_detection(&self.cells[i]) {
+                    let c = colour(&self.cells[i]);
+                    self.cells[i].learning.push(c);
+                }
+                // Learnt once it has as many clear passes as commissioning gives, or at the
+                // end of the late passes from what it has.
+                if self.cells[i].learning.len() >= self.config.commissioning_passes.max(1) || last {
+                    let cell = &mut self.cells[i];
+                    cell.background = median3(&mut cell.learning);
+                    cell.learning = Vec::new();
+                }
+            }
         }
         let n = self.regions.elements.len();
         let tol = self.config.material_tolerance;
@@ -293,7 +344,7 @@ impl CameraEvidence {
             let mut by: Vec<Vec<[f32; 3]>> = vec![Vec::new(); n];
             for (k, cell) in self.cells.iter().enumerate() {
                 if let Some((c, true)) = seen[k] {
-                    if pick(k, cell, c) {
+                    if !under_detection(cell) && pick(k, cell, c) {
                         by[cell.element].push(c);
                     }
                 }
@@ -320,9 +371,8 @@ impl CameraEvidence {
         // element behind it is of the same material (a wall seen in front of a wall, a slab
         // next to a slab); only an element seen nowhere but in front of others takes the
         // changed cells the elements behind do not explain.
-        let free_unexplained = median_of(&|_, cell, c| {
-            cell.behind.is_none() && !explained(cell.element, c)
-        });
+        let free_unexplained =
+            median_of(&|_, cell, c| cell.behind.is_none() && !explained(cell.element, c));
         let any_unexplained = median_of(&|_, cell, c| !explained(cell.element, c));
         // (Only where such cells are a real part of the region, not the few at its border
         // that a pose error shows the element behind in.)
@@ -553,6 +603,31 @@ mod tests {
     }
 
     #[test]
+    fn a_detection_standing_behind_the_element_hides_none_of_it() {
+        let mut ev = commissioned(EvidenceConfig::default());
+        // A machine whose foot is at pixel row 20 (cell row 2), above the slab's base (cell
+        // row 5): farther away than the element, seen over it.
+        let behind = Detection {
+            class: 1,
+            score: 200,
+            bbox: QBox([
+                (16 * 65535 / 128) as u16,
+                0,
+                (80 * 65535 / 128) as u16,
+                (20 * 65535 / 64) as u16,
+            ]),
+        };
+        let e = ev.pass(&built_to(6), &[behind], 20).unwrap();
+        assert_eq!(e.observations[0].confidence, 255, "nothing of it masked");
+        assert_eq!(e.observations[0].fraction_e4, 5000);
+        // The same machine with its foot below the base (nearer): its cells are masked.
+        let mut front = behind;
+        front.bbox.0[3] = (60 * 65535 / 64) as u16;
+        let e = ev.pass(&built_to(6), &[front], 21).unwrap();
+        assert!(e.observations[0].confidence < 100);
+    }
+
+    #[test]
     fn the_background_ignores_passers_by_under_detections() {
         let cal = pinhole(128, 64);
         let mut ev = CameraEvidence::new(regions(), &cal, &cal, EvidenceConfig::default()).unwrap();
@@ -654,8 +729,15 @@ mod tests {
         let both = built_to(10);
         let e = ev.pass(&both, &[], 10).unwrap();
         assert_eq!(e.observations[0].fraction_e4, 10_000);
-        assert_eq!(e.observations[1].fraction_e4, 10_000, "not read as not built");
-        assert_eq!(e.observations[1].pixels, 16 * 64, "ambiguous cells not measured");
+        assert_eq!(
+            e.observations[1].fraction_e4, 10_000,
+            "not read as not built"
+        );
+        assert_eq!(
+            e.observations[1].pixels,
+            16 * 64,
+            "ambiguous cells not measured"
+        );
         // Only the far wall built: seen through the near wall's cells in front of it; the
         // near wall's other cells show the ground.
         let mut far = ground();

@@ -6,12 +6,15 @@
 //! ```text
 //! Hello ─► view (announced intrinsics, pose) ─► cells of CELL_PX px: 2×2 rays each against
 //!          every element mesh and the terrain; a cell whose four rays hit the same element
-//!          first belongs to it, weighted by the surface it covers (t² / |cos|)
+//!          first belongs to it, weighted by the surface it covers (t² / |cos|) and less
+//!          near the region's border (BORDER_FACTORS)
 //!       ─► ElementRegions (kind 22) to the box
-//! ElementEvidence (kind 23) ─► per view: median of its last 3 passes
+//! ElementEvidence (kind 23) ─► per view: median of its last RECENT_PASSES passes, timed
+//!          as that pass
 //!       ─► per element: weighted median over fresh views (weight = confidence × √pixels;
 //!          two views: their weighted mean), σ from the per-view noise and the spread
-//!       ─► monotone (a drop counts only after REMOVAL_PASSES fusions below by REMOVAL_DROP)
+//!       ─► a start only with the support of most views; monotone (a drop counts only when
+//!          every view reads it for REMOVAL_PASSES fusions per view)
 //!       ─► state: not started < STARTED, complete ≥ COMPLETE; never seen: unobserved
 //! ```
 
@@ -551,6 +554,7 @@ impl Track {
     fn fuse(&mut self, now_us: u64) {
         // (value, weight, sigma, time of the pass the value is) per fresh view.
         let mut parts: Vec<(f64, f64, f64, u64)> = Vec::new();
+        let mut lone_start = false;
         for v in self.views.values() {
             if now_us.saturating_sub(v.last_us) > VIEW_STALE_US {
                 continue;
@@ -567,6 +571,9 @@ impl Track {
             // during growth the value is what was built when that pass was received.
             usable.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.3.cmp(&b.3)));
             let &&(median, _, _, at_us) = &usable[usable.len() / 2];
+            // Whether every usable pass of the view reads it started (a lone view's start).
+            let all_started = usable.len() >= 3 && usable[0].0 >= STARTED;
+            lone_start = lone_start || all_started;
             let cells = f64::from(pixels) / f64::from(CELL_PX).powi(2);
             let sigma = 0.03 + 0.5 / cells.max(1.0).sqrt();
             parts.push((median, conf * f64::from(pixels).sqrt(), sigma, at_us));
@@ -604,12 +611,13 @@ impl Track {
             .sqrt();
         let fused = median.clamp(0.0, 1.0);
         let highest = parts.iter().map(|p| p.0).fold(0.0_f64, f64::max);
-        // A start needs support, not a noise peak: at least half the fresh views read it,
-        // and two of them when more than one view has a usable figure (a lone view's figure
-        // is already the median of its last passes).
+        // A start needs support, not a noise peak: more than half the fresh views read it
+        // (each view's figure already the median of its last passes), so two views of two,
+        // three of four; a lone view of an element others see too only when each of at
+        // least three of its passes reads it.
         let views_started = parts.iter().filter(|p| p.0 >= STARTED).count();
-        let start_supported =
-            views_started * 2 >= parts.len() && (views_started >= 2 || parts.len() == 1);
+        let start_supported = views_started * 2 > parts.len()
+            && (views_started >= 2 || self.visible_in <= 1 || lone_start);
         let was_started = self.progress.is_some_and(|p| p >= STARTED);
         let fused = if fused >= STARTED && !was_started && !start_supported {
             self.progress.unwrap_or(0.0).min(fused)
@@ -618,10 +626,10 @@ impl Track {
         };
         let next = match self.progress {
             None => fused,
-            Some(p) if highest < p - REMOVAL_DROP => {
-                // A removal needs every view to agree, persistently: REMOVAL_PASSES fusions
-                // for each view that sees it (each view's value already the median of its
-                // last passes).
+            Some(p) if highest < p - REMOVAL_DROP || (p >= STARTED && highest < STARTED) => {
+                // A removal (or a start that every view now denies) needs every view to
+                // agree, persistently: REMOVAL_PASSES fusions for each view that sees it
+                // (each view's value already the median of its last passes).
                 self.below += 1;
                 if self.below >= REMOVAL_PASSES * parts.len() as u32 {
                     self.below = 0;
