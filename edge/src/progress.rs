@@ -394,7 +394,11 @@ impl CameraEvidence {
         let ambiguous: Vec<bool> = (0..n)
             .map(|e| own[e].is_some_and(|m| explained(e, m)))
             .collect();
-        let shows_behind = |cell: &Cell, c: [f32; 3]| explained(cell.element, c);
+        // A cell shows the element behind it only where the model puts one behind it; a
+        // cell with nothing behind that looks like a neighbour (a pose error at the border of
+        // a built element) is not measured rather than read as "not built".
+        let shows_behind =
+            |cell: &Cell, c: [f32; 3]| cell.behind.is_some() && explained(cell.element, c);
         let mut total_w = vec![0.0f32; n];
         let (mut built_w, mut seen_w, mut cells_used) =
             (vec![0.0f32; n], vec![0.0f32; n], vec![0u32; n]);
@@ -735,7 +739,7 @@ mod tests {
         );
         assert_eq!(
             e.observations[1].pixels,
-            16 * 64,
+            8 * 64,
             "ambiguous cells not measured"
         );
         // Only the far wall built: seen through the near wall's cells in front of it; the

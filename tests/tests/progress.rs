@@ -15,18 +15,19 @@ const BAR_MAE_PP: f64 = 5.0;
 const BAR_STATE_ACCURACY: f64 = 0.95;
 const BAR_CO2_PCT: f64 = 3.0;
 
-// Regression guards: what the host reached on this scenario (2026-12-17, 2-core VM shared with
-// two other builds, load 2-9, five runs of `hil-sim run` / this test over the last changes: mean
-// error 10.0-12.2 pp, state accuracy 0.59-0.69, started-too-early pairs 71-173, final Eq. 32
-// error 8.2-13.7 %, worst Eq. 32 error 22-44 %), with a margin for run-to-run spread. Not the
-// bars: see the ignored test.
-const GUARD_MAE_PP: f64 = 16.0;
-const GUARD_STATE_ACCURACY: f64 = 0.55;
-const GUARD_CO2_FINAL_PCT: f64 = 20.0;
+// Regression guards: what the host reaches on this scenario (2026-12-18, 2-core VM shared with
+// three other sessions, load 3-13; seven runs of `hil-sim run` over the last changes, some with
+// rendered frames skipped under load: mean error 4.8-6.6 pp, state accuracy 0.77-0.87,
+// started-too-early samples 39-50, final Eq. 32 error 6.7-6.9 % — of which ~5.8 % is the buried
+// footing no camera can see, counted as 0 — and worst Eq. 32 error 21-31 %), with a margin for
+// run-to-run spread and CI's load. Not the bars: see the ignored test.
+const GUARD_MAE_PP: f64 = 9.0;
+const GUARD_STATE_ACCURACY: f64 = 0.70;
+const GUARD_CO2_FINAL_PCT: f64 = 9.0;
+const GUARD_CO2_MAX_PCT: f64 = 45.0;
 // At most about 221 (element, sample) pairs exist before their elements' starts in this
-// scenario: a guard above that could never fail (review). 190 is the worst run (173) with a
-// margin.
-const GUARD_BUILT_BEFORE_START: usize = 190;
+// scenario; the worst run had 50.
+const GUARD_BUILT_BEFORE_START: usize = 90;
 
 fn progress_of(r: &hil_sim::report::Report) -> &ProgressScore {
     r.progress
@@ -113,6 +114,13 @@ fn progress_holds_its_guards_and_reports_the_unobservable_as_unobserved() {
     assert!(
         co2 <= GUARD_CO2_FINAL_PCT,
         "final Eq. 32 error {co2:.1} % above the guard"
+    );
+    let co2_max = p
+        .co2_error_pct_max
+        .expect("Eq. 32 evaluated during the run");
+    assert!(
+        co2_max <= GUARD_CO2_MAX_PCT,
+        "worst Eq. 32 error {co2_max:.1} % above the guard"
     );
     assert!(
         p.built_before_start <= GUARD_BUILT_BEFORE_START,
