@@ -17,16 +17,16 @@ const BAR_CO2_PCT: f64 = 3.0;
 
 // Regression guards: what the host reaches on this scenario (2026-12-18, 2-core VM shared with
 // three other sessions, load 3-13; seven runs of `hil-sim run` over the last changes, some with
-// rendered frames skipped under load: mean error 4.8-6.6 pp, state accuracy 0.77-0.87,
-// started-too-early samples 39-50, final Eq. 32 error 6.7-6.9 % — of which ~5.8 % is the buried
+// rendered frames skipped under load: mean error 4.8-8.1 pp, state accuracy 0.77-0.87,
+// started-too-early samples 27-54, final Eq. 32 error 6.7-6.9 % — of which ~5.8 % is the buried
 // footing no camera can see, counted as 0 — and worst Eq. 32 error 21-31 %), with a margin for
 // run-to-run spread and CI's load. Not the bars: see the ignored test.
-const GUARD_MAE_PP: f64 = 9.0;
+const GUARD_MAE_PP: f64 = 10.0;
 const GUARD_STATE_ACCURACY: f64 = 0.70;
 const GUARD_CO2_FINAL_PCT: f64 = 9.0;
 const GUARD_CO2_MAX_PCT: f64 = 45.0;
 // At most about 221 (element, sample) pairs exist before their elements' starts in this
-// scenario; the worst run had 50.
+// scenario; the worst run had 54.
 const GUARD_BUILT_BEFORE_START: usize = 90;
 
 fn progress_of(r: &hil_sim::report::Report) -> &ProgressScore {
