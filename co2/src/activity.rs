@@ -136,6 +136,9 @@ pub struct Activity {
     pub segment: Option<String>,
     /// Who observed a progress value (`None` for other kinds; CSV rows are `Activity`).
     pub progress_source: Option<ProgressSource>,
+    /// One standard deviation of a camera progress fraction (`None` for other rows and for
+    /// a supervisor's figure, which carries none).
+    pub sigma: Option<f64>,
 }
 
 /// Why an activity cannot be turned into tCO2e.
@@ -292,6 +295,7 @@ impl Activity {
             value,
             time_us: self.time_us,
             source: self.progress_source.unwrap_or(ProgressSource::Activity),
+            sigma: self.sigma,
         }))
     }
 
@@ -596,6 +600,7 @@ pub fn parse_record(
         mode: (!mode.is_empty()).then(|| mode.to_string()),
         segment: (!segment.is_empty()).then(|| segment.to_string()),
         progress_source: (kind == ActivityKind::Progress).then_some(ProgressSource::Activity),
+        sigma: None,
     })
 }
 

@@ -42,7 +42,8 @@ pub struct DesignLine {
     pub transport_mode: Option<String>,
 }
 
-/// Who observed a progress value.
+/// Who observed a progress value. `activity` is the supervisor's: a `progress` row of the
+/// site's activity CSV.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ProgressSource {
@@ -61,10 +62,10 @@ impl ProgressSource {
         }
     }
 
-    /// Parses `activity` / `cameras`.
+    /// Parses `activity` (also `supervisor`) / `cameras`.
     pub fn parse(text: &str) -> Option<ProgressSource> {
         match text.trim().to_ascii_lowercase().as_str() {
-            "activity" => Some(ProgressSource::Activity),
+            "activity" | "supervisor" => Some(ProgressSource::Activity),
             "cameras" | "camera" => Some(ProgressSource::Cameras),
             _ => None,
         }
@@ -82,6 +83,9 @@ pub struct Progress {
     pub time_us: i64,
     /// Who observed it.
     pub source: ProgressSource,
+    /// One standard deviation of the fraction, when the source gives one (the cameras do; a
+    /// supervisor's figure carries none).
+    pub sigma: Option<f64>,
 }
 
 /// X_m as observed: a built quantity in a unit of the design quantity's dimension, or a
@@ -362,6 +366,76 @@ pub fn latest_per_element<'a>(
     latest
 }
 
+/// Largest σ of a camera fraction that Eq. 32 takes over the supervisor's figure (0.15 =
+/// ±15 pp). A camera figure above it is kept in the ledger but does not count; a camera figure
+/// without σ (ledgers written before σ was kept) counts.
+pub const CAMERA_SIGMA_MAX: f64 = 0.15;
+
+/// One progress observation as Eq. 32 folds it: time, ledger entry id, X_m / X_d, source, σ.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observed {
+    /// When, UTC µs.
+    pub time_us: i64,
+    /// Ledger entry id (orders observations at equal times).
+    pub entry: i64,
+    /// X_m / X_d.
+    pub fraction: f64,
+    /// Who observed it.
+    pub source: ProgressSource,
+    /// σ of the fraction, if given.
+    pub sigma: Option<f64>,
+}
+
+/// What Eq. 32 counts for one element after the observations so far (fed in time order).
+///
+/// Precedence: the cameras' latest figure whose σ is at most [`CAMERA_SIGMA_MAX`] once there
+/// is one (the element is observed), the supervisor's latest figure otherwise. Once a camera
+/// figure counts the element stays with the cameras, so the source does not flip between two
+/// series that each move on their own. Emission is monotone in time: the counted fraction is
+/// the largest the chosen sources have reported; a later lower figure (a removal) does not
+/// take back carbon already emitted and is shown apart as `removed` (a "demolished" figure).
+/// A downward *correction* of a wrong row is not a removal: the ledger's corrections take the
+/// wrong row out of the observations altogether.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ElementEq32 {
+    camera: Option<Observed>,
+    supervisor: Option<Observed>,
+    /// The counted X_m / X_d (monotone).
+    pub emitted: f64,
+    /// The observation whose source is used now, `None` while nothing counts (unaccounted).
+    pub used: Option<Observed>,
+}
+
+impl ElementEq32 {
+    /// Folds in one observation (callers feed them in time order).
+    pub fn observe(&mut self, o: Observed) {
+        match o.source {
+            ProgressSource::Cameras => {
+                if o.sigma.is_none_or(|s| s <= CAMERA_SIGMA_MAX) {
+                    self.camera = Some(o);
+                }
+            }
+            ProgressSource::Activity => self.supervisor = Some(o),
+        }
+        if let Some(used) = self.camera.or(self.supervisor) {
+            self.emitted = self.emitted.max(used.fraction);
+            self.used = Some(used);
+        }
+    }
+
+    /// How far the used source's latest figure is below the counted one (a removal the
+    /// cameras or the supervisor report), X / X_d; 0 without one.
+    pub fn removed(&self) -> f64 {
+        self.used
+            .map_or(0.0, |u| (self.emitted - u.fraction).max(0.0))
+    }
+
+    /// Whether any source counts for the element (else it is unaccounted: out of the total).
+    pub fn accounted(&self) -> bool {
+        self.used.is_some()
+    }
+}
+
 /// Eq. 32 for one element: CO2_m = CO2_d × X_m / X_d.
 pub fn element_t(line: &ResolvedLine, fraction: f64) -> f64 {
     // progress_t(CO2_d, X_m, X_d) with X_m / X_d = fraction.
@@ -440,6 +514,7 @@ mod tests {
             },
             time_us: 0,
             source: ProgressSource::Cameras,
+            sigma: None,
         };
         let f = progress_fraction(&p, r, &cfg()).unwrap();
         assert!((element_t(r, f) - 42.0 * 95.0 / 340.0).abs() < 1e-12);
@@ -477,9 +552,53 @@ mod tests {
             value: ProgressValue::Fraction(v),
             time_us: t,
             source: ProgressSource::Activity,
+            sigma: None,
         };
         let all = [obs(10, 0.2), obs(30, 0.5), obs(20, 0.4)];
         let latest = latest_per_element(all.iter());
         assert_eq!(latest["f"].value, ProgressValue::Fraction(0.5));
+    }
+
+    fn seen(t: i64, f: f64, source: ProgressSource, sigma: Option<f64>) -> Observed {
+        Observed {
+            time_us: t,
+            entry: t,
+            fraction: f,
+            source,
+            sigma,
+        }
+    }
+
+    #[test]
+    fn cameras_take_precedence_once_they_count_and_the_source_does_not_flip() {
+        use ProgressSource::{Activity, Cameras};
+        let mut e = ElementEq32::default();
+        assert!(!e.accounted(), "nothing observed: unaccounted, not 0 %");
+        // The supervisor's entry counts while the cameras have nothing.
+        e.observe(seen(1, 0.4, Activity, None));
+        assert_eq!((e.emitted, e.used.unwrap().source), (0.4, Activity));
+        // A camera figure too uncertain does not take over.
+        e.observe(seen(2, 0.6, Cameras, Some(CAMERA_SIGMA_MAX * 2.0)));
+        assert_eq!(e.used.unwrap().source, Activity);
+        // A confident one does, and a later supervisor entry does not take it back.
+        e.observe(seen(3, 0.5, Cameras, Some(0.03)));
+        assert_eq!((e.emitted, e.used.unwrap().source), (0.5, Cameras));
+        e.observe(seen(4, 0.9, Activity, None));
+        assert_eq!((e.emitted, e.used.unwrap().source), (0.5, Cameras));
+        assert_eq!(e.used.unwrap().time_us, 3);
+        e.observe(seen(5, 0.7, Cameras, Some(0.02)));
+        assert_eq!(e.emitted, 0.7);
+    }
+
+    #[test]
+    fn emission_is_monotone_and_a_removal_is_shown_apart() {
+        use ProgressSource::Cameras;
+        let mut e = ElementEq32::default();
+        e.observe(seen(1, 0.8, Cameras, Some(0.02)));
+        e.observe(seen(2, 0.3, Cameras, Some(0.02)));
+        assert_eq!(e.emitted, 0.8, "carbon already emitted is not taken back");
+        assert!((e.removed() - 0.5).abs() < 1e-12);
+        e.observe(seen(3, 0.9, Cameras, Some(0.02)));
+        assert_eq!((e.emitted, e.removed()), (0.9, 0.0));
     }
 }

@@ -129,6 +129,7 @@ impl LiveActivity<'_> {
             mode: None,
             segment: None,
             progress_source: None,
+            sigma: None,
         }
     }
 }
@@ -151,6 +152,7 @@ impl Progress {
             mode: None,
             segment: Some(self.element.clone()),
             progress_source: Some(self.source),
+            sigma: self.sigma,
         }
     }
 }
@@ -205,6 +207,7 @@ CREATE TABLE IF NOT EXISTS entries (
     corrects    INTEGER REFERENCES entries(id),
     mode        TEXT,
     progress_source TEXT,
+    sigma       REAL,
     recorded_us INTEGER NOT NULL,
     -- SHA-256(site_id, source, key) truncated to 128 bits: a compact unique index that makes
     -- (site, source, key) idempotent at a million rows.
@@ -214,11 +217,11 @@ CREATE INDEX IF NOT EXISTS entries_corrects ON entries(corrects) WHERE corrects 
 ";
 
 const INSERT: &str = "INSERT OR IGNORE INTO entries
-    (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid, mode, progress_source)
-    VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15)";
+    (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid, mode, progress_source, sigma)
+    VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16)";
 
 const SELECT_COLUMNS: &str =
-    "e.id, e.site_id, e.source, e.key, e.time_us, e.kind, e.item, e.quantity, e.unit, e.distance_km, e.segment, e.corrects, e.recorded_us, e.mode, e.progress_source";
+    "e.id, e.site_id, e.source, e.key, e.time_us, e.kind, e.item, e.quantity, e.unit, e.distance_km, e.segment, e.corrects, e.recorded_us, e.mode, e.progress_source, e.sigma";
 
 fn now_us() -> i64 {
     chrono::Utc::now().timestamp_micros()
@@ -272,6 +275,10 @@ fn content_digest(activity: &Activity) -> [u8; 16] {
     {
         h.update(b"\0progress_source\0");
         h.update(src.name().as_bytes());
+    }
+    if let Some(sigma) = activity.sigma {
+        h.update(b"\0sigma\0");
+        h.update(sigma.to_bits().to_le_bytes());
     }
     let digest = h.finalize();
     let mut out = [0u8; 16];
@@ -348,6 +355,11 @@ impl Ledger {
                  ALTER TABLE entries ADD COLUMN progress_source TEXT;",
             )
             .map_err(sql("add mode and progress_source columns"))?;
+        }
+        // Files made before camera σ was kept: add the column (NULL: no σ known).
+        if conn.prepare("SELECT sigma FROM entries LIMIT 0").is_err() {
+            conn.execute_batch("ALTER TABLE entries ADD COLUMN sigma REAL;")
+                .map_err(sql("add sigma column"))?;
         }
         Ok(Ledger { conn })
     }
@@ -442,6 +454,7 @@ impl Ledger {
                 segment: activity.segment.as_deref().map(|s| texts.id(s)),
                 mode: activity.mode.as_deref().map(|s| texts.id(s)),
                 progress_source: activity.progress_source,
+                sigma: activity.sigma,
             });
         }
         drop(seen);
@@ -588,7 +601,7 @@ impl Ledger {
             .prepare_cached(
                 // `+site_id`: a plain table scan in rowid order, not an index walk plus sort.
                 "SELECT id, time_us, kind, item, quantity, unit, distance_km, segment, mode,
-                 progress_source FROM entries WHERE +site_id = ?1 ORDER BY id",
+                 progress_source, sigma FROM entries WHERE +site_id = ?1 ORDER BY id",
             )
             .map_err(sql("prepare select"))?;
         let mut rows = stmt.query([site_id]).map_err(sql("select"))?;
@@ -617,6 +630,7 @@ impl Ledger {
                 mode: row.get(8).map_err(get)?,
                 segment: row.get(7).map_err(get)?,
                 progress_source: stored_source(id, row.get(9).map_err(get)?)?,
+                sigma: row.get(10).map_err(get)?,
             };
             f(id, activity)?;
         }
@@ -740,15 +754,15 @@ fn hash_rows(activities: &[&Activity], uid_prefix: &Sha256) -> Vec<([u8; 16], [u
 const ROWS_PER_INSERT: usize = 64;
 
 /// Parameters per row of [`bulk_insert_sql`] (site, source and recorded time are shared).
-const PARAMS_PER_ROW: usize = 11;
+const PARAMS_PER_ROW: usize = 12;
 
 /// `INSERT OR IGNORE` of `rows` rows: ?1 site, ?2 source, ?3 recorded_us shared by all
 /// rows; then per row key, time_us, kind, item, quantity, unit, distance_km, segment, uid,
-/// mode, progress_source.
+/// mode, progress_source, sigma.
 fn bulk_insert_sql(rows: usize) -> String {
     let mut sql = String::from(
         "INSERT OR IGNORE INTO entries
-        (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid, mode, progress_source)
+        (site_id, source, key, time_us, kind, item, quantity, unit, distance_km, segment, corrects, recorded_us, uid, mode, progress_source, sigma)
         VALUES ",
     );
     for row in 0..rows {
@@ -757,7 +771,7 @@ fn bulk_insert_sql(rows: usize) -> String {
             sql.push(',');
         }
         sql.push_str(&format!(
-            "(?1, ?2, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, NULL, ?3, ?{}, ?{}, ?{})",
+            "(?1, ?2, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, ?{}, NULL, ?3, ?{}, ?{}, ?{}, ?{})",
             b,
             b + 1,
             b + 2,
@@ -768,7 +782,8 @@ fn bulk_insert_sql(rows: usize) -> String {
             b + 7,
             b + 8,
             b + 9,
-            b + 10
+            b + 10,
+            b + 11
         ));
     }
     sql
@@ -811,6 +826,7 @@ impl BulkRows<'_, '_> {
                 stmt.raw_bind_parameter(b + 8, &p.uid.to_be_bytes()[..])?;
                 stmt.raw_bind_parameter(b + 9, p.mode.map(|s| self.texts.text(s)))?;
                 stmt.raw_bind_parameter(b + 10, p.progress_source.map(ProgressSource::name))?;
+                stmt.raw_bind_parameter(b + 11, p.sigma)?;
             }
             stmt.raw_execute()
         };
@@ -836,6 +852,7 @@ struct Pending {
     segment: Option<u32>,
     mode: Option<u32>,
     progress_source: Option<ProgressSource>,
+    sigma: Option<f64>,
 }
 
 /// Distinct texts of a batch (items, units, segments repeat across rows), by id.
@@ -934,7 +951,8 @@ fn insert_with_uid(
         recorded_us,
         &uid[..],
         a.mode,
-        a.progress_source.map(ProgressSource::name)
+        a.progress_source.map(ProgressSource::name),
+        a.sigma
     ])
     .map_err(sql("insert"))
 }
@@ -967,6 +985,7 @@ fn entry_from_row(row: &rusqlite::Row<'_>) -> Result<Entry, LedgerError> {
             mode: row.get(13).map_err(get)?,
             segment: row.get(10).map_err(get)?,
             progress_source: stored_source(id, row.get(14).map_err(get)?)?,
+            sigma: row.get(15).map_err(get)?,
         },
     })
 }
@@ -1017,6 +1036,7 @@ mod tests {
             mode: None,
             segment: segment.map(str::to_string),
             progress_source: None,
+            sigma: None,
         };
         let steel = activity(
             1_772_323_200_000_000,
@@ -1138,6 +1158,7 @@ mod tests {
                     segment: segment.map(str::to_string),
                     progress_source: (kind == ActivityKind::Progress)
                         .then_some(ProgressSource::Activity),
+                    sigma: None,
                 }
             })
             .chain(std::iter::repeat_n(
@@ -1151,6 +1172,7 @@ mod tests {
                     mode: None,
                     segment: None,
                     progress_source: None,
+                    sigma: None,
                 },
                 4,
             ))
@@ -1285,6 +1307,7 @@ mod tests {
                 mode: None,
                 segment: None,
                 progress_source: None,
+                sigma: None,
             })
             .collect();
         let reference = Ledger::open_in_memory().unwrap();

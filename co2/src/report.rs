@@ -10,7 +10,8 @@
 //! "en15978":[{"module","name","t"}],"labour_unit","labour_kg_per_unit","labour_unit_note",
 //! "diesel_source"},"eq32":{"equation","note","total_t","design_total_t","elements":[{"id",
 //! "item","name","design_t","x_m","x_d","unit","fraction","co2_m_t","progress_source",
-//! "progress_time","en15978"}],"cumulative_t":[…],"en15978":[…]},"baseline_t",
+//! "progress_time","sigma","removed_fraction","accounted","en15978"}],"unaccounted":[{"id",
+//! "design_t"}],"unaccounted_design_t","cumulative_t":[…],"en15978":[…]},"baseline_t",
 //! "transport_reference":[{"item","booked_t","s0_table1_total_t"}]}`.
 //! Periods are half-open `[start, end)` in UTC; Eq. 32 per period is the state at its end.
 
@@ -209,10 +210,18 @@ pub struct Eq32Element {
     pub fraction: f64,
     /// CO2_m = CO2_d × X_m / X_d, tCO2e.
     pub co2_m_t: f64,
-    /// Who observed the latest progress (`activity`, `cameras`), `None` without progress.
+    /// Whose figure counts (`activity` = the supervisor's, `cameras`; precedence in
+    /// [`design::ElementEq32`]), `None` without progress.
     pub progress_source: Option<ProgressSource>,
-    /// When the latest progress was observed.
+    /// When that figure was observed.
     pub progress_time: Option<String>,
+    /// σ of the counted camera fraction (`None` for a supervisor's figure).
+    pub sigma: Option<f64>,
+    /// How far the counted source's latest figure is below `fraction` (a removal: shown
+    /// apart, the carbon already emitted is not taken back), X / X_d.
+    pub removed_fraction: f64,
+    /// Whether any source counts (else the element is in [`Eq32Report::unaccounted`]).
+    pub accounted: bool,
     /// EN 15978 module(s) of CO2_d (`A1-A3`, `A1-A4`, or `A1-A5` for an undivided figure).
     pub en15978: &'static str,
 }
@@ -234,8 +243,23 @@ pub struct Eq32Report {
     pub cumulative_t: Vec<f64>,
     /// `total_t` by EN 15978 module.
     pub en15978: Vec<ModuleRow>,
+    /// Elements no source reports (no camera sees them, no supervisor's entry): out of
+    /// `total_t`, never counted as 0 % silently; with their design emission.
+    pub unaccounted: Vec<Unaccounted>,
+    /// Σ CO2_d of the unaccounted elements, tCO2e.
+    pub unaccounted_design_t: f64,
     /// Progress entries left out because they do not fit the current design.
     pub unmatched: Vec<UnmatchedProgress>,
+}
+
+/// A design element Eq. 32 cannot count: no camera measures it and no supervisor's entry
+/// names it (and the design model carries no schedule to fall back on).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Unaccounted {
+    /// Element id.
+    pub id: String,
+    /// Its design emission CO2_d, tCO2e, left out of the estimate.
+    pub design_t: f64,
 }
 
 /// A progress ledger entry that names no current design element or does not fit its unit.
@@ -377,15 +401,16 @@ fn eq26_modules(total: &Breakdown) -> Vec<ModuleRow> {
     ]
 }
 
-/// Per element: the resolved line and its latest observation so far.
+/// Per element: the resolved line and what Eq. 32 counts of it so far
+/// ([`design::ElementEq32`]: precedence of sources, monotone emission).
 struct ElementState<'a> {
     line: &'a ResolvedLine,
-    latest: Option<(i64, i64, f64, ProgressSource)>, // (time, entry id, fraction, source)
+    eq32: design::ElementEq32,
 }
 
 impl ElementState<'_> {
     fn co2_m_t(&self) -> f64 {
-        design::element_t(self.line, self.latest.map_or(0.0, |l| l.2))
+        design::element_t(self.line, self.eq32.emitted)
     }
 }
 
@@ -462,7 +487,16 @@ impl Report {
                 continue;
             };
             match design::progress_fraction(p, &lines[i], &resolved) {
-                Ok(fraction) => observations.push((p.time_us, *id, i, fraction, p.source)),
+                Ok(fraction) => observations.push((
+                    i,
+                    design::Observed {
+                        time_us: p.time_us,
+                        entry: *id,
+                        fraction,
+                        source: p.source,
+                        sigma: p.sigma,
+                    },
+                )),
                 Err(e) => unmatched.push(UnmatchedProgress {
                     entry: *id,
                     element: p.element.clone(),
@@ -470,12 +504,12 @@ impl Report {
                 }),
             }
         }
-        observations.sort_by_key(|o| (o.0, o.1));
+        observations.sort_by_key(|o| (o.1.time_us, o.1.entry));
 
         let times = evaluated
             .iter()
             .map(|e| e.1)
-            .chain(observations.iter().map(|o| o.0));
+            .chain(observations.iter().map(|o| o.1.time_us));
         let (start_us, length_us, count) = layout(&spec, times)?;
         let end_us = start_us.saturating_add(length_us.saturating_mul(count as i64));
         let mut periods: Vec<PeriodRow> = (0..count)
@@ -505,17 +539,20 @@ impl Report {
             let index = ((t - start_us) / length_us) as usize;
             periods[index].eq26.add(category, tco2);
         }
-        if let Some(o) = observations
+        if let Some((_, o)) = observations
             .iter()
-            .find(|o| o.0 < start_us || o.0 >= end_us)
+            .find(|o| o.1.time_us < start_us || o.1.time_us >= end_us)
         {
-            return Err(out_of_range(o.1, o.0));
+            return Err(out_of_range(o.entry, o.time_us));
         }
 
         // Eq. 26: sums of flows. Eq. 32: the state at each period end (latest per element).
         let mut states: Vec<ElementState> = lines
             .iter()
-            .map(|line| ElementState { line, latest: None })
+            .map(|line| ElementState {
+                line,
+                eq32: design::ElementEq32::default(),
+            })
             .collect();
         let mut next = 0;
         let mut total = Breakdown::default();
@@ -526,9 +563,9 @@ impl Report {
             total = total.plus(&p.eq26);
             p.eq26_cumulative_t = total.total_t;
             eq26_cumulative.push(total.total_t);
-            while next < observations.len() && observations[next].0 < p.end_us {
-                let (t, id, i, fraction, source) = observations[next];
-                states[i].latest = Some((t, id, fraction, source));
+            while next < observations.len() && observations[next].1.time_us < p.end_us {
+                let (i, o) = observations[next];
+                states[i].eq32.observe(o);
                 next += 1;
             }
             let eq32: f64 = states.iter().map(ElementState::co2_m_t).sum();
@@ -544,7 +581,8 @@ impl Report {
             .iter()
             .map(|st| {
                 let l = st.line;
-                let fraction = st.latest.map_or(0.0, |x| x.2);
+                let fraction = st.eq32.emitted;
+                let used = st.eq32.used;
                 Eq32Element {
                     id: l.line.id.clone(),
                     item: l.line.item.clone(),
@@ -555,8 +593,11 @@ impl Report {
                     unit: l.line.unit.clone(),
                     fraction,
                     co2_m_t: st.co2_m_t(),
-                    progress_source: st.latest.map(|x| x.3),
-                    progress_time: st.latest.map(|x| format_time_us(x.0)),
+                    progress_source: used.map(|x| x.source),
+                    progress_time: used.map(|x| format_time_us(x.time_us)),
+                    sigma: used.and_then(|x| x.sigma),
+                    removed_fraction: st.eq32.removed(),
+                    accounted: st.eq32.accounted(),
                     en15978: l.en15978_module(),
                 }
             })
@@ -565,7 +606,7 @@ impl Report {
         let mut a4 = 0.0;
         let mut a15 = 0.0;
         for st in &states {
-            let f = st.latest.map_or(0.0, |x| x.2);
+            let f = st.eq32.emitted;
             match (st.line.materials_t, st.line.transport_t) {
                 (Some(m), Some(t)) => {
                     a13 += m * f;
@@ -575,6 +616,15 @@ impl Report {
             }
         }
         let eq32_total: f64 = elements.iter().map(|e| e.co2_m_t).sum();
+        let unaccounted: Vec<Unaccounted> = elements
+            .iter()
+            .filter(|e| !e.accounted)
+            .map(|e| Unaccounted {
+                id: e.id.clone(),
+                design_t: e.design_t,
+            })
+            .collect();
+        let unaccounted_design_t = unaccounted.iter().map(|u| u.design_t).sum();
         let design_total_t: f64 = lines.iter().map(|l| l.design_t).sum();
         let eq32 = Eq32Report {
             equation: "Eq. 32: CO2_md = sum of CO2_d x X_m / X_d over design elements (progress-based estimate)",
@@ -582,6 +632,8 @@ impl Report {
             total_t: eq32_total,
             design_total_t,
             elements,
+            unaccounted,
+            unaccounted_design_t,
             unmatched,
             cumulative_t: eq32_cumulative,
             en15978: vec![
@@ -870,6 +922,20 @@ mod tests {
     }
 
     #[test]
+    fn elements_no_source_reports_are_unaccounted_not_zero() {
+        let none = build(&ledger_with(ROWS));
+        assert_eq!(none.eq32.unaccounted.len(), 2);
+        assert!(close(none.eq32.unaccounted_design_t, 87.6));
+        assert!(none.eq32.elements.iter().all(|e| !e.accounted));
+        // The supervisor's rows name the frame and the foundation: nothing left out.
+        let both = build(&ledger_with(&format!("{ROWS}{PROGRESS}")));
+        assert!(both.eq32.unaccounted.is_empty());
+        assert_eq!(both.eq32.unaccounted_design_t, 0.0);
+        let json: serde_json::Value = serde_json::from_str(&none.to_json()).unwrap();
+        assert_eq!(json["eq32"]["unaccounted"][0]["id"], "foundation");
+    }
+
+    #[test]
     fn eq32_per_element_is_the_latest_state_with_its_source() {
         let r = build(&ledger_with(&format!("{ROWS}{PROGRESS}")));
         let foundation = &r.eq32.elements[0];
@@ -912,20 +978,35 @@ mod tests {
         let ledger = ledger_with(ROWS);
         let p = Progress {
             element: "foundation".into(),
-            value: design::ProgressValue::Fraction(0.5),
+            value: design::ProgressValue::Fraction(0.75),
             time_us: crate::activity::parse_time_us("2026-03-17T00:00:00Z").unwrap(),
             source: ProgressSource::Cameras,
+            sigma: Some(0.04),
         };
         assert!(ledger
             .record_progress("s", "host", "progress/foundation/1", &p)
             .unwrap());
         let r = build(&ledger);
-        // 40 × 0.5 = 20 t, observed by the cameras.
-        assert!(close(r.eq32.elements[0].co2_m_t, 20.0));
+        // 40 × 0.75 = 30 t, observed by the cameras (they take precedence over the
+        // supervisor's 120 m³ = 0.6), with the camera σ kept.
+        assert!(close(r.eq32.elements[0].co2_m_t, 30.0));
         assert_eq!(
             r.eq32.elements[0].progress_source,
             Some(ProgressSource::Cameras)
         );
+        assert_eq!(r.eq32.elements[0].sigma, Some(0.04));
+        // A later, lower camera figure is a removal: shown apart, the 30 t stay emitted.
+        let lower = Progress {
+            value: design::ProgressValue::Fraction(0.5),
+            time_us: crate::activity::parse_time_us("2026-03-18T00:00:00Z").unwrap(),
+            ..p.clone()
+        };
+        ledger
+            .record_progress("s", "host", "progress/foundation/2", &lower)
+            .unwrap();
+        let r = build(&ledger);
+        assert!(close(r.eq32.elements[0].co2_m_t, 30.0));
+        assert!(close(r.eq32.elements[0].removed_fraction, 0.25));
         // An element no design line has is listed as unmatched, naming it (not fatal).
         let bad = Progress {
             element: "roof".into(),

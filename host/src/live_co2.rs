@@ -176,8 +176,10 @@ impl LiveCo2 {
     }
 
     /// Records every measured element's X_m/X_d from the cameras (source `cameras`, Eq. 32)
-    /// as of its last evidence; an unobserved element records nothing (unknown, not 0 %).
-    /// Idempotent: one ledger key per element and evidence time.
+    /// with its σ, as of its last evidence; an unobserved element records nothing (unknown,
+    /// not 0 %: the ledger then counts the supervisor's entry for it, or lists it as
+    /// unaccounted — `co2::design::ElementEq32`). Idempotent: one ledger key per element and
+    /// evidence time.
     pub fn record_camera_progress(
         &self,
         report: &crate::progress::ProgressReport,
@@ -192,6 +194,7 @@ impl LiveCo2 {
                 value: co2::ProgressValue::Fraction(f),
                 time_us: t as i64,
                 source: co2::ProgressSource::Cameras,
+                sigma: e.sigma,
             };
             if self.record_progress(&format!("cameras/{}/{t}", e.id), &progress)? {
                 n += 1;
@@ -356,6 +359,7 @@ design_unit = "m3"
             },
             time_us: 2_000_000,
             source: co2::ProgressSource::Cameras,
+            sigma: None,
         };
         assert!(live.record_progress("progress/pad/2", &progress).unwrap());
         let report = live.report().unwrap();
@@ -368,6 +372,95 @@ design_unit = "m3"
         assert!((report.eq32.total_t - 2.5).abs() < 1e-12);
         assert_eq!(
             report.eq32.elements[0].progress_source,
+            Some(co2::ProgressSource::Cameras)
+        );
+    }
+
+    fn element(
+        id: &str,
+        fraction: Option<f64>,
+        as_of_us: Option<u64>,
+    ) -> crate::progress::ElementProgress {
+        crate::progress::ElementProgress {
+            id: id.into(),
+            name: id.into(),
+            ifc_type: "IfcFooting".into(),
+            state: if fraction.is_some() {
+                crate::progress::State::InProgress
+            } else {
+                crate::progress::State::Unobserved
+            },
+            fraction,
+            sigma: fraction.map(|_| 0.03),
+            visible_in: usize::from(fraction.is_some()),
+            views_used: usize::from(fraction.is_some()),
+            as_of_us,
+            changes: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn an_unobserved_element_counts_the_supervisors_entry_or_is_unaccounted() {
+        let text = r#"
+[site]
+id = "t"
+origin_lat_deg = 0.0
+origin_lon_deg = 0.0
+[[co2.segments]]
+id = "seen"
+design_t = 10.0
+design_quantity = 4.0
+design_unit = "m3"
+[[co2.segments]]
+id = "buried"
+design_t = 2.0
+design_quantity = 1.0
+design_unit = "m3"
+"#;
+        let site = site::SiteConfig::from_str(text, "test.toml").unwrap();
+        let live = LiveCo2::new(
+            &site,
+            co2::Ledger::open_in_memory().unwrap(),
+            co2::PeriodSpec::seconds(10),
+        );
+        let report = crate::progress::ProgressReport {
+            time_us: 3_000_000,
+            cell_px: 16,
+            elements: vec![
+                element("seen", Some(0.5), Some(3_000_000)),
+                element("buried", None, None),
+            ],
+        };
+        assert_eq!(live.record_camera_progress(&report).unwrap(), 1);
+        let r = live.report().unwrap();
+        // The buried element is not 0 %: it is out of the total, listed with its 2 t.
+        assert!((r.eq32.total_t - 5.0).abs() < 1e-12);
+        assert_eq!(r.eq32.unaccounted.len(), 1);
+        assert_eq!(r.eq32.unaccounted[0].id, "buried");
+        assert_eq!(r.eq32.elements[0].sigma, Some(0.03));
+        // The supervisor records the pour: it counts, under its own source.
+        let poured = co2::Progress {
+            element: "buried".into(),
+            value: co2::ProgressValue::Built {
+                value: 1.0,
+                unit: "m3".into(),
+            },
+            time_us: 4_000_000,
+            source: co2::ProgressSource::Activity,
+            sigma: None,
+        };
+        assert!(live
+            .record_progress("supervisor/buried/4", &poured)
+            .unwrap());
+        let r = live.report().unwrap();
+        assert!((r.eq32.total_t - 7.0).abs() < 1e-12);
+        assert!(r.eq32.unaccounted.is_empty());
+        assert_eq!(
+            r.eq32.elements[1].progress_source,
+            Some(co2::ProgressSource::Activity)
+        );
+        assert_eq!(
+            r.eq32.elements[0].progress_source,
             Some(co2::ProgressSource::Cameras)
         );
     }
