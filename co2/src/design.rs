@@ -367,8 +367,9 @@ pub fn latest_per_element<'a>(
 }
 
 /// Largest σ of a camera fraction that Eq. 32 takes over the supervisor's figure (0.15 =
-/// ±15 pp). A camera figure above it is kept in the ledger but does not count; a camera figure
-/// without σ (ledgers written before σ was kept) counts.
+/// ±15 pp). A camera figure above it counts only where no supervisor's figure exists (it is
+/// then the only source); a camera figure without σ (ledgers written before σ was kept) is
+/// taken as within the bound.
 pub const CAMERA_SIGMA_MAX: f64 = 0.15;
 
 /// One progress observation as Eq. 32 folds it: time, ledger entry id, X_m / X_d, source, σ.
@@ -389,9 +390,10 @@ pub struct Observed {
 /// What Eq. 32 counts for one element after the observations so far (fed in time order).
 ///
 /// Precedence: the cameras' latest figure whose σ is at most [`CAMERA_SIGMA_MAX`] once there
-/// is one (the element is observed), the supervisor's latest figure otherwise. Once a camera
-/// figure counts the element stays with the cameras, so the source does not flip between two
-/// series that each move on their own. Emission is monotone in time: the counted fraction is
+/// is one (the element is observed), else the supervisor's latest figure, else the cameras'
+/// latest uncertain figure (the only source left). Once a confident camera figure counts the
+/// element stays with the cameras, so the source does not flip between two series that each
+/// move on their own. Emission is monotone in time: the counted fraction is
 /// the largest the chosen sources have reported; a later lower figure (a removal) does not
 /// take back carbon already emitted and is shown apart as `removed` (a "demolished" figure).
 /// A downward *correction* of a wrong row is not a removal: the ledger's corrections take the
@@ -399,6 +401,7 @@ pub struct Observed {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ElementEq32 {
     camera: Option<Observed>,
+    uncertain_camera: Option<Observed>,
     supervisor: Option<Observed>,
     /// The counted X_m / X_d (monotone).
     pub emitted: f64,
@@ -413,11 +416,17 @@ impl ElementEq32 {
             ProgressSource::Cameras => {
                 if o.sigma.is_none_or(|s| s <= CAMERA_SIGMA_MAX) {
                     self.camera = Some(o);
+                } else {
+                    self.uncertain_camera = Some(o);
                 }
             }
             ProgressSource::Activity => self.supervisor = Some(o),
         }
-        if let Some(used) = self.camera.or(self.supervisor) {
+        if let Some(used) = self
+            .camera
+            .or(self.supervisor)
+            .or(self.uncertain_camera)
+        {
             self.emitted = self.emitted.max(used.fraction);
             self.used = Some(used);
         }
@@ -572,12 +581,16 @@ mod tests {
     #[test]
     fn cameras_take_precedence_once_they_count_and_the_source_does_not_flip() {
         use ProgressSource::{Activity, Cameras};
+        let mut alone = ElementEq32::default();
+        assert!(!alone.accounted(), "nothing observed: unaccounted, not 0 %");
+        // An uncertain camera figure counts when it is the only source.
+        alone.observe(seen(1, 0.3, Cameras, Some(CAMERA_SIGMA_MAX * 2.0)));
+        assert_eq!((alone.emitted, alone.used.unwrap().source), (0.3, Cameras));
         let mut e = ElementEq32::default();
-        assert!(!e.accounted(), "nothing observed: unaccounted, not 0 %");
         // The supervisor's entry counts while the cameras have nothing.
         e.observe(seen(1, 0.4, Activity, None));
         assert_eq!((e.emitted, e.used.unwrap().source), (0.4, Activity));
-        // A camera figure too uncertain does not take over.
+        // A camera figure too uncertain does not take over from the supervisor.
         e.observe(seen(2, 0.6, Cameras, Some(CAMERA_SIGMA_MAX * 2.0)));
         assert_eq!(e.used.unwrap().source, Activity);
         // A confident one does, and a later supervisor entry does not take it back.

@@ -6,8 +6,15 @@
 //! measurement error; the age of the host's figures is reported apart (`mean_age_s`).
 //! Which elements a camera can see at all is decided here independently of the host: rays
 //! through a pixel grid of each true camera pose against the complete solids and the terrain
-//! (the host uses its own meshes and surveyed poses). Eq. 32 is evaluated with the co2
-//! crate on the site's design lines, host fractions (unobserved: nothing) against true ones.
+//! (the host uses its own meshes and surveyed poses).
+//!
+//! Eq. 32 is the product's figure: each sample's camera progress goes through the host's own
+//! ledger feed ([`host::live_co2::LiveCo2::record_camera_progress`]) into an in-memory
+//! `co2::Ledger`, with the scenario's supervisor entries (`[[supervisor]]`) recorded once
+//! their time has come, and the host figure is that ledger's `co2::Report` Eq. 32 total
+//! (precedence, monotone emission, unaccounted elements: `co2::design::ElementEq32`). The
+//! truth it is compared with is the true built fraction of every element × its design
+//! emission (an element no source reports is a miss, not excused).
 
 use std::collections::BTreeMap;
 
@@ -25,6 +32,51 @@ fn true_state(f: f64) -> &'static str {
     } else {
         "in_progress"
     }
+}
+
+/// A supervisor's progress record in a scenario (`[[supervisor]]`): the activity CSV's
+/// `progress` row for `element`, entered at `at_s` (simulated seconds), cumulative
+/// `quantity` in `unit` (`%`, `fraction` or a unit of the design quantity). On a real site a
+/// supervisor records what is buried before it is covered; the entry is what the schedule
+/// says was placed, entered when the supervisor would (e.g. the element's end), not the truth
+/// at every instant.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisorEntry {
+    pub element: String,
+    pub at_s: f64,
+    pub quantity: f64,
+    pub unit: String,
+}
+
+impl SupervisorEntry {
+    /// The ledger's progress observation of this entry, with the run starting at `start_us`.
+    pub fn progress(&self, start_us: u64) -> co2::Progress {
+        let value = match self.unit.trim() {
+            "%" => co2::ProgressValue::Fraction(self.quantity / 100.0),
+            "fraction" => co2::ProgressValue::Fraction(self.quantity),
+            unit => co2::ProgressValue::Built {
+                value: self.quantity,
+                unit: unit.to_string(),
+            },
+        };
+        co2::Progress {
+            element: self.element.clone(),
+            value,
+            time_us: start_us as i64 + (self.at_s * 1e6).round() as i64,
+            source: co2::ProgressSource::Activity,
+            sigma: None,
+        }
+    }
+}
+
+/// What Eq. 32 through the ledger needs: the site (its `[co2]`), the design lines and the
+/// supervisor's entries.
+#[derive(Debug, Clone, Copy)]
+pub struct Eq32Inputs<'a> {
+    pub site: &'a site::SiteConfig,
+    pub lines: &'a [co2::DesignLine],
+    pub supervisor: &'a [SupervisorEntry],
 }
 
 /// One element's figures.
@@ -46,6 +98,9 @@ pub struct ElementScore {
     pub final_host: Option<f64>,
     pub final_truth: f64,
     pub final_state: String,
+    /// Whose figure Eq. 32 counts for it at the end (`cameras`, `activity` = the
+    /// supervisor's), `None`: unaccounted.
+    pub co2_source: Option<String>,
 }
 
 /// Mean error by the number of cameras that truly see an element.
@@ -89,6 +144,8 @@ pub struct ProgressScore {
     /// Worst Eq. 32 error over the samples where the truth is at least 10 % of the design
     /// total, percent.
     pub co2_error_pct_max: Option<f64>,
+    /// Design emission of the elements Eq. 32 leaves out at the end (no source), tCO2e.
+    pub co2_unaccounted_t: f64,
     pub by_cameras: Vec<ByCameras>,
     pub per_element: Vec<ElementScore>,
     /// Why Eq. 32 was not evaluated, if it was not.
@@ -128,15 +185,72 @@ pub fn cameras_seeing(construction: &Construction, views: &[View], step: usize) 
     out
 }
 
-/// Scores the host samples. `lines` are the site's Eq. 32 design lines resolved (`None`:
+/// The host's live ledger for Eq. 32 over the run, fed as the host feeds it.
+struct LedgerEq32<'a> {
+    live: host::live_co2::LiveCo2,
+    supervisor: &'a [SupervisorEntry],
+    recorded: Vec<bool>,
+    start_us: u64,
+}
+
+impl<'a> LedgerEq32<'a> {
+    fn new(inputs: &Eq32Inputs<'a>, start_us: u64) -> Result<Self, String> {
+        let ledger = co2::Ledger::open_in_memory().map_err(|e| e.to_string())?;
+        let period = co2::PeriodSpec::seconds(3600);
+        let mut live = host::live_co2::LiveCo2::new(inputs.site, ledger, period);
+        live.set_design_lines(inputs.lines.to_vec());
+        Ok(Self {
+            live,
+            supervisor: inputs.supervisor,
+            recorded: vec![false; inputs.supervisor.len()],
+            start_us,
+        })
+    }
+
+    /// Records the supervisor's entries due by `t_s` and the cameras' progress of `report`,
+    /// then the ledger's Eq. 32 report.
+    fn sample(
+        &mut self,
+        t_s: f64,
+        report: &host::progress::ProgressReport,
+    ) -> Result<co2::Report, String> {
+        for (i, e) in self.supervisor.iter().enumerate() {
+            if !self.recorded[i] && e.at_s <= t_s {
+                let key = format!("supervisor/{}/{}", e.element, e.at_s);
+                self.live
+                    .record_progress(&key, &e.progress(self.start_us))
+                    .map_err(|e| e.to_string())?;
+                self.recorded[i] = true;
+            }
+        }
+        self.live
+            .record_camera_progress(report)
+            .map_err(|e| e.to_string())?;
+        self.live.report().map_err(|e| e.to_string())
+    }
+}
+
+/// Scores the host samples. `eq32` carries what Eq. 32 through the ledger needs (`Err`:
 /// Eq. 32 not evaluated, with `co2_note` saying why).
 pub fn score(
     construction: &Construction,
     cameras_true: &[usize],
     samples: &[Sample],
     start_us: u64,
-    lines: Result<&[co2::design::ResolvedLine], String>,
+    eq32: Result<Eq32Inputs<'_>, String>,
 ) -> ProgressScore {
+    let resolved: Result<Vec<co2::design::ResolvedLine>, String> = eq32.as_ref().map_err(Clone::clone).and_then(|inputs| {
+        let cfg = inputs.site.co2.resolve().map_err(|e| e.to_string())?;
+        co2::design::resolve_lines(inputs.lines, &cfg).map_err(|e| e.to_string())
+    });
+    let mut ledger = match (&eq32, &resolved) {
+        (Ok(inputs), Ok(_)) => LedgerEq32::new(inputs, start_us),
+        (Err(e), _) | (_, Err(e)) => Err(e.clone()),
+    };
+    let lines: Result<&[co2::design::ResolvedLine], String> =
+        resolved.as_deref().map_err(Clone::clone);
+    let mut last_co2: Option<co2::Report> = None;
+    let mut co2_error: Option<String> = None;
     let n = construction.len();
     let to_s = |us: u64| (us as f64 - start_us as f64) / 1e6;
     let index: BTreeMap<&str, usize> = construction
@@ -159,7 +273,7 @@ pub fn score(
     // Every scored sample on stderr, for looking into a miss.
     let trace = std::env::var_os("HIL_SIM_PROGRESS_TRACE").is_some();
     for (t_s, report) in samples {
-        let (mut truth_t, mut host_t) = (0.0, 0.0);
+        let mut truth_t = 0.0;
         for e in &report.elements {
             let Some(&i) = index.get(e.id.as_str()) else {
                 continue;
@@ -177,7 +291,6 @@ pub fn score(
             if let Ok(lines) = &lines {
                 if let Some(l) = lines.iter().find(|l| l.line.id == e.id) {
                     truth_t += co2::design::element_t(l, construction.fraction(i, at_s));
-                    host_t += co2::design::element_t(l, e.fraction.unwrap_or(0.0));
                 }
             }
             if !observable {
@@ -206,7 +319,22 @@ pub fn score(
                 before += 1;
             }
         }
-        if lines.is_ok() {
+        let host_t = match ledger
+            .as_mut()
+            .map_err(|e| e.clone())
+            .and_then(|l| l.sample(*t_s, report))
+        {
+            Ok(r) => {
+                let t = r.eq32.total_t;
+                last_co2 = Some(r);
+                Some(t)
+            }
+            Err(e) => {
+                co2_error.get_or_insert(e);
+                None
+            }
+        };
+        if let (Ok(_), Some(host_t)) = (&lines, host_t) {
             if truth_t >= 0.1 * design_total && truth_t > 0.0 {
                 let pct = (host_t - truth_t).abs() / truth_t * 100.0;
                 co2_max = Some(co2_max.map_or(pct, |m: f64| m.max(pct)));
@@ -241,6 +369,14 @@ pub fn score(
                         .ok()
                         .and_then(|v| v.as_str().map(String::from))
                         .unwrap_or_default()
+                }),
+                co2_source: last_co2.as_ref().and_then(|r| {
+                    r.eq32
+                        .elements
+                        .iter()
+                        .find(|x| x.id == s.id)
+                        .and_then(|x| x.progress_source)
+                        .map(|x| x.name().to_string())
                 }),
             }
         })
@@ -289,8 +425,42 @@ pub fn score(
         co2_host_t,
         co2_error_pct_final: co2_final,
         co2_error_pct_max: co2_max,
+        co2_unaccounted_t: last_co2
+            .as_ref()
+            .map_or(0.0, |r| r.eq32.unaccounted_design_t),
         by_cameras,
         per_element,
-        co2_note: lines.err(),
+        co2_note: lines.err().or(co2_error),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_supervisor_entry_is_a_progress_row_at_its_own_time() {
+        let e = SupervisorEntry {
+            element: "F1".into(),
+            at_s: 14.0,
+            quantity: 100.0,
+            unit: "%".into(),
+        };
+        let p = e.progress(1_000_000);
+        assert_eq!(p.time_us, 15_000_000);
+        assert_eq!(p.value, co2::ProgressValue::Fraction(1.0));
+        assert_eq!(p.source, co2::ProgressSource::Activity);
+        let m3 = SupervisorEntry {
+            unit: "m3".into(),
+            quantity: 4.0,
+            ..e
+        };
+        assert_eq!(
+            m3.progress(0).value,
+            co2::ProgressValue::Built {
+                value: 4.0,
+                unit: "m3".into()
+            }
+        );
     }
 }

@@ -76,6 +76,11 @@ pub struct Scenario {
     /// When each design element is built and how it grows (`[[build]]`).
     #[serde(default)]
     pub build: Vec<crate::construction::BuildSpec>,
+    /// The supervisor's progress records (`[[supervisor]]`, the activity CSV's `progress`
+    /// rows), each entered at its time: the ledger's other source for Eq. 32 where no camera
+    /// sees an element (`crate::progress_score::SupervisorEntry`).
+    #[serde(default)]
+    pub supervisor: Vec<crate::progress_score::SupervisorEntry>,
     /// Time quantum of the built state, seconds (frames and truth show the same state).
     #[serde(default = "default_build_step")]
     pub build_step_s: f64,

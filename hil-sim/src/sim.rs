@@ -1438,21 +1438,20 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             .map(|r| View::new(r.rgb, r.site_from_rgb).on_terrain(world.terrain().clone()))
             .collect();
         let seeing = crate::progress_score::cameras_seeing(c, &views, 8);
-        let lines = host::design_cmd::design_lines(&site_cfg)
-            .map_err(|e| format!("{e:#}"))
-            .and_then(|l| {
-                site_cfg
-                    .co2
-                    .resolve()
-                    .map_err(|e| e.to_string())
-                    .and_then(|cfg| co2::design::resolve_lines(&l, &cfg).map_err(|e| e.to_string()))
-            });
+        let lines = host::design_cmd::design_lines(&site_cfg).map_err(|e| format!("{e:#}"));
         report.progress = Some(crate::progress_score::score(
             c,
             &seeing,
             &progress_samples,
             shared.start_us,
-            lines.as_deref().map_err(Clone::clone),
+            lines
+                .as_deref()
+                .map(|lines| crate::progress_score::Eq32Inputs {
+                    site: &site_cfg,
+                    lines,
+                    supervisor: &scenario.supervisor,
+                })
+                .map_err(Clone::clone),
         ));
     }
     report.dead_cameras_reported = dead_cameras_reported;

@@ -100,6 +100,24 @@ fn progress_holds_its_guards_and_reports_the_unobservable_as_unobserved() {
         "observable elements never measured: {:?}",
         p.observable_reported_unobserved
     );
+    // Hard: Eq. 32 is the ledger's, and the footing no camera sees counts through the
+    // supervisor's entry (source `activity`), never as a silent 0; nothing is unaccounted.
+    for id in &p.unobservable {
+        let e = p
+            .per_element
+            .iter()
+            .find(|e| &e.id == id)
+            .expect("every element is scored");
+        assert_eq!(
+            e.co2_source.as_deref(),
+            Some("activity"),
+            "{id}: Eq. 32 must count the supervisor's entry for an element no camera sees"
+        );
+    }
+    assert_eq!(
+        p.co2_unaccounted_t, 0.0,
+        "elements left out of Eq. 32 at the end"
+    );
     let mae = p.mean_abs_error_pp.expect("host progress was sampled");
     assert!(
         mae <= GUARD_MAE_PP,
