@@ -422,11 +422,7 @@ impl ElementEq32 {
             }
             ProgressSource::Activity => self.supervisor = Some(o),
         }
-        if let Some(used) = self
-            .camera
-            .or(self.supervisor)
-            .or(self.uncertain_camera)
-        {
+        if let Some(used) = self.camera.or(self.supervisor).or(self.uncertain_camera) {
             self.emitted = self.emitted.max(used.fraction);
             self.used = Some(used);
         }

@@ -239,10 +239,11 @@ pub fn score(
     start_us: u64,
     eq32: Result<Eq32Inputs<'_>, String>,
 ) -> ProgressScore {
-    let resolved: Result<Vec<co2::design::ResolvedLine>, String> = eq32.as_ref().map_err(Clone::clone).and_then(|inputs| {
-        let cfg = inputs.site.co2.resolve().map_err(|e| e.to_string())?;
-        co2::design::resolve_lines(inputs.lines, &cfg).map_err(|e| e.to_string())
-    });
+    let resolved: Result<Vec<co2::design::ResolvedLine>, String> =
+        eq32.as_ref().map_err(Clone::clone).and_then(|inputs| {
+            let cfg = inputs.site.co2.resolve().map_err(|e| e.to_string())?;
+            co2::design::resolve_lines(inputs.lines, &cfg).map_err(|e| e.to_string())
+        });
     let mut ledger = match (&eq32, &resolved) {
         (Ok(inputs), Ok(_)) => LedgerEq32::new(inputs, start_us),
         (Err(e), _) | (_, Err(e)) => Err(e.clone()),
