@@ -11,6 +11,10 @@
 //! item's catalogue factor (`A1-A3`), plus — only when the line gives a transport distance
 //! and mode — Eq. 28 of the design quantity's mass (via the item's density for a volume) over
 //! that distance with the mode's freight factor (`A4`).
+//!
+//! Which observation counts per element is [`ElementEq32`]'s rule: the cameras (σ within a
+//! bound), else the supervisor's entry, never a silent 0 for an element no source reports
+//! (it is unaccounted); emission never goes down.
 
 use std::collections::HashMap;
 
@@ -350,7 +354,8 @@ pub fn progress_fraction(
 }
 
 /// The latest observation per element (by time; at equal times the later-recorded one), i.e.
-/// the state at the end of the observations given. Input in recording order.
+/// the state at the end of the observations given. Input in recording order. This is the raw
+/// last word per element, whatever its source; what Eq. 32 counts is [`ElementEq32`].
 pub fn latest_per_element<'a>(
     observations: impl IntoIterator<Item = &'a Progress>,
 ) -> HashMap<&'a str, &'a Progress> {
