@@ -394,11 +394,11 @@ pub struct Observed {
 
 /// What Eq. 32 counts for one element after the observations so far (fed in time order).
 ///
-/// Precedence: the cameras' latest figure whose σ is at most [`CAMERA_SIGMA_MAX`] once there
-/// is one (the element is observed), else the supervisor's latest figure, else the cameras'
-/// latest uncertain figure (the only source left). Once a confident camera figure counts the
-/// element stays with the cameras, so the source does not flip between two series that each
-/// move on their own. Emission is monotone in time: the counted fraction is
+/// Precedence: without a supervisor's figure, the cameras' latest (whatever its σ: the only
+/// source). With one, the cameras' latest figure whose σ is at most [`CAMERA_SIGMA_MAX`] once
+/// there is one (the element is observed), else the supervisor's latest. Once a confident
+/// camera figure counts the element stays with the cameras, so the source does not flip
+/// between two series that each move on their own. Emission is monotone in time: the counted fraction is
 /// the largest the chosen sources have reported; a later lower figure (a removal) does not
 /// take back carbon already emitted and is shown apart as `removed` (a "demolished" figure).
 /// A downward *correction* of a wrong row is not a removal: the ledger's corrections take the
@@ -427,7 +427,21 @@ impl ElementEq32 {
             }
             ProgressSource::Activity => self.supervisor = Some(o),
         }
-        if let Some(used) = self.camera.or(self.supervisor).or(self.uncertain_camera) {
+        // Without a supervisor's figure the cameras' latest counts whatever its σ (a later
+        // uncertain figure must not leave an earlier "not started" standing).
+        let latest_camera = match (self.camera, self.uncertain_camera) {
+            (Some(a), Some(b)) => Some(if (b.time_us, b.entry) > (a.time_us, a.entry) {
+                b
+            } else {
+                a
+            }),
+            (a, b) => a.or(b),
+        };
+        let used = match self.supervisor {
+            None => latest_camera,
+            Some(s) => Some(self.camera.unwrap_or(s)),
+        };
+        if let Some(used) = used {
             self.emitted = self.emitted.max(used.fraction);
             self.used = Some(used);
         }
@@ -602,6 +616,12 @@ mod tests {
         assert_eq!(e.used.unwrap().time_us, 3);
         e.observe(seen(5, 0.7, Cameras, Some(0.02)));
         assert_eq!(e.emitted, 0.7);
+        // Without a supervisor, a later uncertain camera figure is not ignored (a transformer
+        // just set, read 0 by a confident early pass, then 1.0 by views that disagree).
+        let mut set = ElementEq32::default();
+        set.observe(seen(1, 0.0, Cameras, Some(0.03)));
+        set.observe(seen(2, 1.0, Cameras, Some(CAMERA_SIGMA_MAX * 2.0)));
+        assert_eq!(set.emitted, 1.0);
     }
 
     #[test]
