@@ -176,7 +176,8 @@ impl LiveCo2 {
     }
 
     /// Records every measured element's X_m/X_d from the cameras (source `cameras`, Eq. 32)
-    /// with its σ, as of its last evidence; an unobserved element records nothing (unknown,
+    /// with its σ, as of its last evidence (a "not started" element as 0 %, whatever small
+    /// figure is below its start threshold); an unobserved element records nothing (unknown,
     /// not 0 %: the ledger then counts the supervisor's entry for it, or lists it as
     /// unaccounted — `co2::design::ElementEq32`). Idempotent: one ledger key per element and
     /// evidence time.
@@ -188,6 +189,13 @@ impl LiveCo2 {
         for e in &report.elements {
             let (Some(f), Some(t)) = (e.fraction, e.as_of_us) else {
                 continue;
+            };
+            // A figure below the start threshold the fusion reports as "not started" is 0 %
+            // built for Eq. 32 too (a start needs support; its noise is not carbon).
+            let f = if e.state == crate::progress::State::NotStarted {
+                0.0
+            } else {
+                f
             };
             let progress = co2::Progress {
                 element: e.id.clone(),
@@ -431,6 +439,21 @@ design_unit = "m3"
                 element("buried", None, None),
             ],
         };
+        // A not-started element's sub-threshold figure counts as 0 %.
+        let mut quiet = element("seen", Some(0.04), Some(2_000_000));
+        quiet.state = crate::progress::State::NotStarted;
+        let early = crate::progress::ProgressReport {
+            time_us: 2_000_000,
+            cell_px: 16,
+            elements: vec![quiet],
+        };
+        assert_eq!(live.record_camera_progress(&early).unwrap(), 1);
+        let r = live.report().unwrap();
+        assert_eq!(
+            r.eq32.total_t, 0.0,
+            "4 % below the start threshold is not carbon"
+        );
+        assert!(r.eq32.elements[0].accounted);
         assert_eq!(live.record_camera_progress(&report).unwrap(), 1);
         let r = live.report().unwrap();
         // The buried element is not 0 %: it is out of the total, listed with its 2 t.
