@@ -19,10 +19,11 @@ const BAR_CO2_PCT: f64 = 3.0;
 // three other sessions, load 3-13; seven runs of `hil-sim run` over the last changes, some with
 // rendered frames skipped under load: mean error 4.8-8.1 pp, state accuracy 0.77-0.87,
 // started-too-early samples 26-54), with a margin for run-to-run spread and CI's load. Eq. 32
-// is the ledger's since the footing counts through the supervisor's entry (two runs, load
-// 1-2: final 2.6 / 5.2 %; worst during the run 40 / 70 %, at 14-18 s: slab S1 read ~0.25 ahead
-// of its pour, walls and S2 started a pass late, W1/K1 started early — no longer offset by the
-// footing that used to count 0). Not the bars: see the ignored test.
+// is the ledger's since the footing counts through the supervisor's entry (five runs over the
+// last changes, load 0.8-2: final 0.9-5.2 %, 0.9-1.0 % with the current code; worst during the
+// run 40-70 %, at 14-18 s: slab S1 read ~0.28 ahead of its pour, walls and S2 started a pass
+// late, W1/K1 started early — no longer offset by the footing that used to count 0). Not the
+// bars: see the ignored test.
 const GUARD_MAE_PP: f64 = 10.0;
 const GUARD_STATE_ACCURACY: f64 = 0.70;
 const GUARD_CO2_FINAL_PCT: f64 = 8.0;
