@@ -180,7 +180,7 @@ impl LiveCo2 {
     /// figure is below its start threshold); an unobserved element records nothing (unknown,
     /// not 0 %: the ledger then counts the supervisor's entry for it, or lists it as
     /// unaccounted — `co2::design::ElementEq32`). Idempotent: one ledger key per element and
-    /// evidence time.
+    /// evidence time and figure.
     pub fn record_camera_progress(
         &self,
         report: &crate::progress::ProgressReport,
@@ -204,7 +204,11 @@ impl LiveCo2 {
                 source: co2::ProgressSource::Cameras,
                 sigma: e.sigma,
             };
-            if self.record_progress(&format!("cameras/{}/{t}", e.id), &progress)? {
+            // The figure is in the key: fusion may revise an element without newer evidence
+            // (a start confirmed by other views keeps the pass's time), and that revision must
+            // not be dropped as a repeat; at equal times the later entry counts.
+            let key = format!("cameras/{}/{t}/{:016x}", e.id, f.to_bits());
+            if self.record_progress(&key, &progress)? {
                 n += 1;
             }
         }
@@ -455,6 +459,16 @@ design_unit = "m3"
         );
         assert!(r.eq32.elements[0].accounted);
         assert_eq!(live.record_camera_progress(&report).unwrap(), 1);
+        // The same figure again is a repeat.
+        let same = crate::progress::ProgressReport {
+            elements: vec![element("seen", Some(0.5), Some(3_000_000))],
+            ..report.clone()
+        };
+        assert_eq!(
+            live.record_camera_progress(&same).unwrap(),
+            0,
+            "same figure"
+        );
         let r = live.report().unwrap();
         // The buried element is not 0 %: it is out of the total, listed with its 2 t.
         assert!((r.eq32.total_t - 5.0).abs() < 1e-12);
@@ -486,5 +500,13 @@ design_unit = "m3"
             r.eq32.elements[0].progress_source,
             Some(co2::ProgressSource::Cameras)
         );
+        // A revised figure at the same evidence time is recorded, not dropped as a repeat.
+        let revised = crate::progress::ProgressReport {
+            elements: vec![element("seen", Some(0.8), Some(3_000_000))],
+            ..report
+        };
+        assert_eq!(live.record_camera_progress(&revised).unwrap(), 1);
+        let r = live.report().unwrap();
+        assert!((r.eq32.total_t - 10.0).abs() < 1e-12, "{}", r.eq32.total_t);
     }
 }
