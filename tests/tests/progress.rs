@@ -15,18 +15,22 @@ const BAR_MAE_PP: f64 = 5.0;
 const BAR_STATE_ACCURACY: f64 = 0.95;
 const BAR_CO2_PCT: f64 = 3.0;
 
-// Regression guards: what the host reached on this scenario (2026-12-17, 2-core VM shared with
-// two other builds, load 2-9, five runs of `hil-sim run` / this test over the last changes: mean
-// error 10.0-12.2 pp, state accuracy 0.59-0.69, started-too-early pairs 71-173, final Eq. 32
-// error 8.2-13.7 %, worst Eq. 32 error 22-44 %), with a margin for run-to-run spread. Not the
+// Regression guards: what the host reaches on this scenario (2026-12-18, 2-core VM shared with
+// three other sessions, load 3-13; seven runs of `hil-sim run` over the last changes, some with
+// rendered frames skipped under load: mean error 4.8-8.1 pp, state accuracy 0.77-0.87,
+// started-too-early samples 26-54), with a margin for run-to-run spread and CI's load. Eq. 32
+// is the ledger's since the footing counts through the supervisor's entry (five runs over the
+// last changes, load 0.8-2: final 0.9-5.2 %, 0.9-1.0 % with the current code; worst during the
+// run 40-70 %, at 14-18 s: slab S1 read ~0.28 ahead of its pour, walls and S2 started a pass
+// late, W1/K1 started early — no longer offset by the footing that used to count 0). Not the
 // bars: see the ignored test.
-const GUARD_MAE_PP: f64 = 16.0;
-const GUARD_STATE_ACCURACY: f64 = 0.55;
-const GUARD_CO2_FINAL_PCT: f64 = 20.0;
+const GUARD_MAE_PP: f64 = 10.0;
+const GUARD_STATE_ACCURACY: f64 = 0.70;
+const GUARD_CO2_FINAL_PCT: f64 = 8.0;
+const GUARD_CO2_MAX_PCT: f64 = 95.0;
 // At most about 221 (element, sample) pairs exist before their elements' starts in this
-// scenario: a guard above that could never fail (review). 190 is the worst run (173) with a
-// margin.
-const GUARD_BUILT_BEFORE_START: usize = 190;
+// scenario; the worst run had 54.
+const GUARD_BUILT_BEFORE_START: usize = 90;
 
 fn progress_of(r: &hil_sim::report::Report) -> &ProgressScore {
     r.progress
@@ -99,6 +103,24 @@ fn progress_holds_its_guards_and_reports_the_unobservable_as_unobserved() {
         "observable elements never measured: {:?}",
         p.observable_reported_unobserved
     );
+    // Hard: Eq. 32 is the ledger's, and the footing no camera sees counts through the
+    // supervisor's entry (source `activity`), never as a silent 0; nothing is unaccounted.
+    for id in &p.unobservable {
+        let e = p
+            .per_element
+            .iter()
+            .find(|e| &e.id == id)
+            .expect("every element is scored");
+        assert_eq!(
+            e.co2_source.as_deref(),
+            Some("activity"),
+            "{id}: Eq. 32 must count the supervisor's entry for an element no camera sees"
+        );
+    }
+    assert_eq!(
+        p.co2_unaccounted_t, 0.0,
+        "elements left out of Eq. 32 at the end"
+    );
     let mae = p.mean_abs_error_pp.expect("host progress was sampled");
     assert!(
         mae <= GUARD_MAE_PP,
@@ -113,6 +135,13 @@ fn progress_holds_its_guards_and_reports_the_unobservable_as_unobserved() {
     assert!(
         co2 <= GUARD_CO2_FINAL_PCT,
         "final Eq. 32 error {co2:.1} % above the guard"
+    );
+    let co2_max = p
+        .co2_error_pct_max
+        .expect("Eq. 32 evaluated during the run");
+    assert!(
+        co2_max <= GUARD_CO2_MAX_PCT,
+        "worst Eq. 32 error {co2_max:.1} % above the guard"
     );
     assert!(
         p.built_before_start <= GUARD_BUILT_BEFORE_START,
