@@ -42,8 +42,13 @@ pub const REMOVAL_PASSES: u32 = 3;
 /// Passes of one view kept; the view's value is their median (a noise peak or a passer-by
 /// the detector missed in up to two of five passes does not move it), timed as that pass.
 pub const RECENT_PASSES: usize = 5;
-/// A view whose last pass is older than this is left out of the fusion, µs.
+/// A view whose last pass is older than this, or than [`STALE_PASS_INTERVALS`] of its own
+/// pass interval if that is longer, is left out of the fusion, µs.
 pub const VIEW_STALE_US: u64 = 60_000_000;
+/// See [`VIEW_STALE_US`]: a box passes every 2 min on a site (every 1.5 s in the CI
+/// scenario), so a fixed 60 s left every fusion with the one view that had just passed, and
+/// the majority and "every view denies" rules never ran outside the simulator (review).
+pub const STALE_PASS_INTERVALS: f64 = 2.5;
 /// Least confidence (0–1) and pixels for a pass to count.
 pub const MIN_CONFIDENCE: f64 = 0.2;
 /// See [`MIN_CONFIDENCE`].
@@ -114,6 +119,19 @@ struct ViewTrack {
     /// (fraction, confidence, pixels, host receive time µs), oldest first.
     recent: VecDeque<(f64, f64, u32, u64)>,
     last_us: u64,
+}
+
+impl ViewTrack {
+    /// How long after its last pass this view still counts, µs (see [`VIEW_STALE_US`]).
+    fn stale_after_us(&self) -> u64 {
+        let n = self.recent.len();
+        let interval = if n >= 2 {
+            self.recent[n - 1].3.saturating_sub(self.recent[n - 2].3)
+        } else {
+            0
+        };
+        VIEW_STALE_US.max((interval as f64 * STALE_PASS_INTERVALS) as u64)
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -556,7 +574,7 @@ impl Track {
         let mut parts: Vec<(f64, f64, f64, u64)> = Vec::new();
         let mut lone_start = false;
         for v in self.views.values() {
-            if now_us.saturating_sub(v.last_us) > VIEW_STALE_US {
+            if now_us.saturating_sub(v.last_us) > v.stale_after_us() {
                 continue;
             }
             let mut usable: Vec<&(f64, f64, u32, u64)> = v
@@ -764,6 +782,23 @@ max_in_site_m = [5.0, 10.3, 3.0]
                 pixels: 4000,
             }],
         }
+    }
+
+    #[test]
+    fn a_view_counts_for_its_own_pass_interval() {
+        let mut v = ViewTrack::default();
+        let pass = |v: &mut ViewTrack, t: u64| {
+            v.recent.push_back((0.5, 1.0, 4000, t));
+            v.last_us = t;
+        };
+        pass(&mut v, 0);
+        assert_eq!(v.stale_after_us(), VIEW_STALE_US, "one pass: the floor");
+        // CI's 1.5 s passes: the 60 s floor.
+        pass(&mut v, 1_500_000);
+        assert_eq!(v.stale_after_us(), VIEW_STALE_US);
+        // A site's 2 min passes: still counted when the other cameras pass in between.
+        pass(&mut v, 121_500_000);
+        assert_eq!(v.stale_after_us(), 300_000_000);
     }
 
     #[test]
