@@ -174,11 +174,22 @@ pub(super) struct PoseCheck {
 }
 
 impl PoseCheck {
-    /// The box's pose is off: alert (re-survey the mast).
+    /// The box's pose is off: alert (re-survey the mast). On blame, not on a correction at
+    /// its cap alone: a box surveyed 0.3° off sits at the cap with rays that agree, and must
+    /// not raise a standing "re-survey" alert (review).
     pub fn suspect(&self) -> bool {
-        self.saturated || (self.blamed > SUSPECT_BLAMED && self.median_sigmas > SUSPECT_SIGMAS)
+        self.blamed > SUSPECT_BLAMED && self.median_sigmas > SUSPECT_SIGMAS
+    }
+
+    /// The box agrees again: its alert may clear (below [`CLEAR_BLAMED`], so a box near the
+    /// threshold does not raise and clear it every step).
+    pub fn cleared(&self) -> bool {
+        self.blamed < CLEAR_BLAMED
     }
 }
+
+/// See [`PoseCheck::cleared`].
+const CLEAR_BLAMED: f64 = 0.3;
 
 /// A ray missing the others' point by more than this many sigmas may be blamed.
 const BLAME_SIGMAS: f64 = 4.0;
@@ -787,8 +798,10 @@ impl Engine {
         };
         for (&device, check) in &step.pose {
             let key = format!("pose-disagrees-{device}");
-            if !check.suspect() {
+            if check.cleared() {
                 self.clear_alert(&key);
+            }
+            if !check.suspect() {
                 continue;
             }
             let name = self
@@ -1066,6 +1079,15 @@ mod tests {
                 .pose_check(d)
                 .expect("every mast is in three-view fixes");
             assert_eq!(check.suspect(), d == 2, "mast {d}: {check:?}");
+            // The blame tells them apart, not the correction's cap.
+            if d == 2 {
+                assert!(check.blamed > 0.9, "{check:?}");
+            } else {
+                assert!(
+                    check.blamed < 0.05 && check.cleared(),
+                    "mast {d}: {check:?}"
+                );
+            }
         }
     }
 
