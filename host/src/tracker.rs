@@ -214,19 +214,11 @@ impl Track {
                 .zip(weights)
                 .map(|(m, w)| (w, &m.x_meas, &m.p_meas)),
         );
-        let cross = modes[0].cross * weights[0] + modes[1].cross * weights[1];
-        let combined = Prior {
-            x_state: self.x,
-            p_state: self.p,
-            x_meas,
-            p_meas,
-            cross,
-            state_time_us: modes[0].state_time_us,
-        };
         ImmPrior {
             modes,
             weights,
-            combined,
+            x_meas,
+            p_meas,
         }
     }
 
@@ -355,12 +347,13 @@ fn prior_from(x: &Vector6<f64>, p: &Matrix6<f64>, state_us: u64, time_us: u64, q
 }
 
 /// A track's IMM prior for one measurement: one [`Prior`] per model, the models' predicted
-/// probabilities, and their mixture (for gating).
+/// probabilities, and their mixture at the measurement's time (for gating).
 #[derive(Debug, Clone, Copy)]
 struct ImmPrior {
     modes: [Prior; 2],
     weights: [f64; 2],
-    combined: Prior,
+    x_meas: Vector6<f64>,
+    p_meas: Matrix6<f64>,
 }
 
 /// A track's prior for one measurement (see [`Track::prior`]).
@@ -472,13 +465,12 @@ impl Tracker {
                 .iter()
                 .map(|&t| self.tracks[t].imm_prior(time_us, &self.params))
                 .collect();
-            let preds: Vec<Prior> = imm.iter().map(|p| p.combined).collect();
             let rows = ti.len();
             let cols = mi.len();
             let mut costs = vec![f64::INFINITY; rows * cols];
             // Pairs gated through the manoeuvre prior (see `MANOEUVRE_GATE_FACTOR`).
             let mut manoeuvre: Vec<Option<Prior>> = vec![None; rows * cols];
-            for (r, prior) in preds.iter().enumerate() {
+            for (r, prior) in imm.iter().enumerate() {
                 if time_us + max_lag_us < self.tracks[ti[r]].time_us {
                     continue; // too old for this track's state
                 }
@@ -498,7 +490,7 @@ impl Tracker {
                         let fix = &measurements[m];
                         let neighbour = (0..rows).any(|rr| {
                             rr != r
-                                && (hm * preds[rr].x_meas - fix.point_m).xy().norm()
+                                && (hm * imm[rr].x_meas - fix.point_m).xy().norm()
                                     <= self.params.gate_floor_m
                                         + 3.0 * self.tracks[ti[rr]].extent_m.max(fix.extent_m)
                         });

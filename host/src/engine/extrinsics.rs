@@ -944,6 +944,21 @@ mod tests {
         refiner
     }
 
+    /// A rotation vector from degrees about the site axes.
+    fn deg(x: f64, y: f64, z: f64) -> Vector3<f64> {
+        Vector3::new(x, y, z) * std::f64::consts::PI / 180.0
+    }
+
+    /// Four masts' survey errors of the size a careful survey leaves (≈ 0.05° per axis).
+    fn survey_errors() -> [Vector3<f64>; 4] {
+        [
+            deg(0.05, -0.04, 0.06),
+            deg(-0.06, 0.03, -0.02),
+            deg(0.02, 0.07, 0.04),
+            deg(-0.03, -0.05, -0.07),
+        ]
+    }
+
     fn run(
         errors: &[Vector3<f64>],
         steps: usize,
@@ -1018,13 +1033,7 @@ mod tests {
 
     #[test]
     fn survey_rotations_are_recovered_from_shared_points() {
-        let deg = |x: f64, y: f64, z: f64| Vector3::new(x, y, z) * std::f64::consts::PI / 180.0;
-        let errors = [
-            deg(0.05, -0.04, 0.06),
-            deg(-0.06, 0.03, -0.02),
-            deg(0.02, 0.07, 0.04),
-            deg(-0.03, -0.05, -0.07),
-        ];
+        let errors = survey_errors();
         let refiner = run(&errors, 8, 300, 0.001);
         for (i, e) in errors.iter().enumerate() {
             let w = refiner.rotation[&(i as u16)];
@@ -1055,14 +1064,8 @@ mod tests {
 
     #[test]
     fn a_knocked_mast_is_told_from_survey_error() {
-        let deg = |x: f64, y: f64, z: f64| Vector3::new(x, y, z) * std::f64::consts::PI / 180.0;
         // Survey error within what the refinement corrects: nobody is suspect.
-        let errors = [
-            deg(0.05, -0.04, 0.06),
-            deg(-0.06, 0.03, -0.02),
-            deg(0.02, 0.07, 0.04),
-            deg(-0.03, -0.05, -0.07),
-        ];
+        let errors = survey_errors();
         let refiner = run(&errors, 4, 300, 0.001);
         for d in 0..4u16 {
             let check = refiner
