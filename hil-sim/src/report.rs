@@ -77,9 +77,13 @@ pub struct Report {
     pub overtemp_alerts: usize,
     /// Over-temperature alerts farther than 0.5 m from every true over-threshold sphere.
     pub overtemp_alerts_false: usize,
-    /// Worst time from a true over-threshold sphere's first instant in view of ≥ 2 IR
-    /// cameras to its first alert, s; `null` if one was never alerted (or none was seen).
+    /// Worst time from a true over-threshold sphere's first instant in view of ≥ 2 running
+    /// IR cameras (their box had taken its first IR frame) to its first alert, s; `null` if one was never alerted (or none was seen).
     pub overtemp_alert_delay_s: Option<f64>,
+    /// Worst time from the scenario's start to a sphere's first alert (the delay plus the
+    /// boxes' start-up), s; `null` as above.
+    #[serde(default)]
+    pub overtemp_alert_after_start_s: Option<f64>,
     /// Over-threshold spheres seen by ≥ 2 IR cameras that no alert matched.
     pub overtemp_spheres_unalerted: usize,
     /// CLEAR-MOT identity switches, all classes.

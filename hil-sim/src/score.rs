@@ -234,6 +234,9 @@ pub struct OverTempScores {
     /// Worst over spheres seen by ≥ 2 IR cameras of (first alert − first instant in view);
     /// `None` if one of them was never alerted or none was seen.
     pub delay_s: Option<f64>,
+    /// Worst over the same spheres of (first alert − the scenario's start): the delay plus
+    /// the system's start-up (boxes connecting before any IR frame is taken).
+    pub after_start_s: Option<f64>,
     /// Spheres seen by ≥ 2 IR cameras that no alert matched.
     pub spheres_unalerted: usize,
 }
@@ -627,6 +630,7 @@ impl Scorer {
             .filter(|a| !spheres.iter().any(|s| near(a, s)))
             .count();
         let mut delay: Option<f64> = None;
+        let mut after_start: Option<f64> = None;
         let mut unalerted = 0;
         let mut seen = 0;
         for s in spheres {
@@ -641,7 +645,10 @@ impl Scorer {
                 .map(|a| a.time_s)
                 .min_by(f64::total_cmp);
             match first {
-                Some(t) => delay = Some(delay.map_or(t - t0, |d: f64| d.max(t - t0))),
+                Some(t) => {
+                    delay = Some(delay.map_or(t - t0, |d: f64| d.max(t - t0)));
+                    after_start = Some(after_start.map_or(t, |d: f64| d.max(t)));
+                }
                 None => unalerted += 1,
             }
         }
@@ -652,6 +659,11 @@ impl Scorer {
                 None
             } else {
                 delay
+            },
+            after_start_s: if unalerted > 0 || seen == 0 {
+                None
+            } else {
+                after_start
             },
             spheres_unalerted: unalerted,
         }
@@ -1029,6 +1041,7 @@ mod tests {
         let o = s.overtemp(&spheres);
         assert_eq!((o.alerts, o.alerts_false, o.spheres_unalerted), (2, 1, 0));
         assert!((o.delay_s.unwrap() - 1.2).abs() < 1e-12);
+        assert!((o.after_start_s.unwrap() - 4.2).abs() < 1e-12);
         // A sphere in view but never alerted: no delay.
         let seen = [OverTempTruth {
             position_in_site: [20.0, 0.0, 2.0],

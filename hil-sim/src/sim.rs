@@ -247,6 +247,9 @@ struct BoxCtl {
     /// Every report the box made (its append to the store returned): seq → digest of its
     /// bytes, across reboots. The ruler for `reports_lost`: made minus held by the host.
     made: Mutex<BTreeMap<u64, u64>>,
+    /// True instant (simulated s) of the first IR frame a running box took: before it the
+    /// IR camera views nothing the system can see (the box is still starting).
+    ir_fed_from_s: Mutex<Option<f64>>,
 }
 
 /// Digest of a report's wire bytes (tells a resent report from a different one of equal seq).
@@ -417,6 +420,10 @@ fn produce_frames(
             };
             if pushed {
                 shared.frames_rendered.fetch_add(1, Ordering::Relaxed);
+                if camera == CameraKind::Ir {
+                    let mut first = ctl.ir_fed_from_s.lock().unwrap_or_else(|p| p.into_inner());
+                    first.get_or_insert(t);
+                }
             }
         }
     }
@@ -779,11 +786,13 @@ fn sees_hot_sphere(view: &View, actors: &[crate::world::ActorState], index: usiz
 
 /// The true hot spheres at or above `threshold_c`, each with the first instant (scanned
 /// every 0.1 s from the start to `end_s`) it was seen by ≥ 2 IR cameras that were neither
-/// dead nor black then.
+/// dead nor black then and whose box had taken its first IR frame (`ir_views`' third field:
+/// a camera whose box is still starting shows nothing to anyone; the time from the start to
+/// the alert is reported apart, as `overtemp_alert_after_start_s`).
 fn over_temperature_truth(
     world: &World,
     scenario: &Scenario,
-    ir_views: &[(u16, View)],
+    ir_views: &[(u16, View, Option<f64>)],
     threshold_c: f64,
     end_s: f64,
 ) -> Vec<OverTempTruth> {
@@ -807,11 +816,11 @@ fn over_temperature_truth(
         let actors = world.state_at(t);
         let live: Vec<&View> = ir_views
             .iter()
-            .filter(|(id, _)| {
+            .filter(|(id, _, fed_from_s)| {
                 let (dead, black, _) = camera_fault_state(&scenario.faults, *id, CameraName::Ir, t);
-                !dead && !black
+                !dead && !black && fed_from_s.is_some_and(|f| f <= t)
             })
-            .map(|(_, v)| v)
+            .map(|(_, v, _)| v)
             .collect();
         for (n, &i) in hot.iter().enumerate() {
             if first[n].is_none()
@@ -1173,6 +1182,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             lifetimes: Mutex::new(Vec::new()),
             untagged: AtomicU64::new(0),
             made: Mutex::new(BTreeMap::new()),
+            ir_fed_from_s: Mutex::new(None),
         });
         let (health_tx, health_rx) = tokio::sync::watch::channel(empty_health());
         healths.insert(r.id, health_rx);
@@ -1425,9 +1435,15 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
     }
     let scores = scorer.finish();
     let end_s = end_s.min(duration_s);
-    let ir_views: Vec<(u16, View)> = rigs
+    let ir_views: Vec<(u16, View, Option<f64>)> = rigs
         .iter()
-        .map(|r| (r.id, View::new(r.ir, r.site_from_ir)))
+        .map(|r| {
+            let fed_from_s = ctls
+                .iter()
+                .find(|c| c.rig.id == r.id)
+                .and_then(|c| *c.ir_fed_from_s.lock().unwrap_or_else(|p| p.into_inner()));
+            (r.id, View::new(r.ir, r.site_from_ir), fed_from_s)
+        })
         .collect();
     let overtemp = scorer.overtemp(&over_temperature_truth(
         &world,
@@ -1773,6 +1789,7 @@ fn build_report(
         overtemp_alerts: overtemp.alerts,
         overtemp_alerts_false: overtemp.alerts_false,
         overtemp_alert_delay_s: overtemp.delay_s,
+        overtemp_alert_after_start_s: overtemp.after_start_s,
         overtemp_spheres_unalerted: overtemp.spheres_unalerted,
         id_switches: scores.id_switches,
         mota: scores.mota,
