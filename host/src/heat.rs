@@ -11,6 +11,13 @@ use nalgebra::Vector3;
 const MIN_FIXES: u32 = 3;
 /// Time those fixes must span, seconds.
 const MIN_SPAN_S: f64 = 1.0;
+/// Time they must span when each was triangulated from ≥ 3 IR views, seconds. Three rays
+/// that meet are a geometric check two cannot be (a wrong pairing of two warm spots always
+/// triangulates somewhere), so the wait for persistence can be shorter: three consecutive
+/// frames at 5 fps. This is most of an over-temperature alert's delay.
+const MIN_SPAN_MULTI_VIEW_S: f64 = 0.4;
+/// Views a fix needs to count towards [`MIN_SPAN_MULTI_VIEW_S`].
+const MULTI_VIEW: u32 = 3;
 /// A candidate (not yet established) source is forgotten this long after its last fix, s.
 const CANDIDATE_FORGET_S: f64 = 3.0;
 /// Fixes a source keeps for its position (the newest), so a source follows a slow drift.
@@ -38,6 +45,8 @@ struct Source {
     mean_c: f64,
     views: u32,
     fixes: u32,
+    /// Fixes from ≥ [`MULTI_VIEW`] views, and the first and last instants of them.
+    multi_view: (u32, u64, u64),
     first_seen_us: u64,
     last_seen_us: u64,
     alerted: bool,
@@ -62,9 +71,13 @@ pub type HeatAlert = (u64, [f64; 3], f64);
 impl Source {
     /// Persisted long enough, in one place, to be a real source.
     fn established(&self) -> bool {
+        let span_s = |from_us: u64, to_us: u64| to_us.saturating_sub(from_us) as f64 / 1e6;
+        let (multi, multi_from_us, multi_to_us) = self.multi_view;
         self.settled
-            || (self.fixes >= MIN_FIXES
-                && self.last_seen_us.saturating_sub(self.first_seen_us) as f64 / 1e6 >= MIN_SPAN_S
+            || ((self.fixes >= MIN_FIXES
+                && span_s(self.first_seen_us, self.last_seen_us) >= MIN_SPAN_S
+                || multi >= MIN_FIXES
+                    && span_s(multi_from_us, multi_to_us) >= MIN_SPAN_MULTI_VIEW_S)
                 && self.stationary())
     }
 
@@ -141,6 +154,7 @@ impl HeatMap {
                     mean_c,
                     views,
                     fixes: 0,
+                    multi_view: (0, time_us, time_us),
                     first_seen_us: time_us,
                     last_seen_us: time_us,
                     alerted: false,
@@ -157,6 +171,14 @@ impl HeatMap {
         s.position_m = robust_position(&s.kept);
         s.fixes += 1;
         s.views = views;
+        if views >= MULTI_VIEW {
+            let (n, from_us, to_us) = s.multi_view;
+            s.multi_view = if n == 0 {
+                (1, time_us, time_us)
+            } else {
+                (n + 1, from_us.min(time_us), to_us.max(time_us))
+            };
+        }
         // A late fix (an old report after an outage) must not rewind the source's age.
         s.last_seen_us = s.last_seen_us.max(time_us);
         s.first_seen_us = s.first_seen_us.min(time_us);
@@ -365,6 +387,37 @@ mod tests {
             assert!(a.is_none());
             assert_eq!(h.views().len(), if k < 12 { 1 } else { 2 }, "after fix {k}");
         }
+    }
+
+    #[test]
+    fn three_view_fixes_establish_a_source_sooner_than_two_view_ones() {
+        // Fixes 0.2 s apart (5 fps): a source from 2-view fixes alerts once they span 1 s
+        // (the sixth), one from 3-view fixes once three span 0.4 s (the third).
+        let first_alert = |views: u32| {
+            let mut h = HeatMap::new(1.0, 80.0);
+            (0..10u64).find(|&k| {
+                let p = Vector3::new(3.0, 2.0, 1.5);
+                h.add_fix(k * 200_000, p, 1.0, 95.0, 70.0, views, true)
+                    .1
+                    .is_some()
+            })
+        };
+        assert_eq!(first_alert(2), Some(5));
+        assert_eq!(first_alert(3), Some(2));
+        // Two 3-view fixes among 2-view ones are not three: the 1 s rule decides.
+        let mut h = HeatMap::new(1.0, 80.0);
+        let views = [3, 2, 3, 2, 2, 2];
+        let alerts: Vec<bool> = views
+            .iter()
+            .enumerate()
+            .map(|(k, &v)| {
+                let p = Vector3::new(3.0, 2.0, 1.5);
+                h.add_fix(k as u64 * 200_000, p, 1.0, 95.0, 70.0, v, true)
+                    .1
+                    .is_some()
+            })
+            .collect();
+        assert_eq!(alerts, [false, false, false, false, false, true]);
     }
 
     #[test]
