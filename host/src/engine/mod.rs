@@ -851,6 +851,15 @@ impl Engine {
             }
         }
         self.update_tracks(t_us, &measurements);
+        if self.debug_fixes {
+            for t in &self.tracker.tracks {
+                let (p, v) = (t.position(), t.velocity());
+                eprintln!(
+                    "TRK t={t_us} track {} {} state_t={} seen_t={} [{:.2},{:.2}] v=[{:.2},{:.2}] hits={}",
+                    t.id, t.class, t.time_us, t.last_seen_us, p.x, p.y, v.x, v.y, t.hits
+                );
+            }
+        }
         for t in self.drop_shadowed_machines(&rays, t_us) {
             self.forget_track(&t, t_us);
         }
