@@ -517,7 +517,8 @@ pub struct EdgeSession {
     pub last_acked_seq: Option<u64>,
     /// From Welcome: host clock at send, UTC µs.
     pub host_time_us: u64,
-    /// Box clock when Welcome arrived, UTC µs (with `host_time_us`: a first clock offset).
+    /// Box clock when Welcome's first byte arrived, UTC µs (with `host_time_us`: a first
+    /// clock offset).
     pub welcome_received_us: u64,
 }
 
@@ -676,6 +677,11 @@ async fn edge_handshake_inner(
         }
     };
     counters.messages_in.fetch_add(1, Ordering::Relaxed);
+    // Dated by its first byte, like every other clock sample (see `SessionRx::frame_start_us`):
+    // the host stamped it as its bytes began to leave.
+    let received_end_us = clock.now_us();
+    let welcome_received_us = received_end_us
+        .saturating_sub(reader.last_frame_span as u64 * reader.link.byte_time_ns() / 1000);
     Ok(EdgeSession {
         tx: SessionTx {
             link: tx,
@@ -691,7 +697,7 @@ async fn edge_handshake_inner(
         },
         last_acked_seq: welcome.last_acked_seq,
         host_time_us: welcome.host_time_us,
-        welcome_received_us: clock.now_us(),
+        welcome_received_us,
     })
 }
 

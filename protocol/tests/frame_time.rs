@@ -18,14 +18,24 @@ async fn host_session(link: Link) -> HostSession {
 
 /// Box 3's end of a session with the host.
 async fn box_session(link: Link) -> EdgeSession {
-    edge_handshake(
-        link,
-        &common::box_keys(3, 1),
-        &common::hello(3),
-        &common::clock(),
-    )
-    .await
-    .expect("box handshake")
+    box_session_with(link, &common::clock()).await
+}
+
+/// [`box_session`] on the box clock `clock`.
+async fn box_session_with(link: Link, clock: &time::SharedClock) -> EdgeSession {
+    edge_handshake(link, &common::box_keys(3, 1), &common::hello(3), clock)
+        .await
+        .expect("box handshake")
+}
+
+/// A clock that always reads the same instant, µs.
+#[derive(Debug)]
+struct Stopped(u64);
+
+impl time::Clock for Stopped {
+    fn now_us(&self) -> u64 {
+        self.0
+    }
 }
 
 #[tokio::test]
@@ -93,4 +103,28 @@ async fn a_frame_on_a_network_link_is_dated_as_it_arrives() {
         .await
         .expect("send");
     assert_eq!(host.await.expect("host task"), 10_000_000);
+}
+
+#[tokio::test]
+async fn the_welcome_is_dated_by_its_first_byte_on_a_serial_line() {
+    // The Welcome seeds each session's first clock offset, so it is dated like the rest.
+    let byte_ns = serial_byte_time_ns(9_600);
+    let stopped: time::SharedClock = std::sync::Arc::new(Stopped(50_000_000));
+    let mut offsets = Vec::new();
+    for byte_time_ns in [0, byte_ns] {
+        let (box_link, host_link) = Link::memory_pair(1 << 16, "box", "host");
+        let box_link = box_link.with_byte_time_ns(byte_time_ns);
+        let host = tokio::spawn(host_session(host_link));
+        let session = box_session_with(box_link, &stopped).await;
+        host.await.expect("host task");
+        offsets.push(50_000_000 - session.welcome_received_us);
+    }
+    // On a network link it arrives as it is read; on the line its bytes took their time:
+    // a sealed Welcome is tens of bytes (header, seq, tag, body).
+    assert_eq!(offsets[0], 0);
+    let bytes = offsets[1] * 1000 / byte_ns;
+    assert!(
+        (20..=200).contains(&bytes),
+        "Welcome dated {bytes} bytes early"
+    );
 }
