@@ -785,7 +785,7 @@ fn sees_hot_sphere(view: &View, actors: &[crate::world::ActorState], index: usiz
 }
 
 /// The true hot spheres at or above `threshold_c`, each with the first instant (scanned
-/// every 0.1 s from the start to `end_s`) it was seen by ≥ 2 IR cameras that were neither
+/// every 0.1 s from the start to `end_s`, and at each camera's first frame) it was seen by ≥ 2 IR cameras that were neither
 /// dead nor black then and whose box had taken its first IR frame (`ir_views`' third field:
 /// a camera whose box is still starting shows nothing to anyone; the time from the start to
 /// the alert is reported apart, as `overtemp_alert_after_start_s`).
@@ -805,14 +805,19 @@ fn over_temperature_truth(
         })
         .collect();
     let mut first: Vec<Option<f64>> = vec![None; hot.len()];
+    // Every 0.1 s, and each camera's first frame (so a clock bound by a box's start-up
+    // starts at that frame, not at the next scan step).
     let step_s = 0.1;
-    let mut k = 0u64;
-    while first.iter().any(Option::is_none) {
-        let t = k as f64 * step_s;
-        if t > end_s {
+    let mut instants: Vec<f64> = (0..)
+        .map(|k| k as f64 * step_s)
+        .take_while(|&t| t <= end_s)
+        .chain(ir_views.iter().filter_map(|v| v.2).filter(|&t| t <= end_s))
+        .collect();
+    instants.sort_by(f64::total_cmp);
+    for t in instants {
+        if first.iter().all(Option::is_some) {
             break;
         }
-        k += 1;
         let actors = world.state_at(t);
         let live: Vec<&View> = ir_views
             .iter()

@@ -2,7 +2,10 @@
 //! merged into sources by distance; over-temperature alerts carry position and temperature
 //! and are raised once per source (de-duplicated by source id). A source is only reported
 //! once it persisted (`MIN_FIXES` fixes over `MIN_SPAN_S`): a wrong pairing of two warm
-//! spots in a crowd triangulates a ghost that never repeats, and dies as a candidate.
+//! spots in a crowd triangulates a ghost that never repeats, and dies as a candidate. An
+//! alert may come earlier, from a run of fixes that each several uncontradicted views agree
+//! on, standing still and hot in every one of them ([`FastRun`]); the source is reported,
+//! and settles, only by the persistence rule.
 
 use crate::snapshot::HeatSourceView;
 use nalgebra::Vector3;
@@ -11,13 +14,14 @@ use nalgebra::Vector3;
 const MIN_FIXES: u32 = 3;
 /// Time those fixes must span, seconds.
 const MIN_SPAN_S: f64 = 1.0;
-/// Time they must span when each was triangulated from ≥ 3 IR views, seconds. Three rays
-/// that meet are a geometric check two cannot be (a wrong pairing of two warm spots always
-/// triangulates somewhere), so the wait for persistence can be shorter: three consecutive
-/// frames at 5 fps. This is most of an over-temperature alert's delay.
-const MIN_SPAN_MULTI_VIEW_S: f64 = 0.4;
-/// Views a fix needs to count towards [`MIN_SPAN_MULTI_VIEW_S`].
-const MULTI_VIEW: u32 = 3;
+/// Time an early alert's run of fixes must span, seconds (three consecutive frames at
+/// 5 fps). See [`FastRun`].
+const FAST_SPAN_S: f64 = 0.4;
+/// Views each fix of an early alert's run needs, none of the others contradicting it.
+const FAST_VIEWS: u32 = 3;
+/// Largest horizontal distance between any two fixes of an early alert's run, metres: a
+/// still source's fixes scatter 1–2 cm; a machine creeping at 0.2 m/s spans this in 0.4 s.
+const FAST_MAX_SPREAD_M: f64 = 0.08;
 /// A candidate (not yet established) source is forgotten this long after its last fix, s.
 const CANDIDATE_FORGET_S: f64 = 3.0;
 /// Fixes a source keeps for its position (the newest), so a source follows a slow drift.
@@ -45,8 +49,8 @@ struct Source {
     mean_c: f64,
     views: u32,
     fixes: u32,
-    /// Fixes from ≥ [`MULTI_VIEW`] views, and the first and last instants of them.
-    multi_view: (u32, u64, u64),
+    /// The newest run of fixes that may raise an early alert.
+    fast: FastRun,
     first_seen_us: u64,
     last_seen_us: u64,
     alerted: bool,
@@ -68,16 +72,56 @@ pub struct HeatMap {
 /// An over-temperature alert to raise: (source id, position, peak temperature °C).
 pub type HeatAlert = (u64, [f64; 3], f64);
 
+/// The newest unbroken run of a source's fixes that each came from ≥ [`FAST_VIEWS`] IR
+/// views with no other IR view contradicting them (a camera that should see the point and
+/// shows no spot there), oldest first: (point, peak °C, time µs). Any other fix breaks it.
+/// A run of [`MIN_FIXES`] over [`FAST_SPAN_S`], within [`FAST_MAX_SPREAD_M`] of each other
+/// and each at or above the threshold, may alert before the 1 s persistence: three
+/// uncontradicted rays that agree are a check a two-view pairing (which always triangulates
+/// somewhere) cannot give, and the spread bound keeps a moving engine out whatever the
+/// source's age. It does not make the source reported or settled (a transient that passes
+/// it is forgotten as a candidate).
+#[derive(Debug, Clone, Default)]
+struct FastRun(Vec<(Vector3<f64>, f64, u64)>);
+
+impl FastRun {
+    /// Adds a fix, or breaks the run when the fix does not qualify.
+    fn push(&mut self, qualifies: bool, point_m: Vector3<f64>, peak_c: f64, time_us: u64) {
+        if !qualifies {
+            self.0.clear();
+            return;
+        }
+        // A late fix (older than the run's newest) breaks nothing and joins nothing.
+        if self.0.last().is_some_and(|&(_, _, t)| time_us < t) {
+            return;
+        }
+        self.0.push((point_m, peak_c, time_us));
+        if self.0.len() > MIN_FIXES as usize {
+            self.0.remove(0);
+        }
+    }
+
+    /// The run's coolest peak, °C, when the run may raise an alert at `threshold_c`.
+    fn alert_c(&self, threshold_c: f64) -> Option<f64> {
+        let run = &self.0;
+        let (first, last) = (run.first()?, run.last()?);
+        let qualifies = run.len() >= MIN_FIXES as usize
+            && last.2.saturating_sub(first.2) as f64 / 1e6 >= FAST_SPAN_S
+            && run.iter().all(|&(_, peak_c, _)| peak_c >= threshold_c)
+            && run.iter().all(|(a, _, _)| {
+                run.iter()
+                    .all(|(b, _, _)| (a.xy() - b.xy()).norm() <= FAST_MAX_SPREAD_M)
+            });
+        qualifies.then(|| run.iter().map(|r| r.1).fold(f64::INFINITY, f64::min))
+    }
+}
+
 impl Source {
     /// Persisted long enough, in one place, to be a real source.
     fn established(&self) -> bool {
-        let span_s = |from_us: u64, to_us: u64| to_us.saturating_sub(from_us) as f64 / 1e6;
-        let (multi, multi_from_us, multi_to_us) = self.multi_view;
         self.settled
-            || ((self.fixes >= MIN_FIXES
-                && span_s(self.first_seen_us, self.last_seen_us) >= MIN_SPAN_S
-                || multi >= MIN_FIXES
-                    && span_s(multi_from_us, multi_to_us) >= MIN_SPAN_MULTI_VIEW_S)
+            || (self.fixes >= MIN_FIXES
+                && self.last_seen_us.saturating_sub(self.first_seen_us) as f64 / 1e6 >= MIN_SPAN_S
                 && self.stationary())
     }
 
@@ -118,7 +162,8 @@ impl HeatMap {
     /// Adds a triangulated fix with its temperatures and inverse-variance weight; returns
     /// the source id and an alert when the source first crosses the threshold. With
     /// `may_alert` false (a machine stands near: the heat may be its engine) the alert waits
-    /// for a fix without one.
+    /// for a fix without one. `uncontradicted`: no IR view outside the fix's own sees its
+    /// point inside its image without a spot there (see [`FastRun`]).
     // Each argument is one value of the fix as the heat stage has it; a struct would only
     // be built to be taken apart here.
     #[allow(clippy::too_many_arguments)]
@@ -130,6 +175,7 @@ impl HeatMap {
         peak_c: f64,
         mean_c: f64,
         views: u32,
+        uncontradicted: bool,
         may_alert: bool,
     ) -> (u64, Option<HeatAlert>) {
         let w = weight.max(1e-12);
@@ -154,7 +200,7 @@ impl HeatMap {
                     mean_c,
                     views,
                     fixes: 0,
-                    multi_view: (0, time_us, time_us),
+                    fast: FastRun::default(),
                     first_seen_us: time_us,
                     last_seen_us: time_us,
                     alerted: false,
@@ -171,14 +217,12 @@ impl HeatMap {
         s.position_m = robust_position(&s.kept);
         s.fixes += 1;
         s.views = views;
-        if views >= MULTI_VIEW {
-            let (n, from_us, to_us) = s.multi_view;
-            s.multi_view = if n == 0 {
-                (1, time_us, time_us)
-            } else {
-                (n + 1, from_us.min(time_us), to_us.max(time_us))
-            };
-        }
+        s.fast.push(
+            views >= FAST_VIEWS && uncontradicted,
+            point_m,
+            peak_c,
+            time_us,
+        );
         // A late fix (an old report after an outage) must not rewind the source's age.
         s.last_seen_us = s.last_seen_us.max(time_us);
         s.first_seen_us = s.first_seen_us.min(time_us);
@@ -195,10 +239,15 @@ impl HeatMap {
         };
         s.settled = s.established();
         let mut alert = None;
-        if may_alert && !s.alerted && s.peak_c >= self.over_temperature_c && s.established() {
+        let early_c = s.fast.alert_c(self.over_temperature_c);
+        if may_alert
+            && !s.alerted
+            && (early_c.is_some() || s.peak_c >= self.over_temperature_c && s.established())
+        {
             s.alerted = true;
             let p = s.position_m;
-            alert = Some((s.id, [p.x, p.y, p.z], s.peak_c));
+            let temp_c = early_c.unwrap_or(s.peak_c);
+            alert = Some((s.id, [p.x, p.y, p.z], temp_c));
         } else if s.alerted && s.peak_c < self.over_temperature_c - 5.0 {
             // Hysteresis: the alert may be raised again after it cooled down clearly.
             s.alerted = false;
@@ -304,11 +353,11 @@ mod tests {
         let p = Vector3::new(3.0, 2.0, 1.5);
         let mut alerts = 0;
         for k in 0..10u64 {
-            let (_, a) = h.add_fix(k * 500_000, p, 1.0, 95.0, 70.0, 2, false);
+            let (_, a) = h.add_fix(k * 500_000, p, 1.0, 95.0, 70.0, 2, true, false);
             alerts += a.is_some() as u32;
         }
         assert_eq!(alerts, 0, "alerted with a machine near");
-        let (_, a) = h.add_fix(10 * 500_000, p, 1.0, 95.0, 70.0, 2, true);
+        let (_, a) = h.add_fix(10 * 500_000, p, 1.0, 95.0, 70.0, 2, true, true);
         assert!(a.is_some(), "no alert once clear");
     }
 
@@ -318,7 +367,7 @@ mod tests {
         // An engine carried at 1 m/s, fixed 5 times a second for 6 s, with no track near.
         for k in 0..30u64 {
             let p = Vector3::new(5.0 + 0.2 * k as f64, 26.0, 1.8);
-            let (_, a) = h.add_fix(k * 200_000, p, 1.0, 85.0, 70.0, 2, true);
+            let (_, a) = h.add_fix(k * 200_000, p, 1.0, 85.0, 70.0, 2, true, true);
             assert!(a.is_none(), "alert at fix {k}");
         }
         assert!(h.views().is_empty(), "reported {:?}", h.views());
@@ -331,6 +380,7 @@ mod tests {
                 85.0,
                 70.0,
                 2,
+                true,
                 true,
             );
         }
@@ -348,7 +398,7 @@ mod tests {
             } else {
                 Vector3::new(0.004 * ((k % 3) as f64 - 1.0), 0.0, 0.0)
             };
-            h.add_fix(k * 200_000, truth + off, 1.0, 95.0, 70.0, 2, true);
+            h.add_fix(k * 200_000, truth + off, 1.0, 95.0, 70.0, 2, true, true);
         }
         let p = Vector3::from(h.views()[0].position_m);
         assert!((p - truth).norm() < 0.01, "source at {p:?}");
@@ -367,6 +417,7 @@ mod tests {
                 70.0,
                 2,
                 true,
+                true,
             );
             assert_eq!(id, 1);
             alerts += a.is_some() as u32;
@@ -382,6 +433,7 @@ mod tests {
                 30.0,
                 2,
                 true,
+                true,
             );
             assert_eq!(id, 2);
             assert!(a.is_none());
@@ -389,41 +441,77 @@ mod tests {
         }
     }
 
-    #[test]
-    fn three_view_fixes_establish_a_source_sooner_than_two_view_ones() {
-        // Fixes 0.2 s apart (5 fps): a source from 2-view fixes alerts once they span 1 s
-        // (the sixth), one from 3-view fixes once three span 0.4 s (the third).
-        let first_alert = |views: u32| {
-            let mut h = HeatMap::new(1.0, 80.0);
-            (0..10u64).find(|&k| {
-                let p = Vector3::new(3.0, 2.0, 1.5);
-                h.add_fix(k * 200_000, p, 1.0, 95.0, 70.0, views, true)
-                    .1
-                    .is_some()
-            })
-        };
-        assert_eq!(first_alert(2), Some(5));
-        assert_eq!(first_alert(3), Some(2));
-        // Two 3-view fixes among 2-view ones are not three: the 1 s rule decides.
+    /// The index of the first fix that alerts, of fixes 0.2 s apart (5 fps) at `point(k)`
+    /// with `views(k)` views, peak `peak(k)` °C, uncontradicted; and the heat map after.
+    fn first_alert(
+        point: impl Fn(u64) -> Vector3<f64>,
+        views: impl Fn(u64) -> u32,
+        peak: impl Fn(u64) -> f64,
+        uncontradicted: bool,
+    ) -> (Option<u64>, HeatMap) {
         let mut h = HeatMap::new(1.0, 80.0);
-        let views = [3, 2, 3, 2, 2, 2];
-        let alerts: Vec<bool> = views
-            .iter()
-            .enumerate()
-            .map(|(k, &v)| {
-                let p = Vector3::new(3.0, 2.0, 1.5);
-                h.add_fix(k as u64 * 200_000, p, 1.0, 95.0, 70.0, v, true)
-                    .1
-                    .is_some()
-            })
-            .collect();
-        assert_eq!(alerts, [false, false, false, false, false, true]);
+        let k = (0..10u64).find(|&k| {
+            let (p, v, c) = (point(k), views(k), peak(k));
+            h.add_fix(k * 200_000, p, 1.0, c, 70.0, v, uncontradicted, true)
+                .1
+                .is_some()
+        });
+        (k, h)
+    }
+
+    #[test]
+    fn three_uncontradicted_views_alert_early_but_report_only_by_persistence() {
+        let still = |_| Vector3::new(3.0, 2.0, 1.5);
+        // Two views: once the fixes span 1 s (the sixth). Three: once three span 0.4 s.
+        assert_eq!(first_alert(still, |_| 2, |_| 95.0, true).0, Some(5));
+        let (k, h) = first_alert(still, |_| 3, |_| 95.0, true);
+        assert_eq!(k, Some(2));
+        // The early alert does not make the source reported: that still takes 1 s.
+        assert!(h.views().is_empty(), "reported {:?}", h.views());
+        // A camera that should see the point and shows nothing there: the 1 s rule.
+        assert_eq!(first_alert(still, |_| 3, |_| 95.0, false).0, Some(5));
+        // Two 3-view fixes among 2-view ones are no run of three: the 1 s rule.
+        let views = |k| if k % 2 == 0 { 3 } else { 2 };
+        assert_eq!(first_alert(still, views, |_| 95.0, true).0, Some(5));
+    }
+
+    #[test]
+    fn a_moving_or_creeping_engine_seen_by_three_views_does_not_alert_early() {
+        // 1 m/s and 0.3 m/s along +x and -x (the halves' medians once let +x pass faster):
+        // no early alert; at 1 m/s no alert at all (the drift rule).
+        for v_m_s in [1.0, -1.0, 0.3, -0.3] {
+            let moving = |k| Vector3::new(5.0 + v_m_s * 0.2 * k as f64, 26.0, 1.8);
+            let (k, _) = first_alert(moving, |_| 3, |_| 85.0, true);
+            if v_m_s.abs() >= 1.0 {
+                assert_eq!(k, None, "{v_m_s} m/s alerted");
+            } else {
+                assert!(k.is_none_or(|k| k >= 5), "{v_m_s} m/s alerted at fix {k:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn one_hot_reading_does_not_alert_early() {
+        // A 70 °C object whose first reading spiked to 86 °C: every fix of the run must be
+        // over the threshold, and the smoothed peak (0.8 / 0.2) is not.
+        let still = |_| Vector3::new(3.0, 2.0, 1.5);
+        let spike = |k| if k == 0 { 86.0 } else { 70.0 };
+        assert_eq!(first_alert(still, |_| 3, spike, true).0, None);
     }
 
     #[test]
     fn a_ghost_that_never_repeats_is_not_reported_and_is_forgotten() {
         let mut h = HeatMap::new(1.0, 80.0);
-        let (_, a) = h.add_fix(0, Vector3::new(5.0, 5.0, 1.0), 1.0, 120.0, 90.0, 2, true);
+        let (_, a) = h.add_fix(
+            0,
+            Vector3::new(5.0, 5.0, 1.0),
+            1.0,
+            120.0,
+            90.0,
+            2,
+            true,
+            true,
+        );
         assert!(a.is_none(), "a single fix must not alert");
         assert!(h.views().is_empty());
         h.expire(3_100_000);

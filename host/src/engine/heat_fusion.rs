@@ -140,8 +140,11 @@ impl Engine {
                 continue;
             };
             // Two views always triangulate something: a pairing that another IR camera of the
-            // set should have seen, and did not, is a ghost (two unrelated warm spots).
-            if c.members.len() == 2 && Self::contradicted(rays, &c.members, &fix.point_m) {
+            // set should have seen, and did not, is a ghost (two unrelated warm spots). A fix
+            // of more views that another camera contradicts is kept (that camera may be
+            // hidden behind the equipment itself) but cannot raise an early alert.
+            let contradicted = Self::contradicted(rays, &c.members, &fix.point_m);
+            if c.members.len() == 2 && contradicted {
                 continue;
             }
             // Below the ground: a ghost of two unrelated rays.
@@ -168,9 +171,16 @@ impl Engine {
                         && fix.point_m.z <= p.z + MACHINE_BODY_HEIGHT_M
                 });
                 let weight = 1.0 / fix.cov_m2.trace().max(1e-12);
-                let (id, alert) =
-                    self.heat
-                        .add_fix(t_us, fix.point_m, weight, peak, mean, fix.views, may_alert);
+                let (id, alert) = self.heat.add_fix(
+                    t_us,
+                    fix.point_m,
+                    weight,
+                    peak,
+                    mean,
+                    fix.views,
+                    !contradicted,
+                    may_alert,
+                );
                 if let Some((_, pos, temp)) = alert {
                     self.raise(
                         t_us,
