@@ -3210,6 +3210,75 @@ mod tests {
         a.try_inverse().expect("planes that meet") * b
     }
 
+    /// The multi-view axis of [`centre_ray_axis`], but through the middle *angle* of the two
+    /// side columns on the middle row, as the rays stage now makes every box-centre ray
+    /// ([`crate::fusion::geom::ViewGeom::box_centre_ray`]).
+    pub(super) fn mid_angle_axis(boxes: &[BoxView], at: (f64, f64)) -> Vector2<f64> {
+        let mid: Vec<BoxView> = boxes
+            .iter()
+            .map(|b| {
+                let v = (b.edges[2] + b.edges[3]) / 2.0;
+                let ray = |u: f64| Vector3::new(u, v, 1.0).normalize();
+                let d = ray(b.edges[0]) + ray(b.edges[1]);
+                let u = d.x / d.z;
+                let mut m = *b;
+                m.edges[0] = u;
+                m.edges[1] = u;
+                m
+            })
+            .collect();
+        centre_ray_axis(&mid, at)
+    }
+
+    #[test]
+    fn mid_angle_rays_place_wide_items_nearer_than_mid_column_rays_on_every_layout() {
+        // Noise-free boxes of the four corner cameras, transformers (2.6 × 1.8 × 2.4 m) at
+        // five yaws, a tank and a breaker, at seven places of the plot (calm's (31, 7)
+        // among them): the axis of mid-angle rays is nearer the truth than the mid-column
+        // one in every case, and its RMS over all is at least 25 % lower (7.9 → 5.4 cm).
+        let places = [
+            (31.0, 7.0),
+            (7.0, 10.5),
+            (24.0, 19.5),
+            (35.0, 25.0),
+            (10.0, 8.0),
+            (5.0, 25.0),
+        ];
+        let (mut column_ss, mut angle_ss) = (0.0, 0.0);
+        for at in places {
+            let mut items: Vec<Vec<Vector3<f64>>> = [0.0f64, 35.0, 70.0, 110.0, 150.0]
+                .iter()
+                .map(|yaw| cuboid_points(at, [2.6, 1.8, 2.4], yaw.to_radians()))
+                .collect();
+            items.push(cylinder_points(at, 1.2, 2.4));
+            items.push(cuboid_points(at, [0.6, 0.6, 2.2], 0.0));
+            for points in &items {
+                let frames = corner_boxes(points, 1, |_, _, _| 0.0);
+                let truth = Vector2::new(at.0, at.1);
+                let column = (centre_ray_axis(&frames[0], at) - truth).norm();
+                let angle = (mid_angle_axis(&frames[0], at) - truth).norm();
+                assert!(
+                    angle < column,
+                    "{at:?}: mid angle {angle}, mid column {column}"
+                );
+                column_ss += column * column;
+                angle_ss += angle * angle;
+            }
+        }
+        assert!(
+            angle_ss.sqrt() < 0.75 * column_ss.sqrt(),
+            "{angle_ss} vs {column_ss}"
+        );
+        // Calm's transformer as it stands: 6.5 cm → 4.5 cm.
+        let frames = corner_boxes(
+            &cuboid_points((31.0, 7.0), [2.6, 1.8, 2.4], 0.0),
+            1,
+            |_, _, _| 0.0,
+        );
+        let err = (mid_angle_axis(&frames[0], (31.0, 7.0)) - Vector2::new(31.0, 7.0)).norm();
+        assert!((0.04..0.05).contains(&err), "{err}");
+    }
+
     #[test]
     fn a_footprint_fit_finds_a_wide_item_where_box_centre_rays_miss_it() {
         // Calm's transformer: 2.6 × 1.8 × 2.4 m at (31, 7), its hot bushing a point 0.6 m off

@@ -367,19 +367,20 @@ fn camera_from_site(rot: &UnitQuaternion<f64>) -> Matrix3<f64> {
 }
 
 /// The box of `o` in its camera's normalised image coordinates (`x/z`, `y/z`),
-/// `[left, right, top, bottom]`, from its rays: the box-centre ray is the middle of the box
-/// (its column the middle of the two side columns, exact in the undistorted pinhole image the
-/// boxes come in), the top and foot rays its top and bottom rows, and the side columns are
-/// where two rays on the middle row `half_width_rad` either side of the centre are
-/// `2·half_width_rad` apart. `None` for a ray behind the camera.
+/// `[left, right, top, bottom]`, from its rays: the top and foot rays pass through the box's
+/// middle column at its top and bottom rows (exact in the undistorted pinhole image the boxes
+/// come in), and the side columns are where two rays on the middle row, equally far either
+/// side of that column, are `2·half_width_rad` apart. (The box-centre ray is not used: for
+/// equipment it halves the side rays' angle, which is not the middle column.) `None` for a
+/// ray behind the camera.
 fn normalised_box(o: &Observation, camera_from_site: &Matrix3<f64>) -> Option<[f64; 4]> {
     let n = |d: &Vector3<f64>| {
         let q = camera_from_site * d;
         (q.z > 1e-6).then(|| (q.x / q.z, q.y / q.z))
     };
-    let (a, b) = n(&o.centre.dir)?;
     let (_, top) = n(&o.top.dir)?;
-    let (_, bottom) = n(&o.foot.dir)?;
+    let (a, bottom) = n(&o.foot.dir)?;
+    let b = (top + bottom) / 2.0;
     let target = 2.0 * o.half_width_rad.max(0.0);
     let angle = |w: f64| Vector3::new(a - w, b, 1.0).angle(&Vector3::new(a + w, b, 1.0));
     let (mut lo, mut hi) = (0.0f64, 4.0f64);
@@ -516,8 +517,8 @@ mod tests {
     }
 
     /// An observation of the box `[left, right, top, bottom]` (normalised) as the rays stage
-    /// makes it: rays through the centre column at the middle, top and bottom rows, and the
-    /// half angle between the side columns on the middle row.
+    /// makes it: the bisector of the side columns' rays on the middle row, rays through the
+    /// centre column at the top and bottom rows, and the half angle between the side rays.
     fn observation(view: usize, b: [f64; 4]) -> Observation {
         let (eye, r) = camera();
         let ray = |u: f64, v: f64| Ray {
@@ -525,13 +526,17 @@ mod tests {
             dir: (r.transpose() * Vector3::new(u, v, 1.0)).normalize(),
         };
         let (cu, cv) = ((b[0] + b[1]) / 2.0, (b[2] + b[3]) / 2.0);
+        let (l, r) = (ray(b[0], cv), ray(b[1], cv));
         Observation {
             view,
             time_us: 0,
             class: "transformer".into(),
             group: "transformer".into(),
             on_ground: true,
-            centre: ray(cu, cv),
+            centre: Ray {
+                origin_m: eye,
+                dir: (l.dir + r.dir).normalize(),
+            },
             foot: ray(cu, b[3]),
             top: ray(cu, b[2]),
             sigma_rad: 0.0016,

@@ -286,7 +286,15 @@ impl Engine {
                     class: class.clone(),
                     // Everything the detector boxes stands on the ground.
                     on_ground: true,
-                    centre: view.ray_through_quantised(cxq, (y0 + y1) / 2.0),
+                    // Equipment's bearing halves the angle of its box's sides (a wide
+                    // transformer's middle column sits centimetres towards the near
+                    // cameras); workers and machines keep the middle column, which their
+                    // tracking was measured with (a mid-angle run for them is still owed).
+                    centre: if kind == ObjectKind::Equipment {
+                        view.box_centre_ray(x0, y0, x1, y1)
+                    } else {
+                        view.ray_through_quantised(cxq, (y0 + y1) / 2.0)
+                    },
                     foot,
                     top,
                     sigma_rad: PIXEL_NOISE_PX * view.rad_per_px(),

@@ -80,6 +80,27 @@ impl ViewGeom {
         self.ray_through_pixel(u, v)
     }
 
+    /// The bearing of a box `[x0, y0, x1, y1]` (quantised): the ray halving the angle
+    /// between the rays through its two side edges on its middle row. The ray through the
+    /// middle *column* is not that for a box off the image centre (a pinhole's columns are
+    /// not evenly spaced in angle): on a wide object (a 2.6 m transformer 25–40 m from a
+    /// tilted corner camera) the two differ by centimetres, always towards the near cameras.
+    pub fn box_centre_ray(&self, x0: f64, y0: f64, x1: f64, y1: f64) -> Ray {
+        let v = (y0 + y1) / 2.0;
+        let (l, r) = (
+            self.ray_through_quantised(x0, v),
+            self.ray_through_quantised(x1, v),
+        );
+        let sum = l.dir + r.dir;
+        Ray {
+            origin_m: l.origin_m,
+            // Opposite side rays (a 180° box) have no bisector: the middle column then.
+            dir: sum
+                .try_normalize(1e-12)
+                .unwrap_or_else(|| self.ray_through_quantised((x0 + x1) / 2.0, v).dir),
+        }
+    }
+
     /// Pixel-centre coordinates of a site point, `None` behind the camera.
     pub fn project(&self, point_in_site: &Vector3<f64>) -> Option<(f64, f64)> {
         let p = self
@@ -252,6 +273,37 @@ mod tests {
         let (qx, qy) = cam.quantised_from_pixel(u, v);
         let ray = cam.ray_through_quantised(qx, qy);
         assert!(ray.distance_to(&p) < 1e-9);
+    }
+
+    #[test]
+    fn a_box_centre_ray_halves_the_angle_of_its_sides() {
+        let cam = look_at(
+            Vector3::new(0.0, 0.0, 6.0),
+            Vector3::new(20.0, 15.0, 0.0),
+            1280,
+            720,
+            760.0,
+        );
+        let q = |u: f64, v: f64| cam.quantised_from_pixel(u, v);
+        // A box towards the image's right edge: its middle column is not its middle angle.
+        let ((x0, y0), (x1, y1)) = (q(900.0, 300.0), q(1200.0, 420.0));
+        let c = cam.box_centre_ray(x0, y0, x1, y1);
+        let v = (y0 + y1) / 2.0;
+        let (l, r) = (
+            cam.ray_through_quantised(x0, v),
+            cam.ray_through_quantised(x1, v),
+        );
+        assert!((c.dir.angle(&l.dir) - c.dir.angle(&r.dir)).abs() < 1e-12);
+        let column = cam.ray_through_quantised((x0 + x1) / 2.0, v);
+        assert!(
+            c.dir.angle(&column.dir) > 1e-3,
+            "the two coincide off-centre"
+        );
+        // A box centred on the principal point: both are the optical axis.
+        let ((x0, y0), (x1, y1)) = (q(539.5, 259.5), q(739.5, 459.5));
+        let c = cam.box_centre_ray(x0, y0, x1, y1);
+        let column = cam.ray_through_quantised((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+        assert!(c.dir.angle(&column.dir) < 1e-9);
     }
 
     #[test]

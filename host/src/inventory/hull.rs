@@ -198,8 +198,10 @@ pub(super) fn hull_centre(
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{centre_ray_axis, corner_boxes, cuboid_points, cylinder_points};
-    use super::super::{add_boxes, BoxView};
+    use super::super::add_boxes;
+    use super::super::tests::{
+        centre_ray_axis, corner_boxes, cuboid_points, cylinder_points, mid_angle_axis,
+    };
     use super::*;
 
     /// An item's points, its centre and its top.
@@ -213,26 +215,6 @@ mod tests {
             add_boxes(&mut cams, &frames[0]);
         }
         hull_centre(&cams, 0.0, top, Vector2::new(guess.0, guess.1), 3.0).map(|(c, _)| c)
-    }
-
-    /// The multi-view axis of box-centre rays `centre_ray_axis` takes, but through the
-    /// middle *angle* of the two side columns on the middle row: what the mid-column term
-    /// alone costs.
-    fn mid_angle_axis(boxes: &[BoxView], at: (f64, f64)) -> Vector2<f64> {
-        let mid: Vec<BoxView> = boxes
-            .iter()
-            .map(|b| {
-                let v = (b.edges[2] + b.edges[3]) / 2.0;
-                let ray = |u: f64| Vector3::new(u, v, 1.0).normalize();
-                let d = ray(b.edges[0]) + ray(b.edges[1]);
-                let u = d.x / d.z;
-                let mut m = *b;
-                m.edges[0] = u;
-                m.edges[1] = u;
-                m
-            })
-            .collect();
-        centre_ray_axis(&mid, at)
     }
 
     #[test]
