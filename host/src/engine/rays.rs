@@ -287,9 +287,10 @@ impl Engine {
                     // Everything the detector boxes stands on the ground.
                     on_ground: true,
                     // Equipment's bearing halves the angle of its box's sides (a wide
-                    // transformer's middle column sits centimetres towards the near
+                    // transformer's middle-column rays met centimetres towards the near
                     // cameras); workers and machines keep the middle column, which their
-                    // tracking was measured with (a mid-angle run for them is still owed).
+                    // tracking was measured with (with the mid-angle ray, calm's machines
+                    // read 0.33 m against 0.17-0.20: HOST.md, Inventory).
                     centre: if kind == ObjectKind::Equipment {
                         view.box_centre_ray(x0, y0, x1, y1)
                     } else {
