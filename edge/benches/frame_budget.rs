@@ -115,6 +115,7 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     let masks = mask_map(&stage)?;
     let sky = SkyParams::default();
     let (mw, mh) = masks.out_size();
+    let mask_sky = sky.at_scale(f64::from(mw) / f64::from(w));
     let mut mask_img = image::RgbImage::new(mw, mh);
     let mut mask_scratch = MaskScratch::default();
     let mut reductions = Reductions::default();
@@ -130,7 +131,7 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     let masks_ms = median_ms(|| {
         let mut frame = RawFrame::new(raw_ref, &mut reductions);
         masks.apply(&mut frame, &mut mask_img).expect("sizes");
-        std::hint::black_box(mask_fractions_with(&mask_img, &sky, &mut mask_scratch));
+        std::hint::black_box(mask_fractions_with(&mask_img, &mask_sky, &mut mask_scratch));
     });
     let mut undistorted = image::RgbImage::new(w, h);
     let remap_ms = median_ms(|| stage.apply_into(&raw, &mut undistorted).expect("sizes"));

@@ -5,6 +5,9 @@
 //! Sky: S0 segments by colour homogeneity; we take the pixels that are bright and bluish or
 //! bright and unsaturated (overcast) and keep only the connected regions that touch the top
 //! edge of the image, which removes white helmets, vests and walls below the horizon.
+//! Connectivity bridges thin non-sky structures ([`SkyParams::gap_px`]): a substation's sky
+//! is crossed by 1–2 px conductors and lattice gantries, and the sky between them is sky
+//! (S0 counts every sky region), not a region cut off from the top.
 
 use geometry::resample::coverage::{Coverage, COUNT_MASK, INSIDE, TOP};
 use geometry::resample::RgbRef;
@@ -18,6 +21,28 @@ pub struct SkyParams {
     pub min_brightness: u8,
     /// Maximum saturation (max−min) of an overcast sky pixel.
     pub max_grey_saturation: u8,
+    /// Widest gap of non-sky pixels (in any direction, diagonals included) that does not
+    /// separate two sky-coloured pixels' regions: conductors, wires and lattice members up to
+    /// this wide do not cut the sky beyond them off the top edge. 0 = 8-connectivity. In
+    /// pixels of the camera's full-resolution frame ([`SkyParams::at_scale`] for others); 2
+    /// is the smallest that keeps a 1–2 px conductor-crossed sky (`tests/composed_parity.rs`).
+    #[serde(default = "default_gap_px")]
+    pub gap_px: u8,
+}
+
+impl SkyParams {
+    /// The same rule for an image `scale` times as wide as the camera's frame (a reduced
+    /// masks image): the gap scaled, rounded down.
+    pub fn at_scale(self, scale: f64) -> Self {
+        Self {
+            gap_px: (f64::from(self.gap_px) * scale).floor().clamp(0.0, 255.0) as u8,
+            ..self
+        }
+    }
+}
+
+fn default_gap_px() -> u8 {
+    SkyParams::default().gap_px
 }
 
 impl Default for SkyParams {
@@ -25,6 +50,7 @@ impl Default for SkyParams {
         Self {
             min_brightness: 130,
             max_grey_saturation: 30,
+            gap_px: 2,
         }
     }
 }
@@ -73,53 +99,33 @@ pub fn vegetation_mask_into(img: &image::RgbImage, mask: &mut Vec<u8>) -> f32 {
 /// Reusable buffers for [`mask_fractions_with`].
 #[derive(Debug, Default, Clone)]
 pub struct MaskScratch {
-    sky: Vec<u8>,
-    stack: Vec<u32>,
+    row: Vec<u8>,
+    regions: SkyRegions,
 }
 
-/// Writes the sky mask (1 = sky) into `scratch` and returns the SOI.
+/// Returns the SOI: the sky-coloured pixels in regions ([`SkyRegions`]) touching the top row.
 fn sky_soi(img: &image::RgbImage, p: &SkyParams, scratch: &mut MaskScratch) -> f32 {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let raw = img.as_raw();
-    // 0 = not sky colour, 1 = sky colour, 2 = sky (connected to the top edge).
-    let sky = &mut scratch.sky;
-    sky.clear();
-    sky.extend(
-        raw.chunks_exact(3)
-            .map(|q| is_sky_colour(q[0], q[1], q[2], p) as u8),
-    );
-    let stack = &mut scratch.stack;
-    stack.clear();
-    for (x, v) in sky.iter_mut().take(w).enumerate() {
-        if *v == 1 {
-            *v = 2;
-            stack.push(x as u32);
+    let row = &mut scratch.row;
+    row.clear();
+    row.resize(w, 0);
+    scratch.regions.reset(w, p.gap_px);
+    for y in 0..h {
+        let cell = if y == 0 { 1 | INSIDE | TOP } else { 1 | INSIDE };
+        for (q, r) in raw[y * w * 3..(y + 1) * w * 3]
+            .chunks_exact(3)
+            .zip(row.iter_mut())
+        {
+            *r = if is_sky_colour(q[0], q[1], q[2], p) {
+                cell
+            } else {
+                0
+            };
         }
+        scratch.regions.add_row(row);
     }
-    let mut count = 0usize;
-    while let Some(i) = stack.pop() {
-        count += 1;
-        let (x, y) = (i as usize % w, i as usize / w);
-        let visit = |j: usize, sky: &mut Vec<u8>, stack: &mut Vec<u32>| {
-            if sky[j] == 1 {
-                sky[j] = 2;
-                stack.push(j as u32);
-            }
-        };
-        if x > 0 {
-            visit(i as usize - 1, sky, stack);
-        }
-        if x + 1 < w {
-            visit(i as usize + 1, sky, stack);
-        }
-        if y > 0 {
-            visit(i as usize - w, sky, stack);
-        }
-        if y + 1 < h {
-            visit(i as usize + w, sky, stack);
-        }
-    }
-    count as f32 / (w * h).max(1) as f32
+    (scratch.regions.sky_count() as f64 / (w * h).max(1) as f64) as f32
 }
 
 /// GVI and SOI of one RGB frame.
@@ -145,7 +151,7 @@ pub fn mask_fractions_with(
     }
 }
 
-/// One run of sky-coloured raw pixels inside the output, on one row, as a union-find node.
+/// One run of sky-coloured pixels on one row, as a union-find node.
 #[derive(Debug, Clone, Copy)]
 struct SkyRun {
     /// First and one-past-last column.
@@ -153,17 +159,106 @@ struct SkyRun {
     x1: u32,
     /// Union-find parent (index into the runs).
     parent: u32,
-    /// Output pixels the run's raw pixels cover (summed into the root).
+    /// Output pixels the run's pixels cover (summed into the root).
     count: u64,
     /// The run (the root: its component) touches the output's top row.
     top: bool,
+}
+
+/// The sky regions of an image fed row by row: runs of sky-coloured pixels joined by
+/// union-find when they come within `gap + 1` pixels of each other (Chebyshev distance, so a
+/// non-sky gap up to `gap` pixels wide, of any orientation, does not separate them). The one
+/// connectivity rule of both the full-resolution masks and the masks on the raw grid.
+#[derive(Debug, Default, Clone)]
+struct SkyRegions {
+    width: usize,
+    /// Join distance, `gap + 1`.
+    reach: usize,
+    runs: Vec<SkyRun>,
+    /// Index of each fed row's first run.
+    row_start: Vec<usize>,
+}
+
+impl SkyRegions {
+    fn reset(&mut self, width: usize, gap: u8) {
+        self.width = width;
+        self.reach = usize::from(gap) + 1;
+        self.runs.clear();
+        self.row_start.clear();
+    }
+
+    /// Adds the next row: one cell byte per pixel ([`COUNT_MASK`], [`TOP`]), 0 = not sky.
+    fn add_row(&mut self, row: &[u8]) {
+        let runs = &mut self.runs;
+        let start = runs.len();
+        let d = self.reach as u32;
+        let mut x = 0usize;
+        while x < row.len() {
+            if row[x] == 0 {
+                x += 1;
+                continue;
+            }
+            let x0 = x;
+            let (mut count, mut top) = (0u64, false);
+            while x < row.len() && row[x] != 0 {
+                count += u64::from(row[x] & COUNT_MASK);
+                top |= row[x] & TOP != 0;
+                x += 1;
+            }
+            let id = runs.len() as u32;
+            runs.push(SkyRun {
+                x0: x0 as u32,
+                x1: x as u32,
+                parent: id,
+                count,
+                top,
+            });
+            // A run of this row within reach of the previous one.
+            if id as usize > start && runs[id as usize - 1].x1 + d > x0 as u32 {
+                union(runs, id - 1, id);
+            }
+        }
+        // Runs of the `reach` rows above whose columns come within reach of this row's.
+        let rows = self.row_start.len();
+        for back in 1..=self.reach.min(rows) {
+            let lo = self.row_start[rows - back];
+            let hi = if back == 1 {
+                start
+            } else {
+                self.row_start[rows - back + 1]
+            };
+            let mut j = lo;
+            for i in start..runs.len() {
+                let (a0, a1) = (runs[i].x0, runs[i].x1);
+                while j < hi && runs[j].x1 + d <= a0 {
+                    j += 1;
+                }
+                let mut k = j;
+                while k < hi && runs[k].x0 < a1 + d {
+                    union(runs, i as u32, k as u32);
+                    k += 1;
+                }
+            }
+        }
+        self.row_start.push(start);
+    }
+
+    /// Pixels (their counts) of the regions that touch the top row.
+    fn sky_count(&self) -> u64 {
+        self.runs
+            .iter()
+            .enumerate()
+            .filter(|(i, r)| r.parent == *i as u32 && r.top)
+            .map(|(_, r)| r.count)
+            .sum()
+    }
 }
 
 /// Reusable buffers for [`raw_mask_fractions_with`].
 #[derive(Debug, Default, Clone)]
 pub struct RawMaskScratch {
     row: Vec<u8>,
-    runs: Vec<SkyRun>,
+    regions: SkyRegions,
 }
 
 fn find(runs: &mut [SkyRun], mut i: u32) -> u32 {
@@ -190,10 +285,12 @@ fn union(runs: &mut [SkyRun], a: u32, b: u32) {
 /// GVI and SOI of the undistorted image that `coverage` describes, taken on the raw frame
 /// `raw` without resampling it: each raw pixel is classified by the rules of
 /// [`mask_fractions`] and counts as many output pixels as it is the nearest raw pixel of;
-/// the sky is the sky-coloured raw pixels inside the output that are 4-connected on the raw
-/// grid to one in the output's top row. Equal to the fractions of the nearest-neighbour
-/// undistorted image up to that connectivity being taken on the raw grid; within 0.5 pp of
-/// the bilinear full-resolution result on real photographs (`tests/composed_parity.rs`).
+/// the sky is the sky-coloured raw pixels inside the output in regions (joined across gaps up
+/// to [`SkyParams::gap_px`], the rule of [`mask_fractions`]) on the raw grid that reach the
+/// output's top row. Equal to the fractions of the nearest-neighbour undistorted image up to
+/// that connectivity being taken on the raw grid; within 0.5 pp of the bilinear
+/// full-resolution result on real photographs and on a synthetic conductor-crossed sky
+/// (`tests/composed_parity.rs`).
 pub fn raw_mask_fractions_with(
     raw: RgbRef<'_>,
     coverage: &Coverage,
@@ -213,10 +310,8 @@ pub fn raw_mask_fractions_with(
     let row = &mut scratch.row;
     row.clear();
     row.resize(w, 0);
-    let runs = &mut scratch.runs;
-    runs.clear();
+    scratch.regions.reset(w, sky.gap_px);
     let mut green = 0u64;
-    let mut prev = 0..0usize;
     for y in 0..h {
         let px = &raw.pixels[y * w * 3..(y + 1) * w * 3];
         let cl = &cells[y * w..(y + 1) * w];
@@ -228,50 +323,9 @@ pub fn raw_mask_fractions_with(
             let skyish = is_sky_colour(pr, pg, pb, sky) && c & INSIDE != 0;
             *r = if skyish { c | INSIDE } else { 0 };
         }
-        // Runs of this row, joined to the overlapping runs of the previous one.
-        let start = runs.len();
-        let mut x = 0usize;
-        while x < w {
-            if row[x] == 0 {
-                x += 1;
-                continue;
-            }
-            let x0 = x;
-            let (mut count, mut top) = (0u64, false);
-            while x < w && row[x] != 0 {
-                count += u64::from(row[x] & COUNT_MASK);
-                top |= row[x] & TOP != 0;
-                x += 1;
-            }
-            let id = runs.len() as u32;
-            runs.push(SkyRun {
-                x0: x0 as u32,
-                x1: x as u32,
-                parent: id,
-                count,
-                top,
-            });
-        }
-        let mut j = prev.start;
-        for i in start..runs.len() {
-            let (a0, a1) = (runs[i].x0, runs[i].x1);
-            while j < prev.end && runs[j].x1 <= a0 {
-                j += 1;
-            }
-            let mut k = j;
-            while k < prev.end && runs[k].x0 < a1 {
-                union(runs, i as u32, k as u32);
-                k += 1;
-            }
-        }
-        prev = start..runs.len();
+        scratch.regions.add_row(row);
     }
-    let sky_count: u64 = runs
-        .iter()
-        .enumerate()
-        .filter(|(i, r)| r.parent == *i as u32 && r.top)
-        .map(|(_, r)| r.count)
-        .sum();
+    let sky_count = scratch.regions.sky_count();
     Ok(MaskFractions {
         gvi: (green as f64 / n as f64) as f32,
         soi: (sky_count as f64 / n as f64) as f32,
@@ -289,11 +343,6 @@ pub enum MaskError {
         /// The coverage's raw `[w, h]`.
         coverage: [u32; 2],
     },
-}
-
-/// The sky mask of the last [`mask_fractions_with`] call (1 = sky), row-major.
-pub fn sky_mask(scratch: &MaskScratch) -> impl Iterator<Item = bool> + '_ {
-    scratch.sky.iter().map(|&v| v == 2)
 }
 
 #[cfg(test)]
@@ -323,6 +372,37 @@ mod tests {
         assert!((f.gvi - (300.0 - 12.0) / 900.0).abs() < 1e-6, "{f:?}");
         let mut m = Vec::new();
         assert!((vegetation_mask_into(&img, &mut m) - f.gvi).abs() < 1e-6);
+    }
+
+    #[test]
+    fn thin_structures_do_not_cut_the_sky_off_the_top() {
+        // Sky above row 20 crossed by a 2-px dark horizontal wire at rows 5–6 and a 1-px
+        // diagonal wire; a sky-coloured patch below a 3-px band of ground (rows 20–22) and a
+        // helmet deep in the ground.
+        let img = image::RgbImage::from_fn(40, 40, |x, y| match (x, y) {
+            (_, 5..7) => image::Rgb([60, 62, 66]),
+            _ if y < 20 && x == y + 3 => image::Rgb([60, 62, 66]),
+            (_, 0..20) => image::Rgb([120, 170, 230]),
+            (10..20, 23..26) => image::Rgb([240, 240, 240]),
+            (30..33, 35..38) => image::Rgb([250, 250, 250]),
+            _ => image::Rgb([90, 85, 80]),
+        });
+        let sky_px = |gap: u8| {
+            let p = SkyParams {
+                gap_px: gap,
+                ..SkyParams::default()
+            };
+            (mask_fractions(&img, &p).soi * 1600.0).round() as u32
+        };
+        // The sky is 40 × 18 rows minus the diagonal's pixel in each of them.
+        let sky = 40 * 18 - 18;
+        // 8-connectivity crosses the diagonal wire, but the 2-px wire cuts the sky below it off.
+        assert_eq!(sky_px(0), 40 * 5 - 5);
+        // Gap 2: the wire is bridged, the 3-px ground band is not.
+        assert_eq!(sky_px(2), sky);
+        // Gap 3: the patch under the ground band joins (why the gap stays small).
+        assert_eq!(sky_px(3), sky + 30);
+        assert_eq!(SkyParams::default().at_scale(0.25).gap_px, 0);
     }
 
     #[test]

@@ -112,10 +112,9 @@ pub struct PipelineConfig {
     pub disable_masks: bool,
     /// Masks on the raw frame through its coverage ([`mask_coverage`]: one pass over the raw
     /// pixels, within 0.5 pp of the full-frame masks on the photographs tried) instead of on
-    /// the full undistorted frame (the reference, the default). Opt-in (review of frame31):
-    /// 4-connectivity on the raw grid reads a sky crossed by 1-px conductors and lattice
-    /// gantries — a substation's sky — up to ~15 pp lower than the reference, no test image
-    /// has such a sky, and its release cost is not measured (`edge/VISION.md`).
+    /// the full undistorted frame (the reference, the default). Opt-in (review of frame31);
+    /// a conductor-crossed sky now reads within 0.5 pp of its true sky fraction on the raw
+    /// grid (`SkyParams::gap_px`), but its release cost is not measured (`edge/VISION.md`).
     #[serde(default)]
     pub raw_masks: bool,
 }

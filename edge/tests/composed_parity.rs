@@ -416,7 +416,7 @@ fn masks_from_the_reduced_image_match_full_resolution() {
             &mut reductions,
         );
         map.apply(&mut frame, &mut small).expect("apply");
-        let reduced = mask_fractions(&small, &sky);
+        let reduced = mask_fractions(&small, &sky.at_scale(f64::from(mw) / f64::from(w)));
         let (dg, ds) = (
             (reduced.gvi - full.gvi).abs(),
             (reduced.soi - full.soi).abs(),
@@ -521,7 +521,7 @@ fn masks_on_native_1080p_photos_match_full_resolution() {
             &mut reductions,
         );
         map.apply(&mut frame, &mut small).expect("apply");
-        let reduced = mask_fractions(&small, &sky);
+        let reduced = mask_fractions(&small, &sky.at_scale(f64::from(mw) / 1920.0));
         let (dg, ds) = (
             (reduced.gvi - full.gvi).abs(),
             (reduced.soi - full.soi).abs(),
@@ -574,7 +574,7 @@ fn masks_from_the_half_size_tent_image_on_native_photos() {
             &mut reductions,
         );
         map.apply(&mut frame, &mut small).expect("apply");
-        let reduced = mask_fractions(&small, &sky);
+        let reduced = mask_fractions(&small, &sky.at_scale(f64::from(mw) / f64::from(w)));
         let (dg, ds) = (
             (reduced.gvi - full.gvi).abs(),
             (reduced.soi - full.soi).abs(),
@@ -684,4 +684,225 @@ fn masks_on_the_raw_frame_match_full_resolution_on_native_photos() {
     );
     assert!(g <= 0.005, "worst |ΔGVI| {g}");
     assert!(s <= 0.005, "worst |ΔSOI| {s}");
+}
+
+/// A substation's sky, as a scene in normalised camera coordinates (x/z, y/z, y down): a sky
+/// gradient above the horizon at y = 0.10, gravel and grass below it with a white helmet and
+/// a white wall (sky-coloured, not sky), eight sagging conductors 1.0–2.0 px wide at 1080p
+/// (f = 1100 px) at various angles, and a lattice gantry (two columns and a beam of 2–2.5 px
+/// chords and diagonals). `(colour, is sky)` at one point; deterministic.
+fn substation_scene(x: f64, y: f64) -> ([f64; 3], bool) {
+    const PX: f64 = 1.0 / 1100.0;
+    const HORIZON: f64 = 0.10;
+    let sky = {
+        let t = ((y + 0.6) / 0.7).clamp(0.0, 1.0);
+        [105.0 + 70.0 * t, 150.0 + 48.0 * t, 220.0 + 8.0 * t]
+    };
+    let steel = [95.0, 100.0, 108.0];
+    // The gantry: columns at x = −0.55 and 0.35 (0.035 wide) from the beam to the ground, the
+    // beam between them from y = −0.32 to −0.28.
+    let seg = |px: f64, py: f64, (ax, ay): (f64, f64), (bx, by): (f64, f64)| {
+        let (dx, dy) = (bx - ax, by - ay);
+        let t = (((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0);
+        ((px - ax - t * dx).powi(2) + (py - ay - t * dy).powi(2)).sqrt()
+    };
+    let (beam_top, beam_bottom) = (-0.32, -0.28);
+    for c in [-0.55, 0.35] {
+        let (l, r) = (c - 0.0175, c + 0.0175);
+        if x > l - 3.0 * PX && x < r + 3.0 * PX && y > beam_top - 3.0 * PX && y < HORIZON + 0.05 {
+            if (x - l).abs() < 1.25 * PX || (x - r).abs() < 1.25 * PX {
+                return (steel, false);
+            }
+            // Zigzag diagonals, pitch 0.035.
+            let k = ((y - beam_top) / 0.035).floor();
+            let y0 = beam_top + k * 0.035;
+            let (a, b) = if k as i64 % 2 == 0 {
+                ((l, y0), (r, y0 + 0.035))
+            } else {
+                ((r, y0), (l, y0 + 0.035))
+            };
+            if seg(x, y, a, b) < 1.0 * PX {
+                return (steel, false);
+            }
+        }
+    }
+    if x > -0.55 && x < 0.35 && y > beam_top - 3.0 * PX && y < beam_bottom + 3.0 * PX {
+        if (y - beam_top).abs() < 1.25 * PX || (y - beam_bottom).abs() < 1.25 * PX {
+            return (steel, false);
+        }
+        let k = ((x + 0.55) / 0.04).floor();
+        let x0 = -0.55 + k * 0.04;
+        let (a, b) = if k as i64 % 2 == 0 {
+            ((x0, beam_top), (x0 + 0.04, beam_bottom))
+        } else {
+            ((x0, beam_bottom), (x0 + 0.04, beam_top))
+        };
+        if seg(x, y, a, b) < 1.0 * PX {
+            return (steel, false);
+        }
+    }
+    if y >= HORIZON {
+        if (x - 0.2).powi(2) + (y - 0.25).powi(2) < 0.01f64.powi(2) {
+            return ([245.0, 245.0, 245.0], false); // helmet
+        }
+        if (0.4..0.6).contains(&x) && (0.14..0.22).contains(&y) {
+            return ([230.0, 230.0, 225.0], false); // wall
+        }
+        // Gravel with a hashed texture, grass on the left.
+        let (i, j) = ((x * 700.0).floor() as i64, (y * 700.0).floor() as i64);
+        let hsh = (i.wrapping_mul(73_856_093) ^ j.wrapping_mul(19_349_663)).rem_euclid(31);
+        let n = hsh as f64 - 15.0;
+        return if x < -0.3 {
+            ([70.0 + n, 120.0 + n, 50.0 + n], false)
+        } else {
+            ([105.0 + n, 100.0 + n, 92.0 + n], false)
+        };
+    }
+    // Conductors: y = y0 + slope·x + sag·x², width in pixels at f = 1100.
+    let conductors: [(f64, f64, f64, f64); 8] = [
+        (-0.42, 0.02, 0.05, 1.0),
+        (-0.36, -0.03, 0.06, 1.3),
+        (-0.30, 0.05, 0.04, 1.6),
+        (-0.22, 0.0, 0.08, 2.0),
+        (-0.15, -0.08, 0.03, 1.0),
+        (-0.08, 0.10, 0.02, 1.5),
+        (-0.51, 0.70, 0.0, 1.2),
+        (-0.325, -0.45, 0.0, 1.8),
+    ];
+    for (y0, slope, sag, width) in conductors {
+        let f = y0 + slope * x + sag * x * x;
+        let d = (y - f).abs() / (1.0 + (slope + 2.0 * sag * x).powi(2)).sqrt();
+        if d < 0.5 * width * PX {
+            return ([60.0, 62.0, 66.0], false);
+        }
+    }
+    (sky, true)
+}
+
+/// `substation_scene` imaged by `n_of(x, y)` (normalised coordinates of a pixel position,
+/// centres at integers) on a `w`×`h` grid, each pixel the mean of 3×3 samples (a sensor's
+/// area integration, which anti-aliases the conductors); `(image, true sky fraction)`.
+fn render_substation(
+    w: u32,
+    h: u32,
+    n_of: impl Fn(f64, f64) -> (f64, f64),
+) -> (image::RgbImage, f64) {
+    const S: usize = 3;
+    // Normalised coordinates at the pixel corners, interpolated inside each pixel.
+    let (cw, ch) = (w as usize + 1, h as usize + 1);
+    let corners: Vec<(f64, f64)> = (0..ch * cw)
+        .map(|i| n_of((i % cw) as f64 - 0.5, (i / cw) as f64 - 0.5))
+        .collect();
+    let mut img = image::RgbImage::new(w, h);
+    let mut sky = 0usize;
+    for (x, y, p) in img.enumerate_pixels_mut() {
+        let (x, y) = (x as usize, y as usize);
+        let c00 = corners[y * cw + x];
+        let c10 = corners[y * cw + x + 1];
+        let c01 = corners[(y + 1) * cw + x];
+        let c11 = corners[(y + 1) * cw + x + 1];
+        let mut acc = [0.0; 3];
+        for j in 0..S {
+            for i in 0..S {
+                let (a, b) = ((i as f64 + 0.5) / S as f64, (j as f64 + 0.5) / S as f64);
+                let nx = (1.0 - b) * ((1.0 - a) * c00.0 + a * c10.0)
+                    + b * ((1.0 - a) * c01.0 + a * c11.0);
+                let ny = (1.0 - b) * ((1.0 - a) * c00.1 + a * c10.1)
+                    + b * ((1.0 - a) * c01.1 + a * c11.1);
+                let (c, s) = substation_scene(nx, ny);
+                for k in 0..3 {
+                    acc[k] += c[k];
+                }
+                sky += usize::from(s);
+            }
+        }
+        *p = image::Rgb(acc.map(|v| (v / (S * S) as f64).round() as u8));
+    }
+    (img, sky as f64 / (w as f64 * h as f64 * (S * S) as f64))
+}
+
+/// The substation sky cases: `(label, raw frame, camera, true SOI of the undistorted
+/// alpha-0 image)`, as is (a distortion-free 1080p camera), through [`wide_lens`], and a
+/// variant: the scene mirrored and seen 0.05 (normalised) lower by a 720p [`wide_lens`].
+fn substation_cases() -> Vec<(String, image::RgbImage, Camera, f64)> {
+    let mut out = Vec::new();
+    let k = Intrinsics {
+        fx: 1100.0,
+        fy: 1100.0,
+        cx: 959.5,
+        cy: 539.5,
+    };
+    let pinhole = Camera::new(1920, 1080, k, Distortion::from_array([0.0; 5]));
+    let cases = [
+        ("substation sky, no distortion", pinhole, 1.0, 0.0),
+        ("substation sky, k1=-0.29", wide_lens(1920, 1080), 1.0, 0.0),
+        (
+            "substation sky mirrored, 0.05 lower, 1280x720 k1=-0.29",
+            wide_lens(1280, 720),
+            -1.0,
+            -0.05,
+        ),
+    ];
+    for (label, camera, mirror, shift) in cases {
+        let (w, h) = (camera.width, camera.height);
+        let (raw, _) = render_substation(w, h, |x, y| {
+            let n = camera.undistort_to_normalized(&Point2::new(x, y));
+            (mirror * n.x, n.y + shift)
+        });
+        let (new_k, _) = new_camera_matrix(&camera, 0.0, (w, h));
+        let (_, truth) = render_substation(w, h, |u, v| {
+            (
+                mirror * (u - new_k.cx) / new_k.fx,
+                (v - new_k.cy) / new_k.fy + shift,
+            )
+        });
+        out.push((label.to_string(), raw, camera, truth));
+    }
+    out
+}
+
+/// A conductor-crossed substation sky (the review of frame31: 4-connectivity cut the sky
+/// between conductors off the top, 0.14–0.30 SOI against a true 0.58). The right SOI is the
+/// scene's true sky fraction (S0: the sky's share of the view; a conductor's pixels are not
+/// sky, the sky beyond it is): the masks on the raw grid match it within 0.5 pp, the bilinear
+/// full-resolution masks within 1 pp (their interpolation blends thin conductors into sky
+/// colour, so they read high), as is, through the k1 = −0.29 lens, and (a variant not tuned
+/// on) mirrored, lower and at 720p, where the conductors are 0.7–1.3 px. Raw vs full is
+/// printed: it misses 0.5 pp on the 720p variant by the reference's own blending.
+#[test]
+fn masks_of_a_conductor_crossed_sky() {
+    let sky = SkyParams::default();
+    let mut scratch = edge::masks::RawMaskScratch::default();
+    let (mut worst_parity, mut worst_raw, mut worst_full) = (0f64, 0f64, 0f64);
+    for (label, raw, camera, truth) in substation_cases() {
+        let stage = UndistortStage::new(&camera, 0.0).expect("stage");
+        let full = mask_fractions(&stage.apply(&raw), &sky);
+        let coverage = edge::pipeline::mask_coverage(&stage).expect("coverage");
+        let (w, h) = raw.dimensions();
+        let got = edge::masks::raw_mask_fractions_with(
+            RgbRef::new(raw.as_raw(), w, h).expect("rgb"),
+            &coverage,
+            &sky,
+            &mut scratch,
+        )
+        .expect("masks");
+        eprintln!(
+            "{label}: true SOI {truth:.4}, full-resolution {:.4}, raw grid {:.4}",
+            full.soi, got.soi
+        );
+        worst_parity = worst_parity.max(f64::from((got.soi - full.soi).abs()));
+        worst_raw = worst_raw.max((f64::from(got.soi) - truth).abs());
+        worst_full = worst_full.max((f64::from(full.soi) - truth).abs());
+    }
+    eprintln!(
+        "conductor sky: worst |SOI − truth| raw grid {worst_raw:.4}, full resolution {worst_full:.4}; worst |ΔSOI| raw vs full {worst_parity:.4}"
+    );
+    assert!(
+        worst_raw <= 0.005,
+        "raw grid |SOI − true sky fraction| {worst_raw}"
+    );
+    assert!(
+        worst_full <= 0.01,
+        "full-resolution |SOI − true sky fraction| {worst_full}"
+    );
 }
