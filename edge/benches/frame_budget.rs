@@ -145,12 +145,17 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
         return Ok(());
     };
     let (mut pre, mut inf, mut post) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut pre2, mut inf2) = (Vec::new(), Vec::new());
+    let (mut pre2, mut inf2, mut remap_cold, mut ratio) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..RUNS + 3 {
-        // The two paths interleaved call by call, so load hits both alike.
+        // The two paths interleaved call by call, so load hits both alike, and each after an
+        // inference (as in the pipeline: the caches hold the model's bytes, not the frame's).
         let mut frame = RgbRaw::new(raw_ref, &mut reductions, stage.lens());
         det.detect_raw_model_classes(&mut frame.0, region)?;
         let t = det.last_timings();
+        let t0 = Instant::now();
+        stage.apply_into(&raw, &mut undistorted)?;
+        let remap = t0.elapsed().as_secs_f64() * 1e3;
         det.detect_model_classes(&undistorted)?;
         let t2 = det.last_timings();
         if i >= 3 {
@@ -159,10 +164,13 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
             post.push(t.postprocess_ms);
             pre2.push(t2.preprocess_ms);
             inf2.push(t2.inference_ms);
+            remap_cold.push(remap);
+            ratio.push((remap + t2.preprocess_ms) / t.preprocess_ms);
         }
     }
     let (pre, inf, post) = (median(pre), median(inf), median(post));
     let (pre2, inf2) = (median(pre2), median(inf2));
+    let (remap_cold, ratio) = (median(remap_cold), median(ratio));
     let frame = Frame::new(CameraKind::Rgb, 0, 0, FrameData::Rgb(raw.clone()));
     let mut totals = [0.0; 2];
     for (total, composed) in totals.iter_mut().zip([false, true]) {
@@ -180,11 +188,16 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
         });
     }
     let [total_ms, total_composed_ms] = totals;
-    println!("| full-frame undistortion (remap, bilinear) | {remap_ms:.2} |");
+    println!(
+        "| full-frame undistortion (remap, bilinear): back to back / after an inference | {remap_ms:.2} / {remap_cold:.2} |"
+    );
     println!("| letterbox of the undistorted frame (area resize into the tensor) | {pre2:.2} |");
     println!("| *or*: model input straight from the raw frame (composed tap sets) | {pre:.2} |");
     println!(
         "| inference (YOLOX-Nano 416, 1 thread) | {inf:.2} (in the two-step calls {inf2:.2}) |"
+    );
+    println!(
+        "| (remap + letterbox) / composed input, after an inference, median of per-frame ratios | {ratio:.2} |"
     );
     println!("| decoding + NMS | {post:.3} |");
     println!("| masks: {mw}×{mh} undistorted image (composed) + GVI/SOI | {masks_ms:.2} |");

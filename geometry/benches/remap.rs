@@ -7,6 +7,8 @@
 //!   pixel from the raw frame into the 416×234 letterbox, written as the f32 BGR tensor with
 //!   its padding) vs OpenCV's chain `cv2.remap` (CV_16SC2) + `cv2.resize(INTER_AREA)`, 1 thread;
 //!   also with the 480×270 masks image from the same reduction;
+//! - our own two-step path (full-frame remap + area resize into the tensor, the detector's
+//!   default) against the composed one, hot and with cold caches, alternated frame by frame;
 //! - the instruction counts of both (`valgrind --tool=callgrind`, which load does not move):
 //!   each side run for two repeat counts, the difference divided by the difference.
 //!
@@ -18,7 +20,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use geometry::nalgebra::Point2;
-use geometry::resample::area::PlaneTarget;
+use geometry::resample::area::{resize_into_planes, PlaneTarget, ResizeScratch};
 use geometry::resample::composed::{
     area_reduction_for, min_footprint_px, rgb8_into_planes, AreaMap, ComposedMap, RawFrame,
     Reductions,
@@ -104,9 +106,13 @@ fn area(lens: &UndistortLens, out: (u32, u32)) -> AreaMap {
     .expect("valid sizes")
 }
 
-/// Everything our detector does before inference, on its own buffers.
+/// Everything our detector does before inference, on its own buffers: the composed path
+/// ([`Preprocess::run`]) and the two-step path it replaces ([`Preprocess::run_two_step`]).
 struct Preprocess {
     letterbox: AreaMap,
+    full: UndistortMap,
+    undistorted: Vec<u8>,
+    resize: ResizeScratch,
     masks: ComposedMap,
     reductions: Reductions,
     rgb: Vec<u8>,
@@ -115,15 +121,19 @@ struct Preprocess {
 }
 
 impl Preprocess {
-    fn new(lens: &UndistortLens) -> Self {
+    fn new(lens: &UndistortLens, full: UndistortMap) -> Self {
         // The padding below the image is constant: filled once, as the detector does.
         let mut tensor = vec![0.0; (INPUT * INPUT * 3) as usize];
         let image_end = (LETTERBOX.1 * INPUT) as usize;
         for p in tensor.chunks_exact_mut((INPUT * INPUT) as usize) {
             p[image_end..].fill(114.0);
         }
+        let (w, h) = (lens.camera.width, lens.camera.height);
         Self {
             letterbox: area(lens, LETTERBOX),
+            full,
+            undistorted: vec![0; (w * h * 3) as usize],
+            resize: ResizeScratch::default(),
             masks: composed(lens, MASKS),
             reductions: Reductions::default(),
             rgb: vec![0; (LETTERBOX.0 * LETTERBOX.1 * 3) as usize],
@@ -141,6 +151,24 @@ impl Preprocess {
         frame
             .reduced_by(self.letterbox.reduction())
             .expect("valid reduction");
+    }
+
+    /// The two-step path (the detector's default, `composed_input = false`): the full-frame
+    /// remap, then the area resize of the undistorted frame into the same tensor.
+    fn run_two_step(&mut self, raw: &[u8]) {
+        undistort::remap_rgb8(&self.full, raw, &mut self.undistorted).expect("sizes");
+        let plane = (INPUT * INPUT) as usize;
+        let (b, rest) = self.tensor.split_at_mut(plane);
+        let (g, r) = rest.split_at_mut(plane);
+        let target = PlaneTarget {
+            planes: [r, g, b],
+            plane_w: INPUT as usize,
+            offset_px: [0, 0],
+            norm: 1.0,
+        };
+        let (w, h) = self.full.dst_size();
+        let src = RgbRef::new(&self.undistorted, w, h).expect("size");
+        resize_into_planes(src, LETTERBOX.0, LETTERBOX.1, &mut self.resize, target);
     }
 
     /// Raw frame → BGR f32 tensor (pad 114 below the image), and optionally the masks image.
@@ -193,10 +221,11 @@ fn main() {
         let what = args.get(i + 1).map(String::as_str).unwrap_or("remap");
         let n: usize = args.get(i + 2).and_then(|v| v.parse().ok()).unwrap_or(1);
         let map = UndistortMap::new(&camera, &new_k, (w, h)).expect("valid size");
-        let mut pre = Preprocess::new(&lens);
+        let mut pre = Preprocess::new(&lens, map.clone());
         for _ in 0..n {
             match what {
                 "remap" => undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes"),
+                "twostep" => pre.run_two_step(&src),
                 _ => pre.run(&src, false),
             }
         }
@@ -207,7 +236,7 @@ fn main() {
     let map = UndistortMap::new(&camera, &new_k, (w, h)).expect("valid size");
     let build_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t0 = Instant::now();
-    let mut pre = Preprocess::new(&lens);
+    let mut pre = Preprocess::new(&lens, map.clone());
     let composed_build_ms = t0.elapsed().as_secs_f64() * 1e3;
     println!(
         "machine: {} cores, {}; load: {}",
@@ -308,8 +337,40 @@ fn main() {
             times.sort_by(f64::total_cmp);
             times[times.len() / 2]
         };
+        // The two-step path in the same round, hot and cold, each cold frame right after the
+        // composed one's flush pattern so that both meet the same caches.
+        let ours_two = median_ms(|| pre.run_two_step(&src), REPEATS);
+        let (pre_cold_ab, two_cold) = {
+            let (mut a, mut b): (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
+            for i in 0..REPEATS {
+                flush.fill(i as u8);
+                std::hint::black_box(&flush);
+                let t0 = Instant::now();
+                pre.run(&src, false);
+                a.push(t0.elapsed().as_secs_f64() * 1e3);
+                flush.fill(i as u8 ^ 0x55);
+                std::hint::black_box(&flush);
+                let t0 = Instant::now();
+                pre.run_two_step(&src);
+                b.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+            a.sort_by(f64::total_cmp);
+            b.sort_by(f64::total_cmp);
+            (a[a.len() / 2], b[b.len() / 2])
+        };
         println!("round {round}: ours pre-processing with cold caches {ours_pre_cold:.3} ms");
+        println!(
+            "round {round}: composed vs two-step (remap + area resize into the tensor), alternated: \
+             hot {ours_pre:.3} vs {ours_two:.3} ms, cold {pre_cold_ab:.3} vs {two_cold:.3} ms"
+        );
         ours_all.push(("pre-processing, cold caches", ours_pre_cold));
+        ours_all.extend([
+            ("two-step (remap + letterbox)", ours_two),
+            ("composed, cold, alternated with two-step", pre_cold_ab),
+            ("two-step, cold, alternated with composed", two_cold),
+        ]);
+        ratios.push(("ours two-step/composed hot".into(), ours_two / ours_pre));
+        ratios.push(("ours two-step/composed cold".into(), two_cold / pre_cold_ab));
         println!(
             "round {round}: ours remap_rgb8 1 thread {ours_1t:.3} ms, 2 threads {ours_2t:.3} ms; \
              pre-processing (composed letterbox tensor) {ours_pre:.3} ms (of which the raw frame's \
@@ -376,6 +437,9 @@ fn main() {
         "pre-processing",
         "pre-processing + masks image",
         "pre-processing, cold caches",
+        "two-step (remap + letterbox)",
+        "composed, cold, alternated with two-step",
+        "two-step, cold, alternated with composed",
     ] {
         let (m, lo, hi) = median(
             ours_all
@@ -431,6 +495,11 @@ fn main() {
     for (ours_op, cv_op, label) in [
         ("remap", "remap", "full-frame remap"),
         ("preprocess", "chain", "pre-processing"),
+        (
+            "twostep",
+            "chain",
+            "our two-step pre-processing (remap + letterbox)",
+        ),
     ] {
         let count = |n: usize, ours: bool| {
             let mut c = valgrind();
