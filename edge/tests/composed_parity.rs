@@ -780,7 +780,7 @@ fn substation_scene(x: f64, y: f64) -> ([f64; 3], bool) {
 }
 
 /// `substation_scene` imaged by `n_of(x, y)` (normalised coordinates of a pixel position,
-/// centres at integers) on a `w`×`h` grid, each pixel the mean of 3×3 samples (a sensor's
+/// centres at integers) on a `w`×`h` grid, each pixel the mean of 3×3 samples (a sensor’s
 /// area integration, which anti-aliases the conductors); `(image, true sky fraction)`.
 fn render_substation(
     w: u32,
