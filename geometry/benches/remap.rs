@@ -461,9 +461,13 @@ fn main() {
                 .map(|(_, v)| *v)
                 .collect(),
         );
-        println!(
-            "median over {rounds} rounds: {key} OpenCV/ours = {m:.2} (min {lo:.2}, max {hi:.2})"
-        );
+        // Our own two-step/composed keys are their own ratio; the others are OpenCV's.
+        let of = if key.starts_with("ours") {
+            ""
+        } else {
+            " OpenCV/ours"
+        };
+        println!("median over {rounds} rounds: {key}{of} = {m:.2} (min {lo:.2}, max {hi:.2})");
     }
 
     if std::env::var("REMAP_BENCH_CALLGRIND").as_deref() == Ok("0") {
