@@ -16,7 +16,9 @@ use std::time::Instant;
 
 use edge::detect::{OrtDetector, OrtDetectorConfig};
 use edge::frame::{Frame, FrameData, ThermalImage};
-use edge::masks::{mask_fractions_with, MaskScratch, SkyParams};
+use edge::masks::{
+    mask_fractions_with, raw_mask_fractions_with, MaskScratch, RawMaskScratch, SkyParams,
+};
 use edge::pipeline::{mask_map, Pipeline, PipelineConfig};
 use edge::stages::{HeatSpotUndistort, RawRgb, UndistortStage};
 use edge::thermal::{
@@ -139,6 +141,18 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     let full_masks_ms = median_ms(|| {
         std::hint::black_box(mask_fractions_with(&undistorted, &sky, &mut mask_scratch));
     });
+    let t0 = Instant::now();
+    let coverage = edge::pipeline::mask_coverage(&stage)?;
+    let coverage_build_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let mut raw_scratch = RawMaskScratch::default();
+    let raw_masks_ms = median_ms(|| {
+        std::hint::black_box(
+            raw_mask_fractions_with(raw_ref, &coverage, &sky, &mut raw_scratch).expect("sizes"),
+        );
+    });
+    println!(
+        "| masks on the raw frame through its coverage (`raw_masks`; coverage built once in {coverage_build_ms:.0} ms) | {raw_masks_ms:.2} |"
+    );
     let Some(mut det) = detector(root, true) else {
         println!("| masks: {mw}×{mh} undistorted image (composed) + GVI/SOI | {masks_ms:.2} |");
         println!("(no ONNX Runtime: run `eval \"$(scripts/setup)\"` for the detector rows)");
