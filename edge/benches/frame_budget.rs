@@ -16,7 +16,9 @@ use std::time::Instant;
 
 use edge::detect::{OrtDetector, OrtDetectorConfig};
 use edge::frame::{Frame, FrameData, ThermalImage};
-use edge::masks::{mask_fractions_with, MaskScratch, SkyParams};
+use edge::masks::{
+    mask_fractions_with, raw_mask_fractions_with, MaskScratch, RawMaskScratch, SkyParams,
+};
 use edge::pipeline::{mask_map, Pipeline, PipelineConfig};
 use edge::stages::{HeatSpotUndistort, RawRgb, UndistortStage};
 use edge::thermal::{
@@ -115,6 +117,7 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     let masks = mask_map(&stage)?;
     let sky = SkyParams::default();
     let (mw, mh) = masks.out_size();
+    let mask_sky = sky.at_scale(f64::from(mw) / f64::from(w));
     let mut mask_img = image::RgbImage::new(mw, mh);
     let mut mask_scratch = MaskScratch::default();
     let mut reductions = Reductions::default();
@@ -130,7 +133,7 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     let masks_ms = median_ms(|| {
         let mut frame = RawFrame::new(raw_ref, &mut reductions);
         masks.apply(&mut frame, &mut mask_img).expect("sizes");
-        std::hint::black_box(mask_fractions_with(&mask_img, &sky, &mut mask_scratch));
+        std::hint::black_box(mask_fractions_with(&mask_img, &mask_sky, &mut mask_scratch));
     });
     let mut undistorted = image::RgbImage::new(w, h);
     let remap_ms = median_ms(|| stage.apply_into(&raw, &mut undistorted).expect("sizes"));
@@ -138,18 +141,35 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     let full_masks_ms = median_ms(|| {
         std::hint::black_box(mask_fractions_with(&undistorted, &sky, &mut mask_scratch));
     });
+    let t0 = Instant::now();
+    let coverage = edge::pipeline::mask_coverage(&stage)?;
+    let coverage_build_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let mut raw_scratch = RawMaskScratch::default();
+    let raw_masks_ms = median_ms(|| {
+        std::hint::black_box(
+            raw_mask_fractions_with(raw_ref, &coverage, &sky, &mut raw_scratch).expect("sizes"),
+        );
+    });
+    println!(
+        "| masks on the raw frame through its coverage (`raw_masks`; coverage built once in {coverage_build_ms:.0} ms) | {raw_masks_ms:.2} |"
+    );
     let Some(mut det) = detector(root, true) else {
         println!("| masks: {mw}×{mh} undistorted image (composed) + GVI/SOI | {masks_ms:.2} |");
         println!("(no ONNX Runtime: run `eval \"$(scripts/setup)\"` for the detector rows)");
         return Ok(());
     };
     let (mut pre, mut inf, mut post) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut pre2, mut inf2) = (Vec::new(), Vec::new());
+    let (mut pre2, mut inf2, mut remap_cold, mut ratio) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..RUNS + 3 {
-        // The two paths interleaved call by call, so load hits both alike.
+        // The two paths interleaved call by call, so load hits both alike, and each after an
+        // inference (as in the pipeline: the caches hold the model's bytes, not the frame's).
         let mut frame = RgbRaw::new(raw_ref, &mut reductions, stage.lens());
         det.detect_raw_model_classes(&mut frame.0, region)?;
         let t = det.last_timings();
+        let t0 = Instant::now();
+        stage.apply_into(&raw, &mut undistorted)?;
+        let remap = t0.elapsed().as_secs_f64() * 1e3;
         det.detect_model_classes(&undistorted)?;
         let t2 = det.last_timings();
         if i >= 3 {
@@ -158,10 +178,13 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
             post.push(t.postprocess_ms);
             pre2.push(t2.preprocess_ms);
             inf2.push(t2.inference_ms);
+            remap_cold.push(remap);
+            ratio.push((remap + t2.preprocess_ms) / t.preprocess_ms);
         }
     }
     let (pre, inf, post) = (median(pre), median(inf), median(post));
     let (pre2, inf2) = (median(pre2), median(inf2));
+    let (remap_cold, ratio) = (median(remap_cold), median(ratio));
     let frame = Frame::new(CameraKind::Rgb, 0, 0, FrameData::Rgb(raw.clone()));
     let mut totals = [0.0; 2];
     for (total, composed) in totals.iter_mut().zip([false, true]) {
@@ -179,11 +202,16 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
         });
     }
     let [total_ms, total_composed_ms] = totals;
-    println!("| full-frame undistortion (remap, bilinear) | {remap_ms:.2} |");
+    println!(
+        "| full-frame undistortion (remap, bilinear): back to back / after an inference | {remap_ms:.2} / {remap_cold:.2} |"
+    );
     println!("| letterbox of the undistorted frame (area resize into the tensor) | {pre2:.2} |");
     println!("| *or*: model input straight from the raw frame (composed tap sets) | {pre:.2} |");
     println!(
         "| inference (YOLOX-Nano 416, 1 thread) | {inf:.2} (in the two-step calls {inf2:.2}) |"
+    );
+    println!(
+        "| (remap + letterbox) / composed input, after an inference, median of per-frame ratios | {ratio:.2} |"
     );
     println!("| decoding + NMS | {post:.3} |");
     println!("| masks: {mw}×{mh} undistorted image (composed) + GVI/SOI | {masks_ms:.2} |");
