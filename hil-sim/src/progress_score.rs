@@ -3,7 +3,11 @@
 //!
 //! Each sample of each element is scored against the truth at the host's own `as_of` time
 //! (the capture of the last evidence it used), so link and cadence lag are not counted as
-//! measurement error; the age of the host's figures is reported apart (`mean_age_s`).
+//! measurement error; the age of the host's figures is reported apart (`mean_age_s`,
+//! `max_age_s`). Because a claim re-dated to older passes scores better at its `as_of` while
+//! telling the user nothing newer (review of prog31, must-fix 4), the same pairs are also
+//! scored against the truth at the sampling instant (`*_now`: what a user sees now); both
+//! are reported, neither replaces the other.
 //! Which elements a camera can see at all is decided here independently of the host: rays
 //! through a pixel grid of each true camera pose against the complete solids and the terrain
 //! (the host uses its own meshes and surveyed poses).
@@ -91,8 +95,12 @@ pub struct ElementScore {
     pub cameras_host: usize,
     /// Mean absolute error over the samples where the host had a figure, percentage points.
     pub mae_pp: Option<f64>,
+    /// The same, against the truth at the sampling instant.
+    pub mae_now_pp: Option<f64>,
     /// Samples whose state matched the truth / all scored samples.
     pub state_hits: usize,
+    /// Samples whose state matched the truth at the sampling instant.
+    pub state_hits_now: usize,
     pub state_samples: usize,
     /// At the last sample: the host's fraction and the truth at its as_of time.
     pub final_host: Option<f64>,
@@ -135,8 +143,15 @@ pub struct ProgressScore {
     pub unobservable_reported_unobserved: usize,
     /// Observable elements the host still reports unobserved at the end.
     pub observable_reported_unobserved: Vec<String>,
-    /// Mean age of the host's figures at sampling, seconds.
+    /// Mean and largest age of the host's figures at sampling (sample time − `as_of`), s.
     pub mean_age_s: Option<f64>,
+    pub max_age_s: Option<f64>,
+    /// [`ProgressScore::mean_abs_error_pp`] and [`ProgressScore::state_accuracy`] with each
+    /// pair scored against the truth at the sampling instant instead of at the claim's
+    /// `as_of` (what a user reading the dashboard then sees), and the early starts so scored.
+    pub mean_abs_error_now_pp: Option<f64>,
+    pub state_accuracy_now: Option<f64>,
+    pub built_before_start_now: usize,
     /// Eq. 32 at the last sample: truth and host, tCO2e, and the error.
     pub co2_truth_t: f64,
     pub co2_host_t: f64,
@@ -261,7 +276,10 @@ pub fn score(
         .map(|(i, s)| (s.id.as_str(), i))
         .collect();
     let mut errs: Vec<Vec<f64>> = vec![Vec::new(); n];
+    let mut errs_now: Vec<Vec<f64>> = vec![Vec::new(); n];
     let mut hits = vec![0usize; n];
+    let mut hits_now = vec![0usize; n];
+    let mut before_now = 0;
     let mut scored = vec![0usize; n];
     let mut before = 0;
     let mut ages = Vec::new();
@@ -283,9 +301,10 @@ pub fn score(
             let observable = cameras_true[i] > 0;
             let at_s = e.as_of_us.map_or(*t_s, to_s);
             let truth = construction.fraction(i, at_s);
+            let truth_now = construction.fraction(i, *t_s);
             if trace {
                 eprintln!(
-                    "progress-trace t={t_s:.1} asof={at_s:.1} {} host={:?} truth={truth:.3} state={:?} views={}",
+                    "progress-trace t={t_s:.1} asof={at_s:.1} {} host={:?} truth={truth:.3} now={truth_now:.3} state={:?} views={}",
                     e.name, e.fraction, e.state, e.views_used
                 );
             }
@@ -296,7 +315,9 @@ pub fn score(
             }
             if !observable {
                 scored[i] += 1;
-                hits[i] += usize::from(e.state == host::progress::State::Unobserved);
+                let unobserved = usize::from(e.state == host::progress::State::Unobserved);
+                hits[i] += unobserved;
+                hits_now[i] += unobserved;
                 continue;
             }
             let Some(f) = e.fraction else {
@@ -308,6 +329,7 @@ pub fn score(
                 ages.push(t_s - to_s(asof));
             }
             errs[i].push((f - truth).abs() * 100.0);
+            errs_now[i].push((f - truth_now).abs() * 100.0);
             scored[i] += 1;
             let host_state = match e.state {
                 host::progress::State::Unobserved => "unobserved",
@@ -316,9 +338,10 @@ pub fn score(
                 host::progress::State::Complete => "complete",
             };
             hits[i] += usize::from(host_state == true_state(truth));
-            if truth <= 0.0 && matches!(host_state, "in_progress" | "complete") {
-                before += 1;
-            }
+            hits_now[i] += usize::from(host_state == true_state(truth_now));
+            let started = matches!(host_state, "in_progress" | "complete");
+            before += usize::from(truth <= 0.0 && started);
+            before_now += usize::from(truth_now <= 0.0 && started);
         }
         let host_t = match ledger
             .as_mut()
@@ -347,6 +370,7 @@ pub fn score(
     }
     let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
     let all_errs: Vec<f64> = errs.iter().flatten().copied().collect();
+    let all_errs_now: Vec<f64> = errs_now.iter().flatten().copied().collect();
     let per_element: Vec<ElementScore> = (0..n)
         .map(|i| {
             let s = &construction.solids[i];
@@ -361,7 +385,9 @@ pub fn score(
                 cameras_true: cameras_true[i],
                 cameras_host: l.map_or(0, |e| e.visible_in),
                 mae_pp: mean(&errs[i]),
+                mae_now_pp: mean(&errs_now[i]),
                 state_hits: hits[i],
+                state_hits_now: hits_now[i],
                 state_samples: scored[i],
                 final_host: l.and_then(|e| e.fraction),
                 final_truth: construction.fraction(i, at_s),
@@ -422,6 +448,11 @@ pub fn score(
             .map(|i| construction.solids[i].id.clone())
             .collect(),
         mean_age_s: mean(&ages),
+        max_age_s: ages.iter().copied().reduce(f64::max),
+        mean_abs_error_now_pp: mean(&all_errs_now),
+        state_accuracy_now: (total_scored > 0)
+            .then(|| hits_now.iter().sum::<usize>() as f64 / total_scored as f64),
+        built_before_start_now: before_now,
         co2_truth_t,
         co2_host_t,
         co2_error_pct_final: co2_final,

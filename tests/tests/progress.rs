@@ -55,6 +55,18 @@ fn print_misses(p: &ProgressScore) {
         p.unobservable,
         p.unobservable_reported_unobserved
     );
+    // The same pairs scored at the sampling instant (what the dashboard shows then), and the
+    // claims' age: a claim re-dated to older passes scores better at its `as_of` (review of
+    // prog31, must-fix 4), so both are printed.
+    println!(
+        "  at the sampling instant: mean |error| {:.1} pp, state accuracy {:.3}, started too \
+         early {}; age of the claims mean {:.1} s, max {:.1} s",
+        p.mean_abs_error_now_pp.unwrap_or(f64::NAN),
+        p.state_accuracy_now.unwrap_or(f64::NAN),
+        p.built_before_start_now,
+        p.mean_age_s.unwrap_or(f64::NAN),
+        p.max_age_s.unwrap_or(f64::NAN)
+    );
     for b in &p.by_cameras {
         println!(
             "  seen by {} cameras: {} elements, mean |error| {:?} pp",
