@@ -67,6 +67,10 @@ pub struct HeatMap {
     pub over_temperature_c: f64,
     /// Sources not seen for this long are forgotten, seconds.
     pub forget_after_s: f64,
+    /// Ids whose alert is over (cooled below the hysteresis, or the source forgotten) since
+    /// the last [`HeatMap::take_ended_alerts`]: the engine's alert key for each may be raised
+    /// again, and does not outlive its source.
+    ended_alerts: Vec<u64>,
 }
 
 /// An over-temperature alert to raise: (source id, position, peak temperature °C).
@@ -156,6 +160,7 @@ impl HeatMap {
             merge_radius_m,
             over_temperature_c,
             forget_after_s: 600.0,
+            ended_alerts: Vec::new(),
         }
     }
 
@@ -251,6 +256,7 @@ impl HeatMap {
         } else if s.alerted && s.peak_c < self.over_temperature_c - 5.0 {
             // Hysteresis: the alert may be raised again after it cooled down clearly.
             s.alerted = false;
+            self.ended_alerts.push(s.id);
         }
         (s.id, alert)
     }
@@ -259,10 +265,15 @@ impl HeatMap {
     /// `height_m` above it: warmth that turned out to belong to a machine or a body (a
     /// parked machine's engine became a "source" while the machine was not tracked).
     pub fn forget_near(&mut self, points: &[Vector3<f64>], radius_m: f64, height_m: f64) {
+        let ended = &mut self.ended_alerts;
         self.sources.retain(|s| {
-            !points.iter().any(|p| {
+            let keep = !points.iter().any(|p| {
                 (s.position_m.xy() - p.xy()).norm() <= radius_m && s.position_m.z <= p.z + height_m
-            })
+            });
+            if !keep && s.alerted {
+                ended.push(s.id);
+            }
+            keep
         });
     }
 
@@ -270,10 +281,20 @@ impl HeatMap {
     pub fn expire(&mut self, now_us: u64) {
         let limit = (self.forget_after_s * 1e6) as u64;
         let candidate = (CANDIDATE_FORGET_S * 1e6) as u64;
+        let ended = &mut self.ended_alerts;
         self.sources.retain(|s| {
             let age = now_us.saturating_sub(s.last_seen_us);
-            age <= if s.established() { limit } else { candidate }
+            let keep = age <= if s.established() { limit } else { candidate };
+            if !keep && s.alerted {
+                ended.push(s.id);
+            }
+            keep
         });
+    }
+
+    /// The ids whose alert ended since the last call (see `ended_alerts`).
+    pub fn take_ended_alerts(&mut self) -> Vec<u64> {
+        std::mem::take(&mut self.ended_alerts)
     }
 
     /// The established sources.
@@ -497,6 +518,30 @@ mod tests {
         let still = |_| Vector3::new(3.0, 2.0, 1.5);
         let spike = |k| if k == 0 { 86.0 } else { 70.0 };
         assert_eq!(first_alert(still, |_| 3, spike, true).0, None);
+    }
+
+    #[test]
+    fn an_alert_ends_when_its_source_cools_or_is_forgotten() {
+        let mut h = HeatMap::new(1.0, 80.0);
+        let p = Vector3::new(3.0, 2.0, 1.5);
+        let fix = |h: &mut HeatMap, k: u64, c: f64| {
+            h.add_fix(k * 200_000, p, 1.0, c, 70.0, 2, true, true).1
+        };
+        let alerted: Vec<u64> = (0..6).filter(|&k| fix(&mut h, k, 95.0).is_some()).collect();
+        assert_eq!(alerted, [5]);
+        assert!(h.take_ended_alerts().is_empty());
+        // Cooling: the smoothed peak falls below 75 °C (threshold − 5) within a few fixes.
+        let cooled = (6..30).find(|&k| {
+            fix(&mut h, k, 40.0);
+            !h.ended_alerts.is_empty()
+        });
+        assert!(cooled.is_some(), "never cooled");
+        assert_eq!(h.take_ended_alerts(), [1]);
+        // Hot again: a second alert for the same source.
+        assert!((30..40).any(|k| fix(&mut h, k, 120.0).is_some()));
+        // Forgotten: its alert ends with it.
+        h.expire(40 * 200_000 + 601_000_000);
+        assert_eq!(h.take_ended_alerts(), [1]);
     }
 
     #[test]

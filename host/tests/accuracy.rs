@@ -360,6 +360,42 @@ fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>, cut_third: boo
         .collect();
     assert_eq!(over.len(), 1, "over-temperature alert exactly once");
     assert_eq!(over[0].temperature_c.map(|t| t.round()), Some(95.0));
+    // The source cools to 40 °C for 10 s, then is hot again: a second alert (the heat map's
+    // hysteresis re-arms it, and the engine's alert key must be released with it).
+    for k in 50..150u64 {
+        let t = k * FRAME_US;
+        let peak_centi_c = if k < 100 { 4000 } else { 9500 };
+        for &(d, c) in &cams {
+            let (u, v) = c.project(&source).unwrap();
+            // The same cut as above, where the case has one.
+            let cut = d == 3;
+            let u = if cut { u + 3.0 } else { u };
+            let qx = ((u + 0.5) / 640.0 * 65535.0).round() as u16;
+            let qy = ((v + 0.5) / 512.0 * 65535.0).round() as u16;
+            let spot = HeatSpot {
+                bbox: QBox([if cut { 0 } else { qx - 300 }, qy - 300, qx + 300, qy + 300]),
+                centroid: QPoint([qx, qy]),
+                peak_centi_c,
+                mean_centi_c: 3500,
+            };
+            e.handle(Input::Report {
+                device: d,
+                report: Box::new(report(k, t, CameraKind::Ir, vec![], vec![spot])),
+                recv_time_us: t + 1000,
+            });
+        }
+        e.step(t + 1000);
+    }
+    let snap = e.snapshot(150 * FRAME_US);
+    let over = snap
+        .alerts
+        .iter()
+        .filter(|a| a.kind == host::snapshot::AlertKind::OverTemperature)
+        .count();
+    assert_eq!(
+        over, 2,
+        "a source that cooled and heated again alerts again"
+    );
 }
 
 #[test]

@@ -92,6 +92,7 @@ impl Engine {
             .collect();
         self.heat
             .forget_near(&machines, MACHINE_ENGINE_RADIUS_M, MACHINE_BODY_HEIGHT_M);
+        self.end_heat_alerts();
         // Machines seen recently (lost ones too, at their last fix), for the alert rule.
         let machines_near: Vec<Vector3<f64>> = self
             .tracker

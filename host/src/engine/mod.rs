@@ -599,6 +599,14 @@ impl Engine {
         self.active_alert_keys.remove(key);
     }
 
+    /// Clears the alert key of every heat source whose alert ended (cooled, or forgotten),
+    /// so it may alert again and the key set does not grow with every source ever alerted.
+    fn end_heat_alerts(&mut self) {
+        for id in self.heat.take_ended_alerts() {
+            self.clear_alert(&format!("heat:{id}"));
+        }
+    }
+
     /// Feeds one ingest input.
     pub fn handle(&mut self, input: Input) {
         match input {
@@ -970,6 +978,7 @@ impl Engine {
             }
         }
         self.heat.expire(now_us);
+        self.end_heat_alerts();
         // Only while the cameras report: a host whose boxes are all away removes nothing.
         if self
             .last_group_us
