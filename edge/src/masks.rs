@@ -5,9 +5,11 @@
 //! Sky: S0 segments by colour homogeneity; we take the pixels that are bright and bluish or
 //! bright and unsaturated (overcast) and keep only the connected regions that touch the top
 //! edge of the image, which removes white helmets, vests and walls below the horizon.
-//! Connectivity bridges thin non-sky structures ([`SkyParams::gap_px`]): a substation's sky
-//! is crossed by 1–2 px conductors and lattice gantries, and the sky between them is sky
-//! (S0 counts every sky region), not a region cut off from the top.
+//! Connectivity is 4-connectivity by default; [`SkyParams::gap_px`] may bridge thin non-sky
+//! structures: a substation's sky is crossed by 1–2 px conductors and lattice gantries, and
+//! the sky between them is sky (S0 counts every sky region), not a region cut off from the
+//! top. The bridge is opt-in because it also lets the sky spread into sky-coloured ground
+//! (overcast gravel, galvanised steel, light tanks) behind a thin dark line or a fence rail.
 
 use geometry::resample::coverage::{Coverage, COUNT_MASK, INSIDE, TOP};
 use geometry::resample::RgbRef;
@@ -21,13 +23,16 @@ pub struct SkyParams {
     pub min_brightness: u8,
     /// Maximum saturation (max−min) of an overcast sky pixel.
     pub max_grey_saturation: u8,
-    /// Widest gap of non-sky pixels (in any direction, diagonals included) that does not
-    /// separate two sky-coloured pixels' regions: conductors, wires and lattice members up to
-    /// this wide do not cut the sky beyond them off the top edge. 0 = 8-connectivity. In
-    /// pixels of the camera's full-resolution frame ([`SkyParams::at_scale`] for others); 2
-    /// is the smallest that keeps a 1–2 px conductor-crossed sky (`tests/composed_parity.rs`).
-    #[serde(default = "default_gap_px")]
-    pub gap_px: u8,
+    /// `None` (the default): 4-connectivity, S0's rule as first built. `Some(g)`: the widest
+    /// gap of non-sky pixels (in any direction, diagonals included) that does not separate
+    /// two sky-coloured pixels' regions, so conductors, wires and lattice members up to `g`
+    /// wide do not cut the sky beyond them off the top edge; `Some(0)` = 8-connectivity. In
+    /// pixels of the camera's full-resolution frame ([`SkyParams::at_scale`] for others); 2 is
+    /// the smallest that keeps a 1–2 px conductor-crossed sky (`tests/composed_parity.rs`).
+    /// Opt-in: with it, the sky leaks into sky-coloured ground behind a thin dark line
+    /// (`edge/VISION.md`, the review of the gap rule).
+    #[serde(default)]
+    pub gap_px: Option<u8>,
 }
 
 impl SkyParams {
@@ -35,14 +40,12 @@ impl SkyParams {
     /// masks image): the gap scaled, rounded down.
     pub fn at_scale(self, scale: f64) -> Self {
         Self {
-            gap_px: (f64::from(self.gap_px) * scale).floor().clamp(0.0, 255.0) as u8,
+            gap_px: self
+                .gap_px
+                .map(|g| (f64::from(g) * scale).floor().clamp(0.0, 255.0) as u8),
             ..self
         }
     }
-}
-
-fn default_gap_px() -> u8 {
-    SkyParams::default().gap_px
 }
 
 impl Default for SkyParams {
@@ -50,7 +53,7 @@ impl Default for SkyParams {
         Self {
             min_brightness: 130,
             max_grey_saturation: 30,
-            gap_px: 2,
+            gap_px: None,
         }
     }
 }
@@ -166,23 +169,32 @@ struct SkyRun {
 }
 
 /// The sky regions of an image fed row by row: runs of sky-coloured pixels joined by
-/// union-find when they come within `gap + 1` pixels of each other (Chebyshev distance, so a
-/// non-sky gap up to `gap` pixels wide, of any orientation, does not separate them). The one
-/// connectivity rule of both the full-resolution masks and the masks on the raw grid.
+/// union-find when 4-connected, or with a gap `g` when they come within `g + 1` pixels of
+/// each other (Chebyshev distance, so a non-sky gap up to `g` pixels wide, of any
+/// orientation, does not separate them). The one connectivity rule of both the
+/// full-resolution masks and the masks on the raw grid.
 #[derive(Debug, Default, Clone)]
 struct SkyRegions {
     width: usize,
-    /// Join distance, `gap + 1`.
-    reach: usize,
+    /// Rows above a run that may join it.
+    rows_back: usize,
+    /// How far apart (columns) two runs' ends may be and still join: 0 = overlapping.
+    slack: u32,
     runs: Vec<SkyRun>,
     /// Index of each fed row's first run.
     row_start: Vec<usize>,
 }
 
 impl SkyRegions {
-    fn reset(&mut self, width: usize, gap: u8) {
+    /// Starts a frame of `width` with the connectivity of `gap` ([`SkyParams::gap_px`]).
+    fn reset(&mut self, width: usize, gap: Option<u8>) {
         self.width = width;
-        self.reach = usize::from(gap) + 1;
+        // 4-connectivity: the row above only, columns overlapping (`slack` 0); a gap g: g + 1
+        // rows above, columns within g + 1.
+        (self.rows_back, self.slack) = match gap {
+            None => (1, 0),
+            Some(g) => (usize::from(g) + 1, u32::from(g) + 1),
+        };
         self.runs.clear();
         self.row_start.clear();
     }
@@ -191,7 +203,7 @@ impl SkyRegions {
     fn add_row(&mut self, row: &[u8]) {
         let runs = &mut self.runs;
         let start = runs.len();
-        let d = self.reach as u32;
+        let d = self.slack;
         let mut x = 0usize;
         while x < row.len() {
             if row[x] == 0 {
@@ -218,9 +230,9 @@ impl SkyRegions {
                 union(runs, id - 1, id);
             }
         }
-        // Runs of the `reach` rows above whose columns come within reach of this row's.
+        // Runs of the `rows_back` rows above whose columns come within reach of this row's.
         let rows = self.row_start.len();
-        for back in 1..=self.reach.min(rows) {
+        for back in 1..=self.rows_back.min(rows) {
             let lo = self.row_start[rows - back];
             let hi = if back == 1 {
                 start
@@ -387,7 +399,7 @@ mod tests {
             (30..33, 35..38) => image::Rgb([250, 250, 250]),
             _ => image::Rgb([90, 85, 80]),
         });
-        let sky_px = |gap: u8| {
+        let sky_px = |gap: Option<u8>| {
             let p = SkyParams {
                 gap_px: gap,
                 ..SkyParams::default()
@@ -396,13 +408,42 @@ mod tests {
         };
         // The sky is 40 × 18 rows minus the diagonal's pixel in each of them.
         let sky = 40 * 18 - 18;
-        // 8-connectivity crosses the diagonal wire, but the 2-px wire cuts the sky below it off.
-        assert_eq!(sky_px(0), 40 * 5 - 5);
+        // 4-connectivity (the default) and 8-connectivity: the 2-px wire cuts the sky below
+        // it off (above it, both sides of the diagonal touch the top).
+        assert_eq!(sky_px(None), 40 * 5 - 5);
+        assert_eq!(sky_px(Some(0)), 40 * 5 - 5);
         // Gap 2: the wire is bridged, the 3-px ground band is not.
-        assert_eq!(sky_px(2), sky);
+        assert_eq!(sky_px(Some(2)), sky);
         // Gap 3: the patch under the ground band joins (why the gap stays small).
-        assert_eq!(sky_px(3), sky + 30);
-        assert_eq!(SkyParams::default().at_scale(0.25).gap_px, 0);
+        assert_eq!(sky_px(Some(3)), sky + 30);
+        let gap2 = SkyParams {
+            gap_px: Some(2),
+            ..SkyParams::default()
+        };
+        assert_eq!(gap2.at_scale(0.25).gap_px, Some(0));
+        assert_eq!(SkyParams::default().at_scale(0.25).gap_px, None);
+    }
+
+    #[test]
+    fn a_gap_lets_the_sky_leak_into_sky_coloured_ground_behind_a_thin_line() {
+        // Sky in rows 0–9, a 2-px dark line (a roof-edge shadow, a fence rail), then ground
+        // of which 45 % passes the sky colour test (overcast gravel, galvanised steel). The
+        // review's case: why the gap is opt-in.
+        let img = image::RgbImage::from_fn(60, 40, |x, y| match y {
+            0..10 => image::Rgb([200, 205, 210]),
+            10..12 => image::Rgb([40, 40, 40]),
+            _ if (x * 7 + y * 13) % 20 < 9 => image::Rgb([190, 190, 190]),
+            _ => image::Rgb([90, 90, 90]),
+        });
+        let soi = |gap| {
+            let p = SkyParams {
+                gap_px: gap,
+                ..SkyParams::default()
+            };
+            mask_fractions(&img, &p).soi
+        };
+        assert!((soi(None) - 10.0 / 40.0).abs() < 1e-9, "{}", soi(None));
+        assert!(soi(Some(2)) > 0.35, "gap 2 reads {}", soi(Some(2)));
     }
 
     #[test]

@@ -113,8 +113,9 @@ pub struct PipelineConfig {
     /// Masks on the raw frame through its coverage ([`mask_coverage`]: one pass over the raw
     /// pixels, within 0.5 pp of the full-frame masks on the photographs tried) instead of on
     /// the full undistorted frame (the reference, the default). Opt-in (review of frame31);
-    /// a conductor-crossed sky now reads within 0.5 pp of its true sky fraction on the raw
-    /// grid (`SkyParams::gap_px`), but its release cost is not measured (`edge/VISION.md`).
+    /// with the opt-in sky gap (`SkyParams::gap_px`) a synthetic conductor-crossed sky reads
+    /// within 0.5 pp of its true sky fraction on the raw grid; at 1080p they cost more than
+    /// the full-frame masks alone (`edge/VISION.md`), so they pay only with the composed input.
     #[serde(default)]
     pub raw_masks: bool,
 }

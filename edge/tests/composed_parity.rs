@@ -871,7 +871,12 @@ fn substation_cases() -> Vec<(String, image::RgbImage, Camera, f64)> {
 /// printed: it misses 0.5 pp on the 720p variant by the reference's own blending.
 #[test]
 fn masks_of_a_conductor_crossed_sky() {
-    let sky = SkyParams::default();
+    // The opt-in bridge across thin structures (the default 4-connectivity reads 0.144
+    // against a true 0.585: every strip between two wires is cut off the top).
+    let sky = SkyParams {
+        gap_px: Some(2),
+        ..SkyParams::default()
+    };
     let mut scratch = edge::masks::RawMaskScratch::default();
     let (mut worst_parity, mut worst_raw, mut worst_full) = (0f64, 0f64, 0f64);
     for (label, raw, camera, truth) in substation_cases() {
