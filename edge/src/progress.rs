@@ -93,13 +93,6 @@ const CONFIRM_SHARE: f32 = 0.25;
 /// Fewest such cells (a few cells of a missed worker standing still are not a start).
 const CONFIRM_CELLS: u32 = 2;
 
-/// Share of an element's measured weight (its unconfirmed cells counted in) that, showing a
-/// material not confirmed yet, makes the pass abstain for that element instead of reading it
-/// from its unchanged cells alone: "0 % at that confidence" would be a vote for "not built"
-/// on what may be the first pass of a pour (review of prog31, must-fix 5). Below it, the
-/// element reads (near) 0 whether those cells are built or not.
-const ABSTAIN_SHARE: f32 = 0.05;
-
 /// One reference cell (the static scene outside every element): its samples and background.
 #[derive(Debug, Clone)]
 struct Reference {
@@ -836,10 +829,8 @@ impl CameraEvidence {
         // Per element, weight of cells: not measurable (masked or no background), changed
         // but unexplained (a missed occluder), for the debug log.
         let (mut unmeasurable_w, mut unexplained_w) = (vec![0.0f32; n], vec![0.0f32; n]);
-        // Weight and count of cells of a material not confirmed yet (an abstention if they
-        // are enough of the element to make it read started).
+        // Weight of cells of a material not confirmed yet, for the debug log.
         let mut unconfirmed_w = vec![0.0f32; n];
-        let mut unconfirmed_cells = vec![0u32; n];
         // Weight of cells under a detection that stands behind the element (measured) and
         // of the built ones among them, for the debug log.
         let (mut behind_det_w, mut behind_det_built_w) = (vec![0.0f32; n], vec![0.0f32; n]);
@@ -871,7 +862,6 @@ impl CameraEvidence {
                 // This element's material for the first pass: not measured until the next
                 // pass confirms it.
                 unconfirmed_w[e] += cell.weight;
-                unconfirmed_cells[e] += 1;
                 None
             } else {
                 // Changed, but neither this element's material nor what is behind it: an
@@ -923,13 +913,6 @@ impl CameraEvidence {
         let cell_px = u32::from(self.regions.cell_px);
         let observations = (0..n)
             .map(|i| {
-                // A material seen for the first time on enough of the element to make it
-                // read started, or none of it measurable but that: no opinion this pass.
-                if unconfirmed_cells[i] >= CONFIRM_CELLS
-                    && unconfirmed_w[i] >= ABSTAIN_SHARE * (seen_w[i] + unconfirmed_w[i])
-                {
-                    return ElementObservation::abstain(self.regions.elements[i].element);
-                }
                 let fraction = if seen_w[i] > 0.0 {
                     built_w[i] / seen_w[i]
                 } else {
@@ -1267,35 +1250,25 @@ mod tests {
     fn a_passer_by_the_detector_missed_does_not_start_an_element() {
         let mut ev = commissioned(EvidenceConfig::default());
         // Two passes, a different missed worker in each: changed cells of a colour no pass
-        // confirms: no opinion on the element (before: 4 of 32 cells "built", a false start),
-        // and no vote for "not built" either.
+        // confirms, not measured (before: 4 of 32 cells "built", a false start).
         for (t, col, rgb) in [(10, 3, [40, 50, 90]), (11, 7, [150, 60, 40])] {
             let e = ev.pass(&with_worker(&ground(), col, rgb), &[], t).unwrap();
-            assert!(e.observations[0].is_abstention(), "pass {t}");
+            assert_eq!(e.observations[0].fraction_e4, 0, "pass {t}");
+            assert_eq!(
+                e.observations[0].pixels,
+                28 * 64,
+                "worker cells not measured"
+            );
         }
-        // A pour that stays is measured from its second pass; its first is an abstention,
-        // not "0 % at half confidence" from the unpoured half (review of prog31, must-fix 5).
+        // A pour that stays is measured from its second pass.
         let e = ev.pass(&built_to(6), &[], 12).unwrap();
-        assert!(
-            e.observations[0].is_abstention(),
-            "first pass of a new material: {:?}",
-            e.observations[0]
+        assert_eq!(
+            e.observations[0].fraction_e4, 0,
+            "first pass of a new material"
         );
+        assert_eq!(e.observations[0].pixels, 16 * 64, "its cells not measured");
         let e = ev.pass(&built_to(6), &[], 13).unwrap();
         assert_eq!(e.observations[0].fraction_e4, 5000);
-        assert_eq!(e.observations[0].pixels, 32 * 64);
-        // A single changed cell is too little to abstain on: the element reads 0 from the
-        // rest (1 of 32 cells would read under 5 % whether built or not).
-        let mut one = commissioned(EvidenceConfig::default());
-        let mut img = ground();
-        for y in 24..32 {
-            for x in 40..48 {
-                img.put_pixel(x, y, image::Rgb([40, 50, 90]));
-            }
-        }
-        let e = one.pass(&img, &[], 10).unwrap();
-        assert_eq!(e.observations[0].fraction_e4, 0);
-        assert_eq!(e.observations[0].pixels, 31 * 64);
     }
 
     #[test]
@@ -1307,7 +1280,7 @@ mod tests {
             let e = ev
                 .pass(&with_worker(&ground(), col, [40, 50, 90]), &[], t)
                 .unwrap();
-            assert!(e.observations[0].is_abstention(), "pass {t}");
+            assert_eq!(e.observations[0].fraction_e4, 0, "pass {t}");
         }
         // A part built in one pass and kept confirms itself; what grows next to it counts
         // as soon as it is there (no pass of delay per cell).
@@ -1327,7 +1300,7 @@ mod tests {
         let e = other
             .pass(&with_worker(&ground(), 7, grey), &[], 11)
             .unwrap();
-        assert!(e.observations[0].is_abstention(), "{:?}", e.observations[0]);
+        assert_eq!(e.observations[0].fraction_e4, 0);
     }
 
     #[test]

@@ -530,13 +530,12 @@ impl Progress {
         let Some(allowed) = inner.region_pixels.get(&key).cloned() else {
             return Vec::new();
         };
-        // A pass the box refused carries no confidence and no pixels for any element (an
-        // abstention on an element, `ElementObservation::ABSTAIN_E4`, is not a refusal).
+        // A pass the box refused carries no confidence and no pixels for any element.
         let refused = !ev.observations.is_empty()
             && ev
                 .observations
                 .iter()
-                .all(|o| o.confidence == 0 && o.pixels == 0 && !o.is_abstention());
+                .all(|o| o.confidence == 0 && o.pixels == 0);
         inner.passes.entry(key).or_default().record(refused, now_us);
         if refused {
             let log = &inner.passes[&key];
@@ -562,11 +561,6 @@ impl Progress {
             // measurement, so it neither enters the recent passes (where it crowded out the
             // usable ones) nor keeps the view fresh (a night of refusals kept the last
             // evening's pass "fresh" for hours).
-            // An abstention (the box saw what may be a start it has not confirmed: review of
-            // prog31, must-fix 5) is no measurement either: it is no vote for "not built", and
-            // the view's older passes stand. (Leaving an abstaining view out of the fusion
-            // until it measures again was tried and not kept: on a held-out variant two views
-            // reading the slab poured behind the transformer started it 16 s early.)
             if o.confidence == 0 && o.pixels == 0 {
                 continue;
             }
@@ -1174,15 +1168,6 @@ max_in_site_m = [5.0, 10.3, 3.0]
         p.observe(3, &evidence(0, 0.5), 7_000_000);
         let v = view(7_000_000);
         assert_eq!((v.state, v.refused_in_a_row), (PassState::Measuring, 0));
-        // An abstention (the box saw what may be a start, not confirmed yet) is neither a
-        // refusal nor a vote: the view measures, the element keeps its figure and as_of.
-        let mut abstain = evidence(0, 0.0);
-        abstain.observations[0] = ElementObservation::abstain(0);
-        p.observe(3, &abstain, 8_000_000);
-        let v = view(8_000_000);
-        assert_eq!((v.state, v.refused, v.passes), (PassState::Measuring, 4, 7));
-        let e = &p.report(8_000_000).elements[0];
-        assert_eq!((e.fraction, e.as_of_us), (Some(0.5), Some(7_000_000)));
     }
 
     #[test]

@@ -627,29 +627,6 @@ pub struct ElementObservation {
     pub pixels: u32,
 }
 
-impl ElementObservation {
-    /// `fraction_e4` of an abstention: with confidence 0 and no pixels, "no opinion on this
-    /// element in this pass" (what the box sees could be a start it has not confirmed yet),
-    /// as opposed to a refused pass, whose observations are all 0 / 0 / 0. Neither is a
-    /// measurement; the host must not read an abstention as "not built" nor as a refusal.
-    pub const ABSTAIN_E4: u16 = 10_001;
-
-    /// An abstention for `element` (see [`ElementObservation::ABSTAIN_E4`]).
-    pub fn abstain(element: u16) -> Self {
-        Self {
-            element,
-            fraction_e4: Self::ABSTAIN_E4,
-            confidence: 0,
-            pixels: 0,
-        }
-    }
-
-    /// Whether this is an abstention.
-    pub fn is_abstention(&self) -> bool {
-        self.confidence == 0 && self.pixels == 0 && self.fraction_e4 == Self::ABSTAIN_E4
-    }
-}
-
 /// Edge → host (kind 23): one evidence pass of one camera over the elements it was sent.
 ///
 /// ```text
