@@ -3231,44 +3231,47 @@ mod tests {
     }
 
     #[test]
-    fn mid_angle_rays_place_wide_items_nearer_than_mid_column_rays_on_every_layout() {
+    fn mid_angle_rays_place_wide_items_nearer_than_mid_column_rays_over_the_plot() {
         // Noise-free boxes of the four corner cameras, transformers (2.6 × 1.8 × 2.4 m) at
-        // five yaws, a tank and a breaker, at seven places of the plot (calm's (31, 7)
-        // among them): the axis of mid-angle rays is nearer the truth than the mid-column
-        // one in every case, and its RMS over all is at least 25 % lower (7.9 → 5.4 cm).
-        let places = [
-            (31.0, 7.0),
-            (7.0, 10.5),
-            (24.0, 19.5),
-            (35.0, 25.0),
-            (10.0, 8.0),
-            (5.0, 25.0),
-        ];
-        let (mut column_ss, mut angle_ss) = (0.0, 0.0);
-        for at in places {
-            let mut items: Vec<Vec<Vector3<f64>>> = [0.0f64, 35.0, 70.0, 110.0, 150.0]
-                .iter()
-                .map(|yaw| cuboid_points(at, [2.6, 1.8, 2.4], yaw.to_radians()))
-                .collect();
-            items.push(cylinder_points(at, 1.2, 2.4));
-            items.push(cuboid_points(at, [0.6, 0.6, 2.2], 0.0));
-            for points in &items {
-                let frames = corner_boxes(points, 1, |_, _, _| 0.0);
-                let truth = Vector2::new(at.0, at.1);
-                let column = (centre_ray_axis(&frames[0], at) - truth).norm();
-                let angle = (mid_angle_axis(&frames[0], at) - truth).norm();
-                assert!(
-                    angle < column,
-                    "{at:?}: mid angle {angle}, mid column {column}"
-                );
-                column_ss += column * column;
-                angle_ss += angle * angle;
+        // five yaws, a tank and a breaker, at 30 places on a grid over the 40 × 30 m plot
+        // (not chosen: near the plot's centre lines the mid-angle axis can be the worse one
+        // by up to ~2 cm, the review of inv32 found): over all, the mid-angle axis's RMS is
+        // at least 25 % lower, and it is the nearer one in most cases.
+        let (mut column_ss, mut angle_ss, mut nearer, mut cases) = (0.0, 0.0, 0, 0);
+        for x in [4.0, 11.0, 18.0, 25.0, 32.0, 37.0] {
+            for y in [4.0, 10.0, 17.0, 23.0, 27.0] {
+                let at = (x, y);
+                let mut items: Vec<Vec<Vector3<f64>>> = [0.0f64, 35.0, 70.0, 110.0, 150.0]
+                    .iter()
+                    .map(|yaw| cuboid_points(at, [2.6, 1.8, 2.4], yaw.to_radians()))
+                    .collect();
+                items.push(cylinder_points(at, 1.2, 2.4));
+                items.push(cuboid_points(at, [0.6, 0.6, 2.2], 0.0));
+                for points in &items {
+                    let frames = corner_boxes(points, 1, |_, _, _| 0.0);
+                    let truth = Vector2::new(at.0, at.1);
+                    let column = (centre_ray_axis(&frames[0], at) - truth).norm();
+                    let angle = (mid_angle_axis(&frames[0], at) - truth).norm();
+                    column_ss += column * column;
+                    angle_ss += angle * angle;
+                    nearer += usize::from(angle < column);
+                    cases += 1;
+                }
             }
         }
-        assert!(
-            angle_ss.sqrt() < 0.75 * column_ss.sqrt(),
-            "{angle_ss} vs {column_ss}"
+        let rms = |ss: f64| (ss / cases as f64).sqrt() * 100.0;
+        println!(
+            "over {cases} cases: mid column RMS {:.2} cm, mid angle {:.2} cm, nearer in {nearer}",
+            rms(column_ss),
+            rms(angle_ss)
         );
+        assert!(
+            rms(angle_ss) < 0.75 * rms(column_ss),
+            "{} vs {}",
+            rms(angle_ss),
+            rms(column_ss)
+        );
+        assert!(nearer * 10 >= cases * 8, "nearer in {nearer} of {cases}");
         // Calm's transformer as it stands: 6.5 cm → 4.5 cm.
         let frames = corner_boxes(
             &cuboid_points((31.0, 7.0), [2.6, 1.8, 2.4], 0.0),
