@@ -217,11 +217,13 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     println!("| masks: {mw}×{mh} undistorted image (composed) + GVI/SOI | {masks_ms:.2} |");
     println!("| (masks on the full undistorted frame, as before) | {full_masks_ms:.2} |");
     println!(
-        "| **whole `Pipeline::process`, default (two-step detector input)** | **{total_ms:.2}** |"
+        "| **whole `Pipeline::process`, `raw_masks = true`, two-step detector input** | **{total_ms:.2}** |"
     );
-    println!("| whole `Pipeline::process`, `composed_input = true` | {total_composed_ms:.2} |");
     println!(
-        "| *everything but inference, default* | *{:.2}* |",
+        "| whole `Pipeline::process`, `raw_masks = true`, `composed_input = true` | {total_composed_ms:.2} |"
+    );
+    println!(
+        "| *everything but inference, `raw_masks = true`, two-step* | *{:.2}* |",
         total_ms - inf2
     );
     Ok(())
