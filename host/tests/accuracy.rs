@@ -261,6 +261,27 @@ fn a_heat_spot_cut_by_the_frame_edge_does_not_move_the_source() {
 
 /// Two 640×512 IR cameras 10 m from the source, 60° apart, looking at `source + look_off`;
 /// with `cut_third`, a third whose frame edge cuts the source.
+/// Device `d`'s IR report `k` at `t_us` with one heat spot centred at raw pixel `(u, v)`
+/// (640 × 512), of peak and mean centi-°C. Device 3's spot is cut by the frame's left edge:
+/// the visible part's centroid, a box from x = 0.
+fn spot_report(d: u16, k: u64, t_us: u64, (u, v): (f64, f64), peak: i16, mean: i16) -> Input {
+    let cut = d == 3;
+    let u = if cut { u + 3.0 } else { u };
+    let qx = ((u + 0.5) / 640.0 * 65535.0).round() as u16;
+    let qy = ((v + 0.5) / 512.0 * 65535.0).round() as u16;
+    let spot = HeatSpot {
+        bbox: QBox([if cut { 0 } else { qx - 300 }, qy - 300, qx + 300, qy + 300]),
+        centroid: QPoint([qx, qy]),
+        peak_centi_c: peak,
+        mean_centi_c: mean,
+    };
+    Input::Report {
+        device: d,
+        report: Box::new(report(k, t_us, CameraKind::Ir, vec![], vec![spot])),
+        recv_time_us: t_us + 1000,
+    }
+}
+
 fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>, cut_third: bool) {
     let source = Vector3::new(10.0, 10.0, 1.5);
     let eye_a = source + Vector3::new(-10.0, 0.0, 1.0);
@@ -305,22 +326,7 @@ fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>, cut_third: boo
         for &(d, c) in &cams {
             let (u, v) = c.project(&source).unwrap();
             let (u, v) = (u + noise.sample(&mut rng), v + noise.sample(&mut rng));
-            // Cut by the frame's left edge: the visible part's centroid, a box from x = 0.
-            let cut = d == 3;
-            let u = if cut { u + 3.0 } else { u };
-            let qx = ((u + 0.5) / 640.0 * 65535.0).round() as u16;
-            let qy = ((v + 0.5) / 512.0 * 65535.0).round() as u16;
-            let spot = HeatSpot {
-                bbox: QBox([if cut { 0 } else { qx - 300 }, qy - 300, qx + 300, qy + 300]),
-                centroid: QPoint([qx, qy]),
-                peak_centi_c: 9500,
-                mean_centi_c: 7000,
-            };
-            e.handle(Input::Report {
-                device: d,
-                report: Box::new(report(k, t, CameraKind::Ir, vec![], vec![spot])),
-                recv_time_us: t + 1000,
-            });
+            e.handle(spot_report(d, k, t, (u, v), 9500, 7000));
         }
         e.step(t + 1000);
         let snap = e.snapshot(t + 1000);
@@ -366,23 +372,8 @@ fn heat_source_case(distortion: [f64; 5], look_off: Vector3<f64>, cut_third: boo
         let t = k * FRAME_US;
         let peak_centi_c = if k < 100 { 4000 } else { 9500 };
         for &(d, c) in &cams {
-            let (u, v) = c.project(&source).unwrap();
-            // The same cut as above, where the case has one.
-            let cut = d == 3;
-            let u = if cut { u + 3.0 } else { u };
-            let qx = ((u + 0.5) / 640.0 * 65535.0).round() as u16;
-            let qy = ((v + 0.5) / 512.0 * 65535.0).round() as u16;
-            let spot = HeatSpot {
-                bbox: QBox([if cut { 0 } else { qx - 300 }, qy - 300, qx + 300, qy + 300]),
-                centroid: QPoint([qx, qy]),
-                peak_centi_c,
-                mean_centi_c: 3500,
-            };
-            e.handle(Input::Report {
-                device: d,
-                report: Box::new(report(k, t, CameraKind::Ir, vec![], vec![spot])),
-                recv_time_us: t + 1000,
-            });
+            let uv = c.project(&source).unwrap();
+            e.handle(spot_report(d, k, t, uv, peak_centi_c, 3500));
         }
         e.step(t + 1000);
     }
