@@ -461,6 +461,14 @@ impl CameraEvidence {
         self.rereferences
     }
 
+    /// Reference cells with a learnt background.
+    fn learnt_references(&self) -> usize {
+        self.references
+            .iter()
+            .filter(|rf| rf.background.is_some())
+            .count()
+    }
+
     /// Re-references after a run of refused passes if the reference cells settled on a new
     /// steady scene (most of them agree over their last passes): they take it as their
     /// background; element cells last read built keep theirs, scaled by the references'
@@ -477,12 +485,7 @@ impl CameraEvidence {
             .enumerate()
             .filter_map(|(k, rf)| Some((k, settled(&rf.learning, steady, thr)?)))
             .collect();
-        let learnt = self
-            .references
-            .iter()
-            .filter(|rf| rf.background.is_some())
-            .count();
-        if settled_refs.len() < MIN_REFERENCE.max(learnt / 2) {
+        if settled_refs.len() < MIN_REFERENCE.max(self.learnt_references() / 2) {
             return false;
         }
         let mut gain = [1.0f32; 3];
@@ -610,12 +613,7 @@ impl CameraEvidence {
             .filter(|(_, rf)| grid_at(rf.row, rf.col).is_none())
             .map(|(bg, rf)| (bg, mean_of(&rf.samples)))
             .collect();
-        let learnt = self
-            .references
-            .iter()
-            .filter(|rf| rf.background.is_some())
-            .count();
-        self.photometry = photometry(&references, learnt, &self.config);
+        self.photometry = photometry(&references, self.learnt_references(), &self.config);
         let gain = match self.photometry {
             Photometry::Normalised { gain, .. } => gain,
             Photometry::Unreferenced => [1.0; 3],

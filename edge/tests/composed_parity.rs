@@ -21,7 +21,7 @@ use edge::detect::{
     PixelDetection, COCO_CLASSES,
 };
 use edge::detect::{Letterbox, LetterboxTransform};
-use edge::masks::{mask_fractions, SkyParams};
+use edge::masks::{mask_fractions, MaskFractions, SkyParams};
 use edge::stages::{RawRgb, UndistortStage};
 use edge::tiling::{TileRect, TiledDetector, TilingSettings};
 use geometry::nalgebra::Point2;
@@ -634,6 +634,28 @@ fn composed_detections_on_native_1080p_photos_match_the_two_step_path() {
     );
 }
 
+/// The masks of `raw`'s full-resolution alpha-0 undistorted image through `camera`, and the
+/// masks taken on the raw frame through its coverage of that image: `(full, raw grid)`.
+fn full_and_raw_masks(
+    raw: &image::RgbImage,
+    camera: &Camera,
+    sky: &SkyParams,
+    scratch: &mut edge::masks::RawMaskScratch,
+) -> (MaskFractions, MaskFractions) {
+    let stage = UndistortStage::new(camera, 0.0).expect("stage");
+    let full = mask_fractions(&stage.apply(raw), sky);
+    let coverage = edge::pipeline::mask_coverage(&stage).expect("coverage");
+    let (w, h) = raw.dimensions();
+    let got = edge::masks::raw_mask_fractions_with(
+        RgbRef::new(raw.as_raw(), w, h).expect("rgb"),
+        &coverage,
+        sky,
+        scratch,
+    )
+    .expect("masks");
+    (full, got)
+}
+
 /// Masks taken on the raw frame through its coverage of the full-resolution undistorted image
 /// (`edge::masks::raw_mask_fractions_with`) against the masks of that undistorted image;
 /// `(worst |ΔGVI|, worst |ΔSOI|)`, each case printed.
@@ -642,17 +664,7 @@ fn raw_masks_worst(cases: Vec<(String, image::RgbImage, Camera)>) -> (f32, f32) 
     let mut scratch = edge::masks::RawMaskScratch::default();
     let (mut worst_gvi, mut worst_soi) = (0f32, 0f32);
     for (label, raw, camera) in cases {
-        let stage = UndistortStage::new(&camera, 0.0).expect("stage");
-        let full = mask_fractions(&stage.apply(&raw), &sky);
-        let coverage = edge::pipeline::mask_coverage(&stage).expect("coverage");
-        let (w, h) = raw.dimensions();
-        let got = edge::masks::raw_mask_fractions_with(
-            RgbRef::new(raw.as_raw(), w, h).expect("rgb"),
-            &coverage,
-            &sky,
-            &mut scratch,
-        )
-        .expect("masks");
+        let (full, got) = full_and_raw_masks(&raw, &camera, &sky, &mut scratch);
         let (dg, ds) = ((got.gvi - full.gvi).abs(), (got.soi - full.soi).abs());
         eprintln!(
             "{label}: raw masks GVI {:.4} vs {:.4}, SOI {:.4} vs {:.4}",
@@ -880,17 +892,7 @@ fn masks_of_a_conductor_crossed_sky() {
     let mut scratch = edge::masks::RawMaskScratch::default();
     let (mut worst_parity, mut worst_raw, mut worst_full) = (0f64, 0f64, 0f64);
     for (label, raw, camera, truth) in substation_cases() {
-        let stage = UndistortStage::new(&camera, 0.0).expect("stage");
-        let full = mask_fractions(&stage.apply(&raw), &sky);
-        let coverage = edge::pipeline::mask_coverage(&stage).expect("coverage");
-        let (w, h) = raw.dimensions();
-        let got = edge::masks::raw_mask_fractions_with(
-            RgbRef::new(raw.as_raw(), w, h).expect("rgb"),
-            &coverage,
-            &sky,
-            &mut scratch,
-        )
-        .expect("masks");
+        let (full, got) = full_and_raw_masks(&raw, &camera, &sky, &mut scratch);
         eprintln!(
             "{label}: true SOI {truth:.4}, full-resolution {:.4}, raw grid {:.4}",
             full.soi, got.soi

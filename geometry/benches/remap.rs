@@ -120,6 +120,19 @@ struct Preprocess {
     masks_rgb: Vec<u8>,
 }
 
+/// The BGR planes of an `INPUT` × `INPUT` tensor as a resize target, image at the top left.
+fn bgr_planes(tensor: &mut [f32]) -> PlaneTarget<'_> {
+    let plane = (INPUT * INPUT) as usize;
+    let (b, rest) = tensor.split_at_mut(plane);
+    let (g, r) = rest.split_at_mut(plane);
+    PlaneTarget {
+        planes: [r, g, b],
+        plane_w: INPUT as usize,
+        offset_px: [0, 0],
+        norm: 1.0,
+    }
+}
+
 impl Preprocess {
     fn new(lens: &UndistortLens, full: UndistortMap) -> Self {
         // The padding below the image is constant: filled once, as the detector does.
@@ -157,15 +170,7 @@ impl Preprocess {
     /// remap, then the area resize of the undistorted frame into the same tensor.
     fn run_two_step(&mut self, raw: &[u8]) {
         undistort::remap_rgb8(&self.full, raw, &mut self.undistorted).expect("sizes");
-        let plane = (INPUT * INPUT) as usize;
-        let (b, rest) = self.tensor.split_at_mut(plane);
-        let (g, r) = rest.split_at_mut(plane);
-        let target = PlaneTarget {
-            planes: [r, g, b],
-            plane_w: INPUT as usize,
-            offset_px: [0, 0],
-            norm: 1.0,
-        };
+        let target = bgr_planes(&mut self.tensor);
         let (w, h) = self.full.dst_size();
         let src = RgbRef::new(&self.undistorted, w, h).expect("size");
         resize_into_planes(src, LETTERBOX.0, LETTERBOX.1, &mut self.resize, target);
@@ -180,15 +185,7 @@ impl Preprocess {
         self.letterbox
             .apply(&mut frame, &mut self.rgb)
             .expect("sizes");
-        let plane = (INPUT * INPUT) as usize;
-        let (b, rest) = self.tensor.split_at_mut(plane);
-        let (g, r) = rest.split_at_mut(plane);
-        let target = PlaneTarget {
-            planes: [r, g, b],
-            plane_w: INPUT as usize,
-            offset_px: [0, 0],
-            norm: 1.0,
-        };
+        let target = bgr_planes(&mut self.tensor);
         rgb8_into_planes(&self.rgb, LETTERBOX.0 as usize, target);
         if with_masks {
             self.masks
