@@ -25,10 +25,13 @@ pub enum DetectorImage {
     Undistorted { k_new: Intrinsics },
 }
 
-/// Something that counts frames whose tag could not be read.
-pub trait UntaggedSink: Send + Sync {
+/// Where the detector tells the simulation what it did: frames whose tag could not be read,
+/// and which true objects it detected when (the ruler's "detected by" figures).
+pub trait DetectorSink: Send + Sync {
     /// One more untagged frame.
     fn untagged(&self);
+    /// The detector boxed true object `truth_id` in a frame that shows the world at `t_s`.
+    fn detected(&self, _t_s: f64, _truth_id: u32) {}
 }
 
 /// Ground-truth detector of one box's RGB camera.
@@ -48,7 +51,7 @@ pub struct GroundTruthDetector {
     pub untagged_frames: u64,
     /// Pinhole intrinsics the output boxes are expressed in (default: the image's).
     output_k: Option<Intrinsics>,
-    sink: Option<Arc<dyn UntaggedSink>>,
+    sink: Option<Arc<dyn DetectorSink>>,
 }
 
 impl std::fmt::Debug for GroundTruthDetector {
@@ -98,8 +101,8 @@ impl GroundTruthDetector {
         self
     }
 
-    /// Also reports untagged frames to `sink`.
-    pub fn with_untagged_counter(mut self, sink: Arc<dyn UntaggedSink>) -> Self {
+    /// Also reports untagged frames and the true objects it detected to `sink`.
+    pub fn with_sink(mut self, sink: Arc<dyn DetectorSink>) -> Self {
         self.sink = Some(sink);
         self
     }
@@ -138,6 +141,11 @@ impl GroundTruthDetector {
                 None => false,
             }
         });
+        if let Some(sink) = &self.sink {
+            for id in dets.iter().filter_map(|d| d.truth_id) {
+                sink.detected(t_s, id);
+            }
+        }
         dets
     }
 }

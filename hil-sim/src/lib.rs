@@ -19,6 +19,7 @@
 //! - `*_cmd`: the CLI subcommands ([`run_cmd`], [`live_cmd`], [`record_cmd`], [`replay_cmd`]); main.rs only dispatches.
 
 pub mod construction;
+pub mod detection_log;
 pub mod gt_detector;
 pub mod inventory_score;
 pub mod live_cmd;

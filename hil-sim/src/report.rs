@@ -40,6 +40,16 @@ pub struct Report {
     pub worker_position_rmse_m: Option<f64>,
     /// The same over pairs whose worker was seen by ≥ 2 cameras (the former definition).
     pub worker_position_rmse_2views_m: Option<f64>,
+    /// Eligible worker samples split by how many cameras' detectors boxed the worker in the
+    /// second before the sample ([0] none, [1] one, [2] two or more): what evidence the host
+    /// had. Recall and RMSE per group below; with a ground-truth detector only (zeros and
+    /// nulls for ONNX runs, whose detections carry no truth id).
+    #[serde(default)]
+    pub worker_samples_by_detected_views: [u64; 3],
+    #[serde(default)]
+    pub worker_recall_by_detected_views: [Option<f64>; 3],
+    #[serde(default)]
+    pub worker_position_rmse_by_detected_views_m: [Option<f64>; 3],
     /// Horizontal RMSE over every matched (eligible machine, track) pair, metres.
     pub machine_position_rmse_m: Option<f64>,
     /// Eligible (object, sample) pairs with no track of its class within the gate ÷ all.

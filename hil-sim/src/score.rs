@@ -57,6 +57,10 @@ pub struct TruthObs {
     pub views: usize,
     /// How long it has been continuously in view of ≥ 1 camera, seconds.
     pub in_view_for_s: f64,
+    /// Cameras whose detector boxed it in the last second
+    /// ([`crate::detection_log::DETECTED_WINDOW_S`]): the evidence the host had. `None`
+    /// when the detector is not the ground-truth one (its detections carry no truth id).
+    pub detected_views: Option<usize>,
 }
 
 /// One over-temperature alert of the host.
@@ -167,6 +171,9 @@ pub struct Scorer {
     classes: BTreeMap<String, ClassAcc>,
     worker_sq: Sq,
     worker_2views_sq: Sq,
+    /// Eligible workers by cameras that detected them in the last second (0, 1, ≥ 2):
+    /// (squared errors of the matched, eligible samples, matched samples).
+    worker_by_detected: [(Sq, u64, u64); 3],
     machine_sq: Sq,
     match_dist: (f64, u64),
     /// (gross misses, eligible pairs) of workers and of machines.
@@ -197,6 +204,13 @@ pub struct Scores {
     /// Over matched pairs of eligible workers seen by ≥ 2 cameras.
     pub worker_position_rmse_2views_m: Option<f64>,
     pub worker_samples_2views: usize,
+    /// Eligible worker samples by cameras whose detector boxed the worker in the second
+    /// before the sample: none, one, two or more.
+    pub worker_samples_by_detected_views: [u64; 3],
+    /// Worker recall (matched ÷ eligible) in each of those groups.
+    pub worker_recall_by_detected_views: [Option<f64>; 3],
+    /// Worker RMSE over the matched samples of each of those groups, metres.
+    pub worker_position_rmse_by_detected_views_m: [Option<f64>; 3],
     pub machine_position_rmse_m: Option<f64>,
     pub machine_samples: usize,
     pub gross_miss_rate: Option<f64>,
@@ -320,6 +334,7 @@ impl Scorer {
             last_track_of: HashMap::new(),
             classes: BTreeMap::new(),
             worker_sq: Sq::default(),
+            worker_by_detected: Default::default(),
             worker_2views_sq: Sq::default(),
             machine_sq: Sq::default(),
             match_dist: (0.0, 0),
@@ -510,6 +525,17 @@ impl Scorer {
 
         // Position errors and gross misses.
         for (i, t) in eligible.iter().enumerate() {
+            let bucket = t
+                .detected_views
+                .filter(|_| t.is_worker)
+                .map(|n| &mut self.worker_by_detected[n.min(2)]);
+            if let Some(b) = bucket {
+                b.1 += 1;
+                if let Some(j) = track_of_row[i] {
+                    b.0.add(d(i, j));
+                    b.2 += 1;
+                }
+            }
             if let Some(j) = track_of_row[i] {
                 let dij = d(i, j);
                 self.match_dist.0 += dij;
@@ -696,6 +722,15 @@ impl Scorer {
             worker_samples: self.worker_sq.1,
             worker_position_rmse_2views_m: self.worker_2views_sq.rmse(),
             worker_samples_2views: self.worker_2views_sq.1,
+            worker_samples_by_detected_views: self.worker_by_detected.each_ref().map(|b| b.1),
+            worker_recall_by_detected_views: self
+                .worker_by_detected
+                .each_ref()
+                .map(|b| ratio(b.2, b.1)),
+            worker_position_rmse_by_detected_views_m: self
+                .worker_by_detected
+                .each_ref()
+                .map(|b| b.0.rmse()),
             machine_position_rmse_m: self.machine_sq.rmse(),
             machine_samples: self.machine_sq.1,
             gross_miss_rate: ratio(gross.0, gross.1),
@@ -783,6 +818,7 @@ mod tests {
             position_in_site: [x, 0.0, 0.0],
             views,
             in_view_for_s: 5.0,
+            detected_views: Some(views),
         }
     }
 
@@ -824,6 +860,39 @@ mod tests {
         let expect = ((0.01 + 0.0) / 2.0f64).sqrt();
         assert!((r.worker_position_rmse_m.unwrap() - expect).abs() < 1e-12);
         assert!((r.motp_m.unwrap() - 0.05).abs() < 1e-12);
+    }
+
+    #[test]
+    fn worker_figures_split_by_the_cameras_that_detected_them() {
+        let mut s = Scorer::new(1.0, 1.0);
+        let seen_by = |id, x, n: Option<usize>| TruthObs {
+            detected_views: n,
+            ..truth(id, x, 3)
+        };
+        // Detected by none (missed), by one (0.3 m off), by three (0.1 m off), by two
+        // (missed); a worker of a run without truth ids enters no group.
+        s.add(
+            &[
+                seen_by(0, 0.0, Some(0)),
+                seen_by(1, 10.0, Some(1)),
+                seen_by(2, 20.0, Some(3)),
+                seen_by(3, 30.0, Some(2)),
+                seen_by(4, 40.0, None),
+            ],
+            &host(1.0, vec![track(11, 10.3), track(12, 20.1), track(14, 40.0)]),
+            &[],
+            &classes(),
+        );
+        let r = s.finish();
+        assert_eq!(r.worker_samples_by_detected_views, [1, 1, 2]);
+        assert_eq!(
+            r.worker_recall_by_detected_views,
+            [Some(0.0), Some(1.0), Some(0.5)]
+        );
+        let rmse = r.worker_position_rmse_by_detected_views_m;
+        assert_eq!(rmse[0], None);
+        assert!((rmse[1].unwrap() - 0.3).abs() < 1e-9);
+        assert!((rmse[2].unwrap() - 0.1).abs() < 1e-9);
     }
 
     /// Swap then a miss and a false track; every count worked out by hand:

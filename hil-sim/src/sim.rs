@@ -250,6 +250,8 @@ struct BoxCtl {
     /// True instant (simulated s) of the first IR frame a running box took: before it the
     /// IR camera views nothing the system can see (the box is still starting).
     ir_fed_from_s: Mutex<Option<f64>>,
+    /// Every box's detections by truth id (shared): the scorer's "detected views".
+    detections: Arc<crate::detection_log::DetectionLog>,
 }
 
 /// Digest of a report's wire bytes (tells a resent report from a different one of equal seq).
@@ -465,7 +467,7 @@ pub fn build_box_pipeline(
     world: &Arc<World>,
     rig: &BoxRig,
     classes: &[String],
-    untagged: Option<Arc<dyn crate::gt_detector::UntaggedSink>>,
+    sink: Option<Arc<dyn crate::gt_detector::DetectorSink>>,
 ) -> Result<BoxPipeline, SimError> {
     let stage = edge::stages::UndistortStage::new(&rig.rgb, 0.0).map_err(|e| SimError::Stage {
         device: rig.id,
@@ -496,8 +498,8 @@ pub fn build_box_pipeline(
                 rig.timing.rgb,
             )
             .with_output_intrinsics(rig.rgb.k);
-            if let Some(sink) = untagged {
-                det = det.with_untagged_counter(sink);
+            if let Some(sink) = sink {
+                det = det.with_sink(sink);
             }
             (pipeline.with_detector(Box::new(det)), rig.rgb.k)
         }
@@ -547,9 +549,13 @@ pub fn workspace_root() -> PathBuf {
     manifest.parent().map(PathBuf::from).unwrap_or(manifest)
 }
 
-impl crate::gt_detector::UntaggedSink for BoxCtl {
+impl crate::gt_detector::DetectorSink for BoxCtl {
     fn untagged(&self) {
         self.untagged.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn detected(&self, t_s: f64, truth_id: u32) {
+        self.detections.record(self.rig.id, t_s, truth_id);
     }
 }
 
@@ -593,7 +599,7 @@ async fn supervise_box(
         let (rgb_tx, rgb_src) = frame_channel(CameraKind::Rgb, 4);
         let (ir_tx, ir_src) = frame_channel(CameraKind::Ir, 4);
         *ctl.senders.lock().unwrap_or_else(|p| p.into_inner()) = Some((rgb_tx, ir_tx));
-        let sink: Arc<dyn crate::gt_detector::UntaggedSink> = ctl.clone();
+        let sink: Arc<dyn crate::gt_detector::DetectorSink> = ctl.clone();
         let built = build_box_pipeline(&scenario, &world, &ctl.rig, &classes, Some(sink))?;
         // Hello says the intrinsics the reports are in (undistorted), the site file's pose.
         let rgb_calibration = device
@@ -730,6 +736,7 @@ fn truth_obs(
     t_s: f64,
     min_visible: f64,
     in_view: &mut InView,
+    detections: Option<&crate::detection_log::DetectionLog>,
 ) -> Vec<TruthObs> {
     let actors = world.state_at(t_s);
     let mut out = Vec::new();
@@ -758,6 +765,7 @@ fn truth_obs(
             ],
             views: n,
             in_view_for_s: if n > 0 { t_s - since } else { 0.0 },
+            detected_views: detections.map(|d| d.cameras_before(a.id, t_s)),
         });
     }
     out
@@ -1157,6 +1165,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
 
     // Boxes.
     let mut ctls = Vec::new();
+    let detections = Arc::new(crate::detection_log::DetectionLog::default());
     let mut supervisors = Vec::new();
     let mut healths = BTreeMap::new();
     for (r, (rgb_r, ir_r)) in rigs.iter().zip(renderers) {
@@ -1188,6 +1197,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
             untagged: AtomicU64::new(0),
             made: Mutex::new(BTreeMap::new()),
             ir_fed_from_s: Mutex::new(None),
+            detections: detections.clone(),
         });
         let (health_tx, health_rx) = tokio::sync::watch::channel(empty_health());
         healths.insert(r.id, health_rx);
@@ -1289,6 +1299,7 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
                 t_s,
                 scenario.detector.min_visible,
                 &mut in_view,
+                (scenario.detector.kind == DetectorKind::Truth).then_some(&*detections),
             );
             let host_obs = HostObs {
                 time_s: t_s,
@@ -1778,6 +1789,9 @@ fn build_report(
         bytes_per_detection: (dets > 0).then(|| rgb_bytes as f64 / dets as f64),
         worker_position_rmse_m: scores.worker_position_rmse_m,
         worker_position_rmse_2views_m: scores.worker_position_rmse_2views_m,
+        worker_samples_by_detected_views: scores.worker_samples_by_detected_views,
+        worker_recall_by_detected_views: scores.worker_recall_by_detected_views,
+        worker_position_rmse_by_detected_views_m: scores.worker_position_rmse_by_detected_views_m,
         machine_position_rmse_m: scores.machine_position_rmse_m,
         gross_miss_rate: scores.gross_miss_rate,
         worker_gross_miss_rate: scores.worker_gross_miss_rate,
