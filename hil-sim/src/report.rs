@@ -108,6 +108,11 @@ pub struct Report {
     pub mot_by_class: BTreeMap<String, MotClassReport>,
     /// Matched (object, sample) pairs ÷ eligible (object, sample) pairs.
     pub track_recall: Option<f64>,
+    /// `track_recall` over the samples at which a host process was serving (a
+    /// `host_restart`'s down time left out, the samples while it takes its tracks up again
+    /// kept), as `gross_miss_rate_host_up`. Beside `track_recall`, never instead of it.
+    #[serde(default)]
+    pub track_recall_host_up: Option<f64>,
     /// Matched (track, sample) pairs ÷ scored (track, sample) pairs.
     pub track_precision: Option<f64>,
     /// CO2 of the host's live activity (labour + machinery), tCO2e.

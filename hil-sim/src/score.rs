@@ -41,7 +41,8 @@ pub struct HostObs {
     /// Heat sources the host has localised.
     pub heat_sources: Vec<HeatObs>,
     /// No host process was serving (a `host_restart` fault's down time): the sample counts
-    /// in every figure, and is left out of `gross_miss_rate_host_up` only.
+    /// in every figure, and is left out of `gross_miss_rate_host_up` and
+    /// `track_recall_host_up` only.
     pub host_down: bool,
 }
 
@@ -181,6 +182,8 @@ pub struct Scorer {
     gross_machine: (u64, u64),
     /// (gross misses, eligible pairs) of every class, in samples a host process served.
     gross_host_up: (u64, u64),
+    /// (matched, eligible pairs) of every class, in samples a host process served.
+    recall_host_up: (u64, u64),
     heat_near: (u64, u64),
     /// Heat source id → time it became a ghost (no true sphere within `HEAT_MATCH_M`).
     ghost_since_s: HashMap<u64, f64>,
@@ -227,6 +230,8 @@ pub struct Scores {
     pub mot: MotCounts,
     pub mot_by_class: BTreeMap<String, MotCounts>,
     pub track_recall: Option<f64>,
+    /// `track_recall` over the samples at which a host process was serving.
+    pub track_recall_host_up: Option<f64>,
     pub track_precision: Option<f64>,
     pub heat_source_precision: Option<f64>,
     pub heat_ghost_max_s: f64,
@@ -341,6 +346,7 @@ impl Scorer {
             gross_worker: (0, 0),
             gross_machine: (0, 0),
             gross_host_up: (0, 0),
+            recall_host_up: (0, 0),
             heat_near: (0, 0),
             ghost_since_s: HashMap::new(),
             ghost_max_s: 0.0,
@@ -567,8 +573,12 @@ impl Scorer {
             }
         }
 
-        let acc = self.classes.entry(class.to_string()).or_default();
         let matched = track_of_row.iter().filter(|m| m.is_some()).count() as u64;
+        if !host.host_down {
+            self.recall_host_up.0 += matched;
+            self.recall_host_up.1 += eligible.len() as u64;
+        }
+        let acc = self.classes.entry(class.to_string()).or_default();
         let n_excused = excused.iter().filter(|e| **e).count() as u64;
         let c = &mut acc.counts;
         c.num_gt += eligible.len() as u64;
@@ -744,6 +754,7 @@ impl Scorer {
             mot: total,
             mot_by_class: by_class,
             track_recall: ratio(total.matches, total.num_gt),
+            track_recall_host_up: ratio(self.recall_host_up.0, self.recall_host_up.1),
             track_precision: ratio(total.matches, total.num_hyp),
             heat_source_precision: ratio(self.heat_near.0, self.heat_near.1),
             heat_ghost_max_s: ghost_max_s,
@@ -994,10 +1005,11 @@ mod tests {
         assert_eq!(r.worker_samples, 1);
         assert_eq!(r.worker_position_rmse_2views_m, None);
         assert_eq!(r.gross_miss_rate_host_up, r.gross_miss_rate);
+        assert_eq!(r.track_recall_host_up, r.track_recall);
     }
 
     #[test]
-    fn a_sample_with_the_host_down_counts_everywhere_but_the_host_up_rate() {
+    fn a_sample_with_the_host_down_counts_everywhere_but_the_host_up_rates() {
         let mut s = Scorer::new(1.0, 1.0);
         let objects = [truth(0, 0.0, 2), truth(1, 5.0, 2)];
         s.add(&objects, &host(0.0, vec![track(5, 0.1)]), &[], &classes());
@@ -1007,6 +1019,8 @@ mod tests {
         let r = s.finish();
         assert!((r.gross_miss_rate.unwrap() - 3.0 / 4.0).abs() < 1e-12);
         assert!((r.gross_miss_rate_host_up.unwrap() - 1.0 / 2.0).abs() < 1e-12);
+        assert!((r.track_recall.unwrap() - 1.0 / 4.0).abs() < 1e-12);
+        assert!((r.track_recall_host_up.unwrap() - 1.0 / 2.0).abs() < 1e-12);
     }
 
     #[test]

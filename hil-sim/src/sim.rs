@@ -1820,6 +1820,7 @@ fn build_report(
             .map(|(c, m)| (c.clone(), MotClassReport::from(m)))
             .collect(),
         track_recall: scores.track_recall,
+        track_recall_host_up: scores.track_recall_host_up,
         track_precision: scores.track_precision,
         co2_total_t: co2_host,
         co2_truth_t: co2_truth,
