@@ -186,7 +186,8 @@ pub struct Guards {
 }
 
 /// The CI check of a scenario run: frames were processed, nothing was lost, the bars it
-/// misses are printed, and `g` holds.
+/// misses are printed, `g` holds, and no false over-temperature alarm or lasting ghost heat
+/// source was raised.
 pub fn assert_scenario_guards(r: &Report, g: &Guards) {
     assert!(r.frames_processed > 0, "no frame was processed");
     assert_eq!(r.reports_lost, 0, "reports_lost");
@@ -204,6 +205,16 @@ pub fn assert_scenario_guards(r: &Report, g: &Guards) {
     if let Some(heat_m) = g.heat_m {
         guards.push(("heat_source_error_m", r.heat_source_error_m, heat_m, true));
     }
+    // No margin on these two: a false over-temperature alarm (an engine, a body) and a ghost
+    // heat source of more than 5 s are what a site would see first, and the host reached
+    // none in every scenario.
+    guards.push((
+        "overtemp_alerts_false",
+        Some(r.overtemp_alerts_false as f64),
+        0.0,
+        true,
+    ));
+    guards.push(("heat_ghost_max_s", Some(r.heat_ghost_max_s), 5.0, true));
     guards.push((
         "bytes_per_detection",
         r.bytes_per_detection,
