@@ -195,6 +195,60 @@ impl Preprocess {
     }
 }
 
+/// The full-frame undistortion as two maps, the top and the bottom half of the rows: the
+/// threaded remap's old fixed split, for timing it against the pool's chunks.
+struct Halves {
+    top: UndistortMap,
+    bottom: UndistortMap,
+}
+
+impl Halves {
+    fn new(camera: &Camera, new_k: &Intrinsics) -> Self {
+        let (w, h) = (camera.width, camera.height);
+        let half = |first_row: u32, rows: u32| {
+            UndistortMap::from_fn(w, h, (w, rows), |u, v| {
+                let v = v + f64::from(first_row);
+                let n = geometry::nalgebra::Vector2::new(
+                    (u - new_k.cx) / new_k.fx,
+                    (v - new_k.cy) / new_k.fy,
+                );
+                camera.pixel_from_normalized(camera.dist.distort(n))
+            })
+            .expect("valid size")
+        };
+        Self {
+            top: half(0, h / 2),
+            bottom: half(h / 2, h - h / 2),
+        }
+    }
+
+    /// The two halves into `dst`'s two halves.
+    fn split<'a>(&self, dst: &'a mut [u8]) -> (&'a mut [u8], &'a mut [u8]) {
+        let (w, rows) = self.top.dst_size();
+        dst.split_at_mut((w * rows * 3) as usize)
+    }
+
+    /// The bottom half on a thread started for this call, the top one on the caller's.
+    fn run_spawned(&self, src: &[u8], dst: &mut [u8]) {
+        let (a, b) = self.split(dst);
+        std::thread::scope(|s| {
+            s.spawn(|| undistort::remap_rgb8(&self.bottom, src, b).expect("sizes"));
+            undistort::remap_rgb8(&self.top, src, a).expect("sizes");
+        });
+    }
+
+    /// The two halves as the two chunks of one pool call.
+    fn run_pooled(&self, src: &[u8], dst: &mut [u8]) {
+        let (a, b) = self.split(dst);
+        let parts = [std::sync::Mutex::new(a), std::sync::Mutex::new(b)];
+        geometry::resample::pool::run_chunks(2, 2, &|i| {
+            let map = if i == 0 { &self.top } else { &self.bottom };
+            let mut part = parts[i].lock().expect("not poisoned");
+            undistort::remap_rgb8(map, src, &mut part).expect("sizes");
+        });
+    }
+}
+
 /// The instruction count callgrind reports for `cmd` (its "Collected" line).
 fn callgrind_instructions(mut cmd: Command) -> Option<u64> {
     let out = cmd.output().ok()?;
@@ -306,6 +360,7 @@ fn main() {
     let mut ratios: Vec<(String, f64)> = Vec::new();
     let mut ours_all: Vec<(&str, f64)> = Vec::new();
     let mut flush = vec![0u8; 64 << 20];
+    let halves = Halves::new(&camera, &new_k);
     for round in 0..rounds {
         let ours_1t = median_ms(
             || undistort::remap_rgb8(&map, &src, &mut dst).expect("sizes match"),
@@ -315,6 +370,30 @@ fn main() {
             || undistort::remap_rgb8_threads(&map, &src, &mut dst, 2).expect("sizes match"),
             REPEATS,
         );
+        // Where the two-thread time goes: the same frame in two fixed halves (one map per
+        // half), on two threads spawned per call (the scheme before the pool) and on the
+        // pool (thread start-up cost removed, the fixed split kept).
+        let spawned_halves = median_ms(|| halves.run_spawned(&src, &mut dst), REPEATS);
+        let pooled_halves = median_ms(|| halves.run_pooled(&src, &mut dst), REPEATS);
+        println!(
+            "round {round}: ours 2 threads, fixed halves: spawned per call {spawned_halves:.3} ms, \
+             on the pool {pooled_halves:.3} ms (the pool's 16-row chunks: {ours_2t:.3} ms)"
+        );
+        ours_all.extend([
+            (
+                "remap 2 threads, fixed halves spawned per call",
+                spawned_halves,
+            ),
+            ("remap 2 threads, fixed halves on the pool", pooled_halves),
+        ]);
+        ratios.push((
+            "ours 2-thread speed-up (1 thread / 2 threads)".into(),
+            ours_1t / ours_2t,
+        ));
+        ratios.push((
+            "ours 2-thread speed-up, fixed halves spawned per call".into(),
+            ours_1t / spawned_halves,
+        ));
         let ours_pre = median_ms(|| pre.run(&src, false), REPEATS);
         let ours_pre_masks = median_ms(|| pre.run(&src, true), REPEATS);
         let ours_reduce = median_ms(|| pre.reduce(&src), REPEATS);
@@ -431,6 +510,8 @@ fn main() {
     for what in [
         "remap 1 thread",
         "remap 2 threads",
+        "remap 2 threads, fixed halves spawned per call",
+        "remap 2 threads, fixed halves on the pool",
         "pre-processing",
         "pre-processing + masks image",
         "pre-processing, cold caches",

@@ -10,6 +10,8 @@
 //!   letterbox, a tile, a reduced image for the masks): box reduction, then one bilinear
 //!   remap whose map already holds undistortion and scaling; or a per-pixel tap set
 //!   ([`composed::AreaMap`], AVX2) that folds the two-step path exactly.
+//! - [`pool`]: persistent helper threads that split one image's rows in short chunks
+//!   (the threaded remap).
 //! - [`coverage`]: how many undistorted output pixels each raw pixel is the nearest of, so
 //!   per-pixel statistics of the undistorted image are taken on the raw frame (the masks).
 //!
@@ -19,6 +21,7 @@
 pub mod area;
 pub mod composed;
 pub mod coverage;
+pub mod pool;
 pub mod reduce;
 pub mod remap;
 

@@ -251,6 +251,42 @@ pub fn remap_threads<T: RemapPixel + Send + Sync, const C: usize>(
 /// A function filling destination pixels `first_pixel..` (the slice it is given).
 type SpanFn<T> = fn(&UndistortMap, &[T], &mut [T], usize);
 
+/// Rows per chunk of a threaded remap: ~16 × 5.8 kB of a 1080p frame, 68 chunks, small
+/// enough that a preempted thread's chunk delays the call little, large enough that taking
+/// one (an atomic add) costs nothing.
+const CHUNK_ROWS: usize = 16;
+
+/// The destination of a threaded remap, shared by the chunks that each write their own rows.
+struct SharedOut<'a, T> {
+    ptr: *mut T,
+    len: usize,
+    _dst: std::marker::PhantomData<&'a mut [T]>,
+}
+
+// SAFETY: chunks write disjoint ranges (see `SharedOut::slice`); `T` is sent between threads.
+unsafe impl<T: Send> Sync for SharedOut<'_, T> {}
+
+impl<'a, T> SharedOut<'a, T> {
+    fn new(dst: &'a mut [T]) -> Self {
+        Self {
+            ptr: dst.as_mut_ptr(),
+            len: dst.len(),
+            _dst: std::marker::PhantomData,
+        }
+    }
+
+    /// `len` elements from `start`.
+    ///
+    /// # Safety
+    /// No two live slices may overlap, and none may outlive the `&mut` the value was made of.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice(&self, start: usize, len: usize) -> &mut [T] {
+        assert!(start + len <= self.len, "chunk outside the destination");
+        // SAFETY: in bounds (asserted); exclusivity is the caller's promise.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(start), len) }
+    }
+}
+
 fn run<T: RemapPixel + Send + Sync, const C: usize>(
     map: &UndistortMap,
     src: &[T],
@@ -263,45 +299,21 @@ fn run<T: RemapPixel + Send + Sync, const C: usize>(
     if threads == 1 {
         span(map, src, dst, 0);
     } else {
-        // One band of rows per thread; the calling thread takes the last band itself, so
-        // only `threads − 1` threads are started (each call allocates their stacks).
-        let rows_per = (map.dst_height as usize).div_ceil(threads);
-        let band_px = rows_per * map.dst_width as usize;
-        let bands = (map.dst_height as usize).div_ceil(rows_per);
-        let (head, last) = dst.split_at_mut((bands - 1) * band_px * C);
-        let last_first = head.len() / C;
-        // Each band waits in its slot; a started thread takes it, and a band whose thread
-        // could not start (EAGAIN under a pids limit) is done by the calling thread instead
-        // of panicking on a box that must keep running.
-        use std::sync::Mutex;
-        /// A band of rows (its first band index, its pixels) waiting for a thread.
-        type Band<'a, T> = Mutex<Option<(usize, &'a mut [T])>>;
-        let slots: Vec<Band<'_, T>> = head
-            .chunks_mut(band_px * C)
-            .enumerate()
-            .map(|b| Mutex::new(Some(b)))
-            .collect();
-        fn take<'a, T>(slot: &Band<'a, T>) -> Option<(usize, &'a mut [T])> {
-            slot.lock().unwrap_or_else(|e| e.into_inner()).take()
-        }
-        std::thread::scope(|scope| {
-            let mut unstarted = Vec::new();
-            for slot in &slots {
-                let started = std::thread::Builder::new().spawn_scoped(scope, move || {
-                    if let Some((i, part)) = take(slot) {
-                        span(map, src, part, i * band_px);
-                    }
-                });
-                if started.is_err() {
-                    unstarted.push(slot);
-                }
-            }
-            span(map, src, last, last_first);
-            for slot in unstarted {
-                if let Some((i, part)) = take(slot) {
-                    span(map, src, part, i * band_px);
-                }
-            }
+        // Short row chunks handed out by the persistent pool (`super::pool`): no thread is
+        // started and nothing allocated per frame, and a thread the scheduler runs late
+        // leaves its chunks to the others instead of holding a fixed half of the frame.
+        let width = map.dst_width as usize;
+        let height = map.dst_height as usize;
+        let chunk_rows = CHUNK_ROWS.min(height.div_ceil(threads));
+        let chunks = height.div_ceil(chunk_rows);
+        let out = SharedOut::new(&mut *dst);
+        super::pool::run_chunks(threads, chunks, &|i| {
+            let first_row = i * chunk_rows;
+            let rows = chunk_rows.min(height - first_row);
+            // SAFETY: chunk `i` covers rows `first_row..first_row + rows`, disjoint from
+            // every other chunk's, and `run_chunks` runs each chunk once.
+            let part = unsafe { out.slice(first_row * width * C, rows * width * C) };
+            span(map, src, part, first_row * width);
         });
     }
     remap_border::<T, C>(map, src, dst);
