@@ -3,9 +3,10 @@
 //! lens, k1 = −0.29), IR 640×512 (the real aerial thermal frame), and the peak RSS.
 //!
 //! RGB per frame: the model input sampled from the raw frame by the composed map, inference,
-//! decoding + NMS, masks (reduced undistorted image + GVI/SOI), and the whole
-//! `Pipeline::process` with all of them; for reference the two-step path the composed one
-//! replaced (full-frame remap, letterbox of it, masks on it). IR: heat spots on the raw
+//! decoding + NMS, masks (reduced undistorted image + GVI/SOI, on the raw frame, on the
+//! full frame), and the whole `Pipeline::process` in three configurations interleaved frame
+//! by frame over 5 rounds: the default (full-frame remap, letterbox of it, masks on it), the
+//! composed input with full-frame masks, and the composed input with raw-frame masks. IR: heat spots on the raw
 //! field and their undistortion (points only), and the whole `Pipeline::process`.
 //!
 //! `eval "$(scripts/setup)"; cargo bench -j 1 -p edge --bench frame_budget` (without ONNX
@@ -33,6 +34,15 @@ use geometry::{Camera, Distortion, Intrinsics};
 use protocol::CameraKind;
 
 const RUNS: usize = 30;
+/// Rounds of the whole-pipeline comparison (each `RUNS` frames per configuration).
+const ROUNDS: usize = 5;
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .unwrap_or_default()
+        .trim()
+        .to_string()
+}
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
@@ -150,8 +160,20 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
             raw_mask_fractions_with(raw_ref, &coverage, &sky, &mut raw_scratch).expect("sizes"),
         );
     });
+    // The two masks side by side, call by call, and the median of the per-call ratios.
+    let mut masks_ratio = Vec::new();
+    for _ in 0..RUNS {
+        let t0 = Instant::now();
+        std::hint::black_box(mask_fractions_with(&undistorted, &sky, &mut mask_scratch));
+        let t1 = Instant::now();
+        std::hint::black_box(
+            raw_mask_fractions_with(raw_ref, &coverage, &sky, &mut raw_scratch).expect("sizes"),
+        );
+        masks_ratio.push((t1 - t0).as_secs_f64() / t1.elapsed().as_secs_f64());
+    }
+    let masks_ratio = median(masks_ratio);
     println!(
-        "| masks on the raw frame through its coverage (`raw_masks`; coverage built once in {coverage_build_ms:.0} ms) | {raw_masks_ms:.2} |"
+        "| masks on the raw frame through its coverage (`raw_masks`; coverage built once in {coverage_build_ms:.0} ms) | {raw_masks_ms:.2} (full-frame masks / these, alternated: {masks_ratio:.2}) |"
     );
     let Some(mut det) = detector(root, true) else {
         println!("| masks: {mw}×{mh} undistorted image (composed) + GVI/SOI | {masks_ms:.2} |");
@@ -186,22 +208,48 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     let (pre2, inf2) = (median(pre2), median(inf2));
     let (remap_cold, ratio) = (median(remap_cold), median(ratio));
     let frame = Frame::new(CameraKind::Rgb, 0, 0, FrameData::Rgb(raw.clone()));
-    let mut totals = [0.0; 2];
-    for (total, composed) in totals.iter_mut().zip([false, true]) {
-        // The table's pipeline rows are with reduced masks (opt-in; the default computes the
-        // masks on the full undistorted frame, the "masks, full frame" row).
+    // The whole pipeline in three configurations, one frame each in turn (so load hits all
+    // alike), `ROUNDS` rounds of `RUNS` frames: the default (two-step detector input,
+    // masks on the full undistorted frame), the composed input with those masks, and the
+    // composed input with the raw-frame masks (no full-frame remap at all).
+    let configs = [(false, false), (true, false), (true, true)];
+    let mut pipelines = Vec::new();
+    for (composed, raw_masks) in configs {
         let config = PipelineConfig {
-            raw_masks: true,
+            raw_masks,
             ..PipelineConfig::default()
         };
-        let mut pipeline = Pipeline::new(config)
-            .with_detector(Box::new(detector(root, composed).expect("second session")))
-            .with_rgb_undistort(stage.clone());
-        *total = median_ms(|| {
-            pipeline.process(&frame).expect("pipeline");
-        });
+        pipelines.push(
+            Pipeline::new(config)
+                .with_detector(Box::new(detector(root, composed).expect("second session")))
+                .with_rgb_undistort(stage.clone()),
+        );
     }
-    let [total_ms, total_composed_ms] = totals;
+    let mut round_totals: Vec<[f64; 3]> = Vec::new();
+    for round in 0..ROUNDS {
+        let mut times: [Vec<f64>; 3] = Default::default();
+        for i in 0..RUNS + 3 {
+            for (pipeline, t) in pipelines.iter_mut().zip(times.iter_mut()) {
+                let t0 = Instant::now();
+                pipeline.process(&frame).expect("pipeline");
+                if i >= 3 {
+                    t.push(t0.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+        }
+        let [a, b, c] = times.map(median);
+        println!(
+            "round {round}: whole `Pipeline::process` default {a:.2} ms, composed input {b:.2} ms, \
+             composed input + raw masks {c:.2} ms -> default / composed + raw masks = {:.2}; load {}",
+            a / c,
+            loadavg()
+        );
+        round_totals.push([a, b, c]);
+    }
+    let over_rounds = |k: usize| median(round_totals.iter().map(|t| t[k]).collect());
+    let ratio_over_rounds = |k: usize| median(round_totals.iter().map(|t| t[0] / t[k]).collect());
+    let [total_ms, total_composed_ms, total_pair_ms] = [0, 1, 2].map(over_rounds);
+    let (ratio_composed, ratio_pair) = (ratio_over_rounds(1), ratio_over_rounds(2));
     println!(
         "| full-frame undistortion (remap, bilinear): back to back / after an inference | {remap_ms:.2} / {remap_cold:.2} |"
     );
@@ -217,14 +265,18 @@ fn rgb_budget(root: &Path, photo: &image::RgbImage, w: u32, h: u32) -> anyhow::R
     println!("| masks: {mw}×{mh} undistorted image (composed) + GVI/SOI | {masks_ms:.2} |");
     println!("| (masks on the full undistorted frame, as before) | {full_masks_ms:.2} |");
     println!(
-        "| **whole `Pipeline::process`, `raw_masks = true`, two-step detector input** | **{total_ms:.2}** |"
+        "| **whole `Pipeline::process`, default (two-step input, full-frame masks)**, median of {ROUNDS} rounds | **{total_ms:.2}** |"
     );
     println!(
-        "| whole `Pipeline::process`, `raw_masks = true`, `composed_input = true` | {total_composed_ms:.2} |"
+        "| whole `Pipeline::process`, `composed_input = true` (full-frame masks) | {total_composed_ms:.2} (default / this {ratio_composed:.2}) |"
     );
     println!(
-        "| *everything but inference, `raw_masks = true`, two-step* | *{:.2}* |",
-        total_ms - inf2
+        "| **whole `Pipeline::process`, `composed_input = true`, `raw_masks = true`** | **{total_pair_ms:.2}** (default / this **{ratio_pair:.2}**) |"
+    );
+    println!(
+        "| *everything but inference: default / composed + raw masks* | *{:.2} / {:.2}* |",
+        total_ms - inf2,
+        total_pair_ms - inf
     );
     Ok(())
 }

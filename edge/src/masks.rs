@@ -75,18 +75,6 @@ pub fn is_vegetation(r: u8, g: u8, b: u8) -> bool {
     d1 > 0 && d1 * d2 > 0
 }
 
-/// Whether a pixel has sky colour (before the top-edge connectivity rule).
-#[inline]
-fn is_sky_colour(r: u8, g: u8, b: u8, p: &SkyParams) -> bool {
-    let hi = r.max(g).max(b);
-    let lo = r.min(g).min(b);
-    if hi < p.min_brightness {
-        return false;
-    }
-    let bluish = b >= g && g >= r.saturating_sub(10) && b > r;
-    bluish || hi - lo <= p.max_grey_saturation
-}
-
 /// Writes the vegetation mask (1 = vegetation) into `mask` and returns the GVI.
 pub fn vegetation_mask_into(img: &image::RgbImage, mask: &mut Vec<u8>) -> f32 {
     mask.clear();
@@ -103,32 +91,10 @@ pub fn vegetation_mask_into(img: &image::RgbImage, mask: &mut Vec<u8>) -> f32 {
 #[derive(Debug, Default, Clone)]
 pub struct MaskScratch {
     row: Vec<u8>,
+    /// The cell bytes of a full-resolution image's rows (every pixel counts once, inside):
+    /// `[top row | other rows]`, so both masks go through the raw frame's [`classify_row`].
+    cells: Vec<u8>,
     regions: SkyRegions,
-}
-
-/// Returns the SOI: the sky-coloured pixels in regions ([`SkyRegions`]) touching the top row.
-fn sky_soi(img: &image::RgbImage, p: &SkyParams, scratch: &mut MaskScratch) -> f32 {
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let raw = img.as_raw();
-    let row = &mut scratch.row;
-    row.clear();
-    row.resize(w, 0);
-    scratch.regions.reset(w, p.gap_px);
-    for y in 0..h {
-        let cell = if y == 0 { 1 | INSIDE | TOP } else { 1 | INSIDE };
-        for (q, r) in raw[y * w * 3..(y + 1) * w * 3]
-            .chunks_exact(3)
-            .zip(row.iter_mut())
-        {
-            *r = if is_sky_colour(q[0], q[1], q[2], p) {
-                cell
-            } else {
-                0
-            };
-        }
-        scratch.regions.add_row(row);
-    }
-    (scratch.regions.sky_count() as f64 / (w * h).max(1) as f64) as f32
 }
 
 /// GVI and SOI of one RGB frame.
@@ -136,22 +102,96 @@ pub fn mask_fractions(img: &image::RgbImage, sky: &SkyParams) -> MaskFractions {
     mask_fractions_with(img, sky, &mut MaskScratch::default())
 }
 
-/// [`mask_fractions`] with caller-owned buffers (no allocation per frame once warm).
+/// [`mask_fractions`] with caller-owned buffers (no allocation per frame once warm). One
+/// pass per row classifies green and sky together ([`classify_row`]); the sky rows feed the
+/// SOI's regions ([`SkyRegions`]: sky-coloured pixels in regions touching the top row).
 pub fn mask_fractions_with(
     img: &image::RgbImage,
     sky: &SkyParams,
     scratch: &mut MaskScratch,
 ) -> MaskFractions {
-    let n = (img.width() as usize * img.height() as usize).max(1);
-    let green = img
-        .as_raw()
-        .chunks_exact(3)
-        .filter(|p| is_vegetation(p[0], p[1], p[2]))
-        .count();
-    MaskFractions {
-        gvi: green as f32 / n as f32,
-        soi: sky_soi(img, sky, scratch),
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let raw = img.as_raw();
+    let n = (w * h).max(1);
+    scratch.row.clear();
+    scratch.row.resize(w, 0);
+    scratch.cells.clear();
+    scratch.cells.resize(w, 1 | INSIDE | TOP);
+    scratch.cells.resize(2 * w, 1 | INSIDE);
+    scratch.regions.reset(w, sky.gap_px);
+    let kernel = ClassifyKernel::detect();
+    let (top, rest) = scratch.cells.split_at(w);
+    let mut green = 0u64;
+    for y in 0..h {
+        let cells = if y == 0 { top } else { rest };
+        let px = &raw[y * w * 3..(y + 1) * w * 3];
+        green += u64::from(kernel.classify_row(px, cells, sky, &mut scratch.row));
+        scratch.regions.add_row(&scratch.row);
     }
+    MaskFractions {
+        gvi: (green as f64 / n as f64) as f32,
+        soi: (scratch.regions.sky_count() as f64 / n as f64) as f32,
+    }
+}
+
+/// Classifies one row of pixels `px` (RGB) whose cell bytes ([`COUNT_MASK`], [`INSIDE`],
+/// [`TOP`]) are `cells`: returns the green pixels' counts summed, and writes into `row` each
+/// pixel's cell byte where it is sky-coloured and inside the output, 0 elsewhere. Branch-free
+/// per pixel ([`is_vegetation`] is G > R and G > B) so the compiler vectorises it.
+#[inline(always)]
+fn classify_row_portable(px: &[u8], cells: &[u8], p: &SkyParams, row: &mut [u8]) -> u32 {
+    let (min_b, max_sat) = (p.min_brightness, p.max_grey_saturation);
+    let mut green = 0u32;
+    for ((q, &c), r) in px.chunks_exact(3).zip(cells).zip(row.iter_mut()) {
+        let (pr, pg, pb) = (q[0], q[1], q[2]);
+        // S0 Eq. 10: G−R > 0 and (G−R)(G−B) > 0, i.e. G > R and G > B.
+        let green_px = (pg > pr) & (pg > pb);
+        green += u32::from(c & COUNT_MASK & 0u8.wrapping_sub(u8::from(green_px)));
+        let hi = pr.max(pg).max(pb);
+        let lo = pr.min(pg).min(pb);
+        let bluish = (pb >= pg) & (pg >= pr.saturating_sub(10)) & (pb > pr);
+        let grey = hi - lo <= max_sat;
+        let sky = (hi >= min_b) & (bluish | grey) & (c & INSIDE != 0);
+        *r = c & 0u8.wrapping_sub(u8::from(sky));
+    }
+    green
+}
+
+/// Which build of [`classify_row_portable`] runs: the same source compiled for the
+/// baseline, or with AVX2 enabled (picked once per frame by CPU detection).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ClassifyKernel {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+}
+
+impl ClassifyKernel {
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            return Self::Avx2;
+        }
+        Self::Portable
+    }
+
+    #[inline]
+    fn classify_row(self, px: &[u8], cells: &[u8], p: &SkyParams, row: &mut [u8]) -> u32 {
+        match self {
+            Self::Portable => classify_row_portable(px, cells, p, row),
+            // SAFETY: `detect` chose AVX2 only where the CPU has it.
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => unsafe { classify_row_avx2(px, cells, p, row) },
+        }
+    }
+}
+
+/// [`classify_row_portable`] compiled with AVX2 (same source, so the same results; the
+/// test `every_classify_kernel_matches_the_rules` checks it).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn classify_row_avx2(px: &[u8], cells: &[u8], p: &SkyParams, row: &mut [u8]) -> u32 {
+    classify_row_portable(px, cells, p, row)
 }
 
 /// One run of sky-coloured pixels on one row, as a union-find node.
@@ -207,11 +247,27 @@ impl SkyRegions {
         let mut x = 0usize;
         while x < row.len() {
             if row[x] == 0 {
+                // Non-sky stretches (most of a frame below the horizon) 8 bytes at a time.
                 x += 1;
+                while let Some(word) = word_at(row, x) {
+                    if word != 0 {
+                        break;
+                    }
+                    x += 8;
+                }
                 continue;
             }
             let x0 = x;
             let (mut count, mut top) = (0u64, false);
+            // Inside a run: 8 sky cells at a time while no byte of the word is 0.
+            while let Some(word) = word_at(row, x) {
+                if has_zero_byte(word) {
+                    break;
+                }
+                count += byte_sum(word & COUNT_WORD);
+                top |= word & TOP_WORD != 0;
+                x += 8;
+            }
             while x < row.len() && row[x] != 0 {
                 count += u64::from(row[x] & COUNT_MASK);
                 top |= row[x] & TOP != 0;
@@ -264,6 +320,34 @@ impl SkyRegions {
             .map(|(_, r)| r.count)
             .sum()
     }
+}
+
+/// [`COUNT_MASK`] in every byte of a word.
+const COUNT_WORD: u64 = u64::from_ne_bytes([COUNT_MASK; 8]);
+/// [`TOP`] in every byte of a word.
+const TOP_WORD: u64 = u64::from_ne_bytes([TOP; 8]);
+
+/// The 8 cell bytes of `row` from `x` as one word, if there are 8.
+#[inline(always)]
+fn word_at(row: &[u8], x: usize) -> Option<u64> {
+    let bytes: [u8; 8] = row.get(x..x + 8)?.try_into().ok()?;
+    Some(u64::from_ne_bytes(bytes))
+}
+
+/// Whether some byte of `w` is 0 (the classic bit trick: exact, no false positives).
+#[inline(always)]
+fn has_zero_byte(w: u64) -> bool {
+    const LOW: u64 = 0x0101_0101_0101_0101;
+    const HIGH: u64 = 0x8080_8080_8080_8080;
+    w.wrapping_sub(LOW) & !w & HIGH != 0
+}
+
+/// The sum of the 8 bytes of `w`.
+#[inline(always)]
+fn byte_sum(w: u64) -> u64 {
+    const EVEN: u64 = 0x00ff_00ff_00ff_00ff;
+    let pairs = (w & EVEN) + ((w >> 8) & EVEN);
+    pairs.wrapping_mul(0x0001_0001_0001_0001) >> 48
 }
 
 /// Reusable buffers for [`raw_mask_fractions_with`].
@@ -323,18 +407,18 @@ pub fn raw_mask_fractions_with(
     row.clear();
     row.resize(w, 0);
     scratch.regions.reset(w, sky.gap_px);
+    let kernel = ClassifyKernel::detect();
     let mut green = 0u64;
     for y in 0..h {
-        let px = &raw.pixels[y * w * 3..(y + 1) * w * 3];
-        let cl = &cells[y * w..(y + 1) * w];
-        // Classify the row: green counts its cover; `row` keeps the sky-coloured cells
-        // inside the output (their cell byte, 0 elsewhere).
-        for ((p, &c), r) in px.chunks_exact(3).zip(cl).zip(row.iter_mut()) {
-            let (pr, pg, pb) = (p[0], p[1], p[2]);
-            green += u64::from(c & COUNT_MASK) * u64::from(is_vegetation(pr, pg, pb));
-            let skyish = is_sky_colour(pr, pg, pb, sky) && c & INSIDE != 0;
-            *r = if skyish { c | INSIDE } else { 0 };
-        }
+        // Only the columns the output sees: outside them every cell is 0 (neither green
+        // nor sky), so those pixels are not classified, their row bytes just cleared.
+        let span = coverage.row_span(y as u32);
+        let (x0, x1) = (span.start, span.end.max(span.start));
+        let px = &raw.pixels[(y * w + x0) * 3..(y * w + x1) * 3];
+        let cl = &cells[y * w + x0..y * w + x1];
+        row[..x0].fill(0);
+        row[x1..].fill(0);
+        green += u64::from(kernel.classify_row(px, cl, sky, &mut row[x0..x1]));
         scratch.regions.add_row(row);
     }
     let sky_count = scratch.regions.sky_count();
@@ -360,6 +444,116 @@ pub enum MaskError {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Whether a pixel has sky colour (before the top-edge connectivity rule).
+    fn is_sky_colour(r: u8, g: u8, b: u8, p: &SkyParams) -> bool {
+        let hi = r.max(g).max(b);
+        let lo = r.min(g).min(b);
+        if hi < p.min_brightness {
+            return false;
+        }
+        let bluish = b >= g && g >= r.saturating_sub(10) && b > r;
+        bluish || hi - lo <= p.max_grey_saturation
+    }
+
+    #[test]
+    fn word_helpers_agree_with_the_bytes() {
+        let mut state = 0x1234_5678_9abc_def1u64;
+        for i in 0..20_000 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            // Every third word with zero bytes punched in.
+            let w = if i % 3 == 0 {
+                state & !(0xffu64 << (8 * (state >> 61)))
+            } else {
+                state
+            };
+            let bytes = w.to_ne_bytes();
+            assert_eq!(has_zero_byte(w), bytes.contains(&0), "{w:#x}");
+            let sum: u64 = bytes.iter().map(|&b| u64::from(b)).sum();
+            assert_eq!(byte_sum(w), sum, "{w:#x}");
+        }
+    }
+
+    /// Every build of the branch-free row classification against the rules as written
+    /// ([`is_vegetation`], [`is_sky_colour`]): random colours, colours at the thresholds,
+    /// random cells (inside or not, any count), rows not a multiple of any vector width.
+    #[test]
+    fn every_classify_kernel_matches_the_rules() {
+        let mut kernels = vec![ClassifyKernel::Portable];
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            kernels.push(ClassifyKernel::Avx2);
+        } else {
+            eprintln!("no AVX2 on this CPU: the AVX2 classification is not exercised");
+        }
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let edges = [0u8, 1, 9, 10, 11, 29, 30, 31, 129, 130, 131, 200, 254, 255];
+        for (round, params) in [
+            SkyParams::default(),
+            SkyParams {
+                min_brightness: 0,
+                max_grey_saturation: 0,
+                gap_px: None,
+            },
+            SkyParams {
+                min_brightness: 255,
+                max_grey_saturation: 255,
+                gap_px: Some(2),
+            },
+        ]
+        .iter()
+        .enumerate()
+        {
+            for width in [1usize, 7, 31, 33, 64, 1000, 1921] {
+                let mut px = vec![0u8; width * 3];
+                let mut cells = vec![0u8; width];
+                for i in 0..px.len() {
+                    let r = next();
+                    px[i] = if (r >> 60) < 6 {
+                        edges[(r as usize >> 8) % edges.len()]
+                    } else {
+                        (r >> 24) as u8
+                    };
+                    if i % 3 == 2 && round == 0 && (r >> 40) % 4 == 0 {
+                        // Equal channels: the comparisons' ties.
+                        px[i - 1] = px[i - 2];
+                    }
+                }
+                for c in cells.iter_mut() {
+                    *c = (next() >> 32) as u8;
+                }
+                let mut want_row = vec![0u8; width];
+                let mut want_green = 0u32;
+                for ((q, &c), r) in px.chunks_exact(3).zip(&cells).zip(want_row.iter_mut()) {
+                    if is_vegetation(q[0], q[1], q[2]) {
+                        want_green += u32::from(c & COUNT_MASK);
+                    }
+                    let sky = is_sky_colour(q[0], q[1], q[2], params) && c & INSIDE != 0;
+                    *r = if sky { c } else { 0 };
+                }
+                for k in &kernels {
+                    let mut row = vec![0xaau8; width];
+                    let green = k.classify_row(&px, &cells, params, &mut row);
+                    assert_eq!(
+                        green, want_green,
+                        "{k:?} green, width {width}, round {round}"
+                    );
+                    assert!(
+                        row == want_row,
+                        "{k:?} sky row, width {width}, round {round}"
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn vegetation_rule_of_s0() {

@@ -29,6 +29,9 @@ pub struct Coverage {
     raw_size: (u32, u32),
     out_size: (u32, u32),
     cells: Vec<u8>,
+    /// Per raw row, the columns `[first, end)` outside which every cell is 0 (no count, not
+    /// inside): a raw frame's corners and edges that the undistorted output does not see.
+    row_spans: Vec<(u32, u32)>,
 }
 
 impl Coverage {
@@ -86,10 +89,21 @@ impl Coverage {
                 }
             }
         }
+        let row_spans = cells
+            .chunks_exact(w)
+            .map(|row| match row.iter().position(|&c| c != 0) {
+                Some(first) => {
+                    let end = w - row.iter().rev().position(|&c| c != 0).unwrap_or(0);
+                    (first as u32, end as u32)
+                }
+                None => (0, 0),
+            })
+            .collect();
         Ok(Self {
             raw_size,
             out_size,
             cells,
+            row_spans,
         })
     }
 
@@ -101,6 +115,15 @@ impl Coverage {
     /// One byte per raw pixel, row-major: count ([`COUNT_MASK`]), [`INSIDE`], [`TOP`].
     pub fn cells(&self) -> &[u8] {
         &self.cells
+    }
+
+    /// The columns of raw row `y` that hold a non-zero cell, as a range (empty when none
+    /// does, or `y` is beyond the frame): every cell outside it is 0, so a per-pixel
+    /// statistic may skip those pixels.
+    pub fn row_span(&self, y: u32) -> std::ops::Range<usize> {
+        self.row_spans
+            .get(y as usize)
+            .map_or(0..0, |&(a, b)| a as usize..b as usize)
     }
 
     /// Size `(w, h)` of the raw frames.
@@ -163,6 +186,46 @@ mod tests {
         assert_eq!(inside, vec![5, 6]);
         assert_eq!(c.cells()[5], 1 | INSIDE | TOP);
         assert_eq!(c.cells()[0], 0);
+        // Row 1 holds its only non-zero cells at columns 1 and 2; rows 0 and 2 none.
+        assert_eq!(c.row_span(1), 1..3);
+        assert_eq!(c.row_span(0), 0..0);
+        assert_eq!(c.row_span(2), 0..0);
+        assert_eq!(c.row_span(3), 0..0);
+    }
+
+    #[test]
+    fn row_spans_hold_every_non_zero_cell_of_a_rotated_output() {
+        // A 20×14 output rotated 30° inside a 40×30 raw frame: ragged rows.
+        let (sin, cos) = 30f64.to_radians().sin_cos();
+        let c = Coverage::new(
+            (40, 30),
+            (20, 14),
+            |u, v| {
+                let (x, y) = (u - 9.5, v - 6.5);
+                Point2::new(19.5 + cos * x - sin * y, 14.5 + sin * x + cos * y)
+            },
+            |x, y| {
+                let (x, y) = (x - 19.5, y - 14.5);
+                Point2::new(9.5 + cos * x + sin * y, 6.5 - sin * x + cos * y)
+            },
+        )
+        .expect("coverage");
+        let mut spanned = 0;
+        for (y, row) in c.cells().chunks_exact(40).enumerate() {
+            let span = c.row_span(y as u32);
+            for (x, &cell) in row.iter().enumerate() {
+                assert!(
+                    span.contains(&x) || cell == 0,
+                    "({x}, {y}) outside {span:?}"
+                );
+            }
+            if !span.is_empty() {
+                assert_ne!(row[span.start], 0);
+                assert_ne!(row[span.end - 1], 0);
+                spanned += span.len();
+            }
+        }
+        assert!(spanned > 0 && spanned < 40 * 30, "{spanned}");
     }
 
     #[test]
