@@ -2,7 +2,7 @@
 //! positions than its own pixels.
 //!
 //! - [`remap`]: the fixed-point bilinear map ([`remap::UndistortMap`]) and its kernels
-//!   (RGB8 in AVX2 / SSE2 / NEON, Gray8, Gray16, f32; row bands over threads).
+//!   (RGB8 in AVX2 / SSE2 / NEON, Gray8, Gray16, f32; 16-row chunks over threads).
 //! - [`area`]: PIL-style area-aware resize (triangle filter widening with the downscale)
 //!   into bytes or straight into the f32 planes of a letterbox tensor (AVX2 / AVX-512BW).
 //! - [`reduce`]: integer box reduction (the area average of `f × f` blocks).

@@ -238,7 +238,8 @@ pub fn remap<T: RemapPixel + Send + Sync, const C: usize>(
     run::<T, C>(map, src, dst, 1, remap_span::<T, C>)
 }
 
-/// [`remap`] split by rows over `threads` scoped threads (1 = same as [`remap`]).
+/// [`remap`] split in 16-row chunks over the calling thread and `threads − 1` persistent
+/// helpers ([`super::pool`]; 1 = same as [`remap`]).
 pub fn remap_threads<T: RemapPixel + Send + Sync, const C: usize>(
     map: &UndistortMap,
     src: &[T],
