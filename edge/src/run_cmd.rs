@@ -355,7 +355,8 @@ fn box_spec(
     let distorted = |c: &geometry::Camera| c.dist.to_array().iter().any(|k| *k != 0.0);
     if !matches!(edge.rgb, SourceSettings::None) && distorted(&device.rgb.camera) {
         let stage = UndistortStage::new(&device.rgb.camera, 0.0)
-            .with_context(|| format!("device {}: building the RGB undistortion map", device.id))?;
+            .with_context(|| format!("device {}: building the RGB undistortion map", device.id))?
+            .with_threads(edge.remap_threads);
         // Detections are in the undistorted image: tell the host its intrinsics.
         rgb_calibration = undistorted_calibration(&rgb_calibration, &stage.new_k);
         pipeline = pipeline.with_rgb_undistort(stage);

@@ -12,8 +12,8 @@ use std::path::Path;
 use geometry::nalgebra::{Matrix3, Point2, Vector3};
 use geometry::resample::composed::RawFrame;
 use geometry::undistort::{
-    new_camera_matrix, remap_f32, remap_rgb8, undistort_points, UndistortError, UndistortLens,
-    UndistortMap,
+    new_camera_matrix, remap_f32, remap_rgb8, remap_rgb8_threads, undistort_points, UndistortError,
+    UndistortLens, UndistortMap,
 };
 use geometry::{Camera, Intrinsics};
 use protocol::CameraCalibration;
@@ -57,6 +57,8 @@ pub struct UndistortStage {
     lens: UndistortLens,
     /// Intrinsics of the undistorted image (what detections are expressed in).
     pub new_k: geometry::Intrinsics,
+    /// Threads of the remap (`[devices.edge] remap_threads`).
+    threads: usize,
 }
 
 impl UndistortStage {
@@ -69,7 +71,15 @@ impl UndistortStage {
             map,
             lens: UndistortLens::new(*camera, new_k),
             new_k,
+            threads: 1,
         })
+    }
+
+    /// Undistorts on `threads` threads (the geometry crate's persistent pool; 1 = the
+    /// calling thread alone, the default). The result is the same bit for bit.
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.max(1);
+        self
     }
 
     /// The raw ↔ undistorted relation (undistorted image of the same size as the raw frame).
@@ -92,7 +102,11 @@ impl UndistortStage {
         if dst.dimensions() != (w, h) {
             *dst = image::RgbImage::new(w, h);
         }
-        remap_rgb8(&self.map, src.as_raw(), dst)?;
+        if self.threads > 1 {
+            remap_rgb8_threads(&self.map, src.as_raw(), dst, self.threads)?;
+        } else {
+            remap_rgb8(&self.map, src.as_raw(), dst)?;
+        }
         Ok(())
     }
 
@@ -469,6 +483,43 @@ mod tests {
         let fused = fuse_overlay(&rgb, &out, |_| true, [20.0, 80.0], 0.5);
         assert_eq!(fused.get_pixel(28, 20).0, [128, 128, 255]);
         assert_eq!(fused.get_pixel(40, 40).0, [0, 0, 128]);
+    }
+
+    #[test]
+    fn threaded_undistortion_equals_one_thread_on_odd_heights() {
+        // 37 and 53 rows are not whole 16-row chunks: the pool's last chunk is partial.
+        for (w, h) in [(64u32, 37u32), (50, 53)] {
+            let cam = Camera {
+                width: w,
+                height: h,
+                k: geometry::Intrinsics {
+                    fx: 40.0,
+                    fy: 40.0,
+                    cx: w as f64 / 2.0 - 0.5,
+                    cy: h as f64 / 2.0 - 0.5,
+                },
+                dist: geometry::Distortion {
+                    k1: -0.25,
+                    k2: 0.07,
+                    ..Default::default()
+                },
+            };
+            let src = image::RgbImage::from_fn(w, h, |x, y| {
+                let v = x
+                    .wrapping_mul(2_654_435_761)
+                    .wrapping_add(y.wrapping_mul(40_503))
+                    >> 3;
+                image::Rgb([v as u8, (v >> 8) as u8, (v >> 16) as u8])
+            });
+            let one = UndistortStage::new(&cam, 0.0).unwrap();
+            let reference = one.apply(&src);
+            for threads in [2, 3] {
+                let many = UndistortStage::new(&cam, 0.0)
+                    .unwrap()
+                    .with_threads(threads);
+                assert_eq!(many.apply(&src), reference, "{w}x{h}, {threads} threads");
+            }
+        }
     }
 
     #[test]

@@ -16,6 +16,7 @@
 //! buffer_dir = "/var/lib/sitevision/buffer"   # un-acked reports survive a reboot here
 //! buffer_capacity = 20000                     # reports; the oldest drop when full
 //! queue_capacity = 4                          # frames between capture and processing
+//! remap_threads = 1                           # threads of the full-frame undistortion
 //! health_period_ms = 1000
 //! stall_timeout_ms = 3000
 //! model = "models/yolox_nano.onnx"
@@ -80,6 +81,10 @@ pub struct EdgeSettings {
     /// Frames waiting between capture and processing; the oldest drop when full.
     #[serde(deserialize_with = "queue_capacity")]
     pub queue_capacity: usize,
+    /// Threads of the full-frame RGB undistortion (1–8; default 1: the box's other cores
+    /// are the detector's). More only where a core is idle while the frame is undistorted.
+    #[serde(deserialize_with = "remap_threads")]
+    pub remap_threads: usize,
     /// Directory of the on-disk buffer of un-acked reports; `None` keeps them in memory only
     /// (lost on restart).
     pub buffer_dir: Option<PathBuf>,
@@ -231,6 +236,15 @@ fn queue_capacity<'de, D: serde::Deserializer<'de>>(d: D) -> Result<usize, D::Er
         Ok(v)
     } else {
         Err(refuse(v, &format!("1 to {MAX_QUEUE} frames")))
+    }
+}
+
+fn remap_threads<'de, D: serde::Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
+    let v = usize::deserialize(d)?;
+    if (1..=8).contains(&v) {
+        Ok(v)
+    } else {
+        Err(refuse(v, "1 to 8 threads"))
     }
 }
 
@@ -421,6 +435,7 @@ impl Default for EdgeSettings {
             min_score: 0.3,
             heat: HeatSettings::default(),
             queue_capacity: 4,
+            remap_threads: 1,
             buffer_dir: None,
             buffer_capacity: 20_000,
             health_period_ms: 1000,
@@ -838,6 +853,16 @@ position_m = [0.0, 0.0, 5.0]
                 "buffer_capacity = 0",
                 "devices[0].edge.buffer_capacity",
                 "report",
+            ),
+            (
+                "remap_threads = 0",
+                "devices[0].edge.remap_threads",
+                "threads",
+            ),
+            (
+                "remap_threads = 9",
+                "devices[0].edge.remap_threads",
+                "threads",
             ),
             (
                 "health_period_ms = 0",

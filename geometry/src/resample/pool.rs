@@ -217,6 +217,26 @@ mod tests {
     }
 
     #[test]
+    fn helpers_do_take_chunks() {
+        // Tests share the process-wide pool, so a call may find it busy and run alone: try
+        // a few times; a pool whose helpers never work fails every try.
+        let on_helper = (0..50).any(|_| {
+            let helped = AtomicBool::new(false);
+            run_chunks(2, 16, &|_| {
+                std::thread::sleep(std::time::Duration::from_millis(1));
+                if std::thread::current()
+                    .name()
+                    .is_some_and(|n| n.starts_with("resample-"))
+                {
+                    helped.store(true, Ordering::Relaxed);
+                }
+            });
+            helped.load(Ordering::Relaxed)
+        });
+        assert!(on_helper, "no chunk ever ran on a pool helper");
+    }
+
+    #[test]
     fn calls_from_several_threads_at_once_each_complete() {
         std::thread::scope(|s| {
             for t in 0..4 {
