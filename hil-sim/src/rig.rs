@@ -215,6 +215,25 @@ fn layout_xy(scenario: &Scenario) -> Vec<[f64; 2]> {
                 ]
             })
             .collect(),
+        Layout::Perimeter => {
+            let (w, h) = (sx - 2.0 * i, sy - 2.0 * i);
+            let step = 2.0 * (w + h) / n.max(1) as f64;
+            (0..n)
+                .map(|k| {
+                    // Distance along the fence, counter-clockwise from the south-west corner.
+                    let d = (k as f64 + 0.5) * step;
+                    if d < w {
+                        [i + d, i]
+                    } else if d < w + h {
+                        [sx - i, i + (d - w)]
+                    } else if d < 2.0 * w + h {
+                        [sx - i - (d - w - h), sy - i]
+                    } else {
+                        [i, sy - i - (d - 2.0 * w - h)]
+                    }
+                })
+                .collect()
+        }
         // Every box has an explicit position from the layout file (`Scenario::load`).
         Layout::File => (1..=n as u16)
             .map(|id| {
@@ -408,5 +427,43 @@ ir_translation_sigma_m = 0.0",
         };
         let px = model.project(&cam.coords).unwrap();
         assert!((px - Point2::new(319.5, 239.5)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn perimeter_masts_stand_evenly_on_the_fence_line() {
+        let s = Scenario::from_toml(
+            r#"
+name = "perimeter"
+seed = 1
+duration_s = 1.0
+[site]
+size_m = [60.0, 40.0]
+[cameras]
+count = 6
+layout = "perimeter"
+inset_m = -2.0
+rgb = { width = 64, height = 48, hfov_deg = 75.0 }
+ir = { width = 32, height = 24, hfov_deg = 50.0 }
+"#,
+            std::path::Path::new("perimeter.toml"),
+        )
+        .unwrap();
+        // A 64 x 44 m fence, 216 m round: one mast every 36 m, the first 18 m along.
+        let want = [
+            [16.0, -2.0],
+            [52.0, -2.0],
+            [62.0, 24.0],
+            [44.0, 42.0],
+            [8.0, 42.0],
+            [-2.0, 16.0],
+        ];
+        let got = layout_xy(&s);
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (g[0] - w[0]).abs() < 1e-9 && (g[1] - w[1]).abs() < 1e-9,
+                "{got:?}"
+            );
+        }
     }
 }

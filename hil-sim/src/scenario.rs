@@ -529,6 +529,11 @@ pub enum Layout {
     Corners,
     /// Evenly on an ellipse around the site, looking at the centre.
     Ring,
+    /// Evenly spaced along the fence line (the site rectangle moved out by `-inset_m`), the
+    /// first half a spacing along the south side from the south-west corner: a ring that
+    /// stands where a planner may put masts (`ring`'s ellipse leaves the fence band on a
+    /// long site).
+    Perimeter,
     /// Positions and targets of every box from `layout_file` (a planned layout).
     File,
 }
