@@ -165,6 +165,7 @@ ir = { width = 160, height = 120, hfov_deg = 56.0, distortion = [-0.25, 0.08, 0.
 [detector]
 curve = "c.csv"
 model_px_per_image_px = 1.0
+tiling = { cols = 2, rows = 1, overlap = 0.25, full_frame = false }
 [output]
 link = { serial = "/dev/ttyUSB0", baud = 57600 }
 name_prefix = "mast-"
@@ -214,6 +215,12 @@ name_prefix = "mast-"
                 (m.position_m[2] - 6.0).abs() < 1e-9,
                 "mast height fixed at 6 m"
             );
+            // The tiling the plan's detector scale assumed, not the default single pass.
+            let t = d.edge.tiling.expect("the plan's tiling is written");
+            assert_eq!(
+                (t.cols, t.rows, t.overlap, t.full_frame),
+                (2, 1, 0.25, false)
+            );
         }
         // The hil-sim layout is a file of its own: boxes only, and it reads back.
         let layout = plan::output::layout_toml(&p, &planned.masts, &score, "test");
@@ -237,6 +244,14 @@ name_prefix = "mast-"
             );
             let site = site::SiteConfig::from_str(&text, &path).unwrap_or_else(|e| panic!("{e}"));
             assert_eq!(site.devices.len(), n, "{}", path.display());
+            for d in &site.devices {
+                assert_eq!(
+                    d.edge.tiling.map(|t| (t.cols, t.rows)),
+                    Some((3, 2)),
+                    "{}: the scenario's 3 x 2 tiles",
+                    path.display()
+                );
+            }
         }
     }
 }

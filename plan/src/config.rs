@@ -227,6 +227,21 @@ pub struct Detector {
     /// Expected recall at which a ground unit counts as covered (Eq. 1) and as a view.
     #[serde(default = "default_min_recall")]
     pub min_recall: f64,
+    /// The tiled inference `model_px_per_image_px` assumes, written to every planned device
+    /// as `[devices.edge.tiling]` so the site runs the detector the plan scored (absent: the
+    /// devices get none, i.e. one full-frame pass).
+    #[serde(default)]
+    pub tiling: Option<Tiling>,
+}
+
+/// Tiled inference as the site file's `[devices.edge.tiling]` writes it (`site::edge`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Tiling {
+    pub cols: u32,
+    pub rows: u32,
+    pub overlap: f64,
+    pub full_frame: bool,
 }
 
 fn default_min_recall() -> f64 {
@@ -438,6 +453,17 @@ impl PlanConfig {
                 "detector.model_px_per_image_px".into(),
                 "must be > 0".into(),
             ));
+        }
+        if let Some(t) = &d.tiling {
+            if !((1..=16).contains(&t.cols)
+                && (1..=16).contains(&t.rows)
+                && (0.0..0.9).contains(&t.overlap))
+            {
+                return Err((
+                    "detector.tiling".into(),
+                    "needs cols and rows in 1..=16, overlap in 0..0.9".into(),
+                ));
+            }
         }
         if !(0.0..=1.0).contains(&d.min_recall) {
             return Err(("detector.min_recall".into(), "must be within 0..=1".into()));

@@ -86,7 +86,7 @@ fn link_line(link: &Link) -> String {
 /// The planned layout as the `[[devices]]` part of a site file (`site` crate: `id`, `name`,
 /// `link` from the plan's `[output]`, and per camera the calibration — the raw RGB and IR
 /// intrinsics with their distortion — and the planned pose: `position_m`, yaw / pitch /
-/// roll). Appended to a site file's `[site]` table it loads (tested in
+/// roll — and the plan's `[detector] tiling` as `[devices.edge.tiling]`). Appended to a site file's `[site]` table it loads (tested in
 /// `host/src/plan_cmd.rs`). The poses are planned, not surveyed: survey the masts once they
 /// stand.
 pub fn devices_toml(problem: &Problem, masts: &[Mast], score: &Score, header: &str) -> String {
@@ -114,6 +114,13 @@ pub fn devices_toml(problem: &Problem, masts: &[Mast], score: &Score, header: &s
         );
         camera_table(&mut out, "devices.rgb", &problem.rgb, &rgb_pose);
         camera_table(&mut out, "devices.ir", &problem.ir, &ir_pose);
+        if let Some(t) = &problem.config.detector.tiling {
+            let _ = writeln!(
+                out,
+                "[devices.edge.tiling]\ncols = {}\nrows = {}\noverlap = {}\nfull_frame = {}",
+                t.cols, t.rows, t.overlap, t.full_frame
+            );
+        }
         out.push('\n');
     }
     out
