@@ -52,10 +52,11 @@ fn profile() -> &'static str {
 
 fn score_line(s: &plan::Score) -> String {
     format!(
-        "eq1_coverage {:.3}  stereo {:.3}  recall {:.3}  precision {:.3}  ir {}  total {:.4}",
+        "eq1_coverage {:.3}  stereo {:.3}  recall {:.3}  two_views {:.3}  precision {:.3}  ir {}  total {:.4}",
         s.coverage,
         s.stereo,
         s.recall,
+        s.two_views,
         s.precision,
         s.ir.map_or("-".to_string(), |v| format!("{v:.3}")),
         s.total

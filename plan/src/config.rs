@@ -260,6 +260,10 @@ pub struct Objective {
     pub ir: f64,
     #[serde(default = "one")]
     pub recall: f64,
+    /// Weight of the two-detection term: the expected probability that two or more cameras
+    /// detect a worker in the same frame (what keeps a turning worker's track on it).
+    #[serde(default)]
+    pub two_views: f64,
     /// Weight of the localisation-precision term.
     #[serde(default = "one")]
     pub precision: f64,
@@ -288,6 +292,7 @@ impl Default for Objective {
             stereo: 1.0,
             ir: default_ir_weight(),
             recall: 1.0,
+            two_views: 0.0,
             precision: 1.0,
             precision_ref_m: default_precision_ref(),
             min_angle_deg: default_min_angle(),
@@ -472,9 +477,16 @@ impl PlanConfig {
         if !(o.precision_ref_m > 0.0 && o.precision_ref_m.is_finite()) {
             return Err(("objective.precision_ref_m".into(), "must be > 0".into()));
         }
-        if [o.coverage, o.stereo, o.ir, o.recall, o.precision]
-            .iter()
-            .any(|w| !(*w >= 0.0 && w.is_finite()))
+        if [
+            o.coverage,
+            o.stereo,
+            o.ir,
+            o.recall,
+            o.two_views,
+            o.precision,
+        ]
+        .iter()
+        .any(|w| !(*w >= 0.0 && w.is_finite()))
         {
             return Err(("objective".into(), "weights must be ≥ 0".into()));
         }

@@ -10,6 +10,9 @@
 //!   `[min_angle, 180° − min_angle]` (what the host needs for a triangulated fix);
 //! - **recall**: the weighted mean of `1 − Π_k (1 − r_k)` over all cameras (expected
 //!   probability that at least one camera detects a worker there);
+//! - **two_views**: the weighted mean of `P(≥ 2 cameras detect)` from the same per-camera
+//!   recalls (independent per frame): where it is low, a worker is often left with one view
+//!   or none, and a track that turns then coasts on its old velocity;
 //! - **precision**: the weighted mean of `min(1, e_ref / e)`, `e` the ground error of the
 //!   unit's best view for a 1 px error of the foot point (`range² / (fx · mast height
 //!   above the unit)`: the ray meets the ground at a grazing angle from far away);
@@ -83,6 +86,8 @@ pub struct Score {
     pub coverage: f64,
     pub stereo: f64,
     pub recall: f64,
+    /// Expected probability that ≥ 2 cameras detect a worker in one frame, weighted mean.
+    pub two_views: f64,
     pub precision: f64,
     /// `None` without hot spots.
     pub ir: Option<f64>,
@@ -100,6 +105,15 @@ pub struct CellView {
     pub best_angle_deg: f64,
     /// Expected probability that ≥ 1 camera detects a worker there.
     pub recall: f64,
+    /// Expected probability that ≥ 2 cameras detect a worker there in one frame.
+    pub two_views: f64,
+}
+
+/// `(P(no detection), P(exactly one))` of independent detections with these recalls.
+pub fn none_and_one<I: IntoIterator<Item = f64>>(recalls: I) -> (f64, f64) {
+    recalls.into_iter().fold((1.0, 0.0), |(p0, p1), r| {
+        (p0 * (1.0 - r), p1 * (1.0 - r) + p0 * r)
+    })
 }
 
 /// A camera model as `geometry::Camera` (fx from the field of view when not given).
@@ -410,7 +424,7 @@ impl Problem {
         let min_r = self.config.detector.min_recall;
         let cos_max = self.config.objective.min_angle_deg.to_radians().cos();
         let e_ref = self.config.objective.precision_ref_m;
-        let (mut cov, mut st, mut rec, mut prec) = (0.0, 0.0, 0.0, 0.0);
+        let (mut cov, mut st, mut rec, mut two, mut prec) = (0.0, 0.0, 0.0, 0.0, 0.0);
         let mut v = Vec::with_capacity(placed.len());
         for cell in &self.cells {
             self.views_of(&placed, cell, &mut v);
@@ -441,6 +455,8 @@ impl Problem {
                 st += w;
             }
             rec += w * (1.0 - miss);
+            let (p0, p1) = none_and_one(v.iter().map(|t| t.0));
+            two += w * (1.0 - p0 - p1).max(0.0);
         }
         let tw = self.total_weight.max(f64::MIN_POSITIVE);
         let ir = self.ir_score(&placed);
@@ -449,6 +465,7 @@ impl Problem {
             (o.coverage, cov / tw),
             (o.stereo, st / tw),
             (o.recall, rec / tw),
+            (o.two_views, two / tw),
             (o.precision, prec / tw),
         ];
         if let Some(ir) = ir {
@@ -464,6 +481,7 @@ impl Problem {
             coverage: cov / tw,
             stereo: st / tw,
             recall: rec / tw,
+            two_views: two / tw,
             precision: prec / tw,
             ir,
             total,
@@ -524,6 +542,10 @@ impl Problem {
                     views: seen.len(),
                     best_angle_deg: best,
                     recall: 1.0 - v.iter().map(|(r, _, _)| 1.0 - r).product::<f64>(),
+                    two_views: {
+                        let (p0, p1) = none_and_one(v.iter().map(|t| t.0));
+                        (1.0 - p0 - p1).max(0.0)
+                    },
                 }
             })
             .collect()

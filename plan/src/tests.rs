@@ -54,6 +54,21 @@ fn eq1_coverage_of_a_camera_over_the_west_half_is_three_quarters() {
     assert_eq!(s.stereo, 0.0);
     // The same camera twice is still one angle: no stereo.
     assert_eq!(p.score_poses(&[pose, pose]).stereo, 0.0);
+    // One camera never gives two detections; the same one twice (recall 1) always does where
+    // it sees: the west half, 0.75 of the weight.
+    assert_eq!(s.two_views, 0.0);
+    assert!((p.score_poses(&[pose, pose]).two_views - 0.75).abs() < 1e-12);
+}
+
+#[test]
+fn two_detections_follow_the_poisson_binomial() {
+    // Recalls 0.5, 0.5, 0.2: P(0) = 0.25 · 0.8 = 0.2; P(1) = 2 · 0.25 · 0.8 + 0.25 · 0.2 = 0.45.
+    let (p0, p1) = eval::none_and_one([0.5, 0.5, 0.2]);
+    assert!(
+        (p0 - 0.2).abs() < 1e-12 && (p1 - 0.45).abs() < 1e-12,
+        "{p0} {p1}"
+    );
+    assert_eq!(eval::none_and_one([]), (1.0, 0.0));
 }
 
 #[test]
