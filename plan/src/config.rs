@@ -227,6 +227,21 @@ pub struct Detector {
     /// Expected recall at which a ground unit counts as covered (Eq. 1) and as a view.
     #[serde(default = "default_min_recall")]
     pub min_recall: f64,
+    /// The tiled inference `model_px_per_image_px` assumes, written to every planned device
+    /// as `[devices.edge.tiling]` so the site runs the detector the plan scored (absent: the
+    /// devices get none, i.e. one full-frame pass).
+    #[serde(default)]
+    pub tiling: Option<Tiling>,
+}
+
+/// Tiled inference as the site file's `[devices.edge.tiling]` writes it (`site::edge`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Tiling {
+    pub cols: u32,
+    pub rows: u32,
+    pub overlap: f64,
+    pub full_frame: bool,
 }
 
 fn default_min_recall() -> f64 {
@@ -245,6 +260,10 @@ pub struct Objective {
     pub ir: f64,
     #[serde(default = "one")]
     pub recall: f64,
+    /// Weight of the two-detection term: the expected probability that two or more cameras
+    /// detect a worker in the same frame (what keeps a turning worker's track on it).
+    #[serde(default)]
+    pub two_views: f64,
     /// Weight of the localisation-precision term.
     #[serde(default = "one")]
     pub precision: f64,
@@ -273,6 +292,7 @@ impl Default for Objective {
             stereo: 1.0,
             ir: default_ir_weight(),
             recall: 1.0,
+            two_views: 0.0,
             precision: 1.0,
             precision_ref_m: default_precision_ref(),
             min_angle_deg: default_min_angle(),
@@ -439,6 +459,17 @@ impl PlanConfig {
                 "must be > 0".into(),
             ));
         }
+        if let Some(t) = &d.tiling {
+            if !((1..=16).contains(&t.cols)
+                && (1..=16).contains(&t.rows)
+                && (0.0..0.9).contains(&t.overlap))
+            {
+                return Err((
+                    "detector.tiling".into(),
+                    "needs cols and rows in 1..=16, overlap in 0..0.9".into(),
+                ));
+            }
+        }
         if !(0.0..=1.0).contains(&d.min_recall) {
             return Err(("detector.min_recall".into(), "must be within 0..=1".into()));
         }
@@ -446,9 +477,16 @@ impl PlanConfig {
         if !(o.precision_ref_m > 0.0 && o.precision_ref_m.is_finite()) {
             return Err(("objective.precision_ref_m".into(), "must be > 0".into()));
         }
-        if [o.coverage, o.stereo, o.ir, o.recall, o.precision]
-            .iter()
-            .any(|w| !(*w >= 0.0 && w.is_finite()))
+        if [
+            o.coverage,
+            o.stereo,
+            o.ir,
+            o.recall,
+            o.two_views,
+            o.precision,
+        ]
+        .iter()
+        .any(|w| !(*w >= 0.0 && w.is_finite()))
         {
             return Err(("objective".into(), "weights must be ≥ 0".into()));
         }
