@@ -228,8 +228,9 @@ pub struct Detector {
     #[serde(default = "default_min_recall")]
     pub min_recall: f64,
     /// The tiled inference `model_px_per_image_px` assumes, written to every planned device
-    /// as `[devices.edge.tiling]` so the site runs the detector the plan scored (absent: the
-    /// devices get none, i.e. one full-frame pass).
+    /// as `[devices.edge.tiling]` so the site runs the tiling the plan scored (absent: the
+    /// devices get none, i.e. one full-frame pass). Not checked against the scale, and the
+    /// scale ignores tile seams (an object taller than the overlap band fits in no tile).
     #[serde(default)]
     pub tiling: Option<Tiling>,
 }
