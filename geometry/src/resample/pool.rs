@@ -52,6 +52,9 @@ struct Pool {
     next: AtomicUsize,
     /// A helper's chunk panicked in the current job.
     panicked: AtomicBool,
+    /// The first such panic's payload, raised again in the caller (its message is the
+    /// diagnosis).
+    payload: Mutex<Option<Box<dyn std::any::Any + Send>>>,
     /// Serialises callers: one job at a time (a concurrent caller runs alone).
     caller: Mutex<()>,
     /// Helper threads started so far.
@@ -66,6 +69,7 @@ fn pool() -> &'static Pool {
         done: Condvar::new(),
         next: AtomicUsize::new(0),
         panicked: AtomicBool::new(false),
+        payload: Mutex::new(None),
         caller: Mutex::new(()),
         helpers: Mutex::new(0),
     })
@@ -113,8 +117,9 @@ impl Pool {
             // SAFETY: the job stays valid until `active` is back to 0 (see `Job::run`).
             let run = unsafe { &*job.run };
             let result = catch_unwind(AssertUnwindSafe(|| self.take_chunks(run, job.chunks)));
-            if result.is_err() {
+            if let Err(payload) = result {
                 self.panicked.store(true, Ordering::Relaxed);
+                lock(&self.payload).get_or_insert(payload);
             }
             let mut s = lock(&self.state);
             s.active -= 1;
@@ -173,6 +178,8 @@ pub fn run_chunks(threads: usize, chunks: usize, run: &(dyn Fn(usize) + Sync)) {
     };
     pool.next.store(0, Ordering::Relaxed);
     pool.panicked.store(false, Ordering::Relaxed);
+    // A helper's payload left by a call whose own chunk also panicked (that one was raised).
+    lock(&pool.payload).take();
     {
         let mut s = lock(&pool.state);
         s.job = Some(job);
@@ -192,7 +199,10 @@ pub fn run_chunks(threads: usize, chunks: usize, run: &(dyn Fn(usize) + Sync)) {
         std::panic::resume_unwind(payload);
     }
     if pool.panicked.load(Ordering::Relaxed) {
-        panic!("a resampling chunk panicked on a pool thread");
+        match lock(&pool.payload).take() {
+            Some(payload) => std::panic::resume_unwind(payload),
+            None => panic!("a resampling chunk panicked on a pool thread"),
+        }
     }
 }
 
@@ -252,6 +262,35 @@ mod tests {
                 });
             }
         });
+    }
+
+    #[test]
+    fn a_helpers_panic_reaches_the_caller_with_its_message() {
+        // Only pool helpers panic, so the helper path is the one taken; a call that found
+        // the pool busy (another test) runs alone and does not panic: try again.
+        let mut raised = None;
+        for _ in 0..50 {
+            let r = catch_unwind(|| {
+                run_chunks(2, 64, &|_| {
+                    std::thread::sleep(std::time::Duration::from_micros(200));
+                    let name = std::thread::current().name().map(str::to_owned);
+                    if name.is_some_and(|n| n.starts_with("resample-")) {
+                        panic!("chunk on a helper");
+                    }
+                })
+            });
+            if let Err(payload) = r {
+                raised = Some(payload);
+                break;
+            }
+        }
+        let payload = raised.expect("no helper ever ran a chunk");
+        assert_eq!(payload.downcast_ref::<&str>(), Some(&"chunk on a helper"));
+        let n = AtomicUsize::new(0);
+        run_chunks(2, 64, &|_| {
+            n.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(n.load(Ordering::Relaxed), 64);
     }
 
     #[test]
