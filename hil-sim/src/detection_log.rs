@@ -1,14 +1,18 @@
-//! Which cameras' detectors boxed which true object, and when: the ruler's view of the
-//! evidence the host was given. A host cannot place a worker that no detector found, so the
-//! report splits its worker figures by how many cameras detected the worker in the second
-//! before each sample (`Scorer`'s "detected views"): a miss where two cameras detected the
-//! worker is the host's; one where none did is the cameras' and the detector's.
+//! Which cameras' detectors boxed which true object, and when: the evidence the edges
+//! produced. A host cannot place a worker that no detector found, so the report splits its
+//! worker figures by how many cameras detected the worker just before each sample
+//! (`Scorer`'s "detected views"). What the edges produced is not what reached the host: a
+//! link outage, a box's buffer resent late, a host restart all leave detections here that
+//! the host did not have in time, so a miss in the "two or more" group is not by itself
+//! the host's.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::Mutex;
 
-/// Detections are looked back over this window before a sample, seconds.
-pub const DETECTED_WINDOW_S: f64 = 1.0;
+/// Detections are looked back over this window before a sample, seconds: about two frame
+/// periods at 4–5 fps, so a camera that missed the worker in its last two frames does not
+/// count (with 1 s, one that had missed for 0.8 s still did).
+pub const DETECTED_WINDOW_S: f64 = 0.5;
 /// Entries older than this before the newest are dropped, seconds.
 const KEEP_S: f64 = 5.0;
 
@@ -56,18 +60,19 @@ mod tests {
     #[test]
     fn counts_distinct_cameras_inside_the_window_only() {
         let log = DetectionLog::default();
-        log.record(1, 9.5, 7);
+        log.record(1, 9.6, 7);
         log.record(1, 9.8, 7);
         log.record(2, 9.9, 7);
-        log.record(3, 8.9, 7); // older than the window before 10.0
-        log.record(4, 10.2, 7); // after the sample
+        log.record(3, 9.4, 7);
+        log.record(4, 10.2, 7);
         log.record(5, 9.9, 8); // another object
-                               // (9.0, 10.0]: cameras 1 and 2; camera 3's 8.9 is out, camera 4's 10.2 ahead.
+                               // (9.5, 10.0]: cameras 1 and 2; camera 3's 9.4 is out, camera 4's 10.2 ahead.
         assert_eq!(log.cameras_before(7, 10.0), 2);
-        // (8.4, 9.4]: camera 3 alone; (9.5, 10.5]: cameras 1, 2 and 4 (9.5 itself is out).
-        assert_eq!(log.cameras_before(7, 9.4), 1);
-        assert_eq!(log.cameras_before(7, 10.5), 3);
-        assert_eq!(log.cameras_before(7, 11.5), 0);
+        // (9.0, 9.5]: camera 3 alone; (9.75, 10.25]: cameras 1, 2 and 4.
+        assert_eq!(log.cameras_before(7, 9.5), 1);
+        assert_eq!(log.cameras_before(7, 10.25), 3);
+        // (10.2, 10.7]: camera 4's frame at 10.2 itself is out.
+        assert_eq!(log.cameras_before(7, 10.7), 0);
         assert_eq!(log.cameras_before(8, 10.0), 1);
         assert_eq!(log.cameras_before(9, 10.0), 0);
     }

@@ -142,7 +142,9 @@ impl GroundTruthDetector {
             }
         });
         if let Some(sink) = &self.sink {
-            for id in dets.iter().filter_map(|d| d.truth_id) {
+            // What `detect` hands the edge: boxes of a site class only.
+            let sent = dets.iter().filter(|d| self.classes.contains(&d.class));
+            for id in sent.filter_map(|d| d.truth_id) {
                 sink.detected(t_s, id);
             }
         }

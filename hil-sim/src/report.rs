@@ -41,9 +41,10 @@ pub struct Report {
     /// The same over pairs whose worker was seen by ≥ 2 cameras (the former definition).
     pub worker_position_rmse_2views_m: Option<f64>,
     /// Eligible worker samples split by how many cameras' detectors boxed the worker in the
-    /// second before the sample ([0] none, [1] one, [2] two or more): what evidence the host
-    /// had. Recall and RMSE per group below; with a ground-truth detector only (zeros and
-    /// nulls for ONNX runs, whose detections carry no truth id).
+    /// half second before the sample ([0] none, [1] one, [2] two or more): the evidence the
+    /// edges produced, delivered in time or not (a link outage, a host restart). Recall and
+    /// RMSE per group below; with a ground-truth detector only (zeros and nulls for ONNX
+    /// runs, whose detections carry no truth id).
     #[serde(default)]
     pub worker_samples_by_detected_views: [u64; 3],
     #[serde(default)]

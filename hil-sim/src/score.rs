@@ -58,8 +58,8 @@ pub struct TruthObs {
     pub views: usize,
     /// How long it has been continuously in view of ≥ 1 camera, seconds.
     pub in_view_for_s: f64,
-    /// Cameras whose detector boxed it in the last second
-    /// ([`crate::detection_log::DETECTED_WINDOW_S`]): the evidence the host had. `None`
+    /// Cameras whose detector boxed it in the last half second
+    /// ([`crate::detection_log::DETECTED_WINDOW_S`]): the evidence the edges produced. `None`
     /// when the detector is not the ground-truth one (its detections carry no truth id).
     pub detected_views: Option<usize>,
 }
@@ -172,7 +172,7 @@ pub struct Scorer {
     classes: BTreeMap<String, ClassAcc>,
     worker_sq: Sq,
     worker_2views_sq: Sq,
-    /// Eligible workers by cameras that detected them in the last second (0, 1, ≥ 2):
+    /// Eligible workers by cameras that detected them in the last half second (0, 1, ≥ 2):
     /// (squared errors of the matched, eligible samples, matched samples).
     worker_by_detected: [(Sq, u64, u64); 3],
     machine_sq: Sq,
@@ -207,8 +207,8 @@ pub struct Scores {
     /// Over matched pairs of eligible workers seen by ≥ 2 cameras.
     pub worker_position_rmse_2views_m: Option<f64>,
     pub worker_samples_2views: usize,
-    /// Eligible worker samples by cameras whose detector boxed the worker in the second
-    /// before the sample: none, one, two or more.
+    /// Eligible worker samples by cameras whose detector boxed the worker in the half
+    /// second before the sample: none, one, two or more.
     pub worker_samples_by_detected_views: [u64; 3],
     /// Worker recall (matched ÷ eligible) in each of those groups.
     pub worker_recall_by_detected_views: [Option<f64>; 3],
