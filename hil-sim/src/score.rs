@@ -40,7 +40,8 @@ pub struct HostObs {
     pub tracks: Vec<TrackObs>,
     /// Heat sources the host has localised.
     pub heat_sources: Vec<HeatObs>,
-    /// No host process was serving (a `host_restart` fault's down time): the sample counts
+    /// No host process was serving inside a `host_restart` fault's scheduled down time (its
+    /// start-up after it and a failed restart are not this): the sample counts
     /// in every figure, and is left out of `gross_miss_rate_host_up` and
     /// `track_recall_host_up` only.
     pub host_down: bool,

@@ -1273,6 +1273,10 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         .filter(|c| !scenario.equipment.iter().any(|e| &e.kind == *c))
         .cloned()
         .collect();
+    let host_down_windows = down_windows(&scenario.faults, |f| match f {
+        FaultSpec::HostRestart { at_s, down_s, .. } => Some((*at_s, *down_s)),
+        _ => None,
+    });
     let mut next_sample_s = scenario.scoring.warmup_s;
     let mut last_print = Instant::now();
     // Host progress samples (scored after the run), from when the boxes can have evidence.
@@ -1291,8 +1295,14 @@ async fn run_async(mut scenario: Scenario, opts: RunOptions) -> Result<RunOutcom
         }
         if now_s >= next_sample_s && !live {
             next_sample_s += scenario.scoring.sample_period_s;
-            let (snap, host_down) = slot.snapshot_or_down(&clock);
+            let (snap, slot_empty) = slot.snapshot_or_down(&clock);
             let t_s = (snap.time_us as f64 - shared.start_us as f64) / 1e6;
+            // Down only inside a `host_restart`'s scheduled window: the restarted host's own
+            // start-up after it, and a restart that failed, are the host's to answer for.
+            let host_down = slot_empty
+                && host_down_windows
+                    .iter()
+                    .any(|&(at, down)| t_s >= at && t_s < at + down);
             let truth = truth_obs(
                 &world,
                 &views,
