@@ -109,6 +109,12 @@ pub struct CellView {
     pub two_views: f64,
 }
 
+/// `P(≥ 2 detections)` of independent detections with these recalls.
+fn at_least_two<I: IntoIterator<Item = f64>>(recalls: I) -> f64 {
+    let (p0, p1) = none_and_one(recalls);
+    (1.0 - p0 - p1).max(0.0)
+}
+
 /// `(P(no detection), P(exactly one))` of independent detections with these recalls.
 pub fn none_and_one<I: IntoIterator<Item = f64>>(recalls: I) -> (f64, f64) {
     recalls.into_iter().fold((1.0, 0.0), |(p0, p1), r| {
@@ -455,8 +461,7 @@ impl Problem {
                 st += w;
             }
             rec += w * (1.0 - miss);
-            let (p0, p1) = none_and_one(v.iter().map(|t| t.0));
-            two += w * (1.0 - p0 - p1).max(0.0);
+            two += w * at_least_two(v.iter().map(|t| t.0));
         }
         let tw = self.total_weight.max(f64::MIN_POSITIVE);
         let ir = self.ir_score(&placed);
@@ -542,10 +547,7 @@ impl Problem {
                     views: seen.len(),
                     best_angle_deg: best,
                     recall: 1.0 - v.iter().map(|(r, _, _)| 1.0 - r).product::<f64>(),
-                    two_views: {
-                        let (p0, p1) = none_and_one(v.iter().map(|t| t.0));
-                        (1.0 - p0 - p1).max(0.0)
-                    },
+                    two_views: at_least_two(v.iter().map(|t| t.0)),
                 }
             })
             .collect()
